@@ -1,0 +1,563 @@
+"""One paper-scale crushable true triaxial case under a wall-clock budget (issue 9).
+
+The paper's crushable case b = 0.5, sigma3 = 12 MPa (``configs/triaxial_crush_b0p5_s12.toml``:
+5000 spheres of 1 mm, Table 1 crushing values, PD h = 0.055 d, kappa = 2.4, screening every
+600 steps, 600 relaxation steps), run in three budgeted phases:
+
+1. set-up: RSA packing, NSCD model build, Warp kernel compile / load (``wp.force_load``,
+   timed separately: a fresh GPU machine compiles every kernel once);
+2. consolidation to sigma3 for at most ``--prep-budget`` s; when it has not converged by
+   then the run goes on from the partly consolidated state and says so
+   (``"consolidated": false`` in the JSON, a ``PARTLY CONSOLIDATED`` line);
+3. shear with the breakage hook (coupling/breakage.py) for ``--budget`` s of wall time.
+
+Everything is clipped to ``--wall-limit`` s counted from the start of the process (default
+450 s: the lead's hard limit is ~8 min for the whole command), with a reserve for the
+summary. Progress lines (every ``--progress-every`` s, flush=True, from a heartbeat thread so
+they also come during a long PD batch) give strain, steps, bodies, crushing events and s per
+1 % strain; ``--out/partial.json`` is rewritten with each line, so a killed run still leaves
+its numbers. The last stdout line is one JSON object (keys in :data:`RESULT_KEYS`).
+
+The rate excludes the warm-up: ``wall_s_per_1pct_strain`` is measured from the end of the
+first ``--warmup-steps`` shear steps (the first launches of every kernel) to the end, over
+the strain gained in that span; ``warmup`` gives the first steps' time against the steady
+per-step time. Screening, PD, geometry and rebuild come from the hook's cumulative timers.
+
+    python benchmarks/paper_case.py --device cuda:0 --prep-budget 150 --budget 220 --out $OUT/paper_case
+    python benchmarks/paper_case.py --device cpu --grains 150 --prep-budget 60 --budget 90 --out /tmp/pc
+
+``--pd-resolution ci`` (h = 0.1 d, kappa = 1.7, 10 N load steps, as configs/triaxial_crush_small.toml)
+and ``--max-candidates`` make CPU runs affordable; the defaults are the paper's.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+import threading
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+T_PROCESS = time.perf_counter()
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+PAPER_CONFIG = ROOT / "configs" / "triaxial_crush_b0p5_s12.toml"
+NWALLS = 6
+
+#: keys of the final JSON line (tests/test_paper_case.py checks them)
+RESULT_KEYS = (
+    "device", "device_name", "grains", "steps", "strain_reached", "strain_percent", "wall_s_per_1pct_strain",
+    "projected_hours_to_60pct", "time_split_s", "pd_grains_analysed", "pd_grains_per_s", "bodies_start",
+    "bodies_end", "crushing_events", "screenings", "warp_compile_s", "warmup", "setup_s", "consolidation",
+    "shear_wall_s", "stopped", "total_wall_s", "settings",
+)
+
+
+class _Stop(Exception):
+    """SIGTERM / SIGINT: finish and print what there is."""
+
+
+def _elapsed() -> float:
+    return time.perf_counter() - T_PROCESS
+
+
+# ---------------------------------------------------------------------------- scene
+def build_scene(*, grains: int, device: str, pd_resolution: str = "paper", max_candidates: int | None = None,
+                screening_interval: int | None = None, relax_steps: int | None = None, iterations: int | None = None,
+                interval_steps: int = 100, config: Path = PAPER_CONFIG, seed: int | None = None):
+    """The paper's crushable scene (``config``) with ``grains`` spheres on ``device`` (NSCD and PD).
+
+    The box follows the grain count (coupling.specimen.estimate_box: 16 mm at 5000). Snapshots
+    are switched off (interval 10^9 steps); the series is written every ``interval_steps``.
+    """
+    from coupling.scene import scene_from_dict
+
+    with open(config, "rb") as f:
+        d = tomllib.load(f)
+    d["specimen"]["count"] = int(grains)
+    d.setdefault("nscd", {})["device"] = str(device)
+    d.setdefault("pd", {})["device"] = str(device)
+    if seed is not None:
+        d["seed"] = int(seed)
+    if iterations is not None:
+        d["nscd"]["iterations"] = int(iterations)
+    if pd_resolution == "ci":  # configs/triaxial_crush_small.toml's CI departures
+        d["pd"].update(spacing_ratio=0.1, load_step_time=6.25e-6)
+        d["crushing"]["crushing_coefficient"] = 1.7
+    elif pd_resolution != "paper":
+        raise ValueError(f"--pd-resolution must be paper or ci, got {pd_resolution!r}")
+    if max_candidates is not None:
+        d["crushing"]["max_candidates"] = int(max_candidates)
+    if screening_interval is not None:
+        d["crushing"]["screening_interval_steps"] = int(screening_interval)
+    if relax_steps is not None:
+        d["crushing"]["relax_steps"] = int(relax_steps)
+    iv = int(interval_steps)
+    d["output"] = {"interval_steps": iv, "snapshot_steps": iv * (10**9 // iv), "file": "run.h5",
+                   "progress_seconds": 1e9}
+    return scene_from_dict(d, source=str(config))
+
+
+# ---------------------------------------------------------------------------- warp
+def warp_compile(device: str, crushing: bool = True) -> dict:
+    """Load (compile on a fresh machine) every Warp module the run launches; seconds."""
+    import warp as wp
+
+    from coupling.run import quiet_warp
+
+    quiet_warp()
+    t0 = time.perf_counter()
+    wp.init()
+    t_init = time.perf_counter() - t0
+    import importlib
+
+    names = ["nscd.broadphase_kernels", "nscd.collision_kernels", "nscd.convex_kernels", "nscd.solver_kernels",
+             "coupling.triaxial_kernels"]
+    if crushing:
+        names += ["pd.solver_kernels", "pd.fragments_kernels"]
+    mods = []
+    for n in names:
+        try:
+            mods.append(importlib.import_module(n))
+        except ImportError:
+            pass
+    # import the launchers too: they may define kernels of their own
+    for n in ("nscd.solver", "nscd.collision", "nscd.convex", "pd.solver", "pd.loads", "pd.fragments", "pd.model"):
+        if crushing or not n.startswith("pd."):
+            try:
+                importlib.import_module(n)
+            except ImportError:
+                pass
+    t1 = time.perf_counter()
+    wm = [wp.get_module(m.__name__) for m in mods]
+    ok = True
+    try:
+        wp.force_load(device=device, modules=wm)
+    except Exception as e:  # noqa: BLE001 - report, the run compiles lazily instead
+        ok = False
+        print(f"warp force_load failed ({type(e).__name__}: {e}); kernels compile on first launch", flush=True)
+    t_load = time.perf_counter() - t1
+    return {"init_s": round(t_init, 3), "force_load_s": round(t_load, 3), "modules": [m.__name__ for m in mods],
+            "ok": ok}
+
+
+def device_name(device: str) -> str:
+    import warp as wp
+
+    try:
+        d = wp.get_device(device)
+        return str(getattr(d, "name", device))
+    except Exception:  # noqa: BLE001
+        return str(device)
+
+
+# ---------------------------------------------------------------------------- heartbeat
+class Heartbeat:
+    """Prints ``status`` every ``every`` s (flush=True) from a daemon thread and rewrites
+    ``partial.json``; the main loop only updates the dict."""
+
+    def __init__(self, status: dict, every: float, partial_path: Path | None):
+        self.status = status
+        self.every = float(every)
+        self.partial = partial_path
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+        self.lock = threading.Lock()
+
+    def start(self):
+        self._thread.start()
+        return self
+
+    def line(self) -> str:
+        s = dict(self.status)
+        ph = s.get("phase", "?")
+        t = _elapsed()
+        if ph == "consolidation":
+            return (f"[{t:7.1f} s] consolidation: step {s.get('prep_steps', 0)}, stress error "
+                    f"{s.get('stress_error', float('nan')):.2%}, unbalanced {s.get('unbalanced', float('nan')):.3f}, "
+                    f"e = {s.get('void_ratio', float('nan')):.3f}, budget left {s.get('left_s', float('nan')):.0f} s")
+        if ph == "shear":
+            spp = s.get("s_per_1pct")
+            spp_txt = f"{spp:.1f}" if spp is not None and math.isfinite(spp) else "n/a"
+            extra = f" [{s['in']} {t - s['in_since']:.0f} s]" if s.get("in") else ""
+            return (f"[{t:7.1f} s] shear: strain {100 * s.get('strain', 0.0):.3f} %, steps {s.get('steps', 0)}, "
+                    f"bodies {s.get('bodies', 0)}, crushing events {s.get('events', 0)}, screenings "
+                    f"{s.get('screenings', 0)}, PD grains {s.get('pd_grains', 0)}, s per 1 % strain {spp_txt}, "
+                    f"budget left {s.get('left_s', float('nan')):.0f} s{extra}")
+        return f"[{t:7.1f} s] {ph}"
+
+    def _loop(self):
+        while not self._stop.wait(self.every):
+            self.emit()
+
+    def emit(self):
+        with self.lock:
+            print(self.line(), flush=True)
+            if self.partial is not None and self.status.get("partial") is not None:
+                try:
+                    self.partial.write_text(json.dumps(self.status["partial"]()))
+                except Exception:  # noqa: BLE001 - a progress file must never stop the run
+                    pass
+
+    def stop(self):
+        self._stop.set()
+
+
+# ---------------------------------------------------------------------------- phases
+def consolidate_budgeted(scene, loose, *, device: str, budget_s: float, status: dict, end_at: float):
+    """coupling.specimen.consolidate with a wall-time budget: (Specimen, info dict).
+
+    Same protocol and convergence test (stress error ≤ specimen.stress_tolerance, system
+    unbalanced ratio < specimen.unbalanced_tolerance, after min_consolidation_steps); when
+    ``budget_s`` runs out first the partly consolidated state is returned, ``consolidated``
+    False.
+    """
+    from coupling.run import Simulation
+    from coupling.specimen import Specimen
+    from coupling.triaxial import ConsolidationProtocol
+
+    cfg = scene.specimen
+    t0 = time.perf_counter()
+    sim = Simulation.from_specimen(scene, loose, device=device, grain_friction=cfg.prep_friction,
+                                   platen_kinematic=False)
+    t_build = time.perf_counter() - t0
+    proto = ConsolidationProtocol(scene, sim)
+    window = int(scene.output.interval_steps)
+    deadline = min(time.perf_counter() + budget_s, end_at)
+    status.update(phase="consolidation", prep_steps=0)
+    done = False
+    m = None
+    first = []
+    t1 = time.perf_counter()
+    while sim.step_index < cfg.max_consolidation_steps:
+        ts = time.perf_counter()
+        proto.before_step()
+        sim.step()
+        proto.after_step()
+        if len(first) < 3:
+            first.append(time.perf_counter() - ts)
+        status["prep_steps"] = sim.step_index
+        status["left_s"] = deadline - time.perf_counter()
+        if sim.step_index % window == 0:
+            m = proto.window_measure()
+            status.update(stress_error=m["stress_error"], unbalanced=m["unbalanced"], void_ratio=m["void_ratio"])
+            if sim.step_index >= cfg.min_consolidation_steps and m["stress_error"] <= cfg.stress_tolerance \
+                    and m["unbalanced"] < cfg.unbalanced_tolerance:
+                done = True
+                break
+        if time.perf_counter() >= deadline:
+            break
+    t_loop = time.perf_counter() - t1
+    if m is None or sim.step_index % window:
+        m = proto.window_measure()
+    pos, quat = sim.grain_poses()
+    sp = Specimen(positions=pos, orientations=quat, diameters=loose.diameters.copy(),
+                  wall_position=sim.wall_positions(), void_ratio=m["void_ratio"], stress=np.asarray(m["stress"]),
+                  unbalanced=m["unbalanced"], steps=sim.step_index, prep_friction=cfg.prep_friction,
+                  sigma3=scene.triaxial.sigma3, seed=scene.seed, wall_time=time.perf_counter() - t0)
+    nsteps = sim.step_index
+    info = {
+        "consolidated": bool(done), "steps": int(nsteps), "wall_s": round(time.perf_counter() - t0, 2),
+        "model_build_s": round(t_build, 3), "first_steps_s": [round(x, 4) for x in first],
+        "s_per_step": round(t_loop / max(nsteps, 1), 5), "stress_error": float(m["stress_error"]),
+        "unbalanced": float(m["unbalanced"]), "void_ratio": float(m["void_ratio"]),
+        "stress_MPa": [round(float(x) / 1e6, 4) for x in m["stress"]], "budget_s": round(budget_s, 1),
+        "max_steps": int(cfg.max_consolidation_steps), "min_steps": int(cfg.min_consolidation_steps),
+    }
+    if not done:
+        why = "budget" if nsteps < cfg.max_consolidation_steps else "max_consolidation_steps"
+        info["stopped_by"] = why
+    del sim
+    return sp, info
+
+
+def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: float, end_at: float, status: dict,
+                   warmup_steps: int = 20, pd_guard: float = 1.5) -> dict:
+    """The run loop of coupling.run.run_scene (same protocol, hook and records calls) with a
+    wall-time budget; returns timings and counters."""
+    from coupling.breakage import BreakageHook, crushing_summary
+    from coupling.records import RecordsWriter
+    from coupling.run import Simulation, TriaxialRun, _scene_dict, _write_snapshot
+    from coupling.triaxial import ShearProtocol
+
+    t0 = time.perf_counter()
+    records = RecordsWriter(out_dir / scene.output.file, mode="w", scene_dict=_scene_dict(scene))
+    g = records.h5.require_group("specimen")
+    for k, v in specimen.summary().items():
+        g.attrs[k] = json.dumps(v)
+    sim = Simulation.from_specimen(scene, specimen, device=device)
+    t_build = time.perf_counter() - t0
+    protocol = ShearProtocol(scene, sim)
+    t1 = time.perf_counter()
+    hooks = []
+    hook = None
+    if scene.has("crushing"):
+        hook = BreakageHook.from_scene(scene)
+        hook.gc_of(sim.bodies)  # eq. 3 draws once, outside the timed loop
+        hooks.append(hook)
+    t_hook = time.perf_counter() - t1
+    run = TriaxialRun(scene=scene, sim=sim, protocol=protocol, records=records)
+    run.hooks = hooks
+    out = scene.output
+    deadline = min(time.perf_counter() + budget_s, end_at)
+    res = {"model_build_s": round(t_build, 3), "hook_build_s": round(t_hook, 3), "bodies_start": len(sim.bodies),
+           "stopped": "budget"}
+    t_step = 0.0
+    t_meas = 0.0
+    last_pd = None  # wall time of the last screening with PD work
+    steps = 0
+    first = []
+    warm = None  # (wall, strain, steps) at the end of the warm-up
+    status.update(phase="shear", steps=0, strain=0.0, bodies=len(sim.bodies), events=0, screenings=0, pd_grains=0,
+                  s_per_1pct=None)
+
+    def rate_now():
+        if warm is None:
+            return None
+        ds = protocol.axial_strain() - warm[1]
+        return (time.perf_counter() - warm[0]) / (100.0 * ds) if ds > 0 else None
+
+    if hook is not None:
+        hook._last_end = time.perf_counter()  # the hook's NSCD timer starts with the loop
+    t_loop = time.perf_counter()
+    try:
+        while not protocol.finished():
+            now = time.perf_counter()
+            if now >= deadline:
+                break
+            ts = now
+            protocol.before_step()
+            sim.step()
+            protocol.after_step()
+            te = time.perf_counter()
+            t_step += te - ts
+            steps += 1
+            if len(first) < warmup_steps:
+                first.append(te - ts)
+                if len(first) == warmup_steps:
+                    warm = (te, protocol.axial_strain(), steps)
+            for h in hooks:
+                if sim.step_index % int(h.every_steps) == 0:
+                    left = deadline - time.perf_counter()
+                    if last_pd is not None and left < pd_guard * last_pd:
+                        res["stopped"] = f"before screening (last PD screening took {last_pd:.1f} s, {left:.1f} s left)"
+                        raise StopIteration
+                    status.update(**{"in": "screening/PD batch", "in_since": _elapsed()})
+                    th = time.perf_counter()
+                    info = h(run)
+                    dt_h = time.perf_counter() - th
+                    status["in"] = None
+                    if info.get("candidates", 0):
+                        last_pd = dt_h
+                    status.update(events=h.counts["broken"], screenings=h.counts["screenings"],
+                                  pd_grains=h.counts["analysed"], bodies=len(sim.bodies))
+            if sim.step_index % out.interval_steps == 0:
+                tm = time.perf_counter()
+                row = protocol.measure()
+                records.append_series(row)
+                t_meas += time.perf_counter() - tm
+            status.update(steps=steps, strain=protocol.axial_strain(), s_per_1pct=rate_now(),
+                          left_s=deadline - time.perf_counter())
+        else:
+            res["stopped"] = "target_strain"
+    except StopIteration:
+        pass
+    except _Stop:
+        res["stopped"] = "signal"
+    t_end = time.perf_counter()
+    loop_wall = t_end - t_loop
+    strain = float(protocol.axial_strain())
+    try:
+        if steps and sim.step_index % out.interval_steps != 0:
+            records.append_series(protocol.measure())
+        _write_snapshot(run)  # the one snapshot: the final state
+    except _Stop:
+        pass
+    except Exception as e:  # noqa: BLE001 - the numbers matter more than the last snapshot
+        res["final_snapshot_error"] = f"{type(e).__name__}: {e}"
+    cs = {}
+    try:
+        cs = crushing_summary(records.h5, bodies_end=len(sim.bodies), hooks=[h for h in hooks])
+    except Exception as e:  # noqa: BLE001
+        res["crushing_summary_error"] = f"{type(e).__name__}: {e}"
+    records.close()
+    # rate: from the end of the warm-up to the end (the warm-up holds the first launches)
+    if warm is not None and strain > warm[1]:
+        rate = (t_end - warm[0]) / (100.0 * (strain - warm[1]))
+        rate_basis = "after_warmup"
+    elif strain > 0:
+        rate = loop_wall / (100.0 * strain)
+        rate_basis = "whole_loop (fewer steps than --warmup-steps)"
+    else:
+        rate = None
+        rate_basis = "no strain"
+    tim = dict(hook.timings) if hook is not None else {}
+    other = sum(tim.get(k, 0.0) for k in ("screening", "pd", "geometry", "rebuild"))
+    split = {"nscd_steps": round(t_step, 3), "measure_records": round(t_meas, 3),
+             "screening": round(tim.get("screening", 0.0), 3), "pd": round(tim.get("pd", 0.0), 3),
+             "geometry": round(tim.get("geometry", 0.0), 3), "rebuild": round(tim.get("rebuild", 0.0), 3),
+             "other": round(loop_wall - t_step - t_meas - other, 3)}
+    counts = dict(hook.counts) if hook is not None else {}
+    pd_time = tim.get("pd", 0.0)
+    steady = first[warmup_steps // 2:] if len(first) >= 4 else first
+    res.update(
+        steps=steps, strain=strain, loop_wall_s=round(loop_wall, 3), rate=rate, rate_basis=rate_basis,
+        time_split_s=split, hook_timings_s={k: round(v, 3) for k, v in tim.items()}, counts=counts,
+        pd_grains=int(counts.get("analysed", 0)), pd_time_s=round(pd_time, 3),
+        pd_grains_per_s=(counts.get("analysed", 0) / pd_time) if pd_time > 0 else None,
+        bodies_end=len(sim.bodies), events=int(counts.get("broken", 0)), screenings=int(counts.get("screenings", 0)),
+        warmup={"steps": len(first), "first_step_s": round(first[0], 4) if first else None,
+                "warmup_steps_s": round(sum(first), 4),
+                "steady_step_s_in_warmup": round(float(np.median(steady)), 5) if steady else None,
+                "warmup_excess_s": round(sum(first) - len(first) * float(np.median(steady)), 4) if steady else None,
+                "strain_at_end": warm[1] if warm else None},
+        crushing_summary={k: v for k, v in cs.items() if not isinstance(v, dict)},
+    )
+    return res
+
+
+# ---------------------------------------------------------------------------- main
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--device", default="cpu", help="Warp device of NSCD and PD (cpu or cuda:0)")
+    ap.add_argument("--grains", type=int, default=5000, help="sphere count (paper: 5000; the box scales with it)")
+    ap.add_argument("--prep-budget", type=float, default=150.0, help="consolidation wall-time budget (s)")
+    ap.add_argument("--budget", type=float, default=220.0, help="shear wall-time budget (s)")
+    ap.add_argument("--wall-limit", type=float, default=450.0,
+                    help="hard cap on the whole process (s, from its start); phases are clipped to it")
+    ap.add_argument("--reserve", type=float, default=15.0, help="seconds kept for the summary within --wall-limit")
+    ap.add_argument("--out", required=True, help="output directory (run.h5, specimen.h5, result.json)")
+    ap.add_argument("--config", default=str(PAPER_CONFIG), help="crushable scene TOML (default: the paper case)")
+    ap.add_argument("--pd-resolution", choices=("paper", "ci"), default="paper",
+                    help="paper: h = 0.055 d, kappa = 2.4; ci: h = 0.1 d, kappa = 1.7, 10 N load steps")
+    ap.add_argument("--max-candidates", type=int, default=None, help="cap on PD analyses per screening (paper: none)")
+    ap.add_argument("--screening-interval", type=int, default=None, help="NSCD steps between screenings (paper: 600)")
+    ap.add_argument("--relax-steps", type=int, default=None, help="platen hold after a breakage (paper: 600)")
+    ap.add_argument("--iterations", type=int, default=None, help="PGS sweeps per step (paper config: 300)")
+    ap.add_argument("--warmup-steps", type=int, default=20, help="first shear steps left out of the rate")
+    ap.add_argument("--progress-every", type=float, default=20.0, help="seconds between progress lines")
+    ap.add_argument("--no-compile", action="store_true", help="skip wp.force_load (kernels compile on first launch)")
+    ap.add_argument("--seed", type=int, default=None)
+    return ap.parse_args(argv)
+
+
+def main(argv=None) -> dict:
+    """Run the case; prints progress and the JSON line, returns the result dict."""
+    a = parse_args(argv)
+    out_dir = Path(a.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t_main = time.perf_counter()
+    # the limit counts from the process start when run as a script, from main() when called
+    t_ref = T_PROCESS if __name__ == "__main__" else t_main
+    end_at = t_ref + a.wall_limit - a.reserve
+    status: dict = {"phase": "set-up"}
+    result: dict = {"device": a.device, "grains": int(a.grains), "stopped": "not started"}
+    hb = Heartbeat(status, a.progress_every, out_dir / "partial.json")
+    old = {}
+
+    def _sig(signum, frame):
+        raise _Stop(signal.Signals(signum).name)
+
+    if threading.current_thread() is threading.main_thread():
+        for s in (signal.SIGTERM, signal.SIGINT):
+            old[s] = signal.signal(s, _sig)
+    status["partial"] = lambda: dict(result, partial=True, status={k: v for k, v in status.items()
+                                                                      if k != "partial"})
+    hb.start()
+    setup = {}
+    try:
+        print(f"paper_case: {a.grains} grains, device {a.device}, prep budget {a.prep_budget:.0f} s, shear budget "
+              f"{a.budget:.0f} s, wall limit {a.wall_limit:.0f} s, out {out_dir}", flush=True)
+        t0 = time.perf_counter()
+        scene = build_scene(grains=a.grains, device=a.device, pd_resolution=a.pd_resolution,
+                            max_candidates=a.max_candidates, screening_interval=a.screening_interval,
+                            relax_steps=a.relax_steps, iterations=a.iterations, config=Path(a.config), seed=a.seed)
+        setup["scene_s"] = round(time.perf_counter() - t0, 3)
+        result["settings"] = {
+            "config": str(a.config), "pd_resolution": a.pd_resolution, "sigma3_Pa": scene.triaxial.sigma3,
+            "b": scene.triaxial.b, "diameter_m": scene.specimen.diameter, "pd": dict(scene.pd),
+            "crushing": dict(scene.crushing), "nscd_iterations": scene.nscd.iterations, "dt_s": scene.nscd.dt,
+            "platen_velocity_m_s": scene.triaxial.platen_velocity, "prep_budget_s": a.prep_budget,
+            "budget_s": a.budget, "wall_limit_s": a.wall_limit}
+        t0 = time.perf_counter()
+        comp = {"skipped": True} if a.no_compile else warp_compile(a.device, crushing=scene.has("crushing"))
+        result["warp_compile_s"] = comp.get("force_load_s")
+        result["warp_compile"] = comp
+        result["device_name"] = device_name(a.device)
+        setup["warp_s"] = round(time.perf_counter() - t0, 3)
+        print(f"warp: device {result['device_name']}, init {comp.get('init_s')} s, kernel load/compile "
+              f"{comp.get('force_load_s')} s", flush=True)
+        from coupling.specimen import loose_specimen, save_specimen
+
+        status["phase"] = "RSA packing"
+        t0 = time.perf_counter()
+        loose = loose_specimen(scene)
+        setup["rsa_packing_s"] = round(time.perf_counter() - t0, 3)
+        result["setup_s"] = setup
+        print(f"RSA packing of {loose.count} grains: {setup['rsa_packing_s']} s (box "
+              f"{' x '.join(f'{1e3 * x:.2f}' for x in loose.box_gaps())} mm, e = {loose.void_ratio:.3f})", flush=True)
+        # consolidation: its budget, clipped so the shear keeps at least min(budget, 30 s)
+        left = end_at - time.perf_counter()
+        prep_budget = max(0.0, min(a.prep_budget, left - min(a.budget, 30.0)))
+        sp, cons = consolidate_budgeted(scene, loose, device=a.device, budget_s=prep_budget, status=status,
+                                        end_at=end_at)
+        setup["consolidation_model_build_s"] = cons["model_build_s"]
+        result["consolidation"] = cons
+        if cons["consolidated"]:
+            print(f"consolidated in {cons['steps']} steps, {cons['wall_s']} s: stress error "
+                  f"{cons['stress_error']:.2%}, unbalanced {cons['unbalanced']:.3f}, e = {cons['void_ratio']:.3f}",
+                  flush=True)
+        else:
+            print(f"PARTLY CONSOLIDATED: stopped by {cons['stopped_by']} after {cons['steps']} steps, "
+                  f"{cons['wall_s']} s (stress error {cons['stress_error']:.2%} against "
+                  f"{scene.specimen.stress_tolerance:.0%}, unbalanced {cons['unbalanced']:.3f} against "
+                  f"{scene.specimen.unbalanced_tolerance}); shearing from this state", flush=True)
+        save_specimen(out_dir / "specimen.h5", sp, scene=scene)
+        left = end_at - time.perf_counter()
+        budget = max(0.0, min(a.budget, left))
+        sh = shear_budgeted(scene, sp, device=a.device, out_dir=out_dir, budget_s=budget, end_at=end_at,
+                            status=status, warmup_steps=a.warmup_steps)
+        setup["shear_model_build_s"] = sh["model_build_s"]
+        setup["hook_build_s"] = sh["hook_build_s"]
+        rate = sh["rate"]
+        strain = sh["strain"]
+        result.update(
+            steps=sh["steps"], strain_reached=strain, strain_percent=100.0 * strain,
+            wall_s_per_1pct_strain=rate, rate_basis=sh["rate_basis"],
+            projected_hours_to_60pct=(60.0 * rate / 3600.0) if rate else None,
+            time_split_s=sh["time_split_s"], hook_timings_s=sh["hook_timings_s"],
+            pd_grains_analysed=sh["pd_grains"], pd_time_s=sh["pd_time_s"], pd_grains_per_s=sh["pd_grains_per_s"],
+            bodies_start=sh["bodies_start"], bodies_end=sh["bodies_end"], crushing_events=sh["events"],
+            screenings=sh["screenings"], crushing_counts=sh["counts"], crushing_summary=sh["crushing_summary"],
+            warmup=sh["warmup"], shear_wall_s=sh["loop_wall_s"], stopped=sh["stopped"],
+            consolidated=cons["consolidated"],
+            note=("projection = steady rate after the warm-up x 60 %, shear only (no consolidation); crushing "
+                  "events grow with strain, so later strain costs more PD time than the measured span"),
+        )
+    except _Stop as e:
+        result["stopped"] = f"signal {e}"
+    finally:
+        hb.stop()
+        for s, h in old.items():
+            signal.signal(s, h)
+    result["total_wall_s"] = round(time.perf_counter() - t_ref, 2)
+    for k in RESULT_KEYS:
+        result.setdefault(k, None)
+    (out_dir / "result.json").write_text(json.dumps(result, indent=1, default=str))
+    try:
+        (out_dir / "partial.json").unlink()
+    except FileNotFoundError:
+        pass
+    print(json.dumps(result, default=str), flush=True)
+    return result
+
+
+if __name__ == "__main__":
+    main()
+    sys.exit(0)
