@@ -1,0 +1,48 @@
+"""Smoke test of benchmarks/paper_case.py (issue 9): the budgeted paper-scale crushable case
+run at a tiny size (40 grains, a few seconds of consolidation and shear budget) on the CPU.
+Checks the JSON keys, that the run sheared, and that the projected time to 60 % strain is
+finite and positive."""
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load():
+    spec = importlib.util.spec_from_file_location("paper_case", ROOT / "benchmarks" / "paper_case.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_paper_case_tiny(tmp_path, capsys):
+    pc = _load()
+    out = tmp_path / "pc"
+    t0 = time.perf_counter()
+    res = pc.main(["--device", "cpu", "--grains", "40", "--prep-budget", "3", "--budget", "4", "--wall-limit", "60",
+                   "--reserve", "2", "--pd-resolution", "ci", "--max-candidates", "1", "--screening-interval", "100",
+                   "--relax-steps", "20", "--warmup-steps", "5", "--progress-every", "2", "--out", str(out)])
+    wall = time.perf_counter() - t0
+    printed = capsys.readouterr().out.strip().splitlines()
+    last = json.loads(printed[-1])
+    for k in pc.RESULT_KEYS:
+        assert k in last, k
+        assert k in res, k
+    assert last["grains"] == 40 and last["bodies_start"] == 40
+    assert last["steps"] > 0 and last["strain_reached"] > 0
+    for k in ("wall_s_per_1pct_strain", "projected_hours_to_60pct"):
+        assert math.isfinite(last[k]) and last[k] > 0, (k, last[k])
+    split = last["time_split_s"]
+    for k in ("nscd_steps", "screening", "pd", "geometry", "rebuild"):
+        assert split[k] >= 0.0
+    assert last["screenings"] >= 1  # 100-step screenings fit in the budget
+    assert isinstance(last["consolidation"]["consolidated"], bool)
+    assert any(line.startswith("[") for line in printed)  # progress lines
+    assert (out / "result.json").is_file() and (out / "run.h5").is_file()
+    assert not (out / "partial.json").exists()
+    assert wall < 60
