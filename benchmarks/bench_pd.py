@@ -50,14 +50,33 @@ def bond_rate(n_grains, spacing_ratio, device, iterations):
         solver.step(state, state, platen, ramp=1.0)
     wp.synchronize_device(device)
     dt = time.perf_counter() - t0
+    nbytes = streamed_bytes(model)
     return {
         "grains": n_grains,
         "points": model.point_count,
         "bonds": model.bond_count,
+        "slots": model.bond_slot_count,
         "iteration_s": dt / iterations,
         "bond_evals_per_s": model.bond_count * iterations / dt,
         "build_s": t_build,
+        "dram_bytes_per_iteration": nbytes,
+        "dram_bytes_per_bond": nbytes / model.bond_count,
     }
+
+
+#: bytes of per-point data one ADR iteration moves (three launches, reads + writes, the
+#: neighbour gathers assumed served from cache): dilatation 12 x + 12 u + 12 per-point
+#: scalars + 8 θ, φ written; force 12 x + 36 u, v, f_old + 20 scalars + 12 ext + 12 f written;
+#: ADR update 12 x + 24 u, v + 12 f + 16 scalars + 12 ext + 36 u, v, f_old written
+POINT_BYTES_PER_ITERATION = 44 + 92 + 112
+
+
+def streamed_bytes(model) -> int:
+    """DRAM traffic of one ADR iteration with every neighbour gather hitting cache (the
+    roofline's lower bound): per bond slot the neighbour index (4 B) and intact flag (1 B) in
+    both the dilatation and the force kernel, plus :data:`POINT_BYTES_PER_ITERATION` per point."""
+    slots = model.bond_slot_count * model.point_count
+    return 2 * 5 * slots + POINT_BYTES_PER_ITERATION * model.point_count
 
 
 def crush_row(spacing_ratio, device, n_grains=1):
@@ -92,6 +111,8 @@ def main():
     p.add_argument("--batch", type=int, nargs="*", default=[1, 16])
     p.add_argument("--iterations", type=int, default=20)
     p.add_argument("--table", type=float, nargs="*", default=[0.11, 0.075])
+    p.add_argument("--bandwidth", type=float, default=0.0,
+                   help="card memory bandwidth in GB/s for the roofline line (H100 SXM: 3350, H200: 4800)")
     p.add_argument("--weibull-batch", type=int, default=0, help="also crush this many grains at once (analyses/s)")
     p.add_argument("--weibull-ratio", type=float, default=0.11, help="h/d of the batched crush")
     a = p.parse_args()
@@ -102,7 +123,12 @@ def main():
         r = bond_rate(n, a.spacing_ratio, a.device, a.iterations)
         print(json.dumps(r))
         print(f"grains={n:4d} points={r['points']:8d} bonds={r['bonds']:10d} "
-              f"{r['bond_evals_per_s'] / 1e9:8.3f} G bond evals/s  {r['iteration_s'] * 1e3:8.2f} ms/iteration")
+              f"{r['bond_evals_per_s'] / 1e9:8.3f} G bond evals/s  {r['iteration_s'] * 1e3:8.2f} ms/iteration  "
+              f"build {r['build_s']:.1f} s")
+        if a.bandwidth > 0:
+            roof = a.bandwidth * 1e9 / r["dram_bytes_per_bond"]
+            print(f"    roofline: {r['dram_bytes_per_bond']:.1f} B/bond at {a.bandwidth:.0f} GB/s -> "
+                  f"{roof / 1e9:.0f} G bond evals/s; measured {100 * r['bond_evals_per_s'] / roof:.0f} % of it")
     for sr in a.table:
         r = crush_row(sr, a.device)
         print(json.dumps(r))

@@ -236,10 +236,8 @@ def _components(model, bond_intact: np.ndarray, g: int, fines_fraction: float):
 
     sl = model.grain_slice(g)
     n = sl.stop - sl.start
-    b0, b1 = int(model.host_bond_offset[sl.start]), int(model.host_bond_offset[sl.stop])
-    src = np.repeat(np.arange(n), np.diff(model.host_bond_offset[sl.start:sl.stop + 1]))
-    dst = model.host_bond_neighbor[b0:b1] - sl.start
-    keep = bond_intact[b0:b1] != 0
+    src, dst, slot = model.grain_bond_list(g)
+    keep = bond_intact[slot] != 0
     graph = coo_matrix((np.ones(int(keep.sum())), (src[keep], dst[keep])), shape=(n, n))
     _k, lab = connected_components(graph, directed=False)
     vol = np.bincount(lab, weights=model.host_point_volume[sl])

@@ -34,7 +34,8 @@ def fragment_labels(model, state, *, crushed_damage: float = 1.0, max_sweeps: in
             wp.launch(
                 FK.propagate_labels_kernel,
                 dim=n,
-                inputs=[model.bond_offset, model.bond_neighbor, float(crushed_damage), state.bond_intact, state.damage],
+                inputs=[n, model.bond_slot_count, model.bond_neighbor, float(crushed_damage), state.bond_intact,
+                        state.damage],
                 outputs=[labels, changed],
                 device=d,
             )

@@ -17,7 +17,8 @@ def init_labels_kernel(
 @wp.kernel
 def propagate_labels_kernel(
     # Model:
-    bond_offset: wp.array(dtype=wp.int32),
+    point_count: int,
+    slot_count: int,
     bond_neighbor: wp.array(dtype=wp.int32),
     crushed_damage: float,
     # State in:
@@ -35,9 +36,10 @@ def propagate_labels_kernel(
     cur = labels[i]
     m = labels[cur]
     if damage[i] < crushed_damage:
-        for b in range(bond_offset[i], bond_offset[i + 1]):
+        for k in range(slot_count):
+            b = k * point_count + i
             j = bond_neighbor[b]
-            if bond_intact[b] != wp.uint8(0) and damage[j] < crushed_damage:
+            if j >= 0 and bond_intact[b] != wp.uint8(0) and damage[j] < crushed_damage:
                 m = wp.min(m, labels[j])
     if m < cur:
         wp.atomic_min(labels, i, m)

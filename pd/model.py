@@ -4,15 +4,23 @@ Ordinary state-based PD (Silling et al. 2007), linear elastic, influence
 ω = 1 + a (n_x⁴ + n_y⁴ + n_z⁴ − 3/5) with a from :func:`lattice_isotropy_coefficient` (isotropic
 discrete stiffness on the cubic lattice; a ≈ 0.5 at δ = 3.015 h). Every grain is
 a set of lattice points (spacing h, volume h³ each) with bonds to all points of the *same
-grain* within the horizon δ. Bonds are stored in CSR order across grains: the bonds of point
-i are ``bond_neighbor[bond_offset[i]:bond_offset[i+1]]`` (sorted by neighbour index). Per
-bond only the neighbour index (int32) and, in :class:`pd.state.State`, the intact flag (uint8)
-are stored; |ξ| and the influence weight are recomputed from float32 reference positions in
-the kernels (fewer bytes streamed per bond — the GPU kernels are bandwidth bound).
+grain* within the horizon δ.
+
+Bond layout ("slots", ELL, column-major): point i has ``bond_slot_count`` = S slots; bond
+b = k · n + i is slot k of point i and ``bond_neighbor[b]`` its neighbour j (−1: empty slot).
+Consecutive points of a slot sit next to each other in memory, so a GPU warp reads 32
+consecutive neighbour indices and intact flags at once (coalesced), and on a lattice grain
+slot k is the same lattice offset ``slot_offset[k]`` for every point — the neighbours of 32
+consecutive points are consecutive too and ξ = h · offset needs no position gather. Per bond
+only the neighbour index (int32) and, in :class:`pd.state.State`, the intact flag (uint8) are
+stored; |ξ| and the influence weight are recomputed in the kernels (the GPU kernels are
+bandwidth bound). :meth:`Model.bond_list` gives the bonds as host (src, dst, slot) arrays.
+
+All points of a grain have the volume h³ (the solver kernels use V_j = V_i and gather no volume).
 
 Per grain: K = E/(3(1−2ν)), G = E/(2(1+ν)), density, critical stretch s_c (eq. 2 with that
-grain's G_c and horizon), spacing, horizon. Per point: grain index, reference position,
-volume, weighted volume m_i = Σ_j ω β_ij |ξ|² V_j (β: partial-volume factor, see
+grain's G_c and horizon), spacing, horizon, lattice flag. Per point: grain index, reference
+position, volume, weighted volume m_i = Σ_j ω β_ij |ξ|² V_j (β: partial-volume factor, see
 :func:`partial_volume_factor`), and the ADR stiffness bound S_i (see :func:`stiffness_bound`).
 """
 from __future__ import annotations
@@ -126,11 +134,13 @@ class Model:
         self.point_volume = None  # float32 (m³)
         self.point_inv_weighted_volume = None  # float32, 1/m_i (m⁻⁵)
         self.point_stiffness = None  # float32 S_i (N/m⁴ per m displacement: force density per displacement)
-        # CSR bonds (device)
-        self.bond_offset = None  # int32 (n+1)
-        self.bond_neighbor = None  # int32 (nb)
+        # bonds in slots (device): bond b = k * point_count + i, neighbour −1 = empty slot
+        self.bond_slot_count = 0
+        self.bond_neighbor = None  # int32 (S * n)
+        self.slot_offset = None  # vec3 (S): lattice offset of slot k in units of h (lattice grains)
         # per grain (device)
         self.grain_point_start = None  # int32 (G+1)
+        self.grain_lattice = None  # int32 1 = points on the cubic lattice (slot k = slot_offset[k])
         self.grain_bulk_modulus = None  # float32 K (Pa)
         self.grain_shear_modulus = None  # float32 G (Pa)
         self.grain_critical_stretch = None  # float32 s_c
@@ -143,8 +153,8 @@ class Model:
         self.host_point_volume = None
         self.host_point_grain = None
         self.host_grain_point_start = None
-        self.host_bond_offset = None
-        self.host_bond_neighbor = None
+        self.host_bond_neighbor_slots = None  # int32 (S, n)
+        self._bond_list = None
         self.host_weighted_volume = None
         self.grain_materials: list[Material] = []
         self.host_grain_spacing = None
@@ -155,13 +165,31 @@ class Model:
         """Point index range of grain g."""
         return slice(int(self.host_grain_point_start[g]), int(self.host_grain_point_start[g + 1]))
 
+    def bond_list(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """All bonds as host arrays (src, dst, slot) int64, slot = flat index into the slot
+        arrays (``bond_neighbor``, ``State.bond_intact``); ordered by slot index."""
+        if self._bond_list is None:
+            ell = self.host_bond_neighbor_slots
+            flat = np.flatnonzero(ell.reshape(-1) >= 0)
+            src = flat % self.point_count
+            dst = ell.reshape(-1)[flat].astype(np.int64)
+            self._bond_list = (src, dst, flat)
+        return self._bond_list
+
+    def grain_bond_list(self, g: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Bonds of grain g: (src, dst) local point indices (0 … n_g − 1) and flat slot index."""
+        sl = self.grain_slice(g)
+        blk = self.host_bond_neighbor_slots[:, sl]
+        k, i = np.nonzero(blk >= 0)
+        return i.astype(np.int64), blk[k, i].astype(np.int64) - sl.start, k * self.point_count + sl.start + i
+
     def grain_volume(self, g: int) -> float:
         """PD volume Σ V_i of grain g (m³, float64)."""
         return float(self.host_point_volume[self.grain_slice(g)].sum())
 
 
 class ModelBuilder:
-    """Collects grains, then :meth:`finalize` builds one :class:`Model` with CSR bonds."""
+    """Collects grains, then :meth:`finalize` builds one :class:`Model` (slot bond layout)."""
 
     def __init__(self):
         self._grains: list[_Grain] = []
@@ -212,58 +240,44 @@ class ModelBuilder:
         return len(self._grains) - 1
 
     def finalize(self, device=None) -> Model:
-        """Build bonds (scipy cKDTree per grain), weighted volumes and stiffness bounds; copy to ``device``."""
+        """Build the slot bond layout (module doc), weighted volumes and stiffness bounds; copy to ``device``.
+
+        Lattice grains (points on the cubic lattice of their spacing, to 10⁻⁶ h) find their
+        neighbours through a dense index grid and the stencil of lattice offsets within the
+        horizon (no tree search); other point sets use a cKDTree. The family sums run as
+        Warp kernels (float64) on ``device``."""
         if not self._grains:
             raise ConfigError("ModelBuilder.finalize: no grains added")
-        starts = [0]
-        xs, vols, grains, offs_list, nbr_list, lens = [], [], [], [], [], []
-        base = 0
-        nb_total = 0
         topo_cache = {}  # grains sharing one point array (a batch of copies) share one bond search
+        topos = []
         for g, gr in enumerate(self._grains):
-            n = len(gr.points)
-            key = (id(gr.points), gr.horizon)
+            key = (id(gr.points), gr.horizon, gr.spacing)
             if key not in topo_cache:
-                tree = cKDTree(gr.points)
-                pairs = tree.query_pairs(r=gr.horizon * (1.0 + 1e-9), output_type="ndarray")
-                if len(pairs) == 0:
-                    raise ConfigError(
-                        f"grain {g}: no bonds within horizon = {gr.horizon!r} m (spacing {gr.spacing!r} m)"
-                    )
-                i = np.concatenate([pairs[:, 0], pairs[:, 1]])
-                j = np.concatenate([pairs[:, 1], pairs[:, 0]])
-                order = np.lexsort((j, i))
-                i, j = i[order], j[order]
-                counts = np.bincount(i, minlength=n)
-                if np.any(counts == 0):
-                    raise ConfigError(
-                        f"grain {g}: {int(np.sum(counts == 0))} of {n} points have no bonds within horizon = "
-                        f"{gr.horizon!r} m (isolated points; give each point a neighbour closer than the horizon)"
-                    )
-                off = np.zeros(n + 1, dtype=np.int64)
-                np.cumsum(counts, out=off[1:])
-                topo_cache[key] = (j, off)
-            j, off = topo_cache[key]
-            offs_list.append(off[:-1] + nb_total)
-            nbr_list.append(j + base)
-            xs.append(gr.points)
-            vols.append(np.full(n, gr.spacing**3))
-            grains.append(np.full(n, g, dtype=np.int32))
-            base += n
-            nb_total += len(j)
-            starts.append(base)
-        x = np.concatenate(xs)
-        vol = np.concatenate(vols)
-        pgrain = np.concatenate(grains)
-        offset = np.concatenate(offs_list + [np.array([nb_total])]).astype(np.int64)
-        nbr = np.concatenate(nbr_list).astype(np.int64)
-        if nb_total >= 2**31 - 1:
-            raise ConfigError(f"too many bonds ({nb_total}) for int32 CSR indices; use fewer grains per model")
-        n = len(x)
-        src = np.repeat(np.arange(n), np.diff(offset))
+                topo_cache[key] = _grain_topology(g, gr)
+            topos.append(topo_cache[key])
+        stencil = _stencil(max(gr.horizon / gr.spacing for gr in self._grains))
+        slot_count = max(len(stencil), max(t.slots.shape[0] for t in topos))
+        G = len(self._grains)
+        counts = np.array([len(gr.points) for gr in self._grains], dtype=np.int64)
+        starts = np.zeros(G + 1, dtype=np.int64)
+        np.cumsum(counts, out=starts[1:])
+        n = int(starts[-1])
+        if slot_count * n >= 2**31 - 1:
+            raise ConfigError(
+                f"too many bond slots ({slot_count} × {n} points) for int32 indices; use fewer grains per model"
+            )
+        ell = np.full((slot_count, n), -1, dtype=np.int32)
+        for g, t in enumerate(topos):
+            s0, s1 = int(starts[g]), int(starts[g + 1])
+            blk = t.slots
+            ell[: blk.shape[0], s0:s1] = np.where(blk >= 0, blk + s0, -1)
+        nb_total = int(np.count_nonzero(ell >= 0))
+        x = np.concatenate([gr.points for gr in self._grains])
+        vol = np.concatenate([np.full(len(gr.points), gr.spacing**3) for gr in self._grains])
+        pgrain = np.repeat(np.arange(G, dtype=np.int32), counts)
+        lattice = np.array([1 if t.lattice else 0 for t in topos], dtype=np.int32)
 
         # per-grain material and discretisation
-        G = len(self._grains)
         h = np.array([gr.spacing for gr in self._grains])
         dlt = np.array([gr.horizon for gr in self._grains])
         kmod = np.array([gr.material.bulk_modulus for gr in self._grains])
@@ -281,51 +295,124 @@ class ModelBuilder:
             [lattice_isotropy_coefficient(gr.horizon / gr.spacing, gr.partial_volume) for gr in self._grains]
         )
 
-        # weighted volume m_i = Σ ω β |ξ|² V_j and the ADR stiffness bound, in float64
-        # (the kernels recompute |ξ| and β in float32 from the same rules)
-        xi = x[nbr] - x[src]
-        length = np.linalg.norm(xi, axis=1)
-        gb = pgrain[src]
-        w = influence_function(xi, length, dlt[gb], h[gb], pv[gb] == 1, aniso[gb]) * vol[nbr]
-        mvol = np.bincount(src, weights=w * length**2, minlength=n)
-        area = np.bincount(src, weights=w * length, minlength=n)  # A_i = Σ ω β |ξ| V_j
-        stiff = stiffness_bound(src, nbr, w, length, mvol, area, kmod[pgrain], gmod[pgrain])
-
         m = Model()
         m.device = wp.get_device(device)
         m.point_count = n
         m.grain_count = G
-        m.bond_count = int(nb_total)
+        m.bond_count = nb_total
+        m.bond_slot_count = slot_count
         d = m.device
-        m.point_grain = wp.array(pgrain.astype(np.int32), dtype=wp.int32, device=d)
+        f32 = lambda a: wp.array(np.asarray(a, dtype=np.float32), dtype=wp.float32, device=d)  # noqa: E731
+        f64 = lambda a: wp.array(np.asarray(a, dtype=np.float64), dtype=wp.float64, device=d)  # noqa: E731
+        m.point_grain = wp.array(pgrain, dtype=wp.int32, device=d)
         m.point_x = wp.array(x.astype(np.float32), dtype=wp.vec3, device=d)
-        m.point_volume = wp.array(vol.astype(np.float32), dtype=wp.float32, device=d)
-        m.point_inv_weighted_volume = wp.array((1.0 / mvol).astype(np.float32), dtype=wp.float32, device=d)
-        m.point_stiffness = wp.array(stiff.astype(np.float32), dtype=wp.float32, device=d)
-        m.bond_offset = wp.array(offset.astype(np.int32), dtype=wp.int32, device=d)
-        m.bond_neighbor = wp.array(nbr.astype(np.int32), dtype=wp.int32, device=d)
-        m.grain_point_start = wp.array(np.array(starts, dtype=np.int32), dtype=wp.int32, device=d)
-        m.grain_bulk_modulus = wp.array(kmod.astype(np.float32), dtype=wp.float32, device=d)
-        m.grain_shear_modulus = wp.array(gmod.astype(np.float32), dtype=wp.float32, device=d)
-        m.grain_critical_stretch = wp.array(sc.astype(np.float32), dtype=wp.float32, device=d)
-        m.grain_horizon = wp.array(dlt.astype(np.float32), dtype=wp.float32, device=d)
-        m.grain_spacing = wp.array(h.astype(np.float32), dtype=wp.float32, device=d)
+        m.point_volume = f32(vol)
+        m.bond_neighbor = wp.array(ell.reshape(-1), dtype=wp.int32, device=d)
+        offsets = np.zeros((slot_count, 3), dtype=np.float32)
+        offsets[: len(stencil)] = stencil
+        m.slot_offset = wp.array(offsets, dtype=wp.vec3, device=d)
+        m.grain_lattice = wp.array(lattice, dtype=wp.int32, device=d)
+        m.grain_point_start = wp.array(starts.astype(np.int32), dtype=wp.int32, device=d)
+        m.grain_bulk_modulus = f32(kmod)
+        m.grain_shear_modulus = f32(gmod)
+        m.grain_critical_stretch = f32(sc)
+        m.grain_horizon = f32(dlt)
+        m.grain_spacing = f32(h)
         m.grain_partial_volume = wp.array(pv, dtype=wp.int32, device=d)
-        m.grain_influence_aniso = wp.array(aniso.astype(np.float32), dtype=wp.float32, device=d)
+        m.grain_influence_aniso = f32(aniso)
+
+        # weighted volume m_i, family area A_i and the ADR stiffness bound S_i (float64 kernels)
+        from pd import model_kernels as MK
+
+        x64 = wp.array(x, dtype=wp.vec3d, device=d)
+        common = [n, slot_count, m.point_grain, x64, f64(vol), m.bond_neighbor, m.slot_offset, m.grain_lattice,
+                  f64(dlt), f64(h), m.grain_partial_volume, f64(aniso)]
+        mvol = wp.empty(n, dtype=wp.float64, device=d)
+        area = wp.empty(n, dtype=wp.float64, device=d)
+        wp.launch(MK.family_sums_kernel, dim=n, inputs=common, outputs=[mvol, area], device=d)
+        stiff = wp.empty(n, dtype=wp.float64, device=d)
+        wp.launch(MK.stiffness_bound_kernel, dim=n, inputs=common + [f64(kmod), f64(gmod), mvol, area],
+                  outputs=[stiff], device=d)
+        mvol_h = mvol.numpy()
+        m.point_inv_weighted_volume = f32(1.0 / mvol_h)
+        m.point_stiffness = f32(stiff.numpy())
+
         m.host_grain_partial_volume = pv
         m.host_grain_influence_aniso = aniso
+        m.host_grain_lattice = lattice
+        m.host_slot_offset = offsets
         m.host_point_x = x
         m.host_point_volume = vol
         m.host_point_grain = pgrain
-        m.host_grain_point_start = np.array(starts, dtype=np.int64)
-        m.host_bond_offset = offset
-        m.host_bond_neighbor = nbr
-        m.host_weighted_volume = mvol
+        m.host_grain_point_start = starts
+        m.host_bond_neighbor_slots = ell
+        m.host_weighted_volume = mvol_h
         m.grain_materials = [gr.material for gr in self._grains]
         m.host_grain_spacing = h
         m.host_grain_horizon = dlt
         m.host_grain_critical_stretch = sc
         return m
+
+
+@dataclass
+class _Topology:
+    lattice: bool
+    slots: np.ndarray  # (slot count, n) int64 local neighbour index, −1 = empty
+
+
+def _stencil(horizon_ratio: float) -> np.ndarray:
+    """Integer lattice offsets o ≠ 0 with |o| ≤ δ/h (lexicographic order): the slots of a lattice grain."""
+    r = float(horizon_ratio) * (1.0 + 1e-9)
+    k = np.arange(-int(np.floor(r)), int(np.floor(r)) + 1)
+    o = np.stack(np.meshgrid(k, k, k, indexing="ij"), axis=-1).reshape(-1, 3)
+    r2 = (o**2).sum(axis=1)
+    return o[(r2 > 0) & (r2 <= r * r)].astype(np.float64)
+
+
+def _grain_topology(g: int, gr: _Grain) -> _Topology:
+    """Neighbour slots of one grain (bonds to all points within the horizon)."""
+    pts = gr.points
+    n = len(pts)
+    q = (pts - pts.min(axis=0)) / gr.spacing
+    iq = np.rint(q)
+    dims = iq.max(axis=0) + 1
+    if np.max(np.abs(q - iq)) < 1e-6 and np.prod(dims) <= 64 * n + 4096:
+        iq = iq.astype(np.int64)
+        dims = dims.astype(np.int64)
+        st = _stencil(gr.horizon / gr.spacing).astype(np.int64)
+        grid = np.full(tuple(int(v) for v in dims), -1, dtype=np.int64)
+        if len(np.unique(iq, axis=0)) != n:
+            raise ConfigError(f"grain {g}: coincident material points (two points on one lattice site)")
+        grid[iq[:, 0], iq[:, 1], iq[:, 2]] = np.arange(n)
+        slots = np.full((len(st), n), -1, dtype=np.int64)
+        for k, o in enumerate(st):
+            c = iq + o
+            ok = np.all((c >= 0) & (c < dims), axis=1)
+            slots[k, ok] = grid[c[ok, 0], c[ok, 1], c[ok, 2]]
+        topo = _Topology(True, slots)
+    else:
+        tree = cKDTree(pts)
+        pairs = tree.query_pairs(r=gr.horizon * (1.0 + 1e-9), output_type="ndarray")
+        i = np.concatenate([pairs[:, 0], pairs[:, 1]]) if len(pairs) else np.zeros(0, dtype=np.int64)
+        j = np.concatenate([pairs[:, 1], pairs[:, 0]]) if len(pairs) else np.zeros(0, dtype=np.int64)
+        order = np.lexsort((j, i))
+        i, j = i[order], j[order]
+        cnt = np.bincount(i, minlength=n)
+        off = np.zeros(n + 1, dtype=np.int64)
+        np.cumsum(cnt, out=off[1:])
+        rank = np.arange(len(i)) - off[i]
+        slots = np.full((max(int(cnt.max(initial=0)), 1), n), -1, dtype=np.int64)
+        slots[rank, i] = j
+        topo = _Topology(False, slots)
+    counts = np.count_nonzero(topo.slots >= 0, axis=0)
+    if counts.sum() == 0:
+        raise ConfigError(f"grain {g}: no bonds within horizon = {gr.horizon!r} m (spacing {gr.spacing!r} m)")
+    if np.any(counts == 0):
+        raise ConfigError(
+            f"grain {g}: {int(np.sum(counts == 0))} of {n} points have no bonds within horizon = "
+            f"{gr.horizon!r} m (isolated points; give each point a neighbour closer than the horizon)"
+        )
+    return topo
 
 
 def stiffness_bound(src, nbr, w, length, mvol, area, kmod, gmod):

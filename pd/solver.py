@@ -108,13 +108,52 @@ class SolverADR:
         mask = np.asarray(mask, dtype=bool).reshape(self.model.point_count)
         self.point_breakable.assign((~mask).astype(np.uint8))
 
+    # -- kernel launches ---------------------------------------------------------------------
+    def _launch_dilatation(self, state, *, active, allow_breaking: int, break_factor, scatter: float, seed: int):
+        """Bond breaking (in place) and dilatation θ, damage φ of ``state``."""
+        m = self.model
+        wp.launch(
+            K.dilatation_kernel,
+            dim=m.point_count,
+            inputs=[
+                m.point_count, m.bond_slot_count, m.point_grain, m.point_x, m.point_volume,
+                m.point_inv_weighted_volume, m.bond_neighbor, m.slot_offset, m.grain_lattice, m.grain_horizon,
+                m.grain_spacing, m.grain_partial_volume, m.grain_influence_aniso, m.grain_critical_stretch, active,
+                int(allow_breaking), break_factor, self.point_breakable, float(scatter), int(seed), state.u,
+            ],
+            outputs=[state.bond_intact, state.dilatation, state.damage, self.grain_broken_bonds],
+            device=m.device,
+        )
+
+    def _launch_force(self, state_in, state_out, *, active, mass_scale: float, dt: float, forces, ramp: float,
+                      sums, row0: int):
+        """Force density of ``state_out``'s bonds and dilatation at ``state_in``'s displacement."""
+        m = self.model
+        if forces is not None:
+            e_f, e_s0, e_ds = forces.force, forces.scale0, forces.dscale
+        else:
+            e_f, e_s0, e_ds = self._zero_n, self._zero_g, self._zero_g
+        wp.launch(
+            K.force_kernel,
+            dim=m.point_count,
+            inputs=[
+                m.point_count, m.bond_slot_count, m.point_grain, m.point_x, m.point_volume,
+                m.point_inv_weighted_volume, m.point_stiffness, m.bond_neighbor, m.slot_offset, m.grain_lattice,
+                m.grain_horizon, m.grain_spacing, m.grain_partial_volume, m.grain_influence_aniso,
+                m.grain_bulk_modulus, m.grain_shear_modulus, active, float(mass_scale), float(dt),
+                self.options.broken_contact, e_f, e_s0, e_ds, float(ramp),
+                state_in.u, state_in.v, state_in.force_old, state_out.bond_intact, state_out.dilatation,
+            ],
+            outputs=[state_out.force, sums, int(row0)],
+            device=m.device,
+        )
+
     # -- one iteration -------------------------------------------------------------------
     def step(self, state_in, state_out, platen=None, forces=None, *, ramp: float = 1.0, dt: float = 1.0):
         """One ADR iteration state_in → state_out (the same object is allowed: updates are per point)."""
         m = self.model
         o = self.options
         G = m.grain_count
-        n = m.point_count
         it = self._iteration
         row0 = (it % 3) * G
         row_next = ((it + 1) % 3) * G
@@ -129,35 +168,16 @@ class SolverADR:
             e_f, e_s0, e_ds = forces.force, forces.scale0, forces.dscale
         else:
             e_f, e_s0, e_ds = self._zero_n, self._zero_g, self._zero_g
-        d = m.device
-        wp.launch(
-            K.dilatation_kernel,
-            dim=n,
-            inputs=[
-                m.point_grain, m.point_x, m.point_volume, m.point_inv_weighted_volume, m.bond_offset,
-                m.bond_neighbor, m.grain_horizon, m.grain_spacing, m.grain_partial_volume, m.grain_influence_aniso,
-                m.grain_critical_stretch, self.grain_active, int(self.allow_breaking), self._ones_g, self.point_breakable, o.strength_scatter, o.seed,
-                state_in.u, state_in.bond_intact,
-            ],
-            outputs=[state_out.bond_intact, state_out.dilatation, state_out.damage, self.grain_broken_bonds],
-            device=d,
-        )
-        wp.launch(
-            K.force_kernel,
-            dim=n,
-            inputs=[
-                m.point_grain, m.point_x, m.point_volume, m.point_inv_weighted_volume, m.point_stiffness,
-                m.bond_offset, m.bond_neighbor, m.grain_horizon, m.grain_spacing, m.grain_partial_volume, m.grain_influence_aniso,
-                m.grain_bulk_modulus, m.grain_shear_modulus, self.grain_active, mass_scale * dt * dt, dt,
-                o.broken_contact, e_f, e_s0, e_ds, float(ramp),
-                state_in.u, state_in.v, state_in.force_old, state_out.bond_intact, state_out.dilatation,
-            ],
-            outputs=[state_out.force, self.grain_sums, row0],
-            device=d,
-        )
+        if state_out is not state_in:
+            wp.copy(state_out.bond_intact, state_in.bond_intact)
+            wp.copy(state_out.u, state_in.u)  # the dilatation launch reads state_out.u
+        self._launch_dilatation(state_out, active=self.grain_active, allow_breaking=int(self.allow_breaking),
+                                break_factor=self._ones_g, scatter=o.strength_scatter, seed=o.seed)
+        self._launch_force(state_in, state_out, active=self.grain_active, mass_scale=mass_scale * dt * dt, dt=dt,
+                           forces=forces, ramp=ramp, sums=self.grain_sums, row0=row0)
         wp.launch(
             K.adr_update_kernel,
-            dim=n,
+            dim=m.point_count,
             inputs=[
                 m.point_grain, m.point_x, m.point_volume, m.point_stiffness, m.grain_point_start,
                 self.grain_active, G, mass_scale * dt * dt, dt, o.damping_max,
@@ -165,7 +185,7 @@ class SolverADR:
                 state_in.u, state_in.v, state_out.force, row0, row_next,
             ],
             outputs=[state_out.u, state_out.v, state_out.force_old, self.grain_sums],
-            device=d,
+            device=m.device,
         )
         self._iteration += 1
 
@@ -181,33 +201,11 @@ class SolverADR:
     def compute_forces(self, state):
         """Dilatation and force density of ``state`` without moving it (no breaking, no ADR update)."""
         m = self.model
-        d = m.device
-        active = wp.array(np.ones(m.grain_count, dtype=np.int32), dtype=wp.int32, device=d)
-        wp.launch(
-            K.dilatation_kernel,
-            dim=m.point_count,
-            inputs=[
-                m.point_grain, m.point_x, m.point_volume, m.point_inv_weighted_volume, m.bond_offset,
-                m.bond_neighbor, m.grain_horizon, m.grain_spacing, m.grain_partial_volume, m.grain_influence_aniso,
-                m.grain_critical_stretch, active, 0, self._ones_g, self.point_breakable, 0.0, 0, state.u, state.bond_intact,
-            ],
-            outputs=[state.bond_intact, state.dilatation, state.damage, self.grain_broken_bonds],
-            device=d,
-        )
-        scratch = wp.zeros((m.grain_count, K.SUM_COUNT), dtype=wp.float32, device=d)
-        wp.launch(
-            K.force_kernel,
-            dim=m.point_count,
-            inputs=[
-                m.point_grain, m.point_x, m.point_volume, m.point_inv_weighted_volume, m.point_stiffness,
-                m.bond_offset, m.bond_neighbor, m.grain_horizon, m.grain_spacing, m.grain_partial_volume, m.grain_influence_aniso,
-                m.grain_bulk_modulus, m.grain_shear_modulus, active, 0.25, 1.0, self.options.broken_contact,
-                self._zero_n, self._zero_g, self._zero_g, 1.0,
-                state.u, state.v, state.force_old, state.bond_intact, state.dilatation,
-            ],
-            outputs=[state.force, scratch, 0],
-            device=d,
-        )
+        active = wp.array(np.ones(m.grain_count, dtype=np.int32), dtype=wp.int32, device=m.device)
+        self._launch_dilatation(state, active=active, allow_breaking=0, break_factor=self._ones_g, scatter=0.0, seed=0)
+        scratch = wp.zeros((m.grain_count, K.SUM_COUNT), dtype=wp.float32, device=m.device)
+        self._launch_force(state, state, active=active, mass_scale=0.25, dt=1.0, forces=None, ramp=1.0,
+                           sums=scratch, row0=0)
 
     # -- bond breaking at equilibrium ---------------------------------------------------
     def break_bonds(self, state, grains=None) -> np.ndarray:
@@ -229,8 +227,9 @@ class SolverADR:
                 K.max_stretch_ratio_kernel,
                 dim=m.point_count,
                 inputs=[
-                    m.point_grain, m.point_x, m.bond_offset, m.bond_neighbor, m.grain_critical_stretch,
-                    self.grain_active, self.point_breakable, state.u, state.bond_intact,
+                    m.point_count, m.bond_slot_count, m.point_grain, m.point_x, m.bond_neighbor, m.slot_offset,
+                    m.grain_lattice, m.grain_spacing, m.grain_critical_stretch, self.grain_active,
+                    self.point_breakable, state.u, state.bond_intact,
                 ],
                 outputs=[self._max_ratio],
                 device=m.device,
@@ -239,18 +238,8 @@ class SolverADR:
             self._break_factor.assign(factor)
         else:
             self._break_factor.fill_(1.0)
-        wp.launch(
-            K.dilatation_kernel,
-            dim=m.point_count,
-            inputs=[
-                m.point_grain, m.point_x, m.point_volume, m.point_inv_weighted_volume, m.bond_offset,
-                m.bond_neighbor, m.grain_horizon, m.grain_spacing, m.grain_partial_volume, m.grain_influence_aniso,
-                m.grain_critical_stretch, self.grain_active, 1, self._break_factor, self.point_breakable,
-                self.options.strength_scatter, self.options.seed, state.u, state.bond_intact,
-            ],
-            outputs=[state.bond_intact, state.dilatation, state.damage, self.grain_broken_bonds],
-            device=m.device,
-        )
+        self._launch_dilatation(state, active=self.grain_active, allow_breaking=1, break_factor=self._break_factor,
+                                scatter=self.options.strength_scatter, seed=self.options.seed)
         self.grain_active.assign(np.ones(G, dtype=np.int32))
         return (self.grain_broken_bonds.numpy() - before).astype(np.int64)
 

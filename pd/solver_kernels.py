@@ -1,10 +1,14 @@
 """Warp kernels of the state-based PD solver with adaptive dynamic relaxation (ADR).
 
-Point-parallel over CSR bond lists, all grains in one launch. Three launches per ADR
+Point-parallel over the slot bond layout of :mod:`pd.model` (bond b = k · n + i: a warp's 32
+threads read 32 consecutive neighbour indices and intact flags, coalesced), all grains in one
+launch. Lattice grains take ξ = h · ``slot_offset[k]`` (no gather of X_j). Three launches per ADR
 iteration: dilatation (+ bond breaking), force state (+ ADR stiffness sums), ADR update
 (+ platen constraints, residual and reaction sums). Per-grain reductions are atomic adds
 into ``grain_sums[buffer * G + g, k]`` (three rotating buffers, so no host sync or memset is
 needed inside the loop); the row layout is given by the ``SUM_*`` constants.
+
+Intact flags are updated in place (a bond's flag is written only when it breaks).
 
 Bond kinematics (float32, exact zero for zero displacement):
   ξ = X_j − X_i, η = u_j − u_i, e = |ξ+η| − |ξ| = (2ξ + η)·η / (|ξ+η| + |ξ|).
@@ -55,15 +59,27 @@ def bond_strength_factor(i: int, j: int, seed: int, scatter: float):
     return 1.0 + scatter * (2.0 * wp.randf(state) - 1.0)
 
 
+@wp.func
+def bond_vector(lattice: int, k: int, slot_offset: wp.array(dtype=wp.vec3), spacing: float,
+                point_x: wp.array(dtype=wp.vec3), x_i: wp.vec3, j: int):
+    """ξ = X_j − X_i: h · offset_k on a lattice grain (exact, no gather), else from positions."""
+    if lattice != 0:
+        return slot_offset[k] * spacing
+    return point_x[j] - x_i
+
+
 @wp.kernel
 def dilatation_kernel(
     # Model:
+    point_count: int,
+    slot_count: int,
     point_grain: wp.array(dtype=wp.int32),
     point_x: wp.array(dtype=wp.vec3),
     point_volume: wp.array(dtype=wp.float32),
     point_inv_weighted_volume: wp.array(dtype=wp.float32),
-    bond_offset: wp.array(dtype=wp.int32),
     bond_neighbor: wp.array(dtype=wp.int32),
+    slot_offset: wp.array(dtype=wp.vec3),
+    grain_lattice: wp.array(dtype=wp.int32),
     grain_horizon: wp.array(dtype=wp.float32),
     grain_spacing: wp.array(dtype=wp.float32),
     grain_partial_volume: wp.array(dtype=wp.int32),
@@ -77,9 +93,9 @@ def dilatation_kernel(
     seed: int,
     # State in:
     u: wp.array(dtype=wp.vec3),
-    bond_intact_in: wp.array(dtype=wp.uint8),
+    # State in/out:
+    bond_intact: wp.array(dtype=wp.uint8),
     # State out:
-    bond_intact_out: wp.array(dtype=wp.uint8),
     dilatation: wp.array(dtype=wp.float32),
     damage: wp.array(dtype=wp.float32),
     grain_broken_bonds: wp.array(dtype=wp.int32),
@@ -91,6 +107,7 @@ def dilatation_kernel(
     g = point_grain[i]
     if grain_active[g] == 0:
         return
+    lat = grain_lattice[g]
     delta = grain_horizon[g]
     h = grain_spacing[g]
     pv = grain_partial_volume[g]
@@ -99,30 +116,32 @@ def dilatation_kernel(
     brk_i = point_breakable[i] != wp.uint8(0) and allow_breaking != 0
     xi_ = point_x[i]
     ui = u[i]
+    vj = point_volume[i]  # every point of a grain has the volume h³ (pd.model): V_j = V_i, no gather
     acc = float(0.0)
     w_all = float(0.0)
     w_intact = float(0.0)
     nbroken = int(0)
-    for b in range(bond_offset[i], bond_offset[i + 1]):
+    for k in range(slot_count):
+        b = k * point_count + i
         j = bond_neighbor[b]
-        xi = point_x[j] - xi_
+        if j < 0:
+            continue
+        xi = bond_vector(lat, k, slot_offset, h, point_x, xi_, j)
         length = wp.length(xi)
-        w = influence_weight(xi, length, delta, h, pv, aniso) * point_volume[j]
+        w = influence_weight(xi, length, delta, h, pv, aniso) * vj
         w_all += w
-        mu = bond_intact_in[b]
-        if mu != wp.uint8(0):
+        if bond_intact[b] != wp.uint8(0):
             eta = u[j] - ui
             e = bond_extension(xi, eta, length)
             scb = sc
             if strength_scatter > 0.0:
                 scb = sc * bond_strength_factor(i, j, seed, strength_scatter)
             if brk_i and point_breakable[j] != wp.uint8(0) and e > scb * length:
-                mu = wp.uint8(0)
+                bond_intact[b] = wp.uint8(0)
                 nbroken += 1
             else:
                 acc += w * length * e
                 w_intact += w
-        bond_intact_out[b] = mu
     dilatation[i] = 3.0 * point_inv_weighted_volume[i] * acc
     if w_all > 0.0:
         damage[i] = 1.0 - w_intact / w_all
@@ -133,10 +152,14 @@ def dilatation_kernel(
 @wp.kernel
 def max_stretch_ratio_kernel(
     # Model:
+    point_count: int,
+    slot_count: int,
     point_grain: wp.array(dtype=wp.int32),
     point_x: wp.array(dtype=wp.vec3),
-    bond_offset: wp.array(dtype=wp.int32),
     bond_neighbor: wp.array(dtype=wp.int32),
+    slot_offset: wp.array(dtype=wp.vec3),
+    grain_lattice: wp.array(dtype=wp.int32),
+    grain_spacing: wp.array(dtype=wp.float32),
     grain_critical_stretch: wp.array(dtype=wp.float32),
     grain_active: wp.array(dtype=wp.int32),
     point_breakable: wp.array(dtype=wp.uint8),
@@ -153,13 +176,18 @@ def max_stretch_ratio_kernel(
         return
     if point_breakable[i] == wp.uint8(0):
         return
+    lat = grain_lattice[g]
+    h = grain_spacing[g]
     xi_ = point_x[i]
     ui = u[i]
     r = float(0.0)
-    for b in range(bond_offset[i], bond_offset[i + 1]):
-        if bond_intact[b] != wp.uint8(0) and point_breakable[bond_neighbor[b]] != wp.uint8(0):
-            j = bond_neighbor[b]
-            xi = point_x[j] - xi_
+    for k in range(slot_count):
+        b = k * point_count + i
+        j = bond_neighbor[b]
+        if j < 0:
+            continue
+        if bond_intact[b] != wp.uint8(0) and point_breakable[j] != wp.uint8(0):
+            xi = bond_vector(lat, k, slot_offset, h, point_x, xi_, j)
             length = wp.length(xi)
             e = bond_extension(xi, u[j] - ui, length)
             r = wp.max(r, e / length)
@@ -169,13 +197,16 @@ def max_stretch_ratio_kernel(
 @wp.kernel
 def force_kernel(
     # Model:
+    point_count: int,
+    slot_count: int,
     point_grain: wp.array(dtype=wp.int32),
     point_x: wp.array(dtype=wp.vec3),
     point_volume: wp.array(dtype=wp.float32),
     point_inv_weighted_volume: wp.array(dtype=wp.float32),
     point_stiffness: wp.array(dtype=wp.float32),
-    bond_offset: wp.array(dtype=wp.int32),
     bond_neighbor: wp.array(dtype=wp.int32),
+    slot_offset: wp.array(dtype=wp.vec3),
+    grain_lattice: wp.array(dtype=wp.int32),
     grain_horizon: wp.array(dtype=wp.float32),
     grain_spacing: wp.array(dtype=wp.float32),
     grain_partial_volume: wp.array(dtype=wp.int32),
@@ -213,6 +244,7 @@ def force_kernel(
     g = point_grain[i]
     if grain_active[g] == 0:
         return
+    lat = grain_lattice[g]
     delta = grain_horizon[g]
     h = grain_spacing[g]
     pv = grain_partial_volume[g]
@@ -227,30 +259,28 @@ def force_kernel(
     bi = cb * inv_mi
     xi_ = point_x[i]
     ui = u[i]
+    vj = point_volume[i]  # V_j = V_i = h³ (one volume per grain, pd.model)
     f = wp.vec3(0.0)
-    for b in range(bond_offset[i], bond_offset[i + 1]):
-        if bond_intact[b] != wp.uint8(0):
-            j = bond_neighbor[b]
-            xi = point_x[j] - xi_
+    for k in range(slot_count):
+        b = k * point_count + i
+        j = bond_neighbor[b]
+        if j < 0:
+            continue
+        intact = bond_intact[b] != wp.uint8(0)
+        if intact or c_contact > 0.0:
+            xi = bond_vector(lat, k, slot_offset, h, point_x, xi_, j)
             eta = u[j] - ui
             y = xi + eta
             length = wp.length(xi)
             ly = wp.length(y)
             e = wp.dot(xi * 2.0 + eta, eta) / (ly + length)
-            w = influence_weight(xi, length, delta, h, pv, aniso) * point_volume[j]
-            inv_mj = point_inv_weighted_volume[j]
-            t = w * ((ai + ck * dilatation[j] * inv_mj) * length + (bi + cb * inv_mj) * e)
-            f += y * (t / wp.max(ly, 1.0e-30))
-        elif c_contact > 0.0:
-            j = bond_neighbor[b]
-            xi = point_x[j] - xi_
-            eta = u[j] - ui
-            y = xi + eta
-            length = wp.length(xi)
-            ly = wp.length(y)
-            e = wp.dot(xi * 2.0 + eta, eta) / (ly + length)
-            if e < 0.0:
-                f += y * (c_contact * e / length * point_volume[j] / wp.max(ly, 1.0e-30))
+            if intact:
+                w = influence_weight(xi, length, delta, h, pv, aniso) * vj
+                inv_mj = point_inv_weighted_volume[j]
+                t = w * ((ai + ck * dilatation[j] * inv_mj) * length + (bi + cb * inv_mj) * e)
+                f += y * (t / wp.max(ly, 1.0e-30))
+            elif e < 0.0:
+                f += y * (c_contact * e / length * vj / wp.max(ly, 1.0e-30))
     f += ext_force[i] * (ext_scale0[g] + ramp * ext_dscale[g])
     force[i] = f
     # ADR local stiffness estimate (Kilic & Madenci 2010)

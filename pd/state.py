@@ -9,27 +9,46 @@ __all__ = ["State"]
 
 class State:
     """Per point: displacement u (m), velocity v (m per fictitious time), force density f and
-    the previous iteration's f_old (N/m³), dilatation θ, damage φ = 1 − Σμw/Σw; per bond: the
-    intact flag μ (uint8, irreversible 1 → 0)."""
+    the previous iteration's f_old (N/m³), dilatation θ, damage φ = 1 − Σμw/Σw; per bond slot
+    (pd.model layout, b = k · n + i): the intact flag μ (uint8, irreversible 1 → 0; 0 on empty
+    slots)."""
 
     def __init__(self, model):
         d = model.device
         n = model.point_count
         self.device = d
+        self.model = model
         self.u = wp.zeros(n, dtype=wp.vec3, device=d)
         self.v = wp.zeros(n, dtype=wp.vec3, device=d)
         self.force = wp.zeros(n, dtype=wp.vec3, device=d)
         self.force_old = wp.zeros(n, dtype=wp.vec3, device=d)
         self.dilatation = wp.zeros(n, dtype=wp.float32, device=d)
         self.damage = wp.zeros(n, dtype=wp.float32, device=d)
-        self.bond_intact = wp.array(np.ones(model.bond_count, dtype=np.uint8), dtype=wp.uint8, device=d)
+        self.bond_intact = wp.empty(model.bond_slot_count * n, dtype=wp.uint8, device=d)
+        self._init_intact()
+
+    def _init_intact(self):
+        from pd import model_kernels as MK
+
+        wp.launch(MK.init_intact_kernel, dim=len(self.bond_intact), inputs=[self.model.bond_neighbor],
+                  outputs=[self.bond_intact], device=self.device)
 
     def reset(self):
         """Undeformed, all bonds intact."""
         for a in (self.u, self.v, self.force, self.force_old, self.dilatation, self.damage):
             a.zero_()
-        self.bond_intact.fill_(1)
+        self._init_intact()
 
     def copy_from(self, other: "State"):
         for name in ("u", "v", "force", "force_old", "dilatation", "damage", "bond_intact"):
             wp.copy(getattr(self, name), getattr(other, name))
+
+    def bond_intact_list(self) -> np.ndarray:
+        """Intact flags (uint8) of the bonds in :meth:`pd.model.Model.bond_list` order (host)."""
+        return self.bond_intact.numpy()[self.model.bond_list()[2]]
+
+    def set_bond_intact_list(self, intact) -> None:
+        """Set the intact flags from an array in :meth:`pd.model.Model.bond_list` order."""
+        flat = np.zeros(len(self.bond_intact), dtype=np.uint8)
+        flat[self.model.bond_list()[2]] = np.asarray(intact, dtype=np.uint8)
+        self.bond_intact.assign(flat)

@@ -20,10 +20,8 @@ def pairwise_bond_forces(model, state):
     x = model.host_point_x
     u = state.u.numpy().astype(np.float64)
     theta = state.dilatation.numpy().astype(np.float64)
-    intact = state.bond_intact.numpy().astype(bool)
-    off = model.host_bond_offset
-    nbr = model.host_bond_neighbor
-    src = np.repeat(np.arange(model.point_count), np.diff(off))
+    src, nbr, slot = model.bond_list()
+    intact = state.bond_intact.numpy()[slot].astype(bool)
     g = model.host_point_grain[src]
     kmod = np.array([mt.bulk_modulus for mt in model.grain_materials])[g]
     gmod = np.array([mt.shear_modulus for mt in model.grain_materials])[g]

@@ -144,8 +144,7 @@ def test_grain_strained_exactly_at_its_critical_stretch(device, factor, expect):
     solver = SolverADR(model, ADROptions(break_localisation=0.0))
     broken = int(solver.break_bonds(state)[0])
     # host count of bonds whose exact stretch exceeds s_c
-    src = np.repeat(np.arange(len(x)), np.diff(model.host_bond_offset))
-    nbr = model.host_bond_neighbor
+    src, nbr, _slot = model.bond_list()
     xi = x[nbr] - x[src]
     eta = u[nbr] - u[src]
     s = (np.linalg.norm(xi + eta, axis=1) - np.linalg.norm(xi, axis=1)) / np.linalg.norm(xi, axis=1)

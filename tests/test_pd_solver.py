@@ -81,14 +81,13 @@ def test_fragment_labels_cut_plane(device):
     model = b.finalize(device)
     state = State(model)
     # break every bond of grain 0 crossing x = 0 and isolate one point of grain 1
-    off, nbr = model.host_bond_offset, model.host_bond_neighbor
-    src = np.repeat(np.arange(model.point_count), np.diff(off))
+    src, nbr, _slot = model.bond_list()
     xs = model.host_point_x
     intact = np.ones(model.bond_count, dtype=np.uint8)
     cut = (model.host_point_grain[src] == 0) & (np.sign(xs[src, 0]) != np.sign(xs[nbr, 0]))
     lone = model.grain_slice(1).start
     intact[cut | (src == lone) | (nbr == lone)] = 0
-    state.bond_intact.assign(intact)
+    state.set_bond_intact_list(intact)
     labels = fragment_labels(model, state)
     frags = find_fragments(model, state, fines_fraction=0.03)
     assert frags[0].n_fragments == 2 and frags[0].fines_count == 0

@@ -1,0 +1,139 @@
+"""Warp kernels of the PD model build: bond-family sums (weighted volume, stiffness bound)
+over the slot (ELL) bond layout of :mod:`pd.model`, in float64.
+
+Bond b = k · n + i (slot k of point i), neighbour j = ``bond_neighbor[b]`` (−1: empty slot).
+Lattice grains take ξ = h · ``slot_offset[k]`` (integer lattice offset of slot k), other
+grains ξ = X_j − X_i — the rule of the solver kernels (pd.solver_kernels.bond_vector).
+"""
+from __future__ import annotations
+
+import warp as wp
+
+
+@wp.func
+def influence_weight64(xi: wp.vec3d, length: wp.float64, horizon: wp.float64, spacing: wp.float64,
+                       partial_volume: int, aniso: wp.float64):
+    """ω β in float64 (pd.solver_kernels.influence_weight)."""
+    n = xi / length
+    one = wp.float64(1.0)
+    w = one + aniso * (n[0] * n[0] * n[0] * n[0] + n[1] * n[1] * n[1] * n[1] + n[2] * n[2] * n[2] * n[2]
+                       - wp.float64(0.6))
+    if partial_volume != 0:
+        if length > horizon - wp.float64(0.5) * spacing:
+            w = w * (horizon + wp.float64(0.5) * spacing - length) / spacing
+    return w
+
+
+@wp.func
+def bond_vector64(lattice: int, k: int, slot_offset: wp.array(dtype=wp.vec3), spacing: wp.float64,
+                  x: wp.array(dtype=wp.vec3d), i: int, j: int):
+    """ξ_ij in float64: h · offset_k on a lattice grain, X_j − X_i otherwise."""
+    if lattice != 0:
+        o = slot_offset[k]
+        return wp.vec3d(wp.float64(o[0]), wp.float64(o[1]), wp.float64(o[2])) * spacing
+    return x[j] - x[i]
+
+
+@wp.kernel
+def family_sums_kernel(
+    # Model:
+    point_count: int,
+    slot_count: int,
+    point_grain: wp.array(dtype=wp.int32),
+    point_x: wp.array(dtype=wp.vec3d),
+    point_volume: wp.array(dtype=wp.float64),
+    bond_neighbor: wp.array(dtype=wp.int32),
+    slot_offset: wp.array(dtype=wp.vec3),
+    grain_lattice: wp.array(dtype=wp.int32),
+    grain_horizon: wp.array(dtype=wp.float64),
+    grain_spacing: wp.array(dtype=wp.float64),
+    grain_partial_volume: wp.array(dtype=wp.int32),
+    grain_influence_aniso: wp.array(dtype=wp.float64),
+    # Out:
+    weighted_volume: wp.array(dtype=wp.float64),
+    family_area: wp.array(dtype=wp.float64),
+):
+    """m_i = Σ_j ω β |ξ|² V_j (weighted volume), A_i = Σ_j ω β |ξ| V_j."""
+    i = wp.tid()
+    g = point_grain[i]
+    lat = grain_lattice[g]
+    h = grain_spacing[g]
+    delta = grain_horizon[g]
+    pv = grain_partial_volume[g]
+    aniso = grain_influence_aniso[g]
+    m = wp.float64(0.0)
+    a = wp.float64(0.0)
+    for k in range(slot_count):
+        j = bond_neighbor[k * point_count + i]
+        if j >= 0:
+            xi = bond_vector64(lat, k, slot_offset, h, point_x, i, j)
+            length = wp.length(xi)
+            w = influence_weight64(xi, length, delta, h, pv, aniso) * point_volume[j]
+            m += w * length * length
+            a += w * length
+    weighted_volume[i] = m
+    family_area[i] = a
+
+
+@wp.kernel
+def stiffness_bound_kernel(
+    # Model:
+    point_count: int,
+    slot_count: int,
+    point_grain: wp.array(dtype=wp.int32),
+    point_x: wp.array(dtype=wp.vec3d),
+    point_volume: wp.array(dtype=wp.float64),
+    bond_neighbor: wp.array(dtype=wp.int32),
+    slot_offset: wp.array(dtype=wp.vec3),
+    grain_lattice: wp.array(dtype=wp.int32),
+    grain_horizon: wp.array(dtype=wp.float64),
+    grain_spacing: wp.array(dtype=wp.float64),
+    grain_partial_volume: wp.array(dtype=wp.int32),
+    grain_influence_aniso: wp.array(dtype=wp.float64),
+    grain_bulk_modulus: wp.array(dtype=wp.float64),
+    grain_shear_modulus: wp.array(dtype=wp.float64),
+    weighted_volume: wp.array(dtype=wp.float64),
+    family_area: wp.array(dtype=wp.float64),
+    # Out:
+    stiffness: wp.array(dtype=wp.float64),
+):
+    """S_i = 2 Σ_j w_ij (b_i + b_j) + 6 |c_i| A_i²/m_i + 6 Σ_j w_ij |ξ| |c_j| A_j/m_j
+    (pd.model.stiffness_bound), b = 15G/m, c = |3K − 5G|/m, w = ω β V_j."""
+    i = wp.tid()
+    g = point_grain[i]
+    lat = grain_lattice[g]
+    h = grain_spacing[g]
+    delta = grain_horizon[g]
+    pv = grain_partial_volume[g]
+    aniso = grain_influence_aniso[g]
+    kk = grain_bulk_modulus[g]
+    gg = grain_shear_modulus[g]
+    cb = wp.float64(15.0) * gg
+    cc = wp.abs(wp.float64(3.0) * kk - wp.float64(5.0) * gg)
+    mi = weighted_volume[i]
+    bi = cb / mi
+    s = wp.float64(6.0) * cc / mi * family_area[i] * family_area[i] / mi
+    for k in range(slot_count):
+        j = bond_neighbor[k * point_count + i]
+        if j >= 0:
+            xi = bond_vector64(lat, k, slot_offset, h, point_x, i, j)
+            length = wp.length(xi)
+            w = influence_weight64(xi, length, delta, h, pv, aniso) * point_volume[j]
+            mj = weighted_volume[j]
+            s += wp.float64(2.0) * w * (bi + cb / mj) + wp.float64(6.0) * w * length * cc / mj * family_area[j] / mj
+    stiffness[i] = s
+
+
+@wp.kernel
+def init_intact_kernel(
+    # Model:
+    bond_neighbor: wp.array(dtype=wp.int32),
+    # State out:
+    bond_intact: wp.array(dtype=wp.uint8),
+):
+    """μ_b = 1 on a bond, 0 on an empty slot."""
+    b = wp.tid()
+    if bond_neighbor[b] >= 0:
+        bond_intact[b] = wp.uint8(1)
+    else:
+        bond_intact[b] = wp.uint8(0)
