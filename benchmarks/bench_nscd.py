@@ -18,6 +18,10 @@ import time
 
 import numpy as np
 import warp as wp
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def fcc_packing(n_target: int, r: float, rng):

@@ -18,6 +18,10 @@ import json
 import time
 
 import numpy as np
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def voronoi_cells(n: int, spacing: float, rng, jitter: float = 0.3):

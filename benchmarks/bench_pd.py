@@ -15,6 +15,10 @@ import time
 
 import numpy as np
 import warp as wp
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def build(n_grains, spacing_ratio, device, diameter=1.7e-3):

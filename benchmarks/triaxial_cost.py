@@ -14,6 +14,10 @@ import argparse
 import json
 import tempfile
 import time
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def main():
