@@ -34,7 +34,7 @@ def fragment_labels(model, state, *, crushed_damage: float = 1.0, max_sweeps: in
             wp.launch(
                 FK.propagate_labels_kernel,
                 dim=n,
-                inputs=[n, model.bond_slot_count, model.bond_neighbor, float(crushed_damage), state.bond_intact,
+                inputs=[model.bond_slot_stride, model.bond_point_stride, model.bond_slot_count, model.bond_neighbor, float(crushed_damage), state.bond_intact,
                         state.damage],
                 outputs=[labels, changed],
                 device=d,

@@ -17,7 +17,8 @@ def init_labels_kernel(
 @wp.kernel
 def propagate_labels_kernel(
     # Model:
-    point_count: int,
+    slot_stride: int,
+    point_stride: int,
     slot_count: int,
     bond_neighbor: wp.array(dtype=wp.int32),
     crushed_damage: float,
@@ -37,7 +38,7 @@ def propagate_labels_kernel(
     m = labels[cur]
     if damage[i] < crushed_damage:
         for k in range(slot_count):
-            b = k * point_count + i
+            b = k * slot_stride + i * point_stride
             j = bond_neighbor[b]
             if j >= 0 and bond_intact[b] != wp.uint8(0) and damage[j] < crushed_damage:
                 m = wp.min(m, labels[j])

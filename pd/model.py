@@ -6,15 +6,17 @@ discrete stiffness on the cubic lattice; a ≈ 0.5 at δ = 3.015 h). Every grain
 a set of lattice points (spacing h, volume h³ each) with bonds to all points of the *same
 grain* within the horizon δ.
 
-Bond layout ("slots", ELL, column-major): point i has ``bond_slot_count`` = S slots; bond
-b = k · n + i is slot k of point i and ``bond_neighbor[b]`` its neighbour j (−1: empty slot).
-Consecutive points of a slot sit next to each other in memory, so a GPU warp reads 32
+Bond layout ("slots", ELL): point i has ``bond_slot_count`` = S slots; bond
+b = k · s_k + i · s_i is slot k of point i and ``bond_neighbor[b]`` its neighbour j (−1: empty
+slot). On CUDA the layout is column-major (s_k = n, s_i = 1): consecutive points of a slot
+sit next to each other in memory, so a GPU warp reads 32
 consecutive neighbour indices and intact flags at once (coalesced), and on a lattice grain
 slot k is the same lattice offset ``slot_offset[k]`` for every point — the neighbours of 32
 consecutive points are consecutive too and ξ = h · offset needs no position gather. Per bond
 only the neighbour index (int32) and, in :class:`pd.state.State`, the intact flag (uint8) are
 stored; |ξ| and the influence weight are recomputed in the kernels (the GPU kernels are
-bandwidth bound). :meth:`Model.bond_list` gives the bonds as host (src, dst, slot) arrays.
+bandwidth bound). On the CPU it is row-major (s_k = 1, s_i = S): a thread walks one point's
+slots in consecutive memory. :meth:`Model.bond_list` gives the bonds as host (src, dst, slot) arrays.
 
 All points of a grain have the volume h³ (the solver kernels use V_j = V_i and gather no volume).
 
@@ -134,8 +136,11 @@ class Model:
         self.point_volume = None  # float32 (m³)
         self.point_inv_weighted_volume = None  # float32, 1/m_i (m⁻⁵)
         self.point_stiffness = None  # float32 S_i (N/m⁴ per m displacement: force density per displacement)
-        # bonds in slots (device): bond b = k * point_count + i, neighbour −1 = empty slot
+        # bonds in slots (device): bond b = k * bond_slot_stride + i * bond_point_stride,
+        # neighbour −1 = empty slot; column-major (strides n, 1) on CUDA, row-major (1, S) on CPU
         self.bond_slot_count = 0
+        self.bond_slot_stride = 0
+        self.bond_point_stride = 0
         self.bond_neighbor = None  # int32 (S * n)
         self.slot_offset = None  # vec3 (S): lattice offset of slot k in units of h (lattice grains)
         # per grain (device)
@@ -170,10 +175,9 @@ class Model:
         arrays (``bond_neighbor``, ``State.bond_intact``); ordered by slot index."""
         if self._bond_list is None:
             ell = self.host_bond_neighbor_slots
-            flat = np.flatnonzero(ell.reshape(-1) >= 0)
-            src = flat % self.point_count
-            dst = ell.reshape(-1)[flat].astype(np.int64)
-            self._bond_list = (src, dst, flat)
+            k, src = np.nonzero(ell >= 0)
+            dst = ell[k, src].astype(np.int64)
+            self._bond_list = (src.astype(np.int64), dst, self.slot_index(k, src))
         return self._bond_list
 
     def grain_bond_list(self, g: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -181,7 +185,11 @@ class Model:
         sl = self.grain_slice(g)
         blk = self.host_bond_neighbor_slots[:, sl]
         k, i = np.nonzero(blk >= 0)
-        return i.astype(np.int64), blk[k, i].astype(np.int64) - sl.start, k * self.point_count + sl.start + i
+        return i.astype(np.int64), blk[k, i].astype(np.int64) - sl.start, self.slot_index(k, sl.start + i)
+
+    def slot_index(self, k, i) -> np.ndarray:
+        """Flat index of slot ``k`` of point ``i`` in the device slot arrays (int64)."""
+        return np.asarray(k, dtype=np.int64) * self.bond_slot_stride + np.asarray(i, dtype=np.int64) * self.bond_point_stride
 
     def grain_volume(self, g: int) -> float:
         """PD volume Σ V_i of grain g (m³, float64)."""
@@ -239,13 +247,14 @@ class ModelBuilder:
         self._grains.append(_Grain(pts, float(spacing), float(horizon), material, bool(partial_volume)))
         return len(self._grains) - 1
 
-    def finalize(self, device=None) -> Model:
+    def finalize(self, device=None, *, slot_major: bool | None = None) -> Model:
         """Build the slot bond layout (module doc), weighted volumes and stiffness bounds; copy to ``device``.
 
         Lattice grains (points on the cubic lattice of their spacing, to 10⁻⁶ h) find their
         neighbours through a dense index grid and the stencil of lattice offsets within the
         horizon (no tree search); other point sets use a cKDTree. The family sums run as
-        Warp kernels (float64) on ``device``."""
+        Warp kernels (float64) on ``device``. ``slot_major``: column-major slot layout (default:
+        on CUDA devices only)."""
         if not self._grains:
             raise ConfigError("ModelBuilder.finalize: no grains added")
         topo_cache = {}  # grains sharing one point array (a batch of copies) share one bond search
@@ -307,7 +316,14 @@ class ModelBuilder:
         m.point_grain = wp.array(pgrain, dtype=wp.int32, device=d)
         m.point_x = wp.array(x.astype(np.float32), dtype=wp.vec3, device=d)
         m.point_volume = f32(vol)
-        m.bond_neighbor = wp.array(ell.reshape(-1), dtype=wp.int32, device=d)
+        if slot_major is None:
+            slot_major = d.is_cuda
+        if slot_major:  # column-major: a warp's threads read consecutive slots of one k (coalesced)
+            m.bond_slot_stride, m.bond_point_stride = n, 1
+            m.bond_neighbor = wp.array(ell.reshape(-1), dtype=wp.int32, device=d)
+        else:  # row-major: one CPU thread walks a point's slots in consecutive memory
+            m.bond_slot_stride, m.bond_point_stride = 1, slot_count
+            m.bond_neighbor = wp.array(np.ascontiguousarray(ell.T).reshape(-1), dtype=wp.int32, device=d)
         offsets = np.zeros((slot_count, 3), dtype=np.float32)
         offsets[: len(stencil)] = stencil
         m.slot_offset = wp.array(offsets, dtype=wp.vec3, device=d)
@@ -325,7 +341,7 @@ class ModelBuilder:
         from pd import model_kernels as MK
 
         x64 = wp.array(x, dtype=wp.vec3d, device=d)
-        common = [n, slot_count, m.point_grain, x64, f64(vol), m.bond_neighbor, m.slot_offset, m.grain_lattice,
+        common = [m.bond_slot_stride, m.bond_point_stride, slot_count, m.point_grain, x64, f64(vol), m.bond_neighbor, m.slot_offset, m.grain_lattice,
                   f64(dlt), f64(h), m.grain_partial_volume, f64(aniso)]
         mvol = wp.empty(n, dtype=wp.float64, device=d)
         area = wp.empty(n, dtype=wp.float64, device=d)

@@ -1,7 +1,7 @@
 """Warp kernels of the PD model build: bond-family sums (weighted volume, stiffness bound)
 over the slot (ELL) bond layout of :mod:`pd.model`, in float64.
 
-Bond b = k · n + i (slot k of point i), neighbour j = ``bond_neighbor[b]`` (−1: empty slot).
+Bond b = k · s_k + i · s_i (slot k of point i; strides pd.model.Model.bond_slot_stride, bond_point_stride), neighbour j = ``bond_neighbor[b]`` (−1: empty slot).
 Lattice grains take ξ = h · ``slot_offset[k]`` (integer lattice offset of slot k), other
 grains ξ = X_j − X_i — the rule of the solver kernels (pd.solver_kernels.bond_vector).
 """
@@ -37,7 +37,8 @@ def bond_vector64(lattice: int, k: int, slot_offset: wp.array(dtype=wp.vec3), sp
 @wp.kernel
 def family_sums_kernel(
     # Model:
-    point_count: int,
+    slot_stride: int,
+    point_stride: int,
     slot_count: int,
     point_grain: wp.array(dtype=wp.int32),
     point_x: wp.array(dtype=wp.vec3d),
@@ -64,7 +65,7 @@ def family_sums_kernel(
     m = wp.float64(0.0)
     a = wp.float64(0.0)
     for k in range(slot_count):
-        j = bond_neighbor[k * point_count + i]
+        j = bond_neighbor[k * slot_stride + i * point_stride]
         if j >= 0:
             xi = bond_vector64(lat, k, slot_offset, h, point_x, i, j)
             length = wp.length(xi)
@@ -78,7 +79,8 @@ def family_sums_kernel(
 @wp.kernel
 def stiffness_bound_kernel(
     # Model:
-    point_count: int,
+    slot_stride: int,
+    point_stride: int,
     slot_count: int,
     point_grain: wp.array(dtype=wp.int32),
     point_x: wp.array(dtype=wp.vec3d),
@@ -114,7 +116,7 @@ def stiffness_bound_kernel(
     bi = cb / mi
     s = wp.float64(6.0) * cc / mi * family_area[i] * family_area[i] / mi
     for k in range(slot_count):
-        j = bond_neighbor[k * point_count + i]
+        j = bond_neighbor[k * slot_stride + i * point_stride]
         if j >= 0:
             xi = bond_vector64(lat, k, slot_offset, h, point_x, i, j)
             length = wp.length(xi)

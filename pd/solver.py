@@ -116,7 +116,7 @@ class SolverADR:
             K.dilatation_kernel,
             dim=m.point_count,
             inputs=[
-                m.point_count, m.bond_slot_count, m.point_grain, m.point_x, m.point_volume,
+                m.bond_slot_stride, m.bond_point_stride, m.bond_slot_count, m.point_grain, m.point_x, m.point_volume,
                 m.point_inv_weighted_volume, m.bond_neighbor, m.slot_offset, m.grain_lattice, m.grain_horizon,
                 m.grain_spacing, m.grain_partial_volume, m.grain_influence_aniso, m.grain_critical_stretch, active,
                 int(allow_breaking), break_factor, self.point_breakable, float(scatter), int(seed), state.u,
@@ -137,7 +137,7 @@ class SolverADR:
             K.force_kernel,
             dim=m.point_count,
             inputs=[
-                m.point_count, m.bond_slot_count, m.point_grain, m.point_x, m.point_volume,
+                m.bond_slot_stride, m.bond_point_stride, m.bond_slot_count, m.point_grain, m.point_x, m.point_volume,
                 m.point_inv_weighted_volume, m.point_stiffness, m.bond_neighbor, m.slot_offset, m.grain_lattice,
                 m.grain_horizon, m.grain_spacing, m.grain_partial_volume, m.grain_influence_aniso,
                 m.grain_bulk_modulus, m.grain_shear_modulus, active, float(mass_scale), float(dt),
@@ -227,7 +227,7 @@ class SolverADR:
                 K.max_stretch_ratio_kernel,
                 dim=m.point_count,
                 inputs=[
-                    m.point_count, m.bond_slot_count, m.point_grain, m.point_x, m.bond_neighbor, m.slot_offset,
+                    m.bond_slot_stride, m.bond_point_stride, m.bond_slot_count, m.point_grain, m.point_x, m.bond_neighbor, m.slot_offset,
                     m.grain_lattice, m.grain_spacing, m.grain_critical_stretch, self.grain_active,
                     self.point_breakable, state.u, state.bond_intact,
                 ],

@@ -71,7 +71,8 @@ def bond_vector(lattice: int, k: int, slot_offset: wp.array(dtype=wp.vec3), spac
 @wp.kernel
 def dilatation_kernel(
     # Model:
-    point_count: int,
+    slot_stride: int,
+    point_stride: int,
     slot_count: int,
     point_grain: wp.array(dtype=wp.int32),
     point_x: wp.array(dtype=wp.vec3),
@@ -122,7 +123,7 @@ def dilatation_kernel(
     w_intact = float(0.0)
     nbroken = int(0)
     for k in range(slot_count):
-        b = k * point_count + i
+        b = k * slot_stride + i * point_stride
         j = bond_neighbor[b]
         if j < 0:
             continue
@@ -152,7 +153,8 @@ def dilatation_kernel(
 @wp.kernel
 def max_stretch_ratio_kernel(
     # Model:
-    point_count: int,
+    slot_stride: int,
+    point_stride: int,
     slot_count: int,
     point_grain: wp.array(dtype=wp.int32),
     point_x: wp.array(dtype=wp.vec3),
@@ -182,7 +184,7 @@ def max_stretch_ratio_kernel(
     ui = u[i]
     r = float(0.0)
     for k in range(slot_count):
-        b = k * point_count + i
+        b = k * slot_stride + i * point_stride
         j = bond_neighbor[b]
         if j < 0:
             continue
@@ -197,7 +199,8 @@ def max_stretch_ratio_kernel(
 @wp.kernel
 def force_kernel(
     # Model:
-    point_count: int,
+    slot_stride: int,
+    point_stride: int,
     slot_count: int,
     point_grain: wp.array(dtype=wp.int32),
     point_x: wp.array(dtype=wp.vec3),
@@ -262,7 +265,7 @@ def force_kernel(
     vj = point_volume[i]  # V_j = V_i = h³ (one volume per grain, pd.model)
     f = wp.vec3(0.0)
     for k in range(slot_count):
-        b = k * point_count + i
+        b = k * slot_stride + i * point_stride
         j = bond_neighbor[b]
         if j < 0:
             continue

@@ -49,7 +49,7 @@ def test_slot_layout_and_family_sums_match_host(device, jitter):
     src, dst, slot = model.bond_list()
     assert model.bond_count == len(bonds) == len(src)
     assert set(zip(src.tolist(), dst.tolist())) == bonds
-    assert np.all(model.host_bond_neighbor_slots.reshape(-1)[slot] == dst)
+    assert np.all(model.bond_neighbor.numpy()[slot] == dst)
     np.testing.assert_allclose(model.host_weighted_volume, mvol, rtol=1e-12)
     np.testing.assert_allclose(model.point_stiffness.numpy(), stiff, rtol=1e-6)  # float32 copy
     if jitter == 0.0:
@@ -76,7 +76,7 @@ def test_bond_list_state_round_trip_and_batch_offsets(device):
     for gi in range(2):
         s, t, sl = model.grain_bond_list(gi)
         start = model.grain_slice(gi).start
-        assert np.all(model.host_bond_neighbor_slots.reshape(-1)[sl] == t + start)
+        assert np.all(model.bond_neighbor.numpy()[sl] == t + start)
         assert len(s) == np.count_nonzero(pg[src] == gi)
     state = State(model)
     flags = (np.arange(model.bond_count) % 3 != 0).astype(np.uint8)
@@ -103,3 +103,28 @@ def test_zero_displacement_gives_zero_force_on_lattice_and_tree_grains(device):
     SolverADR(model).compute_forces(state)
     assert np.all(state.force.numpy() == 0.0)
     assert np.all(state.dilatation.numpy() == 0.0)
+
+
+def test_slot_major_and_point_major_layouts_agree(device):
+    """The CUDA (column-major) and CPU (row-major) slot layouts give the same iterates, bit for
+    bit, through loading and bond breaking."""
+    from pd.loads import PlatenLoad
+
+    d = 1.0e-3
+    h = 0.2 * d
+    x = lattice_points(sphere_mesh(d), h)
+    out = []
+    for slot_major in (False, True):
+        b = ModelBuilder()
+        b.add_grain(x, spacing=h, horizon=3.015 * h, material=Material(critical_energy_release_rate=1.0))
+        model = b.finalize(device, slot_major=slot_major)
+        state = State(model)
+        solver = SolverADR(model)
+        platen = PlatenLoad(model)
+        platen.begin_step(0.01 * d)
+        for _ in range(60):
+            solver.step(state, state, platen, ramp=1.0)
+        out.append((state.u.numpy(), state.bond_intact_list(), solver.grain_broken_bonds.numpy()))
+    assert out[0][2][0] > 0  # bonds broke
+    np.testing.assert_array_equal(out[0][0], out[1][0])
+    np.testing.assert_array_equal(out[0][1], out[1][1])
