@@ -117,33 +117,34 @@ def warp_compile(device: str, crushing: bool = True) -> dict:
     t_init = time.perf_counter() - t0
     import importlib
 
-    names = ["nscd.broadphase_kernels", "nscd.collision_kernels", "nscd.convex_kernels", "nscd.solver_kernels",
-             "coupling.triaxial_kernels"]
-    if crushing:
-        names += ["pd.solver_kernels", "pd.fragments_kernels"]
-    mods = []
+    # every kernel module of the project (nscd/, coupling/, and pd/ when crushing) and the
+    # launchers, which may define kernels of their own
+    pkgs = ["nscd", "coupling"] + (["pd"] if crushing else [])
+    names = [f"{p}.{f.stem}" for p in pkgs for f in sorted((ROOT / p).glob("*_kernels.py"))]
+    names += [n for n in ("nscd.solver", "nscd.collision", "nscd.convex", "nscd.broadphase", "pd.solver", "pd.loads",
+                          "pd.fragments", "pd.model") if n.split(".")[0] in pkgs]
     for n in names:
         try:
-            mods.append(importlib.import_module(n))
+            importlib.import_module(n)
         except ImportError:
             pass
-    # import the launchers too: they may define kernels of their own
-    for n in ("nscd.solver", "nscd.collision", "nscd.convex", "pd.solver", "pd.loads", "pd.fragments", "pd.model"):
-        if crushing or not n.startswith("pd."):
-            try:
-                importlib.import_module(n)
-            except ImportError:
-                pass
-    t1 = time.perf_counter()
-    wm = [wp.get_module(m.__name__) for m in mods]
-    ok = True
     try:
-        wp.force_load(device=device, modules=wm)
+        from warp._src.context import user_modules
+    except ImportError:  # older Warp
+        from warp.context import user_modules
+    mods = [m for k, m in list(user_modules.items()) if k.split(".")[0] in pkgs]
+    t1 = time.perf_counter()
+    ok = True
+    import os
+
+    workers = max(1, min(os.cpu_count() or 1, len(mods), 16))  # parallel NVRTC / LLVM builds
+    try:
+        wp.force_load(device=device, modules=mods, max_workers=workers)
     except Exception as e:  # noqa: BLE001 - report, the run compiles lazily instead
         ok = False
         print(f"warp force_load failed ({type(e).__name__}: {e}); kernels compile on first launch", flush=True)
     t_load = time.perf_counter() - t1
-    return {"init_s": round(t_init, 3), "force_load_s": round(t_load, 3), "modules": [m.__name__ for m in mods],
+    return {"init_s": round(t_init, 3), "force_load_s": round(t_load, 3), "modules": [m.name for m in mods], "workers": workers,
             "ok": ok}
 
 
@@ -210,7 +211,8 @@ class Heartbeat:
 
 
 # ---------------------------------------------------------------------------- phases
-def consolidate_budgeted(scene, loose, *, device: str, budget_s: float, status: dict, end_at: float):
+def consolidate_budgeted(scene, loose, *, device: str, budget_s: float, status: dict, end_at: float,
+                         iterations: int | None = None):
     """coupling.specimen.consolidate with a wall-time budget: (Specimen, info dict).
 
     Same protocol and convergence test (stress error ≤ specimen.stress_tolerance, system
@@ -224,8 +226,14 @@ def consolidate_budgeted(scene, loose, *, device: str, budget_s: float, status: 
 
     cfg = scene.specimen
     t0 = time.perf_counter()
-    sim = Simulation.from_specimen(scene, loose, device=device, grain_friction=cfg.prep_friction,
-                                   platen_kinematic=False)
+    shear_iterations = scene.nscd.iterations
+    if iterations is not None:  # PGS sweeps of the consolidation only (the solver reads them at build)
+        scene.nscd.iterations = int(iterations)
+    try:
+        sim = Simulation.from_specimen(scene, loose, device=device, grain_friction=cfg.prep_friction,
+                                       platen_kinematic=False)
+    finally:
+        scene.nscd.iterations = shear_iterations
     t_build = time.perf_counter() - t0
     proto = ConsolidationProtocol(scene, sim)
     window = int(scene.output.interval_steps)
@@ -254,8 +262,13 @@ def consolidate_budgeted(scene, loose, *, device: str, budget_s: float, status: 
         if time.perf_counter() >= deadline:
             break
     t_loop = time.perf_counter() - t1
+    partial_window = False
     if m is None or sim.step_index % window:
-        m = proto.window_measure()
+        m = proto.window_measure()  # the steps since the last full window
+        partial_window = True
+        if not done and sim.step_index >= cfg.min_consolidation_steps and m["stress_error"] <= cfg.stress_tolerance \
+                and m["unbalanced"] < cfg.unbalanced_tolerance:
+            done = True  # the budget ran out in a window that meets the criteria
     pos, quat = sim.grain_poses()
     sp = Specimen(positions=pos, orientations=quat, diameters=loose.diameters.copy(),
                   wall_position=sim.wall_positions(), void_ratio=m["void_ratio"], stress=np.asarray(m["stress"]),
@@ -269,6 +282,8 @@ def consolidate_budgeted(scene, loose, *, device: str, budget_s: float, status: 
         "unbalanced": float(m["unbalanced"]), "void_ratio": float(m["void_ratio"]),
         "stress_MPa": [round(float(x) / 1e6, 4) for x in m["stress"]], "budget_s": round(budget_s, 1),
         "max_steps": int(cfg.max_consolidation_steps), "min_steps": int(cfg.min_consolidation_steps),
+        "pgs_iterations": int(iterations if iterations is not None else shear_iterations),
+        "last_window_partial": partial_window,
     }
     if not done:
         why = "budget" if nsteps < cfg.max_consolidation_steps else "max_consolidation_steps"
@@ -278,9 +293,13 @@ def consolidate_budgeted(scene, loose, *, device: str, budget_s: float, status: 
 
 
 def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: float, end_at: float, status: dict,
-                   warmup_steps: int = 20, pd_guard: float = 1.5) -> dict:
+                   warmup_steps: int = 20, pd_guard: float = 1.5, first_pd_estimate: float = 0.0) -> dict:
     """The run loop of coupling.run.run_scene (same protocol, hook and records calls) with a
-    wall-time budget; returns timings and counters."""
+    wall-time budget; returns timings and counters.
+
+    A screening is not started when the time left is below ``pd_guard`` × the wall time of the
+    last screening that ran PD analyses (or below ``first_pd_estimate`` s before the first one):
+    a PD batch cannot be interrupted, and the run must end inside the wall limit."""
     from coupling.breakage import BreakageHook, crushing_summary
     from coupling.records import RecordsWriter
     from coupling.run import Simulation, TriaxialRun, _scene_dict, _write_snapshot
@@ -345,8 +364,11 @@ def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: flo
             for h in hooks:
                 if sim.step_index % int(h.every_steps) == 0:
                     left = deadline - time.perf_counter()
-                    if last_pd is not None and left < pd_guard * last_pd:
-                        res["stopped"] = f"before screening (last PD screening took {last_pd:.1f} s, {left:.1f} s left)"
+                    need = pd_guard * last_pd if last_pd is not None else first_pd_estimate
+                    if left < need:
+                        basis = f"last PD screening took {last_pd:.1f} s" if last_pd is not None else \
+                            f"first PD batch estimated at {first_pd_estimate:.0f} s"
+                        res["stopped"] = f"before the screening at step {sim.step_index} ({basis}, {left:.1f} s left)"
                         raise StopIteration
                     status.update(**{"in": "screening/PD batch", "in_since": _elapsed()})
                     th = time.perf_counter()
@@ -386,6 +408,20 @@ def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: flo
         cs = crushing_summary(records.h5, bodies_end=len(sim.bodies), hooks=[h for h in hooks])
     except Exception as e:  # noqa: BLE001
         res["crushing_summary_error"] = f"{type(e).__name__}: {e}"
+    scr_log = []
+    try:
+        ev = records.h5["events"]
+        if "screening" in ev and int(ev["screening"].attrs.get("rows", 0)):
+            g = ev["screening"]
+            n = int(g.attrs["rows"])
+            cols = [c for c in ("step", "strain", "grains", "candidates", "broken", "children", "system_unbalanced",
+                                "max_load_ratio", "pd_time") if c in g]
+            vals = {c: g[c][:n] for c in cols}
+            for i in range(max(0, n - 40), n):  # the last 40 screenings
+                scr_log.append({c: (round(float(vals[c][i]), 5) if vals[c].dtype.kind == "f" else int(vals[c][i]))
+                                for c in cols})
+    except Exception as e:  # noqa: BLE001
+        res["screening_log_error"] = f"{type(e).__name__}: {e}"
     records.close()
     # rate: from the end of the warm-up to the end (the warm-up holds the first launches)
     if warm is not None and strain > warm[1]:
@@ -417,7 +453,7 @@ def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: flo
                 "steady_step_s_in_warmup": round(float(np.median(steady)), 5) if steady else None,
                 "warmup_excess_s": round(sum(first) - len(first) * float(np.median(steady)), 4) if steady else None,
                 "strain_at_end": warm[1] if warm else None},
-        crushing_summary={k: v for k, v in cs.items() if not isinstance(v, dict)},
+        crushing_summary={k: v for k, v in cs.items() if not isinstance(v, dict)}, screening_log=scr_log,
     )
     return res
 
@@ -440,7 +476,12 @@ def parse_args(argv=None):
     ap.add_argument("--screening-interval", type=int, default=None, help="NSCD steps between screenings (paper: 600)")
     ap.add_argument("--relax-steps", type=int, default=None, help="platen hold after a breakage (paper: 600)")
     ap.add_argument("--iterations", type=int, default=None, help="PGS sweeps per step (paper config: 300)")
+    ap.add_argument("--prep-iterations", type=int, default=None,
+                    help="PGS sweeps per consolidation step (default: as --iterations)")
     ap.add_argument("--warmup-steps", type=int, default=20, help="first shear steps left out of the rate")
+    ap.add_argument("--first-pd-estimate", type=float, default=None,
+                    help="s a first PD batch may take: no screening starts with less time left (default: 40 s on "
+                         "cuda, 0 on cpu); later screenings need 1.5 x the last PD screening's time")
     ap.add_argument("--progress-every", type=float, default=20.0, help="seconds between progress lines")
     ap.add_argument("--no-compile", action="store_true", help="skip wp.force_load (kernels compile on first launch)")
     ap.add_argument("--seed", type=int, default=None)
@@ -506,7 +547,7 @@ def main(argv=None) -> dict:
         left = end_at - time.perf_counter()
         prep_budget = max(0.0, min(a.prep_budget, left - min(a.budget, 30.0)))
         sp, cons = consolidate_budgeted(scene, loose, device=a.device, budget_s=prep_budget, status=status,
-                                        end_at=end_at)
+                                        end_at=end_at, iterations=a.prep_iterations)
         setup["consolidation_model_build_s"] = cons["model_build_s"]
         result["consolidation"] = cons
         if cons["consolidated"]:
@@ -522,7 +563,9 @@ def main(argv=None) -> dict:
         left = end_at - time.perf_counter()
         budget = max(0.0, min(a.budget, left))
         sh = shear_budgeted(scene, sp, device=a.device, out_dir=out_dir, budget_s=budget, end_at=end_at,
-                            status=status, warmup_steps=a.warmup_steps)
+                            status=status, warmup_steps=a.warmup_steps,
+                            first_pd_estimate=(a.first_pd_estimate if a.first_pd_estimate is not None
+                                               else (40.0 if a.device.startswith("cuda") else 0.0)))
         setup["shear_model_build_s"] = sh["model_build_s"]
         setup["hook_build_s"] = sh["hook_build_s"]
         rate = sh["rate"]
@@ -530,11 +573,14 @@ def main(argv=None) -> dict:
         result.update(
             steps=sh["steps"], strain_reached=strain, strain_percent=100.0 * strain,
             wall_s_per_1pct_strain=rate, rate_basis=sh["rate_basis"],
+            steps_per_1pct_strain=(sh["steps"] / strain / 100.0) if strain > 0 else None,
+            s_per_step=(sh["loop_wall_s"] / sh["steps"]) if sh["steps"] else None,
             projected_hours_to_60pct=(60.0 * rate / 3600.0) if rate else None,
             time_split_s=sh["time_split_s"], hook_timings_s=sh["hook_timings_s"],
             pd_grains_analysed=sh["pd_grains"], pd_time_s=sh["pd_time_s"], pd_grains_per_s=sh["pd_grains_per_s"],
             bodies_start=sh["bodies_start"], bodies_end=sh["bodies_end"], crushing_events=sh["events"],
             screenings=sh["screenings"], crushing_counts=sh["counts"], crushing_summary=sh["crushing_summary"],
+            screening_log=sh["screening_log"],
             warmup=sh["warmup"], shear_wall_s=sh["loop_wall_s"], stopped=sh["stopped"],
             consolidated=cons["consolidated"],
             note=("projection = steady rate after the warm-up x 60 %, shear only (no consolidation); crushing "
@@ -542,6 +588,7 @@ def main(argv=None) -> dict:
         )
     except _Stop as e:
         result["stopped"] = f"signal {e}"
+        result["status_at_stop"] = {k: v for k, v in status.items() if k != "partial"}
     finally:
         hb.stop()
         for s, h in old.items():

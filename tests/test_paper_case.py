@@ -25,7 +25,7 @@ def test_paper_case_tiny(tmp_path, capsys):
     out = tmp_path / "pc"
     t0 = time.perf_counter()
     res = pc.main(["--device", "cpu", "--grains", "40", "--prep-budget", "3", "--budget", "4", "--wall-limit", "60",
-                   "--reserve", "2", "--pd-resolution", "ci", "--max-candidates", "1", "--screening-interval", "100",
+                   "--reserve", "2", "--pd-resolution", "ci", "--max-candidates", "1", "--screening-interval", "50",
                    "--relax-steps", "20", "--warmup-steps", "5", "--progress-every", "2", "--out", str(out)])
     wall = time.perf_counter() - t0
     printed = capsys.readouterr().out.strip().splitlines()
@@ -40,7 +40,7 @@ def test_paper_case_tiny(tmp_path, capsys):
     split = last["time_split_s"]
     for k in ("nscd_steps", "screening", "pd", "geometry", "rebuild"):
         assert split[k] >= 0.0
-    assert last["screenings"] >= 1  # 100-step screenings fit in the budget
+    assert last["screenings"] >= 1  # 50-step screenings fit in the budget
     assert isinstance(last["consolidation"]["consolidated"], bool)
     assert any(line.startswith("[") for line in printed)  # progress lines
     assert (out / "result.json").is_file() and (out / "run.h5").is_file()
