@@ -23,7 +23,7 @@ first ``--warmup-steps`` shear steps (the first launches of every kernel) to the
 the strain gained in that span; ``warmup`` gives the first steps' time against the steady
 per-step time. Screening, PD, geometry and rebuild come from the hook's cumulative timers.
 
-    python benchmarks/paper_case.py --device cuda:0 --prep-budget 150 --budget 220 --out $OUT/paper_case
+    python benchmarks/paper_case.py --device cuda:0 --prep-budget 170 --budget 200 --wall-limit 450 --out $OUT/paper_case
     python benchmarks/paper_case.py --device cpu --grains 150 --prep-budget 60 --budget 90 --out /tmp/pc
 
 ``--pd-resolution ci`` (h = 0.1 d, kappa = 1.7, 10 N load steps, as configs/triaxial_crush_small.toml)
@@ -199,10 +199,18 @@ class Heartbeat:
 
     def emit(self):
         with self.lock:
-            print(self.line(), flush=True)
+            for _ in range(3):  # the main thread may be updating the dicts: retry, never die
+                try:
+                    text = self.line()
+                    break
+                except Exception:  # noqa: BLE001
+                    time.sleep(0.01)
+            else:
+                text = f"[{_elapsed():7.1f} s] {self.status.get('phase', '?')}"
+            print(text, flush=True)
             if self.partial is not None and self.status.get("partial") is not None:
                 try:
-                    self.partial.write_text(json.dumps(self.status["partial"]()))
+                    self.partial.write_text(json.dumps(self.status["partial"](), default=str))
                 except Exception:  # noqa: BLE001 - a progress file must never stop the run
                     pass
 
@@ -392,6 +400,12 @@ def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: flo
         pass
     except _Stop:
         res["stopped"] = "signal"
+    except Exception as e:  # noqa: BLE001 - one GPU call: report what was measured up to the error
+        import traceback
+
+        traceback.print_exc()
+        sys.stderr.flush()
+        res["stopped"] = f"error at step {sim.step_index}: {type(e).__name__}: {e}"
     t_end = time.perf_counter()
     loop_wall = t_end - t_loop
     strain = float(protocol.axial_strain())
@@ -463,8 +477,8 @@ def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--device", default="cpu", help="Warp device of NSCD and PD (cpu or cuda:0)")
     ap.add_argument("--grains", type=int, default=5000, help="sphere count (paper: 5000; the box scales with it)")
-    ap.add_argument("--prep-budget", type=float, default=150.0, help="consolidation wall-time budget (s)")
-    ap.add_argument("--budget", type=float, default=220.0, help="shear wall-time budget (s)")
+    ap.add_argument("--prep-budget", type=float, default=170.0, help="consolidation wall-time budget (s)")
+    ap.add_argument("--budget", type=float, default=200.0, help="shear wall-time budget (s)")
     ap.add_argument("--wall-limit", type=float, default=450.0,
                     help="hard cap on the whole process (s, from its start); phases are clipped to it")
     ap.add_argument("--reserve", type=float, default=15.0, help="seconds kept for the summary within --wall-limit")
@@ -559,6 +573,7 @@ def main(argv=None) -> dict:
                   f"{cons['wall_s']} s (stress error {cons['stress_error']:.2%} against "
                   f"{scene.specimen.stress_tolerance:.0%}, unbalanced {cons['unbalanced']:.3f} against "
                   f"{scene.specimen.unbalanced_tolerance}); shearing from this state", flush=True)
+        status["phase"] = "shear set-up (records, NSCD model, breakage hook)"
         save_specimen(out_dir / "specimen.h5", sp, scene=scene)
         left = end_at - time.perf_counter()
         budget = max(0.0, min(a.budget, left))
@@ -588,6 +603,13 @@ def main(argv=None) -> dict:
         )
     except _Stop as e:
         result["stopped"] = f"signal {e}"
+        result["status_at_stop"] = {k: v for k, v in status.items() if k != "partial"}
+    except Exception as e:  # noqa: BLE001 - the JSON line comes in any case
+        import traceback
+
+        traceback.print_exc()
+        sys.stderr.flush()
+        result["stopped"] = f"error in {status.get('phase')}: {type(e).__name__}: {e}"
         result["status_at_stop"] = {k: v for k, v in status.items() if k != "partial"}
     finally:
         hb.stop()
