@@ -310,11 +310,15 @@ def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: flo
     a PD batch cannot be interrupted, and the run must end inside the wall limit."""
     from coupling.breakage import BreakageHook, crushing_summary
     from coupling.records import RecordsWriter
-    from coupling.run import Simulation, TriaxialRun, _scene_dict, _write_snapshot
+    import coupling.run as R
+    from coupling.run import Simulation, TriaxialRun
+    from coupling.scene import scene_to_dict
     from coupling.triaxial import ShearProtocol
 
+    _write_snapshot = getattr(R, "_write_snapshot", None)  # run_scene's own helper (private: may move)
+
     t0 = time.perf_counter()
-    records = RecordsWriter(out_dir / scene.output.file, mode="w", scene_dict=_scene_dict(scene))
+    records = RecordsWriter(out_dir / scene.output.file, mode="w", scene_dict=scene_to_dict(scene))
     g = records.h5.require_group("specimen")
     for k, v in specimen.summary().items():
         g.attrs[k] = json.dumps(v)
@@ -412,7 +416,8 @@ def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: flo
     try:
         if steps and sim.step_index % out.interval_steps != 0:
             records.append_series(protocol.measure())
-        _write_snapshot(run)  # the one snapshot: the final state
+        if _write_snapshot is not None:
+            _write_snapshot(run)  # the one snapshot: the final state
     except _Stop:
         pass
     except Exception as e:  # noqa: BLE001 - the numbers matter more than the last snapshot
