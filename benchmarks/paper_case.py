@@ -70,7 +70,8 @@ def _elapsed() -> float:
 # ---------------------------------------------------------------------------- scene
 def build_scene(*, grains: int, device: str, pd_resolution: str = "paper", max_candidates: int | None = None,
                 screening_interval: int | None = None, relax_steps: int | None = None, iterations: int | None = None,
-                interval_steps: int = 100, config: Path = PAPER_CONFIG, seed: int | None = None):
+                interval_steps: int = 100, config: Path = PAPER_CONFIG, seed: int | None = None,
+                unbalanced_limit: float | None = None):
     """The paper's crushable scene (``config``) with ``grains`` spheres on ``device`` (NSCD and PD).
 
     The box follows the grain count (coupling.specimen.estimate_box: 16 mm at 5000). Snapshots
@@ -98,6 +99,8 @@ def build_scene(*, grains: int, device: str, pd_resolution: str = "paper", max_c
         d["crushing"]["screening_interval_steps"] = int(screening_interval)
     if relax_steps is not None:
         d["crushing"]["relax_steps"] = int(relax_steps)
+    if unbalanced_limit is not None:
+        d["crushing"]["unbalanced_limit"] = float(unbalanced_limit)
     iv = int(interval_steps)
     d["output"] = {"interval_steps": iv, "snapshot_steps": iv * (10**9 // iv), "file": "run.h5",
                    "progress_seconds": 1e9}
@@ -494,6 +497,9 @@ def parse_args(argv=None):
     ap.add_argument("--max-candidates", type=int, default=None, help="cap on PD analyses per screening (paper: none)")
     ap.add_argument("--screening-interval", type=int, default=None, help="NSCD steps between screenings (paper: 600)")
     ap.add_argument("--relax-steps", type=int, default=None, help="platen hold after a breakage (paper: 600)")
+    ap.add_argument("--unbalanced-limit", type=float, default=None,
+                    help="grain and system unbalanced ratio limit of the screening (paper: 0.02; small and short "
+                         "runs often stay above it, so no grain is analysed)")
     ap.add_argument("--iterations", type=int, default=None, help="PGS sweeps per step (paper config: 300)")
     ap.add_argument("--prep-iterations", type=int, default=None,
                     help="PGS sweeps per consolidation step (default: as --iterations)")
@@ -537,7 +543,8 @@ def main(argv=None) -> dict:
         t0 = time.perf_counter()
         scene = build_scene(grains=a.grains, device=a.device, pd_resolution=a.pd_resolution,
                             max_candidates=a.max_candidates, screening_interval=a.screening_interval,
-                            relax_steps=a.relax_steps, iterations=a.iterations, config=Path(a.config), seed=a.seed)
+                            relax_steps=a.relax_steps, iterations=a.iterations, config=Path(a.config), seed=a.seed,
+                            unbalanced_limit=a.unbalanced_limit)
         setup["scene_s"] = round(time.perf_counter() - t0, 3)
         result["settings"] = {
             "config": str(a.config), "pd_resolution": a.pd_resolution, "sigma3_Pa": scene.triaxial.sigma3,
