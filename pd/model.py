@@ -27,6 +27,7 @@ position, volume, weighted volume m_i = Σ_j ω β_ij |ξ|² V_j (β: partial-vo
 """
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -160,6 +161,7 @@ class Model:
         self.host_grain_point_start = None
         self.host_bond_neighbor_slots = None  # int32 (S, n)
         self._bond_list = None
+        self._grain_bond_lists = None
         self.host_weighted_volume = None
         self.grain_materials: list[Material] = []
         self.host_grain_spacing = None
@@ -181,11 +183,18 @@ class Model:
         return self._bond_list
 
     def grain_bond_list(self, g: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Bonds of grain g: (src, dst) local point indices (0 … n_g − 1) and flat slot index."""
+        """Bonds of grain g: (src, dst) local point indices (0 … n_g − 1) and flat slot index (cached)."""
+        if self._grain_bond_lists is None:
+            self._grain_bond_lists = {}
+        hit = self._grain_bond_lists.get(g)
+        if hit is not None:
+            return hit
         sl = self.grain_slice(g)
         blk = self.host_bond_neighbor_slots[:, sl]
         k, i = np.nonzero(blk >= 0)
-        return i.astype(np.int64), blk[k, i].astype(np.int64) - sl.start, self.slot_index(k, sl.start + i)
+        out = (i.astype(np.int64), blk[k, i].astype(np.int64) - sl.start, self.slot_index(k, sl.start + i))
+        self._grain_bond_lists[g] = out
+        return out
 
     def slot_index(self, k, i) -> np.ndarray:
         """Flat index of slot ``k`` of point ``i`` in the device slot arrays (int64)."""
@@ -257,10 +266,11 @@ class ModelBuilder:
         on CUDA devices only)."""
         if not self._grains:
             raise ConfigError("ModelBuilder.finalize: no grains added")
-        topo_cache = {}  # grains sharing one point array (a batch of copies) share one bond search
+        topo_cache = {}  # grains with the same relative point positions share one neighbour search
         topos = []
         for g, gr in enumerate(self._grains):
-            key = (id(gr.points), gr.horizon, gr.spacing)
+            rel = np.ascontiguousarray(gr.points - gr.points.min(axis=0))
+            key = (len(rel), gr.horizon, gr.spacing, hashlib.blake2b(rel.tobytes(), digest_size=16).digest())
             if key not in topo_cache:
                 topo_cache[key] = _grain_topology(g, gr)
             topos.append(topo_cache[key])

@@ -91,6 +91,7 @@ class SolverADR:
         self.grain_active = wp.array(np.ones(G, dtype=np.int32), dtype=wp.int32, device=d)
         self.grain_broken_bonds = wp.zeros(G, dtype=wp.int32, device=d)
         self._iteration = 0  # global counter selecting the sums buffer
+        self._plans = {}  # recorded launches of step(), see _plan
         self._ext_peak = np.zeros(G)
         # empty loads (no platen, no point force) as defaults
         self._zero_g = wp.zeros(G, dtype=wp.float32, device=d)
@@ -149,44 +150,89 @@ class SolverADR:
         )
 
     # -- one iteration -------------------------------------------------------------------
-    def step(self, state_in, state_out, platen=None, forces=None, *, ramp: float = 1.0, dt: float = 1.0):
-        """One ADR iteration state_in → state_out (the same object is allowed: updates are per point)."""
+    def _plan(self, state_in, state_out, platen, forces, dt):
+        """Recorded launches (``wp.launch(record_cmd=True)``) of one iteration for these states,
+        loads and Δt; :meth:`step` only updates the scalars that change (ramp, sum rows, breaking
+        flag) and replays them — packing ~30 arguments per fresh launch costs more host time
+        than a small batch's kernels take on the GPU."""
         m = self.model
         o = self.options
         G = m.grain_count
-        it = self._iteration
-        row0 = (it % 3) * G
-        row_next = ((it + 1) % 3) * G
-        mass_scale = 0.25 * o.stiffness_safety
+        mass_scale = 0.25 * o.stiffness_safety * dt * dt
         if platen is not None:
-            p_act, p_top, p_bot, p_step = platen.active, platen.top0, platen.bottom0, platen.step
-            p_k = platen.stiffness
+            p_act, p_top, p_bot, p_step, p_k = platen.active, platen.top0, platen.bottom0, platen.step, platen.stiffness
         else:
-            p_act, p_top, p_bot, p_step = self._zero_gi, self._zero_g, self._zero_g, self._zero_g
-            p_k = self._zero_g
+            p_act, p_top, p_bot, p_step, p_k = self._zero_gi, self._zero_g, self._zero_g, self._zero_g, self._zero_g
         if forces is not None:
             e_f, e_s0, e_ds = forces.force, forces.scale0, forces.dscale
         else:
             e_f, e_s0, e_ds = self._zero_n, self._zero_g, self._zero_g
+        objs = (state_in, state_out, p_act, p_top, p_bot, p_step, p_k, e_f, e_s0, e_ds)
+        key = tuple(id(a) for a in objs) + (dt,)
+        plan = self._plans.get(key)
+        if plan is not None:
+            return plan[:3]
+        dev = m.device
+        dil = wp.launch(
+            K.dilatation_kernel, dim=m.point_count,
+            inputs=[
+                m.bond_slot_stride, m.bond_point_stride, m.bond_slot_count, m.point_grain, m.point_x, m.point_volume,
+                m.point_inv_weighted_volume, m.bond_neighbor, m.slot_offset, m.grain_lattice, m.grain_horizon,
+                m.grain_spacing, m.grain_partial_volume, m.grain_influence_aniso, m.grain_critical_stretch,
+                self.grain_active, 1, self._ones_g, self.point_breakable, float(o.strength_scatter), int(o.seed),
+                state_out.u,
+            ],
+            outputs=[state_out.bond_intact, state_out.dilatation, state_out.damage, self.grain_broken_bonds],
+            device=dev, record_cmd=True,
+        )
+        frc = wp.launch(
+            K.force_kernel, dim=m.point_count,
+            inputs=[
+                m.bond_slot_stride, m.bond_point_stride, m.bond_slot_count, m.point_grain, m.point_x, m.point_volume,
+                m.point_inv_weighted_volume, m.point_stiffness, m.bond_neighbor, m.slot_offset, m.grain_lattice,
+                m.grain_horizon, m.grain_spacing, m.grain_partial_volume, m.grain_influence_aniso,
+                m.grain_bulk_modulus, m.grain_shear_modulus, self.grain_active, float(mass_scale), float(dt),
+                o.broken_contact, e_f, e_s0, e_ds, 1.0,
+                state_in.u, state_in.v, state_in.force_old, state_out.bond_intact, state_out.dilatation,
+            ],
+            outputs=[state_out.force, self.grain_sums, 0],
+            device=dev, record_cmd=True,
+        )
+        upd = wp.launch(
+            K.adr_update_kernel, dim=m.point_count,
+            inputs=[
+                m.point_grain, m.point_x, m.point_volume, m.point_stiffness, m.grain_point_start,
+                self.grain_active, G, float(mass_scale), float(dt), o.damping_max,
+                p_act, p_top, p_bot, p_step, p_k, e_f, e_s0, e_ds, 1.0,
+                state_in.u, state_in.v, state_out.force, 0, 0,
+            ],
+            outputs=[state_out.u, state_out.v, state_out.force_old, self.grain_sums],
+            device=dev, record_cmd=True,
+        )
+        if len(self._plans) > 8:
+            self._plans.clear()
+        self._plans[key] = (dil, frc, upd, objs)  # objs: keeps the keyed objects (and their ids) alive
+        return dil, frc, upd
+
+    def step(self, state_in, state_out, platen=None, forces=None, *, ramp: float = 1.0, dt: float = 1.0):
+        """One ADR iteration state_in → state_out (the same object is allowed: updates are per point)."""
+        G = self.model.grain_count
+        it = self._iteration
+        row0 = (it % 3) * G
+        row_next = ((it + 1) % 3) * G
         if state_out is not state_in:
             wp.copy(state_out.bond_intact, state_in.bond_intact)
             wp.copy(state_out.u, state_in.u)  # the dilatation launch reads state_out.u
-        self._launch_dilatation(state_out, active=self.grain_active, allow_breaking=int(self.allow_breaking),
-                                break_factor=self._ones_g, scatter=o.strength_scatter, seed=o.seed)
-        self._launch_force(state_in, state_out, active=self.grain_active, mass_scale=mass_scale * dt * dt, dt=dt,
-                           forces=forces, ramp=ramp, sums=self.grain_sums, row0=row0)
-        wp.launch(
-            K.adr_update_kernel,
-            dim=m.point_count,
-            inputs=[
-                m.point_grain, m.point_x, m.point_volume, m.point_stiffness, m.grain_point_start,
-                self.grain_active, G, mass_scale * dt * dt, dt, o.damping_max,
-                p_act, p_top, p_bot, p_step, p_k, e_f, e_s0, e_ds, float(ramp),
-                state_in.u, state_in.v, state_out.force, row0, row_next,
-            ],
-            outputs=[state_out.u, state_out.v, state_out.force_old, self.grain_sums],
-            device=m.device,
-        )
+        dil, frc, upd = self._plan(state_in, state_out, platen, forces, float(dt))
+        dil.set_param_by_name("allow_breaking", int(self.allow_breaking))
+        dil.launch()
+        frc.set_param_by_name("ramp", float(ramp))
+        frc.set_param_by_name("sum_row0", row0)
+        frc.launch()
+        upd.set_param_by_name("ramp", float(ramp))
+        upd.set_param_by_name("sum_row0", row0)
+        upd.set_param_by_name("sum_row_next", row_next)
+        upd.launch()
         self._iteration += 1
 
     def last_sums(self) -> np.ndarray:
