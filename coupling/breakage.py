@@ -61,7 +61,9 @@ class CrushingConfig:
     fines_fraction: float = 0.03  #: fragments below this share of the parent are fines
     convexity_threshold: float = 0.85
     convex_diameter: float = 1.0e-3  #: m, smaller fragments are taken convex
-    decomposition_threshold: float = 0.05  #: CoACD concavity threshold
+    decomposition_threshold: float = 0.1  #: CoACD concavity threshold (docs/study.md: 0.1)
+    decomposition_smoothing: int = 15  #: Taubin rounds on the voxel surface before CoACD (study: 10-20)
+    decomposition_time_limit: float = 30.0  #: s per fragment, then the hull (0: unbounded)
     max_pieces: int = 8  #: CoACD pieces per compound
     max_hull_vertices: int = 32  #: per convex piece (the NSCD hull budget)
     max_candidates: int = 0  #: > 0: at most this many PD analyses per screening (highest load first)
@@ -83,6 +85,8 @@ class CrushingConfig:
         check_range("convexity_threshold", self.convexity_threshold, low=0.0, high=1.0)
         check_range("convex_diameter", self.convex_diameter, low=0.0, high=1.0)
         check_range("decomposition_threshold", self.decomposition_threshold, low=0.01, high=1.0)
+        check_range("decomposition_smoothing", self.decomposition_smoothing, low=0, high=200, integer=True)
+        check_range("decomposition_time_limit", self.decomposition_time_limit, low=0.0, high=3600.0)
         check_range("max_pieces", self.max_pieces, low=1, high=64, integer=True)
         check_range("max_hull_vertices", self.max_hull_vertices, low=8, high=128, integer=True)
         check_range("max_candidates", self.max_candidates, low=0, high=10**7, integer=True)
@@ -232,8 +236,9 @@ class BreakageHook:
         sim = run.sim
         bt = sim.bodies
         n = len(bt)
-        c = sim.contacts_numpy()
-        loads = grain_contact_forces(c, n_walls=NWALLS, n_grains=n)
+        c = sim.contacts_numpy()  # fields copied on first use: body_a, body_b, force here
+        gather = getattr(sim, "gather_contacts", None)
+        loads = grain_contact_forces(c, n_walls=NWALLS, n_grains=n, points=gather is None)
         ext = bt.mass[:, None] * sim.gravity[None, :] if np.any(sim.gravity) else None
         ratio, system = loads.unbalanced_ratio(ext)
         d = _equivalent_diameter(bt)
@@ -243,12 +248,22 @@ class BreakageHook:
                             coefficient=self.cfg.crushing_coefficient,
                             threshold_fraction=self.cfg.force_threshold_fraction, min_diameter=self.cfg.min_diameter,
                             unbalanced_limit=self.cfg.unbalanced_limit, max_candidates=self.cfg.max_candidates)
-        pos, quat = sim.grain_poses()
+        # candidates only: their poses and contact points (a device gather, not the whole assembly)
+        rows = np.asarray(scr.candidates, dtype=np.int64)
+        pos, quat = sim.grain_poses(rows)
+        if gather is not None and rows.size:
+            idx = [loads.contacts_of(row) for row in rows]
+            pts = np.split(gather("point", np.concatenate(idx)).astype(np.float64),
+                           np.cumsum([len(i) for i in idx])[:-1])
         cases = []
-        for row in scr.candidates:
-            p, f = loads.of(row)
+        for k, row in enumerate(rows):
+            if gather is not None:
+                s, e = int(loads.start[row]), int(loads.start[row] + loads.count[row])
+                p, f = pts[k].reshape(-1, 3), loads.force[s:e]
+            else:
+                p, f = loads.of(row)
             cases.append(GrainLoadCase(body_id=int(bt.ids[row]), volume=float(bt.volume[row]), gc=float(gc[row]),
-                                       position=pos[row], orientation=quat[row], points=p, forces=f,
+                                       position=pos[k], orientation=quat[k], points=p, forces=f,
                                        radius=float(bt.radius[row]), pieces=bt.pieces[row]))
         t1 = time.perf_counter()
         self.timings["screening"] += t1 - t0
@@ -274,6 +289,8 @@ class BreakageHook:
             opts = ReplacementOptions(convexity_threshold=self.cfg.convexity_threshold,
                                       convex_diameter=self.cfg.convex_diameter, concave_fragments=self.concave,
                                       decomposition_threshold=self.cfg.decomposition_threshold,
+                                      decomposition_smoothing=self.cfg.decomposition_smoothing,
+                                      decomposition_time_limit=self.cfg.decomposition_time_limit,
                                       max_pieces=self.cfg.max_pieces, max_hull_vertices=self.cfg.max_hull_vertices,
                                       weibull_modulus=self.cfg.weibull_modulus, seed=self.seed)
             for case, res, row in zip(cases, batch.grains, scr.candidates):

@@ -7,7 +7,8 @@ Each major fragment (reference points in the parent's body frame, from
   ``max_hull_vertices`` vertices, volume = material volume). Convex when convexity >
   ``convexity_threshold`` (0.85) or d_eq < ``convex_diameter`` (1.0 mm), or when the scene
   lacks the ``concave_fragments`` effect; otherwise a CoACD decomposition (pieces scaled to the
-  material volume) that moves as ONE compound body;
+  material volume) that moves as ONE compound body (threshold 0.1, 15 Taubin rounds on the
+  voxel surface first, at most ``decomposition_time_limit`` s, else the hull: docs/study.md);
 - **no new overlap**: (a) every vertex of a child that lies outside the parent's shape
   (sphere, or the union of the parent's convex pieces) is moved towards its piece's centroid
   until it is inside, and the hull is rebuilt (a uniform shrink about the child's centroid
@@ -47,7 +48,9 @@ class ReplacementOptions:
     convexity_threshold: float = 0.85
     convex_diameter: float = 1.0e-3
     concave_fragments: bool = True
-    decomposition_threshold: float = 0.05
+    decomposition_threshold: float = 0.1
+    decomposition_smoothing: int = 15  #: Taubin rounds on the voxel surface before CoACD
+    decomposition_time_limit: float = 30.0  #: s per fragment (0: unbounded); then the hull
     max_pieces: int = 8
     max_hull_vertices: int = 32
     weibull_modulus: float = 3.1
@@ -57,6 +60,8 @@ class ReplacementOptions:
         check_range("crushing.convexity_threshold", self.convexity_threshold, low=0.0, high=1.0)
         check_range("crushing.convex_diameter", self.convex_diameter, low=0.0)
         check_range("crushing.decomposition_threshold", self.decomposition_threshold, low=0.01, high=1.0)
+        check_range("crushing.decomposition_smoothing", self.decomposition_smoothing, low=0, high=200, integer=True)
+        check_range("crushing.decomposition_time_limit", self.decomposition_time_limit, low=0.0, high=3600.0)
         check_range("crushing.max_pieces", self.max_pieces, low=1, high=64, integer=True)
         check_range("crushing.max_hull_vertices", self.max_hull_vertices, low=8, high=128, integer=True)
         check_range("crushing.weibull_modulus", self.weibull_modulus, low=0.1, high=100.0)
@@ -328,7 +333,9 @@ def children_from_fragments(fragments, *, parent_position, parent_orientation, p
             meshes = [fs.hull]
         else:
             dec = fs.decompose(o.decomposition_threshold, max_pieces=int(o.max_pieces),
-                               max_piece_vertices=int(o.max_hull_vertices), seed=int(o.seed) + k)
+                               max_piece_vertices=int(o.max_hull_vertices), seed=int(o.seed) + k,
+                               smoothing_iterations=int(o.decomposition_smoothing),
+                               time_limit=float(o.decomposition_time_limit) or None)
             meshes = [_simplify_piece(m, o.max_hull_vertices) for m in dec.pieces]
             fallback = bool(dec.fallback)
         verts = [np.asarray(m.vertices, dtype=np.float64) for m in meshes]

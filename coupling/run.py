@@ -6,7 +6,9 @@
   (−1 for original grains), ``generation`` (0 for original grains), ``radius`` (sphere, m;
   0 for polyhedral bodies), ``pieces`` (None for a sphere, else a list of convex pieces
   ``(vertices (n, 3) m in the body frame, faces (m, 3))``), ``volume`` (m³), ``mass`` (kg),
-  ``inertia`` (3×3, body frame, kg·m²);
+  ``inertia`` (3×3, body frame, kg·m²); per convex piece a cache of its NSCD hull data
+  (:meth:`BodyTable.piece_hulls`, ``nscd.convex.ConvexHullData``): a model rebuild after a
+  breakage computes hull data for the new children only (~40 ms per piece on the CPU);
 - six walls, model bodies 0..5 (x−, x+, y−, y+, z−, z+), grains follow in table order;
   the model's ``body_key`` is the grain id (walls −1..−6);
 - :meth:`Simulation.replace_body` swaps one grain for several new bodies
@@ -33,7 +35,8 @@ import numpy as np
 
 from geometry.checks import ConfigError
 
-__all__ = ["quiet_warp", "BodyTable", "NewBody", "Simulation", "TriaxialRun", "run_scene", "WALL_NAMES"]
+__all__ = ["quiet_warp", "BodyTable", "NewBody", "ContactsView", "HULL_STATS", "piece_hull_data", "Simulation",
+           "TriaxialRun", "run_scene", "WALL_NAMES"]
 
 WALL_NAMES = ("x-", "x+", "y-", "y+", "z-", "z+")
 NWALLS = 6
@@ -58,6 +61,9 @@ class NewBody:
     (body → world); either ``radius`` (sphere, m) or ``pieces`` (list of ``(vertices (n,3) m in
     the body frame about the centre of mass, faces (m,3) int)``); ``volume`` (m³);
     ``inertia_per_density`` (3×3 body frame, m⁵) — mass and inertia are ρ times these.
+    ``hulls``: optional NSCD hull data of the pieces (one ``nscd.convex.ConvexHullData`` per
+    piece, built from exactly these vertices with ``convex_hull_data``); None: computed at the
+    next model build and cached in the body table.
     """
 
     position: np.ndarray
@@ -66,6 +72,7 @@ class NewBody:
     orientation: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 0.0, 1.0]))
     radius: float = 0.0
     pieces: list | None = None
+    hulls: list | None = None
 
     def __post_init__(self):
         self.position = np.asarray(self.position, dtype=np.float64).reshape(3)
@@ -75,12 +82,28 @@ class NewBody:
             raise ConfigError("NewBody needs exactly one of radius > 0 (sphere) or pieces (convex pieces)")
         if not self.volume > 0:
             raise ConfigError(f"NewBody.volume = {self.volume!r} must be > 0 m^3")
+        if self.hulls is not None and (self.pieces is None or len(self.hulls) != len(self.pieces)):
+            raise ConfigError("NewBody.hulls must have one hull per piece")
+
+
+#: hull data computations since import (``computed``) and cached hulls reused by model builds
+#: (``reused``): tests and benchmarks read it (coupling/run.py BodyTable.piece_hulls)
+HULL_STATS = {"computed": 0, "reused": 0}
+
+
+def piece_hull_data(vertices):
+    """NSCD hull data of one convex piece (``nscd.model.convex_hull_data``, budget 32 vertices)."""
+    from nscd.model import convex_hull_data
+
+    HULL_STATS["computed"] += 1
+    return convex_hull_data(vertices)
 
 
 class BodyTable:
     """Host-side table of the grains (module docstring); rows in model order after the walls."""
 
-    def __init__(self, *, ids, parent, generation, radius, volume, mass, inertia, pieces=None, next_id=None):
+    def __init__(self, *, ids, parent, generation, radius, volume, mass, inertia, pieces=None, next_id=None,
+                 hulls=None):
         self.ids = np.asarray(ids, dtype=np.int64)
         n = self.ids.size
         self.parent = np.asarray(parent, dtype=np.int64).reshape(n)
@@ -90,7 +113,35 @@ class BodyTable:
         self.mass = np.asarray(mass, dtype=np.float64).reshape(n)
         self.inertia = np.asarray(inertia, dtype=np.float64).reshape(n, 3, 3)
         self.pieces = list(pieces) if pieces is not None else [None] * n
+        # per row None (not built yet / sphere) or [(vertices array the hull was built from, hull data)]
+        self.hulls = list(hulls) if hulls is not None else [None] * n
+        if len(self.pieces) != n or len(self.hulls) != n:
+            raise ValueError(f"BodyTable: {len(self.pieces)} piece rows and {len(self.hulls)} hull rows for {n} bodies")
         self.next_id = int(self.ids.max() + 1 if n else 0) if next_id is None else int(next_id)
+
+    def piece_hulls(self, row: int) -> list:
+        """NSCD hull data (``nscd.convex.ConvexHullData``) of each convex piece of ``row``,
+        from the cache when it was built from the same vertex arrays, else computed and cached."""
+        pcs = self.pieces[row]
+        if not pcs:
+            return []
+        cached = self.hulls[row]
+        if cached is not None and len(cached) == len(pcs) and all(cv is v for (cv, _h), (v, _f) in zip(cached, pcs)):
+            HULL_STATS["reused"] += len(pcs)
+            return [h for _v, h in cached]
+        fresh = []
+        for k, (v, _f) in enumerate(pcs):
+            if cached is not None and k < len(cached) and cached[k][0] is v:
+                fresh.append(cached[k])
+                HULL_STATS["reused"] += 1
+            else:
+                fresh.append((v, piece_hull_data(v)))
+        self.hulls[row] = fresh
+        return [h for _v, h in fresh]
+
+    def clear_hull_cache(self) -> None:
+        """Forget all cached hull data (the next model build recomputes every hull)."""
+        self.hulls = [None] * len(self)
 
     @classmethod
     def spheres(cls, diameters, density) -> "BodyTable":
@@ -161,6 +212,57 @@ class BodyTable:
         return cls(ids=d["id"], parent=d["parent"], generation=d["generation"], radius=d["radius"],
                    volume=d["volume"], mass=d["mass"], inertia=d["inertia"], pieces=pieces,
                    next_id=int(np.asarray(d["next_id"])))
+
+
+class ContactsView(dict):
+    """The contacts of one NSCD step as a dict of numpy arrays (``count`` and the fields of
+    ``nscd.contacts.Contacts.numpy()``), each field copied from the device on first access and
+    only its valid rows. ``owner``/``generation``: the Simulation and its step counter at
+    creation; reading a not yet copied field after the owner stepped or rebuilt raises."""
+
+    FIELDS = ("shape_a", "shape_b", "body_a", "body_b", "point", "normal", "gap", "feature", "impulse", "force")
+
+    def __init__(self, contacts, *, owner=None, generation=None):
+        super().__init__()
+        self._contacts = contacts
+        self._owner = owner
+        self._generation = generation
+        dict.__setitem__(self, "count", contacts.contact_count())
+
+    def __missing__(self, key):
+        if key not in self.FIELDS:
+            raise KeyError(key)
+        if self._owner is not None and self._owner._contacts_gen != self._generation:
+            raise RuntimeError(f"contacts view of an earlier step: field {key!r} was not read before the next step")
+        n = int(dict.__getitem__(self, "count"))
+        value = getattr(self._contacts, key)[:n].numpy().copy()
+        dict.__setitem__(self, key, value)
+        return value
+
+    def get(self, key, default=None):
+        return self[key] if key in self else default
+
+    def __contains__(self, key):
+        return key == "count" or key in self.FIELDS
+
+    def keys(self):
+        return ["count", *self.FIELDS]
+
+    def __iter__(self):
+        return iter(self.keys())
+
+    def __len__(self):
+        return 1 + len(self.FIELDS)
+
+    def items(self):
+        return [(k, self[k]) for k in self.keys()]
+
+    def values(self):
+        return [self[k] for k in self.keys()]
+
+    def copy(self) -> dict:
+        """A plain dict with every field (all copied from the device)."""
+        return dict(self.items())
 
 
 def _make_solver(model, cfg, contact_capacity: int):
@@ -260,8 +362,7 @@ class Simulation:
 
         from nscd.collision import CollisionPipeline
         from nscd.contacts import Contacts
-        from nscd.model import (BODY_FORCE_CONTROLLED, BODY_KINEMATIC, MATERIAL_GRAIN, ModelBuilder,
-                                convex_hull_data)
+        from nscd.model import BODY_FORCE_CONTROLLED, BODY_KINEMATIC, MATERIAL_GRAIN, ModelBuilder
         from nscd.state import State
 
         from coupling import triaxial_kernels as TK
@@ -297,9 +398,15 @@ class Simulation:
                                angular_velocities=avel, keys=t.ids)
             if sph.any():
                 b.add_shapes_sphere(bodies=ids[sph], radii=t.radius[sph], material=MATERIAL_GRAIN)
+            # convex pieces in table order (one batch); hull data from the body table's cache
+            shape_body, hulls = [], []
             for row in np.nonzero(~sph)[0]:
-                for v, _f in t.pieces[row]:
-                    b.add_shape_convex(body=int(ids[row]), hull=convex_hull_data(v), material=MATERIAL_GRAIN)
+                hs = t.piece_hulls(int(row))
+                hulls.extend(hs)
+                shape_body.extend([int(ids[row])] * len(hs))
+            if hulls:
+                b.add_shapes_convex(bodies=np.asarray(shape_body, dtype=np.int64), hulls=hulls,
+                                    material=MATERIAL_GRAIN)
         self.model = b.finalize(self.device)
         self.state_in = State.from_model(self.model)
         self.state_out = State.from_model(self.model)
@@ -312,15 +419,18 @@ class Simulation:
         self._fc = wp.array(self.force_controlled, dtype=wp.int32, device=dev)
         self._sym = wp.array(self.symmetric_pairs, dtype=wp.int32, device=dev)
         self._axes = wp.array(np.repeat(self.wall_axes, 2, axis=0).astype(np.float32), dtype=wp.vec3, device=dev)
-        self._load = wp.zeros(NWALLS, dtype=wp.float32, device=dev)
-        self._speed = wp.zeros(NWALLS, dtype=wp.float32, device=dev)
-        self._wpos = wp.zeros(NWALLS, dtype=wp.float32, device=dev)
-        self._wvel = wp.zeros(NWALLS, dtype=wp.float32, device=dev)
-        self._react = wp.zeros(NWALLS, dtype=wp.float32, device=dev)
+        # per-step wall exchange: one host→device copy in (loads, speeds), one device→host copy out
+        # (reactions, positions, velocities); rows of two small 2-D arrays
+        self._wall_in = wp.zeros((2, NWALLS), dtype=wp.float32, device=dev)
+        self._wall_out = wp.zeros((3, NWALLS), dtype=wp.float32, device=dev)
+        self._load, self._speed = self._wall_in[0], self._wall_in[1]
+        self._react, self._wpos, self._wvel = self._wall_out[0], self._wall_out[1], self._wall_out[2]
+        self._wall_plans = {}  # recorded wall launches per (state_in, state_out, speed limit)
         self._TK = TK
         self._wall_pos_np = np.asarray(wall_position, dtype=np.float64).copy()
         self._wall_vel_np = np.asarray(wall_velocity, dtype=np.float64).copy()
         self._contacts_np = None
+        self._contacts_gen = getattr(self, "_contacts_gen", 0) + 1
 
     # ------------------------------------------------------------------ walls
     def set_wall_loads(self, inward_force) -> None:
@@ -347,33 +457,75 @@ class Simulation:
         return self._box(self._wall_pos_np)[2]
 
     # ------------------------------------------------------------------ stepping
-    def step(self) -> None:
-        """One NSCD step: wall loads → collision → PGS → wall speed limit → wall reactions."""
+    #: steps between reads of the (sticky) contact/pair overflow flags; they are also read before
+    #: any host view of the contacts, a snapshot and a body exchange
+    overflow_check_steps = 10
+    #: collide with the step's dt (swept speculative margin h(|v| + |ω| r), no tunnelling);
+    #: False: the static margin only (the behaviour before 2026-12-13, kept for comparisons)
+    swept_margin = False
+
+    def _wall_plan(self, s_in, s_out):
+        """Recorded launches (wall loads before the collision; speed limit, symmetry and reactions
+        after the solve) for one ping-pong direction and the current wall speed limit."""
         import warp as wp
 
+        key = (id(s_in), id(s_out), float(self.wall_speed_limit))
+        entry = self._wall_plans.get(key)
+        if entry is not None:
+            return entry[2], entry[3]
         TK = self._TK
         dev = self.device
-        self._load.assign(self._wall_loads.astype(np.float32))
-        self._speed.assign(self._wall_speeds.astype(np.float32))
-        s_in, s_out = self.state_in, self.state_out
-        wp.launch(TK.wall_load_kernel, dim=NWALLS, inputs=[self._fc, self._axes, self._load, self._speed],
-                  outputs=[s_in.body_f, s_in.body_v], device=dev)
-        self.pipeline.collide(s_in, self.contacts, check=True)
-        self.solver.step(s_in, s_out, self.contacts, self.dt)
+
+        def rec(kernel, dim, inputs, outputs):
+            return wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=dev, record_cmd=True).launch
+
+        pre = [rec(TK.wall_load_kernel, NWALLS, [self._fc, self._axes, self._load, self._speed],
+                   [s_in.body_f, s_in.body_v])]
+        post = []
         if self.symmetric_pairs.any():
-            wp.launch(TK.wall_pair_symmetry_kernel, dim=3, inputs=[self._sym, self._axes], outputs=[s_out.body_v],
-                      device=dev)
-        wp.launch(TK.wall_limit_kernel, dim=NWALLS, inputs=[self._fc, self._axes, self.wall_speed_limit, s_out.body_q],
-                  outputs=[s_out.body_v, s_out.body_w, self._wpos, self._wvel], device=dev)
-        self._react.zero_()
-        wp.launch(TK.wall_reaction_kernel, dim=self.contacts.capacity,
-                  inputs=[self._axes, self.contacts.count, self.contacts.capacity, self.contacts.body_a, self.contacts.body_b,
-                          self.contacts.force], outputs=[self._react], device=dev)
+            post.append(rec(TK.wall_pair_symmetry_kernel, 3, [self._sym, self._axes], [s_out.body_v]))
+        post.append(rec(TK.wall_limit_kernel, NWALLS, [self._fc, self._axes, float(self.wall_speed_limit), s_out.body_q],
+                        [s_out.body_v, s_out.body_w, self._wpos, self._wvel]))
+        post.append(self._react.zero_)
+        c = self.contacts
+        post.append(rec(TK.wall_reaction_kernel, c.capacity,
+                        [self._axes, c.count, c.capacity, c.body_a, c.body_b, c.force], [self._react]))
+        if len(self._wall_plans) > 8:
+            self._wall_plans.clear()
+        self._wall_plans[key] = (s_in, s_out, pre, post)  # keeps the states alive: ids stay unique
+        return pre, post
+
+    def check_overflow(self) -> None:
+        """Raise ``ContactOverflowError`` / ``PairOverflowError`` if a buffer overflowed since the
+        last build (sticky flags; one host read each)."""
+        self.pipeline.check_overflow(self.contacts)
+
+    def step(self) -> None:
+        """One NSCD step: wall loads → collision (swept margin over ``dt``) → PGS → wall speed
+        limit → wall reactions. Host traffic per step: the wall loads/speeds in, the wall
+        reactions/positions/velocities out (12 and 18 floats); the overflow flags every
+        :attr:`overflow_check_steps` steps."""
+        s_in, s_out = self.state_in, self.state_out
+        pre, post = self._wall_plan(s_in, s_out)
+        wall_in = np.stack([self._wall_loads, self._wall_speeds]).astype(np.float32)
+        if self.device.is_cpu:
+            self._wall_in.numpy()[...] = wall_in  # a view of the host array: no copy
+        else:
+            self._wall_in.assign(wall_in)
+        for op in pre:
+            op()
+        check = (self.step_index + 1) % int(self.overflow_check_steps) == 0
+        self.pipeline.collide(s_in, self.contacts, dt=self.dt if self.swept_margin else None, check=check)
+        self.solver.step(s_in, s_out, self.contacts, self.dt)
+        for op in post:
+            op()
         self.state_in, self.state_out = s_out, s_in
-        self.reaction = self._react.numpy().astype(np.float64)
-        self._wall_pos_np = self._wpos.numpy().astype(np.float64)
-        self._wall_vel_np = self._wvel.numpy().astype(np.float64)
+        out = self._wall_out.numpy().astype(np.float64)
+        self.reaction = out[0]
+        self._wall_pos_np = out[1]
+        self._wall_vel_np = out[2]
         self._contacts_np = None
+        self._contacts_gen += 1
         self.step_index += 1
         self.time += self.dt
 
@@ -383,20 +535,49 @@ class Simulation:
         """The current state (after the last step)."""
         return self.state_in
 
-    def grain_poses(self) -> tuple[np.ndarray, np.ndarray]:
-        """(positions (n,3) m, quaternions (n,4)) of the grains, float64 copies."""
-        q = self.state_in.body_q.numpy()[NWALLS:].astype(np.float64)
+    def grain_poses(self, rows=None) -> tuple[np.ndarray, np.ndarray]:
+        """(positions (n,3) m, quaternions (n,4)) of the grains, float64 copies; ``rows``
+        (body-table rows): only those grains (a device gather: the rest is not copied)."""
+        q = self._grain_rows(self.state_in.body_q, rows)
         return q[:, :3].copy(), q[:, 3:].copy()
 
-    def grain_velocities(self) -> tuple[np.ndarray, np.ndarray]:
-        return (self.state_in.body_v.numpy()[NWALLS:].astype(np.float64),
-                self.state_in.body_w.numpy()[NWALLS:].astype(np.float64))
+    def grain_velocities(self, rows=None) -> tuple[np.ndarray, np.ndarray]:
+        return (self._grain_rows(self.state_in.body_v, rows), self._grain_rows(self.state_in.body_w, rows))
+
+    def _grain_rows(self, arr, rows) -> np.ndarray:
+        import warp as wp
+
+        if rows is None:
+            return arr.numpy()[NWALLS:].astype(np.float64)
+        rows = np.asarray(rows, dtype=np.int64).reshape(-1)
+        if rows.size == 0:
+            return arr[:0].numpy().astype(np.float64)
+        if rows.min() < 0 or rows.max() >= len(self.bodies):
+            raise IndexError(f"grain rows must be in [0, {len(self.bodies) - 1}]")
+        idx = wp.array((rows + NWALLS).astype(np.int32), dtype=wp.int32, device=self.device)
+        return arr[idx].numpy().astype(np.float64)
 
     def contacts_numpy(self) -> dict:
-        """The last step's contacts (nscd.contacts.Contacts.numpy(); forces on body b, N)."""
+        """The last step's contacts (the fields of nscd.contacts.Contacts.numpy(); forces on body
+        b, N). Each field is copied from the device on first access, valid contacts only; the
+        view belongs to the step it was taken at (a field read after the next step raises)."""
         if self._contacts_np is None:
-            self._contacts_np = self.contacts.numpy()
+            self.check_overflow()
+            self._contacts_np = ContactsView(self.contacts, owner=self, generation=self._contacts_gen)
         return self._contacts_np
+
+    def gather_contacts(self, name: str, index) -> np.ndarray:
+        """Field ``name`` of the last step's contacts ``index`` (host copy of those rows only)."""
+        import warp as wp
+
+        index = np.asarray(index, dtype=np.int64).reshape(-1)
+        arr = getattr(self.contacts, name)
+        if index.size == 0:
+            return arr[:0].numpy().copy()
+        n = self.contacts.contact_count()
+        if index.min() < 0 or index.max() >= n:
+            raise IndexError(f"contact index must be in [0, {n - 1}]")
+        return arr[wp.array(index.astype(np.int32), dtype=wp.int32, device=self.device)].numpy().copy()
 
     def solid_volume(self) -> float:
         return float(self.bodies.volume.sum())
@@ -409,14 +590,16 @@ class Simulation:
         return self.replace_bodies({body_id: children})[body_id]
 
     def replace_bodies(self, replacements: dict) -> dict:
-        """Several replacements at once (one model rebuild): ``{body_id: [NewBody, ...]}``."""
+        """Several replacements at once (one model rebuild): ``{body_id: [NewBody, ...]}``.
+        Convex pieces of the bodies kept reuse their cached hull data (BodyTable.piece_hulls)."""
+        self.check_overflow()
         t = self.bodies
         pos, quat = self.grain_poses()
         vel, avel = self.grain_velocities()
         keep = np.ones(len(t), dtype=bool)
         new_ids = {}
         add = dict(ids=[], parent=[], generation=[], radius=[], volume=[], mass=[], inertia=[], pieces=[],
-                   pos=[], quat=[])
+                   hulls=[], pos=[], quat=[])
         for bid, children in replacements.items():
             row = t.row_of(bid)
             keep[row] = False
@@ -434,7 +617,10 @@ class Simulation:
                 add["volume"].append(c.volume)
                 add["mass"].append(self.density * c.volume)
                 add["inertia"].append(self.density * c.inertia_per_density)
-                add["pieces"].append(None if c.radius > 0 else list(c.pieces))
+                pcs = None if c.radius > 0 else list(c.pieces)
+                add["pieces"].append(pcs)
+                add["hulls"].append(None if c.hulls is None or pcs is None
+                                    else [(v, h) for (v, _f), h in zip(pcs, c.hulls)])
                 add["pos"].append(c.position)
                 add["quat"].append(c.orientation)
         m = len(add["ids"])
@@ -446,7 +632,8 @@ class Simulation:
             volume=np.r_[t.volume[keep], np.asarray(add["volume"], dtype=np.float64)],
             mass=np.r_[t.mass[keep], np.asarray(add["mass"], dtype=np.float64)],
             inertia=np.concatenate([t.inertia[keep], np.asarray(add["inertia"]).reshape(m, 3, 3)]),
-            pieces=[p for p, k in zip(t.pieces, keep) if k] + add["pieces"], next_id=t.next_id)
+            pieces=[p for p, k in zip(t.pieces, keep) if k] + add["pieces"], next_id=t.next_id,
+            hulls=[h for h, k in zip(t.hulls, keep) if k] + add["hulls"])
         newpos = np.concatenate([pos[keep], np.asarray(add["pos"]).reshape(m, 3)])
         newquat = np.concatenate([quat[keep], np.asarray(add["quat"]).reshape(m, 4)])
         newvel = np.concatenate([vel[keep], np.zeros((m, 3))])
@@ -459,6 +646,7 @@ class Simulation:
     # ------------------------------------------------------------------ snapshot / restart
     def snapshot(self) -> dict:
         """Exact state (float32 device values) for records and restart."""
+        self.check_overflow()
         q = self.state_in.body_q.numpy()
         v = self.state_in.body_v.numpy()
         w = self.state_in.body_w.numpy()

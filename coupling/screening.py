@@ -65,23 +65,33 @@ class ContactLoads:
     ``start``/``count`` (n_grains,) index into ``point`` (k, 3) m (world), ``force`` (k, 3) N
     (force *on the grain*, world) and ``other`` (k,) the other body's model index.
     ``max_force`` (n_grains,) the largest |f| per grain (0 without contacts), ``net`` (n, 3)
-    Σ f per grain, ``mean_force`` (n,) mean |f| per grain.
+    Σ f per grain, ``mean_force`` (n,) mean |f| per grain. ``contact`` (k,) the index of each
+    entry's contact in the contact arrays; ``point`` is None when the points were not read
+    (``grain_contact_forces(..., points=False)``: fetch the candidates' with ``contact``).
     """
 
     start: np.ndarray
     count: np.ndarray
-    point: np.ndarray
+    point: np.ndarray | None
     force: np.ndarray
     other: np.ndarray
     max_force: np.ndarray
     net: np.ndarray
     mean_force: np.ndarray
+    contact: np.ndarray | None = None
 
     def of(self, row: int) -> tuple[np.ndarray, np.ndarray]:
         """(points (k,3), forces (k,3)) of grain ``row``."""
         s = int(self.start[row])
         e = s + int(self.count[row])
+        if self.point is None:
+            raise ValueError("ContactLoads without points (grain_contact_forces(points=False)): use contacts_of")
         return self.point[s:e], self.force[s:e]
+
+    def contacts_of(self, row: int) -> np.ndarray:
+        """Indices (into the contact arrays) of the contacts of grain ``row``."""
+        s = int(self.start[row])
+        return self.contact[s: s + int(self.count[row])]
 
     def unbalanced_ratio(self, external=None) -> tuple[np.ndarray, float]:
         """Per-grain |Σ f + f_ext| / mean |f| (0 without contacts) and the system value (mean
@@ -93,22 +103,25 @@ class ContactLoads:
         return ratio, float(ratio[has].mean()) if has.any() else 0.0
 
 
-def grain_contact_forces(contacts: dict, *, n_walls: int, n_grains: int) -> ContactLoads:
+def grain_contact_forces(contacts: dict, *, n_walls: int, n_grains: int, points: bool = True) -> ContactLoads:
     """Group NSCD contacts (``nscd.contacts.Contacts.numpy()``: ``body_a``, ``body_b``,
-    ``point``, ``force`` = force on body b) per grain; model bodies ``n_walls..`` are the grains."""
+    ``point``, ``force`` = force on body b) per grain; model bodies ``n_walls..`` are the grains.
+    ``points=False``: ``point`` is not read (ContactLoads.point None; ``contact`` indexes them)."""
     a = np.asarray(contacts["body_a"], dtype=np.int64)
     b = np.asarray(contacts["body_b"], dtype=np.int64)
-    p = np.asarray(contacts["point"], dtype=np.float64).reshape(-1, 3)
     f = np.asarray(contacts["force"], dtype=np.float64).reshape(-1, 3)
     # each contact loads b with +f and a with −f
     body = np.concatenate([b, a])
     frc = np.concatenate([f, -f])
-    pts = np.concatenate([p, p])
+    cid = np.concatenate([np.arange(a.size), np.arange(a.size)])
     oth = np.concatenate([a, b])
     keep = body >= n_walls
-    body, frc, pts, oth = body[keep] - n_walls, frc[keep], pts[keep], oth[keep]
+    body, frc, cid, oth = body[keep] - n_walls, frc[keep], cid[keep], oth[keep]
     order = np.argsort(body, kind="stable")
-    body, frc, pts, oth = body[order], frc[order], pts[order], oth[order]
+    body, frc, cid, oth = body[order], frc[order], cid[order], oth[order]
+    pts = None
+    if points:
+        pts = np.asarray(contacts["point"], dtype=np.float64).reshape(-1, 3)[cid]
     count = np.bincount(body, minlength=n_grains)[:n_grains]
     start = np.concatenate([[0], np.cumsum(count)[:-1]]).astype(np.int64)
     mag = np.linalg.norm(frc, axis=1)
@@ -119,7 +132,7 @@ def grain_contact_forces(contacts: dict, *, n_walls: int, n_grains: int) -> Cont
     np.add.at(net, body, frc)
     mean = np.bincount(body, weights=mag, minlength=n_grains)[:n_grains] / np.maximum(count, 1)
     return ContactLoads(start=start, count=count.astype(np.int64), point=pts, force=frc, other=oth,
-                        max_force=maxf, net=net, mean_force=mean)
+                        max_force=maxf, net=net, mean_force=mean, contact=cid)
 
 
 @dataclass

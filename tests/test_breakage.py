@@ -41,6 +41,12 @@ def test_table1_defaults_and_errors():
         crushing_configs(scene_from_dict({"effects": ["crushing"], "pd": {"spacing": 0.1}}), source="s.toml")
     with pytest.raises(ConfigError, match=r"pd\.iterations_per_load_step"):
         crushing_configs(scene_from_dict({"effects": ["crushing"], "pd": {"iterations_per_load_step": 0}}))
+    # CoACD settings of docs/study.md and the bounded decomposition
+    assert (c.decomposition_threshold, c.decomposition_smoothing, c.decomposition_time_limit) == (0.1, 15, 30.0)
+    with pytest.raises(ConfigError, match=r"crushing\.decomposition_time_limit.*allowed range"):
+        crushing_configs(scene_from_dict({"effects": ["crushing"], "crushing": {"decomposition_time_limit": -1.0}}))
+    with pytest.raises(ConfigError, match=r"crushing\.decomposition_smoothing"):
+        crushing_configs(scene_from_dict({"effects": ["crushing"], "crushing": {"decomposition_smoothing": 500}}))
 
 
 def test_initial_gc_is_eq3():
