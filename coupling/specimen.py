@@ -9,16 +9,28 @@
    centres, rejected on overlap with a cell grid, largest first) in a loose box of packing
    fraction ``initial_packing_fraction`` (over the region the centres can reach, the box less
    d_max in each direction) with the consolidated box's proportions.
-4. :func:`consolidate` compresses the loose packing with six force-controlled frictionless
-   walls (servo law in docs/triaxial.md) to σ3 until every wall-pair stress, averaged over
-   the last ``output.interval_steps`` steps, is within ``stress_tolerance`` of σ3 and the
-   system unbalanced force ratio is below ``unbalanced_tolerance``. The grains have friction
-   ``specimen.prep_friction`` during consolidation: the documented way to set the void ratio
-   (μ_prep = 0 gives the densest random packing; raising μ_prep loosens it). The walls start
+4. :func:`consolidate` compresses the loose packing with five force-controlled frictionless
+   walls (bottom fixed; servo law in docs/triaxial.md) to σ3 until every wall-pair stress,
+   averaged over the last ``output.interval_steps`` steps, is within ``stress_tolerance`` of
+   σ3 and the system unbalanced force ratio is below ``unbalanced_tolerance``. The walls start
    at rest and the target stress ramps linearly from 0 to σ3 over the first
-   ``min_consolidation_steps`` steps.
+   ``min_consolidation_steps`` steps. The void ratio after every window is kept in
+   :attr:`Specimen.void_ratio_history`.
 5. :func:`save_specimen` / :func:`load_specimen` write and read the consolidated specimen
    (records layout, docs/records.md) so shear runs start from it.
+
+Void ratio (docs/triaxial.md, "Specimen void ratio"). The grains have friction
+``specimen.prep_friction`` (μ_prep) during consolidation: the documented way to set the void
+ratio. μ_prep = 0 jams in an isostatic frictionless packing (contacts = 3 N + 5 wall
+degrees of freedom, less 2–24 at N = 100–1000; contact gaps of nanometres) whose interior, two
+diameters and more from the walls, is at random close packing (φ ≈ 0.63, e ≈ 0.59 at
+N = 1000); a ten times slower wall (0.05 m/s) or a denser start (radii grown to φ = 0.52)
+changed the whole-box e by under 0.01. What keeps small specimens loose is the wall zone:
+the first layer against each rigid wall and the layering behind it, about two diameters
+thick, so the whole-box void ratio of 100–1000 grains (0.70–0.94) is far above the interior
+one. :meth:`Specimen.interior_void_ratio` measures the interior (core inset 1.5–2.5 d_max,
+averaged over one layer spacing); :func:`wall_layer_fit` extrapolates whole-box void ratios to
+the paper's 16 mm box. μ_prep > 0 jams the packing earlier and raises both.
 """
 from __future__ import annotations
 
@@ -40,10 +52,64 @@ __all__ = [
     "save_specimen",
     "load_specimen",
     "prepare_specimen",
+    "interior_void_ratio",
+    "wall_layer_fit",
+    "INTERIOR_INSETS",
 ]
 
 _PAPER_SOLID_VOLUME = 5000 * math.pi / 6.0 * (1.0e-3) ** 3
 _EXPECTED_PACKING_FRACTION = 0.625
+
+#: insets (in d_max) of the cores whose solid fractions :func:`interior_void_ratio` averages: one
+#: layer spacing (~0.9 d) from 1.5 d_max, past the first wall layer and the loose band behind
+#: it; averaging over a layer spacing removes most of the layering oscillation of a single inset
+INTERIOR_INSETS = (1.5, 1.75, 2.0, 2.25, 2.5)
+
+
+def interior_void_ratio(positions, diameters, wall_position, *, insets=INTERIOR_INSETS,
+                        min_core: float = 1.0, points_per_axis: int = 60) -> float:
+    """Void ratio of a specimen's interior, away from the wall zone (dimensionless).
+
+    For each inset a (in d_max) of ``insets`` the solid fraction φ_a of the core — the box
+    [x−, x+] × [y−, y+] × [z−, z+] of ``wall_position`` shrunk by a·d_max on every face — is
+    sampled with :func:`coupling.measure.core_void_ratio`; cores narrower than ``min_core``
+    d_max are left out. Returns 1/mean(φ_a) − 1, NaN when no core is wide enough (a box under
+    ~4.5 d_max across, e.g. 100 grains).
+    """
+    from coupling.measure import core_void_ratio
+
+    d = np.asarray(diameters, dtype=np.float64)
+    r = 0.5 * d
+    dm = float(d.max())
+    w = np.asarray(wall_position, dtype=np.float64)
+    lo, hi = w[0::2], w[1::2]
+    phis = []
+    for a in insets:
+        if np.min(hi - lo) - 2.0 * a * dm < min_core * dm:
+            continue
+        e = core_void_ratio(positions, r, lo, hi, inset=a * dm, points_per_axis=points_per_axis)
+        phis.append(1.0 / (1.0 + e))
+    if not phis:
+        return float("nan")
+    return 1.0 / float(np.mean(phis)) - 1.0
+
+
+def wall_layer_fit(widths, void_ratios, *, width: float = 16.0e-3) -> dict:
+    """Least-squares wall-layer fit φ = φ∞ − k/W of whole-box void ratios against box width W (m).
+
+    φ = 1/(1 + e). Returns ``phi_inf``, ``k`` (m), and ``void_ratio`` extrapolated to
+    ``width`` (default the paper's 16 mm), ``void_ratio_inf`` (W → ∞). Needs two or more
+    widths.
+    """
+    W = np.asarray(widths, dtype=np.float64)
+    phi = 1.0 / (1.0 + np.asarray(void_ratios, dtype=np.float64))
+    if W.size < 2 or np.unique(W).size < 2:
+        raise ValueError("wall_layer_fit needs void ratios at two or more box widths")
+    A = np.stack([np.ones_like(W), -1.0 / W], axis=1)
+    (phi_inf, k), *_ = np.linalg.lstsq(A, phi, rcond=None)
+    at = phi_inf - k / float(width)
+    return {"phi_inf": float(phi_inf), "k": float(k), "void_ratio": float(1.0 / at - 1.0),
+            "void_ratio_inf": float(1.0 / phi_inf - 1.0), "width": float(width)}
 
 
 def grain_diameters(cfg, rng: np.random.Generator) -> np.ndarray:
@@ -148,7 +214,9 @@ class Specimen:
 
     ``wall_position`` (6,) are the wall plane coordinates x−, x+, y−, y+, z−, z+ (m);
     ``void_ratio`` e = V/V_s − 1 of the box; ``stress`` (3,) wall-pair stresses (Pa) at the
-    end of consolidation; ``unbalanced`` the system unbalanced force ratio.
+    end of consolidation; ``unbalanced`` the system unbalanced force ratio;
+    ``void_ratio_history`` (k, 2) the step and whole-box void ratio after every averaging
+    window of the consolidation (empty for a loose or loaded specimen without one).
     """
 
     positions: np.ndarray
@@ -163,6 +231,7 @@ class Specimen:
     sigma3: float = 0.0
     seed: int = 0
     wall_time: float = 0.0
+    void_ratio_history: np.ndarray | None = None
 
     @property
     def count(self) -> int:
@@ -186,11 +255,16 @@ class Specimen:
         return core_void_ratio(self.positions, 0.5 * self.diameters, w[0::2], w[1::2],
                                inset=float(self.diameters.max()))
 
+    def interior_void_ratio(self) -> float:
+        """Void ratio of the interior, cores inset 1.5–2.5 d_max (:func:`interior_void_ratio`)."""
+        return interior_void_ratio(self.positions, self.diameters, self.wall_position)
+
     def summary(self) -> dict:
         return {
             "grains": self.count,
             "void_ratio": float(self.void_ratio),
             "core_void_ratio": float(self.core_void_ratio()),
+            "interior_void_ratio": float(self.interior_void_ratio()),
             "box_m": [float(x) for x in self.box_gaps()],
             "stress_Pa": None if self.stress is None else [float(s) for s in self.stress],
             "unbalanced_force_ratio": float(self.unbalanced),
@@ -230,12 +304,15 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False) -> Sp
     window = int(scene.output.interval_steps)
     done = False
     last_print = 0.0
+    history = []
+    m = None
     while sim.step_index < cfg.max_consolidation_steps:
         proto.before_step()
         sim.step()
         proto.after_step()
         if sim.step_index % window == 0:
             m = proto.window_measure()
+            history.append((sim.step_index, m["void_ratio"]))
             converged = sim.step_index >= cfg.min_consolidation_steps and m["stress_error"] <= cfg.stress_tolerance \
                 and m["unbalanced"] < cfg.unbalanced_tolerance
             if progress and time.perf_counter() - last_print > 1.0:
@@ -249,7 +326,10 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False) -> Sp
     if progress:
         import sys
         print("", file=sys.stderr)
-    m = proto.window_measure()
+    if not history:
+        m = proto.window_measure()
+    # else: m is the last full window's measure (the one the convergence test judged); a second
+    # window_measure() here would average no steps and return the last step's reactions
     if not done:
         raise RuntimeError(
             f"consolidation did not converge in specimen.max_consolidation_steps = {cfg.max_consolidation_steps} "
@@ -261,7 +341,8 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False) -> Sp
                     wall_position=sim.wall_positions(), void_ratio=m["void_ratio"],
                     stress=np.asarray(m["stress"]), unbalanced=m["unbalanced"], steps=sim.step_index,
                     prep_friction=cfg.prep_friction, sigma3=scene.triaxial.sigma3, seed=scene.seed,
-                    wall_time=time.perf_counter() - t0)
+                    wall_time=time.perf_counter() - t0,
+                    void_ratio_history=np.asarray(history, dtype=np.float64).reshape(-1, 2))
 
 
 def save_specimen(path: str | Path, specimen: Specimen, *, scene=None) -> Path:
@@ -280,6 +361,8 @@ def save_specimen(path: str | Path, specimen: Specimen, *, scene=None) -> Path:
             g["orientations"] = specimen.orientations
         if specimen.stress is not None:
             g["stress"] = specimen.stress
+        if specimen.void_ratio_history is not None:
+            g["void_ratio_history"] = specimen.void_ratio_history
         for k in ("void_ratio", "unbalanced", "steps", "prep_friction", "sigma3", "seed", "wall_time"):
             g.attrs[k] = getattr(specimen, k)
         if scene is not None:
@@ -304,7 +387,8 @@ def load_specimen(path: str | Path) -> Specimen:
         return Specimen(
             positions=g["positions"][()], diameters=g["diameters"][()], wall_position=g["wall_position"][()],
             orientations=g["orientations"][()] if "orientations" in g else None,
-            stress=g["stress"][()] if "stress" in g else None, **kw,
+            stress=g["stress"][()] if "stress" in g else None,
+            void_ratio_history=g["void_ratio_history"][()] if "void_ratio_history" in g else None, **kw,
         )
 
 

@@ -8,8 +8,8 @@ import pytest
 from scipy.spatial import cKDTree
 
 from coupling.scene import scene_from_dict
-from coupling.specimen import (estimate_box, grain_diameters, load_specimen, loose_specimen, prepare_specimen,
-                               random_packing, save_specimen)
+from coupling.specimen import (consolidate, estimate_box, grain_diameters, interior_void_ratio, load_specimen,
+                               loose_specimen, prepare_specimen, random_packing, save_specimen, wall_layer_fit)
 from geometry.checks import ConfigError
 
 
@@ -58,25 +58,63 @@ def test_uniform_diameters_in_range():
     assert d.min() >= 0.5e-3 and d.max() <= 1.0e-3
 
 
-def test_consolidation_reaches_sigma3_and_balance(tmp_path):
+# ----------------------------------------------------------------------------- void ratio (docs/triaxial.md)
+
+
+def _scene60(prep_friction):
+    return scene_from_dict({"seed": 2, "specimen": {"count": 60, "min_consolidation_steps": 200,
+                                                    "max_consolidation_steps": 5000, "prep_friction": prep_friction},
+                            "nscd": {"iterations": 300}, "output": {"interval_steps": 50, "snapshot_steps": 50}})
+
+
+@pytest.fixture(scope="module")
+def frictionless60():
+    s = _scene60(0.0)
+    return consolidate(s, loose_specimen(s))
+
+
+@pytest.fixture(scope="module")
+def frictional60():
+    s = _scene60(FRICTIONAL_MU)
+    return consolidate(s, loose_specimen(s))
+
+
+#: μ_prep of the loosening test and the measured 60-grain void ratios (seed 2, σ3 = 1.5 MPa,
+#: 2026-12-13): μ_prep = 0 → e = E60_FRICTIONLESS, μ_prep = 0.6 → E60_FRICTIONAL
+FRICTIONAL_MU = 0.6
+E60_FRICTIONLESS = 0.903
+E60_FRICTIONAL = 0.993
+E60_TOLERANCE = 0.03
+
+
+def test_consolidation_reaches_sigma3_and_balance(frictionless60, tmp_path):
     """Six frictionless walls, σ3 = 1.5 MPa: every wall-pair stress within 1 % of σ3 and the
     system unbalanced force ratio < 0.02 (the convergence test of coupling/specimen.py)."""
-    s = scene_from_dict({"seed": 2, "specimen": {"count": 60, "min_consolidation_steps": 200,
-                                                 "max_consolidation_steps": 5000},
-                         "nscd": {"iterations": 300}, "output": {"interval_steps": 50, "snapshot_steps": 50}})
-    sp = prepare_specimen(s, out_dir=tmp_path)
+    sp = frictionless60
     assert np.all(np.abs(sp.stress / 1.5e6 - 1.0) <= 0.01)
     assert sp.unbalanced < 0.02
     assert sp.void_ratio == pytest.approx(sp.box_volume() / sp.solid_volume() - 1.0)
     assert 0.45 < sp.void_ratio < 1.2  # a real packing, looser than RCP in a 4 d box (wall layers)
+    save_specimen(tmp_path / "specimen.h5", sp, scene=_scene60(0.0))
     back = load_specimen(tmp_path / "specimen.h5")
     assert np.array_equal(back.positions, sp.positions) and back.void_ratio == sp.void_ratio
+    assert np.array_equal(back.void_ratio_history, sp.void_ratio_history)
     # no grain overlaps more than 1 % of d after consolidation
     tree = cKDTree(sp.positions)
     pairs = tree.query_pairs(1.0e-3, output_type="ndarray")
     if pairs.size:
         dist = np.linalg.norm(sp.positions[pairs[:, 0]] - sp.positions[pairs[:, 1]], axis=1)
         assert dist.min() > 0.99e-3
+
+
+def test_prepare_specimen_writes_the_file(tmp_path):
+    """prepare_specimen consolidates and saves ``out_dir/specimen.h5`` (a 20-grain box)."""
+    s = scene_from_dict({"seed": 4, "specimen": {"count": 20, "min_consolidation_steps": 100,
+                                                 "max_consolidation_steps": 5000},
+                         "output": {"interval_steps": 50, "snapshot_steps": 50}})
+    sp = prepare_specimen(s, out_dir=tmp_path)
+    back = load_specimen(tmp_path / "specimen.h5")
+    assert np.array_equal(back.positions, sp.positions) and back.steps == sp.steps
 
 
 def test_specimen_file_count_mismatch(tmp_path):
@@ -88,3 +126,73 @@ def test_specimen_file_count_mismatch(tmp_path):
         prepare_specimen(bad)
     with pytest.raises(ConfigError, match="does not exist"):
         load_specimen(tmp_path / "none.h5")
+
+
+def test_void_ratio_falls_as_consolidation_completes(frictionless60):
+    """The recorded void ratio falls from the loose RSA box to the consolidated one and has
+    settled (last two windows within 0.002) when the stress/balance test stops the run."""
+    h = frictionless60.void_ratio_history
+    assert h.shape[1] == 2 and h.shape[0] >= 4
+    assert np.all(np.diff(h[:, 0]) == 50)
+    e = h[:, 1]
+    assert e[0] > e[-1] + 0.5
+    assert e[-1] == pytest.approx(frictionless60.void_ratio)
+    # monotone while the walls close in (0.005: a wall may bounce back by a few micrometres)
+    assert np.all(np.diff(e) < 0.005)
+    assert abs(e[-1] - e[-2]) < 0.002
+
+
+def test_prep_friction_raises_the_void_ratio(frictionless60, frictional60):
+    """μ_prep jams the packing earlier: a looser box, a looser core (inset d_max)."""
+    assert frictional60.prep_friction == FRICTIONAL_MU
+    assert frictional60.void_ratio > frictionless60.void_ratio + 0.05
+    assert frictional60.core_void_ratio() > frictionless60.core_void_ratio()
+
+
+def test_preparation_reaches_the_stated_void_ratios(frictionless60, frictional60):
+    """The documented preparation reproduces its measured 60-grain void ratios within 0.03."""
+    assert frictionless60.void_ratio == pytest.approx(E60_FRICTIONLESS, abs=E60_TOLERANCE)
+    assert frictional60.void_ratio == pytest.approx(E60_FRICTIONAL, abs=E60_TOLERANCE)
+    assert np.all(np.abs(frictional60.stress / 1.5e6 - 1.0) <= 0.01) and frictional60.unbalanced < 0.02
+
+
+def test_core_is_denser_than_the_whole_box(frictionless60):
+    """The wall layers loosen a small box: the core (inset d_max) is denser than the box."""
+    assert frictionless60.core_void_ratio() < frictionless60.void_ratio - 0.1
+    # 60 grains: no core 1.5 d_max in is a diameter wide, so no interior value
+    assert math.isnan(frictionless60.interior_void_ratio())
+    assert math.isnan(frictionless60.summary()["interior_void_ratio"])
+
+
+def _fcc_block(cells, d=1.0e-3):
+    a = d * math.sqrt(2.0)
+    base = np.array([[0, 0, 0], [0.5, 0.5, 0], [0.5, 0, 0.5], [0, 0.5, 0.5]])
+    idx = np.array([(i, j, k) for i in range(cells) for j in range(cells) for k in range(cells)])
+    pts = ((idx[:, None, :] + base[None]) * a).reshape(-1, 3)
+    lo, hi = pts.min(axis=0) - d / 2, pts.max(axis=0) + d / 2
+    return pts, np.full(len(pts), d), np.array([lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]])
+
+
+def test_interior_void_ratio_of_an_fcc_block():
+    """A 6³-cell FCC block between walls touching its outer spheres: the interior is the FCC
+    fraction π/(3√2) = 0.7405 (within 0.012, the sampling error of 40³ points), the whole box
+    (half-empty wall layers) far looser; moving the walls out does not change the interior."""
+    pts, d, w = _fcc_block(6)
+    e_int = interior_void_ratio(pts, d, w, points_per_axis=40)
+    assert 1.0 / (1.0 + e_int) == pytest.approx(math.pi / (3.0 * math.sqrt(2.0)), abs=0.012)
+    e_box = np.prod(w[1::2] - w[0::2]) / np.sum(math.pi / 6.0 * d**3) - 1.0
+    assert e_box > e_int + 0.1
+    w2 = w + np.array([-1, 1, -1, 1, -1, 1]) * 0.2e-3
+    e_int2 = interior_void_ratio(pts, d, w2, points_per_axis=40)
+    assert 1.0 / (1.0 + e_int2) == pytest.approx(math.pi / (3.0 * math.sqrt(2.0)), abs=0.012)
+
+
+def test_wall_layer_fit_recovers_the_layer():
+    """φ = φ∞ − k/W fitted to exact data returns φ∞, k and the 16 mm value; one width raises."""
+    W = np.array([4e-3, 6e-3, 9e-3])
+    phi = 0.64 - 0.5e-3 / W
+    f = wall_layer_fit(W, 1.0 / phi - 1.0)
+    assert f["phi_inf"] == pytest.approx(0.64) and f["k"] == pytest.approx(0.5e-3)
+    assert f["void_ratio"] == pytest.approx(1.0 / (0.64 - 0.5e-3 / 16e-3) - 1.0)
+    with pytest.raises(ValueError):
+        wall_layer_fit([5e-3], [0.7])
