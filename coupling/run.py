@@ -345,7 +345,10 @@ class Simulation:
         V = d1 d2 d3 / |det(e1, e2, e3)|, A_k = V / d_k (orthogonal box: A_x = L_y L_z)."""
         w = np.asarray(wall_position, dtype=np.float64)
         d = np.array([w[1] - w[0], w[3] - w[2], w[5] - w[4]])
-        V = float(np.prod(d) / abs(np.linalg.det(self.wall_axes)))
+        cache = getattr(self, "_axes_det", None)
+        if cache is None or cache[0] is not self.wall_axes:  # the axes are fixed: one det per Simulation
+            cache = self._axes_det = (self.wall_axes, abs(float(np.linalg.det(self.wall_axes))))
+        V = float(np.prod(d) / cache[1])
         return d, V / d, V
 
     def wall_normal(self, w: int) -> np.ndarray:
@@ -460,9 +463,12 @@ class Simulation:
     #: steps between reads of the (sticky) contact/pair overflow flags; they are also read before
     #: any host view of the contacts, a snapshot and a body exchange
     overflow_check_steps = 10
-    #: collide with the step's dt (swept speculative margin h(|v| + |ω| r), no tunnelling);
-    #: False: the static margin only (the behaviour before 2026-12-13, kept for comparisons)
-    swept_margin = False
+    #: collide with the step's dt (swept speculative margin h(|v| + |ω| r): no tunnelling of
+    #: fast or thin bodies); False: the static margin only; None (default): swept once the
+    #: model holds convex bodies (fragments), static for spheres only, so sphere-only runs (the
+    #: NC runs, specimens, a crushable run up to its first breakage) keep their trajectories
+    #: (docs/coupling.md, "Known limits": the swept margin reshuffles chaotic sphere runs)
+    swept_margin = None
 
     def _wall_plan(self, s_in, s_out):
         """Recorded launches (wall loads before the collision; speed limit, symmetry and reactions
@@ -501,8 +507,8 @@ class Simulation:
         self.pipeline.check_overflow(self.contacts)
 
     def step(self) -> None:
-        """One NSCD step: wall loads → collision (swept margin over ``dt``) → PGS → wall speed
-        limit → wall reactions. Host traffic per step: the wall loads/speeds in, the wall
+        """One NSCD step: wall loads → collision (swept margin over ``dt``, :attr:`swept_margin`)
+        → PGS → wall speed limit → wall reactions. Host traffic per step: the wall loads/speeds in, the wall
         reactions/positions/velocities out (12 and 18 floats); the overflow flags every
         :attr:`overflow_check_steps` steps."""
         s_in, s_out = self.state_in, self.state_out
@@ -515,7 +521,8 @@ class Simulation:
         for op in pre:
             op()
         check = (self.step_index + 1) % int(self.overflow_check_steps) == 0
-        self.pipeline.collide(s_in, self.contacts, dt=self.dt if self.swept_margin else None, check=check)
+        swept = self.model.has_convex if self.swept_margin is None else bool(self.swept_margin)
+        self.pipeline.collide(s_in, self.contacts, dt=self.dt if swept else None, check=check)
         self.solver.step(s_in, s_out, self.contacts, self.dt)
         for op in post:
             op()

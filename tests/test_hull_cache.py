@@ -26,18 +26,15 @@ def _scene(device="cpu"):
                                                                                             "device": device}})
 
 
-def _convex(rng, radius, position, pieces=1):
-    """A convex body (random 16-vertex hulls inside a sphere of ``radius``; ``pieces`` > 1: a
-    compound of shifted copies) at ``position``."""
+def _body_of(pieces_vertices, position):
+    """A NewBody of convex pieces (vertex arrays, m) about their common centroid at ``position``."""
     from scipy.spatial import ConvexHull
 
     from coupling.replacement import compound_mass_properties
 
     out = []
-    for k in range(pieces):
-        u = rng.normal(size=(16, 3))
-        v = 0.8 * radius / pieces * u / np.linalg.norm(u, axis=1)[:, None]
-        v = v[ConvexHull(v).vertices] + [(k - 0.5 * (pieces - 1)) * 0.8 * radius / pieces, 0.0, 0.0]
+    for v in pieces_vertices:
+        v = v[ConvexHull(v).vertices]
         f = ConvexHull(v).simplices
         c = v.mean(axis=0)
         for j in range(len(f)):
@@ -48,6 +45,17 @@ def _convex(rng, radius, position, pieces=1):
     vol, cen, inertia = compound_mass_properties(out)
     return NewBody(position=position, volume=vol, inertia_per_density=inertia,
                    pieces=[(v - cen, f) for v, f in out])
+
+
+def _convex(rng, radius, position, pieces=1):
+    """A convex body (random 16-vertex hulls inside a sphere of ``radius``; ``pieces`` > 1: a
+    compound of shifted copies) at ``position``."""
+    vs = []
+    for k in range(pieces):
+        u = rng.normal(size=(16, 3))
+        vs.append(0.8 * radius / pieces * u / np.linalg.norm(u, axis=1)[:, None]
+                  + [(k - 0.5 * (pieces - 1)) * 0.8 * radius / pieces, 0.0, 0.0])
+    return _body_of(vs, position)
 
 
 def _assembly(device="cpu", n=27, n_convex=6, seed=0, spacing=1.1):
@@ -186,6 +194,19 @@ def test_collision_uses_the_step_dt(device):
     assert sim.contacts_numpy()["count"] >= 1
     x = sim.grain_poses()[0][0, 0]
     assert x > r - 1e-6  # without the sweep: x = r + 1e-4 - 2e-4 = r - 0.1 mm
+    # default (swept_margin None): swept once the model holds convex bodies (fragments)
+    sim = Simulation.from_specimen(_scene(device), sp, device=device)
+    assert sim.swept_margin is None
+    box = np.array([[x, y, z] for x in (-r, r) for y in (-r, r) for z in (-r, r)]) * [0.5, 1.0, 1.0]
+    kid = _body_of([box], np.array([0.5 * r + 1e-4, 2 * D, 2 * D]))  # a face 0.1 mm from the wall
+    sim.replace_bodies({int(sim.bodies.ids[0]): [kid]})
+    xmin0 = kid.pieces[0][0][:, 0].min()
+    v = sim.state.body_v.numpy()
+    v[NWALLS] = [-20.0, 0.0, 0.0]
+    sim.state.body_v.assign(wp.array(v, dtype=wp.vec3, device=sim.device))
+    sim.step()
+    # stopped at the wall (without the sweep its lowest vertex ends 0.1 mm inside it)
+    assert sim.grain_poses()[0][0, 0] + xmin0 > -1e-6
 
 
 def test_decomposition_time_limit_falls_back_to_the_hull(monkeypatch):
