@@ -170,6 +170,15 @@ def test_host_views_copy_what_is_asked(device):
     np.testing.assert_array_equal(p2, pos[rows])
     np.testing.assert_array_equal(q2, quat[rows])
     assert sim.grain_poses(np.zeros(0, int))[0].shape == (0, 3)
+    # the screening's per-grain loads without the points, then the candidates' points gathered
+    from coupling.screening import grain_contact_forces
+
+    with_pts = grain_contact_forces(view, n_walls=NWALLS, n_grains=len(sim.bodies))
+    no_pts = grain_contact_forces(view, n_walls=NWALLS, n_grains=len(sim.bodies), points=False)
+    assert no_pts.point is None
+    np.testing.assert_array_equal(no_pts.max_force, with_pts.max_force)
+    for row in np.flatnonzero(with_pts.count)[:5]:
+        np.testing.assert_array_equal(sim.gather_contacts("point", no_pts.contacts_of(row)), with_pts.of(row)[0])
     sim.step()
     with pytest.raises(RuntimeError, match="earlier step"):
         view["normal"]
