@@ -154,7 +154,7 @@ def _rescale_pieces(pieces: list, target: float) -> list:
 def convex_decomposition(
     mesh,
     *,
-    threshold: float = 0.05,
+    threshold: float = 0.1,
     max_pieces: int = 8,
     max_piece_vertices: int = 48,
     resolution: int = 300,
@@ -167,7 +167,8 @@ def convex_decomposition(
 ) -> DecompositionResult:
     """Split a closed mesh into ≤ ``max_pieces`` convex pieces with CoACD.
 
-    ``threshold``: CoACD concavity threshold (0.01–1, smaller = more pieces);
+    ``threshold``: CoACD concavity threshold (0.01–1, smaller = more pieces; 0.1 as
+    docs/study.md recommends: the shape error of 0.05 with fewer pieces in half the time);
     ``max_piece_vertices``: CoACD vertex limit per piece (contact cost grows with it);
     ``resolution``, ``mcts_*``: CoACD search effort (defaults tuned for < 1 s per fragment);
     ``target_volume`` (m³): total volume of the pieces after rescaling (default: the mesh
