@@ -57,9 +57,17 @@ class SpecimenConfig:
     (uniform in ``[d_min, d_max]``) or ``"list"`` (``diameters`` cycled). The cross-section
     ``box_width`` defaults (0) to the paper's 16 mm scaled with the solid volume,
     ``16 mm · (V_s / V_s,paper)^(1/3)``. Placement: random sequential addition without
-    overlap in a box of ``initial_packing_fraction``; consolidation by six force-controlled
-    frictionless walls at ``triaxial.sigma3`` with grain friction ``prep_friction`` (the
-    preparation friction sets the void ratio: lower → denser).
+    overlap in a box of ``initial_packing_fraction``; consolidation by five (bottom held) or
+    six force-controlled frictionless walls at ``triaxial.sigma3`` with grain friction
+    ``prep_friction`` (the preparation friction sets the void ratio: lower → denser;
+    μ_prep = 0, the default, gives an interior e ≈ 0.59 at 1000 grains and a whole-box
+    e ≈ 0.63 extrapolated to the paper's 16 mm box, μ_prep = 0.01 an interior e ≈ 0.61
+    (mid-range of the paper's 0.593–0.636) and ≈ 0.65 extrapolated: docs/triaxial.md,
+    "Specimen void ratio").
+    ``fixed_bottom`` (default true) holds the bottom wall during consolidation; the other five
+    walls close at up to ``consolidation_wall_speed`` each, so the lateral pairs close twice as
+    fast as the height and the specimen ends ~1.18 W tall; false makes all six walls
+    force-controlled and keeps the box at ``aspect``.
     """
 
     count: int = 300
@@ -77,6 +85,7 @@ class SpecimenConfig:
     max_consolidation_steps: int = 40000
     min_consolidation_steps: int = 500
     consolidation_wall_speed: float = 0.5
+    fixed_bottom: bool = True
     file: str = ""
 
     def __post_init__(self):
@@ -102,6 +111,9 @@ class SpecimenConfig:
                     high=self.max_consolidation_steps, integer=True)
         check_range("specimen.consolidation_wall_speed", self.consolidation_wall_speed, low=0.0, high=100.0,
                     low_inclusive=False)
+        if not isinstance(self.fixed_bottom, bool):
+            raise ConfigError(f"specimen.fixed_bottom must be true or false (allowed: true, false), "
+                              f"got {self.fixed_bottom!r}")
 
     @property
     def d_max_effective(self) -> float:

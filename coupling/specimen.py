@@ -10,7 +10,8 @@
    fraction ``initial_packing_fraction`` (over the region the centres can reach, the box less
    d_max in each direction) with the consolidated box's proportions.
 4. :func:`consolidate` compresses the loose packing with five force-controlled frictionless
-   walls (bottom fixed; servo law in docs/triaxial.md) to σ3 until every wall-pair stress,
+   walls (bottom fixed; ``specimen.fixed_bottom = false``: all six, which keeps the box's
+   aspect; servo law in docs/triaxial.md) to σ3 until every wall-pair stress,
    averaged over the last ``output.interval_steps`` steps, is within ``stress_tolerance`` of
    σ3 and the system unbalanced force ratio is below ``unbalanced_tolerance``. The walls start
    at rest and the target stress ramps linearly from 0 to σ3 over the first
@@ -67,14 +68,15 @@ INTERIOR_INSETS = (1.5, 1.75, 2.0, 2.25, 2.5)
 
 
 def interior_void_ratio(positions, diameters, wall_position, *, insets=INTERIOR_INSETS,
-                        min_core: float = 1.0, points_per_axis: int = 60) -> float:
+                        min_core: float = 2.0, points_per_axis: int = 40) -> float:
     """Void ratio of a specimen's interior, away from the wall zone (dimensionless).
 
     For each inset a (in d_max) of ``insets`` the solid fraction φ_a of the core — the box
     [x−, x+] × [y−, y+] × [z−, z+] of ``wall_position`` shrunk by a·d_max on every face — is
     sampled with :func:`coupling.measure.core_void_ratio`; cores narrower than ``min_core``
-    d_max are left out. Returns 1/mean(φ_a) − 1, NaN when no core is wide enough (a box under
-    ~4.5 d_max across, e.g. 100 grains).
+    d_max are left out (a 300-grain box, 6.2 d across, keeps the insets 1.5–2.0). Returns
+    1/mean(φ_a) − 1, NaN when no core is wide enough (a box under 5 d_max across, e.g. 100
+    grains of one size).
     """
     from coupling.measure import core_void_ratio
 
@@ -298,8 +300,21 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False) -> Sp
 
     t0 = time.perf_counter()
     cfg = scene.specimen
-    sim = Simulation.from_specimen(scene, specimen, device=device, grain_friction=cfg.prep_friction,
-                                   platen_kinematic=False)
+    if cfg.fixed_bottom:
+        sim = Simulation.from_specimen(scene, specimen, device=device, grain_friction=cfg.prep_friction,
+                                       platen_kinematic=False)
+    else:
+        # all six walls force-controlled: the three pairs close alike and the box keeps its aspect
+        from coupling.run import NWALLS, BodyTable
+
+        n = specimen.count
+        quat = specimen.orientations if specimen.orientations is not None else np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
+        sim = Simulation(scene=scene, bodies=BodyTable.spheres(specimen.diameters, scene.material.scaled_density),
+                         positions=specimen.positions, orientations=quat, velocities=np.zeros((n, 3)),
+                         angular_velocities=np.zeros((n, 3)), wall_position=specimen.wall_position,
+                         wall_velocity=np.zeros(NWALLS), force_controlled=np.ones(NWALLS, dtype=np.int32),
+                         grain_friction=cfg.prep_friction, wall_friction=scene.wall_friction,
+                         wall_speed_limit=cfg.consolidation_wall_speed, device=device)
     proto = ConsolidationProtocol(scene, sim)
     window = int(scene.output.interval_steps)
     done = False

@@ -196,3 +196,23 @@ def test_wall_layer_fit_recovers_the_layer():
     assert f["void_ratio"] == pytest.approx(1.0 / (0.64 - 0.5e-3 / 16e-3) - 1.0)
     with pytest.raises(ValueError):
         wall_layer_fit([5e-3], [0.7])
+
+
+def test_six_force_controlled_walls_keep_the_aspect(frictionless60):
+    """With the bottom held the lateral pairs close twice as fast as the height (five walls at
+    the same speed limit): the box ends ~1.2 W tall (1.205 measured); ``fixed_bottom = false``
+    closes the three pairs alike (1.117 measured: 60 grains jam unevenly, 1.037 at 300)."""
+    L = frictionless60.box_gaps()
+    held = L[2] / (0.5 * (L[0] + L[1]))
+    assert held > 1.15
+    s = scene_from_dict({"seed": 2, "specimen": {"count": 60, "min_consolidation_steps": 200,
+                                                 "max_consolidation_steps": 5000, "fixed_bottom": False},
+                         "nscd": {"iterations": 300}, "output": {"interval_steps": 50, "snapshot_steps": 50}})
+    sp = consolidate(s, loose_specimen(s))
+    L = sp.box_gaps()
+    free = L[2] / (0.5 * (L[0] + L[1]))
+    assert free < held - 0.05 and free == pytest.approx(1.025, abs=0.1)
+    assert np.all(np.abs(sp.stress / 1.5e6 - 1.0) <= 0.01) and sp.unbalanced < 0.02
+    assert sp.wall_position[4] > 0.0  # the bottom moved in too
+    with pytest.raises(ConfigError, match="specimen.fixed_bottom"):
+        scene_from_dict({"specimen": {"fixed_bottom": "no"}})
