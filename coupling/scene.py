@@ -60,8 +60,8 @@ class SpecimenConfig:
     overlap in a box of ``initial_packing_fraction``; consolidation by five (bottom held) or
     six force-controlled frictionless walls at ``triaxial.sigma3`` with grain friction
     ``prep_friction`` (the preparation friction sets the void ratio: lower → denser;
-    μ_prep = 0, the default, gives an interior e ≈ 0.59 at 1000 grains and a whole-box
-    e ≈ 0.63 extrapolated to the paper's 16 mm box, μ_prep = 0.01 an interior e ≈ 0.61
+    μ_prep = 0, the default, gives an interior e ≈ 0.59–0.60 at 1000–2000 grains and a
+    whole-box e ≈ 0.636 extrapolated to the paper's 16 mm box, μ_prep = 0.01 an interior e ≈ 0.61
     (mid-range of the paper's 0.593–0.636) and ≈ 0.65 extrapolated: docs/triaxial.md,
     "Specimen void ratio").
     ``fixed_bottom`` (default true) holds the bottom wall during consolidation; the other five
