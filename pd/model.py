@@ -406,15 +406,15 @@ def _grain_topology(g: int, gr: _Grain) -> _Topology:
         iq = iq.astype(np.int64)
         dims = dims.astype(np.int64)
         st = _stencil(gr.horizon / gr.spacing).astype(np.int64)
-        grid = np.full(tuple(int(v) for v in dims), -1, dtype=np.int64)
-        if len(np.unique(iq, axis=0)) != n:
+        pad = int(np.abs(st).max(initial=0))
+        pdims = dims + 2 * pad
+        grid = np.full(int(np.prod(pdims)), -1, dtype=np.int64)  # padded: no bounds checks
+        stride = np.array([pdims[1] * pdims[2], pdims[2], 1], dtype=np.int64)
+        lin = (iq + pad) @ stride
+        if len(np.unique(lin)) != n:
             raise ConfigError(f"grain {g}: coincident material points (two points on one lattice site)")
-        grid[iq[:, 0], iq[:, 1], iq[:, 2]] = np.arange(n)
-        slots = np.full((len(st), n), -1, dtype=np.int64)
-        for k, o in enumerate(st):
-            c = iq + o
-            ok = np.all((c >= 0) & (c < dims), axis=1)
-            slots[k, ok] = grid[c[ok, 0], c[ok, 1], c[ok, 2]]
+        grid[lin] = np.arange(n)
+        slots = grid[lin[None, :] + (st @ stride)[:, None]]  # (S, n) gather, −1 off the grain
         topo = _Topology(True, slots)
     else:
         tree = cKDTree(pts)
