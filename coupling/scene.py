@@ -67,7 +67,10 @@ class SpecimenConfig:
     ``fixed_bottom`` (default true) holds the bottom wall during consolidation; the other five
     walls close at up to ``consolidation_wall_speed`` each, so the lateral pairs close twice as
     fast as the height and the specimen ends ~1.18 W tall; false makes all six walls
-    force-controlled and keeps the box at ``aspect``.
+    force-controlled and keeps the box at ``aspect``. ``agitation_cycles`` > 0 (default 0)
+    densifies the consolidated packing: each cycle gives every grain a random velocity of rms
+    ``agitation_speed`` (m/s) and runs ``agitation_steps`` steps with the walls loaded at
+    ``agitation_stress_fraction`` · σ3; then the consolidation to σ3 is run again.
     """
 
     count: int = 300
@@ -86,6 +89,10 @@ class SpecimenConfig:
     min_consolidation_steps: int = 500
     consolidation_wall_speed: float = 0.5
     fixed_bottom: bool = True
+    agitation_cycles: int = 0
+    agitation_speed: float = 1.0
+    agitation_stress_fraction: float = 0.1
+    agitation_steps: int = 100
     file: str = ""
 
     def __post_init__(self):
@@ -111,6 +118,11 @@ class SpecimenConfig:
                     high=self.max_consolidation_steps, integer=True)
         check_range("specimen.consolidation_wall_speed", self.consolidation_wall_speed, low=0.0, high=100.0,
                     low_inclusive=False)
+        check_range("specimen.agitation_cycles", self.agitation_cycles, low=0, high=100_000, integer=True)
+        check_range("specimen.agitation_speed", self.agitation_speed, low=0.0, high=100.0)
+        check_range("specimen.agitation_stress_fraction", self.agitation_stress_fraction, low=0.0, high=1.0,
+                    low_inclusive=False)
+        check_range("specimen.agitation_steps", self.agitation_steps, low=1, high=1_000_000, integer=True)
         if not isinstance(self.fixed_bottom, bool):
             raise ConfigError(f"specimen.fixed_bottom must be true or false (allowed: true, false), "
                               f"got {self.fixed_bottom!r}")

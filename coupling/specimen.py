@@ -338,6 +338,21 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False) -> Sp
             if converged:
                 done = True
                 break
+    if done and cfg.agitation_cycles > 0:
+        # agitation (tapping): random grain velocities at a reduced wall load let the packing
+        # rearrange into a denser one; then back to σ3 and the same convergence test
+        _agitate(sim, proto, cfg, scene, np.random.default_rng([int(scene.seed), 7]))
+        done = False
+        while sim.step_index < cfg.max_consolidation_steps + cfg.agitation_cycles * cfg.agitation_steps:
+            proto.before_step()
+            sim.step()
+            proto.after_step()
+            if sim.step_index % window == 0:
+                m = proto.window_measure()
+                history.append((sim.step_index, m["void_ratio"]))
+                if m["stress_error"] <= cfg.stress_tolerance and m["unbalanced"] < cfg.unbalanced_tolerance:
+                    done = True
+                    break
     if progress:
         import sys
         print("", file=sys.stderr)
@@ -358,6 +373,27 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False) -> Sp
                     prep_friction=cfg.prep_friction, sigma3=scene.triaxial.sigma3, seed=scene.seed,
                     wall_time=time.perf_counter() - t0,
                     void_ratio_history=np.asarray(history, dtype=np.float64).reshape(-1, 2))
+
+
+def _agitate(sim, proto, cfg, scene, rng: np.random.Generator) -> None:
+    """``specimen.agitation_cycles`` cycles: every grain gets a random velocity (isotropic
+    Gaussian, rms ``agitation_speed`` m/s), then ``agitation_steps`` steps with every
+    force-controlled wall loaded at ``agitation_stress_fraction`` · σ3."""
+    from coupling.run import NWALLS
+
+    n = len(sim.bodies)
+    sigma = float(cfg.agitation_speed) / math.sqrt(3.0)
+    load = float(cfg.agitation_stress_fraction) * float(scene.triaxial.sigma3)
+    for _ in range(int(cfg.agitation_cycles)):
+        v = sim.state_in.body_v.numpy().copy()
+        v[NWALLS:NWALLS + n] = rng.normal(0.0, sigma, size=(n, 3))
+        sim.state_in.body_v.assign(v)
+        for _ in range(int(cfg.agitation_steps)):
+            sim.set_wall_loads(load * np.repeat(sim.wall_areas(), 2))
+            sim.set_wall_velocities(np.zeros(NWALLS))
+            sim.step()
+            proto.after_step()
+    proto.window_measure()  # drop the agitation steps from the next averaging window
 
 
 def save_specimen(path: str | Path, specimen: Specimen, *, scene=None) -> Path:

@@ -216,3 +216,19 @@ def test_six_force_controlled_walls_keep_the_aspect(frictionless60):
     assert sp.wall_position[4] > 0.0  # the bottom moved in too
     with pytest.raises(ConfigError, match="specimen.fixed_bottom"):
         scene_from_dict({"specimen": {"fixed_bottom": "no"}})
+
+
+def test_agitation_densifies_the_frictionless_packing(frictionless60):
+    """specimen.agitation_cycles: random grain velocities (1 m/s rms) at 0.1 σ3, then back to σ3:
+    the 60-grain box goes from e = 0.903 to 0.867 (measured, 10 cycles of 100 steps) and is
+    consolidated again (stress within 1 %, unbalanced < 0.02)."""
+    s = scene_from_dict({"seed": 2, "specimen": {"count": 60, "min_consolidation_steps": 200,
+                                                 "max_consolidation_steps": 5000, "agitation_cycles": 10},
+                         "nscd": {"iterations": 300}, "output": {"interval_steps": 50, "snapshot_steps": 50}})
+    sp = consolidate(s, loose_specimen(s))
+    assert sp.void_ratio < frictionless60.void_ratio - 0.02
+    assert sp.void_ratio == pytest.approx(0.867, abs=E60_TOLERANCE)
+    assert sp.steps > frictionless60.steps + 10 * 100
+    assert np.all(np.abs(sp.stress / 1.5e6 - 1.0) <= 0.01) and sp.unbalanced < 0.02
+    with pytest.raises(ConfigError, match="specimen.agitation_stress_fraction"):
+        scene_from_dict({"specimen": {"agitation_stress_fraction": 0.0}})
