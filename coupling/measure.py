@@ -132,10 +132,8 @@ def unbalanced_force_ratio(n_bodies: int, body_a, body_b, force_on_b, is_grain, 
                            load_floor: float = 0.01):
     """Per-body |Σ_c f_c + f_ext| / mean_c |f_c| and the system value (mean over loaded grains).
 
-    Returns ``(per_body (n_bodies,), system float)``. The system value averages the grains whose
-    mean contact force is at least ``load_floor`` times the average over all grains in contact:
-    rattlers resting on one contact with a vanishing force (ratio 1 by definition) carry no
-    load and are left out, as are bodies without contacts (ratio 0).
+    Returns ``(per_body (n_bodies,), system float)``; see :func:`unbalanced_ratio_from_sums`
+    for which contacts and grains count.
     """
     a = np.asarray(body_a)
     b = np.asarray(body_b)
@@ -146,10 +144,29 @@ def unbalanced_force_ratio(n_bodies: int, body_a, body_b, force_on_b, is_grain, 
     if external is not None:
         net += np.asarray(external, dtype=np.float64).reshape(n_bodies, 3)
     fn = np.linalg.norm(f, axis=1)
+    act = fn > 0.0
     mag = np.bincount(a, weights=fn, minlength=n_bodies) + np.bincount(b, weights=fn, minlength=n_bodies)
-    cnt = np.bincount(a, minlength=n_bodies) + np.bincount(b, minlength=n_bodies)
+    cnt = np.bincount(a[act], minlength=n_bodies) + np.bincount(b[act], minlength=n_bodies)
+    return unbalanced_ratio_from_sums(net, mag, cnt, is_grain, load_floor=load_floor)
+
+
+def unbalanced_ratio_from_sums(net, force_sum, active_count, is_grain, *, load_floor: float = 0.01):
+    """Unbalanced force ratios from per-body sums: ``net`` (n, 3) Σ f (+ f_ext), ``force_sum``
+    (n,) Σ |f_c| and ``active_count`` (n,) the number of contacts carrying force.
+
+    ratio_i = |net_i| / (force_sum_i / active_count_i). Only contacts with |f| > 0 count:
+    speculative contacts of the NSCD list (a gap inside the collision margin, zero impulse)
+    are no contacts, and counting them would lower the mean contact force and inflate the
+    ratio (by 2–3× in a sheared 150-grain specimen). The system value averages the grains
+    whose mean contact force is at least ``load_floor`` times the average over all grains in
+    contact: rattlers resting on one contact with a vanishing force (ratio 1 by definition)
+    carry no load and are left out, as are bodies without contacts (ratio 0).
+    """
+    net = np.asarray(net, dtype=np.float64).reshape(-1, 3)
+    mag = np.asarray(force_sum, dtype=np.float64)
+    cnt = np.asarray(active_count)
     loaded = (cnt > 0) & (mag > 0)
-    ratio = np.zeros(n_bodies)
+    ratio = np.zeros(len(mag))
     ratio[loaded] = np.linalg.norm(net[loaded], axis=1) / (mag[loaded] / cnt[loaded])
     sel = loaded & np.asarray(is_grain, dtype=bool)
     if sel.any():

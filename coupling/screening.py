@@ -65,7 +65,8 @@ class ContactLoads:
     ``start``/``count`` (n_grains,) index into ``point`` (k, 3) m (world), ``force`` (k, 3) N
     (force *on the grain*, world) and ``other`` (k,) the other body's model index.
     ``max_force`` (n_grains,) the largest |f| per grain (0 without contacts), ``net`` (n, 3)
-    Σ f per grain, ``mean_force`` (n,) mean |f| per grain. ``contact`` (k,) the index of each
+    Σ f per grain, ``mean_force`` (n,) mean |f| per grain over the contacts carrying force
+    (``active_count``). ``contact`` (k,) the index of each
     entry's contact in the contact arrays; ``point`` is None when the points were not read
     (``grain_contact_forces(..., points=False)``: fetch the candidates' with ``contact``).
     """
@@ -79,6 +80,7 @@ class ContactLoads:
     net: np.ndarray
     mean_force: np.ndarray
     contact: np.ndarray | None = None
+    active_count: np.ndarray | None = None  #: (n,) contacts with |f| > 0 per grain
 
     def of(self, row: int) -> tuple[np.ndarray, np.ndarray]:
         """(points (k,3), forces (k,3)) of grain ``row``."""
@@ -94,13 +96,15 @@ class ContactLoads:
         return self.contact[s: s + int(self.count[row])]
 
     def unbalanced_ratio(self, external=None) -> tuple[np.ndarray, float]:
-        """Per-grain |Σ f + f_ext| / mean |f| (0 without contacts) and the system value (mean
-        over grains with contacts), the paper's unbalanced force ratios."""
+        """Per-grain |Σ f + f_ext| / mean |f| and the system value, the paper's unbalanced force
+        ratios, by the rule of :func:`coupling.measure.unbalanced_ratio_from_sums` (contacts
+        carrying force only; rattlers out of the system mean)."""
+        from coupling.measure import unbalanced_ratio_from_sums
+
         net = self.net if external is None else self.net + np.asarray(external, dtype=np.float64)
-        has = (self.count > 0) & (self.mean_force > 0)
-        ratio = np.zeros(self.count.size)
-        ratio[has] = np.linalg.norm(net[has], axis=1) / self.mean_force[has]
-        return ratio, float(ratio[has].mean()) if has.any() else 0.0
+        active = self.active_count if self.active_count is not None else self.count
+        return unbalanced_ratio_from_sums(net, self.mean_force * np.maximum(active, 1), active,
+                                          np.ones(self.count.size, dtype=bool))
 
 
 def grain_contact_forces(contacts: dict, *, n_walls: int, n_grains: int, points: bool = True) -> ContactLoads:
@@ -130,9 +134,10 @@ def grain_contact_forces(contacts: dict, *, n_walls: int, n_grains: int, points:
         np.maximum.at(maxf, body, mag)
     net = np.zeros((n_grains, 3))
     np.add.at(net, body, frc)
-    mean = np.bincount(body, weights=mag, minlength=n_grains)[:n_grains] / np.maximum(count, 1)
+    active = np.bincount(body[mag > 0.0], minlength=n_grains)[:n_grains].astype(np.int64)
+    mean = np.bincount(body, weights=mag, minlength=n_grains)[:n_grains] / np.maximum(active, 1)
     return ContactLoads(start=start, count=count.astype(np.int64), point=pts, force=frc, other=oth,
-                        max_force=maxf, net=net, mean_force=mean, contact=cid)
+                        max_force=maxf, net=net, mean_force=mean, contact=cid, active_count=active)
 
 
 @dataclass

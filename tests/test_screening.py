@@ -87,3 +87,29 @@ def test_stronger_grain_needs_more_force():
                       system_unbalanced=0.0, youngs_modulus=E, coefficient=0.7)
     assert r.candidates.tolist() == [0]
     assert r.load_ratio[1] == pytest.approx(r.load_ratio[0] / math.sqrt(4.0))
+
+
+def test_unbalanced_ratio_ignores_speculative_contacts_and_rattlers(rng):
+    """Zero-force (speculative) contacts leave every ratio unchanged; a grain held by one
+    vanishing force (a rattler, ratio 1) stays out of the system mean."""
+    c = _contacts(rng)
+    ref_r, ref_s = grain_contact_forces(c, n_walls=6, n_grains=5).unbalanced_ratio()
+    k = 12
+    spec = {"body_a": np.concatenate([c["body_a"], rng.integers(0, 11, size=k).astype(np.int32)]),
+            "body_b": np.concatenate([c["body_b"], rng.integers(6, 11, size=k).astype(np.int32)]),
+            "point": np.concatenate([c["point"], rng.normal(size=(k, 3))]),
+            "force": np.concatenate([c["force"], np.zeros((k, 3))]), "count": c["count"] + k}
+    r, s = grain_contact_forces(spec, n_walls=6, n_grains=5).unbalanced_ratio()
+    np.testing.assert_allclose(r, ref_r, rtol=1e-12)
+    assert s == pytest.approx(ref_s, rel=1e-12)
+    nb = 11
+    is_grain = np.arange(nb) >= 6
+    r_m, s_m = M.unbalanced_force_ratio(nb, spec["body_a"], spec["body_b"], spec["force"], is_grain)
+    np.testing.assert_allclose(r_m[6:], ref_r, rtol=1e-12)
+    # a sixth grain (body 11) touched once by a wall with a force 1e-6 of the others
+    rat = {"body_a": np.append(c["body_a"], 0).astype(np.int32), "body_b": np.append(c["body_b"], 11).astype(np.int32),
+           "point": np.vstack([c["point"], np.zeros((1, 3))]),
+           "force": np.vstack([c["force"], [[0.0, 0.0, 1e-6]]]), "count": c["count"] + 1}
+    r6, s6 = grain_contact_forces(rat, n_walls=6, n_grains=6).unbalanced_ratio()
+    assert r6[5] == pytest.approx(1.0)
+    assert s6 == pytest.approx(ref_s, rel=1e-12)
