@@ -70,7 +70,8 @@ class SpecimenConfig:
     force-controlled and keeps the box at ``aspect``. ``agitation_cycles`` > 0 (default 0)
     densifies the consolidated packing: each cycle gives every grain a random velocity of rms
     ``agitation_speed`` (m/s) and runs ``agitation_steps`` steps with the walls loaded at
-    ``agitation_stress_fraction`` · σ3; then the consolidation to σ3 is run again.
+    ``agitation_stress_fraction`` · σ3; then the consolidation to σ3 is run again (20 cycles:
+    whole-box e −0.02 to −0.03 at 100–1000 grains, ≈ 0.61 extrapolated to the 16 mm box).
     """
 
     count: int = 300
