@@ -20,11 +20,10 @@ GRAINS = 80
 STRAIN = 0.04
 #: CI-size departures from the config (which already departs from the paper, see its header):
 #: screenings every 100 steps with 50 relaxation steps, at most 1 PD analysis each (the config's PD settings: fewer ADR
-#: iterations per load step leave the grains damaged but whole), and an unbalanced-force
-#: limit of 0.25 instead of 0.02 (this 80-grain box at
-#: the paper's platen speed has a system ratio of 0.1-0.2 during shear, so 0.02 would leave
-#: the outcome to chance within 4 % strain).
-CRUSHING_CI = {"screening_interval_steps": 100, "relax_steps": 50, "max_candidates": 1, "unbalanced_limit": 0.25}
+#: iterations per load step leave the grains damaged but whole). The unbalanced-force limit
+#: is the paper's 0.02 (system ratios 0.008-0.028 at the screenings of this run since the
+#: ratio counts only contacts carrying force).
+CRUSHING_CI = {"screening_interval_steps": 100, "relax_steps": 50, "max_candidates": 1}
 PD_CI = {}
 
 
