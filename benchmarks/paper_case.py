@@ -224,82 +224,48 @@ class Heartbeat:
 # ---------------------------------------------------------------------------- phases
 def consolidate_budgeted(scene, loose, *, device: str, budget_s: float, status: dict, end_at: float,
                          iterations: int | None = None):
-    """coupling.specimen.consolidate with a wall-time budget: (Specimen, info dict).
+    """coupling.specimen.consolidate with a wall-time budget (its ``deadline``): (Specimen, info).
 
-    Same protocol and convergence test (stress error ≤ specimen.stress_tolerance, system
-    unbalanced ratio < specimen.unbalanced_tolerance, after min_consolidation_steps); when
-    ``budget_s`` runs out first the partly consolidated state is returned, ``consolidated``
-    False.
+    Same protocol, agitation and convergence test as every other specimen; when ``budget_s``
+    runs out first the partly consolidated state comes back with ``consolidated`` False.
     """
-    from coupling.run import Simulation
-    from coupling.specimen import Specimen
-    from coupling.triaxial import ConsolidationProtocol
+    from coupling.specimen import consolidate
 
     cfg = scene.specimen
     t0 = time.perf_counter()
-    shear_iterations = scene.nscd.iterations
-    if iterations is not None:  # PGS sweeps of the consolidation only (the solver reads them at build)
-        scene.nscd.iterations = int(iterations)
-    try:
-        sim = Simulation.from_specimen(scene, loose, device=device, grain_friction=cfg.prep_friction,
-                                       platen_kinematic=False)
-    finally:
-        scene.nscd.iterations = shear_iterations
-    t_build = time.perf_counter() - t0
-    proto = ConsolidationProtocol(scene, sim)
-    window = int(scene.output.interval_steps)
-    deadline = min(time.perf_counter() + budget_s, end_at)
+    deadline = min(t0 + budget_s, end_at)
     status.update(phase="consolidation", prep_steps=0)
-    done = False
-    m = None
-    first = []
-    t1 = time.perf_counter()
-    while sim.step_index < cfg.max_consolidation_steps:
-        ts = time.perf_counter()
-        proto.before_step()
-        sim.step()
-        proto.after_step()
-        if len(first) < 3:
-            first.append(time.perf_counter() - ts)
+    stamps = []  # perf_counter after each of the first steps
+
+    def on_step(sim):
+        if len(stamps) < 4:
+            stamps.append(time.perf_counter())
         status["prep_steps"] = sim.step_index
         status["left_s"] = deadline - time.perf_counter()
-        if sim.step_index % window == 0:
-            m = proto.window_measure()
-            status.update(stress_error=m["stress_error"], unbalanced=m["unbalanced"], void_ratio=m["void_ratio"])
-            if sim.step_index >= cfg.min_consolidation_steps and m["stress_error"] <= cfg.stress_tolerance \
-                    and m["unbalanced"] < cfg.unbalanced_tolerance:
-                done = True
-                break
-        if time.perf_counter() >= deadline:
-            break
-    t_loop = time.perf_counter() - t1
-    partial_window = False
-    if m is None or sim.step_index % window:
-        m = proto.window_measure()  # the steps since the last full window
-        partial_window = True
-        if not done and sim.step_index >= cfg.min_consolidation_steps and m["stress_error"] <= cfg.stress_tolerance \
-                and m["unbalanced"] < cfg.unbalanced_tolerance:
-            done = True  # the budget ran out in a window that meets the criteria
-    pos, quat = sim.grain_poses()
-    sp = Specimen(positions=pos, orientations=quat, diameters=loose.diameters.copy(),
-                  wall_position=sim.wall_positions(), void_ratio=m["void_ratio"], stress=np.asarray(m["stress"]),
-                  unbalanced=m["unbalanced"], steps=sim.step_index, prep_friction=cfg.prep_friction,
-                  sigma3=scene.triaxial.sigma3, seed=scene.seed, wall_time=time.perf_counter() - t0)
-    nsteps = sim.step_index
+
+    def on_window(sim, m):
+        status.update(stress_error=m["stress_error"], unbalanced=m["unbalanced"], void_ratio=m["void_ratio"])
+
+    sp = consolidate(scene, loose, device=device, deadline=deadline, iterations=iterations, on_step=on_step,
+                     on_window=on_window)
+    wall = time.perf_counter() - t0
+    steps = np.diff(stamps) if len(stamps) > 1 else np.zeros(0)
+    first_step = float(np.median(steps)) if steps.size else 0.0
+    t_build = (stamps[0] - t0 - first_step) if stamps else wall
+    nsteps = int(sp.steps)
     info = {
-        "consolidated": bool(done), "steps": int(nsteps), "wall_s": round(time.perf_counter() - t0, 2),
-        "model_build_s": round(t_build, 3), "first_steps_s": [round(x, 4) for x in first],
-        "s_per_step": round(t_loop / max(nsteps, 1), 5), "stress_error": float(m["stress_error"]),
-        "unbalanced": float(m["unbalanced"]), "void_ratio": float(m["void_ratio"]),
-        "stress_MPa": [round(float(x) / 1e6, 4) for x in m["stress"]], "budget_s": round(budget_s, 1),
+        "consolidated": bool(sp.converged), "steps": nsteps, "wall_s": round(wall, 2),
+        "model_build_s": round(max(t_build, 0.0), 3), "first_steps_s": [round(float(x), 4) for x in steps],
+        "s_per_step": round((wall - max(t_build, 0.0)) / max(nsteps, 1), 5), "stress_error": None,
+        "unbalanced": float(sp.unbalanced), "void_ratio": float(sp.void_ratio),
+        "stress_MPa": [round(float(x) / 1e6, 4) for x in sp.stress], "budget_s": round(budget_s, 1),
         "max_steps": int(cfg.max_consolidation_steps), "min_steps": int(cfg.min_consolidation_steps),
-        "pgs_iterations": int(iterations if iterations is not None else shear_iterations),
-        "last_window_partial": partial_window,
+        "pgs_iterations": int(iterations if iterations is not None else scene.nscd.iterations),
     }
-    if not done:
-        why = "budget" if nsteps < cfg.max_consolidation_steps else "max_consolidation_steps"
-        info["stopped_by"] = why
-    del sim
+    sig3 = float(scene.triaxial.sigma3)
+    info["stress_error"] = float(np.max(np.abs(np.asarray(sp.stress) - sig3)) / sig3)
+    if not sp.converged:
+        info["stopped_by"] = "budget"
     return sp, info
 
 

@@ -234,6 +234,7 @@ class Specimen:
     seed: int = 0
     wall_time: float = 0.0
     void_ratio_history: np.ndarray | None = None
+    converged: bool = True  #: False: a budgeted consolidation stopped at its deadline
 
     @property
     def count(self) -> int:
@@ -293,74 +294,93 @@ def loose_specimen(scene) -> Specimen:
                     seed=scene.seed, sigma3=scene.triaxial.sigma3, prep_friction=cfg.prep_friction)
 
 
-def consolidate(scene, specimen: Specimen, *, device=None, progress=False) -> Specimen:
-    """Isotropic consolidation of ``specimen`` to σ3 (module docstring, step 4)."""
+def consolidate(scene, specimen: Specimen, *, device=None, progress=False, deadline: float | None = None,
+                iterations: int | None = None, on_step=None, on_window=None) -> Specimen:
+    """Isotropic consolidation of ``specimen`` to σ3 (module docstring, step 4).
+
+    ``deadline`` (a ``time.perf_counter()`` value): stop there and return the partly
+    consolidated state with ``converged = False`` (a budgeted run) instead of running to
+    ``specimen.max_consolidation_steps`` and raising. ``iterations``: PGS sweeps per
+    consolidation step (default ``nscd.iterations``). ``on_step(sim)`` is called after every
+    step, ``on_window(sim, measure)`` after every averaging window (progress displays)."""
     from coupling.run import Simulation
     from coupling.triaxial import ConsolidationProtocol
 
     t0 = time.perf_counter()
     cfg = scene.specimen
-    if cfg.fixed_bottom:
-        sim = Simulation.from_specimen(scene, specimen, device=device, grain_friction=cfg.prep_friction,
-                                       platen_kinematic=False)
-    else:
-        # all six walls force-controlled: the three pairs close alike and the box keeps its aspect
-        from coupling.run import NWALLS, BodyTable
+    shear_iterations = scene.nscd.iterations
+    if iterations is not None:  # the solver reads the sweep count when the simulation is built
+        scene.nscd.iterations = int(iterations)
+    try:
+        if cfg.fixed_bottom:
+            sim = Simulation.from_specimen(scene, specimen, device=device, grain_friction=cfg.prep_friction,
+                                           platen_kinematic=False)
+        else:
+            # all six walls force-controlled: the three pairs close alike and the box keeps its aspect
+            from coupling.run import NWALLS, BodyTable
 
-        n = specimen.count
-        quat = specimen.orientations if specimen.orientations is not None else np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
-        sim = Simulation(scene=scene, bodies=BodyTable.spheres(specimen.diameters, scene.material.scaled_density),
-                         positions=specimen.positions, orientations=quat, velocities=np.zeros((n, 3)),
-                         angular_velocities=np.zeros((n, 3)), wall_position=specimen.wall_position,
-                         wall_velocity=np.zeros(NWALLS), force_controlled=np.ones(NWALLS, dtype=np.int32),
-                         grain_friction=cfg.prep_friction, wall_friction=scene.wall_friction,
-                         wall_speed_limit=cfg.consolidation_wall_speed, device=device)
+            n = specimen.count
+            quat = specimen.orientations if specimen.orientations is not None else np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
+            sim = Simulation(scene=scene, bodies=BodyTable.spheres(specimen.diameters, scene.material.scaled_density),
+                             positions=specimen.positions, orientations=quat, velocities=np.zeros((n, 3)),
+                             angular_velocities=np.zeros((n, 3)), wall_position=specimen.wall_position,
+                             wall_velocity=np.zeros(NWALLS), force_controlled=np.ones(NWALLS, dtype=np.int32),
+                             grain_friction=cfg.prep_friction, wall_friction=scene.wall_friction,
+                             wall_speed_limit=cfg.consolidation_wall_speed, device=device)
+    finally:
+        scene.nscd.iterations = shear_iterations
     proto = ConsolidationProtocol(scene, sim)
     window = int(scene.output.interval_steps)
-    done = False
-    last_print = 0.0
     history = []
-    m = None
-    while sim.step_index < cfg.max_consolidation_steps:
-        proto.before_step()
-        sim.step()
-        proto.after_step()
-        if sim.step_index % window == 0:
-            m = proto.window_measure()
-            history.append((sim.step_index, m["void_ratio"]))
-            converged = sim.step_index >= cfg.min_consolidation_steps and m["stress_error"] <= cfg.stress_tolerance \
-                and m["unbalanced"] < cfg.unbalanced_tolerance
-            if progress and time.perf_counter() - last_print > 1.0:
-                last_print = time.perf_counter()
-                import sys
-                print(f"\rconsolidation step {sim.step_index}: stress error {m['stress_error']:.3%}, "
-                      f"unbalanced {m['unbalanced']:.3f}, e = {m['void_ratio']:.3f}", end="", file=sys.stderr)
-            if converged:
-                done = True
-                break
+    last = {"m": None, "print": 0.0}
+
+    def ok(m, min_steps):
+        return sim.step_index >= min_steps and m["stress_error"] <= cfg.stress_tolerance \
+            and m["unbalanced"] < cfg.unbalanced_tolerance
+
+    def relax(max_steps: int, min_steps: int) -> bool:
+        """Steps until the window measure meets the criteria (True), max_steps or the deadline."""
+        while sim.step_index < max_steps:
+            proto.before_step()
+            sim.step()
+            proto.after_step()
+            if on_step is not None:
+                on_step(sim)
+            if sim.step_index % window == 0:
+                m = last["m"] = proto.window_measure()
+                history.append((sim.step_index, m["void_ratio"]))
+                if on_window is not None:
+                    on_window(sim, m)
+                if progress and time.perf_counter() - last["print"] > 1.0:
+                    last["print"] = time.perf_counter()
+                    import sys
+                    print(f"\rconsolidation step {sim.step_index}: stress error {m['stress_error']:.3%}, "
+                          f"unbalanced {m['unbalanced']:.3f}, e = {m['void_ratio']:.3f}", end="", file=sys.stderr)
+                if ok(m, min_steps):
+                    return True
+            if deadline is not None and time.perf_counter() >= deadline:
+                if sim.step_index % window:  # judge the steps since the last full window too
+                    m = last["m"] = proto.window_measure()
+                    return ok(m, min_steps)
+                return False
+        return False
+
+    done = relax(cfg.max_consolidation_steps, cfg.min_consolidation_steps)
     if done and cfg.agitation_cycles > 0:
         # agitation (tapping): random grain velocities at a reduced wall load let the packing
         # rearrange into a denser one; then back to σ3 and the same convergence test
         _agitate(sim, proto, cfg, scene, np.random.default_rng([int(scene.seed), 7]))
-        done = False
-        while sim.step_index < cfg.max_consolidation_steps + cfg.agitation_cycles * cfg.agitation_steps:
-            proto.before_step()
-            sim.step()
-            proto.after_step()
-            if sim.step_index % window == 0:
-                m = proto.window_measure()
-                history.append((sim.step_index, m["void_ratio"]))
-                if m["stress_error"] <= cfg.stress_tolerance and m["unbalanced"] < cfg.unbalanced_tolerance:
-                    done = True
-                    break
+        done = relax(cfg.max_consolidation_steps + cfg.agitation_cycles * cfg.agitation_steps, 0)
     if progress:
         import sys
         print("", file=sys.stderr)
-    if not history:
+    m = last["m"]
+    if m is None:
         m = proto.window_measure()
-    # else: m is the last full window's measure (the one the convergence test judged); a second
+    # else: m is the last window's measure (the one the convergence test judged); a second
     # window_measure() here would average no steps and return the last step's reactions
-    if not done:
+    timed_out = deadline is not None and time.perf_counter() >= deadline
+    if not done and not timed_out:
         raise RuntimeError(
             f"consolidation did not converge in specimen.max_consolidation_steps = {cfg.max_consolidation_steps} "
             f"steps: stress error {m['stress_error']:.3%} (tolerance {cfg.stress_tolerance:.1%}), unbalanced force "
@@ -372,7 +392,7 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False) -> Sp
                     stress=np.asarray(m["stress"]), unbalanced=m["unbalanced"], steps=sim.step_index,
                     prep_friction=cfg.prep_friction, sigma3=scene.triaxial.sigma3, seed=scene.seed,
                     wall_time=time.perf_counter() - t0,
-                    void_ratio_history=np.asarray(history, dtype=np.float64).reshape(-1, 2))
+                    void_ratio_history=np.asarray(history, dtype=np.float64).reshape(-1, 2), converged=bool(done))
 
 
 def _agitate(sim, proto, cfg, scene, rng: np.random.Generator) -> None:
