@@ -245,13 +245,39 @@ def _components(model, bond_intact: np.ndarray, g: int, fines_fraction: float):
     return int(np.count_nonzero(major)), major[lab]
 
 
+def _components_from_labels(model, labels: np.ndarray, g: int, fines_fraction: float):
+    """:func:`_components` from per-point component labels (pd.fragments.fragment_labels)."""
+    sl = model.grain_slice(g)
+    _u, lab = np.unique(labels[sl], return_inverse=True)
+    vol = np.bincount(lab, weights=model.host_point_volume[sl])
+    major = vol >= fines_fraction * vol.sum()
+    return int(np.count_nonzero(major)), major[lab]
+
+
+def grain_components(model, state, grains, fines_fraction: float, *, on_device: bool | None = None) -> dict:
+    """{g: (number of major components, per-point major mask)} for ``grains``: one label
+    propagation over the whole model on the device (``on_device``, default on CUDA: the host
+    would spend ~15 ms per grain and check, more than the GPU's iterations), else scipy per
+    grain on the host (cheaper than a full-model propagation on one CPU core)."""
+    from pd.fragments import fragment_labels
+
+    grains = [int(g) for g in grains]
+    if on_device is None:
+        on_device = bool(getattr(model.device, "is_cuda", False))
+    if on_device:
+        labels = fragment_labels(model, state)
+        return {g: _components_from_labels(model, labels, g, fines_fraction) for g in grains}
+    intact = state.bond_intact.numpy()
+    return {g: _components(model, intact, g, fines_fraction) for g in grains}
+
+
 def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, density: float,
                    spacing_ratio: float, horizon_ratio: float, loading_rate: float, load_step_time: float,
                    iterations_per_load_step: int, min_load_steps: int = 2, max_load_steps: int = 1000,
                    contact_radius_ratio: float = 0.5, min_points_per_contact: int = 4,
                    fines_fraction: float = 0.03, tolerance: float = 1.0e-3, device: str = "cpu",
                    partial_volume: bool = True, check_interval: int = 25, ramp_iterations: int = 50,
-                   break_localisation: float = 0.0) -> BatchResult:
+                   break_localisation: float = 0.0, labels_on_device: bool | None = None) -> BatchResult:
     """PD analysis of ``cases`` (list of :class:`GrainLoadCase`) in one PD model (module doc)."""
     import warp as wp
 
@@ -354,11 +380,12 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
             nb = bonds_checked + nbk
             grew = active & (nbk > 0)
             if grew.any():
-                intact = state.bond_intact.numpy()
                 bonds_checked[grew] = nb[grew]
                 moved = False
+                comps = grain_components(model, state, np.flatnonzero(grew), fines_fraction,
+                                         on_device=labels_on_device)
                 for g in np.flatnonzero(grew):
-                    nmaj, major = _components(model, intact, g, fines_fraction)
+                    nmaj, major = comps[int(g)]
                     if nmaj != 1:
                         broken[g] = True
                     elif not major.all() and not np.array_equal(major, loaded_on[g]):
