@@ -179,12 +179,15 @@ def test_interior_void_ratio_of_an_fcc_block():
     (half-empty wall layers) far looser; moving the walls out does not change the interior."""
     pts, d, w = _fcc_block(6)
     e_int = interior_void_ratio(pts, d, w, points_per_axis=40)
-    assert 1.0 / (1.0 + e_int) == pytest.approx(math.pi / (3.0 * math.sqrt(2.0)), abs=0.012)
+    fcc_fraction = math.pi / (3.0 * math.sqrt(2.0))
+    solid_int = 1.0 / (1.0 + e_int)
+    assert solid_int == pytest.approx(fcc_fraction, abs=0.012)
     e_box = np.prod(w[1::2] - w[0::2]) / np.sum(math.pi / 6.0 * d**3) - 1.0
     assert e_box > e_int + 0.1
     w2 = w + np.array([-1, 1, -1, 1, -1, 1]) * 0.2e-3
     e_int2 = interior_void_ratio(pts, d, w2, points_per_axis=40)
-    assert 1.0 / (1.0 + e_int2) == pytest.approx(math.pi / (3.0 * math.sqrt(2.0)), abs=0.012)
+    solid_int2 = 1.0 / (1.0 + e_int2)
+    assert solid_int2 == pytest.approx(fcc_fraction, abs=0.012)
 
 
 def test_wall_layer_fit_recovers_the_layer():
