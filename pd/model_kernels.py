@@ -34,6 +34,16 @@ def bond_vector64(lattice: int, k: int, slot_offset: wp.array(dtype=wp.vec3), sp
     return x[j] - x[i]
 
 
+@wp.func
+def family_bond64(k: int, i: int, j: int, lattice: int, slot_offset: wp.array(dtype=wp.vec3),
+                  point_x: wp.array(dtype=wp.vec3d), point_volume: wp.array(dtype=wp.float64), spacing: wp.float64,
+                  horizon: wp.float64, partial_volume: int, aniso: wp.float64):
+    """(|ξ|, w = ω β V_j) of slot k of point i (neighbour j)."""
+    xi = bond_vector64(lattice, k, slot_offset, spacing, point_x, i, j)
+    length = wp.length(xi)
+    return length, influence_weight64(xi, length, horizon, spacing, partial_volume, aniso) * point_volume[j]
+
+
 @wp.kernel
 def family_sums_kernel(
     # Model:
@@ -67,9 +77,7 @@ def family_sums_kernel(
     for k in range(slot_count):
         j = bond_neighbor[k * slot_stride + i * point_stride]
         if j >= 0:
-            xi = bond_vector64(lat, k, slot_offset, h, point_x, i, j)
-            length = wp.length(xi)
-            w = influence_weight64(xi, length, delta, h, pv, aniso) * point_volume[j]
+            length, w = family_bond64(k, i, j, lat, slot_offset, point_x, point_volume, h, delta, pv, aniso)
             m += w * length * length
             a += w * length
     weighted_volume[i] = m
@@ -118,9 +126,7 @@ def stiffness_bound_kernel(
     for k in range(slot_count):
         j = bond_neighbor[k * slot_stride + i * point_stride]
         if j >= 0:
-            xi = bond_vector64(lat, k, slot_offset, h, point_x, i, j)
-            length = wp.length(xi)
-            w = influence_weight64(xi, length, delta, h, pv, aniso) * point_volume[j]
+            length, w = family_bond64(k, i, j, lat, slot_offset, point_x, point_volume, h, delta, pv, aniso)
             mj = weighted_volume[j]
             s += wp.float64(2.0) * w * (bi + cb / mj) + wp.float64(6.0) * w * length * cc / mj * family_area[j] / mj
     stiffness[i] = s
