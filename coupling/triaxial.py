@@ -41,7 +41,7 @@ import numpy as np
 
 from coupling import measure as M
 
-__all__ = ["ConsolidationProtocol", "ShearProtocol", "contact_stress_of", "NWALLS"]
+__all__ = ["ConsolidationProtocol", "ShearProtocol", "contact_stress_of", "contact_stress_device", "NWALLS"]
 
 NWALLS = 6
 
@@ -51,8 +51,32 @@ def _pair_mean(v) -> np.ndarray:
     return np.array([0.5 * (v[0] + v[1]), 0.5 * (v[2] + v[3]), 0.5 * (v[4] + v[5])])
 
 
+def contact_stress_device(sim) -> np.ndarray:
+    """Christoffersen stress σ_ij = (1/V) Σ f_i d_j (eq. 15, Pa, 3×3) of the last step, summed in
+    a kernel on the simulation's device (``coupling.triaxial_kernels.contact_stress_kernel``):
+    9 numbers come back instead of the positions and four contact fields of
+    :func:`contact_stress_of` — the sampled stress of every few steps stays on the GPU."""
+    import warp as wp
+
+    from coupling import triaxial_kernels as TK
+
+    sim.check_overflow()
+    c = sim.contacts
+    acc = getattr(sim, "_stress_scratch", None)
+    if acc is None or acc.device != c.force.device:
+        acc = sim._stress_scratch = wp.zeros((3, 3), dtype=wp.float64, device=c.force.device)
+    else:
+        acc.zero_()
+    wp.launch(TK.contact_stress_kernel, dim=c.capacity,
+              inputs=[c.count, c.body_a, c.body_b, c.point, c.force, sim.state_in.body_q, NWALLS],
+              outputs=[acc], device=c.force.device)
+    return acc.numpy() / sim.box_volume()
+
+
 def contact_stress_of(sim, *, stress_only: bool = False) -> dict:
     """Christoffersen stress (eq. 15), coordination numbers and unbalanced force ratio at the last step."""
+    if stress_only:
+        return {"sigma": contact_stress_device(sim)}
     c = sim.contacts_numpy()
     pos, _ = sim.grain_poses()
     nb = sim.model.body_count
@@ -69,8 +93,6 @@ def contact_stress_of(sim, *, stress_only: bool = False) -> dict:
     ds = np.concatenate([X[b[gb]] - p[gb], X[a[ga]] - p[ga]])
     V = sim.box_volume()
     sigma = M.contact_stress(V, fs, ds)
-    if stress_only:
-        return {"sigma": sigma}
     is_grain = np.zeros(nb, dtype=bool)
     is_grain[NWALLS:] = True
     fn = np.linalg.norm(f, axis=1)

@@ -115,3 +115,36 @@ def wall_pair_symmetry_kernel(
     m = 0.5 * (v0 + v1)
     body_v[2 * k] = m * e
     body_v[2 * k + 1] = -m * e
+
+
+@wp.kernel
+def contact_stress_kernel(
+    # Contacts:
+    contact_count: wp.array(dtype=wp.int32),
+    body_a: wp.array(dtype=wp.int32),
+    body_b: wp.array(dtype=wp.int32),
+    point: wp.array(dtype=wp.vec3),
+    force: wp.array(dtype=wp.vec3),
+    # State in:
+    body_q: wp.array(dtype=wp.transform),
+    first_grain: int,
+    # Out:
+    sigma_sum: wp.array2d(dtype=wp.float64),
+):
+    """Σ_p Σ_c f_on_p ⊗ (x_p − x_c) over the grains p of each contact (body ≥ first_grain;
+    walls carry no branch), the sum of the Christoffersen stress (eq. 15) before 1/V."""
+    c = wp.tid()
+    if c >= contact_count[0]:
+        return
+    a = body_a[c]
+    b = body_b[c]
+    f = force[c]
+    p = point[c]
+    m = wp.mat33(0.0)
+    if b >= first_grain:
+        m += wp.outer(f, wp.transform_get_translation(body_q[b]) - p)
+    if a >= first_grain:
+        m -= wp.outer(f, wp.transform_get_translation(body_q[a]) - p)
+    for i in range(3):
+        for j in range(3):
+            wp.atomic_add(sigma_sum, i, j, wp.float64(m[i, j]))
