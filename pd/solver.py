@@ -110,10 +110,12 @@ class SolverADR:
         self.point_breakable.assign((~mask).astype(np.uint8))
 
     # -- kernel launches ---------------------------------------------------------------------
-    def _launch_dilatation(self, state, *, active, allow_breaking: int, break_factor, scatter: float, seed: int):
-        """Bond breaking (in place) and dilatation θ, damage φ of ``state``."""
+    def _launch_dilatation(self, state, *, active, allow_breaking: int, break_factor, scatter: float, seed: int,
+                           record: bool = False):
+        """Bond breaking (in place) and dilatation θ, damage φ of ``state`` (``record``: return
+        the recorded launch instead of running it)."""
         m = self.model
-        wp.launch(
+        return wp.launch(
             K.dilatation_kernel,
             dim=m.point_count,
             inputs=[
@@ -123,18 +125,19 @@ class SolverADR:
                 int(allow_breaking), break_factor, self.point_breakable, float(scatter), int(seed), state.u,
             ],
             outputs=[state.bond_intact, state.dilatation, state.damage, self.grain_broken_bonds],
-            device=m.device,
+            device=m.device, record_cmd=record,
         )
 
     def _launch_force(self, state_in, state_out, *, active, mass_scale: float, dt: float, forces, ramp: float,
-                      sums, row0: int):
-        """Force density of ``state_out``'s bonds and dilatation at ``state_in``'s displacement."""
+                      sums, row0: int, record: bool = False):
+        """Force density of ``state_out``'s bonds and dilatation at ``state_in``'s displacement
+        (``record``: return the recorded launch)."""
         m = self.model
         if forces is not None:
             e_f, e_s0, e_ds = forces.force, forces.scale0, forces.dscale
         else:
             e_f, e_s0, e_ds = self._zero_n, self._zero_g, self._zero_g
-        wp.launch(
+        return wp.launch(
             K.force_kernel,
             dim=m.point_count,
             inputs=[
@@ -146,7 +149,7 @@ class SolverADR:
                 state_in.u, state_in.v, state_in.force_old, state_out.bond_intact, state_out.dilatation,
             ],
             outputs=[state_out.force, sums, int(row0)],
-            device=m.device,
+            device=m.device, record_cmd=record,
         )
 
     # -- one iteration -------------------------------------------------------------------
@@ -174,31 +177,10 @@ class SolverADR:
         if plan is not None:
             return plan[:3]
         dev = m.device
-        dil = wp.launch(
-            K.dilatation_kernel, dim=m.point_count,
-            inputs=[
-                m.bond_slot_stride, m.bond_point_stride, m.bond_slot_count, m.point_grain, m.point_x, m.point_volume,
-                m.point_inv_weighted_volume, m.bond_neighbor, m.slot_offset, m.grain_lattice, m.grain_horizon,
-                m.grain_spacing, m.grain_partial_volume, m.grain_influence_aniso, m.grain_critical_stretch,
-                self.grain_active, 1, self._ones_g, self.point_breakable, float(o.strength_scatter), int(o.seed),
-                state_out.u,
-            ],
-            outputs=[state_out.bond_intact, state_out.dilatation, state_out.damage, self.grain_broken_bonds],
-            device=dev, record_cmd=True,
-        )
-        frc = wp.launch(
-            K.force_kernel, dim=m.point_count,
-            inputs=[
-                m.bond_slot_stride, m.bond_point_stride, m.bond_slot_count, m.point_grain, m.point_x, m.point_volume,
-                m.point_inv_weighted_volume, m.point_stiffness, m.bond_neighbor, m.slot_offset, m.grain_lattice,
-                m.grain_horizon, m.grain_spacing, m.grain_partial_volume, m.grain_influence_aniso,
-                m.grain_bulk_modulus, m.grain_shear_modulus, self.grain_active, float(mass_scale), float(dt),
-                o.broken_contact, e_f, e_s0, e_ds, 1.0,
-                state_in.u, state_in.v, state_in.force_old, state_out.bond_intact, state_out.dilatation,
-            ],
-            outputs=[state_out.force, self.grain_sums, 0],
-            device=dev, record_cmd=True,
-        )
+        dil = self._launch_dilatation(state_out, active=self.grain_active, allow_breaking=1, break_factor=self._ones_g,
+                                      scatter=o.strength_scatter, seed=o.seed, record=True)
+        frc = self._launch_force(state_in, state_out, active=self.grain_active, mass_scale=mass_scale, dt=dt,
+                                 forces=forces, ramp=1.0, sums=self.grain_sums, row0=0, record=True)
         upd = wp.launch(
             K.adr_update_kernel, dim=m.point_count,
             inputs=[
