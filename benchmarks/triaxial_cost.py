@@ -25,6 +25,8 @@ def main():
     ap.add_argument("--counts", type=int, nargs="+", default=[100, 300, 1000])
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--strain", type=float, default=0.02)
+    ap.add_argument("--max-consolidation-steps", type=int, default=40000,
+                    help="cap on consolidation steps (shear starts from the state reached)")
     args = ap.parse_args()
     from coupling.records import read_series
     from coupling.run import run_scene
@@ -34,7 +36,7 @@ def main():
         scene = scene_from_dict({
             "name": f"cost_{n}", "seed": 1,
             "specimen": {"count": n, "initial_packing_fraction": 0.33, "min_consolidation_steps": 300,
-                         "max_consolidation_steps": 40000},
+                         "max_consolidation_steps": args.max_consolidation_steps},
             "nscd": {"iterations": 300, "device": args.device},
             "triaxial": {"sigma3": 1.5e6, "b": 0.5, "target_strain": args.strain},
             "output": {"interval_steps": 50, "snapshot_steps": 100000},
@@ -54,7 +56,8 @@ def main():
         strain = out["final_axial_strain"]
         print(json.dumps({
             "N": n, "device": args.device, "consolidation_s": round(t_cons, 1),
-            "consolidation_steps": sp.steps, "void_ratio": round(sp.void_ratio, 4),
+            "consolidation_steps": sp.steps, "consolidated": bool(getattr(sp, "converged", True)),
+            "void_ratio": round(sp.void_ratio, 4),
             "shear_s": round(t_shear, 1), "steps": out["steps"],
             "s_per_1pct_strain": round(t_shear / (100 * strain), 2),
             "steps_per_1pct_strain": round(out["steps"] / (100 * strain), 1),
