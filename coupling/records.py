@@ -9,7 +9,12 @@ Layout (docs/records.md):
   ``bodies/{id, parent, generation, radius, position, orientation, velocity,
   angular_velocity, mass, volume, inertia}``, convex pieces ``shapes/{piece_body,
   vertex_start, vertex_count, vertices, face_start, face_count, faces}`` (body frame,
-  face indices local to their piece), ``walls/{position, velocity}``, ``contacts/{body_a,
+  face indices local to their piece), their cached NSCD hull data ``shapes/{hull_piece,
+  hull_vertex_start, hull_vertex_count, hull_vertices, hull_face_start, hull_face_count,
+  hull_face_planes, hull_face_vertex_start, hull_face_vertex_count, hull_loop_start,
+  hull_loop_count, hull_face_vertices, hull_edge_start, hull_edge_count, hull_edges,
+  hull_volume, hull_centroid, hull_bounding_radius, hull_source_hull_volume}`` (when cached;
+  a restart reuses it instead of recomputing), ``walls/{position, velocity}``, ``contacts/{body_a,
   body_b, point, normal, force}`` (body ids, with "contact_output"), ``solver/*`` (warm
   start), attrs ``step``, ``time``, ``series_rows`` and the protocol state (``protocol_json``).
 - ``/events/<table>/<column>``: growable tables filled by the coupling (breakage events).

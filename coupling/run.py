@@ -168,7 +168,8 @@ class BodyTable:
         return self.radius > 0
 
     def to_dict(self) -> dict:
-        """Arrays for a snapshot (pieces flattened: shapes/*)."""
+        """Arrays for a snapshot (pieces flattened: shapes/*; the cached hull data of the pieces
+        as shapes/hull_*, :func:`hull_cache_to_arrays`)."""
         pb, vs, vc, fs, fc, verts, faces = [], [], [], [], [], [], []
         nv = nf = 0
         for row, pcs in enumerate(self.pieces):
@@ -193,6 +194,7 @@ class BodyTable:
             "vertices": np.concatenate(verts) if verts else np.zeros((0, 3)),
             "faces": np.concatenate(faces) if faces else np.zeros((0, 3), dtype=np.int64),
         }
+        shapes.update(hull_cache_to_arrays(self))
         return {"id": self.ids, "parent": self.parent, "generation": self.generation, "radius": self.radius,
                 "volume": self.volume, "mass": self.mass, "inertia": self.inertia, "shapes": shapes,
                 "next_id": np.int64(self.next_id)}
@@ -211,7 +213,61 @@ class BodyTable:
             pieces[row].append((np.array(v), np.array(f)))
         return cls(ids=d["id"], parent=d["parent"], generation=d["generation"], radius=d["radius"],
                    volume=d["volume"], mass=d["mass"], inertia=d["inertia"], pieces=pieces,
-                   next_id=int(np.asarray(d["next_id"])))
+                   next_id=int(np.asarray(d["next_id"])), hulls=hull_cache_from_arrays(sh, pieces))
+
+
+#: prefix of the hull cache datasets in a snapshot's ``shapes/`` group (docs/records.md)
+HULL_PREFIX = "hull_"
+
+
+def hull_cache_to_arrays(table: BodyTable) -> dict:
+    """The body table's cached hull data as ``shapes/`` arrays: ``hull_piece`` (h,) int64, the
+    piece (index in ``shapes/piece_body`` order) each hull belongs to, and the hulls flattened by
+    ``nscd.convex.hulls_to_arrays`` (prefix ``hull_``). Only hulls still valid for their piece
+    (built from the piece's own vertex array) are written; nothing when no hull is cached."""
+    from nscd.convex import hulls_to_arrays
+
+    piece_index, hulls = [], []
+    k = 0
+    for row, pcs in enumerate(table.pieces):
+        if not pcs:
+            continue
+        cached = table.hulls[row]
+        for j, (v, _f) in enumerate(pcs):
+            if cached is not None and j < len(cached) and cached[j] is not None and cached[j][0] is v:
+                piece_index.append(k + j)
+                hulls.append(cached[j][1])
+        k += len(pcs)
+    if not hulls:
+        return {}
+    return {HULL_PREFIX + "piece": np.asarray(piece_index, dtype=np.int64), **hulls_to_arrays(hulls, HULL_PREFIX)}
+
+
+def hull_cache_from_arrays(shapes, pieces: list) -> list:
+    """Hull cache rows of :class:`BodyTable` (``[(piece vertex array, hull)]`` per row; None
+    for a sphere or a row with a piece lacking its hull) from the ``shapes/`` arrays of :func:`hull_cache_to_arrays`;
+    ``pieces``: the rows' pieces as rebuilt from the same ``shapes/``. Each hull is paired with
+    its piece's own vertex array, so :meth:`BodyTable.piece_hulls` reuses it as it is. Older
+    snapshots without ``hull_piece``: all None (computed on demand)."""
+    hulls = [None] * len(pieces)
+    if HULL_PREFIX + "piece" not in shapes:
+        return hulls
+    from nscd.convex import hulls_from_arrays
+
+    flat = [(row, v) for row, pcs in enumerate(pieces) if pcs for v, _f in pcs]
+    by_piece = dict(zip((int(k) for k in np.asarray(shapes[HULL_PREFIX + "piece"]).reshape(-1)),
+                        hulls_from_arrays(shapes, HULL_PREFIX)))
+    if any(not 0 <= k < len(flat) for k in by_piece):
+        raise ValueError(f"shapes/{HULL_PREFIX}piece names pieces outside the {len(flat)} pieces of the snapshot")
+    start = 0
+    for row, pcs in enumerate(pieces):
+        if not pcs:
+            continue
+        idx = range(start, start + len(pcs))
+        start += len(pcs)
+        if all(k in by_piece for k in idx):  # a row is cached whole or not at all
+            hulls[row] = [(flat[k][1], by_piece[k]) for k in idx]
+    return hulls
 
 
 class ContactsView(dict):

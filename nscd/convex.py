@@ -8,6 +8,8 @@ Host side (numpy/scipy, float64):
   outside, and the edge table (two vertices, the faces left and right of the edge).
 - :func:`pack_convex_hulls` concatenates many hulls into the flat arrays named in
   ``docs/design.md`` (``convex_vertices``, ``convex_face_planes``, ...).
+- :func:`hulls_to_arrays` / :func:`hulls_from_arrays` flatten hulls into a dict of arrays and
+  back, bit for bit (run snapshots carry the body table's hull cache this way).
 
 Device side (Warp, kernels in :mod:`nscd.convex_kernels`):
 
@@ -39,6 +41,8 @@ __all__ = [
     "ConvexHullData",
     "build_convex_hull",
     "pack_convex_hulls",
+    "hulls_to_arrays",
+    "hulls_from_arrays",
     "edges_from_faces",
     "launch_convex_narrow_phase",
     "convex_pair_distance",
@@ -339,6 +343,66 @@ def pack_convex_hulls(hulls: Sequence[ConvexHullData | None]) -> dict[str, np.nd
     out["convex_face_vertex_count"] = cat([h.face_vertex_count for h in present], (0,), np.int32)
     out["convex_face_vertices"] = cat([h.face_vertices for h in present], (0,), np.int32)
     out["convex_edges"] = cat([h.edges for h in present], (0, 4), np.int32)
+    return out
+
+
+#: Flat layout of :func:`hulls_to_arrays`: per group of :class:`ConvexHullData` array fields
+#: sharing their first axis, the group name (``<group>_start``/``<group>_count`` per hull) and
+#: the fields with their dtype and trailing shape (used for an empty list); then the per-hull
+#: fields (one row per hull). Every dataclass field appears exactly once.
+HULL_ARRAY_GROUPS = (
+    ("vertex", (("vertices", np.float64, (3,)),)),
+    ("face", (("face_planes", np.float64, (4,)), ("face_vertex_start", np.int32, ()),
+              ("face_vertex_count", np.int32, ()))),
+    ("loop", (("face_vertices", np.int32, ()),)),
+    ("edge", (("edges", np.int32, (4,)),)),
+)
+HULL_PER_HULL_FIELDS = (("volume", np.float64, ()), ("centroid", np.float64, (3,)),
+                        ("bounding_radius", np.float64, ()), ("source_hull_volume", np.float64, ()))
+
+
+def hulls_to_arrays(hulls: Sequence[ConvexHullData], prefix: str = "") -> dict[str, np.ndarray]:
+    """Flatten hulls into a dict of arrays (``prefix`` + name), exactly invertible by
+    :func:`hulls_from_arrays` (same values and dtypes, bit for bit).
+
+    For every group of :data:`HULL_ARRAY_GROUPS`: ``<group>_start``, ``<group>_count`` (h,)
+    int64, the range of hull ``i`` in the concatenated fields (``vertices`` (V,3),
+    ``face_planes`` (F,4), ``face_vertex_start``/``face_vertex_count`` (F,) (local to the
+    hull, as in the dataclass), ``face_vertices`` (L,), ``edges`` (E,4)); per hull
+    ``volume``, ``bounding_radius``, ``source_hull_volume`` (h,) and ``centroid`` (h,3).
+    """
+    hulls = list(hulls)
+    out = {}
+    for group, fields in HULL_ARRAY_GROUPS:
+        count = np.array([getattr(h, fields[0][0]).shape[0] for h in hulls], dtype=np.int64)
+        out[prefix + f"{group}_start"] = np.cumsum(count) - count
+        out[prefix + f"{group}_count"] = count
+        for name, dtype, tail in fields:
+            parts = [np.asarray(getattr(h, name)) for h in hulls]
+            out[prefix + name] = np.concatenate(parts) if parts else np.zeros((0, *tail), dtype=dtype)
+    for name, dtype, tail in HULL_PER_HULL_FIELDS:
+        rows = [np.asarray(getattr(h, name)) for h in hulls]
+        out[prefix + name] = np.stack(rows) if rows else np.zeros((0, *tail), dtype=dtype)
+    return out
+
+
+def hulls_from_arrays(d, prefix: str = "") -> list[ConvexHullData]:
+    """The hulls flattened by :func:`hulls_to_arrays` (``d``: a dict or HDF5 group of its arrays)."""
+    per_hull = {name: np.asarray(d[prefix + name]) for name, _dt, _t in HULL_PER_HULL_FIELDS}
+    n = per_hull["volume"].shape[0]
+    cols = {}
+    for group, fields in HULL_ARRAY_GROUPS:
+        start = np.asarray(d[prefix + f"{group}_start"], dtype=np.int64).reshape(n)
+        count = np.asarray(d[prefix + f"{group}_count"], dtype=np.int64).reshape(n)
+        for name, _dt, _t in fields:
+            arr = np.asarray(d[prefix + name])
+            cols[name] = [arr[s: s + c].copy() for s, c in zip(start, count)]
+    out = []
+    for i in range(n):
+        kw = {name: col[i] for name, col in cols.items()}
+        for name, _dt, tail in HULL_PER_HULL_FIELDS:
+            kw[name] = per_hull[name][i].copy() if tail else float(per_hull[name][i])
+        out.append(ConvexHullData(**kw))
     return out
 
 
