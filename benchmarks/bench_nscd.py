@@ -86,7 +86,7 @@ def violation(state, contacts, solver):
     return float(viol.max()) if n else 0.0, float(viol.mean()) if n else 0.0
 
 
-def run(n, device, *, convex=False, sweeps=50, steps=5, seed=1, method="auto"):
+def run(n, device, *, convex=False, sweeps=50, steps=5, seed=1, method="auto", graph=True):
     from nscd.collision import CollisionPipeline
     from nscd.solver import SolverPGS
 
@@ -95,7 +95,8 @@ def run(n, device, *, convex=False, sweeps=50, steps=5, seed=1, method="auto"):
     pipeline = CollisionPipeline(model)
     contacts = pipeline.contacts()
     solver = SolverPGS(model, contact_capacity=pipeline.contact_capacity, iterations_max=sweeps, tolerance=0.0,
-                       record_residuals=True, warm_start_factor=0.0, method=method)
+                       record_residuals=True, warm_start_factor=0.0, method=method,
+                       graph_sweeps=graph)
     state = model.state()
     dt = 1.0e-5
     pipeline.collide(state, contacts)
@@ -117,7 +118,7 @@ def run(n, device, *, convex=False, sweeps=50, steps=5, seed=1, method="auto"):
     viol_max, viol_mean = violation(state, contacts, solver)
     active = int((np.linalg.norm(contacts.numpy()["force"], axis=1) > 0).sum())
     out = {
-        "device": str(device), "method": solver.method, "bodies": n, "shape": "convex" if convex else "sphere", "contacts": nc,
+        "device": str(device), "method": solver.method, "graph_sweeps": bool(graph and wp.get_device(device).is_cuda), "bodies": n, "shape": "convex" if convex else "sphere", "contacts": nc,
         "active_contacts": active, "build_s": t_build, "collide_s_per_step": t_collide,
         "solve_s_per_step": t_step, "sweeps": int(solver.iterations()),
         "contact_iterations_per_s": nc * solver.iterations() / t_step,
@@ -136,13 +137,18 @@ def main(argv=None):
     p.add_argument("--sweeps", type=int, default=100)
     p.add_argument("--steps", type=int, default=3)
     p.add_argument("--method", default="auto", choices=["auto", "gauss_seidel", "colored", "jacobi"])
+    p.add_argument("--graph", default="on", choices=["on", "off", "both"],
+                   help="CUDA graphs of the sweeps between convergence checks (SolverOptions.graph_sweeps); "
+                        "both: every case twice, off then on, in this run")
     args = p.parse_args(argv)
     wp.config.quiet = True
     wp.init()
-    for n in args.bodies:
-        print(json.dumps(run(n, args.device, sweeps=args.sweeps, steps=args.steps, method=args.method)), flush=True)
-    for n in args.convex:
-        print(json.dumps(run(n, args.device, convex=True, sweeps=args.sweeps, steps=args.steps, method=args.method)), flush=True)
+    graphs = {"on": [True], "off": [False], "both": [False, True]}[args.graph]
+    cases = [(n, False) for n in args.bodies] + [(n, True) for n in args.convex]
+    for n, convex in cases:
+        for graph in graphs:
+            print(json.dumps(run(n, args.device, convex=convex, sweeps=args.sweeps, steps=args.steps,
+                                 method=args.method, graph=graph)), flush=True)
 
 
 if __name__ == "__main__":

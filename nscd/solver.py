@@ -49,6 +49,9 @@ class SolverOptions:
     "jacobi" (mass-splitting Jacobi); record_residuals: keep the residual of every sweep;
     residual_check_every: colored/jacobi only, read the on-device convergence flag on the host every
     this many sweeps to stop launching (0: never, always ``iterations_max`` launches);
+    graph_sweeps: colored/jacobi on CUDA only, capture the ``residual_check_every`` sweeps
+    between two host checks once into a CUDA graph and replay it (one graph launch instead of
+    9 · residual_check_every kernel launches; same kernels, same results; ignored on the CPU);
     local_sweeps: gauss_seidel only, extra sweeps after each sweep over the contacts of
     "light" bodies — bodies touching a finite-mass body more than light_mass_ratio (≥ 1)
     times heavier — whose PGS modes converge at ≈ 1 − m_light/m_heavy per sweep (fragments
@@ -66,6 +69,7 @@ class SolverOptions:
     method: str = "auto"
     record_residuals: bool = False
     residual_check_every: int = 10
+    graph_sweeps: bool = True
     local_sweeps: int = 10
     local_sweeps_max: int = 100
     light_mass_ratio: float = 10.0
@@ -155,6 +159,7 @@ class SolverPGS:
             ))
         self.last_dt = None
         self._plans = {}
+        self._graphs = {}
         if options.gap_tolerance is None:
             radii = model.shape_radius_np[model.shape_type_np != 2]
             self.gap_tolerance = 1.0e-5 * float(radii.min()) if radii.size else 0.0
@@ -178,6 +183,7 @@ class SolverPGS:
         if entry is None:
             if len(self._plans) > 8:
                 self._plans.clear()
+                self._graphs.clear()  # graphs hold the plans' arrays: ids may be reused after this
             # the entry keeps the objects alive, so their ids cannot be reused while cached
             entry = self._plans[key] = (state_in, state_out, contacts,
                                         self._build_plan(state_in, state_out, contacts, dt))
@@ -188,13 +194,39 @@ class SolverPGS:
             solve[0]()
         else:  # colored, jacobi: sweeps launched from the host, converged flag read every k sweeps
             every = int(self.options.residual_check_every)
-            for it in range(self.options.iterations_max):
+            n = int(self.options.iterations_max)
+            it = 0
+            graph = self._sweep_graph(key, solve, every) if every and every <= n else None
+            if graph is not None:
+                # sweeps after convergence are no-ops on the device (solve_done), as without the graph
+                while it + every <= n:
+                    wp.capture_launch(graph)
+                    it += every
+                    if int(self.solve_done.numpy()[0]):
+                        it = n + 1
+                        break
+            while it < n:
                 for op in solve:
                     op()
-                if every and (it + 1) % every == 0 and int(self.solve_done.numpy()[0]):
+                it += 1
+                if every and it % every == 0 and int(self.solve_done.numpy()[0]):
                     break
         for op in post:
             op()
+
+    def _sweep_graph(self, key, solve, every: int):
+        """CUDA graph of ``every`` sweeps of the plan ``key`` (captured on first use), or None on
+        the CPU / with ``graph_sweeps`` off."""
+        if not (self.options.graph_sweeps and self.model.device.is_cuda):
+            return None
+        graph = self._graphs.get(key)
+        if graph is None:
+            with wp.ScopedCapture(device=self.model.device, force_module_load=False) as capture:
+                for _ in range(every):
+                    for op in solve:
+                        op()
+            graph = self._graphs[key] = capture.graph
+        return graph
 
     def _build_plan(self, state_in, state_out, contacts, dt):
         """Recorded launches (``wp.launch(record_cmd=True)``) of one step: replaying them costs

@@ -238,3 +238,28 @@ def test_force_controlled_wall_transmits_its_load(device):
     q = state.body_q.numpy()
     assert q[servo, 0] == 0.0 and q[servo, 2] == pytest.approx(6 * r, abs=1e-3 * r)
     assert np.abs(state.body_v.numpy()[servo]).max() < 1e-6
+
+
+@pytest.mark.parametrize("method", ["colored", "jacobi"])
+def test_graph_sweeps_give_the_same_step(device, rng, method):
+    """The sweeps between two host convergence checks replayed as one CUDA graph
+    (``graph_sweeps``, cuda only) give bit-identical poses, velocities and impulses and the
+    same sweep count as launching them one by one; on the CPU both take the host loop
+    (iterations_max = 25 with checks every 10: two graph blocks and a 5-sweep remainder)."""
+    r = 0.001
+    b = ModelBuilder(friction=[[0.3, 0.0], [0.0, 0.0]])
+    grid = (np.arange(4) - 1.5) * 2.0 * r
+    pts = np.array([[x, y, r + 1.99 * r * k] for k in range(4) for x in grid for y in grid])
+    pts[:, :2] += rng.uniform(-0.1 * r, 0.1 * r, size=(len(pts), 2))
+    b.add_spheres(positions=pts, radii=r, density=2650.0)
+    b.add_wall(point=(0, 0, 0), normal=(0, 0, 1))
+    model = b.finalize(device)
+    out = []
+    for graph in (False, True):
+        state, contacts, solver, hist = _run(model, 20, 1e-4, every=5, iterations_max=25, tolerance=1e-9,
+                                             residual_check_every=10, method=method, graph_sweeps=graph)
+        out.append((hist, contacts.numpy()["impulse"], solver.iterations()))
+    for (qa, va, wa), (qb, vb, wb) in zip(out[0][0], out[1][0]):
+        assert np.array_equal(qa, qb) and np.array_equal(va, vb) and np.array_equal(wa, wb)
+    assert np.array_equal(out[0][1], out[1][1])
+    assert out[0][2] == out[1][2]
