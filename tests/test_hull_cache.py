@@ -133,7 +133,7 @@ def test_new_body_hulls_and_changed_pieces():
 
 
 def test_restored_snapshot_continues_bitwise(device):
-    """A snapshot restored into a fresh Simulation (hulls recomputed) steps like the original
+    """A snapshot restored into a fresh Simulation (hull data restored from the snapshot) steps like the original
     (cached hulls): the cache changes nothing in the model."""
     sim, _rng = _assembly(device)
     for _ in range(3):
