@@ -114,6 +114,23 @@ def partial_volume_factor(length, horizon, spacing):
     return np.where(length > horizon - 0.5 * spacing, (horizon + 0.5 * spacing - length) / spacing, 1.0)
 
 
+def _lattice_slot_weights(offsets, slot_len, lattice, spacing, horizon, partial_volume, aniso) -> np.ndarray:
+    """(G, S) table of ω β V_j for the slots of lattice grains (ξ = h · offset_k, V_j = h³;
+    0 for slots beyond the grain's horizon and for every slot of a non-lattice grain): the
+    solver kernels read it instead of evaluating the influence function per bond."""
+    G, S = len(lattice), len(slot_len)
+    table = np.zeros((G, S), dtype=np.float64)
+    ok = slot_len > 0
+    for g in np.flatnonzero(lattice):
+        h = float(spacing[g])
+        length = slot_len * h
+        sel = ok & (length <= horizon[g] * (1.0 + 1e-6))
+        xi = offsets[sel].astype(np.float64) * h
+        w = influence_function(xi, length[sel], float(horizon[g]), h, bool(partial_volume[g]), float(aniso[g]))
+        table[g, sel] = w * h**3
+    return table
+
+
 @dataclass
 class _Grain:
     points: np.ndarray
@@ -144,6 +161,8 @@ class Model:
         self.bond_point_stride = 0
         self.bond_neighbor = None  # int32 (S * n)
         self.slot_offset = None  # vec3 (S): lattice offset of slot k in units of h (lattice grains)
+        self.slot_length = None  # float32 (S): |slot_offset[k]| (units of h)
+        self.grain_slot_weight = None  # float32 (G·S): ω β V_j of slot k on lattice grain g (m³; 0 elsewhere)
         # per grain (device)
         self.grain_point_start = None  # int32 (G+1)
         self.grain_lattice = None  # int32 1 = points on the cubic lattice (slot k = slot_offset[k])
@@ -266,15 +285,17 @@ class ModelBuilder:
         on CUDA devices only)."""
         if not self._grains:
             raise ConfigError("ModelBuilder.finalize: no grains added")
+        # one stencil for the whole model: slot k of every lattice grain is offset stencil[k]
+        # (a grain with a smaller δ/h leaves the slots beyond its horizon empty)
+        stencil = _stencil(max(gr.horizon / gr.spacing for gr in self._grains))
         topo_cache = {}  # grains with the same relative point positions share one neighbour search
         topos = []
         for g, gr in enumerate(self._grains):
             rel = np.ascontiguousarray(gr.points - gr.points.min(axis=0))
             key = (len(rel), gr.horizon, gr.spacing, hashlib.blake2b(rel.tobytes(), digest_size=16).digest())
             if key not in topo_cache:
-                topo_cache[key] = _grain_topology(g, gr)
+                topo_cache[key] = _grain_topology(g, gr, stencil)
             topos.append(topo_cache[key])
-        stencil = _stencil(max(gr.horizon / gr.spacing for gr in self._grains))
         slot_count = max(len(stencil), max(t.slots.shape[0] for t in topos))
         G = len(self._grains)
         counts = np.array([len(gr.points) for gr in self._grains], dtype=np.int64)
@@ -337,6 +358,9 @@ class ModelBuilder:
         offsets = np.zeros((slot_count, 3), dtype=np.float32)
         offsets[: len(stencil)] = stencil
         m.slot_offset = wp.array(offsets, dtype=wp.vec3, device=d)
+        slot_len = np.linalg.norm(offsets.astype(np.float64), axis=1)
+        m.slot_length = f32(slot_len)
+        m.grain_slot_weight = f32(_lattice_slot_weights(offsets, slot_len, lattice, h, dlt, pv, aniso).reshape(-1))
         m.grain_lattice = wp.array(lattice, dtype=wp.int32, device=d)
         m.grain_point_start = wp.array(starts.astype(np.int32), dtype=wp.int32, device=d)
         m.grain_bulk_modulus = f32(kmod)
@@ -395,8 +419,10 @@ def _stencil(horizon_ratio: float) -> np.ndarray:
     return o[(r2 > 0) & (r2 <= r * r)].astype(np.float64)
 
 
-def _grain_topology(g: int, gr: _Grain) -> _Topology:
-    """Neighbour slots of one grain (bonds to all points within the horizon)."""
+def _grain_topology(g: int, gr: _Grain, stencil: np.ndarray) -> _Topology:
+    """Neighbour slots of one grain (bonds to all points within the horizon). On a lattice grain
+    slot k is the model's ``stencil[k]`` (offsets in units of h; those beyond this grain's δ/h
+    stay empty)."""
     pts = gr.points
     n = len(pts)
     q = (pts - pts.min(axis=0)) / gr.spacing
@@ -405,7 +431,7 @@ def _grain_topology(g: int, gr: _Grain) -> _Topology:
     if np.max(np.abs(q - iq)) < 1e-6 and np.prod(dims) <= 64 * n + 4096:
         iq = iq.astype(np.int64)
         dims = dims.astype(np.int64)
-        st = _stencil(gr.horizon / gr.spacing).astype(np.int64)
+        st = stencil.astype(np.int64)
         pad = int(np.abs(st).max(initial=0))
         pdims = dims + 2 * pad
         grid = np.full(int(np.prod(pdims)), -1, dtype=np.int64)  # padded: no bounds checks
@@ -415,6 +441,8 @@ def _grain_topology(g: int, gr: _Grain) -> _Topology:
             raise ConfigError(f"grain {g}: coincident material points (two points on one lattice site)")
         grid[lin] = np.arange(n)
         slots = grid[lin[None, :] + (st @ stride)[:, None]]  # (S, n) gather, −1 off the grain
+        r = gr.horizon / gr.spacing * (1.0 + 1e-9)
+        slots[(st**2).sum(axis=1) > r * r] = -1  # beyond this grain's horizon
         topo = _Topology(True, slots)
     else:
         tree = cKDTree(pts)

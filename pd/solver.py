@@ -120,8 +120,8 @@ class SolverADR:
             dim=m.point_count,
             inputs=[
                 m.bond_slot_stride, m.bond_point_stride, m.bond_slot_count, m.point_grain, m.point_x, m.point_volume,
-                m.point_inv_weighted_volume, m.bond_neighbor, m.slot_offset, m.grain_lattice, m.grain_horizon,
-                m.grain_spacing, m.grain_partial_volume, m.grain_influence_aniso, m.grain_critical_stretch, active,
+                m.point_inv_weighted_volume, m.bond_neighbor, m.slot_offset, m.slot_length, m.grain_slot_weight,
+                m.grain_lattice, m.grain_horizon, m.grain_spacing, m.grain_partial_volume, m.grain_influence_aniso, m.grain_critical_stretch, active,
                 int(allow_breaking), break_factor, self.point_breakable, float(scatter), int(seed), state.u,
             ],
             outputs=[state.bond_intact, state.dilatation, state.damage, self.grain_broken_bonds],
@@ -142,8 +142,8 @@ class SolverADR:
             dim=m.point_count,
             inputs=[
                 m.bond_slot_stride, m.bond_point_stride, m.bond_slot_count, m.point_grain, m.point_x, m.point_volume,
-                m.point_inv_weighted_volume, m.point_stiffness, m.bond_neighbor, m.slot_offset, m.grain_lattice,
-                m.grain_horizon, m.grain_spacing, m.grain_partial_volume, m.grain_influence_aniso,
+                m.point_inv_weighted_volume, m.point_stiffness, m.bond_neighbor, m.slot_offset, m.slot_length,
+                m.grain_slot_weight, m.grain_lattice, m.grain_horizon, m.grain_spacing, m.grain_partial_volume, m.grain_influence_aniso,
                 m.grain_bulk_modulus, m.grain_shear_modulus, active, float(mass_scale), float(dt),
                 self.options.broken_contact, e_f, e_s0, e_ds, float(ramp),
                 state_in.u, state_in.v, state_in.force_old, state_out.bond_intact, state_out.dilatation,

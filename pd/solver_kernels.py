@@ -68,6 +68,20 @@ def bond_vector(lattice: int, k: int, slot_offset: wp.array(dtype=wp.vec3), spac
     return point_x[j] - x_i
 
 
+@wp.func
+def bond_geometry(lattice: int, k: int, g: int, slot_count: int, slot_offset: wp.array(dtype=wp.vec3),
+                  slot_length: wp.array(dtype=wp.float32), grain_slot_weight: wp.array(dtype=wp.float32),
+                  spacing: float, horizon: float, partial_volume: int, aniso: float, volume_j: float,
+                  point_x: wp.array(dtype=wp.vec3), x_i: wp.vec3, j: int):
+    """ξ, |ξ| and ω β V_j of a bond: on a lattice grain from the model's slot tables (ξ = h ·
+    offset_k, no gather, no influence-function evaluation), else from the positions."""
+    if lattice != 0:
+        return slot_offset[k] * spacing, slot_length[k] * spacing, grain_slot_weight[g * slot_count + k]
+    xi = point_x[j] - x_i
+    length = wp.length(xi)
+    return xi, length, influence_weight(xi, length, horizon, spacing, partial_volume, aniso) * volume_j
+
+
 @wp.kernel
 def dilatation_kernel(
     # Model:
@@ -80,6 +94,8 @@ def dilatation_kernel(
     point_inv_weighted_volume: wp.array(dtype=wp.float32),
     bond_neighbor: wp.array(dtype=wp.int32),
     slot_offset: wp.array(dtype=wp.vec3),
+    slot_length: wp.array(dtype=wp.float32),
+    grain_slot_weight: wp.array(dtype=wp.float32),
     grain_lattice: wp.array(dtype=wp.int32),
     grain_horizon: wp.array(dtype=wp.float32),
     grain_spacing: wp.array(dtype=wp.float32),
@@ -127,9 +143,8 @@ def dilatation_kernel(
         j = bond_neighbor[b]
         if j < 0:
             continue
-        xi = bond_vector(lat, k, slot_offset, h, point_x, xi_, j)
-        length = wp.length(xi)
-        w = influence_weight(xi, length, delta, h, pv, aniso) * vj
+        xi, length, w = bond_geometry(lat, k, g, slot_count, slot_offset, slot_length, grain_slot_weight, h, delta,
+                                      pv, aniso, vj, point_x, xi_, j)
         w_all += w
         if bond_intact[b] != wp.uint8(0):
             eta = u[j] - ui
@@ -209,6 +224,8 @@ def force_kernel(
     point_stiffness: wp.array(dtype=wp.float32),
     bond_neighbor: wp.array(dtype=wp.int32),
     slot_offset: wp.array(dtype=wp.vec3),
+    slot_length: wp.array(dtype=wp.float32),
+    grain_slot_weight: wp.array(dtype=wp.float32),
     grain_lattice: wp.array(dtype=wp.int32),
     grain_horizon: wp.array(dtype=wp.float32),
     grain_spacing: wp.array(dtype=wp.float32),
@@ -271,14 +288,13 @@ def force_kernel(
             continue
         intact = bond_intact[b] != wp.uint8(0)
         if intact or c_contact > 0.0:
-            xi = bond_vector(lat, k, slot_offset, h, point_x, xi_, j)
+            xi, length, w = bond_geometry(lat, k, g, slot_count, slot_offset, slot_length, grain_slot_weight, h,
+                                          delta, pv, aniso, vj, point_x, xi_, j)
             eta = u[j] - ui
             y = xi + eta
-            length = wp.length(xi)
             ly = wp.length(y)
             e = wp.dot(xi * 2.0 + eta, eta) / (ly + length)
             if intact:
-                w = influence_weight(xi, length, delta, h, pv, aniso) * vj
                 inv_mj = point_inv_weighted_volume[j]
                 t = w * ((ai + ck * dilatation[j] * inv_mj) * length + (bi + cb * inv_mj) * e)
                 f += y * (t / wp.max(ly, 1.0e-30))

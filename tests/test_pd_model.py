@@ -60,6 +60,41 @@ def test_slot_layout_and_family_sums_match_host(device, jitter):
         np.testing.assert_allclose((x[ell[k, i]] - x[i]) / h, off[k], atol=1e-9)
 
 
+def test_lattice_slot_weights_are_the_influence_function(device):
+    """The solver's per-slot table ``grain_slot_weight`` (ω β V_j of slot k on lattice grain g)
+    equals the host influence function of every bond to float32 rounding (1e-6 relative),
+    for two lattice grains of different spacing and horizon ratio in one model (slot k = the
+    model's lattice offset k on both: a grain with the smaller δ/h once took its own stencil's
+    order, so its ξ were wrong); the row of a jittered
+    (non-lattice) grain is all zero (its kernels evaluate ω per bond)."""
+    d = 1.0e-3
+    mat = Material()
+    b = ModelBuilder()
+    grains = [(0.15 * d, 3.015), (0.2 * d, 2.015)]
+    for h, r in grains:
+        b.add_grain(lattice_points(sphere_mesh(d), h), spacing=h, horizon=r * h, material=mat)
+    xj = lattice_points(sphere_mesh(d), 0.2 * d)
+    xj = xj + np.random.default_rng(4).uniform(-0.02, 0.02, size=xj.shape) * 0.2 * d
+    b.add_grain(xj, spacing=0.2 * d, horizon=3.015 * 0.2 * d, material=mat)
+    model = b.finalize(device)
+    S = model.bond_slot_count
+    table = model.grain_slot_weight.numpy().reshape(model.grain_count, S)
+    src, dst, slot = model.bond_list()
+    k = (slot - src * model.bond_point_stride) // model.bond_slot_stride
+    x = model.host_point_x
+    for g, (h, r) in enumerate(grains):
+        sel = model.host_point_grain[src] == g
+        xi = x[dst[sel]] - x[src[sel]]
+        length = np.linalg.norm(xi, axis=1)
+        aniso = lattice_isotropy_coefficient(r, True)
+        w = influence_function(xi, length, r * h, h, True, aniso) * h**3
+        np.testing.assert_allclose(table[g, k[sel]], w, rtol=1e-6)
+        np.testing.assert_allclose(model.slot_length.numpy()[k[sel]] * h, length, rtol=1e-6)
+        # slot k is the model's offset k on every lattice grain, whatever its own δ/h
+        np.testing.assert_allclose(model.host_slot_offset[k[sel]] * h, xi, atol=1e-9 * h)
+    assert not table[2].any()
+
+
 def test_bond_list_state_round_trip_and_batch_offsets(device):
     """Two grains in one model: each grain's bonds stay inside it, and intact flags set in
     bond-list order come back unchanged (empty slots stay 0)."""
