@@ -224,9 +224,8 @@ def hull_cache_to_arrays(table: BodyTable) -> dict:
     """The body table's cached hull data as ``shapes/`` arrays: ``hull_piece`` (h,) int64, the
     piece (index in ``shapes/piece_body`` order) each hull belongs to, and the hulls flattened by
     ``nscd.convex.hulls_to_arrays`` (prefix ``hull_``). Only hulls still valid for their piece
-    (built from the piece's own vertex array) are written; nothing when no hull is cached."""
-    from nscd.convex import hulls_to_arrays
-
+    (built from the piece's own vertex array) are written; nothing when no hull is cached
+    (a sphere-only run never imports nscd.convex)."""
     piece_index, hulls = [], []
     k = 0
     for row, pcs in enumerate(table.pieces):
@@ -240,6 +239,8 @@ def hull_cache_to_arrays(table: BodyTable) -> dict:
         k += len(pcs)
     if not hulls:
         return {}
+    from nscd.convex import hulls_to_arrays
+
     return {HULL_PREFIX + "piece": np.asarray(piece_index, dtype=np.int64), **hulls_to_arrays(hulls, HULL_PREFIX)}
 
 
