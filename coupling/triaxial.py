@@ -16,7 +16,9 @@ body of the NSCD model), so the law has no explicit gain that could go unstable:
 - x walls: σ_x* = σ3 (constant confinement);
 - y walls: σ_y* = σ3 + b (σ̄1 − σ3) (constant b, eq. 8), σ̄1 the platen stress of the last step
   (an exponential moving average over ``stress_smoothing_steps`` steps, default 1),
-  σ̄1 ← σ̄1 + (σ1 − σ̄1)/n_s, updated every step;
+  σ̄1 ← σ̄1 + (σ1 − σ̄1)/n_s, updated every step; σ1 here (and in the integral term) is
+  the platen stress capped at 1.5 × its 50-step average (:func:`servo_sigma1`: a jam spike
+  of the rigid skeleton is not fed back into the y walls);
 - integral action (``stress_integral_gain`` g, per step): the load per area applied to a wall
   is its target plus g Σ_k e_k, e_k = (exact target of step k) − (wall reaction stress of step
   k), with the σ2 target of step k formed from step k's own σ1. It removes the bias of the
@@ -37,6 +39,9 @@ from __future__ import annotations
 
 import math
 
+SPIKE_CAP = 0.5  # the y servo follows σ1 up to 1.5 × its slow average (ShearProtocol.sigma1_for_servo)
+SLOW_STEPS = 50  # steps of the slow σ1 average (0.5 ms at dt = 1e-5 s)
+
 import numpy as np
 
 from coupling import measure as M
@@ -44,6 +49,21 @@ from coupling import measure as M
 __all__ = ["ConsolidationProtocol", "ShearProtocol", "contact_stress_of", "contact_stress_device", "NWALLS"]
 
 NWALLS = 6
+
+
+def servo_sigma1(sigma1: float, sigma1_slow: float, sigma3: float, *, cap: float = SPIKE_CAP,
+                 slow_steps: int = SLOW_STEPS) -> tuple[float, float]:
+    """Platen stress (Pa) the y servo follows and the updated slow average: σ1 capped at
+    (1 + cap) · max(σ̂1, σ3), σ̂1 ← σ̂1 + (σ1,capped − σ̂1)/slow_steps.
+
+    A jam of the rigid skeleton under the kinematic platen can raise σ1 tenfold within ~10
+    steps; followed at once, the y walls (σ2* = σ1 at b = 1) push into the jam and feed it
+    (a positive loop of gain b: docs/triaxial.md, "NC b-sweep re-run"). The quasi-static rise
+    (σ1 doubling over hundreds of steps) and the step-to-step scatter (±10–20 %) stay below
+    the cap and pass unchanged."""
+    c = (1.0 + cap) * max(float(sigma1_slow), float(sigma3))
+    s1 = min(float(sigma1), c)
+    return s1, float(sigma1_slow) + (s1 - float(sigma1_slow)) / slow_steps
 
 
 def _pair_mean(v) -> np.ndarray:
@@ -186,6 +206,7 @@ class ShearProtocol:
             self.H0 = float(L[2])
             self.V0 = float(np.prod(L))
             self.sigma1_ema = float(self.sigma3)
+            self.sigma1_slow = float(self.sigma3)
             self.pause_left = int(t.relax_steps_before_shear)
             self.shear_steps = 0
             self.integral = [0.0, 0.0]
@@ -193,6 +214,7 @@ class ShearProtocol:
             self.H0 = float(state["H0"])
             self.V0 = float(state["V0"])
             self.sigma1_ema = float(state["sigma1_ema"])
+            self.sigma1_slow = float(state.get("sigma1_slow", state["sigma1_ema"]))
             self.pause_left = int(state["pause_left"])
             self.shear_steps = int(state["shear_steps"])
             self.integral = [float(v) for v in state["integral"]]
@@ -201,7 +223,8 @@ class ShearProtocol:
 
     def state(self) -> dict:
         """JSON-able protocol state for snapshots (taken at interval boundaries)."""
-        return {"H0": self.H0, "V0": self.V0, "sigma1_ema": self.sigma1_ema, "pause_left": self.pause_left,
+        return {"H0": self.H0, "V0": self.V0, "sigma1_ema": self.sigma1_ema, "sigma1_slow": self.sigma1_slow,
+                "pause_left": self.pause_left,
                 "shear_steps": self.shear_steps, "integral": list(self.integral)}
 
     def pause(self, steps: int) -> None:
@@ -213,6 +236,12 @@ class ShearProtocol:
 
     def finished(self) -> bool:
         return self.axial_strain() >= self.scene.triaxial.target_strain
+
+    def sigma1_for_servo(self, sigma1: float) -> float:
+        """The platen stress the y servo follows this step (:func:`servo_sigma1`; updates the
+        slow average)."""
+        s1, self.sigma1_slow = servo_sigma1(sigma1, self.sigma1_slow, self.sigma3)
+        return s1
 
     def sigma2_target(self) -> float:
         """σ2* = σ3 + b (σ̄1 − σ3) (eq. 8 solved for σ2)."""
@@ -252,8 +281,9 @@ class ShearProtocol:
         now = _pair_mean(sim.reaction) / sim.wall_areas()
         # integral action: the step's exact targets (σ3, and σ2 from this step's σ1) minus reactions
         self.integral[0] += self.sigma3 - now[0]
-        self.integral[1] += self.sigma3 + self.b * (now[2] - self.sigma3) - now[1]
-        self.sigma1_ema += self.alpha * (now[2] - self.sigma1_ema)
+        s1 = self.sigma1_for_servo(now[2])
+        self.integral[1] += self.sigma3 + self.b * (s1 - self.sigma3) - now[1]
+        self.sigma1_ema += self.alpha * (s1 - self.sigma1_ema)
         if sim.step_index % self.sample_every == 0:
             self._contact_sum += contact_stress_of(sim, stress_only=True)["sigma"]
             self._wall_sum += _pair_mean(sim.reaction) / sim.wall_areas()

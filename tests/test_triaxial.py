@@ -119,3 +119,27 @@ def test_summary_names_the_output(runs, tmp_path):
     summary, _ = runs[0.5]
     assert summary["output"].endswith("run.h5") and summary["particles"] == 120
     json.dumps(summary)
+
+
+def test_servo_sigma1_passes_the_quasi_static_rise_and_caps_a_jam_spike():
+    """coupling.triaxial.servo_sigma1: a platen stress rising from σ3 to 2.3 σ3 over 400 steps
+    with ±15 % step-to-step scatter passes unchanged (cap never reached); the jam spike seen
+    at b = 1 in a 300-grain box (3.1 → 33.7 MPa in 14 steps, docs/triaxial.md) is held
+    below 1.5 × its 50-step average, which itself creeps up 1 % a step: the y walls see at most
+    1.7 × the pre-spike 3.1 MPa instead of 33.7 MPa."""
+    from coupling.triaxial import SPIKE_CAP, servo_sigma1
+
+    s3 = 1.5e6
+    rng = np.random.default_rng(2)
+    slow = s3
+    for k in range(400):
+        s1 = s3 * (1.0 + 1.3 * k / 400) * (1.0 + rng.uniform(-0.15, 0.15))
+        out, slow = servo_sigma1(s1, slow, s3)
+        assert out == s1
+    slow = 3.1e6
+    followed = []
+    for s1 in np.linspace(3.1e6, 33.7e6, 14):
+        out, slow = servo_sigma1(s1, slow, s3)
+        followed.append(out)
+    assert followed[1] == (1 + SPIKE_CAP) * 3.1e6
+    assert max(followed) < 1.7 * 3.1e6
