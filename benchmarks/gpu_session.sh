@@ -1,0 +1,42 @@
+#!/bin/bash
+# Every GPU figure of docs/benchmarks.md in one device call, most important first, within a
+# wall-clock budget (the device tool gives at most 600 s a call and 30 min a session).
+#
+#   START=$(date +%s) LIMIT=570 BW=4800 bash benchmarks/gpu_session.sh
+#
+# START: epoch seconds when the call began (set it before installing Warp); LIMIT: seconds
+# the whole call may take; BW: the card's memory bandwidth in GB/s for the PD roofline
+# (H100 SXM 3350, H200 4800). Results go to $OUT (or ./gpu_out): one file per benchmark.
+# Order: PD bond rate (issue 9 target), NSCD graph on/off, PD grain analyses under contact
+# loads, NC wall time per 1 % strain against N, then the paper-size crushable case with the
+# time that is left (its JSON: time split, projected hours to 60 %, void ratio).
+set -u
+START=${START:-$(date +%s)}
+LIMIT=${LIMIT:-570}
+BW=${BW:-3350}
+OUT=${OUT:-gpu_out}
+mkdir -p "$OUT"
+F='^Warp\|^   \|^Module'
+left() { echo $((LIMIT - ($(date +%s) - START))); }
+step() {  # step NAME MAX_SECONDS COMMAND...: run when enough time is left, output to $OUT/NAME.txt
+  local name=$1 max=$2; shift 2
+  local t; t=$(left)
+  if [ "$t" -lt 20 ]; then echo "skip $name ($t s left)"; return; fi
+  [ "$t" -lt "$max" ] && max=$t
+  echo "== $name ($(date -u +%H:%M:%S), up to $max s)"
+  timeout "$max" "$@" 2>&1 | grep -v "$F" | tee "$OUT/$name.txt"
+}
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
+step bench_pd 120 python benchmarks/bench_pd.py --device cuda:0 --batch 512 64 1 --iterations 20 --table --bandwidth "$BW"
+step bench_nscd 60 python benchmarks/bench_nscd.py --device cuda:0 --bodies 5000 80000 --sweeps 100 --steps 2 --method colored --graph both
+step bench_coupling_pd 60 python benchmarks/bench_coupling.py pd --grains 64 --spacing 0.055 --device cuda:0
+step triaxial_cost 100 python benchmarks/triaxial_cost.py --device cuda:0 --counts 300 1000 --strain 0.01 --max-consolidation-steps 2500
+t=$(left)
+if [ "$t" -gt 120 ]; then
+  echo "== paper_case ($t s)"
+  python benchmarks/paper_case.py --device cuda:0 --prep-budget $((t / 3)) --budget "$t" --wall-limit $((t - 10)) \
+    --progress-every 30 --out /tmp/paper_case 2>&1 | grep -v "$F" | tail -40 | tee "$OUT/paper_case.txt"
+  cp /tmp/paper_case/*.json "$OUT/" 2>/dev/null
+else
+  echo "skip paper_case ($t s left)"
+fi
