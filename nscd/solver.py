@@ -51,7 +51,8 @@ class SolverOptions:
     this many sweeps to stop launching (0: never, always ``iterations_max`` launches);
     graph_sweeps: colored/jacobi on CUDA only, capture the ``residual_check_every`` sweeps
     between two host checks once into a CUDA graph and replay it (one graph launch instead of
-    9 · residual_check_every kernel launches; same kernels, same results; ignored on the CPU);
+    9 (colored) or 3 (jacobi) kernel launches per sweep, the same kernels; ignored on the CPU;
+    on an H200 it saved nothing at 5,000 bodies and 1.6 % at 80,000, docs/benchmarks.md);
     local_sweeps: gauss_seidel only, extra sweeps after each sweep over the contacts of
     "light" bodies — bodies touching a finite-mass body more than light_mass_ratio (≥ 1)
     times heavier — whose PGS modes converge at ≈ 1 − m_light/m_heavy per sweep (fragments
