@@ -39,16 +39,16 @@ from __future__ import annotations
 
 import math
 
-SPIKE_CAP = 0.5  # the y servo follows σ1 up to 1.5 × its slow average (ShearProtocol.sigma1_for_servo)
-SLOW_STEPS = 50  # steps of the slow σ1 average (0.5 ms at dt = 1e-5 s)
-
 import numpy as np
 
 from coupling import measure as M
 
-__all__ = ["ConsolidationProtocol", "ShearProtocol", "contact_stress_of", "contact_stress_device", "NWALLS"]
+__all__ = ["ConsolidationProtocol", "ShearProtocol", "contact_stress_of", "contact_stress_device", "servo_sigma1",
+           "NWALLS"]
 
 NWALLS = 6
+SPIKE_CAP = 0.5  # the y servo follows σ1 up to 1.5 × its slow average (servo_sigma1)
+SLOW_STEPS = 50  # steps of the slow σ1 average (0.5 ms at dt = 1e-5 s)
 
 
 def servo_sigma1(sigma1: float, sigma1_slow: float, sigma3: float, *, cap: float = SPIKE_CAP,
