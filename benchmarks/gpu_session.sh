@@ -6,7 +6,8 @@
 #
 # START: epoch seconds when the call began (set it before installing Warp); LIMIT: seconds
 # the whole call may take; BW: the card's memory bandwidth in GB/s for the PD roofline
-# (H100 SXM 3350, H200 4800). Results go to $OUT (or ./gpu_out): one file per benchmark.
+# (H100 SXM 3350, H200 4800); PAPER=0 leaves the paper case out (run it in a call of its own with
+# benchmarks/paper_case.py, and go on from its specimen.h5 with --specimen in the next). Results go to $OUT (or ./gpu_out): one file per benchmark.
 # Order: PD bond rate (issue 9 target), NSCD graph on/off, PD grain analyses under contact
 # loads, NC wall time per 1 % strain against N, then the paper-size crushable case with the
 # time that is left (its JSON: time split, projected hours to 60 %, void ratio).
@@ -32,7 +33,7 @@ step bench_nscd 60 python benchmarks/bench_nscd.py --device cuda:0 --bodies 5000
 step bench_coupling_pd 60 python benchmarks/bench_coupling.py pd --grains 64 --spacing 0.055 --device cuda:0
 step triaxial_cost 100 python benchmarks/triaxial_cost.py --device cuda:0 --counts 300 1000 --strain 0.01 --max-consolidation-steps 2500
 t=$(left)
-if [ "$t" -gt 120 ]; then
+if [ "${PAPER:-1}" = 1 ] && [ "$t" -gt 120 ]; then
   echo "== paper_case ($t s)"
   python benchmarks/paper_case.py --device cuda:0 --prep-budget $((t / 3)) --budget "$t" --wall-limit $((t - 10)) \
     --progress-every 30 --out /tmp/paper_case 2>&1 | grep -v "$F" | tail -40 | tee "$OUT/paper_case.txt"

@@ -446,6 +446,34 @@ def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: flo
     return res
 
 
+def prepare_budgeted(scene, a, *, status: dict, end_at: float, setup: dict, result: dict):
+    """RSA packing and budgeted consolidation of the scene's specimen: (Specimen, info)."""
+    from coupling.specimen import loose_specimen
+
+    status["phase"] = "RSA packing"
+    t0 = time.perf_counter()
+    loose = loose_specimen(scene)
+    setup["rsa_packing_s"] = round(time.perf_counter() - t0, 3)
+    result["setup_s"] = setup
+    print(f"RSA packing of {loose.count} grains: {setup['rsa_packing_s']} s (box "
+          f"{' x '.join(f'{1e3 * x:.2f}' for x in loose.box_gaps())} mm, e = {loose.void_ratio:.3f})", flush=True)
+    # consolidation: its budget, clipped so the shear keeps at least min(budget, 30 s)
+    left = end_at - time.perf_counter()
+    prep_budget = max(0.0, min(a.prep_budget, left - min(a.budget, 30.0)))
+    sp, cons = consolidate_budgeted(scene, loose, device=a.device, budget_s=prep_budget, status=status,
+                                    end_at=end_at, iterations=a.prep_iterations)
+    if cons["consolidated"]:
+        print(f"consolidated in {cons['steps']} steps, {cons['wall_s']} s: stress error "
+              f"{cons['stress_error']:.2%}, unbalanced {cons['unbalanced']:.3f}, e = {cons['void_ratio']:.3f}",
+              flush=True)
+    else:
+        print(f"PARTLY CONSOLIDATED: stopped by {cons['stopped_by']} after {cons['steps']} steps, "
+              f"{cons['wall_s']} s (stress error {cons['stress_error']:.2%} against "
+              f"{scene.specimen.stress_tolerance:.0%}, unbalanced {cons['unbalanced']:.3f} against "
+              f"{scene.specimen.unbalanced_tolerance}); shearing from this state", flush=True)
+    return sp, cons
+
+
 # ---------------------------------------------------------------------------- main
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -457,6 +485,9 @@ def parse_args(argv=None):
                     help="hard cap on the whole process (s, from its start); phases are clipped to it")
     ap.add_argument("--reserve", type=float, default=15.0, help="seconds kept for the summary within --wall-limit")
     ap.add_argument("--out", required=True, help="output directory (run.h5, specimen.h5, result.json)")
+    ap.add_argument("--specimen", default=None,
+                    help="consolidated specimen.h5 of an earlier run: skip packing and consolidation and shear "
+                         "from it (a second device call goes on where the first one stopped)")
     ap.add_argument("--config", default=str(PAPER_CONFIG), help="crushable scene TOML (default: the paper case)")
     ap.add_argument("--pd-resolution", choices=("paper", "ci"), default="paper",
                     help="paper: h = 0.055 d, kappa = 2.4; ci: h = 0.1 d, kappa = 1.7, 10 N load steps")
@@ -526,31 +557,20 @@ def main(argv=None) -> dict:
         setup["warp_s"] = round(time.perf_counter() - t0, 3)
         print(f"warp: device {result['device_name']}, init {comp.get('init_s')} s, kernel load/compile "
               f"{comp.get('force_load_s')} s", flush=True)
-        from coupling.specimen import loose_specimen, save_specimen
+        from coupling.specimen import load_specimen, loose_specimen, save_specimen
 
-        status["phase"] = "RSA packing"
-        t0 = time.perf_counter()
-        loose = loose_specimen(scene)
-        setup["rsa_packing_s"] = round(time.perf_counter() - t0, 3)
-        result["setup_s"] = setup
-        print(f"RSA packing of {loose.count} grains: {setup['rsa_packing_s']} s (box "
-              f"{' x '.join(f'{1e3 * x:.2f}' for x in loose.box_gaps())} mm, e = {loose.void_ratio:.3f})", flush=True)
-        # consolidation: its budget, clipped so the shear keeps at least min(budget, 30 s)
-        left = end_at - time.perf_counter()
-        prep_budget = max(0.0, min(a.prep_budget, left - min(a.budget, 30.0)))
-        sp, cons = consolidate_budgeted(scene, loose, device=a.device, budget_s=prep_budget, status=status,
-                                        end_at=end_at, iterations=a.prep_iterations)
+        if a.specimen:
+            sp = load_specimen(a.specimen)
+            if sp.count != a.grains:
+                raise SystemExit(f"--specimen {a.specimen} holds {sp.count} grains, --grains is {a.grains}")
+            cons = {"consolidated": None, "loaded_from": str(a.specimen), "void_ratio": sp.void_ratio,
+                    "model_build_s": 0.0}
+            result["setup_s"] = setup
+            print(f"specimen {a.specimen}: {sp.count} grains, e = {sp.void_ratio:.3f} (no consolidation)", flush=True)
+        else:
+            sp, cons = prepare_budgeted(scene, a, status=status, end_at=end_at, setup=setup, result=result)
         setup["consolidation_model_build_s"] = cons["model_build_s"]
         result["consolidation"] = cons
-        if cons["consolidated"]:
-            print(f"consolidated in {cons['steps']} steps, {cons['wall_s']} s: stress error "
-                  f"{cons['stress_error']:.2%}, unbalanced {cons['unbalanced']:.3f}, e = {cons['void_ratio']:.3f}",
-                  flush=True)
-        else:
-            print(f"PARTLY CONSOLIDATED: stopped by {cons['stopped_by']} after {cons['steps']} steps, "
-                  f"{cons['wall_s']} s (stress error {cons['stress_error']:.2%} against "
-                  f"{scene.specimen.stress_tolerance:.0%}, unbalanced {cons['unbalanced']:.3f} against "
-                  f"{scene.specimen.unbalanced_tolerance}); shearing from this state", flush=True)
         status["phase"] = "shear set-up (records, NSCD model, breakage hook)"
         save_specimen(out_dir / "specimen.h5", sp, scene=scene)
         left = end_at - time.perf_counter()
