@@ -34,38 +34,55 @@ def build(n_grains, spacing_ratio, device, diameter=1.7e-3):
     return b.finalize(device)
 
 
-def bond_rate(n_grains, spacing_ratio, device, iterations):
+def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,)):
+    """Bond evaluations per second of one ADR iteration for each slot unroll (one model), with
+    the split between the three launches (each replayed ``iterations`` times alone)."""
     from pd.loads import PlatenLoad
-    from pd.solver import SolverADR
+    from pd.solver import ADROptions, SolverADR
     from pd.state import State
 
     t0 = time.perf_counter()
     model = build(n_grains, spacing_ratio, device)
     t_build = time.perf_counter() - t0
-    state = State(model)
-    solver = SolverADR(model)
-    platen = PlatenLoad(model)
-    platen.begin_step(1e-7)
-    for _ in range(5):
-        solver.step(state, state, platen, ramp=0.5)
-    wp.synchronize_device(device)
-    t0 = time.perf_counter()
-    for _ in range(iterations):
-        solver.step(state, state, platen, ramp=1.0)
-    wp.synchronize_device(device)
-    dt = time.perf_counter() - t0
     nbytes = streamed_bytes(model)
-    return {
-        "grains": n_grains,
-        "points": model.point_count,
-        "bonds": model.bond_count,
-        "slots": model.bond_slot_count,
-        "iteration_s": dt / iterations,
-        "bond_evals_per_s": model.bond_count * iterations / dt,
-        "build_s": t_build,
-        "dram_bytes_per_iteration": nbytes,
-        "dram_bytes_per_bond": nbytes / model.bond_count,
-    }
+    rows = []
+    for unroll in unrolls:
+        opts = ADROptions() if unroll is None else ADROptions(slot_unroll=unroll)
+        state = State(model)
+        solver = SolverADR(model, opts)
+        platen = PlatenLoad(model)
+        platen.begin_step(1e-7)
+        for _ in range(5):
+            solver.step(state, state, platen, ramp=0.5)
+        wp.synchronize_device(device)
+        t0 = time.perf_counter()
+        for _ in range(iterations):
+            solver.step(state, state, platen, ramp=1.0)
+        wp.synchronize_device(device)
+        dt = time.perf_counter() - t0
+        split = {}
+        # the solver's recorded launches of one iteration (dilatation, force, ADR update), each alone
+        for name, launch in zip(("dilatation", "force", "update"), solver._plan(state, state, platen, None, 1.0)):
+            wp.synchronize_device(device)
+            t1 = time.perf_counter()
+            for _ in range(iterations):
+                launch.launch()
+            wp.synchronize_device(device)
+            split[name + "_s"] = (time.perf_counter() - t1) / iterations
+        rows.append({
+            "grains": n_grains,
+            "points": model.point_count,
+            "bonds": model.bond_count,
+            "slots": model.bond_slot_count,
+            "slot_unroll": opts.slot_unroll,
+            "iteration_s": dt / iterations,
+            "bond_evals_per_s": model.bond_count * iterations / dt,
+            "launch_split_s": split,
+            "build_s": t_build,
+            "dram_bytes_per_iteration": nbytes,
+            "dram_bytes_per_bond": nbytes / model.bond_count,
+        })
+    return rows
 
 
 #: bytes of per-point data one ADR iteration moves (three launches, reads + writes, the
@@ -114,6 +131,8 @@ def main():
     p.add_argument("--spacing-ratio", type=float, default=0.055)
     p.add_argument("--batch", type=int, nargs="*", default=[1, 16])
     p.add_argument("--iterations", type=int, default=20)
+    p.add_argument("--unroll", type=int, nargs="*", default=None,
+                   help="slot unroll factors of the bond kernels to compare (default: the solver's)")
     p.add_argument("--table", type=float, nargs="*", default=[0.11, 0.075])
     p.add_argument("--bandwidth", type=float, default=0.0,
                    help="card memory bandwidth in GB/s for the roofline line (H100 SXM: 3350, H200: 4800)")
@@ -124,15 +143,17 @@ def main():
     wp.init()
     print(f"# bench_pd {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC device={a.device}")
     for n in a.batch:
-        r = bond_rate(n, a.spacing_ratio, a.device, a.iterations)
-        print(json.dumps(r))
-        print(f"grains={n:4d} points={r['points']:8d} bonds={r['bonds']:10d} "
-              f"{r['bond_evals_per_s'] / 1e9:8.3f} G bond evals/s  {r['iteration_s'] * 1e3:8.2f} ms/iteration  "
-              f"build {r['build_s']:.1f} s")
-        if a.bandwidth > 0:
-            roof = a.bandwidth * 1e9 / r["dram_bytes_per_bond"]
-            print(f"    roofline: {r['dram_bytes_per_bond']:.1f} B/bond at {a.bandwidth:.0f} GB/s -> "
-                  f"{roof / 1e9:.0f} G bond evals/s; measured {100 * r['bond_evals_per_s'] / roof:.0f} % of it")
+        for r in bond_rate(n, a.spacing_ratio, a.device, a.iterations, a.unroll or (None,)):
+            print(json.dumps(r))
+            sp = r["launch_split_s"]
+            print(f"grains={n:4d} points={r['points']:8d} bonds={r['bonds']:10d} unroll={r['slot_unroll']} "
+                  f"{r['bond_evals_per_s'] / 1e9:8.3f} G bond evals/s  {r['iteration_s'] * 1e3:8.2f} ms/iteration "
+                  f"(dilatation {sp['dilatation_s'] * 1e3:.2f}, force {sp['force_s'] * 1e3:.2f}, update "
+                  f"{sp['update_s'] * 1e3:.2f} ms alone)  build {r['build_s']:.1f} s")
+            if a.bandwidth > 0:
+                roof = a.bandwidth * 1e9 / r["dram_bytes_per_bond"]
+                print(f"    roofline: {r['dram_bytes_per_bond']:.1f} B/bond at {a.bandwidth:.0f} GB/s -> "
+                      f"{roof / 1e9:.0f} G bond evals/s; measured {100 * r['bond_evals_per_s'] / roof:.0f} % of it")
     for sr in a.table:
         r = crush_row(sr, a.device)
         print(json.dumps(r))

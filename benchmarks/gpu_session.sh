@@ -28,7 +28,7 @@ step() {  # step NAME MAX_SECONDS COMMAND...: run when enough time is left, outp
   timeout "$max" "$@" 2>&1 | grep -v "$F" | tee "$OUT/$name.txt"
 }
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
-step bench_pd 120 python benchmarks/bench_pd.py --device cuda:0 --batch 512 64 1 --iterations 20 --table --bandwidth "$BW"
+step bench_pd 150 python benchmarks/bench_pd.py --device cuda:0 --batch 512 64 1 --iterations 20 --unroll 1 2 4 8 --table --bandwidth "$BW"
 step bench_nscd 60 python benchmarks/bench_nscd.py --device cuda:0 --bodies 5000 80000 --sweeps 100 --steps 2 --method colored --graph both
 step bench_coupling_pd 60 python benchmarks/bench_coupling.py pd --grains 64 --spacing 0.055 --device cuda:0
 step triaxial_cost 100 python benchmarks/triaxial_cost.py --device cuda:0 --counts 300 1000 --strain 0.01 --max-consolidation-steps 2500

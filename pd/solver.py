@@ -43,6 +43,7 @@ class ADROptions:
     seed: int = 0  # seed of the bond strength scatter
     break_localisation: float = 0.95  # α: per round break only bonds with s/s_c ≥ max(1, α·max s/s_c)
     broken_contact: float = 1.0  # κ: broken bonds in compression push back with κ·18K/(πδ⁴)·s (0 = off)
+    slot_unroll: int = 4  # bond slots per load group of the bond kernels (1, 2, 4, 8; same results)
 
     def __post_init__(self):
         check_range("max_iterations", self.max_iterations, low=1, high=10**7, integer=True)
@@ -57,6 +58,7 @@ class ADROptions:
         check_range("seed", self.seed, low=0, high=2**31 - 1, integer=True)
         check_range("break_localisation", self.break_localisation, low=0.0, high=1.0)
         check_range("broken_contact", self.broken_contact, low=0.0, high=1.0)
+        check_choice("slot_unroll", self.slot_unroll, K.SLOT_UNROLLS)
 
 
 @dataclass
@@ -85,6 +87,7 @@ class SolverADR:
     def __init__(self, model, options: ADROptions | None = None):
         self.model = model
         self.options = options or ADROptions()
+        self._dilatation_kernel, self._force_kernel = K.bond_kernels(self.options.slot_unroll)
         G = model.grain_count
         d = model.device
         self.grain_sums = wp.zeros((3 * G, K.SUM_COUNT), dtype=wp.float32, device=d)
@@ -116,7 +119,7 @@ class SolverADR:
         the recorded launch instead of running it)."""
         m = self.model
         return wp.launch(
-            K.dilatation_kernel,
+            self._dilatation_kernel,
             dim=m.point_count,
             inputs=[
                 m.bond_slot_stride, m.bond_point_stride, m.bond_slot_count, m.point_grain, m.point_x, m.point_volume,
@@ -138,7 +141,7 @@ class SolverADR:
         else:
             e_f, e_s0, e_ds = self._zero_n, self._zero_g, self._zero_g
         return wp.launch(
-            K.force_kernel,
+            self._force_kernel,
             dim=m.point_count,
             inputs=[
                 m.bond_slot_stride, m.bond_point_stride, m.bond_slot_count, m.point_grain, m.point_x, m.point_volume,

@@ -15,6 +15,8 @@ Bond kinematics (float32, exact zero for zero displacement):
 """
 from __future__ import annotations
 
+import functools
+
 import warp as wp
 
 # rows of grain_sums
@@ -83,89 +85,6 @@ def bond_geometry(lattice: int, k: int, g: int, slot_count: int, slot_offset: wp
 
 
 @wp.kernel
-def dilatation_kernel(
-    # Model:
-    slot_stride: int,
-    point_stride: int,
-    slot_count: int,
-    point_grain: wp.array(dtype=wp.int32),
-    point_x: wp.array(dtype=wp.vec3),
-    point_volume: wp.array(dtype=wp.float32),
-    point_inv_weighted_volume: wp.array(dtype=wp.float32),
-    bond_neighbor: wp.array(dtype=wp.int32),
-    slot_offset: wp.array(dtype=wp.vec3),
-    slot_length: wp.array(dtype=wp.float32),
-    grain_slot_weight: wp.array(dtype=wp.float32),
-    grain_lattice: wp.array(dtype=wp.int32),
-    grain_horizon: wp.array(dtype=wp.float32),
-    grain_spacing: wp.array(dtype=wp.float32),
-    grain_partial_volume: wp.array(dtype=wp.int32),
-    grain_influence_aniso: wp.array(dtype=wp.float32),
-    grain_critical_stretch: wp.array(dtype=wp.float32),
-    grain_active: wp.array(dtype=wp.int32),
-    allow_breaking: int,
-    grain_break_factor: wp.array(dtype=wp.float32),
-    point_breakable: wp.array(dtype=wp.uint8),
-    strength_scatter: float,
-    seed: int,
-    # State in:
-    u: wp.array(dtype=wp.vec3),
-    # State in/out:
-    bond_intact: wp.array(dtype=wp.uint8),
-    # State out:
-    dilatation: wp.array(dtype=wp.float32),
-    damage: wp.array(dtype=wp.float32),
-    grain_broken_bonds: wp.array(dtype=wp.int32),
-):
-    """θ_i = (3/m_i) Σ_j μ ω β |ξ| e V_j after breaking bonds with e/|ξ| > s_c · factor_g (irreversible;
-    factor_g = 1 except in the localised breaking rounds, where it is max(1, α · max stretch ratio));
-    bonds with an end flagged unbreakable (no-fail zone next to a platen) never break."""
-    i = wp.tid()
-    g = point_grain[i]
-    if grain_active[g] == 0:
-        return
-    lat = grain_lattice[g]
-    delta = grain_horizon[g]
-    h = grain_spacing[g]
-    pv = grain_partial_volume[g]
-    aniso = grain_influence_aniso[g]
-    sc = grain_critical_stretch[g] * grain_break_factor[g]
-    brk_i = point_breakable[i] != wp.uint8(0) and allow_breaking != 0
-    xi_ = point_x[i]
-    ui = u[i]
-    vj = point_volume[i]  # every point of a grain has the volume h³ (pd.model): V_j = V_i, no gather
-    acc = float(0.0)
-    w_all = float(0.0)
-    w_intact = float(0.0)
-    nbroken = int(0)
-    for k in range(slot_count):
-        b = k * slot_stride + i * point_stride
-        j = bond_neighbor[b]
-        if j < 0:
-            continue
-        xi, length, w = bond_geometry(lat, k, g, slot_count, slot_offset, slot_length, grain_slot_weight, h, delta,
-                                      pv, aniso, vj, point_x, xi_, j)
-        w_all += w
-        if bond_intact[b] != wp.uint8(0):
-            eta = u[j] - ui
-            e = bond_extension(xi, eta, length)
-            scb = sc
-            if strength_scatter > 0.0:
-                scb = sc * bond_strength_factor(i, j, seed, strength_scatter)
-            if brk_i and point_breakable[j] != wp.uint8(0) and e > scb * length:
-                bond_intact[b] = wp.uint8(0)
-                nbroken += 1
-            else:
-                acc += w * length * e
-                w_intact += w
-    dilatation[i] = 3.0 * point_inv_weighted_volume[i] * acc
-    if w_all > 0.0:
-        damage[i] = 1.0 - w_intact / w_all
-    if nbroken > 0:
-        wp.atomic_add(grain_broken_bonds, g, nbroken)
-
-
-@wp.kernel
 def max_stretch_ratio_kernel(
     # Model:
     slot_stride: int,
@@ -211,107 +130,222 @@ def max_stretch_ratio_kernel(
     wp.atomic_max(grain_max_ratio, g, r / grain_critical_stretch[g])
 
 
-@wp.kernel
-def force_kernel(
-    # Model:
-    slot_stride: int,
-    point_stride: int,
-    slot_count: int,
-    point_grain: wp.array(dtype=wp.int32),
-    point_x: wp.array(dtype=wp.vec3),
-    point_volume: wp.array(dtype=wp.float32),
-    point_inv_weighted_volume: wp.array(dtype=wp.float32),
-    point_stiffness: wp.array(dtype=wp.float32),
-    bond_neighbor: wp.array(dtype=wp.int32),
-    slot_offset: wp.array(dtype=wp.vec3),
-    slot_length: wp.array(dtype=wp.float32),
-    grain_slot_weight: wp.array(dtype=wp.float32),
-    grain_lattice: wp.array(dtype=wp.int32),
-    grain_horizon: wp.array(dtype=wp.float32),
-    grain_spacing: wp.array(dtype=wp.float32),
-    grain_partial_volume: wp.array(dtype=wp.int32),
-    grain_influence_aniso: wp.array(dtype=wp.float32),
-    grain_bulk_modulus: wp.array(dtype=wp.float32),
-    grain_shear_modulus: wp.array(dtype=wp.float32),
-    grain_active: wp.array(dtype=wp.int32),
-    mass_scale: float,
-    dt: float,
-    broken_contact: float,
-    # Loads:
-    ext_force: wp.array(dtype=wp.vec3),
-    ext_scale0: wp.array(dtype=wp.float32),
-    ext_dscale: wp.array(dtype=wp.float32),
-    ramp: float,
-    # State in:
-    u: wp.array(dtype=wp.vec3),
-    v: wp.array(dtype=wp.vec3),
-    force_old: wp.array(dtype=wp.vec3),
-    bond_intact: wp.array(dtype=wp.uint8),
-    dilatation: wp.array(dtype=wp.float32),
-    # State out:
-    force: wp.array(dtype=wp.vec3),
-    grain_sums: wp.array2d(dtype=wp.float32),
-    sum_row0: int,
-):
-    """f_i = Σ_j μ (t_ij + t_ji) M V_j + b_i, t_ij = ω[(3K − 5G) θ_i/m_i |ξ| + 15G/m_i e] (eq. 1);
-    adds Σ u K̃ u and Σ u u of the ADR damping estimate (K̃_ii = −(f − f_old)/(λ Δt v)).
+#: slot unrolling factors of the bond kernels (``ADROptions.slot_unroll``)
+SLOT_UNROLLS = (1, 2, 4, 8)
 
-    Broken bonds in compression (e < 0) keep a unilateral contact force
-    κ c_bb (e/|ξ|) M V_j, c_bb = 18K/(π δ⁴) (bond-based micromodulus), κ = ``broken_contact``
-    (0 = off): crushed material under a platen stays confined and transmits load instead of
-    letting the platen pass through it (the short-range contact of PD codes, on the family)."""
-    i = wp.tid()
-    g = point_grain[i]
-    if grain_active[g] == 0:
-        return
-    lat = grain_lattice[g]
-    delta = grain_horizon[g]
-    h = grain_spacing[g]
-    pv = grain_partial_volume[g]
-    aniso = grain_influence_aniso[g]
-    kk = grain_bulk_modulus[g]
-    gg = grain_shear_modulus[g]
-    ck = 3.0 * kk - 5.0 * gg
-    cb = 15.0 * gg
-    c_contact = broken_contact * 18.0 * kk / (3.14159265 * delta * delta * delta * delta)
-    inv_mi = point_inv_weighted_volume[i]
-    ai = ck * dilatation[i] * inv_mi
-    bi = cb * inv_mi
-    xi_ = point_x[i]
-    ui = u[i]
-    vj = point_volume[i]  # V_j = V_i = h³ (one volume per grain, pd.model)
-    f = wp.vec3(0.0)
-    for k in range(slot_count):
-        b = k * slot_stride + i * point_stride
-        j = bond_neighbor[b]
-        if j < 0:
-            continue
-        intact = bond_intact[b] != wp.uint8(0)
-        if intact or c_contact > 0.0:
-            xi, length, w = bond_geometry(lat, k, g, slot_count, slot_offset, slot_length, grain_slot_weight, h,
-                                          delta, pv, aniso, vj, point_x, xi_, j)
-            eta = u[j] - ui
-            y = xi + eta
-            ly = wp.length(y)
-            e = wp.dot(xi * 2.0 + eta, eta) / (ly + length)
-            if intact:
+
+@functools.lru_cache(maxsize=None)
+def bond_kernels(slot_unroll: int):
+    """(dilatation_kernel, force_kernel) that walk the bond slots of a point ``slot_unroll`` at a
+    time: each group first loads every slot's neighbour index, intact flag and neighbour state
+    (an empty slot, j < 0, or one past ``slot_count`` reads point i and adds nothing), then does the
+    arithmetic. A GPU thread then has ``slot_unroll`` independent gathers in flight instead of one
+    dependent chain per bond; results are bit for bit those of ``slot_unroll`` = 1 (same order of
+    the sums). Bond breaking writes its flags after the group's loads."""
+    if slot_unroll not in SLOT_UNROLLS:
+        raise ValueError(f"slot_unroll = {slot_unroll!r}: allowed {SLOT_UNROLLS}")
+    U = int(slot_unroll)
+
+    @wp.kernel(module="unique")
+    def dilatation_kernel(
+        # Model:
+        slot_stride: int,
+        point_stride: int,
+        slot_count: int,
+        point_grain: wp.array(dtype=wp.int32),
+        point_x: wp.array(dtype=wp.vec3),
+        point_volume: wp.array(dtype=wp.float32),
+        point_inv_weighted_volume: wp.array(dtype=wp.float32),
+        bond_neighbor: wp.array(dtype=wp.int32),
+        slot_offset: wp.array(dtype=wp.vec3),
+        slot_length: wp.array(dtype=wp.float32),
+        grain_slot_weight: wp.array(dtype=wp.float32),
+        grain_lattice: wp.array(dtype=wp.int32),
+        grain_horizon: wp.array(dtype=wp.float32),
+        grain_spacing: wp.array(dtype=wp.float32),
+        grain_partial_volume: wp.array(dtype=wp.int32),
+        grain_influence_aniso: wp.array(dtype=wp.float32),
+        grain_critical_stretch: wp.array(dtype=wp.float32),
+        grain_active: wp.array(dtype=wp.int32),
+        allow_breaking: int,
+        grain_break_factor: wp.array(dtype=wp.float32),
+        point_breakable: wp.array(dtype=wp.uint8),
+        strength_scatter: float,
+        seed: int,
+        # State in:
+        u: wp.array(dtype=wp.vec3),
+        # State in/out:
+        bond_intact: wp.array(dtype=wp.uint8),
+        # State out:
+        dilatation: wp.array(dtype=wp.float32),
+        damage: wp.array(dtype=wp.float32),
+        grain_broken_bonds: wp.array(dtype=wp.int32),
+    ):
+        """θ_i = (3/m_i) Σ_j μ ω β |ξ| e V_j after breaking bonds with e/|ξ| > s_c · factor_g
+        (irreversible; factor_g = 1 except in the localised breaking rounds, where it is
+        max(1, α · max stretch ratio)); bonds with an end flagged unbreakable (no-fail zone next
+        to a platen) never break."""
+        i = wp.tid()
+        g = point_grain[i]
+        if grain_active[g] == 0:
+            return
+        lat = grain_lattice[g]
+        delta = grain_horizon[g]
+        h = grain_spacing[g]
+        pv = grain_partial_volume[g]
+        aniso = grain_influence_aniso[g]
+        sc = grain_critical_stretch[g] * grain_break_factor[g]
+        brk_i = point_breakable[i] != wp.uint8(0) and allow_breaking != 0
+        xi_ = point_x[i]
+        ui = u[i]
+        vj = point_volume[i]  # every point of a grain has the volume h³ (pd.model): V_j = V_i, no gather
+        last = slot_count - 1
+        acc = float(0.0)
+        w_all = float(0.0)
+        w_intact = float(0.0)
+        nbroken = int(0)
+        for k0 in range(0, slot_count, wp.static(U)):
+            broke = int(0)  # bit q: slot k0 + q breaks now
+            for q in range(wp.static(U)):
+                k = k0 + q
+                b = wp.min(k, last) * slot_stride + i * point_stride
+                jr = bond_neighbor[b]
+                flag = bond_intact[b]
+                j = wp.where(jr < 0, i, jr)
+                uj = u[j]
+                brk_j = point_breakable[j]
+                if k < slot_count and jr >= 0:
+                    xi, length, w = bond_geometry(lat, k, g, slot_count, slot_offset, slot_length, grain_slot_weight,
+                                                  h, delta, pv, aniso, vj, point_x, xi_, j)
+                    w_all += w
+                    if flag != wp.uint8(0):
+                        e = bond_extension(xi, uj - ui, length)
+                        scb = sc
+                        if strength_scatter > 0.0:
+                            scb = sc * bond_strength_factor(i, j, seed, strength_scatter)
+                        if brk_i and brk_j != wp.uint8(0) and e > scb * length:
+                            broke = broke | (1 << q)
+                            nbroken += 1
+                        else:
+                            acc += w * length * e
+                            w_intact += w
+            if broke != 0:
+                for q in range(wp.static(U)):
+                    if (broke >> q) & 1 != 0:
+                        bond_intact[(k0 + q) * slot_stride + i * point_stride] = wp.uint8(0)
+        dilatation[i] = 3.0 * point_inv_weighted_volume[i] * acc
+        if w_all > 0.0:
+            damage[i] = 1.0 - w_intact / w_all
+        if nbroken > 0:
+            wp.atomic_add(grain_broken_bonds, g, nbroken)
+
+    @wp.kernel(module="unique")
+    def force_kernel(
+        # Model:
+        slot_stride: int,
+        point_stride: int,
+        slot_count: int,
+        point_grain: wp.array(dtype=wp.int32),
+        point_x: wp.array(dtype=wp.vec3),
+        point_volume: wp.array(dtype=wp.float32),
+        point_inv_weighted_volume: wp.array(dtype=wp.float32),
+        point_stiffness: wp.array(dtype=wp.float32),
+        bond_neighbor: wp.array(dtype=wp.int32),
+        slot_offset: wp.array(dtype=wp.vec3),
+        slot_length: wp.array(dtype=wp.float32),
+        grain_slot_weight: wp.array(dtype=wp.float32),
+        grain_lattice: wp.array(dtype=wp.int32),
+        grain_horizon: wp.array(dtype=wp.float32),
+        grain_spacing: wp.array(dtype=wp.float32),
+        grain_partial_volume: wp.array(dtype=wp.int32),
+        grain_influence_aniso: wp.array(dtype=wp.float32),
+        grain_bulk_modulus: wp.array(dtype=wp.float32),
+        grain_shear_modulus: wp.array(dtype=wp.float32),
+        grain_active: wp.array(dtype=wp.int32),
+        mass_scale: float,
+        dt: float,
+        broken_contact: float,
+        # Loads:
+        ext_force: wp.array(dtype=wp.vec3),
+        ext_scale0: wp.array(dtype=wp.float32),
+        ext_dscale: wp.array(dtype=wp.float32),
+        ramp: float,
+        # State in:
+        u: wp.array(dtype=wp.vec3),
+        v: wp.array(dtype=wp.vec3),
+        force_old: wp.array(dtype=wp.vec3),
+        bond_intact: wp.array(dtype=wp.uint8),
+        dilatation: wp.array(dtype=wp.float32),
+        # State out:
+        force: wp.array(dtype=wp.vec3),
+        grain_sums: wp.array2d(dtype=wp.float32),
+        sum_row0: int,
+    ):
+        """f_i = Σ_j μ (t_ij + t_ji) M V_j + b_i, t_ij = ω[(3K − 5G) θ_i/m_i |ξ| + 15G/m_i e] (eq. 1);
+        adds Σ u K̃ u and Σ u u of the ADR damping estimate (K̃_ii = −(f − f_old)/(λ Δt v)).
+
+        Broken bonds in compression (e < 0) keep a unilateral contact force
+        κ c_bb (e/|ξ|) M V_j, c_bb = 18K/(π δ⁴) (bond-based micromodulus), κ = ``broken_contact``
+        (0 = off): crushed material under a platen stays confined and transmits load instead of
+        letting the platen pass through it (the short-range contact of PD codes, on the family)."""
+        i = wp.tid()
+        g = point_grain[i]
+        if grain_active[g] == 0:
+            return
+        lat = grain_lattice[g]
+        delta = grain_horizon[g]
+        h = grain_spacing[g]
+        pv = grain_partial_volume[g]
+        aniso = grain_influence_aniso[g]
+        kk = grain_bulk_modulus[g]
+        gg = grain_shear_modulus[g]
+        ck = 3.0 * kk - 5.0 * gg
+        cb = 15.0 * gg
+        c_contact = broken_contact * 18.0 * kk / (3.14159265 * delta * delta * delta * delta)
+        inv_mi = point_inv_weighted_volume[i]
+        ai = ck * dilatation[i] * inv_mi
+        bi = cb * inv_mi
+        xi_ = point_x[i]
+        ui = u[i]
+        vj = point_volume[i]  # V_j = V_i = h³ (one volume per grain, pd.model)
+        last = slot_count - 1
+        f = wp.vec3(0.0)
+        for k0 in range(0, slot_count, wp.static(U)):
+            for q in range(wp.static(U)):
+                k = k0 + q
+                b = wp.min(k, last) * slot_stride + i * point_stride
+                jr = bond_neighbor[b]
+                intact = bond_intact[b] != wp.uint8(0)
+                j = wp.where(jr < 0, i, jr)
+                uj = u[j]
+                theta_j = dilatation[j]
                 inv_mj = point_inv_weighted_volume[j]
-                t = w * ((ai + ck * dilatation[j] * inv_mj) * length + (bi + cb * inv_mj) * e)
-                f += y * (t / wp.max(ly, 1.0e-30))
-            elif e < 0.0:
-                f += y * (c_contact * e / length * vj / wp.max(ly, 1.0e-30))
-    f += ext_force[i] * (ext_scale0[g] + ramp * ext_dscale[g])
-    force[i] = f
-    # ADR local stiffness estimate (Kilic & Madenci 2010)
-    lam = mass_scale * point_stiffness[i]
-    vi = v[i]
-    fo = force_old[i]
-    num = float(0.0)
-    for k in range(3):
-        if vi[k] != 0.0:
-            num += ui[k] * ui[k] * (-(f[k] - fo[k]) / (lam * dt * vi[k]))
-    wp.atomic_add(grain_sums, sum_row0 + g, 0, num)
-    wp.atomic_add(grain_sums, sum_row0 + g, 1, wp.dot(ui, ui))
+                if k < slot_count and jr >= 0 and (intact or c_contact > 0.0):
+                    xi, length, w = bond_geometry(lat, k, g, slot_count, slot_offset, slot_length, grain_slot_weight,
+                                                  h, delta, pv, aniso, vj, point_x, xi_, j)
+                    eta = uj - ui
+                    y = xi + eta
+                    ly = wp.length(y)
+                    e = wp.dot(xi * 2.0 + eta, eta) / (ly + length)
+                    if intact:
+                        t = w * ((ai + ck * theta_j * inv_mj) * length + (bi + cb * inv_mj) * e)
+                        f += y * (t / wp.max(ly, 1.0e-30))
+                    elif e < 0.0:
+                        f += y * (c_contact * e / length * vj / wp.max(ly, 1.0e-30))
+        f += ext_force[i] * (ext_scale0[g] + ramp * ext_dscale[g])
+        force[i] = f
+        # ADR local stiffness estimate (Kilic & Madenci 2010)
+        lam = mass_scale * point_stiffness[i]
+        vi = v[i]
+        fo = force_old[i]
+        num = float(0.0)
+        for c in range(3):
+            if vi[c] != 0.0:
+                num += ui[c] * ui[c] * (-(f[c] - fo[c]) / (lam * dt * vi[c]))
+        wp.atomic_add(grain_sums, sum_row0 + g, 0, num)
+        wp.atomic_add(grain_sums, sum_row0 + g, 1, wp.dot(ui, ui))
+
+    return dilatation_kernel, force_kernel
 
 
 @wp.kernel
