@@ -112,3 +112,36 @@ def test_compliant_platen_is_softer_and_balanced(device):
         np.testing.assert_allclose(res.top_force, res.bottom_force, rtol=2e-3)
         out.append(res.platen_force[0])
     assert 0 < out[1] < out[0]
+
+
+def test_slot_unroll_gives_the_same_iterates(device):
+    """The bond kernels' slot load groups (ADROptions.slot_unroll) only reorder loads: with bonds
+    breaking, scattered strengths, a lattice grain and an unstructured one, every unroll gives
+    the iterates of unroll 1 bit for bit on the CPU (GPU: the per-grain damping sums are float
+    atomics in any order, so to 1e-5)."""
+    d = 1.7e-3
+    h = 0.2 * d
+    b = ModelBuilder()
+    b.add_grain(mesh=sphere_mesh(d), spacing=h, horizon=3.015 * h, material=Material())
+    x = np.random.default_rng(1).uniform(-0.5e-3, 0.5e-3, (300, 3))
+    b.add_grain(x, spacing=1.5e-4, horizon=3.015 * 1.5e-4, material=Material())
+    model = b.finalize(device)
+    results = []
+    for unroll in (1, 4, 8):
+        solver = SolverADR(model, ADROptions(strength_scatter=0.1, slot_unroll=unroll))
+        state = State(model)
+        platen = PlatenLoad(model)
+        platen.begin_step(0.06 * platen.initial_height)
+        for it in range(120):
+            solver.step(state, state, platen, ramp=min(1.0, it / 50))
+        results.append({k: getattr(state, k).numpy() for k in ("u", "bond_intact", "dilatation", "force")})
+    broken = int((results[0]["bond_intact"] == 0).sum() - (model.bond_neighbor.numpy() < 0).sum())
+    assert broken > 100  # the comparison covers breaking
+    for r in results[1:]:
+        for k, ref in results[0].items():
+            if device == "cpu":
+                np.testing.assert_array_equal(r[k], ref, err_msg=k)
+            elif k != "bond_intact":
+                np.testing.assert_allclose(r[k], ref, rtol=1e-5, atol=1e-5 * np.abs(ref).max(), err_msg=k)
+    with pytest.raises(Exception, match="slot_unroll"):
+        ADROptions(slot_unroll=3)
