@@ -147,8 +147,14 @@ def main(argv=None):
     cases = [(n, False) for n in args.bodies] + [(n, True) for n in args.convex]
     for n, convex in cases:
         for graph in graphs:
-            print(json.dumps(run(n, args.device, convex=convex, sweeps=args.sweeps, steps=args.steps,
-                                 method=args.method, graph=graph)), flush=True)
+            r = run(n, args.device, convex=convex, sweeps=args.sweeps, steps=args.steps, method=args.method,
+                    graph=graph)
+            print(json.dumps(r), flush=True)
+            last = max(r["residual_m_per_s"], key=int)
+            print(f"bodies={n} {r['shape']} contacts={r['contacts']} method={r['method']} graph={r['graph_sweeps']} "
+                  f"collide {1e3 * r['collide_s_per_step']:.2f} ms, solve {1e3 * r['solve_s_per_step']:.2f} ms per "
+                  f"step of {r['sweeps']} sweeps, residual after {last} sweeps {r['residual_m_per_s'][last]:.3g} m/s",
+                  flush=True)
 
 
 if __name__ == "__main__":

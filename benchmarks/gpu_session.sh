@@ -7,7 +7,8 @@
 # START: epoch seconds when the call began (set it before installing Warp); LIMIT: seconds
 # the whole call may take; BW: the card's memory bandwidth in GB/s for the PD roofline
 # (H100 SXM 3350, H200 4800); PAPER=0 leaves the paper case out (run it in a call of its own with
-# benchmarks/paper_case.py, and go on from its specimen.h5 with --specimen in the next). Results go to $OUT (or ./gpu_out): one file per benchmark.
+# benchmarks/paper_case.py, and go on from its specimen.h5 with --specimen in the next);
+# SPECIMEN=path: the paper case shears from that consolidated specimen.h5 (no consolidation). Results go to $OUT (or ./gpu_out): one file per benchmark.
 # Order: PD bond rate (issue 9 target), NSCD graph on/off, PD grain analyses under contact
 # loads, NC wall time per 1 % strain against N, then the paper-size crushable case with the
 # time that is left (its JSON: time split, projected hours to 60 %, void ratio).
@@ -36,6 +37,7 @@ t=$(left)
 if [ "${PAPER:-1}" = 1 ] && [ "$t" -gt 120 ]; then
   echo "== paper_case ($t s)"
   python benchmarks/paper_case.py --device cuda:0 --prep-budget $((t / 3)) --budget "$t" --wall-limit $((t - 10)) \
+    ${SPECIMEN:+--specimen "$SPECIMEN"} \
     --progress-every 30 --out /tmp/paper_case 2>&1 | grep -v "$F" | tail -40 | tee "$OUT/paper_case.txt"
   cp /tmp/paper_case/*.json "$OUT/" 2>/dev/null
 else
