@@ -8,6 +8,7 @@
 # the whole call may take; BW: the card's memory bandwidth in GB/s for the PD roofline
 # (H100 SXM 3350, H200 4800); PAPER=0 leaves the paper case out (run it in a call of its own with
 # benchmarks/paper_case.py, and go on from its specimen.h5 with --specimen in the next);
+# SKIP="bench_nscd ...": leave those steps out; PD_BATCH, PD_UNROLL: bench_pd's batches and unrolls;
 # SPECIMEN=path: the paper case shears from that consolidated specimen.h5 (no consolidation). Results go to $OUT (or ./gpu_out): one file per benchmark.
 # Order: PD bond rate (issue 9 target), NSCD graph on/off, PD grain analyses under contact
 # loads, NC wall time per 1 % strain against N, then the paper-size crushable case with the
@@ -22,6 +23,7 @@ F='^Warp\|^   \|^Module'
 left() { echo $((LIMIT - ($(date +%s) - START))); }
 step() {  # step NAME MAX_SECONDS COMMAND...: run when enough time is left, output to $OUT/NAME.txt
   local name=$1 max=$2; shift 2
+  case " ${SKIP:-} " in *" $name "*) echo "skip $name (SKIP)"; return;; esac
   local t; t=$(left)
   if [ "$t" -lt 20 ]; then echo "skip $name ($t s left)"; return; fi
   [ "$t" -lt "$max" ] && max=$t
@@ -29,7 +31,7 @@ step() {  # step NAME MAX_SECONDS COMMAND...: run when enough time is left, outp
   timeout "$max" "$@" 2>&1 | grep -v "$F" | tee "$OUT/$name.txt"
 }
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
-step bench_pd 150 python benchmarks/bench_pd.py --device cuda:0 --batch 512 64 1 --iterations 20 --unroll 1 2 4 8 --table --bandwidth "$BW"
+step bench_pd 150 python benchmarks/bench_pd.py --device cuda:0 --batch ${PD_BATCH:-512 64 1} --iterations 20 --unroll ${PD_UNROLL:-1 2 4 8} --table --bandwidth "$BW"
 step bench_nscd 60 python benchmarks/bench_nscd.py --device cuda:0 --bodies 5000 80000 --sweeps 100 --steps 2 --method colored --graph both
 step bench_coupling_pd 60 python benchmarks/bench_coupling.py pd --grains 64 --spacing 0.055 --device cuda:0
 step triaxial_cost 100 python benchmarks/triaxial_cost.py --device cuda:0 --counts 300 1000 --strain 0.01 --max-consolidation-steps 2500
