@@ -28,7 +28,7 @@ step() {  # step NAME MAX_SECONDS COMMAND...: run when enough time is left, outp
   if [ "$t" -lt 20 ]; then echo "skip $name ($t s left)"; return; fi
   [ "$t" -lt "$max" ] && max=$t
   echo "== $name ($(date -u +%H:%M:%S), up to $max s)"
-  timeout "$max" "$@" 2>&1 | grep -v "$F" | tee "$OUT/$name.txt"
+  timeout "$max" "$@" 2>&1 | grep --line-buffered -v "$F" | tee "$OUT/$name.txt"
 }
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
 step bench_pd 150 python benchmarks/bench_pd.py --device cuda:0 --batch ${PD_BATCH:-512 64 1} --iterations 20 --unroll ${PD_UNROLL:-1 2 4 8} --table --bandwidth "$BW"
@@ -38,10 +38,12 @@ step triaxial_cost 100 python benchmarks/triaxial_cost.py --device cuda:0 --coun
 t=$(left)
 if [ "${PAPER:-1}" = 1 ] && [ "$t" -gt 120 ]; then
   echo "== paper_case ($t s)"
-  python benchmarks/paper_case.py --device cuda:0 --prep-budget $((t / 3)) --budget "$t" --wall-limit $((t - 10)) \
+  # straight into $OUT (no tail, no copy afterwards): whatever it wrote comes back even when the
+  # device call is cut off (session 4 lost a whole run to a buffered | tail)
+  python benchmarks/paper_case.py --device cuda:0 --prep-budget $((t / 3)) --budget "$t" --wall-limit $((t - 30)) \
     ${SPECIMEN:+--specimen "$SPECIMEN"} \
-    --progress-every 30 --out /tmp/paper_case 2>&1 | grep -v "$F" | tail -40 | tee "$OUT/paper_case.txt"
-  cp /tmp/paper_case/*.json "$OUT/" 2>/dev/null
+    --progress-every 30 --out "$OUT/paper_case" 2>&1 | grep --line-buffered -v "$F" > "$OUT/paper_case.txt"
+  tail -5 "$OUT/paper_case.txt"
 else
   echo "skip paper_case ($t s left)"
 fi

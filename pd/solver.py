@@ -43,7 +43,7 @@ class ADROptions:
     seed: int = 0  # seed of the bond strength scatter
     break_localisation: float = 0.95  # α: per round break only bonds with s/s_c ≥ max(1, α·max s/s_c)
     broken_contact: float = 1.0  # κ: broken bonds in compression push back with κ·18K/(πδ⁴)·s (0 = off)
-    slot_unroll: int = 4  # bond slots per load group of the bond kernels (1, 2, 4, 8; same results)
+    slot_unroll: int = 1  # bond slots per load group of the bond kernels (1, 2, 4, 8; same results; 1 fastest on an H200)
 
     def __post_init__(self):
         check_range("max_iterations", self.max_iterations, low=1, high=10**7, integer=True)
