@@ -44,6 +44,7 @@ class ADROptions:
     break_localisation: float = 0.95  # α: per round break only bonds with s/s_c ≥ max(1, α·max s/s_c)
     broken_contact: float = 1.0  # κ: broken bonds in compression push back with κ·18K/(πδ⁴)·s (0 = off)
     slot_unroll: int = 1  # bond slots per load group of the bond kernels (1, 2, 4, 8; same results; 1 fastest on an H200)
+    max_registers: int = 0  # cap on registers per CUDA thread of the bond kernels (0 = compiler's choice; 16..255)
 
     def __post_init__(self):
         check_range("max_iterations", self.max_iterations, low=1, high=10**7, integer=True)
@@ -59,6 +60,8 @@ class ADROptions:
         check_range("break_localisation", self.break_localisation, low=0.0, high=1.0)
         check_range("broken_contact", self.broken_contact, low=0.0, high=1.0)
         check_choice("slot_unroll", self.slot_unroll, K.SLOT_UNROLLS)
+        if self.max_registers != 0:
+            check_range("max_registers", self.max_registers, low=16, high=255, integer=True)
 
 
 @dataclass
@@ -87,7 +90,8 @@ class SolverADR:
     def __init__(self, model, options: ADROptions | None = None):
         self.model = model
         self.options = options or ADROptions()
-        self._dilatation_kernel, self._force_kernel = K.bond_kernels(self.options.slot_unroll)
+        self._dilatation_kernel, self._force_kernel = K.bond_kernels(self.options.slot_unroll,
+                                                                        self.options.max_registers)
         G = model.grain_count
         d = model.device
         self.grain_sums = wp.zeros((3 * G, K.SUM_COUNT), dtype=wp.float32, device=d)

@@ -135,18 +135,23 @@ SLOT_UNROLLS = (1, 2, 4, 8)
 
 
 @functools.lru_cache(maxsize=None)
-def bond_kernels(slot_unroll: int):
+def bond_kernels(slot_unroll: int, max_registers: int = 0):
     """(dilatation_kernel, force_kernel) that walk the bond slots of a point ``slot_unroll`` at a
     time: each group first loads every slot's neighbour index, intact flag and neighbour state
     (an empty slot, j < 0, or one past ``slot_count`` reads point i and adds nothing), then does the
     arithmetic. A GPU thread then has ``slot_unroll`` independent gathers in flight instead of one
     dependent chain per bond; results are bit for bit those of ``slot_unroll`` = 1 (same order of
-    the sums). Bond breaking writes its flags after the group's loads."""
+    the sums). Bond breaking writes its flags after the group's loads. ``max_registers`` > 0
+    caps the registers per CUDA thread (``__maxnreg__``: more resident warps, maybe spills; the
+    CPU ignores it)."""
     if slot_unroll not in SLOT_UNROLLS:
         raise ValueError(f"slot_unroll = {slot_unroll!r}: allowed {SLOT_UNROLLS}")
     U = int(slot_unroll)
+    opts = {"module": "unique"}
+    if max_registers:
+        opts["cuda_max_registers"] = int(max_registers)
 
-    @wp.kernel(module="unique")
+    @wp.kernel(**opts)
     def dilatation_kernel(
         # Model:
         slot_stride: int,
@@ -239,7 +244,7 @@ def bond_kernels(slot_unroll: int):
         if nbroken > 0:
             wp.atomic_add(grain_broken_bonds, g, nbroken)
 
-    @wp.kernel(module="unique")
+    @wp.kernel(**opts)
     def force_kernel(
         # Model:
         slot_stride: int,

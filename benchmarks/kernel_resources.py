@@ -1,0 +1,107 @@
+"""Registers and stack frame (spill space) per thread of the PD bond kernels, compiled ahead of
+time for a CUDA architecture with NVRTC — no GPU needed (Warp's ``compile_aot_module``).
+
+    python benchmarks/kernel_resources.py --arch 90 --unroll 1 4 8 --max-registers 0 40 32
+
+Occupancy on sm_90 follows from the registers: 65,536 per SM, 8 per thread granularity, whole
+blocks of Warp's 256 threads, at most 64 resident warps:
+warps/SM = min(64, 8 · floor(65536 / (256 · ceil8(regs)))).
+A frame > 0 B means registers spilled to local memory.
+"""
+from __future__ import annotations
+
+import argparse
+import struct
+import sys
+import tempfile
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+EIATTR_FRAME_SIZE = 0x11
+EIATTR_REGCOUNT = 0x2F
+
+
+def _sections(data: bytes):
+    shoff = struct.unpack_from("<Q", data, 0x28)[0]
+    shentsize, shnum, shstrndx = struct.unpack_from("<HHH", data, 0x3A)
+    secs = [struct.unpack_from("<IIQQQQIIQQ", data, shoff + i * shentsize) for i in range(shnum)]
+    stroff = secs[shstrndx][4]
+
+    def name(o):
+        return data[stroff + o:data.index(b"\0", stroff + o)].decode()
+
+    return [(name(s[0]), s[1], s[4], s[5], s[6]) for s in secs]  # name, type, offset, size, link
+
+
+def cubin_resources(path) -> dict:
+    """{function symbol: {"registers": n, "frame_bytes": n}} from a cubin's .nv.info attributes."""
+    data = Path(path).read_bytes()
+    secs = _sections(data)
+    syms = []
+    for _name, typ, off, size, link in secs:
+        if typ == 2:  # SHT_SYMTAB: 24-byte Elf64_Sym entries
+            stroff = secs[link][2]
+            for k in range(size // 24):
+                st_name = struct.unpack_from("<I", data, off + 24 * k)[0]
+                syms.append(data[stroff + st_name:data.index(b"\0", stroff + st_name)].decode())
+    out = {}
+    for name, _typ, off, size, _link in secs:
+        if not name.startswith(".nv.info"):
+            continue
+        p = off
+        while p < off + size:
+            fmt, attr = data[p], data[p + 1]
+            if fmt == 0x04:  # EIFMT_SVAL: 2-byte length, payload
+                n = struct.unpack_from("<H", data, p + 2)[0]
+                if attr in (EIATTR_REGCOUNT, EIATTR_FRAME_SIZE) and n == 8:
+                    sym, val = struct.unpack_from("<II", data, p + 4)
+                    key = "registers" if attr == EIATTR_REGCOUNT else "frame_bytes"
+                    out.setdefault(syms[sym], {})[key] = val
+                p += 4 + n
+            elif fmt == 0x03:  # EIFMT_HVAL: 2-byte value
+                p += 4
+            else:  # EIFMT_NVAL / EIFMT_BVAL: no payload
+                p += 2
+    return out
+
+
+def warps_per_sm(registers: int, block_dim: int = 256) -> int:
+    """Resident warps per SM on sm_90 allowed by the register file (65,536 per SM, whole blocks)."""
+    blocks = 65536 // (block_dim * ((registers + 7) // 8 * 8))
+    return min(64, blocks * block_dim // 32)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--arch", type=int, default=90)
+    p.add_argument("--unroll", type=int, nargs="*", default=[1])
+    p.add_argument("--max-registers", type=int, nargs="*", default=[0])
+    a = p.parse_args(argv)
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.init()
+    from pd import solver_kernels as K
+
+    print(f"# PD bond kernels, sm_{a.arch} (NVRTC, ahead of time)")
+    print("| kernel | slot_unroll | max_registers | registers | frame (B) | warps / SM |")
+    print("|---|---|---|---|---|---|")
+    with tempfile.TemporaryDirectory() as tmp:
+        for unroll in a.unroll:
+            for cap in a.max_registers:
+                for kernel in K.bond_kernels(unroll, cap):
+                    d = Path(tmp) / f"{kernel.key}_{unroll}_{cap}"
+                    paths = wp.compile_aot_module(kernel.module, arch=a.arch, use_ptx=False, module_dir=d)
+                    for path in paths:
+                        for sym, r in cubin_resources(path).items():
+                            if "cuda_kernel_forward" not in sym:
+                                continue
+                            name = "dilatation" if "dilatation" in sym else "force"
+                            regs = r.get("registers", 0)
+                            print(f"| {name} | {unroll} | {cap or '-'} | {regs} | {r.get('frame_bytes', 0)} | "
+                                  f"{warps_per_sm(regs)} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()

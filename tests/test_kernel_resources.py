@@ -1,0 +1,53 @@
+"""The register cap of the PD bond kernels reaches the CUDA code (ahead-of-time NVRTC compile,
+no GPU needed) and benchmarks/kernel_resources.py reads registers and spills from the cubin."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+
+
+def _resources(unroll, cap, tmp_path):
+    import warp as wp
+
+    from kernel_resources import cubin_resources
+    from pd import solver_kernels as K
+
+    wp.config.quiet = True
+    wp.init()
+    out = {}
+    for kernel in K.bond_kernels(unroll, cap):
+        try:
+            paths = wp.compile_aot_module(kernel.module, arch=90, use_ptx=False, module_dir=tmp_path / kernel.key)
+        except Exception as exc:  # noqa: BLE001 - no NVRTC in this Warp build
+            pytest.skip(f"no ahead-of-time CUDA compile here: {exc}")
+        for path in paths:
+            for sym, r in cubin_resources(path).items():
+                if "cuda_kernel_forward" in sym:
+                    out["dilatation" if "dilatation" in sym else "force"] = r
+    return out
+
+
+def test_register_cap_reaches_the_cubin(tmp_path):
+    from kernel_resources import warps_per_sm
+
+    free = _resources(1, 0, tmp_path / "free")
+    capped = _resources(1, 32, tmp_path / "capped")
+    assert set(free) == set(capped) == {"dilatation", "force"}
+    for name in free:
+        assert 32 < free[name]["registers"] <= 255
+        assert capped[name]["registers"] <= 32
+        assert free[name].get("frame_bytes", 0) <= capped[name].get("frame_bytes", 0)
+    assert warps_per_sm(32) == 64 and warps_per_sm(59) == 32 and warps_per_sm(111) == 16 and warps_per_sm(176) == 8
+
+
+def test_max_registers_option_is_checked():
+    from geometry.checks import ConfigError
+    from pd.solver import ADROptions
+
+    assert ADROptions(max_registers=40).max_registers == 40
+    with pytest.raises(ConfigError, match="max_registers"):
+        ADROptions(max_registers=8)
