@@ -562,7 +562,7 @@ def main(argv=None) -> dict:
         if a.specimen:
             sp = load_specimen(a.specimen)
             if sp.count != a.grains:
-                raise SystemExit(f"--specimen {a.specimen} holds {sp.count} grains, --grains is {a.grains}")
+                raise ValueError(f"--specimen {a.specimen} holds {sp.count} grains, --grains is {a.grains}")
             cons = {"consolidated": None, "loaded_from": str(a.specimen), "void_ratio": sp.void_ratio,
                     "model_build_s": 0.0}
             result["setup_s"] = setup

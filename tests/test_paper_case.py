@@ -46,3 +46,28 @@ def test_paper_case_tiny(tmp_path, capsys):
     assert (out / "result.json").is_file() and (out / "run.h5").is_file()
     assert not (out / "partial.json").exists()
     assert wall < 60
+
+
+def test_paper_case_goes_on_from_a_saved_specimen(tmp_path, capsys):
+    """--specimen: a second device call shears from the first call's consolidated specimen
+    (no packing, no consolidation); a specimen of another grain count is refused."""
+    import pytest
+
+    pc = _load()
+    common = ["--device", "cpu", "--wall-limit", "60", "--reserve", "2", "--pd-resolution", "ci",
+              "--max-candidates", "1", "--screening-interval", "50", "--relax-steps", "20", "--warmup-steps", "5",
+              "--progress-every", "2"]
+    first = tmp_path / "first"
+    pc.main(common + ["--grains", "40", "--prep-budget", "3", "--budget", "1", "--out", str(first)])
+    capsys.readouterr()
+    second = tmp_path / "second"
+    res = pc.main(common + ["--grains", "40", "--budget", "3", "--specimen", str(first / "specimen.h5"),
+                            "--out", str(second)])
+    assert res["consolidation"]["loaded_from"] == str(first / "specimen.h5")
+    assert "rsa_packing_s" not in res["setup_s"]
+    assert res["steps"] > 0 and res["strain_reached"] > 0
+    assert (second / "specimen.h5").is_file()
+    capsys.readouterr()
+    res = pc.main(common + ["--grains", "41", "--budget", "1", "--specimen", str(first / "specimen.h5"),
+                            "--out", str(tmp_path / "third")])
+    assert "41" in res["stopped"] and "40" in res["stopped"]
