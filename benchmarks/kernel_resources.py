@@ -3,6 +3,9 @@ time for a CUDA architecture with NVRTC — no GPU needed (Warp's ``compile_aot_
 
     python benchmarks/kernel_resources.py --arch 90 --unroll 1 4 8 --max-registers 0 40 32
 
+Each combination for the general kernels (any grain) and the lattice-only ones, the dilatation
+kernel with and without the bond-strength scatter (pd.solver_kernels.bond_kernels).
+
 Occupancy on sm_90 follows from the registers: 65,536 per SM, 8 per thread granularity, whole
 blocks of Warp's 256 threads, at most 64 resident warps:
 warps/SM = min(64, 8 · floor(65536 / (256 · ceil8(regs)))).
@@ -85,23 +88,27 @@ def main(argv=None):
     from pd import solver_kernels as K
 
     print(f"# PD bond kernels, sm_{a.arch} (NVRTC, ahead of time)")
-    print("| kernel | slot_unroll | max_registers | registers | frame (B) | warps / SM |")
-    print("|---|---|---|---|---|---|")
+    print("| kernel | grains | scatter | slot_unroll | max_registers | registers | frame (B) | warps / SM |")
+    print("|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
-        for unroll in a.unroll:
-            for cap in a.max_registers:
-                for kernel in K.bond_kernels(unroll, cap):
-                    d = Path(tmp) / f"{kernel.key}_{unroll}_{cap}"
-                    paths = wp.compile_aot_module(kernel.module, arch=a.arch, use_ptx=False, module_dir=d)
-                    for path in paths:
-                        for sym, r in cubin_resources(path).items():
-                            if "cuda_kernel_forward" not in sym:
-                                continue
-                            name = "dilatation" if "dilatation" in sym else "force"
-                            regs = r.get("registers", 0)
-                            print(f"| {name} | {unroll} | {cap or '-'} | {regs} | {r.get('frame_bytes', 0)} | "
-                                  f"{warps_per_sm(regs)} |", flush=True)
-
+        for lattice_only in (False, True):
+            for unroll in a.unroll:
+                for cap in a.max_registers:
+                    for scatter in (True, False):
+                        kernels = K.bond_kernels(unroll, cap, lattice_only, scatter)
+                        # the force kernel has no scatter: listed once, with the scatter pair
+                        for kernel in kernels if scatter else kernels[:1]:
+                            d = Path(tmp) / f"{kernel.key}_{unroll}_{cap}_{lattice_only}_{scatter}"
+                            paths = wp.compile_aot_module(kernel.module, arch=a.arch, use_ptx=False, module_dir=d)
+                            for path in paths:
+                                for sym, r in cubin_resources(path).items():
+                                    if "cuda_kernel_forward" not in sym:
+                                        continue
+                                    name = "dilatation" if "dilatation" in sym else "force"
+                                    regs = r.get("registers", 0)
+                                    print(f"| {name} | {'lattice' if lattice_only else 'any'} | "
+                                          f"{'yes' if scatter or name == 'force' else 'no'} | {unroll} | {cap or '-'} | "
+                                          f"{regs} | {r.get('frame_bytes', 0)} | {warps_per_sm(regs)} |", flush=True)
 
 if __name__ == "__main__":
     main()

@@ -90,8 +90,8 @@ class SolverADR:
     def __init__(self, model, options: ADROptions | None = None):
         self.model = model
         self.options = options or ADROptions()
-        self._dilatation_kernel, self._force_kernel = K.bond_kernels(self.options.slot_unroll,
-                                                                        self.options.max_registers)
+        #: every grain on the cubic lattice: the bond kernels drop the unstructured-grain path
+        self._lattice_only = bool(np.all(model.grain_lattice.numpy() != 0))
         G = model.grain_count
         d = model.device
         self.grain_sums = wp.zeros((3 * G, K.SUM_COUNT), dtype=wp.float32, device=d)
@@ -117,13 +117,19 @@ class SolverADR:
         self.point_breakable.assign((~mask).astype(np.uint8))
 
     # -- kernel launches ---------------------------------------------------------------------
+    def _bond_kernels(self, scatter: bool = True):
+        """(dilatation, force) kernels for the current options and this model (cached; the force
+        kernel has no scatter, so it is always taken from the ``scatter = True`` pair)."""
+        o = self.options
+        return K.bond_kernels(o.slot_unroll, o.max_registers, self._lattice_only, bool(scatter))
+
     def _launch_dilatation(self, state, *, active, allow_breaking: int, break_factor, scatter: float, seed: int,
                            record: bool = False):
         """Bond breaking (in place) and dilatation θ, damage φ of ``state`` (``record``: return
         the recorded launch instead of running it)."""
         m = self.model
         return wp.launch(
-            self._dilatation_kernel,
+            self._bond_kernels(float(scatter) > 0.0)[0],
             dim=m.point_count,
             inputs=[
                 m.bond_slot_stride, m.bond_point_stride, m.bond_slot_count, m.point_grain, m.point_x, m.point_volume,
@@ -145,7 +151,7 @@ class SolverADR:
         else:
             e_f, e_s0, e_ds = self._zero_n, self._zero_g, self._zero_g
         return wp.launch(
-            self._force_kernel,
+            self._bond_kernels()[1],
             dim=m.point_count,
             inputs=[
                 m.bond_slot_stride, m.bond_point_stride, m.bond_slot_count, m.point_grain, m.point_x, m.point_volume,

@@ -135,7 +135,7 @@ SLOT_UNROLLS = (1, 2, 4, 8)
 
 
 @functools.lru_cache(maxsize=None)
-def bond_kernels(slot_unroll: int, max_registers: int = 0):
+def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = False, scatter: bool = True):
     """(dilatation_kernel, force_kernel) that walk the bond slots of a point ``slot_unroll`` at a
     time: each group first loads every slot's neighbour index, intact flag and neighbour state
     (an empty slot, j < 0, or one past ``slot_count`` reads point i and adds nothing), then does the
@@ -143,7 +143,11 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0):
     dependent chain per bond; results are bit for bit those of ``slot_unroll`` = 1 (same order of
     the sums). Bond breaking writes its flags after the group's loads. ``max_registers`` > 0
     caps the registers per CUDA thread (``__maxnreg__``: more resident warps, maybe spills; the
-    CPU ignores it)."""
+    CPU ignores it). Pay only for what the model uses: ``lattice_only`` drops the
+    unstructured-grain path of :func:`bond_geometry` (ξ from positions, influence function per
+    bond; 15 registers per thread on sm_90), ``scatter`` = False the hashed bond-strength
+    scatter (3 registers); the arithmetic of the paths kept is unchanged, so results are the same
+    bit for bit."""
     if slot_unroll not in SLOT_UNROLLS:
         raise ValueError(f"slot_unroll = {slot_unroll!r}: allowed {SLOT_UNROLLS}")
     U = int(slot_unroll)
@@ -220,14 +224,20 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0):
                 uj = u[j]
                 brk_j = point_breakable[j]
                 if k < slot_count and jr >= 0:
-                    xi, length, w = bond_geometry(lat, k, g, slot_count, slot_offset, slot_length, grain_slot_weight,
-                                                  h, delta, pv, aniso, vj, point_x, xi_, j)
+                    if wp.static(lattice_only):
+                        xi = slot_offset[k] * h
+                        length = slot_length[k] * h
+                        w = grain_slot_weight[g * slot_count + k]
+                    else:
+                        xi, length, w = bond_geometry(lat, k, g, slot_count, slot_offset, slot_length,
+                                                      grain_slot_weight, h, delta, pv, aniso, vj, point_x, xi_, j)
                     w_all += w
                     if flag != wp.uint8(0):
                         e = bond_extension(xi, uj - ui, length)
                         scb = sc
-                        if strength_scatter > 0.0:
-                            scb = sc * bond_strength_factor(i, j, seed, strength_scatter)
+                        if wp.static(scatter):
+                            if strength_scatter > 0.0:
+                                scb = sc * bond_strength_factor(i, j, seed, strength_scatter)
                         if brk_i and brk_j != wp.uint8(0) and e > scb * length:
                             broke = broke | (1 << q)
                             nbroken += 1
@@ -326,8 +336,13 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0):
                 theta_j = dilatation[j]
                 inv_mj = point_inv_weighted_volume[j]
                 if k < slot_count and jr >= 0 and (intact or c_contact > 0.0):
-                    xi, length, w = bond_geometry(lat, k, g, slot_count, slot_offset, slot_length, grain_slot_weight,
-                                                  h, delta, pv, aniso, vj, point_x, xi_, j)
+                    if wp.static(lattice_only):
+                        xi = slot_offset[k] * h
+                        length = slot_length[k] * h
+                        w = grain_slot_weight[g * slot_count + k]
+                    else:
+                        xi, length, w = bond_geometry(lat, k, g, slot_count, slot_offset, slot_length,
+                                                      grain_slot_weight, h, delta, pv, aniso, vj, point_x, xi_, j)
                     eta = uj - ui
                     y = xi + eta
                     ly = wp.length(y)

@@ -10,7 +10,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
 
-def _resources(unroll, cap, tmp_path):
+def _resources(unroll, cap, tmp_path, lattice_only=False):
     import warp as wp
 
     from kernel_resources import cubin_resources
@@ -19,7 +19,7 @@ def _resources(unroll, cap, tmp_path):
     wp.config.quiet = True
     wp.init()
     out = {}
-    for kernel in K.bond_kernels(unroll, cap):
+    for kernel in K.bond_kernels(unroll, cap, lattice_only):
         try:
             paths = wp.compile_aot_module(kernel.module, arch=90, use_ptx=False, module_dir=tmp_path / kernel.key)
         except Exception as exc:  # noqa: BLE001 - no NVRTC in this Warp build
@@ -41,6 +41,11 @@ def test_register_cap_reaches_the_cubin(tmp_path):
         assert 32 < free[name]["registers"] <= 255
         assert capped[name]["registers"] <= 32
         assert free[name].get("frame_bytes", 0) <= capped[name].get("frame_bytes", 0)
+    # the lattice-only kernels drop the unstructured-grain path: fewer registers, no spills
+    lattice = _resources(1, 0, tmp_path / "lattice", lattice_only=True)
+    for name in free:
+        assert lattice[name]["registers"] < free[name]["registers"]
+        assert lattice[name].get("frame_bytes", 0) == 0
     assert warps_per_sm(32) == 64 and warps_per_sm(59) == 32 and warps_per_sm(111) == 16 and warps_per_sm(176) == 8
 
 

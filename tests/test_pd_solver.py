@@ -145,3 +145,33 @@ def test_slot_unroll_gives_the_same_iterates(device):
                 np.testing.assert_allclose(r[k], ref, rtol=1e-5, atol=1e-5 * np.abs(ref).max(), err_msg=k)
     with pytest.raises(Exception, match="slot_unroll"):
         ADROptions(slot_unroll=3)
+
+
+def test_lattice_only_kernels_give_the_same_iterates(device):
+    """A model of lattice grains only gets bond kernels without the unstructured-grain path
+    (and a dilatation kernel without the strength scatter when it is 0): the same iterates bit
+    for bit on the CPU as the general kernels, with and without scatter."""
+    d = 1.7e-3
+    h = 0.2 * d
+    b = ModelBuilder()
+    b.add_grain(mesh=sphere_mesh(d), spacing=h, horizon=3.015 * h, material=Material())
+    b.add_grain(mesh=sphere_mesh(0.8 * d), spacing=0.8 * h, horizon=3.015 * 0.8 * h, material=Material())
+    model = b.finalize(device)
+    for scatter in (0.0, 0.1):
+        results = []
+        for lattice_only in (True, False):
+            solver = SolverADR(model, ADROptions(strength_scatter=scatter))
+            assert solver._lattice_only  # every grain is on the lattice
+            solver._lattice_only = lattice_only  # False: force the general kernels for the comparison
+            state = State(model)
+            platen = PlatenLoad(model)
+            platen.begin_step(0.06 * platen.initial_height)
+            for it in range(80):
+                solver.step(state, state, platen, ramp=min(1.0, it / 50))
+            results.append({k: getattr(state, k).numpy() for k in ("u", "bond_intact", "dilatation", "force")})
+        assert int((results[0]["bond_intact"] == 0).sum() - (model.bond_neighbor.numpy() < 0).sum()) > 100
+        for k, ref in results[1].items():
+            if device == "cpu":
+                np.testing.assert_array_equal(results[0][k], ref, err_msg=f"{k}, scatter {scatter}")
+            elif k != "bond_intact":
+                np.testing.assert_allclose(results[0][k], ref, rtol=1e-5, atol=1e-5 * np.abs(ref).max(), err_msg=k)
