@@ -10,7 +10,8 @@
 # benchmarks/paper_case.py, and go on from its specimen.h5 with --specimen in the next);
 # SKIP="bench_nscd ...": leave those steps out; PD_BATCH, PD_UNROLL, PD_MAXREG: bench_pd's batches,
 # slot unrolls and register caps;
-# SPECIMEN=path: the paper case shears from that consolidated specimen.h5 (no consolidation). Results go to $OUT (or ./gpu_out): one file per benchmark.
+# SPECIMEN=path: the paper case shears from that consolidated specimen.h5 (no consolidation;
+# default benchmarks/specimens/paper_5000_s12_agitated.h5, SPECIMEN= to consolidate on the GPU). Results go to $OUT (or ./gpu_out): one file per benchmark.
 # Order: PD bond rate (issue 9 target), NSCD graph on/off, PD grain analyses under contact
 # loads, NC wall time per 1 % strain against N, then the paper-size crushable case with the
 # time that is left (its JSON: time split, projected hours to 60 %, void ratio).
@@ -36,6 +37,8 @@ step bench_pd 150 python benchmarks/bench_pd.py --device cuda:0 --batch ${PD_BAT
 step bench_nscd 60 python benchmarks/bench_nscd.py --device cuda:0 --bodies 5000 80000 --sweeps 100 --steps 2 --method colored --graph both
 step bench_coupling_pd 60 python benchmarks/bench_coupling.py pd --grains 64 --spacing 0.055 --device cuda:0
 step triaxial_cost 100 python benchmarks/triaxial_cost.py --device cuda:0 --counts 300 1000 --strain 0.01 --max-consolidation-steps 2500
+# the committed paper specimen (benchmarks/specimens/README.md) unless SPECIMEN is set ("" = consolidate)
+SPECIMEN=${SPECIMEN-benchmarks/specimens/paper_5000_s12_agitated.h5}
 t=$(left)
 if [ "${PAPER:-1}" = 1 ] && [ "$t" -gt 120 ]; then
   echo "== paper_case ($t s)"
