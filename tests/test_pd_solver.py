@@ -114,6 +114,20 @@ def test_compliant_platen_is_softer_and_balanced(device):
     assert 0 < out[1] < out[0]
 
 
+def _platen_iterates(model, options, iterations, lattice_only=None):
+    """u, bond flags, θ and f after ``iterations`` ADR steps of a 6 % platen closure ramped
+    over 50 iterations (bonds break); ``lattice_only`` forces the solver's kernel choice."""
+    solver = SolverADR(model, options)
+    if lattice_only is not None:
+        solver._lattice_only = lattice_only
+    state = State(model)
+    platen = PlatenLoad(model)
+    platen.begin_step(0.06 * platen.initial_height)
+    for it in range(iterations):
+        solver.step(state, state, platen, ramp=min(1.0, it / 50))
+    return {k: getattr(state, k).numpy() for k in ("u", "bond_intact", "dilatation", "force")}
+
+
 def test_slot_unroll_gives_the_same_iterates(device):
     """The bond kernels' slot load groups (ADROptions.slot_unroll) only reorder loads: with bonds
     breaking, scattered strengths, a lattice grain and an unstructured one, every unroll gives
@@ -126,15 +140,8 @@ def test_slot_unroll_gives_the_same_iterates(device):
     x = np.random.default_rng(1).uniform(-0.5e-3, 0.5e-3, (300, 3))
     b.add_grain(x, spacing=1.5e-4, horizon=3.015 * 1.5e-4, material=Material())
     model = b.finalize(device)
-    results = []
-    for unroll in (1, 4, 8):
-        solver = SolverADR(model, ADROptions(strength_scatter=0.1, slot_unroll=unroll))
-        state = State(model)
-        platen = PlatenLoad(model)
-        platen.begin_step(0.06 * platen.initial_height)
-        for it in range(120):
-            solver.step(state, state, platen, ramp=min(1.0, it / 50))
-        results.append({k: getattr(state, k).numpy() for k in ("u", "bond_intact", "dilatation", "force")})
+    results = [_platen_iterates(model, ADROptions(strength_scatter=0.1, slot_unroll=unroll), 120)
+               for unroll in (1, 4, 8)]
     broken = int((results[0]["bond_intact"] == 0).sum() - (model.bond_neighbor.numpy() < 0).sum())
     assert broken > 100  # the comparison covers breaking
     for r in results[1:]:
@@ -158,17 +165,10 @@ def test_lattice_only_kernels_give_the_same_iterates(device):
     b.add_grain(mesh=sphere_mesh(0.8 * d), spacing=0.8 * h, horizon=3.015 * 0.8 * h, material=Material())
     model = b.finalize(device)
     for scatter in (0.0, 0.1):
-        results = []
-        for lattice_only in (True, False):
-            solver = SolverADR(model, ADROptions(strength_scatter=scatter))
-            assert solver._lattice_only  # every grain is on the lattice
-            solver._lattice_only = lattice_only  # False: force the general kernels for the comparison
-            state = State(model)
-            platen = PlatenLoad(model)
-            platen.begin_step(0.06 * platen.initial_height)
-            for it in range(80):
-                solver.step(state, state, platen, ramp=min(1.0, it / 50))
-            results.append({k: getattr(state, k).numpy() for k in ("u", "bond_intact", "dilatation", "force")})
+        assert SolverADR(model, ADROptions(strength_scatter=scatter))._lattice_only  # every grain on the lattice
+        # lattice-only kernels against the general ones (forced) on the same model
+        results = [_platen_iterates(model, ADROptions(strength_scatter=scatter), 80, lattice_only=flag)
+                   for flag in (True, False)]
         assert int((results[0]["bond_intact"] == 0).sum() - (model.bond_neighbor.numpy() < 0).sum()) > 100
         for k, ref in results[1].items():
             if device == "cpu":
