@@ -185,7 +185,7 @@ class SolverADR:
             e_f, e_s0, e_ds = self._zero_n, self._zero_g, self._zero_g
         objs = (state_in, state_out, p_act, p_top, p_bot, p_step, p_k, e_f, e_s0, e_ds)
         key = tuple(id(a) for a in objs) + (dt, o.strength_scatter, o.seed, o.broken_contact, o.damping_max,
-                                             o.stiffness_safety)
+                                             o.stiffness_safety, o.slot_unroll, o.max_registers, self._lattice_only)
         plan = self._plans.get(key)
         if plan is not None:
             return plan[:3]
