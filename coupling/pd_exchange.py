@@ -396,14 +396,9 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
                         moved = True
                 if moved:
                     load.set_density(dens)
-                    u = state.u.numpy()
-                    v = state.v.numpy()
-                    for g in range(G):
-                        sl = model.grain_slice(g)
-                        u[sl][~loaded_on[g]] = 0.0
-                        v[sl][~loaded_on[g]] = 0.0
-                    state.u.assign(u)
-                    state.v.assign(v)
+                    # detached points come to rest (on the device: only their indices travel)
+                    state.zero_motion(np.concatenate([model.grain_slice(g).start + np.flatnonzero(~loaded_on[g])
+                                                      for g in range(G)]))
                 active &= ~broken
             res = np.sqrt(np.maximum(sums[:, SUM_RESIDUAL], 0.0))
             ext = np.sqrt(np.maximum(sums[:, SUM_EXTERNAL], 0.0))

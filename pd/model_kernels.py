@@ -145,3 +145,17 @@ def init_intact_kernel(
         bond_intact[b] = wp.uint8(1)
     else:
         bond_intact[b] = wp.uint8(0)
+
+
+@wp.kernel
+def zero_motion_kernel(
+    # Model:
+    points: wp.array(dtype=wp.int32),
+    # State out:
+    u: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+):
+    """u_i = v_i = 0 for the listed points i."""
+    i = points[wp.tid()]
+    u[i] = wp.vec3(0.0)
+    v[i] = wp.vec3(0.0)

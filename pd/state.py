@@ -39,6 +39,16 @@ class State:
             a.zero_()
         self._init_intact()
 
+    def zero_motion(self, points) -> None:
+        """u = v = 0 at the points ``points`` (host indices) in one launch on the state's device:
+        only the indices travel, not the state."""
+        from pd import model_kernels as MK
+
+        idx = np.asarray(points, dtype=np.int32).reshape(-1)
+        if idx.size:
+            wp.launch(MK.zero_motion_kernel, dim=idx.size, inputs=[wp.array(idx, dtype=wp.int32, device=self.device)],
+                      outputs=[self.u, self.v], device=self.device)
+
     def copy_from(self, other: "State"):
         for name in ("u", "v", "force", "force_old", "dilatation", "damage", "bond_intact"):
             wp.copy(getattr(self, name), getattr(other, name))

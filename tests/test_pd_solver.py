@@ -175,3 +175,23 @@ def test_lattice_only_kernels_give_the_same_iterates(device):
                 np.testing.assert_array_equal(results[0][k], ref, err_msg=f"{k}, scatter {scatter}")
             elif k != "bond_intact":
                 np.testing.assert_allclose(results[0][k], ref, rtol=1e-5, atol=1e-5 * np.abs(ref).max(), err_msg=k)
+
+
+def test_state_zero_motion_touches_only_the_listed_points(device):
+    """State.zero_motion zeroes u and v of the listed points on the device and nothing else."""
+    model = _sphere_model(device, 2, ratio=0.3)
+    state = State(model)
+    rng = np.random.default_rng(3)
+    u0 = rng.normal(size=(model.point_count, 3)).astype(np.float32)
+    v0 = rng.normal(size=(model.point_count, 3)).astype(np.float32)
+    state.u.assign(u0)
+    state.v.assign(v0)
+    idx = rng.choice(model.point_count, size=model.point_count // 3, replace=False)
+    state.zero_motion(idx)
+    state.zero_motion([])  # nothing to do
+    u, v = state.u.numpy(), state.v.numpy()
+    keep = np.ones(model.point_count, dtype=bool)
+    keep[idx] = False
+    assert np.all(u[idx] == 0.0) and np.all(v[idx] == 0.0)
+    np.testing.assert_array_equal(u[keep], u0[keep])
+    np.testing.assert_array_equal(v[keep], v0[keep])
