@@ -20,10 +20,7 @@ def _resources(unroll, cap, tmp_path, lattice_only=False):
     wp.init()
     out = {}
     for kernel in K.bond_kernels(unroll, cap, lattice_only):
-        try:
-            paths = wp.compile_aot_module(kernel.module, arch=90, use_ptx=False, module_dir=tmp_path / kernel.key)
-        except Exception as exc:  # noqa: BLE001 - no NVRTC in this Warp build
-            pytest.skip(f"no ahead-of-time CUDA compile here: {exc}")
+        paths = wp.compile_aot_module(kernel.module, arch=90, use_ptx=False, module_dir=tmp_path / kernel.key)
         for path in paths:
             for sym, r in cubin_resources(path).items():
                 if "cuda_kernel_forward" in sym:
@@ -31,6 +28,8 @@ def _resources(unroll, cap, tmp_path, lattice_only=False):
     return out
 
 
+# the Linux warp-lang wheels carry NVRTC (CUDA compiles without a driver); other platforms' wheels may not
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="warp-lang ships NVRTC on Linux only")
 def test_register_cap_reaches_the_cubin(tmp_path):
     from kernel_resources import warps_per_sm
 
