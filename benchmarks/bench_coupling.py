@@ -2,7 +2,8 @@
 
 1. PD grains per second in one batch: N spheres (1 mm, G_c = 15 J/m^2) under diametral
    contact-force pairs of 0.6-1.4 x their splitting force, all in one PD model
-   (coupling.pd_exchange.analyse_grains), at a given lattice spacing.
+   (coupling.pd_exchange.analyse_grains), at a given lattice spacing; timed after a 2-grain
+   warm-up (kernel compilation and loading, reported as ``warmup_s``).
 2. Time split per 1 % axial strain of a crushable triaxial run (NSCD / screening / PD /
    geometry / model rebuild), read from a run's ``/events/screening`` (the hook's cumulative
    timers) and ``/series``.
@@ -78,7 +79,12 @@ def main(argv=None) -> int:
     r.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     if a.cmd == "pd":
+        # warm-up: the first analysis compiles (CUDA) or loads the kernels; time the second
+        t0 = time.perf_counter()
+        bench_pd(2, a.spacing, a.device)
+        warmup = time.perf_counter() - t0
         out = bench_pd(a.grains, a.spacing, a.device)
+        out["warmup_s"] = warmup
     elif a.cmd == "split":
         out = time_split(a.records)
     else:
