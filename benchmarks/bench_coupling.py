@@ -43,6 +43,7 @@ def bench_pd(grains: int, spacing: float, device: str, kappa: float = 1.7) -> di
     wall = time.perf_counter() - t0
     return {"grains": grains, "spacing_ratio": spacing, "device": device, "points": res.points, "bonds": res.bonds,
             "iterations": res.iterations, "load_steps": res.load_steps, "wall_time_s": wall,
+            "build_s": res.build_time, "solve_s": res.solve_time, "solve_ms_per_iteration": 1e3 * res.solve_time / max(res.iterations, 1),
             "grains_per_second": grains / wall, "broken": int(sum(g.broken for g in res.grains)),
             "ns_per_bond_iteration": 1e9 * res.solve_time / max(res.bonds * res.iterations, 1)}
 
