@@ -12,7 +12,8 @@ One step of size h (METHOD.md §3; eq. 5–6 of the paper; Anitescu & Tasora 201
    r = max_c ‖Δγ_c‖ W̄_c/ω (m/s) falls below ``tolerance`` or after ``iterations_max``;
    ``cpu``: true sequential Gauss–Seidel in one thread; ``cuda``: parallel Gauss–Seidel
    over 8 spatial cell colours (cells ≥ a body diameter, so cells of one colour share no
-   dynamic body; docs/nscd.md); mass-splitting Jacobi as an option;
+   dynamic body; docs/nscd.md); options: contact-parallel Gauss–Seidel over a greedy edge
+   colouring of the contact graph (``contact_colored``), mass-splitting Jacobi;
 4. semi-implicit Euler: poses from the new velocities, quaternions renormalised.
 Restitution is 0 (no bounce term in b).
 """
@@ -45,14 +46,25 @@ class SolverOptions:
     stacks and make the heavy grain hop; resting contacts keep the full warm start); gap_tolerance: dead band ε of the gap stabilisation (m, ≥ 0; default
     1e-5 × the smallest non-plane shape radius, about 40× the float32 rounding of a position
     30 radii from the origin); method: "auto" (cpu → "gauss_seidel", cuda → "colored"),
-    "gauss_seidel" (sequential), "colored" (parallel Gauss–Seidel over 8 cell colours) or
+    "gauss_seidel" (sequential), "colored" (parallel Gauss–Seidel over 8 cell colours),
+    "contact_colored" (parallel Gauss–Seidel, one thread per contact, over a per-step greedy
+    colouring of the contacts such that no two contacts of a colour share a dynamic body) or
     "jacobi" (mass-splitting Jacobi); record_residuals: keep the residual of every sweep;
-    residual_check_every: colored/jacobi only, read the on-device convergence flag on the host every
-    this many sweeps to stop launching (0: never, always ``iterations_max`` launches);
-    graph_sweeps: colored/jacobi on CUDA only, capture the ``residual_check_every`` sweeps
-    between two host checks once into a CUDA graph and replay it (one graph launch instead of
-    9 (colored) or 3 (jacobi) kernel launches per sweep, the same kernels; ignored on the CPU;
-    on an H200 it saved nothing at 5,000 bodies and 1.6 % at 80,000, docs/benchmarks.md);
+    residual_check_every: colored/contact_colored/jacobi only, read the on-device convergence
+    flag on the host every this many sweeps to stop launching (0: never, always
+    ``iterations_max`` launches);
+    graph_sweeps: colored/contact_colored/jacobi on CUDA only, capture the
+    ``residual_check_every`` sweeps between two host checks once into a CUDA graph and replay
+    it (one graph launch instead of 9 (colored), colours + 1 (contact_colored) or 3 (jacobi)
+    kernel launches per sweep, the same kernels; ignored on the CPU; on an H200 it saved
+    nothing at 5,000 bodies and 1.6 % at 80,000, docs/benchmarks.md);
+    contact_colours_max: contact_colored only, colour cap K (2..64, a 64-bit used-colour mask
+    per body): colours 0..K−2 are swept one thread per contact, colour K−1 takes the contacts
+    that found no free colour (or were still uncoloured after ``contact_colour_rounds_max``
+    colouring rounds) and is swept by one thread in order — slower, never dropped; the count
+    is in :meth:`SolverPGS.colour_stats`; contact_colour_rounds_max: contact_colored only,
+    cap on the colouring rounds per step (≥ 1; a round colours at least the uncoloured
+    contact of highest priority, in practice ≈ the largest dynamic-body degree and more);
     local_sweeps: gauss_seidel only, extra sweeps after each sweep over the contacts of
     "light" bodies — bodies touching a finite-mass body more than light_mass_ratio (≥ 1)
     times heavier — whose PGS modes converge at ≈ 1 − m_light/m_heavy per sweep (fragments
@@ -74,6 +86,8 @@ class SolverOptions:
     local_sweeps: int = 10
     local_sweeps_max: int = 100
     light_mass_ratio: float = 10.0
+    contact_colours_max: int = 64
+    contact_colour_rounds_max: int = 256
 
     def __post_init__(self):
         check_range("solver.iterations_max", self.iterations_max, low=1, high=100000, integer=True)
@@ -88,7 +102,10 @@ class SolverOptions:
         check_range("solver.local_sweeps_max", self.local_sweeps_max, low=0, high=100000, integer=True)
         check_range("solver.light_mass_ratio", self.light_mass_ratio, low=1.0)
         check_range("solver.residual_check_every", self.residual_check_every, low=0, integer=True)
-        check_choice("solver.method", self.method, {"auto", "gauss_seidel", "colored", "jacobi"})
+        check_choice("solver.method", self.method, {"auto", "gauss_seidel", "colored", "contact_colored", "jacobi"})
+        check_range("solver.contact_colours_max", self.contact_colours_max, low=2, high=64, integer=True)
+        check_range("solver.contact_colour_rounds_max", self.contact_colour_rounds_max, low=1, high=100000,
+                    integer=True)
 
 
 @dataclass(kw_only=True)
@@ -158,9 +175,20 @@ class SolverPGS:
                 (("segment_start",), C + 1, wp.int32),
                 (("colour_begin", "colour_end"), 8, wp.int32),
             ))
+        elif method == "contact_colored":
+            K = int(options.contact_colours_max)
+            alloc((
+                (("c_colour",), C, wp.int32),
+                (("sort_keys", "sort_values"), 2 * C, wp.int32),
+                (("body_claim", "body_claim_next", "body_used"), B, wp.uint64),
+                (("colour_begin", "colour_end", "colour_size"), K, wp.int32),
+                (("colour_info",), 8, wp.int32),
+            ))
+        self.colour_info_last = None
         self.last_dt = None
         self._plans = {}
         self._graphs = {}
+        self._graph_variant = None  # contact_colored: (colours, overflow, launch dim) of this step's sweep
         if options.gap_tolerance is None:
             radii = model.shape_radius_np[model.shape_type_np != 2]
             self.gap_tolerance = 1.0e-5 * float(radii.min()) if radii.size else 0.0
@@ -193,11 +221,11 @@ class SolverPGS:
             op()
         if self.method == "gauss_seidel":
             solve[0]()
-        else:  # colored, jacobi: sweeps launched from the host, converged flag read every k sweeps
+        else:  # colored, contact_colored, jacobi: sweeps launched from the host, converged flag read every k sweeps
             every = int(self.options.residual_check_every)
             n = int(self.options.iterations_max)
             it = 0
-            graph = self._sweep_graph(key, solve, every) if every and every <= n else None
+            graph = self._sweep_graph((key, self._graph_variant), solve, every) if every and every <= n else None
             if graph is not None:
                 # sweeps after convergence are no-ops on the device (solve_done), as without the graph
                 while it + every <= n:
@@ -222,6 +250,8 @@ class SolverPGS:
             return None
         graph = self._graphs.get(key)
         if graph is None:
+            if len(self._graphs) > 32:  # contact_colored: one graph per (plan, colours, overflow, dim)
+                self._graphs.clear()
             with wp.ScopedCapture(device=self.model.device, force_module_load=False) as capture:
                 for _ in range(every):
                     for op in solve:
@@ -315,6 +345,8 @@ class SolverPGS:
             ]
             solve.append(rec(K.jacobi_check_kernel, 1, [float(o.tolerance), int(o.iterations_max), record],
                              [self.residual, self.solve_done, self.solve_stats, self.residual_history]))
+        elif self.method == "contact_colored":
+            pre, solve = self._contact_colour_plan(pre, state_out, contacts, rec)
         else:
             pre += [self.solve_done.zero_, self.residual.zero_, self.solve_stats.zero_]
             solve = [
@@ -339,7 +371,96 @@ class SolverPGS:
                     [state_out.body_q])]
         return pre, solve, post
 
+    def _contact_colour_plan(self, pre, state_out, contacts, rec):
+        """contact_colored: launches that colour the step's contacts (greedy edge colouring of
+        the dynamic-body contact graph, rounds of claim/commit, nscd/solver_kernels.py), bucket
+        them by colour (radix sort) and one sweep = one launch per colour (one thread per
+        contact) + the convergence check. The colouring state is read on the host after each
+        batch of rounds (the first batch = the previous step's round count + 2, at least 16:
+        usually one small read per step); the solve list is filled per step with the colours
+        in use."""
+        m = self.model
+        o = self.options
+        dev = m.device
+        C = self.contact_capacity
+        ncap = int(o.contact_colours_max)
+        pre = pre + [self.body_claim.zero_, self.body_claim_next.zero_, self.body_used.zero_, self.colour_size.zero_,
+                     rec(K.colour_init_kernel, C, [C, contacts.count], [self.c_colour, self.colour_info])]
+        rounds = []  # even round: claims in body_claim, odd round: in body_claim_next
+        for cur, nxt in ((self.body_claim, self.body_claim_next), (self.body_claim_next, self.body_claim)):
+            rounds.append(rec(K.colour_claim_kernel, C,
+                              [C, m.body_flags, contacts.count, contacts.body_a, contacts.body_b, self.c_key,
+                               self.c_colour], [cur, self.colour_info]))
+            rounds.append(rec(K.colour_commit_kernel, C,
+                              [C, ncap, m.body_flags, contacts.count, contacts.body_a, contacts.body_b, self.c_key,
+                               cur], [self.c_colour, self.body_used, nxt, self.colour_size, self.colour_info]))
+        bucket = [
+            rec(K.colour_keys_kernel, C, [C, ncap, contacts.count],
+                [self.c_colour, self.sort_keys, self.sort_values, self.colour_info]),
+            lambda: wp.utils.radix_sort_pairs(self.sort_keys, self.sort_values, C),
+            self.colour_begin.zero_, self.colour_end.zero_,
+            rec(K.colour_bounds_kernel, C, [C, contacts.count, self.sort_keys], [self.colour_begin, self.colour_end]),
+            self.solve_done.zero_, self.residual.zero_, self.solve_stats.zero_,
+        ]
+
+        def sweep(colour, sequential, dim):
+            return wp.launch(K.contact_colour_sweep_kernel, dim=dim,
+                             inputs=[colour, sequential, float(o.omega), m.body_flags, self.colour_begin,
+                                     self.colour_end, self.sort_values, contacts.body_a, contacts.body_b,
+                                     contacts.normal, self.c_t1, self.c_t2, self.c_ra, self.c_rb, self.c_step,
+                                     self.c_mu, self.c_bias, self.body_inv_mass_vec, self.body_inv_inertia_world,
+                                     self.solve_done],
+                             outputs=[contacts.impulse, state_out.body_v, state_out.body_w, self.residual],
+                             device=dev, record_cmd=True)
+
+        sweeps = [sweep(k, 0, C) for k in range(ncap - 1)]
+        overflow = sweep(ncap - 1, 1, 1).launch
+        check = rec(K.jacobi_check_kernel, 1, [float(o.tolerance), int(o.iterations_max), 1 if o.record_residuals else 0],
+                    [self.residual, self.solve_done, self.solve_stats, self.residual_history])
+        solve = []  # filled in place each step by colour()
+
+        def colour():
+            limit = int(o.contact_colour_rounds_max)
+            done = 0
+            # first batch: the last step's round count (+2), so that usually one read suffices;
+            # rounds after the colouring is complete are no-ops on the device
+            batch = 16 if self.colour_info_last is None else max(16, self.colour_info_last["rounds"] + 2)
+            while True:
+                for r in range(done, min(done + batch, limit)):
+                    rounds[2 * (r & 1)]()
+                    rounds[2 * (r & 1) + 1]()
+                done = min(done + batch, limit)
+                batch = 16
+                info = self.colour_info.numpy().copy()  # on the CPU numpy() is a view
+                if info[K.INFO_PENDING] == 0 or done >= limit:
+                    break
+            for op in bucket:
+                op()
+            ncol = int(info[K.INFO_COLOURS])
+            nover = int(info[K.INFO_OVERFLOW] + info[K.INFO_PENDING])
+            size = int(info[K.INFO_SIZE_MAX])
+            self.colour_info_last = {"colours": ncol + (1 if nover else 0), "parallel_colours": ncol,
+                                     "overflow_contacts": nover, "largest_colour": size,
+                                     "rounds": int(info[K.INFO_ROUNDS]),
+                                     "rounds_capped": bool(info[K.INFO_PENDING] > 0)}
+            # threads per colour launch: the largest colour rounded up to a power of two (few
+            # distinct launch shapes, so few CUDA graphs per plan)
+            dim = min(1 << max(size - 1, 0).bit_length(), C) if size else 1
+            for k in range(ncol):
+                sweeps[k].set_dim(dim)
+            solve[:] = [sweeps[k].launch for k in range(ncol)] + ([overflow] if nover else []) + [check]
+            self._graph_variant = (ncol, bool(nover), dim)
+
+        return pre + [colour], solve
+
     # ------------------------------------------------------------------ outputs (host, on request)
+    def colour_stats(self) -> dict | None:
+        """contact_colored: the last step's colouring (no sync: read during the step): colours
+        (incl. the overflow colour when used), parallel_colours, overflow_contacts (swept by
+        one thread), largest_colour (contacts), rounds, rounds_capped; None for other methods
+        or before the first step."""
+        return None if self.colour_info_last is None else dict(self.colour_info_last)
+
     def iterations(self) -> int:
         """Sweeps used in the last step (host sync)."""
         return int(self.solve_stats.numpy()[0])

@@ -898,14 +898,55 @@ def _apply_body_delta(
     body_v: wp.array(dtype=wp.vec3),
     body_w: wp.array(dtype=wp.vec3),
 ):
-    """Dynamic bodies belong to one cell of a colour (plain write); force-controlled walls
-    touch many cells (atomic add, chaotic relaxation on that body only); kinematic: none."""
+    """Dynamic bodies belong to one cell (``colored``) or one contact (``contact_colored``)
+    of a colour (plain write); force-controlled walls touch many cells / contacts of a colour
+    (atomic add, chaotic relaxation on that body only); kinematic: none."""
     f = body_flags[b]
     if f == BODY_DYNAMIC:
         body_v[b] = body_v[b] + dv
         body_w[b] = body_w[b] + dw
     elif f == BODY_FORCE_CONTROLLED:
         wp.atomic_add(body_v, b, dv)
+
+
+@wp.func
+def _colour_contact(
+    c: int,
+    omega: float,
+    body_flags: wp.array(dtype=wp.int32),
+    contact_body_a: wp.array(dtype=wp.int32),
+    contact_body_b: wp.array(dtype=wp.int32),
+    contact_normal: wp.array(dtype=wp.vec3),
+    c_t1: wp.array(dtype=wp.vec3),
+    c_t2: wp.array(dtype=wp.vec3),
+    c_ra: wp.array(dtype=wp.vec3),
+    c_rb: wp.array(dtype=wp.vec3),
+    c_step: wp.array(dtype=wp.float32),
+    c_mu: wp.array(dtype=wp.float32),
+    c_bias: wp.array(dtype=wp.float32),
+    body_inv_mass_vec: wp.array(dtype=wp.vec3),
+    body_inv_inertia_world: wp.array(dtype=wp.mat33),
+    contact_impulse: wp.array(dtype=wp.vec3),
+    body_v: wp.array(dtype=wp.vec3),
+    body_w: wp.array(dtype=wp.vec3),
+):
+    """Projected update of contact c inside a colour (cell or contact colouring): velocities
+    of its bodies updated at once through :func:`_apply_body_delta`; returns its residual
+    ‖Δγ‖ W̄/ω (m/s), 0 for a contact without finite-mass body (step 0)."""
+    step = c_step[c]
+    if step <= 0.0:
+        return 0.0
+    dn, P = _contact_impulse_change(c, step, contact_body_a, contact_body_b, contact_normal, c_t1, c_t2, c_ra, c_rb,
+                                    c_mu, c_bias, contact_impulse, body_v, body_w)
+    if dn <= 0.0:
+        return 0.0
+    ba = contact_body_a[c]
+    bb = contact_body_b[c]
+    dva, dwa = _body_delta(ba, c_ra[c], P, body_inv_mass_vec, body_inv_inertia_world)
+    dvb, dwb = _body_delta(bb, c_rb[c], P, body_inv_mass_vec, body_inv_inertia_world)
+    _apply_body_delta(ba, -dva, -dwa, body_flags, body_v, body_w)
+    _apply_body_delta(bb, dvb, dwb, body_flags, body_v, body_w)
+    return dn * omega / step
 
 
 @wp.kernel
@@ -949,19 +990,278 @@ def colored_sweep_kernel(
         return
     res = float(0.0)
     for j in range(segment_start[s], segment_start[s + 1]):
-        c = sort_values[j]
-        step = c_step[c]
-        if step <= 0.0:
-            continue
-        dn, P = _contact_impulse_change(c, step, contact_body_a, contact_body_b, contact_normal, c_t1, c_t2, c_ra,
-                                        c_rb, c_mu, c_bias, contact_impulse, body_v, body_w)
-        if dn > 0.0:
-            ba = contact_body_a[c]
-            bb = contact_body_b[c]
-            dva, dwa = _body_delta(ba, c_ra[c], P, body_inv_mass_vec, body_inv_inertia_world)
-            dvb, dwb = _body_delta(bb, c_rb[c], P, body_inv_mass_vec, body_inv_inertia_world)
-            _apply_body_delta(ba, -dva, -dwa, body_flags, body_v, body_w)
-            _apply_body_delta(bb, dvb, dwb, body_flags, body_v, body_w)
-            res = wp.max(res, dn * omega / step)
+        r = _colour_contact(sort_values[j], omega, body_flags, contact_body_a, contact_body_b, contact_normal, c_t1,
+                            c_t2, c_ra, c_rb, c_step, c_mu, c_bias, body_inv_mass_vec, body_inv_inertia_world,
+                            contact_impulse, body_v, body_w)
+        res = wp.max(res, r)
     if res > 0.0:
+        wp.atomic_max(residual, 0, res)
+
+
+# ----------------------------------------------------------------------------- contact-parallel colouring
+#
+# Edge colouring of the contact graph (vertices: dynamic bodies; kinematic and
+# force-controlled bodies are not vertices, see _apply_body_delta), greedy in priority order,
+# computed in parallel rounds (Jones & Plassmann 1993 on the line graph): in each round every
+# uncoloured contact claims its dynamic bodies with atomic_max of its priority; a contact that
+# holds the claim of all its dynamic bodies takes the lowest colour free in both bodies'
+# used-colour masks. No two winners of a round share a dynamic body, so the masks are updated
+# with plain writes and the result is the sequential greedy colouring in priority order,
+# independent of thread order. Colour colours_max − 1 is the overflow colour, swept by one
+# thread (contacts that found no free colour, or still uncoloured after the last round).
+
+COLOUR_NONE = wp.constant(-1)
+COLOUR_KEY_INVALID = wp.constant(2147483647)
+# colour_info slots: uncoloured contacts, parallel colours used, overflow contacts,
+# largest parallel colour, rounds run
+INFO_PENDING = wp.constant(0)
+INFO_COLOURS = wp.constant(1)
+INFO_OVERFLOW = wp.constant(2)
+INFO_SIZE_MAX = wp.constant(3)
+INFO_ROUNDS = wp.constant(4)
+
+
+@wp.func
+def _contact_priority(key: wp.uint64, c: int):
+    """Distinct non-zero priority of contact c: a 32-bit mix of its (shape pair, feature) key
+    (so the colouring does not follow the contact list order) above c + 1 (tie-break)."""
+    h = key * HASH_MULT
+    h = h ^ (h >> wp.uint64(31))
+    h = h * HASH_MULT
+    return ((h >> wp.uint64(32)) << wp.uint64(32)) | wp.uint64(c + 1)
+
+
+@wp.kernel
+def colour_init_kernel(
+    # Model:
+    contact_capacity: int,
+    # State in:
+    contact_count: wp.array(dtype=wp.int32),
+    # State out:
+    c_colour: wp.array(dtype=wp.int32),
+    colour_info: wp.array(dtype=wp.int32),
+):
+    """All contacts uncoloured; pending count = contact count, other counters 0."""
+    c = wp.tid()
+    n = wp.min(contact_count[0], contact_capacity)
+    c_colour[c] = COLOUR_NONE
+    if c == 0:
+        colour_info[INFO_PENDING] = n
+        colour_info[INFO_COLOURS] = 0
+        colour_info[INFO_OVERFLOW] = 0
+        colour_info[INFO_SIZE_MAX] = 0
+        colour_info[INFO_ROUNDS] = 0
+
+
+@wp.kernel
+def colour_claim_kernel(
+    # Model:
+    contact_capacity: int,
+    body_flags: wp.array(dtype=wp.int32),
+    # State in:
+    contact_count: wp.array(dtype=wp.int32),
+    contact_body_a: wp.array(dtype=wp.int32),
+    contact_body_b: wp.array(dtype=wp.int32),
+    c_key: wp.array(dtype=wp.uint64),
+    c_colour: wp.array(dtype=wp.int32),
+    # State out:
+    body_claim: wp.array(dtype=wp.uint64),
+    colour_info: wp.array(dtype=wp.int32),
+):
+    """Round step 1: every uncoloured contact claims its dynamic bodies,
+    claim_b = max over the uncoloured contacts at b of their priority."""
+    c = wp.tid()
+    if colour_info[INFO_PENDING] == 0:
+        return
+    if c == 0:
+        colour_info[INFO_ROUNDS] = colour_info[INFO_ROUNDS] + 1
+    if c >= wp.min(contact_count[0], contact_capacity):
+        return
+    if c_colour[c] != COLOUR_NONE:
+        return
+    p = _contact_priority(c_key[c], c)
+    ba = contact_body_a[c]
+    bb = contact_body_b[c]
+    if body_flags[ba] == BODY_DYNAMIC:
+        wp.atomic_max(body_claim, ba, p)
+    if body_flags[bb] == BODY_DYNAMIC:
+        wp.atomic_max(body_claim, bb, p)
+
+
+@wp.kernel
+def colour_commit_kernel(
+    # Model:
+    contact_capacity: int,
+    colours_max: int,
+    body_flags: wp.array(dtype=wp.int32),
+    # State in:
+    contact_count: wp.array(dtype=wp.int32),
+    contact_body_a: wp.array(dtype=wp.int32),
+    contact_body_b: wp.array(dtype=wp.int32),
+    c_key: wp.array(dtype=wp.uint64),
+    body_claim: wp.array(dtype=wp.uint64),
+    # State out:
+    c_colour: wp.array(dtype=wp.int32),
+    body_used: wp.array(dtype=wp.uint64),
+    body_claim_next: wp.array(dtype=wp.uint64),
+    colour_size: wp.array(dtype=wp.int32),
+    colour_info: wp.array(dtype=wp.int32),
+):
+    """Round step 2: a contact holding the claims of all its dynamic bodies takes colour
+    k = lowest bit clear in used_a | used_b below colours_max − 1 (else the overflow colour
+    colours_max − 1, not recorded in the masks) and sets bit k of its dynamic bodies' masks;
+    the others clear their bodies' claims for the next round (claims alternate between two
+    arrays, so no separate reset launch)."""
+    c = wp.tid()
+    if colour_info[INFO_PENDING] == 0:
+        return
+    if c >= wp.min(contact_count[0], contact_capacity):
+        return
+    if c_colour[c] != COLOUR_NONE:
+        return
+    p = _contact_priority(c_key[c], c)
+    ba = contact_body_a[c]
+    bb = contact_body_b[c]
+    dyn_a = body_flags[ba] == BODY_DYNAMIC
+    dyn_b = body_flags[bb] == BODY_DYNAMIC
+    win = True
+    used = wp.uint64(0)
+    if dyn_a:
+        if body_claim[ba] != p:
+            win = False
+        used = used | body_used[ba]
+    if dyn_b:
+        if body_claim[bb] != p:
+            win = False
+        used = used | body_used[bb]
+    if not win:
+        if dyn_a:
+            body_claim_next[ba] = wp.uint64(0)
+        if dyn_b:
+            body_claim_next[bb] = wp.uint64(0)
+        return
+    k = int(0)
+    while k < colours_max - 1 and ((used >> wp.uint64(k)) & wp.uint64(1)) != wp.uint64(0):
+        k += 1
+    c_colour[c] = k
+    wp.atomic_sub(colour_info, INFO_PENDING, 1)
+    if k == colours_max - 1:
+        wp.atomic_add(colour_info, INFO_OVERFLOW, 1)
+        return
+    bit = wp.uint64(1) << wp.uint64(k)
+    if dyn_a:
+        body_used[ba] = body_used[ba] | bit
+    if dyn_b:
+        body_used[bb] = body_used[bb] | bit
+    size = wp.atomic_add(colour_size, k, 1) + 1
+    wp.atomic_max(colour_info, INFO_SIZE_MAX, size)
+    wp.atomic_max(colour_info, INFO_COLOURS, k + 1)
+
+
+@wp.kernel
+def colour_keys_kernel(
+    # Model:
+    contact_capacity: int,
+    colours_max: int,
+    # State in:
+    contact_count: wp.array(dtype=wp.int32),
+    # State out:
+    c_colour: wp.array(dtype=wp.int32),
+    sort_keys: wp.array(dtype=wp.int32),
+    sort_values: wp.array(dtype=wp.int32),
+    colour_info: wp.array(dtype=wp.int32),
+):
+    """Sort key = colour; a contact still uncoloured after the last round goes to the
+    overflow colour (colours_max − 1, swept sequentially): no contact is dropped."""
+    c = wp.tid()
+    sort_values[c] = c
+    if c >= wp.min(contact_count[0], contact_capacity):
+        sort_keys[c] = COLOUR_KEY_INVALID
+        return
+    k = c_colour[c]
+    if k == COLOUR_NONE:
+        k = colours_max - 1
+        c_colour[c] = k
+        wp.atomic_sub(colour_info, INFO_PENDING, 1)
+        wp.atomic_add(colour_info, INFO_OVERFLOW, 1)
+    sort_keys[c] = k
+
+
+@wp.kernel
+def colour_bounds_kernel(
+    # Model:
+    contact_capacity: int,
+    # State in:
+    contact_count: wp.array(dtype=wp.int32),
+    sort_keys: wp.array(dtype=wp.int32),
+    # State out:
+    colour_begin: wp.array(dtype=wp.int32),
+    colour_end: wp.array(dtype=wp.int32),
+):
+    """Range [begin, end) of each colour in the contacts sorted by colour (empty: 0, 0)."""
+    i = wp.tid()
+    n = wp.min(contact_count[0], contact_capacity)
+    if i >= n:
+        return
+    k = sort_keys[i]
+    if i == 0 or sort_keys[i - 1] != k:
+        colour_begin[k] = i
+    if i == n - 1 or sort_keys[i + 1] != k:
+        colour_end[k] = i + 1
+
+
+@wp.kernel
+def contact_colour_sweep_kernel(
+    # Model:
+    colour: int,
+    sequential: int,
+    omega: float,
+    body_flags: wp.array(dtype=wp.int32),
+    # State in:
+    colour_begin: wp.array(dtype=wp.int32),
+    colour_end: wp.array(dtype=wp.int32),
+    sort_values: wp.array(dtype=wp.int32),
+    contact_body_a: wp.array(dtype=wp.int32),
+    contact_body_b: wp.array(dtype=wp.int32),
+    contact_normal: wp.array(dtype=wp.vec3),
+    c_t1: wp.array(dtype=wp.vec3),
+    c_t2: wp.array(dtype=wp.vec3),
+    c_ra: wp.array(dtype=wp.vec3),
+    c_rb: wp.array(dtype=wp.vec3),
+    c_step: wp.array(dtype=wp.float32),
+    c_mu: wp.array(dtype=wp.float32),
+    c_bias: wp.array(dtype=wp.float32),
+    body_inv_mass_vec: wp.array(dtype=wp.vec3),
+    body_inv_inertia_world: wp.array(dtype=wp.mat33),
+    solve_done: wp.array(dtype=wp.int32),
+    # State out:
+    contact_impulse: wp.array(dtype=wp.vec3),
+    body_v: wp.array(dtype=wp.vec3),
+    body_w: wp.array(dtype=wp.vec3),
+    residual: wp.array(dtype=wp.float32),
+):
+    """One colour of a contact-coloured Gauss–Seidel sweep: one thread per contact of the
+    colour (no two share a dynamic body, so velocities are read and written without atomics);
+    sequential != 0: one thread loops over the colour's contacts in order (overflow colour)."""
+    t = wp.tid()
+    if solve_done[0] != 0:
+        return
+    begin = colour_begin[colour]
+    end = colour_end[colour]
+    res = float(0.0)
+    if sequential != 0:
+        for j in range(begin, end):
+            r = _colour_contact(sort_values[j], omega, body_flags, contact_body_a, contact_body_b, contact_normal,
+                                c_t1, c_t2, c_ra, c_rb, c_step, c_mu, c_bias, body_inv_mass_vec,
+                                body_inv_inertia_world, contact_impulse, body_v, body_w)
+            res = wp.max(res, r)
+    else:
+        j = begin + t
+        if j >= end:
+            return
+        res = _colour_contact(sort_values[j], omega, body_flags, contact_body_a, contact_body_b, contact_normal,
+                              c_t1, c_t2, c_ra, c_rb, c_step, c_mu, c_bias, body_inv_mass_vec,
+                              body_inv_inertia_world, contact_impulse, body_v, body_w)
+    # read first: most threads do not raise the running maximum, so few atomics contend
+    if res > residual[0]:
         wp.atomic_max(residual, 0, res)

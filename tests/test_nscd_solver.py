@@ -51,7 +51,7 @@ def test_sphere_rests_on_plane(device):
     assert ub.system < 1e-4
 
 
-@pytest.mark.parametrize("method", ["gauss_seidel", "colored", "jacobi"])
+@pytest.mark.parametrize("method", ["gauss_seidel", "colored", "contact_colored", "jacobi"])
 def test_rolling_without_slip_keeps_v_equal_omega_r(device, method):
     """A sphere rolling on a plane (μ = 0.5) with v = ω r: friction stays zero, so v and
     ω r stay equal (and constant) to 1e-4 relative."""
@@ -115,7 +115,7 @@ def test_heavy_grain_on_light_fragment(device):
     assert -f[2] == pytest.approx(total, rel=1e-2)
 
 
-@pytest.mark.parametrize("method", ["auto", "colored"])
+@pytest.mark.parametrize("method", ["auto", "colored", "contact_colored"])
 def test_pile_of_spheres_settles_in_a_box(device, rng, method):
     """~100 spheres dropped into a box of 5 walls come to rest: no NaN, total energy
     (kinetic + potential) never rises above its start (dissipative contacts), the
@@ -216,7 +216,8 @@ def test_options_reject_bad_values():
         SolverOptions(iterations_max=0)
 
 
-def test_force_controlled_wall_transmits_its_load(device):
+@pytest.mark.parametrize("method", ["auto", "contact_colored"])
+def test_force_controlled_wall_transmits_its_load(device, method):
     """A force-controlled wall (servo) pushing with F on a frictionless column of 3 spheres
     (no gravity) onto a fixed wall: at rest the fixed wall's reaction equals F (statics) and
     the servo moves only along its free DOF."""
@@ -231,7 +232,8 @@ def test_force_controlled_wall_transmits_its_load(device):
     f = np.zeros((model.body_count, 3), np.float32)
     f[servo] = [0.3, 0.0, -F]
     state.body_f.assign(f)
-    state, contacts, solver, _ = _run(model, 600, 1e-3, state=state, iterations_max=500, tolerance=1e-9)
+    state, contacts, solver, _ = _run(model, 600, 1e-3, state=state, iterations_max=500, tolerance=1e-9,
+                                      method=method)
     react = solver.wall_reactions(contacts, [floor, servo])
     assert react[0] == pytest.approx([0.0, 0.0, -F], abs=1e-3 * F)
     assert react[1] == pytest.approx([0.0, 0.0, F], abs=1e-3 * F)
@@ -240,7 +242,7 @@ def test_force_controlled_wall_transmits_its_load(device):
     assert np.abs(state.body_v.numpy()[servo]).max() < 1e-6
 
 
-@pytest.mark.parametrize("method", ["colored", "jacobi"])
+@pytest.mark.parametrize("method", ["colored", "contact_colored", "jacobi"])
 def test_graph_sweeps_give_the_same_step(device, rng, method):
     """The sweeps between two host convergence checks replayed as one CUDA graph
     (``graph_sweeps``, cuda only) give bit-identical poses, velocities and impulses and the

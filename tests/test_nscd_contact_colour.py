@@ -1,0 +1,190 @@
+"""Contact-parallel coloured Gauss–Seidel (``method="contact_colored"``): the per-step greedy
+colouring of the contacts is valid (no two contacts of a colour share a dynamic body, every
+contact coloured once, walls add no conflicts, colour count near the largest dynamic degree),
+and the solve converges like the sequential Gauss–Seidel to the same velocities and impulses.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from geometry.checks import ConfigError
+from nscd.collision import CollisionPipeline
+from nscd.model import BODY_DYNAMIC, BODY_FORCE_CONTROLLED, ModelBuilder
+from nscd.solver import SolverOptions, SolverPGS
+
+R = 0.5e-3
+
+
+def _packing(device, rng, n_side=5):
+    """Dense FCC block of 4 n_side³ spheres (1 mm, radii ±1 %, 12 neighbours inside, about
+    half of them overlapping) in six kinematic walls, paper material (μ 0.3, walls 0)."""
+    a = 2.0 * np.sqrt(2.0) * R
+    base = np.array([[0, 0, 0], [0.5, 0.5, 0], [0.5, 0, 0.5], [0, 0.5, 0.5]])
+    ijk = np.stack(np.meshgrid(*(np.arange(n_side),) * 3, indexing="ij"), -1).reshape(-1, 3)
+    pts = ((ijk[:, None, :] + base[None]) * a).reshape(-1, 3) + R
+    pts += rng.uniform(-0.01 * R, 0.01 * R, size=pts.shape)
+    b = ModelBuilder()
+    b.add_spheres(positions=pts, radii=rng.uniform(0.99 * R, 1.01 * R, size=len(pts)), density=79500.0)
+    lo, hi = pts.min(0) - 0.999 * R, pts.max(0) + 0.999 * R  # walls touch the outer layer
+    for axis in range(3):
+        for side, point in ((1.0, lo), (-1.0, hi)):
+            nrm = np.zeros(3)
+            nrm[axis] = side
+            b.add_wall(point=point, normal=nrm)
+    return b.finalize(device)
+
+
+def _solve_once(model, method, *, state=None, dt=1.0e-5, **options):
+    """One step from ``state`` (default: the model's) with ``method``; returns (solver, contacts,
+    state after the step)."""
+    pipeline = CollisionPipeline(model)
+    contacts = pipeline.contacts()
+    state = state or model.state()
+    pipeline.collide(state, contacts, dt=dt)
+    solver = SolverPGS(model, contact_capacity=pipeline.contact_capacity, method=method, **options)
+    out = model.state()
+    solver.step(state, out, contacts, dt)
+    return solver, contacts, out
+
+
+def _check_colouring(model, solver, contacts):
+    """Assert the colouring invariants; return (colours, max dynamic degree, stats)."""
+    c = contacts.numpy()
+    n = c["count"]
+    a, b = c["body_a"][:n], c["body_b"][:n]
+    dyn = model.body_flags_np == BODY_DYNAMIC
+    colour = solver.c_colour.numpy()[:n]
+    stats = solver.colour_stats()
+    cap = solver.options.contact_colours_max
+    overflow = colour == cap - 1
+    assert overflow.sum() == stats["overflow_contacts"]
+    parallel = colour[~overflow]
+    assert parallel.size == 0 or (parallel.min() >= 0 and parallel.max() == stats["parallel_colours"] - 1)
+    for k in range(stats["parallel_colours"]):
+        sel = colour == k
+        bodies = np.concatenate([a[sel][dyn[a[sel]]], b[sel][dyn[b[sel]]]])
+        assert np.unique(bodies).size == bodies.size, f"colour {k} has two contacts on one dynamic body"
+    # bucketed: every contact exactly once, in its colour's range
+    order = solver.sort_values.numpy()[:n]
+    assert np.array_equal(np.sort(order), np.arange(n))
+    begin, end = solver.colour_begin.numpy(), solver.colour_end.numpy()
+    for k in np.unique(colour):
+        assert np.all(colour[order[begin[k]:end[k]]] == k) and end[k] - begin[k] == (colour == k).sum()
+    deg = np.bincount(np.concatenate([a[dyn[a]], b[dyn[b]]]), minlength=model.body_count)
+    return stats["colours"], int(deg.max()), stats
+
+
+def test_colouring_is_valid_and_close_to_the_degree(device, rng):
+    """Dense FCC packing, 500 spheres, ~2,800 contacts (with ~300 wall contacts): the colouring
+    is valid, the greedy bound colours ≤ 2Δ − 1 holds and, measured, colours ≤ Δ + 5 (Δ = 12:
+    15–17 colours); no overflow; the same colouring twice (deterministic)."""
+    model = _packing(device, rng)
+    solver, contacts, _ = _solve_once(model, "contact_colored", iterations_max=5, tolerance=0.0)
+    colours, degree, stats = _check_colouring(model, solver, contacts)
+    c = contacts.numpy()
+    walls = np.flatnonzero(model.body_flags_np != BODY_DYNAMIC)
+    assert np.isin(c["body_b"][: c["count"]], walls).sum() > 200  # walls touch hundreds of contacts
+    assert degree == 12
+    assert stats["overflow_contacts"] == 0 and not stats["rounds_capped"]
+    assert colours <= 2 * degree - 1 and colours <= degree + 5
+    again, contacts2, _ = _solve_once(model, "contact_colored", iterations_max=5, tolerance=0.0)
+    assert np.array_equal(again.c_colour.numpy(), solver.c_colour.numpy())
+
+
+def test_walls_add_no_conflicts(device):
+    """Ten separate spheres between a kinematic floor and a force-controlled lid: each wall
+    touches all ten spheres, each sphere two walls; only the spheres conflict: two colours
+    (with the walls as conflicts it would take twenty)."""
+    r = 0.005
+    b = ModelBuilder(friction=[[0.3, 0.3], [0.3, 0.3]])
+    b.add_spheres(positions=[[3 * r * i, 0.0, r] for i in range(10)], radii=r, density=2650.0)
+    b.add_wall(point=(0, 0, 0), normal=(0, 0, 1))
+    b.add_wall(point=(0, 0, 2 * r), normal=(0, 0, -1), flags=BODY_FORCE_CONTROLLED, mass=0.05, dof_mask=(0, 0, 1))
+    model = b.finalize(device)
+    solver, contacts, _ = _solve_once(model, "contact_colored", dt=1e-3)
+    assert contacts.contact_count() == 20
+    colours, degree, stats = _check_colouring(model, solver, contacts)
+    assert degree == 2 and colours == 2
+
+
+def _max_rel(x, y):
+    return float(np.abs(x - y).max() / max(np.abs(y).max(), 1e-30))
+
+
+@pytest.mark.parametrize("options", [{}, {"contact_colours_max": 4}, {"contact_colour_rounds_max": 3}],
+                         ids=["default", "colour_cap_4", "rounds_cap_3"])
+def test_converges_to_the_sequential_solution(device, rng, options):
+    """A collapsing 4×4×4 stack (frictional, 20 steps of 1e-4 s with the sequential solver,
+    speeds up to 2 cm/s, ~140 contacts) then one step from zero impulses solved to 1e-9 m/s
+    by gauss_seidel, colored and contact_colored: the velocities (unique: the CCP is strictly
+    convex in them) agree to 1e-7 m/s (measured 5e-9), the net contact force on every body to
+    1e-5 of the largest (measured 2e-7), in under 3× the sequential sweeps; with a cap
+    of 4 colours (3 parallel, the rest in the sequential overflow colour) or 3 colouring
+    rounds (the uncoloured rest overflows) the contacts are all still solved, the colouring
+    still valid."""
+    r = 0.001
+    b = ModelBuilder(friction=[[0.3, 0.0], [0.0, 0.0]])
+    grid = (np.arange(4) - 1.5) * 2.0 * r
+    pts = np.array([[x, y, r + 1.99 * r * k] for k in range(4) for x in grid for y in grid])
+    pts[:, :2] += rng.uniform(-0.1 * r, 0.1 * r, size=(len(pts), 2))
+    b.add_spheres(positions=pts, radii=r, density=2650.0)
+    b.add_wall(point=(0, 0, 0), normal=(0, 0, 1))
+    model = b.finalize(device)
+    pipeline = CollisionPipeline(model)
+    contacts = pipeline.contacts()
+    state = model.state()
+    pre = SolverPGS(model, contact_capacity=pipeline.contact_capacity, iterations_max=200)
+    for _ in range(20):
+        pipeline.collide(state, contacts, dt=1e-4)
+        pre.step(state, state, contacts, 1e-4)
+    out = {}
+    for method in ("gauss_seidel", "colored", "contact_colored"):
+        opts = options if method == "contact_colored" else {}
+        solver, contacts, after = _solve_once(model, method, state=state, dt=1e-4, iterations_max=20000,
+                                              tolerance=1e-9, warm_start_factor=0.0, local_sweeps=0,
+                                              record_residuals=True, **opts)
+        assert solver.residual_last() < 1e-9, method
+        out[method] = (after.body_v.numpy(), after.body_w.numpy(), solver.body_contact_forces(contacts),
+                       solver.iterations())
+        if method == "contact_colored":
+            _, _, stats = _check_colouring(model, solver, contacts)
+            if options:
+                assert stats["overflow_contacts"] > 0
+                assert stats["rounds_capped"] == ("contact_colour_rounds_max" in options)
+            res = solver.residuals()
+            assert res[-1] < 1e-3 * res[:10].max()
+    v, w, f, its = out["gauss_seidel"]
+    for method in ("colored", "contact_colored"):
+        vm, wm, fm, itm = out[method]
+        assert np.abs(vm - v).max() < 1e-7 and np.abs(wm - w).max() * r < 1e-7, method
+        assert np.abs(fm - f).max() < 1e-5 * np.abs(f).max(), method
+        assert itm < 3 * its, method
+
+
+def test_dense_packing_converges_per_sweep_like_gauss_seidel(device, rng):
+    """Cold start on the dense packing (256 spheres, tolerance 0, 150 sweeps): the residual
+    after 10, 50 and 150 sweeps is within 1.5× of the sequential Gauss–Seidel's (measured:
+    within 2 %) and falls (to half the first sweep's at 150: PGS on a hyperstatic packing
+    from zero impulses is slow either way)."""
+    model = _packing(device, rng, n_side=4)
+    res = {}
+    for method in ("gauss_seidel", "contact_colored"):
+        solver, _, _ = _solve_once(model, method, iterations_max=150, tolerance=0.0, record_residuals=True,
+                                   warm_start_factor=0.0, local_sweeps=0)
+        res[method] = solver.residuals()
+    gs, cc = res["gauss_seidel"], res["contact_colored"]
+    assert cc.size == gs.size == 150
+    for k in (10, 50, 150):
+        assert cc[k - 1] < 1.5 * gs[k - 1]
+    assert cc[-1] < 0.6 * cc[0]
+
+
+def test_contact_colour_options_are_validated():
+    with pytest.raises(ConfigError, match="solver.contact_colours_max"):
+        SolverOptions(contact_colours_max=65)
+    with pytest.raises(ConfigError, match="solver.contact_colours_max"):
+        SolverOptions(contact_colours_max=1)
+    with pytest.raises(ConfigError, match="solver.contact_colour_rounds_max"):
+        SolverOptions(contact_colour_rounds_max=0)
+    assert SolverOptions(method="contact_colored").method == "contact_colored"
