@@ -1,14 +1,17 @@
 """NSCD solver speed: contact-iterations per second on dense random packings.
 
     python benchmarks/bench_nscd.py --device cpu --bodies 5000 50000 [--convex 5000]
+    python benchmarks/bench_nscd.py --device cpu --bodies 2000 --sweeps 200 --method gauss_seidel colored contact_colored
 
 Packing: an FCC lattice (nearest-neighbour distance 2 r, r = 0.5 mm) of spheres with radii
 drawn uniformly in [0.97 r, r] and centres jittered by 0.01 r, inside six kinematic walls,
 paper settings (ρ = 79,500 kg/m³, μ = 0.3 grain–grain, 0 with walls, dt = 1e-5 s, gravity).
 Reports: model build time, collision time per step, solver time per sweep, contact-iterations
 per second (contacts × sweeps / solve time), and the residual (m/s) against sweeps and time
-for a cold start (no warm start) with tolerance 0, and the non-penetration violation
-max(0, −(u_n + b_n)) after the step (m/s; comparable between methods).
+for a cold start (no warm start) with tolerance 0, the sweeps each method needs to bring
+the residual below 1/2, 1/10 and 1/100 of its first sweep's (null: not within --sweeps), the
+non-penetration violation max(0, −(u_n + b_n)) after the step (m/s; comparable between
+methods) and, for contact_colored, the colouring (colours, overflow contacts, rounds).
 """
 from __future__ import annotations
 
@@ -116,6 +119,11 @@ def run(n, device, *, convex=False, sweeps=50, steps=5, seed=1, method="auto", g
     t_step = (time.perf_counter() - t0) / steps
     res = solver.residuals()
     viol_max, viol_mean = violation(state, contacts, solver)
+
+    def sweeps_to(fraction):
+        below = np.flatnonzero(res < fraction * res[0]) if res.size else []
+        return int(below[0]) + 1 if len(below) else None
+
     active = int((np.linalg.norm(contacts.numpy()["force"], axis=1) > 0).sum())
     out = {
         "device": str(device), "method": solver.method, "graph_sweeps": bool(graph and wp.get_device(device).is_cuda), "bodies": n, "shape": "convex" if convex else "sphere", "contacts": nc,
@@ -125,6 +133,8 @@ def run(n, device, *, convex=False, sweeps=50, steps=5, seed=1, method="auto", g
         "residual_m_per_s": {str(k): float(res[k - 1]) for k in (1, 5, 10, 20, 50, 100, 200, 500, 1000) if k <= res.size},
         "s_per_sweep": t_step / max(solver.iterations(), 1),
         "violation_max_m_per_s": viol_max, "violation_mean_m_per_s": viol_mean,
+        "sweeps_to_residual_fraction": {str(f): sweeps_to(f) for f in (0.5, 0.1, 0.01)},
+        "colouring": solver.colour_stats(),
     }
     return out
 
@@ -136,7 +146,9 @@ def main(argv=None):
     p.add_argument("--convex", type=int, nargs="*", default=[])
     p.add_argument("--sweeps", type=int, default=100)
     p.add_argument("--steps", type=int, default=3)
-    p.add_argument("--method", default="auto", choices=["auto", "gauss_seidel", "colored", "jacobi"])
+    p.add_argument("--method", nargs="+", default=["auto"],
+                   choices=["auto", "gauss_seidel", "colored", "contact_colored", "jacobi"],
+                   help="one or more methods, each run on the same packing")
     p.add_argument("--graph", default="on", choices=["on", "off", "both"],
                    help="CUDA graphs of the sweeps between convergence checks (SolverOptions.graph_sweeps); "
                         "both: every case twice, off then on, in this run")
@@ -146,15 +158,22 @@ def main(argv=None):
     graphs = {"on": [True], "off": [False], "both": [False, True]}[args.graph]
     cases = [(n, False) for n in args.bodies] + [(n, True) for n in args.convex]
     for n, convex in cases:
-        for graph in graphs:
-            r = run(n, args.device, convex=convex, sweeps=args.sweeps, steps=args.steps, method=args.method,
-                    graph=graph)
-            print(json.dumps(r), flush=True)
-            last = max(r["residual_m_per_s"], key=int)
-            print(f"bodies={n} {r['shape']} contacts={r['contacts']} method={r['method']} graph={r['graph_sweeps']} "
-                  f"collide {1e3 * r['collide_s_per_step']:.2f} ms, solve {1e3 * r['solve_s_per_step']:.2f} ms per "
-                  f"step of {r['sweeps']} sweeps, residual after {last} sweeps {r['residual_m_per_s'][last]:.3g} m/s",
-                  flush=True)
+        for method in args.method:
+            for graph in graphs:
+                r = run(n, args.device, convex=convex, sweeps=args.sweeps, steps=args.steps, method=method,
+                        graph=graph)
+                print(json.dumps(r), flush=True)
+                last = max(r["residual_m_per_s"], key=int)
+                col = r["colouring"]
+                colours = (f", {col['colours']} colours ({col['overflow_contacts']} overflow contacts, "
+                           f"{col['rounds']} rounds)" if col else "")
+                print(f"bodies={n} {r['shape']} contacts={r['contacts']} method={r['method']} graph={r['graph_sweeps']}"
+                      f"{colours}: collide {1e3 * r['collide_s_per_step']:.2f} ms, solve "
+                      f"{1e3 * r['solve_s_per_step']:.2f} ms per step of {r['sweeps']} sweeps "
+                      f"({1e3 * r['s_per_sweep']:.3f} ms per sweep), residual after {last} sweeps "
+                      f"{r['residual_m_per_s'][last]:.3g} m/s, sweeps to 1/2, 1/10, 1/100 of the first: "
+                      f"{list(r['sweeps_to_residual_fraction'].values())}, violation mean "
+                      f"{r['violation_mean_m_per_s']:.3g} m/s", flush=True)
 
 
 if __name__ == "__main__":
