@@ -176,12 +176,12 @@ class SolverPGS:
                 (("colour_begin", "colour_end"), 8, wp.int32),
             ))
         elif method == "contact_colored":
-            K = int(options.contact_colours_max)
+            ncap = int(options.contact_colours_max)
             alloc((
                 (("c_colour",), C, wp.int32),
                 (("sort_keys", "sort_values"), 2 * C, wp.int32),
                 (("body_claim", "body_claim_next", "body_used"), B, wp.uint64),
-                (("colour_begin", "colour_end", "colour_size"), K, wp.int32),
+                (("colour_begin", "colour_end", "colour_size"), ncap, wp.int32),
                 (("colour_info",), 8, wp.int32),
             ))
         self.colour_info_last = None
