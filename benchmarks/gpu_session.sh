@@ -36,7 +36,7 @@ step() {  # step NAME MAX_SECONDS COMMAND...: run when enough time is left, outp
 }
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
 step bench_pd 150 python benchmarks/bench_pd.py --device cuda:0 --batch ${PD_BATCH:-512 64 1} --iterations 20 --unroll ${PD_UNROLL:-1} --max-registers ${PD_MAXREG:-0 40 32} --table --bandwidth "$BW"
-step bench_nscd 60 python benchmarks/bench_nscd.py --device cuda:0 --bodies 5000 80000 --sweeps 100 --steps 2 --method colored --graph both
+step bench_nscd 60 python benchmarks/bench_nscd.py --device cuda:0 --bodies 5000 80000 --sweeps 100 --steps 2 --method colored contact_colored --graph on
 step bench_coupling_pd 60 python benchmarks/bench_coupling.py pd --grains 64 --spacing 0.055 --device cuda:0
 step triaxial_cost ${TC_MAX:-100} python benchmarks/triaxial_cost.py --device cuda:0 --counts ${TC_COUNTS:-300 1000} --strain 0.01 --max-consolidation-steps ${TC_CONS:-2500}
 # the committed paper specimen (benchmarks/specimens/README.md) unless SPECIMEN is set ("" = consolidate)
