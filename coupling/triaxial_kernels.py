@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import warp as wp
 
+# forward-only kernels: no adjoint code (about half the compile time)
+wp.set_module_options({"enable_backward": False})
+
 
 @wp.func
 def _inward(wall_axis: wp.array(dtype=wp.vec3), w: int):

@@ -3,6 +3,9 @@ from __future__ import annotations
 
 import warp as wp
 
+# forward-only kernels: no adjoint code (about half the compile time)
+wp.set_module_options({"enable_backward": False})
+
 SHAPE_CONVEX = wp.constant(1)
 SHAPE_PLANE = wp.constant(2)
 BODY_DYNAMIC = wp.constant(0)

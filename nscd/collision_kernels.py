@@ -7,6 +7,9 @@ from __future__ import annotations
 
 import warp as wp
 
+# forward-only kernels: no adjoint code (about half the compile time)
+wp.set_module_options({"enable_backward": False})
+
 SHAPE_SPHERE = wp.constant(0)
 SHAPE_PLANE = wp.constant(2)
 

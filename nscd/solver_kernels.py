@@ -18,6 +18,9 @@ from __future__ import annotations
 
 import warp as wp
 
+# forward-only kernels: no adjoint code (about half the compile time)
+wp.set_module_options({"enable_backward": False})
+
 BODY_DYNAMIC = wp.constant(0)
 BODY_KINEMATIC = wp.constant(1)
 BODY_FORCE_CONTROLLED = wp.constant(2)

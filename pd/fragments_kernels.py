@@ -3,6 +3,9 @@ from __future__ import annotations
 
 import warp as wp
 
+# forward-only kernels: no adjoint code (about half the compile time)
+wp.set_module_options({"enable_backward": False})
+
 
 @wp.kernel
 def init_labels_kernel(

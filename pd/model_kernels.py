@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import warp as wp
 
+# forward-only kernels: no adjoint code (about half the compile time)
+wp.set_module_options({"enable_backward": False})
+
 
 @wp.func
 def influence_weight64(xi: wp.vec3d, length: wp.float64, horizon: wp.float64, spacing: wp.float64,

@@ -19,6 +19,9 @@ import functools
 
 import warp as wp
 
+# forward-only kernels: no adjoint code (about half the compile time)
+wp.set_module_options({"enable_backward": False})
+
 # rows of grain_sums
 SUM_STIFF_NUM = 0  # Σ u·K̃u  (K̃ = local ADR stiffness estimate, already divided by λ)
 SUM_STIFF_DEN = 1  # Σ u·u
@@ -151,7 +154,7 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
     if slot_unroll not in SLOT_UNROLLS:
         raise ValueError(f"slot_unroll = {slot_unroll!r}: allowed {SLOT_UNROLLS}")
     U = int(slot_unroll)
-    opts = {"module": "unique"}
+    opts = {"module": "unique", "enable_backward": False}
     if max_registers:
         opts["cuda_max_registers"] = int(max_registers)
 
