@@ -34,7 +34,7 @@ def build(n_grains, spacing_ratio, device, diameter=1.7e-3):
     return b.finalize(device)
 
 
-def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_registers=(0,)):
+def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_registers=(0,), fast_math=(False,)):
     """Bond evaluations per second of one ADR iteration for each slot unroll (one model), with
     the split between the three launches (each replayed ``iterations`` times alone)."""
     from pd.loads import PlatenLoad
@@ -46,8 +46,9 @@ def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_
     t_build = time.perf_counter() - t0
     nbytes = streamed_bytes(model)
     rows = []
-    for unroll, cap in [(u, c) for u in unrolls for c in max_registers]:
-        opts = ADROptions(max_registers=cap) if unroll is None else ADROptions(slot_unroll=unroll, max_registers=cap)
+    for unroll, cap, fast in [(u, c, f) for u in unrolls for c in max_registers for f in fast_math]:
+        kw = {} if unroll is None else {"slot_unroll": unroll}
+        opts = ADROptions(max_registers=cap, fast_math=fast, **kw)
         state = State(model)
         solver = SolverADR(model, opts)
         platen = PlatenLoad(model)
@@ -76,6 +77,7 @@ def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_
             "slots": model.bond_slot_count,
             "slot_unroll": opts.slot_unroll,
             "max_registers": opts.max_registers,
+            "fast_math": opts.fast_math,
             "iteration_s": dt / iterations,
             "bond_evals_per_s": model.bond_count * iterations / dt,
             "launch_split_s": split,
@@ -137,6 +139,8 @@ def main():
     p.add_argument("--max-registers", type=int, nargs="*", default=[0],
                    help="register caps per CUDA thread of the bond kernels to compare (0 = none; "
                         "benchmarks/kernel_resources.py prints registers, spills and occupancy)")
+    p.add_argument("--fast-math", choices=("off", "on", "both"), default="off",
+                   help="bond kernels built with CUDA fast math (ADROptions.fast_math; ignored on the CPU)")
     p.add_argument("--table", type=float, nargs="*", default=[0.11, 0.075])
     p.add_argument("--bandwidth", type=float, default=0.0,
                    help="card memory bandwidth in GB/s for the roofline line (H100 SXM: 3350, H200: 4800)")
@@ -148,11 +152,11 @@ def main():
     print(f"# bench_pd {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC device={a.device}")
     for n in a.batch:
         for r in bond_rate(n, a.spacing_ratio, a.device, a.iterations, a.unroll or (None,),
-                           a.max_registers):
+                           a.max_registers, {"off": (False,), "on": (True,), "both": (False, True)}[a.fast_math]):
             print(json.dumps(r))
             sp = r["launch_split_s"]
             print(f"grains={n:4d} points={r['points']:8d} bonds={r['bonds']:10d} unroll={r['slot_unroll']} "
-                  f"max_registers={r['max_registers'] or '-'} "
+                  f"max_registers={r['max_registers'] or '-'} fast_math={'on' if r['fast_math'] else 'off'} "
                   f"{r['bond_evals_per_s'] / 1e9:8.3f} G bond evals/s  {r['iteration_s'] * 1e3:8.2f} ms/iteration "
                   f"(dilatation {sp['dilatation_s'] * 1e3:.2f}, force {sp['force_s'] * 1e3:.2f}, update "
                   f"{sp['update_s'] * 1e3:.2f} ms alone)  build {r['build_s']:.1f} s")

@@ -45,6 +45,7 @@ class ADROptions:
     broken_contact: float = 1.0  # κ: broken bonds in compression push back with κ·18K/(πδ⁴)·s (0 = off)
     slot_unroll: int = 1  # bond slots per load group of the bond kernels (1, 2, 4, 8; same results; 1 fastest on an H200)
     max_registers: int = 0  # cap on registers per CUDA thread of the bond kernels (0 = compiler's choice; 16..255)
+    fast_math: bool = False  # CUDA only: bond kernels built with fast math (approximate ÷ and √, flush to zero); the CPU ignores it
 
     def __post_init__(self):
         check_range("max_iterations", self.max_iterations, low=1, high=10**7, integer=True)
@@ -62,6 +63,8 @@ class ADROptions:
         check_choice("slot_unroll", self.slot_unroll, K.SLOT_UNROLLS)
         if self.max_registers != 0:
             check_range("max_registers", self.max_registers, low=16, high=255, integer=True)
+        if not isinstance(self.fast_math, bool):
+            raise ValueError(f"fast_math = {self.fast_math!r}: must be true or false")
 
 
 @dataclass
@@ -92,6 +95,8 @@ class SolverADR:
         self.options = options or ADROptions()
         #: every grain on the cubic lattice: the bond kernels drop the unstructured-grain path
         self._lattice_only = bool(np.all(model.grain_lattice.numpy() != 0))
+        #: fast-math bond kernels: on CUDA when asked (Warp would build the CPU ones with fast math too)
+        self._fast_math = bool(self.options.fast_math) and model.device.is_cuda
         G = model.grain_count
         d = model.device
         self.grain_sums = wp.zeros((3 * G, K.SUM_COUNT), dtype=wp.float32, device=d)
@@ -121,7 +126,7 @@ class SolverADR:
         """(dilatation, force) kernels for the current options and this model (cached; the force
         kernel has no scatter, so it is always taken from the ``scatter = True`` pair)."""
         o = self.options
-        return K.bond_kernels(o.slot_unroll, o.max_registers, self._lattice_only, bool(scatter))
+        return K.bond_kernels(o.slot_unroll, o.max_registers, self._lattice_only, bool(scatter), self._fast_math)
 
     def _launch_dilatation(self, state, *, active, allow_breaking: int, break_factor, scatter: float, seed: int,
                            record: bool = False):
@@ -185,7 +190,8 @@ class SolverADR:
             e_f, e_s0, e_ds = self._zero_n, self._zero_g, self._zero_g
         objs = (state_in, state_out, p_act, p_top, p_bot, p_step, p_k, e_f, e_s0, e_ds)
         key = tuple(id(a) for a in objs) + (dt, o.strength_scatter, o.seed, o.broken_contact, o.damping_max,
-                                             o.stiffness_safety, o.slot_unroll, o.max_registers, self._lattice_only)
+                                             o.stiffness_safety, o.slot_unroll, o.max_registers, self._lattice_only,
+                                             self._fast_math)
         plan = self._plans.get(key)
         if plan is not None:
             return plan[:3]

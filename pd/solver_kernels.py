@@ -138,7 +138,8 @@ SLOT_UNROLLS = (1, 2, 4, 8)
 
 
 @functools.lru_cache(maxsize=None)
-def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = False, scatter: bool = True):
+def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = False, scatter: bool = True,
+                 fast_math: bool = False):
     """(dilatation_kernel, force_kernel) that walk the bond slots of a point ``slot_unroll`` at a
     time: each group first loads every slot's neighbour index, intact flag and neighbour state
     (an empty slot, j < 0, or one past ``slot_count`` reads point i and adds nothing), then does the
@@ -150,13 +151,17 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
     unstructured-grain path of :func:`bond_geometry` (ξ from positions, influence function per
     bond; 15 registers per thread on sm_90), ``scatter`` = False the hashed bond-strength
     scatter (3 registers); the arithmetic of the paths kept is unchanged, so results are the same
-    bit for bit."""
+    bit for bit. ``fast_math`` builds the pair with fast math (approximate division and square
+    root, denormals flushed; on the CPU too, so :class:`pd.solver.SolverADR` asks for it on CUDA
+    only): results then differ from the exact build by rounding."""
     if slot_unroll not in SLOT_UNROLLS:
         raise ValueError(f"slot_unroll = {slot_unroll!r}: allowed {SLOT_UNROLLS}")
     U = int(slot_unroll)
     opts = {"module": "unique", "enable_backward": False}
     if max_registers:
         opts["cuda_max_registers"] = int(max_registers)
+    if fast_math:
+        opts["module_options"] = {"fast_math": True}
 
     @wp.kernel(**opts)
     def dilatation_kernel(

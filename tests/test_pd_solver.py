@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import warp as wp
 
 from geometry.mesh import sphere_mesh
 from pd.fragments import find_fragments, fragment_labels
@@ -114,15 +115,19 @@ def test_compliant_platen_is_softer_and_balanced(device):
     assert 0 < out[1] < out[0]
 
 
-def _platen_iterates(model, options, iterations, lattice_only=None):
-    """u, bond flags, θ and f after ``iterations`` ADR steps of a 6 % platen closure ramped
-    over 50 iterations (bonds break); ``lattice_only`` forces the solver's kernel choice."""
+def _platen_iterates(model, options, iterations, lattice_only=None, fast_math=None, closure=0.06, breaking=True):
+    """u, bond flags, θ and f after ``iterations`` ADR steps of a platen closure (default 6 %,
+    bonds break) ramped over 50 iterations; ``lattice_only`` and ``fast_math`` force the
+    solver's kernel choice; ``breaking`` = False: no bond breaks."""
     solver = SolverADR(model, options)
+    solver.allow_breaking = breaking
     if lattice_only is not None:
         solver._lattice_only = lattice_only
+    if fast_math is not None:
+        solver._fast_math = fast_math
     state = State(model)
     platen = PlatenLoad(model)
-    platen.begin_step(0.06 * platen.initial_height)
+    platen.begin_step(closure * platen.initial_height)
     for it in range(iterations):
         solver.step(state, state, platen, ramp=min(1.0, it / 50))
     return {k: getattr(state, k).numpy() for k in ("u", "bond_intact", "dilatation", "force")}
@@ -175,6 +180,31 @@ def test_lattice_only_kernels_give_the_same_iterates(device):
                 np.testing.assert_array_equal(results[0][k], ref, err_msg=f"{k}, scatter {scatter}")
             elif k != "bond_intact":
                 np.testing.assert_allclose(results[0][k], ref, rtol=1e-5, atol=1e-5 * np.abs(ref).max(), err_msg=k)
+
+
+def test_fast_math_bond_kernels(device):
+    """ADROptions.fast_math: CUDA bond kernels built with fast math. The CPU solver ignores the
+    option (the exact kernels, bit for bit); the fast-math build itself (forced, on any device)
+    gives the elastic iterates of the exact one to 1e-4 relative (1 % closure, breaking off)."""
+    d = 1.7e-3
+    h = 0.2 * d
+    b = ModelBuilder()
+    b.add_grain(mesh=sphere_mesh(d), spacing=h, horizon=3.015 * h, material=Material())
+    model = b.finalize(device)
+    solver = SolverADR(model, ADROptions(fast_math=True))
+    assert solver._fast_math == wp.get_device(device).is_cuda
+    kw = {"closure": 0.01, "breaking": False}
+    exact = _platen_iterates(model, ADROptions(), 80, fast_math=False, **kw)
+    fast = _platen_iterates(model, ADROptions(fast_math=True), 80, fast_math=True, **kw)
+    assert np.abs(exact["u"]).max() > 0.0
+    for k in ("u", "dilatation", "force"):
+        np.testing.assert_allclose(fast[k], exact[k], rtol=1e-4, atol=1e-4 * np.abs(exact[k]).max(), err_msg=k)
+    if device == "cpu":
+        ignored = _platen_iterates(model, ADROptions(fast_math=True), 80, **kw)
+        for k, ref in exact.items():
+            np.testing.assert_array_equal(ignored[k], ref, err_msg=k)
+    with pytest.raises(ValueError, match="fast_math"):
+        ADROptions(fast_math="yes")
 
 
 def test_state_zero_motion_touches_only_the_listed_points(device):
