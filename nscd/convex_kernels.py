@@ -80,12 +80,18 @@ def quat_d(q: wp.quat) -> wp.quatd:
     return wp.normalize(wp.quatd(wp.float64(q[0]), wp.float64(q[1]), wp.float64(q[2]), wp.float64(q[3])))
 
 
+# multipliers of feature_hash, typed constants (a literal above 2³¹ would pass through int32)
+_HASH_KIND = wp.constant(wp.uint32(2654435761))
+_HASH_REF = wp.constant(wp.uint32(2246822519))
+_HASH_A = wp.constant(wp.uint32(3266489917))
+
+
 @wp.func
 def feature_hash(kind: int, ref: int, a: int, b: int) -> int:
     """16-bit hash of a contact's features (stable for the same features)."""
-    h = wp.uint32(kind + 1) * wp.uint32(2654435761)
-    h = h ^ (wp.uint32(ref + 7) * wp.uint32(2246822519))
-    h = h ^ (wp.uint32(a + 13) * wp.uint32(3266489917))
+    h = wp.uint32(kind + 1) * _HASH_KIND
+    h = h ^ (wp.uint32(ref + 7) * _HASH_REF)
+    h = h ^ (wp.uint32(a + 13) * _HASH_A)
     h = h ^ (wp.uint32(b + 17) * wp.uint32(668265263))
     h = h ^ (h >> wp.uint32(16))
     return int(h & wp.uint32(65535))
