@@ -12,6 +12,7 @@ from geometry.checks import ConfigError
 from nscd.collision import CollisionPipeline
 from nscd.model import BODY_DYNAMIC, BODY_FORCE_CONTROLLED, ModelBuilder
 from nscd.solver import SolverOptions, SolverPGS
+from scenes import sphere_stack
 
 R = 0.5e-3
 
@@ -124,13 +125,7 @@ def test_converges_to_the_sequential_solution(device, rng, options):
     rounds (the uncoloured rest overflows) the contacts are all still solved, the colouring
     still valid."""
     r = 0.001
-    b = ModelBuilder(friction=[[0.3, 0.0], [0.0, 0.0]])
-    grid = (np.arange(4) - 1.5) * 2.0 * r
-    pts = np.array([[x, y, r + 1.99 * r * k] for k in range(4) for x in grid for y in grid])
-    pts[:, :2] += rng.uniform(-0.1 * r, 0.1 * r, size=(len(pts), 2))
-    b.add_spheres(positions=pts, radii=r, density=2650.0)
-    b.add_wall(point=(0, 0, 0), normal=(0, 0, 1))
-    model = b.finalize(device)
+    model, pts = sphere_stack(device, rng, r)
     pipeline = CollisionPipeline(model)
     contacts = pipeline.contacts()
     state = model.state()

@@ -13,6 +13,7 @@ from nscd.collision import CollisionPipeline
 from nscd.contacts import ContactOverflowError
 from nscd.model import BODY_FORCE_CONTROLLED, BODY_KINEMATIC, ModelBuilder
 from nscd.solver import SolverOptions, SolverPGS
+from scenes import sphere_stack
 
 G = 9.81
 
@@ -253,13 +254,7 @@ def test_graph_sweeps_give_the_same_step(device, rng, method):
     20 steps of this drop, graph vs no graph 0.18 mm); there the test checks that both paths
     keep the stack finite and above the floor."""
     r = 0.001
-    b = ModelBuilder(friction=[[0.3, 0.0], [0.0, 0.0]])
-    grid = (np.arange(4) - 1.5) * 2.0 * r
-    pts = np.array([[x, y, r + 1.99 * r * k] for k in range(4) for x in grid for y in grid])
-    pts[:, :2] += rng.uniform(-0.1 * r, 0.1 * r, size=(len(pts), 2))
-    b.add_spheres(positions=pts, radii=r, density=2650.0)
-    b.add_wall(point=(0, 0, 0), normal=(0, 0, 1))
-    model = b.finalize(device)
+    model, pts = sphere_stack(device, rng, r)
     out = []
     for graph in (False, True):
         state, contacts, solver, hist = _run(model, 20, 1e-4, every=5, iterations_max=25, tolerance=1e-9,
