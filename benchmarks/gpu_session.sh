@@ -9,7 +9,7 @@
 # (H100 SXM 3350, H200 4800); PAPER=0 leaves the paper case out (run it in a call of its own with
 # benchmarks/paper_case.py, and go on from its specimen.h5 with --specimen in the next);
 # SKIP="bench_nscd ...": leave those steps out; PD_BATCH, PD_UNROLL, PD_MAXREG, PD_FAST, PD_MAX: bench_pd's
-# batches, slot unrolls, register caps, fast math (off/on/both) and seconds; NSCD_MAX: bench_nscd's seconds; TC_COUNTS, TC_CONS, TC_MAX: triaxial_cost's grain counts, consolidation
+# batches, slot unrolls, register caps, fast math (off/on/both) and seconds; NSCD_BODIES, NSCD_MAX: bench_nscd's body counts and seconds; TC_COUNTS, TC_CONS, TC_MAX: triaxial_cost's grain counts, consolidation
 # step cap and seconds;
 # SPECIMEN=path: the paper case shears from that consolidated specimen.h5 (no consolidation;
 # default benchmarks/specimens/paper_5000_s12_agitated.h5, SPECIMEN= to consolidate on the GPU). Results go to $OUT (or ./gpu_out): one file per benchmark.
@@ -36,7 +36,7 @@ step() {  # step NAME MAX_SECONDS COMMAND...: run when enough time is left, outp
 }
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
 step bench_pd ${PD_MAX:-150} python benchmarks/bench_pd.py --device cuda:0 --batch ${PD_BATCH:-512 64 1} --iterations 20 --unroll ${PD_UNROLL:-1} --max-registers ${PD_MAXREG:-0 40 32} --fast-math ${PD_FAST:-both} --table --bandwidth "$BW"
-step bench_nscd ${NSCD_MAX:-60} python benchmarks/bench_nscd.py --device cuda:0 --bodies 5000 80000 --sweeps 100 --steps 2 --method colored contact_colored --graph on
+step bench_nscd ${NSCD_MAX:-60} python benchmarks/bench_nscd.py --device cuda:0 --bodies ${NSCD_BODIES:-5000 80000} --sweeps 100 --steps 2 --method colored contact_colored --graph on
 step bench_coupling_pd 60 python benchmarks/bench_coupling.py pd --grains 64 --spacing 0.055 --device cuda:0
 step triaxial_cost ${TC_MAX:-100} python benchmarks/triaxial_cost.py --device cuda:0 --counts ${TC_COUNTS:-300 1000} --strain 0.01 --max-consolidation-steps ${TC_CONS:-2500}
 # the committed paper specimen (benchmarks/specimens/README.md) unless SPECIMEN is set ("" = consolidate)
