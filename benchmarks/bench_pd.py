@@ -55,12 +55,14 @@ def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_
         platen.begin_step(1e-7)
         for _ in range(5):
             solver.step(state, state, platen, ramp=0.5)
-        wp.synchronize_device(device)
-        t0 = time.perf_counter()
-        for _ in range(iterations):
-            solver.step(state, state, platen, ramp=1.0)
-        wp.synchronize_device(device)
-        dt = time.perf_counter() - t0
+        dt = float("inf")
+        for _ in range(2):  # the faster of two timed runs (the first variant also warms caches and clocks)
+            wp.synchronize_device(device)
+            t0 = time.perf_counter()
+            for _ in range(iterations):
+                solver.step(state, state, platen, ramp=1.0)
+            wp.synchronize_device(device)
+            dt = min(dt, time.perf_counter() - t0)
         split = {}
         # the solver's recorded launches of one iteration (dilatation, force, ADR update), each alone
         for name, launch in zip(("dilatation", "force", "update"), solver._plan(state, state, platen, None, 1.0)):
