@@ -11,6 +11,7 @@
 # SKIP="bench_nscd ...": leave those steps out; PD_BATCH, PD_UNROLL, PD_MAXREG, PD_FAST, PD_MAX: bench_pd's
 # batches, slot unrolls, register caps, fast math (off/on/both) and seconds; NSCD_BODIES, NSCD_MAX: bench_nscd's body counts and seconds; TC_COUNTS, TC_CONS, TC_MAX: triaxial_cost's grain counts, consolidation
 # step cap and seconds;
+# PAPER_ARGS: more paper_case.py flags (e.g. "--nscd-method contact_colored --pd-fast-math");
 # SPECIMEN=path: the paper case shears from that consolidated specimen.h5 (no consolidation;
 # default benchmarks/specimens/paper_5000_s12_agitated.h5, SPECIMEN= to consolidate on the GPU). Results go to $OUT (or ./gpu_out): one file per benchmark.
 # Order: PD bond rate (issue 9 target), NSCD graph on/off, PD grain analyses under contact
@@ -48,7 +49,7 @@ if [ "${PAPER:-1}" = 1 ] && [ "$t" -gt 120 ]; then
   # device call is cut off (session 4 lost a whole run to a buffered | tail)
   python benchmarks/paper_case.py --device cuda:0 --prep-budget $((t / 3)) --budget "$t" --wall-limit $((t - 30)) \
     ${SPECIMEN:+--specimen "$SPECIMEN"} \
-    --progress-every 30 --out "$OUT/paper_case" 2>&1 | grep --line-buffered -v "$F" > "$OUT/paper_case.txt"
+    --progress-every 30 ${PAPER_ARGS:-} --out "$OUT/paper_case" 2>&1 | grep --line-buffered -v "$F" > "$OUT/paper_case.txt"
   tail -5 "$OUT/paper_case.txt"
 else
   echo "skip paper_case ($t s left)"

@@ -71,7 +71,7 @@ def _elapsed() -> float:
 def build_scene(*, grains: int, device: str, pd_resolution: str = "paper", max_candidates: int | None = None,
                 screening_interval: int | None = None, relax_steps: int | None = None, iterations: int | None = None,
                 interval_steps: int = 100, config: Path = PAPER_CONFIG, seed: int | None = None,
-                unbalanced_limit: float | None = None):
+                unbalanced_limit: float | None = None, nscd_method: str | None = None, pd_fast_math: bool = False):
     """The paper's crushable scene (``config``) with ``grains`` spheres on ``device`` (NSCD and PD).
 
     The box follows the grain count (coupling.specimen.estimate_box: 16 mm at 5000). Snapshots
@@ -101,6 +101,10 @@ def build_scene(*, grains: int, device: str, pd_resolution: str = "paper", max_c
         d["crushing"]["relax_steps"] = int(relax_steps)
     if unbalanced_limit is not None:
         d["crushing"]["unbalanced_limit"] = float(unbalanced_limit)
+    if nscd_method is not None:
+        d["nscd"]["method"] = str(nscd_method)
+    if pd_fast_math:
+        d["pd"]["fast_math"] = True
     iv = int(interval_steps)
     d["output"] = {"interval_steps": iv, "snapshot_steps": iv * (10**9 // iv), "file": "run.h5",
                    "progress_seconds": 1e9}
@@ -507,6 +511,9 @@ def parse_args(argv=None):
     ap.add_argument("--progress-every", type=float, default=20.0, help="seconds between progress lines")
     ap.add_argument("--no-compile", action="store_true", help="skip wp.force_load (kernels compile on first launch)")
     ap.add_argument("--seed", type=int, default=None)
+    ap.add_argument("--nscd-method", default=None,
+                    help="[nscd] method: auto, gauss_seidel, colored, contact_colored or jacobi (config: auto)")
+    ap.add_argument("--pd-fast-math", action="store_true", help="[pd] fast_math = true (CUDA bond kernels)")
     return ap.parse_args(argv)
 
 
@@ -541,12 +548,14 @@ def main(argv=None) -> dict:
         scene = build_scene(grains=a.grains, device=a.device, pd_resolution=a.pd_resolution,
                             max_candidates=a.max_candidates, screening_interval=a.screening_interval,
                             relax_steps=a.relax_steps, iterations=a.iterations, config=Path(a.config), seed=a.seed,
-                            unbalanced_limit=a.unbalanced_limit)
+                            unbalanced_limit=a.unbalanced_limit, nscd_method=a.nscd_method,
+                            pd_fast_math=a.pd_fast_math)
         setup["scene_s"] = round(time.perf_counter() - t0, 3)
         result["settings"] = {
             "config": str(a.config), "pd_resolution": a.pd_resolution, "sigma3_Pa": scene.triaxial.sigma3,
             "b": scene.triaxial.b, "diameter_m": scene.specimen.diameter, "pd": dict(scene.pd),
-            "crushing": dict(scene.crushing), "nscd_iterations": scene.nscd.iterations, "dt_s": scene.nscd.dt,
+            "crushing": dict(scene.crushing), "nscd_iterations": scene.nscd.iterations,
+            "nscd_method": scene.nscd.method, "dt_s": scene.nscd.dt,
             "platen_velocity_m_s": scene.triaxial.platen_velocity, "prep_budget_s": a.prep_budget,
             "budget_s": a.budget, "wall_limit_s": a.wall_limit}
         t0 = time.perf_counter()

@@ -120,6 +120,7 @@ class PdConfig:
     ramp_iterations: int = 50
     break_localisation: float = 0.0  #: at each check break bonds with s ≥ max(1, α max s/s_c) s_c
     partial_volume: bool = True
+    fast_math: bool = False  #: CUDA bond kernels built with fast math (pd.solver.ADROptions.fast_math; CPU: ignored)
     device: str = "cpu"
 
     def __post_init__(self):
@@ -138,6 +139,8 @@ class PdConfig:
         check_range("break_localisation", self.break_localisation, low=0.0, high=1.0)
         if not isinstance(self.partial_volume, bool):
             raise ConfigError(f"partial_volume must be true or false, got {self.partial_volume!r}")
+        if not isinstance(self.fast_math, bool):
+            raise ConfigError(f"fast_math must be true or false, got {self.fast_math!r}")
         if not (self.device == "cpu" or self.device.startswith("cuda")):
             check_choice("device", self.device, {"cpu", "cuda", "cuda:0"})
 
@@ -281,7 +284,7 @@ class BreakageHook:
                 contact_radius_ratio=p.contact_radius_ratio, min_points_per_contact=p.min_points_per_contact,
                 fines_fraction=self.cfg.fines_fraction, tolerance=p.tolerance, device=p.device,
                 partial_volume=p.partial_volume, check_interval=p.check_interval, ramp_iterations=p.ramp_iterations,
-                break_localisation=p.break_localisation)
+                break_localisation=p.break_localisation, fast_math=p.fast_math)
             t2 = time.perf_counter()
             self.timings["pd"] += t2 - t1
             self.counts["pd_points"] += batch.points

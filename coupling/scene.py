@@ -166,17 +166,23 @@ class MaterialConfig:
 
 @dataclass(kw_only=True)
 class NscdConfig:
-    """Contact solver settings ([nscd]): time step, PGS iterations, tolerance, over-relaxation."""
+    """Contact solver settings ([nscd]): time step, PGS iterations, tolerance, over-relaxation,
+    PGS variant (``method``: "auto" = sequential Gauss–Seidel on the CPU, cell-coloured on
+    CUDA; see nscd.solver.SolverOptions and docs/nscd.md)."""
 
     dt: float = 1.0e-5
     iterations: int = 100
     tolerance: float = 1.0e-6
     sor: float = 1.0
     contact_capacity_per_body: int = 16
+    method: str = "auto"
     device: str = "cpu"
 
     def __post_init__(self):
         check_range("nscd.dt", self.dt, low=1.0e-9, high=1.0e-2)
+        from nscd.solver import METHODS
+
+        check_choice("nscd.method", self.method, METHODS)
         check_range("nscd.iterations", self.iterations, low=1, high=100_000, integer=True)
         check_range("nscd.tolerance", self.tolerance, low=0.0, high=1.0)
         check_range("nscd.sor", self.sor, low=0.0, high=2.0, low_inclusive=False, high_inclusive=False)

@@ -28,7 +28,10 @@ from geometry.checks import check_choice, check_range
 from nscd import solver_kernels as K
 from nscd.model import BODY_DYNAMIC, BODY_FORCE_CONTROLLED
 
-__all__ = ["SolverOptions", "SolverPGS", "UnbalancedForce"]
+__all__ = ["METHODS", "SolverOptions", "SolverPGS", "UnbalancedForce"]
+
+#: PGS variants of :class:`SolverOptions` ``method``
+METHODS = ("auto", "gauss_seidel", "colored", "contact_colored", "jacobi")
 
 _EMPTY = np.uint64(0xFFFFFFFFFFFFFFFF)
 
@@ -102,7 +105,7 @@ class SolverOptions:
         check_range("solver.local_sweeps_max", self.local_sweeps_max, low=0, high=100000, integer=True)
         check_range("solver.light_mass_ratio", self.light_mass_ratio, low=1.0)
         check_range("solver.residual_check_every", self.residual_check_every, low=0, integer=True)
-        check_choice("solver.method", self.method, {"auto", "gauss_seidel", "colored", "contact_colored", "jacobi"})
+        check_choice("solver.method", self.method, METHODS)
         check_range("solver.contact_colours_max", self.contact_colours_max, low=2, high=64, integer=True)
         check_range("solver.contact_colour_rounds_max", self.contact_colour_rounds_max, low=1, high=100000,
                     integer=True)

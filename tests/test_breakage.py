@@ -41,6 +41,10 @@ def test_table1_defaults_and_errors():
         crushing_configs(scene_from_dict({"effects": ["crushing"], "pd": {"spacing": 0.1}}), source="s.toml")
     with pytest.raises(ConfigError, match=r"pd\.iterations_per_load_step"):
         crushing_configs(scene_from_dict({"effects": ["crushing"], "pd": {"iterations_per_load_step": 0}}))
+    assert not p.fast_math
+    assert crushing_configs(scene_from_dict({"effects": ["crushing"], "pd": {"fast_math": True}}))[1].fast_math
+    with pytest.raises(ConfigError, match=r"fast_math"):
+        crushing_configs(scene_from_dict({"effects": ["crushing"], "pd": {"fast_math": "yes"}}))
     # CoACD settings of docs/study.md and the bounded decomposition
     assert (c.decomposition_threshold, c.decomposition_smoothing, c.decomposition_time_limit) == (0.1, 15, 30.0)
     with pytest.raises(ConfigError, match=r"crushing\.decomposition_time_limit.*allowed range"):

@@ -59,6 +59,26 @@ def test_out_of_range_names_key_file_and_range(tmp_path):
     assert "triaxial.b" in str(e.value) and str(p) in str(e.value) and "[0.0, 1.0]" in str(e.value)
 
 
+def test_nscd_method_is_validated_and_reaches_the_solver(tmp_path):
+    """[nscd] method: a bad value names the key, the file and the allowed values; a good one is
+    the PGS variant of the run's solver (coupling.run._make_solver)."""
+    from coupling.run import _make_solver
+    from nscd.model import ModelBuilder
+
+    p = tmp_path / "bad.toml"
+    p.write_text('[nscd]\nmethod = "fastest"\n')
+    with pytest.raises(ConfigError) as e:
+        load_scene(p)
+    assert "nscd.method" in str(e.value) and str(p) in str(e.value) and "contact_colored" in str(e.value)
+    assert scene_from_dict({}).nscd.method == "auto"
+    b = ModelBuilder()
+    b.add_spheres(positions=[[0, 0, 0], [0, 0, 2e-3]], radii=1e-3, density=2650.0)
+    model = b.finalize("cpu")
+    for method in ("gauss_seidel", "contact_colored"):
+        cfg = scene_from_dict({"nscd": {"method": method}}).nscd
+        assert _make_solver(model, cfg, 16).method == method
+
+
 def test_unknown_key_rejected(tmp_path):
     p = tmp_path / "bad.toml"
     p.write_text("[specimen]\ncuont = 10\n")
