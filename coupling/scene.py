@@ -179,9 +179,9 @@ class NscdConfig:
     device: str = "cpu"
 
     def __post_init__(self):
-        check_range("nscd.dt", self.dt, low=1.0e-9, high=1.0e-2)
-        from nscd.solver import METHODS
+        from nscd.solver import METHODS  # the solver's list (imports warp; every scene runs NSCD)
 
+        check_range("nscd.dt", self.dt, low=1.0e-9, high=1.0e-2)
         check_choice("nscd.method", self.method, METHODS)
         check_range("nscd.iterations", self.iterations, low=1, high=100_000, integer=True)
         check_range("nscd.tolerance", self.tolerance, low=0.0, high=1.0)
