@@ -163,6 +163,18 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
     if fast_math:
         opts["module_options"] = {"fast_math": True}
 
+    @wp.func
+    def slot_geometry(lat: int, k: int, g: int, slot_count: int, slot_offset: wp.array(dtype=wp.vec3),
+                      slot_length: wp.array(dtype=wp.float32), grain_slot_weight: wp.array(dtype=wp.float32),
+                      h: float, delta: float, pv: int, aniso: float, vj: float, point_x: wp.array(dtype=wp.vec3),
+                      x_i: wp.vec3, j: int):
+        """ξ, |ξ|, ω β V_j of slot k: :func:`bond_geometry`, or with ``lattice_only`` its
+        lattice branch alone (no unstructured-grain path compiled in)."""
+        if wp.static(lattice_only):
+            return slot_offset[k] * h, slot_length[k] * h, grain_slot_weight[g * slot_count + k]
+        return bond_geometry(lat, k, g, slot_count, slot_offset, slot_length, grain_slot_weight, h, delta, pv,
+                             aniso, vj, point_x, x_i, j)
+
     @wp.kernel(**opts)
     def dilatation_kernel(
         # Model:
@@ -232,13 +244,8 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
                 uj = u[j]
                 brk_j = point_breakable[j]
                 if k < slot_count and jr >= 0:
-                    if wp.static(lattice_only):
-                        xi = slot_offset[k] * h
-                        length = slot_length[k] * h
-                        w = grain_slot_weight[g * slot_count + k]
-                    else:
-                        xi, length, w = bond_geometry(lat, k, g, slot_count, slot_offset, slot_length,
-                                                      grain_slot_weight, h, delta, pv, aniso, vj, point_x, xi_, j)
+                    xi, length, w = slot_geometry(lat, k, g, slot_count, slot_offset, slot_length, grain_slot_weight,
+                                                  h, delta, pv, aniso, vj, point_x, xi_, j)
                     w_all += w
                     if flag != wp.uint8(0):
                         e = bond_extension(xi, uj - ui, length)
@@ -344,13 +351,8 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
                 theta_j = dilatation[j]
                 inv_mj = point_inv_weighted_volume[j]
                 if k < slot_count and jr >= 0 and (intact or c_contact > 0.0):
-                    if wp.static(lattice_only):
-                        xi = slot_offset[k] * h
-                        length = slot_length[k] * h
-                        w = grain_slot_weight[g * slot_count + k]
-                    else:
-                        xi, length, w = bond_geometry(lat, k, g, slot_count, slot_offset, slot_length,
-                                                      grain_slot_weight, h, delta, pv, aniso, vj, point_x, xi_, j)
+                    xi, length, w = slot_geometry(lat, k, g, slot_count, slot_offset, slot_length, grain_slot_weight,
+                                                  h, delta, pv, aniso, vj, point_x, xi_, j)
                     eta = uj - ui
                     y = xi + eta
                     ly = wp.length(y)
