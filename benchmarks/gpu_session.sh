@@ -14,7 +14,7 @@
 # PAPER_ARGS: more paper_case.py flags (e.g. "--nscd-method contact_colored --pd-fast-math");
 # SPECIMEN=path: the paper case shears from that consolidated specimen.h5 (no consolidation;
 # default benchmarks/specimens/paper_5000_s12_agitated.h5, SPECIMEN= to consolidate on the GPU). Results go to $OUT (or ./gpu_out): one file per benchmark.
-# Order: PD bond rate (issue 9 target), NSCD colored vs contact_colored, the CUDA tests of the newest
+# Order: PD bond rate (issue 9 target), ncu counters of the bond kernels (SKIP="ncu_pd_off ncu_pd_on" leaves them out), NSCD colored vs contact_colored, the CUDA tests of the newest
 # kernels (TESTS_MAX seconds), PD grain analyses under contact
 # loads, NC wall time per 1 % strain against N, then the paper-size crushable case with the
 # time that is left (its JSON: time split, projected hours to 60 %, void ratio).
@@ -38,6 +38,12 @@ step() {  # step NAME MAX_SECONDS COMMAND...: run when enough time is left, outp
 }
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
 step bench_pd ${PD_MAX:-150} python benchmarks/bench_pd.py --device cuda:0 --batch ${PD_BATCH:-512 64 1} --iterations 20 --unroll ${PD_UNROLL:-1} --max-registers ${PD_MAXREG:-0 40 32} --fast-math ${PD_FAST:-both} --table --bandwidth "$BW"
+# hardware counters of the two bond kernels (exact, then fast math) when ncu can read them
+# (Firecracker machines; KINDS.md): occupancy, issue rate, stall reasons, memory traffic
+NCU="ncu --clock-control none --target-processes all -k regex:dilatation_kernel|force_kernel --launch-skip 10 --launch-count 2 --section SpeedOfLight --section Occupancy --section LaunchStats --section SchedulerStats --section WarpStateStats --section MemoryWorkloadAnalysis"
+for fm in off on; do
+  step ncu_pd_$fm ${NCU_MAX:-60} $NCU python benchmarks/bench_pd.py --device cuda:0 --batch 512 --iterations 2 --unroll 1 --max-registers 0 --fast-math $fm --table
+done
 step bench_nscd ${NSCD_MAX:-60} python benchmarks/bench_nscd.py --device cuda:0 --bodies ${NSCD_BODIES:-5000 80000} --sweeps 100 --steps 2 --method colored contact_colored --graph on
 # the CUDA paths first run this session (contact_colored, fast-math bond kernels) checked by their tests
 PDNSCD_TEST_DEVICES=cuda:0 step gpu_tests ${TESTS_MAX:-90} python -m pytest -q -p no:cacheprovider \
