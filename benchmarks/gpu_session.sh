@@ -42,7 +42,8 @@ step bench_pd ${PD_MAX:-150} python benchmarks/bench_pd.py --device cuda:0 --bat
 # (Firecracker machines; KINDS.md): occupancy, issue rate, stall reasons, memory traffic
 NCU="ncu --clock-control none --target-processes all -k regex:dilatation_kernel|force_kernel --launch-skip 10 --launch-count 2 --section SpeedOfLight --section Occupancy --section LaunchStats --section SchedulerStats --section WarpStateStats --section MemoryWorkloadAnalysis"
 for fm in off on; do
-  step ncu_pd_$fm ${NCU_MAX:-60} $NCU python benchmarks/bench_pd.py --device cuda:0 --batch 512 --iterations 2 --unroll 1 --max-registers 0 --fast-math $fm --table
+  # --log-file: the report's lines are indented, and step's filter of Warp's log lines would drop them
+  step ncu_pd_$fm ${NCU_MAX:-60} $NCU --log-file "$OUT/ncu_pd_$fm.log" python benchmarks/bench_pd.py --device cuda:0 --batch 512 --iterations 2 --unroll 1 --max-registers 0 --fast-math $fm --table
 done
 step bench_nscd ${NSCD_MAX:-60} python benchmarks/bench_nscd.py --device cuda:0 --bodies ${NSCD_BODIES:-5000 80000} --sweeps 100 --steps 2 --method colored contact_colored --graph on
 # the CUDA paths first run this session (contact_colored, fast-math bond kernels) checked by their tests

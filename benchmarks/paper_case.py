@@ -71,7 +71,7 @@ def _elapsed() -> float:
 def build_scene(*, grains: int, device: str, pd_resolution: str = "paper", max_candidates: int | None = None,
                 screening_interval: int | None = None, relax_steps: int | None = None, iterations: int | None = None,
                 interval_steps: int = 100, config: Path = PAPER_CONFIG, seed: int | None = None,
-                unbalanced_limit: float | None = None, nscd_method: str | None = None, pd_fast_math: bool = False):
+                unbalanced_limit: float | None = None, nscd_method: str | None = None, pd_fast_math: bool | None = None):
     """The paper's crushable scene (``config``) with ``grains`` spheres on ``device`` (NSCD and PD).
 
     The box follows the grain count (coupling.specimen.estimate_box: 16 mm at 5000). Snapshots
@@ -103,8 +103,8 @@ def build_scene(*, grains: int, device: str, pd_resolution: str = "paper", max_c
         d["crushing"]["unbalanced_limit"] = float(unbalanced_limit)
     if nscd_method is not None:
         d["nscd"]["method"] = str(nscd_method)
-    if pd_fast_math:
-        d["pd"]["fast_math"] = True
+    if pd_fast_math is not None:  # None: the config's (default true)
+        d["pd"]["fast_math"] = bool(pd_fast_math)
     iv = int(interval_steps)
     d["output"] = {"interval_steps": iv, "snapshot_steps": iv * (10**9 // iv), "file": "run.h5",
                    "progress_seconds": 1e9}
@@ -513,7 +513,10 @@ def parse_args(argv=None):
     ap.add_argument("--seed", type=int, default=None)
     ap.add_argument("--nscd-method", default=None,
                     help="[nscd] method: auto, gauss_seidel, colored, contact_colored or jacobi (config: auto)")
-    ap.add_argument("--pd-fast-math", action="store_true", help="[pd] fast_math = true (CUDA bond kernels)")
+    ap.add_argument("--pd-fast-math", dest="pd_fast_math", action="store_const", const=True, default=None,
+                    help="[pd] fast_math = true (CUDA bond kernels; the default)")
+    ap.add_argument("--pd-exact-math", dest="pd_fast_math", action="store_const", const=False,
+                    help="[pd] fast_math = false (exact CUDA bond kernels)")
     return ap.parse_args(argv)
 
 

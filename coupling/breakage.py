@@ -120,7 +120,7 @@ class PdConfig:
     ramp_iterations: int = 50
     break_localisation: float = 0.0  #: at each check break bonds with s ≥ max(1, α max s/s_c) s_c
     partial_volume: bool = True
-    fast_math: bool = False  #: CUDA bond kernels built with fast math (pd.solver.ADROptions.fast_math; CPU: ignored)
+    fast_math: bool = True  #: CUDA bond kernels built with fast math (pd.solver.ADROptions.fast_math; CPU: ignored)
     device: str = "cpu"
 
     def __post_init__(self):

@@ -167,8 +167,8 @@ class MaterialConfig:
 @dataclass(kw_only=True)
 class NscdConfig:
     """Contact solver settings ([nscd]): time step, PGS iterations, tolerance, over-relaxation,
-    PGS variant (``method``: "auto" = sequential Gauss–Seidel on the CPU, cell-coloured on
-    CUDA; see nscd.solver.SolverOptions and docs/nscd.md)."""
+    PGS variant (``method``: "auto" = sequential Gauss–Seidel on the CPU, contact-coloured
+    on CUDA; see nscd.solver.SolverOptions and docs/nscd.md)."""
 
     dt: float = 1.0e-5
     iterations: int = 100

@@ -48,7 +48,8 @@ class SolverOptions:
     its bias ([0, 1], default 0.5: a truncated solve's impulses wind up on heavy-on-light
     stacks and make the heavy grain hop; resting contacts keep the full warm start); gap_tolerance: dead band ε of the gap stabilisation (m, ≥ 0; default
     1e-5 × the smallest non-plane shape radius, about 40× the float32 rounding of a position
-    30 radii from the origin); method: "auto" (cpu → "gauss_seidel", cuda → "colored"),
+    30 radii from the origin); method: "auto" (cpu → "gauss_seidel", cuda → "contact_colored": 2.7× / 2.0× faster per sweep
+    than "colored" at 5,000 / 80,000 bodies on an H100, same residual; docs/benchmarks.md),
     "gauss_seidel" (sequential), "colored" (parallel Gauss–Seidel over 8 cell colours),
     "contact_colored" (parallel Gauss–Seidel, one thread per contact, over a per-step greedy
     colouring of the contacts such that no two contacts of a colour share a dynamic body) or
@@ -136,7 +137,7 @@ class SolverPGS:
         dev = model.device
         method = options.method
         if method == "auto":
-            method = "colored" if dev.is_cuda else "gauss_seidel"
+            method = "contact_colored" if dev.is_cuda else "gauss_seidel"
         self.method = method
         C = int(contact_capacity)
         self.contact_capacity = C

@@ -45,7 +45,7 @@ class ADROptions:
     broken_contact: float = 1.0  # κ: broken bonds in compression push back with κ·18K/(πδ⁴)·s (0 = off)
     slot_unroll: int = 1  # bond slots per load group of the bond kernels (1, 2, 4, 8; same results; 1 fastest on an H200)
     max_registers: int = 0  # cap on registers per CUDA thread of the bond kernels (0 = compiler's choice; 16..255)
-    fast_math: bool = False  # CUDA only: bond kernels built with fast math (approximate ÷ and √, flush to zero); the CPU ignores it
+    fast_math: bool = True  # CUDA only: bond kernels built with fast math (approximate ÷ and √, flush to zero; 10 % more bond evaluations per s for 512 grains, 18 % for 64, on an H100); the CPU ignores it
 
     def __post_init__(self):
         check_range("max_iterations", self.max_iterations, low=1, high=10**7, integer=True)

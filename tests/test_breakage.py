@@ -41,8 +41,8 @@ def test_table1_defaults_and_errors():
         crushing_configs(scene_from_dict({"effects": ["crushing"], "pd": {"spacing": 0.1}}), source="s.toml")
     with pytest.raises(ConfigError, match=r"pd\.iterations_per_load_step"):
         crushing_configs(scene_from_dict({"effects": ["crushing"], "pd": {"iterations_per_load_step": 0}}))
-    assert not p.fast_math
-    assert crushing_configs(scene_from_dict({"effects": ["crushing"], "pd": {"fast_math": True}}))[1].fast_math
+    assert p.fast_math  # default on (CUDA only; the CPU ignores it)
+    assert not crushing_configs(scene_from_dict({"effects": ["crushing"], "pd": {"fast_math": False}}))[1].fast_math
     with pytest.raises(ConfigError, match=r"fast_math"):
         crushing_configs(scene_from_dict({"effects": ["crushing"], "pd": {"fast_math": "yes"}}))
     # CoACD settings of docs/study.md and the bounded decomposition

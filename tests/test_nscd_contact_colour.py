@@ -90,7 +90,14 @@ def test_colouring_is_valid_and_close_to_the_degree(device, rng):
     assert stats["overflow_contacts"] == 0 and not stats["rounds_capped"]
     assert colours <= 2 * degree - 1 and colours <= degree + 5
     again, contacts2, _ = _solve_once(model, "contact_colored", iterations_max=5, tolerance=0.0)
-    assert np.array_equal(again.c_colour.numpy(), solver.c_colour.numpy())
+    # the same colour for the same contact: by contact key, since on CUDA the narrow phase
+    # appends contacts in no fixed order (the priorities hash the key, not the list position)
+    n = int(c["count"])
+    assert int(contacts2.numpy()["count"]) == n
+    k1, k2 = solver.c_key.numpy()[:n], again.c_key.numpy()[:n]
+    o1, o2 = np.argsort(k1, kind="stable"), np.argsort(k2, kind="stable")
+    assert np.array_equal(k1[o1], k2[o2]) and np.unique(k1).size == n
+    assert np.array_equal(solver.c_colour.numpy()[:n][o1], again.c_colour.numpy()[:n][o2])
 
 
 def test_walls_add_no_conflicts(device):

@@ -136,8 +136,10 @@ def _platen_iterates(model, options, iterations, lattice_only=None, fast_math=No
 def test_slot_unroll_gives_the_same_iterates(device):
     """The bond kernels' slot load groups (ADROptions.slot_unroll) only reorder loads: with bonds
     breaking, scattered strengths, a lattice grain and an unstructured one, every unroll gives
-    the iterates of unroll 1 bit for bit on the CPU (GPU: the per-grain damping sums are float
-    atomics in any order, so to 1e-5)."""
+    the iterates of unroll 1 bit for bit on the CPU. On CUDA the per-grain damping sums are float
+    atomics in any order, so runs differ by rounding, and with bonds breaking a bond at its
+    threshold may break an iteration earlier or later in one of them (seen on an H100): there
+    the elastic iterates (no breaking) agree to 1e-5 and the broken-bond counts to 2 %."""
     d = 1.7e-3
     h = 0.2 * d
     b = ModelBuilder()
@@ -147,13 +149,18 @@ def test_slot_unroll_gives_the_same_iterates(device):
     model = b.finalize(device)
     results = [_platen_iterates(model, ADROptions(strength_scatter=0.1, slot_unroll=unroll), 120)
                for unroll in (1, 4, 8)]
-    broken = int((results[0]["bond_intact"] == 0).sum() - (model.bond_neighbor.numpy() < 0).sum())
-    assert broken > 100  # the comparison covers breaking
+    empty = int((model.bond_neighbor.numpy() < 0).sum())
+    broken = [int((r["bond_intact"] == 0).sum()) - empty for r in results]
+    assert broken[0] > 100  # the comparison covers breaking
+    if device != "cpu":
+        assert max(abs(n - broken[0]) for n in broken) <= 0.02 * broken[0], broken
+        results = [_platen_iterates(model, ADROptions(strength_scatter=0.1, slot_unroll=unroll), 120,
+                                    breaking=False) for unroll in (1, 4, 8)]
     for r in results[1:]:
         for k, ref in results[0].items():
             if device == "cpu":
                 np.testing.assert_array_equal(r[k], ref, err_msg=k)
-            elif k != "bond_intact":
+            else:
                 np.testing.assert_allclose(r[k], ref, rtol=1e-5, atol=1e-5 * np.abs(ref).max(), err_msg=k)
     with pytest.raises(Exception, match="slot_unroll"):
         ADROptions(slot_unroll=3)
