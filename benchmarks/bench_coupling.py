@@ -26,7 +26,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def bench_pd(grains: int, spacing: float, device: str, kappa: float = 1.7) -> dict:
+def bench_pd(grains: int, spacing: float, device: str, kappa: float = 1.7, fast_math: bool = True) -> dict:
     from coupling.pd_exchange import GrainLoadCase, analyse_grains
 
     d, gc, E = 1.0e-3, 15.0, 100.0e9
@@ -39,9 +39,10 @@ def bench_pd(grains: int, spacing: float, device: str, kappa: float = 1.7) -> di
     t0 = time.perf_counter()
     res = analyse_grains(cases, youngs_modulus=E, poisson_ratio=0.15, density=2650.0, spacing_ratio=spacing,
                          horizon_ratio=3.015, loading_rate=1.6e6, load_step_time=6.25e-6,
-                         iterations_per_load_step=500, device=device)
+                         iterations_per_load_step=500, device=device, fast_math=fast_math)
     wall = time.perf_counter() - t0
-    return {"grains": grains, "spacing_ratio": spacing, "device": device, "points": res.points, "bonds": res.bonds,
+    return {"grains": grains, "spacing_ratio": spacing, "device": device, "fast_math": fast_math,
+            "points": res.points, "bonds": res.bonds,
             "iterations": res.iterations, "load_steps": res.load_steps, "wall_time_s": wall,
             "build_s": res.build_time, "solve_s": res.solve_time, "solve_ms_per_iteration": 1e3 * res.solve_time / max(res.iterations, 1),
             "grains_per_second": grains / wall, "broken": int(sum(g.broken for g in res.grains)),
@@ -73,6 +74,8 @@ def main(argv=None) -> int:
     p.add_argument("--grains", type=int, default=8)
     p.add_argument("--spacing", type=float, default=0.1)
     p.add_argument("--device", default="cpu")
+    p.add_argument("--fast-math", choices=("on", "off"), default="on",
+                   help="CUDA bond kernels with fast math (pd fast_math; the CPU ignores it)")
     s = sub.add_parser("split")
     s.add_argument("records")
     r = sub.add_parser("run")
@@ -82,9 +85,10 @@ def main(argv=None) -> int:
     if a.cmd == "pd":
         # warm-up: the first analysis compiles (CUDA) or loads the kernels; time the second
         t0 = time.perf_counter()
-        bench_pd(2, a.spacing, a.device)
+        fast = a.fast_math == "on"
+        bench_pd(2, a.spacing, a.device, fast_math=fast)
         warmup = time.perf_counter() - t0
-        out = bench_pd(a.grains, a.spacing, a.device)
+        out = bench_pd(a.grains, a.spacing, a.device, fast_math=fast)
         out["warmup_s"] = warmup
     elif a.cmd == "split":
         out = time_split(a.records)

@@ -26,8 +26,9 @@ For every candidate grain (sphere, convex polyhedron or compound of convex piece
    max(1, α·max s/s_c)·s_c break (eq. 2; α = ``break_localisation``, 0: every over-stretched
    bond; breaking at every single iteration lets the ADR transient pulverise the grain);
    converged (‖r‖ ≤ tolerance·‖f_ext‖ after the ramp, no bond broken) → frozen for the rest
-   of the step; bonds broke → the grain's intact-bond graph is split into components (scipy,
-   host) and a grain split into ≥ 2 major fragments stops loading for good (dead loads on a split grain have no
+   of the step; bonds broke → the grain's intact-bond graph is split into components (on
+   CUDA by label propagation over those grains only, pd.fragments.component_summary; on the
+   CPU scipy per grain) and a grain split into ≥ 2 major fragments stops loading for good (dead loads on a split grain have no
    equilibrium: going on would only pulverise it). All candidates advance in the same
    launches; frozen grains cost nothing.
 5. **Breakage**: components of the intact-bond graph (pd.fragments); components under
@@ -170,18 +171,12 @@ def contact_force_density(points, point_volume: float, contact_points, contact_f
 
 
 def self_equilibrate(points, point_volume, density) -> np.ndarray:
-    """``density`` plus a + α × (x − x̄) so that Σ b V = 0 and Σ (x − x̄) × b V = 0 (module doc, 2)."""
-    x = np.asarray(points, dtype=np.float64)
-    vol = np.broadcast_to(np.asarray(point_volume, dtype=np.float64), (len(x),))
+    """``density`` plus a + α × (x − x̄) so that Σ b V = 0 and Σ (x − x̄) × b V = 0 (module doc, 2;
+    pd.loads.balancing_density)."""
+    from pd.loads import balancing_density
+
     b = np.asarray(density, dtype=np.float64)
-    V = vol.sum()
-    c = (x * vol[:, None]).sum(axis=0) / V
-    r = x - c
-    fnet = (b * vol[:, None]).sum(axis=0)
-    mnet = np.cross(r, b * vol[:, None]).sum(axis=0)
-    J = np.eye(3) * np.sum(vol * np.einsum("ij,ij->i", r, r)) - (r * vol[:, None]).T @ r
-    alpha = np.linalg.solve(J, -mnet)
-    return b - fnet[None, :] / V + np.cross(alpha[None, :], r)
+    return b + balancing_density(points, point_volume, b)
 
 
 @dataclass
@@ -245,30 +240,35 @@ def _components(model, bond_intact: np.ndarray, g: int, fines_fraction: float):
     return int(np.count_nonzero(major)), major[lab]
 
 
-def _components_from_labels(model, labels: np.ndarray, g: int, fines_fraction: float):
-    """:func:`_components` from per-point component labels (pd.fragments.fragment_labels)."""
-    sl = model.grain_slice(g)
-    _u, lab = np.unique(labels[sl], return_inverse=True)
-    vol = np.bincount(lab, weights=model.host_point_volume[sl])
-    major = vol >= fines_fraction * vol.sum()
-    return int(np.count_nonzero(major)), major[lab]
-
-
-def grain_components(model, state, grains, fines_fraction: float, *, on_device: bool | None = None) -> dict:
-    """{g: (number of major components, per-point major mask)} for ``grains``: one label
-    propagation over the whole model on the device (``on_device``, default on CUDA: the host
-    would spend ~15 ms per grain and check, more than the GPU's iterations), else scipy per
-    grain on the host (cheaper than a full-model propagation on one CPU core)."""
-    from pd.fragments import fragment_labels
-
-    grains = [int(g) for g in grains]
+def _split_or_chipped(model, state, grains, fines_fraction: float, on_device, broken: np.ndarray,
+                      loaded_on: list, detached_count: np.ndarray) -> dict:
+    """After new bonds broke in ``grains``: set ``broken[g]`` where grain g no longer has one
+    major component; return {g: major-piece point mask} for the grains still whole that lost
+    chips since the last call (their major piece shrank from ``loaded_on[g]``, which leaves
+    ``detached_count[g]`` of the grain's points out). On the device
+    (default on CUDA) from :func:`pd.fragments.component_summary`: 2·G counts come back, and
+    the point masks only for the chipped grains (the major piece only ever shrinks, bonds
+    never heal, so a changed count is a changed mask); else scipy per grain on the host."""
     if on_device is None:
         on_device = bool(getattr(model.device, "is_cuda", False))
-    if on_device:
-        labels = fragment_labels(model, state)
-        return {g: _components_from_labels(model, labels, g, fines_fraction) for g in grains}
-    intact = state.bond_intact.numpy()
-    return {g: _components(model, intact, g, fines_fraction) for g in grains}
+    if not on_device:
+        out = {}
+        intact = state.bond_intact.numpy()
+        for g in (int(g) for g in grains):
+            nmaj, major = _components(model, intact, g, fines_fraction)
+            if nmaj != 1:
+                broken[g] = True
+            elif not major.all() and not np.array_equal(major, loaded_on[g]):
+                out[g] = major
+        return out
+    from pd.fragments import component_summary
+
+    s = component_summary(model, state, grains, fines_fraction=fines_fraction)
+    grains = np.asarray(grains, dtype=np.int64)
+    split = grains[s.major_count[grains] != 1]
+    broken[split] = True
+    whole = grains[s.major_count[grains] == 1]
+    return s.major_masks(whole[s.minor_points[whole] != detached_count[whole]])
 
 
 def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, density: float,
@@ -322,9 +322,10 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
         if body_loads[g] is None or not mask.any():
             return out
         p_b, f_b = body_loads[g]
-        b = contact_force_density(pts[mask], h**3, p_b, f_b, radius=contact_radius_ratio * horizon_ratio * h,
+        pm = pts[mask]
+        b = contact_force_density(pm, h**3, p_b, f_b, radius=contact_radius_ratio * horizon_ratio * h,
                                   min_points=min_points_per_contact)
-        out[mask] = self_equilibrate(pts[mask], h**3, b)
+        out[mask] = self_equilibrate(pm, h**3, b)
         return out
 
     loaded_on = [np.ones(len(p), dtype=bool) for p, _h in lattices]
@@ -332,6 +333,9 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
         dens[model.grain_slice(g)] = _grain_density(g, loaded_on[g])
     load = PointForceLoad(model)
     load.set_density(dens)
+    detached = np.zeros(model.point_count, dtype=bool)  # points cut off their grain's loaded piece
+    detached_dev = wp.zeros(model.point_count, dtype=wp.uint8, device=model.device)
+    detached_count = np.zeros(G, dtype=np.int64)
     state = State(model)
     solver = SolverADR(model, ADROptions(max_iterations=int(iterations_per_load_step), tolerance=float(tolerance),
                                          check_interval=int(check_interval), ramp_iterations=int(ramp_iterations),
@@ -382,24 +386,19 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
             grew = active & (nbk > 0)
             if grew.any():
                 bonds_checked[grew] = nb[grew]
-                moved = False
-                comps = grain_components(model, state, np.flatnonzero(grew), fines_fraction,
-                                         on_device=labels_on_device)
-                for g in np.flatnonzero(grew):
-                    nmaj, major = comps[int(g)]
-                    if nmaj != 1:
-                        broken[g] = True
-                    elif not major.all() and not np.array_equal(major, loaded_on[g]):
-                        # chips broke off: the contacts now push on what is left of the grain
-                        # (the neighbour follows the surface), detached points come to rest
-                        dens[model.grain_slice(g)] = _grain_density(g, major)
-                        loaded_on[g] = major
-                        moved = True
-                if moved:
-                    load.set_density(dens)
-                    # detached points come to rest (on the device: only their indices travel)
-                    state.zero_motion(np.concatenate([model.grain_slice(g).start + np.flatnonzero(~loaded_on[g])
-                                                      for g in range(G)]))
+                chips = _split_or_chipped(model, state, np.flatnonzero(grew), fines_fraction, labels_on_device,
+                                          broken, loaded_on, detached_count)
+                for g, major in chips.items():
+                    # chips broke off: the contacts now push on what is left of the grain
+                    # (the neighbour follows the surface), detached points come to rest
+                    load.set_grain_density(g, _grain_density(g, major))
+                    loaded_on[g] = major
+                    detached[model.grain_slice(g)] = ~major
+                    detached_count[g] = len(major) - int(np.count_nonzero(major))
+                if chips:
+                    # every detached point of the batch comes to rest (one masked launch)
+                    detached_dev.assign(detached.astype(np.uint8))
+                    state.zero_motion_where(detached_dev)
                 active &= ~broken
             res = np.sqrt(np.maximum(sums[:, SUM_RESIDUAL], 0.0))
             ext = np.sqrt(np.maximum(sums[:, SUM_EXTERNAL], 0.0))

@@ -16,14 +16,12 @@ import warp as wp
 
 from pd import fragments_kernels as FK
 
-__all__ = ["fragment_labels", "find_fragments", "GrainFragments"]
+__all__ = ["fragment_labels", "find_fragments", "GrainFragments", "component_summary", "ComponentSummary"]
 
 
-def fragment_labels(model, state, *, crushed_damage: float = 1.0, max_sweeps: int = 100000) -> np.ndarray:
-    """Per-point component label (int32, the smallest point index of its component).
-
-    Points with damage φ ≥ ``crushed_damage`` (1.0 = off) count as comminuted: they are not
-    linked to anything and so end up as fines."""
+def _device_labels(model, state, selected, *, crushed_damage: float = 1.0, max_sweeps: int = 100000):
+    """Component labels (device int32 array) of the points of the grains with ``selected[g]`` ≠ 0
+    (device int32 per grain); the other points keep label_i = i."""
     d = model.device
     n = model.point_count
     labels = wp.empty(n, dtype=wp.int32, device=d)
@@ -34,8 +32,8 @@ def fragment_labels(model, state, *, crushed_damage: float = 1.0, max_sweeps: in
             wp.launch(
                 FK.propagate_labels_kernel,
                 dim=n,
-                inputs=[model.bond_slot_stride, model.bond_point_stride, model.bond_slot_count, model.bond_neighbor, float(crushed_damage), state.bond_intact,
-                        state.damage],
+                inputs=[model.bond_slot_stride, model.bond_point_stride, model.bond_slot_count, model.point_grain,
+                        model.bond_neighbor, selected, float(crushed_damage), state.bond_intact, state.damage],
                 outputs=[labels, changed],
                 device=d,
             )
@@ -44,7 +42,62 @@ def fragment_labels(model, state, *, crushed_damage: float = 1.0, max_sweeps: in
         changed.zero_()
     else:  # pragma: no cover - bounded by the graph diameter
         raise RuntimeError("fragment label propagation did not converge")
-    return labels.numpy()
+    return labels
+
+
+def fragment_labels(model, state, *, crushed_damage: float = 1.0, max_sweeps: int = 100000) -> np.ndarray:
+    """Per-point component label (int32, the smallest point index of its component).
+
+    Points with damage φ ≥ ``crushed_damage`` (1.0 = off) count as comminuted: they are not
+    linked to anything and so end up as fines."""
+    every = wp.array(np.ones(model.grain_count, dtype=np.int32), dtype=wp.int32, device=model.device)
+    return _device_labels(model, state, every, crushed_damage=crushed_damage, max_sweeps=max_sweeps).numpy()
+
+
+@dataclass
+class ComponentSummary:
+    """Per grain, from one labelling on the device (:func:`component_summary`): only G-sized
+    counts come to the host; a grain's point mask only when asked for."""
+
+    major_count: np.ndarray  #: (G,) major components per grain (0 for grains not asked for)
+    minor_points: np.ndarray  #: (G,) points outside the major components
+    point_major: "wp.array"  #: (P,) uint8 on the device: 1 = in a major component
+    model: object
+
+    def major_masks(self, grains) -> dict:
+        """{g: bool mask over grain g's points (in a major component)} (one device read)."""
+        grains = [int(g) for g in grains]
+        if not grains:
+            return {}
+        major = self.point_major.numpy()
+        return {g: major[self.model.grain_slice(g)] != 0 for g in grains}
+
+
+def component_summary(model, state, grains, *, fines_fraction: float = 0.03,
+                      crushed_damage: float = 1.0) -> ComponentSummary:
+    """Major components (≥ ``fines_fraction`` of the grain's points, the rule of
+    :func:`find_fragments`) of ``grains`` on the device: label propagation over those grains'
+    points only, component sizes and per-grain counts by atomics; the host reads 2·G integers."""
+    d = model.device
+    G = model.grain_count
+    sel = np.zeros(G, dtype=np.int32)
+    sel[np.asarray(list(grains), dtype=np.int64)] = 1
+    selected = wp.array(sel, dtype=wp.int32, device=d)
+    labels = _device_labels(model, state, selected, crushed_damage=crushed_damage)
+    counts = np.diff(np.asarray(model.host_grain_point_start, dtype=np.int64))
+    # smallest major component in points: ceil(f · n) (one volume h³ per point of a grain)
+    need = np.maximum(np.ceil(fines_fraction * counts * (1.0 - 1e-12)), 0).astype(np.int32)
+    n = model.point_count
+    size = wp.zeros(n, dtype=wp.int32, device=d)
+    wp.launch(FK.component_size_kernel, dim=n, inputs=[model.point_grain, selected, labels], outputs=[size], device=d)
+    point_major = wp.zeros(n, dtype=wp.uint8, device=d)
+    major_count = wp.zeros(G, dtype=wp.int32, device=d)
+    minor_points = wp.zeros(G, dtype=wp.int32, device=d)
+    wp.launch(FK.component_major_kernel, dim=n,
+              inputs=[model.point_grain, selected, wp.array(need, dtype=wp.int32, device=d), labels, size],
+              outputs=[point_major, major_count, minor_points], device=d)
+    return ComponentSummary(major_count=major_count.numpy().astype(np.int64),
+                            minor_points=minor_points.numpy().astype(np.int64), point_major=point_major, model=model)
 
 
 @dataclass

@@ -23,7 +23,9 @@ def propagate_labels_kernel(
     slot_stride: int,
     point_stride: int,
     slot_count: int,
+    point_grain: wp.array(dtype=wp.int32),
     bond_neighbor: wp.array(dtype=wp.int32),
+    grain_selected: wp.array(dtype=wp.int32),
     crushed_damage: float,
     # State in:
     bond_intact: wp.array(dtype=wp.uint8),
@@ -35,8 +37,11 @@ def propagate_labels_kernel(
     """label_i ← min(label_i, label_j over intact bonds, label[label_i]) (min-label propagation
     plus one pointer jump). Points with damage ≥ ``crushed_damage`` (comminuted material) take
     no part: they stay single-point components (fines). Labels only decrease and stay point indices of the same component,
-    so in-place races are harmless; iterate until ``changed`` stays 0."""
+    so in-place races are harmless; iterate until ``changed`` stays 0. Only the points of grains
+    with ``grain_selected`` ≠ 0 take part (bonds never cross grains)."""
     i = wp.tid()
+    if grain_selected[point_grain[i]] == 0:
+        return
     cur = labels[i]
     m = labels[cur]
     if damage[i] < crushed_damage:
@@ -48,3 +53,52 @@ def propagate_labels_kernel(
     if m < cur:
         wp.atomic_min(labels, i, m)
         changed[0] = 1
+
+
+@wp.kernel
+def component_size_kernel(
+    # Model:
+    point_grain: wp.array(dtype=wp.int32),
+    grain_selected: wp.array(dtype=wp.int32),
+    # State in:
+    labels: wp.array(dtype=wp.int32),
+    # State out:
+    component_size: wp.array(dtype=wp.int32),
+):
+    """component_size[c] = number of points labelled c (points of the selected grains)."""
+    i = wp.tid()
+    if grain_selected[point_grain[i]] != 0:
+        wp.atomic_add(component_size, labels[i], 1)
+
+
+@wp.kernel
+def component_major_kernel(
+    # Model:
+    point_grain: wp.array(dtype=wp.int32),
+    grain_selected: wp.array(dtype=wp.int32),
+    grain_major_size: wp.array(dtype=wp.int32),
+    # State in:
+    labels: wp.array(dtype=wp.int32),
+    component_size: wp.array(dtype=wp.int32),
+    # State out:
+    point_major: wp.array(dtype=wp.uint8),
+    grain_major_count: wp.array(dtype=wp.int32),
+    grain_minor_points: wp.array(dtype=wp.int32),
+):
+    """A component is major when it has ≥ ``grain_major_size[g]`` points (= fines_fraction of
+    the grain's points: one volume h³ per point of a grain). Per point: in a major component
+    or not; per grain: the number of major components (counted at their root, label_i = i)
+    and of points outside them."""
+    i = wp.tid()
+    g = point_grain[i]
+    if grain_selected[g] == 0:
+        return
+    lab = labels[i]
+    major = component_size[lab] >= grain_major_size[g]
+    if major:
+        point_major[i] = wp.uint8(1)
+        if lab == i:
+            wp.atomic_add(grain_major_count, g, 1)
+    else:
+        point_major[i] = wp.uint8(0)
+        wp.atomic_add(grain_minor_points, g, 1)

@@ -117,7 +117,7 @@ class PointForceLoad:
             near = np.argpartition(d2, k - 1)[:k]
             dens[near] += f / (k * vol[near, None])
         if balance:
-            dens += _balancing_density(x, vol, dens)
+            dens += balancing_density(x, vol, dens)
         self.host_density[sl] = dens
         self.force.assign(self.host_density.astype(np.float32))
 
@@ -125,6 +125,13 @@ class PointForceLoad:
         """Set the per-point external force density (n, 3) N/m³ directly."""
         self.host_density = np.asarray(density, dtype=np.float64).reshape(self.model.point_count, 3).copy()
         self.force.assign(self.host_density.astype(np.float32))
+
+    def set_grain_density(self, grain: int, density):
+        """Set grain ``grain``'s force density (n_g, 3) N/m³; only that grain's slice travels."""
+        sl = self.model.grain_slice(grain)
+        dens = np.asarray(density, dtype=np.float64).reshape(sl.stop - sl.start, 3)
+        self.host_density[sl] = dens
+        self.force[sl.start:sl.stop].assign(dens.astype(np.float32))
 
     def begin_step(self, scale_from, scale_to):
         """Ramp the load factor of each grain from ``scale_from`` to ``scale_to`` during the step."""
@@ -143,16 +150,23 @@ class PointForceLoad:
         self.dscale.zero_()
 
 
-def _balancing_density(x, vol, dens):
-    """Body force density a + α × (x − x̄) cancelling the net force and torque of ``dens``."""
+def balancing_density(x, vol, dens) -> np.ndarray:
+    """Body force density a + α × (x − x̄) cancelling the net force and torque of ``dens``
+    (N/m³ at points ``x`` (n, 3) m of volumes ``vol`` (n,) or one volume m³): a = −Σ b V / Σ V,
+    J α = −Σ V r × b with J = Σ V (|r|² I − r rᵀ), r = x − x̄ (3 × 3 matrix products, no per-point
+    cross products: this runs for every chip a PD grain sheds)."""
+    x = np.asarray(x, dtype=np.float64)
+    vol = np.broadcast_to(np.asarray(vol, dtype=np.float64), (len(x),))
+    b = np.asarray(dens, dtype=np.float64)
     mass = vol.sum()
-    c = (x * vol[:, None]).sum(axis=0) / mass
-    r = x - c
-    fnet = (dens * vol[:, None]).sum(axis=0)
-    tnet = np.cross(r, dens * vol[:, None]).sum(axis=0)
-    a = -fnet / mass
-    # torque of α × r: Σ V r × (α × r) = J α, J = Σ V (|r|² I − r rᵀ)
-    J = np.eye(3) * np.sum(vol * np.einsum("ij,ij->i", r, r)) - (r * vol[:, None]).T @ r
+    r = x - (vol @ x) / mass
+    bv = b * vol[:, None]
+    fnet = bv.sum(axis=0)
+    m = r.T @ bv  # Σ V r_i b_j; the net torque is its antisymmetric part
+    tnet = np.array([m[1, 2] - m[2, 1], m[2, 0] - m[0, 2], m[0, 1] - m[1, 0]])
+    rr = (r * vol[:, None]).T @ r
+    J = np.eye(3) * np.trace(rr) - rr
     # pseudo-inverse: a collinear point set has no inertia about its line (that torque is zero anyway)
-    alpha = np.linalg.lstsq(J, -tnet, rcond=1e-10)[0]
-    return a[None, :] + np.cross(alpha[None, :], r)
+    a1, a2, a3 = np.linalg.lstsq(J, -tnet, rcond=1e-10)[0]
+    skew_t = np.array([[0.0, a3, -a2], [-a3, 0.0, a1], [a2, -a1, 0.0]])  # (α × r_i) = r_i · skewᵀ
+    return (-fnet / mass)[None, :] + r @ skew_t

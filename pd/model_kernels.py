@@ -162,3 +162,18 @@ def zero_motion_kernel(
     i = points[wp.tid()]
     u[i] = wp.vec3(0.0)
     v[i] = wp.vec3(0.0)
+
+
+@wp.kernel
+def zero_motion_masked_kernel(
+    # Model:
+    point_mask: wp.array(dtype=wp.uint8),
+    # State out:
+    u: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+):
+    """u_i = v_i = 0 where point_mask_i ≠ 0."""
+    i = wp.tid()
+    if point_mask[i] != wp.uint8(0):
+        u[i] = wp.vec3(0.0)
+        v[i] = wp.vec3(0.0)

@@ -49,6 +49,14 @@ class State:
             wp.launch(MK.zero_motion_kernel, dim=idx.size, inputs=[wp.array(idx, dtype=wp.int32, device=self.device)],
                       outputs=[self.u, self.v], device=self.device)
 
+    def zero_motion_where(self, point_mask) -> None:
+        """u = v = 0 at the points where ``point_mask`` (device uint8 array, one per point) ≠ 0:
+        one launch, nothing travels."""
+        from pd import model_kernels as MK
+
+        wp.launch(MK.zero_motion_masked_kernel, dim=len(self.u), inputs=[point_mask], outputs=[self.u, self.v],
+                  device=self.device)
+
     def copy_from(self, other: "State"):
         for name in ("u", "v", "force", "force_old", "dilatation", "damage", "bond_intact"):
             wp.copy(getattr(self, name), getattr(other, name))

@@ -6,7 +6,7 @@ import pytest
 import warp as wp
 
 from geometry.mesh import sphere_mesh
-from pd.fragments import find_fragments, fragment_labels
+from pd.fragments import component_summary, find_fragments, fragment_labels
 from pd.loads import PlatenLoad, PointForceLoad
 from pd.model import Material, ModelBuilder
 from pd.solver import ADROptions, SolverADR
@@ -98,6 +98,16 @@ def test_fragment_labels_cut_plane(device):
     for fr in frags:
         assert fr.fragment_volumes.sum() + fr.fines_volume == pytest.approx(fr.grain_volume, rel=1e-12)
     assert len(np.unique(labels)) == 2 + 2
+    # the device summary of the PD batch loop: same decisions, only for the grains asked for
+    summary = component_summary(model, state, [0, 1], fines_fraction=0.03)
+    assert list(summary.major_count) == [2, 1] and list(summary.minor_points) == [0, 1]
+    masks = summary.major_masks([1])
+    assert masks[1].sum() == 511 and not masks[1][0]  # the lone point is grain 1's first
+    only1 = component_summary(model, state, [1], fines_fraction=0.03)
+    assert list(only1.major_count) == [0, 1] and list(only1.minor_points) == [0, 1]
+    # the lone point is major at f = 1/512 (a component of f · n points is major), not just above
+    assert list(component_summary(model, state, [1], fines_fraction=1 / 512).major_count) == [0, 2]
+    assert list(component_summary(model, state, [1], fines_fraction=1.01 / 512).major_count) == [0, 1]
 
 
 def test_compliant_platen_is_softer_and_balanced(device):
