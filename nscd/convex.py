@@ -204,18 +204,23 @@ def edges_from_faces(face_vertex_start, face_vertex_count, face_vertices) -> np.
 def _polygon_faces(vertices: np.ndarray, simplices: np.ndarray, equations: np.ndarray, scale: float):
     """Merge coplanar hull triangles into polygon loops (CCW from outside)."""
     normals = equations[:, :3] / np.linalg.norm(equations[:, :3], axis=1)[:, None]
+    offsets = np.einsum("ij,ij->i", normals, vertices[simplices].mean(axis=1))  # n_t · centroid_t
+    # triangle t joins the first earlier group whose first triangle s has n_t · n_s > 1 − 1e-9
+    # and |n_t · c_t − n_s · c_s| < 1e-9 scale (all pairs at once; the greedy pass stays in order)
+    same = (normals @ normals.T > 1.0 - 1.0e-9) & (np.abs(offsets[:, None] - offsets[None, :]) < 1.0e-9 * scale)
     groups: list[list[int]] = []
     reps: list[np.ndarray] = []
+    rep_ids = np.zeros(simplices.shape[0], dtype=bool)
+    group_of = {}
     for t in range(simplices.shape[0]):
-        n = normals[t]
-        c = vertices[simplices[t]].mean(axis=0)
-        for g, rep in zip(groups, reps):
-            if n @ rep[:3] > 1.0 - 1.0e-9 and abs(n @ c - rep[3]) < 1.0e-9 * scale:
-                g.append(t)
-                break
+        hit = np.flatnonzero(same[t, :t] & rep_ids[:t])
+        if hit.size:
+            groups[group_of[int(hit[0])]].append(t)
         else:
+            group_of[t] = len(groups)
+            rep_ids[t] = True
             groups.append([t])
-            reps.append(np.append(n, n @ c))
+            reps.append(np.append(normals[t], offsets[t]))
     planes, loops = [], []
     for g, rep in zip(groups, reps):
         n = rep[:3]
@@ -251,10 +256,9 @@ def build_convex_hull(vertices, *, max_vertices: int = 32, name: str = "convex s
     hull = _hull(pts, name)
     tri = hull.simplices
     # orient each triangle outward
-    for t in range(tri.shape[0]):
-        a, b, c = pts[tri[t]]
-        if np.cross(b - a, c - a) @ hull.equations[t, :3] < 0.0:
-            tri[t] = tri[t][[0, 2, 1]]
+    a, b, c = pts[tri[:, 0]], pts[tri[:, 1]], pts[tri[:, 2]]
+    inward = np.einsum("ij,ij->i", np.cross(b - a, c - a), hull.equations[:, :3]) < 0.0
+    tri[inward] = tri[inward][:, [0, 2, 1]]
     volume, centroid = _volume_centroid(pts, tri)
     if volume > 0.0 and abs(volume - full_volume) > 1.0e-12 * full_volume:
         pts = centroid + (pts - centroid) * (full_volume / volume) ** (1.0 / 3.0)
