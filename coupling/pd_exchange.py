@@ -51,6 +51,7 @@ __all__ = [
     "GrainBreakage",
     "BatchResult",
     "grain_lattice",
+    "contact_distances2",
     "contact_force_density",
     "self_equilibrate",
     "world_to_body",
@@ -153,16 +154,25 @@ def grain_lattice(*, volume: float, spacing_ratio: float, radius: float = 0.0, p
     return pts * (h / h0), float(h)
 
 
+def contact_distances2(points, contact_points) -> np.ndarray:
+    """|x_i − p_c|² (k, n) m² of every point to every contact point."""
+    x = np.asarray(points, dtype=np.float64)
+    return np.array([np.einsum("ij,ij->i", x - p, x - p)
+                     for p in np.asarray(contact_points, dtype=np.float64).reshape(-1, 3)]).reshape(-1, len(x))
+
+
 def contact_force_density(points, point_volume: float, contact_points, contact_forces, *, radius: float,
-                          min_points: int = 4) -> np.ndarray:
+                          min_points: int = 4, distances2=None) -> np.ndarray:
     """Force density (N, 3) N/m³: each F_c spread evenly over the points within ``radius`` of
-    its contact point (at least the ``min_points`` nearest): b_i += F_c / (n_c V)."""
+    its contact point (at least the ``min_points`` nearest): b_i += F_c / (n_c V).
+    ``distances2``: :func:`contact_distances2` of ``points`` if already known (a grain that
+    sheds chips re-spreads its loads on what is left: the rows of its full lattice, masked)."""
     x = np.asarray(points, dtype=np.float64)
     dens = np.zeros_like(x)
     k_min = int(min(max(min_points, 1), len(x)))
-    for p, f in zip(np.asarray(contact_points, dtype=np.float64).reshape(-1, 3),
-                    np.asarray(contact_forces, dtype=np.float64).reshape(-1, 3)):
-        d2 = np.einsum("ij,ij->i", x - p, x - p)
+    if distances2 is None:
+        distances2 = contact_distances2(x, contact_points)
+    for d2, f in zip(distances2, np.asarray(contact_forces, dtype=np.float64).reshape(-1, 3)):
         sel = np.flatnonzero(d2 <= radius * radius)
         if sel.size < k_min:
             sel = np.argpartition(d2, k_min - 1)[:k_min]
@@ -315,6 +325,8 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
         else:
             body_loads.append(None)
 
+    distances2 = {}
+
     def _grain_density(g, mask):
         """Force density of grain g's contact forces on the points ``mask`` (self-equilibrated)."""
         pts, h = lattices[g]
@@ -322,9 +334,15 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
         if body_loads[g] is None or not mask.any():
             return out
         p_b, f_b = body_loads[g]
+        if mask.all():  # the first spread: nothing to keep
+            d2 = None
+        else:  # a grain that sheds chips: its points' distances to its contacts, once
+            if g not in distances2:
+                distances2[g] = contact_distances2(pts, p_b)
+            d2 = distances2[g][:, mask]
         pm = pts[mask]
         b = contact_force_density(pm, h**3, p_b, f_b, radius=contact_radius_ratio * horizon_ratio * h,
-                                  min_points=min_points_per_contact)
+                                  min_points=min_points_per_contact, distances2=d2)
         out[mask] = self_equilibrate(pm, h**3, b)
         return out
 

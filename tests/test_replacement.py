@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from coupling.pd_exchange import (FragmentPoints, contact_force_density, grain_lattice, quat_to_matrix,
+from coupling.pd_exchange import (FragmentPoints, contact_distances2, contact_force_density, grain_lattice, quat_to_matrix,
                                   self_equilibrate, world_to_body)
 from coupling.replacement import (ReplacementOptions, children_from_fragments, clip_convex, convex_penetration,
                                   pieces_inside_parent)
@@ -43,6 +43,12 @@ def test_self_equilibrated_loads(rng):
     cf = rng.normal(size=(5, 3)) * 10.0
     b = contact_force_density(pts, h**3, cp, cf, radius=3 * h, min_points=4)
     np.testing.assert_allclose((b * h**3).sum(axis=0), cf.sum(axis=0), rtol=1e-12, atol=1e-12)
+    # a grain that lost chips: the kept distances of its full lattice, masked, give the same spread
+    keep = rng.random(len(pts)) > 0.3
+    d2 = contact_distances2(pts, cp)
+    np.testing.assert_array_equal(
+        contact_force_density(pts[keep], h**3, cp, cf, radius=3 * h, min_points=4, distances2=d2[:, keep]),
+        contact_force_density(pts[keep], h**3, cp, cf, radius=3 * h, min_points=4))
     be = self_equilibrate(pts, h**3, b)
     c = pts.mean(axis=0)
     scale = np.abs(cf).sum()
