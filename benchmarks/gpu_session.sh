@@ -46,9 +46,9 @@ for fm in off on; do
   step ncu_pd_$fm ${NCU_MAX:-60} $NCU --log-file "$OUT/ncu_pd_$fm.log" python benchmarks/bench_pd.py --device cuda:0 --batch 512 --iterations 2 --unroll 1 --max-registers 0 --fast-math $fm --table
 done
 step bench_nscd ${NSCD_MAX:-60} python benchmarks/bench_nscd.py --device cuda:0 --bodies ${NSCD_BODIES:-5000 80000} --sweeps 100 --steps 2 --method colored contact_colored --graph on
-# the CUDA paths first run this session (contact_colored, fast-math bond kernels) checked by their tests
+# the newest CUDA paths (contact_colored, fast-math bond kernels, the PD batch's device component summary) checked by their tests
 PDNSCD_TEST_DEVICES=cuda:0 step gpu_tests ${TESTS_MAX:-90} python -m pytest -q -p no:cacheprovider \
-  tests/test_nscd_contact_colour.py tests/test_pd_solver.py
+  tests/test_nscd_contact_colour.py tests/test_pd_solver.py tests/test_pd_exchange.py tests/test_replacement.py
 step bench_coupling_pd 60 python benchmarks/bench_coupling.py pd --grains 64 --spacing 0.055 --device cuda:0
 step triaxial_cost ${TC_MAX:-100} python benchmarks/triaxial_cost.py --device cuda:0 --counts ${TC_COUNTS:-300 1000} --strain 0.01 --max-consolidation-steps ${TC_CONS:-2500}
 # the committed paper specimen (benchmarks/specimens/README.md) unless SPECIMEN is set ("" = consolidate)
