@@ -11,6 +11,7 @@
 # SKIP="bench_nscd ...": leave those steps out; PD_BATCH, PD_UNROLL, PD_MAXREG, PD_FAST, PD_MAX: bench_pd's
 # batches, slot unrolls, register caps, fast math (off/on/both) and seconds; NSCD_BODIES, NSCD_MAX: bench_nscd's body counts and seconds; TC_COUNTS, TC_CONS, TC_MAX: triaxial_cost's grain counts, consolidation
 # step cap and seconds;
+# PDB_MAX, PDB_ARGS: seconds and more flags (e.g. "--max-grains 128") of the paper-load PD batch (bench_pd_batch.py);
 # PAPER_ARGS: more paper_case.py flags (e.g. "--nscd-method contact_colored --pd-fast-math");
 # SPECIMEN=path: the paper case shears from that consolidated specimen.h5 (no consolidation;
 # default benchmarks/specimens/paper_5000_s12_agitated.h5, SPECIMEN= to consolidate on the GPU). Results go to $OUT (or ./gpu_out): one file per benchmark.
@@ -50,6 +51,10 @@ step bench_nscd ${NSCD_MAX:-60} python benchmarks/bench_nscd.py --device cuda:0 
 PDNSCD_TEST_DEVICES=cuda:0 step gpu_tests ${TESTS_MAX:-90} python -m pytest -q -p no:cacheprovider \
   tests/test_nscd_contact_colour.py tests/test_pd_solver.py tests/test_pd_exchange.py tests/test_replacement.py
 step bench_coupling_pd 60 python benchmarks/bench_coupling.py pd --grains 64 --spacing 0.055 --device cuda:0
+# the PD batch of the paper specimen's first screening (5 steps in), at the paper's loads, profiled
+step pd_batch_dump 60 python benchmarks/bench_pd_batch.py dump --device cuda:0 --out "$OUT/screening.npz"
+[ -f "$OUT/screening.npz" ] && step pd_batch ${PDB_MAX:-150} python benchmarks/bench_pd_batch.py run --device cuda:0 \
+  --cases "$OUT/screening.npz" --profile ${PDB_ARGS:-}
 step triaxial_cost ${TC_MAX:-100} python benchmarks/triaxial_cost.py --device cuda:0 --counts ${TC_COUNTS:-300 1000} --strain 0.01 --max-consolidation-steps ${TC_CONS:-2500}
 # the committed paper specimen (benchmarks/specimens/README.md) unless SPECIMEN is set ("" = consolidate)
 SPECIMEN=${SPECIMEN-benchmarks/specimens/paper_5000_s12_agitated.h5}

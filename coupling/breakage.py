@@ -229,7 +229,7 @@ class BreakageHook:
 
     # -- one screening + exchange
     def __call__(self, run) -> dict:
-        from coupling.pd_exchange import GrainLoadCase, analyse_grains_shared
+        from coupling.pd_exchange import GrainLoadCase
         from coupling.replacement import ReplacementOptions, children_from_fragments
         from coupling.screening import grain_contact_forces, screen_grains
 
@@ -275,16 +275,7 @@ class BreakageHook:
         replacements = {}
         events = []
         if cases:
-            p = self.pd
-            batch = analyse_grains_shared(
-                cases, youngs_modulus=self.E, poisson_ratio=self.nu, density=self.density,
-                spacing_ratio=p.spacing_ratio, horizon_ratio=p.horizon_ratio, loading_rate=p.loading_rate,
-                load_step_time=p.load_step_time, iterations_per_load_step=p.iterations_per_load_step,
-                min_load_steps=p.min_load_steps, max_load_steps=p.max_load_steps,
-                contact_radius_ratio=p.contact_radius_ratio, min_points_per_contact=p.min_points_per_contact,
-                fines_fraction=self.cfg.fines_fraction, tolerance=p.tolerance, device=p.device,
-                partial_volume=p.partial_volume, check_interval=p.check_interval, ramp_iterations=p.ramp_iterations,
-                break_localisation=p.break_localisation, fast_math=p.fast_math)
+            batch = self.analyse(cases)
             t2 = time.perf_counter()
             self.timings["pd"] += t2 - t1
             self.counts["pd_points"] += batch.points
@@ -332,6 +323,22 @@ class BreakageHook:
             **{f"time_{k}": float(v) for k, v in self.timings.items()}})
         self._last_end = time.perf_counter()
         return info
+
+    def analyse(self, cases: list):
+        """The PD batch of one screening's candidates (coupling.pd_exchange.analyse_grains_shared
+        with this hook's [pd] and [crushing] settings): a BatchResult."""
+        from coupling.pd_exchange import analyse_grains_shared
+
+        p = self.pd
+        return analyse_grains_shared(
+            cases, youngs_modulus=self.E, poisson_ratio=self.nu, density=self.density,
+            spacing_ratio=p.spacing_ratio, horizon_ratio=p.horizon_ratio, loading_rate=p.loading_rate,
+            load_step_time=p.load_step_time, iterations_per_load_step=p.iterations_per_load_step,
+            min_load_steps=p.min_load_steps, max_load_steps=p.max_load_steps,
+            contact_radius_ratio=p.contact_radius_ratio, min_points_per_contact=p.min_points_per_contact,
+            fines_fraction=self.cfg.fines_fraction, tolerance=p.tolerance, device=p.device,
+            partial_volume=p.partial_volume, check_interval=p.check_interval, ramp_iterations=p.ramp_iterations,
+            break_localisation=p.break_localisation, fast_math=p.fast_math)
 
     def _record(self, run, case, res, row, kids, ids, scr, batch) -> None:
         sim = run.sim

@@ -1,0 +1,29 @@
+"""benchmarks/bench_pd_batch.py: the paper specimen's first screening saved and analysed again
+(a smoke test of the benchmark that times the PD batch at the paper's loads)."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+
+import bench_pd_batch as bpb  # noqa: E402
+
+
+def test_dump_and_run_the_first_screening(tmp_path):
+    path = tmp_path / "screening.npz"
+    out = bpb.main(["dump", "--out", str(path), "--steps", "3"])
+    assert out["candidates"] > 50  # a 12 MPa specimen holds many grains above 80 % of F_c
+    cases, meta = bpb.load_cases(path)
+    assert len(cases) == out["candidates"] and meta["steps"] == 3
+    again = tmp_path / "again.npz"
+    bpb.save_cases(again, cases, **meta)
+    for a, b in zip(cases, bpb.load_cases(again)[0]):
+        assert a.body_id == b.body_id and np.array_equal(a.points, b.points) and np.array_equal(a.forces, b.forces)
+    for c in cases:  # contact forces of a grain in equilibrium nearly cancel
+        assert len(c.points) >= 2 and c.radius > 0
+        assert np.linalg.norm(c.forces.sum(axis=0)) < 0.2 * np.linalg.norm(c.forces, axis=1).sum()
+    res = bpb.main(["run", "--cases", str(path), "--max-grains", "2", "--pd-resolution", "ci"])
+    assert res["grains"] == 2 and res["iterations"] > 0 and res["points"] > 0 and 0 <= res["broken"] <= 2
