@@ -143,13 +143,32 @@ def _platen_iterates(model, options, iterations, lattice_only=None, fast_math=No
     return {k: getattr(state, k).numpy() for k in ("u", "bond_intact", "dilatation", "force")}
 
 
+def _assert_variants_agree(model, device, run, variants):
+    """Kernel variants that only reorder work give the same iterates: ``run(variant,
+    breaking=...)`` → iterates. CPU: bit for bit, bonds breaking (> 100 of them). CUDA: the
+    per-grain damping sums are float atomics in any order (and fast math rounds each build its
+    own way), so runs differ by rounding, and a bond at its threshold may break an iteration
+    earlier or later in one of them (seen on an H100): there the broken-bond counts agree to 2 %
+    and the elastic iterates (no breaking) to 1e-5."""
+    results = [run(v) for v in variants]
+    empty = int((model.bond_neighbor.numpy() < 0).sum())
+    broken = [int((r["bond_intact"] == 0).sum()) - empty for r in results]
+    assert broken[0] > 100  # the comparison covers breaking
+    if device != "cpu":
+        assert max(abs(n - broken[0]) for n in broken) <= 0.02 * broken[0], broken
+        results = [run(v, breaking=False) for v in variants]
+    for r in results[1:]:
+        for k, ref in results[0].items():
+            if device == "cpu":
+                np.testing.assert_array_equal(r[k], ref, err_msg=k)
+            else:
+                np.testing.assert_allclose(r[k], ref, rtol=1e-5, atol=1e-5 * np.abs(ref).max(), err_msg=k)
+
+
 def test_slot_unroll_gives_the_same_iterates(device):
     """The bond kernels' slot load groups (ADROptions.slot_unroll) only reorder loads: with bonds
     breaking, scattered strengths, a lattice grain and an unstructured one, every unroll gives
-    the iterates of unroll 1 bit for bit on the CPU. On CUDA the per-grain damping sums are float
-    atomics in any order, so runs differ by rounding, and with bonds breaking a bond at its
-    threshold may break an iteration earlier or later in one of them (seen on an H100): there
-    the elastic iterates (no breaking) agree to 1e-5 and the broken-bond counts to 2 %."""
+    the iterates of unroll 1 bit for bit on the CPU (CUDA: as :func:`_assert_variants_agree`)."""
     d = 1.7e-3
     h = 0.2 * d
     b = ModelBuilder()
@@ -157,21 +176,8 @@ def test_slot_unroll_gives_the_same_iterates(device):
     x = np.random.default_rng(1).uniform(-0.5e-3, 0.5e-3, (300, 3))
     b.add_grain(x, spacing=1.5e-4, horizon=3.015 * 1.5e-4, material=Material())
     model = b.finalize(device)
-    results = [_platen_iterates(model, ADROptions(strength_scatter=0.1, slot_unroll=unroll), 120)
-               for unroll in (1, 4, 8)]
-    empty = int((model.bond_neighbor.numpy() < 0).sum())
-    broken = [int((r["bond_intact"] == 0).sum()) - empty for r in results]
-    assert broken[0] > 100  # the comparison covers breaking
-    if device != "cpu":
-        assert max(abs(n - broken[0]) for n in broken) <= 0.02 * broken[0], broken
-        results = [_platen_iterates(model, ADROptions(strength_scatter=0.1, slot_unroll=unroll), 120,
-                                    breaking=False) for unroll in (1, 4, 8)]
-    for r in results[1:]:
-        for k, ref in results[0].items():
-            if device == "cpu":
-                np.testing.assert_array_equal(r[k], ref, err_msg=k)
-            else:
-                np.testing.assert_allclose(r[k], ref, rtol=1e-5, atol=1e-5 * np.abs(ref).max(), err_msg=k)
+    _assert_variants_agree(model, device, lambda unroll, **kw: _platen_iterates(
+        model, ADROptions(strength_scatter=0.1, slot_unroll=unroll), 120, **kw), (1, 4, 8))
     with pytest.raises(Exception, match="slot_unroll"):
         ADROptions(slot_unroll=3)
 
@@ -179,7 +185,8 @@ def test_slot_unroll_gives_the_same_iterates(device):
 def test_lattice_only_kernels_give_the_same_iterates(device):
     """A model of lattice grains only gets bond kernels without the unstructured-grain path
     (and a dilatation kernel without the strength scatter when it is 0): the same iterates bit
-    for bit on the CPU as the general kernels, with and without scatter."""
+    for bit on the CPU as the general kernels, with and without scatter (CUDA: as
+    :func:`_assert_variants_agree`)."""
     d = 1.7e-3
     h = 0.2 * d
     b = ModelBuilder()
@@ -189,14 +196,8 @@ def test_lattice_only_kernels_give_the_same_iterates(device):
     for scatter in (0.0, 0.1):
         assert SolverADR(model, ADROptions(strength_scatter=scatter))._lattice_only  # every grain on the lattice
         # lattice-only kernels against the general ones (forced) on the same model
-        results = [_platen_iterates(model, ADROptions(strength_scatter=scatter), 80, lattice_only=flag)
-                   for flag in (True, False)]
-        assert int((results[0]["bond_intact"] == 0).sum() - (model.bond_neighbor.numpy() < 0).sum()) > 100
-        for k, ref in results[1].items():
-            if device == "cpu":
-                np.testing.assert_array_equal(results[0][k], ref, err_msg=f"{k}, scatter {scatter}")
-            elif k != "bond_intact":
-                np.testing.assert_allclose(results[0][k], ref, rtol=1e-5, atol=1e-5 * np.abs(ref).max(), err_msg=k)
+        _assert_variants_agree(model, device, lambda flag, **kw: _platen_iterates(
+            model, ADROptions(strength_scatter=scatter), 80, lattice_only=flag, **kw), (True, False))
 
 
 def test_fast_math_bond_kernels(device):
