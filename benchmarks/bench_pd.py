@@ -19,7 +19,6 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 def build(n_grains, spacing_ratio, device, diameter=1.7e-3):
@@ -98,79 +97,55 @@ def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_
 POINT_BYTES_PER_ITERATION = 44 + 92 + 112
 
 
-def grain_block_rate(n_grains, spacing_ratio, device, iterations, fast_math=False, block_dim=256) -> dict:
-    """The grain-in-shared-memory prototype (benchmarks/grain_block_kernels.py) against the
-    production dilatation + force pair on one model and state: both timed alone (the faster of
-    two runs of ``iterations`` launches), and the largest differences of θ and f between them
-    (0 on the CPU: same arithmetic in the same order)."""
+def grain_block_rate(n_grains, spacing_ratio, device, iterations, fast_math=False) -> dict:
+    """ADR iterations with ``ADROptions.grain_block`` (pd/block_kernels.py: one launch, one grain
+    per block in shared memory) against the three-launch iteration, on one model under a
+    balanced diametral pull (point loads, no breaking inside the iteration: the coupling's PD
+    batch). Both timed the same way (the faster of two runs of ``iterations`` steps after 5
+    warm-up steps), and the largest relative difference of u after the same steps."""
     import numpy as np
 
-    from grain_block_kernels import grain_block_kernel
-    from pd.loads import PlatenLoad
+    from pd.loads import PointForceLoad
     from pd.solver import ADROptions, SolverADR
     from pd.state import State
 
     model = build(n_grains, spacing_ratio, device)
-    solver = SolverADR(model, ADROptions(fast_math=fast_math))
-    state = State(model)
-    platen = PlatenLoad(model)
-    platen.begin_step(1e-4 * platen.initial_height)
-    solver.allow_breaking = False
-    for _ in range(30):  # a loaded, moving state (the platens press the grains)
-        solver.step(state, state, platen, ramp=1.0)
-    dil, frc, _upd = solver._plan(state, state, platen, None, 1.0)
-    dil.set_param_by_name("allow_breaking", 0)
-    frc.set_param_by_name("sum_row0", 0)
-    counts = np.diff(model.host_grain_point_start)
-    nmax = int(-(-int(counts.max()) // block_dim) * block_dim)
-    kern = grain_block_kernel(nmax, bool(fast_math) and wp.get_device(device).is_cuda)
-    m = model
-    sums = wp.zeros_like(solver.grain_sums)
-    theta_b = wp.zeros_like(state.dilatation)
-    force_b = wp.zeros_like(state.force)
-    z_n = wp.zeros(m.point_count, dtype=wp.vec3, device=device)
-    z_g = wp.zeros(m.grain_count, dtype=wp.float32, device=device)
-    mass_scale = 0.25 * solver.options.stiffness_safety
-
-    def block():
-        wp.launch_tiled(kern, dim=[m.grain_count], block_dim=block_dim, device=device, inputs=[
-            m.bond_slot_stride, m.bond_point_stride, m.bond_slot_count, m.grain_point_start, m.point_volume,
-            m.point_inv_weighted_volume, m.point_stiffness, m.bond_neighbor, m.slot_offset, m.slot_length,
-            m.grain_slot_weight, m.grain_horizon, m.grain_spacing, m.grain_bulk_modulus, m.grain_shear_modulus,
-            solver.grain_active, mass_scale, 1.0, solver.options.broken_contact, z_n, z_g, z_g, 1.0,
-            state.u, state.v, state.force_old, state.bond_intact], outputs=[theta_b, force_b, sums, 0])
-
-    def pair():
-        dil.launch()
-        frc.launch()
-
-    def timed(fn):
+    x = model.host_point_x
+    dens = np.zeros((model.point_count, 3))
+    for g in range(model.grain_count):
+        sl = model.grain_slice(g)
+        dens[sl.start + np.argmax(x[sl, 2]), 2] = 1e14
+        dens[sl.start + np.argmin(x[sl, 2]), 2] = -1e14
+    out = {"grains": n_grains, "points": model.point_count, "bonds": model.bond_count, "fast_math": bool(fast_math)}
+    u = {}
+    for name, block in (("three_launches", False), ("grain_block", True)):
+        solver = SolverADR(model, ADROptions(fast_math=fast_math, grain_block=block))
+        solver.allow_breaking = False
+        state = State(model)
+        load = PointForceLoad(model)
+        load.set_density(dens)
+        load.begin_step(0.0, 1.0)
+        assert solver.uses_grain_block() == block
+        for _ in range(5):
+            solver.step(state, state, None, load, ramp=0.5)
         best = float("inf")
         for _ in range(2):
             wp.synchronize_device(device)
             t1 = time.perf_counter()
             for _ in range(iterations):
-                fn()
+                solver.step(state, state, None, load, ramp=1.0)
             wp.synchronize_device(device)
             best = min(best, (time.perf_counter() - t1) / iterations)
-        return best
-
-    solver.grain_sums.zero_()
-    block()
-    pair()
-    th_p, f_p = state.dilatation.numpy(), state.force.numpy()
-    th_b, f_b = theta_b.numpy(), force_b.numpy()
-    G = m.grain_count
-    s_p, s_b = solver.grain_sums.numpy()[:G, :2], sums.numpy()[:G, :2]
-    t_pair, t_block = timed(pair), timed(block)
-    return {"grains": n_grains, "points": m.point_count, "bonds": m.bond_count, "max_points": nmax,
-            "shared_bytes_per_block": 20 * nmax, "fast_math": bool(fast_math),
-            "pair_s": t_pair, "block_s": t_block, "pair_bond_evals_per_s": m.bond_count / t_pair,
-            "block_bond_evals_per_s": m.bond_count / t_block, "speedup": t_pair / t_block,
-            "max_rel_diff_theta": float(np.abs(th_b - th_p).max() / max(np.abs(th_p).max(), 1e-30)),
-            "max_rel_diff_force": float(np.abs(f_b - f_p).max() / max(np.abs(f_p).max(), 1e-30)),
-            "max_rel_diff_damping_sums": float(np.abs(s_b - s_p).max() / max(np.abs(s_p).max(), 1e-30)),
-            "theta": th_b, "force": f_b, "theta_ref": th_p, "force_ref": f_p}
+        u[name] = state.u.numpy()
+        out[f"{name}_iteration_s"] = best
+        out[f"{name}_bond_evals_per_s"] = model.bond_count / best
+        if block:
+            out["max_points"] = solver._block_points
+            out["shared_bytes_per_block"] = 20 * solver._block_points
+    out["speedup"] = out["three_launches_iteration_s"] / out["grain_block_iteration_s"]
+    ref = u["three_launches"]
+    out["max_rel_diff_u"] = float(np.abs(u["grain_block"] - ref).max() / max(np.abs(ref).max(), 1e-30))
+    return out
 
 
 def streamed_bytes(model) -> int:
@@ -224,8 +199,8 @@ def main():
                    help="card memory bandwidth in GB/s for the roofline line (H100 SXM: 3350, H200: 4800)")
     p.add_argument("--weibull-batch", type=int, default=0, help="also crush this many grains at once (analyses/s)")
     p.add_argument("--grain-block", type=int, nargs="*", default=[],
-                   help="also time the grain-in-shared-memory prototype (benchmarks/grain_block_kernels.py) "
-                        "against the production pair for these batch sizes")
+                   help="also time ADR iterations with ADROptions.grain_block (pd/block_kernels.py) against "
+                        "the three-launch iteration for these batch sizes")
     p.add_argument("--weibull-ratio", type=float, default=0.11, help="h/d of the batched crush")
     a = p.parse_args()
     wp.config.quiet = True
@@ -248,12 +223,11 @@ def main():
     for n in a.grain_block:
         for fast in {"off": (False,), "on": (True,), "both": (False, True)}[a.fast_math]:
             r = grain_block_rate(n, a.spacing_ratio, a.device, a.iterations, fast_math=fast)
-            print(json.dumps({k: v for k, v in r.items() if not k.startswith(("theta", "force"))}))
-            print(f"grain block, {n} grains, fast_math={'on' if fast else 'off'}: pair {r['pair_s'] * 1e3:.2f} ms "
-                  f"({r['pair_bond_evals_per_s'] / 1e9:.2f} G), block {r['block_s'] * 1e3:.2f} ms "
-                  f"({r['block_bond_evals_per_s'] / 1e9:.2f} G): {r['speedup']:.2f}x; max rel. diff "
-                  f"theta {r['max_rel_diff_theta']:.1e}, f {r['max_rel_diff_force']:.1e}, "
-                  f"damping sums {r['max_rel_diff_damping_sums']:.1e}")
+            print(json.dumps(r))
+            print(f"grain block, {n} grains, fast_math={'on' if fast else 'off'}: three launches "
+                  f"{r['three_launches_iteration_s'] * 1e3:.2f} ms ({r['three_launches_bond_evals_per_s'] / 1e9:.2f} G), "
+                  f"grain block {r['grain_block_iteration_s'] * 1e3:.2f} ms ({r['grain_block_bond_evals_per_s'] / 1e9:.2f} G) "
+                  f"per ADR iteration: {r['speedup']:.2f}x; u differs by {r['max_rel_diff_u']:.1e} (relative)")
     for sr in a.table:
         r = crush_row(sr, a.device)
         print(json.dumps(r))

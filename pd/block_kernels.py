@@ -1,16 +1,16 @@
-"""Prototype for issue 9: the dilatation and force passes of one ADR iteration with one grain
-per thread block and the grain's displacements, weighted volumes and dilatations in shared
-memory (docs/pd.md "GPU"), timed against the production pair by ``bench_pd.py --grain-block``.
+"""Warp kernel of one ADR iteration with one grain per thread block and the grain in shared
+memory (``ADROptions.grain_block``; docs/pd.md "GPU"): dilatation, force state, the ADR
+damping sums (reduced per block: one atomic per grain, not one per point) and the ADR update
+in one launch, instead of the three launches of :mod:`pd.solver_kernels`.
 
-Lattice grains only (ξ = h · offset_k from the slot tables), no bond breaking, no strength
-scatter (the bench_pd set-up); the arithmetic, its order and the outputs are those of
-:func:`pd.solver_kernels.bond_kernels` with ``allow_breaking`` = 0 — θ, f (with the broken-bond
-contact term and the external load) and the two ADR damping sums, here reduced per block and
-added once per grain — so the CPU gives the production θ and f bit for bit (the sums to float
-rounding: one add per block instead of one per point). Neighbour indices and intact
-flags still stream from global memory (5 B per slot per pass); the neighbour's u, θ and 1/m come
-from shared memory instead of L1/L2. A grain must have ≤ ``max_points`` points (a static tile
-size: shared memory per block = 20 B · max_points).
+The grain's u, 1/m and θ live in shared memory (20 B a point, ``max_points`` a static tile
+size), so a neighbour's values are read from there instead of L1/L2; neighbour indices and
+intact flags still stream from global memory. For what the coupling's PD batch runs: lattice
+grains, no bond breaking inside the iteration (``SolverADR.allow_breaking`` = False: bonds
+break at the checks, :meth:`pd.solver.SolverADR.break_bonds`), point loads, no platens. The
+arithmetic and its order are those of the three kernels, so on the CPU (one lane per block)
+θ and f are the same bit for bit; the per-grain sums differ by float rounding (one add per
+block), and through the damping so do the iterates.
 """
 from __future__ import annotations
 
@@ -34,7 +34,7 @@ def grain_block_kernel(max_points: int, fast_math: bool = False):
         opts["module_options"] = {"fast_math": True}
 
     @wp.kernel(**opts)
-    def grain_block_bonds_kernel(
+    def grain_block_iteration_kernel(
         # Model:
         slot_stride: int,
         point_stride: int,
@@ -54,6 +54,7 @@ def grain_block_kernel(max_points: int, fast_math: bool = False):
         grain_active: wp.array(dtype=wp.int32),
         mass_scale: float,
         dt: float,
+        damping_max: float,
         broken_contact: float,
         # Loads:
         ext_force: wp.array(dtype=wp.vec3),
@@ -61,25 +62,35 @@ def grain_block_kernel(max_points: int, fast_math: bool = False):
         ext_dscale: wp.array(dtype=wp.float32),
         ramp: float,
         # State in:
-        u: wp.array(dtype=wp.vec3),
-        v: wp.array(dtype=wp.vec3),
-        force_old: wp.array(dtype=wp.vec3),
+        u_in: wp.array(dtype=wp.vec3),
+        v_in: wp.array(dtype=wp.vec3),
         bond_intact: wp.array(dtype=wp.uint8),
+        sum_row0: int,
+        sum_row_next: int,
         # State out:
         dilatation: wp.array(dtype=wp.float32),
         force: wp.array(dtype=wp.vec3),
+        u_out: wp.array(dtype=wp.vec3),
+        v_out: wp.array(dtype=wp.vec3),
+        force_old: wp.array(dtype=wp.vec3),
         grain_sums: wp.array2d(dtype=wp.float32),
-        sum_row0: int,
     ):
-        """θ_i = (3/m_i) Σ_j ω β |ξ| e V_j, then f_i = Σ_j (t_ij + t_ji) V_j + b_i and the ADR
-        sums Σ u·K̃u, Σ u·u of grain g (pd.solver_kernels.bond_kernels)."""
+        """One ADR iteration of grain g (block g): θ_i = (3/m_i) Σ_j ω β |ξ| e V_j; f_i = Σ_j
+        (t_ij + t_ji) V_j + b_i (eq. 1, with the broken-bond contact term); the damping sums
+        Σ u·K̃u, Σ u·u; c = 2 sqrt(uᵀK̃u/uᵀu) ∈ [0, c_max]; v⁺ = ((2 − cΔt) v + 2Δt f/λ)/(2 + cΔt),
+        u⁺ = u + Δt v⁺; residual and external-load sums (pd.solver_kernels: dilatation, force and
+        ADR update kernels). In place (u_out = u_in) is allowed: neighbours are read from the
+        shared copy of u_in."""
         g, lane = wp.tid()
         s = grain_point_start[g]
         n = grain_point_start[g + 1] - s
-        tu = wp.tile_load(u, shape=NMAX, offset=s, storage="shared")
+        tu = wp.tile_load(u_in, shape=NMAX, offset=s, storage="shared")
         tm = wp.tile_load(point_inv_weighted_volume, shape=NMAX, offset=s, storage="shared")
         tth = wp.tile_zeros(shape=NMAX, dtype=wp.float32, storage="shared")
         active = grain_active[g] != 0
+        if lane == 0:  # the next iteration's sums start from zero (the ADR update kernel's job)
+            for k in range(8):
+                grain_sums[sum_row_next + g, k] = 0.0
         h = grain_spacing[g]
         delta = grain_horizon[g]
         kk = grain_bulk_modulus[g]
@@ -87,6 +98,7 @@ def grain_block_kernel(max_points: int, fast_math: bool = False):
         ck = 3.0 * kk - 5.0 * gg
         cb = 15.0 * gg
         c_contact = broken_contact * 18.0 * kk / (3.14159265 * delta * delta * delta * delta)
+        load = ext_scale0[g] + ramp * ext_dscale[g]
         nb = wp.block_dim()
         rounds = (NMAX + nb - 1) // nb
         # pass 1: dilatation of every point of the grain into shared memory
@@ -110,7 +122,7 @@ def grain_block_kernel(max_points: int, fast_math: bool = False):
                 theta = 3.0 * wp.tile_extract(tm, p) * acc
                 dilatation[i] = theta
             wp.tile_scatter_masked(tth, p, theta, mine)
-        # pass 2: force state, external load, ADR damping sums
+        # pass 2: force state and the damping sums of this iteration
         num = float(0.0)
         den = float(0.0)
         for r in range(rounds):
@@ -142,22 +154,47 @@ def grain_block_kernel(max_points: int, fast_math: bool = False):
                             f += y * (t / wp.max(ly, 1.0e-30))
                         elif e < 0.0:
                             f += y * (c_contact * e / length * vj / wp.max(ly, 1.0e-30))
-                f += ext_force[i] * (ext_scale0[g] + ramp * ext_dscale[g])
+                f += ext_force[i] * load
                 force[i] = f
                 lam = mass_scale * point_stiffness[i]
-                vi = v[i]
+                vi = v_in[i]
                 fo = force_old[i]
-                num_i = float(0.0)  # per point first, as the production kernel adds it
+                num_i = float(0.0)  # per point first, as the force kernel adds it
                 for c in range(3):
                     if vi[c] != 0.0:
                         num_i += ui[c] * ui[c] * (-(f[c] - fo[c]) / (lam * dt * vi[c]))
                 num += num_i
                 den += wp.dot(ui, ui)
-        # one atomic per grain instead of one per point
-        tnum = wp.tile_sum(wp.tile(num))
-        tden = wp.tile_sum(wp.tile(den))
+        # the grain's sums are complete within the block: no other launch needed for the damping
+        num_g = wp.tile_extract(wp.tile_sum(wp.tile(num)), 0)
+        den_g = wp.tile_extract(wp.tile_sum(wp.tile(den)), 0)
+        c_g = float(0.0)
+        if num_g > 0.0 and den_g > 0.0:
+            c_g = wp.min(2.0 * wp.sqrt(num_g / den_g), damping_max)
+        # pass 3: ADR update (no platens), residual and external-load sums
+        res = float(0.0)
+        ext = float(0.0)
+        for r in range(rounds):
+            p = r * nb + lane
+            if active and p < n:
+                i = s + p
+                vol = point_volume[i]
+                lam = mass_scale * point_stiffness[i]
+                f = force[i]
+                vn = ((2.0 - c_g * dt) * v_in[i] + f * (2.0 * dt / lam)) / (2.0 + c_g * dt)
+                u_out[i] = wp.tile_extract(tu, p) + vn * dt
+                v_out[i] = vn
+                force_old[i] = f
+                bext = ext_force[i] * (load * vol)
+                ext += wp.dot(bext, bext)
+                res += wp.dot(f, f) * vol * vol
+        res_g = wp.tile_extract(wp.tile_sum(wp.tile(res)), 0)
+        ext_g = wp.tile_extract(wp.tile_sum(wp.tile(ext)), 0)
         if lane == 0 and active:
-            wp.atomic_add(grain_sums, sum_row0 + g, 0, wp.tile_extract(tnum, 0))
-            wp.atomic_add(grain_sums, sum_row0 + g, 1, wp.tile_extract(tden, 0))
+            # rows of pd.solver_kernels.SUM_*: stiffness num / den, residual, external load
+            wp.atomic_add(grain_sums, sum_row0 + g, 0, num_g)
+            wp.atomic_add(grain_sums, sum_row0 + g, 1, den_g)
+            wp.atomic_add(grain_sums, sum_row0 + g, 2, res_g)
+            wp.atomic_add(grain_sums, sum_row0 + g, 3, ext_g)
 
-    return grain_block_bonds_kernel
+    return grain_block_iteration_kernel
