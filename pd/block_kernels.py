@@ -5,7 +5,7 @@ in one launch, instead of the three launches of :mod:`pd.solver_kernels`.
 
 The grain's u, 1/m and θ live in shared memory (20 B a point, ``max_points`` a static tile
 size), so a neighbour's values are read from there instead of L1/L2; neighbour indices and
-intact flags still stream from global memory. For what the coupling's PD batch runs: lattice
+intact flags still stream from global memory, each loaded one slot ahead of its use. For what the coupling's PD batch runs: lattice
 grains, no bond breaking inside the iteration (``SolverADR.allow_breaking`` = False: bonds
 break at the checks, :meth:`pd.solver.SolverADR.break_bonds`), point loads, no platens. The
 arithmetic and its order are those of the three kernels, so on the CPU (one lane per block)
@@ -110,10 +110,18 @@ def grain_block_kernel(max_points: int, fast_math: bool = False):
                 i = s + p
                 ui = wp.tile_extract(tu, p)
                 acc = float(0.0)
+                # the next slot's neighbour index and flag are loaded one slot ahead, so the
+                # global-memory latency is not on the chain of the shared-memory gathers
+                jn = bond_neighbor[i * point_stride]
+                fn = bond_intact[i * point_stride]
                 for k in range(slot_count):
-                    b = k * slot_stride + i * point_stride
-                    j = bond_neighbor[b]
-                    if j >= 0 and bond_intact[b] != wp.uint8(0):
+                    j = jn
+                    fl = fn
+                    if k + 1 < slot_count:
+                        bn = (k + 1) * slot_stride + i * point_stride
+                        jn = bond_neighbor[bn]
+                        fn = bond_intact[bn]
+                    if j >= 0 and fl != wp.uint8(0):
                         xi = slot_offset[k] * h
                         length = slot_length[k] * h
                         w = grain_slot_weight[g * slot_count + k]
@@ -135,10 +143,15 @@ def grain_block_kernel(max_points: int, fast_math: bool = False):
                 ui = wp.tile_extract(tu, p)
                 vj = point_volume[i]
                 f = wp.vec3(0.0)
+                jn = bond_neighbor[i * point_stride]
+                fn = bond_intact[i * point_stride]
                 for k in range(slot_count):
-                    b = k * slot_stride + i * point_stride
-                    j = bond_neighbor[b]
-                    intact = bond_intact[b] != wp.uint8(0)
+                    j = jn
+                    intact = fn != wp.uint8(0)
+                    if k + 1 < slot_count:
+                        bn = (k + 1) * slot_stride + i * point_stride
+                        jn = bond_neighbor[bn]
+                        fn = bond_intact[bn]
                     if j >= 0 and (intact or c_contact > 0.0):
                         jl = j - s
                         xi = slot_offset[k] * h
