@@ -18,7 +18,7 @@ import functools
 
 import warp as wp
 
-from pd.solver_kernels import bond_extension
+from pd.solver_kernels import adr_damping, adr_stiffness_term, adr_velocity, bond_extension, bond_force
 
 wp.set_module_options({"enable_backward": False})
 
@@ -154,36 +154,18 @@ def grain_block_kernel(max_points: int, fast_math: bool = False):
                         fn = bond_intact[bn]
                     if j >= 0 and (intact or c_contact > 0.0):
                         jl = j - s
-                        xi = slot_offset[k] * h
-                        length = slot_length[k] * h
-                        w = grain_slot_weight[g * slot_count + k]
-                        eta = wp.tile_extract(tu, jl) - ui
-                        y = xi + eta
-                        ly = wp.length(y)
-                        e = wp.dot(xi * 2.0 + eta, eta) / (ly + length)
-                        if intact:
-                            inv_mj = wp.tile_extract(tm, jl)
-                            t = w * ((ai + ck * wp.tile_extract(tth, jl) * inv_mj) * length + (bi + cb * inv_mj) * e)
-                            f += y * (t / wp.max(ly, 1.0e-30))
-                        elif e < 0.0:
-                            f += y * (c_contact * e / length * vj / wp.max(ly, 1.0e-30))
+                        inv_mj = wp.tile_extract(tm, jl)
+                        f += bond_force(slot_offset[k] * h, slot_length[k] * h, grain_slot_weight[g * slot_count + k],
+                                        wp.tile_extract(tu, jl) - ui, intact,
+                                        ai + ck * wp.tile_extract(tth, jl) * inv_mj, bi + cb * inv_mj, c_contact, vj)
                 f += ext_force[i] * load
                 force[i] = f
-                lam = mass_scale * point_stiffness[i]
-                vi = v_in[i]
-                fo = force_old[i]
-                num_i = float(0.0)  # per point first, as the force kernel adds it
-                for c in range(3):
-                    if vi[c] != 0.0:
-                        num_i += ui[c] * ui[c] * (-(f[c] - fo[c]) / (lam * dt * vi[c]))
-                num += num_i
+                num += adr_stiffness_term(ui, v_in[i], f, force_old[i], mass_scale * point_stiffness[i], dt)
                 den += wp.dot(ui, ui)
         # the grain's sums are complete within the block: no other launch needed for the damping
         num_g = wp.tile_extract(wp.tile_sum(wp.tile(num)), 0)
         den_g = wp.tile_extract(wp.tile_sum(wp.tile(den)), 0)
-        c_g = float(0.0)
-        if num_g > 0.0 and den_g > 0.0:
-            c_g = wp.min(2.0 * wp.sqrt(num_g / den_g), damping_max)
+        c_g = adr_damping(num_g, den_g, damping_max)
         # pass 3: ADR update (no platens), residual and external-load sums
         res = float(0.0)
         ext = float(0.0)
@@ -194,7 +176,7 @@ def grain_block_kernel(max_points: int, fast_math: bool = False):
                 vol = point_volume[i]
                 lam = mass_scale * point_stiffness[i]
                 f = force[i]
-                vn = ((2.0 - c_g * dt) * v_in[i] + f * (2.0 * dt / lam)) / (2.0 + c_g * dt)
+                vn = adr_velocity(v_in[i], f, c_g, dt, lam)
                 u_out[i] = wp.tile_extract(tu, p) + vn * dt
                 v_out[i] = vn
                 force_old[i] = f

@@ -55,6 +55,50 @@ def bond_extension(xi: wp.vec3, eta: wp.vec3, length: float):
 
 
 @wp.func
+def bond_force(xi: wp.vec3, length: float, w: float, eta: wp.vec3, intact: bool, a_ij: float, b_ij: float,
+               c_contact: float, vj: float):
+    """Force density of one bond on point i (eq. 1): intact, (t_ij + t_ji) M V_j with
+    t_ij + t_ji = ω β V_j [a_ij |ξ| + b_ij e] along y = ξ + η, a_ij = (3K − 5G)(θ_i/m_i + θ_j/m_j),
+    b_ij = 15G (1/m_i + 1/m_j); broken and in compression (e < 0), the contact force
+    c_bb (e/|ξ|) V_j along y (``c_contact`` = κ c_bb, 0 = off); else 0."""
+    y = xi + eta
+    ly = wp.length(y)
+    e = wp.dot(xi * 2.0 + eta, eta) / (ly + length)
+    if intact:
+        t = w * (a_ij * length + b_ij * e)
+        return y * (t / wp.max(ly, 1.0e-30))
+    if e < 0.0:
+        return y * (c_contact * e / length * vj / wp.max(ly, 1.0e-30))
+    return wp.vec3(0.0)
+
+
+@wp.func
+def adr_stiffness_term(u: wp.vec3, v: wp.vec3, f: wp.vec3, f_old: wp.vec3, lam: float, dt: float):
+    """u·K̃u of one point, K̃_cc = −(f − f_old)_c/(λ Δt v_c) (the ADR local stiffness estimate,
+    Kilic & Madenci 2010; components with v_c = 0 left out)."""
+    num = float(0.0)
+    for c in range(3):
+        if v[c] != 0.0:
+            num += u[c] * u[c] * (-(f[c] - f_old[c]) / (lam * dt * v[c]))
+    return num
+
+
+@wp.func
+def adr_damping(num: float, den: float, damping_max: float):
+    """c = 2 sqrt(uᵀK̃u / uᵀu), clipped to [0, c_max] (0 without a positive estimate)."""
+    c = float(0.0)
+    if num > 0.0 and den > 0.0:
+        c = wp.min(2.0 * wp.sqrt(num / den), damping_max)
+    return c
+
+
+@wp.func
+def adr_velocity(v: wp.vec3, f: wp.vec3, c: float, dt: float, lam: float):
+    """v⁺ = ((2 − cΔt) v + 2Δt f/λ)/(2 + cΔt) (central-difference ADR update)."""
+    return ((2.0 - c * dt) * v + f * (2.0 * dt / lam)) / (2.0 + c * dt)
+
+
+@wp.func
 def bond_strength_factor(i: int, j: int, seed: int, scatter: float):
     """1 + scatter·(2U − 1), U uniform from a hash of the unordered pair (i, j): the same for
     both halves of a bond, reproducible, no storage."""
@@ -353,25 +397,12 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
                 if k < slot_count and jr >= 0 and (intact or c_contact > 0.0):
                     xi, length, w = slot_geometry(lat, k, g, slot_count, slot_offset, slot_length, grain_slot_weight,
                                                   h, delta, pv, aniso, vj, point_x, xi_, j)
-                    eta = uj - ui
-                    y = xi + eta
-                    ly = wp.length(y)
-                    e = wp.dot(xi * 2.0 + eta, eta) / (ly + length)
-                    if intact:
-                        t = w * ((ai + ck * theta_j * inv_mj) * length + (bi + cb * inv_mj) * e)
-                        f += y * (t / wp.max(ly, 1.0e-30))
-                    elif e < 0.0:
-                        f += y * (c_contact * e / length * vj / wp.max(ly, 1.0e-30))
+                    f += bond_force(xi, length, w, uj - ui, intact, ai + ck * theta_j * inv_mj, bi + cb * inv_mj,
+                                    c_contact, vj)
         f += ext_force[i] * (ext_scale0[g] + ramp * ext_dscale[g])
         force[i] = f
         # ADR local stiffness estimate (Kilic & Madenci 2010)
-        lam = mass_scale * point_stiffness[i]
-        vi = v[i]
-        fo = force_old[i]
-        num = float(0.0)
-        for c in range(3):
-            if vi[c] != 0.0:
-                num += ui[c] * ui[c] * (-(f[c] - fo[c]) / (lam * dt * vi[c]))
+        num = adr_stiffness_term(ui, v[i], f, force_old[i], mass_scale * point_stiffness[i], dt)
         wp.atomic_add(grain_sums, sum_row0 + g, 0, num)
         wp.atomic_add(grain_sums, sum_row0 + g, 1, wp.dot(ui, ui))
 
@@ -424,11 +455,7 @@ def adr_update_kernel(
             grain_sums[sum_row_next + g, k] = 0.0
     if grain_active[g] == 0:
         return
-    num = grain_sums[sum_row0 + g, 0]
-    den = grain_sums[sum_row0 + g, 1]
-    c = float(0.0)
-    if num > 0.0 and den > 0.0:
-        c = wp.min(2.0 * wp.sqrt(num / den), damping_max)
+    c = adr_damping(grain_sums[sum_row0 + g, 0], grain_sums[sum_row0 + g, 1], damping_max)
     vol = point_volume[i]
     kp = platen_stiffness[g]
     lam = mass_scale * (point_stiffness[i] + kp / vol)
@@ -450,7 +477,7 @@ def adr_update_kernel(
             wp.atomic_add(grain_sums, sum_row0 + g, 5, fc)
             wp.atomic_add(grain_sums, sum_row0 + g, 3, fc * fc)
             wp.atomic_add(grain_sums, sum_row0 + g, 7, 1.0)
-    vn = ((2.0 - c * dt) * v_in[i] + f * (2.0 * dt / lam)) / (2.0 + c * dt)
+    vn = adr_velocity(v_in[i], f, c, dt, lam)
     un = u_in[i] + vn * dt
     r = f
     if platen_active[g] != 0 and kp <= 0.0:
