@@ -13,7 +13,7 @@
 # step cap and seconds;
 # GB_BATCH, GB_MAX: batches and seconds of the grain-block prototype (bench_pd.py --grain-block);
 # PDB_MAX, PDB_ARGS: seconds and more flags (e.g. "--max-grains 128") of the paper-load PD batch (bench_pd_batch.py);
-# PAPER_ARGS: more paper_case.py flags (e.g. "--nscd-method contact_colored --pd-fast-math");
+# PAPER_ARGS: more paper_case.py flags (e.g. "--pd-grain-block" or "--pd-exact-math");
 # SPECIMEN=path: the paper case shears from that consolidated specimen.h5 (no consolidation;
 # default benchmarks/specimens/paper_5000_s12_agitated.h5, SPECIMEN= to consolidate on the GPU). Results go to $OUT (or ./gpu_out): one file per benchmark.
 # Order: PD bond rate (issue 9 target), the grain-block prototype, ncu counters of the bond kernels (SKIP="ncu_pd_off ncu_pd_on" leaves them out), NSCD colored vs contact_colored, the CUDA tests of the newest
@@ -59,6 +59,8 @@ step bench_coupling_pd 60 python benchmarks/bench_coupling.py pd --grains 64 --s
 step pd_batch_dump 60 python benchmarks/bench_pd_batch.py dump --device cuda:0 --out "$OUT/screening.npz"
 [ -f "$OUT/screening.npz" ] && step pd_batch ${PDB_MAX:-150} python benchmarks/bench_pd_batch.py run --device cuda:0 \
   --cases "$OUT/screening.npz" --profile ${PDB_ARGS:-}
+[ -f "$OUT/screening.npz" ] && step pd_batch_block ${PDB_MAX:-150} python benchmarks/bench_pd_batch.py run --device cuda:0 \
+  --cases "$OUT/screening.npz" --grain-block ${PDB_ARGS:-}
 step triaxial_cost ${TC_MAX:-100} python benchmarks/triaxial_cost.py --device cuda:0 --counts ${TC_COUNTS:-300 1000} --strain 0.01 --max-consolidation-steps ${TC_CONS:-2500}
 # the committed paper specimen (benchmarks/specimens/README.md) unless SPECIMEN is set ("" = consolidate)
 SPECIMEN=${SPECIMEN-benchmarks/specimens/paper_5000_s12_agitated.h5}
