@@ -64,6 +64,7 @@ def grain_block_kernel(max_points: int, fast_math: bool = False):
         # State in:
         u_in: wp.array(dtype=wp.vec3),
         v_in: wp.array(dtype=wp.vec3),
+        force_old_in: wp.array(dtype=wp.vec3),
         bond_intact: wp.array(dtype=wp.uint8),
         sum_row0: int,
         sum_row_next: int,
@@ -79,8 +80,8 @@ def grain_block_kernel(max_points: int, fast_math: bool = False):
         (t_ij + t_ji) V_j + b_i (eq. 1, with the broken-bond contact term); the damping sums
         Σ u·K̃u, Σ u·u; c = 2 sqrt(uᵀK̃u/uᵀu) ∈ [0, c_max]; v⁺ = ((2 − cΔt) v + 2Δt f/λ)/(2 + cΔt),
         u⁺ = u + Δt v⁺; residual and external-load sums (pd.solver_kernels: dilatation, force and
-        ADR update kernels). In place (u_out = u_in) is allowed: neighbours are read from the
-        shared copy of u_in."""
+        ADR update kernels). In place (out = in) is allowed: neighbours are read from the shared
+        copy of u_in, and each point's own values are read before they are written."""
         g, lane = wp.tid()
         s = grain_point_start[g]
         n = grain_point_start[g + 1] - s
@@ -160,7 +161,7 @@ def grain_block_kernel(max_points: int, fast_math: bool = False):
                                         ai + ck * wp.tile_extract(tth, jl) * inv_mj, bi + cb * inv_mj, c_contact, vj)
                 f += ext_force[i] * load
                 force[i] = f
-                num += adr_stiffness_term(ui, v_in[i], f, force_old[i], mass_scale * point_stiffness[i], dt)
+                num += adr_stiffness_term(ui, v_in[i], f, force_old_in[i], mass_scale * point_stiffness[i], dt)
                 den += wp.dot(ui, ui)
         # the grain's sums are complete within the block: no other launch needed for the damping
         num_g = wp.tile_extract(wp.tile_sum(wp.tile(num)), 0)

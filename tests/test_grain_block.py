@@ -64,6 +64,25 @@ def test_grain_block_iteration_matches_the_three_launches(device):
         np.testing.assert_allclose(blk[k], ref[k], rtol=1e-4, atol=1e-4 * np.abs(ref[k]).max(), err_msg=k)
 
 
+def test_grain_block_steps_out_of_place(device):
+    """state_in → state_out (two states, as SolverADR.step allows): the same as in place."""
+    model = _model(device)
+    load = PointForceLoad(model)
+    load.set_density(np.random.default_rng(2).normal(size=(model.point_count, 3)) * 1e12)
+    load.begin_step(0.0, 1.0)
+    out = []
+    for block in (False, True):
+        solver = SolverADR(model, ADROptions(grain_block=block))
+        solver.allow_breaking = False
+        a, b = State(model), State(model)
+        for _ in range(10):
+            solver.step(a, b, None, load)
+            solver.step(b, a, None, load)
+        out.append(a.u.numpy())
+    assert np.abs(out[0]).max() > 0
+    np.testing.assert_allclose(out[1], out[0], rtol=1e-4, atol=1e-4 * np.abs(out[0]).max())
+
+
 def test_grain_block_falls_back_where_it_does_not_apply(device):
     model = _model(device)
     solver = SolverADR(model, ADROptions(grain_block=True))
