@@ -157,9 +157,8 @@ def streamed_bytes(model) -> int:
 
 
 def crush_row(spacing_ratio, device, n_grains=1):
-    from pd.crushing import CrushOptions, crush_grains
-    from pd.solver import ADROptions
     from coupling.cmd_crush import load_config
+    from pd.crushing import crush_grains
 
     cfg, _ = load_config(None)
     model = build(n_grains, spacing_ratio, device)

@@ -351,8 +351,7 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
         dens[model.grain_slice(g)] = _grain_density(g, loaded_on[g])
     load = PointForceLoad(model)
     load.set_density(dens)
-    detached = np.zeros(model.point_count, dtype=bool)  # points cut off their grain's loaded piece
-    detached_dev = wp.zeros(model.point_count, dtype=wp.uint8, device=model.device)
+    detached_dev = wp.zeros(model.point_count, dtype=wp.uint8, device=model.device)  # cut off the loaded piece
     detached_count = np.zeros(G, dtype=np.int64)
     state = State(model)
     solver = SolverADR(model, ADROptions(max_iterations=int(iterations_per_load_step), tolerance=float(tolerance),
@@ -412,11 +411,11 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
                     # (the neighbour follows the surface), detached points come to rest
                     load.set_grain_density(g, _grain_density(g, major))
                     loaded_on[g] = major
-                    detached[model.grain_slice(g)] = ~major
+                    sl = model.grain_slice(g)
+                    detached_dev[sl.start:sl.stop].assign((~major).astype(np.uint8))  # this grain's slice only
                     detached_count[g] = len(major) - int(np.count_nonzero(major))
                 if chips:
                     # every detached point of the batch comes to rest (one masked launch)
-                    detached_dev.assign(detached.astype(np.uint8))
                     state.zero_motion_where(detached_dev)
                 active &= ~broken
             res = np.sqrt(np.maximum(sums[:, SUM_RESIDUAL], 0.0))
