@@ -97,57 +97,6 @@ def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_
 POINT_BYTES_PER_ITERATION = 44 + 92 + 112
 
 
-def grain_block_rate(n_grains, spacing_ratio, device, iterations, fast_math=False) -> dict:
-    """ADR iterations with ``ADROptions.grain_block`` (pd/block_kernels.py: one launch, one grain
-    per block in shared memory) against the three-launch iteration, on one model under a
-    balanced diametral pull (point loads, no breaking inside the iteration: the coupling's PD
-    batch). Both timed the same way (the faster of two runs of ``iterations`` steps after 5
-    warm-up steps), and the largest relative difference of u after the same steps."""
-    import numpy as np
-
-    from pd.loads import PointForceLoad
-    from pd.solver import ADROptions, SolverADR
-    from pd.state import State
-
-    model = build(n_grains, spacing_ratio, device)
-    x = model.host_point_x
-    dens = np.zeros((model.point_count, 3))
-    for g in range(model.grain_count):
-        sl = model.grain_slice(g)
-        dens[sl.start + np.argmax(x[sl, 2]), 2] = 1e14
-        dens[sl.start + np.argmin(x[sl, 2]), 2] = -1e14
-    out = {"grains": n_grains, "points": model.point_count, "bonds": model.bond_count, "fast_math": bool(fast_math)}
-    u = {}
-    for name, block in (("three_launches", False), ("grain_block", True)):
-        solver = SolverADR(model, ADROptions(fast_math=fast_math, grain_block=block))
-        solver.allow_breaking = False
-        state = State(model)
-        load = PointForceLoad(model)
-        load.set_density(dens)
-        load.begin_step(0.0, 1.0)
-        assert solver.uses_grain_block() == block
-        for _ in range(5):
-            solver.step(state, state, None, load, ramp=0.5)
-        best = float("inf")
-        for _ in range(2):
-            wp.synchronize_device(device)
-            t1 = time.perf_counter()
-            for _ in range(iterations):
-                solver.step(state, state, None, load, ramp=1.0)
-            wp.synchronize_device(device)
-            best = min(best, (time.perf_counter() - t1) / iterations)
-        u[name] = state.u.numpy()
-        out[f"{name}_iteration_s"] = best
-        out[f"{name}_bond_evals_per_s"] = model.bond_count / best
-        if block:
-            out["max_points"] = solver._block_points
-            out["shared_bytes_per_block"] = 20 * solver._block_points
-    out["speedup"] = out["three_launches_iteration_s"] / out["grain_block_iteration_s"]
-    ref = u["three_launches"]
-    out["max_rel_diff_u"] = float(np.abs(u["grain_block"] - ref).max() / max(np.abs(ref).max(), 1e-30))
-    return out
-
-
 def streamed_bytes(model) -> int:
     """DRAM traffic of one ADR iteration with every neighbour gather hitting cache (the
     roofline's lower bound): per bond slot the neighbour index (4 B) and intact flag (1 B) in
@@ -197,9 +146,6 @@ def main():
     p.add_argument("--bandwidth", type=float, default=0.0,
                    help="card memory bandwidth in GB/s for the roofline line (H100 SXM: 3350, H200: 4800)")
     p.add_argument("--weibull-batch", type=int, default=0, help="also crush this many grains at once (analyses/s)")
-    p.add_argument("--grain-block", type=int, nargs="*", default=[],
-                   help="also time ADR iterations with ADROptions.grain_block (pd/block_kernels.py) against "
-                        "the three-launch iteration for these batch sizes")
     p.add_argument("--weibull-ratio", type=float, default=0.11, help="h/d of the batched crush")
     a = p.parse_args()
     wp.config.quiet = True
@@ -219,14 +165,6 @@ def main():
                 roof = a.bandwidth * 1e9 / r["dram_bytes_per_bond"]
                 print(f"    roofline: {r['dram_bytes_per_bond']:.1f} B/bond at {a.bandwidth:.0f} GB/s -> "
                       f"{roof / 1e9:.0f} G bond evals/s; measured {100 * r['bond_evals_per_s'] / roof:.0f} % of it")
-    for n in a.grain_block:
-        for fast in {"off": (False,), "on": (True,), "both": (False, True)}[a.fast_math]:
-            r = grain_block_rate(n, a.spacing_ratio, a.device, a.iterations, fast_math=fast)
-            print(json.dumps(r))
-            print(f"grain block, {n} grains, fast_math={'on' if fast else 'off'}: three launches "
-                  f"{r['three_launches_iteration_s'] * 1e3:.2f} ms ({r['three_launches_bond_evals_per_s'] / 1e9:.2f} G), "
-                  f"grain block {r['grain_block_iteration_s'] * 1e3:.2f} ms ({r['grain_block_bond_evals_per_s'] / 1e9:.2f} G) "
-                  f"per ADR iteration: {r['speedup']:.2f}x; u differs by {r['max_rel_diff_u']:.1e} (relative)")
     for sr in a.table:
         r = crush_row(sr, a.device)
         print(json.dumps(r))

@@ -107,7 +107,6 @@ def run(a) -> dict:
     hook = BreakageHook.from_scene(scene)
     if a.fast_math != "default":
         hook.pd.fast_math = a.fast_math == "on"
-    hook.pd.grain_block = bool(a.grain_block)
     hook.analyse(cases[: min(2, len(cases))])  # warm-up: kernels compiled / loaded
     prof = cProfile.Profile() if a.profile else None
     t0 = time.perf_counter()
@@ -121,7 +120,6 @@ def run(a) -> dict:
            "load_steps": res.load_steps, "wall_s": round(wall, 3), "build_s": round(res.build_time, 3),
            "solve_s": round(res.solve_time, 3), "grain_analyses_per_s": round(len(cases) / wall, 3),
            "broken": int(sum(g.broken for g in res.grains)), "fast_math": bool(hook.pd.fast_math),
-           "grain_block": bool(hook.pd.grain_block),
            "pd_resolution": a.pd_resolution, "cases": str(a.cases), "dumped_after_steps": meta.get("steps")}
     if prof:
         s = io.StringIO()
@@ -144,7 +142,6 @@ def main(argv=None) -> dict:
     r.add_argument("--max-grains", type=int, default=None, help="the first N candidates only")
     r.add_argument("--fast-math", choices=("default", "on", "off"), default="default")
     r.add_argument("--profile", action="store_true", help="cProfile of the timed batch (host functions)")
-    r.add_argument("--grain-block", action="store_true", help="[pd] grain_block = true (pd/block_kernels.py)")
     r.add_argument("--pd-resolution", choices=("paper", "ci"), default="paper",
                    help="paper: h = 0.055 d, 4 N load steps; ci: h = 0.1 d, 10 N steps (paper_case.py)")
     a = ap.parse_args(argv)

@@ -11,14 +11,13 @@
 # SKIP="bench_nscd ...": leave those steps out; PD_BATCH, PD_UNROLL, PD_MAXREG, PD_FAST, PD_MAX: bench_pd's
 # batches, slot unrolls, register caps, fast math (off/on/both) and seconds; NSCD_BODIES, NSCD_MAX: bench_nscd's body counts and seconds; TC_COUNTS, TC_CONS, TC_MAX: triaxial_cost's grain counts, consolidation
 # step cap and seconds;
-# GB_BATCH, GB_MAX: batches and seconds of the grain-block prototype (bench_pd.py --grain-block);
 # PDB_MAX, PDB_ARGS: seconds and more flags (e.g. "--max-grains 128") of the paper-load PD batch (bench_pd_batch.py);
-# PAPER_ARGS: more paper_case.py flags (e.g. "--pd-grain-block" or "--pd-exact-math");
+# PAPER_ARGS: more paper_case.py flags (e.g. "--pd-exact-math");
 # SPECIMEN=path: the paper case shears from that consolidated specimen.h5 (no consolidation;
 # default benchmarks/specimens/paper_5000_s12_agitated.h5, SPECIMEN= to consolidate on the GPU). Results go to $OUT (or ./gpu_out): one file per benchmark.
-# Order: PD bond rate (issue 9 target), the grain-block prototype, ncu counters of the bond kernels (SKIP="ncu_pd_off ncu_pd_on" leaves them out), NSCD colored vs contact_colored, the CUDA tests of the newest
+# Order: PD bond rate (issue 9 target), ncu counters of the bond kernels (SKIP="ncu_pd_off ncu_pd_on" leaves them out), NSCD colored vs contact_colored, the CUDA tests of the newest
 # kernels (TESTS_MAX seconds), PD grain analyses under contact
-# loads, NC wall time per 1 % strain against N, then the paper-size crushable case with the
+# loads, the PD batch of the paper specimen's first screening (bench_pd_batch.py), NC wall time per 1 % strain against N, then the paper-size crushable case with the
 # time that is left (its JSON: time split, projected hours to 60 %, void ratio).
 set -u
 START=${START:-$(date +%s)}
@@ -40,9 +39,6 @@ step() {  # step NAME MAX_SECONDS COMMAND...: run when enough time is left, outp
 }
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
 step bench_pd ${PD_MAX:-150} python benchmarks/bench_pd.py --device cuda:0 --batch ${PD_BATCH:-512 64 1} --iterations 20 --unroll ${PD_UNROLL:-1} --max-registers ${PD_MAXREG:-0 40 32} --fast-math ${PD_FAST:-both} --table --bandwidth "$BW"
-# the grain-in-shared-memory prototype (benchmarks/grain_block_kernels.py) against the production pair
-step grain_block ${GB_MAX:-90} python benchmarks/bench_pd.py --device cuda:0 --batch --table --grain-block ${GB_BATCH:-512 64} \
-  --iterations 20 --fast-math both
 # hardware counters of the two bond kernels (exact, then fast math) when ncu can read them
 # (Firecracker machines; KINDS.md): occupancy, issue rate, stall reasons, memory traffic
 NCU="ncu --clock-control none --target-processes all -k regex:dilatation_kernel|force_kernel --launch-skip 10 --launch-count 2 --section SpeedOfLight --section Occupancy --section LaunchStats --section SchedulerStats --section WarpStateStats --section MemoryWorkloadAnalysis"
@@ -53,14 +49,12 @@ done
 step bench_nscd ${NSCD_MAX:-60} python benchmarks/bench_nscd.py --device cuda:0 --bodies ${NSCD_BODIES:-5000 80000} --sweeps 100 --steps 2 --method colored contact_colored --graph on
 # the newest CUDA paths (contact_colored, fast-math bond kernels, the PD batch's device component summary) checked by their tests
 PDNSCD_TEST_DEVICES=cuda:0 step gpu_tests ${TESTS_MAX:-90} python -m pytest -q -p no:cacheprovider \
-  tests/test_nscd_contact_colour.py tests/test_pd_solver.py tests/test_pd_exchange.py tests/test_replacement.py tests/test_grain_block.py
+  tests/test_nscd_contact_colour.py tests/test_pd_solver.py tests/test_pd_exchange.py tests/test_replacement.py
 step bench_coupling_pd 60 python benchmarks/bench_coupling.py pd --grains 64 --spacing 0.055 --device cuda:0
 # the PD batch of the paper specimen's first screening (5 steps in), at the paper's loads, profiled
 step pd_batch_dump 60 python benchmarks/bench_pd_batch.py dump --device cuda:0 --out "$OUT/screening.npz"
 [ -f "$OUT/screening.npz" ] && step pd_batch ${PDB_MAX:-150} python benchmarks/bench_pd_batch.py run --device cuda:0 \
   --cases "$OUT/screening.npz" --profile ${PDB_ARGS:-}
-[ -f "$OUT/screening.npz" ] && step pd_batch_block ${PDB_MAX:-150} python benchmarks/bench_pd_batch.py run --device cuda:0 \
-  --cases "$OUT/screening.npz" --grain-block ${PDB_ARGS:-}
 step triaxial_cost ${TC_MAX:-100} python benchmarks/triaxial_cost.py --device cuda:0 --counts ${TC_COUNTS:-300 1000} --strain 0.01 --max-consolidation-steps ${TC_CONS:-2500}
 # the committed paper specimen (benchmarks/specimens/README.md) unless SPECIMEN is set ("" = consolidate)
 SPECIMEN=${SPECIMEN-benchmarks/specimens/paper_5000_s12_agitated.h5}

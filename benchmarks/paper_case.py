@@ -71,8 +71,7 @@ def _elapsed() -> float:
 def build_scene(*, grains: int, device: str, pd_resolution: str = "paper", max_candidates: int | None = None,
                 screening_interval: int | None = None, relax_steps: int | None = None, iterations: int | None = None,
                 interval_steps: int = 100, config: Path = PAPER_CONFIG, seed: int | None = None,
-                unbalanced_limit: float | None = None, nscd_method: str | None = None, pd_fast_math: bool | None = None,
-                pd_grain_block: bool = False):
+                unbalanced_limit: float | None = None, nscd_method: str | None = None, pd_fast_math: bool | None = None):
     """The paper's crushable scene (``config``) with ``grains`` spheres on ``device`` (NSCD and PD).
 
     The box follows the grain count (coupling.specimen.estimate_box: 16 mm at 5000). Snapshots
@@ -106,8 +105,6 @@ def build_scene(*, grains: int, device: str, pd_resolution: str = "paper", max_c
         d["nscd"]["method"] = str(nscd_method)
     if pd_fast_math is not None:  # None: the config's (default true)
         d["pd"]["fast_math"] = bool(pd_fast_math)
-    if pd_grain_block:
-        d["pd"]["grain_block"] = True
     iv = int(interval_steps)
     d["output"] = {"interval_steps": iv, "snapshot_steps": iv * (10**9 // iv), "file": "run.h5",
                    "progress_seconds": 1e9}
@@ -520,8 +517,6 @@ def parse_args(argv=None):
                     help="[pd] fast_math = true (CUDA bond kernels; the default)")
     ap.add_argument("--pd-exact-math", dest="pd_fast_math", action="store_const", const=False,
                     help="[pd] fast_math = false (exact CUDA bond kernels)")
-    ap.add_argument("--pd-grain-block", action="store_true",
-                    help="[pd] grain_block = true (one launch per ADR iteration, pd/block_kernels.py)")
     return ap.parse_args(argv)
 
 
@@ -557,7 +552,7 @@ def main(argv=None) -> dict:
                             max_candidates=a.max_candidates, screening_interval=a.screening_interval,
                             relax_steps=a.relax_steps, iterations=a.iterations, config=Path(a.config), seed=a.seed,
                             unbalanced_limit=a.unbalanced_limit, nscd_method=a.nscd_method,
-                            pd_fast_math=a.pd_fast_math, pd_grain_block=a.pd_grain_block)
+                            pd_fast_math=a.pd_fast_math)
         setup["scene_s"] = round(time.perf_counter() - t0, 3)
         result["settings"] = {
             "config": str(a.config), "pd_resolution": a.pd_resolution, "sigma3_Pa": scene.triaxial.sigma3,

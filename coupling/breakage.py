@@ -120,7 +120,6 @@ class PdConfig:
     ramp_iterations: int = 50
     break_localisation: float = 0.0  #: at each check break bonds with s ≥ max(1, α max s/s_c) s_c
     partial_volume: bool = True
-    grain_block: bool = False  #: ADR iterations in one launch, one grain per block (pd.solver.ADROptions.grain_block)
     fast_math: bool = True  #: CUDA bond kernels built with fast math (pd.solver.ADROptions.fast_math; CPU: ignored)
     device: str = "cpu"
 
@@ -142,8 +141,6 @@ class PdConfig:
             raise ConfigError(f"partial_volume must be true or false, got {self.partial_volume!r}")
         if not isinstance(self.fast_math, bool):
             raise ConfigError(f"fast_math must be true or false, got {self.fast_math!r}")
-        if not isinstance(self.grain_block, bool):
-            raise ConfigError(f"grain_block must be true or false, got {self.grain_block!r}")
         if not (self.device == "cpu" or self.device.startswith("cuda")):
             check_choice("device", self.device, {"cpu", "cuda", "cuda:0"})
 
@@ -341,7 +338,7 @@ class BreakageHook:
             contact_radius_ratio=p.contact_radius_ratio, min_points_per_contact=p.min_points_per_contact,
             fines_fraction=self.cfg.fines_fraction, tolerance=p.tolerance, device=p.device,
             partial_volume=p.partial_volume, check_interval=p.check_interval, ramp_iterations=p.ramp_iterations,
-            break_localisation=p.break_localisation, fast_math=p.fast_math, grain_block=p.grain_block)
+            break_localisation=p.break_localisation, fast_math=p.fast_math)
 
     def _record(self, run, case, res, row, kids, ids, scr, batch) -> None:
         sim = run.sim

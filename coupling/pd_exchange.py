@@ -288,7 +288,7 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
                    fines_fraction: float = 0.03, tolerance: float = 1.0e-3, device: str = "cpu",
                    partial_volume: bool = True, check_interval: int = 25, ramp_iterations: int = 50,
                    break_localisation: float = 0.0, labels_on_device: bool | None = None,
-                   fast_math: bool = False, grain_block: bool = False) -> BatchResult:
+                   fast_math: bool = False) -> BatchResult:
     """PD analysis of ``cases`` (list of :class:`GrainLoadCase`) in one PD model (module doc)."""
     import warp as wp
 
@@ -356,8 +356,7 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
     state = State(model)
     solver = SolverADR(model, ADROptions(max_iterations=int(iterations_per_load_step), tolerance=float(tolerance),
                                          check_interval=int(check_interval), ramp_iterations=int(ramp_iterations),
-                                         break_localisation=float(break_localisation), fast_math=bool(fast_math),
-                                         grain_block=bool(grain_block)))
+                                         break_localisation=float(break_localisation), fast_math=bool(fast_math)))
     solver.allow_breaking = False  # bonds break only at the checks (solver.break_bonds, localised)
     out.build_time = time.perf_counter() - t0
     # per-grain ramp: factor increment per load step dF / F_max (at least min_load_steps steps)

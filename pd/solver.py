@@ -27,12 +27,6 @@ from pd import solver_kernels as K
 __all__ = ["ADROptions", "SolverADR", "LoadStepResult"]
 
 
-#: threads per block of the grain-block iteration, and the largest grain it takes (shared
-#: memory: 20 B a point, 160 kB at 8192 points)
-BLOCK_DIM = 256
-BLOCK_MAX_POINTS = 8192
-
-
 @dataclass(kw_only=True)
 class ADROptions:
     """Adaptive dynamic relaxation settings (per load step)."""
@@ -52,7 +46,6 @@ class ADROptions:
     slot_unroll: int = 1  # bond slots per load group of the bond kernels (1, 2, 4, 8; same results; 1 fastest on an H200)
     max_registers: int = 0  # cap on registers per CUDA thread of the bond kernels (0 = compiler's choice; 16..255)
     fast_math: bool = True  # CUDA only: bond kernels built with fast math (approximate ÷ and √, flush to zero; 10 % more bond evaluations per s for 512 grains, 18 % for 64, on an H100); the CPU ignores it
-    grain_block: bool = False  # one launch per iteration, one grain per thread block in shared memory (pd.block_kernels) where it applies: lattice grains of ≤ 8192 points, no breaking inside the iteration, no platens; not yet timed on a GPU
 
     def __post_init__(self):
         check_range("max_iterations", self.max_iterations, low=1, high=10**7, integer=True)
@@ -72,8 +65,6 @@ class ADROptions:
             check_range("max_registers", self.max_registers, low=16, high=255, integer=True)
         if not isinstance(self.fast_math, bool):
             raise ValueError(f"fast_math = {self.fast_math!r}: must be true or false")
-        if not isinstance(self.grain_block, bool):
-            raise ValueError(f"grain_block = {self.grain_block!r}: must be true or false")
 
 
 @dataclass
@@ -106,12 +97,6 @@ class SolverADR:
         self._lattice_only = bool(np.all(model.grain_lattice.numpy() != 0))
         #: fast-math bond kernels: on CUDA when asked (Warp would build the CPU ones with fast math too)
         self._fast_math = bool(self.options.fast_math) and model.device.is_cuda
-        #: grain-block iterations (ADROptions.grain_block): tile size in points, 0 = not for this model
-        self._block_points = 0
-        if self.options.grain_block and self._lattice_only:
-            most = int(np.diff(model.host_grain_point_start).max())
-            if most <= BLOCK_MAX_POINTS:
-                self._block_points = -(-most // BLOCK_DIM) * BLOCK_DIM
         G = model.grain_count
         d = model.device
         self.grain_sums = wp.zeros((3 * G, K.SUM_COUNT), dtype=wp.float32, device=d)
@@ -231,43 +216,6 @@ class SolverADR:
         self._plans[key] = (dil, frc, upd, objs)  # objs: keeps the keyed objects (and their ids) alive
         return dil, frc, upd
 
-    def _block_plan(self, state_in, state_out, forces, dt):
-        """Recorded launch of the grain-block iteration (pd.block_kernels) for these states and loads."""
-        from pd import block_kernels as BK
-
-        m = self.model
-        o = self.options
-        e_f, e_s0, e_ds = (forces.force, forces.scale0, forces.dscale) if forces is not None else \
-            (self._zero_n, self._zero_g, self._zero_g)
-        objs = (state_in, state_out, e_f, e_s0, e_ds)
-        key = ("block",) + tuple(id(a) for a in objs) + (dt, o.broken_contact, o.damping_max, o.stiffness_safety,
-                                                         self._block_points, self._fast_math)
-        plan = self._plans.get(key)
-        if plan is not None:
-            return plan[0]
-        launch = wp.launch_tiled(
-            BK.grain_block_kernel(self._block_points, self._fast_math), dim=[m.grain_count], block_dim=BLOCK_DIM,
-            inputs=[
-                m.bond_slot_stride, m.bond_point_stride, m.bond_slot_count, m.grain_point_start, m.point_volume,
-                m.point_inv_weighted_volume, m.point_stiffness, m.bond_neighbor, m.slot_offset, m.slot_length,
-                m.grain_slot_weight, m.grain_horizon, m.grain_spacing, m.grain_bulk_modulus, m.grain_shear_modulus,
-                self.grain_active, float(0.25 * o.stiffness_safety * dt * dt), float(dt), o.damping_max,
-                o.broken_contact, e_f, e_s0, e_ds, 1.0, state_in.u, state_in.v, state_in.force_old,
-                state_out.bond_intact, 0, 0,
-            ],
-            outputs=[state_out.dilatation, state_out.force, state_out.u, state_out.v, state_out.force_old,
-                     self.grain_sums],
-            device=m.device, record_cmd=True)
-        if len(self._plans) > 8:
-            self._plans.clear()
-        self._plans[key] = (launch, objs)
-        return launch
-
-    def uses_grain_block(self, platen=None) -> bool:
-        """Whether :meth:`step` runs the grain-block iteration now (ADROptions.grain_block, a model
-        it applies to, no bond breaking inside the iteration, no platens)."""
-        return bool(self._block_points) and not self.allow_breaking and platen is None
-
     def step(self, state_in, state_out, platen=None, forces=None, *, ramp: float = 1.0, dt: float = 1.0):
         """One ADR iteration state_in → state_out (the same object is allowed: updates are per point)."""
         G = self.model.grain_count
@@ -277,14 +225,6 @@ class SolverADR:
         if state_out is not state_in:
             wp.copy(state_out.bond_intact, state_in.bond_intact)
             wp.copy(state_out.u, state_in.u)  # the dilatation launch reads state_out.u
-        if self.uses_grain_block(platen):
-            blk = self._block_plan(state_in, state_out, forces, float(dt))
-            blk.set_param_by_name("ramp", float(ramp))
-            blk.set_param_by_name("sum_row0", row0)
-            blk.set_param_by_name("sum_row_next", row_next)
-            blk.launch()
-            self._iteration += 1
-            return
         dil, frc, upd = self._plan(state_in, state_out, platen, forces, float(dt))
         dil.set_param_by_name("allow_breaking", int(self.allow_breaking))
         dil.launch()

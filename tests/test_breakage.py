@@ -45,10 +45,6 @@ def test_table1_defaults_and_errors():
     assert not crushing_configs(scene_from_dict({"effects": ["crushing"], "pd": {"fast_math": False}}))[1].fast_math
     with pytest.raises(ConfigError, match=r"fast_math"):
         crushing_configs(scene_from_dict({"effects": ["crushing"], "pd": {"fast_math": "yes"}}))
-    assert not p.grain_block
-    assert crushing_configs(scene_from_dict({"effects": ["crushing"], "pd": {"grain_block": True}}))[1].grain_block
-    with pytest.raises(ConfigError, match=r"grain_block"):
-        crushing_configs(scene_from_dict({"effects": ["crushing"], "pd": {"grain_block": 1}}))
     # CoACD settings of docs/study.md and the bounded decomposition
     assert (c.decomposition_threshold, c.decomposition_smoothing, c.decomposition_time_limit) == (0.1, 15, 30.0)
     with pytest.raises(ConfigError, match=r"crushing\.decomposition_time_limit.*allowed range"):

@@ -27,7 +27,7 @@ def test_paper_case_tiny(tmp_path, capsys):
     res = pc.main(["--device", "cpu", "--grains", "40", "--prep-budget", "3", "--budget", "4", "--wall-limit", "60",
                    "--reserve", "2", "--pd-resolution", "ci", "--max-candidates", "1", "--screening-interval", "50",
                    "--relax-steps", "20", "--warmup-steps", "5", "--progress-every", "2",
-                   "--nscd-method", "contact_colored", "--pd-exact-math", "--pd-grain-block", "--out", str(out)])
+                   "--nscd-method", "contact_colored", "--pd-exact-math", "--out", str(out)])
     wall = time.perf_counter() - t0
     printed = capsys.readouterr().out.strip().splitlines()
     last = json.loads(printed[-1])
@@ -36,7 +36,6 @@ def test_paper_case_tiny(tmp_path, capsys):
         assert k in res, k
     assert last["grains"] == 40 and last["bodies_start"] == 40
     assert last["settings"]["nscd_method"] == "contact_colored" and last["settings"]["pd"]["fast_math"] is False
-    assert last["settings"]["pd"]["grain_block"] is True
     assert last["steps"] > 0 and last["strain_reached"] > 0
     for k in ("wall_s_per_1pct_strain", "projected_hours_to_60pct"):
         assert math.isfinite(last[k]) and last[k] > 0, (k, last[k])

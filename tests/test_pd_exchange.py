@@ -30,14 +30,3 @@ def test_device_and_host_components_agree(device):
         np.testing.assert_allclose([f.volume for f in a.fragments], [f.volume for f in b.fragments], rtol=1e-12)
     assert out[0].iterations == out[1].iterations
 
-
-def test_grain_block_batch_gives_the_same_decisions(device):
-    """[pd] grain_block (one launch per ADR iteration, pd/block_kernels.py): the same split
-    decisions as the three-launch iteration (the iterates agree to float rounding)."""
-    kw = dict(youngs_modulus=100.0e9, poisson_ratio=0.15, density=2650.0, spacing_ratio=0.15, horizon_ratio=3.015,
-              loading_rate=1.6e6, load_step_time=6.25e-6, iterations_per_load_step=300, device=device)
-    out = [analyse_grains(_cases([0.5, 3.0]), grain_block=flag, **kw) for flag in (False, True)]
-    assert [g.broken for g in out[0].grains] == [g.broken for g in out[1].grains] == [False, True]
-    for a, b in zip(out[0].grains, out[1].grains):
-        assert len(a.fragments) == len(b.fragments)
-        assert abs(a.iterations - b.iterations) <= 0.05 * a.iterations
