@@ -81,8 +81,6 @@ def main(argv=None):
     p.add_argument("--unroll", type=int, nargs="*", default=[1])
     p.add_argument("--max-registers", type=int, nargs="*", default=[0])
     p.add_argument("--fast-math", choices=("off", "on", "both"), default="off")
-    p.add_argument("--grain-block", type=int, nargs="*", default=[],
-                   help="also the grain-block iteration kernel (pd/block_kernels.py) for these tile sizes (points)")
     a = p.parse_args(argv)
     import warp as wp
 
@@ -114,21 +112,7 @@ def main(argv=None):
                                           f"{'yes' if scatter or name == 'force' else 'no'} | {unroll} | {cap or '-'} | "
                                           f"{'on' if fast else 'off'} | "
                                           f"{regs} | {r.get('frame_bytes', 0)} | {warps_per_sm(regs)} |", flush=True)
-        from pd import block_kernels as BK
 
-        for nmax in a.grain_block:
-            for fast in fasts:
-                kernel = BK.grain_block_kernel(int(nmax), fast)
-                d = Path(tmp) / f"block_{nmax}_{fast}"
-                for path in wp.compile_aot_module(kernel.module, arch=a.arch, use_ptx=False, module_dir=d):
-                    for sym, r in cubin_resources(path).items():
-                        if "cuda_kernel_forward" not in sym:
-                            continue
-                        regs = r.get("registers", 0)
-                        # occupancy: registers, and shared memory (20 B a point; 228 kB per SM on sm_90)
-                        blocks = min(65536 // (256 * ((regs + 7) // 8 * 8)), (228 * 1024) // (20 * int(nmax) + 1024))
-                        print(f"| grain block ({nmax} points) | lattice | no | - | - | {'on' if fast else 'off'} | "
-                              f"{regs} | {r.get('frame_bytes', 0)} | {8 * blocks} |", flush=True)
 
 if __name__ == "__main__":
     main()
