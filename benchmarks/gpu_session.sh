@@ -39,9 +39,9 @@ step() {  # step NAME MAX_SECONDS COMMAND...: run when enough time is left, outp
 }
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
 step bench_pd ${PD_MAX:-150} python benchmarks/bench_pd.py --device cuda:0 --batch ${PD_BATCH:-512 64 1} --iterations 20 --unroll ${PD_UNROLL:-1} --max-registers ${PD_MAXREG:-0 40 32} --fast-math ${PD_FAST:-both} --table --bandwidth "$BW"
-# hardware counters of the two bond kernels (exact, then fast math) when ncu can read them
+# hardware counters of the two bond kernels and the ADR update (exact, then fast math) when ncu can read them
 # (Firecracker machines; KINDS.md): occupancy, issue rate, stall reasons, memory traffic
-NCU="ncu --clock-control none --target-processes all -k regex:dilatation_kernel|force_kernel --launch-skip 10 --launch-count 2 --section SpeedOfLight --section Occupancy --section LaunchStats --section SchedulerStats --section WarpStateStats --section MemoryWorkloadAnalysis"
+NCU="ncu --clock-control none --target-processes all -k regex:dilatation_kernel|force_kernel|adr_update_kernel --launch-skip 15 --launch-count 3 --section SpeedOfLight --section Occupancy --section LaunchStats --section SchedulerStats --section WarpStateStats --section MemoryWorkloadAnalysis"
 for fm in off on; do
   # --log-file: the report's lines are indented, and step's filter of Warp's log lines would drop them
   step ncu_pd_$fm ${NCU_MAX:-60} $NCU --log-file "$OUT/ncu_pd_$fm.log" python benchmarks/bench_pd.py --device cuda:0 --batch 512 --iterations 2 --unroll 1 --max-registers 0 --fast-math $fm --table

@@ -27,6 +27,14 @@ from pd import solver_kernels as K
 __all__ = ["ADROptions", "SolverADR", "LoadStepResult"]
 
 
+def _require_contiguous(*arrays):
+    """The bond kernels' unchecked loads (pd.solver_kernels.load_*) index ``a.data`` directly."""
+    for a in arrays:
+        if not a.is_contiguous:
+            raise ValueError(f"PD bond kernels need contiguous arrays, got one of shape {a.shape} "
+                             f"with strides {a.strides}")
+
+
 @dataclass(kw_only=True)
 class ADROptions:
     """Adaptive dynamic relaxation settings (per load step)."""
@@ -115,6 +123,9 @@ class SolverADR:
         self._max_ratio = wp.zeros(G, dtype=wp.float32, device=d)
         #: per point 1 = bonds may break, 0 = no-fail zone (see :meth:`set_no_fail_points`)
         self.point_breakable = wp.array(np.ones(model.point_count, dtype=np.uint8), dtype=wp.uint8, device=d)
+        # the bond kernels read these without strides or index checks (pd.solver_kernels.load_*)
+        _require_contiguous(model.bond_neighbor, model.slot_offset, model.slot_length, model.grain_slot_weight,
+                            model.point_inv_weighted_volume, self.point_breakable)
 
     def set_no_fail_points(self, mask):
         """Flag points (bool (n,), True = unbreakable) whose bonds never break (no-fail zone)."""
@@ -133,6 +144,7 @@ class SolverADR:
         """Bond breaking (in place) and dilatation θ, damage φ of ``state`` (``record``: return
         the recorded launch instead of running it)."""
         m = self.model
+        _require_contiguous(state.u, state.bond_intact)
         return wp.launch(
             self._bond_kernels(float(scatter) > 0.0)[0],
             dim=m.point_count,
@@ -155,6 +167,7 @@ class SolverADR:
             e_f, e_s0, e_ds = forces.force, forces.scale0, forces.dscale
         else:
             e_f, e_s0, e_ds = self._zero_n, self._zero_g, self._zero_g
+        _require_contiguous(state_in.u, state_out.bond_intact, state_out.dilatation)
         return wp.launch(
             self._bond_kernels()[1],
             dim=m.point_count,

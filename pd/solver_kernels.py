@@ -34,6 +34,35 @@ SUM_BOTTOM_CONTACTS = 7
 SUM_COUNT = 8
 
 
+# Unchecked loads of contiguous 1-D arrays for the bond loops: ``a.data[i]`` is one 32 × 32 → 64-bit
+# multiply-add per address, where ``a[i]`` also wraps negative indices and multiplies a 64-bit
+# byte stride (about 7 more instructions per load in the PTX; the bond kernels are issue-bound,
+# ncu on an H100: 67 % SM throughput against 26 % of DRAM bandwidth). Only for arrays that
+# :class:`pd.solver.SolverADR` checks to be contiguous, with 0 ≤ i < len(a).
+@wp.func_native("return a.data[i];")
+def load_i32(a: wp.array(dtype=wp.int32), i: int) -> int:
+    """a[i] of a contiguous int32 array, no index wrap."""
+    ...
+
+
+@wp.func_native("return a.data[i];")
+def load_u8(a: wp.array(dtype=wp.uint8), i: int) -> wp.uint8:
+    """a[i] of a contiguous uint8 array, no index wrap."""
+    ...
+
+
+@wp.func_native("return a.data[i];")
+def load_f32(a: wp.array(dtype=wp.float32), i: int) -> float:
+    """a[i] of a contiguous float32 array, no index wrap."""
+    ...
+
+
+@wp.func_native("return a.data[i];")
+def load_vec3(a: wp.array(dtype=wp.vec3), i: int) -> wp.vec3:
+    """a[i] of a contiguous vec3 array, no index wrap."""
+    ...
+
+
 @wp.func
 def influence_weight(xi: wp.vec3, length: float, horizon: float, spacing: float, partial_volume: int, aniso: float):
     """ω β: ω = 1 + a (n_x⁴ + n_y⁴ + n_z⁴ − 3/5), n = ξ/|ξ| (a: lattice-isotropy correction, see
@@ -215,7 +244,8 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
         """ξ, |ξ|, ω β V_j of slot k: :func:`bond_geometry`, or with ``lattice_only`` its
         lattice branch alone (no unstructured-grain path compiled in)."""
         if wp.static(lattice_only):
-            return slot_offset[k] * h, slot_length[k] * h, grain_slot_weight[g * slot_count + k]
+            return (load_vec3(slot_offset, k) * h, load_f32(slot_length, k) * h,
+                    load_f32(grain_slot_weight, g * slot_count + k))
         return bond_geometry(lat, k, g, slot_count, slot_offset, slot_length, grain_slot_weight, h, delta, pv,
                              aniso, vj, point_x, x_i, j)
 
@@ -282,11 +312,13 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
             for q in range(wp.static(U)):
                 k = k0 + q
                 b = wp.min(k, last) * slot_stride + i * point_stride
-                jr = bond_neighbor[b]
-                flag = bond_intact[b]
+                jr = load_i32(bond_neighbor, b)
+                flag = load_u8(bond_intact, b)
                 j = wp.where(jr < 0, i, jr)
-                uj = u[j]
-                brk_j = point_breakable[j]
+                uj = load_vec3(u, j)
+                brk_j = wp.uint8(0)
+                if brk_i:  # uniform over a grain: no load while bonds may not break
+                    brk_j = load_u8(point_breakable, j)
                 if k < slot_count and jr >= 0:
                     xi, length, w = slot_geometry(lat, k, g, slot_count, slot_offset, slot_length, grain_slot_weight,
                                                   h, delta, pv, aniso, vj, point_x, xi_, j)
@@ -388,12 +420,12 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
             for q in range(wp.static(U)):
                 k = k0 + q
                 b = wp.min(k, last) * slot_stride + i * point_stride
-                jr = bond_neighbor[b]
-                intact = bond_intact[b] != wp.uint8(0)
+                jr = load_i32(bond_neighbor, b)
+                intact = load_u8(bond_intact, b) != wp.uint8(0)
                 j = wp.where(jr < 0, i, jr)
-                uj = u[j]
-                theta_j = dilatation[j]
-                inv_mj = point_inv_weighted_volume[j]
+                uj = load_vec3(u, j)
+                theta_j = load_f32(dilatation, j)
+                inv_mj = load_f32(point_inv_weighted_volume, j)
                 if k < slot_count and jr >= 0 and (intact or c_contact > 0.0):
                     xi, length, w = slot_geometry(lat, k, g, slot_count, slot_offset, slot_length, grain_slot_weight,
                                                   h, delta, pv, aniso, vj, point_x, xi_, j)

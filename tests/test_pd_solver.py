@@ -143,26 +143,43 @@ def _platen_iterates(model, options, iterations, lattice_only=None, fast_math=No
     return {k: getattr(state, k).numpy() for k in ("u", "bond_intact", "dilatation", "force")}
 
 
-def _assert_variants_agree(model, device, run, variants):
-    """Kernel variants that only reorder work give the same iterates: ``run(variant,
-    breaking=...)`` → iterates. CPU: bit for bit, bonds breaking (> 100 of them). CUDA: the
-    per-grain damping sums are float atomics in any order (and fast math rounds each build its
-    own way), so runs differ by rounding, and a bond at its threshold may break an iteration
-    earlier or later in one of them (seen on an H100): there the broken-bond counts agree to 2 %
-    and the elastic iterates (no breaking) to 1e-5."""
+def _platen_equilibrium(model, options, lattice_only=None, fast_math=None):
+    """u at ADR equilibrium (tolerance 1e-6) under a 0.02 % platen closure that breaks no bond."""
+    solver = SolverADR(model, options)
+    if lattice_only is not None:
+        solver._lattice_only = lattice_only
+    if fast_math is not None:
+        solver._fast_math = fast_math
+    state = State(model)
+    platen = PlatenLoad(model)
+    platen.begin_step(2e-4 * platen.initial_height)
+    res = solver.solve_load_step(state, platen)
+    assert res.converged[res.external > 0].all() and res.broken_bonds.sum() == 0  # a grain off the platen: u = 0
+    return state.u.numpy()
+
+
+def _assert_variants_agree(model, device, run, variants, equilibrium=None):
+    """Kernel variants that only reorder work give the same iterates: ``run(variant)`` →
+    iterates. CPU: bit for bit, bonds breaking (> 100 of them). CUDA: the per-grain damping sums
+    are float atomics in any order (and fast math rounds each build its own way), so runs differ
+    by rounding; a bond at its threshold may break an iteration earlier or later in one of them,
+    and ADR's damping estimate c = 2 sqrt(uK̃u/uu) (a quotient of velocity differences) carries
+    rounding into the trajectory (0.7 % of max |u| after 120 iterations, seen on an H100). There
+    the broken-bond counts agree to 2 % and ``equilibrium(variant)`` (u at a converged elastic
+    load step) agrees to 1e-4 of max |u| (ADR tolerance 1e-6)."""
     results = [run(v) for v in variants]
     empty = int((model.bond_neighbor.numpy() < 0).sum())
     broken = [int((r["bond_intact"] == 0).sum()) - empty for r in results]
     assert broken[0] > 100  # the comparison covers breaking
     if device != "cpu":
         assert max(abs(n - broken[0]) for n in broken) <= 0.02 * broken[0], broken
-        results = [run(v, breaking=False) for v in variants]
+        us = [equilibrium(v) for v in variants]
+        for u in us[1:]:
+            np.testing.assert_allclose(u, us[0], rtol=0, atol=1e-4 * np.abs(us[0]).max())
+        return
     for r in results[1:]:
         for k, ref in results[0].items():
-            if device == "cpu":
-                np.testing.assert_array_equal(r[k], ref, err_msg=k)
-            else:
-                np.testing.assert_allclose(r[k], ref, rtol=1e-5, atol=1e-5 * np.abs(ref).max(), err_msg=k)
+            np.testing.assert_array_equal(r[k], ref, err_msg=k)
 
 
 def test_slot_unroll_gives_the_same_iterates(device):
@@ -176,8 +193,9 @@ def test_slot_unroll_gives_the_same_iterates(device):
     x = np.random.default_rng(1).uniform(-0.5e-3, 0.5e-3, (300, 3))
     b.add_grain(x, spacing=1.5e-4, horizon=3.015 * 1.5e-4, material=Material())
     model = b.finalize(device)
-    _assert_variants_agree(model, device, lambda unroll, **kw: _platen_iterates(
-        model, ADROptions(strength_scatter=0.1, slot_unroll=unroll), 120, **kw), (1, 4, 8))
+    _assert_variants_agree(model, device, lambda unroll: _platen_iterates(
+        model, ADROptions(strength_scatter=0.1, slot_unroll=unroll), 120), (1, 4, 8),
+        lambda unroll: _platen_equilibrium(model, ADROptions(slot_unroll=unroll, tolerance=1e-6, max_iterations=5000)))
     with pytest.raises(Exception, match="slot_unroll"):
         ADROptions(slot_unroll=3)
 
@@ -196,8 +214,9 @@ def test_lattice_only_kernels_give_the_same_iterates(device):
     for scatter in (0.0, 0.1):
         assert SolverADR(model, ADROptions(strength_scatter=scatter))._lattice_only  # every grain on the lattice
         # lattice-only kernels against the general ones (forced) on the same model
-        _assert_variants_agree(model, device, lambda flag, **kw: _platen_iterates(
-            model, ADROptions(strength_scatter=scatter), 80, lattice_only=flag, **kw), (True, False))
+        _assert_variants_agree(model, device, lambda flag: _platen_iterates(
+            model, ADROptions(strength_scatter=scatter), 80, lattice_only=flag), (True, False),
+            lambda flag: _platen_equilibrium(model, ADROptions(tolerance=1e-6, max_iterations=5000), lattice_only=flag))
 
 
 def test_fast_math_bond_kernels(device):
