@@ -144,7 +144,9 @@ def _platen_iterates(model, options, iterations, lattice_only=None, fast_math=No
 
 
 def _platen_equilibrium(model, options, lattice_only=None, fast_math=None):
-    """u at ADR equilibrium (tolerance 1e-6) under a 0.02 % platen closure that breaks no bond."""
+    """Dilatation θ and top-platen reaction at ADR equilibrium (tolerance 1e-6) under a 0.02 %
+    platen closure that breaks no bond (not u: between frictionless platens a grain's lateral
+    rigid motion is free, and rounding picks it)."""
     solver = SolverADR(model, options)
     if lattice_only is not None:
         solver._lattice_only = lattice_only
@@ -155,7 +157,7 @@ def _platen_equilibrium(model, options, lattice_only=None, fast_math=None):
     platen.begin_step(2e-4 * platen.initial_height)
     res = solver.solve_load_step(state, platen)
     assert res.converged[res.external > 0].all() and res.broken_bonds.sum() == 0  # a grain off the platen: u = 0
-    return state.u.numpy()
+    return state.dilatation.numpy(), res.top_force
 
 
 def _assert_variants_agree(model, device, run, variants, equilibrium=None):
@@ -165,17 +167,18 @@ def _assert_variants_agree(model, device, run, variants, equilibrium=None):
     by rounding; a bond at its threshold may break an iteration earlier or later in one of them,
     and ADR's damping estimate c = 2 sqrt(uK̃u/uu) (a quotient of velocity differences) carries
     rounding into the trajectory (0.7 % of max |u| after 120 iterations, seen on an H100). There
-    the broken-bond counts agree to 2 % and ``equilibrium(variant)`` (u at a converged elastic
-    load step) agrees to 1e-4 of max |u| (ADR tolerance 1e-6)."""
+    the broken-bond counts agree to 2 % and ``equilibrium(variant)`` (θ and the platen force of a
+    converged elastic load step) to 1e-4 of max |θ| and 1e-4 relative."""
     results = [run(v) for v in variants]
     empty = int((model.bond_neighbor.numpy() < 0).sum())
     broken = [int((r["bond_intact"] == 0).sum()) - empty for r in results]
     assert broken[0] > 100  # the comparison covers breaking
     if device != "cpu":
         assert max(abs(n - broken[0]) for n in broken) <= 0.02 * broken[0], broken
-        us = [equilibrium(v) for v in variants]
-        for u in us[1:]:
-            np.testing.assert_allclose(u, us[0], rtol=0, atol=1e-4 * np.abs(us[0]).max())
+        eq = [equilibrium(v) for v in variants]
+        for theta, force in eq[1:]:
+            np.testing.assert_allclose(theta, eq[0][0], rtol=0, atol=1e-4 * np.abs(eq[0][0]).max())
+            np.testing.assert_allclose(force, eq[0][1], rtol=1e-4)
         return
     for r in results[1:]:
         for k, ref in results[0].items():
