@@ -34,7 +34,7 @@ def build(n_grains, spacing_ratio, device, diameter=1.7e-3):
     return b.finalize(device)
 
 
-def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_registers=(0,), fast_math=(False,)):
+def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_registers=(None,), fast_math=(False,)):
     """Bond evaluations per second of one ADR iteration for each slot unroll (one model), with
     the split between the three launches (each replayed ``iterations`` times alone)."""
     from pd.loads import PlatenLoad
@@ -48,7 +48,9 @@ def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_
     rows = []
     for unroll, cap, fast in [(u, c, f) for u in unrolls for c in max_registers for f in fast_math]:
         kw = {} if unroll is None else {"slot_unroll": unroll}
-        opts = ADROptions(max_registers=cap, fast_math=fast, **kw)
+        if cap is not None:  # None: the solver's default cap
+            kw["max_registers"] = cap
+        opts = ADROptions(fast_math=fast, **kw)
         state = State(model)
         solver = SolverADR(model, opts)
         platen = PlatenLoad(model)
@@ -137,8 +139,8 @@ def main():
     p.add_argument("--iterations", type=int, default=20)
     p.add_argument("--unroll", type=int, nargs="*", default=None,
                    help="slot unroll factors of the bond kernels to compare (default: the solver's)")
-    p.add_argument("--max-registers", type=int, nargs="*", default=[0],
-                   help="register caps per CUDA thread of the bond kernels to compare (0 = none; "
+    p.add_argument("--max-registers", type=int, nargs="*", default=None,
+                   help="register caps per CUDA thread of the bond kernels to compare (default: the solver's; 0 = none; "
                         "benchmarks/kernel_resources.py prints registers, spills and occupancy)")
     p.add_argument("--fast-math", choices=("off", "on", "both"), default="off",
                    help="bond kernels built with CUDA fast math (ADROptions.fast_math; ignored on the CPU)")
@@ -153,7 +155,7 @@ def main():
     print(f"# bench_pd {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC device={a.device}")
     for n in a.batch:
         for r in bond_rate(n, a.spacing_ratio, a.device, a.iterations, a.unroll or (None,),
-                           a.max_registers, {"off": (False,), "on": (True,), "both": (False, True)}[a.fast_math]):
+                           a.max_registers or (None,), {"off": (False,), "on": (True,), "both": (False, True)}[a.fast_math]):
             print(json.dumps(r))
             sp = r["launch_split_s"]
             print(f"grains={n:4d} points={r['points']:8d} bonds={r['bonds']:10d} unroll={r['slot_unroll']} "

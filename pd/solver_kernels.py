@@ -63,6 +63,29 @@ def load_vec3(a: wp.array(dtype=wp.vec3), i: int) -> wp.vec3:
     ...
 
 
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    float* p = sums.data + row * sums.shape[1] + col;
+    const unsigned int mask = __activemask();
+    if (mask == 0xffffffffu && __all_sync(mask, row == __shfl_sync(mask, row, 0))) {
+        float v = value;
+        for (int o = 16; o > 0; o >>= 1) v += __shfl_xor_sync(mask, v, o);
+        if ((threadIdx.x & 31) == 0) atomicAdd(p, v);
+    } else {
+        atomicAdd(p, value);
+    }
+#else
+    sums.data[row * sums.shape[1] + col] += value;
+#endif
+""")
+def grain_sum_add(sums: wp.array2d(dtype=wp.float32), row: int, col: int, value: float):
+    """sums[row, col] += value (contiguous ``sums``). CUDA: a full warp whose lanes share ``row``
+    (one grain: its points are consecutive) adds its butterfly sum with one atomic, else one
+    atomic per lane — 32× fewer same-address atomics on the per-grain ADR sums, which every
+    point of a grain hits; the CPU runs a launch's threads in turn, so a plain add is exact."""
+    ...
+
+
 @wp.func
 def influence_weight(xi: wp.vec3, length: float, horizon: float, spacing: float, partial_volume: int, aniso: float):
     """ω β: ω = 1 + a (n_x⁴ + n_y⁴ + n_z⁴ − 3/5), n = ξ/|ξ| (a: lattice-isotropy correction, see
@@ -435,8 +458,8 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
         force[i] = f
         # ADR local stiffness estimate (Kilic & Madenci 2010)
         num = adr_stiffness_term(ui, v[i], f, force_old[i], mass_scale * point_stiffness[i], dt)
-        wp.atomic_add(grain_sums, sum_row0 + g, 0, num)
-        wp.atomic_add(grain_sums, sum_row0 + g, 1, wp.dot(ui, ui))
+        grain_sum_add(grain_sums, sum_row0 + g, SUM_STIFF_NUM, num)
+        grain_sum_add(grain_sums, sum_row0 + g, SUM_STIFF_DEN, wp.dot(ui, ui))
 
     return dilatation_kernel, force_kernel
 
@@ -536,7 +559,7 @@ def adr_update_kernel(
     bb = wp.dot(b, b)
     if bb > 0.0:
         wp.atomic_add(grain_sums, sum_row0 + g, 3, bb)
-    wp.atomic_add(grain_sums, sum_row0 + g, 2, wp.dot(r, r) * vol * vol)
+    grain_sum_add(grain_sums, sum_row0 + g, SUM_RESIDUAL, wp.dot(r, r) * vol * vol)
     u_out[i] = un
     v_out[i] = vn
     force_old[i] = f
