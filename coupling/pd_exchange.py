@@ -53,7 +53,9 @@ __all__ = [
     "grain_lattice",
     "contact_distances2",
     "contact_force_density",
+    "ContactSpread",
     "self_equilibrate",
+    "equilibrated_densities",
     "world_to_body",
     "analyse_grains",
     "quat_to_matrix",
@@ -161,23 +163,99 @@ def contact_distances2(points, contact_points) -> np.ndarray:
                      for p in np.asarray(contact_points, dtype=np.float64).reshape(-1, 3)]).reshape(-1, len(x))
 
 
+class ContactSpread:
+    """One grain's contact forces spread over its lattice (module doc, 2), for the whole grain or
+    for the piece left after chips broke off (``mask``).
+
+    Each F_c (N) at p_c (m) goes evenly to the points within ``radius`` (m) of p_c, at least the
+    ``min_points`` nearest: b_i += F_c / (n_c V) (N/m³, V = ``point_volume`` m³), contact after
+    contact. The points within ``radius`` of each contact and the ``nearest`` closest ones (by
+    |x_i − p_c|², ascending) are found once; a piece keeps those of them it still holds. A
+    contact left with fewer than ``min_points`` near points takes the ``min_points`` closest
+    points of the piece: the first of its kept closest ones — the set np.argpartition picks on
+    the piece's |x_i − p_c|² — unless too few are kept or the next one is as close (a tie), when
+    the piece's distances are measured again and np.argpartition picks as before."""
+
+    def __init__(self, points, point_volume: float, contact_points, contact_forces, *, radius: float,
+                 min_points: int = 4, distances2=None, nearest: int = 64):
+        self.points = np.asarray(points, dtype=np.float64)
+        self.point_volume = float(point_volume)
+        self.contact_points = np.asarray(contact_points, dtype=np.float64).reshape(-1, 3)
+        self.contact_forces = np.asarray(contact_forces, dtype=np.float64).reshape(-1, 3)
+        self.min_points = int(max(min_points, 1))
+        if distances2 is None:
+            distances2 = contact_distances2(self.points, self.contact_points)
+        near = [np.flatnonzero(d2 <= radius * radius) for d2 in distances2]
+        #: the (contact, point) pairs within radius, contact after contact: their point and contact
+        self.near = np.concatenate(near) if near else np.zeros(0, dtype=np.int64)
+        self.near_contact = np.repeat(np.arange(len(near)), [len(n) for n in near])
+        m = min(int(nearest), len(self.points))
+        self.closest, self.closest_d2 = [], []  #: per contact: the m closest points, ascending |x − p_c|²
+        for d2 in distances2:
+            c = np.argpartition(d2, m - 1)[:m] if m < len(d2) else np.arange(len(d2))
+            c = c[np.argsort(d2[c], kind="stable")]
+            self.closest.append(c)
+            self.closest_d2.append(d2[c])
+        self._xh = None
+
+    @property
+    def homogeneous_points(self) -> np.ndarray:
+        """The lattice as homogeneous columns (x, y, z, 1) (4, N) (pd.loads.homogeneous; made on first use)."""
+        if self._xh is None:
+            from pd.loads import homogeneous
+
+            self._xh = homogeneous(self.points)
+        return self._xh
+
+    def _closest(self, c: int, mask, k: int) -> np.ndarray:
+        """The ``k`` points of the piece ``mask`` closest to contact ``c`` (the class doc's rule)."""
+        closest, d2 = self.closest[c], self.closest_d2[c]
+        if mask is not None:
+            kept = mask[closest]
+            closest, d2 = closest[kept], d2[kept]
+        if len(closest) > k and d2[k - 1] < d2[k]:  # the k smallest are these, whatever lies beyond
+            return closest[:k]
+        on = np.arange(len(self.points)) if mask is None else np.flatnonzero(mask)
+        return on[np.argpartition(contact_distances2(self.points[on], self.contact_points[c])[0], k - 1)[:k]]
+
+    def loaded_rows(self, mask=None) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, b): the points of the piece ``mask`` (bool (N,), default all) that carry contact
+        force, ascending, and their force density (len(rows), 3) N/m³."""
+        n_on = len(self.points) if mask is None else int(np.count_nonzero(mask))
+        k_min = min(self.min_points, n_on)
+        kept = slice(None) if mask is None else mask[self.near]
+        sel, cid = self.near[kept], self.near_contact[kept]
+        count = np.bincount(cid, minlength=len(self.contact_forces))
+        few = np.flatnonzero(count < k_min)
+        if few.size:  # contacts whose near points the chips took: the k_min closest of the rest
+            extra = [self._closest(int(c), mask, k_min) for c in few]
+            keep = count[cid] >= k_min
+            sel = np.concatenate([sel[keep], *extra])
+            cid = np.concatenate([cid[keep], np.repeat(few, k_min)])
+            order = np.argsort(cid, kind="stable")  # contact after contact, as the sums run
+            sel, cid = sel[order], cid[order]
+            count[few] = k_min
+        rows, at = np.unique(sel, return_inverse=True)
+        b = np.zeros((len(rows), 3))
+        if sel.size:
+            np.add.at(b, at, self.contact_forces[cid] / (count[cid] * self.point_volume)[:, None])
+        return rows, b
+
+    def density(self, mask=None) -> np.ndarray:
+        """Force density (N, 3) N/m³ on the points ``mask`` (default all; 0 elsewhere)."""
+        rows, b = self.loaded_rows(mask)
+        dens = np.zeros_like(self.points)
+        dens[rows] = b
+        return dens
+
+
 def contact_force_density(points, point_volume: float, contact_points, contact_forces, *, radius: float,
                           min_points: int = 4, distances2=None) -> np.ndarray:
     """Force density (N, 3) N/m³: each F_c spread evenly over the points within ``radius`` of
-    its contact point (at least the ``min_points`` nearest): b_i += F_c / (n_c V).
-    ``distances2``: :func:`contact_distances2` of ``points`` if already known (a grain that
-    sheds chips re-spreads its loads on what is left: the rows of its full lattice, masked)."""
-    x = np.asarray(points, dtype=np.float64)
-    dens = np.zeros_like(x)
-    k_min = int(min(max(min_points, 1), len(x)))
-    if distances2 is None:
-        distances2 = contact_distances2(x, contact_points)
-    for d2, f in zip(distances2, np.asarray(contact_forces, dtype=np.float64).reshape(-1, 3)):
-        sel = np.flatnonzero(d2 <= radius * radius)
-        if sel.size < k_min:
-            sel = np.argpartition(d2, k_min - 1)[:k_min]
-        dens[sel] += f / (sel.size * point_volume)
-    return dens
+    its contact point (at least the ``min_points`` nearest): b_i += F_c / (n_c V)
+    (:class:`ContactSpread`). ``distances2``: :func:`contact_distances2` of ``points`` if already known."""
+    return ContactSpread(points, point_volume, contact_points, contact_forces, radius=radius, min_points=min_points,
+                         distances2=distances2).density()
 
 
 def self_equilibrate(points, point_volume, density) -> np.ndarray:
@@ -187,6 +265,40 @@ def self_equilibrate(points, point_volume, density) -> np.ndarray:
 
     b = np.asarray(density, dtype=np.float64)
     return b + balancing_density(points, point_volume, b)
+
+
+def equilibrated_densities(spreads, masks) -> list:
+    """Self-equilibrated contact force densities (N_g, 3) N/m³ of several grains at once: grain k's
+    :class:`ContactSpread` ``spreads[k]`` on its points ``masks[k]`` (bool, non-empty), plus the
+    body force a + α × (x − x̄) of :func:`self_equilibrate` over those points (0 elsewhere).
+
+    With w the piece's 0/1 point weights and x̃ = (x, 1) the lattice's homogeneous columns, the
+    volume moments are H = V Σ w x̃ x̃ᵀ (one (4, N) × (N, 4) product), the 3 × 3 solves of all
+    grains are one batched pd.loads.balancing_matrix, and the balancing density is A (w x̃)
+    (one (3, 4) × (4, N) product). Moments about the body-frame origin, the lattice's centre of
+    mass (module doc, 1), so C = M2 − M0 x̄ x̄ᵀ keeps full precision for any piece of the grain."""
+    from pd.loads import balancing_matrix, load_resultants
+
+    if not spreads:
+        return []
+    weighted, H, loaded = [], [], []
+    for sp, m in zip(spreads, masks):
+        xh = sp.homogeneous_points
+        p = xh * np.asarray(m, dtype=np.float64)  # the piece's columns, 0 elsewhere
+        weighted.append(p)
+        H.append(sp.point_volume * (p @ xh.T))
+        loaded.append(sp.loaded_rows(m))
+    rows = [r for r, _b in loaded]
+    F, T = load_resultants(np.concatenate([sp.points[r] for sp, r in zip(spreads, rows)]),
+                           np.repeat([sp.point_volume for sp in spreads], [len(r) for r in rows]),
+                           np.concatenate([b for _r, b in loaded]),
+                           starts=np.cumsum([0] + [len(r) for r in rows[:-1]]))
+    out = []
+    for A, p, (r, b) in zip(balancing_matrix(np.array(H), F, T), weighted, loaded):
+        dens = (A @ p).T  # a + α × (x − x̄) on the piece (N, 3), a transposed view
+        dens[r] += b
+        out.append(dens)
+    return out
 
 
 @dataclass
@@ -293,7 +405,7 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
     import warp as wp
 
     from pd.fragments import find_fragments
-    from pd.loads import PointForceLoad
+    from pd.loads import PointForceLoad, assign_ranges
     from pd.model import Material, ModelBuilder
     from pd.solver import ADROptions, SolverADR
     from pd.solver_kernels import SUM_EXTERNAL, SUM_RESIDUAL
@@ -315,7 +427,6 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
         lattices.append((pts, h))
     model = builder.finalize(device)
     G = model.grain_count
-    dens = np.zeros((model.point_count, 3))
     fmax = np.zeros(G)
     body_loads = []
     for c in cases:
@@ -325,33 +436,25 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
         else:
             body_loads.append(None)
 
-    distances2 = {}
+    spreads = [None if bl is None else
+               ContactSpread(pts, h**3, *bl, radius=contact_radius_ratio * horizon_ratio * h,
+                             min_points=min_points_per_contact)
+               for (pts, h), bl in zip(lattices, body_loads)]
 
-    def _grain_density(g, mask):
-        """Force density of grain g's contact forces on the points ``mask`` (self-equilibrated)."""
-        pts, h = lattices[g]
-        out = np.zeros((len(pts), 3))
-        if body_loads[g] is None or not mask.any():
-            return out
-        p_b, f_b = body_loads[g]
-        if mask.all():  # the first spread: nothing to keep
-            d2 = None
-        else:  # a grain that sheds chips: its points' distances to its contacts, once
-            if g not in distances2:
-                distances2[g] = contact_distances2(pts, p_b)
-            d2 = distances2[g][:, mask]
-        pm = pts[mask]
-        b = contact_force_density(pm, h**3, p_b, f_b, radius=contact_radius_ratio * horizon_ratio * h,
-                                  min_points=min_points_per_contact, distances2=d2)
-        out[mask] = self_equilibrate(pm, h**3, b)
+    def _loads(grains, masks) -> list:
+        """Force densities (n_g, 3) N/m³ of ``grains``' contact forces on their points ``masks``
+        (self-equilibrated, module doc 2; all grains in one :func:`equilibrated_densities`)."""
+        on = [k for k, (g, m) in enumerate(zip(grains, masks)) if spreads[g] is not None and m.any()]
+        out = [np.zeros((len(m), 3)) for m in masks]
+        for k, b in zip(on, equilibrated_densities([spreads[grains[k]] for k in on], [masks[k] for k in on])):
+            out[k] = b
         return out
 
     loaded_on = [np.ones(len(p), dtype=bool) for p, _h in lattices]
-    for g in range(G):
-        dens[model.grain_slice(g)] = _grain_density(g, loaded_on[g])
     load = PointForceLoad(model)
-    load.set_density(dens)
-    detached_dev = wp.zeros(model.point_count, dtype=wp.uint8, device=model.device)  # cut off the loaded piece
+    load.set_grain_densities(range(G), _loads(range(G), loaded_on))
+    detached = np.zeros(model.point_count, dtype=np.uint8)  # points cut off the loaded piece (host copy)
+    detached_dev = wp.zeros(model.point_count, dtype=wp.uint8, device=model.device)
     detached_count = np.zeros(G, dtype=np.int64)
     state = State(model)
     solver = SolverADR(model, ADROptions(max_iterations=int(iterations_per_load_step), tolerance=float(tolerance),
@@ -405,17 +508,19 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
                 bonds_checked[grew] = nb[grew]
                 chips = _split_or_chipped(model, state, np.flatnonzero(grew), fines_fraction, labels_on_device,
                                           broken, loaded_on, detached_count)
-                for g, major in chips.items():
-                    # chips broke off: the contacts now push on what is left of the grain
-                    # (the neighbour follows the surface), detached points come to rest
-                    load.set_grain_density(g, _grain_density(g, major))
-                    loaded_on[g] = major
-                    sl = model.grain_slice(g)
-                    detached_dev[sl.start:sl.stop].assign((~major).astype(np.uint8))  # this grain's slice only
-                    detached_count[g] = len(major) - int(np.count_nonzero(major))
                 if chips:
-                    # every detached point of the batch comes to rest (one masked launch)
-                    state.zero_motion_where(detached_dev)
+                    # chips broke off: the contacts now push on what is left of each grain (the
+                    # neighbour follows the surface), detached points come to rest; all chipped
+                    # grains of the check at once, their slices uploaded in few copies
+                    cg = sorted(chips)
+                    load.set_grain_densities(cg, _loads(cg, [chips[g] for g in cg]))
+                    sls = [model.grain_slice(g) for g in cg]
+                    for g, sl in zip(cg, sls):
+                        loaded_on[g] = chips[g]
+                        detached[sl] = ~chips[g]
+                        detached_count[g] = len(chips[g]) - int(np.count_nonzero(chips[g]))
+                    assign_ranges(detached_dev, detached, [sl.start for sl in sls], [sl.stop for sl in sls])
+                    state.zero_motion_where(detached_dev)  # every detached point of the batch (one launch)
                 active &= ~broken
             res = np.sqrt(np.maximum(sums[:, SUM_RESIDUAL], 0.0))
             ext = np.sqrt(np.maximum(sums[:, SUM_EXTERNAL], 0.0))

@@ -10,7 +10,8 @@ import warp as wp
 
 from geometry.checks import ConfigError, check_positive
 
-__all__ = ["PlatenLoad", "PointForceLoad"]
+__all__ = ["PlatenLoad", "PointForceLoad", "assign_ranges", "balancing_density", "balancing_matrix", "homogeneous",
+           "load_resultants", "volume_moments"]
 
 
 class PlatenLoad:
@@ -128,10 +129,16 @@ class PointForceLoad:
 
     def set_grain_density(self, grain: int, density):
         """Set grain ``grain``'s force density (n_g, 3) N/m³; only that grain's slice travels."""
-        sl = self.model.grain_slice(grain)
-        dens = np.asarray(density, dtype=np.float64).reshape(sl.stop - sl.start, 3)
-        self.host_density[sl] = dens
-        self.force[sl.start:sl.stop].assign(dens.astype(np.float32))
+        self.set_grain_densities([grain], [density])
+
+    def set_grain_densities(self, grains, densities) -> int:
+        """Set the force densities (n_g, 3) N/m³ of ``grains``; only their slices travel, those
+        close together in one copy (:func:`assign_ranges`). Returns the number of copies."""
+        sls = [self.model.grain_slice(int(g)) for g in grains]
+        for sl, dens in zip(sls, densities):
+            self.host_density[sl] = np.asarray(dens, dtype=np.float64).reshape(sl.stop - sl.start, 3)
+        return assign_ranges(self.force, self.host_density, [sl.start for sl in sls], [sl.stop for sl in sls],
+                             dtype=np.float32)
 
     def begin_step(self, scale_from, scale_to):
         """Ramp the load factor of each grain from ``scale_from`` to ``scale_to`` during the step."""
@@ -150,23 +157,109 @@ class PointForceLoad:
         self.dscale.zero_()
 
 
+def assign_ranges(dst, src: np.ndarray, starts, stops, *, dtype=None, max_gap: int = 4096) -> int:
+    """Copy host ``src[s:e]`` (converted to ``dtype`` if given) into the warp array ``dst[s:e]``
+    for the ranges [``starts``, ``stops``) in as few copies as is worth it: ranges at most
+    ``max_gap`` elements apart share one copy (the gap travels too, so ``src`` must be current
+    there; 4096 points ≈ one grain at the paper's resolution, whose conversion and transfer cost
+    about what a copy's fixed overhead does). Returns the number of copies made."""
+    starts = np.asarray(starts, dtype=np.int64)
+    stops = np.asarray(stops, dtype=np.int64)
+    if starts.size == 0:
+        return 0
+    order = np.argsort(starts, kind="stable")
+    starts, stops = starts[order], np.maximum.accumulate(stops[order])
+    # a new copy begins where a range starts more than max_gap after everything before it ends
+    head = np.flatnonzero(np.r_[True, starts[1:] - stops[:-1] > max_gap])
+    tail = np.r_[head[1:] - 1, starts.size - 1]
+    for lo, hi in zip(starts[head], stops[tail]):
+        chunk = wp.array(np.ascontiguousarray(src[lo:hi], dtype=dtype), dtype=dst.dtype, device="cpu", copy=False)
+        wp.copy(dst, chunk, dest_offset=int(lo), count=int(hi - lo))  # no slice of dst to build
+    return int(head.size)
+
+
+def homogeneous(x) -> np.ndarray:
+    """Points ``x`` (n, 3) m as homogeneous columns x̃ = (x, y, z, 1) (4, n)."""
+    x = np.asarray(x, dtype=np.float64).reshape(-1, 3)
+    xh = np.ones((4, len(x)))
+    xh[:3] = x.T
+    return xh
+
+
+def _cross(u, v):
+    """u × v over the last axis (np.cross without its set-up cost on a few vectors)."""
+    return u[..., [1, 2, 0]] * v[..., [2, 0, 1]] - u[..., [2, 0, 1]] * v[..., [1, 2, 0]]
+
+
+def volume_moments(xh, vol) -> np.ndarray:
+    """Volume moments H = Σ V_i x̃_i x̃_iᵀ (4, 4) of the homogeneous points ``xh`` (4, n)
+    (:func:`homogeneous`) of volumes ``vol`` (n,) or one volume m³: H[:3, :3] = M2 = Σ V x xᵀ (m⁵),
+    H[:3, 3] = M1 = Σ V x (m⁴), H[3, 3] = M0 = Σ V (m³); a point of volume 0 is left out."""
+    xh = np.asarray(xh, dtype=np.float64)
+    v = np.broadcast_to(np.asarray(vol, dtype=np.float64), xh.shape[1:])
+    return (xh * v) @ xh.T
+
+
+def load_resultants(x, vol, dens, *, origin=None, starts=None) -> tuple[np.ndarray, np.ndarray]:
+    """Net force F = Σ V b (N) and moment T = Σ V (x − origin) × b (N·m; origin default 0) of
+    the force density ``dens`` (n, 3) N/m³ at points ``x`` (n, 3) m of volumes ``vol`` (n,) or one
+    volume m³. ``starts``: the rows are consecutive groups beginning at these (ascending)
+    indices, one (F, T) each ((g, 3) arrays; a group must not be empty)."""
+    b = np.asarray(dens, dtype=np.float64).reshape(-1, 3)
+    r = np.asarray(x, dtype=np.float64).reshape(-1, 3)
+    if origin is not None:
+        r = r - np.asarray(origin, dtype=np.float64)
+    bv = b * np.asarray(vol, dtype=np.float64).reshape(-1, 1)
+    t = _cross(r, bv)
+    if starts is None:
+        return bv.sum(axis=0), t.sum(axis=0)
+    return np.add.reduceat(bv, starts, axis=0), np.add.reduceat(t, starts, axis=0)
+
+
+def balancing_matrix(H, F, T, *, rcond: float = 1e-10) -> np.ndarray:
+    """The body force density b(x) = a + α × (x − x̄) = A x̃ (A (3, 4), x̃ = (x, 1)) cancelling the
+    net force ``F`` (N) and moment ``T`` (N·m, about the origin) of a load on a point set of
+    volume moments ``H`` (:func:`volume_moments`); one set, or a stack of them (leading axes):
+
+        M0 = H₃₃, x̄ = M1 / M0, C = M2 − M0 x̄ x̄ᵀ = Σ V (x − x̄)(x − x̄)ᵀ, J = tr(C) I − C,
+        a = −F / M0,   J α = −(T − x̄ × F)   (the moment about x̄),
+
+    so Σ V (b_load + b) = 0 and Σ V (x − x̄) × (b_load + b) = 0. J (the inertia tensor, m⁵) is
+    symmetric positive semi-definite; α is the minimum-norm least-squares solution
+    (np.linalg.lstsq at this ``rcond``: eigen-directions of J with eigenvalue ≤ ``rcond`` · the
+    largest are dropped, so a collinear point set gets no rotation about its line), for the
+    whole stack from one batched eigh. A = [[α]ₓ | a − α × x̄] with [α]ₓ r = α × r."""
+    H = np.asarray(H, dtype=np.float64)
+    F = np.asarray(F, dtype=np.float64)
+    M0 = H[..., 3, 3]
+    xbar = H[..., :3, 3] / M0[..., None]
+    C = H[..., :3, :3] - M0[..., None, None] * xbar[..., :, None] * xbar[..., None, :]
+    J = np.trace(C, axis1=-2, axis2=-1)[..., None, None] * np.eye(3) - C
+    w, U = np.linalg.eigh(0.5 * (J + np.swapaxes(J, -1, -2)))
+    w = np.abs(w)
+    inv = np.divide(1.0, w, out=np.zeros_like(w), where=w > rcond * w.max(axis=-1, keepdims=True))
+    t = np.asarray(T, dtype=np.float64) - _cross(xbar, F)
+    alpha = -np.einsum("...ij,...j->...i", U, inv * np.einsum("...kj,...k->...j", U, t))
+    A = np.zeros(H.shape[:-2] + (3, 4))
+    a1, a2, a3 = alpha[..., 0], alpha[..., 1], alpha[..., 2]
+    A[..., 0, 1], A[..., 0, 2] = -a3, a2
+    A[..., 1, 0], A[..., 1, 2] = a3, -a1
+    A[..., 2, 0], A[..., 2, 1] = -a2, a1
+    A[..., :, 3] = -F / M0[..., None] - _cross(alpha, xbar)
+    return A
+
+
 def balancing_density(x, vol, dens) -> np.ndarray:
-    """Body force density a + α × (x − x̄) cancelling the net force and torque of ``dens``
-    (N/m³ at points ``x`` (n, 3) m of volumes ``vol`` (n,) or one volume m³): a = −Σ b V / Σ V,
-    J α = −Σ V r × b with J = Σ V (|r|² I − r rᵀ), r = x − x̄ (3 × 3 matrix products, no per-point
-    cross products: this runs for every chip a PD grain sheds)."""
-    x = np.asarray(x, dtype=np.float64)
-    vol = np.broadcast_to(np.asarray(vol, dtype=np.float64), (len(x),))
-    b = np.asarray(dens, dtype=np.float64)
-    mass = vol.sum()
-    r = x - (vol @ x) / mass
-    bv = b * vol[:, None]
-    fnet = bv.sum(axis=0)
-    m = r.T @ bv  # Σ V r_i b_j; the net torque is its antisymmetric part
-    tnet = np.array([m[1, 2] - m[2, 1], m[2, 0] - m[0, 2], m[0, 1] - m[1, 0]])
-    rr = (r * vol[:, None]).T @ r
-    J = np.eye(3) * np.trace(rr) - rr
-    # pseudo-inverse: a collinear point set has no inertia about its line (that torque is zero anyway)
-    a1, a2, a3 = np.linalg.lstsq(J, -tnet, rcond=1e-10)[0]
-    skew_t = np.array([[0.0, a3, -a2], [-a3, 0.0, a1], [a2, -a1, 0.0]])  # (α × r_i) = r_i · skewᵀ
-    return (-fnet / mass)[None, :] + r @ skew_t
+    """Body force density a + α × (x − x̄) (n, 3) N/m³ cancelling the net force and torque of
+    ``dens`` (N/m³ at points ``x`` (n, 3) m of volumes ``vol`` (n,) or one volume m³):
+    a = −Σ b V / Σ V, J α = −Σ V r × b with J = Σ V (|r|² I − r rᵀ), r = x − x̄
+    (:func:`balancing_matrix`; moments about the points' mean, which keeps C = M2 − M0 x̄ x̄ᵀ
+    free of cancellation wherever the points are)."""
+    xh = homogeneous(x)
+    o = xh[:3].mean(axis=1)
+    xh[:3] -= o[:, None]
+    b = np.asarray(dens, dtype=np.float64).reshape(-1, 3)
+    on = np.unique(np.flatnonzero(b) // 3)  # contact loads touch few points
+    v = np.broadcast_to(np.asarray(vol, dtype=np.float64), (len(b),))
+    A = balancing_matrix(volume_moments(xh, v), *load_resultants(xh[:3, on].T, v[on], b[on]))
+    return (A @ xh).T

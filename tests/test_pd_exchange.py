@@ -35,3 +35,58 @@ def test_device_and_host_components_agree(device):
         np.testing.assert_allclose([f.volume for f in a.fragments], [f.volume for f in b.fragments], rtol=1e-12)
     assert out[0].iterations == out[1].iterations
 
+
+
+def _old_masked_spread(pts, h, cp, cf, mask, radius, min_points):
+    """The spread on a chipped grain as it was done before ContactSpread: the full distance
+    matrix, its columns of the piece selected, the k nearest by np.argpartition, then
+    self_equilibrate on the piece (0 off it)."""
+    from coupling.pd_exchange import contact_distances2
+
+    d2 = contact_distances2(pts, cp)[:, mask]
+    pm = pts[mask]
+    dens = np.zeros_like(pm)
+    k_min = int(min(max(min_points, 1), len(pm)))
+    for row, f in zip(d2, cf):
+        sel = np.flatnonzero(row <= radius * radius)
+        if sel.size < k_min:
+            sel = np.argpartition(row, k_min - 1)[:k_min]
+        dens[sel] += f / (sel.size * h**3)
+    return dens
+
+
+def test_contact_spread_on_pieces_equals_fresh_spread(rng):
+    """ContactSpread.density on a piece is bit-for-bit the old masked spread (also where a chip
+    took every point near a contact: the nearest of the rest), and equilibrated_densities of
+    several pieces equals self_equilibrate on each piece to round-off."""
+    from coupling.pd_exchange import (ContactSpread, contact_distances2, equilibrated_densities, grain_lattice,
+                                      self_equilibrate)
+
+    spreads, masks, refs = [], [], []
+    for k in range(6):
+        s = 1 + 0.2 * k
+        pts, h = grain_lattice(volume=1e-9 * s, spacing_ratio=0.12, radius=0.62e-3 * s ** (1 / 3))
+        cp = pts[rng.choice(len(pts), 4, replace=False)] * 1.05
+        cf = rng.normal(size=(4, 3)) * 10.0
+        radius = 1.5 * h
+        sp = ContactSpread(pts, h**3, cp, cf, radius=radius, min_points=4)
+        mask = rng.random(len(pts)) > 0.2 * (k % 3)
+        if k == 4:  # a chip took all points near contact 0: its load goes to the nearest of the rest
+            mask &= contact_distances2(pts, cp[:1])[0] > (2.5 * h) ** 2
+        if k == 5:  # contact 0 on a lattice point whose near shells chipped off: the nearest tie
+            cp[0] = pts[np.argmin(np.einsum("ij,ij->i", pts, pts))]
+            sp = ContactSpread(pts, h**3, cp, cf, radius=radius, min_points=4)
+            mask = contact_distances2(pts, cp[:1])[0] > (1.45 * h) ** 2
+        ref = np.zeros_like(pts)
+        ref[mask] = _old_masked_spread(pts, h, cp, cf, mask, radius, 4)
+        np.testing.assert_array_equal(sp.density(mask), ref)
+        np.testing.assert_array_equal(sp.density(), _old_masked_spread(pts, h, cp, cf, np.ones(len(pts), bool),
+                                                                       radius, 4))
+        eq = np.zeros_like(pts)
+        eq[mask] = self_equilibrate(pts[mask], h**3, ref[mask])
+        spreads.append(sp)
+        masks.append(mask)
+        refs.append(eq)
+    for got, ref in zip(equilibrated_densities(spreads, masks), refs):
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+    assert equilibrated_densities([], []) == []
