@@ -911,13 +911,18 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
         if snap is None and not restored:
             _write_snapshot(run)  # the consolidated specimen (series row 0 is written after one interval)
         while not protocol.finished():
+            sheared = protocol.shear_steps
             protocol.before_step()
             sim.step()
             protocol.after_step()
             steps_run += 1
-            for h in hooks:
-                if sim.step_index % int(h.every_steps) == 0:
-                    h(run)
+            if protocol.shear_steps != sheared:
+                # hooks count steps of shear: relaxation steps (platen held, run.pause_platen)
+                # do not advance them, so screening every 600 steps with 600 relaxation steps
+                # after each breakage analysis (paper) still shears 600 steps between screenings
+                for h in hooks:
+                    if protocol.shear_steps % int(h.every_steps) == 0:
+                        h(run)
             if sim.step_index % out.interval_steps == 0:
                 row = protocol.measure()
                 records.append_series(row)

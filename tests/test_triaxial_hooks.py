@@ -66,7 +66,9 @@ def test_hook_replaces_a_body_and_pauses_the_platen(specimen_file, tmp_path):
     hook = SplitHook()
     out = run_scene(_scene(specimen_file), out_dir=tmp_path, progress=False, hooks=[hook])
     assert out["finished"] and out["particles"] == 41
-    assert hook.calls[:3] == [30, 60, 90]
+    # hooks count shear steps: called at step 30, then 40 steps with the platen held (31–70),
+    # then every 30 shear steps again (100, 130), not at 60 and 90 in the middle of the pause
+    assert hook.calls[:3] == [30, 100, 130]
     bid, new, step = hook.done
     assert new == [40, 41]  # fresh ids after the 40 originals
     snap = read_snapshot(tmp_path / "run.h5")
