@@ -52,7 +52,7 @@ NWALLS = 6
 
 #: keys of the final JSON line (tests/test_paper_case.py checks them)
 RESULT_KEYS = (
-    "device", "device_name", "grains", "steps", "strain_reached", "strain_percent", "wall_s_per_1pct_strain",
+    "device", "device_name", "grains", "steps", "held_steps", "strain_reached", "strain_percent", "wall_s_per_1pct_strain",
     "projected_hours_to_60pct", "time_split_s", "pd_grains_analysed", "pd_grains_per_s", "bodies_start",
     "bodies_end", "crushing_events", "screenings", "warp_compile_s", "warmup", "setup_s", "consolidation",
     "shear_wall_s", "stopped", "total_wall_s", "settings",
@@ -284,7 +284,7 @@ def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: flo
     from coupling.breakage import BreakageHook, crushing_summary
     from coupling.records import RecordsWriter
     import coupling.run as R
-    from coupling.run import Simulation, TriaxialRun
+    from coupling.run import Simulation, TriaxialRun, hooks_due
     from coupling.scene import scene_to_dict
     from coupling.triaxial import ShearProtocol
 
@@ -331,11 +331,13 @@ def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: flo
         hook._last_end = time.perf_counter()  # the hook's NSCD timer starts with the loop
     t_loop = time.perf_counter()
     try:
+        shear0 = protocol.shear_steps
         while not protocol.finished():
             now = time.perf_counter()
             if now >= deadline:
                 break
             ts = now
+            sheared = protocol.shear_steps
             protocol.before_step()
             sim.step()
             protocol.after_step()
@@ -346,24 +348,23 @@ def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: flo
                 first.append(te - ts)
                 if len(first) == warmup_steps:
                     warm = (te, protocol.axial_strain(), steps)
-            for h in hooks:
-                if sim.step_index % int(h.every_steps) == 0:
-                    left = deadline - time.perf_counter()
-                    need = pd_guard * last_pd if last_pd is not None else first_pd_estimate
-                    if left < need:
-                        basis = f"last PD screening took {last_pd:.1f} s" if last_pd is not None else \
-                            f"first PD batch estimated at {first_pd_estimate:.0f} s"
-                        res["stopped"] = f"before the screening at step {sim.step_index} ({basis}, {left:.1f} s left)"
-                        raise StopIteration
-                    status.update(**{"in": "screening/PD batch", "in_since": _elapsed()})
-                    th = time.perf_counter()
-                    info = h(run)
-                    dt_h = time.perf_counter() - th
-                    status["in"] = None
-                    if info.get("candidates", 0):
-                        last_pd = dt_h
-                    status.update(events=h.counts["broken"], screenings=h.counts["screenings"],
-                                  pd_grains=h.counts["analysed"], bodies=len(sim.bodies))
+            for h in hooks_due(hooks, protocol, sheared):
+                left = deadline - time.perf_counter()
+                need = pd_guard * last_pd if last_pd is not None else first_pd_estimate
+                if left < need:
+                    basis = f"last PD screening took {last_pd:.1f} s" if last_pd is not None else \
+                        f"first PD batch estimated at {first_pd_estimate:.0f} s"
+                    res["stopped"] = f"before the screening at step {sim.step_index} ({basis}, {left:.1f} s left)"
+                    raise StopIteration
+                status.update(**{"in": "screening/PD batch", "in_since": _elapsed()})
+                th = time.perf_counter()
+                info = h(run)
+                dt_h = time.perf_counter() - th
+                status["in"] = None
+                if info.get("candidates", 0):
+                    last_pd = dt_h
+                status.update(events=h.counts["broken"], screenings=h.counts["screenings"],
+                              pd_grains=h.counts["analysed"], bodies=len(sim.bodies))
             if sim.step_index % out.interval_steps == 0:
                 tm = time.perf_counter()
                 row = protocol.measure()
@@ -435,7 +436,8 @@ def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: flo
     pd_time = tim.get("pd", 0.0)
     steady = first[warmup_steps // 2:] if len(first) >= 4 else first
     res.update(
-        steps=steps, strain=strain, loop_wall_s=round(loop_wall, 3), rate=rate, rate_basis=rate_basis,
+        steps=steps, held_steps=steps - (protocol.shear_steps - shear0), strain=strain,
+        loop_wall_s=round(loop_wall, 3), rate=rate, rate_basis=rate_basis,
         time_split_s=split, hook_timings_s={k: round(v, 3) for k, v in tim.items()}, counts=counts,
         pd_grains=int(counts.get("analysed", 0)), pd_time_s=round(pd_time, 3),
         pd_grains_per_s=(counts.get("analysed", 0) / pd_time) if pd_time > 0 else None,
@@ -596,7 +598,7 @@ def main(argv=None) -> dict:
         rate = sh["rate"]
         strain = sh["strain"]
         result.update(
-            steps=sh["steps"], strain_reached=strain, strain_percent=100.0 * strain,
+            steps=sh["steps"], held_steps=sh["held_steps"], strain_reached=strain, strain_percent=100.0 * strain,
             wall_s_per_1pct_strain=rate, rate_basis=sh["rate_basis"],
             steps_per_1pct_strain=(sh["steps"] / strain / 100.0) if strain > 0 else None,
             s_per_step=(sh["loop_wall_s"] / sh["steps"]) if sh["steps"] else None,

@@ -768,6 +768,17 @@ class Simulation:
 # ====================================================================== the run
 
 
+def hooks_due(hooks, protocol, shear_steps_before: int) -> list:
+    """The hooks to call after this step. Hooks count steps of shear
+    (``protocol.shear_steps``): relaxation steps with the platen held (``run.pause_platen``)
+    do not advance them, so screening every 600 steps with 600 relaxation steps after each
+    breakage analysis (paper) still shears 600 steps between two screenings. (Counting every
+    step held the platen for good once each screening broke a grain.)"""
+    if protocol.shear_steps == shear_steps_before:
+        return []
+    return [h for h in hooks if protocol.shear_steps % int(h.every_steps) == 0]
+
+
 class TriaxialRun:
     """What a hook sees: ``sim`` (:class:`Simulation`), ``protocol``
     (coupling.triaxial.ShearProtocol), ``records`` (:class:`coupling.records.RecordsWriter`),
@@ -916,13 +927,8 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
             sim.step()
             protocol.after_step()
             steps_run += 1
-            if protocol.shear_steps != sheared:
-                # hooks count steps of shear: relaxation steps (platen held, run.pause_platen)
-                # do not advance them, so screening every 600 steps with 600 relaxation steps
-                # after each breakage analysis (paper) still shears 600 steps between screenings
-                for h in hooks:
-                    if protocol.shear_steps % int(h.every_steps) == 0:
-                        h(run)
+            for h in hooks_due(hooks, protocol, sheared):
+                h(run)
             if sim.step_index % out.interval_steps == 0:
                 row = protocol.measure()
                 records.append_series(row)

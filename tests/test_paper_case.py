@@ -43,6 +43,10 @@ def test_paper_case_tiny(tmp_path, capsys):
     for k in ("nscd_steps", "screening", "pd", "geometry", "rebuild"):
         assert split[k] >= 0.0
     assert last["screenings"] >= 1  # 50-step screenings fit in the budget
+    # screenings count steps of shear: each follows 50 of them; steps with the platen held
+    # (20 after a breakage analysis) do not count
+    assert last["steps"] - last["held_steps"] >= 50 * last["screenings"]
+    assert 0 <= last["held_steps"] <= 20 * last["screenings"]
     assert isinstance(last["consolidation"]["consolidated"], bool)
     assert any(line.startswith("[") for line in printed)  # progress lines
     assert (out / "result.json").is_file() and (out / "run.h5").is_file()
