@@ -300,7 +300,8 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False, deadl
 
     ``deadline`` (a ``time.perf_counter()`` value): stop there and return the partly
     consolidated state with ``converged = False`` (a budgeted run) instead of running to
-    ``specimen.max_consolidation_steps`` and raising. ``iterations``: PGS sweeps per
+    ``specimen.max_consolidation_steps`` and raising; the agitation cycles run only when they
+    fit in the time left at the step rate so far (else the converged state before them). ``iterations``: PGS sweeps per
     consolidation step (default ``nscd.iterations``). ``on_step(sim)`` is called after every
     step, ``on_window(sim, measure)`` after every averaging window (progress displays)."""
     from coupling.run import Simulation
@@ -368,9 +369,19 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False, deadl
     done = relax(cfg.max_consolidation_steps, cfg.min_consolidation_steps)
     if done and cfg.agitation_cycles > 0:
         # agitation (tapping): random grain velocities at a reduced wall load let the packing
-        # rearrange into a denser one; then back to σ3 and the same convergence test
-        _agitate(sim, proto, cfg, scene, np.random.default_rng([int(scene.seed), 7]))
-        done = relax(cfg.max_consolidation_steps + cfg.agitation_cycles * cfg.agitation_steps, 0)
+        # rearrange into a denser one; then back to σ3 and the same convergence test. With a
+        # deadline, agitate only when its steps fit in the time left at the rate so far (a
+        # half-agitated packing is worse than the converged one before it): else the
+        # converged, unagitated state is returned
+        agitation_steps = cfg.agitation_cycles * cfg.agitation_steps
+        rate = (time.perf_counter() - t0) / max(sim.step_index, 1)
+        if deadline is None or time.perf_counter() + agitation_steps * rate < deadline:
+            _agitate(sim, proto, cfg, scene, np.random.default_rng([int(scene.seed), 7]))
+            done = relax(cfg.max_consolidation_steps + agitation_steps, 0)
+        elif progress:
+            import sys
+            print(f"\nconsolidation: {agitation_steps} agitation steps would pass the deadline; left out",
+                  file=sys.stderr)
     if progress:
         import sys
         print("", file=sys.stderr)

@@ -235,3 +235,18 @@ def test_agitation_densifies_the_frictionless_packing(frictionless60):
     assert np.all(np.abs(sp.stress / 1.5e6 - 1.0) <= 0.01) and sp.unbalanced < 0.02
     with pytest.raises(ConfigError, match="specimen.agitation_stress_fraction"):
         scene_from_dict({"specimen": {"agitation_stress_fraction": 0.0}})
+
+
+def test_agitation_is_left_out_when_it_cannot_meet_the_deadline(frictionless60):
+    """With a deadline, the agitation cycles run only when they fit in the time left at the step
+    rate so far: 100,000 cycles cannot fit in 10 min, so the converged packing before them is
+    returned, the same as without agitation (before the fix the cycles ignored the deadline)."""
+    import time
+
+    s = scene_from_dict({"seed": 2, "specimen": {"count": 60, "min_consolidation_steps": 200,
+                                                 "max_consolidation_steps": 5000, "prep_friction": 0.0,
+                                                 "agitation_cycles": 100_000},
+                         "nscd": {"iterations": 300}, "output": {"interval_steps": 50, "snapshot_steps": 50}})
+    sp = consolidate(s, loose_specimen(s), deadline=time.perf_counter() + 600.0)
+    assert sp.converged
+    assert sp.steps == frictionless60.steps and sp.void_ratio == frictionless60.void_ratio
