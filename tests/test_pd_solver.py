@@ -125,12 +125,10 @@ def test_compliant_platen_is_softer_and_balanced(device):
     assert 0 < out[1] < out[0]
 
 
-def _platen_iterates(model, options, iterations, lattice_only=None, fast_math=None, closure=0.06, breaking=True):
-    """u, bond flags, θ and f after ``iterations`` ADR steps of a platen closure (default 6 %,
-    bonds break) ramped over 50 iterations; ``lattice_only`` and ``fast_math`` force the
-    solver's kernel choice; ``breaking`` = False: no bond breaks."""
+def _platen_setup(model, options, lattice_only, fast_math, closure):
+    """Solver (kernel choice forced by ``lattice_only`` / ``fast_math`` when not None), a fresh
+    state and platens closing by ``closure`` of the grain height in the first load step."""
     solver = SolverADR(model, options)
-    solver.allow_breaking = breaking
     if lattice_only is not None:
         solver._lattice_only = lattice_only
     if fast_math is not None:
@@ -138,6 +136,15 @@ def _platen_iterates(model, options, iterations, lattice_only=None, fast_math=No
     state = State(model)
     platen = PlatenLoad(model)
     platen.begin_step(closure * platen.initial_height)
+    return solver, state, platen
+
+
+def _platen_iterates(model, options, iterations, lattice_only=None, fast_math=None, closure=0.06, breaking=True):
+    """u, bond flags, θ and f after ``iterations`` ADR steps of a platen closure (default 6 %,
+    bonds break) ramped over 50 iterations; ``lattice_only`` and ``fast_math`` force the
+    solver's kernel choice; ``breaking`` = False: no bond breaks."""
+    solver, state, platen = _platen_setup(model, options, lattice_only, fast_math, closure)
+    solver.allow_breaking = breaking
     for it in range(iterations):
         solver.step(state, state, platen, ramp=min(1.0, it / 50))
     return {k: getattr(state, k).numpy() for k in ("u", "bond_intact", "dilatation", "force")}
@@ -147,14 +154,7 @@ def _platen_equilibrium(model, options, lattice_only=None, fast_math=None):
     """Dilatation θ and top-platen reaction at ADR equilibrium (tolerance 1e-6) under a 0.02 %
     platen closure that breaks no bond (not u: between frictionless platens a grain's lateral
     rigid motion is free, and rounding picks it)."""
-    solver = SolverADR(model, options)
-    if lattice_only is not None:
-        solver._lattice_only = lattice_only
-    if fast_math is not None:
-        solver._fast_math = fast_math
-    state = State(model)
-    platen = PlatenLoad(model)
-    platen.begin_step(2e-4 * platen.initial_height)
+    solver, state, platen = _platen_setup(model, options, lattice_only, fast_math, 2e-4)
     res = solver.solve_load_step(state, platen)
     assert res.converged[res.external > 0].all() and res.broken_bonds.sum() == 0  # a grain off the platen: u = 0
     return state.dilatation.numpy(), res.top_force
