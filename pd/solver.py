@@ -52,7 +52,7 @@ class ADROptions:
     break_localisation: float = 0.95  # α: per round break only bonds with s/s_c ≥ max(1, α·max s/s_c)
     broken_contact: float = 1.0  # κ: broken bonds in compression push back with κ·18K/(πδ⁴)·s (0 = off)
     slot_unroll: int = 1  # bond slots per load group of the bond kernels (1, 2, 4, 8; same results; 1 fastest on an H200)
-    max_registers: int = 40  # cap on registers per CUDA thread of the bond kernels (0 = compiler's choice; 16..255; 40: 75 % occupancy on sm_90, 60 against 56 G bond evaluations/s for 512 grains and 45 against 35 G for 64 on an H100, session 7)
+    max_registers: int = 40  # cap on registers per CUDA thread of the bond kernels (0 = compiler's choice; 16..255; 40: 48 resident warps on sm_90; on an H100, session 7: 76.8 against 71.6 G bond evaluations/s for 512 grains, 69.2 against 45.3 G for 64)
     fast_math: bool = True  # CUDA only: bond kernels built with fast math (approximate ÷ and √, flush to zero; 10 % more bond evaluations per s for 512 grains, 18 % for 64, on an H100); the CPU ignores it
 
     def __post_init__(self):
@@ -125,7 +125,7 @@ class SolverADR:
         self.point_breakable = wp.array(np.ones(model.point_count, dtype=np.uint8), dtype=wp.uint8, device=d)
         # the bond kernels read these without strides or index checks (pd.solver_kernels.load_*)
         _require_contiguous(model.bond_neighbor, model.slot_offset, model.slot_length, model.grain_slot_weight,
-                            model.point_inv_weighted_volume, self.point_breakable)
+                            model.point_inv_weighted_volume, self.point_breakable, self.grain_sums)
 
     def set_no_fail_points(self, mask):
         """Flag points (bool (n,), True = unbreakable) whose bonds never break (no-fail zone)."""

@@ -5,7 +5,7 @@ threads read 32 consecutive neighbour indices and intact flags, coalesced), all 
 launch. Lattice grains take ξ = h · ``slot_offset[k]`` (no gather of X_j). Three launches per ADR
 iteration: dilatation (+ bond breaking), force state (+ ADR stiffness sums), ADR update
 (+ platen constraints, residual and reaction sums). Per-grain reductions are atomic adds
-into ``grain_sums[buffer * G + g, k]`` (three rotating buffers, so no host sync or memset is
+(warp-aggregated on CUDA, :func:`grain_sum_add`) into ``grain_sums[buffer * G + g, k]`` (three rotating buffers, so no host sync or memset is
 needed inside the loop); the row layout is given by the ``SUM_*`` constants.
 
 Intact flags are updated in place (a bond's flag is written only when it breaks).
