@@ -121,6 +121,10 @@ class PdConfig:
     break_localisation: float = 0.0  #: at each check break bonds with s ≥ max(1, α max s/s_c) s_c
     partial_volume: bool = True
     fast_math: bool = True  #: CUDA bond kernels built with fast math (pd.solver.ADROptions.fast_math; CPU: ignored)
+    #: at most this many lattice points per PD model: a screening's candidates run in blocks
+    #: (coupling.pd_exchange.analyse_grains_bounded; 4 M ≈ 1270 grains at h = 0.055 d, about 3 GB
+    #: on the device); 0 = every candidate in one model
+    max_batch_points: int = 4_000_000
     device: str = "cpu"
 
     def __post_init__(self):
@@ -141,6 +145,7 @@ class PdConfig:
             raise ConfigError(f"partial_volume must be true or false, got {self.partial_volume!r}")
         if not isinstance(self.fast_math, bool):
             raise ConfigError(f"fast_math must be true or false, got {self.fast_math!r}")
+        check_range("max_batch_points", self.max_batch_points, low=0, high=10**9, integer=True)
         if not (self.device == "cpu" or self.device.startswith("cuda")):
             check_choice("device", self.device, {"cpu", "cuda", "cuda:0"})
 
@@ -325,13 +330,13 @@ class BreakageHook:
         return info
 
     def analyse(self, cases: list):
-        """The PD batch of one screening's candidates (coupling.pd_exchange.analyse_grains_shared
+        """The PD batch of one screening's candidates (coupling.pd_exchange.analyse_grains_bounded
         with this hook's [pd] and [crushing] settings): a BatchResult."""
-        from coupling.pd_exchange import analyse_grains_shared
+        from coupling.pd_exchange import analyse_grains_bounded
 
         p = self.pd
-        return analyse_grains_shared(
-            cases, youngs_modulus=self.E, poisson_ratio=self.nu, density=self.density,
+        return analyse_grains_bounded(
+            cases, max_batch_points=p.max_batch_points, youngs_modulus=self.E, poisson_ratio=self.nu, density=self.density,
             spacing_ratio=p.spacing_ratio, horizon_ratio=p.horizon_ratio, loading_rate=p.loading_rate,
             load_step_time=p.load_step_time, iterations_per_load_step=p.iterations_per_load_step,
             min_load_steps=p.min_load_steps, max_load_steps=p.max_load_steps,

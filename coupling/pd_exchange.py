@@ -58,6 +58,7 @@ __all__ = [
     "equilibrated_densities",
     "world_to_body",
     "analyse_grains",
+    "analyse_grains_bounded",
     "quat_to_matrix",
 ]
 
@@ -584,3 +585,36 @@ def analyse_grains_shared(cases: list, **kwargs) -> BatchResult:
     grains = map_chunked(partial(_analyse_chunk, **kwargs), cases)
     return BatchResult(grains=grains, points=int(sum(g.points for g in grains)),
                        iterations=int(max(g.iterations for g in grains)), wall_time=time.perf_counter() - t0)
+
+
+def lattice_points_per_grain(spacing_ratio: float) -> float:
+    """Expected lattice points of one grain, any size: N = V/h³ = (π/6) d³ / (s d)³ = π/(6 s³)
+    (3147 at the paper's s = h/d = 0.055)."""
+    return math.pi / (6.0 * spacing_ratio**3)
+
+
+def analyse_grains_bounded(cases: list, *, max_batch_points: int = 0, **kwargs) -> BatchResult:
+    """:func:`analyse_grains_shared` in consecutive blocks of candidates of at most
+    ``max_batch_points`` lattice points each (estimated, :func:`lattice_points_per_grain`; 0 = one
+    block), one after another: the device memory of a PD model (about 0.7 kB a point: 122 bond
+    slots of 5 B, the state) and the host slot table of its build (0.5 kB a point) stay bounded
+    when a screening of a large assembly hands over thousands of grains. Each grain is its own
+    problem in a batch, so the per-grain results are those of one block; the totals add up
+    (``iterations``: the blocks' sum, they run in turn; ``load_steps``: the largest)."""
+    per_block = len(cases)
+    if max_batch_points > 0:
+        per_block = max(1, int(max_batch_points // lattice_points_per_grain(kwargs["spacing_ratio"])))
+    if len(cases) <= per_block:
+        return analyse_grains_shared(cases, **kwargs)
+    out = BatchResult()
+    for k in range(0, len(cases), per_block):
+        r = analyse_grains_shared(cases[k:k + per_block], **kwargs)
+        out.grains.extend(r.grains)
+        out.points += r.points
+        out.bonds += r.bonds
+        out.iterations += r.iterations
+        out.load_steps = max(out.load_steps, r.load_steps)
+        out.wall_time += r.wall_time
+        out.build_time += r.build_time
+        out.solve_time += r.solve_time
+    return out

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from coupling.pd_exchange import GrainLoadCase, analyse_grains
 
@@ -90,3 +91,24 @@ def test_contact_spread_on_pieces_equals_fresh_spread(rng):
     for got, ref in zip(equilibrated_densities(spreads, masks), refs):
         np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
     assert equilibrated_densities([], []) == []
+
+
+def test_bounded_batches_give_the_per_grain_results_of_one_batch():
+    """[pd] max_batch_points: candidates run in blocks of at most that many lattice points
+    (π/(6 s³) a grain, 155 at s = 0.15); each grain is its own problem, so the per-grain results
+    are those of one batch on the CPU, and the totals add up."""
+    from coupling.pd_exchange import analyse_grains_bounded, lattice_points_per_grain
+
+    kw = dict(youngs_modulus=100.0e9, poisson_ratio=0.15, density=2650.0, spacing_ratio=0.15, horizon_ratio=3.015,
+              loading_rate=1.6e6, load_step_time=6.25e-6, iterations_per_load_step=300, device="cpu")
+    assert lattice_points_per_grain(0.055) == pytest.approx(3147, abs=1)
+    cases = _cases([0.5, 3.0, 1.0])
+    one = analyse_grains_bounded(cases, **kw)
+    blocks = analyse_grains_bounded(cases, max_batch_points=400, **kw)  # 2 grains a block: [2, 1]
+    assert [g.body_id for g in blocks.grains] == [0, 1, 2]
+    for a, b in zip(one.grains, blocks.grains):
+        assert (a.broken, a.iterations, a.load_steps, a.broken_bonds) == (b.broken, b.iterations, b.load_steps,
+                                                                          b.broken_bonds)
+        assert [f.volume for f in a.fragments] == [f.volume for f in b.fragments]
+    assert blocks.points == one.points and blocks.bonds == one.bonds
+    assert blocks.iterations >= one.iterations  # the blocks run one after another
