@@ -123,6 +123,9 @@ class SolverADR:
         self._max_ratio = wp.zeros(G, dtype=wp.float32, device=d)
         #: per point 1 = bonds may break, 0 = no-fail zone (see :meth:`set_no_fail_points`)
         self.point_breakable = wp.array(np.ones(model.point_count, dtype=np.uint8), dtype=wp.uint8, device=d)
+        #: per grain 1 = some point of it is in a no-fail zone (the dilatation kernel then reads
+        #: point_breakable of every bond's far end; 0: no such gather)
+        self.grain_no_fail = wp.zeros(G, dtype=wp.int32, device=d)
         # the bond kernels read these without strides or index checks (pd.solver_kernels.load_*)
         _require_contiguous(model.bond_neighbor, model.slot_offset, model.slot_length, model.grain_slot_weight,
                             model.point_inv_weighted_volume, self.point_breakable, self.grain_sums)
@@ -131,6 +134,9 @@ class SolverADR:
         """Flag points (bool (n,), True = unbreakable) whose bonds never break (no-fail zone)."""
         mask = np.asarray(mask, dtype=bool).reshape(self.model.point_count)
         self.point_breakable.assign((~mask).astype(np.uint8))
+        starts = self.model.host_grain_point_start
+        held = np.concatenate([[0], np.cumsum(mask, dtype=np.int64)])  # unbreakable points before each index
+        self.grain_no_fail.assign((held[starts[1:]] > held[starts[:-1]]).astype(np.int32))
 
     # -- kernel launches ---------------------------------------------------------------------
     def _bond_kernels(self, scatter: bool = True):
@@ -152,7 +158,8 @@ class SolverADR:
                 m.bond_slot_stride, m.bond_point_stride, m.bond_slot_count, m.point_grain, m.point_x, m.point_volume,
                 m.point_inv_weighted_volume, m.bond_neighbor, m.slot_offset, m.slot_length, m.grain_slot_weight,
                 m.grain_lattice, m.grain_horizon, m.grain_spacing, m.grain_partial_volume, m.grain_influence_aniso, m.grain_critical_stretch, active,
-                int(allow_breaking), break_factor, self.point_breakable, float(scatter), int(seed), state.u,
+                int(allow_breaking), break_factor, self.point_breakable, self.grain_no_fail, float(scatter), int(seed),
+                state.u,
             ],
             outputs=[state.bond_intact, state.dilatation, state.damage, self.grain_broken_bonds],
             device=m.device, record_cmd=record,

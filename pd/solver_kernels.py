@@ -296,6 +296,7 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
         allow_breaking: int,
         grain_break_factor: wp.array(dtype=wp.float32),
         point_breakable: wp.array(dtype=wp.uint8),
+        grain_no_fail: wp.array(dtype=wp.int32),
         strength_scatter: float,
         seed: int,
         # State in:
@@ -322,6 +323,7 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
         aniso = grain_influence_aniso[g]
         sc = grain_critical_stretch[g] * grain_break_factor[g]
         brk_i = point_breakable[i] != wp.uint8(0) and allow_breaking != 0
+        far_ends = brk_i and grain_no_fail[g] != 0  # some bond end may be unbreakable: read each
         xi_ = point_x[i]
         ui = u[i]
         vj = point_volume[i]  # every point of a grain has the volume h³ (pd.model): V_j = V_i, no gather
@@ -339,8 +341,8 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
                 flag = load_u8(bond_intact, b)
                 j = wp.where(jr < 0, i, jr)
                 uj = load_vec3(u, j)
-                brk_j = wp.uint8(0)
-                if brk_i:  # uniform over a grain: no load while bonds may not break
+                brk_j = wp.uint8(1)
+                if far_ends:  # uniform over a grain: no gather while bonds may not break or none is held
                     brk_j = load_u8(point_breakable, j)
                 if k < slot_count and jr >= 0:
                     xi, length, w = slot_geometry(lat, k, g, slot_count, slot_offset, slot_length, grain_slot_weight,

@@ -265,3 +265,32 @@ def test_state_zero_motion_touches_only_the_listed_points(device):
     assert np.all(u[idx] == 0.0) and np.all(v[idx] == 0.0)
     np.testing.assert_array_equal(u[keep], u0[keep])
     np.testing.assert_array_equal(v[keep], v0[keep])
+
+
+def test_no_fail_points_keep_their_bonds(device):
+    """SolverADR.set_no_fail_points: a bond with an end in a no-fail zone never breaks. Three
+    grains under the same 6 % platen closure that breaks > 100 bonds in each: grain 0 free,
+    grain 1 held where z > 0 (its broken bonds all lie in z ≤ 0), grain 2 held everywhere
+    (none breaks); the dilatation kernel reads the far end's flag only in grains with held
+    points (SolverADR.grain_no_fail)."""
+    model = _sphere_model(device, n_grains=3, ratio=0.2)
+    solver, state, platen = _platen_setup(model, ADROptions(), None, None, 0.06)
+    x = model.point_x.numpy()
+    grain = model.point_grain.numpy()
+    held = ((grain == 1) & (x[:, 2] > 0.0)) | (grain == 2)
+    solver.set_no_fail_points(held)
+    assert list(solver.grain_no_fail.numpy()) == [0, 1, 1]
+    for it in range(120):
+        solver.step(state, state, platen, ramp=min(1.0, it / 50))
+    intact = state.bond_intact.numpy()
+    nb = model.bond_neighbor.numpy()
+    stride, pstride = model.bond_slot_stride, model.bond_point_stride
+    broken = np.zeros(3, dtype=int)
+    for k in range(model.bond_slot_count):
+        b = k * stride + np.arange(model.point_count) * pstride
+        j = nb[b]
+        cut = (j >= 0) & (intact[b] == 0)
+        i = np.flatnonzero(cut)
+        assert not held[i].any() and not held[j[cut]].any()  # no broken bond touches a held point
+        np.add.at(broken, grain[i], 1)
+    assert broken[0] > 100 and broken[1] > 0 and broken[2] == 0, broken
