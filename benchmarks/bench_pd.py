@@ -34,9 +34,11 @@ def build(n_grains, spacing_ratio, device, diameter=1.7e-3):
     return b.finalize(device)
 
 
-def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_registers=(None,), fast_math=(False,)):
-    """Bond evaluations per second of one ADR iteration for each slot unroll (one model), with
-    the split between the three launches (each replayed ``iterations`` times alone)."""
+def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_registers=(None,), fast_math=(False,),
+              packed=(True,)):
+    """Bond evaluations per second of one ADR iteration for each slot unroll, register cap, fast
+    math and packed-loads choice (one model), with the split between the launches (each
+    replayed ``iterations`` times alone; the pack launch only with packed loads)."""
     from pd.loads import PlatenLoad
     from pd.solver import ADROptions, SolverADR
     from pd.state import State
@@ -46,11 +48,12 @@ def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_
     t_build = time.perf_counter() - t0
     nbytes = streamed_bytes(model)
     rows = []
-    for unroll, cap, fast in [(u, c, f) for u in unrolls for c in max_registers for f in fast_math]:
+    for unroll, cap, fast, pk in [(u, c, f, q) for u in unrolls for c in max_registers for f in fast_math
+                                  for q in packed]:
         kw = {} if unroll is None else {"slot_unroll": unroll}
         if cap is not None:  # None: the solver's default cap
             kw["max_registers"] = cap
-        opts = ADROptions(fast_math=fast, **kw)
+        opts = ADROptions(fast_math=fast, packed_loads=pk, **kw)
         state = State(model)
         solver = SolverADR(model, opts)
         platen = PlatenLoad(model)
@@ -66,8 +69,10 @@ def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_
             wp.synchronize_device(device)
             dt = min(dt, time.perf_counter() - t0)
         split = {}
-        # the solver's recorded launches of one iteration (dilatation, force, ADR update), each alone
-        for name, launch in zip(("dilatation", "force", "update"), solver._plan(state, state, platen, None, 1.0)):
+        # the solver's recorded launches of one iteration (pack, dilatation, force, ADR update), each alone
+        for name, launch in zip(("pack", "dilatation", "force", "update"), solver._plan(state, state, platen, None, 1.0)):
+            if launch is None:  # no pack launch without packed loads
+                continue
             wp.synchronize_device(device)
             t1 = time.perf_counter()
             for _ in range(iterations):
@@ -82,6 +87,7 @@ def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_
             "slot_unroll": opts.slot_unroll,
             "max_registers": opts.max_registers,
             "fast_math": opts.fast_math,
+            "packed_loads": opts.packed_loads,
             "iteration_s": dt / iterations,
             "bond_evals_per_s": model.bond_count * iterations / dt,
             "launch_split_s": split,
@@ -144,6 +150,8 @@ def main():
                         "benchmarks/kernel_resources.py prints registers, spills and occupancy)")
     p.add_argument("--fast-math", choices=("off", "on", "both"), default="off",
                    help="bond kernels built with CUDA fast math (ADROptions.fast_math; ignored on the CPU)")
+    p.add_argument("--packed", choices=("off", "on", "both"), default="both",
+                   help="bond kernels with 128-bit packed loads (ADROptions.packed_loads); both: side by side")
     p.add_argument("--table", type=float, nargs="*", default=[0.11, 0.075])
     p.add_argument("--bandwidth", type=float, default=0.0,
                    help="card memory bandwidth in GB/s for the roofline line (H100 SXM: 3350, H200: 4800)")
@@ -155,13 +163,16 @@ def main():
     print(f"# bench_pd {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC device={a.device}")
     for n in a.batch:
         for r in bond_rate(n, a.spacing_ratio, a.device, a.iterations, a.unroll or (None,),
-                           a.max_registers or (None,), {"off": (False,), "on": (True,), "both": (False, True)}[a.fast_math]):
+                           a.max_registers or (None,), {"off": (False,), "on": (True,), "both": (False, True)}[a.fast_math],
+                           {"off": (False,), "on": (True,), "both": (False, True)}[a.packed]):
             print(json.dumps(r))
             sp = r["launch_split_s"]
             print(f"grains={n:4d} points={r['points']:8d} bonds={r['bonds']:10d} unroll={r['slot_unroll']} "
                   f"max_registers={r['max_registers'] or '-'} fast_math={'on' if r['fast_math'] else 'off'} "
+                  f"packed={'on ' if r['packed_loads'] else 'off'} "
                   f"{r['bond_evals_per_s'] / 1e9:8.3f} G bond evals/s  {r['iteration_s'] * 1e3:8.2f} ms/iteration "
-                  f"(dilatation {sp['dilatation_s'] * 1e3:.2f}, force {sp['force_s'] * 1e3:.2f}, update "
+                  f"({'pack %.3f, ' % (sp['pack_s'] * 1e3) if 'pack_s' in sp else ''}"
+                  f"dilatation {sp['dilatation_s'] * 1e3:.2f}, force {sp['force_s'] * 1e3:.2f}, update "
                   f"{sp['update_s'] * 1e3:.2f} ms alone)  build {r['build_s']:.1f} s")
             if a.bandwidth > 0:
                 roof = a.bandwidth * 1e9 / r["dram_bytes_per_bond"]

@@ -1,7 +1,7 @@
 """Registers and stack frame (spill space) per thread of the PD bond kernels, compiled ahead of
 time for a CUDA architecture with NVRTC — no GPU needed (Warp's ``compile_aot_module``).
 
-    python benchmarks/kernel_resources.py --arch 90 --unroll 1 4 8 --max-registers 0 40 32 [--fast-math both]
+    python benchmarks/kernel_resources.py --arch 90 --unroll 1 4 8 --max-registers 0 40 32 [--fast-math both] [--packed both]
 
 Each combination for the general kernels (any grain) and the lattice-only ones, the dilatation
 kernel with and without the bond-strength scatter (pd.solver_kernels.bond_kernels).
@@ -81,6 +81,8 @@ def main(argv=None):
     p.add_argument("--unroll", type=int, nargs="*", default=[1])
     p.add_argument("--max-registers", type=int, nargs="*", default=[0])
     p.add_argument("--fast-math", choices=("off", "on", "both"), default="off")
+    p.add_argument("--packed", choices=("off", "on", "both"), default="both",
+                   help="bond kernels with 128-bit packed loads (ADROptions.packed_loads)")
     a = p.parse_args(argv)
     import warp as wp
 
@@ -89,18 +91,20 @@ def main(argv=None):
     from pd import solver_kernels as K
 
     print(f"# PD bond kernels, sm_{a.arch} (NVRTC, ahead of time)")
-    print("| kernel | grains | scatter | slot_unroll | max_registers | fast math | registers | frame (B) | warps / SM |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| kernel | grains | scatter | slot_unroll | max_registers | fast math | packed | registers | frame (B) | "
+          "warps / SM |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     fasts = {"off": (False,), "on": (True,), "both": (False, True)}[a.fast_math]
+    packs = {"off": (False,), "on": (True,), "both": (False, True)}[a.packed]
     with tempfile.TemporaryDirectory() as tmp:
         for lattice_only in (False, True):
             for unroll in a.unroll:
-                for cap, fast in [(c, f) for c in a.max_registers for f in fasts]:
+                for cap, fast, packed in [(c, f, q) for c in a.max_registers for f in fasts for q in packs]:
                     for scatter in (True, False):
-                        kernels = K.bond_kernels(unroll, cap, lattice_only, scatter, fast)
+                        kernels = K.bond_kernels(unroll, cap, lattice_only, scatter, fast, packed)
                         # the force kernel has no scatter: listed once, with the scatter pair
                         for kernel in kernels if scatter else kernels[:1]:
-                            d = Path(tmp) / f"{kernel.key}_{unroll}_{cap}_{lattice_only}_{scatter}_{fast}"
+                            d = Path(tmp) / f"{kernel.key}_{unroll}_{cap}_{lattice_only}_{scatter}_{fast}_{packed}"
                             paths = wp.compile_aot_module(kernel.module, arch=a.arch, use_ptx=False, module_dir=d)
                             for path in paths:
                                 for sym, r in cubin_resources(path).items():
@@ -110,7 +114,7 @@ def main(argv=None):
                                     regs = r.get("registers", 0)
                                     print(f"| {name} | {'lattice' if lattice_only else 'any'} | "
                                           f"{'yes' if scatter or name == 'force' else 'no'} | {unroll} | {cap or '-'} | "
-                                          f"{'on' if fast else 'off'} | "
+                                          f"{'on' if fast else 'off'} | {'on' if packed else 'off'} | "
                                           f"{regs} | {r.get('frame_bytes', 0)} | {warps_per_sm(regs)} |", flush=True)
 
 

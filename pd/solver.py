@@ -35,6 +35,16 @@ def _require_contiguous(*arrays):
                              f"with strides {a.strides}")
 
 
+def _require_aligned16(*arrays):
+    """The packed bond kernels' 128-bit loads (pd.solver_kernels.load_vec4) need contiguous,
+    16-byte aligned vec4 arrays."""
+    _require_contiguous(*arrays)
+    for a in arrays:
+        if a.ptr % 16 != 0:
+            raise ValueError(f"PD packed loads need 16-byte aligned arrays, got one of shape {a.shape} "
+                             f"at address {a.ptr:#x} (address % 16 = {a.ptr % 16})")
+
+
 @dataclass(kw_only=True)
 class ADROptions:
     """Adaptive dynamic relaxation settings (per load step)."""
@@ -54,6 +64,7 @@ class ADROptions:
     slot_unroll: int = 1  # bond slots per load group of the bond kernels (1, 2, 4, 8; same results; 1 fastest on an H200)
     max_registers: int = 40  # cap on registers per CUDA thread of the bond kernels (0 = compiler's choice; 16..255; 40: 48 resident warps on sm_90; on an H100, session 7: 76.8 against 71.6 G bond evaluations/s for 512 grains, 69.2 against 45.3 G for 64)
     fast_math: bool = True  # CUDA only: bond kernels built with fast math (approximate ÷ and √, flush to zero; 10 % more bond evaluations per s for 512 grains, 18 % for 64, on an H100); the CPU ignores it
+    packed_loads: bool = True  # bond kernels gather neighbour state as vec4, one 128-bit load per bond ((u, 0), then (u, θ); lattice slot offset + length in one vec4): fewer load instructions, one small pack launch per iteration; same results bit for bit
 
     def __post_init__(self):
         check_range("max_iterations", self.max_iterations, low=1, high=10**7, integer=True)
@@ -73,6 +84,8 @@ class ADROptions:
             check_range("max_registers", self.max_registers, low=16, high=255, integer=True)
         if not isinstance(self.fast_math, bool):
             raise ValueError(f"fast_math = {self.fast_math!r}: must be true or false")
+        if not isinstance(self.packed_loads, bool):
+            raise ValueError(f"packed_loads = {self.packed_loads!r}: must be true or false")
 
 
 @dataclass
@@ -105,6 +118,8 @@ class SolverADR:
         self._lattice_only = bool(np.all(model.grain_lattice.numpy() != 0))
         #: fast-math bond kernels: on CUDA when asked (Warp would build the CPU ones with fast math too)
         self._fast_math = bool(self.options.fast_math) and model.device.is_cuda
+        #: packed bond kernels (ADROptions.packed_loads): 128-bit gathers of the vec4 arrays below
+        self._packed = bool(self.options.packed_loads)
         G = model.grain_count
         d = model.device
         self.grain_sums = wp.zeros((3 * G, K.SUM_COUNT), dtype=wp.float32, device=d)
@@ -126,6 +141,18 @@ class SolverADR:
         #: per grain 1 = some point of it is in a no-fail zone (the dilatation kernel then reads
         #: point_breakable of every bond's far end; 0: no such gather)
         self.grain_no_fail = wp.zeros(G, dtype=wp.int32, device=d)
+        #: packed loads: per slot (slot_offset, slot_length) in one vec4 (model constant; None without)
+        self.slot_offset_length = None
+        #: packed loads: per point (u, 0), packed before each dilatation launch, and (u, θ), written by
+        #: it for the force kernel (scratch reused by every state; None without)
+        self.point_u4 = None
+        self.point_u_theta = None
+        if self._packed:
+            table = np.concatenate([model.slot_offset.numpy(), model.slot_length.numpy()[:, None]], axis=1)
+            self.slot_offset_length = wp.array(table, dtype=wp.vec4, device=d)
+            self.point_u4 = wp.empty(model.point_count, dtype=wp.vec4, device=d)
+            self.point_u_theta = wp.empty(model.point_count, dtype=wp.vec4, device=d)
+            _require_aligned16(self.slot_offset_length, self.point_u4, self.point_u_theta)
         # the bond kernels read these without strides or index checks (pd.solver_kernels.load_*)
         _require_contiguous(model.bond_neighbor, model.slot_offset, model.slot_length, model.grain_slot_weight,
                             model.point_inv_weighted_volume, self.point_breakable, self.grain_sums)
@@ -143,48 +170,69 @@ class SolverADR:
         """(dilatation, force) kernels for the current options and this model (cached; the force
         kernel has no scatter, so it is always taken from the ``scatter = True`` pair)."""
         o = self.options
-        return K.bond_kernels(o.slot_unroll, o.max_registers, self._lattice_only, bool(scatter), self._fast_math)
+        return K.bond_kernels(o.slot_unroll, o.max_registers, self._lattice_only, bool(scatter), self._fast_math,
+                              self._packed)
+
+    def _launch_pack(self, state, *, record: bool = False):
+        """u4 = (u, 0) of ``state`` for the packed dilatation kernel (``record``: return the
+        recorded launch); None without packed loads."""
+        if not self._packed:
+            return None
+        m = self.model
+        _require_aligned16(self.point_u4)
+        return wp.launch(K.pack_displacement_kernel, dim=m.point_count, inputs=[state.u], outputs=[self.point_u4],
+                         device=m.device, record_cmd=record)
 
     def _launch_dilatation(self, state, *, active, allow_breaking: int, break_factor, scatter: float, seed: int,
                            record: bool = False):
         """Bond breaking (in place) and dilatation θ, damage φ of ``state`` (``record``: return
-        the recorded launch instead of running it)."""
+        the recorded launch instead of running it; packed loads: the caller records
+        :meth:`_launch_pack` before it, unrecorded it runs here)."""
         m = self.model
         _require_contiguous(state.u, state.bond_intact)
+        if self._packed:
+            _require_aligned16(self.slot_offset_length, self.point_u4, self.point_u_theta)
+            if not record:
+                self._launch_pack(state)
         return wp.launch(
             self._bond_kernels(float(scatter) > 0.0)[0],
             dim=m.point_count,
             inputs=[
                 m.bond_slot_stride, m.bond_point_stride, m.bond_slot_count, m.point_grain, m.point_x, m.point_volume,
-                m.point_inv_weighted_volume, m.bond_neighbor, m.slot_offset, m.slot_length, m.grain_slot_weight,
-                m.grain_lattice, m.grain_horizon, m.grain_spacing, m.grain_partial_volume, m.grain_influence_aniso, m.grain_critical_stretch, active,
+                m.point_inv_weighted_volume, m.bond_neighbor, m.slot_offset, m.slot_length, self.slot_offset_length,
+                m.grain_slot_weight, m.grain_lattice, m.grain_horizon, m.grain_spacing, m.grain_partial_volume,
+                m.grain_influence_aniso, m.grain_critical_stretch, active,
                 int(allow_breaking), break_factor, self.point_breakable, self.grain_no_fail, float(scatter), int(seed),
-                state.u,
+                state.u, self.point_u4,
             ],
-            outputs=[state.bond_intact, state.dilatation, state.damage, self.grain_broken_bonds],
+            outputs=[state.bond_intact, state.dilatation, state.damage, self.grain_broken_bonds, self.point_u_theta],
             device=m.device, record_cmd=record,
         )
 
     def _launch_force(self, state_in, state_out, *, active, mass_scale: float, dt: float, forces, ramp: float,
                       sums, row0: int, record: bool = False):
         """Force density of ``state_out``'s bonds and dilatation at ``state_in``'s displacement
-        (``record``: return the recorded launch)."""
+        (``record``: return the recorded launch; packed loads: after the dilatation launch of
+        ``state_out``, whose u equals ``state_in``'s, which wrote the (u, θ) it gathers)."""
         m = self.model
         if forces is not None:
             e_f, e_s0, e_ds = forces.force, forces.scale0, forces.dscale
         else:
             e_f, e_s0, e_ds = self._zero_n, self._zero_g, self._zero_g
         _require_contiguous(state_in.u, state_out.bond_intact, state_out.dilatation)
+        if self._packed:
+            _require_aligned16(self.slot_offset_length, self.point_u_theta)
         return wp.launch(
             self._bond_kernels()[1],
             dim=m.point_count,
             inputs=[
                 m.bond_slot_stride, m.bond_point_stride, m.bond_slot_count, m.point_grain, m.point_x, m.point_volume,
                 m.point_inv_weighted_volume, m.point_stiffness, m.bond_neighbor, m.slot_offset, m.slot_length,
-                m.grain_slot_weight, m.grain_lattice, m.grain_horizon, m.grain_spacing, m.grain_partial_volume, m.grain_influence_aniso,
+                self.slot_offset_length, m.grain_slot_weight, m.grain_lattice, m.grain_horizon, m.grain_spacing, m.grain_partial_volume, m.grain_influence_aniso,
                 m.grain_bulk_modulus, m.grain_shear_modulus, active, float(mass_scale), float(dt),
                 self.options.broken_contact, e_f, e_s0, e_ds, float(ramp),
                 state_in.u, state_in.v, state_in.force_old, state_out.bond_intact, state_out.dilatation,
+                self.point_u_theta,
             ],
             outputs=[state_out.force, sums, int(row0)],
             device=m.device, record_cmd=record,
@@ -193,9 +241,10 @@ class SolverADR:
     # -- one iteration -------------------------------------------------------------------
     def _plan(self, state_in, state_out, platen, forces, dt):
         """Recorded launches (``wp.launch(record_cmd=True)``) of one iteration for these states,
-        loads and Δt; :meth:`step` only updates the scalars that change (ramp, sum rows, breaking
-        flag) and replays them — packing ~30 arguments per fresh launch costs more host time
-        than a small batch's kernels take on the GPU."""
+        loads and Δt: (pack, dilatation, force, ADR update), pack None without packed loads;
+        :meth:`step` only updates the scalars that change (ramp, sum rows, breaking flag) and
+        replays them — packing ~30 arguments per fresh launch costs more host time than a small
+        batch's kernels take on the GPU."""
         m = self.model
         o = self.options
         G = m.grain_count
@@ -211,11 +260,12 @@ class SolverADR:
         objs = (state_in, state_out, p_act, p_top, p_bot, p_step, p_k, e_f, e_s0, e_ds)
         key = tuple(id(a) for a in objs) + (dt, o.strength_scatter, o.seed, o.broken_contact, o.damping_max,
                                              o.stiffness_safety, o.slot_unroll, o.max_registers, self._lattice_only,
-                                             self._fast_math)
+                                             self._fast_math, self._packed)
         plan = self._plans.get(key)
         if plan is not None:
-            return plan[:3]
+            return plan[:4]
         dev = m.device
+        pack = self._launch_pack(state_out, record=True)
         dil = self._launch_dilatation(state_out, active=self.grain_active, allow_breaking=1, break_factor=self._ones_g,
                                       scatter=o.strength_scatter, seed=o.seed, record=True)
         frc = self._launch_force(state_in, state_out, active=self.grain_active, mass_scale=mass_scale, dt=dt,
@@ -233,8 +283,8 @@ class SolverADR:
         )
         if len(self._plans) > 8:
             self._plans.clear()
-        self._plans[key] = (dil, frc, upd, objs)  # objs: keeps the keyed objects (and their ids) alive
-        return dil, frc, upd
+        self._plans[key] = (pack, dil, frc, upd, objs)  # objs: keeps the keyed objects (and their ids) alive
+        return pack, dil, frc, upd
 
     def step(self, state_in, state_out, platen=None, forces=None, *, ramp: float = 1.0, dt: float = 1.0):
         """One ADR iteration state_in → state_out (the same object is allowed: updates are per point)."""
@@ -245,7 +295,9 @@ class SolverADR:
         if state_out is not state_in:
             wp.copy(state_out.bond_intact, state_in.bond_intact)
             wp.copy(state_out.u, state_in.u)  # the dilatation launch reads state_out.u
-        dil, frc, upd = self._plan(state_in, state_out, platen, forces, float(dt))
+        pack, dil, frc, upd = self._plan(state_in, state_out, platen, forces, float(dt))
+        if pack is not None:
+            pack.launch()
         dil.set_param_by_name("allow_breaking", int(self.allow_breaking))
         dil.launch()
         frc.set_param_by_name("ramp", float(ramp))

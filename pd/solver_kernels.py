@@ -10,6 +10,12 @@ needed inside the loop); the row layout is given by the ``SUM_*`` constants.
 
 Intact flags are updated in place (a bond's flag is written only when it breaks).
 
+Packed loads (``bond_kernels(packed=True)``, ``ADROptions.packed_loads``): the neighbour state
+is gathered as vec4 with one 128-bit load per bond (:func:`load_vec4`): u_j from ``u4`` = (u, 0)
+(:func:`pack_displacement_kernel`, a fourth launch before the dilatation), u_j and θ_j from
+``u_theta`` = (u, θ) written by the dilatation kernel; lattice slot offsets and lengths from one
+vec4 table. Same floats, same arithmetic: the same results bit for bit.
+
 Bond kinematics (float32, exact zero for zero displacement):
   ξ = X_j − X_i, η = u_j − u_i, e = |ξ+η| − |ξ| = (2ξ + η)·η / (|ξ+η| + |ξ|).
 """
@@ -60,6 +66,24 @@ def load_f32(a: wp.array(dtype=wp.float32), i: int) -> float:
 @wp.func_native("return a.data[i];")
 def load_vec3(a: wp.array(dtype=wp.vec3), i: int) -> wp.vec3:
     """a[i] of a contiguous vec3 array, no index wrap."""
+    ...
+
+
+# 128-bit loads for the packed bond kernels (``bond_kernels(packed=True)``): a vec4 (16 B,
+# 16-byte aligned, which :class:`pd.solver.SolverADR` checks) is one LDG.128 through the
+# read-only cache on CUDA, where a vec3 is three 32-bit loads. Only for arrays not written
+# during the launch (``__ldg``).
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    const float4 t = __ldg(reinterpret_cast<const float4*>(a.data) + i);
+    return wp::vec4(t.x, t.y, t.z, t.w);
+#else
+    return a.data[i];
+#endif
+""")
+def load_vec4(a: wp.array(dtype=wp.vec4), i: int) -> wp.vec4:
+    """a[i] of a contiguous, 16-byte aligned, read-only vec4 array, no index wrap (CUDA: one
+    128-bit read-only load)."""
     ...
 
 
@@ -235,7 +259,7 @@ SLOT_UNROLLS = (1, 2, 4, 8)
 
 @functools.lru_cache(maxsize=None)
 def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = False, scatter: bool = True,
-                 fast_math: bool = False):
+                 fast_math: bool = False, packed: bool = False):
     """(dilatation_kernel, force_kernel) that walk the bond slots of a point ``slot_unroll`` at a
     time: each group first loads every slot's neighbour index, intact flag and neighbour state
     (an empty slot, j < 0, or one past ``slot_count`` reads point i and adds nothing), then does the
@@ -249,7 +273,13 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
     scatter (3 registers); the arithmetic of the paths kept is unchanged, so results are the same
     bit for bit. ``fast_math`` builds the pair with fast math (approximate division and square
     root, denormals flushed; on the CPU too, so :class:`pd.solver.SolverADR` asks for it on CUDA
-    only): results then differ from the exact build by rounding."""
+    only): results then differ from the exact build by rounding. ``packed`` gathers the
+    neighbour state with one 128-bit load (:func:`load_vec4`) per bond: the dilatation kernel
+    u_j from ``u4`` = (u, 0) (:func:`pack_displacement_kernel`, launched before it) and writes
+    ``u_theta`` = (u, θ), from which the force kernel takes u_j and θ_j; with ``lattice_only``
+    a slot's offset and length come from the one vec4 table ``slot_offset_length``. The same
+    floats reach the same arithmetic, so results are the same bit for bit; without ``packed``
+    the four arrays are not read (None is fine)."""
     if slot_unroll not in SLOT_UNROLLS:
         raise ValueError(f"slot_unroll = {slot_unroll!r}: allowed {SLOT_UNROLLS}")
     U = int(slot_unroll)
@@ -261,12 +291,17 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
 
     @wp.func
     def slot_geometry(lat: int, k: int, g: int, slot_count: int, slot_offset: wp.array(dtype=wp.vec3),
-                      slot_length: wp.array(dtype=wp.float32), grain_slot_weight: wp.array(dtype=wp.float32),
-                      h: float, delta: float, pv: int, aniso: float, vj: float, point_x: wp.array(dtype=wp.vec3),
-                      x_i: wp.vec3, j: int):
+                      slot_length: wp.array(dtype=wp.float32), slot_offset_length: wp.array(dtype=wp.vec4),
+                      grain_slot_weight: wp.array(dtype=wp.float32), h: float, delta: float, pv: int, aniso: float,
+                      vj: float, point_x: wp.array(dtype=wp.vec3), x_i: wp.vec3, j: int):
         """ξ, |ξ|, ω β V_j of slot k: :func:`bond_geometry`, or with ``lattice_only`` its
-        lattice branch alone (no unstructured-grain path compiled in)."""
+        lattice branch alone (no unstructured-grain path compiled in; with ``packed`` offset
+        and length in one load from ``slot_offset_length``)."""
         if wp.static(lattice_only):
+            if wp.static(packed):
+                ol = load_vec4(slot_offset_length, k)
+                return (wp.vec3(ol[0], ol[1], ol[2]) * h, ol[3] * h,
+                        load_f32(grain_slot_weight, g * slot_count + k))
             return (load_vec3(slot_offset, k) * h, load_f32(slot_length, k) * h,
                     load_f32(grain_slot_weight, g * slot_count + k))
         return bond_geometry(lat, k, g, slot_count, slot_offset, slot_length, grain_slot_weight, h, delta, pv,
@@ -285,6 +320,7 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
         bond_neighbor: wp.array(dtype=wp.int32),
         slot_offset: wp.array(dtype=wp.vec3),
         slot_length: wp.array(dtype=wp.float32),
+        slot_offset_length: wp.array(dtype=wp.vec4),  # (slot_offset, slot_length), read with ``packed``
         grain_slot_weight: wp.array(dtype=wp.float32),
         grain_lattice: wp.array(dtype=wp.int32),
         grain_horizon: wp.array(dtype=wp.float32),
@@ -301,12 +337,14 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
         seed: int,
         # State in:
         u: wp.array(dtype=wp.vec3),
+        u4: wp.array(dtype=wp.vec4),  # (u, 0), gathered with ``packed``
         # State in/out:
         bond_intact: wp.array(dtype=wp.uint8),
         # State out:
         dilatation: wp.array(dtype=wp.float32),
         damage: wp.array(dtype=wp.float32),
         grain_broken_bonds: wp.array(dtype=wp.int32),
+        u_theta: wp.array(dtype=wp.vec4),  # (u, θ) for the force kernel's gathers, written with ``packed``
     ):
         """θ_i = (3/m_i) Σ_j μ ω β |ξ| e V_j after breaking bonds with e/|ξ| > s_c · factor_g
         (irreversible; factor_g = 1 except in the localised breaking rounds, where it is
@@ -340,13 +378,17 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
                 jr = load_i32(bond_neighbor, b)
                 flag = load_u8(bond_intact, b)
                 j = wp.where(jr < 0, i, jr)
-                uj = load_vec3(u, j)
+                if wp.static(packed):
+                    uj4 = load_vec4(u4, j)
+                    uj = wp.vec3(uj4[0], uj4[1], uj4[2])
+                else:
+                    uj = load_vec3(u, j)
                 brk_j = wp.uint8(1)
                 if far_ends:  # uniform over a grain: no gather while bonds may not break or none is held
                     brk_j = load_u8(point_breakable, j)
                 if k < slot_count and jr >= 0:
-                    xi, length, w = slot_geometry(lat, k, g, slot_count, slot_offset, slot_length, grain_slot_weight,
-                                                  h, delta, pv, aniso, vj, point_x, xi_, j)
+                    xi, length, w = slot_geometry(lat, k, g, slot_count, slot_offset, slot_length, slot_offset_length,
+                                                  grain_slot_weight, h, delta, pv, aniso, vj, point_x, xi_, j)
                     w_all += w
                     if flag != wp.uint8(0):
                         e = bond_extension(xi, uj - ui, length)
@@ -364,7 +406,10 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
                 for q in range(wp.static(U)):
                     if (broke >> q) & 1 != 0:
                         bond_intact[(k0 + q) * slot_stride + i * point_stride] = wp.uint8(0)
-        dilatation[i] = 3.0 * point_inv_weighted_volume[i] * acc
+        theta = 3.0 * point_inv_weighted_volume[i] * acc
+        dilatation[i] = theta
+        if wp.static(packed):
+            u_theta[i] = wp.vec4(ui[0], ui[1], ui[2], theta)
         if w_all > 0.0:
             damage[i] = 1.0 - w_intact / w_all
         if nbroken > 0:
@@ -384,6 +429,7 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
         bond_neighbor: wp.array(dtype=wp.int32),
         slot_offset: wp.array(dtype=wp.vec3),
         slot_length: wp.array(dtype=wp.float32),
+        slot_offset_length: wp.array(dtype=wp.vec4),  # (slot_offset, slot_length), read with ``packed``
         grain_slot_weight: wp.array(dtype=wp.float32),
         grain_lattice: wp.array(dtype=wp.int32),
         grain_horizon: wp.array(dtype=wp.float32),
@@ -407,6 +453,7 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
         force_old: wp.array(dtype=wp.vec3),
         bond_intact: wp.array(dtype=wp.uint8),
         dilatation: wp.array(dtype=wp.float32),
+        u_theta: wp.array(dtype=wp.vec4),  # (u, θ) of the dilatation kernel, gathered with ``packed``
         # State out:
         force: wp.array(dtype=wp.vec3),
         grain_sums: wp.array2d(dtype=wp.float32),
@@ -448,12 +495,17 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
                 jr = load_i32(bond_neighbor, b)
                 intact = load_u8(bond_intact, b) != wp.uint8(0)
                 j = wp.where(jr < 0, i, jr)
-                uj = load_vec3(u, j)
-                theta_j = load_f32(dilatation, j)
+                if wp.static(packed):
+                    pj = load_vec4(u_theta, j)
+                    uj = wp.vec3(pj[0], pj[1], pj[2])
+                    theta_j = pj[3]
+                else:
+                    uj = load_vec3(u, j)
+                    theta_j = load_f32(dilatation, j)
                 inv_mj = load_f32(point_inv_weighted_volume, j)
                 if k < slot_count and jr >= 0 and (intact or c_contact > 0.0):
-                    xi, length, w = slot_geometry(lat, k, g, slot_count, slot_offset, slot_length, grain_slot_weight,
-                                                  h, delta, pv, aniso, vj, point_x, xi_, j)
+                    xi, length, w = slot_geometry(lat, k, g, slot_count, slot_offset, slot_length, slot_offset_length,
+                                                  grain_slot_weight, h, delta, pv, aniso, vj, point_x, xi_, j)
                     f += bond_force(xi, length, w, uj - ui, intact, ai + ck * theta_j * inv_mj, bi + cb * inv_mj,
                                     c_contact, vj)
         f += ext_force[i] * (ext_scale0[g] + ramp * ext_dscale[g])
@@ -464,6 +516,20 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
         grain_sum_add(grain_sums, sum_row0 + g, SUM_STIFF_DEN, wp.dot(ui, ui))
 
     return dilatation_kernel, force_kernel
+
+
+@wp.kernel
+def pack_displacement_kernel(
+    # State in:
+    u: wp.array(dtype=wp.vec3),
+    # State out:
+    u4: wp.array(dtype=wp.vec4),
+):
+    """u4 = (u, 0): the packed dilatation kernel's 128-bit neighbour gathers (``bond_kernels``
+    with ``packed``)."""
+    i = wp.tid()
+    ui = u[i]
+    u4[i] = wp.vec4(ui[0], ui[1], ui[2], 0.0)
 
 
 @wp.kernel

@@ -294,3 +294,79 @@ def test_no_fail_points_keep_their_bonds(device):
         assert not held[i].any() and not held[j[cut]].any()  # no broken bond touches a held point
         np.add.at(broken, grain[i], 1)
     assert broken[0] > 100 and broken[1] > 0 and broken[2] == 0, broken
+
+
+def _loaded_solve(model, options, no_fail=None):
+    """A 6 % platen closure solved as a load step (ramped, bonds breaking): u, θ, damage, intact
+    flags, platen reactions, broken bonds and iterations per grain, then the forces of a second
+    state stepped from the first (state_in ≠ state_out) and of :meth:`SolverADR.compute_forces`."""
+    solver, state, platen = _platen_setup(model, options, None, None, 0.06)
+    if no_fail is not None:
+        solver.set_no_fail_points(no_fail)
+    res = solver.solve_load_step(state, platen)
+    out = {k: getattr(state, k).numpy().copy() for k in ("u", "dilatation", "damage", "bond_intact")}  # CPU: views
+    out.update(top_force=res.top_force, bottom_force=res.bottom_force, broken_bonds=res.broken_bonds,
+               iterations=res.iterations)
+    other = State(model)
+    for _ in range(3):
+        solver.step(state, other, platen)
+        solver.step(other, state, platen)
+    out.update(stepped_u=state.u.numpy().copy(), stepped_force=state.force.numpy().copy(), other_u=other.u.numpy())
+    solver.compute_forces(state)
+    out.update(computed_dilatation=state.dilatation.numpy(), computed_force=state.force.numpy())
+    return out
+
+
+def test_packed_loads_give_the_same_results(device):
+    """ADROptions.packed_loads: the bond kernels gather neighbour state as vec4 (one 128-bit load
+    on CUDA) and read the lattice slot table as one vec4; the same floats reach the same
+    arithmetic, so a loaded solve with bonds breaking gives the unpacked u, θ, damage, intact
+    flags and platen forces bit for bit on the CPU (CUDA: as :func:`_assert_variants_agree`):
+    general kernels (a lattice and an unstructured grain, scattered strengths, a no-fail zone,
+    bonds breaking every iteration) and lattice-only kernels (the packed slot table; breaking
+    at equilibrium, so :meth:`SolverADR.break_bonds` packs u outside the recorded launches)."""
+    d = 1.7e-3
+    h = 0.2 * d
+    b = ModelBuilder()
+    b.add_grain(mesh=sphere_mesh(d), spacing=h, horizon=3.015 * h, material=Material())
+    x = np.random.default_rng(1).uniform(-0.5e-3, 0.5e-3, (300, 3))
+    b.add_grain(x, spacing=1.5e-4, horizon=3.015 * 1.5e-4, material=Material())
+    mixed = b.finalize(device)
+    held = (mixed.point_grain.numpy() == 0) & (mixed.point_x.numpy()[:, 2] > 0.5 * d - 2 * h)
+    kw = {"max_iterations": 150, "check_interval": 25}
+    _assert_variants_agree(mixed, device, lambda flag: _loaded_solve(
+        mixed, ADROptions(strength_scatter=0.1, packed_loads=flag, **kw), no_fail=held), (False, True),
+        lambda flag: _platen_equilibrium(mixed, ADROptions(packed_loads=flag, tolerance=1e-6, max_iterations=5000)))
+    b = ModelBuilder()
+    b.add_grain(mesh=sphere_mesh(d), spacing=h, horizon=3.015 * h, material=Material())
+    b.add_grain(mesh=sphere_mesh(0.8 * d), spacing=0.8 * h, horizon=3.015 * 0.8 * h, material=Material())
+    lattice = b.finalize(device)
+    assert SolverADR(lattice, ADROptions(packed_loads=True))._lattice_only
+    _assert_variants_agree(lattice, device, lambda flag: _loaded_solve(
+        lattice, ADROptions(packed_loads=flag, breaking="equilibrium", max_break_rounds=3, **kw)), (False, True),
+        lambda flag: _platen_equilibrium(lattice, ADROptions(packed_loads=flag, tolerance=1e-6, max_iterations=5000)))
+    assert ADROptions().packed_loads  # default on
+    with pytest.raises(ValueError, match="packed_loads"):
+        ADROptions(packed_loads=1)
+
+
+def test_packed_loads_refuse_misaligned_or_strided_arrays(device):
+    """The packed kernels' 128-bit loads need contiguous, 16-byte aligned vec4 arrays: the solver
+    refuses others with a clear error instead of launching."""
+    model = _sphere_model(device, 1, ratio=0.3)
+    n = model.point_count
+    base = wp.zeros(4 * n + 4, dtype=wp.float32, device=device)
+    misaligned = wp.array(ptr=base.ptr + 4, dtype=wp.vec4, shape=(n,), device=device)
+    assert misaligned.is_contiguous and misaligned.ptr % 16 == 4
+    strided = wp.zeros(2 * n, dtype=wp.vec4, device=device)[::2]
+    for name, bad, match in (("point_u4", misaligned, "16-byte aligned"), ("point_u_theta", misaligned, "16-byte aligned"),
+                             ("point_u_theta", strided, "contiguous")):
+        solver, state, platen = _platen_setup(model, ADROptions(packed_loads=True), None, None, 0.01)
+        setattr(solver, name, bad)
+        with pytest.raises(ValueError, match=match):
+            solver.step(state, state, platen)
+        with pytest.raises(ValueError, match=match):
+            solver.compute_forces(state)
+    # without packed loads the solver has no such arrays and launches nothing packed
+    solver = SolverADR(model, ADROptions(packed_loads=False))
+    assert solver.point_u4 is None and solver.point_u_theta is None and solver.slot_offset_length is None
