@@ -228,7 +228,8 @@ class SolverADR:
             inputs=[
                 m.bond_slot_stride, m.bond_point_stride, m.bond_slot_count, m.point_grain, m.point_x, m.point_volume,
                 m.point_inv_weighted_volume, m.point_stiffness, m.bond_neighbor, m.slot_offset, m.slot_length,
-                self.slot_offset_length, m.grain_slot_weight, m.grain_lattice, m.grain_horizon, m.grain_spacing, m.grain_partial_volume, m.grain_influence_aniso,
+                self.slot_offset_length, m.grain_slot_weight, m.grain_lattice, m.grain_horizon, m.grain_spacing,
+                m.grain_partial_volume, m.grain_influence_aniso,
                 m.grain_bulk_modulus, m.grain_shear_modulus, active, float(mass_scale), float(dt),
                 self.options.broken_contact, e_f, e_s0, e_ds, float(ramp),
                 state_in.u, state_in.v, state_in.force_old, state_out.bond_intact, state_out.dilatation,
