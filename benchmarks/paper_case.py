@@ -47,6 +47,8 @@ T_PROCESS = time.perf_counter()
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from coupling.run import ShearObserver  # noqa: E402 - after the path (numpy only; Warp comes later)
+
 PAPER_CONFIG = ROOT / "configs" / "triaxial_crush_b0p5_s12.toml"
 NWALLS = 6
 
@@ -273,9 +275,48 @@ def consolidate_budgeted(scene, loose, *, device: str, budget_s: float, status: 
     return sp, info
 
 
+class ShearWatch(ShearObserver):
+    """The budgeted shear's observer (coupling.run.ShearLoop): the warm-up steps' times, the
+    end of the warm-up (wall, strain, steps) and the heartbeat's ``status``."""
+
+    def __init__(self, status: dict, warmup_steps: int):
+        self.status = status
+        self.warmup_steps = int(warmup_steps)
+        self.first = []  # wall time of each warm-up step
+        self.warm = None  # (wall, strain, steps) at the end of the warm-up
+
+    def rate(self, strain: float) -> float | None:
+        """Wall s per 1 % strain since the end of the warm-up."""
+        if self.warm is None:
+            return None
+        ds = strain - self.warm[1]
+        return (time.perf_counter() - self.warm[0]) / (100.0 * ds) if ds > 0 else None
+
+    def stepped(self, loop, step_s):
+        if len(self.first) < self.warmup_steps:
+            self.first.append(step_s)
+            if len(self.first) == self.warmup_steps:
+                self.warm = (time.perf_counter(), loop.run.protocol.axial_strain(), loop.steps)
+
+    def hook_started(self, loop, hook):
+        self.status.update(**{"in": "screening/PD batch", "in_since": _elapsed()})
+
+    def hook_done(self, loop, hook, info, wall_s):
+        self.status["in"] = None
+        c = getattr(hook, "counts", None)
+        if c is not None:
+            self.status.update(events=c["broken"], screenings=c["screenings"], pd_grains=c["analysed"])
+        self.status["bodies"] = len(loop.run.sim.bodies)
+
+    def step_done(self, loop):
+        strain = loop.run.protocol.axial_strain()
+        self.status.update(steps=loop.steps, strain=strain, s_per_1pct=self.rate(strain),
+                           left_s=loop.deadline - time.perf_counter())
+
+
 def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: float, end_at: float, status: dict,
                    warmup_steps: int = 20, pd_guard: float = 1.5, first_pd_estimate: float = 0.0) -> dict:
-    """The run loop of coupling.run.run_scene (same protocol, hook and records calls) with a
+    """The shear of coupling.run.run_scene (its loop, coupling.run.ShearLoop) with a
     wall-time budget; returns timings and counters.
 
     A screening is not started when the time left is below ``pd_guard`` × the wall time of the
@@ -283,12 +324,9 @@ def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: flo
     a PD batch cannot be interrupted, and the run must end inside the wall limit."""
     from coupling.breakage import BreakageHook, crushing_summary
     from coupling.records import RecordsWriter
-    import coupling.run as R
-    from coupling.run import Simulation, TriaxialRun, hooks_due
+    from coupling.run import ShearLoop, Simulation, TriaxialRun
     from coupling.scene import scene_to_dict
     from coupling.triaxial import ShearProtocol
-
-    _write_snapshot = getattr(R, "_write_snapshot", None)  # run_scene's own helper (private: may move)
 
     t0 = time.perf_counter()
     records = RecordsWriter(out_dir / scene.output.file, mode="w", scene_dict=scene_to_dict(scene))
@@ -306,76 +344,18 @@ def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: flo
         hook.gc_of(sim.bodies)  # eq. 3 draws once, outside the timed loop
         hooks.append(hook)
     t_hook = time.perf_counter() - t1
-    run = TriaxialRun(scene=scene, sim=sim, protocol=protocol, records=records)
-    run.hooks = hooks
-    out = scene.output
-    deadline = min(time.perf_counter() + budget_s, end_at)
+    run = TriaxialRun(scene=scene, sim=sim, protocol=protocol, records=records, hooks=hooks)
     res = {"model_build_s": round(t_build, 3), "hook_build_s": round(t_hook, 3), "bodies_start": len(sim.bodies),
            "stopped": "budget"}
-    t_step = 0.0
-    t_meas = 0.0
-    last_pd = None  # wall time of the last screening with PD work
-    steps = 0
-    first = []
-    warm = None  # (wall, strain, steps) at the end of the warm-up
+    watch = ShearWatch(status, warmup_steps)
+    loop = ShearLoop(run, deadline=min(time.perf_counter() + budget_s, end_at), pd_guard=pd_guard,
+                     first_pd_estimate=first_pd_estimate, observer=watch)
     status.update(phase="shear", steps=0, strain=0.0, bodies=len(sim.bodies), events=0, screenings=0, pd_grains=0,
                   s_per_1pct=None)
-
-    def rate_now():
-        if warm is None:
-            return None
-        ds = protocol.axial_strain() - warm[1]
-        return (time.perf_counter() - warm[0]) / (100.0 * ds) if ds > 0 else None
-
     if hook is not None:
         hook._last_end = time.perf_counter()  # the hook's NSCD timer starts with the loop
-    t_loop = time.perf_counter()
     try:
-        shear0 = protocol.shear_steps
-        while not protocol.finished():
-            now = time.perf_counter()
-            if now >= deadline:
-                break
-            ts = now
-            sheared = protocol.shear_steps
-            protocol.before_step()
-            sim.step()
-            protocol.after_step()
-            te = time.perf_counter()
-            t_step += te - ts
-            steps += 1
-            if len(first) < warmup_steps:
-                first.append(te - ts)
-                if len(first) == warmup_steps:
-                    warm = (te, protocol.axial_strain(), steps)
-            for h in hooks_due(hooks, protocol, sheared):
-                left = deadline - time.perf_counter()
-                need = pd_guard * last_pd if last_pd is not None else first_pd_estimate
-                if left < need:
-                    basis = f"last PD screening took {last_pd:.1f} s" if last_pd is not None else \
-                        f"first PD batch estimated at {first_pd_estimate:.0f} s"
-                    res["stopped"] = f"before the screening at step {sim.step_index} ({basis}, {left:.1f} s left)"
-                    raise StopIteration
-                status.update(**{"in": "screening/PD batch", "in_since": _elapsed()})
-                th = time.perf_counter()
-                info = h(run)
-                dt_h = time.perf_counter() - th
-                status["in"] = None
-                if info.get("candidates", 0):
-                    last_pd = dt_h
-                status.update(events=h.counts["broken"], screenings=h.counts["screenings"],
-                              pd_grains=h.counts["analysed"], bodies=len(sim.bodies))
-            if sim.step_index % out.interval_steps == 0:
-                tm = time.perf_counter()
-                row = protocol.measure()
-                records.append_series(row)
-                t_meas += time.perf_counter() - tm
-            status.update(steps=steps, strain=protocol.axial_strain(), s_per_1pct=rate_now(),
-                          left_s=deadline - time.perf_counter())
-        else:
-            res["stopped"] = "target_strain"
-    except StopIteration:
-        pass
+        res["stopped"] = loop.shear()
     except _Stop:
         res["stopped"] = "signal"
     except Exception as e:  # noqa: BLE001 - one GPU call: report what was measured up to the error
@@ -385,13 +365,10 @@ def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: flo
         sys.stderr.flush()
         res["stopped"] = f"error at step {sim.step_index}: {type(e).__name__}: {e}"
     t_end = time.perf_counter()
-    loop_wall = t_end - t_loop
+    loop_wall = loop.wall_s
     strain = float(protocol.axial_strain())
     try:
-        if steps and sim.step_index % out.interval_steps != 0:
-            records.append_series(protocol.measure())
-        if _write_snapshot is not None:
-            _write_snapshot(run)  # the one snapshot: the final state
+        loop.finish()  # the last series row and the one snapshot: the final state
     except _Stop:
         pass
     except Exception as e:  # noqa: BLE001 - the numbers matter more than the last snapshot
@@ -417,6 +394,7 @@ def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: flo
         res["screening_log_error"] = f"{type(e).__name__}: {e}"
     records.close()
     # rate: from the end of the warm-up to the end (the warm-up holds the first launches)
+    first, warm = watch.first, watch.warm
     if warm is not None and strain > warm[1]:
         rate = (t_end - warm[0]) / (100.0 * (strain - warm[1]))
         rate_basis = "after_warmup"
@@ -428,6 +406,7 @@ def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: flo
         rate_basis = "no strain"
     tim = dict(hook.timings) if hook is not None else {}
     other = sum(tim.get(k, 0.0) for k in ("screening", "pd", "geometry", "rebuild"))
+    t_step, t_meas = loop.step_s, loop.records_s
     split = {"nscd_steps": round(t_step, 3), "measure_records": round(t_meas, 3),
              "screening": round(tim.get("screening", 0.0), 3), "pd": round(tim.get("pd", 0.0), 3),
              "geometry": round(tim.get("geometry", 0.0), 3), "rebuild": round(tim.get("rebuild", 0.0), 3),
@@ -436,7 +415,7 @@ def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: flo
     pd_time = tim.get("pd", 0.0)
     steady = first[warmup_steps // 2:] if len(first) >= 4 else first
     res.update(
-        steps=steps, held_steps=steps - (protocol.shear_steps - shear0), strain=strain,
+        steps=loop.steps, held_steps=loop.held_steps, strain=strain,
         loop_wall_s=round(loop_wall, 3), rate=rate, rate_basis=rate_basis,
         time_split_s=split, hook_timings_s={k: round(v, 3) for k, v in tim.items()}, counts=counts,
         pd_grains=int(counts.get("analysed", 0)), pd_time_s=round(pd_time, 3),

@@ -180,6 +180,10 @@ class BreakageHook:
     """The crushing coupling as a run-loop hook (module docstring)."""
 
     is_breakage_hook = True
+    #: a screening's PD batch cannot be interrupted: a run with a deadline starts one only when
+    #: it fits (coupling.run.ShearLoop; the call returns ``candidates``, the PD analyses it ran)
+    may_run_long = True
+    call_name = "screening"
 
     def __init__(self, *, crushing: CrushingConfig, pd: PdConfig, young_modulus: float, poisson_ratio: float,
                  density: float, seed: int = 0, concave_fragments: bool = True):

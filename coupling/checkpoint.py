@@ -413,7 +413,8 @@ class RunCheckpoint:
 
     Saved only at output-interval boundaries (right after the series row of that step), where
     the protocol's wall-stress averager is empty, so a resumed run repeats the uninterrupted
-    one step for step. Hook in ``run_scene``::
+    one step for step; ``ShearLoop.finish`` also saves one right after the last row of a run
+    stopped by its deadline. Hook in ``run_scene`` (the loop: ``coupling.run.ShearLoop``)::
 
         ckpt = RunCheckpoint(out_dir, scene)
         hooks = [...]                       # built before the restore (their states come back)

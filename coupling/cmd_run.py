@@ -1,10 +1,13 @@
-"""``pdnscd run CONFIG [--json] [--out DIR] [--device DEV] [--resume]``: one scene.
+"""``pdnscd run CONFIG [--json] [--out DIR] [--device DEV] [--resume] [--wall-limit S]``: one scene.
 
 Prepares (or loads, ``specimen.file``) the consolidated specimen, shears it to
 ``triaxial.target_strain`` and writes the records file (docs/records.md). A progress bar on
 stderr shows ε1, σ1, σ2, σ3, b, εv and the ETA; the summary (stdout, ``--json`` for JSON)
 names the output file and gives peak and final φ_m, η, εv, the largest deviations of b and
 σ3 from target after 2 % axial strain, the particle count and the wall time.
+``--wall-limit S`` (a cluster job's time limit less a margin): no shear step starts after S
+wall seconds, nor a screening whose PD batch would not fit; the run ends with a snapshot and a
+checkpoint (``stopped`` in the summary, exit status 1) and ``--resume`` goes on from there.
 """
 from __future__ import annotations
 
@@ -20,6 +23,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--device", default=None, help="Warp device (cpu, cuda:0); default [nscd].device")
     parser.add_argument("--resume", action="store_true", help="continue from the last snapshot in --out")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    parser.add_argument("--wall-limit", type=float, default=None, metavar="S",
+                        help="stop cleanly (snapshot, checkpoint) before S wall seconds; --resume goes on")
 
 
 def main(args) -> int:
@@ -32,7 +37,7 @@ def main(args) -> int:
     scene = load_scene(args.config)
     out = Path(args.out) if args.out else Path("runs") / scene.name
     summary = run_scene(scene, out_dir=out, resume=args.resume, progress=not args.no_progress,
-                        device=args.device)
+                        device=args.device, wall_limit_s=args.wall_limit)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:

@@ -20,7 +20,13 @@
 with the :class:`TriaxialRun` (optional ``state() -> dict`` of arrays/scalars, saved with each
 snapshot, and ``load_state(dict)``, called on resume); a hook reads ``run.sim`` (bodies, contacts), may call
 ``run.sim.replace_body(...)``, ``run.pause_platen(K)`` (K relaxation steps without platen
-motion) and ``run.records.append_event(...)``.
+motion) and ``run.records.append_event(...)``. A hook that may run long and cannot be
+interrupted declares ``may_run_long = True`` (and ``call_name``, e.g. ``"screening"``): a
+run with a wall-clock deadline does not start it when it would not fit (:class:`ShearLoop`).
+
+The shear loop itself is :class:`ShearLoop` (step, hooks, series rows, snapshots,
+checkpoints, optional deadline, :class:`ShearObserver` callbacks): ``run_scene`` and
+benchmarks/paper_case.py both shear with it.
 """
 from __future__ import annotations
 
@@ -36,7 +42,7 @@ import numpy as np
 from geometry.checks import ConfigError
 
 __all__ = ["quiet_warp", "BodyTable", "NewBody", "ContactsView", "HULL_STATS", "piece_hull_data", "Simulation",
-           "TriaxialRun", "run_scene", "WALL_NAMES"]
+           "TriaxialRun", "ShearLoop", "ShearObserver", "hooks_due", "hooks_due_next", "run_scene", "WALL_NAMES"]
 
 WALL_NAMES = ("x-", "x+", "y-", "y+", "z-", "z+")
 NWALLS = 6
@@ -768,6 +774,10 @@ class Simulation:
 # ====================================================================== the run
 
 
+def _due_at(hooks, shear_steps: int) -> list:
+    return [h for h in hooks if shear_steps % int(h.every_steps) == 0]
+
+
 def hooks_due(hooks, protocol, shear_steps_before: int) -> list:
     """The hooks to call after this step. Hooks count steps of shear
     (``protocol.shear_steps``): relaxation steps with the platen held (``run.pause_platen``)
@@ -776,19 +786,31 @@ def hooks_due(hooks, protocol, shear_steps_before: int) -> list:
     step held the platen for good once each screening broke a grain.)"""
     if protocol.shear_steps == shear_steps_before:
         return []
-    return [h for h in hooks if protocol.shear_steps % int(h.every_steps) == 0]
+    return _due_at(hooks, protocol.shear_steps)
+
+
+def hooks_due_next(hooks, protocol) -> list:
+    """The hooks :func:`hooks_due` will give after the next step (asked before it: the
+    :class:`ShearLoop` deadline guard)."""
+    if not protocol.shears_next_step():
+        return []
+    return _due_at(hooks, protocol.shear_steps + 1)
 
 
 class TriaxialRun:
     """What a hook sees: ``sim`` (:class:`Simulation`), ``protocol``
     (coupling.triaxial.ShearProtocol), ``records`` (:class:`coupling.records.RecordsWriter`),
-    ``scene``, ``strain`` (ε1), ``step`` and :meth:`pause_platen`."""
+    ``scene``, ``hooks`` (their states go with each snapshot), ``strain`` (ε1), ``step``,
+    ``deadline`` (the running :class:`ShearLoop`'s wall-clock deadline, a
+    ``time.perf_counter()`` value, or None) and :meth:`pause_platen`."""
 
-    def __init__(self, *, scene, sim, protocol, records):
+    def __init__(self, *, scene, sim, protocol, records, hooks=()):
         self.scene = scene
         self.sim = sim
         self.protocol = protocol
         self.records = records
+        self.hooks = list(hooks)
+        self.deadline = None
 
     @property
     def strain(self) -> float:
@@ -801,6 +823,179 @@ class TriaxialRun:
     def pause_platen(self, steps: int) -> None:
         """Hold the platen still for ``steps`` relaxation steps (lateral servo stays on)."""
         self.protocol.pause(int(steps))
+
+
+class ShearObserver:
+    """Callbacks of a :class:`ShearLoop` (timing, progress displays); every method is a no-op
+    here: subclass and override what you need. They run in the loop's thread, every step."""
+
+    def stepped(self, loop: "ShearLoop", step_s: float) -> None:
+        """After the NSCD step of each loop step, before its hooks; ``step_s``: wall time of
+        ``protocol.before_step(); sim.step(); protocol.after_step()``."""
+
+    def hook_started(self, loop: "ShearLoop", hook) -> None:
+        """Right before ``hook(run)``."""
+
+    def hook_done(self, loop: "ShearLoop", hook, info, wall_s: float) -> None:
+        """After ``hook(run)`` returned ``info`` (whatever the hook returns) in ``wall_s`` s."""
+
+    def step_done(self, loop: "ShearLoop") -> None:
+        """At the end of each loop step: after its hooks, series row, snapshot and checkpoint."""
+
+
+#: :attr:`ShearLoop.stopped` when the loop ended at its deadline (benchmarks/paper_case.py: wall-time budget)
+STOP_DEADLINE = "budget"
+
+
+class ShearLoop:
+    """The shear run loop: :func:`run_scene` and benchmarks/paper_case.py run their shear with it.
+
+    Each step: ``protocol.before_step(); sim.step(); protocol.after_step()``, then the hooks
+    due (:func:`hooks_due`), a series row every ``output.interval_steps`` steps (a snapshot
+    every ``output.snapshot_steps``), ``checkpoint.maybe_save`` and ``progress.show``.
+
+    Options (keyword-only):
+
+    - ``hooks``: the hooks to call (default ``run.hooks``);
+    - ``checkpoint``: a :class:`coupling.checkpoint.RunCheckpoint` (or None);
+    - ``progress``: an object with ``show(strain=, row=)``, called with each series row;
+    - ``max_steps``: stop after this many loop steps (``stopped`` = ``"max_steps"``);
+    - ``deadline``: a ``time.perf_counter()`` value; no step starts after it (``stopped`` =
+      :data:`STOP_DEADLINE`). Before a step after which a hook that declares
+      ``may_run_long = True`` (the breakage hook: a PD batch cannot be interrupted) is due,
+      the loop stops when the time left is below ``pd_guard`` × the wall time of that hook's
+      last call that did PD work (its return value has ``candidates`` > 0), or below
+      ``first_pd_estimate`` s before such a call: ``stopped`` = ``"before the <call_name> at
+      step N (...)"`` (``call_name``: the hook's, default its class name). Every stop comes
+      between two steps, after all hooks of the last one: the state is one a resumed run can
+      go on from;
+    - ``observer``: a :class:`ShearObserver`.
+
+    Counters: ``steps`` (loop steps), ``held_steps`` (of them with the platen held),
+    ``step_s`` (wall time of the steps proper), ``records_s`` (series rows: measure and
+    append), ``wall_s`` (the whole :meth:`shear`), ``stopped``. They stay valid when a step or
+    a hook raises (the exception goes on to the caller).
+    """
+
+    def __init__(self, run: TriaxialRun, *, hooks=None, checkpoint=None, progress=None, max_steps: int | None = None,
+                 deadline: float | None = None, pd_guard: float = 1.5, first_pd_estimate: float = 0.0,
+                 observer: ShearObserver | None = None):
+        self.run = run
+        self.hooks = list(run.hooks if hooks is None else hooks)
+        self.checkpoint = checkpoint
+        self.progress = progress
+        self.max_steps = max_steps
+        self.deadline = deadline
+        self.pd_guard = float(pd_guard)
+        self.first_pd_estimate = float(first_pd_estimate)
+        self.observer = observer or ShearObserver()
+        self.steps = 0
+        self.step_s = 0.0
+        self.records_s = 0.0
+        self.wall_s = 0.0
+        self.stopped: str | None = None
+        self.long_call_s: dict[int, float] = {}  # id(hook) -> wall time of its last call with PD work
+        self._shear0 = run.protocol.shear_steps
+
+    @property
+    def held_steps(self) -> int:
+        """Loop steps with the platen held (relaxation after a breakage, ``run.pause_platen``)."""
+        return self.steps - (self.run.protocol.shear_steps - self._shear0)
+
+    @property
+    def stopped_early(self) -> bool:
+        """Stopped by the deadline or its guard (not at the target strain nor by ``max_steps``)."""
+        return self.stopped is not None and self.stopped not in ("target_strain", "max_steps")
+
+    def _stop_before_step(self) -> str | None:
+        """The deadline's reason to stop before the next step, or None."""
+        if self.deadline is None:
+            return None
+        left = self.deadline - time.perf_counter()
+        if left <= 0:
+            return STOP_DEADLINE
+        for h in hooks_due_next(self.hooks, self.run.protocol):
+            if not getattr(h, "may_run_long", False):
+                continue
+            last = self.long_call_s.get(id(h))
+            need = self.pd_guard * last if last is not None else self.first_pd_estimate
+            if left < need:
+                name = getattr(h, "call_name", type(h).__name__)
+                basis = (f"last PD {name} took {last:.1f} s" if last is not None
+                         else f"first PD batch estimated at {self.first_pd_estimate:.0f} s")
+                return f"before the {name} at step {self.run.sim.step_index + 1} ({basis}, {left:.1f} s left)"
+        return None
+
+    def _call(self, hook) -> None:
+        self.observer.hook_started(self, hook)
+        t0 = time.perf_counter()
+        info = hook(self.run)
+        wall = time.perf_counter() - t0
+        if getattr(hook, "may_run_long", False) and isinstance(info, dict) and info.get("candidates", 0):
+            self.long_call_s[id(hook)] = wall
+        self.observer.hook_done(self, hook, info, wall)
+
+    def shear(self) -> str:
+        """Shear until the target strain, ``max_steps`` or the deadline; returns :attr:`stopped`
+        (``"target_strain"``, ``"max_steps"``, :data:`STOP_DEADLINE` or ``"before the ..."``)."""
+        run = self.run
+        sim, protocol, records = run.sim, run.protocol, run.records
+        out = run.scene.output
+        obs = self.observer
+        run.deadline = self.deadline
+        t_start = time.perf_counter()
+        self.stopped = None
+        try:
+            while not protocol.finished():
+                reason = self._stop_before_step()
+                if reason is not None:
+                    self.stopped = reason
+                    return reason
+                sheared = protocol.shear_steps
+                t0 = time.perf_counter()
+                protocol.before_step()
+                sim.step()
+                protocol.after_step()
+                dt = time.perf_counter() - t0
+                self.step_s += dt
+                self.steps += 1
+                obs.stepped(self, dt)
+                for h in hooks_due(self.hooks, protocol, sheared):
+                    self._call(h)
+                if sim.step_index % out.interval_steps == 0:
+                    t0 = time.perf_counter()
+                    row = protocol.measure()
+                    records.append_series(row)
+                    self.records_s += time.perf_counter() - t0
+                    if self.progress is not None:
+                        self.progress.show(strain=row["eps1"], row=row)
+                    if sim.step_index % out.snapshot_steps == 0:
+                        _write_snapshot(run)
+                if self.checkpoint is not None:
+                    self.checkpoint.maybe_save(run, self.hooks)  # when due, at an output-interval boundary
+                obs.step_done(self)
+                if self.max_steps is not None and self.steps >= self.max_steps:
+                    self.stopped = "max_steps"
+                    return self.stopped
+            self.stopped = "target_strain"
+            return self.stopped
+        finally:
+            self.wall_s += time.perf_counter() - t_start
+
+    def finish(self) -> None:
+        """The end of the records after :meth:`shear`: a last series row unless the run
+        ended on an output-interval boundary (or has no row yet), a snapshot unless one was
+        written at this step, and, after a stop by the deadline, a checkpoint (the last row
+        emptied the stress averager as at an interval boundary, so a resumed run goes on from
+        exactly here)."""
+        run = self.run
+        sim, out = run.sim, run.scene.output
+        if sim.step_index % out.interval_steps != 0 or run.records.series_rows() == 0:
+            run.records.append_series(run.protocol.measure())
+        if sim.step_index % out.snapshot_steps != 0:
+            _write_snapshot(run)
+        if self.stopped_early and self.checkpoint is not None and self.checkpoint.enabled:
+            self.checkpoint.save(run, self.hooks)
 
 
 class _Progress:
@@ -838,19 +1033,27 @@ def _scene_dict(scene) -> dict:
 
 
 def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, device=None, hooks=(),
-              max_steps: int | None = None) -> dict:
+              max_steps: int | None = None, wall_limit_s: float | None = None) -> dict:
     """Run one scene: specimen (prepared or loaded) → shear to ``triaxial.target_strain``.
 
     Output ``out_dir/<output.file>`` (records, docs/records.md) and ``out_dir/specimen.h5``.
-    ``resume``: continue from the last snapshot of an existing records file (series cut back
-    to it). ``hooks``: objects with ``every_steps`` and ``__call__(run)``. ``max_steps``
-    stops early (restart tests). Returns the summary dict (docs/triaxial.md).
+    ``resume``: continue from the last checkpoint, else the last snapshot, of an existing
+    records file (series cut back to it). ``hooks``: objects with ``every_steps`` and
+    ``__call__(run)``. ``max_steps`` stops early (restart tests). ``wall_limit_s``: wall
+    seconds from this call (specimen preparation included, though never cut) after which no
+    shear step starts, and no screening whose PD batch would not fit (:class:`ShearLoop`); the
+    run then ends with a series row, a snapshot and a checkpoint, and ``resume=True`` goes on
+    from there. Leave a margin below a job's hard limit for that last write. Returns the
+    summary dict (docs/triaxial.md); ``stopped`` says why the shear ended (:attr:`ShearLoop.stopped`).
     """
     from coupling.records import RecordsWriter, read_snapshot
     from coupling.specimen import prepare_specimen
     from coupling.triaxial import ShearProtocol
 
     t_start = time.perf_counter()
+    if wall_limit_s is not None and not float(wall_limit_s) >= 0:
+        raise ConfigError(f"run_scene: wall_limit_s = {wall_limit_s!r} must be >= 0 s")
+    deadline = None if wall_limit_s is None else t_start + float(wall_limit_s)
     hooks = list(hooks)
     # --- crushing coupling (coupling/breakage.py, coupling engineer): imported only when
     # "crushing" is in effects, so a non-crushable run never imports pd or coacd
@@ -912,40 +1115,19 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
             g.attrs[k] = json.dumps(v)
         sim = Simulation.from_specimen(scene, specimen, device=device)
         protocol = ShearProtocol(scene, sim)
-    run = TriaxialRun(scene=scene, sim=sim, protocol=protocol, records=records)
-    run.hooks = hooks
-    out = scene.output
-    bar = _Progress(enabled=progress, target=scene.triaxial.target_strain, every=out.progress_seconds)
-    hooks = list(hooks)
-    steps_run = 0
+    run = TriaxialRun(scene=scene, sim=sim, protocol=protocol, records=records, hooks=hooks)
+    bar = _Progress(enabled=progress, target=scene.triaxial.target_strain, every=scene.output.progress_seconds)
+    loop = ShearLoop(run, checkpoint=ckpt, progress=bar, max_steps=max_steps, deadline=deadline)
     try:
         if snap is None and not restored:
             _write_snapshot(run)  # the consolidated specimen (series row 0 is written after one interval)
-        while not protocol.finished():
-            sheared = protocol.shear_steps
-            protocol.before_step()
-            sim.step()
-            protocol.after_step()
-            steps_run += 1
-            for h in hooks_due(hooks, protocol, sheared):
-                h(run)
-            if sim.step_index % out.interval_steps == 0:
-                row = protocol.measure()
-                records.append_series(row)
-                bar.show(strain=row["eps1"], row=row)
-                if sim.step_index % out.snapshot_steps == 0:
-                    _write_snapshot(run)
-            ckpt.maybe_save(run, hooks)  # when due, at an output-interval boundary
-            if max_steps is not None and steps_run >= max_steps:
-                break
-        if sim.step_index % out.interval_steps != 0:
-            records.append_series(protocol.measure())
-        if sim.step_index % out.snapshot_steps != 0:
-            _write_snapshot(run)
+        loop.shear()
+        loop.finish()
         summary = summarize(records, scene=scene, wall_time=time.perf_counter() - t_start,
                             grains=len(sim.bodies), specimen=specimen)
         summary["output"] = str(path)
         summary["finished"] = bool(protocol.finished())
+        summary["stopped"] = loop.stopped
         if scene.has("crushing"):  # --- crushing coupling: events, bodies, breakage ratio, fines, volume gap
             from coupling.breakage import crushing_summary
 

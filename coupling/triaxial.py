@@ -231,6 +231,11 @@ class ShearProtocol:
         """Hold the platen for ``steps`` more steps (relaxation after a breakage exchange)."""
         self.pause_left = max(self.pause_left, int(steps))
 
+    def shears_next_step(self) -> bool:
+        """Whether the next step moves the platen (a step of shear, counted in ``shear_steps``)
+        rather than holding it (:meth:`pause`)."""
+        return self.pause_left <= 0
+
     def axial_strain(self) -> float:
         return M.axial_strain(self.H0, float(self.sim.gaps()[2]))
 
@@ -261,11 +266,11 @@ class ShearProtocol:
         self._target_sum += self.sigma2_target()
         self._target_n += 1
         speeds = np.zeros(NWALLS)
-        if self.pause_left > 0:
-            self.pause_left -= 1
-        else:
+        if self.shears_next_step():
             speeds[5] = self.v
             self.shear_steps += 1
+        else:
+            self.pause_left -= 1
         sim.set_wall_velocities(speeds)
 
     def _reset_samples(self):

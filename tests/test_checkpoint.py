@@ -260,10 +260,10 @@ class EventHook:
 
 
 def _shear_loop(scene, out_dir, *, resume, max_steps=None, every_strain=0.004, sleep=0.0, progress_file=None):
-    """run_scene's shear loop (coupling/run.py) with the RunCheckpoint hook in place."""
+    """run_scene's shear loop (coupling.run.ShearLoop) with the RunCheckpoint hook in place."""
     from coupling.checkpoint import RunCheckpoint
     from coupling.records import RecordsWriter
-    from coupling.run import Simulation, TriaxialRun, _write_snapshot
+    from coupling.run import ShearLoop, ShearObserver, Simulation, TriaxialRun, _write_snapshot
     from coupling.specimen import load_specimen
     from coupling.triaxial import ShearProtocol
 
@@ -280,31 +280,21 @@ def _shear_loop(scene, out_dir, *, resume, max_steps=None, every_strain=0.004, s
         records = RecordsWriter(path, mode="w", scene_dict={"name": scene.name})
         sim = Simulation.from_specimen(scene, load_specimen(scene.specimen.file), device="cpu")
         protocol = ShearProtocol(scene, sim)
-    run = TriaxialRun(scene=scene, sim=sim, protocol=protocol, records=records)
+    run = TriaxialRun(scene=scene, sim=sim, protocol=protocol, records=records)  # snapshots without hook state
     if restored is None:
         records.append_series(protocol.measure())
         _write_snapshot(run)
-    n = 0
-    while not protocol.finished():
-        protocol.before_step()
-        sim.step()
-        protocol.after_step()
-        n += 1
-        for h in hooks:
-            h(run)
-        if sim.step_index % scene.output.interval_steps == 0:
-            records.append_series(protocol.measure())
-            if sim.step_index % scene.output.snapshot_steps == 0:
-                _write_snapshot(run)
-        ckpt.maybe_save(run, hooks)
-        if progress_file:
-            tmp = Path(str(progress_file) + ".tmp")
-            tmp.write_text(str(sim.step_index))
-            os.replace(tmp, progress_file)
-        if sleep:
-            time.sleep(sleep)
-        if max_steps is not None and n >= max_steps:
-            break
+
+    class Pace(ShearObserver):
+        def step_done(self, loop):
+            if progress_file:
+                tmp = Path(str(progress_file) + ".tmp")
+                tmp.write_text(str(sim.step_index))
+                os.replace(tmp, progress_file)
+            if sleep:
+                time.sleep(sleep)
+
+    ShearLoop(run, hooks=hooks, checkpoint=ckpt, max_steps=max_steps, observer=Pace()).shear()
     final = sim.snapshot()
     records.close()
     return final, ckpt
