@@ -85,7 +85,7 @@ def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_
             "bonds": model.bond_count,
             "slots": model.bond_slot_count,
             "slot_unroll": opts.slot_unroll,
-            "max_registers": opts.max_registers,
+            "max_registers": solver.max_registers,
             "fast_math": opts.fast_math,
             "packed_loads": opts.packed_loads,
             "iteration_s": dt / iterations,

@@ -45,6 +45,19 @@ def _require_aligned16(*arrays):
                              f"at address {a.ptr:#x} (address % 16 = {a.ptr % 16})")
 
 
+#: batches from this many PD points get the register cap 32, smaller ones 40 (auto_max_registers)
+AUTO_REGISTERS_POINTS = 800_000
+
+
+def auto_max_registers(point_count: int) -> int:
+    """The bond kernels' register cap for a batch of ``point_count`` points (``ADROptions.max_registers``
+    = None). Measured with packed loads and fast math, H200, session 8 (docs/benchmarks.md): cap 32
+    against 40 gave 86.8 against 79.9 G bond evaluations/s for 512 grains (1.59 M points) and 89.9
+    against 81.5 G for 1,024, but 65.5 against 70.4 G for 64 grains (0.2 M points; session 7's
+    H100: 60.1 against 69.2 G). The threshold between the two measured sizes is not measured."""
+    return 32 if int(point_count) >= AUTO_REGISTERS_POINTS else 40
+
+
 @dataclass(kw_only=True)
 class ADROptions:
     """Adaptive dynamic relaxation settings (per load step)."""
@@ -62,9 +75,9 @@ class ADROptions:
     break_localisation: float = 0.95  # α: per round break only bonds with s/s_c ≥ max(1, α·max s/s_c)
     broken_contact: float = 1.0  # κ: broken bonds in compression push back with κ·18K/(πδ⁴)·s (0 = off)
     slot_unroll: int = 1  # bond slots per load group of the bond kernels (1, 2, 4, 8; same results; 1 fastest on an H200)
-    max_registers: int = 40  # cap on registers per CUDA thread of the bond kernels (0 = compiler's choice; 16..255; 40: 48 resident warps on sm_90; on an H100, session 7: 76.8 against 71.6 G bond evaluations/s for 512 grains, 69.2 against 45.3 G for 64)
+    max_registers: int | None = None  # cap on registers per CUDA thread of the bond kernels: None = automatic (auto_max_registers: 32 from AUTO_REGISTERS_POINTS points in the batch, else 40), 0 = compiler's choice, else 16..255
     fast_math: bool = True  # CUDA only: bond kernels built with fast math (approximate ÷ and √, flush to zero; 10 % more bond evaluations per s for 512 grains, 18 % for 64, on an H100); the CPU ignores it
-    packed_loads: bool = True  # bond kernels gather neighbour state as vec4, one 128-bit load per bond ((u, 0), then (u, θ); lattice slot offset + length in one vec4): fewer load instructions, one small pack launch per iteration; same results bit for bit
+    packed_loads: bool = True  # bond kernels gather neighbour state as vec4, one 128-bit load per bond ((u, 0), then (u, θ); lattice slot offset + length in one vec4): fewer load instructions, one small pack launch per iteration; same results bit for bit; H200, 512 grains, cap 32: 86.8 against 80.5 G bond evaluations/s (session 8)
 
     def __post_init__(self):
         check_range("max_iterations", self.max_iterations, low=1, high=10**7, integer=True)
@@ -80,7 +93,7 @@ class ADROptions:
         check_range("break_localisation", self.break_localisation, low=0.0, high=1.0)
         check_range("broken_contact", self.broken_contact, low=0.0, high=1.0)
         check_choice("slot_unroll", self.slot_unroll, K.SLOT_UNROLLS)
-        if self.max_registers != 0:
+        if self.max_registers is not None and self.max_registers != 0:
             check_range("max_registers", self.max_registers, low=16, high=255, integer=True)
         if not isinstance(self.fast_math, bool):
             raise ValueError(f"fast_math = {self.fast_math!r}: must be true or false")
@@ -120,6 +133,9 @@ class SolverADR:
         self._fast_math = bool(self.options.fast_math) and model.device.is_cuda
         #: packed bond kernels (ADROptions.packed_loads): 128-bit gathers of the vec4 arrays below
         self._packed = bool(self.options.packed_loads)
+        #: register cap of the bond kernels (ADROptions.max_registers, None resolved by batch size)
+        cap = self.options.max_registers
+        self.max_registers = auto_max_registers(model.point_count) if cap is None else int(cap)
         G = model.grain_count
         d = model.device
         self.grain_sums = wp.zeros((3 * G, K.SUM_COUNT), dtype=wp.float32, device=d)
@@ -170,7 +186,7 @@ class SolverADR:
         """(dilatation, force) kernels for the current options and this model (cached; the force
         kernel has no scatter, so it is always taken from the ``scatter = True`` pair)."""
         o = self.options
-        return K.bond_kernels(o.slot_unroll, o.max_registers, self._lattice_only, bool(scatter), self._fast_math,
+        return K.bond_kernels(o.slot_unroll, self.max_registers, self._lattice_only, bool(scatter), self._fast_math,
                               self._packed)
 
     def _launch_pack(self, state, *, record: bool = False):
@@ -260,7 +276,7 @@ class SolverADR:
             e_f, e_s0, e_ds = self._zero_n, self._zero_g, self._zero_g
         objs = (state_in, state_out, p_act, p_top, p_bot, p_step, p_k, e_f, e_s0, e_ds)
         key = tuple(id(a) for a in objs) + (dt, o.strength_scatter, o.seed, o.broken_contact, o.damping_max,
-                                             o.stiffness_safety, o.slot_unroll, o.max_registers, self._lattice_only,
+                                             o.stiffness_safety, o.slot_unroll, self.max_registers, self._lattice_only,
                                              self._fast_math, self._packed)
         plan = self._plans.get(key)
         if plan is not None:

@@ -55,3 +55,24 @@ def test_max_registers_option_is_checked():
     assert ADROptions(max_registers=40).max_registers == 40
     with pytest.raises(ConfigError, match="max_registers"):
         ADROptions(max_registers=8)
+
+
+def test_automatic_register_cap_follows_the_batch_size():
+    """max_registers = None: cap 32 from AUTO_REGISTERS_POINTS points (measured faster for 512 and
+    1,024 grains), 40 below (faster for 64 grains); an explicit cap is kept."""
+    import numpy as np
+
+    from pd.model import Material, ModelBuilder
+    from pd.solver import AUTO_REGISTERS_POINTS, ADROptions, SolverADR, auto_max_registers
+
+    assert ADROptions().max_registers is None
+    assert auto_max_registers(AUTO_REGISTERS_POINTS) == 32
+    assert auto_max_registers(AUTO_REGISTERS_POINTS - 1) == 40
+    assert auto_max_registers(3147 * 64) == 40 and auto_max_registers(3147 * 512) == 32
+    h = 1.0e-4
+    b = ModelBuilder()
+    b.add_grain(np.mgrid[0:4, 0:4, 0:4].reshape(3, -1).T * h, spacing=h, horizon=3.015 * h, material=Material())
+    model = b.finalize("cpu")
+    assert SolverADR(model).max_registers == 40
+    assert SolverADR(model, ADROptions(max_registers=0)).max_registers == 0
+    assert SolverADR(model, ADROptions(max_registers=24)).max_registers == 24
