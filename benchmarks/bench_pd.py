@@ -35,7 +35,7 @@ def build(n_grains, spacing_ratio, device, diameter=1.7e-3):
 
 
 def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_registers=(None,), fast_math=(False,),
-              packed=(True,)):
+              packed=(True,), prefetch=(False,)):
     """Bond evaluations per second of one ADR iteration for each slot unroll, register cap, fast
     math and packed-loads choice (one model), with the split between the launches (each
     replayed ``iterations`` times alone; the pack launch only with packed loads)."""
@@ -48,12 +48,12 @@ def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_
     t_build = time.perf_counter() - t0
     nbytes = streamed_bytes(model)
     rows = []
-    for unroll, cap, fast, pk in [(u, c, f, q) for u in unrolls for c in max_registers for f in fast_math
-                                  for q in packed]:
+    for unroll, cap, fast, pk, pf in [(u, c, f, q, r) for u in unrolls for c in max_registers for f in fast_math
+                                      for q in packed for r in prefetch]:
         kw = {} if unroll is None else {"slot_unroll": unroll}
         if cap is not None:  # None: the solver's default cap
             kw["max_registers"] = cap
-        opts = ADROptions(fast_math=fast, packed_loads=pk, **kw)
+        opts = ADROptions(fast_math=fast, packed_loads=pk, prefetch_slots=pf, **kw)
         state = State(model)
         solver = SolverADR(model, opts)
         platen = PlatenLoad(model)
@@ -88,6 +88,7 @@ def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_
             "max_registers": solver.max_registers,
             "fast_math": opts.fast_math,
             "packed_loads": opts.packed_loads,
+            "prefetch_slots": opts.prefetch_slots,
             "iteration_s": dt / iterations,
             "bond_evals_per_s": model.bond_count * iterations / dt,
             "launch_split_s": split,
@@ -152,6 +153,9 @@ def main():
                    help="bond kernels built with CUDA fast math (ADROptions.fast_math; ignored on the CPU)")
     p.add_argument("--packed", choices=("off", "on", "both"), default="both",
                    help="bond kernels with 128-bit packed loads (ADROptions.packed_loads); both: side by side")
+    p.add_argument("--prefetch", choices=("off", "on", "both"), default="off",
+                   help="bond kernels that load the next slot's neighbour index during this slot's gather "
+                        "(ADROptions.prefetch_slots; needs unroll 1); both: side by side")
     p.add_argument("--table", type=float, nargs="*", default=[0.11, 0.075])
     p.add_argument("--bandwidth", type=float, default=0.0,
                    help="card memory bandwidth in GB/s for the roofline line (H100 SXM: 3350, H200: 4800)")
@@ -164,12 +168,13 @@ def main():
     for n in a.batch:
         for r in bond_rate(n, a.spacing_ratio, a.device, a.iterations, a.unroll or (None,),
                            a.max_registers or (None,), {"off": (False,), "on": (True,), "both": (False, True)}[a.fast_math],
-                           {"off": (False,), "on": (True,), "both": (False, True)}[a.packed]):
+                           {"off": (False,), "on": (True,), "both": (False, True)}[a.packed],
+                           {"off": (False,), "on": (True,), "both": (False, True)}[a.prefetch]):
             print(json.dumps(r))
             sp = r["launch_split_s"]
             print(f"grains={n:4d} points={r['points']:8d} bonds={r['bonds']:10d} unroll={r['slot_unroll']} "
                   f"max_registers={r['max_registers'] or '-'} fast_math={'on' if r['fast_math'] else 'off'} "
-                  f"packed={'on ' if r['packed_loads'] else 'off'} "
+                  f"packed={'on ' if r['packed_loads'] else 'off'} prefetch={'on ' if r['prefetch_slots'] else 'off'} "
                   f"{r['bond_evals_per_s'] / 1e9:8.3f} G bond evals/s  {r['iteration_s'] * 1e3:8.2f} ms/iteration "
                   f"({'pack %.3f, ' % (sp['pack_s'] * 1e3) if 'pack_s' in sp else ''}"
                   f"dilatation {sp['dilatation_s'] * 1e3:.2f}, force {sp['force_s'] * 1e3:.2f}, update "

@@ -83,6 +83,8 @@ def main(argv=None):
     p.add_argument("--fast-math", choices=("off", "on", "both"), default="off")
     p.add_argument("--packed", choices=("off", "on", "both"), default="both",
                    help="bond kernels with 128-bit packed loads (ADROptions.packed_loads)")
+    p.add_argument("--prefetch", choices=("off", "on", "both"), default="off",
+                   help="next-slot index prefetch (ADROptions.prefetch_slots; unroll 1 only)")
     a = p.parse_args(argv)
     import warp as wp
 
@@ -91,20 +93,22 @@ def main(argv=None):
     from pd import solver_kernels as K
 
     print(f"# PD bond kernels, sm_{a.arch} (NVRTC, ahead of time)")
-    print("| kernel | grains | scatter | slot_unroll | max_registers | fast math | packed | registers | frame (B) | "
-          "warps / SM |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| kernel | grains | scatter | slot_unroll | max_registers | fast math | packed | prefetch | registers | "
+          "frame (B) | warps / SM |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     fasts = {"off": (False,), "on": (True,), "both": (False, True)}[a.fast_math]
     packs = {"off": (False,), "on": (True,), "both": (False, True)}[a.packed]
+    prefs = {"off": (False,), "on": (True,), "both": (False, True)}[a.prefetch]
     with tempfile.TemporaryDirectory() as tmp:
         for lattice_only in (False, True):
             for unroll in a.unroll:
-                for cap, fast, packed in [(c, f, q) for c in a.max_registers for f in fasts for q in packs]:
+                for cap, fast, packed, pf in [(c, f, q, r) for c in a.max_registers for f in fasts for q in packs
+                                              for r in prefs if not (r and unroll != 1)]:
                     for scatter in (True, False):
-                        kernels = K.bond_kernels(unroll, cap, lattice_only, scatter, fast, packed)
+                        kernels = K.bond_kernels(unroll, cap, lattice_only, scatter, fast, packed, pf)
                         # the force kernel has no scatter: listed once, with the scatter pair
                         for kernel in kernels if scatter else kernels[:1]:
-                            d = Path(tmp) / f"{kernel.key}_{unroll}_{cap}_{lattice_only}_{scatter}_{fast}_{packed}"
+                            d = Path(tmp) / f"{kernel.key}_{unroll}_{cap}_{lattice_only}_{scatter}_{fast}_{packed}_{pf}"
                             paths = wp.compile_aot_module(kernel.module, arch=a.arch, use_ptx=False, module_dir=d)
                             for path in paths:
                                 for sym, r in cubin_resources(path).items():
@@ -114,7 +118,7 @@ def main(argv=None):
                                     regs = r.get("registers", 0)
                                     print(f"| {name} | {'lattice' if lattice_only else 'any'} | "
                                           f"{'yes' if scatter or name == 'force' else 'no'} | {unroll} | {cap or '-'} | "
-                                          f"{'on' if fast else 'off'} | {'on' if packed else 'off'} | "
+                                          f"{'on' if fast else 'off'} | {'on' if packed else 'off'} | {'on' if pf else 'off'} | "
                                           f"{regs} | {r.get('frame_bytes', 0)} | {warps_per_sm(regs)} |", flush=True)
 
 

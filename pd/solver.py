@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
-from geometry.checks import check_choice, check_range
+from geometry.checks import ConfigError, check_choice, check_range
 from pd import solver_kernels as K
 
 __all__ = ["ADROptions", "SolverADR", "LoadStepResult"]
@@ -78,6 +78,7 @@ class ADROptions:
     max_registers: int | None = None  # cap on registers per CUDA thread of the bond kernels: None = automatic (auto_max_registers: 32 from AUTO_REGISTERS_POINTS points in the batch, else 40), 0 = compiler's choice, else 16..255
     fast_math: bool = True  # CUDA only: bond kernels built with fast math (approximate ÷ and √, flush to zero; 10 % more bond evaluations per s for 512 grains, 18 % for 64, on an H100); the CPU ignores it
     packed_loads: bool = True  # bond kernels gather neighbour state as vec4, one 128-bit load per bond ((u, 0), then (u, θ); lattice slot offset + length in one vec4): fewer load instructions, one small pack launch per iteration; same results bit for bit; H200, 512 grains, cap 32: 86.8 against 80.5 G bond evaluations/s (session 8)
+    prefetch_slots: bool = False  # bond kernels load slot k + 1's neighbour index and intact flag while slot k's neighbour is gathered (software pipelining of the streamed index, 2 registers; needs slot_unroll = 1); same results bit for bit
 
     def __post_init__(self):
         check_range("max_iterations", self.max_iterations, low=1, high=10**7, integer=True)
@@ -95,6 +96,10 @@ class ADROptions:
         check_choice("slot_unroll", self.slot_unroll, K.SLOT_UNROLLS)
         if self.max_registers is not None and self.max_registers != 0:
             check_range("max_registers", self.max_registers, low=16, high=255, integer=True)
+        if not isinstance(self.prefetch_slots, bool):
+            raise ValueError(f"prefetch_slots = {self.prefetch_slots!r}: must be true or false")
+        if self.prefetch_slots and self.slot_unroll != 1:
+            raise ConfigError(f"prefetch_slots = true needs slot_unroll = 1, got slot_unroll = {self.slot_unroll!r}")
         if not isinstance(self.fast_math, bool):
             raise ValueError(f"fast_math = {self.fast_math!r}: must be true or false")
         if not isinstance(self.packed_loads, bool):
@@ -187,7 +192,7 @@ class SolverADR:
         kernel has no scatter, so it is always taken from the ``scatter = True`` pair)."""
         o = self.options
         return K.bond_kernels(o.slot_unroll, self.max_registers, self._lattice_only, bool(scatter), self._fast_math,
-                              self._packed)
+                              self._packed, bool(o.prefetch_slots))
 
     def _launch_pack(self, state, *, record: bool = False):
         """u4 = (u, 0) of ``state`` for the packed dilatation kernel (``record``: return the
@@ -277,7 +282,7 @@ class SolverADR:
         objs = (state_in, state_out, p_act, p_top, p_bot, p_step, p_k, e_f, e_s0, e_ds)
         key = tuple(id(a) for a in objs) + (dt, o.strength_scatter, o.seed, o.broken_contact, o.damping_max,
                                              o.stiffness_safety, o.slot_unroll, self.max_registers, self._lattice_only,
-                                             self._fast_math, self._packed)
+                                             self._fast_math, self._packed, o.prefetch_slots)
         plan = self._plans.get(key)
         if plan is not None:
             return plan[:4]

@@ -259,7 +259,7 @@ SLOT_UNROLLS = (1, 2, 4, 8)
 
 @functools.lru_cache(maxsize=None)
 def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = False, scatter: bool = True,
-                 fast_math: bool = False, packed: bool = False):
+                 fast_math: bool = False, packed: bool = False, prefetch: bool = False):
     """(dilatation_kernel, force_kernel) that walk the bond slots of a point ``slot_unroll`` at a
     time: each group first loads every slot's neighbour index, intact flag and neighbour state
     (an empty slot, j < 0, or one past ``slot_count`` reads point i and adds nothing), then does the
@@ -282,6 +282,8 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
     the four arrays are not read (None is fine)."""
     if slot_unroll not in SLOT_UNROLLS:
         raise ValueError(f"slot_unroll = {slot_unroll!r}: allowed {SLOT_UNROLLS}")
+    if prefetch and slot_unroll != 1:
+        raise ValueError(f"prefetch needs slot_unroll = 1, got {slot_unroll!r}")
     U = int(slot_unroll)
     opts = {"module": "unique", "enable_backward": False}
     if max_registers:
@@ -370,19 +372,30 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
         w_all = float(0.0)
         w_intact = float(0.0)
         nbroken = int(0)
+        if wp.static(prefetch):  # slot k + 1's neighbour index and intact flag, loaded during slot k
+            jr_next = load_i32(bond_neighbor, i * point_stride)
+            flag_next = load_u8(bond_intact, i * point_stride)
         for k0 in range(0, slot_count, wp.static(U)):
             broke = int(0)  # bit q: slot k0 + q breaks now
             for q in range(wp.static(U)):
                 k = k0 + q
                 b = wp.min(k, last) * slot_stride + i * point_stride
-                jr = load_i32(bond_neighbor, b)
-                flag = load_u8(bond_intact, b)
+                if wp.static(prefetch):
+                    jr = jr_next
+                    flag = flag_next
+                else:
+                    jr = load_i32(bond_neighbor, b)
+                    flag = load_u8(bond_intact, b)
                 j = wp.where(jr < 0, i, jr)
                 if wp.static(packed):
                     uj4 = load_vec4(u4, j)
                     uj = wp.vec3(uj4[0], uj4[1], uj4[2])
                 else:
                     uj = load_vec3(u, j)
+                if wp.static(prefetch):  # slot k's flag may be written below, slot k + 1's is not
+                    b_next = wp.min(k + 1, last) * slot_stride + i * point_stride
+                    jr_next = load_i32(bond_neighbor, b_next)
+                    flag_next = load_u8(bond_intact, b_next)
                 brk_j = wp.uint8(1)
                 if far_ends:  # uniform over a grain: no gather while bonds may not break or none is held
                     brk_j = load_u8(point_breakable, j)
@@ -488,12 +501,20 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
         vj = point_volume[i]  # V_j = V_i = h³ (one volume per grain, pd.model)
         last = slot_count - 1
         f = wp.vec3(0.0)
+        if wp.static(prefetch):  # slot k + 1's neighbour index and intact flag, loaded during slot k
+            jr_next = load_i32(bond_neighbor, i * point_stride)
+            flag_next = load_u8(bond_intact, i * point_stride)
         for k0 in range(0, slot_count, wp.static(U)):
             for q in range(wp.static(U)):
                 k = k0 + q
                 b = wp.min(k, last) * slot_stride + i * point_stride
-                jr = load_i32(bond_neighbor, b)
-                intact = load_u8(bond_intact, b) != wp.uint8(0)
+                if wp.static(prefetch):
+                    jr = jr_next
+                    flag = flag_next
+                else:
+                    jr = load_i32(bond_neighbor, b)
+                    flag = load_u8(bond_intact, b)
+                intact = flag != wp.uint8(0)
                 j = wp.where(jr < 0, i, jr)
                 if wp.static(packed):
                     pj = load_vec4(u_theta, j)
@@ -503,6 +524,10 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
                     uj = load_vec3(u, j)
                     theta_j = load_f32(dilatation, j)
                 inv_mj = load_f32(point_inv_weighted_volume, j)
+                if wp.static(prefetch):
+                    b_next = wp.min(k + 1, last) * slot_stride + i * point_stride
+                    jr_next = load_i32(bond_neighbor, b_next)
+                    flag_next = load_u8(bond_intact, b_next)
                 if k < slot_count and jr >= 0 and (intact or c_contact > 0.0):
                     xi, length, w = slot_geometry(lat, k, g, slot_count, slot_offset, slot_length, slot_offset_length,
                                                   grain_slot_weight, h, delta, pv, aniso, vj, point_x, xi_, j)

@@ -350,6 +350,40 @@ def test_packed_loads_give_the_same_results(device):
         ADROptions(packed_loads=1)
 
 
+def test_prefetched_slots_give_the_same_results(device):
+    """ADROptions.prefetch_slots: the bond kernels load slot k + 1's neighbour index and intact
+    flag during slot k (software pipelining); same loads, same arithmetic, so the same iterates
+    as without, bit for bit on the CPU (CUDA: as :func:`_assert_variants_agree`), with bonds
+    breaking every iteration (a slot's flag is written after the next one was prefetched), a
+    no-fail zone and scattered strengths, packed and unpacked."""
+    d = 1.7e-3
+    h = 0.2 * d
+    b = ModelBuilder()
+    b.add_grain(mesh=sphere_mesh(d), spacing=h, horizon=3.015 * h, material=Material())
+    x = np.random.default_rng(1).uniform(-0.5e-3, 0.5e-3, (300, 3))
+    b.add_grain(x, spacing=1.5e-4, horizon=3.015 * 1.5e-4, material=Material())
+    mixed = b.finalize(device)
+    held = (mixed.point_grain.numpy() == 0) & (mixed.point_x.numpy()[:, 2] > 0.5 * d - 2 * h)
+    kw = {"max_iterations": 150, "check_interval": 25}
+    for packed in (False, True):
+        _assert_variants_agree(mixed, device, lambda flag: _loaded_solve(
+            mixed, ADROptions(strength_scatter=0.1, packed_loads=packed, prefetch_slots=flag, **kw), no_fail=held),
+            (False, True), lambda flag: _platen_equilibrium(
+                mixed, ADROptions(packed_loads=packed, prefetch_slots=flag, tolerance=1e-6, max_iterations=5000)))
+    b = ModelBuilder()
+    b.add_grain(mesh=sphere_mesh(d), spacing=h, horizon=3.015 * h, material=Material())
+    b.add_grain(mesh=sphere_mesh(0.8 * d), spacing=0.8 * h, horizon=3.015 * 0.8 * h, material=Material())
+    lattice = b.finalize(device)
+    _assert_variants_agree(lattice, device, lambda flag: _loaded_solve(
+        lattice, ADROptions(prefetch_slots=flag, breaking="equilibrium", max_break_rounds=3, **kw)), (False, True),
+        lambda flag: _platen_equilibrium(lattice, ADROptions(prefetch_slots=flag, tolerance=1e-6, max_iterations=5000)))
+    with pytest.raises(ValueError, match="prefetch_slots"):
+        ADROptions(prefetch_slots=1)
+    with pytest.raises(ValueError, match="slot_unroll"):
+        ADROptions(prefetch_slots=True, slot_unroll=2)
+
+
+
 def test_packed_loads_refuse_misaligned_or_strided_arrays(device):
     """The packed kernels' 128-bit loads need contiguous, 16-byte aligned vec4 arrays: the solver
     refuses others with a clear error instead of launching."""
