@@ -6,6 +6,9 @@ Host side (numpy/scipy, float64):
   (simplified to a vertex budget with the volume kept), polygon faces (coplanar triangles
   merged) with unit outward planes ``n·x = d``, face vertex loops counter-clockwise seen from
   outside, and the edge table (two vertices, the faces left and right of the edge).
+- :func:`build_convex_hulls` does the same for many clouds at once, bit for bit: only the
+  qhull calls stay per cloud, the rest (orientation, volumes, coplanar groups, face loops,
+  edge tables) runs in numpy batches over all of them (a breakage exchange's children).
 - :func:`pack_convex_hulls` concatenates many hulls into the flat arrays named in
   ``docs/design.md`` (``convex_vertices``, ``convex_face_planes``, ...).
 - :func:`hulls_to_arrays` / :func:`hulls_from_arrays` flatten hulls into a dict of arrays and
@@ -40,6 +43,7 @@ from geometry.checks import ConfigError, check_range
 __all__ = [
     "ConvexHullData",
     "build_convex_hull",
+    "build_convex_hulls",
     "pack_convex_hulls",
     "hulls_to_arrays",
     "hulls_from_arrays",
@@ -114,33 +118,53 @@ def _hull(points: np.ndarray, name: str):
         raise ConfigError(f"{name}: cannot build a convex hull of the vertices ({str(exc).splitlines()[0]})") from exc
 
 
-def _check_vertices(vertices, name: str) -> np.ndarray:
+def _cloud_or_error(vertices, name: str):
+    """(vertices as float64 (n, 3), None) or (None, the ConfigError of a malformed cloud):
+    shape, finite coordinates, at least 4 vertices (the rank is checked by :func:`_rank_errors`)."""
     v = np.asarray(vertices, dtype=np.float64)
     if v.ndim != 2 or v.shape[1] != 3:
-        raise ConfigError(f"{name}: vertices must be an (n, 3) array, got shape {v.shape}")
+        return None, ConfigError(f"{name}: vertices must be an (n, 3) array, got shape {v.shape}")
     if not np.all(np.isfinite(v)):
-        raise ConfigError(f"{name}: vertices contain NaN or infinite coordinates")
+        return None, ConfigError(f"{name}: vertices contain NaN or infinite coordinates")
     if v.shape[0] < 4:
-        raise ConfigError(
+        return None, ConfigError(
             f"{name}: a convex shape needs at least 4 non-coplanar vertices, got {v.shape[0]} vertices"
         )
-    centred = v - v.mean(axis=0)
-    scale = float(np.max(np.linalg.norm(centred, axis=1)))
-    if scale == 0.0:
-        raise ConfigError(f"{name}: all {v.shape[0]} vertices coincide; a convex shape needs volume")
-    sv = np.linalg.svd(centred / scale, compute_uv=False)
-    if sv[-1] < 1.0e-6 * sv[0]:
-        kind = "collinear" if sv[1] < 1.0e-6 * sv[0] else "coplanar (a flat shape)"
-        raise ConfigError(
-            f"{name}: the {v.shape[0]} vertices are {kind}; a convex shape needs at least 4 "
-            f"non-coplanar vertices (singular values of the centred cloud {np.array2string(sv, precision=3)})"
-        )
-    return v
+    return v, None
 
 
-def _simplify(points: np.ndarray, max_vertices: int, name: str) -> np.ndarray:
-    """Greedy farthest-point hull: start from a big tetrahedron, add the point farthest outside."""
-    hull = _hull(points, name)
+def _rank_errors(clouds: list, names: list) -> list:
+    """Per cloud None or the ConfigError of coinciding, collinear or coplanar vertices: the
+    centred cloud's singular values (clouds of one size in one stacked SVD)."""
+    out = [None] * len(clouds)
+    by_size = {}
+    for i, v in enumerate(clouds):
+        if v is not None:
+            by_size.setdefault(v.shape[0], []).append(i)
+    for n, idx in by_size.items():
+        V = np.stack([clouds[i] for i in idx])
+        centred = V - V.mean(axis=1)[:, None, :]
+        scale = np.max(np.linalg.norm(centred, axis=2), axis=1)
+        ok = scale != 0.0
+        sv = np.zeros((len(idx), 3))
+        if ok.any():
+            sv[ok] = np.linalg.svd(centred[ok] / scale[ok][:, None, None], compute_uv=False)
+        for k, i in enumerate(idx):
+            if not ok[k]:
+                out[i] = ConfigError(f"{names[i]}: all {n} vertices coincide; a convex shape needs volume")
+            elif sv[k, -1] < 1.0e-6 * sv[k, 0]:
+                kind = "collinear" if sv[k, 1] < 1.0e-6 * sv[k, 0] else "coplanar (a flat shape)"
+                out[i] = ConfigError(
+                    f"{names[i]}: the {n} vertices are {kind}; a convex shape needs at least 4 "
+                    f"non-coplanar vertices (singular values of the centred cloud {np.array2string(sv[k], precision=3)})"
+                )
+    return out
+
+
+def _simplify(points: np.ndarray, max_vertices: int, name: str, hull=None) -> np.ndarray:
+    """Greedy farthest-point hull: start from a big tetrahedron, add the point farthest outside.
+    ``hull``: the hull of ``points`` when the caller has it (qhull is deterministic)."""
+    hull = _hull(points, name) if hull is None else hull
     pts = points[hull.vertices]
     if pts.shape[0] <= max_vertices:
         return pts
@@ -169,74 +193,339 @@ def _simplify(points: np.ndarray, max_vertices: int, name: str) -> np.ndarray:
     return pts[chosen]
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (n, 3) arrays: the arithmetic of ``np.cross`` (each component
+    a_i b_j − a_j b_i, the two products rounded apart), without its axis bookkeeping."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
+
+
 def _volume_centroid(vertices: np.ndarray, triangles: np.ndarray) -> tuple[float, np.ndarray]:
     a, b, c = (vertices[triangles[:, k]] for k in range(3))
     ref = vertices.mean(axis=0)
-    vol6 = np.einsum("ij,ij->i", a - ref, np.cross(b - ref, c - ref))
+    vol6 = np.einsum("ij,ij->i", a - ref, _cross(b - ref, c - ref))
     volume = float(vol6.sum() / 6.0)
     centroid = ref + ((a + b + c - 3 * ref) / 4.0 * vol6[:, None]).sum(axis=0) / (vol6.sum())
     return volume, centroid
 
 
+def _directed_edges(face_vertex_count, face_vertices, group=None):
+    """Directed edges of face loops laid end to end: (v0, v1, face, group key, key base) with
+    one edge per loop entry (``face_vertices[k]`` → the next entry of its loop); ``group`` (per
+    face): edges of different groups never pair (a batch of hulls)."""
+    count = np.asarray(face_vertex_count, dtype=np.int64).reshape(-1)
+    fv = np.asarray(face_vertices, dtype=np.int64).reshape(-1)
+    face = np.repeat(np.arange(count.size, dtype=np.int64), count)
+    first = np.repeat(np.cumsum(count) - count, count)  # position of each loop's first entry
+    k = np.arange(fv.size, dtype=np.int64) - first
+    a = fv
+    b = fv[first + (k + 1) % np.repeat(count, count)]
+    base = int(max(a.max(), b.max())) + 1 if fv.size else 1
+    g = np.zeros(fv.size, dtype=np.int64) if group is None else np.repeat(np.asarray(group, dtype=np.int64), count)
+    return a, b, face, g * base * base, base
+
+
+def _pair_edges(a, b, gkey, base):
+    """(argsort order of the edge keys, position of each edge's reverse among the sorted keys,
+    reverse found, a later use of an already used directed edge) of directed edges
+    (:func:`_directed_edges`)."""
+    key = gkey + a * base + b
+    order = np.argsort(key, kind="stable")
+    sk = key[order]
+    dup = np.zeros(key.size, dtype=bool)
+    same = np.flatnonzero(sk[1:] == sk[:-1])
+    dup[order[same + 1]] = True  # the later uses of a directed edge (in loop order)
+    rkey = gkey + b * base + a
+    at = np.clip(np.searchsorted(sk, rkey), 0, max(sk.size - 1, 0))
+    twin = sk[at] == rkey if sk.size else np.zeros(0, dtype=bool)
+    return order, at, twin, dup
+
+
 def edges_from_faces(face_vertex_start, face_vertex_count, face_vertices) -> np.ndarray:
-    """Edge table ``(v0, v1, face_left, face_right)`` from face loops; raises if not a closed 2-manifold."""
-    directed: dict[tuple[int, int], int] = {}
-    for f, (s, n) in enumerate(zip(face_vertex_start, face_vertex_count)):
-        loop = face_vertices[int(s) : int(s) + int(n)]
-        for k in range(int(n)):
-            key = (int(loop[k]), int(loop[(k + 1) % int(n)]))
-            if key in directed:
-                raise ConfigError(f"convex hull faces are inconsistent: directed edge {key} used twice")
-            directed[key] = f
-    edges = []
-    for (a, b), f in directed.items():
-        if a < b:
-            g = directed.get((b, a))
-            if g is None:
-                raise ConfigError(f"convex hull faces are not closed: edge ({a}, {b}) has one face")
-            edges.append((a, b, f, g))
-    for (a, b) in directed:
-        if a > b and (b, a) not in directed:
-            raise ConfigError(f"convex hull faces are not closed: edge ({a}, {b}) has one face")
-    return np.asarray(edges, dtype=np.int32).reshape(-1, 4)
+    """Edge table ``(v0, v1, face_left, face_right)`` from face loops; raises if not a closed 2-manifold.
+
+    Edges are listed in the order their ``v0 < v1`` direction first appears in the loops
+    (face order, then loop order); numpy only (no per-edge Python loop)."""
+    start = np.asarray(face_vertex_start, dtype=np.int64).reshape(-1)
+    count = np.asarray(face_vertex_count, dtype=np.int64).reshape(-1)
+    fv = np.asarray(face_vertices, dtype=np.int64).reshape(-1)
+    if int(count.sum()) == 0:
+        return np.zeros((0, 4), dtype=np.int32)
+    loops = fv[np.repeat(start, count) + np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count, count)]
+    a, b, face, gkey, base = _directed_edges(count, loops)
+    order, at, twin, dup = _pair_edges(a, b, gkey, base)
+    if dup.any():  # the first directed edge (in loop order) seen a second time
+        pos = int(np.flatnonzero(dup)[0])
+        raise ConfigError(f"convex hull faces are inconsistent: directed edge {(int(a[pos]), int(b[pos]))} used twice")
+    if not twin.all():
+        lone = ~twin
+        up = np.flatnonzero(lone & (a < b))
+        pos = int(up[0]) if up.size else int(np.flatnonzero(lone & (a > b))[0])
+        raise ConfigError(f"convex hull faces are not closed: edge ({int(a[pos])}, {int(b[pos])}) has one face")
+    up = np.flatnonzero(a < b)
+    return np.stack([a[up], b[up], face[up], face[order[at[up]]]], axis=1).astype(np.int32).reshape(-1, 4)
 
 
-def _polygon_faces(vertices: np.ndarray, simplices: np.ndarray, equations: np.ndarray, scale: float):
-    """Merge coplanar hull triangles into polygon loops (CCW from outside)."""
-    normals = equations[:, :3] / np.linalg.norm(equations[:, :3], axis=1)[:, None]
+def _face_loops(vertices: np.ndarray, ids: np.ndarray, normals: np.ndarray):
+    """Planes (G, 4) and loops (G, m) of G faces of m vertices each: ``ids`` (G, m) the sorted
+    vertex ids of each face, ``normals`` (G, 3) unit outward normals. Face by face this is the
+    arithmetic of the per-face loop it replaces (tests/_convex_reference.py: the same numpy
+    kernels, BLAS dot/gemv per face through stacked matmul, the same reductions), so the
+    results are the same bit for bit whatever the batch."""
+    G = ids.shape[0]
+    p = vertices[ids]  # (G, m, 3)
+    c = p.mean(axis=1)
+    rel = p - c[:, None, :]
+    far = np.argmax(np.linalg.norm(rel, axis=2), axis=1)
+    u = p[np.arange(G), far] - c
+    u -= np.matmul(u[:, None, :], normals[:, :, None])[:, 0] * normals
+    u /= np.sqrt(np.matmul(u[:, None, :], u[:, :, None])[:, 0])
+    w = _cross(normals, u)
+    ang = np.arctan2(np.matmul(rel, w[:, :, None])[:, :, 0], np.matmul(rel, u[:, :, None])[:, :, 0])
+    loops = np.take_along_axis(ids, np.argsort(ang, axis=1), axis=1)  # CCW about +n (outward)
+    d = np.matmul(vertices[loops], normals[:, :, None])[:, :, 0].mean(axis=1)
+    return np.concatenate([normals, d[:, None]], axis=1), loops
+
+
+def _coplanar_groups(vertices: np.ndarray, simplices: np.ndarray, normals: np.ndarray, hull_of_tri: np.ndarray,
+                     tri_start: np.ndarray, scale: np.ndarray):
+    """Coplanar hull triangles in groups, for any hulls at once: (index of each group's first
+    triangle (G,), vertex counts (G,), the sorted vertex ids of each group laid end to end),
+    groups hull after hull, each hull's in the order of their first triangle. ``simplices`` (T, 3) ids into ``vertices``, ``normals`` (T, 3) unit,
+    ``hull_of_tri`` (T,), ``tri_start`` (H,) each hull's first triangle, ``scale`` (H,).
+
+    In each hull triangle t joins the first earlier group whose first triangle s has
+    n_t · n_s > 1 − 1e-9 and |n_t · c_t − n_s · c_s| < 1e-9 scale (all pairs of a hull at once;
+    the greedy pass stays in order and visits only the triangles coplanar with an earlier one
+    that is not a group's first)."""
     offsets = np.einsum("ij,ij->i", normals, vertices[simplices].mean(axis=1))  # n_t · centroid_t
-    # triangle t joins the first earlier group whose first triangle s has n_t · n_s > 1 − 1e-9
-    # and |n_t · c_t − n_s · c_s| < 1e-9 scale (all pairs at once; the greedy pass stays in order)
-    same = (normals @ normals.T > 1.0 - 1.0e-9) & (np.abs(offsets[:, None] - offsets[None, :]) < 1.0e-9 * scale)
-    groups: list[list[int]] = []
-    reps: list[np.ndarray] = []
-    rep_ids = np.zeros(simplices.shape[0], dtype=bool)
-    group_of = {}
-    for t in range(simplices.shape[0]):
-        hit = np.flatnonzero(same[t, :t] & rep_ids[:t])
-        if hit.size:
-            groups[group_of[int(hit[0])]].append(t)
+    T = simplices.shape[0]
+    rows = np.sort(simplices, axis=1)
+    ntri = np.diff(np.r_[tri_start, T])
+    ti_l, si_l = [], []
+    for k in np.unique(ntri).tolist():  # hulls of k triangles: stacked products (≤ 256 hulls, ≤ 130 MB)
+        same_k = np.flatnonzero(ntri == k)
+        for c in range(0, same_k.size, 256):
+            hs = same_k[c: c + 256]
+            N = normals[tri_start[hs][:, None] + np.arange(k)]
+            h, t, s = np.nonzero(N @ N.transpose(0, 2, 1) > 1.0 - 1.0e-9)  # row-major: s increasing per t
+            ti_l.append(tri_start[hs][h] + t)
+            si_l.append(tri_start[hs][h] + s)
+    ti, si = np.concatenate(ti_l), np.concatenate(si_l)
+    keep = (si < ti) & (np.abs(offsets[ti] - offsets[si]) < 1.0e-9 * scale[hull_of_tri[ti]])
+    if not keep.any():
+        return np.arange(T), np.full(T, 3, dtype=np.int64), rows.ravel()
+    ti, si = ti[keep], si[keep]
+    order = np.lexsort((si, ti))  # by t, then s (the stacked products came hull size by size)
+    ti, si = ti[order], si[order]
+    has = np.zeros(T, dtype=bool)
+    has[ti] = True
+    rep = ~has  # first triangle of its group (so far: those coplanar with no earlier one)
+    owner = np.arange(T)  # the first triangle of each triangle's group
+    lead = np.r_[True, ti[1:] != ti[:-1]]
+    cand, first = ti[lead], si[lead]  # each triangle's first earlier coplanar one
+    direct = ~has[first]  # that one starts a group: the greedy pass takes it
+    owner[cand[direct]] = first[direct]
+    if not direct.all():
+        slow = cand[~direct]
+        pairs = np.isin(ti, slow)
+        earlier = {}
+        for t, s in zip(ti[pairs].tolist(), si[pairs].tolist()):
+            earlier.setdefault(t, []).append(s)
+        for t in slow.tolist():  # in order: rep of every earlier triangle is final
+            hit = [s for s in earlier[t] if rep[s]]
+            if hit:
+                owner[t] = hit[0]
+            else:
+                rep[t] = True
+    reps = np.flatnonzero(rep)
+    group = np.cumsum(rep) - 1  # group index of each first triangle
+    gid = group[owner]  # group of each triangle
+    sizes = np.full(reps.size, 3, dtype=np.int64)
+    multi = np.bincount(gid, minlength=reps.size) > 1
+    # sorted distinct vertex ids of the merged groups: one sort of (group, vertex) keys
+    in_multi = multi[gid]
+    base = int(simplices.max()) + 1
+    key = np.unique((gid[in_multi][:, None] * base + simplices[in_multi]).ravel())
+    kg = key // base
+    sizes[multi] = np.bincount(kg, minlength=reps.size)[multi]
+    start = np.cumsum(sizes) - sizes
+    ids = np.empty(int(sizes.sum()), dtype=simplices.dtype)
+    single = np.flatnonzero(~multi)
+    ids[start[single][:, None] + np.arange(3)] = rows[reps[single]]
+    ids[start[kg] + np.arange(key.size) - (np.cumsum(sizes[multi]) - sizes[multi]).repeat(sizes[multi])] = key % base
+    return reps, sizes, ids
+
+
+def _batched_face_loops(vertices: np.ndarray, sizes: np.ndarray, ids: np.ndarray, normals: np.ndarray):
+    """Planes (G, 4) and loops (laid end to end like ``ids``) of G faces of any hulls:
+    ``sizes`` (G,) vertices per face, ``ids`` their sorted vertex ids into ``vertices`` laid end
+    to end, ``normals`` (G, 3). :func:`_face_loops` on the faces of each size in one batch."""
+    start = np.cumsum(sizes) - sizes
+    planes = np.empty((sizes.size, 4))
+    loops = np.empty_like(ids)
+    for m in np.unique(sizes).tolist():
+        sel = np.flatnonzero(sizes == m)
+        at = start[sel][:, None] + np.arange(m)
+        planes[sel], loops[at] = _face_loops(vertices, ids[at], normals[sel])
+    return planes, loops
+
+
+def _volumes_centroids(pts: list, tris: list) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_volume_centroid` of many hulls (hulls of one vertex and triangle count stacked:
+    the same reductions, row by row)."""
+    vol = np.empty(len(pts))
+    cen = np.empty((len(pts), 3))
+    by_size = {}
+    for i, (p, t) in enumerate(zip(pts, tris)):
+        by_size.setdefault((p.shape[0], t.shape[0]), []).append(i)
+    for idx in by_size.values():
+        P = np.stack([pts[i] for i in idx])
+        TR = np.stack([tris[i] for i in idx])
+        h = np.arange(len(idx))[:, None]
+        a, b, c = (P[h, TR[:, :, k]] for k in range(3))
+        ref = P.mean(axis=1)[:, None, :]
+        vol6 = np.einsum("hij,hij->hi", a - ref, _cross(b - ref, c - ref))
+        s6 = vol6.sum(axis=1)
+        vol[idx] = s6 / 6.0
+        cen[idx] = ref[:, 0] + ((a + b + c - 3 * ref) / 4.0 * vol6[:, :, None]).sum(axis=1) / s6[:, None]
+    return vol, cen
+
+
+def _triangle_faces(pts, tri, planes):
+    """(planes, counts, face vertices) of a hull whose faces are its triangles."""
+    return (np.asarray(planes, dtype=np.float64), np.full(tri.shape[0], 3, dtype=np.int32),
+            tri.ravel().astype(np.int32))
+
+
+def build_convex_hulls(clouds, *, max_vertices: int = 32, names=None) -> list[ConvexHullData]:
+    """:func:`build_convex_hull` of many vertex clouds at once (the same hull data, bit for bit:
+    tests/test_hull_build.py): everything but the qhull calls runs in numpy batches over all
+    hulls (per triangle, per face, per edge, or hulls of one size stacked), so the children of a
+    breakage exchange (hundreds to thousands of pieces) cost little more than a qhull call
+    each. ``names``: one per cloud for the error messages (default "convex shape"); a bad
+    cloud raises the ConfigError :func:`build_convex_hull` raises for it (the first in order)."""
+    clouds = list(clouds)
+    names = ["convex shape"] * len(clouds) if names is None else list(names)
+    for name in dict.fromkeys(names):
+        check_range(f"{name}.max_vertices", max_vertices, low=4, high=MAX_HULL_VERTICES, integer=True)
+    checked = [_cloud_or_error(v, nm) for v, nm in zip(clouds, names)]
+    rank = _rank_errors([v for v, _e in checked], names)
+    H = len(clouds)
+    if not H:
+        return []
+    # per hull: qhull of the cloud, the vertex budget, the hull of the kept points
+    pts_l, tri_l, eq_l, full_vol = [], [], [], np.empty(H)
+    for i, ((v, err), name) in enumerate(zip(checked, names)):
+        err = err or rank[i]
+        if err is not None:
+            raise err
+        full = _hull(v, name)
+        full_vol[i] = float(full.volume)
+        pts = _simplify(v, int(max_vertices), name, hull=full)
+        # the hull of the kept points, then of its own vertices in their order; qhull is
+        # deterministic, so a hull of the very same points is not computed twice: a cloud that
+        # is all hull vertices (fragment pieces) needs one qhull call in all
+        same_points = (pts.shape[0] == v.shape[0] == full.vertices.size
+                       and np.array_equal(full.vertices, np.arange(v.shape[0])))  # nothing dropped or simplified
+        hull = full if same_points else _hull(pts, name)  # same_points: pts is a copy of v
+        if not np.array_equal(hull.vertices, np.arange(pts.shape[0])):
+            pts = pts[hull.vertices]
+            hull = _hull(pts, name)
+        pts_l.append(pts)
+        tri_l.append(hull.simplices.copy())
+        eq_l.append(hull.equations)
+    nv = np.array([p.shape[0] for p in pts_l], dtype=np.int64)
+    nt = np.array([t.shape[0] for t in tri_l], dtype=np.int64)
+    v0, t0 = np.cumsum(nv) - nv, np.cumsum(nt) - nt
+    hull_of_tri = np.repeat(np.arange(H), nt)
+    eq = np.concatenate(eq_l)
+    # orient each triangle outward (all hulls' triangles at once)
+    P = np.concatenate(pts_l)
+    tri = np.concatenate(tri_l) + v0[hull_of_tri][:, None]
+    a, b, c = P[tri[:, 0]], P[tri[:, 1]], P[tri[:, 2]]
+    inward = np.einsum("ij,ij->i", _cross(b - a, c - a), eq[:, :3]) < 0.0
+    tri[inward] = tri[inward][:, [0, 2, 1]]
+    tri_l = [tri[t0[i]: t0[i] + nt[i]] - v0[i] for i in range(H)]
+    volume, centroid = _volumes_centroids(pts_l, tri_l)
+    rescale = (volume > 0.0) & (np.abs(volume - full_vol) > 1.0e-12 * full_vol)
+    for i in np.flatnonzero(rescale).tolist():  # the budget cut the hull: rescale to the full volume
+        pts_l[i] = centroid[i] + (pts_l[i] - centroid[i]) * (full_vol[i] / volume[i]) ** (1.0 / 3.0)
+        volume[i], centroid[i] = _volume_centroid(pts_l[i], tri_l[i])
+    if rescale.any():
+        P = np.concatenate(pts_l)
+    scale = np.empty(H)
+    for k in np.unique(nv).tolist():
+        hs = np.flatnonzero(nv == k)
+        Q = np.stack([pts_l[i] for i in hs])
+        scale[hs] = np.max(np.linalg.norm(Q - centroid[hs][:, None, :], axis=2), axis=1)
+    # coplanar triangles merged into polygon faces, loops CCW from outside (all hulls at once)
+    normals = eq[:, :3] / np.linalg.norm(eq[:, :3], axis=1)[:, None]
+    reps, sizes, ids = _coplanar_groups(P, tri, normals, hull_of_tri, t0, scale)
+    planes, loops = _batched_face_loops(P, sizes, ids, normals[reps])
+    hull_of_face = hull_of_tri[reps]
+    nf = np.bincount(hull_of_face, minlength=H)
+    f0 = np.cumsum(nf) - nf
+    ne = np.bincount(hull_of_face, weights=sizes, minlength=H).astype(np.int64)
+    e0 = np.cumsum(ne) - ne
+    loops = (loops - np.repeat(v0, ne)).astype(np.int32)
+    # edge tables of all hulls in one batch (directed edges keyed by hull)
+    da, db, face, gkey, base = _directed_edges(sizes, loops, hull_of_face)
+    order, at, twin, dup = _pair_edges(da, db, gkey, base)
+    hull_of_entry = np.repeat(np.arange(H), ne)
+    closed = np.ones(H, dtype=bool)
+    closed[hull_of_entry[dup | ~twin]] = False
+    up = np.flatnonzero(da < db)
+    hu = hull_of_entry[up]
+    rows = np.stack([da[up], db[up], face[up] - f0[hu], face[order[at[up]]] - f0[hu]], axis=1).astype(np.int32)
+    per_hull_edges = np.split(rows, np.cumsum(np.bincount(hu, minlength=H))[:-1])
+    huge = np.maximum.reduceat(sizes, f0) > MAX_FACE_VERTICES
+    counts_all = sizes.astype(np.int32)
+    out = []
+    for i in range(H):
+        pts, tri_i, eq_i = pts_l[i], tri_l[i], eq_l[i]
+        edges = None
+        if huge[i]:
+            # a huge flat face: fall back to triangles so clipping buffers stay bounded
+            pl = []
+            for t in range(tri_i.shape[0]):
+                p0, p1, p2 = pts[tri_i[t]]
+                n = np.cross(p1 - p0, p2 - p0)
+                n /= np.linalg.norm(n)
+                pl.append(np.append(n, n @ p0))
+            fplanes, counts, fverts = _triangle_faces(pts, tri_i, pl)
+            try:
+                edges = edges_from_faces(np.arange(0, 3 * tri_i.shape[0], 3, dtype=np.int32), counts, fverts)
+            except ConfigError:
+                edges = None
         else:
-            group_of[t] = len(groups)
-            rep_ids[t] = True
-            groups.append([t])
-            reps.append(np.append(normals[t], offsets[t]))
-    planes, loops = [], []
-    for g, rep in zip(groups, reps):
-        n = rep[:3]
-        ids = np.unique(simplices[g].ravel())
-        p = vertices[ids]
-        c = p.mean(axis=0)
-        u = p[np.argmax(np.linalg.norm(p - c, axis=1))] - c
-        u -= (u @ n) * n
-        u /= np.linalg.norm(u)
-        w = np.cross(n, u)
-        ang = np.arctan2((p - c) @ w, (p - c) @ u)
-        loop = ids[np.argsort(ang)]  # CCW about +n (outward)
-        d = float(np.mean(vertices[loop] @ n))
-        planes.append(np.append(n, d))
-        loops.append(loop)
-    return np.asarray(planes), loops
+            fplanes = planes[f0[i]: f0[i] + nf[i]].copy()
+            counts = counts_all[f0[i]: f0[i] + nf[i]].copy()
+            fverts = loops[e0[i]: e0[i] + ne[i]].copy()
+            edges = per_hull_edges[i].reshape(-1, 4) if closed[i] else None
+        if edges is None:
+            # merging left a T-junction (nearly coplanar faces): keep the triangles instead
+            pl = np.array([np.append(eq_i[t, :3], -eq_i[t, 3]) for t in range(tri_i.shape[0])])
+            pl[:, 3] = np.einsum("ij,ij->i", pl[:, :3], pts[tri_i[:, 0]])
+            fplanes, counts, fverts = _triangle_faces(pts, tri_i, pl)
+            edges = edges_from_faces(np.arange(0, 3 * tri_i.shape[0], 3, dtype=np.int32), counts, fverts)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int32)
+        out.append(ConvexHullData(
+            vertices=pts,
+            face_planes=fplanes,
+            face_vertex_start=starts,
+            face_vertex_count=counts,
+            face_vertices=fverts,
+            edges=edges,
+            volume=float(volume[i]),
+            centroid=centroid[i].copy(),
+            bounding_radius=float(np.max(np.linalg.norm(pts, axis=1))),
+            source_hull_volume=float(full_vol[i]),
+        ))
+    return out
 
 
 def build_convex_hull(vertices, *, max_vertices: int = 32, name: str = "convex shape") -> ConvexHullData:
@@ -245,62 +534,9 @@ def build_convex_hull(vertices, *, max_vertices: int = 32, name: str = "convex s
     ``max_vertices``: hull vertex budget (4..128). Larger hulls are simplified by greedy
     farthest-point insertion and then scaled about their centroid so the volume equals the
     volume of the full hull. Flat, collinear or too few vertices raise ``ConfigError``.
+    Many clouds: :func:`build_convex_hulls` (same data, faster per hull).
     """
-    check_range(f"{name}.max_vertices", max_vertices, low=4, high=MAX_HULL_VERTICES, integer=True)
-    v = _check_vertices(vertices, name)
-    full = _hull(v, name)
-    full_volume = float(full.volume)
-    pts = _simplify(v, int(max_vertices), name)
-    hull = _hull(pts, name)
-    pts = pts[hull.vertices]
-    hull = _hull(pts, name)
-    tri = hull.simplices
-    # orient each triangle outward
-    a, b, c = pts[tri[:, 0]], pts[tri[:, 1]], pts[tri[:, 2]]
-    inward = np.einsum("ij,ij->i", np.cross(b - a, c - a), hull.equations[:, :3]) < 0.0
-    tri[inward] = tri[inward][:, [0, 2, 1]]
-    volume, centroid = _volume_centroid(pts, tri)
-    if volume > 0.0 and abs(volume - full_volume) > 1.0e-12 * full_volume:
-        pts = centroid + (pts - centroid) * (full_volume / volume) ** (1.0 / 3.0)
-        volume, centroid = _volume_centroid(pts, tri)
-    scale = float(np.max(np.linalg.norm(pts - centroid, axis=1)))
-    planes, loops = _polygon_faces(pts, tri, hull.equations, scale)
-    if max(len(l) for l in loops) > MAX_FACE_VERTICES:
-        # a huge flat face: fall back to triangles so clipping buffers stay bounded
-        planes = []
-        loops = []
-        for t in range(tri.shape[0]):
-            a, b, c = pts[tri[t]]
-            n = np.cross(b - a, c - a)
-            n /= np.linalg.norm(n)
-            planes.append(np.append(n, n @ a))
-            loops.append(tri[t].copy())
-        planes = np.asarray(planes)
-    counts = np.array([len(l) for l in loops], dtype=np.int32)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int32)
-    face_vertices = np.concatenate(loops).astype(np.int32)
-    try:
-        edges = edges_from_faces(starts, counts, face_vertices)
-    except ConfigError:
-        # merging left a T-junction (nearly coplanar faces): keep the triangles instead
-        planes = np.array([np.append(hull.equations[t, :3], -hull.equations[t, 3]) for t in range(tri.shape[0])])
-        counts = np.full(tri.shape[0], 3, dtype=np.int32)
-        starts = np.arange(0, 3 * tri.shape[0], 3, dtype=np.int32)
-        face_vertices = tri.ravel().astype(np.int32)
-        planes[:, 3] = np.einsum("ij,ij->i", planes[:, :3], pts[tri[:, 0]])
-        edges = edges_from_faces(starts, counts, face_vertices)
-    return ConvexHullData(
-        vertices=pts,
-        face_planes=np.asarray(planes, dtype=np.float64),
-        face_vertex_start=starts,
-        face_vertex_count=counts,
-        face_vertices=face_vertices,
-        edges=edges,
-        volume=float(volume),
-        centroid=np.asarray(centroid),
-        bounding_radius=float(np.max(np.linalg.norm(pts, axis=1))),
-        source_hull_volume=full_volume,
-    )
+    return build_convex_hulls([vertices], max_vertices=max_vertices, names=[name])[0]
 
 
 def pack_convex_hulls(hulls: Sequence[ConvexHullData | None]) -> dict[str, np.ndarray]:
