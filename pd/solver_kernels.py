@@ -87,6 +87,12 @@ def load_vec4(a: wp.array(dtype=wp.vec4), i: int) -> wp.vec4:
     ...
 
 
+@wp.func
+def load_slot(bond_neighbor: wp.array(dtype=wp.int32), bond_intact: wp.array(dtype=wp.uint8), b: int):
+    """(neighbour index, intact flag) of bond slot b (unchecked loads)."""
+    return load_i32(bond_neighbor, b), load_u8(bond_intact, b)
+
+
 @wp.func_native("""
 #if defined(__CUDA_ARCH__)
     float* p = sums.data + row * sums.shape[1] + col;
@@ -373,19 +379,16 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
         w_intact = float(0.0)
         nbroken = int(0)
         if wp.static(prefetch):  # slot k + 1's neighbour index and intact flag, loaded during slot k
-            jr_next = load_i32(bond_neighbor, i * point_stride)
-            flag_next = load_u8(bond_intact, i * point_stride)
+            jr_next, flag_next = load_slot(bond_neighbor, bond_intact, i * point_stride)
         for k0 in range(0, slot_count, wp.static(U)):
             broke = int(0)  # bit q: slot k0 + q breaks now
             for q in range(wp.static(U)):
                 k = k0 + q
                 b = wp.min(k, last) * slot_stride + i * point_stride
                 if wp.static(prefetch):
-                    jr = jr_next
-                    flag = flag_next
+                    jr, flag = jr_next, flag_next
                 else:
-                    jr = load_i32(bond_neighbor, b)
-                    flag = load_u8(bond_intact, b)
+                    jr, flag = load_slot(bond_neighbor, bond_intact, b)
                 j = wp.where(jr < 0, i, jr)
                 if wp.static(packed):
                     uj4 = load_vec4(u4, j)
@@ -393,9 +396,8 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
                 else:
                     uj = load_vec3(u, j)
                 if wp.static(prefetch):  # slot k's flag may be written below, slot k + 1's is not
-                    b_next = wp.min(k + 1, last) * slot_stride + i * point_stride
-                    jr_next = load_i32(bond_neighbor, b_next)
-                    flag_next = load_u8(bond_intact, b_next)
+                    jr_next, flag_next = load_slot(bond_neighbor, bond_intact,
+                                                   wp.min(k + 1, last) * slot_stride + i * point_stride)
                 brk_j = wp.uint8(1)
                 if far_ends:  # uniform over a grain: no gather while bonds may not break or none is held
                     brk_j = load_u8(point_breakable, j)
@@ -502,18 +504,15 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
         last = slot_count - 1
         f = wp.vec3(0.0)
         if wp.static(prefetch):  # slot k + 1's neighbour index and intact flag, loaded during slot k
-            jr_next = load_i32(bond_neighbor, i * point_stride)
-            flag_next = load_u8(bond_intact, i * point_stride)
+            jr_next, flag_next = load_slot(bond_neighbor, bond_intact, i * point_stride)
         for k0 in range(0, slot_count, wp.static(U)):
             for q in range(wp.static(U)):
                 k = k0 + q
                 b = wp.min(k, last) * slot_stride + i * point_stride
                 if wp.static(prefetch):
-                    jr = jr_next
-                    flag = flag_next
+                    jr, flag = jr_next, flag_next
                 else:
-                    jr = load_i32(bond_neighbor, b)
-                    flag = load_u8(bond_intact, b)
+                    jr, flag = load_slot(bond_neighbor, bond_intact, b)
                 intact = flag != wp.uint8(0)
                 j = wp.where(jr < 0, i, jr)
                 if wp.static(packed):
@@ -525,9 +524,8 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
                     theta_j = load_f32(dilatation, j)
                 inv_mj = load_f32(point_inv_weighted_volume, j)
                 if wp.static(prefetch):
-                    b_next = wp.min(k + 1, last) * slot_stride + i * point_stride
-                    jr_next = load_i32(bond_neighbor, b_next)
-                    flag_next = load_u8(bond_intact, b_next)
+                    jr_next, flag_next = load_slot(bond_neighbor, bond_intact,
+                                                   wp.min(k + 1, last) * slot_stride + i * point_stride)
                 if k < slot_count and jr >= 0 and (intact or c_contact > 0.0):
                     xi, length, w = slot_geometry(lat, k, g, slot_count, slot_offset, slot_length, slot_offset_length,
                                                   grain_slot_weight, h, delta, pv, aniso, vj, point_x, xi_, j)

@@ -189,13 +189,7 @@ def test_slot_unroll_gives_the_same_iterates(device):
     """The bond kernels' slot load groups (ADROptions.slot_unroll) only reorder loads: with bonds
     breaking, scattered strengths, a lattice grain and an unstructured one, every unroll gives
     the iterates of unroll 1 bit for bit on the CPU (CUDA: as :func:`_assert_variants_agree`)."""
-    d = 1.7e-3
-    h = 0.2 * d
-    b = ModelBuilder()
-    b.add_grain(mesh=sphere_mesh(d), spacing=h, horizon=3.015 * h, material=Material())
-    x = np.random.default_rng(1).uniform(-0.5e-3, 0.5e-3, (300, 3))
-    b.add_grain(x, spacing=1.5e-4, horizon=3.015 * 1.5e-4, material=Material())
-    model = b.finalize(device)
+    model = _variant_models(device)[0]
     _assert_variants_agree(model, device, lambda unroll: _platen_iterates(
         model, ADROptions(strength_scatter=0.1, slot_unroll=unroll), 120), (1, 4, 8),
         lambda unroll: _platen_equilibrium(model, ADROptions(slot_unroll=unroll, tolerance=1e-6, max_iterations=5000)))
@@ -317,14 +311,10 @@ def _loaded_solve(model, options, no_fail=None):
     return out
 
 
-def test_packed_loads_give_the_same_results(device):
-    """ADROptions.packed_loads: the bond kernels gather neighbour state as vec4 (one 128-bit load
-    on CUDA) and read the lattice slot table as one vec4; the same floats reach the same
-    arithmetic, so a loaded solve with bonds breaking gives the unpacked u, θ, damage, intact
-    flags and platen forces bit for bit on the CPU (CUDA: as :func:`_assert_variants_agree`):
-    general kernels (a lattice and an unstructured grain, scattered strengths, a no-fail zone,
-    bonds breaking every iteration) and lattice-only kernels (the packed slot table; breaking
-    at equilibrium, so :meth:`SolverADR.break_bonds` packs u outside the recorded launches)."""
+def _variant_models(device):
+    """(mixed, held, lattice) for the kernel-variant tests: a lattice sphere plus an unstructured
+    grain with a no-fail cap ``held`` on the sphere's top (general kernels), and two lattice
+    spheres (lattice-only kernels); both break > 100 bonds under the 6 % platen closure."""
     d = 1.7e-3
     h = 0.2 * d
     b = ModelBuilder()
@@ -333,14 +323,25 @@ def test_packed_loads_give_the_same_results(device):
     b.add_grain(x, spacing=1.5e-4, horizon=3.015 * 1.5e-4, material=Material())
     mixed = b.finalize(device)
     held = (mixed.point_grain.numpy() == 0) & (mixed.point_x.numpy()[:, 2] > 0.5 * d - 2 * h)
+    b = ModelBuilder()
+    b.add_grain(mesh=sphere_mesh(d), spacing=h, horizon=3.015 * h, material=Material())
+    b.add_grain(mesh=sphere_mesh(0.8 * d), spacing=0.8 * h, horizon=3.015 * 0.8 * h, material=Material())
+    return mixed, held, b.finalize(device)
+
+
+def test_packed_loads_give_the_same_results(device):
+    """ADROptions.packed_loads: the bond kernels gather neighbour state as vec4 (one 128-bit load
+    on CUDA) and read the lattice slot table as one vec4; the same floats reach the same
+    arithmetic, so a loaded solve with bonds breaking gives the unpacked u, θ, damage, intact
+    flags and platen forces bit for bit on the CPU (CUDA: as :func:`_assert_variants_agree`):
+    general kernels (a lattice and an unstructured grain, scattered strengths, a no-fail zone,
+    bonds breaking every iteration) and lattice-only kernels (the packed slot table; breaking
+    at equilibrium, so :meth:`SolverADR.break_bonds` packs u outside the recorded launches)."""
+    mixed, held, lattice = _variant_models(device)
     kw = {"max_iterations": 150, "check_interval": 25}
     _assert_variants_agree(mixed, device, lambda flag: _loaded_solve(
         mixed, ADROptions(strength_scatter=0.1, packed_loads=flag, **kw), no_fail=held), (False, True),
         lambda flag: _platen_equilibrium(mixed, ADROptions(packed_loads=flag, tolerance=1e-6, max_iterations=5000)))
-    b = ModelBuilder()
-    b.add_grain(mesh=sphere_mesh(d), spacing=h, horizon=3.015 * h, material=Material())
-    b.add_grain(mesh=sphere_mesh(0.8 * d), spacing=0.8 * h, horizon=3.015 * 0.8 * h, material=Material())
-    lattice = b.finalize(device)
     assert SolverADR(lattice, ADROptions(packed_loads=True))._lattice_only
     _assert_variants_agree(lattice, device, lambda flag: _loaded_solve(
         lattice, ADROptions(packed_loads=flag, breaking="equilibrium", max_break_rounds=3, **kw)), (False, True),
@@ -356,24 +357,13 @@ def test_prefetched_slots_give_the_same_results(device):
     as without, bit for bit on the CPU (CUDA: as :func:`_assert_variants_agree`), with bonds
     breaking every iteration (a slot's flag is written after the next one was prefetched), a
     no-fail zone and scattered strengths, packed and unpacked."""
-    d = 1.7e-3
-    h = 0.2 * d
-    b = ModelBuilder()
-    b.add_grain(mesh=sphere_mesh(d), spacing=h, horizon=3.015 * h, material=Material())
-    x = np.random.default_rng(1).uniform(-0.5e-3, 0.5e-3, (300, 3))
-    b.add_grain(x, spacing=1.5e-4, horizon=3.015 * 1.5e-4, material=Material())
-    mixed = b.finalize(device)
-    held = (mixed.point_grain.numpy() == 0) & (mixed.point_x.numpy()[:, 2] > 0.5 * d - 2 * h)
+    mixed, held, lattice = _variant_models(device)
     kw = {"max_iterations": 150, "check_interval": 25}
     for packed in (False, True):
         _assert_variants_agree(mixed, device, lambda flag: _loaded_solve(
             mixed, ADROptions(strength_scatter=0.1, packed_loads=packed, prefetch_slots=flag, **kw), no_fail=held),
             (False, True), lambda flag: _platen_equilibrium(
                 mixed, ADROptions(packed_loads=packed, prefetch_slots=flag, tolerance=1e-6, max_iterations=5000)))
-    b = ModelBuilder()
-    b.add_grain(mesh=sphere_mesh(d), spacing=h, horizon=3.015 * h, material=Material())
-    b.add_grain(mesh=sphere_mesh(0.8 * d), spacing=0.8 * h, horizon=3.015 * 0.8 * h, material=Material())
-    lattice = b.finalize(device)
     _assert_variants_agree(lattice, device, lambda flag: _loaded_solve(
         lattice, ADROptions(prefetch_slots=flag, breaking="equilibrium", max_break_rounds=3, **kw)), (False, True),
         lambda flag: _platen_equilibrium(lattice, ADROptions(prefetch_slots=flag, tolerance=1e-6, max_iterations=5000)))
