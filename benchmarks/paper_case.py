@@ -73,7 +73,8 @@ def _elapsed() -> float:
 def build_scene(*, grains: int, device: str, pd_resolution: str = "paper", max_candidates: int | None = None,
                 screening_interval: int | None = None, relax_steps: int | None = None, iterations: int | None = None,
                 interval_steps: int = 100, config: Path = PAPER_CONFIG, seed: int | None = None,
-                unbalanced_limit: float | None = None, nscd_method: str | None = None, pd_fast_math: bool | None = None):
+                unbalanced_limit: float | None = None, nscd_method: str | None = None, pd_fast_math: bool | None = None,
+                geometry_workers: int | None = None):
     """The paper's crushable scene (``config``) with ``grains`` spheres on ``device`` (NSCD and PD).
 
     The box follows the grain count (coupling.specimen.estimate_box: 16 mm at 5000). Snapshots
@@ -107,6 +108,8 @@ def build_scene(*, grains: int, device: str, pd_resolution: str = "paper", max_c
         d["nscd"]["method"] = str(nscd_method)
     if pd_fast_math is not None:  # None: the config's (default true)
         d["pd"]["fast_math"] = bool(pd_fast_math)
+    if geometry_workers is not None:  # None: the config's (default 0, automatic)
+        d["crushing"]["geometry_workers"] = int(geometry_workers)
     iv = int(interval_steps)
     d["output"] = {"interval_steps": iv, "snapshot_steps": iv * (10**9 // iv), "file": "run.h5",
                    "progress_seconds": 1e9}
@@ -393,6 +396,9 @@ def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: flo
     except Exception as e:  # noqa: BLE001
         res["screening_log_error"] = f"{type(e).__name__}: {e}"
     records.close()
+    if hook is not None:
+        res["geometry_pool"] = {"workers": hook.geometry_pool.size, "start_s": round(hook.geometry_pool.start_time, 3)}
+        hook.close()  # its geometry worker processes
     # rate: from the end of the warm-up to the end (the warm-up holds the first launches)
     first, warm = watch.first, watch.warm
     if warm is not None and strain > warm[1]:
@@ -492,6 +498,8 @@ def parse_args(argv=None):
     ap.add_argument("--progress-every", type=float, default=20.0, help="seconds between progress lines")
     ap.add_argument("--no-compile", action="store_true", help="skip wp.force_load (kernels compile on first launch)")
     ap.add_argument("--seed", type=int, default=None)
+    ap.add_argument("--geometry-workers", type=int, default=None,
+                    help="[crushing] geometry_workers: processes for the child shapes (0 automatic, 1 serial)")
     ap.add_argument("--nscd-method", default=None,
                     help="[nscd] method: auto, gauss_seidel, colored, contact_colored or jacobi (config: auto)")
     ap.add_argument("--pd-fast-math", dest="pd_fast_math", action="store_const", const=True, default=None,
@@ -533,7 +541,7 @@ def main(argv=None) -> dict:
                             max_candidates=a.max_candidates, screening_interval=a.screening_interval,
                             relax_steps=a.relax_steps, iterations=a.iterations, config=Path(a.config), seed=a.seed,
                             unbalanced_limit=a.unbalanced_limit, nscd_method=a.nscd_method,
-                            pd_fast_math=a.pd_fast_math)
+                            pd_fast_math=a.pd_fast_math, geometry_workers=a.geometry_workers)
         setup["scene_s"] = round(time.perf_counter() - t0, 3)
         result["settings"] = {
             "config": str(a.config), "pd_resolution": a.pd_resolution, "sigma3_Pa": scene.triaxial.sigma3,

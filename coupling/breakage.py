@@ -9,7 +9,9 @@
 2. **PD** (coupling/pd_exchange.py): all candidates in ONE PD model under their current
    contact forces, ramped at ``pd.loading_rate``;
 3. **geometry** (coupling/replacement.py): fragments → child bodies (hull or CoACD compound),
-   eq. 4 toughness, mass from the PD material volume, shrunk so nothing new overlaps;
+   eq. 4 toughness, mass from the PD material volume, shrunk so nothing new overlaps; the
+   broken grains in worker processes (``crushing.geometry_workers``, coupling/geometry_pool.py:
+   the same children as serially);
 4. **exchange**: ``sim.replace_bodies`` (one NSCD model rebuild, children at rest), events
    written to ``/events/breakage`` (one row per broken grain) and ``/events/screening`` (one
    row per screening), then ``crushing.relax_steps`` (paper: 600) steps with the platen held.
@@ -67,6 +69,9 @@ class CrushingConfig:
     max_pieces: int = 8  #: CoACD pieces per compound
     max_hull_vertices: int = 32  #: per convex piece (the NSCD hull budget)
     max_candidates: int = 0  #: > 0: at most this many PD analyses per screening (highest load first)
+    #: processes for the child shapes of a screening's broken grains (coupling.geometry_pool):
+    #: 0 = automatic, min(broken grains, usable CPUs, 8); 1 = serial (in this process); N > 1 = at most N
+    geometry_workers: int = 0
 
     def __post_init__(self):
         check_range("screening_interval_steps", self.screening_interval_steps, low=1, high=10**7, integer=True)
@@ -90,6 +95,7 @@ class CrushingConfig:
         check_range("max_pieces", self.max_pieces, low=1, high=64, integer=True)
         check_range("max_hull_vertices", self.max_hull_vertices, low=8, high=128, integer=True)
         check_range("max_candidates", self.max_candidates, low=0, high=10**7, integer=True)
+        check_range("geometry_workers", self.geometry_workers, low=0, high=256, integer=True)
 
     @property
     def reference_volume(self) -> float:
@@ -203,6 +209,15 @@ class BreakageHook:
         self.fines_mass = 0.0
         self.volume_gap = 0.0
         self._last_end = time.perf_counter()
+        from coupling.geometry_pool import GeometryPool
+
+        #: worker processes of the geometry phase (started on first use, see :meth:`close`)
+        self.geometry_pool = GeometryPool(crushing.geometry_workers)
+
+    def close(self) -> None:
+        """Stop the geometry worker processes (run_scene calls this when the run ends; a later
+        screening starts new ones)."""
+        self.geometry_pool.close()
 
     @classmethod
     def from_scene(cls, scene, *, source: str | None = None) -> "BreakageHook":
@@ -239,7 +254,7 @@ class BreakageHook:
     # -- one screening + exchange
     def __call__(self, run) -> dict:
         from coupling.pd_exchange import GrainLoadCase
-        from coupling.replacement import ReplacementOptions, children_from_fragments
+        from coupling.replacement import ReplacementOptions
         from coupling.screening import grain_contact_forces, screen_grains
 
         t0 = time.perf_counter()
@@ -296,13 +311,15 @@ class BreakageHook:
                                       decomposition_time_limit=self.cfg.decomposition_time_limit,
                                       max_pieces=self.cfg.max_pieces, max_hull_vertices=self.cfg.max_hull_vertices,
                                       weibull_modulus=self.cfg.weibull_modulus, seed=self.seed)
-            for case, res, row in zip(cases, batch.grains, scr.candidates):
-                if not res.broken:
-                    continue
-                kids = children_from_fragments(res.fragments, parent_position=case.position,
-                                               parent_orientation=case.orientation, parent_volume=case.volume,
-                                               parent_gc=case.gc, parent_radius=case.radius,
-                                               parent_pieces=case.pieces, options=opts) if res.fragments else []
+            broken = [(case, res, row) for case, res, row in zip(cases, batch.grains, scr.candidates) if res.broken]
+            # each broken grain's children depend on its own fragments and pose alone: the grains
+            # with fragments go to the worker processes (coupling/geometry_pool.py), same result
+            jobs = [dict(fragments=res.fragments, parent_position=case.position, parent_orientation=case.orientation,
+                         parent_volume=case.volume, parent_gc=case.gc, parent_radius=case.radius,
+                         parent_pieces=case.pieces, options=opts) for case, res, _row in broken if res.fragments]
+            shaped = iter(self.geometry_pool.map(jobs))
+            for case, res, row in broken:
+                kids = next(shaped) if res.fragments else []
                 replacements[case.body_id] = kids
                 events.append((case, res, row, kids))
             self.timings["geometry"] += time.perf_counter() - t2

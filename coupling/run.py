@@ -1039,7 +1039,8 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
     Output ``out_dir/<output.file>`` (records, docs/records.md) and ``out_dir/specimen.h5``.
     ``resume``: continue from the last checkpoint, else the last snapshot, of an existing
     records file (series cut back to it). ``hooks``: objects with ``every_steps`` and
-    ``__call__(run)``. ``max_steps`` stops early (restart tests). ``wall_limit_s``: wall
+    ``__call__(run)``; a hook's ``close()``, if it has one, is called when the run ends (the
+    breakage hook's geometry worker processes). ``max_steps`` stops early (restart tests). ``wall_limit_s``: wall
     seconds from this call (specimen preparation included, though never cut) after which no
     shear step starts, and no screening whose PD batch would not fit (:class:`ShearLoop`); the
     run then ends with a series row, a snapshot and a checkpoint, and ``resume=True`` goes on
@@ -1138,6 +1139,10 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
             ckpt.clear()  # the records end with the final snapshot: nothing left to resume
     finally:
         records.close()
+        for h in hooks:  # worker processes of a hook (the breakage hook's geometry pool)
+            close = getattr(h, "close", None)
+            if callable(close):
+                close()
         if progress:
             print("", file=sys.stderr)
     return summary
