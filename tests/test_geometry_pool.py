@@ -186,9 +186,11 @@ def test_hook_exchange_is_the_same_with_workers(tmp_path, monkeypatch):
 def test_single_blas_thread_restores_the_thread_count():
     from coupling.geometry_pool import _openblas_controls, single_blas_thread
 
+    import numpy as np
+
     ctl = _openblas_controls()
-    if not ctl:
-        pytest.skip("no OpenBLAS found in this process")
+    if "openblas" in np.show_config(mode="dicts")["Build Dependencies"]["blas"]["name"].lower():
+        assert ctl, "numpy links OpenBLAS, but no openblas_set_num_threads was found in this process"
     before = [g() for g, _s in ctl]
     with single_blas_thread():
         assert all(g() == 1 for g, _s in ctl)
