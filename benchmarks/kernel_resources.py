@@ -1,7 +1,7 @@
 """Registers and stack frame (spill space) per thread of the PD bond kernels, compiled ahead of
 time for a CUDA architecture with NVRTC — no GPU needed (Warp's ``compile_aot_module``).
 
-    python benchmarks/kernel_resources.py --arch 90 --unroll 1 4 8 --max-registers 0 40 32 [--fast-math both] [--packed both]
+    python benchmarks/kernel_resources.py --arch 90 --unroll 1 4 8 --max-registers 0 40 32 [--fast-math both] [--packed both] [--compact both]
 
 Each combination for the general kernels (any grain) and the lattice-only ones, the dilatation
 kernel with and without the bond-strength scatter (pd.solver_kernels.bond_kernels).
@@ -85,6 +85,9 @@ def main(argv=None):
                    help="bond kernels with 128-bit packed loads (ADROptions.packed_loads)")
     p.add_argument("--prefetch", choices=("off", "on", "both"), default="off",
                    help="next-slot index prefetch (ADROptions.prefetch_slots; unroll 1 only)")
+    p.add_argument("--compact", choices=("off", "on", "both"), default="off",
+                   help="compact slots: 16-bit neighbour deltas and intact bit mask (ADROptions.compact_slots; "
+                        "not with prefetch)")
     a = p.parse_args(argv)
     import warp as wp
 
@@ -93,22 +96,25 @@ def main(argv=None):
     from pd import solver_kernels as K
 
     print(f"# PD bond kernels, sm_{a.arch} (NVRTC, ahead of time)")
-    print("| kernel | grains | scatter | slot_unroll | max_registers | fast math | packed | prefetch | registers | "
-          "frame (B) | warps / SM |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| kernel | grains | scatter | slot_unroll | max_registers | fast math | packed | prefetch | compact | "
+          "registers | frame (B) | warps / SM |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     fasts = {"off": (False,), "on": (True,), "both": (False, True)}[a.fast_math]
     packs = {"off": (False,), "on": (True,), "both": (False, True)}[a.packed]
     prefs = {"off": (False,), "on": (True,), "both": (False, True)}[a.prefetch]
+    compacts = {"off": (False,), "on": (True,), "both": (False, True)}[a.compact]
     with tempfile.TemporaryDirectory() as tmp:
         for lattice_only in (False, True):
             for unroll in a.unroll:
-                for cap, fast, packed, pf in [(c, f, q, r) for c in a.max_registers for f in fasts for q in packs
-                                              for r in prefs if not (r and unroll != 1)]:
+                for cap, fast, packed, pf, cs in [(c, f, q, r, t) for c in a.max_registers for f in fasts for q in packs
+                                                  for r in prefs for t in compacts
+                                                  if not (r and unroll != 1) and not (r and t)]:
                     for scatter in (True, False):
-                        kernels = K.bond_kernels(unroll, cap, lattice_only, scatter, fast, packed, pf)
+                        kernels = K.bond_kernels(unroll, cap, lattice_only, scatter, fast, packed, pf, cs)
                         # the force kernel has no scatter: listed once, with the scatter pair
                         for kernel in kernels if scatter else kernels[:1]:
-                            d = Path(tmp) / f"{kernel.key}_{unroll}_{cap}_{lattice_only}_{scatter}_{fast}_{packed}_{pf}"
+                            d = (Path(tmp) / f"{kernel.key}_{unroll}_{cap}_{lattice_only}_{scatter}_{fast}_{packed}_{pf}_"
+                                 f"{cs}")
                             paths = wp.compile_aot_module(kernel.module, arch=a.arch, use_ptx=False, module_dir=d)
                             for path in paths:
                                 for sym, r in cubin_resources(path).items():
@@ -119,6 +125,7 @@ def main(argv=None):
                                     print(f"| {name} | {'lattice' if lattice_only else 'any'} | "
                                           f"{'yes' if scatter or name == 'force' else 'no'} | {unroll} | {cap or '-'} | "
                                           f"{'on' if fast else 'off'} | {'on' if packed else 'off'} | {'on' if pf else 'off'} | "
+                                          f"{'on' if cs else 'off'} | "
                                           f"{regs} | {r.get('frame_bytes', 0)} | {warps_per_sm(regs)} |", flush=True)
 
 

@@ -219,6 +219,16 @@ class Model:
         """Flat index of slot ``k`` of point ``i`` in the device slot arrays (int64)."""
         return np.asarray(k, dtype=np.int64) * self.bond_slot_stride + np.asarray(i, dtype=np.int64) * self.bond_point_stride
 
+    def slot_word_layout(self, slots_per_word: int) -> tuple[int, int, int]:
+        """(words per point, word slot stride, word point stride) of a per-slot field packed
+        ``slots_per_word`` slots to a word (``SolverADR``'s 16-bit neighbour deltas, 4 per 64-bit
+        word; ``State.bond_intact_bits``, 32 per 32-bit word): slots w·spw … w·spw + spw − 1 of
+        point i sit in word w · s_w + i · p_w, laid out like the slots themselves: slot-major
+        (s_w, p_w) = (n, 1) on CUDA, row-major (1, words per point) on the CPU."""
+        words = -(-self.bond_slot_count // int(slots_per_word))
+        point_stride = 1 if self.bond_point_stride == 1 else words
+        return words, self.bond_slot_stride, point_stride
+
     def grain_volume(self, g: int) -> float:
         """PD volume Σ V_i of grain g (m³, float64)."""
         return float(self.host_point_volume[self.grain_slice(g)].sum())

@@ -151,6 +151,30 @@ def init_intact_kernel(
 
 
 @wp.kernel
+def intact_bits_kernel(
+    # Model:
+    slot_stride: int,
+    point_stride: int,
+    slot_count: int,
+    bits_point_stride: int,
+    # State in:
+    bond_intact: wp.array(dtype=wp.uint8),
+    # State out:
+    bond_intact_bits: wp.array(dtype=wp.uint32),
+):
+    """Intact word w of point i (2-D launch over words × points): bit q = μ of slot 32w + q
+    (0 past ``slot_count``), word at w · s_w + i · p_w (pd.model.Model.slot_word_layout)."""
+    w, i = wp.tid()
+    word = wp.uint32(0)
+    for q in range(32):
+        k = 32 * w + q
+        if k < slot_count:
+            if bond_intact[k * slot_stride + i * point_stride] != wp.uint8(0):
+                word = word | (wp.uint32(1) << wp.uint32(q))
+    bond_intact_bits[w * slot_stride + i * bits_point_stride] = word
+
+
+@wp.kernel
 def zero_motion_kernel(
     # Model:
     points: wp.array(dtype=wp.int32),

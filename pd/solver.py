@@ -45,6 +45,31 @@ def _require_aligned16(*arrays):
                              f"at address {a.ptr:#x} (address % 16 = {a.ptr % 16})")
 
 
+def _pack_deltas(model):
+    """(bond_delta, word point stride) of :class:`ADROptions` ``compact_slots``: d = j − i of slots
+    4w … 4w + 3 of point i in the 16-bit fields of uint64 word w (0 = empty slot), one launch
+    on the model's device (pd.solver_kernels.pack_deltas_kernel); ValueError when some |d| >
+    32767."""
+    words, _, point_stride = model.slot_word_layout(4)
+    n = model.point_count
+    d = model.device
+    delta = wp.empty(words * n, dtype=wp.uint64, device=d)
+    overflow = wp.zeros(1, dtype=wp.int32, device=d)
+    wp.launch(K.pack_deltas_kernel, dim=(words, n),
+              inputs=[model.bond_slot_stride, model.bond_point_stride, model.bond_slot_count, model.bond_neighbor,
+                      point_stride], outputs=[delta, overflow], device=d)
+    worst = int(overflow.numpy()[0])
+    if worst > 0:
+        raise ValueError(
+            f"ADROptions.compact_slots = true needs every bond's neighbour index within 32767 of its point's "
+            f"(16-bit deltas), but some bond spans |j - i| = {worst}: a grain's points are numbered far apart "
+            f"(an unstructured grain of more than 32,767 points); use compact_slots = false for this model")
+    _require_contiguous(delta)
+    if delta.ptr % 8 != 0:
+        raise ValueError(f"PD compact slots need an 8-byte aligned delta array, got address {delta.ptr:#x}")
+    return delta, point_stride
+
+
 #: batches from this many PD points get the register cap 32, smaller ones 40 (auto_max_registers)
 AUTO_REGISTERS_POINTS = 800_000
 
@@ -79,6 +104,14 @@ class ADROptions:
     fast_math: bool = True  # CUDA only: bond kernels built with fast math (approximate ÷ and √, flush to zero; 10 % more bond evaluations per s for 512 grains, 18 % for 64, on an H100); the CPU ignores it
     packed_loads: bool = True  # bond kernels gather neighbour state as vec4, one 128-bit load per bond ((u, 0), then (u, θ); lattice slot offset + length in one vec4): fewer load instructions, one small pack launch per iteration; same results bit for bit; H200, 512 grains, cap 32: 86.8 against 80.5 G bond evaluations/s (session 8)
     prefetch_slots: bool = False  # bond kernels load slot k + 1's neighbour index and intact flag while slot k's neighbour is gathered (software pipelining of the streamed index, 2 registers; needs slot_unroll = 1); same results bit for bit
+    #: Compact slots: the bond kernels read a slot's neighbour as a 16-bit delta d = j − i, four
+    #: slots to a 64-bit word (built by the solver at init; 0 = empty slot), and its intact flag as
+    #: one bit of ``State.bond_intact_bits`` (32 slots to a uint32): one index load per 4 slots and
+    #: one flag load per 32 instead of one of each per slot; streamed bytes per slot and kernel
+    #: 2 + 1/8 instead of 4 + 1. Same neighbours and flags: same results bit for bit. Any
+    #: slot_unroll, not with prefetch_slots; SolverADR raises ValueError if some |j − i| > 32767
+    #: (points of a grain numbered far apart: an unstructured grain of > 32,767 points).
+    compact_slots: bool = False
 
     def __post_init__(self):
         check_range("max_iterations", self.max_iterations, low=1, high=10**7, integer=True)
@@ -104,6 +137,11 @@ class ADROptions:
             raise ValueError(f"fast_math = {self.fast_math!r}: must be true or false")
         if not isinstance(self.packed_loads, bool):
             raise ValueError(f"packed_loads = {self.packed_loads!r}: must be true or false")
+        if not isinstance(self.compact_slots, bool):
+            raise ValueError(f"compact_slots = {self.compact_slots!r}: must be true or false")
+        if self.compact_slots and self.prefetch_slots:
+            raise ConfigError("compact_slots = true excludes prefetch_slots = true (compact slots load an index "
+                              "word every 4th slot; nothing to prefetch per slot)")
 
 
 @dataclass
@@ -138,6 +176,8 @@ class SolverADR:
         self._fast_math = bool(self.options.fast_math) and model.device.is_cuda
         #: packed bond kernels (ADROptions.packed_loads): 128-bit gathers of the vec4 arrays below
         self._packed = bool(self.options.packed_loads)
+        #: compact-slot bond kernels (ADROptions.compact_slots): neighbours from bond_delta below
+        self._compact = bool(self.options.compact_slots)
         #: register cap of the bond kernels (ADROptions.max_registers, None resolved by batch size)
         cap = self.options.max_registers
         self.max_registers = auto_max_registers(model.point_count) if cap is None else int(cap)
@@ -174,6 +214,14 @@ class SolverADR:
             self.point_u4 = wp.empty(model.point_count, dtype=wp.vec4, device=d)
             self.point_u_theta = wp.empty(model.point_count, dtype=wp.vec4, device=d)
             _require_aligned16(self.slot_offset_length, self.point_u4, self.point_u_theta)
+        #: word point stride of State.bond_intact_bits (every dilatation kernel clears broken bonds' bits)
+        self.bits_point_stride = model.slot_word_layout(32)[2]
+        #: compact slots: per point 16-bit neighbour deltas j − i, four slots to a uint64 word
+        #: (model constant, built here; None without) and the word point stride
+        self.bond_delta = None
+        self.delta_point_stride = 0
+        if self._compact:
+            self.bond_delta, self.delta_point_stride = _pack_deltas(model)
         # the bond kernels read these without strides or index checks (pd.solver_kernels.load_*)
         _require_contiguous(model.bond_neighbor, model.slot_offset, model.slot_length, model.grain_slot_weight,
                             model.point_inv_weighted_volume, self.point_breakable, self.grain_sums)
@@ -192,7 +240,7 @@ class SolverADR:
         kernel has no scatter, so it is always taken from the ``scatter = True`` pair)."""
         o = self.options
         return K.bond_kernels(o.slot_unroll, self.max_registers, self._lattice_only, bool(scatter), self._fast_math,
-                              self._packed, bool(o.prefetch_slots))
+                              self._packed, bool(o.prefetch_slots), self._compact)
 
     def _launch_pack(self, state, *, record: bool = False):
         """u4 = (u, 0) of ``state`` for the packed dilatation kernel (``record``: return the
@@ -210,7 +258,7 @@ class SolverADR:
         the recorded launch instead of running it; packed loads: the caller records
         :meth:`_launch_pack` before it, unrecorded it runs here)."""
         m = self.model
-        _require_contiguous(state.u, state.bond_intact)
+        _require_contiguous(state.u, state.bond_intact, state.bond_intact_bits)
         if self._packed:
             _require_aligned16(self.slot_offset_length, self.point_u4, self.point_u_theta)
             if not record:
@@ -220,13 +268,15 @@ class SolverADR:
             dim=m.point_count,
             inputs=[
                 m.bond_slot_stride, m.bond_point_stride, m.bond_slot_count, m.point_grain, m.point_x, m.point_volume,
-                m.point_inv_weighted_volume, m.bond_neighbor, m.slot_offset, m.slot_length, self.slot_offset_length,
+                m.point_inv_weighted_volume, m.bond_neighbor, self.bond_delta, self.delta_point_stride,
+                self.bits_point_stride, m.slot_offset, m.slot_length, self.slot_offset_length,
                 m.grain_slot_weight, m.grain_lattice, m.grain_horizon, m.grain_spacing, m.grain_partial_volume,
                 m.grain_influence_aniso, m.grain_critical_stretch, active,
                 int(allow_breaking), break_factor, self.point_breakable, self.grain_no_fail, float(scatter), int(seed),
                 state.u, self.point_u4,
             ],
-            outputs=[state.bond_intact, state.dilatation, state.damage, self.grain_broken_bonds, self.point_u_theta],
+            outputs=[state.bond_intact, state.bond_intact_bits, state.dilatation, state.damage, self.grain_broken_bonds,
+                     self.point_u_theta],
             device=m.device, record_cmd=record,
         )
 
@@ -240,7 +290,7 @@ class SolverADR:
             e_f, e_s0, e_ds = forces.force, forces.scale0, forces.dscale
         else:
             e_f, e_s0, e_ds = self._zero_n, self._zero_g, self._zero_g
-        _require_contiguous(state_in.u, state_out.bond_intact, state_out.dilatation)
+        _require_contiguous(state_in.u, state_out.bond_intact, state_out.bond_intact_bits, state_out.dilatation)
         if self._packed:
             _require_aligned16(self.slot_offset_length, self.point_u_theta)
         return wp.launch(
@@ -248,13 +298,13 @@ class SolverADR:
             dim=m.point_count,
             inputs=[
                 m.bond_slot_stride, m.bond_point_stride, m.bond_slot_count, m.point_grain, m.point_x, m.point_volume,
-                m.point_inv_weighted_volume, m.point_stiffness, m.bond_neighbor, m.slot_offset, m.slot_length,
-                self.slot_offset_length, m.grain_slot_weight, m.grain_lattice, m.grain_horizon, m.grain_spacing,
+                m.point_inv_weighted_volume, m.point_stiffness, m.bond_neighbor, self.bond_delta,
+                self.delta_point_stride, self.bits_point_stride, m.slot_offset, m.slot_length, self.slot_offset_length, m.grain_slot_weight, m.grain_lattice, m.grain_horizon, m.grain_spacing,
                 m.grain_partial_volume, m.grain_influence_aniso,
                 m.grain_bulk_modulus, m.grain_shear_modulus, active, float(mass_scale), float(dt),
                 self.options.broken_contact, e_f, e_s0, e_ds, float(ramp),
-                state_in.u, state_in.v, state_in.force_old, state_out.bond_intact, state_out.dilatation,
-                self.point_u_theta,
+                state_in.u, state_in.v, state_in.force_old, state_out.bond_intact, state_out.bond_intact_bits,
+                state_out.dilatation, self.point_u_theta,
             ],
             outputs=[state_out.force, sums, int(row0)],
             device=m.device, record_cmd=record,
@@ -282,7 +332,7 @@ class SolverADR:
         objs = (state_in, state_out, p_act, p_top, p_bot, p_step, p_k, e_f, e_s0, e_ds)
         key = tuple(id(a) for a in objs) + (dt, o.strength_scatter, o.seed, o.broken_contact, o.damping_max,
                                              o.stiffness_safety, o.slot_unroll, self.max_registers, self._lattice_only,
-                                             self._fast_math, self._packed, o.prefetch_slots)
+                                             self._fast_math, self._packed, o.prefetch_slots, self._compact)
         plan = self._plans.get(key)
         if plan is not None:
             return plan[:4]
@@ -316,6 +366,7 @@ class SolverADR:
         row_next = ((it + 1) % 3) * G
         if state_out is not state_in:
             wp.copy(state_out.bond_intact, state_in.bond_intact)
+            wp.copy(state_out.bond_intact_bits, state_in.bond_intact_bits)  # the flags' bit mask (State)
             wp.copy(state_out.u, state_in.u)  # the dilatation launch reads state_out.u
         pack, dil, frc, upd = self._plan(state_in, state_out, platen, forces, float(dt))
         if pack is not None:

@@ -16,6 +16,17 @@ is gathered as vec4 with one 128-bit load per bond (:func:`load_vec4`): u_j from
 ``u_theta`` = (u, θ) written by the dilatation kernel; lattice slot offsets and lengths from one
 vec4 table. Same floats, same arithmetic: the same results bit for bit.
 
+Compact slots (``bond_kernels(compact=True)``, ``ADROptions.compact_slots``): a slot's neighbour
+comes from a 16-bit delta d = j − i, four slots to a 64-bit word (:func:`pack_deltas_kernel`,
+built once by the solver; 0 = empty slot), and its intact flag from the bit mask
+``State.bond_intact_bits`` (one uint32 per 32 slots): a word load every 4th and every 32nd slot
+instead of an int32 and a uint8 load per slot (2 + 1/8 streamed bytes per slot instead of 5).
+Word w of point i sits at w · s_w + i · p_w (:meth:`pd.model.Model.slot_word_layout`). The
+flags ``bond_intact`` stay the reference for every other reader: every dilatation kernel, compact
+or not, clears both the flag and the bit of a bond it breaks (:func:`break_slot`), so the mask is
+never stale; code that rewrites ``bond_intact`` itself calls ``State.sync_intact_bits``. Same
+neighbours and flags, same arithmetic: the same results bit for bit.
+
 Bond kinematics (float32, exact zero for zero displacement):
   ξ = X_j − X_i, η = u_j − u_i, e = |ξ+η| − |ξ| = (2ξ + η)·η / (|ξ+η| + |ξ|).
 """
@@ -91,6 +102,112 @@ def load_vec4(a: wp.array(dtype=wp.vec4), i: int) -> wp.vec4:
 def load_slot(bond_neighbor: wp.array(dtype=wp.int32), bond_intact: wp.array(dtype=wp.uint8), b: int):
     """(neighbour index, intact flag) of bond slot b (unchecked loads)."""
     return load_i32(bond_neighbor, b), load_u8(bond_intact, b)
+
+
+# Compact slots (``bond_kernels(compact=True)``): 16-bit neighbour deltas four to a 64-bit word,
+# intact bits 32 to a 32-bit word (module doc).
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return (wp::uint64)__ldg(reinterpret_cast<const unsigned long long*>(a.data) + i);
+#else
+    return a.data[i];
+#endif
+""")
+def load_u64(a: wp.array(dtype=wp.uint64), i: int) -> wp.uint64:
+    """a[i] of a contiguous, read-only uint64 array, no index wrap (CUDA: one 64-bit read-only
+    load)."""
+    ...
+
+
+@wp.func_native("return a.data[i];")
+def load_u32(a: wp.array(dtype=wp.uint32), i: int) -> wp.uint32:
+    """a[i] of a contiguous uint32 array, no index wrap (a coherent load: the dilatation kernel
+    writes the intact bits it reads)."""
+    ...
+
+
+@wp.func_native("return (int)(short)(unsigned short)(w >> (16 * q));")
+def word_delta(w: wp.uint64, q: int) -> int:
+    """The signed 16-bit field q ∈ {0, 1, 2, 3} of a delta word (bits 16q … 16q + 15, sign-extended)."""
+    ...
+
+
+@wp.func_native("return w | ((wp::uint64)(unsigned short)d << (16 * q));")
+def word_with_delta(w: wp.uint64, d: int, q: int) -> wp.uint64:
+    """w with d (−32768 ≤ d ≤ 32767, as 16 bits) or-ed into field q of a delta word (field q zero)."""
+    ...
+
+
+@wp.func_native("return (wp::uint8)((w >> q) & 1u);")
+def word_bit(w: wp.uint32, q: int) -> wp.uint8:
+    """Bit q ∈ [0, 32) of an intact word as 0 or 1."""
+    ...
+
+
+@wp.func_native("return w & ~(1u << q);")
+def word_without_bit(w: wp.uint32, q: int) -> wp.uint32:
+    """w with bit q ∈ [0, 32) cleared."""
+    ...
+
+
+@wp.func
+def load_compact_words(bond_delta: wp.array(dtype=wp.uint64), bond_intact_bits: wp.array(dtype=wp.uint32),
+                       slot_stride: int, delta_point_stride: int, bits_point_stride: int, i: int, k: int, kc: int,
+                       delta_word: wp.uint64, intact_word: wp.uint32):
+    """(delta word, intact word) for slot k of point i (read at kc = min(k, last slot)): each
+    reloaded where slot k starts one (k % 4 = 0, k % 32 = 0), else the ones passed in."""
+    if (k & 3) == 0:
+        delta_word = load_u64(bond_delta, (kc >> 2) * slot_stride + i * delta_point_stride)
+    if (k & 31) == 0:
+        intact_word = load_u32(bond_intact_bits, (kc >> 5) * slot_stride + i * bits_point_stride)
+    return delta_word, intact_word
+
+
+@wp.func
+def compact_slot(delta_word: wp.uint64, intact_word: wp.uint32, i: int, kc: int):
+    """(neighbour j, slot holds a bond, intact flag) of slot kc of point i from its words: an
+    empty slot (d = 0) gives j = i, as :func:`load_slot`'s callers take it."""
+    d = word_delta(delta_word, kc & 3)
+    return i + d, d != 0, word_bit(intact_word, kc & 31)
+
+
+@wp.func
+def break_slot(bond_intact: wp.array(dtype=wp.uint8), bond_intact_bits: wp.array(dtype=wp.uint32), slot_stride: int,
+               point_stride: int, bits_point_stride: int, i: int, k: int):
+    """μ = 0 for slot k of point i: its flag and its bit of ``bond_intact_bits`` (read-modify-
+    write without atomics: only point i's thread writes point i's words)."""
+    bond_intact[k * slot_stride + i * point_stride] = wp.uint8(0)
+    w = (k >> 5) * slot_stride + i * bits_point_stride
+    bond_intact_bits[w] = word_without_bit(bond_intact_bits[w], k & 31)
+
+
+@wp.kernel
+def pack_deltas_kernel(
+    # Model:
+    slot_stride: int,
+    point_stride: int,
+    slot_count: int,
+    bond_neighbor: wp.array(dtype=wp.int32),
+    delta_point_stride: int,
+    # Out:
+    bond_delta: wp.array(dtype=wp.uint64),
+    delta_overflow: wp.array(dtype=wp.int32),
+):
+    """Delta word w of point i (2-D launch over words × points): d = j − i of slots 4w … 4w + 3
+    in 16 bits each, 0 for an empty slot and past ``slot_count``; ``delta_overflow[0]`` gets the
+    largest |d| > 32767 (0: every delta fits)."""
+    w, i = wp.tid()
+    word = wp.uint64(0)
+    for q in range(4):
+        k = 4 * w + q
+        if k < slot_count:
+            j = bond_neighbor[k * slot_stride + i * point_stride]
+            if j >= 0:
+                d = j - i
+                if d > 32767 or d < -32767:
+                    wp.atomic_max(delta_overflow, 0, wp.abs(d))
+                word = word_with_delta(word, d, q)
+    bond_delta[w * slot_stride + i * delta_point_stride] = word
 
 
 @wp.func_native("""
@@ -265,7 +382,7 @@ SLOT_UNROLLS = (1, 2, 4, 8)
 
 @functools.lru_cache(maxsize=None)
 def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = False, scatter: bool = True,
-                 fast_math: bool = False, packed: bool = False, prefetch: bool = False):
+                 fast_math: bool = False, packed: bool = False, prefetch: bool = False, compact: bool = False):
     """(dilatation_kernel, force_kernel) that walk the bond slots of a point ``slot_unroll`` at a
     time: each group first loads every slot's neighbour index, intact flag and neighbour state
     (an empty slot, j < 0, or one past ``slot_count`` reads point i and adds nothing), then does the
@@ -285,11 +402,19 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
     ``u_theta`` = (u, θ), from which the force kernel takes u_j and θ_j; with ``lattice_only``
     a slot's offset and length come from the one vec4 table ``slot_offset_length``. The same
     floats reach the same arithmetic, so results are the same bit for bit; without ``packed``
-    the four arrays are not read (None is fine)."""
+    the four arrays are not read (None is fine). ``compact`` takes a slot's neighbour from the
+    16-bit deltas ``bond_delta`` (:func:`pack_deltas_kernel`; a 64-bit word load every 4th slot)
+    and its intact flag from ``bond_intact_bits`` (a 32-bit word every 32nd slot) instead of
+    ``bond_neighbor`` and ``bond_intact`` (module doc; any ``slot_unroll``, not with
+    ``prefetch``): the same neighbours and flags, so the same results bit for bit; without it
+    ``bond_delta`` is not read (None is fine). Every dilatation kernel clears a broken bond's
+    bit in ``bond_intact_bits`` as well as its flag (:func:`break_slot`)."""
     if slot_unroll not in SLOT_UNROLLS:
         raise ValueError(f"slot_unroll = {slot_unroll!r}: allowed {SLOT_UNROLLS}")
     if prefetch and slot_unroll != 1:
         raise ValueError(f"prefetch needs slot_unroll = 1, got {slot_unroll!r}")
+    if prefetch and compact:
+        raise ValueError("prefetch and compact slots exclude each other (compact slots load an index word every 4th slot)")
     U = int(slot_unroll)
     opts = {"module": "unique", "enable_backward": False}
     if max_registers:
@@ -326,6 +451,9 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
         point_volume: wp.array(dtype=wp.float32),
         point_inv_weighted_volume: wp.array(dtype=wp.float32),
         bond_neighbor: wp.array(dtype=wp.int32),
+        bond_delta: wp.array(dtype=wp.uint64),  # 16-bit j − i, four slots a word, read with ``compact``
+        delta_point_stride: int,
+        bits_point_stride: int,
         slot_offset: wp.array(dtype=wp.vec3),
         slot_length: wp.array(dtype=wp.float32),
         slot_offset_length: wp.array(dtype=wp.vec4),  # (slot_offset, slot_length), read with ``packed``
@@ -348,6 +476,7 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
         u4: wp.array(dtype=wp.vec4),  # (u, 0), gathered with ``packed``
         # State in/out:
         bond_intact: wp.array(dtype=wp.uint8),
+        bond_intact_bits: wp.array(dtype=wp.uint32),  # bit k % 32 of word k // 32: slot k's flag, read with ``compact``
         # State out:
         dilatation: wp.array(dtype=wp.float32),
         damage: wp.array(dtype=wp.float32),
@@ -380,16 +509,29 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
         nbroken = int(0)
         if wp.static(prefetch):  # slot k + 1's neighbour index and intact flag, loaded during slot k
             jr_next, flag_next = load_slot(bond_neighbor, bond_intact, i * point_stride)
+        if wp.static(compact):  # the current delta and intact words
+            delta_word = wp.uint64(0)
+            intact_word = wp.uint32(0)
         for k0 in range(0, slot_count, wp.static(U)):
             broke = int(0)  # bit q: slot k0 + q breaks now
             for q in range(wp.static(U)):
                 k = k0 + q
-                b = wp.min(k, last) * slot_stride + i * point_stride
-                if wp.static(prefetch):
-                    jr, flag = jr_next, flag_next
+                if wp.static(compact):
+                    kc = k  # slot_unroll 1: k ≤ last
+                    if wp.static(U > 1):
+                        kc = wp.min(k, last)
+                    delta_word, intact_word = load_compact_words(bond_delta, bond_intact_bits, slot_stride,
+                                                                 delta_point_stride, bits_point_stride, i, k, kc,
+                                                                 delta_word, intact_word)
+                    j, bonded, flag = compact_slot(delta_word, intact_word, i, kc)
                 else:
-                    jr, flag = load_slot(bond_neighbor, bond_intact, b)
-                j = wp.where(jr < 0, i, jr)
+                    b = wp.min(k, last) * slot_stride + i * point_stride
+                    if wp.static(prefetch):
+                        jr, flag = jr_next, flag_next
+                    else:
+                        jr, flag = load_slot(bond_neighbor, bond_intact, b)
+                    j = wp.where(jr < 0, i, jr)
+                    bonded = jr >= 0
                 if wp.static(packed):
                     uj4 = load_vec4(u4, j)
                     uj = wp.vec3(uj4[0], uj4[1], uj4[2])
@@ -401,7 +543,7 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
                 brk_j = wp.uint8(1)
                 if far_ends:  # uniform over a grain: no gather while bonds may not break or none is held
                     brk_j = load_u8(point_breakable, j)
-                if k < slot_count and jr >= 0:
+                if k < slot_count and bonded:
                     xi, length, w = slot_geometry(lat, k, g, slot_count, slot_offset, slot_length, slot_offset_length,
                                                   grain_slot_weight, h, delta, pv, aniso, vj, point_x, xi_, j)
                     w_all += w
@@ -420,7 +562,7 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
             if broke != 0:
                 for q in range(wp.static(U)):
                     if (broke >> q) & 1 != 0:
-                        bond_intact[(k0 + q) * slot_stride + i * point_stride] = wp.uint8(0)
+                        break_slot(bond_intact, bond_intact_bits, slot_stride, point_stride, bits_point_stride, i, k0 + q)
         theta = 3.0 * point_inv_weighted_volume[i] * acc
         dilatation[i] = theta
         if wp.static(packed):
@@ -442,6 +584,9 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
         point_inv_weighted_volume: wp.array(dtype=wp.float32),
         point_stiffness: wp.array(dtype=wp.float32),
         bond_neighbor: wp.array(dtype=wp.int32),
+        bond_delta: wp.array(dtype=wp.uint64),  # 16-bit j − i, four slots a word, read with ``compact``
+        delta_point_stride: int,
+        bits_point_stride: int,
         slot_offset: wp.array(dtype=wp.vec3),
         slot_length: wp.array(dtype=wp.float32),
         slot_offset_length: wp.array(dtype=wp.vec4),  # (slot_offset, slot_length), read with ``packed``
@@ -467,6 +612,7 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
         v: wp.array(dtype=wp.vec3),
         force_old: wp.array(dtype=wp.vec3),
         bond_intact: wp.array(dtype=wp.uint8),
+        bond_intact_bits: wp.array(dtype=wp.uint32),  # bit k % 32 of word k // 32: slot k's flag, read with ``compact``
         dilatation: wp.array(dtype=wp.float32),
         u_theta: wp.array(dtype=wp.vec4),  # (u, θ) of the dilatation kernel, gathered with ``packed``
         # State out:
@@ -505,16 +651,29 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
         f = wp.vec3(0.0)
         if wp.static(prefetch):  # slot k + 1's neighbour index and intact flag, loaded during slot k
             jr_next, flag_next = load_slot(bond_neighbor, bond_intact, i * point_stride)
+        if wp.static(compact):  # the current delta and intact words
+            delta_word = wp.uint64(0)
+            intact_word = wp.uint32(0)
         for k0 in range(0, slot_count, wp.static(U)):
             for q in range(wp.static(U)):
                 k = k0 + q
-                b = wp.min(k, last) * slot_stride + i * point_stride
-                if wp.static(prefetch):
-                    jr, flag = jr_next, flag_next
+                if wp.static(compact):
+                    kc = k  # slot_unroll 1: k ≤ last
+                    if wp.static(U > 1):
+                        kc = wp.min(k, last)
+                    delta_word, intact_word = load_compact_words(bond_delta, bond_intact_bits, slot_stride,
+                                                                 delta_point_stride, bits_point_stride, i, k, kc,
+                                                                 delta_word, intact_word)
+                    j, bonded, flag = compact_slot(delta_word, intact_word, i, kc)
                 else:
-                    jr, flag = load_slot(bond_neighbor, bond_intact, b)
+                    b = wp.min(k, last) * slot_stride + i * point_stride
+                    if wp.static(prefetch):
+                        jr, flag = jr_next, flag_next
+                    else:
+                        jr, flag = load_slot(bond_neighbor, bond_intact, b)
+                    j = wp.where(jr < 0, i, jr)
+                    bonded = jr >= 0
                 intact = flag != wp.uint8(0)
-                j = wp.where(jr < 0, i, jr)
                 if wp.static(packed):
                     pj = load_vec4(u_theta, j)
                     uj = wp.vec3(pj[0], pj[1], pj[2])
@@ -526,7 +685,7 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
                 if wp.static(prefetch):
                     jr_next, flag_next = load_slot(bond_neighbor, bond_intact,
                                                    wp.min(k + 1, last) * slot_stride + i * point_stride)
-                if k < slot_count and jr >= 0 and (intact or c_contact > 0.0):
+                if k < slot_count and bonded and (intact or c_contact > 0.0):
                     xi, length, w = slot_geometry(lat, k, g, slot_count, slot_offset, slot_length, slot_offset_length,
                                                   grain_slot_weight, h, delta, pv, aniso, vj, point_x, xi_, j)
                     f += bond_force(xi, length, w, uj - ui, intact, ai + ck * theta_j * inv_mj, bi + cb * inv_mj,

@@ -11,7 +11,14 @@ class State:
     """Per point: displacement u (m), velocity v (m per fictitious time), force density f and
     the previous iteration's f_old (N/m³), dilatation θ, damage φ = 1 − Σμw/Σw; per bond slot
     (pd.model layout, b = k · n + i): the intact flag μ (uint8, irreversible 1 → 0; 0 on empty
-    slots)."""
+    slots), and the same flags as a bit mask ``bond_intact_bits`` (uint32, bit k % 32 of word
+    k // 32 of point i, words laid out by :meth:`pd.model.Model.slot_word_layout`; read by the
+    solver's compact-slot kernels, ``ADROptions.compact_slots``).
+
+    The mask is never stale: the state's own writers (init, :meth:`reset`, :meth:`copy_from`,
+    :meth:`set_bond_intact_list`) and the solver (its bond breaking, out-of-place steps) keep
+    both in step. Code that writes ``bond_intact`` directly must call :meth:`sync_intact_bits`
+    afterwards."""
 
     def __init__(self, model):
         d = model.device
@@ -25,6 +32,8 @@ class State:
         self.dilatation = wp.zeros(n, dtype=wp.float32, device=d)
         self.damage = wp.zeros(n, dtype=wp.float32, device=d)
         self.bond_intact = wp.empty(model.bond_slot_count * n, dtype=wp.uint8, device=d)
+        words, _, self.bits_point_stride = model.slot_word_layout(32)
+        self.bond_intact_bits = wp.empty(words * n, dtype=wp.uint32, device=d)
         self._init_intact()
 
     def _init_intact(self):
@@ -32,6 +41,18 @@ class State:
 
         wp.launch(MK.init_intact_kernel, dim=len(self.bond_intact), inputs=[self.model.bond_neighbor],
                   outputs=[self.bond_intact], device=self.device)
+        self.sync_intact_bits()
+
+    def sync_intact_bits(self) -> None:
+        """``bond_intact_bits`` from ``bond_intact`` (one launch on the state's device): after
+        any write to ``bond_intact`` that bypasses the state's and the solver's methods."""
+        from pd import model_kernels as MK
+
+        m = self.model
+        words = len(self.bond_intact_bits) // max(m.point_count, 1)
+        wp.launch(MK.intact_bits_kernel, dim=(words, m.point_count),
+                  inputs=[m.bond_slot_stride, m.bond_point_stride, m.bond_slot_count, self.bits_point_stride,
+                          self.bond_intact], outputs=[self.bond_intact_bits], device=self.device)
 
     def reset(self):
         """Undeformed, all bonds intact."""
@@ -58,7 +79,7 @@ class State:
                   device=self.device)
 
     def copy_from(self, other: "State"):
-        for name in ("u", "v", "force", "force_old", "dilatation", "damage", "bond_intact"):
+        for name in ("u", "v", "force", "force_old", "dilatation", "damage", "bond_intact", "bond_intact_bits"):
             wp.copy(getattr(self, name), getattr(other, name))
 
     def bond_intact_list(self) -> np.ndarray:
@@ -70,3 +91,4 @@ class State:
         flat = np.zeros(len(self.bond_intact), dtype=np.uint8)
         flat[self.model.bond_list()[2]] = np.asarray(intact, dtype=np.uint8)
         self.bond_intact.assign(flat)
+        self.sync_intact_bits()

@@ -298,7 +298,8 @@ def _loaded_solve(model, options, no_fail=None):
     if no_fail is not None:
         solver.set_no_fail_points(no_fail)
     res = solver.solve_load_step(state, platen)
-    out = {k: getattr(state, k).numpy().copy() for k in ("u", "dilatation", "damage", "bond_intact")}  # CPU: views
+    out = {k: getattr(state, k).numpy().copy() for k in ("u", "dilatation", "damage", "bond_intact",
+                                                          "bond_intact_bits")}  # CPU: views
     out.update(top_force=res.top_force, bottom_force=res.bottom_force, broken_bonds=res.broken_bonds,
                iterations=res.iterations)
     other = State(model)
@@ -311,22 +312,23 @@ def _loaded_solve(model, options, no_fail=None):
     return out
 
 
-def _variant_models(device):
+def _variant_models(device, slot_major=None):
     """(mixed, held, lattice) for the kernel-variant tests: a lattice sphere plus an unstructured
     grain with a no-fail cap ``held`` on the sphere's top (general kernels), and two lattice
-    spheres (lattice-only kernels); both break > 100 bonds under the 6 % platen closure."""
+    spheres (lattice-only kernels); both break > 100 bonds under the 6 % platen closure
+    (``slot_major``: the slot layout, default the device's)."""
     d = 1.7e-3
     h = 0.2 * d
     b = ModelBuilder()
     b.add_grain(mesh=sphere_mesh(d), spacing=h, horizon=3.015 * h, material=Material())
     x = np.random.default_rng(1).uniform(-0.5e-3, 0.5e-3, (300, 3))
     b.add_grain(x, spacing=1.5e-4, horizon=3.015 * 1.5e-4, material=Material())
-    mixed = b.finalize(device)
+    mixed = b.finalize(device, slot_major=slot_major)
     held = (mixed.point_grain.numpy() == 0) & (mixed.point_x.numpy()[:, 2] > 0.5 * d - 2 * h)
     b = ModelBuilder()
     b.add_grain(mesh=sphere_mesh(d), spacing=h, horizon=3.015 * h, material=Material())
     b.add_grain(mesh=sphere_mesh(0.8 * d), spacing=0.8 * h, horizon=3.015 * 0.8 * h, material=Material())
-    return mixed, held, b.finalize(device)
+    return mixed, held, b.finalize(device, slot_major=slot_major)
 
 
 def test_packed_loads_give_the_same_results(device):
@@ -372,6 +374,141 @@ def test_prefetched_slots_give_the_same_results(device):
     with pytest.raises(ValueError, match="slot_unroll"):
         ADROptions(prefetch_slots=True, slot_unroll=2)
 
+
+def _host_intact_bits(model, flags):
+    """State.bond_intact_bits computed on the host from the flags ``flags`` (slot array order)."""
+    words, slot_stride, point_stride = model.slot_word_layout(32)
+    n, S = model.point_count, model.bond_slot_count
+    grid = np.zeros((32 * words, n), dtype=np.uint64)
+    grid[:S] = flags[model.slot_index(np.arange(S)[:, None], np.arange(n)[None, :])] != 0
+    bits = (grid.reshape(words, 32, n) << np.arange(32, dtype=np.uint64)[None, :, None]).sum(axis=1)
+    out = np.zeros(words * n, dtype=np.uint32)
+    out[np.arange(words)[:, None] * slot_stride + np.arange(n)[None, :] * point_stride] = bits
+    return out
+
+
+def test_compact_slots_give_the_same_results(device):
+    """ADROptions.compact_slots: the bond kernels take a slot's neighbour from 16-bit deltas j − i
+    (four to a 64-bit word) and its intact flag from State.bond_intact_bits (32 to a word): the
+    same neighbours and flags, so the same u, θ, damage, intact flags and bits, platen forces and
+    broken bonds bit for bit on the CPU (CUDA: as :func:`_assert_variants_agree`). General kernels
+    (a lattice grain and an unstructured one, scattered strengths, a no-fail zone, bonds breaking
+    every iteration, out-of-place steps), packed and not, slot_unroll 8 (the clamped last
+    group); lattice-only kernels breaking at equilibrium (SolverADR.break_bonds, then
+    relaxation: the compact kernels must see those bonds broken); on the CPU also in the
+    slot-major (CUDA) layout. Every run's intact bits match its flags."""
+    kw = {"max_iterations": 150, "check_interval": 25}
+    layouts = (None, True) if device == "cpu" else (None,)
+    for slot_major in layouts:
+        mixed, held, lattice = _variant_models(device, slot_major)
+        checked = []
+
+        def run(model, **options):
+            out = _loaded_solve(model, ADROptions(**options, **kw), no_fail=held if model is mixed else None)
+            np.testing.assert_array_equal(out["bond_intact_bits"], _host_intact_bits(model, out["bond_intact"]))
+            checked.append(options)
+            return out
+
+        for packed in (False, True) if slot_major is None else (True,):
+            _assert_variants_agree(mixed, device, lambda flag: run(
+                mixed, strength_scatter=0.1, packed_loads=packed, compact_slots=flag), (False, True),
+                lambda flag: _platen_equilibrium(
+                    mixed, ADROptions(packed_loads=packed, compact_slots=flag, tolerance=1e-6, max_iterations=5000)))
+        if slot_major is None:
+            _assert_variants_agree(mixed, device, lambda flag: run(
+                mixed, strength_scatter=0.1, slot_unroll=8, compact_slots=flag), (False, True),
+                lambda flag: _platen_equilibrium(
+                    mixed, ADROptions(slot_unroll=8, compact_slots=flag, tolerance=1e-6, max_iterations=5000)))
+        assert SolverADR(lattice, ADROptions(compact_slots=True))._lattice_only
+        _assert_variants_agree(lattice, device, lambda flag: run(
+            lattice, compact_slots=flag, breaking="equilibrium", max_break_rounds=3), (False, True),
+            lambda flag: _platen_equilibrium(lattice, ADROptions(compact_slots=flag, tolerance=1e-6,
+                                                                 max_iterations=5000)))
+        assert len(checked) >= 4
+
+
+def test_intact_bits_follow_every_writer(device):
+    """State.bond_intact_bits is never stale: after State init, set_bond_intact_list, copy_from,
+    reset, the solver's in-kernel breaking (compact or not), out-of-place steps and
+    SolverADR.break_bonds, the bits equal the flags (bit k % 32 of word k // 32)."""
+    model = _variant_models(device)[2]
+
+    def check(state):
+        np.testing.assert_array_equal(state.bond_intact_bits.numpy(), _host_intact_bits(model, state.bond_intact.numpy()))
+
+    state = State(model)
+    check(state)
+    flags = (np.random.default_rng(5).uniform(size=model.bond_count) > 0.3).astype(np.uint8)
+    state.set_bond_intact_list(flags)
+    check(state)
+    other = State(model)
+    other.copy_from(state)
+    check(other)
+    np.testing.assert_array_equal(other.bond_intact_list(), flags)
+    other.reset()
+    check(other)
+    assert other.bond_intact.numpy().sum() == model.bond_count
+    for compact in (False, True):
+        solver, state, platen = _platen_setup(model, ADROptions(compact_slots=compact), None, None, 0.06)
+        for it in range(60):
+            solver.step(state, state, platen, ramp=min(1.0, it / 50))
+        check(state)
+        assert (state.bond_intact.numpy() == 0).sum() > (model.bond_neighbor.numpy() < 0).sum() + 50  # bonds broke
+        out = State(model)
+        solver.step(state, out, platen)
+        check(out)
+        solver.allow_breaking = False
+        platen.begin_step(0.03 * platen.initial_height)
+        for it in range(30):
+            solver.step(out, out, platen, ramp=min(1.0, it / 20))
+        assert solver.break_bonds(out).sum() > 0
+        check(out)
+
+
+def test_compact_slots_delta_words_and_range(device):
+    """The compact-slot delta words hold d = j − i of slots 4w … 4w + 3 in their 16-bit fields
+    (little-endian: field q is the q-th int16; 0 = empty slot), laid out like the slots; a bond
+    spanning |j − i| > 32767 (points of a grain numbered far apart) is refused at solver init
+    with a ValueError naming ADROptions.compact_slots."""
+    model = _variant_models(device)[0]
+    solver = SolverADR(model, ADROptions(compact_slots=True))
+    words, slot_stride, point_stride = model.slot_word_layout(4)
+    n, S = model.point_count, model.bond_slot_count
+    fields = solver.bond_delta.numpy().view(np.int16).reshape(-1, 4)  # (word index, q)
+    k = np.arange(S)[:, None]
+    i = np.arange(n)[None, :]
+    got = fields[(k // 4) * slot_stride + i * point_stride, k % 4]
+    j = model.host_bond_neighbor_slots
+    np.testing.assert_array_equal(got, np.where(j >= 0, j - i, 0))
+    assert got.min() < 0 < got.max()  # both signs
+    assert SolverADR(model).bond_delta is None  # built only with compact slots
+    # a line of 40,000 points whose second point is numbered last: point 0 bonds to point 39,999
+    h = 1.0e-4
+    x = np.zeros((40_000, 3))
+    x[:, 0] = np.arange(40_000) * h
+    x[[1, -1]] = x[[-1, 1]]
+    b = ModelBuilder()
+    b.add_grain(x, spacing=h, horizon=1.5 * h, material=Material())
+    far = b.finalize(device)
+    with pytest.raises(ValueError, match=r"compact_slots.*39999"):
+        SolverADR(far, ADROptions(compact_slots=True))
+    SolverADR(far, ADROptions(compact_slots=False))  # the general kernels take it
+
+
+def test_compact_slots_option_is_checked():
+    """ADROptions.compact_slots: default off, a bool, not with prefetch_slots (bond_kernels refuses
+    the pair too)."""
+    from geometry.checks import ConfigError
+    from pd import solver_kernels as K
+
+    assert ADROptions().compact_slots is False
+    assert ADROptions(compact_slots=True, slot_unroll=4).compact_slots
+    with pytest.raises(ValueError, match="compact_slots"):
+        ADROptions(compact_slots=1)
+    with pytest.raises(ConfigError, match="compact_slots.*prefetch_slots"):
+        ADROptions(compact_slots=True, prefetch_slots=True)
+    with pytest.raises(ValueError, match="prefetch and compact"):
+        K.bond_kernels(1, 0, False, True, False, False, True, True)
 
 
 def test_packed_loads_refuse_misaligned_or_strided_arrays(device):
