@@ -49,7 +49,7 @@ class State:
         from pd import model_kernels as MK
 
         m = self.model
-        words = len(self.bond_intact_bits) // max(m.point_count, 1)
+        words = m.slot_word_layout(32)[0]
         wp.launch(MK.intact_bits_kernel, dim=(words, m.point_count),
                   inputs=[m.bond_slot_stride, m.bond_point_stride, m.bond_slot_count, self.bits_point_stride,
                           self.bond_intact], outputs=[self.bond_intact_bits], device=self.device)

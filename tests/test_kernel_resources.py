@@ -10,7 +10,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
 
-def _resources(unroll, cap, tmp_path, lattice_only=False):
+def _resources(unroll, cap, tmp_path, lattice_only=False, **options):
     import warp as wp
 
     from kernel_resources import cubin_resources
@@ -19,7 +19,7 @@ def _resources(unroll, cap, tmp_path, lattice_only=False):
     wp.config.quiet = True
     wp.init()
     out = {}
-    for kernel in K.bond_kernels(unroll, cap, lattice_only):
+    for kernel in K.bond_kernels(unroll, cap, lattice_only, **options):
         paths = wp.compile_aot_module(kernel.module, arch=90, use_ptx=False, module_dir=tmp_path / kernel.key)
         for path in paths:
             for sym, r in cubin_resources(path).items():
@@ -46,6 +46,17 @@ def test_register_cap_reaches_the_cubin(tmp_path):
         assert lattice[name]["registers"] < free[name]["registers"]
         assert lattice[name].get("frame_bytes", 0) == 0
     assert warps_per_sm(32) == 64 and warps_per_sm(59) == 32 and warps_per_sm(111) == 16 and warps_per_sm(176) == 8
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="warp-lang ships NVRTC on Linux only")
+def test_compact_slot_kernels_compile_for_cuda(tmp_path):
+    """The compact-slot bond kernels (ADROptions.compact_slots: native 64-bit __ldg of the delta
+    words, bit extraction) build for sm_90 and take the register cap, packed and not."""
+    for packed in (False, True):
+        capped = _resources(1, 32, tmp_path / f"compact{packed}", lattice_only=True, scatter=False, fast_math=True,
+                            packed=packed, compact=True)
+        assert set(capped) == {"dilatation", "force"}
+        assert all(r["registers"] <= 32 for r in capped.values())
 
 
 def test_max_registers_option_is_checked():
