@@ -67,12 +67,11 @@ def test_single_block_matches_per_colour_launches(device, case, threads, monkeyp
     """Same scene, same options, single-block vs per-colour launches: iterations, residual
     history, impulses (matched by contact key), body poses and velocities after 3 steps are
     identical on the CPU (one thread, or 64 fibers with barriers, but for the lid with 64
-    fibers); on CUDA (1024 or 64 threads, one block) they agree to 1e-4 of the largest
-    value (expected identical there too: the same contact updates in the same colour order;
-    the margin is for floating-point contraction differing between the two kernels), except where the result depends on the order of a colour's contacts, 5e-3 (the
+    fibers); on CUDA (1024 or 64 threads, one block) they agree to 1e-5 of the largest
+    value, except where the result depends on the order of a colour's contacts, 5e-3 (the
     lid: its velocity takes its contacts' updates in thread order, float atomics on CUDA;
     overflow on CUDA: the overflow colour's order follows the narrow phase's), sweeps to
-    ±1 where not exact. Residual histories: 1e-3 (1e-4 where the rest agrees to 1e-4). The single-block path must have run (colour
+    ±1 where not exact. Residual histories: 1e-3 (1e-5 where the rest agrees to 1e-5). The single-block path must have run (colour
     stats), the reference not; the case's own condition holds (all sweeps, early stop,
     overflow contacts)."""
     options, scene = CASES[case]
@@ -88,7 +87,7 @@ def test_single_block_matches_per_colour_launches(device, case, threads, monkeyp
     is_cpu = wp.get_device(device).is_cpu
     lid = bool(scene.get("force_controlled_lid"))
     exact = is_cpu and not (threads is not None and lid)
-    rtol = 5e-3 if lid or (case == "overflow" and not is_cpu) else 1e-4
+    rtol = 5e-3 if lid or (case == "overflow" and not is_cpu) else 1e-5
     n_max = options["iterations_max"]
     for step, ((it_r, res_r, last_r, st_r), (it_g, res_g, last_g, st_g)) in enumerate(zip(ref["steps"], got["steps"])):
         assert st_g["single_block"] and not st_r["single_block"], step

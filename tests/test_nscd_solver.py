@@ -257,11 +257,8 @@ def test_graph_sweeps_give_the_same_step(device, rng, method):
     model, pts = sphere_stack(device, rng, r)
     out = []
     for graph in (False, True):
-        # contact_colored: the per-colour launches (the single-block solve of this small scene
-        # has no graph)
-        extra = {"single_block_max_colour": 0} if method == "contact_colored" else {}
         state, contacts, solver, hist = _run(model, 20, 1e-4, every=5, iterations_max=25, tolerance=1e-9,
-                                             residual_check_every=10, method=method, graph_sweeps=graph, **extra)
+                                             residual_check_every=10, method=method, graph_sweeps=graph)
         out.append((hist, contacts.numpy()["impulse"], solver.iterations()))
     if wp.get_device(device).is_cuda:
         for hist, impulse, iterations in out:
