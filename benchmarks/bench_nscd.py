@@ -2,7 +2,6 @@
 
     python benchmarks/bench_nscd.py --device cpu --bodies 5000 50000 [--convex 5000]
     python benchmarks/bench_nscd.py --device cpu --bodies 2000 --sweeps 200 --method gauss_seidel colored contact_colored
-    python benchmarks/bench_nscd.py --device cuda:0 --bodies 5000 80000 --sweeps 300 --method contact_colored --single-block off on 1000000
 
 Packing: an FCC lattice (nearest-neighbour distance 2 r, r = 0.5 mm) of spheres with radii
 drawn uniformly in [0.97 r, r] and centres jittered by 0.01 r, inside six kinematic walls,
@@ -12,11 +11,7 @@ per second (contacts × sweeps / solve time), and the residual (m/s) against swe
 for a cold start (no warm start) with tolerance 0, the sweeps each method needs to bring
 the residual below 1/2, 1/10 and 1/100 of its first sweep's (null: not within --sweeps), the
 non-penetration violation max(0, −(u_n + b_n)) after the step (m/s; comparable between
-methods) and, for contact_colored, the colouring (colours, overflow contacts, rounds) and
-which solve ran (``single_block``: one single-block launch for the whole solve, else one
-launch per colour and sweep, through CUDA graphs with --graph on; --single-block sets
-SolverOptions.single_block_max_colour, one or more of: on = the default threshold, off = 0,
-both = off then on, a number = that threshold).
+methods) and, for contact_colored, the colouring (colours, overflow contacts, rounds).
 """
 from __future__ import annotations
 
@@ -94,8 +89,7 @@ def violation(state, contacts, solver):
     return float(viol.max()) if n else 0.0, float(viol.mean()) if n else 0.0
 
 
-def run(n, device, *, convex=False, sweeps=50, steps=5, seed=1, method="auto", graph=True, single_block=None,
-        block_threads=None):
+def run(n, device, *, convex=False, sweeps=50, steps=5, seed=1, method="auto", graph=True):
     from nscd.collision import CollisionPipeline
     from nscd.solver import SolverPGS
 
@@ -105,8 +99,7 @@ def run(n, device, *, convex=False, sweeps=50, steps=5, seed=1, method="auto", g
     contacts = pipeline.contacts()
     solver = SolverPGS(model, contact_capacity=pipeline.contact_capacity, iterations_max=sweeps, tolerance=0.0,
                        record_residuals=True, warm_start_factor=0.0, method=method,
-                       graph_sweeps=graph, **({} if single_block is None else {"single_block_max_colour": single_block}),
-                       **({} if block_threads is None else {"single_block_threads": block_threads}))
+                       graph_sweeps=graph)
     state = model.state()
     dt = 1.0e-5
     pipeline.collide(state, contacts)
@@ -139,13 +132,9 @@ def run(n, device, *, convex=False, sweeps=50, steps=5, seed=1, method="auto", g
         "contact_iterations_per_s": nc * solver.iterations() / t_step,
         "residual_m_per_s": {str(k): float(res[k - 1]) for k in (1, 5, 10, 20, 50, 100, 200, 500, 1000) if k <= res.size},
         "s_per_sweep": t_step / max(solver.iterations(), 1),
-        "residual_last_m_per_s": solver.residual_last(),
         "violation_max_m_per_s": viol_max, "violation_mean_m_per_s": viol_mean,
         "sweeps_to_residual_fraction": {str(f): sweeps_to(f) for f in (0.5, 0.1, 0.01)},
         "colouring": solver.colour_stats(),
-        "single_block": bool((solver.colour_stats() or {}).get("single_block", False)),
-        "single_block_max_colour": solver.options.single_block_max_colour,
-        "single_block_threads": solver.options.single_block_threads,
     }
     return out
 
@@ -163,42 +152,26 @@ def main(argv=None):
     p.add_argument("--graph", default="on", choices=["on", "off", "both"],
                    help="CUDA graphs of the sweeps between convergence checks (SolverOptions.graph_sweeps); "
                         "both: every case twice, off then on, in this run")
-    p.add_argument("--single-block", nargs="+", default=["on"],
-                   help="contact_colored: single-block solve of small colours (SolverOptions.single_block_max_colour), "
-                        "one or more of: on (default threshold), off (0), both (off then on), a threshold (contacts; "
-                        "e.g. 1000000 forces it at 80,000 bodies), each run on the same packing")
-    p.add_argument("--block-threads", type=int, nargs="+", default=[None],
-                   help="threads of the single-block solve (SolverOptions.single_block_threads), one or more")
     args = p.parse_args(argv)
     wp.config.quiet = True
     wp.init()
     graphs = {"on": [True], "off": [False], "both": [False, True]}[args.graph]
-    named = {"on": [None], "off": [0], "both": [0, None]}
-    singles = [v for a in args.single_block for v in (named[a] if a in named else [int(a)])]
     cases = [(n, False) for n in args.bodies] + [(n, True) for n in args.convex]
     for n, convex in cases:
         for method in args.method:
-            variants = [(g, sb, bt) for g in graphs for sb in singles
-                        for bt in (args.block_threads if sb != 0 else [None])]
-            for graph, single, threads in variants:
+            for graph in graphs:
                 r = run(n, args.device, convex=convex, sweeps=args.sweeps, steps=args.steps, method=method,
-                        graph=graph, single_block=single, block_threads=threads)
+                        graph=graph)
                 print(json.dumps(r), flush=True)
                 last = max(r["residual_m_per_s"], key=int)
                 col = r["colouring"]
                 colours = (f", {col['colours']} colours ({col['overflow_contacts']} overflow contacts, "
                            f"{col['rounds']} rounds)" if col else "")
-                path = ""
-                if col:
-                    path = (f" path=single_block({col['single_block_threads']} threads, largest colour "
-                            f"{col['largest_colour']})" if r["single_block"] else
-                            f" path=per_colour(largest colour {col['largest_colour']}, "
-                            f"single_block_max_colour {r['single_block_max_colour']})")
                 print(f"bodies={n} {r['shape']} contacts={r['contacts']} method={r['method']} graph={r['graph_sweeps']}"
-                      f"{path}{colours}: collide {1e3 * r['collide_s_per_step']:.2f} ms, solve "
+                      f"{colours}: collide {1e3 * r['collide_s_per_step']:.2f} ms, solve "
                       f"{1e3 * r['solve_s_per_step']:.2f} ms per step of {r['sweeps']} sweeps "
                       f"({1e3 * r['s_per_sweep']:.3f} ms per sweep), residual after {last} sweeps "
-                      f"{r['residual_m_per_s'][last]:.3g} m/s (final {r['residual_last_m_per_s']:.3g}), sweeps to 1/2, 1/10, 1/100 of the first: "
+                      f"{r['residual_m_per_s'][last]:.3g} m/s, sweeps to 1/2, 1/10, 1/100 of the first: "
                       f"{list(r['sweeps_to_residual_fraction'].values())}, violation mean "
                       f"{r['violation_mean_m_per_s']:.3g} m/s", flush=True)
 

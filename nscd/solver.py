@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from geometry.checks import ConfigError, check_choice, check_range
+from geometry.checks import check_choice, check_range
 from nscd import solver_kernels as K
 from nscd.model import BODY_DYNAMIC, BODY_FORCE_CONTROLLED
 
@@ -69,18 +69,6 @@ class SolverOptions:
     is in :meth:`SolverPGS.colour_stats`; contact_colour_rounds_max: contact_colored only,
     cap on the colouring rounds per step (≥ 1; a round colours at least the uncoloured
     contact of highest priority, in practice ≈ the largest dynamic-body degree and more);
-    single_block_max_colour: contact_colored only, a step whose largest parallel colour has
-    at most this many contacts runs its whole solve (every sweep, every colour, the checks) in
-    one launch of one thread block of ``single_block_threads`` threads, with a block barrier
-    after each colour, instead of one launch per colour and sweep (≥ 0 contacts; 0: never;
-    same sweeps and results, bit-identical on the CPU, where it runs in one thread; no host
-    read of the convergence flag within the solve: ``residual_check_every`` and
-    ``graph_sweeps`` do not apply; :meth:`SolverPGS.colour_stats` says which path ran;
-    docs/nscd.md). Default 4096 from a cost model, not yet timed: a colour costs
-    ⌈size/threads⌉ passes of one contact update each in the block (≈ 1–2 µs a pass) against
-    ≈ 7 µs a launch of the per-colour path; single_block_threads: threads of that block on
-    CUDA (32..1024, a multiple of 32; on the CPU one thread, unless Warp's experimental
-    cooperative CPU blocks are on, ``wp.config.enable_cpu_blocks``).
     local_sweeps: gauss_seidel only, extra sweeps after each sweep over the contacts of
     "light" bodies — bodies touching a finite-mass body more than light_mass_ratio (≥ 1)
     times heavier — whose PGS modes converge at ≈ 1 − m_light/m_heavy per sweep (fragments
@@ -104,8 +92,6 @@ class SolverOptions:
     light_mass_ratio: float = 10.0
     contact_colours_max: int = 64
     contact_colour_rounds_max: int = 256
-    single_block_max_colour: int = 4096
-    single_block_threads: int = 1024
 
     def __post_init__(self):
         check_range("solver.iterations_max", self.iterations_max, low=1, high=100000, integer=True)
@@ -124,12 +110,6 @@ class SolverOptions:
         check_range("solver.contact_colours_max", self.contact_colours_max, low=2, high=64, integer=True)
         check_range("solver.contact_colour_rounds_max", self.contact_colour_rounds_max, low=1, high=100000,
                     integer=True)
-        check_range("solver.single_block_max_colour", self.single_block_max_colour, low=0, integer=True)
-        check_range("solver.single_block_threads", self.single_block_threads, low=32,
-                    high=K.BLOCK_SOLVE_THREADS_MAX, integer=True)
-        if self.single_block_threads % 32:
-            raise ConfigError(f"solver.single_block_threads = {self.single_block_threads!r} must be a multiple of 32 "
-                              f"(whole warps)")
 
 
 @dataclass(kw_only=True)
@@ -213,7 +193,6 @@ class SolverPGS:
         self._plans = {}
         self._graphs = {}
         self._graph_variant = None  # contact_colored: (colours, overflow, launch dim) of this step's sweep
-        self._single_block = False  # contact_colored: this step's solve is one single-block launch
         if options.gap_tolerance is None:
             radii = model.shape_radius_np[model.shape_type_np != 2]
             self.gap_tolerance = 1.0e-5 * float(radii.min()) if radii.size else 0.0
@@ -244,7 +223,7 @@ class SolverPGS:
         pre, solve, post = entry[3]
         for op in pre:
             op()
-        if self.method == "gauss_seidel" or self._single_block:  # one launch solves the step
+        if self.method == "gauss_seidel":
             solve[0]()
         else:  # colored, contact_colored, jacobi: sweeps launched from the host, converged flag read every k sweeps
             every = int(self.options.residual_check_every)
@@ -294,9 +273,8 @@ class SolverPGS:
         B = m.body_count
         C = self.contact_capacity
 
-        def rec(kernel, dim, inputs, outputs, block_dim=None):
-            return wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=dev, record_cmd=True,
-                             block_dim=block_dim).launch
+        def rec(kernel, dim, inputs, outputs):
+            return wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=dev, record_cmd=True).launch
 
         pre = [rec(K.integrate_velocity_kernel, B,
                    [m.body_flags, m.body_inv_mass, m.body_inv_inertia, m.body_dof_mask, m.gravity, dt,
@@ -401,12 +379,10 @@ class SolverPGS:
         """contact_colored: launches that colour the step's contacts (greedy edge colouring of
         the dynamic-body contact graph, rounds of claim/commit, nscd/solver_kernels.py), bucket
         them by colour (radix sort) and one sweep = one launch per colour (one thread per
-        contact) + the convergence check, or, when the largest colour has at most
-        ``single_block_max_colour`` contacts, the whole solve in one single-block launch
-        (contact_colour_block_solve_kernel). The colouring state is read on the host after each
+        contact) + the convergence check. The colouring state is read on the host after each
         batch of rounds (the first batch = the previous step's round count + 2, at least 16:
         usually one small read per step); the solve list is filled per step with the colours
-        in use, or the single-block launch."""
+        in use."""
         m = self.model
         o = self.options
         dev = m.device
@@ -443,24 +419,8 @@ class SolverPGS:
 
         sweeps = [sweep(k, 0, C) for k in range(ncap - 1)]
         overflow = sweep(ncap - 1, 1, 1).launch
-        record = 1 if o.record_residuals else 0
-        check = rec(K.jacobi_check_kernel, 1, [float(o.tolerance), int(o.iterations_max), record],
+        check = rec(K.jacobi_check_kernel, 1, [float(o.tolerance), int(o.iterations_max), 1 if o.record_residuals else 0],
                     [self.residual, self.solve_done, self.solve_stats, self.residual_history])
-        block = None
-        threads = 0
-        if o.single_block_max_colour > 0:
-            # CUDA: one block, dim = block_dim (Warp's grid-stride loop runs the body once per
-            # thread); CPU: one thread, or a block of fibers with Warp's experimental cooperative
-            # CPU blocks (wp.config.enable_cpu_blocks: the tests run the barriers so)
-            threads = int(o.single_block_threads) if dev.is_cuda or wp.config.enable_cpu_blocks else 1
-            block = rec(K.contact_colour_block_solve_kernel, threads,
-                        [threads, ncap - 1, float(o.omega), float(o.tolerance), int(o.iterations_max), record,
-                         m.body_flags, self.colour_info, self.colour_begin, self.colour_end, self.sort_values,
-                         contacts.body_a, contacts.body_b, contacts.normal, self.c_t1, self.c_t2, self.c_ra,
-                         self.c_rb, self.c_step, self.c_mu, self.c_bias, self.body_inv_mass_vec,
-                         self.body_inv_inertia_world],
-                        [contacts.impulse, state_out.body_v, state_out.body_w, self.residual, self.solve_done,
-                         self.solve_stats, self.residual_history], block_dim=threads)
         solve = []  # filled in place each step by colour()
 
         def colour():
@@ -483,17 +443,10 @@ class SolverPGS:
             ncol = int(info[K.INFO_COLOURS])
             nover = int(info[K.INFO_OVERFLOW] + info[K.INFO_PENDING])
             size = int(info[K.INFO_SIZE_MAX])
-            # small colours: the whole solve in one single-block launch (no host reads within it)
-            single = block is not None and size <= int(o.single_block_max_colour)
-            self._single_block = single
             self.colour_info_last = {"colours": ncol + (1 if nover else 0), "parallel_colours": ncol,
                                      "overflow_contacts": nover, "largest_colour": size,
                                      "rounds": int(info[K.INFO_ROUNDS]),
-                                     "rounds_capped": bool(info[K.INFO_PENDING] > 0), "single_block": single,
-                                     "single_block_threads": threads if single else 0}
-            if single:
-                solve[:] = [block]
-                return
+                                     "rounds_capped": bool(info[K.INFO_PENDING] > 0)}
             # threads per colour launch: the largest colour rounded up to a power of two (few
             # distinct launch shapes, so few CUDA graphs per plan)
             dim = min(1 << max(size - 1, 0).bit_length(), C) if size else 1
@@ -508,10 +461,8 @@ class SolverPGS:
     def colour_stats(self) -> dict | None:
         """contact_colored: the last step's colouring (no sync: read during the step): colours
         (incl. the overflow colour when used), parallel_colours, overflow_contacts (swept by
-        one thread), largest_colour (contacts), rounds, rounds_capped, single_block (the solve
-        ran as one single-block launch, ``single_block_max_colour``) and single_block_threads
-        (that launch's threads, 0 when it did not run); None for other methods or before the
-        first step."""
+        one thread), largest_colour (contacts), rounds, rounds_capped; None for other methods
+        or before the first step."""
         return None if self.colour_info_last is None else dict(self.colour_info_last)
 
     def iterations(self) -> int:

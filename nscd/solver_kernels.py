@@ -674,36 +674,6 @@ def jacobi_bodies_kernel(
     body_dw[i] = wp.vec3(0.0, 0.0, 0.0)
 
 
-@wp.func
-def _sweep_check(
-    tolerance: float,
-    iterations_max: int,
-    record_residuals: int,
-    residual: wp.array(dtype=wp.float32),
-    solve_done: wp.array(dtype=wp.int32),
-    solve_stats: wp.array(dtype=wp.float32),
-    residual_history: wp.array(dtype=wp.float32),
-):
-    """End of a parallel sweep (one thread): record the sweep's residual residual[0] (m/s;
-    sweep count kept on device in solve_stats[0], last residual in solve_stats[1]), set
-    solve_done once it is below tolerance, reset residual[0] for the next sweep; nothing
-    once done or after iterations_max sweeps. Shared by :func:`jacobi_check_kernel` and
-    :func:`contact_colour_block_solve_kernel`."""
-    if solve_done[0] != 0:
-        return
-    r = residual[0]
-    iteration = int(solve_stats[0])
-    if iteration >= iterations_max:
-        return
-    solve_stats[0] = float(iteration + 1)
-    solve_stats[1] = r
-    if record_residuals != 0:
-        residual_history[iteration] = r
-    if r < tolerance:
-        solve_done[0] = 1
-    residual[0] = 0.0
-
-
 @wp.kernel
 def jacobi_check_kernel(
     # Model:
@@ -717,8 +687,20 @@ def jacobi_check_kernel(
     residual_history: wp.array(dtype=wp.float32),
 ):
     """Record the sweep's residual (sweep count kept on device in solve_stats[0]) and stop
-    further sweeps once it is below tolerance (:func:`_sweep_check`, one thread)."""
-    _sweep_check(tolerance, iterations_max, record_residuals, residual, solve_done, solve_stats, residual_history)
+    further sweeps once it is below tolerance."""
+    if solve_done[0] != 0:
+        return
+    r = residual[0]
+    iteration = int(solve_stats[0])
+    if iteration >= iterations_max:
+        return
+    solve_stats[0] = float(iteration + 1)
+    solve_stats[1] = r
+    if record_residuals != 0:
+        residual_history[iteration] = r
+    if r < tolerance:
+        solve_done[0] = 1
+    residual[0] = 0.0
 
 
 @wp.kernel
@@ -1286,134 +1268,3 @@ def contact_colour_sweep_kernel(
     # read first: most threads do not raise the running maximum, so few atomics contend
     if res > residual[0]:
         wp.atomic_max(residual, 0, res)
-
-
-# ----------------------------------------------------------------------------- single-block contact-coloured solve
-#
-# The whole PGS solve of a step in one launch of one thread block (contact_colored with small
-# colours, where one launch per colour costs more than the colour's work): every thread strides
-# over each colour's contacts, a block barrier separates the colours (Gauss–Seidel order across
-# colours), thread 0 sweeps the overflow colour in order, then does the convergence check of
-# jacobi_check_kernel (_sweep_check) between two barriers; every thread reads solve_done after
-# the second one, so all leave the sweep loop together and every barrier is reached by all.
-
-#: most threads of the single-block solve (CUDA ``__launch_bounds__``: ≤ 64 registers a thread)
-BLOCK_SOLVE_THREADS_MAX = 1024
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-__syncthreads();
-#else
-WP_TILE_SYNC();
-#endif
-""")
-def _block_barrier():
-    """Block barrier: CUDA ``__syncthreads()`` (every thread of the block waits here, and its
-    global-memory writes before it are visible to the block's threads after it); on the CPU
-    Warp's tile sync, nothing for one thread (block_dim 1), the fiber barrier of Warp's
-    experimental cooperative CPU blocks (``wp.config.enable_cpu_blocks``) otherwise."""
-    ...
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-float m = x;
-for (int offset = 16; offset > 0; offset >>= 1)
-    m = fmaxf(m, __shfl_xor_sync(0xffffffffu, m, offset));
-return (threadIdx.x & 31) == 0 ? m : 0.0f;
-#else
-return x;
-#endif
-""")
-def _warp_max_first_lane(x: float) -> float:
-    """CUDA: max of x (≥ 0) over the calling warp on its first lane, 0 on the others (all 32
-    lanes must call it: warp shuffles), so one atomic per warp; CPU: x."""
-    ...
-
-
-@wp.kernel(enable_backward=False, launch_bounds=BLOCK_SOLVE_THREADS_MAX, module="unique")
-def contact_colour_block_solve_kernel(
-    # Model:
-    threads: int,
-    overflow_colour: int,
-    omega: float,
-    tolerance: float,
-    iterations_max: int,
-    record_residuals: int,
-    body_flags: wp.array(dtype=wp.int32),
-    # State in:
-    colour_info: wp.array(dtype=wp.int32),
-    colour_begin: wp.array(dtype=wp.int32),
-    colour_end: wp.array(dtype=wp.int32),
-    sort_values: wp.array(dtype=wp.int32),
-    contact_body_a: wp.array(dtype=wp.int32),
-    contact_body_b: wp.array(dtype=wp.int32),
-    contact_normal: wp.array(dtype=wp.vec3),
-    c_t1: wp.array(dtype=wp.vec3),
-    c_t2: wp.array(dtype=wp.vec3),
-    c_ra: wp.array(dtype=wp.vec3),
-    c_rb: wp.array(dtype=wp.vec3),
-    c_step: wp.array(dtype=wp.float32),
-    c_mu: wp.array(dtype=wp.float32),
-    c_bias: wp.array(dtype=wp.float32),
-    body_inv_mass_vec: wp.array(dtype=wp.vec3),
-    body_inv_inertia_world: wp.array(dtype=wp.mat33),
-    # State out:
-    contact_impulse: wp.array(dtype=wp.vec3),
-    body_v: wp.array(dtype=wp.vec3),
-    body_w: wp.array(dtype=wp.vec3),
-    residual: wp.array(dtype=wp.float32),
-    solve_done: wp.array(dtype=wp.int32),
-    solve_stats: wp.array(dtype=wp.float32),
-    residual_history: wp.array(dtype=wp.float32),
-):
-    """All sweeps of a contact-coloured Gauss–Seidel solve in one launch of ``threads``
-    threads: on CUDA ``wp.launch(dim=threads, block_dim=threads)``, one block (threads a
-    multiple of 32, ≤ BLOCK_SOLVE_THREADS_MAX; Warp's grid-stride loop then runs the body once
-    per thread, and the body has no ``return``: every thread reaches every barrier); on the
-    CPU dim = threads = 1, colours in order and contacts of a colour in order, which is the
-    order of the per-colour launches of contact_colour_sweep_kernel (bit-identical result),
-    or, with Warp's cooperative CPU blocks (``wp.config.enable_cpu_blocks``), dim = block_dim
-    = threads fibers switching at the barriers (the tests' check of the barriers).
-
-    A sweep: the parallel colours 0..colour_info[INFO_COLOURS]−1 (no two contacts of a colour
-    share a dynamic body), each strided over the threads, then a barrier; the overflow colour
-    ``overflow_colour`` (if not empty) by thread 0 in order, then a barrier; the residual
-    max_c ‖Δγ_c‖ W̄_c/ω (m/s) reduced per warp into residual[0] (atomic max), a barrier;
-    thread 0 runs :func:`_sweep_check` (records the residual, sets solve_done below
-    ``tolerance``, resets residual[0]); a barrier; every thread stops when solve_done is set
-    or after ``iterations_max`` sweeps. Same stopping rule, solve_stats and residual_history
-    as the launch-per-colour path with jacobi_check_kernel."""
-    lane = wp.tid()
-    colours = colour_info[INFO_COLOURS]
-    ov_begin = colour_begin[overflow_colour]
-    ov_end = colour_end[overflow_colour]
-    sweep = int(0)
-    while sweep < iterations_max and solve_done[0] == 0:
-        res = float(0.0)
-        for k in range(colours):
-            for j in range(colour_begin[k] + lane, colour_end[k], threads):
-                r = _colour_contact(sort_values[j], omega, body_flags, contact_body_a, contact_body_b, contact_normal,
-                                    c_t1, c_t2, c_ra, c_rb, c_step, c_mu, c_bias, body_inv_mass_vec,
-                                    body_inv_inertia_world, contact_impulse, body_v, body_w)
-                res = wp.max(res, r)
-            _block_barrier()
-        if ov_end > ov_begin:
-            if lane == 0:
-                for j in range(ov_begin, ov_end):
-                    r = _colour_contact(sort_values[j], omega, body_flags, contact_body_a, contact_body_b,
-                                        contact_normal, c_t1, c_t2, c_ra, c_rb, c_step, c_mu, c_bias,
-                                        body_inv_mass_vec, body_inv_inertia_world, contact_impulse, body_v, body_w)
-                    res = wp.max(res, r)
-            _block_barrier()
-        # CUDA: one atomic per warp; read first, as in contact_colour_sweep_kernel
-        res = _warp_max_first_lane(res)
-        if res > residual[0]:
-            wp.atomic_max(residual, 0, res)
-        _block_barrier()
-        if lane == 0:
-            _sweep_check(tolerance, iterations_max, record_residuals, residual, solve_done, solve_stats,
-                         residual_history)
-        _block_barrier()
-        sweep += 1

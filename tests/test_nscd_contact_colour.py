@@ -12,9 +12,28 @@ from geometry.checks import ConfigError
 from nscd.collision import CollisionPipeline
 from nscd.model import BODY_DYNAMIC, BODY_FORCE_CONTROLLED, ModelBuilder
 from nscd.solver import SolverOptions, SolverPGS
-from scenes import fcc_packing as _packing, sphere_stack
+from scenes import sphere_stack
 
 R = 0.5e-3
+
+
+def _packing(device, rng, n_side=5):
+    """Dense FCC block of 4 n_side³ spheres (1 mm, radii ±1 %, 12 neighbours inside, about
+    half of them overlapping) in six kinematic walls, paper material (μ 0.3, walls 0)."""
+    a = 2.0 * np.sqrt(2.0) * R
+    base = np.array([[0, 0, 0], [0.5, 0.5, 0], [0.5, 0, 0.5], [0, 0.5, 0.5]])
+    ijk = np.stack(np.meshgrid(*(np.arange(n_side),) * 3, indexing="ij"), -1).reshape(-1, 3)
+    pts = ((ijk[:, None, :] + base[None]) * a).reshape(-1, 3) + R
+    pts += rng.uniform(-0.01 * R, 0.01 * R, size=pts.shape)
+    b = ModelBuilder()
+    b.add_spheres(positions=pts, radii=rng.uniform(0.99 * R, 1.01 * R, size=len(pts)), density=79500.0)
+    lo, hi = pts.min(0) - 0.999 * R, pts.max(0) + 0.999 * R  # walls touch the outer layer
+    for axis in range(3):
+        for side, point in ((1.0, lo), (-1.0, hi)):
+            nrm = np.zeros(3)
+            nrm[axis] = side
+            b.add_wall(point=point, normal=nrm)
+    return b.finalize(device)
 
 
 def _solve_once(model, method, *, state=None, dt=1.0e-5, **options):
