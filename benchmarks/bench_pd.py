@@ -35,11 +35,11 @@ def build(n_grains, spacing_ratio, device, diameter=1.7e-3):
 
 
 def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_registers=(None,), fast_math=(False,),
-              packed=(True,), prefetch=(False,), compact=(False,)):
+              packed=(True,), slot_loads=("auto",)):
     """Bond evaluations per second of one ADR iteration for each slot unroll, register cap, fast
-    math, packed-loads, prefetch and compact-slots choice (one model; prefetch with compact slots
-    left out: the options exclude each other), with the split between the launches (each
-    replayed ``iterations`` times alone; the pack launch only with packed loads)."""
+    math, packed-loads and slot-loads choice (one model; ``slot_loads``: :func:`parse_slot_loads`
+    items), with the split between the launches (each replayed ``iterations`` times alone; the
+    pack launch only with packed loads)."""
     from pd.loads import PlatenLoad
     from pd.solver import ADROptions, SolverADR
     from pd.state import State
@@ -48,15 +48,17 @@ def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_
     model = build(n_grains, spacing_ratio, device)
     t_build = time.perf_counter() - t0
     rows = []
-    for unroll, cap, fast, pk, pf, cs in [(u, c, f, q, r, t) for u in unrolls for c in max_registers for f in fast_math
-                                          for q in packed for r in prefetch for t in compact if not (r and t)]:
+    for unroll, cap, fast, pk, (dl, fl) in [(u, c, f, q, m) for u in unrolls for c in max_registers for f in fast_math
+                                            for q in packed for m in slot_loads]:
         kw = {} if unroll is None else {"slot_unroll": unroll}
         if cap is not None:  # None: the solver's default cap
             kw["max_registers"] = cap
-        opts = ADROptions(fast_math=fast, packed_loads=pk, prefetch_slots=pf, compact_slots=cs, **kw)
-        nbytes = streamed_bytes(model, compact=cs)
+        if (dl == "prefetch" or fl == "prefetch") and unroll not in (None, 1):
+            continue  # prefetch needs slot_unroll 1
+        opts = ADROptions(fast_math=fast, packed_loads=pk, dilatation_slot_loads=dl, force_slot_loads=fl, **kw)
         state = State(model)
         solver = SolverADR(model, opts)
+        nbytes = streamed_bytes(model, solver.slot_loads)
         platen = PlatenLoad(model)
         platen.begin_step(1e-7)
         for _ in range(5):
@@ -89,8 +91,7 @@ def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_
             "max_registers": solver.max_registers,
             "fast_math": opts.fast_math,
             "packed_loads": opts.packed_loads,
-            "prefetch_slots": opts.prefetch_slots,
-            "compact_slots": opts.compact_slots,
+            "slot_loads": list(solver.slot_loads),
             "iteration_s": dt / iterations,
             "bond_evals_per_s": model.bond_count * iterations / dt,
             "launch_split_s": split,
@@ -108,18 +109,31 @@ def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_
 POINT_BYTES_PER_ITERATION = 44 + 92 + 112
 
 
-def streamed_bytes(model, compact: bool = False) -> int:
+def streamed_bytes(model, slot_loads=("plain", "plain")) -> int:
     """DRAM traffic of one ADR iteration with every neighbour gather hitting cache (the
     roofline's lower bound): per bond slot the neighbour index (4 B) and intact flag (1 B) in
-    both the dilatation and the force kernel — with ``compact`` (ADROptions.compact_slots) the
-    16-bit delta (2 B, in 64-bit words of 4 slots) and the intact bit (1/8 B, in 32-bit words),
-    slots padded to whole words — plus :data:`POINT_BYTES_PER_ITERATION` per point."""
+    each of the dilatation and the force kernel — in a kernel with "compact" slot loads
+    (``slot_loads`` = (dilatation, force), ADROptions) the 16-bit delta (2 B, in 64-bit words of
+    4 slots) and the intact bit (1/8 B, in 32-bit words), slots padded to whole words — plus
+    :data:`POINT_BYTES_PER_ITERATION` per point."""
     n = model.point_count
-    if compact:
-        per_point = 8 * model.slot_word_layout(4)[0] + 4 * model.slot_word_layout(32)[0]
-    else:
-        per_point = 5 * model.bond_slot_count
-    return 2 * per_point * n + POINT_BYTES_PER_ITERATION * n
+    compact = 8 * model.slot_word_layout(4)[0] + 4 * model.slot_word_layout(32)[0]
+    per_point = sum(compact if mode == "compact" else 5 * model.bond_slot_count for mode in slot_loads)
+    return per_point * n + POINT_BYTES_PER_ITERATION * n
+
+
+def parse_slot_loads(items) -> list:
+    """``--slot-loads`` items → (dilatation, force) pairs: "auto", "plain", "prefetch" or
+    "compact" for both kernels, or "D/F" for each (e.g. "prefetch/compact")."""
+    from pd.solver_kernels import SLOT_LOADS
+
+    out = []
+    for item in items:
+        pair = tuple(item.split("/")) if "/" in item else (item, item)
+        if len(pair) != 2 or any(m not in ("auto",) + SLOT_LOADS for m in pair):
+            raise SystemExit(f"--slot-loads {item!r}: use auto, {', '.join(SLOT_LOADS)} or D/F of those")
+        out.append(pair)
+    return out
 
 
 def crush_row(spacing_ratio, device, n_grains=1):
@@ -161,12 +175,11 @@ def main():
                    help="bond kernels built with CUDA fast math (ADROptions.fast_math; ignored on the CPU)")
     p.add_argument("--packed", choices=("off", "on", "both"), default="both",
                    help="bond kernels with 128-bit packed loads (ADROptions.packed_loads); both: side by side")
-    p.add_argument("--prefetch", choices=("off", "on", "both"), default="off",
-                   help="bond kernels that load the next slot's neighbour index during this slot's gather "
-                        "(ADROptions.prefetch_slots; needs unroll 1); both: side by side")
-    p.add_argument("--compact", choices=("off", "on", "both"), default="off",
-                   help="bond kernels reading 16-bit neighbour deltas and the intact bit mask "
-                        "(ADROptions.compact_slots; not with prefetch: such pairs are skipped); both: side by side")
+    p.add_argument("--slot-loads", nargs="*", default=["auto"],
+                   help="how the bond kernels read slot indices and flags (ADROptions.dilatation_slot_loads, "
+                        "force_slot_loads), each run side by side: auto, plain, prefetch (next slot's index during "
+                        "this slot's gather; unroll 1), compact (16-bit deltas, intact bit mask), or D/F for the "
+                        "dilatation and force kernels apart, e.g. prefetch/compact")
     p.add_argument("--table", type=float, nargs="*", default=[0.11, 0.075])
     p.add_argument("--bandwidth", type=float, default=0.0,
                    help="card memory bandwidth in GB/s for the roofline line (H100 SXM: 3350, H200: 4800)")
@@ -180,14 +193,12 @@ def main():
         for r in bond_rate(n, a.spacing_ratio, a.device, a.iterations, a.unroll or (None,),
                            a.max_registers or (None,), {"off": (False,), "on": (True,), "both": (False, True)}[a.fast_math],
                            {"off": (False,), "on": (True,), "both": (False, True)}[a.packed],
-                           {"off": (False,), "on": (True,), "both": (False, True)}[a.prefetch],
-                           {"off": (False,), "on": (True,), "both": (False, True)}[a.compact]):
+                           parse_slot_loads(a.slot_loads)):
             print(json.dumps(r))
             sp = r["launch_split_s"]
             print(f"grains={n:4d} points={r['points']:8d} bonds={r['bonds']:10d} unroll={r['slot_unroll']} "
                   f"max_registers={r['max_registers'] or '-'} fast_math={'on' if r['fast_math'] else 'off'} "
-                  f"packed={'on ' if r['packed_loads'] else 'off'} prefetch={'on ' if r['prefetch_slots'] else 'off'} "
-                  f"compact={'on ' if r['compact_slots'] else 'off'} "
+                  f"packed={'on ' if r['packed_loads'] else 'off'} loads={'/'.join(r['slot_loads']):17s} "
                   f"{r['bond_evals_per_s'] / 1e9:8.3f} G bond evals/s  {r['iteration_s'] * 1e3:8.2f} ms/iteration "
                   f"({'pack %.3f, ' % (sp['pack_s'] * 1e3) if 'pack_s' in sp else ''}"
                   f"dilatation {sp['dilatation_s'] * 1e3:.2f}, force {sp['force_s'] * 1e3:.2f}, update "

@@ -46,7 +46,7 @@ def _require_aligned16(*arrays):
 
 
 def _pack_deltas(model):
-    """(bond_delta, word point stride) of :class:`ADROptions` ``compact_slots``: d = j − i of slots
+    """(bond_delta, word point stride) of the "compact" slot loads (:class:`ADROptions`): d = j − i of slots
     4w … 4w + 3 of point i in the 16-bit fields of uint64 word w (0 = empty slot), one launch
     on the model's device (pd.solver_kernels.pack_deltas_kernel); ValueError when some |d| >
     32767."""
@@ -61,25 +61,45 @@ def _pack_deltas(model):
     worst = int(overflow.numpy()[0])
     if worst > 0:
         raise ValueError(
-            f"ADROptions.compact_slots = true needs every bond's neighbour index within 32767 of its point's "
+            f"ADROptions slot loads 'compact' need every bond's neighbour index within 32767 of its point's "
             f"(16-bit deltas), but some bond spans |j - i| = {worst}: a grain's points are numbered far apart "
-            f"(an unstructured grain of more than 32,767 points); use compact_slots = false for this model")
+            f"(an unstructured grain of more than 32,767 points); set ADROptions.dilatation_slot_loads and "
+            f"force_slot_loads to 'plain' or 'prefetch' for this model")
     _require_contiguous(delta)
     if delta.ptr % 8 != 0:
         raise ValueError(f"PD compact slots need an 8-byte aligned delta array, got address {delta.ptr:#x}")
     return delta, point_stride
 
 
-#: batches from this many PD points get the register cap 32, smaller ones 40 (auto_max_registers)
+#: batches from this many PD points get the register cap 32 when both bond kernels use "plain"
+#: slot loads, smaller ones 40 (auto_max_registers)
 AUTO_REGISTERS_POINTS = 800_000
 
+#: ``ADROptions`` "auto" slot loads per device kind: (dilatation, force)
+AUTO_SLOT_LOADS = {"cuda": ("prefetch", "compact"), "cpu": ("plain", "plain")}
 
-def auto_max_registers(point_count: int) -> int:
+
+def auto_slot_loads(device) -> tuple:
+    """(dilatation, force) slot loads of ``ADROptions`` "auto" on ``device``. CUDA: the
+    dilatation kernel prefetches slot k + 1's index and flag, the force kernel reads compact
+    slots — the faster mode of each kernel on an H100, session 9, 512 grains, cap 40, fast math
+    (docs/benchmarks.md): dilatation 1.12 ms plain, 0.79 prefetch, 0.85 compact; force 0.79,
+    0.80, 0.73. The CPU: plain (the compact kernels were 12 % slower there; every mode gives
+    the same results bit for bit)."""
+    return AUTO_SLOT_LOADS["cuda" if wp.get_device(device).is_cuda else "cpu"]
+
+
+def auto_max_registers(point_count: int, slot_loads: tuple = ("plain", "plain")) -> int:
     """The bond kernels' register cap for a batch of ``point_count`` points (``ADROptions.max_registers``
-    = None). Measured with packed loads and fast math, H200, session 8 (docs/benchmarks.md): cap 32
-    against 40 gave 86.8 against 79.9 G bond evaluations/s for 512 grains (1.59 M points) and 89.9
-    against 81.5 G for 1,024, but 65.5 against 70.4 G for 64 grains (0.2 M points; session 7's
-    H100: 60.1 against 69.2 G). The threshold between the two measured sizes is not measured."""
+    = None) and (dilatation, force) ``slot_loads``. Plain loads, measured with packed loads and
+    fast math, H200, session 8 (docs/benchmarks.md): cap 32 against 40 gave 86.8 against 79.9 G
+    bond evaluations/s for 512 grains (1.59 M points) and 89.9 against 81.5 G for 1,024, but
+    65.5 against 70.4 G for 64 grains (0.2 M points); the threshold between the two measured
+    sizes is not measured. Prefetch or compact loads: 40 at every size (H100, session 9: the
+    compact kernels spill at 32, 62.5 against 93.7 G for 512 grains; prefetch 92.5 at 32
+    against 93.0 at 40; cap 48 gained nothing at 1,024 grains and lost at 64)."""
+    if any(mode != "plain" for mode in slot_loads):
+        return 40
     return 32 if int(point_count) >= AUTO_REGISTERS_POINTS else 40
 
 
@@ -103,15 +123,18 @@ class ADROptions:
     max_registers: int | None = None  # cap on registers per CUDA thread of the bond kernels: None = automatic (auto_max_registers: 32 from AUTO_REGISTERS_POINTS points in the batch, else 40), 0 = compiler's choice, else 16..255
     fast_math: bool = True  # CUDA only: bond kernels built with fast math (approximate ÷ and √, flush to zero; 10 % more bond evaluations per s for 512 grains, 18 % for 64, on an H100); the CPU ignores it
     packed_loads: bool = True  # bond kernels gather neighbour state as vec4, one 128-bit load per bond ((u, 0), then (u, θ); lattice slot offset + length in one vec4): fewer load instructions, one small pack launch per iteration; same results bit for bit; H200, 512 grains, cap 32: 86.8 against 80.5 G bond evaluations/s (session 8)
-    prefetch_slots: bool = False  # bond kernels load slot k + 1's neighbour index and intact flag while slot k's neighbour is gathered (software pipelining of the streamed index, 2 registers; needs slot_unroll = 1); same results bit for bit
-    #: Compact slots: the bond kernels read a slot's neighbour as a 16-bit delta d = j − i, four
-    #: slots to a 64-bit word (built by the solver at init; 0 = empty slot), and its intact flag as
-    #: one bit of ``State.bond_intact_bits`` (32 slots to a uint32): one index load per 4 slots and
-    #: one flag load per 32 instead of one of each per slot; streamed bytes per slot and kernel
-    #: 2 + 1/8 instead of 4 + 1. Same neighbours and flags: same results bit for bit. Any
-    #: slot_unroll, not with prefetch_slots; SolverADR raises ValueError if some |j − i| > 32767
-    #: (points of a grain numbered far apart: an unstructured grain of > 32,767 points).
-    compact_slots: bool = False
+    #: How each bond kernel reads a slot's neighbour index and intact flag, one of "auto",
+    #: "plain", "prefetch", "compact" (pd.solver_kernels.SLOT_LOADS): "plain", an int32 and a uint8
+    #: load per slot; "prefetch", slot k + 1's two loads issued while slot k's neighbour is
+    #: gathered (software pipelining, 2 registers; needs slot_unroll = 1); "compact", the
+    #: neighbour as a 16-bit delta d = j − i, four slots to a 64-bit word (built by the solver at
+    #: init; 0 = empty slot) and the flag as one bit of ``State.bond_intact_bits`` (32 slots to a
+    #: uint32): streamed bytes per slot 2 + 1/8 instead of 4 + 1 (SolverADR raises ValueError if
+    #: some |j − i| > 32767: an unstructured grain of > 32,767 points). "auto": auto_slot_loads
+    #: (CUDA: dilatation "prefetch", force "compact"; CPU: "plain"). Every mode and mix gives the
+    #: same results bit for bit.
+    dilatation_slot_loads: str = "auto"
+    force_slot_loads: str = "auto"
 
     def __post_init__(self):
         check_range("max_iterations", self.max_iterations, low=1, high=10**7, integer=True)
@@ -129,19 +152,15 @@ class ADROptions:
         check_choice("slot_unroll", self.slot_unroll, K.SLOT_UNROLLS)
         if self.max_registers is not None and self.max_registers != 0:
             check_range("max_registers", self.max_registers, low=16, high=255, integer=True)
-        if not isinstance(self.prefetch_slots, bool):
-            raise ValueError(f"prefetch_slots = {self.prefetch_slots!r}: must be true or false")
-        if self.prefetch_slots and self.slot_unroll != 1:
-            raise ConfigError(f"prefetch_slots = true needs slot_unroll = 1, got slot_unroll = {self.slot_unroll!r}")
+        for name in ("dilatation_slot_loads", "force_slot_loads"):
+            mode = getattr(self, name)
+            check_choice(name, mode, ("auto",) + K.SLOT_LOADS)
+            if mode == "prefetch" and self.slot_unroll != 1:
+                raise ConfigError(f"{name} = 'prefetch' needs slot_unroll = 1, got slot_unroll = {self.slot_unroll!r}")
         if not isinstance(self.fast_math, bool):
             raise ValueError(f"fast_math = {self.fast_math!r}: must be true or false")
         if not isinstance(self.packed_loads, bool):
             raise ValueError(f"packed_loads = {self.packed_loads!r}: must be true or false")
-        if not isinstance(self.compact_slots, bool):
-            raise ValueError(f"compact_slots = {self.compact_slots!r}: must be true or false")
-        if self.compact_slots and self.prefetch_slots:
-            raise ConfigError("compact_slots = true excludes prefetch_slots = true (compact slots load an index "
-                              "word every 4th slot; nothing to prefetch per slot)")
 
 
 @dataclass
@@ -176,11 +195,17 @@ class SolverADR:
         self._fast_math = bool(self.options.fast_math) and model.device.is_cuda
         #: packed bond kernels (ADROptions.packed_loads): 128-bit gathers of the vec4 arrays below
         self._packed = bool(self.options.packed_loads)
-        #: compact-slot bond kernels (ADROptions.compact_slots): neighbours from bond_delta below
-        self._compact = bool(self.options.compact_slots)
-        #: register cap of the bond kernels (ADROptions.max_registers, None resolved by batch size)
+        #: (dilatation, force) slot loads of the bond kernels (ADROptions, "auto" resolved per device)
+        auto = auto_slot_loads(model.device)
+        self.slot_loads = tuple(a if mode == "auto" else mode for mode, a in
+                                zip((self.options.dilatation_slot_loads, self.options.force_slot_loads), auto))
+        if self.options.slot_unroll != 1:  # "auto" never asks for prefetch where it cannot run
+            self.slot_loads = tuple("plain" if mode == "prefetch" else mode for mode in self.slot_loads)
+        #: some bond kernel reads compact slots: neighbours from bond_delta below
+        self._compact = "compact" in self.slot_loads
+        #: register cap of the bond kernels (ADROptions.max_registers, None resolved by batch size and loads)
         cap = self.options.max_registers
-        self.max_registers = auto_max_registers(model.point_count) if cap is None else int(cap)
+        self.max_registers = auto_max_registers(model.point_count, self.slot_loads) if cap is None else int(cap)
         G = model.grain_count
         d = model.device
         self.grain_sums = wp.zeros((3 * G, K.SUM_COUNT), dtype=wp.float32, device=d)
@@ -240,7 +265,7 @@ class SolverADR:
         kernel has no scatter, so it is always taken from the ``scatter = True`` pair)."""
         o = self.options
         return K.bond_kernels(o.slot_unroll, self.max_registers, self._lattice_only, bool(scatter), self._fast_math,
-                              self._packed, bool(o.prefetch_slots), self._compact)
+                              self._packed, *self.slot_loads)
 
     def _launch_pack(self, state, *, record: bool = False):
         """u4 = (u, 0) of ``state`` for the packed dilatation kernel (``record``: return the
@@ -332,7 +357,7 @@ class SolverADR:
         objs = (state_in, state_out, p_act, p_top, p_bot, p_step, p_k, e_f, e_s0, e_ds)
         key = tuple(id(a) for a in objs) + (dt, o.strength_scatter, o.seed, o.broken_contact, o.damping_max,
                                              o.stiffness_safety, o.slot_unroll, self.max_registers, self._lattice_only,
-                                             self._fast_math, self._packed, o.prefetch_slots, self._compact)
+                                             self._fast_math, self._packed, self.slot_loads)
         plan = self._plans.get(key)
         if plan is not None:
             return plan[:4]

@@ -379,10 +379,14 @@ def max_stretch_ratio_kernel(
 #: slot unrolling factors of the bond kernels (``ADROptions.slot_unroll``)
 SLOT_UNROLLS = (1, 2, 4, 8)
 
+#: how a bond kernel reads a slot's neighbour index and intact flag (``bond_kernels``)
+SLOT_LOADS = ("plain", "prefetch", "compact")
+
 
 @functools.lru_cache(maxsize=None)
 def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = False, scatter: bool = True,
-                 fast_math: bool = False, packed: bool = False, prefetch: bool = False, compact: bool = False):
+                 fast_math: bool = False, packed: bool = False, dilatation_loads: str = "plain",
+                 force_loads: str = "plain"):
     """(dilatation_kernel, force_kernel) that walk the bond slots of a point ``slot_unroll`` at a
     time: each group first loads every slot's neighbour index, intact flag and neighbour state
     (an empty slot, j < 0, or one past ``slot_count`` reads point i and adds nothing), then does the
@@ -402,19 +406,28 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
     ``u_theta`` = (u, θ), from which the force kernel takes u_j and θ_j; with ``lattice_only``
     a slot's offset and length come from the one vec4 table ``slot_offset_length``. The same
     floats reach the same arithmetic, so results are the same bit for bit; without ``packed``
-    the four arrays are not read (None is fine). ``compact`` takes a slot's neighbour from the
-    16-bit deltas ``bond_delta`` (:func:`pack_deltas_kernel`; a 64-bit word load every 4th slot)
-    and its intact flag from ``bond_intact_bits`` (a 32-bit word every 32nd slot) instead of
-    ``bond_neighbor`` and ``bond_intact`` (module doc; any ``slot_unroll``, not with
-    ``prefetch``): the same neighbours and flags, so the same results bit for bit; without it
-    ``bond_delta`` is not read (None is fine). Every dilatation kernel clears a broken bond's
-    bit in ``bond_intact_bits`` as well as its flag (:func:`break_slot`)."""
+    the four arrays are not read (None is fine). ``dilatation_loads`` and ``force_loads`` (each
+    one of :data:`SLOT_LOADS`) say how each kernel reads a slot's neighbour index and intact
+    flag: "plain", one int32 and one uint8 load per slot (``bond_neighbor``, ``bond_intact``);
+    "prefetch", the same loads of slot k + 1 issued while slot k's neighbour is gathered
+    (software pipelining, 2 registers; ``slot_unroll`` = 1 only); "compact", the neighbour from
+    the 16-bit deltas ``bond_delta`` (:func:`pack_deltas_kernel`; a 64-bit word load every 4th
+    slot) and the flag from ``bond_intact_bits`` (a 32-bit word every 32nd slot; module doc).
+    The same neighbours and flags reach the same arithmetic, so every combination gives the
+    same results bit for bit; without a "compact" kernel ``bond_delta`` is not read (None is
+    fine). Every dilatation kernel clears a broken bond's bit in ``bond_intact_bits`` as well
+    as its flag (:func:`break_slot`), so the kernels may mix modes."""
     if slot_unroll not in SLOT_UNROLLS:
         raise ValueError(f"slot_unroll = {slot_unroll!r}: allowed {SLOT_UNROLLS}")
-    if prefetch and slot_unroll != 1:
-        raise ValueError(f"prefetch needs slot_unroll = 1, got {slot_unroll!r}")
-    if prefetch and compact:
-        raise ValueError("prefetch and compact slots exclude each other (compact slots load an index word every 4th slot)")
+    for name, mode in (("dilatation_loads", dilatation_loads), ("force_loads", force_loads)):
+        if mode not in SLOT_LOADS:
+            raise ValueError(f"{name} = {mode!r}: allowed {SLOT_LOADS}")
+        if mode == "prefetch" and slot_unroll != 1:
+            raise ValueError(f"{name} = 'prefetch' needs slot_unroll = 1, got {slot_unroll!r}")
+    d_prefetch = dilatation_loads == "prefetch"
+    d_compact = dilatation_loads == "compact"
+    f_prefetch = force_loads == "prefetch"
+    f_compact = force_loads == "compact"
     U = int(slot_unroll)
     opts = {"module": "unique", "enable_backward": False}
     if max_registers:
@@ -507,16 +520,16 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
         w_all = float(0.0)
         w_intact = float(0.0)
         nbroken = int(0)
-        if wp.static(prefetch):  # slot k + 1's neighbour index and intact flag, loaded during slot k
+        if wp.static(d_prefetch):  # slot k + 1's neighbour index and intact flag, loaded during slot k
             jr_next, flag_next = load_slot(bond_neighbor, bond_intact, i * point_stride)
-        if wp.static(compact):  # the current delta and intact words
+        if wp.static(d_compact):  # the current delta and intact words
             delta_word = wp.uint64(0)
             intact_word = wp.uint32(0)
         for k0 in range(0, slot_count, wp.static(U)):
             broke = int(0)  # bit q: slot k0 + q breaks now
             for q in range(wp.static(U)):
                 k = k0 + q
-                if wp.static(compact):
+                if wp.static(d_compact):
                     kc = k  # slot_unroll 1: k ≤ last
                     if wp.static(U > 1):
                         kc = wp.min(k, last)
@@ -526,7 +539,7 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
                     j, bonded, flag = compact_slot(delta_word, intact_word, i, kc)
                 else:
                     b = wp.min(k, last) * slot_stride + i * point_stride
-                    if wp.static(prefetch):
+                    if wp.static(d_prefetch):
                         jr, flag = jr_next, flag_next
                     else:
                         jr, flag = load_slot(bond_neighbor, bond_intact, b)
@@ -537,7 +550,7 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
                     uj = wp.vec3(uj4[0], uj4[1], uj4[2])
                 else:
                     uj = load_vec3(u, j)
-                if wp.static(prefetch):  # slot k's flag may be written below, slot k + 1's is not
+                if wp.static(d_prefetch):  # slot k's flag may be written below, slot k + 1's is not
                     jr_next, flag_next = load_slot(bond_neighbor, bond_intact,
                                                    wp.min(k + 1, last) * slot_stride + i * point_stride)
                 brk_j = wp.uint8(1)
@@ -649,15 +662,15 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
         vj = point_volume[i]  # V_j = V_i = h³ (one volume per grain, pd.model)
         last = slot_count - 1
         f = wp.vec3(0.0)
-        if wp.static(prefetch):  # slot k + 1's neighbour index and intact flag, loaded during slot k
+        if wp.static(f_prefetch):  # slot k + 1's neighbour index and intact flag, loaded during slot k
             jr_next, flag_next = load_slot(bond_neighbor, bond_intact, i * point_stride)
-        if wp.static(compact):  # the current delta and intact words
+        if wp.static(f_compact):  # the current delta and intact words
             delta_word = wp.uint64(0)
             intact_word = wp.uint32(0)
         for k0 in range(0, slot_count, wp.static(U)):
             for q in range(wp.static(U)):
                 k = k0 + q
-                if wp.static(compact):
+                if wp.static(f_compact):
                     kc = k  # slot_unroll 1: k ≤ last
                     if wp.static(U > 1):
                         kc = wp.min(k, last)
@@ -667,7 +680,7 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
                     j, bonded, flag = compact_slot(delta_word, intact_word, i, kc)
                 else:
                     b = wp.min(k, last) * slot_stride + i * point_stride
-                    if wp.static(prefetch):
+                    if wp.static(f_prefetch):
                         jr, flag = jr_next, flag_next
                     else:
                         jr, flag = load_slot(bond_neighbor, bond_intact, b)
@@ -682,7 +695,7 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
                     uj = load_vec3(u, j)
                     theta_j = load_f32(dilatation, j)
                 inv_mj = load_f32(point_inv_weighted_volume, j)
-                if wp.static(prefetch):
+                if wp.static(f_prefetch):
                     jr_next, flag_next = load_slot(bond_neighbor, bond_intact,
                                                    wp.min(k + 1, last) * slot_stride + i * point_stride)
                 if k < slot_count and bonded and (intact or c_contact > 0.0):

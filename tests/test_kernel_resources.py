@@ -50,13 +50,22 @@ def test_register_cap_reaches_the_cubin(tmp_path):
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="warp-lang ships NVRTC on Linux only")
 def test_compact_slot_kernels_compile_for_cuda(tmp_path):
-    """The compact-slot bond kernels (ADROptions.compact_slots: native 64-bit __ldg of the delta
-    words, bit extraction) build for sm_90 and take the register cap, packed and not."""
+    """The compact-slot bond kernels (slot loads "compact": native 64-bit __ldg of the delta
+    words, bit extraction) build for sm_90 and take the register cap, packed and not, and so
+    does CUDA's automatic pair (dilatation "prefetch", force "compact") under its cap of 40."""
+    from pd.solver import AUTO_SLOT_LOADS, auto_max_registers
+
     for packed in (False, True):
         capped = _resources(1, 32, tmp_path / f"compact{packed}", lattice_only=True, scatter=False, fast_math=True,
-                            packed=packed, compact=True)
+                            packed=packed, dilatation_loads="compact", force_loads="compact")
         assert set(capped) == {"dilatation", "force"}
         assert all(r["registers"] <= 32 for r in capped.values())
+    pair = AUTO_SLOT_LOADS["cuda"]
+    cap = auto_max_registers(10**7, pair)
+    auto = _resources(1, cap, tmp_path / "auto", lattice_only=True, fast_math=True, packed=True,
+                      dilatation_loads=pair[0], force_loads=pair[1])
+    assert set(auto) == {"dilatation", "force"}
+    assert all(r["registers"] <= cap for r in auto.values())
 
 
 def test_max_registers_option_is_checked():
@@ -69,8 +78,9 @@ def test_max_registers_option_is_checked():
 
 
 def test_automatic_register_cap_follows_the_batch_size():
-    """max_registers = None: cap 32 from AUTO_REGISTERS_POINTS points (measured faster for 512 and
-    1,024 grains), 40 below (faster for 64 grains); an explicit cap is kept."""
+    """max_registers = None: with plain slot loads cap 32 from AUTO_REGISTERS_POINTS points
+    (measured faster for 512 and 1,024 grains), 40 below (faster for 64 grains); with prefetch or
+    compact loads (CUDA's automatic pair) 40 at any size; an explicit cap is kept."""
     import numpy as np
 
     from pd.model import Material, ModelBuilder
@@ -80,6 +90,7 @@ def test_automatic_register_cap_follows_the_batch_size():
     assert auto_max_registers(AUTO_REGISTERS_POINTS) == 32
     assert auto_max_registers(AUTO_REGISTERS_POINTS - 1) == 40
     assert auto_max_registers(3147 * 64) == 40 and auto_max_registers(3147 * 512) == 32
+    assert auto_max_registers(3147 * 512, ("prefetch", "compact")) == 40
     h = 1.0e-4
     b = ModelBuilder()
     b.add_grain(np.mgrid[0:4, 0:4, 0:4].reshape(3, -1).T * h, spacing=h, horizon=3.015 * h, material=Material())

@@ -353,26 +353,34 @@ def test_packed_loads_give_the_same_results(device):
         ADROptions(packed_loads=1)
 
 
+def _loads(modes) -> dict:
+    """ADROptions slot-load fields of ``modes``: one mode for both kernels or (dilatation, force)."""
+    d, f = (modes, modes) if isinstance(modes, str) else modes
+    return {"dilatation_slot_loads": d, "force_slot_loads": f}
+
+
 def test_prefetched_slots_give_the_same_results(device):
-    """ADROptions.prefetch_slots: the bond kernels load slot k + 1's neighbour index and intact
-    flag during slot k (software pipelining); same loads, same arithmetic, so the same iterates
-    as without, bit for bit on the CPU (CUDA: as :func:`_assert_variants_agree`), with bonds
-    breaking every iteration (a slot's flag is written after the next one was prefetched), a
-    no-fail zone and scattered strengths, packed and unpacked."""
+    """Slot loads "prefetch" (ADROptions.dilatation_slot_loads / force_slot_loads): the bond
+    kernels load slot k + 1's neighbour index and intact flag during slot k (software
+    pipelining); same loads, same arithmetic, so the same iterates as "plain", bit for bit on the
+    CPU (CUDA: as :func:`_assert_variants_agree`), with bonds breaking every iteration (a slot's
+    flag is written after the next one was prefetched), a no-fail zone and scattered strengths,
+    packed and unpacked, and with each kernel prefetching alone."""
     mixed, held, lattice = _variant_models(device)
     kw = {"max_iterations": 150, "check_interval": 25}
+    modes = ("plain", "prefetch", ("prefetch", "plain"), ("plain", "prefetch"))
     for packed in (False, True):
-        _assert_variants_agree(mixed, device, lambda flag: _loaded_solve(
-            mixed, ADROptions(strength_scatter=0.1, packed_loads=packed, prefetch_slots=flag, **kw), no_fail=held),
-            (False, True), lambda flag: _platen_equilibrium(
-                mixed, ADROptions(packed_loads=packed, prefetch_slots=flag, tolerance=1e-6, max_iterations=5000)))
-    _assert_variants_agree(lattice, device, lambda flag: _loaded_solve(
-        lattice, ADROptions(prefetch_slots=flag, breaking="equilibrium", max_break_rounds=3, **kw)), (False, True),
-        lambda flag: _platen_equilibrium(lattice, ADROptions(prefetch_slots=flag, tolerance=1e-6, max_iterations=5000)))
-    with pytest.raises(ValueError, match="prefetch_slots"):
-        ADROptions(prefetch_slots=1)
-    with pytest.raises(ValueError, match="slot_unroll"):
-        ADROptions(prefetch_slots=True, slot_unroll=2)
+        _assert_variants_agree(mixed, device, lambda m: _loaded_solve(
+            mixed, ADROptions(strength_scatter=0.1, packed_loads=packed, **_loads(m), **kw), no_fail=held),
+            modes, lambda m: _platen_equilibrium(
+                mixed, ADROptions(packed_loads=packed, **_loads(m), tolerance=1e-6, max_iterations=5000)))
+    _assert_variants_agree(lattice, device, lambda m: _loaded_solve(
+        lattice, ADROptions(**_loads(m), breaking="equilibrium", max_break_rounds=3, **kw)), ("plain", "prefetch"),
+        lambda m: _platen_equilibrium(lattice, ADROptions(**_loads(m), tolerance=1e-6, max_iterations=5000)))
+    with pytest.raises(ValueError, match="dilatation_slot_loads"):
+        ADROptions(dilatation_slot_loads="fetch")
+    with pytest.raises(ValueError, match="force_slot_loads.*slot_unroll"):
+        ADROptions(force_slot_loads="prefetch", slot_unroll=2)
 
 
 def _host_intact_bits(model, flags):
@@ -388,7 +396,8 @@ def _host_intact_bits(model, flags):
 
 
 def test_compact_slots_give_the_same_results(device):
-    """ADROptions.compact_slots: the bond kernels take a slot's neighbour from 16-bit deltas j − i
+    """Slot loads "compact" (ADROptions.dilatation_slot_loads / force_slot_loads; also mixed with
+    "prefetch", CUDA's "auto" pair): the bond kernels take a slot's neighbour from 16-bit deltas j − i
     (four to a 64-bit word) and its intact flag from State.bond_intact_bits (32 to a word): the
     same neighbours and flags, so the same u, θ, damage, intact flags and bits, platen forces and
     broken bonds bit for bit on the CPU (CUDA: as :func:`_assert_variants_agree`). General kernels
@@ -398,6 +407,7 @@ def test_compact_slots_give_the_same_results(device):
     relaxation: the compact kernels must see those bonds broken); on the CPU also in the
     slot-major (CUDA) layout. Every run's intact bits match its flags."""
     kw = {"max_iterations": 150, "check_interval": 25}
+    modes = ("plain", "compact", ("prefetch", "compact"), ("compact", "plain"))
     layouts = (None, True) if device == "cpu" else (None,)
     for slot_major in layouts:
         mixed, held, lattice = _variant_models(device, slot_major)
@@ -410,20 +420,19 @@ def test_compact_slots_give_the_same_results(device):
             return out
 
         for packed in (False, True) if slot_major is None else (True,):
-            _assert_variants_agree(mixed, device, lambda flag: run(
-                mixed, strength_scatter=0.1, packed_loads=packed, compact_slots=flag), (False, True),
-                lambda flag: _platen_equilibrium(
-                    mixed, ADROptions(packed_loads=packed, compact_slots=flag, tolerance=1e-6, max_iterations=5000)))
+            _assert_variants_agree(mixed, device, lambda m: run(
+                mixed, strength_scatter=0.1, packed_loads=packed, **_loads(m)), modes,
+                lambda m: _platen_equilibrium(
+                    mixed, ADROptions(packed_loads=packed, **_loads(m), tolerance=1e-6, max_iterations=5000)))
         if slot_major is None:
-            _assert_variants_agree(mixed, device, lambda flag: run(
-                mixed, strength_scatter=0.1, slot_unroll=8, compact_slots=flag), (False, True),
-                lambda flag: _platen_equilibrium(
-                    mixed, ADROptions(slot_unroll=8, compact_slots=flag, tolerance=1e-6, max_iterations=5000)))
-        assert SolverADR(lattice, ADROptions(compact_slots=True))._lattice_only
-        _assert_variants_agree(lattice, device, lambda flag: run(
-            lattice, compact_slots=flag, breaking="equilibrium", max_break_rounds=3), (False, True),
-            lambda flag: _platen_equilibrium(lattice, ADROptions(compact_slots=flag, tolerance=1e-6,
-                                                                 max_iterations=5000)))
+            _assert_variants_agree(mixed, device, lambda m: run(
+                mixed, strength_scatter=0.1, slot_unroll=8, **_loads(m)), ("plain", "compact"),
+                lambda m: _platen_equilibrium(
+                    mixed, ADROptions(slot_unroll=8, **_loads(m), tolerance=1e-6, max_iterations=5000)))
+        assert SolverADR(lattice, ADROptions(**_loads("compact")))._lattice_only
+        _assert_variants_agree(lattice, device, lambda m: run(
+            lattice, **_loads(m), breaking="equilibrium", max_break_rounds=3), modes,
+            lambda m: _platen_equilibrium(lattice, ADROptions(**_loads(m), tolerance=1e-6, max_iterations=5000)))
         assert len(checked) >= 4
 
 
@@ -448,8 +457,8 @@ def test_intact_bits_follow_every_writer(device):
     other.reset()
     check(other)
     assert other.bond_intact.numpy().sum() == model.bond_count
-    for compact in (False, True):
-        solver, state, platen = _platen_setup(model, ADROptions(compact_slots=compact), None, None, 0.06)
+    for modes in ("plain", "compact", ("prefetch", "compact")):
+        solver, state, platen = _platen_setup(model, ADROptions(**_loads(modes)), None, None, 0.06)
         for it in range(60):
             solver.step(state, state, platen, ramp=min(1.0, it / 50))
         check(state)
@@ -469,9 +478,9 @@ def test_compact_slots_delta_words_and_range(device):
     """The compact-slot delta words hold d = j − i of slots 4w … 4w + 3 in their 16-bit fields
     (little-endian: field q is the q-th int16; 0 = empty slot), laid out like the slots; a bond
     spanning |j − i| > 32767 (points of a grain numbered far apart) is refused at solver init
-    with a ValueError naming ADROptions.compact_slots."""
+    with a ValueError naming the slot-load options."""
     model = _variant_models(device)[0]
-    solver = SolverADR(model, ADROptions(compact_slots=True))
+    solver = SolverADR(model, ADROptions(**_loads(("plain", "compact"))))
     words, slot_stride, point_stride = model.slot_word_layout(4)
     n, S = model.point_count, model.bond_slot_count
     fields = solver.bond_delta.numpy().view(np.int16).reshape(-1, 4)  # (word index, q)
@@ -481,7 +490,7 @@ def test_compact_slots_delta_words_and_range(device):
     j = model.host_bond_neighbor_slots
     np.testing.assert_array_equal(got, np.where(j >= 0, j - i, 0))
     assert got.min() < 0 < got.max()  # both signs
-    assert SolverADR(model).bond_delta is None  # built only with compact slots
+    assert SolverADR(model, ADROptions(**_loads("prefetch"))).bond_delta is None  # built only for compact slots
     # a line of 40,000 points whose second point is numbered last: point 0 bonds to point 39,999
     h = 1.0e-4
     x = np.zeros((40_000, 3))
@@ -490,25 +499,39 @@ def test_compact_slots_delta_words_and_range(device):
     b = ModelBuilder()
     b.add_grain(x, spacing=h, horizon=1.5 * h, material=Material())
     far = b.finalize(device)
-    with pytest.raises(ValueError, match=r"compact_slots.*39999"):
-        SolverADR(far, ADROptions(compact_slots=True))
-    SolverADR(far, ADROptions(compact_slots=False))  # the general kernels take it
+    with pytest.raises(ValueError, match=r"'compact'.*39999.*force_slot_loads"):
+        SolverADR(far, ADROptions(**_loads(("compact", "plain"))))
+    SolverADR(far, ADROptions(**_loads("plain")))  # the general kernels take it
 
 
-def test_compact_slots_option_is_checked():
-    """ADROptions.compact_slots: default off, a bool, not with prefetch_slots (bond_kernels refuses
-    the pair too)."""
+def test_slot_loads_are_resolved_and_checked():
+    """ADROptions slot loads: "auto" by default, resolved per device (CUDA: dilatation
+    "prefetch", force "compact"; CPU: "plain"), "prefetch" dropped to "plain" under slot_unroll
+    > 1; the register cap follows them (40 with prefetch or compact loads at any batch size, the
+    plain rule else); bad modes are refused by ADROptions and bond_kernels."""
     from geometry.checks import ConfigError
     from pd import solver_kernels as K
+    from pd.solver import AUTO_REGISTERS_POINTS, auto_max_registers, auto_slot_loads
 
-    assert ADROptions().compact_slots is False
-    assert ADROptions(compact_slots=True, slot_unroll=4).compact_slots
-    with pytest.raises(ValueError, match="compact_slots"):
-        ADROptions(compact_slots=1)
-    with pytest.raises(ConfigError, match="compact_slots.*prefetch_slots"):
-        ADROptions(compact_slots=True, prefetch_slots=True)
-    with pytest.raises(ValueError, match="prefetch and compact"):
-        K.bond_kernels(1, 0, False, True, False, False, True, True)
+    o = ADROptions()
+    assert (o.dilatation_slot_loads, o.force_slot_loads) == ("auto", "auto")
+    assert auto_slot_loads("cpu") == ("plain", "plain")
+    model = _variant_models("cpu")[2]
+    assert SolverADR(model).slot_loads == ("plain", "plain")
+    solver = SolverADR(model, ADROptions(**_loads(("prefetch", "compact"))))
+    assert solver.slot_loads == ("prefetch", "compact") and solver.bond_delta is not None
+    assert solver.max_registers == 40
+    assert SolverADR(model, ADROptions(slot_unroll=4, dilatation_slot_loads="compact")).slot_loads == ("compact", "plain")
+    big = AUTO_REGISTERS_POINTS
+    assert auto_max_registers(big) == 32 and auto_max_registers(big - 1) == 40
+    assert auto_max_registers(big, ("prefetch", "compact")) == 40
+    assert auto_max_registers(big, ("plain", "compact")) == 40
+    with pytest.raises(ConfigError, match="dilatation_slot_loads.*slot_unroll"):
+        ADROptions(dilatation_slot_loads="prefetch", slot_unroll=4)
+    with pytest.raises(ValueError, match="force_loads"):
+        K.bond_kernels(1, 0, False, True, False, False, "plain", "packed")
+    with pytest.raises(ValueError, match="dilatation_loads.*slot_unroll"):
+        K.bond_kernels(2, 0, False, True, False, False, "prefetch", "plain")
 
 
 def test_packed_loads_refuse_misaligned_or_strided_arrays(device):
