@@ -705,12 +705,17 @@ def _run_sweep(sweep, *, out_dir, resume, device, progress, comm, stack) -> dict
         raise err
     runner = _resolve(sweep.config.runner)
 
-    local_rank = 0
+    local_rank, node_size = 0, 1
     if size > 1 and MPI is not None:
         node = comm.Split_type(MPI.COMM_TYPE_SHARED, key=rank)
-        local_rank = node.Get_rank()
+        local_rank, node_size = node.Get_rank(), node.Get_size()
         node.Free()
     _LOCAL_DEVICE = dev = rank_device(device, local_rank=local_rank)
+    # the automatic geometry worker count divides the node's CPUs among its ranks
+    # (coupling/geometry_pool.py: known here, where every rank takes part in the split)
+    from coupling.geometry_pool import set_node_ranks
+
+    stack.callback(set_node_ranks, set_node_ranks(node_size))
 
     if size == 1:
         todo = manifest.todo([c.name for c in sweep.cases])

@@ -70,7 +70,8 @@ class CrushingConfig:
     max_hull_vertices: int = 32  #: per convex piece (the NSCD hull budget)
     max_candidates: int = 0  #: > 0: at most this many PD analyses per screening (highest load first)
     #: processes for the child shapes of a screening's broken grains (coupling.geometry_pool):
-    #: 0 = automatic, min(broken grains, usable CPUs, 8); 1 = serial (in this process); N > 1 = at most N
+    #: 0 = automatic, min(broken grains, usable CPUs // MPI ranks on this node, 8); 1 = serial (in this
+    #: process); N > 1 = at most N
     geometry_workers: int = 0
 
     def __post_init__(self):

@@ -32,6 +32,36 @@ at most one per job. A screening with fewer than :data:`MIN_POOL_JOBS` grains to
 serially, and the pool is first started by one of at least :data:`MIN_START_JOBS` (start-up
 about 1 s on a 2-core machine: not worth it for a screening of two or three grains). A pool
 whose worker died is shut down and the screening's grains are done serially.
+
+Under MPI (``mpirun -n N``, ``pdnscd batch``; docs/batch.md, "Geometry workers under mpirun"):
+
+- *CPUs are shared among the ranks of a node.* Each rank's affinity mask usually holds all
+  the node's CPUs (mpich binds nothing by default), so the automatic count is
+  ``min(usable CPUs // ranks on this node, 8)`` (:func:`rank_cpus`, :func:`node_ranks`), at
+  least 1 (1 = serial); a worker's CoACD threads are ``rank_cpus() // workers``. An explicit
+  ``N > 1`` is N workers per rank. The ranks on this node are known without any MPI call
+  here (a communicator split is collective: done lazily, at a rank's first big screening,
+  it would deadlock the job): :func:`set_node_ranks` (``coupling.batch`` sets the size of
+  its node communicator, split where every rank takes part), else the launcher's variables
+  (``MPI_LOCALNRANKS``: MPICH's Hydra, Intel MPI; ``OMPI_COMM_WORLD_LOCAL_SIZE``: Open
+  MPI), else, where ``mpi4py.MPI`` is already imported and initialised, the world size (an
+  upper bound). Nothing here imports mpi4py: a serial run does not load MPI for this.
+- *Workers never touch the job's MPI.* The forkserver is a fresh interpreter (fork + exec,
+  which MPI libraries allow); its first preloaded module, :mod:`coupling._forkserver_env`,
+  drops the launcher's variables (``PMI_*``, ``PMIX_*``, ``OMPI_*``, ``MPI_LOCALNRANKS``,
+  ``MPI_LOCALRANKID``) from its environment, so from every worker's. Nothing preloaded or
+  run by a job imports mpi4py; a worker does import the program's ``__main__`` module
+  (multiprocessing's preparation): a script with ``from mpi4py import MPI`` at its top
+  would initialise MPI there, which with the launcher's ``PMI_FD`` inherited aborted the
+  worker (and wrote PMI commands to whatever that descriptor was in the worker); without
+  them it is a harmless one-process MPI. Keep MPI code under ``if __name__ == "__main__":``
+  (the ``pdnscd`` command does) and the workers load no MPI library at all.
+- *Exit.* The pool is shut down by :meth:`GeometryPool.close` (``run_scene`` closes its
+  hooks in a ``finally``, so a case that raises too), else by ``weakref.finalize`` at
+  interpreter exit: Python's atexit handlers, which run before mpi4py's ``MPI_Finalize``
+  (registered with ``Py_AtExit``, called after them). A worker whose rank died without
+  either (SIGKILL, the OOM killer) exits by itself within about a second
+  (:func:`_watch_parent`): nothing is left holding the launcher's output pipes.
 """
 from __future__ import annotations
 
@@ -43,8 +73,9 @@ import threading
 import time
 import weakref
 
-__all__ = ["GeometryPool", "usable_cpus", "automatic_workers", "children_of_grains", "single_blas_thread",
-           "MAX_AUTO_WORKERS", "MIN_POOL_JOBS", "MIN_START_JOBS"]
+__all__ = ["GeometryPool", "usable_cpus", "node_ranks", "set_node_ranks", "rank_cpus", "automatic_workers",
+           "children_of_grains", "single_blas_thread", "MAX_AUTO_WORKERS", "MIN_POOL_JOBS", "MIN_START_JOBS",
+           "LOCAL_SIZE_VARIABLES"]
 
 #: cap of the automatic worker count (geometry_workers = 0)
 MAX_AUTO_WORKERS = 8
@@ -52,9 +83,11 @@ MAX_AUTO_WORKERS = 8
 MIN_POOL_JOBS = 2
 #: the pool is started by the first screening with at least this many grains to shape
 MIN_START_JOBS = 4
-#: modules the forkserver imports once, before it forks the workers
-PRELOAD = ("numpy", "scipy.spatial", "scipy.sparse.csgraph", "trimesh", "geometry.fragments", "geometry.properties",
-           "coupling.replacement", "coupling.pd_exchange", "pd.strength", "coupling.geometry_pool")
+#: modules the forkserver imports once, before it forks the workers (the first one drops the
+#: MPI launcher's variables from its environment; none imports mpi4py)
+PRELOAD = ("coupling._forkserver_env", "numpy", "scipy.spatial", "scipy.sparse.csgraph", "trimesh",
+           "geometry.fragments", "geometry.properties", "coupling.replacement", "coupling.pd_exchange", "pd.strength",
+           "coupling.geometry_pool")
 
 
 def usable_cpus() -> int:
@@ -65,9 +98,60 @@ def usable_cpus() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+#: launcher variables holding the number of ranks on this node: MPICH's Hydra (also Intel
+#: MPI, MVAPICH), Open MPI
+LOCAL_SIZE_VARIABLES = ("MPI_LOCALNRANKS", "OMPI_COMM_WORLD_LOCAL_SIZE")
+
+_NODE_RANKS: int | None = None
+
+
+def set_node_ranks(n: int | None) -> int | None:
+    """Ranks of this MPI job on this node, as an MPI program knows them (``coupling.batch``:
+    the size of ``comm.Split_type(COMM_TYPE_SHARED)``, split where every rank takes part);
+    ``None``: unknown again (:func:`node_ranks` falls back to the launcher's variables).
+    Returns the value it replaces."""
+    global _NODE_RANKS
+    if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
+        raise ValueError(f"set_node_ranks: {n!r} is not a rank count >= 1")
+    prev, _NODE_RANKS = _NODE_RANKS, n
+    return prev
+
+
+def node_ranks() -> int:
+    """Processes of this MPI job on this node (1 outside MPI): :func:`set_node_ranks`'s value,
+    else the first of :data:`LOCAL_SIZE_VARIABLES` set by the launcher, else the world size
+    where ``mpi4py.MPI`` is already imported and initialised (an upper bound: without a
+    collective call, which could not be made here, the node's share is unknown). Never
+    imports mpi4py nor calls a collective."""
+    if _NODE_RANKS is not None:
+        return _NODE_RANKS
+    for var in LOCAL_SIZE_VARIABLES:
+        try:
+            n = int(os.environ.get(var, ""))
+        except ValueError:
+            continue
+        if n >= 1:
+            return n
+    MPI = sys.modules.get("mpi4py.MPI")
+    if MPI is not None:
+        try:
+            if MPI.Is_initialized() and not MPI.Is_finalized():
+                return max(1, MPI.COMM_WORLD.Get_size())
+        except Exception:  # noqa: BLE001 - a broken MPI module: counted as no MPI
+            pass
+    return 1
+
+
+def rank_cpus() -> int:
+    """This process's share of the usable CPUs: ``usable_cpus() // node_ranks()``, at least 1."""
+    return max(1, usable_cpus() // node_ranks())
+
+
 def automatic_workers() -> int:
-    """Worker count of ``geometry_workers = 0``: min(usable CPUs, :data:`MAX_AUTO_WORKERS`)."""
-    return min(usable_cpus(), MAX_AUTO_WORKERS)
+    """Worker count of ``geometry_workers = 0``: ``min(rank_cpus(), MAX_AUTO_WORKERS)``, i.e.
+    min(usable CPUs, 8) in a serial run and min(usable CPUs // ranks on this node, 8) under
+    MPI (:func:`node_ranks`); 1 means serial."""
+    return min(rank_cpus(), MAX_AUTO_WORKERS)
 
 
 _BLAS_SYMBOLS = (("openblas_get_num_threads", "openblas_set_num_threads"),
@@ -139,7 +223,39 @@ def _children_job(job: dict):
     return children_from_fragments(**job)
 
 
-def _worker_init(omp_threads: int) -> None:
+def _watch_parent(pid: int, poll_s: float = 1.0) -> None:
+    """Exit this worker once process ``pid`` (the pool's owner) is gone: a worker is the
+    forkserver's child, blocked on a queue whose write end it holds itself, so it would
+    outlive an owner killed without shutting the pool down. Waits on a pidfd (Linux),
+    else polls every ``poll_s`` seconds."""
+    try:
+        fd = os.pidfd_open(pid)
+    except (AttributeError, OSError):
+        fd = None
+    if fd is not None:
+        import select
+
+        select.select([fd], [], [])
+    else:
+        while True:
+            try:
+                os.kill(pid, 0)
+            except ProcessLookupError:
+                break
+            except PermissionError:  # a pid taken by another user's process: the owner is gone
+                break
+            time.sleep(poll_s)
+    os._exit(1)
+
+
+def _pooled_job(job: dict):
+    """:func:`_children_job` in a worker: ``(worker pid, children)``."""
+    return os.getpid(), _children_job(job)
+
+
+def _worker_init(omp_threads: int, owner_pid: int | None = None) -> None:
+    if owner_pid is not None:
+        threading.Thread(target=_watch_parent, args=(int(owner_pid),), name="geometry-pool-owner", daemon=True).start()
     # CoACD (imported later, in this worker) reads OMP_NUM_THREADS when its libgomp loads
     if omp_threads > 0 and "OMP_NUM_THREADS" not in os.environ:
         os.environ["OMP_NUM_THREADS"] = str(int(omp_threads))
@@ -172,11 +288,13 @@ def _shutdown(executor) -> None:
 class GeometryPool:
     """Worker processes for :func:`coupling.replacement.children_from_fragments` (module doc).
 
-    ``workers``: 0 automatic, 1 serial, N > 1 at most N processes. ``min_jobs`` /
+    ``workers``: 0 automatic (:func:`automatic_workers`: the CPUs are divided among the MPI
+    ranks of the node), 1 serial, N > 1 at most N processes. ``min_jobs`` /
     ``min_start_jobs``: :data:`MIN_POOL_JOBS` / :data:`MIN_START_JOBS` (tests set them to 1).
     ``start_time`` (s): what starting the pool took (the forkserver and one worker; the other
     workers start on demand); ``last_workers``: processes the last :meth:`map` could use
-    (1 when it ran serially).
+    (1 when it ran serially); ``last_pids``: the worker processes that did its jobs (empty
+    when it ran serially).
     """
 
     def __init__(self, workers: int = 0, *, min_jobs: int = MIN_POOL_JOBS, min_start_jobs: int = MIN_START_JOBS):
@@ -186,6 +304,7 @@ class GeometryPool:
         self.size = 0
         self.start_time = 0.0
         self.last_workers = 1
+        self.last_pids: list[int] = []
         self.serial_fallbacks = 0
         self._executor = None
         self._finalizer = None
@@ -203,8 +322,9 @@ class GeometryPool:
 
         t0 = time.perf_counter()
         size = self._pool_size()
-        omp = max(1, usable_cpus() // size)
-        ex = ProcessPoolExecutor(max_workers=size, mp_context=_context(), initializer=_worker_init, initargs=(omp,))
+        omp = max(1, rank_cpus() // size)
+        ex = ProcessPoolExecutor(max_workers=size, mp_context=_context(), initializer=_worker_init,
+                                 initargs=(omp, os.getpid()))
         self._executor, self.size = ex, size
         self._finalizer = weakref.finalize(self, _shutdown, ex)
         ex.submit(os.getpid).result()  # the forkserver and a first worker
@@ -219,24 +339,27 @@ class GeometryPool:
         use = n >= self.min_jobs and size > 1 and (self.started or n >= self.min_start_jobs)
         if not use:
             self.last_workers = 1
+            self.last_pids = []
             with single_blas_thread():
                 return [_children_job(j) for j in jobs]
         from concurrent.futures.process import BrokenProcessPool
 
         with self._lock:
-            ex = self._executor if self.started else self._start()
-            self.last_workers = min(n, self.size)
-            try:
-                out = list(ex.map(_children_job, jobs))
+            try:  # a worker that dies at start-up (its first job) breaks the pool too
+                ex = self._executor if self.started else self._start()
+                self.last_workers = min(n, self.size)
+                done = list(ex.map(_pooled_job, jobs))
             except BrokenProcessPool as exc:
                 print(f"coupling.geometry_pool: a worker died ({exc}); this screening's geometry runs serially",
                       file=sys.stderr)
                 self.close()
                 self.serial_fallbacks += 1
                 self.last_workers = 1
+                self.last_pids = []
                 with single_blas_thread():
                     return [_children_job(j) for j in jobs]
-            return out
+            self.last_pids = sorted({pid for pid, _kids in done})
+            return [kids for _pid, kids in done]
 
     def close(self) -> None:
         """Shut the workers down (a later :meth:`map` starts new ones)."""
