@@ -435,6 +435,39 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
     if fast_math:
         opts["module_options"] = {"fast_math": True}
 
+    def slot_reader(compact: bool, prefetch: bool):
+        """A kernel's read of slot k of point i in its slot-load mode: (neighbour j — i for an
+        empty slot —, slot holds a bond, intact flag, delta word, intact word). "compact":
+        from the words (reloaded at k % 4 = 0 / k % 32 = 0, :func:`load_compact_words`);
+        "prefetch": the index and flag loaded during slot k − 1 (``jr_next``, ``flag_next``);
+        "plain": :func:`load_slot`. Slots past the last (slot_unroll > 1) read the last one."""
+
+        @wp.func
+        def read_slot(bond_neighbor: wp.array(dtype=wp.int32), bond_intact: wp.array(dtype=wp.uint8),
+                      bond_delta: wp.array(dtype=wp.uint64), bond_intact_bits: wp.array(dtype=wp.uint32),
+                      slot_stride: int, point_stride: int, delta_point_stride: int, bits_point_stride: int,
+                      last: int, i: int, k: int, delta_word: wp.uint64, intact_word: wp.uint32, jr_next: int,
+                      flag_next: wp.uint8):
+            if wp.static(compact):
+                kc = k  # slot_unroll 1: k ≤ last
+                if wp.static(U > 1):
+                    kc = wp.min(k, last)
+                dw, iw = load_compact_words(bond_delta, bond_intact_bits, slot_stride, delta_point_stride,
+                                            bits_point_stride, i, k, kc, delta_word, intact_word)
+                j, bonded, flag = compact_slot(dw, iw, i, kc)
+                return j, bonded, flag, dw, iw
+            else:
+                jr = jr_next
+                flag = flag_next
+                if wp.static(not prefetch):
+                    jr, flag = load_slot(bond_neighbor, bond_intact, wp.min(k, last) * slot_stride + i * point_stride)
+                return wp.where(jr < 0, i, jr), jr >= 0, flag, delta_word, intact_word
+
+        return read_slot
+
+    dilatation_slot = slot_reader(d_compact, d_prefetch)
+    force_slot = slot_reader(f_compact, f_prefetch)
+
     @wp.func
     def slot_geometry(lat: int, k: int, g: int, slot_count: int, slot_offset: wp.array(dtype=wp.vec3),
                       slot_length: wp.array(dtype=wp.float32), slot_offset_length: wp.array(dtype=wp.vec4),
@@ -520,31 +553,18 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
         w_all = float(0.0)
         w_intact = float(0.0)
         nbroken = int(0)
-        if wp.static(d_prefetch):  # slot k + 1's neighbour index and intact flag, loaded during slot k
+        jr_next, flag_next = int(-1), wp.uint8(0)  # "prefetch": slot k + 1's index and flag, loaded during slot k
+        if wp.static(d_prefetch):
             jr_next, flag_next = load_slot(bond_neighbor, bond_intact, i * point_stride)
-        if wp.static(d_compact):  # the current delta and intact words
-            delta_word = wp.uint64(0)
-            intact_word = wp.uint32(0)
+        delta_word = wp.uint64(0)  # "compact": the current delta and intact words
+        intact_word = wp.uint32(0)
         for k0 in range(0, slot_count, wp.static(U)):
             broke = int(0)  # bit q: slot k0 + q breaks now
             for q in range(wp.static(U)):
                 k = k0 + q
-                if wp.static(d_compact):
-                    kc = k  # slot_unroll 1: k ≤ last
-                    if wp.static(U > 1):
-                        kc = wp.min(k, last)
-                    delta_word, intact_word = load_compact_words(bond_delta, bond_intact_bits, slot_stride,
-                                                                 delta_point_stride, bits_point_stride, i, k, kc,
-                                                                 delta_word, intact_word)
-                    j, bonded, flag = compact_slot(delta_word, intact_word, i, kc)
-                else:
-                    b = wp.min(k, last) * slot_stride + i * point_stride
-                    if wp.static(d_prefetch):
-                        jr, flag = jr_next, flag_next
-                    else:
-                        jr, flag = load_slot(bond_neighbor, bond_intact, b)
-                    j = wp.where(jr < 0, i, jr)
-                    bonded = jr >= 0
+                j, bonded, flag, delta_word, intact_word = dilatation_slot(
+                    bond_neighbor, bond_intact, bond_delta, bond_intact_bits, slot_stride, point_stride,
+                    delta_point_stride, bits_point_stride, last, i, k, delta_word, intact_word, jr_next, flag_next)
                 if wp.static(packed):
                     uj4 = load_vec4(u4, j)
                     uj = wp.vec3(uj4[0], uj4[1], uj4[2])
@@ -662,30 +682,17 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
         vj = point_volume[i]  # V_j = V_i = h³ (one volume per grain, pd.model)
         last = slot_count - 1
         f = wp.vec3(0.0)
-        if wp.static(f_prefetch):  # slot k + 1's neighbour index and intact flag, loaded during slot k
+        jr_next, flag_next = int(-1), wp.uint8(0)  # "prefetch": slot k + 1's index and flag, loaded during slot k
+        if wp.static(f_prefetch):
             jr_next, flag_next = load_slot(bond_neighbor, bond_intact, i * point_stride)
-        if wp.static(f_compact):  # the current delta and intact words
-            delta_word = wp.uint64(0)
-            intact_word = wp.uint32(0)
+        delta_word = wp.uint64(0)  # "compact": the current delta and intact words
+        intact_word = wp.uint32(0)
         for k0 in range(0, slot_count, wp.static(U)):
             for q in range(wp.static(U)):
                 k = k0 + q
-                if wp.static(f_compact):
-                    kc = k  # slot_unroll 1: k ≤ last
-                    if wp.static(U > 1):
-                        kc = wp.min(k, last)
-                    delta_word, intact_word = load_compact_words(bond_delta, bond_intact_bits, slot_stride,
-                                                                 delta_point_stride, bits_point_stride, i, k, kc,
-                                                                 delta_word, intact_word)
-                    j, bonded, flag = compact_slot(delta_word, intact_word, i, kc)
-                else:
-                    b = wp.min(k, last) * slot_stride + i * point_stride
-                    if wp.static(f_prefetch):
-                        jr, flag = jr_next, flag_next
-                    else:
-                        jr, flag = load_slot(bond_neighbor, bond_intact, b)
-                    j = wp.where(jr < 0, i, jr)
-                    bonded = jr >= 0
+                j, bonded, flag, delta_word, intact_word = force_slot(
+                    bond_neighbor, bond_intact, bond_delta, bond_intact_bits, slot_stride, point_stride,
+                    delta_point_stride, bits_point_stride, last, i, k, delta_word, intact_word, jr_next, flag_next)
                 intact = flag != wp.uint8(0)
                 if wp.static(packed):
                     pj = load_vec4(u_theta, j)
