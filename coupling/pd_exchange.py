@@ -596,8 +596,9 @@ def lattice_points_per_grain(spacing_ratio: float) -> float:
 def analyse_grains_bounded(cases: list, *, max_batch_points: int = 0, **kwargs) -> BatchResult:
     """:func:`analyse_grains_shared` in consecutive blocks of candidates of at most
     ``max_batch_points`` lattice points each (estimated, :func:`lattice_points_per_grain`; 0 = one
-    block), one after another: the device memory of a PD model (about 0.7 kB a point: 122 bond
-    slots of 5 B, the state) and the host slot table of its build (0.5 kB a point) stay bounded
+    block), one after another: the device memory of a PD model (about 1 kB a point: 122 bond
+    slots of 5 B, on CUDA their 16-bit deltas for the compact slot loads, 2 B a slot, and the
+    state) and the host slot table of its build (0.5 kB a point) stay bounded
     when a screening of a large assembly hands over thousands of grains. Each grain is its own
     problem in a batch, so the per-grain results are those of one block; the totals add up
     (``iterations``: the blocks' sum, they run in turn; ``load_steps``: the largest)."""
