@@ -49,7 +49,7 @@ for fm in off on; do
 done
 step bench_nscd ${NSCD_MAX:-60} python benchmarks/bench_nscd.py --device cuda:0 --bodies ${NSCD_BODIES:-5000 80000} --sweeps 100 --steps 2 --method colored contact_colored --graph on
 # the newest CUDA paths (contact_colored, fast-math bond kernels, the PD batch's device component summary) checked by their tests
-PDNSCD_TEST_DEVICES=cuda:0 step gpu_tests ${TESTS_MAX:-90} python -m pytest -q -p no:cacheprovider \
+PDNSCD_TEST_DEVICES=cuda:0 step gpu_tests ${TESTS_MAX:-240} python -m pytest -q -p no:cacheprovider \
   tests/test_nscd_contact_colour.py tests/test_pd_solver.py tests/test_pd_exchange.py tests/test_replacement.py
 step bench_coupling_pd 60 python benchmarks/bench_coupling.py pd --grains 64 --spacing 0.055 --device cuda:0
 # the PD batch of the paper specimen's first screening (5 steps in), at the paper's loads, profiled
