@@ -25,7 +25,16 @@ def launcher_variables(environ=os.environ) -> list[str]:
 
 
 def _in_forkserver() -> bool:
-    return sys.argv[:1] == ["-c"] and "multiprocessing.forkserver" in sys.modules
+    """True while ``multiprocessing.forkserver.main`` imports this module (its preload), i.e. in
+    the forkserver process only. (``sys.argv == ["-c"]`` is no test: pytest-xdist's workers run
+    as ``python -c`` too, and import multiprocessing.forkserver when a test starts a pool.)"""
+    frame = sys._getframe()
+    while frame is not None:
+        code = frame.f_code
+        if code.co_name == "main" and code.co_filename.endswith(os.path.join("multiprocessing", "forkserver.py")):
+            return True
+        frame = frame.f_back
+    return False
 
 
 if _in_forkserver():

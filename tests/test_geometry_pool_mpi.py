@@ -238,6 +238,9 @@ def test_forkserver_env_only_acts_in_the_forkserver(monkeypatch):
 
     import coupling._forkserver_env as fe
 
+    import multiprocessing.forkserver  # noqa: F401 - as in a pytest-xdist worker that started a pool
+
+    monkeypatch.setattr(sys, "argv", ["-c"])  # xdist workers run as `python -c`, like the forkserver
     importlib.reload(fe)  # this is no forkserver: nothing removed
     assert os.environ["PMI_FD"] == "9"
     env = {"PMI_FD": "9", "PMI_RANK": "1", "PMIX_RANK": "0", "OMPI_COMM_WORLD_SIZE": "2", "MPI_LOCALNRANKS": "2",
