@@ -38,8 +38,7 @@ def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_
               packed=(True,), slot_loads=("auto",)):
     """Bond evaluations per second of one ADR iteration for each slot unroll, register cap, fast
     math, packed-loads and slot-loads choice (one model; ``slot_loads``: :func:`parse_slot_loads`
-    items), with the split between the launches (each replayed ``iterations`` times alone; the
-    pack launch only with packed loads)."""
+    items), with the split between the launches (each replayed ``iterations`` times alone)."""
     from pd.loads import PlatenLoad
     from pd.solver import ADROptions, SolverADR
     from pd.state import State
@@ -72,10 +71,9 @@ def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_
             wp.synchronize_device(device)
             dt = min(dt, time.perf_counter() - t0)
         split = {}
-        # the solver's recorded launches of one iteration (pack, dilatation, force, ADR update), each alone
-        for name, launch in zip(("pack", "dilatation", "force", "update"), solver._plan(state, state, platen, None, 1.0)):
-            if launch is None:  # no pack launch without packed loads
-                continue
+        # the solver's recorded launches of one iteration (dilatation, force, ADR update, which
+        # also packs u4 for the next dilatation with packed loads), each alone
+        for name, launch in zip(("dilatation", "force", "update"), solver._plan(state, state, platen, None, 1.0)):
             wp.synchronize_device(device)
             t1 = time.perf_counter()
             for _ in range(iterations):
@@ -105,8 +103,9 @@ def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_
 #: bytes of per-point data one ADR iteration moves (three launches, reads + writes, the
 #: neighbour gathers assumed served from cache): dilatation 12 x + 12 u + 12 per-point
 #: scalars + 8 θ, φ written; force 12 x + 36 u, v, f_old + 20 scalars + 12 ext + 12 f written;
-#: ADR update 12 x + 24 u, v + 12 f + 16 scalars + 12 ext + 36 u, v, f_old written
-POINT_BYTES_PER_ITERATION = 44 + 92 + 112
+#: ADR update 12 x + 24 u, v + 12 f + 16 scalars + 12 ext + 36 u, v, f_old written (+ 16 u4
+#: written with packed loads, counted always)
+POINT_BYTES_PER_ITERATION = 44 + 92 + 128
 
 
 def streamed_bytes(model, slot_loads=("plain", "plain")) -> int:
@@ -200,8 +199,7 @@ def main():
                   f"max_registers={r['max_registers'] or '-'} fast_math={'on' if r['fast_math'] else 'off'} "
                   f"packed={'on ' if r['packed_loads'] else 'off'} loads={'/'.join(r['slot_loads']):17s} "
                   f"{r['bond_evals_per_s'] / 1e9:8.3f} G bond evals/s  {r['iteration_s'] * 1e3:8.2f} ms/iteration "
-                  f"({'pack %.3f, ' % (sp['pack_s'] * 1e3) if 'pack_s' in sp else ''}"
-                  f"dilatation {sp['dilatation_s'] * 1e3:.2f}, force {sp['force_s'] * 1e3:.2f}, update "
+                  f"(dilatation {sp['dilatation_s'] * 1e3:.2f}, force {sp['force_s'] * 1e3:.2f}, update "
                   f"{sp['update_s'] * 1e3:.2f} ms alone)  build {r['build_s']:.1f} s")
             if a.bandwidth > 0:
                 roof = a.bandwidth * 1e9 / r["dram_bytes_per_bond"]

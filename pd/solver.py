@@ -229,9 +229,12 @@ class SolverADR:
         self.grain_no_fail = wp.zeros(G, dtype=wp.int32, device=d)
         #: packed loads: per slot (slot_offset, slot_length) in one vec4 (model constant; None without)
         self.slot_offset_length = None
-        #: packed loads: per point (u, 0), packed before each dilatation launch, and (u, θ), written by
-        #: it for the force kernel (scratch reused by every state; None without)
+        #: packed loads: per point (u, 0), gathered by the dilatation kernel, and (u, θ), written by
+        #: it for the force kernel (scratch reused by every state; None without). u4 is written by
+        #: each ADR update; :meth:`_ensure_u4` repacks it only when ``_u4_of`` (the state, its
+        #: ``u`` array and ``u_version`` it was packed from) is not the state about to be read
         self.point_u4 = None
+        self._u4_of = None
         self.point_u_theta = None
         if self._packed:
             table = np.concatenate([model.slot_offset.numpy(), model.slot_length.numpy()[:, None]], axis=1)
@@ -267,27 +270,40 @@ class SolverADR:
         return K.bond_kernels(o.slot_unroll, self.max_registers, self._lattice_only, bool(scatter), self._fast_math,
                               self._packed, *self.slot_loads)
 
-    def _launch_pack(self, state, *, record: bool = False):
-        """u4 = (u, 0) of ``state`` for the packed dilatation kernel (``record``: return the
-        recorded launch); None without packed loads."""
+    @staticmethod
+    def _u4_key(state) -> tuple:
+        return (state, state.u, state.u_version)
+
+    def _u4_current(self, state) -> bool:
+        """u4 was last written from ``state``'s current u (same state, same array, no write since)."""
+        k = self._u4_of
+        return k is not None and k[0] is state and k[1] is state.u and k[2] == state.u_version
+
+    def _ensure_u4(self, state) -> None:
+        """u4 = (u, 0) of ``state`` for the packed dilatation kernel, one pack launch unless the
+        last ADR update (or pack) already wrote it from this state's current u; nothing
+        without packed loads."""
         if not self._packed:
-            return None
+            return
+        if self._u4_current(state):
+            return
         m = self.model
         _require_aligned16(self.point_u4)
-        return wp.launch(K.pack_displacement_kernel, dim=m.point_count, inputs=[state.u], outputs=[self.point_u4],
-                         device=m.device, record_cmd=record)
+        wp.launch(K.pack_displacement_kernel, dim=m.point_count, inputs=[state.u], outputs=[self.point_u4],
+                  device=m.device)
+        self._u4_of = self._u4_key(state)
 
     def _launch_dilatation(self, state, *, active, allow_breaking: int, break_factor, scatter: float, seed: int,
                            record: bool = False):
         """Bond breaking (in place) and dilatation θ, damage φ of ``state`` (``record``: return
-        the recorded launch instead of running it; packed loads: the caller records
-        :meth:`_launch_pack` before it, unrecorded it runs here)."""
+        the recorded launch instead of running it; packed loads: a recorded launch's caller calls
+        :meth:`_ensure_u4` before each replay, unrecorded it is called here)."""
         m = self.model
         _require_contiguous(state.u, state.bond_intact, state.bond_intact_bits)
         if self._packed:
             _require_aligned16(self.slot_offset_length, self.point_u4, self.point_u_theta)
             if not record:
-                self._launch_pack(state)
+                self._ensure_u4(state)
         return wp.launch(
             self._bond_kernels(float(scatter) > 0.0)[0],
             dim=m.point_count,
@@ -338,8 +354,8 @@ class SolverADR:
     # -- one iteration -------------------------------------------------------------------
     def _plan(self, state_in, state_out, platen, forces, dt):
         """Recorded launches (``wp.launch(record_cmd=True)``) of one iteration for these states,
-        loads and Δt: (pack, dilatation, force, ADR update), pack None without packed loads;
-        :meth:`step` only updates the scalars that change (ramp, sum rows, breaking flag) and
+        loads and Δt: (dilatation, force, ADR update; the update also packs u4 with packed
+        loads); :meth:`step` only updates the scalars that change (ramp, sum rows, breaking flag) and
         replays them — packing ~30 arguments per fresh launch costs more host time than a small
         batch's kernels take on the GPU."""
         m = self.model
@@ -360,9 +376,8 @@ class SolverADR:
                                              self._fast_math, self._packed, self.slot_loads)
         plan = self._plans.get(key)
         if plan is not None:
-            return plan[:4]
+            return plan[:3]
         dev = m.device
-        pack = self._launch_pack(state_out, record=True)
         dil = self._launch_dilatation(state_out, active=self.grain_active, allow_breaking=1, break_factor=self._ones_g,
                                       scatter=o.strength_scatter, seed=o.seed, record=True)
         frc = self._launch_force(state_in, state_out, active=self.grain_active, mass_scale=mass_scale, dt=dt,
@@ -373,15 +388,15 @@ class SolverADR:
                 m.point_grain, m.point_x, m.point_volume, m.point_stiffness, m.grain_point_start,
                 self.grain_active, G, float(mass_scale), float(dt), o.damping_max,
                 p_act, p_top, p_bot, p_step, p_k, e_f, e_s0, e_ds, 1.0,
-                state_in.u, state_in.v, state_out.force, 0, 0,
+                state_in.u, state_in.v, state_out.force, 0, 0, 1 if self._packed else 0,
             ],
-            outputs=[state_out.u, state_out.v, state_out.force_old, self.grain_sums],
+            outputs=[state_out.u, state_out.v, state_out.force_old, self.grain_sums, self.point_u4],
             device=dev, record_cmd=True,
         )
         if len(self._plans) > 8:
             self._plans.clear()
-        self._plans[key] = (pack, dil, frc, upd, objs)  # objs: keeps the keyed objects (and their ids) alive
-        return pack, dil, frc, upd
+        self._plans[key] = (dil, frc, upd, objs)  # objs: keeps the keyed objects (and their ids) alive
+        return dil, frc, upd
 
     def step(self, state_in, state_out, platen=None, forces=None, *, ramp: float = 1.0, dt: float = 1.0):
         """One ADR iteration state_in → state_out (the same object is allowed: updates are per point)."""
@@ -393,9 +408,10 @@ class SolverADR:
             wp.copy(state_out.bond_intact, state_in.bond_intact)
             wp.copy(state_out.bond_intact_bits, state_in.bond_intact_bits)  # the flags' bit mask (State)
             wp.copy(state_out.u, state_in.u)  # the dilatation launch reads state_out.u
-        pack, dil, frc, upd = self._plan(state_in, state_out, platen, forces, float(dt))
-        if pack is not None:
-            pack.launch()
+            if self._u4_current(state_in):
+                self._u4_of = self._u4_key(state_out)  # u4 holds state_in's u, now also state_out's
+        dil, frc, upd = self._plan(state_in, state_out, platen, forces, float(dt))
+        self._ensure_u4(state_out)
         dil.set_param_by_name("allow_breaking", int(self.allow_breaking))
         dil.launch()
         frc.set_param_by_name("ramp", float(ramp))
@@ -405,6 +421,8 @@ class SolverADR:
         upd.set_param_by_name("sum_row0", row0)
         upd.set_param_by_name("sum_row_next", row_next)
         upd.launch()
+        if self._packed:
+            self._u4_of = self._u4_key(state_out)  # the update wrote u4 = (u⁺, 0)
         self._iteration += 1
 
     def last_sums(self) -> np.ndarray:

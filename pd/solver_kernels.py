@@ -12,7 +12,8 @@ Intact flags are updated in place (a bond's flag is written only when it breaks)
 
 Packed loads (``bond_kernels(packed=True)``, ``ADROptions.packed_loads``): the neighbour state
 is gathered as vec4 with one 128-bit load per bond (:func:`load_vec4`): u_j from ``u4`` = (u, 0)
-(:func:`pack_displacement_kernel`, a fourth launch before the dilatation), u_j and θ_j from
+(written by the previous iteration's ADR update, or by :func:`pack_displacement_kernel` when
+u changed otherwise: ``SolverADR`` tracks it with ``State.u_version``), u_j and θ_j from
 ``u_theta`` = (u, θ) written by the dilatation kernel; lattice slot offsets and lengths from one
 vec4 table. Same floats, same arithmetic: the same results bit for bit.
 
@@ -763,14 +764,17 @@ def adr_update_kernel(
     force: wp.array(dtype=wp.vec3),
     sum_row0: int,
     sum_row_next: int,
+    pack_u4: int,
     # State out:
     u_out: wp.array(dtype=wp.vec3),
     v_out: wp.array(dtype=wp.vec3),
     force_old: wp.array(dtype=wp.vec3),
     grain_sums: wp.array2d(dtype=wp.float32),
+    u4: wp.array(dtype=wp.vec4),  # (u⁺, 0) for the next packed dilatation launch, written when pack_u4 != 0
 ):
     """ADR: c = 2 sqrt(uᵀK̃u/uᵀu) ∈ [0, c_max] per grain; v⁺ = ((2 − cΔt) v + 2Δt f/λ)/(2 + cΔt);
-    u⁺ = u + Δt v⁺. Platens: planes z = z_top, z_bottom moving by ``ramp · platen_step`` this
+    u⁺ = u + Δt v⁺; ``pack_u4`` ≠ 0 also writes ``u4`` = (u⁺, 0), the packed dilatation kernel's
+    gather array, so the next iteration needs no :func:`pack_displacement_kernel` launch. Platens: planes z = z_top, z_bottom moving by ``ramp · platen_step`` this
     load step; with platen_stiffness k_p = 0 points crossing a platen are held on it
     (frictionless, one-sided constraint), with k_p > 0 each penetrating point feels k_p·depth (N)."""
     i = wp.tid()
@@ -833,3 +837,5 @@ def adr_update_kernel(
     u_out[i] = un
     v_out[i] = vn
     force_old[i] = f
+    if pack_u4 != 0:
+        u4[i] = wp.vec4(un[0], un[1], un[2], 0.0)

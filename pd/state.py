@@ -35,7 +35,16 @@ class State:
         self.bond_intact = wp.empty(model.bond_slot_count * n, dtype=wp.uint8, device=d)
         words, _, self.bits_point_stride = model.slot_word_layout(32)
         self.bond_intact_bits = wp.empty(words * n, dtype=wp.uint32, device=d)
+        #: count of writes to ``u`` other than the solver's ADR update (the state's own methods
+        #: bump it; code that writes ``u`` directly between solver steps calls :meth:`note_u_written`):
+        #: the solver's packed loads repack u only when it changed (pd.solver.SolverADR)
+        self.u_version = 0
         self._init_intact()
+
+    def note_u_written(self) -> None:
+        """Say that ``u`` was written directly (e.g. ``u.assign``) after a solver step, so the
+        next step repacks it for the packed bond kernels."""
+        self.u_version += 1
 
     def _init_intact(self):
         from pd import model_kernels as MK
@@ -59,6 +68,7 @@ class State:
         """Undeformed, all bonds intact."""
         for a in (self.u, self.v, self.force, self.force_old, self.dilatation, self.damage):
             a.zero_()
+        self.note_u_written()
         self._init_intact()
 
     def zero_motion(self, points) -> None:
@@ -70,6 +80,7 @@ class State:
         if idx.size:
             wp.launch(MK.zero_motion_kernel, dim=idx.size, inputs=[wp.array(idx, dtype=wp.int32, device=self.device)],
                       outputs=[self.u, self.v], device=self.device)
+            self.note_u_written()
 
     def zero_motion_where(self, point_mask) -> None:
         """u = v = 0 at the points where ``point_mask`` (device uint8 array, one per point) ≠ 0:
@@ -78,10 +89,12 @@ class State:
 
         wp.launch(MK.zero_motion_masked_kernel, dim=len(self.u), inputs=[point_mask], outputs=[self.u, self.v],
                   device=self.device)
+        self.note_u_written()
 
     def copy_from(self, other: "State"):
         for name in ("u", "v", "force", "force_old", "dilatation", "damage", "bond_intact", "bond_intact_bits"):
             wp.copy(getattr(self, name), getattr(other, name))
+        self.note_u_written()
 
     def bond_intact_list(self) -> np.ndarray:
         """Intact flags (uint8) of the bonds in :meth:`pd.model.Model.bond_list` order (host)."""

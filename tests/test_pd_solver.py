@@ -353,6 +353,65 @@ def test_packed_loads_give_the_same_results(device):
         ADROptions(packed_loads=1)
 
 
+def test_packed_u_follows_every_write_of_u(device):
+    """The ADR update packs u4 = (u⁺, 0) for the next packed dilatation launch, and the solver
+    repacks only when u changed otherwise (State.u_version, pd.solver.SolverADR._ensure_u4).
+    Iterates of packed and unpacked solvers stay bit for bit equal on the CPU (CUDA: to 1e-6)
+    across every way u changes between steps: State.zero_motion / zero_motion_where / copy_from,
+    a direct u.assign with State.note_u_written, out-of-place steps ping-ponging two states, a
+    second state stepped by the same solver, and grains switched off and on."""
+    model = _sphere_model(device, 3, ratio=0.2)
+    n = model.point_count
+    rng = np.random.default_rng(7)
+    some = rng.choice(n, size=n // 5, replace=False)
+    mask = wp.array((rng.random(n) < 0.1).astype(np.uint8), dtype=wp.uint8, device=model.device)
+    kick = (1e-7 * rng.normal(size=(n, 3))).astype(np.float32)
+
+    def run(packed):
+        solver, a, platen = _platen_setup(model, ADROptions(packed_loads=packed), None, None, 0.02)
+        b, c = State(model), State(model)
+        solver.allow_breaking = False
+        out = []
+
+        def steps(k, s_in, s_out):
+            for _ in range(k):
+                solver.step(s_in, s_out, platen, ramp=0.5)
+
+        steps(5, a, a)
+        a.zero_motion(some)
+        steps(3, a, a)
+        a.zero_motion_where(mask)
+        steps(3, a, a)
+        a.u.assign(a.u.numpy() + kick)
+        a.note_u_written()
+        steps(3, a, a)
+        for _ in range(2):  # out of place: a -> b -> a
+            steps(1, a, b)
+            steps(1, b, a)
+        c.copy_from(a)
+        steps(2, c, c)  # another state through the same solver
+        c.zero_motion(some[:10])
+        steps(1, c, b)  # out of place from a state whose u changed since its last step
+        steps(1, b, c)
+        steps(2, a, a)
+        active = np.array([1, 0, 1], dtype=np.int32)
+        solver.grain_active.assign(active)
+        steps(3, a, a)
+        solver.grain_active.assign(np.ones(3, dtype=np.int32))
+        steps(3, a, a)
+        for s in (a, c):
+            out += [s.u.numpy(), s.dilatation.numpy(), s.force.numpy()]
+        return out
+
+    ref, got = run(False), run(True)
+    for r, g in zip(ref, got):
+        assert np.all(np.isfinite(g))
+        if device == "cpu":
+            np.testing.assert_array_equal(g, r)
+        else:
+            np.testing.assert_allclose(g, r, rtol=1e-6, atol=1e-6 * float(np.abs(r).max()))
+
+
 def _loads(modes) -> dict:
     """ADROptions slot-load fields of ``modes``: one mode for both kernels or (dilatation, force)."""
     d, f = (modes, modes) if isinstance(modes, str) else modes
