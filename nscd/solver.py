@@ -56,7 +56,8 @@ class SolverOptions:
     "jacobi" (mass-splitting Jacobi); record_residuals: keep the residual of every sweep;
     residual_check_every: colored/contact_colored/jacobi only, read the on-device convergence
     flag on the host every this many sweeps to stop launching (0: never, always
-    ``iterations_max`` launches);
+    ``iterations_max`` launches; with ``graph_sweeps`` the flag is read one block late, so the
+    GPU does not wait for the host);
     graph_sweeps: colored/contact_colored/jacobi on CUDA only, capture the
     ``residual_check_every`` sweeps between two host checks once into a CUDA graph and replay
     it (one graph launch instead of 9 (colored), colours + 1 (contact_colored) or 3 (jacobi)
@@ -231,13 +232,28 @@ class SolverPGS:
             it = 0
             graph = self._sweep_graph((key, self._graph_variant), solve, every) if every and every <= n else None
             if graph is not None:
-                # sweeps after convergence are no-ops on the device (solve_done), as without the graph
+                # sweeps after convergence are no-ops on the device (solve_done), as without the
+                # graph. The flag is read one block behind: each block's flag goes to pinned host
+                # memory (async copy + event), and the host waits for block b's flag only after
+                # block b + 1 is queued, so the GPU never idles on the host's check; a converged
+                # solve costs at most one block of no-op sweeps more.
+                done_host, events = self._done_pinned()
+                queued = []  # ring slots of the queued blocks whose flag is not read yet
+                b = 0
                 while it + every <= n:
                     wp.capture_launch(graph)
                     it += every
-                    if int(self.solve_done.numpy()[0]):
-                        it = n + 1
-                        break
+                    slot = b % len(events)
+                    wp.copy(done_host, self.solve_done, dest_offset=slot, count=1)
+                    wp.record_event(events[slot])
+                    queued.append(slot)
+                    b += 1
+                    if len(queued) > 1:
+                        old = queued.pop(0)
+                        wp.synchronize_event(events[old])
+                        if int(done_host.numpy()[old]):
+                            it = n + 1
+                            break
             while it < n:
                 for op in solve:
                     op()
@@ -246,6 +262,15 @@ class SolverPGS:
                     break
         for op in post:
             op()
+
+    def _done_pinned(self):
+        """Pinned host ring (2 slots) for the convergence flag of the queued sweep blocks and one
+        CUDA event per slot (created on first use)."""
+        if getattr(self, "_done_ring", None) is None:
+            dev = self.model.device
+            self._done_ring = (wp.zeros(2, dtype=wp.int32, device="cpu", pinned=True),
+                               [wp.Event(dev) for _ in range(2)])
+        return self._done_ring
 
     def _sweep_graph(self, key, solve, every: int):
         """CUDA graph of ``every`` sweeps of the plan ``key`` (captured on first use), or None on

@@ -243,6 +243,27 @@ def test_force_controlled_wall_transmits_its_load(device, method):
     assert np.abs(state.body_v.numpy()[servo]).max() < 1e-6
 
 
+@pytest.mark.parametrize("method", ["contact_colored", "jacobi"])
+def test_graph_sweeps_stop_at_convergence(device, rng, method):
+    """A solve that converges after a few graph blocks stops there: the sweep count is that of
+    the host loop (the device counts only sweeps before convergence; with graphs the host reads
+    the flag one block late, so at most one block of no-op sweeps follows) and far below
+    iterations_max; bit for bit the same step on the CPU, where both take the host loop."""
+    r = 0.001
+    model, _ = sphere_stack(device, rng, r)
+    out = []
+    for graph in (False, True):
+        state, contacts, solver, _ = _run(model, 10, 1e-4, iterations_max=300, tolerance=1e-5,
+                                          residual_check_every=10, method=method, graph_sweeps=graph)
+        out.append((state.body_q.numpy(), contacts.numpy()["impulse"], solver.iterations()))
+    for q, impulse, iterations in out:
+        assert np.all(np.isfinite(q)) and np.all(np.isfinite(impulse))
+        assert 1 <= iterations < 150
+    if not wp.get_device(device).is_cuda:
+        assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])
+        assert out[0][2] == out[1][2]
+
+
 @pytest.mark.parametrize("method", ["colored", "contact_colored", "jacobi"])
 def test_graph_sweeps_give_the_same_step(device, rng, method):
     """The sweeps between two host convergence checks replayed as one CUDA graph
