@@ -95,9 +95,12 @@ def auto_max_registers(point_count: int, slot_loads: tuple = ("plain", "plain"))
     fast math, H200, session 8 (docs/benchmarks.md): cap 32 against 40 gave 86.8 against 79.9 G
     bond evaluations/s for 512 grains (1.59 M points) and 89.9 against 81.5 G for 1,024, but
     65.5 against 70.4 G for 64 grains (0.2 M points); the threshold between the two measured
-    sizes is not measured. Prefetch or compact loads: 40 at every size (H100, session 9: the
-    compact kernels spill at 32, 62.5 against 93.7 G for 512 grains; prefetch 92.5 at 32
-    against 93.0 at 40; cap 48 gained nothing at 1,024 grains and lost at 64)."""
+    sizes is not measured. Prefetch or compact loads (either of pd.solver_kernels.SLOT_LOADS
+    but "plain", "compact_prefetch" too): 40 at every size (H100, session 9: the compact
+    kernels spill at 32, 62.5 against 93.7 G for 512 grains; prefetch 92.5 at 32 against 93.0
+    at 40; cap 48 gained nothing at 1,024 grains and lost at 64). "compact_prefetch" is not
+    timed yet; on sm_90 (benchmarks/kernel_resources.py, lattice-only, fast math, packed) its
+    kernels take 48 registers uncapped and spill 8–16 B at 40, none at 48."""
     if any(mode != "plain" for mode in slot_loads):
         return 40
     return 32 if int(point_count) >= AUTO_REGISTERS_POINTS else 40
@@ -124,13 +127,17 @@ class ADROptions:
     fast_math: bool = True  # CUDA only: bond kernels built with fast math (approximate ÷ and √, flush to zero; 10 % more bond evaluations per s for 512 grains, 18 % for 64, on an H100); the CPU ignores it
     packed_loads: bool = True  # bond kernels gather neighbour state as vec4, one 128-bit load per bond ((u, 0), then (u, θ); lattice slot offset + length in one vec4): fewer load instructions, one small pack launch per iteration; same results bit for bit; H200, 512 grains, cap 32: 86.8 against 80.5 G bond evaluations/s (session 8)
     #: How each bond kernel reads a slot's neighbour index and intact flag, one of "auto",
-    #: "plain", "prefetch", "compact" (pd.solver_kernels.SLOT_LOADS): "plain", an int32 and a uint8
-    #: load per slot; "prefetch", slot k + 1's two loads issued while slot k's neighbour is
-    #: gathered (software pipelining, 2 registers; needs slot_unroll = 1); "compact", the
-    #: neighbour as a 16-bit delta d = j − i, four slots to a 64-bit word (built by the solver at
-    #: init; 0 = empty slot) and the flag as one bit of ``State.bond_intact_bits`` (32 slots to a
-    #: uint32): streamed bytes per slot 2 + 1/8 instead of 4 + 1 (SolverADR raises ValueError if
-    #: some |j − i| > 32767: an unstructured grain of > 32,767 points). "auto": auto_slot_loads
+    #: "plain", "prefetch", "compact", "compact_prefetch" (pd.solver_kernels.SLOT_LOADS): "plain",
+    #: an int32 and a uint8 load per slot; "prefetch", slot k + 1's two loads issued while slot
+    #: k's neighbour is gathered (software pipelining, 2 registers; needs slot_unroll = 1);
+    #: "compact", the neighbour as a 16-bit delta d = j − i, four slots to a 64-bit word (built by
+    #: the solver at init; 0 = empty slot; the word loaded every 4th slot) and the flag as one bit
+    #: of ``State.bond_intact_bits`` (32 slots to a uint32, loaded every 32nd): streamed bytes per
+    #: slot 2 + 1/8 instead of 4 + 1 (SolverADR raises ValueError if some |j − i| > 32767: an
+    #: unstructured grain of > 32,767 points); "compact_prefetch", the same arrays read like
+    #: "prefetch": slot k + 1's 16-bit delta and its bit's byte loaded during slot k (no word
+    #: kept in registers; needs slot_unroll = 1; slot_unroll > 1 under "auto" would read
+    #: "compact"). "auto": auto_slot_loads
     #: (CUDA: dilatation "prefetch", force "compact"; CPU: "plain"). Every mode and mix gives the
     #: same results bit for bit.
     dilatation_slot_loads: str = "auto"
@@ -155,8 +162,8 @@ class ADROptions:
         for name in ("dilatation_slot_loads", "force_slot_loads"):
             mode = getattr(self, name)
             check_choice(name, mode, ("auto",) + K.SLOT_LOADS)
-            if mode == "prefetch" and self.slot_unroll != 1:
-                raise ConfigError(f"{name} = 'prefetch' needs slot_unroll = 1, got slot_unroll = {self.slot_unroll!r}")
+            if mode in K.PREFETCH_SLOT_LOADS and self.slot_unroll != 1:
+                raise ConfigError(f"{name} = {mode!r} needs slot_unroll = 1, got slot_unroll = {self.slot_unroll!r}")
         if not isinstance(self.fast_math, bool):
             raise ValueError(f"fast_math = {self.fast_math!r}: must be true or false")
         if not isinstance(self.packed_loads, bool):
@@ -200,9 +207,10 @@ class SolverADR:
         self.slot_loads = tuple(a if mode == "auto" else mode for mode, a in
                                 zip((self.options.dilatation_slot_loads, self.options.force_slot_loads), auto))
         if self.options.slot_unroll != 1:  # "auto" never asks for prefetch where it cannot run
-            self.slot_loads = tuple("plain" if mode == "prefetch" else mode for mode in self.slot_loads)
+            unpiped = {"prefetch": "plain", "compact_prefetch": "compact"}
+            self.slot_loads = tuple(unpiped.get(mode, mode) for mode in self.slot_loads)
         #: some bond kernel reads compact slots: neighbours from bond_delta below
-        self._compact = "compact" in self.slot_loads
+        self._compact = any(mode in K.COMPACT_SLOT_LOADS for mode in self.slot_loads)
         #: register cap of the bond kernels (ADROptions.max_registers, None resolved by batch size and loads)
         cap = self.options.max_registers
         self.max_registers = auto_max_registers(model.point_count, self.slot_loads) if cap is None else int(cap)

@@ -25,7 +25,9 @@ Word w of point i sits at w · s_w + i · p_w (:meth:`pd.model.Model.slot_word_l
 flags ``bond_intact`` stay the reference for every other reader: every dilatation kernel, compact
 or not, clears both the flag and the bit of a bond it breaks (:func:`break_slot`), so the mask is
 never stale; code that rewrites ``bond_intact`` itself calls ``State.sync_intact_bits``. Same
-neighbours and flags, same arithmetic: the same results bit for bit.
+neighbours and flags, same arithmetic: the same results bit for bit. "compact_prefetch" reads
+the same arrays slot by slot instead of word by word (:func:`load_delta`, :func:`load_bit`), slot
+k + 1's during slot k.
 
 Bond kinematics (float32, exact zero for zero displacement):
   ξ = X_j − X_i, η = u_j − u_i, e = |ξ+η| − |ξ| = (2ξ + η)·η / (|ξ+η| + |ξ|).
@@ -135,6 +137,26 @@ def word_delta(w: wp.uint64, q: int) -> int:
 @wp.func_native("return w | ((wp::uint64)(unsigned short)d << (16 * q));")
 def word_with_delta(w: wp.uint64, d: int, q: int) -> wp.uint64:
     """w with d (−32768 ≤ d ≤ 32767, as 16 bits) or-ed into field q of a delta word (field q zero)."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return (int)__ldg(reinterpret_cast<const short*>(a.data) + 4 * i + q);
+#else
+    return (int)reinterpret_cast<const short*>(a.data)[4 * i + q];
+#endif
+""")
+def load_delta(a: wp.array(dtype=wp.uint64), i: int, q: int) -> int:
+    """Field q of delta word a[i] alone (:func:`word_delta` of a[i], q by q: one 16-bit
+    read-only load of a contiguous array, little-endian words as on CUDA and x86/ARM hosts)."""
+    ...
+
+
+@wp.func_native("return (wp::uint8)((reinterpret_cast<const unsigned char*>(a.data)[4 * i + (q >> 3)] >> (q & 7)) & 1u);")
+def load_bit(a: wp.array(dtype=wp.uint32), i: int, q: int) -> wp.uint8:
+    """Bit q ∈ [0, 32) of intact word a[i] as 0 or 1 (:func:`word_bit` of a[i]) from one byte
+    load of a contiguous array (little-endian words)."""
     ...
 
 
@@ -380,7 +402,11 @@ def max_stretch_ratio_kernel(
 SLOT_UNROLLS = (1, 2, 4, 8)
 
 #: how a bond kernel reads a slot's neighbour index and intact flag (``bond_kernels``)
-SLOT_LOADS = ("plain", "prefetch", "compact")
+SLOT_LOADS = ("plain", "prefetch", "compact", "compact_prefetch")
+#: the modes that read compact slots (``bond_delta``, ``bond_intact_bits``)
+COMPACT_SLOT_LOADS = ("compact", "compact_prefetch")
+#: the software-pipelined modes (slot k + 1's loads during slot k; ``slot_unroll`` = 1 only)
+PREFETCH_SLOT_LOADS = ("prefetch", "compact_prefetch")
 
 
 @functools.lru_cache(maxsize=None)
@@ -412,22 +438,24 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
     "prefetch", the same loads of slot k + 1 issued while slot k's neighbour is gathered
     (software pipelining, 2 registers; ``slot_unroll`` = 1 only); "compact", the neighbour from
     the 16-bit deltas ``bond_delta`` (:func:`pack_deltas_kernel`; a 64-bit word load every 4th
-    slot) and the flag from ``bond_intact_bits`` (a 32-bit word every 32nd slot; module doc).
-    The same neighbours and flags reach the same arithmetic, so every combination gives the
-    same results bit for bit; without a "compact" kernel ``bond_delta`` is not read (None is
-    fine). Every dilatation kernel clears a broken bond's bit in ``bond_intact_bits`` as well
+    slot) and the flag from ``bond_intact_bits`` (a 32-bit word every 32nd slot; module doc);
+    "compact_prefetch", the same arrays read like "prefetch": slot k + 1's 16-bit delta and the
+    byte of its bit loaded during slot k (:func:`load_delta`, :func:`load_bit`; no word held in
+    registers; ``slot_unroll`` = 1 only). The same neighbours and flags reach the same arithmetic, so every combination gives the
+    same results bit for bit; without a compact kernel ("compact", "compact_prefetch")
+    ``bond_delta`` is not read (None is fine). Every dilatation kernel clears a broken bond's bit in ``bond_intact_bits`` as well
     as its flag (:func:`break_slot`), so the kernels may mix modes."""
     if slot_unroll not in SLOT_UNROLLS:
         raise ValueError(f"slot_unroll = {slot_unroll!r}: allowed {SLOT_UNROLLS}")
     for name, mode in (("dilatation_loads", dilatation_loads), ("force_loads", force_loads)):
         if mode not in SLOT_LOADS:
             raise ValueError(f"{name} = {mode!r}: allowed {SLOT_LOADS}")
-        if mode == "prefetch" and slot_unroll != 1:
-            raise ValueError(f"{name} = 'prefetch' needs slot_unroll = 1, got {slot_unroll!r}")
-    d_prefetch = dilatation_loads == "prefetch"
-    d_compact = dilatation_loads == "compact"
-    f_prefetch = force_loads == "prefetch"
-    f_compact = force_loads == "compact"
+        if mode in PREFETCH_SLOT_LOADS and slot_unroll != 1:
+            raise ValueError(f"{name} = {mode!r} needs slot_unroll = 1, got {slot_unroll!r}")
+    d_prefetch = dilatation_loads in PREFETCH_SLOT_LOADS
+    d_compact = dilatation_loads in COMPACT_SLOT_LOADS
+    f_prefetch = force_loads in PREFETCH_SLOT_LOADS
+    f_compact = force_loads in COMPACT_SLOT_LOADS
     U = int(slot_unroll)
     opts = {"module": "unique", "enable_backward": False}
     if max_registers:
@@ -436,11 +464,36 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
         opts["module_options"] = {"fast_math": True}
 
     def slot_reader(compact: bool, prefetch: bool):
-        """A kernel's read of slot k of point i in its slot-load mode: (neighbour j — i for an
-        empty slot —, slot holds a bond, intact flag, delta word, intact word). "compact":
-        from the words (reloaded at k % 4 = 0 / k % 32 = 0, :func:`load_compact_words`);
-        "prefetch": the index and flag loaded during slot k − 1 (``jr_next``, ``flag_next``);
-        "plain": :func:`load_slot`. Slots past the last (slot_unroll > 1) read the last one."""
+        """A kernel's slot reads in its slot-load mode: three functions over one read state
+        (``jr_next``, ``flag_next``: the prefetch modes' next slot — "prefetch" its index and flag,
+        "compact_prefetch" its delta d = j − i and intact bit; ``delta_word``, ``intact_word``:
+        "compact"'s current words):
+
+        - ``first_slot(...)``: the state before slot 0 (the prefetch modes load slot 0's);
+        - ``read_slot(...)``: slot k of point i: (neighbour j — i for an empty slot —, slot holds a
+          bond, intact flag, delta word, intact word). "compact": from the words, reloaded
+          where slot k starts one (k % 4 = 0, k % 32 = 0, :func:`load_compact_words`);
+          the prefetch modes: from the state alone, no load; "plain": :func:`load_slot`. Slots
+          past the last (slot_unroll > 1) read the last one;
+        - ``next_slot(...)``: after slot k's neighbour gather was issued, the state for slot
+          k + 1: "prefetch" loads its index and flag, "compact_prefetch" its 16-bit delta and
+          its bit's byte (:func:`load_delta`, :func:`load_bit`: no word kept live, one register
+          each), so no load is on the chain slot → neighbour → gather; the other modes pass it
+          on. Slot k's flag may still be written after ``next_slot`` (bond breaking): only slot
+          k + 1's value is taken from what was read."""
+
+        @wp.func
+        def first_slot(bond_neighbor: wp.array(dtype=wp.int32), bond_intact: wp.array(dtype=wp.uint8),
+                       bond_delta: wp.array(dtype=wp.uint64), bond_intact_bits: wp.array(dtype=wp.uint32),
+                       slot_stride: int, point_stride: int, delta_point_stride: int, bits_point_stride: int, i: int):
+            jr_next, flag_next = int(-1), wp.uint8(0)
+            delta_word, intact_word = wp.uint64(0), wp.uint32(0)
+            if wp.static(prefetch and compact):
+                jr_next = load_delta(bond_delta, i * delta_point_stride, 0)
+                flag_next = load_bit(bond_intact_bits, i * bits_point_stride, 0)
+            if wp.static(prefetch and not compact):
+                jr_next, flag_next = load_slot(bond_neighbor, bond_intact, i * point_stride)
+            return jr_next, flag_next, delta_word, intact_word
 
         @wp.func
         def read_slot(bond_neighbor: wp.array(dtype=wp.int32), bond_intact: wp.array(dtype=wp.uint8),
@@ -448,6 +501,8 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
                       slot_stride: int, point_stride: int, delta_point_stride: int, bits_point_stride: int,
                       last: int, i: int, k: int, delta_word: wp.uint64, intact_word: wp.uint32, jr_next: int,
                       flag_next: wp.uint8):
+            if wp.static(compact and prefetch):  # jr_next: the delta d = j − i
+                return i + jr_next, jr_next != 0, flag_next, delta_word, intact_word
             if wp.static(compact):
                 kc = k  # slot_unroll 1: k ≤ last
                 if wp.static(U > 1):
@@ -463,10 +518,25 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
                     jr, flag = load_slot(bond_neighbor, bond_intact, wp.min(k, last) * slot_stride + i * point_stride)
                 return wp.where(jr < 0, i, jr), jr >= 0, flag, delta_word, intact_word
 
-        return read_slot
+        @wp.func
+        def next_slot(bond_neighbor: wp.array(dtype=wp.int32), bond_intact: wp.array(dtype=wp.uint8),
+                      bond_delta: wp.array(dtype=wp.uint64), bond_intact_bits: wp.array(dtype=wp.uint32),
+                      slot_stride: int, point_stride: int, delta_point_stride: int, bits_point_stride: int,
+                      last: int, i: int, k: int, delta_word: wp.uint64, intact_word: wp.uint32, jr_next: int,
+                      flag_next: wp.uint8):
+            jr, flag, dw, iw = jr_next, flag_next, delta_word, intact_word
+            if wp.static(prefetch and compact):
+                kn = wp.min(k + 1, last)
+                jr = load_delta(bond_delta, (kn >> 2) * slot_stride + i * delta_point_stride, kn & 3)
+                flag = load_bit(bond_intact_bits, (kn >> 5) * slot_stride + i * bits_point_stride, kn & 31)
+            if wp.static(prefetch and not compact):
+                jr, flag = load_slot(bond_neighbor, bond_intact, wp.min(k + 1, last) * slot_stride + i * point_stride)
+            return jr, flag, dw, iw
 
-    dilatation_slot = slot_reader(d_compact, d_prefetch)
-    force_slot = slot_reader(f_compact, f_prefetch)
+        return first_slot, read_slot, next_slot
+
+    dilatation_first, dilatation_slot, dilatation_next = slot_reader(d_compact, d_prefetch)
+    force_first, force_slot, force_next = slot_reader(f_compact, f_prefetch)
 
     @wp.func
     def slot_geometry(lat: int, k: int, g: int, slot_count: int, slot_offset: wp.array(dtype=wp.vec3),
@@ -553,11 +623,10 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
         w_all = float(0.0)
         w_intact = float(0.0)
         nbroken = int(0)
-        jr_next, flag_next = int(-1), wp.uint8(0)  # "prefetch": slot k + 1's index and flag, loaded during slot k
-        if wp.static(d_prefetch):
-            jr_next, flag_next = load_slot(bond_neighbor, bond_intact, i * point_stride)
-        delta_word = wp.uint64(0)  # "compact": the current delta and intact words
-        intact_word = wp.uint32(0)
+        # slot read state (slot_reader): the prefetched index and flag, the compact modes' words
+        jr_next, flag_next, delta_word, intact_word = dilatation_first(
+            bond_neighbor, bond_intact, bond_delta, bond_intact_bits, slot_stride, point_stride, delta_point_stride,
+            bits_point_stride, i)
         for k0 in range(0, slot_count, wp.static(U)):
             broke = int(0)  # bit q: slot k0 + q breaks now
             for q in range(wp.static(U)):
@@ -570,9 +639,9 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
                     uj = wp.vec3(uj4[0], uj4[1], uj4[2])
                 else:
                     uj = load_vec3(u, j)
-                if wp.static(d_prefetch):  # slot k's flag may be written below, slot k + 1's is not
-                    jr_next, flag_next = load_slot(bond_neighbor, bond_intact,
-                                                   wp.min(k + 1, last) * slot_stride + i * point_stride)
+                jr_next, flag_next, delta_word, intact_word = dilatation_next(  # slot k's flag may be written below
+                    bond_neighbor, bond_intact, bond_delta, bond_intact_bits, slot_stride, point_stride, delta_point_stride,
+                    bits_point_stride, last, i, k, delta_word, intact_word, jr_next, flag_next)
                 brk_j = wp.uint8(1)
                 if far_ends:  # uniform over a grain: no gather while bonds may not break or none is held
                     brk_j = load_u8(point_breakable, j)
@@ -682,11 +751,10 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
         vj = point_volume[i]  # V_j = V_i = h³ (one volume per grain, pd.model)
         last = slot_count - 1
         f = wp.vec3(0.0)
-        jr_next, flag_next = int(-1), wp.uint8(0)  # "prefetch": slot k + 1's index and flag, loaded during slot k
-        if wp.static(f_prefetch):
-            jr_next, flag_next = load_slot(bond_neighbor, bond_intact, i * point_stride)
-        delta_word = wp.uint64(0)  # "compact": the current delta and intact words
-        intact_word = wp.uint32(0)
+        # slot read state (slot_reader): the prefetched index and flag, the compact modes' words
+        jr_next, flag_next, delta_word, intact_word = force_first(
+            bond_neighbor, bond_intact, bond_delta, bond_intact_bits, slot_stride, point_stride, delta_point_stride,
+            bits_point_stride, i)
         for k0 in range(0, slot_count, wp.static(U)):
             for q in range(wp.static(U)):
                 k = k0 + q
@@ -702,9 +770,9 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
                     uj = load_vec3(u, j)
                     theta_j = load_f32(dilatation, j)
                 inv_mj = load_f32(point_inv_weighted_volume, j)
-                if wp.static(f_prefetch):
-                    jr_next, flag_next = load_slot(bond_neighbor, bond_intact,
-                                                   wp.min(k + 1, last) * slot_stride + i * point_stride)
+                jr_next, flag_next, delta_word, intact_word = force_next(
+                    bond_neighbor, bond_intact, bond_delta, bond_intact_bits, slot_stride, point_stride, delta_point_stride,
+                    bits_point_stride, last, i, k, delta_word, intact_word, jr_next, flag_next)
                 if k < slot_count and bonded and (intact or c_contact > 0.0):
                     xi, length, w = slot_geometry(lat, k, g, slot_count, slot_offset, slot_length, slot_offset_length,
                                                   grain_slot_weight, h, delta, pv, aniso, vj, point_x, xi_, j)

@@ -381,6 +381,8 @@ def test_prefetched_slots_give_the_same_results(device):
         ADROptions(dilatation_slot_loads="fetch")
     with pytest.raises(ValueError, match="force_slot_loads.*slot_unroll"):
         ADROptions(force_slot_loads="prefetch", slot_unroll=2)
+    with pytest.raises(ValueError, match="dilatation_slot_loads = 'compact_prefetch'.*slot_unroll"):
+        ADROptions(dilatation_slot_loads="compact_prefetch", slot_unroll=4)
 
 
 def _host_intact_bits(model, flags):
@@ -396,8 +398,8 @@ def _host_intact_bits(model, flags):
 
 
 def test_compact_slots_give_the_same_results(device):
-    """Slot loads "compact" (ADROptions.dilatation_slot_loads / force_slot_loads; also mixed with
-    "prefetch", CUDA's "auto" pair): the bond kernels take a slot's neighbour from 16-bit deltas j − i
+    """Slot loads "compact" and "compact_prefetch" (ADROptions.dilatation_slot_loads /
+    force_slot_loads; also mixed with "prefetch", CUDA's "auto" pair, and with each other): the bond kernels take a slot's neighbour from 16-bit deltas j − i
     (four to a 64-bit word) and its intact flag from State.bond_intact_bits (32 to a word): the
     same neighbours and flags, so the same u, θ, damage, intact flags and bits, platen forces and
     broken bonds bit for bit on the CPU (CUDA: as :func:`_assert_variants_agree`). General kernels
@@ -407,7 +409,8 @@ def test_compact_slots_give_the_same_results(device):
     relaxation: the compact kernels must see those bonds broken); on the CPU also in the
     slot-major (CUDA) layout. Every run's intact bits match its flags."""
     kw = {"max_iterations": 150, "check_interval": 25}
-    modes = ("plain", "compact", ("prefetch", "compact"), ("compact", "plain"))
+    modes = ("plain", "compact", ("prefetch", "compact"), ("compact", "plain"), "compact_prefetch",
+             ("compact_prefetch", "compact"))
     layouts = (None, True) if device == "cpu" else (None,)
     for slot_major in layouts:
         mixed, held, lattice = _variant_models(device, slot_major)
@@ -457,7 +460,7 @@ def test_intact_bits_follow_every_writer(device):
     other.reset()
     check(other)
     assert other.bond_intact.numpy().sum() == model.bond_count
-    for modes in ("plain", "compact", ("prefetch", "compact")):
+    for modes in ("plain", "compact", ("prefetch", "compact"), "compact_prefetch"):
         solver, state, platen = _platen_setup(model, ADROptions(**_loads(modes)), None, None, 0.06)
         for it in range(60):
             solver.step(state, state, platen, ramp=min(1.0, it / 50))
@@ -504,10 +507,10 @@ def test_compact_slots_delta_words_and_range(device):
     SolverADR(far, ADROptions(**_loads("plain")))  # the general kernels take it
 
 
-def test_slot_loads_are_resolved_and_checked():
+def test_slot_loads_are_resolved_and_checked(monkeypatch):
     """ADROptions slot loads: "auto" by default, resolved per device (CUDA: dilatation
-    "prefetch", force "compact"; CPU: "plain"), "prefetch" dropped to "plain" under slot_unroll
-    > 1; the register cap follows them (40 with prefetch or compact loads at any batch size, the
+    "prefetch", force "compact"; CPU: "plain"), "prefetch" dropped to "plain" and
+    "compact_prefetch" to "compact" under slot_unroll > 1; the register cap follows them (40 with prefetch or compact loads at any batch size, the
     plain rule else); bad modes are refused by ADROptions and bond_kernels."""
     from geometry.checks import ConfigError
     from pd import solver_kernels as K
@@ -526,12 +529,20 @@ def test_slot_loads_are_resolved_and_checked():
     assert auto_max_registers(big) == 32 and auto_max_registers(big - 1) == 40
     assert auto_max_registers(big, ("prefetch", "compact")) == 40
     assert auto_max_registers(big, ("plain", "compact")) == 40
+    assert auto_max_registers(big, ("compact_prefetch", "plain")) == 40
+    solver = SolverADR(model, ADROptions(**_loads(("plain", "compact_prefetch"))))
+    assert solver.slot_loads == ("plain", "compact_prefetch") and solver.bond_delta is not None
+    import pd.solver as S
+    monkeypatch.setitem(S.AUTO_SLOT_LOADS, "cpu", ("compact_prefetch", "prefetch"))
+    assert SolverADR(model, ADROptions(slot_unroll=2)).slot_loads == ("compact", "plain")
     with pytest.raises(ConfigError, match="dilatation_slot_loads.*slot_unroll"):
         ADROptions(dilatation_slot_loads="prefetch", slot_unroll=4)
     with pytest.raises(ValueError, match="force_loads"):
         K.bond_kernels(1, 0, False, True, False, False, "plain", "packed")
     with pytest.raises(ValueError, match="dilatation_loads.*slot_unroll"):
         K.bond_kernels(2, 0, False, True, False, False, "prefetch", "plain")
+    with pytest.raises(ValueError, match="force_loads.*slot_unroll"):
+        K.bond_kernels(4, 0, False, True, False, False, "plain", "compact_prefetch")
 
 
 def test_packed_loads_refuse_misaligned_or_strided_arrays(device):
