@@ -42,6 +42,7 @@ def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_
     pack launch only with packed loads)."""
     from pd.loads import PlatenLoad
     from pd.solver import ADROptions, SolverADR
+    from pd.solver_kernels import PREFETCH_SLOT_LOADS
     from pd.state import State
 
     t0 = time.perf_counter()
@@ -53,8 +54,8 @@ def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_
         kw = {} if unroll is None else {"slot_unroll": unroll}
         if cap is not None:  # None: the solver's default cap
             kw["max_registers"] = cap
-        if (dl == "prefetch" or fl == "prefetch") and unroll not in (None, 1):
-            continue  # prefetch needs slot_unroll 1
+        if (dl in PREFETCH_SLOT_LOADS or fl in PREFETCH_SLOT_LOADS) and unroll not in (None, 1):
+            continue  # prefetch and compact_prefetch need slot_unroll 1
         opts = ADROptions(fast_math=fast, packed_loads=pk, dilatation_slot_loads=dl, force_slot_loads=fl, **kw)
         state = State(model)
         solver = SolverADR(model, opts)
@@ -112,19 +113,21 @@ POINT_BYTES_PER_ITERATION = 44 + 92 + 112
 def streamed_bytes(model, slot_loads=("plain", "plain")) -> int:
     """DRAM traffic of one ADR iteration with every neighbour gather hitting cache (the
     roofline's lower bound): per bond slot the neighbour index (4 B) and intact flag (1 B) in
-    each of the dilatation and the force kernel — in a kernel with "compact" slot loads
+    each of the dilatation and the force kernel — in a kernel with "compact" or "compact_prefetch" slot loads
     (``slot_loads`` = (dilatation, force), ADROptions) the 16-bit delta (2 B, in 64-bit words of
     4 slots) and the intact bit (1/8 B, in 32-bit words), slots padded to whole words — plus
     :data:`POINT_BYTES_PER_ITERATION` per point."""
     n = model.point_count
     compact = 8 * model.slot_word_layout(4)[0] + 4 * model.slot_word_layout(32)[0]
-    per_point = sum(compact if mode == "compact" else 5 * model.bond_slot_count for mode in slot_loads)
+    from pd.solver_kernels import COMPACT_SLOT_LOADS
+
+    per_point = sum(compact if mode in COMPACT_SLOT_LOADS else 5 * model.bond_slot_count for mode in slot_loads)
     return per_point * n + POINT_BYTES_PER_ITERATION * n
 
 
 def parse_slot_loads(items) -> list:
-    """``--slot-loads`` items → (dilatation, force) pairs: "auto", "plain", "prefetch" or
-    "compact" for both kernels, or "D/F" for each (e.g. "prefetch/compact")."""
+    """``--slot-loads`` items → (dilatation, force) pairs: "auto", "plain", "prefetch",
+    "compact" or "compact_prefetch" for both kernels, or "D/F" for each (e.g. "prefetch/compact")."""
     from pd.solver_kernels import SLOT_LOADS
 
     out = []
@@ -178,8 +181,9 @@ def main():
     p.add_argument("--slot-loads", nargs="*", default=["auto"],
                    help="how the bond kernels read slot indices and flags (ADROptions.dilatation_slot_loads, "
                         "force_slot_loads), each run side by side: auto, plain, prefetch (next slot's index during "
-                        "this slot's gather; unroll 1), compact (16-bit deltas, intact bit mask), or D/F for the "
-                        "dilatation and force kernels apart, e.g. prefetch/compact")
+                        "this slot's gather; unroll 1), compact (16-bit deltas, intact bit mask), compact_prefetch (those "
+                        "read like prefetch; unroll 1), or D/F for the dilatation and force kernels apart, e.g. "
+                        "prefetch/compact")
     p.add_argument("--table", type=float, nargs="*", default=[0.11, 0.075])
     p.add_argument("--bandwidth", type=float, default=0.0,
                    help="card memory bandwidth in GB/s for the roofline line (H100 SXM: 3350, H200: 4800)")

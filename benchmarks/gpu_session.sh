@@ -10,7 +10,7 @@
 # benchmarks/paper_case.py, and go on from its specimen.h5 with --specimen in the next);
 # SKIP="bench_nscd ...": leave those steps out; PD_BATCH, PD_UNROLL, PD_MAXREG, PD_FAST, PD_PACKED, PD_LOADS, PD_MAX: bench_pd's
 # batches, slot unrolls, register caps, fast math (off/on/both), 128-bit packed loads (ADROptions.packed_loads;
-# off/on/both, default both: side by side), slot loads (--slot-loads items, default "auto plain": CUDA's dilatation prefetch / force compact pair against plain) and seconds; NCU_PACKED: packed loads in the ncu steps (off/on, default on); NSCD_BODIES, NSCD_MAX: bench_nscd's body counts and seconds; TC_COUNTS, TC_CONS, TC_MAX: triaxial_cost's grain counts, consolidation
+# off/on/both, default both: side by side), slot loads (--slot-loads items: plain, prefetch, compact, compact_prefetch or D/F pairs of those; default "auto plain": CUDA's dilatation prefetch / force compact pair against plain) and seconds; NCU_PACKED: packed loads in the ncu steps (off/on, default on); NSCD_BODIES, NSCD_MAX: bench_nscd's body counts and seconds; TC_COUNTS, TC_CONS, TC_MAX: triaxial_cost's grain counts, consolidation
 # step cap and seconds;
 # PDB_MAX, PDB_ARGS: seconds and more flags (e.g. "--max-grains 128") of the paper-load PD batch (bench_pd_batch.py);
 # PAPER_ARGS: more paper_case.py flags (e.g. "--pd-exact-math");

@@ -1,7 +1,7 @@
 """Registers and stack frame (spill space) per thread of the PD bond kernels, compiled ahead of
 time for a CUDA architecture with NVRTC — no GPU needed (Warp's ``compile_aot_module``).
 
-    python benchmarks/kernel_resources.py --arch 90 --unroll 1 4 8 --max-registers 0 40 32 [--fast-math both] [--packed both] [--slot-loads plain prefetch/compact]
+    python benchmarks/kernel_resources.py --arch 90 --unroll 1 4 8 --max-registers 0 40 32 [--fast-math both] [--packed both] [--slot-loads plain prefetch/compact compact_prefetch]
 
 Each combination for the general kernels (any grain) and the lattice-only ones, the dilatation
 kernel with and without the bond-strength scatter (pd.solver_kernels.bond_kernels).
@@ -85,7 +85,8 @@ def main(argv=None):
                    help="bond kernels with 128-bit packed loads (ADROptions.packed_loads)")
     p.add_argument("--slot-loads", nargs="*", default=["plain"],
                    help="slot loads of the (dilatation, force) kernels (ADROptions.dilatation_slot_loads, "
-                        "force_slot_loads): plain, prefetch (unroll 1 only), compact, or D/F; auto = CUDA's pair")
+                        "force_slot_loads): plain, prefetch (unroll 1 only), compact, compact_prefetch (unroll 1 "
+                        "only), or D/F; auto = CUDA's pair")
     a = p.parse_args(argv)
     import warp as wp
 
@@ -108,7 +109,7 @@ def main(argv=None):
         for lattice_only in (False, True):
             for unroll in a.unroll:
                 for cap, fast, packed, (dl, fl) in [(c, f, q, m) for c in a.max_registers for f in fasts for q in packs
-                                                    for m in loads if unroll == 1 or "prefetch" not in m]:
+                                                    for m in loads if unroll == 1 or not set(m) & set(K.PREFETCH_SLOT_LOADS)]:
                     for scatter in (True, False):
                         kernels = K.bond_kernels(unroll, cap, lattice_only, scatter, fast, packed, dl, fl)
                         # the force kernel has no scatter: listed once, with the scatter pair
