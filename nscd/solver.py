@@ -69,6 +69,14 @@ class SolverOptions:
     is in :meth:`SolverPGS.colour_stats`; contact_colour_rounds_max: contact_colored only,
     cap on the colouring rounds per step (≥ 1; a round colours at least the uncoloured
     contact of highest priority, in practice ≈ the largest dynamic-body degree and more);
+    contact_records: contact_colored only, how a sweep thread reads its contact:
+    "colour_ordered" (default) from records gathered once per step after the colouring in
+    colour order (slot j of the sorted contacts: bodies and their flags, (n, ω/W̄), (t1, μ),
+    (t2, b_n), r_a, r_b as 128-bit vec4/vec4i loads, γ in slot order, scattered back to
+    ``contacts.impulse`` after the solve: one gather and one scatter launch per step, no
+    sort_values load per contact and sweep), "indexed" (contact sort_values[j]'s data from
+    the per-contact arrays, ~11 loads after the index load); the same arithmetic, so the same
+    results bit for bit on the CPU (docs/nscd.md);
     local_sweeps: gauss_seidel only, extra sweeps after each sweep over the contacts of
     "light" bodies — bodies touching a finite-mass body more than light_mass_ratio (≥ 1)
     times heavier — whose PGS modes converge at ≈ 1 − m_light/m_heavy per sweep (fragments
@@ -92,6 +100,7 @@ class SolverOptions:
     light_mass_ratio: float = 10.0
     contact_colours_max: int = 64
     contact_colour_rounds_max: int = 256
+    contact_records: str = "colour_ordered"
 
     def __post_init__(self):
         check_range("solver.iterations_max", self.iterations_max, low=1, high=100000, integer=True)
@@ -110,6 +119,7 @@ class SolverOptions:
         check_range("solver.contact_colours_max", self.contact_colours_max, low=2, high=64, integer=True)
         check_range("solver.contact_colour_rounds_max", self.contact_colour_rounds_max, low=1, high=100000,
                     integer=True)
+        check_choice("solver.contact_records", self.contact_records, K.CONTACT_RECORDS)
 
 
 @dataclass(kw_only=True)
@@ -188,6 +198,18 @@ class SolverPGS:
                 (("colour_begin", "colour_end", "colour_size"), ncap, wp.int32),
                 (("colour_info",), 8, wp.int32),
             ))
+            self.contact_records = options.contact_records
+            if self.contact_records == "colour_ordered":
+                alloc((
+                    (("record_bodies",), C, wp.vec4i),
+                    (("record_normal_step", "record_t1_mu", "record_t2_bias", "record_ra", "record_rb"), C, wp.vec4),
+                    (("slot_impulse",), C, wp.vec3),
+                ))
+                for name in ("record_bodies", "record_normal_step", "record_t1_mu", "record_t2_bias", "record_ra",
+                             "record_rb"):
+                    if getattr(self, name).ptr % 16 != 0:  # 128-bit loads (solver_kernels._load_vec4)
+                        raise ValueError(f"contact records need 16-byte aligned arrays, {name} is at "
+                                         f"{getattr(self, name).ptr:#x}")
         self.colour_info_last = None
         self.last_dt = None
         self._plans = {}
@@ -304,6 +326,7 @@ class SolverPGS:
                             self.body_inv_inertia_world],
                            [state_out.body_v, state_out.body_w]))
         record = 1 if o.record_residuals else 0
+        finish = []  # launches before finish_contacts_kernel, which reads contacts.impulse
         if self.method == "gauss_seidel":
             local = int(o.local_sweeps)
             if local > 0:
@@ -350,7 +373,7 @@ class SolverPGS:
             solve.append(rec(K.jacobi_check_kernel, 1, [float(o.tolerance), int(o.iterations_max), record],
                              [self.residual, self.solve_done, self.solve_stats, self.residual_history]))
         elif self.method == "contact_colored":
-            pre, solve = self._contact_colour_plan(pre, state_out, contacts, rec)
+            pre, solve, finish = self._contact_colour_plan(pre, state_out, contacts, rec)
         else:
             pre += [self.solve_done.zero_, self.residual.zero_, self.solve_stats.zero_]
             solve = [
@@ -365,7 +388,7 @@ class SolverPGS:
                     [self.residual, self.solve_done, self.solve_stats, self.residual_history]),
             ]
         empty = wp.uint64(_EMPTY)
-        post = [lambda: self.table_key.fill_(empty),
+        post = finish + [lambda: self.table_key.fill_(empty),
                 rec(K.finish_contacts_kernel, C,
                     [C, self.table_mask, 1.0 / dt, contacts.count, contacts.normal, self.c_t1, self.c_t2, self.c_key,
                      contacts.impulse, contacts.body_a, contacts.body_b, self.c_ra, self.c_rb, self.c_bias,
@@ -382,7 +405,11 @@ class SolverPGS:
         contact) + the convergence check. The colouring state is read on the host after each
         batch of rounds (the first batch = the previous step's round count + 2, at least 16:
         usually one small read per step); the solve list is filled per step with the colours
-        in use."""
+        in use. With ``contact_records`` "colour_ordered" the bucketing ends with the gather
+        of the colour-ordered records (warm-start impulses included, after apply_impulse) and
+        the returned ``finish`` list (run before finish_contacts_kernel) scatters the solved
+        slot impulses back to contacts.impulse; nothing else reads contacts.impulse between
+        the two. Returns (pre, solve, finish)."""
         m = self.model
         o = self.options
         dev = m.device
@@ -406,15 +433,28 @@ class SolverPGS:
             rec(K.colour_bounds_kernel, C, [C, contacts.count, self.sort_keys], [self.colour_begin, self.colour_end]),
             self.solve_done.zero_, self.residual.zero_, self.solve_stats.zero_,
         ]
+        ordered = self.contact_records == "colour_ordered"
+        records = ([self.record_bodies, self.record_normal_step, self.record_t1_mu, self.record_t2_bias,
+                    self.record_ra, self.record_rb] if ordered else [None] * 6)
+        finish = []
+        if ordered:
+            bucket.append(rec(K.contact_records_gather_kernel, C,
+                              [C, m.body_flags, contacts.count, self.sort_values, contacts.body_a, contacts.body_b,
+                               contacts.normal, self.c_t1, self.c_t2, self.c_ra, self.c_rb, self.c_step, self.c_mu,
+                               self.c_bias, contacts.impulse], records + [self.slot_impulse]))
+            finish.append(rec(K.contact_records_scatter_kernel, C,
+                              [C, contacts.count, self.sort_values, self.slot_impulse], [contacts.impulse]))
+        kernel = K.contact_colour_sweep_kernel(self.contact_records)
 
         def sweep(colour, sequential, dim):
-            return wp.launch(K.contact_colour_sweep_kernel, dim=dim,
+            return wp.launch(kernel, dim=dim,
                              inputs=[colour, sequential, float(o.omega), m.body_flags, self.colour_begin,
-                                     self.colour_end, self.sort_values, contacts.body_a, contacts.body_b,
-                                     contacts.normal, self.c_t1, self.c_t2, self.c_ra, self.c_rb, self.c_step,
-                                     self.c_mu, self.c_bias, self.body_inv_mass_vec, self.body_inv_inertia_world,
-                                     self.solve_done],
-                             outputs=[contacts.impulse, state_out.body_v, state_out.body_w, self.residual],
+                                     self.colour_end, self.solve_done, self.sort_values, contacts.body_a,
+                                     contacts.body_b, contacts.normal, self.c_t1, self.c_t2, self.c_ra, self.c_rb,
+                                     self.c_step, self.c_mu, self.c_bias] + records
+                             + [self.body_inv_mass_vec, self.body_inv_inertia_world],
+                             outputs=[self.slot_impulse if ordered else contacts.impulse, state_out.body_v,
+                                      state_out.body_w, self.residual],
                              device=dev, record_cmd=True)
 
         sweeps = [sweep(k, 0, C) for k in range(ncap - 1)]
@@ -455,7 +495,7 @@ class SolverPGS:
             solve[:] = [sweeps[k].launch for k in range(ncol)] + ([overflow] if nover else []) + [check]
             self._graph_variant = (ncol, bool(nover), dim)
 
-        return pre + [colour], solve
+        return pre + [colour], solve, finish
 
     # ------------------------------------------------------------------ outputs (host, on request)
     def colour_stats(self) -> dict | None:

@@ -16,6 +16,8 @@ onto the Coulomb cone ‖γ_t‖ ≤ μ γ_n.
 """
 from __future__ import annotations
 
+import functools
+
 import warp as wp
 
 # forward-only kernels: no adjoint code (about half the compile time)
@@ -389,7 +391,6 @@ def apply_impulse_kernel(
 
 @wp.func
 def _contact_update(
-    c: int,
     ba: int,
     bb: int,
     n: wp.vec3,
@@ -404,7 +405,7 @@ def _contact_update(
     body_v: wp.array(dtype=wp.vec3),
     body_w: wp.array(dtype=wp.vec3),
 ):
-    """One projected step γ' = Π_K(γ − (ω/W̄) g) of contact c; returns γ'."""
+    """One projected step γ' = Π_K(γ − (ω/W̄) g) of a contact; returns γ'."""
     u = _relative_velocity(ba, bb, ra, rb, body_v, body_w)
     gn = wp.dot(n, u) + bias
     if mu > 0.0:
@@ -412,6 +413,34 @@ def _contact_update(
     else:
         g_new = wp.vec3(wp.max(g[0] - step * gn, 0.0), 0.0, 0.0)
     return g_new
+
+
+@wp.func
+def _impulse_step(
+    ba: int,
+    bb: int,
+    n: wp.vec3,
+    t1: wp.vec3,
+    t2: wp.vec3,
+    ra: wp.vec3,
+    rb: wp.vec3,
+    step: float,
+    mu: float,
+    bias: float,
+    g: wp.vec3,
+    body_v: wp.array(dtype=wp.vec3),
+    body_w: wp.array(dtype=wp.vec3),
+):
+    """Projected update of one contact from its data (step = ω/W̄ > 0, s/kg; bias m/s; γ N·s)
+    and the current body velocities: (γ', ‖γ' − γ‖ (N·s), P = D (γ' − γ), the world impulse
+    change on b (N·s; 0 if unchanged)). Stores nothing."""
+    g_new = _contact_update(ba, bb, n, t1, t2, ra, rb, step, mu, bias, g, body_v, body_w)
+    d = g_new - g
+    dn = wp.length(d)
+    P = wp.vec3(0.0, 0.0, 0.0)
+    if dn > 0.0:
+        P = _frame_to_world(d, n, t1, t2)
+    return g_new, dn, P
 
 
 @wp.func
@@ -439,14 +468,10 @@ def _contact_impulse_change(
     t1 = c_t1[c]
     t2 = c_t2[c]
     g = contact_impulse[c]
-    g_new = _contact_update(c, contact_body_a[c], contact_body_b[c], n, t1, t2, c_ra[c], c_rb[c], step, c_mu[c],
-                            c_bias[c], g, body_v, body_w)
-    d = g_new - g
-    dn = wp.length(d)
-    P = wp.vec3(0.0, 0.0, 0.0)
+    g_new, dn, P = _impulse_step(contact_body_a[c], contact_body_b[c], n, t1, t2, c_ra[c], c_rb[c], step, c_mu[c],
+                                 c_bias[c], g, body_v, body_w)
     if dn > 0.0:
         contact_impulse[c] = g_new
-        P = _frame_to_world(d, n, t1, t2)
     return dn, P
 
 
@@ -894,22 +919,61 @@ def segment_bounds_kernel(
 
 @wp.func
 def _apply_body_delta(
+    flag: int,
     b: int,
     dv: wp.vec3,
     dw: wp.vec3,
-    body_flags: wp.array(dtype=wp.int32),
     body_v: wp.array(dtype=wp.vec3),
     body_w: wp.array(dtype=wp.vec3),
 ):
-    """Dynamic bodies belong to one cell (``colored``) or one contact (``contact_colored``)
-    of a colour (plain write); force-controlled walls touch many cells / contacts of a colour
-    (atomic add, chaotic relaxation on that body only); kinematic: none."""
-    f = body_flags[b]
-    if f == BODY_DYNAMIC:
+    """Velocity change (Δv m/s, Δω rad/s) of body b with flag ``flag``: dynamic bodies belong
+    to one cell (``colored``) or one contact (``contact_colored``) of a colour (plain write);
+    force-controlled walls touch many cells / contacts of a colour (atomic add, chaotic
+    relaxation on that body only); kinematic: none."""
+    if flag == BODY_DYNAMIC:
         body_v[b] = body_v[b] + dv
         body_w[b] = body_w[b] + dw
-    elif f == BODY_FORCE_CONTROLLED:
+    elif flag == BODY_FORCE_CONTROLLED:
         wp.atomic_add(body_v, b, dv)
+
+
+@wp.func
+def _colour_update(
+    ba: int,
+    bb: int,
+    flag_a: int,
+    flag_b: int,
+    n: wp.vec3,
+    t1: wp.vec3,
+    t2: wp.vec3,
+    ra: wp.vec3,
+    rb: wp.vec3,
+    step: float,
+    mu: float,
+    bias: float,
+    g: wp.vec3,
+    k: int,
+    omega: float,
+    body_inv_mass_vec: wp.array(dtype=wp.vec3),
+    body_inv_inertia_world: wp.array(dtype=wp.mat33),
+    impulse: wp.array(dtype=wp.vec3),
+    body_v: wp.array(dtype=wp.vec3),
+    body_w: wp.array(dtype=wp.vec3),
+):
+    """Projected update of one contact inside a colour from its data (bodies, their flags,
+    frame, lever arms (m), step ω/W̄ (s/kg) > 0, μ, bias (m/s), γ = impulse[k] (N·s)): stores
+    γ' in impulse[k] when it changed and updates the velocities of its bodies at once through
+    :func:`_apply_body_delta`; returns its residual ‖Δγ‖ W̄/ω (m/s). Shared by the indexed
+    (:func:`_colour_contact`) and colour-ordered (:func:`_colour_slot`) reads."""
+    g_new, dn, P = _impulse_step(ba, bb, n, t1, t2, ra, rb, step, mu, bias, g, body_v, body_w)
+    if dn <= 0.0:
+        return 0.0
+    impulse[k] = g_new
+    dva, dwa = _body_delta(ba, ra, P, body_inv_mass_vec, body_inv_inertia_world)
+    dvb, dwb = _body_delta(bb, rb, P, body_inv_mass_vec, body_inv_inertia_world)
+    _apply_body_delta(flag_a, ba, -dva, -dwa, body_v, body_w)
+    _apply_body_delta(flag_b, bb, dvb, dwb, body_v, body_w)
+    return dn * omega / step
 
 
 @wp.func
@@ -933,23 +997,86 @@ def _colour_contact(
     body_v: wp.array(dtype=wp.vec3),
     body_w: wp.array(dtype=wp.vec3),
 ):
-    """Projected update of contact c inside a colour (cell or contact colouring): velocities
-    of its bodies updated at once through :func:`_apply_body_delta`; returns its residual
-    ‖Δγ‖ W̄/ω (m/s), 0 for a contact without finite-mass body (step 0)."""
+    """Projected update of contact c inside a colour (cell or contact colouring), its data
+    read from the per-contact arrays (:func:`_colour_update`); returns its residual (m/s), 0
+    for a contact without finite-mass body (step 0)."""
     step = c_step[c]
     if step <= 0.0:
         return 0.0
-    dn, P = _contact_impulse_change(c, step, contact_body_a, contact_body_b, contact_normal, c_t1, c_t2, c_ra, c_rb,
-                                    c_mu, c_bias, contact_impulse, body_v, body_w)
-    if dn <= 0.0:
-        return 0.0
     ba = contact_body_a[c]
     bb = contact_body_b[c]
-    dva, dwa = _body_delta(ba, c_ra[c], P, body_inv_mass_vec, body_inv_inertia_world)
-    dvb, dwb = _body_delta(bb, c_rb[c], P, body_inv_mass_vec, body_inv_inertia_world)
-    _apply_body_delta(ba, -dva, -dwa, body_flags, body_v, body_w)
-    _apply_body_delta(bb, dvb, dwb, body_flags, body_v, body_w)
-    return dn * omega / step
+    return _colour_update(ba, bb, body_flags[ba], body_flags[bb], contact_normal[c], c_t1[c], c_t2[c], c_ra[c],
+                          c_rb[c], step, c_mu[c], c_bias[c], contact_impulse[c], c, omega, body_inv_mass_vec,
+                          body_inv_inertia_world, contact_impulse, body_v, body_w)
+
+
+# 128-bit loads of the colour-ordered contact records (a vec4 / vec4i, 16 B, 16-byte aligned,
+# which :class:`nscd.solver.SolverPGS` checks): one LDG.128 through the read-only cache on
+# CUDA, where Warp's a[i] of a vec4 is four 32-bit loads. Only for arrays not written during
+# the launch (``__ldg``).
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    const float4 t = __ldg(reinterpret_cast<const float4*>(a.data) + i);
+    return wp::vec4(t.x, t.y, t.z, t.w);
+#else
+    return a.data[i];
+#endif
+""")
+def _load_vec4(a: wp.array(dtype=wp.vec4), i: int) -> wp.vec4:
+    """a[i] of a contiguous, 16-byte aligned, read-only vec4 array, no index wrap."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    const int4 t = __ldg(reinterpret_cast<const int4*>(a.data) + i);
+    return wp::vec4i(t.x, t.y, t.z, t.w);
+#else
+    return a.data[i];
+#endif
+""")
+def _load_vec4i(a: wp.array(dtype=wp.vec4i), i: int) -> wp.vec4i:
+    """a[i] of a contiguous, 16-byte aligned, read-only vec4i array, no index wrap."""
+    ...
+
+
+@wp.func
+def _xyz(a: wp.vec4):
+    return wp.vec3(a[0], a[1], a[2])
+
+
+@wp.func
+def _colour_slot(
+    j: int,
+    omega: float,
+    record_bodies: wp.array(dtype=wp.vec4i),
+    record_normal_step: wp.array(dtype=wp.vec4),
+    record_t1_mu: wp.array(dtype=wp.vec4),
+    record_t2_bias: wp.array(dtype=wp.vec4),
+    record_ra: wp.array(dtype=wp.vec4),
+    record_rb: wp.array(dtype=wp.vec4),
+    body_inv_mass_vec: wp.array(dtype=wp.vec3),
+    body_inv_inertia_world: wp.array(dtype=wp.mat33),
+    slot_impulse: wp.array(dtype=wp.vec3),
+    body_v: wp.array(dtype=wp.vec3),
+    body_w: wp.array(dtype=wp.vec3),
+):
+    """Projected update of the contact in colour-ordered slot j (records of
+    :func:`contact_records_gather_kernel`, all loaded at once before any branch, γ in
+    slot_impulse[j]) through :func:`_colour_update`; returns its residual (m/s), 0 for step 0."""
+    bodies = _load_vec4i(record_bodies, j)
+    ns = _load_vec4(record_normal_step, j)
+    t1m = _load_vec4(record_t1_mu, j)
+    t2b = _load_vec4(record_t2_bias, j)
+    ra = _load_vec4(record_ra, j)
+    rb = _load_vec4(record_rb, j)
+    g = slot_impulse[j]
+    step = ns[3]
+    if step <= 0.0:
+        return 0.0
+    return _colour_update(bodies[0], bodies[1], bodies[2], bodies[3], _xyz(ns), _xyz(t1m), _xyz(t2b), _xyz(ra),
+                          _xyz(rb), step, t1m[3], t2b[3], g, j, omega, body_inv_mass_vec, body_inv_inertia_world,
+                          slot_impulse, body_v, body_w)
 
 
 @wp.kernel
@@ -1213,16 +1340,17 @@ def colour_bounds_kernel(
         colour_end[k] = i + 1
 
 
+#: how a contact_colored sweep reads a contact's solve data (``SolverOptions.contact_records``)
+CONTACT_RECORDS = ("colour_ordered", "indexed")
+
+
 @wp.kernel
-def contact_colour_sweep_kernel(
+def contact_records_gather_kernel(
     # Model:
-    colour: int,
-    sequential: int,
-    omega: float,
+    contact_capacity: int,
     body_flags: wp.array(dtype=wp.int32),
     # State in:
-    colour_begin: wp.array(dtype=wp.int32),
-    colour_end: wp.array(dtype=wp.int32),
+    contact_count: wp.array(dtype=wp.int32),
     sort_values: wp.array(dtype=wp.int32),
     contact_body_a: wp.array(dtype=wp.int32),
     contact_body_b: wp.array(dtype=wp.int32),
@@ -1234,37 +1362,172 @@ def contact_colour_sweep_kernel(
     c_step: wp.array(dtype=wp.float32),
     c_mu: wp.array(dtype=wp.float32),
     c_bias: wp.array(dtype=wp.float32),
-    body_inv_mass_vec: wp.array(dtype=wp.vec3),
-    body_inv_inertia_world: wp.array(dtype=wp.mat33),
-    solve_done: wp.array(dtype=wp.int32),
+    contact_impulse: wp.array(dtype=wp.vec3),
+    # State out:
+    record_bodies: wp.array(dtype=wp.vec4i),
+    record_normal_step: wp.array(dtype=wp.vec4),
+    record_t1_mu: wp.array(dtype=wp.vec4),
+    record_t2_bias: wp.array(dtype=wp.vec4),
+    record_ra: wp.array(dtype=wp.vec4),
+    record_rb: wp.array(dtype=wp.vec4),
+    slot_impulse: wp.array(dtype=wp.vec3),
+):
+    """Colour-ordered contact records: slot j (position in the contacts sorted by colour)
+    gets contact c = sort_values[j]'s (body_a, body_b, flag_a, flag_b), (n, ω/W̄ s/kg),
+    (t1, μ), (t2, b_n m/s), (r_a m, 0), (r_b m, 0) and its (warm-start) impulse γ (N·s), so
+    that a sweep thread reads its contact with a few 128-bit loads and no index level."""
+    j = wp.tid()
+    if j >= wp.min(contact_count[0], contact_capacity):
+        return
+    c = sort_values[j]
+    ba = contact_body_a[c]
+    bb = contact_body_b[c]
+    n = contact_normal[c]
+    t1 = c_t1[c]
+    t2 = c_t2[c]
+    ra = c_ra[c]
+    rb = c_rb[c]
+    record_bodies[j] = wp.vec4i(ba, bb, body_flags[ba], body_flags[bb])
+    record_normal_step[j] = wp.vec4(n[0], n[1], n[2], c_step[c])
+    record_t1_mu[j] = wp.vec4(t1[0], t1[1], t1[2], c_mu[c])
+    record_t2_bias[j] = wp.vec4(t2[0], t2[1], t2[2], c_bias[c])
+    record_ra[j] = wp.vec4(ra[0], ra[1], ra[2], 0.0)
+    record_rb[j] = wp.vec4(rb[0], rb[1], rb[2], 0.0)
+    slot_impulse[j] = contact_impulse[c]
+
+
+@wp.kernel
+def contact_records_scatter_kernel(
+    # Model:
+    contact_capacity: int,
+    # State in:
+    contact_count: wp.array(dtype=wp.int32),
+    sort_values: wp.array(dtype=wp.int32),
+    slot_impulse: wp.array(dtype=wp.vec3),
     # State out:
     contact_impulse: wp.array(dtype=wp.vec3),
-    body_v: wp.array(dtype=wp.vec3),
-    body_w: wp.array(dtype=wp.vec3),
-    residual: wp.array(dtype=wp.float32),
 ):
-    """One colour of a contact-coloured Gauss–Seidel sweep: one thread per contact of the
-    colour (no two share a dynamic body, so velocities are read and written without atomics);
-    sequential != 0: one thread loops over the colour's contacts in order (overflow colour)."""
-    t = wp.tid()
-    if solve_done[0] != 0:
+    """Solved impulses (N·s) of the colour-ordered slots back to their contacts."""
+    j = wp.tid()
+    if j >= wp.min(contact_count[0], contact_capacity):
         return
-    begin = colour_begin[colour]
-    end = colour_end[colour]
-    res = float(0.0)
-    if sequential != 0:
-        for j in range(begin, end):
-            r = _colour_contact(sort_values[j], omega, body_flags, contact_body_a, contact_body_b, contact_normal,
-                                c_t1, c_t2, c_ra, c_rb, c_step, c_mu, c_bias, body_inv_mass_vec,
-                                body_inv_inertia_world, contact_impulse, body_v, body_w)
-            res = wp.max(res, r)
-    else:
-        j = begin + t
-        if j >= end:
+    contact_impulse[sort_values[j]] = slot_impulse[j]
+
+
+@functools.lru_cache(maxsize=None)
+def contact_colour_sweep_kernel(records: str):
+    """The contact_colored sweep kernel (one colour per launch) of ``records`` (one of
+    :data:`CONTACT_RECORDS`): "indexed" reads contact sort_values[j]'s data from the
+    per-contact arrays and its impulse from ``impulse`` = contacts.impulse (record arrays
+    unused, None is fine); "colour_ordered" reads slot j's records and its impulse from
+    ``impulse`` = the slot impulses (sort_values and the per-contact arrays unused). Both
+    update through :func:`_colour_update`: the same arithmetic, so the same results bit for
+    bit (CPU)."""
+    if records not in CONTACT_RECORDS:
+        raise ValueError(f"records = {records!r}: allowed {CONTACT_RECORDS}")
+    ordered = records == "colour_ordered"
+
+    @wp.func
+    def sweep_contact(
+        j: int,
+        omega: float,
+        body_flags: wp.array(dtype=wp.int32),
+        sort_values: wp.array(dtype=wp.int32),
+        contact_body_a: wp.array(dtype=wp.int32),
+        contact_body_b: wp.array(dtype=wp.int32),
+        contact_normal: wp.array(dtype=wp.vec3),
+        c_t1: wp.array(dtype=wp.vec3),
+        c_t2: wp.array(dtype=wp.vec3),
+        c_ra: wp.array(dtype=wp.vec3),
+        c_rb: wp.array(dtype=wp.vec3),
+        c_step: wp.array(dtype=wp.float32),
+        c_mu: wp.array(dtype=wp.float32),
+        c_bias: wp.array(dtype=wp.float32),
+        record_bodies: wp.array(dtype=wp.vec4i),
+        record_normal_step: wp.array(dtype=wp.vec4),
+        record_t1_mu: wp.array(dtype=wp.vec4),
+        record_t2_bias: wp.array(dtype=wp.vec4),
+        record_ra: wp.array(dtype=wp.vec4),
+        record_rb: wp.array(dtype=wp.vec4),
+        body_inv_mass_vec: wp.array(dtype=wp.vec3),
+        body_inv_inertia_world: wp.array(dtype=wp.mat33),
+        impulse: wp.array(dtype=wp.vec3),
+        body_v: wp.array(dtype=wp.vec3),
+        body_w: wp.array(dtype=wp.vec3),
+    ):
+        if wp.static(ordered):
+            return _colour_slot(j, omega, record_bodies, record_normal_step, record_t1_mu, record_t2_bias, record_ra,
+                                record_rb, body_inv_mass_vec, body_inv_inertia_world, impulse, body_v, body_w)
+        else:
+            return _colour_contact(sort_values[j], omega, body_flags, contact_body_a, contact_body_b, contact_normal,
+                                   c_t1, c_t2, c_ra, c_rb, c_step, c_mu, c_bias, body_inv_mass_vec,
+                                   body_inv_inertia_world, impulse, body_v, body_w)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def contact_colour_sweep(
+        # Model:
+        colour: int,
+        sequential: int,
+        omega: float,
+        body_flags: wp.array(dtype=wp.int32),
+        # State in:
+        colour_begin: wp.array(dtype=wp.int32),
+        colour_end: wp.array(dtype=wp.int32),
+        solve_done: wp.array(dtype=wp.int32),
+        sort_values: wp.array(dtype=wp.int32),
+        contact_body_a: wp.array(dtype=wp.int32),
+        contact_body_b: wp.array(dtype=wp.int32),
+        contact_normal: wp.array(dtype=wp.vec3),
+        c_t1: wp.array(dtype=wp.vec3),
+        c_t2: wp.array(dtype=wp.vec3),
+        c_ra: wp.array(dtype=wp.vec3),
+        c_rb: wp.array(dtype=wp.vec3),
+        c_step: wp.array(dtype=wp.float32),
+        c_mu: wp.array(dtype=wp.float32),
+        c_bias: wp.array(dtype=wp.float32),
+        record_bodies: wp.array(dtype=wp.vec4i),
+        record_normal_step: wp.array(dtype=wp.vec4),
+        record_t1_mu: wp.array(dtype=wp.vec4),
+        record_t2_bias: wp.array(dtype=wp.vec4),
+        record_ra: wp.array(dtype=wp.vec4),
+        record_rb: wp.array(dtype=wp.vec4),
+        body_inv_mass_vec: wp.array(dtype=wp.vec3),
+        body_inv_inertia_world: wp.array(dtype=wp.mat33),
+        # State out:
+        impulse: wp.array(dtype=wp.vec3),  # per contact ("indexed") or per slot ("colour_ordered")
+        body_v: wp.array(dtype=wp.vec3),
+        body_w: wp.array(dtype=wp.vec3),
+        residual: wp.array(dtype=wp.float32),
+    ):
+        """One colour of a contact-coloured Gauss–Seidel sweep: one thread per contact of the
+        colour (no two share a dynamic body, so velocities are read and written without
+        atomics); sequential != 0: one thread loops over the colour's contacts in order
+        (overflow colour). The converged flag and the colour's range are loaded together
+        before any branch."""
+        t = wp.tid()
+        done = solve_done[0]
+        begin = colour_begin[colour]
+        end = colour_end[colour]
+        if done != 0:
             return
-        res = _colour_contact(sort_values[j], omega, body_flags, contact_body_a, contact_body_b, contact_normal,
-                              c_t1, c_t2, c_ra, c_rb, c_step, c_mu, c_bias, body_inv_mass_vec,
-                              body_inv_inertia_world, contact_impulse, body_v, body_w)
-    # read first: most threads do not raise the running maximum, so few atomics contend
-    if res > residual[0]:
-        wp.atomic_max(residual, 0, res)
+        res = float(0.0)
+        if sequential != 0:
+            for j in range(begin, end):
+                r = sweep_contact(j, omega, body_flags, sort_values, contact_body_a, contact_body_b, contact_normal,
+                                  c_t1, c_t2, c_ra, c_rb, c_step, c_mu, c_bias, record_bodies, record_normal_step,
+                                  record_t1_mu, record_t2_bias, record_ra, record_rb, body_inv_mass_vec,
+                                  body_inv_inertia_world, impulse, body_v, body_w)
+                res = wp.max(res, r)
+        else:
+            j = begin + t
+            if j >= end:
+                return
+            res = sweep_contact(j, omega, body_flags, sort_values, contact_body_a, contact_body_b, contact_normal,
+                                c_t1, c_t2, c_ra, c_rb, c_step, c_mu, c_bias, record_bodies, record_normal_step,
+                                record_t1_mu, record_t2_bias, record_ra, record_rb, body_inv_mass_vec,
+                                body_inv_inertia_world, impulse, body_v, body_w)
+        # read first: most threads do not raise the running maximum, so few atomics contend
+        if res > residual[0]:
+            wp.atomic_max(residual, 0, res)
+
+    return contact_colour_sweep

@@ -7,19 +7,21 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import warp as wp
 
 from geometry.checks import ConfigError
 from nscd.collision import CollisionPipeline
-from nscd.model import BODY_DYNAMIC, BODY_FORCE_CONTROLLED, ModelBuilder
+from nscd.model import BODY_DYNAMIC, BODY_FORCE_CONTROLLED, BODY_KINEMATIC, ModelBuilder
 from nscd.solver import SolverOptions, SolverPGS
 from scenes import sphere_stack
 
 R = 0.5e-3
 
 
-def _packing(device, rng, n_side=5):
+def _packing(device, rng, n_side=5, servo_mass=0.0):
     """Dense FCC block of 4 n_side³ spheres (1 mm, radii ±1 %, 12 neighbours inside, about
-    half of them overlapping) in six kinematic walls, paper material (μ 0.3, walls 0)."""
+    half of them overlapping) in six kinematic walls, paper material (μ 0.3, walls 0);
+    servo_mass > 0 (kg): the top wall (the last body) is force-controlled along z instead."""
     a = 2.0 * np.sqrt(2.0) * R
     base = np.array([[0, 0, 0], [0.5, 0.5, 0], [0.5, 0, 0.5], [0, 0.5, 0.5]])
     ijk = np.stack(np.meshgrid(*(np.arange(n_side),) * 3, indexing="ij"), -1).reshape(-1, 3)
@@ -32,7 +34,9 @@ def _packing(device, rng, n_side=5):
         for side, point in ((1.0, lo), (-1.0, hi)):
             nrm = np.zeros(3)
             nrm[axis] = side
-            b.add_wall(point=point, normal=nrm)
+            servo = servo_mass > 0.0 and axis == 2 and side < 0.0
+            b.add_wall(point=point, normal=nrm, flags=BODY_FORCE_CONTROLLED if servo else BODY_KINEMATIC,
+                       mass=servo_mass if servo else 0.0, dof_mask=(0.0, 0.0, 1.0) if servo else (0.0, 0.0, 0.0))
     return b.finalize(device)
 
 
@@ -182,6 +186,60 @@ def test_dense_packing_converges_per_sweep_like_gauss_seidel(device, rng):
     assert cc[-1] < 0.6 * cc[0]
 
 
+@pytest.mark.parametrize("colours_max", [64, 4], ids=["parallel", "overflow"])
+def test_contact_records_give_the_same_steps(device, rng, colours_max):
+    """The colour-ordered contact records (default) against the indexed reads, in lockstep
+    over 4 warm-started steps of the dense packing (108 spheres, μ 0.3, ~500 contacts) under
+    gravity with a force-controlled top wall pushed down with 5 N: every step from the same
+    state and contacts, each solver with its own warm-start history. CPU: the same impulses,
+    forces, velocities, poses, residual histories and sweep counts bit for bit, with all 64
+    colours and with a cap of 4 (3 parallel colours, most contacts in the sequential overflow
+    colour). cuda: the atomic adds onto the wall within a colour come in any order, so the
+    same to float rounding."""
+    model = _packing(device, rng, n_side=3, servo_mass=0.05)
+    servo = model.body_count - 1
+    assert model.body_flags_np[servo] == BODY_FORCE_CONTROLLED
+    pipeline = CollisionPipeline(model)
+    contacts = pipeline.contacts()
+    state = model.state()
+    f = np.zeros((model.body_count, 3), np.float32)
+    f[servo] = [0.0, 0.0, -5.0]
+    state.body_f.assign(f)
+    paths = ("indexed", "colour_ordered")
+    solvers = {p: SolverPGS(model, contact_capacity=pipeline.contact_capacity, method="contact_colored",
+                            contact_records=p, contact_colours_max=colours_max, iterations_max=40, tolerance=6e-3,
+                            record_residuals=True, residual_check_every=5) for p in paths}
+    outs = {p: model.state() for p in paths}
+    exact = not wp.get_device(device).is_cuda
+    dt = 1.0e-5
+    for step in range(4):
+        pipeline.collide(state, contacts, dt=dt, check=False)
+        got = {}
+        for p in paths:  # the solvers take turns on the same contacts (prepare rewrites the impulses)
+            solvers[p].step(state, outs[p], contacts, dt)
+            c = contacts.numpy()
+            got[p] = {"impulse": c["impulse"], "force": c["force"], "v": outs[p].body_v.numpy(),
+                      "w": outs[p].body_w.numpy(), "q": outs[p].body_q.numpy(), "res": solvers[p].residuals(),
+                      "its": solvers[p].iterations()}
+        a, b = got["indexed"], got["colour_ordered"]
+        assert np.abs(a["impulse"][:, 0]).max() > 0.0 and a["its"] >= 5
+        if exact:
+            for name in ("impulse", "force", "v", "w", "q", "res"):
+                assert np.array_equal(a[name], b[name]), (step, name)
+            assert a["its"] == b["its"], step
+        else:
+            for name in ("impulse", "force", "v", "w"):
+                assert np.allclose(a[name], b[name], rtol=0.0, atol=1e-4 * np.abs(a[name]).max() + 1e-30), \
+                    (step, name)
+            n = min(a["res"].size, b["res"].size)
+            assert np.allclose(a["res"][:n], b["res"][:n], rtol=1e-3, atol=1e-9) and abs(a["its"] - b["its"]) <= 5
+        stats = solvers["colour_ordered"].colour_stats()
+        assert stats == solvers["indexed"].colour_stats()
+        assert (stats["overflow_contacts"] > 0) == (colours_max == 4)
+        state.copy_from(outs["indexed"])
+    assert np.abs(state.body_v.numpy()[servo]).max() > 0.0  # the wall moved
+
+
 def test_contact_colour_options_are_validated():
     with pytest.raises(ConfigError, match="solver.contact_colours_max"):
         SolverOptions(contact_colours_max=65)
@@ -190,3 +248,6 @@ def test_contact_colour_options_are_validated():
     with pytest.raises(ConfigError, match="solver.contact_colour_rounds_max"):
         SolverOptions(contact_colour_rounds_max=0)
     assert SolverOptions(method="contact_colored").method == "contact_colored"
+    assert SolverOptions().contact_records == "colour_ordered"
+    with pytest.raises(ConfigError, match="solver.contact_records"):
+        SolverOptions(contact_records="sorted")
