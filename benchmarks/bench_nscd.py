@@ -2,6 +2,7 @@
 
     python benchmarks/bench_nscd.py --device cpu --bodies 5000 50000 [--convex 5000]
     python benchmarks/bench_nscd.py --device cpu --bodies 2000 --sweeps 200 --method gauss_seidel colored contact_colored
+    python benchmarks/bench_nscd.py --device cuda:0 --bodies 5000 --sweeps 300 --method contact_colored --contact-records indexed colour_ordered
 
 Packing: an FCC lattice (nearest-neighbour distance 2 r, r = 0.5 mm) of spheres with radii
 drawn uniformly in [0.97 r, r] and centres jittered by 0.01 r, inside six kinematic walls,
@@ -12,6 +13,8 @@ for a cold start (no warm start) with tolerance 0, the sweeps each method needs 
 the residual below 1/2, 1/10 and 1/100 of its first sweep's (null: not within --sweeps), the
 non-penetration violation max(0, −(u_n + b_n)) after the step (m/s; comparable between
 methods) and, for contact_colored, the colouring (colours, overflow contacts, rounds).
+``--contact-records`` runs contact_colored once per given way of reading the contacts
+(SolverOptions.contact_records; default: the solver's default), the others once.
 """
 from __future__ import annotations
 
@@ -89,7 +92,7 @@ def violation(state, contacts, solver):
     return float(viol.max()) if n else 0.0, float(viol.mean()) if n else 0.0
 
 
-def run(n, device, *, convex=False, sweeps=50, steps=5, seed=1, method="auto", graph=True):
+def run(n, device, *, convex=False, sweeps=50, steps=5, seed=1, method="auto", graph=True, contact_records=None):
     from nscd.collision import CollisionPipeline
     from nscd.solver import SolverPGS
 
@@ -97,9 +100,10 @@ def run(n, device, *, convex=False, sweeps=50, steps=5, seed=1, method="auto", g
     model, t_build = build(n, device, rng, convex=convex)
     pipeline = CollisionPipeline(model)
     contacts = pipeline.contacts()
+    records = {} if contact_records is None else {"contact_records": contact_records}
     solver = SolverPGS(model, contact_capacity=pipeline.contact_capacity, iterations_max=sweeps, tolerance=0.0,
                        record_residuals=True, warm_start_factor=0.0, method=method,
-                       graph_sweeps=graph)
+                       graph_sweeps=graph, **records)
     state = model.state()
     dt = 1.0e-5
     pipeline.collide(state, contacts)
@@ -126,7 +130,8 @@ def run(n, device, *, convex=False, sweeps=50, steps=5, seed=1, method="auto", g
 
     active = int((np.linalg.norm(contacts.numpy()["force"], axis=1) > 0).sum())
     out = {
-        "device": str(device), "method": solver.method, "graph_sweeps": bool(graph and wp.get_device(device).is_cuda), "bodies": n, "shape": "convex" if convex else "sphere", "contacts": nc,
+        "device": str(device), "method": solver.method, "graph_sweeps": bool(graph and wp.get_device(device).is_cuda),
+        "contact_records": solver.contact_records if solver.method == "contact_colored" else None, "bodies": n, "shape": "convex" if convex else "sphere", "contacts": nc,
         "active_contacts": active, "build_s": t_build, "collide_s_per_step": t_collide,
         "solve_s_per_step": t_step, "sweeps": int(solver.iterations()),
         "contact_iterations_per_s": nc * solver.iterations() / t_step,
@@ -140,6 +145,8 @@ def run(n, device, *, convex=False, sweeps=50, steps=5, seed=1, method="auto", g
 
 
 def main(argv=None):
+    from nscd.solver_kernels import CONTACT_RECORDS
+
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device", default="cpu")
     p.add_argument("--bodies", type=int, nargs="*", default=[5000, 50000])
@@ -152,28 +159,40 @@ def main(argv=None):
     p.add_argument("--graph", default="on", choices=["on", "off", "both"],
                    help="CUDA graphs of the sweeps between convergence checks (SolverOptions.graph_sweeps); "
                         "both: every case twice, off then on, in this run")
+    p.add_argument("--contact-records", nargs="+", default=None, choices=list(CONTACT_RECORDS),
+                   help="contact_colored: one or more ways a sweep reads its contacts (SolverOptions."
+                        "contact_records), each run on the same packing; default: the solver's default")
     args = p.parse_args(argv)
     wp.config.quiet = True
     wp.init()
     graphs = {"on": [True], "off": [False], "both": [False, True]}[args.graph]
     cases = [(n, False) for n in args.bodies] + [(n, True) for n in args.convex]
+    colour_method = "contact_colored" if wp.get_device(args.device).is_cuda else "gauss_seidel"  # what "auto" takes
     for n, convex in cases:
         for method in args.method:
-            for graph in graphs:
-                r = run(n, args.device, convex=convex, sweeps=args.sweeps, steps=args.steps, method=method,
-                        graph=graph)
-                print(json.dumps(r), flush=True)
-                last = max(r["residual_m_per_s"], key=int)
-                col = r["colouring"]
-                colours = (f", {col['colours']} colours ({col['overflow_contacts']} overflow contacts, "
-                           f"{col['rounds']} rounds)" if col else "")
-                print(f"bodies={n} {r['shape']} contacts={r['contacts']} method={r['method']} graph={r['graph_sweeps']}"
-                      f"{colours}: collide {1e3 * r['collide_s_per_step']:.2f} ms, solve "
-                      f"{1e3 * r['solve_s_per_step']:.2f} ms per step of {r['sweeps']} sweeps "
-                      f"({1e3 * r['s_per_sweep']:.3f} ms per sweep), residual after {last} sweeps "
-                      f"{r['residual_m_per_s'][last]:.3g} m/s, sweeps to 1/2, 1/10, 1/100 of the first: "
-                      f"{list(r['sweeps_to_residual_fraction'].values())}, violation mean "
-                      f"{r['violation_mean_m_per_s']:.3g} m/s", flush=True)
+            coloured = (colour_method if method == "auto" else method) == "contact_colored"
+            for records in (args.contact_records or [None]) if coloured else [None]:
+                for graph in graphs:
+                    _report(n, run(n, args.device, convex=convex, sweeps=args.sweeps, steps=args.steps, method=method,
+                                   graph=graph, contact_records=records))
+
+
+def _report(n, r):
+    """Print one run: its JSON line, then a readable summary."""
+    print(json.dumps(r), flush=True)
+    last = max(r["residual_m_per_s"], key=int)
+    col = r["colouring"]
+    colours = (f", {col['colours']} colours ({col['overflow_contacts']} overflow contacts, "
+               f"{col['rounds']} rounds)" if col else "")
+    records = f" records={r['contact_records']}" if r["contact_records"] else ""
+    print(f"bodies={n} {r['shape']} contacts={r['contacts']} method={r['method']}{records} "
+          f"graph={r['graph_sweeps']}"
+          f"{colours}: collide {1e3 * r['collide_s_per_step']:.2f} ms, solve "
+          f"{1e3 * r['solve_s_per_step']:.2f} ms per step of {r['sweeps']} sweeps "
+          f"({1e3 * r['s_per_sweep']:.3f} ms per sweep), residual after {last} sweeps "
+          f"{r['residual_m_per_s'][last]:.3g} m/s, sweeps to 1/2, 1/10, 1/100 of the first: "
+          f"{list(r['sweeps_to_residual_fraction'].values())}, violation mean "
+          f"{r['violation_mean_m_per_s']:.3g} m/s", flush=True)
 
 
 if __name__ == "__main__":

@@ -149,6 +149,7 @@ class SolverPGS:
         if method == "auto":
             method = "contact_colored" if dev.is_cuda else "gauss_seidel"
         self.method = method
+        self.contact_records = options.contact_records if method == "contact_colored" else None
         C = int(contact_capacity)
         self.contact_capacity = C
         B = max(model.body_count, 1)
@@ -198,7 +199,6 @@ class SolverPGS:
                 (("colour_begin", "colour_end", "colour_size"), ncap, wp.int32),
                 (("colour_info",), 8, wp.int32),
             ))
-            self.contact_records = options.contact_records
             if self.contact_records == "colour_ordered":
                 alloc((
                     (("record_bodies",), C, wp.vec4i),

@@ -194,8 +194,9 @@ def test_contact_records_give_the_same_steps(device, rng, colours_max):
     state and contacts, each solver with its own warm-start history. CPU: the same impulses,
     forces, velocities, poses, residual histories and sweep counts bit for bit, with all 64
     colours and with a cap of 4 (3 parallel colours, most contacts in the sequential overflow
-    colour). cuda: the atomic adds onto the wall within a colour come in any order, so the
-    same to float rounding."""
+    colour; tolerance 6e-3 m/s: some steps stop at 20–25 sweeps, some run all 40). cuda:
+    the atomic adds onto the wall within a colour come in any order, so the same to float
+    rounding."""
     model = _packing(device, rng, n_side=3, servo_mass=0.05)
     servo = model.body_count - 1
     assert model.body_flags_np[servo] == BODY_FORCE_CONTROLLED
