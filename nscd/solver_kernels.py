@@ -87,6 +87,12 @@ def _frame_to_world(g: wp.vec3, n: wp.vec3, t1: wp.vec3, t2: wp.vec3):
 
 
 @wp.func
+def _point_velocity_difference(va: wp.vec3, wa: wp.vec3, vb: wp.vec3, wb: wp.vec3, ra: wp.vec3, rb: wp.vec3):
+    """(v_b + ω_b × r_b) − (v_a + ω_a × r_a) (m/s) from the bodies' velocities."""
+    return (vb + wp.cross(wb, rb)) - (va + wp.cross(wa, ra))
+
+
+@wp.func
 def _relative_velocity(
     ba: int,
     bb: int,
@@ -96,7 +102,13 @@ def _relative_velocity(
     body_w: wp.array(dtype=wp.vec3),
 ):
     """Velocity of b's contact point relative to a's: (v_b + ω_b × r_b) − (v_a + ω_a × r_a)."""
-    return (body_v[bb] + wp.cross(body_w[bb], rb)) - (body_v[ba] + wp.cross(body_w[ba], ra))
+    return _point_velocity_difference(body_v[ba], body_w[ba], body_v[bb], body_w[bb], ra, rb)
+
+
+@wp.func
+def _inverse_mass_delta(inv_mass: wp.vec3, inv_inertia: wp.mat33, r: wp.vec3, P: wp.vec3):
+    """(Δv m/s, Δω rad/s) = (M⁻¹ P, I⁻¹ (r × P)) for impulse P (N·s) at lever arm r (m)."""
+    return wp.cw_mul(inv_mass, P), inv_inertia * wp.cross(r, P)
 
 
 @wp.func
@@ -108,7 +120,7 @@ def _body_delta(
     body_inv_inertia_world: wp.array(dtype=wp.mat33),
 ):
     """Velocity change (Δv, Δω) = (M⁻¹ P, I⁻¹ (r × P)) of body b under impulse P at lever arm r."""
-    return wp.cw_mul(body_inv_mass_vec[b], P), body_inv_inertia_world[b] * wp.cross(r, P)
+    return _inverse_mass_delta(body_inv_mass_vec[b], body_inv_inertia_world[b], r, P)
 
 
 @wp.func
@@ -391,22 +403,17 @@ def apply_impulse_kernel(
 
 @wp.func
 def _contact_update(
-    ba: int,
-    bb: int,
+    u: wp.vec3,
     n: wp.vec3,
     t1: wp.vec3,
     t2: wp.vec3,
-    ra: wp.vec3,
-    rb: wp.vec3,
     step: float,
     mu: float,
     bias: float,
     g: wp.vec3,
-    body_v: wp.array(dtype=wp.vec3),
-    body_w: wp.array(dtype=wp.vec3),
 ):
-    """One projected step γ' = Π_K(γ − (ω/W̄) g) of a contact; returns γ'."""
-    u = _relative_velocity(ba, bb, ra, rb, body_v, body_w)
+    """One projected step γ' = Π_K(γ − (ω/W̄) g) of a contact with relative contact-point
+    velocity u (m/s); returns γ'."""
     gn = wp.dot(n, u) + bias
     if mu > 0.0:
         g_new = project_cone(g - step * wp.vec3(gn, wp.dot(t1, u), wp.dot(t2, u)), mu)
@@ -417,24 +424,19 @@ def _contact_update(
 
 @wp.func
 def _impulse_step(
-    ba: int,
-    bb: int,
+    u: wp.vec3,
     n: wp.vec3,
     t1: wp.vec3,
     t2: wp.vec3,
-    ra: wp.vec3,
-    rb: wp.vec3,
     step: float,
     mu: float,
     bias: float,
     g: wp.vec3,
-    body_v: wp.array(dtype=wp.vec3),
-    body_w: wp.array(dtype=wp.vec3),
 ):
     """Projected update of one contact from its data (step = ω/W̄ > 0, s/kg; bias m/s; γ N·s)
-    and the current body velocities: (γ', ‖γ' − γ‖ (N·s), P = D (γ' − γ), the world impulse
-    change on b (N·s; 0 if unchanged)). Stores nothing."""
-    g_new = _contact_update(ba, bb, n, t1, t2, ra, rb, step, mu, bias, g, body_v, body_w)
+    and its relative contact-point velocity u (m/s): (γ', ‖γ' − γ‖ (N·s), P = D (γ' − γ), the
+    world impulse change on b (N·s; 0 if unchanged)). Stores nothing."""
+    g_new = _contact_update(u, n, t1, t2, step, mu, bias, g)
     d = g_new - g
     dn = wp.length(d)
     P = wp.vec3(0.0, 0.0, 0.0)
@@ -468,8 +470,8 @@ def _contact_impulse_change(
     t1 = c_t1[c]
     t2 = c_t2[c]
     g = contact_impulse[c]
-    g_new, dn, P = _impulse_step(contact_body_a[c], contact_body_b[c], n, t1, t2, c_ra[c], c_rb[c], step, c_mu[c],
-                                 c_bias[c], g, body_v, body_w)
+    u = _relative_velocity(contact_body_a[c], contact_body_b[c], c_ra[c], c_rb[c], body_v, body_w)
+    g_new, dn, P = _impulse_step(u, n, t1, t2, step, c_mu[c], c_bias[c], g)
     if dn > 0.0:
         contact_impulse[c] = g_new
     return dn, P
@@ -921,18 +923,22 @@ def segment_bounds_kernel(
 def _apply_body_delta(
     flag: int,
     b: int,
+    v: wp.vec3,
+    w: wp.vec3,
     dv: wp.vec3,
     dw: wp.vec3,
     body_v: wp.array(dtype=wp.vec3),
     body_w: wp.array(dtype=wp.vec3),
 ):
-    """Velocity change (Δv m/s, Δω rad/s) of body b with flag ``flag``: dynamic bodies belong
-    to one cell (``colored``) or one contact (``contact_colored``) of a colour (plain write);
-    force-controlled walls touch many cells / contacts of a colour (atomic add, chaotic
-    relaxation on that body only); kinematic: none."""
+    """Velocity change (Δv m/s, Δω rad/s) of body b with flag ``flag`` and velocities (v, w)
+    read at the start of its contact's update: dynamic bodies belong to one cell
+    (``colored``, whose thread updates its contacts in turn) or one contact
+    (``contact_colored``) of a colour, so (v, w) are still current: plain write of v + Δv,
+    w + Δω; force-controlled walls touch many cells / contacts of a colour (atomic add,
+    chaotic relaxation on that body only); kinematic: none."""
     if flag == BODY_DYNAMIC:
-        body_v[b] = body_v[b] + dv
-        body_w[b] = body_w[b] + dw
+        body_v[b] = v + dv
+        body_w[b] = w + dw
     elif flag == BODY_FORCE_CONTROLLED:
         wp.atomic_add(body_v, b, dv)
 
@@ -964,15 +970,27 @@ def _colour_update(
     frame, lever arms (m), step ω/W̄ (s/kg) > 0, μ, bias (m/s), γ = impulse[k] (N·s)): stores
     γ' in impulse[k] when it changed and updates the velocities of its bodies at once through
     :func:`_apply_body_delta`; returns its residual ‖Δγ‖ W̄/ω (m/s). Shared by the indexed
-    (:func:`_colour_contact`) and colour-ordered (:func:`_colour_slot`) reads."""
-    g_new, dn, P = _impulse_step(ba, bb, n, t1, t2, ra, rb, step, mu, bias, g, body_v, body_w)
+    (:func:`_colour_contact`) and colour-ordered (:func:`_colour_slot`) reads. The bodies'
+    velocities and inverse masses are all loaded first, before any store (a store to
+    ``impulse`` or a velocity could alias them for the compiler, which would then reload
+    them one round trip at a time)."""
+    va = body_v[ba]
+    wa = body_w[ba]
+    vb = body_v[bb]
+    wb = body_w[bb]
+    ima = body_inv_mass_vec[ba]
+    Ia = body_inv_inertia_world[ba]
+    imb = body_inv_mass_vec[bb]
+    Ib = body_inv_inertia_world[bb]
+    u = _point_velocity_difference(va, wa, vb, wb, ra, rb)
+    g_new, dn, P = _impulse_step(u, n, t1, t2, step, mu, bias, g)
     if dn <= 0.0:
         return 0.0
     impulse[k] = g_new
-    dva, dwa = _body_delta(ba, ra, P, body_inv_mass_vec, body_inv_inertia_world)
-    dvb, dwb = _body_delta(bb, rb, P, body_inv_mass_vec, body_inv_inertia_world)
-    _apply_body_delta(flag_a, ba, -dva, -dwa, body_v, body_w)
-    _apply_body_delta(flag_b, bb, dvb, dwb, body_v, body_w)
+    dva, dwa = _inverse_mass_delta(ima, Ia, ra, P)
+    dvb, dwb = _inverse_mass_delta(imb, Ib, rb, P)
+    _apply_body_delta(flag_a, ba, va, wa, -dva, -dwa, body_v, body_w)
+    _apply_body_delta(flag_b, bb, vb, wb, dvb, dwb, body_v, body_w)
     return dn * omega / step
 
 
@@ -1502,12 +1520,13 @@ def contact_colour_sweep_kernel(records: str):
         """One colour of a contact-coloured Gauss–Seidel sweep: one thread per contact of the
         colour (no two share a dynamic body, so velocities are read and written without
         atomics); sequential != 0: one thread loops over the colour's contacts in order
-        (overflow colour). The converged flag and the colour's range are loaded together
-        before any branch."""
+        (overflow colour). The converged flag, the colour's range and the running residual
+        are loaded together before any branch."""
         t = wp.tid()
         done = solve_done[0]
         begin = colour_begin[colour]
         end = colour_end[colour]
+        running = residual[0]  # may be raised meanwhile: only costs an atomic, the maximum is the same
         if done != 0:
             return
         res = float(0.0)
@@ -1526,8 +1545,8 @@ def contact_colour_sweep_kernel(records: str):
                                 c_t1, c_t2, c_ra, c_rb, c_step, c_mu, c_bias, record_bodies, record_normal_step,
                                 record_t1_mu, record_t2_bias, record_ra, record_rb, body_inv_mass_vec,
                                 body_inv_inertia_world, impulse, body_v, body_w)
-        # read first: most threads do not raise the running maximum, so few atomics contend
-        if res > residual[0]:
+        # most threads do not raise the running maximum, so few atomics contend
+        if res > running:
             wp.atomic_max(residual, 0, res)
 
     return contact_colour_sweep
