@@ -70,6 +70,27 @@ def _elapsed() -> float:
 
 
 # ---------------------------------------------------------------------------- scene
+def _override_pd_kernels(slot_loads: str | None, max_registers: int | None) -> dict:
+    """Set this process's automatic CUDA bond-kernel choice (``--pd-slot-loads D/F``,
+    ``--pd-max-registers``) and return the choice in force: (dilatation, force) slot loads and
+    the register cap with non-plain loads."""
+    import pd.solver as ps
+    from pd.solver_kernels import SLOT_LOADS
+
+    if slot_loads is not None:
+        parts = slot_loads.split("/")
+        if len(parts) == 1:
+            parts = parts * 2
+        if len(parts) != 2 or any(p not in SLOT_LOADS for p in parts):
+            raise SystemExit(f"--pd-slot-loads {slot_loads!r}: D/F with D, F in {SLOT_LOADS}")
+        ps.AUTO_SLOT_LOADS["cuda"] = tuple(parts)
+    if max_registers is not None:
+        if not 0 <= max_registers <= 255:
+            raise SystemExit(f"--pd-max-registers {max_registers}: allowed 0..255 (0 = no cap)")
+        ps.AUTO_REGISTERS_NON_PLAIN = int(max_registers)
+    return {"slot_loads": list(ps.AUTO_SLOT_LOADS["cuda"]), "max_registers_non_plain": ps.AUTO_REGISTERS_NON_PLAIN}
+
+
 def build_scene(*, grains: int, device: str, pd_resolution: str = "paper", max_candidates: int | None = None,
                 screening_interval: int | None = None, relax_steps: int | None = None, iterations: int | None = None,
                 interval_steps: int = 100, config: Path = PAPER_CONFIG, seed: int | None = None,
@@ -504,6 +525,12 @@ def parse_args(argv=None):
                     help="[nscd] method: auto, gauss_seidel, colored, contact_colored or jacobi (config: auto)")
     ap.add_argument("--pd-fast-math", dest="pd_fast_math", action="store_const", const=True, default=None,
                     help="[pd] fast_math = true (CUDA bond kernels; the default)")
+    ap.add_argument("--pd-slot-loads", default=None, metavar="D/F",
+                    help="CUDA bond kernels' slot loads for ADROptions 'auto' (dilatation/force, pd.solver_kernels."
+                         "SLOT_LOADS; sets pd.solver.AUTO_SLOT_LOADS['cuda'] in this process; default: the code's)")
+    ap.add_argument("--pd-max-registers", type=int, default=None,
+                    help="register cap of the automatic choice with non-plain slot loads "
+                         "(pd.solver.AUTO_REGISTERS_NON_PLAIN in this process; default: the code's)")
     ap.add_argument("--pd-exact-math", dest="pd_fast_math", action="store_const", const=False,
                     help="[pd] fast_math = false (exact CUDA bond kernels)")
     return ap.parse_args(argv)
@@ -533,6 +560,7 @@ def main(argv=None) -> dict:
                                                                       if k != "partial"})
     hb.start()
     setup = {}
+    pd_kernels = _override_pd_kernels(a.pd_slot_loads, a.pd_max_registers)
     try:
         print(f"paper_case: {a.grains} grains, device {a.device}, prep budget {a.prep_budget:.0f} s, shear budget "
               f"{a.budget:.0f} s, wall limit {a.wall_limit:.0f} s, out {out_dir}", flush=True)
@@ -549,7 +577,7 @@ def main(argv=None) -> dict:
             "crushing": dict(scene.crushing), "nscd_iterations": scene.nscd.iterations,
             "nscd_method": scene.nscd.method, "dt_s": scene.nscd.dt,
             "platen_velocity_m_s": scene.triaxial.platen_velocity, "prep_budget_s": a.prep_budget,
-            "budget_s": a.budget, "wall_limit_s": a.wall_limit}
+            "budget_s": a.budget, "wall_limit_s": a.wall_limit, "pd_cuda_kernels": pd_kernels}
         t0 = time.perf_counter()
         comp = {"skipped": True} if a.no_compile else warp_compile(a.device, crushing=scene.has("crushing"))
         result["warp_compile_s"] = comp.get("force_load_s")

@@ -74,6 +74,8 @@ def _pack_deltas(model):
 #: batches from this many PD points get the register cap 32 when both bond kernels use "plain"
 #: slot loads, smaller ones 40 (auto_max_registers)
 AUTO_REGISTERS_POINTS = 800_000
+#: register cap of the automatic choice when a bond kernel's slot loads are not "plain"
+AUTO_REGISTERS_NON_PLAIN = 40
 
 #: ``ADROptions`` "auto" slot loads per device kind: (dilatation, force)
 AUTO_SLOT_LOADS = {"cuda": ("prefetch", "compact"), "cpu": ("plain", "plain")}
@@ -102,7 +104,7 @@ def auto_max_registers(point_count: int, slot_loads: tuple = ("plain", "plain"))
     timed yet; on sm_90 (benchmarks/kernel_resources.py, lattice-only, fast math, packed) its
     kernels take 48 registers uncapped and spill 8–16 B at 40, none at 48."""
     if any(mode != "plain" for mode in slot_loads):
-        return 40
+        return AUTO_REGISTERS_NON_PLAIN
     return 32 if int(point_count) >= AUTO_REGISTERS_POINTS else 40
 
 
