@@ -92,7 +92,8 @@ def violation(state, contacts, solver):
     return float(viol.max()) if n else 0.0, float(viol.mean()) if n else 0.0
 
 
-def run(n, device, *, convex=False, sweeps=50, steps=5, seed=1, method="auto", graph=True, contact_records=None):
+def run(n, device, *, convex=False, sweeps=50, steps=5, seed=1, method="auto", graph=True, contact_records=None,
+        colour_tail=None):
     from nscd.collision import CollisionPipeline
     from nscd.solver import SolverPGS
 
@@ -101,6 +102,8 @@ def run(n, device, *, convex=False, sweeps=50, steps=5, seed=1, method="auto", g
     pipeline = CollisionPipeline(model)
     contacts = pipeline.contacts()
     records = {} if contact_records is None else {"contact_records": contact_records}
+    if colour_tail is not None:
+        records["contact_colour_tail_max"] = int(colour_tail)
     solver = SolverPGS(model, contact_capacity=pipeline.contact_capacity, iterations_max=sweeps, tolerance=0.0,
                        record_residuals=True, warm_start_factor=0.0, method=method,
                        graph_sweeps=graph, **records)
@@ -162,6 +165,9 @@ def main(argv=None):
     p.add_argument("--contact-records", nargs="+", default=None, choices=list(CONTACT_RECORDS),
                    help="contact_colored: one or more ways a sweep reads its contacts (SolverOptions."
                         "contact_records), each run on the same packing; default: the solver's default")
+    p.add_argument("--colour-tail", type=int, nargs="+", default=None,
+                   help="contact_colored: one or more SolverOptions.contact_colour_tail_max (0: one launch per "
+                        "colour), each run on the same packing; default: the solver's default")
     args = p.parse_args(argv)
     wp.config.quiet = True
     wp.init()
@@ -172,9 +178,10 @@ def main(argv=None):
         for method in args.method:
             coloured = (colour_method if method == "auto" else method) == "contact_colored"
             for records in (args.contact_records or [None]) if coloured else [None]:
-                for graph in graphs:
-                    _report(n, run(n, args.device, convex=convex, sweeps=args.sweeps, steps=args.steps, method=method,
-                                   graph=graph, contact_records=records))
+                for tail in (args.colour_tail or [None]) if coloured else [None]:
+                    for graph in graphs:
+                        _report(n, run(n, args.device, convex=convex, sweeps=args.sweeps, steps=args.steps,
+                                       method=method, graph=graph, contact_records=records, colour_tail=tail))
 
 
 def _report(n, r):
@@ -183,6 +190,7 @@ def _report(n, r):
     last = max(r["residual_m_per_s"], key=int)
     col = r["colouring"]
     colours = (f", {col['colours']} colours ({col['overflow_contacts']} overflow contacts, "
+               f"{col.get('tail_colours', 0)} tail colours of {col.get('tail_contacts', 0)} contacts, "
                f"{col['rounds']} rounds)" if col else "")
     records = f" records={r['contact_records']}" if r["contact_records"] else ""
     print(f"bodies={n} {r['shape']} contacts={r['contacts']} method={r['method']}{records} "

@@ -78,6 +78,12 @@ class SolverOptions:
     sort_values load per contact and sweep), "indexed" (contact sort_values[j]'s data from
     the per-contact arrays, ~11 loads after the index load); the same arithmetic, so the same
     results bit for bit on the CPU (docs/nscd.md);
+    contact_colour_tail_max: contact_colored only, the last parallel colours holding together
+    at most this many contacts (0..100000; 0: off) are swept by one thread in order, together
+    with the overflow colour: one launch instead of one per tiny colour (a greedy colouring
+    ends in colours of a few contacts, each a whole launch of latency); within a colour no two
+    contacts share a dynamic body, so the order does not change the result (bit for bit on
+    the CPU);
     local_sweeps: gauss_seidel only, extra sweeps after each sweep over the contacts of
     "light" bodies — bodies touching a finite-mass body more than light_mass_ratio (≥ 1)
     times heavier — whose PGS modes converge at ≈ 1 − m_light/m_heavy per sweep (fragments
@@ -102,6 +108,7 @@ class SolverOptions:
     contact_colours_max: int = 64
     contact_colour_rounds_max: int = 256
     contact_records: str = "colour_ordered"
+    contact_colour_tail_max: int = 4
 
     def __post_init__(self):
         check_range("solver.iterations_max", self.iterations_max, low=1, high=100000, integer=True)
@@ -121,6 +128,7 @@ class SolverOptions:
         check_range("solver.contact_colour_rounds_max", self.contact_colour_rounds_max, low=1, high=100000,
                     integer=True)
         check_choice("solver.contact_records", self.contact_records, K.CONTACT_RECORDS)
+        check_range("solver.contact_colour_tail_max", self.contact_colour_tail_max, low=0, high=100000, integer=True)
 
 
 @dataclass(kw_only=True)
@@ -471,9 +479,9 @@ class SolverPGS:
                               [C, contacts.count, self.sort_values, self.slot_impulse], [contacts.impulse]))
         kernel = K.contact_colour_sweep_kernel(self.contact_records)
 
-        def sweep(colour, sequential, dim):
+        def sweep(colour, sequential, dim, colour_last=None):
             return wp.launch(kernel, dim=dim,
-                             inputs=[colour, sequential, float(o.omega), m.body_flags, self.colour_begin,
+                             inputs=[colour, colour if colour_last is None else colour_last, sequential, float(o.omega), m.body_flags, self.colour_begin,
                                      self.colour_end, self.solve_done, self.sort_values, contacts.body_a,
                                      contacts.body_b, contacts.normal, self.c_t1, self.c_t2, self.c_ra, self.c_rb,
                                      self.c_step, self.c_mu, self.c_bias] + records
@@ -483,7 +491,13 @@ class SolverPGS:
                              device=dev, record_cmd=True)
 
         sweeps = [sweep(k, 0, C) for k in range(ncap - 1)]
-        overflow = sweep(ncap - 1, 1, 1).launch
+        sequential = {}  # (first colour, last colour) -> one thread sweeping them in order
+
+        def sequential_sweep(first, last):
+            if (first, last) not in sequential:
+                sequential[first, last] = sweep(first, 1, 1, last).launch
+            return sequential[first, last]
+
         check = rec(K.jacobi_check_kernel, 1, [float(o.tolerance), int(o.iterations_max), 1 if o.record_residuals else 0],
                     [self.residual, self.solve_done, self.solve_stats, self.residual_history])
         solve = []  # filled in place each step by colour()
@@ -508,17 +522,29 @@ class SolverPGS:
             ncol = int(info[K.INFO_COLOURS])
             nover = int(info[K.INFO_OVERFLOW] + info[K.INFO_PENDING])
             size = int(info[K.INFO_SIZE_MAX])
+            # the tail: the last parallel colours with at most contact_colour_tail_max contacts
+            # in all, swept by one thread with the overflow colour (contiguous in sort order)
+            npar, tail = ncol, 0
+            if o.contact_colour_tail_max > 0 and ncol:
+                sizes = self.colour_size.numpy()[:ncol]
+                while npar > 0 and tail + int(sizes[npar - 1]) <= o.contact_colour_tail_max:
+                    npar -= 1
+                    tail += int(sizes[npar])
             self.colour_info_last = {"colours": ncol + (1 if nover else 0), "parallel_colours": ncol,
                                      "overflow_contacts": nover, "largest_colour": size,
+                                     "tail_colours": ncol - npar, "tail_contacts": tail,
                                      "rounds": int(info[K.INFO_ROUNDS]),
                                      "rounds_capped": bool(info[K.INFO_PENDING] > 0)}
             # threads per colour launch: the largest colour rounded up to a power of two (few
             # distinct launch shapes, so few CUDA graphs per plan)
             dim = min(1 << max(size - 1, 0).bit_length(), C) if size else 1
-            for k in range(ncol):
+            for k in range(npar):
                 sweeps[k].set_dim(dim)
-            solve[:] = [sweeps[k].launch for k in range(ncol)] + ([overflow] if nover else []) + [check]
-            self._graph_variant = (ncol, bool(nover), dim)
+            seq = []
+            if npar < ncol or nover:
+                seq = [sequential_sweep(npar if npar < ncol else ncap - 1, ncap - 1 if nover else ncol - 1)]
+            solve[:] = [sweeps[k].launch for k in range(npar)] + seq + [check]
+            self._graph_variant = (npar, ncol, bool(nover), dim)
 
         return pre + [colour], solve, finish
 

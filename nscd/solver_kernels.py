@@ -1485,6 +1485,7 @@ def contact_colour_sweep_kernel(records: str):
     def contact_colour_sweep(
         # Model:
         colour: int,
+        colour_last: int,
         sequential: int,
         omega: float,
         body_flags: wp.array(dtype=wp.int32),
@@ -1519,13 +1520,15 @@ def contact_colour_sweep_kernel(records: str):
     ):
         """One colour of a contact-coloured Gauss–Seidel sweep: one thread per contact of the
         colour (no two share a dynamic body, so velocities are read and written without
-        atomics); sequential != 0: one thread loops over the colour's contacts in order
-        (overflow colour). The converged flag, the colour's range and the running residual
-        are loaded together before any branch."""
+        atomics); sequential != 0: one thread loops in order over the contacts of the colours
+        ``colour`` … ``colour_last``, contiguous in sort order (the overflow colour and the
+        tail of tiny colours; both must hold contacts, the ones between may be empty; parallel
+        launches pass colour_last = colour). The converged flag, the range and the running
+        residual are loaded together before any branch."""
         t = wp.tid()
         done = solve_done[0]
         begin = colour_begin[colour]
-        end = colour_end[colour]
+        end = colour_end[colour_last]
         running = residual[0]  # may be raised meanwhile: only costs an atomic, the maximum is the same
         if done != 0:
             return

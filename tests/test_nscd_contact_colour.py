@@ -197,6 +197,40 @@ def test_contact_records_give_the_same_steps(device, rng, colours_max):
     colour; tolerance 6e-3 m/s: some steps stop at 20–25 sweeps, some run all 40). cuda:
     the atomic adds onto the wall within a colour come in any order, so the same to float
     rounding."""
+    stats = _lockstep_variants(device, rng, {"indexed": {"contact_records": "indexed"},
+                                             "colour_ordered": {"contact_records": "colour_ordered"}},
+                               colours_max=colours_max)
+    assert stats["indexed"] == stats["colour_ordered"]
+    assert (stats["indexed"]["overflow_contacts"] > 0) == (colours_max == 4)
+
+
+@pytest.mark.parametrize("colours_max", [64, 6])
+def test_colour_tail_gives_the_same_steps(device, rng, colours_max):
+    """SolverOptions.contact_colour_tail_max: the last tiny colours swept by one thread in
+    order with the overflow colour give the steps of one launch per colour (no two contacts of
+    a colour share a dynamic body), in lockstep as above: off (0), the default (4) and 200
+    (most colours sequential), with all 64 colours and with a cap of 6 (an overflow colour
+    besides the tail)."""
+    stats = _lockstep_variants(device, rng, {"off": {"contact_colour_tail_max": 0},
+                                             "default": {},
+                                             "long": {"contact_colour_tail_max": 200}},
+                               colours_max=colours_max)
+    assert stats["off"]["tail_colours"] == 0 and stats["off"]["tail_contacts"] == 0
+    assert stats["default"]["tail_contacts"] <= 4
+    if colours_max == 64:  # the greedy colouring ends in colours of a few contacts
+        assert stats["default"]["tail_colours"] >= 1
+    assert stats["long"]["tail_colours"] >= 2 and 4 < stats["long"]["tail_contacts"] <= 200
+    tails = ("tail_colours", "tail_contacts")
+    same = [{k: v for k, v in st.items() if k not in tails} for st in stats.values()]
+    assert same[0] == same[1] == same[2]
+    assert (stats["off"]["overflow_contacts"] > 0) == (colours_max == 6)
+
+
+def _lockstep_variants(device, rng, variants: dict, *, colours_max: int) -> dict:
+    """contact_colored solvers with the options ``variants`` (name → SolverOptions keywords) in
+    lockstep over 4 warm-started steps of the dense packing with a force-controlled top wall
+    (docstring of test_contact_records_give_the_same_steps): the same step from each, bit for
+    bit on the CPU, to float rounding on cuda; returns each variant's last colour_stats."""
     model = _packing(device, rng, n_side=3, servo_mass=0.05)
     servo = model.body_count - 1
     assert model.body_flags_np[servo] == BODY_FORCE_CONTROLLED
@@ -206,39 +240,39 @@ def test_contact_records_give_the_same_steps(device, rng, colours_max):
     f = np.zeros((model.body_count, 3), np.float32)
     f[servo] = [0.0, 0.0, -5.0]
     state.body_f.assign(f)
-    paths = ("indexed", "colour_ordered")
     solvers = {p: SolverPGS(model, contact_capacity=pipeline.contact_capacity, method="contact_colored",
-                            contact_records=p, contact_colours_max=colours_max, iterations_max=40, tolerance=6e-3,
-                            record_residuals=True, residual_check_every=5) for p in paths}
-    outs = {p: model.state() for p in paths}
+                            contact_colours_max=colours_max, iterations_max=40, tolerance=6e-3,
+                            record_residuals=True, residual_check_every=5, **kw) for p, kw in variants.items()}
+    outs = {p: model.state() for p in variants}
     exact = not wp.get_device(device).is_cuda
     dt = 1.0e-5
+    first = next(iter(variants))
     for step in range(4):
         pipeline.collide(state, contacts, dt=dt, check=False)
         got = {}
-        for p in paths:  # the solvers take turns on the same contacts (prepare rewrites the impulses)
+        for p in variants:  # the solvers take turns on the same contacts (prepare rewrites the impulses)
             solvers[p].step(state, outs[p], contacts, dt)
             c = contacts.numpy()
             got[p] = {"impulse": c["impulse"], "force": c["force"], "v": outs[p].body_v.numpy(),
                       "w": outs[p].body_w.numpy(), "q": outs[p].body_q.numpy(), "res": solvers[p].residuals(),
                       "its": solvers[p].iterations()}
-        a, b = got["indexed"], got["colour_ordered"]
+        a = got[first]
         assert np.abs(a["impulse"][:, 0]).max() > 0.0 and a["its"] >= 5
-        if exact:
-            for name in ("impulse", "force", "v", "w", "q", "res"):
-                assert np.array_equal(a[name], b[name]), (step, name)
-            assert a["its"] == b["its"], step
-        else:
-            for name in ("impulse", "force", "v", "w"):
-                assert np.allclose(a[name], b[name], rtol=0.0, atol=1e-4 * np.abs(a[name]).max() + 1e-30), \
-                    (step, name)
-            n = min(a["res"].size, b["res"].size)
-            assert np.allclose(a["res"][:n], b["res"][:n], rtol=1e-3, atol=1e-9) and abs(a["its"] - b["its"]) <= 5
-        stats = solvers["colour_ordered"].colour_stats()
-        assert stats == solvers["indexed"].colour_stats()
-        assert (stats["overflow_contacts"] > 0) == (colours_max == 4)
-        state.copy_from(outs["indexed"])
+        for p in variants:
+            b = got[p]
+            if exact:
+                for name in ("impulse", "force", "v", "w", "q", "res"):
+                    assert np.array_equal(a[name], b[name]), (step, p, name)
+                assert a["its"] == b["its"], (step, p)
+            else:
+                for name in ("impulse", "force", "v", "w"):
+                    assert np.allclose(a[name], b[name], rtol=0.0, atol=1e-4 * np.abs(a[name]).max() + 1e-30), \
+                        (step, p, name)
+                n = min(a["res"].size, b["res"].size)
+                assert np.allclose(a["res"][:n], b["res"][:n], rtol=1e-3, atol=1e-9) and abs(a["its"] - b["its"]) <= 5
+        state.copy_from(outs[first])
     assert np.abs(state.body_v.numpy()[servo]).max() > 0.0  # the wall moved
+    return {p: solvers[p].colour_stats() for p in variants}
 
 
 def test_contact_colour_options_are_validated():
@@ -252,3 +286,6 @@ def test_contact_colour_options_are_validated():
     assert SolverOptions().contact_records == "colour_ordered"
     with pytest.raises(ConfigError, match="solver.contact_records"):
         SolverOptions(contact_records="sorted")
+    assert SolverOptions().contact_colour_tail_max == 4
+    with pytest.raises(ConfigError, match="solver.contact_colour_tail_max"):
+        SolverOptions(contact_colour_tail_max=-1)
