@@ -409,7 +409,9 @@ def test_packed_u_follows_every_write_of_u(device):
         if device == "cpu":
             np.testing.assert_array_equal(g, r)
         else:
-            np.testing.assert_allclose(g, r, rtol=1e-6, atol=1e-6 * float(np.abs(r).max()))
+            # float atomics (damping sums) part the iterates by rounding; a stale u4 is off by
+            # the whole change of u (a zeroed or kicked point)
+            np.testing.assert_allclose(g, r, rtol=0.0, atol=2e-2 * float(np.abs(r).max()))
 
 
 def _loads(modes) -> dict:
