@@ -18,10 +18,14 @@ they also come during a long PD batch) give strain, steps, bodies, crushing even
 1 % strain; ``--out/partial.json`` is rewritten with each line, so a killed run still leaves
 its numbers. The last stdout line is one JSON object (keys in :data:`RESULT_KEYS`).
 
-The rate excludes the warm-up: ``wall_s_per_1pct_strain`` is measured from the end of the
-first ``--warmup-steps`` shear steps (the first launches of every kernel) to the end, over
-the strain gained in that span; ``warmup`` gives the first steps' time against the steady
-per-step time. Screening, PD, geometry and rebuild come from the hook's cumulative timers.
+The rate ``wall_s_per_1pct_strain`` (and ``projected_hours_to_60pct`` = 60 × it): with three
+or more screenings, whole screening cycles (screening, PD batch, the held steps, the shear to
+the next screening) from the second screening's start to the last one's
+(``screening_cycles``; the first screening is the largest, and a run ends anywhere in a
+cycle); with fewer, from the end of the first ``--warmup-steps`` shear steps (the first
+launches of every kernel) to the end (``rate_after_warmup_s_per_1pct``, always given: it
+counts the first 600 steps without PD, and the shear after the last screening, as cheap
+strain). ``warmup`` gives the first steps' time against the steady per-step time. Screening, PD, geometry and rebuild come from the hook's cumulative timers.
 
     python benchmarks/paper_case.py --device cuda:0 --prep-budget 170 --budget 200 --wall-limit 450 --out $OUT/paper_case
     python benchmarks/paper_case.py --device cpu --grains 150 --prep-budget 60 --budget 90 --out /tmp/pc
@@ -308,6 +312,7 @@ class ShearWatch(ShearObserver):
         self.warmup_steps = int(warmup_steps)
         self.first = []  # wall time of each warm-up step
         self.warm = None  # (wall, strain, steps) at the end of the warm-up
+        self.screening_starts = []  # (wall, strain, steps) right before each screening hook
 
     def rate(self, strain: float) -> float | None:
         """Wall s per 1 % strain since the end of the warm-up."""
@@ -323,6 +328,7 @@ class ShearWatch(ShearObserver):
                 self.warm = (time.perf_counter(), loop.run.protocol.axial_strain(), loop.steps)
 
     def hook_started(self, loop, hook):
+        self.screening_starts.append((time.perf_counter(), loop.run.protocol.axial_strain(), loop.steps))
         self.status.update(**{"in": "screening/PD batch", "in_since": _elapsed()})
 
     def hook_done(self, loop, hook, info, wall_s):
@@ -336,6 +342,19 @@ class ShearWatch(ShearObserver):
         strain = loop.run.protocol.axial_strain()
         self.status.update(steps=loop.steps, strain=strain, s_per_1pct=self.rate(strain),
                            left_s=loop.deadline - time.perf_counter())
+
+
+def screening_cycle_rates(starts) -> dict:
+    """Wall s per 1 % strain over whole screening cycles from ``starts`` ((wall s, strain, steps)
+    at each screening's start): "from_second_screening" (the steady rate; needs three starts)
+    and "from_first_screening" (two), each with its cycle count, wall time and strain (%)."""
+    out = {}
+    for name, k0 in (("from_second_screening", 1), ("from_first_screening", 0)):
+        if len(starts) >= k0 + 2 and starts[-1][1] > starts[k0][1]:
+            dt, de = starts[-1][0] - starts[k0][0], 100.0 * (starts[-1][1] - starts[k0][1])
+            out[name] = {"cycles": len(starts) - 1 - k0, "wall_s": round(dt, 3), "strain_percent": round(de, 4),
+                         "s_per_1pct_strain": dt / de}
+    return out
 
 
 def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: float, end_at: float, status: dict,
@@ -431,6 +450,11 @@ def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: flo
     else:
         rate = None
         rate_basis = "no strain"
+    # whole screening cycles (screening, PD, 600 held steps, shear to the next screening): the
+    # steady rate, from the second screening's start to the last one's (the first screening is
+    # larger, and a run ends anywhere in a cycle); also from the first screening's start
+    st = watch.screening_starts
+    cycles = screening_cycle_rates(st)
     tim = dict(hook.timings) if hook is not None else {}
     other = sum(tim.get(k, 0.0) for k in ("screening", "pd", "geometry", "rebuild"))
     t_step, t_meas = loop.step_s, loop.records_s
@@ -443,7 +467,8 @@ def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: flo
     steady = first[warmup_steps // 2:] if len(first) >= 4 else first
     res.update(
         steps=loop.steps, held_steps=loop.held_steps, strain=strain,
-        loop_wall_s=round(loop_wall, 3), rate=rate, rate_basis=rate_basis,
+        loop_wall_s=round(loop_wall, 3), rate=rate, rate_basis=rate_basis, screening_cycles=cycles,
+        screening_starts=[{"wall_s": round(w - t0, 3), "strain": round(e, 6), "steps": int(n)} for w, e, n in st],
         time_split_s=split, hook_timings_s={k: round(v, 3) for k, v in tim.items()}, counts=counts,
         pd_grains=int(counts.get("analysed", 0)), pd_time_s=round(pd_time, 3),
         pd_grains_per_s=(counts.get("analysed", 0) / pd_time) if pd_time > 0 else None,
@@ -610,11 +635,15 @@ def main(argv=None) -> dict:
                                                else (40.0 if a.device.startswith("cuda") else 0.0)))
         setup["shear_model_build_s"] = sh["model_build_s"]
         setup["hook_build_s"] = sh["hook_build_s"]
-        rate = sh["rate"]
+        rate, basis = sh["rate"], sh["rate_basis"]
+        steady = sh["screening_cycles"].get("from_second_screening")
+        if steady is not None:  # whole cycles: the steady rate (a run ends anywhere in a cycle)
+            rate, basis = steady["s_per_1pct_strain"], "screening_cycles_from_second"
         strain = sh["strain"]
         result.update(
             steps=sh["steps"], held_steps=sh["held_steps"], strain_reached=strain, strain_percent=100.0 * strain,
-            wall_s_per_1pct_strain=rate, rate_basis=sh["rate_basis"],
+            wall_s_per_1pct_strain=rate, rate_basis=basis, rate_after_warmup_s_per_1pct=sh["rate"],
+            screening_cycles=sh["screening_cycles"], screening_starts=sh["screening_starts"],
             steps_per_1pct_strain=(sh["steps"] / strain / 100.0) if strain > 0 else None,
             s_per_step=(sh["loop_wall_s"] / sh["steps"]) if sh["steps"] else None,
             projected_hours_to_60pct=(60.0 * rate / 3600.0) if rate else None,
@@ -625,8 +654,11 @@ def main(argv=None) -> dict:
             screening_log=sh["screening_log"],
             warmup=sh["warmup"], shear_wall_s=sh["loop_wall_s"], stopped=sh["stopped"],
             consolidated=cons["consolidated"],
-            note=("projection = steady rate after the warm-up x 60 %, shear only (no consolidation); crushing "
-                  "events grow with strain, so later strain costs more PD time than the measured span"),
+            note=("projection = wall_s_per_1pct_strain x 60 %, shear only (no consolidation): with at least "
+                  "three screenings the rate of the whole screening cycles from the second screening's start to "
+                  "the last one's (screening, PD, held steps, shear), else from the end of the warm-up to the end "
+                  "(which counts the first 600 steps without PD, and a run that ends before a screening, as "
+                  "cheap strain); crushing and bodies grow with strain, so later cycles may cost more"),
         )
     except _Stop as e:
         result["stopped"] = f"signal {e}"

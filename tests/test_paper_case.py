@@ -25,8 +25,8 @@ def test_paper_case_tiny(tmp_path, capsys):
     out = tmp_path / "pc"
     t0 = time.perf_counter()
     res = pc.main(["--device", "cpu", "--grains", "40", "--prep-budget", "3", "--budget", "4", "--wall-limit", "60",
-                   "--reserve", "2", "--pd-resolution", "ci", "--max-candidates", "1", "--screening-interval", "50",
-                   "--relax-steps", "20", "--warmup-steps", "5", "--progress-every", "2",
+                   "--reserve", "2", "--pd-resolution", "ci", "--max-candidates", "1", "--screening-interval", "30",
+                   "--relax-steps", "10", "--warmup-steps", "5", "--progress-every", "2",
                    "--nscd-method", "contact_colored", "--pd-exact-math", "--out", str(out)])
     wall = time.perf_counter() - t0
     printed = capsys.readouterr().out.strip().splitlines()
@@ -42,12 +42,21 @@ def test_paper_case_tiny(tmp_path, capsys):
     split = last["time_split_s"]
     for k in ("nscd_steps", "screening", "pd", "geometry", "rebuild"):
         assert split[k] >= 0.0
-    assert last["screenings"] >= 1  # 50-step screenings fit in the budget
-    # screenings count steps of shear: each follows 50 of them; steps with the platen held
-    # (20 after a breakage analysis) do not count
-    assert last["steps"] - last["held_steps"] >= 50 * last["screenings"]
-    assert 0 <= last["held_steps"] <= 20 * last["screenings"]
+    assert last["screenings"] >= 1  # 30-step screenings fit in the budget
+    # screenings count steps of shear: each follows 30 of them; steps with the platen held
+    # (10 after a breakage analysis) do not count
+    assert last["steps"] - last["held_steps"] >= 30 * last["screenings"]
+    assert 0 <= last["held_steps"] <= 10 * last["screenings"]
     assert isinstance(last["consolidation"]["consolidated"], bool)
+    # the rate: whole screening cycles from the second screening's start once there are three
+    starts = last["screening_starts"]
+    assert len(starts) == last["screenings"] and all(a["strain"] < b["strain"] for a, b in zip(starts, starts[1:]))
+    if len(starts) >= 3:
+        cyc = last["screening_cycles"]["from_second_screening"]
+        assert last["rate_basis"] == "screening_cycles_from_second" and cyc["cycles"] == len(starts) - 2
+        assert last["wall_s_per_1pct_strain"] == cyc["s_per_1pct_strain"]
+    else:
+        assert last["wall_s_per_1pct_strain"] == last["rate_after_warmup_s_per_1pct"]
     assert any(line.startswith("[") for line in printed)  # progress lines
     assert (out / "result.json").is_file() and (out / "run.h5").is_file()
     assert not (out / "partial.json").exists()
@@ -77,3 +86,18 @@ def test_paper_case_goes_on_from_a_saved_specimen(tmp_path, capsys):
     res = pc.main(common + ["--grains", "41", "--budget", "1", "--specimen", str(first / "specimen.h5"),
                             "--out", str(tmp_path / "third")])
     assert "41" in res["stopped"] and "40" in res["stopped"]
+
+
+def test_screening_cycle_rates():
+    """The steady rate counts whole cycles from the second screening's start to the last one's
+    (this session's H100 run: screenings at 28, 149, 242, 334, 425 s and 1.653 … 8.567 %)."""
+    pc = _load()
+    starts = [(28.0, 0.01653, 599), (149.0, 0.03337, 1799), (242.0, 0.05050, 2999), (334.0, 0.06793, 4199),
+              (425.0, 0.08567, 5399)]
+    r = pc.screening_cycle_rates(starts)
+    steady, whole = r["from_second_screening"], r["from_first_screening"]
+    assert steady["cycles"] == 3 and whole["cycles"] == 4
+    assert math.isclose(steady["s_per_1pct_strain"], 276.0 / 5.230, rel_tol=1e-9)
+    assert math.isclose(whole["s_per_1pct_strain"], 397.0 / 6.914, rel_tol=1e-9)
+    assert list(pc.screening_cycle_rates(starts[:2])) == ["from_first_screening"]
+    assert pc.screening_cycle_rates(starts[:1]) == {}
