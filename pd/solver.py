@@ -74,38 +74,52 @@ def _pack_deltas(model):
 #: batches from this many PD points get the register cap 32 when both bond kernels use "plain"
 #: slot loads, smaller ones 40 (auto_max_registers)
 AUTO_REGISTERS_POINTS = 800_000
-#: register cap of the automatic choice when a bond kernel's slot loads are not "plain"
+#: register cap of the automatic choice for a bond kernel whose slot loads are "prefetch" or "compact"
 AUTO_REGISTERS_NON_PLAIN = 40
+#: register cap of the automatic choice for a bond kernel with "compact_prefetch" slot loads
+AUTO_REGISTERS_COMPACT_PREFETCH = 48
 
 #: ``ADROptions`` "auto" slot loads per device kind: (dilatation, force)
-AUTO_SLOT_LOADS = {"cuda": ("prefetch", "compact"), "cpu": ("plain", "plain")}
+AUTO_SLOT_LOADS = {"cuda": ("prefetch", "compact_prefetch"), "cpu": ("plain", "plain")}
 
 
 def auto_slot_loads(device) -> tuple:
     """(dilatation, force) slot loads of ``ADROptions`` "auto" on ``device``. CUDA: the
     dilatation kernel prefetches slot k + 1's index and flag, the force kernel reads compact
-    slots — the faster mode of each kernel on an H100, session 9, 512 grains, cap 40, fast math
-    (docs/benchmarks.md): dilatation 1.12 ms plain, 0.79 prefetch, 0.85 compact; force 0.79,
-    0.80, 0.73. The CPU: plain (the compact kernels were 12 % slower there; every mode gives
-    the same results bit for bit)."""
+    slots one ahead ("compact_prefetch") — the faster mode of each kernel on an H100 (fast math,
+    packed, each at its best cap, docs/benchmarks.md), ms per launch at 512 grains:
+    dilatation plain 1.12, prefetch 0.79 (cap 40), compact 0.85, compact_prefetch 0.82 (session
+    9–10); force plain 0.79, prefetch 0.80, compact 0.73, compact_prefetch 0.69 (cap 48, session
+    10). The CPU: plain (the compact kernels were 12 % slower there; every mode gives the same
+    results bit for bit)."""
     return AUTO_SLOT_LOADS["cuda" if wp.get_device(device).is_cuda else "cpu"]
 
 
-def auto_max_registers(point_count: int, slot_loads: tuple = ("plain", "plain")) -> int:
-    """The bond kernels' register cap for a batch of ``point_count`` points (``ADROptions.max_registers``
-    = None) and (dilatation, force) ``slot_loads``. Plain loads, measured with packed loads and
-    fast math, H200, session 8 (docs/benchmarks.md): cap 32 against 40 gave 86.8 against 79.9 G
-    bond evaluations/s for 512 grains (1.59 M points) and 89.9 against 81.5 G for 1,024, but
-    65.5 against 70.4 G for 64 grains (0.2 M points); the threshold between the two measured
-    sizes is not measured. Prefetch or compact loads (either of pd.solver_kernels.SLOT_LOADS
-    but "plain", "compact_prefetch" too): 40 at every size (H100, session 9: the compact
-    kernels spill at 32, 62.5 against 93.7 G for 512 grains; prefetch 92.5 at 32 against 93.0
-    at 40; cap 48 gained nothing at 1,024 grains and lost at 64). "compact_prefetch" is not
-    timed yet; on sm_90 (benchmarks/kernel_resources.py, lattice-only, fast math, packed) its
-    kernels take 48 registers uncapped and spill 8–16 B at 40, none at 48."""
-    if any(mode != "plain" for mode in slot_loads):
-        return AUTO_REGISTERS_NON_PLAIN
-    return 32 if int(point_count) >= AUTO_REGISTERS_POINTS else 40
+def auto_max_registers(point_count: int, slot_loads: tuple = ("plain", "plain")) -> tuple:
+    """(dilatation, force) register caps of the bond kernels for a batch of ``point_count`` points
+    (``ADROptions.max_registers`` = None) and their (dilatation, force) ``slot_loads``; each kernel
+    is its own module, so each takes the cap of its own mode:
+
+    - both "plain": 32 from :data:`AUTO_REGISTERS_POINTS` points, else 40 (packed loads, fast math,
+      H200, session 8, docs/benchmarks.md: cap 32 against 40 gave 86.8 against 79.9 G bond
+      evaluations/s for 512 grains (1.59 M points) and 89.9 against 81.5 G for 1,024, but 65.5
+      against 70.4 G for 64 grains; the threshold between the two measured sizes is not measured);
+      a "plain" kernel beside a non-plain one: 40;
+    - "prefetch", "compact": :data:`AUTO_REGISTERS_NON_PLAIN` = 40 (H100, session 9: the compact
+      kernels spill at 32, 62.5 against 93.7 G for 512 grains; prefetch 92.5 at 32 against 93.0
+      at 40; session 10: the prefetch dilatation 0.79 ms at 40 against 0.82 at 48);
+    - "compact_prefetch": :data:`AUTO_REGISTERS_COMPACT_PREFETCH` = 48 (no spills at 48 on sm_90,
+      8–16 B at 40; H100, session 10, 512 grains: force 0.69 ms at 48 against 0.74 at 40)."""
+    plain_only = all(mode == "plain" for mode in slot_loads)
+
+    def cap(mode):
+        if mode == "compact_prefetch":
+            return AUTO_REGISTERS_COMPACT_PREFETCH
+        if mode != "plain":
+            return AUTO_REGISTERS_NON_PLAIN
+        return 32 if plain_only and int(point_count) >= AUTO_REGISTERS_POINTS else 40
+
+    return tuple(cap(mode) for mode in slot_loads)
 
 
 @dataclass(kw_only=True)
@@ -125,7 +139,7 @@ class ADROptions:
     break_localisation: float = 0.95  # α: per round break only bonds with s/s_c ≥ max(1, α·max s/s_c)
     broken_contact: float = 1.0  # κ: broken bonds in compression push back with κ·18K/(πδ⁴)·s (0 = off)
     slot_unroll: int = 1  # bond slots per load group of the bond kernels (1, 2, 4, 8; same results; 1 fastest on an H200)
-    max_registers: int | None = None  # cap on registers per CUDA thread of the bond kernels: None = automatic (auto_max_registers: 32 from AUTO_REGISTERS_POINTS points in the batch, else 40), 0 = compiler's choice, else 16..255
+    max_registers: int | None = None  # cap on registers per CUDA thread of both bond kernels: None = automatic per kernel (auto_max_registers: by slot loads and batch size, 32 to 48), 0 = compiler's choice, else 16..255
     fast_math: bool = True  # CUDA only: bond kernels built with fast math (approximate ÷ and √, flush to zero; 10 % more bond evaluations per s for 512 grains, 18 % for 64, on an H100); the CPU ignores it
     packed_loads: bool = True  # bond kernels gather neighbour state as vec4, one 128-bit load per bond ((u, 0), then (u, θ); lattice slot offset + length in one vec4): fewer load instructions, one small pack launch per iteration; same results bit for bit; H200, 512 grains, cap 32: 86.8 against 80.5 G bond evaluations/s (session 8)
     #: How each bond kernel reads a slot's neighbour index and intact flag, one of "auto",
@@ -213,9 +227,11 @@ class SolverADR:
             self.slot_loads = tuple(unpiped.get(mode, mode) for mode in self.slot_loads)
         #: some bond kernel reads compact slots: neighbours from bond_delta below
         self._compact = any(mode in K.COMPACT_SLOT_LOADS for mode in self.slot_loads)
-        #: register cap of the bond kernels (ADROptions.max_registers, None resolved by batch size and loads)
+        #: (dilatation, force) register caps of the bond kernels (ADROptions.max_registers, None
+        #: resolved per kernel by its slot loads and the batch size)
         cap = self.options.max_registers
-        self.max_registers = auto_max_registers(model.point_count, self.slot_loads) if cap is None else int(cap)
+        self.max_registers = (auto_max_registers(model.point_count, self.slot_loads) if cap is None
+                              else (int(cap), int(cap)))
         G = model.grain_count
         d = model.device
         self.grain_sums = wp.zeros((3 * G, K.SUM_COUNT), dtype=wp.float32, device=d)

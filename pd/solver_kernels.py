@@ -420,7 +420,8 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
     arithmetic. A GPU thread then has ``slot_unroll`` independent gathers in flight instead of one
     dependent chain per bond; results are bit for bit those of ``slot_unroll`` = 1 (same order of
     the sums). Bond breaking writes its flags after the group's loads. ``max_registers`` > 0
-    caps the registers per CUDA thread (``__maxnreg__``: more resident warps, maybe spills; the
+    (one cap for both kernels, or a (dilatation, force) pair: each kernel is its own module) caps
+    the registers per CUDA thread (``__maxnreg__``: more resident warps, maybe spills; the
     CPU ignores it). Pay only for what the model uses: ``lattice_only`` drops the
     unstructured-grain path of :func:`bond_geometry` (ξ from positions, influence function per
     bond; 15 registers per thread on sm_90), ``scatter`` = False the hashed bond-strength
@@ -458,11 +459,18 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
     f_prefetch = force_loads in PREFETCH_SLOT_LOADS
     f_compact = force_loads in COMPACT_SLOT_LOADS
     U = int(slot_unroll)
-    opts = {"module": "unique", "enable_backward": False}
-    if max_registers:
-        opts["cuda_max_registers"] = int(max_registers)
-    if fast_math:
-        opts["module_options"] = {"fast_math": True}
+    caps = tuple(max_registers) if isinstance(max_registers, (tuple, list)) else (max_registers, max_registers)
+    if len(caps) != 2:
+        raise ValueError(f"max_registers = {max_registers!r}: one cap or (dilatation, force)")
+
+    def kernel_options(cap) -> dict:
+        """wp.kernel options of one bond kernel (its own module: each kernel may take its own cap)."""
+        opts = {"module": "unique", "enable_backward": False}
+        if cap:
+            opts["cuda_max_registers"] = int(cap)
+        if fast_math:
+            opts["module_options"] = {"fast_math": True}
+        return opts
 
     def slot_reader(compact: bool, prefetch: bool):
         """A kernel's slot reads in its slot-load mode: three functions over one read state
@@ -557,7 +565,7 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
         return bond_geometry(lat, k, g, slot_count, slot_offset, slot_length, grain_slot_weight, h, delta, pv,
                              aniso, vj, point_x, x_i, j)
 
-    @wp.kernel(**opts)
+    @wp.kernel(**kernel_options(caps[0]))
     def dilatation_kernel(
         # Model:
         slot_stride: int,
@@ -675,7 +683,7 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
         if nbroken > 0:
             wp.atomic_add(grain_broken_bonds, g, nbroken)
 
-    @wp.kernel(**opts)
+    @wp.kernel(**kernel_options(caps[1]))
     def force_kernel(
         # Model:
         slot_stride: int,

@@ -40,6 +40,9 @@ def test_register_cap_reaches_the_cubin(tmp_path):
         assert 32 < free[name]["registers"] <= 255
         assert capped[name]["registers"] <= 32
         assert free[name].get("frame_bytes", 0) <= capped[name].get("frame_bytes", 0)
+    # a (dilatation, force) pair caps each kernel on its own (each is its own module)
+    split = _resources(1, (32, 0), tmp_path / "split")
+    assert split["dilatation"]["registers"] <= 32 and split["force"]["registers"] == free["force"]["registers"]
     # the lattice-only kernels drop the unstructured-grain path: fewer registers, no spills
     lattice = _resources(1, 0, tmp_path / "lattice", lattice_only=True)
     for name in free:
@@ -52,7 +55,7 @@ def test_register_cap_reaches_the_cubin(tmp_path):
 def test_compact_slot_kernels_compile_for_cuda(tmp_path):
     """The compact-slot bond kernels (slot loads "compact": native 64-bit __ldg of the delta
     words, bit extraction) build for sm_90 and take the register cap, packed and not, and so
-    does CUDA's automatic pair (dilatation "prefetch", force "compact") under its cap of 40."""
+    does CUDA's automatic pair (AUTO_SLOT_LOADS["cuda"]) under its per-kernel caps."""
     from pd.solver import AUTO_SLOT_LOADS, auto_max_registers
 
     for packed in (False, True):
@@ -61,11 +64,11 @@ def test_compact_slot_kernels_compile_for_cuda(tmp_path):
         assert set(capped) == {"dilatation", "force"}
         assert all(r["registers"] <= 32 for r in capped.values())
     pair = AUTO_SLOT_LOADS["cuda"]
-    cap = auto_max_registers(10**7, pair)
-    auto = _resources(1, cap, tmp_path / "auto", lattice_only=True, fast_math=True, packed=True,
+    caps = auto_max_registers(10**7, pair)
+    auto = _resources(1, caps, tmp_path / "auto", lattice_only=True, fast_math=True, packed=True,
                       dilatation_loads=pair[0], force_loads=pair[1])
     assert set(auto) == {"dilatation", "force"}
-    assert all(r["registers"] <= cap for r in auto.values())
+    assert auto["dilatation"]["registers"] <= caps[0] and auto["force"]["registers"] <= caps[1]
 
 
 def test_max_registers_option_is_checked():
@@ -80,21 +83,23 @@ def test_max_registers_option_is_checked():
 def test_automatic_register_cap_follows_the_batch_size():
     """max_registers = None: with plain slot loads cap 32 from AUTO_REGISTERS_POINTS points
     (measured faster for 512 and 1,024 grains), 40 below (faster for 64 grains); with prefetch or
-    compact loads (CUDA's automatic pair) 40 at any size; an explicit cap is kept."""
+    compact loads 40 at any size, with compact_prefetch 48, per kernel; an explicit cap is kept for
+    both kernels."""
     import numpy as np
 
     from pd.model import Material, ModelBuilder
     from pd.solver import AUTO_REGISTERS_POINTS, ADROptions, SolverADR, auto_max_registers
 
     assert ADROptions().max_registers is None
-    assert auto_max_registers(AUTO_REGISTERS_POINTS) == 32
-    assert auto_max_registers(AUTO_REGISTERS_POINTS - 1) == 40
-    assert auto_max_registers(3147 * 64) == 40 and auto_max_registers(3147 * 512) == 32
-    assert auto_max_registers(3147 * 512, ("prefetch", "compact")) == 40
+    assert auto_max_registers(AUTO_REGISTERS_POINTS) == (32, 32)
+    assert auto_max_registers(AUTO_REGISTERS_POINTS - 1) == (40, 40)
+    assert auto_max_registers(3147 * 64) == (40, 40) and auto_max_registers(3147 * 512) == (32, 32)
+    assert auto_max_registers(3147 * 512, ("prefetch", "compact")) == (40, 40)
+    assert auto_max_registers(3147 * 512, ("prefetch", "compact_prefetch")) == (40, 48)
     h = 1.0e-4
     b = ModelBuilder()
     b.add_grain(np.mgrid[0:4, 0:4, 0:4].reshape(3, -1).T * h, spacing=h, horizon=3.015 * h, material=Material())
     model = b.finalize("cpu")
-    assert SolverADR(model).max_registers == 40
-    assert SolverADR(model, ADROptions(max_registers=0)).max_registers == 0
-    assert SolverADR(model, ADROptions(max_registers=24)).max_registers == 24
+    assert SolverADR(model).max_registers == (40, 40)
+    assert SolverADR(model, ADROptions(max_registers=0)).max_registers == (0, 0)
+    assert SolverADR(model, ADROptions(max_registers=24)).max_registers == (24, 24)

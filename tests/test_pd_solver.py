@@ -584,13 +584,14 @@ def test_slot_loads_are_resolved_and_checked(monkeypatch):
     assert SolverADR(model).slot_loads == ("plain", "plain")
     solver = SolverADR(model, ADROptions(**_loads(("prefetch", "compact"))))
     assert solver.slot_loads == ("prefetch", "compact") and solver.bond_delta is not None
-    assert solver.max_registers == 40
+    assert solver.max_registers == (40, 40)
     assert SolverADR(model, ADROptions(slot_unroll=4, dilatation_slot_loads="compact")).slot_loads == ("compact", "plain")
     big = AUTO_REGISTERS_POINTS
-    assert auto_max_registers(big) == 32 and auto_max_registers(big - 1) == 40
-    assert auto_max_registers(big, ("prefetch", "compact")) == 40
-    assert auto_max_registers(big, ("plain", "compact")) == 40
-    assert auto_max_registers(big, ("compact_prefetch", "plain")) == 40
+    assert auto_max_registers(big) == (32, 32) and auto_max_registers(big - 1) == (40, 40)
+    assert auto_max_registers(big, ("prefetch", "compact")) == (40, 40)
+    assert auto_max_registers(big, ("plain", "compact")) == (40, 40)
+    assert auto_max_registers(big, ("compact_prefetch", "plain")) == (48, 40)
+    assert auto_max_registers(big, ("prefetch", "compact_prefetch")) == (40, 48)
     solver = SolverADR(model, ADROptions(**_loads(("plain", "compact_prefetch"))))
     assert solver.slot_loads == ("plain", "compact_prefetch") and solver.bond_delta is not None
     import pd.solver as S
