@@ -139,6 +139,7 @@ def run(n, device, *, convex=False, sweeps=50, steps=5, seed=1, method="auto", g
         "solve_s_per_step": t_step, "sweeps": int(solver.iterations()),
         "contact_iterations_per_s": nc * solver.iterations() / t_step,
         "residual_m_per_s": {str(k): float(res[k - 1]) for k in (1, 5, 10, 20, 50, 100, 200, 500, 1000) if k <= res.size},
+        "residual_final_m_per_s": float(res[-1]) if res.size else None,
         "s_per_sweep": t_step / max(solver.iterations(), 1),
         "violation_max_m_per_s": viol_max, "violation_mean_m_per_s": viol_mean,
         "sweeps_to_residual_fraction": {str(f): sweeps_to(f) for f in (0.5, 0.1, 0.01)},
@@ -198,7 +199,8 @@ def _report(n, r):
           f"{colours}: collide {1e3 * r['collide_s_per_step']:.2f} ms, solve "
           f"{1e3 * r['solve_s_per_step']:.2f} ms per step of {r['sweeps']} sweeps "
           f"({1e3 * r['s_per_sweep']:.3f} ms per sweep), residual after {last} sweeps "
-          f"{r['residual_m_per_s'][last]:.3g} m/s, sweeps to 1/2, 1/10, 1/100 of the first: "
+          f"{r['residual_m_per_s'][last]:.3g} m/s, after the last ({r['sweeps']}) "
+          f"{r['residual_final_m_per_s'] if r['residual_final_m_per_s'] is not None else float('nan'):.3g} m/s, sweeps to 1/2, 1/10, 1/100 of the first: "
           f"{list(r['sweeps_to_residual_fraction'].values())}, violation mean "
           f"{r['violation_mean_m_per_s']:.3g} m/s", flush=True)
 
