@@ -9,8 +9,11 @@
 # (H100 SXM 3350, H200 4800); PAPER=0 leaves the paper case out (run it in a call of its own with
 # benchmarks/paper_case.py, and go on from its specimen.h5 with --specimen in the next);
 # SKIP="bench_nscd ...": leave those steps out; PD_BATCH, PD_UNROLL, PD_MAXREG, PD_FAST, PD_PACKED, PD_LOADS, PD_MAX: bench_pd's
-# batches, slot unrolls, register caps, fast math (off/on/both), 128-bit packed loads (ADROptions.packed_loads;
-# off/on/both, default both: side by side), slot loads (--slot-loads items: plain, prefetch, compact, compact_prefetch or D/F pairs of those; default "auto plain": CUDA's dilatation prefetch / force compact pair against plain) and seconds; NCU_PACKED: packed loads in the ncu steps (off/on, default on); NSCD_BODIES, NSCD_MAX: bench_nscd's body counts and seconds; TC_COUNTS, TC_CONS, TC_MAX: triaxial_cost's grain counts, consolidation
+# batches (default 512 1024 64 1), slot unrolls, register caps (default: none given, i.e. the automatic cap of
+# each kernel; a value caps both kernels), fast math (off/on/both, default on), 128-bit packed loads
+# (ADROptions.packed_loads; off/on/both, default on), slot loads (--slot-loads items: plain, prefetch, compact,
+# compact_prefetch or D/F pairs of those; default "auto prefetch/compact": CUDA's automatic pair, dilatation
+# prefetch / force compact_prefetch at caps 40 / 48, against session 9's) and seconds; NCU_PACKED: packed loads in the ncu steps (off/on, default on); NSCD_BODIES, NSCD_MAX: bench_nscd's body counts and seconds; TC_COUNTS, TC_CONS, TC_MAX: triaxial_cost's grain counts, consolidation
 # step cap and seconds;
 # PDB_MAX, PDB_ARGS: seconds and more flags (e.g. "--max-grains 128") of the paper-load PD batch (bench_pd_batch.py);
 # PAPER_ARGS: more paper_case.py flags (e.g. "--pd-exact-math");
@@ -39,7 +42,7 @@ step() {  # step NAME MAX_SECONDS COMMAND...: run when enough time is left, outp
   timeout "$max" "$@" 2>&1 | grep --line-buffered -v "$F" | tee "$OUT/$name.txt"
 }
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
-step bench_pd ${PD_MAX:-150} python benchmarks/bench_pd.py --device cuda:0 --batch ${PD_BATCH:-512 64 1} --iterations 20 --unroll ${PD_UNROLL:-1} --max-registers ${PD_MAXREG:-0 40 32} --fast-math ${PD_FAST:-both} --packed ${PD_PACKED:-both} --slot-loads ${PD_LOADS:-auto plain} --table --bandwidth "$BW"
+step bench_pd ${PD_MAX:-150} python benchmarks/bench_pd.py --device cuda:0 --batch ${PD_BATCH:-512 1024 64 1} --iterations 20 --unroll ${PD_UNROLL:-1} ${PD_MAXREG:+--max-registers $PD_MAXREG} --fast-math ${PD_FAST:-on} --packed ${PD_PACKED:-on} --slot-loads ${PD_LOADS:-auto prefetch/compact} --table --bandwidth "$BW"
 # hardware counters of the two bond kernels and the ADR update (exact, then fast math) when ncu can read them
 # (Firecracker machines; KINDS.md): occupancy, issue rate, stall reasons, memory traffic
 NCU="ncu --clock-control none --target-processes all -k regex:dilatation_kernel|force_kernel|adr_update_kernel --launch-skip 15 --launch-count 3 --section SpeedOfLight --section Occupancy --section LaunchStats --section SchedulerStats --section WarpStateStats --section MemoryWorkloadAnalysis"
