@@ -428,7 +428,7 @@ def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: flo
             g = ev["screening"]
             n = int(g.attrs["rows"])
             cols = [c for c in ("step", "strain", "grains", "candidates", "broken", "children", "system_unbalanced",
-                                "max_load_ratio", "pd_time") if c in g]
+                                "max_load_ratio", "pd_time", "pd_activity") if c in g]
             vals = {c: g[c][:n] for c in cols}
             for i in range(max(0, n - 40), n):  # the last 40 screenings
                 scr_log.append({c: (round(float(vals[c][i]), 5) if vals[c].dtype.kind == "f" else int(vals[c][i]))
@@ -649,6 +649,8 @@ def main(argv=None) -> dict:
             projected_hours_to_60pct=(60.0 * rate / 3600.0) if rate else None,
             time_split_s=sh["time_split_s"], hook_timings_s=sh["hook_timings_s"],
             pd_grains_analysed=sh["pd_grains"], pd_time_s=sh["pd_time_s"], pd_grains_per_s=sh["pd_grains_per_s"],
+            pd_activity=(sh["counts"]["pd_active_point_iterations"] / sh["counts"]["pd_point_iterations"]
+                         if sh["counts"].get("pd_point_iterations") else None),
             bodies_start=sh["bodies_start"], bodies_end=sh["bodies_end"], crushing_events=sh["events"],
             screenings=sh["screenings"], crushing_counts=sh["counts"], crushing_summary=sh["crushing_summary"],
             screening_log=sh["screening_log"],

@@ -205,7 +205,7 @@ class BreakageHook:
         self.gc: dict[int, float] = {}
         self.timings = {"nscd": 0.0, "screening": 0.0, "pd": 0.0, "geometry": 0.0, "rebuild": 0.0}
         self.counts = {"screenings": 0, "candidates": 0, "analysed": 0, "broken": 0, "children": 0,
-                       "pd_points": 0, "pd_iterations": 0}
+                       "pd_points": 0, "pd_iterations": 0, "pd_point_iterations": 0, "pd_active_point_iterations": 0}
         self.fines_volume = 0.0
         self.fines_mass = 0.0
         self.volume_gap = 0.0
@@ -305,6 +305,8 @@ class BreakageHook:
             self.timings["pd"] += t2 - t1
             self.counts["pd_points"] += batch.points
             self.counts["pd_iterations"] += batch.iterations
+            self.counts["pd_point_iterations"] += batch.points * batch.iterations  # PD work at full activity
+            self.counts["pd_active_point_iterations"] += batch.active_point_iterations
             opts = ReplacementOptions(convexity_threshold=self.cfg.convexity_threshold,
                                       convex_diameter=self.cfg.convex_diameter, concave_fragments=self.concave,
                                       decomposition_threshold=self.cfg.decomposition_threshold,
@@ -346,6 +348,8 @@ class BreakageHook:
             "candidates": int(len(cases)), "broken": int(info["broken"]), "children": int(info["children"]),
             "system_unbalanced": float(system), "pd_points": int(batch.points if batch else 0),
             "pd_iterations": int(batch.iterations if batch else 0), "pd_time": float(batch.wall_time if batch else 0.0),
+            "pd_activity": (float(batch.active_point_iterations) / (batch.points * batch.iterations)
+                            if batch and batch.points and batch.iterations else 0.0),
             "max_load_ratio": float(scr.load_ratio.max()) if n else 0.0,
             **{f"time_{k}": float(v) for k, v in self.timings.items()}})
         self._last_end = time.perf_counter()

@@ -339,6 +339,9 @@ class BatchResult:
     points: int = 0
     bonds: int = 0
     iterations: int = 0  #: ADR iterations of the batch (launch count / 3)
+    #: Σ over grains of the grain's points × its ADR iterations while active (not converged,
+    #: broken or done): the PD work; ÷ (points × iterations) = the batch's mean activity
+    active_point_iterations: int = 0
     load_steps: int = 0
     wall_time: float = 0.0  #: s, PD model build + solve + fragments
     build_time: float = 0.0
@@ -554,6 +557,7 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
     out.points = int(model.point_count)
     out.bonds = int(model.bond_count)
     out.iterations = total_iters
+    out.active_point_iterations = int((iters * np.diff(model.host_grain_point_start)).sum())
     out.load_steps = k
     out.wall_time = time.perf_counter() - t0
     return out
@@ -584,7 +588,8 @@ def analyse_grains_shared(cases: list, **kwargs) -> BatchResult:
     t0 = time.perf_counter()
     grains = map_chunked(partial(_analyse_chunk, **kwargs), cases)
     return BatchResult(grains=grains, points=int(sum(g.points for g in grains)),
-                       iterations=int(max(g.iterations for g in grains)), wall_time=time.perf_counter() - t0)
+                       iterations=int(max(g.iterations for g in grains)), wall_time=time.perf_counter() - t0,
+                       active_point_iterations=int(sum(g.points * g.iterations for g in grains)))
 
 
 def lattice_points_per_grain(spacing_ratio: float) -> float:
@@ -614,6 +619,7 @@ def analyse_grains_bounded(cases: list, *, max_batch_points: int = 0, **kwargs) 
         out.points += r.points
         out.bonds += r.bonds
         out.iterations += r.iterations
+        out.active_point_iterations += r.active_point_iterations
         out.load_steps = max(out.load_steps, r.load_steps)
         out.wall_time += r.wall_time
         out.build_time += r.build_time

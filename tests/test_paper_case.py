@@ -43,6 +43,10 @@ def test_paper_case_tiny(tmp_path, capsys):
     for k in ("nscd_steps", "screening", "pd", "geometry", "rebuild"):
         assert split[k] >= 0.0
     assert last["screenings"] >= 1  # 30-step screenings fit in the budget
+    if last["pd_grains_analysed"]:  # the PD batches' mean share of active grain points
+        assert 0.0 < last["pd_activity"] <= 1.0
+    else:
+        assert last["pd_activity"] is None
     # screenings count steps of shear: each follows 30 of them; steps with the platen held
     # (10 after a breakage analysis) do not count
     assert last["steps"] - last["held_steps"] >= 30 * last["screenings"]

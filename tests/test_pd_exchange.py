@@ -112,3 +112,7 @@ def test_bounded_batches_give_the_per_grain_results_of_one_batch():
         assert [f.volume for f in a.fragments] == [f.volume for f in b.fragments]
     assert blocks.points == one.points and blocks.bonds == one.bonds
     assert blocks.iterations >= one.iterations  # the blocks run one after another
+    # the PD work: each grain's points × its active iterations, the same in blocks
+    work = sum(g.points * g.iterations for g in one.grains)
+    assert one.active_point_iterations == blocks.active_point_iterations == work > 0
+    assert work <= one.points * one.iterations
