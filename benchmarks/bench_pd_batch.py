@@ -6,7 +6,8 @@ NSCD steps in (default 5), and saves that screening's PD candidates — poses, c
 and forces, volumes, G_c — to an ``.npz`` instead of analysing them. ``run`` analyses saved
 candidates with the paper's [pd] settings (``coupling.breakage.BreakageHook.analyse``, the
 call a screening makes) on a device and prints one JSON line: grains, points, ADR
-iterations, load steps, wall / build / solve time, grain analyses per second, broken grains,
+iterations, activity (the share of the batch's grain points × iterations that were active),
+load steps, wall / build / solve time, grain analyses per second, broken grains,
 and with ``--profile`` the host functions that took the most time (cProfile).
 
     python benchmarks/bench_pd_batch.py dump --out /tmp/screening.npz
@@ -117,6 +118,8 @@ def run(a) -> dict:
         prof.disable()
     wall = time.perf_counter() - t0
     out = {"device": a.device, "grains": len(cases), "points": res.points, "iterations": res.iterations,
+           "activity": (round(res.active_point_iterations / (res.points * res.iterations), 4)
+                        if res.points and res.iterations else None),
            "load_steps": res.load_steps, "wall_s": round(wall, 3), "build_s": round(res.build_time, 3),
            "solve_s": round(res.solve_time, 3), "grain_analyses_per_s": round(len(cases) / wall, 3),
            "broken": int(sum(g.broken for g in res.grains)), "fast_math": bool(hook.pd.fast_math),
