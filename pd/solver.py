@@ -141,7 +141,7 @@ class ADROptions:
     slot_unroll: int = 1  # bond slots per load group of the bond kernels (1, 2, 4, 8; same results; 1 fastest on an H200)
     max_registers: int | None = None  # cap on registers per CUDA thread of both bond kernels: None = automatic per kernel (auto_max_registers: by slot loads and batch size, 32 to 48), 0 = compiler's choice, else 16..255
     fast_math: bool = True  # CUDA only: bond kernels built with fast math (approximate ÷ and √, flush to zero; 10 % more bond evaluations per s for 512 grains, 18 % for 64, on an H100); the CPU ignores it
-    packed_loads: bool = True  # bond kernels gather neighbour state as vec4, one 128-bit load per bond ((u, 0), then (u, θ); lattice slot offset + length in one vec4): fewer load instructions, one small pack launch per iteration; same results bit for bit; H200, 512 grains, cap 32: 86.8 against 80.5 G bond evaluations/s (session 8)
+    packed_loads: bool = True  # bond kernels gather neighbour state as vec4, one 128-bit load per bond ((u, 0), then (u, θ); lattice slot offset + length in one vec4): fewer load instructions; (u, 0) is written by the ADR update beside u; same results bit for bit; H200, 512 grains, cap 32: 86.8 against 80.5 G bond evaluations/s (session 8)
     #: How each bond kernel reads a slot's neighbour index and intact flag, one of "auto",
     #: "plain", "prefetch", "compact", "compact_prefetch" (pd.solver_kernels.SLOT_LOADS): "plain",
     #: an int32 and a uint8 load per slot; "prefetch", slot k + 1's two loads issued while slot
@@ -154,7 +154,7 @@ class ADROptions:
     #: "prefetch": slot k + 1's 16-bit delta and its bit's byte loaded during slot k (no word
     #: kept in registers; needs slot_unroll = 1; slot_unroll > 1 under "auto" would read
     #: "compact"). "auto": auto_slot_loads
-    #: (CUDA: dilatation "prefetch", force "compact"; CPU: "plain"). Every mode and mix gives the
+    #: (CUDA: dilatation "prefetch", force "compact_prefetch"; CPU: "plain"). Every mode and mix gives the
     #: same results bit for bit.
     dilatation_slot_loads: str = "auto"
     force_slot_loads: str = "auto"
