@@ -258,7 +258,7 @@ def test_graph_sweeps_stop_at_convergence(device, rng, method):
         out.append((state.body_q.numpy(), contacts.numpy()["impulse"], solver.iterations()))
     for q, impulse, iterations in out:
         assert np.all(np.isfinite(q)) and np.all(np.isfinite(impulse))
-        assert 1 <= iterations < 150
+        assert 0 < iterations < 150
     if not wp.get_device(device).is_cuda:
         assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])
         assert out[0][2] == out[1][2]
