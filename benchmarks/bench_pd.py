@@ -35,10 +35,13 @@ def build(n_grains, spacing_ratio, device, diameter=1.7e-3):
 
 
 def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_registers=(None,), fast_math=(False,),
-              packed=(True,), slot_loads=("auto",)):
+              packed=(True,), slot_loads=(("auto", "auto"),), active_fractions=()):
     """Bond evaluations per second of one ADR iteration for each slot unroll, register cap, fast
     math, packed-loads and slot-loads choice (one model; ``slot_loads``: :func:`parse_slot_loads`
-    items), with the split between the launches (each replayed ``iterations`` times alone)."""
+    items), with the split between the launches (each replayed ``iterations`` times alone).
+    ``active_fractions``: also time the iteration with only that share of the grains active
+    (spread evenly over the batch, the others skipped by ``SolverADR.grain_active``, as grains
+    that converged or split are in a screening's batch): what a finished grain still costs."""
     from pd.loads import PlatenLoad
     from pd.solver import ADROptions, SolverADR
     from pd.solver_kernels import PREFETCH_SLOT_LOADS
@@ -81,6 +84,21 @@ def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_
                 launch.launch()
             wp.synchronize_device(device)
             split[name + "_s"] = (time.perf_counter() - t1) / iterations
+        partial = []
+        G = model.grain_count
+        for frac in active_fractions:
+            on = np.floor((np.arange(G) + 1) * frac) > np.floor(np.arange(G) * frac)  # evenly spread
+            solver.grain_active.assign(on.astype(np.int32))
+            wp.synchronize_device(device)
+            t1 = time.perf_counter()
+            for _ in range(iterations):
+                solver.step(state, state, platen, ramp=1.0)
+            wp.synchronize_device(device)
+            ta = (time.perf_counter() - t1) / iterations
+            solver.grain_active.assign(np.ones(G, dtype=np.int32))
+            nb = int(model.bond_count * np.count_nonzero(on) / G)  # grains alike: bonds of the active ones
+            partial.append({"active_fraction": float(np.count_nonzero(on) / G), "iteration_s": ta,
+                            "active_bond_evals_per_s": nb / ta, "time_vs_full": ta * iterations / dt})
         rows.append({
             "grains": n_grains,
             "points": model.point_count,
@@ -97,6 +115,7 @@ def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_
             "build_s": t_build,
             "dram_bytes_per_iteration": nbytes,
             "dram_bytes_per_bond": nbytes / model.bond_count,
+            "partly_active": partial,
         })
     return rows
 
@@ -186,9 +205,15 @@ def main():
     p.add_argument("--table", type=float, nargs="*", default=[0.11, 0.075])
     p.add_argument("--bandwidth", type=float, default=0.0,
                    help="card memory bandwidth in GB/s for the roofline line (H100 SXM: 3350, H200: 4800)")
+    p.add_argument("--active-fraction", type=float, nargs="*", default=[],
+                   help="also time iterations with only this share of the grains active (0 < f <= 1; the cost of "
+                        "grains that finished while the batch runs on)")
     p.add_argument("--weibull-batch", type=int, default=0, help="also crush this many grains at once (analyses/s)")
     p.add_argument("--weibull-ratio", type=float, default=0.11, help="h/d of the batched crush")
     a = p.parse_args()
+    for f in a.active_fraction:
+        if not 0.0 < f <= 1.0:
+            p.error(f"--active-fraction {f}: must be in (0, 1]")
     wp.config.quiet = True
     wp.init()
     print(f"# bench_pd {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC device={a.device}")
@@ -196,7 +221,7 @@ def main():
         for r in bond_rate(n, a.spacing_ratio, a.device, a.iterations, a.unroll or (None,),
                            a.max_registers or (None,), {"off": (False,), "on": (True,), "both": (False, True)}[a.fast_math],
                            {"off": (False,), "on": (True,), "both": (False, True)}[a.packed],
-                           parse_slot_loads(a.slot_loads)):
+                           parse_slot_loads(a.slot_loads), a.active_fraction):
             print(json.dumps(r))
             sp = r["launch_split_s"]
             print(f"grains={n:4d} points={r['points']:8d} bonds={r['bonds']:10d} unroll={r['slot_unroll']} "
@@ -205,6 +230,10 @@ def main():
                   f"{r['bond_evals_per_s'] / 1e9:8.3f} G bond evals/s  {r['iteration_s'] * 1e3:8.2f} ms/iteration "
                   f"(dilatation {sp['dilatation_s'] * 1e3:.2f}, force {sp['force_s'] * 1e3:.2f}, update "
                   f"{sp['update_s'] * 1e3:.2f} ms alone)  build {r['build_s']:.1f} s")
+            for q in r["partly_active"]:
+                print(f"    {100 * q['active_fraction']:5.1f} % of the grains active: {q['iteration_s'] * 1e3:.3f} ms/iteration "
+                      f"({q['time_vs_full']:.3f} of the full batch's), {q['active_bond_evals_per_s'] / 1e9:.3f} G active bond "
+                      f"evals/s")
             if a.bandwidth > 0:
                 roof = a.bandwidth * 1e9 / r["dram_bytes_per_bond"]
                 print(f"    roofline: {r['dram_bytes_per_bond']:.1f} B/bond at {a.bandwidth:.0f} GB/s -> "

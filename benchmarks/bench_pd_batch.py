@@ -7,7 +7,8 @@ and forces, volumes, G_c — to an ``.npz`` instead of analysing them. ``run`` a
 candidates with the paper's [pd] settings (``coupling.breakage.BreakageHook.analyse``, the
 call a screening makes) on a device and prints one JSON line: grains, points, ADR
 iterations, activity (the share of the batch's grain points × iterations that were active),
-load steps, wall / build / solve time, grain analyses per second, broken grains,
+load steps, wall / build / solve time and where it went (``BatchResult.time_split``), grain
+analyses per second, broken grains,
 and with ``--profile`` the host functions that took the most time (cProfile).
 
     python benchmarks/bench_pd_batch.py dump --out /tmp/screening.npz
@@ -123,7 +124,8 @@ def run(a) -> dict:
            "load_steps": res.load_steps, "wall_s": round(wall, 3), "build_s": round(res.build_time, 3),
            "solve_s": round(res.solve_time, 3), "grain_analyses_per_s": round(len(cases) / wall, 3),
            "broken": int(sum(g.broken for g in res.grains)), "fast_math": bool(hook.pd.fast_math),
-           "pd_resolution": a.pd_resolution, "cases": str(a.cases), "dumped_after_steps": meta.get("steps")}
+           "pd_resolution": a.pd_resolution, "cases": str(a.cases), "dumped_after_steps": meta.get("steps"),
+           "time_split_s": {k: round(v, 3) for k, v in res.time_split.items()}, "check_counts": res.check_counts}
     if prof:
         s = io.StringIO()
         pstats.Stats(prof, stream=s).sort_stats("tottime").print_stats(15)

@@ -470,6 +470,7 @@ def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: flo
         loop_wall_s=round(loop_wall, 3), rate=rate, rate_basis=rate_basis, screening_cycles=cycles,
         screening_starts=[{"wall_s": round(w - t0, 3), "strain": round(e, 6), "steps": int(n)} for w, e, n in st],
         time_split_s=split, hook_timings_s={k: round(v, 3) for k, v in tim.items()}, counts=counts,
+        pd_time_split_s=({k: round(v, 3) for k, v in hook.pd_time_split.items()} if hook is not None else {}),
         pd_grains=int(counts.get("analysed", 0)), pd_time_s=round(pd_time, 3),
         pd_grains_per_s=(counts.get("analysed", 0) / pd_time) if pd_time > 0 else None,
         bodies_end=len(sim.bodies), events=int(counts.get("broken", 0)), screenings=int(counts.get("screenings", 0)),
@@ -647,7 +648,7 @@ def main(argv=None) -> dict:
             steps_per_1pct_strain=(sh["steps"] / strain / 100.0) if strain > 0 else None,
             s_per_step=(sh["loop_wall_s"] / sh["steps"]) if sh["steps"] else None,
             projected_hours_to_60pct=(60.0 * rate / 3600.0) if rate else None,
-            time_split_s=sh["time_split_s"], hook_timings_s=sh["hook_timings_s"],
+            time_split_s=sh["time_split_s"], hook_timings_s=sh["hook_timings_s"], pd_time_split_s=sh["pd_time_split_s"],
             pd_grains_analysed=sh["pd_grains"], pd_time_s=sh["pd_time_s"], pd_grains_per_s=sh["pd_grains_per_s"],
             pd_activity=(sh["counts"]["pd_active_point_iterations"] / sh["counts"]["pd_point_iterations"]
                          if sh["counts"].get("pd_point_iterations") else None),

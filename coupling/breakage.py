@@ -206,6 +206,8 @@ class BreakageHook:
         self.timings = {"nscd": 0.0, "screening": 0.0, "pd": 0.0, "geometry": 0.0, "rebuild": 0.0}
         self.counts = {"screenings": 0, "candidates": 0, "analysed": 0, "broken": 0, "children": 0,
                        "pd_points": 0, "pd_iterations": 0, "pd_point_iterations": 0, "pd_active_point_iterations": 0}
+        #: s, the PD batches' time split summed over the screenings (coupling.pd_exchange.BATCH_TIME_PARTS)
+        self.pd_time_split: dict[str, float] = {}
         self.fines_volume = 0.0
         self.fines_mass = 0.0
         self.volume_gap = 0.0
@@ -254,7 +256,7 @@ class BreakageHook:
 
     # -- one screening + exchange
     def __call__(self, run) -> dict:
-        from coupling.pd_exchange import GrainLoadCase
+        from coupling.pd_exchange import BATCH_TIME_PARTS, GrainLoadCase
         from coupling.replacement import ReplacementOptions
         from coupling.screening import grain_contact_forces, screen_grains
 
@@ -307,6 +309,8 @@ class BreakageHook:
             self.counts["pd_iterations"] += batch.iterations
             self.counts["pd_point_iterations"] += batch.points * batch.iterations  # PD work at full activity
             self.counts["pd_active_point_iterations"] += batch.active_point_iterations
+            for key, v in batch.time_split.items():
+                self.pd_time_split[key] = self.pd_time_split.get(key, 0.0) + float(v)
             opts = ReplacementOptions(convexity_threshold=self.cfg.convexity_threshold,
                                       convex_diameter=self.cfg.convex_diameter, concave_fragments=self.concave,
                                       decomposition_threshold=self.cfg.decomposition_threshold,
@@ -351,6 +355,7 @@ class BreakageHook:
             "pd_activity": (float(batch.active_point_iterations) / (batch.points * batch.iterations)
                             if batch and batch.points and batch.iterations else 0.0),
             "max_load_ratio": float(scr.load_ratio.max()) if n else 0.0,
+            **{f"pd_time_{k}": float(batch.time_split.get(k, 0.0) if batch else 0.0) for k in BATCH_TIME_PARTS},
             **{f"time_{k}": float(v) for k, v in self.timings.items()}})
         self._last_end = time.perf_counter()
         return info
@@ -403,7 +408,9 @@ class BreakageHook:
         return {"gc_ids": ids, "gc_values": np.array([self.gc[int(i)] for i in ids], dtype=np.float64),
                 "timing_names": np.bytes_(json.dumps(list(self.timings)).encode()),
                 "timings": np.array(list(self.timings.values()), dtype=np.float64),
-                "counts_json": np.bytes_(json.dumps(self.counts).encode()), "fines_volume": float(self.fines_volume),
+                "counts_json": np.bytes_(json.dumps(self.counts).encode()),
+                "pd_time_split_json": np.bytes_(json.dumps(self.pd_time_split).encode()),
+                "fines_volume": float(self.fines_volume),
                 "fines_mass": float(self.fines_mass), "volume_gap": float(self.volume_gap)}
 
     def load_state(self, st: dict) -> None:
@@ -416,6 +423,8 @@ class BreakageHook:
                                                      np.asarray(st["gc_values"]).ravel())}
         self.timings = dict(zip(json.loads(text(st["timing_names"])), map(float, np.asarray(st["timings"]).ravel())))
         self.counts = {k: int(v) for k, v in json.loads(text(st["counts_json"])).items()}
+        self.pd_time_split = ({k: float(v) for k, v in json.loads(text(st["pd_time_split_json"])).items()}
+                              if "pd_time_split_json" in st else {})  # absent in restarts of older runs
         self.fines_volume = float(np.asarray(st["fines_volume"]))
         self.fines_mass = float(np.asarray(st["fines_mass"]))
         self.volume_gap = float(np.asarray(st["volume_gap"]))

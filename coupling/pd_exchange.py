@@ -331,6 +331,11 @@ class GrainBreakage:
     broken_bonds: int
 
 
+#: parts of :attr:`BatchResult.time_split`
+BATCH_TIME_PARTS = ("iterations", "breaking", "components", "respread", "checks", "load_steps", "build",
+                    "fragments")
+
+
 @dataclass
 class BatchResult:
     """All candidates of one screening: per grain results and batch totals."""
@@ -346,6 +351,15 @@ class BatchResult:
     wall_time: float = 0.0  #: s, PD model build + solve + fragments
     build_time: float = 0.0
     solve_time: float = 0.0
+    #: s, where the batch's time went (:data:`BATCH_TIME_PARTS`; filled by :func:`analyse_grains`):
+    #: ADR iterations to the sums read at each check (the device time of the bond kernels),
+    #: bond breaking, component labels, re-spread loads of chipped grains, the rest of the checks,
+    #: load steps, model build, fragments
+    time_split: dict = field(default_factory=dict)
+    #: what the checks did: checks (every ``check_interval`` iterations), grain checks (active grains
+    #: summed over the checks), grew (grains that lost bonds at a check, labelled again), chipped
+    #: (grains whose loads were re-spread on their major piece), split
+    check_counts: dict = field(default_factory=dict)
 
 
 def _components(model, bond_intact: np.ndarray, g: int, fines_fraction: float):
@@ -466,6 +480,9 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
                                          break_localisation=float(break_localisation), fast_math=bool(fast_math)))
     solver.allow_breaking = False  # bonds break only at the checks (solver.break_bonds, localised)
     out.build_time = time.perf_counter() - t0
+    split = dict.fromkeys(BATCH_TIME_PARTS, 0.0)
+    split["build"] = out.build_time
+    counts = {"checks": 0, "grain_checks": 0, "grew": 0, "chipped": 0, "split": 0}
     # per-grain ramp: factor increment per load step dF / F_max (at least min_load_steps steps)
     df = loading_rate * load_step_time
     nsteps = np.maximum(np.ceil(fmax / df), min_load_steps).astype(np.int64)
@@ -486,32 +503,46 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
         running = (~broken) & (steps_done < nsteps)
         if not running.any():
             break
+        tc = time.perf_counter()
         new = np.where(running, np.minimum(1.0, (steps_done + 1) / np.maximum(nsteps, 1)), factor)
         load.begin_step(factor, new)
         active = running.copy()
         solver.reset_sums()
         solver.grain_active.assign(active.astype(np.int32))
         it = 0
+        split["load_steps"] += time.perf_counter() - tc
         while it < iterations_per_load_step and active.any():
+            tc = time.perf_counter()
             nrun = min(check_interval, iterations_per_load_step - it)
             for _ in range(nrun):
                 solver.step(state, state, None, load, ramp=min(1.0, (it + 1) / ramp_iterations))
                 it += 1
             iters[active] += nrun
             total_iters += nrun
-            sums = solver.last_sums()
+            sums = solver.last_sums()  # host sync: the iterations' device time ends here
+            td = time.perf_counter()
+            split["iterations"] += td - tc
+            counts["checks"] += 1
+            counts["grain_checks"] += int(np.count_nonzero(active))
             if not np.all(np.isfinite(sums[active])):
                 raise FloatingPointError("PD ADR produced a non-finite value under contact loads")
             # break the most stretched bonds (s > max(1, α max s/s_c) · s_c); split grains
             # stop loading (dead loads on a split grain have no equilibrium)
             nbk = solver.break_bonds(state, np.flatnonzero(active))
+            tc = time.perf_counter()
+            split["breaking"] += tc - td
             solver.grain_active.assign(active.astype(np.int32))
             nb = bonds_checked + nbk
             grew = active & (nbk > 0)
             if grew.any():
+                counts["grew"] += int(np.count_nonzero(grew))
                 bonds_checked[grew] = nb[grew]
                 chips = _split_or_chipped(model, state, np.flatnonzero(grew), fines_fraction, labels_on_device,
                                           broken, loaded_on, detached_count)
+                td = time.perf_counter()
+                split["components"] += td - tc
+                tc = td
+                counts["chipped"] += len(chips)
                 if chips:
                     # chips broke off: the contacts now push on what is left of each grain (the
                     # neighbour follows the surface), detached points come to rest; all chipped
@@ -525,6 +556,9 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
                         detached_count[g] = len(chips[g]) - int(np.count_nonzero(chips[g]))
                     assign_ranges(detached_dev, detached, [sl.start for sl in sls], [sl.stop for sl in sls])
                     state.zero_motion_where(detached_dev)  # every detached point of the batch (one launch)
+                    td = time.perf_counter()
+                    split["respread"] += td - tc
+                    tc = td
                 active &= ~broken
             res = np.sqrt(np.maximum(sums[:, SUM_RESIDUAL], 0.0))
             ext = np.sqrt(np.maximum(sums[:, SUM_EXTERNAL], 0.0))
@@ -533,13 +567,17 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
             done = active & (it >= ramp_iterations) & (res <= tolerance * ref) & (ref > 0) & ~grew
             active &= ~done
             solver.grain_active.assign(active.astype(np.int32))
+            split["checks"] += time.perf_counter() - tc
+        tc = time.perf_counter()
         load.end_step()
         factor = new
         steps_done[running] += 1
         k += 1
+        split["load_steps"] += time.perf_counter() - tc
     solver.grain_active.assign(np.ones(G, dtype=np.int32))
     bonds = solver.grain_broken_bonds.numpy().astype(np.int64)
     out.solve_time = time.perf_counter() - t1
+    tc = time.perf_counter()
     frs = find_fragments(model, state, fines_fraction=fines_fraction)
     for g, (c, (pts, h)) in enumerate(zip(cases, lattices)):
         fr = frs[g]
@@ -560,6 +598,10 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
     out.active_point_iterations = int((iters * np.diff(model.host_grain_point_start)).sum())
     out.load_steps = k
     out.wall_time = time.perf_counter() - t0
+    split["fragments"] = time.perf_counter() - tc
+    out.time_split = split
+    counts["split"] = int(np.count_nonzero(broken))
+    out.check_counts = counts
     return out
 
 
@@ -624,4 +666,8 @@ def analyse_grains_bounded(cases: list, *, max_batch_points: int = 0, **kwargs) 
         out.wall_time += r.wall_time
         out.build_time += r.build_time
         out.solve_time += r.solve_time
+        for key, v in r.time_split.items():
+            out.time_split[key] = out.time_split.get(key, 0.0) + v
+        for key, v in r.check_counts.items():
+            out.check_counts[key] = out.check_counts.get(key, 0) + v
     return out

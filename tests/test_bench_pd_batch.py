@@ -27,3 +27,20 @@ def test_dump_and_run_the_first_screening(tmp_path):
         assert np.linalg.norm(c.forces.sum(axis=0)) < 0.2 * np.linalg.norm(c.forces, axis=1).sum()
     res = bpb.main(["run", "--cases", str(path), "--max-grains", "2", "--pd-resolution", "ci"])
     assert res["grains"] == 2 and res["iterations"] > 0 and res["points"] > 0 and 0 <= res["broken"] <= 2
+    from coupling.pd_exchange import BATCH_TIME_PARTS
+
+    assert tuple(res["time_split_s"]) == BATCH_TIME_PARTS and res["time_split_s"]["iterations"] > 0
+    assert res["check_counts"]["checks"] >= res["iterations"] / 25 and res["check_counts"]["split"] == res["broken"]
+
+
+def test_bench_pd_times_partly_active_batches():
+    """bench_pd --active-fraction: the iteration with only a share of the grains active (the rest
+    skipped, as finished grains of a screening's batch are), evenly spread over the batch."""
+    import bench_pd
+
+    rows = bench_pd.bond_rate(4, 0.3, "cpu", 2, active_fractions=(0.5, 1.0))
+    assert len(rows) == 1
+    part = rows[0]["partly_active"]
+    assert [q["active_fraction"] for q in part] == [0.5, 1.0]
+    for q in part:
+        assert q["iteration_s"] > 0 and q["active_bond_evals_per_s"] > 0 and q["time_vs_full"] > 0

@@ -10,6 +10,8 @@ import math
 import time
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -45,6 +47,11 @@ def test_paper_case_tiny(tmp_path, capsys):
     assert last["screenings"] >= 1  # 30-step screenings fit in the budget
     if last["pd_grains_analysed"]:  # the PD batches' mean share of active grain points
         assert 0.0 < last["pd_activity"] <= 1.0
+        # where the PD batches' time went: the parts add up to the hook's PD time
+        from coupling.pd_exchange import BATCH_TIME_PARTS
+
+        assert tuple(last["pd_time_split_s"]) == BATCH_TIME_PARTS
+        assert sum(last["pd_time_split_s"].values()) == pytest.approx(split["pd"], rel=0.1, abs=0.05)
     else:
         assert last["pd_activity"] is None
     # screenings count steps of shear: each follows 30 of them; steps with the platen held

@@ -116,3 +116,19 @@ def test_bounded_batches_give_the_per_grain_results_of_one_batch():
     work = sum(g.points * g.iterations for g in one.grains)
     assert one.active_point_iterations == blocks.active_point_iterations == work > 0
     assert work <= one.points * one.iterations
+    # where the time went: every part, none negative, together the batch's wall time (the
+    # parts between the timed sections are a few numpy lines); the blocks' parts add up
+    from coupling.pd_exchange import BATCH_TIME_PARTS
+
+    for r in (one, blocks):
+        assert tuple(r.time_split) == BATCH_TIME_PARTS
+        assert min(r.time_split.values()) >= 0.0 and r.time_split["iterations"] > 0.0
+        assert sum(r.time_split.values()) == pytest.approx(r.wall_time, rel=0.05)
+    # the checks: one per check_interval (25) iterations or fewer at a load step's end, each of the
+    # active grains; the grain that splits (3 × the estimate) lost bonds at some check
+    c = one.check_counts
+    assert math.ceil(one.iterations / 25) <= c["checks"] <= one.iterations
+    assert c["checks"] <= c["grain_checks"] <= 3 * c["checks"]
+    assert c["split"] == sum(g.broken for g in one.grains) == 1 and c["grew"] >= 1
+    assert blocks.check_counts["split"] == 1
+    assert math.ceil(blocks.iterations / 25) <= blocks.check_counts["checks"] <= blocks.iterations
