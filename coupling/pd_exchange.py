@@ -302,6 +302,101 @@ def equilibrated_densities(spreads, masks) -> list:
     return out
 
 
+class PieceLoads:
+    """The self-equilibrated contact loads of a PD batch's grains on their loaded pieces
+    (:func:`equilibrated_densities`' result), set on the device by
+    ``pd.loads.PointForceLoad.compose_grain_densities``: the host keeps per grain the contact
+    rows and their density b (:meth:`ContactSpread.loaded_rows`, found again only when the chip
+    took near points of a contact), the volume moments H of the piece (less the detached points'
+    V x̃ x̃ᵀ when the piece shrinks) and the net contact force and moment; the balancing body
+    force A x̃ (:func:`pd.loads.balancing_matrix`, all grains of a call in one stack) is evaluated
+    on the device. So a re-spread after chips costs the host O(detached + contact points) per
+    grain, not a pass over its lattice and an upload of it.
+
+    ``spreads``: a :class:`ContactSpread` per grain of ``model`` (None: no contact forces)."""
+
+    def __init__(self, load, model, spreads):
+        self.load = load
+        self.model = model
+        self.spreads = list(spreads)
+        G = model.grain_count
+        self.start = np.asarray(model.host_grain_point_start, dtype=np.int64)
+        self.H = np.zeros((G, 4, 4))
+        self.F = np.zeros((G, 3))
+        self.T = np.zeros((G, 3))
+        self.rows = [np.zeros(0, dtype=np.int64) for _ in range(G)]  # local contact rows on the device
+        self.b = [np.zeros((0, 3)) for _ in range(G)]
+        self.kept = [None] * G  # mask[spread.near] of the rows' piece, None: rows not made
+        self.mask = [None] * G  # the piece H belongs to
+
+    def set(self, grains, masks, point_off) -> None:
+        """Load ``grains`` on their pieces ``masks`` (bool per point of the grain); ``point_off``:
+        the device uint8 per point of the model, ≠ 0 off the piece (``~mask`` on these grains)."""
+        from pd.loads import balancing_matrix, load_resultants
+
+        grains = [int(g) for g in grains]
+        cleared, rows, values, moved = [], [], [], []
+        for g, m in zip(grains, masks):
+            m = np.array(m, dtype=bool)  # a copy: the caller may change its mask later
+            sp = self.spreads[g]
+            s0 = int(self.start[g])
+            old_rows = self.rows[g]
+            if sp is None or not m.any():
+                new_rows, b = np.zeros(0, dtype=np.int64), np.zeros((0, 3))
+                self.kept[g] = None
+                self.H[g] = 0.0
+                self.mask[g] = m
+            else:
+                kept = m[sp.near]
+                if self.kept[g] is None or not np.array_equal(kept, self.kept[g]) or self._fallback(sp, kept):
+                    new_rows, b = sp.loaded_rows(m)  # a chip took near points of a contact
+                    self.kept[g] = kept
+                else:
+                    new_rows, b = old_rows, self.b[g]
+                xh = sp.homogeneous_points
+                if self.mask[g] is None or np.any(m & ~self.mask[g]):
+                    p = xh * m
+                    self.H[g] = sp.point_volume * (p @ xh.T)
+                else:  # the piece shrank: take the detached points' moments off
+                    gone = xh[:, self.mask[g] & ~m]
+                    if gone.shape[1]:
+                        self.H[g] -= sp.point_volume * (gone @ gone.T)
+                self.mask[g] = m
+            if new_rows is not old_rows:
+                cleared.append(s0 + old_rows)
+                rows.append(s0 + new_rows)
+                values.append(b)
+                self.rows[g], self.b[g] = new_rows, b
+                moved.append(g)
+        loaded = [g for g in moved if len(self.rows[g])]
+        for g in moved:
+            self.F[g] = 0.0
+            self.T[g] = 0.0
+        if loaded:
+            sps = [self.spreads[g] for g in loaded]
+            F, T = load_resultants(np.concatenate([sp.points[self.rows[g]] for sp, g in zip(sps, loaded)]),
+                                   np.repeat([sp.point_volume for sp in sps], [len(self.rows[g]) for g in loaded]),
+                                   np.concatenate([self.b[g] for g in loaded]),
+                                   starts=np.cumsum([0] + [len(self.rows[g]) for g in loaded[:-1]]))
+            self.F[loaded] = F
+            self.T[loaded] = T
+        on = np.array([g for g in grains if self.H[g, 3, 3] > 0], dtype=np.int64)
+        A = np.zeros((len(grains), 3, 4))
+        if on.size:
+            pos = {g: k for k, g in enumerate(grains)}
+            A[[pos[int(g)] for g in on]] = balancing_matrix(self.H[on], self.F[on], self.T[on])
+        cat = (lambda xs, w: np.concatenate(xs) if xs else np.zeros((0,) + w))
+        self.load.compose_grain_densities(grains, A, point_off, cleared=cat(cleared, ()), rows=cat(rows, ()),
+                                          values=cat(values, (3,)))
+
+    @staticmethod
+    def _fallback(sp, kept) -> bool:
+        """Whether a contact of ``sp`` keeps fewer than its minimum of near points on the piece
+        (its rows then depend on the piece's other points too: found again)."""
+        count = np.bincount(sp.near_contact[kept], minlength=len(sp.contact_forces))
+        return bool(np.any(count < min(sp.min_points, len(sp.points))))
+
+
 @dataclass
 class FragmentPoints:
     """One major fragment: reference ``points`` (n, 3) m in the parent's body frame, lattice
@@ -459,20 +554,12 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
                              min_points=min_points_per_contact)
                for (pts, h), bl in zip(lattices, body_loads)]
 
-    def _loads(grains, masks) -> list:
-        """Force densities (n_g, 3) N/m³ of ``grains``' contact forces on their points ``masks``
-        (self-equilibrated, module doc 2; all grains in one :func:`equilibrated_densities`)."""
-        on = [k for k, (g, m) in enumerate(zip(grains, masks)) if spreads[g] is not None and m.any()]
-        out = [np.zeros((len(m), 3)) for m in masks]
-        for k, b in zip(on, equilibrated_densities([spreads[grains[k]] for k in on], [masks[k] for k in on])):
-            out[k] = b
-        return out
-
     loaded_on = [np.ones(len(p), dtype=bool) for p, _h in lattices]
     load = PointForceLoad(model)
-    load.set_grain_densities(range(G), _loads(range(G), loaded_on))
     detached = np.zeros(model.point_count, dtype=np.uint8)  # points cut off the loaded piece (host copy)
     detached_dev = wp.zeros(model.point_count, dtype=wp.uint8, device=model.device)
+    pieces = PieceLoads(load, model, spreads)  # self-equilibrated contact loads (module doc 2)
+    pieces.set(range(G), loaded_on, detached_dev)
     detached_count = np.zeros(G, dtype=np.int64)
     state = State(model)
     solver = SolverADR(model, ADROptions(max_iterations=int(iterations_per_load_step), tolerance=float(tolerance),
@@ -548,13 +635,13 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
                     # neighbour follows the surface), detached points come to rest; all chipped
                     # grains of the check at once, their slices uploaded in few copies
                     cg = sorted(chips)
-                    load.set_grain_densities(cg, _loads(cg, [chips[g] for g in cg]))
                     sls = [model.grain_slice(g) for g in cg]
                     for g, sl in zip(cg, sls):
                         loaded_on[g] = chips[g]
                         detached[sl] = ~chips[g]
                         detached_count[g] = len(chips[g]) - int(np.count_nonzero(chips[g]))
                     assign_ranges(detached_dev, detached, [sl.start for sl in sls], [sl.stop for sl in sls])
+                    pieces.set(cg, [chips[g] for g in cg], detached_dev)
                     state.zero_motion_where(detached_dev)  # every detached point of the batch (one launch)
                     td = time.perf_counter()
                     split["respread"] += td - tc

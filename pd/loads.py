@@ -99,6 +99,14 @@ class PointForceLoad:
         self.force = wp.zeros(model.point_count, dtype=wp.vec3, device=d)
         self.scale0 = wp.zeros(G, dtype=wp.float32, device=d)
         self.dscale = wp.zeros(G, dtype=wp.float32, device=d)
+        self._contact = None  # device float64 contact part of :meth:`compose_grain_densities` (made on first use)
+        self._host_stale = False  # host_density behind self.force (densities composed on the device)
+
+    def _host_current(self):
+        """Bring host_density up to date after :meth:`compose_grain_densities` (one device read)."""
+        if self._host_stale:
+            self.host_density = self.force.numpy().astype(np.float64)
+            self._host_stale = False
 
     def set_contact_forces(self, grain: int, points, forces, *, points_per_contact: int = 7, balance: bool = True):
         """Load grain ``grain`` by forces (k, 3) N at contact ``points`` (k, 3) m (reference frame)."""
@@ -119,12 +127,14 @@ class PointForceLoad:
             dens[near] += f / (k * vol[near, None])
         if balance:
             dens += balancing_density(x, vol, dens)
+        self._host_current()
         self.host_density[sl] = dens
         self.force.assign(self.host_density.astype(np.float32))
 
     def set_density(self, density):
         """Set the per-point external force density (n, 3) N/m³ directly."""
         self.host_density = np.asarray(density, dtype=np.float64).reshape(self.model.point_count, 3).copy()
+        self._host_stale = False
         self.force.assign(self.host_density.astype(np.float32))
 
     def set_grain_density(self, grain: int, density):
@@ -134,11 +144,45 @@ class PointForceLoad:
     def set_grain_densities(self, grains, densities) -> int:
         """Set the force densities (n_g, 3) N/m³ of ``grains``; only their slices travel, those
         close together in one copy (:func:`assign_ranges`). Returns the number of copies."""
+        self._host_current()  # the copies below carry the gaps between grains too
         sls = [self.model.grain_slice(int(g)) for g in grains]
         for sl, dens in zip(sls, densities):
             self.host_density[sl] = np.asarray(dens, dtype=np.float64).reshape(sl.stop - sl.start, 3)
         return assign_ranges(self.force, self.host_density, [sl.start for sl in sls], [sl.stop for sl in sls],
                              dtype=np.float32)
+
+    def compose_grain_densities(self, grains, affine, point_off, *, cleared=None, rows=None, values=None):
+        """Set the force density of ``grains`` on the device, with no pass of the host over their
+        points: b_i = c_i + A_g (x_i, 1) (N/m³) on the points with point_off_i = 0
+        (device uint8 per point), 0 on the others. A_g = ``affine`` (len(grains), 3, 4) is an affine
+        body force (a + α × (x − x̄), :func:`balancing_matrix`); c is a contact part kept on the
+        device (float64, 0 at first): its points ``cleared`` (global indices) are set to 0 first,
+        then its ``rows`` (global indices, distinct) to ``values`` (n, 3). Other grains keep theirs."""
+        from pd import loads_kernels as LK
+
+        m = self.model
+        d = m.device
+        G = m.grain_count
+        if self._contact is None:
+            self._contact = wp.zeros(m.point_count, dtype=wp.vec3d, device=d)
+        for idx, val in ((cleared, None), (rows, values)):
+            if idx is None or len(idx) == 0:
+                continue
+            idx = np.asarray(idx, dtype=np.int32)
+            v = np.zeros((len(idx), 3)) if val is None else np.asarray(val, dtype=np.float64).reshape(len(idx), 3)
+            wp.launch(LK.set_point_values_kernel, dim=len(idx),
+                      inputs=[wp.array(idx, dtype=wp.int32, device=d), wp.array(v, dtype=wp.vec3d, device=d)],
+                      outputs=[self._contact], device=d)
+        grains = np.asarray(list(grains), dtype=np.int64)
+        sel = np.zeros(G, dtype=np.int32)
+        sel[grains] = 1
+        A = np.zeros((G, 12))
+        A[grains] = np.asarray(affine, dtype=np.float64).reshape(len(grains), 12)
+        wp.launch(LK.compose_density_kernel, dim=m.point_count,
+                  inputs=[m.point_grain, m.point_x, wp.array(sel, dtype=wp.int32, device=d),
+                          wp.array(A, dtype=wp.float64, device=d), point_off, self._contact],
+                  outputs=[self.force], device=d)
+        self._host_stale = True
 
     def begin_step(self, scale_from, scale_to):
         """Ramp the load factor of each grain from ``scale_from`` to ``scale_to`` during the step."""

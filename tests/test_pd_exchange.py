@@ -132,3 +132,68 @@ def test_bounded_batches_give_the_per_grain_results_of_one_batch():
     assert c["split"] == sum(g.broken for g in one.grains) == 1 and c["grew"] >= 1
     assert blocks.check_counts["split"] == 1
     assert math.ceil(blocks.iterations / 25) <= blocks.check_counts["checks"] <= blocks.iterations
+
+
+def test_piece_loads_on_the_device_equal_equilibrated_densities(device, rng):
+    """PieceLoads (the chip re-spread of a PD batch: contact rows and volume moments kept on the
+    host, the balancing body force evaluated on the device) sets the force density that
+    equilibrated_densities gives on the same pieces, to float32 round-off, through chips that
+    leave a contact's near points alone (moments taken off, rows kept), chips that take them
+    (rows found again), a piece that loses every point, and grains without contacts."""
+    import warp as wp
+
+    from coupling.pd_exchange import ContactSpread, PieceLoads, equilibrated_densities, grain_lattice
+    from pd.loads import PointForceLoad
+    from pd.model import Material, ModelBuilder
+
+    lat, spreads = [], []
+    b = ModelBuilder()
+    for k in range(5):
+        s = 1 + 0.25 * k
+        pts, h = grain_lattice(volume=1e-9 * s, spacing_ratio=0.12, radius=0.62e-3 * s ** (1 / 3))
+        b.add_grain(pts, spacing=h, horizon=3.015 * h, material=Material())
+        lat.append((pts, h))
+        if k == 3:
+            spreads.append(None)  # no contact forces
+            continue
+        cp = pts[rng.choice(len(pts), 3, replace=False)] * 1.05
+        spreads.append(ContactSpread(pts, h**3, cp, rng.normal(size=(3, 3)) * 10.0, radius=1.5 * h, min_points=4))
+    model = b.finalize(device)
+    for g, (pts, _h) in enumerate(lat):
+        np.testing.assert_array_equal(model.host_point_x[model.grain_slice(g)], pts)
+    load = PointForceLoad(model)
+    pieces = PieceLoads(load, model, spreads)
+    masks = [np.ones(len(p), dtype=bool) for p, _h in lat]
+    off = np.zeros(model.point_count, dtype=np.uint8)
+
+    def check(grains):
+        for g in grains:
+            off[model.grain_slice(g)] = ~masks[g]
+        pieces.set(grains, [masks[g] for g in grains], wp.array(off, dtype=wp.uint8, device=device))
+        got = load.force.numpy()
+        for g, (pts, _h) in enumerate(lat):
+            ref = np.zeros_like(pts)
+            if spreads[g] is not None and masks[g].any():
+                ref = equilibrated_densities([spreads[g]], [masks[g]])[0]
+            sl = model.grain_slice(g)
+            np.testing.assert_allclose(got[sl], ref, rtol=0, atol=2e-6 * max(np.abs(ref).max(), 1.0), err_msg=f"grain {g} of {list(grains)}")
+
+    check(range(5))
+    far = [np.argsort(-np.min([np.einsum("ij,ij->i", p - c, p - c) for c in sp.contact_points], axis=0))
+           if sp is not None else None for sp, (p, _h) in zip(spreads, lat)]
+    masks[0][far[0][:7]] = False  # a chip far from every contact: the rows stay, H loses 7 points
+    masks[1][far[1][:3]] = False
+    check([0, 1])
+    assert pieces.kept[0] is not None
+    near0 = spreads[2].near[spreads[2].near_contact == 0]
+    masks[2][near0] = False  # a chip took all of contact 0's near points: the nearest of the rest
+    masks[0][far[0][7:20]] = False
+    check([2, 0])
+    masks[4][:] = False  # the whole piece gone
+    check([4, 1])
+    # set_grain_densities after a composed set keeps the composed grains (its copies carry gaps)
+    load.set_grain_densities([3], [np.ones((len(lat[3][0]), 3))])
+    got = load.force.numpy()
+    np.testing.assert_allclose(got[model.grain_slice(3)], 1.0)
+    ref0 = equilibrated_densities([spreads[0]], [masks[0]])[0]
+    np.testing.assert_allclose(got[model.grain_slice(0)], ref0, rtol=0, atol=2e-6 * np.abs(ref0).max())
