@@ -306,12 +306,14 @@ class PieceLoads:
     """The self-equilibrated contact loads of a PD batch's grains on their loaded pieces
     (:func:`equilibrated_densities`' result), set on the device by
     ``pd.loads.PointForceLoad.compose_grain_densities``: the host keeps per grain the contact
-    rows and their density b (:meth:`ContactSpread.loaded_rows`, found again only when the chip
-    took near points of a contact), the volume moments H of the piece (less the detached points'
-    V x̃ x̃ᵀ when the piece shrinks) and the net contact force and moment; the balancing body
+    rows and their density b (:meth:`ContactSpread.loaded_rows`, found again only when a chip
+    took near points of a contact, or a contact already lives on its fallback points), the
+    volume moments H of the piece (less the detached points' V x̃ x̃ᵀ when the piece shrinks, all
+    grains of a call in one scatter) and the net contact force and moment; the balancing body
     force A x̃ (:func:`pd.loads.balancing_matrix`, all grains of a call in one stack) is evaluated
-    on the device. So a re-spread after chips costs the host O(detached + contact points) per
-    grain, not a pass over its lattice and an upload of it.
+    on the device. So a re-spread after chips costs the host O(points of the batch) array work
+    once a call and per-grain Python only where a chip reached a contact's points, not a pass
+    over each grain's lattice and an upload of it.
 
     ``spreads``: a :class:`ContactSpread` per grain of ``model`` (None: no contact forces)."""
 
@@ -320,58 +322,82 @@ class PieceLoads:
         self.model = model
         self.spreads = list(spreads)
         G = model.grain_count
+        P = model.point_count
         self.start = np.asarray(model.host_grain_point_start, dtype=np.int64)
+        self.point_grain = np.repeat(np.arange(G), np.diff(self.start))
+        self.volume = np.array([0.0 if sp is None else sp.point_volume for sp in self.spreads])
         self.H = np.zeros((G, 4, 4))
         self.F = np.zeros((G, 3))
         self.T = np.zeros((G, 3))
         self.rows = [np.zeros(0, dtype=np.int64) for _ in range(G)]  # local contact rows on the device
         self.b = [np.zeros((0, 3)) for _ in range(G)]
-        self.kept = [None] * G  # mask[spread.near] of the rows' piece, None: rows not made
-        self.mask = [None] * G  # the piece H belongs to
+        self.fallback = np.zeros(G, dtype=bool)  # a contact holds fewer than min_points near points
+        self.on = np.zeros(P, dtype=bool)  # the pieces of the last call (the moments' points)
+        self.made = np.zeros(G, dtype=bool)  # the grain's H and rows are made
+        self.near = np.zeros(P, dtype=bool)  # points within a contact's radius (ContactSpread.near)
+        for g, sp in enumerate(self.spreads):
+            if sp is not None:
+                self.near[self.start[g] + sp.near] = True
 
     def set(self, grains, masks, point_off) -> None:
         """Load ``grains`` on their pieces ``masks`` (bool per point of the grain); ``point_off``:
         the device uint8 per point of the model, ≠ 0 off the piece (``~mask`` on these grains)."""
         from pd.loads import balancing_matrix, load_resultants
 
-        grains = [int(g) for g in grains]
+        grains = np.asarray(list(grains), dtype=np.int64)
+        # the call's points only: idx = the grains' global point indices, new = their masks
+        sizes = self.start[grains + 1] - self.start[grains]
+        first = np.cumsum(sizes) - sizes  # each grain's first entry in idx
+        idx = np.arange(int(sizes.sum())) + np.repeat(self.start[grains] - first, sizes)
+        new = np.concatenate([np.asarray(m, dtype=bool).reshape(-1) for m in masks]) if len(grains) else \
+            np.zeros(0, dtype=bool)
+        old = self.on[idx]
+        gone = idx[old & ~new]
+        grown = np.zeros(len(self.made), dtype=bool)
+        grown[self.point_grain[idx[new & ~old]]] = True
+        fresh = grains[~self.made[grains] | grown[grains]]  # first call, or a piece that grew: made anew
+        # the piece shrank: its detached points' moments come off (one scatter for the call)
+        if gone.size:
+            gg = self.point_grain[gone]
+            keep = self.made[gg] & ~grown[gg]
+            gone, gg = gone[keep], gg[keep]
+            xh = np.ones((len(gone), 4))
+            xh[:, :3] = self.model.host_point_x[gone]
+            np.add.at(self.H, gg, -self.volume[gg, None, None] * (xh[:, :, None] * xh[:, None, :]))
+        redo = np.zeros(len(self.made), dtype=bool)
+        redo[fresh] = True
+        if gone.size:
+            redo[self.point_grain[gone[self.near[gone]]]] = True  # a chip took a contact's near points
+            shrunk = np.unique(gg)
+            redo[shrunk[self.fallback[shrunk]]] = True  # rows on the piece's nearest points: found again
+        make = np.zeros(len(self.made), dtype=bool)
+        make[fresh] = True
         cleared, rows, values, moved = [], [], [], []
-        for g, m in zip(grains, masks):
-            m = np.array(m, dtype=bool)  # a copy: the caller may change its mask later
+        for k in np.flatnonzero(redo[grains]):
+            g = int(grains[k])
             sp = self.spreads[g]
-            s0 = int(self.start[g])
-            old_rows = self.rows[g]
+            m = new[first[k]:first[k] + sizes[k]]
+            if make[g]:
+                if sp is not None:
+                    p = sp.homogeneous_points * m
+                    self.H[g] = sp.point_volume * (p @ sp.homogeneous_points.T)
+                self.made[g] = True
             if sp is None or not m.any():
                 new_rows, b = np.zeros(0, dtype=np.int64), np.zeros((0, 3))
-                self.kept[g] = None
-                self.H[g] = 0.0
-                self.mask[g] = m
+                self.fallback[g] = False
             else:
-                kept = m[sp.near]
-                if self.kept[g] is None or not np.array_equal(kept, self.kept[g]) or self._fallback(sp, kept):
-                    new_rows, b = sp.loaded_rows(m)  # a chip took near points of a contact
-                    self.kept[g] = kept
-                else:
-                    new_rows, b = old_rows, self.b[g]
-                xh = sp.homogeneous_points
-                if self.mask[g] is None or np.any(m & ~self.mask[g]):
-                    p = xh * m
-                    self.H[g] = sp.point_volume * (p @ xh.T)
-                else:  # the piece shrank: take the detached points' moments off
-                    gone = xh[:, self.mask[g] & ~m]
-                    if gone.shape[1]:
-                        self.H[g] -= sp.point_volume * (gone @ gone.T)
-                self.mask[g] = m
-            if new_rows is not old_rows:
-                cleared.append(s0 + old_rows)
-                rows.append(s0 + new_rows)
-                values.append(b)
-                self.rows[g], self.b[g] = new_rows, b
-                moved.append(g)
+                new_rows, b = sp.loaded_rows(m)
+                count = np.bincount(sp.near_contact[m[sp.near]], minlength=len(sp.contact_forces))
+                self.fallback[g] = bool(np.any(count < min(sp.min_points, len(sp.points))))
+            cleared.append(self.start[g] + self.rows[g])
+            rows.append(self.start[g] + new_rows)
+            values.append(b)
+            self.rows[g], self.b[g] = new_rows, b
+            moved.append(g)
+        self.on[idx] = new
         loaded = [g for g in moved if len(self.rows[g])]
-        for g in moved:
-            self.F[g] = 0.0
-            self.T[g] = 0.0
+        self.F[moved] = 0.0
+        self.T[moved] = 0.0
         if loaded:
             sps = [self.spreads[g] for g in loaded]
             F, T = load_resultants(np.concatenate([sp.points[self.rows[g]] for sp, g in zip(sps, loaded)]),
@@ -380,21 +406,13 @@ class PieceLoads:
                                    starts=np.cumsum([0] + [len(self.rows[g]) for g in loaded[:-1]]))
             self.F[loaded] = F
             self.T[loaded] = T
-        on = np.array([g for g in grains if self.H[g, 3, 3] > 0], dtype=np.int64)
         A = np.zeros((len(grains), 3, 4))
-        if on.size:
-            pos = {g: k for k, g in enumerate(grains)}
-            A[[pos[int(g)] for g in on]] = balancing_matrix(self.H[on], self.F[on], self.T[on])
+        ok = (self.volume[grains] > 0) & (self.H[grains, 3, 3] > 0.5 * self.volume[grains])  # ≥ 1 point on
+        if ok.any():
+            A[ok] = balancing_matrix(self.H[grains[ok]], self.F[grains[ok]], self.T[grains[ok]])
         cat = (lambda xs, w: np.concatenate(xs) if xs else np.zeros((0,) + w))
         self.load.compose_grain_densities(grains, A, point_off, cleared=cat(cleared, ()), rows=cat(rows, ()),
                                           values=cat(values, (3,)))
-
-    @staticmethod
-    def _fallback(sp, kept) -> bool:
-        """Whether a contact of ``sp`` keeps fewer than its minimum of near points on the piece
-        (its rows then depend on the piece's other points too: found again)."""
-        count = np.bincount(sp.near_contact[kept], minlength=len(sp.contact_forces))
-        return bool(np.any(count < min(sp.min_points, len(sp.points))))
 
 
 @dataclass

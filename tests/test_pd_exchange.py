@@ -183,8 +183,9 @@ def test_piece_loads_on_the_device_equal_equilibrated_densities(device, rng):
            if sp is not None else None for sp, (p, _h) in zip(spreads, lat)]
     masks[0][far[0][:7]] = False  # a chip far from every contact: the rows stay, H loses 7 points
     masks[1][far[1][:3]] = False
+    rows0 = pieces.rows[0]
     check([0, 1])
-    assert pieces.kept[0] is not None
+    assert pieces.rows[0] is rows0  # the far chip left the contact rows alone: not found again
     near0 = spreads[2].near[spreads[2].near_contact == 0]
     masks[2][near0] = False  # a chip took all of contact 0's near points: the nearest of the rest
     masks[0][far[0][7:20]] = False
