@@ -471,7 +471,8 @@ class BatchResult:
     time_split: dict = field(default_factory=dict)
     #: what the checks did: checks (every ``check_interval`` iterations), grain checks (active grains
     #: summed over the checks), grew (grains that lost bonds at a check, labelled again), chipped
-    #: (grains whose loads were re-spread on their major piece), split
+    #: (grains whose loads were re-spread on their major piece), split, label_sweeps (launches of
+    #: the device labelling, pd.fragments.component_summary; 0 with host labels)
     check_counts: dict = field(default_factory=dict)
 
 
@@ -494,7 +495,7 @@ def _components(model, bond_intact: np.ndarray, g: int, fines_fraction: float):
 
 
 def _split_or_chipped(model, state, grains, fines_fraction: float, on_device, broken: np.ndarray,
-                      loaded_on: list, detached_count: np.ndarray) -> dict:
+                      loaded_on: list, detached_count: np.ndarray, counts: dict | None = None) -> dict:
     """After new bonds broke in ``grains``: set ``broken[g]`` where grain g no longer has one
     major component; return {g: major-piece point mask} for the grains still whole that lost
     chips since the last call (their major piece shrank from ``loaded_on[g]``, which leaves
@@ -517,6 +518,8 @@ def _split_or_chipped(model, state, grains, fines_fraction: float, on_device, br
     from pd.fragments import component_summary
 
     s = component_summary(model, state, grains, fines_fraction=fines_fraction)
+    if counts is not None:
+        counts["label_sweeps"] = counts.get("label_sweeps", 0) + s.sweeps
     grains = np.asarray(grains, dtype=np.int64)
     split = grains[s.major_count[grains] != 1]
     broken[split] = True
@@ -587,7 +590,7 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
     out.build_time = time.perf_counter() - t0
     split = dict.fromkeys(BATCH_TIME_PARTS, 0.0)
     split["build"] = out.build_time
-    counts = {"checks": 0, "grain_checks": 0, "grew": 0, "chipped": 0, "split": 0}
+    counts = {"checks": 0, "grain_checks": 0, "grew": 0, "chipped": 0, "split": 0, "label_sweeps": 0}
     # per-grain ramp: factor increment per load step dF / F_max (at least min_load_steps steps)
     df = loading_rate * load_step_time
     nsteps = np.maximum(np.ceil(fmax / df), min_load_steps).astype(np.int64)
@@ -643,7 +646,7 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
                 counts["grew"] += int(np.count_nonzero(grew))
                 bonds_checked[grew] = nb[grew]
                 chips = _split_or_chipped(model, state, np.flatnonzero(grew), fines_fraction, labels_on_device,
-                                          broken, loaded_on, detached_count)
+                                          broken, loaded_on, detached_count, counts)
                 td = time.perf_counter()
                 split["components"] += td - tc
                 tc = td

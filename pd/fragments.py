@@ -19,9 +19,11 @@ from pd import fragments_kernels as FK
 __all__ = ["fragment_labels", "find_fragments", "GrainFragments", "component_summary", "ComponentSummary"]
 
 
-def _device_labels(model, state, selected, *, crushed_damage: float = 1.0, max_sweeps: int = 100000):
+def _device_labels(model, state, selected, *, crushed_damage: float = 1.0, max_sweeps: int = 100000,
+                   counts: dict | None = None):
     """Component labels (device int32 array) of the points of the grains with ``selected[g]`` ≠ 0
-    (device int32 per grain); the other points keep label_i = i."""
+    (device int32 per grain); the other points keep label_i = i. ``counts``: its "sweeps" and
+    "reads" (host reads of the changed flag) are increased by this labelling's."""
     d = model.device
     n = model.point_count
     labels = wp.empty(n, dtype=wp.int32, device=d)
@@ -37,6 +39,9 @@ def _device_labels(model, state, selected, *, crushed_damage: float = 1.0, max_s
                 outputs=[labels, changed],
                 device=d,
             )
+        if counts is not None:
+            counts["sweeps"] = counts.get("sweeps", 0) + 4
+            counts["reads"] = counts.get("reads", 0) + 1
         if changed.numpy()[0] == 0:
             break
         changed.zero_()
@@ -63,6 +68,7 @@ class ComponentSummary:
     minor_points: np.ndarray  #: (G,) points outside the major components
     point_major: "wp.array"  #: (P,) uint8 on the device: 1 = in a major component
     model: object
+    sweeps: int = 0  #: label propagation sweeps of this labelling (launches over the points)
 
     def major_masks(self, grains) -> dict:
         """{g: bool mask over grain g's points (in a major component)} (one device read)."""
@@ -83,7 +89,8 @@ def component_summary(model, state, grains, *, fines_fraction: float = 0.03,
     sel = np.zeros(G, dtype=np.int32)
     sel[np.asarray(list(grains), dtype=np.int64)] = 1
     selected = wp.array(sel, dtype=wp.int32, device=d)
-    labels = _device_labels(model, state, selected, crushed_damage=crushed_damage)
+    tally = {}
+    labels = _device_labels(model, state, selected, crushed_damage=crushed_damage, counts=tally)
     counts = np.diff(np.asarray(model.host_grain_point_start, dtype=np.int64))
     # smallest major component in points: ceil(f · n) (one volume h³ per point of a grain)
     need = np.maximum(np.ceil(fines_fraction * counts * (1.0 - 1e-12)), 0).astype(np.int32)
@@ -97,7 +104,8 @@ def component_summary(model, state, grains, *, fines_fraction: float = 0.03,
               inputs=[model.point_grain, selected, wp.array(need, dtype=wp.int32, device=d), labels, size],
               outputs=[point_major, major_count, minor_points], device=d)
     return ComponentSummary(major_count=major_count.numpy().astype(np.int64),
-                            minor_points=minor_points.numpy().astype(np.int64), point_major=point_major, model=model)
+                            minor_points=minor_points.numpy().astype(np.int64), point_major=point_major, model=model,
+                            sweeps=int(tally["sweeps"]))
 
 
 @dataclass

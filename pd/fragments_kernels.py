@@ -36,7 +36,9 @@ def propagate_labels_kernel(
 ):
     """label_i ← min(label_i, label_j over intact bonds, label[label_i]) (min-label propagation
     plus one pointer jump). Points with damage ≥ ``crushed_damage`` (comminuted material) take
-    no part: they stay single-point components (fines). Labels only decrease and stay point indices of the same component,
+    no part: they stay single-point components (fines); with ``crushed_damage`` ≥ 1 (off) only a
+    point with every bond broken has damage 1, and it is cut off by its bonds anyway, so the
+    neighbours' damage is not read. Labels only decrease and stay point indices of the same component,
     so in-place races are harmless; iterate until ``changed`` stays 0. Only the points of grains
     with ``grain_selected`` ≠ 0 take part (bonds never cross grains)."""
     i = wp.tid()
@@ -44,12 +46,18 @@ def propagate_labels_kernel(
         return
     cur = labels[i]
     m = labels[cur]
+    read_damage = crushed_damage < 1.0
     if damage[i] < crushed_damage:
         for k in range(slot_count):
             b = k * slot_stride + i * point_stride
             j = bond_neighbor[b]
-            if j >= 0 and bond_intact[b] != wp.uint8(0) and damage[j] < crushed_damage:
-                m = wp.min(m, labels[j])
+            if j >= 0:
+                if bond_intact[b] != wp.uint8(0):
+                    linked = True
+                    if read_damage:
+                        linked = damage[j] < crushed_damage
+                    if linked:
+                        m = wp.min(m, labels[j])
     if m < cur:
         wp.atomic_min(labels, i, m)
         changed[0] = 1

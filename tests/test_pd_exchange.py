@@ -25,6 +25,8 @@ def test_device_and_host_components_agree(device):
     out = [analyse_grains(_cases([0.5, 3.0]), labels_on_device=flag, **kw) for flag in (False, True)]
     broken = [[g.broken for g in r.grains] for r in out]
     assert broken[0] == broken[1]
+    # the device labelling's sweeps are counted, the host's scipy labels have none
+    assert out[0].check_counts["label_sweeps"] == 0 < out[1].check_counts["label_sweeps"]
     assert broken[0][1] and not broken[0][0]  # 3 × the estimate splits, half of it does not
     if device != "cpu":
         # CUDA: float atomics make two runs' break histories differ (an H100 gave 1550 against

@@ -101,6 +101,7 @@ def test_fragment_labels_cut_plane(device):
     # the device summary of the PD batch loop: same decisions, only for the grains asked for
     summary = component_summary(model, state, [0, 1], fines_fraction=0.03)
     assert list(summary.major_count) == [2, 1] and list(summary.minor_points) == [0, 1]
+    assert summary.sweeps > 0 and summary.sweeps % 4 == 0  # sweeps come 4 to a read of the flag
     masks = summary.major_masks([1])
     assert masks[1].sum() == 511 and not masks[1][0]  # the lone point is grain 1's first
     only1 = component_summary(model, state, [1], fines_fraction=0.03)
@@ -108,6 +109,19 @@ def test_fragment_labels_cut_plane(device):
     # the lone point is major at f = 1/512 (a component of f · n points is major), not just above
     assert list(component_summary(model, state, [1], fines_fraction=1 / 512).major_count) == [0, 2]
     assert list(component_summary(model, state, [1], fines_fraction=1.01 / 512).major_count) == [0, 1]
+    # comminuted points (damage ≥ crushed_damage < 1) link to nothing: two middle planes of grain 1
+    # (wider than the horizon) so crushed cut it in two; crushed_damage = 1 reads no damage
+    dmg = np.zeros(model.point_count, dtype=np.float32)
+    sl = model.grain_slice(1)
+    mid = np.abs(xs[sl, 0] - 1.0) < 1.01 * h
+    assert mid.sum() == 128
+    dmg[sl.start + np.flatnonzero(mid)] = 0.6
+    state.damage.assign(dmg)
+    crushed = find_fragments(model, state, fines_fraction=0.03, crushed_damage=0.5)[1]
+    assert crushed.n_fragments == 2 and crushed.fines_count == 128 + 1
+    np.testing.assert_allclose(np.sort(crushed.fragment_volumes), [191 * h**3, 192 * h**3], rtol=1e-12)
+    assert find_fragments(model, state, fines_fraction=0.03)[1].n_fragments == 1
+    assert list(component_summary(model, state, [1], fines_fraction=0.03, crushed_damage=0.5).major_count) == [0, 2]
 
 
 def test_compliant_platen_is_softer_and_balanced(device):
