@@ -22,29 +22,35 @@ __all__ = ["fragment_labels", "find_fragments", "GrainFragments", "component_sum
 def _device_labels(model, state, selected, *, crushed_damage: float = 1.0, max_sweeps: int = 100000,
                    counts: dict | None = None):
     """Component labels (device int32 array) of the points of the grains with ``selected[g]`` ≠ 0
-    (device int32 per grain); the other points keep label_i = i. ``counts``: its "sweeps" and
-    "reads" (host reads of the changed flag) are increased by this labelling's."""
+    (device int32 per grain); the other points keep label_i = i. Sweeps go in blocks of 4 per host
+    read of their flags (pd.fragments_kernels.propagate_labels_kernel). ``counts``: its "sweeps"
+    (that ran) and "reads" are increased by this labelling's."""
     d = model.device
     n = model.point_count
+    block = 4  # sweeps per host read of the flags
     labels = wp.empty(n, dtype=wp.int32, device=d)
-    changed = wp.zeros(1, dtype=wp.int32, device=d)
+    start = np.zeros(block + 1, dtype=np.int32)
+    start[0] = 1
+    changed = wp.array(start, dtype=wp.int32, device=d)  # changed[s]: sweep s of the block lowered a label
     wp.launch(FK.init_labels_kernel, dim=n, inputs=[], outputs=[labels], device=d)
-    for sweep in range(max_sweeps):
-        for _ in range(4):  # a few sweeps per host check
+    for _ in range(max_sweeps):
+        for s in range(1, block + 1):
             wp.launch(
                 FK.propagate_labels_kernel,
                 dim=n,
                 inputs=[model.bond_slot_stride, model.bond_point_stride, model.bond_slot_count, model.point_grain,
-                        model.bond_neighbor, selected, float(crushed_damage), state.bond_intact, state.damage],
+                        model.bond_neighbor, selected, float(crushed_damage), state.bond_intact, state.damage, s],
                 outputs=[labels, changed],
                 device=d,
             )
+        flags = changed.numpy()
+        worked = int(np.argmin(flags[1:])) + 1 if not flags[1:].all() else block  # sweeps that ran
         if counts is not None:
-            counts["sweeps"] = counts.get("sweeps", 0) + 4
+            counts["sweeps"] = counts.get("sweeps", 0) + worked
             counts["reads"] = counts.get("reads", 0) + 1
-        if changed.numpy()[0] == 0:
+        if not flags[block]:
             break
-        changed.zero_()
+        changed.assign(start)
     else:  # pragma: no cover - bounded by the graph diameter
         raise RuntimeError("fragment label propagation did not converge")
     return labels
@@ -68,7 +74,7 @@ class ComponentSummary:
     minor_points: np.ndarray  #: (G,) points outside the major components
     point_major: "wp.array"  #: (P,) uint8 on the device: 1 = in a major component
     model: object
-    sweeps: int = 0  #: label propagation sweeps of this labelling (launches over the points)
+    sweeps: int = 0  #: label propagation sweeps that ran (those after a sweep that changed nothing exit at once)
 
     def major_masks(self, grains) -> dict:
         """{g: bool mask over grain g's points (in a major component)} (one device read)."""

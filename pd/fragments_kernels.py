@@ -30,18 +30,25 @@ def propagate_labels_kernel(
     # State in:
     bond_intact: wp.array(dtype=wp.uint8),
     damage: wp.array(dtype=wp.float32),
+    sweep: int,
     # State out:
     labels: wp.array(dtype=wp.int32),
     changed: wp.array(dtype=wp.int32),
 ):
     """label_i ← min(label_i, label_j over intact bonds, label[label_i]) (min-label propagation
-    plus one pointer jump). Points with damage ≥ ``crushed_damage`` (comminuted material) take
+    plus one pointer jump), and the old label's point takes the new label too (hooking: the
+    points that point at it follow at their next jump, so a label crosses a component in a few
+    sweeps). Sweep ``sweep`` of a block sets ``changed[sweep]`` when a label fell; it does nothing
+    when sweep ``sweep − 1`` changed nothing (``changed[0]`` = 1 starts a block): the last sweeps
+    of a block that converged early cost one read a thread. Points with damage ≥ ``crushed_damage`` (comminuted material) take
     no part: they stay single-point components (fines); with ``crushed_damage`` ≥ 1 (off) only a
     point with every bond broken has damage 1, and it is cut off by its bonds anyway, so the
     neighbours' damage is not read. Labels only decrease and stay point indices of the same component,
     so in-place races are harmless; iterate until ``changed`` stays 0. Only the points of grains
     with ``grain_selected`` ≠ 0 take part (bonds never cross grains)."""
     i = wp.tid()
+    if changed[sweep - 1] == 0:
+        return
     if grain_selected[point_grain[i]] == 0:
         return
     cur = labels[i]
@@ -60,7 +67,8 @@ def propagate_labels_kernel(
                         m = wp.min(m, labels[j])
     if m < cur:
         wp.atomic_min(labels, i, m)
-        changed[0] = 1
+        wp.atomic_min(labels, cur, m)  # cur, m: points of i's component, so labels stay in it
+        changed[sweep] = 1
 
 
 @wp.kernel

@@ -101,7 +101,7 @@ def test_fragment_labels_cut_plane(device):
     # the device summary of the PD batch loop: same decisions, only for the grains asked for
     summary = component_summary(model, state, [0, 1], fines_fraction=0.03)
     assert list(summary.major_count) == [2, 1] and list(summary.minor_points) == [0, 1]
-    assert summary.sweeps > 0 and summary.sweeps % 4 == 0  # sweeps come 4 to a read of the flag
+    assert summary.sweeps >= 2  # one that lowers labels, the last one finds nothing to change
     masks = summary.major_masks([1])
     assert masks[1].sum() == 511 and not masks[1][0]  # the lone point is grain 1's first
     only1 = component_summary(model, state, [1], fines_fraction=0.03)
@@ -641,3 +641,35 @@ def test_packed_loads_refuse_misaligned_or_strided_arrays(device):
     # without packed loads the solver has no such arrays and launches nothing packed
     solver = SolverADR(model, ADROptions(packed_loads=False))
     assert solver.point_u4 is None and solver.point_u_theta is None and solver.slot_offset_length is None
+
+
+def test_fragment_labels_of_a_long_bar_are_its_smallest_indices(device):
+    """Labels are each component's smallest point index, whatever the sweep order: a bar of 60
+    lattice columns along x, column 0 numbered first and the others from the far end (so a sweep
+    in index order carries label 0 one horizon, two columns, on), whole and then cut in two; the
+    hooking sweeps need far fewer than the ~30 of a plain min-label propagation."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    h = 1e-4
+    ix = np.r_[0, np.arange(59, 0, -1)]  # column x/h of the points in index order, 4 a column
+    x = np.stack(np.meshgrid(ix, np.arange(2), np.arange(2), indexing="ij"), axis=-1).reshape(-1, 3) * h
+    b = ModelBuilder()
+    b.add_grain(x, spacing=h, horizon=2.015 * h, material=Material())
+    model = b.finalize(device)
+    state = State(model)
+    src, nbr, _slot = model.bond_list()
+    for cut in (False, True):
+        intact = np.ones(model.bond_count, dtype=np.uint8)
+        if cut:
+            intact[np.sign(x[src, 0] - 29.5 * h) != np.sign(x[nbr, 0] - 29.5 * h)] = 0
+        state.set_bond_intact_list(intact)
+        labels = fragment_labels(model, state)
+        keep = intact != 0
+        _k, lab = connected_components(coo_matrix((np.ones(int(keep.sum())), (src[keep], nbr[keep])),
+                                                  shape=(len(x), len(x))), directed=False)
+        smallest = np.array([np.flatnonzero(lab == c).min() for c in lab])
+        np.testing.assert_array_equal(labels, smallest)
+        summary = component_summary(model, state, [0], fines_fraction=0.03)
+        assert list(summary.major_count) == [2 if cut else 1]
+        assert summary.sweeps <= 12
