@@ -178,7 +178,9 @@ class Model:
         self.host_point_volume = None
         self.host_point_grain = None
         self.host_grain_point_start = None
-        self.host_bond_neighbor_slots = None  # int32 (S, n)
+        self._host_slots = None  # int32 (S, n), made on first use (host_bond_neighbor_slots)
+        self._topologies = []  # the distinct grain topologies (pd.model._Topology)
+        self._grain_topology = None  # (G,) index into _topologies
         self._bond_list = None
         self._grain_bond_lists = None
         self.host_weighted_volume = None
@@ -186,6 +188,15 @@ class Model:
         self.host_grain_spacing = None
         self.host_grain_horizon = None
         self.host_grain_critical_stretch = None
+
+    @property
+    def host_bond_neighbor_slots(self) -> np.ndarray:
+        """Neighbour of slot k of point i, (S, n) int32 (−1 = empty), the host copy of
+        ``bond_neighbor`` (made from the grains' topologies on first use: 2 GB at 4 M points)."""
+        if self._host_slots is None:
+            self._host_slots = _slot_table([self._topologies[t] for t in self._grain_topology],
+                                           self.host_grain_point_start, self.bond_slot_count)
+        return self._host_slots
 
     def grain_slice(self, g: int) -> slice:
         """Point index range of grain g."""
@@ -209,9 +220,9 @@ class Model:
         if hit is not None:
             return hit
         sl = self.grain_slice(g)
-        blk = self.host_bond_neighbor_slots[:, sl]
+        blk = self._topologies[self._grain_topology[g]].slots  # local neighbours (−1 = empty)
         k, i = np.nonzero(blk >= 0)
-        out = (i.astype(np.int64), blk[k, i].astype(np.int64) - sl.start, self.slot_index(k, sl.start + i))
+        out = (i.astype(np.int64), blk[k, i].astype(np.int64), self.slot_index(k, sl.start + i))
         self._grain_bond_lists[g] = out
         return out
 
@@ -300,12 +311,14 @@ class ModelBuilder:
         stencil = _stencil(max(gr.horizon / gr.spacing for gr in self._grains))
         topo_cache = {}  # grains with the same relative point positions share one neighbour search
         topos = []
+        topo_index = np.zeros(len(self._grains), dtype=np.int32)
         for g, gr in enumerate(self._grains):
-            rel = np.ascontiguousarray(gr.points - gr.points.min(axis=0))
-            key = (len(rel), gr.horizon, gr.spacing, hashlib.blake2b(rel.tobytes(), digest_size=16).digest())
+            key = _topology_key(gr)
             if key not in topo_cache:
-                topo_cache[key] = _grain_topology(g, gr, stencil)
-            topos.append(topo_cache[key])
+                topo_cache[key] = (len(topo_cache), _grain_topology(g, gr, stencil))
+            topo_index[g], t = topo_cache[key]
+            topos.append(t)
+        unique = [t for _k, t in sorted(topo_cache.values(), key=lambda kt: kt[0])]
         slot_count = max(len(stencil), max(t.slots.shape[0] for t in topos))
         G = len(self._grains)
         counts = np.array([len(gr.points) for gr in self._grains], dtype=np.int64)
@@ -316,12 +329,7 @@ class ModelBuilder:
             raise ConfigError(
                 f"too many bond slots ({slot_count} × {n} points) for int32 indices; use fewer grains per model"
             )
-        ell = np.full((slot_count, n), -1, dtype=np.int32)
-        for g, t in enumerate(topos):
-            s0, s1 = int(starts[g]), int(starts[g + 1])
-            blk = t.slots
-            ell[: blk.shape[0], s0:s1] = np.where(blk >= 0, blk + s0, -1)
-        nb_total = int(np.count_nonzero(ell >= 0))
+        nb_total = int(sum(t.bond_count for t in topos))
         x = np.concatenate([gr.points for gr in self._grains])
         vol = np.concatenate([np.full(len(gr.points), gr.spacing**3) for gr in self._grains])
         pgrain = np.repeat(np.arange(G, dtype=np.int32), counts)
@@ -361,10 +369,26 @@ class ModelBuilder:
             slot_major = d.is_cuda
         if slot_major:  # column-major: a warp's threads read consecutive slots of one k (coalesced)
             m.bond_slot_stride, m.bond_point_stride = n, 1
-            m.bond_neighbor = wp.array(ell.reshape(-1), dtype=wp.int32, device=d)
         else:  # row-major: one CPU thread walks a point's slots in consecutive memory
             m.bond_slot_stride, m.bond_point_stride = 1, slot_count
-            m.bond_neighbor = wp.array(np.ascontiguousarray(ell.T).reshape(-1), dtype=wp.int32, device=d)
+        # the slot table is written on the device from the distinct topologies (no host table)
+        from pd import model_kernels as MK
+
+        sizes = np.array([t.slots.size for t in unique], dtype=np.int64)
+        m.bond_neighbor = wp.empty(slot_count * n, dtype=wp.int32, device=d)
+        wp.launch(MK.fill_slots_kernel, dim=(slot_count, n),
+                  inputs=[m.bond_slot_stride, m.bond_point_stride, m.point_grain,
+                          wp.array(starts.astype(np.int32), dtype=wp.int32, device=d),
+                          wp.array(topo_index, dtype=wp.int32, device=d),
+                          wp.array(np.cumsum(sizes) - sizes, dtype=wp.int64, device=d),
+                          wp.array(np.array([t.slots.shape[0] for t in unique], dtype=np.int32), dtype=wp.int32,
+                                   device=d),
+                          wp.array(np.array([t.slots.shape[1] for t in unique], dtype=np.int32), dtype=wp.int32,
+                                   device=d),
+                          wp.array(np.concatenate([t.slots32.reshape(-1) for t in unique]), dtype=wp.int32, device=d)],
+                  outputs=[m.bond_neighbor], device=d)
+        m._topologies = unique
+        m._grain_topology = topo_index
         offsets = np.zeros((slot_count, 3), dtype=np.float32)
         offsets[: len(stencil)] = stencil
         m.slot_offset = wp.array(offsets, dtype=wp.vec3, device=d)
@@ -382,8 +406,6 @@ class ModelBuilder:
         m.grain_influence_aniso = f32(aniso)
 
         # weighted volume m_i, family area A_i and the ADR stiffness bound S_i (float64 kernels)
-        from pd import model_kernels as MK
-
         x64 = wp.array(x, dtype=wp.vec3d, device=d)
         common = [m.bond_slot_stride, m.bond_point_stride, slot_count, m.point_grain, x64, f64(vol), m.bond_neighbor, m.slot_offset, m.grain_lattice,
                   f64(dlt), f64(h), m.grain_partial_volume, f64(aniso)]
@@ -405,7 +427,6 @@ class ModelBuilder:
         m.host_point_volume = vol
         m.host_point_grain = pgrain
         m.host_grain_point_start = starts
-        m.host_bond_neighbor_slots = ell
         m.host_weighted_volume = mvol_h
         m.grain_materials = [gr.material for gr in self._grains]
         m.host_grain_spacing = h
@@ -418,6 +439,49 @@ class ModelBuilder:
 class _Topology:
     lattice: bool
     slots: np.ndarray  # (slot count, n) int64 local neighbour index, −1 = empty
+
+    def __post_init__(self):
+        self.slots32 = self.slots.astype(np.int32)
+        self.empty = self.slots < 0
+        self.bond_count = int(self.slots.size - np.count_nonzero(self.empty))
+
+
+def _topology_key(gr) -> tuple:
+    """Grains with equal keys have the same neighbour slots: a lattice grain (points on the cubic
+    lattice of its spacing to 10⁻⁶ h, the test of :func:`_grain_topology`) by its integer lattice
+    sites and δ/h, whatever its size (spheres of one spacing ratio share one); any other by its
+    exact relative positions, horizon and spacing."""
+    rel = np.ascontiguousarray(gr.points - gr.points.min(axis=0))
+    q = rel / gr.spacing
+    iq = np.rint(q)
+    if np.max(np.abs(q - iq), initial=0.0) < 1e-6:
+        sites = np.ascontiguousarray(iq.astype(np.int64))
+        return ("lattice", len(rel), round(gr.horizon / gr.spacing, 9),
+                hashlib.blake2b(sites.tobytes(), digest_size=16).digest())
+    return ("points", len(rel), gr.horizon, gr.spacing, hashlib.blake2b(rel.tobytes(), digest_size=16).digest())
+
+
+def _slot_table(topos, starts, slot_count: int, chunk_points: int = 1 << 18) -> np.ndarray:
+    """The model's (slot count, n) int32 neighbour table: grain g's block is its topology's slots
+    + starts[g] (−1 = empty, also in the slots beyond its topology's). Consecutive grains of one
+    topology are filled together, ``chunk_points`` points at a time (int32 throughout)."""
+    n = int(starts[-1])
+    ell = np.empty((slot_count, n), dtype=np.int32)
+    G = len(topos)
+    g = 0
+    while g < G:
+        t = topos[g]
+        k, nt = t.slots.shape
+        e = g + 1
+        while e < G and topos[e] is t and e - g < max(1, chunk_points // max(nt, 1)):
+            e += 1
+        a, b = int(starts[g]), int(starts[e])
+        vals = t.slots32[:, None, :] + starts[g:e].astype(np.int32)[None, :, None]
+        np.copyto(vals, np.int32(-1), where=t.empty[:, None, :])
+        ell[:k, a:b] = vals.reshape(k, b - a)
+        ell[k:, a:b] = -1
+        g = e
+    return ell
 
 
 def _stencil(horizon_ratio: float) -> np.ndarray:

@@ -201,3 +201,34 @@ def zero_motion_masked_kernel(
     if point_mask[i] != wp.uint8(0):
         u[i] = wp.vec3(0.0)
         v[i] = wp.vec3(0.0)
+
+
+@wp.kernel
+def fill_slots_kernel(
+    # Model:
+    slot_stride: int,
+    point_stride: int,
+    point_grain: wp.array(dtype=wp.int32),
+    grain_point_start: wp.array(dtype=wp.int32),
+    grain_topology: wp.array(dtype=wp.int32),
+    topology_start: wp.array(dtype=wp.int64),
+    topology_slots: wp.array(dtype=wp.int32),
+    topology_points: wp.array(dtype=wp.int32),
+    topology_local: wp.array(dtype=wp.int32),
+    # Out:
+    bond_neighbor: wp.array(dtype=wp.int32),
+):
+    """Slot k of point i: its grain's topology t holds the local neighbour l of slot k of local
+    point i − start_g at topology_local[topology_start[t] + k · n_t + (i − start_g)] (k < the
+    topology's slot count S_t = ``topology_slots[t]``, n_t = ``topology_points[t]``); the model's
+    neighbour is l + start_g, −1 where l < 0 or k ≥ S_t (pd.model.ModelBuilder.finalize)."""
+    k, i = wp.tid()
+    g = point_grain[i]
+    s0 = grain_point_start[g]
+    t = grain_topology[g]
+    j = int(-1)
+    if k < topology_slots[t]:
+        local = topology_local[topology_start[t] + wp.int64(k) * wp.int64(topology_points[t]) + wp.int64(i - s0)]
+        if local >= 0:
+            j = local + s0
+    bond_neighbor[k * slot_stride + i * point_stride] = j

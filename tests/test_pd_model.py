@@ -163,3 +163,40 @@ def test_slot_major_and_point_major_layouts_agree(device):
     assert out[0][2][0] > 0  # bonds broke
     np.testing.assert_array_equal(out[0][0], out[1][0])
     np.testing.assert_array_equal(out[0][1], out[1][1])
+
+
+@pytest.mark.parametrize("slot_major", [False, True])
+def test_slot_table_written_on_the_device_from_shared_topologies(device, slot_major):
+    """ModelBuilder.finalize writes bond_neighbor on the device from the distinct grain
+    topologies: spheres of one spacing ratio share one (their integer lattice sites agree,
+    whatever their size), a jittered grain has its own; each grain's bonds are those of a
+    tree search of its own points, in either slot layout, and the host table made on demand
+    agrees with the device one."""
+    from coupling.pd_exchange import grain_lattice
+
+    b = ModelBuilder()
+    grains = []
+    for vol in (0.5e-9, 1.1e-9, 0.8e-9):
+        pts, h = grain_lattice(volume=vol, spacing_ratio=0.2, radius=(3 * vol / (4 * np.pi)) ** (1 / 3))
+        grains.append((pts, h))
+    pts, h = grains[1]
+    grains.insert(1, (pts + np.random.default_rng(5).uniform(-0.2 * h, 0.2 * h, size=pts.shape), h))
+    for pts, h in grains:
+        b.add_grain(pts, spacing=h, horizon=3.015 * h, material=Material())
+    model = b.finalize(device, slot_major=slot_major)
+    assert len(model._topologies) == 2 and list(model._grain_topology) == [0, 1, 0, 0]
+    S, n = model.bond_slot_count, model.point_count
+    dev = model.bond_neighbor.numpy().reshape((S, n) if slot_major else (n, S))
+    ell = dev if slot_major else dev.T
+    np.testing.assert_array_equal(model.host_bond_neighbor_slots, ell)
+    for g, (pts, h) in enumerate(grains):
+        sl = model.grain_slice(g)
+        blk = ell[:, sl]
+        k, i = np.nonzero(blk >= 0)
+        got = set(zip(i.tolist(), (blk[k, i] - sl.start).tolist()))
+        pairs = cKDTree(pts).query_pairs(r=3.015 * h * (1 + 1e-9), output_type="ndarray")
+        assert got == set(map(tuple, pairs.tolist())) | set(map(tuple, pairs[:, ::-1].tolist()))
+        src, dst, slot = model.grain_bond_list(g)
+        assert set(zip(src.tolist(), dst.tolist())) == got
+        np.testing.assert_array_equal(model.bond_neighbor.numpy()[slot], dst + sl.start)
+    assert model.bond_count == int(np.count_nonzero(ell >= 0))
