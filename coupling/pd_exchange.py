@@ -29,8 +29,10 @@ For every candidate grain (sphere, convex polyhedron or compound of convex piece
    of the step; bonds broke → the grain's intact-bond graph is split into components (on
    CUDA by label propagation over those grains only, pd.fragments.component_summary; on the
    CPU scipy per grain) and a grain split into ≥ 2 major fragments stops loading for good (dead loads on a split grain have no
-   equilibrium: going on would only pulverise it). All candidates advance in the same
-   launches; frozen grains cost nothing.
+   equilibrium: going on would only pulverise it); a grain whose major piece lost chips is
+   loaded on what is left (:class:`PieceLoads`: contact rows and moments on the host, the
+   balancing body force evaluated on the device). All candidates advance in the same
+   launches; frozen grains cost little (their threads return at once).
 5. **Breakage**: components of the intact-bond graph (pd.fragments); components under
    ``fines_fraction`` (3 %) of the grain volume are fines. Broken = at least two major
    fragments (or none: the grain turned to fines, all of its volume is then fines).
@@ -56,6 +58,8 @@ __all__ = [
     "ContactSpread",
     "self_equilibrate",
     "equilibrated_densities",
+    "PieceLoads",
+    "BATCH_TIME_PARTS",
     "world_to_body",
     "analyse_grains",
     "analyse_grains_bounded",
