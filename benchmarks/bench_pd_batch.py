@@ -121,6 +121,8 @@ def run(a) -> dict:
     out = {"device": a.device, "grains": len(cases), "points": res.points, "iterations": res.iterations,
            "activity": (round(res.active_point_iterations / (res.points * res.iterations), 4)
                         if res.points and res.iterations else None),
+           "launched": (round(res.launched_point_iterations / (res.points * res.iterations), 4)
+                        if res.points and res.iterations else None),
            "load_steps": res.load_steps, "wall_s": round(wall, 3), "build_s": round(res.build_time, 3),
            "solve_s": round(res.solve_time, 3), "grain_analyses_per_s": round(len(cases) / wall, 3),
            "broken": int(sum(g.broken for g in res.grains)), "fast_math": bool(hook.pd.fast_math),

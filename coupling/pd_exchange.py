@@ -464,6 +464,9 @@ class BatchResult:
     #: Σ over grains of the grain's points × its ADR iterations while active (not converged,
     #: broken or done): the PD work; ÷ (points × iterations) = the batch's mean activity
     active_point_iterations: int = 0
+    #: Σ over the batch's iterations of the points its launches covered (the finished grains at
+    #: the end of the points are left out, SolverADR.set_launch_points); ≤ points × iterations
+    launched_point_iterations: int = 0
     load_steps: int = 0
     wall_time: float = 0.0  #: s, PD model build + solve + fragments
     build_time: float = 0.0
@@ -555,6 +558,12 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
     wp.config.quiet = True
     wp.init()
     t0 = time.perf_counter()
+    # the grains in descending order of their largest contact force (= of their load steps): the
+    # ones that finish first gather at the end of the points, which the launches then leave out
+    # (SolverADR.set_launch_points); each grain is its own problem, results go back in input order
+    order = np.argsort([-float(np.linalg.norm(c.forces, axis=1).max()) if len(c.forces) else 0.0 for c in cases],
+                       kind="stable")
+    cases = [cases[k] for k in order]
     builder = ModelBuilder()
     lattices = []
     for c in cases:
@@ -602,6 +611,17 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
     if nsteps.max() > max_load_steps:
         raise ConfigError(f"pd: {int(nsteps.max())} load steps needed (largest contact force {fmax.max():.3g} N at "
                           f"loading_rate * load_step_time = {df:.3g} N per step) > pd.max_load_steps = {max_load_steps}")
+    point_end = np.asarray(model.host_grain_point_start[1:], dtype=np.int64)
+
+    extent = [model.point_count]
+
+    def activate(mask):
+        """grain_active = ``mask``; the launches end with the last active grain's points."""
+        solver.grain_active.assign(mask.astype(np.int32))
+        on = np.flatnonzero(mask)
+        extent[0] = int(point_end[on[-1]]) if on.size else model.point_count
+        solver.set_launch_points(extent[0])
+
     factor = np.zeros(G)
     iters = np.zeros(G, dtype=np.int64)
     steps_done = np.zeros(G, dtype=np.int64)
@@ -620,7 +640,7 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
         load.begin_step(factor, new)
         active = running.copy()
         solver.reset_sums()
-        solver.grain_active.assign(active.astype(np.int32))
+        activate(active)
         it = 0
         split["load_steps"] += time.perf_counter() - tc
         while it < iterations_per_load_step and active.any():
@@ -631,6 +651,7 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
                 it += 1
             iters[active] += nrun
             total_iters += nrun
+            out.launched_point_iterations += extent[0] * nrun
             sums = solver.last_sums()  # host sync: the iterations' device time ends here
             td = time.perf_counter()
             split["iterations"] += td - tc
@@ -643,7 +664,7 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
             nbk = solver.break_bonds(state, np.flatnonzero(active))
             tc = time.perf_counter()
             split["breaking"] += tc - td
-            solver.grain_active.assign(active.astype(np.int32))
+            activate(active)
             nb = bonds_checked + nbk
             grew = active & (nbk > 0)
             if grew.any():
@@ -678,7 +699,7 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
             ref = np.maximum(ext, 1e-3 * peak_ext)
             done = active & (it >= ramp_iterations) & (res <= tolerance * ref) & (ref > 0) & ~grew
             active &= ~done
-            solver.grain_active.assign(active.astype(np.int32))
+            activate(active)
             split["checks"] += time.perf_counter() - tc
         tc = time.perf_counter()
         load.end_step()
@@ -687,6 +708,7 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
         k += 1
         split["load_steps"] += time.perf_counter() - tc
     solver.grain_active.assign(np.ones(G, dtype=np.int32))
+    solver.set_launch_points(None)
     bonds = solver.grain_broken_bonds.numpy().astype(np.int64)
     out.solve_time = time.perf_counter() - t1
     tc = time.perf_counter()
@@ -704,6 +726,9 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
             grain_volume=float(len(pts) * vol_pt), spacing=float(h), points=int(len(pts)), iterations=int(iters[g]),
             load_steps=int(steps_done[g]), load_factor=float(factor[g]), max_contact_force=float(fmax[g]),
             broken_bonds=int(bonds[g])))
+    back = np.empty_like(order)
+    back[order] = np.arange(len(order))
+    out.grains = [out.grains[k] for k in back]  # input order
     out.points = int(model.point_count)
     out.bonds = int(model.bond_count)
     out.iterations = total_iters
@@ -774,6 +799,7 @@ def analyse_grains_bounded(cases: list, *, max_batch_points: int = 0, **kwargs) 
         out.bonds += r.bonds
         out.iterations += r.iterations
         out.active_point_iterations += r.active_point_iterations
+        out.launched_point_iterations += r.launched_point_iterations
         out.load_steps = max(out.load_steps, r.load_steps)
         out.wall_time += r.wall_time
         out.build_time += r.build_time

@@ -239,6 +239,9 @@ class SolverADR:
         self.grain_broken_bonds = wp.zeros(G, dtype=wp.int32, device=d)
         self._iteration = 0  # global counter selecting the sums buffer
         self._plans = {}  # recorded launches of step(), see _plan
+        self._plan_key = None  # key of the plan _plan returned last
+        self._plan_dims = {}  # plan key -> the point count its launches run over now
+        self._launch_points = None  # set_launch_points: step's launches cover points [0, this)
         self._ext_peak = np.zeros(G)
         # empty loads (no platen, no point force) as defaults
         self._zero_g = wp.zeros(G, dtype=wp.float32, device=d)
@@ -400,6 +403,7 @@ class SolverADR:
         key = tuple(id(a) for a in objs) + (dt, o.strength_scatter, o.seed, o.broken_contact, o.damping_max,
                                              o.stiffness_safety, o.slot_unroll, self.max_registers, self._lattice_only,
                                              self._fast_math, self._packed, self.slot_loads)
+        self._plan_key = key
         plan = self._plans.get(key)
         if plan is not None:
             return plan[:3]
@@ -421,6 +425,7 @@ class SolverADR:
         )
         if len(self._plans) > 8:
             self._plans.clear()
+            self._plan_dims.clear()
         self._plans[key] = (dil, frc, upd, objs)  # objs: keeps the keyed objects (and their ids) alive
         return dil, frc, upd
 
@@ -437,6 +442,11 @@ class SolverADR:
             if self._u4_current(state_in):
                 self._u4_of = self._u4_key(state_out)  # u4 holds state_in's u, now also state_out's
         dil, frc, upd = self._plan(state_in, state_out, platen, forces, float(dt))
+        n = self.model.point_count if self._launch_points is None else self._launch_points
+        if self._plan_dims.get(self._plan_key, self.model.point_count) != n:
+            for launch in (dil, frc, upd):
+                launch.set_dim(n)
+            self._plan_dims[self._plan_key] = n
         self._ensure_u4(state_out)
         dil.set_param_by_name("allow_breaking", int(self.allow_breaking))
         dil.launch()
@@ -450,6 +460,18 @@ class SolverADR:
         if self._packed:
             self._u4_of = self._u4_key(state_out)  # the update wrote u4 = (u⁺, 0)
         self._iteration += 1
+
+    def set_launch_points(self, count: int | None) -> None:
+        """Run :meth:`step`'s three launches over points [0, ``count``) only (None: all points).
+        Every grain with points at or past ``count`` must be inactive (``grain_active`` = 0, so
+        their threads would return at once anyway) and stay so until the extent grows again, and
+        the sums of such a grain are stale until :meth:`reset_sums` (its leader thread, which clears
+        its next sums row, does not run): a batch whose finished grains gather at the end of the
+        point range (pd_exchange.analyse_grains orders grains by load) launches only the rest."""
+        n = self.model.point_count
+        if count is not None and not 0 < int(count) <= n:
+            raise ValueError(f"set_launch_points: count = {count} outside (0, {n}] (the model's points)")
+        self._launch_points = None if count is None or int(count) == n else int(count)
 
     def last_sums(self) -> np.ndarray:
         """Per-grain sums (G, SUM_COUNT) of the last finished iteration (host sync)."""

@@ -200,3 +200,25 @@ def test_piece_loads_on_the_device_equal_equilibrated_densities(device, rng):
     np.testing.assert_allclose(got[model.grain_slice(3)], 1.0)
     ref0 = equilibrated_densities([spreads[0]], [masks[0]])[0]
     np.testing.assert_allclose(got[model.grain_slice(0)], ref0, rtol=0, atol=2e-6 * np.abs(ref0).max())
+
+
+def test_batch_results_do_not_depend_on_the_candidates_order():
+    """analyse_grains orders the grains by load inside (the launches leave out the finished
+    ones at the end of the points); each grain is its own problem, so any input order gives
+    the same per-grain results on the CPU, bit for bit, in input order."""
+    kw = dict(youngs_modulus=100.0e9, poisson_ratio=0.15, density=2650.0, spacing_ratio=0.15, horizon_ratio=3.015,
+              loading_rate=1.6e6, load_step_time=6.25e-6, iterations_per_load_step=300, device="cpu")
+    cases = _cases([0.5, 3.0, 1.0, 2.0])
+    a = analyse_grains(cases, **kw)
+    b = analyse_grains(cases[::-1], **kw)
+    assert [g.body_id for g in a.grains] == [0, 1, 2, 3] and [g.body_id for g in b.grains] == [3, 2, 1, 0]
+    for x, y in zip(a.grains, b.grains[::-1]):
+        assert (x.broken, x.iterations, x.load_steps, x.broken_bonds, x.load_factor) == \
+            (y.broken, y.iterations, y.load_steps, y.broken_bonds, y.load_factor)
+        assert [f.volume for f in x.fragments] == [f.volume for f in y.fragments]
+        np.testing.assert_array_equal(np.concatenate([f.points for f in x.fragments] or [np.zeros((0, 3))]),
+                                      np.concatenate([f.points for f in y.fragments] or [np.zeros((0, 3))]))
+    assert a.iterations == b.iterations and a.active_point_iterations == b.active_point_iterations
+    # the launches covered the active grains, and left out finished ones at the end
+    assert a.active_point_iterations <= a.launched_point_iterations < a.points * a.iterations
+    assert a.launched_point_iterations == b.launched_point_iterations

@@ -673,3 +673,36 @@ def test_fragment_labels_of_a_long_bar_are_its_smallest_indices(device):
         summary = component_summary(model, state, [0], fines_fraction=0.03)
         assert list(summary.major_count) == [2 if cut else 1]
         assert summary.sweeps <= 12
+
+
+def test_launch_points_leave_out_the_inactive_grains_at_the_end(device):
+    """SolverADR.set_launch_points(n): step's launches cover points [0, n) only; with the grains
+    past n inactive the iterates are those of full launches (bit for bit on the CPU), and the
+    extent is checked against the model's points."""
+    model = _sphere_model(device, 3)
+    n0 = int(model.host_grain_point_start[1])
+    out = []
+    for points in (None, n0):
+        state = State(model)
+        solver = SolverADR(model, ADROptions())
+        platen = PlatenLoad(model)
+        platen.begin_step(2e-4 * platen.initial_height)
+        solver.grain_active.assign(np.array([1, 0, 0], dtype=np.int32))
+        solver.set_launch_points(points)
+        for k in range(30):
+            solver.step(state, state, platen, ramp=min(1.0, (k + 1) / 10))
+        out.append((state.u.numpy(), state.dilatation.numpy(), solver.last_sums()[0]))
+    for a, b in zip(out[0], out[1]):
+        np.testing.assert_array_equal(a, b) if device == "cpu" else np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-12)
+    assert np.abs(out[0][0][n0:]).max() == 0.0 and np.abs(out[0][0][:n0]).max() > 0.0
+    # the launches do stop at n: an active grain past it is not moved (outside the contract)
+    state = State(model)
+    solver = SolverADR(model, ADROptions())
+    solver.grain_active.assign(np.array([1, 1, 0], dtype=np.int32))
+    solver.set_launch_points(n0)
+    for k in range(30):
+        solver.step(state, state, platen, ramp=1.0)
+    u = state.u.numpy()
+    assert np.abs(u[:n0]).max() > 0.0 and np.abs(u[n0:]).max() == 0.0
+    with pytest.raises(ValueError, match="set_launch_points"):
+        SolverADR(model, ADROptions()).set_launch_points(model.point_count + 1)
