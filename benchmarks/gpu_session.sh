@@ -15,7 +15,8 @@
 # compact_prefetch or D/F pairs of those; default "auto prefetch/compact": CUDA's automatic pair, dilatation
 # prefetch / force compact_prefetch at caps 40 / 48, against session 9's) and seconds; NCU_PACKED: packed loads in the ncu steps (off/on, default on); NSCD_BODIES, NSCD_MAX: bench_nscd's body counts and seconds; TC_COUNTS, TC_CONS, TC_MAX: triaxial_cost's grain counts, consolidation
 # step cap and seconds;
-# PDB_MAX, PDB_ARGS: seconds and more flags (e.g. "--max-grains 128") of the paper-load PD batch (bench_pd_batch.py);
+# PDB_MAX, PDB_ARGS, PDB_CASES: seconds, more flags (e.g. "--max-grains 128") and the saved candidates of the paper-load PD batch
+# (bench_pd_batch.py; default the committed 600-step batch, PDB_CASES= dumps one 5 steps in);
 # PAPER_ARGS: more paper_case.py flags (e.g. "--pd-exact-math");
 # SPECIMEN=path: the paper case shears from that consolidated specimen.h5 (no consolidation;
 # default benchmarks/specimens/paper_5000_s12_agitated.h5, SPECIMEN= to consolidate on the GPU). Results go to $OUT (or ./gpu_out): one file per benchmark.
@@ -55,10 +56,16 @@ step bench_nscd ${NSCD_MAX:-60} python benchmarks/bench_nscd.py --device cuda:0 
 PDNSCD_TEST_DEVICES=cuda:0 step gpu_tests ${TESTS_MAX:-240} python -m pytest -q -p no:cacheprovider \
   tests/test_nscd_contact_colour.py tests/test_pd_solver.py tests/test_pd_exchange.py tests/test_replacement.py
 step bench_coupling_pd 60 python benchmarks/bench_coupling.py pd --grains 64 --spacing 0.055 --device cuda:0
-# the PD batch of the paper specimen's first screening (5 steps in), at the paper's loads, profiled
-step pd_batch_dump 60 python benchmarks/bench_pd_batch.py dump --device cuda:0 --out "$OUT/screening.npz"
-[ -f "$OUT/screening.npz" ] && step pd_batch ${PDB_MAX:-150} python benchmarks/bench_pd_batch.py run --device cuda:0 \
-  --cases "$OUT/screening.npz" --profile ${PDB_ARGS:-}
+# the PD batch of the paper specimen's first screening at the paper's loads, profiled, with its
+# time split: the committed 600-step batch (PDB_CASES; benchmarks/specimens/README.md), else one
+# dumped 5 steps in (PDB_CASES=)
+PDB_CASES=${PDB_CASES-benchmarks/specimens/screening600_paper_s12.npz}
+if [ -z "$PDB_CASES" ]; then
+  step pd_batch_dump 60 python benchmarks/bench_pd_batch.py dump --device cuda:0 --out "$OUT/screening.npz"
+  PDB_CASES="$OUT/screening.npz"
+fi
+[ -f "$PDB_CASES" ] && step pd_batch ${PDB_MAX:-150} python benchmarks/bench_pd_batch.py run --device cuda:0 \
+  --cases "$PDB_CASES" --profile ${PDB_ARGS:-}
 step triaxial_cost ${TC_MAX:-100} python benchmarks/triaxial_cost.py --device cuda:0 --counts ${TC_COUNTS:-300 1000} --strain 0.01 --max-consolidation-steps ${TC_CONS:-2500}
 # the committed paper specimen (benchmarks/specimens/README.md) unless SPECIMEN is set ("" = consolidate)
 SPECIMEN=${SPECIMEN-benchmarks/specimens/paper_5000_s12_agitated.h5}
