@@ -1,4 +1,4 @@
-"""Non-smooth contact dynamics of rigid grains (METHOD.md §3).
+"""Non-smooth contact dynamics of rigid grains (``../shared/docs/METHOD.md`` §3).
 
 Public API (docs/nscd.md): :class:`nscd.model.ModelBuilder` → :class:`nscd.model.Model`,
 :class:`nscd.state.State`, :class:`nscd.contacts.Contacts`,

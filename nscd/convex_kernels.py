@@ -887,7 +887,7 @@ def plane_manifold(convex_vertices: wp.array(dtype=wp.vec3), v0: int, vc: int, n
     the deepest vertex g_min by more than ``margin_base``, only vertices with
     g < g_min + margin_base (the nearest features, e.g. the 4 corners of the face closing
     in) are candidates, so far vertices (the back face) do not displace them from the 4
-    spread points; without sweeps the window is ``margin``, as before."""
+    spread points; without sweeps the window is ``margin``."""
     pts = manifold_points_t()
     g4 = wp.vec4d(D0, D0, D0, D0)
     tags = wp.vec4i(-1, -1, -1, -1)

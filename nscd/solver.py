@@ -1,6 +1,6 @@
 """Non-smooth contact dynamics step: cone complementarity + projected Gauss–Seidel (SOR).
 
-One step of size h (METHOD.md §3; eq. 5–6 of the paper; Anitescu & Tasora 2010):
+One step of size h (``../shared/docs/METHOD.md`` §3; eq. 5–6 of the paper; Anitescu & Tasora 2010):
 
 1. free velocities v* = v + h M⁻¹(f + m g), ω* = ω + h I⁻¹(τ − ω × Iω) (dynamic bodies;
    force-controlled bodies: masked translation, no rotation; kinematic: prescribed);
@@ -48,8 +48,8 @@ class SolverOptions:
     its bias ([0, 1], default 0.5: a truncated solve's impulses wind up on heavy-on-light
     stacks and make the heavy grain hop; resting contacts keep the full warm start); gap_tolerance: dead band ε of the gap stabilisation (m, ≥ 0; default
     1e-5 × the smallest non-plane shape radius, about 40× the float32 rounding of a position
-    30 radii from the origin); method: "auto" (cpu → "gauss_seidel", cuda → "contact_colored": 2.7× / 2.0× faster per sweep
-    than "colored" at 5,000 / 80,000 bodies on an H100, same residual; docs/benchmarks.md),
+    30 radii from the origin); method: "auto" (cpu → "gauss_seidel", cuda → "contact_colored", the faster CUDA
+    method at the same residual per sweep; docs/nscd.md, docs/benchmarks.md),
     "gauss_seidel" (sequential), "colored" (parallel Gauss–Seidel over 8 cell colours),
     "contact_colored" (parallel Gauss–Seidel, one thread per contact, over a per-step greedy
     colouring of the contacts such that no two contacts of a colour share a dynamic body) or
@@ -61,8 +61,7 @@ class SolverOptions:
     graph_sweeps: colored/contact_colored/jacobi on CUDA only, capture the
     ``residual_check_every`` sweeps between two host checks once into a CUDA graph and replay
     it (one graph launch instead of 9 (colored), colours + 1 (contact_colored) or 3 (jacobi)
-    kernel launches per sweep, the same kernels; ignored on the CPU; on an H200 it saved
-    nothing at 5,000 bodies and 1.6 % at 80,000, docs/benchmarks.md);
+    kernel launches per sweep, the same kernels; ignored on the CPU);
     contact_colours_max: contact_colored only, colour cap K (2..64, a 64-bit used-colour mask
     per body): colours 0..K−2 are swept one thread per contact, colour K−1 takes the contacts
     that found no free colour (or were still uncoloured after ``contact_colour_rounds_max``
