@@ -42,6 +42,9 @@ class CrushOptions:
     crushed_damage: float = 1.0  # points with damage ≥ this are comminuted (fines) in the fragment count
     stop_on: str = "fragments"  # "fragments": after failure close on until ≥ 2 major fragments; "load_drop"
     post_failure_step_factor: float = 25.0  # platen step multiplier after the load drop ("fragments" mode)
+    flaw_amplitude: float = 0.0  # A: bond s_c × (1 + (φ_i + φ_j)/2), φ = A·F(x) clipped to ±flaw_clip (0 = off)
+    flaw_length: float = 0.0  # correlation length ℓ of the Gaussian field F (m); > 0 when flaw_amplitude > 0
+    flaw_seed: int = 0  # seed of grain g's field: flaw_seed + g
 
     def __post_init__(self):
         check_range("platen_step_ratio", self.platen_step_ratio, low=1e-7, high=0.05)
@@ -54,6 +57,10 @@ class CrushOptions:
         check_range("crushed_damage", self.crushed_damage, low=0.0, high=1.0, low_inclusive=False)
         check_choice("stop_on", self.stop_on, ("fragments", "load_drop"))
         check_range("post_failure_step_factor", self.post_failure_step_factor, low=1.0, high=1000.0)
+        check_range("flaw_amplitude", self.flaw_amplitude, low=0.0, high=0.3)
+        if self.flaw_amplitude > 0:
+            check_range("flaw_length", self.flaw_length, low=0.0, high=1.0, low_inclusive=False)
+        check_range("flaw_seed", self.flaw_seed, low=0, high=2**31 - 1, integer=True)
 
 
 @dataclass
@@ -72,6 +79,21 @@ class GrainCrushResult:
     fragments: GrainFragments | None = None
     stop_reason: str = ""
     extra: dict = field(default_factory=dict)
+
+
+def flaw_field(model, *, amplitude: float, length: float, seed: int) -> np.ndarray:
+    """Per point φ = A·F(x − c_g) clipped to ±min(3A, 0.9) (F: :func:`geometry.random_field.gaussian_random_field`
+    of correlation length ``length``, one draw per grain g with seed ``seed + g``, c_g its centroid)."""
+    from geometry.random_field import gaussian_random_field
+
+    out = np.zeros(model.point_count)
+    starts = model.host_grain_point_start
+    clip = min(3.0 * amplitude, 0.9)
+    for g in range(model.grain_count):
+        x = model.host_point_x[starts[g]:starts[g + 1]]
+        f = gaussian_random_field(x - x.mean(axis=0), correlation_length=length, rng=np.random.default_rng(seed + g))
+        out[starts[g]:starts[g + 1]] = np.clip(amplitude * f, -clip, clip)
+    return out
 
 
 def crush_grains(model, *, adr: ADROptions | None = None, options: CrushOptions | None = None, progress=None):
@@ -98,6 +120,9 @@ def crush_grains(model, *, adr: ADROptions | None = None, options: CrushOptions 
         g = model.host_point_grain
         depth = options.no_fail_depth * model.host_grain_horizon[g]
         solver.set_no_fail_points((z > platen.host_top[g] - depth) | (z < platen.host_bottom[g] + depth))
+    if options.flaw_amplitude > 0:
+        solver.set_point_flaws(flaw_field(model, amplitude=options.flaw_amplitude, length=options.flaw_length,
+                                          seed=options.flaw_seed))
     running = np.ones(G, dtype=bool)
     hist_c = [[] for _ in range(G)]
     hist_f = [[] for _ in range(G)]

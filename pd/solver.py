@@ -256,6 +256,10 @@ class SolverADR:
         #: per grain 1 = some point of it is in a no-fail zone (the dilatation kernel then reads
         #: point_breakable of every bond's far end; 0: no such gather)
         self.grain_no_fail = wp.zeros(G, dtype=wp.int32, device=d)
+        #: per point φ_i of the flaw field (bond critical stretch × (1 + (φ_i + φ_j)/2), see
+        #: :meth:`set_point_flaws`) and per grain max |φ| (0 = no field: point_flaw is not read)
+        self.point_flaw = wp.zeros(model.point_count, dtype=wp.float32, device=d)
+        self.grain_flaw = wp.zeros(G, dtype=wp.float32, device=d)
         #: packed loads: per slot (slot_offset, slot_length) in one vec4 (model constant; None without)
         self.slot_offset_length = None
         #: packed loads: per point (u, 0), gathered by the dilatation kernel, and (u, θ), written by
@@ -290,6 +294,20 @@ class SolverADR:
         starts = self.model.host_grain_point_start
         held = np.concatenate([[0], np.cumsum(mask, dtype=np.int64)])  # unbreakable points before each index
         self.grain_no_fail.assign((held[starts[1:]] > held[starts[:-1]]).astype(np.int32))
+
+    def set_point_flaws(self, flaw):
+        """Flaw field φ (float (n,), |φ| < 1): bond i–j breaks at s_c (1 + (φ_i + φ_j)/2)
+        (symmetric in i, j; φ = 0 everywhere switches it off)."""
+        flaw = np.asarray(flaw, dtype=np.float64).reshape(self.model.point_count)
+        if not np.all(np.isfinite(flaw)) or np.any(np.abs(flaw) >= 1.0):
+            raise ValueError("set_point_flaws: the flaw field must be finite with |φ| < 1")
+        self.point_flaw.assign(flaw.astype(np.float32))
+        starts = np.asarray(self.model.host_grain_point_start, dtype=np.int64)
+        peak = np.zeros(self.model.grain_count)
+        for g in range(self.model.grain_count):
+            if starts[g + 1] > starts[g]:
+                peak[g] = float(np.abs(flaw[starts[g]:starts[g + 1]]).max())
+        self.grain_flaw.assign(peak.astype(np.float32))
 
     # -- kernel launches ---------------------------------------------------------------------
     def _bond_kernels(self, scatter: bool = True):
@@ -343,7 +361,7 @@ class SolverADR:
                 m.grain_slot_weight, m.grain_lattice, m.grain_horizon, m.grain_spacing, m.grain_partial_volume,
                 m.grain_influence_aniso, m.grain_critical_stretch, active,
                 int(allow_breaking), break_factor, self.point_breakable, self.grain_no_fail, float(scatter), int(seed),
-                state.u, self.point_u4,
+                self.point_flaw, self.grain_flaw, state.u, self.point_u4,
             ],
             outputs=[state.bond_intact, state.bond_intact_bits, state.dilatation, state.damage, self.grain_broken_bonds,
                      self.point_u_theta],
@@ -513,7 +531,7 @@ class SolverADR:
                 inputs=[
                     m.bond_slot_stride, m.bond_point_stride, m.bond_slot_count, m.point_grain, m.point_x, m.bond_neighbor, m.slot_offset,
                     m.grain_lattice, m.grain_spacing, m.grain_critical_stretch, self.grain_active,
-                    self.point_breakable, state.u, state.bond_intact,
+                    self.point_breakable, self.point_flaw, self.grain_flaw, state.u, state.bond_intact,
                 ],
                 outputs=[self._max_ratio],
                 device=m.device,

@@ -368,13 +368,16 @@ def max_stretch_ratio_kernel(
     grain_critical_stretch: wp.array(dtype=wp.float32),
     grain_active: wp.array(dtype=wp.int32),
     point_breakable: wp.array(dtype=wp.uint8),
+    point_flaw: wp.array(dtype=wp.float32),
+    grain_flaw: wp.array(dtype=wp.float32),
     # State in:
     u: wp.array(dtype=wp.vec3),
     bond_intact: wp.array(dtype=wp.uint8),
     # State out:
     grain_max_ratio: wp.array(dtype=wp.float32),
 ):
-    """max over intact bonds of the grain of (e/|ξ|)/s_c."""
+    """max over intact bonds of the grain of (e/|ξ|)/(s_c (1 + (φ_i + φ_j)/2)) (φ: the flaw field,
+    0 without one)."""
     i = wp.tid()
     g = point_grain[i]
     if grain_active[g] == 0:
@@ -395,7 +398,10 @@ def max_stretch_ratio_kernel(
             xi = bond_vector(lat, k, slot_offset, h, point_x, xi_, j)
             length = wp.length(xi)
             e = bond_extension(xi, u[j] - ui, length)
-            r = wp.max(r, e / length)
+            f = float(1.0)
+            if grain_flaw[g] > 0.0:
+                f = 1.0 + 0.5 * (point_flaw[i] + point_flaw[j])
+            r = wp.max(r, e / (length * f))
     wp.atomic_max(grain_max_ratio, g, r / grain_critical_stretch[g])
 
 
@@ -596,6 +602,8 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
         grain_no_fail: wp.array(dtype=wp.int32),
         strength_scatter: float,
         seed: int,
+        point_flaw: wp.array(dtype=wp.float32),  # φ_i of the flaw field: bond s_c × (1 + (φ_i + φ_j)/2)
+        grain_flaw: wp.array(dtype=wp.float32),  # per grain max |φ| (0: no flaw field, point_flaw not read)
         # State in:
         u: wp.array(dtype=wp.vec3),
         u4: wp.array(dtype=wp.vec4),  # (u, 0), gathered with ``packed``
@@ -622,6 +630,12 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
         pv = grain_partial_volume[g]
         aniso = grain_influence_aniso[g]
         sc = grain_critical_stretch[g] * grain_break_factor[g]
+        flaw_max = grain_flaw[g]
+        flaw_i = float(0.0)
+        if flaw_max > 0.0:
+            flaw_i = point_flaw[i]
+        # no bond breaks below this stretch (the smallest factor the scatter and the flaws allow)
+        sc_floor = sc * (1.0 - strength_scatter) * (1.0 - flaw_max)
         brk_i = point_breakable[i] != wp.uint8(0) and allow_breaking != 0
         far_ends = brk_i and grain_no_fail[g] != 0  # some bond end may be unbreakable: read each
         xi_ = point_x[i]
@@ -660,11 +674,16 @@ def bond_kernels(slot_unroll: int, max_registers: int = 0, lattice_only: bool = 
                     w_all += w
                     if flag != wp.uint8(0):
                         e = bond_extension(xi, uj - ui, length)
-                        scb = sc
-                        if wp.static(scatter):
-                            if strength_scatter > 0.0:
-                                scb = sc * bond_strength_factor(i, j, seed, strength_scatter)
-                        if brk_i and brk_j != wp.uint8(0) and e > scb * length:
+                        breaks = False
+                        if brk_i and brk_j != wp.uint8(0) and e > sc_floor * length:
+                            scb = sc
+                            if wp.static(scatter):
+                                if strength_scatter > 0.0:
+                                    scb = sc * bond_strength_factor(i, j, seed, strength_scatter)
+                            if flaw_max > 0.0:
+                                scb = scb * (1.0 + 0.5 * (flaw_i + load_f32(point_flaw, j)))
+                            breaks = e > scb * length
+                        if breaks:
                             broke = broke | (1 << q)
                             nbroken += 1
                         else:
