@@ -52,6 +52,11 @@ __all__ = [
     "sweep_lock",
     "rank_device",
     "local_device",
+    "mps_pipe_directory",
+    "mps_running",
+    "mps_warning",
+    "start_mps",
+    "stop_mps",
     "map_ordered",
     "map_chunked",
     "WorkPool",
@@ -534,6 +539,80 @@ def local_device() -> str:
     return _LOCAL_DEVICE
 
 
+# --------------------------------------------------------------------------- CUDA MPS
+#: default pipe directory of the CUDA MPS control daemon (``nvidia-cuda-mps-control -d``)
+MPS_DEFAULT_PIPE_DIRECTORY = "/tmp/nvidia-mps"
+MPS_CONTROL = "nvidia-cuda-mps-control"
+
+
+def mps_pipe_directory(env=None) -> Path:
+    """The MPS pipe directory the CUDA processes of this job would connect through:
+    ``CUDA_MPS_PIPE_DIRECTORY``, else /tmp/nvidia-mps."""
+    env = os.environ if env is None else env
+    return Path(env.get("CUDA_MPS_PIPE_DIRECTORY") or MPS_DEFAULT_PIPE_DIRECTORY)
+
+
+def mps_running(env=None) -> bool:
+    """Whether a CUDA MPS control daemon serves this job: its ``control`` pipe exists in
+    :func:`mps_pipe_directory` (the daemon creates it on start and removes it on quit)."""
+    return (mps_pipe_directory(env) / "control").exists()
+
+
+def mps_warning(devices: Sequence[str], mine: str, *, running: bool) -> str | None:
+    """A one-line warning when ``mine`` is a CUDA device that several ranks of this host share
+    (``devices``: the device of every rank on the host) and MPS is not ``running``; else None.
+
+    Without MPS the kernels of the processes on one GPU time-slice: at 1,000 grains (H100)
+    two processes took 37.4 and 53.5 ms a step against 25.6 ms alone, three under MPS
+    26.6–29.1 ms (docs/benchmarks.md)."""
+    if not str(mine).startswith("cuda") or running:
+        return None
+    k = sum(1 for d in devices if d == mine)
+    if k < 2:
+        return None
+    return (f"warning: {k} ranks share {mine} without CUDA MPS (no control pipe in {mps_pipe_directory()}): "
+            f"their kernels time-slice; start it with 'nvidia-cuda-mps-control -d' or run pdnscd batch --mps")
+
+
+def start_mps(env=None, *, wait_s: float = 10.0) -> bool:
+    """Start the CUDA MPS control daemon (``nvidia-cuda-mps-control -d``) unless one runs;
+    returns True when this call started it. Waits up to ``wait_s`` s for its control pipe.
+    Raises ConfigError (one line) when the program is missing or the daemon does not come up."""
+    import shutil
+    import subprocess
+
+    env = dict(os.environ if env is None else env)
+    if mps_running(env):
+        return False
+    exe = shutil.which(MPS_CONTROL, path=env.get("PATH"))
+    if exe is None:
+        raise ConfigError(f"--mps: {MPS_CONTROL} is not on PATH (install the NVIDIA driver utilities or drop --mps)")
+    mps_pipe_directory(env).mkdir(parents=True, exist_ok=True)
+    res = subprocess.run([exe, "-d"], env=env, capture_output=True, text=True, timeout=60)
+    if res.returncode != 0:
+        msg = (res.stderr or res.stdout).strip().splitlines()
+        raise ConfigError(f"--mps: '{MPS_CONTROL} -d' exited {res.returncode}" + (f": {msg[-1]}" if msg else ""))
+    t0 = time.monotonic()
+    while not mps_running(env):
+        if time.monotonic() - t0 > wait_s:
+            raise ConfigError(f"--mps: no MPS control pipe in {mps_pipe_directory(env)} {wait_s:g} s after "
+                              f"'{MPS_CONTROL} -d'")
+        time.sleep(0.05)
+    return True
+
+
+def stop_mps(env=None) -> None:
+    """Quit the MPS control daemon (``echo quit | nvidia-cuda-mps-control``), if one runs."""
+    import shutil
+    import subprocess
+
+    env = dict(os.environ if env is None else env)
+    exe = shutil.which(MPS_CONTROL, path=env.get("PATH"))
+    if exe is None or not mps_running(env):
+        return
+    subprocess.run([exe], input="quit\n", env=env, capture_output=True, text=True, timeout=60)
+
+
 def _mpi():
     """``mpi4py.MPI`` or None when it is not importable (plain serial runs)."""
     try:
@@ -633,6 +712,7 @@ def run_sweep(
     device: str = "auto",
     progress: bool = True,
     comm=None,
+    mps: bool = False,
 ) -> dict:
     """Run every case of ``sweep`` not yet done; returns the manifest dict (on every rank).
 
@@ -642,10 +722,12 @@ def run_sweep(
     either way done cases are skipped and interrupted or failed ones continue from their
     checkpoint. ``progress`` passes the runner's progress display through: to the terminal
     with one rank, to ``cases/<name>/run.log`` (with the rest of the case's output) with several.
+    Ranks of one host that share a CUDA device want CUDA MPS (:func:`mps_warning` warns
+    when it is missing); ``mps=True`` starts its control daemon for the job (:func:`start_mps`).
     """
     with contextlib.ExitStack() as stack:
         return _run_sweep(sweep, out_dir=out_dir, resume=resume, device=device, progress=progress, comm=comm,
-                          stack=stack)
+                          stack=stack, mps=mps)
 
 
 @contextlib.contextmanager
@@ -676,7 +758,7 @@ def sweep_lock(out_dir: Path):
         fh.close()
 
 
-def _run_sweep(sweep, *, out_dir, resume, device, progress, comm, stack) -> dict:
+def _run_sweep(sweep, *, out_dir, resume, device, progress, comm, stack, mps=False) -> dict:
     global _LOCAL_DEVICE
     if not isinstance(sweep, Sweep):
         sweep = load_sweep(sweep)
@@ -705,12 +787,15 @@ def _run_sweep(sweep, *, out_dir, resume, device, progress, comm, stack) -> dict
         raise err
     runner = _resolve(sweep.config.runner)
 
-    local_rank, node_size = 0, 1
+    local_rank, node_size, node = 0, 1, None
     if size > 1 and MPI is not None:
         node = comm.Split_type(MPI.COMM_TYPE_SHARED, key=rank)
         local_rank, node_size = node.Get_rank(), node.Get_size()
-        node.Free()
     _LOCAL_DEVICE = dev = rank_device(device, local_rank=local_rank)
+    devices = node.allgather(dev) if node is not None else [dev]
+    _setup_mps(devices, dev, local_rank, node, stack, start=mps)
+    if node is not None:
+        node.Free()
     # the automatic geometry worker count divides the node's CPUs among its ranks
     # (coupling/geometry_pool.py: known here, where every rank takes part in the split)
     from coupling.geometry_pool import set_node_ranks
@@ -762,6 +847,34 @@ def _run_sweep(sweep, *, out_dir, resume, device, progress, comm, stack) -> dict
     group.Free()
     bcomm.Free()
     return data
+
+
+def _setup_mps(devices: list, dev: str, local_rank: int, node, stack, *, start: bool) -> None:
+    """CUDA MPS for the ranks of one host (``devices``: each local rank's device). ``start``
+    (``--mps``): the host's first rank on a CUDA device starts the control daemon unless one
+    runs (and quits it when the job ends, :func:`stop_mps`); the others wait for it. Then the
+    first rank of each CUDA device shared by several ranks warns when no daemon serves it."""
+    first_cuda = next((i for i, d in enumerate(devices) if str(d).startswith("cuda")), None)
+    if start and first_cuda is None:
+        if local_rank == 0:
+            _log("--mps: no rank of this host uses a CUDA device, MPS not started")
+    elif start:
+        err = None
+        if local_rank == first_cuda:
+            try:
+                if start_mps():
+                    _log(f"CUDA MPS control daemon started (pipe directory {mps_pipe_directory()})")
+                    stack.callback(stop_mps)
+            except Exception as exc:  # noqa: BLE001 - re-raised on all ranks of the host
+                err = exc
+        if node is not None:
+            err = node.bcast(err, root=first_cuda)
+        if err is not None:
+            raise err
+    if devices.index(dev) == local_rank:
+        msg = mps_warning(devices, dev, running=mps_running())
+        if msg is not None:
+            _log(msg)
 
 
 def _dispatch(bcomm, manifest: Manifest, todo: list[str], size: int) -> None:

@@ -1,4 +1,4 @@
-"""``pdnscd batch SWEEP.toml [--resume] [--out DIR] [--device D]``: run a sweep, serial or under mpirun.
+"""``pdnscd batch SWEEP.toml [--resume] [--out DIR] [--device D] [--mps]``: run a sweep, serial or under mpirun.
 
 ``mpirun -n K pdnscd batch sweep.toml`` spreads the cases over K ranks (dynamic: a rank
 that finishes takes the next case); re-running the same command skips done cases and
@@ -19,6 +19,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="continue a sweep in --out (requires its manifest); done cases are skipped")
     parser.add_argument("--device", default="auto",
                         help="auto (CUDA if present), cpu, cuda (cuda:<local rank mod devices>) or cuda:N")
+    parser.add_argument("--mps", action="store_true",
+                        help="start the CUDA MPS control daemon for this job unless one runs (several ranks on "
+                             "one GPU); without it a missing daemon is only warned about")
     parser.add_argument("--no-progress", action="store_true",
                         help="no progress bar per case (with several ranks it goes to cases/<name>/run.log)")
     parser.add_argument("--no-viz", action="store_true", help="do not write ParaView XDMF files for finished cases")
@@ -61,7 +64,7 @@ def main(args: argparse.Namespace) -> int:
     if args.status:
         return print_status(sweep, out)
     data = run_sweep(sweep, out_dir=out, resume=args.resume, device=args.device,
-                     progress=not args.no_progress)
+                     progress=not args.no_progress, mps=args.mps)
     states = [e["state"] for e in data["cases"].values()]
     failed = [n for n, e in data["cases"].items() if e["state"] == "failed"]
     from mpi4py import MPI
