@@ -23,7 +23,7 @@ import numpy as np
 
 __all__ = [
     "mean_stress", "deviatoric_stress", "stress_ratio", "mobilised_friction_angle",
-    "friction_angle_of_run", "dilatancy_rate", "sieve_size", "equivalent_diameter",
+    "friction_angle_of_run", "sheared_rows", "dilatancy_rate", "sieve_size", "equivalent_diameter",
     "grading_curve", "number_exceeding", "fractal_dimension_number",
     "fractal_dimension_mass", "breakage_potential", "hardin_breakage",
     "cumulative_distribution", "events_per_strain_increment", "breakage_ratio",
@@ -67,8 +67,21 @@ def mobilised_friction_angle(sigma1, sigma3):
     return np.arcsin((s1 - s3) / (s1 + s3))
 
 
+def sheared_rows(held, n):
+    """Boolean mask of the ``n`` series rows that enter strength measures (φ_m, η, peaks, the
+    mean after 40 %): every row but those recorded while the platen was held (``held``: the
+    records' ``/series/held`` flag, nonzero for an interval with a held step, the relaxation
+    after a breakage exchange; None: no row held)."""
+    if held is None:
+        return np.ones(int(n), dtype=bool)
+    h = np.asarray(held, float).reshape(-1)
+    if h.size != int(n):
+        raise ValueError(f"held has {h.size} rows, the series {int(n)}")
+    return ~(np.nan_to_num(h, nan=0.0) > 0)
+
+
 def friction_angle_of_run(axial_strain, sigma1, sigma3, *, mode="auto", after_strain=0.40,
-                          peak_drop=0.02):
+                          peak_drop=0.02, held=None):
     """φ_m of one run as the paper reports it (Fig. 3), rad, and the rule used.
 
     ``mode="peak"``: the peak of φ_m. ``mode="mean_after"``: the mean of φ_m over
@@ -76,13 +89,14 @@ def friction_angle_of_run(axial_strain, sigma1, sigma3, *, mode="auto", after_st
     ``mode="auto"``: the peak if it occurs before ``after_strain`` and φ_m then softens by
     more than ``peak_drop`` (relative) on average after ``after_strain``; otherwise the mean
     after ``after_strain``; a run that never reaches ``after_strain`` falls back to the peak.
+    Rows recorded while the platen was held (``held``, :func:`sheared_rows`) take no part.
     Returns ``(phi_m, rule)`` with ``rule`` in {"peak", "mean_after"}.
     """
     if mode not in ("auto", "peak", "mean_after"):
         raise ValueError(f"mode = {mode!r} is not one of ['auto', 'mean_after', 'peak']")
     eps = np.asarray(axial_strain, float)
     phi = mobilised_friction_angle(sigma1, sigma3)
-    ok = np.isfinite(phi)
+    ok = np.isfinite(phi) & sheared_rows(held, eps.size)
     eps, phi = eps[ok], phi[ok]
     if eps.size == 0:
         return float("nan"), "peak"

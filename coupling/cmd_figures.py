@@ -31,8 +31,9 @@ def run_summary(run) -> dict:
 
     s = run.series
     phi, rule = an.friction_angle_of_run(s["axial_strain"], s["sigma1"], s["sigma3"],
-                                         after_strain=fg.ULTIMATE_STRAIN)
+                                         after_strain=fg.ULTIMATE_STRAIN, held=s.get("held"))
     eta = an.stress_ratio(s["sigma1"], s["sigma2"], s["sigma3"])
+    eta = np.where(an.sheared_rows(s.get("held"), eta.size), eta, np.nan)  # held-platen rows: no η
     ms = fg._measures(run)
     last = ms[-1]
     out = {

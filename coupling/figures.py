@@ -79,6 +79,7 @@ class Snapshot:
     box_volume: float = float("nan")
     fines_volume: float = 0.0
     step: int = -1
+    held: bool = False  #: taken while the platen was held (its series row's ``held`` flag)
     _pairs: tuple | None = field(default=None, repr=False)
 
     @property
@@ -164,7 +165,8 @@ class RunData:
 
     ``series`` keys: ``time`` (s), ``axial_strain`` ε1, ``volumetric_strain`` εv
     (eq. 11-12, contraction positive), ``sigma1``, ``sigma2``, ``sigma3`` (Pa, from the
-    walls, compression positive), ``b``.
+    walls, compression positive), ``b``; optional ``held`` (nonzero: a row recorded while the
+    platen was held, left out of φ_m, η and their peaks and means).
     """
 
     name: str
@@ -346,6 +348,8 @@ def read_run(path) -> RunData:
         with np.errstate(invalid="ignore", divide="ignore"):
             series["b"] = (s["sigma2"] - s["sigma3"]) / (s["sigma1"] - s["sigma3"])
     eps = np.asarray(series["axial_strain"], float)
+    # rows recorded while the platen was held (docs/records.md): kept, drawn apart, out of φ_m/η
+    series["held"] = np.asarray(raw["held"], float) if "held" in raw else np.zeros(eps.size)
     snaps = []
     for step in records.list_snapshots(path):
         d = records.read_snapshot(path, step)
@@ -363,7 +367,8 @@ def read_run(path) -> RunData:
                         generation=gen, volume=np.asarray(bodies["volume"], float), principal_sizes=sizes,
                         sphericity=sph, position=np.asarray(bodies["position"], float).reshape(-1, 3),
                         box_volume=_box_volume(d.get("walls")),
-                        fines_volume=float(at.get("fines_volume", 0.0)), step=int(step))
+                        fines_volume=float(at.get("fines_volume", 0.0)), step=int(step),
+                        held=bool(0 <= row < eps.size and series["held"][row] > 0))
         if "body_a" in c and "force" in c:
             snap.contact_a = np.asarray(c["body_a"], np.int64)
             snap.contact_b = np.asarray(c["body_b"], np.int64)
@@ -529,17 +534,22 @@ def _measures(run: RunData) -> list:
     return cache
 
 
-def _measure_series(run: RunData, key: str):
+def _measure_series(run: RunData, key: str, *, sheared_only: bool = False):
     ms = _measures(run)
     x = np.array([m["strain"] for m in ms], float)
     y = np.array([m.get(key, np.nan) for m in ms], float)
     ok = np.isfinite(y)
+    if sheared_only:
+        ok &= ~np.array([s.held for s in run.snapshots], bool)
     return x[ok], y[ok]
 
 
 def _ultimate(run: RunData, key: str) -> float:
-    """Mean of a snapshot measure over ε1 ≥ 40 % (the paper's ultimate state), else the last."""
-    x, y = _measure_series(run, key)
+    """Mean of a snapshot measure over ε1 ≥ 40 % (the paper's ultimate state), else the last;
+    snapshots taken while the platen was held are left out (all of them held: kept)."""
+    x, y = _measure_series(run, key, sheared_only=True)
+    if y.size == 0:
+        x, y = _measure_series(run, key)
     if y.size == 0:
         return float("nan")
     late = x >= ULTIMATE_STRAIN
@@ -650,7 +660,8 @@ def fig03_friction_angle(runs, out_dir):
         bs, phis = [], []
         for r in grp:
             phi, rule = an.friction_angle_of_run(r.series["axial_strain"], r.series["sigma1"],
-                                                 r.series["sigma3"], after_strain=ULTIMATE_STRAIN)
+                                                 r.series["sigma3"], after_strain=ULTIMATE_STRAIN,
+                                                 held=r.series.get("held"))
             bs.append(r.b)
             phis.append(math.degrees(phi))
             t.notes.append(f"{r.name}: {rule}")
@@ -669,15 +680,21 @@ def _panel_by_sigma3(runs):
 
 
 def fig04_stress_ratio(runs, out_dir):
-    """Fig. 4: η = q/p' (eq. 9-10) against ε1, one panel per σ3, NC dashed."""
+    """Fig. 4: η = q/p' (eq. 9-10) against ε1, one panel per σ3, NC dashed; rows recorded
+    while the platen was held as open markers off the line."""
     t = FigureTable("fig04_stress_ratio")
     fig, axes = _panel_by_sigma3(runs)
     for r in _sorted(runs):
         s = r.series
         eta = an.stress_ratio(s["sigma1"], s["sigma2"], s["sigma3"])
         ax = axes[r.sigma3]
-        _plot(t, ax, f"σ3={r.sigma3 / 1e6:g} MPa", _pct(s["axial_strain"]), eta, series=r.label,
+        moved = an.sheared_rows(s.get("held"), eta.size)
+        _plot(t, ax, f"σ3={r.sigma3 / 1e6:g} MPa", _pct(s["axial_strain"][moved]), eta[moved], series=r.label,
               xname="axial_strain_pct", yname="eta", **_style(r))
+        if not moved.all():  # rows with the platen held: apart, as open markers, no line, no legend
+            x, y = _pct(s["axial_strain"][~moved]), eta[~moved]
+            ax.plot(x, y, ls="none", marker="o", ms=2.5, mfc="none", color=_style(r)["color"], label="_nolegend_")
+            t.add(f"σ3={r.sigma3 / 1e6:g} MPa", r.label + " (platen held)", "axial_strain_pct", "eta", x, y)
     for s3, ax in axes.items():
         ax.set_title(f"σ3 = {s3 / 1e6:g} MPa")
         ax.set_xlabel("axial strain ε1 (%)")

@@ -1210,7 +1210,8 @@ def _write_snapshot(run: TriaxialRun) -> None:
 
 
 def summarize(records, *, scene, wall_time: float, grains: int, specimen=None) -> dict:
-    """Summary of a run from its series: peak (after 1 % strain) and final φ_m (deg), η, εv, largest |b − b_target|
+    """Summary of a run from its series: peak (after 1 % strain) and final φ_m (deg) and η (rows
+    recorded while the platen was held left out), εv, largest |b − b_target|
     and |σ3/σ3,target − 1| after 2 % axial strain, inertia number, grains, wall time."""
     g = records.h5["series"]
     s = {k: g[k][()] for k in g}
@@ -1220,17 +1221,24 @@ def summarize(records, *, scene, wall_time: float, grains: int, specimen=None) -
     after = (eps1 >= 0.02) & full
     phi = np.degrees(s["phi_m"])
     t = scene.triaxial
-    # peaks after 1 % strain: the platen's start-up transient (first intervals) is not strength
-    sheared = eps1 >= 0.01 if np.any(eps1 >= 0.01) else np.ones(eps1.size, bool)
+    # peaks after 1 % strain: the platen's start-up transient (first intervals) is not strength;
+    # rows recorded while the platen was held (relaxation after a breakage) are no strength either
+    from coupling.analysis import sheared_rows
+
+    moved = sheared_rows(s.get("held"), eps1.size)
+    if not moved.any():
+        moved[:] = True
+    sheared = (eps1 >= 0.01) & moved if np.any((eps1 >= 0.01) & moved) else moved
+    last = int(np.flatnonzero(moved)[-1])
     out = {
         "scene": scene.name,
         "b_target": t.b,
         "sigma3_target_Pa": t.sigma3,
         "final_axial_strain": float(eps1[-1]),
         "peak_phi_m_deg": float(np.nanmax(phi[sheared])),
-        "final_phi_m_deg": float(phi[-1]),
+        "final_phi_m_deg": float(phi[last]),
         "peak_eta": float(np.nanmax(s["eta"][sheared])),
-        "final_eta": float(s["eta"][-1]),
+        "final_eta": float(s["eta"][last]),
         "peak_eps_v": float(np.nanmax(s["eps_v"])),
         "min_eps_v": float(np.nanmin(s["eps_v"])),
         "final_eps_v": float(s["eps_v"][-1]),

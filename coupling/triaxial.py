@@ -271,11 +271,13 @@ class ShearProtocol:
             self.shear_steps += 1
         else:
             self.pause_left -= 1
+            self._held_n += 1
         sim.set_wall_velocities(speeds)
 
     def _reset_samples(self):
         self._target_sum = 0.0
         self._target_n = 0
+        self._held_n = 0  # steps of this interval with the platen held (measure(): "held_steps")
         self._n_samples = 0
         self._contact_sum = np.zeros((3, 3))
         self._wall_sum = np.zeros(3)
@@ -308,6 +310,7 @@ class ShearProtocol:
         else:
             now = _pair_mean(sim.reaction) / sim.wall_areas()
             sig_c = cs["sigma"]
+        held = self._held_n
         self._reset_samples()
         s3, s2, s1 = s[0], s[1], s[2]
         inv = M.stress_invariants(s1, s2, s3)
@@ -330,5 +333,6 @@ class ShearProtocol:
             "inertia_number": M.inertia_number(rate, self.d_max, self.sigma3, self.scene.material.scaled_density),
             "kinetic_energy": ke, "Lx": L[0], "Ly": L[1], "Lz": L[2], "particles": len(sim.bodies),
             "paused": float(self.pause_left > 0), "steps_averaged": averaged,
+            "held_steps": held, "held": float(held > 0),
         }
         return row

@@ -82,6 +82,11 @@ def test_hook_replaces_a_body_and_pauses_the_platen(specimen_file, tmp_path):
     # while paused the platen did not move
     i = np.nonzero(paused)[0]
     assert i.size >= 2 and np.all(s["Lz"][i] == s["Lz"][i[0]])
+    # the held flag marks every interval with a held step (steps 31–70: rows at 40, 60, 80)
+    held = s["held"] > 0
+    assert s["held_steps"].sum() == 40
+    assert s["step"][held].tolist() == [40.0, 60.0, 80.0] and s["held_steps"][held].tolist() == [10.0, 20.0, 10.0]
+    assert np.all(s["held_steps"][~held] == 0)
     assert "contacts" in snap and snap["contacts"]["force"].shape[1] == 3
     import h5py
 
