@@ -199,7 +199,8 @@ class RunData:
 SERIES_ALIASES = {
     "time": ("time",),
     "axial_strain": ("eps1", "axial_strain", "epsilon1", "strain_axial"),
-    "volumetric_strain": ("eps_v", "volumetric_strain", "epsv", "strain_volumetric"),
+    # εv with the removed fines put back first (docs/coupling.md), raw ln(V0/V) in older records
+    "volumetric_strain": ("eps_v_corrected", "eps_v", "volumetric_strain", "epsv", "strain_volumetric"),
     "sigma1": ("sigma1", "s1", "stress_z", "sigma_z"),
     "sigma2": ("sigma2", "s2", "stress_y", "sigma_y"),
     "sigma3": ("sigma3", "s3", "stress_x", "sigma_x"),

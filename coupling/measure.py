@@ -5,7 +5,8 @@ wall stresses: σ1 on the z platens, σ2 on the y walls, σ3 on the x walls.
 
 - p' = (σ1 + σ2 + σ3)/3 (eq. 9); q = sqrt(((σ1−σ2)² + (σ2−σ3)² + (σ1−σ3)²)/2) (eq. 10);
   η = q/p'; φ_m = asin((σ1−σ3)/(σ1+σ3)); b = (σ2−σ3)/(σ1−σ3) (eq. 8).
-- ε1 = ln(H0/H) (eq. 11), εv = ln(V0/V) (contraction positive).
+- ε1 = ln(H0/H) (eq. 11), εv = ln(V0/V) (contraction positive); with fines removed from the
+  simulation (solid volume V_f) the corrected εv = ln(V0/(V + V_f)).
 - contact stress σ_ij = (1/V) Σ_c f_i d_j (eq. 15, Christoffersen et al. 1981), f the force on
   body b of the contact, d the branch vector from a's centre (or from the contact point for a
   wall) to b's centre.
@@ -25,6 +26,7 @@ __all__ = [
     "friction_angle",
     "axial_strain",
     "volumetric_strain",
+    "volumetric_strain_fines_corrected",
     "void_ratio",
     "contact_stress",
     "coordination_number",
@@ -70,6 +72,17 @@ def axial_strain(H0: float, H: float) -> float:
 def volumetric_strain(V0: float, V: float) -> float:
     """εv = ln(V0/V), contraction positive."""
     return math.log(V0 / V)
+
+
+def volumetric_strain_fines_corrected(V0: float, V: float, fines_volume: float) -> float:
+    """εv = ln(V0 / (V + V_f)), contraction positive: the volumetric strain of a specimen whose
+    fines (solid volume V_f, m³, removed from the simulation since V0) were put back.
+
+    A removed fine takes its solid volume out of the skeleton, which closes over the space it
+    leaves: ln(V0/V) counts that loss of solid as contraction. Adding V_f back to the box
+    volume counts only the change of the pore space and of the remaining solid
+    (docs/coupling.md, "Volumetric strain and fines")."""
+    return math.log(V0 / (V + fines_volume))
 
 
 def void_ratio(box_volume: float, solid_volume: float) -> float:

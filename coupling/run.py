@@ -1211,8 +1211,10 @@ def _write_snapshot(run: TriaxialRun) -> None:
 
 def summarize(records, *, scene, wall_time: float, grains: int, specimen=None) -> dict:
     """Summary of a run from its series: peak (after 1 % strain) and final φ_m (deg) and η (rows
-    recorded while the platen was held left out), εv, largest |b − b_target|
-    and |σ3/σ3,target − 1| after 2 % axial strain, inertia number, grains, wall time."""
+    recorded while the platen was held left out), εv (fines put back; raw as ``final_eps_v_raw``),
+    largest |b − b_target| over the rows of shear and |σ3/σ3,target − 1| over all rows after 2 %
+    axial strain, for the held rows the largest |b − b_target| and |σ2 − σ3 − b(σ1 − σ3)|/σ3,target,
+    inertia number, grains, wall time."""
     g = records.h5["series"]
     s = {k: g[k][()] for k in g}
     eps1 = s["eps1"]
@@ -1226,10 +1228,13 @@ def summarize(records, *, scene, wall_time: float, grains: int, specimen=None) -
     from coupling.analysis import sheared_rows
 
     moved = sheared_rows(s.get("held"), eps1.size)
+    b_rows, held_rows = after & moved, after & ~moved
     if not moved.any():
         moved[:] = True
     sheared = (eps1 >= 0.01) & moved if np.any((eps1 >= 0.01) & moved) else moved
     last = int(np.flatnonzero(moved)[-1])
+    # εv with the removed fines' solid volume put back (docs/coupling.md); raw ln(V0/V) as final_eps_v_raw
+    ev = s["eps_v_corrected"] if "eps_v_corrected" in s else s["eps_v"]
     out = {
         "scene": scene.name,
         "b_target": t.b,
@@ -1239,10 +1244,19 @@ def summarize(records, *, scene, wall_time: float, grains: int, specimen=None) -
         "final_phi_m_deg": float(phi[last]),
         "peak_eta": float(np.nanmax(s["eta"][sheared])),
         "final_eta": float(s["eta"][last]),
-        "peak_eps_v": float(np.nanmax(s["eps_v"])),
-        "min_eps_v": float(np.nanmin(s["eps_v"])),
-        "final_eps_v": float(s["eps_v"][-1]),
-        "max_b_deviation_after_2pct": float(np.nanmax(np.abs(s["b"][after] - t.b))) if after.any() else None,
+        "peak_eps_v": float(np.nanmax(ev)),
+        "min_eps_v": float(np.nanmin(ev)),
+        "final_eps_v": float(ev[-1]),
+        "final_eps_v_raw": float(s["eps_v"][-1]),
+        # b over the rows of shear: with the platen held the deviator relaxes, in a small box to
+        # |σ1 − σ3| < 1 % of σ3, and b = (σ2 − σ3)/(σ1 − σ3) is 0/0 there (docs/triaxial.md,
+        # "b in crushable runs"); the held rows' σ2 error is reported on its own, below
+        "max_b_deviation_after_2pct": float(np.nanmax(np.abs(s["b"][b_rows] - t.b))) if b_rows.any() else None,
+        "max_b_deviation_held_after_2pct": float(np.nanmax(np.abs(s["b"][held_rows] - t.b)))
+        if held_rows.any() else None,
+        "max_sigma2_error_held_after_2pct": float(np.nanmax(np.abs(
+            s["sigma2"][held_rows] - s["sigma3"][held_rows] - t.b * (s["sigma1"][held_rows] - s["sigma3"][held_rows])))
+            / t.sigma3) if held_rows.any() else None,
         "max_sigma3_deviation_after_2pct": float(np.nanmax(np.abs(s["sigma3"][after] / t.sigma3 - 1.0)))
         if after.any() else None,
         "inertia_number": float(np.nanmax(s["inertia_number"])),

@@ -205,6 +205,7 @@ class ShearProtocol:
             L = sim.gaps()
             self.H0 = float(L[2])
             self.V0 = float(np.prod(L))
+            self.Vs0 = float(sim.solid_volume())
             self.sigma1_ema = float(self.sigma3)
             self.sigma1_slow = float(self.sigma3)
             self.pause_left = int(t.relax_steps_before_shear)
@@ -213,6 +214,8 @@ class ShearProtocol:
         else:
             self.H0 = float(state["H0"])
             self.V0 = float(state["V0"])
+            # solid volume at the start of shear (older states: unknown, fines counted from here)
+            self.Vs0 = float(state.get("Vs0", sim.solid_volume()))
             self.sigma1_ema = float(state["sigma1_ema"])
             self.sigma1_slow = float(state.get("sigma1_slow", state["sigma1_ema"]))
             self.pause_left = int(state["pause_left"])
@@ -223,7 +226,7 @@ class ShearProtocol:
 
     def state(self) -> dict:
         """JSON-able protocol state for snapshots (taken at interval boundaries)."""
-        return {"H0": self.H0, "V0": self.V0, "sigma1_ema": self.sigma1_ema, "sigma1_slow": self.sigma1_slow,
+        return {"H0": self.H0, "V0": self.V0, "Vs0": self.Vs0, "sigma1_ema": self.sigma1_ema, "sigma1_slow": self.sigma1_slow,
                 "pause_left": self.pause_left,
                 "shear_steps": self.shear_steps, "integral": list(self.integral)}
 
@@ -318,9 +321,12 @@ class ShearProtocol:
         vel, avel = sim.grain_velocities()
         ke = 0.5 * float(np.sum(sim.bodies.mass * np.einsum("ij,ij->i", vel, vel)))
         rate = self.v / float(L[2])
+        V = float(np.prod(L))
+        fines = max(self.Vs0 - sim.solid_volume(), 0.0)  # bodies keep their parents' solid but the fines
         row = {
             "step": sim.step_index, "time": sim.time,
-            "eps1": M.axial_strain(self.H0, float(L[2])), "eps_v": M.volumetric_strain(self.V0, float(np.prod(L))),
+            "eps1": M.axial_strain(self.H0, float(L[2])), "eps_v": M.volumetric_strain(self.V0, V),
+            "eps_v_corrected": M.volumetric_strain_fines_corrected(self.V0, V, fines), "fines_volume": fines,
             "sigma1": s1, "sigma2": s2, "sigma3": s3,
             "p": inv["p"], "q": inv["q"], "eta": inv["eta"], "phi_m": inv["phi_m"], "b": inv["b"],
             "sigma2_target": self.sigma2_target(), "sigma2_target_mean": target_mean, "sigma1_ema": self.sigma1_ema,
