@@ -1,0 +1,79 @@
+"""A CPU-size crushable b-sweep (configs/sweep_crush_ci.toml: two b values, 60 crushable grains,
+3 % axial strain, contacts recorded) run through ``coupling.batch.run_sweep``: Figs 6-10, 12 and
+17 are drawn from its crushable records, εv in the figures is the fines-corrected one, and both
+cases hold b within 0.02 after 2 % axial strain over the rows of shear."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from coupling import figures as fg
+from coupling.batch import load_sweep, run_sweep
+from coupling.records import read_series
+
+ROOT = Path(__file__).resolve().parents[1]
+SWEEP = ROOT / "configs" / "sweep_crush_ci.toml"
+#: the crushable figures of the paper that the records of this sweep must feed
+CRUSH_FIGURES = [n for n in ("fig06", "fig07", "fig08", "fig09", "fig10", "fig11", "fig12", "fig17") if n in fg.FIGURES]
+
+
+@pytest.fixture(autouse=True)
+def _low_dpi(monkeypatch):
+    monkeypatch.setattr(fg, "DPI", 50)
+
+
+@pytest.fixture(scope="module")
+def sweep_runs(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sweep_crush_ci")
+    sweep = load_sweep(SWEEP)
+    data = run_sweep(sweep, out_dir=out, device="cpu", progress=False)
+    assert all(e["state"] == "done" for e in data["cases"].values()), data
+    files = [f for f in fg.find_runs(out) if fg.is_run_record(f)]
+    return data, [fg.read_run(f) for f in files], files
+
+
+def test_sweep_cases_are_crushable_and_break_grains(sweep_runs):
+    data, runs, _files = sweep_runs
+    assert sorted(r.b for r in runs) == [0.0, 0.5]
+    for r in runs:
+        assert r.crushable and r.events is not None and len(r.events) >= 1
+        assert any((s.generation > 0).any() for s in r.snapshots)  # child grains in the records
+        assert r.snapshots[-1].has_contacts
+
+
+@pytest.mark.parametrize("name", CRUSH_FIGURES)
+def test_crushable_figures_draw_from_the_sweep(sweep_runs, tmp_path, name):
+    _data, runs, _files = sweep_runs
+    t = fg.FIGURES[name](runs, tmp_path)  # MissingData here: the records do not feed the figure
+    assert t.rows, f"{name}: nothing plotted"
+    for p in t.files:
+        assert Path(p).stat().st_size > 0
+    for row in t.rows:
+        assert len(row["x"]) == len(row["y"]) and len(row["y"]) > 0
+    if name in ("fig06", "fig08"):  # one curve per b at the highest σ3
+        assert {"b=0", "b=0.5"} <= {r["series"] for r in t.rows}
+    if name in ("fig07", "fig09", "fig12"):  # one line per crushable run
+        assert len({r["series"] for r in t.rows}) == len(runs)
+
+
+def test_b_held_within_0p02_after_2pct(sweep_runs):
+    data, _runs, _files = sweep_runs
+    for name, e in data["cases"].items():
+        s = e["summary"]
+        assert s["finished"] and s["final_axial_strain"] >= 0.03 - 1e-3
+        assert s["max_b_deviation_after_2pct"] is not None
+        assert s["max_b_deviation_after_2pct"] <= 0.02, (name, s["max_b_deviation_after_2pct"])
+        assert s["max_sigma3_deviation_after_2pct"] <= 0.02
+        if s["max_sigma2_error_held_after_2pct"] is not None:  # held rows: σ2 on its b target within 0.5 % of σ3
+            assert s["max_sigma2_error_held_after_2pct"] <= 0.005
+
+
+def test_figures_use_the_fines_corrected_volumetric_strain(sweep_runs):
+    _data, runs, files = sweep_runs
+    for r, f in zip(runs, files):
+        raw = read_series(f)
+        np.testing.assert_array_equal(r.series["volumetric_strain"], raw["eps_v_corrected"])
+        assert raw["fines_volume"][-1] > 0  # fines left the simulation: the two measures differ
+        assert raw["eps_v_corrected"][-1] < raw["eps_v"][-1]
