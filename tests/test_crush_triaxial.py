@@ -1,7 +1,8 @@
 """A small crushable true triaxial run (configs/triaxial_crush_small.toml, fewer grains and a
 shorter shear for CI) against its non-crushable (NC) twin sheared from the same specimen:
 grains break, the number of bodies grows, mass is kept (bodies + fines), εv is more
-contractive than the NC twin's, and the summary reports the breakage ratio."""
+contractive than the NC twin's, the summary reports the breakage ratio, εv puts the removed
+fines back, and b holds within 0.02 after 2 % over the rows of shear."""
 from __future__ import annotations
 
 import dataclasses
@@ -73,3 +74,38 @@ def test_crushable_is_more_contractive_than_nc_twin(twin_runs):
     crush, nc, _out = twin_runs
     # contraction positive: crushing (void filling by fragments) gives a larger eps_v
     assert crush["final_eps_v"] > nc["final_eps_v"]
+
+
+def test_volumetric_strain_puts_the_removed_fines_back(twin_runs):
+    from coupling.records import read_series
+
+    crush, nc, out = twin_runs
+    s = read_series(out / "crush" / "run.h5")
+    V = s["Lx"] * s["Ly"] * s["Lz"]
+    # fines_volume: the solid volume removed so far, the events' fines summed
+    with h5py.File(out / "crush" / "run.h5", "r") as f:
+        ev = f["events"]["breakage"]
+        n = int(ev.attrs["rows"])
+        fines_total = float(ev["fines_volume"][:n].sum())
+        first_step = float(ev["step"][0])
+    assert fines_total > 0 and s["fines_volume"][-1] == pytest.approx(fines_total, rel=1e-9)
+    assert np.all(s["fines_volume"][s["step"] < first_step] == 0) and np.all(np.diff(s["fines_volume"]) >= 0)
+    # eps_v_corrected = ln(V0 / (V + V_f)) = ln(V0/V) - ln(1 + V_f/V); raw eps_v = ln(V0/V) kept
+    np.testing.assert_allclose(s["eps_v_corrected"], s["eps_v"] - np.log1p(s["fines_volume"] / V), rtol=0, atol=1e-12)
+    assert s["eps_v_corrected"][-1] < s["eps_v"][-1]
+    assert crush["final_eps_v"] == s["eps_v_corrected"][-1] and crush["final_eps_v_raw"] == s["eps_v"][-1]
+    # the NC twin removes nothing: both measures are one
+    t = read_series(out / "nc" / "run.h5")
+    assert np.all(t["fines_volume"] == 0) and np.array_equal(t["eps_v_corrected"], t["eps_v"])
+
+
+def test_b_held_after_2pct_in_the_crushable_run(twin_runs):
+    crush, nc, out = twin_runs
+    from coupling.records import read_series
+
+    s = read_series(out / "crush" / "run.h5")
+    assert np.any((s["held"] > 0) & (s["eps1"] >= 0.02))  # relaxation rows after 2 %: left out of b
+    for summary in (crush, nc):
+        assert summary["max_b_deviation_after_2pct"] <= 0.02
+        assert summary["max_sigma3_deviation_after_2pct"] <= 0.02
+    assert crush["max_sigma2_error_held_after_2pct"] <= 0.005
