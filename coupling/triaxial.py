@@ -322,7 +322,7 @@ class ShearProtocol:
         ke = 0.5 * float(np.sum(sim.bodies.mass * np.einsum("ij,ij->i", vel, vel)))
         rate = self.v / float(L[2])
         V = float(np.prod(L))
-        fines = max(self.Vs0 - sim.solid_volume(), 0.0)  # bodies keep their parents' solid but the fines
+        fines = max(self.Vs0 - sim.solid_volume(), 0.0)  # removed fines: children keep their parent's solid less its fines
         row = {
             "step": sim.step_index, "time": sim.time,
             "eps1": M.axial_strain(self.H0, float(L[2])), "eps_v": M.volumetric_strain(self.V0, V),
