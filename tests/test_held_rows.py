@@ -134,3 +134,20 @@ def test_held_snapshots_leave_the_ultimate_mean():
         snap(0.3, False), snap(0.45, False), snap(0.5, True), snap(0.55, False)])
     run._measure_cache = [{"strain": s.strain, "Z_m": z} for s, z in zip(run.snapshots, (5.0, 6.0, 99.0, 8.0))]
     assert fg._ultimate(run, "Z_m") == pytest.approx(7.0)
+
+
+def test_b_criterion_over_the_rows_of_shear_held_rows_reported_apart(series):
+    """A held row after 2 % whose deviator relaxed to 0.1 MPa: its b (0/0-like) stays out of
+    max_b_deviation_after_2pct and shows in the held keys, with the σ2 error in stress."""
+    base, _held = series
+    s = _with_held(base, (30,), ([S3 + 0.1e6],))
+    i = int(np.flatnonzero(s["held"])[0])
+    s["sigma2"][i] = S3 + 0.5 * 0.1e6 + 12e3  # 12 kPa (0.1 % of σ3) off its target: b = 0.62
+    scene = SimpleNamespace(name="t", output=SimpleNamespace(interval_steps=50),
+                            triaxial=SimpleNamespace(b=0.5, sigma3=S3))
+    got = summarize(_records(s), scene=scene, wall_time=0.0, grains=1)
+    assert got["max_b_deviation_after_2pct"] < 1e-9  # the rows of shear are on b* exactly
+    assert got["max_b_deviation_held_after_2pct"] == pytest.approx(0.12)
+    assert got["max_sigma2_error_held_after_2pct"] == pytest.approx(12e3 / S3)
+    ref = summarize(_records(base), scene=scene, wall_time=0.0, grains=1)
+    assert ref["max_b_deviation_held_after_2pct"] is None and ref["max_sigma2_error_held_after_2pct"] is None
