@@ -205,6 +205,7 @@ class ShearProtocol:
             L = sim.gaps()
             self.H0 = float(L[2])
             self.V0 = float(np.prod(L))
+            self.Vs0 = float(sim.solid_volume())
             self.sigma1_ema = float(self.sigma3)
             self.sigma1_slow = float(self.sigma3)
             self.pause_left = int(t.relax_steps_before_shear)
@@ -213,6 +214,8 @@ class ShearProtocol:
         else:
             self.H0 = float(state["H0"])
             self.V0 = float(state["V0"])
+            # solid volume at the start of shear (older states: unknown, fines counted from here)
+            self.Vs0 = float(state.get("Vs0", sim.solid_volume()))
             self.sigma1_ema = float(state["sigma1_ema"])
             self.sigma1_slow = float(state.get("sigma1_slow", state["sigma1_ema"]))
             self.pause_left = int(state["pause_left"])
@@ -223,7 +226,7 @@ class ShearProtocol:
 
     def state(self) -> dict:
         """JSON-able protocol state for snapshots (taken at interval boundaries)."""
-        return {"H0": self.H0, "V0": self.V0, "sigma1_ema": self.sigma1_ema, "sigma1_slow": self.sigma1_slow,
+        return {"H0": self.H0, "V0": self.V0, "Vs0": self.Vs0, "sigma1_ema": self.sigma1_ema, "sigma1_slow": self.sigma1_slow,
                 "pause_left": self.pause_left,
                 "shear_steps": self.shear_steps, "integral": list(self.integral)}
 
@@ -271,11 +274,13 @@ class ShearProtocol:
             self.shear_steps += 1
         else:
             self.pause_left -= 1
+            self._held_n += 1
         sim.set_wall_velocities(speeds)
 
     def _reset_samples(self):
         self._target_sum = 0.0
         self._target_n = 0
+        self._held_n = 0  # steps of this interval with the platen held (measure(): "held_steps")
         self._n_samples = 0
         self._contact_sum = np.zeros((3, 3))
         self._wall_sum = np.zeros(3)
@@ -308,6 +313,7 @@ class ShearProtocol:
         else:
             now = _pair_mean(sim.reaction) / sim.wall_areas()
             sig_c = cs["sigma"]
+        held = self._held_n
         self._reset_samples()
         s3, s2, s1 = s[0], s[1], s[2]
         inv = M.stress_invariants(s1, s2, s3)
@@ -315,9 +321,12 @@ class ShearProtocol:
         vel, avel = sim.grain_velocities()
         ke = 0.5 * float(np.sum(sim.bodies.mass * np.einsum("ij,ij->i", vel, vel)))
         rate = self.v / float(L[2])
+        V = float(np.prod(L))
+        fines = max(self.Vs0 - sim.solid_volume(), 0.0)  # removed fines: children keep their parent's solid less its fines
         row = {
             "step": sim.step_index, "time": sim.time,
-            "eps1": M.axial_strain(self.H0, float(L[2])), "eps_v": M.volumetric_strain(self.V0, float(np.prod(L))),
+            "eps1": M.axial_strain(self.H0, float(L[2])), "eps_v": M.volumetric_strain(self.V0, V),
+            "eps_v_corrected": M.volumetric_strain_fines_corrected(self.V0, V, fines), "fines_volume": fines,
             "sigma1": s1, "sigma2": s2, "sigma3": s3,
             "p": inv["p"], "q": inv["q"], "eta": inv["eta"], "phi_m": inv["phi_m"], "b": inv["b"],
             "sigma2_target": self.sigma2_target(), "sigma2_target_mean": target_mean, "sigma1_ema": self.sigma1_ema,
@@ -330,5 +339,6 @@ class ShearProtocol:
             "inertia_number": M.inertia_number(rate, self.d_max, self.sigma3, self.scene.material.scaled_density),
             "kinetic_energy": ke, "Lx": L[0], "Ly": L[1], "Lz": L[2], "particles": len(sim.bodies),
             "paused": float(self.pause_left > 0), "steps_averaged": averaged,
+            "held_steps": held, "held": float(held > 0),
         }
         return row
