@@ -40,7 +40,9 @@ class CrushOptions:
     no_fail_depth: float = 0.0  # no-fail zone: points within no_fail_depth·δ of a platen keep their bonds
     platen_compliance: float = 0.0  # compliant platens: k_p = E h / platen_compliance per point (0 = rigid)
     crushed_damage: float = 1.0  # points with damage ≥ this are comminuted (fines) in the fragment count
-    stop_on: str = "fragments"  # "fragments": after failure close on until ≥ 2 major fragments; "load_drop"
+    stop_on: str = "fragments"  # "collapse": after failure close on until F < collapse_fraction·F_peak; "fragments": until ≥ 2 major fragments; "load_drop"
+    collapse_fraction: float = 0.1  # "collapse": the grain carries no load any more below this fraction of its peak
+    split_fraction: float = 0.1  # the grain has split when ≥ 2 fragments each hold ≥ this fraction of its volume (a chip is no failure)
     post_failure_step_factor: float = 25.0  # platen step multiplier after the load drop ("fragments" mode)
     flaw_amplitude: float = 0.0  # A: bond s_c × (1 + (φ_i + φ_j)/2), φ = A·F(x) clipped to ±flaw_clip (0 = off)
     flaw_length: float = 0.0  # correlation length ℓ of the Gaussian field F (m); > 0 when flaw_amplitude > 0
@@ -55,7 +57,10 @@ class CrushOptions:
         check_range("no_fail_depth", self.no_fail_depth, low=0.0, high=10.0)
         check_range("platen_compliance", self.platen_compliance, low=0.0, high=1e6)
         check_range("crushed_damage", self.crushed_damage, low=0.0, high=1.0, low_inclusive=False)
-        check_choice("stop_on", self.stop_on, ("fragments", "load_drop"))
+        check_choice("stop_on", self.stop_on, ("collapse", "fragments", "load_drop"))
+        check_range("collapse_fraction", self.collapse_fraction, low=0.0, high=1.0, low_inclusive=False,
+                    high_inclusive=False)
+        check_range("split_fraction", self.split_fraction, low=0.0, high=0.5, low_inclusive=False)
         check_range("post_failure_step_factor", self.post_failure_step_factor, low=1.0, high=1000.0)
         check_range("flaw_amplitude", self.flaw_amplitude, low=0.0, high=0.3)
         if self.flaw_amplitude > 0:
@@ -78,6 +83,8 @@ class GrainCrushResult:
     height: float  # initial point-to-point height (m)
     fragments: GrainFragments | None = None
     stop_reason: str = ""
+    split: bool = False  # ≥ 2 fragments of ≥ split_fraction of the volume each at the end (a chip is no failure)
+    splitting_force: float = 0.0  # largest force of the run when it split (N), else 0
     extra: dict = field(default_factory=dict)
 
 
@@ -137,6 +144,8 @@ def crush_grains(model, *, adr: ADROptions | None = None, options: CrushOptions 
     total_iters = 0
     nsteps = 0
     frags_mode = options.stop_on == "fragments"
+    collapse_mode = options.stop_on == "collapse"
+    fmax = np.zeros(G)
     for step in range(options.max_load_steps):
         if not running.any():
             break
@@ -154,14 +163,18 @@ def crush_grains(model, *, adr: ADROptions | None = None, options: CrushOptions 
             hist_i[g].append(res.iterations[g])
             hist_ok[g].append(bool(res.converged[g]))
             hist_b[g].append(broken_total[g])
+            fmax[g] = max(fmax[g], f[g])
             if f[g] > peak[g] and not failed[g]:  # the strength is the peak before the failure
                 peak[g] = f[g]
                 peak_c[g] = platen.closure[g]
             if not failed[g] and broken_total[g] > 0 and f[g] < options.failure_drop * peak[g]:
                 failed[g] = True
-                if not frags_mode:
+                if not (frags_mode or collapse_mode):
                     running[g] = False
                     reason[g] = "failure (load drop)"
+            if collapse_mode and failed[g] and f[g] < options.collapse_fraction * fmax[g]:
+                running[g] = False
+                reason[g] = "collapsed"
         if frags_mode and np.any(failed & running):
             now = find_fragments(model, state, fines_fraction=options.fines_fraction,
                                  crushed_damage=options.crushed_damage)
@@ -180,6 +193,8 @@ def crush_grains(model, *, adr: ADROptions | None = None, options: CrushOptions 
     frags = find_fragments(model, state, fines_fraction=options.fines_fraction, crushed_damage=options.crushed_damage)
     out = []
     for g in range(G):
+        fr = frags[g]
+        split = bool(np.count_nonzero(fr.fragment_volumes >= options.split_fraction * fr.grain_volume) >= 2)
         out.append(
             GrainCrushResult(
                 closure=np.asarray(hist_c[g]),
@@ -193,6 +208,8 @@ def crush_grains(model, *, adr: ADROptions | None = None, options: CrushOptions 
                 height=float(height[g]),
                 fragments=frags[g],
                 stop_reason=reason[g],
+                split=split,
+                splitting_force=float(fmax[g]) if split else 0.0,
             )
         )
     info = {"load_steps": nsteps, "adr_iterations": total_iters, "wall_time": time.perf_counter() - t0}

@@ -141,12 +141,50 @@ class GrainFragments:
         return model.host_point_x[sl][self.point_fragment == k]
 
 
+def _reattach(model, state, g: int, comp: np.ndarray, nmaj: int, cut: np.ndarray, intact: np.ndarray,
+              rounds: int = 8) -> np.ndarray:
+    """Fragment index per point of grain g after comminuted points (``cut``) join the major
+    fragment (comp < nmaj) they hold the most intact bonds to; repeated ``rounds`` times so a
+    chain of comminuted points follows the one that joined; the others stay −1 (fines)."""
+    src, dst, slot = _local_bonds(model, g)
+    keep = cut[src] & (intact[slot] != 0)
+    src, dst = src[keep], dst[keep]
+    frag = np.where((comp < nmaj) & ~cut, comp, -1)
+    for _ in range(rounds):
+        e = (frag[src] < 0) & (frag[dst] >= 0)
+        if not e.any():
+            break
+        votes = np.zeros((len(frag), nmaj), dtype=np.int32)
+        np.add.at(votes, (src[e], frag[dst[e]]), 1)
+        take = (frag < 0) & (votes.max(axis=1) > 0)
+        frag[take] = np.argmax(votes[take], axis=1)  # ties: the larger fragment (lower index)
+    return frag
+
+
+def _local_bonds(model, g: int):
+    """(src, dst) local point indices and flat slot index of grain g's bonds (not cached per
+    grain: a batch holds many grains of one topology)."""
+    sl = model.grain_slice(g)
+    blk = model._topologies[model._grain_topology[g]].slots
+    k, i = np.nonzero(blk >= 0)
+    return i.astype(np.int64), blk[k, i].astype(np.int64), model.slot_index(k, sl.start + i)
+
+
 def find_fragments(
     model, state, *, fines_fraction: float = 0.03, crushed_damage: float = 1.0, labels=None
 ) -> list[GrainFragments]:
-    """Fragments of every grain of ``model`` in ``state`` (see :func:`fragment_labels`)."""
+    """Fragments of every grain of ``model`` in ``state`` (see :func:`fragment_labels`).
+
+    With ``crushed_damage`` < 1, points whose damage reaches it (crack-band material that has
+    lost most of its family) are cut out of the graph, so a crack band that still holds a few
+    bonds does not join the pieces on either side; the major components of what remains are the
+    fragments, and each cut point then joins the fragment it holds the most intact bonds to
+    (crack-band material stays on a crack face). Cut points bonded to no fragment, and the minor
+    components, are the fines."""
     if labels is None:
         labels = fragment_labels(model, state, crushed_damage=crushed_damage)
+    damage = state.damage.numpy() if crushed_damage < 1.0 else None
+    intact = None
     out = []
     for g in range(model.grain_count):
         sl = model.grain_slice(g)
@@ -163,6 +201,26 @@ def find_fragments(
         major = cvol >= fines_fraction * gvol
         nmaj = int(major.sum())  # sorted descending → majors are the first nmaj
         frag = np.where(comp < nmaj, comp, -1)
+        if damage is not None and nmaj > 0:
+            cut = damage[sl] >= crushed_damage
+            if cut.any():
+                if intact is None:
+                    intact = state.bond_intact.numpy()
+                frag = _reattach(model, state, g, comp, nmaj, cut, intact)
+                fvol = np.bincount(frag[frag >= 0], weights=vol[frag >= 0], minlength=nmaj)
+                forder = np.argsort(-fvol, kind="stable")
+                frank = np.empty_like(forder)
+                frank[forder] = np.arange(nmaj)
+                frag = np.where(frag >= 0, frank[np.maximum(frag, 0)], -1)
+                fines = frag < 0
+                pieces, piece = np.unique(lab[fines], return_inverse=True)  # a cut point is its own label
+                comp = frag.copy()
+                comp[fines] = nmaj + piece
+                cvol = np.bincount(comp, weights=vol, minlength=nmaj + len(pieces))
+                out.append(GrainFragments(grain=g, grain_volume=gvol, point_fragment=frag, point_component=comp,
+                                          component_volumes=cvol, fragment_volumes=fvol[forder].copy(),
+                                          fines_volume=float(vol[fines].sum()), fines_count=int(len(pieces))))
+                continue
         out.append(
             GrainFragments(
                 grain=g,
