@@ -387,7 +387,8 @@ def run_scene_case(scene: dict, *, out_dir: Path, resume: bool, progress: bool, 
     from coupling.scene import Scene
 
     sc = from_dict(Scene, scene, source=source)
-    return run_scene(sc, out_dir=out_dir, resume=resume, progress=progress, device=device)
+    # the manifest owns the case directories: a case that has not run yet replaces whatever is there
+    return run_scene(sc, out_dir=out_dir, resume=resume, progress=progress, device=device, overwrite=not resume)
 
 
 def _resolve(spec: str) -> Callable:

@@ -30,6 +30,7 @@ Hook in a run loop (``state`` is whatever dict the loop can rebuild itself from)
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import time
@@ -50,6 +51,9 @@ __all__ = [
     "rewind_records",
     "CheckpointError",
     "RunCheckpoint",
+    "restore_run",
+    "snapshot_run_state",
+    "fsync_h5",
 ]
 
 FORMAT = "pdnscd-checkpoint-1"
@@ -103,7 +107,8 @@ def _write(group, key: str, value: Any) -> None:
     if isinstance(value, np.ndarray):
         if value.dtype == object:
             raise TypeError(f"checkpoint value {group.name}/{key} is an object array")
-        ds = group.create_dataset(key, data=value)
+        chunked = value.ndim > 0 and value.size > 0
+        ds = group.create_dataset(key, data=value, chunks=True if chunked else None, fletcher32=chunked)
         ds.attrs["__kind__"] = "array"
         return
     if isinstance(value, np.generic):
@@ -175,6 +180,27 @@ def _fsync_path(path: Path, *, directory: bool = False) -> None:
         os.close(fd)
 
 
+def _content_digest(f) -> str:
+    """SHA-256 of every dataset of an open checkpoint (path, dtype, shape, bytes; sorted by path):
+    stored as the ``sha256`` attribute and checked on load, so a checkpoint edited or damaged
+    after it was written (even with valid HDF5 checksums) is not resumed from."""
+    import h5py
+
+    names = []
+    f.visititems(lambda n, o: names.append(n) if isinstance(o, h5py.Dataset) else None)
+    h = hashlib.sha256()
+    for n in sorted(names):
+        v = f[n][()]
+        h.update(n.encode() + b"\0")
+        if isinstance(v, bytes):
+            h.update(v)
+        else:
+            a = np.ascontiguousarray(np.asarray(v))
+            h.update(f"{a.dtype.str}{a.shape}".encode())
+            h.update(a.tobytes())
+    return h.hexdigest()
+
+
 def save_state(path: str | Path, state: dict, *, meta: dict | None = None) -> Path:
     """Write ``state`` (nested dict) to ``path`` atomically; ``meta`` (JSON-able) goes to attributes."""
     import h5py
@@ -191,6 +217,8 @@ def save_state(path: str | Path, state: dict, *, meta: dict | None = None) -> Pa
             if not isinstance(state, dict):
                 raise TypeError(f"checkpoint state must be a dict, got {type(state).__name__}")
             _write(f, "state", state)
+            f.flush()
+            f.attrs["sha256"] = _content_digest(f)
             f.attrs["complete"] = 1
         _fsync_path(tmp)
         os.replace(tmp, path)
@@ -206,15 +234,26 @@ def load_state(path: str | Path) -> tuple[dict, dict]:
     import h5py
 
     path = Path(path)
+    if path.is_file() and path.stat().st_size == 0:
+        raise CheckpointError(f"checkpoint {path} is empty (0 bytes)")
     try:
         with h5py.File(path, "r") as f:
             if f.attrs.get("format") != FORMAT or int(f.attrs.get("complete", 0)) != 1:
-                raise CheckpointError(f"{path} is not a complete pdnscd checkpoint ({FORMAT})")
+                raise CheckpointError(f"checkpoint {path} is not a complete pdnscd checkpoint ({FORMAT})")
+            digest = f.attrs.get("sha256")
+            if digest is not None:
+                digest = digest.decode() if isinstance(digest, bytes) else str(digest)
+                if _content_digest(f) != digest:
+                    raise CheckpointError(f"checkpoint {path} does not match its SHA-256 checksum (changed or damaged "
+                                          "after it was written)")
             raw = f["meta"][()]
             meta = json.loads(raw.decode() if isinstance(raw, bytes) else raw)
             state = _read(f["state"])
-    except OSError as exc:
-        raise CheckpointError(f"cannot read checkpoint {path}: {exc}") from exc
+    except (OSError, KeyError, ValueError) as exc:
+        if isinstance(exc, CheckpointError):
+            raise
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CheckpointError(f"checkpoint {path} is unreadable ({first})") from None
     return state, meta
 
 
@@ -269,6 +308,14 @@ def rewind_records(h5, position: dict) -> dict:
     """
     removed: dict[str, Any] = {"objects": [], "rows": {}}
     groups = position.get("groups", {})
+    # check first, change nothing unless the whole rewind can be done: records older than the
+    # position (a records file copied back, or not written before the checkpoint) stay as they are
+    for dpath, n in position.get("lengths", {}).items():
+        if dpath in h5 and h5[dpath].shape[0] < n:
+            raise CheckpointError(
+                f"records dataset {dpath} of {h5.filename} has {h5[dpath].shape[0]} rows, fewer than the {n} of the "
+                "checkpoint: the records file is older than the checkpoint"
+            )
     # delete members created after the checkpoint, shallowest first
     for gpath in sorted(groups, key=lambda p: p.count("/")):
         if gpath not in h5 and gpath != "/":
@@ -468,7 +515,9 @@ class RunCheckpoint:
         snap = run.sim.snapshot()
         state = {"sim": snap, "protocol": run.protocol.state(), "hooks": self._hook_states(hooks),
                  "solver_extra": _solver_extra(run.sim.solver, snap.get("solver", {}))}
-        return self.ck.save(state, strain=run.strain, step=run.step, records=run.records.h5)
+        fsync_h5(run.records.h5)  # the records first (durable), then the checkpoint (atomic rename)
+        return self.ck.save(state, strain=run.strain, step=run.step, records=run.records.h5,
+                            meta={"scene_sha256": scene_hash(run.scene)})
 
     def maybe_save(self, run, hooks=()) -> bool:
         """Save when due (strain or wall time) and ``run.step`` is an output-interval boundary."""
@@ -480,31 +529,88 @@ class RunCheckpoint:
         return True
 
     def restore(self, scene, records, hooks=(), *, device=None):
-        """``(sim, protocol)`` rebuilt from the checkpoint, records rewound to it; None without one."""
+        """``(sim, protocol)`` rebuilt from the checkpoint, records rewound to it; None without one.
+        A damaged checkpoint raises :class:`CheckpointError` before the records are touched."""
         if not self.exists:
             return None
-        state = self.ck.load(records=records.h5)
-        from coupling.run import Simulation
-        from coupling.specimen import Specimen
-        from coupling.triaxial import ShearProtocol
-
-        snap = state["sim"]
-        bd = snap["bodies"]
-        radius = np.asarray(bd["radius"], np.float64)
-        # polyhedral bodies (radius 0) get their equivalent diameter for the placeholder model;
-        # Simulation.restore rebuilds the real bodies from the snapshot's body table
-        d = np.where(radius > 0, 2.0 * radius, np.cbrt(6.0 * np.asarray(bd["volume"], np.float64) / np.pi))
-        sp = Specimen(positions=np.asarray(bd["position"], np.float64), diameters=d,
-                      wall_position=np.asarray(snap["walls"]["position"], np.float64))
-        sim = Simulation.from_specimen(scene, sp, device=device)
-        sim.restore(snap)  # exact: bodies, poses, velocities, walls (with their masses), warm start
-        _load_solver_extra(sim.solver, state.get("solver_extra", {}))
-        protocol = ShearProtocol(scene, sim, state=state["protocol"])
-        hs = state.get("hooks", {})
-        for i, h in enumerate(hooks):
-            if str(i) in hs:
-                if not callable(getattr(h, "load_state", None)):
-                    raise CheckpointError(f"hook {i} ({type(h).__name__}) has checkpointed state but no load_state")
-                h.load_state(hs[str(i)])
-        self.meta = state["_meta"]
+        state = self.ck.load()
+        meta = state.pop("_meta")
+        stored = meta.get("scene_sha256")
+        if stored is not None and stored != scene_hash(scene):
+            raise CheckpointError(f"checkpoint {self.path} was written by a run of another scene")
+        sim, protocol = restore_run(scene, state, records, hooks, device=device, position=meta.get("records"))
+        self.meta = meta
         return sim, protocol
+
+
+def fsync_h5(h5) -> None:
+    """Flush an open h5py File and fsync it to disk (so that the records are durable before a
+    checkpoint that refers to them is written)."""
+    h5.flush()
+    try:
+        fd = h5.id.get_vfd_handle()
+    except Exception:  # pragma: no cover - a driver without a file descriptor
+        return
+    if isinstance(fd, int) and fd >= 0:
+        os.fsync(fd)
+
+
+def scene_hash(scene) -> str:
+    """SHA-256 of the scene's settings that a resume must not change (coupling.run.RESUME_FREE_KEYS
+    left out), as hex."""
+    from coupling.run import comparable_scene
+
+    return hashlib.sha256(json.dumps(comparable_scene(scene), sort_keys=True).encode()).hexdigest()
+
+
+def snapshot_run_state(snap: dict) -> tuple[dict, dict | None]:
+    """``(state, records position)`` of a snapshot read by ``coupling.records.read_snapshot``,
+    in the layout of a checkpoint's state (``sim``, ``protocol``, ``hooks``, ``solver_extra``),
+    so that :func:`restore_run` restores both the same way. The position is None for snapshots
+    written before snapshots carried one."""
+    from coupling.records import SNAPSHOT_POSITION
+
+    sim = {k: snap[k] for k in ("bodies", "shapes", "walls", "solver", "clock") if k in snap}
+    state = {"sim": sim, "protocol": json.loads(snap["attrs"]["protocol_json"]), "hooks": snap.get("hooks", {}),
+             "solver_extra": snap.get("solver_extra", {})}
+    raw = snap.get(SNAPSHOT_POSITION)
+    position = None
+    if raw is not None:
+        raw = np.asarray(raw).item() if hasattr(raw, "shape") else raw
+        position = json.loads(raw.decode() if isinstance(raw, bytes) else raw)
+    return state, position
+
+
+def restore_run(scene, state: dict, records, hooks=(), *, device=None, position: dict | None = None):
+    """The one restore path of a run (checkpoint or snapshot): ``(sim, protocol)`` from ``state``
+    (``sim`` = ``Simulation.snapshot()``, ``protocol``, ``hooks``, ``solver_extra``), the hooks'
+    states loaded, and ``records`` (a RecordsWriter) rewound to ``position`` (a
+    :func:`record_position`), checked before anything changes.
+
+    The model is first built from a placeholder specimen of spheres of the bodies' equivalent
+    diameters (polyhedral bodies have radius 0), then ``Simulation.restore`` rebuilds the real
+    bodies (spheres, convex fragments, compounds) with their masses and inertias from the
+    stored body table."""
+    from coupling.run import Simulation
+    from coupling.specimen import Specimen
+    from coupling.triaxial import ShearProtocol
+
+    if position is not None:
+        rewind_records(records.h5, position)
+    snap = state["sim"]
+    bd = snap["bodies"]
+    radius = np.asarray(bd["radius"], np.float64)
+    d = np.where(radius > 0, 2.0 * radius, np.cbrt(6.0 * np.asarray(bd["volume"], np.float64) / np.pi))
+    sp = Specimen(positions=np.asarray(bd["position"], np.float64), diameters=d,
+                  wall_position=np.asarray(snap["walls"]["position"], np.float64))
+    sim = Simulation.from_specimen(scene, sp, device=device)
+    sim.restore(snap)  # exact: bodies, poses, velocities, walls (with their masses), warm start
+    _load_solver_extra(sim.solver, state.get("solver_extra", {}))
+    protocol = ShearProtocol(scene, sim, state=state["protocol"])
+    hs = state.get("hooks", {})
+    for i, h in enumerate(hooks):
+        if str(i) in hs:
+            if not callable(getattr(h, "load_state", None)):
+                raise CheckpointError(f"hook {i} ({type(h).__name__}) has saved state but no load_state")
+            h.load_state(hs[str(i)])
+    return sim, protocol

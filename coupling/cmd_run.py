@@ -1,4 +1,4 @@
-"""``pdnscd run CONFIG [--json] [--out DIR] [--device DEV] [--resume] [--wall-limit S]``: one scene.
+"""``pdnscd run CONFIG [--json] [--out DIR] [--device DEV] [--resume | --overwrite] [--wall-limit S]``: one scene.
 
 Prepares (or loads, ``specimen.file``) the consolidated specimen, shears it to
 ``triaxial.target_strain`` and writes the records file (docs/records.md). A progress bar on
@@ -8,6 +8,8 @@ names the output file and gives peak and final φ_m, η, εv, the largest deviat
 ``--wall-limit S`` (a cluster job's time limit less a margin): no shear step starts after S
 wall seconds, nor a screening whose PD batch would not fit; the run ends with a snapshot and a
 checkpoint (``stopped`` in the summary, exit status 1) and ``--resume`` goes on from there.
+A fresh run into a directory that already holds a run is refused unless ``--overwrite``
+(docs/run_directory.md).
 """
 from __future__ import annotations
 
@@ -21,7 +23,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
     parser.add_argument("--out", default=None, help="output directory (default runs/<scene name>)")
     parser.add_argument("--device", default=None, help="Warp device (cpu, cuda:0); default [nscd].device")
-    parser.add_argument("--resume", action="store_true", help="continue from the last snapshot in --out")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the run in --out from its last checkpoint (else its last intact snapshot); "
+                             "a finished run is left as it is; an empty --out starts fresh")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace the run --out already holds (without it a fresh run into such a directory "
+                             "is refused)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     parser.add_argument("--wall-limit", type=float, default=None, metavar="S",
                         help="stop cleanly (snapshot, checkpoint) before S wall seconds; --resume goes on")
@@ -33,11 +40,14 @@ def main(args) -> int:
     quiet_warp()  # keep stdout clean for --json
     from coupling.run import run_scene
     from coupling.scene import load_scene
+    from geometry.checks import ConfigError
 
     scene = load_scene(args.config)
     out = Path(args.out) if args.out else Path("runs") / scene.name
+    if args.resume and args.overwrite:
+        raise ConfigError("--resume and --overwrite exclude each other (continue the run, or replace it)")
     summary = run_scene(scene, out_dir=out, resume=args.resume, progress=not args.no_progress,
-                        device=args.device, wall_limit_s=args.wall_limit)
+                        device=args.device, wall_limit_s=args.wall_limit, overwrite=args.overwrite)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:

@@ -20,6 +20,10 @@ Layout (docs/records.md):
 - ``/events/<table>/<column>``: growable tables filled by the coupling (breakage events).
 
 The file is flushed after every write, so a crash loses at most the last output interval.
+Every chunked dataset (series, event columns, snapshot arrays) carries the HDF5 fletcher32
+checksum filter: a damaged chunk is reported (:class:`RecordsError`, naming the file) instead
+of being read back silently. Files that are not HDF5, truncated or otherwise unreadable are
+reported the same way (docs/run_directory.md).
 """
 from __future__ import annotations
 
@@ -29,9 +33,58 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["RecordsWriter", "read_series", "list_snapshots", "read_snapshot", "read_scene_dict", "FORMAT"]
+from geometry.checks import ConfigError
+
+__all__ = ["RecordsWriter", "RecordsError", "open_h5", "read_series", "list_snapshots", "read_snapshot",
+           "read_scene_dict", "verify_records", "FORMAT", "SNAPSHOT_POSITION"]
 
 FORMAT = "pdnscd-records-1"
+
+#: dataset in each snapshot group: the records position (coupling.checkpoint.record_position,
+#: JSON) right after the snapshot was written; a resume from the snapshot rewinds to it
+SNAPSHOT_POSITION = "record_position"
+
+
+class RecordsError(ConfigError):
+    """A records (or other run) HDF5 file is missing, unreadable, truncated or damaged.
+
+    A ``ConfigError`` whose message is one line naming the file (the CLI prints it, exit 2)."""
+
+
+def _reason(exc: BaseException) -> str:
+    """The first line of an h5py/OS error, without its error-stack noise."""
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return text.replace("Unable to synchronously open file", "cannot open").replace("Unable to open file", "cannot open")
+
+
+def open_h5(path: str | Path, mode: str = "r", *, what: str = "records file"):
+    """``h5py.File(path, mode)``; an unreadable file raises :class:`RecordsError` naming it."""
+    import h5py
+
+    path = Path(path)
+    if mode in ("r", "r+", "a") and not path.is_file() and mode != "a":
+        raise RecordsError(f"{what} {path} does not exist")
+    try:
+        return h5py.File(path, mode)
+    except OSError as exc:
+        size = path.stat().st_size if path.is_file() else 0
+        hint = "empty (0 bytes)" if path.is_file() and size == 0 else f"not a readable HDF5 file ({_reason(exc)})"
+        raise RecordsError(f"{what} {path} is {hint}") from None
+
+
+def _create(group, name, **kw):
+    """``group.create_dataset`` with the fletcher32 checksum on every dataset that can carry it
+    (chunked, non-empty, not a string scalar)."""
+    data = kw.get("data")
+    arr = None if data is None else np.asarray(data)
+    scalar = arr is not None and arr.ndim == 0
+    empty = arr is not None and arr.size == 0
+    dtype = np.dtype(kw["dtype"]) if kw.get("dtype") is not None else (arr.dtype if arr is not None else None)
+    if not scalar and not empty and (dtype is None or dtype.kind not in "OSUV"):
+        kw.setdefault("fletcher32", True)
+        if kw.get("chunks") is None and kw.get("maxshape") is None:
+            kw["chunks"] = True
+    return group.create_dataset(name, **kw)
 
 
 def _snap_name(step: int) -> str:
@@ -46,7 +99,7 @@ class RecordsWriter:
 
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.h5 = h5py.File(self.path, mode)
+        self.h5 = open_h5(self.path, mode)
         if mode == "w":
             self.h5.attrs["format"] = FORMAT
             self.h5.attrs["created"] = time.time()
@@ -55,8 +108,9 @@ class RecordsWriter:
             for g in ("series", "snapshots", "events"):
                 self.h5.require_group(g)
             self.h5.flush()
-        elif self.h5.attrs.get("format") != FORMAT:
-            raise ValueError(f"{self.path} is not a pdnscd records file ({FORMAT})")
+        elif self.h5.attrs.get("format") != FORMAT or not all(g in self.h5 for g in ("series", "snapshots", "events")):
+            self.h5.close()
+            raise RecordsError(f"records file {self.path} is not a complete pdnscd records file ({FORMAT})")
 
     # -- time series
     def series_rows(self) -> int:
@@ -70,8 +124,7 @@ class RecordsWriter:
         n = self.series_rows()
         for name, value in row.items():
             if name not in g:
-                ds = g.create_dataset(name, shape=(n,), maxshape=(None,), dtype="f8", chunks=(256,),
-                                      fillvalue=np.nan)
+                ds = _create(g, name, shape=(n,), maxshape=(None,), dtype="f8", chunks=(256,), fillvalue=np.nan)
             ds = g[name]
             ds.resize(n + 1, axis=0)
             ds[n] = float(value)
@@ -104,13 +157,20 @@ class RecordsWriter:
                     put(group.create_group(k), v)
                 else:
                     arr = np.asarray(v)
-                    group.create_dataset(k, data=arr, compression="gzip" if arr.size > 4096 else None)
+                    _create(group, k, data=arr, compression="gzip" if arr.size > 4096 else None)
 
         put(sg, data)
         sg.attrs["step"] = int(step)
         sg.attrs["series_rows"] = self.series_rows()
         for k, v in (attrs or {}).items():
             sg.attrs[k] = v
+        # the records position with this snapshot in place (resume from the snapshot rewinds to it;
+        # the position dataset itself is listed so that a rewind keeps it)
+        from coupling.checkpoint import record_position
+
+        pos = record_position(self.h5)
+        pos["groups"][sg.name] = sorted([*pos["groups"].get(sg.name, []), SNAPSHOT_POSITION])
+        sg.create_dataset(SNAPSHOT_POSITION, data=np.bytes_(json.dumps(pos)))
         self.h5.flush()
         return sg.name
 
@@ -138,7 +198,7 @@ class RecordsWriter:
             else:
                 dtype, v = h5py.string_dtype(), json.dumps(np.asarray(value).tolist() if hasattr(value, "shape") else value)
             if col not in g:
-                g.create_dataset(col, shape=(n,), maxshape=(None,), dtype=dtype, chunks=(64,))
+                _create(g, col, shape=(n,), maxshape=(None,), dtype=dtype, chunks=(64,))
             ds = g[col]
             ds.resize(n + 1, axis=0)
             ds[n] = v
@@ -160,35 +220,54 @@ class RecordsWriter:
         self.close()
 
 
-def read_scene_dict(path: str | Path) -> dict:
-    """The scene dict stored in a records file."""
+def verify_records(h5, path) -> None:
+    """Read every ``/series`` and ``/events`` dataset of an open records file (their fletcher32
+    checksums are checked on read); a damaged one raises :class:`RecordsError` naming it."""
     import h5py
 
-    with h5py.File(path, "r") as f:
+    for top in ("series", "events"):
+        if top not in h5:
+            continue
+        names = []
+        h5[top].visititems(lambda n, o: names.append(n) if isinstance(o, h5py.Dataset) else None)
+        for n in names:
+            try:
+                h5[top][n][()]
+            except (OSError, RuntimeError) as exc:
+                raise RecordsError(f"records file {path}: /{top}/{n} is damaged ({_reason(exc)})") from None
+
+
+def read_scene_dict(path: str | Path) -> dict:
+    """The scene dict stored in a records file."""
+    with open_h5(path) as f:
+        if "scene_json" not in f.attrs:
+            raise RecordsError(f"records file {path} holds no scene (attribute scene_json)")
         return json.loads(f.attrs["scene_json"])
 
 
 def read_series(path: str | Path) -> dict:
     """All ``/series`` datasets of a records file as numpy arrays."""
-    import h5py
-
-    with h5py.File(path, "r") as f:
-        return {k: f["series"][k][()] for k in f["series"]}
+    with open_h5(path) as f:
+        try:
+            return {k: f["series"][k][()] for k in f["series"]}
+        except (OSError, KeyError) as exc:
+            raise RecordsError(f"records file {path}: /series is damaged ({_reason(exc)})") from None
 
 
 def list_snapshots(path: str | Path) -> list[int]:
     """Steps of the snapshots in a records file, ascending."""
-    import h5py
-
-    with h5py.File(path, "r") as f:
+    with open_h5(path) as f:
         return sorted(int(k) for k in f["snapshots"])
 
 
-def read_snapshot(path: str | Path, step: int | None = None) -> dict:
-    """A snapshot as a nested dict (arrays) plus ``"attrs"``; ``step=None``: the latest."""
+def read_snapshot(path: str | Path, step: int | None = None, *, h5=None) -> dict:
+    """A snapshot as a nested dict (arrays) plus ``"attrs"``; ``step=None``: the latest.
+    ``h5``: an open file to read from instead of opening ``path``. A damaged snapshot (a
+    checksum or read failure) raises :class:`RecordsError` naming the file and the step."""
     import h5py
 
-    with h5py.File(path, "r") as f:
+    f = open_h5(path) if h5 is None else h5
+    try:
         g = f["snapshots"]
         names = sorted(g, key=int)
         if not names:
@@ -203,6 +282,12 @@ def read_snapshot(path: str | Path, step: int | None = None) -> dict:
                 out[k] = get(v) if isinstance(v, h5py.Group) else v[()]
             return out
 
-        d = get(g[name])
+        try:
+            d = get(g[name])
+        except (OSError, KeyError, RuntimeError) as exc:
+            raise RecordsError(f"records file {path}: snapshot at step {int(name)} is damaged ({_reason(exc)})") from None
         d["attrs"] = {k: (v.item() if hasattr(v, "item") else v) for k, v in g[name].attrs.items()}
         return d
+    finally:
+        if h5 is None:
+            f.close()

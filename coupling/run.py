@@ -1030,19 +1030,21 @@ class ShearLoop:
             self.wall_s += time.perf_counter() - t_start
 
     def finish(self) -> None:
-        """The end of the records after :meth:`shear`: a last series row unless the run
-        ended on an output-interval boundary (or has no row yet), a snapshot unless one was
-        written at this step, and, after a stop by the deadline, a checkpoint (the last row
-        emptied the stress averager as at an interval boundary, so a resumed run goes on from
-        exactly here)."""
+        """The end of the records after :meth:`shear`. After a stop by the deadline with a
+        checkpoint: only the checkpoint (it holds the running sums of the unfinished output
+        interval, ShearProtocol.state), so the records end at the last full interval and a
+        resumed run writes exactly the uninterrupted run's rows and snapshots. Otherwise a
+        last series row unless the run ended on an output-interval boundary (or has no row
+        yet) and a snapshot unless one was written at this step."""
         run = self.run
         sim, out = run.sim, run.scene.output
+        if self.stopped_early and self.checkpoint is not None and self.checkpoint.enabled:
+            self.checkpoint.save(run, self.hooks)
+            return
         if sim.step_index % out.interval_steps != 0 or run.records.series_rows() == 0:
             run.records.append_series(run.protocol.measure())
         if sim.step_index % out.snapshot_steps != 0:
             _write_snapshot(run)
-        if self.stopped_early and self.checkpoint is not None and self.checkpoint.enabled:
-            self.checkpoint.save(run, self.hooks)
 
 
 class _Progress:
@@ -1079,22 +1081,120 @@ def _scene_dict(scene) -> dict:
     return scene_to_dict(scene)
 
 
+#: scene settings a resume may change (docs/run_directory.md): the whole ``[output]`` table and
+#: the device; anything else changed is refused by :func:`run_scene`, naming the keys
+RESUME_FREE_KEYS = ("output", "nscd.device")
+
+
+def _flatten(d, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict) and v:
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def comparable_scene(scene) -> dict:
+    """The scene (a Scene or its dict) as a plain dict without :data:`RESUME_FREE_KEYS`."""
+    d = json.loads(json.dumps(scene if isinstance(scene, dict) else _scene_dict(scene)))
+    flat = _flatten(d)
+    return {k: v for k, v in flat.items()
+            if not any(k == f or k.startswith(f + ".") for f in RESUME_FREE_KEYS)}
+
+
+def changed_scene_keys(stored, scene) -> list[str]:
+    """Dotted keys (``triaxial.b``) whose values differ between a stored scene dict and ``scene``
+    (:data:`RESUME_FREE_KEYS` left out)."""
+    a, b = comparable_scene(stored), comparable_scene(scene)
+    return sorted(k for k in set(a) | set(b) if a.get(k, "<absent>") != b.get(k, "<absent>"))
+
+
+def available_devices() -> list[str]:
+    """Warp device names of this machine (``cpu``, ``cuda:0`` ...)."""
+    import warp as wp
+
+    quiet_warp()
+    wp.init()
+    return [str(d.alias) for d in wp.get_devices()]
+
+
+def check_device(key: str, value) -> str:
+    """``value`` when it names a Warp device of this machine (``cpu``, ``cuda``, ``cuda:N``), else
+    a one-line ConfigError naming ``key`` (``--device``, ``nscd.device``) and the devices there are."""
+    names = available_devices()
+    v = str(value)
+    ok = v in names or (v == "cuda" and any(n.startswith("cuda:") for n in names))
+    if not ok:
+        raise ConfigError(f"{key} = {v!r} is not a device of this machine (available: {', '.join(names)})")
+    return v
+
+
+def _note(msg: str) -> None:
+    """A one-line message to the user on stderr (resume decisions, fall-backs)."""
+    print(f"pdnscd run: {msg}", file=sys.stderr, flush=True)
+
+
+def _stored_run(path: Path) -> tuple[dict | None, dict | None]:
+    """``(scene dict, summary dict)`` stored in a records file (None where absent); an
+    unreadable or foreign file raises coupling.records.RecordsError naming it."""
+    from coupling.records import FORMAT, RecordsError, open_h5
+
+    with open_h5(path) as f:
+        if f.attrs.get("format") != FORMAT:
+            raise RecordsError(f"records file {path} is not a pdnscd records file ({FORMAT})")
+        scene = json.loads(f.attrs["scene_json"]) if "scene_json" in f.attrs else None
+        summary = json.loads(f.attrs["summary_json"]) if "summary_json" in f.attrs else None
+    return scene, summary
+
+
+def _restore_from_snapshot(scene, records, hooks, device):
+    """``(sim, protocol)`` from the newest intact snapshot of ``records`` (records rewound to
+    it); damaged snapshots are skipped with a note. ConfigError when none is intact."""
+    from coupling.checkpoint import restore_run, snapshot_run_state
+    from coupling.records import RecordsError, read_snapshot
+
+    steps = sorted((int(k) for k in records.h5["snapshots"]), reverse=True)
+    for step in steps:
+        try:
+            snap = read_snapshot(records.path, step, h5=records.h5)
+        except RecordsError as exc:
+            _note(f"--resume: {exc}; trying an earlier snapshot")
+            continue
+        state, position = snapshot_run_state(snap)
+        if position is None:  # a snapshot written before snapshots carried the records position
+            records.truncate_series(int(snap["attrs"]["series_rows"]))
+            records.delete_snapshots_after(step)
+        return restore_run(scene, state, records, hooks, device=device, position=position)
+    raise ConfigError(f"--resume: {records.path} holds no intact snapshot to resume from; --overwrite starts the "
+                      "run again")
+
+
 def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, device=None, hooks=(),
-              max_steps: int | None = None, wall_limit_s: float | None = None) -> dict:
+              max_steps: int | None = None, wall_limit_s: float | None = None, overwrite: bool = False) -> dict:
     """Run one scene: specimen (prepared or loaded) → shear to ``triaxial.target_strain``.
 
-    Output ``out_dir/<output.file>`` (records, docs/records.md) and ``out_dir/specimen.h5``.
-    ``resume``: continue from the last checkpoint, else the last snapshot, of an existing
-    records file (series cut back to it). ``hooks``: objects with ``every_steps`` and
+    Output ``out_dir/<output.file>`` (records, docs/records.md) and ``out_dir/specimen.h5``;
+    docs/run_directory.md says what a run directory holds. A directory that already holds a
+    run (its records file, ``checkpoint.h5`` or a prepared ``specimen.h5``) is refused
+    (ConfigError) unless ``resume`` or ``overwrite`` (the old run's files are removed first).
+    ``resume``: continue from the last checkpoint, else the last intact snapshot (a damaged
+    checkpoint or snapshot is reported on stderr and skipped), the records rewound to it; a
+    scene that differs from the stored one in anything but :data:`RESUME_FREE_KEYS` is refused,
+    naming the keys; a finished run is left as it is (its stored summary is returned); an
+    empty directory starts fresh (said on stderr). ``hooks``: objects with ``every_steps`` and
     ``__call__(run)``; a hook's ``close()``, if it has one, is called when the run ends (the
     breakage hook's geometry worker processes). ``max_steps`` stops early (restart tests). ``wall_limit_s``: wall
     seconds from this call (specimen preparation included, though never cut) after which no
     shear step starts, and no screening whose PD batch would not fit (:class:`ShearLoop`); the
-    run then ends with a series row, a snapshot and a checkpoint, and ``resume=True`` goes on
-    from there. Leave a margin below a job's hard limit for that last write. Returns the
+    run then ends with a checkpoint (the records end at the last full output interval), and
+    ``resume=True`` goes on from there to exactly the uninterrupted run's state, records and
+    summary (CPU). Leave a margin below a job's hard limit for that last write. Returns the
     summary dict (docs/triaxial.md); ``stopped`` says why the shear ended (:attr:`ShearLoop.stopped`).
     """
-    from coupling.records import RecordsWriter, read_snapshot
+    from coupling.records import RecordsWriter, verify_records
     from coupling.specimen import prepare_specimen
     from coupling.triaxial import ShearProtocol
 
@@ -1102,6 +1202,47 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
     if wall_limit_s is not None and not float(wall_limit_s) >= 0:
         raise ConfigError(f"run_scene: wall_limit_s = {wall_limit_s!r} must be >= 0 s")
     deadline = None if wall_limit_s is None else t_start + float(wall_limit_s)
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ConfigError(f"--out {out_dir} is an existing file, not a directory")
+    if device is not None:
+        scene.nscd.device = check_device("--device", device)
+    else:
+        check_device("nscd.device", scene.nscd.device)
+    path = out_dir / scene.output.file
+    from coupling.checkpoint import CheckpointError, RunCheckpoint, scene_hash
+
+    ckpt = RunCheckpoint(out_dir, scene)  # out_dir/checkpoint.h5: every 1 % strain or 600 s
+    own_specimen = out_dir / "specimen.h5"
+    specimen_source = Path(scene.specimen.file).resolve() if scene.specimen.file else None
+    held = [p for p in (path, ckpt.path) if p.exists()]
+    if own_specimen.exists() and own_specimen.resolve() != specimen_source and not scene.specimen.file:
+        held.append(own_specimen)
+    if resume and not path.exists():
+        if ckpt.exists:
+            raise ConfigError(f"--resume: {out_dir} holds {ckpt.path.name} but not its records file "
+                              f"{scene.output.file}; --overwrite starts the run again")
+        _note(f"--resume: {out_dir} holds no run ({scene.output.file}); starting fresh")
+        resume = False
+    elif not resume and held:
+        if not overwrite:
+            raise ConfigError(f"--out {out_dir} already holds a run ({', '.join(p.name for p in held)}): --resume "
+                              "continues it, --overwrite replaces it, or choose another --out")
+        for p in (path, ckpt.path, path.with_suffix(".xdmf"), path.with_name(path.stem + ".viz.h5"), own_specimen):
+            if p.exists() and p.resolve() != specimen_source:
+                p.unlink()
+    if resume:
+        stored_scene, stored_summary = _stored_run(path)
+        if stored_scene is not None:
+            changed = changed_scene_keys(stored_scene, scene)
+            if changed:
+                raise ConfigError(f"--resume: the scene differs from the one {path} was run with in "
+                                  f"{', '.join(changed)} (a resume may change only [output] and the device); "
+                                  "--overwrite starts the run again, or choose another --out")
+        if stored_summary is not None and stored_summary.get("finished"):
+            _note(f"--resume: the run in {out_dir} is already finished (step {stored_summary.get('steps')}); "
+                  "nothing to do")
+            return stored_summary
     hooks = list(hooks)
     # --- crushing coupling (coupling/breakage.py, coupling engineer): imported only when
     # "crushing" is in effects, so a non-crushable run never imports pd or coacd
@@ -1110,54 +1251,33 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
 
         hooks.append(BreakageHook.from_scene(scene))
     # --- end crushing coupling
-    out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / scene.output.file
-    if device is not None:
-        scene.nscd.device = str(device)
-    from coupling.checkpoint import RunCheckpoint
-
-    ckpt = RunCheckpoint(out_dir, scene)  # out_dir/checkpoint.h5: every 1 % strain or 600 s
-    snap = None
     restored = False
-    if resume and path.is_file() and ckpt.exists:
-        # the last atomic checkpoint: exact state, records (series, snapshots, events) rewound to it
+    if resume:
+        # the last atomic checkpoint, else the last intact snapshot: exact state, records
+        # (series, snapshots, events) rewound to it
         specimen = None
         records = RecordsWriter(path, mode="a")
-        sim, protocol = ckpt.restore(scene, records, hooks, device=device)
-        restored = True
-    elif resume and path.is_file():
         try:
-            snap = read_snapshot(path)
-        except ValueError:
-            snap = None
-    if not resume:
-        ckpt.clear()  # a fresh start never resumes from an older run's checkpoint
-    if restored:
-        pass
-    elif snap is not None:
-        specimen = None
-        records = RecordsWriter(path, mode="a")
-        rows = int(snap["attrs"]["series_rows"])
-        records.truncate_series(rows)
-        records.delete_snapshots_after(int(snap["attrs"]["step"]))
-        proto_state = json.loads(snap["attrs"]["protocol_json"])
-        sim = Simulation.__new__(Simulation)
-        # a Simulation shell, then the exact restored state
-        from coupling.specimen import Specimen
-
-        pos = np.asarray(snap["bodies"]["position"], np.float64)
-        sp = Specimen(positions=pos, diameters=2.0 * np.asarray(snap["bodies"]["radius"]),
-                      wall_position=np.asarray(snap["walls"]["position"], np.float64))
-        sim = Simulation.from_specimen(scene, sp, device=device)
-        sim.restore(snap)
-        protocol = ShearProtocol(scene, sim, state=proto_state)
-        for i, h in enumerate(hooks):
-            if callable(getattr(h, "load_state", None)) and str(i) in snap.get("hooks", {}):
-                h.load_state(snap["hooks"][str(i)])
+            verify_records(records.h5, path)
+            out = None
+            if ckpt.exists:
+                try:
+                    out = ckpt.restore(scene, records, hooks, device=device)
+                except CheckpointError as exc:
+                    _note(f"--resume: {exc}; resuming from the last intact snapshot instead")
+            if out is None:
+                out = _restore_from_snapshot(scene, records, hooks, device)
+        except BaseException:
+            records.close()
+            raise
+        sim, protocol = out
+        restored = True
     else:
+        ckpt.clear()  # a fresh start never resumes from an older run's checkpoint
         specimen = prepare_specimen(scene, out_dir=out_dir, device=device, progress=progress)
         records = RecordsWriter(path, mode="w", scene_dict=_scene_dict(scene))
+        records.h5.attrs["scene_sha256"] = scene_hash(scene)
         g = records.h5.require_group("specimen")
         for k, v in specimen.summary().items():
             g.attrs[k] = json.dumps(v)
@@ -1167,12 +1287,12 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
     bar = _Progress(enabled=progress, target=scene.triaxial.target_strain, every=scene.output.progress_seconds)
     loop = ShearLoop(run, checkpoint=ckpt, progress=bar, max_steps=max_steps, deadline=deadline)
     try:
-        if snap is None and not restored:
+        if not restored:
             _write_snapshot(run)  # the consolidated specimen (series row 0 is written after one interval)
         loop.shear()
         loop.finish()
         summary = summarize(records, scene=scene, wall_time=time.perf_counter() - t_start,
-                            grains=len(sim.bodies), specimen=specimen)
+                            grains=len(sim.bodies), specimen=specimen, steps=sim.step_index)
         summary["output"] = str(path)
         summary["finished"] = bool(protocol.finished())
         summary["stopped"] = loop.stopped
@@ -1196,7 +1316,11 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
 
 
 def _write_snapshot(run: TriaxialRun) -> None:
+    from coupling.checkpoint import _solver_extra
+
     snap = run.sim.snapshot()
+    # what a checkpoint holds besides the snapshot: a resume from this snapshot alone is exact too
+    snap["solver_extra"] = _solver_extra(run.sim.solver, snap["solver"])
     states = {str(i): h.state() for i, h in enumerate(getattr(run, "hooks", ())) if callable(getattr(h, "state", None))}
     if states:
         snap["hooks"] = states  # hook state (dicts of arrays/scalars), given back by load_state on resume
@@ -1209,11 +1333,25 @@ def _write_snapshot(run: TriaxialRun) -> None:
                                attrs={"time": run.sim.time, "protocol_json": json.dumps(run.protocol.state())})
 
 
-def summarize(records, *, scene, wall_time: float, grains: int, specimen=None) -> dict:
+def summarize(records, *, scene, wall_time: float, grains: int, specimen=None, steps: int | None = None) -> dict:
     """Summary of a run from its series: peak (after 1 % strain) and final φ_m (deg), η, εv, largest |b − b_target|
-    and |σ3/σ3,target − 1| after 2 % axial strain, inertia number, grains, wall time."""
+    and |σ3/σ3,target − 1| after 2 % axial strain, inertia number, grains, wall time; ``steps``
+    (default: the last row's) the steps run. The initial void ratio is the specimen's (given,
+    or stored with the records). A run without a series row yet (stopped in its first output
+    interval) has None for every series value."""
     g = records.h5["series"]
     s = {k: g[k][()] for k in g}
+    if "eps1" not in s or s["eps1"].size == 0:
+        keys = ("final_axial_strain", "peak_phi_m_deg", "final_phi_m_deg", "peak_eta", "final_eta", "peak_eps_v",
+                "min_eps_v", "final_eps_v", "max_b_deviation_after_2pct", "max_sigma3_deviation_after_2pct",
+                "inertia_number", "max_unbalanced_force_ratio_after_2pct")
+        t = scene.triaxial
+        out = {"scene": scene.name, "b_target": t.b, "sigma3_target_Pa": t.sigma3, **{k: None for k in keys},
+               "particles": int(grains), "wall_time_s": float(wall_time), "steps": int(steps or 0)}
+        e0 = _stored_void_ratio(records, specimen)
+        if e0 is not None:
+            out["initial_void_ratio"] = e0
+        return out
     eps1 = s["eps1"]
     # b and sigma3 deviations over full output intervals only (a short last interval is noisy)
     full = s["steps_averaged"] >= 0.99 * scene.output.interval_steps if "steps_averaged" in s else np.ones(eps1.size, bool)
@@ -1241,10 +1379,22 @@ def summarize(records, *, scene, wall_time: float, grains: int, specimen=None) -
         "max_unbalanced_force_ratio_after_2pct": float(np.nanmax(s["unbalanced"][after])) if after.any() else None,
         "particles": int(grains),
         "wall_time_s": float(wall_time),
-        "steps": int(s["step"][-1]),
+        "steps": int(s["step"][-1]) if steps is None else int(steps),
     }
-    if specimen is not None:
-        out["initial_void_ratio"] = float(specimen.void_ratio)
+    e0 = _stored_void_ratio(records, specimen)
+    if e0 is not None:
+        out["initial_void_ratio"] = e0
     elif "void_ratio" in s:
         out["initial_void_ratio"] = float(s["void_ratio"][0])
     return out
+
+
+def _stored_void_ratio(records, specimen) -> float | None:
+    """The specimen's void ratio: of ``specimen``, else as stored with the records (``/specimen``
+    attributes, written by a fresh run), else None."""
+    if specimen is not None:
+        return float(specimen.void_ratio)
+    g = records.h5.get("specimen")
+    if g is not None and "void_ratio" in g.attrs:
+        return float(json.loads(g.attrs["void_ratio"]))
+    return None

@@ -44,6 +44,9 @@ KNOWN_EFFECTS = {
     "contact_output": "contacts (body pair, point, normal, force) written with each snapshot",
 }
 
+#: file names a run directory uses for itself (docs/run_directory.md): ``output.file`` may not be one
+RESERVED_OUTPUT_NAMES = ("checkpoint.h5", "specimen.h5", "scene.json", "manifest.json", "run.log")
+
 #: the paper's specimen: 5000 grains in a 16 x 16 mm cross-section
 PAPER_GRAIN_COUNT = 5000
 PAPER_BOX_WIDTH = 16.0e-3
@@ -242,8 +245,11 @@ class OutputConfig:
                 f"output.snapshot_steps = {self.snapshot_steps} must be a multiple of output.interval_steps = "
                 f"{self.interval_steps}"
             )
-        if not self.file or "/" in self.file:
-            raise ConfigError(f"output.file = {self.file!r} must be a plain file name (the directory is --out)")
+        check_path_component("output.file", self.file, what="a plain file name (the directory is --out)")
+        if self.file in RESERVED_OUTPUT_NAMES or self.file.endswith(".tmp") or self.file.startswith("."):
+            raise ConfigError(f"output.file = {self.file!r} is a name the run directory uses itself; choose another "
+                              f"(reserved: {', '.join(RESERVED_OUTPUT_NAMES)}, names starting with '.' or ending "
+                              f"in '.tmp')")
         check_range("output.progress_seconds", self.progress_seconds, low=0.0)
 
 
@@ -267,6 +273,7 @@ class Scene:
     pd: dict = field(default_factory=dict)
 
     def __post_init__(self):
+        check_path_component("name", self.name, what="a directory name (runs/<name> when --out is not given)")
         check_range("seed", self.seed, low=0, high=2**63 - 1, integer=True)
         if not isinstance(self.effects, (list, tuple)):
             raise ConfigError(f"effects must be a list of names, got {self.effects!r}")
@@ -311,6 +318,15 @@ class Scene:
         width, height = estimate_box(self.specimen, self.material)
         rate = self.triaxial.platen_velocity / (0.94 * height)  # consolidation shortens H by ~6 %
         return rate * self.specimen.d_max_effective / math.sqrt(self.triaxial.sigma3 / self.material.scaled_density)
+
+
+def check_path_component(key: str, value, *, what: str = "a single path component") -> None:
+    """``value`` must be one file or directory name: a non-empty str without '/', '\\' or NUL,
+    not '.' or '..', without leading/trailing blanks, at most 255 characters."""
+    if (not isinstance(value, str) or not value or value in (".", "..") or value != value.strip()
+            or any(c in value for c in "/\\\0") or len(value) > 255):
+        raise ConfigError(f"{key} = {value!r} must be {what}: one name without '/', '\\', NUL or surrounding "
+                          f"blanks, not '.' or '..', at most 255 characters")
 
 
 def scene_from_dict(data: dict, *, source: str | None = None) -> Scene:

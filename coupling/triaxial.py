@@ -218,14 +218,32 @@ class ShearProtocol:
             self.pause_left = int(state["pause_left"])
             self.shear_steps = int(state["shear_steps"])
             self.integral = [float(v) for v in state["integral"]]
+            acc = state.get("acc")
+            if acc is not None:  # a state taken inside an output interval (a stop at a wall-time limit)
+                self.avg.sum = np.asarray(acc["avg_sum"], dtype=np.float64).reshape(NWALLS)
+                self.avg.n = int(acc["avg_n"])
+                self._target_sum = float(acc["target_sum"])
+                self._target_n = int(acc["target_n"])
+                self._n_samples = int(acc["n_samples"])
+                self._contact_sum = np.asarray(acc["contact_sum"], dtype=np.float64).reshape(3, 3)
+                self._wall_sum = np.asarray(acc["wall_sum"], dtype=np.float64).reshape(3)
         d = np.where(sim.bodies.radius > 0, 2.0 * sim.bodies.radius, np.cbrt(6.0 * sim.bodies.volume / math.pi))
         self.d_max = float(d.max())
 
     def state(self) -> dict:
-        """JSON-able protocol state for snapshots (taken at interval boundaries)."""
-        return {"H0": self.H0, "V0": self.V0, "sigma1_ema": self.sigma1_ema, "sigma1_slow": self.sigma1_slow,
-                "pause_left": self.pause_left,
-                "shear_steps": self.shear_steps, "integral": list(self.integral)}
+        """JSON-able protocol state for snapshots and checkpoints. Inside an output interval
+        (a checkpoint at a wall-time stop) it holds the interval's running sums too (``acc``),
+        so the resumed run's next series row is the uninterrupted run's, bit for bit."""
+        st = {"H0": self.H0, "V0": self.V0, "sigma1_ema": self.sigma1_ema, "sigma1_slow": self.sigma1_slow,
+              "pause_left": self.pause_left,
+              "shear_steps": self.shear_steps, "integral": list(self.integral)}
+        if self.avg.n or self._target_n or self._n_samples:
+            st["acc"] = {"avg_sum": [float(v) for v in self.avg.sum], "avg_n": int(self.avg.n),
+                         "target_sum": float(self._target_sum), "target_n": int(self._target_n),
+                         "n_samples": int(self._n_samples),
+                         "contact_sum": [[float(v) for v in r] for r in self._contact_sum],
+                         "wall_sum": [float(v) for v in self._wall_sum]}
+        return st
 
     def pause(self, steps: int) -> None:
         """Hold the platen for ``steps`` more steps (relaxation after a breakage exchange)."""

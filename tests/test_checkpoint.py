@@ -117,7 +117,7 @@ def test_atomic_replace_keeps_last_good(tmp_path, monkeypatch):
     monkeypatch.undo()
     assert np.array_equal(load_state(path)[0]["a"], np.ones(3))
     path.write_bytes(b"garbage")
-    with pytest.raises(CheckpointError, match="cannot read checkpoint"):
+    with pytest.raises(CheckpointError, match="c.h5 is unreadable"):
         load_state(path)
 
 
@@ -159,8 +159,10 @@ def test_rewind_records(tmp_path):
         assert f["events"].shape == (4, 2) and list(f["snapshots"]) == ["000000"]
         assert f["tables/breakage"].attrs["rows"] == 4
         f["events"].resize(2, axis=0)
-        with pytest.raises(CheckpointError, match="not flushed"):
+        f.create_group("later")
+        with pytest.raises(CheckpointError, match="older than the checkpoint"):
             rewind_records(f, pos)
+        assert "later" in f and f["events"].shape == (2, 2)  # checked first: nothing was changed
 
 
 def test_toy_resume_in_process_equals_uninterrupted(tmp_path):

@@ -170,11 +170,13 @@ def test_run_scene_wall_limit_stops_with_a_checkpoint_and_resumes_exactly(spec, 
     cut = run_scene(scene(), out_dir=tmp_path / "cut", progress=False, hooks=[JumpAt(45, jump)],
                     wall_limit_s=1.0e5)
     assert not cut["finished"] and cut["stopped"] == "budget" and cut["steps"] == 45
-    # the end of the cut run: a row of the 5 steps since step 40, a snapshot, a checkpoint
+    # the end of the cut run: the records end at the last full interval (step 40), no partial
+    # row nor snapshot at the stop; the checkpoint at step 45 holds the interval's running sums
     s = read_series(tmp_path / "cut" / "run.h5")
-    assert s["step"][-1] == 45 and s["steps_averaged"][-1] == 5
-    assert read_snapshot(tmp_path / "cut" / "run.h5")["attrs"]["step"] == 45
-    assert load_state(tmp_path / "cut" / "checkpoint.h5")[1]["step"] == 45
+    assert s["step"][-1] == 40 and s["steps_averaged"][-1] == 10
+    assert read_snapshot(tmp_path / "cut" / "run.h5")["attrs"]["step"] < 45
+    st, meta = load_state(tmp_path / "cut" / "checkpoint.h5")
+    assert meta["step"] == 45 and st["protocol"]["acc"]["avg_n"] == 5
     with h5py.File(tmp_path / "cut" / "run.h5") as f:
         assert json.loads(f.attrs["summary_json"])["stopped"] == "budget"
     res = run_scene(scene(), out_dir=tmp_path / "cut", progress=False, hooks=[JumpAt(-1, jump)], resume=True)
@@ -184,10 +186,17 @@ def test_run_scene_wall_limit_stops_with_a_checkpoint_and_resumes_exactly(spec, 
     for key in ("position", "orientation", "velocity", "angular_velocity"):
         assert np.array_equal(a["bodies"][key], b["bodies"][key]), key
     assert np.array_equal(a["walls"]["position"], b["walls"]["position"])
+    # the records match the uninterrupted run's: every series row, every snapshot, every summary key
     sa, sb = read_series(tmp_path / "ref" / "run.h5"), read_series(tmp_path / "cut" / "run.h5")
-    assert list(sb["step"]) == sorted(list(sa["step"]) + [45])  # one extra (short) row, at the stop
-    keep = (sb["step"] != 45) & (sb["step"] != 50)  # the row after the stop averages 5 steps, not 10
-    assert np.array_equal(sa["sigma1"][sa["step"] != 50], sb["sigma1"][keep])
+    assert sa.keys() == sb.keys()
+    for k in sa:
+        assert np.array_equal(sa[k], sb[k], equal_nan=True), k
+    with h5py.File(tmp_path / "ref" / "run.h5") as fa, h5py.File(tmp_path / "cut" / "run.h5") as fb:
+        assert sorted(fa["snapshots"]) == sorted(fb["snapshots"])
+    assert res.keys() == ref.keys()
+    for k in ref:
+        if k not in ("wall_time_s", "output"):  # the output names its own directory
+            assert res[k] == ref[k] or (res[k] != res[k] and ref[k] != ref[k]), k  # equal, or both NaN
 
 
 @pytest.mark.filterwarnings("ignore:All-NaN slice")  # the summary of a run without a shear step
