@@ -1030,15 +1030,15 @@ class ShearLoop:
             self.wall_s += time.perf_counter() - t_start
 
     def finish(self) -> None:
-        """The end of the records after :meth:`shear`. After a stop by the deadline with a
-        checkpoint: only the checkpoint (it holds the running sums of the unfinished output
+        """The end of the records after :meth:`shear`. After a stop before the target strain
+        (deadline or ``max_steps``) with a checkpoint: only the checkpoint (it holds the running sums of the unfinished output
         interval, ShearProtocol.state), so the records end at the last full interval and a
         resumed run writes exactly the uninterrupted run's rows and snapshots. Otherwise a
         last series row unless the run ended on an output-interval boundary (or has no row
         yet) and a snapshot unless one was written at this step."""
         run = self.run
         sim, out = run.sim, run.scene.output
-        if self.stopped_early and self.checkpoint is not None and self.checkpoint.enabled:
+        if self.stopped != "target_strain" and self.checkpoint is not None and self.checkpoint.enabled:
             self.checkpoint.save(run, self.hooks)
             return
         if sim.step_index % out.interval_steps != 0 or run.records.series_rows() == 0:

@@ -461,7 +461,12 @@ def load_specimen(path: str | Path) -> Specimen:
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"specimen.file = {str(path)!r} does not exist")
-    with h5py.File(path, "r") as f:
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ConfigError(f"specimen.file = {str(path)!r} is not a readable HDF5 specimen file ({first})") from None
+    with f:
         if "specimen" not in f:
             raise ConfigError(f"specimen.file = {str(path)!r} has no /specimen group (write it with pdnscd run)")
         g = f["specimen"]
