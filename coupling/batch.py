@@ -418,6 +418,9 @@ class Manifest:
                 data = json.loads(path.read_text(encoding="utf-8"))
             except json.JSONDecodeError as exc:
                 raise ConfigError(f"sweep manifest {path} is not valid JSON ({exc}); remove it to start over") from None
+            if data.get("sweep") != sweep.config.name:
+                raise ConfigError(f"--out {Path(out_dir)} holds the manifest of another sweep ({data.get('sweep')!r}, "
+                                  f"{data.get('sweep_file')}), not of {sweep.config.name!r}; choose another --out")
             cases = data.setdefault("cases", {})
             for case in sweep.cases:
                 entry = cases.get(case.name)
@@ -515,7 +518,9 @@ def rank_device(requested: str = "auto", *, local_rank: int = 0) -> str:
     ``requested`` is ``auto`` (CUDA if present, else CPU), ``cpu``, ``cuda`` or ``cuda:N``.
     """
     if requested == "cpu" or requested.startswith("cuda:"):
-        return requested
+        from coupling.run import check_device
+
+        return check_device("--device", requested)  # a one-line error listing the devices there are
     if requested not in ("auto", "cuda"):
         raise ConfigError(f"--device = {requested!r} must be one of auto, cpu, cuda, cuda:N")
     import warp as wp
@@ -695,6 +700,7 @@ def _run_sweep(sweep, *, out_dir, resume, device, progress, comm, stack) -> dict
             if resume and not (out_dir / MANIFEST_NAME).is_file():
                 raise ConfigError(f"--resume: no sweep manifest {out_dir / MANIFEST_NAME} to resume")
             validate_cases(sweep)
+            rank_device(device, local_rank=0)  # a bad --device is refused before anything is written
             runner = _resolve(sweep.config.runner)
             stack.enter_context(sweep_lock(out_dir))
             manifest = Manifest.open(out_dir, sweep)

@@ -24,7 +24,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("config", nargs="?", default=None, help=f"TOML config (default {DEFAULT_CONFIG.name})")
     parser.add_argument("--diameter", type=float, help="grain diameter (m)")
     parser.add_argument("--gc", type=float, help="critical energy release rate G_c (J/m²)")
-    parser.add_argument("--points", type=int, help="target number of material points (sets the spacing)")
+    parser.add_argument("--points", type=int,
+                        help="target number of material points, 20 to 4188790 (sets spacing_ratio = (pi/6N)^(1/3))")
     parser.add_argument("--spacing-ratio", type=float, help="lattice spacing h/d")
     parser.add_argument("--mesh", help="watertight grain mesh file (instead of a sphere)")
     parser.add_argument("--seed", type=int, help="random seed (Weibull draws)")
@@ -167,7 +168,11 @@ def main(args) -> int:
     from coupling.crush_records import write_hdf5, write_plot
 
     if args.points is not None:
-        check_range("--points", args.points, low=20, high=10**8, integer=True)
+        # --points N sets spacing_ratio = (π / 6N)^(1/3): its range is the spacing's, in points
+        from pd.model import SPACING_RATIO_RANGE
+
+        most = int(math.pi / (6.0 * SPACING_RATIO_RANGE[0] ** 3))
+        check_range("--points", args.points, low=20, high=most, integer=True)
     if args.diameter is not None:
         check_positive("--diameter (grain.diameter)", args.diameter)
     if args.gc is not None:
@@ -185,6 +190,10 @@ def main(args) -> int:
     if args.points is not None:
         overrides["discretisation.spacing_ratio"] = (math.pi / (6.0 * args.points)) ** (1.0 / 3.0)
     cfg, source = load_config(args.config, overrides)
+    if cfg.device:
+        from coupling.run import check_device
+
+        check_device("--device" if args.device else "device", cfg.device)
     import contextlib
 
     # Warp prints its banner and module loads on stdout: keep stdout for the summary only

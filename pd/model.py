@@ -67,6 +67,10 @@ class Material:
         return shear_modulus(self.youngs_modulus, self.poisson_ratio)
 
 
+#: allowed lattice spacing h / d (Discretisation.spacing_ratio)
+SPACING_RATIO_RANGE = (0.005, 0.5)
+
+
 @dataclass(kw_only=True)
 class Discretisation:
     """Lattice spacing h = spacing_ratio · d and horizon δ = horizon_ratio · h (paper: 0.055, 3.015)."""
@@ -76,7 +80,7 @@ class Discretisation:
     partial_volume: bool = True  # partial-volume correction of bonds near |ξ| = δ
 
     def __post_init__(self):
-        check_range("spacing_ratio", self.spacing_ratio, low=0.005, high=0.5)
+        check_range("spacing_ratio", self.spacing_ratio, low=SPACING_RATIO_RANGE[0], high=SPACING_RATIO_RANGE[1])
         check_range("horizon_ratio", self.horizon_ratio, low=1.0, high=6.0, low_inclusive=False)
         if not isinstance(self.partial_volume, bool):
             raise ConfigError(f"partial_volume must be true or false, got {self.partial_volume!r}")

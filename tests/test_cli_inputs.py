@@ -1,0 +1,51 @@
+"""Inputs around the run commands that must be refused in one line (exit 2): --points beyond what
+the lattice spacing allows, bad devices of `pdnscd crush` and `pdnscd batch` (before anything
+is written), another sweep's manifest in --out."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from coupling.batch import run_sweep
+from coupling.cli import main
+from geometry.checks import ConfigError
+from test_batch import _write_sweep
+
+
+def _err(capsys, *argv):
+    code = main(list(map(str, argv)))
+    return code, capsys.readouterr().err
+
+
+def test_points_beyond_the_spacing_range_name_points(capsys):
+    code, err = _err(capsys, "crush", "--points", "100000000", "--json")
+    assert code == 2 and "--points = 100000000 is outside the allowed range [20, 4188790]" in err
+    assert "spacing_ratio" not in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("dev", ["gpu", "cuda:5"])
+def test_crush_bad_device(capsys, tmp_path, dev):
+    code, err = _err(capsys, "crush", "--device", dev, "--out", tmp_path / "c")
+    assert code == 2 and f"--device = '{dev}' is not a device of this machine (available: cpu" in err
+    assert not (tmp_path / "c").exists()
+
+
+def test_batch_bad_device_writes_nothing(capsys, tmp_path):
+    sweep = _write_sweep(tmp_path, bs=(0.0,))
+    code, err = _err(capsys, "batch", sweep, "--out", tmp_path / "out", "--device", "cuda:3")
+    assert code == 2 and "--device = 'cuda:3' is not a device of this machine (available: cpu" in err
+    assert not (tmp_path / "out" / "manifest.json").exists()
+
+
+def test_another_sweeps_manifest_in_out_is_refused(tmp_path):
+    sweep = _write_sweep(tmp_path, bs=(0.0,))
+    out = tmp_path / "out"
+    run_sweep(sweep, out_dir=out, device="cpu")
+    before = (out / "manifest.json").read_text()
+    other = tmp_path / "other.toml"
+    other.write_text(sweep.read_text().replace('name = "toy"', 'name = "other"'))
+    with pytest.raises(ConfigError, match=r"holds the manifest of another sweep \('toy'"):
+        run_sweep(other, out_dir=out, device="cpu")
+    assert (out / "manifest.json").read_text() == before
+    assert set(json.loads(before)["cases"]) == {"b0_NC"}
