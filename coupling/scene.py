@@ -47,6 +47,9 @@ KNOWN_EFFECTS = {
 #: file names a run directory uses for itself (docs/run_directory.md): ``output.file`` may not be one
 RESERVED_OUTPUT_NAMES = ("checkpoint.h5", "specimen.h5", "scene.json", "manifest.json", "run.log")
 
+#: the fewest grains of a scene (two across the box in each direction)
+MIN_GRAINS = 8
+
 #: the paper's specimen: 5000 grains in a 16 x 16 mm cross-section
 PAPER_GRAIN_COUNT = 5000
 PAPER_BOX_WIDTH = 16.0e-3
@@ -100,7 +103,9 @@ class SpecimenConfig:
     file: str = ""
 
     def __post_init__(self):
-        check_range("specimen.count", self.count, low=1, high=10_000_000, integer=True)
+        # at least two grains across the box in each direction (2 x 2 x 2): with fewer, single
+        # grains span wall to wall and the wall stresses (phi_m, eta, b) measure no assembly
+        check_range("specimen.count", self.count, low=MIN_GRAINS, high=10_000_000, integer=True)
         check_positive("specimen.diameter", self.diameter)
         check_choice("specimen.size_distribution", self.size_distribution, {"mono", "uniform", "list"})
         if self.size_distribution == "uniform":

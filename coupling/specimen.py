@@ -392,10 +392,15 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False, deadl
     # window_measure() here would average no steps and return the last step's reactions
     timed_out = deadline is not None and time.perf_counter() >= deadline
     if not done and not timed_out:
-        raise RuntimeError(
+        # a wall of areal mass m_w under sigma3 alone moves one diameter d in sqrt(2 d m_w / sigma3)
+        t = scene.triaxial
+        per_d = math.sqrt(2.0 * cfg.d_max_effective * t.wall_density * t.wall_thickness / t.sigma3) / scene.nscd.dt
+        raise ConfigError(
             f"consolidation did not converge in specimen.max_consolidation_steps = {cfg.max_consolidation_steps} "
             f"steps: stress error {m['stress_error']:.3%} (tolerance {cfg.stress_tolerance:.1%}), unbalanced force "
-            f"ratio {m['unbalanced']:.3f} (tolerance {cfg.unbalanced_tolerance})"
+            f"ratio {m['unbalanced']:.3f} (tolerance {cfg.unbalanced_tolerance}); at triaxial.sigma3 = {t.sigma3:g} Pa "
+            f"a wall needs about {per_d:.0f} steps to move one grain diameter: raise "
+            f"specimen.max_consolidation_steps or triaxial.sigma3"
         )
     pos, quat = sim.grain_poses()
     return Specimen(positions=pos, orientations=quat, diameters=specimen.diameters.copy(),

@@ -599,12 +599,16 @@ def test_blocks_cover_items_in_order():
 
 def test_rank_device():
     assert batch.rank_device("cpu", local_rank=3) == "cpu"
-    assert batch.rank_device("cuda:1", local_rank=0) == "cuda:1"
     import warp as wp
 
     wp.config.quiet = True
     wp.init()
     n = wp.get_cuda_device_count()
+    if n >= 2:
+        assert batch.rank_device("cuda:1", local_rank=0) == "cuda:1"
+    else:  # a device the host lacks: refused, naming the ones there are
+        with pytest.raises(ConfigError, match=r"--device = 'cuda:1' is not a device of this machine \(available: cpu"):
+            batch.rank_device("cuda:1", local_rank=0)
     if n:
         assert batch.rank_device("cuda", local_rank=n + 1) == f"cuda:{(n + 1) % n}"
         assert batch.rank_device("auto", local_rank=0) == "cuda:0"

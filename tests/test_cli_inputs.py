@@ -49,3 +49,20 @@ def test_another_sweeps_manifest_in_out_is_refused(tmp_path):
         run_sweep(other, out_dir=out, device="cpu")
     assert (out / "manifest.json").read_text() == before
     assert set(json.loads(before)["cases"]) == {"b0_NC"}
+
+
+def test_one_grain_scene_is_refused(tmp_path, capsys):
+    cfg = tmp_path / "one.toml"
+    cfg.write_text('name = "one"\n[specimen]\ncount = 1\n')
+    code, err = _err(capsys, "run", cfg, "--out", tmp_path / "o", "--no-progress")
+    assert code == 2 and "specimen.count = 1 is outside the allowed range [8, " in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_consolidation_at_one_pascal_is_a_one_line_error(tmp_path, capsys):
+    cfg = tmp_path / "s1.toml"
+    cfg.write_text('name = "s1"\n[specimen]\ncount = 8\nmax_consolidation_steps = 600\n'
+                   '[triaxial]\nsigma3 = 1.0\n')
+    code, err = _err(capsys, "run", cfg, "--out", tmp_path / "o", "--no-progress")
+    assert code == 2 and "consolidation did not converge in specimen.max_consolidation_steps = 600" in err
+    assert "triaxial.sigma3 = 1 Pa" in err and len(err.strip().splitlines()) == 1

@@ -208,7 +208,7 @@ def test_absent_gravity_and_servo_effects_are_off_in_the_model():
     sp = Specimen(positions=np.array([[1.5, 1.5, 1.5]]) * d, diameters=np.array([d]),
                   wall_position=np.array([0, 3, 0, 3, 0, 3.0]) * d)
     for effects, grav, fc in ((["friction"], 0.0, 0), (["friction", "servo_walls", "gravity"], 9.81, 4)):
-        scene = scene_from_dict({"effects": effects, "specimen": {"count": 1}})
+        scene = scene_from_dict({"effects": effects, "specimen": {"count": 8}})  # the scene minimum; one body here
         sim = Simulation.from_specimen(scene, sp)
         assert np.linalg.norm(sim.model.gravity_np) == pytest.approx(grav, rel=1e-6)
         flags = sim.model.body_flags_np[:6]
