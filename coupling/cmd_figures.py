@@ -49,6 +49,7 @@ def run_summary(run) -> dict:
         "A_f_final": last.get("A_f", float("nan")),
         "friction_utilisation_final": last.get("friction_utilisation_mean", float("nan")),
         "events": len(run.events) if run.events is not None else 0,
+        "partial": run.partial,
     }
     out["fractal_D_final"] = fg.final_fractal_dimension(run)
     if run.events is not None and len(run.events):
@@ -81,6 +82,9 @@ def main(args) -> int:
     if not runs:
         raise ConfigError(f"figures: none of the {len(files)} record files under {path} could be read")
     print(f"{len(runs)} run(s): " + "; ".join(r.label for r in runs))
+    for r in runs:
+        if r.partial:
+            print(f"note: {r.source} is a partial run ({r.partial}): its figures end there, labelled (partial)")
     names = args.only or list(fg.FIGURES)
     unknown = [n for n in names if n not in fg.FIGURES]
     if unknown:

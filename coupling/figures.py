@@ -176,11 +176,13 @@ class RunData:
     events: Events | None = None
     friction: float = 0.3
     source: str = ""
+    #: why the run is incomplete ("" for a finished run): killed, or stopped before its target strain
+    partial: str = ""
 
     @property
     def label(self) -> str:
         tag = "" if self.crushable else " NC"
-        return f"b={self.b:g}, σ3={self.sigma3 / 1e6:g} MPa{tag}"
+        return f"b={self.b:g}, σ3={self.sigma3 / 1e6:g} MPa{tag}" + (" (partial)" if self.partial else "")
 
     @property
     def initial_diameter(self) -> float:
@@ -334,6 +336,7 @@ def read_run(path) -> RunData:
     path = Path(path)
     with h5py.File(path, "r") as f:
         fmt = f.attrs.get("format")
+        summary = json.loads(f.attrs["summary_json"]) if "summary_json" in f.attrs else None
     if fmt != records.FORMAT:
         raise MissingData(f"{path}: not a run record (format {fmt!r}, expected {records.FORMAT!r})")
     scene = records.read_scene_dict(path)
@@ -407,11 +410,19 @@ def read_run(path) -> RunData:
         for s in snaps:
             if not s.fines_volume:
                 s.fines_volume = float(events.fines_volume[events.time <= s.time + 1e-12].sum())
+    target = float(tri.get("target_strain", np.nan))
+    reached = float(np.nanmax(eps)) if eps.size else 0.0
+    if summary is None:
+        partial = f"no final summary (killed or still running) at ε1 = {reached:.2%} of {target:.2%}"
+    elif not summary.get("finished", False):
+        partial = f"stopped ({summary.get('stopped')}) at ε1 = {reached:.2%} of {target:.2%}"
+    else:
+        partial = ""
     return RunData(name=str(scene.get("name", path.stem)), b=float(tri.get("b", np.nan)),
                    sigma3=float(tri.get("sigma3", np.nan)), crushable="crushing" in effects,
                    series={k: np.asarray(v, float) for k, v in series.items()}, snapshots=snaps,
                    events=events, friction=float(scene.get("material", {}).get("friction", 0.3)),
-                   source=str(path))
+                   source=str(path), partial=partial)
 
 
 def is_run_record(path) -> bool:

@@ -66,3 +66,23 @@ def test_consolidation_at_one_pascal_is_a_one_line_error(tmp_path, capsys):
     code, err = _err(capsys, "run", cfg, "--out", tmp_path / "o", "--no-progress")
     assert code == 2 and "consolidation did not converge in specimen.max_consolidation_steps = 600" in err
     assert "triaxial.sigma3 = 1 Pa" in err and len(err.strip().splitlines()) == 1
+
+
+def test_figures_flags_a_partial_run(tmp_path, capsys):
+    from coupling.run import run_scene
+    from coupling.scene import scene_from_dict
+    from test_checkpoint import tiny_scene_dict, tiny_specimen
+
+    spec = tiny_specimen(tmp_path / "sp.h5")
+    done = run_scene(scene_from_dict(tiny_scene_dict(spec, target_strain=0.004)), out_dir=tmp_path / "done",
+                     progress=False)
+    cut = run_scene(scene_from_dict(tiny_scene_dict(spec)), out_dir=tmp_path / "cut", progress=False, max_steps=40)
+    assert done["finished"] and not cut["finished"]
+    for name, partial in (("done", False), ("cut", True)):
+        out = tmp_path / f"fig_{name}"
+        assert main(["figures", str(tmp_path / name), "--out", str(out), "--only", "fig04"]) == 0
+        printed = capsys.readouterr().out
+        assert ("is a partial run (stopped (max_steps) at ε1 = " in printed) is partial
+        runs = json.loads((out / "runs.json").read_text())
+        assert bool(runs[0]["partial"]) is partial
+        assert ("(partial)" in json.dumps(json.loads((out / "figures.json").read_text()), ensure_ascii=False)) is partial
