@@ -1137,9 +1137,9 @@ def _note(msg: str) -> None:
     print(f"pdnscd run: {msg}", file=sys.stderr, flush=True)
 
 
-def _stored_run(path: Path) -> tuple[dict | None, dict | None]:
-    """``(scene dict, summary dict)`` stored in a records file (None where absent); an
-    unreadable or foreign file raises coupling.records.RecordsError naming it."""
+def _stored_run(path: Path) -> tuple[dict | None, dict | None, int]:
+    """``(scene dict, summary dict, snapshot count)`` stored in a records file (None where
+    absent); an unreadable or foreign file raises coupling.records.RecordsError naming it."""
     from coupling.records import FORMAT, RecordsError, open_h5
 
     with open_h5(path) as f:
@@ -1147,7 +1147,8 @@ def _stored_run(path: Path) -> tuple[dict | None, dict | None]:
             raise RecordsError(f"records file {path} is not a pdnscd records file ({FORMAT})")
         scene = json.loads(f.attrs["scene_json"]) if "scene_json" in f.attrs else None
         summary = json.loads(f.attrs["summary_json"]) if "summary_json" in f.attrs else None
-    return scene, summary
+        snapshots = len(f["snapshots"]) if "snapshots" in f else 0
+    return scene, summary, snapshots
 
 
 def _restore_from_snapshot(scene, records, hooks, device):
@@ -1232,17 +1233,22 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
             if p.exists() and p.resolve() != specimen_source:
                 p.unlink()
     if resume:
-        stored_scene, stored_summary = _stored_run(path)
+        stored_scene, stored_summary, snapshots = _stored_run(path)
         if stored_scene is not None:
             changed = changed_scene_keys(stored_scene, scene)
             if changed:
+                keys = ", ".join(changed[:10]) + (f" and {len(changed) - 10} more" if len(changed) > 10 else "")
                 raise ConfigError(f"--resume: the scene differs from the one {path} was run with in "
-                                  f"{', '.join(changed)} (a resume may change only [output] and the device); "
+                                  f"{keys} (a resume may change only [output] and the device); "
                                   "--overwrite starts the run again, or choose another --out")
         if stored_summary is not None and stored_summary.get("finished"):
             _note(f"--resume: the run in {out_dir} is already finished (step {stored_summary.get('steps')}); "
                   "nothing to do")
             return stored_summary
+        if snapshots == 0 and not ckpt.exists:  # stopped before its first snapshot: nothing to go on from
+            _note(f"--resume: {path} holds no snapshot yet (the run stopped before its first); starting fresh")
+            path.unlink()
+            resume = False
     hooks = list(hooks)
     # --- crushing coupling (coupling/breakage.py, coupling engineer): imported only when
     # "crushing" is in effects, so a non-crushable run never imports pd or coacd

@@ -251,10 +251,11 @@ class OutputConfig:
                 f"{self.interval_steps}"
             )
         check_path_component("output.file", self.file, what="a plain file name (the directory is --out)")
-        if self.file in RESERVED_OUTPUT_NAMES or self.file.endswith(".tmp") or self.file.startswith("."):
+        if (self.file in RESERVED_OUTPUT_NAMES or self.file.startswith(".")
+                or self.file.endswith((".tmp", ".viz.h5", ".xdmf"))):
             raise ConfigError(f"output.file = {self.file!r} is a name the run directory uses itself; choose another "
                               f"(reserved: {', '.join(RESERVED_OUTPUT_NAMES)}, names starting with '.' or ending "
-                              f"in '.tmp')")
+                              f"in '.tmp', '.viz.h5', '.xdmf')")
         check_range("output.progress_seconds", self.progress_seconds, low=0.0)
 
 

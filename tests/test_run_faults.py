@@ -185,6 +185,18 @@ def test_older_records_beside_a_newer_checkpoint_resume_from_their_snapshot(spec
     _assert_equal_to_ref(ref, d)
 
 
+def test_records_without_a_snapshot_resume_fresh(spec, ref, tmp_path, capsys):
+    from coupling.records import RecordsWriter
+
+    d = tmp_path / "run"
+    from coupling.scene import scene_to_dict
+
+    RecordsWriter(d / "run.h5", mode="w", scene_dict=scene_to_dict(_scene(spec))).close()  # killed before a snapshot
+    res = run_scene(_scene(spec), out_dir=d, progress=False, resume=True)
+    assert "holds no snapshot yet" in capsys.readouterr().err and res["finished"]
+    _assert_equal_to_ref(ref, d)
+
+
 # ------------------------------------------------------------------ a kill between the records and the checkpoint
 def test_kill_between_records_and_checkpoint_loses_nothing(spec, ref, tmp_path):
     d = tmp_path / "run"
