@@ -24,6 +24,7 @@ def load_mesh(path, *, key: str = "mesh") -> trimesh.Trimesh:
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise ConfigError(f"{key}: mesh file {path!r} does not exist")
+    _check_binary_stl(path, key)
     try:
         loaded = trimesh.load(path, force="mesh", process=True)
     except Exception as exc:  # trimesh raises many different types on bad input
@@ -43,6 +44,27 @@ def load_mesh(path, *, key: str = "mesh") -> trimesh.Trimesh:
     if not mesh.volume > 0:
         raise ConfigError(f"{key}: mesh {path!r} encloses no volume (volume = {mesh.volume!r} m^3)")
     return mesh
+
+
+def _check_binary_stl(path: str, key: str) -> None:
+    """A binary STL (80-byte header, uint32 triangle count n, 50 bytes per triangle) must be
+    84 + 50 n bytes long; a shorter one (a truncated copy) is refused naming both sizes, before
+    trimesh would fall back to reading it as ASCII. ASCII STL files (starting with ``solid``
+    and holding ``facet``) are left to trimesh."""
+    if not path.lower().endswith(".stl"):
+        return
+    size = os.path.getsize(path)
+    with open(path, "rb") as fh:
+        head = fh.read(84)
+        if head[:5].lower() == b"solid" and b"facet" in fh.read(4096):
+            return  # ASCII STL
+    if size < 84:
+        raise ConfigError(f"{key}: STL file {path!r} is truncated ({size} bytes, a binary STL needs at least 84)")
+    n = int.from_bytes(head[80:84], "little")
+    need = 84 + 50 * n
+    if size < need:
+        raise ConfigError(f"{key}: binary STL file {path!r} is truncated: its header gives {n} triangles "
+                          f"({need} bytes), the file has {size} bytes")
 
 
 def sphere_mesh(diameter: float, subdivisions: int = 3) -> trimesh.Trimesh:

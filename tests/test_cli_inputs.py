@@ -86,3 +86,17 @@ def test_figures_flags_a_partial_run(tmp_path, capsys):
         runs = json.loads((out / "runs.json").read_text())
         assert bool(runs[0]["partial"]) is partial
         assert ("(partial)" in json.dumps(json.loads((out / "figures.json").read_text()), ensure_ascii=False)) is partial
+
+
+def test_truncated_binary_stl_names_the_sizes(tmp_path, capsys):
+    import trimesh
+
+    whole = tmp_path / "g.stl"
+    trimesh.creation.icosphere(subdivisions=2).export(whole)
+    raw = whole.read_bytes()
+    cut = tmp_path / "cut.stl"
+    cut.write_bytes(raw[: len(raw) // 2])
+    code, err = _err(capsys, "shape", cut, "--json")
+    assert code == 2 and f"binary STL file '{cut}' is truncated: its header gives 320 triangles ({len(raw)} bytes)" in err
+    assert len(err.strip().splitlines()) == 1
+    assert main(["shape", str(whole), "--json"]) == 0  # the whole file reads
