@@ -17,9 +17,11 @@ __all__ = ["load_mesh", "sphere_mesh", "box_mesh", "as_mesh"]
 def load_mesh(path, *, key: str = "mesh") -> trimesh.Trimesh:
     """Load a closed surface mesh (STL, OBJ, PLY, OFF ...) from ``path``.
 
-    Raises :class:`ConfigError` naming the file when it is missing, is not a triangle
-    mesh, or is not watertight (every edge shared by exactly two faces), or encloses
-    no volume. Faces are re-oriented outward (positive volume).
+    Raises :class:`ConfigError` naming the file when it is missing, is a truncated binary
+    STL, is not a triangle mesh, holds more than one closed surface (several bodies), is not
+    watertight (every edge shared by exactly two faces), or encloses no volume. Faces are
+    re-oriented outward (positive volume). A single surface that crosses itself is not
+    detected.
     """
     path = os.fspath(path)
     if not os.path.isfile(path):
@@ -32,6 +34,10 @@ def load_mesh(path, *, key: str = "mesh") -> trimesh.Trimesh:
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise ConfigError(f"{key}: {path!r} is not a triangle mesh (no faces found)")
     mesh = loaded
+    bodies = int(mesh.body_count)
+    if bodies > 1:  # e.g. two overlapping cubes: their volumes add up and the convexity exceeds 1
+        raise ConfigError(f"{key}: mesh {path!r} holds {bodies} separate surfaces (one closed surface per grain "
+                          "required; split it into one file per body)")
     if not mesh.is_watertight:
         raise ConfigError(
             f"{key}: mesh {path!r} is not watertight (closed surface required; "

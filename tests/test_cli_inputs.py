@@ -100,3 +100,14 @@ def test_truncated_binary_stl_names_the_sizes(tmp_path, capsys):
     assert code == 2 and f"binary STL file '{cut}' is truncated: its header gives 320 triangles ({len(raw)} bytes)" in err
     assert len(err.strip().splitlines()) == 1
     assert main(["shape", str(whole), "--json"]) == 0  # the whole file reads
+
+
+def test_two_overlapping_cubes_in_one_mesh_are_refused(tmp_path, capsys):
+    import trimesh
+
+    a, b = trimesh.creation.box((1e-3,) * 3), trimesh.creation.box((1e-3,) * 3)
+    b.apply_translation((0.5e-3, 0.3e-3, 0.2e-3))
+    path = tmp_path / "two.stl"
+    trimesh.util.concatenate([a, b]).export(path)
+    code, err = _err(capsys, "shape", path, "--json")
+    assert code == 2 and "holds 2 separate surfaces" in err and len(err.strip().splitlines()) == 1
