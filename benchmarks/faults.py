@@ -5,7 +5,7 @@ The scene is configs/triaxial_crush_small.toml cut down to a few seconds on a CP
 with one PD analysis; one grain breaks at the first screening), sheared from one consolidated specimen prepared first.
 The uninterrupted run is the reference. Then, for each of ``--kills`` moments drawn uniformly
 (seed ``--seed``) over the wall time of an uninterrupted run in a fresh process, a run of the
-same scene is started in its own process group and the whole group (the run and its geometry
+same scene (checkpoints every ``--checkpoint-strain`` of axial strain) is started in its own process group and the whole group (the run and its geometry
 workers, as a job scheduler would) is killed with SIGKILL at that moment; the run is then
 resumed (``run_scene(..., resume=True)``: from the checkpoint, else the last intact snapshot, or
 fresh when nothing was written yet) and its end compared with the reference, bit for bit:
@@ -46,6 +46,7 @@ from coupling.run import quiet_warp, run_scene
 from coupling.scene import scene_from_dict
 quiet_warp()
 scene = scene_from_dict(json.loads(open(sys.argv[1]).read()))
+scene.checkpoint = {"every_strain": float(sys.argv[3]), "every_seconds": 0.0}  # RunCheckpoint reads it
 run_scene(scene, out_dir=sys.argv[2], progress=False)
 """
 
@@ -124,9 +125,10 @@ def what_was_left(run_dir: Path) -> str:
     return ", ".join(parts)
 
 
-def start(scene_file: Path, out_dir: Path) -> subprocess.Popen:
+def start(scene_file: Path, out_dir: Path, every_strain: float) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
-    return subprocess.Popen([sys.executable, "-c", CHILD, str(scene_file), str(out_dir)], cwd=ROOT, env=env,
+    return subprocess.Popen([sys.executable, "-c", CHILD, str(scene_file), str(out_dir), str(every_strain)], cwd=ROOT,
+                            env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
 
 
@@ -135,6 +137,9 @@ def main(argv=None) -> int:
     ap.add_argument("--kills", type=int, default=10, help="number of kill moments (default 10)")
     ap.add_argument("--seed", type=int, default=1, help="seed of the kill moments")
     ap.add_argument("--work", default=str(ROOT / "runs" / "faults"), help="work directory (emptied first)")
+    ap.add_argument("--checkpoint-strain", type=float, default=0.003,
+                    help="axial strain between checkpoints (default 0.003: several in the run, so that kills "
+                         "leave checkpoints as well as snapshots to resume from)")
     a = ap.parse_args(argv)
     from coupling.run import quiet_warp, run_scene
     from coupling.scene import scene_from_dict
@@ -149,11 +154,13 @@ def main(argv=None) -> int:
     save_specimen(spec, prepare_specimen(scene_from_dict(scene_dict(None)), device="cpu"))
     scene_file = work / "scene.json"
     scene_file.write_text(json.dumps(scene_dict(str(spec))))
-    ref = run_scene(scene_from_dict(scene_dict(str(spec))), out_dir=work / "ref", progress=False)
+    scene = scene_from_dict(scene_dict(str(spec)))
+    scene.checkpoint = {"every_strain": a.checkpoint_strain, "every_seconds": 0.0}
+    ref = run_scene(scene, out_dir=work / "ref", progress=False)
     reference = end_state(work / "ref")
     # the wall time of an uninterrupted run in a fresh process: the span the kill moments cover
     t0 = time.perf_counter()
-    p = start(scene_file, work / "timed")
+    p = start(scene_file, work / "timed", a.checkpoint_strain)
     err = p.communicate()[1]
     span = time.perf_counter() - t0
     if p.returncode != 0:
@@ -167,7 +174,7 @@ def main(argv=None) -> int:
     matched = 0
     for k, at in enumerate(moments):
         d = work / f"kill{k:02d}"
-        p = start(scene_file, d)
+        p = start(scene_file, d, a.checkpoint_strain)
         try:
             p.wait(timeout=at)
             state_at_kill = "finished before the kill"
@@ -177,7 +184,9 @@ def main(argv=None) -> int:
             state_at_kill = what_was_left(d)
         t1 = time.perf_counter()
         try:
-            res = run_scene(scene_from_dict(scene_dict(str(spec))), out_dir=d, progress=False, resume=True)
+            scene = scene_from_dict(scene_dict(str(spec)))
+            scene.checkpoint = {"every_strain": a.checkpoint_strain, "every_seconds": 0.0}
+            res = run_scene(scene, out_dir=d, progress=False, resume=True)
             diff = differences(reference, end_state(d))
             ok = not diff and res["finished"]
             detail = "" if ok else f": differs in {', '.join(diff[:8])}{' ...' if len(diff) > 8 else ''}"

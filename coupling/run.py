@@ -1112,6 +1112,60 @@ def changed_scene_keys(stored, scene) -> list[str]:
     return sorted(k for k in set(a) | set(b) if a.get(k, "<absent>") != b.get(k, "<absent>"))
 
 
+#: device bytes per grain of the NSCD arrays (model, states, collision pipeline, contacts,
+#: solver) at 16 contact slots per body, measured on the CPU for 64-4096 spheres (3.7-4.0 kB);
+#: convex bodies (fragments) get 4x the contact slots
+DEVICE_BYTES_PER_GRAIN = 3800
+#: host bytes per grain besides the device arrays: body table, poses, snapshot copies, the
+#: specimen (a lower bound)
+HOST_BYTES_PER_GRAIN = 1000
+
+
+def estimate_memory(scene) -> dict:
+    """Lower bounds (bytes) of the memory a run of ``scene`` needs: ``device`` (the NSCD
+    arrays on ``nscd.device``) and ``host`` (host-side copies; on the CPU device the device
+    arrays too), for ``specimen.count`` grains with ``nscd.contact_capacity_per_body`` slots
+    (x4 with crushing: fragments are convex)."""
+    n = int(scene.specimen.count) + NWALLS
+    slots = scene.nscd.contact_capacity_per_body / 16.0 * (4.0 if scene.has("crushing") else 1.0)
+    device = int(n * DEVICE_BYTES_PER_GRAIN * max(slots, 0.25))
+    host = int(n * HOST_BYTES_PER_GRAIN)
+    if not str(scene.nscd.device).startswith("cuda"):
+        host += device
+    return {"device": device, "host": host}
+
+
+def _available_memory(device: str) -> dict:
+    """Bytes free now: ``host`` (MemAvailable of /proc/meminfo; None where unknown) and
+    ``device`` (free memory of a CUDA device; None on the CPU)."""
+    host = None
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                host = int(line.split()[1]) * 1024
+    except OSError:  # pragma: no cover - not Linux
+        pass
+    dev = None
+    if str(device).startswith("cuda"):
+        import warp as wp
+
+        dev = int(wp.get_device(device).free_memory)
+    return {"host": host, "device": dev}
+
+
+def check_memory(scene) -> None:
+    """ConfigError, before anything is built, when :func:`estimate_memory` exceeds the memory
+    free on the host or the device, with the estimate and what is free."""
+    need = estimate_memory(scene)
+    free = _available_memory(scene.nscd.device)
+    for where in ("host", "device"):
+        if free[where] is not None and need[where] > free[where]:
+            raise ConfigError(
+                f"specimen.count = {scene.specimen.count} needs at least {need[where] / 2**30:.1f} GiB of {where} "
+                f"memory ({'nscd.device = ' + repr(scene.nscd.device) if where == 'device' else 'RAM'}), "
+                f"{free[where] / 2**30:.1f} GiB are free: use fewer grains or a larger machine")
+
+
 def available_devices() -> list[str]:
     """Warp device names of this machine (``cpu``, ``cuda:0`` ...)."""
     import warp as wp
@@ -1210,6 +1264,7 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
         scene.nscd.device = check_device("--device", device)
     else:
         check_device("nscd.device", scene.nscd.device)
+    check_memory(scene)  # refuse early a scene that cannot fit
     path = out_dir / scene.output.file
     from coupling.checkpoint import CheckpointError, RunCheckpoint, scene_hash
 

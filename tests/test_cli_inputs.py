@@ -111,3 +111,19 @@ def test_two_overlapping_cubes_in_one_mesh_are_refused(tmp_path, capsys):
     trimesh.util.concatenate([a, b]).export(path)
     code, err = _err(capsys, "shape", path, "--json")
     assert code == 2 and "holds 2 separate surfaces" in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_scene_too_large_for_the_memory_is_refused_before_it_starts(tmp_path, capsys, monkeypatch):
+    import coupling.run as R
+    from coupling.scene import scene_from_dict
+
+    monkeypatch.setattr(R, "_available_memory", lambda device: {"host": 2 * 2**30, "device": None})
+    small, big = (scene_from_dict({"specimen": {"count": n}}) for n in (300, 1_000_000))
+    R.check_memory(small)  # 300 grains fit in 2 GiB
+    need = R.estimate_memory(big)["host"]
+    assert need > 2 * 2**30
+    cfg = tmp_path / "big.toml"
+    cfg.write_text('name = "big"\n[specimen]\ncount = 1000000\n')
+    code, err = _err(capsys, "run", cfg, "--out", tmp_path / "o", "--no-progress")
+    assert code == 2 and f"specimen.count = 1000000 needs at least {need / 2**30:.1f} GiB of host memory" in err
+    assert "2.0 GiB are free" in err and not (tmp_path / "o").exists()
