@@ -115,6 +115,10 @@ class PointForceLoad:
         frc = np.asarray(forces, dtype=np.float64).reshape(-1, 3)
         if len(pts) != len(frc):
             raise ConfigError(f"contact points ({len(pts)}) and forces ({len(frc)}) differ in number")
+        for name, arr in (("contact forces", frc), ("contact points", pts)):
+            bad = np.nonzero(~np.all(np.isfinite(arr), axis=1))[0]
+            if bad.size:
+                raise ConfigError(f"{name} of grain {grain} must be finite: row {int(bad[0])} is {arr[bad[0]].tolist()}")
         check_positive("points_per_contact", points_per_contact)
         sl = m.grain_slice(grain)
         x = m.host_point_x[sl]

@@ -156,7 +156,7 @@ def test_lattice_of_a_grain_smaller_than_the_spacing_is_empty():
     from pd.model import Material, ModelBuilder
 
     b = ModelBuilder()
-    with pytest.raises(ConfigError):
+    with pytest.raises(ConfigError, match=r"grain has 0 material points; spacing = 0.0001 m is too coarse"):
         b.add_grain(pts, spacing=H, horizon=3.015 * H, material=Material())
         b.finalize("cpu")
 

@@ -148,14 +148,18 @@ def test_grain_strained_exactly_at_its_critical_stretch(device, factor, expect):
     xi = x[nbr] - x[src]
     eta = u[nbr] - u[src]
     s = (np.linalg.norm(xi + eta, axis=1) - np.linalg.norm(xi, axis=1)) / np.linalg.norm(xi, axis=1)
-    n_axial = int(np.sum(s > sc * (1 - 1e-4)))
+    axial = s > sc * (1 - 1e-4)
     assert np.all(np.isfinite(state.damage.numpy()))
+    gone = state.bond_intact.numpy()[_slot] == 0  # the bonds that broke, one flag per bond
+    assert int(gone.sum()) == broken
     if expect == "none":
         assert broken == 0
     elif expect == "between":
-        assert 0 <= broken <= n_axial
+        # at s_c exactly only bonds stretched to s_c (the axial ones, within float32) may break:
+        # none with a smaller stretch, whatever the float32 rounding of the axial ones does
+        assert axial.any() and not np.any(gone & ~axial)
     else:
-        assert broken == int(np.sum(s > sc))
+        assert np.array_equal(gone, s > sc)  # exactly the bonds stretched beyond s_c
         assert broken > 0
 
 
@@ -255,13 +259,18 @@ def test_unloaded_grain_converges_at_once(device):
 
 
 def test_non_finite_contact_force_gives_a_clear_error(device):
-    """A NaN contact force is refused (ConfigError) or stops ADR with FloatingPointError
+    """A NaN contact force is refused when it is set (ConfigError naming the grain and the
+    row), and a non-finite load density that gets past it stops ADR with FloatingPointError
     naming the loads; never a silent NaN state."""
     model, x = _cube_model(device, n=3)
     state = State(model)
     solver = SolverADR(model)
     load = PointForceLoad(model)
-    with pytest.raises((ConfigError, FloatingPointError), match="(?i)load|finite|nan"):
+    with pytest.raises(ConfigError, match=r"contact forces of grain 0 must be finite: row 0 is \[0.0, 0.0, nan\]"):
         load.set_contact_forces(0, [x[0]], [[0.0, 0.0, np.nan]])
-        load.begin_step(0.0, 1.0)
+    dens = np.zeros((model.point_count, 3))
+    dens[0, 2] = np.inf
+    load.set_density(dens)
+    load.begin_step(0.0, 1.0)
+    with pytest.raises(FloatingPointError, match=r"non-finite value \(check loads and time step\)"):
         solver.solve_load_step(state, forces=load)
