@@ -1,17 +1,19 @@
 """Fault injection: SIGKILL a small crushable run at random moments, resume each, compare.
 
 The scene is configs/triaxial_crush_small.toml cut down to a few seconds on a CPU (40 grains,
-1.5 % axial strain, 100 PGS iterations, a snapshot every 100 steps, screening every 100 steps
-with one PD analysis; one grain breaks at the first screening), sheared from one consolidated specimen prepared first.
-The uninterrupted run is the reference. Then, for each of ``--kills`` moments drawn uniformly
-(seed ``--seed``) over the wall time of an uninterrupted run in a fresh process, a run of the
-same scene (checkpoints every ``--checkpoint-strain`` of axial strain) is started in its own process group and the whole group (the run and its geometry
-workers, as a job scheduler would) is killed with SIGKILL at that moment; the run is then
-resumed (``run_scene(..., resume=True)``: from the checkpoint, else the last intact snapshot, or
-fresh when nothing was written yet) and its end compared with the reference, bit for bit:
-the final snapshot's bodies (ids, shapes' radius, masses, inertias, poses, velocities) and
-walls, every series row, every event column but the wall-time ones, the snapshot steps and
-every summary key but wall times. It prints one line per kill and the count that matched.
+1.5 % axial strain, 100 PGS iterations, a series row every 10 steps and a snapshot every 100,
+screening every 100 steps with one PD analysis; one grain breaks at the first screening),
+sheared from one consolidated specimen prepared first. The uninterrupted run is the
+reference. Then, for each of ``--kills`` moments drawn uniformly (seed ``--seed``) over the
+wall time of an uninterrupted run in a fresh process, a run of the same scene (checkpoints
+every ``--checkpoint-strain`` of axial strain) is started in its own process group and the
+whole group (the run and its geometry workers, as a job scheduler would) is killed with
+SIGKILL at that moment; the run is then resumed (``run_scene(..., resume=True)``: from the
+checkpoint, else the last intact snapshot, or fresh when nothing was written yet) and its
+end compared with the reference, bit for bit: the final snapshot's bodies (ids, shapes'
+radius, masses, inertias, poses, velocities) and walls, every series row, every event column
+but the wall-time ones, the snapshot steps and every summary key but wall times. It prints
+one line per kill and the count that matched.
 
     python benchmarks/faults.py [--kills 10] [--seed 1] [--work runs/faults]
 
@@ -58,6 +60,7 @@ def scene_dict(specimen_file: str | None) -> dict:
     s.specimen.count = 40
     s.triaxial.target_strain = 0.015
     s.nscd.iterations = 100
+    s.output.interval_steps = 10  # checkpoints (every --checkpoint-strain) at most every 10 steps
     s.output.snapshot_steps = 100
     s.crushing.update({"screening_interval_steps": 100, "relax_steps": 50, "max_candidates": 1})
     if specimen_file:
@@ -138,8 +141,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=1, help="seed of the kill moments")
     ap.add_argument("--work", default=str(ROOT / "runs" / "faults"), help="work directory (emptied first)")
     ap.add_argument("--checkpoint-strain", type=float, default=0.001,
-                    help="axial strain between checkpoints (default 0.001: one at every output interval from "
-                         "the second on, so that kills leave checkpoints as well as snapshots to resume from)")
+                    help="axial strain between checkpoints (default 0.001: about every 20 steps, so that kills "
+                         "leave checkpoints as well as snapshots to resume from)")
     a = ap.parse_args(argv)
     from coupling.run import quiet_warp, run_scene
     from coupling.scene import scene_from_dict

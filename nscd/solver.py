@@ -84,11 +84,15 @@ class SolverOptions:
     ends in colours of a few contacts, each a whole launch of latency); within a colour no two
     contacts share a dynamic body, so the order does not change the result (bit for bit on
     the CPU);
-    local_sweeps: gauss_seidel only, extra sweeps after each sweep over the contacts of
+    local_sweeps: gauss_seidel: extra sweeps after each sweep over the contacts of
     "light" bodies — bodies touching a finite-mass body more than light_mass_ratio (≥ 1)
     times heavier — whose PGS modes converge at ≈ 1 − m_light/m_heavy per sweep (fragments
     under grains); raised per step to (largest mass ratio)/iterations_max, capped at
-    local_sweeps_max; cheap while the light bodies are few.
+    local_sweeps_max; cheap while the light bodies are few. colored, contact_colored,
+    jacobi: after their parallel sweeps, one thread sweeps the light bodies' contacts in
+    sequence until their residual is below tolerance, at most min(mass ratio + 1,
+    local_sweeps · local_sweeps_max) sweeps (light_polish_kernel; without it a 10³ × heavier
+    sphere on a light one hopped by 0.03–0.06 r); 0 turns both off.
     """
 
     iterations_max: int = 200
@@ -420,6 +424,24 @@ class SolverPGS:
                 rec(K.jacobi_check_kernel, 1, [float(o.tolerance), int(o.iterations_max), record],
                     [self.residual, self.solve_done, self.solve_stats, self.residual_history]),
             ]
+        if self.method != "gauss_seidel" and int(o.local_sweeps) > 0:
+            # light bodies (fragments, fines under heavy grains): sequential sweeps over their
+            # contacts after the parallel ones, as gauss_seidel interleaves them (issue: a heavy
+            # body on a light one hopped with the parallel variants at a mass ratio of 10^3)
+            pre += [self.body_light.zero_, self.stiff_count.zero_, self.mass_ratio_max.zero_,
+                    rec(K.mark_light_bodies_kernel, C,
+                        [C, float(o.light_mass_ratio), m.body_inv_mass, contacts.count, contacts.body_a,
+                         contacts.body_b], [self.body_light, self.mass_ratio_max]),
+                    rec(K.stiff_list_kernel, C,
+                        [C, contacts.count, contacts.body_a, contacts.body_b, self.body_light],
+                        [self.stiff_list, self.stiff_count])]
+            finish = finish + [rec(K.light_polish_kernel, 1,
+                                   [C, 1, int(o.local_sweeps) * int(o.local_sweeps_max),
+                                    float(o.tolerance), float(o.omega), contacts.body_a, contacts.body_b,
+                                    contacts.normal, self.c_t1, self.c_t2, self.c_ra, self.c_rb, self.c_step,
+                                    self.c_mu, self.c_bias, self.body_inv_mass_vec, self.body_inv_inertia_world,
+                                    self.stiff_list, self.stiff_count, self.mass_ratio_max],
+                                   [contacts.impulse, state_out.body_v, state_out.body_w])]
         empty = wp.uint64(_EMPTY)
         post = finish + [lambda: self.table_key.fill_(empty),
                 rec(K.finish_contacts_kernel, C,

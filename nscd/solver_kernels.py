@@ -636,6 +636,55 @@ def gauss_seidel_kernel(
 
 
 @wp.kernel
+def light_polish_kernel(
+    # Model:
+    contact_capacity: int,
+    sweeps_min: int,
+    sweeps_max: int,
+    tolerance: float,
+    omega: float,
+    # State in:
+    contact_body_a: wp.array(dtype=wp.int32),
+    contact_body_b: wp.array(dtype=wp.int32),
+    contact_normal: wp.array(dtype=wp.vec3),
+    c_t1: wp.array(dtype=wp.vec3),
+    c_t2: wp.array(dtype=wp.vec3),
+    c_ra: wp.array(dtype=wp.vec3),
+    c_rb: wp.array(dtype=wp.vec3),
+    c_step: wp.array(dtype=wp.float32),
+    c_mu: wp.array(dtype=wp.float32),
+    c_bias: wp.array(dtype=wp.float32),
+    body_inv_mass_vec: wp.array(dtype=wp.vec3),
+    body_inv_inertia_world: wp.array(dtype=wp.mat33),
+    stiff_list: wp.array(dtype=wp.int32),
+    stiff_count: wp.array(dtype=wp.int32),
+    mass_ratio_max: wp.array(dtype=wp.float32),
+    # State out:
+    contact_impulse: wp.array(dtype=wp.vec3),
+    body_v: wp.array(dtype=wp.vec3),
+    body_w: wp.array(dtype=wp.vec3),
+):
+    """The parallel PGS variants' counterpart of gauss_seidel_kernel's light sweeps, one
+    thread, after their sweeps: sequential sweeps over the contacts of light bodies
+    (stiff_list) until their residual is below tolerance, at least sweeps_min and at most
+    min(mass ratio + 1, sweeps_max) of them (a light body's slow PGS mode needs about as many
+    sweeps as the mass ratio across its contacts)."""
+    ns = wp.min(stiff_count[0], contact_capacity)
+    if ns == 0:
+        return
+    n = wp.max(sweeps_min, wp.min(int(wp.min(mass_ratio_max[0], float(sweeps_max))) + 1, sweeps_max))
+    for l in range(n):
+        res = float(0.0)
+        for k in range(ns):
+            r = _gs_contact(stiff_list[k], omega, contact_body_a, contact_body_b, contact_normal, c_t1, c_t2, c_ra,
+                            c_rb, c_step, c_mu, c_bias, body_inv_mass_vec, body_inv_inertia_world,
+                            contact_impulse, body_v, body_w)
+            res = wp.max(res, r)
+        if res < tolerance and l + 1 >= sweeps_min:
+            break
+
+
+@wp.kernel
 def jacobi_contacts_kernel(
     # Model:
     contact_capacity: int,

@@ -142,6 +142,34 @@ def test_mass_ratio_1e3_at_default_sweeps_does_not_hop(device):
     assert zmax <= 1e-3 * R
 
 
+@pytest.mark.parametrize("method", ["auto", "gauss_seidel", "contact_colored", "colored", "jacobi"])
+def test_mass_ratio_1e3_at_the_scene_default_sweeps_does_not_hop_with_any_method(device, method):
+    """The same heavy (10³ ×) sphere on a light one, at the scene default of 100 sweeps
+    (``[nscd] iterations``), with every PGS variant: the CUDA default (contact_colored), colored
+    and jacobi hopped by 0.065 r, 0.035 r and 0.029 r at up to 0.025 m/s on both devices before
+    their light-contact sweeps (nscd.solver_kernels.light_polish_kernel); gauss_seidel did not.
+    Upward speed ≤ v_rec / 10 (the speed below which a contact counts as resting), no rise
+    above 1e-3 r."""
+    b = ModelBuilder(gravity=(0.0, 0.0, -G))
+    b.add_spheres(positions=[[0.0, 0.0, R]], radii=[R], density=RHO)
+    heavy = b.add_spheres(positions=[[0.0, 0.0, 3 * R]], radii=[R], density=RHO * 1.0e3)[0]
+    b.add_wall(point=(0, 0, 0), normal=(0, 0, 1))
+    model = b.finalize(device)
+    pipeline = CollisionPipeline(model)
+    contacts = pipeline.contacts()
+    solver = SolverPGS(model, contact_capacity=pipeline.contact_capacity, iterations_max=100, method=method)
+    state = model.state()
+    vmax = zmax = 0.0
+    for k in range(2000):
+        pipeline.collide(state, contacts, check=False)
+        solver.step(state, state, contacts, 1.0e-5)
+        if k % 10 == 0:
+            vmax = max(vmax, float(state.body_v.numpy()[heavy, 2]))
+            zmax = max(zmax, float(state.body_q.numpy()[heavy, 2]) - 3 * R)
+    assert vmax <= 0.001, vmax
+    assert zmax <= 1e-3 * R, zmax / R
+
+
 def test_mass_ratio_1e4_light_grain_pinched_between_heavy_ones(device):
     """A light sphere between two 10⁴× heavier ones pushed together by 1 N each (no gravity):
     the light one carries 1 N on both sides (rel 1e-3), nobody moves > 1e-4 r, finite."""
@@ -421,3 +449,59 @@ def test_largest_scene_time_step_keeps_a_box_of_spheres_stable(device):
     assert ke[-1] < 0.5 * M * (G * dt) ** 2 * 10
     z = state.body_q.numpy()[ids, 2]
     assert z.min() > -half + R * (1 - 0.05)
+
+
+# ----------------------------------------------------------------------------- through a scene and run_scene
+def _overlapping_specimen(path, overlap=0.1, d=1.0e-3):
+    """27 spheres of diameter d on a cubic lattice of pitch (1 − overlap) d: every neighbour
+    pair and every sphere on a wall overlaps by ``overlap`` d."""
+    from coupling.specimen import Specimen, save_specimen
+
+    a = (1.0 - overlap) * d
+    g = (np.arange(3) + 0.5) * a
+    P = np.array([[x, y, z] for x in g for y in g for z in g])
+    L = 3 * a
+    return save_specimen(path, Specimen(positions=P, diameters=np.full(27, d),
+                                        wall_position=np.array([0, L, 0, L, 0, L]), sigma3=1.5e6))
+
+
+def _overlap_run(tmp_path, effects):
+    from coupling.records import read_series, read_snapshot
+    from coupling.run import run_scene
+    from coupling.scene import scene_from_dict
+
+    spec = _overlapping_specimen(tmp_path / "sp.h5")
+    scene = scene_from_dict({"name": "overlap", "effects": effects, "specimen": {"count": 27, "file": str(spec)},
+                             "triaxial": {"target_strain": 0.05}, "nscd": {"iterations": 100},
+                             "output": {"interval_steps": 10, "snapshot_steps": 50}})
+    summary = run_scene(scene, out_dir=tmp_path / "run", progress=False, max_steps=200)
+    snap, s = read_snapshot(tmp_path / "run" / "run.h5"), read_series(tmp_path / "run" / "run.h5")
+    mass = float(np.sum(snap["bodies"]["mass"]))
+    q, w = snap["bodies"]["position"], snap["walls"]["position"]
+    inside = np.all(q >= w[0::2] - 1e-9) and np.all(q <= w[1::2] + 1e-9)
+    return summary, s, mass, inside, scene
+
+
+def test_overlapping_specimen_sheared_by_run_scene_between_fixed_walls(tmp_path):
+    """A hard case through a scene and run_scene: 10 % overlaps everywhere, lateral walls
+    fixed (no servo_walls), the platen at 0.05 m/s. Each of a grain's ≤ 12 overlapping contacts
+    (6 neighbours, 3 walls) pushes it apart at ≤ v_rec = 0.01 m/s and the platen adds its speed:
+    E_k ≤ ½ M (12 v_rec + v_platen)² at every row; all finite, every grain inside the walls."""
+    summary, s, mass, inside, scene = _overlap_run(tmp_path, ["friction"])
+    assert summary["steps"] == 200 and inside
+    assert np.all(np.isfinite(s["sigma1"])) and np.all(np.isfinite(s["kinetic_energy"]))
+    bound = 0.5 * mass * (12 * 0.01 + scene.triaxial.platen_velocity) ** 2
+    assert s["kinetic_energy"].max() <= bound, (s["kinetic_energy"].max(), bound)
+
+
+@pytest.mark.xfail(strict=True, reason="docs/hard_cases.md open bug 4: with servo walls, overlapping grains "
+                                       "are thrown out at metres per second")
+def test_overlapping_specimen_sheared_by_run_scene_with_servo_walls(tmp_path):
+    """The same with servo walls (force-controlled, their speed held to wall_speed_limit =
+    0.25 m/s): E_k ≤ ½ M (12 v_rec + wall_speed_limit + v_platen)² = 9.9e-5 J. Measured (CPU):
+    grains at 5.4 m/s within 60 steps, 1.9 m/s after 200, E_k up to 2.3e-3 J; between fixed
+    walls the same specimen stays below 0.07 m/s."""
+    summary, s, mass, inside, scene = _overlap_run(tmp_path, ["friction", "servo_walls"])
+    t = scene.triaxial
+    bound = 0.5 * mass * (12 * 0.01 + t.wall_speed_limit + t.platen_velocity) ** 2
+    assert s["kinetic_energy"].max() <= bound, (s["kinetic_energy"].max(), bound)
