@@ -1,7 +1,7 @@
 """Fault injection: SIGKILL a small crushable run at random moments, resume each, compare.
 
 The scene is configs/triaxial_crush_small.toml cut down to a few seconds on a CPU (40 grains,
-1.5 % axial strain, 100 PGS iterations, a series row every 10 steps and a snapshot every 100,
+1.5 % axial strain, 100 PGS iterations, a series row every 50 steps and a snapshot every 100,
 screening every 100 steps with one PD analysis; one grain breaks at the first screening),
 sheared from one consolidated specimen prepared first. The uninterrupted run is the
 reference. Then, for each of ``--kills`` moments drawn uniformly (seed ``--seed``) over the
@@ -60,7 +60,6 @@ def scene_dict(specimen_file: str | None) -> dict:
     s.specimen.count = 40
     s.triaxial.target_strain = 0.015
     s.nscd.iterations = 100
-    s.output.interval_steps = 10  # checkpoints (every --checkpoint-strain) at most every 10 steps
     s.output.snapshot_steps = 100
     s.crushing.update({"screening_interval_steps": 100, "relax_steps": 50, "max_candidates": 1})
     if specimen_file:
@@ -141,8 +140,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=1, help="seed of the kill moments")
     ap.add_argument("--work", default=str(ROOT / "runs" / "faults"), help="work directory (emptied first)")
     ap.add_argument("--checkpoint-strain", type=float, default=0.001,
-                    help="axial strain between checkpoints (default 0.001: about every 20 steps, so that kills "
-                         "leave checkpoints as well as snapshots to resume from)")
+                    help="axial strain between checkpoints (default 0.001: at every output interval from the "
+                         "second on, so that kills leave checkpoints as well as snapshots to resume from)")
     a = ap.parse_args(argv)
     from coupling.run import quiet_warp, run_scene
     from coupling.scene import scene_from_dict

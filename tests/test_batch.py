@@ -657,9 +657,7 @@ def test_killed_real_sweep_resumes_to_the_uninterrupted_state(tmp_path):
     for n in names:
         e, r = done["cases"][n], ref["cases"][n]
         assert e["state"] == "done" and e["attempts"] == 2 and at[n] < r["summary"]["steps"]
-        # initial_void_ratio: run_scene's summary takes it from the specimen on a fresh start but
-        # from series row 0 on a resume (reported to the triaxial engineer); everything else is equal
-        skip = VOLATILE | {"initial_void_ratio"}
+        skip = VOLATILE  # every other summary key equal, initial_void_ratio included
         assert {k: v for k, v in e["summary"].items() if k not in skip} == \
             {k: v for k, v in r["summary"].items() if k not in skip}, n
         a = read_snapshot(tmp_path / "ref" / "cases" / n / "run.h5")
