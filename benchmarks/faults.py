@@ -4,11 +4,13 @@ The scene is configs/triaxial_crush_small.toml cut down to a few seconds on a CP
 1.5 % axial strain, 100 PGS iterations, a series row every 50 steps and a snapshot every 100,
 screening every 100 steps with one PD analysis; one grain breaks at the first screening),
 sheared from one consolidated specimen prepared first. The uninterrupted run is the
-reference. Then, for each of ``--kills`` moments drawn uniformly (seed ``--seed``) over the
-wall time of an uninterrupted run in a fresh process, a run of the same scene (checkpoints
-every ``--checkpoint-strain`` of axial strain) is started in its own process group and the
-whole group (the run and its geometry workers, as a job scheduler would) is killed with
-SIGKILL at that moment; the run is then resumed (``run_scene(..., resume=True)``: from the
+reference. Then, for each of ``--kills`` moments drawn at random (seed ``--seed``): a step of
+the shear, uniform over its steps (the kill comes as the run reaches it, however loaded the
+machine is), or, for about one in eleven, a time in the first second (start-up: imports,
+specimen, the first records), a run of the same scene (checkpoints every
+``--checkpoint-strain`` of axial strain) is started in its own process group and the whole
+group (the run and its geometry workers, as a job scheduler would) is killed with SIGKILL at
+that moment; the run is then resumed (``run_scene(..., resume=True)``: from the
 checkpoint, else the last intact snapshot, or fresh when nothing was written yet) and its
 end compared with the reference, bit for bit: the final snapshot's bodies (ids, shapes'
 radius, masses, inertias, poses, velocities) and walls, every series row, every event column
@@ -43,13 +45,20 @@ TIME_KEYS = ("wall_time_s", "output", "pd_time_s", "time_split_s", "crushing_tim
 TIME_COLUMNS = ("pd_batch_time", "pd_time", "time_geometry", "time_nscd", "time_pd", "time_rebuild", "time_screening")
 
 CHILD = """
-import json, sys
-from coupling.run import quiet_warp, run_scene
+import json, os, sys
+import coupling.run as R
 from coupling.scene import scene_from_dict
-quiet_warp()
+R.quiet_warp()
+step = R.Simulation.step
+def paced(self, *a, **k):  # the step reached, for the parent to kill at (written before the step)
+    with open(sys.argv[4] + ".tmp", "w") as fh:
+        fh.write(str(self.step_index))
+    os.replace(sys.argv[4] + ".tmp", sys.argv[4])
+    return step(self, *a, **k)
+R.Simulation.step = paced
 scene = scene_from_dict(json.loads(open(sys.argv[1]).read()))
 scene.checkpoint = {"every_strain": float(sys.argv[3]), "every_seconds": 0.0}  # RunCheckpoint reads it
-run_scene(scene, out_dir=sys.argv[2], progress=False)
+R.run_scene(scene, out_dir=sys.argv[2], progress=False)
 """
 
 
@@ -127,10 +136,10 @@ def what_was_left(run_dir: Path) -> str:
     return ", ".join(parts)
 
 
-def start(scene_file: Path, out_dir: Path, every_strain: float) -> subprocess.Popen:
+def start(scene_file: Path, out_dir: Path, every_strain: float, pace: Path) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
-    return subprocess.Popen([sys.executable, "-c", CHILD, str(scene_file), str(out_dir), str(every_strain)], cwd=ROOT,
-                            env=env,
+    return subprocess.Popen([sys.executable, "-c", CHILD, str(scene_file), str(out_dir), str(every_strain), str(pace)],
+                            cwd=ROOT, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
 
 
@@ -160,9 +169,9 @@ def main(argv=None) -> int:
     scene.checkpoint = {"every_strain": a.checkpoint_strain, "every_seconds": 0.0}
     ref = run_scene(scene, out_dir=work / "ref", progress=False)
     reference = end_state(work / "ref")
-    # the wall time of an uninterrupted run in a fresh process: the span the kill moments cover
+    # an uninterrupted run in a fresh process (as the killed ones run): the same end as the reference
     t0 = time.perf_counter()
-    p = start(scene_file, work / "timed", a.checkpoint_strain)
+    p = start(scene_file, work / "timed", a.checkpoint_strain, work / "timed.step")
     err = p.communicate()[1]
     span = time.perf_counter() - t0
     if p.returncode != 0:
@@ -172,18 +181,37 @@ def main(argv=None) -> int:
     print(f"reference: {ref['steps']} steps, {ref.get('crushing_events', 0)} breakage(s), {ref['particles']} bodies at "
           f"the end; an uninterrupted run in a fresh process takes {span:.1f} s"
           f"{'' if not timed else f' (and differs from the reference in {timed[:5]})'}")
-    moments = np.sort(np.random.default_rng(a.seed).uniform(0.0, span, size=a.kills))
+    # a moment is a step of the run (uniform over its steps; the kill comes as the run reaches
+    # it, so the moments cover the run however loaded the machine is), or, for one in ten, a
+    # time during the start (imports, specimen, the first records): uniform over its first second
+    rng = np.random.default_rng(a.seed)
+    draws = rng.uniform(-0.1, 1.0, size=a.kills) * ref["steps"]
+    moments = sorted(("step", int(x)) if x >= 0 else ("time", float(rng.uniform(0.0, 1.0))) for x in draws)
     matched = 0
-    for k, at in enumerate(moments):
+    for k, (kind, at) in enumerate(moments):
         d = work / f"kill{k:02d}"
-        p = start(scene_file, d, a.checkpoint_strain)
-        try:
-            p.wait(timeout=at)
-            state_at_kill = "finished before the kill"
-        except subprocess.TimeoutExpired:
+        pace = work / f"kill{k:02d}.step"
+        p = start(scene_file, d, a.checkpoint_strain, pace)
+        when = f"at step {at}" if kind == "step" else f"{at:.2f} s after the start"
+        if kind == "time":
+            try:
+                p.wait(timeout=at)
+            except subprocess.TimeoutExpired:
+                pass
+        else:
+            while p.poll() is None:
+                try:
+                    if int(pace.read_text()) >= at:
+                        break
+                except (OSError, ValueError):
+                    pass
+                time.sleep(0.002)
+        if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
             p.wait()
             state_at_kill = what_was_left(d)
+        else:
+            state_at_kill = "finished before the kill"
         t1 = time.perf_counter()
         try:
             scene = scene_from_dict(scene_dict(str(spec)))
@@ -195,7 +223,7 @@ def main(argv=None) -> int:
         except Exception as exc:  # noqa: BLE001 - a failed resume is a result here
             ok, detail = False, f": resume failed: {type(exc).__name__}: {exc}"
         matched += ok
-        print(f"kill {k + 1:2d} at {at:6.2f} s ({state_at_kill}); resumed in {time.perf_counter() - t1:5.1f} s: "
+        print(f"kill {k + 1:2d} {when} ({state_at_kill}); resumed in {time.perf_counter() - t1:5.1f} s: "
               f"{'bit-identical' if ok else 'MISMATCH'}{detail}", flush=True)
     print(f"{matched} of {len(moments)} killed and resumed runs matched the uninterrupted run bit for bit")
     return 0 if matched == len(moments) else 1
