@@ -6,7 +6,6 @@ between the records and the checkpoint writes loses nothing. The 27-sphere CPU s
 tests/test_checkpoint.py."""
 from __future__ import annotations
 
-import os
 import shutil
 import signal
 import subprocess
