@@ -6,8 +6,9 @@ stderr shows ε1, σ1, σ2, σ3, b, εv and the ETA; the summary (stdout, ``--js
 names the output file and gives peak and final φ_m, η, εv, the largest deviations of b and
 σ3 from target after 2 % axial strain, the particle count and the wall time.
 ``--wall-limit S`` (a cluster job's time limit less a margin): no shear step starts after S
-wall seconds, nor a screening whose PD batch would not fit; the run ends with a snapshot and a
-checkpoint (``stopped`` in the summary, exit status 1) and ``--resume`` goes on from there.
+wall seconds, nor a screening whose PD batch would not fit; the run ends with a checkpoint
+(``stopped`` in the summary, exit status 1) and ``--resume`` goes on from there to exactly the
+uninterrupted run.
 A fresh run into a directory that already holds a run is refused unless ``--overwrite``
 (docs/run_directory.md).
 """
@@ -31,7 +32,7 @@ def add_arguments(parser) -> None:
                              "is refused)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     parser.add_argument("--wall-limit", type=float, default=None, metavar="S",
-                        help="stop cleanly (snapshot, checkpoint) before S wall seconds; --resume goes on")
+                        help="stop cleanly (with a checkpoint) before S wall seconds; --resume goes on")
 
 
 def main(args) -> int:
