@@ -697,6 +697,8 @@ def _run_sweep(sweep, *, out_dir, resume, device, progress, comm, stack) -> dict
     err = None
     if rank == 0:
         try:
+            if out_dir.exists() and not out_dir.is_dir():
+                raise ConfigError(f"--out {out_dir} is an existing file, not a directory")
             if resume and not (out_dir / MANIFEST_NAME).is_file():
                 raise ConfigError(f"--resume: no sweep manifest {out_dir / MANIFEST_NAME} to resume")
             validate_cases(sweep)

@@ -127,3 +127,11 @@ def test_a_scene_too_large_for_the_memory_is_refused_before_it_starts(tmp_path, 
     code, err = _err(capsys, "run", cfg, "--out", tmp_path / "o", "--no-progress")
     assert code == 2 and f"specimen.count = 1000000 needs at least {need / 2**30:.1f} GiB of host memory" in err
     assert "2.0 GiB are free" in err and not (tmp_path / "o").exists()
+
+
+def test_batch_out_naming_an_existing_file_is_a_one_line_error(tmp_path, capsys):
+    sweep = _write_sweep(tmp_path, bs=(0.0,))
+    (tmp_path / "afile").write_text("x")
+    code, err = _err(capsys, "batch", sweep, "--out", tmp_path / "afile", "--device", "cpu")
+    assert code == 2 and f"--out {tmp_path / 'afile'} is an existing file, not a directory" in err
+    assert len(err.strip().splitlines()) == 1
