@@ -190,6 +190,8 @@ def main(args) -> int:
     if args.points is not None:
         overrides["discretisation.spacing_ratio"] = (math.pi / (6.0 * args.points)) ** (1.0 / 3.0)
     cfg, source = load_config(args.config, overrides)
+    if Path(cfg.output_dir).exists() and not Path(cfg.output_dir).is_dir():
+        raise ConfigError(f"--out {cfg.output_dir} is an existing file, not a directory")
     if cfg.device:
         from coupling.run import check_device
 

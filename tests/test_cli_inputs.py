@@ -135,3 +135,9 @@ def test_batch_out_naming_an_existing_file_is_a_one_line_error(tmp_path, capsys)
     code, err = _err(capsys, "batch", sweep, "--out", tmp_path / "afile", "--device", "cpu")
     assert code == 2 and f"--out {tmp_path / 'afile'} is an existing file, not a directory" in err
     assert len(err.strip().splitlines()) == 1
+
+
+def test_crush_out_naming_an_existing_file_is_refused_before_the_crush(tmp_path, capsys):
+    (tmp_path / "afile").write_text("x")
+    code, err = _err(capsys, "crush", "--out", tmp_path / "afile", "--json")
+    assert code == 2 and f"--out {tmp_path / 'afile'} is an existing file, not a directory" in err
