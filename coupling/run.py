@@ -1331,6 +1331,9 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
                 out = _restore_from_snapshot(scene, records, hooks, device)
         except BaseException:
             records.close()
+            for h in hooks:  # the breakage hook's geometry workers
+                if callable(getattr(h, "close", None)):
+                    h.close()
             raise
         sim, protocol = out
         restored = True
