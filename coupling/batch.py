@@ -392,7 +392,8 @@ def run_scene_case(scene: dict, *, out_dir: Path, resume: bool, progress: bool, 
     from coupling.scene import Scene
 
     sc = from_dict(Scene, scene, source=source)
-    return run_scene(sc, out_dir=out_dir, resume=resume, progress=progress, device=device)
+    # the manifest owns the case directories: a case that has not run yet replaces whatever is there
+    return run_scene(sc, out_dir=out_dir, resume=resume, progress=progress, device=device, overwrite=not resume)
 
 
 def _resolve(spec: str) -> Callable:
@@ -422,6 +423,9 @@ class Manifest:
                 data = json.loads(path.read_text(encoding="utf-8"))
             except json.JSONDecodeError as exc:
                 raise ConfigError(f"sweep manifest {path} is not valid JSON ({exc}); remove it to start over") from None
+            if data.get("sweep") != sweep.config.name:
+                raise ConfigError(f"--out {Path(out_dir)} holds the manifest of another sweep ({data.get('sweep')!r}, "
+                                  f"{data.get('sweep_file')}), not of {sweep.config.name!r}; choose another --out")
             cases = data.setdefault("cases", {})
             for case in sweep.cases:
                 entry = cases.get(case.name)
@@ -519,7 +523,9 @@ def rank_device(requested: str = "auto", *, local_rank: int = 0) -> str:
     ``requested`` is ``auto`` (CUDA if present, else CPU), ``cpu``, ``cuda`` or ``cuda:N``.
     """
     if requested == "cpu" or requested.startswith("cuda:"):
-        return requested
+        from coupling.run import check_device
+
+        return check_device("--device", requested)  # a one-line error listing the devices there are
     if requested not in ("auto", "cuda"):
         raise ConfigError(f"--device = {requested!r} must be one of auto, cpu, cuda, cuda:N")
     import warp as wp
@@ -773,9 +779,12 @@ def _run_sweep(sweep, *, out_dir, resume, device, progress, comm, stack, mps=Fal
     err = None
     if rank == 0:
         try:
+            if out_dir.exists() and not out_dir.is_dir():
+                raise ConfigError(f"--out {out_dir} is an existing file, not a directory")
             if resume and not (out_dir / MANIFEST_NAME).is_file():
                 raise ConfigError(f"--resume: no sweep manifest {out_dir / MANIFEST_NAME} to resume")
             validate_cases(sweep)
+            rank_device(device, local_rank=0)  # a bad --device is refused before anything is written
             runner = _resolve(sweep.config.runner)
             stack.enter_context(sweep_lock(out_dir))
             manifest = Manifest.open(out_dir, sweep)

@@ -392,10 +392,15 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False, deadl
     # window_measure() here would average no steps and return the last step's reactions
     timed_out = deadline is not None and time.perf_counter() >= deadline
     if not done and not timed_out:
-        raise RuntimeError(
+        # a wall of areal mass m_w under sigma3 alone moves one diameter d in sqrt(2 d m_w / sigma3)
+        t = scene.triaxial
+        per_d = math.sqrt(2.0 * cfg.d_max_effective * t.wall_density * t.wall_thickness / t.sigma3) / scene.nscd.dt
+        raise ConfigError(
             f"consolidation did not converge in specimen.max_consolidation_steps = {cfg.max_consolidation_steps} "
             f"steps: stress error {m['stress_error']:.3%} (tolerance {cfg.stress_tolerance:.1%}), unbalanced force "
-            f"ratio {m['unbalanced']:.3f} (tolerance {cfg.unbalanced_tolerance})"
+            f"ratio {m['unbalanced']:.3f} (tolerance {cfg.unbalanced_tolerance}); at triaxial.sigma3 = {t.sigma3:g} Pa "
+            f"a wall needs about {per_d:.0f} steps to move one grain diameter: raise "
+            f"specimen.max_consolidation_steps or triaxial.sigma3"
         )
     pos, quat = sim.grain_poses()
     return Specimen(positions=pos, orientations=quat, diameters=specimen.diameters.copy(),
@@ -461,7 +466,12 @@ def load_specimen(path: str | Path) -> Specimen:
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"specimen.file = {str(path)!r} does not exist")
-    with h5py.File(path, "r") as f:
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ConfigError(f"specimen.file = {str(path)!r} is not a readable HDF5 specimen file ({first})") from None
+    with f:
         if "specimen" not in f:
             raise ConfigError(f"specimen.file = {str(path)!r} has no /specimen group (write it with pdnscd run)")
         g = f["specimen"]

@@ -599,12 +599,16 @@ def test_blocks_cover_items_in_order():
 
 def test_rank_device():
     assert batch.rank_device("cpu", local_rank=3) == "cpu"
-    assert batch.rank_device("cuda:1", local_rank=0) == "cuda:1"
     import warp as wp
 
     wp.config.quiet = True
     wp.init()
     n = wp.get_cuda_device_count()
+    if n >= 2:
+        assert batch.rank_device("cuda:1", local_rank=0) == "cuda:1"
+    else:  # a device the host lacks: refused, naming the ones there are
+        with pytest.raises(ConfigError, match=r"--device = 'cuda:1' is not a device of this machine \(available: cpu"):
+            batch.rank_device("cuda:1", local_rank=0)
     if n:
         assert batch.rank_device("cuda", local_rank=n + 1) == f"cuda:{(n + 1) % n}"
         assert batch.rank_device("auto", local_rank=0) == "cuda:0"
@@ -653,9 +657,7 @@ def test_killed_real_sweep_resumes_to_the_uninterrupted_state(tmp_path):
     for n in names:
         e, r = done["cases"][n], ref["cases"][n]
         assert e["state"] == "done" and e["attempts"] == 2 and at[n] < r["summary"]["steps"]
-        # initial_void_ratio: run_scene's summary takes it from the specimen on a fresh start but
-        # from series row 0 on a resume (reported to the triaxial engineer); everything else is equal
-        skip = VOLATILE | {"initial_void_ratio"}
+        skip = VOLATILE  # every other summary key equal, initial_void_ratio included
         assert {k: v for k, v in e["summary"].items() if k not in skip} == \
             {k: v for k, v in r["summary"].items() if k not in skip}, n
         a = read_snapshot(tmp_path / "ref" / "cases" / n / "run.h5")

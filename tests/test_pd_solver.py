@@ -118,8 +118,13 @@ def test_fragment_labels_cut_plane(device):
     dmg[sl.start + np.flatnonzero(mid)] = 0.6
     state.damage.assign(dmg)
     crushed = find_fragments(model, state, fines_fraction=0.03, crushed_damage=0.5)[1]
-    assert crushed.n_fragments == 2 and crushed.fines_count == 128 + 1
-    np.testing.assert_allclose(np.sort(crushed.fragment_volumes), [191 * h**3, 192 * h**3], rtol=1e-12)
+    # the two pieces are the 191 + 192 points on either side; each comminuted point then joins
+    # the piece it holds the most intact bonds to (here all of its bonds are intact): nothing
+    # but the lone point is left as fines, and the volume balance is exact
+    assert crushed.n_fragments == 2 and crushed.fines_count == 1
+    assert crushed.fragment_volumes.sum() == pytest.approx(511 * h**3, rel=1e-12)
+    assert np.all(crushed.fragment_volumes >= 191 * h**3 + 0.4 * 128 * h**3)  # both sides took crack-band points
+    assert crushed.fragment_volumes.sum() + crushed.fines_volume == pytest.approx(crushed.grain_volume, rel=1e-12)
     assert find_fragments(model, state, fines_fraction=0.03)[1].n_fragments == 1
     assert list(component_summary(model, state, [1], fines_fraction=0.03, crushed_damage=0.5).major_count) == [0, 2]
 
