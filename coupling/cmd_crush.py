@@ -117,7 +117,8 @@ def run_crush(cfg, *, n_grains: int = 0, progress: bool = True, source: str | No
                 flush=True,
             )
 
-    results, state, info = crush_grains(model, adr=cfg.solver, options=cfg.loading, progress=prog)
+    results, state, info = crush_grains(model, adr=cfg.solver, options=cfg.loading, progress=prog,
+                                        surface_radius=None if cfg.grain.mesh else 0.5 * d)
     if progress:
         print("", file=sys.stderr)
     wall = time.perf_counter() - t0

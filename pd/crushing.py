@@ -44,6 +44,7 @@ class CrushOptions:
     collapse_fraction: float = 0.1  # "collapse": the grain carries no load any more below this fraction of its peak
     split_fraction: float = 0.1  # the grain has split when ≥ 2 fragments each hold ≥ this fraction of its volume (a chip is no failure)
     post_failure_step_factor: float = 25.0  # platen step multiplier after the load drop ("fragments" mode)
+    contact_patch_ratio: float = 0.0  # platens shaped to the grain within this fraction of its height of the axis (0 = flat)
     flaw_amplitude: float = 0.0  # A: bond s_c × (1 + (φ_i + φ_j)/2), φ = A·F(x) clipped to ±flaw_clip (0 = off)
     flaw_length: float = 0.0  # correlation length ℓ of the Gaussian field F (m); > 0 when flaw_amplitude > 0
     flaw_seed: int = 0  # seed of grain g's field: flaw_seed + g
@@ -62,6 +63,7 @@ class CrushOptions:
                     high_inclusive=False)
         check_range("split_fraction", self.split_fraction, low=0.0, high=0.5, low_inclusive=False)
         check_range("post_failure_step_factor", self.post_failure_step_factor, low=1.0, high=1000.0)
+        check_range("contact_patch_ratio", self.contact_patch_ratio, low=0.0, high=0.5)
         check_range("flaw_amplitude", self.flaw_amplitude, low=0.0, high=0.3)
         if self.flaw_amplitude > 0:
             check_range("flaw_length", self.flaw_length, low=0.0, high=1.0, low_inclusive=False)
@@ -103,12 +105,15 @@ def flaw_field(model, *, amplitude: float, length: float, seed: int) -> np.ndarr
     return out
 
 
-def crush_grains(model, *, adr: ADROptions | None = None, options: CrushOptions | None = None, progress=None):
+def crush_grains(model, *, adr: ADROptions | None = None, options: CrushOptions | None = None, progress=None,
+                 surface_radius=None):
     """Crush every grain of ``model`` between its own pair of platens, all in the same launches.
 
     Returns (list of :class:`GrainCrushResult`, final :class:`pd.state.State`, info dict with
     total ADR iterations, load steps and wall time). ``progress(step, n_running, forces)`` is
-    called after each load step.
+    called after each load step. ``surface_radius`` (m, scalar or per grain): the grains are
+    spheres of this radius, and the platens meet the sphere's surface, not the lattice points
+    under it (:class:`pd.loads.PlatenLoad`).
     """
     adr = adr or ADROptions()
     options = options or CrushOptions()
@@ -120,7 +125,11 @@ def crush_grains(model, *, adr: ADROptions | None = None, options: CrushOptions 
     if options.platen_compliance > 0:
         e_mod = np.array([mt.youngs_modulus for mt in model.grain_materials])
         kp = e_mod * model.host_grain_spacing / options.platen_compliance
-    platen = PlatenLoad(model, stiffness=kp)
+    patch = 0.0
+    if options.contact_patch_ratio > 0:
+        x = model.host_point_x
+        patch = np.array([options.contact_patch_ratio * np.ptp(x[model.grain_slice(g), 2]) for g in range(G)])
+    platen = PlatenLoad(model, stiffness=kp, patch_radius=patch, surface_radius=surface_radius)
     height = platen.initial_height.copy()
     if options.no_fail_depth > 0:
         z = model.host_point_x[:, 2]

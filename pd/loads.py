@@ -14,6 +14,54 @@ __all__ = ["PlatenLoad", "PointForceLoad", "assign_ranges", "balancing_density",
            "load_resultants", "volume_moments"]
 
 
+def platen_patch_gaps(model, radius, top, bottom, surface_radius=None):
+    """Per point gaps (m) of the shaped platens (:class:`PlatenLoad`), for the outermost point of
+    each lattice column (points of one (x, y); top-most for the top platen, lowest for the
+    bottom one); 0 elsewhere. Returns (gap_top, gap_bottom), float64 (n,).
+
+    Within ``radius[g]`` of grain g's axis the gap is the point's depth below the platen's start
+    z_top − z_i (height above it z_i − z_bottom): the platen touches every such column at once.
+    With ``surface_radius[g]`` = R > 0 (a sphere of radius R about the grain's centroid) a column at
+    distance r > a from the axis is touched once the platen has travelled
+    s(r) = sqrt(R² − a²) − sqrt(R² − r²), where the sphere's surface (not the lattice point
+    under it) meets it: gap = z_top − z_i − s(r). The contact then grows as on the true sphere with
+    a flat of radius a at its pole, whatever the lattice spacing and offset; without R the flat
+    platen meets the lattice points themselves outside the patch (the lattice facet)."""
+    x = model.host_point_x
+    gt = np.zeros(len(x))
+    gb = np.zeros(len(x))
+    G = model.grain_count
+    surf = np.zeros(G) if surface_radius is None else np.broadcast_to(np.asarray(surface_radius, dtype=np.float64), (G,))
+    for g in range(G):
+        if not (radius[g] > 0 or surf[g] > 0):
+            continue
+        sl = model.grain_slice(g)
+        p = x[sl]
+        c = p.mean(axis=0)
+        h = float(model.host_grain_spacing[g])
+        key = np.round((p[:, :2] - c[:2]) / (1e-3 * h)).astype(np.int64)  # columns: equal (x, y)
+        _, col = np.unique(key, axis=0, return_inverse=True)
+        col = col.ravel()
+        r = np.hypot(p[:, 0] - c[0], p[:, 1] - c[1])
+        zmax = np.full(col.max() + 1, -np.inf)
+        zmin = np.full(col.max() + 1, np.inf)
+        np.maximum.at(zmax, col, p[:, 2])
+        np.minimum.at(zmin, col, p[:, 2])
+        travel = np.zeros(len(p))  # platen travel before it meets the column (0: on the patch)
+        if surf[g] > 0:
+            R = float(surf[g])
+            a = min(float(radius[g]), R)
+            travel = np.maximum(np.sqrt(R * R - a * a) - np.sqrt(np.maximum(R * R - r * r, 0.0)), 0.0)
+            take = np.ones(len(p), dtype=bool)
+        else:
+            take = r <= radius[g]
+        up = take & (p[:, 2] == zmax[col])
+        dn = take & (p[:, 2] == zmin[col])
+        gt[sl.start + np.flatnonzero(up)] = top[g] - p[up, 2] - travel[up]
+        gb[sl.start + np.flatnonzero(dn)] = p[dn, 2] - bottom[g] - travel[dn]
+    return gt, gb
+
+
 class PlatenLoad:
     """Two rigid frictionless platens, normals ±z, one pair per grain.
 
@@ -24,9 +72,17 @@ class PlatenLoad:
     the platen. ``closure`` (m, per grain, host) is the platen-to-platen approach so far.
     """
 
-    def __init__(self, model, grains=None, *, stiffness=0.0):
+    def __init__(self, model, grains=None, *, stiffness=0.0, patch_radius=0.0, surface_radius=None):
         """``stiffness`` k_p (N/m per point, scalar or per grain): 0 = rigid constraint contact,
-        > 0 = compliant platen (force k_p · penetration on each penetrating point)."""
+        > 0 = compliant platen (force k_p · penetration on each penetrating point).
+        ``patch_radius`` a (m, scalar or per grain; 0 = flat platens): each platen is shaped to
+        the grain's surface within radius a of the loading axis (through the grain's centroid),
+        so it touches the outermost point of every lattice column inside that disc from the
+        start — a contact patch of one physical size whatever the lattice spacing, instead of
+        the lattice facet the flat platen first meets (a few points, changing with h).
+        ``surface_radius`` R (m, scalar or per grain; None or 0 = the lattice points): outside the
+        patch the platens meet the sphere of radius R about the grain's centroid, not the lattice
+        points under its surface (:func:`platen_patch_gaps`)."""
         self.model = model
         G = model.grain_count
         d = model.device
@@ -55,6 +111,12 @@ class PlatenLoad:
             raise ConfigError(f"platen stiffness must be >= 0 N/m, got {stiffness!r}")
         self.host_stiffness = k.copy()
         self.stiffness = wp.array(k.astype(np.float32), dtype=wp.float32, device=d)
+        a = np.broadcast_to(np.asarray(patch_radius, dtype=np.float64), (G,))
+        if np.any(~(a >= 0)):
+            raise ConfigError(f"platen patch_radius must be >= 0 m, got {patch_radius!r}")
+        self.host_gap_top, self.host_gap_bottom = platen_patch_gaps(model, a, top, bot, surface_radius)
+        self.gap_top = wp.array(self.host_gap_top.astype(np.float32), dtype=wp.float32, device=d)
+        self.gap_bottom = wp.array(self.host_gap_bottom.astype(np.float32), dtype=wp.float32, device=d)
 
     def begin_step(self, step):
         """Start a load step: each platen moves ``step`` (m, scalar or per grain) during it."""

@@ -81,7 +81,7 @@ class Discretisation:
 
     def __post_init__(self):
         check_range("spacing_ratio", self.spacing_ratio, low=SPACING_RATIO_RANGE[0], high=SPACING_RATIO_RANGE[1])
-        check_range("horizon_ratio", self.horizon_ratio, low=1.0, high=6.0, low_inclusive=False)
+        check_range("horizon_ratio", self.horizon_ratio, low=1.0, high=8.0, low_inclusive=False)
         if not isinstance(self.partial_volume, bool):
             raise ConfigError(f"partial_volume must be true or false, got {self.partial_volume!r}")
 

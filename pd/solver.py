@@ -247,6 +247,7 @@ class SolverADR:
         self._zero_g = wp.zeros(G, dtype=wp.float32, device=d)
         self._zero_gi = wp.zeros(G, dtype=wp.int32, device=d)
         self._zero_n = wp.zeros(model.point_count, dtype=wp.vec3, device=d)
+        self._zero_p = wp.zeros(model.point_count, dtype=wp.float32, device=d)
         self.allow_breaking = True
         self._ones_g = wp.array(np.ones(G, dtype=np.float32), dtype=wp.float32, device=d)
         self._break_factor = wp.array(np.ones(G, dtype=np.float32), dtype=wp.float32, device=d)
@@ -411,13 +412,15 @@ class SolverADR:
         mass_scale = 0.25 * o.stiffness_safety * dt * dt
         if platen is not None:
             p_act, p_top, p_bot, p_step, p_k = platen.active, platen.top0, platen.bottom0, platen.step, platen.stiffness
+            p_gt, p_gb = platen.gap_top, platen.gap_bottom
         else:
             p_act, p_top, p_bot, p_step, p_k = self._zero_gi, self._zero_g, self._zero_g, self._zero_g, self._zero_g
+            p_gt = p_gb = self._zero_p
         if forces is not None:
             e_f, e_s0, e_ds = forces.force, forces.scale0, forces.dscale
         else:
             e_f, e_s0, e_ds = self._zero_n, self._zero_g, self._zero_g
-        objs = (state_in, state_out, p_act, p_top, p_bot, p_step, p_k, e_f, e_s0, e_ds)
+        objs = (state_in, state_out, p_act, p_top, p_bot, p_step, p_k, p_gt, p_gb, e_f, e_s0, e_ds)
         key = tuple(id(a) for a in objs) + (dt, o.strength_scatter, o.seed, o.broken_contact, o.damping_max,
                                              o.stiffness_safety, o.slot_unroll, self.max_registers, self._lattice_only,
                                              self._fast_math, self._packed, self.slot_loads)
@@ -435,7 +438,7 @@ class SolverADR:
             inputs=[
                 m.point_grain, m.point_x, m.point_volume, m.point_stiffness, m.grain_point_start,
                 self.grain_active, G, float(mass_scale), float(dt), o.damping_max,
-                p_act, p_top, p_bot, p_step, p_k, e_f, e_s0, e_ds, 1.0,
+                p_act, p_top, p_bot, p_step, p_k, p_gt, p_gb, e_f, e_s0, e_ds, 1.0,
                 state_in.u, state_in.v, state_out.force, 0, 0, 1 if self._packed else 0,
             ],
             outputs=[state_out.u, state_out.v, state_out.force_old, self.grain_sums, self.point_u4],

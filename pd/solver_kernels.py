@@ -849,6 +849,8 @@ def adr_update_kernel(
     platen_bottom0: wp.array(dtype=wp.float32),
     platen_step: wp.array(dtype=wp.float32),
     platen_stiffness: wp.array(dtype=wp.float32),
+    platen_gap_top: wp.array(dtype=wp.float32),  # per point: the top platen meets it at z_top − gap (contact patch)
+    platen_gap_bottom: wp.array(dtype=wp.float32),  # per point: the bottom platen meets it at z_bottom + gap
     ext_force: wp.array(dtype=wp.vec3),
     ext_scale0: wp.array(dtype=wp.float32),
     ext_dscale: wp.array(dtype=wp.float32),
@@ -871,7 +873,10 @@ def adr_update_kernel(
     u⁺ = u + Δt v⁺; ``pack_u4`` ≠ 0 also writes ``u4`` = (u⁺, 0), the packed dilatation kernel's
     gather array, so the next iteration needs no :func:`pack_displacement_kernel` launch. Platens: planes z = z_top, z_bottom moving by ``ramp · platen_step`` this
     load step; with platen_stiffness k_p = 0 points crossing a platen are held on it
-    (frictionless, one-sided constraint), with k_p > 0 each penetrating point feels k_p·depth (N)."""
+    (frictionless, one-sided constraint), with k_p > 0 each penetrating point feels k_p·depth (N).
+    A point with a platen gap (the surface points of the platen's contact patch,
+    :class:`pd.loads.PlatenLoad`) meets that platen ``gap`` earlier: the platen is shaped to the
+    grain over the patch, so contact over the whole patch starts at once."""
     i = wp.tid()
     g = point_grain[i]
     if i == grain_point_start[g]:
@@ -887,8 +892,8 @@ def adr_update_kernel(
     if platen_active[g] != 0 and kp > 0.0:
         # compliant platens: contact force k_p · penetration (N) on every penetrating point
         z0 = point_x[i][2] + u_in[i][2]
-        ztop_p = platen_top0[g] - ramp * platen_step[g]
-        zbot_p = platen_bottom0[g] + ramp * platen_step[g]
+        ztop_p = platen_top0[g] - ramp * platen_step[g] - platen_gap_top[i]
+        zbot_p = platen_bottom0[g] + ramp * platen_step[g] + platen_gap_bottom[i]
         if z0 > ztop_p:
             fc = kp * (z0 - ztop_p)
             f = f - wp.vec3(0.0, 0.0, fc / vol)
@@ -906,8 +911,8 @@ def adr_update_kernel(
     r = f
     if platen_active[g] != 0 and kp <= 0.0:
         z = point_x[i][2] + un[2]
-        ztop = platen_top0[g] - ramp * platen_step[g]
-        zbot = platen_bottom0[g] + ramp * platen_step[g]
+        ztop = platen_top0[g] - ramp * platen_step[g] - platen_gap_top[i]
+        zbot = platen_bottom0[g] + ramp * platen_step[g] + platen_gap_bottom[i]
         if z > ztop:
             un = wp.vec3(un[0], un[1], ztop - point_x[i][2])
             vn = wp.vec3(vn[0], vn[1], 0.0)
