@@ -27,6 +27,11 @@ def add_arguments(parser) -> None:
     parser.add_argument("--points", type=int,
                         help="target number of material points, 20 to 4188790 (sets spacing_ratio = (pi/6N)^(1/3))")
     parser.add_argument("--spacing-ratio", type=float, help="lattice spacing h/d")
+    parser.add_argument("--horizon-ratio", type=float, help="horizon δ/h (m-convergence: keep δ = m h fixed while h shrinks)")
+    parser.add_argument("--calibrate-strength", type=float, metavar="SIGMA0",
+                        help="find the G_c0 whose Weibull population has this characteristic strength (Pa)")
+    parser.add_argument("--weibull-modulus", type=float, help="Weibull modulus ψ of eq. 3 (weibull.weibull_modulus)")
+    parser.add_argument("--grains", type=int, default=64, help="grains of the --calibrate-strength population (default 64)")
     parser.add_argument("--mesh", help="watertight grain mesh file (instead of a sphere)")
     parser.add_argument("--seed", type=int, help="random seed (Weibull draws)")
     parser.add_argument("--device", help="Warp device (cpu, cuda:0)")
@@ -140,6 +145,8 @@ def run_crush(cfg, *, n_grains: int = 0, progress: bool = True, source: str | No
         "n_fragments": fr.n_fragments,
         "fragment_volumes": [float(v) for v in fr.fragment_volumes],
         "fines_volume": fr.fines_volume,
+        "split": bool(r0.split),
+        "splitting_force": float(r0.splitting_force),
         "fines_count": fr.fines_count,
         "fines_fraction": fr.fines_fraction,
         "grain_volume": fr.grain_volume,
@@ -157,8 +164,10 @@ def run_crush(cfg, *, n_grains: int = 0, progress: bool = True, source: str | No
         summary["strengths"] = [float(s) for s in strengths]
         summary["critical_energy_release_rates"] = [float(g) for g in gcs]
         summary["n_fragments_all"] = [r.fragments.n_fragments for r in results]
-        if n >= 2 and np.all(strengths > 0):
-            m, s0 = weibull_fit_mean_rank(strengths)
+        split = np.array([r.split for r in results])
+        summary["split_all"] = [bool(x) for x in split]
+        if split.sum() >= 2:  # a grain that did not split has no crushing strength
+            m, s0 = weibull_fit_mean_rank(strengths[split])
             summary["weibull_modulus_fit"] = m
             summary["characteristic_strength_fit"] = s0
     return summary, model, state, results, gcs
@@ -184,12 +193,16 @@ def main(args) -> int:
         "grain.mesh": args.mesh,
         "material.critical_energy_release_rate": args.gc,
         "discretisation.spacing_ratio": args.spacing_ratio,
+        "discretisation.horizon_ratio": args.horizon_ratio,
+        "weibull.weibull_modulus": args.weibull_modulus,
         "seed": args.seed,
         "device": args.device,
         "output_dir": args.out,
     }
     if args.points is not None:
         overrides["discretisation.spacing_ratio"] = (math.pi / (6.0 * args.points)) ** (1.0 / 3.0)
+    if args.calibrate_strength is not None and args.diameter is not None:
+        overrides["weibull.reference_diameter"] = args.diameter  # G_c0 is the calibrated grain's
     cfg, source = load_config(args.config, overrides)
     if Path(cfg.output_dir).exists() and not Path(cfg.output_dir).is_dir():
         raise ConfigError(f"--out {cfg.output_dir} is an existing file, not a directory")
@@ -198,6 +211,28 @@ def main(args) -> int:
 
         check_device("--device" if args.device else "device", cfg.device)
     import contextlib
+
+    if args.calibrate_strength is not None:
+        from coupling.calibrate import calibrate_strength
+
+        with contextlib.redirect_stdout(sys.stderr):
+            import warp as wp
+
+            wp.config.quiet = True
+            cal = calibrate_strength(cfg, target=args.calibrate_strength, grains=args.grains)
+        if args.json:
+            print(json.dumps(cal))
+        else:
+            print(f"calibrated at h/d = {cal['spacing_ratio']:.4g}, delta/h = {cal['horizon_ratio']:.4g} "
+                  f"({cal['grains']} grains, {cal['split']} split, {len(cal['rounds'])} rounds, {cal['device']})")
+            print(f"characteristic strength {cal['characteristic_strength'] / 1e6:.4g} MPa "
+                  f"(target {cal['target_strength'] / 1e6:.4g}), Weibull modulus fit {cal['weibull_modulus_fit']:.3g}")
+            print("[crushing] values for a scene:")
+            print(f"gc0 = {cal['gc0']:.4g}                 # J/m^2")
+            print(f"reference_diameter = {cal['reference_diameter']:.4g}  # m")
+            print(f"crushing_coefficient = {cal['crushing_coefficient']:.4g}  # F_c = kappa d^1.5 sqrt(E G_c); "
+                  f"0.8 F_c of a 1 mm grain = {cal['screening_force_1mm']:.3g} N")
+        return 0
 
     # Warp prints its banner and module loads on stdout: keep stdout for the summary only
     with contextlib.redirect_stdout(sys.stderr):

@@ -25,7 +25,7 @@ from pd.loads import PlatenLoad
 from pd.solver import ADROptions, SolverADR
 from pd.state import State
 
-__all__ = ["CrushOptions", "GrainCrushResult", "crush_grains"]
+__all__ = ["CrushOptions", "GrainCrushResult", "crush_grains", "has_split", "flaw_field"]
 
 
 @dataclass(kw_only=True)
@@ -88,6 +88,12 @@ class GrainCrushResult:
     split: bool = False  # ≥ 2 fragments of ≥ split_fraction of the volume each at the end (a chip is no failure)
     splitting_force: float = 0.0  # largest force of the run when it split (N), else 0
     extra: dict = field(default_factory=dict)
+
+
+def has_split(fragments: GrainFragments, split_fraction: float) -> bool:
+    """The splitting criterion: at least two fragments each hold ≥ ``split_fraction`` of the
+    grain's volume (a chip, or fines, off an otherwise whole grain is no failure)."""
+    return bool(np.count_nonzero(fragments.fragment_volumes >= split_fraction * fragments.grain_volume) >= 2)
 
 
 def flaw_field(model, *, amplitude: float, length: float, seed: int) -> np.ndarray:
@@ -203,7 +209,7 @@ def crush_grains(model, *, adr: ADROptions | None = None, options: CrushOptions 
     out = []
     for g in range(G):
         fr = frags[g]
-        split = bool(np.count_nonzero(fr.fragment_volumes >= options.split_fraction * fr.grain_volume) >= 2)
+        split = has_split(fr, options.split_fraction)
         out.append(
             GrainCrushResult(
                 closure=np.asarray(hist_c[g]),
