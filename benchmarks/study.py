@@ -4,7 +4,7 @@ For each knob that trades accuracy for time, run a ladder of values and report t
 against the finest setting (or an analytic answer where there is one) and the wall time:
 
 - ``pd_spacing``    PD lattice spacing h/d: peak crushing force (platen crush of a 1.7 mm
-                    sphere, configs/crush_default.toml physics), fragment count, largest
+                    sphere, coupling/data/crush_default.toml physics), fragment count, largest
                     fragment share; error vs the finest h/d of the ladder;
 - ``adr_tolerance`` ADR relative residual tolerance: peak force error vs the tightest;
 - ``adr_iterations`` ADR iteration cap per load step: same;
@@ -98,7 +98,7 @@ UNITS = {"pd_spacing": "h/d", "adr_tolerance": "‖r‖/‖f‖", "adr_iteration
 
 
 def _crush(spacing_ratio, *, horizon_ratio=3.015, device="cpu", platen_step_ratio=None, solver=None):
-    """Platen crush of a 1.7 mm sphere with configs/crush_default.toml physics; returns a row."""
+    """Platen crush of a 1.7 mm sphere with coupling/data/crush_default.toml physics; returns a row."""
     import warp as wp
 
     from coupling.cmd_crush import load_config

@@ -17,7 +17,8 @@ import numpy as np
 
 from geometry.checks import ConfigError, check_positive, check_range
 
-DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "crush_default.toml"
+#: the packaged default (installed with the package: coupling/data/crush_default.toml)
+DEFAULT_CONFIG = Path(__file__).resolve().parent / "data" / "crush_default.toml"
 
 
 def add_arguments(parser) -> None:
@@ -36,7 +37,7 @@ def add_arguments(parser) -> None:
 
 
 def load_config(path=None, overrides: dict | None = None):
-    """CrushConfig from a TOML file (default configs/crush_default.toml) and CLI overrides."""
+    """CrushConfig from a TOML file (default coupling/data/crush_default.toml) and CLI overrides."""
     from coupling.config_io import from_dict, load_toml
     from coupling.crush_records import CrushConfig
 

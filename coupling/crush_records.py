@@ -54,7 +54,7 @@ class WeibullConfig:
 
 @dataclass(kw_only=True)
 class CrushConfig:
-    """``pdnscd crush`` configuration (configs/crush_default.toml)."""
+    """``pdnscd crush`` configuration (coupling/data/crush_default.toml)."""
 
     grain: GrainConfig = field(default_factory=GrainConfig)
     material: Material = field(default_factory=Material)
