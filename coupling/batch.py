@@ -75,7 +75,10 @@ CRUSH_EFFECTS = ("crushing", "concave_fragments")
 _TAGS: dict[str, str] = {"b": "b", "seed": "seed"}
 
 MANIFEST_NAME = "manifest.json"
-STATES = ("pending", "running", "done", "failed")
+STATES = ("pending", "running", "done", "failed", "stopped")
+
+#: no case starts in the last share of a --wall-limit (specimen preparation is never cut)
+WALL_LIMIT_START_SHARE = 0.9
 DEFAULT_RUNNER = "coupling.batch:run_scene_case"
 
 
@@ -109,23 +112,7 @@ def _fsync_dir(directory: Path) -> None:
         os.close(fd)
 
 
-def json_safe(obj: Any) -> Any:
-    """Numpy scalars/arrays, tuples, paths and dataclasses → plain JSON types (NaN → None)."""
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: json_safe(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
-    if isinstance(obj, dict):
-        return {str(k): json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [json_safe(v) for v in obj]
-    if isinstance(obj, Path):
-        return str(obj)
-    if hasattr(obj, "tolist") and callable(obj.tolist):  # numpy arrays and scalars
-        return json_safe(obj.tolist())
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if obj is None or isinstance(obj, (bool, int, float, str)):
-        return obj
-    return repr(obj)
+from coupling.jsonio import json_safe  # noqa: E402  (re-exported: NaN → None)
 
 
 def get_dotted(data: dict, key: str, default: Any = KeyError) -> Any:
@@ -380,14 +367,15 @@ def validate_cases(sweep: Sweep) -> None:
 
 
 # --------------------------------------------------------------------------- runners
-def run_scene_case(scene: dict, *, out_dir: Path, resume: bool, progress: bool, device: str, source: str) -> dict:
+def run_scene_case(scene: dict, *, out_dir: Path, resume: bool, progress: bool, device: str, source: str,
+                   wall_limit_s: float | None = None) -> dict:
     """Default runner: build :class:`coupling.scene.Scene` and call :func:`coupling.run.run_scene`."""
     from coupling.config_io import from_dict
     from coupling.run import run_scene
     from coupling.scene import Scene
 
     sc = from_dict(Scene, scene, source=source)
-    return run_scene(sc, out_dir=out_dir, resume=resume, progress=progress, device=device)
+    return run_scene(sc, out_dir=out_dir, resume=resume, progress=progress, device=device, wall_limit_s=wall_limit_s)
 
 
 def _resolve(spec: str) -> Callable:
@@ -492,6 +480,12 @@ class Manifest:
         e.update(state="done", end=_now(), elapsed_s=round(elapsed, 3), summary=json_safe(summary), traceback=None)
         self.write()
 
+    def mark_stopped(self, name: str, summary: dict, elapsed: float) -> None:
+        """A case its wall limit stopped (checkpoint written): run again with ``--resume``."""
+        e = self.entry(name)
+        e.update(state="stopped", end=_now(), elapsed_s=round(elapsed, 3), summary=json_safe(summary), traceback=None)
+        self.write()
+
     def mark_failed(self, name: str, tb: str, elapsed: float) -> None:
         e = self.entry(name)
         e.update(state="failed", end=_now(), elapsed_s=round(elapsed, 3), traceback=tb)
@@ -570,8 +564,10 @@ def _log(msg: str) -> None:
     print(f"[pdnscd batch {time.strftime('%H:%M:%S')}] {msg}", file=sys.__stderr__, flush=True)
 
 
-def _execute(runner: Callable, sweep: Sweep, name: str, out_dir: Path, resume: bool, device: str, progress: bool, log_to_file: bool):
-    """Run one case; returns ``("done", summary, elapsed)`` or ``("failed", traceback, elapsed)``."""
+def _execute(runner: Callable, sweep: Sweep, name: str, out_dir: Path, resume: bool, device: str, progress: bool,
+             log_to_file: bool, deadline: float | None = None):
+    """Run one case; returns ``("done", summary, elapsed)``, ``("stopped", summary, elapsed)`` (its
+    wall limit, ``deadline`` on :func:`time.monotonic`, stopped it) or ``("failed", traceback, elapsed)``."""
     case = sweep.case(name)
     case_dir = out_dir / "cases" / name
     case_dir.mkdir(parents=True, exist_ok=True)
@@ -584,7 +580,9 @@ def _execute(runner: Callable, sweep: Sweep, name: str, out_dir: Path, resume: b
             stack.enter_context(contextlib.redirect_stdout(fh))
             stack.enter_context(contextlib.redirect_stderr(fh))
         try:
-            summary = runner(case.scene, out_dir=case_dir, resume=resume, progress=progress, device=device, source=source)
+            kw = {} if deadline is None else {"wall_limit_s": max(deadline - time.monotonic(), 0.0)}
+            summary = runner(case.scene, out_dir=case_dir, resume=resume, progress=progress, device=device, source=source,
+                             **kw)
         except Exception:  # a failing case must not stop the sweep
             tb = traceback.format_exc()
             if log_to_file:
@@ -599,6 +597,8 @@ def _execute(runner: Callable, sweep: Sweep, name: str, out_dir: Path, resume: b
             except Exception:  # the run itself is done: a viz problem is reported, not fatal
                 summary["viz_error"] = traceback.format_exc()
                 _log(f"case {name}: ParaView export failed (see the manifest's viz_error)")
+        if deadline is not None and summary.get("finished") is False:
+            return "stopped", summary, time.monotonic() - t0
         return "done", summary, time.monotonic() - t0
 
 
@@ -618,11 +618,14 @@ def _write_viz(case_dir: Path) -> list[Path]:
 def _report(manifest: Manifest, name: str, status: str, payload, elapsed: float, rank: int) -> None:
     if status == "done":
         manifest.mark_done(name, payload, elapsed)
+    elif status == "stopped":
+        manifest.mark_stopped(name, payload, elapsed)
     else:
         manifest.mark_failed(name, payload, elapsed)
     c = manifest.counts()
     _log(f"case {name} {status} on rank {rank} in {elapsed:.1f} s "
-         f"[{c['done']} done, {c['failed']} failed, {c['running']} running, {c['pending']} pending]")
+         f"[{c['done']} done, {c['failed']} failed, {c['stopped']} stopped, {c['running']} running, "
+         f"{c['pending']} pending]")
 
 
 def run_sweep(
@@ -633,6 +636,7 @@ def run_sweep(
     device: str = "auto",
     progress: bool = True,
     comm=None,
+    wall_limit_s: float | None = None,
 ) -> dict:
     """Run every case of ``sweep`` not yet done; returns the manifest dict (on every rank).
 
@@ -642,10 +646,16 @@ def run_sweep(
     either way done cases are skipped and interrupted or failed ones continue from their
     checkpoint. ``progress`` passes the runner's progress display through: to the terminal
     with one rank, to ``cases/<name>/run.log`` (with the rest of the case's output) with several.
+    ``wall_limit_s`` (a job's time limit less a margin): each case runs with the time left
+    (the runner gets ``wall_limit_s=``; :func:`coupling.run.run_scene` stops with a checkpoint),
+    a case so stopped is ``stopped`` in the manifest, and no case starts after
+    :data:`WALL_LIMIT_START_SHARE` of the limit; re-run with ``resume=True`` to go on.
     """
+    if wall_limit_s is not None and not float(wall_limit_s) > 0:
+        raise ConfigError(f"--wall-limit = {wall_limit_s!r} must be > 0 s")
     with contextlib.ExitStack() as stack:
         return _run_sweep(sweep, out_dir=out_dir, resume=resume, device=device, progress=progress, comm=comm,
-                          stack=stack)
+                          stack=stack, wall_limit_s=wall_limit_s)
 
 
 @contextlib.contextmanager
@@ -676,8 +686,11 @@ def sweep_lock(out_dir: Path):
         fh.close()
 
 
-def _run_sweep(sweep, *, out_dir, resume, device, progress, comm, stack) -> dict:
+def _run_sweep(sweep, *, out_dir, resume, device, progress, comm, stack, wall_limit_s=None) -> dict:
     global _LOCAL_DEVICE
+    t_start = time.monotonic()
+    deadline = None if wall_limit_s is None else t_start + float(wall_limit_s)
+    start_by = None if wall_limit_s is None else t_start + WALL_LIMIT_START_SHARE * float(wall_limit_s)
     if not isinstance(sweep, Sweep):
         sweep = load_sweep(sweep)
     out_dir = Path(out_dir).resolve()
@@ -720,10 +733,14 @@ def _run_sweep(sweep, *, out_dir, resume, device, progress, comm, stack) -> dict
     if size == 1:
         todo = manifest.todo([c.name for c in sweep.cases])
         _log(f"sweep {sweep.config.name}: {len(sweep.cases)} cases, {len(todo)} to run, 1 rank")
-        for name in todo:
+        for k, name in enumerate(todo):
+            if start_by is not None and time.monotonic() >= start_by:
+                _log(f"wall limit: {len(todo) - k} case(s) not started; re-run with --resume")
+                break
             resumed = manifest.mark_running(name, 0)
             _log(f"case {name} {'resumes' if resumed else 'starts'} on rank 0 ({dev})")
-            status, payload, elapsed = _execute(runner, sweep, name, out_dir, resumed, dev, progress, False)
+            status, payload, elapsed = _execute(runner, sweep, name, out_dir, resumed, dev, progress, False,
+                                                deadline=deadline)
             _report(manifest, name, status, payload, elapsed, 0)
         return manifest.data
 
@@ -737,7 +754,8 @@ def _run_sweep(sweep, *, out_dir, resume, device, progress, comm, stack) -> dict
         todo = manifest.todo([c.name for c in sweep.cases])
         _log(f"sweep {sweep.config.name}: {len(sweep.cases)} cases, {len(todo)} to run, {size} ranks"
              + (f" in {n_groups} groups of up to {G}" if G > 1 else ""))
-        thread = threading.Thread(target=_dispatch, args=(bcomm, manifest, todo, n_groups), name="pdnscd-dispatch",
+        thread = threading.Thread(target=_dispatch, args=(bcomm, manifest, todo, n_groups, start_by),
+                                  name="pdnscd-dispatch",
                                   daemon=True)
         thread.start()
     if not leader:
@@ -753,7 +771,8 @@ def _run_sweep(sweep, *, out_dir, resume, device, progress, comm, stack) -> dict
                 if msg[0] == "stop":
                     break
                 _, name, resumed = msg
-                status, payload, elapsed = _execute(runner, sweep, name, out_dir, resumed, dev, progress, True)
+                status, payload, elapsed = _execute(runner, sweep, name, out_dir, resumed, dev, progress, True,
+                                                    deadline=deadline)
                 result = (name, status, payload, elapsed)
     if thread is not None:
         thread.join()
@@ -764,26 +783,32 @@ def _run_sweep(sweep, *, out_dir, resume, device, progress, comm, stack) -> dict
     return data
 
 
-def _dispatch(bcomm, manifest: Manifest, todo: list[str], size: int) -> None:
+def _dispatch(bcomm, manifest: Manifest, todo: list[str], size: int, start_by: float | None = None) -> None:
     """Rank 0's dispatcher: answer each ``ready`` with the next case, record results, stop all
     ``size`` workers (the group leaders). If it fails (manifest not writable ...), the job is
     aborted: the manifest keeps its last good state for a later re-run, no rank waits forever."""
     try:
-        _dispatch_loop(bcomm, manifest, todo, size)
+        _dispatch_loop(bcomm, manifest, todo, size, start_by)
     except BaseException:  # noqa: BLE001 - nothing may leave the ranks waiting
         _log("dispatcher failed, aborting the job:\n" + traceback.format_exc())
         bcomm.Abort(3)
 
 
-def _dispatch_loop(bcomm, manifest: Manifest, todo: list[str], size: int) -> None:
+def _dispatch_loop(bcomm, manifest: Manifest, todo: list[str], size: int, start_by: float | None = None) -> None:
     any_source = _mpi().ANY_SOURCE
     queue = list(todo)
+    said = False
     active = size
     while active:
         _, src, result = _recv_polling(bcomm, source=any_source, tag=_TAG_REQ)
         if result is not None:
             name, status, payload, elapsed = result
             _report(manifest, name, status, payload, elapsed, src)
+        if queue and start_by is not None and time.monotonic() >= start_by:
+            if not said:
+                _log(f"wall limit: {len(queue)} case(s) not started; re-run with --resume")
+                said = True
+            queue = []
         if queue:
             name = queue.pop(0)
             resumed = manifest.mark_running(name, src)

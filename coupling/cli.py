@@ -26,8 +26,43 @@ COMMANDS = {
 }
 
 
+#: commands that run on several MPI ranks; the others are one process each
+MPI_COMMANDS = {"batch"}
+
+#: environment variables through which MPI launchers (MPICH/Hydra, Intel MPI, Open MPI,
+#: MVAPICH, PMIx) give each process the size of the job
+_MPI_SIZE_VARS = ("PMI_SIZE", "OMPI_COMM_WORLD_SIZE", "MV2_COMM_WORLD_SIZE", "PMIX_SIZE", "MPI_LOCALNRANKS")
+
+
+def package_version() -> str:
+    """The installed distribution's version (``unknown`` when run from a source tree without metadata)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("pdnscd")
+    except PackageNotFoundError:  # pragma: no cover - source tree, never installed
+        return "unknown"
+
+
+def mpi_world_size(environ=None) -> int:
+    """The MPI job size an MPI launcher announced to this process (1 when not under mpirun)."""
+    import os
+
+    env = os.environ if environ is None else environ
+    sizes = []
+    for var in _MPI_SIZE_VARS:
+        try:
+            sizes.append(int(env.get(var, "")))
+        except ValueError:
+            continue
+    return max(sizes, default=1)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pdnscd", description=__doc__.splitlines()[0].split(": ", 1)[1])
+    parser.add_argument("--version", action="version", version=f"pdnscd {package_version()}")
+    parser.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"),
+                        help="messages on stderr (default info; progress lines are info)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name, (modname, helptext) in COMMANDS.items():
@@ -46,6 +81,15 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from coupling.progress import setup_logging
+
+    setup_logging(args.log_level)
+    size = mpi_world_size()
+    if size > 1 and args.command not in MPI_COMMANDS:
+        print(f"pdnscd {args.command}: error: started as one of {size} MPI processes, but '{args.command}' runs "
+              f"in one process (allowed under mpirun: {', '.join(sorted(MPI_COMMANDS))}); run it without mpirun, "
+              "or sweep cases with 'mpirun -n K pdnscd batch SWEEP.toml'", file=sys.stderr)
+        return 2
     try:
         return int(args._module.main(args) or 0)
     except ConfigError as exc:

@@ -1,9 +1,10 @@
-"""``pdnscd batch SWEEP.toml [--resume] [--out DIR] [--device D]``: run a sweep, serial or under mpirun.
+"""``pdnscd batch SWEEP.toml [--resume] [--out DIR] [--device D] [--wall-limit S]``: run a sweep, serial or under mpirun.
 
 ``mpirun -n K pdnscd batch sweep.toml`` spreads the cases over K ranks (dynamic: a rank
 that finishes takes the next case); re-running the same command skips done cases and
 continues interrupted ones from their checkpoints. Exit status 0 when every case is done,
-1 when some failed (their tracebacks are in the manifest), 2 for a bad sweep file.
+1 when some failed (their tracebacks are in the manifest) or were stopped by ``--wall-limit``
+(state ``stopped``, or not started: ``--resume`` goes on), 2 for a bad sweep file.
 """
 from __future__ import annotations
 
@@ -22,6 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true",
                         help="no progress bar per case (with several ranks it goes to cases/<name>/run.log)")
     parser.add_argument("--no-viz", action="store_true", help="do not write ParaView XDMF files for finished cases")
+    parser.add_argument("--wall-limit", type=float, default=None, metavar="S",
+                        help="a job's time limit less a margin (s): cases stop cleanly with a checkpoint before S "
+                             "seconds, none starts in the last 10 %%; re-run with --resume to go on")
     parser.add_argument("--status", action="store_true",
                         help="print the state of every case from the manifest in --out and exit (runs nothing)")
 
@@ -61,14 +65,18 @@ def main(args: argparse.Namespace) -> int:
     if args.status:
         return print_status(sweep, out)
     data = run_sweep(sweep, out_dir=out, resume=args.resume, device=args.device,
-                     progress=not args.no_progress)
+                     progress=not args.no_progress, wall_limit_s=args.wall_limit)
     states = [e["state"] for e in data["cases"].values()]
     failed = [n for n, e in data["cases"].items() if e["state"] == "failed"]
+    left = len(states) - states.count("done") - len(failed)
     from mpi4py import MPI
 
     if MPI.COMM_WORLD.Get_rank() == 0:
-        print(f"sweep {sweep.config.name}: {states.count('done')} done, {len(failed)} failed of {len(states)} "
-              f"-> {Path(out) / 'manifest.json'}")
+        print(f"sweep {sweep.config.name}: {states.count('done')} done, {len(failed)} failed"
+              + (f", {left} not finished" if left else "") + f" of {len(states)} -> {Path(out) / 'manifest.json'}")
         for n in failed:
             print(f"  failed: {n} (traceback in the manifest)")
-    return 1 if failed else 0
+        if left:
+            print(f"  {left} case(s) stopped or not started (wall limit): go on with "
+                  f"'pdnscd batch {args.sweep} --out {out} --resume'")
+    return 1 if failed or left else 0

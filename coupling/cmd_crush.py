@@ -7,7 +7,8 @@ batch and fits the Weibull modulus and characteristic strength by mean rank.
 """
 from __future__ import annotations
 
-import json
+from coupling.jsonio import dumps
+
 import math
 import sys
 import time
@@ -73,7 +74,9 @@ def run_crush(cfg, *, n_grains: int = 0, progress: bool = True, source: str | No
     """Build, crush and summarise. Returns (summary dict, model, state, results, gcs)."""
     import warp as wp
 
-    wp.config.quiet = True
+    from coupling.run import quiet_warp
+
+    quiet_warp()
     wp.init()
     from dataclasses import replace
 
@@ -108,18 +111,15 @@ def run_crush(cfg, *, n_grains: int = 0, progress: bool = True, source: str | No
     model = b.finalize(cfg.device)
     t_build = time.perf_counter() - t0
 
+    from coupling.progress import ProgressLine
+
+    line = ProgressLine("crush", enabled=progress, every=0.2, log_seconds=10.0)
+
     def prog(step, running, forces):
-        if progress:
-            print(
-                f"\r[crush] load step {step + 1:4d}  running {running:4d}/{n}  max force {np.max(forces):9.3f} N",
-                end="",
-                file=sys.stderr,
-                flush=True,
-            )
+        line.update(f"load step {step + 1:4d}  running {running:4d}/{n}  max force {np.max(forces):9.3f} N")
 
     results, state, info = crush_grains(model, adr=cfg.solver, options=cfg.loading, progress=prog)
-    if progress:
-        print("", file=sys.stderr)
+    line.close()
     wall = time.perf_counter() - t0
     for r in results:
         r.extra["strength"] = r.peak_force / d**2
@@ -199,7 +199,7 @@ def main(args) -> int:
     summary["hdf5"] = str(out / "crush.h5")
     summary["plot"] = str(out / "crush.png")
     if args.json:
-        print(json.dumps(summary))
+        print(dumps(summary))
     else:
         s = summary
         print(f"grain: d = {s['diameter'] * 1e3:.4g} mm, {s['n_points']} points, h = {s['spacing'] * 1e6:.1f} um, "

@@ -7,8 +7,9 @@ summary measures per run). A figure whose data the records lack is skipped with 
 """
 from __future__ import annotations
 
+from coupling.jsonio import dumps
+
 import csv
-import json
 import math
 from pathlib import Path
 
@@ -98,7 +99,7 @@ def main(args) -> int:
             print(f"  {note}")
     jpath, cpath = fg.write_tables(tables, out)
     rows = [run_summary(r) for r in runs]
-    (out / "runs.json").write_text(json.dumps(rows, indent=1))
+    (out / "runs.json").write_text(dumps(rows, indent=1))
     keys = sorted({k for r in rows for k in r}, key=lambda k: list(rows[0]).index(k) if k in rows[0] else 99)
     with open(out / "runs.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=keys)

@@ -11,7 +11,8 @@ checkpoint (``stopped`` in the summary, exit status 1) and ``--resume`` goes on 
 """
 from __future__ import annotations
 
-import json
+from coupling.jsonio import dumps
+
 import sys
 from pathlib import Path
 
@@ -39,7 +40,7 @@ def main(args) -> int:
     summary = run_scene(scene, out_dir=out, resume=args.resume, progress=not args.no_progress,
                         device=args.device, wall_limit_s=args.wall_limit)
     if args.json:
-        print(json.dumps(summary, indent=2))
+        print(dumps(summary, indent=2))
     else:
         for k, v in summary.items():
             print(f"{k:40s} {v}")

@@ -7,7 +7,8 @@ metres. A missing, unreadable or open mesh is a ConfigError (exit status 2).
 """
 from __future__ import annotations
 
-import json
+from coupling.jsonio import dumps
+
 
 
 def add_arguments(parser) -> None:
@@ -24,7 +25,7 @@ def main(args) -> int:
     mesh = load_mesh(args.mesh_file, key="MESH_FILE")
     measures = shape_measures(mesh)
     if args.json:
-        print(json.dumps(measures))
+        print(dumps(measures))
         return 0
     sizes = measures["principal_sizes"]
     rows = [

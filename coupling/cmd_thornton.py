@@ -5,7 +5,8 @@ Thornton 1979) and ``relative_error``; see coupling/thornton.py.
 """
 from __future__ import annotations
 
-import json
+from coupling.jsonio import dumps
+
 
 
 def add_arguments(parser) -> None:
@@ -34,7 +35,7 @@ def main(args) -> int:
                        stacking=args.stacking,
                        lock_rotation={"auto": None, "locked": True, "free": False}[args.rotation])
     if args.json:
-        print(json.dumps(out, indent=2, default=float))
+        print(dumps(out, indent=2))
     else:
         for k in ("packing", "friction", "theory", "peak_ratio", "relative_error", "onset_platen_ratio", "spheres",
                   "wall_time_s"):

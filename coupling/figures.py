@@ -11,6 +11,8 @@ of every plotted number. A figure whose data is absent from the records raises
 """
 from __future__ import annotations
 
+from coupling.jsonio import dumps
+
 import json
 import math
 from dataclasses import dataclass, field
@@ -1199,7 +1201,7 @@ def write_tables(tables, out_dir):
     figure, panel, series, x_name, y_name, x, y)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "figures.json").write_text(json.dumps([t.to_json() for t in tables], indent=1, ensure_ascii=False))
+    (out / "figures.json").write_text(dumps([t.to_json() for t in tables], indent=1, ensure_ascii=False))
     lines = ["figure,panel,series,x_name,y_name,x,y"]
     for t in tables:
         for row in t.rows:

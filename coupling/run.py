@@ -32,6 +32,8 @@ benchmarks/paper_case.py both shear with it.
 """
 from __future__ import annotations
 
+from coupling.jsonio import dumps
+
 import json
 import math
 import sys
@@ -1046,31 +1048,40 @@ class ShearLoop:
 
 
 class _Progress:
+    """The shear's progress line (:class:`coupling.progress.ProgressLine`: in place on a
+    terminal, a log line every 30 s in a log file)."""
+
     def __init__(self, *, enabled: bool, target: float, every: float):
+        from coupling.progress import ProgressLine
+
         self.enabled = enabled
         self.target = target
-        self.every = every
+        self.line = ProgressLine("shear", enabled=enabled, every=every)
         self.t0 = time.perf_counter()
-        self.last = -1e9
         self.strain0 = None
 
     def show(self, *, strain, row, force=False):
         if not self.enabled:
             return
+        from coupling.progress import format_eta
+
         now = time.perf_counter()
-        if not force and now - self.last < self.every:
-            return
-        self.last = now
         if self.strain0 is None:
             self.strain0 = strain
         done = max(strain - self.strain0, 0.0)
         frac = min(max(strain / self.target, 0.0), 1.0)
         el = now - self.t0
-        eta = el * (self.target - strain) / done if done > 0 else float("nan")
+        eta = el * (self.target - strain) / done if done > 0 else None
         bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
-        print(f"\r[{bar}] e1 {strain:6.2%}  s1 {row['sigma1'] / 1e6:7.3f}  s2 {row['sigma2'] / 1e6:7.3f}  "
-              f"s3 {row['sigma3'] / 1e6:7.3f} MPa  b {row['b']:+.3f}  ev {row['eps_v']:+.3%}  "
-              f"elapsed {el:6.0f} s  ETA {eta:6.0f} s ", end="", file=sys.stderr, flush=True)
+        self.line.update(f"[{bar}] e1 {strain:6.2%}  s1 {row['sigma1'] / 1e6:7.3f}  s2 {row['sigma2'] / 1e6:7.3f}  "
+                         f"s3 {row['sigma3'] / 1e6:7.3f} MPa  b {row['b']:+.3f}  ev {row['eps_v']:+.3%}  "
+                         f"elapsed {el:6.0f} s  {format_eta(eta)}", force=force)
+
+    def note(self, text: str) -> None:
+        self.line.note(text)
+
+    def close(self) -> None:
+        self.line.close()
 
 
 def _scene_dict(scene) -> dict:
@@ -1164,6 +1175,8 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
         sim = Simulation.from_specimen(scene, specimen, device=device)
         protocol = ShearProtocol(scene, sim)
     run = TriaxialRun(scene=scene, sim=sim, protocol=protocol, records=records, hooks=hooks)
+    if restored or snap is not None:
+        _log_resume(records, sim, source=f"checkpoint {ckpt.path}" if restored else f"snapshot of {path}")
     bar = _Progress(enabled=progress, target=scene.triaxial.target_strain, every=scene.output.progress_seconds)
     loop = ShearLoop(run, checkpoint=ckpt, progress=bar, max_steps=max_steps, deadline=deadline)
     try:
@@ -1181,7 +1194,7 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
 
             summary.update(crushing_summary(records.h5, bodies_end=len(sim.bodies),
                                             hooks=[h for h in hooks if getattr(h, "is_breakage_hook", False)]))
-        records.h5.attrs["summary_json"] = json.dumps(summary)
+        records.h5.attrs["summary_json"] = dumps(summary)
         if summary["finished"]:
             ckpt.clear()  # the records end with the final snapshot: nothing left to resume
     finally:
@@ -1190,9 +1203,19 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
             close = getattr(h, "close", None)
             if callable(close):
                 close()
-        if progress:
-            print("", file=sys.stderr)
+        bar.close()
     return summary
+
+
+def _log_resume(records, sim, *, source: str) -> None:
+    """Say where a resumed run goes on from (step, time, axial strain of the last series row)."""
+    from coupling.progress import get_logger
+
+    g = records.h5["series"]
+    rows = records.series_rows()
+    eps1 = float(g["eps1"][rows - 1]) if rows and "eps1" in g else float("nan")
+    get_logger("run").info("resumed from the %s at step %d (t = %.6g s, e1 = %.4f %%, %d series rows)",
+                           source, int(sim.step_index), float(sim.time), 100.0 * eps1, rows)
 
 
 def _write_snapshot(run: TriaxialRun) -> None:

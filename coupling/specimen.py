@@ -334,6 +334,9 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False, deadl
     window = int(scene.output.interval_steps)
     history = []
     last = {"m": None, "print": 0.0}
+    from coupling.progress import ProgressLine
+
+    line = ProgressLine("consolidation", enabled=bool(progress), every=1.0)
 
     def ok(m, min_steps):
         return sim.step_index >= min_steps and m["stress_error"] <= cfg.stress_tolerance \
@@ -352,11 +355,8 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False, deadl
                 history.append((sim.step_index, m["void_ratio"]))
                 if on_window is not None:
                     on_window(sim, m)
-                if progress and time.perf_counter() - last["print"] > 1.0:
-                    last["print"] = time.perf_counter()
-                    import sys
-                    print(f"\rconsolidation step {sim.step_index}: stress error {m['stress_error']:.3%}, "
-                          f"unbalanced {m['unbalanced']:.3f}, e = {m['void_ratio']:.3f}", end="", file=sys.stderr)
+                line.update(f"step {sim.step_index}: stress error {m['stress_error']:.3%}, "
+                            f"unbalanced {m['unbalanced']:.3f}, e = {m['void_ratio']:.3f}")
                 if ok(m, min_steps):
                     return True
             if deadline is not None and time.perf_counter() >= deadline:
@@ -378,13 +378,9 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False, deadl
         if deadline is None or time.perf_counter() + agitation_steps * rate < deadline:
             _agitate(sim, proto, cfg, scene, np.random.default_rng([int(scene.seed), 7]))
             done = relax(cfg.max_consolidation_steps + agitation_steps, 0)
-        elif progress:
-            import sys
-            print(f"\nconsolidation: {agitation_steps} agitation steps would pass the deadline; left out",
-                  file=sys.stderr)
-    if progress:
-        import sys
-        print("", file=sys.stderr)
+        else:
+            line.note(f"{agitation_steps} agitation steps would pass the deadline; left out")
+    line.close()
     m = last["m"]
     if m is None:
         m = proto.window_measure()

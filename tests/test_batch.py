@@ -79,6 +79,17 @@ def checkpointed_runner(scene, *, out_dir, resume, progress, device, source):
             "resumed": resume}
 
 
+def wall_runner(scene, *, out_dir, resume, progress, device, source, wall_limit_s=None):
+    """A case that needs ``scene["need_s"]`` seconds (0.05 s once resumed: its checkpoint did the rest); stops
+    (finished false) when its wall limit is shorter, after using all of it, as run_scene does."""
+    need = 0.05 if resume else scene["need_s"][str(scene["triaxial"]["b"])]
+    if wall_limit_s is not None and wall_limit_s < need:
+        time.sleep(wall_limit_s)
+        return {"finished": False, "stopped": "wall limit", "wall_limit_s": wall_limit_s, "resumed": resume}
+    time.sleep(need)
+    return {"finished": True, "wall_limit_s": wall_limit_s, "resumed": resume}
+
+
 def square_plus_seed(item):
     """Deterministic per-item work (stands for one PD analysis)."""
     i, seed = item
@@ -305,6 +316,28 @@ def test_interrupted_case_resumes(tmp_path):
     assert data["cases"]["b0_NC"]["summary"]["resumed"] is True
     assert data["cases"]["b0.5_NC"]["summary"]["resumed"] is False
     assert all(e["state"] == "done" for e in data["cases"].values())
+
+
+def test_wall_limit_stops_cases_and_resume_finishes_them(tmp_path, capsys):
+    from coupling.cli import main
+
+    sweep = _write_sweep(tmp_path, bs=(0.0, 0.5, 1.0), runner="test_batch:wall_runner")
+    base = tmp_path / "base.toml"
+    base.write_text(base.read_text() + '[need_s]\n"0.0" = 0.05\n"0.5" = 30.0\n"1.0" = 0.05\n')
+    out = tmp_path / "out"
+    # the b = 0.5 case needs more than the limit: it gets the time left, stops, and no case starts after it
+    assert main(["batch", str(sweep), "--out", str(out), "--device", "cpu", "--wall-limit", "1.5"]) == 1
+    text = capsys.readouterr().out
+    assert "1 done, 0 failed, 2 not finished of 3" in text and "--resume" in text
+    cases = Manifest.read(out)["cases"]
+    assert [cases[n]["state"] for n in ("b0_NC", "b0.5_NC", "b1_NC")] == ["done", "stopped", "pending"]
+    assert 1.0 < cases["b0.5_NC"]["summary"]["wall_limit_s"] < 1.5
+    assert main(["batch", str(sweep), "--out", str(out), "--device", "cpu", "--wall-limit", "-1"]) == 2
+    # resumed: the stopped case goes on from its checkpoint, the pending one starts
+    data = run_sweep(sweep, out_dir=out, resume=True, device="cpu", wall_limit_s=60.0)
+    assert all(e["state"] == "done" for e in data["cases"].values())
+    assert data["cases"]["b0.5_NC"]["summary"]["resumed"] is True
+    assert data["cases"]["b1_NC"]["summary"]["resumed"] is False and data["cases"]["b0_NC"]["attempts"] == 1
 
 
 def test_cli_serial_exit_status(tmp_path, capsys):

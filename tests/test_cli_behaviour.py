@@ -1,0 +1,85 @@
+"""The command line as a user meets it: --version, strict JSON, progress in log files, mpirun misuse."""
+from __future__ import annotations
+
+import io
+import json
+import logging
+import math
+import subprocess
+import sys
+
+import pytest
+
+from coupling import progress as pg
+from coupling.cli import main, mpi_world_size
+from coupling.jsonio import dumps
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out.strip()
+    assert out.startswith("pdnscd ") and out.split()[1][0].isdigit()
+
+
+def test_json_has_null_not_nan():
+    import numpy as np
+
+    text = dumps({"a": float("nan"), "b": [1.0, float("inf"), np.float32(2.5)], "c": np.array([np.nan, 3.0]),
+                  "d": (1, 2)})
+    assert "NaN" not in text and "Infinity" not in text
+    assert json.loads(text) == {"a": None, "b": [1.0, None, 2.5], "c": [None, 3.0], "d": [1, 2]}
+
+
+def test_eta_never_nan():
+    assert pg.format_eta(float("nan")) == "ETA --" and pg.format_eta(None) == "ETA --"
+    assert pg.format_eta(math.inf) == "ETA --" and pg.format_eta(42.0) == "ETA 42 s"
+    assert pg.format_eta(600.0) == "ETA 10.0 min" and pg.format_eta(9000.0) == "ETA 2.5 h"
+
+
+def test_progress_in_a_log_file_has_no_carriage_returns(monkeypatch):
+    buf = io.StringIO()  # not a terminal
+    monkeypatch.setattr(sys, "stderr", buf)
+    pg.setup_logging(logging.INFO)
+    line = pg.ProgressLine("shear", log_seconds=3600.0)
+    assert not line.terminal
+    for k in range(50):
+        line.update(f"step {k}")
+    line.note("something happened")
+    line.close()
+    text = buf.getvalue()
+    assert "\r" not in text
+    lines = text.splitlines()
+    # the first update, the note and the last state: not one line per update
+    assert len(lines) == 3 and lines[0].endswith("shear: step 0") and lines[-1].endswith("shear: step 49")
+    assert "something happened" in lines[1]
+
+
+def test_progress_on_a_terminal_redraws_in_place(monkeypatch):
+    buf = io.StringIO()
+    monkeypatch.setattr(sys, "stderr", buf)
+    line = pg.ProgressLine("crush", every=0.0, terminal=True)
+    line.update("a")
+    line.update("b")
+    line.close()
+    assert buf.getvalue() == "\rcrush: a\x1b[K\rcrush: b\x1b[K\n"
+
+
+def test_mpi_world_size_from_launcher_variables():
+    assert mpi_world_size({}) == 1
+    assert mpi_world_size({"PMI_SIZE": "4"}) == 4
+    assert mpi_world_size({"OMPI_COMM_WORLD_SIZE": "2", "PMI_SIZE": "x"}) == 2
+
+
+def test_run_under_mpirun_is_a_clear_error(monkeypatch, capsys):
+    monkeypatch.setenv("PMI_SIZE", "2")
+    assert main(["run", "configs/triaxial_nc_small.toml"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "2 MPI processes" in err and "pdnscd batch" in err
+
+
+def test_log_level_option():
+    res = subprocess.run([sys.executable, "-m", "coupling.cli", "--log-level", "loud", "figures", "x"],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "--log-level" in res.stderr
