@@ -27,6 +27,7 @@ Inputs are plain numpy arrays named like the :class:`nscd.model.Model` attribute
 """
 from __future__ import annotations
 
+import math
 import os
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
@@ -45,6 +46,8 @@ __all__ = [
     "write_step",
     "write_xdmf",
     "read_step",
+    "xdmf_times",
+    "placeholder_contacts",
     "export_run",
     "snapshot_to_viz",
     "surfaces_from_snapshot",
@@ -338,7 +341,15 @@ def _data_item(parent, h5name: str, ds) -> None:
 
 
 def write_xdmf(viz_path: str | Path, xdmf_path: str | Path | None = None) -> Path:
-    """Write the XDMF 3 file describing every step of the viz HDF5 (atomically); returns its path."""
+    """Write the XDMF 3 file describing every step of the viz HDF5 (atomically); returns its path.
+
+    Layout: ``Domain/Grid[Name=run]`` is a spatial collection of one temporal collection per
+    part (``bodies``, ``centres``, ``contacts``, ``walls``), each holding one uniform grid per
+    snapshot with its ``Time``. ParaView and VTK's XDMF readers then show one block per part
+    under the same name at every time (a temporal collection of spatial collections makes
+    them ``bodies``, ``bodies[1]``, ...). Every grid carries field data (``Center="Grid"``):
+    ``time`` (s), ``axial_strain`` (ε1 = ln(H0/H), NaN when the series lacks it) and ``step``.
+    """
     import h5py
 
     from coupling.batch import atomic_write_text
@@ -348,19 +359,23 @@ def write_xdmf(viz_path: str | Path, xdmf_path: str | Path | None = None) -> Pat
     rel = os.path.relpath(viz_path, xdmf_path.parent)
     root = ET.Element("Xdmf", Version="3.0", attrib={"xmlns:xi": "http://www.w3.org/2001/XInclude"})
     domain = ET.SubElement(root, "Domain")
-    series = ET.SubElement(domain, "Grid", Name="run", GridType="Collection", CollectionType="Temporal")
+    run = ET.SubElement(domain, "Grid", Name="run", GridType="Collection", CollectionType="Spatial")
     with h5py.File(viz_path, "r") as f:
         steps = sorted(f["steps"].keys()) if "steps" in f else []
+        present = [p for p in PARTS if any(p in f["steps"][k] for k in steps)]
+        series = {p: ET.SubElement(run, "Grid", Name=p, GridType="Collection", CollectionType="Temporal")
+                  for p in present}
         for key in steps:
             g = f["steps"][key]
-            coll = ET.SubElement(series, "Grid", Name=f"step_{key}", GridType="Collection", CollectionType="Spatial")
-            ET.SubElement(coll, "Time", Value=repr(float(g.attrs["time"])))
-            for part in PARTS:
+            fields = {"time": float(g.attrs["time"]), "axial_strain": float(g.attrs.get("strain", np.nan)),
+                      "step": int(g.attrs.get("step", int(key)))}
+            for part in present:
                 if part not in g:
                     continue
                 pg = g[part]
                 ttype, npe = _TOPOLOGY[part]
-                grid = ET.SubElement(coll, "Grid", Name=part, GridType="Uniform")
+                grid = ET.SubElement(series[part], "Grid", Name=part, GridType="Uniform")
+                ET.SubElement(grid, "Time", Value=repr(fields["time"]))
                 topo = ET.SubElement(grid, "Topology", TopologyType=ttype, NumberOfElements=str(pg["cells"].shape[0]),
                                      NodesPerElement=str(npe))
                 _data_item(topo, rel, pg["cells"])
@@ -374,26 +389,45 @@ def write_xdmf(viz_path: str | Path, xdmf_path: str | Path | None = None) -> Pat
                     at = ET.SubElement(grid, "Attribute", Name=name, AttributeType="Scalar" if ds.ndim == 1 else "Vector",
                                        Center=center)
                     _data_item(at, rel, ds)
+                for name, value in fields.items():  # field data (one value per grid): time (s), ε1, step
+                    at = ET.SubElement(grid, "Attribute", Name=name, AttributeType="Scalar", Center="Grid")
+                    di = ET.SubElement(at, "DataItem", Dimensions="1", Format="XML",
+                                       NumberType="Int" if isinstance(value, int) else "Float",
+                                       Precision="4" if isinstance(value, int) else "8")
+                    di.text = repr(value) if math.isfinite(value) else "nan"
     ET.indent(root)
     atomic_write_text(xdmf_path, '<?xml version="1.0" ?>\n' + ET.tostring(root, encoding="unicode") + "\n")
     return xdmf_path
 
 
+def xdmf_times(xdmf_path: str | Path, part: str = "bodies") -> list[float]:
+    """The snapshot times (s) of one part's series in an XDMF file from :func:`write_xdmf`."""
+    series = ET.parse(xdmf_path).getroot().find(f"Domain/Grid/Grid[@Name='{part}']")
+    if series is None:
+        raise KeyError(f"{xdmf_path} has no {part!r} series")
+    return [float(g.find("Time").get("Value")) for g in series.findall("Grid")]
+
+
 def read_step(xdmf_path: str | Path, step: int, part: str = "bodies"):
-    """One grid (``bodies``, ``centres`` or ``contacts``) of step ``step`` (position in the series) as a meshio Mesh."""
+    """One grid (``bodies``, ``centres``, ``contacts`` or ``walls``) of step ``step`` (position in the series) as a meshio Mesh."""
     import tempfile
 
     import meshio
 
     xdmf_path = Path(xdmf_path)
     tree = ET.parse(xdmf_path)
-    series = tree.getroot().find("Domain/Grid")
+    series = tree.getroot().find(f"Domain/Grid/Grid[@Name='{part}']")
+    if series is None:
+        raise KeyError(f"step {step} of {xdmf_path} has no {part!r} grid")
     steps = series.findall("Grid")
     if not -len(steps) <= step < len(steps):
         raise IndexError(f"{xdmf_path} has {len(steps)} steps, asked for step {step}")
-    grid = steps[step].find(f"Grid[@Name='{part}']")
-    if grid is None:
-        raise KeyError(f"step {step} of {xdmf_path} has no {part!r} grid")
+    import copy
+
+    grid = copy.deepcopy(steps[step])
+    for child in list(grid):  # meshio reads neither a grid's Time nor field data (Center="Grid")
+        if child.tag == "Time" or (child.tag == "Attribute" and child.get("Center") == "Grid"):
+            grid.remove(child)
     root = ET.Element("Xdmf", Version="3.0")
     ET.SubElement(root, "Domain").append(grid)
     fd, tmp = tempfile.mkstemp(suffix=".xdmf", dir=xdmf_path.parent)  # HDF paths are relative to the XDMF
@@ -481,8 +515,11 @@ def _index_of(ids: np.ndarray, query: np.ndarray, what: str) -> np.ndarray:
 
 
 def snapshot_to_viz(snap: dict, *, subdivisions: int = 1, surfaces: ShapeSurfaces | None = None,
-                    spheres: str = "surface") -> dict:
-    """The grids of one records snapshot (:func:`snapshot_geometry` output plus walls)."""
+                    spheres: str = "surface", zero_force_contacts: bool = False) -> dict:
+    """The grids of one records snapshot (:func:`snapshot_geometry` output plus walls).
+
+    Contacts that carry no force (speculative contacts of the swept collision margin, the
+    gaps not yet closed) are left out unless ``zero_force_contacts``."""
     from geometry.checks import check_choice
 
     check_choice("viz.spheres", spheres, ("surface", "glyph"))
@@ -493,7 +530,10 @@ def snapshot_to_viz(snap: dict, *, subdivisions: int = 1, surfaces: ShapeSurface
     pos = np.asarray(bodies["position"], np.float64).reshape(n, 3)
     quat = np.asarray(bodies.get("orientation", np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))), np.float64).reshape(n, 4)
     kw = {}
-    c = snap.get("contacts") or {}
+    c = dict(snap.get("contacts") or {})
+    if "force" in c and len(c["force"]) and not zero_force_contacts:
+        keep = np.linalg.norm(np.asarray(c["force"], np.float64).reshape(-1, 3), axis=1) > 0.0
+        c = {k: np.asarray(v)[keep] for k, v in c.items()}
     if "body_a" in c and len(c["body_a"]):
         a_id = np.asarray(c["body_a"], np.int64)
         b_id = np.asarray(c["body_b"], np.int64)
@@ -531,6 +571,17 @@ def snapshot_to_viz(snap: dict, *, subdivisions: int = 1, surfaces: ShapeSurface
     return geo
 
 
+def placeholder_contacts(geo: dict) -> dict[str, np.ndarray]:
+    """A ``contacts`` grid for a snapshot without loaded contacts: one zero-length line at the
+    centroid of the grains, ``body_a = body_b = -1``, forces 0. Every step then has the same
+    four blocks (ParaView keeps block names and colour maps over time; empty grids are not
+    read by every XDMF reader)."""
+    c = np.asarray(geo["centres"]["points"], np.float64).reshape(-1, 3)
+    p = c.mean(axis=0) if c.size else np.zeros(3)
+    return {"points": np.stack([p, p]), "cells": np.array([[0, 1]], np.int64), "body_a": np.array([-1], np.int64),
+            "body_b": np.array([-1], np.int64), "force": np.zeros(1), "normal_force": np.zeros(1)}
+
+
 def export_run(h5_path: str | Path, *, subdivisions: int = 1, xdmf_path: str | Path | None = None,
                every: int = 1, spheres: str = "surface", progress: bool = False) -> Path:
     """Write ``<run>.viz.h5`` and ``<run>.xdmf`` for the snapshots of a run's records file.
@@ -564,6 +615,8 @@ def export_run(h5_path: str | Path, *, subdivisions: int = 1, xdmf_path: str | P
                 row = int(at.get("series_rows", 0)) - 1
                 strain = float(strain_col[row]) if strain_col is not None and 0 <= row < strain_col.size else None
                 geo = snapshot_to_viz(snap, subdivisions=subdivisions, spheres=spheres)
+                if "contacts" not in geo:
+                    geo["contacts"] = placeholder_contacts(geo)
                 previous = write_step(viz, index, time=float(at.get("time", step)), strain=strain, geometry=geo,
                                       previous=previous)
                 viz[f"steps/{index:06d}"].attrs["step"] = int(step)

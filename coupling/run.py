@@ -1084,6 +1084,25 @@ class _Progress:
         self.line.close()
 
 
+class _ProgressObserver(ShearObserver):
+    """Shows the long hook calls (the breakage screening's PD batch) on the progress line."""
+
+    def __init__(self, bar: _Progress):
+        self.bar = bar
+
+    def hook_started(self, loop, hook) -> None:
+        if getattr(hook, "may_run_long", False):
+            name = getattr(hook, "call_name", type(hook).__name__)
+            self.bar.line.update(f"{name} at step {loop.run.sim.step_index} (PD batch of the loaded grains) ...",
+                                 force=self.bar.line.terminal)
+
+    def hook_done(self, loop, hook, info, wall_s: float) -> None:
+        if getattr(hook, "may_run_long", False) and isinstance(info, dict) and info.get("candidates", 0):
+            name = getattr(hook, "call_name", type(hook).__name__)
+            self.bar.note(f"{name} at step {loop.run.sim.step_index}: {info['candidates']} grain(s) analysed by PD, "
+                          f"{info.get('broken', 0)} broken into {info.get('children', 0)} piece(s), {wall_s:.1f} s")
+
+
 def _scene_dict(scene) -> dict:
     from coupling.scene import scene_to_dict
 
@@ -1178,7 +1197,8 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
     if restored or snap is not None:
         _log_resume(records, sim, source=f"checkpoint {ckpt.path}" if restored else f"snapshot of {path}")
     bar = _Progress(enabled=progress, target=scene.triaxial.target_strain, every=scene.output.progress_seconds)
-    loop = ShearLoop(run, checkpoint=ckpt, progress=bar, max_steps=max_steps, deadline=deadline)
+    loop = ShearLoop(run, checkpoint=ckpt, progress=bar, max_steps=max_steps, deadline=deadline,
+                     observer=_ProgressObserver(bar) if progress else None)
     try:
         if snap is None and not restored:
             _write_snapshot(run)  # the consolidated specimen (series row 0 is written after one interval)

@@ -108,12 +108,22 @@ def test_export_run_opens_in_meshio_with_expected_counts(tmp_path):
     assert xdmf == tmp_path / "run.xdmf" and (tmp_path / "run.viz.h5").is_file()
     root = ET.parse(xdmf).getroot()
     assert root.get("Version") == "3.0"
-    series = root.find("Domain/Grid")
-    assert series.get("CollectionType") == "Temporal" and len(series.findall("Grid")) == 2
-    assert [float(g.find("Time").get("Value")) for g in series.findall("Grid")] == [0.0, 1e-3]
+    run = root.find("Domain/Grid")
+    assert run.get("CollectionType") == "Spatial"
+    assert [g.get("Name") for g in run.findall("Grid")] == ["bodies", "centres", "contacts", "walls"]
+    for series in run.findall("Grid"):  # one temporal series per part, one grid per snapshot, one name
+        assert series.get("CollectionType") == "Temporal" and len(series.findall("Grid")) == 2
+        assert {g.get("Name") for g in series.findall("Grid")} == {series.get("Name")}
+    assert pv.xdmf_times(xdmf) == pv.xdmf_times(xdmf, "walls") == [0.0, 1e-3]
+    # axial strain, time and step as field data of every grid
+    fields = {a.get("Name"): float(a.find("DataItem").text) for a in
+              run.find("Grid[@Name='contacts']").findall("Grid")[1].findall("Attribute[@Center='Grid']")}
+    assert fields == {"time": 1e-3, "axial_strain": 0.01, "step": 100.0}
     # every HDF reference resolves inside the viz file
     with h5py.File(tmp_path / "run.viz.h5", "r") as f:
         for di in root.iter("DataItem"):
+            if di.get("Format") == "XML":  # inline field data
+                continue
             fname, dpath = di.text.strip().split(":")
             assert fname == "run.viz.h5"
             assert list(f[dpath].shape) == [int(x) for x in di.get("Dimensions").split()]
@@ -236,7 +246,7 @@ def test_static_topology_linked_faces_used_glyph_mode_and_every(tmp_path):
     # glyph mode: spheres only as centres; every=2 keeps steps 0 and 2 (the last always)
     xdmf = pv.export_run(path, spheres="glyph", every=2)
     root = ET.parse(xdmf).getroot()
-    assert len(root.find("Domain/Grid").findall("Grid")) == 2
+    assert len(pv.xdmf_times(xdmf)) == 2
     m = pv.read_step(xdmf, 1, "bodies")
     assert m.points.shape == (3 * 8, 3) and len(m.cells[0].data) == 36
     assert pv.read_step(xdmf, 1, "centres").points.shape == (6, 3)
@@ -258,3 +268,27 @@ def test_unknown_contact_body_id_raises(tmp_path):
                       "vertices": CUBE}
     with pytest.raises(ValueError, match=r"shapes/piece_body holds rows \[3\] outside the 3 rows of bodies"):
         pv.snapshot_to_viz(snap)
+
+
+def test_vtk_reads_every_step_with_the_same_block_names(tmp_path):
+    """VTK's XDMF reader (the one in the vtk wheel): four blocks named alike at every time; contacts
+    at t = 0 (a placeholder when none carries force); zero-force contacts left out; ε1 as field data."""
+    vtk = pytest.importorskip("vtk")
+    snaps = [_snapshot(5, step=0, with_piece=False), _snapshot(7, step=1)]
+    snaps[0]["contacts"]["force"][:] = 0.0  # speculative contacts only, as after consolidation
+    snaps[1]["contacts"]["force"][1] = 0.0
+    xdmf = pv.export_run(_records(tmp_path, snaps))
+    r = vtk.vtkXdmfReader()
+    r.SetFileName(str(xdmf))
+    r.UpdateInformation()
+    assert tuple(r.GetOutputInformation(0).Get(vtk.vtkStreamingDemandDrivenPipeline.TIME_STEPS())) == (0.0, 1e-3)
+    seen = []
+    for t, n_contacts, strain in ((0.0, 1, 0.0), (1e-3, 2, 0.01)):
+        r.UpdateTimeStep(t)
+        out = r.GetOutputDataObject(0)
+        names = [out.GetMetaData(i).Get(vtk.vtkCompositeDataSet.NAME()) for i in range(out.GetNumberOfBlocks())]
+        seen.append(names)
+        blocks = dict(zip(names, (out.GetBlock(i) for i in range(out.GetNumberOfBlocks()))))
+        assert blocks["contacts"].GetNumberOfCells() == n_contacts
+        assert blocks["bodies"].GetFieldData().GetArray("axial_strain").GetValue(0) == pytest.approx(strain)
+    assert seen[0] == seen[1] == ["bodies", "centres", "contacts", "walls"]
