@@ -63,9 +63,9 @@ class CheckpointError(RuntimeError):
 class CheckpointConfig:
     """``[checkpoint]`` of a scene: interval in axial strain and/or wall seconds (0 = off)."""
 
-    every_strain: float = 0.01
-    every_seconds: float = 600.0
-    enabled: bool = True
+    every_strain: float = 0.01  # a checkpoint every this much axial strain (0 = off)
+    every_seconds: float = 600.0  # ... and every this many wall seconds (0 = off)
+    enabled: bool = True  # false: no checkpoints (a killed run resumes from its last snapshot)
 
     def __post_init__(self):
         check_range("checkpoint.every_strain", self.every_strain, low=0.0, high=1.0)

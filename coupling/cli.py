@@ -23,6 +23,7 @@ COMMANDS = {
     "thornton": ("coupling.cmd_thornton", "regular-packing triaxial benchmark against Thornton (1979)"),
     "figures": ("coupling.cmd_figures", "paper figures and tables from a run or a sweep directory"),
     "batch": ("coupling.cmd_batch", "run a sweep of cases (serial or under mpirun)"),
+    "export": ("coupling.cmd_export", "ParaView files (XDMF) of a run or crush output directory"),
 }
 
 

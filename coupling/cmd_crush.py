@@ -42,8 +42,10 @@ def load_config(path=None, overrides: dict | None = None):
     from coupling.config_io import from_dict, load_toml
     from coupling.crush_records import CrushConfig
 
+    from coupling.crush_records import apply_deprecated_keys
+
     path = Path(path) if path else DEFAULT_CONFIG
-    data = load_toml(path)
+    data = apply_deprecated_keys(load_toml(path), source=str(path))
     for dotted, value in (overrides or {}).items():
         if value is None:
             continue
@@ -106,7 +108,7 @@ def run_crush(cfg, *, n_grains: int = 0, progress: bool = True, source: str | No
         gcs = np.array([gc0])
     b = ModelBuilder()
     for g in range(n):
-        mat = replace(cfg.material, critical_energy_release_rate=float(gcs[g]))
+        mat = cfg.material.to_pd(critical_energy_release_rate=float(gcs[g]))
         b.add_grain(pts, spacing=h, horizon=delta, material=mat, partial_volume=cfg.discretisation.partial_volume)
     model = b.finalize(cfg.device)
     t_build = time.perf_counter() - t0
@@ -165,7 +167,7 @@ def run_crush(cfg, *, n_grains: int = 0, progress: bool = True, source: str | No
 
 def main(args) -> int:
     from coupling.config_io import to_dict
-    from coupling.crush_records import write_hdf5, write_plot
+    from coupling.crush_records import export_crush_xdmf, write_hdf5, write_plot
 
     if args.points is not None:
         check_range("--points", args.points, low=20, high=10**8, integer=True)
@@ -197,6 +199,7 @@ def main(args) -> int:
     write_hdf5(out / "crush.h5", to_dict(cfg), summary, model, state, results, gcs)
     write_plot(out / "crush.png", results, summary["diameter"])
     summary["hdf5"] = str(out / "crush.h5")
+    summary["xdmf"] = str(export_crush_xdmf(out / "crush.h5"))
     summary["plot"] = str(out / "crush.png")
     if args.json:
         print(dumps(summary))

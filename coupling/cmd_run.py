@@ -3,7 +3,7 @@
 Prepares (or loads, ``specimen.file``) the consolidated specimen, shears it to
 ``triaxial.target_strain`` and writes the records file (docs/records.md). A progress bar on
 stderr shows ε1, σ1, σ2, σ3, b, εv and the ETA; the summary (stdout, ``--json`` for JSON)
-names the output file and gives peak and final φ_m, η, εv, the largest deviations of b and
+names the output file (and the ParaView ``run.xdmf`` written beside it, unless ``--no-viz``) and gives peak and final φ_m, η, εv, the largest deviations of b and
 σ3 from target after 2 % axial strain, the particle count and the wall time.
 ``--wall-limit S`` (a cluster job's time limit less a margin): no shear step starts after S
 wall seconds, nor a screening whose PD batch would not fit; the run ends with a snapshot and a
@@ -24,6 +24,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--device", default=None, help="Warp device (cpu, cuda:0); default [nscd].device")
     parser.add_argument("--resume", action="store_true", help="continue from the last snapshot in --out")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    parser.add_argument("--no-viz", action="store_true", help="do not write the ParaView run.xdmf at the end")
     parser.add_argument("--wall-limit", type=float, default=None, metavar="S",
                         help="stop cleanly (snapshot, checkpoint) before S wall seconds; --resume goes on")
 
@@ -39,6 +40,17 @@ def main(args) -> int:
     out = Path(args.out) if args.out else Path("runs") / scene.name
     summary = run_scene(scene, out_dir=out, resume=args.resume, progress=not args.no_progress,
                         device=args.device, wall_limit_s=args.wall_limit)
+    if not args.no_viz:
+        from coupling import paraview
+
+        try:
+            if paraview.has_snapshots(summary["output"]):
+                summary["viz"] = str(paraview.export_run(summary["output"]))
+        except Exception as exc:  # the run is done: a ParaView problem is reported, not fatal
+            from coupling.progress import get_logger
+
+            summary["viz_error"] = f"{type(exc).__name__}: {exc}"
+            get_logger("run").warning("ParaView export failed: %s (retry with 'pdnscd export %s')", exc, out)
     if args.json:
         print(dumps(summary, indent=2))
     else:

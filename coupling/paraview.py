@@ -614,6 +614,8 @@ def export_run(h5_path: str | Path, *, subdivisions: int = 1, xdmf_path: str | P
                 at = snap.get("attrs", {})
                 row = int(at.get("series_rows", 0)) - 1
                 strain = float(strain_col[row]) if strain_col is not None and 0 <= row < strain_col.size else None
+                if strain is None and row < 0 and strain_col is not None:
+                    strain = 0.0  # before the first series row: the consolidated specimen, not sheared yet
                 geo = snapshot_to_viz(snap, subdivisions=subdivisions, spheres=spheres)
                 if "contacts" not in geo:
                     geo["contacts"] = placeholder_contacts(geo)

@@ -1,7 +1,7 @@
 """Scene configuration: one TOML file → one :class:`Scene` (nested ``@dataclass(kw_only=True)``).
 
 A scene file has top-level keys ``name``, ``seed``, ``effects = [...]`` and the tables
-``[specimen]``, ``[material]``, ``[nscd]``, ``[triaxial]``, ``[output]``; crushable scenes
+``[specimen]``, ``[material]``, ``[nscd]``, ``[triaxial]``, ``[output]``, ``[checkpoint]``; crushable scenes
 also carry ``[crushing]`` and ``[pd]``. Those two are kept here as raw dicts: they are
 validated by the coupling's breakage dataclasses (``coupling/breakage.py``) when
 ``"crushing"`` is in ``effects``, so a non-crushable run never imports :mod:`pd`.
@@ -16,6 +16,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from coupling.checkpoint import CheckpointConfig
 from coupling.config_io import from_dict, load_toml, to_dict
 from geometry.checks import ConfigError, check_choice, check_positive, check_range
 
@@ -74,27 +75,27 @@ class SpecimenConfig:
     whole-box e −0.02 to −0.03 at 100–1000 grains, ≈ 0.61 extrapolated to the 16 mm box).
     """
 
-    count: int = 300
-    diameter: float = 1.0e-3
-    size_distribution: str = "mono"
-    d_min: float = 0.0
-    d_max: float = 0.0
-    diameters: list = field(default_factory=list)
-    box_width: float = 0.0
-    aspect: float = 1.025
-    initial_packing_fraction: float = 0.30
-    prep_friction: float = 0.0
-    stress_tolerance: float = 0.01
-    unbalanced_tolerance: float = 0.02
-    max_consolidation_steps: int = 40000
-    min_consolidation_steps: int = 500
-    consolidation_wall_speed: float = 0.5
-    fixed_bottom: bool = True
-    agitation_cycles: int = 0
-    agitation_speed: float = 1.0
-    agitation_stress_fraction: float = 0.1
-    agitation_steps: int = 100
-    file: str = ""
+    count: int = 300  # number of grains
+    diameter: float = 1.0e-3  # grain diameter (size_distribution = "mono")
+    size_distribution: str = "mono"  # "mono": all `diameter`; "uniform": uniform in [d_min, d_max]; "list": `diameters` cycled
+    d_min: float = 0.0  # smallest diameter ("uniform")
+    d_max: float = 0.0  # largest diameter ("uniform")
+    diameters: list = field(default_factory=list)  # diameters cycled over the grains ("list")
+    box_width: float = 0.0  # cross-section width; 0: 16 mm scaled with the solid volume
+    aspect: float = 1.025  # initial box height / width
+    initial_packing_fraction: float = 0.30  # solid fraction of the random placement box
+    prep_friction: float = 0.0  # grain friction during consolidation (lower: denser)
+    stress_tolerance: float = 0.01  # consolidated when the wall stresses are within this share of sigma3
+    unbalanced_tolerance: float = 0.02  # ... and the unbalanced force ratio is below this
+    max_consolidation_steps: int = 40000  # give up (error) after this many steps
+    min_consolidation_steps: int = 500  # at least this many steps
+    consolidation_wall_speed: float = 0.5  # wall speed limit during consolidation
+    fixed_bottom: bool = True  # bottom wall held during consolidation (else six force-controlled walls)
+    agitation_cycles: int = 0  # densifying agitation cycles after consolidation (0 = off)
+    agitation_speed: float = 1.0  # rms random grain speed given at each cycle
+    agitation_stress_fraction: float = 0.1  # wall load during agitation, share of sigma3
+    agitation_steps: int = 100  # steps per agitation cycle
+    file: str = ""  # load this consolidated specimen (specimen.h5 of an earlier run) instead of preparing one
 
     def __post_init__(self):
         check_range("specimen.count", self.count, low=1, high=10_000_000, integer=True)
@@ -142,12 +143,12 @@ class SpecimenConfig:
 class MaterialConfig:
     """Grain and wall material ([material]); density is the true one, scaled by ``density_scale``."""
 
-    density: float = 2650.0
-    density_scale: float = 30.0
-    friction: float = 0.3
-    wall_friction: float = 0.0
-    young_modulus: float = 100.0e9
-    poisson_ratio: float = 0.15
+    density: float = 2650.0  # true grain density
+    density_scale: float = 30.0  # density scaling of the NSCD dynamics (quasi-static shear at a larger time step)
+    friction: float = 0.3  # grain-grain Coulomb friction (with the "friction" effect)
+    wall_friction: float = 0.0  # grain-wall friction (with the "friction" effect)
+    young_modulus: float = 100.0e9  # grain Young's modulus (PD analyses; NSCD contacts are rigid)
+    poisson_ratio: float = 0.15  # grain Poisson's ratio (PD analyses)
 
     def __post_init__(self):
         check_positive("material.density", self.density)
@@ -170,13 +171,13 @@ class NscdConfig:
     PGS variant (``method``: "auto" = sequential Gauss–Seidel on the CPU, contact-coloured
     on CUDA; see nscd.solver.SolverOptions and docs/nscd.md)."""
 
-    dt: float = 1.0e-5
-    iterations: int = 100
-    tolerance: float = 1.0e-6
-    sor: float = 1.0
-    contact_capacity_per_body: int = 16
-    method: str = "auto"
-    device: str = "cpu"
+    dt: float = 1.0e-5  # NSCD time step
+    iterations: int = 100  # PGS sweeps per step
+    tolerance: float = 1.0e-6  # PGS stops early below this velocity change
+    sor: float = 1.0  # over-relaxation factor of the PGS sweeps
+    contact_capacity_per_body: int = 16  # contact buffer size per body (overflow raises)
+    method: str = "auto"  # PGS variant; auto: sequential on the CPU, contact-coloured on CUDA (docs/nscd.md)
+    device: str = "cpu"  # Warp device: cpu or cuda:N (--device overrides)
 
     def __post_init__(self):
         from nscd.solver import METHODS  # the solver's list (imports warp; every scene runs NSCD)
@@ -199,17 +200,17 @@ class TriaxialConfig:
     ``wall_density · wall_thickness`` (kg/m²) loaded by σ·A (force-controlled).
     """
 
-    sigma3: float = 1.5e6
-    b: float = 0.5
-    platen_velocity: float = 0.05
-    target_strain: float = 0.60
-    wall_density: float = 79500.0
-    wall_thickness: float = 1.0e-3
-    stress_smoothing_steps: int = 1
-    stress_sample_steps: int = 5
-    stress_integral_gain: float = 0.1
-    wall_speed_limit: float = 0.25
-    relax_steps_before_shear: int = 0
+    sigma3: float = 1.5e6  # confining stress on the x walls (and consolidation stress)
+    b: float = 0.5  # intermediate principal stress ratio (sigma2 - sigma3) / (sigma1 - sigma3)
+    platen_velocity: float = 0.05  # top platen speed
+    target_strain: float = 0.60  # axial strain ln(H0/H) at which the shear ends
+    wall_density: float = 79500.0  # wall areal mass = wall_density * wall_thickness
+    wall_thickness: float = 1.0e-3  # (see wall_density)
+    stress_smoothing_steps: int = 1  # sigma1 smoothed over this many steps for the sigma2 target
+    stress_sample_steps: int = 5  # wall stresses sampled every this many steps
+    stress_integral_gain: float = 0.1  # integral gain of the servo (docs/triaxial.md)
+    wall_speed_limit: float = 0.25  # servo wall speed limit
+    relax_steps_before_shear: int = 0  # steps at rest between consolidation and shear
 
     def __post_init__(self):
         check_range("triaxial.sigma3", self.sigma3, low=1.0, high=1.0e10)
@@ -229,10 +230,10 @@ class TriaxialConfig:
 class OutputConfig:
     """Records ([output]): time-series interval, snapshot interval, file name."""
 
-    interval_steps: int = 100
-    snapshot_steps: int = 2000
-    file: str = "run.h5"
-    progress_seconds: float = 1.0
+    interval_steps: int = 100  # one series row (averaged) every this many steps
+    snapshot_steps: int = 2000  # one snapshot (bodies, contacts, restart state) every this many steps
+    file: str = "run.h5"  # records file name in the output directory
+    progress_seconds: float = 1.0  # progress line refresh on a terminal
 
     def __post_init__(self):
         check_range("output.interval_steps", self.interval_steps, low=1, integer=True)
@@ -263,6 +264,7 @@ class Scene:
     nscd: NscdConfig = field(default_factory=NscdConfig)
     triaxial: TriaxialConfig = field(default_factory=TriaxialConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
+    checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
     crushing: dict = field(default_factory=dict)
     pd: dict = field(default_factory=dict)
 

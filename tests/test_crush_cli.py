@@ -36,7 +36,7 @@ def test_unknown_config_key(capsys, tmp_path):
     cfg.write_text("[material]\nyoung = 1e9\n")
     rc, _, err = _run([str(cfg), "--quiet"], capsys)
     assert rc == 2
-    assert "material.young" in err and "youngs_modulus" in err and str(cfg) in err
+    assert "material.young" in err and "young_modulus" in err and str(cfg) in err
 
 
 def test_horizon_smaller_than_spacing(capsys, tmp_path):
