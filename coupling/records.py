@@ -18,6 +18,8 @@ Layout (docs/records.md):
   body_b, point, normal, force}`` (body ids, with "contact_output"), ``solver/*`` (warm
   start), attrs ``step``, ``time``, ``series_rows`` and the protocol state (``protocol_json``).
 - ``/events/<table>/<column>``: growable tables filled by the coupling (breakage events).
+- every dataset has a ``units`` attribute (:func:`coupling.units.units_of`: ``m``, ``Pa``,
+  ``1`` for ratios, ``count``, ``id``, ``flag``, ``text`` ...).
 
 The file is flushed after every write, so a crash loses at most the last output interval.
 """
@@ -28,6 +30,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from coupling.units import units_of
 
 __all__ = ["RecordsWriter", "read_series", "list_snapshots", "read_snapshot", "read_scene_dict", "FORMAT"]
 
@@ -72,6 +76,7 @@ class RecordsWriter:
             if name not in g:
                 ds = g.create_dataset(name, shape=(n,), maxshape=(None,), dtype="f8", chunks=(256,),
                                       fillvalue=np.nan)
+                ds.attrs["units"] = units_of(f"series/{name}")
             ds = g[name]
             ds.resize(n + 1, axis=0)
             ds[n] = float(value)
@@ -104,7 +109,8 @@ class RecordsWriter:
                     put(group.create_group(k), v)
                 else:
                     arr = np.asarray(v)
-                    group.create_dataset(k, data=arr, compression="gzip" if arr.size > 4096 else None)
+                    ds = group.create_dataset(k, data=arr, compression="gzip" if arr.size > 4096 else None)
+                    ds.attrs["units"] = units_of(ds.name)
 
         put(sg, data)
         sg.attrs["step"] = int(step)
@@ -138,7 +144,8 @@ class RecordsWriter:
             else:
                 dtype, v = h5py.string_dtype(), json.dumps(np.asarray(value).tolist() if hasattr(value, "shape") else value)
             if col not in g:
-                g.create_dataset(col, shape=(n,), maxshape=(None,), dtype=dtype, chunks=(64,))
+                ds = g.create_dataset(col, shape=(n,), maxshape=(None,), dtype=dtype, chunks=(64,))
+                ds.attrs["units"] = units_of(f"events/{table}/{col}")
             ds = g[col]
             ds.resize(n + 1, axis=0)
             ds[n] = v

@@ -104,9 +104,21 @@ def test_every_dataset_has_units(run_dir):
     missing = []
 
     def visit(name, obj):
-        if isinstance(obj, h5py.Dataset) and "units" not in obj.attrs:
+        if isinstance(obj, h5py.Dataset) and obj.attrs.get("units", "unspecified") == "unspecified":
             missing.append(name)
 
     with h5py.File(out / "run.h5", "r") as f:
         f.visititems(visit)
+        assert f["series/sigma1"].attrs["units"] == "Pa" and f["series/time"].attrs["units"] == "s"
+        snap = sorted(f["snapshots"])[-1]
+        assert f[f"snapshots/{snap}/bodies/position"].attrs["units"] == "m"
+        assert f[f"snapshots/{snap}/contacts/force"].attrs["units"] == "N"
     assert missing == []
+
+
+def test_units_of_event_and_unknown_names():
+    from coupling.units import units_of
+
+    assert units_of("events/breakage/parent_volume") == "m^3" and units_of("events/screening/pd_time_build") == "s"
+    assert units_of("snapshots/0000000100/shapes/hull_vertices") == "m"
+    assert units_of("series/new_quantity") == "unspecified"
