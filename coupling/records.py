@@ -33,7 +33,7 @@ import numpy as np
 
 from coupling.units import units_of
 
-__all__ = ["RecordsWriter", "read_series", "list_snapshots", "read_snapshot", "read_scene_dict", "FORMAT"]
+__all__ = ["RecordsWriter", "read_series", "read_events", "list_snapshots", "read_snapshot", "read_scene_dict", "FORMAT"]
 
 FORMAT = "pdnscd-records-1"
 
@@ -181,6 +181,25 @@ def read_series(path: str | Path) -> dict:
 
     with h5py.File(path, "r") as f:
         return {k: f["series"][k][()] for k in f["series"]}
+
+
+def read_events(path: str | Path, table: str) -> dict:
+    """One ``/events/<table>`` of a records file as ``{column: array}`` (its first ``rows``
+    rows; JSON text columns decoded to lists). An absent table gives ``{}``."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        if "events" not in f or table not in f["events"]:
+            return {}
+        g = f["events"][table]
+        n = int(g.attrs.get("rows", 0))
+        out = {}
+        for col in g:
+            v = g[col][:n]
+            if v.dtype.kind in "OS":
+                v = [json.loads(x.decode() if isinstance(x, bytes) else x) for x in v]
+            out[col] = v
+        return out
 
 
 def list_snapshots(path: str | Path) -> list[int]:
