@@ -59,7 +59,9 @@ def run_summary(run) -> dict:
 
 def main(args) -> int:
     from coupling import figures as fg
+    from coupling.progress import get_logger
 
+    log = get_logger("figures")
     path = Path(args.path)
     if not path.exists():
         raise ConfigError(f"figures: {path} does not exist")
@@ -76,9 +78,9 @@ def main(args) -> int:
         try:
             runs.append(fg.read_run(f))
         except (fg.MissingData, KeyError, OSError, ValueError) as exc:
-            print(f"note: {f} skipped: {exc}")
+            log.warning("%s skipped: %s", f, exc)
     if other:
-        print(f"note: {other} other .h5 file(s) (specimens, checkpoints) are not run records")
+        log.info("%d other .h5 file(s) (specimens, checkpoints) are not run records", other)
     if not runs:
         raise ConfigError(f"figures: none of the {len(files)} record files under {path} could be read")
     print(f"{len(runs)} run(s): " + "; ".join(r.label for r in runs))
@@ -91,12 +93,12 @@ def main(args) -> int:
         try:
             t = fg.FIGURES[name](runs, out)
         except fg.MissingData as exc:
-            print(f"note: {name} skipped: {exc}")
+            log.info("%s skipped: %s", name, exc)
             continue
         tables.append(t)
         print(f"{name}: {', '.join(Path(p).name for p in t.files)}")
         for note in t.notes:
-            print(f"  {note}")
+            log.info("%s: %s", name, note)
     jpath, cpath = fg.write_tables(tables, out)
     rows = [run_summary(r) for r in runs]
     (out / "runs.json").write_text(dumps(rows, indent=1))

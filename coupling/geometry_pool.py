@@ -350,8 +350,9 @@ class GeometryPool:
                 self.last_workers = min(n, self.size)
                 done = list(ex.map(_pooled_job, jobs))
             except BrokenProcessPool as exc:
-                print(f"coupling.geometry_pool: a worker died ({exc}); this screening's geometry runs serially",
-                      file=sys.stderr)
+                from coupling.progress import get_logger
+
+                get_logger("geometry_pool").warning("a worker died (%s); this screening's geometry runs serially", exc)
                 self.close()
                 self.serial_fallbacks += 1
                 self.last_workers = 1

@@ -623,7 +623,9 @@ def export_run(h5_path: str | Path, *, subdivisions: int = 1, xdmf_path: str | P
                                       previous=previous)
                 viz[f"steps/{index:06d}"].attrs["step"] = int(step)
                 if progress:
-                    print(f"viz: snapshot {index + 1}/{len(steps)} (step {step})", flush=True)
+                    from coupling.progress import get_logger
+
+                    get_logger("viz").info("snapshot %d/%d (step %d)", index + 1, len(steps), step)
         os.replace(tmp, viz_path)
     finally:
         if tmp.exists():
