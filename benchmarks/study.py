@@ -535,10 +535,16 @@ def write_plot(rows, path: Path, meta: dict) -> None:
         sel = [r for r in rows if r["ladder"] == name]
         t = np.array([r["wall_s"] for r in sel])
         e = np.array([r["error"] for r in sel], dtype=np.float64)
-        floor = 1e-5
-        ax.loglog(t, np.maximum(e, floor), "o-")
+        # errors as measured: a zero error (the reference row itself) cannot be drawn on a log
+        # axis and is marked on the bottom edge instead of being lifted to an invented floor
+        pos = e > 0
+        ax.loglog(t[pos], e[pos], "o-")
         for r, ti, ei in zip(sel, t, e):
-            ax.annotate(_fmt(r["value"]), (ti, max(ei, floor)), textcoords="offset points", xytext=(3, 3), fontsize=7)
+            if ei > 0:
+                ax.annotate(_fmt(r["value"]), (ti, ei), textcoords="offset points", xytext=(3, 3), fontsize=7)
+            elif ei == 0:
+                ax.annotate(f"{_fmt(r['value'])} (reference, error 0)", (ti, 0.0), xycoords=("data", "axes fraction"),
+                            textcoords="offset points", xytext=(3, 3), fontsize=7)
         ax.set_title(f"{name} ({UNITS[name]})", fontsize=9)
         ax.set_xlabel("wall time (s)")
         ax.set_ylabel("relative error")

@@ -432,7 +432,8 @@ def mechanical_coordination(body_ids, body_a, body_b, *, count_walls=False):
     ``body_a, body_b`` list one contact per touching pair (merge manifold points first,
     keep only force-carrying contacts). Rattlers (0 or 1 contact) are removed iteratively;
     N_c counts grain-grain contacts between the remaining N_p grains. ``count_walls``: see
-    :func:`remove_rattlers` (off by default: the paper counts particle contacts).
+    :func:`remove_rattlers`. The run's ``Zm`` series and Fig. 13 use ``count_walls=True``
+    (a wall contact holds a grain: coupling.measure.mechanical_coordination_number).
     Returns ``(Z_m, N_c, N_p)``; Z_m is NaN when no body remains.
     """
     kept, live = remove_rattlers(body_ids, body_a, body_b, count_walls=count_walls)

@@ -15,6 +15,7 @@ from coupling.jsonio import dumps
 
 import json
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -204,6 +205,7 @@ SERIES_ALIASES = {
     "sigma2": ("sigma2", "s2", "stress_y", "sigma_y"),
     "sigma3": ("sigma3", "s3", "stress_x", "sigma_x"),
     "b": ("b", "b_value"),
+    "Zm": ("Zm",),
 }
 #: accepted names of the breakage-event columns in ``/events/<table>``
 EVENT_ALIASES = {
@@ -342,7 +344,9 @@ def read_run(path) -> RunData:
     tri = scene.get("triaxial", {})
     effects = scene.get("effects", [])
     raw = records.read_series(path)
-    series = {k: _pick(raw, al, k, path, required=(k != "b")) for k, al in SERIES_ALIASES.items()}
+    series = {k: _pick(raw, al, k, path, required=(k not in ("b", "Zm"))) for k, al in SERIES_ALIASES.items()}
+    if series["Zm"] is None:
+        del series["Zm"]  # older records: Fig. 13 from the snapshots
     if series["b"] is None:
         s = series
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -444,6 +448,20 @@ def find_runs(path) -> list:
 # Per-snapshot measures
 # ---------------------------------------------------------------------------
 
+def _zm_of_snapshot(snap: Snapshot, a, b):
+    """Z_m (eq. 14) as the run records it (coupling.measure.mechanical_coordination_number):
+    force-carrying grain pairs ``a, b`` plus one contact per grain-wall pair, walls holding grains."""
+    ca, cb = np.asarray(snap.contact_a), np.asarray(snap.contact_b)
+    fn = np.linalg.norm(np.asarray(snap.force, float).reshape(-1, 3), axis=1)
+    ga, gb = np.isin(ca, snap.body_id), np.isin(cb, snap.body_id)
+    wall = (ga ^ gb) & (fn > 1e-9 * (fn.max() if fn.size else 0.0))
+    g = np.where(ga, ca, cb)[wall]
+    w = np.where(ga, cb, ca)[wall]
+    wp = np.unique(np.stack([g, w], axis=1), axis=0) if g.size else np.zeros((0, 2), np.int64)
+    return an.mechanical_coordination(snap.body_id, np.concatenate([np.asarray(a, np.int64), wp[:, 0]]),
+                                      np.concatenate([np.asarray(b, np.int64), wp[:, 1]]), count_walls=True)
+
+
 def snapshot_measures(run: RunData, snap: Snapshot) -> dict:
     """Every per-snapshot measure of the paper for one snapshot (NaN where data lack)."""
     out = {"strain": snap.strain, "n_grains": int(snap.body_id.size)}
@@ -456,7 +474,7 @@ def snapshot_measures(run: RunData, snap: Snapshot) -> dict:
     a, b, n, f, fn, branch = snap.grain_pairs()
     if fn.size == 0:
         return out
-    out["Z_m"], out["N_c"], out["N_p"] = an.mechanical_coordination(snap.body_id, a, b)
+    out["Z_m"], out["N_c"], out["N_p"] = _zm_of_snapshot(snap, a, b)
     net = an.strong_weak_networks(fn, a, b, original_ids=snap.original_ids, child_ids=snap.child_ids)
     out.update(mean_force=net.mean_force, strong_share=net.strong_share, weak_share=net.weak_share,
                strong_mean_force=net.strong_mean_force, weak_mean_force=net.weak_mean_force)
@@ -574,6 +592,28 @@ def _plot(table, ax, panel, x, y, *, series, xname, yname, **kw):
     table.add(panel, series, xname, yname, x, y)
 
 
+def _legend(ax, **kw):
+    """A legend with each label once (several curves of one case share a label)."""
+    handles, labels = ax.get_legend_handles_labels()
+    seen = {}
+    for h, lab in zip(handles, labels):
+        if lab and not lab.startswith("_") and lab not in seen:
+            seen[lab] = h
+    if seen:
+        ax.legend(list(seen.values()), list(seen), **kw)
+
+
+def _panel_letters(fig) -> None:
+    """(a), (b), (c) ... in the titles of a figure's panels (colour bars excluded), in order;
+    a title's own leading letter is replaced so that the letters never repeat."""
+    axes = [ax for ax in fig.axes if ax.get_label() != "<colorbar>" and ax.get_visible() and ax.axison]
+    if len(axes) < 2:
+        return
+    for k, ax in enumerate(axes):
+        title = re.sub(r"^\([a-z]\)\s*", "", ax.get_title())
+        ax.set_title(f"({chr(ord('a') + k)}) {title}".rstrip(), fontsize=ax.title.get_fontsize())
+
+
 def _b_colour(b):
     return cm.viridis(0.9 * float(b))
 
@@ -585,6 +625,7 @@ def _style(run):
 def _save(fig, table, out_dir, stem):
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    _panel_letters(fig)
     if not any(getattr(ax, "name", "") == "3d" for ax in fig.axes):
         fig.tight_layout()
     for ext in ("png", "pdf"):
@@ -632,6 +673,16 @@ def _size_ticks(ax):
         ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
 
 
+def _strain_labels(strains) -> list[str]:
+    """``ε1=6%`` labels for several snapshots, with as many decimals as make them distinct."""
+    pct = 100.0 * np.asarray(strains, float)
+    for digits in range(0, 4):
+        labels = [f"ε1={v:.{digits}f}%" for v in pct]
+        if len(set(labels)) == len(labels):
+            return labels
+    return labels
+
+
 def _snap_indices(run, n=4):
     """Up to ``n`` snapshots evenly spread in strain, always including first and last."""
     k = len(run.snapshots)
@@ -660,7 +711,7 @@ def fig03_friction_angle(runs, out_dir):
               xname="b", yname="phi_m_deg", marker="o", ls="-" if crush else "--")
     ax.set_xlabel("b")
     ax.set_ylabel("mobilised friction angle φm (°)")
-    ax.legend(fontsize=7)
+    _legend(ax, fontsize=7)
     return _save(fig, t, out_dir, t.figure)
 
 
@@ -684,7 +735,7 @@ def fig04_stress_ratio(runs, out_dir):
         ax.set_title(f"σ3 = {s3 / 1e6:g} MPa")
         ax.set_xlabel("axial strain ε1 (%)")
         ax.set_ylabel("stress ratio η = q/p'")
-        ax.legend(fontsize=6)
+        _legend(ax, fontsize=6)
     return _save(fig, t, out_dir, t.figure)
 
 
@@ -712,7 +763,7 @@ def fig05_volumetric(runs, out_dir):
     for ax, yl in ((a, "εv (%)"), (bax, "εv (%)"), (c, "dεv/dε1")):
         ax.set_xlabel("axial strain ε1 (%)")
         ax.set_ylabel(yl + "  (contraction +)")
-        ax.legend(fontsize=6)
+        _legend(ax, fontsize=6)
     a.set_title("(a) all cases")
     bax.set_title(f"(b) b = {bmin:g}")
     c.set_title("(c) dilatancy rate, highest σ3")
@@ -726,14 +777,16 @@ def fig06_psd(runs, out_dir):
     t = FigureTable("fig06_psd")
     ref = _reference_case(runs)
     fig, axes = plt.subplots(1, 4, figsize=(17, 3.8))
-    for i in _snap_indices(ref, 5):
+    picked = _snap_indices(ref, 5)
+    labels = _strain_labels([ref.snapshots[i].strain for i in picked])
+    for i, label in zip(picked, labels):
         s = ref.snapshots[i]
         d, frac = an.grading_curve(an.sieve_size(s.principal_sizes), s.volume, fines_volume=s.fines_volume)
-        _plot(t, axes[0], "a", d * 1e3, 100 * frac, series=f"ε1={100 * s.strain:.0f}%",
+        _plot(t, axes[0], "a", d * 1e3, 100 * frac, series=label,
               xname="size_mm", yname="percent_finer", drawstyle="steps-post")
     s = ref.snapshots[-1]
     d, frac = an.grading_curve(an.equivalent_diameter(s.volume), s.volume, fines_volume=s.fines_volume)
-    _plot(t, axes[0], "a", d * 1e3, 100 * frac, series=f"ε1={100 * s.strain:.0f}%, equivalent diameter",
+    _plot(t, axes[0], "a", d * 1e3, 100 * frac, series=f"{labels[-1]}, equivalent diameter",
           xname="size_mm", yname="percent_finer", drawstyle="steps-post", color="k", ls="--")
     axes[0].set_title(f"(a) {ref.label}")
     for r in sorted(_crushable(_highest_sigma3(runs)), key=lambda r: r.b):
@@ -760,7 +813,7 @@ def fig06_psd(runs, out_dir):
         ax.set_xscale("log")
         ax.set_xlabel("particle size, intermediate principal axis (mm)")
         ax.set_ylabel("percent finer by mass (%)")
-        ax.legend(fontsize=6)
+        _legend(ax, fontsize=6)
     axes[2].set_yscale("log")
     for ax in axes:
         _size_ticks(ax)
@@ -770,7 +823,7 @@ def fig06_psd(runs, out_dir):
     axes[3].set_xlabel("d0 (mm)")
     axes[3].set_ylabel("N(d > d0)")
     if axes[3].lines:
-        axes[3].legend(fontsize=6)
+        _legend(axes[3], fontsize=6)
     return _save(fig, t, out_dir, t.figure)
 
 
@@ -789,7 +842,7 @@ def fig07_hardin(runs, out_dir):
               ls=["-", "--", ":", "-."][sorted({q.sigma3 for q in cr}).index(r.sigma3) % 4])
     ax.set_xlabel("axial strain ε1 (%)")
     ax.set_ylabel("Hardin's relative breakage Br")
-    ax.legend(fontsize=6)
+    _legend(ax, fontsize=6)
     return _save(fig, t, out_dir, t.figure)
 
 
@@ -799,12 +852,13 @@ def fig08_sphericity(runs, out_dir):
     t = FigureTable("fig08_sphericity")
     ref = _reference_case(runs)
     fig, (a, bax) = plt.subplots(1, 2, figsize=(9, 3.8))
-    for i in _snap_indices(ref, 5):
+    picked = _snap_indices(ref, 5)
+    for i, label in zip(picked, _strain_labels([ref.snapshots[i].strain for i in picked])):
         s = ref.snapshots[i]
         psi = s.sphericity[s.generation > 0]
         if psi.size:
             x, f = an.cumulative_distribution(psi)
-            _plot(t, a, "a", x, f, series=f"ε1={100 * s.strain:.0f}%", xname="sphericity",
+            _plot(t, a, "a", x, f, series=label, xname="sphericity",
                   yname="cumulative_fraction", drawstyle="steps-post")
     for r in sorted(_crushable(_highest_sigma3(runs)), key=lambda r: r.b):
         s = r.snapshots[-1]
@@ -820,7 +874,7 @@ def fig08_sphericity(runs, out_dir):
         ax.set_xlabel("sphericity Ψ (eq. 13)")
         ax.set_ylabel("cumulative fraction")
         if ax.lines:
-            ax.legend(fontsize=6)
+            _legend(ax, fontsize=6)
     a.set_title(f"(a) {ref.label}")
     bax.set_title("(b) final state")
     return _save(fig, t, out_dir, t.figure)
@@ -850,7 +904,7 @@ def fig09_crushing_rate(runs, out_dir):
               yname="events_per_2pct", color=_b_colour(r.b), marker="o", ms=3)
     ax.set_xlabel("axial strain ε1 (%)")
     ax.set_ylabel("crushing events per 2 % strain")
-    ax.legend(fontsize=6)
+    _legend(ax, fontsize=6)
     return _save(fig, t, out_dir, t.figure)
 
 
@@ -882,7 +936,7 @@ def fig10_size_groups(runs, out_dir):
               xname="axial_strain_pct", yname="cumulative_probability", color=col)
     a.set_xlabel("axial strain ε1 (%)")
     a.set_ylabel("crushing probability")
-    a.legend(fontsize=6)
+    _legend(a, fontsize=6)
     a.set_title(f"(a) {ref.label}")
     ms = _measures(ref)
     if any("coordination_by_group" in m for m in ms):
@@ -891,7 +945,7 @@ def fig10_size_groups(runs, out_dir):
         for g, name in enumerate(names):
             _plot(t, bax, "b", _pct(xs), cg[:, g], series=name, xname="axial_strain_pct",
                   yname="mean_contacts", color=cm.cividis(g / max(len(names) - 1, 1)), marker="o", ms=3)
-        bax.legend(fontsize=6)
+        _legend(bax, fontsize=6)
     else:
         t.notes.append("no contact snapshots: panel (b) empty")
     bax.set_xlabel("axial strain ε1 (%)")
@@ -914,7 +968,7 @@ def fig12_breakage_ratio(runs, out_dir):
         t.notes.append(f"{r.name}: overall breakage ratio {allr:.2f}")
     ax.set_xlabel("axial strain ε1 (%)")
     ax.set_ylabel("breakage ratio (children / broken)")
-    ax.legend(fontsize=6)
+    _legend(ax, fontsize=6)
     return _save(fig, t, out_dir, t.figure)
 
 
@@ -929,13 +983,22 @@ def fig13_coordination(runs, out_dir):
     """Fig. 13: mechanical coordination number Z_m (eq. 14, rattlers removed) against ε1."""
     t = FigureTable("fig13_coordination")
     fig, ax = plt.subplots(figsize=(5, 4))
-    for r in _sorted(_contact_runs(runs)):
-        x, y = _measure_series(r, "Z_m")
-        _plot(t, ax, "a", _pct(x), y, series=r.label, xname="axial_strain_pct", yname="Z_m",
-              marker="o", ms=3, **_style(r))
+    with_series = [r for r in runs if np.isfinite(r.series.get("Zm", np.full(1, np.nan))).any()]
+    for r in _sorted(with_series or _contact_runs(runs)):
+        if r in with_series:  # every output interval, as recorded during the run
+            zm = r.series["Zm"]
+            ok = np.isfinite(zm)
+            x, y = r.series["axial_strain"][ok], zm[ok]
+            kw = {}
+        else:  # older records without the series: from the snapshots' contacts
+            x, y = _measure_series(r, "Z_m")
+            kw = {"marker": "o", "ms": 3}
+        _plot(t, ax, "a", _pct(x), y, series=r.label, xname="axial_strain_pct", yname="Z_m", **kw, **_style(r))
+    if with_series:
+        t.notes.append("Z_m from the records' Zm series (one row per output interval)")
     ax.set_xlabel("axial strain ε1 (%)")
     ax.set_ylabel("mechanical coordination number Zm")
-    ax.legend(fontsize=6)
+    _legend(ax, fontsize=6)
     return _save(fig, t, out_dir, t.figure)
 
 
@@ -962,7 +1025,7 @@ def fig14_networks(runs, out_dir):
     c.set_ylabel("weak contacts / all contacts (%)")
     for ax in (a, bax, c):
         ax.set_xlabel("axial strain ε1 (%)")
-        ax.legend(fontsize=5)
+        _legend(ax, fontsize=5)
     return _save(fig, t, out_dir, t.figure)
 
 
@@ -1005,7 +1068,7 @@ def fig15_network_grains(runs, out_dir):
     for ax, xl in zip(axes[1:], ("equivalent diameter (mm)", "sphericity Ψ", "contact number")):
         ax.set_xlabel(xl)
         ax.set_ylabel("cumulative fraction")
-        ax.legend(fontsize=4)
+        _legend(ax, fontsize=4)
     return _save(fig, t, out_dir, t.figure)
 
 
@@ -1103,13 +1166,17 @@ def fig17_stress_decomposition(runs, out_dir):
             y = np.nan_to_num(vals[prefix.format(g)]) * scale
             if bs.size > 2:  # the paper's stacked areas
                 ax.fill_between(bs, base, base + y, color=colours[g], alpha=0.8, label=g.upper())
-            else:  # one or two b values: stacked bars
-                ax.bar(bs, y, bottom=base, width=width, color=colours[g], alpha=0.8, label=g.upper())
+            else:  # one or two b values: stacked bars, clipped to the b range [0, 1]
+                left = np.clip(bs - width / 2, 0.0, 1.0)
+                right = np.clip(bs + width / 2, 0.0, 1.0)
+                ax.bar(left, y, bottom=base, width=right - left, align="edge", color=colours[g], alpha=0.8,
+                       label=g.upper())
             t.add(panel, g.upper(), "b", prefix.format(g), bs, y)
             base = base + y
         ax.plot(bs, base, "k-o", ms=3)
+        ax.set_xlim(0.0, 1.0)
         ax.set_xlabel("b")
-        ax.legend(fontsize=6)
+        _legend(ax, fontsize=6)
     a.set_ylabel("q_g / p'")
     bax.set_ylabel("σ1 contribution (MPa)")
     t.notes.append(f"ultimate state: mean over ε1 ≥ {ULTIMATE_STRAIN:.0%} where reached, else last snapshot")
@@ -1121,7 +1188,16 @@ def fig18_fabric(runs, out_dir):
     (b) A_c^OS, A_c^OW, A_c^CS, A_c^CW at the ultimate state against b (highest σ3)."""
     t = FigureTable("fig18_fabric")
     cruns = _contact_runs(runs)
-    fig, (a, bax) = plt.subplots(1, 2, figsize=(9, 3.8))
+    try:  # panel (b) needs crushable runs (original/child groups): skipped, not left empty, without them
+        ult = _ultimate_by_b(runs, [f"A_c_{g}" for g in an.GROUPS] + ["A_c"])
+    except MissingData as exc:
+        ult = None
+        t.notes.append(f"panel (b) skipped: {exc}")
+    if ult is None:
+        fig, a = plt.subplots(figsize=(5, 3.8))
+        bax = None
+    else:
+        fig, (a, bax) = plt.subplots(1, 2, figsize=(9, 3.8))
     bmin = min(r.b for r in cruns)
     for r in _sorted([r for r in cruns if r.b == bmin]):
         x, y = _measure_series(r, "A_c")
@@ -1130,18 +1206,16 @@ def fig18_fabric(runs, out_dir):
               ls="-" if r.crushable else "--", marker="o", ms=3)
     a.set_xlabel("axial strain ε1 (%)")
     a.set_ylabel("contact normal anisotropy Ac")
-    a.legend(fontsize=6)
-    try:
-        top, bs, vals = _ultimate_by_b(runs, [f"A_c_{g}" for g in an.GROUPS] + ["A_c"])
+    _legend(a, fontsize=6)
+    if ult is not None:
+        top, bs, vals = ult
         for g in an.GROUPS:
             _plot(t, bax, "b", bs, vals[f"A_c_{g}"], series=f"Ac^{g.upper()}", xname="b",
                   yname=f"A_c_{g}", marker="o", ms=3)
         _plot(t, bax, "b", bs, vals["A_c"], series="Ac total", xname="b", yname="A_c", color="k", marker="s")
-        bax.legend(fontsize=6)
-    except MissingData as exc:
-        t.notes.append(f"panel (b): {exc}")
-    bax.set_xlabel("b")
-    bax.set_ylabel("Ac contribution")
+        _legend(bax, fontsize=6)
+        bax.set_xlabel("b")
+        bax.set_ylabel("Ac contribution")
     return _save(fig, t, out_dir, t.figure)
 
 
@@ -1171,7 +1245,7 @@ def figS1_friction_utilisation(runs, out_dir):
     bax.set_xlabel("axial strain ε1 (%)")
     bax.set_ylabel("mean friction utilisation")
     for ax in (a, bax):
-        ax.legend(fontsize=6)
+        _legend(ax, fontsize=6)
     return _save(fig, t, out_dir, t.figure)
 
 

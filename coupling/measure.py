@@ -103,13 +103,19 @@ def mechanical_coordination_number(n_bodies: int, body_a, body_b, is_grain, forc
                                    force_floor: float = 0.0) -> float:
     """Z_m = 2 N_c / N_p without rattlers (grains with 0 or 1 force-carrying contacts).
 
-    Wall contacts count towards a grain's contact number (they hold it), but only grain–grain
-    contacts enter N_c; removal of rattlers is iterated until none is left.
+    The one definition of the project (``coupling.analysis.mechanical_coordination`` with
+    ``count_walls=True`` on the same contacts gives the same number; Fig. 13 plots this
+    series): one contact per touching pair (several manifold points of two convex bodies are
+    one contact), wall contacts count towards a grain's contact number (they hold it), only
+    grain–grain contacts enter N_c; removal of rattlers is iterated until none is left.
     """
     a = np.asarray(body_a)
     b = np.asarray(body_b)
     live = np.asarray(force_norm) > force_floor
     a, b = a[live], b[live]
+    if a.size:  # one contact per body pair
+        pairs = np.unique(np.stack([np.minimum(a, b), np.maximum(a, b)], axis=1), axis=0)
+        a, b = pairs[:, 0], pairs[:, 1]
     active = np.asarray(is_grain, dtype=bool).copy()
     while True:
         keep = (active[a] | ~is_grain[a]) & (active[b] | ~is_grain[b])

@@ -105,8 +105,11 @@ def test_tables_hold_plotted_numbers(sweep, tmp_path):
     s = sweep[0].series
     assert np.allclose(row["y"], an.stress_ratio(s["sigma1"], s["sigma2"], s["sigma3"]))
     z_row = next(r for r in data[1]["series"] if r["series"] == sweep[0].label)
-    z0 = an.mechanical_coordination(sweep[0].snapshots[0].body_id, *sweep[0].snapshots[0].grain_pairs()[:2])[0]
-    assert z_row["y"][0] == pytest.approx(z0)
+    if "Zm" in s:  # Fig. 13 draws the recorded series
+        assert np.allclose(z_row["y"], s["Zm"][np.isfinite(s["Zm"])])
+    else:  # records without it: the snapshots, with the run's definition (walls hold grains)
+        z0 = fg._zm_of_snapshot(sweep[0].snapshots[0], *sweep[0].snapshots[0].grain_pairs()[:2])[0]
+        assert z_row["y"][0] == pytest.approx(z0)
     lines = cpath.read_text().splitlines()
     assert lines[0] == "figure,panel,series,x_name,y_name,x,y"
     assert len(lines) - 1 == sum(len(r["y"]) for t in data for r in t["series"])
@@ -276,6 +279,8 @@ def test_real_run_record_reads_back_and_matches_run_time_measures(tmp_path):
         live = fnorm > 1e-9 * fnorm.max()  # the run's force floor (coupling/triaxial.py)
         z, _, _ = an.mechanical_coordination(s.body_id, s.contact_a[live], s.contact_b[live], count_walls=True)
         assert z == pytest.approx(raw["Zm"][row], rel=1e-12)
+        # one Z_m definition: the figures' snapshot measure is the recorded series value
+        assert fg.snapshot_measures(run, s)["Z_m"] == pytest.approx(raw["Zm"][row], rel=1e-12)
         # eq. 15 with wall terms (merged grain pairs + boundary points) equals the per-point
         # particle form Σ_p Σ_c f_on_p ⊗ (x_p − x_c) / V of coupling/triaxial.py
         sig = fg.snapshot_measures(run, s)["sigma_contact"]
@@ -288,3 +293,57 @@ def test_real_run_record_reads_back_and_matches_run_time_measures(tmp_path):
         checked += 1
     assert checked >= 2
     assert fg.fig13_coordination([run], tmp_path / "figs").files
+
+
+def _drawn(monkeypatch):
+    """Collect each figure (axes titles, legend labels, bar extents) as _save receives it."""
+    seen = []
+    original = fg._save
+
+    def spy(fig, table, out_dir, stem):
+        fg._panel_letters(fig)  # as _save does first (idempotent)
+        axes = [ax for ax in fig.axes if ax.get_label() != "<colorbar>" and ax.axison]
+        seen.append({"stem": stem, "titles": [ax.get_title() for ax in axes],
+                     "legends": [[t.get_text() for t in ax.get_legend().get_texts()] if ax.get_legend() else []
+                                 for ax in axes],
+                     "bars": [(p.get_x(), p.get_x() + p.get_width()) for ax in axes for p in ax.patches
+                              if hasattr(p, "get_width")]})
+        return original(fig, table, out_dir, stem)
+
+    monkeypatch.setattr(fg, "_save", spy)
+    return seen
+
+
+def test_panel_letters_and_legends_once(sweep, tmp_path, monkeypatch):
+    seen = _drawn(monkeypatch)
+    for name, fn in fg.FIGURES.items():
+        try:
+            fn(sweep, tmp_path)
+        except fg.MissingData:
+            pass
+    assert len(seen) >= 10
+    for f in seen:
+        if len(f["titles"]) > 1:  # (a), (b), (c) ... once each, in order
+            letters = [t[:3] for t in f["titles"]]
+            assert letters == [f"({chr(97 + k)})" for k in range(len(letters))], (f["stem"], f["titles"])
+        for labels in f["legends"]:
+            assert len(labels) == len(set(labels)), (f["stem"], labels)
+
+
+def test_fig18_without_crushable_runs_has_one_panel(sweep, tmp_path, monkeypatch):
+    seen = _drawn(monkeypatch)
+    t = fg.fig18_fabric([r for r in sweep if not r.crushable], tmp_path)
+    assert len(seen[0]["titles"]) == 1 and any("panel (b) skipped" in n for n in t.notes)
+
+
+def test_fig17_bars_stay_inside_the_b_range(sweep, tmp_path, monkeypatch):
+    seen = _drawn(monkeypatch)
+    two = [r for r in sweep if r.crushable and r.b in (0.0, 1.0)]
+    fg.fig17_stress_decomposition(two, tmp_path)
+    bars = seen[0]["bars"]
+    assert bars and all(0.0 <= lo < hi <= 1.0 for lo, hi in bars)
+
+
+def test_strain_labels_are_distinct():
+    assert fg._strain_labels([0.0, 0.061, 0.064]) == ["ε1=0.0%", "ε1=6.1%", "ε1=6.4%"]
+    assert fg._strain_labels([0.0, 0.05, 0.1]) == ["ε1=0%", "ε1=5%", "ε1=10%"]
