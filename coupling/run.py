@@ -1201,7 +1201,9 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
                      observer=_ProgressObserver(bar) if progress else None)
     try:
         if snap is None and not restored:
-            _write_snapshot(run)  # the consolidated specimen (series row 0 is written after one interval)
+            # the consolidated specimen (series row 0 is written after one interval), with the
+            # contact network consolidation ended with (no shear step has solved one yet)
+            _write_snapshot(run, contacts=getattr(specimen, "contacts", None))
         loop.shear()
         loop.finish()
         summary = summarize(records, scene=scene, wall_time=time.perf_counter() - t_start,
@@ -1238,12 +1240,14 @@ def _log_resume(records, sim, *, source: str) -> None:
                            source, int(sim.step_index), float(sim.time), 100.0 * eps1, rows)
 
 
-def _write_snapshot(run: TriaxialRun) -> None:
+def _write_snapshot(run: TriaxialRun, *, contacts: dict | None = None) -> None:
     snap = run.sim.snapshot()
     states = {str(i): h.state() for i, h in enumerate(getattr(run, "hooks", ())) if callable(getattr(h, "state", None))}
     if states:
         snap["hooks"] = states  # hook state (dicts of arrays/scalars), given back by load_state on resume
-    if run.scene.has("contact_output"):
+    if run.scene.has("contact_output") and contacts is not None:
+        snap["contacts"] = {k: np.asarray(contacts[k]) for k in ("body_a", "body_b", "point", "normal", "force")}
+    elif run.scene.has("contact_output"):
         c = run.sim.contacts_numpy()
         keys = run.sim.model.body_key
         snap["contacts"] = {"body_a": keys[c["body_a"]], "body_b": keys[c["body_b"]], "point": c["point"],

@@ -235,6 +235,10 @@ class Specimen:
     wall_time: float = 0.0
     void_ratio_history: np.ndarray | None = None
     converged: bool = True  #: False: a budgeted consolidation stopped at its deadline
+    #: the force-carrying contacts at the end of consolidation (``body_a``, ``body_b`` body
+    #: ids, walls −1..−6; ``point``, ``normal``, ``force``): the shear's first snapshot (t = 0)
+    #: records them; None for a specimen loaded from a file
+    contacts: dict | None = None
 
     @property
     def count(self) -> int:
@@ -394,7 +398,15 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False, deadl
             f"ratio {m['unbalanced']:.3f} (tolerance {cfg.unbalanced_tolerance})"
         )
     pos, quat = sim.grain_poses()
-    return Specimen(positions=pos, orientations=quat, diameters=specimen.diameters.copy(),
+    contacts = None
+    if sim.step_index > 0:
+        c = sim.contacts_numpy()
+        keys = sim.model.body_key
+        f = np.asarray(c["force"])
+        live = np.linalg.norm(f.reshape(-1, 3), axis=1) > 0
+        contacts = {"body_a": keys[c["body_a"]][live], "body_b": keys[c["body_b"]][live],
+                    "point": np.asarray(c["point"])[live], "normal": np.asarray(c["normal"])[live], "force": f[live]}
+    return Specimen(positions=pos, orientations=quat, diameters=specimen.diameters.copy(), contacts=contacts,
                     wall_position=sim.wall_positions(), void_ratio=m["void_ratio"],
                     stress=np.asarray(m["stress"]), unbalanced=m["unbalanced"], steps=sim.step_index,
                     prep_friction=cfg.prep_friction, sigma3=scene.triaxial.sigma3, seed=scene.seed,

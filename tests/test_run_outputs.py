@@ -77,8 +77,9 @@ def test_run_xdmf_structure(run_dir):
             # zero-force (speculative) contacts are not drawn; a step without loaded contacts
             # (the consolidated specimen, before the first shear step) has one placeholder line
             assert np.all(force > 0) or (body_a.tolist() == [-1] and force.tolist() == [0.0])
-        last = series["contacts"][-1].find("Attribute[@Name='force']/DataItem").text.split(":")[1]
-        assert f[last].shape[0] > 20
+        for g in (series["contacts"][0], series["contacts"][-1]):  # t = 0: consolidation's network
+            force = g.find("Attribute[@Name='force']/DataItem").text.split(":")[1]
+            assert f[force].shape[0] > 20
     strains = [float(g.find("Attribute[@Name='axial_strain']/DataItem").text) for g in series["bodies"]]
     assert strains[0] == pytest.approx(0.0, abs=1e-9) and strains[-1] > 0.005
 
@@ -97,6 +98,17 @@ def test_run_xdmf_opens_in_vtk(run_dir):
         names = [o.GetMetaData(i).Get(vtk.vtkCompositeDataSet.NAME()) for i in range(o.GetNumberOfBlocks())]
         assert names == ["bodies", "centres", "contacts", "walls"]
         assert o.GetBlock(1).GetNumberOfPoints() == 40 and o.GetBlock(2).GetNumberOfCells() > 0
+
+
+def test_first_snapshot_holds_the_consolidated_network(run_dir):
+    out, _, _ = run_dir
+    from coupling.records import list_snapshots, read_snapshot
+
+    snap = read_snapshot(out / "run.h5", list_snapshots(out / "run.h5")[0])
+    ids = set(snap["bodies"]["id"].tolist()) | set(range(-6, 0))
+    c = snap["contacts"]
+    assert c["body_a"].size > 20 and set(c["body_a"].tolist()) | set(c["body_b"].tolist()) <= ids
+    assert np.all(np.linalg.norm(c["force"], axis=1) > 0)
 
 
 def test_every_dataset_has_units(run_dir):
