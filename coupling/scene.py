@@ -50,12 +50,34 @@ PAPER_GRAIN_COUNT = 5000
 PAPER_BOX_WIDTH = 16.0e-3
 
 
+def _check_grading(sizes, passing) -> None:
+    """A grading curve: ≥ 2 sieve sizes (m) strictly increasing, percentages passing by mass
+    in [0, 100], non-decreasing, the last 100 (the largest sieve passes everything)."""
+    if not isinstance(sizes, (list, tuple)) or not isinstance(passing, (list, tuple)) or len(sizes) < 2 \
+            or len(sizes) != len(passing):
+        raise ConfigError("specimen.sieve_sizes and specimen.percent_passing must be lists of equal length >= 2 "
+                          "when size_distribution = 'grading'")
+    for d in sizes:
+        check_positive("specimen.sieve_sizes[]", d)
+    for p in passing:
+        check_range("specimen.percent_passing[]", p, low=0.0, high=100.0)
+    if any(b <= a for a, b in zip(sizes, sizes[1:])):
+        raise ConfigError(f"specimen.sieve_sizes = {list(sizes)!r} must increase strictly")
+    if any(b < a for a, b in zip(passing, passing[1:])):
+        raise ConfigError(f"specimen.percent_passing = {list(passing)!r} must not decrease")
+    if passing[-1] != 100:
+        raise ConfigError(f"specimen.percent_passing ends at {passing[-1]!r}; allowed: 100 at the largest sieve")
+    if passing[-1] - passing[0] <= 0:
+        raise ConfigError("specimen.percent_passing must rise between the smallest and the largest sieve")
+
+
 @dataclass(kw_only=True)
 class SpecimenConfig:
     """Random packing and isotropic consolidation ([specimen]).
 
     Grain diameters: ``size_distribution = "mono"`` (all ``diameter``), ``"uniform"``
-    (uniform in ``[d_min, d_max]``) or ``"list"`` (``diameters`` cycled). The cross-section
+    (uniform in ``[d_min, d_max]``), ``"list"`` (``diameters`` cycled) or ``"grading"`` (a
+    grading curve, ``sieve_sizes`` and ``percent_passing`` by mass: coupling.specimen.grading_diameters). The cross-section
     ``box_width`` defaults (0) to the paper's 16 mm scaled with the solid volume,
     ``16 mm · (V_s / V_s,paper)^(1/3)``. Placement: random sequential addition without
     overlap in a box of ``initial_packing_fraction``; consolidation by five (bottom held) or
@@ -77,10 +99,12 @@ class SpecimenConfig:
 
     count: int = 300  # number of grains
     diameter: float = 1.0e-3  # grain diameter (size_distribution = "mono")
-    size_distribution: str = "mono"  # "mono": all `diameter`; "uniform": uniform in [d_min, d_max]; "list": `diameters` cycled
+    size_distribution: str = "mono"  # "mono": all `diameter`; "uniform": uniform in [d_min, d_max]; "list": `diameters` cycled; "grading": a grading curve (`sieve_sizes`, `percent_passing`)
     d_min: float = 0.0  # smallest diameter ("uniform")
     d_max: float = 0.0  # largest diameter ("uniform")
     diameters: list = field(default_factory=list)  # diameters cycled over the grains ("list")
+    sieve_sizes: list = field(default_factory=list)  # sieve openings, increasing ("grading")
+    percent_passing: list = field(default_factory=list)  # % of the mass passing each sieve, non-decreasing, last 100 ("grading")
     box_width: float = 0.0  # cross-section width; 0: 16 mm scaled with the solid volume
     aspect: float = 1.025  # initial box height / width
     initial_packing_fraction: float = 0.30  # solid fraction of the random placement box
@@ -100,7 +124,7 @@ class SpecimenConfig:
     def __post_init__(self):
         check_range("specimen.count", self.count, low=1, high=10_000_000, integer=True)
         check_positive("specimen.diameter", self.diameter)
-        check_choice("specimen.size_distribution", self.size_distribution, {"mono", "uniform", "list"})
+        check_choice("specimen.size_distribution", self.size_distribution, {"mono", "uniform", "list", "grading"})
         if self.size_distribution == "uniform":
             check_positive("specimen.d_min", self.d_min)
             check_range("specimen.d_max", self.d_max, low=self.d_min)
@@ -109,6 +133,8 @@ class SpecimenConfig:
                 raise ConfigError("specimen.diameters must be a non-empty list when size_distribution = 'list'")
             for d in self.diameters:
                 check_positive("specimen.diameters[]", d)
+        if self.size_distribution == "grading":
+            _check_grading(self.sieve_sizes, self.percent_passing)
         check_range("specimen.box_width", self.box_width, low=0.0)
         check_range("specimen.aspect", self.aspect, low=0.2, high=5.0)
         check_range("specimen.initial_packing_fraction", self.initial_packing_fraction, low=0.01, high=0.40)
@@ -136,6 +162,8 @@ class SpecimenConfig:
             return float(self.d_max)
         if self.size_distribution == "list":
             return float(max(self.diameters))
+        if self.size_distribution == "grading":
+            return float(max(self.sieve_sizes))
         return float(self.diameter)
 
 

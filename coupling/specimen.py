@@ -1,6 +1,7 @@
 """Specimen preparation: random packing without overlap, isotropic consolidation, HDF5 file.
 
-1. :func:`grain_diameters` draws N diameters (mono, uniform or a list) from the seed.
+1. :func:`grain_diameters` draws N diameters (mono, uniform, a list or a grading curve,
+   :func:`grading_diameters`) from the seed.
 2. :func:`estimate_box` sizes the box: the paper's 16 mm cross-section scaled with the solid
    volume, W = 16 mm · (V_s / V_s,paper)^(1/3), V_s,paper = 5000 · π/6 · (1 mm)³, height
    ``aspect`` · W (16.4/16 = 1.025 in the paper), at an expected consolidated packing
@@ -121,8 +122,37 @@ def grain_diameters(cfg, rng: np.random.Generator) -> np.ndarray:
         return np.full(n, float(cfg.diameter))
     if cfg.size_distribution == "uniform":
         return rng.uniform(cfg.d_min, cfg.d_max, size=n)
+    if cfg.size_distribution == "grading":
+        return grading_diameters(cfg.sieve_sizes, cfg.percent_passing, n, rng)
     lst = np.asarray(cfg.diameters, dtype=np.float64)
     return np.resize(lst, n)
+
+
+def grading_diameters(sieve_sizes, percent_passing, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` sphere diameters (m) whose mass grading follows a sieve curve.
+
+    ``sieve_sizes`` (m, increasing) and ``percent_passing`` (% of the mass finer than each
+    sieve, non-decreasing, last 100). Between two sieves the mass is spread uniformly in
+    log d; the mass finer than the smallest sieve is left out (the curve is renormalised
+    between the smallest and the largest sieve). The number of grains per size follows from
+    the mass, ∝ d⁻³: draws are stratified over the number distribution (one per quantile
+    slice (k + U)/n), so even a small specimen holds the curve's coarse end.
+    """
+    d = np.asarray(sieve_sizes, np.float64)
+    p = np.asarray(percent_passing, np.float64)
+    w = np.diff(p) / (p[-1] - p[0])  # mass fraction of each interval
+    inv3 = d ** -3.0
+    dln = np.diff(np.log(d))
+    # number of grains per unit mass in interval i: ∫ d⁻³ dln d / Δln d over it (constant factors drop)
+    count = w * (inv3[:-1] - inv3[1:]) / (3.0 * dln)
+    cdf = np.concatenate([[0.0], np.cumsum(count)]) / count.sum()
+    u = (np.arange(n) + rng.random(n)) / n
+    i = np.clip(np.searchsorted(cdf, u, side="right") - 1, 0, d.size - 2)
+    v = (u - cdf[i]) / np.where(cdf[i + 1] > cdf[i], cdf[i + 1] - cdf[i], 1.0)  # position inside interval i
+    x = inv3[i] - v * (inv3[i] - inv3[i + 1])  # inverse of the d⁻³ number CDF
+    out = x ** (-1.0 / 3.0)
+    rng.shuffle(out)
+    return out
 
 
 def _solid_volume(d: np.ndarray) -> float:

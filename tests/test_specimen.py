@@ -250,3 +250,42 @@ def test_agitation_is_left_out_when_it_cannot_meet_the_deadline(frictionless60):
     sp = consolidate(s, loose_specimen(s), deadline=time.perf_counter() + 600.0)
     assert sp.converged
     assert sp.steps == frictionless60.steps and sp.void_ratio == frictionless60.void_ratio
+
+
+def test_grading_curve_specimen_follows_the_sieve_curve():
+    from coupling.scene import scene_from_dict
+    from coupling.specimen import estimate_box, grain_diameters
+
+    sizes, passing = [0.5e-3, 0.71e-3, 1.0e-3, 1.4e-3], [0.0, 30.0, 70.0, 100.0]
+    sc = scene_from_dict({"specimen": {"count": 3000, "size_distribution": "grading", "sieve_sizes": sizes,
+                                       "percent_passing": passing}})
+    d = grain_diameters(sc.specimen, np.random.default_rng(4))
+    v = d**3
+    finer = [100.0 * v[d <= s].sum() / v.sum() for s in sizes]
+    assert np.allclose(finer, passing, atol=1.0)  # % by mass passing each sieve
+    assert d.min() >= sizes[0] and d.max() <= sizes[-1] and sc.specimen.d_max_effective == sizes[-1]
+    width, height = estimate_box(sc.specimen, sc.material)
+    assert width > 0 and height > width
+    # the same seed, the same grains; a small specimen still spans the curve
+    d2 = grain_diameters(sc.specimen, np.random.default_rng(4))
+    assert np.array_equal(d, d2)
+    small = scene_from_dict({"specimen": {"count": 20, "size_distribution": "grading", "sieve_sizes": sizes,
+                                          "percent_passing": passing}}).specimen
+    ds = grain_diameters(small, np.random.default_rng(0))
+    assert ds.max() > 1.0e-3 and ds.min() < 0.71e-3
+
+
+@pytest.mark.parametrize("sizes, passing, match", [
+    ([1e-3, 0.5e-3], [0.0, 100.0], "must increase strictly"),
+    ([0.5e-3, 1e-3], [50.0, 40.0], "must not decrease"),
+    ([0.5e-3, 1e-3], [0.0, 90.0], "allowed: 100 at the largest sieve"),
+    ([0.5e-3, 1e-3], [0.0], "lists of equal length"),
+    ([0.5e-3, 1e-3], [0.0, 120.0], "percent_passing"),
+])
+def test_bad_grading_curve_names_the_key(sizes, passing, match):
+    from coupling.scene import scene_from_dict
+    from geometry.checks import ConfigError
+
+    with pytest.raises(ConfigError, match=match):
+        scene_from_dict({"specimen": {"size_distribution": "grading", "sieve_sizes": sizes,
+                                      "percent_passing": passing}})
