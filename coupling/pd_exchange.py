@@ -631,10 +631,14 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
     k = 0
     total_iters = 0
     peak_ext = np.zeros(G)
+    from coupling.progress import report_activity
+
     while True:
         running = (~broken) & (steps_done < nsteps)
         if not running.any():
             break
+        report_activity(f"PD load step {k + 1} (of at most {int(nsteps.max())}): {int(running.sum())} of {G} grain(s) "
+                        f"loading, {int(broken.sum())} broken")
         tc = time.perf_counter()
         new = np.where(running, np.minimum(1.0, (steps_done + 1) / np.maximum(nsteps, 1)), factor)
         load.begin_step(factor, new)

@@ -16,7 +16,8 @@ import math
 import sys
 import time
 
-__all__ = ["ProgressLine", "setup_logging", "format_eta", "stderr_is_terminal", "LOGGER_NAME"]
+__all__ = ["ProgressLine", "setup_logging", "format_eta", "stderr_is_terminal", "LOGGER_NAME", "activity",
+           "report_activity"]
 
 LOGGER_NAME = "pdnscd"
 
@@ -139,3 +140,31 @@ class ProgressLine:
         elif self._last_text is not None and self._last_text != self._logged_text:
             self._logged_text = self._last_text
             self.logger.info("%s: %s", self.label, self._last_text)
+
+
+#: the progress lines that long calls report to (innermost last): set by :func:`activity`
+_ACTIVE: list = []
+
+
+class activity:
+    """``with activity(line, "screening at step 600"):`` — while the block runs, calls of
+    :func:`report_activity` deep inside it (the PD batch's load steps) update ``line`` with
+    ``"<prefix>: <text>"``; elsewhere they do nothing."""
+
+    def __init__(self, line: ProgressLine | None, prefix: str):
+        self.line, self.prefix = line, prefix
+
+    def __enter__(self):
+        _ACTIVE.append(self)
+        return self
+
+    def __exit__(self, *exc):
+        _ACTIVE.remove(self)
+        return False
+
+
+def report_activity(text: str) -> None:
+    """Progress of a long call, shown on the innermost :func:`activity` line (if any)."""
+    if _ACTIVE and _ACTIVE[-1].line is not None:
+        a = _ACTIVE[-1]
+        a.line.update(f"{a.prefix}: {text}")

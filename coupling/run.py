@@ -1089,14 +1089,24 @@ class _ProgressObserver(ShearObserver):
 
     def __init__(self, bar: _Progress):
         self.bar = bar
+        self._activity = None
 
     def hook_started(self, loop, hook) -> None:
         if getattr(hook, "may_run_long", False):
+            from coupling.progress import activity
+
             name = getattr(hook, "call_name", type(hook).__name__)
             self.bar.line.update(f"{name} at step {loop.run.sim.step_index} (PD batch of the loaded grains) ...",
                                  force=self.bar.line.terminal)
+            # the PD batch's load steps report here (coupling.pd_exchange: report_activity)
+            if self._activity is not None:  # a previous call that raised
+                self._activity.__exit__(None, None, None)
+            self._activity = activity(self.bar.line, f"{name} at step {loop.run.sim.step_index}").__enter__()
 
     def hook_done(self, loop, hook, info, wall_s: float) -> None:
+        if self._activity is not None:
+            self._activity.__exit__(None, None, None)
+            self._activity = None
         if getattr(hook, "may_run_long", False) and isinstance(info, dict) and info.get("candidates", 0):
             name = getattr(hook, "call_name", type(hook).__name__)
             self.bar.note(f"{name} at step {loop.run.sim.step_index}: {info['candidates']} grain(s) analysed by PD, "

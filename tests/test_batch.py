@@ -432,14 +432,15 @@ def test_mpirun_two_ranks_matches_serial_real_runs(tmp_path):
         sa, sb = read_series(tmp_path / "serial" / "cases" / name / "run.h5"), read_series(tmp_path / "mpi" / "cases" / name / "run.h5")
         assert all(np.array_equal(sa[k], sb[k], equal_nan=True) for k in sa)
         # ParaView files beside each finished case, read back with meshio: 27 spheres, 42 points and
-        # 80 triangles each; one line per recorded contact; the six walls
+        # 80 triangles each; one line per recorded contact that carries force; the six walls
         from coupling.paraview import read_step
 
         xdmf = tmp_path / "mpi" / "cases" / name / "run.xdmf"
         m = read_step(xdmf, -1, "bodies")
         assert m.points.shape == (27 * 42, 3) and [(c.type, len(c.data)) for c in m.cells] == [("triangle", 27 * 80)]
         net = read_step(xdmf, -1, "contacts")
-        assert len(net.cells[0].data) == len(b["contacts"]["body_a"]) > 0
+        loaded = np.linalg.norm(b["contacts"]["force"], axis=1) > 0  # zero-force contacts are not drawn
+        assert len(net.cells[0].data) == int(loaded.sum()) > 0
         assert [(c.type, len(c.data)) for c in read_step(xdmf, -1, "walls").cells] == [("quad", 6)]
     # re-running the same command runs only the failed case again
     res = _mpirun(2, "batch", sweep, "--out", tmp_path / "mpi", "--device", "cpu", cwd=tmp_path)

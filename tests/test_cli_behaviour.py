@@ -83,3 +83,29 @@ def test_log_level_option():
     res = subprocess.run([sys.executable, "-m", "coupling.cli", "--log-level", "loud", "figures", "x"],
                          capture_output=True, text=True, timeout=60)
     assert res.returncode == 2 and "--log-level" in res.stderr
+
+
+def test_pd_screening_progress_reaches_the_shear_line(monkeypatch):
+    """During a long hook (the breakage screening), the PD batch's load steps are shown on the
+    shear progress line; afterwards a summary line; outside a screening reports go nowhere."""
+    from types import SimpleNamespace
+
+    from coupling.run import _Progress, _ProgressObserver
+
+    buf = io.StringIO()
+    monkeypatch.setattr(sys, "stderr", buf)
+    pg.setup_logging(logging.INFO)
+    bar = _Progress(enabled=True, target=0.1, every=0.0)
+    bar.line.log_seconds = 0.0  # every update logged (a log file: no terminal)
+    obs = _ProgressObserver(bar)
+    hook = SimpleNamespace(may_run_long=True, call_name="screening")
+    loop = SimpleNamespace(run=SimpleNamespace(sim=SimpleNamespace(step_index=600)))
+    pg.report_activity("not shown")
+    obs.hook_started(loop, hook)
+    pg.report_activity("PD load step 3 (of at most 40): 5 of 6 grain(s) loading, 1 broken")
+    obs.hook_done(loop, hook, {"candidates": 6, "broken": 2, "children": 7}, 12.5)
+    pg.report_activity("not shown either")
+    text = buf.getvalue()
+    assert "\r" not in text and "not shown" not in text
+    assert "screening at step 600: PD load step 3 (of at most 40): 5 of 6 grain(s) loading" in text
+    assert "6 grain(s) analysed by PD, 2 broken into 7 piece(s), 12.5 s" in text
