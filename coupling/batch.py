@@ -560,8 +560,26 @@ def _barrier_polling(comm) -> None:
         time.sleep(_POLL_S)
 
 
+def _batch_logger():
+    """The ``pdnscd.batch`` logger: to the process's original stderr (the job's log), never to a
+    case's redirected stderr (its run.log), whichever thread logs."""
+    import logging
+
+    log = logging.getLogger("pdnscd.batch")
+    if not log.handlers:
+        h = logging.StreamHandler(sys.__stderr__)
+        h.setFormatter(logging.Formatter("%(asctime)s pdnscd.batch: %(message)s", datefmt="%H:%M:%S"))
+        log.addHandler(h)
+        log.propagate = False
+    if logging.getLogger("pdnscd").level == logging.NOTSET:  # no --log-level (library use): info
+        log.setLevel(logging.INFO)
+    else:
+        log.setLevel(logging.NOTSET)  # the pdnscd logger's level (pdnscd --log-level)
+    return log
+
+
 def _log(msg: str) -> None:
-    print(f"[pdnscd batch {time.strftime('%H:%M:%S')}] {msg}", file=sys.__stderr__, flush=True)
+    _batch_logger().info(msg)
 
 
 def _execute(runner: Callable, sweep: Sweep, name: str, out_dir: Path, resume: bool, device: str, progress: bool,
