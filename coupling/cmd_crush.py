@@ -7,8 +7,6 @@ batch and fits the Weibull modulus and characteristic strength by mean rank.
 """
 from __future__ import annotations
 
-from coupling.jsonio import dumps
-
 import math
 import sys
 import time
@@ -16,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from coupling.jsonio import dumps
 from geometry.checks import ConfigError, check_positive, check_range
 
 #: the packaged default (installed with the package: coupling/data/crush_default.toml)
@@ -80,8 +79,6 @@ def run_crush(cfg, *, n_grains: int = 0, progress: bool = True, source: str | No
 
     quiet_warp()
     wp.init()
-    from dataclasses import replace
-
     from geometry.lattice import lattice_points
     from pd.crushing import crush_grains
     from pd.model import ModelBuilder

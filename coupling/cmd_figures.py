@@ -7,12 +7,11 @@ summary measures per run). A figure whose data the records lack is skipped with 
 """
 from __future__ import annotations
 
-from coupling.jsonio import dumps
-
 import csv
 import math
 from pathlib import Path
 
+from coupling.jsonio import dumps
 from geometry.checks import ConfigError
 
 

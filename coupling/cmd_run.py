@@ -11,10 +11,10 @@ checkpoint (``stopped`` in the summary, exit status 1) and ``--resume`` goes on 
 """
 from __future__ import annotations
 
-from coupling.jsonio import dumps
-
 import sys
 from pathlib import Path
+
+from coupling.jsonio import dumps
 
 
 def add_arguments(parser) -> None:

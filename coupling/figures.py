@@ -11,8 +11,6 @@ of every plotted number. A figure whose data is absent from the records raises
 """
 from __future__ import annotations
 
-from coupling.jsonio import dumps
-
 import json
 import math
 import re
@@ -29,6 +27,7 @@ import matplotlib.colors  # noqa: E402,F401
 import matplotlib.ticker  # noqa: E402,F401
 from matplotlib import cm  # noqa: E402
 
+from coupling.jsonio import dumps  # noqa: E402
 from coupling import analysis as an  # noqa: E402
 
 __all__ = [

@@ -32,8 +32,6 @@ benchmarks/paper_case.py both shear with it.
 """
 from __future__ import annotations
 
-from coupling.jsonio import dumps
-
 import json
 import math
 import sys
@@ -43,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
+from coupling.jsonio import dumps
 from geometry.checks import ConfigError
 
 __all__ = ["quiet_warp", "BodyTable", "NewBody", "ContactsView", "HULL_STATS", "piece_hull_data", "pieces_hull_data", "Simulation",
