@@ -241,7 +241,8 @@ def _table(section: str, cls) -> list[str]:
         if not f.init or dataclasses.is_dataclass(hints.get(f.name)):
             continue
         dotted = f"{section}.{f.name}" if section else f.name
-        desc = re.sub(r"\s*\(session \d+\)", "", comments.get(f.name, "")).replace("|", "\\|")
+        # a trailing "(word N)" development note in a field comment is not reference text
+        desc = re.sub(r"\s*\([a-z]+ \d+\)$", "", comments.get(f.name, "")).replace("|", "\\|")
         rows.append(f"| `{f.name}` | {_type_name(hints.get(f.name)).replace('|', 'or')} | `{_default(f)}` | {UNITS.get(dotted, '')} | "
                     f"{ranges.get(f.name, '')} | {desc} |")
     rows.append("")
