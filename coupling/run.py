@@ -427,8 +427,10 @@ class Simulation:
     @classmethod
     def from_specimen(cls, scene, specimen, *, device=None, grain_friction=None, platen_kinematic=True,
                       wall_speed_limit=None, wall_axes=None, symmetric_pairs=(False, False, False)):
+        from coupling.specimen import specimen_bodies
+
         n = specimen.count
-        bodies = BodyTable.spheres(specimen.diameters, scene.material.scaled_density)
+        bodies = specimen_bodies(specimen, scene.material.scaled_density)
         quat = specimen.orientations if specimen.orientations is not None else np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
         fc = np.array([1, 1, 1, 1, 0, 0 if platen_kinematic else 1], dtype=np.int32)
         if not scene.has("servo_walls") and platen_kinematic:
@@ -1186,7 +1188,11 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
         from coupling.specimen import Specimen
 
         pos = np.asarray(snap["bodies"]["position"], np.float64)
-        sp = Specimen(positions=pos, diameters=2.0 * np.asarray(snap["bodies"]["radius"]),
+        radius = np.asarray(snap["bodies"]["radius"], np.float64)
+        # polyhedra (radius 0: fragments, mesh grains): the equal-volume sphere for the shell;
+        # restore() below puts the recorded bodies in place
+        d_eq = np.cbrt(6.0 * np.asarray(snap["bodies"]["volume"], np.float64) / math.pi)
+        sp = Specimen(positions=pos, diameters=np.where(radius > 0, 2.0 * radius, d_eq),
                       wall_position=np.asarray(snap["walls"]["position"], np.float64))
         sim = Simulation.from_specimen(scene, sp, device=device)
         sim.restore(snap)

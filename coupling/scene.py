@@ -105,6 +105,7 @@ class SpecimenConfig:
     diameters: list = field(default_factory=list)  # diameters cycled over the grains ("list")
     sieve_sizes: list = field(default_factory=list)  # sieve openings, increasing ("grading")
     percent_passing: list = field(default_factory=list)  # % of the mass passing each sieve, non-decreasing, last 100 ("grading")
+    grain_meshes: list = field(default_factory=list)  # mesh files (e.g. CT-scanned grains): grain i takes the convex hull of file i mod N, scaled to its drawn diameter (equal volume); empty: spheres
     box_width: float = 0.0  # cross-section width; 0: 16 mm scaled with the solid volume
     aspect: float = 1.025  # initial box height / width
     initial_packing_fraction: float = 0.30  # solid fraction of the random placement box
@@ -135,6 +136,9 @@ class SpecimenConfig:
                 check_positive("specimen.diameters[]", d)
         if self.size_distribution == "grading":
             _check_grading(self.sieve_sizes, self.percent_passing)
+        if not isinstance(self.grain_meshes, (list, tuple)) or not all(isinstance(m, str) and m
+                                                                        for m in self.grain_meshes):
+            raise ConfigError(f"specimen.grain_meshes = {self.grain_meshes!r} must be a list of mesh file names")
         check_range("specimen.box_width", self.box_width, low=0.0)
         check_range("specimen.aspect", self.aspect, low=0.2, high=5.0)
         check_range("specimen.initial_packing_fraction", self.initial_packing_fraction, low=0.01, high=0.40)

@@ -155,6 +155,66 @@ def grading_diameters(sieve_sizes, percent_passing, n: int, rng: np.random.Gener
     return out
 
 
+#: NSCD hull budget of a grain from a mesh file (vertices)
+MESH_GRAIN_MAX_VERTICES = 32
+
+
+def unit_grain_shape(path: str) -> tuple[np.ndarray, np.ndarray]:
+    """The convex hull of a mesh file, at most :data:`MESH_GRAIN_MAX_VERTICES` vertices
+    (``geometry.fragments.simplify_convex``), centred at its centroid, turned to its principal
+    axes and scaled to an equivalent diameter of 1: ``(vertices, faces)``."""
+    import trimesh
+
+    from geometry.fragments import simplify_convex
+    from geometry.mesh import load_mesh
+    from geometry.properties import mass_properties
+
+    mesh = load_mesh(path, key="specimen.grain_meshes[]")
+    v = simplify_convex(np.asarray(mesh.convex_hull.vertices, np.float64), MESH_GRAIN_MAX_VERTICES)
+    hull = trimesh.convex.convex_hull(v)
+    mp = mass_properties(hull)
+    d_eq = (6.0 * mp.volume / math.pi) ** (1.0 / 3.0)
+    verts = (np.asarray(hull.vertices, np.float64) - mp.centroid) @ mp.principal_axes / d_eq
+    return verts, np.asarray(hull.faces, np.int64)
+
+
+def grain_shapes(cfg, diameters) -> list | None:
+    """Per grain ``(vertices, faces)`` from ``specimen.grain_meshes`` (grain i: file i mod N,
+    scaled to diameter i, the equivalent-volume diameter), or None without meshes."""
+    if not cfg.grain_meshes:
+        return None
+    units = [unit_grain_shape(m) for m in cfg.grain_meshes]
+    return [(units[i % len(units)][0] * float(d), units[i % len(units)][1].copy()) for i, d in enumerate(diameters)]
+
+
+def _random_quaternions(n: int, rng: np.random.Generator) -> np.ndarray:
+    """Uniformly random unit quaternions (x, y, z, w), (n, 4)."""
+    q = rng.normal(size=(n, 4))
+    return q / np.linalg.norm(q, axis=1)[:, None]
+
+
+def specimen_bodies(specimen: "Specimen", density: float):
+    """The :class:`coupling.run.BodyTable` of a specimen: spheres, or convex grains of its ``shapes``."""
+    from coupling.run import BodyTable
+
+    table = BodyTable.spheres(specimen.diameters, density)
+    if not specimen.shapes:
+        return table
+    from geometry.properties import mass_properties
+
+    for i, shape in enumerate(specimen.shapes):
+        if shape is None:
+            continue
+        v, f = shape
+        mp = mass_properties((np.asarray(v, np.float64), np.asarray(f, np.int64)))
+        table.radius[i] = 0.0
+        table.volume[i] = mp.volume
+        table.mass[i] = density * mp.volume
+        table.inertia[i] = density * mp.inertia
+        table.pieces[i] = [(np.asarray(v, np.float64), np.asarray(f, np.int64))]
+    return table
+
+
 def _solid_volume(d: np.ndarray) -> float:
     return float(np.sum(math.pi / 6.0 * np.asarray(d) ** 3))
 
@@ -269,6 +329,10 @@ class Specimen:
     #: ids, walls −1..−6; ``point``, ``normal``, ``force``): the shear's first snapshot (t = 0)
     #: records them; None for a specimen loaded from a file
     contacts: dict | None = None
+    #: per grain: None (a sphere of its diameter) or ``(vertices (k,3) m, faces (m,3))`` of a
+    #: convex polyhedron in its principal body frame about the centroid, of equal volume
+    #: (``specimen.grain_meshes``: :func:`grain_shapes`)
+    shapes: list | None = None
 
     @property
     def count(self) -> int:
@@ -320,12 +384,18 @@ def loose_specimen(scene) -> Specimen:
     w, h = estimate_box(cfg, scene.material, d)
     scale = (_EXPECTED_PACKING_FRACTION / cfg.initial_packing_fraction) ** (1.0 / 3.0)
     # the centres live in [r, L - r]: add d_max so the RSA density is that of the centre region
-    box = np.array([w, w, h]) * scale + d.max()
-    pos = random_packing(d, box, rng)
+    shapes = grain_shapes(cfg, d)
+    # polyhedral grains are placed by their bounding spheres, then turned at random
+    place = d if shapes is None else np.array([2.0 * np.linalg.norm(v, axis=1).max() for v, _f in shapes])
+    scale *= (np.sum(place**3) / np.sum(d**3)) ** (1.0 / 3.0)
+    box = np.array([w, w, h]) * scale + place.max()
+    pos = random_packing(place, box, rng)
+    quat = None if shapes is None else _random_quaternions(d.size, rng)
     walls = np.array([0.0, box[0], 0.0, box[1], 0.0, box[2]])
     vs = _solid_volume(d)
     return Specimen(positions=pos, diameters=d, wall_position=walls, void_ratio=float(np.prod(box)) / vs - 1.0,
-                    seed=scene.seed, sigma3=scene.triaxial.sigma3, prep_friction=cfg.prep_friction)
+                    seed=scene.seed, sigma3=scene.triaxial.sigma3, prep_friction=cfg.prep_friction,
+                    orientations=quat, shapes=shapes)
 
 
 def consolidate(scene, specimen: Specimen, *, device=None, progress=False, deadline: float | None = None,
@@ -356,7 +426,7 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False, deadl
 
             n = specimen.count
             quat = specimen.orientations if specimen.orientations is not None else np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
-            sim = Simulation(scene=scene, bodies=BodyTable.spheres(specimen.diameters, scene.material.scaled_density),
+            sim = Simulation(scene=scene, bodies=specimen_bodies(specimen, scene.material.scaled_density),
                              positions=specimen.positions, orientations=quat, velocities=np.zeros((n, 3)),
                              angular_velocities=np.zeros((n, 3)), wall_position=specimen.wall_position,
                              wall_velocity=np.zeros(NWALLS), force_controlled=np.ones(NWALLS, dtype=np.int32),
@@ -437,6 +507,7 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False, deadl
         contacts = {"body_a": keys[c["body_a"]][live], "body_b": keys[c["body_b"]][live],
                     "point": np.asarray(c["point"])[live], "normal": np.asarray(c["normal"])[live], "force": f[live]}
     return Specimen(positions=pos, orientations=quat, diameters=specimen.diameters.copy(), contacts=contacts,
+                    shapes=specimen.shapes,
                     wall_position=sim.wall_positions(), void_ratio=m["void_ratio"],
                     stress=np.asarray(m["stress"]), unbalanced=m["unbalanced"], steps=sim.step_index,
                     prep_friction=cfg.prep_friction, sigma3=scene.triaxial.sigma3, seed=scene.seed,
@@ -483,6 +554,13 @@ def save_specimen(path: str | Path, specimen: Specimen, *, scene=None) -> Path:
             g["stress"] = specimen.stress
         if specimen.void_ratio_history is not None:
             g["void_ratio_history"] = specimen.void_ratio_history
+        if specimen.shapes:  # polyhedral grains: flattened vertex and face tables (-1 counts: a sphere)
+            vs = [np.zeros((0, 3)) if sh is None else np.asarray(sh[0]) for sh in specimen.shapes]
+            fs = [np.zeros((0, 3), np.int64) if sh is None else np.asarray(sh[1]) for sh in specimen.shapes]
+            g["shape_vertex_count"] = np.array([-1 if sh is None else len(v) for sh, v in zip(specimen.shapes, vs)])
+            g["shape_face_count"] = np.array([len(f) for f in fs])
+            g["shape_vertices"] = np.concatenate(vs)
+            g["shape_faces"] = np.concatenate(fs).astype(np.int64)
         for k in ("void_ratio", "unbalanced", "steps", "prep_friction", "sigma3", "seed", "wall_time"):
             g.attrs[k] = getattr(specimen, k)
         if scene is not None:
@@ -504,6 +582,12 @@ def load_specimen(path: str | Path) -> Specimen:
             raise ConfigError(f"specimen.file = {str(path)!r} has no /specimen group (write it with pdnscd run)")
         g = f["specimen"]
         kw = {k: g.attrs[k].item() if hasattr(g.attrs[k], "item") else g.attrs[k] for k in g.attrs}
+        if "shape_vertex_count" in g:
+            vc, fc = g["shape_vertex_count"][()], g["shape_face_count"][()]
+            V, F = g["shape_vertices"][()], g["shape_faces"][()]
+            vo = np.concatenate([[0], np.cumsum(np.maximum(vc, 0))])
+            fo = np.concatenate([[0], np.cumsum(fc)])
+            kw["shapes"] = [None if vc[i] < 0 else (V[vo[i]:vo[i + 1]], F[fo[i]:fo[i + 1]]) for i in range(vc.size)]
         return Specimen(
             positions=g["positions"][()], diameters=g["diameters"][()], wall_position=g["wall_position"][()],
             orientations=g["orientations"][()] if "orientations" in g else None,
