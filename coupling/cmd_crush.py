@@ -7,7 +7,6 @@ batch and fits the Weibull modulus and characteristic strength by mean rank.
 """
 from __future__ import annotations
 
-import json
 import math
 import sys
 import time
@@ -15,9 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
+from coupling.jsonio import dumps
 from geometry.checks import ConfigError, check_positive, check_range
 
-DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "crush_default.toml"
+#: the packaged default (installed with the package: coupling/data/crush_default.toml)
+DEFAULT_CONFIG = Path(__file__).resolve().parent / "data" / "crush_default.toml"
 
 
 def add_arguments(parser) -> None:
@@ -37,12 +38,14 @@ def add_arguments(parser) -> None:
 
 
 def load_config(path=None, overrides: dict | None = None):
-    """CrushConfig from a TOML file (default configs/crush_default.toml) and CLI overrides."""
+    """CrushConfig from a TOML file (default coupling/data/crush_default.toml) and CLI overrides."""
     from coupling.config_io import from_dict, load_toml
     from coupling.crush_records import CrushConfig
 
+    from coupling.crush_records import apply_deprecated_keys
+
     path = Path(path) if path else DEFAULT_CONFIG
-    data = load_toml(path)
+    data = apply_deprecated_keys(load_toml(path), source=str(path))
     for dotted, value in (overrides or {}).items():
         if value is None:
             continue
@@ -73,10 +76,10 @@ def run_crush(cfg, *, n_grains: int = 0, progress: bool = True, source: str | No
     """Build, crush and summarise. Returns (summary dict, model, state, results, gcs)."""
     import warp as wp
 
-    wp.config.quiet = True
-    wp.init()
-    from dataclasses import replace
+    from coupling.run import quiet_warp
 
+    quiet_warp()
+    wp.init()
     from geometry.lattice import lattice_points
     from pd.crushing import crush_grains
     from pd.model import ModelBuilder
@@ -103,23 +106,20 @@ def run_crush(cfg, *, n_grains: int = 0, progress: bool = True, source: str | No
         gcs = np.array([gc0])
     b = ModelBuilder()
     for g in range(n):
-        mat = replace(cfg.material, critical_energy_release_rate=float(gcs[g]))
+        mat = cfg.material.to_pd(critical_energy_release_rate=float(gcs[g]))
         b.add_grain(pts, spacing=h, horizon=delta, material=mat, partial_volume=cfg.discretisation.partial_volume)
     model = b.finalize(cfg.device)
     t_build = time.perf_counter() - t0
 
+    from coupling.progress import ProgressLine
+
+    line = ProgressLine("crush", enabled=progress, every=0.2, log_seconds=10.0)
+
     def prog(step, running, forces):
-        if progress:
-            print(
-                f"\r[crush] load step {step + 1:4d}  running {running:4d}/{n}  max force {np.max(forces):9.3f} N",
-                end="",
-                file=sys.stderr,
-                flush=True,
-            )
+        line.update(f"load step {step + 1:4d}  running {running:4d}/{n}  max force {np.max(forces):9.3f} N")
 
     results, state, info = crush_grains(model, adr=cfg.solver, options=cfg.loading, progress=prog)
-    if progress:
-        print("", file=sys.stderr)
+    line.close()
     wall = time.perf_counter() - t0
     for r in results:
         r.extra["strength"] = r.peak_force / d**2
@@ -165,7 +165,7 @@ def run_crush(cfg, *, n_grains: int = 0, progress: bool = True, source: str | No
 
 def main(args) -> int:
     from coupling.config_io import to_dict
-    from coupling.crush_records import write_hdf5, write_plot
+    from coupling.crush_records import export_crush_xdmf, write_hdf5, write_plot
 
     if args.points is not None:
         # --points N sets spacing_ratio = (π / 6N)^(1/3): its range is the spacing's, in points
@@ -207,9 +207,10 @@ def main(args) -> int:
     write_hdf5(out / "crush.h5", to_dict(cfg), summary, model, state, results, gcs)
     write_plot(out / "crush.png", results, summary["diameter"])
     summary["hdf5"] = str(out / "crush.h5")
+    summary["xdmf"] = str(export_crush_xdmf(out / "crush.h5"))
     summary["plot"] = str(out / "crush.png")
     if args.json:
-        print(json.dumps(summary))
+        print(dumps(summary))
     else:
         s = summary
         print(f"grain: d = {s['diameter'] * 1e3:.4g} mm, {s['n_points']} points, h = {s['spacing'] * 1e6:.1f} um, "

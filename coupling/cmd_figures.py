@@ -8,10 +8,10 @@ summary measures per run). A figure whose data the records lack is skipped with 
 from __future__ import annotations
 
 import csv
-import json
 import math
 from pathlib import Path
 
+from coupling.jsonio import dumps
 from geometry.checks import ConfigError
 
 
@@ -60,7 +60,9 @@ def run_summary(run) -> dict:
 
 def main(args) -> int:
     from coupling import figures as fg
+    from coupling.progress import get_logger
 
+    log = get_logger("figures")
     path = Path(args.path)
     if not path.exists():
         raise ConfigError(f"figures: {path} does not exist")
@@ -77,9 +79,9 @@ def main(args) -> int:
         try:
             runs.append(fg.read_run(f))
         except (fg.MissingData, KeyError, OSError, ValueError) as exc:
-            print(f"note: {f} skipped: {exc}")
+            log.warning("%s skipped: %s", f, exc)
     if other:
-        print(f"note: {other} other .h5 file(s) (specimens, checkpoints) are not run records")
+        log.info("%d other .h5 file(s) (specimens, checkpoints) are not run records", other)
     if not runs:
         raise ConfigError(f"figures: none of the {len(files)} record files under {path} could be read")
     print(f"{len(runs)} run(s): " + "; ".join(r.label for r in runs))
@@ -95,15 +97,15 @@ def main(args) -> int:
         try:
             t = fg.FIGURES[name](runs, out)
         except fg.MissingData as exc:
-            print(f"note: {name} skipped: {exc}")
+            log.info("%s skipped: %s", name, exc)
             continue
         tables.append(t)
         print(f"{name}: {', '.join(Path(p).name for p in t.files)}")
         for note in t.notes:
-            print(f"  {note}")
+            log.info("%s: %s", name, note)
     jpath, cpath = fg.write_tables(tables, out)
     rows = [run_summary(r) for r in runs]
-    (out / "runs.json").write_text(json.dumps(rows, indent=1))
+    (out / "runs.json").write_text(dumps(rows, indent=1))
     keys = sorted({k for r in rows for k in r}, key=lambda k: list(rows[0]).index(k) if k in rows[0] else 99)
     with open(out / "runs.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=keys)

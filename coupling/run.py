@@ -33,14 +33,13 @@ benchmarks/paper_case.py both shear with it.
 from __future__ import annotations
 
 import json
-import math
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from coupling.jsonio import dumps
 from geometry.checks import ConfigError
 
 __all__ = ["quiet_warp", "BodyTable", "NewBody", "ContactsView", "HULL_STATS", "piece_hull_data", "pieces_hull_data", "Simulation",
@@ -426,8 +425,10 @@ class Simulation:
     @classmethod
     def from_specimen(cls, scene, specimen, *, device=None, grain_friction=None, platen_kinematic=True,
                       wall_speed_limit=None, wall_axes=None, symmetric_pairs=(False, False, False)):
+        from coupling.specimen import specimen_bodies
+
         n = specimen.count
-        bodies = BodyTable.spheres(specimen.diameters, scene.material.scaled_density)
+        bodies = specimen_bodies(specimen, scene.material.scaled_density)
         quat = specimen.orientations if specimen.orientations is not None else np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
         fc = np.array([1, 1, 1, 1, 0, 0 if platen_kinematic else 1], dtype=np.int32)
         if not scene.has("servo_walls") and platen_kinematic:
@@ -1048,31 +1049,69 @@ class ShearLoop:
 
 
 class _Progress:
+    """The shear's progress line (:class:`coupling.progress.ProgressLine`: in place on a
+    terminal, a log line every 30 s in a log file)."""
+
     def __init__(self, *, enabled: bool, target: float, every: float):
+        from coupling.progress import ProgressLine
+
         self.enabled = enabled
         self.target = target
-        self.every = every
+        self.line = ProgressLine("shear", enabled=enabled, every=every)
         self.t0 = time.perf_counter()
-        self.last = -1e9
         self.strain0 = None
 
     def show(self, *, strain, row, force=False):
         if not self.enabled:
             return
+        from coupling.progress import format_eta
+
         now = time.perf_counter()
-        if not force and now - self.last < self.every:
-            return
-        self.last = now
         if self.strain0 is None:
             self.strain0 = strain
         done = max(strain - self.strain0, 0.0)
         frac = min(max(strain / self.target, 0.0), 1.0)
         el = now - self.t0
-        eta = el * (self.target - strain) / done if done > 0 else float("nan")
+        eta = el * (self.target - strain) / done if done > 0 else None
         bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
-        print(f"\r[{bar}] e1 {strain:6.2%}  s1 {row['sigma1'] / 1e6:7.3f}  s2 {row['sigma2'] / 1e6:7.3f}  "
-              f"s3 {row['sigma3'] / 1e6:7.3f} MPa  b {row['b']:+.3f}  ev {row['eps_v']:+.3%}  "
-              f"elapsed {el:6.0f} s  ETA {eta:6.0f} s ", end="", file=sys.stderr, flush=True)
+        self.line.update(f"[{bar}] e1 {strain:6.2%}  s1 {row['sigma1'] / 1e6:7.3f}  s2 {row['sigma2'] / 1e6:7.3f}  "
+                         f"s3 {row['sigma3'] / 1e6:7.3f} MPa  b {row['b']:+.3f}  ev {row['eps_v']:+.3%}  "
+                         f"elapsed {el:6.0f} s  {format_eta(eta)}", force=force)
+
+    def note(self, text: str) -> None:
+        self.line.note(text)
+
+    def close(self) -> None:
+        self.line.close()
+
+
+class _ProgressObserver(ShearObserver):
+    """Shows the long hook calls (the breakage screening's PD batch) on the progress line."""
+
+    def __init__(self, bar: _Progress):
+        self.bar = bar
+        self._activity = None
+
+    def hook_started(self, loop, hook) -> None:
+        if getattr(hook, "may_run_long", False):
+            from coupling.progress import activity
+
+            name = getattr(hook, "call_name", type(hook).__name__)
+            self.bar.line.update(f"{name} at step {loop.run.sim.step_index} (PD batch of the loaded grains) ...",
+                                 force=self.bar.line.terminal)
+            # the PD batch's load steps report here (coupling.pd_exchange: report_activity)
+            if self._activity is not None:  # a previous call that raised
+                self._activity.__exit__(None, None, None)
+            self._activity = activity(self.bar.line, f"{name} at step {loop.run.sim.step_index}").__enter__()
+
+    def hook_done(self, loop, hook, info, wall_s: float) -> None:
+        if self._activity is not None:
+            self._activity.__exit__(None, None, None)
+            self._activity = None
+        if getattr(hook, "may_run_long", False) and isinstance(info, dict) and info.get("candidates", 0):
+            name = getattr(hook, "call_name", type(hook).__name__)
+            self.bar.note(f"{name} at step {loop.run.sim.step_index}: {info['candidates']} grain(s) analysed by PD, "
+                          f"{info.get('broken', 0)} broken into {info.get('children', 0)} piece(s), {wall_s:.1f} s")
 
 
 def _scene_dict(scene) -> dict:
@@ -1187,8 +1226,11 @@ def check_device(key: str, value) -> str:
 
 
 def _note(msg: str) -> None:
-    """A one-line message to the user on stderr (resume decisions, fall-backs)."""
-    print(f"pdnscd run: {msg}", file=sys.stderr, flush=True)
+    """A one-line message to the user on stderr (resume decisions, fall-backs), through the
+    ``pdnscd.run`` logger (shown at the default level and at ``--log-level warning``)."""
+    from coupling.progress import get_logger
+
+    get_logger("run").warning(msg)
 
 
 def _stored_run(path: Path) -> tuple[dict | None, dict | None, int]:
@@ -1322,12 +1364,14 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
         try:
             verify_records(records.h5, path)
             out = None
+            resumed_from = f"checkpoint {ckpt.path}"
             if ckpt.exists:
                 try:
                     out = ckpt.restore(scene, records, hooks, device=device)
                 except CheckpointError as exc:
                     _note(f"--resume: {exc}; resuming from the last intact snapshot instead")
             if out is None:
+                resumed_from = f"snapshot of {path}"
                 out = _restore_from_snapshot(scene, records, hooks, device)
         except BaseException:
             records.close()
@@ -1348,11 +1392,16 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
         sim = Simulation.from_specimen(scene, specimen, device=device)
         protocol = ShearProtocol(scene, sim)
     run = TriaxialRun(scene=scene, sim=sim, protocol=protocol, records=records, hooks=hooks)
+    if restored:
+        _log_resume(records, sim, source=resumed_from)
     bar = _Progress(enabled=progress, target=scene.triaxial.target_strain, every=scene.output.progress_seconds)
-    loop = ShearLoop(run, checkpoint=ckpt, progress=bar, max_steps=max_steps, deadline=deadline)
+    loop = ShearLoop(run, checkpoint=ckpt, progress=bar, max_steps=max_steps, deadline=deadline,
+                     observer=_ProgressObserver(bar) if progress else None)
     try:
         if not restored:
-            _write_snapshot(run)  # the consolidated specimen (series row 0 is written after one interval)
+            # the consolidated specimen (series row 0 is written after one interval), with the
+            # contact network consolidation ended with (no shear step has solved one yet)
+            _write_snapshot(run, contacts=getattr(specimen, "contacts", None))
         loop.shear()
         loop.finish()
         summary = summarize(records, scene=scene, wall_time=time.perf_counter() - t_start,
@@ -1365,7 +1414,7 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
 
             summary.update(crushing_summary(records.h5, bodies_end=len(sim.bodies),
                                             hooks=[h for h in hooks if getattr(h, "is_breakage_hook", False)]))
-        records.h5.attrs["summary_json"] = json.dumps(summary)
+        records.h5.attrs["summary_json"] = dumps(summary)
         if summary["finished"]:
             ckpt.clear()  # the records end with the final snapshot: nothing left to resume
     finally:
@@ -1374,12 +1423,22 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
             close = getattr(h, "close", None)
             if callable(close):
                 close()
-        if progress:
-            print("", file=sys.stderr)
+        bar.close()
     return summary
 
 
-def _write_snapshot(run: TriaxialRun) -> None:
+def _log_resume(records, sim, *, source: str) -> None:
+    """Say where a resumed run goes on from (step, time, axial strain of the last series row)."""
+    from coupling.progress import get_logger
+
+    g = records.h5["series"]
+    rows = records.series_rows()
+    eps1 = float(g["eps1"][rows - 1]) if rows and "eps1" in g else float("nan")
+    get_logger("run").info("resumed from the %s at step %d (t = %.6g s, e1 = %.4f %%, %d series rows)",
+                           source, int(sim.step_index), float(sim.time), 100.0 * eps1, rows)
+
+
+def _write_snapshot(run: TriaxialRun, *, contacts: dict | None = None) -> None:
     from coupling.checkpoint import _solver_extra
 
     snap = run.sim.snapshot()
@@ -1388,7 +1447,9 @@ def _write_snapshot(run: TriaxialRun) -> None:
     states = {str(i): h.state() for i, h in enumerate(getattr(run, "hooks", ())) if callable(getattr(h, "state", None))}
     if states:
         snap["hooks"] = states  # hook state (dicts of arrays/scalars), given back by load_state on resume
-    if run.scene.has("contact_output"):
+    if run.scene.has("contact_output") and contacts is not None:
+        snap["contacts"] = {k: np.asarray(contacts[k]) for k in ("body_a", "body_b", "point", "normal", "force")}
+    elif run.scene.has("contact_output"):
         c = run.sim.contacts_numpy()
         keys = run.sim.model.body_key
         snap["contacts"] = {"body_a": keys[c["body_a"]], "body_b": keys[c["body_b"]], "point": c["point"],
