@@ -4,7 +4,7 @@ For each knob that trades accuracy for time, run a ladder of values and report t
 against the finest setting (or an analytic answer where there is one) and the wall time:
 
 - ``pd_spacing``    PD lattice spacing h/d: peak crushing force (platen crush of a 1.7 mm
-                    sphere, configs/crush_default.toml physics), fragment count, largest
+                    sphere, coupling/data/crush_default.toml physics), fragment count, largest
                     fragment share; error vs the finest h/d of the ladder;
 - ``adr_tolerance`` ADR relative residual tolerance: peak force error vs the tightest;
 - ``adr_iterations`` ADR iteration cap per load step: same;
@@ -98,7 +98,7 @@ UNITS = {"pd_spacing": "h/d", "adr_tolerance": "‖r‖/‖f‖", "adr_iteration
 
 
 def _crush(spacing_ratio, *, horizon_ratio=3.015, device="cpu", platen_step_ratio=None, solver=None):
-    """Platen crush of a 1.7 mm sphere with configs/crush_default.toml physics; returns a row."""
+    """Platen crush of a 1.7 mm sphere with coupling/data/crush_default.toml physics; returns a row."""
     import warp as wp
 
     from coupling.cmd_crush import load_config
@@ -535,10 +535,16 @@ def write_plot(rows, path: Path, meta: dict) -> None:
         sel = [r for r in rows if r["ladder"] == name]
         t = np.array([r["wall_s"] for r in sel])
         e = np.array([r["error"] for r in sel], dtype=np.float64)
-        floor = 1e-5
-        ax.loglog(t, np.maximum(e, floor), "o-")
+        # errors as measured: a zero error (the reference row itself) cannot be drawn on a log
+        # axis and is marked on the bottom edge instead of being lifted to an invented floor
+        pos = e > 0
+        ax.loglog(t[pos], e[pos], "o-")
         for r, ti, ei in zip(sel, t, e):
-            ax.annotate(_fmt(r["value"]), (ti, max(ei, floor)), textcoords="offset points", xytext=(3, 3), fontsize=7)
+            if ei > 0:
+                ax.annotate(_fmt(r["value"]), (ti, ei), textcoords="offset points", xytext=(3, 3), fontsize=7)
+            elif ei == 0:
+                ax.annotate(f"{_fmt(r['value'])} (reference, error 0)", (ti, 0.0), xycoords=("data", "axes fraction"),
+                            textcoords="offset points", xytext=(3, 3), fontsize=7)
         ax.set_title(f"{name} ({UNITS[name]})", fontsize=9)
         ax.set_xlabel("wall time (s)")
         ax.set_ylabel("relative error")

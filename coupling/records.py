@@ -18,6 +18,8 @@ Layout (docs/records.md):
   body_b, point, normal, force}`` (body ids, with "contact_output"), ``solver/*`` (warm
   start), attrs ``step``, ``time``, ``series_rows`` and the protocol state (``protocol_json``).
 - ``/events/<table>/<column>``: growable tables filled by the coupling (breakage events).
+- every dataset has a ``units`` attribute (:func:`coupling.units.units_of`: ``m``, ``Pa``,
+  ``1`` for ratios, ``count``, ``id``, ``flag``, ``text`` ...).
 
 The file is flushed after every write, so a crash loses at most the last output interval.
 Every chunked dataset (series, event columns, snapshot arrays) carries the HDF5 fletcher32
@@ -33,9 +35,10 @@ from pathlib import Path
 
 import numpy as np
 
+from coupling.units import units_of
 from geometry.checks import ConfigError
 
-__all__ = ["RecordsWriter", "RecordsError", "open_h5", "read_series", "list_snapshots", "read_snapshot",
+__all__ = ["RecordsWriter", "RecordsError", "open_h5", "read_series", "read_events", "list_snapshots", "read_snapshot",
            "read_scene_dict", "verify_records", "FORMAT", "SNAPSHOT_POSITION"]
 
 FORMAT = "pdnscd-records-1"
@@ -125,6 +128,7 @@ class RecordsWriter:
         for name, value in row.items():
             if name not in g:
                 ds = _create(g, name, shape=(n,), maxshape=(None,), dtype="f8", chunks=(256,), fillvalue=np.nan)
+                ds.attrs["units"] = units_of(f"series/{name}")
             ds = g[name]
             ds.resize(n + 1, axis=0)
             ds[n] = float(value)
@@ -157,7 +161,8 @@ class RecordsWriter:
                     put(group.create_group(k), v)
                 else:
                     arr = np.asarray(v)
-                    _create(group, k, data=arr, compression="gzip" if arr.size > 4096 else None)
+                    ds = _create(group, k, data=arr, compression="gzip" if arr.size > 4096 else None)
+                    ds.attrs["units"] = units_of(ds.name)
 
         put(sg, data)
         sg.attrs["step"] = int(step)
@@ -170,7 +175,8 @@ class RecordsWriter:
 
         pos = record_position(self.h5)
         pos["groups"][sg.name] = sorted([*pos["groups"].get(sg.name, []), SNAPSHOT_POSITION])
-        sg.create_dataset(SNAPSHOT_POSITION, data=np.bytes_(json.dumps(pos)))
+        ds = sg.create_dataset(SNAPSHOT_POSITION, data=np.bytes_(json.dumps(pos)))
+        ds.attrs["units"] = units_of(ds.name)
         self.h5.flush()
         return sg.name
 
@@ -198,7 +204,8 @@ class RecordsWriter:
             else:
                 dtype, v = h5py.string_dtype(), json.dumps(np.asarray(value).tolist() if hasattr(value, "shape") else value)
             if col not in g:
-                _create(g, col, shape=(n,), maxshape=(None,), dtype=dtype, chunks=(64,))
+                ds = _create(g, col, shape=(n,), maxshape=(None,), dtype=dtype, chunks=(64,))
+                ds.attrs["units"] = units_of(f"events/{table}/{col}")
             ds = g[col]
             ds.resize(n + 1, axis=0)
             ds[n] = v
@@ -252,6 +259,23 @@ def read_series(path: str | Path) -> dict:
             return {k: f["series"][k][()] for k in f["series"]}
         except (OSError, KeyError) as exc:
             raise RecordsError(f"records file {path}: /series is damaged ({_reason(exc)})") from None
+
+
+def read_events(path: str | Path, table: str) -> dict:
+    """One ``/events/<table>`` of a records file as ``{column: array}`` (its first ``rows``
+    rows; JSON text columns decoded to lists). An absent table gives ``{}``."""
+    with open_h5(path) as f:
+        if "events" not in f or table not in f["events"]:
+            return {}
+        g = f["events"][table]
+        n = int(g.attrs.get("rows", 0))
+        out = {}
+        for col in g:
+            v = g[col][:n]
+            if v.dtype.kind in "OS":
+                v = [json.loads(x.decode() if isinstance(x, bytes) else x) for x in v]
+            out[col] = v
+        return out
 
 
 def list_snapshots(path: str | Path) -> list[int]:

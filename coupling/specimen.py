@@ -1,6 +1,7 @@
 """Specimen preparation: random packing without overlap, isotropic consolidation, HDF5 file.
 
-1. :func:`grain_diameters` draws N diameters (mono, uniform or a list) from the seed.
+1. :func:`grain_diameters` draws N diameters (mono, uniform, a list or a grading curve,
+   :func:`grading_diameters`) from the seed.
 2. :func:`estimate_box` sizes the box: the paper's 16 mm cross-section scaled with the solid
    volume, W = 16 mm · (V_s / V_s,paper)^(1/3), V_s,paper = 5000 · π/6 · (1 mm)³, height
    ``aspect`` · W (16.4/16 = 1.025 in the paper), at an expected consolidated packing
@@ -121,8 +122,97 @@ def grain_diameters(cfg, rng: np.random.Generator) -> np.ndarray:
         return np.full(n, float(cfg.diameter))
     if cfg.size_distribution == "uniform":
         return rng.uniform(cfg.d_min, cfg.d_max, size=n)
+    if cfg.size_distribution == "grading":
+        return grading_diameters(cfg.sieve_sizes, cfg.percent_passing, n, rng)
     lst = np.asarray(cfg.diameters, dtype=np.float64)
     return np.resize(lst, n)
+
+
+def grading_diameters(sieve_sizes, percent_passing, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` sphere diameters (m) whose mass grading follows a sieve curve.
+
+    ``sieve_sizes`` (m, increasing) and ``percent_passing`` (% of the mass finer than each
+    sieve, non-decreasing, last 100). Between two sieves the mass is spread uniformly in
+    log d; the mass finer than the smallest sieve is left out (the curve is renormalised
+    between the smallest and the largest sieve). The number of grains per size follows from
+    the mass, ∝ d⁻³: draws are stratified over the number distribution (one per quantile
+    slice (k + U)/n), so even a small specimen holds the curve's coarse end.
+    """
+    d = np.asarray(sieve_sizes, np.float64)
+    p = np.asarray(percent_passing, np.float64)
+    w = np.diff(p) / (p[-1] - p[0])  # mass fraction of each interval
+    inv3 = d ** -3.0
+    dln = np.diff(np.log(d))
+    # number of grains per unit mass in interval i: ∫ d⁻³ dln d / Δln d over it (constant factors drop)
+    count = w * (inv3[:-1] - inv3[1:]) / (3.0 * dln)
+    cdf = np.concatenate([[0.0], np.cumsum(count)]) / count.sum()
+    u = (np.arange(n) + rng.random(n)) / n
+    i = np.clip(np.searchsorted(cdf, u, side="right") - 1, 0, d.size - 2)
+    v = (u - cdf[i]) / np.where(cdf[i + 1] > cdf[i], cdf[i + 1] - cdf[i], 1.0)  # position inside interval i
+    x = inv3[i] - v * (inv3[i] - inv3[i + 1])  # inverse of the d⁻³ number CDF
+    out = x ** (-1.0 / 3.0)
+    rng.shuffle(out)
+    return out
+
+
+#: NSCD hull budget of a grain from a mesh file (vertices)
+MESH_GRAIN_MAX_VERTICES = 32
+
+
+def unit_grain_shape(path: str) -> tuple[np.ndarray, np.ndarray]:
+    """The convex hull of a mesh file, at most :data:`MESH_GRAIN_MAX_VERTICES` vertices
+    (``geometry.fragments.simplify_convex``), centred at its centroid, turned to its principal
+    axes and scaled to an equivalent diameter of 1: ``(vertices, faces)``."""
+    import trimesh
+
+    from geometry.fragments import simplify_convex
+    from geometry.mesh import load_mesh
+    from geometry.properties import mass_properties
+
+    mesh = load_mesh(path, key="specimen.grain_meshes[]")
+    v = simplify_convex(np.asarray(mesh.convex_hull.vertices, np.float64), MESH_GRAIN_MAX_VERTICES)
+    hull = trimesh.convex.convex_hull(v)
+    mp = mass_properties(hull)
+    d_eq = (6.0 * mp.volume / math.pi) ** (1.0 / 3.0)
+    verts = (np.asarray(hull.vertices, np.float64) - mp.centroid) @ mp.principal_axes / d_eq
+    return verts, np.asarray(hull.faces, np.int64)
+
+
+def grain_shapes(cfg, diameters) -> list | None:
+    """Per grain ``(vertices, faces)`` from ``specimen.grain_meshes`` (grain i: file i mod N,
+    scaled to diameter i, the equivalent-volume diameter), or None without meshes."""
+    if not cfg.grain_meshes:
+        return None
+    units = [unit_grain_shape(m) for m in cfg.grain_meshes]
+    return [(units[i % len(units)][0] * float(d), units[i % len(units)][1].copy()) for i, d in enumerate(diameters)]
+
+
+def _random_quaternions(n: int, rng: np.random.Generator) -> np.ndarray:
+    """Uniformly random unit quaternions (x, y, z, w), (n, 4)."""
+    q = rng.normal(size=(n, 4))
+    return q / np.linalg.norm(q, axis=1)[:, None]
+
+
+def specimen_bodies(specimen: "Specimen", density: float):
+    """The :class:`coupling.run.BodyTable` of a specimen: spheres, or convex grains of its ``shapes``."""
+    from coupling.run import BodyTable
+
+    table = BodyTable.spheres(specimen.diameters, density)
+    if not specimen.shapes:
+        return table
+    from geometry.properties import mass_properties
+
+    for i, shape in enumerate(specimen.shapes):
+        if shape is None:
+            continue
+        v, f = shape
+        mp = mass_properties((np.asarray(v, np.float64), np.asarray(f, np.int64)))
+        table.radius[i] = 0.0
+        table.volume[i] = mp.volume
+        table.mass[i] = density * mp.volume
+        table.inertia[i] = density * mp.inertia
+        table.pieces[i] = [(np.asarray(v, np.float64), np.asarray(f, np.int64))]
+    return table
 
 
 def _solid_volume(d: np.ndarray) -> float:
@@ -235,6 +325,14 @@ class Specimen:
     wall_time: float = 0.0
     void_ratio_history: np.ndarray | None = None
     converged: bool = True  #: False: a budgeted consolidation stopped at its deadline
+    #: the force-carrying contacts at the end of consolidation (``body_a``, ``body_b`` body
+    #: ids, walls −1..−6; ``point``, ``normal``, ``force``): the shear's first snapshot (t = 0)
+    #: records them; None for a specimen loaded from a file
+    contacts: dict | None = None
+    #: per grain: None (a sphere of its diameter) or ``(vertices (k,3) m, faces (m,3))`` of a
+    #: convex polyhedron in its principal body frame about the centroid, of equal volume
+    #: (``specimen.grain_meshes``: :func:`grain_shapes`)
+    shapes: list | None = None
 
     @property
     def count(self) -> int:
@@ -286,12 +384,18 @@ def loose_specimen(scene) -> Specimen:
     w, h = estimate_box(cfg, scene.material, d)
     scale = (_EXPECTED_PACKING_FRACTION / cfg.initial_packing_fraction) ** (1.0 / 3.0)
     # the centres live in [r, L - r]: add d_max so the RSA density is that of the centre region
-    box = np.array([w, w, h]) * scale + d.max()
-    pos = random_packing(d, box, rng)
+    shapes = grain_shapes(cfg, d)
+    # polyhedral grains are placed by their bounding spheres, then turned at random
+    place = d if shapes is None else np.array([2.0 * np.linalg.norm(v, axis=1).max() for v, _f in shapes])
+    scale *= (np.sum(place**3) / np.sum(d**3)) ** (1.0 / 3.0)
+    box = np.array([w, w, h]) * scale + place.max()
+    pos = random_packing(place, box, rng)
+    quat = None if shapes is None else _random_quaternions(d.size, rng)
     walls = np.array([0.0, box[0], 0.0, box[1], 0.0, box[2]])
     vs = _solid_volume(d)
     return Specimen(positions=pos, diameters=d, wall_position=walls, void_ratio=float(np.prod(box)) / vs - 1.0,
-                    seed=scene.seed, sigma3=scene.triaxial.sigma3, prep_friction=cfg.prep_friction)
+                    seed=scene.seed, sigma3=scene.triaxial.sigma3, prep_friction=cfg.prep_friction,
+                    orientations=quat, shapes=shapes)
 
 
 def consolidate(scene, specimen: Specimen, *, device=None, progress=False, deadline: float | None = None,
@@ -322,7 +426,7 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False, deadl
 
             n = specimen.count
             quat = specimen.orientations if specimen.orientations is not None else np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
-            sim = Simulation(scene=scene, bodies=BodyTable.spheres(specimen.diameters, scene.material.scaled_density),
+            sim = Simulation(scene=scene, bodies=specimen_bodies(specimen, scene.material.scaled_density),
                              positions=specimen.positions, orientations=quat, velocities=np.zeros((n, 3)),
                              angular_velocities=np.zeros((n, 3)), wall_position=specimen.wall_position,
                              wall_velocity=np.zeros(NWALLS), force_controlled=np.ones(NWALLS, dtype=np.int32),
@@ -334,6 +438,9 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False, deadl
     window = int(scene.output.interval_steps)
     history = []
     last = {"m": None, "print": 0.0}
+    from coupling.progress import ProgressLine
+
+    line = ProgressLine("consolidation", enabled=bool(progress), every=1.0)
 
     def ok(m, min_steps):
         return sim.step_index >= min_steps and m["stress_error"] <= cfg.stress_tolerance \
@@ -352,11 +459,8 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False, deadl
                 history.append((sim.step_index, m["void_ratio"]))
                 if on_window is not None:
                     on_window(sim, m)
-                if progress and time.perf_counter() - last["print"] > 1.0:
-                    last["print"] = time.perf_counter()
-                    import sys
-                    print(f"\rconsolidation step {sim.step_index}: stress error {m['stress_error']:.3%}, "
-                          f"unbalanced {m['unbalanced']:.3f}, e = {m['void_ratio']:.3f}", end="", file=sys.stderr)
+                line.update(f"step {sim.step_index}: stress error {m['stress_error']:.3%}, "
+                            f"unbalanced {m['unbalanced']:.3f}, e = {m['void_ratio']:.3f}")
                 if ok(m, min_steps):
                     return True
             if deadline is not None and time.perf_counter() >= deadline:
@@ -378,13 +482,9 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False, deadl
         if deadline is None or time.perf_counter() + agitation_steps * rate < deadline:
             _agitate(sim, proto, cfg, scene, np.random.default_rng([int(scene.seed), 7]))
             done = relax(cfg.max_consolidation_steps + agitation_steps, 0)
-        elif progress:
-            import sys
-            print(f"\nconsolidation: {agitation_steps} agitation steps would pass the deadline; left out",
-                  file=sys.stderr)
-    if progress:
-        import sys
-        print("", file=sys.stderr)
+        else:
+            line.note(f"{agitation_steps} agitation steps would pass the deadline; left out")
+    line.close()
     m = last["m"]
     if m is None:
         m = proto.window_measure()
@@ -403,7 +503,16 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False, deadl
             f"specimen.max_consolidation_steps or triaxial.sigma3"
         )
     pos, quat = sim.grain_poses()
-    return Specimen(positions=pos, orientations=quat, diameters=specimen.diameters.copy(),
+    contacts = None
+    if sim.step_index > 0:
+        c = sim.contacts_numpy()
+        keys = sim.model.body_key
+        f = np.asarray(c["force"])
+        live = np.linalg.norm(f.reshape(-1, 3), axis=1) > 0
+        contacts = {"body_a": keys[c["body_a"]][live], "body_b": keys[c["body_b"]][live],
+                    "point": np.asarray(c["point"])[live], "normal": np.asarray(c["normal"])[live], "force": f[live]}
+    return Specimen(positions=pos, orientations=quat, diameters=specimen.diameters.copy(), contacts=contacts,
+                    shapes=specimen.shapes,
                     wall_position=sim.wall_positions(), void_ratio=m["void_ratio"],
                     stress=np.asarray(m["stress"]), unbalanced=m["unbalanced"], steps=sim.step_index,
                     prep_friction=cfg.prep_friction, sigma3=scene.triaxial.sigma3, seed=scene.seed,
@@ -450,6 +559,13 @@ def save_specimen(path: str | Path, specimen: Specimen, *, scene=None) -> Path:
             g["stress"] = specimen.stress
         if specimen.void_ratio_history is not None:
             g["void_ratio_history"] = specimen.void_ratio_history
+        if specimen.shapes:  # polyhedral grains: flattened vertex and face tables (-1 counts: a sphere)
+            vs = [np.zeros((0, 3)) if sh is None else np.asarray(sh[0]) for sh in specimen.shapes]
+            fs = [np.zeros((0, 3), np.int64) if sh is None else np.asarray(sh[1]) for sh in specimen.shapes]
+            g["shape_vertex_count"] = np.array([-1 if sh is None else len(v) for sh, v in zip(specimen.shapes, vs)])
+            g["shape_face_count"] = np.array([len(f) for f in fs])
+            g["shape_vertices"] = np.concatenate(vs)
+            g["shape_faces"] = np.concatenate(fs).astype(np.int64)
         for k in ("void_ratio", "unbalanced", "steps", "prep_friction", "sigma3", "seed", "wall_time"):
             g.attrs[k] = getattr(specimen, k)
         if scene is not None:
@@ -476,6 +592,12 @@ def load_specimen(path: str | Path) -> Specimen:
             raise ConfigError(f"specimen.file = {str(path)!r} has no /specimen group (write it with pdnscd run)")
         g = f["specimen"]
         kw = {k: g.attrs[k].item() if hasattr(g.attrs[k], "item") else g.attrs[k] for k in g.attrs}
+        if "shape_vertex_count" in g:
+            vc, fc = g["shape_vertex_count"][()], g["shape_face_count"][()]
+            V, F = g["shape_vertices"][()], g["shape_faces"][()]
+            vo = np.concatenate([[0], np.cumsum(np.maximum(vc, 0))])
+            fo = np.concatenate([[0], np.cumsum(fc)])
+            kw["shapes"] = [None if vc[i] < 0 else (V[vo[i]:vo[i + 1]], F[fo[i]:fo[i + 1]]) for i in range(vc.size)]
         return Specimen(
             positions=g["positions"][()], diameters=g["diameters"][()], wall_position=g["wall_position"][()],
             orientations=g["orientations"][()] if "orientations" in g else None,
