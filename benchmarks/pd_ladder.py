@@ -39,7 +39,7 @@ def rung(h_ratio: float, *, horizon: str, grains: int, device: str, seed: int, g
     s, model, state, results, gcs = run_crush(cfg, n_grains=grains, progress=False)
     wall = time.perf_counter() - t0
     d = s["diameter"]
-    split = np.array([r.split for r in results])
+    split = np.array([r.broken for r in results])
     strength = np.array([r.peak_force for r in results]) / d**2
     nfrag = np.array([r.fragments.n_fragments for r in results])
     fines = np.array([r.fragments.fines_fraction for r in results])

@@ -30,7 +30,7 @@ def population_fit(results, diameter: float) -> dict:
     "weibull_modulus_fit", "split", "grains", "strengths" (Pa, every grain; 0 = did not split)}."""
     from pd.strength import weibull_fit_mean_rank
 
-    split = np.array([r.split for r in results])
+    split = np.array([r.broken for r in results])
     strength = np.array([r.peak_force for r in results]) / diameter**2
     out = {"grains": len(results), "split": int(split.sum()),
            "strengths": [float(s) if ok else 0.0 for s, ok in zip(strength, split)]}

@@ -164,9 +164,9 @@ def run_crush(cfg, *, n_grains: int = 0, progress: bool = True, source: str | No
         summary["strengths"] = [float(s) for s in strengths]
         summary["critical_energy_release_rates"] = [float(g) for g in gcs]
         summary["n_fragments_all"] = [r.fragments.n_fragments for r in results]
-        split = np.array([r.split for r in results])
+        split = np.array([r.broken for r in results])
         summary["split_all"] = [bool(x) for x in split]
-        if split.sum() >= 2:  # a grain that did not split has no crushing strength
+        if split.sum() >= 2:  # a grain that did not split (or, with "load_drop", fail) has no crushing strength
             m, s0 = weibull_fit_mean_rank(strengths[split])
             summary["weibull_modulus_fit"] = m
             summary["characteristic_strength_fit"] = s0

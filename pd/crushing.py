@@ -86,6 +86,7 @@ class GrainCrushResult:
     fragments: GrainFragments | None = None
     stop_reason: str = ""
     split: bool = False  # ≥ 2 fragments of ≥ split_fraction of the volume each at the end (a chip is no failure)
+    broken: bool = False  # what a strength population counts: split, or with stop_on = "load_drop" the load drop
     splitting_force: float = 0.0  # largest force of the run when it split (N), else 0
     extra: dict = field(default_factory=dict)
 
@@ -225,6 +226,7 @@ def crush_grains(model, *, adr: ADROptions | None = None, options: CrushOptions 
                 stop_reason=reason[g],
                 split=split,
                 splitting_force=float(fmax[g]) if split else 0.0,
+                broken=bool(failed[g]) if options.stop_on == "load_drop" else split,
             )
         )
     info = {"load_steps": nsteps, "adr_iterations": total_iters, "wall_time": time.perf_counter() - t0}

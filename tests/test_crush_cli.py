@@ -44,7 +44,7 @@ def test_horizon_smaller_than_spacing(capsys, tmp_path):
     cfg.write_text("[discretisation]\nhorizon_ratio = 0.8\n")
     rc, _, err = _run([str(cfg), "--quiet"], capsys)
     assert rc == 2
-    assert "discretisation.horizon_ratio" in err and "(1.0, 6.0]" in err
+    assert "discretisation.horizon_ratio" in err and "(1.0, 8.0]" in err
 
 
 def test_non_watertight_mesh(capsys, tmp_path):
@@ -79,13 +79,13 @@ def test_coarse_crush_json_and_records(capsys, tmp_path):
 
 
 def test_weibull_batch_fit(capsys, tmp_path):
-    # strengths only: stop each grain at its load drop (the default closes on to fragmentation)
+    # strengths only: stop each grain at its load drop (the default closes on until the grain collapses)
     from coupling.cmd_crush import DEFAULT_CONFIG
 
     cfg = tmp_path / "weibull.toml"
     text = DEFAULT_CONFIG.read_text()
-    assert 'stop_on = "fragments"' in text
-    cfg.write_text(text.replace('stop_on = "fragments"', 'stop_on = "load_drop"'))
+    assert 'stop_on = "collapse"' in text
+    cfg.write_text(text.replace('stop_on = "collapse"', 'stop_on = "load_drop"'))
     rc, out, _ = _run([str(cfg), "--weibull", "4", "--spacing-ratio", "0.11", "--seed", "3", "--out", str(tmp_path),
                        "--json", "--quiet"], capsys)
     assert rc == 0
