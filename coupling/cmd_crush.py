@@ -77,8 +77,11 @@ def _grain_mesh(cfg, source):
     return sphere_mesh(cfg.grain.diameter, cfg.grain.sphere_subdivisions), cfg.grain.diameter
 
 
-def run_crush(cfg, *, n_grains: int = 0, progress: bool = True, source: str | None = None):
-    """Build, crush and summarise. Returns (summary dict, model, state, results, gcs)."""
+def run_crush(cfg, *, n_grains: int = 0, progress: bool = True, source: str | None = None, flat_platens: bool = False):
+    """Build, crush and summarise. Returns (summary dict, model, state, results, gcs).
+
+    A sphere's platens meet its surface (``pd.crushing.crush_grains(surface_radius=)``);
+    ``flat_platens`` (and a mesh grain) makes them meet the lattice points instead."""
     import warp as wp
 
     from coupling.run import quiet_warp
@@ -124,7 +127,7 @@ def run_crush(cfg, *, n_grains: int = 0, progress: bool = True, source: str | No
         line.update(f"load step {step + 1:4d}  running {running:4d}/{n}  max force {np.max(forces):9.3f} N")
 
     results, state, info = crush_grains(model, adr=cfg.solver, options=cfg.loading, progress=prog,
-                                        surface_radius=None if cfg.grain.mesh else 0.5 * d)
+                                        surface_radius=None if cfg.grain.mesh or flat_platens else 0.5 * d)
     line.close()
     wall = time.perf_counter() - t0
     for r in results:
