@@ -49,6 +49,13 @@ def load_mesh(path, *, key: str = "mesh") -> trimesh.Trimesh:
         mesh.invert()
     if not mesh.volume > 0:
         raise ConfigError(f"{key}: mesh {path!r} encloses no volume (volume = {mesh.volume!r} m^3)")
+    from geometry.intersect import crossing_face_pairs
+
+    crossing = crossing_face_pairs(mesh)
+    if len(crossing):
+        i, j = (int(x) for x in crossing[0])
+        raise ConfigError(f"{key}: mesh {path!r} intersects itself ({len(crossing)} pairs of faces cross, e.g. faces "
+                          f"{i} and {j}); a grain needs one closed surface that does not pass through itself")
     return mesh
 
 

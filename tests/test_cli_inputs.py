@@ -141,3 +141,33 @@ def test_crush_out_naming_an_existing_file_is_refused_before_the_crush(tmp_path,
     (tmp_path / "afile").write_text("x")
     code, err = _err(capsys, "crush", "--out", tmp_path / "afile", "--json")
     assert code == 2 and f"--out {tmp_path / 'afile'} is an existing file, not a directory" in err
+
+
+def test_a_surface_that_passes_through_itself_is_refused(tmp_path, capsys):
+    """One closed, consistently wound surface (a cube with a corner pushed through the opposite
+    faces) that crosses itself: refused with the crossing faces named; the cube itself reads."""
+    import numpy as np
+    import trimesh
+
+    from geometry.intersect import crossing_face_pairs
+
+    box = trimesh.creation.box((1e-3,) * 3)
+    v = box.vertices.copy()
+    v[np.argmax(v.sum(axis=1))] = (-0.9e-3, -0.9e-3, 0.9e-3)
+    folded = trimesh.Trimesh(v, box.faces, process=False)
+    assert folded.body_count == 1 and folded.is_watertight and folded.is_winding_consistent and folded.volume > 0
+    assert len(crossing_face_pairs(folded)) >= 1 and len(crossing_face_pairs(box)) == 0
+    path = tmp_path / "folded.stl"
+    folded.export(path)
+    code, err = _err(capsys, "shape", path, "--json")
+    assert code == 2 and "intersects itself" in err and len(err.strip().splitlines()) == 1
+    ok = tmp_path / "box.stl"
+    box.export(ok)
+    assert main(["shape", str(ok), "--json"]) == 0
+
+
+def test_no_crossing_faces_on_valid_grains():
+    from geometry.intersect import crossing_face_pairs
+    from geometry.mesh import sphere_mesh
+
+    assert len(crossing_face_pairs(sphere_mesh(1e-3, 3))) == 0
