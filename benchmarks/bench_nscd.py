@@ -1,8 +1,8 @@
 """NSCD solver speed: contact-iterations per second on dense random packings.
 
     python benchmarks/bench_nscd.py --device cpu --bodies 5000 50000 [--convex 5000]
-    python benchmarks/bench_nscd.py --device cpu --bodies 2000 --sweeps 200 --method gauss_seidel colored contact_colored
-    python benchmarks/bench_nscd.py --device cuda:0 --bodies 5000 --sweeps 300 --method contact_colored --contact-records indexed colour_ordered
+    python benchmarks/bench_nscd.py --device cpu --bodies 2000 --sweeps 200 --method gauss_seidel contact_colored
+    python benchmarks/bench_nscd.py --device cuda:0 --bodies 5000 --sweeps 300 --method contact_colored --colour-tail 0 4
 
 Packing: an FCC lattice (nearest-neighbour distance 2 r, r = 0.5 mm) of spheres with radii
 drawn uniformly in [0.97 r, r] and centres jittered by 0.01 r, inside six kinematic walls,
@@ -13,8 +13,8 @@ for a cold start (no warm start) with tolerance 0, the sweeps each method needs 
 the residual below 1/2, 1/10 and 1/100 of its first sweep's (null: not within --sweeps), the
 non-penetration violation max(0, −(u_n + b_n)) after the step (m/s; comparable between
 methods) and, for contact_colored, the colouring (colours, overflow contacts, rounds).
-``--contact-records`` runs contact_colored once per given way of reading the contacts
-(SolverOptions.contact_records; default: the solver's default), the others once.
+``--colour-tail`` runs contact_colored once per given SolverOptions.contact_colour_tail_max,
+the others once.
 """
 from __future__ import annotations
 
@@ -92,8 +92,7 @@ def violation(state, contacts, solver):
     return float(viol.max()) if n else 0.0, float(viol.mean()) if n else 0.0
 
 
-def run(n, device, *, convex=False, sweeps=50, steps=5, seed=1, method="auto", graph=True, contact_records=None,
-        colour_tail=None):
+def run(n, device, *, convex=False, sweeps=50, steps=5, seed=1, method="auto", graph=True, colour_tail=None):
     from nscd.collision import CollisionPipeline
     from nscd.solver import SolverPGS
 
@@ -101,12 +100,10 @@ def run(n, device, *, convex=False, sweeps=50, steps=5, seed=1, method="auto", g
     model, t_build = build(n, device, rng, convex=convex)
     pipeline = CollisionPipeline(model)
     contacts = pipeline.contacts()
-    records = {} if contact_records is None else {"contact_records": contact_records}
-    if colour_tail is not None:
-        records["contact_colour_tail_max"] = int(colour_tail)
+    tail = {} if colour_tail is None else {"contact_colour_tail_max": int(colour_tail)}
     solver = SolverPGS(model, contact_capacity=pipeline.contact_capacity, iterations_max=sweeps, tolerance=0.0,
                        record_residuals=True, warm_start_factor=0.0, method=method,
-                       graph_sweeps=graph, **records)
+                       graph_sweeps=graph, **tail)
     state = model.state()
     dt = 1.0e-5
     pipeline.collide(state, contacts)
@@ -134,7 +131,7 @@ def run(n, device, *, convex=False, sweeps=50, steps=5, seed=1, method="auto", g
     active = int((np.linalg.norm(contacts.numpy()["force"], axis=1) > 0).sum())
     out = {
         "device": str(device), "method": solver.method, "graph_sweeps": bool(graph and wp.get_device(device).is_cuda),
-        "contact_records": solver.contact_records if solver.method == "contact_colored" else None, "bodies": n, "shape": "convex" if convex else "sphere", "contacts": nc,
+        "bodies": n, "shape": "convex" if convex else "sphere", "contacts": nc,
         "active_contacts": active, "build_s": t_build, "collide_s_per_step": t_collide,
         "solve_s_per_step": t_step, "sweeps": int(solver.iterations()),
         "contact_iterations_per_s": nc * solver.iterations() / t_step,
@@ -149,7 +146,7 @@ def run(n, device, *, convex=False, sweeps=50, steps=5, seed=1, method="auto", g
 
 
 def main(argv=None):
-    from nscd.solver_kernels import CONTACT_RECORDS
+    from nscd.solver import METHODS
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device", default="cpu")
@@ -158,14 +155,11 @@ def main(argv=None):
     p.add_argument("--sweeps", type=int, default=100)
     p.add_argument("--steps", type=int, default=3)
     p.add_argument("--method", nargs="+", default=["auto"],
-                   choices=["auto", "gauss_seidel", "colored", "contact_colored", "jacobi"],
+                   choices=list(METHODS),
                    help="one or more methods, each run on the same packing")
     p.add_argument("--graph", default="on", choices=["on", "off", "both"],
                    help="CUDA graphs of the sweeps between convergence checks (SolverOptions.graph_sweeps); "
                         "both: every case twice, off then on, in this run")
-    p.add_argument("--contact-records", nargs="+", default=None, choices=list(CONTACT_RECORDS),
-                   help="contact_colored: one or more ways a sweep reads its contacts (SolverOptions."
-                        "contact_records), each run on the same packing; default: the solver's default")
     p.add_argument("--colour-tail", type=int, nargs="+", default=None,
                    help="contact_colored: one or more SolverOptions.contact_colour_tail_max (0: one launch per "
                         "colour), each run on the same packing; default: the solver's default")
@@ -178,11 +172,10 @@ def main(argv=None):
     for n, convex in cases:
         for method in args.method:
             coloured = (colour_method if method == "auto" else method) == "contact_colored"
-            for records in (args.contact_records or [None]) if coloured else [None]:
-                for tail in (args.colour_tail or [None]) if coloured else [None]:
-                    for graph in graphs:
-                        _report(n, run(n, args.device, convex=convex, sweeps=args.sweeps, steps=args.steps,
-                                       method=method, graph=graph, contact_records=records, colour_tail=tail))
+            for tail in (args.colour_tail or [None]) if coloured else [None]:
+                for graph in graphs:
+                    _report(n, run(n, args.device, convex=convex, sweeps=args.sweeps, steps=args.steps,
+                                   method=method, graph=graph, colour_tail=tail))
 
 
 def _report(n, r):
@@ -193,8 +186,7 @@ def _report(n, r):
     colours = (f", {col['colours']} colours ({col['overflow_contacts']} overflow contacts, "
                f"{col.get('tail_colours', 0)} tail colours of {col.get('tail_contacts', 0)} contacts, "
                f"{col['rounds']} rounds)" if col else "")
-    records = f" records={r['contact_records']}" if r["contact_records"] else ""
-    print(f"bodies={n} {r['shape']} contacts={r['contacts']} method={r['method']}{records} "
+    print(f"bodies={n} {r['shape']} contacts={r['contacts']} method={r['method']} "
           f"graph={r['graph_sweeps']}"
           f"{colours}: collide {1e3 * r['collide_s_per_step']:.2f} ms, solve "
           f"{1e3 * r['solve_s_per_step']:.2f} ms per step of {r['sweeps']} sweeps "

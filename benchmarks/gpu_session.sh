@@ -20,7 +20,7 @@
 # PAPER_ARGS: more paper_case.py flags (e.g. "--pd-exact-math");
 # SPECIMEN=path: the paper case shears from that consolidated specimen.h5 (no consolidation;
 # default benchmarks/specimens/paper_5000_s12_agitated.h5, SPECIMEN= to consolidate on the GPU). Results go to $OUT (or ./gpu_out): one file per benchmark.
-# Order: PD bond rate (issue 9 target), ncu counters of the bond kernels (SKIP="ncu_pd_off ncu_pd_on" leaves them out), NSCD colored vs contact_colored, the CUDA tests of the newest
+# Order: PD bond rate (issue 9 target), ncu counters of the bond kernels (SKIP="ncu_pd_off ncu_pd_on" leaves them out), NSCD contact_colored sweep rate, the CUDA tests of the newest
 # kernels (TESTS_MAX seconds), PD grain analyses under contact
 # loads, the PD batch of the paper specimen's first screening (bench_pd_batch.py), NC wall time per 1 % strain against N, then the paper-size crushable case with the
 # time that is left (its JSON: time split, projected hours to 60 %, void ratio).
@@ -51,7 +51,7 @@ for fm in off on; do
   # --log-file: the report's lines are indented, and step's filter of Warp's log lines would drop them
   step ncu_pd_$fm ${NCU_MAX:-60} $NCU --log-file "$OUT/ncu_pd_$fm.log" python benchmarks/bench_pd.py --device cuda:0 --batch 512 --iterations 2 --unroll 1 --max-registers 0 --fast-math $fm --packed ${NCU_PACKED:-on} --table
 done
-step bench_nscd ${NSCD_MAX:-60} python benchmarks/bench_nscd.py --device cuda:0 --bodies ${NSCD_BODIES:-5000 80000} --sweeps 100 --steps 2 --method colored contact_colored --graph on
+step bench_nscd ${NSCD_MAX:-60} python benchmarks/bench_nscd.py --device cuda:0 --bodies ${NSCD_BODIES:-5000 80000} --sweeps 100 --steps 2 --method contact_colored --graph on
 # the newest CUDA paths (contact_colored, fast-math bond kernels, the PD batch's device component summary) checked by their tests
 PDNSCD_TEST_DEVICES=cuda:0 step gpu_tests ${TESTS_MAX:-240} python -m pytest -q -p no:cacheprovider \
   tests/test_nscd_contact_colour.py tests/test_pd_solver.py tests/test_pd_exchange.py tests/test_replacement.py

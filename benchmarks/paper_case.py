@@ -548,7 +548,7 @@ def parse_args(argv=None):
     ap.add_argument("--geometry-workers", type=int, default=None,
                     help="[crushing] geometry_workers: processes for the child shapes (0 automatic, 1 serial)")
     ap.add_argument("--nscd-method", default=None,
-                    help="[nscd] method: auto, gauss_seidel, colored, contact_colored or jacobi (config: auto)")
+                    help="[nscd] method: auto, gauss_seidel, contact_colored or jacobi (config: auto)")
     ap.add_argument("--pd-fast-math", dest="pd_fast_math", action="store_const", const=True, default=None,
                     help="[pd] fast_math = true (CUDA bond kernels; the default)")
     ap.add_argument("--pd-slot-loads", default=None, metavar="D/F",

@@ -10,10 +10,9 @@ One step of size h (``../shared/docs/METHOD.md`` §3; eq. 5–6 of the paper; An
    warm start γ⁰ = γ of the previous step's contact with the same (shape pair, feature);
 3. projected SOR sweeps γ ← Π_K(γ − (ω/W̄)(Dᵀu + b)), stopping when the residual
    r = max_c ‖Δγ_c‖ W̄_c/ω (m/s) falls below ``tolerance`` or after ``iterations_max``;
-   ``cpu``: true sequential Gauss–Seidel in one thread; ``cuda``: parallel Gauss–Seidel
-   over 8 spatial cell colours (cells ≥ a body diameter, so cells of one colour share no
-   dynamic body; docs/nscd.md); options: contact-parallel Gauss–Seidel over a greedy edge
-   colouring of the contact graph (``contact_colored``), mass-splitting Jacobi;
+   ``cpu``: true sequential Gauss–Seidel in one thread (the reference); ``cuda``:
+   contact-parallel Gauss–Seidel over a greedy edge colouring of the contact graph
+   (``contact_colored``, docs/nscd.md); option: mass-splitting Jacobi;
 4. semi-implicit Euler: poses from the new velocities, quaternions renormalised.
 Restitution is 0 (no bounce term in b).
 """
@@ -26,12 +25,12 @@ import warp as wp
 
 from geometry.checks import check_choice, check_range
 from nscd import solver_kernels as K
-from nscd.model import BODY_DYNAMIC, BODY_FORCE_CONTROLLED
+from nscd.model import BODY_DYNAMIC
 
 __all__ = ["METHODS", "SolverOptions", "SolverPGS", "UnbalancedForce"]
 
 #: PGS variants of :class:`SolverOptions` ``method``
-METHODS = ("auto", "gauss_seidel", "colored", "contact_colored", "jacobi")
+METHODS = ("auto", "gauss_seidel", "contact_colored", "jacobi")
 
 _EMPTY = np.uint64(0xFFFFFFFFFFFFFFFF)
 
@@ -50,17 +49,16 @@ class SolverOptions:
     1e-5 × the smallest non-plane shape radius, about 40× the float32 rounding of a position
     30 radii from the origin); method: "auto" (cpu → "gauss_seidel", cuda → "contact_colored", the faster CUDA
     method at the same residual per sweep; docs/nscd.md, docs/benchmarks.md),
-    "gauss_seidel" (sequential), "colored" (parallel Gauss–Seidel over 8 cell colours),
-    "contact_colored" (parallel Gauss–Seidel, one thread per contact, over a per-step greedy
+    "gauss_seidel" (sequential), "contact_colored" (parallel Gauss–Seidel, one thread per contact, over a per-step greedy
     colouring of the contacts such that no two contacts of a colour share a dynamic body) or
     "jacobi" (mass-splitting Jacobi); record_residuals: keep the residual of every sweep;
-    residual_check_every: colored/contact_colored/jacobi only, read the on-device convergence
+    residual_check_every: contact_colored/jacobi only, read the on-device convergence
     flag on the host every this many sweeps to stop launching (0: never, always
     ``iterations_max`` launches; with ``graph_sweeps`` the flag is read one block late, so the
     GPU does not wait for the host);
-    graph_sweeps: colored/contact_colored/jacobi on CUDA only, capture the
+    graph_sweeps: contact_colored/jacobi on CUDA only, capture the
     ``residual_check_every`` sweeps between two host checks once into a CUDA graph and replay
-    it (one graph launch instead of 9 (colored), colours + 1 (contact_colored) or 3 (jacobi)
+    it (one graph launch instead of colours + 1 (contact_colored) or 3 (jacobi)
     kernel launches per sweep, the same kernels; ignored on the CPU);
     contact_colours_max: contact_colored only, colour cap K (2..64, a 64-bit used-colour mask
     per body): colours 0..K−2 are swept one thread per contact, colour K−1 takes the contacts
@@ -69,14 +67,6 @@ class SolverOptions:
     is in :meth:`SolverPGS.colour_stats`; contact_colour_rounds_max: contact_colored only,
     cap on the colouring rounds per step (≥ 1; a round colours at least the uncoloured
     contact of highest priority, in practice ≈ the largest dynamic-body degree and more);
-    contact_records: contact_colored only, how a sweep thread reads its contact:
-    "colour_ordered" (default) from records gathered once per step after the colouring in
-    colour order (slot j of the sorted contacts: bodies and their flags, (n, ω/W̄), (t1, μ),
-    (t2, b_n), r_a, r_b as 128-bit vec4/vec4i loads, γ in slot order, scattered back to
-    ``contacts.impulse`` after the solve: one gather and one scatter launch per step, no
-    sort_values load per contact and sweep), "indexed" (contact sort_values[j]'s data from
-    the per-contact arrays, ~11 loads after the index load); the same arithmetic, so the same
-    results bit for bit on the CPU (docs/nscd.md);
     contact_colour_tail_max: contact_colored only, the last parallel colours holding together
     at most this many contacts (0..100000; 0: off) are swept by one thread in order, together
     with the overflow colour: one launch instead of one per tiny colour (a greedy colouring
@@ -87,11 +77,11 @@ class SolverOptions:
     "light" bodies — bodies touching a finite-mass body more than light_mass_ratio (≥ 1)
     times heavier — whose PGS modes converge at ≈ 1 − m_light/m_heavy per sweep (fragments
     under grains); raised per step to (largest mass ratio)/iterations_max, capped at
-    local_sweeps_max; cheap while the light bodies are few. colored, contact_colored,
-    jacobi: after their parallel sweeps, one thread sweeps the light bodies' contacts in
-    sequence until their residual is below tolerance, at most min(mass ratio + 1,
-    local_sweeps · local_sweeps_max) sweeps (light_polish_kernel; without it a 10³ × heavier
-    sphere on a light one hopped by 0.03–0.06 r); 0 turns both off.
+    local_sweeps_max; cheap while the light bodies are few. contact_colored, jacobi: after
+    their parallel sweeps, one thread sweeps the light bodies' contacts in sequence until
+    their residual is below tolerance, at most min(mass ratio + 1, local_sweeps ·
+    local_sweeps_max) sweeps (light_polish_kernel; without it a 10³ × heavier sphere on a
+    light one hopped by 0.03–0.06 r); 0 turns both off.
     """
 
     iterations_max: int = 200
@@ -110,7 +100,6 @@ class SolverOptions:
     light_mass_ratio: float = 10.0
     contact_colours_max: int = 64
     contact_colour_rounds_max: int = 256
-    contact_records: str = "colour_ordered"
     contact_colour_tail_max: int = 4
 
     def __post_init__(self):
@@ -130,7 +119,6 @@ class SolverOptions:
         check_range("solver.contact_colours_max", self.contact_colours_max, low=2, high=64, integer=True)
         check_range("solver.contact_colour_rounds_max", self.contact_colour_rounds_max, low=1, high=100000,
                     integer=True)
-        check_choice("solver.contact_records", self.contact_records, K.CONTACT_RECORDS)
         check_range("solver.contact_colour_tail_max", self.contact_colour_tail_max, low=0, high=100000, integer=True)
 
 
@@ -161,7 +149,6 @@ class SolverPGS:
         if method == "auto":
             method = "contact_colored" if dev.is_cuda else "gauss_seidel"
         self.method = method
-        self.contact_records = options.contact_records if method == "contact_colored" else None
         C = int(contact_capacity)
         self.contact_capacity = C
         B = max(model.body_count, 1)
@@ -191,18 +178,7 @@ class SolverPGS:
         ))
         self.table_key = wp.full(self.table_size, value=wp.uint64(_EMPTY), dtype=wp.uint64, device=dev)
         self.residual_history = z(options.iterations_max, dtype=wp.float32, device=dev)
-        if method == "colored":
-            # cells = 2.05 R_max + the step's largest speculative gap (read on device)
-            self.cell_size = max(2.05 * model.max_body_radius, 1e-12)
-            alloc((
-                (("gap_max",), 1, wp.float32),
-                (("sort_keys",), 2 * C, wp.int64),
-                (("sort_values",), 2 * C, wp.int32),
-                (("segment_flag", "segment_index"), C, wp.int32),
-                (("segment_start",), C + 1, wp.int32),
-                (("colour_begin", "colour_end"), 8, wp.int32),
-            ))
-        elif method == "contact_colored":
+        if method == "contact_colored":
             ncap = int(options.contact_colours_max)
             alloc((
                 (("c_colour",), C, wp.int32),
@@ -211,17 +187,17 @@ class SolverPGS:
                 (("colour_begin", "colour_end", "colour_size"), ncap, wp.int32),
                 (("colour_info",), 8, wp.int32),
             ))
-            if self.contact_records == "colour_ordered":
-                alloc((
-                    (("record_bodies",), C, wp.vec4i),
-                    (("record_normal_step", "record_t1_mu", "record_t2_bias", "record_ra", "record_rb"), C, wp.vec4),
-                    (("slot_impulse",), C, wp.vec3),
-                ))
-                for name in ("record_bodies", "record_normal_step", "record_t1_mu", "record_t2_bias", "record_ra",
-                             "record_rb"):
-                    if getattr(self, name).ptr % 16 != 0:  # 128-bit loads (solver_kernels._load_vec4)
-                        raise ValueError(f"contact records need 16-byte aligned arrays, {name} is at "
-                                         f"{getattr(self, name).ptr:#x}")
+            # colour-ordered contact records (solver_kernels.contact_records_gather_kernel)
+            alloc((
+                (("record_bodies",), C, wp.vec4i),
+                (("record_normal_step", "record_t1_mu", "record_t2_bias", "record_ra", "record_rb"), C, wp.vec4),
+                (("slot_impulse",), C, wp.vec3),
+            ))
+            for name in ("record_bodies", "record_normal_step", "record_t1_mu", "record_t2_bias", "record_ra",
+                         "record_rb"):
+                if getattr(self, name).ptr % 16 != 0:  # 128-bit loads (solver_kernels._load_vec4)
+                    raise ValueError(f"contact records need 16-byte aligned arrays, {name} is at "
+                                     f"{getattr(self, name).ptr:#x}")
         self.colour_info_last = None
         self.last_dt = None
         self._plans = {}
@@ -259,7 +235,7 @@ class SolverPGS:
             op()
         if self.method == "gauss_seidel":
             solve[0]()
-        else:  # colored, contact_colored, jacobi: sweeps launched from the host, converged flag read every k sweeps
+        else:  # contact_colored, jacobi: sweeps launched from the host, converged flag read every k sweeps
             every = int(self.options.residual_check_every)
             n = int(self.options.iterations_max)
             it = 0
@@ -381,33 +357,6 @@ class SolverPGS:
                           self.body_inv_inertia_world, self.stiff_list, self.stiff_count, self.mass_ratio_max],
                          [contacts.impulse, state_out.body_v, state_out.body_w, self.solve_stats,
                           self.residual_history])]
-        elif self.method == "colored":
-            pre += [
-                self.gap_max.zero_,
-                rec(K.max_gap_kernel, C, [C, contacts.count, contacts.gap], [self.gap_max]),
-                rec(K.cell_keys_kernel, C, [C, self.cell_size, contacts.count, contacts.point, self.gap_max],
-                    [self.sort_keys, self.sort_values]),
-                lambda: wp.utils.radix_sort_pairs(self.sort_keys, self.sort_values, C),
-                rec(K.segment_flags_kernel, C, [C, contacts.count, self.sort_keys], [self.segment_flag]),
-                lambda: wp.utils.array_scan(self.segment_flag, self.segment_index, inclusive=True),
-                lambda: self.colour_begin.fill_(C),
-                self.colour_end.zero_,
-                rec(K.segment_bounds_kernel, C,
-                    [C, contacts.count, self.sort_keys, self.segment_flag, self.segment_index],
-                    [self.segment_start, self.colour_begin, self.colour_end]),
-                self.solve_done.zero_, self.residual.zero_, self.solve_stats.zero_,
-            ]
-            solve = [
-                rec(K.colored_sweep_kernel, C,
-                    [k, float(o.omega), m.body_flags, self.colour_begin, self.colour_end, self.segment_start,
-                     self.sort_values, contacts.body_a, contacts.body_b, contacts.normal, self.c_t1, self.c_t2,
-                     self.c_ra, self.c_rb, self.c_step, self.c_mu, self.c_bias, self.body_inv_mass_vec,
-                     self.body_inv_inertia_world, self.solve_done],
-                    [contacts.impulse, state_out.body_v, state_out.body_w, self.residual])
-                for k in range(8)
-            ]
-            solve.append(rec(K.jacobi_check_kernel, 1, [float(o.tolerance), int(o.iterations_max), record],
-                             [self.residual, self.solve_done, self.solve_stats, self.residual_history]))
         elif self.method == "contact_colored":
             pre, solve, finish = self._contact_colour_plan(pre, state_out, contacts, rec)
         else:
@@ -459,9 +408,8 @@ class SolverPGS:
         contact) + the convergence check. The colouring state is read on the host after each
         batch of rounds (the first batch = the previous step's round count + 2, at least 16:
         usually one small read per step); the solve list is filled per step with the colours
-        in use. With ``contact_records`` "colour_ordered" the bucketing ends with the gather
-        of the colour-ordered records (warm-start impulses included, after apply_impulse) and
-        the returned ``finish`` list (run before finish_contacts_kernel) scatters the solved
+        in use. The bucketing ends with the gather of the colour-ordered records (warm-start
+        impulses included, after apply_impulse) and the returned ``finish`` list (run before finish_contacts_kernel) scatters the solved
         slot impulses back to contacts.impulse; nothing else reads contacts.impulse between
         the two. Returns (pre, solve, finish)."""
         m = self.model
@@ -487,28 +435,21 @@ class SolverPGS:
             rec(K.colour_bounds_kernel, C, [C, contacts.count, self.sort_keys], [self.colour_begin, self.colour_end]),
             self.solve_done.zero_, self.residual.zero_, self.solve_stats.zero_,
         ]
-        ordered = self.contact_records == "colour_ordered"
-        records = ([self.record_bodies, self.record_normal_step, self.record_t1_mu, self.record_t2_bias,
-                    self.record_ra, self.record_rb] if ordered else [None] * 6)
-        finish = []
-        if ordered:
-            bucket.append(rec(K.contact_records_gather_kernel, C,
-                              [C, m.body_flags, contacts.count, self.sort_values, contacts.body_a, contacts.body_b,
-                               contacts.normal, self.c_t1, self.c_t2, self.c_ra, self.c_rb, self.c_step, self.c_mu,
-                               self.c_bias, contacts.impulse], records + [self.slot_impulse]))
-            finish.append(rec(K.contact_records_scatter_kernel, C,
-                              [C, contacts.count, self.sort_values, self.slot_impulse], [contacts.impulse]))
-        kernel = K.contact_colour_sweep_kernel(self.contact_records)
+        records = [self.record_bodies, self.record_normal_step, self.record_t1_mu, self.record_t2_bias,
+                   self.record_ra, self.record_rb]
+        bucket.append(rec(K.contact_records_gather_kernel, C,
+                          [C, m.body_flags, contacts.count, self.sort_values, contacts.body_a, contacts.body_b,
+                           contacts.normal, self.c_t1, self.c_t2, self.c_ra, self.c_rb, self.c_step, self.c_mu,
+                           self.c_bias, contacts.impulse], records + [self.slot_impulse]))
+        finish = [rec(K.contact_records_scatter_kernel, C,
+                      [C, contacts.count, self.sort_values, self.slot_impulse], [contacts.impulse])]
 
         def sweep(colour, sequential, dim, colour_last=None):
-            return wp.launch(kernel, dim=dim,
-                             inputs=[colour, colour if colour_last is None else colour_last, sequential, float(o.omega), m.body_flags, self.colour_begin,
-                                     self.colour_end, self.solve_done, self.sort_values, contacts.body_a,
-                                     contacts.body_b, contacts.normal, self.c_t1, self.c_t2, self.c_ra, self.c_rb,
-                                     self.c_step, self.c_mu, self.c_bias] + records
+            return wp.launch(K.contact_colour_sweep_kernel, dim=dim,
+                             inputs=[colour, colour if colour_last is None else colour_last, sequential, float(o.omega),
+                                     self.colour_begin, self.colour_end, self.solve_done] + records
                              + [self.body_inv_mass_vec, self.body_inv_inertia_world],
-                             outputs=[self.slot_impulse if ordered else contacts.impulse, state_out.body_v,
-                                      state_out.body_w, self.residual],
+                             outputs=[self.slot_impulse, state_out.body_v, state_out.body_w, self.residual],
                              device=dev, record_cmd=True)
 
         sweeps = [sweep(k, 0, C) for k in range(ncap - 1)]
@@ -624,5 +565,4 @@ class SolverPGS:
         ratio[dyn] = np.where(has[dyn], np.linalg.norm(net[dyn], axis=1) / mean_f[dyn], np.inf)
         sel = dyn & has
         system = float(ratio[sel].mean()) if sel.any() else 0.0
-        _ = BODY_FORCE_CONTROLLED
         return UnbalancedForce(ratio=ratio, system=system, has_contacts=has)

@@ -16,8 +16,6 @@ onto the Coulomb cone ‖γ_t‖ ≤ μ γ_n.
 """
 from __future__ import annotations
 
-import functools
-
 import warp as wp
 
 # forward-only kernels: no adjoint code (about half the compile time)
@@ -862,111 +860,7 @@ def body_contact_sums_kernel(
     wp.atomic_add(body_active_contacts, bb, 1)
 
 
-# ----------------------------------------------------------------------------- coloured Gauss–Seidel (cuda)
-
-KEY_INVALID = wp.constant(wp.int64(9223372036854775807))
-
-
-@wp.kernel
-def max_gap_kernel(
-    # Model:
-    contact_capacity: int,
-    # State in:
-    contact_count: wp.array(dtype=wp.int32),
-    contact_gap: wp.array(dtype=wp.float32),
-    # State out:
-    gap_max: wp.array(dtype=wp.float32),
-):
-    """Largest (speculative) gap of this step's contacts (sizes the colouring cells)."""
-    c = wp.tid()
-    if c >= wp.min(contact_count[0], contact_capacity):
-        return
-    if contact_gap[c] > 0.0:
-        wp.atomic_max(gap_max, 0, contact_gap[c])
-
-
-@wp.kernel
-def cell_keys_kernel(
-    # Model:
-    contact_capacity: int,
-    cell_base: float,
-    # State in:
-    contact_count: wp.array(dtype=wp.int32),
-    contact_point: wp.array(dtype=wp.vec3),
-    gap_max: wp.array(dtype=wp.float32),
-    # State out:
-    sort_keys: wp.array(dtype=wp.int64),
-    sort_values: wp.array(dtype=wp.int32),
-):
-    """Key = colour (parity of the cell in x, y, z: 8 colours) · cell of the contact point.
-    A contact point lies within R + gap/2 of its bodies' centres, so with cells of
-    2 R_max + gap_max (cell_base ≥ 2 R_max) two contacts in different cells of one colour
-    never share a body: cells of one colour can be swept in parallel."""
-    c = wp.tid()
-    sort_values[c] = c
-    if c >= wp.min(contact_count[0], contact_capacity):
-        sort_keys[c] = KEY_INVALID
-        return
-    p = contact_point[c] * (1.0 / (cell_base + gap_max[0]))
-    ix = int(wp.floor(p[0]))
-    iy = int(wp.floor(p[1]))
-    iz = int(wp.floor(p[2]))
-    colour = (ix & 1) | ((iy & 1) << 1) | ((iz & 1) << 2)
-    key = (wp.int64(colour) << wp.int64(60)) | (wp.int64(ix & 1048575) << wp.int64(40)) | (
-        wp.int64(iy & 1048575) << wp.int64(20)) | wp.int64(iz & 1048575)
-    sort_keys[c] = key
-
-
-@wp.kernel
-def segment_flags_kernel(
-    # Model:
-    contact_capacity: int,
-    # State in:
-    contact_count: wp.array(dtype=wp.int32),
-    sort_keys: wp.array(dtype=wp.int64),
-    # State out:
-    segment_flag: wp.array(dtype=wp.int32),
-):
-    """1 where a new cell starts in the sorted keys."""
-    i = wp.tid()
-    n = wp.min(contact_count[0], contact_capacity)
-    segment_flag[i] = 0
-    if i >= n:
-        return
-    if i == 0:
-        segment_flag[i] = 1
-    elif sort_keys[i] != sort_keys[i - 1]:
-        segment_flag[i] = 1
-
-
-@wp.kernel
-def segment_bounds_kernel(
-    # Model:
-    contact_capacity: int,
-    # State in:
-    contact_count: wp.array(dtype=wp.int32),
-    sort_keys: wp.array(dtype=wp.int64),
-    segment_flag: wp.array(dtype=wp.int32),
-    segment_index: wp.array(dtype=wp.int32),
-    # State out:
-    segment_start: wp.array(dtype=wp.int32),
-    colour_begin: wp.array(dtype=wp.int32),
-    colour_end: wp.array(dtype=wp.int32),
-):
-    """Start of each cell's run of contacts, and the range of cells of each colour."""
-    i = wp.tid()
-    n = wp.min(contact_count[0], contact_capacity)
-    if i >= n:
-        return
-    if segment_flag[i] == 1:
-        s = segment_index[i] - 1
-        segment_start[s] = i
-        colour = int(sort_keys[i] >> wp.int64(60))
-        wp.atomic_min(colour_begin, colour, s)
-        wp.atomic_max(colour_end, colour, s + 1)
-    if i == n - 1:
-        segment_start[segment_index[i]] = n
-
+# ----------------------------------------------------------------------------- contact-parallel Gauss–Seidel (cuda)
 
 @wp.func
 def _apply_body_delta(
@@ -980,11 +874,10 @@ def _apply_body_delta(
     body_w: wp.array(dtype=wp.vec3),
 ):
     """Velocity change (Δv m/s, Δω rad/s) of body b with flag ``flag`` and velocities (v, w)
-    read at the start of its contact's update: dynamic bodies belong to one cell
-    (``colored``, whose thread updates its contacts in turn) or one contact
-    (``contact_colored``) of a colour, so (v, w) are still current: plain write of v + Δv,
-    w + Δω; force-controlled walls touch many cells / contacts of a colour (atomic add,
-    chaotic relaxation on that body only); kinematic: none."""
+    read at the start of its contact's update: a dynamic body belongs to one contact of a
+    colour, so (v, w) are still current: plain write of v + Δv, w + Δω; force-controlled walls
+    touch many contacts of a colour (atomic add, chaotic relaxation on that body only);
+    kinematic: none."""
     if flag == BODY_DYNAMIC:
         body_v[b] = v + dv
         body_w[b] = w + dw
@@ -1018,8 +911,8 @@ def _colour_update(
     """Projected update of one contact inside a colour from its data (bodies, their flags,
     frame, lever arms (m), step ω/W̄ (s/kg) > 0, μ, bias (m/s), γ = impulse[k] (N·s)): stores
     γ' in impulse[k] when it changed and updates the velocities of its bodies at once through
-    :func:`_apply_body_delta`; returns its residual ‖Δγ‖ W̄/ω (m/s). Shared by the indexed
-    (:func:`_colour_contact`) and colour-ordered (:func:`_colour_slot`) reads. The bodies'
+    :func:`_apply_body_delta`; returns its residual ‖Δγ‖ W̄/ω (m/s); called by
+    :func:`_colour_slot`. The bodies'
     velocities and inverse masses are all loaded first, before any store (a store to
     ``impulse`` or a velocity could alias them for the compiler, which would then reload
     them one round trip at a time)."""
@@ -1041,40 +934,6 @@ def _colour_update(
     _apply_body_delta(flag_a, ba, va, wa, -dva, -dwa, body_v, body_w)
     _apply_body_delta(flag_b, bb, vb, wb, dvb, dwb, body_v, body_w)
     return dn * omega / step
-
-
-@wp.func
-def _colour_contact(
-    c: int,
-    omega: float,
-    body_flags: wp.array(dtype=wp.int32),
-    contact_body_a: wp.array(dtype=wp.int32),
-    contact_body_b: wp.array(dtype=wp.int32),
-    contact_normal: wp.array(dtype=wp.vec3),
-    c_t1: wp.array(dtype=wp.vec3),
-    c_t2: wp.array(dtype=wp.vec3),
-    c_ra: wp.array(dtype=wp.vec3),
-    c_rb: wp.array(dtype=wp.vec3),
-    c_step: wp.array(dtype=wp.float32),
-    c_mu: wp.array(dtype=wp.float32),
-    c_bias: wp.array(dtype=wp.float32),
-    body_inv_mass_vec: wp.array(dtype=wp.vec3),
-    body_inv_inertia_world: wp.array(dtype=wp.mat33),
-    contact_impulse: wp.array(dtype=wp.vec3),
-    body_v: wp.array(dtype=wp.vec3),
-    body_w: wp.array(dtype=wp.vec3),
-):
-    """Projected update of contact c inside a colour (cell or contact colouring), its data
-    read from the per-contact arrays (:func:`_colour_update`); returns its residual (m/s), 0
-    for a contact without finite-mass body (step 0)."""
-    step = c_step[c]
-    if step <= 0.0:
-        return 0.0
-    ba = contact_body_a[c]
-    bb = contact_body_b[c]
-    return _colour_update(ba, bb, body_flags[ba], body_flags[bb], contact_normal[c], c_t1[c], c_t2[c], c_ra[c],
-                          c_rb[c], step, c_mu[c], c_bias[c], contact_impulse[c], c, omega, body_inv_mass_vec,
-                          body_inv_inertia_world, contact_impulse, body_v, body_w)
 
 
 # 128-bit loads of the colour-ordered contact records (a vec4 / vec4i, 16 B, 16-byte aligned,
@@ -1145,55 +1004,6 @@ def _colour_slot(
     return _colour_update(bodies[0], bodies[1], bodies[2], bodies[3], _xyz(ns), _xyz(t1m), _xyz(t2b), _xyz(ra),
                           _xyz(rb), step, t1m[3], t2b[3], g, j, omega, body_inv_mass_vec, body_inv_inertia_world,
                           slot_impulse, body_v, body_w)
-
-
-@wp.kernel
-def colored_sweep_kernel(
-    # Model:
-    colour: int,
-    omega: float,
-    body_flags: wp.array(dtype=wp.int32),
-    # State in:
-    colour_begin: wp.array(dtype=wp.int32),
-    colour_end: wp.array(dtype=wp.int32),
-    segment_start: wp.array(dtype=wp.int32),
-    sort_values: wp.array(dtype=wp.int32),
-    contact_body_a: wp.array(dtype=wp.int32),
-    contact_body_b: wp.array(dtype=wp.int32),
-    contact_normal: wp.array(dtype=wp.vec3),
-    c_t1: wp.array(dtype=wp.vec3),
-    c_t2: wp.array(dtype=wp.vec3),
-    c_ra: wp.array(dtype=wp.vec3),
-    c_rb: wp.array(dtype=wp.vec3),
-    c_step: wp.array(dtype=wp.float32),
-    c_mu: wp.array(dtype=wp.float32),
-    c_bias: wp.array(dtype=wp.float32),
-    body_inv_mass_vec: wp.array(dtype=wp.vec3),
-    body_inv_inertia_world: wp.array(dtype=wp.mat33),
-    solve_done: wp.array(dtype=wp.int32),
-    # State out:
-    contact_impulse: wp.array(dtype=wp.vec3),
-    body_v: wp.array(dtype=wp.vec3),
-    body_w: wp.array(dtype=wp.vec3),
-    residual: wp.array(dtype=wp.float32),
-):
-    """One colour of a Gauss–Seidel sweep: one thread per cell of this colour, looping over
-    the cell's contacts in order and updating velocities after each (true GS within the
-    cell and across colours)."""
-    t = wp.tid()
-    if solve_done[0] != 0:
-        return
-    s = colour_begin[colour] + t
-    if s >= colour_end[colour]:
-        return
-    res = float(0.0)
-    for j in range(segment_start[s], segment_start[s + 1]):
-        r = _colour_contact(sort_values[j], omega, body_flags, contact_body_a, contact_body_b, contact_normal, c_t1,
-                            c_t2, c_ra, c_rb, c_step, c_mu, c_bias, body_inv_mass_vec, body_inv_inertia_world,
-                            contact_impulse, body_v, body_w)
-        res = wp.max(res, r)
-    if res > 0.0:
-        wp.atomic_max(residual, 0, res)
 
 
 # ----------------------------------------------------------------------------- contact-parallel colouring
@@ -1408,10 +1218,6 @@ def colour_bounds_kernel(
         colour_end[k] = i + 1
 
 
-#: how a contact_colored sweep reads a contact's solve data (``SolverOptions.contact_records``)
-CONTACT_RECORDS = ("colour_ordered", "indexed")
-
-
 @wp.kernel
 def contact_records_gather_kernel(
     # Model:
@@ -1482,124 +1288,58 @@ def contact_records_scatter_kernel(
     contact_impulse[sort_values[j]] = slot_impulse[j]
 
 
-@functools.lru_cache(maxsize=None)
-def contact_colour_sweep_kernel(records: str):
-    """The contact_colored sweep kernel (one colour per launch) of ``records`` (one of
-    :data:`CONTACT_RECORDS`): "indexed" reads contact sort_values[j]'s data from the
-    per-contact arrays and its impulse from ``impulse`` = contacts.impulse (record arrays
-    unused, None is fine); "colour_ordered" reads slot j's records and its impulse from
-    ``impulse`` = the slot impulses (sort_values and the per-contact arrays unused). Both
-    update through :func:`_colour_update`: the same arithmetic, so the same results bit for
-    bit (CPU)."""
-    if records not in CONTACT_RECORDS:
-        raise ValueError(f"records = {records!r}: allowed {CONTACT_RECORDS}")
-    ordered = records == "colour_ordered"
-
-    @wp.func
-    def sweep_contact(
-        j: int,
-        omega: float,
-        body_flags: wp.array(dtype=wp.int32),
-        sort_values: wp.array(dtype=wp.int32),
-        contact_body_a: wp.array(dtype=wp.int32),
-        contact_body_b: wp.array(dtype=wp.int32),
-        contact_normal: wp.array(dtype=wp.vec3),
-        c_t1: wp.array(dtype=wp.vec3),
-        c_t2: wp.array(dtype=wp.vec3),
-        c_ra: wp.array(dtype=wp.vec3),
-        c_rb: wp.array(dtype=wp.vec3),
-        c_step: wp.array(dtype=wp.float32),
-        c_mu: wp.array(dtype=wp.float32),
-        c_bias: wp.array(dtype=wp.float32),
-        record_bodies: wp.array(dtype=wp.vec4i),
-        record_normal_step: wp.array(dtype=wp.vec4),
-        record_t1_mu: wp.array(dtype=wp.vec4),
-        record_t2_bias: wp.array(dtype=wp.vec4),
-        record_ra: wp.array(dtype=wp.vec4),
-        record_rb: wp.array(dtype=wp.vec4),
-        body_inv_mass_vec: wp.array(dtype=wp.vec3),
-        body_inv_inertia_world: wp.array(dtype=wp.mat33),
-        impulse: wp.array(dtype=wp.vec3),
-        body_v: wp.array(dtype=wp.vec3),
-        body_w: wp.array(dtype=wp.vec3),
-    ):
-        if wp.static(ordered):
-            return _colour_slot(j, omega, record_bodies, record_normal_step, record_t1_mu, record_t2_bias, record_ra,
-                                record_rb, body_inv_mass_vec, body_inv_inertia_world, impulse, body_v, body_w)
-        else:
-            return _colour_contact(sort_values[j], omega, body_flags, contact_body_a, contact_body_b, contact_normal,
-                                   c_t1, c_t2, c_ra, c_rb, c_step, c_mu, c_bias, body_inv_mass_vec,
-                                   body_inv_inertia_world, impulse, body_v, body_w)
-
-    @wp.kernel(module="unique", enable_backward=False)
-    def contact_colour_sweep(
-        # Model:
-        colour: int,
-        colour_last: int,
-        sequential: int,
-        omega: float,
-        body_flags: wp.array(dtype=wp.int32),
-        # State in:
-        colour_begin: wp.array(dtype=wp.int32),
-        colour_end: wp.array(dtype=wp.int32),
-        solve_done: wp.array(dtype=wp.int32),
-        sort_values: wp.array(dtype=wp.int32),
-        contact_body_a: wp.array(dtype=wp.int32),
-        contact_body_b: wp.array(dtype=wp.int32),
-        contact_normal: wp.array(dtype=wp.vec3),
-        c_t1: wp.array(dtype=wp.vec3),
-        c_t2: wp.array(dtype=wp.vec3),
-        c_ra: wp.array(dtype=wp.vec3),
-        c_rb: wp.array(dtype=wp.vec3),
-        c_step: wp.array(dtype=wp.float32),
-        c_mu: wp.array(dtype=wp.float32),
-        c_bias: wp.array(dtype=wp.float32),
-        record_bodies: wp.array(dtype=wp.vec4i),
-        record_normal_step: wp.array(dtype=wp.vec4),
-        record_t1_mu: wp.array(dtype=wp.vec4),
-        record_t2_bias: wp.array(dtype=wp.vec4),
-        record_ra: wp.array(dtype=wp.vec4),
-        record_rb: wp.array(dtype=wp.vec4),
-        body_inv_mass_vec: wp.array(dtype=wp.vec3),
-        body_inv_inertia_world: wp.array(dtype=wp.mat33),
-        # State out:
-        impulse: wp.array(dtype=wp.vec3),  # per contact ("indexed") or per slot ("colour_ordered")
-        body_v: wp.array(dtype=wp.vec3),
-        body_w: wp.array(dtype=wp.vec3),
-        residual: wp.array(dtype=wp.float32),
-    ):
-        """One colour of a contact-coloured Gauss–Seidel sweep: one thread per contact of the
-        colour (no two share a dynamic body, so velocities are read and written without
-        atomics); sequential != 0: one thread loops in order over the contacts of the colours
-        ``colour`` … ``colour_last``, contiguous in sort order (the overflow colour and the
-        tail of tiny colours; both must hold contacts, the ones between may be empty; parallel
-        launches pass colour_last = colour). The converged flag, the range and the running
-        residual are loaded together before any branch."""
-        t = wp.tid()
-        done = solve_done[0]
-        begin = colour_begin[colour]
-        end = colour_end[colour_last]
-        running = residual[0]  # may be raised meanwhile: only costs an atomic, the maximum is the same
-        if done != 0:
+@wp.kernel
+def contact_colour_sweep_kernel(
+    # Model:
+    colour: int,
+    colour_last: int,
+    sequential: int,
+    omega: float,
+    # State in:
+    colour_begin: wp.array(dtype=wp.int32),
+    colour_end: wp.array(dtype=wp.int32),
+    solve_done: wp.array(dtype=wp.int32),
+    record_bodies: wp.array(dtype=wp.vec4i),
+    record_normal_step: wp.array(dtype=wp.vec4),
+    record_t1_mu: wp.array(dtype=wp.vec4),
+    record_t2_bias: wp.array(dtype=wp.vec4),
+    record_ra: wp.array(dtype=wp.vec4),
+    record_rb: wp.array(dtype=wp.vec4),
+    body_inv_mass_vec: wp.array(dtype=wp.vec3),
+    body_inv_inertia_world: wp.array(dtype=wp.mat33),
+    # State out:
+    slot_impulse: wp.array(dtype=wp.vec3),
+    body_v: wp.array(dtype=wp.vec3),
+    body_w: wp.array(dtype=wp.vec3),
+    residual: wp.array(dtype=wp.float32),
+):
+    """One colour of a contact-coloured Gauss–Seidel sweep over the colour-ordered records
+    (:func:`contact_records_gather_kernel`; slot j, impulse in slot_impulse[j]): one thread
+    per contact of the colour (no two share a dynamic body, so velocities are read and written
+    without atomics); sequential != 0: one thread loops in order over the contacts of the
+    colours ``colour`` … ``colour_last``, contiguous in sort order (the overflow colour and
+    the tail of tiny colours; both must hold contacts, the ones between may be empty; parallel
+    launches pass colour_last = colour). The converged flag, the range and the running
+    residual are loaded together before any branch."""
+    t = wp.tid()
+    done = solve_done[0]
+    begin = colour_begin[colour]
+    end = colour_end[colour_last]
+    running = residual[0]  # may be raised meanwhile: only costs an atomic, the maximum is the same
+    if done != 0:
+        return
+    res = float(0.0)
+    if sequential != 0:
+        for j in range(begin, end):
+            r = _colour_slot(j, omega, record_bodies, record_normal_step, record_t1_mu, record_t2_bias, record_ra,
+                             record_rb, body_inv_mass_vec, body_inv_inertia_world, slot_impulse, body_v, body_w)
+            res = wp.max(res, r)
+    else:
+        j = begin + t
+        if j >= end:
             return
-        res = float(0.0)
-        if sequential != 0:
-            for j in range(begin, end):
-                r = sweep_contact(j, omega, body_flags, sort_values, contact_body_a, contact_body_b, contact_normal,
-                                  c_t1, c_t2, c_ra, c_rb, c_step, c_mu, c_bias, record_bodies, record_normal_step,
-                                  record_t1_mu, record_t2_bias, record_ra, record_rb, body_inv_mass_vec,
-                                  body_inv_inertia_world, impulse, body_v, body_w)
-                res = wp.max(res, r)
-        else:
-            j = begin + t
-            if j >= end:
-                return
-            res = sweep_contact(j, omega, body_flags, sort_values, contact_body_a, contact_body_b, contact_normal,
-                                c_t1, c_t2, c_ra, c_rb, c_step, c_mu, c_bias, record_bodies, record_normal_step,
-                                record_t1_mu, record_t2_bias, record_ra, record_rb, body_inv_mass_vec,
-                                body_inv_inertia_world, impulse, body_v, body_w)
-        # most threads do not raise the running maximum, so few atomics contend
-        if res > running:
-            wp.atomic_max(residual, 0, res)
-
-    return contact_colour_sweep
+        res = _colour_slot(j, omega, record_bodies, record_normal_step, record_t1_mu, record_t2_bias, record_ra,
+                           record_rb, body_inv_mass_vec, body_inv_inertia_world, slot_impulse, body_v, body_w)
+    # most threads do not raise the running maximum, so few atomics contend
+    if res > running:
+        wp.atomic_max(residual, 0, res)

@@ -142,12 +142,13 @@ def test_mass_ratio_1e3_at_default_sweeps_does_not_hop(device):
     assert zmax <= 1e-3 * R
 
 
-@pytest.mark.parametrize("method", ["auto", "gauss_seidel", "contact_colored", "colored", "jacobi"])
+@pytest.mark.parametrize("method", ["auto", "gauss_seidel", "contact_colored", "jacobi"])
 def test_mass_ratio_1e3_at_the_scene_default_sweeps_does_not_hop_with_any_method(device, method):
     """The same heavy (10³ ×) sphere on a light one, at the scene default of 100 sweeps
-    (``[nscd] iterations``), with every PGS variant: the CUDA default (contact_colored), colored
-    and jacobi hopped by 0.065 r, 0.035 r and 0.029 r at up to 0.025 m/s on both devices before
-    their light-contact sweeps (nscd.solver_kernels.light_polish_kernel); gauss_seidel did not.
+    (``[nscd] iterations``), with every PGS variant: without their light-contact sweeps the
+    CUDA default (contact_colored) and jacobi hop by 0.065 r and 0.029 r at up to 0.025 m/s
+    on both devices (the sweeps: nscd.solver_kernels.light_polish_kernel); gauss_seidel does
+    not.
     Upward speed ≤ v_rec / 10 (the speed below which a contact counts as resting), no rise
     above 1e-3 r."""
     b = ModelBuilder(gravity=(0.0, 0.0, -G))

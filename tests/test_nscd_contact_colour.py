@@ -129,7 +129,7 @@ def _max_rel(x, y):
 def test_converges_to_the_sequential_solution(device, rng, options):
     """A collapsing 4×4×4 stack (frictional, 20 steps of 1e-4 s with the sequential solver,
     speeds up to 2 cm/s, ~140 contacts) then one step from zero impulses solved to 1e-9 m/s
-    by gauss_seidel, colored and contact_colored: the velocities (unique: the CCP is strictly
+    by gauss_seidel and contact_colored: the velocities (unique: the CCP is strictly
     convex in them) agree to 1e-7 m/s (measured 5e-9), the net contact force on every body to
     1e-5 of the largest (measured 2e-7), in under 3× the sequential sweeps; with a cap
     of 4 colours (3 parallel, the rest in the sequential overflow colour) or 3 colouring
@@ -145,7 +145,7 @@ def test_converges_to_the_sequential_solution(device, rng, options):
         pipeline.collide(state, contacts, dt=1e-4)
         pre.step(state, state, contacts, 1e-4)
     out = {}
-    for method in ("gauss_seidel", "colored", "contact_colored"):
+    for method in ("gauss_seidel", "contact_colored"):
         opts = options if method == "contact_colored" else {}
         solver, contacts, after = _solve_once(model, method, state=state, dt=1e-4, iterations_max=20000,
                                               tolerance=1e-9, warm_start_factor=0.0, local_sweeps=0,
@@ -161,11 +161,10 @@ def test_converges_to_the_sequential_solution(device, rng, options):
             res = solver.residuals()
             assert res[-1] < 1e-3 * res[:10].max()
     v, w, f, its = out["gauss_seidel"]
-    for method in ("colored", "contact_colored"):
-        vm, wm, fm, itm = out[method]
-        assert np.abs(vm - v).max() < 1e-7 and np.abs(wm - w).max() * r < 1e-7, method
-        assert np.abs(fm - f).max() < 1e-5 * np.abs(f).max(), method
-        assert itm < 3 * its, method
+    vm, wm, fm, itm = out["contact_colored"]
+    assert np.abs(vm - v).max() < 1e-7 and np.abs(wm - w).max() * r < 1e-7
+    assert np.abs(fm - f).max() < 1e-5 * np.abs(f).max()
+    assert itm < 3 * its
 
 
 def test_dense_packing_converges_per_sweep_like_gauss_seidel(device, rng):
@@ -184,24 +183,6 @@ def test_dense_packing_converges_per_sweep_like_gauss_seidel(device, rng):
     for k in (10, 50, 150):
         assert cc[k - 1] < 1.5 * gs[k - 1]
     assert cc[-1] < 0.6 * cc[0]
-
-
-@pytest.mark.parametrize("colours_max", [64, 4], ids=["parallel", "overflow"])
-def test_contact_records_give_the_same_steps(device, rng, colours_max):
-    """The colour-ordered contact records (default) against the indexed reads, in lockstep
-    over 4 warm-started steps of the dense packing (108 spheres, μ 0.3, ~500 contacts) under
-    gravity with a force-controlled top wall pushed down with 5 N: every step from the same
-    state and contacts, each solver with its own warm-start history. CPU: the same impulses,
-    forces, velocities, poses, residual histories and sweep counts bit for bit, with all 64
-    colours and with a cap of 4 (3 parallel colours, most contacts in the sequential overflow
-    colour; tolerance 6e-3 m/s: some steps stop at 20–25 sweeps, some run all 40). cuda:
-    the atomic adds onto the wall within a colour come in any order, so the same to float
-    rounding."""
-    stats = _lockstep_variants(device, rng, {"indexed": {"contact_records": "indexed"},
-                                             "colour_ordered": {"contact_records": "colour_ordered"}},
-                               colours_max=colours_max)
-    assert stats["indexed"] == stats["colour_ordered"]
-    assert (stats["indexed"]["overflow_contacts"] > 0) == (colours_max == 4)
 
 
 @pytest.mark.parametrize("colours_max", [64, 6])
@@ -228,9 +209,13 @@ def test_colour_tail_gives_the_same_steps(device, rng, colours_max):
 
 def _lockstep_variants(device, rng, variants: dict, *, colours_max: int) -> dict:
     """contact_colored solvers with the options ``variants`` (name → SolverOptions keywords) in
-    lockstep over 4 warm-started steps of the dense packing with a force-controlled top wall
-    (docstring of test_contact_records_give_the_same_steps): the same step from each, bit for
-    bit on the CPU, to float rounding on cuda; returns each variant's last colour_stats."""
+    lockstep over 4 warm-started steps of the dense packing (108 spheres, μ 0.3, ~500
+    contacts) under gravity with a force-controlled top wall pushed down with 5 N: every step
+    from the same state and contacts, each solver with its own warm-start history. CPU: the
+    same impulses, forces, velocities, poses, residual histories and sweep counts bit for bit
+    (tolerance 6e-3 m/s: some steps stop at 20–25 sweeps, some run all 40). cuda: the atomic
+    adds onto the wall within a colour come in any order, so the same to float rounding.
+    Returns each variant's last colour_stats."""
     model = _packing(device, rng, n_side=3, servo_mass=0.05)
     servo = model.body_count - 1
     assert model.body_flags_np[servo] == BODY_FORCE_CONTROLLED
@@ -283,9 +268,6 @@ def test_contact_colour_options_are_validated():
     with pytest.raises(ConfigError, match="solver.contact_colour_rounds_max"):
         SolverOptions(contact_colour_rounds_max=0)
     assert SolverOptions(method="contact_colored").method == "contact_colored"
-    assert SolverOptions().contact_records == "colour_ordered"
-    with pytest.raises(ConfigError, match="solver.contact_records"):
-        SolverOptions(contact_records="sorted")
     assert SolverOptions().contact_colour_tail_max == 4
     with pytest.raises(ConfigError, match="solver.contact_colour_tail_max"):
         SolverOptions(contact_colour_tail_max=-1)

@@ -52,7 +52,7 @@ def test_sphere_rests_on_plane(device):
     assert ub.system < 1e-4
 
 
-@pytest.mark.parametrize("method", ["gauss_seidel", "colored", "contact_colored", "jacobi"])
+@pytest.mark.parametrize("method", ["gauss_seidel", "contact_colored", "jacobi"])
 def test_rolling_without_slip_keeps_v_equal_omega_r(device, method):
     """A sphere rolling on a plane (μ = 0.5) with v = ω r: friction stays zero, so v and
     ω r stay equal (and constant) to 1e-4 relative."""
@@ -116,7 +116,7 @@ def test_heavy_grain_on_light_fragment(device):
     assert -f[2] == pytest.approx(total, rel=1e-2)
 
 
-@pytest.mark.parametrize("method", ["auto", "colored", "contact_colored"])
+@pytest.mark.parametrize("method", ["auto", "contact_colored"])
 def test_pile_of_spheres_settles_in_a_box(device, rng, method):
     """~100 spheres dropped into a box of 5 walls come to rest: no NaN, total energy
     (kinetic + potential) never rises above its start (dissipative contacts), the
@@ -264,7 +264,7 @@ def test_graph_sweeps_stop_at_convergence(device, rng, method):
         assert out[0][2] == out[1][2]
 
 
-@pytest.mark.parametrize("method", ["colored", "contact_colored", "jacobi"])
+@pytest.mark.parametrize("method", ["contact_colored", "jacobi"])
 def test_graph_sweeps_give_the_same_step(device, rng, method):
     """The sweeps between two host convergence checks replayed as one CUDA graph
     (``graph_sweeps``, cuda only) give bit-identical poses, velocities and impulses and the
