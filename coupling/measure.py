@@ -33,7 +33,6 @@ __all__ = [
     "mechanical_coordination_number",
     "inertia_number",
     "unbalanced_force_ratio",
-    "wall_stresses",
 ]
 
 
@@ -187,19 +186,6 @@ def unbalanced_ratio_from_sums(net, force_sum, active_count, is_grain, *, load_f
         sel[np.nonzero(sel)[0][meanf < load_floor * meanf.mean()]] = False
     system = float(ratio[sel].mean()) if sel.any() else 0.0
     return ratio, system
-
-
-def wall_stresses(wall_force: np.ndarray, gaps: np.ndarray) -> np.ndarray:
-    """Mean normal stress on the three wall pairs (Pa), compression positive.
-
-    ``wall_force`` (6,): normal force magnitude (N) pushing each wall outward, order
-    x−, x+, y−, y+, z−, z+; ``gaps`` (3,): inner distances between opposite walls (m).
-    Area of the x walls = L_y L_z etc.
-    """
-    f = np.asarray(wall_force, dtype=np.float64).reshape(6)
-    L = np.asarray(gaps, dtype=np.float64).reshape(3)
-    areas = np.array([L[1] * L[2], L[0] * L[2], L[0] * L[1]])
-    return np.array([0.5 * (f[0] + f[1]) / areas[0], 0.5 * (f[2] + f[3]) / areas[1], 0.5 * (f[4] + f[5]) / areas[2]])
 
 
 def core_void_ratio(positions, radii, lo, hi, *, inset: float, points_per_axis: int = 60) -> float:

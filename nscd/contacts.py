@@ -22,25 +22,11 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-__all__ = ["Contacts", "ContactOverflowError", "contact_append"]
+__all__ = ["Contacts", "ContactOverflowError"]
 
 
 class ContactOverflowError(RuntimeError):
     """More contacts were found than the buffer's capacity holds."""
-
-
-@wp.func
-def contact_append(
-    count: wp.array(dtype=wp.int32),
-    overflow: wp.array(dtype=wp.int32),
-    capacity: int,
-):
-    """Reserve one contact slot; returns the slot or -1 (and sets ``overflow``) when full."""
-    slot = wp.atomic_add(count, 0, 1)
-    if slot >= capacity:
-        overflow[0] = 1
-        return -1
-    return slot
 
 
 class Contacts:
