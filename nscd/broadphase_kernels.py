@@ -3,12 +3,11 @@ from __future__ import annotations
 
 import warp as wp
 
+from nscd.constants import BODY_DYNAMIC, SHAPE_CONVEX, SHAPE_PLANE
+
 # forward-only kernels: no adjoint code (about half the compile time)
 wp.set_module_options({"enable_backward": False})
 
-SHAPE_CONVEX = wp.constant(1)
-SHAPE_PLANE = wp.constant(2)
-BODY_DYNAMIC = wp.constant(0)
 
 
 @wp.kernel

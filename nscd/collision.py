@@ -13,6 +13,7 @@ from geometry.checks import check_range
 from nscd import broadphase_kernels as BK
 from nscd import collision_kernels as K
 from nscd.broadphase import BroadPhaseGrid
+from nscd.constants import SHAPE_PLANE
 from nscd.contacts import Contacts
 
 __all__ = ["CollisionPipeline"]
@@ -32,7 +33,7 @@ class CollisionPipeline:
         self.model = model
         import numpy as np
 
-        radii = model.shape_radius_np[model.shape_type_np != 2]
+        radii = model.shape_radius_np[model.shape_type_np != SHAPE_PLANE]
         if margin is None:
             margin = 0.05 * float(radii.min()) if radii.size else 0.0
         check_range("collision.margin", margin, low=0.0)

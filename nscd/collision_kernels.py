@@ -7,11 +7,11 @@ from __future__ import annotations
 
 import warp as wp
 
+from nscd.constants import SHAPE_PLANE, SHAPE_SPHERE
+
 # forward-only kernels: no adjoint code (about half the compile time)
 wp.set_module_options({"enable_backward": False})
 
-SHAPE_SPHERE = wp.constant(0)
-SHAPE_PLANE = wp.constant(2)
 
 
 @wp.func

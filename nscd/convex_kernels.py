@@ -21,13 +21,11 @@ from __future__ import annotations
 import warp as wp
 
 from nscd.collision_kernels import append_contact
+from nscd.constants import SHAPE_CONVEX, SHAPE_PLANE, SHAPE_SPHERE
 
 # forward-only kernels: no adjoint code (halves the compile time of this large module)
 wp.set_module_options({"enable_backward": False})
 
-SHAPE_SPHERE = wp.constant(0)
-SHAPE_CONVEX = wp.constant(1)
-SHAPE_PLANE = wp.constant(2)
 
 MAX_CLIP = 64  # clipping buffer rows (face loop <= 32 vertices, + <= 32 reference side planes)
 MAX_EDGE_WORDS = 12  # bit mask words for candidate edges (<= 384 edges per hull)

@@ -34,6 +34,8 @@ import numpy as np
 import warp as wp
 
 from geometry.checks import ConfigError, check_positive, check_range
+from nscd.constants import (BODY_DYNAMIC, BODY_FORCE_CONTROLLED, BODY_KINEMATIC, SHAPE_CONVEX, SHAPE_PLANE,
+                            SHAPE_SPHERE)
 
 __all__ = [
     "BODY_DYNAMIC",
@@ -52,14 +54,7 @@ __all__ = [
     "quat_from_z_to",
 ]
 
-BODY_DYNAMIC = 0
-BODY_KINEMATIC = 1
-BODY_FORCE_CONTROLLED = 2
 _BODY_KINDS = (BODY_DYNAMIC, BODY_KINEMATIC, BODY_FORCE_CONTROLLED)
-
-SHAPE_SPHERE = 0
-SHAPE_CONVEX = 1
-SHAPE_PLANE = 2
 
 MATERIAL_GRAIN = 0
 MATERIAL_WALL = 1

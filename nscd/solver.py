@@ -25,7 +25,7 @@ import warp as wp
 
 from geometry.checks import check_choice, check_range
 from nscd import solver_kernels as K
-from nscd.model import BODY_DYNAMIC
+from nscd.constants import BODY_DYNAMIC, SHAPE_PLANE
 
 __all__ = ["METHODS", "SolverOptions", "SolverPGS", "UnbalancedForce"]
 
@@ -204,7 +204,7 @@ class SolverPGS:
         self._graphs = {}
         self._graph_variant = None  # contact_colored: (colours, overflow, launch dim) of this step's sweep
         if options.gap_tolerance is None:
-            radii = model.shape_radius_np[model.shape_type_np != 2]
+            radii = model.shape_radius_np[model.shape_type_np != SHAPE_PLANE]
             self.gap_tolerance = 1.0e-5 * float(radii.min()) if radii.size else 0.0
         else:
             self.gap_tolerance = float(options.gap_tolerance)

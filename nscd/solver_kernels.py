@@ -18,12 +18,11 @@ from __future__ import annotations
 
 import warp as wp
 
+from nscd.constants import BODY_DYNAMIC, BODY_FORCE_CONTROLLED
+
 # forward-only kernels: no adjoint code (about half the compile time)
 wp.set_module_options({"enable_backward": False})
 
-BODY_DYNAMIC = wp.constant(0)
-BODY_KINEMATIC = wp.constant(1)
-BODY_FORCE_CONTROLLED = wp.constant(2)
 EMPTY_KEY = wp.constant(wp.uint64(0xFFFFFFFFFFFFFFFF))
 HASH_MULT = wp.constant(wp.uint64(11400714819323198485))
 
