@@ -33,7 +33,8 @@ def _scene():
     return scene
 
 
-def _convex_body(rng, radius, run_module):
+def _convex_body(rng, radius):
+    from coupling.new_body import NewBody
     from coupling.replacement import compound_mass_properties
     from scipy.spatial import ConvexHull
 
@@ -49,8 +50,7 @@ def _convex_body(rng, radius, run_module):
         if np.cross(b - a, cc - a) @ (a - c) < 0:
             f[k] = f[k][[0, 2, 1]]
     vol, cen, inertia = compound_mass_properties([(v, f)])
-    return run_module.NewBody(position=np.zeros(3), volume=vol, inertia_per_density=inertia,
-                              pieces=[(v - cen, f)])
+    return NewBody(position=np.zeros(3), volume=vol, inertia_per_density=inertia, pieces=[(v - cen, f)])
 
 
 def build_assembly(n_spheres: int, n_convex: int, seed: int = 0, run_module=None):
@@ -68,7 +68,7 @@ def build_assembly(n_spheres: int, n_convex: int, seed: int = 0, run_module=None
     rows = rng.choice(n_spheres, n_convex, replace=False)
     reps = {}
     for r in rows:
-        nb = _convex_body(rng, 0.5 * D, R)
+        nb = _convex_body(rng, 0.5 * D)
         nb.position = pos[r]
         reps[int(sim.bodies.ids[r])] = [nb]
     sim.replace_bodies(reps)
@@ -82,7 +82,7 @@ def _children(sim, rng, run_module):
     pos, _q = sim.grain_poses()
     kids = []
     for s in (-1, 1):
-        nb = _convex_body(rng, 0.25 * D, run_module)
+        nb = _convex_body(rng, 0.25 * D)
         nb.position = pos[row] + np.array([0.25 * D * s, 0, 0])
         kids.append(nb)
     return int(bt.ids[row]), kids

@@ -40,6 +40,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from coupling.atomic import fsync_path
 from geometry.checks import ConfigError, check_range
 
 __all__ = [
@@ -165,21 +166,6 @@ def _read(obj) -> Any:
     raise CheckpointError(f"unknown checkpoint entry kind {kind!r} at {obj.name}")
 
 
-def _fsync_path(path: Path, *, directory: bool = False) -> None:
-    flags = os.O_RDONLY
-    try:
-        fd = os.open(path, flags)
-    except OSError:  # pragma: no cover
-        return
-    try:
-        os.fsync(fd)
-    except OSError:  # pragma: no cover - some filesystems refuse fsync on directories
-        if not directory:
-            raise
-    finally:
-        os.close(fd)
-
-
 def _content_digest(f) -> str:
     """SHA-256 of every dataset of an open checkpoint (path, dtype, shape, bytes; sorted by path):
     stored as the ``sha256`` attribute and checked on load, so a checkpoint edited or damaged
@@ -220,9 +206,9 @@ def save_state(path: str | Path, state: dict, *, meta: dict | None = None) -> Pa
             f.flush()
             f.attrs["sha256"] = _content_digest(f)
             f.attrs["complete"] = 1
-        _fsync_path(tmp)
+        fsync_path(tmp)
         os.replace(tmp, path)
-        _fsync_path(path.parent, directory=True)
+        fsync_path(path.parent, directory=True)
     finally:
         if tmp.exists():
             tmp.unlink()

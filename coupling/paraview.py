@@ -35,6 +35,7 @@ from typing import Iterable
 
 import numpy as np
 
+from coupling.atomic import atomic_write_text
 from geometry.checks import check_range
 
 __all__ = [
@@ -340,8 +341,6 @@ def _data_item(parent, h5name: str, ds) -> None:
 def write_xdmf(viz_path: str | Path, xdmf_path: str | Path | None = None) -> Path:
     """Write the XDMF 3 file describing every step of the viz HDF5 (atomically); returns its path."""
     import h5py
-
-    from coupling.batch import atomic_write_text
 
     viz_path = Path(viz_path)
     xdmf_path = Path(xdmf_path) if xdmf_path is not None else viz_path.with_name(viz_path.name.replace(".viz.h5", "") + ".xdmf")

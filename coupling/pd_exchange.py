@@ -45,7 +45,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from coupling.parallel import current_pool, map_chunked
 from geometry.checks import ConfigError, check_positive
+from geometry.rotation import quat_to_matrix
 
 __all__ = [
     "GrainLoadCase",
@@ -63,18 +65,7 @@ __all__ = [
     "world_to_body",
     "analyse_grains",
     "analyse_grains_bounded",
-    "quat_to_matrix",
 ]
-
-
-def quat_to_matrix(q) -> np.ndarray:
-    """Rotation matrix (body → world) of a unit quaternion (x, y, z, w)."""
-    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
 
 
 def world_to_body(position, orientation, points=None, vectors=None):
@@ -750,8 +741,8 @@ def _analyse_chunk(chunk, **kwargs) -> list:
 def analyse_grains_shared(cases: list, **kwargs) -> BatchResult:
     """:func:`analyse_grains`, spread over the case's MPI rank group when one serves it.
 
-    Inside a :class:`coupling.batch.WorkPool` (``[sweep] ranks_per_case > 1``) each rank of
-    the group takes one contiguous block of the candidates (``coupling.batch.map_chunked``)
+    Inside a :class:`coupling.parallel.WorkPool` (``[sweep] ranks_per_case > 1``) each rank of
+    the group takes one contiguous block of the candidates (``coupling.parallel.map_chunked``)
     and analyses it in one batched PD model on its own device; results come back in input
     order, so the breakage events are the same for any number of ranks (each grain's ADR
     damping is its own reduction). Without a pool this is :func:`analyse_grains` itself.
@@ -759,8 +750,6 @@ def analyse_grains_shared(cases: list, **kwargs) -> BatchResult:
     """
     import time
     from functools import partial
-
-    from coupling.batch import current_pool, map_chunked
 
     if current_pool() is None or len(cases) < 2:
         return analyse_grains(cases, **kwargs)

@@ -35,9 +35,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from coupling.new_body import NewBody
 from geometry.checks import check_range
+from geometry.rotation import quat_from_matrix, quat_to_matrix
 
-__all__ = ["quat_from_matrix", "ChildShape", "ReplacementOptions", "children_from_fragments", "convex_penetration",
+__all__ = ["ChildShape", "ReplacementOptions", "children_from_fragments", "convex_penetration",
            "pieces_inside_parent", "compound_mass_properties"]
 
 
@@ -88,30 +90,9 @@ class ChildShape:
     extra: dict = field(default_factory=dict)
 
     def new_body(self):
-        """The run loop's :class:`coupling.run.NewBody` (mass = ρ · material volume)."""
-        from coupling.run import NewBody
-
+        """The simulation's :class:`coupling.new_body.NewBody` (mass = ρ · material volume)."""
         return NewBody(position=self.position, orientation=self.orientation, volume=self.material_volume,
                        inertia_per_density=self.inertia_per_density, pieces=[(v.copy(), f.copy()) for v, f in self.pieces])
-
-
-def quat_from_matrix(R) -> np.ndarray:
-    """Unit quaternion (x, y, z, w) of a rotation matrix (Shepperd's method)."""
-    R = np.asarray(R, dtype=np.float64)
-    t = np.trace(R)
-    if t > 0:
-        s = 2.0 * np.sqrt(t + 1.0)
-        q = np.array([(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, 0.25 * s])
-    else:
-        i = int(np.argmax(np.diag(R)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * np.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k])
-        q = np.zeros(4)
-        q[i] = 0.25 * s
-        q[j] = (R[j, i] + R[i, j]) / s
-        q[k] = (R[k, i] + R[i, k]) / s
-        q[3] = (R[k, j] - R[j, k]) / s
-    return q / np.linalg.norm(q)
 
 
 def compound_mass_properties(pieces) -> tuple[float, np.ndarray, np.ndarray]:
@@ -313,7 +294,6 @@ def children_from_fragments(fragments, *, parent_position, parent_orientation, p
     :class:`coupling.pd_exchange.FragmentPoints` (parent body frame)."""
     from scipy.spatial import ConvexHull
 
-    from coupling.pd_exchange import quat_to_matrix
     from geometry.fragments import fragment_polyhedron
     from pd.strength import child_gc
 

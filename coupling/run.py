@@ -14,7 +14,7 @@
 - six walls, model bodies 0..5 (x−, x+, y−, y+, z−, z+), grains follow in table order;
   the model's ``body_key`` is the grain id (walls −1..−6);
 - :meth:`Simulation.replace_body` swaps one grain for several new bodies
-  (:class:`NewBody`, new ids, parent/generation set, zero velocity) and rebuilds the model,
+  (:class:`coupling.new_body.NewBody`, new ids, parent/generation set, zero velocity) and rebuilds the model,
   carrying every other body's pose and velocity by id.
 
 :func:`run_scene` runs the triaxial protocol (coupling/triaxial.py) with hooks: objects with
@@ -33,17 +33,16 @@ benchmarks/paper_case.py both shear with it.
 from __future__ import annotations
 
 import json
-import math
 import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from coupling.new_body import NewBody
 from geometry.checks import ConfigError
 
-__all__ = ["quiet_warp", "BodyTable", "NewBody", "ContactsView", "HULL_STATS", "piece_hull_data", "pieces_hull_data", "Simulation",
+__all__ = ["quiet_warp", "BodyTable", "ContactsView", "HULL_STATS", "piece_hull_data", "pieces_hull_data", "Simulation",
            "TriaxialRun", "ShearLoop", "ShearObserver", "hooks_due", "hooks_due_next", "run_scene", "WALL_NAMES"]
 
 WALL_NAMES = ("x-", "x+", "y-", "y+", "z-", "z+")
@@ -59,39 +58,6 @@ def quiet_warp() -> None:
         wp.config.log_level = max(int(wp.config.log_level), int(level))
     else:  # older Warp
         wp.config.quiet = True
-
-
-@dataclass(kw_only=True)
-class NewBody:
-    """A body that replaces a broken grain (coupling breakage exchange).
-
-    ``position`` (3,) world centre of mass (m); ``orientation`` (4,) quaternion x, y, z, w
-    (body → world); either ``radius`` (sphere, m) or ``pieces`` (list of ``(vertices (n,3) m in
-    the body frame about the centre of mass, faces (m,3) int)``); ``volume`` (m³);
-    ``inertia_per_density`` (3×3 body frame, m⁵) — mass and inertia are ρ times these.
-    ``hulls``: optional NSCD hull data of the pieces (one ``nscd.convex.ConvexHullData`` per
-    piece, built from exactly these vertices with ``convex_hull_data``); None: computed at the
-    next model build and cached in the body table.
-    """
-
-    position: np.ndarray
-    volume: float
-    inertia_per_density: np.ndarray
-    orientation: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 0.0, 1.0]))
-    radius: float = 0.0
-    pieces: list | None = None
-    hulls: list | None = None
-
-    def __post_init__(self):
-        self.position = np.asarray(self.position, dtype=np.float64).reshape(3)
-        self.orientation = np.asarray(self.orientation, dtype=np.float64).reshape(4)
-        self.inertia_per_density = np.asarray(self.inertia_per_density, dtype=np.float64).reshape(3, 3)
-        if (self.radius > 0) == (self.pieces is not None and len(self.pieces) > 0):
-            raise ConfigError("NewBody needs exactly one of radius > 0 (sphere) or pieces (convex pieces)")
-        if not self.volume > 0:
-            raise ConfigError(f"NewBody.volume = {self.volume!r} must be > 0 m^3")
-        if self.hulls is not None and (self.pieces is None or len(self.hulls) != len(self.pieces)):
-            raise ConfigError("NewBody.hulls must have one hull per piece")
 
 
 #: hull data computations since import (``computed``) and cached hulls reused by model builds
@@ -724,7 +690,7 @@ class Simulation:
             new_ids[bid] = []
             for c in children:
                 if not isinstance(c, NewBody):
-                    raise TypeError("replace_body children must be coupling.run.NewBody")
+                    raise TypeError("replace_body children must be coupling.new_body.NewBody")
                 nid = t.next_id
                 t.next_id += 1
                 new_ids[bid].append(nid)

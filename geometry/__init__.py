@@ -8,6 +8,7 @@ Modules (import them directly; this package imports nothing heavy):
 - :mod:`geometry.properties` — mass properties, sphericity, convexity, principal sizes
 - :mod:`geometry.fragments` — ``fragment_polyhedron`` (PD fragment → rigid-body shape)
 - :mod:`geometry.decompose` — ``convex_decomposition`` (CoACD, imported lazily)
+- :mod:`geometry.rotation` — ``quat_to_matrix``, ``quat_from_matrix`` (x, y, z, w quaternions)
 """
 from geometry.checks import ConfigError
 

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from nscd.constants import BODY_DYNAMIC, SHAPE_CONVEX, SHAPE_PLANE
+from nscd.constants import BODY_DYNAMIC, SHAPE_PLANE
 
 # forward-only kernels: no adjoint code (about half the compile time)
 wp.set_module_options({"enable_backward": False})

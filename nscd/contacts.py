@@ -19,7 +19,6 @@ Narrow-phase kernels append with ``slot = wp.atomic_add(count, 0, 1)``; when
 """
 from __future__ import annotations
 
-import numpy as np
 import warp as wp
 
 __all__ = ["Contacts", "ContactOverflowError"]

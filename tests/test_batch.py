@@ -12,15 +12,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coupling import batch
+from coupling import batch, parallel
 from coupling.batch import (
     Manifest,
     case_name,
     expand_cases,
     load_sweep,
-    map_ordered,
     run_sweep,
 )
+from coupling.parallel import map_ordered
 from geometry.checks import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -47,7 +47,7 @@ def toy_runner(scene, *, out_dir, resume, progress, device, source):
 def pd_runner(scene, *, out_dir, resume, progress, device, source):
     """A case whose 'PD analyses' go through map_ordered (the rank group's pool, if any)."""
     items = [(i, scene["seed"]) for i in range(scene["items"])]
-    pool = batch.current_pool()
+    pool = parallel.current_pool()
     return {"results": map_ordered(square_plus_seed, items), "pool_size": pool.size if pool else 1}
 
 
@@ -476,7 +476,7 @@ def test_dispatcher_failure_aborts_the_job_instead_of_hanging(tmp_path):
 MAP_SCRIPT = textwrap.dedent("""
     import json, sys
     from mpi4py import MPI
-    from coupling.batch import map_ordered, map_chunked, WorkPool, RemoteError
+    from coupling.parallel import map_ordered, map_chunked, WorkPool, RemoteError
     from test_batch import square_plus_seed, square_chunk
     items = [(i, 11) for i in range(13)]
     comm = MPI.COMM_WORLD
@@ -550,7 +550,7 @@ def test_rank_groups_share_pd_work(tmp_path):
 PD_SCRIPT = textwrap.dedent("""
     import pickle, sys
     from mpi4py import MPI
-    from coupling.batch import map_chunked
+    from coupling.parallel import map_chunked
     from test_batch import pd_cases, pd_chunk
     res = map_chunked(pd_chunk, pd_cases(), comm=MPI.COMM_WORLD)
     if MPI.COMM_WORLD.Get_rank() == 0:
@@ -583,16 +583,16 @@ def test_pd_analyses_split_over_two_ranks_match_one(tmp_path):
 
 
 def test_map_ordered_error_lowest_index():
-    with pytest.raises(batch.RemoteError, match=r"work item 2 \(of 5\)"):
+    with pytest.raises(parallel.RemoteError, match=r"work item 2 \(of 5\)"):
         map_ordered(square_plus_seed, [(0, 1), (1, 1), (2, -1), (3, -1), (4, 1)])
-    with pytest.raises(batch.RemoteError, match=r"(?s)work item 0 \(of 2\).*returned 1 results for 2 items"):
-        batch.map_chunked(lambda chunk: chunk[:1], [(0, 1), (1, 1)])
+    with pytest.raises(parallel.RemoteError, match=r"(?s)work item 0 \(of 2\).*returned 1 results for 2 items"):
+        parallel.map_chunked(lambda chunk: chunk[:1], [(0, 1), (1, 1)])
 
 
 def test_blocks_cover_items_in_order():
     for n in range(0, 12):
         for size in range(1, 5):
-            blocks = [batch._block(n, r, size) for r in range(size)]
+            blocks = [parallel._block(n, r, size) for r in range(size)]
             assert [i for b in blocks for i in b] == list(range(n))
             assert max(map(len, blocks)) - min(map(len, blocks)) <= 1
 

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 import coupling.run as R
-from coupling.run import NWALLS, NewBody, Simulation
+from coupling.new_body import NewBody
+from coupling.run import NWALLS, Simulation
 from coupling.scene import scene_from_dict
 from coupling.specimen import Specimen
 

@@ -13,7 +13,8 @@ import pytest
 
 import _convex_reference as REF
 import coupling.run as R
-from coupling.run import NWALLS, BodyTable, NewBody, Simulation
+from coupling.new_body import NewBody
+from coupling.run import NWALLS, BodyTable, Simulation
 from coupling.scene import scene_from_dict
 from coupling.specimen import Specimen
 

@@ -8,10 +8,11 @@ import math
 import numpy as np
 import pytest
 
-from coupling.pd_exchange import (FragmentPoints, contact_distances2, contact_force_density, grain_lattice, quat_to_matrix,
+from coupling.pd_exchange import (FragmentPoints, contact_distances2, contact_force_density, grain_lattice,
                                   self_equilibrate, world_to_body)
 from coupling.replacement import (ReplacementOptions, children_from_fragments, clip_convex, convex_penetration,
                                   pieces_inside_parent)
+from geometry.rotation import quat_to_matrix
 from pd.strength import child_gc
 
 PSI = 3.1

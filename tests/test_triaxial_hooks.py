@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from coupling.records import read_series, read_snapshot
-from coupling.run import NewBody, run_scene
+from coupling.new_body import NewBody
+from coupling.run import run_scene
 from coupling.scene import scene_from_dict
 from coupling.specimen import prepare_specimen, save_specimen
 
