@@ -11,7 +11,7 @@ kill at any instant leaves the last good checkpoint.
 :class:`Checkpointer` decides when one is due (every ``every_strain`` of axial strain and/or
 ``every_seconds`` of wall time) and keeps the *record position*: the lengths of the
 growable datasets and the member lists of the groups of the run's records HDF5 at save
-time. On restore, :func:`rewind_records` cuts the records file back to that position, so an
+time (:func:`coupling.records.record_position`). On restore, :func:`rewind_records` cuts the records file back to that position, so an
 event recorded after the checkpoint (and before the kill) is recorded exactly once, by the
 resumed run. The run must flush its records file before saving a checkpoint.
 
@@ -41,6 +41,7 @@ from typing import Any, Callable
 import numpy as np
 
 from coupling.atomic import fsync_path
+from coupling.records import record_position
 from geometry.checks import ConfigError, check_range
 
 __all__ = [
@@ -48,7 +49,6 @@ __all__ = [
     "Checkpointer",
     "save_state",
     "load_state",
-    "record_position",
     "rewind_records",
     "CheckpointError",
     "RunCheckpoint",
@@ -244,47 +244,6 @@ def load_state(path: str | Path) -> tuple[dict, dict]:
 
 
 # --------------------------------------------------------------------------- records position
-def record_position(h5, *, depth: int = 2) -> dict:
-    """Lengths of growable datasets, member names and numeric attributes of groups, down to
-    group depth ``depth`` (root 0, ``/events`` 1, ``/events/breakage`` 2) of an open HDF5 file.
-
-    Deeper objects are taken as written once (a snapshot's arrays): a snapshot created after
-    the position goes as a whole. Growable datasets are looked for one level below the
-    deepest listed groups (``/events/breakage/step``).
-    """
-    import h5py
-
-    lengths: dict[str, int] = {}
-    groups: dict[str, list[str]] = {}
-    counters: dict[str, dict[str, float | int]] = {}
-
-    def numeric_attrs(obj):
-        out = {}
-        for k, v in obj.attrs.items():
-            if isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool):
-                out[k] = v.item() if hasattr(v, "item") else v
-        return out
-
-    def visit(g, path: str, level: int):
-        names = sorted(g.keys())
-        groups[path or "/"] = names
-        a = numeric_attrs(g) if path else {}
-        if a:
-            counters[path] = a
-        for name in names:
-            link = g.get(name, getclass=True)
-            full = f"{path}/{name}"
-            if link is h5py.Dataset:
-                ds = g[name]
-                if ds.maxshape and ds.maxshape[0] is None:
-                    lengths[full] = int(ds.shape[0])
-            elif link is h5py.Group and level < depth:
-                visit(g[name], full, level + 1)
-
-    visit(h5, "", 0)
-    return {"lengths": lengths, "groups": groups, "group_attrs": counters, "depth": depth}
-
-
 def rewind_records(h5, position: dict) -> dict:
     """Cut an open (writable) records file back to ``position``; returns what was removed.
 

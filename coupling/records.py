@@ -36,11 +36,11 @@ import numpy as np
 from geometry.checks import ConfigError
 
 __all__ = ["RecordsWriter", "RecordsError", "open_h5", "read_series", "list_snapshots", "read_snapshot",
-           "read_scene_dict", "verify_records", "FORMAT", "SNAPSHOT_POSITION"]
+           "read_scene_dict", "verify_records", "record_position", "FORMAT", "SNAPSHOT_POSITION"]
 
 FORMAT = "pdnscd-records-1"
 
-#: dataset in each snapshot group: the records position (coupling.checkpoint.record_position,
+#: dataset in each snapshot group: the records position (:func:`record_position`,
 #: JSON) right after the snapshot was written; a resume from the snapshot rewinds to it
 SNAPSHOT_POSITION = "record_position"
 
@@ -166,8 +166,6 @@ class RecordsWriter:
             sg.attrs[k] = v
         # the records position with this snapshot in place (resume from the snapshot rewinds to it;
         # the position dataset itself is listed so that a rewind keeps it)
-        from coupling.checkpoint import record_position
-
         pos = record_position(self.h5)
         pos["groups"][sg.name] = sorted([*pos["groups"].get(sg.name, []), SNAPSHOT_POSITION])
         sg.create_dataset(SNAPSHOT_POSITION, data=np.bytes_(json.dumps(pos)))
@@ -291,3 +289,44 @@ def read_snapshot(path: str | Path, step: int | None = None, *, h5=None) -> dict
     finally:
         if h5 is None:
             f.close()
+
+
+def record_position(h5, *, depth: int = 2) -> dict:
+    """Lengths of growable datasets, member names and numeric attributes of groups, down to
+    group depth ``depth`` (root 0, ``/events`` 1, ``/events/breakage`` 2) of an open HDF5 file.
+
+    Deeper objects are taken as written once (a snapshot's arrays): a snapshot created after
+    the position goes as a whole. Growable datasets are looked for one level below the
+    deepest listed groups (``/events/breakage/step``).
+    """
+    import h5py
+
+    lengths: dict[str, int] = {}
+    groups: dict[str, list[str]] = {}
+    counters: dict[str, dict[str, float | int]] = {}
+
+    def numeric_attrs(obj):
+        out = {}
+        for k, v in obj.attrs.items():
+            if isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool):
+                out[k] = v.item() if hasattr(v, "item") else v
+        return out
+
+    def visit(g, path: str, level: int):
+        names = sorted(g.keys())
+        groups[path or "/"] = names
+        a = numeric_attrs(g) if path else {}
+        if a:
+            counters[path] = a
+        for name in names:
+            link = g.get(name, getclass=True)
+            full = f"{path}/{name}"
+            if link is h5py.Dataset:
+                ds = g[name]
+                if ds.maxshape and ds.maxshape[0] is None:
+                    lengths[full] = int(ds.shape[0])
+            elif link is h5py.Group and level < depth:
+                visit(g[name], full, level + 1)
+
+    visit(h5, "", 0)
+    return {"lengths": lengths, "groups": groups, "group_attrs": counters, "depth": depth}

@@ -18,10 +18,10 @@ from coupling.checkpoint import (
     CheckpointError,
     Checkpointer,
     load_state,
-    record_position,
     rewind_records,
     save_state,
 )
+from coupling.records import record_position
 from geometry.checks import ConfigError
 
 
