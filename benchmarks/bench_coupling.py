@@ -88,7 +88,7 @@ def time_split(path) -> dict:
 
 def replace_simulation(grains: int, device: str):
     """The committed paper specimen (5000 grains) or a cubic lattice of ``grains`` 1 mm spheres."""
-    from coupling.run import Simulation
+    from coupling.simulation import Simulation
     from coupling.scene import load_scene
     from coupling.specimen import Specimen, load_specimen
 
@@ -135,7 +135,7 @@ def bench_replace(grains: int, replace: int, rounds: int, device: str, seed: int
                   repeat: int = 1) -> dict:
     """``replace_bodies`` timed for ``replace`` sphere grains each split in two (see mode 3 of
     the module docstring)."""
-    import coupling.run as R
+    import coupling.simulation as R
 
     hull_time = [0.0]
 
@@ -233,7 +233,7 @@ def main(argv=None) -> int:
     elif a.cmd == "split":
         out = time_split(a.records)
     elif a.cmd == "replace":
-        from coupling.run import quiet_warp
+        from coupling.simulation import quiet_warp
 
         quiet_warp()
         out = bench_replace(a.grains, a.replace, a.rounds, a.device, a.seed, a.profile, a.repeat)

@@ -1,5 +1,5 @@
 """NSCD model rebuild after a breakage exchange with and without the body table's hull cache
-(coupling/run.py BodyTable.piece_hulls; docs/benchmarks.md "## Coupling").
+(coupling/simulation.py BodyTable.piece_hulls; docs/benchmarks.md "## Coupling").
 
 An assembly of ``--spheres`` spheres (1 mm, cubic lattice) of which ``--convex`` are first
 replaced by convex polyhedra (24-vertex random hulls inside the sphere, one rebuild); then one
@@ -54,7 +54,7 @@ def _convex_body(rng, radius):
 
 
 def build_assembly(n_spheres: int, n_convex: int, seed: int = 0, run_module=None):
-    import coupling.run as R
+    import coupling.simulation as R
     from coupling.specimen import Specimen
 
     R = run_module or R
@@ -96,7 +96,7 @@ def model_arrays(model) -> dict:
 
 
 def bench(n_spheres: int, n_convex: int, repeat: int) -> dict:
-    import coupling.run as R
+    import coupling.simulation as R
 
     out = {"spheres": n_spheres, "convex": n_convex, "no_cache_s": [], "cache_s": [], "hulls_computed_no_cache": 0,
            "hulls_computed_cache": 0}
@@ -131,7 +131,7 @@ def main(argv=None) -> int:
     ap.add_argument("--convex", type=int, default=200)
     ap.add_argument("--repeat", type=int, default=3)
     a = ap.parse_args(argv)
-    from coupling.run import quiet_warp
+    from coupling.simulation import quiet_warp
 
     quiet_warp()
     res = bench(a.spheres, a.convex, a.repeat)

@@ -47,15 +47,16 @@ TIME_COLUMNS = ("pd_batch_time", "pd_time", "time_geometry", "time_nscd", "time_
 CHILD = """
 import json, os, sys
 import coupling.run as R
+import coupling.simulation as S
 from coupling.scene import scene_from_dict
-R.quiet_warp()
-step = R.Simulation.step
+S.quiet_warp()
+step = S.Simulation.step
 def paced(self, *a, **k):  # the step reached, for the parent to kill at (written before the step)
     with open(sys.argv[4] + ".tmp", "w") as fh:
         fh.write(str(self.step_index))
     os.replace(sys.argv[4] + ".tmp", sys.argv[4])
     return step(self, *a, **k)
-R.Simulation.step = paced
+S.Simulation.step = paced
 scene = scene_from_dict(json.loads(open(sys.argv[1]).read()))
 scene.checkpoint = {"every_strain": float(sys.argv[3]), "every_seconds": 0.0}  # RunCheckpoint reads it
 R.run_scene(scene, out_dir=sys.argv[2], progress=False)
@@ -152,7 +153,8 @@ def main(argv=None) -> int:
                     help="axial strain between checkpoints (default 0.001: at every output interval from the "
                          "second on, so that kills leave checkpoints as well as snapshots to resume from)")
     a = ap.parse_args(argv)
-    from coupling.run import quiet_warp, run_scene
+    from coupling.run import run_scene
+    from coupling.simulation import quiet_warp
     from coupling.scene import scene_from_dict
     from coupling.specimen import prepare_specimen, save_specimen
 

@@ -102,7 +102,7 @@ def build_scene(*, grains: int, device: str, pd_resolution: str = "paper", max_c
                 geometry_workers: int | None = None):
     """The paper's crushable scene (``config``) with ``grains`` spheres on ``device`` (NSCD and PD).
 
-    The box follows the grain count (coupling.specimen.estimate_box: 16 mm at 5000). Snapshots
+    The box follows the grain count (coupling.scene.estimate_box: 16 mm at 5000). Snapshots
     are switched off (interval 10^9 steps); the series is written every ``interval_steps``.
     """
     from coupling.scene import scene_from_dict
@@ -146,7 +146,7 @@ def warp_compile(device: str, crushing: bool = True) -> dict:
     """Load (compile on a fresh machine) every Warp module the run launches; seconds."""
     import warp as wp
 
-    from coupling.run import quiet_warp
+    from coupling.simulation import quiet_warp
 
     quiet_warp()
     t0 = time.perf_counter()
@@ -367,7 +367,8 @@ def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: flo
     a PD batch cannot be interrupted, and the run must end inside the wall limit."""
     from coupling.breakage import BreakageHook, crushing_summary
     from coupling.records import RecordsWriter
-    from coupling.run import ShearLoop, Simulation, TriaxialRun
+    from coupling.run import ShearLoop, TriaxialRun
+    from coupling.simulation import Simulation
     from coupling.scene import scene_to_dict
     from coupling.triaxial import ShearProtocol
 

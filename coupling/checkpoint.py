@@ -501,9 +501,9 @@ def fsync_h5(h5) -> None:
 
 
 def scene_hash(scene) -> str:
-    """SHA-256 of the scene's settings that a resume must not change (coupling.run.RESUME_FREE_KEYS
+    """SHA-256 of the scene's settings that a resume must not change (coupling.scene.RESUME_FREE_KEYS
     left out), as hex."""
-    from coupling.run import comparable_scene
+    from coupling.scene import comparable_scene
 
     return hashlib.sha256(json.dumps(comparable_scene(scene), sort_keys=True).encode()).hexdigest()
 
@@ -536,7 +536,7 @@ def restore_run(scene, state: dict, records, hooks=(), *, device=None, position:
     diameters (polyhedral bodies have radius 0), then ``Simulation.restore`` rebuilds the real
     bodies (spheres, convex fragments, compounds) with their masses and inertias from the
     stored body table."""
-    from coupling.run import Simulation
+    from coupling.simulation import Simulation
     from coupling.specimen import Specimen
     from coupling.triaxial import ShearProtocol
 

@@ -12,9 +12,12 @@ allowed range; :func:`load_scene` adds the file name.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import numpy as np
 
 from coupling.config_io import from_dict, load_toml, to_dict
 from geometry.checks import ConfigError, check_choice, check_positive, check_range
@@ -32,6 +35,13 @@ __all__ = [
     "scene_to_dict",
     "PAPER_BOX_WIDTH",
     "PAPER_GRAIN_COUNT",
+    "PAPER_SOLID_VOLUME",
+    "grain_diameters",
+    "solid_volume",
+    "estimate_box",
+    "RESUME_FREE_KEYS",
+    "comparable_scene",
+    "changed_scene_keys",
 ]
 
 #: effects a scene may switch on, with what each does
@@ -53,6 +63,8 @@ MIN_GRAINS = 8
 #: the paper's specimen: 5000 grains in a 16 x 16 mm cross-section
 PAPER_GRAIN_COUNT = 5000
 PAPER_BOX_WIDTH = 16.0e-3
+#: its solid volume (m³): 5000 grains of 1 mm
+PAPER_SOLID_VOLUME = PAPER_GRAIN_COUNT * math.pi / 6.0 * (1.0e-3) ** 3
 
 
 @dataclass(kw_only=True)
@@ -144,6 +156,40 @@ class SpecimenConfig:
         if self.size_distribution == "list":
             return float(max(self.diameters))
         return float(self.diameter)
+
+
+def grain_diameters(cfg, rng: np.random.Generator) -> np.ndarray:
+    """N grain diameters (m) from ``[specimen]`` (``cfg``: SpecimenConfig)."""
+    n = int(cfg.count)
+    if cfg.size_distribution == "mono":
+        return np.full(n, float(cfg.diameter))
+    if cfg.size_distribution == "uniform":
+        return rng.uniform(cfg.d_min, cfg.d_max, size=n)
+    lst = np.asarray(cfg.diameters, dtype=np.float64)
+    return np.resize(lst, n)
+
+
+def solid_volume(d: np.ndarray) -> float:
+    """Σ π/6 d³ (m³) of sphere diameters ``d`` (m)."""
+    return float(np.sum(math.pi / 6.0 * np.asarray(d) ** 3))
+
+
+def estimate_box(cfg, material=None, diameters=None) -> tuple[float, float]:
+    """(width, height) in m of the consolidated box: 16 mm·(V_s/V_s,paper)^(1/3) scaled, or
+    ``specimen.box_width`` when given; height = ``aspect`` · width."""
+    if cfg.box_width > 0:
+        w = float(cfg.box_width)
+    else:
+        if diameters is None:
+            if cfg.size_distribution == "uniform":
+                d3 = (cfg.d_max**4 - cfg.d_min**4) / (4.0 * (cfg.d_max - cfg.d_min)) if cfg.d_max > cfg.d_min else cfg.d_min**3
+                vs = cfg.count * math.pi / 6.0 * d3
+            else:
+                vs = solid_volume(grain_diameters(cfg, np.random.default_rng(0)))
+        else:
+            vs = solid_volume(diameters)
+        w = PAPER_BOX_WIDTH * (vs / PAPER_SOLID_VOLUME) ** (1.0 / 3.0)
+    return w, cfg.aspect * w
 
 
 @dataclass(kw_only=True)
@@ -319,8 +365,6 @@ class Scene:
 
     def inertia_number(self) -> float:
         """I = ε̇ d_max / sqrt(σ3/ρ) (eq. 7) with ε̇ = v / H0 and H0 estimated from the box."""
-        from coupling.specimen import estimate_box  # local: avoids a cycle at import
-
         width, height = estimate_box(self.specimen, self.material)
         rate = self.triaxial.platen_velocity / (0.94 * height)  # consolidation shortens H by ~6 %
         return rate * self.specimen.d_max_effective / math.sqrt(self.triaxial.sigma3 / self.material.scaled_density)
@@ -354,3 +398,34 @@ def scene_to_dict(scene: Scene) -> dict:
 def replace(scene: Scene, **sections) -> Scene:
     """A copy of ``scene`` with whole fields replaced, e.g. ``replace(s, seed=2)``."""
     return dataclasses.replace(scene, **sections)
+
+
+#: scene settings a resume may change (docs/run_directory.md): the whole ``[output]`` table and
+#: the device; anything else changed is refused by :func:`run_scene`, naming the keys
+RESUME_FREE_KEYS = ("output", "nscd.device")
+
+
+def _flatten(d, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict) and v:
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def comparable_scene(scene) -> dict:
+    """The scene (a Scene or its dict) as a plain dict without :data:`RESUME_FREE_KEYS`."""
+    d = json.loads(json.dumps(scene if isinstance(scene, dict) else scene_to_dict(scene)))
+    flat = _flatten(d)
+    return {k: v for k, v in flat.items()
+            if not any(k == f or k.startswith(f + ".") for f in RESUME_FREE_KEYS)}
+
+
+def changed_scene_keys(stored, scene) -> list[str]:
+    """Dotted keys (``triaxial.b``) whose values differ between a stored scene dict and ``scene``
+    (:data:`RESUME_FREE_KEYS` left out)."""
+    a, b = comparable_scene(stored), comparable_scene(scene)
+    return sorted(k for k in set(a) | set(b) if a.get(k, "<absent>") != b.get(k, "<absent>"))

@@ -1,7 +1,8 @@
 """Specimen preparation: random packing without overlap, isotropic consolidation, HDF5 file.
 
-1. :func:`grain_diameters` draws N diameters (mono, uniform or a list) from the seed.
-2. :func:`estimate_box` sizes the box: the paper's 16 mm cross-section scaled with the solid
+1. :func:`coupling.scene.grain_diameters` draws N diameters (mono, uniform or a list) from
+   the seed.
+2. :func:`coupling.scene.estimate_box` sizes the box: the paper's 16 mm cross-section scaled with the solid
    volume, W = 16 mm · (V_s / V_s,paper)^(1/3), V_s,paper = 5000 · π/6 · (1 mm)³, height
    ``aspect`` · W (16.4/16 = 1.025 in the paper), at an expected consolidated packing
    fraction 0.625 (void ratio 0.6).
@@ -42,11 +43,10 @@ from pathlib import Path
 
 import numpy as np
 
+from coupling.scene import estimate_box, grain_diameters, solid_volume
 from geometry.checks import ConfigError
 
 __all__ = [
-    "grain_diameters",
-    "estimate_box",
     "random_packing",
     "Specimen",
     "consolidate",
@@ -58,7 +58,6 @@ __all__ = [
     "INTERIOR_INSETS",
 ]
 
-_PAPER_SOLID_VOLUME = 5000 * math.pi / 6.0 * (1.0e-3) ** 3
 _EXPECTED_PACKING_FRACTION = 0.625
 
 #: insets (in d_max) of the cores whose solid fractions :func:`interior_void_ratio` averages: one
@@ -112,39 +111,6 @@ def wall_layer_fit(widths, void_ratios, *, width: float = 16.0e-3) -> dict:
     at = phi_inf - k / float(width)
     return {"phi_inf": float(phi_inf), "k": float(k), "void_ratio": float(1.0 / at - 1.0),
             "void_ratio_inf": float(1.0 / phi_inf - 1.0), "width": float(width)}
-
-
-def grain_diameters(cfg, rng: np.random.Generator) -> np.ndarray:
-    """N grain diameters (m) from ``[specimen]`` (``cfg``: SpecimenConfig)."""
-    n = int(cfg.count)
-    if cfg.size_distribution == "mono":
-        return np.full(n, float(cfg.diameter))
-    if cfg.size_distribution == "uniform":
-        return rng.uniform(cfg.d_min, cfg.d_max, size=n)
-    lst = np.asarray(cfg.diameters, dtype=np.float64)
-    return np.resize(lst, n)
-
-
-def _solid_volume(d: np.ndarray) -> float:
-    return float(np.sum(math.pi / 6.0 * np.asarray(d) ** 3))
-
-
-def estimate_box(cfg, material=None, diameters=None) -> tuple[float, float]:
-    """(width, height) in m of the consolidated box: 16 mm·(V_s/V_s,paper)^(1/3) scaled, or
-    ``specimen.box_width`` when given; height = ``aspect`` · width."""
-    if cfg.box_width > 0:
-        w = float(cfg.box_width)
-    else:
-        if diameters is None:
-            if cfg.size_distribution == "uniform":
-                d3 = (cfg.d_max**4 - cfg.d_min**4) / (4.0 * (cfg.d_max - cfg.d_min)) if cfg.d_max > cfg.d_min else cfg.d_min**3
-                vs = cfg.count * math.pi / 6.0 * d3
-            else:
-                vs = _solid_volume(grain_diameters(cfg, np.random.default_rng(0)))
-        else:
-            vs = _solid_volume(diameters)
-        w = 16.0e-3 * (vs / _PAPER_SOLID_VOLUME) ** (1.0 / 3.0)
-    return w, cfg.aspect * w
 
 
 def random_packing(diameters: np.ndarray, box: np.ndarray, rng: np.random.Generator, *,
@@ -248,7 +214,7 @@ class Specimen:
         return float(np.prod(self.box_gaps()))
 
     def solid_volume(self) -> float:
-        return _solid_volume(self.diameters)
+        return solid_volume(self.diameters)
 
     def core_void_ratio(self) -> float:
         """Void ratio of the core, inset d_max from every wall (coupling.measure.core_void_ratio)."""
@@ -289,7 +255,7 @@ def loose_specimen(scene) -> Specimen:
     box = np.array([w, w, h]) * scale + d.max()
     pos = random_packing(d, box, rng)
     walls = np.array([0.0, box[0], 0.0, box[1], 0.0, box[2]])
-    vs = _solid_volume(d)
+    vs = solid_volume(d)
     return Specimen(positions=pos, diameters=d, wall_position=walls, void_ratio=float(np.prod(box)) / vs - 1.0,
                     seed=scene.seed, sigma3=scene.triaxial.sigma3, prep_friction=cfg.prep_friction)
 
@@ -304,7 +270,7 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False, deadl
     fit in the time left at the step rate so far (else the converged state before them). ``iterations``: PGS sweeps per
     consolidation step (default ``nscd.iterations``). ``on_step(sim)`` is called after every
     step, ``on_window(sim, measure)`` after every averaging window (progress displays)."""
-    from coupling.run import Simulation
+    from coupling.simulation import Simulation
     from coupling.triaxial import ConsolidationProtocol
 
     t0 = time.perf_counter()
@@ -318,7 +284,7 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False, deadl
                                            platen_kinematic=False)
         else:
             # all six walls force-controlled: the three pairs close alike and the box keeps its aspect
-            from coupling.run import NWALLS, BodyTable
+            from coupling.simulation import NWALLS, BodyTable
 
             n = specimen.count
             quat = specimen.orientations if specimen.orientations is not None else np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
@@ -415,7 +381,7 @@ def _agitate(sim, proto, cfg, scene, rng: np.random.Generator) -> None:
     """``specimen.agitation_cycles`` cycles: every grain gets a random velocity (isotropic
     Gaussian, rms ``agitation_speed`` m/s), then ``agitation_steps`` steps with every
     force-controlled wall loaded at ``agitation_stress_fraction`` · σ3."""
-    from coupling.run import NWALLS
+    from coupling.simulation import NWALLS
 
     n = len(sim.bodies)
     sigma = float(cfg.agitation_speed) / math.sqrt(3.0)

@@ -176,7 +176,7 @@ def run_thornton(*, packing: str = "fcc", friction: float = 0.3, sigma3: float =
     mechanism that lets it fail below the sliding limit (free rotation: 5.7 % low at μ = 0.3;
     locked: 0.3 %).
     """
-    from coupling.run import Simulation
+    from coupling.simulation import Simulation
     from coupling.scene import scene_from_dict
     from coupling.specimen import Specimen
 

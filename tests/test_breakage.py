@@ -11,7 +11,8 @@ import pytest
 
 from coupling.breakage import BreakageHook, CrushingConfig, PdConfig, crushing_configs, crushing_summary, initial_gc
 from coupling.records import RecordsWriter
-from coupling.run import NWALLS, Simulation, TriaxialRun
+from coupling.run import TriaxialRun
+from coupling.simulation import NWALLS, Simulation
 from coupling.scene import scene_from_dict
 from coupling.screening import crushing_force
 from coupling.specimen import Specimen

@@ -265,7 +265,8 @@ def _shear_loop(scene, out_dir, *, resume, max_steps=None, every_strain=0.004, s
     """run_scene's shear loop (coupling.run.ShearLoop) with the RunCheckpoint hook in place."""
     from coupling.checkpoint import RunCheckpoint
     from coupling.records import RecordsWriter
-    from coupling.run import ShearLoop, ShearObserver, Simulation, TriaxialRun, _write_snapshot
+    from coupling.run import ShearLoop, ShearObserver, TriaxialRun, _write_snapshot
+    from coupling.simulation import Simulation
     from coupling.specimen import load_specimen
     from coupling.triaxial import ShearProtocol
 

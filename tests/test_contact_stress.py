@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from coupling.run import Simulation
+from coupling.simulation import Simulation
 from coupling.scene import scene_from_dict
 from coupling.specimen import loose_specimen
 from coupling.triaxial import NWALLS, ConsolidationProtocol, contact_stress_device

@@ -105,7 +105,7 @@ def test_run_without_friction_effect_has_no_tangential_impulse(tmp_path):
     out = _run_script(tmp_path, ["servo_walls"], extra=textwrap.dedent(
         """
         # a few more steps on the same scene to read the last step's impulses
-        from coupling.run import Simulation
+        from coupling.simulation import Simulation
         from coupling.specimen import load_specimen
         sim = Simulation.from_specimen(scene, load_specimen(spec))
         sim.set_wall_loads(np.full(6, 0.0))
@@ -199,7 +199,7 @@ def test_absent_gravity_and_servo_effects_are_off_in_the_model():
     (nothing is force-controlled), with it the four lateral walls are."""
     import warp as wp
 
-    from coupling.run import Simulation
+    from coupling.simulation import Simulation
     from coupling.specimen import Specimen
     from nscd.model import BODY_FORCE_CONTROLLED, BODY_KINEMATIC
 

@@ -1,4 +1,4 @@
-"""Rebuilds after a body exchange reuse the body table's hull data (coupling/run.py
+"""Rebuilds after a body exchange reuse the body table's hull data (coupling/simulation.py
 BodyTable.piece_hulls), the run loop's host views copy only what is asked for, the collision
 uses the step's dt, and a CoACD decomposition over its time limit falls back to the hull."""
 from __future__ import annotations
@@ -9,9 +9,9 @@ import time
 import numpy as np
 import pytest
 
-import coupling.run as R
+import coupling.simulation as R
 from coupling.new_body import NewBody
-from coupling.run import NWALLS, Simulation
+from coupling.simulation import NWALLS, Simulation
 from coupling.scene import scene_from_dict
 from coupling.specimen import Specimen
 

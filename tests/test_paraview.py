@@ -169,8 +169,8 @@ def test_pieces_follow_their_body_rows():
 
 
 def test_snapshot_in_the_run_body_table_layout():
-    """A snapshot as coupling.run.Simulation.snapshot() lays it out (BodyTable.to_dict)."""
-    from coupling.run import BodyTable
+    """A snapshot as coupling.simulation.Simulation.snapshot() lays it out (BodyTable.to_dict)."""
+    from coupling.simulation import BodyTable
 
     tri = pv.hull_triangles(CUBE)
     bt = BodyTable(ids=[5, 9, 20], parent=[-1, -1, 7], generation=[0, 0, 1], radius=[5e-4, 4e-4, 0.0],
@@ -212,7 +212,7 @@ def test_static_topology_linked_faces_used_glyph_mode_and_every(tmp_path):
     snaps = [_snapshot(4, step=0, with_piece=True) for _ in range(3)]
     for k, sn in enumerate(snaps):  # same bodies, moving
         sn["bodies"]["position"] = sn["bodies"]["position"] + 1e-4 * k
-    # recorded triangles (coupling.run.BodyTable.to_dict layout): a cube split into 12, reversed
+    # recorded triangles (coupling.simulation.BodyTable.to_dict layout): a cube split into 12, reversed
     tri = pv.hull_triangles(CUBE)[:, ::-1]
     snaps[0]["shapes"]["faces"] = np.concatenate([tri, tri, tri])
     for sn in snaps:

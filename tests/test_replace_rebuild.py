@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 import _convex_reference as REF
-import coupling.run as R
+import coupling.simulation as R
 from coupling.new_body import NewBody
-from coupling.run import NWALLS, BodyTable, Simulation
+from coupling.simulation import NWALLS, BodyTable, Simulation
 from coupling.scene import scene_from_dict
 from coupling.specimen import Specimen
 

@@ -61,8 +61,8 @@ def test_out_of_range_names_key_file_and_range(tmp_path):
 
 def test_nscd_method_is_validated_and_reaches_the_solver(tmp_path):
     """[nscd] method: a bad value names the key, the file and the allowed values; a good one is
-    the PGS variant of the run's solver (coupling.run._make_solver)."""
-    from coupling.run import _make_solver
+    the PGS variant of the run's solver (coupling.simulation._make_solver)."""
+    from coupling.simulation import _make_solver
     from nscd.model import ModelBuilder
 
     p = tmp_path / "bad.toml"

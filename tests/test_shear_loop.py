@@ -19,7 +19,8 @@ import pytest
 import coupling.run as R
 from coupling.checkpoint import load_state
 from coupling.records import RecordsWriter, read_series, read_snapshot
-from coupling.run import ShearLoop, ShearObserver, Simulation, TriaxialRun, run_scene
+from coupling.run import ShearLoop, ShearObserver, TriaxialRun, run_scene
+from coupling.simulation import Simulation
 from coupling.scene import scene_from_dict
 from coupling.specimen import load_specimen
 from coupling.triaxial import ShearProtocol

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from coupling.scene import scene_from_dict
-from coupling.specimen import (consolidate, estimate_box, grain_diameters, interior_void_ratio, load_specimen,
-                               loose_specimen, prepare_specimen, random_packing, save_specimen, wall_layer_fit)
+from coupling.scene import estimate_box, grain_diameters, scene_from_dict
+from coupling.specimen import (consolidate, interior_void_ratio, load_specimen, loose_specimen, prepare_specimen,
+                               random_packing, save_specimen, wall_layer_fit)
 from geometry.checks import ConfigError
 
 
