@@ -15,6 +15,7 @@ from nscd import collision_kernels as K
 from nscd.broadphase import BroadPhaseGrid
 from nscd.constants import SHAPE_PLANE
 from nscd.contacts import Contacts
+from nscd.plans import PlanCache
 
 __all__ = ["CollisionPipeline"]
 
@@ -46,7 +47,7 @@ class CollisionPipeline:
         self.margin = float(margin)
         self.contact_capacity = int(contact_capacity)
         self.broadphase = BroadPhaseGrid(model, pair_capacity=pair_capacity, margin=self.margin, grid_dim=grid_dim)
-        self._plans = {}
+        self._plans = PlanCache()
         _ = np
 
     def contacts(self) -> Contacts:
@@ -61,14 +62,8 @@ class CollisionPipeline:
         raised on overflow."""
         dt = 0.0 if dt is None else float(dt)
         check_range("collision.dt", dt, low=0.0)
-        key = (id(state), id(contacts), dt)
-        entry = self._plans.get(key)
-        if entry is None:
-            if len(self._plans) > 8:
-                self._plans.clear()
-            # the entry keeps state/contacts alive, so their ids cannot be reused while cached
-            entry = self._plans[key] = (state, contacts, self._build_plan(state, contacts, dt))
-        for op in entry[2]:
+        plan, _ = self._plans.get((state, contacts), (dt,), lambda: self._build_plan(state, contacts, dt))
+        for op in plan:
             op()
         if check:
             self.check_overflow(contacts)

@@ -26,6 +26,7 @@ import warp as wp
 from geometry.checks import check_choice, check_range
 from nscd import solver_kernels as K
 from nscd.constants import BODY_DYNAMIC, SHAPE_PLANE
+from nscd.plans import PlanCache
 
 __all__ = ["METHODS", "SolverOptions", "SolverPGS", "UnbalancedForce"]
 
@@ -200,8 +201,9 @@ class SolverPGS:
                                      f"{getattr(self, name).ptr:#x}")
         self.colour_info_last = None
         self.last_dt = None
-        self._plans = {}
         self._graphs = {}
+        # the graphs hold the plans' arrays: dropped with the plans, whose ids may then be reused
+        self._plans = PlanCache(on_clear=self._graphs.clear)
         self._graph_variant = None  # contact_colored: (colours, overflow, launch dim) of this step's sweep
         if options.gap_tolerance is None:
             radii = model.shape_radius_np[model.shape_type_np != SHAPE_PLANE]
@@ -221,16 +223,8 @@ class SolverPGS:
         self.last_dt = dt
         if self.model.body_count == 0:
             return
-        key = (id(state_in), id(state_out), id(contacts), dt)
-        entry = self._plans.get(key)
-        if entry is None:
-            if len(self._plans) > 8:
-                self._plans.clear()
-                self._graphs.clear()  # graphs hold the plans' arrays: ids may be reused after this
-            # the entry keeps the objects alive, so their ids cannot be reused while cached
-            entry = self._plans[key] = (state_in, state_out, contacts,
-                                        self._build_plan(state_in, state_out, contacts, dt))
-        pre, solve, post = entry[3]
+        (pre, solve, post), key = self._plans.get((state_in, state_out, contacts), (dt,),
+                                                  lambda: self._build_plan(state_in, state_out, contacts, dt))
         for op in pre:
             op()
         if self.method == "gauss_seidel":
