@@ -489,8 +489,6 @@ class Model:
         m.plane_shapes = wp.array(m.plane_shapes_np, dtype=wp.int32, device=device)
         solid = stype != SHAPE_PLANE
         m.max_shape_radius = float(srad[solid].max()) if solid.any() else 0.0
-        # largest distance from a body origin to its surface (compounds: offset + radius)
-        m.max_body_radius = float((np.linalg.norm(spos[solid], axis=1) + srad[solid]).max()) if solid.any() else 0.0
         return m
 
     def pair_friction(self, shape_a: int, shape_b: int) -> float:
