@@ -81,7 +81,7 @@ def run_crush(cfg, *, n_grains: int = 0, progress: bool = True, source: str | No
     """Build, crush and summarise. Returns (summary dict, model, state, results, gcs)."""
     import warp as wp
 
-    from coupling.run import quiet_warp
+    from coupling.simulation import quiet_warp
 
     quiet_warp()
     wp.init()
@@ -219,7 +219,7 @@ def main(args) -> int:
             import warp as wp
 
             wp.config.quiet = True
-            cal = calibrate_strength(cfg, target=args.calibrate_strength, grains=args.grains)
+            cal = calibrate_strength(cfg, target=args.calibrate_strength, grains=args.grains, run=run_crush)
         if args.json:
             print(dumps(cal))
         else:

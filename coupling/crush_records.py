@@ -191,7 +191,7 @@ def export_crush_xdmf(h5_path, xdmf_path=None) -> Path:
 
     import h5py
 
-    from coupling.batch import atomic_write_text
+    from coupling.atomic import atomic_write_text
 
     h5_path = Path(h5_path)
     viz_path = h5_path.with_name(h5_path.stem + ".viz.h5")

@@ -48,8 +48,8 @@ UNITS = {
 
 def _scene_sections():
     from coupling.breakage import CrushingConfig, PdConfig
-    from coupling.checkpoint import CheckpointConfig
-    from coupling.scene import MaterialConfig, NscdConfig, OutputConfig, SpecimenConfig, TriaxialConfig
+    from coupling.scene import (CheckpointConfig, MaterialConfig, NscdConfig, OutputConfig, SpecimenConfig,
+                                TriaxialConfig)
 
     return [("specimen", SpecimenConfig), ("material", MaterialConfig), ("nscd", NscdConfig),
             ("triaxial", TriaxialConfig), ("output", OutputConfig), ("checkpoint", CheckpointConfig),

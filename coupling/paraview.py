@@ -36,6 +36,7 @@ from typing import Iterable
 
 import numpy as np
 
+from coupling.atomic import atomic_write_text
 from geometry.checks import check_range
 
 __all__ = [
@@ -351,8 +352,6 @@ def write_xdmf(viz_path: str | Path, xdmf_path: str | Path | None = None) -> Pat
     ``time`` (s), ``axial_strain`` (ε1 = ln(H0/H), NaN when the series lacks it) and ``step``.
     """
     import h5py
-
-    from coupling.batch import atomic_write_text
 
     viz_path = Path(viz_path)
     xdmf_path = Path(xdmf_path) if xdmf_path is not None else viz_path.with_name(viz_path.name.replace(".viz.h5", "") + ".xdmf")

@@ -1,8 +1,8 @@
 """Specimen preparation: random packing without overlap, isotropic consolidation, HDF5 file.
 
-1. :func:`grain_diameters` draws N diameters (mono, uniform, a list or a grading curve,
-   :func:`grading_diameters`) from the seed.
-2. :func:`estimate_box` sizes the box: the paper's 16 mm cross-section scaled with the solid
+1. :func:`coupling.scene.grain_diameters` draws N diameters (mono, uniform, a list or a
+   grading curve, :func:`coupling.scene.grading_diameters`) from the seed.
+2. :func:`coupling.scene.estimate_box` sizes the box: the paper's 16 mm cross-section scaled with the solid
    volume, W = 16 mm · (V_s / V_s,paper)^(1/3), V_s,paper = 5000 · π/6 · (1 mm)³, height
    ``aspect`` · W (16.4/16 = 1.025 in the paper), at an expected consolidated packing
    fraction 0.625 (void ratio 0.6).
@@ -43,11 +43,11 @@ from pathlib import Path
 
 import numpy as np
 
+from coupling.scene import estimate_box, grain_diameters, solid_volume
+from coupling.simulation import specimen_bodies  # re-exported
 from geometry.checks import ConfigError
 
 __all__ = [
-    "grain_diameters",
-    "estimate_box",
     "random_packing",
     "Specimen",
     "consolidate",
@@ -59,7 +59,6 @@ __all__ = [
     "INTERIOR_INSETS",
 ]
 
-_PAPER_SOLID_VOLUME = 5000 * math.pi / 6.0 * (1.0e-3) ** 3
 _EXPECTED_PACKING_FRACTION = 0.625
 
 #: insets (in d_max) of the cores whose solid fractions :func:`interior_void_ratio` averages: one
@@ -115,46 +114,6 @@ def wall_layer_fit(widths, void_ratios, *, width: float = 16.0e-3) -> dict:
             "void_ratio_inf": float(1.0 / phi_inf - 1.0), "width": float(width)}
 
 
-def grain_diameters(cfg, rng: np.random.Generator) -> np.ndarray:
-    """N grain diameters (m) from ``[specimen]`` (``cfg``: SpecimenConfig)."""
-    n = int(cfg.count)
-    if cfg.size_distribution == "mono":
-        return np.full(n, float(cfg.diameter))
-    if cfg.size_distribution == "uniform":
-        return rng.uniform(cfg.d_min, cfg.d_max, size=n)
-    if cfg.size_distribution == "grading":
-        return grading_diameters(cfg.sieve_sizes, cfg.percent_passing, n, rng)
-    lst = np.asarray(cfg.diameters, dtype=np.float64)
-    return np.resize(lst, n)
-
-
-def grading_diameters(sieve_sizes, percent_passing, n: int, rng: np.random.Generator) -> np.ndarray:
-    """``n`` sphere diameters (m) whose mass grading follows a sieve curve.
-
-    ``sieve_sizes`` (m, increasing) and ``percent_passing`` (% of the mass finer than each
-    sieve, non-decreasing, last 100). Between two sieves the mass is spread uniformly in
-    log d; the mass finer than the smallest sieve is left out (the curve is renormalised
-    between the smallest and the largest sieve). The number of grains per size follows from
-    the mass, ∝ d⁻³: draws are stratified over the number distribution (one per quantile
-    slice (k + U)/n), so even a small specimen holds the curve's coarse end.
-    """
-    d = np.asarray(sieve_sizes, np.float64)
-    p = np.asarray(percent_passing, np.float64)
-    w = np.diff(p) / (p[-1] - p[0])  # mass fraction of each interval
-    inv3 = d ** -3.0
-    dln = np.diff(np.log(d))
-    # number of grains per unit mass in interval i: ∫ d⁻³ dln d / Δln d over it (constant factors drop)
-    count = w * (inv3[:-1] - inv3[1:]) / (3.0 * dln)
-    cdf = np.concatenate([[0.0], np.cumsum(count)]) / count.sum()
-    u = (np.arange(n) + rng.random(n)) / n
-    i = np.clip(np.searchsorted(cdf, u, side="right") - 1, 0, d.size - 2)
-    v = (u - cdf[i]) / np.where(cdf[i + 1] > cdf[i], cdf[i + 1] - cdf[i], 1.0)  # position inside interval i
-    x = inv3[i] - v * (inv3[i] - inv3[i + 1])  # inverse of the d⁻³ number CDF
-    out = x ** (-1.0 / 3.0)
-    rng.shuffle(out)
-    return out
-
-
 #: NSCD hull budget of a grain from a mesh file (vertices)
 MESH_GRAIN_MAX_VERTICES = 32
 
@@ -191,50 +150,6 @@ def _random_quaternions(n: int, rng: np.random.Generator) -> np.ndarray:
     """Uniformly random unit quaternions (x, y, z, w), (n, 4)."""
     q = rng.normal(size=(n, 4))
     return q / np.linalg.norm(q, axis=1)[:, None]
-
-
-def specimen_bodies(specimen: "Specimen", density: float):
-    """The :class:`coupling.run.BodyTable` of a specimen: spheres, or convex grains of its ``shapes``."""
-    from coupling.run import BodyTable
-
-    table = BodyTable.spheres(specimen.diameters, density)
-    if not specimen.shapes:
-        return table
-    from geometry.properties import mass_properties
-
-    for i, shape in enumerate(specimen.shapes):
-        if shape is None:
-            continue
-        v, f = shape
-        mp = mass_properties((np.asarray(v, np.float64), np.asarray(f, np.int64)))
-        table.radius[i] = 0.0
-        table.volume[i] = mp.volume
-        table.mass[i] = density * mp.volume
-        table.inertia[i] = density * mp.inertia
-        table.pieces[i] = [(np.asarray(v, np.float64), np.asarray(f, np.int64))]
-    return table
-
-
-def _solid_volume(d: np.ndarray) -> float:
-    return float(np.sum(math.pi / 6.0 * np.asarray(d) ** 3))
-
-
-def estimate_box(cfg, material=None, diameters=None) -> tuple[float, float]:
-    """(width, height) in m of the consolidated box: 16 mm·(V_s/V_s,paper)^(1/3) scaled, or
-    ``specimen.box_width`` when given; height = ``aspect`` · width."""
-    if cfg.box_width > 0:
-        w = float(cfg.box_width)
-    else:
-        if diameters is None:
-            if cfg.size_distribution == "uniform":
-                d3 = (cfg.d_max**4 - cfg.d_min**4) / (4.0 * (cfg.d_max - cfg.d_min)) if cfg.d_max > cfg.d_min else cfg.d_min**3
-                vs = cfg.count * math.pi / 6.0 * d3
-            else:
-                vs = _solid_volume(grain_diameters(cfg, np.random.default_rng(0)))
-        else:
-            vs = _solid_volume(diameters)
-        w = 16.0e-3 * (vs / _PAPER_SOLID_VOLUME) ** (1.0 / 3.0)
-    return w, cfg.aspect * w
 
 
 def random_packing(diameters: np.ndarray, box: np.ndarray, rng: np.random.Generator, *,
@@ -346,7 +261,7 @@ class Specimen:
         return float(np.prod(self.box_gaps()))
 
     def solid_volume(self) -> float:
-        return _solid_volume(self.diameters)
+        return solid_volume(self.diameters)
 
     def core_void_ratio(self) -> float:
         """Void ratio of the core, inset d_max from every wall (coupling.measure.core_void_ratio)."""
@@ -392,7 +307,7 @@ def loose_specimen(scene) -> Specimen:
     pos = random_packing(place, box, rng)
     quat = None if shapes is None else _random_quaternions(d.size, rng)
     walls = np.array([0.0, box[0], 0.0, box[1], 0.0, box[2]])
-    vs = _solid_volume(d)
+    vs = solid_volume(d)
     return Specimen(positions=pos, diameters=d, wall_position=walls, void_ratio=float(np.prod(box)) / vs - 1.0,
                     seed=scene.seed, sigma3=scene.triaxial.sigma3, prep_friction=cfg.prep_friction,
                     orientations=quat, shapes=shapes)
@@ -408,7 +323,7 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False, deadl
     fit in the time left at the step rate so far (else the converged state before them). ``iterations``: PGS sweeps per
     consolidation step (default ``nscd.iterations``). ``on_step(sim)`` is called after every
     step, ``on_window(sim, measure)`` after every averaging window (progress displays)."""
-    from coupling.run import Simulation
+    from coupling.simulation import Simulation
     from coupling.triaxial import ConsolidationProtocol
 
     t0 = time.perf_counter()
@@ -422,7 +337,7 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False, deadl
                                            platen_kinematic=False)
         else:
             # all six walls force-controlled: the three pairs close alike and the box keeps its aspect
-            from coupling.run import NWALLS, BodyTable
+            from coupling.simulation import NWALLS, BodyTable
 
             n = specimen.count
             quat = specimen.orientations if specimen.orientations is not None else np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
@@ -524,7 +439,7 @@ def _agitate(sim, proto, cfg, scene, rng: np.random.Generator) -> None:
     """``specimen.agitation_cycles`` cycles: every grain gets a random velocity (isotropic
     Gaussian, rms ``agitation_speed`` m/s), then ``agitation_steps`` steps with every
     force-controlled wall loaded at ``agitation_stress_fraction`` · σ3."""
-    from coupling.run import NWALLS
+    from coupling.simulation import NWALLS
 
     n = len(sim.bodies)
     sigma = float(cfg.agitation_speed) / math.sqrt(3.0)
