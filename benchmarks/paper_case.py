@@ -102,7 +102,7 @@ def build_scene(*, grains: int, device: str, pd_resolution: str = "paper", max_c
                 geometry_workers: int | None = None):
     """The paper's crushable scene (``config``) with ``grains`` spheres on ``device`` (NSCD and PD).
 
-    The box follows the grain count (coupling.specimen.estimate_box: 16 mm at 5000). Snapshots
+    The box follows the grain count (coupling.scene.estimate_box: 16 mm at 5000). Snapshots
     are switched off (interval 10^9 steps); the series is written every ``interval_steps``.
     """
     from coupling.scene import scene_from_dict
@@ -146,7 +146,7 @@ def warp_compile(device: str, crushing: bool = True) -> dict:
     """Load (compile on a fresh machine) every Warp module the run launches; seconds."""
     import warp as wp
 
-    from coupling.run import quiet_warp
+    from coupling.simulation import quiet_warp
 
     quiet_warp()
     t0 = time.perf_counter()
@@ -367,7 +367,8 @@ def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: flo
     a PD batch cannot be interrupted, and the run must end inside the wall limit."""
     from coupling.breakage import BreakageHook, crushing_summary
     from coupling.records import RecordsWriter
-    from coupling.run import ShearLoop, Simulation, TriaxialRun
+    from coupling.run import ShearLoop, TriaxialRun
+    from coupling.simulation import Simulation
     from coupling.scene import scene_to_dict
     from coupling.triaxial import ShearProtocol
 
@@ -548,7 +549,7 @@ def parse_args(argv=None):
     ap.add_argument("--geometry-workers", type=int, default=None,
                     help="[crushing] geometry_workers: processes for the child shapes (0 automatic, 1 serial)")
     ap.add_argument("--nscd-method", default=None,
-                    help="[nscd] method: auto, gauss_seidel, colored, contact_colored or jacobi (config: auto)")
+                    help="[nscd] method: auto, gauss_seidel, contact_colored or jacobi (config: auto)")
     ap.add_argument("--pd-fast-math", dest="pd_fast_math", action="store_const", const=True, default=None,
                     help="[pd] fast_math = true (CUDA bond kernels; the default)")
     ap.add_argument("--pd-slot-loads", default=None, metavar="D/F",

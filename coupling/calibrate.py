@@ -40,10 +40,11 @@ def population_fit(results, diameter: float) -> dict:
     return out
 
 
-def calibrate_strength(cfg, *, target: float, grains: int, tolerance: float = 0.03, max_rounds: int = 8) -> dict:
+def calibrate_strength(cfg, *, target: float, grains: int, run, tolerance: float = 0.03, max_rounds: int = 8) -> dict:
     """Calibrate ``cfg.material.critical_energy_release_rate`` (G_c0) to the characteristic
-    strength ``target`` (Pa); see the module doc. Returns the summary dict (SI units)."""
-    from coupling.cmd_crush import run_crush
+    strength ``target`` (Pa); see the module doc. ``run(cfg, n_grains=, progress=)`` crushes a
+    population and returns ``(summary, model, state, results, gcs)`` (``pdnscd crush`` passes
+    its ``run_crush``). Returns the summary dict (SI units)."""
     from coupling.screening import crushing_coefficient_from_strength, crushing_force
 
     check_positive("--calibrate-strength", target)
@@ -55,7 +56,7 @@ def calibrate_strength(cfg, *, target: float, grains: int, tolerance: float = 0.
     summary = None
     for k in range(max_rounds):
         cfg_k = replace(cfg, material=replace(cfg.material, critical_energy_release_rate=gc))
-        summary, _model, _state, results, _gcs = run_crush(cfg_k, n_grains=grains, progress=False)
+        summary, _model, _state, results, _gcs = run(cfg_k, n_grains=grains, progress=False)
         fit = population_fit(results, summary["diameter"])
         rounds.append({"gc0": gc, "characteristic_strength": fit.get("characteristic_strength"),
                        "weibull_modulus_fit": fit.get("weibull_modulus_fit"), "split": fit["split"],

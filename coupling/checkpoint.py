@@ -11,7 +11,7 @@ kill at any instant leaves the last good checkpoint.
 :class:`Checkpointer` decides when one is due (every ``every_strain`` of axial strain and/or
 ``every_seconds`` of wall time) and keeps the *record position*: the lengths of the
 growable datasets and the member lists of the groups of the run's records HDF5 at save
-time. On restore, :func:`rewind_records` cuts the records file back to that position, so an
+time (:func:`coupling.records.record_position`). On restore, :func:`rewind_records` cuts the records file back to that position, so an
 event recorded after the checkpoint (and before the kill) is recorded exactly once, by the
 resumed run. The run must flush its records file before saving a checkpoint.
 
@@ -34,20 +34,21 @@ import hashlib
 import json
 import os
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
-from geometry.checks import ConfigError, check_range
+from coupling.atomic import fsync_path
+from coupling.records import record_position
+from coupling.scene import CheckpointConfig  # re-exported (the [checkpoint] table of a scene)
+from geometry.checks import check_range
 
 __all__ = [
     "CheckpointConfig",
     "Checkpointer",
     "save_state",
     "load_state",
-    "record_position",
     "rewind_records",
     "CheckpointError",
     "RunCheckpoint",
@@ -61,21 +62,6 @@ FORMAT = "pdnscd-checkpoint-1"
 
 class CheckpointError(RuntimeError):
     """A checkpoint file is unreadable or was written by another format/run."""
-
-
-@dataclass(kw_only=True)
-class CheckpointConfig:
-    """``[checkpoint]`` of a scene: interval in axial strain and/or wall seconds (0 = off)."""
-
-    every_strain: float = 0.01  # a checkpoint every this much axial strain (0 = off)
-    every_seconds: float = 600.0  # ... and every this many wall seconds (0 = off)
-    enabled: bool = True  # false: no checkpoints (a killed run resumes from its last snapshot)
-
-    def __post_init__(self):
-        check_range("checkpoint.every_strain", self.every_strain, low=0.0, high=1.0)
-        check_range("checkpoint.every_seconds", self.every_seconds, low=0.0)
-        if not isinstance(self.enabled, bool):
-            raise ConfigError(f"checkpoint.enabled = {self.enabled!r} must be true or false")
 
 
 # --------------------------------------------------------------------------- (de)serialisation
@@ -165,21 +151,6 @@ def _read(obj) -> Any:
     raise CheckpointError(f"unknown checkpoint entry kind {kind!r} at {obj.name}")
 
 
-def _fsync_path(path: Path, *, directory: bool = False) -> None:
-    flags = os.O_RDONLY
-    try:
-        fd = os.open(path, flags)
-    except OSError:  # pragma: no cover
-        return
-    try:
-        os.fsync(fd)
-    except OSError:  # pragma: no cover - some filesystems refuse fsync on directories
-        if not directory:
-            raise
-    finally:
-        os.close(fd)
-
-
 def _content_digest(f) -> str:
     """SHA-256 of every dataset of an open checkpoint (path, dtype, shape, bytes; sorted by path):
     stored as the ``sha256`` attribute and checked on load, so a checkpoint edited or damaged
@@ -220,9 +191,9 @@ def save_state(path: str | Path, state: dict, *, meta: dict | None = None) -> Pa
             f.flush()
             f.attrs["sha256"] = _content_digest(f)
             f.attrs["complete"] = 1
-        _fsync_path(tmp)
+        fsync_path(tmp)
         os.replace(tmp, path)
-        _fsync_path(path.parent, directory=True)
+        fsync_path(path.parent, directory=True)
     finally:
         if tmp.exists():
             tmp.unlink()
@@ -258,47 +229,6 @@ def load_state(path: str | Path) -> tuple[dict, dict]:
 
 
 # --------------------------------------------------------------------------- records position
-def record_position(h5, *, depth: int = 2) -> dict:
-    """Lengths of growable datasets, member names and numeric attributes of groups, down to
-    group depth ``depth`` (root 0, ``/events`` 1, ``/events/breakage`` 2) of an open HDF5 file.
-
-    Deeper objects are taken as written once (a snapshot's arrays): a snapshot created after
-    the position goes as a whole. Growable datasets are looked for one level below the
-    deepest listed groups (``/events/breakage/step``).
-    """
-    import h5py
-
-    lengths: dict[str, int] = {}
-    groups: dict[str, list[str]] = {}
-    counters: dict[str, dict[str, float | int]] = {}
-
-    def numeric_attrs(obj):
-        out = {}
-        for k, v in obj.attrs.items():
-            if isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool):
-                out[k] = v.item() if hasattr(v, "item") else v
-        return out
-
-    def visit(g, path: str, level: int):
-        names = sorted(g.keys())
-        groups[path or "/"] = names
-        a = numeric_attrs(g) if path else {}
-        if a:
-            counters[path] = a
-        for name in names:
-            link = g.get(name, getclass=True)
-            full = f"{path}/{name}"
-            if link is h5py.Dataset:
-                ds = g[name]
-                if ds.maxshape and ds.maxshape[0] is None:
-                    lengths[full] = int(ds.shape[0])
-            elif link is h5py.Group and level < depth:
-                visit(g[name], full, level + 1)
-
-    visit(h5, "", 0)
-    return {"lengths": lengths, "groups": groups, "group_attrs": counters, "depth": depth}
-
-
 def rewind_records(h5, position: dict) -> dict:
     """Cut an open (writable) records file back to ``position``; returns what was removed.
 
@@ -556,9 +486,9 @@ def fsync_h5(h5) -> None:
 
 
 def scene_hash(scene) -> str:
-    """SHA-256 of the scene's settings that a resume must not change (coupling.run.RESUME_FREE_KEYS
+    """SHA-256 of the scene's settings that a resume must not change (coupling.scene.RESUME_FREE_KEYS
     left out), as hex."""
-    from coupling.run import comparable_scene
+    from coupling.scene import comparable_scene
 
     return hashlib.sha256(json.dumps(comparable_scene(scene), sort_keys=True).encode()).hexdigest()
 
@@ -591,7 +521,7 @@ def restore_run(scene, state: dict, records, hooks=(), *, device=None, position:
     diameters (polyhedral bodies have radius 0), then ``Simulation.restore`` rebuilds the real
     bodies (spheres, convex fragments, compounds) with their masses and inertias from the
     stored body table."""
-    from coupling.run import Simulation
+    from coupling.simulation import Simulation
     from coupling.specimen import Specimen
     from coupling.triaxial import ShearProtocol
 

@@ -84,7 +84,7 @@ def run_crush(cfg, *, n_grains: int = 0, progress: bool = True, source: str | No
     ``flat_platens`` (and a mesh grain) makes them meet the lattice points instead."""
     import warp as wp
 
-    from coupling.run import quiet_warp
+    from coupling.simulation import quiet_warp
 
     quiet_warp()
     wp.init()
@@ -222,7 +222,7 @@ def main(args) -> int:
             import warp as wp
 
             wp.config.quiet = True
-            cal = calibrate_strength(cfg, target=args.calibrate_strength, grains=args.grains)
+            cal = calibrate_strength(cfg, target=args.calibrate_strength, grains=args.grains, run=run_crush)
         if args.json:
             print(dumps(cal))
         else:

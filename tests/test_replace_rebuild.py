@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 
 import _convex_reference as REF
-import coupling.run as R
-from coupling.run import NWALLS, BodyTable, NewBody, Simulation
+import coupling.simulation as R
+from coupling.new_body import NewBody
+from coupling.simulation import NWALLS, BodyTable, Simulation
 from coupling.scene import scene_from_dict
 from coupling.specimen import Specimen
 
