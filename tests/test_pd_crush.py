@@ -101,7 +101,7 @@ def protocol_pair():
 
     wp.init()
     model = _model("cpu", [10.0, 90.0], 0.11)
-    opts = CrushOptions(**{**PROTOCOL.__dict__, "max_strain": 0.15})  # the tough grain fails near 6 % closure
+    opts = CrushOptions(**{**PROTOCOL.__dict__, "max_strain": 0.02})  # both fail within 1.1 % closure
     res, state, info = crush_grains(model, adr=ADR, options=opts, surface_radius=0.5 * D)
     return model, res, state
 
