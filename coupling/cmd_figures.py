@@ -3,7 +3,9 @@
 Reads one run record (``.h5``), a run directory, or a sweep directory of case
 subdirectories; writes ``figNN_*.png`` / ``.pdf`` (Figs 3-18 of the paper), ``figures.json``
 and ``figures.csv`` (every plotted number) and ``runs.csv`` / ``runs.json`` (one row of
-summary measures per run). A figure whose data the records lack is skipped with a note.
+summary measures per run). ``--validate`` also writes a markdown report checking the runs claim
+by claim against the paper (``coupling/validation.py``; ``--validation-out PATH``). A figure
+whose data the records lack is skipped with a note.
 """
 from __future__ import annotations
 
@@ -20,6 +22,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", default=None, help="output directory (default: PATH/figures)")
     parser.add_argument("--only", nargs="*", default=None, metavar="FIG",
                         help="figures to draw, e.g. fig04 fig13 (default: all)")
+    parser.add_argument("--validate", action="store_true",
+                        help="also check the runs claim by claim against the paper and write a markdown "
+                             "report (coupling/validation.py)")
+    parser.add_argument("--validation-out", nargs="?", const="docs/validation.md", default=None, metavar="PATH",
+                        help="where --validate writes its report (default: OUT/validation.md; the option "
+                             "without a path: docs/validation.md)")
 
 
 def run_summary(run) -> dict:
@@ -112,4 +120,13 @@ def main(args) -> int:
         w.writeheader()
         w.writerows(rows)
     print(f"tables: {jpath}, {cpath}, {out / 'runs.csv'}")
+    if args.validate or args.validation_out:
+        from coupling import validation as va
+
+        vpath = Path(args.validation_out) if args.validation_out else out / "validation.md"
+        vpath, results = va.write_report(runs, vpath, source=str(args.path))
+        n_agree = sum(v.verdict == va.AGREE for _, v in results)
+        for k, (claim, v) in enumerate(results, 1):
+            print(f"claim {k:2d} [{v.verdict}] {claim.statement}: {v.reason}")
+        print(f"validation: {n_agree} of {len(results)} claims agree; report {vpath}")
     return 0

@@ -499,6 +499,9 @@ def snapshot_measures(run: RunData, snap: Snapshot) -> dict:
     u = an.friction_utilisation(f, n, run.friction) if run.friction > 0 else np.full(fn.size, np.nan)
     out["friction_utilisation_mean"] = float(np.nanmean(u)) if np.isfinite(u).any() else float("nan")
     out["A_c"] = an.fabric_anisotropy(n)
+    strong = fn > fn.mean()
+    # the strong network's contact normal anisotropy (eq. 18 over contacts above the mean force; Fig. 16)
+    out["A_c_strong"] = an.fabric_anisotropy(n[strong]) if strong.sum() >= 2 else float("nan")
     out["A_f"] = an.force_fabric_anisotropy(n, fn)
     labels = an.contact_groups(a, b, fn, snap.original_ids)
     fab = an.fabric_decomposition(n, labels)
@@ -982,6 +985,104 @@ def fig10_size_groups(runs, out_dir):
     return _save(fig, t, out_dir, t.figure)
 
 
+#: the large grains whose cushioning Fig. 11 measures: equivalent diameter ≥ this fraction of
+#: the initial diameter (the original-sized group of Fig. 10)
+CUSHION_SIZE_FRACTION = 0.9
+
+
+def cushioning(run: RunData, snap: Snapshot):
+    """Per large grain of one snapshot (Fig. 11): ``(child_fraction, force_ratio, contacts)``.
+
+    Large grains: equivalent diameter ≥ ``CUSHION_SIZE_FRACTION`` × the initial diameter.
+    ``child_fraction`` is the share of a large grain's force-carrying grain contacts made with
+    child grains (generation ≥ 1); ``force_ratio`` is its largest normal contact force (the
+    screening measure of breakage) over the mean normal force f_n of all grain contacts;
+    ``contacts`` its number of such contacts. Large grains without contacts are left out.
+    """
+    a, b, _n, _f, fn, _ = snap.grain_pairs()
+    if fn.size == 0:
+        raise MissingData("no force-carrying contacts")
+    d = an.equivalent_diameter(snap.volume)
+    large = snap.body_id[d >= CUSHION_SIZE_FRACTION * run.initial_diameter]
+    child = set(snap.child_ids.tolist())
+    mean = fn.mean()
+    ids = np.concatenate([a, b])
+    other = np.concatenate([b, a])
+    force = np.concatenate([fn, fn])
+    keep = np.isin(ids, large)
+    ids, other, force = ids[keep], other[keep], force[keep]
+    if ids.size == 0:
+        return np.zeros(0), np.zeros(0), np.zeros(0, int)
+    grains, inv = np.unique(ids, return_inverse=True)
+    count = np.bincount(inv)
+    with_child = np.bincount(inv, weights=np.array([o in child for o in other.tolist()], float))
+    fmax = np.zeros(grains.size)
+    np.maximum.at(fmax, inv, force)
+    return with_child / count, fmax / mean, count
+
+
+def fig11_cushioning(runs, out_dir):
+    """Fig. 11, the cushioning effect, as a measure: for the large (original-sized) grains,
+    (a) the share of their contacts made with child grains against ε1, (b) their largest normal
+    contact force over the mean f_n against ε1 (crushable runs at the highest σ3, NC dashed),
+    (c) in the last snapshot of the showcase case, that force ratio per large grain, binned by
+    the child share of its contacts (mean and grain count per bin): cushioning shows as a force
+    ratio that falls as child grains surround a large grain."""
+    t = FigureTable("fig11_cushioning")
+    ref = _reference_case(runs)
+    cand = [r for r in _highest_sigma3(_contact_runs(runs))]
+    if not any(r.crushable for r in cand):
+        raise MissingData("no crushable run with contacts at the highest σ3")
+    fig, (a, bax, c) = plt.subplots(1, 3, figsize=(13, 3.8))
+    for r in _sorted(cand):
+        xs, chi, ratio = [], [], []
+        for s in r.snapshots:
+            if not s.has_contacts or s.held:
+                continue
+            ch, fr, _ = cushioning(r, s)
+            if ch.size:
+                xs.append(s.strain)
+                chi.append(float(ch.mean()))
+                ratio.append(float(fr.mean()))
+        if xs:
+            _plot(t, a, "a", _pct(xs), chi, series=r.label, xname="axial_strain_pct",
+                  yname="child_share_of_large_grain_contacts", marker="o", ms=3, **_style(r))
+            _plot(t, bax, "b", _pct(xs), ratio, series=r.label, xname="axial_strain_pct",
+                  yname="large_grain_max_force_over_mean", marker="o", ms=3, **_style(r))
+    s = next((s for s in reversed(ref.snapshots) if s.has_contacts), None)
+    if s is None:
+        plt.close(fig)
+        raise MissingData(f"{ref.name}: no contact snapshot")
+    ch, fr, _ = cushioning(ref, s)
+    edges = np.linspace(0.0, 1.0, 6)
+    k = np.clip(np.digitize(ch, edges) - 1, 0, edges.size - 2)
+    centres = 0.5 * (edges[1:] + edges[:-1])
+    n_bin = np.bincount(k, minlength=centres.size)
+    mean_bin = np.bincount(k, weights=fr, minlength=centres.size) / np.maximum(n_bin, 1)
+    x_bin = np.bincount(k, weights=ch, minlength=centres.size) / np.maximum(n_bin, 1)  # mean share in the bin
+    ok = n_bin > 0
+    c.scatter(ch, fr, s=6, color="0.6", label="_nolegend_")
+    t.add("c", f"{ref.label} grains", "child_share", "max_force_over_mean", ch, fr)
+    _plot(t, c, "c", x_bin[ok], mean_bin[ok], series=f"{ref.label}, ε1={100 * s.strain:.0f}%, bin mean",
+          xname="child_share", yname="max_force_over_mean", color="k", marker="s")
+    t.add("c", "grains per bin (bin centres)", "child_share", "count", centres, n_bin)
+    if ch.size >= 3 and np.ptp(ch) > 0:
+        slope = float(np.polyfit(ch, fr, 1)[0])
+        t.notes.append(f"{ref.name}: slope of max force / f_n on the child share of contacts {slope:.3f} "
+                       f"over {ch.size} large grains at ε1 = {100 * s.strain:.1f} % (negative: cushioning)")
+    a.set_ylabel("child share of large-grain contacts")
+    bax.set_ylabel("large grains: max fn / mean fn")
+    c.set_xlabel("child share of the grain's contacts")
+    c.set_ylabel("max fn / mean fn")
+    c.set_title(f"(c) {ref.label}, per large grain")
+    for ax in (a, bax):
+        ax.set_xlabel("axial strain ε1 (%)")
+    for ax in (a, bax, c):
+        _legend(ax, fontsize=6)
+    t.notes.append(f"large grains: equivalent diameter ≥ {CUSHION_SIZE_FRACTION:g} × the initial diameter")
+    return _save(fig, t, out_dir, t.figure)
+
+
 def fig12_breakage_ratio(runs, out_dir):
     """Fig. 12: breakage ratio = child grains / broken grains per 2 % strain."""
     t = FigureTable("fig12_breakage_ratio")
@@ -1287,6 +1388,7 @@ FIGURES = {
     "fig08": fig08_sphericity,
     "fig09": fig09_crushing_rate,
     "fig10": fig10_size_groups,
+    "fig11": fig11_cushioning,
     "fig12": fig12_breakage_ratio,
     "fig13": fig13_coordination,
     "fig14": fig14_networks,

@@ -1409,6 +1409,9 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
         summary["output"] = str(path)
         summary["finished"] = bool(protocol.finished())
         summary["stopped"] = loop.stopped
+        # the device of this (last) segment of the run: a resume may move a run to another device
+        summary["device"] = str(scene.nscd.device)
+        summary["device_name"] = _device_name(scene.nscd.device)
         if scene.has("crushing"):  # --- crushing coupling: events, bodies, breakage ratio, fines, volume gap
             from coupling.breakage import crushing_summary
 
@@ -1425,6 +1428,16 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
                 close()
         bar.close()
     return summary
+
+
+def _device_name(device) -> str:
+    """The Warp device's name (the GPU model for ``cuda:N``), else ``device`` as given."""
+    try:
+        import warp as wp
+
+        return str(wp.get_device(str(device)).name)
+    except Exception:  # noqa: BLE001 - a name for the record only
+        return str(device)
 
 
 def _log_resume(records, sim, *, source: str) -> None:

@@ -1,7 +1,9 @@
 """A CPU-size crushable b-sweep (configs/sweep_crush_ci.toml: two b values, 60 crushable grains,
-3 % axial strain, contacts recorded) run through ``coupling.batch.run_sweep``: Figs 6-10, 12 and
+3 % axial strain, contacts recorded) run through ``coupling.batch.run_sweep``: Figs 6-12 and
 17 are drawn from its crushable records, εv in the figures is the fines-corrected one, and both
-cases hold b within 0.02 after 2 % axial strain over the rows of shear."""
+cases hold b within 0.02 after 2 % axial strain over the rows of shear; ``pdnscd figures --validate``
+on the sweep writes one row per claim of the paper and labels the claims that 3 % of strain cannot
+test "not measurable"."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -77,3 +79,60 @@ def test_figures_use_the_fines_corrected_volumetric_strain(sweep_runs):
         np.testing.assert_array_equal(r.series["volumetric_strain"], raw["eps_v_corrected"])
         assert raw["fines_volume"][-1] > 0  # fines left the simulation: the two measures differ
         assert raw["eps_v_corrected"][-1] < raw["eps_v"][-1]
+
+
+def _sweep_dir(files):
+    return Path(files[0]).parents[2]  # OUT/cases/<case>/run.h5
+
+
+def test_validate_writes_one_row_per_claim(sweep_runs, tmp_path, capsys):
+    from coupling import validation as va
+    from coupling.cli import main
+
+    _data, _runs, files = sweep_runs
+    report = tmp_path / "validation.md"
+    rc = main(["figures", str(_sweep_dir(files)), "--out", str(tmp_path / "fig"), "--only", "fig09",
+               "--validate", "--validation-out", str(report)])
+    assert rc == 0
+    out = capsys.readouterr().out
+    md = report.read_text(encoding="utf-8")
+    rows = [ln for ln in md.splitlines() if ln.startswith("| ") and not ln.startswith("| #")]
+    assert len(rows) == len(va.CLAIMS)
+    for claim, row in zip(va.CLAIMS, rows):
+        assert claim.statement in row and claim.paper in row
+    verdicts = [row.rsplit("| **", 1)[1].split("**")[0] for row in rows]
+    assert set(verdicts) <= {va.AGREE, va.DISAGREE, va.NOT_MEASURABLE}
+    n_agree = verdicts.count(va.AGREE)
+    assert f"validation: {n_agree} of {len(va.CLAIMS)} claims agree" in out
+    assert f"**{n_agree} of {len(va.CLAIMS)} claims agree**" in md
+    assert "60 grains" in md and "σ3 = 12 MPa" in md and "device cpu" in md
+
+
+def test_validate_labels_what_3pct_strain_cannot_test(sweep_runs, tmp_path):
+    from coupling import validation as va
+
+    _data, runs, _files = sweep_runs
+    path, results = va.write_report(runs, tmp_path / "v.md", commit="test")
+    v = {c.key: r for c, r in results}
+    # 3 % strain, no NC twin: every claim about large strain, the ultimate state or NC is untestable
+    for key in ("phi_peak", "phi_below_nc", "contracts", "contracts_with_b", "fractal_D", "zm_crushable",
+                "zm_nc", "weak_share", "originals_strong", "rate_peak", "anisotropy_peak", "particle_count",
+                "originals_survive"):
+        assert v[key].verdict == va.NOT_MEASURABLE, (key, v[key])
+    assert "strain reached 3 % < 40 % needed" in v["zm_crushable"].reason
+    assert "non-crushable" in v["zm_nc"].reason
+    # a few events a run: too few for the breakage ratio, so no verdict other than not measurable
+    assert v["breakage_ratio"].verdict == va.NOT_MEASURABLE
+    assert sum(r.verdict == va.AGREE for r in v.values()) == 0
+    assert "**0 of" in path.read_text(encoding="utf-8")
+
+
+def test_cushioning_measure_from_the_sweep(sweep_runs):
+    _data, runs, _files = sweep_runs
+    for r in runs:
+        s = next(s for s in reversed(r.snapshots) if s.has_contacts)
+        chi, ratio, count = fg.cushioning(r, s)
+        assert chi.size > 0 and chi.size == ratio.size == count.size
+        assert np.all((chi >= 0) & (chi <= 1)) and np.all(ratio > 0) and np.all(count >= 1)
+    t = fg.FIGURES["fig11"](runs, Path(_files[0]).parent / "fig11")
+    assert {r["panel"] for r in t.rows} == {"a", "b", "c"}
