@@ -91,17 +91,32 @@ def case_numbers(run) -> dict:
         "D": float(summ["fractal_D_final"]),
         "events": int(summ["events"]),
         "breakage_ratio": float(summ.get("breakage_ratio", float("nan"))),
-        "Z_m": series("Z_m"), "weak_share": series("weak_share"), "A_c_strong": series("A_c_strong"),
+        "Z_m": _zm_series(run) or series("Z_m"), "weak_share": series("weak_share"),
+        "A_c_strong": series("A_c_strong"),
         "original_strong_fraction": (x[ok].tolist(), frac[ok].tolist()),
         "device": _device_of(run),
     }
     if run.events is not None and len(run.events):
-        c, counts, _ = an.events_per_strain_increment(run.events.strain, increment=0.02,
-                                                      end=float(np.max(s["axial_strain"])))
+        end = float(np.max(s["axial_strain"]))
+        c, counts, edges = an.events_per_strain_increment(run.events.strain, increment=0.02, end=end)
+        if c.size > 1 and edges[-1] > end + 1e-9:  # the last 2 % increment was not completed: no rate
+            c, counts = c[:-1], counts[:-1]
         out["rate"] = (c.tolist(), counts.tolist())
     else:
         out["rate"] = ([], [])
     return out
+
+
+def _zm_series(run):
+    """Z_m as Fig. 13 draws it: the records' ``Zm`` series (rows recorded with the platen held
+    left out), or None for records without it (then the snapshots' Z_m)."""
+    from coupling import analysis as an
+
+    zm = run.series.get("Zm")
+    if zm is None or not np.isfinite(zm).any():
+        return None
+    ok = np.isfinite(zm) & an.sheared_rows(run.series.get("held"), zm.size)
+    return np.asarray(run.series["axial_strain"], float)[ok].tolist(), np.asarray(zm, float)[ok].tolist()
 
 
 def _device_of(run) -> str:

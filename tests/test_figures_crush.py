@@ -85,7 +85,7 @@ def _sweep_dir(files):
     return Path(files[0]).parents[2]  # OUT/cases/<case>/run.h5
 
 
-def test_validate_writes_one_row_per_claim(sweep_runs, tmp_path, capsys):
+def test_validate_writes_one_row_per_claim(sweep_runs, tmp_path, capsys, monkeypatch):
     from coupling import validation as va
     from coupling.cli import main
 
@@ -106,6 +106,14 @@ def test_validate_writes_one_row_per_claim(sweep_runs, tmp_path, capsys):
     assert f"validation: {n_agree} of {len(va.CLAIMS)} claims agree" in out
     assert f"**{n_agree} of {len(va.CLAIMS)} claims agree**" in md
     assert "60 grains" in md and "σ3 = 12 MPa" in md and "device cpu" in md
+    # without --validation-out: OUT/validation.md; with it but no path: docs/validation.md (under the cwd)
+    assert main(["figures", str(_sweep_dir(files)), "--out", str(tmp_path / "f2"), "--only", "fig09",
+                 "--validate"]) == 0
+    assert (tmp_path / "f2" / "validation.md").read_text(encoding="utf-8").count("\n| ") == len(va.CLAIMS) + 1
+    monkeypatch.chdir(tmp_path)
+    assert main(["figures", str(_sweep_dir(files)), "--out", str(tmp_path / "f3"), "--only", "fig09",
+                 "--validation-out"]) == 0
+    assert (tmp_path / "docs" / "validation.md").is_file() and not (tmp_path / "f3" / "validation.md").exists()
 
 
 def test_validate_labels_what_3pct_strain_cannot_test(sweep_runs, tmp_path):
