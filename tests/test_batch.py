@@ -223,6 +223,21 @@ def test_sweep_small_config_expands_and_validates():
     assert [c.scene["triaxial"]["b"] for c in sw.cases] == [0.0, 0.25, 0.5, 0.75, 1.0]
 
 
+def test_sweep_main_config_has_crushable_cases_with_nc_twins():
+    """The README's main job: b = 0, 0.5, 1 at 12 MPa, each crushable and NC, same specimen size."""
+    from coupling.batch import validate_cases
+
+    sw = load_sweep(ROOT / "configs" / "sweep_main.toml")
+    validate_cases(sw)
+    assert [c.name for c in sw.cases] == ["b0_CR", "b0_NC", "b0.5_CR", "b0.5_NC", "b1_CR", "b1_NC"]
+    for c in sw.cases:
+        assert ("crushing" in c.scene["effects"]) is c.name.endswith("_CR")
+        assert "contact_output" in c.scene["effects"]
+        assert c.scene["triaxial"]["sigma3"] == 12e6 and c.scene["specimen"]["count"] == 120
+        assert c.scene["triaxial"]["target_strain"] == 0.15
+    assert [c.scene["triaxial"]["b"] for c in sw.cases] == [0.0, 0.0, 0.5, 0.5, 1.0, 1.0]
+
+
 def test_bad_sweeps_name_key_and_file(tmp_path):
     base = {"triaxial": {"b": 0.0}}
     with pytest.raises(ConfigError, match="parameters.b .*non-empty list"):
