@@ -100,16 +100,12 @@ def auto_max_registers(point_count: int, slot_loads: tuple = ("plain", "plain"))
     (``ADROptions.max_registers`` = None) and their (dilatation, force) ``slot_loads``; each kernel
     is its own module, so each takes the cap of its own mode:
 
-    - both "plain": 32 from :data:`AUTO_REGISTERS_POINTS` points, else 40 (packed loads, fast math,
-      H200, session 8, docs/benchmarks.md: cap 32 against 40 gave 86.8 against 79.9 G bond
-      evaluations/s for 512 grains (1.59 M points) and 89.9 against 81.5 G for 1,024, but 65.5
-      against 70.4 G for 64 grains; the threshold between the two measured sizes is not measured);
-      a "plain" kernel beside a non-plain one: 40;
-    - "prefetch", "compact": :data:`AUTO_REGISTERS_NON_PLAIN` = 40 (H100, session 9: the compact
-      kernels spill at 32, 62.5 against 93.7 G for 512 grains; prefetch 92.5 at 32 against 93.0
-      at 40; session 10: the prefetch dilatation 0.79 ms at 40 against 0.82 at 48);
+    - both "plain": 32 from :data:`AUTO_REGISTERS_POINTS` points, else 40 (with packed loads and
+      fast math 32 is faster for large batches and slower for small ones; the measured figures are
+      in docs/benchmarks.md and CHANGELOG.md); a "plain" kernel beside a non-plain one: 40;
+    - "prefetch", "compact": :data:`AUTO_REGISTERS_NON_PLAIN` = 40 (the compact kernels spill at 32);
     - "compact_prefetch": :data:`AUTO_REGISTERS_COMPACT_PREFETCH` = 48 (no spills at 48 on sm_90,
-      8–16 B at 40; H100, session 10, 512 grains: force 0.69 ms at 48 against 0.74 at 40)."""
+      8–16 B at 40)."""
     plain_only = all(mode == "plain" for mode in slot_loads)
 
     def cap(mode):
@@ -141,7 +137,7 @@ class ADROptions:
     slot_unroll: int = 1  # bond slots per load group of the bond kernels (1, 2, 4, 8; same results; 1 fastest on an H200)
     max_registers: int | None = None  # cap on registers per CUDA thread of both bond kernels: None = automatic per kernel (auto_max_registers: by slot loads and batch size, 32 to 48), 0 = compiler's choice, else 16..255
     fast_math: bool = True  # CUDA only: bond kernels built with fast math (approximate ÷ and √, flush to zero; 10 % more bond evaluations per s for 512 grains, 18 % for 64, on an H100); the CPU ignores it
-    packed_loads: bool = True  # bond kernels gather neighbour state as vec4, one 128-bit load per bond ((u, 0), then (u, θ); lattice slot offset + length in one vec4): fewer load instructions; (u, 0) is written by the ADR update beside u; same results bit for bit; H200, 512 grains, cap 32: 86.8 against 80.5 G bond evaluations/s (session 8)
+    packed_loads: bool = True  # bond kernels gather neighbour state as vec4, one 128-bit load per bond ((u, 0), then (u, θ); lattice slot offset + length in one vec4): fewer load instructions; (u, 0) is written by the ADR update beside u; same results bit for bit
     #: How each bond kernel reads a slot's neighbour index and intact flag, one of "auto",
     #: "plain", "prefetch", "compact", "compact_prefetch" (pd.solver_kernels.SLOT_LOADS): "plain",
     #: an int32 and a uint8 load per slot; "prefetch", slot k + 1's two loads issued while slot
