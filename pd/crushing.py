@@ -30,7 +30,9 @@ __all__ = ["CrushOptions", "GrainCrushResult", "crush_grains", "has_split", "fla
 
 @dataclass(kw_only=True)
 class CrushOptions:
-    """Platen crushing protocol."""
+    """Platen crushing protocol. The field defaults are the plain protocol (flat platens, no
+    flaws, no no-fail zone); the shaped-platen, flaw-field, collapse protocol whose strength
+    converges at fixed horizon (docs/pd.md) is the crush config's (coupling/data/crush_default.toml)."""
 
     platen_step_ratio: float = 2.5e-4  # platen travel per load step / grain height (each platen)
     failure_drop: float = 0.5  # failed when F < failure_drop · F_peak after bonds broke
@@ -39,13 +41,13 @@ class CrushOptions:
     fines_fraction: float = 0.03  # fragments below this fraction of the parent volume are fines
     no_fail_depth: float = 0.0  # no-fail zone: points within no_fail_depth·δ of a platen keep their bonds
     platen_compliance: float = 0.0  # compliant platens: k_p = E h / platen_compliance per point (0 = rigid)
-    crushed_damage: float = 1.0  # points with damage ≥ this are comminuted (fines) in the fragment count
+    crushed_damage: float = 1.0  # points with damage ≥ this are crack-band material: cut from the fragment graph, then joined to the fragment they hold most intact bonds to (1 = off)
     stop_on: str = "fragments"  # "collapse": after failure close on until F < collapse_fraction·F_peak; "fragments": until ≥ 2 major fragments; "load_drop"
     collapse_fraction: float = 0.1  # "collapse": the grain carries no load any more below this fraction of its peak
     split_fraction: float = 0.1  # the grain has split when ≥ 2 fragments each hold ≥ this fraction of its volume (a chip is no failure)
     post_failure_step_factor: float = 25.0  # platen step multiplier after the load drop ("fragments" mode)
     contact_patch_ratio: float = 0.0  # platens shaped to the grain within this fraction of its height of the axis (0 = flat)
-    flaw_amplitude: float = 0.0  # A: bond s_c × (1 + (φ_i + φ_j)/2), φ = A·F(x) clipped to ±flaw_clip (0 = off)
+    flaw_amplitude: float = 0.0  # A: bond s_c × (1 + (φ_i + φ_j)/2), φ = A·F(x) clipped to ±min(3A, 0.9) (0 = off)
     flaw_length: float = 0.0  # correlation length ℓ of the Gaussian field F (m); > 0 when flaw_amplitude > 0
     flaw_seed: int = 0  # seed of grain g's field: flaw_seed + g
 
