@@ -336,13 +336,7 @@ class SolverPGS:
         if self.method == "gauss_seidel":
             local = int(o.local_sweeps)
             if local > 0:
-                pre += [self.body_light.zero_, self.stiff_count.zero_, self.mass_ratio_max.zero_,
-                        rec(K.mark_light_bodies_kernel, C,
-                            [C, float(o.light_mass_ratio), m.body_inv_mass, contacts.count, contacts.body_a,
-                             contacts.body_b], [self.body_light, self.mass_ratio_max]),
-                        rec(K.stiff_list_kernel, C,
-                            [C, contacts.count, contacts.body_a, contacts.body_b, self.body_light],
-                            [self.stiff_list, self.stiff_count])]
+                pre += self._light_body_launches(contacts, rec)
             solve = [rec(K.gauss_seidel_kernel, 1,
                          [C, int(o.iterations_max), float(o.tolerance), float(o.omega), record, local,
                           int(o.local_sweeps_max),
@@ -370,13 +364,7 @@ class SolverPGS:
             # light bodies (fragments, fines under heavy grains): sequential sweeps over their
             # contacts after the parallel ones, as gauss_seidel interleaves them (issue: a heavy
             # body on a light one hopped with the parallel variants at a mass ratio of 10^3)
-            pre += [self.body_light.zero_, self.stiff_count.zero_, self.mass_ratio_max.zero_,
-                    rec(K.mark_light_bodies_kernel, C,
-                        [C, float(o.light_mass_ratio), m.body_inv_mass, contacts.count, contacts.body_a,
-                         contacts.body_b], [self.body_light, self.mass_ratio_max]),
-                    rec(K.stiff_list_kernel, C,
-                        [C, contacts.count, contacts.body_a, contacts.body_b, self.body_light],
-                        [self.stiff_list, self.stiff_count])]
+            pre += self._light_body_launches(contacts, rec)
             finish = finish + [rec(K.light_polish_kernel, 1,
                                    [C, 1, int(o.local_sweeps) * int(o.local_sweeps_max),
                                     float(o.tolerance), float(o.omega), contacts.body_a, contacts.body_b,
@@ -394,6 +382,19 @@ class SolverPGS:
                 rec(K.integrate_pose_kernel, B, [dt, state_in.body_q, state_out.body_v, state_out.body_w],
                     [state_out.body_q])]
         return pre, solve, post
+
+    def _light_body_launches(self, contacts, rec) -> list:
+        """Launches that mark the light bodies (mass ratio to a contact partner above
+        ``light_mass_ratio``) and list their contacts, for the sequential light sweeps."""
+        m = self.model
+        C = self.contact_capacity
+        return [self.body_light.zero_, self.stiff_count.zero_, self.mass_ratio_max.zero_,
+                rec(K.mark_light_bodies_kernel, C,
+                    [C, float(self.options.light_mass_ratio), m.body_inv_mass, contacts.count, contacts.body_a,
+                     contacts.body_b], [self.body_light, self.mass_ratio_max]),
+                rec(K.stiff_list_kernel, C,
+                    [C, contacts.count, contacts.body_a, contacts.body_b, self.body_light],
+                    [self.stiff_list, self.stiff_count])]
 
     def _contact_colour_plan(self, pre, state_out, contacts, rec):
         """contact_colored: launches that colour the step's contacts (greedy edge colouring of
