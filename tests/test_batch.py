@@ -346,7 +346,8 @@ def test_wall_limit_stops_cases_and_resume_finishes_them(tmp_path, capsys):
     assert "1 done, 0 failed, 2 not finished of 3" in text and "--resume" in text
     cases = Manifest.read(out)["cases"]
     assert [cases[n]["state"] for n in ("b0_NC", "b0.5_NC", "b1_NC")] == ["done", "stopped", "pending"]
-    assert 1.5 > cases["b0.5_NC"]["summary"]["wall_limit_s"] > 1.0
+    wall_limit = cases["b0.5_NC"]["summary"]["wall_limit_s"]
+    assert wall_limit > 1.0 and wall_limit < 1.5
     assert main(["batch", str(sweep), "--out", str(out), "--device", "cpu", "--wall-limit", "-1"]) == 2
     # resumed: the stopped case goes on from its checkpoint, the pending one starts
     data = run_sweep(sweep, out_dir=out, resume=True, device="cpu", wall_limit_s=60.0)
