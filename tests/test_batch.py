@@ -346,8 +346,10 @@ def test_wall_limit_stops_cases_and_resume_finishes_them(tmp_path, capsys):
     assert "1 done, 0 failed, 2 not finished of 3" in text and "--resume" in text
     cases = Manifest.read(out)["cases"]
     assert [cases[n]["state"] for n in ("b0_NC", "b0.5_NC", "b1_NC")] == ["done", "stopped", "pending"]
+    # it got the time left: under the limit less the first case's 0.05 s (how much less also
+    # depends on the start-up time of this machine, so no lower bound but a positive one)
     wall_limit = cases["b0.5_NC"]["summary"]["wall_limit_s"]
-    assert wall_limit > 1.0 and wall_limit < 1.5
+    assert wall_limit > 0.0 and wall_limit < 1.5 - 0.05
     assert main(["batch", str(sweep), "--out", str(out), "--device", "cpu", "--wall-limit", "-1"]) == 2
     # resumed: the stopped case goes on from its checkpoint, the pending one starts
     data = run_sweep(sweep, out_dir=out, resume=True, device="cpu", wall_limit_s=60.0)
