@@ -2,7 +2,7 @@
 
 1. PD grains per second in one batch: N spheres (1 mm, G_c = 15 J/m^2) under diametral
    contact-force pairs of 0.6-1.4 x their splitting force, all in one PD model
-   (coupling.pd_exchange.analyse_grains), at a given lattice spacing; timed after a 2-grain
+   (coupling.breakage.pd_exchange.analyse_grains), at a given lattice spacing; timed after a 2-grain
    warm-up (kernel compilation and loading, reported as ``warmup_s``).
 2. Time split per 1 % axial strain of a crushable triaxial run (NSCD / screening / PD /
    geometry / model rebuild), read from a run's ``/events/screening`` (the hook's cumulative
@@ -18,7 +18,7 @@
    times (round 2 onwards: an assembly holding convex bodies whose hull data is cached);
    ``--repeat M`` times each round's exchange M times from a snapshot of the state before it
    (fresh child objects each time: no hull reused) and reports the fastest and the median;
-   ``hull_s`` is the part spent computing hull data (coupling.run ``pieces_hull_data``, or
+   ``hull_s`` is the part spent computing hull data (coupling.sim.simulation ``pieces_hull_data``, or
    ``piece_hull_data`` per piece in code before the batch); ``--profile``: cProfile of each
    round's first exchange (stderr).
 
@@ -46,7 +46,7 @@ PAPER_CONFIG = ROOT / "configs" / "triaxial_crush_b0p5_s12.toml"
 
 
 def bench_pd(grains: int, spacing: float, device: str, kappa: float = 1.7, fast_math: bool = True) -> dict:
-    from coupling.pd_exchange import GrainLoadCase, analyse_grains
+    from coupling.breakage.pd_exchange import GrainLoadCase, analyse_grains
 
     d, gc, E = 1.0e-3, 15.0, 100.0e9
     r = 0.5 * d
@@ -88,9 +88,9 @@ def time_split(path) -> dict:
 
 def replace_simulation(grains: int, device: str):
     """The committed paper specimen (5000 grains) or a cubic lattice of ``grains`` 1 mm spheres."""
-    from coupling.simulation import Simulation
-    from coupling.scene import load_scene
-    from coupling.specimen import Specimen, load_specimen
+    from coupling.sim.simulation import Simulation
+    from coupling.sim.scene import load_scene
+    from coupling.triaxial.specimen import Specimen, load_specimen
 
     scene = load_scene(PAPER_CONFIG)
     scene.nscd.device = device
@@ -109,8 +109,8 @@ def replace_simulation(grains: int, device: str):
 def split_children(sim, rows, rng, *, spacing_ratio: float = 0.12):
     """``{body_id: [ChildShape, ...]}``: each grain of ``rows`` split in two by a random plane
     through its centre (2 % of its lattice points lost as fines), children as the hook makes them."""
-    from coupling.pd_exchange import FragmentPoints, grain_lattice
-    from coupling.replacement import ReplacementOptions, children_from_fragments
+    from coupling.breakage.pd_exchange import FragmentPoints, grain_lattice
+    from coupling.breakage.replacement import ReplacementOptions, children_from_fragments
 
     bt = sim.bodies
     pos, quat = sim.grain_poses(rows)
@@ -135,7 +135,7 @@ def bench_replace(grains: int, replace: int, rounds: int, device: str, seed: int
                   repeat: int = 1) -> dict:
     """``replace_bodies`` timed for ``replace`` sphere grains each split in two (see mode 3 of
     the module docstring)."""
-    import coupling.simulation as R
+    import coupling.sim.simulation as R
 
     hull_time = [0.0]
 
@@ -233,7 +233,7 @@ def main(argv=None) -> int:
     elif a.cmd == "split":
         out = time_split(a.records)
     elif a.cmd == "replace":
-        from coupling.simulation import quiet_warp
+        from coupling.sim.simulation import quiet_warp
 
         quiet_warp()
         out = bench_replace(a.grains, a.replace, a.rounds, a.device, a.seed, a.profile, a.repeat)
@@ -243,8 +243,8 @@ def main(argv=None) -> int:
                   f"bodies, {r['replaced']} replaced by {r['children']} children ({r['pieces']} pieces, "
                   f"{r['hulls_computed']} hulls computed); first step after {r['first_step_s']:.3f} s", flush=True)
     else:
-        from coupling.run import run_scene
-        from coupling.scene import load_scene
+        from coupling.jobs.run import run_scene
+        from coupling.sim.scene import load_scene
 
         summary = run_scene(load_scene(a.scene), out_dir=a.out, progress=False)
         out = {"summary": summary, "split": time_split(Path(a.out) / "run.h5")}

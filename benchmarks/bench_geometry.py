@@ -10,13 +10,13 @@ fragment_polyhedron of a 3 000-point fragment < 0.1 s; decomposition of a non-co
 shared, loaded machine inflates less than wall time.
 
 ``--workers N``: the geometry phase of one screening instead, the child shapes of
-``--grains`` broken grains (coupling.replacement.children_from_fragments, the hook's
+``--grains`` broken grains (coupling.breakage.replacement.children_from_fragments, the hook's
 [crushing] defaults): the plain serial loop (BLAS threads as they are), the serial loop of
-``geometry_workers = 1`` (BLAS on one thread) and a :class:`coupling.geometry_pool.GeometryPool`
+``geometry_workers = 1`` (BLAS on one thread) and a :class:`coupling.breakage.geometry_pool.GeometryPool`
 of N workers (0: automatic, min(grains, usable CPUs, 8)), all checked identical; prints the
 wall time of each (best of ``--repeat``, after one grain to warm up; the pool's first call
 with its start-up, then the best of ``--repeat`` warm calls), ms per grain and the speed-ups. The grains: ``--fragments FILE`` (a pickle of :func:`save_grains`: PD fragments of
-real breakages, e.g. from coupling.pd_exchange.analyse_grains), else synthetic ones: lattice
+real breakages, e.g. from coupling.breakage.pd_exchange.analyse_grains), else synthetic ones: lattice
 points (h = 0.055 d) of 1 mm spheres and, for ``--child-share`` of them, of convex children
 of such spheres, broken as the PD breaks them under contact pairs (a rough split near the
 middle and/or a pair of chips at the ends of a diameter: 2-4 fragments), pieces under 3 %
@@ -70,7 +70,7 @@ def _split(pts, h, rng, *, fines: float = 0.03):
     """FragmentPoints of ``pts`` broken like the PD breaks a grain under contact pairs: a
     rough split near the middle (60 % of the grains) and/or a pair of chips (4-9 % of the
     points each) at the two ends of a random diameter; pieces under 3 % are fines."""
-    from coupling.pd_exchange import FragmentPoints
+    from coupling.breakage.pd_exchange import FragmentPoints
 
     x = pts - pts.mean(axis=0)
     size = float(np.ptp(pts, axis=0).max())
@@ -102,8 +102,8 @@ def _split(pts, h, rng, *, fines: float = 0.03):
 def synthetic_grains(n: int, *, seed: int = 0, spacing_ratio: float = 0.055, child_share: float = 0.4,
                      concave: bool = False) -> list:
     """``n`` broken grains (children_from_fragments keywords but options): module doc."""
-    from coupling.pd_exchange import grain_lattice
-    from coupling.replacement import ReplacementOptions, children_from_fragments
+    from coupling.breakage.pd_exchange import grain_lattice
+    from coupling.breakage.replacement import ReplacementOptions, children_from_fragments
 
     rng = np.random.default_rng(seed)
     out = []
@@ -117,7 +117,7 @@ def synthetic_grains(n: int, *, seed: int = 0, spacing_ratio: float = 0.055, chi
         if concave:  # a slot cut into the sphere (a C, convexity 0.74) and the slab it leaves
             from scipy.spatial.transform import Rotation
 
-            from coupling.pd_exchange import FragmentPoints
+            from coupling.breakage.pd_exchange import FragmentPoints
 
             x = (pts - pts.mean(axis=0)) @ Rotation.random(random_state=rng).as_matrix()
             slab = (np.abs(x[:, 1]) < rng.uniform(0.1, 0.14) * d) & (x[:, 0] > -rng.uniform(0.1, 0.2) * d)
@@ -146,23 +146,23 @@ def synthetic_grains(n: int, *, seed: int = 0, spacing_ratio: float = 0.055, chi
 _PROFILE_PARTS = (
     ("geometry.fragments", "fragment_polyhedron", "fragment shape (cell hull, convexity, vertex budget)"),
     ("geometry.fragments.FragmentShape", "decompose", "CoACD decomposition (voxel surface, smoothing, CoACD)"),
-    ("coupling.replacement", "_simplify_piece", "CoACD piece vertex budget"),
-    ("coupling.replacement", "_fit_inside_parent", "clip to the parent"),
-    ("coupling.replacement", "compound_mass_properties", "mass properties"),
-    ("coupling.replacement", "_separate_children", "separation of the children (SAT, cuts)"),
-    ("coupling.replacement", "_vertex_budget", "final vertex budget"),
+    ("coupling.breakage.replacement", "_simplify_piece", "CoACD piece vertex budget"),
+    ("coupling.breakage.replacement", "_fit_inside_parent", "clip to the parent"),
+    ("coupling.breakage.replacement", "compound_mass_properties", "mass properties"),
+    ("coupling.breakage.replacement", "_separate_children", "separation of the children (SAT, cuts)"),
+    ("coupling.breakage.replacement", "_vertex_budget", "final vertex budget"),
 )
 
 
 def profile_split(grains, opts, *, one_blas_thread: bool = True) -> dict:
     """Seconds per part of children_from_fragments over ``grains`` (serial; wrappers on the
     module functions, exclusive: none of the parts calls another); BLAS on one thread
-    (coupling.geometry_pool.single_blas_thread, as geometry_workers does) or as it is."""
+    (coupling.breakage.geometry_pool.single_blas_thread, as geometry_workers does) or as it is."""
     import contextlib
     import importlib
 
-    from coupling.geometry_pool import single_blas_thread
-    from coupling.replacement import children_from_fragments
+    from coupling.breakage.geometry_pool import single_blas_thread
+    from coupling.breakage.replacement import children_from_fragments
 
     spent = {label: 0.0 for *_x, label in _PROFILE_PARTS}
     saved = []
@@ -218,9 +218,9 @@ def _same(a, b) -> bool:
 
 def bench_workers(args) -> dict:
     """Serial vs pool geometry of one screening's broken grains (module doc)."""
-    from coupling.breakage import CrushingConfig
-    from coupling.geometry_pool import GeometryPool, automatic_workers, children_of_grains, usable_cpus
-    from coupling.replacement import ReplacementOptions
+    from coupling.breakage.hook import CrushingConfig
+    from coupling.breakage.geometry_pool import GeometryPool, automatic_workers, children_of_grains, usable_cpus
+    from coupling.breakage.replacement import ReplacementOptions
 
     t0 = time.perf_counter()
     if args.fragments:

@@ -1,5 +1,5 @@
 """NSCD model rebuild after a breakage exchange with and without the body table's hull cache
-(coupling/simulation.py BodyTable.piece_hulls; docs/benchmarks.md "## Coupling").
+(coupling/sim/simulation.py BodyTable.piece_hulls; docs/benchmarks.md "## Coupling").
 
 An assembly of ``--spheres`` spheres (1 mm, cubic lattice) of which ``--convex`` are first
 replaced by convex polyhedra (24-vertex random hulls inside the sphere, one rebuild); then one
@@ -26,7 +26,7 @@ D = 1.0e-3
 
 
 def _scene():
-    from coupling.scene import load_scene
+    from coupling.sim.scene import load_scene
 
     scene = load_scene(Path(__file__).resolve().parents[1] / "configs" / "triaxial_nc_small.toml")
     scene.nscd.iterations = 10
@@ -34,8 +34,8 @@ def _scene():
 
 
 def _convex_body(rng, radius):
-    from coupling.new_body import NewBody
-    from coupling.replacement import compound_mass_properties
+    from coupling.sim.new_body import NewBody
+    from coupling.breakage.replacement import compound_mass_properties
     from scipy.spatial import ConvexHull
 
     u = rng.normal(size=(24, 3))
@@ -54,8 +54,8 @@ def _convex_body(rng, radius):
 
 
 def build_assembly(n_spheres: int, n_convex: int, seed: int = 0, run_module=None):
-    import coupling.simulation as R
-    from coupling.specimen import Specimen
+    import coupling.sim.simulation as R
+    from coupling.triaxial.specimen import Specimen
 
     R = run_module or R
     rng = np.random.default_rng(seed)
@@ -96,7 +96,7 @@ def model_arrays(model) -> dict:
 
 
 def bench(n_spheres: int, n_convex: int, repeat: int) -> dict:
-    import coupling.simulation as R
+    import coupling.sim.simulation as R
 
     out = {"spheres": n_spheres, "convex": n_convex, "no_cache_s": [], "cache_s": [], "hulls_computed_no_cache": 0,
            "hulls_computed_cache": 0}
@@ -131,7 +131,7 @@ def main(argv=None) -> int:
     ap.add_argument("--convex", type=int, default=200)
     ap.add_argument("--repeat", type=int, default=3)
     a = ap.parse_args(argv)
-    from coupling.simulation import quiet_warp
+    from coupling.sim.simulation import quiet_warp
 
     quiet_warp()
     res = bench(a.spheres, a.convex, a.repeat)

@@ -158,7 +158,7 @@ def parse_slot_loads(items) -> list:
 
 
 def crush_row(spacing_ratio, device, n_grains=1):
-    from coupling.cmd_crush import load_config
+    from coupling.cli.cmd_crush import load_config
     from pd.crushing import crush_grains
 
     cfg, _ = load_config(None)

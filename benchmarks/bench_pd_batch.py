@@ -4,7 +4,7 @@
 crushable paper scene (``benchmarks/paper_case.py``) until its first screening, ``--steps``
 NSCD steps in (default 5), and saves that screening's PD candidates — poses, contact points
 and forces, volumes, G_c — to an ``.npz`` instead of analysing them. ``run`` analyses saved
-candidates with the paper's [pd] settings (``coupling.breakage.BreakageHook.analyse``, the
+candidates with the paper's [pd] settings (``coupling.breakage.hook.BreakageHook.analyse``, the
 call a screening makes) on a device and prints one JSON line: grains, points, ADR
 iterations, activity (the share of the batch's grain points × iterations that were active),
 load steps, wall / build / solve time and where it went (``BatchResult.time_split``), grain
@@ -45,7 +45,7 @@ class _Dumped(Exception):
 
 
 def save_cases(path, cases, **meta) -> None:
-    """Candidates (coupling.pd_exchange.GrainLoadCase, spheres) to an .npz."""
+    """Candidates (coupling.breakage.pd_exchange.GrainLoadCase, spheres) to an .npz."""
     if any(c.pieces for c in cases):
         raise ValueError("only sphere candidates can be saved")
     np.savez_compressed(
@@ -60,7 +60,7 @@ def save_cases(path, cases, **meta) -> None:
 
 def load_cases(path, max_grains: int | None = None) -> tuple[list, dict]:
     """(list of GrainLoadCase, meta) from :func:`save_cases`' file."""
-    from coupling.pd_exchange import GrainLoadCase
+    from coupling.breakage.pd_exchange import GrainLoadCase
 
     z = np.load(path)
     ends = np.cumsum(z["contact_count"])
@@ -75,7 +75,7 @@ def load_cases(path, max_grains: int | None = None) -> tuple[list, dict]:
 
 def dump(a) -> dict:
     import paper_case as pc
-    from coupling.breakage import BreakageHook
+    from coupling.breakage.hook import BreakageHook
 
     saved = {}
 
@@ -102,7 +102,7 @@ def dump(a) -> dict:
 
 def run(a) -> dict:
     import paper_case as pc
-    from coupling.breakage import BreakageHook
+    from coupling.breakage.hook import BreakageHook
 
     cases, meta = load_cases(a.cases, a.max_grains)
     scene = pc.build_scene(grains=5000, device=a.device, pd_resolution=a.pd_resolution)

@@ -15,7 +15,7 @@ from pathlib import Path
 
 
 def crush(*args) -> dict:
-    out = subprocess.run([sys.executable, "-m", "coupling.cli", "crush", *args, "--json", "--quiet"],
+    out = subprocess.run([sys.executable, "-m", "coupling.cli.main", "crush", *args, "--json", "--quiet"],
                          capture_output=True, text=True, check=True, cwd=Path(__file__).resolve().parent.parent)
     return json.loads(out.stdout)
 

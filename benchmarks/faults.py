@@ -46,9 +46,9 @@ TIME_COLUMNS = ("pd_batch_time", "pd_time", "time_geometry", "time_nscd", "time_
 
 CHILD = """
 import json, os, sys
-import coupling.run as R
-import coupling.simulation as S
-from coupling.scene import scene_from_dict
+import coupling.jobs.run as R
+import coupling.sim.simulation as S
+from coupling.sim.scene import scene_from_dict
 S.quiet_warp()
 step = S.Simulation.step
 def paced(self, *a, **k):  # the step reached, for the parent to kill at (written before the step)
@@ -64,7 +64,7 @@ R.run_scene(scene, out_dir=sys.argv[2], progress=False)
 
 
 def scene_dict(specimen_file: str | None) -> dict:
-    from coupling.scene import load_scene, scene_to_dict
+    from coupling.sim.scene import load_scene, scene_to_dict
 
     s = load_scene(CONFIG)
     s.specimen.count = 40
@@ -81,7 +81,7 @@ def end_state(out_dir: Path) -> dict:
     """What is compared: the final snapshot, series, events, snapshot steps, summary."""
     import h5py
 
-    from coupling.records import read_series, read_snapshot
+    from coupling.io.records import read_series, read_snapshot
 
     path = out_dir / "run.h5"
     snap = read_snapshot(path)
@@ -121,7 +121,7 @@ def what_was_left(run_dir: Path) -> str:
     """The restart files a kill left: checkpoint step, last snapshot step."""
     import h5py
 
-    from coupling.checkpoint import CheckpointError, load_state
+    from coupling.jobs.checkpoint import CheckpointError, load_state
 
     parts = []
     try:
@@ -153,10 +153,10 @@ def main(argv=None) -> int:
                     help="axial strain between checkpoints (default 0.001: at every output interval from the "
                          "second on, so that kills leave checkpoints as well as snapshots to resume from)")
     a = ap.parse_args(argv)
-    from coupling.run import run_scene
-    from coupling.simulation import quiet_warp
-    from coupling.scene import scene_from_dict
-    from coupling.specimen import prepare_specimen, save_specimen
+    from coupling.jobs.run import run_scene
+    from coupling.sim.simulation import quiet_warp
+    from coupling.sim.scene import scene_from_dict
+    from coupling.triaxial.specimen import prepare_specimen, save_specimen
 
     quiet_warp()
     work = Path(a.work)

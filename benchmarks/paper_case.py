@@ -9,7 +9,7 @@ The paper's crushable case b = 0.5, sigma3 = 12 MPa (``configs/triaxial_crush_b0
 2. consolidation to sigma3 for at most ``--prep-budget`` s; when it has not converged by
    then the run goes on from the partly consolidated state and says so
    (``"consolidated": false`` in the JSON, a ``PARTLY CONSOLIDATED`` line);
-3. shear with the breakage hook (coupling/breakage.py) for ``--budget`` s of wall time.
+3. shear with the breakage hook (coupling/breakage/hook.py) for ``--budget`` s of wall time.
 
 Everything is clipped to ``--wall-limit`` s counted from the start of the process (default
 450 s: the lead's hard limit is ~8 min for the whole command), with a reserve for the
@@ -51,7 +51,7 @@ T_PROCESS = time.perf_counter()
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from coupling.run import ShearObserver  # noqa: E402 - after the path (numpy only; Warp comes later)
+from coupling.jobs.run import ShearObserver  # noqa: E402 - after the path (numpy only; Warp comes later)
 
 PAPER_CONFIG = ROOT / "configs" / "triaxial_crush_b0p5_s12.toml"
 NWALLS = 6
@@ -102,10 +102,10 @@ def build_scene(*, grains: int, device: str, pd_resolution: str = "paper", max_c
                 geometry_workers: int | None = None):
     """The paper's crushable scene (``config``) with ``grains`` spheres on ``device`` (NSCD and PD).
 
-    The box follows the grain count (coupling.scene.estimate_box: 16 mm at 5000). Snapshots
+    The box follows the grain count (coupling.sim.scene.estimate_box: 16 mm at 5000). Snapshots
     are switched off (interval 10^9 steps); the series is written every ``interval_steps``.
     """
-    from coupling.scene import scene_from_dict
+    from coupling.sim.scene import scene_from_dict
 
     with open(config, "rb") as f:
         d = tomllib.load(f)
@@ -146,7 +146,7 @@ def warp_compile(device: str, crushing: bool = True) -> dict:
     """Load (compile on a fresh machine) every Warp module the run launches; seconds."""
     import warp as wp
 
-    from coupling.simulation import quiet_warp
+    from coupling.sim.simulation import quiet_warp
 
     quiet_warp()
     t0 = time.perf_counter()
@@ -157,7 +157,8 @@ def warp_compile(device: str, crushing: bool = True) -> dict:
     # every kernel module of the project (nscd/, coupling/, and pd/ when crushing) and the
     # launchers, which may define kernels of their own
     pkgs = ["nscd", "coupling"] + (["pd"] if crushing else [])
-    names = [f"{p}.{f.stem}" for p in pkgs for f in sorted((ROOT / p).glob("*_kernels.py"))]
+    names = [".".join(f.relative_to(ROOT).with_suffix("").parts)
+             for p in pkgs for f in sorted((ROOT / p).rglob("*_kernels.py"))]
     names += [n for n in ("nscd.solver", "nscd.collision", "nscd.convex", "nscd.broadphase", "pd.solver", "pd.loads",
                           "pd.fragments", "pd.model") if n.split(".")[0] in pkgs]
     for n in names:
@@ -258,12 +259,12 @@ class Heartbeat:
 # ---------------------------------------------------------------------------- phases
 def consolidate_budgeted(scene, loose, *, device: str, budget_s: float, status: dict, end_at: float,
                          iterations: int | None = None):
-    """coupling.specimen.consolidate with a wall-time budget (its ``deadline``): (Specimen, info).
+    """coupling.triaxial.specimen.consolidate with a wall-time budget (its ``deadline``): (Specimen, info).
 
     Same protocol, agitation and convergence test as every other specimen; when ``budget_s``
     runs out first the partly consolidated state comes back with ``consolidated`` False.
     """
-    from coupling.specimen import consolidate
+    from coupling.triaxial.specimen import consolidate
 
     cfg = scene.specimen
     t0 = time.perf_counter()
@@ -304,7 +305,7 @@ def consolidate_budgeted(scene, loose, *, device: str, budget_s: float, status: 
 
 
 class ShearWatch(ShearObserver):
-    """The budgeted shear's observer (coupling.run.ShearLoop): the warm-up steps' times, the
+    """The budgeted shear's observer (coupling.jobs.run.ShearLoop): the warm-up steps' times, the
     end of the warm-up (wall, strain, steps) and the heartbeat's ``status``."""
 
     def __init__(self, status: dict, warmup_steps: int):
@@ -359,18 +360,18 @@ def screening_cycle_rates(starts) -> dict:
 
 def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: float, end_at: float, status: dict,
                    warmup_steps: int = 20, pd_guard: float = 1.5, first_pd_estimate: float = 0.0) -> dict:
-    """The shear of coupling.run.run_scene (its loop, coupling.run.ShearLoop) with a
+    """The shear of coupling.jobs.run.run_scene (its loop, coupling.jobs.run.ShearLoop) with a
     wall-time budget; returns timings and counters.
 
     A screening is not started when the time left is below ``pd_guard`` × the wall time of the
     last screening that ran PD analyses (or below ``first_pd_estimate`` s before the first one):
     a PD batch cannot be interrupted, and the run must end inside the wall limit."""
-    from coupling.breakage import BreakageHook, crushing_summary
-    from coupling.records import RecordsWriter
-    from coupling.run import ShearLoop, TriaxialRun
-    from coupling.simulation import Simulation
-    from coupling.scene import scene_to_dict
-    from coupling.triaxial import ShearProtocol
+    from coupling.breakage.hook import BreakageHook, crushing_summary
+    from coupling.io.records import RecordsWriter
+    from coupling.jobs.run import ShearLoop, TriaxialRun
+    from coupling.sim.simulation import Simulation
+    from coupling.sim.scene import scene_to_dict
+    from coupling.triaxial.protocol import ShearProtocol
 
     t0 = time.perf_counter()
     records = RecordsWriter(out_dir / scene.output.file, mode="w", scene_dict=scene_to_dict(scene))
@@ -487,7 +488,7 @@ def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: flo
 
 def prepare_budgeted(scene, a, *, status: dict, end_at: float, setup: dict, result: dict):
     """RSA packing and budgeted consolidation of the scene's specimen: (Specimen, info)."""
-    from coupling.specimen import loose_specimen
+    from coupling.triaxial.specimen import loose_specimen
 
     status["phase"] = "RSA packing"
     t0 = time.perf_counter()
@@ -613,7 +614,7 @@ def main(argv=None) -> dict:
         setup["warp_s"] = round(time.perf_counter() - t0, 3)
         print(f"warp: device {result['device_name']}, init {comp.get('init_s')} s, kernel load/compile "
               f"{comp.get('force_load_s')} s", flush=True)
-        from coupling.specimen import load_specimen, loose_specimen, save_specimen
+        from coupling.triaxial.specimen import load_specimen, loose_specimen, save_specimen
 
         if a.specimen:
             sp = load_specimen(a.specimen)

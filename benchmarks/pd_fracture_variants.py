@@ -42,7 +42,7 @@ VARIANTS = {
 
 
 def main(argv=None) -> int:
-    from coupling.cmd_crush import load_config, run_crush
+    from coupling.cli.cmd_crush import load_config, run_crush
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--hd", type=float, default=0.055, help="h/d")

@@ -27,7 +27,7 @@ PAPER_SPACING_RATIO = 0.055
 
 def rung(h_ratio: float, *, horizon: str, grains: int, device: str, seed: int, gc: float | None,
          config: str | None = None, overrides: dict | None = None) -> dict:
-    from coupling.cmd_crush import load_config, run_crush
+    from coupling.cli.cmd_crush import load_config, run_crush
     from pd.strength import weibull_fit_mean_rank
 
     m = PAPER_HORIZON_RATIO * PAPER_SPACING_RATIO / h_ratio if horizon == "fixed" else PAPER_HORIZON_RATIO

@@ -11,7 +11,7 @@ against the finest setting (or an analytic answer where there is one) and the wa
 - ``horizon``       horizon ratio δ/h: peak force and fragments vs the finest horizon
                     ladder value (no analytic answer: δ is a model parameter, s_c(δ) by eq. 2);
 - ``pgs_iterations``, ``pgs_tolerance``, ``omega``, ``dt``: Thornton FCC benchmark
-                    (coupling/thornton.py): peak σ1/σ3 error vs the analytic 2(1+μ)/(1−μ);
+                    (coupling/triaxial/thornton.py): peak σ1/σ3 error vs the analytic 2(1+μ)/(1−μ);
 - ``coacd_threshold`` CoACD concavity threshold and ``convexity_threshold`` the convex/
                     decompose switch: shape error |A xor B| / |A| between a fragment's cells A
                     and its rigid body B (convex pieces), sampled on a grid 3× finer than the
@@ -101,7 +101,7 @@ def _crush(spacing_ratio, *, horizon_ratio=3.015, device="cpu", platen_step_rati
     """Platen crush of a 1.7 mm sphere with coupling/data/crush_default.toml physics; returns a row."""
     import warp as wp
 
-    from coupling.cmd_crush import load_config
+    from coupling.cli.cmd_crush import load_config
     from geometry.lattice import lattice_points
     from geometry.mesh import sphere_mesh
     from pd.crushing import crush_grains
@@ -191,12 +191,12 @@ def ladder_adr_iterations(values, *, device, quick):
 
 @contextlib.contextmanager
 def _nscd_overrides(**nscd):
-    """Inject [nscd] keys (sor, dt) into the scene that coupling.thornton.run_thornton builds.
+    """Inject [nscd] keys (sor, dt) into the scene that coupling.triaxial.thornton.run_thornton builds.
 
     run_thornton takes ``iterations`` and ``tolerance`` but not ω or dt; it builds its scene
-    with ``coupling.scene.scene_from_dict`` (imported at call time), which is wrapped here.
+    with ``coupling.sim.scene.scene_from_dict`` (imported at call time), which is wrapped here.
     """
-    import coupling.scene as S
+    import coupling.sim.scene as S
 
     original = S.scene_from_dict
 
@@ -213,7 +213,7 @@ def _nscd_overrides(**nscd):
 
 
 def _thornton(*, device, iterations=1000, tolerance=1e-9, omega=1.0, dt=1e-5, size=6):
-    from coupling.thornton import run_thornton
+    from coupling.triaxial.thornton import run_thornton
 
     ramp = max(10, int(round(200 * 1.0e-5 / dt)))  # same physical loading rate for every dt
     interval = max(1, int(round(10 * 1.0e-5 / dt)))
@@ -236,7 +236,7 @@ def _warm_up(device):
     """One tiny Thornton run so kernel compilation is not timed in the first ladder value."""
     if device in _WARM:
         return
-    from coupling.thornton import run_thornton
+    from coupling.triaxial.thornton import run_thornton
 
     import warnings
 
@@ -415,10 +415,10 @@ def _crushable_run(interval, *, device, quick, out_dir):
     """A small crushable true triaxial run (run_scene with the "crushing" effect): final
     Hardin breakage B_r (equivalent diameters, fines counted below the cut-off), broken
     grains, d50 and wall time."""
-    from coupling.analysis import equivalent_diameter, hardin_breakage
-    from coupling.records import read_snapshot
-    from coupling.run import run_scene
-    from coupling.scene import scene_from_dict
+    from coupling.post.analysis import equivalent_diameter, hardin_breakage
+    from coupling.io.records import read_snapshot
+    from coupling.jobs.run import run_scene
+    from coupling.sim.scene import scene_from_dict
 
     n = 40 if quick else 120
     scene = scene_from_dict({

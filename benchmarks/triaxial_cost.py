@@ -28,9 +28,9 @@ def main():
     ap.add_argument("--max-consolidation-steps", type=int, default=40000,
                     help="cap on consolidation steps (shear starts from the state reached)")
     args = ap.parse_args()
-    from coupling.records import read_series
-    from coupling.run import run_scene
-    from coupling.scene import scene_from_dict
+    from coupling.io.records import read_series
+    from coupling.jobs.run import run_scene
+    from coupling.sim.scene import scene_from_dict
 
     for n in args.counts:
         scene = scene_from_dict({
@@ -43,7 +43,7 @@ def main():
         })
         with tempfile.TemporaryDirectory() as d:
             t0 = time.perf_counter()
-            from coupling.specimen import prepare_specimen, save_specimen
+            from coupling.triaxial.specimen import prepare_specimen, save_specimen
 
             sp = prepare_specimen(scene, device=args.device)
             t_cons = time.perf_counter() - t0

@@ -1,4 +1,4 @@
-"""Known-answer tests of coupling.analysis (paper eq. 9-19; 002 Weibull; 003 fractal)."""
+"""Known-answer tests of coupling.post.analysis (paper eq. 9-19; 002 Weibull; 003 fractal)."""
 from __future__ import annotations
 
 import math
@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from coupling import analysis as an
+from coupling.post import analysis as an
 
 
 def _uniform_normals(rng, n):

@@ -12,8 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coupling import batch, parallel
-from coupling.batch import (
+from coupling import parallel
+from coupling.jobs import batch
+from coupling.jobs.batch import (
     Manifest,
     case_name,
     expand_cases,
@@ -111,7 +112,7 @@ PD_PARAMS = dict(youngs_modulus=1e11, poisson_ratio=0.15, density=2650.0, spacin
 
 def pd_cases():
     """Three 1 mm spheres under diametral point loads: one elastic, two with broken bonds."""
-    from coupling.pd_exchange import GrainLoadCase
+    from coupling.breakage.pd_exchange import GrainLoadCase
 
     r = 0.5e-3
     return [GrainLoadCase(body_id=10 + i, volume=4.0 / 3.0 * np.pi * r**3, gc=1.0, position=np.full(3, 1e-3 * i),
@@ -121,8 +122,8 @@ def pd_cases():
 
 
 def pd_chunk(chunk):
-    """A rank's block of candidates in one PD model (coupling.pd_exchange.analyse_grains)."""
-    from coupling.pd_exchange import analyse_grains
+    """A rank's block of candidates in one PD model (coupling.breakage.pd_exchange.analyse_grains)."""
+    from coupling.breakage.pd_exchange import analyse_grains
 
     return analyse_grains(list(chunk), device=batch.local_device(), **PD_PARAMS).grains
 
@@ -159,7 +160,7 @@ def _env():
 
 
 def _mpirun(n, *args, cwd):
-    cmd = ["mpirun", "-n", str(n), sys.executable, "-m", "coupling.cli", *map(str, args)]
+    cmd = ["mpirun", "-n", str(n), sys.executable, "-m", "coupling.cli.main", *map(str, args)]
     return subprocess.run(cmd, cwd=cwd, env=_env(), capture_output=True, text=True, timeout=MPI_TIMEOUT)
 
 
@@ -195,7 +196,7 @@ def test_crushable_switches_the_crushing_effect():
     assert cr2.scene["effects"] == ["friction", "servo_walls", "crushing"]  # the Scene default plus crushing
     with pytest.raises(ConfigError, match="parameters.crushable .*true/false"):
         expand_cases({}, {"crushable": ["yes"]})
-    from coupling.scene import scene_from_dict
+    from coupling.sim.scene import scene_from_dict
 
     assert not scene_from_dict(nc.scene).has("crushing")
 
@@ -214,7 +215,7 @@ def test_set_table_and_scene_names(tmp_path):
 
 
 def test_sweep_small_config_expands_and_validates():
-    from coupling.batch import validate_cases
+    from coupling.jobs.batch import validate_cases
 
     sw = load_sweep(ROOT / "configs" / "sweep_small.toml")
     validate_cases(sw)  # every case builds a valid Scene
@@ -225,7 +226,7 @@ def test_sweep_small_config_expands_and_validates():
 
 def test_sweep_main_config_has_crushable_cases_with_nc_twins():
     """The README's main job: b = 0, 0.5, 1 at 12 MPa, each crushable and NC, same specimen size."""
-    from coupling.batch import validate_cases
+    from coupling.jobs.batch import validate_cases
 
     sw = load_sweep(ROOT / "configs" / "sweep_main.toml")
     validate_cases(sw)
@@ -311,7 +312,7 @@ def test_two_jobs_never_share_a_sweep_directory(tmp_path):
     sweep = _write_sweep(tmp_path, bs=(0.0,))
     out = tmp_path / "out"
     with batch.sweep_lock(out):  # as held by a running job
-        code = ("import sys; from coupling.batch import run_sweep; "
+        code = ("import sys; from coupling.jobs.batch import run_sweep; "
                 f"run_sweep({str(sweep)!r}, out_dir={str(out)!r}, device='cpu')")
         res = subprocess.run([sys.executable, "-c", code], env=_env(), capture_output=True, text=True, timeout=60)
         assert res.returncode != 0 and "another pdnscd batch is running on" in res.stderr
@@ -334,7 +335,7 @@ def test_interrupted_case_resumes(tmp_path):
 
 
 def test_wall_limit_stops_cases_and_resume_finishes_them(tmp_path, capsys):
-    from coupling.cli import main
+    from coupling.cli.main import main
 
     sweep = _write_sweep(tmp_path, bs=(0.0, 0.5, 1.0), runner="test_batch:wall_runner")
     base = tmp_path / "base.toml"
@@ -359,7 +360,7 @@ def test_wall_limit_stops_cases_and_resume_finishes_them(tmp_path, capsys):
 
 
 def test_cli_serial_exit_status(tmp_path, capsys):
-    from coupling.cli import main
+    from coupling.cli.main import main
 
     sweep = _write_sweep(tmp_path, bs=(0.0, 0.25), fail_at=0.25)
     assert main(["batch", str(sweep), "--out", str(tmp_path / "o"), "--device", "cpu"]) == 1
@@ -375,7 +376,7 @@ def test_cli_serial_exit_status(tmp_path, capsys):
 # ------------------------------------------------------------------ mpirun -n 2, real triaxial runs
 def tiny_specimen(path, *, n_side=3, d=1.0e-3, seed=0):
     """A slightly perturbed simple-cubic packing touching the walls (no consolidation needed)."""
-    from coupling.specimen import Specimen, save_specimen
+    from coupling.triaxial.specimen import Specimen, save_specimen
 
     g = (np.arange(n_side) + 0.5) * d
     P = np.array([[x, y, z] for x in g for y in g for z in g])
@@ -420,7 +421,7 @@ VOLATILE = {"wall_time_s", "output"}
 
 
 def test_mpirun_two_ranks_matches_serial_real_runs(tmp_path):
-    from coupling.records import read_series, read_snapshot
+    from coupling.io.records import read_series, read_snapshot
 
     sweep = _real_sweep(tmp_path)
     serial = run_sweep(sweep, out_dir=tmp_path / "serial", device="cpu", progress=False)
@@ -451,7 +452,7 @@ def test_mpirun_two_ranks_matches_serial_real_runs(tmp_path):
         assert all(np.array_equal(sa[k], sb[k], equal_nan=True) for k in sa)
         # ParaView files beside each finished case, read back with meshio: 27 spheres, 42 points and
         # 80 triangles each; one line per recorded contact that carries force; the six walls
-        from coupling.paraview import read_step
+        from coupling.io.paraview import read_step
 
         xdmf = tmp_path / "mpi" / "cases" / name / "run.xdmf"
         m = read_step(xdmf, -1, "bodies")
@@ -485,7 +486,7 @@ def test_killed_sweep_resumes_from_checkpoints(tmp_path):
         c.scene["sleep"] = 0.0
     ref = run_sweep(fast, out_dir=tmp_path / "ref", device="cpu", progress=False)
     out = tmp_path / "mpi"
-    cmd = ["mpirun", "-n", "2", sys.executable, "-m", "coupling.cli", "batch", str(sweep), "--out", str(out),
+    cmd = ["mpirun", "-n", "2", sys.executable, "-m", "coupling.cli.main", "batch", str(sweep), "--out", str(out),
            "--device", "cpu"]
     proc = subprocess.Popen(cmd, cwd=tmp_path, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
@@ -677,13 +678,13 @@ def test_killed_real_sweep_resumes_to_the_uninterrupted_state(tmp_path):
     the same final state and series as an uninterrupted sweep (run_scene + RunCheckpoint)."""
     import signal
 
-    from coupling.checkpoint import load_state
-    from coupling.records import read_series, read_snapshot
+    from coupling.jobs.checkpoint import load_state
+    from coupling.io.records import read_series, read_snapshot
 
     sweep = _real_sweep(tmp_path, strain=0.05, capacity=(16, 16), bs=(0.0, 1.0))
     ref = run_sweep(sweep, out_dir=tmp_path / "ref", device="cpu", progress=False)
     out = tmp_path / "mpi"
-    cmd = ["mpirun", "-n", "2", sys.executable, "-m", "coupling.cli", "batch", str(sweep), "--out", str(out),
+    cmd = ["mpirun", "-n", "2", sys.executable, "-m", "coupling.cli.main", "batch", str(sweep), "--out", str(out),
            "--device", "cpu", "--no-viz"]
     proc = subprocess.Popen(cmd, cwd=tmp_path, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
@@ -809,7 +810,7 @@ def test_mps_start_errors_are_one_line(fake_mps, monkeypatch, tmp_path):
 def test_cli_batch_has_the_mps_flag():
     import argparse
 
-    from coupling import cmd_batch
+    from coupling.cli import cmd_batch
 
     p = argparse.ArgumentParser()
     cmd_batch.add_arguments(p)

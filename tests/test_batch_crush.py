@@ -15,8 +15,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from coupling.batch import Manifest, run_sweep
-from coupling.records import read_series, read_snapshot
+from coupling.jobs.batch import Manifest, run_sweep
+from coupling.io.records import read_series, read_snapshot
 
 ROOT = Path(__file__).resolve().parents[1]
 TIMES = ("wall_time_s", "output", "pd_time_s", "time_split_s", "crushing_timings_s", "viz")
@@ -62,7 +62,7 @@ def test_killed_sweep_with_a_crushable_case_resumes_exactly(tmp_path):
     assert ref["cases"][good]["summary"]["crushing_events"] >= 1
     out = tmp_path / "out"
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
-    cmd = [sys.executable, "-m", "coupling.cli", "batch", str(sweep), "--out", str(out), "--device", "cpu",
+    cmd = [sys.executable, "-m", "coupling.cli.main", "batch", str(sweep), "--out", str(out), "--device", "cpu",
            "--no-progress"]
     proc = subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)

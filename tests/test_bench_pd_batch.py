@@ -27,7 +27,7 @@ def test_dump_and_run_the_first_screening(tmp_path):
         assert np.linalg.norm(c.forces.sum(axis=0)) < 0.2 * np.linalg.norm(c.forces, axis=1).sum()
     res = bpb.main(["run", "--cases", str(path), "--max-grains", "2", "--pd-resolution", "ci"])
     assert res["grains"] == 2 and res["iterations"] > 0 and res["points"] > 0 and 0 <= res["broken"] <= 2
-    from coupling.pd_exchange import BATCH_TIME_PARTS
+    from coupling.breakage.pd_exchange import BATCH_TIME_PARTS
 
     assert tuple(res["time_split_s"]) == BATCH_TIME_PARTS and res["time_split_s"]["iterations"] > 0
     assert res["check_counts"]["checks"] >= res["iterations"] / 25 and res["check_counts"]["split"] == res["broken"]

@@ -1,4 +1,4 @@
-"""The breakage hook (coupling/breakage.py) on small NSCD assemblies: configs, eq. 3, a single
+"""The breakage hook (coupling/breakage/hook.py) on small NSCD assemblies: configs, eq. 3, a single
 loaded grain breaking above its strength and not at 50 % of it, mass bookkeeping and no NaN
 over 100 breakage events, event records."""
 from __future__ import annotations
@@ -9,18 +9,19 @@ import math
 import numpy as np
 import pytest
 
-from coupling.breakage import BreakageHook, CrushingConfig, PdConfig, crushing_configs, crushing_summary, initial_gc
-from coupling.records import RecordsWriter
-from coupling.run import TriaxialRun
-from coupling.simulation import NWALLS, Simulation
-from coupling.scene import scene_from_dict
-from coupling.screening import crushing_force
-from coupling.specimen import Specimen
+from coupling.breakage.hook import (BreakageHook, CrushingConfig, PdConfig, crushing_configs, crushing_summary,
+                                   initial_gc)
+from coupling.io.records import RecordsWriter
+from coupling.jobs.run import TriaxialRun
+from coupling.sim.simulation import NWALLS, Simulation
+from coupling.sim.scene import scene_from_dict
+from coupling.breakage.screening import crushing_force
+from coupling.triaxial.specimen import Specimen
 from geometry.checks import ConfigError
 
 #: PD settings of these tests: coarse lattice (h = 0.1 d, ~480 points per grain), Table 1 rate,
 #: 10 N per load step. Under a diametral pair of contact forces this PD splits a 1 mm sphere
-#: with G_c = 15 J/m^2 between 55 N and 77 N (coupling.screening.calibrate_contact_coefficient:
+#: with G_c = 15 J/m^2 between 55 N and 77 N (coupling.breakage.screening.calibrate_contact_coefficient:
 #: kappa in (1.41, 2.0)); kappa = 1.7 is the estimate used for F_c.
 PD = {"spacing_ratio": 0.1, "load_step_time": 6.25e-6, "iterations_per_load_step": 500}
 KAPPA = 1.7
@@ -118,7 +119,7 @@ def test_single_loaded_grain_breaks_above_its_strength_only(tmp_path, fraction):
     # threshold lowered so that the 50 % grain is analysed by PD too (and found intact)
     scene, sim, run, hook = _column(tmp_path, top_force=fraction * fc, crushing={"force_threshold_fraction": 0.3})
     c = sim.contacts_numpy()
-    from coupling.screening import grain_contact_forces
+    from coupling.breakage.screening import grain_contact_forces
 
     loads = grain_contact_forces(c, n_walls=NWALLS, n_grains=3)
     assert loads.max_force[1] == pytest.approx(fraction * fc, rel=0.02)  # the column carries the load
@@ -173,12 +174,12 @@ def test_single_loaded_grain_breaks_above_its_strength_only(tmp_path, fraction):
 def test_mass_bookkeeping_and_no_nan_over_100_breakage_events(tmp_path):
     """Fast synthetic loop of 100 breakages in 11 screenings: each of the (up to) 10 largest grains is
     split by a random plane through its centre (its lattice points, h = 0.15 d_eq), 2 % of it
-    turned to fines, its two halves replaced by child bodies (coupling.replacement); one model
+    turned to fines, its two halves replaced by child bodies (coupling.breakage.replacement); one model
     rebuild per screening, then 10 NSCD steps of relaxation under gravity in a box of
     fixed walls (force-controlled walls at 0.2-1 MPa agitate this 8-grain box until the convex
     narrow phase lets overlaps grow: an NSCD matter, see docs/coupling.md)."""
-    from coupling.pd_exchange import FragmentPoints, grain_lattice
-    from coupling.replacement import ReplacementOptions, children_from_fragments
+    from coupling.breakage.pd_exchange import FragmentPoints, grain_lattice
+    from coupling.breakage.replacement import ReplacementOptions, children_from_fragments
 
     rng = np.random.default_rng(5)
     scene = scene_from_dict({"name": "loop", "seed": 1, "effects": ["friction", "crushing", "gravity"],
@@ -235,7 +236,7 @@ def test_mass_bookkeeping_and_no_nan_over_100_breakage_events(tmp_path):
 
 
 def test_hook_state_round_trip_through_a_snapshot(tmp_path):
-    from coupling.records import read_snapshot
+    from coupling.io.records import read_snapshot
 
     h = BreakageHook(crushing=CrushingConfig(), pd=PdConfig(), young_modulus=1e11, poisson_ratio=0.15,
                      density=2650.0)

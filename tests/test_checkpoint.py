@@ -13,7 +13,7 @@ import h5py
 import numpy as np
 import pytest
 
-from coupling.checkpoint import (
+from coupling.jobs.checkpoint import (
     CheckpointConfig,
     CheckpointError,
     Checkpointer,
@@ -21,7 +21,7 @@ from coupling.checkpoint import (
     rewind_records,
     save_state,
 )
-from coupling.records import record_position
+from coupling.io.records import record_position
 from geometry.checks import ConfigError
 
 
@@ -106,7 +106,7 @@ def test_atomic_replace_keeps_last_good(tmp_path, monkeypatch):
     got, _ = load_state(path)
     assert np.array_equal(got["a"], np.ones(3))
     # a crash between write and rename (os.replace never reached) also keeps it
-    import coupling.checkpoint as ckm
+    import coupling.jobs.checkpoint as ckm
 
     def boom(*a, **k):
         raise KeyboardInterrupt
@@ -220,7 +220,7 @@ if __name__ == "__main__":  # pragma: no cover - manual use
 # ------------------------------------------------------------------ the triaxial run's state through RunCheckpoint
 def tiny_specimen(path, *, n_side=3, d=1.0e-3, seed=0):
     """A slightly perturbed simple-cubic packing touching the walls (no consolidation needed)."""
-    from coupling.specimen import Specimen, save_specimen
+    from coupling.triaxial.specimen import Specimen, save_specimen
 
     g = (np.arange(n_side) + 0.5) * d
     P = np.array([[x, y, z] for x in g for y in g for z in g])
@@ -262,13 +262,13 @@ class EventHook:
 
 
 def _shear_loop(scene, out_dir, *, resume, max_steps=None, every_strain=0.004, sleep=0.0, progress_file=None):
-    """run_scene's shear loop (coupling.run.ShearLoop) with the RunCheckpoint hook in place."""
-    from coupling.checkpoint import RunCheckpoint
-    from coupling.records import RecordsWriter
-    from coupling.run import ShearLoop, ShearObserver, TriaxialRun, _write_snapshot
-    from coupling.simulation import Simulation
-    from coupling.specimen import load_specimen
-    from coupling.triaxial import ShearProtocol
+    """run_scene's shear loop (coupling.jobs.run.ShearLoop) with the RunCheckpoint hook in place."""
+    from coupling.jobs.checkpoint import RunCheckpoint
+    from coupling.io.records import RecordsWriter
+    from coupling.jobs.run import ShearLoop, ShearObserver, TriaxialRun, _write_snapshot
+    from coupling.sim.simulation import Simulation
+    from coupling.triaxial.specimen import load_specimen
+    from coupling.triaxial.protocol import ShearProtocol
 
     path = Path(out_dir) / scene.output.file
     ckpt = RunCheckpoint(out_dir, scene, every_strain=every_strain, every_seconds=0.0)
@@ -304,8 +304,8 @@ def _shear_loop(scene, out_dir, *, resume, max_steps=None, every_strain=0.004, s
 
 
 def test_run_checkpoint_restores_triaxial_state_exactly(tmp_path):
-    from coupling.records import list_snapshots, read_series
-    from coupling.scene import scene_from_dict
+    from coupling.io.records import list_snapshots, read_series
+    from coupling.sim.scene import scene_from_dict
 
     scene = scene_from_dict(tiny_scene_dict(tiny_specimen(tmp_path / "sp.h5")))
     ref, _ = _shear_loop(scene, tmp_path / "ref", resume=False)
@@ -333,15 +333,16 @@ def _events(path):
 
 
 def test_sigkill_triaxial_run_resumes_exactly(tmp_path):
-    from coupling.records import list_snapshots, read_series
-    from coupling.scene import scene_from_dict
+    from coupling.io.records import list_snapshots, read_series
+    from coupling.sim.scene import scene_from_dict
 
     spec = tiny_specimen(tmp_path / "sp.h5")
     scene = scene_from_dict(tiny_scene_dict(spec))
     ref, _ = _shear_loop(scene, tmp_path / "ref", resume=False)
     run_dir = tmp_path / "killed"
     progress = tmp_path / "step.txt"
-    code = ("import sys; sys.path.insert(0, %r); import test_checkpoint as t; from coupling.scene import scene_from_dict; "
+    code = ("import sys; sys.path.insert(0, %r); import test_checkpoint as t; "
+            "from coupling.sim.scene import scene_from_dict; "
             "t._shear_loop(scene_from_dict(t.tiny_scene_dict(%r)), %r, resume=False, sleep=0.02, progress_file=%r)"
             % (str(Path(__file__).parent), str(spec), str(run_dir), str(progress)))
     proc = subprocess.Popen([sys.executable, "-c", code], cwd=Path(__file__).parents[1])

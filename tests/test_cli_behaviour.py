@@ -10,9 +10,9 @@ import sys
 
 import pytest
 
-from coupling import progress as pg
-from coupling.cli import main, mpi_world_size
-from coupling.jsonio import dumps
+from coupling.io import progress as pg
+from coupling.cli.main import main, mpi_world_size
+from coupling.io.jsonio import dumps
 
 
 def test_version(capsys):
@@ -80,7 +80,7 @@ def test_run_under_mpirun_is_a_clear_error(monkeypatch, capsys):
 
 
 def test_log_level_option():
-    res = subprocess.run([sys.executable, "-m", "coupling.cli", "--log-level", "loud", "figures", "x"],
+    res = subprocess.run([sys.executable, "-m", "coupling.cli.main", "--log-level", "loud", "figures", "x"],
                          capture_output=True, text=True, timeout=60)
     assert res.returncode == 2 and "--log-level" in res.stderr
 
@@ -90,7 +90,7 @@ def test_pd_screening_progress_reaches_the_shear_line(monkeypatch):
     shear progress line; afterwards a summary line; outside a screening reports go nowhere."""
     from types import SimpleNamespace
 
-    from coupling.run import _Progress, _ProgressObserver
+    from coupling.jobs.run import _Progress, _ProgressObserver
 
     buf = io.StringIO()
     monkeypatch.setattr(sys, "stderr", buf)

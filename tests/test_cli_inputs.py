@@ -7,8 +7,8 @@ import json
 
 import pytest
 
-from coupling.batch import run_sweep
-from coupling.cli import main
+from coupling.jobs.batch import run_sweep
+from coupling.cli.main import main
 from geometry.checks import ConfigError
 from test_batch import _write_sweep
 
@@ -69,8 +69,8 @@ def test_consolidation_at_one_pascal_is_a_one_line_error(tmp_path, capsys):
 
 
 def test_figures_flags_a_partial_run(tmp_path, capsys):
-    from coupling.run import run_scene
-    from coupling.scene import scene_from_dict
+    from coupling.jobs.run import run_scene
+    from coupling.sim.scene import scene_from_dict
     from test_checkpoint import tiny_scene_dict, tiny_specimen
 
     spec = tiny_specimen(tmp_path / "sp.h5")
@@ -114,8 +114,8 @@ def test_two_overlapping_cubes_in_one_mesh_are_refused(tmp_path, capsys):
 
 
 def test_a_scene_too_large_for_the_memory_is_refused_before_it_starts(tmp_path, capsys, monkeypatch):
-    import coupling.run as R
-    from coupling.scene import scene_from_dict
+    import coupling.jobs.run as R
+    from coupling.sim.scene import scene_from_dict
 
     monkeypatch.setattr(R, "_available_memory", lambda device: {"host": 2 * 2**30, "device": None})
     small, big = (scene_from_dict({"specimen": {"count": n}}) for n in (300, 1_000_000))

@@ -3,11 +3,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from coupling.simulation import Simulation
-from coupling.scene import scene_from_dict
-from coupling.specimen import loose_specimen
-from coupling.triaxial import NWALLS, ConsolidationProtocol, contact_stress_device
-from coupling import measure as M
+from coupling.sim.simulation import Simulation
+from coupling.sim.scene import scene_from_dict
+from coupling.triaxial.specimen import loose_specimen
+from coupling.triaxial.protocol import NWALLS, ConsolidationProtocol, contact_stress_device
+from coupling.triaxial import measure as M
 
 
 def test_device_contact_stress_matches_host(device):

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from coupling.cli import main as cli_main
+from coupling.cli.main import main as cli_main
 
 
 def _run(argv, capsys):
@@ -80,7 +80,7 @@ def test_coarse_crush_json_and_records(capsys, tmp_path):
 
 def test_weibull_batch_fit(capsys, tmp_path):
     # strengths only: stop each grain at its load drop (the default closes on until the grain collapses)
-    from coupling.cmd_crush import DEFAULT_CONFIG
+    from coupling.cli.cmd_crush import DEFAULT_CONFIG
 
     cfg = tmp_path / "weibull.toml"
     text = DEFAULT_CONFIG.read_text()

@@ -1,6 +1,6 @@
 """A crushed run resumed from a snapshot alone (no checkpoint): the snapshot after the first
 breakage holds polyhedral fragments (radius 0), and the one restore path of
-coupling.checkpoint.restore_run brings them back with their masses and inertias; the resumed
+coupling.jobs.checkpoint.restore_run brings them back with their masses and inertias; the resumed
 run ends equal to the uninterrupted one, bit for bit on the CPU: state, series, events and
 every summary key but wall times. configs/triaxial_crush_small.toml with 40 grains to 1.5 %
 axial strain, screening every 100 steps (one grain breaks at step 100)."""
@@ -12,9 +12,9 @@ import h5py
 import numpy as np
 import pytest
 
-from coupling.records import read_series, read_snapshot
-from coupling.run import run_scene
-from coupling.scene import load_scene
+from coupling.io.records import read_series, read_snapshot
+from coupling.jobs.run import run_scene
+from coupling.sim.scene import load_scene
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "triaxial_crush_small.toml"
 

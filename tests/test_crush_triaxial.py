@@ -13,8 +13,8 @@ import h5py
 import numpy as np
 import pytest
 
-from coupling.run import run_scene
-from coupling.scene import load_scene
+from coupling.jobs.run import run_scene
+from coupling.sim.scene import load_scene
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "triaxial_crush_small.toml"
 GRAINS = 80
@@ -77,7 +77,7 @@ def test_crushable_is_more_contractive_than_nc_twin(twin_runs):
 
 
 def test_volumetric_strain_puts_the_removed_fines_back(twin_runs):
-    from coupling.records import read_series
+    from coupling.io.records import read_series
 
     crush, nc, out = twin_runs
     s = read_series(out / "crush" / "run.h5")
@@ -101,7 +101,7 @@ def test_volumetric_strain_puts_the_removed_fines_back(twin_runs):
 
 def test_b_held_after_2pct_in_the_crushable_run(twin_runs):
     crush, nc, out = twin_runs
-    from coupling.records import read_series
+    from coupling.io.records import read_series
 
     s = read_series(out / "crush" / "run.h5")
     assert np.any((s["held"] > 0) & (s["eps1"] >= 0.02))  # relaxation rows after 2 %: left out of b

@@ -8,9 +8,9 @@ import warnings
 
 import pytest
 
-from coupling import docgen
-from coupling.config_io import from_dict
-from coupling.scene import Scene, scene_from_dict
+from coupling.cli import docgen
+from coupling.io.config_io import from_dict
+from coupling.sim.scene import Scene, scene_from_dict
 from geometry.checks import ConfigError
 
 
@@ -41,7 +41,7 @@ def _default(f):
 
 
 def test_committed_reference_is_up_to_date():
-    assert docgen.main(["--check"]) == 0, "run: python -m coupling.docgen"
+    assert docgen.main(["--check"]) == 0, "run: python -m coupling.cli.docgen"
 
 
 def test_scene_reference_lists_exactly_the_accepted_keys():
@@ -69,8 +69,8 @@ def test_scene_reference_lists_exactly_the_accepted_keys():
 
 
 def test_crush_reference_and_loader_agree(tmp_path):
-    from coupling.cmd_crush import load_config
-    from coupling.crush_records import CrushConfig
+    from coupling.cli.cmd_crush import load_config
+    from coupling.io.crush_records import CrushConfig
 
     doc = _documented()["crush"]
     for section, cls in docgen.CRUSH_SECTIONS():
@@ -86,7 +86,7 @@ def test_crush_reference_and_loader_agree(tmp_path):
 
 
 def test_deprecated_crush_key_warns_and_maps(tmp_path):
-    from coupling.cmd_crush import DEFAULT_CONFIG, load_config
+    from coupling.cli.cmd_crush import DEFAULT_CONFIG, load_config
 
     old = tmp_path / "old.toml"
     old.write_text(DEFAULT_CONFIG.read_text().replace("young_modulus = 100.0e9", "youngs_modulus = 70.0e9"))

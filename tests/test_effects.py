@@ -1,6 +1,6 @@
 """Effects a scene does not call for cost nothing (issue 8).
 
-A scene lists its effects (``coupling.scene.KNOWN_EFFECTS``). Proven here:
+A scene lists its effects (``coupling.sim.scene.KNOWN_EFFECTS``). Proven here:
 
 - a non-crushable run (``run_scene`` on a small specimen, in a fresh interpreter) never
   imports :mod:`pd`, :mod:`coacd`, :mod:`geometry.decompose` or :mod:`geometry.fragments`;
@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coupling.scene import KNOWN_EFFECTS, load_scene, scene_from_dict
+from coupling.sim.scene import KNOWN_EFFECTS, load_scene, scene_from_dict
 from geometry.checks import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -43,10 +43,10 @@ def _run_script(tmp_path, effects, *, extra="") -> dict:
         f"""
         import json, sys
         import numpy as np
-        from coupling.scene import scene_from_dict
-        from coupling.specimen import Specimen, save_specimen
-        from coupling.run import run_scene
-        from coupling.records import read_snapshot
+        from coupling.sim.scene import scene_from_dict
+        from coupling.triaxial.specimen import Specimen, save_specimen
+        from coupling.jobs.run import run_scene
+        from coupling.io.records import read_snapshot
         d = 1.0e-3
         g = (np.arange(3) + 0.5) * d
         pos = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
@@ -105,8 +105,8 @@ def test_run_without_friction_effect_has_no_tangential_impulse(tmp_path):
     out = _run_script(tmp_path, ["servo_walls"], extra=textwrap.dedent(
         """
         # a few more steps on the same scene to read the last step's impulses
-        from coupling.simulation import Simulation
-        from coupling.specimen import load_specimen
+        from coupling.sim.simulation import Simulation
+        from coupling.triaxial.specimen import load_specimen
         sim = Simulation.from_specimen(scene, load_specimen(spec))
         sim.set_wall_loads(np.full(6, 0.0))
         sim.set_wall_velocities(np.array([0, 0, 0, 0, 0, 0.05]))
@@ -199,8 +199,8 @@ def test_absent_gravity_and_servo_effects_are_off_in_the_model():
     (nothing is force-controlled), with it the four lateral walls are."""
     import warp as wp
 
-    from coupling.simulation import Simulation
-    from coupling.specimen import Specimen
+    from coupling.sim.simulation import Simulation
+    from coupling.triaxial.specimen import Specimen
     from nscd.model import BODY_FORCE_CONTROLLED, BODY_KINEMATIC
 
     wp.config.quiet = True
@@ -225,10 +225,10 @@ def test_concave_fragments_effect_switches_coacd(tmp_path):
         """
         import json, sys
         import numpy as np
-        from coupling.breakage import BreakageHook
-        from coupling.pd_exchange import FragmentPoints
-        from coupling.replacement import ReplacementOptions, children_from_fragments
-        from coupling.scene import scene_from_dict
+        from coupling.breakage.hook import BreakageHook
+        from coupling.breakage.pd_exchange import FragmentPoints
+        from coupling.breakage.replacement import ReplacementOptions, children_from_fragments
+        from coupling.sim.scene import scene_from_dict
         h = 2.0e-4
         ijk = np.array([[i, j, k] for i in range(8) for j in range(8) for k in range(3) if i < 3 or j < 3], float)
         pts = (ijk - ijk.mean(axis=0)) * h
@@ -264,14 +264,14 @@ def test_concave_fragments_effect_switches_coacd(tmp_path):
 
 
 def test_cli_run_of_a_non_crushable_scene_imports_neither_pd_nor_coacd(tmp_path):
-    """``pdnscd run`` (coupling.cli, which imports every subcommand module) on a small NC scene
+    """``pdnscd run`` (coupling.cli.main, which imports every subcommand module) on a small NC scene
     finishes, and pd / coacd / the convex narrow phase stay unimported; a scene with an
     unknown effect exits with status 2 and the list of known effects on stderr."""
     script = textwrap.dedent(
         f"""
         import json, sys
         import numpy as np
-        from coupling.specimen import Specimen, save_specimen
+        from coupling.triaxial.specimen import Specimen, save_specimen
         d = 1.0e-3
         g = (np.arange(3) + 0.5) * d
         pos = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
@@ -283,7 +283,7 @@ def test_cli_run_of_a_non_crushable_scene_imports_neither_pd_nor_coacd(tmp_path)
             '[specimen]\\ncount = 27\\nfile = "' + str(spec) + '"\\n'
             '[triaxial]\\nsigma3 = 1.0e5\\ntarget_strain = 0.002\\n'
             '[output]\\ninterval_steps = 5\\nsnapshot_steps = 5\\n')
-        from coupling.cli import main
+        from coupling.cli.main import main
         rc = main(["run", cfg, "--out", {str(tmp_path / 'out')!r}, "--no-progress", "--json"])
         mods = sorted(m for m in sys.modules if m.split(".")[0] in ("pd", "coacd") or m.startswith("nscd.convex"))
         print("JSON" + json.dumps({{"rc": rc, "modules": mods}}))
@@ -297,7 +297,7 @@ def test_cli_run_of_a_non_crushable_scene_imports_neither_pd_nor_coacd(tmp_path)
 
     bad = tmp_path / "bad.toml"
     bad.write_text('name = "bad"\neffects = ["friction", "rolling_resistance"]\n')
-    proc = subprocess.run([sys.executable, "-m", "coupling.cli", "run", str(bad), "--out", str(tmp_path / "b")],
+    proc = subprocess.run([sys.executable, "-m", "coupling.cli.main", "run", str(bad), "--out", str(tmp_path / "b")],
                           cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 2
     assert "rolling_resistance" in proc.stderr

@@ -6,8 +6,8 @@ import json
 import numpy as np
 import pytest
 
-from coupling import analysis as an
-from coupling import figures as fg
+from coupling.post import analysis as an
+from coupling.post import figures as fg
 
 
 def _snapshot(rng, strain, n_orig, n_child, *, contacts=True, d0=1.0e-3):
@@ -143,8 +143,8 @@ CUBE_FACES = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0
 
 
 def _write_record(path, rng, *, b, sigma3, crushable, n=30, with_parent_volume=True):
-    """A small run record written with coupling.records (the project's writer)."""
-    from coupling.records import RecordsWriter
+    """A small run record written with coupling.io.records (the project's writer)."""
+    from coupling.io.records import RecordsWriter
 
     scene = {"name": path.parent.name, "effects": ["friction", "servo_walls", "contact_output"]
              + (["crushing"] if crushable else []), "triaxial": {"b": b, "sigma3": sigma3},
@@ -183,7 +183,7 @@ def _write_record(path, rng, *, b, sigma3, crushable, n=30, with_parent_volume=T
         if crushable:
             ev = run.events
             for k in range(len(ev)):
-                # the columns coupling/breakage.py writes (a subset), plus its "screening" table
+                # the columns coupling/breakage/hook.py writes (a subset), plus its "screening" table
                 w.append_event("screening", {"time": float(ev.time[k]), "strain": float(ev.strain[k]),
                                              "candidates": 2, "broken": 1, "children": int(ev.n_children[k])})
                 row = {"time": float(ev.time[k]), "strain": float(ev.strain[k]), "parent": int(ev.parent[k]) + off}
@@ -197,7 +197,7 @@ def _write_record(path, rng, *, b, sigma3, crushable, n=30, with_parent_volume=T
 
 
 def test_read_run_and_cli_on_a_sweep_written_by_records(tmp_path, capsys):
-    from coupling.cli import main
+    from coupling.cli.main import main
 
     rng = np.random.default_rng(11)
     ref = _write_record(tmp_path / "b0_s12" / "run.h5", rng, b=0.0, sigma3=12e6, crushable=True)
@@ -240,12 +240,12 @@ def test_read_run_and_cli_on_a_sweep_written_by_records(tmp_path, capsys):
 
 
 def test_real_run_record_reads_back_and_matches_run_time_measures(tmp_path):
-    """A tiny real NC run (coupling.run.run_scene, 27 spheres) read by read_run: the series
+    """A tiny real NC run (coupling.jobs.run.run_scene, 27 spheres) read by read_run: the series
     and the Z_m recomputed from its contact snapshots agree with what the run recorded."""
-    from coupling.records import read_series
-    from coupling.run import run_scene
-    from coupling.scene import scene_from_dict
-    from coupling.specimen import Specimen, save_specimen
+    from coupling.io.records import read_series
+    from coupling.jobs.run import run_scene
+    from coupling.sim.scene import scene_from_dict
+    from coupling.triaxial.specimen import Specimen, save_specimen
 
     d = 1.0e-3
     g = (np.arange(3) + 0.5) * d
@@ -276,13 +276,13 @@ def test_real_run_record_reads_back_and_matches_run_time_measures(tmp_path):
             continue  # a snapshot between series rows
         row = int(rows[0])
         fnorm = np.linalg.norm(s.force, axis=1)
-        live = fnorm > 1e-9 * fnorm.max()  # the run's force floor (coupling/triaxial.py)
+        live = fnorm > 1e-9 * fnorm.max()  # the run's force floor (coupling/triaxial/protocol.py)
         z, _, _ = an.mechanical_coordination(s.body_id, s.contact_a[live], s.contact_b[live], count_walls=True)
         assert z == pytest.approx(raw["Zm"][row], rel=1e-12)
         # one Z_m definition: the figures' snapshot measure is the recorded series value
         assert fg.snapshot_measures(run, s)["Z_m"] == pytest.approx(raw["Zm"][row], rel=1e-12)
         # eq. 15 with wall terms (merged grain pairs + boundary points) equals the per-point
-        # particle form Σ_p Σ_c f_on_p ⊗ (x_p − x_c) / V of coupling/triaxial.py
+        # particle form Σ_p Σ_c f_on_p ⊗ (x_p − x_c) / V of coupling/triaxial/protocol.py
         sig = fg.snapshot_measures(run, s)["sigma_contact"]
         x = dict(zip(s.body_id.tolist(), s.position))
         ga, gb = np.isin(s.contact_a, s.body_id), np.isin(s.contact_b, s.body_id)

@@ -1,5 +1,5 @@
 """A CPU-size crushable b-sweep (configs/sweep_crush_ci.toml: two b values, 60 crushable grains,
-3 % axial strain, contacts recorded) run through ``coupling.batch.run_sweep``: Figs 6-12 and
+3 % axial strain, contacts recorded) run through ``coupling.jobs.batch.run_sweep``: Figs 6-12 and
 17 are drawn from its crushable records, εv in the figures is the fines-corrected one, and both
 cases hold b within 0.02 after 2 % axial strain over the rows of shear; ``pdnscd figures --validate``
 on the sweep writes one row per claim of the paper and labels the claims that 3 % of strain cannot
@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coupling import figures as fg
-from coupling.batch import load_sweep, run_sweep
-from coupling.records import read_series
+from coupling.post import figures as fg
+from coupling.jobs.batch import load_sweep, run_sweep
+from coupling.io.records import read_series
 
 ROOT = Path(__file__).resolve().parents[1]
 SWEEP = ROOT / "configs" / "sweep_crush_ci.toml"
@@ -86,8 +86,8 @@ def _sweep_dir(files):
 
 
 def test_validate_writes_one_row_per_claim(sweep_runs, tmp_path, capsys, monkeypatch):
-    from coupling import validation as va
-    from coupling.cli import main
+    from coupling.post import validation as va
+    from coupling.cli.main import main
 
     _data, _runs, files = sweep_runs
     report = tmp_path / "validation.md"
@@ -117,7 +117,7 @@ def test_validate_writes_one_row_per_claim(sweep_runs, tmp_path, capsys, monkeyp
 
 
 def test_validate_labels_what_3pct_strain_cannot_test(sweep_runs, tmp_path):
-    from coupling import validation as va
+    from coupling.post import validation as va
 
     _data, runs, _files = sweep_runs
     path, results = va.write_report(runs, tmp_path / "v.md", commit="test")

@@ -1,4 +1,4 @@
-"""The geometry phase in worker processes (coupling/geometry_pool.py, ``[crushing] geometry_workers``):
+"""The geometry phase in worker processes (coupling/breakage/geometry_pool.py, ``[crushing] geometry_workers``):
 the same child shapes bit for bit as the serial loop (convex, polyhedral-parent and CoACD
 fragments), in the hook too; config validation; workers that import no Warp."""
 from __future__ import annotations
@@ -9,11 +9,11 @@ import sys
 import numpy as np
 import pytest
 
-from coupling.breakage import CrushingConfig, crushing_configs
-from coupling.geometry_pool import GeometryPool, automatic_workers, usable_cpus
-from coupling.pd_exchange import FragmentPoints, grain_lattice
-from coupling.replacement import ReplacementOptions, children_from_fragments
-from coupling.scene import scene_from_dict
+from coupling.breakage.hook import CrushingConfig, crushing_configs
+from coupling.breakage.geometry_pool import GeometryPool, automatic_workers, usable_cpus
+from coupling.breakage.pd_exchange import FragmentPoints, grain_lattice
+from coupling.breakage.replacement import ReplacementOptions, children_from_fragments
+from coupling.sim.scene import scene_from_dict
 from geometry.checks import ConfigError
 
 OPTS = ReplacementOptions(weibull_modulus=3.1, max_pieces=4, seed=7)
@@ -78,11 +78,11 @@ def grains():
 
 
 def _loaded_modules(_x=None):
-    return sorted(m for m in ("warp", "coacd", "coupling.replacement") if m in sys.modules)
+    return sorted(m for m in ("warp", "coacd", "coupling.breakage.replacement") if m in sys.modules)
 
 
 def _blas_threads(_x=None):
-    from coupling.geometry_pool import _openblas_controls
+    from coupling.breakage.geometry_pool import _openblas_controls
 
     return [g() for g, _s in _openblas_controls()]
 
@@ -99,7 +99,7 @@ def test_pool_gives_the_serial_children_bit_for_bit(grains):
         again = pool.map(jobs[::-1])[::-1]  # another order, the warm pool
         # the workers came from the forkserver: no Warp (the replacement code is preloaded)
         mods = pool._executor.submit(_loaded_modules).result()
-        assert "warp" not in mods and "coupling.replacement" in mods
+        assert "warp" not in mods and "coupling.breakage.replacement" in mods
         assert all(n == 1 for n in pool._executor.submit(_blas_threads).result())  # BLAS on one thread there
     assert not pool.started
     for a, b, c in zip(serial, par, again):
@@ -139,7 +139,7 @@ def test_hook_exchange_is_the_same_with_workers(tmp_path, monkeypatch):
     """A screening whose three candidates all break (PD replaced by plane splits of their
     lattices): the bodies after the exchange, their G_c and the event rows are the same with
     geometry_workers = 1 and with a pool of 2."""
-    from coupling.pd_exchange import BatchResult, GrainBreakage
+    from coupling.breakage.pd_exchange import BatchResult, GrainBreakage
 
     from test_breakage import _column
 
@@ -155,8 +155,8 @@ def test_hook_exchange_is_the_same_with_workers(tmp_path, monkeypatch):
                                         broken_bonds=1))
         return BatchResult(grains=grains, points=sum(g.points for g in grains))
 
-    from coupling.breakage import BreakageHook
-    from coupling.screening import crushing_force
+    from coupling.breakage.hook import BreakageHook
+    from coupling.breakage.screening import crushing_force
 
     monkeypatch.setattr(BreakageHook, "analyse", fake_analyse)
     fc = crushing_force(1.0e-3, 15.0, 100.0e9, 1.7)
@@ -184,7 +184,7 @@ def test_hook_exchange_is_the_same_with_workers(tmp_path, monkeypatch):
 
 
 def test_single_blas_thread_restores_the_thread_count():
-    from coupling.geometry_pool import _openblas_controls, single_blas_thread
+    from coupling.breakage.geometry_pool import _openblas_controls, single_blas_thread
 
     import numpy as np
 

@@ -1,4 +1,4 @@
-"""The geometry worker pool inside MPI ranks (coupling/geometry_pool.py, docs/batch.md, "Geometry
+"""The geometry worker pool inside MPI ranks (coupling/breakage/geometry_pool.py, docs/batch.md, "Geometry
 workers under mpirun"): ``mpirun -n 2`` with a pool of 2 in each rank gives the serial children
 bit for bit, the automatic count divides the node's CPUs among its ranks, the workers neither
 inherit the launcher's environment nor load MPI, and no process is left behind when the ranks
@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from coupling import geometry_pool as gp
+from coupling.breakage import geometry_pool as gp
 
 from test_batch import MPI_TIMEOUT, _env
 
@@ -67,15 +67,15 @@ RANK_SCRIPT = textwrap.dedent('''
 
     def worker_facts(_x=None):
         import os, sys
-        from coupling._forkserver_env import launcher_variables
+        from coupling.breakage._forkserver_env import launcher_variables
         return {"pid": os.getpid(), "mpi": "mpi4py.MPI" in sys.modules, "launcher": launcher_variables()}
 
 
     if __name__ == "__main__":
         from mpi4py import MPI
         import multiprocessing.forkserver
-        from coupling import geometry_pool as gp
-        from coupling.replacement import children_from_fragments
+        from coupling.breakage import geometry_pool as gp
+        from coupling.breakage.replacement import children_from_fragments
         from test_geometry_pool import OPTS, _assert_same, _grains
 
         comm = MPI.COMM_WORLD
@@ -164,7 +164,7 @@ def test_pool_in_two_ranks_matches_serial_and_divides_the_cpus(tmp_path):
 
 def test_pool_in_a_script_importing_mpi_at_top_and_a_rank_that_raises(tmp_path):
     """``from mpi4py import MPI`` at the script's top runs in every worker (multiprocessing
-    imports ``__main__``): before coupling._forkserver_env it aborted the workers (PMI_Init on
+    imports ``__main__``): before coupling.breakage._forkserver_env it aborted the workers (PMI_Init on
     the rank's stale PMI_FD), the pool broke at its start and the rank with it. Rank 1 raises
     with its pool running: its workers go with it, rank 0 ends normally."""
     res, outs = _run_ranks(tmp_path, "toplevel", GP_TOP_LEVEL_MPI="1", GP_RAISE_ON_RANK="1")
@@ -179,7 +179,7 @@ def test_pool_in_a_script_importing_mpi_at_top_and_a_rank_that_raises(tmp_path):
 KILLED_SCRIPT = textwrap.dedent('''
     import json, os, signal, sys
     import multiprocessing.forkserver
-    from coupling.geometry_pool import GeometryPool
+    from coupling.breakage.geometry_pool import GeometryPool
     from test_geometry_pool import OPTS, _grains
 
     if __name__ == "__main__":
@@ -222,7 +222,7 @@ def test_node_ranks_and_the_automatic_count(monkeypatch):
         monkeypatch.setenv("OMPI_COMM_WORLD_LOCAL_SIZE", "24")  # Open MPI; more ranks than CPUs
         assert gp.node_ranks() == 24 and gp.rank_cpus() == 1 and gp.automatic_workers() == 1
         monkeypatch.setenv("OMPI_COMM_WORLD_LOCAL_SIZE", "junk")
-        gp.set_node_ranks(5)  # what coupling.batch split: before the variables
+        gp.set_node_ranks(5)  # what coupling.jobs.batch split: before the variables
         assert gp.node_ranks() == 5 and gp.automatic_workers() == 2
         assert gp.set_node_ranks(None) == 5
         for bad in (0, -1, 1.5, True, "2"):
@@ -236,7 +236,7 @@ def test_forkserver_env_only_acts_in_the_forkserver(monkeypatch):
     monkeypatch.setenv("PMI_FD", "9")
     import importlib
 
-    import coupling._forkserver_env as fe
+    import coupling.breakage._forkserver_env as fe
 
     import multiprocessing.forkserver  # noqa: F401 - as in a pytest-xdist worker that started a pool
 
@@ -247,5 +247,5 @@ def test_forkserver_env_only_acts_in_the_forkserver(monkeypatch):
            "MPI_LOCALRANKID": "1", "MPIR_CVAR_CH4_NETMOD": "ofi", "OMP_NUM_THREADS": "2", "PATH": "/bin"}
     assert fe.launcher_variables(env) == ["MPI_LOCALNRANKS", "MPI_LOCALRANKID", "OMPI_COMM_WORLD_SIZE", "PMIX_RANK",
                                           "PMI_FD", "PMI_RANK"]
-    assert gp.PRELOAD[0] == "coupling._forkserver_env"
+    assert gp.PRELOAD[0] == "coupling.breakage._forkserver_env"
     assert not any(m.startswith("mpi4py") for m in gp.PRELOAD)

@@ -427,7 +427,7 @@ def test_largest_scene_time_step_keeps_a_box_of_spheres_stable(device):
     velocity-level contacts are stable at this dt when collide() gets the step's sweep
     (dt=). (In a box of exactly 5 d, 25 spheres jam one tight layer: PGS never converges and
     centres are pushed past the side walls, see docs/hard_cases.md.)"""
-    from coupling.scene import NscdConfig
+    from coupling.sim.scene import NscdConfig
     from geometry.checks import ConfigError
 
     dt = 1.0e-2
@@ -456,7 +456,7 @@ def test_largest_scene_time_step_keeps_a_box_of_spheres_stable(device):
 def _overlapping_specimen(path, overlap=0.1, d=1.0e-3):
     """27 spheres of diameter d on a cubic lattice of pitch (1 − overlap) d: every neighbour
     pair and every sphere on a wall overlaps by ``overlap`` d."""
-    from coupling.specimen import Specimen, save_specimen
+    from coupling.triaxial.specimen import Specimen, save_specimen
 
     a = (1.0 - overlap) * d
     g = (np.arange(3) + 0.5) * a
@@ -467,9 +467,9 @@ def _overlapping_specimen(path, overlap=0.1, d=1.0e-3):
 
 
 def _overlap_run(tmp_path, effects):
-    from coupling.records import read_series, read_snapshot
-    from coupling.run import run_scene
-    from coupling.scene import scene_from_dict
+    from coupling.io.records import read_series, read_snapshot
+    from coupling.jobs.run import run_scene
+    from coupling.sim.scene import scene_from_dict
 
     spec = _overlapping_specimen(tmp_path / "sp.h5")
     scene = scene_from_dict({"name": "overlap", "effects": effects, "specimen": {"count": 27, "file": str(spec)},

@@ -9,9 +9,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from coupling import analysis as an
-from coupling import figures as fg
-from coupling.run import summarize
+from coupling.post import analysis as an
+from coupling.post import figures as fg
+from coupling.jobs.run import summarize
 
 S3 = 12e6
 
@@ -76,7 +76,7 @@ def test_held_rows_change_no_friction_angle(series, mode):
 
 
 def _records(s):
-    import coupling.measure as M
+    import coupling.triaxial.measure as M
 
     n = s["eps1"].size
     inv = [M.stress_invariants(a, b, c) for a, b, c in zip(s["sigma1"], s["sigma2"], s["sigma3"])]

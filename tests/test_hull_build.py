@@ -20,10 +20,10 @@ D = 1.0e-3
 
 
 def _fragment_pieces(n_grains=6, seed=2):
-    """Convex child pieces of split spheres (coupling.replacement.children_from_fragments, as
+    """Convex child pieces of split spheres (coupling.breakage.replacement.children_from_fragments, as
     the breakage hook builds them)."""
-    from coupling.pd_exchange import FragmentPoints, grain_lattice
-    from coupling.replacement import ReplacementOptions, children_from_fragments
+    from coupling.breakage.pd_exchange import FragmentPoints, grain_lattice
+    from coupling.breakage.replacement import ReplacementOptions, children_from_fragments
 
     rng = np.random.default_rng(seed)
     out = []

@@ -1,4 +1,4 @@
-"""Rebuilds after a body exchange reuse the body table's hull data (coupling/simulation.py
+"""Rebuilds after a body exchange reuse the body table's hull data (coupling/sim/simulation.py
 BodyTable.piece_hulls), the run loop's host views copy only what is asked for, the collision
 uses the step's dt, and a CoACD decomposition over its time limit falls back to the hull."""
 from __future__ import annotations
@@ -9,11 +9,11 @@ import time
 import numpy as np
 import pytest
 
-import coupling.simulation as R
-from coupling.new_body import NewBody
-from coupling.simulation import NWALLS, Simulation
-from coupling.scene import scene_from_dict
-from coupling.specimen import Specimen
+import coupling.sim.simulation as R
+from coupling.sim.new_body import NewBody
+from coupling.sim.simulation import NWALLS, Simulation
+from coupling.sim.scene import scene_from_dict
+from coupling.triaxial.specimen import Specimen
 
 D = 1.0e-3
 CONVEX_ARRAYS = ("shape_body", "shape_type", "shape_radius", "shape_transform", "shape_vertex_start",
@@ -31,7 +31,7 @@ def _body_of(pieces_vertices, position):
     """A NewBody of convex pieces (vertex arrays, m) about their common centroid at ``position``."""
     from scipy.spatial import ConvexHull
 
-    from coupling.replacement import compound_mass_properties
+    from coupling.breakage.replacement import compound_mass_properties
 
     out = []
     for v in pieces_vertices:
@@ -172,7 +172,7 @@ def test_host_views_copy_what_is_asked(device):
     np.testing.assert_array_equal(q2, quat[rows])
     assert sim.grain_poses(np.zeros(0, int))[0].shape == (0, 3)
     # the screening's per-grain loads without the points, then the candidates' points gathered
-    from coupling.screening import grain_contact_forces
+    from coupling.breakage.screening import grain_contact_forces
 
     with_pts = grain_contact_forces(view, n_walls=NWALLS, n_grains=len(sim.bodies))
     no_pts = grain_contact_forces(view, n_walls=NWALLS, n_grains=len(sim.bodies), points=False)
@@ -222,8 +222,8 @@ def test_collision_uses_the_step_dt(device):
 def test_decomposition_time_limit_falls_back_to_the_hull(monkeypatch):
     import coacd
 
-    from coupling.pd_exchange import FragmentPoints, grain_lattice
-    from coupling.replacement import ReplacementOptions, children_from_fragments
+    from coupling.breakage.pd_exchange import FragmentPoints, grain_lattice
+    from coupling.breakage.replacement import ReplacementOptions, children_from_fragments
     from geometry.decompose import convex_decomposition
     from geometry.fragments import fragment_polyhedron
 

@@ -1,4 +1,4 @@
-"""Snapshots carry the body table's cached NSCD hull data (coupling/simulation.py BodyTable.to_dict /
+"""Snapshots carry the body table's cached NSCD hull data (coupling/sim/simulation.py BodyTable.to_dict /
 from_dict, shapes/hull_*): a restart reuses it bit for bit instead of recomputing every hull;
 snapshots without the hull datasets still load and compute hulls on demand."""
 from __future__ import annotations
@@ -8,9 +8,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-import coupling.simulation as R
-from coupling.records import RecordsWriter, read_snapshot
-from coupling.simulation import BodyTable
+import coupling.sim.simulation as R
+from coupling.io.records import RecordsWriter, read_snapshot
+from coupling.sim.simulation import BodyTable
 from nscd.convex import HULL_ARRAY_GROUPS, HULL_PER_HULL_FIELDS, ConvexHullData
 
 D = 1.0e-3

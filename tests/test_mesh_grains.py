@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from coupling.scene import scene_from_dict
+from coupling.sim.scene import scene_from_dict
 from geometry.checks import ConfigError
 
 
@@ -31,7 +31,7 @@ def _scene(meshes, **spec):
 
 
 def test_grain_shapes_have_the_drawn_volume(meshes):
-    from coupling.specimen import MESH_GRAIN_MAX_VERTICES, grain_shapes, specimen_bodies, loose_specimen
+    from coupling.triaxial.specimen import MESH_GRAIN_MAX_VERTICES, grain_shapes, specimen_bodies, loose_specimen
     from geometry.properties import mass_properties
 
     sc = _scene(meshes, size_distribution="uniform", d_min=0.8e-3, d_max=1.2e-3)
@@ -54,9 +54,9 @@ def test_grain_shapes_have_the_drawn_volume(meshes):
 
 
 def test_mesh_grain_specimen_shears_saves_and_resumes(meshes, tmp_path):
-    from coupling.records import read_snapshot
-    from coupling.run import run_scene
-    from coupling.specimen import load_specimen
+    from coupling.io.records import read_snapshot
+    from coupling.jobs.run import run_scene
+    from coupling.triaxial.specimen import load_specimen
 
     sc = _scene(meshes)
     part = run_scene(sc, out_dir=tmp_path / "run", progress=False, max_steps=20)

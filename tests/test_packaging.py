@@ -48,12 +48,12 @@ def test_built_package_holds_the_crush_defaults(tmp_path):
         (ROOT / "coupling" / "data" / "crush_default.toml").read_text()
     assert {p.name for p in lib.iterdir()} >= {"coupling", "pd", "nscd", "geometry"}
     # the installed copy finds its defaults beside itself
-    res = subprocess.run([sys.executable, "-c", "from coupling.cmd_crush import DEFAULT_CONFIG, load_config; "
+    res = subprocess.run([sys.executable, "-c", "from coupling.cli.cmd_crush import DEFAULT_CONFIG, load_config; "
                           "cfg, path = load_config(None); print(path)"], cwd=tmp_path,
                          env={"PYTHONPATH": str(lib), "PATH": "/usr/bin:/bin"}, capture_output=True, text=True,
                          timeout=120)
     assert res.returncode == 0, res.stderr[-2000:]
     assert res.stdout.strip() == str(lib / "coupling" / "data" / "crush_default.toml")
-    from coupling.cmd_crush import DEFAULT_CONFIG
+    from coupling.cli.cmd_crush import DEFAULT_CONFIG
 
     assert DEFAULT_CONFIG.parent == ROOT / "coupling" / "data"  # read from the installed package, not configs/

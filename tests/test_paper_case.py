@@ -48,7 +48,7 @@ def test_paper_case_tiny(tmp_path, capsys):
     if last["pd_grains_analysed"]:  # the PD batches' mean share of active grain points
         assert 0.0 < last["pd_activity"] <= 1.0
         # where the PD batches' time went: the parts add up to the hook's PD time
-        from coupling.pd_exchange import BATCH_TIME_PARTS
+        from coupling.breakage.pd_exchange import BATCH_TIME_PARTS
 
         assert tuple(last["pd_time_split_s"]) == BATCH_TIME_PARTS
         assert sum(last["pd_time_split_s"].values()) == pytest.approx(split["pd"], rel=0.1, abs=0.05)

@@ -7,7 +7,7 @@ import h5py
 import numpy as np
 import pytest
 
-from coupling import paraview as pv
+from coupling.io import paraview as pv
 
 ICO1_POINTS, ICO1_FACES = 42, 80  # icosphere, subdivisions = 1
 CUBE = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=float)
@@ -88,7 +88,7 @@ def _snapshot(n_spheres, *, step, with_piece=True):
 
 
 def _records(tmp_path, snaps):
-    from coupling.records import RecordsWriter
+    from coupling.io.records import RecordsWriter
 
     path = tmp_path / "run.h5"
     with RecordsWriter(path, scene_dict={"name": "viz-test"}) as w:
@@ -179,8 +179,8 @@ def test_pieces_follow_their_body_rows():
 
 
 def test_snapshot_in_the_run_body_table_layout():
-    """A snapshot as coupling.simulation.Simulation.snapshot() lays it out (BodyTable.to_dict)."""
-    from coupling.simulation import BodyTable
+    """A snapshot as coupling.sim.simulation.Simulation.snapshot() lays it out (BodyTable.to_dict)."""
+    from coupling.sim.simulation import BodyTable
 
     tri = pv.hull_triangles(CUBE)
     bt = BodyTable(ids=[5, 9, 20], parent=[-1, -1, 7], generation=[0, 0, 1], radius=[5e-4, 4e-4, 0.0],
@@ -222,7 +222,7 @@ def test_static_topology_linked_faces_used_glyph_mode_and_every(tmp_path):
     snaps = [_snapshot(4, step=0, with_piece=True) for _ in range(3)]
     for k, sn in enumerate(snaps):  # same bodies, moving
         sn["bodies"]["position"] = sn["bodies"]["position"] + 1e-4 * k
-    # recorded triangles (coupling.simulation.BodyTable.to_dict layout): a cube split into 12, reversed
+    # recorded triangles (coupling.sim.simulation.BodyTable.to_dict layout): a cube split into 12, reversed
     tri = pv.hull_triangles(CUBE)[:, ::-1]
     snaps[0]["shapes"]["faces"] = np.concatenate([tri, tri, tri])
     for sn in snaps:

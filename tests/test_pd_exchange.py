@@ -1,4 +1,4 @@
-"""coupling.pd_exchange: the device label propagation and the host scipy components give the
+"""coupling.breakage.pd_exchange: the device label propagation and the host scipy components give the
 same fragment decisions (the CUDA path, checked here on the CPU)."""
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from coupling.pd_exchange import GrainLoadCase, analyse_grains
+from coupling.breakage.pd_exchange import GrainLoadCase, analyse_grains
 
 
 def _cases(factors, d=1.0e-3, gc=15.0, E=100.0e9, kappa=1.7):
@@ -44,7 +44,7 @@ def _old_masked_spread(pts, h, cp, cf, mask, radius, min_points):
     """The spread on a chipped grain as it was done before ContactSpread: the full distance
     matrix, its columns of the piece selected, the k nearest by np.argpartition, then
     self_equilibrate on the piece (0 off it)."""
-    from coupling.pd_exchange import contact_distances2
+    from coupling.breakage.pd_exchange import contact_distances2
 
     d2 = contact_distances2(pts, cp)[:, mask]
     pm = pts[mask]
@@ -62,7 +62,7 @@ def test_contact_spread_on_pieces_equals_fresh_spread(rng):
     """ContactSpread.density on a piece is bit-for-bit the old masked spread (also where a chip
     took every point near a contact: the nearest of the rest), and equilibrated_densities of
     several pieces equals self_equilibrate on each piece to round-off."""
-    from coupling.pd_exchange import (ContactSpread, contact_distances2, equilibrated_densities, grain_lattice,
+    from coupling.breakage.pd_exchange import (ContactSpread, contact_distances2, equilibrated_densities, grain_lattice,
                                       self_equilibrate)
 
     spreads, masks, refs = [], [], []
@@ -99,7 +99,7 @@ def test_bounded_batches_give_the_per_grain_results_of_one_batch():
     """[pd] max_batch_points: candidates run in blocks of at most that many lattice points
     (π/(6 s³) a grain, 155 at s = 0.15); each grain is its own problem, so the per-grain results
     are those of one batch on the CPU, and the totals add up."""
-    from coupling.pd_exchange import analyse_grains_bounded, lattice_points_per_grain
+    from coupling.breakage.pd_exchange import analyse_grains_bounded, lattice_points_per_grain
 
     kw = dict(youngs_modulus=100.0e9, poisson_ratio=0.15, density=2650.0, spacing_ratio=0.15, horizon_ratio=3.015,
               loading_rate=1.6e6, load_step_time=6.25e-6, iterations_per_load_step=300, device="cpu")
@@ -120,7 +120,7 @@ def test_bounded_batches_give_the_per_grain_results_of_one_batch():
     assert work <= one.points * one.iterations
     # where the time went: every part, none negative, together the batch's wall time (the
     # parts between the timed sections are a few numpy lines); the blocks' parts add up
-    from coupling.pd_exchange import BATCH_TIME_PARTS
+    from coupling.breakage.pd_exchange import BATCH_TIME_PARTS
 
     for r in (one, blocks):
         assert tuple(r.time_split) == BATCH_TIME_PARTS
@@ -144,7 +144,7 @@ def test_piece_loads_on_the_device_equal_equilibrated_densities(device, rng):
     (rows found again), a piece that loses every point, and grains without contacts."""
     import warp as wp
 
-    from coupling.pd_exchange import ContactSpread, PieceLoads, equilibrated_densities, grain_lattice
+    from coupling.breakage.pd_exchange import ContactSpread, PieceLoads, equilibrated_densities, grain_lattice
     from pd.loads import PointForceLoad
     from pd.model import Material, ModelBuilder
 

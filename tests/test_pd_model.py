@@ -172,7 +172,7 @@ def test_slot_table_written_on_the_device_from_shared_topologies(device, slot_ma
     whatever their size), a jittered grain has its own; each grain's bonds are those of a
     tree search of its own points, in either slot layout, and the host table made on demand
     agrees with the device one."""
-    from coupling.pd_exchange import grain_lattice
+    from coupling.breakage.pd_exchange import grain_lattice
 
     b = ModelBuilder()
     grains = []

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from coupling.records import RecordsWriter, list_snapshots, read_scene_dict, read_series, read_snapshot
+from coupling.io.records import RecordsWriter, list_snapshots, read_scene_dict, read_series, read_snapshot
 
 
 def test_round_trip(tmp_path):

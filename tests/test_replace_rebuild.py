@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 
 import _convex_reference as REF
-import coupling.simulation as R
-from coupling.new_body import NewBody
-from coupling.simulation import NWALLS, BodyTable, Simulation
-from coupling.scene import scene_from_dict
-from coupling.specimen import Specimen
+import coupling.sim.simulation as R
+from coupling.sim.new_body import NewBody
+from coupling.sim.simulation import NWALLS, BodyTable, Simulation
+from coupling.sim.scene import scene_from_dict
+from coupling.triaxial.specimen import Specimen
 
 D = 1.0e-3
 BODY_FIELDS = ("ids", "parent", "generation", "radius", "volume", "mass", "inertia")
@@ -30,8 +30,8 @@ def _scene(device):
 def _split(sim, row, rng):
     """Two children of grain ``row`` as the breakage hook makes them (lattice split by a random
     plane through the centre, ChildShape.new_body)."""
-    from coupling.pd_exchange import FragmentPoints, grain_lattice
-    from coupling.replacement import ReplacementOptions, children_from_fragments
+    from coupling.breakage.pd_exchange import FragmentPoints, grain_lattice
+    from coupling.breakage.replacement import ReplacementOptions, children_from_fragments
 
     bt = sim.bodies
     p, q = sim.grain_poses([row])

@@ -1,5 +1,5 @@
-"""Fragments → child bodies (coupling/replacement.py) and the load mapping of
-coupling/pd_exchange.py on numpy arrays: lattice volume, self-equilibration, masses from the
+"""Fragments → child bodies (coupling/breakage/replacement.py) and the load mapping of
+coupling/breakage/pd_exchange.py on numpy arrays: lattice volume, self-equilibration, masses from the
 material volume, eq. 4, containment in the parent, no overlap between children, compounds."""
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from coupling.pd_exchange import (FragmentPoints, contact_distances2, contact_force_density, grain_lattice,
+from coupling.breakage.pd_exchange import (FragmentPoints, contact_distances2, contact_force_density, grain_lattice,
                                   self_equilibrate, world_to_body)
-from coupling.replacement import (ReplacementOptions, children_from_fragments, clip_convex, convex_penetration,
+from coupling.breakage.replacement import (ReplacementOptions, children_from_fragments, clip_convex, convex_penetration,
                                   pieces_inside_parent)
 from geometry.rotation import quat_to_matrix
 from pd.strength import child_gc
@@ -111,7 +111,7 @@ def test_children_of_split_sphere():
         assert k.gc == pytest.approx(15.0 * (f.volume / V) ** (-2 / PSI), rel=1e-12)  # eq. 4
         assert 0.6 < k.geometric_volume / k.material_volume <= 1.0 + 1e-9
         # inertia of the geometric shape, scaled to the material volume
-        from coupling.replacement import compound_mass_properties
+        from coupling.breakage.replacement import compound_mass_properties
 
         vg, c, ig = compound_mass_properties(k.pieces)
         np.testing.assert_allclose(c, 0.0, atol=1e-12)

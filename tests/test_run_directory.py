@@ -13,10 +13,10 @@ import h5py
 import numpy as np
 import pytest
 
-from coupling.cli import main
-from coupling.records import read_series, read_snapshot
-from coupling.run import run_scene
-from coupling.scene import scene_from_dict
+from coupling.cli.main import main
+from coupling.io.records import read_series, read_snapshot
+from coupling.jobs.run import run_scene
+from coupling.sim.scene import scene_from_dict
 from geometry.checks import ConfigError
 from test_checkpoint import tiny_scene_dict, tiny_specimen
 

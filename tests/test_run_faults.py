@@ -16,11 +16,11 @@ import h5py
 import numpy as np
 import pytest
 
-from coupling.checkpoint import load_state
-from coupling.cli import main
-from coupling.records import read_series, read_snapshot
-from coupling.run import run_scene
-from coupling.scene import scene_from_dict
+from coupling.jobs.checkpoint import load_state
+from coupling.cli.main import main
+from coupling.io.records import read_series, read_snapshot
+from coupling.jobs.run import run_scene
+from coupling.sim.scene import scene_from_dict
 from geometry.checks import ConfigError
 from test_checkpoint import tiny_scene_dict, tiny_specimen
 
@@ -185,10 +185,10 @@ def test_older_records_beside_a_newer_checkpoint_resume_from_their_snapshot(spec
 
 
 def test_records_without_a_snapshot_resume_fresh(spec, ref, tmp_path, capsys):
-    from coupling.records import RecordsWriter
+    from coupling.io.records import RecordsWriter
 
     d = tmp_path / "run"
-    from coupling.scene import scene_to_dict
+    from coupling.sim.scene import scene_to_dict
 
     RecordsWriter(d / "run.h5", mode="w", scene_dict=scene_to_dict(_scene(spec))).close()  # killed before a snapshot
     res = run_scene(_scene(spec), out_dir=d, progress=False, resume=True)
@@ -202,8 +202,8 @@ def test_kill_between_records_and_checkpoint_loses_nothing(spec, ref, tmp_path):
     code = f"""
 import os, signal, sys
 sys.path.insert(0, {str(ROOT / 'tests')!r})
-import coupling.checkpoint as C
-from coupling.run import run_scene
+import coupling.jobs.checkpoint as C
+from coupling.jobs.run import run_scene
 from test_run_faults import _scene
 calls = [0]
 orig = C.Checkpointer.save

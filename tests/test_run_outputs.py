@@ -32,7 +32,7 @@ snapshot_steps = 200
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
-    from coupling.cli import main
+    from coupling.cli.main import main
 
     d = tmp_path_factory.mktemp("run")
     (d / "tiny.toml").write_text(textwrap.dedent(SCENE))
@@ -102,7 +102,7 @@ def test_run_xdmf_opens_in_vtk(run_dir):
 
 def test_first_snapshot_holds_the_consolidated_network(run_dir):
     out, _, _ = run_dir
-    from coupling.records import list_snapshots, read_snapshot
+    from coupling.io.records import list_snapshots, read_snapshot
 
     snap = read_snapshot(out / "run.h5", list_snapshots(out / "run.h5")[0])
     ids = set(snap["bodies"]["id"].tolist()) | set(range(-6, 0))
@@ -129,7 +129,7 @@ def test_every_dataset_has_units(run_dir):
 
 
 def test_units_of_event_and_unknown_names():
-    from coupling.units import units_of
+    from coupling.io.units import units_of
 
     assert units_of("events/breakage/parent_volume") == "m^3" and units_of("events/screening/pd_time_build") == "s"
     assert units_of("snapshots/0000000100/shapes/hull_vertices") == "m"

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from coupling.scene import KNOWN_EFFECTS, load_scene, scene_from_dict
+from coupling.sim.scene import KNOWN_EFFECTS, load_scene, scene_from_dict
 from geometry.checks import ConfigError
 
 CONFIGS = sorted((Path(__file__).resolve().parents[1] / "configs").glob("triaxial_*.toml"))
@@ -61,8 +61,8 @@ def test_out_of_range_names_key_file_and_range(tmp_path):
 
 def test_nscd_method_is_validated_and_reaches_the_solver(tmp_path):
     """[nscd] method: a bad value names the key, the file and the allowed values; a good one is
-    the PGS variant of the run's solver (coupling.simulation._make_solver)."""
-    from coupling.simulation import _make_solver
+    the PGS variant of the run's solver (coupling.sim.simulation._make_solver)."""
+    from coupling.sim.simulation import _make_solver
     from nscd.model import ModelBuilder
 
     p = tmp_path / "bad.toml"

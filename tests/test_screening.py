@@ -1,4 +1,4 @@
-"""Screening of crushing candidates (coupling/screening.py): the crushing-force estimate,
+"""Screening of crushing candidates (coupling/breakage/screening.py): the crushing-force estimate,
 contact grouping per grain, unbalanced force ratios and the four criteria."""
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from coupling import measure as M
-from coupling.screening import (PAPER_CRUSHING_COEFFICIENT, crushing_force, grain_contact_forces,
+from coupling.triaxial import measure as M
+from coupling.breakage.screening import (PAPER_CRUSHING_COEFFICIENT, crushing_force, grain_contact_forces,
                                 screen_grains)
 
 

@@ -1,4 +1,4 @@
-"""``pdnscd shape``: shape measures of a mesh file, in-process through coupling.cli.main."""
+"""``pdnscd shape``: shape measures of a mesh file, in-process through coupling.cli.main.main."""
 from __future__ import annotations
 
 import json
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from coupling.cli import main
+from coupling.cli.main import main
 
 
 @pytest.mark.parametrize("suffix", ["stl", "obj"])

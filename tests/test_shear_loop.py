@@ -1,4 +1,4 @@
-"""coupling.run.ShearLoop: the one shear loop of run_scene and benchmarks/paper_case.py.
+"""coupling.jobs.run.ShearLoop: the one shear loop of run_scene and benchmarks/paper_case.py.
 
 Its deadline (no step starts after it), the guard before a hook that may run long (no
 screening is started when its PD batch would not fit in the time left), the observer
@@ -16,14 +16,14 @@ import h5py
 import numpy as np
 import pytest
 
-import coupling.run as R
-from coupling.checkpoint import load_state
-from coupling.records import RecordsWriter, read_series, read_snapshot
-from coupling.run import ShearLoop, ShearObserver, TriaxialRun, run_scene
-from coupling.simulation import Simulation
-from coupling.scene import scene_from_dict
-from coupling.specimen import load_specimen
-from coupling.triaxial import ShearProtocol
+import coupling.jobs.run as R
+from coupling.jobs.checkpoint import load_state
+from coupling.io.records import RecordsWriter, read_series, read_snapshot
+from coupling.jobs.run import ShearLoop, ShearObserver, TriaxialRun, run_scene
+from coupling.sim.simulation import Simulation
+from coupling.sim.scene import scene_from_dict
+from coupling.triaxial.specimen import load_specimen
+from coupling.triaxial.protocol import ShearProtocol
 from test_checkpoint import tiny_scene_dict, tiny_specimen
 
 
@@ -148,7 +148,7 @@ def test_without_deadline_the_loop_runs_to_the_target_strain(spec, tmp_path):
 
 
 class JumpAt:
-    """At shear step ``at``, moves coupling.run's clock past any deadline (a job time limit
+    """At shear step ``at``, moves coupling.jobs.run's clock past any deadline (a job time limit
     reached in the middle of a run, at a step known in advance)."""
 
     every_steps = 1
@@ -202,7 +202,7 @@ def test_run_scene_wall_limit_stops_with_a_checkpoint_and_resumes_exactly(spec, 
 
 @pytest.mark.filterwarnings("ignore:All-NaN slice")  # the summary of a run without a shear step
 def test_cli_wall_limit(spec, tmp_path, capsys):
-    from coupling.cli import main
+    from coupling.cli.main import main
 
     cfg = tmp_path / "s.toml"
     cfg.write_text(f'''name = "tiny"

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from coupling.scene import estimate_box, grain_diameters, scene_from_dict
-from coupling.specimen import (consolidate, interior_void_ratio, load_specimen, loose_specimen, prepare_specimen,
-                               random_packing, save_specimen, wall_layer_fit)
+from coupling.sim.scene import estimate_box, grain_diameters, scene_from_dict
+from coupling.triaxial.specimen import (consolidate, interior_void_ratio, load_specimen, loose_specimen,
+                                        prepare_specimen, random_packing, save_specimen, wall_layer_fit)
 from geometry.checks import ConfigError
 
 
@@ -89,7 +89,7 @@ E60_TOLERANCE = 0.03
 
 def test_consolidation_reaches_sigma3_and_balance(frictionless60, tmp_path):
     """Six frictionless walls, σ3 = 1.5 MPa: every wall-pair stress within 1 % of σ3 and the
-    system unbalanced force ratio < 0.02 (the convergence test of coupling/specimen.py)."""
+    system unbalanced force ratio < 0.02 (the convergence test of coupling/triaxial/specimen.py)."""
     sp = frictionless60
     assert np.all(np.abs(sp.stress / 1.5e6 - 1.0) <= 0.01)
     assert sp.unbalanced < 0.02
@@ -253,8 +253,8 @@ def test_agitation_is_left_out_when_it_cannot_meet_the_deadline(frictionless60):
 
 
 def test_grading_curve_specimen_follows_the_sieve_curve():
-    from coupling.scene import scene_from_dict
-    from coupling.specimen import estimate_box, grain_diameters
+    from coupling.sim.scene import scene_from_dict
+    from coupling.triaxial.specimen import estimate_box, grain_diameters
 
     sizes, passing = [0.5e-3, 0.71e-3, 1.0e-3, 1.4e-3], [0.0, 30.0, 70.0, 100.0]
     sc = scene_from_dict({"specimen": {"count": 3000, "size_distribution": "grading", "sieve_sizes": sizes,
@@ -283,7 +283,7 @@ def test_grading_curve_specimen_follows_the_sieve_curve():
     ([0.5e-3, 1e-3], [0.0, 120.0], "percent_passing"),
 ])
 def test_bad_grading_curve_names_the_key(sizes, passing, match):
-    from coupling.scene import scene_from_dict
+    from coupling.sim.scene import scene_from_dict
     from geometry.checks import ConfigError
 
     with pytest.raises(ConfigError, match=match):

@@ -27,7 +27,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from coupling.thornton import contact_inclination, fcc_packing, rhombic_packing, run_thornton, theory_ratio
+from coupling.triaxial.thornton import contact_inclination, fcc_packing, rhombic_packing, run_thornton, theory_ratio
 
 
 @pytest.mark.parametrize("mu", [0.1, 0.25, 0.4])

@@ -14,10 +14,10 @@ import json
 import numpy as np
 import pytest
 
-from coupling.records import read_series, read_snapshot
-from coupling.run import run_scene
-from coupling.scene import scene_from_dict
-from coupling.specimen import prepare_specimen, save_specimen
+from coupling.io.records import read_series, read_snapshot
+from coupling.jobs.run import run_scene
+from coupling.sim.scene import scene_from_dict
+from coupling.triaxial.specimen import prepare_specimen, save_specimen
 
 
 def _scene(b, specimen_file="", **tri):
@@ -122,12 +122,12 @@ def test_summary_names_the_output(runs, tmp_path):
 
 
 def test_servo_sigma1_passes_the_quasi_static_rise_and_caps_a_jam_spike():
-    """coupling.triaxial.servo_sigma1: a platen stress rising from σ3 to 2.3 σ3 over 400 steps
+    """coupling.triaxial.protocol.servo_sigma1: a platen stress rising from σ3 to 2.3 σ3 over 400 steps
     with ±15 % step-to-step scatter passes unchanged (cap never reached); the jam spike seen
     at b = 1 in a 300-grain box (3.1 → 33.7 MPa in 14 steps, docs/triaxial.md) is held
     below 1.5 × its 50-step average, which itself creeps up 1 % a step: the y walls see at most
     1.7 × the pre-spike 3.1 MPa instead of 33.7 MPa."""
-    from coupling.triaxial import SPIKE_CAP, servo_sigma1
+    from coupling.triaxial.protocol import SPIKE_CAP, servo_sigma1
 
     s3 = 1.5e6
     rng = np.random.default_rng(2)

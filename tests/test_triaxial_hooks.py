@@ -6,11 +6,11 @@ import json
 import numpy as np
 import pytest
 
-from coupling.records import read_series, read_snapshot
-from coupling.new_body import NewBody
-from coupling.run import run_scene
-from coupling.scene import scene_from_dict
-from coupling.specimen import prepare_specimen, save_specimen
+from coupling.io.records import read_series, read_snapshot
+from coupling.sim.new_body import NewBody
+from coupling.jobs.run import run_scene
+from coupling.sim.scene import scene_from_dict
+from coupling.triaxial.specimen import prepare_specimen, save_specimen
 
 
 def _scene(specimen_file="", **tri):
@@ -125,7 +125,7 @@ def test_hook_state_survives_resume(specimen_file, tmp_path):
 
 
 def test_cli_run_json_summary(specimen_file, tmp_path, capsys):
-    from coupling.cli import main
+    from coupling.cli.main import main
 
     cfg = tmp_path / "s.toml"
     cfg.write_text(f'''name = "cli"
@@ -152,7 +152,7 @@ snapshot_steps = 40
 
 
 def test_cli_bad_config_names_key(tmp_path, capsys):
-    from coupling.cli import main
+    from coupling.cli.main import main
 
     cfg = tmp_path / "bad.toml"
     cfg.write_text("[triaxial]\nsigma3 = -5.0\n")

@@ -1,4 +1,4 @@
-"""The verdict logic of ``pdnscd figures --validate`` (coupling/validation.py) on synthetic case
+"""The verdict logic of ``pdnscd figures --validate`` (coupling/post/validation.py) on synthetic case
 numbers: every claim reaches agree with numbers as the paper gives them, disagree with numbers
 against it, and not measurable with too little strain, no NC twin or no crushable run."""
 from __future__ import annotations
@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from coupling import validation as va
+from coupling.post import validation as va
 
 BS = (0.0, 0.25, 0.5, 0.75, 1.0)
 
@@ -128,7 +128,7 @@ def test_report_has_one_row_per_claim_and_the_agree_count(tmp_path):
 def test_cushioning_measure_by_hand():
     """Fig. 11's measure on a hand-made snapshot: large grains 1 and 4 (1 mm, original), child
     grains 2 and 3 (0.5 mm); contacts 1-2 (2 N), 1-3 (1 N), 1-4 (3 N), 2-3 (2 N): mean 2 N."""
-    from coupling import figures as fg
+    from coupling.post import figures as fg
 
     vol = np.pi / 6 * np.array([1.0, 0.5, 0.5, 1.0]) ** 3 * 1e-9
     ids = np.array([1, 2, 3, 4])

@@ -1,0 +1,804 @@
+"""PD breakage analysis of the candidates of one screening, all in ONE PD model.
+
+For every candidate grain (sphere, convex polyhedron or compound of convex pieces):
+
+1. **Lattice** (body frame, origin at the centre of mass): cubic lattice of spacing
+   h₀ = ``spacing_ratio`` · d_eq centred on the origin, points kept when inside the sphere or
+   inside any convex piece (half-space test of each piece's hull: the union of pieces).
+   The lattice is then scaled by h/h₀ with h = (V/N)^(1/3), so the material volume N·h³
+   equals the body volume V exactly (|h/h₀ − 1| is the lattice's volume error, < 1 % at the
+   paper's 0.055 d); children's masses then come straight from n·h³.
+2. **Loads**: each contact force F_c (world, on the grain) is rotated into the body frame and
+   spread evenly over the points within ``contact_radius_ratio`` · δ (default δ/2 ≈ 1.5 h)
+   of its contact point, b_i += F_c / (n_c V_i) (at least ``min_points_per_contact`` nearest points).
+   The set is made **self-equilibrated**: the residual net force F_r and moment M_r (the
+   assembly is never exactly balanced) are removed by a d'Alembert body force density
+   b_i += a + α × (x_i − x̄), a = −F_r/V, α = −J⁻¹ M_r (J the volume inertia tensor of the
+   points), so Σ b V = 0 and Σ (x − x̄) × b V = 0 to round-off.
+3. **Rigid-body motion**: nothing is fixed. The load is exactly self-equilibrated, so the
+   rigid modes (zero stiffness) are not driven; what float32 round-off puts into them does not
+   stretch bonds (the bond kinematics are exact for rigid motion) and is not used.
+4. **Ramp**: the loads are ramped at ``loading_rate`` (Table 1: 1.6×10⁶ N/s): grain g's load
+   factor rises by ``loading_rate · load_step_time / F_max,g`` per load step (F_max,g its
+   largest contact force; at least ``min_load_steps`` steps), each step relaxed by ADR
+   (pd.solver.SolverADR.step) for at most ``iterations_per_load_step`` iterations (Table 1:
+   500). Every ``check_interval`` (25) iterations, per grain: bonds with stretch above
+   max(1, α·max s/s_c)·s_c break (eq. 2; α = ``break_localisation``, 0: every over-stretched
+   bond; breaking at every single iteration lets the ADR transient pulverise the grain);
+   converged (‖r‖ ≤ tolerance·‖f_ext‖ after the ramp, no bond broken) → frozen for the rest
+   of the step; bonds broke → the grain's intact-bond graph is split into components (on
+   CUDA by label propagation over those grains only, pd.fragments.component_summary; on the
+   CPU scipy per grain) and a grain split into ≥ 2 major fragments stops loading for good (dead loads on a split grain have no
+   equilibrium: going on would only pulverise it); a grain whose major piece lost chips is
+   loaded on what is left (:class:`PieceLoads`: contact rows and moments on the host, the
+   balancing body force evaluated on the device). All candidates advance in the same
+   launches; frozen grains cost little (their threads return at once).
+5. **Breakage**: components of the intact-bond graph (pd.fragments); components under
+   ``fines_fraction`` (3 %) of the grain volume are fines. Broken = at least two major
+   fragments (or none: the grain turned to fines, all of its volume is then fines).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from coupling.parallel import current_pool, map_chunked
+from geometry.checks import ConfigError, check_positive
+from geometry.rotation import quat_to_matrix
+
+__all__ = [
+    "GrainLoadCase",
+    "FragmentPoints",
+    "GrainBreakage",
+    "BatchResult",
+    "grain_lattice",
+    "contact_distances2",
+    "contact_force_density",
+    "ContactSpread",
+    "self_equilibrate",
+    "equilibrated_densities",
+    "PieceLoads",
+    "BATCH_TIME_PARTS",
+    "world_to_body",
+    "analyse_grains",
+    "analyse_grains_bounded",
+]
+
+
+def world_to_body(position, orientation, points=None, vectors=None):
+    """Points x_b = Rᵀ(x − p) and vectors v_b = Rᵀ v in the body frame (R from ``orientation``)."""
+    R = quat_to_matrix(orientation)
+    p = np.asarray(position, dtype=np.float64).reshape(3)
+    out = []
+    if points is not None:
+        out.append((np.asarray(points, dtype=np.float64).reshape(-1, 3) - p) @ R)
+    if vectors is not None:
+        out.append(np.asarray(vectors, dtype=np.float64).reshape(-1, 3) @ R)
+    return out[0] if len(out) == 1 else tuple(out)
+
+
+@dataclass(kw_only=True)
+class GrainLoadCase:
+    """One candidate: ``body_id``; shape in the body frame (``radius`` > 0 sphere, else
+    ``pieces`` = list of (vertices (n,3) m, faces)); ``volume`` (m³, the body's); pose
+    ``position`` (3,) m and ``orientation`` (x, y, z, w); ``gc`` (J/m²); contact
+    ``points`` (k,3) m and ``forces`` (k,3) N on the grain, both world."""
+
+    body_id: int
+    volume: float
+    gc: float
+    position: np.ndarray
+    orientation: np.ndarray
+    points: np.ndarray
+    forces: np.ndarray
+    radius: float = 0.0
+    pieces: list | None = None
+
+    def __post_init__(self):
+        check_positive("grain.volume", self.volume)
+        check_positive("grain.gc", self.gc)
+        self.position = np.asarray(self.position, dtype=np.float64).reshape(3)
+        self.orientation = np.asarray(self.orientation, dtype=np.float64).reshape(4)
+        self.points = np.asarray(self.points, dtype=np.float64).reshape(-1, 3)
+        self.forces = np.asarray(self.forces, dtype=np.float64).reshape(-1, 3)
+        if len(self.points) != len(self.forces):
+            raise ConfigError(f"grain {self.body_id}: {len(self.points)} contact points but {len(self.forces)} forces")
+        if (self.radius > 0) == bool(self.pieces):
+            raise ConfigError(f"grain {self.body_id}: give exactly one of radius > 0 (sphere) or pieces")
+
+    @property
+    def equivalent_diameter(self) -> float:
+        return (6.0 * self.volume / math.pi) ** (1.0 / 3.0)
+
+
+def _piece_planes(pieces) -> list[np.ndarray]:
+    from scipy.spatial import ConvexHull
+
+    return [ConvexHull(np.asarray(v, dtype=np.float64)).equations for v, _f in pieces]
+
+
+def grain_lattice(*, volume: float, spacing_ratio: float, radius: float = 0.0, pieces=None
+                  ) -> tuple[np.ndarray, float]:
+    """Lattice points (N, 3) m (body frame) and spacing h (m) with N·h³ = ``volume`` (module doc, 1)."""
+    check_positive("volume", volume)
+    d_eq = (6.0 * volume / math.pi) ** (1.0 / 3.0)
+    h0 = spacing_ratio * d_eq
+    if radius > 0:
+        lo, hi = np.full(3, -radius), np.full(3, radius)
+        planes = None
+    else:
+        verts = np.concatenate([np.asarray(v, dtype=np.float64) for v, _f in pieces])
+        lo, hi = verts.min(axis=0), verts.max(axis=0)
+        planes = _piece_planes(pieces)
+    i0 = np.floor(lo / h0).astype(int)
+    i1 = np.ceil(hi / h0).astype(int)
+    axes = [np.arange(i0[k], i1[k] + 1) * h0 for k in range(3)]
+    g = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    if planes is None:
+        inside = np.einsum("ij,ij->i", g, g) <= radius * radius
+    else:
+        inside = np.zeros(len(g), dtype=bool)
+        for eq in planes:
+            inside |= np.all(g @ eq[:, :3].T + eq[:, 3] <= 1e-12 * h0, axis=1)
+    pts = g[inside]
+    n = len(pts)
+    if n < 8:
+        raise ConfigError(f"pd.spacing_ratio = {spacing_ratio!r} gives only {n} lattice points for a grain of "
+                          f"d_eq = {d_eq:.3e} m (allowed range: spacing_ratio small enough for >= 8 points)")
+    h = (volume / n) ** (1.0 / 3.0)
+    return pts * (h / h0), float(h)
+
+
+def contact_distances2(points, contact_points) -> np.ndarray:
+    """|x_i − p_c|² (k, n) m² of every point to every contact point."""
+    x = np.asarray(points, dtype=np.float64)
+    return np.array([np.einsum("ij,ij->i", x - p, x - p)
+                     for p in np.asarray(contact_points, dtype=np.float64).reshape(-1, 3)]).reshape(-1, len(x))
+
+
+class ContactSpread:
+    """One grain's contact forces spread over its lattice (module doc, 2), for the whole grain or
+    for the piece left after chips broke off (``mask``).
+
+    Each F_c (N) at p_c (m) goes evenly to the points within ``radius`` (m) of p_c, at least the
+    ``min_points`` nearest: b_i += F_c / (n_c V) (N/m³, V = ``point_volume`` m³), contact after
+    contact. The points within ``radius`` of each contact and the ``nearest`` closest ones (by
+    |x_i − p_c|², ascending) are found once; a piece keeps those of them it still holds. A
+    contact left with fewer than ``min_points`` near points takes the ``min_points`` closest
+    points of the piece: the first of its kept closest ones — the set np.argpartition picks on
+    the piece's |x_i − p_c|² — unless too few are kept or the next one is as close (a tie), when
+    the piece's distances are measured again and np.argpartition picks as before."""
+
+    def __init__(self, points, point_volume: float, contact_points, contact_forces, *, radius: float,
+                 min_points: int = 4, distances2=None, nearest: int = 64):
+        self.points = np.asarray(points, dtype=np.float64)
+        self.point_volume = float(point_volume)
+        self.contact_points = np.asarray(contact_points, dtype=np.float64).reshape(-1, 3)
+        self.contact_forces = np.asarray(contact_forces, dtype=np.float64).reshape(-1, 3)
+        self.min_points = int(max(min_points, 1))
+        if distances2 is None:
+            distances2 = contact_distances2(self.points, self.contact_points)
+        near = [np.flatnonzero(d2 <= radius * radius) for d2 in distances2]
+        #: the (contact, point) pairs within radius, contact after contact: their point and contact
+        self.near = np.concatenate(near) if near else np.zeros(0, dtype=np.int64)
+        self.near_contact = np.repeat(np.arange(len(near)), [len(n) for n in near])
+        m = min(int(nearest), len(self.points))
+        self.closest, self.closest_d2 = [], []  #: per contact: the m closest points, ascending |x − p_c|²
+        for d2 in distances2:
+            c = np.argpartition(d2, m - 1)[:m] if m < len(d2) else np.arange(len(d2))
+            c = c[np.argsort(d2[c], kind="stable")]
+            self.closest.append(c)
+            self.closest_d2.append(d2[c])
+        self._xh = None
+
+    @property
+    def homogeneous_points(self) -> np.ndarray:
+        """The lattice as homogeneous columns (x, y, z, 1) (4, N) (pd.loads.homogeneous; made on first use)."""
+        if self._xh is None:
+            from pd.loads import homogeneous
+
+            self._xh = homogeneous(self.points)
+        return self._xh
+
+    def _closest(self, c: int, mask, k: int) -> np.ndarray:
+        """The ``k`` points of the piece ``mask`` closest to contact ``c`` (the class doc's rule)."""
+        closest, d2 = self.closest[c], self.closest_d2[c]
+        if mask is not None:
+            kept = mask[closest]
+            closest, d2 = closest[kept], d2[kept]
+        if len(closest) > k and d2[k - 1] < d2[k]:  # the k smallest are these, whatever lies beyond
+            return closest[:k]
+        on = np.arange(len(self.points)) if mask is None else np.flatnonzero(mask)
+        return on[np.argpartition(contact_distances2(self.points[on], self.contact_points[c])[0], k - 1)[:k]]
+
+    def loaded_rows(self, mask=None) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, b): the points of the piece ``mask`` (bool (N,), default all) that carry contact
+        force, ascending, and their force density (len(rows), 3) N/m³."""
+        n_on = len(self.points) if mask is None else int(np.count_nonzero(mask))
+        k_min = min(self.min_points, n_on)
+        kept = slice(None) if mask is None else mask[self.near]
+        sel, cid = self.near[kept], self.near_contact[kept]
+        count = np.bincount(cid, minlength=len(self.contact_forces))
+        few = np.flatnonzero(count < k_min)
+        if few.size:  # contacts whose near points the chips took: the k_min closest of the rest
+            extra = [self._closest(int(c), mask, k_min) for c in few]
+            keep = count[cid] >= k_min
+            sel = np.concatenate([sel[keep], *extra])
+            cid = np.concatenate([cid[keep], np.repeat(few, k_min)])
+            order = np.argsort(cid, kind="stable")  # contact after contact, as the sums run
+            sel, cid = sel[order], cid[order]
+            count[few] = k_min
+        rows, at = np.unique(sel, return_inverse=True)
+        b = np.zeros((len(rows), 3))
+        if sel.size:
+            np.add.at(b, at, self.contact_forces[cid] / (count[cid] * self.point_volume)[:, None])
+        return rows, b
+
+    def density(self, mask=None) -> np.ndarray:
+        """Force density (N, 3) N/m³ on the points ``mask`` (default all; 0 elsewhere)."""
+        rows, b = self.loaded_rows(mask)
+        dens = np.zeros_like(self.points)
+        dens[rows] = b
+        return dens
+
+
+def contact_force_density(points, point_volume: float, contact_points, contact_forces, *, radius: float,
+                          min_points: int = 4, distances2=None) -> np.ndarray:
+    """Force density (N, 3) N/m³: each F_c spread evenly over the points within ``radius`` of
+    its contact point (at least the ``min_points`` nearest): b_i += F_c / (n_c V)
+    (:class:`ContactSpread`). ``distances2``: :func:`contact_distances2` of ``points`` if already known."""
+    return ContactSpread(points, point_volume, contact_points, contact_forces, radius=radius, min_points=min_points,
+                         distances2=distances2).density()
+
+
+def self_equilibrate(points, point_volume, density) -> np.ndarray:
+    """``density`` plus a + α × (x − x̄) so that Σ b V = 0 and Σ (x − x̄) × b V = 0 (module doc, 2;
+    pd.loads.balancing_density)."""
+    from pd.loads import balancing_density
+
+    b = np.asarray(density, dtype=np.float64)
+    return b + balancing_density(points, point_volume, b)
+
+
+def equilibrated_densities(spreads, masks) -> list:
+    """Self-equilibrated contact force densities (N_g, 3) N/m³ of several grains at once: grain k's
+    :class:`ContactSpread` ``spreads[k]`` on its points ``masks[k]`` (bool, non-empty), plus the
+    body force a + α × (x − x̄) of :func:`self_equilibrate` over those points (0 elsewhere).
+
+    With w the piece's 0/1 point weights and x̃ = (x, 1) the lattice's homogeneous columns, the
+    volume moments are H = V Σ w x̃ x̃ᵀ (one (4, N) × (N, 4) product), the 3 × 3 solves of all
+    grains are one batched pd.loads.balancing_matrix, and the balancing density is A (w x̃)
+    (one (3, 4) × (4, N) product). Moments about the body-frame origin, the lattice's centre of
+    mass (module doc, 1), so C = M2 − M0 x̄ x̄ᵀ keeps full precision for any piece of the grain."""
+    from pd.loads import balancing_matrix, load_resultants
+
+    if not spreads:
+        return []
+    weighted, H, loaded = [], [], []
+    for sp, m in zip(spreads, masks):
+        xh = sp.homogeneous_points
+        p = xh * np.asarray(m, dtype=np.float64)  # the piece's columns, 0 elsewhere
+        weighted.append(p)
+        H.append(sp.point_volume * (p @ xh.T))
+        loaded.append(sp.loaded_rows(m))
+    rows = [r for r, _b in loaded]
+    F, T = load_resultants(np.concatenate([sp.points[r] for sp, r in zip(spreads, rows)]),
+                           np.repeat([sp.point_volume for sp in spreads], [len(r) for r in rows]),
+                           np.concatenate([b for _r, b in loaded]),
+                           starts=np.cumsum([0] + [len(r) for r in rows[:-1]]))
+    out = []
+    for A, p, (r, b) in zip(balancing_matrix(np.array(H), F, T), weighted, loaded):
+        dens = (A @ p).T  # a + α × (x − x̄) on the piece (N, 3), a transposed view
+        dens[r] += b
+        out.append(dens)
+    return out
+
+
+class PieceLoads:
+    """The self-equilibrated contact loads of a PD batch's grains on their loaded pieces
+    (:func:`equilibrated_densities`' result), set on the device by
+    ``pd.loads.PointForceLoad.compose_grain_densities``: the host keeps per grain the contact
+    rows and their density b (:meth:`ContactSpread.loaded_rows`, found again only when a chip
+    took near points of a contact, or a contact already lives on its fallback points), the
+    volume moments H of the piece (less the detached points' V x̃ x̃ᵀ when the piece shrinks, all
+    grains of a call in one scatter) and the net contact force and moment; the balancing body
+    force A x̃ (:func:`pd.loads.balancing_matrix`, all grains of a call in one stack) is evaluated
+    on the device. So a re-spread after chips costs the host O(points of the batch) array work
+    once a call and per-grain Python only where a chip reached a contact's points, not a pass
+    over each grain's lattice and an upload of it.
+
+    ``spreads``: a :class:`ContactSpread` per grain of ``model`` (None: no contact forces)."""
+
+    def __init__(self, load, model, spreads):
+        self.load = load
+        self.model = model
+        self.spreads = list(spreads)
+        G = model.grain_count
+        P = model.point_count
+        self.start = np.asarray(model.host_grain_point_start, dtype=np.int64)
+        self.point_grain = np.repeat(np.arange(G), np.diff(self.start))
+        self.volume = np.array([0.0 if sp is None else sp.point_volume for sp in self.spreads])
+        self.H = np.zeros((G, 4, 4))
+        self.F = np.zeros((G, 3))
+        self.T = np.zeros((G, 3))
+        self.rows = [np.zeros(0, dtype=np.int64) for _ in range(G)]  # local contact rows on the device
+        self.b = [np.zeros((0, 3)) for _ in range(G)]
+        self.fallback = np.zeros(G, dtype=bool)  # a contact holds fewer than min_points near points
+        self.on = np.zeros(P, dtype=bool)  # the pieces of the last call (the moments' points)
+        self.made = np.zeros(G, dtype=bool)  # the grain's H and rows are made
+        self.near = np.zeros(P, dtype=bool)  # points within a contact's radius (ContactSpread.near)
+        for g, sp in enumerate(self.spreads):
+            if sp is not None:
+                self.near[self.start[g] + sp.near] = True
+
+    def set(self, grains, masks, point_off) -> None:
+        """Load ``grains`` on their pieces ``masks`` (bool per point of the grain); ``point_off``:
+        the device uint8 per point of the model, ≠ 0 off the piece (``~mask`` on these grains)."""
+        from pd.loads import balancing_matrix, load_resultants
+
+        grains = np.asarray(list(grains), dtype=np.int64)
+        # the call's points only: idx = the grains' global point indices, new = their masks
+        sizes = self.start[grains + 1] - self.start[grains]
+        first = np.cumsum(sizes) - sizes  # each grain's first entry in idx
+        idx = np.arange(int(sizes.sum())) + np.repeat(self.start[grains] - first, sizes)
+        new = np.concatenate([np.asarray(m, dtype=bool).reshape(-1) for m in masks]) if len(grains) else \
+            np.zeros(0, dtype=bool)
+        old = self.on[idx]
+        gone = idx[old & ~new]
+        grown = np.zeros(len(self.made), dtype=bool)
+        grown[self.point_grain[idx[new & ~old]]] = True
+        fresh = grains[~self.made[grains] | grown[grains]]  # first call, or a piece that grew: made anew
+        # the piece shrank: its detached points' moments come off (one scatter for the call)
+        if gone.size:
+            gg = self.point_grain[gone]
+            keep = self.made[gg] & ~grown[gg]
+            gone, gg = gone[keep], gg[keep]
+            xh = np.ones((len(gone), 4))
+            xh[:, :3] = self.model.host_point_x[gone]
+            np.add.at(self.H, gg, -self.volume[gg, None, None] * (xh[:, :, None] * xh[:, None, :]))
+        redo = np.zeros(len(self.made), dtype=bool)
+        redo[fresh] = True
+        if gone.size:
+            redo[self.point_grain[gone[self.near[gone]]]] = True  # a chip took a contact's near points
+            shrunk = np.unique(gg)
+            redo[shrunk[self.fallback[shrunk]]] = True  # rows on the piece's nearest points: found again
+        make = np.zeros(len(self.made), dtype=bool)
+        make[fresh] = True
+        cleared, rows, values, moved = [], [], [], []
+        for k in np.flatnonzero(redo[grains]):
+            g = int(grains[k])
+            sp = self.spreads[g]
+            m = new[first[k]:first[k] + sizes[k]]
+            if make[g]:
+                if sp is not None:
+                    p = sp.homogeneous_points * m
+                    self.H[g] = sp.point_volume * (p @ sp.homogeneous_points.T)
+                self.made[g] = True
+            if sp is None or not m.any():
+                new_rows, b = np.zeros(0, dtype=np.int64), np.zeros((0, 3))
+                self.fallback[g] = False
+            else:
+                new_rows, b = sp.loaded_rows(m)
+                count = np.bincount(sp.near_contact[m[sp.near]], minlength=len(sp.contact_forces))
+                self.fallback[g] = bool(np.any(count < min(sp.min_points, len(sp.points))))
+            cleared.append(self.start[g] + self.rows[g])
+            rows.append(self.start[g] + new_rows)
+            values.append(b)
+            self.rows[g], self.b[g] = new_rows, b
+            moved.append(g)
+        self.on[idx] = new
+        loaded = [g for g in moved if len(self.rows[g])]
+        self.F[moved] = 0.0
+        self.T[moved] = 0.0
+        if loaded:
+            sps = [self.spreads[g] for g in loaded]
+            F, T = load_resultants(np.concatenate([sp.points[self.rows[g]] for sp, g in zip(sps, loaded)]),
+                                   np.repeat([sp.point_volume for sp in sps], [len(self.rows[g]) for g in loaded]),
+                                   np.concatenate([self.b[g] for g in loaded]),
+                                   starts=np.cumsum([0] + [len(self.rows[g]) for g in loaded[:-1]]))
+            self.F[loaded] = F
+            self.T[loaded] = T
+        A = np.zeros((len(grains), 3, 4))
+        ok = (self.volume[grains] > 0) & (self.H[grains, 3, 3] > 0.5 * self.volume[grains])  # ≥ 1 point on
+        if ok.any():
+            A[ok] = balancing_matrix(self.H[grains[ok]], self.F[grains[ok]], self.T[grains[ok]])
+        cat = (lambda xs, w: np.concatenate(xs) if xs else np.zeros((0,) + w))
+        self.load.compose_grain_densities(grains, A, point_off, cleared=cat(cleared, ()), rows=cat(rows, ()),
+                                          values=cat(values, (3,)))
+
+
+@dataclass
+class FragmentPoints:
+    """One major fragment: reference ``points`` (n, 3) m in the parent's body frame, lattice
+    ``spacing`` h (m) and material ``volume`` n·h³ (m³)."""
+
+    points: np.ndarray
+    spacing: float
+    volume: float
+
+
+@dataclass
+class GrainBreakage:
+    """PD outcome for one candidate (SI)."""
+
+    body_id: int
+    broken: bool
+    fragments: list  #: list[FragmentPoints], largest first (all major pieces; one when intact)
+    fines_volume: float  #: Σ volume of components < fines_fraction · grain volume (m³)
+    fines_count: int
+    grain_volume: float  #: N·h³ = body volume (m³)
+    spacing: float  #: h (m)
+    points: int
+    iterations: int  #: ADR iterations spent on this grain
+    load_steps: int
+    load_factor: float  #: load factor reached (1 = the full current contact forces)
+    max_contact_force: float  #: N
+    broken_bonds: int
+
+
+#: parts of :attr:`BatchResult.time_split`
+BATCH_TIME_PARTS = ("iterations", "breaking", "components", "respread", "checks", "load_steps", "build",
+                    "fragments")
+
+
+@dataclass
+class BatchResult:
+    """All candidates of one screening: per grain results and batch totals."""
+
+    grains: list = field(default_factory=list)  #: list[GrainBreakage] in input order
+    points: int = 0
+    bonds: int = 0
+    iterations: int = 0  #: ADR iterations of the batch (launch count / 3)
+    #: Σ over grains of the grain's points × its ADR iterations while active (not converged,
+    #: broken or done): the PD work; ÷ (points × iterations) = the batch's mean activity
+    active_point_iterations: int = 0
+    #: Σ over the batch's iterations of the points its launches covered (the finished grains at
+    #: the end of the points are left out, SolverADR.set_launch_points); ≤ points × iterations
+    launched_point_iterations: int = 0
+    load_steps: int = 0
+    wall_time: float = 0.0  #: s, PD model build + solve + fragments
+    build_time: float = 0.0
+    solve_time: float = 0.0
+    #: s, where the batch's time went (:data:`BATCH_TIME_PARTS`; filled by :func:`analyse_grains`):
+    #: ADR iterations to the sums read at each check (the device time of the bond kernels),
+    #: bond breaking, component labels, re-spread loads of chipped grains, the rest of the checks,
+    #: load steps, model build, fragments
+    time_split: dict = field(default_factory=dict)
+    #: what the checks did: checks (every ``check_interval`` iterations), grain checks (active grains
+    #: summed over the checks), grew (grains that lost bonds at a check, labelled again), chipped
+    #: (grains whose loads were re-spread on their major piece), split, label_sweeps (launches of
+    #: the device labelling, pd.fragments.component_summary; 0 with host labels)
+    check_counts: dict = field(default_factory=dict)
+
+
+def _components(model, bond_intact: np.ndarray, g: int, fines_fraction: float):
+    """(number of major components, per-point mask of major components) of grain g's
+    intact-bond graph (host side, scipy; the rule of pd.fragments.find_fragments: a component
+    is major when its volume is ≥ fines_fraction of the grain's)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    sl = model.grain_slice(g)
+    n = sl.stop - sl.start
+    src, dst, slot = model.grain_bond_list(g)
+    keep = bond_intact[slot] != 0
+    graph = coo_matrix((np.ones(int(keep.sum())), (src[keep], dst[keep])), shape=(n, n))
+    _k, lab = connected_components(graph, directed=False)
+    vol = np.bincount(lab, weights=model.host_point_volume[sl])
+    major = vol >= fines_fraction * vol.sum()
+    return int(np.count_nonzero(major)), major[lab]
+
+
+def _split_or_chipped(model, state, grains, fines_fraction: float, on_device, broken: np.ndarray,
+                      loaded_on: list, detached_count: np.ndarray, counts: dict | None = None) -> dict:
+    """After new bonds broke in ``grains``: set ``broken[g]`` where grain g no longer has one
+    major component; return {g: major-piece point mask} for the grains still whole that lost
+    chips since the last call (their major piece shrank from ``loaded_on[g]``, which leaves
+    ``detached_count[g]`` of the grain's points out). On the device
+    (default on CUDA) from :func:`pd.fragments.component_summary`: 2·G counts come back, and
+    the point masks only for the chipped grains (the major piece only ever shrinks, bonds
+    never heal, so a changed count is a changed mask); else scipy per grain on the host."""
+    if on_device is None:
+        on_device = bool(getattr(model.device, "is_cuda", False))
+    if not on_device:
+        out = {}
+        intact = state.bond_intact.numpy()
+        for g in (int(g) for g in grains):
+            nmaj, major = _components(model, intact, g, fines_fraction)
+            if nmaj != 1:
+                broken[g] = True
+            elif not major.all() and not np.array_equal(major, loaded_on[g]):
+                out[g] = major
+        return out
+    from pd.fragments import component_summary
+
+    s = component_summary(model, state, grains, fines_fraction=fines_fraction)
+    if counts is not None:
+        counts["label_sweeps"] = counts.get("label_sweeps", 0) + s.sweeps
+    grains = np.asarray(grains, dtype=np.int64)
+    split = grains[s.major_count[grains] != 1]
+    broken[split] = True
+    whole = grains[s.major_count[grains] == 1]
+    return s.major_masks(whole[s.minor_points[whole] != detached_count[whole]])
+
+
+def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, density: float,
+                   spacing_ratio: float, horizon_ratio: float, loading_rate: float, load_step_time: float,
+                   iterations_per_load_step: int, min_load_steps: int = 2, max_load_steps: int = 1000,
+                   contact_radius_ratio: float = 0.5, min_points_per_contact: int = 4,
+                   fines_fraction: float = 0.03, tolerance: float = 1.0e-3, device: str = "cpu",
+                   partial_volume: bool = True, check_interval: int = 25, ramp_iterations: int = 50,
+                   break_localisation: float = 0.0, labels_on_device: bool | None = None,
+                   fast_math: bool = False) -> BatchResult:
+    """PD analysis of ``cases`` (list of :class:`GrainLoadCase`) in one PD model (module doc)."""
+    import warp as wp
+
+    from pd.fragments import find_fragments
+    from pd.loads import PointForceLoad, assign_ranges
+    from pd.model import Material, ModelBuilder
+    from pd.solver import ADROptions, SolverADR
+    from pd.solver_kernels import SUM_EXTERNAL, SUM_RESIDUAL
+    from pd.state import State
+
+    out = BatchResult()
+    if not cases:
+        return out
+    wp.config.quiet = True
+    wp.init()
+    t0 = time.perf_counter()
+    # the grains in descending order of their largest contact force (= of their load steps): the
+    # ones that finish first gather at the end of the points, which the launches then leave out
+    # (SolverADR.set_launch_points); each grain is its own problem, results go back in input order
+    order = np.argsort([-float(np.linalg.norm(c.forces, axis=1).max()) if len(c.forces) else 0.0 for c in cases],
+                       kind="stable")
+    cases = [cases[k] for k in order]
+    builder = ModelBuilder()
+    lattices = []
+    for c in cases:
+        pts, h = grain_lattice(volume=c.volume, spacing_ratio=spacing_ratio, radius=c.radius, pieces=c.pieces)
+        mat = Material(youngs_modulus=youngs_modulus, poisson_ratio=poisson_ratio, density=density,
+                       critical_energy_release_rate=float(c.gc))
+        builder.add_grain(pts, spacing=h, horizon=horizon_ratio * h, material=mat, partial_volume=partial_volume)
+        lattices.append((pts, h))
+    model = builder.finalize(device)
+    G = model.grain_count
+    fmax = np.zeros(G)
+    body_loads = []
+    for c in cases:
+        if len(c.forces):
+            body_loads.append(world_to_body(c.position, c.orientation, points=c.points, vectors=c.forces))
+            fmax[len(body_loads) - 1] = float(np.linalg.norm(c.forces, axis=1).max())
+        else:
+            body_loads.append(None)
+
+    spreads = [None if bl is None else
+               ContactSpread(pts, h**3, *bl, radius=contact_radius_ratio * horizon_ratio * h,
+                             min_points=min_points_per_contact)
+               for (pts, h), bl in zip(lattices, body_loads)]
+
+    loaded_on = [np.ones(len(p), dtype=bool) for p, _h in lattices]
+    load = PointForceLoad(model)
+    detached = np.zeros(model.point_count, dtype=np.uint8)  # points cut off the loaded piece (host copy)
+    detached_dev = wp.zeros(model.point_count, dtype=wp.uint8, device=model.device)
+    pieces = PieceLoads(load, model, spreads)  # self-equilibrated contact loads (module doc 2)
+    pieces.set(range(G), loaded_on, detached_dev)
+    detached_count = np.zeros(G, dtype=np.int64)
+    state = State(model)
+    solver = SolverADR(model, ADROptions(max_iterations=int(iterations_per_load_step), tolerance=float(tolerance),
+                                         check_interval=int(check_interval), ramp_iterations=int(ramp_iterations),
+                                         break_localisation=float(break_localisation), fast_math=bool(fast_math)))
+    solver.allow_breaking = False  # bonds break only at the checks (solver.break_bonds, localised)
+    out.build_time = time.perf_counter() - t0
+    split = dict.fromkeys(BATCH_TIME_PARTS, 0.0)
+    split["build"] = out.build_time
+    counts = {"checks": 0, "grain_checks": 0, "grew": 0, "chipped": 0, "split": 0, "label_sweeps": 0}
+    # per-grain ramp: factor increment per load step dF / F_max (at least min_load_steps steps)
+    df = loading_rate * load_step_time
+    nsteps = np.maximum(np.ceil(fmax / df), min_load_steps).astype(np.int64)
+    nsteps[fmax <= 0] = 0
+    if nsteps.max() > max_load_steps:
+        raise ConfigError(f"pd: {int(nsteps.max())} load steps needed (largest contact force {fmax.max():.3g} N at "
+                          f"loading_rate * load_step_time = {df:.3g} N per step) > pd.max_load_steps = {max_load_steps}")
+    point_end = np.asarray(model.host_grain_point_start[1:], dtype=np.int64)
+
+    extent = [model.point_count]
+
+    def activate(mask):
+        """grain_active = ``mask``; the launches end with the last active grain's points."""
+        solver.grain_active.assign(mask.astype(np.int32))
+        on = np.flatnonzero(mask)
+        extent[0] = int(point_end[on[-1]]) if on.size else model.point_count
+        solver.set_launch_points(extent[0])
+
+    factor = np.zeros(G)
+    iters = np.zeros(G, dtype=np.int64)
+    steps_done = np.zeros(G, dtype=np.int64)
+    broken = np.zeros(G, dtype=bool)
+    bonds_checked = np.zeros(G, dtype=np.int64)
+    t1 = time.perf_counter()
+    k = 0
+    total_iters = 0
+    peak_ext = np.zeros(G)
+    from coupling.io.progress import report_activity
+
+    while True:
+        running = (~broken) & (steps_done < nsteps)
+        if not running.any():
+            break
+        report_activity(f"PD load step {k + 1} (of at most {int(nsteps.max())}): {int(running.sum())} of {G} grain(s) "
+                        f"loading, {int(broken.sum())} broken")
+        tc = time.perf_counter()
+        new = np.where(running, np.minimum(1.0, (steps_done + 1) / np.maximum(nsteps, 1)), factor)
+        load.begin_step(factor, new)
+        active = running.copy()
+        solver.reset_sums()
+        activate(active)
+        it = 0
+        split["load_steps"] += time.perf_counter() - tc
+        while it < iterations_per_load_step and active.any():
+            tc = time.perf_counter()
+            nrun = min(check_interval, iterations_per_load_step - it)
+            for _ in range(nrun):
+                solver.step(state, state, None, load, ramp=min(1.0, (it + 1) / ramp_iterations))
+                it += 1
+            iters[active] += nrun
+            total_iters += nrun
+            out.launched_point_iterations += extent[0] * nrun
+            sums = solver.last_sums()  # host sync: the iterations' device time ends here
+            td = time.perf_counter()
+            split["iterations"] += td - tc
+            counts["checks"] += 1
+            counts["grain_checks"] += int(np.count_nonzero(active))
+            if not np.all(np.isfinite(sums[active])):
+                raise FloatingPointError("PD ADR produced a non-finite value under contact loads")
+            # break the most stretched bonds (s > max(1, α max s/s_c) · s_c); split grains
+            # stop loading (dead loads on a split grain have no equilibrium)
+            nbk = solver.break_bonds(state, np.flatnonzero(active))
+            tc = time.perf_counter()
+            split["breaking"] += tc - td
+            activate(active)
+            nb = bonds_checked + nbk
+            grew = active & (nbk > 0)
+            if grew.any():
+                counts["grew"] += int(np.count_nonzero(grew))
+                bonds_checked[grew] = nb[grew]
+                chips = _split_or_chipped(model, state, np.flatnonzero(grew), fines_fraction, labels_on_device,
+                                          broken, loaded_on, detached_count, counts)
+                td = time.perf_counter()
+                split["components"] += td - tc
+                tc = td
+                counts["chipped"] += len(chips)
+                if chips:
+                    # chips broke off: the contacts now push on what is left of each grain (the
+                    # neighbour follows the surface), detached points come to rest; all chipped
+                    # grains of the check at once, their slices uploaded in few copies
+                    cg = sorted(chips)
+                    sls = [model.grain_slice(g) for g in cg]
+                    for g, sl in zip(cg, sls):
+                        loaded_on[g] = chips[g]
+                        detached[sl] = ~chips[g]
+                        detached_count[g] = len(chips[g]) - int(np.count_nonzero(chips[g]))
+                    assign_ranges(detached_dev, detached, [sl.start for sl in sls], [sl.stop for sl in sls])
+                    pieces.set(cg, [chips[g] for g in cg], detached_dev)
+                    state.zero_motion_where(detached_dev)  # every detached point of the batch (one launch)
+                    td = time.perf_counter()
+                    split["respread"] += td - tc
+                    tc = td
+                active &= ~broken
+            res = np.sqrt(np.maximum(sums[:, SUM_RESIDUAL], 0.0))
+            ext = np.sqrt(np.maximum(sums[:, SUM_EXTERNAL], 0.0))
+            peak_ext = np.maximum(peak_ext, np.where(active, ext, 0.0))
+            ref = np.maximum(ext, 1e-3 * peak_ext)
+            done = active & (it >= ramp_iterations) & (res <= tolerance * ref) & (ref > 0) & ~grew
+            active &= ~done
+            activate(active)
+            split["checks"] += time.perf_counter() - tc
+        tc = time.perf_counter()
+        load.end_step()
+        factor = new
+        steps_done[running] += 1
+        k += 1
+        split["load_steps"] += time.perf_counter() - tc
+    solver.grain_active.assign(np.ones(G, dtype=np.int32))
+    solver.set_launch_points(None)
+    bonds = solver.grain_broken_bonds.numpy().astype(np.int64)
+    out.solve_time = time.perf_counter() - t1
+    tc = time.perf_counter()
+    frs = find_fragments(model, state, fines_fraction=fines_fraction)
+    for g, (c, (pts, h)) in enumerate(zip(cases, lattices)):
+        fr = frs[g]
+        vol_pt = h**3
+        frags = []
+        for j in range(fr.n_fragments):
+            p = pts[fr.point_fragment == j]
+            frags.append(FragmentPoints(points=p, spacing=h, volume=len(p) * vol_pt))
+        out.grains.append(GrainBreakage(
+            body_id=int(c.body_id), broken=bool(fr.n_fragments != 1), fragments=frags,
+            fines_volume=float(np.count_nonzero(fr.point_fragment < 0) * vol_pt), fines_count=int(fr.fines_count),
+            grain_volume=float(len(pts) * vol_pt), spacing=float(h), points=int(len(pts)), iterations=int(iters[g]),
+            load_steps=int(steps_done[g]), load_factor=float(factor[g]), max_contact_force=float(fmax[g]),
+            broken_bonds=int(bonds[g])))
+    back = np.empty_like(order)
+    back[order] = np.arange(len(order))
+    out.grains = [out.grains[k] for k in back]  # input order
+    out.points = int(model.point_count)
+    out.bonds = int(model.bond_count)
+    out.iterations = total_iters
+    out.active_point_iterations = int((iters * np.diff(model.host_grain_point_start)).sum())
+    out.load_steps = k
+    out.wall_time = time.perf_counter() - t0
+    split["fragments"] = time.perf_counter() - tc
+    out.time_split = split
+    counts["split"] = int(np.count_nonzero(broken))
+    out.check_counts = counts
+    return out
+
+
+def _analyse_chunk(chunk, **kwargs) -> list:
+    """One rank's contiguous block of candidates in one PD model (module level: picklable)."""
+    return analyse_grains(list(chunk), **kwargs).grains
+
+
+def analyse_grains_shared(cases: list, **kwargs) -> BatchResult:
+    """:func:`analyse_grains`, spread over the case's MPI rank group when one serves it.
+
+    Inside a :class:`coupling.parallel.WorkPool` (``[sweep] ranks_per_case > 1``) each rank of
+    the group takes one contiguous block of the candidates (``coupling.parallel.map_chunked``)
+    and analyses it in one batched PD model on its own device; results come back in input
+    order, so the breakage events are the same for any number of ranks (each grain's ADR
+    damping is its own reduction). Without a pool this is :func:`analyse_grains` itself.
+    ``iterations`` of a shared batch is the largest per-grain count (ranks run concurrently).
+    """
+    import time
+    from functools import partial
+
+    if current_pool() is None or len(cases) < 2:
+        return analyse_grains(cases, **kwargs)
+    t0 = time.perf_counter()
+    grains = map_chunked(partial(_analyse_chunk, **kwargs), cases)
+    return BatchResult(grains=grains, points=int(sum(g.points for g in grains)),
+                       iterations=int(max(g.iterations for g in grains)), wall_time=time.perf_counter() - t0,
+                       active_point_iterations=int(sum(g.points * g.iterations for g in grains)))
+
+
+def lattice_points_per_grain(spacing_ratio: float) -> float:
+    """Expected lattice points of one grain, any size: N = V/h³ = (π/6) d³ / (s d)³ = π/(6 s³)
+    (3147 at the paper's s = h/d = 0.055)."""
+    return math.pi / (6.0 * spacing_ratio**3)
+
+
+def analyse_grains_bounded(cases: list, *, max_batch_points: int = 0, **kwargs) -> BatchResult:
+    """:func:`analyse_grains_shared` in consecutive blocks of candidates of at most
+    ``max_batch_points`` lattice points each (estimated, :func:`lattice_points_per_grain`; 0 = one
+    block), one after another: the device memory of a PD model (about 1 kB a point: 122 bond
+    slots of 5 B, on CUDA their 16-bit deltas for the compact slot loads, 2 B a slot, and the
+    state) and the host slot table of its build (0.5 kB a point) stay bounded
+    when a screening of a large assembly hands over thousands of grains. Each grain is its own
+    problem in a batch, so the per-grain results are those of one block; the totals add up
+    (``iterations``: the blocks' sum, they run in turn; ``load_steps``: the largest)."""
+    per_block = len(cases)
+    if max_batch_points > 0:
+        per_block = max(1, int(max_batch_points // lattice_points_per_grain(kwargs["spacing_ratio"])))
+    if len(cases) <= per_block:
+        return analyse_grains_shared(cases, **kwargs)
+    out = BatchResult()
+    for k in range(0, len(cases), per_block):
+        r = analyse_grains_shared(cases[k:k + per_block], **kwargs)
+        out.grains.extend(r.grains)
+        out.points += r.points
+        out.bonds += r.bonds
+        out.iterations += r.iterations
+        out.active_point_iterations += r.active_point_iterations
+        out.launched_point_iterations += r.launched_point_iterations
+        out.load_steps = max(out.load_steps, r.load_steps)
+        out.wall_time += r.wall_time
+        out.build_time += r.build_time
+        out.solve_time += r.solve_time
+        for key, v in r.time_split.items():
+            out.time_split[key] = out.time_split.get(key, 0.0) + v
+        for key, v in r.check_counts.items():
+            out.check_counts[key] = out.check_counts.get(key, 0) + v
+    return out

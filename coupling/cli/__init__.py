@@ -1,0 +1,1 @@
+"""The command line: the pdnscd command, one module per subcommand, and the scene-reference generator."""
