@@ -8,6 +8,7 @@ import pytest
 
 from coupling.post import analysis as an
 from coupling.post import figures as fg
+from coupling.post import figures_common, figures_contacts, figures_grading, figures_stress, rundata
 
 
 def _snapshot(rng, strain, n_orig, n_child, *, contacts=True, d0=1.0e-3):
@@ -73,7 +74,7 @@ def _run(rng, *, b, sigma3, crushable, contacts=True, n=40):
 
 @pytest.fixture(autouse=True)
 def _low_dpi(monkeypatch):
-    monkeypatch.setattr(fg, "DPI", 50)  # same drawing, smaller PNG: keeps the suite fast
+    monkeypatch.setattr(figures_common, "DPI", 50)  # same drawing, smaller PNG: keeps the suite fast
 
 
 @pytest.fixture(scope="module")
@@ -108,7 +109,7 @@ def test_tables_hold_plotted_numbers(sweep, tmp_path):
     if "Zm" in s:  # Fig. 13 draws the recorded series
         assert np.allclose(z_row["y"], s["Zm"][np.isfinite(s["Zm"])])
     else:  # records without it: the snapshots, with the run's definition (walls hold grains)
-        z0 = fg._zm_of_snapshot(sweep[0].snapshots[0], *sweep[0].snapshots[0].grain_pairs()[:2])[0]
+        z0 = rundata._zm_of_snapshot(sweep[0].snapshots[0], *sweep[0].snapshots[0].grain_pairs()[:2])[0]
         assert z_row["y"][0] == pytest.approx(z0)
     lines = cpath.read_text().splitlines()
     assert lines[0] == "figure,panel,series,x_name,y_name,x,y"
@@ -298,10 +299,10 @@ def test_real_run_record_reads_back_and_matches_run_time_measures(tmp_path):
 def _drawn(monkeypatch):
     """Collect each figure (axes titles, legend labels, bar extents) as _save receives it."""
     seen = []
-    original = fg._save
+    original = figures_common._save
 
     def spy(fig, table, out_dir, stem):
-        fg._panel_letters(fig)  # as _save does first (idempotent)
+        figures_common._panel_letters(fig)  # as _save does first (idempotent)
         axes = [ax for ax in fig.axes if ax.get_label() != "<colorbar>" and ax.axison]
         seen.append({"stem": stem, "titles": [ax.get_title() for ax in axes],
                      "legends": [[t.get_text() for t in ax.get_legend().get_texts()] if ax.get_legend() else []
@@ -310,7 +311,8 @@ def _drawn(monkeypatch):
                               if hasattr(p, "get_width")]})
         return original(fig, table, out_dir, stem)
 
-    monkeypatch.setattr(fg, "_save", spy)
+    for group in (figures_stress, figures_grading, figures_contacts):  # each figure module saves through it
+        monkeypatch.setattr(group, "_save", spy)
     return seen
 
 
@@ -345,5 +347,5 @@ def test_fig17_bars_stay_inside_the_b_range(sweep, tmp_path, monkeypatch):
 
 
 def test_strain_labels_are_distinct():
-    assert fg._strain_labels([0.0, 0.061, 0.064]) == ["ε1=0.0%", "ε1=6.1%", "ε1=6.4%"]
-    assert fg._strain_labels([0.0, 0.05, 0.1]) == ["ε1=0%", "ε1=5%", "ε1=10%"]
+    assert figures_common._strain_labels([0.0, 0.061, 0.064]) == ["ε1=0.0%", "ε1=6.1%", "ε1=6.4%"]
+    assert figures_common._strain_labels([0.0, 0.05, 0.1]) == ["ε1=0%", "ε1=5%", "ε1=10%"]

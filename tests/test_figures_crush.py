@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from coupling.post import figures as fg
+from coupling.post import figures_common
 from coupling.jobs.batch import load_sweep, run_sweep
 from coupling.io.records import read_series
 
@@ -23,7 +24,7 @@ CRUSH_FIGURES = [n for n in ("fig06", "fig07", "fig08", "fig09", "fig10", "fig11
 
 @pytest.fixture(autouse=True)
 def _low_dpi(monkeypatch):
-    monkeypatch.setattr(fg, "DPI", 50)
+    monkeypatch.setattr(figures_common, "DPI", 50)
 
 
 @pytest.fixture(scope="module")

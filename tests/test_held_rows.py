@@ -11,6 +11,7 @@ import pytest
 
 from coupling.post import analysis as an
 from coupling.post import figures as fg
+from coupling.post import rundata
 from coupling.jobs.run import summarize
 
 S3 = 12e6
@@ -133,7 +134,7 @@ def test_held_snapshots_leave_the_ultimate_mean():
     run = fg.RunData(name="u", b=0.5, sigma3=S3, crushable=True, series={}, snapshots=[
         snap(0.3, False), snap(0.45, False), snap(0.5, True), snap(0.55, False)])
     run._measure_cache = [{"strain": s.strain, "Z_m": z} for s, z in zip(run.snapshots, (5.0, 6.0, 99.0, 8.0))]
-    assert fg._ultimate(run, "Z_m") == pytest.approx(7.0)
+    assert rundata._ultimate(run, "Z_m") == pytest.approx(7.0)
 
 
 def test_b_criterion_over_the_rows_of_shear_held_rows_reported_apart(series):

@@ -10,7 +10,6 @@ whose data the records lack is skipped with a note.
 from __future__ import annotations
 
 import csv
-import math
 from pathlib import Path
 
 from coupling.io.jsonio import dumps
@@ -30,45 +29,10 @@ def add_arguments(parser) -> None:
                              "without a path: docs/validation.md)")
 
 
-def run_summary(run) -> dict:
-    """Summary measures of one run (the numbers a reader of the paper compares first)."""
-    import numpy as np
-
-    from coupling.post import analysis as an
-    from coupling.post import figures as fg
-
-    s = run.series
-    phi, rule = an.friction_angle_of_run(s["axial_strain"], s["sigma1"], s["sigma3"],
-                                         after_strain=fg.ULTIMATE_STRAIN, held=s.get("held"))
-    eta = an.stress_ratio(s["sigma1"], s["sigma2"], s["sigma3"])
-    eta = np.where(an.sheared_rows(s.get("held"), eta.size), eta, np.nan)  # held-platen rows: no η
-    ms = fg._measures(run)
-    last = ms[-1]
-    out = {
-        "name": run.name, "b": run.b, "sigma3_Pa": run.sigma3, "crushable": run.crushable,
-        "final_axial_strain": float(np.nanmax(s["axial_strain"])),
-        "phi_m_deg": math.degrees(phi), "phi_m_rule": rule,
-        "eta_peak": float(np.nanmax(eta)), "eta_final": float(eta[np.isfinite(eta)][-1]),
-        "volumetric_strain_final": float(s["volumetric_strain"][-1]),
-        "n_grains_initial": ms[0]["n_grains"], "n_grains_final": last["n_grains"],
-        "hardin_final": last.get("hardin", float("nan")),
-        "Z_m_final": last.get("Z_m", float("nan")),
-        "weak_share_final": last.get("weak_share", float("nan")),
-        "A_c_final": last.get("A_c", float("nan")),
-        "A_f_final": last.get("A_f", float("nan")),
-        "friction_utilisation_final": last.get("friction_utilisation_mean", float("nan")),
-        "events": len(run.events) if run.events is not None else 0,
-        "partial": run.partial,
-    }
-    out["fractal_D_final"] = fg.final_fractal_dimension(run)
-    if run.events is not None and len(run.events):
-        out["breakage_ratio"] = float(np.sum(run.events.n_children) / len(run.events))
-    return out
-
-
 def main(args) -> int:
-    from coupling.post import figures as fg
     from coupling.io.progress import get_logger
+    from coupling.post import figures as fg
+    from coupling.post.rundata import run_summary
 
     log = get_logger("figures")
     path = Path(args.path)

@@ -20,6 +20,9 @@ from typing import Callable
 
 import numpy as np
 
+from coupling.post import analysis as an
+from coupling.post.rundata import _measures, run_summary
+
 AGREE, DISAGREE, NOT_MEASURABLE = "agree", "disagree", "not measurable"
 
 #: σ3 of the paper's high-confinement claims (Pa) and the relative tolerance to call a run "at" it
@@ -60,14 +63,10 @@ class Claim:
 # --------------------------------------------------------------------------- numbers per run
 
 def case_numbers(run) -> dict:
-    """The numbers of one run (a :class:`coupling.post.figures.RunData`) the claims need."""
-    from coupling.post import analysis as an
-    from coupling.post import figures as fg
-    from coupling.cli.cmd_figures import run_summary
-
+    """The numbers of one run (a :class:`coupling.post.rundata.RunData`) the claims need."""
     summ = run_summary(run)
     s = run.series
-    ms = fg._measures(run)
+    ms = _measures(run)
     held = np.array([sn.held for sn in run.snapshots], bool)
     x = np.array([m["strain"] for m in ms], float)
 
@@ -110,8 +109,6 @@ def case_numbers(run) -> dict:
 def _zm_series(run):
     """Z_m as Fig. 13 draws it: the records' ``Zm`` series (rows recorded with the platen held
     left out), or None for records without it (then the snapshots' Z_m)."""
-    from coupling.post import analysis as an
-
     zm = run.series.get("Zm")
     if zm is None or not np.isfinite(zm).any():
         return None
