@@ -14,12 +14,13 @@ import pytest
 
 from coupling import parallel
 from coupling.jobs import batch
-from coupling.jobs.batch import (
+from coupling.jobs.batch import run_sweep
+from coupling.jobs.sweep import (
     Manifest,
+    SweepConfig,
     case_name,
     expand_cases,
     load_sweep,
-    run_sweep,
 )
 from coupling.parallel import map_ordered
 from geometry.checks import ConfigError
@@ -597,7 +598,7 @@ def test_rank_groups_share_pd_work(tmp_path):
         assert p["results"] == s["results"] == [square_plus_seed((i, int(name[-1]))) for i in range(9)]
         assert mpi["cases"][name]["rank"] == 0  # only the leader takes cases
     with pytest.raises(ConfigError, match=r"sweep.ranks_per_case = 0 is outside"):
-        batch.SweepConfig(base="b.toml", ranks_per_case=0)
+        SweepConfig(base="b.toml", ranks_per_case=0)
 
 
 PD_SCRIPT = textwrap.dedent("""

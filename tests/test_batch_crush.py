@@ -15,7 +15,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from coupling.jobs.batch import Manifest, run_sweep
+from coupling.jobs.batch import run_sweep
+from coupling.jobs.sweep import Manifest
 from coupling.io.records import read_series, read_snapshot
 
 ROOT = Path(__file__).resolve().parents[1]

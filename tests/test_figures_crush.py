@@ -13,7 +13,8 @@ import pytest
 
 from coupling.post import figures as fg
 from coupling.post import figures_common
-from coupling.jobs.batch import load_sweep, run_sweep
+from coupling.jobs.batch import run_sweep
+from coupling.jobs.sweep import load_sweep
 from coupling.io.records import read_series
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -35,7 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def print_status(sweep, out: Path) -> int:
     """One line per case of ``sweep``: state, attempts, rank, elapsed time, first error line."""
-    from coupling.jobs.batch import MANIFEST_NAME, Manifest
+    from coupling.jobs.sweep import MANIFEST_NAME, Manifest
     from geometry.checks import ConfigError
 
     if not (Path(out) / MANIFEST_NAME).is_file():
@@ -59,7 +59,8 @@ def print_status(sweep, out: Path) -> int:
 
 
 def main(args: argparse.Namespace) -> int:
-    from coupling.jobs.batch import load_sweep, run_sweep
+    from coupling.jobs.batch import run_sweep
+    from coupling.jobs.sweep import load_sweep
 
     sweep = load_sweep(args.sweep)
     if args.no_viz:

@@ -67,7 +67,7 @@ def _crush_sections():
 
 
 def _sweep_sections():
-    from coupling.jobs.batch import SweepConfig
+    from coupling.jobs.sweep import SweepConfig
 
     return [("sweep", SweepConfig)]
 
