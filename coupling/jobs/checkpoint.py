@@ -41,7 +41,9 @@ import numpy as np
 
 from coupling.io.atomic import fsync_path
 from coupling.io.records import record_position
-from coupling.sim.scene import CheckpointConfig  # re-exported (the [checkpoint] table of a scene)
+from coupling.sim.scene import CheckpointConfig, comparable_scene  # CheckpointConfig: re-exported ([checkpoint])
+from coupling.sim.simulation import Simulation
+from coupling.triaxial.specimen import Specimen
 from geometry.checks import check_range
 
 __all__ = [
@@ -488,8 +490,6 @@ def fsync_h5(h5) -> None:
 def scene_hash(scene) -> str:
     """SHA-256 of the scene's settings that a resume must not change (coupling.sim.scene.RESUME_FREE_KEYS
     left out), as hex."""
-    from coupling.sim.scene import comparable_scene
-
     return hashlib.sha256(json.dumps(comparable_scene(scene), sort_keys=True).encode()).hexdigest()
 
 
@@ -521,8 +521,6 @@ def restore_run(scene, state: dict, records, hooks=(), *, device=None, position:
     diameters (polyhedral bodies have radius 0), then ``Simulation.restore`` rebuilds the real
     bodies (spheres, convex fragments, compounds) with their masses and inertias from the
     stored body table."""
-    from coupling.sim.simulation import Simulation
-    from coupling.triaxial.specimen import Specimen
     from coupling.triaxial.protocol import ShearProtocol
 
     if position is not None:

@@ -23,8 +23,11 @@ from pathlib import Path
 import numpy as np
 
 from coupling.io.jsonio import dumps
-from coupling.sim.scene import changed_scene_keys
+from coupling.jobs.checkpoint import (CheckpointError, RunCheckpoint, _solver_extra, restore_run, scene_hash,
+                                      snapshot_run_state)
+from coupling.sim.scene import changed_scene_keys, scene_to_dict
 from coupling.sim.simulation import NWALLS, Simulation, quiet_warp
+from coupling.triaxial.specimen import prepare_specimen
 from geometry.checks import ConfigError
 
 __all__ = ["TriaxialRun", "ShearLoop", "ShearObserver", "hooks_due", "hooks_due_next", "run_scene"]
@@ -324,8 +327,6 @@ class _ProgressObserver(ShearObserver):
 
 
 def _scene_dict(scene) -> dict:
-    from coupling.sim.scene import scene_to_dict
-
     return scene_to_dict(scene)
 
 
@@ -428,7 +429,6 @@ def _stored_run(path: Path) -> tuple[dict | None, dict | None, int]:
 def _restore_from_snapshot(scene, records, hooks, device):
     """``(sim, protocol)`` from the newest intact snapshot of ``records`` (records rewound to
     it); damaged snapshots are skipped with a note. ConfigError when none is intact."""
-    from coupling.jobs.checkpoint import restore_run, snapshot_run_state
     from coupling.io.records import RecordsError, read_snapshot
 
     steps = sorted((int(k) for k in records.h5["snapshots"]), reverse=True)
@@ -470,7 +470,6 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
     summary dict (docs/triaxial.md); ``stopped`` says why the shear ended (:attr:`ShearLoop.stopped`).
     """
     from coupling.io.records import RecordsWriter, verify_records
-    from coupling.triaxial.specimen import prepare_specimen
     from coupling.triaxial.protocol import ShearProtocol
 
     t_start = time.perf_counter()
@@ -486,8 +485,6 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
         check_device("nscd.device", scene.nscd.device)
     check_memory(scene)  # refuse early a scene that cannot fit
     path = out_dir / scene.output.file
-    from coupling.jobs.checkpoint import CheckpointError, RunCheckpoint, scene_hash
-
     ckpt = RunCheckpoint(out_dir, scene)  # out_dir/checkpoint.h5: every 1 % strain or 600 s
     own_specimen = out_dir / "specimen.h5"
     specimen_source = Path(scene.specimen.file).resolve() if scene.specimen.file else None
@@ -528,7 +525,7 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
     # --- crushing coupling (coupling/breakage/hook.py, coupling engineer): imported only when
     # "crushing" is in effects, so a non-crushable run never imports pd or coacd
     if scene.has("crushing") and not any(getattr(h, "is_breakage_hook", False) for h in hooks):
-        from coupling.breakage.hook import BreakageHook
+        from coupling.breakage.hook import BreakageHook  # here only: keeps pd out of a non-crushable run
 
         hooks.append(BreakageHook.from_scene(scene))
     # --- end crushing coupling
@@ -591,7 +588,7 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
         summary["device"] = str(scene.nscd.device)
         summary["device_name"] = _device_name(scene.nscd.device)
         if scene.has("crushing"):  # --- crushing coupling: events, bodies, breakage ratio, fines, volume gap
-            from coupling.breakage.hook import crushing_summary
+            from coupling.breakage.hook import crushing_summary  # here only: keeps pd out of a non-crushable run
 
             summary.update(crushing_summary(records.h5, bodies_end=len(sim.bodies),
                                             hooks=[h for h in hooks if getattr(h, "is_breakage_hook", False)]))
@@ -630,8 +627,6 @@ def _log_resume(records, sim, *, source: str) -> None:
 
 
 def _write_snapshot(run: TriaxialRun, *, contacts: dict | None = None) -> None:
-    from coupling.jobs.checkpoint import _solver_extra
-
     snap = run.sim.snapshot()
     # what a checkpoint holds besides the snapshot: a resume from this snapshot alone is exact too
     snap["solver_extra"] = _solver_extra(run.sim.solver, snap["solver"])

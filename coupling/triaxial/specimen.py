@@ -43,8 +43,8 @@ from pathlib import Path
 
 import numpy as np
 
-from coupling.sim.scene import estimate_box, grain_diameters, solid_volume
-from coupling.sim.simulation import specimen_bodies  # re-exported
+from coupling.sim.scene import estimate_box, grain_diameters, scene_to_dict, solid_volume
+from coupling.sim.simulation import NWALLS, BodyTable, Simulation, specimen_bodies  # specimen_bodies: re-exported
 from geometry.checks import ConfigError
 
 __all__ = [
@@ -323,7 +323,6 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False, deadl
     fit in the time left at the step rate so far (else the converged state before them). ``iterations``: PGS sweeps per
     consolidation step (default ``nscd.iterations``). ``on_step(sim)`` is called after every
     step, ``on_window(sim, measure)`` after every averaging window (progress displays)."""
-    from coupling.sim.simulation import Simulation
     from coupling.triaxial.protocol import ConsolidationProtocol
 
     t0 = time.perf_counter()
@@ -337,8 +336,6 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False, deadl
                                            platen_kinematic=False)
         else:
             # all six walls force-controlled: the three pairs close alike and the box keeps its aspect
-            from coupling.sim.simulation import NWALLS, BodyTable
-
             n = specimen.count
             quat = specimen.orientations if specimen.orientations is not None else np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
             sim = Simulation(scene=scene, bodies=specimen_bodies(specimen, scene.material.scaled_density),
@@ -439,8 +436,6 @@ def _agitate(sim, proto, cfg, scene, rng: np.random.Generator) -> None:
     """``specimen.agitation_cycles`` cycles: every grain gets a random velocity (isotropic
     Gaussian, rms ``agitation_speed`` m/s), then ``agitation_steps`` steps with every
     force-controlled wall loaded at ``agitation_stress_fraction`` · σ3."""
-    from coupling.sim.simulation import NWALLS
-
     n = len(sim.bodies)
     sigma = float(cfg.agitation_speed) / math.sqrt(3.0)
     load = float(cfg.agitation_stress_fraction) * float(scene.triaxial.sigma3)
@@ -484,8 +479,6 @@ def save_specimen(path: str | Path, specimen: Specimen, *, scene=None) -> Path:
         for k in ("void_ratio", "unbalanced", "steps", "prep_friction", "sigma3", "seed", "wall_time"):
             g.attrs[k] = getattr(specimen, k)
         if scene is not None:
-            from coupling.sim.scene import scene_to_dict
-
             f.attrs["scene_json"] = json.dumps(scene_to_dict(scene))
     return path
 
