@@ -218,8 +218,8 @@ def _same(a, b) -> bool:
 
 def bench_workers(args) -> dict:
     """Serial vs pool geometry of one screening's broken grains (module doc)."""
-    from coupling.breakage.hook import CrushingConfig
     from coupling.breakage.geometry_pool import GeometryPool, automatic_workers, children_of_grains, usable_cpus
+    from coupling.breakage.hook import CrushingConfig
     from coupling.breakage.replacement import ReplacementOptions
 
     t0 = time.perf_counter()

@@ -34,8 +34,8 @@ def _scene():
 
 
 def _convex_body(rng, radius):
-    from coupling.sim.new_body import NewBody
     from coupling.breakage.replacement import compound_mass_properties
+    from coupling.sim.new_body import NewBody
     from scipy.spatial import ConvexHull
 
     u = rng.normal(size=(24, 3))

@@ -415,9 +415,9 @@ def _crushable_run(interval, *, device, quick, out_dir):
     """A small crushable true triaxial run (run_scene with the "crushing" effect): final
     Hardin breakage B_r (equivalent diameters, fines counted below the cut-off), broken
     grains, d50 and wall time."""
-    from coupling.post.analysis import equivalent_diameter, hardin_breakage
     from coupling.io.records import read_snapshot
     from coupling.jobs.run import run_scene
+    from coupling.post.analysis import equivalent_diameter, hardin_breakage
     from coupling.sim.scene import scene_from_dict
 
     n = 40 if quick else 120

@@ -679,8 +679,8 @@ def test_killed_real_sweep_resumes_to_the_uninterrupted_state(tmp_path):
     the same final state and series as an uninterrupted sweep (run_scene + RunCheckpoint)."""
     import signal
 
-    from coupling.jobs.checkpoint import load_state
     from coupling.io.records import read_series, read_snapshot
+    from coupling.jobs.checkpoint import load_state
 
     sweep = _real_sweep(tmp_path, strain=0.05, capacity=(16, 16), bs=(0.0, 1.0))
     ref = run_sweep(sweep, out_dir=tmp_path / "ref", device="cpu", progress=False)

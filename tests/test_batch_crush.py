@@ -15,9 +15,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from coupling.io.records import read_series, read_snapshot
 from coupling.jobs.batch import run_sweep
 from coupling.jobs.sweep import Manifest
-from coupling.io.records import read_series, read_snapshot
 
 ROOT = Path(__file__).resolve().parents[1]
 TIMES = ("wall_time_s", "output", "pd_time_s", "time_split_s", "crushing_timings_s", "viz")

@@ -263,12 +263,12 @@ class EventHook:
 
 def _shear_loop(scene, out_dir, *, resume, max_steps=None, every_strain=0.004, sleep=0.0, progress_file=None):
     """run_scene's shear loop (coupling.jobs.run.ShearLoop) with the RunCheckpoint hook in place."""
-    from coupling.jobs.checkpoint import RunCheckpoint
     from coupling.io.records import RecordsWriter
+    from coupling.jobs.checkpoint import RunCheckpoint
     from coupling.jobs.run import ShearLoop, ShearObserver, TriaxialRun, _write_snapshot
     from coupling.sim.simulation import Simulation
-    from coupling.triaxial.specimen import load_specimen
     from coupling.triaxial.protocol import ShearProtocol
+    from coupling.triaxial.specimen import load_specimen
 
     path = Path(out_dir) / scene.output.file
     ckpt = RunCheckpoint(out_dir, scene, every_strain=every_strain, every_seconds=0.0)

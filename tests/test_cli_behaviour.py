@@ -10,8 +10,8 @@ import sys
 
 import pytest
 
-from coupling.io import progress as pg
 from coupling.cli.main import main, mpi_world_size
+from coupling.io import progress as pg
 from coupling.io.jsonio import dumps
 
 

@@ -7,8 +7,8 @@ import json
 
 import pytest
 
-from coupling.jobs.batch import run_sweep
 from coupling.cli.main import main
+from coupling.jobs.batch import run_sweep
 from geometry.checks import ConfigError
 from test_batch import _write_sweep
 

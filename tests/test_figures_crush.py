@@ -11,11 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coupling.post import figures as fg
-from coupling.post import figures_common
+from coupling.io.records import read_series
 from coupling.jobs.batch import run_sweep
 from coupling.jobs.sweep import load_sweep
-from coupling.io.records import read_series
+from coupling.post import figures as fg
+from coupling.post import figures_common
 
 ROOT = Path(__file__).resolve().parents[1]
 SWEEP = ROOT / "configs" / "sweep_crush_ci.toml"
@@ -88,8 +88,8 @@ def _sweep_dir(files):
 
 
 def test_validate_writes_one_row_per_claim(sweep_runs, tmp_path, capsys, monkeypatch):
-    from coupling.post import validation as va
     from coupling.cli.main import main
+    from coupling.post import validation as va
 
     _data, _runs, files = sweep_runs
     report = tmp_path / "validation.md"

@@ -9,8 +9,8 @@ import sys
 import numpy as np
 import pytest
 
-from coupling.breakage.hook import CrushingConfig, crushing_configs
 from coupling.breakage.geometry_pool import GeometryPool, automatic_workers, usable_cpus
+from coupling.breakage.hook import CrushingConfig, crushing_configs
 from coupling.breakage.pd_exchange import FragmentPoints, grain_lattice
 from coupling.breakage.replacement import ReplacementOptions, children_from_fragments
 from coupling.sim.scene import scene_from_dict

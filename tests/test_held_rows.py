@@ -9,10 +9,10 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from coupling.jobs.run import summarize
 from coupling.post import analysis as an
 from coupling.post import figures as fg
 from coupling.post import rundata
-from coupling.jobs.run import summarize
 
 S3 = 12e6
 

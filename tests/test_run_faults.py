@@ -16,9 +16,9 @@ import h5py
 import numpy as np
 import pytest
 
-from coupling.jobs.checkpoint import load_state
 from coupling.cli.main import main
 from coupling.io.records import read_series, read_snapshot
+from coupling.jobs.checkpoint import load_state
 from coupling.jobs.run import run_scene
 from coupling.sim.scene import scene_from_dict
 from geometry.checks import ConfigError
