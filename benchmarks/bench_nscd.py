@@ -13,12 +13,13 @@ for a cold start (no warm start) with tolerance 0, the sweeps each method needs 
 the residual below 1/2, 1/10 and 1/100 of its first sweep's (null: not within --sweeps), the
 non-penetration violation max(0, −(u_n + b_n)) after the step (m/s; comparable between
 methods) and, for contact_colored, the colouring (colours, overflow contacts, rounds).
-``--colour-tail`` runs contact_colored once per given SolverOptions.contact_colour_tail_max,
+``--colour-tail`` runs contact_colored once per given SolverTuning.contact_colour_tail_max,
 the others once.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 
@@ -94,16 +95,18 @@ def violation(state, contacts, solver):
 
 def run(n, device, *, convex=False, sweeps=50, steps=5, seed=1, method="auto", graph=True, colour_tail=None):
     from nscd.collision import CollisionPipeline
-    from nscd.solver import SolverPGS
+    from nscd.solver import SolverOptions, SolverPGS
+    from nscd.tuning import SolverTuning
 
     rng = np.random.default_rng(seed)
     model, t_build = build(n, device, rng, convex=convex)
     pipeline = CollisionPipeline(model)
     contacts = pipeline.contacts()
     tail = {} if colour_tail is None else {"contact_colour_tail_max": int(colour_tail)}
-    solver = SolverPGS(model, contact_capacity=pipeline.contact_capacity, iterations_max=sweeps, tolerance=0.0,
-                       record_residuals=True, warm_start_factor=0.0, method=method,
-                       graph_sweeps=graph, **tail)
+    tuning = dataclasses.replace(SolverTuning.for_device(device), graph_sweeps=bool(graph), **tail)
+    solver = SolverPGS(model, contact_capacity=pipeline.contact_capacity,
+                       options=SolverOptions(iterations=sweeps, tolerance=0.0, warm_start_factor=0.0, method=method),
+                       tuning=tuning, record_residuals=True)
     state = model.state()
     dt = 1.0e-5
     pipeline.collide(state, contacts)
@@ -158,10 +161,10 @@ def main(argv=None):
                    choices=list(METHODS),
                    help="one or more methods, each run on the same packing")
     p.add_argument("--graph", default="on", choices=["on", "off", "both"],
-                   help="CUDA graphs of the sweeps between convergence checks (SolverOptions.graph_sweeps); "
+                   help="CUDA graphs of the sweeps between convergence checks (SolverTuning.graph_sweeps); "
                         "both: every case twice, off then on, in this run")
     p.add_argument("--colour-tail", type=int, nargs="+", default=None,
-                   help="contact_colored: one or more SolverOptions.contact_colour_tail_max (0: one launch per "
+                   help="contact_colored: one or more SolverTuning.contact_colour_tail_max (0: one launch per "
                         "colour), each run on the same packing; default: the solver's default")
     args = p.parse_args(argv)
     wp.config.quiet = True

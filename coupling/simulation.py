@@ -337,7 +337,7 @@ def _make_solver(model, cfg, contact_capacity: int):
     """The NSCD PGS solver with the scene's [nscd] settings."""
     from nscd.solver import SolverOptions, SolverPGS
 
-    opts = SolverOptions(iterations_max=int(cfg.iterations), tolerance=float(cfg.tolerance), omega=float(cfg.sor),
+    opts = SolverOptions(iterations=int(cfg.iterations), tolerance=float(cfg.tolerance), omega=float(cfg.sor),
                          method=str(cfg.method))
     return SolverPGS(model, options=opts, contact_capacity=int(contact_capacity))
 

@@ -9,7 +9,7 @@ One step of size h (``../shared/docs/METHOD.md`` §3; eq. 5–6 of the paper; An
    (φ < −ε: overlap), 0 in the dead band |φ| ≤ ε;
    warm start γ⁰ = γ of the previous step's contact with the same (shape pair, feature);
 3. projected SOR sweeps γ ← Π_K(γ − (ω/W̄)(Dᵀu + b)), stopping when the residual
-   r = max_c ‖Δγ_c‖ W̄_c/ω (m/s) falls below ``tolerance`` or after ``iterations_max``;
+   r = max_c ‖Δγ_c‖ W̄_c/ω (m/s) falls below ``tolerance`` or after ``iterations``;
    ``cpu``: true sequential Gauss–Seidel in one thread (the reference); ``cuda``:
    contact-parallel Gauss–Seidel over a greedy edge colouring of the contact graph
    (``contact_colored``, docs/nscd.md); option: mass-splitting Jacobi;
@@ -27,8 +27,9 @@ from geometry.checks import check_choice, check_range
 from nscd import solver_kernels as K
 from nscd.constants import BODY_DYNAMIC, SHAPE_PLANE
 from nscd.plans import PlanCache
+from nscd.tuning import SolverTuning
 
-__all__ = ["METHODS", "SolverOptions", "SolverPGS", "UnbalancedForce"]
+__all__ = ["METHODS", "SolverOptions", "SolverPGS", "SolverTuning", "UnbalancedForce"]
 
 #: PGS variants of :class:`SolverOptions` ``method``
 METHODS = ("auto", "gauss_seidel", "contact_colored", "jacobi")
@@ -36,91 +37,59 @@ METHODS = ("auto", "gauss_seidel", "contact_colored", "jacobi")
 _EMPTY = np.uint64(0xFFFFFFFFFFFFFFFF)
 
 
+#: dead band ε of the gap stabilisation per unit of the smallest non-plane shape radius (about
+#: 40× the float32 rounding of a position 30 radii from the origin; docs/nscd.md)
+GAP_TOLERANCE_RATIO = 1.0e-5
+#: extra factor on the warm start of a contact that ended the previous step loaded (γ_n > 0)
+#: yet separating faster than 0.1 v_rec beyond its bias: a truncated solve's impulses wind up
+#: on heavy-on-light stacks and make the heavy grain hop; resting contacts keep the full warm start
+WARM_START_SEPARATING = 0.5
+#: a body is "light" when it touches a finite-mass body more than this many times heavier
+LIGHT_MASS_RATIO = 10.0
+#: cap on the light-body sweeps per sweep (gauss_seidel) and factor of ``local_sweeps`` in the
+#: parallel methods' light polish (at most local_sweeps · this sweeps)
+LOCAL_SWEEPS_MAX = 100
+
+
 @dataclass(kw_only=True)
 class SolverOptions:
-    """Options of :class:`SolverPGS`.
+    """Physics and numerics of :class:`SolverPGS`: every field changes the results (how fast
+    they come is :class:`nscd.tuning.SolverTuning`). SI units.
 
-    iterations_max: sweeps per step (1..100000); tolerance: residual stop (m/s, ≥ 0);
-    omega: over-relaxation ω in (0, 2); recovery_speed_max: cap on the separation speed that
-    corrects an overlap (m/s, > 0); warm_start_factor: fraction of last step's impulse used as
-    first guess ([0, 1]); warm_start_separating: extra factor on the warm start of a contact
-    that ended the previous step loaded (γ_n > 0) yet separating faster than 0.1 v_rec beyond
-    its bias ([0, 1], default 0.5: a truncated solve's impulses wind up on heavy-on-light
-    stacks and make the heavy grain hop; resting contacts keep the full warm start); gap_tolerance: dead band ε of the gap stabilisation (m, ≥ 0; default
-    1e-5 × the smallest non-plane shape radius, about 40× the float32 rounding of a position
-    30 radii from the origin); method: "auto" (cpu → "gauss_seidel", cuda → "contact_colored", the faster CUDA
-    method at the same residual per sweep; docs/nscd.md, docs/benchmarks.md),
-    "gauss_seidel" (sequential), "contact_colored" (parallel Gauss–Seidel, one thread per contact, over a per-step greedy
-    colouring of the contacts such that no two contacts of a colour share a dynamic body) or
-    "jacobi" (mass-splitting Jacobi); record_residuals: keep the residual of every sweep;
-    residual_check_every: contact_colored/jacobi only, read the on-device convergence
-    flag on the host every this many sweeps to stop launching (0: never, always
-    ``iterations_max`` launches; with ``graph_sweeps`` the flag is read one block late, so the
-    GPU does not wait for the host);
-    graph_sweeps: contact_colored/jacobi on CUDA only, capture the
-    ``residual_check_every`` sweeps between two host checks once into a CUDA graph and replay
-    it (one graph launch instead of colours + 1 (contact_colored) or 3 (jacobi)
-    kernel launches per sweep, the same kernels; ignored on the CPU);
-    contact_colours_max: contact_colored only, colour cap K (2..64, a 64-bit used-colour mask
-    per body): colours 0..K−2 are swept one thread per contact, colour K−1 takes the contacts
-    that found no free colour (or were still uncoloured after ``contact_colour_rounds_max``
-    colouring rounds) and is swept by one thread in order — slower, never dropped; the count
-    is in :meth:`SolverPGS.colour_stats`; contact_colour_rounds_max: contact_colored only,
-    cap on the colouring rounds per step (≥ 1; a round colours at least the uncoloured
-    contact of highest priority, in practice ≈ the largest dynamic-body degree and more);
-    contact_colour_tail_max: contact_colored only, the last parallel colours holding together
-    at most this many contacts (0..100000; 0: off) are swept by one thread in order, together
-    with the overflow colour: one launch instead of one per tiny colour (a greedy colouring
-    ends in colours of a few contacts, each a whole launch of latency); within a colour no two
-    contacts share a dynamic body, so the order does not change the result (bit for bit on
-    the CPU);
-    local_sweeps: gauss_seidel: extra sweeps after each sweep over the contacts of
-    "light" bodies — bodies touching a finite-mass body more than light_mass_ratio (≥ 1)
-    times heavier — whose PGS modes converge at ≈ 1 − m_light/m_heavy per sweep (fragments
-    under grains); raised per step to (largest mass ratio)/iterations_max, capped at
-    local_sweeps_max; cheap while the light bodies are few. contact_colored, jacobi: after
-    their parallel sweeps, one thread sweeps the light bodies' contacts in sequence until
-    their residual is below tolerance, at most min(mass ratio + 1, local_sweeps ·
-    local_sweeps_max) sweeps (light_polish_kernel; without it a 10³ × heavier sphere on a
-    light one hopped by 0.03–0.06 r); 0 turns both off.
+    ``method`` "auto": cpu → "gauss_seidel" (sequential, the reference), cuda →
+    "contact_colored" (parallel Gauss–Seidel over a per-step greedy colouring of the contacts,
+    no two contacts of a colour sharing a dynamic body; docs/nscd.md); "jacobi":
+    mass-splitting Jacobi. The colour cap and colouring rounds of "contact_colored" change the
+    colours, so the sweep order and the results. ``local_sweeps``: gauss_seidel sweeps the
+    contacts of light bodies (a mass ratio above :data:`LIGHT_MASS_RATIO` to a partner, their
+    PGS modes converge at ≈ 1 − m_light/m_heavy per sweep) this many extra times after each
+    sweep, raised per step to (largest mass ratio)/iterations, capped at
+    :data:`LOCAL_SWEEPS_MAX`; contact_colored and jacobi sweep them in one thread after their
+    parallel sweeps until their residual is below ``tolerance``, at most min(mass ratio + 1,
+    local_sweeps · LOCAL_SWEEPS_MAX) sweeps; 0 turns both off.
     """
 
-    iterations_max: int = 200
-    tolerance: float = 1.0e-6
-    omega: float = 1.0
-    recovery_speed_max: float = 0.01
-    gap_tolerance: float | None = None
-    warm_start_factor: float = 1.0
-    warm_start_separating: float = 0.5
-    method: str = "auto"
-    record_residuals: bool = False
-    residual_check_every: int = 10
-    graph_sweeps: bool = True
-    local_sweeps: int = 10
-    local_sweeps_max: int = 100
-    light_mass_ratio: float = 10.0
-    contact_colours_max: int = 64
-    contact_colour_rounds_max: int = 256
-    contact_colour_tail_max: int = 4
+    iterations: int = 200  #: PGS sweeps per step, at most (the scene's [nscd] iterations)
+    tolerance: float = 1.0e-6  #: m/s, the sweeps stop once the residual max_c ‖Δγ_c‖ W̄_c/ω is below this
+    omega: float = 1.0  #: over-relaxation factor ω of the sweeps (the scene's [nscd] sor)
+    recovery_speed_max: float = 0.01  #: m/s, cap on the separation speed that corrects an overlap (v_rec)
+    warm_start_factor: float = 1.0  #: share of the previous step's impulse taken as the first guess
+    method: str = "auto"  #: PGS variant: auto, gauss_seidel, contact_colored or jacobi (METHODS)
+    local_sweeps: int = 10  #: extra sweeps over the contacts of light bodies (0: off; see the class doc)
+    contact_colours_max: int = 64  #: contact_colored: colour cap K; colour K − 1 takes the rest, swept by one thread
+    contact_colour_rounds_max: int = 256  #: contact_colored: colouring rounds per step, at most; the uncoloured rest joins colour K − 1
 
     def __post_init__(self):
-        check_range("solver.iterations_max", self.iterations_max, low=1, high=100000, integer=True)
+        check_range("solver.iterations", self.iterations, low=1, high=100000, integer=True)
         check_range("solver.tolerance", self.tolerance, low=0.0)
         check_range("solver.omega", self.omega, low=0.0, high=2.0, low_inclusive=False, high_inclusive=False)
         check_range("solver.recovery_speed_max", self.recovery_speed_max, low=0.0, low_inclusive=False)
-        if self.gap_tolerance is not None:
-            check_range("solver.gap_tolerance", self.gap_tolerance, low=0.0)
         check_range("solver.warm_start_factor", self.warm_start_factor, low=0.0, high=1.0)
-        check_range("solver.warm_start_separating", self.warm_start_separating, low=0.0, high=1.0)
-        check_range("solver.local_sweeps", self.local_sweeps, low=0, high=100000, integer=True)
-        check_range("solver.local_sweeps_max", self.local_sweeps_max, low=0, high=100000, integer=True)
-        check_range("solver.light_mass_ratio", self.light_mass_ratio, low=1.0)
-        check_range("solver.residual_check_every", self.residual_check_every, low=0, integer=True)
         check_choice("solver.method", self.method, METHODS)
+        check_range("solver.local_sweeps", self.local_sweeps, low=0, high=100000, integer=True)
         check_range("solver.contact_colours_max", self.contact_colours_max, low=2, high=64, integer=True)
         check_range("solver.contact_colour_rounds_max", self.contact_colour_rounds_max, low=1, high=100000,
                     integer=True)
-        check_range("solver.contact_colour_tail_max", self.contact_colour_tail_max, low=0, high=100000, integer=True)
 
 
 @dataclass(kw_only=True)
@@ -135,16 +104,20 @@ class UnbalancedForce:
 
 
 class SolverPGS:
-    """Projected Gauss–Seidel solver of the cone complementarity problem (see module doc)."""
+    """Projected Gauss–Seidel solver of the cone complementarity problem (see module doc).
 
-    def __init__(self, model, *, options: SolverOptions | None = None, contact_capacity: int, **kwargs):
-        if options is None:
-            options = SolverOptions(**kwargs)
-        elif kwargs:
-            raise TypeError("give either options= or option keywords, not both")
+    ``options``: :class:`SolverOptions` (None: the defaults); ``tuning``:
+    :class:`nscd.tuning.SolverTuning` (None: :meth:`SolverTuning.for_device` of the model's
+    device); ``record_residuals``: keep the residual of every sweep (:meth:`residuals`)."""
+
+    def __init__(self, model, *, contact_capacity: int, options: SolverOptions | None = None,
+                 tuning: SolverTuning | None = None, record_residuals: bool = False):
         check_range("solver.contact_capacity", contact_capacity, low=1, integer=True)
         self.model = model
-        self.options = options
+        self.options = SolverOptions() if options is None else options
+        self.tuning = SolverTuning.for_device(model.device) if tuning is None else tuning
+        self.record_residuals = bool(record_residuals)
+        options = self.options
         dev = model.device
         method = options.method
         if method == "auto":
@@ -178,7 +151,7 @@ class SolverPGS:
             (("table_index",), self.table_size, wp.int32),
         ))
         self.table_key = wp.full(self.table_size, value=wp.uint64(_EMPTY), dtype=wp.uint64, device=dev)
-        self.residual_history = z(options.iterations_max, dtype=wp.float32, device=dev)
+        self.residual_history = z(options.iterations, dtype=wp.float32, device=dev)
         if method == "contact_colored":
             ncap = int(options.contact_colours_max)
             alloc((
@@ -205,11 +178,9 @@ class SolverPGS:
         # the graphs hold the plans' arrays: dropped with the plans, whose ids may then be reused
         self._plans = PlanCache(on_clear=self._graphs.clear)
         self._graph_variant = None  # contact_colored: (colours, overflow, launch dim) of this step's sweep
-        if options.gap_tolerance is None:
-            radii = model.shape_radius_np[model.shape_type_np != SHAPE_PLANE]
-            self.gap_tolerance = 1.0e-5 * float(radii.min()) if radii.size else 0.0
-        else:
-            self.gap_tolerance = float(options.gap_tolerance)
+        #: m, dead band ε of the gap stabilisation (GAP_TOLERANCE_RATIO × the smallest non-plane radius)
+        radii = model.shape_radius_np[model.shape_type_np != SHAPE_PLANE]
+        self.gap_tolerance = GAP_TOLERANCE_RATIO * float(radii.min()) if radii.size else 0.0
 
     # ------------------------------------------------------------------ step
     def step(self, state_in, state_out, contacts, dt: float) -> None:
@@ -230,8 +201,8 @@ class SolverPGS:
         if self.method == "gauss_seidel":
             solve[0]()
         else:  # contact_colored, jacobi: sweeps launched from the host, converged flag read every k sweeps
-            every = int(self.options.residual_check_every)
-            n = int(self.options.iterations_max)
+            every = int(self.tuning.residual_check_every)
+            n = int(self.options.iterations)
             it = 0
             graph = self._sweep_graph((key, self._graph_variant), solve, every) if every and every <= n else None
             if graph is not None:
@@ -277,8 +248,8 @@ class SolverPGS:
 
     def _sweep_graph(self, key, solve, every: int):
         """CUDA graph of ``every`` sweeps of the plan ``key`` (captured on first use), or None on
-        the CPU / with ``graph_sweeps`` off."""
-        if not (self.options.graph_sweeps and self.model.device.is_cuda):
+        the CPU / with ``SolverTuning.graph_sweeps`` off."""
+        if not (self.tuning.graph_sweeps and self.model.device.is_cuda):
             return None
         graph = self._graphs.get(key)
         if graph is None:
@@ -317,7 +288,7 @@ class SolverPGS:
         pre.append(rec(K.prepare_contacts_kernel, C,
                        [m.shape_material, m.material_friction, m.material_count, m.shape_count, C, dt,
                         float(o.recovery_speed_max), self.gap_tolerance, float(o.omega), split,
-                        float(o.warm_start_factor), float(o.warm_start_separating), self.table_mask,
+                        float(o.warm_start_factor), float(WARM_START_SEPARATING), self.table_mask,
                         state_in.body_q, self.body_inv_mass_vec,
                         self.body_inv_inertia_world, self.body_contact_count, contacts.count, contacts.shape_a,
                         contacts.shape_b, contacts.body_a, contacts.body_b, contacts.point, contacts.normal,
@@ -331,15 +302,15 @@ class SolverPGS:
                             self.c_t2, self.c_ra, self.c_rb, contacts.impulse, self.body_inv_mass_vec,
                             self.body_inv_inertia_world],
                            [state_out.body_v, state_out.body_w]))
-        record = 1 if o.record_residuals else 0
+        record = 1 if self.record_residuals else 0
         finish = []  # launches before finish_contacts_kernel, which reads contacts.impulse
         if self.method == "gauss_seidel":
             local = int(o.local_sweeps)
             if local > 0:
                 pre += self._light_body_launches(contacts, rec)
             solve = [rec(K.gauss_seidel_kernel, 1,
-                         [C, int(o.iterations_max), float(o.tolerance), float(o.omega), record, local,
-                          int(o.local_sweeps_max),
+                         [C, int(o.iterations), float(o.tolerance), float(o.omega), record, local,
+                          int(LOCAL_SWEEPS_MAX),
                           contacts.count, contacts.body_a, contacts.body_b, contacts.normal, self.c_t1, self.c_t2,
                           self.c_ra, self.c_rb, self.c_step, self.c_mu, self.c_bias, self.body_inv_mass_vec,
                           self.body_inv_inertia_world, self.stiff_list, self.stiff_count, self.mass_ratio_max],
@@ -357,7 +328,7 @@ class SolverPGS:
                     [contacts.impulse, self.body_dv, self.body_dw, self.residual]),
                 rec(K.jacobi_bodies_kernel, B, [self.solve_done],
                     [self.body_dv, self.body_dw, state_out.body_v, state_out.body_w]),
-                rec(K.jacobi_check_kernel, 1, [float(o.tolerance), int(o.iterations_max), record],
+                rec(K.jacobi_check_kernel, 1, [float(o.tolerance), int(o.iterations), record],
                     [self.residual, self.solve_done, self.solve_stats, self.residual_history]),
             ]
         if self.method != "gauss_seidel" and int(o.local_sweeps) > 0:
@@ -366,7 +337,7 @@ class SolverPGS:
             # body on a light one hopped with the parallel variants at a mass ratio of 10^3)
             pre += self._light_body_launches(contacts, rec)
             finish = finish + [rec(K.light_polish_kernel, 1,
-                                   [C, 1, int(o.local_sweeps) * int(o.local_sweeps_max),
+                                   [C, 1, int(o.local_sweeps) * int(LOCAL_SWEEPS_MAX),
                                     float(o.tolerance), float(o.omega), contacts.body_a, contacts.body_b,
                                     contacts.normal, self.c_t1, self.c_t2, self.c_ra, self.c_rb, self.c_step,
                                     self.c_mu, self.c_bias, self.body_inv_mass_vec, self.body_inv_inertia_world,
@@ -385,12 +356,12 @@ class SolverPGS:
 
     def _light_body_launches(self, contacts, rec) -> list:
         """Launches that mark the light bodies (mass ratio to a contact partner above
-        ``light_mass_ratio``) and list their contacts, for the sequential light sweeps."""
+        :data:`LIGHT_MASS_RATIO`) and list their contacts, for the sequential light sweeps."""
         m = self.model
         C = self.contact_capacity
         return [self.body_light.zero_, self.stiff_count.zero_, self.mass_ratio_max.zero_,
                 rec(K.mark_light_bodies_kernel, C,
-                    [C, float(self.options.light_mass_ratio), m.body_inv_mass, contacts.count, contacts.body_a,
+                    [C, float(LIGHT_MASS_RATIO), m.body_inv_mass, contacts.count, contacts.body_a,
                      contacts.body_b], [self.body_light, self.mass_ratio_max]),
                 rec(K.stiff_list_kernel, C,
                     [C, contacts.count, contacts.body_a, contacts.body_b, self.body_light],
@@ -455,7 +426,7 @@ class SolverPGS:
                 sequential[first, last] = sweep(first, 1, 1, last).launch
             return sequential[first, last]
 
-        check = rec(K.jacobi_check_kernel, 1, [float(o.tolerance), int(o.iterations_max), 1 if o.record_residuals else 0],
+        check = rec(K.jacobi_check_kernel, 1, [float(o.tolerance), int(o.iterations), 1 if self.record_residuals else 0],
                     [self.residual, self.solve_done, self.solve_stats, self.residual_history])
         solve = []  # filled in place each step by colour()
 
@@ -482,9 +453,10 @@ class SolverPGS:
             # the tail: the last parallel colours with at most contact_colour_tail_max contacts
             # in all, swept by one thread with the overflow colour (contiguous in sort order)
             npar, tail = ncol, 0
-            if o.contact_colour_tail_max > 0 and ncol:
+            tail_max = int(self.tuning.contact_colour_tail_max)
+            if tail_max > 0 and ncol:
                 sizes = self.colour_size.numpy()[:ncol]
-                while npar > 0 and tail + int(sizes[npar - 1]) <= o.contact_colour_tail_max:
+                while npar > 0 and tail + int(sizes[npar - 1]) <= tail_max:
                     npar -= 1
                     tail += int(sizes[npar])
             self.colour_info_last = {"colours": ncol + (1 if nover else 0), "parallel_colours": ncol,
@@ -522,7 +494,7 @@ class SolverPGS:
         return float(self.solve_stats.numpy()[1])
 
     def residuals(self) -> np.ndarray:
-        """Residual (m/s) after each sweep of the last step (needs ``record_residuals``)."""
+        """Residual (m/s) after each sweep of the last step (needs ``record_residuals=True``)."""
         return self.residual_history.numpy()[: self.iterations()].copy()
 
     def _body_sums(self, contacts):

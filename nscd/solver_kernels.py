@@ -567,7 +567,7 @@ def stiff_list_kernel(
 def gauss_seidel_kernel(
     # Model:
     contact_capacity: int,
-    iterations_max: int,
+    iterations: int,
     tolerance: float,
     omega: float,
     record_residuals: int,
@@ -601,17 +601,17 @@ def gauss_seidel_kernel(
     order, updating body velocities after each contact, until the residual
     r = max_c ‖Δγ_c‖ W̄_c/ω (m/s, the projected velocity error) < tolerance. After each
     sweep, extra sweeps over the contacts of light bodies (stiff_list): local_sweeps, raised
-    to ratio_max/iterations_max (capped at local_sweeps_max) so that the light contacts get
+    to ratio_max/iterations (capped at local_sweeps_max) so that the light contacts get
     about as many sweeps as the mass ratio their slow mode needs."""
     nc = wp.min(contact_count[0], contact_capacity)
     ns = wp.min(stiff_count[0], contact_capacity)
     local = local_sweeps
     if ns > 0 and local_sweeps > 0:
-        need = int(wp.min(mass_ratio_max[0] / float(iterations_max), float(local_sweeps_max))) + 1
+        need = int(wp.min(mass_ratio_max[0] / float(iterations), float(local_sweeps_max))) + 1
         local = wp.max(local, wp.min(need, local_sweeps_max))
     res = float(0.0)
     it = int(0)
-    while it < iterations_max:
+    while it < iterations:
         res = float(0.0)
         for c in range(nc):
             r = _gs_contact(c, omega, contact_body_a, contact_body_b, contact_normal, c_t1, c_t2, c_ra, c_rb,
@@ -751,7 +751,7 @@ def jacobi_bodies_kernel(
 def jacobi_check_kernel(
     # Model:
     tolerance: float,
-    iterations_max: int,
+    iterations: int,
     record_residuals: int,
     # State out:
     residual: wp.array(dtype=wp.float32),
@@ -765,7 +765,7 @@ def jacobi_check_kernel(
         return
     r = residual[0]
     iteration = int(solve_stats[0])
-    if iteration >= iterations_max:
+    if iteration >= iterations:
         return
     solve_stats[0] = float(iteration + 1)
     solve_stats[1] = r

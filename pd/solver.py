@@ -23,8 +23,9 @@ import warp as wp
 
 from geometry.checks import ConfigError, check_choice, check_range
 from pd import solver_kernels as K
+from pd.tuning import ADRTuning
 
-__all__ = ["ADROptions", "SolverADR", "LoadStepResult"]
+__all__ = ["ADROptions", "ADRTuning", "SolverADR", "LoadStepResult"]
 
 
 def _require_contiguous(*arrays):
@@ -46,7 +47,7 @@ def _require_aligned16(*arrays):
 
 
 def _pack_deltas(model):
-    """(bond_delta, word point stride) of the "compact" slot loads (:class:`ADROptions`): d = j − i of slots
+    """(bond_delta, word point stride) of the "compact" slot loads (:class:`ADRTuning`): d = j − i of slots
     4w … 4w + 3 of point i in the 16-bit fields of uint64 word w (0 = empty slot), one launch
     on the model's device (pd.solver_kernels.pack_deltas_kernel); ValueError when some |d| >
     32767."""
@@ -61,9 +62,9 @@ def _pack_deltas(model):
     worst = int(overflow.numpy()[0])
     if worst > 0:
         raise ValueError(
-            f"ADROptions slot loads 'compact' need every bond's neighbour index within 32767 of its point's "
+            f"ADRTuning slot loads 'compact' need every bond's neighbour index within 32767 of its point's "
             f"(16-bit deltas), but some bond spans |j - i| = {worst}: a grain's points are numbered far apart "
-            f"(an unstructured grain of more than 32,767 points); set ADROptions.dilatation_slot_loads and "
+            f"(an unstructured grain of more than 32,767 points); set ADRTuning.dilatation_slot_loads and "
             f"force_slot_loads to 'plain' or 'prefetch' for this model")
     _require_contiguous(delta)
     if delta.ptr % 8 != 0:
@@ -71,89 +72,26 @@ def _pack_deltas(model):
     return delta, point_stride
 
 
-#: batches from this many PD points get the register cap 32 when both bond kernels use "plain"
-#: slot loads, smaller ones 40 (auto_max_registers)
-AUTO_REGISTERS_POINTS = 800_000
-#: register cap of the automatic choice for a bond kernel whose slot loads are "prefetch" or "compact"
-AUTO_REGISTERS_NON_PLAIN = 40
-#: register cap of the automatic choice for a bond kernel with "compact_prefetch" slot loads
-AUTO_REGISTERS_COMPACT_PREFETCH = 48
-
-#: ``ADROptions`` "auto" slot loads per device kind: (dilatation, force)
-AUTO_SLOT_LOADS = {"cuda": ("prefetch", "compact_prefetch"), "cpu": ("plain", "plain")}
-
-
-def auto_slot_loads(device) -> tuple:
-    """(dilatation, force) slot loads of ``ADROptions`` "auto" on ``device``. CUDA: the
-    dilatation kernel prefetches slot k + 1's index and flag, the force kernel reads compact
-    slots one ahead ("compact_prefetch") — the faster mode of each kernel on an H100 (fast math,
-    packed, each at its best cap, docs/benchmarks.md), ms per launch at 512 grains:
-    dilatation plain 1.12, prefetch 0.79 (cap 40), compact 0.85, compact_prefetch 0.82 (session
-    9–10); force plain 0.79, prefetch 0.80, compact 0.73, compact_prefetch 0.69 (cap 48, session
-    10). The CPU: plain (the compact kernels were 12 % slower there; every mode gives the same
-    results bit for bit)."""
-    return AUTO_SLOT_LOADS["cuda" if wp.get_device(device).is_cuda else "cpu"]
-
-
-def auto_max_registers(point_count: int, slot_loads: tuple = ("plain", "plain")) -> tuple:
-    """(dilatation, force) register caps of the bond kernels for a batch of ``point_count`` points
-    (``ADROptions.max_registers`` = None) and their (dilatation, force) ``slot_loads``; each kernel
-    is its own module, so each takes the cap of its own mode:
-
-    - both "plain": 32 from :data:`AUTO_REGISTERS_POINTS` points, else 40 (with packed loads and
-      fast math 32 is faster for large batches and slower for small ones; the measured figures are
-      in docs/benchmarks.md and CHANGELOG.md); a "plain" kernel beside a non-plain one: 40;
-    - "prefetch", "compact": :data:`AUTO_REGISTERS_NON_PLAIN` = 40 (the compact kernels spill at 32);
-    - "compact_prefetch": :data:`AUTO_REGISTERS_COMPACT_PREFETCH` = 48 (no spills at 48 on sm_90,
-      8–16 B at 40)."""
-    plain_only = all(mode == "plain" for mode in slot_loads)
-
-    def cap(mode):
-        if mode == "compact_prefetch":
-            return AUTO_REGISTERS_COMPACT_PREFETCH
-        if mode != "plain":
-            return AUTO_REGISTERS_NON_PLAIN
-        return 32 if plain_only and int(point_count) >= AUTO_REGISTERS_POINTS else 40
-
-    return tuple(cap(mode) for mode in slot_loads)
-
-
 @dataclass(kw_only=True)
 class ADROptions:
-    """Adaptive dynamic relaxation settings (per load step)."""
+    """Adaptive dynamic relaxation settings (per load step): physics and numerics, every field
+    changes the results (how fast they come is :class:`pd.tuning.ADRTuning`). ``fast_math`` is
+    numerics: approximate ÷ and √ change the CUDA iterates bit-wise (10 % more bond evaluations
+    per s for 512 grains, 18 % for 64, on an H100); the CPU ignores it."""
 
-    max_iterations: int = 500  # paper: 500 iterations per load step
-    tolerance: float = 1.0e-3  # relative residual ‖r‖/‖f_ext‖
-    check_interval: int = 25  # iterations between convergence checks (host syncs)
-    ramp_iterations: int = 50  # the step's load increment is ramped linearly over these iterations
-    damping_max: float = 1.9  # upper clip of c Δt (< 2)
-    stiffness_safety: float = 1.0  # λ multiplier (≥ 1 is stable)
-    breaking: str = "iteration"  # "equilibrium": break bonds after convergence, re-relax; "iteration": every iteration
-    max_break_rounds: int = 200  # break/re-relax rounds per load step ("equilibrium" mode)
-    strength_scatter: float = 0.0  # bond critical stretch s_c·(1 ± scatter), uniform, hashed per bond
-    seed: int = 0  # seed of the bond strength scatter
-    break_localisation: float = 0.95  # α: per round break only bonds with s/s_c ≥ max(1, α·max s/s_c)
-    broken_contact: float = 1.0  # κ: broken bonds in compression push back with κ·18K/(πδ⁴)·s (0 = off)
-    slot_unroll: int = 1  # bond slots per load group of the bond kernels (1, 2, 4, 8; same results; 1 fastest on an H200)
-    max_registers: int | None = None  # cap on registers per CUDA thread of both bond kernels: None = automatic per kernel (auto_max_registers: by slot loads and batch size, 32 to 48), 0 = compiler's choice, else 16..255
-    fast_math: bool = True  # CUDA only: bond kernels built with fast math (approximate ÷ and √, flush to zero; 10 % more bond evaluations per s for 512 grains, 18 % for 64, on an H100); the CPU ignores it
-    packed_loads: bool = True  # bond kernels gather neighbour state as vec4, one 128-bit load per bond ((u, 0), then (u, θ); lattice slot offset + length in one vec4): fewer load instructions; (u, 0) is written by the ADR update beside u; same results bit for bit
-    #: How each bond kernel reads a slot's neighbour index and intact flag, one of "auto",
-    #: "plain", "prefetch", "compact", "compact_prefetch" (pd.solver_kernels.SLOT_LOADS): "plain",
-    #: an int32 and a uint8 load per slot; "prefetch", slot k + 1's two loads issued while slot
-    #: k's neighbour is gathered (software pipelining, 2 registers; needs slot_unroll = 1);
-    #: "compact", the neighbour as a 16-bit delta d = j − i, four slots to a 64-bit word (built by
-    #: the solver at init; 0 = empty slot; the word loaded every 4th slot) and the flag as one bit
-    #: of ``State.bond_intact_bits`` (32 slots to a uint32, loaded every 32nd): streamed bytes per
-    #: slot 2 + 1/8 instead of 4 + 1 (SolverADR raises ValueError if some |j − i| > 32767: an
-    #: unstructured grain of > 32,767 points); "compact_prefetch", the same arrays read like
-    #: "prefetch": slot k + 1's 16-bit delta and its bit's byte loaded during slot k (no word
-    #: kept in registers; needs slot_unroll = 1; slot_unroll > 1 under "auto" would read
-    #: "compact"). "auto": auto_slot_loads
-    #: (CUDA: dilatation "prefetch", force "compact_prefetch"; CPU: "plain"). Every mode and mix gives the
-    #: same results bit for bit.
-    dilatation_slot_loads: str = "auto"
-    force_slot_loads: str = "auto"
+    max_iterations: int = 500  #: ADR iterations per load step, at most (paper: 500)
+    tolerance: float = 1.0e-3  #: relative residual ‖r‖/‖f_ext‖ of convergence (module doc)
+    check_interval: int = 25  #: iterations between convergence checks (host syncs)
+    ramp_iterations: int = 50  #: the step's load increment is ramped linearly over these iterations
+    damping_max: float = 1.9  #: upper clip of the damping c Δt (< 2)
+    stiffness_safety: float = 1.0  #: multiplier of the diagonal density λ (≥ 1 is stable)
+    breaking: str = "iteration"  #: "iteration": bonds break in every iteration; "equilibrium": after convergence, then re-relax
+    max_break_rounds: int = 200  #: break/re-relax rounds per load step ("equilibrium" mode), at most
+    strength_scatter: float = 0.0  #: bond critical stretch s_c·(1 ± scatter), uniform, hashed per bond
+    seed: int = 0  #: seed of the bond strength scatter
+    break_localisation: float = 0.95  #: α: per round break only bonds with s/s_c ≥ max(1, α·max s/s_c)
+    broken_contact: float = 1.0  #: κ: broken bonds in compression push back with κ·18K/(πδ⁴)·s (0 = off)
+    fast_math: bool = True  #: CUDA bond kernels built with fast math (approximate ÷ and √, flush to zero; changes results bit-wise); the CPU ignores it
 
     def __post_init__(self):
         check_range("max_iterations", self.max_iterations, low=1, high=10**7, integer=True)
@@ -168,18 +106,8 @@ class ADROptions:
         check_range("seed", self.seed, low=0, high=2**31 - 1, integer=True)
         check_range("break_localisation", self.break_localisation, low=0.0, high=1.0)
         check_range("broken_contact", self.broken_contact, low=0.0, high=1.0)
-        check_choice("slot_unroll", self.slot_unroll, K.SLOT_UNROLLS)
-        if self.max_registers is not None and self.max_registers != 0:
-            check_range("max_registers", self.max_registers, low=16, high=255, integer=True)
-        for name in ("dilatation_slot_loads", "force_slot_loads"):
-            mode = getattr(self, name)
-            check_choice(name, mode, ("auto",) + K.SLOT_LOADS)
-            if mode in K.PREFETCH_SLOT_LOADS and self.slot_unroll != 1:
-                raise ConfigError(f"{name} = {mode!r} needs slot_unroll = 1, got slot_unroll = {self.slot_unroll!r}")
         if not isinstance(self.fast_math, bool):
-            raise ValueError(f"fast_math = {self.fast_math!r}: must be true or false")
-        if not isinstance(self.packed_loads, bool):
-            raise ValueError(f"packed_loads = {self.packed_loads!r}: must be true or false")
+            raise ConfigError(f"fast_math = {self.fast_math!r}: must be true or false")
 
 
 @dataclass
@@ -203,31 +131,28 @@ class LoadStepResult:
 
 
 class SolverADR:
-    """Batched ADR for a :class:`pd.model.Model`; all grains advance in the same launches."""
+    """Batched ADR for a :class:`pd.model.Model`; all grains advance in the same launches.
 
-    def __init__(self, model, options: ADROptions | None = None):
+    ``options``: :class:`ADROptions` (None: the defaults); ``tuning``:
+    :class:`pd.tuning.ADRTuning` (None: :meth:`ADRTuning.for_device` of the model's device)."""
+
+    def __init__(self, model, options: ADROptions | None = None, *, tuning: ADRTuning | None = None):
         self.model = model
         self.options = options or ADROptions()
+        self.tuning = ADRTuning.for_device(model.device) if tuning is None else tuning
         #: every grain on the cubic lattice: the bond kernels drop the unstructured-grain path
         self._lattice_only = bool(np.all(model.grain_lattice.numpy() != 0))
         #: fast-math bond kernels: on CUDA when asked (Warp would build the CPU ones with fast math too)
         self._fast_math = bool(self.options.fast_math) and model.device.is_cuda
-        #: packed bond kernels (ADROptions.packed_loads): 128-bit gathers of the vec4 arrays below
-        self._packed = bool(self.options.packed_loads)
-        #: (dilatation, force) slot loads of the bond kernels (ADROptions, "auto" resolved per device)
-        auto = auto_slot_loads(model.device)
-        self.slot_loads = tuple(a if mode == "auto" else mode for mode, a in
-                                zip((self.options.dilatation_slot_loads, self.options.force_slot_loads), auto))
-        if self.options.slot_unroll != 1:  # "auto" never asks for prefetch where it cannot run
-            unpiped = {"prefetch": "plain", "compact_prefetch": "compact"}
-            self.slot_loads = tuple(unpiped.get(mode, mode) for mode in self.slot_loads)
+        #: packed bond kernels (ADRTuning.packed_loads): 128-bit gathers of the vec4 arrays below
+        self._packed = bool(self.tuning.packed_loads)
+        #: (dilatation, force) slot loads of the bond kernels (ADRTuning, "auto" resolved per device)
+        self.slot_loads = self.tuning.slot_loads(model.device)
         #: some bond kernel reads compact slots: neighbours from bond_delta below
         self._compact = any(mode in K.COMPACT_SLOT_LOADS for mode in self.slot_loads)
-        #: (dilatation, force) register caps of the bond kernels (ADROptions.max_registers, None
+        #: (dilatation, force) register caps of the bond kernels (ADRTuning.max_registers, None
         #: resolved per kernel by its slot loads and the batch size)
-        cap = self.options.max_registers
-        self.max_registers = (auto_max_registers(model.point_count, self.slot_loads) if cap is None
-                              else (int(cap), int(cap)))
+        self.max_registers = self.tuning.register_caps(model.point_count, self.slot_loads)
         G = model.grain_count
         d = model.device
         self.grain_sums = wp.zeros((3 * G, K.SUM_COUNT), dtype=wp.float32, device=d)
@@ -308,10 +233,9 @@ class SolverADR:
 
     # -- kernel launches ---------------------------------------------------------------------
     def _bond_kernels(self, scatter: bool = True):
-        """(dilatation, force) kernels for the current options and this model (cached; the force
+        """(dilatation, force) kernels for the current tuning and this model (cached; the force
         kernel has no scatter, so it is always taken from the ``scatter = True`` pair)."""
-        o = self.options
-        return K.bond_kernels(o.slot_unroll, self.max_registers, self._lattice_only, bool(scatter), self._fast_math,
+        return K.bond_kernels(self.tuning.slot_unroll, self.max_registers, self._lattice_only, bool(scatter), self._fast_math,
                               self._packed, *self.slot_loads)
 
     @staticmethod
@@ -418,7 +342,8 @@ class SolverADR:
             e_f, e_s0, e_ds = self._zero_n, self._zero_g, self._zero_g
         objs = (state_in, state_out, p_act, p_top, p_bot, p_step, p_k, p_gt, p_gb, e_f, e_s0, e_ds)
         key = tuple(id(a) for a in objs) + (dt, o.strength_scatter, o.seed, o.broken_contact, o.damping_max,
-                                             o.stiffness_safety, o.slot_unroll, self.max_registers, self._lattice_only,
+                                             o.stiffness_safety, self.tuning.slot_unroll, self.max_registers,
+                                             self._lattice_only,
                                              self._fast_math, self._packed, self.slot_loads)
         self._plan_key = key
         plan = self._plans.get(key)

@@ -131,7 +131,7 @@ def _oblique_impact(device, mu):
     """A sphere (r = 0.5 mm) touching a floor, velocity (0.3, 0, −0.2) m/s: one step."""
     from nscd.collision import CollisionPipeline
     from nscd.model import ModelBuilder
-    from nscd.solver import SolverPGS
+    from nscd.solver import SolverOptions, SolverPGS
 
     r = 0.5e-3
     b = ModelBuilder(gravity=(0.0, 0.0, 0.0), friction=[[mu, mu], [mu, mu]])
@@ -140,7 +140,8 @@ def _oblique_impact(device, mu):
     model = b.finalize(device)
     pipe = CollisionPipeline(model)
     contacts = pipe.contacts()
-    solver = SolverPGS(model, contact_capacity=pipe.contact_capacity, iterations_max=500, tolerance=1e-12)
+    solver = SolverPGS(model, contact_capacity=pipe.contact_capacity,
+                       options=SolverOptions(iterations=500, tolerance=1e-12))
     state = model.state()
     pipe.collide(state, contacts)
     solver.step(state, state, contacts, 1.0e-5)

@@ -21,7 +21,7 @@ import pytest
 from geometry.fragments import fragment_polyhedron
 from nscd.collision import CollisionPipeline
 from nscd.model import ModelBuilder, convex_hull_data, hull_mass_properties
-from nscd.solver import SolverPGS
+from nscd.solver import SolverOptions, SolverPGS
 
 G = 9.81
 R = 0.5e-3  # sphere radius (m)
@@ -47,7 +47,7 @@ def _simulate(model, steps, dt, *, every=50, state=None, box=None, **options):
     every check that no centre of those bodies is outside the box."""
     pipeline = CollisionPipeline(model)
     contacts = pipeline.contacts()
-    solver = SolverPGS(model, contact_capacity=pipeline.contact_capacity, **options)
+    solver = SolverPGS(model, contact_capacity=pipeline.contact_capacity, options=SolverOptions(**options))
     state = state or model.state()
     hist = []
     for k in range(steps):
@@ -109,7 +109,7 @@ def test_mass_ratio_1e4_heavy_sphere_on_light_sphere(device):
     model = b.finalize(device)
     assert model.body_mass[heavy[0]] / model.body_mass[light[0]] == pytest.approx(1.0e4)
     dt = 1.0e-5
-    state, contacts, solver, ke = _simulate(model, 300, dt, iterations_max=100000, tolerance=1e-9)
+    state, contacts, solver, ke = _simulate(model, 300, dt, iterations=100000, tolerance=1e-9)
     z = state.body_q.numpy()[[light[0], heavy[0]], 2]
     assert z[0] > R * (1 - 1e-4) and z[1] > 3 * R * (1 - 1e-4)
     M = model.body_mass[[light[0], heavy[0]]].sum()
@@ -158,7 +158,8 @@ def test_mass_ratio_1e3_at_the_scene_default_sweeps_does_not_hop_with_any_method
     model = b.finalize(device)
     pipeline = CollisionPipeline(model)
     contacts = pipeline.contacts()
-    solver = SolverPGS(model, contact_capacity=pipeline.contact_capacity, iterations_max=100, method=method)
+    solver = SolverPGS(model, contact_capacity=pipeline.contact_capacity,
+                       options=SolverOptions(iterations=100, method=method))
     state = model.state()
     vmax = zmax = 0.0
     for k in range(2000):
@@ -183,7 +184,7 @@ def test_mass_ratio_1e4_light_grain_pinched_between_heavy_ones(device):
     model = b2.finalize(device)
     state = model.state()
     state.body_f.assign(np.array([[1.0, 0, 0], [0, 0, 0], [-1.0, 0, 0]], dtype=np.float32))
-    state, contacts, solver, ke = _simulate(model, 300, 1.0e-5, state=state, iterations_max=100000, tolerance=1e-9)
+    state, contacts, solver, ke = _simulate(model, 300, 1.0e-5, state=state, iterations=100000, tolerance=1e-9)
     c = contacts.numpy()
     k = int(contacts.count.numpy()[0])
     f = np.linalg.norm(c["force"][:k], axis=1)
@@ -222,7 +223,7 @@ def test_grain_squeezed_by_26_contacts(device):
     f = np.zeros((model.body_count, 3), dtype=np.float32)
     f[sats] = -2.0 * dirs
     state.body_f.assign(f)
-    state, contacts, solver, ke = _simulate(model, 200, 1.0e-5, state=state, iterations_max=2000, tolerance=1e-9)
+    state, contacts, solver, ke = _simulate(model, 200, 1.0e-5, state=state, iterations=2000, tolerance=1e-9)
     c = contacts.numpy()
     k = int(contacts.count.numpy()[0])
     fn = np.linalg.norm(c["force"][:k], axis=1)
@@ -261,7 +262,7 @@ def test_cube_squeezed_by_24_spheres(device):
     f = np.zeros((model.body_count, 3), dtype=np.float32)
     f[sats] = np.array(push)
     state.body_f.assign(f)
-    state, contacts, solver, ke = _simulate(model, 200, 1.0e-5, state=state, iterations_max=2000, tolerance=1e-9)
+    state, contacts, solver, ke = _simulate(model, 200, 1.0e-5, state=state, iterations=2000, tolerance=1e-9)
     c = contacts.numpy()
     k = int(contacts.count.numpy()[0])
     fn = np.linalg.norm(c["force"][:k], axis=1)
@@ -297,7 +298,7 @@ def test_spheres_overlapping_10_percent_separate_without_exploding(device):
     _box(b, half)
     model = b.finalize(device)
     vrec = 0.01
-    state, contacts, solver, ke = _simulate(model, 2000, 1.0e-5, every=100, iterations_max=300, tolerance=1e-8,
+    state, contacts, solver, ke = _simulate(model, 2000, 1.0e-5, every=100, iterations=300, tolerance=1e-8,
                                             recovery_speed_max=vrec)
     bound = _overlap_bound(model, state, 3, vrec)
     assert ke.max() <= bound
@@ -315,7 +316,7 @@ def test_spheres_overlapping_10_percent_free_leave_at_recovery_speed(device):
     ids = b.add_spheres(positions=[[-0.45 * d, 0, 0], [0.45 * d, 0, 0]], radii=[R, R], density=RHO)
     model = b.finalize(device)
     vrec = 0.01
-    state, contacts, solver, ke = _simulate(model, 1200, 1.0e-5, every=100, iterations_max=300, tolerance=1e-9,
+    state, contacts, solver, ke = _simulate(model, 1200, 1.0e-5, every=100, iterations=300, tolerance=1e-9,
                                             recovery_speed_max=vrec)
     v = state.body_v.numpy()[ids, 0]
     np.testing.assert_allclose(v, [-0.5 * vrec, 0.5 * vrec], rtol=1e-3)
@@ -342,7 +343,7 @@ def test_cubes_overlapping_10_percent_separate(device):
     b.add_wall(point=(0, 0, 2.2 * s), normal=(0, 0, -1))
     model = b.finalize(device)
     vrec = 0.01
-    state, contacts, solver, ke = _simulate(model, 2000, 1.0e-5, every=100, iterations_max=300, tolerance=1e-8,
+    state, contacts, solver, ke = _simulate(model, 2000, 1.0e-5, every=100, iterations=300, tolerance=1e-8,
                                             recovery_speed_max=vrec)
     assert ke.max() <= _overlap_bound(model, state, 8, vrec)
     c = contacts.numpy()
@@ -374,7 +375,7 @@ def test_column_of_20_polyhedra_stays_standing(device):
     floor = b.add_wall(point=(0, 0, 0), normal=(0, 0, 1))
     model = b.finalize(device)
     dt = 1.0e-5
-    state, contacts, solver, ke = _simulate(model, 1500, dt, every=100, iterations_max=500, tolerance=1e-8)
+    state, contacts, solver, ke = _simulate(model, 1500, dt, every=100, iterations=500, tolerance=1e-8)
     q = state.body_q.numpy()[ids]
     assert np.abs(q[:, :3] - pos).max() < 1e-3 * s
     M = model.body_mass[ids].sum()
@@ -407,7 +408,7 @@ def test_sliver_and_flat_fragments_rest_on_a_floor(device, dims):
     floor = b.add_wall(point=(0, 0, 0), normal=(0, 0, 1))
     model = b.finalize(device)
     dt = 1.0e-5
-    state, contacts, solver, ke = _simulate(model, 1000, dt, every=100, iterations_max=500, tolerance=1e-9)
+    state, contacts, solver, ke = _simulate(model, 1000, dt, every=100, iterations=500, tolerance=1e-9)
     q = state.body_q.numpy()[body]
     assert q[2] == pytest.approx(0.5 * thick, abs=1e-3 * h)
     assert np.abs(q[3:5]).max() < 5e-4
@@ -443,7 +444,7 @@ def test_largest_scene_time_step_keeps_a_box_of_spheres_stable(device):
     half = 3.2 * d
     _box(b, half)
     model = b.finalize(device)
-    state, contacts, solver, ke = _simulate(model, 300, dt, every=1, box=(ids, half), iterations_max=1000,
+    state, contacts, solver, ke = _simulate(model, 300, dt, every=1, box=(ids, half), iterations=1000,
                                             tolerance=1e-9)
     assert _inside(state, ids, half)
     M = model.body_mass[ids].sum()

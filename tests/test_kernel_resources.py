@@ -56,7 +56,7 @@ def test_compact_slot_kernels_compile_for_cuda(tmp_path):
     """The compact-slot bond kernels (slot loads "compact": native 64-bit __ldg of the delta
     words, bit extraction) build for sm_90 and take the register cap, packed and not, and so
     does CUDA's automatic pair (AUTO_SLOT_LOADS["cuda"]) under its per-kernel caps."""
-    from pd.solver import AUTO_SLOT_LOADS, auto_max_registers
+    from pd.tuning import AUTO_SLOT_LOADS, auto_max_registers
 
     for packed in (False, True):
         capped = _resources(1, 32, tmp_path / f"compact{packed}", lattice_only=True, scatter=False, fast_math=True,
@@ -73,11 +73,11 @@ def test_compact_slot_kernels_compile_for_cuda(tmp_path):
 
 def test_max_registers_option_is_checked():
     from geometry.checks import ConfigError
-    from pd.solver import ADROptions
+    from pd.tuning import ADRTuning
 
-    assert ADROptions(max_registers=40).max_registers == 40
-    with pytest.raises(ConfigError, match="max_registers"):
-        ADROptions(max_registers=8)
+    assert ADRTuning(max_registers=40).max_registers == 40
+    with pytest.raises(ConfigError, match=r"tuning.max_registers = 8 .*\[16, 255\]"):
+        ADRTuning(max_registers=8)
 
 
 def test_automatic_register_cap_follows_the_batch_size():
@@ -88,9 +88,10 @@ def test_automatic_register_cap_follows_the_batch_size():
     import numpy as np
 
     from pd.model import Material, ModelBuilder
-    from pd.solver import AUTO_REGISTERS_POINTS, ADROptions, SolverADR, auto_max_registers
+    from pd.solver import SolverADR
+    from pd.tuning import AUTO_REGISTERS_POINTS, ADRTuning, auto_max_registers
 
-    assert ADROptions().max_registers is None
+    assert ADRTuning().max_registers is None and ADRTuning.for_device("cpu").max_registers is None
     assert auto_max_registers(AUTO_REGISTERS_POINTS) == (32, 32)
     assert auto_max_registers(AUTO_REGISTERS_POINTS - 1) == (40, 40)
     assert auto_max_registers(3147 * 64) == (40, 40) and auto_max_registers(3147 * 512) == (32, 32)
@@ -101,5 +102,5 @@ def test_automatic_register_cap_follows_the_batch_size():
     b.add_grain(np.mgrid[0:4, 0:4, 0:4].reshape(3, -1).T * h, spacing=h, horizon=3.015 * h, material=Material())
     model = b.finalize("cpu")
     assert SolverADR(model).max_registers == (40, 40)
-    assert SolverADR(model, ADROptions(max_registers=0)).max_registers == (0, 0)
-    assert SolverADR(model, ADROptions(max_registers=24)).max_registers == (24, 24)
+    assert SolverADR(model, tuning=ADRTuning(max_registers=0)).max_registers == (0, 0)
+    assert SolverADR(model, tuning=ADRTuning(max_registers=24)).max_registers == (24, 24)

@@ -13,6 +13,7 @@ from geometry.checks import ConfigError
 from nscd.collision import CollisionPipeline
 from nscd.model import BODY_DYNAMIC, BODY_FORCE_CONTROLLED, BODY_KINEMATIC, ModelBuilder
 from nscd.solver import SolverOptions, SolverPGS
+from nscd.tuning import SolverTuning
 from scenes import sphere_stack
 
 R = 0.5e-3
@@ -40,14 +41,15 @@ def _packing(device, rng, n_side=5, servo_mass=0.0):
     return b.finalize(device)
 
 
-def _solve_once(model, method, *, state=None, dt=1.0e-5, **options):
-    """One step from ``state`` (default: the model's) with ``method``; returns (solver, contacts,
-    state after the step)."""
+def _solve_once(model, method, *, state=None, dt=1.0e-5, record_residuals=False, **options):
+    """One step from ``state`` (default: the model's) with ``method`` and the SolverOptions
+    keywords ``options``; returns (solver, contacts, state after the step)."""
     pipeline = CollisionPipeline(model)
     contacts = pipeline.contacts()
     state = state or model.state()
     pipeline.collide(state, contacts, dt=dt)
-    solver = SolverPGS(model, contact_capacity=pipeline.contact_capacity, method=method, **options)
+    solver = SolverPGS(model, contact_capacity=pipeline.contact_capacity,
+                       options=SolverOptions(method=method, **options), record_residuals=record_residuals)
     out = model.state()
     solver.step(state, out, contacts, dt)
     return solver, contacts, out
@@ -85,7 +87,7 @@ def test_colouring_is_valid_and_close_to_the_degree(device, rng):
     is valid, the greedy bound colours ≤ 2Δ − 1 holds and, measured, colours ≤ Δ + 5 (Δ = 12:
     15–17 colours); no overflow; the same colouring twice (deterministic)."""
     model = _packing(device, rng)
-    solver, contacts, _ = _solve_once(model, "contact_colored", iterations_max=5, tolerance=0.0)
+    solver, contacts, _ = _solve_once(model, "contact_colored", iterations=5, tolerance=0.0)
     colours, degree, stats = _check_colouring(model, solver, contacts)
     c = contacts.numpy()
     walls = np.flatnonzero(model.body_flags_np != BODY_DYNAMIC)
@@ -93,7 +95,7 @@ def test_colouring_is_valid_and_close_to_the_degree(device, rng):
     assert degree == 12
     assert stats["overflow_contacts"] == 0 and not stats["rounds_capped"]
     assert colours <= 2 * degree - 1 and colours <= degree + 5
-    again, contacts2, _ = _solve_once(model, "contact_colored", iterations_max=5, tolerance=0.0)
+    again, contacts2, _ = _solve_once(model, "contact_colored", iterations=5, tolerance=0.0)
     # the same colour for the same contact: by contact key, since on CUDA the narrow phase
     # appends contacts in no fixed order (the priorities hash the key, not the list position)
     n = int(c["count"])
@@ -140,14 +142,14 @@ def test_converges_to_the_sequential_solution(device, rng, options):
     pipeline = CollisionPipeline(model)
     contacts = pipeline.contacts()
     state = model.state()
-    pre = SolverPGS(model, contact_capacity=pipeline.contact_capacity, iterations_max=200)
+    pre = SolverPGS(model, contact_capacity=pipeline.contact_capacity, options=SolverOptions(iterations=200))
     for _ in range(20):
         pipeline.collide(state, contacts, dt=1e-4)
         pre.step(state, state, contacts, 1e-4)
     out = {}
     for method in ("gauss_seidel", "contact_colored"):
         opts = options if method == "contact_colored" else {}
-        solver, contacts, after = _solve_once(model, method, state=state, dt=1e-4, iterations_max=20000,
+        solver, contacts, after = _solve_once(model, method, state=state, dt=1e-4, iterations=20000,
                                               tolerance=1e-9, warm_start_factor=0.0, local_sweeps=0,
                                               record_residuals=True, **opts)
         assert solver.residual_last() < 1e-9, method
@@ -175,7 +177,7 @@ def test_dense_packing_converges_per_sweep_like_gauss_seidel(device, rng):
     model = _packing(device, rng, n_side=4)
     res = {}
     for method in ("gauss_seidel", "contact_colored"):
-        solver, _, _ = _solve_once(model, method, iterations_max=150, tolerance=0.0, record_residuals=True,
+        solver, _, _ = _solve_once(model, method, iterations=150, tolerance=0.0, record_residuals=True,
                                    warm_start_factor=0.0, local_sweeps=0)
         res[method] = solver.residuals()
     gs, cc = res["gauss_seidel"], res["contact_colored"]
@@ -187,7 +189,7 @@ def test_dense_packing_converges_per_sweep_like_gauss_seidel(device, rng):
 
 @pytest.mark.parametrize("colours_max", [64, 6])
 def test_colour_tail_gives_the_same_steps(device, rng, colours_max):
-    """SolverOptions.contact_colour_tail_max: the last tiny colours swept by one thread in
+    """SolverTuning.contact_colour_tail_max: the last tiny colours swept by one thread in
     order with the overflow colour give the steps of one launch per colour (no two contacts of
     a colour share a dynamic body), in lockstep as above: off (0), the default (4) and 200
     (most colours sequential), with all 64 colours and with a cap of 6 (an overflow colour
@@ -208,7 +210,7 @@ def test_colour_tail_gives_the_same_steps(device, rng, colours_max):
 
 
 def _lockstep_variants(device, rng, variants: dict, *, colours_max: int) -> dict:
-    """contact_colored solvers with the options ``variants`` (name → SolverOptions keywords) in
+    """contact_colored solvers with the tunings ``variants`` (name → SolverTuning keywords) in
     lockstep over 4 warm-started steps of the dense packing (108 spheres, μ 0.3, ~500
     contacts) under gravity with a force-controlled top wall pushed down with 5 N: every step
     from the same state and contacts, each solver with its own warm-start history. CPU: the
@@ -225,9 +227,10 @@ def _lockstep_variants(device, rng, variants: dict, *, colours_max: int) -> dict
     f = np.zeros((model.body_count, 3), np.float32)
     f[servo] = [0.0, 0.0, -5.0]
     state.body_f.assign(f)
-    solvers = {p: SolverPGS(model, contact_capacity=pipeline.contact_capacity, method="contact_colored",
-                            contact_colours_max=colours_max, iterations_max=40, tolerance=6e-3,
-                            record_residuals=True, residual_check_every=5, **kw) for p, kw in variants.items()}
+    options = SolverOptions(method="contact_colored", contact_colours_max=colours_max, iterations=40, tolerance=6e-3)
+    solvers = {p: SolverPGS(model, contact_capacity=pipeline.contact_capacity, options=options,
+                            tuning=SolverTuning(residual_check_every=5, **kw), record_residuals=True)
+               for p, kw in variants.items()}
     outs = {p: model.state() for p in variants}
     exact = not wp.get_device(device).is_cuda
     dt = 1.0e-5
@@ -268,6 +271,6 @@ def test_contact_colour_options_are_validated():
     with pytest.raises(ConfigError, match="solver.contact_colour_rounds_max"):
         SolverOptions(contact_colour_rounds_max=0)
     assert SolverOptions(method="contact_colored").method == "contact_colored"
-    assert SolverOptions().contact_colour_tail_max == 4
-    with pytest.raises(ConfigError, match="solver.contact_colour_tail_max"):
-        SolverOptions(contact_colour_tail_max=-1)
+    assert SolverTuning().contact_colour_tail_max == 4
+    with pytest.raises(ConfigError, match="tuning.contact_colour_tail_max"):
+        SolverTuning(contact_colour_tail_max=-1)

@@ -561,7 +561,7 @@ def test_fast_convex_body_does_not_tunnel_at_large_dt(device, target):
     from nscd.collision import CollisionPipeline
     from nscd.convex import build_convex_hull
     from nscd.model import ModelBuilder, hull_mass_properties
-    from nscd.solver import SolverPGS
+    from nscd.solver import SolverOptions, SolverPGS
 
     s, v0, dt = 1.0e-3, 30.0, 1.0e-4
     hull = build_convex_hull(CUBE * s)
@@ -585,7 +585,7 @@ def test_fast_convex_body_does_not_tunnel_at_large_dt(device, target):
     pipe = CollisionPipeline(model)
     assert pipe.margin < 0.1 * s  # the margin alone is far below the 1 mm gap
     contacts = pipe.contacts()
-    solver = SolverPGS(model, contact_capacity=pipe.contact_capacity, iterations_max=200, tolerance=1e-9)
+    solver = SolverPGS(model, contact_capacity=pipe.contact_capacity, options=SolverOptions(iterations=200, tolerance=1e-9))
     state = model.state()
     for _ in range(5):
         pipe.collide(state, contacts, dt=dt, check=True)

@@ -10,7 +10,7 @@ import numpy as np
 from nscd.collision import CollisionPipeline
 from nscd.convex import build_convex_hull
 from nscd.model import ModelBuilder, hull_mass_properties
-from nscd.solver import SolverPGS
+from nscd.solver import SolverOptions, SolverPGS
 
 G = 9.81
 
@@ -53,7 +53,8 @@ def test_stack_of_irregular_fragments_stays_at_rest(device, rng):
     assert all(20 <= hh.vertex_count <= 32 for hh in hulls)
     pipeline = CollisionPipeline(model)
     contacts = pipeline.contacts()
-    solver = SolverPGS(model, contact_capacity=pipeline.contact_capacity, iterations_max=300, tolerance=1e-7)
+    solver = SolverPGS(model, contact_capacity=pipeline.contact_capacity,
+                       options=SolverOptions(iterations=300, tolerance=1e-7))
     state = model.state()
     for _ in range(10_000):
         pipeline.collide(state, contacts, check=False)

@@ -13,15 +13,18 @@ from nscd.collision import CollisionPipeline
 from nscd.contacts import ContactOverflowError
 from nscd.model import BODY_FORCE_CONTROLLED, BODY_KINEMATIC, ModelBuilder
 from nscd.solver import SolverOptions, SolverPGS
+from nscd.tuning import SolverTuning
 from scenes import sphere_stack
 
 G = 9.81
 
 
-def _run(model, steps, dt, *, pipeline=None, solver=None, state=None, every=None, **options):
+def _run(model, steps, dt, *, pipeline=None, solver=None, state=None, every=None, tuning=None, **options):
+    """``steps`` steps of ``dt``; ``options``: SolverOptions keywords, ``tuning``: a SolverTuning."""
     pipeline = pipeline or CollisionPipeline(model)
     contacts = pipeline.contacts()
-    solver = solver or SolverPGS(model, contact_capacity=pipeline.contact_capacity, **options)
+    solver = solver or SolverPGS(model, contact_capacity=pipeline.contact_capacity, options=SolverOptions(**options),
+                                 tuning=tuning)
     state = state or model.state()
     history = []
     for i in range(steps):
@@ -63,7 +66,7 @@ def test_rolling_without_slip_keeps_v_equal_omega_r(device, method):
     model = b.finalize(device)
     state = model.state()
     state.body_w.assign(np.array([[0.0, v0 / r, 0.0], [0.0, 0.0, 0.0]], dtype=np.float32))
-    state, *_ = _run(model, 500, 1.0e-3, state=state, method=method, iterations_max=50)
+    state, *_ = _run(model, 500, 1.0e-3, state=state, method=method, iterations=50)
     v = state.body_v.numpy()[0]
     w = state.body_w.numpy()[0]
     assert v[0] == pytest.approx(v0, rel=1e-4)
@@ -104,7 +107,7 @@ def test_heavy_grain_on_light_fragment(device):
     b.add_wall(point=(0, 0, 0), normal=(0, 0, 1))
     model = b.finalize(device)
     assert model.body_mass[heavy[0]] / model.body_mass[light[0]] == pytest.approx(1e4)
-    state, contacts, solver, hist = _run(model, 2000, 1.0e-5, every=100, iterations_max=100000,
+    state, contacts, solver, hist = _run(model, 2000, 1.0e-5, every=100, iterations=100000,
                                           tolerance=1e-8)
     for q, v, _ in hist:
         assert np.all(np.isfinite(q)) and np.all(np.isfinite(v))
@@ -144,7 +147,7 @@ def test_pile_of_spheres_settles_in_a_box(device, rng, method):
 
     e0 = sum(energy(model.body_q_np, model.body_v_np, model.body_w_np))
     pe0 = energy(model.body_q_np, model.body_v_np, model.body_w_np)[1]
-    state, contacts, solver, hist = _run(model, 1500, dt, every=50, iterations_max=100, tolerance=1e-6,
+    state, contacts, solver, hist = _run(model, 1500, dt, every=50, iterations=100, tolerance=1e-6,
                                          method=method)
     for q, v, w in hist:
         assert np.all(np.isfinite(q)) and np.all(np.isfinite(v))
@@ -203,7 +206,7 @@ def test_warm_start_reduces_iterations(device):
     model = b.finalize(device)
     its = {}
     for ws in (0.0, 1.0):
-        _, _, solver, _ = _run(model, 200, 1e-3, warm_start_factor=ws, iterations_max=1000, tolerance=1e-8)
+        _, _, solver, _ = _run(model, 200, 1e-3, warm_start_factor=ws, iterations=1000, tolerance=1e-8)
         its[ws] = solver.iterations()
     assert its[1.0] * 5 < its[0.0]
 
@@ -213,8 +216,24 @@ def test_options_reject_bad_values():
         SolverOptions(omega=2.5)
     with pytest.raises(ConfigError, match="solver.method"):
         SolverOptions(method="newton")
-    with pytest.raises(ConfigError, match="solver.iterations_max"):
-        SolverOptions(iterations_max=0)
+    with pytest.raises(ConfigError, match=r"solver.iterations = 0 .*\[1, 100000\]"):
+        SolverOptions(iterations=0)
+    with pytest.raises(ConfigError, match=r"tuning.residual_check_every = -1 .*\[0, 100000\]"):
+        SolverTuning(residual_check_every=-1)
+    with pytest.raises(ConfigError, match="tuning.graph_sweeps"):
+        SolverTuning(graph_sweeps=1)
+
+
+def test_tuning_is_resolved_for_the_device(device):
+    """SolverPGS without ``tuning=`` takes SolverTuning.for_device: CUDA graphs on CUDA only."""
+    b = ModelBuilder()
+    b.add_spheres(positions=[[0.0, 0.0, 0.001]], radii=0.001, density=2650.0)
+    model = b.finalize(device)
+    solver = SolverPGS(model, contact_capacity=8)
+    assert solver.tuning == SolverTuning.for_device(device)
+    assert solver.tuning.graph_sweeps == wp.get_device(device).is_cuda
+    assert SolverTuning.for_device("cpu") == SolverTuning(graph_sweeps=False)
+    assert solver.options == SolverOptions() and not solver.record_residuals
 
 
 @pytest.mark.parametrize("method", ["auto", "contact_colored"])
@@ -233,7 +252,7 @@ def test_force_controlled_wall_transmits_its_load(device, method):
     f = np.zeros((model.body_count, 3), np.float32)
     f[servo] = [0.3, 0.0, -F]
     state.body_f.assign(f)
-    state, contacts, solver, _ = _run(model, 600, 1e-3, state=state, iterations_max=500, tolerance=1e-9,
+    state, contacts, solver, _ = _run(model, 600, 1e-3, state=state, iterations=500, tolerance=1e-9,
                                       method=method)
     react = solver.wall_reactions(contacts, [floor, servo])
     assert react[0] == pytest.approx([0.0, 0.0, -F], abs=1e-3 * F)
@@ -248,13 +267,13 @@ def test_graph_sweeps_stop_at_convergence(device, rng, method):
     """A solve that converges after a few graph blocks stops there: the sweep count is that of
     the host loop (the device counts only sweeps before convergence; with graphs the host reads
     the flag one block late, so at most one block of no-op sweeps follows) and far below
-    iterations_max; bit for bit the same step on the CPU, where both take the host loop."""
+    iterations; bit for bit the same step on the CPU, where both take the host loop."""
     r = 0.001
     model, _ = sphere_stack(device, rng, r)
     out = []
     for graph in (False, True):
-        state, contacts, solver, _ = _run(model, 10, 1e-4, iterations_max=300, tolerance=1e-5,
-                                          residual_check_every=10, method=method, graph_sweeps=graph)
+        state, contacts, solver, _ = _run(model, 10, 1e-4, iterations=300, tolerance=1e-5, method=method,
+                                          tuning=SolverTuning(residual_check_every=10, graph_sweeps=graph))
         out.append((state.body_q.numpy(), contacts.numpy()["impulse"], solver.iterations()))
     for q, impulse, iterations in out:
         assert np.all(np.isfinite(q)) and np.all(np.isfinite(impulse))
@@ -269,7 +288,7 @@ def test_graph_sweeps_give_the_same_step(device, rng, method):
     """The sweeps between two host convergence checks replayed as one CUDA graph
     (``graph_sweeps``, cuda only) give bit-identical poses, velocities and impulses and the
     same sweep count as launching them one by one; on the CPU both take the host loop
-    (iterations_max = 25 with checks every 10: two graph blocks and a 5-sweep remainder).
+    (iterations = 25 with checks every 10: two graph blocks and a 5-sweep remainder).
     On cuda the contact list order comes from atomic slot counters, so two runs of the same
     scene are not bit-identical even without graphs (measured on an H200: 1.4 mm apart after
     20 steps of this drop, graph vs no graph 0.18 mm); there the test checks that both paths
@@ -278,8 +297,8 @@ def test_graph_sweeps_give_the_same_step(device, rng, method):
     model, pts = sphere_stack(device, rng, r)
     out = []
     for graph in (False, True):
-        state, contacts, solver, hist = _run(model, 20, 1e-4, every=5, iterations_max=25, tolerance=1e-9,
-                                             residual_check_every=10, method=method, graph_sweeps=graph)
+        state, contacts, solver, hist = _run(model, 20, 1e-4, every=5, iterations=25, tolerance=1e-9, method=method,
+                                             tuning=SolverTuning(residual_check_every=10, graph_sweeps=graph))
         out.append((hist, contacts.numpy()["impulse"], solver.iterations()))
     if wp.get_device(device).is_cuda:
         for hist, impulse, iterations in out:

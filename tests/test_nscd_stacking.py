@@ -9,7 +9,7 @@ import pytest
 
 from nscd.collision import CollisionPipeline
 from nscd.model import ModelBuilder, convex_hull_data, hull_mass_properties
-from nscd.solver import SolverPGS
+from nscd.solver import SolverOptions, SolverPGS
 
 G = 9.81
 
@@ -31,7 +31,7 @@ def _add_cubes(b, hull, positions, density):
 def _simulate(model, steps, dt, *, state=None, **options):
     pipeline = CollisionPipeline(model)
     contacts = pipeline.contacts()
-    solver = SolverPGS(model, contact_capacity=pipeline.contact_capacity, **options)
+    solver = SolverPGS(model, contact_capacity=pipeline.contact_capacity, options=SolverOptions(**options))
     state = state or model.state()
     for _ in range(steps):
         pipeline.collide(state, contacts, dt=dt, check=False)
@@ -51,7 +51,7 @@ def test_column_of_ten_cubes_stays_at_rest(device):
     _add_cubes(b, hull, pos, 79500.0)
     floor = b.add_wall(point=(0, 0, 0), normal=(0, 0, 1))
     model = b.finalize(device)
-    state, contacts, solver = _simulate(model, 10000, 1.0e-5, iterations_max=300, tolerance=1e-7)
+    state, contacts, solver = _simulate(model, 10000, 1.0e-5, iterations=300, tolerance=1e-7)
     q = state.body_q.numpy()[:10]
     assert np.all(np.isfinite(q))
     assert np.abs(q[:, :3] - pos).max() < 1e-4 * s
@@ -75,7 +75,7 @@ def test_cube_on_incline_slides_above_friction_angle(device, angle_deg, slides):
     _add_cubes(b, _cube(s), [[0.0, 0.0, 0.5 * s]], 2650.0)
     b.add_wall(point=(0, 0, 0), normal=(0, 0, 1))
     model = b.finalize(device)
-    state, _, _ = _simulate(model, steps, dt, iterations_max=200, tolerance=1e-9)
+    state, _, _ = _simulate(model, steps, dt, iterations=200, tolerance=1e-9)
     q = state.body_q.numpy()[0]
     v = state.body_v.numpy()[0]
     assert np.all(np.isfinite(q))

@@ -1,6 +1,8 @@
 """ADR solver, loads and fragment labelling on small models."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import warp as wp
@@ -11,6 +13,16 @@ from pd.loads import PlatenLoad, PointForceLoad
 from pd.model import Material, ModelBuilder
 from pd.solver import ADROptions, SolverADR
 from pd.state import State
+from pd.tuning import ADRTuning
+
+_TUNING_FIELDS = {f.name for f in dataclasses.fields(ADRTuning)}
+
+
+def _adr(**kw) -> dict:
+    """SolverADR's ``options`` (ADROptions) and ``tuning`` (ADRTuning) of the keywords ``kw``,
+    each keyword to the class that has the field."""
+    return {"options": ADROptions(**{k: v for k, v in kw.items() if k not in _TUNING_FIELDS}),
+            "tuning": ADRTuning(**{k: v for k, v in kw.items() if k in _TUNING_FIELDS})}
 
 
 def _sphere_model(device, n_grains=1, ratio=0.15, d=1.7e-3):
@@ -145,9 +157,10 @@ def test_compliant_platen_is_softer_and_balanced(device):
 
 
 def _platen_setup(model, options, lattice_only, fast_math, closure):
-    """Solver (kernel choice forced by ``lattice_only`` / ``fast_math`` when not None), a fresh
-    state and platens closing by ``closure`` of the grain height in the first load step."""
-    solver = SolverADR(model, options)
+    """Solver of ``options`` (an ADROptions or :func:`_adr`'s dict; kernel choice forced by
+    ``lattice_only`` / ``fast_math`` when not None), a fresh state and platens closing by
+    ``closure`` of the grain height in the first load step."""
+    solver = SolverADR(model, **options) if isinstance(options, dict) else SolverADR(model, options)
     if lattice_only is not None:
         solver._lattice_only = lattice_only
     if fast_math is not None:
@@ -205,15 +218,15 @@ def _assert_variants_agree(model, device, run, variants, equilibrium=None):
 
 
 def test_slot_unroll_gives_the_same_iterates(device):
-    """The bond kernels' slot load groups (ADROptions.slot_unroll) only reorder loads: with bonds
+    """The bond kernels' slot load groups (ADRTuning.slot_unroll) only reorder loads: with bonds
     breaking, scattered strengths, a lattice grain and an unstructured one, every unroll gives
     the iterates of unroll 1 bit for bit on the CPU (CUDA: as :func:`_assert_variants_agree`)."""
     model = _variant_models(device)[0]
     _assert_variants_agree(model, device, lambda unroll: _platen_iterates(
-        model, ADROptions(strength_scatter=0.1, slot_unroll=unroll), 120), (1, 4, 8),
-        lambda unroll: _platen_equilibrium(model, ADROptions(slot_unroll=unroll, tolerance=1e-6, max_iterations=5000)))
+        model, _adr(strength_scatter=0.1, slot_unroll=unroll), 120), (1, 4, 8),
+        lambda unroll: _platen_equilibrium(model, _adr(slot_unroll=unroll, tolerance=1e-6, max_iterations=5000)))
     with pytest.raises(Exception, match="slot_unroll"):
-        ADROptions(slot_unroll=3)
+        ADRTuning(slot_unroll=3)
 
 
 def test_lattice_only_kernels_give_the_same_iterates(device):
@@ -351,7 +364,7 @@ def _variant_models(device, slot_major=None):
 
 
 def test_packed_loads_give_the_same_results(device):
-    """ADROptions.packed_loads: the bond kernels gather neighbour state as vec4 (one 128-bit load
+    """ADRTuning.packed_loads: the bond kernels gather neighbour state as vec4 (one 128-bit load
     on CUDA) and read the lattice slot table as one vec4; the same floats reach the same
     arithmetic, so a loaded solve with bonds breaking gives the unpacked u, θ, damage, intact
     flags and platen forces bit for bit on the CPU (CUDA: as :func:`_assert_variants_agree`):
@@ -361,15 +374,15 @@ def test_packed_loads_give_the_same_results(device):
     mixed, held, lattice = _variant_models(device)
     kw = {"max_iterations": 150, "check_interval": 25}
     _assert_variants_agree(mixed, device, lambda flag: _loaded_solve(
-        mixed, ADROptions(strength_scatter=0.1, packed_loads=flag, **kw), no_fail=held), (False, True),
-        lambda flag: _platen_equilibrium(mixed, ADROptions(packed_loads=flag, tolerance=1e-6, max_iterations=5000)))
-    assert SolverADR(lattice, ADROptions(packed_loads=True))._lattice_only
+        mixed, _adr(strength_scatter=0.1, packed_loads=flag, **kw), no_fail=held), (False, True),
+        lambda flag: _platen_equilibrium(mixed, _adr(packed_loads=flag, tolerance=1e-6, max_iterations=5000)))
+    assert SolverADR(lattice, tuning=ADRTuning(packed_loads=True))._lattice_only
     _assert_variants_agree(lattice, device, lambda flag: _loaded_solve(
-        lattice, ADROptions(packed_loads=flag, breaking="equilibrium", max_break_rounds=3, **kw)), (False, True),
-        lambda flag: _platen_equilibrium(lattice, ADROptions(packed_loads=flag, tolerance=1e-6, max_iterations=5000)))
-    assert ADROptions().packed_loads  # default on
+        lattice, _adr(packed_loads=flag, breaking="equilibrium", max_break_rounds=3, **kw)), (False, True),
+        lambda flag: _platen_equilibrium(lattice, _adr(packed_loads=flag, tolerance=1e-6, max_iterations=5000)))
+    assert ADRTuning().packed_loads and ADRTuning.for_device(device).packed_loads  # default on
     with pytest.raises(ValueError, match="packed_loads"):
-        ADROptions(packed_loads=1)
+        ADRTuning(packed_loads=1)
 
 
 def test_packed_u_follows_every_write_of_u(device):
@@ -387,7 +400,7 @@ def test_packed_u_follows_every_write_of_u(device):
     kick = (1e-7 * rng.normal(size=(n, 3))).astype(np.float32)
 
     def run(packed):
-        solver, a, platen = _platen_setup(model, ADROptions(packed_loads=packed), None, None, 0.02)
+        solver, a, platen = _platen_setup(model, _adr(packed_loads=packed), None, None, 0.02)
         b, c = State(model), State(model)
         solver.allow_breaking = False
         out = []
@@ -434,13 +447,13 @@ def test_packed_u_follows_every_write_of_u(device):
 
 
 def _loads(modes) -> dict:
-    """ADROptions slot-load fields of ``modes``: one mode for both kernels or (dilatation, force)."""
+    """ADRTuning slot-load fields of ``modes``: one mode for both kernels or (dilatation, force)."""
     d, f = (modes, modes) if isinstance(modes, str) else modes
     return {"dilatation_slot_loads": d, "force_slot_loads": f}
 
 
 def test_prefetched_slots_give_the_same_results(device):
-    """Slot loads "prefetch" (ADROptions.dilatation_slot_loads / force_slot_loads): the bond
+    """Slot loads "prefetch" (ADRTuning.dilatation_slot_loads / force_slot_loads): the bond
     kernels load slot k + 1's neighbour index and intact flag during slot k (software
     pipelining); same loads, same arithmetic, so the same iterates as "plain", bit for bit on the
     CPU (CUDA: as :func:`_assert_variants_agree`), with bonds breaking every iteration (a slot's
@@ -451,18 +464,18 @@ def test_prefetched_slots_give_the_same_results(device):
     modes = ("plain", "prefetch", ("prefetch", "plain"), ("plain", "prefetch"))
     for packed in (False, True):
         _assert_variants_agree(mixed, device, lambda m: _loaded_solve(
-            mixed, ADROptions(strength_scatter=0.1, packed_loads=packed, **_loads(m), **kw), no_fail=held),
+            mixed, _adr(strength_scatter=0.1, packed_loads=packed, **_loads(m), **kw), no_fail=held),
             modes, lambda m: _platen_equilibrium(
-                mixed, ADROptions(packed_loads=packed, **_loads(m), tolerance=1e-6, max_iterations=5000)))
+                mixed, _adr(packed_loads=packed, **_loads(m), tolerance=1e-6, max_iterations=5000)))
     _assert_variants_agree(lattice, device, lambda m: _loaded_solve(
-        lattice, ADROptions(**_loads(m), breaking="equilibrium", max_break_rounds=3, **kw)), ("plain", "prefetch"),
-        lambda m: _platen_equilibrium(lattice, ADROptions(**_loads(m), tolerance=1e-6, max_iterations=5000)))
+        lattice, _adr(**_loads(m), breaking="equilibrium", max_break_rounds=3, **kw)), ("plain", "prefetch"),
+        lambda m: _platen_equilibrium(lattice, _adr(**_loads(m), tolerance=1e-6, max_iterations=5000)))
     with pytest.raises(ValueError, match="dilatation_slot_loads"):
-        ADROptions(dilatation_slot_loads="fetch")
+        ADRTuning(dilatation_slot_loads="fetch")
     with pytest.raises(ValueError, match="force_slot_loads.*slot_unroll"):
-        ADROptions(force_slot_loads="prefetch", slot_unroll=2)
+        ADRTuning(force_slot_loads="prefetch", slot_unroll=2)
     with pytest.raises(ValueError, match="dilatation_slot_loads = 'compact_prefetch'.*slot_unroll"):
-        ADROptions(dilatation_slot_loads="compact_prefetch", slot_unroll=4)
+        ADRTuning(dilatation_slot_loads="compact_prefetch", slot_unroll=4)
 
 
 def _host_intact_bits(model, flags):
@@ -478,7 +491,7 @@ def _host_intact_bits(model, flags):
 
 
 def test_compact_slots_give_the_same_results(device):
-    """Slot loads "compact" and "compact_prefetch" (ADROptions.dilatation_slot_loads /
+    """Slot loads "compact" and "compact_prefetch" (ADRTuning.dilatation_slot_loads /
     force_slot_loads; also mixed with "prefetch", CUDA's "auto" pair, and with each other): the bond kernels take a slot's neighbour from 16-bit deltas j − i
     (four to a 64-bit word) and its intact flag from State.bond_intact_bits (32 to a word): the
     same neighbours and flags, so the same u, θ, damage, intact flags and bits, platen forces and
@@ -497,7 +510,7 @@ def test_compact_slots_give_the_same_results(device):
         checked = []
 
         def run(model, **options):
-            out = _loaded_solve(model, ADROptions(**options, **kw), no_fail=held if model is mixed else None)
+            out = _loaded_solve(model, _adr(**options, **kw), no_fail=held if model is mixed else None)
             np.testing.assert_array_equal(out["bond_intact_bits"], _host_intact_bits(model, out["bond_intact"]))
             checked.append(options)
             return out
@@ -506,16 +519,16 @@ def test_compact_slots_give_the_same_results(device):
             _assert_variants_agree(mixed, device, lambda m: run(
                 mixed, strength_scatter=0.1, packed_loads=packed, **_loads(m)), modes,
                 lambda m: _platen_equilibrium(
-                    mixed, ADROptions(packed_loads=packed, **_loads(m), tolerance=1e-6, max_iterations=5000)))
+                    mixed, _adr(packed_loads=packed, **_loads(m), tolerance=1e-6, max_iterations=5000)))
         if slot_major is None:
             _assert_variants_agree(mixed, device, lambda m: run(
                 mixed, strength_scatter=0.1, slot_unroll=8, **_loads(m)), ("plain", "compact"),
                 lambda m: _platen_equilibrium(
-                    mixed, ADROptions(slot_unroll=8, **_loads(m), tolerance=1e-6, max_iterations=5000)))
-        assert SolverADR(lattice, ADROptions(**_loads("compact")))._lattice_only
+                    mixed, _adr(slot_unroll=8, **_loads(m), tolerance=1e-6, max_iterations=5000)))
+        assert SolverADR(lattice, tuning=ADRTuning(**_loads("compact")))._lattice_only
         _assert_variants_agree(lattice, device, lambda m: run(
             lattice, **_loads(m), breaking="equilibrium", max_break_rounds=3), modes,
-            lambda m: _platen_equilibrium(lattice, ADROptions(**_loads(m), tolerance=1e-6, max_iterations=5000)))
+            lambda m: _platen_equilibrium(lattice, _adr(**_loads(m), tolerance=1e-6, max_iterations=5000)))
         assert len(checked) >= 4
 
 
@@ -541,7 +554,7 @@ def test_intact_bits_follow_every_writer(device):
     check(other)
     assert other.bond_intact.numpy().sum() == model.bond_count
     for modes in ("plain", "compact", ("prefetch", "compact"), "compact_prefetch"):
-        solver, state, platen = _platen_setup(model, ADROptions(**_loads(modes)), None, None, 0.06)
+        solver, state, platen = _platen_setup(model, _adr(**_loads(modes)), None, None, 0.06)
         for it in range(60):
             solver.step(state, state, platen, ramp=min(1.0, it / 50))
         check(state)
@@ -563,7 +576,7 @@ def test_compact_slots_delta_words_and_range(device):
     spanning |j − i| > 32767 (points of a grain numbered far apart) is refused at solver init
     with a ValueError naming the slot-load options."""
     model = _variant_models(device)[0]
-    solver = SolverADR(model, ADROptions(**_loads(("plain", "compact"))))
+    solver = SolverADR(model, tuning=ADRTuning(**_loads(("plain", "compact"))))
     words, slot_stride, point_stride = model.slot_word_layout(4)
     n, S = model.point_count, model.bond_slot_count
     fields = solver.bond_delta.numpy().view(np.int16).reshape(-1, 4)  # (word index, q)
@@ -573,7 +586,7 @@ def test_compact_slots_delta_words_and_range(device):
     j = model.host_bond_neighbor_slots
     np.testing.assert_array_equal(got, np.where(j >= 0, j - i, 0))
     assert got.min() < 0 < got.max()  # both signs
-    assert SolverADR(model, ADROptions(**_loads("prefetch"))).bond_delta is None  # built only for compact slots
+    assert SolverADR(model, tuning=ADRTuning(**_loads("prefetch"))).bond_delta is None  # built only for compact slots
     # a line of 40,000 points whose second point is numbered last: point 0 bonds to point 39,999
     h = 1.0e-4
     x = np.zeros((40_000, 3))
@@ -583,41 +596,46 @@ def test_compact_slots_delta_words_and_range(device):
     b.add_grain(x, spacing=h, horizon=1.5 * h, material=Material())
     far = b.finalize(device)
     with pytest.raises(ValueError, match=r"'compact'.*39999.*force_slot_loads"):
-        SolverADR(far, ADROptions(**_loads(("compact", "plain"))))
-    SolverADR(far, ADROptions(**_loads("plain")))  # the general kernels take it
+        SolverADR(far, tuning=ADRTuning(**_loads(("compact", "plain"))))
+    SolverADR(far, tuning=ADRTuning(**_loads("plain")))  # the general kernels take it
 
 
 def test_slot_loads_are_resolved_and_checked(monkeypatch):
-    """ADROptions slot loads: "auto" by default, resolved per device (CUDA: dilatation
-    "prefetch", force "compact"; CPU: "plain"), "prefetch" dropped to "plain" and
+    """ADRTuning slot loads: "auto" by default, resolved per device (CUDA: dilatation
+    "prefetch", force "compact_prefetch"; CPU: "plain"; ADRTuning.for_device and SolverADR
+    without ``tuning=`` give the resolved pair), "prefetch" dropped to "plain" and
     "compact_prefetch" to "compact" under slot_unroll > 1; the register cap follows them (40 with prefetch or compact loads at any batch size, the
-    plain rule else); bad modes are refused by ADROptions and bond_kernels."""
+    plain rule else); bad modes are refused by ADRTuning and bond_kernels."""
     from geometry.checks import ConfigError
     from pd import solver_kernels as K
-    from pd.solver import AUTO_REGISTERS_POINTS, auto_max_registers, auto_slot_loads
+    from pd.tuning import AUTO_REGISTERS_POINTS, auto_max_registers, auto_slot_loads
 
-    o = ADROptions()
+    o = ADRTuning()
     assert (o.dilatation_slot_loads, o.force_slot_loads) == ("auto", "auto")
     assert auto_slot_loads("cpu") == ("plain", "plain")
+    assert ADRTuning.for_device("cpu") == ADRTuning(dilatation_slot_loads="plain", force_slot_loads="plain")
     model = _variant_models("cpu")[2]
     assert SolverADR(model).slot_loads == ("plain", "plain")
-    solver = SolverADR(model, ADROptions(**_loads(("prefetch", "compact"))))
+    assert SolverADR(model).tuning == ADRTuning.for_device("cpu")
+    solver = SolverADR(model, tuning=ADRTuning(**_loads(("prefetch", "compact"))))
     assert solver.slot_loads == ("prefetch", "compact") and solver.bond_delta is not None
     assert solver.max_registers == (40, 40)
-    assert SolverADR(model, ADROptions(slot_unroll=4, dilatation_slot_loads="compact")).slot_loads == ("compact", "plain")
+    assert SolverADR(model, tuning=ADRTuning(slot_unroll=4, dilatation_slot_loads="compact")).slot_loads == \
+        ("compact", "plain")
     big = AUTO_REGISTERS_POINTS
     assert auto_max_registers(big) == (32, 32) and auto_max_registers(big - 1) == (40, 40)
     assert auto_max_registers(big, ("prefetch", "compact")) == (40, 40)
     assert auto_max_registers(big, ("plain", "compact")) == (40, 40)
     assert auto_max_registers(big, ("compact_prefetch", "plain")) == (48, 40)
     assert auto_max_registers(big, ("prefetch", "compact_prefetch")) == (40, 48)
-    solver = SolverADR(model, ADROptions(**_loads(("plain", "compact_prefetch"))))
+    solver = SolverADR(model, tuning=ADRTuning(**_loads(("plain", "compact_prefetch"))))
     assert solver.slot_loads == ("plain", "compact_prefetch") and solver.bond_delta is not None
-    import pd.solver as S
-    monkeypatch.setitem(S.AUTO_SLOT_LOADS, "cpu", ("compact_prefetch", "prefetch"))
-    assert SolverADR(model, ADROptions(slot_unroll=2)).slot_loads == ("compact", "plain")
+    import pd.tuning as T
+    monkeypatch.setitem(T.AUTO_SLOT_LOADS, "cpu", ("compact_prefetch", "prefetch"))
+    assert SolverADR(model, tuning=ADRTuning(slot_unroll=2)).slot_loads == ("compact", "plain")
+    assert ADRTuning.for_device("cpu").slot_loads("cpu") == ("compact_prefetch", "prefetch")
     with pytest.raises(ConfigError, match="dilatation_slot_loads.*slot_unroll"):
-        ADROptions(dilatation_slot_loads="prefetch", slot_unroll=4)
+        ADRTuning(dilatation_slot_loads="prefetch", slot_unroll=4)
     with pytest.raises(ValueError, match="force_loads"):
         K.bond_kernels(1, 0, False, True, False, False, "plain", "packed")
     with pytest.raises(ValueError, match="dilatation_loads.*slot_unroll"):
@@ -637,14 +655,14 @@ def test_packed_loads_refuse_misaligned_or_strided_arrays(device):
     strided = wp.zeros(2 * n, dtype=wp.vec4, device=device)[::2]
     for name, bad, match in (("point_u4", misaligned, "16-byte aligned"), ("point_u_theta", misaligned, "16-byte aligned"),
                              ("point_u_theta", strided, "contiguous")):
-        solver, state, platen = _platen_setup(model, ADROptions(packed_loads=True), None, None, 0.01)
+        solver, state, platen = _platen_setup(model, _adr(packed_loads=True), None, None, 0.01)
         setattr(solver, name, bad)
         with pytest.raises(ValueError, match=match):
             solver.step(state, state, platen)
         with pytest.raises(ValueError, match=match):
             solver.compute_forces(state)
     # without packed loads the solver has no such arrays and launches nothing packed
-    solver = SolverADR(model, ADROptions(packed_loads=False))
+    solver = SolverADR(model, tuning=ADRTuning(packed_loads=False))
     assert solver.point_u4 is None and solver.point_u_theta is None and solver.slot_offset_length is None
 
 
