@@ -47,6 +47,9 @@ PAPER_CONFIG = ROOT / "configs" / "triaxial_crush_b0p5_s12.toml"
 
 def bench_pd(grains: int, spacing: float, device: str, kappa: float = 1.7, fast_math: bool = True) -> dict:
     from coupling.pd_exchange import GrainLoadCase, analyse_grains
+    from pd.crushing import GrainAnalysisOptions
+    from pd.model import Discretisation
+    from pd.solver import ADROptions
 
     d, gc, E = 1.0e-3, 15.0, 100.0e9
     r = 0.5 * d
@@ -56,9 +59,9 @@ def bench_pd(grains: int, spacing: float, device: str, kappa: float = 1.7, fast_
                            orientation=np.array([0, 0, 0, 1.0]), points=[[0, 0, r], [0, 0, -r]],
                            forces=[[0, 0, -k * unit], [0, 0, k * unit]], radius=r) for i, k in enumerate(ks)]
     t0 = time.perf_counter()
-    res = analyse_grains(cases, youngs_modulus=E, poisson_ratio=0.15, density=2650.0, spacing_ratio=spacing,
-                         horizon_ratio=3.015, loading_rate=1.6e6, load_step_time=6.25e-6,
-                         iterations_per_load_step=500, device=device, fast_math=fast_math)
+    options = GrainAnalysisOptions(discretisation=Discretisation(spacing_ratio=spacing), load_step_time=6.25e-6,
+                                   adr=ADROptions(break_localisation=0.0, fast_math=fast_math))
+    res = analyse_grains(cases, options=options, device=device)
     wall = time.perf_counter() - t0
     return {"grains": grains, "spacing_ratio": spacing, "device": device, "fast_math": fast_math,
             "points": res.points, "bonds": res.bonds,

@@ -46,6 +46,7 @@ def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_
     from pd.solver import ADROptions, SolverADR
     from pd.solver_kernels import PREFETCH_SLOT_LOADS
     from pd.state import State
+    from pd.tuning import ADRTuning
 
     t0 = time.perf_counter()
     model = build(n_grains, spacing_ratio, device)
@@ -58,9 +59,10 @@ def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_
             kw["max_registers"] = cap
         if (dl in PREFETCH_SLOT_LOADS or fl in PREFETCH_SLOT_LOADS) and unroll not in (None, 1):
             continue  # prefetch and compact_prefetch need slot_unroll 1
-        opts = ADROptions(fast_math=fast, packed_loads=pk, dilatation_slot_loads=dl, force_slot_loads=fl, **kw)
+        opts = ADROptions(fast_math=fast)
+        tuning = ADRTuning(packed_loads=pk, dilatation_slot_loads=dl, force_slot_loads=fl, **kw)
         state = State(model)
-        solver = SolverADR(model, opts)
+        solver = SolverADR(model, opts, tuning=tuning)
         nbytes = streamed_bytes(model, solver.slot_loads)
         platen = PlatenLoad(model)
         platen.begin_step(1e-7)
@@ -104,10 +106,10 @@ def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_
             "points": model.point_count,
             "bonds": model.bond_count,
             "slots": model.bond_slot_count,
-            "slot_unroll": opts.slot_unroll,
+            "slot_unroll": tuning.slot_unroll,
             "max_registers": solver.max_registers,
             "fast_math": opts.fast_math,
-            "packed_loads": opts.packed_loads,
+            "packed_loads": tuning.packed_loads,
             "slot_loads": list(solver.slot_loads),
             "iteration_s": dt / iterations,
             "bond_evals_per_s": model.bond_count * iterations / dt,
@@ -132,7 +134,7 @@ def streamed_bytes(model, slot_loads=("plain", "plain")) -> int:
     """DRAM traffic of one ADR iteration with every neighbour gather hitting cache (the
     roofline's lower bound): per bond slot the neighbour index (4 B) and intact flag (1 B) in
     each of the dilatation and the force kernel — in a kernel with "compact" or "compact_prefetch" slot loads
-    (``slot_loads`` = (dilatation, force), ADROptions) the 16-bit delta (2 B, in 64-bit words of
+    (``slot_loads`` = (dilatation, force), ADRTuning) the 16-bit delta (2 B, in 64-bit words of
     4 slots) and the intact bit (1/8 B, in 32-bit words), slots padded to whole words — plus
     :data:`POINT_BYTES_PER_ITERATION` per point."""
     n = model.point_count
@@ -195,9 +197,9 @@ def main():
     p.add_argument("--fast-math", choices=("off", "on", "both"), default="off",
                    help="bond kernels built with CUDA fast math (ADROptions.fast_math; ignored on the CPU)")
     p.add_argument("--packed", choices=("off", "on", "both"), default="both",
-                   help="bond kernels with 128-bit packed loads (ADROptions.packed_loads); both: side by side")
+                   help="bond kernels with 128-bit packed loads (ADRTuning.packed_loads); both: side by side")
     p.add_argument("--slot-loads", nargs="*", default=["auto"],
-                   help="how the bond kernels read slot indices and flags (ADROptions.dilatation_slot_loads, "
+                   help="how the bond kernels read slot indices and flags (ADRTuning.dilatation_slot_loads, "
                         "force_slot_loads), each run side by side: auto, plain, prefetch (next slot's index during "
                         "this slot's gather; unroll 1), compact (16-bit deltas, intact bit mask), compact_prefetch (those "
                         "read like prefetch; unroll 1), or D/F for the dilatation and force kernels apart, e.g. "

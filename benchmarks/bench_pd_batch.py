@@ -106,9 +106,9 @@ def run(a) -> dict:
 
     cases, meta = load_cases(a.cases, a.max_grains)
     scene = pc.build_scene(grains=5000, device=a.device, pd_resolution=a.pd_resolution)
-    hook = BreakageHook.from_scene(scene)
     if a.fast_math != "default":
-        hook.pd.fast_math = a.fast_math == "on"
+        scene.pd["fast_math"] = a.fast_math == "on"
+    hook = BreakageHook.from_scene(scene)
     hook.analyse(cases[: min(2, len(cases))])  # warm-up: kernels compiled / loaded
     prof = cProfile.Profile() if a.profile else None
     t0 = time.perf_counter()

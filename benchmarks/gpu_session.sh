@@ -11,7 +11,7 @@
 # SKIP="bench_nscd ...": leave those steps out; PD_BATCH, PD_UNROLL, PD_MAXREG, PD_FAST, PD_PACKED, PD_LOADS, PD_MAX: bench_pd's
 # batches (default 512 1024 64 1), slot unrolls, register caps (default: none given, i.e. the automatic cap of
 # each kernel; a value caps both kernels), fast math (off/on/both, default on), 128-bit packed loads
-# (ADROptions.packed_loads; off/on/both, default on), slot loads (--slot-loads items: plain, prefetch, compact,
+# (ADRTuning.packed_loads; off/on/both, default on), slot loads (--slot-loads items: plain, prefetch, compact,
 # compact_prefetch or D/F pairs of those; default "auto prefetch/compact": CUDA's automatic pair, dilatation
 # prefetch / force compact_prefetch at caps 40 / 48, against session 9's) and seconds; NCU_PACKED: packed loads in the ncu steps (off/on, default on); NSCD_BODIES, NSCD_MAX: bench_nscd's body counts and seconds; TC_COUNTS, TC_CONS, TC_MAX: triaxial_cost's grain counts, consolidation
 # step cap and seconds;

@@ -82,9 +82,9 @@ def main(argv=None):
     p.add_argument("--max-registers", type=int, nargs="*", default=[0])
     p.add_argument("--fast-math", choices=("off", "on", "both"), default="off")
     p.add_argument("--packed", choices=("off", "on", "both"), default="both",
-                   help="bond kernels with 128-bit packed loads (ADROptions.packed_loads)")
+                   help="bond kernels with 128-bit packed loads (ADRTuning.packed_loads)")
     p.add_argument("--slot-loads", nargs="*", default=["plain"],
-                   help="slot loads of the (dilatation, force) kernels (ADROptions.dilatation_slot_loads, "
+                   help="slot loads of the (dilatation, force) kernels (ADRTuning.dilatation_slot_loads, "
                         "force_slot_loads): plain, prefetch (unroll 1 only), compact, compact_prefetch (unroll 1 "
                         "only), or D/F; auto = CUDA's pair")
     a = p.parse_args(argv)
@@ -101,7 +101,7 @@ def main(argv=None):
     fasts = {"off": (False,), "on": (True,), "both": (False, True)}[a.fast_math]
     packs = {"off": (False,), "on": (True,), "both": (False, True)}[a.packed]
     from bench_pd import parse_slot_loads
-    from pd.solver import AUTO_SLOT_LOADS
+    from pd.tuning import AUTO_SLOT_LOADS
 
     loads = [tuple(AUTO_SLOT_LOADS["cuda"][k] if m == "auto" else m for k, m in enumerate(pair))
              for pair in parse_slot_loads(a.slot_loads)]

@@ -78,7 +78,7 @@ def _override_pd_kernels(slot_loads: str | None, max_registers: int | None) -> d
     """Set this process's automatic CUDA bond-kernel choice (``--pd-slot-loads D/F``,
     ``--pd-max-registers``) and return the choice in force: (dilatation, force) slot loads and
     the register cap with non-plain loads."""
-    import pd.solver as ps
+    import pd.tuning as ps
     from pd.solver_kernels import SLOT_LOADS
 
     if slot_loads is not None:
@@ -553,11 +553,11 @@ def parse_args(argv=None):
     ap.add_argument("--pd-fast-math", dest="pd_fast_math", action="store_const", const=True, default=None,
                     help="[pd] fast_math = true (CUDA bond kernels; the default)")
     ap.add_argument("--pd-slot-loads", default=None, metavar="D/F",
-                    help="CUDA bond kernels' slot loads for ADROptions 'auto' (dilatation/force, pd.solver_kernels."
-                         "SLOT_LOADS; sets pd.solver.AUTO_SLOT_LOADS['cuda'] in this process; default: the code's)")
+                    help="CUDA bond kernels' slot loads for ADRTuning 'auto' (dilatation/force, pd.solver_kernels."
+                         "SLOT_LOADS; sets pd.tuning.AUTO_SLOT_LOADS['cuda'] in this process; default: the code's)")
     ap.add_argument("--pd-max-registers", type=int, default=None,
                     help="register cap of the automatic choice with non-plain slot loads "
-                         "(pd.solver.AUTO_REGISTERS_NON_PLAIN in this process; default: the code's)")
+                         "(pd.tuning.AUTO_REGISTERS_NON_PLAIN in this process; default: the code's)")
     ap.add_argument("--pd-exact-math", dest="pd_fast_math", action="store_const", const=False,
                     help="[pd] fast_math = false (exact CUDA bond kernels)")
     return ap.parse_args(argv)

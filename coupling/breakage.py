@@ -32,6 +32,7 @@ import numpy as np
 
 from coupling.config_io import from_dict
 from geometry.checks import ConfigError, check_choice, check_positive, check_range
+from pd.model import HORIZON_RATIO
 
 __all__ = ["CrushingConfig", "PdConfig", "crushing_configs", "BreakageHook", "crushing_summary",
            "initial_gc", "NWALLS"]
@@ -114,7 +115,7 @@ class PdConfig:
     """
 
     spacing_ratio: float = 0.055  #: h / d_eq (paper: 0.055, ~3000 points per grain)
-    horizon_ratio: float = 3.015  #: δ / h
+    horizon_ratio: float = HORIZON_RATIO  #: δ / h
     loading_rate: float = 1.6e6  #: N/s (Table 1)
     load_step_time: float = 2.5e-6  #: s per load step
     iterations_per_load_step: int = 500  #: ADR iterations per load step (Table 1)
@@ -155,6 +156,28 @@ class PdConfig:
         check_range("max_batch_points", self.max_batch_points, low=0, high=10**9, integer=True)
         if not (self.device == "cpu" or self.device.startswith("cuda")):
             check_choice("device", self.device, {"cpu", "cuda", "cuda:0"})
+
+    def analysis_options(self, *, young_modulus: float, poisson_ratio: float, density: float,
+                         fines_fraction: float):
+        """The one :class:`pd.crushing.GrainAnalysisOptions` of these settings, with the scene's
+        ``[material]`` E (Pa), ν, ρ (kg/m³) and ``[crushing] fines_fraction``
+        (coupling.pd_exchange.analyse_grains; ``device`` and ``max_batch_points`` decide where
+        and in how many blocks it runs, not its results)."""
+        from pd.crushing import GrainAnalysisOptions
+        from pd.model import Discretisation, Material
+        from pd.solver import ADROptions
+
+        return GrainAnalysisOptions(
+            material=Material(youngs_modulus=float(young_modulus), poisson_ratio=float(poisson_ratio),
+                              density=float(density)),
+            discretisation=Discretisation(spacing_ratio=self.spacing_ratio, horizon_ratio=self.horizon_ratio,
+                                          partial_volume=self.partial_volume),
+            adr=ADROptions(max_iterations=int(self.iterations_per_load_step), tolerance=float(self.tolerance),
+                           check_interval=int(self.check_interval), ramp_iterations=int(self.ramp_iterations),
+                           break_localisation=float(self.break_localisation), fast_math=bool(self.fast_math)),
+            loading_rate=self.loading_rate, load_step_time=self.load_step_time, min_load_steps=self.min_load_steps,
+            max_load_steps=self.max_load_steps, contact_radius_ratio=self.contact_radius_ratio,
+            min_points_per_contact=self.min_points_per_contact, fines_fraction=float(fines_fraction))
 
 
 def crushing_configs(scene, *, source: str | None = None) -> tuple[CrushingConfig, PdConfig]:
@@ -200,6 +223,9 @@ class BreakageHook:
         self.nu = float(poisson_ratio)
         self.density = float(density)
         self.seed = int(seed)
+        #: the PD analyses' settings ([pd], [material], [crushing] fines_fraction) as one object
+        self.analysis = pd.analysis_options(young_modulus=self.E, poisson_ratio=self.nu, density=self.density,
+                                            fines_fraction=crushing.fines_fraction)
         self.concave = bool(concave_fragments)
         self.every_steps = int(crushing.screening_interval_steps)
         self.gc: dict[int, float] = {}
@@ -362,19 +388,12 @@ class BreakageHook:
 
     def analyse(self, cases: list):
         """The PD batch of one screening's candidates (coupling.pd_exchange.analyse_grains_bounded
-        with this hook's [pd] and [crushing] settings): a BatchResult."""
+        with this hook's :attr:`analysis` options, on [pd] device in blocks of [pd] max_batch_points): a
+        BatchResult."""
         from coupling.pd_exchange import analyse_grains_bounded
 
-        p = self.pd
-        return analyse_grains_bounded(
-            cases, max_batch_points=p.max_batch_points, youngs_modulus=self.E, poisson_ratio=self.nu, density=self.density,
-            spacing_ratio=p.spacing_ratio, horizon_ratio=p.horizon_ratio, loading_rate=p.loading_rate,
-            load_step_time=p.load_step_time, iterations_per_load_step=p.iterations_per_load_step,
-            min_load_steps=p.min_load_steps, max_load_steps=p.max_load_steps,
-            contact_radius_ratio=p.contact_radius_ratio, min_points_per_contact=p.min_points_per_contact,
-            fines_fraction=self.cfg.fines_fraction, tolerance=p.tolerance, device=p.device,
-            partial_volume=p.partial_volume, check_interval=p.check_interval, ramp_iterations=p.ramp_iterations,
-            break_localisation=p.break_localisation, fast_math=p.fast_math)
+        return analyse_grains_bounded(cases, options=self.analysis, max_batch_points=self.pd.max_batch_points,
+                                      device=self.pd.device)
 
     def _record(self, run, case, res, row, kids, ids, scr, batch) -> None:
         sim = run.sim

@@ -42,6 +42,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 
@@ -525,27 +526,33 @@ def _split_or_chipped(model, state, grains, fines_fraction: float, on_device, br
     return s.major_masks(whole[s.minor_points[whole] != detached_count[whole]])
 
 
-def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, density: float,
-                   spacing_ratio: float, horizon_ratio: float, loading_rate: float, load_step_time: float,
-                   iterations_per_load_step: int, min_load_steps: int = 2, max_load_steps: int = 1000,
-                   contact_radius_ratio: float = 0.5, min_points_per_contact: int = 4,
-                   fines_fraction: float = 0.03, tolerance: float = 1.0e-3, device: str = "cpu",
-                   partial_volume: bool = True, check_interval: int = 25, ramp_iterations: int = 50,
-                   break_localisation: float = 0.0, labels_on_device: bool | None = None,
-                   fast_math: bool = False) -> BatchResult:
-    """PD analysis of ``cases`` (list of :class:`GrainLoadCase`) in one PD model (module doc)."""
+def analyse_grains(cases: list, *, options, device: str = "cpu", labels_on_device: bool | None = None
+                   ) -> BatchResult:
+    """PD analysis of ``cases`` (list of :class:`GrainLoadCase`) in one PD model on ``device``
+    (module doc) with ``options``, a :class:`pd.crushing.GrainAnalysisOptions` (the scene's:
+    coupling.breakage.PdConfig.analysis_options). ``labels_on_device``: components by label
+    propagation on the device (None: on CUDA) or with scipy on the host, the same decisions."""
+    import dataclasses
+
     import warp as wp
 
     from pd.fragments import find_fragments
     from pd.loads import PointForceLoad, assign_ranges
-    from pd.model import Material, ModelBuilder
-    from pd.solver import ADROptions, SolverADR
+    from pd.model import ModelBuilder
+    from pd.solver import SolverADR
     from pd.solver_kernels import SUM_EXTERNAL, SUM_RESIDUAL
     from pd.state import State
 
     out = BatchResult()
     if not cases:
         return out
+    disc, adr = options.discretisation, options.adr
+    spacing_ratio, horizon_ratio = disc.spacing_ratio, disc.horizon_ratio
+    iterations_per_load_step, check_interval = int(adr.max_iterations), int(adr.check_interval)
+    ramp_iterations, tolerance = int(adr.ramp_iterations), float(adr.tolerance)
+    loading_rate, load_step_time = options.loading_rate, options.load_step_time
+    min_load_steps, max_load_steps = options.min_load_steps, options.max_load_steps
+    fines_fraction = options.fines_fraction
     wp.config.quiet = True
     wp.init()
     t0 = time.perf_counter()
@@ -559,9 +566,8 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
     lattices = []
     for c in cases:
         pts, h = grain_lattice(volume=c.volume, spacing_ratio=spacing_ratio, radius=c.radius, pieces=c.pieces)
-        mat = Material(youngs_modulus=youngs_modulus, poisson_ratio=poisson_ratio, density=density,
-                       critical_energy_release_rate=float(c.gc))
-        builder.add_grain(pts, spacing=h, horizon=horizon_ratio * h, material=mat, partial_volume=partial_volume)
+        mat = dataclasses.replace(options.material, critical_energy_release_rate=float(c.gc))
+        builder.add_grain(pts, spacing=h, horizon=horizon_ratio * h, material=mat, partial_volume=disc.partial_volume)
         lattices.append((pts, h))
     model = builder.finalize(device)
     G = model.grain_count
@@ -575,8 +581,8 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
             body_loads.append(None)
 
     spreads = [None if bl is None else
-               ContactSpread(pts, h**3, *bl, radius=contact_radius_ratio * horizon_ratio * h,
-                             min_points=min_points_per_contact)
+               ContactSpread(pts, h**3, *bl, radius=options.contact_radius_ratio * horizon_ratio * h,
+                             min_points=options.min_points_per_contact)
                for (pts, h), bl in zip(lattices, body_loads)]
 
     loaded_on = [np.ones(len(p), dtype=bool) for p, _h in lattices]
@@ -587,9 +593,7 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
     pieces.set(range(G), loaded_on, detached_dev)
     detached_count = np.zeros(G, dtype=np.int64)
     state = State(model)
-    solver = SolverADR(model, ADROptions(max_iterations=int(iterations_per_load_step), tolerance=float(tolerance),
-                                         check_interval=int(check_interval), ramp_iterations=int(ramp_iterations),
-                                         break_localisation=float(break_localisation), fast_math=bool(fast_math)))
+    solver = SolverADR(model, adr)
     solver.allow_breaking = False  # bonds break only at the checks (solver.break_bonds, localised)
     out.build_time = time.perf_counter() - t0
     split = dict.fromkeys(BATCH_TIME_PARTS, 0.0)
@@ -737,12 +741,13 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
     return out
 
 
-def _analyse_chunk(chunk, **kwargs) -> list:
+def _analyse_chunk(chunk, *, options, device: str = "cpu", labels_on_device: bool | None = None) -> list:
     """One rank's contiguous block of candidates in one PD model (module level: picklable)."""
-    return analyse_grains(list(chunk), **kwargs).grains
+    return analyse_grains(list(chunk), options=options, device=device, labels_on_device=labels_on_device).grains
 
 
-def analyse_grains_shared(cases: list, **kwargs) -> BatchResult:
+def analyse_grains_shared(cases: list, *, options, device: str = "cpu", labels_on_device: bool | None = None
+                          ) -> BatchResult:
     """:func:`analyse_grains`, spread over the case's MPI rank group when one serves it.
 
     Inside a :class:`coupling.parallel.WorkPool` (``[sweep] ranks_per_case > 1``) each rank of
@@ -752,13 +757,11 @@ def analyse_grains_shared(cases: list, **kwargs) -> BatchResult:
     damping is its own reduction). Without a pool this is :func:`analyse_grains` itself.
     ``iterations`` of a shared batch is the largest per-grain count (ranks run concurrently).
     """
-    import time
-    from functools import partial
-
     if current_pool() is None or len(cases) < 2:
-        return analyse_grains(cases, **kwargs)
+        return analyse_grains(cases, options=options, device=device, labels_on_device=labels_on_device)
     t0 = time.perf_counter()
-    grains = map_chunked(partial(_analyse_chunk, **kwargs), cases)
+    grains = map_chunked(partial(_analyse_chunk, options=options, device=device, labels_on_device=labels_on_device),
+                         cases)
     return BatchResult(grains=grains, points=int(sum(g.points for g in grains)),
                        iterations=int(max(g.iterations for g in grains)), wall_time=time.perf_counter() - t0,
                        active_point_iterations=int(sum(g.points * g.iterations for g in grains)))
@@ -770,7 +773,8 @@ def lattice_points_per_grain(spacing_ratio: float) -> float:
     return math.pi / (6.0 * spacing_ratio**3)
 
 
-def analyse_grains_bounded(cases: list, *, max_batch_points: int = 0, **kwargs) -> BatchResult:
+def analyse_grains_bounded(cases: list, *, options, max_batch_points: int = 0, device: str = "cpu",
+                           labels_on_device: bool | None = None) -> BatchResult:
     """:func:`analyse_grains_shared` in consecutive blocks of candidates of at most
     ``max_batch_points`` lattice points each (estimated, :func:`lattice_points_per_grain`; 0 = one
     block), one after another: the device memory of a PD model (about 1 kB a point: 122 bond
@@ -781,12 +785,13 @@ def analyse_grains_bounded(cases: list, *, max_batch_points: int = 0, **kwargs) 
     (``iterations``: the blocks' sum, they run in turn; ``load_steps``: the largest)."""
     per_block = len(cases)
     if max_batch_points > 0:
-        per_block = max(1, int(max_batch_points // lattice_points_per_grain(kwargs["spacing_ratio"])))
+        per_block = max(1, int(max_batch_points // lattice_points_per_grain(options.discretisation.spacing_ratio)))
+    shared = partial(analyse_grains_shared, options=options, device=device, labels_on_device=labels_on_device)
     if len(cases) <= per_block:
-        return analyse_grains_shared(cases, **kwargs)
+        return shared(cases)
     out = BatchResult()
     for k in range(0, len(cases), per_block):
-        r = analyse_grains_shared(cases[k:k + per_block], **kwargs)
+        r = shared(cases[k:k + per_block])
         out.grains.extend(r.grains)
         out.points += r.points
         out.bonds += r.bonds

@@ -185,10 +185,11 @@ def screen_grains(*, diameter, critical_energy_release_rate, max_force, unbalanc
 
 def calibrate_crushing_coefficient(*, diameter: float = 1.0e-3, critical_energy_release_rate: float = 15.0,
                                    youngs_modulus: float = 100.0e9, poisson_ratio: float = 0.15,
-                                   spacing_ratio: float = 0.055, horizon_ratio: float = 3.015,
+                                   spacing_ratio: float = 0.055, horizon_ratio: float | None = None,
                                    platen_step_ratio: float = 2.5e-4, max_iterations: int = 500,
                                    device: str = "cpu") -> dict:
-    """κ from a PD platen crush of one sphere: κ = F_peak / (d^(3/2) sqrt(E G_c)).
+    """κ from a PD platen crush of one sphere: κ = F_peak / (d^(3/2) sqrt(E G_c)) (``horizon_ratio``
+    None: pd.model.HORIZON_RATIO).
 
     Returns ``{"coefficient", "peak_force", "strength" (F/d², Pa), "points", "wall_time"}``.
     """
@@ -199,9 +200,11 @@ def calibrate_crushing_coefficient(*, diameter: float = 1.0e-3, critical_energy_
     from geometry.lattice import lattice_points
     from geometry.mesh import sphere_mesh
     from pd.crushing import CrushOptions, crush_grains
-    from pd.model import Material, ModelBuilder
+    from pd.model import HORIZON_RATIO, Material, ModelBuilder
     from pd.solver import ADROptions
 
+    if horizon_ratio is None:
+        horizon_ratio = HORIZON_RATIO
     wp.config.quiet = True
     wp.init()
     t0 = time.perf_counter()
@@ -221,20 +224,24 @@ def calibrate_crushing_coefficient(*, diameter: float = 1.0e-3, critical_energy_
 
 
 def calibrate_contact_coefficient(*, diameter: float = 1.0e-3, critical_energy_release_rate: float = 15.0,
-                                  youngs_modulus: float = 100.0e9, poisson_ratio: float = 0.15,
-                                  spacing_ratio: float = 0.055, horizon_ratio: float = 3.015,
-                                  coefficients=None, loading_rate: float = 1.6e6, load_step_time: float = 2.5e-6,
-                                  iterations_per_load_step: int = 500, contact_radius_ratio: float = 0.5,
-                                  device: str = "cpu", **pd_options) -> dict:
+                                  coefficients=None, options=None, device: str = "cpu") -> dict:
     """κ under the coupling's own loading: one PD batch of spheres, each loaded by a diametral
     pair of contact forces F_k = κ_k d^(3/2) sqrt(E G_c) (``coefficients`` κ_k, ascending) with
-    :func:`coupling.pd_exchange.analyse_grains`. Returns ``{"coefficient"`` (smallest κ_k that
-    breaks the sphere, or None), ``"intact_below"`` (largest κ_k below it that did not),
-    ``"broken"`` per κ_k, ``"wall_time"``, ``"points"``}."""
+    :func:`coupling.pd_exchange.analyse_grains` and ``options`` (a
+    :class:`pd.crushing.GrainAnalysisOptions`; None: its defaults, the scene's, with exact CUDA
+    math, ``fast_math`` off). Returns ``{"coefficient"`` (smallest κ_k that breaks the sphere,
+    or None), ``"intact_below"`` (largest κ_k below it that did not), ``"broken"`` per κ_k,
+    ``"wall_time"``, ``"points"``}."""
     import time
 
     from coupling.pd_exchange import GrainLoadCase, analyse_grains
 
+    if options is None:
+        from pd.crushing import GrainAnalysisOptions
+        from pd.solver import ADROptions
+
+        options = GrainAnalysisOptions(adr=ADROptions(break_localisation=0.0, fast_math=False))
+    youngs_modulus = options.material.youngs_modulus
     t0 = time.perf_counter()
     ks = np.asarray(coefficients if coefficients is not None else np.geomspace(0.5, 16.0, 11), dtype=np.float64)
     r = 0.5 * diameter
@@ -243,10 +250,7 @@ def calibrate_contact_coefficient(*, diameter: float = 1.0e-3, critical_energy_r
                            position=np.zeros(3), orientation=np.array([0.0, 0.0, 0.0, 1.0]),
                            points=[[0.0, 0.0, r], [0.0, 0.0, -r]], forces=[[0.0, 0.0, -k * unit], [0.0, 0.0, k * unit]],
                            radius=r) for i, k in enumerate(ks)]
-    res = analyse_grains(cases, youngs_modulus=youngs_modulus, poisson_ratio=poisson_ratio, density=2650.0,
-                         spacing_ratio=spacing_ratio, horizon_ratio=horizon_ratio, loading_rate=loading_rate,
-                         load_step_time=load_step_time, iterations_per_load_step=iterations_per_load_step,
-                         contact_radius_ratio=contact_radius_ratio, device=device, **pd_options)
+    res = analyse_grains(cases, options=options, device=device)
     broken = [g.broken for g in res.grains]
     first = next((i for i, b in enumerate(broken) if b), None)
     return {"coefficient": None if first is None else float(ks[first]),

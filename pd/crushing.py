@@ -19,13 +19,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from geometry.checks import check_choice, check_range
+from geometry.checks import ConfigError, check_choice, check_positive, check_range
 from pd.fragments import GrainFragments, find_fragments
 from pd.loads import PlatenLoad
+from pd.model import Discretisation, Material
 from pd.solver import ADROptions, SolverADR
 from pd.state import State
+from pd.tuning import ADRTuning
 
-__all__ = ["CrushOptions", "GrainCrushResult", "crush_grains", "has_split", "flaw_field"]
+__all__ = ["CrushOptions", "GrainAnalysisOptions", "GrainCrushResult", "crush_grains", "has_split", "flaw_field"]
 
 
 @dataclass(kw_only=True)
@@ -72,6 +74,53 @@ class CrushOptions:
         check_range("flaw_seed", self.flaw_seed, low=0, high=2**31 - 1, integer=True)
 
 
+def _contact_adr() -> ADROptions:
+    """The ADR settings of a contact-load analysis by default: the scene's [pd] defaults
+    (every over-stretched bond breaks at a check, α = 0)."""
+    return ADROptions(break_localisation=0.0)
+
+
+@dataclass(kw_only=True)
+class GrainAnalysisOptions:
+    """Breakage analysis of grains under their contact forces (coupling.pd_exchange.analyse_grains),
+    everything that changes its results, in one object: built once from a scene's ``[pd]`` and
+    ``[material]`` (coupling.breakage.PdConfig.analysis_options); the defaults are the scene's.
+
+    Each grain: a cubic lattice of spacing h = ``discretisation.spacing_ratio`` · d_eq and
+    horizon δ = ``horizon_ratio`` · h, of ``material`` (its G_c per grain, eq. 3 and 4); each
+    contact force spread over the points within ``contact_radius_ratio`` · δ of its point (at
+    least ``min_points_per_contact``); the load ramped at ``loading_rate`` in load steps of
+    ``loading_rate · load_step_time`` (N) per grain, each relaxed by ADR (``adr``:
+    ``max_iterations`` per load step, ``tolerance``, ``check_interval`` between the checks
+    where bonds over max(1, α max s/s_c) s_c break, α = ``break_localisation``,
+    ``ramp_iterations``, ``fast_math``; ``breaking`` and ``max_break_rounds`` are not used:
+    bonds break at the checks); fragments under ``fines_fraction`` of the grain are fines.
+    """
+
+    material: Material = field(default_factory=Material)  # E (Pa), ν, ρ (kg/m³) of the grains; G_c comes with each grain
+    discretisation: Discretisation = field(default_factory=Discretisation)  # h / d_eq, δ / h, partial volumes
+    adr: ADROptions = field(default_factory=_contact_adr)  # ADR per load step (break_localisation 0 by default)
+    loading_rate: float = 1.6e6  # N/s, rise of each grain's largest contact force (Table 1)
+    load_step_time: float = 2.5e-6  # s per load step: loading_rate · this N of force per step
+    min_load_steps: int = 2  # load steps per grain, at least
+    max_load_steps: int = 2000  # load steps per grain, at most (more needed: ConfigError)
+    contact_radius_ratio: float = 0.5  # contact force spread over the points within this × δ of its point
+    min_points_per_contact: int = 4  # ... and over at least this many nearest points
+    fines_fraction: float = 0.03  # fragments under this share of the grain's volume are fines
+
+    def __post_init__(self):
+        for name, cls in (("material", Material), ("discretisation", Discretisation), ("adr", ADROptions)):
+            if not isinstance(getattr(self, name), cls):
+                raise ConfigError(f"{name} = {getattr(self, name)!r} must be a pd {cls.__name__}")
+        check_positive("loading_rate", self.loading_rate)
+        check_positive("load_step_time", self.load_step_time)
+        check_range("min_load_steps", self.min_load_steps, low=1, high=10**5, integer=True)
+        check_range("max_load_steps", self.max_load_steps, low=self.min_load_steps, high=10**6, integer=True)
+        check_range("contact_radius_ratio", self.contact_radius_ratio, low=0.0, high=10.0, low_inclusive=False)
+        check_range("min_points_per_contact", self.min_points_per_contact, low=1, high=1000, integer=True)
+        check_range("fines_fraction", self.fines_fraction, low=0.0, high=0.5)
+
+
 @dataclass
 class GrainCrushResult:
     """History and outcome of one grain (SI)."""
@@ -115,21 +164,22 @@ def flaw_field(model, *, amplitude: float, length: float, seed: int) -> np.ndarr
 
 
 def crush_grains(model, *, adr: ADROptions | None = None, options: CrushOptions | None = None, progress=None,
-                 surface_radius=None):
+                 surface_radius=None, tuning: ADRTuning | None = None):
     """Crush every grain of ``model`` between its own pair of platens, all in the same launches.
 
     Returns (list of :class:`GrainCrushResult`, final :class:`pd.state.State`, info dict with
     total ADR iterations, load steps and wall time). ``progress(step, n_running, forces)`` is
     called after each load step. ``surface_radius`` (m, scalar or per grain): the grains are
     spheres of this radius, and the platens meet the sphere's surface, not the lattice points
-    under it (:class:`pd.loads.PlatenLoad`).
+    under it (:class:`pd.loads.PlatenLoad`). ``tuning``: the ADR solver's
+    :class:`pd.tuning.ADRTuning` (None: that of the model's device).
     """
     adr = adr or ADROptions()
     options = options or CrushOptions()
     t0 = time.perf_counter()
     G = model.grain_count
     state = State(model)
-    solver = SolverADR(model, adr)
+    solver = SolverADR(model, adr, tuning=tuning)
     kp = 0.0
     if options.platen_compliance > 0:
         e_mod = np.array([mt.youngs_modulus for mt in model.grain_materials])

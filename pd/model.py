@@ -38,7 +38,7 @@ from geometry.checks import ConfigError, check_positive, check_range
 from pd.strength import bulk_modulus, critical_stretch, shear_modulus
 
 __all__ = [
-    "Material", "Discretisation", "ModelBuilder", "Model", "partial_volume_factor", "influence_function",
+    "Material", "Discretisation", "HORIZON_RATIO", "ModelBuilder", "Model", "partial_volume_factor", "influence_function",
     "lattice_isotropy_coefficient",
 ]
 
@@ -69,6 +69,8 @@ class Material:
 
 #: allowed lattice spacing h / d (Discretisation.spacing_ratio)
 SPACING_RATIO_RANGE = (0.005, 0.5)
+#: the paper's horizon δ / h, the default of every horizon ratio (Discretisation, the scene's [pd])
+HORIZON_RATIO = 3.015
 
 
 @dataclass(kw_only=True)
@@ -76,7 +78,7 @@ class Discretisation:
     """Lattice spacing h = spacing_ratio · d and horizon δ = horizon_ratio · h (paper: 0.055, 3.015)."""
 
     spacing_ratio: float = 0.055  # h / d
-    horizon_ratio: float = 3.015  # δ / h
+    horizon_ratio: float = HORIZON_RATIO  # δ / h
     partial_volume: bool = True  # partial-volume correction of bonds near |ξ| = δ
 
     def __post_init__(self):

@@ -75,9 +75,12 @@ def _pack_deltas(model):
 @dataclass(kw_only=True)
 class ADROptions:
     """Adaptive dynamic relaxation settings (per load step): physics and numerics, every field
-    changes the results (how fast they come is :class:`pd.tuning.ADRTuning`). ``fast_math`` is
-    numerics: approximate ÷ and √ change the CUDA iterates bit-wise (10 % more bond evaluations
-    per s for 512 grains, 18 % for 64, on an H100); the CPU ignores it."""
+    changes the results. SI units.
+
+    How fast the results come (slot loads, packed loads, unroll, register caps) is
+    :class:`pd.tuning.ADRTuning`. ``fast_math`` is numerics: approximate ÷ and √ change the CUDA
+    iterates bit-wise (10 % more bond evaluations per s for 512 grains, 18 % for 64, on an
+    H100); the CPU ignores it."""
 
     max_iterations: int = 500  #: ADR iterations per load step, at most (paper: 500)
     tolerance: float = 1.0e-3  #: relative residual ‖r‖/‖f_ext‖ of convergence (module doc)

@@ -104,9 +104,16 @@ def square_chunk(chunk):
     return [square_plus_seed(item) for item in chunk]
 
 
-PD_PARAMS = dict(youngs_modulus=1e11, poisson_ratio=0.15, density=2650.0, spacing_ratio=0.12, horizon_ratio=3.015,
-                 loading_rate=1.6e6, load_step_time=1e-5, iterations_per_load_step=150, min_load_steps=2,
-                 max_load_steps=200)
+def pd_options():
+    """The PD analyses of these tests: h = 0.12 d, 16 N per load step, 150 ADR iterations per load
+    step, at most 200 load steps, exact CUDA math."""
+    from pd.crushing import GrainAnalysisOptions
+    from pd.model import Discretisation
+    from pd.solver import ADROptions
+
+    return GrainAnalysisOptions(discretisation=Discretisation(spacing_ratio=0.12), load_step_time=1e-5,
+                                max_load_steps=200,
+                                adr=ADROptions(max_iterations=150, break_localisation=0.0, fast_math=False))
 
 
 def pd_cases():
@@ -124,7 +131,7 @@ def pd_chunk(chunk):
     """A rank's block of candidates in one PD model (coupling.pd_exchange.analyse_grains)."""
     from coupling.pd_exchange import analyse_grains
 
-    return analyse_grains(list(chunk), device=batch.local_device(), **PD_PARAMS).grains
+    return analyse_grains(list(chunk), options=pd_options(), device=batch.local_device()).grains
 
 
 def _write_sweep(tmp: Path, *, bs=(0.0, 0.25, 0.5, 0.75, 1.0), fail_at=None, runner="test_batch:toy_runner", extra=""):

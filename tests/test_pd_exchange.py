@@ -8,6 +8,16 @@ import numpy as np
 import pytest
 
 from coupling.pd_exchange import GrainLoadCase, analyse_grains
+from pd.crushing import GrainAnalysisOptions
+from pd.model import Discretisation
+from pd.solver import ADROptions
+
+
+def _options() -> GrainAnalysisOptions:
+    """Coarse analyses: h = 0.15 d, 10 N of contact force per load step (1.6e6 N/s × 6.25 µs), 300
+    ADR iterations per load step, exact CUDA math (the other settings: the scene's defaults)."""
+    return GrainAnalysisOptions(discretisation=Discretisation(spacing_ratio=0.15), load_step_time=6.25e-6,
+                                adr=ADROptions(max_iterations=300, break_localisation=0.0, fast_math=False))
 
 
 def _cases(factors, d=1.0e-3, gc=15.0, E=100.0e9, kappa=1.7):
@@ -20,8 +30,7 @@ def _cases(factors, d=1.0e-3, gc=15.0, E=100.0e9, kappa=1.7):
 
 
 def test_device_and_host_components_agree(device):
-    kw = dict(youngs_modulus=100.0e9, poisson_ratio=0.15, density=2650.0, spacing_ratio=0.15, horizon_ratio=3.015,
-              loading_rate=1.6e6, load_step_time=6.25e-6, iterations_per_load_step=300, device=device)
+    kw = dict(options=_options(), device=device)
     out = [analyse_grains(_cases([0.5, 3.0]), labels_on_device=flag, **kw) for flag in (False, True)]
     broken = [[g.broken for g in r.grains] for r in out]
     assert broken[0] == broken[1]
@@ -101,8 +110,7 @@ def test_bounded_batches_give_the_per_grain_results_of_one_batch():
     are those of one batch on the CPU, and the totals add up."""
     from coupling.pd_exchange import analyse_grains_bounded, lattice_points_per_grain
 
-    kw = dict(youngs_modulus=100.0e9, poisson_ratio=0.15, density=2650.0, spacing_ratio=0.15, horizon_ratio=3.015,
-              loading_rate=1.6e6, load_step_time=6.25e-6, iterations_per_load_step=300, device="cpu")
+    kw = dict(options=_options(), device="cpu")
     assert lattice_points_per_grain(0.055) == pytest.approx(3147, abs=1)
     cases = _cases([0.5, 3.0, 1.0])
     one = analyse_grains_bounded(cases, **kw)
@@ -206,8 +214,7 @@ def test_batch_results_do_not_depend_on_the_candidates_order():
     """analyse_grains orders the grains by load inside (the launches leave out the finished
     ones at the end of the points); each grain is its own problem, so any input order gives
     the same per-grain results on the CPU, bit for bit, in input order."""
-    kw = dict(youngs_modulus=100.0e9, poisson_ratio=0.15, density=2650.0, spacing_ratio=0.15, horizon_ratio=3.015,
-              loading_rate=1.6e6, load_step_time=6.25e-6, iterations_per_load_step=300, device="cpu")
+    kw = dict(options=_options(), device="cpu")
     cases = _cases([0.5, 3.0, 1.0, 2.0])
     a = analyse_grains(cases, **kw)
     b = analyse_grains(cases[::-1], **kw)
