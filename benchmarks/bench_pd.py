@@ -24,13 +24,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 def build(n_grains, spacing_ratio, device, diameter=1.7e-3):
     from geometry.lattice import lattice_points
     from geometry.mesh import sphere_mesh
-    from pd.model import Material, ModelBuilder
+    from pd.model import HORIZON_RATIO, Material, ModelBuilder
 
     h = spacing_ratio * diameter
     pts = lattice_points(sphere_mesh(diameter), h)
     b = ModelBuilder()
     for _ in range(n_grains):
-        b.add_grain(pts, spacing=h, horizon=3.015 * h, material=Material())
+        b.add_grain(pts, spacing=h, horizon=HORIZON_RATIO * h, material=Material())
     return b.finalize(device)
 
 

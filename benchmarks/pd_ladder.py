@@ -21,7 +21,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-PAPER_HORIZON_RATIO = 3.015  # δ/h of the paper at h = 0.055 d
+from pd.model import HORIZON_RATIO as PAPER_HORIZON_RATIO  # noqa: E402 - δ/h of the paper at h = 0.055 d
+
 PAPER_SPACING_RATIO = 0.055
 
 

@@ -48,6 +48,8 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from pd.model import HORIZON_RATIO  # noqa: E402 - after the path setup
+
 D_GRAIN = 1.7e-3  # paper base-case grain (m)
 
 
@@ -83,7 +85,7 @@ FULL = {
 }
 #: the code's current default of each knob (marked in the table)
 DEFAULTS = {
-    "pd_spacing": 0.055, "adr_tolerance": 1e-3, "adr_iterations": 500, "horizon": 3.015,
+    "pd_spacing": 0.055, "adr_tolerance": 1e-3, "adr_iterations": 500, "horizon": HORIZON_RATIO,
     "pgs_iterations": 100, "pgs_tolerance": 1e-6, "omega": 1.0, "dt": 1e-5,
     "coacd_threshold": 0.05, "decompose_smoothing": 40, "convexity_threshold": 0.85,
     "screening_interval": 600,
@@ -97,7 +99,7 @@ UNITS = {"pd_spacing": "h/d", "adr_tolerance": "‖r‖/‖f‖", "adr_iteration
 # ----------------------------------------------------------------------------- PD crush
 
 
-def _crush(spacing_ratio, *, horizon_ratio=3.015, device="cpu", platen_step_ratio=None, solver=None):
+def _crush(spacing_ratio, *, horizon_ratio=HORIZON_RATIO, device="cpu", platen_step_ratio=None, solver=None):
     """Platen crush of a 1.7 mm sphere with coupling/data/crush_default.toml physics; returns a row."""
     import warp as wp
 

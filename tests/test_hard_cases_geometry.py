@@ -153,11 +153,11 @@ def test_lattice_of_a_grain_smaller_than_the_spacing_is_empty():
     and PD refuses to build a grain from it with a clear error."""
     pts = lattice_points(sphere_mesh(0.5 * H, subdivisions=1), H, origin=(0.5 * H, 0.5 * H, 0.5 * H))
     assert pts.shape == (0, 3)
-    from pd.model import Material, ModelBuilder
+    from pd.model import HORIZON_RATIO, Material, ModelBuilder
 
     b = ModelBuilder()
     with pytest.raises(ConfigError, match=r"grain has 0 material points; spacing = 0.0001 m is too coarse"):
-        b.add_grain(pts, spacing=H, horizon=3.015 * H, material=Material())
+        b.add_grain(pts, spacing=H, horizon=HORIZON_RATIO * H, material=Material())
         b.finalize("cpu")
 
 

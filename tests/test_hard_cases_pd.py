@@ -26,7 +26,7 @@ from geometry.mesh import sphere_mesh
 from pd.crushing import CrushOptions, crush_grains
 from pd.fragments import find_fragments
 from pd.loads import PlatenLoad, PointForceLoad
-from pd.model import Material, ModelBuilder
+from pd.model import HORIZON_RATIO, Material, ModelBuilder
 from pd.solver import ADROptions, SolverADR
 from pd.state import State
 
@@ -41,7 +41,7 @@ def _sphere_model(device, E, *, ratio=0.2, gc=1.0e6, grains=1):
     pts = lattice_points(sphere_mesh(D, 2), h, origin=(0.0, 0.0, 0.0))
     b = ModelBuilder()
     for _ in range(grains):
-        b.add_grain(pts, spacing=h, horizon=3.015 * h,
+        b.add_grain(pts, spacing=h, horizon=HORIZON_RATIO * h,
                     material=Material(youngs_modulus=E, critical_energy_release_rate=gc))
     return b.finalize(device), pts, h
 
@@ -125,7 +125,7 @@ def _cube_model(device, n=6, *, E=100.0e9, gc=30.0):
     g = (np.arange(n) - (n - 1) / 2.0) * h
     x = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
     b = ModelBuilder()
-    b.add_grain(x, spacing=h, horizon=3.015 * h, material=Material(youngs_modulus=E, critical_energy_release_rate=gc))
+    b.add_grain(x, spacing=h, horizon=HORIZON_RATIO * h, material=Material(youngs_modulus=E, critical_energy_release_rate=gc))
     return b.finalize(device), x
 
 
@@ -205,7 +205,7 @@ def test_fragment_of_a_handful_of_points_under_platens_and_forces(device, shape)
     h = 1.0e-4
     x = np.array([[i, j, k] for i in range(shape[0]) for j in range(shape[1]) for k in range(shape[2])], float) * h
     b = ModelBuilder()
-    b.add_grain(x, spacing=h, horizon=3.015 * h, material=Material())
+    b.add_grain(x, spacing=h, horizon=HORIZON_RATIO * h, material=Material())
     model = b.finalize(device)
     state = State(model)
     solver = SolverADR(model, ADROptions(tolerance=1e-4, max_iterations=2000))
@@ -234,7 +234,7 @@ def test_point_forces_on_a_collinear_fragment(device):
     for n in (2, 4):
         x = np.column_stack([np.zeros(n), np.zeros(n), np.arange(n) * h])
         b = ModelBuilder()
-        b.add_grain(x, spacing=h, horizon=3.015 * h, material=Material())
+        b.add_grain(x, spacing=h, horizon=HORIZON_RATIO * h, material=Material())
         model = b.finalize(device)
         load = PointForceLoad(model)
         load.set_contact_forces(0, [x[0], x[-1]], [[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]], points_per_contact=1)

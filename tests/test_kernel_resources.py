@@ -87,7 +87,7 @@ def test_automatic_register_cap_follows_the_batch_size():
     both kernels."""
     import numpy as np
 
-    from pd.model import Material, ModelBuilder
+    from pd.model import HORIZON_RATIO, Material, ModelBuilder
     from pd.solver import SolverADR
     from pd.tuning import AUTO_REGISTERS_POINTS, ADRTuning, auto_max_registers
 
@@ -99,7 +99,7 @@ def test_automatic_register_cap_follows_the_batch_size():
     assert auto_max_registers(3147 * 512, ("prefetch", "compact_prefetch")) == (40, 48)
     h = 1.0e-4
     b = ModelBuilder()
-    b.add_grain(np.mgrid[0:4, 0:4, 0:4].reshape(3, -1).T * h, spacing=h, horizon=3.015 * h, material=Material())
+    b.add_grain(np.mgrid[0:4, 0:4, 0:4].reshape(3, -1).T * h, spacing=h, horizon=HORIZON_RATIO * h, material=Material())
     model = b.finalize("cpu")
     assert SolverADR(model).max_registers == (40, 40)
     assert SolverADR(model, tuning=ADRTuning(max_registers=0)).max_registers == (0, 0)

@@ -7,7 +7,7 @@ import pytest
 from geometry.lattice import lattice_points
 from geometry.mesh import sphere_mesh
 from pd.crushing import CrushOptions, crush_grains
-from pd.model import Material, ModelBuilder
+from pd.model import HORIZON_RATIO, Material, ModelBuilder
 from pd.solver import ADROptions
 
 D = 1.7e-3
@@ -18,7 +18,7 @@ def _model(device, gcs, ratio):
     pts = lattice_points(sphere_mesh(D), h)
     b = ModelBuilder()
     for gc in gcs:
-        b.add_grain(pts, spacing=h, horizon=3.015 * h, material=Material(critical_energy_release_rate=gc))
+        b.add_grain(pts, spacing=h, horizon=HORIZON_RATIO * h, material=Material(critical_energy_release_rate=gc))
     return b.finalize(device)
 
 

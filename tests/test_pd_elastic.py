@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pd.model import Material, ModelBuilder
+from pd.model import HORIZON_RATIO, Material, ModelBuilder
 from pd.solver import SolverADR
 from pd.state import State
 from pd.stress import force_flux_traction
@@ -17,7 +17,7 @@ def _cube(device, n=14, h=1.0e-4):
     g = (np.arange(n) - (n - 1) / 2.0) * h  # points at (k + ½) h, planes x = 0 between layers
     x = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
     b = ModelBuilder()
-    b.add_grain(x, spacing=h, horizon=3.015 * h, material=Material(youngs_modulus=E, poisson_ratio=NU))
+    b.add_grain(x, spacing=h, horizon=HORIZON_RATIO * h, material=Material(youngs_modulus=E, poisson_ratio=NU))
     return b.finalize(device), h
 
 

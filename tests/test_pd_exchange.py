@@ -154,14 +154,14 @@ def test_piece_loads_on_the_device_equal_equilibrated_densities(device, rng):
 
     from coupling.pd_exchange import ContactSpread, PieceLoads, equilibrated_densities, grain_lattice
     from pd.loads import PointForceLoad
-    from pd.model import Material, ModelBuilder
+    from pd.model import HORIZON_RATIO, Material, ModelBuilder
 
     lat, spreads = [], []
     b = ModelBuilder()
     for k in range(5):
         s = 1 + 0.25 * k
         pts, h = grain_lattice(volume=1e-9 * s, spacing_ratio=0.12, radius=0.62e-3 * s ** (1 / 3))
-        b.add_grain(pts, spacing=h, horizon=3.015 * h, material=Material())
+        b.add_grain(pts, spacing=h, horizon=HORIZON_RATIO * h, material=Material())
         lat.append((pts, h))
         if k == 3:
             spreads.append(None)  # no contact forces

@@ -8,7 +8,7 @@ from scipy.spatial import cKDTree
 
 from geometry.lattice import lattice_points
 from geometry.mesh import sphere_mesh
-from pd.model import Material, ModelBuilder, influence_function, lattice_isotropy_coefficient, stiffness_bound
+from pd.model import HORIZON_RATIO, Material, ModelBuilder, influence_function, lattice_isotropy_coefficient, stiffness_bound
 from pd.solver import SolverADR
 from pd.state import State
 
@@ -42,10 +42,10 @@ def test_slot_layout_and_family_sums_match_host(device, jitter):
     if jitter:
         x = x + np.random.default_rng(3).uniform(-jitter * h, jitter * h, size=x.shape)
     b = ModelBuilder()
-    b.add_grain(x, spacing=h, horizon=3.015 * h, material=mat)
+    b.add_grain(x, spacing=h, horizon=HORIZON_RATIO * h, material=mat)
     model = b.finalize(device)
     assert int(model.host_grain_lattice[0]) == (1 if jitter == 0.0 else 0)
-    bonds, mvol, stiff = _host_reference(x, h, 3.015 * h, mat)
+    bonds, mvol, stiff = _host_reference(x, h, HORIZON_RATIO * h, mat)
     src, dst, slot = model.bond_list()
     assert model.bond_count == len(bonds) == len(src)
     assert set(zip(src.tolist(), dst.tolist())) == bonds
@@ -75,7 +75,7 @@ def test_lattice_slot_weights_are_the_influence_function(device):
         b.add_grain(lattice_points(sphere_mesh(d), h), spacing=h, horizon=r * h, material=mat)
     xj = lattice_points(sphere_mesh(d), 0.2 * d)
     xj = xj + np.random.default_rng(4).uniform(-0.02, 0.02, size=xj.shape) * 0.2 * d
-    b.add_grain(xj, spacing=0.2 * d, horizon=3.015 * 0.2 * d, material=mat)
+    b.add_grain(xj, spacing=0.2 * d, horizon=HORIZON_RATIO * 0.2 * d, material=mat)
     model = b.finalize(device)
     S = model.bond_slot_count
     table = model.grain_slot_weight.numpy().reshape(model.grain_count, S)
@@ -129,9 +129,9 @@ def test_zero_displacement_gives_zero_force_on_lattice_and_tree_grains(device):
     h = 0.2 * d
     x = lattice_points(sphere_mesh(d), h)
     b = ModelBuilder()
-    b.add_grain(x, spacing=h, horizon=3.015 * h, material=Material())
+    b.add_grain(x, spacing=h, horizon=HORIZON_RATIO * h, material=Material())
     b.add_grain(x + np.random.default_rng(0).uniform(-0.02 * h, 0.02 * h, x.shape), spacing=h,
-                horizon=3.015 * h, material=Material())
+                horizon=HORIZON_RATIO * h, material=Material())
     model = b.finalize(device)
     assert list(model.host_grain_lattice) == [1, 0]
     state = State(model)
@@ -151,7 +151,7 @@ def test_slot_major_and_point_major_layouts_agree(device):
     out = []
     for slot_major in (False, True):
         b = ModelBuilder()
-        b.add_grain(x, spacing=h, horizon=3.015 * h, material=Material(critical_energy_release_rate=1.0))
+        b.add_grain(x, spacing=h, horizon=HORIZON_RATIO * h, material=Material(critical_energy_release_rate=1.0))
         model = b.finalize(device, slot_major=slot_major)
         state = State(model)
         solver = SolverADR(model)
@@ -182,7 +182,7 @@ def test_slot_table_written_on_the_device_from_shared_topologies(device, slot_ma
     pts, h = grains[1]
     grains.insert(1, (pts + np.random.default_rng(5).uniform(-0.2 * h, 0.2 * h, size=pts.shape), h))
     for pts, h in grains:
-        b.add_grain(pts, spacing=h, horizon=3.015 * h, material=Material())
+        b.add_grain(pts, spacing=h, horizon=HORIZON_RATIO * h, material=Material())
     model = b.finalize(device, slot_major=slot_major)
     assert len(model._topologies) == 2 and list(model._grain_topology) == [0, 1, 0, 0]
     S, n = model.bond_slot_count, model.point_count
@@ -194,7 +194,7 @@ def test_slot_table_written_on_the_device_from_shared_topologies(device, slot_ma
         blk = ell[:, sl]
         k, i = np.nonzero(blk >= 0)
         got = set(zip(i.tolist(), (blk[k, i] - sl.start).tolist()))
-        pairs = cKDTree(pts).query_pairs(r=3.015 * h * (1 + 1e-9), output_type="ndarray")
+        pairs = cKDTree(pts).query_pairs(r=HORIZON_RATIO * h * (1 + 1e-9), output_type="ndarray")
         assert got == set(map(tuple, pairs.tolist())) | set(map(tuple, pairs[:, ::-1].tolist()))
         src, dst, slot = model.grain_bond_list(g)
         assert set(zip(src.tolist(), dst.tolist())) == got

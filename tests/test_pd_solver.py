@@ -10,7 +10,7 @@ import warp as wp
 from geometry.mesh import sphere_mesh
 from pd.fragments import component_summary, find_fragments, fragment_labels
 from pd.loads import PlatenLoad, PointForceLoad
-from pd.model import Material, ModelBuilder
+from pd.model import HORIZON_RATIO, Material, ModelBuilder
 from pd.solver import ADROptions, SolverADR
 from pd.state import State
 from pd.tuning import ADRTuning
@@ -29,7 +29,7 @@ def _sphere_model(device, n_grains=1, ratio=0.15, d=1.7e-3):
     h = ratio * d
     b = ModelBuilder()
     for _ in range(n_grains):
-        b.add_grain(mesh=sphere_mesh(d), spacing=h, horizon=3.015 * h, material=Material())
+        b.add_grain(mesh=sphere_mesh(d), spacing=h, horizon=HORIZON_RATIO * h, material=Material())
     return b.finalize(device)
 
 
@@ -59,7 +59,7 @@ def test_point_forces_balanced_pull_converges(device):
     g = (np.arange(6) - 2.5) * h
     x = np.stack(np.meshgrid(g, g, (np.arange(12) - 5.5) * h, indexing="ij"), axis=-1).reshape(-1, 3)
     b = ModelBuilder()
-    b.add_grain(x, spacing=h, horizon=3.015 * h, material=Material())
+    b.add_grain(x, spacing=h, horizon=HORIZON_RATIO * h, material=Material())
     model = b.finalize(device)
     load = PointForceLoad(model)
     f = 2.0  # N on each end, pulling apart
@@ -237,8 +237,8 @@ def test_lattice_only_kernels_give_the_same_iterates(device):
     d = 1.7e-3
     h = 0.2 * d
     b = ModelBuilder()
-    b.add_grain(mesh=sphere_mesh(d), spacing=h, horizon=3.015 * h, material=Material())
-    b.add_grain(mesh=sphere_mesh(0.8 * d), spacing=0.8 * h, horizon=3.015 * 0.8 * h, material=Material())
+    b.add_grain(mesh=sphere_mesh(d), spacing=h, horizon=HORIZON_RATIO * h, material=Material())
+    b.add_grain(mesh=sphere_mesh(0.8 * d), spacing=0.8 * h, horizon=HORIZON_RATIO * 0.8 * h, material=Material())
     model = b.finalize(device)
     for scatter in (0.0, 0.1):
         assert SolverADR(model, ADROptions(strength_scatter=scatter))._lattice_only  # every grain on the lattice
@@ -255,7 +255,7 @@ def test_fast_math_bond_kernels(device):
     d = 1.7e-3
     h = 0.2 * d
     b = ModelBuilder()
-    b.add_grain(mesh=sphere_mesh(d), spacing=h, horizon=3.015 * h, material=Material())
+    b.add_grain(mesh=sphere_mesh(d), spacing=h, horizon=HORIZON_RATIO * h, material=Material())
     model = b.finalize(device)
     solver = SolverADR(model, ADROptions(fast_math=True))
     assert solver._fast_math == wp.get_device(device).is_cuda
@@ -352,14 +352,14 @@ def _variant_models(device, slot_major=None):
     d = 1.7e-3
     h = 0.2 * d
     b = ModelBuilder()
-    b.add_grain(mesh=sphere_mesh(d), spacing=h, horizon=3.015 * h, material=Material())
+    b.add_grain(mesh=sphere_mesh(d), spacing=h, horizon=HORIZON_RATIO * h, material=Material())
     x = np.random.default_rng(1).uniform(-0.5e-3, 0.5e-3, (300, 3))
-    b.add_grain(x, spacing=1.5e-4, horizon=3.015 * 1.5e-4, material=Material())
+    b.add_grain(x, spacing=1.5e-4, horizon=HORIZON_RATIO * 1.5e-4, material=Material())
     mixed = b.finalize(device, slot_major=slot_major)
     held = (mixed.point_grain.numpy() == 0) & (mixed.point_x.numpy()[:, 2] > 0.5 * d - 2 * h)
     b = ModelBuilder()
-    b.add_grain(mesh=sphere_mesh(d), spacing=h, horizon=3.015 * h, material=Material())
-    b.add_grain(mesh=sphere_mesh(0.8 * d), spacing=0.8 * h, horizon=3.015 * 0.8 * h, material=Material())
+    b.add_grain(mesh=sphere_mesh(d), spacing=h, horizon=HORIZON_RATIO * h, material=Material())
+    b.add_grain(mesh=sphere_mesh(0.8 * d), spacing=0.8 * h, horizon=HORIZON_RATIO * 0.8 * h, material=Material())
     return mixed, held, b.finalize(device, slot_major=slot_major)
 
 
