@@ -1,5 +1,8 @@
 """PD breakage analysis of the candidates of one screening, all in ONE PD model.
 
+The settings named below are the fields of one :class:`pd.crushing.GrainAnalysisOptions`
+(``discretisation.spacing_ratio``, ``adr.check_interval``, …), built once from the scene's
+``[pd]`` (coupling.breakage.PdConfig.analysis_options) and passed down as ``options=``.
 For every candidate grain (sphere, convex polyhedron or compound of convex pieces):
 
 1. **Lattice** (body frame, origin at the centre of mass): cubic lattice of spacing
@@ -21,10 +24,10 @@ For every candidate grain (sphere, convex polyhedron or compound of convex piece
 4. **Ramp**: the loads are ramped at ``loading_rate`` (Table 1: 1.6×10⁶ N/s): grain g's load
    factor rises by ``loading_rate · load_step_time / F_max,g`` per load step (F_max,g its
    largest contact force; at least ``min_load_steps`` steps), each step relaxed by ADR
-   (pd.solver.SolverADR.step) for at most ``iterations_per_load_step`` iterations (Table 1:
-   500). Every ``check_interval`` (25) iterations, per grain: bonds with stretch above
-   max(1, α·max s/s_c)·s_c break (eq. 2; α = ``break_localisation``, 0: every over-stretched
-   bond; breaking at every single iteration lets the ADR transient pulverise the grain);
+   (pd.solver.SolverADR.step) for at most ``adr.max_iterations`` iterations (the scene's
+   ``iterations_per_load_step``, Table 1: 500). Every ``adr.check_interval`` (25) iterations,
+   per grain: bonds with stretch above max(1, α·max s/s_c)·s_c break (eq. 2; α =
+   ``adr.break_localisation``, 0: every over-stretched bond; breaking at every single iteration lets the ADR transient pulverise the grain);
    converged (‖r‖ ≤ tolerance·‖f_ext‖ after the ramp, no bond broken) → frozen for the rest
    of the step; bonds broke → the grain's intact-bond graph is split into components (on
    CUDA by label propagation over those grains only, pd.fragments.component_summary; on the
