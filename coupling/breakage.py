@@ -32,7 +32,7 @@ import numpy as np
 
 from coupling.config_io import from_dict
 from geometry.checks import ConfigError, check_choice, check_positive, check_range
-from pd.model import HORIZON_RATIO
+from pd.constants import HORIZON_RATIO  # no Warp: this module validates [pd] without the kernels
 
 __all__ = ["CrushingConfig", "PdConfig", "crushing_configs", "BreakageHook", "crushing_summary",
            "initial_gc", "NWALLS"]

@@ -35,6 +35,7 @@ import warp as wp
 from scipy.spatial import cKDTree
 
 from geometry.checks import ConfigError, check_positive, check_range
+from pd.constants import HORIZON_RATIO
 from pd.strength import bulk_modulus, critical_stretch, shear_modulus
 
 __all__ = [
@@ -69,8 +70,6 @@ class Material:
 
 #: allowed lattice spacing h / d (Discretisation.spacing_ratio)
 SPACING_RATIO_RANGE = (0.005, 0.5)
-#: the paper's horizon δ / h, the default of every horizon ratio (Discretisation, the scene's [pd])
-HORIZON_RATIO = 3.015
 
 
 @dataclass(kw_only=True)
