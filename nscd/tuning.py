@@ -35,9 +35,9 @@ class SolverTuning:
 
     @classmethod
     def for_device(cls, device) -> "SolverTuning":
-        """The tuning of ``device`` (a Warp device or its name): CUDA graphs on CUDA only
-        (the CPU has none); the check interval and colour tail measured on an H100
-        (docs/nscd.md, docs/benchmarks.md)."""
+        """The tuning of ``device`` (a Warp device or its name): CUDA graphs on CUDA only (the
+        CPU has none); the check interval and the colour tail are the defaults on every device
+        (docs/nscd.md)."""
         import warp as wp
 
         return cls(graph_sweeps=bool(wp.get_device(device).is_cuda))

@@ -35,9 +35,8 @@ def auto_slot_loads(device) -> tuple:
     dilatation kernel prefetches slot k + 1's index and flag, the force kernel reads compact
     slots one ahead ("compact_prefetch") — the faster mode of each kernel on an H100 (fast math,
     packed, each at its best cap, docs/benchmarks.md), ms per launch at 512 grains:
-    dilatation plain 1.12, prefetch 0.79 (cap 40), compact 0.85, compact_prefetch 0.82 (session
-    9–10); force plain 0.79, prefetch 0.80, compact 0.73, compact_prefetch 0.69 (cap 48, session
-    10). The CPU: plain (the compact kernels were 12 % slower there; every mode gives the same
+    dilatation plain 1.12, prefetch 0.79 (cap 40), compact 0.85, compact_prefetch 0.82; force
+    plain 0.79, prefetch 0.80, compact 0.73, compact_prefetch 0.69 (cap 48; CHANGELOG.md). The CPU: plain (the compact kernels were 12 % slower there; every mode gives the same
     results bit for bit)."""
     return AUTO_SLOT_LOADS["cuda" if wp.get_device(device).is_cuda else "cpu"]
 
