@@ -35,10 +35,11 @@ import warp as wp
 from scipy.spatial import cKDTree
 
 from geometry.checks import ConfigError, check_positive, check_range
+from pd.constants import HORIZON_RATIO
 from pd.strength import bulk_modulus, critical_stretch, shear_modulus
 
 __all__ = [
-    "Material", "Discretisation", "ModelBuilder", "Model", "partial_volume_factor", "influence_function",
+    "Material", "Discretisation", "HORIZON_RATIO", "ModelBuilder", "Model", "partial_volume_factor", "influence_function",
     "lattice_isotropy_coefficient",
 ]
 
@@ -76,7 +77,7 @@ class Discretisation:
     """Lattice spacing h = spacing_ratio · d and horizon δ = horizon_ratio · h (paper: 0.055, 3.015)."""
 
     spacing_ratio: float = 0.055  # h / d
-    horizon_ratio: float = 3.015  # δ / h
+    horizon_ratio: float = HORIZON_RATIO  # δ / h
     partial_volume: bool = True  # partial-volume correction of bonds near |ξ| = δ
 
     def __post_init__(self):
