@@ -100,6 +100,29 @@ def dump(a) -> dict:
     return {"saved": str(a.out), **saved}
 
 
+def _number(text: str):
+    for conv in (int, float):
+        try:
+            return conv(text)
+        except ValueError:
+            pass
+    return {"true": True, "false": False}.get(text, text)
+
+
+def fragment_statistics(res) -> dict:
+    """Broken share, major fragments per broken grain (mean and histogram) and fines (share of
+    the broken grains' volume, and of every candidate's) of a BatchResult."""
+    broken = [g for g in res.grains if g.broken]
+    nfrag = np.array([len(g.fragments) for g in broken], dtype=np.int64)
+    vol_b = sum(g.grain_volume for g in broken)
+    vol = sum(g.grain_volume for g in res.grains)
+    return {"broken_fraction": round(len(broken) / max(len(res.grains), 1), 4),
+            "fragments_per_broken_mean": round(float(nfrag.mean()), 3) if len(nfrag) else None,
+            "fragments_per_broken_histogram": {int(k): int(v) for k, v in zip(*np.unique(nfrag, return_counts=True))},
+            "fines_percent_of_broken": round(100 * sum(g.fines_volume for g in broken) / vol_b, 3) if vol_b else None,
+            "fines_percent_of_all": round(100 * sum(g.fines_volume for g in res.grains) / vol, 3) if vol else None}
+
+
 def run(a) -> dict:
     import paper_case as pc
     from coupling.breakage import BreakageHook
@@ -108,6 +131,12 @@ def run(a) -> dict:
     scene = pc.build_scene(grains=5000, device=a.device, pd_resolution=a.pd_resolution)
     if a.fast_math != "default":
         scene.pd["fast_math"] = a.fast_math == "on"
+    for item in a.set or []:  # [pd] overrides: KEY=VALUE (numbers as numbers)
+        key, _sep, val = item.partition("=")
+        scene.pd[key] = _number(val)
+    if a.gc_scale != 1.0:  # grains of another G_c0 (e.g. calibrated): every case's G_c scaled
+        for c in cases:
+            c.gc *= a.gc_scale
     hook = BreakageHook.from_scene(scene)
     hook.analyse(cases[: min(2, len(cases))])  # warm-up: kernels compiled / loaded
     prof = cProfile.Profile() if a.profile else None
@@ -127,7 +156,8 @@ def run(a) -> dict:
            "solve_s": round(res.solve_time, 3), "grain_analyses_per_s": round(len(cases) / wall, 3),
            "broken": int(sum(g.broken for g in res.grains)), "fast_math": bool(hook.pd.fast_math),
            "pd_resolution": a.pd_resolution, "cases": str(a.cases), "dumped_after_steps": meta.get("steps"),
-           "time_split_s": {k: round(v, 3) for k, v in res.time_split.items()}, "check_counts": res.check_counts}
+           "time_split_s": {k: round(v, 3) for k, v in res.time_split.items()}, "check_counts": res.check_counts,
+           **fragment_statistics(res), "pd_overrides": list(a.set or []), "gc_scale": a.gc_scale}
     if prof:
         s = io.StringIO()
         pstats.Stats(prof, stream=s).sort_stats("tottime").print_stats(15)
@@ -149,6 +179,10 @@ def main(argv=None) -> dict:
     r.add_argument("--max-grains", type=int, default=None, help="the first N candidates only")
     r.add_argument("--fast-math", choices=("default", "on", "off"), default="default")
     r.add_argument("--profile", action="store_true", help="cProfile of the timed batch (host functions)")
+    r.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="[pd] scene overrides, e.g. spacing_ratio=0.04 after_split=largest_piece crushed_damage=0.9")
+    r.add_argument("--gc-scale", type=float, default=1.0,
+                   help="multiply every candidate's G_c (J/m²) by this (e.g. calibrated against Table 1 grains)")
     r.add_argument("--pd-resolution", choices=("paper", "ci"), default="paper",
                    help="paper: h = 0.055 d, 4 N load steps; ci: h = 0.1 d, 10 N steps (paper_case.py)")
     a = ap.parse_args(argv)

@@ -129,6 +129,12 @@ class PdConfig:
     break_localisation: float = 0.0  #: at each check break bonds with s ≥ max(1, α max s/s_c) s_c
     partial_volume: bool = True
     fast_math: bool = True  #: CUDA bond kernels built with fast math (pd.solver.ADROptions.fast_math; CPU: ignored)
+    #: after a grain split: "stop" loading it, or relax its "largest_piece" under the load reached
+    #: to the end of that load step (pd.crushing.GrainAnalysisOptions.after_split)
+    after_split: str = "stop"
+    #: damage from which points are crack-band material in the fragment count (1 = off;
+    #: pd.fragments.find_fragments)
+    crushed_damage: float = 1.0
     #: at most this many lattice points per PD model: a screening's candidates run in blocks
     #: (coupling.pd_exchange.analyse_grains_bounded; 4 M ≈ 1270 grains at h = 0.055 d, about 3 GB
     #: on the device); 0 = every candidate in one model
@@ -154,6 +160,8 @@ class PdConfig:
         if not isinstance(self.fast_math, bool):
             raise ConfigError(f"fast_math must be true or false, got {self.fast_math!r}")
         check_range("max_batch_points", self.max_batch_points, low=0, high=10**9, integer=True)
+        check_choice("after_split", self.after_split, {"stop", "largest_piece"})
+        check_range("crushed_damage", self.crushed_damage, low=0.5, high=1.0)
         if not (self.device == "cpu" or self.device.startswith("cuda")):
             check_choice("device", self.device, {"cpu", "cuda", "cuda:0"})
 
@@ -177,7 +185,8 @@ class PdConfig:
                            break_localisation=float(self.break_localisation), fast_math=bool(self.fast_math)),
             loading_rate=self.loading_rate, load_step_time=self.load_step_time, min_load_steps=self.min_load_steps,
             max_load_steps=self.max_load_steps, contact_radius_ratio=self.contact_radius_ratio,
-            min_points_per_contact=self.min_points_per_contact, fines_fraction=float(fines_fraction))
+            min_points_per_contact=self.min_points_per_contact, fines_fraction=float(fines_fraction),
+            after_split=self.after_split, crushed_damage=float(self.crushed_damage))
 
 
 def crushing_configs(scene, *, source: str | None = None) -> tuple[CrushingConfig, PdConfig]:

@@ -32,11 +32,15 @@ For every candidate grain (sphere, convex polyhedron or compound of convex piece
    of the step; bonds broke → the grain's intact-bond graph is split into components (on
    CUDA by label propagation over those grains only, pd.fragments.component_summary; on the
    CPU scipy per grain) and a grain split into ≥ 2 major fragments stops loading for good (dead loads on a split grain have no
-   equilibrium: going on would only pulverise it); a grain whose major piece lost chips is
+   equilibrium: going on would only pulverise it), or with ``after_split = "largest_piece"``
+   its largest piece carries on the contact forces on that piece at the load reached, with no
+   further ramp, to the end of that load step, splitting again where it must (the other pieces
+   come to rest; pd.crushing.GrainAnalysisOptions); a grain whose major piece lost chips is
    loaded on what is left (:class:`PieceLoads`: contact rows and moments on the host, the
    balancing body force evaluated on the device). All candidates advance in the same
    launches; frozen grains cost little (their threads return at once).
-5. **Breakage**: components of the intact-bond graph (pd.fragments); components under
+5. **Breakage**: components of the intact-bond graph (pd.fragments; with ``crushed_damage`` < 1
+   the crack-band rule of pd.fragments.find_fragments); components under
    ``fines_fraction`` (3 %) of the grain volume are fines. Broken = at least two major
    fragments (or none: the grain turned to fines, all of its volume is then fines).
 """
@@ -478,10 +482,8 @@ class BatchResult:
     check_counts: dict = field(default_factory=dict)
 
 
-def _components(model, bond_intact: np.ndarray, g: int, fines_fraction: float):
-    """(number of major components, per-point mask of major components) of grain g's
-    intact-bond graph (host side, scipy; the rule of pd.fragments.find_fragments: a component
-    is major when its volume is ≥ fines_fraction of the grain's)."""
+def _component_labels(model, bond_intact: np.ndarray, g: int) -> np.ndarray:
+    """Per-point component label of grain g's intact-bond graph (host side, scipy)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
@@ -490,10 +492,26 @@ def _components(model, bond_intact: np.ndarray, g: int, fines_fraction: float):
     src, dst, slot = model.grain_bond_list(g)
     keep = bond_intact[slot] != 0
     graph = coo_matrix((np.ones(int(keep.sum())), (src[keep], dst[keep])), shape=(n, n))
-    _k, lab = connected_components(graph, directed=False)
-    vol = np.bincount(lab, weights=model.host_point_volume[sl])
+    return connected_components(graph, directed=False)[1]
+
+
+def _components(model, bond_intact: np.ndarray, g: int, fines_fraction: float):
+    """(number of major components, per-point mask of major components) of grain g's
+    intact-bond graph (the rule of pd.fragments.find_fragments: a component is major when its
+    volume is ≥ fines_fraction of the grain's)."""
+    lab = _component_labels(model, bond_intact, g)
+    vol = np.bincount(lab, weights=model.host_point_volume[model.grain_slice(g)])
     major = vol >= fines_fraction * vol.sum()
     return int(np.count_nonzero(major)), major[lab]
+
+
+def _largest_piece(model, bond_intact: np.ndarray, g: int, loaded: np.ndarray) -> np.ndarray:
+    """Per-point mask of grain g's largest intact-bond component among the points ``loaded``
+    (bonds never heal, so every component lies inside or outside the loaded piece)."""
+    lab = _component_labels(model, bond_intact, g)
+    vol = np.bincount(lab[loaded], weights=model.host_point_volume[model.grain_slice(g)][loaded],
+                      minlength=int(lab.max()) + 1)
+    return lab == int(np.argmax(vol))
 
 
 def _split_or_chipped(model, state, grains, fines_fraction: float, on_device, broken: np.ndarray,
@@ -556,6 +574,7 @@ def analyse_grains(cases: list, *, options, device: str = "cpu", labels_on_devic
     loading_rate, load_step_time = options.loading_rate, options.load_step_time
     min_load_steps, max_load_steps = options.min_load_steps, options.max_load_steps
     fines_fraction = options.fines_fraction
+    go_on = options.after_split == "largest_piece"  # a split grain goes on loading its largest piece
     wp.config.quiet = True
     wp.init()
     t0 = time.perf_counter()
@@ -601,7 +620,7 @@ def analyse_grains(cases: list, *, options, device: str = "cpu", labels_on_devic
     out.build_time = time.perf_counter() - t0
     split = dict.fromkeys(BATCH_TIME_PARTS, 0.0)
     split["build"] = out.build_time
-    counts = {"checks": 0, "grain_checks": 0, "grew": 0, "chipped": 0, "split": 0, "label_sweeps": 0}
+    counts = {"checks": 0, "grain_checks": 0, "grew": 0, "chipped": 0, "split": 0, "label_sweeps": 0, "continued": 0}
     # per-grain ramp: factor increment per load step dF / F_max (at least min_load_steps steps)
     df = loading_rate * load_step_time
     nsteps = np.maximum(np.ceil(fmax / df), min_load_steps).astype(np.int64)
@@ -624,6 +643,7 @@ def analyse_grains(cases: list, *, options, device: str = "cpu", labels_on_devic
     iters = np.zeros(G, dtype=np.int64)
     steps_done = np.zeros(G, dtype=np.int64)
     broken = np.zeros(G, dtype=bool)
+    halted = broken if not go_on else np.zeros(G, dtype=bool)  # grains that stop loading before their ramp ends
     bonds_checked = np.zeros(G, dtype=np.int64)
     t1 = time.perf_counter()
     k = 0
@@ -632,7 +652,7 @@ def analyse_grains(cases: list, *, options, device: str = "cpu", labels_on_devic
     from coupling.progress import report_activity
 
     while True:
-        running = (~broken) & (steps_done < nsteps)
+        running = (~halted) & (steps_done < nsteps)
         if not running.any():
             break
         report_activity(f"PD load step {k + 1} (of at most {int(nsteps.max())}): {int(running.sum())} of {G} grain(s) "
@@ -674,10 +694,21 @@ def analyse_grains(cases: list, *, options, device: str = "cpu", labels_on_devic
                 bonds_checked[grew] = nb[grew]
                 chips = _split_or_chipped(model, state, np.flatnonzero(grew), fines_fraction, labels_on_device,
                                           broken, loaded_on, detached_count, counts)
+                counts["chipped"] += len(chips)
+                if go_on and (grew & broken).any():
+                    # split grains: their largest piece (of what was loaded) carries the load still
+                    # on it, no more (this load step is their last): it relaxes under that load to
+                    # the end of the step, splitting again where it must
+                    nsteps[grew & broken] = np.minimum(nsteps[grew & broken], steps_done[grew & broken] + 1)
+                    intact = state.bond_intact.numpy()
+                    for g in np.flatnonzero(grew & broken):
+                        piece = _largest_piece(model, intact, int(g), loaded_on[g])
+                        if not np.array_equal(piece, loaded_on[g]):
+                            chips[int(g)] = piece
+                            counts["continued"] += 1
                 td = time.perf_counter()
                 split["components"] += td - tc
                 tc = td
-                counts["chipped"] += len(chips)
                 if chips:
                     # chips broke off: the contacts now push on what is left of each grain (the
                     # neighbour follows the surface), detached points come to rest; all chipped
@@ -694,7 +725,7 @@ def analyse_grains(cases: list, *, options, device: str = "cpu", labels_on_devic
                     td = time.perf_counter()
                     split["respread"] += td - tc
                     tc = td
-                active &= ~broken
+                active &= ~halted
             res = np.sqrt(np.maximum(sums[:, SUM_RESIDUAL], 0.0))
             ext = np.sqrt(np.maximum(sums[:, SUM_EXTERNAL], 0.0))
             peak_ext = np.maximum(peak_ext, np.where(active, ext, 0.0))
@@ -714,7 +745,7 @@ def analyse_grains(cases: list, *, options, device: str = "cpu", labels_on_devic
     bonds = solver.grain_broken_bonds.numpy().astype(np.int64)
     out.solve_time = time.perf_counter() - t1
     tc = time.perf_counter()
-    frs = find_fragments(model, state, fines_fraction=fines_fraction)
+    frs = find_fragments(model, state, fines_fraction=fines_fraction, crushed_damage=options.crushed_damage)
     for g, (c, (pts, h)) in enumerate(zip(cases, lattices)):
         fr = frs[g]
         vol_pt = h**3

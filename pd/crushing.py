@@ -80,6 +80,10 @@ def _contact_adr() -> ADROptions:
     return ADROptions(break_localisation=0.0)
 
 
+#: what a grain under contact loads does after it split (GrainAnalysisOptions.after_split)
+AFTER_SPLIT = ("stop", "largest_piece")
+
+
 @dataclass(kw_only=True)
 class GrainAnalysisOptions:
     """Breakage analysis of grains under their contact forces (coupling.pd_exchange.analyse_grains),
@@ -107,8 +111,18 @@ class GrainAnalysisOptions:
     contact_radius_ratio: float = 0.5  # contact force spread over the points within this × δ of its point
     min_points_per_contact: int = 4  # ... and over at least this many nearest points
     fines_fraction: float = 0.03  # fragments under this share of the grain's volume are fines
+    #: after a grain splits into ≥ 2 major pieces: "stop" (it stops loading at once) or
+    #: "largest_piece" (its largest piece carries on the contact forces that act on it,
+    #: self-equilibrated, at the load reached, to the end of that load step, and may split again;
+    #: the other pieces come to rest, as chips do)
+    after_split: str = "stop"
+    #: crack-band rule of the fragment count (pd.fragments.find_fragments): points with damage ≥
+    #: this are cut from the fragment graph, then join the fragment they hold most bonds to (1 = off)
+    crushed_damage: float = 1.0
 
     def __post_init__(self):
+        check_choice("after_split", self.after_split, AFTER_SPLIT)
+        check_range("crushed_damage", self.crushed_damage, low=0.5, high=1.0)
         for name, cls in (("material", Material), ("discretisation", Discretisation), ("adr", ADROptions)):
             if not isinstance(getattr(self, name), cls):
                 raise ConfigError(f"{name} = {getattr(self, name)!r} must be a pd {cls.__name__}")

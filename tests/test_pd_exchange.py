@@ -2,12 +2,14 @@
 same fragment decisions (the CUDA path, checked here on the CPU)."""
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
 from coupling.pd_exchange import GrainLoadCase, analyse_grains
+from geometry.checks import ConfigError
 from pd.crushing import GrainAnalysisOptions
 from pd.model import Discretisation
 from pd.solver import ADROptions
@@ -229,3 +231,28 @@ def test_batch_results_do_not_depend_on_the_candidates_order():
     # the launches covered the active grains, and left out finished ones at the end
     assert a.active_point_iterations <= a.launched_point_iterations < a.points * a.iterations
     assert a.launched_point_iterations == b.launched_point_iterations
+
+
+def test_after_split_largest_piece_relaxes_at_the_load_reached():
+    """after_split = "largest_piece": a split grain's largest piece carries the load reached to
+    the end of that load step (the load factor stays the split step's, no further ramp), the
+    volume is still all accounted for, and it ends with at least the pieces of "stop"."""
+    cases = _cases([3.0])
+    stop = analyse_grains(cases, options=_options(), device="cpu")
+    go_on = analyse_grains(cases, options=dataclasses.replace(_options(), after_split="largest_piece"), device="cpu")
+    a, b = stop.grains[0], go_on.grains[0]
+    assert a.broken and b.broken
+    assert b.load_factor == pytest.approx(a.load_factor, abs=1e-12) and b.load_factor < 1.0
+    assert b.load_steps == a.load_steps
+    assert b.iterations >= a.iterations  # the largest piece relaxed on after the split
+    assert len(b.fragments) >= len(a.fragments) >= 2
+    total = sum(f.volume for f in b.fragments) + b.fines_volume
+    assert total == pytest.approx(b.grain_volume, rel=1e-12)
+    assert go_on.check_counts["continued"] >= 1 and stop.check_counts["continued"] == 0
+
+
+def test_after_split_and_crushed_damage_are_checked():
+    with pytest.raises(ConfigError, match="after_split"):
+        dataclasses.replace(_options(), after_split="all_pieces")
+    with pytest.raises(ConfigError, match="crushed_damage"):
+        dataclasses.replace(_options(), crushed_damage=0.2)
