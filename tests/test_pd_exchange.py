@@ -2,12 +2,24 @@
 same fragment decisions (the CUDA path, checked here on the CPU)."""
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
 from coupling.breakage.pd_exchange import GrainLoadCase, analyse_grains
+from geometry.checks import ConfigError
+from pd.crushing import GrainAnalysisOptions
+from pd.model import Discretisation
+from pd.solver import ADROptions
+
+
+def _options() -> GrainAnalysisOptions:
+    """Coarse analyses: h = 0.15 d, 10 N of contact force per load step (1.6e6 N/s × 6.25 µs), 300
+    ADR iterations per load step, exact CUDA math (the other settings: the scene's defaults)."""
+    return GrainAnalysisOptions(discretisation=Discretisation(spacing_ratio=0.15), load_step_time=6.25e-6,
+                                adr=ADROptions(max_iterations=300, break_localisation=0.0, fast_math=False))
 
 
 def _cases(factors, d=1.0e-3, gc=15.0, E=100.0e9, kappa=1.7):
@@ -20,8 +32,7 @@ def _cases(factors, d=1.0e-3, gc=15.0, E=100.0e9, kappa=1.7):
 
 
 def test_device_and_host_components_agree(device):
-    kw = dict(youngs_modulus=100.0e9, poisson_ratio=0.15, density=2650.0, spacing_ratio=0.15, horizon_ratio=3.015,
-              loading_rate=1.6e6, load_step_time=6.25e-6, iterations_per_load_step=300, device=device)
+    kw = dict(options=_options(), device=device)
     out = [analyse_grains(_cases([0.5, 3.0]), labels_on_device=flag, **kw) for flag in (False, True)]
     broken = [[g.broken for g in r.grains] for r in out]
     assert broken[0] == broken[1]
@@ -101,8 +112,7 @@ def test_bounded_batches_give_the_per_grain_results_of_one_batch():
     are those of one batch on the CPU, and the totals add up."""
     from coupling.breakage.pd_exchange import analyse_grains_bounded, lattice_points_per_grain
 
-    kw = dict(youngs_modulus=100.0e9, poisson_ratio=0.15, density=2650.0, spacing_ratio=0.15, horizon_ratio=3.015,
-              loading_rate=1.6e6, load_step_time=6.25e-6, iterations_per_load_step=300, device="cpu")
+    kw = dict(options=_options(), device="cpu")
     assert lattice_points_per_grain(0.055) == pytest.approx(3147, abs=1)
     cases = _cases([0.5, 3.0, 1.0])
     one = analyse_grains_bounded(cases, **kw)
@@ -146,14 +156,14 @@ def test_piece_loads_on_the_device_equal_equilibrated_densities(device, rng):
 
     from coupling.breakage.pd_exchange import ContactSpread, PieceLoads, equilibrated_densities, grain_lattice
     from pd.loads import PointForceLoad
-    from pd.model import Material, ModelBuilder
+    from pd.model import HORIZON_RATIO, Material, ModelBuilder
 
     lat, spreads = [], []
     b = ModelBuilder()
     for k in range(5):
         s = 1 + 0.25 * k
         pts, h = grain_lattice(volume=1e-9 * s, spacing_ratio=0.12, radius=0.62e-3 * s ** (1 / 3))
-        b.add_grain(pts, spacing=h, horizon=3.015 * h, material=Material())
+        b.add_grain(pts, spacing=h, horizon=HORIZON_RATIO * h, material=Material())
         lat.append((pts, h))
         if k == 3:
             spreads.append(None)  # no contact forces
@@ -206,8 +216,7 @@ def test_batch_results_do_not_depend_on_the_candidates_order():
     """analyse_grains orders the grains by load inside (the launches leave out the finished
     ones at the end of the points); each grain is its own problem, so any input order gives
     the same per-grain results on the CPU, bit for bit, in input order."""
-    kw = dict(youngs_modulus=100.0e9, poisson_ratio=0.15, density=2650.0, spacing_ratio=0.15, horizon_ratio=3.015,
-              loading_rate=1.6e6, load_step_time=6.25e-6, iterations_per_load_step=300, device="cpu")
+    kw = dict(options=_options(), device="cpu")
     cases = _cases([0.5, 3.0, 1.0, 2.0])
     a = analyse_grains(cases, **kw)
     b = analyse_grains(cases[::-1], **kw)
@@ -222,3 +231,28 @@ def test_batch_results_do_not_depend_on_the_candidates_order():
     # the launches covered the active grains, and left out finished ones at the end
     assert a.active_point_iterations <= a.launched_point_iterations < a.points * a.iterations
     assert a.launched_point_iterations == b.launched_point_iterations
+
+
+def test_after_split_largest_piece_relaxes_at_the_load_reached():
+    """after_split = "largest_piece": a split grain's largest piece carries the load reached to
+    the end of that load step (the load factor stays the split step's, no further ramp), the
+    volume is still all accounted for, and it ends with at least the pieces of "stop"."""
+    cases = _cases([3.0])
+    stop = analyse_grains(cases, options=_options(), device="cpu")
+    go_on = analyse_grains(cases, options=dataclasses.replace(_options(), after_split="largest_piece"), device="cpu")
+    a, b = stop.grains[0], go_on.grains[0]
+    assert a.broken and b.broken
+    assert b.load_factor == pytest.approx(a.load_factor, abs=1e-12) and b.load_factor < 1.0
+    assert b.load_steps == a.load_steps
+    assert b.iterations >= a.iterations  # the largest piece relaxed on after the split
+    assert len(b.fragments) >= len(a.fragments) >= 2
+    total = sum(f.volume for f in b.fragments) + b.fines_volume
+    assert total == pytest.approx(b.grain_volume, rel=1e-12)
+    assert go_on.check_counts["continued"] >= 1 and stop.check_counts["continued"] == 0
+
+
+def test_after_split_and_crushed_damage_are_checked():
+    with pytest.raises(ConfigError, match="after_split"):
+        dataclasses.replace(_options(), after_split="all_pieces")
+    with pytest.raises(ConfigError, match="crushed_damage"):
+        dataclasses.replace(_options(), crushed_damage=0.2)

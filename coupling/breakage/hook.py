@@ -32,6 +32,7 @@ import numpy as np
 
 from coupling.io.config_io import from_dict
 from geometry.checks import ConfigError, check_choice, check_positive, check_range
+from pd.constants import HORIZON_RATIO  # no Warp: this module validates [pd] without the kernels
 
 __all__ = ["CrushingConfig", "PdConfig", "crushing_configs", "BreakageHook", "crushing_summary",
            "initial_gc", "NWALLS"]
@@ -114,7 +115,7 @@ class PdConfig:
     """
 
     spacing_ratio: float = 0.055  #: h / d_eq (paper: 0.055, ~3000 points per grain)
-    horizon_ratio: float = 3.015  #: δ / h
+    horizon_ratio: float = HORIZON_RATIO  #: δ / h
     loading_rate: float = 1.6e6  #: N/s (Table 1)
     load_step_time: float = 2.5e-6  #: s per load step
     iterations_per_load_step: int = 500  #: ADR iterations per load step (Table 1)
@@ -128,6 +129,12 @@ class PdConfig:
     break_localisation: float = 0.0  #: at each check break bonds with s ≥ max(1, α max s/s_c) s_c
     partial_volume: bool = True
     fast_math: bool = True  #: CUDA bond kernels built with fast math (pd.solver.ADROptions.fast_math; CPU: ignored)
+    #: after a grain split: "stop" loading it, or relax its "largest_piece" under the load reached
+    #: to the end of that load step (pd.crushing.GrainAnalysisOptions.after_split)
+    after_split: str = "stop"
+    #: damage from which points are crack-band material in the fragment count (1 = off;
+    #: pd.fragments.find_fragments)
+    crushed_damage: float = 1.0
     #: at most this many lattice points per PD model: a screening's candidates run in blocks
     #: (coupling.breakage.pd_exchange.analyse_grains_bounded; 4 M ≈ 1270 grains at h = 0.055 d, about 3 GB
     #: on the device); 0 = every candidate in one model
@@ -153,8 +160,33 @@ class PdConfig:
         if not isinstance(self.fast_math, bool):
             raise ConfigError(f"fast_math must be true or false, got {self.fast_math!r}")
         check_range("max_batch_points", self.max_batch_points, low=0, high=10**9, integer=True)
+        check_choice("after_split", self.after_split, {"stop", "largest_piece"})
+        check_range("crushed_damage", self.crushed_damage, low=0.5, high=1.0)
         if not (self.device == "cpu" or self.device.startswith("cuda")):
             check_choice("device", self.device, {"cpu", "cuda", "cuda:0"})
+
+    def analysis_options(self, *, young_modulus: float, poisson_ratio: float, density: float,
+                         fines_fraction: float):
+        """The one :class:`pd.crushing.GrainAnalysisOptions` of these settings, with the scene's
+        ``[material]`` E (Pa), ν, ρ (kg/m³) and ``[crushing] fines_fraction``
+        (coupling.breakage.pd_exchange.analyse_grains; ``device`` and ``max_batch_points`` decide where
+        and in how many blocks it runs, not its results)."""
+        from pd.crushing import GrainAnalysisOptions
+        from pd.model import Discretisation, Material
+        from pd.solver import ADROptions
+
+        return GrainAnalysisOptions(
+            material=Material(youngs_modulus=float(young_modulus), poisson_ratio=float(poisson_ratio),
+                              density=float(density)),
+            discretisation=Discretisation(spacing_ratio=self.spacing_ratio, horizon_ratio=self.horizon_ratio,
+                                          partial_volume=self.partial_volume),
+            adr=ADROptions(max_iterations=int(self.iterations_per_load_step), tolerance=float(self.tolerance),
+                           check_interval=int(self.check_interval), ramp_iterations=int(self.ramp_iterations),
+                           break_localisation=float(self.break_localisation), fast_math=bool(self.fast_math)),
+            loading_rate=self.loading_rate, load_step_time=self.load_step_time, min_load_steps=self.min_load_steps,
+            max_load_steps=self.max_load_steps, contact_radius_ratio=self.contact_radius_ratio,
+            min_points_per_contact=self.min_points_per_contact, fines_fraction=float(fines_fraction),
+            after_split=self.after_split, crushed_damage=float(self.crushed_damage))
 
 
 def crushing_configs(scene, *, source: str | None = None) -> tuple[CrushingConfig, PdConfig]:
@@ -200,6 +232,9 @@ class BreakageHook:
         self.nu = float(poisson_ratio)
         self.density = float(density)
         self.seed = int(seed)
+        #: the PD analyses' settings ([pd], [material], [crushing] fines_fraction) as one object
+        self.analysis = pd.analysis_options(young_modulus=self.E, poisson_ratio=self.nu, density=self.density,
+                                            fines_fraction=crushing.fines_fraction)
         self.concave = bool(concave_fragments)
         self.every_steps = int(crushing.screening_interval_steps)
         self.gc: dict[int, float] = {}
@@ -362,19 +397,12 @@ class BreakageHook:
 
     def analyse(self, cases: list):
         """The PD batch of one screening's candidates (coupling.breakage.pd_exchange.analyse_grains_bounded
-        with this hook's [pd] and [crushing] settings): a BatchResult."""
+        with this hook's :attr:`analysis` options, on [pd] device in blocks of [pd] max_batch_points): a
+        BatchResult."""
         from coupling.breakage.pd_exchange import analyse_grains_bounded
 
-        p = self.pd
-        return analyse_grains_bounded(
-            cases, max_batch_points=p.max_batch_points, youngs_modulus=self.E, poisson_ratio=self.nu, density=self.density,
-            spacing_ratio=p.spacing_ratio, horizon_ratio=p.horizon_ratio, loading_rate=p.loading_rate,
-            load_step_time=p.load_step_time, iterations_per_load_step=p.iterations_per_load_step,
-            min_load_steps=p.min_load_steps, max_load_steps=p.max_load_steps,
-            contact_radius_ratio=p.contact_radius_ratio, min_points_per_contact=p.min_points_per_contact,
-            fines_fraction=self.cfg.fines_fraction, tolerance=p.tolerance, device=p.device,
-            partial_volume=p.partial_volume, check_interval=p.check_interval, ramp_iterations=p.ramp_iterations,
-            break_localisation=p.break_localisation, fast_math=p.fast_math)
+        return analyse_grains_bounded(cases, options=self.analysis, max_batch_points=self.pd.max_batch_points,
+                                      device=self.pd.device)
 
     def _record(self, run, case, res, row, kids, ids, scr, batch) -> None:
         sim = run.sim

@@ -1,5 +1,8 @@
 """PD breakage analysis of the candidates of one screening, all in ONE PD model.
 
+The settings named below are the fields of one :class:`pd.crushing.GrainAnalysisOptions`
+(``discretisation.spacing_ratio``, ``adr.check_interval``, …), built once from the scene's
+``[pd]`` (coupling.breakage.hook.PdConfig.analysis_options) and passed down as ``options=``.
 For every candidate grain (sphere, convex polyhedron or compound of convex pieces):
 
 1. **Lattice** (body frame, origin at the centre of mass): cubic lattice of spacing
@@ -21,19 +24,23 @@ For every candidate grain (sphere, convex polyhedron or compound of convex piece
 4. **Ramp**: the loads are ramped at ``loading_rate`` (Table 1: 1.6×10⁶ N/s): grain g's load
    factor rises by ``loading_rate · load_step_time / F_max,g`` per load step (F_max,g its
    largest contact force; at least ``min_load_steps`` steps), each step relaxed by ADR
-   (pd.solver.SolverADR.step) for at most ``iterations_per_load_step`` iterations (Table 1:
-   500). Every ``check_interval`` (25) iterations, per grain: bonds with stretch above
-   max(1, α·max s/s_c)·s_c break (eq. 2; α = ``break_localisation``, 0: every over-stretched
-   bond; breaking at every single iteration lets the ADR transient pulverise the grain);
+   (pd.solver.SolverADR.step) for at most ``adr.max_iterations`` iterations (the scene's
+   ``iterations_per_load_step``, Table 1: 500). Every ``adr.check_interval`` (25) iterations,
+   per grain: bonds with stretch above max(1, α·max s/s_c)·s_c break (eq. 2; α =
+   ``adr.break_localisation``, 0: every over-stretched bond; breaking at every single iteration lets the ADR transient pulverise the grain);
    converged (‖r‖ ≤ tolerance·‖f_ext‖ after the ramp, no bond broken) → frozen for the rest
    of the step; bonds broke → the grain's intact-bond graph is split into components (on
    CUDA by label propagation over those grains only, pd.fragments.component_summary; on the
    CPU scipy per grain) and a grain split into ≥ 2 major fragments stops loading for good (dead loads on a split grain have no
-   equilibrium: going on would only pulverise it); a grain whose major piece lost chips is
+   equilibrium: going on would only pulverise it), or with ``after_split = "largest_piece"``
+   its largest piece carries on the contact forces on that piece at the load reached, with no
+   further ramp, to the end of that load step, splitting again where it must (the other pieces
+   come to rest; pd.crushing.GrainAnalysisOptions); a grain whose major piece lost chips is
    loaded on what is left (:class:`PieceLoads`: contact rows and moments on the host, the
    balancing body force evaluated on the device). All candidates advance in the same
    launches; frozen grains cost little (their threads return at once).
-5. **Breakage**: components of the intact-bond graph (pd.fragments); components under
+5. **Breakage**: components of the intact-bond graph (pd.fragments; with ``crushed_damage`` < 1
+   the crack-band rule of pd.fragments.find_fragments); components under
    ``fines_fraction`` (3 %) of the grain volume are fines. Broken = at least two major
    fragments (or none: the grain turned to fines, all of its volume is then fines).
 """
@@ -42,6 +49,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 
@@ -474,10 +482,8 @@ class BatchResult:
     check_counts: dict = field(default_factory=dict)
 
 
-def _components(model, bond_intact: np.ndarray, g: int, fines_fraction: float):
-    """(number of major components, per-point mask of major components) of grain g's
-    intact-bond graph (host side, scipy; the rule of pd.fragments.find_fragments: a component
-    is major when its volume is ≥ fines_fraction of the grain's)."""
+def _component_labels(model, bond_intact: np.ndarray, g: int) -> np.ndarray:
+    """Per-point component label of grain g's intact-bond graph (host side, scipy)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
@@ -486,10 +492,26 @@ def _components(model, bond_intact: np.ndarray, g: int, fines_fraction: float):
     src, dst, slot = model.grain_bond_list(g)
     keep = bond_intact[slot] != 0
     graph = coo_matrix((np.ones(int(keep.sum())), (src[keep], dst[keep])), shape=(n, n))
-    _k, lab = connected_components(graph, directed=False)
-    vol = np.bincount(lab, weights=model.host_point_volume[sl])
+    return connected_components(graph, directed=False)[1]
+
+
+def _components(model, bond_intact: np.ndarray, g: int, fines_fraction: float):
+    """(number of major components, per-point mask of major components) of grain g's
+    intact-bond graph (the rule of pd.fragments.find_fragments: a component is major when its
+    volume is ≥ fines_fraction of the grain's)."""
+    lab = _component_labels(model, bond_intact, g)
+    vol = np.bincount(lab, weights=model.host_point_volume[model.grain_slice(g)])
     major = vol >= fines_fraction * vol.sum()
     return int(np.count_nonzero(major)), major[lab]
+
+
+def _largest_piece(model, bond_intact: np.ndarray, g: int, loaded: np.ndarray) -> np.ndarray:
+    """Per-point mask of grain g's largest intact-bond component among the points ``loaded``
+    (bonds never heal, so every component lies inside or outside the loaded piece)."""
+    lab = _component_labels(model, bond_intact, g)
+    vol = np.bincount(lab[loaded], weights=model.host_point_volume[model.grain_slice(g)][loaded],
+                      minlength=int(lab.max()) + 1)
+    return lab == int(np.argmax(vol))
 
 
 def _split_or_chipped(model, state, grains, fines_fraction: float, on_device, broken: np.ndarray,
@@ -525,27 +547,34 @@ def _split_or_chipped(model, state, grains, fines_fraction: float, on_device, br
     return s.major_masks(whole[s.minor_points[whole] != detached_count[whole]])
 
 
-def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, density: float,
-                   spacing_ratio: float, horizon_ratio: float, loading_rate: float, load_step_time: float,
-                   iterations_per_load_step: int, min_load_steps: int = 2, max_load_steps: int = 1000,
-                   contact_radius_ratio: float = 0.5, min_points_per_contact: int = 4,
-                   fines_fraction: float = 0.03, tolerance: float = 1.0e-3, device: str = "cpu",
-                   partial_volume: bool = True, check_interval: int = 25, ramp_iterations: int = 50,
-                   break_localisation: float = 0.0, labels_on_device: bool | None = None,
-                   fast_math: bool = False) -> BatchResult:
-    """PD analysis of ``cases`` (list of :class:`GrainLoadCase`) in one PD model (module doc)."""
+def analyse_grains(cases: list, *, options, device: str = "cpu", labels_on_device: bool | None = None
+                   ) -> BatchResult:
+    """PD analysis of ``cases`` (list of :class:`GrainLoadCase`) in one PD model on ``device``
+    (module doc) with ``options``, a :class:`pd.crushing.GrainAnalysisOptions` (the scene's:
+    coupling.breakage.hook.PdConfig.analysis_options). ``labels_on_device``: components by label
+    propagation on the device (None: on CUDA) or with scipy on the host, the same decisions."""
+    import dataclasses
+
     import warp as wp
 
     from pd.fragments import find_fragments
     from pd.loads import PointForceLoad, assign_ranges
-    from pd.model import Material, ModelBuilder
-    from pd.solver import ADROptions, SolverADR
+    from pd.model import ModelBuilder
+    from pd.solver import SolverADR
     from pd.solver_kernels import SUM_EXTERNAL, SUM_RESIDUAL
     from pd.state import State
 
     out = BatchResult()
     if not cases:
         return out
+    disc, adr = options.discretisation, options.adr
+    spacing_ratio, horizon_ratio = disc.spacing_ratio, disc.horizon_ratio
+    iterations_per_load_step, check_interval = int(adr.max_iterations), int(adr.check_interval)
+    ramp_iterations, tolerance = int(adr.ramp_iterations), float(adr.tolerance)
+    loading_rate, load_step_time = options.loading_rate, options.load_step_time
+    min_load_steps, max_load_steps = options.min_load_steps, options.max_load_steps
+    fines_fraction = options.fines_fraction
+    go_on = options.after_split == "largest_piece"  # a split grain goes on loading its largest piece
     wp.config.quiet = True
     wp.init()
     t0 = time.perf_counter()
@@ -559,9 +588,8 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
     lattices = []
     for c in cases:
         pts, h = grain_lattice(volume=c.volume, spacing_ratio=spacing_ratio, radius=c.radius, pieces=c.pieces)
-        mat = Material(youngs_modulus=youngs_modulus, poisson_ratio=poisson_ratio, density=density,
-                       critical_energy_release_rate=float(c.gc))
-        builder.add_grain(pts, spacing=h, horizon=horizon_ratio * h, material=mat, partial_volume=partial_volume)
+        mat = dataclasses.replace(options.material, critical_energy_release_rate=float(c.gc))
+        builder.add_grain(pts, spacing=h, horizon=horizon_ratio * h, material=mat, partial_volume=disc.partial_volume)
         lattices.append((pts, h))
     model = builder.finalize(device)
     G = model.grain_count
@@ -575,8 +603,8 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
             body_loads.append(None)
 
     spreads = [None if bl is None else
-               ContactSpread(pts, h**3, *bl, radius=contact_radius_ratio * horizon_ratio * h,
-                             min_points=min_points_per_contact)
+               ContactSpread(pts, h**3, *bl, radius=options.contact_radius_ratio * horizon_ratio * h,
+                             min_points=options.min_points_per_contact)
                for (pts, h), bl in zip(lattices, body_loads)]
 
     loaded_on = [np.ones(len(p), dtype=bool) for p, _h in lattices]
@@ -587,14 +615,12 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
     pieces.set(range(G), loaded_on, detached_dev)
     detached_count = np.zeros(G, dtype=np.int64)
     state = State(model)
-    solver = SolverADR(model, ADROptions(max_iterations=int(iterations_per_load_step), tolerance=float(tolerance),
-                                         check_interval=int(check_interval), ramp_iterations=int(ramp_iterations),
-                                         break_localisation=float(break_localisation), fast_math=bool(fast_math)))
+    solver = SolverADR(model, adr)
     solver.allow_breaking = False  # bonds break only at the checks (solver.break_bonds, localised)
     out.build_time = time.perf_counter() - t0
     split = dict.fromkeys(BATCH_TIME_PARTS, 0.0)
     split["build"] = out.build_time
-    counts = {"checks": 0, "grain_checks": 0, "grew": 0, "chipped": 0, "split": 0, "label_sweeps": 0}
+    counts = {"checks": 0, "grain_checks": 0, "grew": 0, "chipped": 0, "split": 0, "label_sweeps": 0, "continued": 0}
     # per-grain ramp: factor increment per load step dF / F_max (at least min_load_steps steps)
     df = loading_rate * load_step_time
     nsteps = np.maximum(np.ceil(fmax / df), min_load_steps).astype(np.int64)
@@ -617,6 +643,7 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
     iters = np.zeros(G, dtype=np.int64)
     steps_done = np.zeros(G, dtype=np.int64)
     broken = np.zeros(G, dtype=bool)
+    halted = broken if not go_on else np.zeros(G, dtype=bool)  # grains that stop loading before their ramp ends
     bonds_checked = np.zeros(G, dtype=np.int64)
     t1 = time.perf_counter()
     k = 0
@@ -625,7 +652,7 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
     from coupling.io.progress import report_activity
 
     while True:
-        running = (~broken) & (steps_done < nsteps)
+        running = (~halted) & (steps_done < nsteps)
         if not running.any():
             break
         report_activity(f"PD load step {k + 1} (of at most {int(nsteps.max())}): {int(running.sum())} of {G} grain(s) "
@@ -667,10 +694,21 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
                 bonds_checked[grew] = nb[grew]
                 chips = _split_or_chipped(model, state, np.flatnonzero(grew), fines_fraction, labels_on_device,
                                           broken, loaded_on, detached_count, counts)
+                counts["chipped"] += len(chips)
+                if go_on and (grew & broken).any():
+                    # split grains: their largest piece (of what was loaded) carries the load still
+                    # on it, no more (this load step is their last): it relaxes under that load to
+                    # the end of the step, splitting again where it must
+                    nsteps[grew & broken] = np.minimum(nsteps[grew & broken], steps_done[grew & broken] + 1)
+                    intact = state.bond_intact.numpy()
+                    for g in np.flatnonzero(grew & broken):
+                        piece = _largest_piece(model, intact, int(g), loaded_on[g])
+                        if not np.array_equal(piece, loaded_on[g]):
+                            chips[int(g)] = piece
+                            counts["continued"] += 1
                 td = time.perf_counter()
                 split["components"] += td - tc
                 tc = td
-                counts["chipped"] += len(chips)
                 if chips:
                     # chips broke off: the contacts now push on what is left of each grain (the
                     # neighbour follows the surface), detached points come to rest; all chipped
@@ -687,7 +725,7 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
                     td = time.perf_counter()
                     split["respread"] += td - tc
                     tc = td
-                active &= ~broken
+                active &= ~halted
             res = np.sqrt(np.maximum(sums[:, SUM_RESIDUAL], 0.0))
             ext = np.sqrt(np.maximum(sums[:, SUM_EXTERNAL], 0.0))
             peak_ext = np.maximum(peak_ext, np.where(active, ext, 0.0))
@@ -707,7 +745,7 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
     bonds = solver.grain_broken_bonds.numpy().astype(np.int64)
     out.solve_time = time.perf_counter() - t1
     tc = time.perf_counter()
-    frs = find_fragments(model, state, fines_fraction=fines_fraction)
+    frs = find_fragments(model, state, fines_fraction=fines_fraction, crushed_damage=options.crushed_damage)
     for g, (c, (pts, h)) in enumerate(zip(cases, lattices)):
         fr = frs[g]
         vol_pt = h**3
@@ -737,12 +775,13 @@ def analyse_grains(cases: list, *, youngs_modulus: float, poisson_ratio: float, 
     return out
 
 
-def _analyse_chunk(chunk, **kwargs) -> list:
+def _analyse_chunk(chunk, *, options, device: str = "cpu", labels_on_device: bool | None = None) -> list:
     """One rank's contiguous block of candidates in one PD model (module level: picklable)."""
-    return analyse_grains(list(chunk), **kwargs).grains
+    return analyse_grains(list(chunk), options=options, device=device, labels_on_device=labels_on_device).grains
 
 
-def analyse_grains_shared(cases: list, **kwargs) -> BatchResult:
+def analyse_grains_shared(cases: list, *, options, device: str = "cpu", labels_on_device: bool | None = None
+                          ) -> BatchResult:
     """:func:`analyse_grains`, spread over the case's MPI rank group when one serves it.
 
     Inside a :class:`coupling.parallel.WorkPool` (``[sweep] ranks_per_case > 1``) each rank of
@@ -752,13 +791,11 @@ def analyse_grains_shared(cases: list, **kwargs) -> BatchResult:
     damping is its own reduction). Without a pool this is :func:`analyse_grains` itself.
     ``iterations`` of a shared batch is the largest per-grain count (ranks run concurrently).
     """
-    import time
-    from functools import partial
-
     if current_pool() is None or len(cases) < 2:
-        return analyse_grains(cases, **kwargs)
+        return analyse_grains(cases, options=options, device=device, labels_on_device=labels_on_device)
     t0 = time.perf_counter()
-    grains = map_chunked(partial(_analyse_chunk, **kwargs), cases)
+    grains = map_chunked(partial(_analyse_chunk, options=options, device=device, labels_on_device=labels_on_device),
+                         cases)
     return BatchResult(grains=grains, points=int(sum(g.points for g in grains)),
                        iterations=int(max(g.iterations for g in grains)), wall_time=time.perf_counter() - t0,
                        active_point_iterations=int(sum(g.points * g.iterations for g in grains)))
@@ -770,7 +807,8 @@ def lattice_points_per_grain(spacing_ratio: float) -> float:
     return math.pi / (6.0 * spacing_ratio**3)
 
 
-def analyse_grains_bounded(cases: list, *, max_batch_points: int = 0, **kwargs) -> BatchResult:
+def analyse_grains_bounded(cases: list, *, options, max_batch_points: int = 0, device: str = "cpu",
+                           labels_on_device: bool | None = None) -> BatchResult:
     """:func:`analyse_grains_shared` in consecutive blocks of candidates of at most
     ``max_batch_points`` lattice points each (estimated, :func:`lattice_points_per_grain`; 0 = one
     block), one after another: the device memory of a PD model (about 1 kB a point: 122 bond
@@ -781,12 +819,13 @@ def analyse_grains_bounded(cases: list, *, max_batch_points: int = 0, **kwargs) 
     (``iterations``: the blocks' sum, they run in turn; ``load_steps``: the largest)."""
     per_block = len(cases)
     if max_batch_points > 0:
-        per_block = max(1, int(max_batch_points // lattice_points_per_grain(kwargs["spacing_ratio"])))
+        per_block = max(1, int(max_batch_points // lattice_points_per_grain(options.discretisation.spacing_ratio)))
+    shared = partial(analyse_grains_shared, options=options, device=device, labels_on_device=labels_on_device)
     if len(cases) <= per_block:
-        return analyse_grains_shared(cases, **kwargs)
+        return shared(cases)
     out = BatchResult()
     for k in range(0, len(cases), per_block):
-        r = analyse_grains_shared(cases[k:k + per_block], **kwargs)
+        r = shared(cases[k:k + per_block])
         out.grains.extend(r.grains)
         out.points += r.points
         out.bonds += r.bonds
