@@ -48,31 +48,46 @@ class BroadPhaseGrid:
         self.pair_overflow = wp.zeros(1, dtype=wp.int32, device=d)
         self.grid = wp.HashGrid(grid_dim, grid_dim, grid_dim, device=d)
         self.cell_size = max(2.0 * model.max_shape_radius + self.margin, 1e-12)
+        #: the arrays above as one kernel argument (broadphase_kernels.BroadPhaseData)
+        self.data = K.BroadPhaseData()
+        self.data.pair_capacity = self.pair_capacity
+        for name in ("shape_world_q", "shape_center", "shape_sweep", "sweep_max", "pair_shape", "pair_count",
+                     "pair_overflow"):
+            setattr(self.data, name, getattr(self, name))
+
+    def launches(self, state, dt: float, launch) -> list:
+        """The broad phase of ``state`` as a list of calls (``launch(kernel, dim, inputs,
+        outputs)`` makes each kernel's; the pair count and largest sweep are cleared first):
+        shape poses and sweeps, the grid build, grid pairs, plane pairs."""
+        m = self.model
+        ops = [self.pair_count.zero_, self.sweep_max.zero_]
+        if m.shape_count == 0:
+            return ops
+        ops.append(launch(K.shape_world_kernel, m.shape_count,
+                          [m.shape_body, m.shape_transform, m.shape_type, m.shape_radius, float(dt), state.body_q,
+                           state.body_v, state.body_w], [self.data]))
+        n_planes = len(m.plane_shapes_np)
+        if m.shape_count > n_planes:
+            ops.append(lambda: self.grid.build(self.shape_center, self.cell_size))
+            ops.append(launch(K.grid_pairs_kernel, m.shape_count,
+                              [self.grid.id, m.shape_body, m.shape_type, m.shape_radius, m.body_flags,
+                               float(m.max_shape_radius), self.margin], [self.data]))
+        if n_planes:
+            ops.append(launch(K.plane_pairs_kernel, (m.shape_count, n_planes),
+                              [m.plane_shapes, m.shape_body, m.shape_type, m.shape_radius, m.body_flags, self.margin],
+                              [self.data]))
+        return ops
 
     def find_pairs(self, state, dt: float = 0.0) -> None:
         """Fill ``pair_shape``/``pair_count`` for ``state`` (device only, no host sync);
         ``dt`` (s) widens each shape by its sweep h(|v| + |ω| r) (0: margin only)."""
-        m = self.model
-        self.pair_count.zero_()
-        self.sweep_max.zero_()
-        if m.shape_count == 0:
-            return
-        wp.launch(K.shape_world_kernel, dim=m.shape_count,
-                  inputs=[m.shape_body, m.shape_transform, m.shape_type, m.shape_radius, float(dt), state.body_q,
-                          state.body_v, state.body_w],
-                  outputs=[self.shape_world_q, self.shape_center, self.shape_sweep, self.sweep_max], device=m.device)
-        if m.shape_count > len(m.plane_shapes_np):
-            self.grid.build(self.shape_center, self.cell_size)
-            wp.launch(K.grid_pairs_kernel, dim=m.shape_count,
-                      inputs=[self.grid.id, m.shape_body, m.shape_type, m.shape_radius, m.body_flags,
-                              float(m.max_shape_radius), self.margin, self.pair_capacity, self.shape_center,
-                              self.shape_sweep, self.sweep_max],
-                      outputs=[self.pair_shape, self.pair_count, self.pair_overflow], device=m.device)
-        if len(m.plane_shapes_np):
-            wp.launch(K.plane_pairs_kernel, dim=(m.shape_count, len(m.plane_shapes_np)),
-                      inputs=[m.plane_shapes, m.shape_body, m.shape_type, m.shape_radius, m.body_flags,
-                              self.margin, self.pair_capacity, self.shape_world_q, self.shape_sweep],
-                      outputs=[self.pair_shape, self.pair_count, self.pair_overflow], device=m.device)
+        d = self.model.device
+
+        def launch(kernel, dim, inputs, outputs):
+            return lambda: wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=d)
+
+        for op in self.launches(state, dt, launch):
+            op()
 
     def check_overflow(self) -> None:
         """Raise :class:`PairOverflowError` when the pair buffer overflowed (host sync)."""

@@ -10,7 +10,6 @@ from __future__ import annotations
 import warp as wp
 
 from geometry.checks import check_range
-from nscd import broadphase_kernels as BK
 from nscd import collision_kernels as K
 from nscd.broadphase import BroadPhaseGrid
 from nscd.constants import SHAPE_PLANE
@@ -78,38 +77,15 @@ class CollisionPipeline:
         def rec(kernel, dim, inputs, outputs):
             return wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=dev, record_cmd=True).launch
 
-        plan = [contacts.count.zero_, bp.pair_count.zero_, bp.sweep_max.zero_]
+        plan = [contacts.count.zero_] + bp.launches(state, dt, rec)
         if m.shape_count == 0:
             return plan
-        plan.append(rec(BK.shape_world_kernel, m.shape_count,
-                        [m.shape_body, m.shape_transform, m.shape_type, m.shape_radius, dt, state.body_q,
-                         state.body_v, state.body_w],
-                        [bp.shape_world_q, bp.shape_center, bp.shape_sweep, bp.sweep_max]))
-        n_planes = len(m.plane_shapes_np)
-        if m.shape_count > n_planes:
-            plan.append(lambda: bp.grid.build(bp.shape_center, bp.cell_size))
-            plan.append(rec(BK.grid_pairs_kernel, m.shape_count,
-                            [bp.grid.id, m.shape_body, m.shape_type, m.shape_radius, m.body_flags,
-                             float(m.max_shape_radius), bp.margin, bp.pair_capacity, bp.shape_center,
-                             bp.shape_sweep, bp.sweep_max],
-                            [bp.pair_shape, bp.pair_count, bp.pair_overflow]))
-        if n_planes:
-            plan.append(rec(BK.plane_pairs_kernel, (m.shape_count, n_planes),
-                            [m.plane_shapes, m.shape_body, m.shape_type, m.shape_radius, m.body_flags, bp.margin,
-                             bp.pair_capacity, bp.shape_world_q, bp.shape_sweep],
-                            [bp.pair_shape, bp.pair_count, bp.pair_overflow]))
         plan.append(rec(K.sphere_narrow_kernel, bp.pair_capacity,
-                        [m.shape_body, m.shape_type, m.shape_radius, self.margin, bp.pair_capacity, contacts.capacity,
-                         bp.shape_world_q, bp.shape_sweep, bp.pair_shape, bp.pair_count],
-                        [contacts.count, contacts.overflow, contacts.shape_a, contacts.shape_b, contacts.body_a,
-                         contacts.body_b, contacts.point, contacts.normal, contacts.gap, contacts.feature]))
+                        [m.shape_body, m.shape_type, m.shape_radius, self.margin, bp.data], [contacts.data]))
         if m.has_convex:
             from nscd import convex
 
-            margin = self.margin
-            plan.append(lambda: convex.launch_convex_narrow_phase(
-                model=m, shape_world_q=bp.shape_world_q, pair_shape=bp.pair_shape, pair_count=bp.pair_count,
-                pair_capacity=bp.pair_capacity, contacts=contacts, margin=margin, shape_sweep=bp.shape_sweep))
+            plan.append(convex.convex_narrow_launch(m, bp.data, contacts, self.margin, record=True))
         return plan
 
     def check_overflow(self, contacts: Contacts) -> None:

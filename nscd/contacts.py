@@ -13,15 +13,37 @@ Per contact ``i < count[0]`` (device arrays, docs/design.md):
 - ``force`` (vec3, N, world): total contact force on body b (−force on a), set by the solver
   as (γ_n n + γ_u t1 + γ_w t2)/dt after each step.
 
-Narrow-phase kernels append with ``slot = wp.atomic_add(count, 0, 1)``; when
-``slot >= capacity`` they set ``overflow[0] = 1`` and write nothing. The host checks with
-:meth:`Contacts.check_overflow`, which raises :class:`ContactOverflowError`.
+Narrow-phase kernels take the arrays they fill as one :class:`ContactData` (``Contacts.data``,
+built once with the buffer) and append with ``slot = wp.atomic_add(count, 0, 1)``
+(:func:`nscd.collision_kernels.append_contact`); when ``slot >= capacity`` they set
+``overflow[0] = 1`` and write nothing. The host checks with :meth:`Contacts.check_overflow`,
+which raises :class:`ContactOverflowError`.
 """
 from __future__ import annotations
 
 import warp as wp
 
-__all__ = ["Contacts", "ContactOverflowError"]
+__all__ = ["ContactData", "Contacts", "ContactOverflowError"]
+
+
+@wp.struct
+class ContactData:
+    """The narrow-phase output of a :class:`Contacts` buffer as one kernel argument: the
+    arrays a narrow phase appends to and the solver's contact preparation reads (capacity,
+    count, overflow flag and the per-contact shape_a, shape_b, body_a, body_b, point, normal,
+    gap, feature of the module doc)."""
+
+    capacity: int
+    count: wp.array(dtype=wp.int32)
+    overflow: wp.array(dtype=wp.int32)
+    shape_a: wp.array(dtype=wp.int32)
+    shape_b: wp.array(dtype=wp.int32)
+    body_a: wp.array(dtype=wp.int32)
+    body_b: wp.array(dtype=wp.int32)
+    point: wp.array(dtype=wp.vec3)
+    normal: wp.array(dtype=wp.vec3)
+    gap: wp.array(dtype=wp.float32)
+    feature: wp.array(dtype=wp.int32)
 
 
 class ContactOverflowError(RuntimeError):
@@ -51,6 +73,12 @@ class Contacts:
         self.force = wp.zeros(c, dtype=wp.vec3, device=d)
         self.count = wp.zeros(1, dtype=wp.int32, device=d)
         self.overflow = wp.zeros(1, dtype=wp.int32, device=d)
+        #: the narrow-phase arrays as one kernel argument (:class:`ContactData`)
+        self.data = ContactData()
+        self.data.capacity = c
+        for name in ("count", "overflow", "shape_a", "shape_b", "body_a", "body_b", "point", "normal", "gap",
+                     "feature"):
+            setattr(self.data, name, getattr(self, name))
 
     def clear(self) -> None:
         """Reset ``count`` and ``overflow`` (device only, no host sync)."""

@@ -661,6 +661,35 @@ def _check_model(model) -> None:
         raise ConfigError(f"model lacks the convex hull arrays {missing} (build it with nscd.model.ModelBuilder)")
 
 
+def convex_hulls(model):
+    """The model's hull arrays as one kernel argument (``convex_kernels.ConvexHulls``), built on
+    first use and kept on the model."""
+    from nscd import convex_kernels as K
+
+    hulls = getattr(model, "_convex_hulls", None)
+    if hulls is None:
+        _check_model(model)
+        hulls = K.ConvexHulls()
+        for name in ("shape_radius",) + _MODEL_ARRAYS:
+            setattr(hulls, name, getattr(model, name))
+        model._convex_hulls = hulls
+    return hulls
+
+
+def convex_narrow_launch(model, bp, contacts, margin: float, *, record: bool = False):
+    """Launch of the convex narrow phase over the pairs of ``bp`` (``broadphase_kernels.BroadPhaseData``)
+    into ``contacts`` (``record``: the recorded launch's ``launch`` to replay)."""
+    import warp as wp
+
+    from nscd import convex_kernels as K
+
+    check_range("collision.margin", margin, low=0.0)
+    launch = wp.launch(K.convex_narrow_kernel, dim=int(bp.pair_capacity),
+                       inputs=[model.shape_body, model.shape_type, convex_hulls(model), float(margin), bp],
+                       outputs=[contacts.data], device=model.device, record_cmd=record)
+    return launch.launch if record else None
+
+
 def launch_convex_narrow_phase(*, model, shape_world_q, pair_shape, pair_count, pair_capacity: int,
                                contacts, margin: float, shape_sweep=None) -> None:
     """Append the contacts of every broad-phase pair with a CONVEX shape to ``contacts``.
@@ -676,7 +705,7 @@ def launch_convex_narrow_phase(*, model, shape_world_q, pair_shape, pair_count, 
     """
     import warp as wp
 
-    from nscd import convex_kernels as K
+    from nscd.broadphase_kernels import BroadPhaseData
 
     _check_model(model)
     check_range("collision.margin", margin, low=0.0)
@@ -685,19 +714,10 @@ def launch_convex_narrow_phase(*, model, shape_world_q, pair_shape, pair_count, 
     m = model
     if shape_sweep is None:
         shape_sweep = wp.zeros(max(m.shape_count, 1), dtype=wp.float32, device=m.device)
-    wp.launch(
-        K.convex_narrow_kernel,
-        dim=int(pair_capacity),
-        inputs=[m.shape_body, m.shape_type, m.shape_radius,
-                m.shape_vertex_start, m.shape_vertex_count, m.shape_face_start, m.shape_face_count,
-                m.shape_edge_start, m.shape_edge_count, m.convex_vertices, m.convex_face_planes,
-                m.convex_face_vertex_start, m.convex_face_vertex_count, m.convex_face_vertices, m.convex_edges,
-                float(margin), int(pair_capacity), int(contacts.capacity),
-                shape_world_q, shape_sweep, pair_shape, pair_count],
-        outputs=[contacts.count, contacts.overflow, contacts.shape_a, contacts.shape_b, contacts.body_a,
-                 contacts.body_b, contacts.point, contacts.normal, contacts.gap, contacts.feature],
-        device=m.device,
-    )
+    bp = BroadPhaseData()
+    bp.shape_world_q, bp.shape_sweep, bp.pair_shape, bp.pair_count = shape_world_q, shape_sweep, pair_shape, pair_count
+    bp.pair_capacity = int(pair_capacity)
+    convex_narrow_launch(m, bp, contacts, margin)
 
 
 def convex_pair_distance(*, model, shape_world_q, pair_shape):
@@ -724,9 +744,6 @@ def convex_pair_distance(*, model, shape_world_q, pair_shape):
     dist = wp.zeros(n, dtype=wp.float64, device=d)
     normal = wp.zeros(n, dtype=wp.vec3d, device=d)
     m = model
-    wp.launch(K.convex_distance_kernel, dim=n,
-              inputs=[m.shape_radius, m.shape_vertex_start, m.shape_vertex_count, m.shape_face_start,
-                      m.shape_face_count, m.shape_edge_start, m.shape_edge_count, m.convex_vertices,
-                      m.convex_face_planes, m.convex_edges, shape_world_q, pair_shape],
+    wp.launch(K.convex_distance_kernel, dim=n, inputs=[convex_hulls(m), shape_world_q, pair_shape],
               outputs=[kind, dist, normal], device=d)
     return dist.numpy(), normal.numpy()
