@@ -24,6 +24,7 @@ import numpy as np
 import warp as wp
 
 from geometry.checks import check_choice, check_range
+from nscd import colour_kernels as CK
 from nscd import solver_kernels as K
 from nscd.constants import BODY_DYNAMIC, SHAPE_PLANE
 from nscd.plans import PlanCache
@@ -179,6 +180,10 @@ class SolverPGS:
         ))
         self.table_key = wp.full(self.table_size, value=wp.uint64(_EMPTY), dtype=wp.uint64, device=dev)
         self.residual_history = z(options.iterations_max, dtype=wp.float32, device=dev)
+        #: per-body inverse masses of the step as one kernel argument (solver_kernels.SolverBodies)
+        self.bodies = K.SolverBodies()
+        self.bodies.inv_mass_vec = self.body_inv_mass_vec
+        self.bodies.inv_inertia_world = self.body_inv_inertia_world
         if method == "contact_colored":
             ncap = int(options.contact_colours_max)
             alloc((
@@ -188,17 +193,18 @@ class SolverPGS:
                 (("colour_begin", "colour_end", "colour_size"), ncap, wp.int32),
                 (("colour_info",), 8, wp.int32),
             ))
-            # colour-ordered contact records (solver_kernels.contact_records_gather_kernel)
+            # colour-ordered contact records (colour_kernels.contact_records_gather_kernel)
             alloc((
                 (("record_bodies",), C, wp.vec4i),
                 (("record_normal_step", "record_t1_mu", "record_t2_bias", "record_ra", "record_rb"), C, wp.vec4),
                 (("slot_impulse",), C, wp.vec3),
             ))
-            for name in ("record_bodies", "record_normal_step", "record_t1_mu", "record_t2_bias", "record_ra",
-                         "record_rb"):
-                if getattr(self, name).ptr % 16 != 0:  # 128-bit loads (solver_kernels._load_vec4)
-                    raise ValueError(f"contact records need 16-byte aligned arrays, {name} is at "
-                                     f"{getattr(self, name).ptr:#x}")
+            self.records = CK.ContactRecords()
+            for name in ("bodies", "normal_step", "t1_mu", "t2_bias", "ra", "rb"):
+                a = getattr(self, "record_" + name)
+                if a.ptr % 16 != 0:  # 128-bit loads (colour_kernels._load_vec4)
+                    raise ValueError(f"contact records need 16-byte aligned arrays, record_{name} is at {a.ptr:#x}")
+                setattr(self.records, name, a)
         self.colour_info_last = None
         self.last_dt = None
         self._graphs = {}
@@ -304,101 +310,96 @@ class SolverPGS:
         def rec(kernel, dim, inputs, outputs):
             return wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=dev, record_cmd=True).launch
 
+        rows = self.contact_rows(contacts)
+        bodies = self.bodies
         pre = [rec(K.integrate_velocity_kernel, B,
                    [m.body_flags, m.body_inv_mass, m.body_inv_inertia, m.body_dof_mask, m.gravity, dt,
                     state_in.body_q, state_in.body_v, state_in.body_w, state_in.body_f, state_in.body_torque],
-                   [state_out.body_v, state_out.body_w, state_out.body_f, state_out.body_torque,
-                    self.body_inv_mass_vec, self.body_inv_inertia_world])]
+                   [state_out.body_v, state_out.body_w, state_out.body_f, state_out.body_torque, bodies])]
         split = 1 if self.method == "jacobi" else 0
         if split:
             pre.append(self.body_contact_count.zero_)
-            pre.append(rec(K.count_body_contacts_kernel, C, [C, contacts.count, contacts.body_a, contacts.body_b],
-                           [self.body_contact_count]))
+            pre.append(rec(K.count_body_contacts_kernel, C, [rows], [self.body_contact_count]))
         pre.append(rec(K.prepare_contacts_kernel, C,
-                       [m.shape_material, m.material_friction, m.material_count, m.shape_count, C, dt,
+                       [m.shape_material, m.material_friction, m.material_count, m.shape_count, dt,
                         float(o.recovery_speed_max), self.gap_tolerance, float(o.omega), split,
                         float(o.warm_start_factor), float(o.warm_start_separating), self.table_mask,
-                        state_in.body_q, self.body_inv_mass_vec,
-                        self.body_inv_inertia_world, self.body_contact_count, contacts.count, contacts.shape_a,
-                        contacts.shape_b, contacts.body_a, contacts.body_b, contacts.point, contacts.normal,
-                        contacts.gap, contacts.feature, self.table_key, self.table_index, self.prev_impulse,
-                        self.prev_separating],
-                       [self.c_t1, self.c_t2, self.c_ra, self.c_rb, self.c_step, self.c_mu, self.c_bias, self.c_key,
-                        contacts.impulse]))
+                        contacts.data, state_in.body_q, bodies, self.body_contact_count, self.table_key,
+                        self.table_index, self.prev_impulse, self.prev_separating],
+                       [rows, contacts.impulse]))
         if o.warm_start_factor > 0.0:
-            pre.append(rec(K.apply_impulse_kernel, C,
-                           [C, contacts.count, contacts.body_a, contacts.body_b, contacts.normal, self.c_t1,
-                            self.c_t2, self.c_ra, self.c_rb, contacts.impulse, self.body_inv_mass_vec,
-                            self.body_inv_inertia_world],
+            pre.append(rec(K.apply_impulse_kernel, C, [rows, bodies, contacts.impulse],
                            [state_out.body_v, state_out.body_w]))
         record = 1 if o.record_residuals else 0
         finish = []  # launches before finish_contacts_kernel, which reads contacts.impulse
+        sweep_out = [contacts.impulse, state_out.body_v, state_out.body_w]
+        light = [self.stiff_list, self.stiff_count, self.mass_ratio_max]
         if self.method == "gauss_seidel":
             local = int(o.local_sweeps)
             if local > 0:
-                pre += self._light_body_launches(contacts, rec)
+                pre += self._light_body_launches(rows, rec)
             solve = [rec(K.gauss_seidel_kernel, 1,
-                         [C, int(o.iterations_max), float(o.tolerance), float(o.omega), record, local,
-                          int(o.local_sweeps_max),
-                          contacts.count, contacts.body_a, contacts.body_b, contacts.normal, self.c_t1, self.c_t2,
-                          self.c_ra, self.c_rb, self.c_step, self.c_mu, self.c_bias, self.body_inv_mass_vec,
-                          self.body_inv_inertia_world, self.stiff_list, self.stiff_count, self.mass_ratio_max],
-                         [contacts.impulse, state_out.body_v, state_out.body_w, self.solve_stats,
-                          self.residual_history])]
+                         [int(o.iterations_max), float(o.tolerance), float(o.omega), record, local,
+                          int(o.local_sweeps_max), rows, bodies] + light,
+                         sweep_out + [self.solve_stats, self.residual_history])]
         elif self.method == "contact_colored":
-            pre, solve, finish = self._contact_colour_plan(pre, state_out, contacts, rec)
+            pre, solve, finish = self._contact_colour_plan(pre, rows, state_out, contacts, rec)
         else:
             pre += [self.solve_done.zero_, self.residual.zero_, self.solve_stats.zero_]
             solve = [
                 rec(K.jacobi_contacts_kernel, C,
-                    [C, float(o.omega), contacts.count, contacts.body_a, contacts.body_b, contacts.normal, self.c_t1,
-                     self.c_t2, self.c_ra, self.c_rb, self.c_step, self.c_mu, self.c_bias, self.body_inv_mass_vec,
-                     self.body_inv_inertia_world, state_out.body_v, state_out.body_w, self.solve_done],
+                    [float(o.omega), rows, bodies, state_out.body_v, state_out.body_w, self.solve_done],
                     [contacts.impulse, self.body_dv, self.body_dw, self.residual]),
                 rec(K.jacobi_bodies_kernel, B, [self.solve_done],
                     [self.body_dv, self.body_dw, state_out.body_v, state_out.body_w]),
-                rec(K.jacobi_check_kernel, 1, [float(o.tolerance), int(o.iterations_max), record],
-                    [self.residual, self.solve_done, self.solve_stats, self.residual_history]),
+                self._check_launch(rec),
             ]
         if self.method != "gauss_seidel" and int(o.local_sweeps) > 0:
             # light bodies (fragments, fines under heavy grains): sequential sweeps over their
             # contacts after the parallel ones, as gauss_seidel interleaves them (issue: a heavy
             # body on a light one hopped with the parallel variants at a mass ratio of 10^3)
-            pre += self._light_body_launches(contacts, rec)
+            pre += self._light_body_launches(rows, rec)
             finish = finish + [rec(K.light_polish_kernel, 1,
-                                   [C, 1, int(o.local_sweeps) * int(o.local_sweeps_max),
-                                    float(o.tolerance), float(o.omega), contacts.body_a, contacts.body_b,
-                                    contacts.normal, self.c_t1, self.c_t2, self.c_ra, self.c_rb, self.c_step,
-                                    self.c_mu, self.c_bias, self.body_inv_mass_vec, self.body_inv_inertia_world,
-                                    self.stiff_list, self.stiff_count, self.mass_ratio_max],
-                                   [contacts.impulse, state_out.body_v, state_out.body_w])]
+                                   [1, int(o.local_sweeps) * int(o.local_sweeps_max), float(o.tolerance),
+                                    float(o.omega), rows, bodies] + light, sweep_out)]
         empty = wp.uint64(_EMPTY)
         post = finish + [lambda: self.table_key.fill_(empty),
                 rec(K.finish_contacts_kernel, C,
-                    [C, self.table_mask, 1.0 / dt, contacts.count, contacts.normal, self.c_t1, self.c_t2, self.c_key,
-                     contacts.impulse, contacts.body_a, contacts.body_b, self.c_ra, self.c_rb, self.c_bias,
-                     state_out.body_v, state_out.body_w, 0.1 * float(o.recovery_speed_max)],
+                    [self.table_mask, 1.0 / dt, 0.1 * float(o.recovery_speed_max), rows, contacts.impulse,
+                     state_out.body_v, state_out.body_w],
                     [contacts.force, self.table_key, self.table_index, self.prev_impulse, self.prev_separating]),
                 rec(K.integrate_pose_kernel, B, [dt, state_in.body_q, state_out.body_v, state_out.body_w],
                     [state_out.body_q])]
         return pre, solve, post
 
-    def _light_body_launches(self, contacts, rec) -> list:
+    def contact_rows(self, contacts):
+        """The contact rows of ``contacts`` and this solver's per-contact arrays as one kernel
+        argument (``solver_kernels.ContactRows``; one per step plan)."""
+        rows = K.ContactRows()
+        rows.capacity = self.contact_capacity
+        rows.count, rows.body_a, rows.body_b, rows.normal = contacts.count, contacts.body_a, contacts.body_b, contacts.normal
+        for name in ("t1", "t2", "ra", "rb", "step", "mu", "bias", "key"):
+            setattr(rows, name, getattr(self, "c_" + name))
+        return rows
+
+    def _check_launch(self, rec):
+        """The convergence check after a parallel sweep (solver_kernels.jacobi_check_kernel)."""
+        o = self.options
+        return rec(K.jacobi_check_kernel, 1, [float(o.tolerance), int(o.iterations_max), 1 if o.record_residuals else 0],
+                   [self.residual, self.solve_done, self.solve_stats, self.residual_history])
+
+    def _light_body_launches(self, rows, rec) -> list:
         """Launches that mark the light bodies (mass ratio to a contact partner above
         ``light_mass_ratio``) and list their contacts, for the sequential light sweeps."""
-        m = self.model
         C = self.contact_capacity
         return [self.body_light.zero_, self.stiff_count.zero_, self.mass_ratio_max.zero_,
-                rec(K.mark_light_bodies_kernel, C,
-                    [C, float(self.options.light_mass_ratio), m.body_inv_mass, contacts.count, contacts.body_a,
-                     contacts.body_b], [self.body_light, self.mass_ratio_max]),
-                rec(K.stiff_list_kernel, C,
-                    [C, contacts.count, contacts.body_a, contacts.body_b, self.body_light],
-                    [self.stiff_list, self.stiff_count])]
+                rec(K.mark_light_bodies_kernel, C, [float(self.options.light_mass_ratio), self.model.body_inv_mass, rows],
+                    [self.body_light, self.mass_ratio_max]),
+                rec(K.stiff_list_kernel, C, [rows, self.body_light], [self.stiff_list, self.stiff_count])]
 
-    def _contact_colour_plan(self, pre, state_out, contacts, rec):
+    def _contact_colour_plan(self, pre, rows, state_out, contacts, rec):
         """contact_colored: launches that colour the step's contacts (greedy edge colouring of
-        the dynamic-body contact graph, rounds of claim/commit, nscd/solver_kernels.py), bucket
+        the dynamic-body contact graph, rounds of claim/commit, nscd/colour_kernels.py), bucket
         them by colour (radix sort) and one sweep = one launch per colour (one thread per
         contact) + the convergence check. The colouring state is read on the host after each
         batch of rounds (the first batch = the previous step's round count + 2, at least 16:
@@ -413,37 +414,28 @@ class SolverPGS:
         C = self.contact_capacity
         ncap = int(o.contact_colours_max)
         pre = pre + [self.body_claim.zero_, self.body_claim_next.zero_, self.body_used.zero_, self.colour_size.zero_,
-                     rec(K.colour_init_kernel, C, [C, contacts.count], [self.c_colour, self.colour_info])]
+                     rec(CK.colour_init_kernel, C, [rows], [self.c_colour, self.colour_info])]
         rounds = []  # even round: claims in body_claim, odd round: in body_claim_next
         for cur, nxt in ((self.body_claim, self.body_claim_next), (self.body_claim_next, self.body_claim)):
-            rounds.append(rec(K.colour_claim_kernel, C,
-                              [C, m.body_flags, contacts.count, contacts.body_a, contacts.body_b, self.c_key,
-                               self.c_colour], [cur, self.colour_info]))
-            rounds.append(rec(K.colour_commit_kernel, C,
-                              [C, ncap, m.body_flags, contacts.count, contacts.body_a, contacts.body_b, self.c_key,
-                               cur], [self.c_colour, self.body_used, nxt, self.colour_size, self.colour_info]))
+            rounds.append(rec(CK.colour_claim_kernel, C, [m.body_flags, rows, self.c_colour], [cur, self.colour_info]))
+            rounds.append(rec(CK.colour_commit_kernel, C, [ncap, m.body_flags, rows, cur],
+                              [self.c_colour, self.body_used, nxt, self.colour_size, self.colour_info]))
         bucket = [
-            rec(K.colour_keys_kernel, C, [C, ncap, contacts.count],
-                [self.c_colour, self.sort_keys, self.sort_values, self.colour_info]),
+            rec(CK.colour_keys_kernel, C, [ncap, rows], [self.c_colour, self.sort_keys, self.sort_values, self.colour_info]),
             lambda: wp.utils.radix_sort_pairs(self.sort_keys, self.sort_values, C),
             self.colour_begin.zero_, self.colour_end.zero_,
-            rec(K.colour_bounds_kernel, C, [C, contacts.count, self.sort_keys], [self.colour_begin, self.colour_end]),
+            rec(CK.colour_bounds_kernel, C, [rows, self.sort_keys], [self.colour_begin, self.colour_end]),
             self.solve_done.zero_, self.residual.zero_, self.solve_stats.zero_,
+            rec(CK.contact_records_gather_kernel, C, [m.body_flags, rows, self.sort_values, contacts.impulse],
+                [self.records, self.slot_impulse]),
         ]
-        records = [self.record_bodies, self.record_normal_step, self.record_t1_mu, self.record_t2_bias,
-                   self.record_ra, self.record_rb]
-        bucket.append(rec(K.contact_records_gather_kernel, C,
-                          [C, m.body_flags, contacts.count, self.sort_values, contacts.body_a, contacts.body_b,
-                           contacts.normal, self.c_t1, self.c_t2, self.c_ra, self.c_rb, self.c_step, self.c_mu,
-                           self.c_bias, contacts.impulse], records + [self.slot_impulse]))
-        finish = [rec(K.contact_records_scatter_kernel, C,
-                      [C, contacts.count, self.sort_values, self.slot_impulse], [contacts.impulse])]
+        finish = [rec(CK.contact_records_scatter_kernel, C, [rows, self.sort_values, self.slot_impulse],
+                      [contacts.impulse])]
 
         def sweep(colour, sequential, dim, colour_last=None):
-            return wp.launch(K.contact_colour_sweep_kernel, dim=dim,
+            return wp.launch(CK.contact_colour_sweep_kernel, dim=dim,
                              inputs=[colour, colour if colour_last is None else colour_last, sequential, float(o.omega),
-                                     self.colour_begin, self.colour_end, self.solve_done] + records
-                             + [self.body_inv_mass_vec, self.body_inv_inertia_world],
+                                     self.colour_begin, self.colour_end, self.solve_done, self.records, self.bodies],
                              outputs=[self.slot_impulse, state_out.body_v, state_out.body_w, self.residual],
                              device=dev, record_cmd=True)
 
@@ -455,8 +447,7 @@ class SolverPGS:
                 sequential[first, last] = sweep(first, 1, 1, last).launch
             return sequential[first, last]
 
-        check = rec(K.jacobi_check_kernel, 1, [float(o.tolerance), int(o.iterations_max), 1 if o.record_residuals else 0],
-                    [self.residual, self.solve_done, self.solve_stats, self.residual_history])
+        check = self._check_launch(rec)
         solve = []  # filled in place each step by colour()
 
         def colour():
@@ -472,13 +463,13 @@ class SolverPGS:
                 done = min(done + batch, limit)
                 batch = 16
                 info = self.colour_info.numpy().copy()  # on the CPU numpy() is a view
-                if info[K.INFO_PENDING] == 0 or done >= limit:
+                if info[CK.INFO_PENDING] == 0 or done >= limit:
                     break
             for op in bucket:
                 op()
-            ncol = int(info[K.INFO_COLOURS])
-            nover = int(info[K.INFO_OVERFLOW] + info[K.INFO_PENDING])
-            size = int(info[K.INFO_SIZE_MAX])
+            ncol = int(info[CK.INFO_COLOURS])
+            nover = int(info[CK.INFO_OVERFLOW] + info[CK.INFO_PENDING])
+            size = int(info[CK.INFO_SIZE_MAX])
             # the tail: the last parallel colours with at most contact_colour_tail_max contacts
             # in all, swept by one thread with the overflow colour (contiguous in sort order)
             npar, tail = ncol, 0
@@ -490,8 +481,8 @@ class SolverPGS:
             self.colour_info_last = {"colours": ncol + (1 if nover else 0), "parallel_colours": ncol,
                                      "overflow_contacts": nover, "largest_colour": size,
                                      "tail_colours": ncol - npar, "tail_contacts": tail,
-                                     "rounds": int(info[K.INFO_ROUNDS]),
-                                     "rounds_capped": bool(info[K.INFO_PENDING] > 0)}
+                                     "rounds": int(info[CK.INFO_ROUNDS]),
+                                     "rounds_capped": bool(info[CK.INFO_PENDING] > 0)}
             # threads per colour launch: the largest colour rounded up to a power of two (few
             # distinct launch shapes, so few CUDA graphs per plan)
             dim = min(1 << max(size - 1, 0).bit_length(), C) if size else 1
@@ -533,8 +524,7 @@ class SolverPGS:
         fabs = wp.zeros(B, dtype=wp.float32, device=dev)
         nact = wp.zeros(B, dtype=wp.int32, device=dev)
         wp.launch(K.body_contact_sums_kernel, dim=self.contact_capacity,
-                  inputs=[self.contact_capacity, contacts.count, contacts.body_a, contacts.body_b, contacts.force],
-                  outputs=[fsum, fabs, nact], device=dev)
+                  inputs=[self.contact_rows(contacts), contacts.force], outputs=[fsum, fabs, nact], device=dev)
         n = m.body_count
         return (fsum.numpy()[:n].astype(np.float64), fabs.numpy()[:n].astype(np.float64), nact.numpy()[:n])
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 import warp as wp
 
 from nscd.constants import BODY_DYNAMIC, BODY_FORCE_CONTROLLED
+from nscd.contacts import ContactData
 
 # forward-only kernels: no adjoint code (about half the compile time)
 wp.set_module_options({"enable_backward": False})
@@ -27,7 +28,45 @@ EMPTY_KEY = wp.constant(wp.uint64(0xFFFFFFFFFFFFFFFF))
 HASH_MULT = wp.constant(wp.uint64(11400714819323198485))
 
 
+@wp.struct
+class ContactRows:
+    """The contact rows of one step as one kernel argument (built once per step plan by
+    :class:`nscd.solver.SolverPGS`): capacity and count, the contacts' bodies and normal
+    (from :class:`nscd.contacts.Contacts`) and the solver's per-contact data written by
+    :func:`prepare_contacts_kernel`: tangents t1, t2, lever arms r_a, r_b (m), step ω/W̄
+    (s/kg), friction μ, bias b_n (m/s) and the warm-start key."""
+
+    capacity: int
+    count: wp.array(dtype=wp.int32)
+    body_a: wp.array(dtype=wp.int32)
+    body_b: wp.array(dtype=wp.int32)
+    normal: wp.array(dtype=wp.vec3)
+    t1: wp.array(dtype=wp.vec3)
+    t2: wp.array(dtype=wp.vec3)
+    ra: wp.array(dtype=wp.vec3)
+    rb: wp.array(dtype=wp.vec3)
+    step: wp.array(dtype=wp.float32)
+    mu: wp.array(dtype=wp.float32)
+    bias: wp.array(dtype=wp.float32)
+    key: wp.array(dtype=wp.uint64)
+
+
+@wp.struct
+class SolverBodies:
+    """Per body, the solver's inverse mass (vec3: masked per axis, kg⁻¹) and world inverse
+    inertia (mat33), written by :func:`integrate_velocity_kernel`, one kernel argument."""
+
+    inv_mass_vec: wp.array(dtype=wp.vec3)
+    inv_inertia_world: wp.array(dtype=wp.mat33)
+
+
 # ----------------------------------------------------------------------------- helpers
+
+
+@wp.func
+def contact_total(rows: ContactRows):
+    """Number of valid contacts: the count capped at the capacity."""
+    return wp.min(rows.count[0], rows.capacity)
 
 
 @wp.func
@@ -90,16 +129,11 @@ def _point_velocity_difference(va: wp.vec3, wa: wp.vec3, vb: wp.vec3, wb: wp.vec
 
 
 @wp.func
-def _relative_velocity(
-    ba: int,
-    bb: int,
-    ra: wp.vec3,
-    rb: wp.vec3,
-    body_v: wp.array(dtype=wp.vec3),
-    body_w: wp.array(dtype=wp.vec3),
-):
-    """Velocity of b's contact point relative to a's: (v_b + ω_b × r_b) − (v_a + ω_a × r_a)."""
-    return _point_velocity_difference(body_v[ba], body_w[ba], body_v[bb], body_w[bb], ra, rb)
+def _relative_velocity(c: int, rows: ContactRows, body_v: wp.array(dtype=wp.vec3), body_w: wp.array(dtype=wp.vec3)):
+    """Velocity of b's contact point relative to a's for contact c: (v_b + ω_b × r_b) − (v_a + ω_a × r_a)."""
+    ba = rows.body_a[c]
+    bb = rows.body_b[c]
+    return _point_velocity_difference(body_v[ba], body_w[ba], body_v[bb], body_w[bb], rows.ra[c], rows.rb[c])
 
 
 @wp.func
@@ -109,36 +143,29 @@ def _inverse_mass_delta(inv_mass: wp.vec3, inv_inertia: wp.mat33, r: wp.vec3, P:
 
 
 @wp.func
-def _body_delta(
-    b: int,
-    r: wp.vec3,
-    P: wp.vec3,
-    body_inv_mass_vec: wp.array(dtype=wp.vec3),
-    body_inv_inertia_world: wp.array(dtype=wp.mat33),
-):
+def _body_delta(b: int, r: wp.vec3, P: wp.vec3, bodies: SolverBodies):
     """Velocity change (Δv, Δω) = (M⁻¹ P, I⁻¹ (r × P)) of body b under impulse P at lever arm r."""
-    return _inverse_mass_delta(body_inv_mass_vec[b], body_inv_inertia_world[b], r, P)
+    return _inverse_mass_delta(bodies.inv_mass_vec[b], bodies.inv_inertia_world[b], r, P)
 
 
 @wp.func
-def _scatter_impulse(
-    ba: int,
-    bb: int,
-    ra: wp.vec3,
-    rb: wp.vec3,
-    P: wp.vec3,
-    body_inv_mass_vec: wp.array(dtype=wp.vec3),
-    body_inv_inertia_world: wp.array(dtype=wp.mat33),
-    dv: wp.array(dtype=wp.vec3),
-    dw: wp.array(dtype=wp.vec3),
-):
-    """Atomic dv/dw −= a's (Δv, Δω), += b's for impulse P on b (−P on a)."""
-    dva, dwa = _body_delta(ba, ra, P, body_inv_mass_vec, body_inv_inertia_world)
-    dvb, dwb = _body_delta(bb, rb, P, body_inv_mass_vec, body_inv_inertia_world)
+def _scatter_impulse(c: int, P: wp.vec3, rows: ContactRows, bodies: SolverBodies, dv: wp.array(dtype=wp.vec3),
+                     dw: wp.array(dtype=wp.vec3)):
+    """Atomic dv/dw −= a's (Δv, Δω), += b's for impulse P on b (−P on a) of contact c."""
+    ba = rows.body_a[c]
+    bb = rows.body_b[c]
+    dva, dwa = _body_delta(ba, rows.ra[c], P, bodies)
+    dvb, dwb = _body_delta(bb, rows.rb[c], P, bodies)
     wp.atomic_sub(dv, ba, dva)
     wp.atomic_sub(dw, ba, dwa)
     wp.atomic_add(dv, bb, dvb)
     wp.atomic_add(dw, bb, dwb)
+
+
+@wp.func
+def _contact_world(c: int, g: wp.vec3, rows: ContactRows):
+    """World vector of contact c's frame components g: g_n n + g_u t1 + g_w t2."""
+    return _frame_to_world(g, rows.normal[c], rows.t1[c], rows.t2[c])
 
 
 # ----------------------------------------------------------------------------- bodies
@@ -153,19 +180,18 @@ def integrate_velocity_kernel(
     body_dof_mask: wp.array(dtype=wp.vec3),
     gravity: wp.vec3,
     dt: float,
-    # State in:
+    # Data in:
     body_q: wp.array(dtype=wp.transform),
     body_v_in: wp.array(dtype=wp.vec3),
     body_w_in: wp.array(dtype=wp.vec3),
     body_f_in: wp.array(dtype=wp.vec3),
     body_torque_in: wp.array(dtype=wp.vec3),
-    # State out:
+    # Data out:
     body_v: wp.array(dtype=wp.vec3),
     body_w: wp.array(dtype=wp.vec3),
     body_f_out: wp.array(dtype=wp.vec3),
     body_torque_out: wp.array(dtype=wp.vec3),
-    body_inv_mass_vec: wp.array(dtype=wp.vec3),
-    body_inv_inertia_world: wp.array(dtype=wp.mat33),
+    bodies: SolverBodies,
 ):
     """Free velocities v* = v + h M⁻¹ (f + m g), ω* = ω + h I⁻¹(τ − ω × Iω) (eq. 6 without
     contacts), and the solver's per-body inverse mass (masked) and world inverse inertia."""
@@ -194,17 +220,17 @@ def integrate_velocity_kernel(
         if scale > 0.0:
             Iw = R * (wp.inverse(Ib_inv * (1.0 / scale)) * (1.0 / scale)) * wp.transpose(R)
         w = w + dt * (Iinv * (tau - wp.cross(w, Iw * w)))
-        body_inv_mass_vec[i] = wp.vec3(im, im, im)
-        body_inv_inertia_world[i] = Iinv
+        bodies.inv_mass_vec[i] = wp.vec3(im, im, im)
+        bodies.inv_inertia_world[i] = Iinv
     elif flag == BODY_FORCE_CONTROLLED:
         mask = body_dof_mask[i]
         v = wp.cw_mul(mask, v + dt * im * f)
         w = wp.vec3(0.0, 0.0, 0.0)
-        body_inv_mass_vec[i] = im * mask
-        body_inv_inertia_world[i] = wp.mat33(0.0)
+        bodies.inv_mass_vec[i] = im * mask
+        bodies.inv_inertia_world[i] = wp.mat33(0.0)
     else:
-        body_inv_mass_vec[i] = wp.vec3(0.0, 0.0, 0.0)
-        body_inv_inertia_world[i] = wp.mat33(0.0)
+        bodies.inv_mass_vec[i] = wp.vec3(0.0, 0.0, 0.0)
+        bodies.inv_inertia_world[i] = wp.mat33(0.0)
     body_v[i] = v
     body_w[i] = w
 
@@ -213,11 +239,11 @@ def integrate_velocity_kernel(
 def integrate_pose_kernel(
     # Model:
     dt: float,
-    # State in:
+    # Data in:
     body_q_in: wp.array(dtype=wp.transform),
     body_v: wp.array(dtype=wp.vec3),
     body_w: wp.array(dtype=wp.vec3),
-    # State out:
+    # Data out:
     body_q_out: wp.array(dtype=wp.transform),
 ):
     """Semi-implicit Euler: p ← p + h v, q ← normalize(q + h/2 (ω, 0) ⊗ q)."""
@@ -235,113 +261,33 @@ def integrate_pose_kernel(
 # ----------------------------------------------------------------------------- contacts
 
 
+@wp.func
+def _count_pair(c: int, rows: ContactRows, counts: wp.array(dtype=wp.int32)):
+    """counts[b] += 1 for both bodies b of contact c."""
+    wp.atomic_add(counts, rows.body_a[c], 1)
+    wp.atomic_add(counts, rows.body_b[c], 1)
+
+
 @wp.kernel
 def count_body_contacts_kernel(
-    # Model:
-    contact_capacity: int,
-    # State in:
-    contact_count: wp.array(dtype=wp.int32),
-    contact_body_a: wp.array(dtype=wp.int32),
-    contact_body_b: wp.array(dtype=wp.int32),
-    # State out:
+    # Data in:
+    rows: ContactRows,
+    # Data out:
     body_contact_count: wp.array(dtype=wp.int32),
 ):
     """Contacts per body (mass splitting of the Jacobi variant)."""
     c = wp.tid()
-    if c >= wp.min(contact_count[0], contact_capacity):
+    if c >= contact_total(rows):
         return
-    wp.atomic_add(body_contact_count, contact_body_a[c], 1)
-    wp.atomic_add(body_contact_count, contact_body_b[c], 1)
+    _count_pair(c, rows, body_contact_count)
 
 
-@wp.kernel
-def prepare_contacts_kernel(
-    # Model:
-    shape_material: wp.array(dtype=wp.int32),
-    material_friction: wp.array(dtype=wp.float32),
-    material_count: int,
-    shape_count: int,
-    contact_capacity: int,
-    dt: float,
-    recovery_speed_max: float,
-    gap_tolerance: float,
-    omega: float,
-    split_masses: int,
-    warm_start_factor: float,
-    warm_start_separating: float,
-    table_mask: int,
-    # State in:
-    body_q: wp.array(dtype=wp.transform),
-    body_inv_mass_vec: wp.array(dtype=wp.vec3),
-    body_inv_inertia_world: wp.array(dtype=wp.mat33),
-    body_contact_count: wp.array(dtype=wp.int32),
-    contact_count: wp.array(dtype=wp.int32),
-    contact_shape_a: wp.array(dtype=wp.int32),
-    contact_shape_b: wp.array(dtype=wp.int32),
-    contact_body_a: wp.array(dtype=wp.int32),
-    contact_body_b: wp.array(dtype=wp.int32),
-    contact_point: wp.array(dtype=wp.vec3),
-    contact_normal: wp.array(dtype=wp.vec3),
-    contact_gap: wp.array(dtype=wp.float32),
-    contact_feature: wp.array(dtype=wp.int32),
-    table_key: wp.array(dtype=wp.uint64),
-    table_index: wp.array(dtype=wp.int32),
-    prev_impulse: wp.array(dtype=wp.vec3),
-    prev_separating: wp.array(dtype=wp.int32),
-    # State out:
-    c_t1: wp.array(dtype=wp.vec3),
-    c_t2: wp.array(dtype=wp.vec3),
-    c_ra: wp.array(dtype=wp.vec3),
-    c_rb: wp.array(dtype=wp.vec3),
-    c_step: wp.array(dtype=wp.float32),
-    c_mu: wp.array(dtype=wp.float32),
-    c_bias: wp.array(dtype=wp.float32),
-    c_key: wp.array(dtype=wp.uint64),
-    contact_impulse: wp.array(dtype=wp.vec3),
-):
-    """Per-contact frame, lever arms, friction μ(a, b), step ω/W̄, bias b_n and the
-    warm-start impulse: ws × the previous step's γ of the same (shape pair, feature), else 0;
-    ws = warm_start_factor, × warm_start_separating for a contact that ended the previous
-    step pushing its bodies apart faster than its bias asks (γ_n > 0 and u_n + b_n > 0.1
-    v_rec: the wound-up impulse of a truncated solve, which makes heavy grains hop)."""
-    c = wp.tid()
-    if c >= wp.min(contact_count[0], contact_capacity):
-        return
-    sa = contact_shape_a[c]
-    sb = contact_shape_b[c]
-    ba = contact_body_a[c]
-    bb = contact_body_b[c]
-    n = contact_normal[c]
-    t1, t2 = contact_tangents(n)
-    p = contact_point[c]
-    ra = p - wp.transform_get_translation(body_q[ba])
-    rb = p - wp.transform_get_translation(body_q[bb])
-    ima = body_inv_mass_vec[ba]
-    imb = body_inv_mass_vec[bb]
-    Ia = body_inv_inertia_world[ba]
-    Ib = body_inv_inertia_world[bb]
-    if split_masses != 0:
-        na = float(wp.max(body_contact_count[ba], 1))
-        nb = float(wp.max(body_contact_count[bb], 1))
-        ima = ima * na
-        imb = imb * nb
-        Ia = Ia * na
-        Ib = Ib * nb
-    mu = material_friction[shape_material[sa] * material_count + shape_material[sb]]
-    wn = _row_w(n, ra, rb, ima, imb, Ia, Ib)
-    wbar = wn
-    if mu > 0.0:
-        wbar = (wn + _row_w(t1, ra, rb, ima, imb, Ia, Ib) + _row_w(t2, ra, rb, ima, imb, Ia, Ib)) / 3.0
-    step = float(0.0)
-    if wbar > 0.0:
-        step = omega / wbar
-    phi = contact_gap[c]
-    bias = float(0.0)
-    if phi > gap_tolerance:
-        bias = (phi - gap_tolerance) / dt
-    elif phi < -gap_tolerance:
-        bias = wp.max((phi + gap_tolerance) / dt, -recovery_speed_max)
-    key = contact_key(sa, sb, contact_feature[c], shape_count)
+@wp.func
+def _warm_start(key: wp.uint64, mu: float, warm_start_factor: float, warm_start_separating: float, table_mask: int,
+                table_key: wp.array(dtype=wp.uint64), table_index: wp.array(dtype=wp.int32),
+                prev_impulse: wp.array(dtype=wp.vec3), prev_separating: wp.array(dtype=wp.int32)):
+    """Warm-start impulse of the contact with ``key``: ws × the previous step's γ of the same
+    key (found by linear probing in the hash table), projected onto the cone of μ; 0 if none."""
     g0 = wp.vec3(0.0, 0.0, 0.0)
     ws = warm_start_factor
     if ws > 0.0:
@@ -358,44 +304,107 @@ def prepare_contacts_kernel(
                 break
             slot = (slot + 1) & table_mask
         g0 = project_cone(g0, mu)
-    c_t1[c] = t1
-    c_t2[c] = t2
-    c_ra[c] = ra
-    c_rb[c] = rb
-    c_step[c] = step
-    c_mu[c] = mu
-    c_bias[c] = bias
-    c_key[c] = key
-    contact_impulse[c] = g0
+    return g0
+
+
+@wp.kernel
+def prepare_contacts_kernel(
+    # Model:
+    shape_material: wp.array(dtype=wp.int32),
+    material_friction: wp.array(dtype=wp.float32),
+    material_count: int,
+    shape_count: int,
+    dt: float,
+    recovery_speed_max: float,
+    gap_tolerance: float,
+    omega: float,
+    split_masses: int,
+    warm_start_factor: float,
+    warm_start_separating: float,
+    table_mask: int,
+    # Data in:
+    contacts: ContactData,
+    body_q: wp.array(dtype=wp.transform),
+    bodies: SolverBodies,
+    body_contact_count: wp.array(dtype=wp.int32),
+    table_key: wp.array(dtype=wp.uint64),
+    table_index: wp.array(dtype=wp.int32),
+    prev_impulse: wp.array(dtype=wp.vec3),
+    prev_separating: wp.array(dtype=wp.int32),
+    # Data out:
+    rows: ContactRows,
+    contact_impulse: wp.array(dtype=wp.vec3),
+):
+    """Per-contact frame, lever arms, friction μ(a, b), step ω/W̄, bias b_n and the
+    warm-start impulse: ws × the previous step's γ of the same (shape pair, feature), else 0;
+    ws = warm_start_factor, × warm_start_separating for a contact that ended the previous
+    step pushing its bodies apart faster than its bias asks (γ_n > 0 and u_n + b_n > 0.1
+    v_rec: the wound-up impulse of a truncated solve, which makes heavy grains hop)."""
+    c = wp.tid()
+    if c >= contact_total(rows):
+        return
+    sa = contacts.shape_a[c]
+    sb = contacts.shape_b[c]
+    ba = contacts.body_a[c]
+    bb = contacts.body_b[c]
+    n = contacts.normal[c]
+    t1, t2 = contact_tangents(n)
+    p = contacts.point[c]
+    ra = p - wp.transform_get_translation(body_q[ba])
+    rb = p - wp.transform_get_translation(body_q[bb])
+    ima = bodies.inv_mass_vec[ba]
+    imb = bodies.inv_mass_vec[bb]
+    Ia = bodies.inv_inertia_world[ba]
+    Ib = bodies.inv_inertia_world[bb]
+    if split_masses != 0:
+        na = float(wp.max(body_contact_count[ba], 1))
+        nb = float(wp.max(body_contact_count[bb], 1))
+        ima = ima * na
+        imb = imb * nb
+        Ia = Ia * na
+        Ib = Ib * nb
+    mu = material_friction[shape_material[sa] * material_count + shape_material[sb]]
+    wn = _row_w(n, ra, rb, ima, imb, Ia, Ib)
+    wbar = wn
+    if mu > 0.0:
+        wbar = (wn + _row_w(t1, ra, rb, ima, imb, Ia, Ib) + _row_w(t2, ra, rb, ima, imb, Ia, Ib)) / 3.0
+    step = float(0.0)
+    if wbar > 0.0:
+        step = omega / wbar
+    phi = contacts.gap[c]
+    bias = float(0.0)
+    if phi > gap_tolerance:
+        bias = (phi - gap_tolerance) / dt
+    elif phi < -gap_tolerance:
+        bias = wp.max((phi + gap_tolerance) / dt, -recovery_speed_max)
+    key = contact_key(sa, sb, contacts.feature[c], shape_count)
+    rows.t1[c] = t1
+    rows.t2[c] = t2
+    rows.ra[c] = ra
+    rows.rb[c] = rb
+    rows.step[c] = step
+    rows.mu[c] = mu
+    rows.bias[c] = bias
+    rows.key[c] = key
+    contact_impulse[c] = _warm_start(key, mu, warm_start_factor, warm_start_separating, table_mask, table_key,
+                                     table_index, prev_impulse, prev_separating)
 
 
 @wp.kernel
 def apply_impulse_kernel(
-    # Model:
-    contact_capacity: int,
-    # State in:
-    contact_count: wp.array(dtype=wp.int32),
-    contact_body_a: wp.array(dtype=wp.int32),
-    contact_body_b: wp.array(dtype=wp.int32),
-    contact_normal: wp.array(dtype=wp.vec3),
-    c_t1: wp.array(dtype=wp.vec3),
-    c_t2: wp.array(dtype=wp.vec3),
-    c_ra: wp.array(dtype=wp.vec3),
-    c_rb: wp.array(dtype=wp.vec3),
+    # Data in:
+    rows: ContactRows,
+    bodies: SolverBodies,
     contact_impulse: wp.array(dtype=wp.vec3),
-    body_inv_mass_vec: wp.array(dtype=wp.vec3),
-    body_inv_inertia_world: wp.array(dtype=wp.mat33),
-    # State out:
+    # Data out:
     body_v: wp.array(dtype=wp.vec3),
     body_w: wp.array(dtype=wp.vec3),
 ):
     """v += M⁻¹ D γ for the warm-start impulses (atomic scatter)."""
     c = wp.tid()
-    if c >= wp.min(contact_count[0], contact_capacity):
+    if c >= contact_total(rows):
         return
-    P = _frame_to_world(contact_impulse[c], contact_normal[c], c_t1[c], c_t2[c])
-    _scatter_impulse(contact_body_a[c], contact_body_b[c], c_ra[c], c_rb[c], P, body_inv_mass_vec,
-                     body_inv_inertia_world, body_v, body_w)
+    _scatter_impulse(c, _contact_world(c, contact_impulse[c], rows), rows, bodies, body_v, body_w)
 
 
 @wp.func
@@ -443,68 +452,37 @@ def _impulse_step(
 
 
 @wp.func
-def _contact_impulse_change(
-    c: int,
-    step: float,
-    contact_body_a: wp.array(dtype=wp.int32),
-    contact_body_b: wp.array(dtype=wp.int32),
-    contact_normal: wp.array(dtype=wp.vec3),
-    c_t1: wp.array(dtype=wp.vec3),
-    c_t2: wp.array(dtype=wp.vec3),
-    c_ra: wp.array(dtype=wp.vec3),
-    c_rb: wp.array(dtype=wp.vec3),
-    c_mu: wp.array(dtype=wp.float32),
-    c_bias: wp.array(dtype=wp.float32),
-    contact_impulse: wp.array(dtype=wp.vec3),
-    body_v: wp.array(dtype=wp.vec3),
-    body_w: wp.array(dtype=wp.vec3),
-):
+def _contact_impulse_change(c: int, step: float, rows: ContactRows, contact_impulse: wp.array(dtype=wp.vec3),
+                            body_v: wp.array(dtype=wp.vec3), body_w: wp.array(dtype=wp.vec3)):
     """Projected update of contact c (step = ω/W̄ > 0) from the current body velocities, the
-    part shared by the sequential, coloured and Jacobi sweeps: stores γ' when it differs from
-    γ and returns ‖γ' − γ‖ and the world impulse change P = D (γ' − γ) on b (0 if unchanged).
-    The caller applies P to the bodies its own way."""
-    n = contact_normal[c]
-    t1 = c_t1[c]
-    t2 = c_t2[c]
+    part shared by the sequential and Jacobi sweeps: stores γ' when it differs from γ and
+    returns ‖γ' − γ‖ and the world impulse change P = D (γ' − γ) on b (0 if unchanged). The
+    caller applies P to the bodies its own way."""
+    n = rows.normal[c]
+    t1 = rows.t1[c]
+    t2 = rows.t2[c]
     g = contact_impulse[c]
-    u = _relative_velocity(contact_body_a[c], contact_body_b[c], c_ra[c], c_rb[c], body_v, body_w)
-    g_new, dn, P = _impulse_step(u, n, t1, t2, step, c_mu[c], c_bias[c], g)
+    u = _relative_velocity(c, rows, body_v, body_w)
+    g_new, dn, P = _impulse_step(u, n, t1, t2, step, rows.mu[c], rows.bias[c], g)
     if dn > 0.0:
         contact_impulse[c] = g_new
     return dn, P
 
 
 @wp.func
-def _gs_contact(
-    c: int,
-    omega: float,
-    contact_body_a: wp.array(dtype=wp.int32),
-    contact_body_b: wp.array(dtype=wp.int32),
-    contact_normal: wp.array(dtype=wp.vec3),
-    c_t1: wp.array(dtype=wp.vec3),
-    c_t2: wp.array(dtype=wp.vec3),
-    c_ra: wp.array(dtype=wp.vec3),
-    c_rb: wp.array(dtype=wp.vec3),
-    c_step: wp.array(dtype=wp.float32),
-    c_mu: wp.array(dtype=wp.float32),
-    c_bias: wp.array(dtype=wp.float32),
-    body_inv_mass_vec: wp.array(dtype=wp.vec3),
-    body_inv_inertia_world: wp.array(dtype=wp.mat33),
-    contact_impulse: wp.array(dtype=wp.vec3),
-    body_v: wp.array(dtype=wp.vec3),
-    body_w: wp.array(dtype=wp.vec3),
-):
+def _gs_contact(c: int, omega: float, rows: ContactRows, bodies: SolverBodies,
+                contact_impulse: wp.array(dtype=wp.vec3), body_v: wp.array(dtype=wp.vec3),
+                body_w: wp.array(dtype=wp.vec3)):
     """Projected update of contact c with immediate velocity update; returns its residual."""
-    step = c_step[c]
+    step = rows.step[c]
     if step <= 0.0:
         return 0.0
-    dn, P = _contact_impulse_change(c, step, contact_body_a, contact_body_b, contact_normal, c_t1, c_t2, c_ra, c_rb,
-                                    c_mu, c_bias, contact_impulse, body_v, body_w)
+    dn, P = _contact_impulse_change(c, step, rows, contact_impulse, body_v, body_w)
     if dn > 0.0:
-        ba = contact_body_a[c]
-        bb = contact_body_b[c]
-        dva, dwa = _body_delta(ba, c_ra[c], P, body_inv_mass_vec, body_inv_inertia_world)
-        dvb, dwb = _body_delta(bb, c_rb[c], P, body_inv_mass_vec, body_inv_inertia_world)
+        ba = rows.body_a[c]
+        bb = rows.body_b[c]
+        dva, dwa = _body_delta(ba, rows.ra[c], P, bodies)
+        dvb, dwb = _body_delta(bb, rows.rb[c], P, bodies)
         body_v[ba] = body_v[ba] - dva
         body_w[ba] = body_w[ba] - dwa
         body_v[bb] = body_v[bb] + dvb
@@ -512,53 +490,60 @@ def _gs_contact(
     return dn * omega / step
 
 
+@wp.func
+def _light_sweep(rows: ContactRows, bodies: SolverBodies, omega: float, stiff_list: wp.array(dtype=wp.int32),
+                 ns: int, contact_impulse: wp.array(dtype=wp.vec3), body_v: wp.array(dtype=wp.vec3),
+                 body_w: wp.array(dtype=wp.vec3)):
+    """One sequential sweep over the ``ns`` contacts of light bodies (stiff_list); returns its residual."""
+    res = float(0.0)
+    for k in range(ns):
+        r = _gs_contact(stiff_list[k], omega, rows, bodies, contact_impulse, body_v, body_w)
+        res = wp.max(res, r)
+    return res
+
+
 @wp.kernel
 def mark_light_bodies_kernel(
     # Model:
-    contact_capacity: int,
     light_mass_ratio: float,
     body_inv_mass: wp.array(dtype=wp.float32),
-    # State in:
-    contact_count: wp.array(dtype=wp.int32),
-    contact_body_a: wp.array(dtype=wp.int32),
-    contact_body_b: wp.array(dtype=wp.int32),
-    # State out:
+    # Data in:
+    rows: ContactRows,
+    # Data out:
     body_light: wp.array(dtype=wp.int32),
     mass_ratio_max: wp.array(dtype=wp.float32),
 ):
     """A body is light when it touches a finite-mass body more than light_mass_ratio × heavier;
     also the largest mass ratio across a contact."""
     c = wp.tid()
-    if c >= wp.min(contact_count[0], contact_capacity):
+    if c >= contact_total(rows):
         return
-    ia = body_inv_mass[contact_body_a[c]]
-    ib = body_inv_mass[contact_body_b[c]]
+    ba = rows.body_a[c]
+    bb = rows.body_b[c]
+    ia = body_inv_mass[ba]
+    ib = body_inv_mass[bb]
     if ia > 0.0 and ib > 0.0:
         wp.atomic_max(mass_ratio_max, 0, wp.max(ia / ib, ib / ia))
         if ia > light_mass_ratio * ib:
-            body_light[contact_body_a[c]] = 1
+            body_light[ba] = 1
         elif ib > light_mass_ratio * ia:
-            body_light[contact_body_b[c]] = 1
+            body_light[bb] = 1
 
 
 @wp.kernel
 def stiff_list_kernel(
-    # Model:
-    contact_capacity: int,
-    # State in:
-    contact_count: wp.array(dtype=wp.int32),
-    contact_body_a: wp.array(dtype=wp.int32),
-    contact_body_b: wp.array(dtype=wp.int32),
+    # Data in:
+    rows: ContactRows,
     body_light: wp.array(dtype=wp.int32),
-    # State out:
+    # Data out:
     stiff_list: wp.array(dtype=wp.int32),
     stiff_count: wp.array(dtype=wp.int32),
 ):
     """Contacts of light bodies: the slow modes of PGS (rate ≈ 1 − m_light/m_heavy per sweep)."""
     c = wp.tid()
-    if c >= wp.min(contact_count[0], contact_capacity):
+    if c >= contact_total(rows):
         return
-    if body_light[contact_body_a[c]] != 0 or body_light[contact_body_b[c]] != 0:
+    if body_light[rows.body_a[c]] != 0 or body_light[rows.body_b[c]] != 0:
         k = wp.atomic_add(stiff_count, 0, 1)
         stiff_list[k] = c
 
@@ -566,31 +551,19 @@ def stiff_list_kernel(
 @wp.kernel
 def gauss_seidel_kernel(
     # Model:
-    contact_capacity: int,
     iterations_max: int,
     tolerance: float,
     omega: float,
     record_residuals: int,
     local_sweeps: int,
     local_sweeps_max: int,
-    # State in:
-    contact_count: wp.array(dtype=wp.int32),
-    contact_body_a: wp.array(dtype=wp.int32),
-    contact_body_b: wp.array(dtype=wp.int32),
-    contact_normal: wp.array(dtype=wp.vec3),
-    c_t1: wp.array(dtype=wp.vec3),
-    c_t2: wp.array(dtype=wp.vec3),
-    c_ra: wp.array(dtype=wp.vec3),
-    c_rb: wp.array(dtype=wp.vec3),
-    c_step: wp.array(dtype=wp.float32),
-    c_mu: wp.array(dtype=wp.float32),
-    c_bias: wp.array(dtype=wp.float32),
-    body_inv_mass_vec: wp.array(dtype=wp.vec3),
-    body_inv_inertia_world: wp.array(dtype=wp.mat33),
+    # Data in:
+    rows: ContactRows,
+    bodies: SolverBodies,
     stiff_list: wp.array(dtype=wp.int32),
     stiff_count: wp.array(dtype=wp.int32),
     mass_ratio_max: wp.array(dtype=wp.float32),
-    # State out:
+    # Data out:
     contact_impulse: wp.array(dtype=wp.vec3),
     body_v: wp.array(dtype=wp.vec3),
     body_w: wp.array(dtype=wp.vec3),
@@ -603,8 +576,8 @@ def gauss_seidel_kernel(
     sweep, extra sweeps over the contacts of light bodies (stiff_list): local_sweeps, raised
     to ratio_max/iterations_max (capped at local_sweeps_max) so that the light contacts get
     about as many sweeps as the mass ratio their slow mode needs."""
-    nc = wp.min(contact_count[0], contact_capacity)
-    ns = wp.min(stiff_count[0], contact_capacity)
+    nc = contact_total(rows)
+    ns = wp.min(stiff_count[0], rows.capacity)
     local = local_sweeps
     if ns > 0 and local_sweeps > 0:
         need = int(wp.min(mass_ratio_max[0] / float(iterations_max), float(local_sweeps_max))) + 1
@@ -614,15 +587,10 @@ def gauss_seidel_kernel(
     while it < iterations_max:
         res = float(0.0)
         for c in range(nc):
-            r = _gs_contact(c, omega, contact_body_a, contact_body_b, contact_normal, c_t1, c_t2, c_ra, c_rb,
-                            c_step, c_mu, c_bias, body_inv_mass_vec, body_inv_inertia_world, contact_impulse,
-                            body_v, body_w)
+            r = _gs_contact(c, omega, rows, bodies, contact_impulse, body_v, body_w)
             res = wp.max(res, r)
         for l in range(local):
-            for k in range(ns):
-                _gs_contact(stiff_list[k], omega, contact_body_a, contact_body_b, contact_normal, c_t1, c_t2, c_ra,
-                            c_rb, c_step, c_mu, c_bias, body_inv_mass_vec, body_inv_inertia_world,
-                            contact_impulse, body_v, body_w)
+            _light_sweep(rows, bodies, omega, stiff_list, ns, contact_impulse, body_v, body_w)
         if record_residuals != 0:
             residual_history[it] = res
         it += 1
@@ -635,28 +603,17 @@ def gauss_seidel_kernel(
 @wp.kernel
 def light_polish_kernel(
     # Model:
-    contact_capacity: int,
     sweeps_min: int,
     sweeps_max: int,
     tolerance: float,
     omega: float,
-    # State in:
-    contact_body_a: wp.array(dtype=wp.int32),
-    contact_body_b: wp.array(dtype=wp.int32),
-    contact_normal: wp.array(dtype=wp.vec3),
-    c_t1: wp.array(dtype=wp.vec3),
-    c_t2: wp.array(dtype=wp.vec3),
-    c_ra: wp.array(dtype=wp.vec3),
-    c_rb: wp.array(dtype=wp.vec3),
-    c_step: wp.array(dtype=wp.float32),
-    c_mu: wp.array(dtype=wp.float32),
-    c_bias: wp.array(dtype=wp.float32),
-    body_inv_mass_vec: wp.array(dtype=wp.vec3),
-    body_inv_inertia_world: wp.array(dtype=wp.mat33),
+    # Data in:
+    rows: ContactRows,
+    bodies: SolverBodies,
     stiff_list: wp.array(dtype=wp.int32),
     stiff_count: wp.array(dtype=wp.int32),
     mass_ratio_max: wp.array(dtype=wp.float32),
-    # State out:
+    # Data out:
     contact_impulse: wp.array(dtype=wp.vec3),
     body_v: wp.array(dtype=wp.vec3),
     body_w: wp.array(dtype=wp.vec3),
@@ -666,17 +623,12 @@ def light_polish_kernel(
     (stiff_list) until their residual is below tolerance, at least sweeps_min and at most
     min(mass ratio + 1, sweeps_max) of them (a light body's slow PGS mode needs about as many
     sweeps as the mass ratio across its contacts)."""
-    ns = wp.min(stiff_count[0], contact_capacity)
+    ns = wp.min(stiff_count[0], rows.capacity)
     if ns == 0:
         return
     n = wp.max(sweeps_min, wp.min(int(wp.min(mass_ratio_max[0], float(sweeps_max))) + 1, sweeps_max))
     for l in range(n):
-        res = float(0.0)
-        for k in range(ns):
-            r = _gs_contact(stiff_list[k], omega, contact_body_a, contact_body_b, contact_normal, c_t1, c_t2, c_ra,
-                            c_rb, c_step, c_mu, c_bias, body_inv_mass_vec, body_inv_inertia_world,
-                            contact_impulse, body_v, body_w)
-            res = wp.max(res, r)
+        res = _light_sweep(rows, bodies, omega, stiff_list, ns, contact_impulse, body_v, body_w)
         if res < tolerance and l + 1 >= sweeps_min:
             break
 
@@ -684,26 +636,14 @@ def light_polish_kernel(
 @wp.kernel
 def jacobi_contacts_kernel(
     # Model:
-    contact_capacity: int,
     omega: float,
-    # State in:
-    contact_count: wp.array(dtype=wp.int32),
-    contact_body_a: wp.array(dtype=wp.int32),
-    contact_body_b: wp.array(dtype=wp.int32),
-    contact_normal: wp.array(dtype=wp.vec3),
-    c_t1: wp.array(dtype=wp.vec3),
-    c_t2: wp.array(dtype=wp.vec3),
-    c_ra: wp.array(dtype=wp.vec3),
-    c_rb: wp.array(dtype=wp.vec3),
-    c_step: wp.array(dtype=wp.float32),
-    c_mu: wp.array(dtype=wp.float32),
-    c_bias: wp.array(dtype=wp.float32),
-    body_inv_mass_vec: wp.array(dtype=wp.vec3),
-    body_inv_inertia_world: wp.array(dtype=wp.mat33),
+    # Data in:
+    rows: ContactRows,
+    bodies: SolverBodies,
     body_v: wp.array(dtype=wp.vec3),
     body_w: wp.array(dtype=wp.vec3),
     solve_done: wp.array(dtype=wp.int32),
-    # State out:
+    # Data out:
     contact_impulse: wp.array(dtype=wp.vec3),
     body_dv: wp.array(dtype=wp.vec3),
     body_dw: wp.array(dtype=wp.vec3),
@@ -714,24 +654,22 @@ def jacobi_contacts_kernel(
     c = wp.tid()
     if solve_done[0] != 0:
         return
-    if c >= wp.min(contact_count[0], contact_capacity):
+    if c >= contact_total(rows):
         return
-    step = c_step[c]
+    step = rows.step[c]
     if step <= 0.0:
         return
-    dn, P = _contact_impulse_change(c, step, contact_body_a, contact_body_b, contact_normal, c_t1, c_t2, c_ra, c_rb,
-                                    c_mu, c_bias, contact_impulse, body_v, body_w)
+    dn, P = _contact_impulse_change(c, step, rows, contact_impulse, body_v, body_w)
     if dn > 0.0:
-        _scatter_impulse(contact_body_a[c], contact_body_b[c], c_ra[c], c_rb[c], P, body_inv_mass_vec,
-                         body_inv_inertia_world, body_dv, body_dw)
+        _scatter_impulse(c, P, rows, bodies, body_dv, body_dw)
         wp.atomic_max(residual, 0, dn * omega / step)
 
 
 @wp.kernel
 def jacobi_bodies_kernel(
-    # State in:
+    # Data in:
     solve_done: wp.array(dtype=wp.int32),
-    # State out:
+    # Data out:
     body_dv: wp.array(dtype=wp.vec3),
     body_dw: wp.array(dtype=wp.vec3),
     body_v: wp.array(dtype=wp.vec3),
@@ -753,7 +691,7 @@ def jacobi_check_kernel(
     tolerance: float,
     iterations_max: int,
     record_residuals: int,
-    # State out:
+    # Data out:
     residual: wp.array(dtype=wp.float32),
     solve_done: wp.array(dtype=wp.int32),
     solve_stats: wp.array(dtype=wp.float32),
@@ -779,25 +717,15 @@ def jacobi_check_kernel(
 @wp.kernel
 def finish_contacts_kernel(
     # Model:
-    contact_capacity: int,
     table_mask: int,
     inv_dt: float,
-    # State in:
-    contact_count: wp.array(dtype=wp.int32),
-    contact_normal: wp.array(dtype=wp.vec3),
-    c_t1: wp.array(dtype=wp.vec3),
-    c_t2: wp.array(dtype=wp.vec3),
-    c_key: wp.array(dtype=wp.uint64),
+    separating_speed: float,
+    # Data in:
+    rows: ContactRows,
     contact_impulse: wp.array(dtype=wp.vec3),
-    contact_body_a: wp.array(dtype=wp.int32),
-    contact_body_b: wp.array(dtype=wp.int32),
-    c_ra: wp.array(dtype=wp.vec3),
-    c_rb: wp.array(dtype=wp.vec3),
-    c_bias: wp.array(dtype=wp.float32),
     body_v: wp.array(dtype=wp.vec3),
     body_w: wp.array(dtype=wp.vec3),
-    separating_speed: float,
-    # State out:
+    # Data out:
     contact_force: wp.array(dtype=wp.vec3),
     table_key: wp.array(dtype=wp.uint64),
     table_index: wp.array(dtype=wp.int32),
@@ -807,17 +735,17 @@ def finish_contacts_kernel(
     """Contact force on b, f = (γ_n n + γ_u t1 + γ_w t2)/h, and this step's impulses into
     the warm-start hash table (open addressing, linear probing)."""
     c = wp.tid()
-    if c >= wp.min(contact_count[0], contact_capacity):
+    if c >= contact_total(rows):
         return
     g = contact_impulse[c]
-    contact_force[c] = _frame_to_world(g, contact_normal[c], c_t1[c], c_t2[c]) * inv_dt
+    contact_force[c] = _contact_world(c, g, rows) * inv_dt
     prev_impulse[c] = g
-    u = _relative_velocity(contact_body_a[c], contact_body_b[c], c_ra[c], c_rb[c], body_v, body_w)
+    u = _relative_velocity(c, rows, body_v, body_w)
     sep = int(0)
-    if g[0] > 0.0 and wp.dot(u, contact_normal[c]) + c_bias[c] > separating_speed:
+    if g[0] > 0.0 and wp.dot(u, rows.normal[c]) + rows.bias[c] > separating_speed:
         sep = 1
     prev_separating[c] = sep
-    key = c_key[c]
+    key = rows.key[c]
     slot = key_slot(key, table_mask)
     for probe in range(64):
         old = wp.atomic_cas(table_key, slot, EMPTY_KEY, key)
@@ -829,516 +757,26 @@ def finish_contacts_kernel(
 
 @wp.kernel
 def body_contact_sums_kernel(
-    # Model:
-    contact_capacity: int,
-    # State in:
-    contact_count: wp.array(dtype=wp.int32),
-    contact_body_a: wp.array(dtype=wp.int32),
-    contact_body_b: wp.array(dtype=wp.int32),
+    # Data in:
+    rows: ContactRows,
     contact_force: wp.array(dtype=wp.vec3),
-    # State out:
+    # Data out:
     body_force_sum: wp.array(dtype=wp.vec3),
     body_force_abs_sum: wp.array(dtype=wp.float32),
     body_active_contacts: wp.array(dtype=wp.int32),
 ):
     """Per body: Σ contact forces (N), Σ |f_c| and the number of contacts with f ≠ 0."""
     c = wp.tid()
-    if c >= wp.min(contact_count[0], contact_capacity):
+    if c >= contact_total(rows):
         return
     f = contact_force[c]
     fm = wp.length(f)
     if fm <= 0.0:
         return
-    ba = contact_body_a[c]
-    bb = contact_body_b[c]
+    ba = rows.body_a[c]
+    bb = rows.body_b[c]
     wp.atomic_sub(body_force_sum, ba, f)
     wp.atomic_add(body_force_sum, bb, f)
     wp.atomic_add(body_force_abs_sum, ba, fm)
     wp.atomic_add(body_force_abs_sum, bb, fm)
-    wp.atomic_add(body_active_contacts, ba, 1)
-    wp.atomic_add(body_active_contacts, bb, 1)
-
-
-# ----------------------------------------------------------------------------- contact-parallel Gauss–Seidel (cuda)
-
-@wp.func
-def _apply_body_delta(
-    flag: int,
-    b: int,
-    v: wp.vec3,
-    w: wp.vec3,
-    dv: wp.vec3,
-    dw: wp.vec3,
-    body_v: wp.array(dtype=wp.vec3),
-    body_w: wp.array(dtype=wp.vec3),
-):
-    """Velocity change (Δv m/s, Δω rad/s) of body b with flag ``flag`` and velocities (v, w)
-    read at the start of its contact's update: a dynamic body belongs to one contact of a
-    colour, so (v, w) are still current: plain write of v + Δv, w + Δω; force-controlled walls
-    touch many contacts of a colour (atomic add, chaotic relaxation on that body only);
-    kinematic: none."""
-    if flag == BODY_DYNAMIC:
-        body_v[b] = v + dv
-        body_w[b] = w + dw
-    elif flag == BODY_FORCE_CONTROLLED:
-        wp.atomic_add(body_v, b, dv)
-
-
-@wp.func
-def _colour_update(
-    ba: int,
-    bb: int,
-    flag_a: int,
-    flag_b: int,
-    n: wp.vec3,
-    t1: wp.vec3,
-    t2: wp.vec3,
-    ra: wp.vec3,
-    rb: wp.vec3,
-    step: float,
-    mu: float,
-    bias: float,
-    g: wp.vec3,
-    k: int,
-    omega: float,
-    body_inv_mass_vec: wp.array(dtype=wp.vec3),
-    body_inv_inertia_world: wp.array(dtype=wp.mat33),
-    impulse: wp.array(dtype=wp.vec3),
-    body_v: wp.array(dtype=wp.vec3),
-    body_w: wp.array(dtype=wp.vec3),
-):
-    """Projected update of one contact inside a colour from its data (bodies, their flags,
-    frame, lever arms (m), step ω/W̄ (s/kg) > 0, μ, bias (m/s), γ = impulse[k] (N·s)): stores
-    γ' in impulse[k] when it changed and updates the velocities of its bodies at once through
-    :func:`_apply_body_delta`; returns its residual ‖Δγ‖ W̄/ω (m/s); called by
-    :func:`_colour_slot`. The bodies'
-    velocities and inverse masses are all loaded first, before any store (a store to
-    ``impulse`` or a velocity could alias them for the compiler, which would then reload
-    them one round trip at a time)."""
-    va = body_v[ba]
-    wa = body_w[ba]
-    vb = body_v[bb]
-    wb = body_w[bb]
-    ima = body_inv_mass_vec[ba]
-    Ia = body_inv_inertia_world[ba]
-    imb = body_inv_mass_vec[bb]
-    Ib = body_inv_inertia_world[bb]
-    u = _point_velocity_difference(va, wa, vb, wb, ra, rb)
-    g_new, dn, P = _impulse_step(u, n, t1, t2, step, mu, bias, g)
-    if dn <= 0.0:
-        return 0.0
-    impulse[k] = g_new
-    dva, dwa = _inverse_mass_delta(ima, Ia, ra, P)
-    dvb, dwb = _inverse_mass_delta(imb, Ib, rb, P)
-    _apply_body_delta(flag_a, ba, va, wa, -dva, -dwa, body_v, body_w)
-    _apply_body_delta(flag_b, bb, vb, wb, dvb, dwb, body_v, body_w)
-    return dn * omega / step
-
-
-# 128-bit loads of the colour-ordered contact records (a vec4 / vec4i, 16 B, 16-byte aligned,
-# which :class:`nscd.solver.SolverPGS` checks): one LDG.128 through the read-only cache on
-# CUDA, where Warp's a[i] of a vec4 is four 32-bit loads. Only for arrays not written during
-# the launch (``__ldg``). pd.solver_kernels.load_vec4 is the same native load: kept in both,
-# since nscd does not import pd and geometry (the shared package) holds no Warp code.
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-    const float4 t = __ldg(reinterpret_cast<const float4*>(a.data) + i);
-    return wp::vec4(t.x, t.y, t.z, t.w);
-#else
-    return a.data[i];
-#endif
-""")
-def _load_vec4(a: wp.array(dtype=wp.vec4), i: int) -> wp.vec4:
-    """a[i] of a contiguous, 16-byte aligned, read-only vec4 array, no index wrap."""
-    ...
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-    const int4 t = __ldg(reinterpret_cast<const int4*>(a.data) + i);
-    return wp::vec4i(t.x, t.y, t.z, t.w);
-#else
-    return a.data[i];
-#endif
-""")
-def _load_vec4i(a: wp.array(dtype=wp.vec4i), i: int) -> wp.vec4i:
-    """a[i] of a contiguous, 16-byte aligned, read-only vec4i array, no index wrap."""
-    ...
-
-
-@wp.func
-def _xyz(a: wp.vec4):
-    return wp.vec3(a[0], a[1], a[2])
-
-
-@wp.func
-def _colour_slot(
-    j: int,
-    omega: float,
-    record_bodies: wp.array(dtype=wp.vec4i),
-    record_normal_step: wp.array(dtype=wp.vec4),
-    record_t1_mu: wp.array(dtype=wp.vec4),
-    record_t2_bias: wp.array(dtype=wp.vec4),
-    record_ra: wp.array(dtype=wp.vec4),
-    record_rb: wp.array(dtype=wp.vec4),
-    body_inv_mass_vec: wp.array(dtype=wp.vec3),
-    body_inv_inertia_world: wp.array(dtype=wp.mat33),
-    slot_impulse: wp.array(dtype=wp.vec3),
-    body_v: wp.array(dtype=wp.vec3),
-    body_w: wp.array(dtype=wp.vec3),
-):
-    """Projected update of the contact in colour-ordered slot j (records of
-    :func:`contact_records_gather_kernel`, all loaded at once before any branch, γ in
-    slot_impulse[j]) through :func:`_colour_update`; returns its residual (m/s), 0 for step 0."""
-    bodies = _load_vec4i(record_bodies, j)
-    ns = _load_vec4(record_normal_step, j)
-    t1m = _load_vec4(record_t1_mu, j)
-    t2b = _load_vec4(record_t2_bias, j)
-    ra = _load_vec4(record_ra, j)
-    rb = _load_vec4(record_rb, j)
-    g = slot_impulse[j]
-    step = ns[3]
-    if step <= 0.0:
-        return 0.0
-    return _colour_update(bodies[0], bodies[1], bodies[2], bodies[3], _xyz(ns), _xyz(t1m), _xyz(t2b), _xyz(ra),
-                          _xyz(rb), step, t1m[3], t2b[3], g, j, omega, body_inv_mass_vec, body_inv_inertia_world,
-                          slot_impulse, body_v, body_w)
-
-
-# ----------------------------------------------------------------------------- contact-parallel colouring
-#
-# Edge colouring of the contact graph (vertices: dynamic bodies; kinematic and
-# force-controlled bodies are not vertices, see _apply_body_delta), greedy in priority order,
-# computed in parallel rounds (Jones & Plassmann 1993 on the line graph): in each round every
-# uncoloured contact claims its dynamic bodies with atomic_max of its priority; a contact that
-# holds the claim of all its dynamic bodies takes the lowest colour free in both bodies'
-# used-colour masks. No two winners of a round share a dynamic body, so the masks are updated
-# with plain writes and the result is the sequential greedy colouring in priority order,
-# independent of thread order. Colour colours_max − 1 is the overflow colour, swept by one
-# thread (contacts that found no free colour, or still uncoloured after the last round).
-
-COLOUR_NONE = wp.constant(-1)
-COLOUR_KEY_INVALID = wp.constant(2147483647)
-# colour_info slots: uncoloured contacts, parallel colours used, overflow contacts,
-# largest parallel colour, rounds run
-INFO_PENDING = wp.constant(0)
-INFO_COLOURS = wp.constant(1)
-INFO_OVERFLOW = wp.constant(2)
-INFO_SIZE_MAX = wp.constant(3)
-INFO_ROUNDS = wp.constant(4)
-
-
-@wp.func
-def _contact_priority(key: wp.uint64, c: int):
-    """Distinct non-zero priority of contact c: a 32-bit mix of its (shape pair, feature) key
-    (so the colouring does not follow the contact list order) above c + 1 (tie-break)."""
-    h = key * HASH_MULT
-    h = h ^ (h >> wp.uint64(31))
-    h = h * HASH_MULT
-    return ((h >> wp.uint64(32)) << wp.uint64(32)) | wp.uint64(c + 1)
-
-
-@wp.kernel
-def colour_init_kernel(
-    # Model:
-    contact_capacity: int,
-    # State in:
-    contact_count: wp.array(dtype=wp.int32),
-    # State out:
-    c_colour: wp.array(dtype=wp.int32),
-    colour_info: wp.array(dtype=wp.int32),
-):
-    """All contacts uncoloured; pending count = contact count, other counters 0."""
-    c = wp.tid()
-    n = wp.min(contact_count[0], contact_capacity)
-    c_colour[c] = COLOUR_NONE
-    if c == 0:
-        colour_info[INFO_PENDING] = n
-        colour_info[INFO_COLOURS] = 0
-        colour_info[INFO_OVERFLOW] = 0
-        colour_info[INFO_SIZE_MAX] = 0
-        colour_info[INFO_ROUNDS] = 0
-
-
-@wp.kernel
-def colour_claim_kernel(
-    # Model:
-    contact_capacity: int,
-    body_flags: wp.array(dtype=wp.int32),
-    # State in:
-    contact_count: wp.array(dtype=wp.int32),
-    contact_body_a: wp.array(dtype=wp.int32),
-    contact_body_b: wp.array(dtype=wp.int32),
-    c_key: wp.array(dtype=wp.uint64),
-    c_colour: wp.array(dtype=wp.int32),
-    # State out:
-    body_claim: wp.array(dtype=wp.uint64),
-    colour_info: wp.array(dtype=wp.int32),
-):
-    """Round step 1: every uncoloured contact claims its dynamic bodies,
-    claim_b = max over the uncoloured contacts at b of their priority."""
-    c = wp.tid()
-    if colour_info[INFO_PENDING] == 0:
-        return
-    if c == 0:
-        colour_info[INFO_ROUNDS] = colour_info[INFO_ROUNDS] + 1
-    if c >= wp.min(contact_count[0], contact_capacity):
-        return
-    if c_colour[c] != COLOUR_NONE:
-        return
-    p = _contact_priority(c_key[c], c)
-    ba = contact_body_a[c]
-    bb = contact_body_b[c]
-    if body_flags[ba] == BODY_DYNAMIC:
-        wp.atomic_max(body_claim, ba, p)
-    if body_flags[bb] == BODY_DYNAMIC:
-        wp.atomic_max(body_claim, bb, p)
-
-
-@wp.kernel
-def colour_commit_kernel(
-    # Model:
-    contact_capacity: int,
-    colours_max: int,
-    body_flags: wp.array(dtype=wp.int32),
-    # State in:
-    contact_count: wp.array(dtype=wp.int32),
-    contact_body_a: wp.array(dtype=wp.int32),
-    contact_body_b: wp.array(dtype=wp.int32),
-    c_key: wp.array(dtype=wp.uint64),
-    body_claim: wp.array(dtype=wp.uint64),
-    # State out:
-    c_colour: wp.array(dtype=wp.int32),
-    body_used: wp.array(dtype=wp.uint64),
-    body_claim_next: wp.array(dtype=wp.uint64),
-    colour_size: wp.array(dtype=wp.int32),
-    colour_info: wp.array(dtype=wp.int32),
-):
-    """Round step 2: a contact holding the claims of all its dynamic bodies takes colour
-    k = lowest bit clear in used_a | used_b below colours_max − 1 (else the overflow colour
-    colours_max − 1, not recorded in the masks) and sets bit k of its dynamic bodies' masks;
-    the others clear their bodies' claims for the next round (claims alternate between two
-    arrays, so no separate reset launch)."""
-    c = wp.tid()
-    if colour_info[INFO_PENDING] == 0:
-        return
-    if c >= wp.min(contact_count[0], contact_capacity):
-        return
-    if c_colour[c] != COLOUR_NONE:
-        return
-    p = _contact_priority(c_key[c], c)
-    ba = contact_body_a[c]
-    bb = contact_body_b[c]
-    dyn_a = body_flags[ba] == BODY_DYNAMIC
-    dyn_b = body_flags[bb] == BODY_DYNAMIC
-    win = True
-    used = wp.uint64(0)
-    if dyn_a:
-        if body_claim[ba] != p:
-            win = False
-        used = used | body_used[ba]
-    if dyn_b:
-        if body_claim[bb] != p:
-            win = False
-        used = used | body_used[bb]
-    if not win:
-        if dyn_a:
-            body_claim_next[ba] = wp.uint64(0)
-        if dyn_b:
-            body_claim_next[bb] = wp.uint64(0)
-        return
-    k = int(0)
-    while k < colours_max - 1 and ((used >> wp.uint64(k)) & wp.uint64(1)) != wp.uint64(0):
-        k += 1
-    c_colour[c] = k
-    wp.atomic_sub(colour_info, INFO_PENDING, 1)
-    if k == colours_max - 1:
-        wp.atomic_add(colour_info, INFO_OVERFLOW, 1)
-        return
-    bit = wp.uint64(1) << wp.uint64(k)
-    if dyn_a:
-        body_used[ba] = body_used[ba] | bit
-    if dyn_b:
-        body_used[bb] = body_used[bb] | bit
-    size = wp.atomic_add(colour_size, k, 1) + 1
-    wp.atomic_max(colour_info, INFO_SIZE_MAX, size)
-    wp.atomic_max(colour_info, INFO_COLOURS, k + 1)
-
-
-@wp.kernel
-def colour_keys_kernel(
-    # Model:
-    contact_capacity: int,
-    colours_max: int,
-    # State in:
-    contact_count: wp.array(dtype=wp.int32),
-    # State out:
-    c_colour: wp.array(dtype=wp.int32),
-    sort_keys: wp.array(dtype=wp.int32),
-    sort_values: wp.array(dtype=wp.int32),
-    colour_info: wp.array(dtype=wp.int32),
-):
-    """Sort key = colour; a contact still uncoloured after the last round goes to the
-    overflow colour (colours_max − 1, swept sequentially): no contact is dropped."""
-    c = wp.tid()
-    sort_values[c] = c
-    if c >= wp.min(contact_count[0], contact_capacity):
-        sort_keys[c] = COLOUR_KEY_INVALID
-        return
-    k = c_colour[c]
-    if k == COLOUR_NONE:
-        k = colours_max - 1
-        c_colour[c] = k
-        wp.atomic_sub(colour_info, INFO_PENDING, 1)
-        wp.atomic_add(colour_info, INFO_OVERFLOW, 1)
-    sort_keys[c] = k
-
-
-@wp.kernel
-def colour_bounds_kernel(
-    # Model:
-    contact_capacity: int,
-    # State in:
-    contact_count: wp.array(dtype=wp.int32),
-    sort_keys: wp.array(dtype=wp.int32),
-    # State out:
-    colour_begin: wp.array(dtype=wp.int32),
-    colour_end: wp.array(dtype=wp.int32),
-):
-    """Range [begin, end) of each colour in the contacts sorted by colour (empty: 0, 0)."""
-    i = wp.tid()
-    n = wp.min(contact_count[0], contact_capacity)
-    if i >= n:
-        return
-    k = sort_keys[i]
-    if i == 0 or sort_keys[i - 1] != k:
-        colour_begin[k] = i
-    if i == n - 1 or sort_keys[i + 1] != k:
-        colour_end[k] = i + 1
-
-
-@wp.kernel
-def contact_records_gather_kernel(
-    # Model:
-    contact_capacity: int,
-    body_flags: wp.array(dtype=wp.int32),
-    # State in:
-    contact_count: wp.array(dtype=wp.int32),
-    sort_values: wp.array(dtype=wp.int32),
-    contact_body_a: wp.array(dtype=wp.int32),
-    contact_body_b: wp.array(dtype=wp.int32),
-    contact_normal: wp.array(dtype=wp.vec3),
-    c_t1: wp.array(dtype=wp.vec3),
-    c_t2: wp.array(dtype=wp.vec3),
-    c_ra: wp.array(dtype=wp.vec3),
-    c_rb: wp.array(dtype=wp.vec3),
-    c_step: wp.array(dtype=wp.float32),
-    c_mu: wp.array(dtype=wp.float32),
-    c_bias: wp.array(dtype=wp.float32),
-    contact_impulse: wp.array(dtype=wp.vec3),
-    # State out:
-    record_bodies: wp.array(dtype=wp.vec4i),
-    record_normal_step: wp.array(dtype=wp.vec4),
-    record_t1_mu: wp.array(dtype=wp.vec4),
-    record_t2_bias: wp.array(dtype=wp.vec4),
-    record_ra: wp.array(dtype=wp.vec4),
-    record_rb: wp.array(dtype=wp.vec4),
-    slot_impulse: wp.array(dtype=wp.vec3),
-):
-    """Colour-ordered contact records: slot j (position in the contacts sorted by colour)
-    gets contact c = sort_values[j]'s (body_a, body_b, flag_a, flag_b), (n, ω/W̄ s/kg),
-    (t1, μ), (t2, b_n m/s), (r_a m, 0), (r_b m, 0) and its (warm-start) impulse γ (N·s), so
-    that a sweep thread reads its contact with a few 128-bit loads and no index level."""
-    j = wp.tid()
-    if j >= wp.min(contact_count[0], contact_capacity):
-        return
-    c = sort_values[j]
-    ba = contact_body_a[c]
-    bb = contact_body_b[c]
-    n = contact_normal[c]
-    t1 = c_t1[c]
-    t2 = c_t2[c]
-    ra = c_ra[c]
-    rb = c_rb[c]
-    record_bodies[j] = wp.vec4i(ba, bb, body_flags[ba], body_flags[bb])
-    record_normal_step[j] = wp.vec4(n[0], n[1], n[2], c_step[c])
-    record_t1_mu[j] = wp.vec4(t1[0], t1[1], t1[2], c_mu[c])
-    record_t2_bias[j] = wp.vec4(t2[0], t2[1], t2[2], c_bias[c])
-    record_ra[j] = wp.vec4(ra[0], ra[1], ra[2], 0.0)
-    record_rb[j] = wp.vec4(rb[0], rb[1], rb[2], 0.0)
-    slot_impulse[j] = contact_impulse[c]
-
-
-@wp.kernel
-def contact_records_scatter_kernel(
-    # Model:
-    contact_capacity: int,
-    # State in:
-    contact_count: wp.array(dtype=wp.int32),
-    sort_values: wp.array(dtype=wp.int32),
-    slot_impulse: wp.array(dtype=wp.vec3),
-    # State out:
-    contact_impulse: wp.array(dtype=wp.vec3),
-):
-    """Solved impulses (N·s) of the colour-ordered slots back to their contacts."""
-    j = wp.tid()
-    if j >= wp.min(contact_count[0], contact_capacity):
-        return
-    contact_impulse[sort_values[j]] = slot_impulse[j]
-
-
-@wp.kernel
-def contact_colour_sweep_kernel(
-    # Model:
-    colour: int,
-    colour_last: int,
-    sequential: int,
-    omega: float,
-    # State in:
-    colour_begin: wp.array(dtype=wp.int32),
-    colour_end: wp.array(dtype=wp.int32),
-    solve_done: wp.array(dtype=wp.int32),
-    record_bodies: wp.array(dtype=wp.vec4i),
-    record_normal_step: wp.array(dtype=wp.vec4),
-    record_t1_mu: wp.array(dtype=wp.vec4),
-    record_t2_bias: wp.array(dtype=wp.vec4),
-    record_ra: wp.array(dtype=wp.vec4),
-    record_rb: wp.array(dtype=wp.vec4),
-    body_inv_mass_vec: wp.array(dtype=wp.vec3),
-    body_inv_inertia_world: wp.array(dtype=wp.mat33),
-    # State out:
-    slot_impulse: wp.array(dtype=wp.vec3),
-    body_v: wp.array(dtype=wp.vec3),
-    body_w: wp.array(dtype=wp.vec3),
-    residual: wp.array(dtype=wp.float32),
-):
-    """One colour of a contact-coloured Gauss–Seidel sweep over the colour-ordered records
-    (:func:`contact_records_gather_kernel`; slot j, impulse in slot_impulse[j]): one thread
-    per contact of the colour (no two share a dynamic body, so velocities are read and written
-    without atomics); sequential != 0: one thread loops in order over the contacts of the
-    colours ``colour`` … ``colour_last``, contiguous in sort order (the overflow colour and
-    the tail of tiny colours; both must hold contacts, the ones between may be empty; parallel
-    launches pass colour_last = colour). The converged flag, the range and the running
-    residual are loaded together before any branch."""
-    t = wp.tid()
-    done = solve_done[0]
-    begin = colour_begin[colour]
-    end = colour_end[colour_last]
-    running = residual[0]  # may be raised meanwhile: only costs an atomic, the maximum is the same
-    if done != 0:
-        return
-    res = float(0.0)
-    if sequential != 0:
-        for j in range(begin, end):
-            r = _colour_slot(j, omega, record_bodies, record_normal_step, record_t1_mu, record_t2_bias, record_ra,
-                             record_rb, body_inv_mass_vec, body_inv_inertia_world, slot_impulse, body_v, body_w)
-            res = wp.max(res, r)
-    else:
-        j = begin + t
-        if j >= end:
-            return
-        res = _colour_slot(j, omega, record_bodies, record_normal_step, record_t1_mu, record_t2_bias, record_ra,
-                           record_rb, body_inv_mass_vec, body_inv_inertia_world, slot_impulse, body_v, body_w)
-    # most threads do not raise the running maximum, so few atomics contend
-    if res > running:
-        wp.atomic_max(residual, 0, res)
+    _count_pair(c, rows, body_active_contacts)
