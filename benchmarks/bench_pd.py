@@ -34,30 +34,27 @@ def build(n_grains, spacing_ratio, device, diameter=1.7e-3):
     return b.finalize(device)
 
 
-def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_registers=(None,), fast_math=(False,),
+def bond_rate(n_grains, spacing_ratio, device, iterations, max_registers=(None,), fast_math=(False,),
               packed=(True,), slot_loads=(("auto", "auto"),), active_fractions=()):
-    """Bond evaluations per second of one ADR iteration for each slot unroll, register cap, fast
-    math, packed-loads and slot-loads choice (one model; ``slot_loads``: :func:`parse_slot_loads`
+    """Bond evaluations per second of one ADR iteration for each register cap, fast math,
+    packed-loads and slot-loads choice (one model; ``slot_loads``: :func:`parse_slot_loads`
     items), with the split between the launches (each replayed ``iterations`` times alone).
     ``active_fractions``: also time the iteration with only that share of the grains active
     (spread evenly over the batch, the others skipped by ``SolverADR.grain_active``, as grains
     that converged or split are in a screening's batch): what a finished grain still costs."""
     from pd.loads import PlatenLoad
     from pd.solver import ADROptions, SolverADR
-    from pd.solver_kernels import PREFETCH_SLOT_LOADS
     from pd.state import State
 
     t0 = time.perf_counter()
     model = build(n_grains, spacing_ratio, device)
     t_build = time.perf_counter() - t0
     rows = []
-    for unroll, cap, fast, pk, (dl, fl) in [(u, c, f, q, m) for u in unrolls for c in max_registers for f in fast_math
-                                            for q in packed for m in slot_loads]:
-        kw = {} if unroll is None else {"slot_unroll": unroll}
+    for cap, fast, pk, (dl, fl) in [(c, f, q, m) for c in max_registers for f in fast_math for q in packed
+                                    for m in slot_loads]:
+        kw = {}
         if cap is not None:  # None: the solver's default cap
             kw["max_registers"] = cap
-        if (dl in PREFETCH_SLOT_LOADS or fl in PREFETCH_SLOT_LOADS) and unroll not in (None, 1):
-            continue  # prefetch and compact_prefetch need slot_unroll 1
         opts = ADROptions(fast_math=fast, packed_loads=pk, dilatation_slot_loads=dl, force_slot_loads=fl, **kw)
         state = State(model)
         solver = SolverADR(model, opts)
@@ -104,7 +101,6 @@ def bond_rate(n_grains, spacing_ratio, device, iterations, unrolls=(None,), max_
             "points": model.point_count,
             "bonds": model.bond_count,
             "slots": model.bond_slot_count,
-            "slot_unroll": opts.slot_unroll,
             "max_registers": solver.max_registers,
             "fast_math": opts.fast_math,
             "packed_loads": opts.packed_loads,
@@ -131,22 +127,22 @@ POINT_BYTES_PER_ITERATION = 44 + 92 + 128
 def streamed_bytes(model, slot_loads=("plain", "plain")) -> int:
     """DRAM traffic of one ADR iteration with every neighbour gather hitting cache (the
     roofline's lower bound): per bond slot the neighbour index (4 B) and intact flag (1 B) in
-    each of the dilatation and the force kernel — in a kernel with "compact" or "compact_prefetch" slot loads
+    each of the dilatation and the force kernel — in a kernel with "compact_prefetch" slot loads
     (``slot_loads`` = (dilatation, force), ADROptions) the 16-bit delta (2 B, in 64-bit words of
     4 slots) and the intact bit (1/8 B, in 32-bit words), slots padded to whole words — plus
     :data:`POINT_BYTES_PER_ITERATION` per point."""
     n = model.point_count
     compact = 8 * model.slot_word_layout(4)[0] + 4 * model.slot_word_layout(32)[0]
-    from pd.solver_kernels import COMPACT_SLOT_LOADS
+    from pd.slot_kernels import COMPACT_SLOT_LOADS
 
     per_point = sum(compact if mode in COMPACT_SLOT_LOADS else 5 * model.bond_slot_count for mode in slot_loads)
     return per_point * n + POINT_BYTES_PER_ITERATION * n
 
 
 def parse_slot_loads(items) -> list:
-    """``--slot-loads`` items → (dilatation, force) pairs: "auto", "plain", "prefetch",
-    "compact" or "compact_prefetch" for both kernels, or "D/F" for each (e.g. "prefetch/compact")."""
-    from pd.solver_kernels import SLOT_LOADS
+    """``--slot-loads`` items → (dilatation, force) pairs: "auto", "plain", "prefetch" or
+    "compact_prefetch" for both kernels, or "D/F" for each (e.g. "prefetch/compact_prefetch")."""
+    from pd.slot_kernels import SLOT_LOADS
 
     out = []
     for item in items:
@@ -187,8 +183,6 @@ def main():
     p.add_argument("--spacing-ratio", type=float, default=0.055)
     p.add_argument("--batch", type=int, nargs="*", default=[1, 16])
     p.add_argument("--iterations", type=int, default=20)
-    p.add_argument("--unroll", type=int, nargs="*", default=None,
-                   help="slot unroll factors of the bond kernels to compare (default: the solver's)")
     p.add_argument("--max-registers", type=int, nargs="*", default=None,
                    help="register caps per CUDA thread of the bond kernels to compare (default: the solver's; 0 = none; "
                         "benchmarks/kernel_resources.py prints registers, spills and occupancy)")
@@ -199,9 +193,8 @@ def main():
     p.add_argument("--slot-loads", nargs="*", default=["auto"],
                    help="how the bond kernels read slot indices and flags (ADROptions.dilatation_slot_loads, "
                         "force_slot_loads), each run side by side: auto, plain, prefetch (next slot's index during "
-                        "this slot's gather; unroll 1), compact (16-bit deltas, intact bit mask), compact_prefetch (those "
-                        "read like prefetch; unroll 1), or D/F for the dilatation and force kernels apart, e.g. "
-                        "prefetch/compact")
+                        "this slot's gather), compact_prefetch (16-bit deltas and intact bits, read like prefetch), "
+                        "or D/F for the dilatation and force kernels apart, e.g. prefetch/compact_prefetch")
     p.add_argument("--table", type=float, nargs="*", default=[0.11, 0.075])
     p.add_argument("--bandwidth", type=float, default=0.0,
                    help="card memory bandwidth in GB/s for the roofline line (H100 SXM: 3350, H200: 4800)")
@@ -218,13 +211,13 @@ def main():
     wp.init()
     print(f"# bench_pd {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC device={a.device}")
     for n in a.batch:
-        for r in bond_rate(n, a.spacing_ratio, a.device, a.iterations, a.unroll or (None,),
-                           a.max_registers or (None,), {"off": (False,), "on": (True,), "both": (False, True)}[a.fast_math],
+        for r in bond_rate(n, a.spacing_ratio, a.device, a.iterations, a.max_registers or (None,),
+                           {"off": (False,), "on": (True,), "both": (False, True)}[a.fast_math],
                            {"off": (False,), "on": (True,), "both": (False, True)}[a.packed],
                            parse_slot_loads(a.slot_loads), a.active_fraction):
             print(json.dumps(r))
             sp = r["launch_split_s"]
-            print(f"grains={n:4d} points={r['points']:8d} bonds={r['bonds']:10d} unroll={r['slot_unroll']} "
+            print(f"grains={n:4d} points={r['points']:8d} bonds={r['bonds']:10d} "
                   f"max_registers={r['max_registers'] or '-'} fast_math={'on' if r['fast_math'] else 'off'} "
                   f"packed={'on ' if r['packed_loads'] else 'off'} loads={'/'.join(r['slot_loads']):17s} "
                   f"{r['bond_evals_per_s'] / 1e9:8.3f} G bond evals/s  {r['iteration_s'] * 1e3:8.2f} ms/iteration "

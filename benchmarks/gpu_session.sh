@@ -8,12 +8,12 @@
 # the whole call may take; BW: the card's memory bandwidth in GB/s for the PD roofline
 # (H100 SXM 3350, H200 4800); PAPER=0 leaves the paper case out (run it in a call of its own with
 # benchmarks/paper_case.py, and go on from its specimen.h5 with --specimen in the next);
-# SKIP="bench_nscd ...": leave those steps out; PD_BATCH, PD_UNROLL, PD_MAXREG, PD_FAST, PD_PACKED, PD_LOADS, PD_MAX: bench_pd's
-# batches (default 512 1024 64 1), slot unrolls, register caps (default: none given, i.e. the automatic cap of
+# SKIP="bench_nscd ...": leave those steps out; PD_BATCH, PD_MAXREG, PD_FAST, PD_PACKED, PD_LOADS, PD_MAX: bench_pd's
+# batches (default 512 1024 64 1), register caps (default: none given, i.e. the automatic cap of
 # each kernel; a value caps both kernels), fast math (off/on/both, default on), 128-bit packed loads
-# (ADROptions.packed_loads; off/on/both, default on), slot loads (--slot-loads items: plain, prefetch, compact,
-# compact_prefetch or D/F pairs of those; default "auto prefetch/compact": CUDA's automatic pair, dilatation
-# prefetch / force compact_prefetch at caps 40 / 48, against session 9's) and seconds; NCU_PACKED: packed loads in the ncu steps (off/on, default on); NSCD_BODIES, NSCD_MAX: bench_nscd's body counts and seconds; TC_COUNTS, TC_CONS, TC_MAX: triaxial_cost's grain counts, consolidation
+# (ADROptions.packed_loads; off/on/both, default on), slot loads (--slot-loads items: plain, prefetch,
+# compact_prefetch or D/F pairs of those; default "auto prefetch": CUDA's automatic pair, dilatation
+# prefetch / force compact_prefetch at caps 40 / 48, against prefetch in both kernels) and seconds; NCU_PACKED: packed loads in the ncu steps (off/on, default on); NSCD_BODIES, NSCD_MAX: bench_nscd's body counts and seconds; TC_COUNTS, TC_CONS, TC_MAX: triaxial_cost's grain counts, consolidation
 # step cap and seconds;
 # PDB_MAX, PDB_ARGS, PDB_CASES: seconds, more flags (e.g. "--max-grains 128") and the saved candidates of the paper-load PD batch
 # (bench_pd_batch.py; default the committed 600-step batch, PDB_CASES= dumps one 5 steps in);
@@ -43,13 +43,13 @@ step() {  # step NAME MAX_SECONDS COMMAND...: run when enough time is left, outp
   timeout "$max" "$@" 2>&1 | grep --line-buffered -v "$F" | tee "$OUT/$name.txt"
 }
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
-step bench_pd ${PD_MAX:-150} python benchmarks/bench_pd.py --device cuda:0 --batch ${PD_BATCH:-512 1024 64 1} --iterations 20 --unroll ${PD_UNROLL:-1} ${PD_MAXREG:+--max-registers $PD_MAXREG} --fast-math ${PD_FAST:-on} --packed ${PD_PACKED:-on} --slot-loads ${PD_LOADS:-auto prefetch/compact} --table --bandwidth "$BW"
+step bench_pd ${PD_MAX:-150} python benchmarks/bench_pd.py --device cuda:0 --batch ${PD_BATCH:-512 1024 64 1} --iterations 20 ${PD_MAXREG:+--max-registers $PD_MAXREG} --fast-math ${PD_FAST:-on} --packed ${PD_PACKED:-on} --slot-loads ${PD_LOADS:-auto prefetch} --table --bandwidth "$BW"
 # hardware counters of the two bond kernels and the ADR update (exact, then fast math) when ncu can read them
 # (Firecracker machines; KINDS.md): occupancy, issue rate, stall reasons, memory traffic
 NCU="ncu --clock-control none --target-processes all -k regex:dilatation_kernel|force_kernel|adr_update_kernel --launch-skip 15 --launch-count 3 --section SpeedOfLight --section Occupancy --section LaunchStats --section SchedulerStats --section WarpStateStats --section MemoryWorkloadAnalysis"
 for fm in off on; do
   # --log-file: the report's lines are indented, and step's filter of Warp's log lines would drop them
-  step ncu_pd_$fm ${NCU_MAX:-60} $NCU --log-file "$OUT/ncu_pd_$fm.log" python benchmarks/bench_pd.py --device cuda:0 --batch 512 --iterations 2 --unroll 1 --max-registers 0 --fast-math $fm --packed ${NCU_PACKED:-on} --table
+  step ncu_pd_$fm ${NCU_MAX:-60} $NCU --log-file "$OUT/ncu_pd_$fm.log" python benchmarks/bench_pd.py --device cuda:0 --batch 512 --iterations 2 --max-registers 0 --fast-math $fm --packed ${NCU_PACKED:-on} --table
 done
 step bench_nscd ${NSCD_MAX:-60} python benchmarks/bench_nscd.py --device cuda:0 --bodies ${NSCD_BODIES:-5000 80000} --sweeps 100 --steps 2 --method contact_colored --graph on
 # the newest CUDA paths (contact_colored, fast-math bond kernels, the PD batch's device component summary) checked by their tests

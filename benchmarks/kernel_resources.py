@@ -1,7 +1,7 @@
 """Registers and stack frame (spill space) per thread of the PD bond kernels, compiled ahead of
 time for a CUDA architecture with NVRTC — no GPU needed (Warp's ``compile_aot_module``).
 
-    python benchmarks/kernel_resources.py --arch 90 --unroll 1 4 8 --max-registers 0 40 32 [--fast-math both] [--packed both] [--slot-loads plain prefetch/compact compact_prefetch]
+    python benchmarks/kernel_resources.py --arch 90 --max-registers 0 40 32 [--fast-math both] [--packed both] [--slot-loads plain prefetch/compact_prefetch compact_prefetch]
 
 Each combination for the general kernels (any grain) and the lattice-only ones, the dilatation
 kernel with and without the bond-strength scatter (pd.solver_kernels.bond_kernels).
@@ -78,15 +78,13 @@ def warps_per_sm(registers: int, block_dim: int = 256) -> int:
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--arch", type=int, default=90)
-    p.add_argument("--unroll", type=int, nargs="*", default=[1])
     p.add_argument("--max-registers", type=int, nargs="*", default=[0])
     p.add_argument("--fast-math", choices=("off", "on", "both"), default="off")
     p.add_argument("--packed", choices=("off", "on", "both"), default="both",
                    help="bond kernels with 128-bit packed loads (ADROptions.packed_loads)")
     p.add_argument("--slot-loads", nargs="*", default=["plain"],
                    help="slot loads of the (dilatation, force) kernels (ADROptions.dilatation_slot_loads, "
-                        "force_slot_loads): plain, prefetch (unroll 1 only), compact, compact_prefetch (unroll 1 "
-                        "only), or D/F; auto = CUDA's pair")
+                        "force_slot_loads): plain, prefetch, compact_prefetch, or D/F; auto = CUDA's pair")
     a = p.parse_args(argv)
     import warp as wp
 
@@ -95,9 +93,9 @@ def main(argv=None):
     from pd import solver_kernels as K
 
     print(f"# PD bond kernels, sm_{a.arch} (NVRTC, ahead of time)")
-    print("| kernel | grains | scatter | slot_unroll | max_registers | fast math | packed | slot loads | "
+    print("| kernel | grains | scatter | max_registers | fast math | packed | slot loads | "
           "registers | frame (B) | warps / SM |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     fasts = {"off": (False,), "on": (True,), "both": (False, True)}[a.fast_math]
     packs = {"off": (False,), "on": (True,), "both": (False, True)}[a.packed]
     from bench_pd import parse_slot_loads
@@ -107,27 +105,25 @@ def main(argv=None):
              for pair in parse_slot_loads(a.slot_loads)]
     with tempfile.TemporaryDirectory() as tmp:
         for lattice_only in (False, True):
-            for unroll in a.unroll:
-                for cap, fast, packed, (dl, fl) in [(c, f, q, m) for c in a.max_registers for f in fasts for q in packs
-                                                    for m in loads if unroll == 1 or not set(m) & set(K.PREFETCH_SLOT_LOADS)]:
-                    for scatter in (True, False):
-                        kernels = K.bond_kernels(unroll, cap, lattice_only, scatter, fast, packed, dl, fl)
-                        # the force kernel has no scatter: listed once, with the scatter pair
-                        for kernel in kernels if scatter else kernels[:1]:
-                            d = (Path(tmp) / f"{kernel.key}_{unroll}_{cap}_{lattice_only}_{scatter}_{fast}_{packed}_{dl}_"
-                                 f"{fl}")
-                            paths = wp.compile_aot_module(kernel.module, arch=a.arch, use_ptx=False, module_dir=d)
-                            for path in paths:
-                                for sym, r in cubin_resources(path).items():
-                                    if "cuda_kernel_forward" not in sym:
-                                        continue
-                                    name = "dilatation" if "dilatation" in sym else "force"
-                                    mode = dl if name == "dilatation" else fl
-                                    regs = r.get("registers", 0)
-                                    print(f"| {name} | {'lattice' if lattice_only else 'any'} | "
-                                          f"{'yes' if scatter or name == 'force' else 'no'} | {unroll} | {cap or '-'} | "
-                                          f"{'on' if fast else 'off'} | {'on' if packed else 'off'} | {mode} | "
-                                          f"{regs} | {r.get('frame_bytes', 0)} | {warps_per_sm(regs)} |", flush=True)
+            for cap, fast, packed, (dl, fl) in [(c, f, q, m) for c in a.max_registers for f in fasts for q in packs
+                                                for m in loads]:
+                for scatter in (True, False):
+                    kernels = K.bond_kernels(cap, lattice_only, scatter, fast, packed, dl, fl)
+                    # the force kernel has no scatter: listed once, with the scatter pair
+                    for kernel in kernels if scatter else kernels[:1]:
+                        d = Path(tmp) / f"{kernel.key}_{cap}_{lattice_only}_{scatter}_{fast}_{packed}_{dl}_{fl}"
+                        paths = wp.compile_aot_module(kernel.module, arch=a.arch, use_ptx=False, module_dir=d)
+                        for path in paths:
+                            for sym, r in cubin_resources(path).items():
+                                if "cuda_kernel_forward" not in sym:
+                                    continue
+                                name = "dilatation" if "dilatation" in sym else "force"
+                                mode = dl if name == "dilatation" else fl
+                                regs = r.get("registers", 0)
+                                print(f"| {name} | {'lattice' if lattice_only else 'any'} | "
+                                      f"{'yes' if scatter or name == 'force' else 'no'} | {cap or '-'} | "
+                                      f"{'on' if fast else 'off'} | {'on' if packed else 'off'} | {mode} | "
+                                      f"{regs} | {r.get('frame_bytes', 0)} | {warps_per_sm(regs)} |", flush=True)
 
 
 if __name__ == "__main__":

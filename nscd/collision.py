@@ -14,7 +14,7 @@ from nscd import collision_kernels as K
 from nscd.broadphase import BroadPhaseGrid
 from nscd.constants import SHAPE_PLANE
 from nscd.contacts import Contacts
-from nscd.plans import PlanCache
+from geometry.plans import PlanCache
 
 __all__ = ["CollisionPipeline"]
 

@@ -27,7 +27,7 @@ from geometry.checks import check_choice, check_range
 from nscd import colour_kernels as CK
 from nscd import solver_kernels as K
 from nscd.constants import BODY_DYNAMIC, SHAPE_PLANE
-from nscd.plans import PlanCache
+from geometry.plans import PlanCache
 
 __all__ = ["METHODS", "SolverOptions", "SolverPGS", "UnbalancedForce"]
 

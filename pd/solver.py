@@ -21,7 +21,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
-from geometry.checks import ConfigError, check_choice, check_range
+from geometry.checks import check_choice, check_range
+from geometry.plans import PlanCache
+from pd import slot_kernels as SK
 from pd import solver_kernels as K
 
 __all__ = ["ADROptions", "SolverADR", "LoadStepResult"]
@@ -46,22 +48,22 @@ def _require_aligned16(*arrays):
 
 
 def _pack_deltas(model):
-    """(bond_delta, word point stride) of the "compact" slot loads (:class:`ADROptions`): d = j − i of slots
-    4w … 4w + 3 of point i in the 16-bit fields of uint64 word w (0 = empty slot), one launch
-    on the model's device (pd.solver_kernels.pack_deltas_kernel); ValueError when some |d| >
+    """(bond_delta, word point stride) of the "compact_prefetch" slot loads (:class:`ADROptions`): d = j − i of
+    slots 4w … 4w + 3 of point i in the 16-bit fields of uint64 word w (0 = empty slot), one launch
+    on the model's device (pd.slot_kernels.pack_deltas_kernel); ValueError when some |d| >
     32767."""
     words, _, point_stride = model.slot_word_layout(4)
     n = model.point_count
     d = model.device
     delta = wp.empty(words * n, dtype=wp.uint64, device=d)
     overflow = wp.zeros(1, dtype=wp.int32, device=d)
-    wp.launch(K.pack_deltas_kernel, dim=(words, n),
+    wp.launch(SK.pack_deltas_kernel, dim=(words, n),
               inputs=[model.bond_slot_stride, model.bond_point_stride, model.bond_slot_count, model.bond_neighbor,
                       point_stride], outputs=[delta, overflow], device=d)
     worst = int(overflow.numpy()[0])
     if worst > 0:
         raise ValueError(
-            f"ADROptions slot loads 'compact' need every bond's neighbour index within 32767 of its point's "
+            f"ADROptions slot loads 'compact_prefetch' need every bond's neighbour index within 32767 of its point's "
             f"(16-bit deltas), but some bond spans |j - i| = {worst}: a grain's points are numbered far apart "
             f"(an unstructured grain of more than 32,767 points); set ADROptions.dilatation_slot_loads and "
             f"force_slot_loads to 'plain' or 'prefetch' for this model")
@@ -74,7 +76,7 @@ def _pack_deltas(model):
 #: batches from this many PD points get the register cap 32 when both bond kernels use "plain"
 #: slot loads, smaller ones 40 (auto_max_registers)
 AUTO_REGISTERS_POINTS = 800_000
-#: register cap of the automatic choice for a bond kernel whose slot loads are "prefetch" or "compact"
+#: register cap of the automatic choice for a bond kernel whose slot loads are "prefetch"
 AUTO_REGISTERS_NON_PLAIN = 40
 #: register cap of the automatic choice for a bond kernel with "compact_prefetch" slot loads
 AUTO_REGISTERS_COMPACT_PREFETCH = 48
@@ -88,10 +90,9 @@ def auto_slot_loads(device) -> tuple:
     dilatation kernel prefetches slot k + 1's index and flag, the force kernel reads compact
     slots one ahead ("compact_prefetch") — the faster mode of each kernel on an H100 (fast math,
     packed, each at its best cap, docs/benchmarks.md), ms per launch at 512 grains:
-    dilatation plain 1.12, prefetch 0.79 (cap 40), compact 0.85, compact_prefetch 0.82 (session
-    9–10); force plain 0.79, prefetch 0.80, compact 0.73, compact_prefetch 0.69 (cap 48, session
-    10). The CPU: plain (the compact kernels were 12 % slower there; every mode gives the same
-    results bit for bit)."""
+    dilatation plain 1.12, prefetch 0.79 (cap 40), compact_prefetch 0.82; force plain 0.79,
+    prefetch 0.80, compact_prefetch 0.69 (cap 48). The CPU: plain (the compact kernels were
+    12 % slower there; every mode gives the same results bit for bit)."""
     return AUTO_SLOT_LOADS["cuda" if wp.get_device(device).is_cuda else "cpu"]
 
 
@@ -103,7 +104,7 @@ def auto_max_registers(point_count: int, slot_loads: tuple = ("plain", "plain"))
     - both "plain": 32 from :data:`AUTO_REGISTERS_POINTS` points, else 40 (with packed loads and
       fast math 32 is faster for large batches and slower for small ones; the measured figures are
       in docs/benchmarks.md and CHANGELOG.md); a "plain" kernel beside a non-plain one: 40;
-    - "prefetch", "compact": :data:`AUTO_REGISTERS_NON_PLAIN` = 40 (the compact kernels spill at 32);
+    - "prefetch": :data:`AUTO_REGISTERS_NON_PLAIN` = 40;
     - "compact_prefetch": :data:`AUTO_REGISTERS_COMPACT_PREFETCH` = 48 (no spills at 48 on sm_90,
       8–16 B at 40)."""
     plain_only = all(mode == "plain" for mode in slot_loads)
@@ -134,22 +135,18 @@ class ADROptions:
     seed: int = 0  # seed of the bond strength scatter
     break_localisation: float = 0.95  # α: per round break only bonds with s/s_c ≥ max(1, α·max s/s_c)
     broken_contact: float = 1.0  # κ: broken bonds in compression push back with κ·18K/(πδ⁴)·s (0 = off)
-    slot_unroll: int = 1  # bond slots per load group of the bond kernels (1, 2, 4, 8; same results; 1 fastest on an H200)
     max_registers: int | None = None  # cap on registers per CUDA thread of both bond kernels: None = automatic per kernel (auto_max_registers: by slot loads and batch size, 32 to 48), 0 = compiler's choice, else 16..255
     fast_math: bool = True  # CUDA only: bond kernels built with fast math (approximate ÷ and √, flush to zero; 10 % more bond evaluations per s for 512 grains, 18 % for 64, on an H100); the CPU ignores it
     packed_loads: bool = True  # bond kernels gather neighbour state as vec4, one 128-bit load per bond ((u, 0), then (u, θ); lattice slot offset + length in one vec4): fewer load instructions; (u, 0) is written by the ADR update beside u; same results bit for bit
     #: How each bond kernel reads a slot's neighbour index and intact flag, one of "auto",
-    #: "plain", "prefetch", "compact", "compact_prefetch" (pd.solver_kernels.SLOT_LOADS): "plain",
+    #: "plain", "prefetch", "compact_prefetch" (pd.slot_kernels.SLOT_LOADS): "plain",
     #: an int32 and a uint8 load per slot; "prefetch", slot k + 1's two loads issued while slot
-    #: k's neighbour is gathered (software pipelining, 2 registers; needs slot_unroll = 1);
-    #: "compact", the neighbour as a 16-bit delta d = j − i, four slots to a 64-bit word (built by
-    #: the solver at init; 0 = empty slot; the word loaded every 4th slot) and the flag as one bit
-    #: of ``State.bond_intact_bits`` (32 slots to a uint32, loaded every 32nd): streamed bytes per
+    #: k's neighbour is gathered (software pipelining, 2 registers); "compact_prefetch", the
+    #: neighbour as a 16-bit delta d = j − i (four slots to a 64-bit word, built by the solver at
+    #: init; 0 = empty slot) and the flag as one bit of ``State.bond_intact_bits`` (32 slots to a
+    #: uint32), slot k + 1's delta and its bit's byte loaded during slot k: streamed bytes per
     #: slot 2 + 1/8 instead of 4 + 1 (SolverADR raises ValueError if some |j − i| > 32767: an
-    #: unstructured grain of > 32,767 points); "compact_prefetch", the same arrays read like
-    #: "prefetch": slot k + 1's 16-bit delta and its bit's byte loaded during slot k (no word
-    #: kept in registers; needs slot_unroll = 1; slot_unroll > 1 under "auto" would read
-    #: "compact"). "auto": auto_slot_loads
+    #: unstructured grain of > 32,767 points). "auto": auto_slot_loads
     #: (CUDA: dilatation "prefetch", force "compact_prefetch"; CPU: "plain"). Every mode and mix gives the
     #: same results bit for bit.
     dilatation_slot_loads: str = "auto"
@@ -168,14 +165,11 @@ class ADROptions:
         check_range("seed", self.seed, low=0, high=2**31 - 1, integer=True)
         check_range("break_localisation", self.break_localisation, low=0.0, high=1.0)
         check_range("broken_contact", self.broken_contact, low=0.0, high=1.0)
-        check_choice("slot_unroll", self.slot_unroll, K.SLOT_UNROLLS)
         if self.max_registers is not None and self.max_registers != 0:
             check_range("max_registers", self.max_registers, low=16, high=255, integer=True)
         for name in ("dilatation_slot_loads", "force_slot_loads"):
             mode = getattr(self, name)
-            check_choice(name, mode, ("auto",) + K.SLOT_LOADS)
-            if mode in K.PREFETCH_SLOT_LOADS and self.slot_unroll != 1:
-                raise ConfigError(f"{name} = {mode!r} needs slot_unroll = 1, got slot_unroll = {self.slot_unroll!r}")
+            check_choice(name, mode, ("auto",) + SK.SLOT_LOADS)
         if not isinstance(self.fast_math, bool):
             raise ValueError(f"fast_math = {self.fast_math!r}: must be true or false")
         if not isinstance(self.packed_loads, bool):
@@ -218,11 +212,8 @@ class SolverADR:
         auto = auto_slot_loads(model.device)
         self.slot_loads = tuple(a if mode == "auto" else mode for mode, a in
                                 zip((self.options.dilatation_slot_loads, self.options.force_slot_loads), auto))
-        if self.options.slot_unroll != 1:  # "auto" never asks for prefetch where it cannot run
-            unpiped = {"prefetch": "plain", "compact_prefetch": "compact"}
-            self.slot_loads = tuple(unpiped.get(mode, mode) for mode in self.slot_loads)
         #: some bond kernel reads compact slots: neighbours from bond_delta below
-        self._compact = any(mode in K.COMPACT_SLOT_LOADS for mode in self.slot_loads)
+        self._compact = any(mode in SK.COMPACT_SLOT_LOADS for mode in self.slot_loads)
         #: (dilatation, force) register caps of the bond kernels (ADROptions.max_registers, None
         #: resolved per kernel by its slot loads and the batch size)
         cap = self.options.max_registers
@@ -234,9 +225,9 @@ class SolverADR:
         self.grain_active = wp.array(np.ones(G, dtype=np.int32), dtype=wp.int32, device=d)
         self.grain_broken_bonds = wp.zeros(G, dtype=wp.int32, device=d)
         self._iteration = 0  # global counter selecting the sums buffer
-        self._plans = {}  # recorded launches of step(), see _plan
-        self._plan_key = None  # key of the plan _plan returned last
         self._plan_dims = {}  # plan key -> the point count its launches run over now
+        self._plans = PlanCache(on_clear=self._plan_dims.clear)  # recorded launches of step(), see _plan
+        self._plan_key = None  # key of the plan _plan returned last
         self._launch_points = None  # set_launch_points: step's launches cover points [0, this)
         self._ext_peak = np.zeros(G)
         # empty loads (no platen, no point force) as defaults
@@ -280,9 +271,22 @@ class SolverADR:
         self.delta_point_stride = 0
         if self._compact:
             self.bond_delta, self.delta_point_stride = _pack_deltas(model)
-        # the bond kernels read these without strides or index checks (pd.solver_kernels.load_*)
+        # the bond kernels read these without strides or index checks (pd.slot_kernels.load_*)
         _require_contiguous(model.bond_neighbor, model.slot_offset, model.slot_length, model.grain_slot_weight,
                             model.point_inv_weighted_volume, self.point_breakable, self.grain_sums)
+        #: the bond-slot layout and the bond-family geometry as kernel arguments (pd.slot_kernels.SlotTable,
+        #: pd.solver_kernels.BondFamily)
+        self.slots = SK.SlotTable()
+        self.slots.slot_stride, self.slots.point_stride = model.bond_slot_stride, model.bond_point_stride
+        self.slots.slot_count, self.slots.bond_neighbor = model.bond_slot_count, model.bond_neighbor
+        self.slots.bond_delta, self.slots.delta_point_stride = self.bond_delta, self.delta_point_stride
+        self.slots.bits_point_stride = self.bits_point_stride
+        self.family = K.BondFamily()
+        for name in ("point_grain", "point_x", "point_volume", "point_inv_weighted_volume", "slot_offset",
+                     "slot_length", "grain_slot_weight", "grain_lattice", "grain_horizon", "grain_spacing",
+                     "grain_partial_volume", "grain_influence_aniso"):
+            setattr(self.family, name, getattr(model, name))
+        self.family.slot_offset_length = self.slot_offset_length
 
     def set_no_fail_points(self, mask):
         """Flag points (bool (n,), True = unbreakable) whose bonds never break (no-fail zone)."""
@@ -311,8 +315,8 @@ class SolverADR:
         """(dilatation, force) kernels for the current options and this model (cached; the force
         kernel has no scatter, so it is always taken from the ``scatter = True`` pair)."""
         o = self.options
-        return K.bond_kernels(o.slot_unroll, self.max_registers, self._lattice_only, bool(scatter), self._fast_math,
-                              self._packed, *self.slot_loads)
+        return K.bond_kernels(self.max_registers, self._lattice_only, bool(scatter), self._fast_math, self._packed,
+                              *self.slot_loads)
 
     @staticmethod
     def _u4_key(state) -> tuple:
@@ -352,11 +356,7 @@ class SolverADR:
             self._bond_kernels(float(scatter) > 0.0)[0],
             dim=m.point_count,
             inputs=[
-                m.bond_slot_stride, m.bond_point_stride, m.bond_slot_count, m.point_grain, m.point_x, m.point_volume,
-                m.point_inv_weighted_volume, m.bond_neighbor, self.bond_delta, self.delta_point_stride,
-                self.bits_point_stride, m.slot_offset, m.slot_length, self.slot_offset_length,
-                m.grain_slot_weight, m.grain_lattice, m.grain_horizon, m.grain_spacing, m.grain_partial_volume,
-                m.grain_influence_aniso, m.grain_critical_stretch, active,
+                self.slots, self.family, m.grain_critical_stretch, active,
                 int(allow_breaking), break_factor, self.point_breakable, self.grain_no_fail, float(scatter), int(seed),
                 self.point_flaw, self.grain_flaw, state.u, self.point_u4,
             ],
@@ -371,10 +371,7 @@ class SolverADR:
         (``record``: return the recorded launch; packed loads: after the dilatation launch of
         ``state_out``, whose u equals ``state_in``'s, which wrote the (u, θ) it gathers)."""
         m = self.model
-        if forces is not None:
-            e_f, e_s0, e_ds = forces.force, forces.scale0, forces.dscale
-        else:
-            e_f, e_s0, e_ds = self._zero_n, self._zero_g, self._zero_g
+        e_f, e_s0, e_ds = self._force_arrays(forces)
         _require_contiguous(state_in.u, state_out.bond_intact, state_out.bond_intact_bits, state_out.dilatation)
         if self._packed:
             _require_aligned16(self.slot_offset_length, self.point_u_theta)
@@ -382,11 +379,8 @@ class SolverADR:
             self._bond_kernels()[1],
             dim=m.point_count,
             inputs=[
-                m.bond_slot_stride, m.bond_point_stride, m.bond_slot_count, m.point_grain, m.point_x, m.point_volume,
-                m.point_inv_weighted_volume, m.point_stiffness, m.bond_neighbor, self.bond_delta,
-                self.delta_point_stride, self.bits_point_stride, m.slot_offset, m.slot_length, self.slot_offset_length, m.grain_slot_weight, m.grain_lattice, m.grain_horizon, m.grain_spacing,
-                m.grain_partial_volume, m.grain_influence_aniso,
-                m.grain_bulk_modulus, m.grain_shear_modulus, active, float(mass_scale), float(dt),
+                self.slots, self.family, m.point_stiffness, m.grain_bulk_modulus, m.grain_shear_modulus, active,
+                float(mass_scale), float(dt),
                 self.options.broken_contact, e_f, e_s0, e_ds, float(ramp),
                 state_in.u, state_in.v, state_in.force_old, state_out.bond_intact, state_out.bond_intact_bits,
                 state_out.dilatation, self.point_u_theta,
@@ -395,6 +389,19 @@ class SolverADR:
             device=m.device, record_cmd=record,
         )
 
+    def _platen_arrays(self, platen) -> tuple:
+        """(active, top0, bottom0, step, stiffness, gap_top, gap_bottom) of ``platen``, zeros without."""
+        if platen is None:
+            return (self._zero_gi, self._zero_g, self._zero_g, self._zero_g, self._zero_g, self._zero_p, self._zero_p)
+        return (platen.active, platen.top0, platen.bottom0, platen.step, platen.stiffness, platen.gap_top,
+                platen.gap_bottom)
+
+    def _force_arrays(self, forces) -> tuple:
+        """(force, scale0, dscale) of the point forces ``forces``, zeros without."""
+        if forces is None:
+            return self._zero_n, self._zero_g, self._zero_g
+        return forces.force, forces.scale0, forces.dscale
+
     # -- one iteration -------------------------------------------------------------------
     def _plan(self, state_in, state_out, platen, forces, dt):
         """Recorded launches (``wp.launch(record_cmd=True)``) of one iteration for these states,
@@ -402,28 +409,24 @@ class SolverADR:
         loads); :meth:`step` only updates the scalars that change (ramp, sum rows, breaking flag) and
         replays them — packing ~30 arguments per fresh launch costs more host time than a small
         batch's kernels take on the GPU."""
+        o = self.options
+        p_act, p_top, p_bot, p_step, p_k, p_gt, p_gb = self._platen_arrays(platen)
+        e_f, e_s0, e_ds = self._force_arrays(forces)
+        objs = (state_in, state_out, p_act, p_top, p_bot, p_step, p_k, p_gt, p_gb, e_f, e_s0, e_ds)
+        values = (dt, o.strength_scatter, o.seed, o.broken_contact, o.damping_max, o.stiffness_safety,
+                  self.max_registers, self._lattice_only, self._fast_math, self._packed, self.slot_loads)
+        plan, self._plan_key = self._plans.get(
+            objs, values, lambda: self._build_plan(state_in, state_out, platen, forces, dt))
+        return plan
+
+    def _build_plan(self, state_in, state_out, platen, forces, dt):
+        """The recorded (dilatation, force, ADR update) launches of :meth:`_plan`."""
         m = self.model
         o = self.options
         G = m.grain_count
         mass_scale = 0.25 * o.stiffness_safety * dt * dt
-        if platen is not None:
-            p_act, p_top, p_bot, p_step, p_k = platen.active, platen.top0, platen.bottom0, platen.step, platen.stiffness
-            p_gt, p_gb = platen.gap_top, platen.gap_bottom
-        else:
-            p_act, p_top, p_bot, p_step, p_k = self._zero_gi, self._zero_g, self._zero_g, self._zero_g, self._zero_g
-            p_gt = p_gb = self._zero_p
-        if forces is not None:
-            e_f, e_s0, e_ds = forces.force, forces.scale0, forces.dscale
-        else:
-            e_f, e_s0, e_ds = self._zero_n, self._zero_g, self._zero_g
-        objs = (state_in, state_out, p_act, p_top, p_bot, p_step, p_k, p_gt, p_gb, e_f, e_s0, e_ds)
-        key = tuple(id(a) for a in objs) + (dt, o.strength_scatter, o.seed, o.broken_contact, o.damping_max,
-                                             o.stiffness_safety, o.slot_unroll, self.max_registers, self._lattice_only,
-                                             self._fast_math, self._packed, self.slot_loads)
-        self._plan_key = key
-        plan = self._plans.get(key)
-        if plan is not None:
-            return plan[:3]
+        p_act, p_top, p_bot, p_step, p_k, p_gt, p_gb = self._platen_arrays(platen)
+        e_f, e_s0, e_ds = self._force_arrays(forces)
         dev = m.device
         dil = self._launch_dilatation(state_out, active=self.grain_active, allow_breaking=1, break_factor=self._ones_g,
                                       scatter=o.strength_scatter, seed=o.seed, record=True)
@@ -440,10 +443,6 @@ class SolverADR:
             outputs=[state_out.u, state_out.v, state_out.force_old, self.grain_sums, self.point_u4],
             device=dev, record_cmd=True,
         )
-        if len(self._plans) > 8:
-            self._plans.clear()
-            self._plan_dims.clear()
-        self._plans[key] = (dil, frc, upd, objs)  # objs: keeps the keyed objects (and their ids) alive
         return dil, frc, upd
 
     def step(self, state_in, state_out, platen=None, forces=None, *, ramp: float = 1.0, dt: float = 1.0):
@@ -528,9 +527,8 @@ class SolverADR:
                 K.max_stretch_ratio_kernel,
                 dim=m.point_count,
                 inputs=[
-                    m.bond_slot_stride, m.bond_point_stride, m.bond_slot_count, m.point_grain, m.point_x, m.bond_neighbor, m.slot_offset,
-                    m.grain_lattice, m.grain_spacing, m.grain_critical_stretch, self.grain_active,
-                    self.point_breakable, self.point_flaw, self.grain_flaw, state.u, state.bond_intact,
+                    self.slots, self.family, m.grain_critical_stretch, self.grain_active, self.point_breakable,
+                    self.point_flaw, self.grain_flaw, state.u, state.bond_intact,
                 ],
                 outputs=[self._max_ratio],
                 device=m.device,

@@ -13,8 +13,8 @@ class State:
     (pd.model layout, b = k · n + i): the intact flag μ (uint8, irreversible 1 → 0; 0 on empty
     slots), and the same flags as a bit mask ``bond_intact_bits`` (uint32, bit k % 32 of word
     k // 32 of point i, words laid out by :meth:`pd.model.Model.slot_word_layout`; read by the
-    solver's bond kernels with "compact" slot loads, ``ADROptions.force_slot_loads``, the CUDA
-    default, and ``dilatation_slot_loads``).
+    solver's bond kernels with "compact_prefetch" slot loads, ``ADROptions.force_slot_loads``, the
+    CUDA default, and ``dilatation_slot_loads``).
 
     The mask is never stale: the state's own writers (init, :meth:`reset`, :meth:`copy_from`,
     :meth:`set_bond_intact_list`) and the solver (its bond breaking, out-of-place steps) keep

@@ -10,7 +10,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
 
-def _resources(unroll, cap, tmp_path, lattice_only=False, **options):
+def _resources(cap, tmp_path, lattice_only=False, **options):
     import warp as wp
 
     from kernel_resources import cubin_resources
@@ -19,7 +19,7 @@ def _resources(unroll, cap, tmp_path, lattice_only=False, **options):
     wp.config.quiet = True
     wp.init()
     out = {}
-    for kernel in K.bond_kernels(unroll, cap, lattice_only, **options):
+    for kernel in K.bond_kernels(cap, lattice_only, **options):
         paths = wp.compile_aot_module(kernel.module, arch=90, use_ptx=False, module_dir=tmp_path / kernel.key)
         for path in paths:
             for sym, r in cubin_resources(path).items():
@@ -33,18 +33,18 @@ def _resources(unroll, cap, tmp_path, lattice_only=False, **options):
 def test_register_cap_reaches_the_cubin(tmp_path):
     from kernel_resources import warps_per_sm
 
-    free = _resources(1, 0, tmp_path / "free")
-    capped = _resources(1, 32, tmp_path / "capped")
+    free = _resources(0, tmp_path / "free")
+    capped = _resources(32, tmp_path / "capped")
     assert set(free) == set(capped) == {"dilatation", "force"}
     for name in free:
         assert 32 < free[name]["registers"] <= 255
         assert capped[name]["registers"] <= 32
         assert free[name].get("frame_bytes", 0) <= capped[name].get("frame_bytes", 0)
     # a (dilatation, force) pair caps each kernel on its own (each is its own module)
-    split = _resources(1, (32, 0), tmp_path / "split")
+    split = _resources((32, 0), tmp_path / "split")
     assert split["dilatation"]["registers"] <= 32 and split["force"]["registers"] == free["force"]["registers"]
     # the lattice-only kernels drop the unstructured-grain path: fewer registers, no spills
-    lattice = _resources(1, 0, tmp_path / "lattice", lattice_only=True)
+    lattice = _resources(0, tmp_path / "lattice", lattice_only=True)
     for name in free:
         assert lattice[name]["registers"] < free[name]["registers"]
         assert lattice[name].get("frame_bytes", 0) == 0
@@ -53,19 +53,19 @@ def test_register_cap_reaches_the_cubin(tmp_path):
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="warp-lang ships NVRTC on Linux only")
 def test_compact_slot_kernels_compile_for_cuda(tmp_path):
-    """The compact-slot bond kernels (slot loads "compact": native 64-bit __ldg of the delta
-    words, bit extraction) build for sm_90 and take the register cap, packed and not, and so
-    does CUDA's automatic pair (AUTO_SLOT_LOADS["cuda"]) under its per-kernel caps."""
+    """The compact-slot bond kernels (slot loads "compact_prefetch": native 16-bit __ldg of the
+    deltas, byte loads of the intact bits) build for sm_90 and take the register cap, packed and
+    not, and so does CUDA's automatic pair (AUTO_SLOT_LOADS["cuda"]) under its per-kernel caps."""
     from pd.solver import AUTO_SLOT_LOADS, auto_max_registers
 
     for packed in (False, True):
-        capped = _resources(1, 32, tmp_path / f"compact{packed}", lattice_only=True, scatter=False, fast_math=True,
-                            packed=packed, dilatation_loads="compact", force_loads="compact")
+        capped = _resources(32, tmp_path / f"compact{packed}", lattice_only=True, scatter=False, fast_math=True,
+                            packed=packed, dilatation_loads="compact_prefetch", force_loads="compact_prefetch")
         assert set(capped) == {"dilatation", "force"}
         assert all(r["registers"] <= 32 for r in capped.values())
     pair = AUTO_SLOT_LOADS["cuda"]
     caps = auto_max_registers(10**7, pair)
-    auto = _resources(1, caps, tmp_path / "auto", lattice_only=True, fast_math=True, packed=True,
+    auto = _resources(caps, tmp_path / "auto", lattice_only=True, fast_math=True, packed=True,
                       dilatation_loads=pair[0], force_loads=pair[1])
     assert set(auto) == {"dilatation", "force"}
     assert auto["dilatation"]["registers"] <= caps[0] and auto["force"]["registers"] <= caps[1]
@@ -83,7 +83,7 @@ def test_max_registers_option_is_checked():
 def test_automatic_register_cap_follows_the_batch_size():
     """max_registers = None: with plain slot loads cap 32 from AUTO_REGISTERS_POINTS points
     (measured faster for 512 and 1,024 grains), 40 below (faster for 64 grains); with prefetch or
-    compact loads 40 at any size, with compact_prefetch 48, per kernel; an explicit cap is kept for
+    loads 40 at any size, with compact_prefetch 48, per kernel; an explicit cap is kept for
     both kernels."""
     import numpy as np
 
@@ -94,7 +94,7 @@ def test_automatic_register_cap_follows_the_batch_size():
     assert auto_max_registers(AUTO_REGISTERS_POINTS) == (32, 32)
     assert auto_max_registers(AUTO_REGISTERS_POINTS - 1) == (40, 40)
     assert auto_max_registers(3147 * 64) == (40, 40) and auto_max_registers(3147 * 512) == (32, 32)
-    assert auto_max_registers(3147 * 512, ("prefetch", "compact")) == (40, 40)
+    assert auto_max_registers(3147 * 512, ("prefetch", "plain")) == (40, 40)
     assert auto_max_registers(3147 * 512, ("prefetch", "compact_prefetch")) == (40, 48)
     h = 1.0e-4
     b = ModelBuilder()

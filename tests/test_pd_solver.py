@@ -204,18 +204,6 @@ def _assert_variants_agree(model, device, run, variants, equilibrium=None):
             np.testing.assert_array_equal(r[k], ref, err_msg=k)
 
 
-def test_slot_unroll_gives_the_same_iterates(device):
-    """The bond kernels' slot load groups (ADROptions.slot_unroll) only reorder loads: with bonds
-    breaking, scattered strengths, a lattice grain and an unstructured one, every unroll gives
-    the iterates of unroll 1 bit for bit on the CPU (CUDA: as :func:`_assert_variants_agree`)."""
-    model = _variant_models(device)[0]
-    _assert_variants_agree(model, device, lambda unroll: _platen_iterates(
-        model, ADROptions(strength_scatter=0.1, slot_unroll=unroll), 120), (1, 4, 8),
-        lambda unroll: _platen_equilibrium(model, ADROptions(slot_unroll=unroll, tolerance=1e-6, max_iterations=5000)))
-    with pytest.raises(Exception, match="slot_unroll"):
-        ADROptions(slot_unroll=3)
-
-
 def test_lattice_only_kernels_give_the_same_iterates(device):
     """A model of lattice grains only gets bond kernels without the unstructured-grain path
     (and a dilatation kernel without the strength scatter when it is 0): the same iterates bit
@@ -459,10 +447,6 @@ def test_prefetched_slots_give_the_same_results(device):
         lambda m: _platen_equilibrium(lattice, ADROptions(**_loads(m), tolerance=1e-6, max_iterations=5000)))
     with pytest.raises(ValueError, match="dilatation_slot_loads"):
         ADROptions(dilatation_slot_loads="fetch")
-    with pytest.raises(ValueError, match="force_slot_loads.*slot_unroll"):
-        ADROptions(force_slot_loads="prefetch", slot_unroll=2)
-    with pytest.raises(ValueError, match="dilatation_slot_loads = 'compact_prefetch'.*slot_unroll"):
-        ADROptions(dilatation_slot_loads="compact_prefetch", slot_unroll=4)
 
 
 def _host_intact_bits(model, flags):
@@ -478,19 +462,19 @@ def _host_intact_bits(model, flags):
 
 
 def test_compact_slots_give_the_same_results(device):
-    """Slot loads "compact" and "compact_prefetch" (ADROptions.dilatation_slot_loads /
-    force_slot_loads; also mixed with "prefetch", CUDA's "auto" pair, and with each other): the bond kernels take a slot's neighbour from 16-bit deltas j − i
-    (four to a 64-bit word) and its intact flag from State.bond_intact_bits (32 to a word): the
-    same neighbours and flags, so the same u, θ, damage, intact flags and bits, platen forces and
-    broken bonds bit for bit on the CPU (CUDA: as :func:`_assert_variants_agree`). General kernels
-    (a lattice grain and an unstructured one, scattered strengths, a no-fail zone, bonds breaking
-    every iteration, out-of-place steps), packed and not, slot_unroll 8 (the clamped last
-    group); lattice-only kernels breaking at equilibrium (SolverADR.break_bonds, then
+    """Slot loads "compact_prefetch" (ADROptions.dilatation_slot_loads / force_slot_loads; also
+    mixed with "prefetch", CUDA's "auto" pair, and with "plain"): the bond kernels take a slot's
+    neighbour from 16-bit deltas j − i (four to a 64-bit word) and its intact flag from
+    State.bond_intact_bits (32 to a word): the same neighbours and flags, so the same u, θ,
+    damage, intact flags and bits, platen forces and broken bonds bit for bit on the CPU (CUDA: as
+    :func:`_assert_variants_agree`). General kernels (a lattice grain and an unstructured one,
+    scattered strengths, a no-fail zone, bonds breaking every iteration, out-of-place steps),
+    packed and not; lattice-only kernels breaking at equilibrium (SolverADR.break_bonds, then
     relaxation: the compact kernels must see those bonds broken); on the CPU also in the
     slot-major (CUDA) layout. Every run's intact bits match its flags."""
     kw = {"max_iterations": 150, "check_interval": 25}
-    modes = ("plain", "compact", ("prefetch", "compact"), ("compact", "plain"), "compact_prefetch",
-             ("compact_prefetch", "compact"))
+    modes = ("plain", "compact_prefetch", ("prefetch", "compact_prefetch"), ("compact_prefetch", "plain"),
+             ("compact_prefetch", "prefetch"))
     layouts = (None, True) if device == "cpu" else (None,)
     for slot_major in layouts:
         mixed, held, lattice = _variant_models(device, slot_major)
@@ -507,12 +491,7 @@ def test_compact_slots_give_the_same_results(device):
                 mixed, strength_scatter=0.1, packed_loads=packed, **_loads(m)), modes,
                 lambda m: _platen_equilibrium(
                     mixed, ADROptions(packed_loads=packed, **_loads(m), tolerance=1e-6, max_iterations=5000)))
-        if slot_major is None:
-            _assert_variants_agree(mixed, device, lambda m: run(
-                mixed, strength_scatter=0.1, slot_unroll=8, **_loads(m)), ("plain", "compact"),
-                lambda m: _platen_equilibrium(
-                    mixed, ADROptions(slot_unroll=8, **_loads(m), tolerance=1e-6, max_iterations=5000)))
-        assert SolverADR(lattice, ADROptions(**_loads("compact")))._lattice_only
+        assert SolverADR(lattice, ADROptions(**_loads("compact_prefetch")))._lattice_only
         _assert_variants_agree(lattice, device, lambda m: run(
             lattice, **_loads(m), breaking="equilibrium", max_break_rounds=3), modes,
             lambda m: _platen_equilibrium(lattice, ADROptions(**_loads(m), tolerance=1e-6, max_iterations=5000)))
@@ -540,7 +519,7 @@ def test_intact_bits_follow_every_writer(device):
     other.reset()
     check(other)
     assert other.bond_intact.numpy().sum() == model.bond_count
-    for modes in ("plain", "compact", ("prefetch", "compact"), "compact_prefetch"):
+    for modes in ("plain", ("prefetch", "compact_prefetch"), "compact_prefetch"):
         solver, state, platen = _platen_setup(model, ADROptions(**_loads(modes)), None, None, 0.06)
         for it in range(60):
             solver.step(state, state, platen, ramp=min(1.0, it / 50))
@@ -563,7 +542,7 @@ def test_compact_slots_delta_words_and_range(device):
     spanning |j − i| > 32767 (points of a grain numbered far apart) is refused at solver init
     with a ValueError naming the slot-load options."""
     model = _variant_models(device)[0]
-    solver = SolverADR(model, ADROptions(**_loads(("plain", "compact"))))
+    solver = SolverADR(model, ADROptions(**_loads(("plain", "compact_prefetch"))))
     words, slot_stride, point_stride = model.slot_word_layout(4)
     n, S = model.point_count, model.bond_slot_count
     fields = solver.bond_delta.numpy().view(np.int16).reshape(-1, 4)  # (word index, q)
@@ -582,17 +561,16 @@ def test_compact_slots_delta_words_and_range(device):
     b = ModelBuilder()
     b.add_grain(x, spacing=h, horizon=1.5 * h, material=Material())
     far = b.finalize(device)
-    with pytest.raises(ValueError, match=r"'compact'.*39999.*force_slot_loads"):
-        SolverADR(far, ADROptions(**_loads(("compact", "plain"))))
+    with pytest.raises(ValueError, match=r"'compact_prefetch'.*39999.*force_slot_loads"):
+        SolverADR(far, ADROptions(**_loads(("compact_prefetch", "plain"))))
     SolverADR(far, ADROptions(**_loads("plain")))  # the general kernels take it
 
 
 def test_slot_loads_are_resolved_and_checked(monkeypatch):
     """ADROptions slot loads: "auto" by default, resolved per device (CUDA: dilatation
-    "prefetch", force "compact"; CPU: "plain"), "prefetch" dropped to "plain" and
-    "compact_prefetch" to "compact" under slot_unroll > 1; the register cap follows them (40 with prefetch or compact loads at any batch size, the
-    plain rule else); bad modes are refused by ADROptions and bond_kernels."""
-    from geometry.checks import ConfigError
+    "prefetch", force "compact_prefetch"; CPU: "plain"); the register cap follows them (40 with
+    prefetch loads, 48 with compact_prefetch at any batch size, the plain rule else); bad modes are
+    refused by ADROptions and bond_kernels."""
     from pd import solver_kernels as K
     from pd.solver import AUTO_REGISTERS_POINTS, auto_max_registers, auto_slot_loads
 
@@ -601,29 +579,23 @@ def test_slot_loads_are_resolved_and_checked(monkeypatch):
     assert auto_slot_loads("cpu") == ("plain", "plain")
     model = _variant_models("cpu")[2]
     assert SolverADR(model).slot_loads == ("plain", "plain")
-    solver = SolverADR(model, ADROptions(**_loads(("prefetch", "compact"))))
-    assert solver.slot_loads == ("prefetch", "compact") and solver.bond_delta is not None
-    assert solver.max_registers == (40, 40)
-    assert SolverADR(model, ADROptions(slot_unroll=4, dilatation_slot_loads="compact")).slot_loads == ("compact", "plain")
+    solver = SolverADR(model, ADROptions(**_loads(("prefetch", "compact_prefetch"))))
+    assert solver.slot_loads == ("prefetch", "compact_prefetch") and solver.bond_delta is not None
+    assert solver.max_registers == (40, 48)
     big = AUTO_REGISTERS_POINTS
     assert auto_max_registers(big) == (32, 32) and auto_max_registers(big - 1) == (40, 40)
-    assert auto_max_registers(big, ("prefetch", "compact")) == (40, 40)
-    assert auto_max_registers(big, ("plain", "compact")) == (40, 40)
+    assert auto_max_registers(big, ("prefetch", "plain")) == (40, 40)
     assert auto_max_registers(big, ("compact_prefetch", "plain")) == (48, 40)
     assert auto_max_registers(big, ("prefetch", "compact_prefetch")) == (40, 48)
     solver = SolverADR(model, ADROptions(**_loads(("plain", "compact_prefetch"))))
     assert solver.slot_loads == ("plain", "compact_prefetch") and solver.bond_delta is not None
     import pd.solver as S
     monkeypatch.setitem(S.AUTO_SLOT_LOADS, "cpu", ("compact_prefetch", "prefetch"))
-    assert SolverADR(model, ADROptions(slot_unroll=2)).slot_loads == ("compact", "plain")
-    with pytest.raises(ConfigError, match="dilatation_slot_loads.*slot_unroll"):
-        ADROptions(dilatation_slot_loads="prefetch", slot_unroll=4)
-    with pytest.raises(ValueError, match="force_loads"):
-        K.bond_kernels(1, 0, False, True, False, False, "plain", "packed")
-    with pytest.raises(ValueError, match="dilatation_loads.*slot_unroll"):
-        K.bond_kernels(2, 0, False, True, False, False, "prefetch", "plain")
-    with pytest.raises(ValueError, match="force_loads.*slot_unroll"):
-        K.bond_kernels(4, 0, False, True, False, False, "plain", "compact_prefetch")
+    assert SolverADR(model).slot_loads == ("compact_prefetch", "prefetch")
+    with pytest.raises(ValueError, match="force_slot_loads"):
+        ADROptions(force_slot_loads="compact")
+    with pytest.raises(ValueError, match="force_loads = 'packed'"):
+        K.bond_kernels(0, False, True, False, False, "plain", "packed")
 
 
 def test_packed_loads_refuse_misaligned_or_strided_arrays(device):

@@ -1,4 +1,5 @@
-"""Recorded launch plans, cached by the identity of the arrays' owners they were built for."""
+"""Recorded launch plans (pd and nscd solvers, nscd collision), cached by the identity of the
+arrays' owners they were built for."""
 from __future__ import annotations
 
 from typing import Callable
