@@ -26,10 +26,10 @@ def wall_load_kernel(
     # Model:
     wall_force_controlled: wp.array(dtype=wp.int32),
     wall_axis: wp.array(dtype=wp.vec3),
-    # State in:
+    # Data in:
     inward_force: wp.array(dtype=wp.float32),
     inward_velocity: wp.array(dtype=wp.float32),
-    # State out:
+    # Data out:
     body_f: wp.array(dtype=wp.vec3),
     body_v: wp.array(dtype=wp.vec3),
 ):
@@ -49,9 +49,9 @@ def wall_limit_kernel(
     wall_force_controlled: wp.array(dtype=wp.int32),
     wall_axis: wp.array(dtype=wp.vec3),
     speed_limit: float,
-    # State in:
+    # Data in:
     body_q: wp.array(dtype=wp.transform),
-    # State out (body_v, body_w updated in place):
+    # Data out: (body_v, body_w updated in place)
     body_v: wp.array(dtype=wp.vec3),
     body_w: wp.array(dtype=wp.vec3),
     wall_position: wp.array(dtype=wp.float32),
@@ -77,13 +77,13 @@ def wall_limit_kernel(
 def wall_reaction_kernel(
     # Model:
     wall_axis: wp.array(dtype=wp.vec3),
-    # State in:
+    # Data in:
     count: wp.array(dtype=wp.int32),
     capacity: int,
     body_a: wp.array(dtype=wp.int32),
     body_b: wp.array(dtype=wp.int32),
     force: wp.array(dtype=wp.vec3),
-    # State out:
+    # Data out:
     wall_reaction: wp.array(dtype=wp.float32),
 ):
     """Outward normal force on each wall (N) from the contact forces (force acts on body b)."""
@@ -104,7 +104,7 @@ def wall_pair_symmetry_kernel(
     # Model:
     pair_symmetric: wp.array(dtype=wp.int32),
     wall_axis: wp.array(dtype=wp.vec3),
-    # State out (body_v updated in place):
+    # Data out: (body_v updated in place)
     body_v: wp.array(dtype=wp.vec3),
 ):
     """Walls 2k and 2k+1 of a symmetric pair move as one rigid frame: both get the mean inward
@@ -122,16 +122,15 @@ def wall_pair_symmetry_kernel(
 
 @wp.kernel
 def contact_stress_kernel(
-    # Contacts:
+    # Data in:
     contact_count: wp.array(dtype=wp.int32),
     body_a: wp.array(dtype=wp.int32),
     body_b: wp.array(dtype=wp.int32),
     point: wp.array(dtype=wp.vec3),
     force: wp.array(dtype=wp.vec3),
-    # State in:
     body_q: wp.array(dtype=wp.transform),
     first_grain: int,
-    # Out:
+    # Data out:
     sigma_sum: wp.array2d(dtype=wp.float64),
 ):
     """Σ_p Σ_c f_on_p ⊗ (x_p − x_c) over the grains p of each contact (body ≥ first_grain;

@@ -9,7 +9,7 @@ wp.set_module_options({"enable_backward": False})
 
 @wp.kernel
 def init_labels_kernel(
-    # State out:
+    # Data out:
     labels: wp.array(dtype=wp.int32),
 ):
     """label_i = i."""
@@ -27,11 +27,11 @@ def propagate_labels_kernel(
     bond_neighbor: wp.array(dtype=wp.int32),
     grain_selected: wp.array(dtype=wp.int32),
     crushed_damage: float,
-    # State in:
+    # Data in:
     bond_intact: wp.array(dtype=wp.uint8),
     damage: wp.array(dtype=wp.float32),
     sweep: int,
-    # State out:
+    # Data out:
     labels: wp.array(dtype=wp.int32),
     changed: wp.array(dtype=wp.int32),
 ):
@@ -76,9 +76,9 @@ def component_size_kernel(
     # Model:
     point_grain: wp.array(dtype=wp.int32),
     grain_selected: wp.array(dtype=wp.int32),
-    # State in:
+    # Data in:
     labels: wp.array(dtype=wp.int32),
-    # State out:
+    # Data out:
     component_size: wp.array(dtype=wp.int32),
 ):
     """component_size[c] = number of points labelled c (points of the selected grains)."""
@@ -93,10 +93,10 @@ def component_major_kernel(
     point_grain: wp.array(dtype=wp.int32),
     grain_selected: wp.array(dtype=wp.int32),
     grain_major_size: wp.array(dtype=wp.int32),
-    # State in:
+    # Data in:
     labels: wp.array(dtype=wp.int32),
     component_size: wp.array(dtype=wp.int32),
-    # State out:
+    # Data out:
     point_major: wp.array(dtype=wp.uint8),
     grain_major_count: wp.array(dtype=wp.int32),
     grain_minor_points: wp.array(dtype=wp.int32),

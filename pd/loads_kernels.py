@@ -9,10 +9,10 @@ wp.set_module_options({"enable_backward": False})
 
 @wp.kernel
 def set_point_values_kernel(
-    # In:
+    # Data in:
     rows: wp.array(dtype=wp.int32),
     values: wp.array(dtype=wp.vec3d),
-    # Out:
+    # Data out:
     dst: wp.array(dtype=wp.vec3d),
 ):
     """dst[rows[k]] = values[k] (rows distinct)."""
@@ -25,12 +25,12 @@ def compose_density_kernel(
     # Model:
     point_grain: wp.array(dtype=wp.int32),
     point_x: wp.array(dtype=wp.vec3),
-    # In:
+    # Data in:
     grain_selected: wp.array(dtype=wp.int32),
     grain_affine: wp.array(dtype=wp.float64, ndim=2),  # (G, 12): A_g (3, 4) row after row
     point_off: wp.array(dtype=wp.uint8),
     contact: wp.array(dtype=wp.vec3d),
-    # Out:
+    # Data out:
     force: wp.array(dtype=wp.vec3),
 ):
     """b_i = c_i + A_g (x_i, 1) (N/m³) on the points of the selected grains with point_off_i = 0,

@@ -63,7 +63,7 @@ def family_sums_kernel(
     grain_spacing: wp.array(dtype=wp.float64),
     grain_partial_volume: wp.array(dtype=wp.int32),
     grain_influence_aniso: wp.array(dtype=wp.float64),
-    # Out:
+    # Data out:
     weighted_volume: wp.array(dtype=wp.float64),
     family_area: wp.array(dtype=wp.float64),
 ):
@@ -107,7 +107,7 @@ def stiffness_bound_kernel(
     grain_shear_modulus: wp.array(dtype=wp.float64),
     weighted_volume: wp.array(dtype=wp.float64),
     family_area: wp.array(dtype=wp.float64),
-    # Out:
+    # Data out:
     stiffness: wp.array(dtype=wp.float64),
 ):
     """S_i = 2 Σ_j w_ij (b_i + b_j) + 6 |c_i| A_i²/m_i + 6 Σ_j w_ij |ξ| |c_j| A_j/m_j
@@ -139,7 +139,7 @@ def stiffness_bound_kernel(
 def init_intact_kernel(
     # Model:
     bond_neighbor: wp.array(dtype=wp.int32),
-    # State out:
+    # Data out:
     bond_intact: wp.array(dtype=wp.uint8),
 ):
     """μ_b = 1 on a bond, 0 on an empty slot."""
@@ -157,9 +157,9 @@ def intact_bits_kernel(
     point_stride: int,
     slot_count: int,
     bits_point_stride: int,
-    # State in:
+    # Data in:
     bond_intact: wp.array(dtype=wp.uint8),
-    # State out:
+    # Data out:
     bond_intact_bits: wp.array(dtype=wp.uint32),
 ):
     """Intact word w of point i (2-D launch over words × points): bit q = μ of slot 32w + q
@@ -178,7 +178,7 @@ def intact_bits_kernel(
 def zero_motion_kernel(
     # Model:
     points: wp.array(dtype=wp.int32),
-    # State out:
+    # Data out:
     u: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
 ):
@@ -192,7 +192,7 @@ def zero_motion_kernel(
 def zero_motion_masked_kernel(
     # Model:
     point_mask: wp.array(dtype=wp.uint8),
-    # State out:
+    # Data out:
     u: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
 ):
@@ -215,7 +215,7 @@ def fill_slots_kernel(
     topology_slots: wp.array(dtype=wp.int32),
     topology_points: wp.array(dtype=wp.int32),
     topology_local: wp.array(dtype=wp.int32),
-    # Out:
+    # Data out:
     bond_neighbor: wp.array(dtype=wp.int32),
 ):
     """Slot k of point i: its grain's topology t holds the local neighbour l of slot k of local
