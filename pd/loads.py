@@ -14,6 +14,25 @@ __all__ = ["PlatenLoad", "PointForceLoad", "assign_ranges", "balancing_density",
            "load_resultants", "volume_moments"]
 
 
+def platen_data(active, top0, bottom0, step, stiffness, gap_top, gap_bottom):
+    """The platen arrays as one kernel argument (``pd.loads_kernels.PlatenData``)."""
+    from pd import loads_kernels as LK
+
+    data = LK.PlatenData()
+    data.active, data.top0, data.bottom0, data.step = active, top0, bottom0, step
+    data.stiffness, data.gap_top, data.gap_bottom = stiffness, gap_top, gap_bottom
+    return data
+
+
+def point_force_data(force, scale0, dscale):
+    """The point-force arrays as one kernel argument (``pd.loads_kernels.PointForceData``)."""
+    from pd import loads_kernels as LK
+
+    data = LK.PointForceData()
+    data.force, data.scale0, data.dscale = force, scale0, dscale
+    return data
+
+
 def platen_patch_gaps(model, radius, top, bottom, surface_radius=None):
     """Per point gaps (m) of the shaped platens (:class:`PlatenLoad`), for the outermost point of
     each lattice column (points of one (x, y); top-most for the top platen, lowest for the
@@ -117,6 +136,8 @@ class PlatenLoad:
         self.host_gap_top, self.host_gap_bottom = platen_patch_gaps(model, a, top, bot, surface_radius)
         self.gap_top = wp.array(self.host_gap_top.astype(np.float32), dtype=wp.float32, device=d)
         self.gap_bottom = wp.array(self.host_gap_bottom.astype(np.float32), dtype=wp.float32, device=d)
+        self.data = platen_data(self.active, self.top0, self.bottom0, self.step, self.stiffness, self.gap_top,
+                                self.gap_bottom)
 
     def begin_step(self, step):
         """Start a load step: each platen moves ``step`` (m, scalar or per grain) during it."""
@@ -161,6 +182,7 @@ class PointForceLoad:
         self.force = wp.zeros(model.point_count, dtype=wp.vec3, device=d)
         self.scale0 = wp.zeros(G, dtype=wp.float32, device=d)
         self.dscale = wp.zeros(G, dtype=wp.float32, device=d)
+        self.data = point_force_data(self.force, self.scale0, self.dscale)
         self._contact = None  # device float64 contact part of :meth:`compose_grain_densities` (made on first use)
         self._host_stale = False  # host_density behind self.force (densities composed on the device)
 

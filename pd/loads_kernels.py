@@ -7,6 +7,38 @@ import warp as wp
 wp.set_module_options({"enable_backward": False})
 
 
+@wp.struct
+class PlatenData:
+    """The platens of a :class:`pd.loads.PlatenLoad` as one kernel argument (built once with it):
+    per grain active flag, top and bottom platen height at the start of the step (m), this
+    step's travel (m) and stiffness k_p (N/m; 0 = rigid), per point the contact-patch gaps (m)."""
+
+    active: wp.array(dtype=wp.int32)
+    top0: wp.array(dtype=wp.float32)
+    bottom0: wp.array(dtype=wp.float32)
+    step: wp.array(dtype=wp.float32)
+    stiffness: wp.array(dtype=wp.float32)
+    gap_top: wp.array(dtype=wp.float32)
+    gap_bottom: wp.array(dtype=wp.float32)
+
+
+@wp.struct
+class PointForceData:
+    """The point forces of a :class:`pd.loads.PointForceLoad` as one kernel argument (built once
+    with it): per point the force density b_i (N/m³), per grain the ramp b(ramp) = (s0_g +
+    ramp · ds_g) b_i."""
+
+    force: wp.array(dtype=wp.vec3)
+    scale0: wp.array(dtype=wp.float32)
+    dscale: wp.array(dtype=wp.float32)
+
+
+@wp.func
+def load_scale(forces: PointForceData, g: int, ramp: float):
+    """s0_g + ramp · ds_g: the factor on grain g's point force densities at ``ramp``."""
+    return forces.scale0[g] + ramp * forces.dscale[g]
+
+
 @wp.kernel
 def set_point_values_kernel(
     # Data in:

@@ -411,13 +411,17 @@ class ModelBuilder:
 
         # weighted volume m_i, family area A_i and the ADR stiffness bound S_i (float64 kernels)
         x64 = wp.array(x, dtype=wp.vec3d, device=d)
-        common = [m.bond_slot_stride, m.bond_point_stride, slot_count, m.point_grain, x64, f64(vol), m.bond_neighbor, m.slot_offset, m.grain_lattice,
-                  f64(dlt), f64(h), m.grain_partial_volume, f64(aniso)]
+        fam = MK.Family64()
+        fam.slot_stride, fam.point_stride, fam.slot_count = m.bond_slot_stride, m.bond_point_stride, slot_count
+        fam.point_grain, fam.point_x, fam.point_volume = m.point_grain, x64, f64(vol)
+        fam.bond_neighbor, fam.slot_offset, fam.grain_lattice = m.bond_neighbor, m.slot_offset, m.grain_lattice
+        fam.grain_horizon, fam.grain_spacing = f64(dlt), f64(h)
+        fam.grain_partial_volume, fam.grain_influence_aniso = m.grain_partial_volume, f64(aniso)
         mvol = wp.empty(n, dtype=wp.float64, device=d)
         area = wp.empty(n, dtype=wp.float64, device=d)
-        wp.launch(MK.family_sums_kernel, dim=n, inputs=common, outputs=[mvol, area], device=d)
+        wp.launch(MK.family_sums_kernel, dim=n, inputs=[fam], outputs=[mvol, area], device=d)
         stiff = wp.empty(n, dtype=wp.float64, device=d)
-        wp.launch(MK.stiffness_bound_kernel, dim=n, inputs=common + [f64(kmod), f64(gmod), mvol, area],
+        wp.launch(MK.stiffness_bound_kernel, dim=n, inputs=[fam, f64(kmod), f64(gmod), mvol, area],
                   outputs=[stiff], device=d)
         mvol_h = mvol.numpy()
         m.point_inv_weighted_volume = f32(1.0 / mvol_h)

@@ -37,50 +37,62 @@ def bond_vector64(lattice: int, k: int, slot_offset: wp.array(dtype=wp.vec3), sp
     return x[j] - x[i]
 
 
+@wp.struct
+class Family64:
+    """The bond families of a model under construction as one kernel argument, float64
+    (pd.model.ModelBuilder.finalize): slot layout (strides, slot count, neighbours, lattice
+    offsets), per point grain, position and volume, per grain lattice flag, horizon δ, spacing h,
+    partial-volume flag and influence anisotropy."""
+
+    slot_stride: int
+    point_stride: int
+    slot_count: int
+    point_grain: wp.array(dtype=wp.int32)
+    point_x: wp.array(dtype=wp.vec3d)
+    point_volume: wp.array(dtype=wp.float64)
+    bond_neighbor: wp.array(dtype=wp.int32)
+    slot_offset: wp.array(dtype=wp.vec3)
+    grain_lattice: wp.array(dtype=wp.int32)
+    grain_horizon: wp.array(dtype=wp.float64)
+    grain_spacing: wp.array(dtype=wp.float64)
+    grain_partial_volume: wp.array(dtype=wp.int32)
+    grain_influence_aniso: wp.array(dtype=wp.float64)
+
+
 @wp.func
-def family_bond64(k: int, i: int, j: int, lattice: int, slot_offset: wp.array(dtype=wp.vec3),
-                  point_x: wp.array(dtype=wp.vec3d), point_volume: wp.array(dtype=wp.float64), spacing: wp.float64,
-                  horizon: wp.float64, partial_volume: int, aniso: wp.float64):
-    """(|ξ|, w = ω β V_j) of slot k of point i (neighbour j)."""
-    xi = bond_vector64(lattice, k, slot_offset, spacing, point_x, i, j)
+def family_bond64(fam: Family64, g: int, k: int, i: int, j: int):
+    """(|ξ|, w = ω β V_j) of slot k of point i (neighbour j) of grain g."""
+    h = fam.grain_spacing[g]
+    xi = bond_vector64(fam.grain_lattice[g], k, fam.slot_offset, h, fam.point_x, i, j)
     length = wp.length(xi)
-    return length, influence_weight64(xi, length, horizon, spacing, partial_volume, aniso) * point_volume[j]
+    w = influence_weight64(xi, length, fam.grain_horizon[g], h, fam.grain_partial_volume[g],
+                           fam.grain_influence_aniso[g])
+    return length, w * fam.point_volume[j]
+
+
+@wp.func
+def slot_neighbor(fam: Family64, i: int, k: int):
+    """Neighbour of slot k of point i (−1: empty slot)."""
+    return fam.bond_neighbor[k * fam.slot_stride + i * fam.point_stride]
 
 
 @wp.kernel
 def family_sums_kernel(
     # Model:
-    slot_stride: int,
-    point_stride: int,
-    slot_count: int,
-    point_grain: wp.array(dtype=wp.int32),
-    point_x: wp.array(dtype=wp.vec3d),
-    point_volume: wp.array(dtype=wp.float64),
-    bond_neighbor: wp.array(dtype=wp.int32),
-    slot_offset: wp.array(dtype=wp.vec3),
-    grain_lattice: wp.array(dtype=wp.int32),
-    grain_horizon: wp.array(dtype=wp.float64),
-    grain_spacing: wp.array(dtype=wp.float64),
-    grain_partial_volume: wp.array(dtype=wp.int32),
-    grain_influence_aniso: wp.array(dtype=wp.float64),
+    fam: Family64,
     # Data out:
     weighted_volume: wp.array(dtype=wp.float64),
     family_area: wp.array(dtype=wp.float64),
 ):
     """m_i = Σ_j ω β |ξ|² V_j (weighted volume), A_i = Σ_j ω β |ξ| V_j."""
     i = wp.tid()
-    g = point_grain[i]
-    lat = grain_lattice[g]
-    h = grain_spacing[g]
-    delta = grain_horizon[g]
-    pv = grain_partial_volume[g]
-    aniso = grain_influence_aniso[g]
+    g = fam.point_grain[i]
     m = wp.float64(0.0)
     a = wp.float64(0.0)
-    for k in range(slot_count):
-        j = bond_neighbor[k * slot_stride + i * point_stride]
+    for k in range(fam.slot_count):
+        j = slot_neighbor(fam, i, k)
         if j >= 0:
-            length, w = family_bond64(k, i, j, lat, slot_offset, point_x, point_volume, h, delta, pv, aniso)
+            length, w = family_bond64(fam, g, k, i, j)
             m += w * length * length
             a += w * length
     weighted_volume[i] = m
@@ -90,19 +102,7 @@ def family_sums_kernel(
 @wp.kernel
 def stiffness_bound_kernel(
     # Model:
-    slot_stride: int,
-    point_stride: int,
-    slot_count: int,
-    point_grain: wp.array(dtype=wp.int32),
-    point_x: wp.array(dtype=wp.vec3d),
-    point_volume: wp.array(dtype=wp.float64),
-    bond_neighbor: wp.array(dtype=wp.int32),
-    slot_offset: wp.array(dtype=wp.vec3),
-    grain_lattice: wp.array(dtype=wp.int32),
-    grain_horizon: wp.array(dtype=wp.float64),
-    grain_spacing: wp.array(dtype=wp.float64),
-    grain_partial_volume: wp.array(dtype=wp.int32),
-    grain_influence_aniso: wp.array(dtype=wp.float64),
+    fam: Family64,
     grain_bulk_modulus: wp.array(dtype=wp.float64),
     grain_shear_modulus: wp.array(dtype=wp.float64),
     weighted_volume: wp.array(dtype=wp.float64),
@@ -113,12 +113,7 @@ def stiffness_bound_kernel(
     """S_i = 2 Σ_j w_ij (b_i + b_j) + 6 |c_i| A_i²/m_i + 6 Σ_j w_ij |ξ| |c_j| A_j/m_j
     (pd.model.stiffness_bound), b = 15G/m, c = |3K − 5G|/m, w = ω β V_j."""
     i = wp.tid()
-    g = point_grain[i]
-    lat = grain_lattice[g]
-    h = grain_spacing[g]
-    delta = grain_horizon[g]
-    pv = grain_partial_volume[g]
-    aniso = grain_influence_aniso[g]
+    g = fam.point_grain[i]
     kk = grain_bulk_modulus[g]
     gg = grain_shear_modulus[g]
     cb = wp.float64(15.0) * gg
@@ -126,10 +121,10 @@ def stiffness_bound_kernel(
     mi = weighted_volume[i]
     bi = cb / mi
     s = wp.float64(6.0) * cc / mi * family_area[i] * family_area[i] / mi
-    for k in range(slot_count):
-        j = bond_neighbor[k * slot_stride + i * point_stride]
+    for k in range(fam.slot_count):
+        j = slot_neighbor(fam, i, k)
         if j >= 0:
-            length, w = family_bond64(k, i, j, lat, slot_offset, point_x, point_volume, h, delta, pv, aniso)
+            length, w = family_bond64(fam, g, k, i, j)
             mj = weighted_volume[j]
             s += wp.float64(2.0) * w * (bi + cb / mj) + wp.float64(6.0) * w * length * cc / mj * family_area[j] / mj
     stiffness[i] = s

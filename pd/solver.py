@@ -25,6 +25,7 @@ from geometry.checks import check_choice, check_range
 from geometry.plans import PlanCache
 from pd import slot_kernels as SK
 from pd import solver_kernels as K
+from pd.loads import platen_data, point_force_data
 
 __all__ = ["ADROptions", "SolverADR", "LoadStepResult"]
 
@@ -231,10 +232,11 @@ class SolverADR:
         self._launch_points = None  # set_launch_points: step's launches cover points [0, this)
         self._ext_peak = np.zeros(G)
         # empty loads (no platen, no point force) as defaults
-        self._zero_g = wp.zeros(G, dtype=wp.float32, device=d)
-        self._zero_gi = wp.zeros(G, dtype=wp.int32, device=d)
-        self._zero_n = wp.zeros(model.point_count, dtype=wp.vec3, device=d)
-        self._zero_p = wp.zeros(model.point_count, dtype=wp.float32, device=d)
+        zero_g = wp.zeros(G, dtype=wp.float32, device=d)
+        zero_p = wp.zeros(model.point_count, dtype=wp.float32, device=d)
+        self._no_platen = platen_data(wp.zeros(G, dtype=wp.int32, device=d), zero_g, zero_g, zero_g, zero_g, zero_p,
+                                      zero_p)
+        self._no_forces = point_force_data(wp.zeros(model.point_count, dtype=wp.vec3, device=d), zero_g, zero_g)
         self.allow_breaking = True
         self._ones_g = wp.array(np.ones(G, dtype=np.float32), dtype=wp.float32, device=d)
         self._break_factor = wp.array(np.ones(G, dtype=np.float32), dtype=wp.float32, device=d)
@@ -371,7 +373,6 @@ class SolverADR:
         (``record``: return the recorded launch; packed loads: after the dilatation launch of
         ``state_out``, whose u equals ``state_in``'s, which wrote the (u, θ) it gathers)."""
         m = self.model
-        e_f, e_s0, e_ds = self._force_arrays(forces)
         _require_contiguous(state_in.u, state_out.bond_intact, state_out.bond_intact_bits, state_out.dilatation)
         if self._packed:
             _require_aligned16(self.slot_offset_length, self.point_u_theta)
@@ -381,7 +382,7 @@ class SolverADR:
             inputs=[
                 self.slots, self.family, m.point_stiffness, m.grain_bulk_modulus, m.grain_shear_modulus, active,
                 float(mass_scale), float(dt),
-                self.options.broken_contact, e_f, e_s0, e_ds, float(ramp),
+                self.options.broken_contact, self._forces(forces), float(ramp),
                 state_in.u, state_in.v, state_in.force_old, state_out.bond_intact, state_out.bond_intact_bits,
                 state_out.dilatation, self.point_u_theta,
             ],
@@ -389,18 +390,13 @@ class SolverADR:
             device=m.device, record_cmd=record,
         )
 
-    def _platen_arrays(self, platen) -> tuple:
-        """(active, top0, bottom0, step, stiffness, gap_top, gap_bottom) of ``platen``, zeros without."""
-        if platen is None:
-            return (self._zero_gi, self._zero_g, self._zero_g, self._zero_g, self._zero_g, self._zero_p, self._zero_p)
-        return (platen.active, platen.top0, platen.bottom0, platen.step, platen.stiffness, platen.gap_top,
-                platen.gap_bottom)
+    def _platen(self, platen):
+        """The kernel argument of ``platen`` (``pd.loads_kernels.PlatenData``), zeros without."""
+        return self._no_platen if platen is None else platen.data
 
-    def _force_arrays(self, forces) -> tuple:
-        """(force, scale0, dscale) of the point forces ``forces``, zeros without."""
-        if forces is None:
-            return self._zero_n, self._zero_g, self._zero_g
-        return forces.force, forces.scale0, forces.dscale
+    def _forces(self, forces):
+        """The kernel argument of the point forces ``forces`` (``pd.loads_kernels.PointForceData``), zeros without."""
+        return self._no_forces if forces is None else forces.data
 
     # -- one iteration -------------------------------------------------------------------
     def _plan(self, state_in, state_out, platen, forces, dt):
@@ -410,9 +406,7 @@ class SolverADR:
         replays them — packing ~30 arguments per fresh launch costs more host time than a small
         batch's kernels take on the GPU."""
         o = self.options
-        p_act, p_top, p_bot, p_step, p_k, p_gt, p_gb = self._platen_arrays(platen)
-        e_f, e_s0, e_ds = self._force_arrays(forces)
-        objs = (state_in, state_out, p_act, p_top, p_bot, p_step, p_k, p_gt, p_gb, e_f, e_s0, e_ds)
+        objs = (state_in, state_out, self._platen(platen), self._forces(forces))
         values = (dt, o.strength_scatter, o.seed, o.broken_contact, o.damping_max, o.stiffness_safety,
                   self.max_registers, self._lattice_only, self._fast_math, self._packed, self.slot_loads)
         plan, self._plan_key = self._plans.get(
@@ -425,8 +419,6 @@ class SolverADR:
         o = self.options
         G = m.grain_count
         mass_scale = 0.25 * o.stiffness_safety * dt * dt
-        p_act, p_top, p_bot, p_step, p_k, p_gt, p_gb = self._platen_arrays(platen)
-        e_f, e_s0, e_ds = self._force_arrays(forces)
         dev = m.device
         dil = self._launch_dilatation(state_out, active=self.grain_active, allow_breaking=1, break_factor=self._ones_g,
                                       scatter=o.strength_scatter, seed=o.seed, record=True)
@@ -437,7 +429,7 @@ class SolverADR:
             inputs=[
                 m.point_grain, m.point_x, m.point_volume, m.point_stiffness, m.grain_point_start,
                 self.grain_active, G, float(mass_scale), float(dt), o.damping_max,
-                p_act, p_top, p_bot, p_step, p_k, p_gt, p_gb, e_f, e_s0, e_ds, 1.0,
+                self._platen(platen), self._forces(forces), 1.0,
                 state_in.u, state_in.v, state_out.force, 0, 0, 1 if self._packed else 0,
             ],
             outputs=[state_out.u, state_out.v, state_out.force_old, self.grain_sums, self.point_u4],

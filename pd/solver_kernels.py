@@ -29,6 +29,7 @@ import functools
 
 import warp as wp
 
+from pd.loads_kernels import PlatenData, PointForceData, load_scale
 from pd.slot_kernels import (COMPACT_SLOT_LOADS, PREFETCH_SLOT_LOADS, SLOT_LOADS, SlotTable, break_slot, load_f32,
                              load_u8, load_vec3, load_vec4, slot_reader)
 
@@ -412,9 +413,7 @@ def bond_kernels(max_registers: int = 0, lattice_only: bool = False, scatter: bo
         dt: float,
         broken_contact: float,
         # Data in:
-        ext_force: wp.array(dtype=wp.vec3),
-        ext_scale0: wp.array(dtype=wp.float32),
-        ext_dscale: wp.array(dtype=wp.float32),
+        forces: PointForceData,
         ramp: float,
         u: wp.array(dtype=wp.vec3),
         v: wp.array(dtype=wp.vec3),
@@ -471,7 +470,7 @@ def bond_kernels(max_registers: int = 0, lattice_only: bool = False, scatter: bo
                 xi, length, w = slot_geometry(fam, lat, k, g, slot_count, h, delta, pv, aniso, vj, xi_, j)
                 f += bond_force(xi, length, w, uj - ui, intact, ai + ck * theta_j * inv_mj, bi + cb * inv_mj,
                                 c_contact, vj)
-        f += ext_force[i] * (ext_scale0[g] + ramp * ext_dscale[g])
+        f += forces.force[i] * load_scale(forces, g, ramp)
         force[i] = f
         # ADR local stiffness estimate (Kilic & Madenci 2010)
         num = adr_stiffness_term(ui, v[i], f, force_old[i], mass_scale * point_stiffness[i], dt)
@@ -496,13 +495,11 @@ def pack_displacement_kernel(
 
 
 @wp.func
-def _platen_planes(g: int, i: int, ramp: float, platen_top0: wp.array(dtype=wp.float32),
-                   platen_bottom0: wp.array(dtype=wp.float32), platen_step: wp.array(dtype=wp.float32),
-                   platen_gap_top: wp.array(dtype=wp.float32), platen_gap_bottom: wp.array(dtype=wp.float32)):
+def _platen_planes(platen: PlatenData, g: int, i: int, ramp: float):
     """Heights (m) at which the top and the bottom platen of grain g meet point i in this
     iteration: z_top − ramp · step − gap_top, z_bottom + ramp · step + gap_bottom."""
-    return (platen_top0[g] - ramp * platen_step[g] - platen_gap_top[i],
-            platen_bottom0[g] + ramp * platen_step[g] + platen_gap_bottom[i])
+    return (platen.top0[g] - ramp * platen.step[g] - platen.gap_top[i],
+            platen.bottom0[g] + ramp * platen.step[g] + platen.gap_bottom[i])
 
 
 @wp.func
@@ -529,16 +526,8 @@ def adr_update_kernel(
     dt: float,
     damping_max: float,
     # Data in:
-    platen_active: wp.array(dtype=wp.int32),
-    platen_top0: wp.array(dtype=wp.float32),
-    platen_bottom0: wp.array(dtype=wp.float32),
-    platen_step: wp.array(dtype=wp.float32),
-    platen_stiffness: wp.array(dtype=wp.float32),
-    platen_gap_top: wp.array(dtype=wp.float32),  # per point: the top platen meets it at z_top − gap (contact patch)
-    platen_gap_bottom: wp.array(dtype=wp.float32),  # per point: the bottom platen meets it at z_bottom + gap
-    ext_force: wp.array(dtype=wp.vec3),
-    ext_scale0: wp.array(dtype=wp.float32),
-    ext_dscale: wp.array(dtype=wp.float32),
+    platen: PlatenData,  # per point gaps: the top (bottom) platen meets it at z_top − gap (z_bottom + gap)
+    forces: PointForceData,
     ramp: float,
     u_in: wp.array(dtype=wp.vec3),
     v_in: wp.array(dtype=wp.vec3),
@@ -555,8 +544,8 @@ def adr_update_kernel(
 ):
     """ADR: c = 2 sqrt(uᵀK̃u/uᵀu) ∈ [0, c_max] per grain; v⁺ = ((2 − cΔt) v + 2Δt f/λ)/(2 + cΔt);
     u⁺ = u + Δt v⁺; ``pack_u4`` ≠ 0 also writes ``u4`` = (u⁺, 0), the packed dilatation kernel's
-    gather array, so the next iteration needs no :func:`pack_displacement_kernel` launch. Platens: planes z = z_top, z_bottom moving by ``ramp · platen_step`` this
-    load step; with platen_stiffness k_p = 0 points crossing a platen are held on it
+    gather array, so the next iteration needs no :func:`pack_displacement_kernel` launch. Platens: planes z = z_top, z_bottom moving by ``ramp · platen.step`` this
+    load step; with platen.stiffness k_p = 0 points crossing a platen are held on it
     (frictionless, one-sided constraint), with k_p > 0 each penetrating point feels k_p·depth (N).
     A point with a platen gap (the surface points of the platen's contact patch,
     :class:`pd.loads.PlatenLoad`) meets that platen ``gap`` earlier: the platen is shaped to the
@@ -570,15 +559,14 @@ def adr_update_kernel(
         return
     c = adr_damping(grain_sums[sum_row0 + g, SUM_STIFF_NUM], grain_sums[sum_row0 + g, SUM_STIFF_DEN], damping_max)
     vol = point_volume[i]
-    kp = platen_stiffness[g]
+    kp = platen.stiffness[g]
     lam = mass_scale * (point_stiffness[i] + kp / vol)
     f = force[i]
-    held = platen_active[g] != 0
+    held = platen.active[g] != 0
     if held and kp > 0.0:
         # compliant platens: contact force k_p · penetration (N) on every penetrating point
         z0 = point_x[i][2] + u_in[i][2]
-        ztop, zbot = _platen_planes(g, i, ramp, platen_top0, platen_bottom0, platen_step, platen_gap_top,
-                                    platen_gap_bottom)
+        ztop, zbot = _platen_planes(platen, g, i, ramp)
         if z0 > ztop:
             fc = kp * (z0 - ztop)
             f = f - wp.vec3(0.0, 0.0, fc / vol)
@@ -592,8 +580,7 @@ def adr_update_kernel(
     r = f
     if held and kp <= 0.0:
         z = point_x[i][2] + un[2]
-        ztop, zbot = _platen_planes(g, i, ramp, platen_top0, platen_bottom0, platen_step, platen_gap_top,
-                                    platen_gap_bottom)
+        ztop, zbot = _platen_planes(platen, g, i, ramp)
         if z > ztop:
             un = wp.vec3(un[0], un[1], ztop - point_x[i][2])
             vn = wp.vec3(vn[0], vn[1], 0.0)
@@ -608,7 +595,7 @@ def adr_update_kernel(
                 r = wp.vec3(f[0], f[1], 0.0)
                 _platen_reaction(grain_sums, sum_row0 + g, SUM_BOTTOM_FORCE, SUM_BOTTOM_CONTACTS, -f[2] * vol,
                                  f[2] * f[2] * vol * vol)
-    b = ext_force[i] * ((ext_scale0[g] + ramp * ext_dscale[g]) * vol)
+    b = forces.force[i] * (load_scale(forces, g, ramp) * vol)
     bb = wp.dot(b, b)
     if bb > 0.0:
         wp.atomic_add(grain_sums, sum_row0 + g, SUM_EXTERNAL, bb)
