@@ -34,6 +34,13 @@ def pair_total(bp: BroadPhaseData):
 
 
 @wp.func
+def pair_types(bp: BroadPhaseData, shape_type: wp.array(dtype=wp.int32), k: int):
+    """(shape a, shape b, type of a, type of b) of pair k."""
+    pr = bp.pair_shape[k]
+    return pr[0], pr[1], shape_type[pr[0]], shape_type[pr[1]]
+
+
+@wp.func
 def plane_normal(X: wp.transform):
     """World outward normal of a plane shape with world pose X: its +z axis."""
     return wp.transform_vector(X, wp.vec3(0.0, 0.0, 1.0))

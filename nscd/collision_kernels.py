@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from nscd.broadphase_kernels import BroadPhaseData, pair_total, plane_normal
+from nscd.broadphase_kernels import BroadPhaseData, pair_total, pair_types, plane_normal
 from nscd.constants import SHAPE_PLANE, SHAPE_SPHERE
 from nscd.contacts import ContactData
 
@@ -64,11 +64,7 @@ def sphere_narrow_kernel(
     tid = wp.tid()
     if tid >= pair_total(bp):
         return
-    pr = bp.pair_shape[tid]
-    sa = pr[0]
-    sb = pr[1]
-    ta = shape_type[sa]
-    tb = shape_type[sb]
+    sa, sb, ta, tb = pair_types(bp, shape_type, tid)
     if ta != SHAPE_SPHERE:
         return
     ca = wp.transform_get_translation(bp.shape_world_q[sa])

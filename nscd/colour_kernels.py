@@ -205,11 +205,16 @@ def _contact_priority(key: wp.uint64, c: int):
 
 
 @wp.func
-def _dynamic_pair(c: int, rows: ContactRows, body_flags: wp.array(dtype=wp.int32)):
-    """(body_a, body_b, a dynamic, b dynamic) of contact c: the graph vertices it joins."""
+def _uncoloured(c: int, rows: ContactRows, c_colour: wp.array(dtype=wp.int32), body_flags: wp.array(dtype=wp.int32)):
+    """(contact c is a valid uncoloured contact, its priority, body_a, body_b, a dynamic,
+    b dynamic): the graph vertices it joins in this colouring round."""
+    if c >= contact_total(rows):
+        return False, wp.uint64(0), 0, 0, False, False
+    if c_colour[c] != COLOUR_NONE:
+        return False, wp.uint64(0), 0, 0, False, False
     ba = rows.body_a[c]
     bb = rows.body_b[c]
-    return ba, bb, body_flags[ba] == BODY_DYNAMIC, body_flags[bb] == BODY_DYNAMIC
+    return True, _contact_priority(rows.key[c], c), ba, bb, body_flags[ba] == BODY_DYNAMIC, body_flags[bb] == BODY_DYNAMIC
 
 
 @wp.kernel
@@ -250,12 +255,9 @@ def colour_claim_kernel(
         return
     if c == 0:
         colour_info[INFO_ROUNDS] = colour_info[INFO_ROUNDS] + 1
-    if c >= contact_total(rows):
+    todo, p, ba, bb, dyn_a, dyn_b = _uncoloured(c, rows, c_colour, body_flags)
+    if not todo:
         return
-    if c_colour[c] != COLOUR_NONE:
-        return
-    p = _contact_priority(rows.key[c], c)
-    ba, bb, dyn_a, dyn_b = _dynamic_pair(c, rows, body_flags)
     if dyn_a:
         wp.atomic_max(body_claim, ba, p)
     if dyn_b:
@@ -285,12 +287,9 @@ def colour_commit_kernel(
     c = wp.tid()
     if colour_info[INFO_PENDING] == 0:
         return
-    if c >= contact_total(rows):
+    todo, p, ba, bb, dyn_a, dyn_b = _uncoloured(c, rows, c_colour, body_flags)
+    if not todo:
         return
-    if c_colour[c] != COLOUR_NONE:
-        return
-    p = _contact_priority(rows.key[c], c)
-    ba, bb, dyn_a, dyn_b = _dynamic_pair(c, rows, body_flags)
     win = True
     used = wp.uint64(0)
     if dyn_a:

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from nscd.broadphase_kernels import BroadPhaseData, pair_total
+from nscd.broadphase_kernels import BroadPhaseData, pair_total, pair_types
 from nscd.collision_kernels import append_contact
 from nscd.constants import SHAPE_CONVEX, SHAPE_PLANE, SHAPE_SPHERE
 from nscd.contacts import ContactData
@@ -137,6 +137,22 @@ def reduce_manifold(P: clip_points_t, G: clip_ints_t, base: int, count: int, nor
 
 
 @wp.func
+def clip_point(p: wp.vec3d, q: wp.vec3d, dp: wp.float64, dq: wp.float64) -> wp.vec3d:
+    """Where segment pq crosses a side plane, from the signed distances dp, dq of its ends."""
+    return p + (q - p) * (dp / (dp - dq))
+
+
+@wp.func
+def crossing_tag(carrier: int, rvid: int) -> int:
+    """Feature tag of a clipped point on the side plane leaving reference vertex rvid: incident
+    edge × reference side (carrier ≥ 0: the incident edge starting at vertex ``carrier``), or the
+    reference corner (the segment lies on an earlier side plane, carrier < 0)."""
+    if carrier >= 0:
+        return 1000 + carrier * 128 + rvid
+    return 20000 + rvid
+
+
+@wp.func
 def face_manifold(
     convex_vertices: wp.array(dtype=wp.vec3),
     convex_face_planes: wp.array(dtype=wp.vec4),
@@ -202,25 +218,15 @@ def face_manifold(
                     n_out += 1
             elif dp <= D0 and dq > D0:
                 if n_out < MAX_CLIP:
-                    x = p + (q - p) * (dp / (dp - dq))
-                    P[out + n_out] = x
-                    cp = C[kp]
-                    if cp >= 0:
-                        G[out + n_out] = 1000 + cp * 128 + rvid
-                    else:
-                        G[out + n_out] = 20000 + rvid  # reference corner
+                    P[out + n_out] = clip_point(p, q, dp, dq)
+                    G[out + n_out] = crossing_tag(C[kp], rvid)
                     C[out + n_out] = -1 - rvid
                     n_out += 1
             elif dp > D0 and dq <= D0:
                 if n_out < MAX_CLIP:
-                    x = p + (q - p) * (dp / (dp - dq))
-                    P[out + n_out] = x
-                    cp = C[kp]
-                    if cp >= 0:
-                        G[out + n_out] = 1000 + cp * 128 + rvid
-                    else:
-                        G[out + n_out] = 20000 + rvid
-                    C[out + n_out] = cp
+                    P[out + n_out] = clip_point(p, q, dp, dq)
+                    G[out + n_out] = crossing_tag(C[kp], rvid)
+                    C[out + n_out] = C[kp]
                     n_out += 1
                 if n_out < MAX_CLIP:
                     P[out + n_out] = q
@@ -465,11 +471,7 @@ def convex_narrow_kernel(
     tid = wp.tid()
     if tid >= pair_total(bp):
         return
-    pr = bp.pair_shape[tid]
-    sa = pr[0]
-    sb = pr[1]
-    ta = shape_type[sa]
-    tb = shape_type[sb]
+    sa, sb, ta, tb = pair_types(bp, shape_type, tid)
     if ta != SHAPE_CONVEX and tb != SHAPE_CONVEX:
         return
     mg = wp.float64(margin + bp.shape_sweep[sa] + bp.shape_sweep[sb])

@@ -184,6 +184,10 @@ class SolverPGS:
         self.bodies = K.SolverBodies()
         self.bodies.inv_mass_vec = self.body_inv_mass_vec
         self.bodies.inv_inertia_world = self.body_inv_inertia_world
+        #: light bodies and their contacts (solver_kernels.LightContacts)
+        self.light = K.LightContacts()
+        for name in ("body_light", "stiff_list", "stiff_count", "mass_ratio_max"):
+            setattr(self.light, name, getattr(self, name))
         if method == "contact_colored":
             ncap = int(options.contact_colours_max)
             alloc((
@@ -333,14 +337,13 @@ class SolverPGS:
         record = 1 if o.record_residuals else 0
         finish = []  # launches before finish_contacts_kernel, which reads contacts.impulse
         sweep_out = [contacts.impulse, state_out.body_v, state_out.body_w]
-        light = [self.stiff_list, self.stiff_count, self.mass_ratio_max]
         if self.method == "gauss_seidel":
             local = int(o.local_sweeps)
             if local > 0:
                 pre += self._light_body_launches(rows, rec)
             solve = [rec(K.gauss_seidel_kernel, 1,
                          [int(o.iterations_max), float(o.tolerance), float(o.omega), record, local,
-                          int(o.local_sweeps_max), rows, bodies] + light,
+                          int(o.local_sweeps_max), rows, bodies, self.light],
                          sweep_out + [self.solve_stats, self.residual_history])]
         elif self.method == "contact_colored":
             pre, solve, finish = self._contact_colour_plan(pre, rows, state_out, contacts, rec)
@@ -361,7 +364,7 @@ class SolverPGS:
             pre += self._light_body_launches(rows, rec)
             finish = finish + [rec(K.light_polish_kernel, 1,
                                    [1, int(o.local_sweeps) * int(o.local_sweeps_max), float(o.tolerance),
-                                    float(o.omega), rows, bodies] + light, sweep_out)]
+                                    float(o.omega), rows, bodies, self.light], sweep_out)]
         empty = wp.uint64(_EMPTY)
         post = finish + [lambda: self.table_key.fill_(empty),
                 rec(K.finish_contacts_kernel, C,
@@ -394,8 +397,8 @@ class SolverPGS:
         C = self.contact_capacity
         return [self.body_light.zero_, self.stiff_count.zero_, self.mass_ratio_max.zero_,
                 rec(K.mark_light_bodies_kernel, C, [float(self.options.light_mass_ratio), self.model.body_inv_mass, rows],
-                    [self.body_light, self.mass_ratio_max]),
-                rec(K.stiff_list_kernel, C, [rows, self.body_light], [self.stiff_list, self.stiff_count])]
+                    [self.light]),
+                rec(K.stiff_list_kernel, C, [rows], [self.light])]
 
     def _contact_colour_plan(self, pre, rows, state_out, contacts, rec):
         """contact_colored: launches that colour the step's contacts (greedy edge colouring of

@@ -60,6 +60,18 @@ class SolverBodies:
     inv_inertia_world: wp.array(dtype=wp.mat33)
 
 
+@wp.struct
+class LightContacts:
+    """The light bodies of a step and their contacts (the slow PGS modes), one kernel argument
+    built once by :class:`nscd.solver.SolverPGS`: per body the light flag, the list of the
+    contacts touching a light body and its length, and the largest mass ratio across a contact."""
+
+    body_light: wp.array(dtype=wp.int32)
+    stiff_list: wp.array(dtype=wp.int32)
+    stiff_count: wp.array(dtype=wp.int32)
+    mass_ratio_max: wp.array(dtype=wp.float32)
+
+
 # ----------------------------------------------------------------------------- helpers
 
 
@@ -408,27 +420,6 @@ def apply_impulse_kernel(
 
 
 @wp.func
-def _contact_update(
-    u: wp.vec3,
-    n: wp.vec3,
-    t1: wp.vec3,
-    t2: wp.vec3,
-    step: float,
-    mu: float,
-    bias: float,
-    g: wp.vec3,
-):
-    """One projected step γ' = Π_K(γ − (ω/W̄) g) of a contact with relative contact-point
-    velocity u (m/s); returns γ'."""
-    gn = wp.dot(n, u) + bias
-    if mu > 0.0:
-        g_new = project_cone(g - step * wp.vec3(gn, wp.dot(t1, u), wp.dot(t2, u)), mu)
-    else:
-        g_new = wp.vec3(wp.max(g[0] - step * gn, 0.0), 0.0, 0.0)
-    return g_new
-
-
-@wp.func
 def _impulse_step(
     u: wp.vec3,
     n: wp.vec3,
@@ -439,10 +430,15 @@ def _impulse_step(
     bias: float,
     g: wp.vec3,
 ):
-    """Projected update of one contact from its data (step = ω/W̄ > 0, s/kg; bias m/s; γ N·s)
-    and its relative contact-point velocity u (m/s): (γ', ‖γ' − γ‖ (N·s), P = D (γ' − γ), the
-    world impulse change on b (N·s; 0 if unchanged)). Stores nothing."""
-    g_new = _contact_update(u, n, t1, t2, step, mu, bias, g)
+    """Projected update γ' = Π_K(γ − (ω/W̄) g) of one contact from its data (step = ω/W̄ > 0,
+    s/kg; bias m/s; γ N·s) and its relative contact-point velocity u (m/s), the normal row
+    alone for μ = 0: (γ', ‖γ' − γ‖ (N·s), P = D (γ' − γ), the world impulse change on b (N·s;
+    0 if unchanged)). Stores nothing."""
+    gn = wp.dot(n, u) + bias
+    if mu > 0.0:
+        g_new = project_cone(g - step * wp.vec3(gn, wp.dot(t1, u), wp.dot(t2, u)), mu)
+    else:
+        g_new = wp.vec3(wp.max(g[0] - step * gn, 0.0), 0.0, 0.0)
     d = g_new - g
     dn = wp.length(d)
     P = wp.vec3(0.0, 0.0, 0.0)
@@ -491,13 +487,19 @@ def _gs_contact(c: int, omega: float, rows: ContactRows, bodies: SolverBodies,
 
 
 @wp.func
-def _light_sweep(rows: ContactRows, bodies: SolverBodies, omega: float, stiff_list: wp.array(dtype=wp.int32),
-                 ns: int, contact_impulse: wp.array(dtype=wp.vec3), body_v: wp.array(dtype=wp.vec3),
+def _light_count(rows: ContactRows, light: LightContacts):
+    """Number of listed contacts of light bodies (capped at the capacity)."""
+    return wp.min(light.stiff_count[0], rows.capacity)
+
+
+@wp.func
+def _light_sweep(rows: ContactRows, bodies: SolverBodies, omega: float, light: LightContacts, ns: int,
+                 contact_impulse: wp.array(dtype=wp.vec3), body_v: wp.array(dtype=wp.vec3),
                  body_w: wp.array(dtype=wp.vec3)):
     """One sequential sweep over the ``ns`` contacts of light bodies (stiff_list); returns its residual."""
     res = float(0.0)
     for k in range(ns):
-        r = _gs_contact(stiff_list[k], omega, rows, bodies, contact_impulse, body_v, body_w)
+        r = _gs_contact(light.stiff_list[k], omega, rows, bodies, contact_impulse, body_v, body_w)
         res = wp.max(res, r)
     return res
 
@@ -510,8 +512,7 @@ def mark_light_bodies_kernel(
     # Data in:
     rows: ContactRows,
     # Data out:
-    body_light: wp.array(dtype=wp.int32),
-    mass_ratio_max: wp.array(dtype=wp.float32),
+    light: LightContacts,
 ):
     """A body is light when it touches a finite-mass body more than light_mass_ratio × heavier;
     also the largest mass ratio across a contact."""
@@ -523,29 +524,27 @@ def mark_light_bodies_kernel(
     ia = body_inv_mass[ba]
     ib = body_inv_mass[bb]
     if ia > 0.0 and ib > 0.0:
-        wp.atomic_max(mass_ratio_max, 0, wp.max(ia / ib, ib / ia))
+        wp.atomic_max(light.mass_ratio_max, 0, wp.max(ia / ib, ib / ia))
         if ia > light_mass_ratio * ib:
-            body_light[ba] = 1
+            light.body_light[ba] = 1
         elif ib > light_mass_ratio * ia:
-            body_light[bb] = 1
+            light.body_light[bb] = 1
 
 
 @wp.kernel
 def stiff_list_kernel(
     # Data in:
     rows: ContactRows,
-    body_light: wp.array(dtype=wp.int32),
     # Data out:
-    stiff_list: wp.array(dtype=wp.int32),
-    stiff_count: wp.array(dtype=wp.int32),
+    light: LightContacts,
 ):
     """Contacts of light bodies: the slow modes of PGS (rate ≈ 1 − m_light/m_heavy per sweep)."""
     c = wp.tid()
     if c >= contact_total(rows):
         return
-    if body_light[rows.body_a[c]] != 0 or body_light[rows.body_b[c]] != 0:
-        k = wp.atomic_add(stiff_count, 0, 1)
-        stiff_list[k] = c
+    if light.body_light[rows.body_a[c]] != 0 or light.body_light[rows.body_b[c]] != 0:
+        k = wp.atomic_add(light.stiff_count, 0, 1)
+        light.stiff_list[k] = c
 
 
 @wp.kernel
@@ -560,9 +559,7 @@ def gauss_seidel_kernel(
     # Data in:
     rows: ContactRows,
     bodies: SolverBodies,
-    stiff_list: wp.array(dtype=wp.int32),
-    stiff_count: wp.array(dtype=wp.int32),
-    mass_ratio_max: wp.array(dtype=wp.float32),
+    light: LightContacts,
     # Data out:
     contact_impulse: wp.array(dtype=wp.vec3),
     body_v: wp.array(dtype=wp.vec3),
@@ -577,10 +574,10 @@ def gauss_seidel_kernel(
     to ratio_max/iterations_max (capped at local_sweeps_max) so that the light contacts get
     about as many sweeps as the mass ratio their slow mode needs."""
     nc = contact_total(rows)
-    ns = wp.min(stiff_count[0], rows.capacity)
+    ns = _light_count(rows, light)
     local = local_sweeps
     if ns > 0 and local_sweeps > 0:
-        need = int(wp.min(mass_ratio_max[0] / float(iterations_max), float(local_sweeps_max))) + 1
+        need = int(wp.min(light.mass_ratio_max[0] / float(iterations_max), float(local_sweeps_max))) + 1
         local = wp.max(local, wp.min(need, local_sweeps_max))
     res = float(0.0)
     it = int(0)
@@ -590,7 +587,7 @@ def gauss_seidel_kernel(
             r = _gs_contact(c, omega, rows, bodies, contact_impulse, body_v, body_w)
             res = wp.max(res, r)
         for l in range(local):
-            _light_sweep(rows, bodies, omega, stiff_list, ns, contact_impulse, body_v, body_w)
+            _light_sweep(rows, bodies, omega, light, ns, contact_impulse, body_v, body_w)
         if record_residuals != 0:
             residual_history[it] = res
         it += 1
@@ -610,9 +607,7 @@ def light_polish_kernel(
     # Data in:
     rows: ContactRows,
     bodies: SolverBodies,
-    stiff_list: wp.array(dtype=wp.int32),
-    stiff_count: wp.array(dtype=wp.int32),
-    mass_ratio_max: wp.array(dtype=wp.float32),
+    light: LightContacts,
     # Data out:
     contact_impulse: wp.array(dtype=wp.vec3),
     body_v: wp.array(dtype=wp.vec3),
@@ -623,12 +618,12 @@ def light_polish_kernel(
     (stiff_list) until their residual is below tolerance, at least sweeps_min and at most
     min(mass ratio + 1, sweeps_max) of them (a light body's slow PGS mode needs about as many
     sweeps as the mass ratio across its contacts)."""
-    ns = wp.min(stiff_count[0], rows.capacity)
+    ns = _light_count(rows, light)
     if ns == 0:
         return
-    n = wp.max(sweeps_min, wp.min(int(wp.min(mass_ratio_max[0], float(sweeps_max))) + 1, sweeps_max))
+    n = wp.max(sweeps_min, wp.min(int(wp.min(light.mass_ratio_max[0], float(sweeps_max))) + 1, sweeps_max))
     for l in range(n):
-        res = _light_sweep(rows, bodies, omega, stiff_list, ns, contact_impulse, body_v, body_w)
+        res = _light_sweep(rows, bodies, omega, light, ns, contact_impulse, body_v, body_w)
         if res < tolerance and l + 1 >= sweeps_min:
             break
 
