@@ -61,18 +61,11 @@ class Contacts:
         self.device = wp.get_device(device)
         d = self.device
         c = self.capacity
-        self.shape_a = wp.zeros(c, dtype=wp.int32, device=d)
-        self.shape_b = wp.zeros(c, dtype=wp.int32, device=d)
-        self.body_a = wp.zeros(c, dtype=wp.int32, device=d)
-        self.body_b = wp.zeros(c, dtype=wp.int32, device=d)
-        self.point = wp.zeros(c, dtype=wp.vec3, device=d)
-        self.normal = wp.zeros(c, dtype=wp.vec3, device=d)
-        self.gap = wp.zeros(c, dtype=wp.float32, device=d)
-        self.feature = wp.zeros(c, dtype=wp.int32, device=d)
-        self.impulse = wp.zeros(c, dtype=wp.vec3, device=d)
-        self.force = wp.zeros(c, dtype=wp.vec3, device=d)
-        self.count = wp.zeros(1, dtype=wp.int32, device=d)
-        self.overflow = wp.zeros(1, dtype=wp.int32, device=d)
+        for names, size, dtype in ((("shape_a", "shape_b", "body_a", "body_b", "feature"), c, wp.int32),
+                                   (("point", "normal", "impulse", "force"), c, wp.vec3),
+                                   (("gap",), c, wp.float32), (("count", "overflow"), 1, wp.int32)):
+            for name in names:
+                setattr(self, name, wp.zeros(size, dtype=dtype, device=d))
         #: the narrow-phase arrays as one kernel argument (:class:`ContactData`)
         self.data = ContactData()
         self.data.capacity = c

@@ -80,6 +80,26 @@ def feature_hash(kind: int, ref: int, a: int, b: int) -> int:
 
 
 @wp.func
+def ccw_sign(p0: wp.vec3d, p1: wp.vec3d, p2: wp.vec3d, normal: wp.vec3d) -> wp.float64:
+    """+1 if p0 p1 p2 run counter-clockwise about ``normal``, else −1."""
+    sgn = D1
+    if wp.dot(wp.cross(p1 - p0, p2 - p0), normal) < D0:
+        sgn = -D1
+    return sgn
+
+
+@wp.func
+def outside_triangle(p0: wp.vec3d, p1: wp.vec3d, p2: wp.vec3d, sgn: wp.float64, q: wp.vec3d,
+                     normal: wp.vec3d) -> wp.float64:
+    """How far q lies outside triangle p0 p1 p2 (orientation ``sgn`` about ``normal``): the
+    largest of its (scaled) distances beyond the three edges, ≤ 0 inside."""
+    o1 = -sgn * wp.dot(wp.cross(p1 - p0, q - p0), normal)
+    o2 = -sgn * wp.dot(wp.cross(p2 - p1, q - p1), normal)
+    o3 = -sgn * wp.dot(wp.cross(p0 - p2, q - p2), normal)
+    return wp.max(o1, wp.max(o2, o3))
+
+
+@wp.func
 def reduce_manifold(P: clip_points_t, G: clip_ints_t, base: int, count: int, normal: wp.vec3d,
                     gaps: clip_floats_t):
     """Indices (vec4i, -1 unused) of up to 4 well-spread points of P[base : base+count]:
@@ -117,18 +137,11 @@ def reduce_manifold(P: clip_points_t, G: clip_ints_t, base: int, count: int, nor
         return sel
     sel[2] = i2
     p2 = wp.vec3d(P[base + i2, 0], P[base + i2, 1], P[base + i2, 2])
-    # orient p0 p1 p2 counter-clockwise about the normal
-    sgn = D1
-    if wp.dot(wp.cross(p1 - p0, p2 - p0), normal) < D0:
-        sgn = -D1
+    sgn = ccw_sign(p0, p1, p2, normal)
     i3 = int(-1)
     omax = wp.float64(1.0e-9) * dmax * dmax
     for i in range(count):
-        q = wp.vec3d(P[base + i, 0], P[base + i, 1], P[base + i, 2])
-        o1 = -sgn * wp.dot(wp.cross(p1 - p0, q - p0), normal)
-        o2 = -sgn * wp.dot(wp.cross(p2 - p1, q - p1), normal)
-        o3 = -sgn * wp.dot(wp.cross(p0 - p2, q - p2), normal)
-        o = wp.max(o1, wp.max(o2, o3))
+        o = outside_triangle(p0, p1, p2, sgn, wp.vec3d(P[base + i, 0], P[base + i, 1], P[base + i, 2]), normal)
         if o > omax:
             omax = o
             i3 = i
@@ -315,17 +328,12 @@ def plane_manifold(convex_vertices: wp.array(dtype=wp.vec3), v0: int, vc: int, n
                     i2 = k
         if i2 >= 0:
             p2 = vert_a(convex_vertices, v0, i2)
-            sgn = D1
-            if wp.dot(wp.cross(p1 - p0, p2 - p0), npl) < D0:
-                sgn = -D1
+            sgn = ccw_sign(p0, p1, p2, npl)
             omax = wp.float64(1.0e-9) * dmax * dmax
             for k in range(vc):
                 x = vert_a(convex_vertices, v0, k)
                 if wp.dot(npl, x) + off < margin:
-                    o1 = -sgn * wp.dot(wp.cross(p1 - p0, x - p0), npl)
-                    o2 = -sgn * wp.dot(wp.cross(p2 - p1, x - p1), npl)
-                    o3 = -sgn * wp.dot(wp.cross(p0 - p2, x - p2), npl)
-                    o = wp.max(o1, wp.max(o2, o3))
+                    o = outside_triangle(p0, p1, p2, sgn, x, npl)
                     if o > omax:
                         omax = o
                         i3 = k

@@ -50,6 +50,14 @@ def critical_stretch(
     return float(np.sqrt(critical_energy_release_rate / denom))
 
 
+def _positive_array(name: str, values) -> np.ndarray:
+    """``values`` as float64, every entry checked > 0 (the error names ``name`` and the smallest)."""
+    v = np.asarray(values, dtype=np.float64)
+    if np.any(~(v > 0)):
+        check_positive(name, float(np.min(v)))
+    return v
+
+
 def weibull_gc(gc0, weibull_modulus, volume, reference_volume, rng: np.random.Generator, size=None):
     """Weibull-distributed critical energy release rate of an initial grain, eq. 3.
 
@@ -59,9 +67,7 @@ def weibull_gc(gc0, weibull_modulus, volume, reference_volume, rng: np.random.Ge
     check_positive("gc0", gc0)
     check_positive("weibull_modulus", weibull_modulus)
     check_positive("reference_volume", reference_volume)
-    vol = np.asarray(volume, dtype=np.float64)
-    if np.any(~(vol > 0)):
-        check_positive("volume", float(np.min(vol)))
+    vol = _positive_array("volume", volume)
     u = rng.uniform(np.finfo(np.float64).tiny, 1.0, size=size)
     gc = gc0 * (-np.log(u)) ** (2.0 / weibull_modulus) * (vol / reference_volume) ** (-2.0 / weibull_modulus)
     return float(gc) if size is None and np.ndim(gc) == 0 else gc
@@ -72,9 +78,7 @@ def child_gc(parent_gc, child_volume, parent_volume, weibull_modulus):
     check_positive("parent_gc", parent_gc)
     check_positive("parent_volume", parent_volume)
     check_positive("weibull_modulus", weibull_modulus)
-    v = np.asarray(child_volume, dtype=np.float64)
-    if np.any(~(v > 0)):
-        check_positive("child_volume", float(np.min(v)))
+    v = _positive_array("child_volume", child_volume)
     out = parent_gc * (v / parent_volume) ** (-2.0 / weibull_modulus)
     return float(out) if np.ndim(out) == 0 else out
 
