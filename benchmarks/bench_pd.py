@@ -24,13 +24,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 def build(n_grains, spacing_ratio, device, diameter=1.7e-3):
     from geometry.lattice import lattice_points
     from geometry.mesh import sphere_mesh
-    from pd.model import Material, ModelBuilder
+    from pd.model import HORIZON_RATIO, Material, ModelBuilder
 
     h = spacing_ratio * diameter
     pts = lattice_points(sphere_mesh(diameter), h)
     b = ModelBuilder()
     for _ in range(n_grains):
-        b.add_grain(pts, spacing=h, horizon=3.015 * h, material=Material())
+        b.add_grain(pts, spacing=h, horizon=HORIZON_RATIO * h, material=Material())
     return b.finalize(device)
 
 
@@ -45,6 +45,7 @@ def bond_rate(n_grains, spacing_ratio, device, iterations, max_registers=(None,)
     from pd.loads import PlatenLoad
     from pd.solver import ADROptions, SolverADR
     from pd.state import State
+    from pd.tuning import ADRTuning
 
     t0 = time.perf_counter()
     model = build(n_grains, spacing_ratio, device)
@@ -55,9 +56,10 @@ def bond_rate(n_grains, spacing_ratio, device, iterations, max_registers=(None,)
         kw = {}
         if cap is not None:  # None: the solver's default cap
             kw["max_registers"] = cap
-        opts = ADROptions(fast_math=fast, packed_loads=pk, dilatation_slot_loads=dl, force_slot_loads=fl, **kw)
+        opts = ADROptions(fast_math=fast)
+        tuning = ADRTuning(packed_loads=pk, dilatation_slot_loads=dl, force_slot_loads=fl, **kw)
         state = State(model)
-        solver = SolverADR(model, opts)
+        solver = SolverADR(model, opts, tuning=tuning)
         nbytes = streamed_bytes(model, solver.slot_loads)
         platen = PlatenLoad(model)
         platen.begin_step(1e-7)
@@ -103,7 +105,7 @@ def bond_rate(n_grains, spacing_ratio, device, iterations, max_registers=(None,)
             "slots": model.bond_slot_count,
             "max_registers": solver.max_registers,
             "fast_math": opts.fast_math,
-            "packed_loads": opts.packed_loads,
+            "packed_loads": tuning.packed_loads,
             "slot_loads": list(solver.slot_loads),
             "iteration_s": dt / iterations,
             "bond_evals_per_s": model.bond_count * iterations / dt,
@@ -128,7 +130,7 @@ def streamed_bytes(model, slot_loads=("plain", "plain")) -> int:
     """DRAM traffic of one ADR iteration with every neighbour gather hitting cache (the
     roofline's lower bound): per bond slot the neighbour index (4 B) and intact flag (1 B) in
     each of the dilatation and the force kernel — in a kernel with "compact_prefetch" slot loads
-    (``slot_loads`` = (dilatation, force), ADROptions) the 16-bit delta (2 B, in 64-bit words of
+    (``slot_loads`` = (dilatation, force), ADRTuning) the 16-bit delta (2 B, in 64-bit words of
     4 slots) and the intact bit (1/8 B, in 32-bit words), slots padded to whole words — plus
     :data:`POINT_BYTES_PER_ITERATION` per point."""
     n = model.point_count
@@ -189,9 +191,9 @@ def main():
     p.add_argument("--fast-math", choices=("off", "on", "both"), default="off",
                    help="bond kernels built with CUDA fast math (ADROptions.fast_math; ignored on the CPU)")
     p.add_argument("--packed", choices=("off", "on", "both"), default="both",
-                   help="bond kernels with 128-bit packed loads (ADROptions.packed_loads); both: side by side")
+                   help="bond kernels with 128-bit packed loads (ADRTuning.packed_loads); both: side by side")
     p.add_argument("--slot-loads", nargs="*", default=["auto"],
-                   help="how the bond kernels read slot indices and flags (ADROptions.dilatation_slot_loads, "
+                   help="how the bond kernels read slot indices and flags (ADRTuning.dilatation_slot_loads, "
                         "force_slot_loads), each run side by side: auto, plain, prefetch (next slot's index during "
                         "this slot's gather), compact_prefetch (16-bit deltas and intact bits, read like prefetch), "
                         "or D/F for the dilatation and force kernels apart, e.g. prefetch/compact_prefetch")
