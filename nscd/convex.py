@@ -39,6 +39,7 @@ from typing import Sequence
 import numpy as np
 
 from geometry.checks import ConfigError, check_range
+from nscd.constants import SHAPE_CONVEX
 
 __all__ = [
     "ConvexHullData",
@@ -736,7 +737,7 @@ def convex_pair_distance(*, model, shape_world_q, pair_shape):
     if not isinstance(pair_shape, wp.array):
         pairs = np.asarray(pair_shape, dtype=np.int32).reshape(-1, 2)
         stype = model.shape_type.numpy()
-        if pairs.size and not np.all(stype[pairs] == 1):
+        if pairs.size and not np.all(stype[pairs] == SHAPE_CONVEX):
             raise ConfigError("convex_pair_distance: every pair must join two CONVEX shapes")
         pair_shape = wp.array(pairs, dtype=wp.vec2i, device=d)
     n = pair_shape.shape[0]

@@ -228,3 +228,39 @@ def test_the_check_finds_misplaced_parameters():
     assert "unknown group comment '# State out:'" in text
     assert len(problems) == 6  # y (under '# State out:') and z are fine
     assert check_source(GOOD) == ([], 1)
+
+
+FLAGS = {"BODY_DYNAMIC", "BODY_KINEMATIC", "BODY_FORCE_CONTROLLED", "SHAPE_SPHERE", "SHAPE_CONVEX", "SHAPE_PLANE"}
+
+
+def _package_sources(*packages):
+    for pkg in packages:
+        for path in sorted((ROOT / pkg).glob("*.py")):
+            yield path.relative_to(ROOT).as_posix(), path.read_text(encoding="utf-8")
+
+
+def test_shape_and_body_flags_are_defined_once():
+    """The shape types and body kinds are assigned in nscd/constants.py only; nscd and pd
+    import them (a literal 0, 1, 2 compared with a shape type would not follow a change)."""
+    places = []
+    for name, src in _package_sources("nscd", "pd"):
+        for node in ast.walk(ast.parse(src)):
+            targets = node.targets if isinstance(node, ast.Assign) else [node.target] if isinstance(
+                node, (ast.AnnAssign, ast.AugAssign)) else []
+            for t in targets:
+                for n in ast.walk(t):
+                    if isinstance(n, ast.Name) and n.id in FLAGS:
+                        places.append(f"{name}:{node.lineno}: {n.id}")
+    assert places and all(p.startswith("nscd/constants.py:") for p in places), places
+
+
+def test_launch_plans_are_cached_in_one_place():
+    """nscd and pd key their recorded launch plans through geometry.plans.PlanCache, not an
+    id()-keyed dict of their own."""
+    own = []
+    for name, src in _package_sources("nscd", "pd"):
+        for node in ast.walk(ast.parse(src)):
+            if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "id":
+                own.append(f"{name}:{node.lineno}")
+    assert not own, own
+    assert "PlanCache" in (ROOT / "geometry" / "plans.py").read_text(encoding="utf-8")
