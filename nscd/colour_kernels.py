@@ -111,7 +111,7 @@ def _colour_update(
 # 128-bit loads of the colour-ordered contact records (a vec4 / vec4i, 16 B, 16-byte aligned,
 # which :class:`nscd.solver.SolverPGS` checks): one LDG.128 through the read-only cache on
 # CUDA, where Warp's a[i] of a vec4 is four 32-bit loads. Only for arrays not written during
-# the launch (``__ldg``). pd.solver_kernels.load_vec4 is the same native load: kept in both,
+# the launch (``__ldg``). pd.slot_kernels.load_vec4 is the same native load: kept in both,
 # since nscd does not import pd and geometry (the shared package) holds no Warp code.
 @wp.func_native("""
 #if defined(__CUDA_ARCH__)

@@ -13,6 +13,10 @@ with W̄_c = trace(W_cc)/3 the averaged diagonal of the contact's 3×3 Delassus 
 W_cc = D_cᵀ M⁻¹ D_c (Chrono's choice, keeps the cone projection Euclidean), or W_nn for a
 frictionless contact (normal row only, tangential solve skipped). Π_K is Chrono's projection
 onto the Coulomb cone ‖γ_t‖ ≤ μ γ_n.
+
+Here: the bodies' free velocities and poses, the contact rows (:class:`ContactRows`), the
+sequential Gauss–Seidel (the reference), the Jacobi variant, the light-body sweeps and the
+contact forces; the contact-parallel coloured sweep is :mod:`nscd.colour_kernels`.
 """
 from __future__ import annotations
 

@@ -32,7 +32,7 @@ __all__ = ["ADROptions", "ADRTuning", "SolverADR", "LoadStepResult"]
 
 
 def _require_contiguous(*arrays):
-    """The bond kernels' unchecked loads (pd.solver_kernels.load_*) index ``a.data`` directly."""
+    """The bond kernels' unchecked loads (pd.slot_kernels.load_*) index ``a.data`` directly."""
     for a in arrays:
         if not a.is_contiguous:
             raise ValueError(f"PD bond kernels need contiguous arrays, got one of shape {a.shape} "
@@ -40,7 +40,7 @@ def _require_contiguous(*arrays):
 
 
 def _require_aligned16(*arrays):
-    """The packed bond kernels' 128-bit loads (pd.solver_kernels.load_vec4) need contiguous,
+    """The packed bond kernels' 128-bit loads (pd.slot_kernels.load_vec4) need contiguous,
     16-byte aligned vec4 arrays."""
     _require_contiguous(*arrays)
     for a in arrays:
