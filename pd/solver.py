@@ -80,7 +80,7 @@ class ADROptions:
     """Adaptive dynamic relaxation settings (per load step): physics and numerics, every field
     changes the results. SI units.
 
-    How fast the results come (slot loads, packed loads, unroll, register caps) is
+    How fast the results come (slot loads, packed loads, register caps) is
     :class:`pd.tuning.ADRTuning`. ``fast_math`` is numerics: approximate ÷ and √ change the CUDA
     iterates bit-wise (10 % more bond evaluations per s for 512 grains, 18 % for 64, on an
     H100); the CPU ignores it."""
