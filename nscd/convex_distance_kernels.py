@@ -66,12 +66,6 @@ def plane_n(pl: wp.vec4) -> wp.vec3d:
 
 
 @wp.func
-def row3(M: edge_buf_t, i: int) -> wp.vec3d:
-    """Row i of a buffer of float64 3-vectors."""
-    return wp.vec3d(M[i, 0], M[i, 1], M[i, 2])
-
-
-@wp.func
 def vert_a(convex_vertices: wp.array(dtype=wp.vec3), start: int, k: int) -> wp.vec3d:
     return v3d(convex_vertices[start + k])
 
@@ -530,12 +524,12 @@ def edge_sat(
         ea = p1 - p0
         la = wp.length(ea)
         for j in range(nbuf):
-            nc = row3(bc, j)
-            nd = row3(bd, j)
-            dxc = row3(bdxc, j)
+            nc = wp.vec3d(bc[j, 0], bc[j, 1], bc[j, 2])
+            nd = wp.vec3d(bd[j, 0], bd[j, 1], bd[j, 2])
+            dxc = wp.vec3d(bdxc[j, 0], bdxc[j, 1], bdxc[j, 2])
             if not gauss_arcs_cross(na, nb, bxa, nc, nd, dxc):
                 continue
-            ok, m, sep = edge_axis(ea, la, row3(be, j), na, nb, row3(bq, j), p0)
+            ok, m, sep = edge_axis(ea, la, wp.vec3d(be[j, 0], be[j, 1], be[j, 2]), na, nb, wp.vec3d(bq[j, 0], bq[j, 1], bq[j, 2]), p0)
             if ok and sep > best:
                 best = sep
                 bn = m
