@@ -21,6 +21,14 @@ from nscd.contacts import ContactOverflowError
 __all__ = ["BroadPhaseGrid", "PairOverflowError"]
 
 
+def shape_data(model):
+    """The model's shape arrays as one kernel argument (``broadphase_kernels.ShapeData``)."""
+    shapes = K.ShapeData()
+    for name in ("shape_body", "shape_type", "shape_transform", "shape_radius", "body_flags"):
+        setattr(shapes, name, getattr(model, name))
+    return shapes
+
+
 class PairOverflowError(ContactOverflowError):
     """More candidate pairs than ``pair_capacity``."""
 
@@ -48,7 +56,9 @@ class BroadPhaseGrid:
         self.pair_overflow = wp.zeros(1, dtype=wp.int32, device=d)
         self.grid = wp.HashGrid(grid_dim, grid_dim, grid_dim, device=d)
         self.cell_size = max(2.0 * model.max_shape_radius + self.margin, 1e-12)
-        #: the arrays above as one kernel argument (broadphase_kernels.BroadPhaseData)
+        #: the model's shapes and the arrays above as kernel arguments (broadphase_kernels.ShapeData,
+        #: BroadPhaseData)
+        self.shapes = shape_data(model)
         self.data = K.BroadPhaseData()
         self.data.pair_capacity = self.pair_capacity
         for name in ("shape_world_q", "shape_center", "shape_sweep", "sweep_max", "pair_shape", "pair_count",
@@ -64,18 +74,15 @@ class BroadPhaseGrid:
         if m.shape_count == 0:
             return ops
         ops.append(launch(K.shape_world_kernel, m.shape_count,
-                          [m.shape_body, m.shape_transform, m.shape_type, m.shape_radius, float(dt), state.body_q,
-                           state.body_v, state.body_w], [self.data]))
+                          [self.shapes, float(dt), state.body_q, state.body_v, state.body_w], [self.data]))
         n_planes = len(m.plane_shapes_np)
         if m.shape_count > n_planes:
             ops.append(lambda: self.grid.build(self.shape_center, self.cell_size))
             ops.append(launch(K.grid_pairs_kernel, m.shape_count,
-                              [self.grid.id, m.shape_body, m.shape_type, m.shape_radius, m.body_flags,
-                               float(m.max_shape_radius), self.margin], [self.data]))
+                              [self.grid.id, self.shapes, float(m.max_shape_radius), self.margin], [self.data]))
         if n_planes:
             ops.append(launch(K.plane_pairs_kernel, (m.shape_count, n_planes),
-                              [m.plane_shapes, m.shape_body, m.shape_type, m.shape_radius, m.body_flags, self.margin],
-                              [self.data]))
+                              [m.plane_shapes, self.shapes, self.margin], [self.data]))
         return ops
 
     def find_pairs(self, state, dt: float = 0.0) -> None:

@@ -10,6 +10,19 @@ wp.set_module_options({"enable_backward": False})
 
 
 @wp.struct
+class ShapeData:
+    """The model's shapes as one kernel argument (nscd.model.Model; built once by
+    :class:`nscd.broadphase.BroadPhaseGrid`): per shape its body, type, pose in the body frame
+    and (bounding) radius, and per body its kind (``Model.body_flags``)."""
+
+    shape_body: wp.array(dtype=wp.int32)
+    shape_type: wp.array(dtype=wp.int32)
+    shape_transform: wp.array(dtype=wp.transform)
+    shape_radius: wp.array(dtype=wp.float32)
+    body_flags: wp.array(dtype=wp.int32)
+
+
+@wp.struct
 class BroadPhaseData:
     """The broad phase's arrays as one kernel argument (built once by
     :class:`nscd.broadphase.BroadPhaseGrid`, which owns them): per shape its world pose, origin
@@ -34,10 +47,10 @@ def pair_total(bp: BroadPhaseData):
 
 
 @wp.func
-def pair_types(bp: BroadPhaseData, shape_type: wp.array(dtype=wp.int32), k: int):
+def pair_types(bp: BroadPhaseData, shapes: ShapeData, k: int):
     """(shape a, shape b, type of a, type of b) of pair k."""
     pr = bp.pair_shape[k]
-    return pr[0], pr[1], shape_type[pr[0]], shape_type[pr[1]]
+    return pr[0], pr[1], shapes.shape_type[pr[0]], shapes.shape_type[pr[1]]
 
 
 @wp.func
@@ -57,15 +70,13 @@ def _append_pair(bp: BroadPhaseData, a: int, b: int):
 
 
 @wp.func
-def _pair_allowed(
-    body_a: int,
-    body_b: int,
-    body_flags: wp.array(dtype=wp.int32),
-):
-    """Shapes of one body never collide; two non-dynamic bodies (walls) neither."""
+def _pair_allowed(shapes: ShapeData, a: int, b: int):
+    """Shapes a, b may collide: not of one body, not both of non-dynamic bodies (walls)."""
+    body_a = shapes.shape_body[a]
+    body_b = shapes.shape_body[b]
     if body_a == body_b:
         return False
-    if body_flags[body_a] != BODY_DYNAMIC and body_flags[body_b] != BODY_DYNAMIC:
+    if shapes.body_flags[body_a] != BODY_DYNAMIC and shapes.body_flags[body_b] != BODY_DYNAMIC:
         return False
     return True
 
@@ -73,10 +84,7 @@ def _pair_allowed(
 @wp.kernel
 def shape_world_kernel(
     # Model:
-    shape_body: wp.array(dtype=wp.int32),
-    shape_transform: wp.array(dtype=wp.transform),
-    shape_type: wp.array(dtype=wp.int32),
-    shape_radius: wp.array(dtype=wp.float32),
+    shapes: ShapeData,
     dt: float,
     # Data in:
     body_q: wp.array(dtype=wp.transform),
@@ -89,14 +97,14 @@ def shape_world_kernel(
     queries); sweep = h (|v| + |ω| (|offset| + r)), how far the shape's surface can move in
     the coming step (speculative margin against tunnelling)."""
     s = wp.tid()
-    b = shape_body[s]
-    Xs = shape_transform[s]
+    b = shapes.shape_body[s]
+    Xs = shapes.shape_transform[s]
     X = wp.transform_multiply(body_q[b], Xs)
     bp.shape_world_q[s] = X
     bp.shape_center[s] = wp.transform_get_translation(X)
     sweep = dt * wp.length(body_v[b])
-    if shape_type[s] != SHAPE_PLANE:
-        sweep = sweep + dt * wp.length(body_w[b]) * (wp.length(wp.transform_get_translation(Xs)) + shape_radius[s])
+    if shapes.shape_type[s] != SHAPE_PLANE:
+        sweep = sweep + dt * wp.length(body_w[b]) * (wp.length(wp.transform_get_translation(Xs)) + shapes.shape_radius[s])
     bp.shape_sweep[s] = sweep
     if sweep > 0.0:
         wp.atomic_max(bp.sweep_max, 0, sweep)
@@ -106,10 +114,7 @@ def shape_world_kernel(
 def grid_pairs_kernel(
     # Model:
     grid: wp.uint64,
-    shape_body: wp.array(dtype=wp.int32),
-    shape_type: wp.array(dtype=wp.int32),
-    shape_radius: wp.array(dtype=wp.float32),
-    body_flags: wp.array(dtype=wp.int32),
+    shapes: ShapeData,
     max_radius: float,
     margin: float,
     # Data out:
@@ -118,10 +123,10 @@ def grid_pairs_kernel(
     """Pairs (a < b) of non-plane shapes whose bounding spheres are closer than the margin
     plus both sweeps: |c_a − c_b| < r_a + r_b + margin + s_a + s_b (exact for spheres)."""
     a = wp.tid()
-    if shape_type[a] == SHAPE_PLANE:
+    if shapes.shape_type[a] == SHAPE_PLANE:
         return
     ca = bp.shape_center[a]
-    ra = shape_radius[a]
+    ra = shapes.shape_radius[a]
     sa = bp.shape_sweep[a]
     reach = ra + max_radius + margin + sa + bp.sweep_max[0]
     query = wp.hash_grid_query(grid, ca, reach)
@@ -129,12 +134,12 @@ def grid_pairs_kernel(
     while wp.hash_grid_query_next(query, b):
         if b <= a:
             continue
-        if shape_type[b] == SHAPE_PLANE:
+        if shapes.shape_type[b] == SHAPE_PLANE:
             continue
-        if not _pair_allowed(shape_body[a], shape_body[b], body_flags):
+        if not _pair_allowed(shapes, a, b):
             continue
         d = wp.length(bp.shape_center[b] - ca)
-        if d < ra + shape_radius[b] + margin + sa + bp.shape_sweep[b]:
+        if d < ra + shapes.shape_radius[b] + margin + sa + bp.shape_sweep[b]:
             _append_pair(bp, a, b)
 
 
@@ -142,10 +147,7 @@ def grid_pairs_kernel(
 def plane_pairs_kernel(
     # Model:
     plane_shapes: wp.array(dtype=wp.int32),
-    shape_body: wp.array(dtype=wp.int32),
-    shape_type: wp.array(dtype=wp.int32),
-    shape_radius: wp.array(dtype=wp.float32),
-    body_flags: wp.array(dtype=wp.int32),
+    shapes: ShapeData,
     margin: float,
     # Data out:
     bp: BroadPhaseData,
@@ -153,13 +155,13 @@ def plane_pairs_kernel(
     """Pairs (shape, plane) where the shape's bounding sphere comes within ``margin`` of the
     half-space: (c − p0)·n < r + margin + s_shape + s_plane. The plane is always shape b."""
     s, k = wp.tid()
-    if shape_type[s] == SHAPE_PLANE:
+    if shapes.shape_type[s] == SHAPE_PLANE:
         return
     p = plane_shapes[k]
-    if not _pair_allowed(shape_body[s], shape_body[p], body_flags):
+    if not _pair_allowed(shapes, s, p):
         return
     Xp = bp.shape_world_q[p]
     c = wp.transform_get_translation(bp.shape_world_q[s])
     dist = wp.dot(c - wp.transform_get_translation(Xp), plane_normal(Xp))
-    if dist < shape_radius[s] + margin + bp.shape_sweep[s] + bp.shape_sweep[p]:
+    if dist < shapes.shape_radius[s] + margin + bp.shape_sweep[s] + bp.shape_sweep[p]:
         _append_pair(bp, s, p)

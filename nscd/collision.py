@@ -81,11 +81,11 @@ class CollisionPipeline:
         if m.shape_count == 0:
             return plan
         plan.append(rec(K.sphere_narrow_kernel, bp.pair_capacity,
-                        [m.shape_body, m.shape_type, m.shape_radius, self.margin, bp.data], [contacts.data]))
+                        [bp.shapes, self.margin, bp.data], [contacts.data]))
         if m.has_convex:
             from nscd import convex
 
-            plan.append(convex.convex_narrow_launch(m, bp.data, contacts, self.margin, record=True))
+            plan.append(convex.convex_narrow_launch(m, bp.data, contacts, self.margin, record=True, shapes=bp.shapes))
         return plan
 
     def check_overflow(self, contacts: Contacts) -> None:

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from nscd.broadphase_kernels import BroadPhaseData, pair_total, pair_types, plane_normal
+from nscd.broadphase_kernels import BroadPhaseData, ShapeData, pair_total, pair_types, plane_normal
 from nscd.constants import SHAPE_PLANE, SHAPE_SPHERE
 from nscd.contacts import ContactData
 
@@ -48,9 +48,7 @@ def append_contact(
 @wp.kernel
 def sphere_narrow_kernel(
     # Model:
-    shape_body: wp.array(dtype=wp.int32),
-    shape_type: wp.array(dtype=wp.int32),
-    shape_radius: wp.array(dtype=wp.float32),
+    shapes: ShapeData,
     margin: float,
     # Data in:
     bp: BroadPhaseData,
@@ -64,17 +62,17 @@ def sphere_narrow_kernel(
     tid = wp.tid()
     if tid >= pair_total(bp):
         return
-    sa, sb, ta, tb = pair_types(bp, shape_type, tid)
+    sa, sb, ta, tb = pair_types(bp, shapes, tid)
     if ta != SHAPE_SPHERE:
         return
     ca = wp.transform_get_translation(bp.shape_world_q[sa])
-    ra = shape_radius[sa]
+    ra = shapes.shape_radius[sa]
     normal = wp.vec3(0.0, 0.0, 1.0)
     gap = float(0.0)
     point = wp.vec3()
     if tb == SHAPE_SPHERE:
         cb = wp.transform_get_translation(bp.shape_world_q[sb])
-        rb = shape_radius[sb]
+        rb = shapes.shape_radius[sb]
         d = cb - ca
         dist = wp.length(d)
         if dist > 1.0e-12:
@@ -92,4 +90,4 @@ def sphere_narrow_kernel(
         return
     if gap >= margin + bp.shape_sweep[sa] + bp.shape_sweep[sb]:
         return
-    append_contact(contacts, sa, sb, shape_body[sa], shape_body[sb], point, normal, gap, 0)
+    append_contact(contacts, sa, sb, shapes.shape_body[sa], shapes.shape_body[sb], point, normal, gap, 0)

@@ -677,16 +677,21 @@ def convex_hulls(model):
     return hulls
 
 
-def convex_narrow_launch(model, bp, contacts, margin: float, *, record: bool = False):
+def convex_narrow_launch(model, bp, contacts, margin: float, *, record: bool = False, shapes=None):
     """Launch of the convex narrow phase over the pairs of ``bp`` (``broadphase_kernels.BroadPhaseData``)
-    into ``contacts`` (``record``: the recorded launch's ``launch`` to replay)."""
+    into ``contacts`` (``record``: the recorded launch's ``launch`` to replay); ``shapes``: the
+    model's ``broadphase_kernels.ShapeData`` (None: made here)."""
     import warp as wp
 
     from nscd import convex_kernels as K
 
     check_range("collision.margin", margin, low=0.0)
+    if shapes is None:
+        from nscd.broadphase import shape_data
+
+        shapes = shape_data(model)
     launch = wp.launch(K.convex_narrow_kernel, dim=int(bp.pair_capacity),
-                       inputs=[model.shape_body, model.shape_type, convex_hulls(model), float(margin), bp],
+                       inputs=[shapes, convex_hulls(model), float(margin), bp],
                        outputs=[contacts.data], device=model.device, record_cmd=record)
     return launch.launch if record else None
 

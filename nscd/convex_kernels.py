@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from nscd.broadphase_kernels import BroadPhaseData, pair_total, pair_types
+from nscd.broadphase_kernels import BroadPhaseData, ShapeData, pair_total, pair_types
 from nscd.collision_kernels import append_contact
 from nscd.constants import SHAPE_CONVEX, SHAPE_PLANE, SHAPE_SPHERE
 from nscd.contacts import ContactData
@@ -464,8 +464,7 @@ def append_manifold(contacts: ContactData, sa: int, sb: int, ba: int, bb: int, c
 @wp.kernel
 def convex_narrow_kernel(
     # Model:
-    shape_body: wp.array(dtype=wp.int32),
-    shape_type: wp.array(dtype=wp.int32),
+    shapes: ShapeData,
     hulls: ConvexHulls,
     margin: float,
     # Data in:
@@ -479,12 +478,12 @@ def convex_narrow_kernel(
     tid = wp.tid()
     if tid >= pair_total(bp):
         return
-    sa, sb, ta, tb = pair_types(bp, shape_type, tid)
+    sa, sb, ta, tb = pair_types(bp, shapes, tid)
     if ta != SHAPE_CONVEX and tb != SHAPE_CONVEX:
         return
     mg = wp.float64(margin + bp.shape_sweep[sa] + bp.shape_sweep[sb])
-    ba = shape_body[sa]
-    bb = shape_body[sb]
+    ba = shapes.shape_body[sa]
+    bb = shapes.shape_body[sb]
     Ra, pa_w, Rb, pb_w, R, t = pair_frames(bp.shape_world_q[sa], bp.shape_world_q[sb])
     if ta == SHAPE_CONVEX and tb == SHAPE_CONVEX:
         va0 = hulls.shape_vertex_start[sa]
