@@ -22,14 +22,17 @@ import numpy as np
 import warp as wp
 
 from geometry.checks import ConfigError, check_choice, check_range
+from geometry.plans import PlanCache
+from pd import slot_kernels as SK
 from pd import solver_kernels as K
+from pd.loads import platen_data, point_force_data
 from pd.tuning import ADRTuning
 
 __all__ = ["ADROptions", "ADRTuning", "SolverADR", "LoadStepResult"]
 
 
 def _require_contiguous(*arrays):
-    """The bond kernels' unchecked loads (pd.solver_kernels.load_*) index ``a.data`` directly."""
+    """The bond kernels' unchecked loads (pd.slot_kernels.load_*) index ``a.data`` directly."""
     for a in arrays:
         if not a.is_contiguous:
             raise ValueError(f"PD bond kernels need contiguous arrays, got one of shape {a.shape} "
@@ -37,7 +40,7 @@ def _require_contiguous(*arrays):
 
 
 def _require_aligned16(*arrays):
-    """The packed bond kernels' 128-bit loads (pd.solver_kernels.load_vec4) need contiguous,
+    """The packed bond kernels' 128-bit loads (pd.slot_kernels.load_vec4) need contiguous,
     16-byte aligned vec4 arrays."""
     _require_contiguous(*arrays)
     for a in arrays:
@@ -47,22 +50,22 @@ def _require_aligned16(*arrays):
 
 
 def _pack_deltas(model):
-    """(bond_delta, word point stride) of the "compact" slot loads (:class:`ADRTuning`): d = j − i of slots
-    4w … 4w + 3 of point i in the 16-bit fields of uint64 word w (0 = empty slot), one launch
-    on the model's device (pd.solver_kernels.pack_deltas_kernel); ValueError when some |d| >
+    """(bond_delta, word point stride) of the "compact_prefetch" slot loads (:class:`ADRTuning`): d = j − i of
+    slots 4w … 4w + 3 of point i in the 16-bit fields of uint64 word w (0 = empty slot), one launch
+    on the model's device (pd.slot_kernels.pack_deltas_kernel); ValueError when some |d| >
     32767."""
     words, _, point_stride = model.slot_word_layout(4)
     n = model.point_count
     d = model.device
     delta = wp.empty(words * n, dtype=wp.uint64, device=d)
     overflow = wp.zeros(1, dtype=wp.int32, device=d)
-    wp.launch(K.pack_deltas_kernel, dim=(words, n),
+    wp.launch(SK.pack_deltas_kernel, dim=(words, n),
               inputs=[model.bond_slot_stride, model.bond_point_stride, model.bond_slot_count, model.bond_neighbor,
                       point_stride], outputs=[delta, overflow], device=d)
     worst = int(overflow.numpy()[0])
     if worst > 0:
         raise ValueError(
-            f"ADRTuning slot loads 'compact' need every bond's neighbour index within 32767 of its point's "
+            f"ADRTuning slot loads 'compact_prefetch' need every bond's neighbour index within 32767 of its point's "
             f"(16-bit deltas), but some bond spans |j - i| = {worst}: a grain's points are numbered far apart "
             f"(an unstructured grain of more than 32,767 points); set ADRTuning.dilatation_slot_loads and "
             f"force_slot_loads to 'plain' or 'prefetch' for this model")
@@ -77,7 +80,7 @@ class ADROptions:
     """Adaptive dynamic relaxation settings (per load step): physics and numerics, every field
     changes the results. SI units.
 
-    How fast the results come (slot loads, packed loads, unroll, register caps) is
+    How fast the results come (slot loads, packed loads, register caps) is
     :class:`pd.tuning.ADRTuning`. ``fast_math`` is numerics: approximate ÷ and √ change the CUDA
     iterates bit-wise (10 % more bond evaluations per s for 512 grains, 18 % for 64, on an
     H100); the CPU ignores it."""
@@ -152,7 +155,7 @@ class SolverADR:
         #: (dilatation, force) slot loads of the bond kernels (ADRTuning, "auto" resolved per device)
         self.slot_loads = self.tuning.slot_loads(model.device)
         #: some bond kernel reads compact slots: neighbours from bond_delta below
-        self._compact = any(mode in K.COMPACT_SLOT_LOADS for mode in self.slot_loads)
+        self._compact = any(mode in SK.COMPACT_SLOT_LOADS for mode in self.slot_loads)
         #: (dilatation, force) register caps of the bond kernels (ADRTuning.max_registers, None
         #: resolved per kernel by its slot loads and the batch size)
         self.max_registers = self.tuning.register_caps(model.point_count, self.slot_loads)
@@ -162,16 +165,17 @@ class SolverADR:
         self.grain_active = wp.array(np.ones(G, dtype=np.int32), dtype=wp.int32, device=d)
         self.grain_broken_bonds = wp.zeros(G, dtype=wp.int32, device=d)
         self._iteration = 0  # global counter selecting the sums buffer
-        self._plans = {}  # recorded launches of step(), see _plan
-        self._plan_key = None  # key of the plan _plan returned last
         self._plan_dims = {}  # plan key -> the point count its launches run over now
+        self._plans = PlanCache(on_clear=self._plan_dims.clear)  # recorded launches of step(), see _plan
+        self._plan_key = None  # key of the plan _plan returned last
         self._launch_points = None  # set_launch_points: step's launches cover points [0, this)
         self._ext_peak = np.zeros(G)
         # empty loads (no platen, no point force) as defaults
-        self._zero_g = wp.zeros(G, dtype=wp.float32, device=d)
-        self._zero_gi = wp.zeros(G, dtype=wp.int32, device=d)
-        self._zero_n = wp.zeros(model.point_count, dtype=wp.vec3, device=d)
-        self._zero_p = wp.zeros(model.point_count, dtype=wp.float32, device=d)
+        zero_g = wp.zeros(G, dtype=wp.float32, device=d)
+        zero_p = wp.zeros(model.point_count, dtype=wp.float32, device=d)
+        self._no_platen = platen_data(wp.zeros(G, dtype=wp.int32, device=d), zero_g, zero_g, zero_g, zero_g, zero_p,
+                                      zero_p)
+        self._no_forces = point_force_data(wp.zeros(model.point_count, dtype=wp.vec3, device=d), zero_g, zero_g)
         self.allow_breaking = True
         self._ones_g = wp.array(np.ones(G, dtype=np.float32), dtype=wp.float32, device=d)
         self._break_factor = wp.array(np.ones(G, dtype=np.float32), dtype=wp.float32, device=d)
@@ -208,9 +212,22 @@ class SolverADR:
         self.delta_point_stride = 0
         if self._compact:
             self.bond_delta, self.delta_point_stride = _pack_deltas(model)
-        # the bond kernels read these without strides or index checks (pd.solver_kernels.load_*)
+        # the bond kernels read these without strides or index checks (pd.slot_kernels.load_*)
         _require_contiguous(model.bond_neighbor, model.slot_offset, model.slot_length, model.grain_slot_weight,
                             model.point_inv_weighted_volume, self.point_breakable, self.grain_sums)
+        #: the bond-slot layout and the bond-family geometry as kernel arguments (pd.slot_kernels.SlotTable,
+        #: pd.solver_kernels.BondFamily)
+        self.slots = SK.SlotTable()
+        self.slots.slot_stride, self.slots.point_stride = model.bond_slot_stride, model.bond_point_stride
+        self.slots.slot_count, self.slots.bond_neighbor = model.bond_slot_count, model.bond_neighbor
+        self.slots.bond_delta, self.slots.delta_point_stride = self.bond_delta, self.delta_point_stride
+        self.slots.bits_point_stride = self.bits_point_stride
+        self.family = K.BondFamily()
+        for name in ("point_grain", "point_x", "point_volume", "point_inv_weighted_volume", "slot_offset",
+                     "slot_length", "grain_slot_weight", "grain_lattice", "grain_horizon", "grain_spacing",
+                     "grain_partial_volume", "grain_influence_aniso"):
+            setattr(self.family, name, getattr(model, name))
+        self.family.slot_offset_length = self.slot_offset_length
 
     def set_no_fail_points(self, mask):
         """Flag points (bool (n,), True = unbreakable) whose bonds never break (no-fail zone)."""
@@ -238,8 +255,8 @@ class SolverADR:
     def _bond_kernels(self, scatter: bool = True):
         """(dilatation, force) kernels for the current tuning and this model (cached; the force
         kernel has no scatter, so it is always taken from the ``scatter = True`` pair)."""
-        return K.bond_kernels(self.tuning.slot_unroll, self.max_registers, self._lattice_only, bool(scatter), self._fast_math,
-                              self._packed, *self.slot_loads)
+        return K.bond_kernels(self.max_registers, self._lattice_only, bool(scatter), self._fast_math, self._packed,
+                              *self.slot_loads)
 
     @staticmethod
     def _u4_key(state) -> tuple:
@@ -279,11 +296,7 @@ class SolverADR:
             self._bond_kernels(float(scatter) > 0.0)[0],
             dim=m.point_count,
             inputs=[
-                m.bond_slot_stride, m.bond_point_stride, m.bond_slot_count, m.point_grain, m.point_x, m.point_volume,
-                m.point_inv_weighted_volume, m.bond_neighbor, self.bond_delta, self.delta_point_stride,
-                self.bits_point_stride, m.slot_offset, m.slot_length, self.slot_offset_length,
-                m.grain_slot_weight, m.grain_lattice, m.grain_horizon, m.grain_spacing, m.grain_partial_volume,
-                m.grain_influence_aniso, m.grain_critical_stretch, active,
+                self.slots, self.family, m.grain_critical_stretch, active,
                 int(allow_breaking), break_factor, self.point_breakable, self.grain_no_fail, float(scatter), int(seed),
                 self.point_flaw, self.grain_flaw, state.u, self.point_u4,
             ],
@@ -298,10 +311,6 @@ class SolverADR:
         (``record``: return the recorded launch; packed loads: after the dilatation launch of
         ``state_out``, whose u equals ``state_in``'s, which wrote the (u, θ) it gathers)."""
         m = self.model
-        if forces is not None:
-            e_f, e_s0, e_ds = forces.force, forces.scale0, forces.dscale
-        else:
-            e_f, e_s0, e_ds = self._zero_n, self._zero_g, self._zero_g
         _require_contiguous(state_in.u, state_out.bond_intact, state_out.bond_intact_bits, state_out.dilatation)
         if self._packed:
             _require_aligned16(self.slot_offset_length, self.point_u_theta)
@@ -309,18 +318,23 @@ class SolverADR:
             self._bond_kernels()[1],
             dim=m.point_count,
             inputs=[
-                m.bond_slot_stride, m.bond_point_stride, m.bond_slot_count, m.point_grain, m.point_x, m.point_volume,
-                m.point_inv_weighted_volume, m.point_stiffness, m.bond_neighbor, self.bond_delta,
-                self.delta_point_stride, self.bits_point_stride, m.slot_offset, m.slot_length, self.slot_offset_length, m.grain_slot_weight, m.grain_lattice, m.grain_horizon, m.grain_spacing,
-                m.grain_partial_volume, m.grain_influence_aniso,
-                m.grain_bulk_modulus, m.grain_shear_modulus, active, float(mass_scale), float(dt),
-                self.options.broken_contact, e_f, e_s0, e_ds, float(ramp),
+                self.slots, self.family, m.point_stiffness, m.grain_bulk_modulus, m.grain_shear_modulus, active,
+                float(mass_scale), float(dt),
+                self.options.broken_contact, self._forces(forces), float(ramp),
                 state_in.u, state_in.v, state_in.force_old, state_out.bond_intact, state_out.bond_intact_bits,
                 state_out.dilatation, self.point_u_theta,
             ],
             outputs=[state_out.force, sums, int(row0)],
             device=m.device, record_cmd=record,
         )
+
+    def _platen(self, platen):
+        """The kernel argument of ``platen`` (``pd.loads_kernels.PlatenData``), zeros without."""
+        return self._no_platen if platen is None else platen.data
+
+    def _forces(self, forces):
+        """The kernel argument of the point forces ``forces`` (``pd.loads_kernels.PointForceData``), zeros without."""
+        return self._no_forces if forces is None else forces.data
 
     # -- one iteration -------------------------------------------------------------------
     def _plan(self, state_in, state_out, platen, forces, dt):
@@ -329,30 +343,20 @@ class SolverADR:
         loads); :meth:`step` only updates the scalars that change (ramp, sum rows, breaking flag) and
         replays them — packing ~30 arguments per fresh launch costs more host time than a small
         batch's kernels take on the GPU."""
+        o = self.options
+        objs = (state_in, state_out, self._platen(platen), self._forces(forces))
+        values = (dt, o.strength_scatter, o.seed, o.broken_contact, o.damping_max, o.stiffness_safety,
+                  self.max_registers, self._lattice_only, self._fast_math, self._packed, self.slot_loads)
+        plan, self._plan_key = self._plans.get(
+            objs, values, lambda: self._build_plan(state_in, state_out, platen, forces, dt))
+        return plan
+
+    def _build_plan(self, state_in, state_out, platen, forces, dt):
+        """The recorded (dilatation, force, ADR update) launches of :meth:`_plan`."""
         m = self.model
         o = self.options
         G = m.grain_count
         mass_scale = 0.25 * o.stiffness_safety * dt * dt
-        if platen is not None:
-            p_act, p_top, p_bot, p_step, p_k = platen.active, platen.top0, platen.bottom0, platen.step, platen.stiffness
-            p_gt, p_gb = platen.gap_top, platen.gap_bottom
-        else:
-            p_act, p_top, p_bot, p_step, p_k = self._zero_gi, self._zero_g, self._zero_g, self._zero_g, self._zero_g
-            p_gt = p_gb = self._zero_p
-        if forces is not None:
-            e_f, e_s0, e_ds = forces.force, forces.scale0, forces.dscale
-        else:
-            e_f, e_s0, e_ds = self._zero_n, self._zero_g, self._zero_g
-        objs = (state_in, state_out, p_act, p_top, p_bot, p_step, p_k, p_gt, p_gb, e_f, e_s0, e_ds)
-        key = tuple(id(a) for a in objs) + (dt, o.strength_scatter, o.seed, o.broken_contact, o.damping_max,
-                                             o.stiffness_safety, self.tuning.slot_unroll, self.max_registers,
-                                             self._lattice_only,
-                                             self._fast_math, self._packed, self.slot_loads)
-        self._plan_key = key
-        plan = self._plans.get(key)
-        if plan is not None:
-            return plan[:3]
-        dev = m.device
         dil = self._launch_dilatation(state_out, active=self.grain_active, allow_breaking=1, break_factor=self._ones_g,
                                       scatter=o.strength_scatter, seed=o.seed, record=True)
         frc = self._launch_force(state_in, state_out, active=self.grain_active, mass_scale=mass_scale, dt=dt,
@@ -362,16 +366,12 @@ class SolverADR:
             inputs=[
                 m.point_grain, m.point_x, m.point_volume, m.point_stiffness, m.grain_point_start,
                 self.grain_active, G, float(mass_scale), float(dt), o.damping_max,
-                p_act, p_top, p_bot, p_step, p_k, p_gt, p_gb, e_f, e_s0, e_ds, 1.0,
+                self._platen(platen), self._forces(forces), 1.0,
                 state_in.u, state_in.v, state_out.force, 0, 0, 1 if self._packed else 0,
             ],
             outputs=[state_out.u, state_out.v, state_out.force_old, self.grain_sums, self.point_u4],
-            device=dev, record_cmd=True,
+            device=m.device, record_cmd=True,
         )
-        if len(self._plans) > 8:
-            self._plans.clear()
-            self._plan_dims.clear()
-        self._plans[key] = (dil, frc, upd, objs)  # objs: keeps the keyed objects (and their ids) alive
         return dil, frc, upd
 
     def step(self, state_in, state_out, platen=None, forces=None, *, ramp: float = 1.0, dt: float = 1.0):
@@ -456,9 +456,8 @@ class SolverADR:
                 K.max_stretch_ratio_kernel,
                 dim=m.point_count,
                 inputs=[
-                    m.bond_slot_stride, m.bond_point_stride, m.bond_slot_count, m.point_grain, m.point_x, m.bond_neighbor, m.slot_offset,
-                    m.grain_lattice, m.grain_spacing, m.grain_critical_stretch, self.grain_active,
-                    self.point_breakable, self.point_flaw, self.grain_flaw, state.u, state.bond_intact,
+                    self.slots, self.family, m.grain_critical_stretch, self.grain_active, self.point_breakable,
+                    self.point_flaw, self.grain_flaw, state.u, state.bond_intact,
                 ],
                 outputs=[self._max_ratio],
                 device=m.device,
