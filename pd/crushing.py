@@ -86,9 +86,9 @@ AFTER_SPLIT = ("stop", "largest_piece")
 
 @dataclass(kw_only=True)
 class GrainAnalysisOptions:
-    """Breakage analysis of grains under their contact forces (coupling.pd_exchange.analyse_grains),
+    """Breakage analysis of grains under their contact forces (coupling.breakage.pd_exchange.analyse_grains),
     everything that changes its results, in one object: built once from a scene's ``[pd]`` and
-    ``[material]`` (coupling.breakage.PdConfig.analysis_options); the defaults are the scene's.
+    ``[material]`` (coupling.breakage.hook.PdConfig.analysis_options); the defaults are the scene's.
 
     Each grain: a cubic lattice of spacing h = ``discretisation.spacing_ratio`` · d_eq and
     horizon δ = ``horizon_ratio`` · h, of ``material`` (its G_c per grain, eq. 3 and 4); each
