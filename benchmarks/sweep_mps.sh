@@ -11,6 +11,8 @@
 # PYTHONPATH but not installed); MPIEXEC: default mpiexec; DEV1 / DEVN: the --device of the
 # one-rank and the many-rank runs (default cuda:0 / cuda). A warm-up run of every case to a
 # tenth of STRAIN (one rank) fills Warp's kernel cache first, so no timed run compiles.
+# MODES: which of "warmup sequential ranks_no_mps ranks_mps" to run (default all); LIMIT: seconds
+# each mode may take (default 3600; a mode cut off reports the cases it finished).
 # Prints one line a mode: wall time of the whole job, and the sum of the cases' own times.
 set -u
 SWEEP=${SWEEP:-configs/sweep_s12_1000.toml}
@@ -19,6 +21,8 @@ RANKS=${RANKS:-10}
 OUT=${OUT:-mps_out}
 PDNSCD=${PDNSCD:-pdnscd}
 MPIEXEC=${MPIEXEC:-mpiexec}
+MODES=${MODES:-warmup sequential ranks_no_mps ranks_mps}
+LIMIT=${LIMIT:-3600}
 mkdir -p "$OUT"
 bench=$(dirname "$SWEEP")/_mps_bench.toml
 cut() {  # cut STRAIN FILE: the sweep with every case ending at STRAIN
@@ -28,9 +32,10 @@ cut() {  # cut STRAIN FILE: the sweep with every case ending at STRAIN
 trap 'rm -f "$bench"' EXIT
 timed() {  # timed MODE DIR COMMAND...: run, print the job's wall time and the cases' summed time
   local mode=$1 dir=$2; shift 2
+  case " $MODES " in *" $mode "*) ;; *) return;; esac
   local t0 t1
   t0=$(date +%s.%N)
-  "$@" --out "$dir" --no-viz --no-progress > "$OUT/$mode.log" 2>&1
+  timeout "$LIMIT" "$@" --out "$dir" --no-viz --no-progress > "$OUT/$mode.log" 2>&1
   local rc=$?
   t1=$(date +%s.%N)
   python3 - "$mode" "$rc" "$t0" "$t1" "$dir" <<'PY'

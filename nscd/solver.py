@@ -331,8 +331,11 @@ class SolverPGS:
         if self.method != "gauss_seidel" and int(o.local_sweeps) > 0:
             # light bodies (fragments, fines under heavy grains): sequential sweeps over their
             # contacts after the parallel ones, as gauss_seidel interleaves them (issue: a heavy
-            # body on a light one hopped with the parallel variants at a mass ratio of 10^3)
-            pre += self._light_body_launches(rows, rec)
+            # body on a light one hopped with the parallel variants at a mass ratio of 10^3).
+            # Only free bodies count: with the heavy servo walls counted, every grain on a wall was
+            # "light" and the one-thread polish ran up to 1,000 sweeps over all wall contacts a
+            # step (the 5,000-grain paper case on an H100: 3.1 s a step against 0.12 s)
+            pre += self._light_body_launches(rows, rec, dynamic_only=True)
             finish = finish + [rec(K.light_polish_kernel, 1,
                                    [1, int(o.local_sweeps) * int(LOCAL_SWEEPS_MAX), float(o.tolerance),
                                     float(o.omega), rows, bodies, self.light], sweep_out)]
@@ -362,12 +365,14 @@ class SolverPGS:
         return rec(K.jacobi_check_kernel, 1, [float(o.tolerance), int(o.iterations), 1 if self.record_residuals else 0],
                    [self.residual, self.solve_done, self.solve_stats, self.residual_history])
 
-    def _light_body_launches(self, rows, rec) -> list:
+    def _light_body_launches(self, rows, rec, *, dynamic_only: bool = False) -> list:
         """Launches that mark the light bodies (mass ratio to a contact partner above
-        :data:`LIGHT_MASS_RATIO`) and list their contacts, for the sequential light sweeps."""
+        :data:`LIGHT_MASS_RATIO`; with ``dynamic_only`` only partners that are free bodies, not
+        walls) and list their contacts, for the sequential light sweeps."""
         C = self.contact_capacity
         return [self.body_light.zero_, self.stiff_count.zero_, self.mass_ratio_max.zero_,
-                rec(K.mark_light_bodies_kernel, C, [float(LIGHT_MASS_RATIO), self.model.body_inv_mass, rows],
+                rec(K.mark_light_bodies_kernel, C, [float(LIGHT_MASS_RATIO), self.model.body_inv_mass,
+                                                    self.model.body_flags, 1 if dynamic_only else 0, rows],
                     [self.light]),
                 rec(K.stiff_list_kernel, C, [rows], [self.light])]
 

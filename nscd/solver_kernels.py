@@ -513,18 +513,24 @@ def mark_light_bodies_kernel(
     # Model:
     light_mass_ratio: float,
     body_inv_mass: wp.array(dtype=wp.float32),
+    body_flags: wp.array(dtype=wp.int32),
+    dynamic_only: int,
     # Data in:
     rows: ContactRows,
     # Data out:
     light: LightContacts,
 ):
     """A body is light when it touches a finite-mass body more than light_mass_ratio × heavier;
-    also the largest mass ratio across a contact."""
+    also the largest mass ratio across a contact. With dynamic_only ≠ 0 only contacts between
+    two free (BODY_DYNAMIC) bodies count: a grain against a heavy servo wall is no light body
+    (the wall's motion is its own control loop, not a PGS mode to polish)."""
     c = wp.tid()
     if c >= contact_total(rows):
         return
     ba = rows.body_a[c]
     bb = rows.body_b[c]
+    if dynamic_only != 0 and (body_flags[ba] != BODY_DYNAMIC or body_flags[bb] != BODY_DYNAMIC):
+        return
     ia = body_inv_mass[ba]
     ib = body_inv_mass[bb]
     if ia > 0.0 and ib > 0.0:

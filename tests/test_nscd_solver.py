@@ -263,6 +263,33 @@ def test_force_controlled_wall_transmits_its_load(device, method):
 
 
 @pytest.mark.parametrize("method", ["contact_colored", "jacobi"])
+def test_servo_wall_makes_no_light_body_for_the_parallel_polish(device, method):
+    """A grain 36 × lighter than the servo wall it touches is no "light body" of the parallel
+    variants' one-thread polish (nscd.solver_kernels.light_polish_kernel): only contacts between
+    two free bodies are listed, so a triaxial box's heavy servo walls put none of their wall
+    contacts into it (with them a 5,000-grain step on an H100 took 3.1 s, not 0.12 s). A heavy
+    free grain on a light one is still listed."""
+    r = 0.005
+    b = ModelBuilder(gravity=(0, 0, 0), friction=[[0.0, 0.0], [0.0, 0.0]])
+    b.add_spheres(positions=[[0.0, 0.0, r + 2 * r * i] for i in range(3)], radii=r, density=2650.0)
+    b.add_wall(point=(0, 0, 0), normal=(0, 0, 1))
+    servo = b.add_wall(point=(0, 0, 6 * r - 1e-5), normal=(0, 0, -1), flags=BODY_FORCE_CONTROLLED, mass=0.05,
+                       dof_mask=(0, 0, 1))
+    model = b.finalize(device)
+    assert model.body_mass[servo] / model.body_mass[0] > 10.0
+    _state, contacts, solver, _ = _run(model, 3, 1e-3, method=method)
+    assert int(contacts.count.numpy()[0]) >= 4  # floor, two grain pairs, servo
+    assert int(solver.stiff_count.numpy()[0]) == 0
+    # a free sphere 1000 × heavier on top: its contact with the light one is listed
+    b = ModelBuilder(gravity=(0, 0, -G), friction=[[0.0, 0.0], [0.0, 0.0]])
+    b.add_spheres(positions=[[0.0, 0.0, r]], radii=r, density=2650.0)
+    b.add_spheres(positions=[[0.0, 0.0, 3 * r]], radii=r, density=2650.0e3)
+    b.add_wall(point=(0, 0, 0), normal=(0, 0, 1))
+    _state, contacts, solver, _ = _run(b.finalize(device), 3, 1e-3, method=method)
+    assert int(solver.stiff_count.numpy()[0]) >= 1
+
+
+@pytest.mark.parametrize("method", ["contact_colored", "jacobi"])
 def test_graph_sweeps_stop_at_convergence(device, rng, method):
     """A solve that converges after a few graph blocks stops there: the sweep count is that of
     the host loop (the device counts only sweeps before convergence; with graphs the host reads
