@@ -167,11 +167,7 @@ def crossing_tag(carrier: int, rvid: int) -> int:
 
 @wp.func
 def face_manifold(
-    convex_vertices: wp.array(dtype=wp.vec3),
-    convex_face_planes: wp.array(dtype=wp.vec4),
-    convex_face_vertex_start: wp.array(dtype=wp.int32),
-    convex_face_vertex_count: wp.array(dtype=wp.int32),
-    convex_face_vertices: wp.array(dtype=wp.int32),
+    hulls: ConvexHulls,
     rv0: int, rf0: int, ref_face: int, Rr: wp.mat33d, tr: wp.vec3d,
     iv0: int, if0: int, ifc: int, Ri: wp.mat33d, ti: wp.vec3d,
     margin: wp.float64,
@@ -184,35 +180,35 @@ def face_manifold(
     P = clip_points_t()
     G = clip_ints_t()
     C = clip_ints_t()
-    pl = convex_face_planes[rf0 + ref_face]
+    pl = hulls.convex_face_planes[rf0 + ref_face]
     nr = Rr * plane_n(pl)
     dr = wp.float64(pl[3]) + wp.dot(nr, tr)
     # incident face: most anti-parallel to the reference normal
     fi = int(0)
     cmin = DBIG
     for f in range(ifc):
-        qpl = convex_face_planes[if0 + f]
+        qpl = hulls.convex_face_planes[if0 + f]
         c = wp.dot(Ri * plane_n(qpl), nr)
         if c < cmin:
             cmin = c
             fi = f
-    s0 = convex_face_vertex_start[if0 + fi]
-    sc = convex_face_vertex_count[if0 + fi]
+    s0 = hulls.convex_face_vertex_start[if0 + fi]
+    sc = hulls.convex_face_vertex_count[if0 + fi]
     n_in = int(0)
     base = int(0)
     for k in range(sc):
-        vid = convex_face_vertices[s0 + k]
-        P[k] = Ri * v3d(convex_vertices[iv0 + vid]) + ti
+        vid = hulls.convex_face_vertices[s0 + k]
+        P[k] = Ri * v3d(hulls.convex_vertices[iv0 + vid]) + ti
         G[k] = vid  # tag: incident vertex
         C[k] = vid  # carrier of the segment leaving this point: incident edge starting at vid
         n_in += 1
-    rs0 = convex_face_vertex_start[rf0 + ref_face]
-    rsc = convex_face_vertex_count[rf0 + ref_face]
+    rs0 = hulls.convex_face_vertex_start[rf0 + ref_face]
+    rsc = hulls.convex_face_vertex_count[rf0 + ref_face]
     for j in range(rsc):
-        rvid = convex_face_vertices[rs0 + j]
-        rvid_next = convex_face_vertices[rs0 + (j + 1) % rsc]
-        a = Rr * v3d(convex_vertices[rv0 + rvid]) + tr
-        b = Rr * v3d(convex_vertices[rv0 + rvid_next]) + tr
+        rvid = hulls.convex_face_vertices[rs0 + j]
+        rvid_next = hulls.convex_face_vertices[rs0 + (j + 1) % rsc]
+        a = Rr * v3d(hulls.convex_vertices[rv0 + rvid]) + tr
+        b = Rr * v3d(hulls.convex_vertices[rv0 + rvid_next]) + tr
         side = wp.cross(b - a, nr)
         out = MAX_CLIP - base  # write to the other half
         n_out = int(0)
@@ -352,11 +348,7 @@ def plane_manifold(convex_vertices: wp.array(dtype=wp.vec3), v0: int, vc: int, n
 
 @wp.func
 def sphere_convex(
-    convex_vertices: wp.array(dtype=wp.vec3),
-    convex_face_planes: wp.array(dtype=wp.vec4),
-    convex_face_vertex_start: wp.array(dtype=wp.int32),
-    convex_face_vertex_count: wp.array(dtype=wp.int32),
-    convex_face_vertices: wp.array(dtype=wp.int32),
+    hulls: ConvexHulls,
     v0: int, f0: int, fc: int, c: wp.vec3d, r: wp.float64, margin: wp.float64,
 ):
     """Exact signed distance of a sphere (centre c, radius r, hull frame) to a hull.
@@ -365,12 +357,12 @@ def sphere_convex(
     best = -DBIG
     bf = int(0)
     for f in range(fc):
-        pl = convex_face_planes[f0 + f]
+        pl = hulls.convex_face_planes[f0 + f]
         s = wp.dot(plane_n(pl), c) - wp.float64(pl[3])
         if s > best:
             best = s
             bf = f
-    pl = convex_face_planes[f0 + bf]
+    pl = hulls.convex_face_planes[f0 + bf]
     nf = plane_n(pl)
     if best - r >= margin:
         return 0, best - r, nf, c, bf
@@ -380,18 +372,18 @@ def sphere_convex(
     dmin = DBIG
     xc = c
     for f in range(fc):
-        pl = convex_face_planes[f0 + f]
+        pl = hulls.convex_face_planes[f0 + f]
         n = plane_n(pl)
         s = wp.dot(n, c) - wp.float64(pl[3])
         if s <= D0:
             continue
         proj = c - n * s
-        s0 = convex_face_vertex_start[f0 + f]
-        sc = convex_face_vertex_count[f0 + f]
+        s0 = hulls.convex_face_vertex_start[f0 + f]
+        sc = hulls.convex_face_vertex_count[f0 + f]
         inside = int(1)
         for k in range(sc):
-            a = v3d(convex_vertices[v0 + convex_face_vertices[s0 + k]])
-            b = v3d(convex_vertices[v0 + convex_face_vertices[s0 + (k + 1) % sc]])
+            a = v3d(hulls.convex_vertices[v0 + hulls.convex_face_vertices[s0 + k]])
+            b = v3d(hulls.convex_vertices[v0 + hulls.convex_face_vertices[s0 + (k + 1) % sc]])
             if wp.dot(wp.cross(b - a, proj - a), n) < D0:
                 inside = 0
         if inside == 1:
@@ -401,8 +393,8 @@ def sphere_convex(
                 bf = f
         else:
             for k in range(sc):
-                a = v3d(convex_vertices[v0 + convex_face_vertices[s0 + k]])
-                b = v3d(convex_vertices[v0 + convex_face_vertices[s0 + (k + 1) % sc]])
+                a = v3d(hulls.convex_vertices[v0 + hulls.convex_face_vertices[s0 + k]])
+                b = v3d(hulls.convex_vertices[v0 + hulls.convex_face_vertices[s0 + (k + 1) % sc]])
                 e = b - a
                 u = wp.clamp(wp.dot(c - a, e) / wp.dot(e, e), D0, D1)
                 x = a + e * u
@@ -518,10 +510,7 @@ def convex_narrow_kernel(
                 ifc = fac
                 Ri = I
                 ti = Z
-            m, pts, g4, tags, nr = face_manifold(hulls.convex_vertices, hulls.convex_face_planes,
-                                                 hulls.convex_face_vertex_start, hulls.convex_face_vertex_count,
-                                                 hulls.convex_face_vertices, rv0, rf0, face, Rr, tr, iv0, if0, ifc,
-                                                 Ri, ti, mg)
+            m, pts, g4, tags, nr = face_manifold(hulls, rv0, rf0, face, Rr, tr, iv0, if0, ifc, Ri, ti, mg)
             if m > 0:
                 n_ab = nr
                 if kind == KIND_FACE_B:
@@ -575,9 +564,7 @@ def convex_narrow_kernel(
     if to == SHAPE_SPHERE:
         c = Rct * (po_w - pc_w)
         r = wp.float64(hulls.shape_radius[so])
-        hit, gap, n, xc, face = sphere_convex(hulls.convex_vertices, hulls.convex_face_planes,
-                                              hulls.convex_face_vertex_start, hulls.convex_face_vertex_count,
-                                              hulls.convex_face_vertices, v0, f0, fc, c, r, mg)
+        hit, gap, n, xc, face = sphere_convex(hulls, v0, f0, fc, c, r, mg)
         if hit == 0:
             return
         x = xc + n * (DHALF * gap)
