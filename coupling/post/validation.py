@@ -197,6 +197,18 @@ def _need_high(cases, crushable=True, *, strain=0.0, n_b=1):
     return runs, ""
 
 
+def _per_b_verdict(runs, values: dict, missing: str, ours: str, ok, outside: str, within: str) -> Verdict:
+    """The verdict on one value per b (``values``, b → value): not measurable (``missing``) when
+    a value is not finite, else DISAGREE naming the b values where ``ok(value)`` fails
+    (``outside`` at b = ...), else AGREE (``within``)."""
+    if not all(_finite(v) for v in values.values()):
+        return Verdict(NOT_MEASURABLE, "—", missing, runs)
+    bad = [b for b, v in values.items() if not ok(v)]
+    if bad:
+        return Verdict(DISAGREE, ours, f"{outside} at b = " + ", ".join(f"{b:g}" for b in bad), runs)
+    return Verdict(AGREE, ours, within, runs)
+
+
 # --------------------------------------------------------------------------- the claims
 
 def judge_phi_peak(cases) -> Verdict:
@@ -309,13 +321,10 @@ def judge_zm_crushable(cases) -> Verdict:
     if runs is None:
         return Verdict(NOT_MEASURABLE, "—", why)
     zm = {c["b"]: _mean_from(c["Z_m"], 0.40) for c in runs}
-    if not all(_finite(v) for v in zm.values()):
-        return Verdict(NOT_MEASURABLE, "—", "no contact snapshot at ε1 ≥ 40 % in some run", runs)
     ours = ", ".join(f"b={b:g}: {v:.2f}" for b, v in zm.items())
-    bad = [b for b, v in zm.items() if not 7.5 * 0.95 <= v <= 8.5 * 1.05]
-    if bad:
-        return Verdict(DISAGREE, ours, "outside [7.5, 8.5] ± 5 % at b = " + ", ".join(f"{b:g}" for b in bad), runs)
-    return Verdict(AGREE, ours, "all within [7.5, 8.5] ± 5 %", runs)
+    return _per_b_verdict(runs, zm, "no contact snapshot at ε1 ≥ 40 % in some run", ours,
+                          lambda v: 7.5 * 0.95 <= v <= 8.5 * 1.05, "outside [7.5, 8.5] ± 5 %",
+                          "all within [7.5, 8.5] ± 5 %")
 
 
 def judge_zm_nc(cases) -> Verdict:
@@ -323,13 +332,9 @@ def judge_zm_nc(cases) -> Verdict:
     if nc is None:
         return Verdict(NOT_MEASURABLE, "—", why)
     zm = {c["b"]: _mean_from(c["Z_m"], 0.40) for c in nc}
-    if not all(_finite(v) for v in zm.values()):
-        return Verdict(NOT_MEASURABLE, "—", "no contact snapshot at ε1 ≥ 40 % in some NC run", nc)
     ours = ", ".join(f"NC b={b:g}: {v:.2f}" for b, v in zm.items())
-    bad = [b for b, v in zm.items() if not abs(v / 5.0 - 1.0) <= 0.10]
-    if bad:
-        return Verdict(DISAGREE, ours, "outside 5 ± 10 % at b = " + ", ".join(f"{b:g}" for b in bad), nc)
-    return Verdict(AGREE, ours, "all within 5 ± 10 %", nc)
+    return _per_b_verdict(nc, zm, "no contact snapshot at ε1 ≥ 40 % in some NC run", ours,
+                          lambda v: abs(v / 5.0 - 1.0) <= 0.10, "outside 5 ± 10 %", "all within 5 ± 10 %")
 
 
 def judge_weak_share(cases) -> Verdict:
@@ -337,13 +342,9 @@ def judge_weak_share(cases) -> Verdict:
     if runs is None:
         return Verdict(NOT_MEASURABLE, "—", why)
     ws = {c["b"]: _at_strain(c["weak_share"], min(c["strain"], 0.60)) for c in runs}
-    if not all(_finite(v) for v in ws.values()):
-        return Verdict(NOT_MEASURABLE, "—", "no contact snapshots in some run", runs)
     ours = ", ".join(f"b={b:g}: {100 * v:.1f} %" for b, v in ws.items())
-    bad = [b for b, v in ws.items() if not v >= 0.76]
-    if bad:
-        return Verdict(DISAGREE, ours, "weak share < 76 % at b = " + ", ".join(f"{b:g}" for b in bad), runs)
-    return Verdict(AGREE, ours, "all ≥ 76 % (78 % less 2 points)", runs)
+    return _per_b_verdict(runs, ws, "no contact snapshots in some run", ours, lambda v: v >= 0.76,
+                          "weak share < 76 %", "all ≥ 76 % (78 % less 2 points)")
 
 
 def judge_originals_strong(cases) -> Verdict:
@@ -351,13 +352,9 @@ def judge_originals_strong(cases) -> Verdict:
     if runs is None:
         return Verdict(NOT_MEASURABLE, "—", why)
     fr = {c["b"]: _mean_from(c["original_strong_fraction"], 0.20) for c in runs}
-    if not all(_finite(v) for v in fr.values()):
-        return Verdict(NOT_MEASURABLE, "—", "no contact snapshot at ε1 ≥ 20 % in some run", runs)
     ours = "mean over ε1 ≥ 20 %: " + ", ".join(f"b={b:g}: {100 * v:.1f} %" for b, v in fr.items())
-    bad = [b for b, v in fr.items() if not v >= 0.88]
-    if bad:
-        return Verdict(DISAGREE, ours, "below 88 % at b = " + ", ".join(f"{b:g}" for b in bad), runs)
-    return Verdict(AGREE, ours, "all ≥ 88 % (90 % less 2 points)", runs)
+    return _per_b_verdict(runs, fr, "no contact snapshot at ε1 ≥ 20 % in some run", ours, lambda v: v >= 0.88,
+                          "below 88 %", "all ≥ 88 % (90 % less 2 points)")
 
 
 def _peak_strain(xy):
