@@ -35,6 +35,7 @@ def _scene():
 
 def _convex_body(rng, radius):
     from coupling.breakage.replacement import compound_mass_properties
+    from coupling.io.paraview import hull_triangles
     from coupling.sim.new_body import NewBody
     from scipy.spatial import ConvexHull
 
@@ -42,13 +43,7 @@ def _convex_body(rng, radius):
     v = 0.9 * radius * u / np.linalg.norm(u, axis=1)[:, None]
     hull = ConvexHull(v)
     v = v[hull.vertices]
-    f = ConvexHull(v).simplices
-    # outward faces
-    c = v.mean(axis=0)
-    for k in range(len(f)):
-        a, b, cc = v[f[k]]
-        if np.cross(b - a, cc - a) @ (a - c) < 0:
-            f[k] = f[k][[0, 2, 1]]
+    f = hull_triangles(v)  # outward faces
     vol, cen, inertia = compound_mass_properties([(v, f)])
     return NewBody(position=np.zeros(3), volume=vol, inertia_per_density=inertia, pieces=[(v - cen, f)])
 
