@@ -9,6 +9,7 @@ Modules (import them directly; this package imports nothing heavy):
 - :mod:`geometry.fragments` — ``fragment_polyhedron`` (PD fragment → rigid-body shape)
 - :mod:`geometry.decompose` — ``convex_decomposition`` (CoACD, imported lazily)
 - :mod:`geometry.rotation` — ``quat_to_matrix``, ``quat_from_matrix`` (x, y, z, w quaternions)
+- :mod:`geometry.warp_funcs` — Warp functions shared by the pd and nscd kernels (128-bit loads)
 """
 from geometry.checks import ConfigError
 

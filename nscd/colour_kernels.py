@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import warp as wp
 
+from geometry.warp_funcs import load_vec4, load_vec4i  # records: 128-bit loads (SolverPGS checks the alignment)
 from nscd.constants import BODY_DYNAMIC, BODY_FORCE_CONTROLLED
 from nscd.solver_kernels import (HASH_MULT, ContactRows, SolverBodies, _impulse_step, _inverse_mass_delta,
                                  _point_velocity_difference, contact_total)
@@ -108,37 +109,6 @@ def _colour_update(
     return dn * omega / step
 
 
-# 128-bit loads of the colour-ordered contact records (a vec4 / vec4i, 16 B, 16-byte aligned,
-# which :class:`nscd.solver.SolverPGS` checks): one LDG.128 through the read-only cache on
-# CUDA, where Warp's a[i] of a vec4 is four 32-bit loads. Only for arrays not written during
-# the launch (``__ldg``). pd.slot_kernels.load_vec4 is the same native load: kept in both,
-# since nscd does not import pd and geometry (the shared package) holds no Warp code.
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-    const float4 t = __ldg(reinterpret_cast<const float4*>(a.data) + i);
-    return wp::vec4(t.x, t.y, t.z, t.w);
-#else
-    return a.data[i];
-#endif
-""")
-def _load_vec4(a: wp.array(dtype=wp.vec4), i: int) -> wp.vec4:
-    """a[i] of a contiguous, 16-byte aligned, read-only vec4 array, no index wrap."""
-    ...
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-    const int4 t = __ldg(reinterpret_cast<const int4*>(a.data) + i);
-    return wp::vec4i(t.x, t.y, t.z, t.w);
-#else
-    return a.data[i];
-#endif
-""")
-def _load_vec4i(a: wp.array(dtype=wp.vec4i), i: int) -> wp.vec4i:
-    """a[i] of a contiguous, 16-byte aligned, read-only vec4i array, no index wrap."""
-    ...
-
-
 @wp.func
 def _xyz(a: wp.vec4):
     return wp.vec3(a[0], a[1], a[2])
@@ -157,12 +127,12 @@ def _colour_slot(
     """Projected update of the contact in colour-ordered slot j (records of
     :func:`contact_records_gather_kernel`, all loaded at once before any branch, γ in
     slot_impulse[j]) through :func:`_colour_update`; returns its residual (m/s), 0 for step 0."""
-    bf = _load_vec4i(records.bodies, j)
-    ns = _load_vec4(records.normal_step, j)
-    t1m = _load_vec4(records.t1_mu, j)
-    t2b = _load_vec4(records.t2_bias, j)
-    ra = _load_vec4(records.ra, j)
-    rb = _load_vec4(records.rb, j)
+    bf = load_vec4i(records.bodies, j)
+    ns = load_vec4(records.normal_step, j)
+    t1m = load_vec4(records.t1_mu, j)
+    t2b = load_vec4(records.t2_bias, j)
+    ra = load_vec4(records.ra, j)
+    rb = load_vec4(records.rb, j)
     g = slot_impulse[j]
     step = ns[3]
     if step <= 0.0:

@@ -179,7 +179,7 @@ class SolverPGS:
             self.records = CK.ContactRecords()
             for name in ("bodies", "normal_step", "t1_mu", "t2_bias", "ra", "rb"):
                 a = getattr(self, "record_" + name)
-                if a.ptr % 16 != 0:  # 128-bit loads (colour_kernels._load_vec4)
+                if a.ptr % 16 != 0:  # 128-bit loads (geometry.warp_funcs.load_vec4)
                     raise ValueError(f"contact records need 16-byte aligned arrays, record_{name} is at {a.ptr:#x}")
                 setattr(self.records, name, a)
         self.colour_info_last = None

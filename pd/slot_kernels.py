@@ -75,24 +75,6 @@ def load_vec3(a: wp.array(dtype=wp.vec3), i: int) -> wp.vec3:
     ...
 
 
-# 128-bit loads for the packed bond kernels (``bond_kernels(packed=True)``): a vec4 (16 B,
-# 16-byte aligned, which :class:`pd.solver.SolverADR` checks) is one LDG.128 through the
-# read-only cache on CUDA, where a vec3 is three 32-bit loads. Only for arrays not written
-# during the launch (``__ldg``).
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-    const float4 t = __ldg(reinterpret_cast<const float4*>(a.data) + i);
-    return wp::vec4(t.x, t.y, t.z, t.w);
-#else
-    return a.data[i];
-#endif
-""")
-def load_vec4(a: wp.array(dtype=wp.vec4), i: int) -> wp.vec4:
-    """a[i] of a contiguous, 16-byte aligned, read-only vec4 array, no index wrap (CUDA: one
-    128-bit read-only load)."""
-    ...
-
-
 @wp.func
 def load_slot(bond_neighbor: wp.array(dtype=wp.int32), bond_intact: wp.array(dtype=wp.uint8), b: int):
     """(neighbour index, intact flag) of bond slot b (unchecked loads)."""

@@ -40,7 +40,7 @@ def _require_contiguous(*arrays):
 
 
 def _require_aligned16(*arrays):
-    """The packed bond kernels' 128-bit loads (pd.slot_kernels.load_vec4) need contiguous,
+    """The packed bond kernels' 128-bit loads (geometry.warp_funcs.load_vec4) need contiguous,
     16-byte aligned vec4 arrays."""
     _require_contiguous(*arrays)
     for a in arrays:

@@ -13,7 +13,7 @@ kernel reads a slot's neighbour and flag (plain, prefetched, compact slots) is
 :mod:`pd.slot_kernels`.
 
 Packed loads (``bond_kernels(packed=True)``, ``ADROptions.packed_loads``): the neighbour state
-is gathered as vec4 with one 128-bit load per bond (:func:`pd.slot_kernels.load_vec4`): u_j from
+is gathered as vec4 with one 128-bit load per bond (:func:`geometry.warp_funcs.load_vec4`): u_j from
 ``u4`` = (u, 0) (written by the previous iteration's ADR update, or by
 :func:`pack_displacement_kernel` when u changed otherwise: ``SolverADR`` tracks it with
 ``State.u_version``), u_j and θ_j from ``u_theta`` = (u, θ) written by the dilatation kernel;
@@ -29,9 +29,10 @@ import functools
 
 import warp as wp
 
+from geometry.warp_funcs import load_vec4
 from pd.loads_kernels import PlatenData, PointForceData, load_scale
 from pd.slot_kernels import (COMPACT_SLOT_LOADS, PREFETCH_SLOT_LOADS, SLOT_LOADS, SlotTable, break_slot, load_f32,
-                             load_u8, load_vec3, load_vec4, slot_reader)
+                             load_u8, load_vec3, slot_reader)
 
 # forward-only kernels: no adjoint code (about half the compile time)
 wp.set_module_options({"enable_backward": False})
@@ -260,7 +261,7 @@ def bond_kernels(max_registers: int = 0, lattice_only: bool = False, scatter: bo
     pair with fast math (approximate division and square root, denormals flushed; on the CPU too,
     so :class:`pd.solver.SolverADR` asks for it on CUDA only): results then differ from the exact
     build by rounding. ``packed`` gathers the neighbour state with one 128-bit load
-    (:func:`pd.slot_kernels.load_vec4`) per bond: the dilatation kernel u_j from ``u4`` = (u, 0)
+    (:func:`geometry.warp_funcs.load_vec4`) per bond: the dilatation kernel u_j from ``u4`` = (u, 0)
     (:func:`pack_displacement_kernel`, launched before it) and writes ``u_theta`` = (u, θ), from
     which the force kernel takes u_j and θ_j; with ``lattice_only`` a slot's offset and length
     come from the one vec4 table ``slot_offset_length``. The same floats reach the same
