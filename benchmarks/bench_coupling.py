@@ -39,7 +39,8 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+if not __package__:  # run as a script (python benchmarks/bench_coupling.py): this checkout's packages first
+    sys.path.insert(0, str(ROOT))
 
 PAPER_SPECIMEN = ROOT / "benchmarks" / "specimens" / "paper_5000_s12_agitated.h5"
 PAPER_CONFIG = ROOT / "configs" / "triaxial_crush_b0p5_s12.toml"

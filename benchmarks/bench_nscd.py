@@ -27,7 +27,8 @@ import warp as wp
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+if not __package__:  # run as a script (python benchmarks/bench_nscd.py): this checkout's packages first
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def fcc_packing(n_target: int, r: float, rng):

@@ -21,7 +21,8 @@ import numpy as np
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+if not __package__:  # run as a script (python benchmarks/bench_nscd_convex.py): this checkout's packages first
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def voronoi_cells(n: int, spacing: float, rng, jitter: float = 0.3):

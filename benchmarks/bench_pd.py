@@ -18,7 +18,8 @@ import warp as wp
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+if not __package__:  # run as a script (python benchmarks/bench_pd.py): this checkout's packages first
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def build(n_grains, spacing_ratio, device, diameter=1.7e-3):

@@ -33,8 +33,8 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "benchmarks"))
+if not __package__:  # run as a script (python benchmarks/bench_pd_batch.py): this checkout's packages first
+    sys.path.insert(0, str(ROOT))
 
 SPECIMEN = ROOT / "benchmarks" / "specimens" / "paper_5000_s12_agitated.h5"
 FIELDS = ("body_id", "volume", "gc", "radius", "position", "orientation", "contact_count", "points", "forces")
@@ -74,7 +74,7 @@ def load_cases(path, max_grains: int | None = None) -> tuple[list, dict]:
 
 
 def dump(a) -> dict:
-    import paper_case as pc
+    from benchmarks import paper_case as pc
     from coupling.breakage import BreakageHook
 
     saved = {}
@@ -101,7 +101,7 @@ def dump(a) -> dict:
 
 
 def run(a) -> dict:
-    import paper_case as pc
+    from benchmarks import paper_case as pc
     from coupling.breakage import BreakageHook
 
     cases, meta = load_cases(a.cases, a.max_grains)

@@ -36,7 +36,8 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+if not __package__:  # run as a script (python benchmarks/faults.py): this checkout's packages first
+    sys.path.insert(0, str(ROOT))
 
 CONFIG = ROOT / "configs" / "triaxial_crush_small.toml"
 #: summary keys that are wall times (or hold them), and the output path

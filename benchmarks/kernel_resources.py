@@ -19,7 +19,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+if not __package__:  # run as a script (python benchmarks/kernel_resources.py): this checkout's packages first
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 EIATTR_FRAME_SIZE = 0x11
 EIATTR_REGCOUNT = 0x2F
@@ -100,7 +101,7 @@ def main(argv=None):
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     fasts = {"off": (False,), "on": (True,), "both": (False, True)}[a.fast_math]
     packs = {"off": (False,), "on": (True,), "both": (False, True)}[a.packed]
-    from bench_pd import parse_slot_loads
+    from benchmarks.bench_pd import parse_slot_loads
     from pd.solver import AUTO_SLOT_LOADS
 
     loads = [tuple(AUTO_SLOT_LOADS["cuda"][k] if m == "auto" else m for k, m in enumerate(pair))

@@ -49,7 +49,8 @@ import numpy as np
 
 T_PROCESS = time.perf_counter()
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+if not __package__:  # run as a script (python benchmarks/paper_case.py): this checkout's packages first
+    sys.path.insert(0, str(ROOT))
 
 from coupling.run import ShearObserver  # noqa: E402 - after the path (numpy only; Warp comes later)
 

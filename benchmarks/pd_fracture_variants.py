@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+if not __package__:  # run as a script (python benchmarks/pd_fracture_variants.py): this checkout's packages first
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 #: the protocol before the fracture work (what the variants change)
 EARLIER = {"loading.stop_on": "fragments", "loading.post_failure_step_factor": 25.0, "loading.failure_drop": 0.5,

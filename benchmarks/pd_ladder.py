@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+if not __package__:  # run as a script (python benchmarks/pd_ladder.py): this checkout's packages first
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 PAPER_HORIZON_RATIO = 3.015  # δ/h of the paper at h = 0.055 d
 PAPER_SPACING_RATIO = 0.055

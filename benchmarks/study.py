@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
+if not __package__ and str(ROOT) not in sys.path:  # run as a script (python benchmarks/study.py)
     sys.path.insert(0, str(ROOT))
 
 D_GRAIN = 1.7e-3  # paper base-case grain (m)

@@ -17,7 +17,8 @@ import time
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+if not __package__:  # run as a script (python benchmarks/triaxial_cost.py): this checkout's packages first
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def main():

@@ -2,14 +2,9 @@
 (a smoke test of the benchmark that times the PD batch at the paper's loads)."""
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-
-import bench_pd_batch as bpb  # noqa: E402
+from benchmarks import bench_pd_batch as bpb
 
 
 def test_dump_and_run_the_first_screening(tmp_path):
@@ -36,7 +31,7 @@ def test_dump_and_run_the_first_screening(tmp_path):
 def test_bench_pd_times_partly_active_batches():
     """bench_pd --active-fraction: the iteration with only a share of the grains active (the rest
     skipped, as finished grains of a screening's batch are), evenly spread over the batch."""
-    import bench_pd
+    from benchmarks import bench_pd
 
     rows = bench_pd.bond_rate(4, 0.3, "cpu", 2, active_fractions=(0.5, 1.0))
     assert len(rows) == 1

@@ -3,17 +3,14 @@ no GPU needed) and benchmarks/kernel_resources.py reads registers and spills fro
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
 import pytest
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
 
 def _resources(unroll, cap, tmp_path, lattice_only=False, **options):
     import warp as wp
 
-    from kernel_resources import cubin_resources
+    from benchmarks.kernel_resources import cubin_resources
     from pd import solver_kernels as K
 
     wp.config.quiet = True
@@ -31,7 +28,7 @@ def _resources(unroll, cap, tmp_path, lattice_only=False, **options):
 # the Linux warp-lang wheels carry NVRTC (CUDA compiles without a driver); other platforms' wheels may not
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="warp-lang ships NVRTC on Linux only")
 def test_register_cap_reaches_the_cubin(tmp_path):
-    from kernel_resources import warps_per_sm
+    from benchmarks.kernel_resources import warps_per_sm
 
     free = _resources(1, 0, tmp_path / "free")
     capped = _resources(1, 32, tmp_path / "capped")

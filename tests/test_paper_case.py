@@ -4,22 +4,17 @@ Checks the JSON keys, that the run sheared, and that the projected time to 60 % 
 finite and positive."""
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import time
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 def _load():
-    spec = importlib.util.spec_from_file_location("paper_case", ROOT / "benchmarks" / "paper_case.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    from benchmarks import paper_case
+
+    return paper_case
 
 
 def test_paper_case_tiny(tmp_path, capsys):
