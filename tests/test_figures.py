@@ -296,9 +296,9 @@ def test_real_run_record_reads_back_and_matches_run_time_measures(tmp_path):
 
 
 def _drawn(monkeypatch):
-    """Collect each figure (axes titles, legend labels, bar extents) as _save receives it."""
+    """Collect each figure (axes titles, legend labels, bar extents) as _save receives it, then
+    close it unsaved (test_every_figure_renders checks the files; writing them is the slow part)."""
     seen = []
-    original = fg._save
 
     def spy(fig, table, out_dir, stem):
         fg._panel_letters(fig)  # as _save does first (idempotent)
@@ -308,7 +308,8 @@ def _drawn(monkeypatch):
                                  for ax in axes],
                      "bars": [(p.get_x(), p.get_x() + p.get_width()) for ax in axes for p in ax.patches
                               if hasattr(p, "get_width")]})
-        return original(fig, table, out_dir, stem)
+        fg.plt.close(fig)
+        return table
 
     monkeypatch.setattr(fg, "_save", spy)
     return seen
