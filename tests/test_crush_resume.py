@@ -16,6 +16,10 @@ from coupling.records import read_series, read_snapshot
 from coupling.run import run_scene
 from coupling.scene import load_scene
 
+# the module's tests share an expensive module fixture: one xdist worker runs them all, so it is
+# built once (pyproject addopts: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("crush_resume")
+
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "triaxial_crush_small.toml"
 
 #: summary keys that are wall times (or hold them)

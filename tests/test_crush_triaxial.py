@@ -16,6 +16,10 @@ import pytest
 from coupling.run import run_scene
 from coupling.scene import load_scene
 
+# the module's tests share an expensive module fixture: one xdist worker runs them all, so it is
+# built once (pyproject addopts: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("crush_triaxial")
+
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "triaxial_crush_small.toml"
 GRAINS = 80
 STRAIN = 0.04

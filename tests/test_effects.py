@@ -31,6 +31,10 @@ import pytest
 from coupling.scene import KNOWN_EFFECTS, load_scene, scene_from_dict
 from geometry.checks import ConfigError
 
+# the module's tests share an expensive module fixture: one xdist worker runs them all, so it is
+# built once (pyproject addopts: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("effects")
+
 ROOT = Path(__file__).resolve().parents[1]
 
 HEAVY = ("pd", "coacd", "geometry.decompose", "geometry.fragments", "nscd.convex", "nscd.convex_kernels")

@@ -15,6 +15,10 @@ from coupling import figures as fg
 from coupling.batch import load_sweep, run_sweep
 from coupling.records import read_series
 
+# the module's tests share an expensive module fixture: one xdist worker runs them all, so it is
+# built once (pyproject addopts: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("figures_crush")
+
 ROOT = Path(__file__).resolve().parents[1]
 SWEEP = ROOT / "configs" / "sweep_crush_ci.toml"
 #: the crushable figures of the paper that the records of this sweep must feed

@@ -10,6 +10,10 @@ from pd.crushing import CrushOptions, crush_grains
 from pd.model import Material, ModelBuilder
 from pd.solver import ADROptions
 
+# the module's tests share an expensive module fixture: one xdist worker runs them all, so it is
+# built once (pyproject addopts: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("pd_crush")
+
 D = 1.7e-3
 
 

@@ -24,6 +24,10 @@ from coupling.scene import scene_from_dict
 from geometry.checks import ConfigError
 from test_checkpoint import tiny_scene_dict, tiny_specimen
 
+# the module's tests share an expensive module fixture: one xdist worker runs them all, so it is
+# built once (pyproject addopts: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("run_faults")
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

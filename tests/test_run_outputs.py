@@ -10,6 +10,10 @@ import h5py
 import numpy as np
 import pytest
 
+# the module's tests share an expensive module fixture: one xdist worker runs them all, so it is
+# built once (pyproject addopts: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("run_outputs")
+
 SCENE = """
 name = "tiny"
 seed = 3

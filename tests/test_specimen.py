@@ -12,6 +12,10 @@ from coupling.specimen import (consolidate, interior_void_ratio, load_specimen, 
                                random_packing, save_specimen, wall_layer_fit)
 from geometry.checks import ConfigError
 
+# the module's tests share an expensive module fixture: one xdist worker runs them all, so it is
+# built once (pyproject addopts: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("specimen")
+
 
 @pytest.mark.parametrize("dist", [{"size_distribution": "mono"},
                                   {"size_distribution": "uniform", "d_min": 0.6e-3, "d_max": 1.2e-3}])

@@ -19,6 +19,10 @@ from coupling.run import run_scene
 from coupling.scene import scene_from_dict
 from coupling.specimen import prepare_specimen, save_specimen
 
+# the module's tests share an expensive module fixture: one xdist worker runs them all, so it is
+# built once (pyproject addopts: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("triaxial")
+
 
 def _scene(b, specimen_file="", **tri):
     return scene_from_dict({
@@ -94,22 +98,20 @@ def test_strain_measures(runs):
     assert np.all(s["void_ratio"] > 0.3) and np.all(s["Z"] > 2.0)
 
 
-def test_restart_from_snapshot_continues_the_same_run(specimen_file, tmp_path):
-    """Stop after 150 steps (last snapshot at step 100), resume: same final state, bit for bit."""
-    sc = _scene(0.5, specimen_file, target_strain=0.03)
-    full = run_scene(sc, out_dir=tmp_path / "full", progress=False)
-    part = run_scene(_scene(0.5, specimen_file, target_strain=0.03), out_dir=tmp_path / "cut", progress=False,
-                     max_steps=150)
+def test_restart_from_snapshot_continues_the_same_run(runs, specimen_file, tmp_path):
+    """Stop after 150 steps (last snapshot at step 100), resume: the same final state, bit for
+    bit, as the uninterrupted b = 0.5 run of the ``runs`` fixture (same scene, same specimen)."""
+    full = runs[0.5][0]
+    part = run_scene(_scene(0.5, specimen_file), out_dir=tmp_path / "cut", progress=False, max_steps=150)
     assert not part["finished"]
-    resumed = run_scene(_scene(0.5, specimen_file, target_strain=0.03), out_dir=tmp_path / "cut", resume=True,
-                        progress=False)
+    resumed = run_scene(_scene(0.5, specimen_file), out_dir=tmp_path / "cut", resume=True, progress=False)
     assert resumed["finished"] and resumed["steps"] == full["steps"]
-    a = read_snapshot(tmp_path / "full" / "run.h5")
+    a = read_snapshot(full["output"])
     c = read_snapshot(tmp_path / "cut" / "run.h5")
     assert a["attrs"]["step"] == c["attrs"]["step"]
     for key in ("position", "velocity", "orientation", "angular_velocity"):
         assert np.array_equal(a["bodies"][key], c["bodies"][key]), key
-    sa = read_series(tmp_path / "full" / "run.h5")
+    sa = read_series(full["output"])
     sc_ = read_series(tmp_path / "cut" / "run.h5")
     assert np.array_equal(sa["step"], sc_["step"])
     assert np.array_equal(sa["sigma1"], sc_["sigma1"]) and np.array_equal(sa["b"], sc_["b"])

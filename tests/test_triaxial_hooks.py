@@ -12,6 +12,10 @@ from coupling.run import run_scene
 from coupling.scene import scene_from_dict
 from coupling.specimen import prepare_specimen, save_specimen
 
+# the module's tests share an expensive module fixture: one xdist worker runs them all, so it is
+# built once (pyproject addopts: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("triaxial_hooks")
+
 
 def _scene(specimen_file="", **tri):
     return scene_from_dict({
