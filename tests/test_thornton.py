@@ -60,17 +60,19 @@ def test_packings_have_exactly_the_contact_inclinations(packing):
     assert np.allclose(s.max(axis=0) + R, walls[1::2], atol=1e-12)
 
 
-# Solver sweeps a step: μ = 0.1 converges in 300 (FCC 0.11 %, rhombic 0.09 % from theory; 1000
-# sweeps: 0.03 %), μ = 0.4 needs 1000 (0.32 % and 0.40 %; 600 sweeps: 0.36 %, and 0.47 % for the
-# rhombic array of size 5). The rhombic array at μ = 0.1 is checked at size 4 (162 spheres, the
-# smallest with interior contacts on every side), at μ = 0.4 at size 6 (451).
-# Each pair runs on one xdist worker (--dist loadgroup), the groups being scheduled before single tests.
+# Run sizes (peak error against theory, measured on the CPU; the limit is 0.5 %). Solver sweeps a
+# step: μ = 0.1 converges in 300, μ = 0.4 needs 1000 (600: FCC 0.36 %). The FCC platen load is
+# ramped over 120 steps (0.15 % at μ = 0.1, 0.24 % at μ = 0.4; 100-200 steps give 0.24-0.34 % at
+# μ = 0.4), the rhombic one over the default 200 (150 steps: 0.51 % at μ = 0.4). The rhombic array is
+# checked at size 4 at μ = 0.1 (162 spheres, the smallest with interior contacts: 0.09 %) and at
+# size 6 at μ = 0.4 (451 spheres: 0.40 %; size 5: 0.47 %).
+# Each pair runs on one xdist worker (--dist loadgroup), groups being scheduled before single tests.
 @pytest.mark.xdist_group("thornton_fcc")
 @pytest.mark.parametrize("mu, iterations", [(0.1, 300), (0.4, 1000)])
 def test_fcc_peak_ratio_matches_thornton(mu, iterations):
     """FCC loaded along a cube axis, σ3 = 1.5 MPa on frictionless lateral walls: peak σ1/σ3
     within 0.5 % of 2(1+μ)/(1−μ), and the array slides once it is passed."""
-    out = run_thornton(packing="fcc", friction=mu, size=6, iterations=iterations)
+    out = run_thornton(packing="fcc", friction=mu, size=6, iterations=iterations, ramp_steps=120)
     assert out["relative_error"] < 0.005, out["peak_ratio"]
     assert out["peak_ratio"] <= out["theory"] * 1.001  # an upper bound for sliding contacts at 45°
     assert out["final_axial_strain"] > 0.005  # it failed after the limit
