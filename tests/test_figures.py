@@ -297,9 +297,9 @@ def test_real_run_record_reads_back_and_matches_run_time_measures(tmp_path):
 
 
 def _drawn(monkeypatch):
-    """Collect each figure (axes titles, legend labels, bar extents) as _save receives it."""
+    """Collect each figure (axes titles, legend labels, bar extents) as _save receives it, then
+    close it unsaved (test_every_figure_renders checks the files; writing them is the slow part)."""
     seen = []
-    original = figures_common._save
 
     def spy(fig, table, out_dir, stem):
         figures_common._panel_letters(fig)  # as _save does first (idempotent)
@@ -309,7 +309,8 @@ def _drawn(monkeypatch):
                                  for ax in axes],
                      "bars": [(p.get_x(), p.get_x() + p.get_width()) for ax in axes for p in ax.patches
                               if hasattr(p, "get_width")]})
-        return original(fig, table, out_dir, stem)
+        figures_common.plt.close(fig)
+        return table
 
     for group in (figures_stress, figures_grading, figures_contacts):  # each figure module saves through it
         monkeypatch.setattr(group, "_save", spy)
