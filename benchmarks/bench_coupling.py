@@ -27,6 +27,7 @@
     python benchmarks/bench_coupling.py run configs/triaxial_crush_small.toml --out runs/bench_crush
     python benchmarks/bench_coupling.py replace --replace 500 [--grains 5000] [--rounds 2] [--repeat 3] [--device cuda:0]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -56,20 +57,44 @@ def bench_pd(grains: int, spacing: float, device: str, kappa: float = 1.7, fast_
     r = 0.5 * d
     unit = d**1.5 * math.sqrt(E * gc)
     ks = np.linspace(0.6, 1.4, grains) * kappa
-    cases = [GrainLoadCase(body_id=i, volume=math.pi / 6 * d**3, gc=gc, position=np.zeros(3),
-                           orientation=np.array([0, 0, 0, 1.0]), points=[[0, 0, r], [0, 0, -r]],
-                           forces=[[0, 0, -k * unit], [0, 0, k * unit]], radius=r) for i, k in enumerate(ks)]
+    cases = [
+        GrainLoadCase(
+            body_id=i,
+            volume=math.pi / 6 * d**3,
+            gc=gc,
+            position=np.zeros(3),
+            orientation=np.array([0, 0, 0, 1.0]),
+            points=[[0, 0, r], [0, 0, -r]],
+            forces=[[0, 0, -k * unit], [0, 0, k * unit]],
+            radius=r,
+        )
+        for i, k in enumerate(ks)
+    ]
     t0 = time.perf_counter()
-    options = GrainAnalysisOptions(discretisation=Discretisation(spacing_ratio=spacing), load_step_time=6.25e-6,
-                                   adr=ADROptions(break_localisation=0.0, fast_math=fast_math))
+    options = GrainAnalysisOptions(
+        discretisation=Discretisation(spacing_ratio=spacing),
+        load_step_time=6.25e-6,
+        adr=ADROptions(break_localisation=0.0, fast_math=fast_math),
+    )
     res = analyse_grains(cases, options=options, device=device)
     wall = time.perf_counter() - t0
-    return {"grains": grains, "spacing_ratio": spacing, "device": device, "fast_math": fast_math,
-            "points": res.points, "bonds": res.bonds,
-            "iterations": res.iterations, "load_steps": res.load_steps, "wall_time_s": wall,
-            "build_s": res.build_time, "solve_s": res.solve_time, "solve_ms_per_iteration": 1e3 * res.solve_time / max(res.iterations, 1),
-            "grains_per_second": grains / wall, "broken": int(sum(g.broken for g in res.grains)),
-            "ns_per_bond_iteration": 1e9 * res.solve_time / max(res.bonds * res.iterations, 1)}
+    return {
+        "grains": grains,
+        "spacing_ratio": spacing,
+        "device": device,
+        "fast_math": fast_math,
+        "points": res.points,
+        "bonds": res.bonds,
+        "iterations": res.iterations,
+        "load_steps": res.load_steps,
+        "wall_time_s": wall,
+        "build_s": res.build_time,
+        "solve_s": res.solve_time,
+        "solve_ms_per_iteration": 1e3 * res.solve_time / max(res.iterations, 1),
+        "grains_per_second": grains / wall,
+        "broken": int(sum(g.broken for g in res.grains)),
+        "ns_per_bond_iteration": 1e9 * res.solve_time / max(res.bonds * res.iterations, 1),
+    }
 
 
 def time_split(path) -> dict:
@@ -86,8 +111,14 @@ def time_split(path) -> dict:
         pd_time = float(g["pd_time"][:n].sum())
     strain_pct = 100.0 * max(strain, float(np.nanmax(eps1)) if eps1.size else 0.0)
     per = {k: v / strain_pct for k, v in split.items()} if strain_pct > 0 else {}
-    return {"strain_percent": strain_pct, "total_s": split, "per_1pct_strain_s": per, "pd_grains": cand,
-            "broken": brk, "pd_grains_per_second": cand / pd_time if pd_time > 0 else None}
+    return {
+        "strain_percent": strain_pct,
+        "total_s": split,
+        "per_1pct_strain_s": per,
+        "pd_grains": cand,
+        "broken": brk,
+        "pd_grains_per_second": cand / pd_time if pd_time > 0 else None,
+    }
 
 
 def replace_simulation(grains: int, device: str):
@@ -105,8 +136,9 @@ def replace_simulation(grains: int, device: str):
         n1 = int(np.ceil(grains ** (1 / 3)))
         g = np.stack(np.meshgrid(*[np.arange(n1)] * 3, indexing="ij"), -1).reshape(-1, 3)[:grains]
         L = n1 * 1.02 * d
-        sp = Specimen(positions=(g + 0.5) * 1.02 * d, diameters=np.full(grains, d),
-                      wall_position=np.array([0, L, 0, L, 0, L]))
+        sp = Specimen(
+            positions=(g + 0.5) * 1.02 * d, diameters=np.full(grains, d), wall_position=np.array([0, L, 0, L, 0, L])
+        )
     return Simulation.from_specimen(scene, sp, device=device)
 
 
@@ -121,22 +153,34 @@ def split_children(sim, rows, rng, *, spacing_ratio: float = 0.12):
     opts = ReplacementOptions(concave_fragments=False)
     out = {}
     for k, row in enumerate(rows):
-        pts, h = grain_lattice(volume=bt.volume[row], spacing_ratio=spacing_ratio, radius=bt.radius[row],
-                               pieces=bt.pieces[row])
+        pts, h = grain_lattice(
+            volume=bt.volume[row], spacing_ratio=spacing_ratio, radius=bt.radius[row], pieces=bt.pieces[row]
+        )
         n = rng.normal(size=3)
         s = pts @ (n / np.linalg.norm(n))
         keep = np.ones(len(pts), dtype=bool)
-        keep[np.argsort(s)[-max(1, int(0.02 * len(pts))):]] = False
-        frs = [FragmentPoints(points=pts[m], spacing=h, volume=np.count_nonzero(m) * h**3)
-               for m in (keep & (s <= 0), keep & (s > 0)) if np.count_nonzero(m) >= 8]
+        keep[np.argsort(s)[-max(1, int(0.02 * len(pts))) :]] = False
+        frs = [
+            FragmentPoints(points=pts[m], spacing=h, volume=np.count_nonzero(m) * h**3)
+            for m in (keep & (s <= 0), keep & (s > 0))
+            if np.count_nonzero(m) >= 8
+        ]
         out[int(bt.ids[row])] = children_from_fragments(
-            frs, parent_position=pos[k], parent_orientation=quat[k], parent_volume=bt.volume[row], parent_gc=15.0,
-            parent_radius=bt.radius[row], parent_pieces=bt.pieces[row], options=opts)
+            frs,
+            parent_position=pos[k],
+            parent_orientation=quat[k],
+            parent_volume=bt.volume[row],
+            parent_gc=15.0,
+            parent_radius=bt.radius[row],
+            parent_pieces=bt.pieces[row],
+            options=opts,
+        )
     return out
 
 
-def bench_replace(grains: int, replace: int, rounds: int, device: str, seed: int = 0, profile: bool = False,
-                  repeat: int = 1) -> dict:
+def bench_replace(
+    grains: int, replace: int, rounds: int, device: str, seed: int = 0, profile: bool = False, repeat: int = 1
+) -> dict:
     """``replace_bodies`` timed for ``replace`` sphere grains each split in two (see mode 3 of
     the module docstring)."""
     import coupling.sim.simulation as R
@@ -150,6 +194,7 @@ def bench_replace(grains: int, replace: int, rounds: int, device: str, seed: int
                 return fn(*a, **k)
             finally:
                 hull_time[0] += time.perf_counter() - t0
+
         return wrapper
 
     for name in ("piece_hull_data", "pieces_hull_data"):  # the latter: code with the batched hull build
@@ -194,12 +239,22 @@ def bench_replace(grains: int, replace: int, rounds: int, device: str, seed: int
         sim.step()  # the first step after the exchange (contact buffers, kernels)
         t_step = time.perf_counter() - t1
         best = int(np.argmin(times))
-        out["rounds"].append({"bodies_before": bodies_before, "bodies_after": len(sim.bodies),
-                              "replaced": len(reps), "children": sum(len(v) for v in reps.values()),
-                              "pieces": sum(len(c.pieces or []) for v in reps.values() for c in v),
-                              "hulls_computed": computed, "replace_s": times[best], "hull_s": hulls[best],
-                              "replace_median_s": float(np.median(times)), "replace_all_s": times,
-                              "first_step_s": t_step, "children_geometry_s": t_geom})
+        out["rounds"].append(
+            {
+                "bodies_before": bodies_before,
+                "bodies_after": len(sim.bodies),
+                "replaced": len(reps),
+                "children": sum(len(v) for v in reps.values()),
+                "pieces": sum(len(c.pieces or []) for v in reps.values() for c in v),
+                "hulls_computed": computed,
+                "replace_s": times[best],
+                "hull_s": hulls[best],
+                "replace_median_s": float(np.median(times)),
+                "replace_all_s": times,
+                "first_step_s": t_step,
+                "children_geometry_s": t_geom,
+            }
+        )
     return out
 
 
@@ -210,8 +265,12 @@ def main(argv=None) -> int:
     p.add_argument("--grains", type=int, default=8)
     p.add_argument("--spacing", type=float, default=0.1)
     p.add_argument("--device", default="cpu")
-    p.add_argument("--fast-math", choices=("on", "off"), default="on",
-                   help="CUDA bond kernels with fast math (pd fast_math; the CPU ignores it)")
+    p.add_argument(
+        "--fast-math",
+        choices=("on", "off"),
+        default="on",
+        help="CUDA bond kernels with fast math (pd fast_math; the CPU ignores it)",
+    )
     s = sub.add_parser("split")
     s.add_argument("records")
     r = sub.add_parser("run")
@@ -242,10 +301,13 @@ def main(argv=None) -> int:
         quiet_warp()
         out = bench_replace(a.grains, a.replace, a.rounds, a.device, a.seed, a.profile, a.repeat)
         for k, r in enumerate(out["rounds"]):
-            print(f"round {k + 1}: replace_bodies {r['replace_s']:.3f} s (median {r['replace_median_s']:.3f} s of "
-                  f"{len(r['replace_all_s'])}; hull data {r['hull_s']:.3f} s) on {out['device']}: {r['bodies_before']} "
-                  f"bodies, {r['replaced']} replaced by {r['children']} children ({r['pieces']} pieces, "
-                  f"{r['hulls_computed']} hulls computed); first step after {r['first_step_s']:.3f} s", flush=True)
+            print(
+                f"round {k + 1}: replace_bodies {r['replace_s']:.3f} s (median {r['replace_median_s']:.3f} s of "
+                f"{len(r['replace_all_s'])}; hull data {r['hull_s']:.3f} s) on {out['device']}: {r['bodies_before']} "
+                f"bodies, {r['replaced']} replaced by {r['children']} children ({r['pieces']} pieces, "
+                f"{r['hulls_computed']} hulls computed); first step after {r['first_step_s']:.3f} s",
+                flush=True,
+            )
     else:
         from coupling.jobs.run import run_scene
         from coupling.sim.scene import load_scene

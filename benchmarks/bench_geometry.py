@@ -24,6 +24,7 @@ left as fines. ``--concave`` makes the parents 1.6 mm spheres with a slot cut in
 compound) fragment and the slab. ``--profile``: where the serial time goes (fragment shape, CoACD, clipping, mass
 properties, separation, vertex budget, rest), with BLAS on one thread and as it is.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -100,8 +101,9 @@ def _split(pts, h, rng, *, fines: float = 0.03):
     return frs
 
 
-def synthetic_grains(n: int, *, seed: int = 0, spacing_ratio: float = 0.055, child_share: float = 0.4,
-                     concave: bool = False) -> list:
+def synthetic_grains(
+    n: int, *, seed: int = 0, spacing_ratio: float = 0.055, child_share: float = 0.4, concave: bool = False
+) -> list:
     """``n`` broken grains (children_from_fragments keywords but options): module doc."""
     from coupling.breakage.pd_exchange import grain_lattice
     from coupling.breakage.replacement import ReplacementOptions, children_from_fragments
@@ -113,7 +115,9 @@ def synthetic_grains(n: int, *, seed: int = 0, spacing_ratio: float = 0.055, chi
     while len(out) < n:
         q = rng.normal(size=4)
         q /= np.linalg.norm(q)
-        base = dict(parent_position=rng.uniform(-5e-3, 5e-3, 3), parent_orientation=q, parent_gc=15.0 * rng.uniform(0.5, 2))
+        base = dict(
+            parent_position=rng.uniform(-5e-3, 5e-3, 3), parent_orientation=q, parent_gc=15.0 * rng.uniform(0.5, 2)
+        )
         pts, h = grain_lattice(volume=V, spacing_ratio=spacing_ratio, radius=0.5 * d)
         if concave:  # a slot cut into the sphere (a C, convexity 0.74) and the slab it leaves
             from scipy.spatial.transform import Rotation
@@ -132,15 +136,23 @@ def synthetic_grains(n: int, *, seed: int = 0, spacing_ratio: float = 0.055, chi
             out.append(dict(fragments=frs, parent_volume=V, parent_radius=0.5 * d, parent_pieces=None, **base))
             continue
         # a child of that sphere breaks: its convex pieces are the parent, lattice at h = 0.055 d_eq
-        kids = children_from_fragments(frs, parent_position=np.zeros(3), parent_orientation=np.array([0, 0, 0, 1.0]),
-                                       parent_volume=V, parent_gc=15.0, parent_radius=0.5 * d,
-                                       options=ReplacementOptions(concave_fragments=False))
+        kids = children_from_fragments(
+            frs,
+            parent_position=np.zeros(3),
+            parent_orientation=np.array([0, 0, 0, 1.0]),
+            parent_volume=V,
+            parent_gc=15.0,
+            parent_radius=0.5 * d,
+            options=ReplacementOptions(concave_fragments=False),
+        )
         k = kids[0]
         pts2, h2 = grain_lattice(volume=k.material_volume, spacing_ratio=spacing_ratio, pieces=k.pieces)
         frs2 = _split(pts2, h2, rng)
         if len(frs2) < 2:
             continue
-        out.append(dict(fragments=frs2, parent_volume=k.material_volume, parent_radius=0.0, parent_pieces=k.pieces, **base))
+        out.append(
+            dict(fragments=frs2, parent_volume=k.material_volume, parent_radius=0.0, parent_pieces=k.pieces, **base)
+        )
     return out
 
 
@@ -193,8 +205,12 @@ def profile_split(grains, opts, *, one_blas_thread: bool = True) -> dict:
         for owner, name, fn in saved:
             setattr(owner, name, fn)
     spent["rest (parent planes, poses, eq. 4)"] = total - sum(spent.values())
-    return {"total_s": total, "per_grain_ms": 1e3 * total / max(len(grains), 1),
-            "parts_s": spent, "parts_share": {k: v / total for k, v in spent.items()}}
+    return {
+        "total_s": total,
+        "per_grain_ms": 1e3 * total / max(len(grains), 1),
+        "parts_s": spent,
+        "parts_share": {k: v / total for k, v in spent.items()},
+    }
 
 
 def _same(a, b) -> bool:
@@ -210,8 +226,16 @@ def _same(a, b) -> bool:
         for k in ("position", "orientation", "centroid_parent_frame", "inertia_per_density"):
             if not np.array_equal(getattr(x, k), getattr(y, k)):
                 return False
-        for k in ("material_volume", "geometric_volume", "gc", "convexity", "shrink", "compound",
-                  "decomposition_fallback", "points"):
+        for k in (
+            "material_volume",
+            "geometric_volume",
+            "gc",
+            "convexity",
+            "shrink",
+            "compound",
+            "decomposition_fallback",
+            "points",
+        ):
             if getattr(x, k) != getattr(y, k):
                 return False
     return True
@@ -232,17 +256,31 @@ def bench_workers(args) -> dict:
         source = "synthetic" + (" concave" if args.concave else f" child_share={args.child_share}")
     t_make = time.perf_counter() - t0
     c = CrushingConfig()
-    opts = ReplacementOptions(convexity_threshold=c.convexity_threshold, convex_diameter=c.convex_diameter,
-                              concave_fragments=True, decomposition_threshold=c.decomposition_threshold,
-                              decomposition_smoothing=c.decomposition_smoothing,
-                              decomposition_time_limit=c.decomposition_time_limit, max_pieces=c.max_pieces,
-                              max_hull_vertices=c.max_hull_vertices, weibull_modulus=c.weibull_modulus, seed=1)
+    opts = ReplacementOptions(
+        convexity_threshold=c.convexity_threshold,
+        convex_diameter=c.convex_diameter,
+        concave_fragments=True,
+        decomposition_threshold=c.decomposition_threshold,
+        decomposition_smoothing=c.decomposition_smoothing,
+        decomposition_time_limit=c.decomposition_time_limit,
+        max_pieces=c.max_pieces,
+        max_hull_vertices=c.max_hull_vertices,
+        weibull_modulus=c.weibull_modulus,
+        seed=1,
+    )
     jobs = [dict(g, options=opts) for g in grains]
-    row = {"case": "geometry of one screening", "source": source, "grains": len(jobs),
-           "fragments": int(sum(len(g["fragments"]) for g in grains)),
-           "points": int(sum(len(f.points) for g in grains for f in g["fragments"])),
-           "polyhedral_parents": int(sum(g["parent_radius"] <= 0 for g in grains)), "make_s": t_make,
-           "nproc": os.cpu_count(), "usable_cpus": usable_cpus(), "workers_setting": args.workers}
+    row = {
+        "case": "geometry of one screening",
+        "source": source,
+        "grains": len(jobs),
+        "fragments": int(sum(len(g["fragments"]) for g in grains)),
+        "points": int(sum(len(f.points) for g in grains for f in g["fragments"])),
+        "polyhedral_parents": int(sum(g["parent_radius"] <= 0 for g in grains)),
+        "make_s": t_make,
+        "nproc": os.cpu_count(),
+        "usable_cpus": usable_cpus(),
+        "workers_setting": args.workers,
+    }
     children_of_grains(jobs[:1])  # first-call imports and caches out of the timings
     serial = GeometryPool(1)  # geometry_workers = 1: the same loop, BLAS on one thread
     row["serial_plain_s"] = row["serial_s"] = math.inf
@@ -270,8 +308,11 @@ def bench_workers(args) -> dict:
         row["pool_warm_s"] = min(warm)
     finally:
         pool.close()
-    row["identical"] = bool(all(_same(a, b) for a, b in zip(ref, cold)) and all(_same(a, b) for a, b in zip(ref, out))
-                            and all(_same(a, b) for a, b in zip(ref, plain)))
+    row["identical"] = bool(
+        all(_same(a, b) for a, b in zip(ref, cold))
+        and all(_same(a, b) for a, b in zip(ref, out))
+        and all(_same(a, b) for a, b in zip(ref, plain))
+    )
     row["serial_plain_ms_per_grain"] = 1e3 * row["serial_plain_s"] / len(jobs)
     row["serial_ms_per_grain"] = 1e3 * row["serial_s"] / len(jobs)
     row["pool_warm_ms_per_grain"] = 1e3 * row["pool_warm_s"] / len(jobs)
@@ -288,12 +329,18 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--json", action="store_true")
-    parser.add_argument("--workers", type=int, default=None,
-                        help="geometry phase of one screening: serial vs a pool of this many workers (0 automatic)")
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="geometry phase of one screening: serial vs a pool of this many workers (0 automatic)",
+    )
     parser.add_argument("--grains", type=int, default=80, help="broken grains of the --workers case")
     parser.add_argument("--fragments", default=None, help="pickle of save_grains (PD fragments) for --workers")
     parser.add_argument("--child-share", type=float, default=0.4, help="synthetic grains that are children (polyhedra)")
-    parser.add_argument("--concave", action="store_true", help="synthetic 1.6 mm parents with a C-shaped (CoACD) fragment")
+    parser.add_argument(
+        "--concave", action="store_true", help="synthetic 1.6 mm parents with a C-shaped (CoACD) fragment"
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--profile", action="store_true", help="with --workers: where the serial time goes")
     args = parser.parse_args(argv)
@@ -302,18 +349,28 @@ def main(argv=None):
         if args.json:
             print(json.dumps(row, indent=1))
         else:
-            print(f"{row['case']}: {row['grains']} grains ({row['source']}), {row['fragments']} fragments, "
-                  f"{row['points']} points, {row['polyhedral_parents']} polyhedral parents, "
-                  f"{row['compound_children']} compound children; nproc {row['nproc']}, usable CPUs {row['usable_cpus']}")
-            print(f"  serial, BLAS threads as they are {row['serial_plain_s']:8.3f} s  "
-                  f"{row['serial_plain_ms_per_grain']:7.1f} ms/grain  (the loop before geometry_pool)")
-            print(f"  serial, one BLAS thread          {row['serial_s']:8.3f} s  {row['serial_ms_per_grain']:7.1f} ms/grain"
-                  f"  (geometry_workers = 1)")
-            print(f"  pool x{max(row['pool_workers'], 1)}, first call            {row['pool_cold_s']:8.3f} s  "
-                  f"(start-up {row['pool_start_s']:.3f} s)  {row['speedup_cold']:.2f}x the one-thread serial")
-            print(f"  pool x{max(row['pool_workers'], 1)}, warm                  {row['pool_warm_s']:8.3f} s  "
-                  f"{row['pool_warm_ms_per_grain']:7.1f} ms/grain  {row['speedup_warm']:.2f}x the one-thread serial, "
-                  f"{row['serial_plain_s'] / row['pool_warm_s']:.2f}x the plain loop")
+            print(
+                f"{row['case']}: {row['grains']} grains ({row['source']}), {row['fragments']} fragments, "
+                f"{row['points']} points, {row['polyhedral_parents']} polyhedral parents, "
+                f"{row['compound_children']} compound children; nproc {row['nproc']}, usable CPUs {row['usable_cpus']}"
+            )
+            print(
+                f"  serial, BLAS threads as they are {row['serial_plain_s']:8.3f} s  "
+                f"{row['serial_plain_ms_per_grain']:7.1f} ms/grain  (the loop before geometry_pool)"
+            )
+            print(
+                f"  serial, one BLAS thread          {row['serial_s']:8.3f} s  {row['serial_ms_per_grain']:7.1f} ms/grain"
+                f"  (geometry_workers = 1)"
+            )
+            print(
+                f"  pool x{max(row['pool_workers'], 1)}, first call            {row['pool_cold_s']:8.3f} s  "
+                f"(start-up {row['pool_start_s']:.3f} s)  {row['speedup_cold']:.2f}x the one-thread serial"
+            )
+            print(
+                f"  pool x{max(row['pool_workers'], 1)}, warm                  {row['pool_warm_s']:8.3f} s  "
+                f"{row['pool_warm_ms_per_grain']:7.1f} ms/grain  {row['speedup_warm']:.2f}x the one-thread serial, "
+                f"{row['serial_plain_s'] / row['pool_warm_s']:.2f}x the plain loop"
+            )
             print(f"  identical to serial: {row['identical']}")
             for key, what in (("profile", "one BLAS thread"), ("profile_blas_as_is", "BLAS threads as they are")):
                 if key in row:
@@ -333,11 +390,27 @@ def main(argv=None):
     for ratio, target in ((0.055, 0.1), (0.0255, 0.1)):
         h = ratio * d
         t, pts = best_of(lambda: lattice_points(mesh, h), args.repeat)
-        rows.append({"case": f"lattice_points sphere h={ratio}d", "points": len(pts), "seconds": t[0], "cpu_seconds": t[1], "target_s": target})
+        rows.append(
+            {
+                "case": f"lattice_points sphere h={ratio}d",
+                "points": len(pts),
+                "seconds": t[0],
+                "cpu_seconds": t[1],
+                "target_s": target,
+            }
+        )
     h = 0.055 * d
     pts = lattice_points(mesh, h)
     t, frag = best_of(lambda: fragment_polyhedron(pts, h), args.repeat)
-    rows.append({"case": "fragment_polyhedron sphere", "points": len(pts), "seconds": t[0], "cpu_seconds": t[1], "target_s": 0.1})
+    rows.append(
+        {
+            "case": "fragment_polyhedron sphere",
+            "points": len(pts),
+            "seconds": t[0],
+            "cpu_seconds": t[1],
+            "target_s": 0.1,
+        }
+    )
     bitten = pts[~((pts[:, 0] > 0) & (pts[:, 1] > 0))]
     fb = fragment_polyhedron(bitten, h)
     t, res = best_of(lambda: fb.decompose(), args.repeat)
@@ -348,7 +421,8 @@ def main(argv=None):
             "pieces": len(res.pieces),
             "fallback": res.fallback,
             "convexity": fb.convexity,
-            "seconds": t[0], "cpu_seconds": t[1],
+            "seconds": t[0],
+            "cpu_seconds": t[1],
             "target_s": 2.0,
         }
     )
@@ -359,7 +433,9 @@ def main(argv=None):
     else:
         for r in rows:
             extra = f" pieces={r['pieces']}" if "pieces" in r else ""
-            print(f"{r['case']:<36} n={r['points']:>6}{extra}  {r['seconds'] * 1e3:8.1f} ms wall {r['cpu_seconds'] * 1e3:8.1f} ms cpu  target {r['target_s']} s  {'ok' if r['met'] else 'MISSED'}")
+            print(
+                f"{r['case']:<36} n={r['points']:>6}{extra}  {r['seconds'] * 1e3:8.1f} ms wall {r['cpu_seconds'] * 1e3:8.1f} ms cpu  target {r['target_s']} s  {'ok' if r['met'] else 'MISSED'}"
+            )
     return 0 if all(r["met"] for r in rows) else 1
 
 

@@ -10,6 +10,7 @@ give the same model arrays (checked).
 
     python benchmarks/bench_hull_cache.py --spheres 1000 --convex 200 --repeat 3
 """
+
 from __future__ import annotations
 
 import argparse
@@ -85,17 +86,35 @@ def _children(sim, rng, run_module):
 
 
 def model_arrays(model) -> dict:
-    names = ("shape_body", "shape_type", "shape_radius", "shape_transform", "shape_vertex_start", "shape_vertex_count",
-             "convex_vertices", "convex_face_planes", "convex_face_vertices", "convex_edges", "body_q",
-             "body_inv_mass", "body_inv_inertia")
+    names = (
+        "shape_body",
+        "shape_type",
+        "shape_radius",
+        "shape_transform",
+        "shape_vertex_start",
+        "shape_vertex_count",
+        "convex_vertices",
+        "convex_face_planes",
+        "convex_face_vertices",
+        "convex_edges",
+        "body_q",
+        "body_inv_mass",
+        "body_inv_inertia",
+    )
     return {k: getattr(model, k).numpy().copy() for k in names}
 
 
 def bench(n_spheres: int, n_convex: int, repeat: int) -> dict:
     import coupling.sim.simulation as R
 
-    out = {"spheres": n_spheres, "convex": n_convex, "no_cache_s": [], "cache_s": [], "hulls_computed_no_cache": 0,
-           "hulls_computed_cache": 0}
+    out = {
+        "spheres": n_spheres,
+        "convex": n_convex,
+        "no_cache_s": [],
+        "cache_s": [],
+        "hulls_computed_no_cache": 0,
+        "hulls_computed_cache": 0,
+    }
     for rep in range(repeat):
         for mode in ("no_cache", "cache"):
             sim, rng = build_assembly(n_spheres, n_convex, seed=rep)
@@ -131,10 +150,12 @@ def main(argv=None) -> int:
 
     quiet_warp()
     res = bench(a.spheres, a.convex, a.repeat)
-    print(f"rebuild after one exchange, {a.spheres - a.convex} spheres + {a.convex} convex bodies (+1 replaced by 2): "
-          f"no cache {res['no_cache_median_s']:.3f} s ({res['hulls_computed_no_cache']} hulls computed), "
-          f"cache {res['cache_median_s']:.3f} s ({res['hulls_computed_cache']} hulls computed), "
-          f"ratio {res['ratio']:.1f}x")
+    print(
+        f"rebuild after one exchange, {a.spheres - a.convex} spheres + {a.convex} convex bodies (+1 replaced by 2): "
+        f"no cache {res['no_cache_median_s']:.3f} s ({res['hulls_computed_no_cache']} hulls computed), "
+        f"cache {res['cache_median_s']:.3f} s ({res['hulls_computed_cache']} hulls computed), "
+        f"ratio {res['ratio']:.1f}x"
+    )
     print(json.dumps(res))
     return 0
 

@@ -16,6 +16,7 @@ methods) and, for contact_colored, the colouring (colours, overflow contacts, ro
 ``--colour-tail`` runs contact_colored once per given SolverTuning.contact_colour_tail_max,
 the others once.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -105,9 +106,13 @@ def run(n, device, *, convex=False, sweeps=50, steps=5, seed=1, method="auto", g
     contacts = pipeline.contacts()
     tail = {} if colour_tail is None else {"contact_colour_tail_max": int(colour_tail)}
     tuning = dataclasses.replace(SolverTuning.for_device(device), graph_sweeps=bool(graph), **tail)
-    solver = SolverPGS(model, contact_capacity=pipeline.contact_capacity,
-                       options=SolverOptions(iterations=sweeps, tolerance=0.0, warm_start_factor=0.0, method=method),
-                       tuning=tuning, record_residuals=True)
+    solver = SolverPGS(
+        model,
+        contact_capacity=pipeline.contact_capacity,
+        options=SolverOptions(iterations=sweeps, tolerance=0.0, warm_start_factor=0.0, method=method),
+        tuning=tuning,
+        record_residuals=True,
+    )
     state = model.state()
     dt = 1.0e-5
     pipeline.collide(state, contacts)
@@ -134,15 +139,25 @@ def run(n, device, *, convex=False, sweeps=50, steps=5, seed=1, method="auto", g
 
     active = int((np.linalg.norm(contacts.numpy()["force"], axis=1) > 0).sum())
     out = {
-        "device": str(device), "method": solver.method, "graph_sweeps": bool(graph and wp.get_device(device).is_cuda),
-        "bodies": n, "shape": "convex" if convex else "sphere", "contacts": nc,
-        "active_contacts": active, "build_s": t_build, "collide_s_per_step": t_collide,
-        "solve_s_per_step": t_step, "sweeps": int(solver.iterations()),
+        "device": str(device),
+        "method": solver.method,
+        "graph_sweeps": bool(graph and wp.get_device(device).is_cuda),
+        "bodies": n,
+        "shape": "convex" if convex else "sphere",
+        "contacts": nc,
+        "active_contacts": active,
+        "build_s": t_build,
+        "collide_s_per_step": t_collide,
+        "solve_s_per_step": t_step,
+        "sweeps": int(solver.iterations()),
         "contact_iterations_per_s": nc * solver.iterations() / t_step,
-        "residual_m_per_s": {str(k): float(res[k - 1]) for k in (1, 5, 10, 20, 50, 100, 200, 500, 1000) if k <= res.size},
+        "residual_m_per_s": {
+            str(k): float(res[k - 1]) for k in (1, 5, 10, 20, 50, 100, 200, 500, 1000) if k <= res.size
+        },
         "residual_final_m_per_s": float(res[-1]) if res.size else None,
         "s_per_sweep": t_step / max(solver.iterations(), 1),
-        "violation_max_m_per_s": viol_max, "violation_mean_m_per_s": viol_mean,
+        "violation_max_m_per_s": viol_max,
+        "violation_mean_m_per_s": viol_mean,
         "sweeps_to_residual_fraction": {str(f): sweeps_to(f) for f in (0.5, 0.1, 0.01)},
         "colouring": solver.colour_stats(),
     }
@@ -158,15 +173,28 @@ def main(argv=None):
     p.add_argument("--convex", type=int, nargs="*", default=[])
     p.add_argument("--sweeps", type=int, default=100)
     p.add_argument("--steps", type=int, default=3)
-    p.add_argument("--method", nargs="+", default=["auto"],
-                   choices=list(METHODS),
-                   help="one or more methods, each run on the same packing")
-    p.add_argument("--graph", default="on", choices=["on", "off", "both"],
-                   help="CUDA graphs of the sweeps between convergence checks (SolverTuning.graph_sweeps); "
-                        "both: every case twice, off then on, in this run")
-    p.add_argument("--colour-tail", type=int, nargs="+", default=None,
-                   help="contact_colored: one or more SolverTuning.contact_colour_tail_max (0: one launch per "
-                        "colour), each run on the same packing; default: the solver's default")
+    p.add_argument(
+        "--method",
+        nargs="+",
+        default=["auto"],
+        choices=list(METHODS),
+        help="one or more methods, each run on the same packing",
+    )
+    p.add_argument(
+        "--graph",
+        default="on",
+        choices=["on", "off", "both"],
+        help="CUDA graphs of the sweeps between convergence checks (SolverTuning.graph_sweeps); "
+        "both: every case twice, off then on, in this run",
+    )
+    p.add_argument(
+        "--colour-tail",
+        type=int,
+        nargs="+",
+        default=None,
+        help="contact_colored: one or more SolverTuning.contact_colour_tail_max (0: one launch per "
+        "colour), each run on the same packing; default: the solver's default",
+    )
     args = p.parse_args(argv)
     wp.config.quiet = True
     wp.init()
@@ -178,8 +206,19 @@ def main(argv=None):
             coloured = (colour_method if method == "auto" else method) == "contact_colored"
             for tail in (args.colour_tail or [None]) if coloured else [None]:
                 for graph in graphs:
-                    _report(n, run(n, args.device, convex=convex, sweeps=args.sweeps, steps=args.steps,
-                                   method=method, graph=graph, colour_tail=tail))
+                    _report(
+                        n,
+                        run(
+                            n,
+                            args.device,
+                            convex=convex,
+                            sweeps=args.sweeps,
+                            steps=args.steps,
+                            method=method,
+                            graph=graph,
+                            colour_tail=tail,
+                        ),
+                    )
 
 
 def _report(n, r):
@@ -187,18 +226,25 @@ def _report(n, r):
     print(json.dumps(r), flush=True)
     last = max(r["residual_m_per_s"], key=int)
     col = r["colouring"]
-    colours = (f", {col['colours']} colours ({col['overflow_contacts']} overflow contacts, "
-               f"{col.get('tail_colours', 0)} tail colours of {col.get('tail_contacts', 0)} contacts, "
-               f"{col['rounds']} rounds)" if col else "")
-    print(f"bodies={n} {r['shape']} contacts={r['contacts']} method={r['method']} "
-          f"graph={r['graph_sweeps']}"
-          f"{colours}: collide {1e3 * r['collide_s_per_step']:.2f} ms, solve "
-          f"{1e3 * r['solve_s_per_step']:.2f} ms per step of {r['sweeps']} sweeps "
-          f"({1e3 * r['s_per_sweep']:.3f} ms per sweep), residual after {last} sweeps "
-          f"{r['residual_m_per_s'][last]:.3g} m/s, after the last ({r['sweeps']}) "
-          f"{r['residual_final_m_per_s'] if r['residual_final_m_per_s'] is not None else float('nan'):.3g} m/s, sweeps to 1/2, 1/10, 1/100 of the first: "
-          f"{list(r['sweeps_to_residual_fraction'].values())}, violation mean "
-          f"{r['violation_mean_m_per_s']:.3g} m/s", flush=True)
+    colours = (
+        f", {col['colours']} colours ({col['overflow_contacts']} overflow contacts, "
+        f"{col.get('tail_colours', 0)} tail colours of {col.get('tail_contacts', 0)} contacts, "
+        f"{col['rounds']} rounds)"
+        if col
+        else ""
+    )
+    print(
+        f"bodies={n} {r['shape']} contacts={r['contacts']} method={r['method']} "
+        f"graph={r['graph_sweeps']}"
+        f"{colours}: collide {1e3 * r['collide_s_per_step']:.2f} ms, solve "
+        f"{1e3 * r['solve_s_per_step']:.2f} ms per step of {r['sweeps']} sweeps "
+        f"({1e3 * r['s_per_sweep']:.3f} ms per sweep), residual after {last} sweeps "
+        f"{r['residual_m_per_s'][last]:.3g} m/s, after the last ({r['sweeps']}) "
+        f"{r['residual_final_m_per_s'] if r['residual_final_m_per_s'] is not None else float('nan'):.3g} m/s, sweeps to 1/2, 1/10, 1/100 of the first: "
+        f"{list(r['sweeps_to_residual_fraction'].values())}, violation mean "
+        f"{r['violation_mean_m_per_s']:.3g} m/s",
+        flush=True,
+    )
 
 
 if __name__ == "__main__":

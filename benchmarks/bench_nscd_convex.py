@@ -11,6 +11,7 @@ SAT path (penetrating) on their own.
 
 Prints JSON: pairs, contacts, ms per narrow-phase call, µs per pair, for each gap mix.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -90,9 +91,15 @@ def bench(n: int, budget: int, scale_range, repeat: int, device: str, seed: int 
         wp.synchronize_device(device)
         t1 = time.perf_counter()
         contacts.count.zero_()
-        launch_convex_narrow_phase(model=model, shape_world_q=bp.shape_world_q, pair_shape=bp.pair_shape,
-                                   pair_count=bp.pair_count, pair_capacity=bp.pair_capacity, contacts=contacts,
-                                   margin=pipe.margin)
+        launch_convex_narrow_phase(
+            model=model,
+            shape_world_q=bp.shape_world_q,
+            pair_shape=bp.pair_shape,
+            pair_count=bp.pair_count,
+            pair_capacity=bp.pair_capacity,
+            contacts=contacts,
+            margin=pipe.margin,
+        )
         wp.synchronize_device(device)
         t2 = time.perf_counter()
         t_bp.append(t1 - t0)
@@ -132,7 +139,11 @@ def main() -> None:
     wp.config.quiet = True
     wp.init()
     out = []
-    for label, rng_scale in (("mixed", (0.997, 1.002)), ("separated", (0.994, 0.999)), ("penetrating", (1.0005, 1.002))):
+    for label, rng_scale in (
+        ("mixed", (0.997, 1.002)),
+        ("separated", (0.994, 0.999)),
+        ("penetrating", (1.0005, 1.002)),
+    ):
         res = bench(args.cells, args.budget, rng_scale, args.repeat, args.device)
         res["case"] = label
         out.append(res)

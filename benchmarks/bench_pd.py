@@ -5,12 +5,12 @@ accuracy–cost table of the crushing check for h = 0.11 d, 0.075 d, 0.055 d, 0.
     python benchmarks/bench_pd.py --device cpu --batch 1 16 --table 0.11 0.075
     python benchmarks/bench_pd.py --device cuda:0 --batch 1 64 512 --table 0.11 0.075 0.055 0.04
 """
+
 from __future__ import annotations
 
 import argparse
 import datetime
 import json
-import math
 import time
 
 import numpy as np
@@ -35,8 +35,17 @@ def build(n_grains, spacing_ratio, device, diameter=1.7e-3):
     return b.finalize(device)
 
 
-def bond_rate(n_grains, spacing_ratio, device, iterations, max_registers=(None,), fast_math=(False,),
-              packed=(True,), slot_loads=(("auto", "auto"),), active_fractions=()):
+def bond_rate(
+    n_grains,
+    spacing_ratio,
+    device,
+    iterations,
+    max_registers=(None,),
+    fast_math=(False,),
+    packed=(True,),
+    slot_loads=(("auto", "auto"),),
+    active_fractions=(),
+):
     """Bond evaluations per second of one ADR iteration for each register cap, fast math,
     packed-loads and slot-loads choice (one model; ``slot_loads``: :func:`parse_slot_loads`
     items), with the split between the launches (each replayed ``iterations`` times alone).
@@ -52,8 +61,9 @@ def bond_rate(n_grains, spacing_ratio, device, iterations, max_registers=(None,)
     model = build(n_grains, spacing_ratio, device)
     t_build = time.perf_counter() - t0
     rows = []
-    for cap, fast, pk, (dl, fl) in [(c, f, q, m) for c in max_registers for f in fast_math for q in packed
-                                    for m in slot_loads]:
+    for cap, fast, pk, (dl, fl) in [
+        (c, f, q, m) for c in max_registers for f in fast_math for q in packed for m in slot_loads
+    ]:
         kw = {}
         if cap is not None:  # None: the solver's default cap
             kw["max_registers"] = cap
@@ -97,25 +107,33 @@ def bond_rate(n_grains, spacing_ratio, device, iterations, max_registers=(None,)
             ta = (time.perf_counter() - t1) / iterations
             solver.grain_active.assign(np.ones(G, dtype=np.int32))
             nb = int(model.bond_count * np.count_nonzero(on) / G)  # grains alike: bonds of the active ones
-            partial.append({"active_fraction": float(np.count_nonzero(on) / G), "iteration_s": ta,
-                            "active_bond_evals_per_s": nb / ta, "time_vs_full": ta * iterations / dt})
-        rows.append({
-            "grains": n_grains,
-            "points": model.point_count,
-            "bonds": model.bond_count,
-            "slots": model.bond_slot_count,
-            "max_registers": solver.max_registers,
-            "fast_math": opts.fast_math,
-            "packed_loads": tuning.packed_loads,
-            "slot_loads": list(solver.slot_loads),
-            "iteration_s": dt / iterations,
-            "bond_evals_per_s": model.bond_count * iterations / dt,
-            "launch_split_s": split,
-            "build_s": t_build,
-            "dram_bytes_per_iteration": nbytes,
-            "dram_bytes_per_bond": nbytes / model.bond_count,
-            "partly_active": partial,
-        })
+            partial.append(
+                {
+                    "active_fraction": float(np.count_nonzero(on) / G),
+                    "iteration_s": ta,
+                    "active_bond_evals_per_s": nb / ta,
+                    "time_vs_full": ta * iterations / dt,
+                }
+            )
+        rows.append(
+            {
+                "grains": n_grains,
+                "points": model.point_count,
+                "bonds": model.bond_count,
+                "slots": model.bond_slot_count,
+                "max_registers": solver.max_registers,
+                "fast_math": opts.fast_math,
+                "packed_loads": tuning.packed_loads,
+                "slot_loads": list(solver.slot_loads),
+                "iteration_s": dt / iterations,
+                "bond_evals_per_s": model.bond_count * iterations / dt,
+                "launch_split_s": split,
+                "build_s": t_build,
+                "dram_bytes_per_iteration": nbytes,
+                "dram_bytes_per_bond": nbytes / model.bond_count,
+                "partly_active": partial,
+            }
+        )
     return rows
 
 
@@ -186,24 +204,50 @@ def main():
     p.add_argument("--spacing-ratio", type=float, default=0.055)
     p.add_argument("--batch", type=int, nargs="*", default=[1, 16])
     p.add_argument("--iterations", type=int, default=20)
-    p.add_argument("--max-registers", type=int, nargs="*", default=None,
-                   help="register caps per CUDA thread of the bond kernels to compare (default: the solver's; 0 = none; "
-                        "benchmarks/kernel_resources.py prints registers, spills and occupancy)")
-    p.add_argument("--fast-math", choices=("off", "on", "both"), default="off",
-                   help="bond kernels built with CUDA fast math (ADROptions.fast_math; ignored on the CPU)")
-    p.add_argument("--packed", choices=("off", "on", "both"), default="both",
-                   help="bond kernels with 128-bit packed loads (ADRTuning.packed_loads); both: side by side")
-    p.add_argument("--slot-loads", nargs="*", default=["auto"],
-                   help="how the bond kernels read slot indices and flags (ADRTuning.dilatation_slot_loads, "
-                        "force_slot_loads), each run side by side: auto, plain, prefetch (next slot's index during "
-                        "this slot's gather), compact_prefetch (16-bit deltas and intact bits, read like prefetch), "
-                        "or D/F for the dilatation and force kernels apart, e.g. prefetch/compact_prefetch")
+    p.add_argument(
+        "--max-registers",
+        type=int,
+        nargs="*",
+        default=None,
+        help="register caps per CUDA thread of the bond kernels to compare (default: the solver's; 0 = none; "
+        "benchmarks/kernel_resources.py prints registers, spills and occupancy)",
+    )
+    p.add_argument(
+        "--fast-math",
+        choices=("off", "on", "both"),
+        default="off",
+        help="bond kernels built with CUDA fast math (ADROptions.fast_math; ignored on the CPU)",
+    )
+    p.add_argument(
+        "--packed",
+        choices=("off", "on", "both"),
+        default="both",
+        help="bond kernels with 128-bit packed loads (ADRTuning.packed_loads); both: side by side",
+    )
+    p.add_argument(
+        "--slot-loads",
+        nargs="*",
+        default=["auto"],
+        help="how the bond kernels read slot indices and flags (ADRTuning.dilatation_slot_loads, "
+        "force_slot_loads), each run side by side: auto, plain, prefetch (next slot's index during "
+        "this slot's gather), compact_prefetch (16-bit deltas and intact bits, read like prefetch), "
+        "or D/F for the dilatation and force kernels apart, e.g. prefetch/compact_prefetch",
+    )
     p.add_argument("--table", type=float, nargs="*", default=[0.11, 0.075])
-    p.add_argument("--bandwidth", type=float, default=0.0,
-                   help="card memory bandwidth in GB/s for the roofline line (H100 SXM: 3350, H200: 4800)")
-    p.add_argument("--active-fraction", type=float, nargs="*", default=[],
-                   help="also time iterations with only this share of the grains active (0 < f <= 1; the cost of "
-                        "grains that finished while the batch runs on)")
+    p.add_argument(
+        "--bandwidth",
+        type=float,
+        default=0.0,
+        help="card memory bandwidth in GB/s for the roofline line (H100 SXM: 3350, H200: 4800)",
+    )
+    p.add_argument(
+        "--active-fraction",
+        type=float,
+        nargs="*",
+        default=[],
+        help="also time iterations with only this share of the grains active (0 < f <= 1; the cost of "
+        "grains that finished while the batch runs on)",
+    )
     p.add_argument("--weibull-batch", type=int, default=0, help="also crush this many grains at once (analyses/s)")
     p.add_argument("--weibull-ratio", type=float, default=0.11, help="h/d of the batched crush")
     a = p.parse_args()
@@ -214,31 +258,46 @@ def main():
     wp.init()
     print(f"# bench_pd {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC device={a.device}")
     for n in a.batch:
-        for r in bond_rate(n, a.spacing_ratio, a.device, a.iterations, a.max_registers or (None,),
-                           {"off": (False,), "on": (True,), "both": (False, True)}[a.fast_math],
-                           {"off": (False,), "on": (True,), "both": (False, True)}[a.packed],
-                           parse_slot_loads(a.slot_loads), a.active_fraction):
+        for r in bond_rate(
+            n,
+            a.spacing_ratio,
+            a.device,
+            a.iterations,
+            a.max_registers or (None,),
+            {"off": (False,), "on": (True,), "both": (False, True)}[a.fast_math],
+            {"off": (False,), "on": (True,), "both": (False, True)}[a.packed],
+            parse_slot_loads(a.slot_loads),
+            a.active_fraction,
+        ):
             print(json.dumps(r))
             sp = r["launch_split_s"]
-            print(f"grains={n:4d} points={r['points']:8d} bonds={r['bonds']:10d} "
-                  f"max_registers={r['max_registers'] or '-'} fast_math={'on' if r['fast_math'] else 'off'} "
-                  f"packed={'on ' if r['packed_loads'] else 'off'} loads={'/'.join(r['slot_loads']):17s} "
-                  f"{r['bond_evals_per_s'] / 1e9:8.3f} G bond evals/s  {r['iteration_s'] * 1e3:8.2f} ms/iteration "
-                  f"(dilatation {sp['dilatation_s'] * 1e3:.2f}, force {sp['force_s'] * 1e3:.2f}, update "
-                  f"{sp['update_s'] * 1e3:.2f} ms alone)  build {r['build_s']:.1f} s")
+            print(
+                f"grains={n:4d} points={r['points']:8d} bonds={r['bonds']:10d} "
+                f"max_registers={r['max_registers'] or '-'} fast_math={'on' if r['fast_math'] else 'off'} "
+                f"packed={'on ' if r['packed_loads'] else 'off'} loads={'/'.join(r['slot_loads']):17s} "
+                f"{r['bond_evals_per_s'] / 1e9:8.3f} G bond evals/s  {r['iteration_s'] * 1e3:8.2f} ms/iteration "
+                f"(dilatation {sp['dilatation_s'] * 1e3:.2f}, force {sp['force_s'] * 1e3:.2f}, update "
+                f"{sp['update_s'] * 1e3:.2f} ms alone)  build {r['build_s']:.1f} s"
+            )
             for q in r["partly_active"]:
-                print(f"    {100 * q['active_fraction']:5.1f} % of the grains active: {q['iteration_s'] * 1e3:.3f} ms/iteration "
-                      f"({q['time_vs_full']:.3f} of the full batch's), {q['active_bond_evals_per_s'] / 1e9:.3f} G active bond "
-                      f"evals/s")
+                print(
+                    f"    {100 * q['active_fraction']:5.1f} % of the grains active: {q['iteration_s'] * 1e3:.3f} ms/iteration "
+                    f"({q['time_vs_full']:.3f} of the full batch's), {q['active_bond_evals_per_s'] / 1e9:.3f} G active bond "
+                    f"evals/s"
+                )
             if a.bandwidth > 0:
                 roof = a.bandwidth * 1e9 / r["dram_bytes_per_bond"]
-                print(f"    roofline: {r['dram_bytes_per_bond']:.1f} B/bond at {a.bandwidth:.0f} GB/s -> "
-                      f"{roof / 1e9:.0f} G bond evals/s; measured {100 * r['bond_evals_per_s'] / roof:.0f} % of it")
+                print(
+                    f"    roofline: {r['dram_bytes_per_bond']:.1f} B/bond at {a.bandwidth:.0f} GB/s -> "
+                    f"{roof / 1e9:.0f} G bond evals/s; measured {100 * r['bond_evals_per_s'] / roof:.0f} % of it"
+                )
     for sr in a.table:
         r = crush_row(sr, a.device)
         print(json.dumps(r))
-        print(f"h={sr:.3f}d points={r['points']:6d} peak={r['peak_force_N']:8.2f} N ({r['strength_MPa']:.1f} MPa) "
-              f"fragments={r['n_fragments']} fines={100 * r['fines_fraction']:.1f}% time={r['time_s']:.1f} s")
+        print(
+            f"h={sr:.3f}d points={r['points']:6d} peak={r['peak_force_N']:8.2f} N ({r['strength_MPa']:.1f} MPa) "
+            f"fragments={r['n_fragments']} fines={100 * r['fines_fraction']:.1f}% time={r['time_s']:.1f} s"
+        )
     if a.weibull_batch:
         one = crush_row(a.weibull_ratio, a.device, n_grains=1)
         print(f"single grain at h={a.weibull_ratio}d: {one['grain_analyses_per_s']:.3f} grain analyses/s")

@@ -17,6 +17,7 @@ and with ``--profile`` the host functions that took the most time (cProfile).
 
 Only sphere candidates are saved (the specimen's grains are spheres before any breakage).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -49,13 +50,18 @@ def save_cases(path, cases, **meta) -> None:
     if any(c.pieces for c in cases):
         raise ValueError("only sphere candidates can be saved")
     np.savez_compressed(
-        path, body_id=np.array([c.body_id for c in cases], dtype=np.int64),
-        volume=np.array([c.volume for c in cases]), gc=np.array([c.gc for c in cases]),
-        radius=np.array([c.radius for c in cases]), position=np.array([c.position for c in cases]).reshape(-1, 3),
+        path,
+        body_id=np.array([c.body_id for c in cases], dtype=np.int64),
+        volume=np.array([c.volume for c in cases]),
+        gc=np.array([c.gc for c in cases]),
+        radius=np.array([c.radius for c in cases]),
+        position=np.array([c.position for c in cases]).reshape(-1, 3),
         orientation=np.array([c.orientation for c in cases]).reshape(-1, 4),
         contact_count=np.array([len(c.points) for c in cases], dtype=np.int64),
         points=np.concatenate([c.points for c in cases]).reshape(-1, 3),
-        forces=np.concatenate([c.forces for c in cases]).reshape(-1, 3), meta=json.dumps(meta))
+        forces=np.concatenate([c.forces for c in cases]).reshape(-1, 3),
+        meta=json.dumps(meta),
+    )
 
 
 def load_cases(path, max_grains: int | None = None) -> tuple[list, dict]:
@@ -66,10 +72,19 @@ def load_cases(path, max_grains: int | None = None) -> tuple[list, dict]:
     ends = np.cumsum(z["contact_count"])
     starts = ends - z["contact_count"]
     n = len(z["body_id"]) if max_grains is None else min(int(max_grains), len(z["body_id"]))
-    cases = [GrainLoadCase(body_id=int(z["body_id"][k]), volume=float(z["volume"][k]), gc=float(z["gc"][k]),
-                           position=z["position"][k], orientation=z["orientation"][k],
-                           points=z["points"][starts[k]:ends[k]], forces=z["forces"][starts[k]:ends[k]],
-                           radius=float(z["radius"][k])) for k in range(n)]
+    cases = [
+        GrainLoadCase(
+            body_id=int(z["body_id"][k]),
+            volume=float(z["volume"][k]),
+            gc=float(z["gc"][k]),
+            position=z["position"][k],
+            orientation=z["orientation"][k],
+            points=z["points"][starts[k] : ends[k]],
+            forces=z["forces"][starts[k] : ends[k]],
+            radius=float(z["radius"][k]),
+        )
+        for k in range(n)
+    ]
     return cases, json.loads(str(z["meta"]))
 
 
@@ -88,9 +103,28 @@ def dump(a) -> dict:
     log = io.StringIO()  # the paper case's own lines and its report of the stop are not this tool's
     with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
         try:
-            pc.main(["--device", a.device, "--grains", "5000", "--specimen", str(a.specimen), "--budget", "600",
-                     "--wall-limit", "900", "--screening-interval", str(a.steps), "--unbalanced-limit", "1.0",
-                     "--progress-every", "1e9", "--out", tmp])
+            pc.main(
+                [
+                    "--device",
+                    a.device,
+                    "--grains",
+                    "5000",
+                    "--specimen",
+                    str(a.specimen),
+                    "--budget",
+                    "600",
+                    "--wall-limit",
+                    "900",
+                    "--screening-interval",
+                    str(a.steps),
+                    "--unbalanced-limit",
+                    "1.0",
+                    "--progress-every",
+                    "1e9",
+                    "--out",
+                    tmp,
+                ]
+            )
         except _Dumped:
             pass
         finally:
@@ -116,11 +150,13 @@ def fragment_statistics(res) -> dict:
     nfrag = np.array([len(g.fragments) for g in broken], dtype=np.int64)
     vol_b = sum(g.grain_volume for g in broken)
     vol = sum(g.grain_volume for g in res.grains)
-    return {"broken_fraction": round(len(broken) / max(len(res.grains), 1), 4),
-            "fragments_per_broken_mean": round(float(nfrag.mean()), 3) if len(nfrag) else None,
-            "fragments_per_broken_histogram": {int(k): int(v) for k, v in zip(*np.unique(nfrag, return_counts=True))},
-            "fines_percent_of_broken": round(100 * sum(g.fines_volume for g in broken) / vol_b, 3) if vol_b else None,
-            "fines_percent_of_all": round(100 * sum(g.fines_volume for g in res.grains) / vol, 3) if vol else None}
+    return {
+        "broken_fraction": round(len(broken) / max(len(res.grains), 1), 4),
+        "fragments_per_broken_mean": round(float(nfrag.mean()), 3) if len(nfrag) else None,
+        "fragments_per_broken_histogram": {int(k): int(v) for k, v in zip(*np.unique(nfrag, return_counts=True))},
+        "fines_percent_of_broken": round(100 * sum(g.fines_volume for g in broken) / vol_b, 3) if vol_b else None,
+        "fines_percent_of_all": round(100 * sum(g.fines_volume for g in res.grains) / vol, 3) if vol else None,
+    }
 
 
 def run(a) -> dict:
@@ -147,17 +183,37 @@ def run(a) -> dict:
     if prof:
         prof.disable()
     wall = time.perf_counter() - t0
-    out = {"device": a.device, "grains": len(cases), "points": res.points, "iterations": res.iterations,
-           "activity": (round(res.active_point_iterations / (res.points * res.iterations), 4)
-                        if res.points and res.iterations else None),
-           "launched": (round(res.launched_point_iterations / (res.points * res.iterations), 4)
-                        if res.points and res.iterations else None),
-           "load_steps": res.load_steps, "wall_s": round(wall, 3), "build_s": round(res.build_time, 3),
-           "solve_s": round(res.solve_time, 3), "grain_analyses_per_s": round(len(cases) / wall, 3),
-           "broken": int(sum(g.broken for g in res.grains)), "fast_math": bool(hook.pd.fast_math),
-           "pd_resolution": a.pd_resolution, "cases": str(a.cases), "dumped_after_steps": meta.get("steps"),
-           "time_split_s": {k: round(v, 3) for k, v in res.time_split.items()}, "check_counts": res.check_counts,
-           **fragment_statistics(res), "pd_overrides": list(a.set or []), "gc_scale": a.gc_scale}
+    out = {
+        "device": a.device,
+        "grains": len(cases),
+        "points": res.points,
+        "iterations": res.iterations,
+        "activity": (
+            round(res.active_point_iterations / (res.points * res.iterations), 4)
+            if res.points and res.iterations
+            else None
+        ),
+        "launched": (
+            round(res.launched_point_iterations / (res.points * res.iterations), 4)
+            if res.points and res.iterations
+            else None
+        ),
+        "load_steps": res.load_steps,
+        "wall_s": round(wall, 3),
+        "build_s": round(res.build_time, 3),
+        "solve_s": round(res.solve_time, 3),
+        "grain_analyses_per_s": round(len(cases) / wall, 3),
+        "broken": int(sum(g.broken for g in res.grains)),
+        "fast_math": bool(hook.pd.fast_math),
+        "pd_resolution": a.pd_resolution,
+        "cases": str(a.cases),
+        "dumped_after_steps": meta.get("steps"),
+        "time_split_s": {k: round(v, 3) for k, v in res.time_split.items()},
+        "check_counts": res.check_counts,
+        **fragment_statistics(res),
+        "pd_overrides": list(a.set or []),
+        "gc_scale": a.gc_scale,
+    }
     if prof:
         s = io.StringIO()
         pstats.Stats(prof, stream=s).sort_stats("tottime").print_stats(15)
@@ -179,12 +235,25 @@ def main(argv=None) -> dict:
     r.add_argument("--max-grains", type=int, default=None, help="the first N candidates only")
     r.add_argument("--fast-math", choices=("default", "on", "off"), default="default")
     r.add_argument("--profile", action="store_true", help="cProfile of the timed batch (host functions)")
-    r.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                   help="[pd] scene overrides, e.g. spacing_ratio=0.04 after_split=largest_piece crushed_damage=0.9")
-    r.add_argument("--gc-scale", type=float, default=1.0,
-                   help="multiply every candidate's G_c (J/m²) by this (e.g. calibrated against Table 1 grains)")
-    r.add_argument("--pd-resolution", choices=("paper", "ci"), default="paper",
-                   help="paper: h = 0.055 d, 4 N load steps; ci: h = 0.1 d, 10 N steps (paper_case.py)")
+    r.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="[pd] scene overrides, e.g. spacing_ratio=0.04 after_split=largest_piece crushed_damage=0.9",
+    )
+    r.add_argument(
+        "--gc-scale",
+        type=float,
+        default=1.0,
+        help="multiply every candidate's G_c (J/m²) by this (e.g. calibrated against Table 1 grains)",
+    )
+    r.add_argument(
+        "--pd-resolution",
+        choices=("paper", "ci"),
+        default="paper",
+        help="paper: h = 0.055 d, 4 N load steps; ci: h = 0.1 d, 10 N steps (paper_case.py)",
+    )
     a = ap.parse_args(argv)
     out = dump(a) if a.cmd == "dump" else run(a)
     print(json.dumps(out))

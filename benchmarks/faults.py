@@ -21,6 +21,7 @@ one line per kill and the count that matched.
 
 Exit status 0 when every resumed run matched, 1 otherwise.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -86,8 +87,10 @@ def end_state(out_dir: Path) -> dict:
 
     path = out_dir / "run.h5"
     snap = read_snapshot(path)
-    state = {f"bodies/{k}": snap["bodies"][k] for k in ("id", "radius", "mass", "inertia", "position", "orientation",
-                                                        "velocity", "angular_velocity")}
+    state = {
+        f"bodies/{k}": snap["bodies"][k]
+        for k in ("id", "radius", "mass", "inertia", "position", "orientation", "velocity", "angular_velocity")
+    }
     state["walls/position"] = snap["walls"]["position"]
     state["snapshot_step"] = np.int64(snap["attrs"]["step"])
     state.update({f"series/{k}": v for k, v in read_series(path).items()})
@@ -140,9 +143,14 @@ def what_was_left(run_dir: Path) -> str:
 
 def start(scene_file: Path, out_dir: Path, every_strain: float, pace: Path) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
-    return subprocess.Popen([sys.executable, "-c", CHILD, str(scene_file), str(out_dir), str(every_strain), str(pace)],
-                            cwd=ROOT, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    return subprocess.Popen(
+        [sys.executable, "-c", CHILD, str(scene_file), str(out_dir), str(every_strain), str(pace)],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+    )
 
 
 def main(argv=None) -> int:
@@ -150,9 +158,13 @@ def main(argv=None) -> int:
     ap.add_argument("--kills", type=int, default=10, help="number of kill moments (default 10)")
     ap.add_argument("--seed", type=int, default=1, help="seed of the kill moments")
     ap.add_argument("--work", default=str(ROOT / "runs" / "faults"), help="work directory (emptied first)")
-    ap.add_argument("--checkpoint-strain", type=float, default=0.001,
-                    help="axial strain between checkpoints (default 0.001: at every output interval from the "
-                         "second on, so that kills leave checkpoints as well as snapshots to resume from)")
+    ap.add_argument(
+        "--checkpoint-strain",
+        type=float,
+        default=0.001,
+        help="axial strain between checkpoints (default 0.001: at every output interval from the "
+        "second on, so that kills leave checkpoints as well as snapshots to resume from)",
+    )
     a = ap.parse_args(argv)
     from coupling.jobs.run import run_scene
     from coupling.sim.simulation import quiet_warp
@@ -181,9 +193,11 @@ def main(argv=None) -> int:
         print(err.decode()[-2000:], file=sys.stderr)
         return 1
     timed = differences(reference, end_state(work / "timed"))
-    print(f"reference: {ref['steps']} steps, {ref.get('crushing_events', 0)} breakage(s), {ref['particles']} bodies at "
-          f"the end; an uninterrupted run in a fresh process takes {span:.1f} s"
-          f"{'' if not timed else f' (and differs from the reference in {timed[:5]})'}")
+    print(
+        f"reference: {ref['steps']} steps, {ref.get('crushing_events', 0)} breakage(s), {ref['particles']} bodies at "
+        f"the end; an uninterrupted run in a fresh process takes {span:.1f} s"
+        f"{'' if not timed else f' (and differs from the reference in {timed[:5]})'}"
+    )
     # a moment is a step of the run (uniform over its steps; the kill comes as the run reaches
     # it, so the moments cover the run however loaded the machine is), or, for one in ten, a
     # time during the start (imports, specimen, the first records): uniform over its first second
@@ -226,8 +240,11 @@ def main(argv=None) -> int:
         except Exception as exc:  # noqa: BLE001 - a failed resume is a result here
             ok, detail = False, f": resume failed: {type(exc).__name__}: {exc}"
         matched += ok
-        print(f"kill {k + 1:2d} {when} ({state_at_kill}); resumed in {time.perf_counter() - t1:5.1f} s: "
-              f"{'bit-identical' if ok else 'MISMATCH'}{detail}", flush=True)
+        print(
+            f"kill {k + 1:2d} {when} ({state_at_kill}); resumed in {time.perf_counter() - t1:5.1f} s: "
+            f"{'bit-identical' if ok else 'MISMATCH'}{detail}",
+            flush=True,
+        )
     print(f"{matched} of {len(moments)} killed and resumed runs matched the uninterrupted run bit for bit")
     return 0 if matched == len(moments) else 1
 

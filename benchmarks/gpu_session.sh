@@ -54,7 +54,7 @@ done
 step bench_nscd ${NSCD_MAX:-60} python benchmarks/bench_nscd.py --device cuda:0 --bodies ${NSCD_BODIES:-5000 80000} --sweeps 100 --steps 2 --method contact_colored --graph on
 # the newest CUDA paths (contact_colored, fast-math bond kernels, the PD batch's device component summary) checked by their tests
 PDNSCD_TEST_DEVICES=cuda:0 step gpu_tests ${TESTS_MAX:-240} python -m pytest -q -p no:cacheprovider \
-  tests/test_nscd_contact_colour.py tests/test_pd_solver.py tests/test_pd_exchange.py tests/test_replacement.py
+  tests/nscd/test_nscd_contact_colour.py tests/pd/test_pd_solver.py tests/pd/test_pd_exchange.py tests/coupling/test_replacement.py
 step bench_coupling_pd 60 python benchmarks/bench_coupling.py pd --grains 64 --spacing 0.055 --device cuda:0
 # the PD batch of the paper specimen's first screening at the paper's loads, profiled, with its
 # time split: the committed 600-step batch (PDB_CASES; benchmarks/specimens/README.md), else one

@@ -11,6 +11,7 @@ blocks of Warp's 256 threads, at most 64 resident warps:
 warps/SM = min(64, 8 · floor(65536 / (256 · ceil8(regs)))).
 A frame > 0 B means registers spilled to local memory.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -33,7 +34,7 @@ def _sections(data: bytes):
     stroff = secs[shstrndx][4]
 
     def name(o):
-        return data[stroff + o:data.index(b"\0", stroff + o)].decode()
+        return data[stroff + o : data.index(b"\0", stroff + o)].decode()
 
     return [(name(s[0]), s[1], s[4], s[5], s[6]) for s in secs]  # name, type, offset, size, link
 
@@ -48,7 +49,7 @@ def cubin_resources(path) -> dict:
             stroff = secs[link][2]
             for k in range(size // 24):
                 st_name = struct.unpack_from("<I", data, off + 24 * k)[0]
-                syms.append(data[stroff + st_name:data.index(b"\0", stroff + st_name)].decode())
+                syms.append(data[stroff + st_name : data.index(b"\0", stroff + st_name)].decode())
     out = {}
     for name, _typ, off, size, _link in secs:
         if not name.startswith(".nv.info"):
@@ -81,11 +82,19 @@ def main(argv=None):
     p.add_argument("--arch", type=int, default=90)
     p.add_argument("--max-registers", type=int, nargs="*", default=[0])
     p.add_argument("--fast-math", choices=("off", "on", "both"), default="off")
-    p.add_argument("--packed", choices=("off", "on", "both"), default="both",
-                   help="bond kernels with 128-bit packed loads (ADRTuning.packed_loads)")
-    p.add_argument("--slot-loads", nargs="*", default=["plain"],
-                   help="slot loads of the (dilatation, force) kernels (ADRTuning.dilatation_slot_loads, "
-                        "force_slot_loads): plain, prefetch, compact_prefetch, or D/F; auto = CUDA's pair")
+    p.add_argument(
+        "--packed",
+        choices=("off", "on", "both"),
+        default="both",
+        help="bond kernels with 128-bit packed loads (ADRTuning.packed_loads)",
+    )
+    p.add_argument(
+        "--slot-loads",
+        nargs="*",
+        default=["plain"],
+        help="slot loads of the (dilatation, force) kernels (ADRTuning.dilatation_slot_loads, "
+        "force_slot_loads): plain, prefetch, compact_prefetch, or D/F; auto = CUDA's pair",
+    )
     a = p.parse_args(argv)
     import warp as wp
 
@@ -94,20 +103,25 @@ def main(argv=None):
     from pd import solver_kernels as K
 
     print(f"# PD bond kernels, sm_{a.arch} (NVRTC, ahead of time)")
-    print("| kernel | grains | scatter | max_registers | fast math | packed | slot loads | "
-          "registers | frame (B) | warps / SM |")
+    print(
+        "| kernel | grains | scatter | max_registers | fast math | packed | slot loads | "
+        "registers | frame (B) | warps / SM |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|")
     fasts = {"off": (False,), "on": (True,), "both": (False, True)}[a.fast_math]
     packs = {"off": (False,), "on": (True,), "both": (False, True)}[a.packed]
     from benchmarks.bench_pd import parse_slot_loads
     from pd.tuning import AUTO_SLOT_LOADS
 
-    loads = [tuple(AUTO_SLOT_LOADS["cuda"][k] if m == "auto" else m for k, m in enumerate(pair))
-             for pair in parse_slot_loads(a.slot_loads)]
+    loads = [
+        tuple(AUTO_SLOT_LOADS["cuda"][k] if m == "auto" else m for k, m in enumerate(pair))
+        for pair in parse_slot_loads(a.slot_loads)
+    ]
     with tempfile.TemporaryDirectory() as tmp:
         for lattice_only in (False, True):
-            for cap, fast, packed, (dl, fl) in [(c, f, q, m) for c in a.max_registers for f in fasts for q in packs
-                                                for m in loads]:
+            for cap, fast, packed, (dl, fl) in [
+                (c, f, q, m) for c in a.max_registers for f in fasts for q in packs for m in loads
+            ]:
                 for scatter in (True, False):
                     kernels = K.bond_kernels(cap, lattice_only, scatter, fast, packed, dl, fl)
                     # the force kernel has no scatter: listed once, with the scatter pair
@@ -121,10 +135,13 @@ def main(argv=None):
                                 name = "dilatation" if "dilatation" in sym else "force"
                                 mode = dl if name == "dilatation" else fl
                                 regs = r.get("registers", 0)
-                                print(f"| {name} | {'lattice' if lattice_only else 'any'} | "
-                                      f"{'yes' if scatter or name == 'force' else 'no'} | {cap or '-'} | "
-                                      f"{'on' if fast else 'off'} | {'on' if packed else 'off'} | {mode} | "
-                                      f"{regs} | {r.get('frame_bytes', 0)} | {warps_per_sm(regs)} |", flush=True)
+                                print(
+                                    f"| {name} | {'lattice' if lattice_only else 'any'} | "
+                                    f"{'yes' if scatter or name == 'force' else 'no'} | {cap or '-'} | "
+                                    f"{'on' if fast else 'off'} | {'on' if packed else 'off'} | {mode} | "
+                                    f"{regs} | {r.get('frame_bytes', 0)} | {warps_per_sm(regs)} |",
+                                    flush=True,
+                                )
 
 
 if __name__ == "__main__":

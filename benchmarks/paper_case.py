@@ -33,11 +33,11 @@ strain). ``warmup`` gives the first steps' time against the steady per-step time
 ``--pd-resolution ci`` (h = 0.1 d, kappa = 1.7, 10 N load steps, as configs/triaxial_crush_small.toml)
 and ``--max-candidates`` make CPU runs affordable; the defaults are the paper's.
 """
+
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import signal
 import sys
 import threading
@@ -47,11 +47,11 @@ from pathlib import Path
 
 import numpy as np
 
-T_PROCESS = time.perf_counter()
 ROOT = Path(__file__).resolve().parents[1]
 if not __package__:  # run as a script (python benchmarks/paper_case.py): this checkout's packages first
     sys.path.insert(0, str(ROOT))
 
+from benchmarks.paper_case_support import T_PROCESS, Heartbeat, _elapsed, device_name, warp_compile  # noqa: E402, F401
 from coupling.jobs.run import ShearObserver  # noqa: E402 - after the path (numpy only; Warp comes later)
 
 PAPER_CONFIG = ROOT / "configs" / "triaxial_crush_b0p5_s12.toml"
@@ -59,10 +59,30 @@ NWALLS = 6
 
 #: keys of the final JSON line (tests/test_paper_case.py checks them)
 RESULT_KEYS = (
-    "device", "device_name", "grains", "steps", "held_steps", "strain_reached", "strain_percent", "wall_s_per_1pct_strain",
-    "projected_hours_to_60pct", "time_split_s", "pd_grains_analysed", "pd_grains_per_s", "bodies_start",
-    "bodies_end", "crushing_events", "screenings", "warp_compile_s", "warmup", "setup_s", "consolidation",
-    "shear_wall_s", "stopped", "total_wall_s", "settings",
+    "device",
+    "device_name",
+    "grains",
+    "steps",
+    "held_steps",
+    "strain_reached",
+    "strain_percent",
+    "wall_s_per_1pct_strain",
+    "projected_hours_to_60pct",
+    "time_split_s",
+    "pd_grains_analysed",
+    "pd_grains_per_s",
+    "bodies_start",
+    "bodies_end",
+    "crushing_events",
+    "screenings",
+    "warp_compile_s",
+    "warmup",
+    "setup_s",
+    "consolidation",
+    "shear_wall_s",
+    "stopped",
+    "total_wall_s",
+    "settings",
 )
 
 
@@ -70,11 +90,6 @@ class _Stop(Exception):
     """SIGTERM / SIGINT: finish and print what there is."""
 
 
-def _elapsed() -> float:
-    return time.perf_counter() - T_PROCESS
-
-
-# ---------------------------------------------------------------------------- scene
 def _override_pd_kernels(slot_loads: str | None, max_registers: int | None) -> dict:
     """Set this process's automatic CUDA bond-kernel choice (``--pd-slot-loads D/F``,
     ``--pd-max-registers``) and return the choice in force: (dilatation, force) slot loads and
@@ -96,11 +111,23 @@ def _override_pd_kernels(slot_loads: str | None, max_registers: int | None) -> d
     return {"slot_loads": list(ps.AUTO_SLOT_LOADS["cuda"]), "max_registers_non_plain": ps.AUTO_REGISTERS_NON_PLAIN}
 
 
-def build_scene(*, grains: int, device: str, pd_resolution: str = "paper", max_candidates: int | None = None,
-                screening_interval: int | None = None, relax_steps: int | None = None, iterations: int | None = None,
-                interval_steps: int = 100, config: Path = PAPER_CONFIG, seed: int | None = None,
-                unbalanced_limit: float | None = None, nscd_method: str | None = None, pd_fast_math: bool | None = None,
-                geometry_workers: int | None = None):
+def build_scene(
+    *,
+    grains: int,
+    device: str,
+    pd_resolution: str = "paper",
+    max_candidates: int | None = None,
+    screening_interval: int | None = None,
+    relax_steps: int | None = None,
+    iterations: int | None = None,
+    interval_steps: int = 100,
+    config: Path = PAPER_CONFIG,
+    seed: int | None = None,
+    unbalanced_limit: float | None = None,
+    nscd_method: str | None = None,
+    pd_fast_math: bool | None = None,
+    geometry_workers: int | None = None,
+):
     """The paper's crushable scene (``config``) with ``grains`` spheres on ``device`` (NSCD and PD).
 
     The box follows the grain count (coupling.sim.scene.estimate_box: 16 mm at 5000). Snapshots
@@ -137,129 +164,19 @@ def build_scene(*, grains: int, device: str, pd_resolution: str = "paper", max_c
     if geometry_workers is not None:  # None: the config's (default 0, automatic)
         d["crushing"]["geometry_workers"] = int(geometry_workers)
     iv = int(interval_steps)
-    d["output"] = {"interval_steps": iv, "snapshot_steps": iv * (10**9 // iv), "file": "run.h5",
-                   "progress_seconds": 1e9}
+    d["output"] = {
+        "interval_steps": iv,
+        "snapshot_steps": iv * (10**9 // iv),
+        "file": "run.h5",
+        "progress_seconds": 1e9,
+    }
     return scene_from_dict(d, source=str(config))
 
 
 # ---------------------------------------------------------------------------- warp
-def warp_compile(device: str, crushing: bool = True) -> dict:
-    """Load (compile on a fresh machine) every Warp module the run launches; seconds."""
-    import warp as wp
-
-    from coupling.sim.simulation import quiet_warp
-
-    quiet_warp()
-    t0 = time.perf_counter()
-    wp.init()
-    t_init = time.perf_counter() - t0
-    import importlib
-
-    # every kernel module of the project (nscd/, coupling/, and pd/ when crushing) and the
-    # launchers, which may define kernels of their own
-    pkgs = ["nscd", "coupling"] + (["pd"] if crushing else [])
-    names = [".".join(f.relative_to(ROOT).with_suffix("").parts)
-             for p in pkgs for f in sorted((ROOT / p).rglob("*_kernels.py"))]
-    names += [n for n in ("nscd.solver", "nscd.collision", "nscd.convex", "nscd.broadphase", "pd.solver", "pd.loads",
-                          "pd.fragments", "pd.model") if n.split(".")[0] in pkgs]
-    for n in names:
-        try:
-            importlib.import_module(n)
-        except ImportError:
-            pass
-    try:
-        from warp._src.context import user_modules
-    except ImportError:  # older Warp
-        from warp.context import user_modules
-    mods = [m for k, m in list(user_modules.items()) if k.split(".")[0] in pkgs]
-    t1 = time.perf_counter()
-    ok = True
-    import os
-
-    workers = max(1, min(os.cpu_count() or 1, len(mods), 16))  # parallel NVRTC / LLVM builds
-    try:
-        wp.force_load(device=device, modules=mods, max_workers=workers)
-    except Exception as e:  # noqa: BLE001 - report, the run compiles lazily instead
-        ok = False
-        print(f"warp force_load failed ({type(e).__name__}: {e}); kernels compile on first launch", flush=True)
-    t_load = time.perf_counter() - t1
-    return {"init_s": round(t_init, 3), "force_load_s": round(t_load, 3), "modules": [m.name for m in mods], "workers": workers,
-            "ok": ok}
-
-
-def device_name(device: str) -> str:
-    import warp as wp
-
-    try:
-        d = wp.get_device(device)
-        return str(getattr(d, "name", device))
-    except Exception:  # noqa: BLE001
-        return str(device)
-
-
-# ---------------------------------------------------------------------------- heartbeat
-class Heartbeat:
-    """Prints ``status`` every ``every`` s (flush=True) from a daemon thread and rewrites
-    ``partial.json``; the main loop only updates the dict."""
-
-    def __init__(self, status: dict, every: float, partial_path: Path | None):
-        self.status = status
-        self.every = float(every)
-        self.partial = partial_path
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._loop, daemon=True)
-        self.lock = threading.Lock()
-
-    def start(self):
-        self._thread.start()
-        return self
-
-    def line(self) -> str:
-        s = dict(self.status)
-        ph = s.get("phase", "?")
-        t = _elapsed()
-        if ph == "consolidation":
-            return (f"[{t:7.1f} s] consolidation: step {s.get('prep_steps', 0)}, stress error "
-                    f"{s.get('stress_error', float('nan')):.2%}, unbalanced {s.get('unbalanced', float('nan')):.3f}, "
-                    f"e = {s.get('void_ratio', float('nan')):.3f}, budget left {s.get('left_s', float('nan')):.0f} s")
-        if ph == "shear":
-            spp = s.get("s_per_1pct")
-            spp_txt = f"{spp:.1f}" if spp is not None and math.isfinite(spp) else "n/a"
-            extra = f" [{s['in']} {t - s['in_since']:.0f} s]" if s.get("in") else ""
-            return (f"[{t:7.1f} s] shear: strain {100 * s.get('strain', 0.0):.3f} %, steps {s.get('steps', 0)}, "
-                    f"bodies {s.get('bodies', 0)}, crushing events {s.get('events', 0)}, screenings "
-                    f"{s.get('screenings', 0)}, PD grains {s.get('pd_grains', 0)}, s per 1 % strain {spp_txt}, "
-                    f"budget left {s.get('left_s', float('nan')):.0f} s{extra}")
-        return f"[{t:7.1f} s] {ph}"
-
-    def _loop(self):
-        while not self._stop.wait(self.every):
-            self.emit()
-
-    def emit(self):
-        with self.lock:
-            for _ in range(3):  # the main thread may be updating the dicts: retry, never die
-                try:
-                    text = self.line()
-                    break
-                except Exception:  # noqa: BLE001
-                    time.sleep(0.01)
-            else:
-                text = f"[{_elapsed():7.1f} s] {self.status.get('phase', '?')}"
-            print(text, flush=True)
-            if self.partial is not None and self.status.get("partial") is not None:
-                try:
-                    self.partial.write_text(json.dumps(self.status["partial"](), default=str))
-                except Exception:  # noqa: BLE001 - a progress file must never stop the run
-                    pass
-
-    def stop(self):
-        self._stop.set()
-
-
-# ---------------------------------------------------------------------------- phases
-def consolidate_budgeted(scene, loose, *, device: str, budget_s: float, status: dict, end_at: float,
-                         iterations: int | None = None):
+def consolidate_budgeted(
+    scene, loose, *, device: str, budget_s: float, status: dict, end_at: float, iterations: int | None = None
+):
     """coupling.triaxial.specimen.consolidate with a wall-time budget (its ``deadline``): (Specimen, info).
 
     Same protocol, agitation and convergence test as every other specimen; when ``budget_s``
@@ -282,20 +199,28 @@ def consolidate_budgeted(scene, loose, *, device: str, budget_s: float, status: 
     def on_window(sim, m):
         status.update(stress_error=m["stress_error"], unbalanced=m["unbalanced"], void_ratio=m["void_ratio"])
 
-    sp = consolidate(scene, loose, device=device, deadline=deadline, iterations=iterations, on_step=on_step,
-                     on_window=on_window)
+    sp = consolidate(
+        scene, loose, device=device, deadline=deadline, iterations=iterations, on_step=on_step, on_window=on_window
+    )
     wall = time.perf_counter() - t0
     steps = np.diff(stamps) if len(stamps) > 1 else np.zeros(0)
     first_step = float(np.median(steps)) if steps.size else 0.0
     t_build = (stamps[0] - t0 - first_step) if stamps else wall
     nsteps = int(sp.steps)
     info = {
-        "consolidated": bool(sp.converged), "steps": nsteps, "wall_s": round(wall, 2),
-        "model_build_s": round(max(t_build, 0.0), 3), "first_steps_s": [round(float(x), 4) for x in steps],
-        "s_per_step": round((wall - max(t_build, 0.0)) / max(nsteps, 1), 5), "stress_error": None,
-        "unbalanced": float(sp.unbalanced), "void_ratio": float(sp.void_ratio),
-        "stress_MPa": [round(float(x) / 1e6, 4) for x in sp.stress], "budget_s": round(budget_s, 1),
-        "max_steps": int(cfg.max_consolidation_steps), "min_steps": int(cfg.min_consolidation_steps),
+        "consolidated": bool(sp.converged),
+        "steps": nsteps,
+        "wall_s": round(wall, 2),
+        "model_build_s": round(max(t_build, 0.0), 3),
+        "first_steps_s": [round(float(x), 4) for x in steps],
+        "s_per_step": round((wall - max(t_build, 0.0)) / max(nsteps, 1), 5),
+        "stress_error": None,
+        "unbalanced": float(sp.unbalanced),
+        "void_ratio": float(sp.void_ratio),
+        "stress_MPa": [round(float(x) / 1e6, 4) for x in sp.stress],
+        "budget_s": round(budget_s, 1),
+        "max_steps": int(cfg.max_consolidation_steps),
+        "min_steps": int(cfg.min_consolidation_steps),
         "pgs_iterations": int(iterations if iterations is not None else scene.nscd.iterations),
     }
     sig3 = float(scene.triaxial.sigma3)
@@ -342,8 +267,9 @@ class ShearWatch(ShearObserver):
 
     def step_done(self, loop):
         strain = loop.run.protocol.axial_strain()
-        self.status.update(steps=loop.steps, strain=strain, s_per_1pct=self.rate(strain),
-                           left_s=loop.deadline - time.perf_counter())
+        self.status.update(
+            steps=loop.steps, strain=strain, s_per_1pct=self.rate(strain), left_s=loop.deadline - time.perf_counter()
+        )
 
 
 def screening_cycle_rates(starts) -> dict:
@@ -354,13 +280,28 @@ def screening_cycle_rates(starts) -> dict:
     for name, k0 in (("from_second_screening", 1), ("from_first_screening", 0)):
         if len(starts) >= k0 + 2 and starts[-1][1] > starts[k0][1]:
             dt, de = starts[-1][0] - starts[k0][0], 100.0 * (starts[-1][1] - starts[k0][1])
-            out[name] = {"cycles": len(starts) - 1 - k0, "wall_s": round(dt, 3), "strain_percent": round(de, 4),
-                         "s_per_1pct_strain": dt / de}
+            out[name] = {
+                "cycles": len(starts) - 1 - k0,
+                "wall_s": round(dt, 3),
+                "strain_percent": round(de, 4),
+                "s_per_1pct_strain": dt / de,
+            }
     return out
 
 
-def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: float, end_at: float, status: dict,
-                   warmup_steps: int = 20, pd_guard: float = 1.5, first_pd_estimate: float = 0.0) -> dict:
+def shear_budgeted(
+    scene,
+    specimen,
+    *,
+    device: str,
+    out_dir: Path,
+    budget_s: float,
+    end_at: float,
+    status: dict,
+    warmup_steps: int = 20,
+    pd_guard: float = 1.5,
+    first_pd_estimate: float = 0.0,
+) -> dict:
     """The shear of coupling.jobs.run.run_scene (its loop, coupling.jobs.run.ShearLoop) with a
     wall-time budget; returns timings and counters.
 
@@ -391,13 +332,23 @@ def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: flo
         hooks.append(hook)
     t_hook = time.perf_counter() - t1
     run = TriaxialRun(scene=scene, sim=sim, protocol=protocol, records=records, hooks=hooks)
-    res = {"model_build_s": round(t_build, 3), "hook_build_s": round(t_hook, 3), "bodies_start": len(sim.bodies),
-           "stopped": "budget"}
+    res = {
+        "model_build_s": round(t_build, 3),
+        "hook_build_s": round(t_hook, 3),
+        "bodies_start": len(sim.bodies),
+        "stopped": "budget",
+    }
     watch = ShearWatch(status, warmup_steps)
-    loop = ShearLoop(run, deadline=min(time.perf_counter() + budget_s, end_at), pd_guard=pd_guard,
-                     first_pd_estimate=first_pd_estimate, observer=watch)
-    status.update(phase="shear", steps=0, strain=0.0, bodies=len(sim.bodies), events=0, screenings=0, pd_grains=0,
-                  s_per_1pct=None)
+    loop = ShearLoop(
+        run,
+        deadline=min(time.perf_counter() + budget_s, end_at),
+        pd_guard=pd_guard,
+        first_pd_estimate=first_pd_estimate,
+        observer=watch,
+    )
+    status.update(
+        phase="shear", steps=0, strain=0.0, bodies=len(sim.bodies), events=0, screenings=0, pd_grains=0, s_per_1pct=None
+    )
     if hook is not None:
         hook._last_end = time.perf_counter()  # the hook's NSCD timer starts with the loop
     try:
@@ -430,12 +381,27 @@ def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: flo
         if "screening" in ev and int(ev["screening"].attrs.get("rows", 0)):
             g = ev["screening"]
             n = int(g.attrs["rows"])
-            cols = [c for c in ("step", "strain", "grains", "candidates", "broken", "children", "system_unbalanced",
-                                "max_load_ratio", "pd_time", "pd_activity") if c in g]
+            cols = [
+                c
+                for c in (
+                    "step",
+                    "strain",
+                    "grains",
+                    "candidates",
+                    "broken",
+                    "children",
+                    "system_unbalanced",
+                    "max_load_ratio",
+                    "pd_time",
+                    "pd_activity",
+                )
+                if c in g
+            ]
             vals = {c: g[c][:n] for c in cols}
             for i in range(max(0, n - 40), n):  # the last 40 screenings
-                scr_log.append({c: (round(float(vals[c][i]), 5) if vals[c].dtype.kind == "f" else int(vals[c][i]))
-                                for c in cols})
+                scr_log.append(
+                    {c: (round(float(vals[c][i]), 5) if vals[c].dtype.kind == "f" else int(vals[c][i])) for c in cols}
+                )
     except Exception as e:  # noqa: BLE001
         res["screening_log_error"] = f"{type(e).__name__}: {e}"
     records.close()
@@ -461,28 +427,47 @@ def shear_budgeted(scene, specimen, *, device: str, out_dir: Path, budget_s: flo
     tim = dict(hook.timings) if hook is not None else {}
     other = sum(tim.get(k, 0.0) for k in ("screening", "pd", "geometry", "rebuild"))
     t_step, t_meas = loop.step_s, loop.records_s
-    split = {"nscd_steps": round(t_step, 3), "measure_records": round(t_meas, 3),
-             "screening": round(tim.get("screening", 0.0), 3), "pd": round(tim.get("pd", 0.0), 3),
-             "geometry": round(tim.get("geometry", 0.0), 3), "rebuild": round(tim.get("rebuild", 0.0), 3),
-             "other": round(loop_wall - t_step - t_meas - other, 3)}
+    split = {
+        "nscd_steps": round(t_step, 3),
+        "measure_records": round(t_meas, 3),
+        "screening": round(tim.get("screening", 0.0), 3),
+        "pd": round(tim.get("pd", 0.0), 3),
+        "geometry": round(tim.get("geometry", 0.0), 3),
+        "rebuild": round(tim.get("rebuild", 0.0), 3),
+        "other": round(loop_wall - t_step - t_meas - other, 3),
+    }
     counts = dict(hook.counts) if hook is not None else {}
     pd_time = tim.get("pd", 0.0)
-    steady = first[warmup_steps // 2:] if len(first) >= 4 else first
+    steady = first[warmup_steps // 2 :] if len(first) >= 4 else first
     res.update(
-        steps=loop.steps, held_steps=loop.held_steps, strain=strain,
-        loop_wall_s=round(loop_wall, 3), rate=rate, rate_basis=rate_basis, screening_cycles=cycles,
+        steps=loop.steps,
+        held_steps=loop.held_steps,
+        strain=strain,
+        loop_wall_s=round(loop_wall, 3),
+        rate=rate,
+        rate_basis=rate_basis,
+        screening_cycles=cycles,
         screening_starts=[{"wall_s": round(w - t0, 3), "strain": round(e, 6), "steps": int(n)} for w, e, n in st],
-        time_split_s=split, hook_timings_s={k: round(v, 3) for k, v in tim.items()}, counts=counts,
+        time_split_s=split,
+        hook_timings_s={k: round(v, 3) for k, v in tim.items()},
+        counts=counts,
         pd_time_split_s=({k: round(v, 3) for k, v in hook.pd_time_split.items()} if hook is not None else {}),
-        pd_grains=int(counts.get("analysed", 0)), pd_time_s=round(pd_time, 3),
+        pd_grains=int(counts.get("analysed", 0)),
+        pd_time_s=round(pd_time, 3),
         pd_grains_per_s=(counts.get("analysed", 0) / pd_time) if pd_time > 0 else None,
-        bodies_end=len(sim.bodies), events=int(counts.get("broken", 0)), screenings=int(counts.get("screenings", 0)),
-        warmup={"steps": len(first), "first_step_s": round(first[0], 4) if first else None,
-                "warmup_steps_s": round(sum(first), 4),
-                "steady_step_s_in_warmup": round(float(np.median(steady)), 5) if steady else None,
-                "warmup_excess_s": round(sum(first) - len(first) * float(np.median(steady)), 4) if steady else None,
-                "strain_at_end": warm[1] if warm else None},
-        crushing_summary={k: v for k, v in cs.items() if not isinstance(v, dict)}, screening_log=scr_log,
+        bodies_end=len(sim.bodies),
+        events=int(counts.get("broken", 0)),
+        screenings=int(counts.get("screenings", 0)),
+        warmup={
+            "steps": len(first),
+            "first_step_s": round(first[0], 4) if first else None,
+            "warmup_steps_s": round(sum(first), 4),
+            "steady_step_s_in_warmup": round(float(np.median(steady)), 5) if steady else None,
+            "warmup_excess_s": round(sum(first) - len(first) * float(np.median(steady)), 4) if steady else None,
+            "strain_at_end": warm[1] if warm else None,
+        },
+        crushing_summary={k: v for k, v in cs.items() if not isinstance(v, dict)},
+        screening_log=scr_log,
     )
     return res
 
@@ -496,22 +481,31 @@ def prepare_budgeted(scene, a, *, status: dict, end_at: float, setup: dict, resu
     loose = loose_specimen(scene)
     setup["rsa_packing_s"] = round(time.perf_counter() - t0, 3)
     result["setup_s"] = setup
-    print(f"RSA packing of {loose.count} grains: {setup['rsa_packing_s']} s (box "
-          f"{' x '.join(f'{1e3 * x:.2f}' for x in loose.box_gaps())} mm, e = {loose.void_ratio:.3f})", flush=True)
+    print(
+        f"RSA packing of {loose.count} grains: {setup['rsa_packing_s']} s (box "
+        f"{' x '.join(f'{1e3 * x:.2f}' for x in loose.box_gaps())} mm, e = {loose.void_ratio:.3f})",
+        flush=True,
+    )
     # consolidation: its budget, clipped so the shear keeps at least min(budget, 30 s)
     left = end_at - time.perf_counter()
     prep_budget = max(0.0, min(a.prep_budget, left - min(a.budget, 30.0)))
-    sp, cons = consolidate_budgeted(scene, loose, device=a.device, budget_s=prep_budget, status=status,
-                                    end_at=end_at, iterations=a.prep_iterations)
+    sp, cons = consolidate_budgeted(
+        scene, loose, device=a.device, budget_s=prep_budget, status=status, end_at=end_at, iterations=a.prep_iterations
+    )
     if cons["consolidated"]:
-        print(f"consolidated in {cons['steps']} steps, {cons['wall_s']} s: stress error "
-              f"{cons['stress_error']:.2%}, unbalanced {cons['unbalanced']:.3f}, e = {cons['void_ratio']:.3f}",
-              flush=True)
+        print(
+            f"consolidated in {cons['steps']} steps, {cons['wall_s']} s: stress error "
+            f"{cons['stress_error']:.2%}, unbalanced {cons['unbalanced']:.3f}, e = {cons['void_ratio']:.3f}",
+            flush=True,
+        )
     else:
-        print(f"PARTLY CONSOLIDATED: stopped by {cons['stopped_by']} after {cons['steps']} steps, "
-              f"{cons['wall_s']} s (stress error {cons['stress_error']:.2%} against "
-              f"{scene.specimen.stress_tolerance:.0%}, unbalanced {cons['unbalanced']:.3f} against "
-              f"{scene.specimen.unbalanced_tolerance}); shearing from this state", flush=True)
+        print(
+            f"PARTLY CONSOLIDATED: stopped by {cons['stopped_by']} after {cons['steps']} steps, "
+            f"{cons['wall_s']} s (stress error {cons['stress_error']:.2%} against "
+            f"{scene.specimen.stress_tolerance:.0%}, unbalanced {cons['unbalanced']:.3f} against "
+            f"{scene.specimen.unbalanced_tolerance}); shearing from this state",
+            flush=True,
+        )
     return sp, cons
 
 
@@ -522,46 +516,92 @@ def parse_args(argv=None):
     ap.add_argument("--grains", type=int, default=5000, help="sphere count (paper: 5000; the box scales with it)")
     ap.add_argument("--prep-budget", type=float, default=170.0, help="consolidation wall-time budget (s)")
     ap.add_argument("--budget", type=float, default=200.0, help="shear wall-time budget (s)")
-    ap.add_argument("--wall-limit", type=float, default=450.0,
-                    help="hard cap on the whole process (s, from its start); phases are clipped to it")
+    ap.add_argument(
+        "--wall-limit",
+        type=float,
+        default=450.0,
+        help="hard cap on the whole process (s, from its start); phases are clipped to it",
+    )
     ap.add_argument("--reserve", type=float, default=15.0, help="seconds kept for the summary within --wall-limit")
     ap.add_argument("--out", required=True, help="output directory (run.h5, specimen.h5, result.json)")
-    ap.add_argument("--specimen", default=None,
-                    help="consolidated specimen.h5 of an earlier run: skip packing and consolidation and shear "
-                         "from it (a second device call goes on where the first one stopped)")
+    ap.add_argument(
+        "--specimen",
+        default=None,
+        help="consolidated specimen.h5 of an earlier run: skip packing and consolidation and shear "
+        "from it (a second device call goes on where the first one stopped)",
+    )
     ap.add_argument("--config", default=str(PAPER_CONFIG), help="crushable scene TOML (default: the paper case)")
-    ap.add_argument("--pd-resolution", choices=("paper", "ci"), default="paper",
-                    help="paper: h = 0.055 d, kappa = 2.4; ci: h = 0.1 d, kappa = 1.7, 10 N load steps")
+    ap.add_argument(
+        "--pd-resolution",
+        choices=("paper", "ci"),
+        default="paper",
+        help="paper: h = 0.055 d, kappa = 2.4; ci: h = 0.1 d, kappa = 1.7, 10 N load steps",
+    )
     ap.add_argument("--max-candidates", type=int, default=None, help="cap on PD analyses per screening (paper: none)")
     ap.add_argument("--screening-interval", type=int, default=None, help="NSCD steps between screenings (paper: 600)")
     ap.add_argument("--relax-steps", type=int, default=None, help="platen hold after a breakage (paper: 600)")
-    ap.add_argument("--unbalanced-limit", type=float, default=None,
-                    help="grain and system unbalanced ratio limit of the screening (paper: 0.02; small and short "
-                         "runs often stay above it, so no grain is analysed)")
+    ap.add_argument(
+        "--unbalanced-limit",
+        type=float,
+        default=None,
+        help="grain and system unbalanced ratio limit of the screening (paper: 0.02; small and short "
+        "runs often stay above it, so no grain is analysed)",
+    )
     ap.add_argument("--iterations", type=int, default=None, help="PGS sweeps per step (paper config: 300)")
-    ap.add_argument("--prep-iterations", type=int, default=None,
-                    help="PGS sweeps per consolidation step (default: as --iterations)")
+    ap.add_argument(
+        "--prep-iterations", type=int, default=None, help="PGS sweeps per consolidation step (default: as --iterations)"
+    )
     ap.add_argument("--warmup-steps", type=int, default=20, help="first shear steps left out of the rate")
-    ap.add_argument("--first-pd-estimate", type=float, default=None,
-                    help="s a first PD batch may take: no screening starts with less time left (default: 40 s on "
-                         "cuda, 0 on cpu); later screenings need 1.5 x the last PD screening's time")
+    ap.add_argument(
+        "--first-pd-estimate",
+        type=float,
+        default=None,
+        help="s a first PD batch may take: no screening starts with less time left (default: 40 s on "
+        "cuda, 0 on cpu); later screenings need 1.5 x the last PD screening's time",
+    )
     ap.add_argument("--progress-every", type=float, default=20.0, help="seconds between progress lines")
     ap.add_argument("--no-compile", action="store_true", help="skip wp.force_load (kernels compile on first launch)")
     ap.add_argument("--seed", type=int, default=None)
-    ap.add_argument("--geometry-workers", type=int, default=None,
-                    help="[crushing] geometry_workers: processes for the child shapes (0 automatic, 1 serial)")
-    ap.add_argument("--nscd-method", default=None,
-                    help="[nscd] method: auto, gauss_seidel, contact_colored or jacobi (config: auto)")
-    ap.add_argument("--pd-fast-math", dest="pd_fast_math", action="store_const", const=True, default=None,
-                    help="[pd] fast_math = true (CUDA bond kernels; the default)")
-    ap.add_argument("--pd-slot-loads", default=None, metavar="D/F",
-                    help="CUDA bond kernels' slot loads for ADRTuning 'auto' (dilatation/force, pd.solver_kernels."
-                         "SLOT_LOADS; sets pd.tuning.AUTO_SLOT_LOADS['cuda'] in this process; default: the code's)")
-    ap.add_argument("--pd-max-registers", type=int, default=None,
-                    help="register cap of the automatic choice with non-plain slot loads "
-                         "(pd.tuning.AUTO_REGISTERS_NON_PLAIN in this process; default: the code's)")
-    ap.add_argument("--pd-exact-math", dest="pd_fast_math", action="store_const", const=False,
-                    help="[pd] fast_math = false (exact CUDA bond kernels)")
+    ap.add_argument(
+        "--geometry-workers",
+        type=int,
+        default=None,
+        help="[crushing] geometry_workers: processes for the child shapes (0 automatic, 1 serial)",
+    )
+    ap.add_argument(
+        "--nscd-method",
+        default=None,
+        help="[nscd] method: auto, gauss_seidel, contact_colored or jacobi (config: auto)",
+    )
+    ap.add_argument(
+        "--pd-fast-math",
+        dest="pd_fast_math",
+        action="store_const",
+        const=True,
+        default=None,
+        help="[pd] fast_math = true (CUDA bond kernels; the default)",
+    )
+    ap.add_argument(
+        "--pd-slot-loads",
+        default=None,
+        metavar="D/F",
+        help="CUDA bond kernels' slot loads for ADRTuning 'auto' (dilatation/force, pd.solver_kernels."
+        "SLOT_LOADS; sets pd.tuning.AUTO_SLOT_LOADS['cuda'] in this process; default: the code's)",
+    )
+    ap.add_argument(
+        "--pd-max-registers",
+        type=int,
+        default=None,
+        help="register cap of the automatic choice with non-plain slot loads "
+        "(pd.tuning.AUTO_REGISTERS_NON_PLAIN in this process; default: the code's)",
+    )
+    ap.add_argument(
+        "--pd-exact-math",
+        dest="pd_fast_math",
+        action="store_const",
+        const=False,
+        help="[pd] fast_math = false (exact CUDA bond kernels)",
+    )
     return ap.parse_args(argv)
 
 
@@ -585,44 +625,73 @@ def main(argv=None) -> dict:
     if threading.current_thread() is threading.main_thread():
         for s in (signal.SIGTERM, signal.SIGINT):
             old[s] = signal.signal(s, _sig)
-    status["partial"] = lambda: dict(result, partial=True, status={k: v for k, v in status.items()
-                                                                      if k != "partial"})
+    status["partial"] = lambda: dict(result, partial=True, status={k: v for k, v in status.items() if k != "partial"})
     hb.start()
     setup = {}
     pd_kernels = _override_pd_kernels(a.pd_slot_loads, a.pd_max_registers)
     try:
-        print(f"paper_case: {a.grains} grains, device {a.device}, prep budget {a.prep_budget:.0f} s, shear budget "
-              f"{a.budget:.0f} s, wall limit {a.wall_limit:.0f} s, out {out_dir}", flush=True)
+        print(
+            f"paper_case: {a.grains} grains, device {a.device}, prep budget {a.prep_budget:.0f} s, shear budget "
+            f"{a.budget:.0f} s, wall limit {a.wall_limit:.0f} s, out {out_dir}",
+            flush=True,
+        )
         t0 = time.perf_counter()
-        scene = build_scene(grains=a.grains, device=a.device, pd_resolution=a.pd_resolution,
-                            max_candidates=a.max_candidates, screening_interval=a.screening_interval,
-                            relax_steps=a.relax_steps, iterations=a.iterations, config=Path(a.config), seed=a.seed,
-                            unbalanced_limit=a.unbalanced_limit, nscd_method=a.nscd_method,
-                            pd_fast_math=a.pd_fast_math, geometry_workers=a.geometry_workers)
+        scene = build_scene(
+            grains=a.grains,
+            device=a.device,
+            pd_resolution=a.pd_resolution,
+            max_candidates=a.max_candidates,
+            screening_interval=a.screening_interval,
+            relax_steps=a.relax_steps,
+            iterations=a.iterations,
+            config=Path(a.config),
+            seed=a.seed,
+            unbalanced_limit=a.unbalanced_limit,
+            nscd_method=a.nscd_method,
+            pd_fast_math=a.pd_fast_math,
+            geometry_workers=a.geometry_workers,
+        )
         setup["scene_s"] = round(time.perf_counter() - t0, 3)
         result["settings"] = {
-            "config": str(a.config), "pd_resolution": a.pd_resolution, "sigma3_Pa": scene.triaxial.sigma3,
-            "b": scene.triaxial.b, "diameter_m": scene.specimen.diameter, "pd": dict(scene.pd),
-            "crushing": dict(scene.crushing), "nscd_iterations": scene.nscd.iterations,
-            "nscd_method": scene.nscd.method, "dt_s": scene.nscd.dt,
-            "platen_velocity_m_s": scene.triaxial.platen_velocity, "prep_budget_s": a.prep_budget,
-            "budget_s": a.budget, "wall_limit_s": a.wall_limit, "pd_cuda_kernels": pd_kernels}
+            "config": str(a.config),
+            "pd_resolution": a.pd_resolution,
+            "sigma3_Pa": scene.triaxial.sigma3,
+            "b": scene.triaxial.b,
+            "diameter_m": scene.specimen.diameter,
+            "pd": dict(scene.pd),
+            "crushing": dict(scene.crushing),
+            "nscd_iterations": scene.nscd.iterations,
+            "nscd_method": scene.nscd.method,
+            "dt_s": scene.nscd.dt,
+            "platen_velocity_m_s": scene.triaxial.platen_velocity,
+            "prep_budget_s": a.prep_budget,
+            "budget_s": a.budget,
+            "wall_limit_s": a.wall_limit,
+            "pd_cuda_kernels": pd_kernels,
+        }
         t0 = time.perf_counter()
         comp = {"skipped": True} if a.no_compile else warp_compile(a.device, crushing=scene.has("crushing"))
         result["warp_compile_s"] = comp.get("force_load_s")
         result["warp_compile"] = comp
         result["device_name"] = device_name(a.device)
         setup["warp_s"] = round(time.perf_counter() - t0, 3)
-        print(f"warp: device {result['device_name']}, init {comp.get('init_s')} s, kernel load/compile "
-              f"{comp.get('force_load_s')} s", flush=True)
-        from coupling.triaxial.specimen import load_specimen, loose_specimen, save_specimen
+        print(
+            f"warp: device {result['device_name']}, init {comp.get('init_s')} s, kernel load/compile "
+            f"{comp.get('force_load_s')} s",
+            flush=True,
+        )
+        from coupling.triaxial.specimen import load_specimen, save_specimen
 
         if a.specimen:
             sp = load_specimen(a.specimen)
             if sp.count != a.grains:
                 raise ValueError(f"--specimen {a.specimen} holds {sp.count} grains, --grains is {a.grains}")
-            cons = {"consolidated": None, "loaded_from": str(a.specimen), "void_ratio": sp.void_ratio,
-                    "model_build_s": 0.0}
+            cons = {
+                "consolidated": None,
+                "loaded_from": str(a.specimen),
+                "void_ratio": sp.void_ratio,
+                "model_build_s": 0.0,
+            }
             result["setup_s"] = setup
             print(f"specimen {a.specimen}: {sp.count} grains, e = {sp.void_ratio:.3f} (no consolidation)", flush=True)
         else:
@@ -633,10 +702,21 @@ def main(argv=None) -> dict:
         save_specimen(out_dir / "specimen.h5", sp, scene=scene)
         left = end_at - time.perf_counter()
         budget = max(0.0, min(a.budget, left))
-        sh = shear_budgeted(scene, sp, device=a.device, out_dir=out_dir, budget_s=budget, end_at=end_at,
-                            status=status, warmup_steps=a.warmup_steps,
-                            first_pd_estimate=(a.first_pd_estimate if a.first_pd_estimate is not None
-                                               else (40.0 if a.device.startswith("cuda") else 0.0)))
+        sh = shear_budgeted(
+            scene,
+            sp,
+            device=a.device,
+            out_dir=out_dir,
+            budget_s=budget,
+            end_at=end_at,
+            status=status,
+            warmup_steps=a.warmup_steps,
+            first_pd_estimate=(
+                a.first_pd_estimate
+                if a.first_pd_estimate is not None
+                else (40.0 if a.device.startswith("cuda") else 0.0)
+            ),
+        )
         setup["shear_model_build_s"] = sh["model_build_s"]
         setup["hook_build_s"] = sh["hook_build_s"]
         rate, basis = sh["rate"], sh["rate_basis"]
@@ -645,26 +725,47 @@ def main(argv=None) -> dict:
             rate, basis = steady["s_per_1pct_strain"], "screening_cycles_from_second"
         strain = sh["strain"]
         result.update(
-            steps=sh["steps"], held_steps=sh["held_steps"], strain_reached=strain, strain_percent=100.0 * strain,
-            wall_s_per_1pct_strain=rate, rate_basis=basis, rate_after_warmup_s_per_1pct=sh["rate"],
-            screening_cycles=sh["screening_cycles"], screening_starts=sh["screening_starts"],
+            steps=sh["steps"],
+            held_steps=sh["held_steps"],
+            strain_reached=strain,
+            strain_percent=100.0 * strain,
+            wall_s_per_1pct_strain=rate,
+            rate_basis=basis,
+            rate_after_warmup_s_per_1pct=sh["rate"],
+            screening_cycles=sh["screening_cycles"],
+            screening_starts=sh["screening_starts"],
             steps_per_1pct_strain=(sh["steps"] / strain / 100.0) if strain > 0 else None,
             s_per_step=(sh["loop_wall_s"] / sh["steps"]) if sh["steps"] else None,
             projected_hours_to_60pct=(60.0 * rate / 3600.0) if rate else None,
-            time_split_s=sh["time_split_s"], hook_timings_s=sh["hook_timings_s"], pd_time_split_s=sh["pd_time_split_s"],
-            pd_grains_analysed=sh["pd_grains"], pd_time_s=sh["pd_time_s"], pd_grains_per_s=sh["pd_grains_per_s"],
-            pd_activity=(sh["counts"]["pd_active_point_iterations"] / sh["counts"]["pd_point_iterations"]
-                         if sh["counts"].get("pd_point_iterations") else None),
-            bodies_start=sh["bodies_start"], bodies_end=sh["bodies_end"], crushing_events=sh["events"],
-            screenings=sh["screenings"], crushing_counts=sh["counts"], crushing_summary=sh["crushing_summary"],
+            time_split_s=sh["time_split_s"],
+            hook_timings_s=sh["hook_timings_s"],
+            pd_time_split_s=sh["pd_time_split_s"],
+            pd_grains_analysed=sh["pd_grains"],
+            pd_time_s=sh["pd_time_s"],
+            pd_grains_per_s=sh["pd_grains_per_s"],
+            pd_activity=(
+                sh["counts"]["pd_active_point_iterations"] / sh["counts"]["pd_point_iterations"]
+                if sh["counts"].get("pd_point_iterations")
+                else None
+            ),
+            bodies_start=sh["bodies_start"],
+            bodies_end=sh["bodies_end"],
+            crushing_events=sh["events"],
+            screenings=sh["screenings"],
+            crushing_counts=sh["counts"],
+            crushing_summary=sh["crushing_summary"],
             screening_log=sh["screening_log"],
-            warmup=sh["warmup"], shear_wall_s=sh["loop_wall_s"], stopped=sh["stopped"],
+            warmup=sh["warmup"],
+            shear_wall_s=sh["loop_wall_s"],
+            stopped=sh["stopped"],
             consolidated=cons["consolidated"],
-            note=("projection = wall_s_per_1pct_strain x 60 %, shear only (no consolidation): with at least "
-                  "three screenings the rate of the whole screening cycles from the second screening's start to "
-                  "the last one's (screening, PD, held steps, shear), else from the end of the warm-up to the end "
-                  "(which counts the first 600 steps without PD, and a run that ends before a screening, as "
-                  "cheap strain); crushing and bodies grow with strain, so later cycles may cost more"),
+            note=(
+                "projection = wall_s_per_1pct_strain x 60 %, shear only (no consolidation): with at least "
+                "three screenings the rate of the whole screening cycles from the second screening's start to "
+                "the last one's (screening, PD, held steps, shear), else from the end of the warm-up to the end "
+                "(which counts the first 600 steps without PD, and a run that ends before a screening, as "
+                "cheap strain); crushing and bodies grow with strain, so later cycles may cost more"
+            ),
         )
     except _Stop as e:
         result["stopped"] = f"signal {e}"

@@ -7,6 +7,7 @@ fragments (≥ 3 %), fines, broken bonds, why it stopped, ADR iterations, wall t
 
     python benchmarks/pd_fracture_variants.py --device cuda:0 --hd 0.055 --only S
 """
+
 from __future__ import annotations
 
 import argparse
@@ -21,12 +22,25 @@ if not __package__:  # run as a script (python benchmarks/pd_fracture_variants.p
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 #: the protocol before the fracture work (what the variants change)
-EARLIER = {"loading.stop_on": "fragments", "loading.post_failure_step_factor": 25.0, "loading.failure_drop": 0.5,
-           "loading.max_strain": 0.15, "loading.no_fail_depth": 0.0, "loading.contact_patch_ratio": 0.0,
-           "loading.flaw_amplitude": 0.0, "loading.crushed_damage": 1.0, "flat": True}
+EARLIER = {
+    "loading.stop_on": "fragments",
+    "loading.post_failure_step_factor": 25.0,
+    "loading.failure_drop": 0.5,
+    "loading.max_strain": 0.15,
+    "loading.no_fail_depth": 0.0,
+    "loading.contact_patch_ratio": 0.0,
+    "loading.flaw_amplitude": 0.0,
+    "loading.crushed_damage": 1.0,
+    "flat": True,
+}
 FLAW = {"loading.flaw_amplitude": 0.15, "loading.flaw_length": 0.1 * 1.7e-3}
-LATER = {"loading.stop_on": "collapse", "loading.post_failure_step_factor": 1.0, "loading.failure_drop": 0.9,
-         "loading.max_strain": 0.05, "loading.crushed_damage": 0.9}
+LATER = {
+    "loading.stop_on": "collapse",
+    "loading.post_failure_step_factor": 1.0,
+    "loading.failure_drop": 0.9,
+    "loading.max_strain": 0.05,
+    "loading.crushed_damage": 0.9,
+}
 VARIANTS = {
     "A earlier protocol": {},
     "B load kept rising after the drop (x1), until collapse": LATER,
@@ -57,8 +71,15 @@ def main(argv=None) -> int:
             continue
         ov = {} if name.startswith("S4") else {**EARLIER, **var}
         flat = ov.pop("flat", False)
-        ov.update({"discretisation.spacing_ratio": a.hd, "discretisation.horizon_ratio": a.delta / a.hd,
-                   "seed": a.seed, "device": a.device, "loading.flaw_seed": a.seed})
+        ov.update(
+            {
+                "discretisation.spacing_ratio": a.hd,
+                "discretisation.horizon_ratio": a.delta / a.hd,
+                "seed": a.seed,
+                "device": a.device,
+                "loading.flaw_seed": a.seed,
+            }
+        )
         cfg, _ = load_config(None, ov)
         t = time.perf_counter()
         with contextlib.redirect_stdout(sys.stderr):
@@ -68,10 +89,12 @@ def main(argv=None) -> int:
         v = fr.fragment_volumes / fr.grain_volume
         nbr = model.bond_neighbor.numpy()
         intact = state.bond_intact.numpy()[nbr >= 0]
-        print(f"{name:52s} h/d {a.hd} | {s['strength'] / 1e6:6.1f} MPa | split {r.split!s:5} | fragments "
-              f"{fr.n_fragments} {np.round(v, 2).tolist()} | fines {100 * fr.fines_fraction:4.1f} % | broken "
-              f"{100 * (1 - intact.mean()):3.0f} % | {r.stop_reason} | {s['adr_iterations']} it {time.perf_counter() - t:.1f} s",
-              flush=True)
+        print(
+            f"{name:52s} h/d {a.hd} | {s['strength'] / 1e6:6.1f} MPa | split {r.split!s:5} | fragments "
+            f"{fr.n_fragments} {np.round(v, 2).tolist()} | fines {100 * fr.fines_fraction:4.1f} % | broken "
+            f"{100 * (1 - intact.mean()):3.0f} % | {r.stop_reason} | {s['adr_iterations']} it {time.perf_counter() - t:.1f} s",
+            flush=True,
+        )
     return 0
 
 

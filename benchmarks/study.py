@@ -29,6 +29,7 @@ against the finest setting (or an analytic answer where there is one) and the wa
 Writes ``<out>/study.json``, ``<out>/study.md`` (markdown table) and ``<out>/study.png``.
 Timings on a shared CPU are noisy (±20 %); compare within one run only.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -85,15 +86,33 @@ FULL = {
 }
 #: the code's current default of each knob (marked in the table)
 DEFAULTS = {
-    "pd_spacing": 0.055, "adr_tolerance": 1e-3, "adr_iterations": 500, "horizon": HORIZON_RATIO,
-    "pgs_iterations": 100, "pgs_tolerance": 1e-6, "omega": 1.0, "dt": 1e-5,
-    "coacd_threshold": 0.05, "decompose_smoothing": 40, "convexity_threshold": 0.85,
+    "pd_spacing": 0.055,
+    "adr_tolerance": 1e-3,
+    "adr_iterations": 500,
+    "horizon": HORIZON_RATIO,
+    "pgs_iterations": 100,
+    "pgs_tolerance": 1e-6,
+    "omega": 1.0,
+    "dt": 1e-5,
+    "coacd_threshold": 0.05,
+    "decompose_smoothing": 40,
+    "convexity_threshold": 0.85,
     "screening_interval": 600,
 }
-UNITS = {"pd_spacing": "h/d", "adr_tolerance": "‖r‖/‖f‖", "adr_iterations": "its/step", "horizon": "δ/h",
-         "pgs_iterations": "sweeps", "pgs_tolerance": "m/s", "omega": "ω", "dt": "s",
-         "coacd_threshold": "concavity", "decompose_smoothing": "Taubin its", "convexity_threshold": "V/V_hull",
-         "screening_interval": "NSCD steps"}
+UNITS = {
+    "pd_spacing": "h/d",
+    "adr_tolerance": "‖r‖/‖f‖",
+    "adr_iterations": "its/step",
+    "horizon": "δ/h",
+    "pgs_iterations": "sweeps",
+    "pgs_tolerance": "m/s",
+    "omega": "ω",
+    "dt": "s",
+    "coacd_threshold": "concavity",
+    "decompose_smoothing": "Taubin its",
+    "convexity_threshold": "V/V_hull",
+    "screening_interval": "NSCD steps",
+}
 
 
 # ----------------------------------------------------------------------------- PD crush
@@ -116,13 +135,24 @@ def _crush(spacing_ratio, *, horizon_ratio=HORIZON_RATIO, device="cpu", platen_s
     pts = lattice_points(sphere_mesh(D_GRAIN, 3), h)
     m = cfg.material
     b = ModelBuilder()
-    b.add_grain(pts, spacing=h, horizon=horizon_ratio * h,
-                material=Material(youngs_modulus=m.youngs_modulus, poisson_ratio=m.poisson_ratio, density=m.density,
-                                  critical_energy_release_rate=m.critical_energy_release_rate))
+    b.add_grain(
+        pts,
+        spacing=h,
+        horizon=horizon_ratio * h,
+        material=Material(
+            youngs_modulus=m.youngs_modulus,
+            poisson_ratio=m.poisson_ratio,
+            density=m.density,
+            critical_energy_release_rate=m.critical_energy_release_rate,
+        ),
+    )
     model = b.finalize(device)
     adr = cfg.solver if solver is None else solver(cfg.solver)
-    loading = cfg.loading if platen_step_ratio is None else dataclasses.replace(cfg.loading,
-                                                                                platen_step_ratio=platen_step_ratio)
+    loading = (
+        cfg.loading
+        if platen_step_ratio is None
+        else dataclasses.replace(cfg.loading, platen_step_ratio=platen_step_ratio)
+    )
     t0 = time.perf_counter()
     res, _, info = crush_grains(model, adr=adr, options=loading)
     wall = time.perf_counter() - t0
@@ -131,10 +161,15 @@ def _crush(spacing_ratio, *, horizon_ratio=HORIZON_RATIO, device="cpu", platen_s
     vols = np.asarray(getattr(fr, "fragment_volumes", []), dtype=np.float64)
     largest = float(vols.max() / model.grain_volume(0)) if vols.size else 1.0
     return {
-        "points": int(len(pts)), "peak_force_N": float(r.peak_force),
-        "strength_MPa": float(r.peak_force / D_GRAIN**2 / 1e6), "fragments": int(fr.n_fragments),
-        "largest_fragment": largest, "failed": bool(r.failed), "load_steps": int(info["load_steps"]),
-        "adr_iterations": int(info["adr_iterations"]), "wall_s": wall,
+        "points": int(len(pts)),
+        "peak_force_N": float(r.peak_force),
+        "strength_MPa": float(r.peak_force / D_GRAIN**2 / 1e6),
+        "fragments": int(fr.n_fragments),
+        "largest_fragment": largest,
+        "failed": bool(r.failed),
+        "load_steps": int(info["load_steps"]),
+        "adr_iterations": int(info["adr_iterations"]),
+        "wall_s": wall,
     }
 
 
@@ -144,8 +179,11 @@ def _pd_ladder(name, values, *, device, make):
         row = make(v)
         row.update({"ladder": name, "value": v})
         rows.append(row)
-        print(f"  {name} = {v:g}: peak {row['peak_force_N']:.1f} N ({row['strength_MPa']:.1f} MPa), "
-              f"fragments {row['fragments']}, {row['wall_s']:.1f} s", flush=True)
+        print(
+            f"  {name} = {v:g}: peak {row['peak_force_N']:.1f} N ({row['strength_MPa']:.1f} MPa), "
+            f"fragments {row['fragments']}, {row['wall_s']:.1f} s",
+            flush=True,
+        )
     return rows
 
 
@@ -159,15 +197,17 @@ def _relative_to(rows, ref_row, key="peak_force_N"):
 
 
 def ladder_pd_spacing(values, *, device, quick):
-    rows = _pd_ladder("pd_spacing", sorted(values, reverse=True), device=device,
-                      make=lambda v: _crush(v, device=device))
+    rows = _pd_ladder(
+        "pd_spacing", sorted(values, reverse=True), device=device, make=lambda v: _crush(v, device=device)
+    )
     return _relative_to(rows, rows[-1])  # finest = smallest h/d
 
 
 def ladder_horizon(values, *, device, quick):
     sr = 0.15 if quick else 0.11
-    rows = _pd_ladder("horizon", sorted(values), device=device,
-                      make=lambda v: _crush(sr, horizon_ratio=v, device=device))
+    rows = _pd_ladder(
+        "horizon", sorted(values), device=device, make=lambda v: _crush(sr, horizon_ratio=v, device=device)
+    )
     for r in rows:
         r["spacing_ratio"] = sr
     return _relative_to(rows, rows[-1])  # largest horizon = most neighbours (finest nonlocal sum)
@@ -175,16 +215,23 @@ def ladder_horizon(values, *, device, quick):
 
 def ladder_adr_tolerance(values, *, device, quick):
     sr = 0.15 if quick else 0.11
-    rows = _pd_ladder("adr_tolerance", sorted(values, reverse=True), device=device,
-                      make=lambda v: _crush(sr, device=device, solver=lambda s: dataclasses.replace(s, tolerance=v)))
+    rows = _pd_ladder(
+        "adr_tolerance",
+        sorted(values, reverse=True),
+        device=device,
+        make=lambda v: _crush(sr, device=device, solver=lambda s: dataclasses.replace(s, tolerance=v)),
+    )
     return _relative_to(rows, rows[-1])
 
 
 def ladder_adr_iterations(values, *, device, quick):
     sr = 0.15 if quick else 0.11
-    rows = _pd_ladder("adr_iterations", sorted(values), device=device,
-                      make=lambda v: _crush(sr, device=device,
-                                            solver=lambda s: dataclasses.replace(s, max_iterations=int(v))))
+    rows = _pd_ladder(
+        "adr_iterations",
+        sorted(values),
+        device=device,
+        make=lambda v: _crush(sr, device=device, solver=lambda s: dataclasses.replace(s, max_iterations=int(v))),
+    )
     return _relative_to(rows, rows[-1])
 
 
@@ -221,14 +268,29 @@ def _thornton(*, device, iterations=1000, tolerance=1e-9, omega=1.0, dt=1e-5, si
     interval = max(1, int(round(10 * 1.0e-5 / dt)))
     t0 = time.perf_counter()
     with _nscd_overrides(sor=float(omega), dt=float(dt)):
-        out = run_thornton(packing="fcc", friction=0.3, size=size, iterations=int(iterations), tolerance=float(tolerance),
-                           ramp_steps=ramp, interval=interval, device=device)
+        out = run_thornton(
+            packing="fcc",
+            friction=0.3,
+            size=size,
+            iterations=int(iterations),
+            tolerance=float(tolerance),
+            ramp_steps=ramp,
+            interval=interval,
+            device=device,
+        )
     wall = time.perf_counter() - t0
     peak = out["peak_ratio"]
-    return {"theory": out["theory"], "peak_ratio": peak, "error": abs(peak - out["theory"]) / out["theory"],
-            "onset_platen_ratio": out["onset_platen_ratio"], "onset_error": out["onset_error"],
-            "spheres": out["spheres"], "steps": out["steps"], "wall_s": wall,
-            "reference": "Thornton 2(1+μ)/(1−μ) = 3.714"}
+    return {
+        "theory": out["theory"],
+        "peak_ratio": peak,
+        "error": abs(peak - out["theory"]) / out["theory"],
+        "onset_platen_ratio": out["onset_platen_ratio"],
+        "onset_error": out["onset_error"],
+        "spheres": out["spheres"],
+        "steps": out["steps"],
+        "wall_s": wall,
+        "reference": "Thornton 2(1+μ)/(1−μ) = 3.714",
+    }
 
 
 _WARM = set()
@@ -255,8 +317,11 @@ def _thornton_ladder(name, values, *, device, kw, **fixed):
         row = _thornton(device=device, **{**fixed, kw: v})
         row.update({"ladder": name, "value": v, "sweeps": fixed.get("iterations", v if kw == "iterations" else 1000)})
         rows.append(row)
-        print(f"  {name} = {v:g}: σ1/σ3 {row['peak_ratio']:.4f} (error {100 * row['error']:.2f} %), "
-              f"{row['wall_s']:.1f} s", flush=True)
+        print(
+            f"  {name} = {v:g}: σ1/σ3 {row['peak_ratio']:.4f} (error {100 * row['error']:.2f} %), "
+            f"{row['wall_s']:.1f} s",
+            flush=True,
+        )
     return rows
 
 
@@ -287,10 +352,12 @@ def _test_fragments(h):
     shapes = {}
     n = 10
     shapes["L"] = np.array([[i, j, k] for i in range(n) for j in range(n) for k in range(4) if i < 4 or j < 4])
-    shapes["U"] = np.array([[i, j, k] for i in range(n) for j in range(n) for k in range(4)
-                            if j < 3 or i < 3 or i >= n - 3])
-    shapes["T"] = np.array([[i, j, k] for i in range(n) for j in range(n) for k in range(3)
-                            if j >= n - 3 or abs(i - n // 2) < 2])
+    shapes["U"] = np.array(
+        [[i, j, k] for i in range(n) for j in range(n) for k in range(4) if j < 3 or i < 3 or i >= n - 3]
+    )
+    shapes["T"] = np.array(
+        [[i, j, k] for i in range(n) for j in range(n) for k in range(3) if j >= n - 3 or abs(i - n // 2) < 2]
+    )
     g = np.stack(np.meshgrid(*[np.arange(-12, 13)] * 3, indexing="ij"), -1).reshape(-1, 3)
     x = g.astype(np.float64)
     peanut = (np.linalg.norm(x - [-3.5, 0, 0], axis=1) < 5.0) | (np.linalg.norm(x - [3.5, 0, 0], axis=1) < 5.0)
@@ -353,11 +420,23 @@ def ladder_coacd_threshold(values, *, device, quick):
             npieces.append(len(pieces))
             fb += int(fallback)
         wall = time.perf_counter() - t0
-        rows.append({"ladder": "coacd_threshold", "value": v, "error": float(np.mean(errs)),
-                     "max_error": float(np.max(errs)), "pieces": float(np.mean(npieces)), "fallbacks": fb,
-                     "wall_s": wall, "reference": "cells of 6 fragments (L, U, T, peanut, arc, blob)"})
-        print(f"  coacd_threshold = {v:g}: shape error {100 * np.mean(errs):.1f} %, "
-              f"{np.mean(npieces):.1f} pieces, {wall:.1f} s", flush=True)
+        rows.append(
+            {
+                "ladder": "coacd_threshold",
+                "value": v,
+                "error": float(np.mean(errs)),
+                "max_error": float(np.max(errs)),
+                "pieces": float(np.mean(npieces)),
+                "fallbacks": fb,
+                "wall_s": wall,
+                "reference": "cells of 6 fragments (L, U, T, peanut, arc, blob)",
+            }
+        )
+        print(
+            f"  coacd_threshold = {v:g}: shape error {100 * np.mean(errs):.1f} %, "
+            f"{np.mean(npieces):.1f} pieces, {wall:.1f} s",
+            flush=True,
+        )
     return rows
 
 
@@ -376,12 +455,24 @@ def ladder_decompose_smoothing(values, *, device, quick):
         wall = time.perf_counter() - t0
         flat = float(np.mean([errs[k] for k in ("L", "U", "T")]))
         stair = float(np.mean([errs[k] for k in ("peanut", "arc", "blob")]))
-        rows.append({"ladder": "decompose_smoothing", "value": v, "error": float(np.mean(list(errs.values()))),
-                     "flat_faced_error": flat, "staircase_error": stair, "pieces": float(np.mean(npieces)),
-                     "wall_s": wall, "reference": "cells of 6 fragments (L, U, T flat-faced; peanut, arc, blob staircase)"})
-        print(f"  decompose_smoothing = {v:g}: shape error {100 * np.mean(list(errs.values())):.1f} % "
-              f"(flat-faced {100 * flat:.1f} %, staircase {100 * stair:.1f} %), {np.mean(npieces):.1f} pieces, "
-              f"{wall:.1f} s", flush=True)
+        rows.append(
+            {
+                "ladder": "decompose_smoothing",
+                "value": v,
+                "error": float(np.mean(list(errs.values()))),
+                "flat_faced_error": flat,
+                "staircase_error": stair,
+                "pieces": float(np.mean(npieces)),
+                "wall_s": wall,
+                "reference": "cells of 6 fragments (L, U, T flat-faced; peanut, arc, blob staircase)",
+            }
+        )
+        print(
+            f"  decompose_smoothing = {v:g}: shape error {100 * np.mean(list(errs.values())):.1f} % "
+            f"(flat-faced {100 * flat:.1f} %, staircase {100 * stair:.1f} %), {np.mean(npieces):.1f} pieces, "
+            f"{wall:.1f} s",
+            flush=True,
+        )
     return rows
 
 
@@ -391,8 +482,9 @@ def ladder_convexity_threshold(values, *, device, quick):
     frags = {}
     n = 10
     for arm in range(2, 10, 1):
-        frags[f"L{arm}"] = np.array([[i, j, k] for i in range(n) for j in range(n) for k in range(3)
-                                     if i < arm or j < arm], dtype=np.int64)
+        frags[f"L{arm}"] = np.array(
+            [[i, j, k] for i in range(n) for j in range(n) for k in range(3) if i < arm or j < arm], dtype=np.int64
+        )
     rows = []
     for v in sorted(values):
         t0 = time.perf_counter()
@@ -402,11 +494,22 @@ def ladder_convexity_threshold(values, *, device, quick):
             errs.append(_shape_error(ijk, h, pieces))
             npieces.append(len(pieces))
         wall = time.perf_counter() - t0
-        rows.append({"ladder": "convexity_threshold", "value": v, "error": float(np.mean(errs)),
-                     "max_error": float(np.max(errs)), "pieces": float(np.mean(npieces)), "wall_s": wall,
-                     "reference": "cells of 8 L-shaped fragments (convexity 0.36-0.99)"})
-        print(f"  convexity_threshold = {v:g}: shape error {100 * np.mean(errs):.1f} % "
-              f"(max {100 * np.max(errs):.1f} %), {np.mean(npieces):.2f} pieces, {wall:.1f} s", flush=True)
+        rows.append(
+            {
+                "ladder": "convexity_threshold",
+                "value": v,
+                "error": float(np.mean(errs)),
+                "max_error": float(np.max(errs)),
+                "pieces": float(np.mean(npieces)),
+                "wall_s": wall,
+                "reference": "cells of 8 L-shaped fragments (convexity 0.36-0.99)",
+            }
+        )
+        print(
+            f"  convexity_threshold = {v:g}: shape error {100 * np.mean(errs):.1f} % "
+            f"(max {100 * np.max(errs):.1f} %), {np.mean(npieces):.2f} pieces, {wall:.1f} s",
+            flush=True,
+        )
     return rows
 
 
@@ -423,17 +526,24 @@ def _crushable_run(interval, *, device, quick, out_dir):
     from coupling.sim.scene import scene_from_dict
 
     n = 40 if quick else 120
-    scene = scene_from_dict({
-        "name": f"study_screen{interval}", "seed": 3,
-        "effects": ["friction", "servo_walls", "crushing"],
-        "specimen": {"count": n, "diameter": 1.0e-3, "min_consolidation_steps": 200,
-                     "max_consolidation_steps": 20000},
-        "nscd": {"iterations": 200, "device": device},
-        "triaxial": {"sigma3": 12.0e6, "b": 0.5, "platen_velocity": 0.05, "target_strain": 0.25 if quick else 0.4},
-        "crushing": {"screening_interval_steps": int(interval), "relax_steps": 300},
-        "pd": {"spacing_ratio": 0.15 if quick else 0.11, "device": device},
-        "output": {"interval_steps": 50, "snapshot_steps": 50 * 1000},
-    })
+    scene = scene_from_dict(
+        {
+            "name": f"study_screen{interval}",
+            "seed": 3,
+            "effects": ["friction", "servo_walls", "crushing"],
+            "specimen": {
+                "count": n,
+                "diameter": 1.0e-3,
+                "min_consolidation_steps": 200,
+                "max_consolidation_steps": 20000,
+            },
+            "nscd": {"iterations": 200, "device": device},
+            "triaxial": {"sigma3": 12.0e6, "b": 0.5, "platen_velocity": 0.05, "target_strain": 0.25 if quick else 0.4},
+            "crushing": {"screening_interval_steps": int(interval), "relax_steps": 300},
+            "pd": {"spacing_ratio": 0.15 if quick else 0.11, "device": device},
+            "output": {"interval_steps": 50, "snapshot_steps": 50 * 1000},
+        }
+    )
     t0 = time.perf_counter()
     summary = run_scene(scene, out_dir=out_dir / f"screen{interval}", progress=False)
     wall = time.perf_counter() - t0
@@ -447,9 +557,15 @@ def _crushable_run(interval, *, device, quick, out_dir):
     order = np.argsort(d)
     cum = np.cumsum(vol[order]) / (vol.sum() + fines)
     d50 = float(d[order][np.searchsorted(cum, 0.5 - fines / (vol.sum() + fines))]) if cum[-1] > 0.5 else float("nan")
-    return {"breakage_index": float(br), "broken_grains": int(summary.get("broken_grains", 0) or 0),
-            "bodies_end": int(len(vol)), "d50_mm": d50 * 1e3, "screenings": int(summary.get("screenings", 0) or 0),
-            "wall_s": wall, "steps": int(summary["steps"])}
+    return {
+        "breakage_index": float(br),
+        "broken_grains": int(summary.get("broken_grains", 0) or 0),
+        "bodies_end": int(len(vol)),
+        "d50_mm": d50 * 1e3,
+        "screenings": int(summary.get("screenings", 0) or 0),
+        "wall_s": wall,
+        "steps": int(summary["steps"]),
+    }
 
 
 def ladder_screening_interval(values, *, device, quick, out_dir=None):
@@ -461,8 +577,11 @@ def ladder_screening_interval(values, *, device, quick, out_dir=None):
         row = _crushable_run(v, device=device, quick=quick, out_dir=out_dir)
         row.update({"ladder": "screening_interval", "value": v})
         rows.append(row)
-        print(f"  screening_interval = {v:g}: B_r {row['breakage_index']:.4f}, broken {row['broken_grains']}, "
-              f"bodies {row['bodies_end']}, {row['wall_s']:.1f} s", flush=True)
+        print(
+            f"  screening_interval = {v:g}: B_r {row['breakage_index']:.4f}, broken {row['broken_grains']}, "
+            f"bodies {row['bodies_end']}, {row['wall_s']:.1f} s",
+            flush=True,
+        )
     ref = rows[0]  # the most frequent screening is the finest
     for r in rows:
         r["error"] = abs(r["breakage_index"] - ref["breakage_index"]) / max(abs(ref["breakage_index"]), 1e-12)
@@ -498,25 +617,52 @@ def _fmt(x):
 
 
 def write_table(rows, path: Path, meta: dict) -> None:
-    lines = [f"# Accuracy against cost ({meta['date']}, {meta['device']}, {meta['mode']})", "",
-             f"Machine: {meta['machine']}; code: {meta.get('git', 'unknown')}. Wall times in seconds, one run "
-             "each (shared CPU: ±20 %).", ""]
+    lines = [
+        f"# Accuracy against cost ({meta['date']}, {meta['device']}, {meta['mode']})",
+        "",
+        f"Machine: {meta['machine']}; code: {meta.get('git', 'unknown')}. Wall times in seconds, one run "
+        "each (shared CPU: ±20 %).",
+        "",
+    ]
     for name in LADDERS:
         sel = [r for r in rows if r["ladder"] == name]
         if not sel:
             continue
         lines += [f"## {name} ({UNITS[name]})", "", f"reference: {sel[0].get('reference', '')}", ""]
-        extra = [k for k in ("peak_force_N", "strength_MPa", "fragments", "largest_fragment", "points",
-                             "peak_ratio", "onset_platen_ratio", "sweeps", "pieces", "max_error", "flat_faced_error",
-                             "staircase_error", "fallbacks", "breakage_index", "broken_grains", "bodies_end",
-                             "d50_mm", "screenings", "steps")
-                 if k in sel[0]]
+        extra = [
+            k
+            for k in (
+                "peak_force_N",
+                "strength_MPa",
+                "fragments",
+                "largest_fragment",
+                "points",
+                "peak_ratio",
+                "onset_platen_ratio",
+                "sweeps",
+                "pieces",
+                "max_error",
+                "flat_faced_error",
+                "staircase_error",
+                "fallbacks",
+                "breakage_index",
+                "broken_grains",
+                "bodies_end",
+                "d50_mm",
+                "screenings",
+                "steps",
+            )
+            if k in sel[0]
+        ]
         lines.append("| value | error | " + " | ".join(extra) + " | wall s |")
         lines.append("|---" * (len(extra) + 3) + "|")
         for r in sel:
             mark = " (default)" if math.isclose(float(r["value"]), DEFAULTS[name], rel_tol=1e-9) else ""
-            lines.append(f"| {_fmt(r['value'])}{mark} | {_fmt(r['error'])} | "
-                         + " | ".join(_fmt(r[k]) for k in extra) + f" | {r['wall_s']:.1f} |")
+            lines.append(
+                f"| {_fmt(r['value'])}{mark} | {_fmt(r['error'])} | "
+                + " | ".join(_fmt(r[k]) for k in extra)
+                + f" | {r['wall_s']:.1f} |"
+            )
         lines.append("")
     path.write_text("\n".join(lines))
 
@@ -545,13 +691,19 @@ def write_plot(rows, path: Path, meta: dict) -> None:
             if ei > 0:
                 ax.annotate(_fmt(r["value"]), (ti, ei), textcoords="offset points", xytext=(3, 3), fontsize=7)
             elif ei == 0:
-                ax.annotate(f"{_fmt(r['value'])} (reference, error 0)", (ti, 0.0), xycoords=("data", "axes fraction"),
-                            textcoords="offset points", xytext=(3, 3), fontsize=7)
+                ax.annotate(
+                    f"{_fmt(r['value'])} (reference, error 0)",
+                    (ti, 0.0),
+                    xycoords=("data", "axes fraction"),
+                    textcoords="offset points",
+                    xytext=(3, 3),
+                    fontsize=7,
+                )
         ax.set_title(f"{name} ({UNITS[name]})", fontsize=9)
         ax.set_xlabel("wall time (s)")
         ax.set_ylabel("relative error")
         ax.grid(True, which="both", alpha=0.3)
-    for ax in axes.ravel()[len(names):]:
+    for ax in axes.ravel()[len(names) :]:
         ax.axis("off")
     fig.suptitle(f"pdnscd accuracy vs cost — {meta['device']}, {meta['date']}", fontsize=10)
     fig.tight_layout()
@@ -573,15 +725,24 @@ def main(argv=None) -> int:
     names = a.only or [n for n in LADDERS if n != "screening_interval" or a.full]
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    meta = {"date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-            "device": a.device, "mode": mode,
-            "machine": f"{platform.machine()} {platform.processor() or ''} ({platform.node()})".strip()}
+    meta = {
+        "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "device": a.device,
+        "mode": mode,
+        "machine": f"{platform.machine()} {platform.processor() or ''} ({platform.node()})".strip(),
+    }
     try:
         import subprocess
 
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", "pd", "nscd", "geometry", "coupling"], cwd=ROOT,
-                               capture_output=True, text=True).stdout.strip()
+        head = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--", "pd", "nscd", "geometry", "coupling"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+        ).stdout.strip()
         meta["git"] = head + (" + uncommitted changes in pd/nscd/geometry/coupling" if dirty else "")
     except OSError:
         meta["git"] = "unknown"

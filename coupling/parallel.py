@@ -6,6 +6,7 @@ and gather the results in item order, so a run gives the same answer for any num
 ranks. The receive and barrier helpers sleep between probes instead of spinning a core.
 Without ``mpi4py`` or a communicator everything runs serially.
 """
+
 from __future__ import annotations
 
 import time

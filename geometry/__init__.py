@@ -11,6 +11,7 @@ Modules (import them directly; this package imports nothing heavy):
 - :mod:`geometry.rotation` — ``quat_to_matrix``, ``quat_from_matrix`` (x, y, z, w quaternions)
 - :mod:`geometry.warp_funcs` — Warp functions shared by the pd and nscd kernels (128-bit loads)
 """
+
 from geometry.checks import ConfigError
 
 __all__ = ["ConfigError"]

@@ -3,6 +3,7 @@
 One place for the messages a user sees when a value is out of range: they name the
 key (``section.key``), where it came from (a file, a CLI flag) and the allowed range.
 """
+
 from __future__ import annotations
 
 import math

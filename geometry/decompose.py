@@ -12,6 +12,7 @@ CoACD's OpenMP thread pool out of the calling process: once CoACD has run in a p
 (``time_limit=None``), a forked child that starts OpenMP threads hangs (measured: every
 later child ran into its limit), so children of such a process run CoACD on one thread.
 """
+
 from __future__ import annotations
 
 import os
@@ -70,7 +71,7 @@ def _run_limited(func, time_limit: float):
                 payload = ("error", f"{type(exc).__name__}: {exc}")
             data = memoryview(pickle.dumps(payload, protocol=pickle.HIGHEST_PROTOCOL))
             while data:
-                data = data[os.write(w, data):]
+                data = data[os.write(w, data) :]
         finally:
             os._exit(0)
     os.close(w)
@@ -147,7 +148,9 @@ def _rescale_pieces(pieces: list, target: float) -> list:
     out = []
     for p in pieces:
         c = p.center_mass
-        out.append(trimesh.Trimesh(vertices=c + s * (np.asarray(p.vertices) - c), faces=np.asarray(p.faces), process=False))
+        out.append(
+            trimesh.Trimesh(vertices=c + s * (np.asarray(p.vertices) - c), faces=np.asarray(p.faces), process=False)
+        )
     return out
 
 
@@ -210,11 +213,18 @@ def convex_decomposition(
         parent = os.getpid()
         cverts = (vertices - centre) / scale
         cfaces = np.asarray(mesh.faces, dtype=np.int64)
-        settings = dict(threshold=float(threshold), max_convex_hull=int(max_pieces),
-                        preprocess_mode="off" if mesh.is_watertight else "on", resolution=int(resolution),
-                        mcts_nodes=int(mcts_nodes), mcts_iterations=int(mcts_iterations),
-                        mcts_max_depth=int(mcts_max_depth), decimate=True, max_ch_vertex=int(max_piece_vertices),
-                        seed=int(seed))
+        settings = dict(
+            threshold=float(threshold),
+            max_convex_hull=int(max_pieces),
+            preprocess_mode="off" if mesh.is_watertight else "on",
+            resolution=int(resolution),
+            mcts_nodes=int(mcts_nodes),
+            mcts_iterations=int(mcts_iterations),
+            mcts_max_depth=int(mcts_max_depth),
+            decimate=True,
+            max_ch_vertex=int(max_piece_vertices),
+            seed=int(seed),
+        )
 
         def run():
             global _COACD_RAN_HERE

@@ -10,6 +10,7 @@ volume h³, so its material volume is V = n·h³. From the points this module bu
 - the **convexity** V / V_hull (see :func:`fragment_polyhedron` for the discrete definition);
 - a watertight **surface mesh** of the union of the cells (voxel boundary) for CoACD.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field

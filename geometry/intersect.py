@@ -7,6 +7,7 @@ normals, the 9 cross products of their edges, and the 6 in-plane edge normals th
 coplanar pairs). A valid grain surface has none; a surface that passes through itself (a grain
 that folds into itself, two overlapping bodies stitched into one) has some.
 """
+
 from __future__ import annotations
 
 import numpy as np

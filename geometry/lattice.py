@@ -11,6 +11,7 @@ intersected with the vertical lines through the (x, y) columns it covers; the z 
 crossings, sorted per column, bracket the inside intervals. Cost is O(faces·columns_per_face
 + points), a few milliseconds for 30 000 points.
 """
+
 from __future__ import annotations
 
 import numpy as np

@@ -2,6 +2,7 @@
 
 All lengths in metres. Meshes are :class:`trimesh.Trimesh` objects.
 """
+
 from __future__ import annotations
 
 import os
@@ -36,8 +37,10 @@ def load_mesh(path, *, key: str = "mesh") -> trimesh.Trimesh:
     mesh = loaded
     bodies = int(mesh.body_count)
     if bodies > 1:  # e.g. two overlapping cubes: their volumes add up and the convexity exceeds 1
-        raise ConfigError(f"{key}: mesh {path!r} holds {bodies} separate surfaces (one closed surface per grain "
-                          "required; split it into one file per body)")
+        raise ConfigError(
+            f"{key}: mesh {path!r} holds {bodies} separate surfaces (one closed surface per grain "
+            "required; split it into one file per body)"
+        )
     if not mesh.is_watertight:
         raise ConfigError(
             f"{key}: mesh {path!r} is not watertight (closed surface required; "
@@ -54,8 +57,10 @@ def load_mesh(path, *, key: str = "mesh") -> trimesh.Trimesh:
     crossing = crossing_face_pairs(mesh)
     if len(crossing):
         i, j = (int(x) for x in crossing[0])
-        raise ConfigError(f"{key}: mesh {path!r} intersects itself ({len(crossing)} pairs of faces cross, e.g. faces "
-                          f"{i} and {j}); a grain needs one closed surface that does not pass through itself")
+        raise ConfigError(
+            f"{key}: mesh {path!r} intersects itself ({len(crossing)} pairs of faces cross, e.g. faces "
+            f"{i} and {j}); a grain needs one closed surface that does not pass through itself"
+        )
     return mesh
 
 
@@ -76,8 +81,10 @@ def _check_binary_stl(path: str, key: str) -> None:
     n = int.from_bytes(head[80:84], "little")
     need = 84 + 50 * n
     if size < need:
-        raise ConfigError(f"{key}: binary STL file {path!r} is truncated: its header gives {n} triangles "
-                          f"({need} bytes), the file has {size} bytes")
+        raise ConfigError(
+            f"{key}: binary STL file {path!r} is truncated: its header gives {n} triangles "
+            f"({need} bytes), the file has {size} bytes"
+        )
 
 
 def sphere_mesh(diameter: float, subdivisions: int = 3) -> trimesh.Trimesh:

@@ -1,5 +1,6 @@
 """Recorded launch plans (pd and nscd solvers, nscd collision), cached by the identity of the
 arrays' owners they were built for."""
+
 from __future__ import annotations
 
 from typing import Callable

@@ -3,6 +3,7 @@
 Paper quantities: sphericity Ψ = (36πV²)^(1/3)/A (eq. 13), equivalent diameter
 d_eq = (6V/π)^(1/3), convexity V/V_hull, and the size by principal axis used for the PSD.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

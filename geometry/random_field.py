@@ -9,6 +9,7 @@ k_m ~ N(0, I/ℓ²) and phases ψ_m ~ U(0, 2π),
 The field is a function of position alone, so two point sets of the same body (a coarse and a
 fine lattice) sample the same field: a property carried by it does not change with resolution.
 """
+
 from __future__ import annotations
 
 import numpy as np

@@ -1,4 +1,5 @@
 """Rotations as unit quaternions (x, y, z, w; body → world) and matrices (numpy)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -9,11 +10,13 @@ __all__ = ["quat_to_matrix", "quat_from_matrix"]
 def quat_to_matrix(q) -> np.ndarray:
     """Rotation matrix (body → world) of a unit quaternion (x, y, z, w)."""
     x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def quat_from_matrix(R) -> np.ndarray:

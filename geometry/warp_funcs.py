@@ -7,6 +7,7 @@ loads (and a vec3 three). Only for arrays not written during the launch (``__ldg
 0 ≤ i < len(a); the callers' launchers check the alignment (:class:`pd.solver.SolverADR`,
 :class:`nscd.solver.SolverPGS`). On the CPU both are ``a.data[i]``.
 """
+
 from __future__ import annotations
 
 import warp as wp

@@ -9,6 +9,7 @@ separately: (c − p0)·n < r + margin + s + s_plane. Shapes of one body and pai
 non-dynamic bodies are skipped. Pairs go to a fixed-capacity buffer ``pair_shape`` (vec2i)
 with ``pair_count`` and a sticky ``pair_overflow`` flag.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -61,8 +62,15 @@ class BroadPhaseGrid:
         self.shapes = shape_data(model)
         self.data = K.BroadPhaseData()
         self.data.pair_capacity = self.pair_capacity
-        for name in ("shape_world_q", "shape_center", "shape_sweep", "sweep_max", "pair_shape", "pair_count",
-                     "pair_overflow"):
+        for name in (
+            "shape_world_q",
+            "shape_center",
+            "shape_sweep",
+            "sweep_max",
+            "pair_shape",
+            "pair_count",
+            "pair_overflow",
+        ):
             setattr(self.data, name, getattr(self, name))
 
     def launches(self, state, dt: float, launch) -> list:
@@ -73,16 +81,34 @@ class BroadPhaseGrid:
         ops = [self.pair_count.zero_, self.sweep_max.zero_]
         if m.shape_count == 0:
             return ops
-        ops.append(launch(K.shape_world_kernel, m.shape_count,
-                          [self.shapes, float(dt), state.body_q, state.body_v, state.body_w], [self.data]))
+        ops.append(
+            launch(
+                K.shape_world_kernel,
+                m.shape_count,
+                [self.shapes, float(dt), state.body_q, state.body_v, state.body_w],
+                [self.data],
+            )
+        )
         n_planes = len(m.plane_shapes_np)
         if m.shape_count > n_planes:
             ops.append(lambda: self.grid.build(self.shape_center, self.cell_size))
-            ops.append(launch(K.grid_pairs_kernel, m.shape_count,
-                              [self.grid.id, self.shapes, float(m.max_shape_radius), self.margin], [self.data]))
+            ops.append(
+                launch(
+                    K.grid_pairs_kernel,
+                    m.shape_count,
+                    [self.grid.id, self.shapes, float(m.max_shape_radius), self.margin],
+                    [self.data],
+                )
+            )
         if n_planes:
-            ops.append(launch(K.plane_pairs_kernel, (m.shape_count, n_planes),
-                              [m.plane_shapes, self.shapes, self.margin], [self.data]))
+            ops.append(
+                launch(
+                    K.plane_pairs_kernel,
+                    (m.shape_count, n_planes),
+                    [m.plane_shapes, self.shapes, self.margin],
+                    [self.data],
+                )
+            )
         return ops
 
     def find_pairs(self, state, dt: float = 0.0) -> None:
@@ -101,7 +127,8 @@ class BroadPhaseGrid:
         if int(self.pair_overflow.numpy()[0]):
             raise PairOverflowError(
                 f"broad-phase pair buffer overflow: {int(self.pair_count.numpy()[0])} pairs found, "
-                f"capacity is {self.pair_capacity}; raise pair_capacity (CollisionPipeline(pair_capacity=...))")
+                f"capacity is {self.pair_capacity}; raise pair_capacity (CollisionPipeline(pair_capacity=...))"
+            )
 
     def pairs(self) -> np.ndarray:
         """Host copy of the valid pairs, (n, 2) int32."""

@@ -1,4 +1,5 @@
 """Warp kernels of the broad phase (launcher: :mod:`nscd.broadphase`)."""
+
 from __future__ import annotations
 
 import warp as wp
@@ -104,7 +105,9 @@ def shape_world_kernel(
     bp.shape_center[s] = wp.transform_get_translation(X)
     sweep = dt * wp.length(body_v[b])
     if shapes.shape_type[s] != SHAPE_PLANE:
-        sweep = sweep + dt * wp.length(body_w[b]) * (wp.length(wp.transform_get_translation(Xs)) + shapes.shape_radius[s])
+        sweep = sweep + dt * wp.length(body_w[b]) * (
+            wp.length(wp.transform_get_translation(Xs)) + shapes.shape_radius[s]
+        )
     bp.shape_sweep[s] = sweep
     if sweep > 0.0:
         wp.atomic_max(bp.sweep_max, 0, sweep)

@@ -5,6 +5,7 @@ CONVEX shape go to ``nscd.convex.launch_convex_narrow_phase`` (imported only whe
 has convex shapes, so sphere-only scenes never build hull kernels). All launches stay on the
 device; ``collide(..., check=True)`` does one host read of the overflow flags.
 """
+
 from __future__ import annotations
 
 import warp as wp
@@ -28,8 +29,15 @@ class CollisionPipeline:
     16 per shape, ×4 contacts per pair when convex shapes are present).
     """
 
-    def __init__(self, model, *, margin: float | None = None, pair_capacity: int | None = None,
-                 contact_capacity: int | None = None, grid_dim: int | None = None):
+    def __init__(
+        self,
+        model,
+        *,
+        margin: float | None = None,
+        pair_capacity: int | None = None,
+        contact_capacity: int | None = None,
+        grid_dim: int | None = None,
+    ):
         self.model = model
         import numpy as np
 
@@ -80,8 +88,7 @@ class CollisionPipeline:
         plan = [contacts.count.zero_] + bp.launches(state, dt, rec)
         if m.shape_count == 0:
             return plan
-        plan.append(rec(K.sphere_narrow_kernel, bp.pair_capacity,
-                        [bp.shapes, self.margin, bp.data], [contacts.data]))
+        plan.append(rec(K.sphere_narrow_kernel, bp.pair_capacity, [bp.shapes, self.margin, bp.data], [contacts.data]))
         if m.has_convex:
             from nscd import convex
 

@@ -3,6 +3,7 @@
 Contacts follow :mod:`nscd.contacts`: normal from a to b, gap = signed surface distance,
 point midway between the surfaces, feature 0 (one contact per pair).
 """
+
 from __future__ import annotations
 
 import warp as wp
@@ -17,15 +18,7 @@ wp.set_module_options({"enable_backward": False})
 
 @wp.func
 def append_contact(
-    contacts: ContactData,
-    sa: int,
-    sb: int,
-    ba: int,
-    bb: int,
-    point: wp.vec3,
-    normal: wp.vec3,
-    gap: float,
-    feature: int,
+    contacts: ContactData, sa: int, sb: int, ba: int, bb: int, point: wp.vec3, normal: wp.vec3, gap: float, feature: int
 ):
     """Append one contact (slot from ``wp.atomic_add(contacts.count)``); on a full buffer set
     ``contacts.overflow`` and write nothing. Returns 1 if written, 0 on overflow (the caller

@@ -6,14 +6,22 @@ The projected update itself is that of :mod:`nscd.solver_kernels` (:func:`_impul
 here a contact updates its bodies' velocities at once, without atomics, since no two
 contacts of a colour share a dynamic body.
 """
+
 from __future__ import annotations
 
 import warp as wp
 
 from geometry.warp_funcs import load_vec4, load_vec4i  # records: 128-bit loads (SolverPGS checks the alignment)
 from nscd.constants import BODY_DYNAMIC, BODY_FORCE_CONTROLLED
-from nscd.solver_kernels import (HASH_MULT, ContactRows, SolverBodies, _impulse_step, _inverse_mass_delta,
-                                 _point_velocity_difference, contact_total)
+from nscd.solver_kernels import (
+    HASH_MULT,
+    ContactRows,
+    SolverBodies,
+    _impulse_step,
+    _inverse_mass_delta,
+    _point_velocity_difference,
+    contact_total,
+)
 
 # forward-only kernels: no adjoint code (about half the compile time)
 wp.set_module_options({"enable_backward": False})
@@ -35,6 +43,7 @@ class ContactRecords:
 
 
 # ----------------------------------------------------------------------------- contact-parallel Gauss–Seidel (cuda)
+
 
 @wp.func
 def _apply_body_delta(
@@ -137,8 +146,27 @@ def _colour_slot(
     step = ns[3]
     if step <= 0.0:
         return 0.0
-    return _colour_update(bf[0], bf[1], bf[2], bf[3], _xyz(ns), _xyz(t1m), _xyz(t2b), _xyz(ra),
-                          _xyz(rb), step, t1m[3], t2b[3], g, j, omega, bodies, slot_impulse, body_v, body_w)
+    return _colour_update(
+        bf[0],
+        bf[1],
+        bf[2],
+        bf[3],
+        _xyz(ns),
+        _xyz(t1m),
+        _xyz(t2b),
+        _xyz(ra),
+        _xyz(rb),
+        step,
+        t1m[3],
+        t2b[3],
+        g,
+        j,
+        omega,
+        bodies,
+        slot_impulse,
+        body_v,
+        body_w,
+    )
 
 
 # ----------------------------------------------------------------------------- contact-parallel colouring
@@ -184,7 +212,14 @@ def _uncoloured(c: int, rows: ContactRows, c_colour: wp.array(dtype=wp.int32), b
         return False, wp.uint64(0), 0, 0, False, False
     ba = rows.body_a[c]
     bb = rows.body_b[c]
-    return True, _contact_priority(rows.key[c], c), ba, bb, body_flags[ba] == BODY_DYNAMIC, body_flags[bb] == BODY_DYNAMIC
+    return (
+        True,
+        _contact_priority(rows.key[c], c),
+        ba,
+        bb,
+        body_flags[ba] == BODY_DYNAMIC,
+        body_flags[bb] == BODY_DYNAMIC,
+    )
 
 
 @wp.kernel

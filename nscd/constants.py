@@ -3,6 +3,7 @@
 ``wp.constant`` returns the plain integer, so the names serve numpy comparisons on the host
 as well as kernel code, where Warp inlines them.
 """
+
 from __future__ import annotations
 
 import warp as wp

@@ -19,6 +19,7 @@ built once with the buffer) and append with ``slot = wp.atomic_add(count, 0, 1)`
 ``overflow[0] = 1`` and write nothing. The host checks with :meth:`Contacts.check_overflow`,
 which raises :class:`ContactOverflowError`.
 """
+
 from __future__ import annotations
 
 import warp as wp
@@ -61,16 +62,29 @@ class Contacts:
         self.device = wp.get_device(device)
         d = self.device
         c = self.capacity
-        for names, size, dtype in ((("shape_a", "shape_b", "body_a", "body_b", "feature"), c, wp.int32),
-                                   (("point", "normal", "impulse", "force"), c, wp.vec3),
-                                   (("gap",), c, wp.float32), (("count", "overflow"), 1, wp.int32)):
+        for names, size, dtype in (
+            (("shape_a", "shape_b", "body_a", "body_b", "feature"), c, wp.int32),
+            (("point", "normal", "impulse", "force"), c, wp.vec3),
+            (("gap",), c, wp.float32),
+            (("count", "overflow"), 1, wp.int32),
+        ):
             for name in names:
                 setattr(self, name, wp.zeros(size, dtype=dtype, device=d))
         #: the narrow-phase arrays as one kernel argument (:class:`ContactData`)
         self.data = ContactData()
         self.data.capacity = c
-        for name in ("count", "overflow", "shape_a", "shape_b", "body_a", "body_b", "point", "normal", "gap",
-                     "feature"):
+        for name in (
+            "count",
+            "overflow",
+            "shape_a",
+            "shape_b",
+            "body_a",
+            "body_b",
+            "point",
+            "normal",
+            "gap",
+            "feature",
+        ):
             setattr(self.data, name, getattr(self, name))
 
     def clear(self) -> None:

@@ -31,6 +31,7 @@ Index conventions of the packed arrays (all int32):
 - ``convex_edges[e] = (v0, v1, face_left, face_right)``: the loop of ``face_left`` runs
   ``v0 -> v1``, the loop of ``face_right`` runs ``v1 -> v0``.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -291,8 +292,14 @@ def _face_loops(vertices: np.ndarray, ids: np.ndarray, normals: np.ndarray):
     return np.concatenate([normals, d[:, None]], axis=1), loops
 
 
-def _coplanar_groups(vertices: np.ndarray, simplices: np.ndarray, normals: np.ndarray, hull_of_tri: np.ndarray,
-                     tri_start: np.ndarray, scale: np.ndarray):
+def _coplanar_groups(
+    vertices: np.ndarray,
+    simplices: np.ndarray,
+    normals: np.ndarray,
+    hull_of_tri: np.ndarray,
+    tri_start: np.ndarray,
+    scale: np.ndarray,
+):
     """Coplanar hull triangles in groups, for any hulls at once: (index of each group's first
     triangle (G,), vertex counts (G,), the sorted vertex ids of each group laid end to end),
     groups hull after hull, each hull's in the order of their first triangle. ``simplices`` (T, 3) ids into ``vertices``, ``normals`` (T, 3) unit,
@@ -310,7 +317,7 @@ def _coplanar_groups(vertices: np.ndarray, simplices: np.ndarray, normals: np.nd
     for k in np.unique(ntri).tolist():  # hulls of k triangles: stacked products (≤ 256 hulls, ≤ 130 MB)
         same_k = np.flatnonzero(ntri == k)
         for c in range(0, same_k.size, 256):
-            hs = same_k[c: c + 256]
+            hs = same_k[c : c + 256]
             N = normals[tri_start[hs][:, None] + np.arange(k)]
             h, t, s = np.nonzero(N @ N.transpose(0, 2, 1) > 1.0 - 1.0e-9)  # row-major: s increasing per t
             ti_l.append(tri_start[hs][h] + t)
@@ -398,13 +405,16 @@ def _volumes_centroids(pts: list, tris: list) -> tuple[np.ndarray, np.ndarray]:
 
 def _triangle_faces(pts, tri, planes):
     """(planes, counts, face vertices) of a hull whose faces are its triangles."""
-    return (np.asarray(planes, dtype=np.float64), np.full(tri.shape[0], 3, dtype=np.int32),
-            tri.ravel().astype(np.int32))
+    return (
+        np.asarray(planes, dtype=np.float64),
+        np.full(tri.shape[0], 3, dtype=np.int32),
+        tri.ravel().astype(np.int32),
+    )
 
 
 def build_convex_hulls(clouds, *, max_vertices: int = 32, names=None) -> list[ConvexHullData]:
     """:func:`build_convex_hull` of many vertex clouds at once (the same hull data, bit for bit:
-    tests/test_hull_build.py): everything but the qhull calls runs in numpy batches over all
+    tests/coupling/test_hull_build.py): everything but the qhull calls runs in numpy batches over all
     hulls (per triangle, per face, per edge, or hulls of one size stacked), so the children of a
     breakage exchange (hundreds to thousands of pieces) cost little more than a qhull call
     each. ``names``: one per cloud for the error messages (default "convex shape"); a bad
@@ -430,8 +440,9 @@ def build_convex_hulls(clouds, *, max_vertices: int = 32, names=None) -> list[Co
         # the hull of the kept points, then of its own vertices in their order; qhull is
         # deterministic, so a hull of the very same points is not computed twice: a cloud that
         # is all hull vertices (fragment pieces) needs one qhull call in all
-        same_points = (pts.shape[0] == v.shape[0] == full.vertices.size
-                       and np.array_equal(full.vertices, np.arange(v.shape[0])))  # nothing dropped or simplified
+        same_points = pts.shape[0] == v.shape[0] == full.vertices.size and np.array_equal(
+            full.vertices, np.arange(v.shape[0])
+        )  # nothing dropped or simplified
         hull = full if same_points else _hull(pts, name)  # same_points: pts is a copy of v
         if not np.array_equal(hull.vertices, np.arange(pts.shape[0])):
             pts = pts[hull.vertices]
@@ -450,7 +461,7 @@ def build_convex_hulls(clouds, *, max_vertices: int = 32, names=None) -> list[Co
     a, b, c = P[tri[:, 0]], P[tri[:, 1]], P[tri[:, 2]]
     inward = np.einsum("ij,ij->i", _cross(b - a, c - a), eq[:, :3]) < 0.0
     tri[inward] = tri[inward][:, [0, 2, 1]]
-    tri_l = [tri[t0[i]: t0[i] + nt[i]] - v0[i] for i in range(H)]
+    tri_l = [tri[t0[i] : t0[i] + nt[i]] - v0[i] for i in range(H)]
     volume, centroid = _volumes_centroids(pts_l, tri_l)
     rescale = (volume > 0.0) & (np.abs(volume - full_vol) > 1.0e-12 * full_vol)
     for i in np.flatnonzero(rescale).tolist():  # the budget cut the hull: rescale to the full volume
@@ -503,9 +514,9 @@ def build_convex_hulls(clouds, *, max_vertices: int = 32, names=None) -> list[Co
             except ConfigError:
                 edges = None
         else:
-            fplanes = planes[f0[i]: f0[i] + nf[i]].copy()
-            counts = counts_all[f0[i]: f0[i] + nf[i]].copy()
-            fverts = loops[e0[i]: e0[i] + ne[i]].copy()
+            fplanes = planes[f0[i] : f0[i] + nf[i]].copy()
+            counts = counts_all[f0[i] : f0[i] + nf[i]].copy()
+            fverts = loops[e0[i] : e0[i] + ne[i]].copy()
             edges = per_hull_edges[i].reshape(-1, 4) if closed[i] else None
         if edges is None:
             # merging left a T-junction (nearly coplanar faces): keep the triangles instead
@@ -514,18 +525,20 @@ def build_convex_hulls(clouds, *, max_vertices: int = 32, names=None) -> list[Co
             fplanes, counts, fverts = _triangle_faces(pts, tri_i, pl)
             edges = edges_from_faces(np.arange(0, 3 * tri_i.shape[0], 3, dtype=np.int32), counts, fverts)
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int32)
-        out.append(ConvexHullData(
-            vertices=pts,
-            face_planes=fplanes,
-            face_vertex_start=starts,
-            face_vertex_count=counts,
-            face_vertices=fverts,
-            edges=edges,
-            volume=float(volume[i]),
-            centroid=centroid[i].copy(),
-            bounding_radius=float(np.max(np.linalg.norm(pts, axis=1))),
-            source_hull_volume=float(full_vol[i]),
-        ))
+        out.append(
+            ConvexHullData(
+                vertices=pts,
+                face_planes=fplanes,
+                face_vertex_start=starts,
+                face_vertex_count=counts,
+                face_vertices=fverts,
+                edges=edges,
+                volume=float(volume[i]),
+                centroid=centroid[i].copy(),
+                bounding_radius=float(np.max(np.linalg.norm(pts, axis=1))),
+                source_hull_volume=float(full_vol[i]),
+            )
+        )
     return out
 
 
@@ -562,9 +575,11 @@ def pack_convex_hulls(hulls: Sequence[ConvexHullData | None]) -> dict[str, np.nd
         return start, count
 
     out = {}
-    for key, sizes in (("vertex", [h.vertices.shape[0] for h in present]),
-                       ("face", [h.face_planes.shape[0] for h in present]),
-                       ("edge", [h.edges.shape[0] for h in present])):
+    for key, sizes in (
+        ("vertex", [h.vertices.shape[0] for h in present]),
+        ("face", [h.face_planes.shape[0] for h in present]),
+        ("edge", [h.edges.shape[0] for h in present]),
+    ):
         start, count = per_shape(np.asarray(sizes, dtype=np.int64))
         out[f"shape_{key}_start"] = start.astype(np.int32)
         out[f"shape_{key}_count"] = count.astype(np.int32)
@@ -593,13 +608,19 @@ def pack_convex_hulls(hulls: Sequence[ConvexHullData | None]) -> dict[str, np.nd
 #: fields (one row per hull). Every dataclass field appears exactly once.
 HULL_ARRAY_GROUPS = (
     ("vertex", (("vertices", np.float64, (3,)),)),
-    ("face", (("face_planes", np.float64, (4,)), ("face_vertex_start", np.int32, ()),
-              ("face_vertex_count", np.int32, ()))),
+    (
+        "face",
+        (("face_planes", np.float64, (4,)), ("face_vertex_start", np.int32, ()), ("face_vertex_count", np.int32, ())),
+    ),
     ("loop", (("face_vertices", np.int32, ()),)),
     ("edge", (("edges", np.int32, (4,)),)),
 )
-HULL_PER_HULL_FIELDS = (("volume", np.float64, ()), ("centroid", np.float64, (3,)),
-                        ("bounding_radius", np.float64, ()), ("source_hull_volume", np.float64, ()))
+HULL_PER_HULL_FIELDS = (
+    ("volume", np.float64, ()),
+    ("centroid", np.float64, (3,)),
+    ("bounding_radius", np.float64, ()),
+    ("source_hull_volume", np.float64, ()),
+)
 
 
 def hulls_to_arrays(hulls: Sequence[ConvexHullData], prefix: str = "") -> dict[str, np.ndarray]:
@@ -637,7 +658,7 @@ def hulls_from_arrays(d, prefix: str = "") -> list[ConvexHullData]:
         count = np.asarray(d[prefix + f"{group}_count"], dtype=np.int64).reshape(n)
         for name, _dt, _t in fields:
             arr = np.asarray(d[prefix + name])
-            cols[name] = [arr[s: s + c].copy() for s, c in zip(start, count)]
+            cols[name] = [arr[s : s + c].copy() for s, c in zip(start, count)]
     out = []
     for i in range(n):
         kw = {name: col[i] for name, col in cols.items()}
@@ -650,9 +671,18 @@ def hulls_from_arrays(d, prefix: str = "") -> list[ConvexHullData]:
 # ----------------------------------------------------------------------------- device launchers
 
 _MODEL_ARRAYS = (
-    "shape_vertex_start", "shape_vertex_count", "shape_face_start", "shape_face_count",
-    "shape_edge_start", "shape_edge_count", "convex_vertices", "convex_face_planes",
-    "convex_face_vertex_start", "convex_face_vertex_count", "convex_face_vertices", "convex_edges",
+    "shape_vertex_start",
+    "shape_vertex_count",
+    "shape_face_start",
+    "shape_face_count",
+    "shape_edge_start",
+    "shape_edge_count",
+    "convex_vertices",
+    "convex_face_planes",
+    "convex_face_vertex_start",
+    "convex_face_vertex_count",
+    "convex_face_vertices",
+    "convex_edges",
 )
 
 
@@ -690,14 +720,20 @@ def convex_narrow_launch(model, bp, contacts, margin: float, *, record: bool = F
         from nscd.broadphase import shape_data
 
         shapes = shape_data(model)
-    launch = wp.launch(K.convex_narrow_kernel, dim=int(bp.pair_capacity),
-                       inputs=[shapes, convex_hulls(model), float(margin), bp],
-                       outputs=[contacts.data], device=model.device, record_cmd=record)
+    launch = wp.launch(
+        K.convex_narrow_kernel,
+        dim=int(bp.pair_capacity),
+        inputs=[shapes, convex_hulls(model), float(margin), bp],
+        outputs=[contacts.data],
+        device=model.device,
+        record_cmd=record,
+    )
     return launch.launch if record else None
 
 
-def launch_convex_narrow_phase(*, model, shape_world_q, pair_shape, pair_count, pair_capacity: int,
-                               contacts, margin: float, shape_sweep=None) -> None:
+def launch_convex_narrow_phase(
+    *, model, shape_world_q, pair_shape, pair_count, pair_capacity: int, contacts, margin: float, shape_sweep=None
+) -> None:
     """Append the contacts of every broad-phase pair with a CONVEX shape to ``contacts``.
 
     ``shape_world_q`` (wp.transform per shape, world), ``pair_shape`` (wp.vec2i), ``pair_count``
@@ -750,6 +786,11 @@ def convex_pair_distance(*, model, shape_world_q, pair_shape):
     dist = wp.zeros(n, dtype=wp.float64, device=d)
     normal = wp.zeros(n, dtype=wp.vec3d, device=d)
     m = model
-    wp.launch(K.convex_distance_kernel, dim=n, inputs=[convex_hulls(m), shape_world_q, pair_shape],
-              outputs=[kind, dist, normal], device=d)
+    wp.launch(
+        K.convex_distance_kernel,
+        dim=n,
+        inputs=[convex_hulls(m), shape_world_q, pair_shape],
+        outputs=[kind, dist, normal],
+        device=d,
+    )
     return dist.numpy(), normal.numpy()

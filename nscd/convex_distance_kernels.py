@@ -8,6 +8,7 @@ functions of the convex narrow phase (:mod:`nscd.convex_kernels`, launcher :mod:
   edges pruned to the contact region) gives the exact signed distance and normal, and whether
   the contact is a face contact (normal = a face normal of a or b) or a single point.
 """
+
 from __future__ import annotations
 
 import warp as wp
@@ -58,7 +59,6 @@ def quat_d(q: wp.quat) -> wp.quatd:
     return wp.normalize(wp.quatd(wp.float64(q[0]), wp.float64(q[1]), wp.float64(q[2]), wp.float64(q[3])))
 
 
-
 @wp.func
 def plane_n(pl: wp.vec4) -> wp.vec3d:
     """float64 unit normal of a face plane (n, offset)."""
@@ -76,8 +76,9 @@ def vert_x(convex_vertices: wp.array(dtype=wp.vec3), start: int, k: int, R: wp.m
 
 
 @wp.func
-def support_x(convex_vertices: wp.array(dtype=wp.vec3), start: int, count: int, R: wp.mat33d, t: wp.vec3d,
-              direction: wp.vec3d):
+def support_x(
+    convex_vertices: wp.array(dtype=wp.vec3), start: int, count: int, R: wp.mat33d, t: wp.vec3d, direction: wp.vec3d
+):
     """Support point (frame of a) of a hull mapped by (R, t), and its local vertex index."""
     dl = wp.transpose(R) * direction
     best = -DBIG
@@ -168,8 +169,11 @@ def simplex_closest(W: simplex_t, n: int):
         lam[0] = u0
         lam[1] = u1
     elif n == 3:
-        w3 = closest_triangle(wp.vec3d(W[0, 0], W[0, 1], W[0, 2]), wp.vec3d(W[1, 0], W[1, 1], W[1, 2]),
-                              wp.vec3d(W[2, 0], W[2, 1], W[2, 2]))
+        w3 = closest_triangle(
+            wp.vec3d(W[0, 0], W[0, 1], W[0, 2]),
+            wp.vec3d(W[1, 0], W[1, 1], W[1, 2]),
+            wp.vec3d(W[2, 0], W[2, 1], W[2, 2]),
+        )
         lam[0] = w3[0]
         lam[1] = w3[1]
         lam[2] = w3[2]
@@ -209,7 +213,9 @@ def simplex_closest(W: simplex_t, n: int):
             nf = wp.cross(pj - pi, pk - pi)
             so = -wp.dot(nf, pi)  # origin side
             sm = wp.dot(nf, pm - pi)  # opposite vertex side
-            degenerate = wp.abs(vol) <= wp.float64(1.0e-14) * (wp.dot(p1 - p0, p1 - p0) + wp.dot(p2 - p0, p2 - p0)) * wp.length(p3 - p0)
+            degenerate = wp.abs(vol) <= wp.float64(1.0e-14) * (
+                wp.dot(p1 - p0, p1 - p0) + wp.dot(p2 - p0, p2 - p0)
+            ) * wp.length(p3 - p0)
             if so * sm < D0 or degenerate:
                 any_out = 1
                 w3 = closest_triangle(pi, pj, pk)
@@ -230,8 +236,14 @@ def simplex_closest(W: simplex_t, n: int):
 @wp.func
 def gjk_distance(
     convex_vertices: wp.array(dtype=wp.vec3),
-    va0: int, vac: int, vb0: int, vbc: int,
-    R: wp.mat33d, t: wp.vec3d, margin: wp.float64, tol: wp.float64,
+    va0: int,
+    vac: int,
+    vb0: int,
+    vbc: int,
+    R: wp.mat33d,
+    t: wp.vec3d,
+    margin: wp.float64,
+    tol: wp.float64,
 ):
     """GJK distance between hull a (identity) and hull b (mapped by R, t) in the frame of a.
 
@@ -374,7 +386,13 @@ def closest_segments(p1: wp.vec3d, q1: wp.vec3d, p2: wp.vec3d, q2: wp.vec3d):
 def face_sat(
     convex_vertices: wp.array(dtype=wp.vec3),
     convex_face_planes: wp.array(dtype=wp.vec4),
-    f0: int, fc: int, w0: int, wc: int, R: wp.mat33d, t: wp.vec3d, margin: wp.float64,
+    f0: int,
+    fc: int,
+    w0: int,
+    wc: int,
+    R: wp.mat33d,
+    t: wp.vec3d,
+    margin: wp.float64,
 ):
     """Max over faces of hull P (mapped into the frame of hull Q by x = R x_p + t) of the
     separation of hull Q (unmapped) along the face normal.
@@ -460,10 +478,22 @@ def edge_sat(
     convex_vertices: wp.array(dtype=wp.vec3),
     convex_face_planes: wp.array(dtype=wp.vec4),
     convex_edges: wp.array(dtype=wp.vec4i),
-    va0: int, fa0: int, ea0: int, eac: int, ra: wp.float64,
-    vb0: int, fb0: int, eb0: int, ebc: int, rb: wp.float64,
-    R: wp.mat33d, t: wp.vec3d, axis: wp.vec3d, depth_bound: wp.float64,
-    a_max: wp.float64, b_min: wp.float64,
+    va0: int,
+    fa0: int,
+    ea0: int,
+    eac: int,
+    ra: wp.float64,
+    vb0: int,
+    fb0: int,
+    eb0: int,
+    ebc: int,
+    rb: wp.float64,
+    R: wp.mat33d,
+    t: wp.vec3d,
+    axis: wp.vec3d,
+    depth_bound: wp.float64,
+    a_max: wp.float64,
+    b_min: wp.float64,
 ):
     """Best separation over edge pairs (edge of a × edge of b) that form a Minkowski face.
 
@@ -529,7 +559,9 @@ def edge_sat(
             dxc = wp.vec3d(bdxc[j, 0], bdxc[j, 1], bdxc[j, 2])
             if not gauss_arcs_cross(na, nb, bxa, nc, nd, dxc):
                 continue
-            ok, m, sep = edge_axis(ea, la, wp.vec3d(be[j, 0], be[j, 1], be[j, 2]), na, nb, wp.vec3d(bq[j, 0], bq[j, 1], bq[j, 2]), p0)
+            ok, m, sep = edge_axis(
+                ea, la, wp.vec3d(be[j, 0], be[j, 1], be[j, 2]), na, nb, wp.vec3d(bq[j, 0], bq[j, 1], bq[j, 2]), p0
+            )
             if ok and sep > best:
                 best = sep
                 bn = m
@@ -552,14 +584,17 @@ def edge_sat(
     if bea >= 0:
         ed = convex_edges[ea0 + bea]
         edb = convex_edges[eb0 + beb]
-        bpa, bpb = closest_segments(vert_a(convex_vertices, va0, ed[0]), vert_a(convex_vertices, va0, ed[1]),
-                                    vert_x(convex_vertices, vb0, edb[0], R, t), vert_x(convex_vertices, vb0, edb[1], R, t))
+        bpa, bpb = closest_segments(
+            vert_a(convex_vertices, va0, ed[0]),
+            vert_a(convex_vertices, va0, ed[1]),
+            vert_x(convex_vertices, vb0, edb[0], R, t),
+            vert_x(convex_vertices, vb0, edb[1], R, t),
+        )
     return best, bn, bpa, bpb, bea, beb
 
 
 @wp.func
-def hull_extent(convex_vertices: wp.array(dtype=wp.vec3), v0: int, vc: int, R: wp.mat33d, t: wp.vec3d,
-                axis: wp.vec3d):
+def hull_extent(convex_vertices: wp.array(dtype=wp.vec3), v0: int, vc: int, R: wp.mat33d, t: wp.vec3d, axis: wp.vec3d):
     mn = DBIG
     mx = -DBIG
     for k in range(vc):
@@ -574,9 +609,23 @@ def convex_convex_axis(
     convex_vertices: wp.array(dtype=wp.vec3),
     convex_face_planes: wp.array(dtype=wp.vec4),
     convex_edges: wp.array(dtype=wp.vec4i),
-    va0: int, vac: int, fa0: int, fac: int, ea0: int, eac: int, ra: wp.float64,
-    vb0: int, vbc: int, fb0: int, fbc: int, eb0: int, ebc: int, rb: wp.float64,
-    R: wp.mat33d, t: wp.vec3d, margin: wp.float64,
+    va0: int,
+    vac: int,
+    fa0: int,
+    fac: int,
+    ea0: int,
+    eac: int,
+    ra: wp.float64,
+    vb0: int,
+    vbc: int,
+    fb0: int,
+    fbc: int,
+    eb0: int,
+    ebc: int,
+    rb: wp.float64,
+    R: wp.mat33d,
+    t: wp.vec3d,
+    margin: wp.float64,
 ):
     """Signed distance and contact type of hull a (identity) and hull b (R, t), frame of a.
 
@@ -649,9 +698,27 @@ def convex_convex_axis(
     b_min, b_max = hull_extent(convex_vertices, vb0, vbc, R, t, n)
     a_min, a_max = hull_extent(convex_vertices, va0, vac, I, Z, n)
     bound = wp.max(-sep, D0) + lin
-    esep, en, epa, epb, ea, eb = edge_sat(convex_vertices, convex_face_planes, convex_edges,
-                                          va0, fa0, ea0, eac, ra, vb0, fb0, eb0, ebc, rb,
-                                          R, t, n, bound, a_max, b_min)
+    esep, en, epa, epb, ea, eb = edge_sat(
+        convex_vertices,
+        convex_face_planes,
+        convex_edges,
+        va0,
+        fa0,
+        ea0,
+        eac,
+        ra,
+        vb0,
+        fb0,
+        eb0,
+        ebc,
+        rb,
+        R,
+        t,
+        n,
+        bound,
+        a_max,
+        b_min,
+    )
     if ea >= 0 and esep > sep + REL_PREFER * wp.abs(sep) + lin:
         if esep >= margin:
             return KIND_NONE, esep, en, -1, Z, Z, 0, 0

@@ -13,6 +13,7 @@ One thread per broad-phase pair; geometry is done in float64 in the frame of sha
 Contacts follow :mod:`nscd.contacts` (normal a → b, gap, point midway, feature in [0, 65535]:
 a hash of the contact's features, stable while the touching features stay the same).
 """
+
 from __future__ import annotations
 
 import warp as wp
@@ -21,8 +22,22 @@ from nscd.broadphase_kernels import BroadPhaseData, ShapeData, pair_total, pair_
 from nscd.collision_kernels import append_contact
 from nscd.constants import SHAPE_CONVEX, SHAPE_PLANE, SHAPE_SPHERE
 from nscd.contacts import ContactData
-from nscd.convex_distance_kernels import (D0, D1, DBIG, KIND_FACE_A, KIND_FACE_B, KIND_NONE, KIND_POINT,
-                                          convex_convex_axis, plane_n, quat_d, support_x, v3d, v3f, vert_a)
+from nscd.convex_distance_kernels import (
+    D0,
+    D1,
+    DBIG,
+    KIND_FACE_A,
+    KIND_FACE_B,
+    KIND_NONE,
+    KIND_POINT,
+    convex_convex_axis,
+    plane_n,
+    quat_d,
+    support_x,
+    v3d,
+    v3f,
+    vert_a,
+)
 
 # forward-only kernels: no adjoint code (halves the compile time of this large module)
 wp.set_module_options({"enable_backward": False})
@@ -89,8 +104,9 @@ def ccw_sign(p0: wp.vec3d, p1: wp.vec3d, p2: wp.vec3d, normal: wp.vec3d) -> wp.f
 
 
 @wp.func
-def outside_triangle(p0: wp.vec3d, p1: wp.vec3d, p2: wp.vec3d, sgn: wp.float64, q: wp.vec3d,
-                     normal: wp.vec3d) -> wp.float64:
+def outside_triangle(
+    p0: wp.vec3d, p1: wp.vec3d, p2: wp.vec3d, sgn: wp.float64, q: wp.vec3d, normal: wp.vec3d
+) -> wp.float64:
     """How far q lies outside triangle p0 p1 p2 (orientation ``sgn`` about ``normal``): the
     largest of its (scaled) distances beyond the three edges, ≤ 0 inside."""
     o1 = -sgn * wp.dot(wp.cross(p1 - p0, q - p0), normal)
@@ -100,8 +116,7 @@ def outside_triangle(p0: wp.vec3d, p1: wp.vec3d, p2: wp.vec3d, sgn: wp.float64, 
 
 
 @wp.func
-def reduce_manifold(P: clip_points_t, G: clip_ints_t, base: int, count: int, normal: wp.vec3d,
-                    gaps: clip_floats_t):
+def reduce_manifold(P: clip_points_t, G: clip_ints_t, base: int, count: int, normal: wp.vec3d, gaps: clip_floats_t):
     """Indices (vec4i, -1 unused) of up to 4 well-spread points of P[base : base+count]:
     the deepest, the farthest from it, the largest triangle, the point farthest outside it."""
     sel = wp.vec4i(-1, -1, -1, -1)
@@ -168,8 +183,16 @@ def crossing_tag(carrier: int, rvid: int) -> int:
 @wp.func
 def face_manifold(
     hulls: ConvexHulls,
-    rv0: int, rf0: int, ref_face: int, Rr: wp.mat33d, tr: wp.vec3d,
-    iv0: int, if0: int, ifc: int, Ri: wp.mat33d, ti: wp.vec3d,
+    rv0: int,
+    rf0: int,
+    ref_face: int,
+    Rr: wp.mat33d,
+    tr: wp.vec3d,
+    iv0: int,
+    if0: int,
+    ifc: int,
+    Ri: wp.mat33d,
+    ti: wp.vec3d,
     margin: wp.float64,
 ):
     """Clip the incident face of hull i against the reference face of hull r (frame of a).
@@ -276,8 +299,15 @@ def face_manifold(
 
 
 @wp.func
-def plane_manifold(convex_vertices: wp.array(dtype=wp.vec3), v0: int, vc: int, npl: wp.vec3d, off: wp.float64,
-                   margin: wp.float64, margin_base: wp.float64):
+def plane_manifold(
+    convex_vertices: wp.array(dtype=wp.vec3),
+    v0: int,
+    vc: int,
+    npl: wp.vec3d,
+    off: wp.float64,
+    margin: wp.float64,
+    margin_base: wp.float64,
+):
     """Hull vertices with gap g = npl·x + off < margin (hull frame), reduced to at most 4 well-spread
     ones (deepest, farthest from it, largest triangle, farthest outside it) by passes over the
     vertices. Returns (count, points, gaps, vertex ids).
@@ -347,10 +377,7 @@ def plane_manifold(convex_vertices: wp.array(dtype=wp.vec3), v0: int, vc: int, n
 
 
 @wp.func
-def sphere_convex(
-    hulls: ConvexHulls,
-    v0: int, f0: int, fc: int, c: wp.vec3d, r: wp.float64, margin: wp.float64,
-):
+def sphere_convex(hulls: ConvexHulls, v0: int, f0: int, fc: int, c: wp.vec3d, r: wp.float64, margin: wp.float64):
     """Exact signed distance of a sphere (centre c, radius r, hull frame) to a hull.
 
     Returns (hit, gap, normal hull→sphere, point on the hull surface, face)."""
@@ -429,27 +456,57 @@ def shape_pair_axis(hulls: ConvexHulls, sa: int, sb: int, R: wp.mat33d, t: wp.ve
     """:func:`convex_convex_axis` of CONVEX shapes sa (identity) and sb (R, t), hull ranges
     looked up from the packed model arrays."""
     return convex_convex_axis(
-        hulls.convex_vertices, hulls.convex_face_planes, hulls.convex_edges,
-        hulls.shape_vertex_start[sa], hulls.shape_vertex_count[sa], hulls.shape_face_start[sa],
-        hulls.shape_face_count[sa], hulls.shape_edge_start[sa], hulls.shape_edge_count[sa],
+        hulls.convex_vertices,
+        hulls.convex_face_planes,
+        hulls.convex_edges,
+        hulls.shape_vertex_start[sa],
+        hulls.shape_vertex_count[sa],
+        hulls.shape_face_start[sa],
+        hulls.shape_face_count[sa],
+        hulls.shape_edge_start[sa],
+        hulls.shape_edge_count[sa],
         wp.float64(hulls.shape_radius[sa]),
-        hulls.shape_vertex_start[sb], hulls.shape_vertex_count[sb], hulls.shape_face_start[sb],
-        hulls.shape_face_count[sb], hulls.shape_edge_start[sb], hulls.shape_edge_count[sb],
-        wp.float64(hulls.shape_radius[sb]), R, t, margin)
+        hulls.shape_vertex_start[sb],
+        hulls.shape_vertex_count[sb],
+        hulls.shape_face_start[sb],
+        hulls.shape_face_count[sb],
+        hulls.shape_edge_start[sb],
+        hulls.shape_edge_count[sb],
+        wp.float64(hulls.shape_radius[sb]),
+        R,
+        t,
+        margin,
+    )
 
 
 @wp.func
-def append_manifold(contacts: ContactData, sa: int, sb: int, ba: int, bb: int, count: int, pts: manifold_points_t,
-                    g4: wp.vec4d, tags: wp.vec4i, nr: wp.vec3d, R: wp.mat33d, p: wp.vec3d, nw: wp.vec3, kind: int,
-                    ref: int):
+def append_manifold(
+    contacts: ContactData,
+    sa: int,
+    sb: int,
+    ba: int,
+    bb: int,
+    count: int,
+    pts: manifold_points_t,
+    g4: wp.vec4d,
+    tags: wp.vec4i,
+    nr: wp.vec3d,
+    R: wp.mat33d,
+    p: wp.vec3d,
+    nw: wp.vec3,
+    kind: int,
+    ref: int,
+):
     """Append the ``count`` manifold points (gaps g4 along the reference normal nr, frame
     (R, p) → world, world normal a → b ``nw``), each midway between the surfaces: x − nr g/2,
     feature hash (kind, ref, tag); stops at a full buffer."""
     for s in range(count):
         g = g4[s]
         x = wp.vec3d(pts[s, 0], pts[s, 1], pts[s, 2]) - nr * (DHALF * g)
-        if append_contact(contacts, sa, sb, ba, bb, v3f(R * x + p), nw, float(g),
-                          feature_hash(kind, ref, tags[s], 0)) == 0:
+        if (
+            append_contact(contacts, sa, sb, ba, bb, v3f(R * x + p), nw, float(g), feature_hash(kind, ref, tags[s], 0))
+            == 0
+        ):
             return
 
 
@@ -534,8 +591,9 @@ def convex_narrow_kernel(
                 kind = KIND_POINT
         # single point
         x = (wpa + wpb) * DHALF
-        append_contact(contacts, sa, sb, ba, bb, v3f(Ra * x + pa_w), v3f(Ra * n), float(sep),
-                       feature_hash(KIND_POINT, 0, ka, kb))
+        append_contact(
+            contacts, sa, sb, ba, bb, v3f(Ra * x + pa_w), v3f(Ra * n), float(sep), feature_hash(KIND_POINT, 0, ka, kb)
+        )
         return
 
     # sphere–convex or plane–convex: work in the frame of the convex shape c

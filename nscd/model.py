@@ -28,14 +28,14 @@ Rebuild speed: every ``add_*`` call has a batch form taking arrays (``add_bodies
 chunks with numpy only, so a model of 80,000 bodies builds in well under a second.
 :func:`carry_state` copies poses and velocities to a rebuilt model by ``body_key``.
 """
+
 from __future__ import annotations
 
 import numpy as np
 import warp as wp
 
 from geometry.checks import ConfigError, check_positive, check_range
-from nscd.constants import (BODY_DYNAMIC, BODY_FORCE_CONTROLLED, BODY_KINEMATIC, SHAPE_CONVEX, SHAPE_PLANE,
-                            SHAPE_SPHERE)
+from nscd.constants import BODY_DYNAMIC, BODY_FORCE_CONTROLLED, BODY_KINEMATIC, SHAPE_CONVEX, SHAPE_PLANE, SHAPE_SPHERE
 
 __all__ = [
     "BODY_DYNAMIC",
@@ -76,8 +76,12 @@ def _tet_mass_properties(vertices: np.ndarray, triangles: np.ndarray):
     centroid = ((a + b + c) * det[:, None]).sum(axis=0) / (24.0 * vol)
     # second moments ∫ x_i x_j dV over each tetrahedron (0, a, b, c)
     s = a + b + c
-    second = (np.einsum("n,ni,nj->ij", det, s, s) + np.einsum("n,ni,nj->ij", det, a, a)
-              + np.einsum("n,ni,nj->ij", det, b, b) + np.einsum("n,ni,nj->ij", det, c, c)) / 120.0
+    second = (
+        np.einsum("n,ni,nj->ij", det, s, s)
+        + np.einsum("n,ni,nj->ij", det, a, a)
+        + np.einsum("n,ni,nj->ij", det, b, b)
+        + np.einsum("n,ni,nj->ij", det, c, c)
+    ) / 120.0
     second -= vol * np.outer(centroid, centroid)
     inertia = np.trace(second) * np.eye(3) - second
     return float(vol), centroid, inertia
@@ -196,9 +200,19 @@ class ModelBuilder:
         self.friction[group_b, group_a] = mu
 
     # -- bodies
-    def add_bodies(self, *, positions, masses, inertias, orientations=None, flags=BODY_DYNAMIC,
-                   dof_masks=(1.0, 1.0, 1.0), velocities=(0.0, 0.0, 0.0),
-                   angular_velocities=(0.0, 0.0, 0.0), keys=None) -> np.ndarray:
+    def add_bodies(
+        self,
+        *,
+        positions,
+        masses,
+        inertias,
+        orientations=None,
+        flags=BODY_DYNAMIC,
+        dof_masks=(1.0, 1.0, 1.0),
+        velocities=(0.0, 0.0, 0.0),
+        angular_velocities=(0.0, 0.0, 0.0),
+        keys=None,
+    ) -> np.ndarray:
         """Add n bodies at once; returns their indices (int64 array).
 
         positions (n,3) m of the centres of mass; masses (n,) kg (> 0; ignored for kinematic
@@ -217,7 +231,9 @@ class ModelBuilder:
         flag = _as_scalars("flags", flags, n, dtype=np.int32)
         bad = ~np.isin(flag, _BODY_KINDS)
         if bad.any():
-            raise ConfigError(f"flags = {flag[bad][0]} is not one of {list(_BODY_KINDS)} (BODY_DYNAMIC, BODY_KINEMATIC, BODY_FORCE_CONTROLLED)")
+            raise ConfigError(
+                f"flags = {flag[bad][0]} is not one of {list(_BODY_KINDS)} (BODY_DYNAMIC, BODY_KINEMATIC, BODY_FORCE_CONTROLLED)"
+            )
         finite_mass = flag != BODY_KINEMATIC
         if (finite_mass & ~(mass > 0.0)).any():
             i = int(np.nonzero(finite_mass & ~(mass > 0.0))[0][0])
@@ -248,21 +264,48 @@ class ModelBuilder:
             key = np.arange(self.body_count, self.body_count + n, dtype=np.int64)
         else:
             key = _as_scalars("keys", keys, n, dtype=np.int64)
-        self._bodies.append(dict(pos=pos.copy(), quat=quat, mass=mass, inertia=np.array(inert), flags=flag,
-                                 mask=mask, vel=vel, avel=avel, key=key))
+        self._bodies.append(
+            dict(
+                pos=pos.copy(),
+                quat=quat,
+                mass=mass,
+                inertia=np.array(inert),
+                flags=flag,
+                mask=mask,
+                vel=vel,
+                avel=avel,
+                key=key,
+            )
+        )
         ids = np.arange(self.body_count, self.body_count + n, dtype=np.int64)
         self.body_count += n
         return ids
 
-    def add_body(self, *, position, mass=0.0, inertia=(0.0, 0.0, 0.0), orientation=None, flags=BODY_DYNAMIC,
-                 dof_mask=(1.0, 1.0, 1.0), velocity=(0.0, 0.0, 0.0), angular_velocity=(0.0, 0.0, 0.0),
-                 key=None) -> int:
+    def add_body(
+        self,
+        *,
+        position,
+        mass=0.0,
+        inertia=(0.0, 0.0, 0.0),
+        orientation=None,
+        flags=BODY_DYNAMIC,
+        dof_mask=(1.0, 1.0, 1.0),
+        velocity=(0.0, 0.0, 0.0),
+        angular_velocity=(0.0, 0.0, 0.0),
+        key=None,
+    ) -> int:
         """Add one body (see :meth:`add_bodies`); returns its index."""
         ids = self.add_bodies(
-            positions=[position], masses=[mass], inertias=np.asarray(inertia, dtype=np.float64)[None]
-            if np.asarray(inertia).shape == (3, 3) else [inertia],
-            orientations=None if orientation is None else [orientation], flags=[flags], dof_masks=[dof_mask],
-            velocities=[velocity], angular_velocities=[angular_velocity], keys=None if key is None else [key])
+            positions=[position],
+            masses=[mass],
+            inertias=np.asarray(inertia, dtype=np.float64)[None] if np.asarray(inertia).shape == (3, 3) else [inertia],
+            orientations=None if orientation is None else [orientation],
+            flags=[flags],
+            dof_masks=[dof_mask],
+            velocities=[velocity],
+            angular_velocities=[angular_velocity],
+            keys=None if key is None else [key],
+        )
         return int(ids[0])
 
     # -- shapes
@@ -278,9 +321,20 @@ class ModelBuilder:
         n = body.size
         mat = _as_scalars("material", material, n, dtype=np.int32)
         if n and (mat.min() < 0 or mat.max() >= self.friction.shape[0]):
-            raise ConfigError(f"material must be a material group in [0, {self.friction.shape[0] - 1}] (see set_friction)")
-        self._shapes.append(dict(body=body, type=np.full(n, stype, dtype=np.int32), pos=pos, quat=quat,
-                                 radius=radius, material=mat, hulls=hulls))
+            raise ConfigError(
+                f"material must be a material group in [0, {self.friction.shape[0] - 1}] (see set_friction)"
+            )
+        self._shapes.append(
+            dict(
+                body=body,
+                type=np.full(n, stype, dtype=np.int32),
+                pos=pos,
+                quat=quat,
+                radius=radius,
+                material=mat,
+                hulls=hulls,
+            )
+        )
         ids = np.arange(self.shape_count, self.shape_count + n, dtype=np.int64)
         self.shape_count += n
         return ids
@@ -301,17 +355,29 @@ class ModelBuilder:
         check_positive("sphere.radius", radius)
         return int(self.add_shapes_sphere(bodies=[body], radii=[radius], offsets=[offset], material=material)[0])
 
-    def add_shape_plane(self, *, body: int, point=(0.0, 0.0, 0.0), normal=(0.0, 0.0, 1.0), material=MATERIAL_WALL) -> int:
+    def add_shape_plane(
+        self, *, body: int, point=(0.0, 0.0, 0.0), normal=(0.0, 0.0, 1.0), material=MATERIAL_WALL
+    ) -> int:
         """Add a half-space to ``body``: boundary through body-frame ``point`` (m) with
         outward unit ``normal`` (body frame); the solid is on the side opposite ``normal``."""
         nrm = np.asarray(normal, dtype=np.float64)
         if nrm.shape != (3,) or not np.isfinite(nrm).all() or np.linalg.norm(nrm) < 1e-12:
             raise ConfigError(f"plane.normal must be a non-zero finite 3-vector, got {normal!r}")
         body_arr = self._check_bodies("body", [body])
-        return int(self._append_shapes(body=body_arr, stype=SHAPE_PLANE, pos=_as_rows("plane.point", [point], 1, 3),
-                                       quat=quat_from_z_to(nrm)[None], radius=np.zeros(1), material=material)[0])
+        return int(
+            self._append_shapes(
+                body=body_arr,
+                stype=SHAPE_PLANE,
+                pos=_as_rows("plane.point", [point], 1, 3),
+                quat=quat_from_z_to(nrm)[None],
+                radius=np.zeros(1),
+                material=material,
+            )[0]
+        )
 
-    def add_shapes_convex(self, *, bodies, hulls, offsets=None, orientations=None, material=MATERIAL_GRAIN) -> np.ndarray:
+    def add_shapes_convex(
+        self, *, bodies, hulls, offsets=None, orientations=None, material=MATERIAL_GRAIN
+    ) -> np.ndarray:
         """Add convex polyhedra (list of ``nscd.convex.ConvexHullData``, shape frame) to ``bodies``
         at body-frame ``offsets`` (m) and ``orientations`` (quaternions); returns shape ids."""
         body = self._check_bodies("bodies", bodies)
@@ -321,26 +387,37 @@ class ModelBuilder:
             raise ConfigError(f"hulls must have one hull per body ({n}), got {len(hulls)}")
         for h in hulls:
             if not (hasattr(h, "vertices") and hasattr(h, "face_planes") and hasattr(h, "bounding_radius")):
-                raise ConfigError("hulls must be nscd.convex.ConvexHullData (use nscd.model.convex_hull_data(vertices))")
+                raise ConfigError(
+                    "hulls must be nscd.convex.ConvexHullData (use nscd.model.convex_hull_data(vertices))"
+                )
         pos = _as_rows("offsets", offsets, n, 3, default=np.zeros(3))
         quat = _as_rows("orientations", orientations, n, 4, default=_IDENTITY_QUAT)
         quat /= np.linalg.norm(quat, axis=1)[:, None]
         rad = np.array([h.bounding_radius for h in hulls], dtype=np.float64)
-        return self._append_shapes(body=body, stype=SHAPE_CONVEX, pos=pos, quat=quat, radius=rad, material=material,
-                                   hulls=hulls)
+        return self._append_shapes(
+            body=body, stype=SHAPE_CONVEX, pos=pos, quat=quat, radius=rad, material=material, hulls=hulls
+        )
 
-    def add_shape_convex(self, *, body: int, vertices=None, hull=None, offset=(0.0, 0.0, 0.0),
-                         orientation=None, material=MATERIAL_GRAIN) -> int:
+    def add_shape_convex(
+        self, *, body: int, vertices=None, hull=None, offset=(0.0, 0.0, 0.0), orientation=None, material=MATERIAL_GRAIN
+    ) -> int:
         """Add one convex polyhedron (hull of ``vertices`` in the shape frame, m, or a given ``hull``)."""
         if hull is None:
             hull = convex_hull_data(vertices)
-        return int(self.add_shapes_convex(bodies=[body], hulls=[hull], offsets=[offset],
-                                          orientations=None if orientation is None else [orientation],
-                                          material=material)[0])
+        return int(
+            self.add_shapes_convex(
+                bodies=[body],
+                hulls=[hull],
+                offsets=[offset],
+                orientations=None if orientation is None else [orientation],
+                material=material,
+            )[0]
+        )
 
     # -- convenience
-    def add_spheres(self, *, positions, radii, density, velocities=(0.0, 0.0, 0.0), material=MATERIAL_GRAIN,
-                    keys=None) -> np.ndarray:
+    def add_spheres(
+        self, *, positions, radii, density, velocities=(0.0, 0.0, 0.0), material=MATERIAL_GRAIN, keys=None
+    ) -> np.ndarray:
         """Add dynamic solid spheres: m = ρ 4/3 π r³, I = 2/5 m r² (ρ in kg/m³). Returns body ids."""
         check_positive("density", density)
         pos = np.asarray(positions, dtype=np.float64)
@@ -354,13 +431,30 @@ class ModelBuilder:
         self.add_shapes_sphere(bodies=ids, radii=rad, material=material)
         return ids
 
-    def add_wall(self, *, point, normal, flags=BODY_KINEMATIC, mass=0.0, dof_mask=(0.0, 0.0, 0.0),
-                 velocity=(0.0, 0.0, 0.0), material=MATERIAL_WALL, key=None) -> int:
+    def add_wall(
+        self,
+        *,
+        point,
+        normal,
+        flags=BODY_KINEMATIC,
+        mass=0.0,
+        dof_mask=(0.0, 0.0, 0.0),
+        velocity=(0.0, 0.0, 0.0),
+        material=MATERIAL_WALL,
+        key=None,
+    ) -> int:
         """Add a wall body (plane through world ``point`` with outward ``normal``, pointing
         into the specimen); kinematic by default, or force-controlled with ``mass`` (kg) and
         ``dof_mask``. Walls get unit inertia (rotation is locked). Returns the body id."""
-        body = self.add_body(position=point, mass=mass, inertia=(1.0, 1.0, 1.0), flags=flags, dof_mask=dof_mask,
-                             velocity=velocity, key=key)
+        body = self.add_body(
+            position=point,
+            mass=mass,
+            inertia=(1.0, 1.0, 1.0),
+            flags=flags,
+            dof_mask=dof_mask,
+            velocity=velocity,
+            key=key,
+        )
         self.add_shape_plane(body=body, normal=normal, material=material)
         return body
 
@@ -465,16 +559,37 @@ class Model:
                 per_shape[sid] = h
             packed = pack_convex_hulls(per_shape)
         else:
-            packed = {k: np.zeros(S, np.int32) for k in (
-                "shape_vertex_start", "shape_vertex_count", "shape_face_start", "shape_face_count",
-                "shape_edge_start", "shape_edge_count")}
-            packed.update(convex_vertices=np.zeros((0, 3)), convex_face_planes=np.zeros((0, 4)),
-                          convex_face_vertex_start=np.zeros(0, np.int32), convex_face_vertex_count=np.zeros(0, np.int32),
-                          convex_face_vertices=np.zeros(0, np.int32), convex_edges=np.zeros((0, 4), np.int32))
+            packed = {
+                k: np.zeros(S, np.int32)
+                for k in (
+                    "shape_vertex_start",
+                    "shape_vertex_count",
+                    "shape_face_start",
+                    "shape_face_count",
+                    "shape_edge_start",
+                    "shape_edge_count",
+                )
+            }
+            packed.update(
+                convex_vertices=np.zeros((0, 3)),
+                convex_face_planes=np.zeros((0, 4)),
+                convex_face_vertex_start=np.zeros(0, np.int32),
+                convex_face_vertex_count=np.zeros(0, np.int32),
+                convex_face_vertices=np.zeros(0, np.int32),
+                convex_edges=np.zeros((0, 4), np.int32),
+            )
         m.convex_hulls = hulls
-        for name in ("shape_vertex_start", "shape_vertex_count", "shape_face_start", "shape_face_count",
-                     "shape_edge_start", "shape_edge_count", "convex_face_vertex_start", "convex_face_vertex_count",
-                     "convex_face_vertices"):
+        for name in (
+            "shape_vertex_start",
+            "shape_vertex_count",
+            "shape_face_start",
+            "shape_face_count",
+            "shape_edge_start",
+            "shape_edge_count",
+            "convex_face_vertex_start",
+            "convex_face_vertex_count",
+            "convex_face_vertices",
+        ):
             setattr(m, name, wp.array(np.asarray(packed[name], dtype=np.int32), dtype=wp.int32, device=device))
         m.convex_vertices = wp.array(packed["convex_vertices"].astype(np.float32), dtype=wp.vec3, device=device)
         m.convex_face_planes = wp.array(packed["convex_face_planes"].astype(np.float32), dtype=wp.vec4, device=device)

@@ -16,6 +16,7 @@ One step of size h (``../shared/docs/METHOD.md`` §3; eq. 5–6 of the paper; An
 4. semi-implicit Euler: poses from the new velocities, quaternions renormalised.
 Restitution is 0 (no bounce term in b).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -78,7 +79,9 @@ class SolverOptions:
     method: str = "auto"  #: PGS variant: auto, gauss_seidel, contact_colored or jacobi (METHODS)
     local_sweeps: int = 10  #: extra sweeps over the contacts of light bodies (0: off; see the class doc)
     contact_colours_max: int = 64  #: contact_colored: colour cap K; colour K − 1 takes the rest, swept by one thread
-    contact_colour_rounds_max: int = 256  #: contact_colored: colouring rounds per step, at most; the uncoloured rest joins colour K − 1
+    contact_colour_rounds_max: int = (
+        256  #: contact_colored: colouring rounds per step, at most; the uncoloured rest joins colour K − 1
+    )
 
     def __post_init__(self):
         check_range("solver.iterations", self.iterations, low=1, high=100000, integer=True)
@@ -89,8 +92,9 @@ class SolverOptions:
         check_choice("solver.method", self.method, METHODS)
         check_range("solver.local_sweeps", self.local_sweeps, low=0, high=100000, integer=True)
         check_range("solver.contact_colours_max", self.contact_colours_max, low=2, high=64, integer=True)
-        check_range("solver.contact_colour_rounds_max", self.contact_colour_rounds_max, low=1, high=100000,
-                    integer=True)
+        check_range(
+            "solver.contact_colour_rounds_max", self.contact_colour_rounds_max, low=1, high=100000, integer=True
+        )
 
 
 @dataclass(kw_only=True)
@@ -111,8 +115,15 @@ class SolverPGS:
     :class:`nscd.tuning.SolverTuning` (None: :meth:`SolverTuning.for_device` of the model's
     device); ``record_residuals``: keep the residual of every sweep (:meth:`residuals`)."""
 
-    def __init__(self, model, *, contact_capacity: int, options: SolverOptions | None = None,
-                 tuning: SolverTuning | None = None, record_residuals: bool = False):
+    def __init__(
+        self,
+        model,
+        *,
+        contact_capacity: int,
+        options: SolverOptions | None = None,
+        tuning: SolverTuning | None = None,
+        record_residuals: bool = False,
+    ):
         check_range("solver.contact_capacity", contact_capacity, low=1, integer=True)
         self.model = model
         self.options = SolverOptions() if options is None else options
@@ -138,19 +149,21 @@ class SolverPGS:
                     setattr(self, name, z(size, dtype=dtype, device=dev))
 
         # work arrays: per contact (C), per body (B), scalars, the warm-start table
-        alloc((
-            (("c_t1", "c_t2", "c_ra", "c_rb", "prev_impulse"), C, wp.vec3),
-            (("c_step", "c_mu", "c_bias"), C, wp.float32),
-            (("c_key",), C, wp.uint64),
-            (("prev_separating", "stiff_list"), C, wp.int32),
-            (("body_light", "body_contact_count"), B, wp.int32),
-            (("body_inv_mass_vec", "body_dv", "body_dw"), B, wp.vec3),
-            (("body_inv_inertia_world",), B, wp.mat33),
-            (("stiff_count", "solve_done"), 1, wp.int32),
-            (("mass_ratio_max", "residual"), 1, wp.float32),
-            (("solve_stats",), 2, wp.float32),
-            (("table_index",), self.table_size, wp.int32),
-        ))
+        alloc(
+            (
+                (("c_t1", "c_t2", "c_ra", "c_rb", "prev_impulse"), C, wp.vec3),
+                (("c_step", "c_mu", "c_bias"), C, wp.float32),
+                (("c_key",), C, wp.uint64),
+                (("prev_separating", "stiff_list"), C, wp.int32),
+                (("body_light", "body_contact_count"), B, wp.int32),
+                (("body_inv_mass_vec", "body_dv", "body_dw"), B, wp.vec3),
+                (("body_inv_inertia_world",), B, wp.mat33),
+                (("stiff_count", "solve_done"), 1, wp.int32),
+                (("mass_ratio_max", "residual"), 1, wp.float32),
+                (("solve_stats",), 2, wp.float32),
+                (("table_index",), self.table_size, wp.int32),
+            )
+        )
         self.table_key = wp.full(self.table_size, value=wp.uint64(_EMPTY), dtype=wp.uint64, device=dev)
         self.residual_history = z(options.iterations, dtype=wp.float32, device=dev)
         #: per-body inverse masses of the step as one kernel argument (solver_kernels.SolverBodies)
@@ -163,19 +176,23 @@ class SolverPGS:
             setattr(self.light, name, getattr(self, name))
         if method == "contact_colored":
             ncap = int(options.contact_colours_max)
-            alloc((
-                (("c_colour",), C, wp.int32),
-                (("sort_keys", "sort_values"), 2 * C, wp.int32),
-                (("body_claim", "body_claim_next", "body_used"), B, wp.uint64),
-                (("colour_begin", "colour_end", "colour_size"), ncap, wp.int32),
-                (("colour_info",), 8, wp.int32),
-            ))
+            alloc(
+                (
+                    (("c_colour",), C, wp.int32),
+                    (("sort_keys", "sort_values"), 2 * C, wp.int32),
+                    (("body_claim", "body_claim_next", "body_used"), B, wp.uint64),
+                    (("colour_begin", "colour_end", "colour_size"), ncap, wp.int32),
+                    (("colour_info",), 8, wp.int32),
+                )
+            )
             # colour-ordered contact records (colour_kernels.contact_records_gather_kernel)
-            alloc((
-                (("record_bodies",), C, wp.vec4i),
-                (("record_normal_step", "record_t1_mu", "record_t2_bias", "record_ra", "record_rb"), C, wp.vec4),
-                (("slot_impulse",), C, wp.vec3),
-            ))
+            alloc(
+                (
+                    (("record_bodies",), C, wp.vec4i),
+                    (("record_normal_step", "record_t1_mu", "record_t2_bias", "record_ra", "record_rb"), C, wp.vec4),
+                    (("slot_impulse",), C, wp.vec3),
+                )
+            )
             self.records = CK.ContactRecords()
             for name in ("bodies", "normal_step", "t1_mu", "t2_bias", "ra", "rb"):
                 a = getattr(self, "record_" + name)
@@ -198,14 +215,17 @@ class SolverPGS:
         ``state_in`` (may be the same State object). All work stays on the device."""
         check_range("solver.dt", dt, low=0.0, low_inclusive=False)
         if contacts.capacity != self.contact_capacity:
-            raise ValueError(f"contacts.capacity = {contacts.capacity} differs from the solver's "
-                             f"contact_capacity = {self.contact_capacity}")
+            raise ValueError(
+                f"contacts.capacity = {contacts.capacity} differs from the solver's "
+                f"contact_capacity = {self.contact_capacity}"
+            )
         dt = float(dt)
         self.last_dt = dt
         if self.model.body_count == 0:
             return
-        (pre, solve, post), key = self._plans.get((state_in, state_out, contacts), (dt,),
-                                                  lambda: self._build_plan(state_in, state_out, contacts, dt))
+        (pre, solve, post), key = self._plans.get(
+            (state_in, state_out, contacts), (dt,), lambda: self._build_plan(state_in, state_out, contacts, dt)
+        )
         for op in pre:
             op()
         if self.method == "gauss_seidel":
@@ -252,8 +272,10 @@ class SolverPGS:
         CUDA event per slot (created on first use)."""
         if getattr(self, "_done_ring", None) is None:
             dev = self.model.device
-            self._done_ring = (wp.zeros(2, dtype=wp.int32, device="cpu", pinned=True),
-                               [wp.Event(dev) for _ in range(2)])
+            self._done_ring = (
+                wp.zeros(2, dtype=wp.int32, device="cpu", pinned=True),
+                [wp.Event(dev) for _ in range(2)],
+            )
         return self._done_ring
 
     def _sweep_graph(self, key, solve, every: int):
@@ -287,24 +309,63 @@ class SolverPGS:
 
         rows = self.contact_rows(contacts)
         bodies = self.bodies
-        pre = [rec(K.integrate_velocity_kernel, B,
-                   [m.body_flags, m.body_inv_mass, m.body_inv_inertia, m.body_dof_mask, m.gravity, dt,
-                    state_in.body_q, state_in.body_v, state_in.body_w, state_in.body_f, state_in.body_torque],
-                   [state_out.body_v, state_out.body_w, state_out.body_f, state_out.body_torque, bodies])]
+        pre = [
+            rec(
+                K.integrate_velocity_kernel,
+                B,
+                [
+                    m.body_flags,
+                    m.body_inv_mass,
+                    m.body_inv_inertia,
+                    m.body_dof_mask,
+                    m.gravity,
+                    dt,
+                    state_in.body_q,
+                    state_in.body_v,
+                    state_in.body_w,
+                    state_in.body_f,
+                    state_in.body_torque,
+                ],
+                [state_out.body_v, state_out.body_w, state_out.body_f, state_out.body_torque, bodies],
+            )
+        ]
         split = 1 if self.method == "jacobi" else 0
         if split:
             pre.append(self.body_contact_count.zero_)
             pre.append(rec(K.count_body_contacts_kernel, C, [rows], [self.body_contact_count]))
-        pre.append(rec(K.prepare_contacts_kernel, C,
-                       [m.shape_material, m.material_friction, m.material_count, m.shape_count, dt,
-                        float(o.recovery_speed_max), self.gap_tolerance, float(o.omega), split,
-                        float(o.warm_start_factor), float(WARM_START_SEPARATING), self.table_mask,
-                        contacts.data, state_in.body_q, bodies, self.body_contact_count, self.table_key,
-                        self.table_index, self.prev_impulse, self.prev_separating],
-                       [rows, contacts.impulse]))
+        pre.append(
+            rec(
+                K.prepare_contacts_kernel,
+                C,
+                [
+                    m.shape_material,
+                    m.material_friction,
+                    m.material_count,
+                    m.shape_count,
+                    dt,
+                    float(o.recovery_speed_max),
+                    self.gap_tolerance,
+                    float(o.omega),
+                    split,
+                    float(o.warm_start_factor),
+                    float(WARM_START_SEPARATING),
+                    self.table_mask,
+                    contacts.data,
+                    state_in.body_q,
+                    bodies,
+                    self.body_contact_count,
+                    self.table_key,
+                    self.table_index,
+                    self.prev_impulse,
+                    self.prev_separating,
+                ],
+                [rows, contacts.impulse],
+            )
+        )
         if o.warm_start_factor > 0.0:
-            pre.append(rec(K.apply_impulse_kernel, C, [rows, bodies, contacts.impulse],
-                           [state_out.body_v, state_out.body_w]))
+            pre.append(
+                rec(K.apply_impulse_kernel, C, [rows, bodies, contacts.impulse], [state_out.body_v, state_out.body_w])
+            )
         record = 1 if self.record_residuals else 0
         finish = []  # launches before finish_contacts_kernel, which reads contacts.impulse
         sweep_out = [contacts.impulse, state_out.body_v, state_out.body_w]
@@ -312,20 +373,41 @@ class SolverPGS:
             local = int(o.local_sweeps)
             if local > 0:
                 pre += self._light_body_launches(rows, rec)
-            solve = [rec(K.gauss_seidel_kernel, 1,
-                         [int(o.iterations), float(o.tolerance), float(o.omega), record, local,
-                          int(LOCAL_SWEEPS_MAX), rows, bodies, self.light],
-                         sweep_out + [self.solve_stats, self.residual_history])]
+            solve = [
+                rec(
+                    K.gauss_seidel_kernel,
+                    1,
+                    [
+                        int(o.iterations),
+                        float(o.tolerance),
+                        float(o.omega),
+                        record,
+                        local,
+                        int(LOCAL_SWEEPS_MAX),
+                        rows,
+                        bodies,
+                        self.light,
+                    ],
+                    sweep_out + [self.solve_stats, self.residual_history],
+                )
+            ]
         elif self.method == "contact_colored":
             pre, solve, finish = self._contact_colour_plan(pre, rows, state_out, contacts, rec)
         else:
             pre += [self.solve_done.zero_, self.residual.zero_, self.solve_stats.zero_]
             solve = [
-                rec(K.jacobi_contacts_kernel, C,
+                rec(
+                    K.jacobi_contacts_kernel,
+                    C,
                     [float(o.omega), rows, bodies, state_out.body_v, state_out.body_w, self.solve_done],
-                    [contacts.impulse, self.body_dv, self.body_dw, self.residual]),
-                rec(K.jacobi_bodies_kernel, B, [self.solve_done],
-                    [self.body_dv, self.body_dw, state_out.body_v, state_out.body_w]),
+                    [contacts.impulse, self.body_dv, self.body_dw, self.residual],
+                ),
+                rec(
+                    K.jacobi_bodies_kernel,
+                    B,
+                    [self.solve_done],
+                    [self.body_dv, self.body_dw, state_out.body_v, state_out.body_w],
+                ),
                 self._check_launch(rec),
             ]
         if self.method != "gauss_seidel" and int(o.local_sweeps) > 0:
@@ -336,17 +418,46 @@ class SolverPGS:
             # "light" and the one-thread polish ran up to 1,000 sweeps over all wall contacts a
             # step (the 5,000-grain paper case on an H100: 3.1 s a step against 0.12 s)
             pre += self._light_body_launches(rows, rec, dynamic_only=True)
-            finish = finish + [rec(K.light_polish_kernel, 1,
-                                   [1, int(o.local_sweeps) * int(LOCAL_SWEEPS_MAX), float(o.tolerance),
-                                    float(o.omega), rows, bodies, self.light], sweep_out)]
+            finish = finish + [
+                rec(
+                    K.light_polish_kernel,
+                    1,
+                    [
+                        1,
+                        int(o.local_sweeps) * int(LOCAL_SWEEPS_MAX),
+                        float(o.tolerance),
+                        float(o.omega),
+                        rows,
+                        bodies,
+                        self.light,
+                    ],
+                    sweep_out,
+                )
+            ]
         empty = wp.uint64(_EMPTY)
-        post = finish + [lambda: self.table_key.fill_(empty),
-                rec(K.finish_contacts_kernel, C,
-                    [self.table_mask, 1.0 / dt, 0.1 * float(o.recovery_speed_max), rows, contacts.impulse,
-                     state_out.body_v, state_out.body_w],
-                    [contacts.force, self.table_key, self.table_index, self.prev_impulse, self.prev_separating]),
-                rec(K.integrate_pose_kernel, B, [dt, state_in.body_q, state_out.body_v, state_out.body_w],
-                    [state_out.body_q])]
+        post = finish + [
+            lambda: self.table_key.fill_(empty),
+            rec(
+                K.finish_contacts_kernel,
+                C,
+                [
+                    self.table_mask,
+                    1.0 / dt,
+                    0.1 * float(o.recovery_speed_max),
+                    rows,
+                    contacts.impulse,
+                    state_out.body_v,
+                    state_out.body_w,
+                ],
+                [contacts.force, self.table_key, self.table_index, self.prev_impulse, self.prev_separating],
+            ),
+            rec(
+                K.integrate_pose_kernel,
+                B,
+                [dt, state_in.body_q, state_out.body_v, state_out.body_w],
+                [state_out.body_q],
+            ),
+        ]
         return pre, solve, post
 
     def contact_rows(self, contacts):
@@ -354,7 +465,12 @@ class SolverPGS:
         argument (``solver_kernels.ContactRows``; one per step plan)."""
         rows = K.ContactRows()
         rows.capacity = self.contact_capacity
-        rows.count, rows.body_a, rows.body_b, rows.normal = contacts.count, contacts.body_a, contacts.body_b, contacts.normal
+        rows.count, rows.body_a, rows.body_b, rows.normal = (
+            contacts.count,
+            contacts.body_a,
+            contacts.body_b,
+            contacts.normal,
+        )
         for name in ("t1", "t2", "ra", "rb", "step", "mu", "bias", "key"):
             setattr(rows, name, getattr(self, "c_" + name))
         return rows
@@ -362,19 +478,36 @@ class SolverPGS:
     def _check_launch(self, rec):
         """The convergence check after a parallel sweep (solver_kernels.jacobi_check_kernel)."""
         o = self.options
-        return rec(K.jacobi_check_kernel, 1, [float(o.tolerance), int(o.iterations), 1 if self.record_residuals else 0],
-                   [self.residual, self.solve_done, self.solve_stats, self.residual_history])
+        return rec(
+            K.jacobi_check_kernel,
+            1,
+            [float(o.tolerance), int(o.iterations), 1 if self.record_residuals else 0],
+            [self.residual, self.solve_done, self.solve_stats, self.residual_history],
+        )
 
     def _light_body_launches(self, rows, rec, *, dynamic_only: bool = False) -> list:
         """Launches that mark the light bodies (mass ratio to a contact partner above
         :data:`LIGHT_MASS_RATIO`; with ``dynamic_only`` only partners that are free bodies, not
         walls) and list their contacts, for the sequential light sweeps."""
         C = self.contact_capacity
-        return [self.body_light.zero_, self.stiff_count.zero_, self.mass_ratio_max.zero_,
-                rec(K.mark_light_bodies_kernel, C, [float(LIGHT_MASS_RATIO), self.model.body_inv_mass,
-                                                    self.model.body_flags, 1 if dynamic_only else 0, rows],
-                    [self.light]),
-                rec(K.stiff_list_kernel, C, [rows], [self.light])]
+        return [
+            self.body_light.zero_,
+            self.stiff_count.zero_,
+            self.mass_ratio_max.zero_,
+            rec(
+                K.mark_light_bodies_kernel,
+                C,
+                [
+                    float(LIGHT_MASS_RATIO),
+                    self.model.body_inv_mass,
+                    self.model.body_flags,
+                    1 if dynamic_only else 0,
+                    rows,
+                ],
+                [self.light],
+            ),
+            rec(K.stiff_list_kernel, C, [rows], [self.light]),
+        ]
 
     def _contact_colour_plan(self, pre, rows, state_out, contacts, rec):
         """contact_colored: launches that colour the step's contacts (greedy edge colouring of
@@ -392,31 +525,68 @@ class SolverPGS:
         dev = m.device
         C = self.contact_capacity
         ncap = int(o.contact_colours_max)
-        pre = pre + [self.body_claim.zero_, self.body_claim_next.zero_, self.body_used.zero_, self.colour_size.zero_,
-                     rec(CK.colour_init_kernel, C, [rows], [self.c_colour, self.colour_info])]
+        pre = pre + [
+            self.body_claim.zero_,
+            self.body_claim_next.zero_,
+            self.body_used.zero_,
+            self.colour_size.zero_,
+            rec(CK.colour_init_kernel, C, [rows], [self.c_colour, self.colour_info]),
+        ]
         rounds = []  # even round: claims in body_claim, odd round: in body_claim_next
         for cur, nxt in ((self.body_claim, self.body_claim_next), (self.body_claim_next, self.body_claim)):
             rounds.append(rec(CK.colour_claim_kernel, C, [m.body_flags, rows, self.c_colour], [cur, self.colour_info]))
-            rounds.append(rec(CK.colour_commit_kernel, C, [ncap, m.body_flags, rows, cur],
-                              [self.c_colour, self.body_used, nxt, self.colour_size, self.colour_info]))
+            rounds.append(
+                rec(
+                    CK.colour_commit_kernel,
+                    C,
+                    [ncap, m.body_flags, rows, cur],
+                    [self.c_colour, self.body_used, nxt, self.colour_size, self.colour_info],
+                )
+            )
         bucket = [
-            rec(CK.colour_keys_kernel, C, [ncap, rows], [self.c_colour, self.sort_keys, self.sort_values, self.colour_info]),
+            rec(
+                CK.colour_keys_kernel,
+                C,
+                [ncap, rows],
+                [self.c_colour, self.sort_keys, self.sort_values, self.colour_info],
+            ),
             lambda: wp.utils.radix_sort_pairs(self.sort_keys, self.sort_values, C),
-            self.colour_begin.zero_, self.colour_end.zero_,
+            self.colour_begin.zero_,
+            self.colour_end.zero_,
             rec(CK.colour_bounds_kernel, C, [rows, self.sort_keys], [self.colour_begin, self.colour_end]),
-            self.solve_done.zero_, self.residual.zero_, self.solve_stats.zero_,
-            rec(CK.contact_records_gather_kernel, C, [m.body_flags, rows, self.sort_values, contacts.impulse],
-                [self.records, self.slot_impulse]),
+            self.solve_done.zero_,
+            self.residual.zero_,
+            self.solve_stats.zero_,
+            rec(
+                CK.contact_records_gather_kernel,
+                C,
+                [m.body_flags, rows, self.sort_values, contacts.impulse],
+                [self.records, self.slot_impulse],
+            ),
         ]
-        finish = [rec(CK.contact_records_scatter_kernel, C, [rows, self.sort_values, self.slot_impulse],
-                      [contacts.impulse])]
+        finish = [
+            rec(CK.contact_records_scatter_kernel, C, [rows, self.sort_values, self.slot_impulse], [contacts.impulse])
+        ]
 
         def sweep(colour, sequential, dim, colour_last=None):
-            return wp.launch(CK.contact_colour_sweep_kernel, dim=dim,
-                             inputs=[colour, colour if colour_last is None else colour_last, sequential, float(o.omega),
-                                     self.colour_begin, self.colour_end, self.solve_done, self.records, self.bodies],
-                             outputs=[self.slot_impulse, state_out.body_v, state_out.body_w, self.residual],
-                             device=dev, record_cmd=True)
+            return wp.launch(
+                CK.contact_colour_sweep_kernel,
+                dim=dim,
+                inputs=[
+                    colour,
+                    colour if colour_last is None else colour_last,
+                    sequential,
+                    float(o.omega),
+                    self.colour_begin,
+                    self.colour_end,
+                    self.solve_done,
+                    self.records,
+                    self.bodies,
+                ],
+                outputs=[self.slot_impulse, state_out.body_v, state_out.body_w, self.residual],
+                device=dev,
+                record_cmd=True,
+            )
 
         sweeps = [sweep(k, 0, C) for k in range(ncap - 1)]
         sequential = {}  # (first colour, last colour) -> one thread sweeping them in order
@@ -458,11 +628,16 @@ class SolverPGS:
                 while npar > 0 and tail + int(sizes[npar - 1]) <= tail_max:
                     npar -= 1
                     tail += int(sizes[npar])
-            self.colour_info_last = {"colours": ncol + (1 if nover else 0), "parallel_colours": ncol,
-                                     "overflow_contacts": nover, "largest_colour": size,
-                                     "tail_colours": ncol - npar, "tail_contacts": tail,
-                                     "rounds": int(info[CK.INFO_ROUNDS]),
-                                     "rounds_capped": bool(info[CK.INFO_PENDING] > 0)}
+            self.colour_info_last = {
+                "colours": ncol + (1 if nover else 0),
+                "parallel_colours": ncol,
+                "overflow_contacts": nover,
+                "largest_colour": size,
+                "tail_colours": ncol - npar,
+                "tail_contacts": tail,
+                "rounds": int(info[CK.INFO_ROUNDS]),
+                "rounds_capped": bool(info[CK.INFO_PENDING] > 0),
+            }
             # threads per colour launch: the largest colour rounded up to a power of two (few
             # distinct launch shapes, so few CUDA graphs per plan)
             dim = min(1 << max(size - 1, 0).bit_length(), C) if size else 1
@@ -503,8 +678,13 @@ class SolverPGS:
         fsum = wp.zeros(B, dtype=wp.vec3, device=dev)
         fabs = wp.zeros(B, dtype=wp.float32, device=dev)
         nact = wp.zeros(B, dtype=wp.int32, device=dev)
-        wp.launch(K.body_contact_sums_kernel, dim=self.contact_capacity,
-                  inputs=[self.contact_rows(contacts), contacts.force], outputs=[fsum, fabs, nact], device=dev)
+        wp.launch(
+            K.body_contact_sums_kernel,
+            dim=self.contact_capacity,
+            inputs=[self.contact_rows(contacts), contacts.force],
+            outputs=[fsum, fabs, nact],
+            device=dev,
+        )
         n = m.body_count
         return (fsum.numpy()[:n].astype(np.float64), fabs.numpy()[:n].astype(np.float64), nact.numpy()[:n])
 

@@ -18,6 +18,7 @@ Here: the bodies' free velocities and poses, the contact rows (:class:`ContactRo
 sequential Gauss–Seidel (the reference), the Jacobi variant, the light-body sweeps and the
 contact forces; the contact-parallel coloured sweep is :mod:`nscd.colour_kernels`.
 """
+
 from __future__ import annotations
 
 import warp as wp
@@ -165,8 +166,14 @@ def _body_delta(b: int, r: wp.vec3, P: wp.vec3, bodies: SolverBodies):
 
 
 @wp.func
-def _scatter_impulse(c: int, P: wp.vec3, rows: ContactRows, bodies: SolverBodies, dv: wp.array(dtype=wp.vec3),
-                     dw: wp.array(dtype=wp.vec3)):
+def _scatter_impulse(
+    c: int,
+    P: wp.vec3,
+    rows: ContactRows,
+    bodies: SolverBodies,
+    dv: wp.array(dtype=wp.vec3),
+    dw: wp.array(dtype=wp.vec3),
+):
     """Atomic dv/dw −= a's (Δv, Δω), += b's for impulse P on b (−P on a) of contact c."""
     ba = rows.body_a[c]
     bb = rows.body_b[c]
@@ -269,8 +276,9 @@ def integrate_pose_kernel(
     q = wp.transform_get_rotation(X)
     w = body_w[i]
     dq = wp.quat(w[0], w[1], w[2], 0.0) * q
-    q = wp.normalize(wp.quat(q[0] + 0.5 * dt * dq[0], q[1] + 0.5 * dt * dq[1], q[2] + 0.5 * dt * dq[2],
-                             q[3] + 0.5 * dt * dq[3]))
+    q = wp.normalize(
+        wp.quat(q[0] + 0.5 * dt * dq[0], q[1] + 0.5 * dt * dq[1], q[2] + 0.5 * dt * dq[2], q[3] + 0.5 * dt * dq[3])
+    )
     body_q_out[i] = wp.transform(p, q)
 
 
@@ -299,9 +307,17 @@ def count_body_contacts_kernel(
 
 
 @wp.func
-def _warm_start(key: wp.uint64, mu: float, warm_start_factor: float, warm_start_separating: float, table_mask: int,
-                table_key: wp.array(dtype=wp.uint64), table_index: wp.array(dtype=wp.int32),
-                prev_impulse: wp.array(dtype=wp.vec3), prev_separating: wp.array(dtype=wp.int32)):
+def _warm_start(
+    key: wp.uint64,
+    mu: float,
+    warm_start_factor: float,
+    warm_start_separating: float,
+    table_mask: int,
+    table_key: wp.array(dtype=wp.uint64),
+    table_index: wp.array(dtype=wp.int32),
+    prev_impulse: wp.array(dtype=wp.vec3),
+    prev_separating: wp.array(dtype=wp.int32),
+):
     """Warm-start impulse of the contact with ``key``: ws × the previous step's γ of the same
     key (found by linear probing in the hash table), projected onto the cone of μ; 0 if none."""
     g0 = wp.vec3(0.0, 0.0, 0.0)
@@ -402,8 +418,17 @@ def prepare_contacts_kernel(
     rows.mu[c] = mu
     rows.bias[c] = bias
     rows.key[c] = key
-    contact_impulse[c] = _warm_start(key, mu, warm_start_factor, warm_start_separating, table_mask, table_key,
-                                     table_index, prev_impulse, prev_separating)
+    contact_impulse[c] = _warm_start(
+        key,
+        mu,
+        warm_start_factor,
+        warm_start_separating,
+        table_mask,
+        table_key,
+        table_index,
+        prev_impulse,
+        prev_separating,
+    )
 
 
 @wp.kernel
@@ -424,16 +449,7 @@ def apply_impulse_kernel(
 
 
 @wp.func
-def _impulse_step(
-    u: wp.vec3,
-    n: wp.vec3,
-    t1: wp.vec3,
-    t2: wp.vec3,
-    step: float,
-    mu: float,
-    bias: float,
-    g: wp.vec3,
-):
+def _impulse_step(u: wp.vec3, n: wp.vec3, t1: wp.vec3, t2: wp.vec3, step: float, mu: float, bias: float, g: wp.vec3):
     """Projected update γ' = Π_K(γ − (ω/W̄) g) of one contact from its data (step = ω/W̄ > 0,
     s/kg; bias m/s; γ N·s) and its relative contact-point velocity u (m/s), the normal row
     alone for μ = 0: (γ', ‖γ' − γ‖ (N·s), P = D (γ' − γ), the world impulse change on b (N·s;
@@ -452,8 +468,14 @@ def _impulse_step(
 
 
 @wp.func
-def _contact_impulse_change(c: int, step: float, rows: ContactRows, contact_impulse: wp.array(dtype=wp.vec3),
-                            body_v: wp.array(dtype=wp.vec3), body_w: wp.array(dtype=wp.vec3)):
+def _contact_impulse_change(
+    c: int,
+    step: float,
+    rows: ContactRows,
+    contact_impulse: wp.array(dtype=wp.vec3),
+    body_v: wp.array(dtype=wp.vec3),
+    body_w: wp.array(dtype=wp.vec3),
+):
     """Projected update of contact c (step = ω/W̄ > 0) from the current body velocities, the
     part shared by the sequential and Jacobi sweeps: stores γ' when it differs from γ and
     returns ‖γ' − γ‖ and the world impulse change P = D (γ' − γ) on b (0 if unchanged). The
@@ -470,9 +492,15 @@ def _contact_impulse_change(c: int, step: float, rows: ContactRows, contact_impu
 
 
 @wp.func
-def _gs_contact(c: int, omega: float, rows: ContactRows, bodies: SolverBodies,
-                contact_impulse: wp.array(dtype=wp.vec3), body_v: wp.array(dtype=wp.vec3),
-                body_w: wp.array(dtype=wp.vec3)):
+def _gs_contact(
+    c: int,
+    omega: float,
+    rows: ContactRows,
+    bodies: SolverBodies,
+    contact_impulse: wp.array(dtype=wp.vec3),
+    body_v: wp.array(dtype=wp.vec3),
+    body_w: wp.array(dtype=wp.vec3),
+):
     """Projected update of contact c with immediate velocity update; returns its residual."""
     step = rows.step[c]
     if step <= 0.0:
@@ -497,9 +525,16 @@ def _light_count(rows: ContactRows, light: LightContacts):
 
 
 @wp.func
-def _light_sweep(rows: ContactRows, bodies: SolverBodies, omega: float, light: LightContacts, ns: int,
-                 contact_impulse: wp.array(dtype=wp.vec3), body_v: wp.array(dtype=wp.vec3),
-                 body_w: wp.array(dtype=wp.vec3)):
+def _light_sweep(
+    rows: ContactRows,
+    bodies: SolverBodies,
+    omega: float,
+    light: LightContacts,
+    ns: int,
+    contact_impulse: wp.array(dtype=wp.vec3),
+    body_v: wp.array(dtype=wp.vec3),
+    body_w: wp.array(dtype=wp.vec3),
+):
     """One sequential sweep over the ``ns`` contacts of light bodies (stiff_list); returns its residual."""
     res = float(0.0)
     for k in range(ns):

@@ -5,6 +5,7 @@ of the centre of mass (m/s, world), ``body_w`` angular velocity (rad/s, world), 
 applied force (N, world) and ``body_torque`` applied torque (N·m, world). Kinematic bodies move
 with the ``body_v``/``body_w`` set here (prescribed); force-controlled bodies feel ``body_f``.
 """
+
 from __future__ import annotations
 
 import warp as wp

@@ -6,6 +6,7 @@ same steps bit for bit on the CPU, and on CUDA the same steps up to the order of
 adds onto force-controlled walls, which no launch shape fixes (docs/nscd.md). ``SolverPGS``
 takes ``tuning=None`` as :meth:`SolverTuning.for_device` of the model's device.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -30,8 +31,7 @@ class SolverTuning:
         check_range("tuning.residual_check_every", self.residual_check_every, low=0, high=100000, integer=True)
         if not isinstance(self.graph_sweeps, bool):
             raise ConfigError(f"tuning.graph_sweeps = {self.graph_sweeps!r} must be true or false")
-        check_range("tuning.contact_colour_tail_max", self.contact_colour_tail_max, low=0, high=100000,
-                    integer=True)
+        check_range("tuning.contact_colour_tail_max", self.contact_colour_tail_max, low=0, high=100000, integer=True)
 
     @classmethod
     def for_device(cls, device) -> "SolverTuning":

@@ -1,5 +1,6 @@
 """Defaults of the PD method written once, importable without Warp (``coupling.breakage``
 validates a scene's ``[pd]`` table without loading the kernels)."""
+
 from __future__ import annotations
 
 __all__ = ["HORIZON_RATIO"]

@@ -12,6 +12,7 @@ first splits along the axis with the outer rim still whole; further closure wedg
 pieces apart and tears the rim. ``stop_on = "load_drop"``: stop at the failure. Then
 fragments are extracted.
 """
+
 from __future__ import annotations
 
 import time
@@ -46,9 +47,13 @@ class CrushOptions:
     crushed_damage: float = 1.0  # points with damage ≥ this are crack-band material: cut from the fragment graph, then joined to the fragment they hold most intact bonds to (1 = off)
     stop_on: str = "fragments"  # "collapse": after failure close on until F < collapse_fraction·F_peak; "fragments": until ≥ 2 major fragments; "load_drop"
     collapse_fraction: float = 0.1  # "collapse": the grain carries no load any more below this fraction of its peak
-    split_fraction: float = 0.1  # the grain has split when ≥ 2 fragments each hold ≥ this fraction of its volume (a chip is no failure)
+    split_fraction: float = (
+        0.1  # the grain has split when ≥ 2 fragments each hold ≥ this fraction of its volume (a chip is no failure)
+    )
     post_failure_step_factor: float = 25.0  # platen step multiplier after the load drop ("fragments" mode)
-    contact_patch_ratio: float = 0.0  # platens shaped to the grain within this fraction of its height of the axis (0 = flat)
+    contact_patch_ratio: float = (
+        0.0  # platens shaped to the grain within this fraction of its height of the axis (0 = flat)
+    )
     flaw_amplitude: float = 0.0  # A: bond s_c × (1 + (φ_i + φ_j)/2), φ = A·F(x) clipped to ±min(3A, 0.9) (0 = off)
     flaw_length: float = 0.0  # correlation length ℓ of the Gaussian field F (m); > 0 when flaw_amplitude > 0
     flaw_seed: int = 0  # seed of grain g's field: flaw_seed + g
@@ -63,8 +68,9 @@ class CrushOptions:
         check_range("platen_compliance", self.platen_compliance, low=0.0, high=1e6)
         check_range("crushed_damage", self.crushed_damage, low=0.0, high=1.0, low_inclusive=False)
         check_choice("stop_on", self.stop_on, ("collapse", "fragments", "load_drop"))
-        check_range("collapse_fraction", self.collapse_fraction, low=0.0, high=1.0, low_inclusive=False,
-                    high_inclusive=False)
+        check_range(
+            "collapse_fraction", self.collapse_fraction, low=0.0, high=1.0, low_inclusive=False, high_inclusive=False
+        )
         check_range("split_fraction", self.split_fraction, low=0.0, high=0.5, low_inclusive=False)
         check_range("post_failure_step_factor", self.post_failure_step_factor, low=1.0, high=1000.0)
         check_range("contact_patch_ratio", self.contact_patch_ratio, low=0.0, high=0.5)
@@ -101,7 +107,9 @@ class GrainAnalysisOptions:
     bonds break at the checks); fragments under ``fines_fraction`` of the grain are fines.
     """
 
-    material: Material = field(default_factory=Material)  # E (Pa), ν, ρ (kg/m³) of the grains; G_c comes with each grain
+    material: Material = field(
+        default_factory=Material
+    )  # E (Pa), ν, ρ (kg/m³) of the grains; G_c comes with each grain
     discretisation: Discretisation = field(default_factory=Discretisation)  # h / d_eq, δ / h, partial volumes
     adr: ADROptions = field(default_factory=_contact_adr)  # ADR per load step (break_localisation 0 by default)
     loading_rate: float = 1.6e6  # N/s, rise of each grain's largest contact force (Table 1)
@@ -171,14 +179,21 @@ def flaw_field(model, *, amplitude: float, length: float, seed: int) -> np.ndarr
     starts = model.host_grain_point_start
     clip = min(3.0 * amplitude, 0.9)
     for g in range(model.grain_count):
-        x = model.host_point_x[starts[g]:starts[g + 1]]
+        x = model.host_point_x[starts[g] : starts[g + 1]]
         f = gaussian_random_field(x - x.mean(axis=0), correlation_length=length, rng=np.random.default_rng(seed + g))
-        out[starts[g]:starts[g + 1]] = np.clip(amplitude * f, -clip, clip)
+        out[starts[g] : starts[g + 1]] = np.clip(amplitude * f, -clip, clip)
     return out
 
 
-def crush_grains(model, *, adr: ADROptions | None = None, options: CrushOptions | None = None, progress=None,
-                 surface_radius=None, tuning: ADRTuning | None = None):
+def crush_grains(
+    model,
+    *,
+    adr: ADROptions | None = None,
+    options: CrushOptions | None = None,
+    progress=None,
+    surface_radius=None,
+    tuning: ADRTuning | None = None,
+):
     """Crush every grain of ``model`` between its own pair of platens, all in the same launches.
 
     Returns (list of :class:`GrainCrushResult`, final :class:`pd.state.State`, info dict with
@@ -210,8 +225,9 @@ def crush_grains(model, *, adr: ADROptions | None = None, options: CrushOptions 
         depth = options.no_fail_depth * model.host_grain_horizon[g]
         solver.set_no_fail_points((z > platen.host_top[g] - depth) | (z < platen.host_bottom[g] + depth))
     if options.flaw_amplitude > 0:
-        solver.set_point_flaws(flaw_field(model, amplitude=options.flaw_amplitude, length=options.flaw_length,
-                                          seed=options.flaw_seed))
+        solver.set_point_flaws(
+            flaw_field(model, amplitude=options.flaw_amplitude, length=options.flaw_length, seed=options.flaw_seed)
+        )
     running = np.ones(G, dtype=bool)
     hist_c = [[] for _ in range(G)]
     hist_f = [[] for _ in range(G)]
@@ -258,8 +274,9 @@ def crush_grains(model, *, adr: ADROptions | None = None, options: CrushOptions 
                 running[g] = False
                 reason[g] = "collapsed"
         if frags_mode and np.any(failed & running):
-            now = find_fragments(model, state, fines_fraction=options.fines_fraction,
-                                 crushed_damage=options.crushed_damage)
+            now = find_fragments(
+                model, state, fines_fraction=options.fines_fraction, crushed_damage=options.crushed_damage
+            )
             for g in np.flatnonzero(failed & running):
                 if now[g].n_fragments >= 2:
                     running[g] = False

@@ -7,6 +7,7 @@ iterated until no label changes. Components are then grouped per grain on the ho
 with volume < ``fines_fraction`` (default 3 %) of the parent's PD volume are *fines*: counted
 and their volume recorded, never dropped, so Σ fragment volumes + fines volume = grain volume.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -19,8 +20,9 @@ from pd import fragments_kernels as FK
 __all__ = ["fragment_labels", "find_fragments", "GrainFragments", "component_summary", "ComponentSummary"]
 
 
-def _device_labels(model, state, selected, *, crushed_damage: float = 1.0, max_sweeps: int = 100000,
-                   counts: dict | None = None):
+def _device_labels(
+    model, state, selected, *, crushed_damage: float = 1.0, max_sweeps: int = 100000, counts: dict | None = None
+):
     """Component labels (device int32 array) of the points of the grains with ``selected[g]`` ≠ 0
     (device int32 per grain); the other points keep label_i = i. Sweeps go in blocks of 4 per host
     read of their flags (pd.fragments_kernels.propagate_labels_kernel). ``counts``: its "sweeps"
@@ -38,8 +40,18 @@ def _device_labels(model, state, selected, *, crushed_damage: float = 1.0, max_s
             wp.launch(
                 FK.propagate_labels_kernel,
                 dim=n,
-                inputs=[model.bond_slot_stride, model.bond_point_stride, model.bond_slot_count, model.point_grain,
-                        model.bond_neighbor, selected, float(crushed_damage), state.bond_intact, state.damage, s],
+                inputs=[
+                    model.bond_slot_stride,
+                    model.bond_point_stride,
+                    model.bond_slot_count,
+                    model.point_grain,
+                    model.bond_neighbor,
+                    selected,
+                    float(crushed_damage),
+                    state.bond_intact,
+                    state.damage,
+                    s,
+                ],
                 outputs=[labels, changed],
                 device=d,
             )
@@ -85,8 +97,9 @@ class ComponentSummary:
         return {g: major[self.model.grain_slice(g)] != 0 for g in grains}
 
 
-def component_summary(model, state, grains, *, fines_fraction: float = 0.03,
-                      crushed_damage: float = 1.0) -> ComponentSummary:
+def component_summary(
+    model, state, grains, *, fines_fraction: float = 0.03, crushed_damage: float = 1.0
+) -> ComponentSummary:
     """Major components (≥ ``fines_fraction`` of the grain's points, the rule of
     :func:`find_fragments`) of ``grains`` on the device: label propagation over those grains'
     points only, component sizes and per-grain counts by atomics; the host reads 2·G integers."""
@@ -106,12 +119,20 @@ def component_summary(model, state, grains, *, fines_fraction: float = 0.03,
     point_major = wp.zeros(n, dtype=wp.uint8, device=d)
     major_count = wp.zeros(G, dtype=wp.int32, device=d)
     minor_points = wp.zeros(G, dtype=wp.int32, device=d)
-    wp.launch(FK.component_major_kernel, dim=n,
-              inputs=[model.point_grain, selected, wp.array(need, dtype=wp.int32, device=d), labels, size],
-              outputs=[point_major, major_count, minor_points], device=d)
-    return ComponentSummary(major_count=major_count.numpy().astype(np.int64),
-                            minor_points=minor_points.numpy().astype(np.int64), point_major=point_major, model=model,
-                            sweeps=int(tally["sweeps"]))
+    wp.launch(
+        FK.component_major_kernel,
+        dim=n,
+        inputs=[model.point_grain, selected, wp.array(need, dtype=wp.int32, device=d), labels, size],
+        outputs=[point_major, major_count, minor_points],
+        device=d,
+    )
+    return ComponentSummary(
+        major_count=major_count.numpy().astype(np.int64),
+        minor_points=minor_points.numpy().astype(np.int64),
+        point_major=point_major,
+        model=model,
+        sweeps=int(tally["sweeps"]),
+    )
 
 
 @dataclass
@@ -141,8 +162,9 @@ class GrainFragments:
         return model.host_point_x[sl][self.point_fragment == k]
 
 
-def _reattach(model, state, g: int, comp: np.ndarray, nmaj: int, cut: np.ndarray, intact: np.ndarray,
-              rounds: int = 8) -> np.ndarray:
+def _reattach(
+    model, state, g: int, comp: np.ndarray, nmaj: int, cut: np.ndarray, intact: np.ndarray, rounds: int = 8
+) -> np.ndarray:
     """Fragment index per point of grain g after comminuted points (``cut``) join the major
     fragment (comp < nmaj) they hold the most intact bonds to; repeated ``rounds`` times so a
     chain of comminuted points follows the one that joined; the others stay −1 (fines)."""
@@ -217,9 +239,18 @@ def find_fragments(
                 comp = frag.copy()
                 comp[fines] = nmaj + piece
                 cvol = np.bincount(comp, weights=vol, minlength=nmaj + len(pieces))
-                out.append(GrainFragments(grain=g, grain_volume=gvol, point_fragment=frag, point_component=comp,
-                                          component_volumes=cvol, fragment_volumes=fvol[forder].copy(),
-                                          fines_volume=float(vol[fines].sum()), fines_count=int(len(pieces))))
+                out.append(
+                    GrainFragments(
+                        grain=g,
+                        grain_volume=gvol,
+                        point_fragment=frag,
+                        point_component=comp,
+                        component_volumes=cvol,
+                        fragment_volumes=fvol[forder].copy(),
+                        fines_volume=float(vol[fines].sum()),
+                        fines_count=int(len(pieces)),
+                    )
+                )
                 continue
         out.append(
             GrainFragments(

@@ -1,4 +1,5 @@
 """Warp kernels of fragment labelling: connected components of the intact-bond graph."""
+
 from __future__ import annotations
 
 import warp as wp

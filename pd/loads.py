@@ -3,6 +3,7 @@
 Both are per grain and are applied by the ADR kernels (:mod:`pd.solver_kernels`) with a
 linear ramp over the first ``ramp_iterations`` iterations of each load step.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -10,8 +11,16 @@ import warp as wp
 
 from geometry.checks import ConfigError, check_positive
 
-__all__ = ["PlatenLoad", "PointForceLoad", "assign_ranges", "balancing_density", "balancing_matrix", "homogeneous",
-           "load_resultants", "volume_moments"]
+__all__ = [
+    "PlatenLoad",
+    "PointForceLoad",
+    "assign_ranges",
+    "balancing_density",
+    "balancing_matrix",
+    "homogeneous",
+    "load_resultants",
+    "volume_moments",
+]
 
 
 def platen_data(active, top0, bottom0, step, stiffness, gap_top, gap_bottom):
@@ -50,7 +59,9 @@ def platen_patch_gaps(model, radius, top, bottom, surface_radius=None):
     gt = np.zeros(len(x))
     gb = np.zeros(len(x))
     G = model.grain_count
-    surf = np.zeros(G) if surface_radius is None else np.broadcast_to(np.asarray(surface_radius, dtype=np.float64), (G,))
+    surf = (
+        np.zeros(G) if surface_radius is None else np.broadcast_to(np.asarray(surface_radius, dtype=np.float64), (G,))
+    )
     for g in range(G):
         if not (radius[g] > 0 or surf[g] > 0):
             continue
@@ -136,8 +147,9 @@ class PlatenLoad:
         self.host_gap_top, self.host_gap_bottom = platen_patch_gaps(model, a, top, bot, surface_radius)
         self.gap_top = wp.array(self.host_gap_top.astype(np.float32), dtype=wp.float32, device=d)
         self.gap_bottom = wp.array(self.host_gap_bottom.astype(np.float32), dtype=wp.float32, device=d)
-        self.data = platen_data(self.active, self.top0, self.bottom0, self.step, self.stiffness, self.gap_top,
-                                self.gap_bottom)
+        self.data = platen_data(
+            self.active, self.top0, self.bottom0, self.step, self.stiffness, self.gap_top, self.gap_bottom
+        )
 
     def begin_step(self, step):
         """Start a load step: each platen moves ``step`` (m, scalar or per grain) during it."""
@@ -202,7 +214,9 @@ class PointForceLoad:
         for name, arr in (("contact forces", frc), ("contact points", pts)):
             bad = np.nonzero(~np.all(np.isfinite(arr), axis=1))[0]
             if bad.size:
-                raise ConfigError(f"{name} of grain {grain} must be finite: row {int(bad[0])} is {arr[bad[0]].tolist()}")
+                raise ConfigError(
+                    f"{name} of grain {grain} must be finite: row {int(bad[0])} is {arr[bad[0]].tolist()}"
+                )
         check_positive("points_per_contact", points_per_contact)
         sl = m.grain_slice(grain)
         x = m.host_point_x[sl]
@@ -236,8 +250,9 @@ class PointForceLoad:
         sls = [self.model.grain_slice(int(g)) for g in grains]
         for sl, dens in zip(sls, densities):
             self.host_density[sl] = np.asarray(dens, dtype=np.float64).reshape(sl.stop - sl.start, 3)
-        return assign_ranges(self.force, self.host_density, [sl.start for sl in sls], [sl.stop for sl in sls],
-                             dtype=np.float32)
+        return assign_ranges(
+            self.force, self.host_density, [sl.start for sl in sls], [sl.stop for sl in sls], dtype=np.float32
+        )
 
     def compose_grain_densities(self, grains, affine, point_off, *, cleared=None, rows=None, values=None):
         """Set the force density of ``grains`` on the device, with no pass of the host over their
@@ -258,18 +273,32 @@ class PointForceLoad:
                 continue
             idx = np.asarray(idx, dtype=np.int32)
             v = np.zeros((len(idx), 3)) if val is None else np.asarray(val, dtype=np.float64).reshape(len(idx), 3)
-            wp.launch(LK.set_point_values_kernel, dim=len(idx),
-                      inputs=[wp.array(idx, dtype=wp.int32, device=d), wp.array(v, dtype=wp.vec3d, device=d)],
-                      outputs=[self._contact], device=d)
+            wp.launch(
+                LK.set_point_values_kernel,
+                dim=len(idx),
+                inputs=[wp.array(idx, dtype=wp.int32, device=d), wp.array(v, dtype=wp.vec3d, device=d)],
+                outputs=[self._contact],
+                device=d,
+            )
         grains = np.asarray(list(grains), dtype=np.int64)
         sel = np.zeros(G, dtype=np.int32)
         sel[grains] = 1
         A = np.zeros((G, 12))
         A[grains] = np.asarray(affine, dtype=np.float64).reshape(len(grains), 12)
-        wp.launch(LK.compose_density_kernel, dim=m.point_count,
-                  inputs=[m.point_grain, m.point_x, wp.array(sel, dtype=wp.int32, device=d),
-                          wp.array(A, dtype=wp.float64, device=d), point_off, self._contact],
-                  outputs=[self.force], device=d)
+        wp.launch(
+            LK.compose_density_kernel,
+            dim=m.point_count,
+            inputs=[
+                m.point_grain,
+                m.point_x,
+                wp.array(sel, dtype=wp.int32, device=d),
+                wp.array(A, dtype=wp.float64, device=d),
+                point_off,
+                self._contact,
+            ],
+            outputs=[self.force],
+            device=d,
+        )
         self._host_stale = True
 
     def begin_step(self, scale_from, scale_to):

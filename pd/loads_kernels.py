@@ -1,4 +1,5 @@
 """Warp kernels of pd.loads: force densities composed on the device."""
+
 from __future__ import annotations
 
 import warp as wp

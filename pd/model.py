@@ -25,6 +25,7 @@ grain's G_c and horizon), spacing, horizon, lattice flag. Per point: grain index
 position, volume, weighted volume m_i = Σ_j ω β_ij |ξ|² V_j (β: partial-volume factor, see
 :func:`partial_volume_factor`), and the ADR stiffness bound S_i (see :func:`stiffness_bound`).
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -39,7 +40,13 @@ from pd.constants import HORIZON_RATIO
 from pd.strength import bulk_modulus, critical_stretch, shear_modulus
 
 __all__ = [
-    "Material", "Discretisation", "HORIZON_RATIO", "ModelBuilder", "Model", "partial_volume_factor", "influence_function",
+    "Material",
+    "Discretisation",
+    "HORIZON_RATIO",
+    "ModelBuilder",
+    "Model",
+    "partial_volume_factor",
+    "influence_function",
     "lattice_isotropy_coefficient",
 ]
 
@@ -199,8 +206,9 @@ class Model:
         """Neighbour of slot k of point i, (S, n) int32 (−1 = empty), the host copy of
         ``bond_neighbor`` (made from the grains' topologies on first use: 2 GB at 4 M points)."""
         if self._host_slots is None:
-            self._host_slots = _slot_table([self._topologies[t] for t in self._grain_topology],
-                                           self.host_grain_point_start, self.bond_slot_count)
+            self._host_slots = _slot_table(
+                [self._topologies[t] for t in self._grain_topology], self.host_grain_point_start, self.bond_slot_count
+            )
         return self._host_slots
 
     def grain_slice(self, g: int) -> slice:
@@ -233,7 +241,10 @@ class Model:
 
     def slot_index(self, k, i) -> np.ndarray:
         """Flat index of slot ``k`` of point ``i`` in the device slot arrays (int64)."""
-        return np.asarray(k, dtype=np.int64) * self.bond_slot_stride + np.asarray(i, dtype=np.int64) * self.bond_point_stride
+        return (
+            np.asarray(k, dtype=np.int64) * self.bond_slot_stride
+            + np.asarray(i, dtype=np.int64) * self.bond_point_stride
+        )
 
     def slot_word_layout(self, slots_per_word: int) -> tuple[int, int, int]:
         """(words per point, word slot stride, word point stride) of a per-slot field packed
@@ -348,7 +359,10 @@ class ModelBuilder:
         sc = np.array(
             [
                 critical_stretch(
-                    gr.material.critical_energy_release_rate, gr.material.youngs_modulus, gr.material.poisson_ratio, gr.horizon
+                    gr.material.critical_energy_release_rate,
+                    gr.material.youngs_modulus,
+                    gr.material.poisson_ratio,
+                    gr.horizon,
                 )
                 for gr in self._grains
             ]
@@ -381,17 +395,23 @@ class ModelBuilder:
 
         sizes = np.array([t.slots.size for t in unique], dtype=np.int64)
         m.bond_neighbor = wp.empty(slot_count * n, dtype=wp.int32, device=d)
-        wp.launch(MK.fill_slots_kernel, dim=(slot_count, n),
-                  inputs=[m.bond_slot_stride, m.bond_point_stride, m.point_grain,
-                          wp.array(starts.astype(np.int32), dtype=wp.int32, device=d),
-                          wp.array(topo_index, dtype=wp.int32, device=d),
-                          wp.array(np.cumsum(sizes) - sizes, dtype=wp.int64, device=d),
-                          wp.array(np.array([t.slots.shape[0] for t in unique], dtype=np.int32), dtype=wp.int32,
-                                   device=d),
-                          wp.array(np.array([t.slots.shape[1] for t in unique], dtype=np.int32), dtype=wp.int32,
-                                   device=d),
-                          wp.array(np.concatenate([t.slots32.reshape(-1) for t in unique]), dtype=wp.int32, device=d)],
-                  outputs=[m.bond_neighbor], device=d)
+        wp.launch(
+            MK.fill_slots_kernel,
+            dim=(slot_count, n),
+            inputs=[
+                m.bond_slot_stride,
+                m.bond_point_stride,
+                m.point_grain,
+                wp.array(starts.astype(np.int32), dtype=wp.int32, device=d),
+                wp.array(topo_index, dtype=wp.int32, device=d),
+                wp.array(np.cumsum(sizes) - sizes, dtype=wp.int64, device=d),
+                wp.array(np.array([t.slots.shape[0] for t in unique], dtype=np.int32), dtype=wp.int32, device=d),
+                wp.array(np.array([t.slots.shape[1] for t in unique], dtype=np.int32), dtype=wp.int32, device=d),
+                wp.array(np.concatenate([t.slots32.reshape(-1) for t in unique]), dtype=wp.int32, device=d),
+            ],
+            outputs=[m.bond_neighbor],
+            device=d,
+        )
         m._topologies = unique
         m._grain_topology = topo_index
         offsets = np.zeros((slot_count, 3), dtype=np.float32)
@@ -422,8 +442,9 @@ class ModelBuilder:
         area = wp.empty(n, dtype=wp.float64, device=d)
         wp.launch(MK.family_sums_kernel, dim=n, inputs=[fam], outputs=[mvol, area], device=d)
         stiff = wp.empty(n, dtype=wp.float64, device=d)
-        wp.launch(MK.stiffness_bound_kernel, dim=n, inputs=[fam, f64(kmod), f64(gmod), mvol, area],
-                  outputs=[stiff], device=d)
+        wp.launch(
+            MK.stiffness_bound_kernel, dim=n, inputs=[fam, f64(kmod), f64(gmod), mvol, area], outputs=[stiff], device=d
+        )
         mvol_h = mvol.numpy()
         m.point_inv_weighted_volume = f32(1.0 / mvol_h)
         m.point_stiffness = f32(stiff.numpy())
@@ -465,8 +486,12 @@ def _topology_key(gr) -> tuple:
     iq = np.rint(q)
     if np.max(np.abs(q - iq), initial=0.0) < 1e-6:
         sites = np.ascontiguousarray(iq.astype(np.int64))
-        return ("lattice", len(rel), round(gr.horizon / gr.spacing, 9),
-                hashlib.blake2b(sites.tobytes(), digest_size=16).digest())
+        return (
+            "lattice",
+            len(rel),
+            round(gr.horizon / gr.spacing, 9),
+            hashlib.blake2b(sites.tobytes(), digest_size=16).digest(),
+        )
     return ("points", len(rel), gr.horizon, gr.spacing, hashlib.blake2b(rel.tobytes(), digest_size=16).digest())
 
 

@@ -5,6 +5,7 @@ Bond b = k · s_k + i · s_i (slot k of point i; strides pd.model.Model.bond_slo
 Lattice grains take ξ = h · ``slot_offset[k]`` (integer lattice offset of slot k), other
 grains ξ = X_j − X_i — the rule of the solver kernels (pd.solver_kernels.bond_vector).
 """
+
 from __future__ import annotations
 
 import warp as wp
@@ -14,13 +15,15 @@ wp.set_module_options({"enable_backward": False})
 
 
 @wp.func
-def influence_weight64(xi: wp.vec3d, length: wp.float64, horizon: wp.float64, spacing: wp.float64,
-                       partial_volume: int, aniso: wp.float64):
+def influence_weight64(
+    xi: wp.vec3d, length: wp.float64, horizon: wp.float64, spacing: wp.float64, partial_volume: int, aniso: wp.float64
+):
     """ω β in float64 (pd.solver_kernels.influence_weight)."""
     n = xi / length
     one = wp.float64(1.0)
-    w = one + aniso * (n[0] * n[0] * n[0] * n[0] + n[1] * n[1] * n[1] * n[1] + n[2] * n[2] * n[2] * n[2]
-                       - wp.float64(0.6))
+    w = one + aniso * (
+        n[0] * n[0] * n[0] * n[0] + n[1] * n[1] * n[1] * n[1] + n[2] * n[2] * n[2] * n[2] - wp.float64(0.6)
+    )
     if partial_volume != 0:
         if length > horizon - wp.float64(0.5) * spacing:
             w = w * (horizon + wp.float64(0.5) * spacing - length) / spacing
@@ -28,8 +31,15 @@ def influence_weight64(xi: wp.vec3d, length: wp.float64, horizon: wp.float64, sp
 
 
 @wp.func
-def bond_vector64(lattice: int, k: int, slot_offset: wp.array(dtype=wp.vec3), spacing: wp.float64,
-                  x: wp.array(dtype=wp.vec3d), i: int, j: int):
+def bond_vector64(
+    lattice: int,
+    k: int,
+    slot_offset: wp.array(dtype=wp.vec3),
+    spacing: wp.float64,
+    x: wp.array(dtype=wp.vec3d),
+    i: int,
+    j: int,
+):
     """ξ_ij in float64: h · offset_k on a lattice grain, X_j − X_i otherwise."""
     if lattice != 0:
         o = slot_offset[k]
@@ -65,8 +75,9 @@ def family_bond64(fam: Family64, g: int, k: int, i: int, j: int):
     h = fam.grain_spacing[g]
     xi = bond_vector64(fam.grain_lattice[g], k, fam.slot_offset, h, fam.point_x, i, j)
     length = wp.length(xi)
-    w = influence_weight64(xi, length, fam.grain_horizon[g], h, fam.grain_partial_volume[g],
-                           fam.grain_influence_aniso[g])
+    w = influence_weight64(
+        xi, length, fam.grain_horizon[g], h, fam.grain_partial_volume[g], fam.grain_influence_aniso[g]
+    )
     return length, w * fam.point_volume[j]
 
 

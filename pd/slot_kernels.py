@@ -15,6 +15,7 @@ slot k + 1's 16-bit delta and the byte holding its bit, loaded during slot k (:f
 stay the reference for every other reader: every dilatation kernel clears both the flag and
 the bit of a bond it breaks (:func:`break_slot`), so the mask is never stale.
 """
+
 from __future__ import annotations
 
 import warp as wp
@@ -101,7 +102,9 @@ def load_delta(a: wp.array(dtype=wp.uint64), i: int, q: int) -> int:
     ...
 
 
-@wp.func_native("return (wp::uint8)((reinterpret_cast<const unsigned char*>(a.data)[4 * i + (q >> 3)] >> (q & 7)) & 1u);")
+@wp.func_native(
+    "return (wp::uint8)((reinterpret_cast<const unsigned char*>(a.data)[4 * i + (q >> 3)] >> (q & 7)) & 1u);"
+)
 def load_bit(a: wp.array(dtype=wp.uint32), i: int, q: int) -> wp.uint8:
     """Bit q ∈ [0, 32) of intact word a[i] as 0 or 1 from one byte load of a contiguous array
     (little-endian words)."""
@@ -115,8 +118,9 @@ def word_without_bit(w: wp.uint32, q: int) -> wp.uint32:
 
 
 @wp.func
-def break_slot(slots: SlotTable, bond_intact: wp.array(dtype=wp.uint8), bond_intact_bits: wp.array(dtype=wp.uint32),
-               i: int, k: int):
+def break_slot(
+    slots: SlotTable, bond_intact: wp.array(dtype=wp.uint8), bond_intact_bits: wp.array(dtype=wp.uint32), i: int, k: int
+):
     """μ = 0 for slot k of point i: its flag and its bit of ``bond_intact_bits`` (read-modify-
     write without atomics: only point i's thread writes point i's words)."""
     bond_intact[k * slots.slot_stride + i * slots.point_stride] = wp.uint8(0)
@@ -176,8 +180,9 @@ def slot_reader(mode: str):
     compact = mode in COMPACT_SLOT_LOADS
 
     @wp.func
-    def first_slot(slots: SlotTable, bond_intact: wp.array(dtype=wp.uint8),
-                   bond_intact_bits: wp.array(dtype=wp.uint32), i: int):
+    def first_slot(
+        slots: SlotTable, bond_intact: wp.array(dtype=wp.uint8), bond_intact_bits: wp.array(dtype=wp.uint32), i: int
+    ):
         jr_next, flag_next = int(-1), wp.uint8(0)
         if wp.static(compact):
             jr_next = load_delta(slots.bond_delta, i * slots.delta_point_stride, 0)
@@ -187,8 +192,9 @@ def slot_reader(mode: str):
         return jr_next, flag_next
 
     @wp.func
-    def read_slot(slots: SlotTable, bond_intact: wp.array(dtype=wp.uint8), i: int, k: int, jr_next: int,
-                  flag_next: wp.uint8):
+    def read_slot(
+        slots: SlotTable, bond_intact: wp.array(dtype=wp.uint8), i: int, k: int, jr_next: int, flag_next: wp.uint8
+    ):
         if wp.static(compact):  # jr_next: the delta d = j − i
             return i + jr_next, jr_next != 0, flag_next
         jr = jr_next
@@ -198,8 +204,15 @@ def slot_reader(mode: str):
         return wp.where(jr < 0, i, jr), jr >= 0, flag
 
     @wp.func
-    def next_slot(slots: SlotTable, bond_intact: wp.array(dtype=wp.uint8),
-                  bond_intact_bits: wp.array(dtype=wp.uint32), i: int, k: int, jr_next: int, flag_next: wp.uint8):
+    def next_slot(
+        slots: SlotTable,
+        bond_intact: wp.array(dtype=wp.uint8),
+        bond_intact_bits: wp.array(dtype=wp.uint32),
+        i: int,
+        k: int,
+        jr_next: int,
+        flag_next: wp.uint8,
+    ):
         jr, flag = jr_next, flag_next
         if wp.static(compact):
             kn = wp.min(k + 1, slots.slot_count - 1)

@@ -14,6 +14,7 @@ with r the unbalanced nodal force (f V) on the free degrees of freedom and f_ext
 reactions / applied forces (N); an unloaded grain (r = 0 exactly) is converged at once. Converged grains are frozen for the rest of the step (their
 kernels return at once); a step ends when all are converged or after ``max_iterations``.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -35,8 +36,9 @@ def _require_contiguous(*arrays):
     """The bond kernels' unchecked loads (pd.slot_kernels.load_*) index ``a.data`` directly."""
     for a in arrays:
         if not a.is_contiguous:
-            raise ValueError(f"PD bond kernels need contiguous arrays, got one of shape {a.shape} "
-                             f"with strides {a.strides}")
+            raise ValueError(
+                f"PD bond kernels need contiguous arrays, got one of shape {a.shape} with strides {a.strides}"
+            )
 
 
 def _require_aligned16(*arrays):
@@ -45,8 +47,10 @@ def _require_aligned16(*arrays):
     _require_contiguous(*arrays)
     for a in arrays:
         if a.ptr % 16 != 0:
-            raise ValueError(f"PD packed loads need 16-byte aligned arrays, got one of shape {a.shape} "
-                             f"at address {a.ptr:#x} (address % 16 = {a.ptr % 16})")
+            raise ValueError(
+                f"PD packed loads need 16-byte aligned arrays, got one of shape {a.shape} "
+                f"at address {a.ptr:#x} (address % 16 = {a.ptr % 16})"
+            )
 
 
 def _pack_deltas(model):
@@ -59,16 +63,27 @@ def _pack_deltas(model):
     d = model.device
     delta = wp.empty(words * n, dtype=wp.uint64, device=d)
     overflow = wp.zeros(1, dtype=wp.int32, device=d)
-    wp.launch(SK.pack_deltas_kernel, dim=(words, n),
-              inputs=[model.bond_slot_stride, model.bond_point_stride, model.bond_slot_count, model.bond_neighbor,
-                      point_stride], outputs=[delta, overflow], device=d)
+    wp.launch(
+        SK.pack_deltas_kernel,
+        dim=(words, n),
+        inputs=[
+            model.bond_slot_stride,
+            model.bond_point_stride,
+            model.bond_slot_count,
+            model.bond_neighbor,
+            point_stride,
+        ],
+        outputs=[delta, overflow],
+        device=d,
+    )
     worst = int(overflow.numpy()[0])
     if worst > 0:
         raise ValueError(
             f"ADRTuning slot loads 'compact_prefetch' need every bond's neighbour index within 32767 of its point's "
             f"(16-bit deltas), but some bond spans |j - i| = {worst}: a grain's points are numbered far apart "
             f"(an unstructured grain of more than 32,767 points); set ADRTuning.dilatation_slot_loads and "
-            f"force_slot_loads to 'plain' or 'prefetch' for this model")
+            f"force_slot_loads to 'plain' or 'prefetch' for this model"
+        )
     _require_contiguous(delta)
     if delta.ptr % 8 != 0:
         raise ValueError(f"PD compact slots need an 8-byte aligned delta array, got address {delta.ptr:#x}")
@@ -91,7 +106,9 @@ class ADROptions:
     ramp_iterations: int = 50  #: the step's load increment is ramped linearly over these iterations
     damping_max: float = 1.9  #: upper clip of the damping c Δt (< 2)
     stiffness_safety: float = 1.0  #: multiplier of the diagonal density λ (≥ 1 is stable)
-    breaking: str = "iteration"  #: "iteration": bonds break in every iteration; "equilibrium": after convergence, then re-relax
+    breaking: str = (
+        "iteration"  #: "iteration": bonds break in every iteration; "equilibrium": after convergence, then re-relax
+    )
     max_break_rounds: int = 200  #: break/re-relax rounds per load step ("equilibrium" mode), at most
     strength_scatter: float = 0.0  #: bond critical stretch s_c·(1 ± scatter), uniform, hashed per bond
     seed: int = 0  #: seed of the bond strength scatter
@@ -173,8 +190,9 @@ class SolverADR:
         # empty loads (no platen, no point force) as defaults
         zero_g = wp.zeros(G, dtype=wp.float32, device=d)
         zero_p = wp.zeros(model.point_count, dtype=wp.float32, device=d)
-        self._no_platen = platen_data(wp.zeros(G, dtype=wp.int32, device=d), zero_g, zero_g, zero_g, zero_g, zero_p,
-                                      zero_p)
+        self._no_platen = platen_data(
+            wp.zeros(G, dtype=wp.int32, device=d), zero_g, zero_g, zero_g, zero_g, zero_p, zero_p
+        )
         self._no_forces = point_force_data(wp.zeros(model.point_count, dtype=wp.vec3, device=d), zero_g, zero_g)
         self.allow_breaking = True
         self._ones_g = wp.array(np.ones(G, dtype=np.float32), dtype=wp.float32, device=d)
@@ -213,8 +231,15 @@ class SolverADR:
         if self._compact:
             self.bond_delta, self.delta_point_stride = _pack_deltas(model)
         # the bond kernels read these without strides or index checks (pd.slot_kernels.load_*)
-        _require_contiguous(model.bond_neighbor, model.slot_offset, model.slot_length, model.grain_slot_weight,
-                            model.point_inv_weighted_volume, self.point_breakable, self.grain_sums)
+        _require_contiguous(
+            model.bond_neighbor,
+            model.slot_offset,
+            model.slot_length,
+            model.grain_slot_weight,
+            model.point_inv_weighted_volume,
+            self.point_breakable,
+            self.grain_sums,
+        )
         #: the bond-slot layout and the bond-family geometry as kernel arguments (pd.slot_kernels.SlotTable,
         #: pd.solver_kernels.BondFamily)
         self.slots = SK.SlotTable()
@@ -223,9 +248,20 @@ class SolverADR:
         self.slots.bond_delta, self.slots.delta_point_stride = self.bond_delta, self.delta_point_stride
         self.slots.bits_point_stride = self.bits_point_stride
         self.family = K.BondFamily()
-        for name in ("point_grain", "point_x", "point_volume", "point_inv_weighted_volume", "slot_offset",
-                     "slot_length", "grain_slot_weight", "grain_lattice", "grain_horizon", "grain_spacing",
-                     "grain_partial_volume", "grain_influence_aniso"):
+        for name in (
+            "point_grain",
+            "point_x",
+            "point_volume",
+            "point_inv_weighted_volume",
+            "slot_offset",
+            "slot_length",
+            "grain_slot_weight",
+            "grain_lattice",
+            "grain_horizon",
+            "grain_spacing",
+            "grain_partial_volume",
+            "grain_influence_aniso",
+        ):
             setattr(self.family, name, getattr(model, name))
         self.family.slot_offset_length = self.slot_offset_length
 
@@ -248,15 +284,16 @@ class SolverADR:
         peak = np.zeros(self.model.grain_count)
         for g in range(self.model.grain_count):
             if starts[g + 1] > starts[g]:
-                peak[g] = float(np.abs(flaw[starts[g]:starts[g + 1]]).max())
+                peak[g] = float(np.abs(flaw[starts[g] : starts[g + 1]]).max())
         self.grain_flaw.assign(peak.astype(np.float32))
 
     # -- kernel launches ---------------------------------------------------------------------
     def _bond_kernels(self, scatter: bool = True):
         """(dilatation, force) kernels for the current tuning and this model (cached; the force
         kernel has no scatter, so it is always taken from the ``scatter = True`` pair)."""
-        return K.bond_kernels(self.max_registers, self._lattice_only, bool(scatter), self._fast_math, self._packed,
-                              *self.slot_loads)
+        return K.bond_kernels(
+            self.max_registers, self._lattice_only, bool(scatter), self._fast_math, self._packed, *self.slot_loads
+        )
 
     @staticmethod
     def _u4_key(state) -> tuple:
@@ -277,12 +314,14 @@ class SolverADR:
             return
         m = self.model
         _require_aligned16(self.point_u4)
-        wp.launch(K.pack_displacement_kernel, dim=m.point_count, inputs=[state.u], outputs=[self.point_u4],
-                  device=m.device)
+        wp.launch(
+            K.pack_displacement_kernel, dim=m.point_count, inputs=[state.u], outputs=[self.point_u4], device=m.device
+        )
         self._u4_of = self._u4_key(state)
 
-    def _launch_dilatation(self, state, *, active, allow_breaking: int, break_factor, scatter: float, seed: int,
-                           record: bool = False):
+    def _launch_dilatation(
+        self, state, *, active, allow_breaking: int, break_factor, scatter: float, seed: int, record: bool = False
+    ):
         """Bond breaking (in place) and dilatation θ, damage φ of ``state`` (``record``: return
         the recorded launch instead of running it; packed loads: a recorded launch's caller calls
         :meth:`_ensure_u4` before each replay, unrecorded it is called here)."""
@@ -296,17 +335,47 @@ class SolverADR:
             self._bond_kernels(float(scatter) > 0.0)[0],
             dim=m.point_count,
             inputs=[
-                self.slots, self.family, m.grain_critical_stretch, active,
-                int(allow_breaking), break_factor, self.point_breakable, self.grain_no_fail, float(scatter), int(seed),
-                self.point_flaw, self.grain_flaw, state.u, self.point_u4,
+                self.slots,
+                self.family,
+                m.grain_critical_stretch,
+                active,
+                int(allow_breaking),
+                break_factor,
+                self.point_breakable,
+                self.grain_no_fail,
+                float(scatter),
+                int(seed),
+                self.point_flaw,
+                self.grain_flaw,
+                state.u,
+                self.point_u4,
             ],
-            outputs=[state.bond_intact, state.bond_intact_bits, state.dilatation, state.damage, self.grain_broken_bonds,
-                     self.point_u_theta],
-            device=m.device, record_cmd=record,
+            outputs=[
+                state.bond_intact,
+                state.bond_intact_bits,
+                state.dilatation,
+                state.damage,
+                self.grain_broken_bonds,
+                self.point_u_theta,
+            ],
+            device=m.device,
+            record_cmd=record,
         )
 
-    def _launch_force(self, state_in, state_out, *, active, mass_scale: float, dt: float, forces, ramp: float,
-                      sums, row0: int, record: bool = False):
+    def _launch_force(
+        self,
+        state_in,
+        state_out,
+        *,
+        active,
+        mass_scale: float,
+        dt: float,
+        forces,
+        ramp: float,
+        sums,
+        row0: int,
+        record: bool = False,
+    ):
         """Force density of ``state_out``'s bonds and dilatation at ``state_in``'s displacement
         (``record``: return the recorded launch; packed loads: after the dilatation launch of
         ``state_out``, whose u equals ``state_in``'s, which wrote the (u, θ) it gathers)."""
@@ -318,14 +387,28 @@ class SolverADR:
             self._bond_kernels()[1],
             dim=m.point_count,
             inputs=[
-                self.slots, self.family, m.point_stiffness, m.grain_bulk_modulus, m.grain_shear_modulus, active,
-                float(mass_scale), float(dt),
-                self.options.broken_contact, self._forces(forces), float(ramp),
-                state_in.u, state_in.v, state_in.force_old, state_out.bond_intact, state_out.bond_intact_bits,
-                state_out.dilatation, self.point_u_theta,
+                self.slots,
+                self.family,
+                m.point_stiffness,
+                m.grain_bulk_modulus,
+                m.grain_shear_modulus,
+                active,
+                float(mass_scale),
+                float(dt),
+                self.options.broken_contact,
+                self._forces(forces),
+                float(ramp),
+                state_in.u,
+                state_in.v,
+                state_in.force_old,
+                state_out.bond_intact,
+                state_out.bond_intact_bits,
+                state_out.dilatation,
+                self.point_u_theta,
             ],
             outputs=[state_out.force, sums, int(row0)],
-            device=m.device, record_cmd=record,
+            device=m.device,
+            record_cmd=record,
         )
 
     def _platen(self, platen):
@@ -345,10 +428,22 @@ class SolverADR:
         batch's kernels take on the GPU."""
         o = self.options
         objs = (state_in, state_out, self._platen(platen), self._forces(forces))
-        values = (dt, o.strength_scatter, o.seed, o.broken_contact, o.damping_max, o.stiffness_safety,
-                  self.max_registers, self._lattice_only, self._fast_math, self._packed, self.slot_loads)
+        values = (
+            dt,
+            o.strength_scatter,
+            o.seed,
+            o.broken_contact,
+            o.damping_max,
+            o.stiffness_safety,
+            self.max_registers,
+            self._lattice_only,
+            self._fast_math,
+            self._packed,
+            self.slot_loads,
+        )
         plan, self._plan_key = self._plans.get(
-            objs, values, lambda: self._build_plan(state_in, state_out, platen, forces, dt))
+            objs, values, lambda: self._build_plan(state_in, state_out, platen, forces, dt)
+        )
         return plan
 
     def _build_plan(self, state_in, state_out, platen, forces, dt):
@@ -357,20 +452,54 @@ class SolverADR:
         o = self.options
         G = m.grain_count
         mass_scale = 0.25 * o.stiffness_safety * dt * dt
-        dil = self._launch_dilatation(state_out, active=self.grain_active, allow_breaking=1, break_factor=self._ones_g,
-                                      scatter=o.strength_scatter, seed=o.seed, record=True)
-        frc = self._launch_force(state_in, state_out, active=self.grain_active, mass_scale=mass_scale, dt=dt,
-                                 forces=forces, ramp=1.0, sums=self.grain_sums, row0=0, record=True)
+        dil = self._launch_dilatation(
+            state_out,
+            active=self.grain_active,
+            allow_breaking=1,
+            break_factor=self._ones_g,
+            scatter=o.strength_scatter,
+            seed=o.seed,
+            record=True,
+        )
+        frc = self._launch_force(
+            state_in,
+            state_out,
+            active=self.grain_active,
+            mass_scale=mass_scale,
+            dt=dt,
+            forces=forces,
+            ramp=1.0,
+            sums=self.grain_sums,
+            row0=0,
+            record=True,
+        )
         upd = wp.launch(
-            K.adr_update_kernel, dim=m.point_count,
+            K.adr_update_kernel,
+            dim=m.point_count,
             inputs=[
-                m.point_grain, m.point_x, m.point_volume, m.point_stiffness, m.grain_point_start,
-                self.grain_active, G, float(mass_scale), float(dt), o.damping_max,
-                self._platen(platen), self._forces(forces), 1.0,
-                state_in.u, state_in.v, state_out.force, 0, 0, 1 if self._packed else 0,
+                m.point_grain,
+                m.point_x,
+                m.point_volume,
+                m.point_stiffness,
+                m.grain_point_start,
+                self.grain_active,
+                G,
+                float(mass_scale),
+                float(dt),
+                o.damping_max,
+                self._platen(platen),
+                self._forces(forces),
+                1.0,
+                state_in.u,
+                state_in.v,
+                state_out.force,
+                0,
+                0,
+                1 if self._packed else 0,
             ],
             outputs=[state_out.u, state_out.v, state_out.force_old, self.grain_sums, self.point_u4],
-            device=m.device, record_cmd=True,
+            device=m.device,
+            record_cmd=True,
         )
         return dil, frc, upd
 
@@ -433,8 +562,9 @@ class SolverADR:
         active = wp.array(np.ones(m.grain_count, dtype=np.int32), dtype=wp.int32, device=m.device)
         self._launch_dilatation(state, active=active, allow_breaking=0, break_factor=self._ones_g, scatter=0.0, seed=0)
         scratch = wp.zeros((m.grain_count, K.SUM_COUNT), dtype=wp.float32, device=m.device)
-        self._launch_force(state, state, active=active, mass_scale=0.25, dt=1.0, forces=None, ramp=1.0,
-                           sums=scratch, row0=0)
+        self._launch_force(
+            state, state, active=active, mass_scale=0.25, dt=1.0, forces=None, ramp=1.0, sums=scratch, row0=0
+        )
 
     # -- bond breaking at equilibrium ---------------------------------------------------
     def break_bonds(self, state, grains=None) -> np.ndarray:
@@ -456,8 +586,15 @@ class SolverADR:
                 K.max_stretch_ratio_kernel,
                 dim=m.point_count,
                 inputs=[
-                    self.slots, self.family, m.grain_critical_stretch, self.grain_active, self.point_breakable,
-                    self.point_flaw, self.grain_flaw, state.u, state.bond_intact,
+                    self.slots,
+                    self.family,
+                    m.grain_critical_stretch,
+                    self.grain_active,
+                    self.point_breakable,
+                    self.point_flaw,
+                    self.grain_flaw,
+                    state.u,
+                    state.bond_intact,
                 ],
                 outputs=[self._max_ratio],
                 device=m.device,
@@ -466,8 +603,14 @@ class SolverADR:
             self._break_factor.assign(factor)
         else:
             self._break_factor.fill_(1.0)
-        self._launch_dilatation(state, active=self.grain_active, allow_breaking=1, break_factor=self._break_factor,
-                                scatter=self.options.strength_scatter, seed=self.options.seed)
+        self._launch_dilatation(
+            state,
+            active=self.grain_active,
+            allow_breaking=1,
+            break_factor=self._break_factor,
+            scatter=self.options.strength_scatter,
+            seed=self.options.seed,
+        )
         self.grain_active.assign(np.ones(G, dtype=np.int32))
         return (self.grain_broken_bonds.numpy() - before).astype(np.int64)
 

@@ -23,6 +23,7 @@ results bit for bit.
 Bond kinematics (float32, exact zero for zero displacement):
   ξ = X_j − X_i, η = u_j − u_i, e = |ξ+η| − |ξ| = (2ξ + η)·η / (|ξ+η| + |ξ|).
 """
+
 from __future__ import annotations
 
 import functools
@@ -31,8 +32,17 @@ import warp as wp
 
 from geometry.warp_funcs import load_vec4
 from pd.loads_kernels import PlatenData, PointForceData, load_scale
-from pd.slot_kernels import (COMPACT_SLOT_LOADS, PREFETCH_SLOT_LOADS, SLOT_LOADS, SlotTable, break_slot, load_f32,
-                             load_u8, load_vec3, slot_reader)
+from pd.slot_kernels import (
+    COMPACT_SLOT_LOADS,
+    PREFETCH_SLOT_LOADS,
+    SLOT_LOADS,
+    SlotTable,
+    break_slot,
+    load_f32,
+    load_u8,
+    load_vec3,
+    slot_reader,
+)
 
 # forward-only kernels: no adjoint code (about half the compile time)
 wp.set_module_options({"enable_backward": False})
@@ -118,8 +128,17 @@ def bond_extension(xi: wp.vec3, eta: wp.vec3, length: float):
 
 
 @wp.func
-def bond_force(xi: wp.vec3, length: float, w: float, eta: wp.vec3, intact: bool, a_ij: float, b_ij: float,
-               c_contact: float, vj: float):
+def bond_force(
+    xi: wp.vec3,
+    length: float,
+    w: float,
+    eta: wp.vec3,
+    intact: bool,
+    a_ij: float,
+    b_ij: float,
+    c_contact: float,
+    vj: float,
+):
     """Force density of one bond on point i (eq. 1): intact, (t_ij + t_ji) M V_j with
     t_ij + t_ji = ω β V_j [a_ij |ξ| + b_ij e] along y = ξ + η, a_ij = (3K − 5G)(θ_i/m_i + θ_j/m_j),
     b_ij = 15G (1/m_i + 1/m_j); broken and in compression (e < 0), the contact force
@@ -172,8 +191,15 @@ def bond_strength_factor(i: int, j: int, seed: int, scatter: float):
 
 
 @wp.func
-def bond_vector(lattice: int, k: int, slot_offset: wp.array(dtype=wp.vec3), spacing: float,
-                point_x: wp.array(dtype=wp.vec3), x_i: wp.vec3, j: int):
+def bond_vector(
+    lattice: int,
+    k: int,
+    slot_offset: wp.array(dtype=wp.vec3),
+    spacing: float,
+    point_x: wp.array(dtype=wp.vec3),
+    x_i: wp.vec3,
+    j: int,
+):
     """ξ = X_j − X_i: h · offset_k on a lattice grain (exact, no gather), else from positions."""
     if lattice != 0:
         return slot_offset[k] * spacing
@@ -181,8 +207,20 @@ def bond_vector(lattice: int, k: int, slot_offset: wp.array(dtype=wp.vec3), spac
 
 
 @wp.func
-def bond_geometry(fam: BondFamily, lattice: int, k: int, g: int, slot_count: int, spacing: float, horizon: float,
-                  partial_volume: int, aniso: float, volume_j: float, x_i: wp.vec3, j: int):
+def bond_geometry(
+    fam: BondFamily,
+    lattice: int,
+    k: int,
+    g: int,
+    slot_count: int,
+    spacing: float,
+    horizon: float,
+    partial_volume: int,
+    aniso: float,
+    volume_j: float,
+    x_i: wp.vec3,
+    j: int,
+):
     """ξ, |ξ| and ω β V_j of a bond: on a lattice grain from the model's slot tables (ξ = h ·
     offset_k, no gather, no influence-function evaluation), else from the positions."""
     if lattice != 0:
@@ -195,10 +233,13 @@ def bond_geometry(fam: BondFamily, lattice: int, k: int, g: int, slot_count: int
 @wp.func
 def grain_family(fam: BondFamily, g: int):
     """(lattice flag, horizon δ, spacing h, partial-volume flag, influence anisotropy) of grain g."""
-    return (fam.grain_lattice[g], fam.grain_horizon[g], fam.grain_spacing[g], fam.grain_partial_volume[g],
-            fam.grain_influence_aniso[g])
-
-
+    return (
+        fam.grain_lattice[g],
+        fam.grain_horizon[g],
+        fam.grain_spacing[g],
+        fam.grain_partial_volume[g],
+        fam.grain_influence_aniso[g],
+    )
 
 
 @wp.kernel
@@ -247,8 +288,15 @@ def max_stretch_ratio_kernel(
 
 
 @functools.lru_cache(maxsize=None)
-def bond_kernels(max_registers: int = 0, lattice_only: bool = False, scatter: bool = True, fast_math: bool = False,
-                 packed: bool = False, dilatation_loads: str = "plain", force_loads: str = "plain"):
+def bond_kernels(
+    max_registers: int = 0,
+    lattice_only: bool = False,
+    scatter: bool = True,
+    fast_math: bool = False,
+    packed: bool = False,
+    dilatation_loads: str = "plain",
+    force_loads: str = "plain",
+):
     """(dilatation_kernel, force_kernel) that walk the bond slots of a point in order: per slot
     the neighbour index, intact flag and neighbour state are loaded (an empty slot, j < 0, reads
     point i and adds nothing), then the arithmetic. ``max_registers`` > 0 (one cap for both
@@ -292,18 +340,36 @@ def bond_kernels(max_registers: int = 0, lattice_only: bool = False, scatter: bo
     force_first, force_slot, force_next = slot_reader(force_loads)
 
     @wp.func
-    def slot_geometry(fam: BondFamily, lat: int, k: int, g: int, slot_count: int, h: float, delta: float, pv: int,
-                      aniso: float, vj: float, x_i: wp.vec3, j: int):
+    def slot_geometry(
+        fam: BondFamily,
+        lat: int,
+        k: int,
+        g: int,
+        slot_count: int,
+        h: float,
+        delta: float,
+        pv: int,
+        aniso: float,
+        vj: float,
+        x_i: wp.vec3,
+        j: int,
+    ):
         """ξ, |ξ|, ω β V_j of slot k: :func:`bond_geometry`, or with ``lattice_only`` its
         lattice branch alone (no unstructured-grain path compiled in; with ``packed`` offset
         and length in one load from ``slot_offset_length``)."""
         if wp.static(lattice_only):
             if wp.static(packed):
                 ol = load_vec4(fam.slot_offset_length, k)
-                return (wp.vec3(ol[0], ol[1], ol[2]) * h, ol[3] * h,
-                        load_f32(fam.grain_slot_weight, g * slot_count + k))
-            return (load_vec3(fam.slot_offset, k) * h, load_f32(fam.slot_length, k) * h,
-                    load_f32(fam.grain_slot_weight, g * slot_count + k))
+                return (
+                    wp.vec3(ol[0], ol[1], ol[2]) * h,
+                    ol[3] * h,
+                    load_f32(fam.grain_slot_weight, g * slot_count + k),
+                )
+            return (
+                load_vec3(fam.slot_offset, k) * h,
+                load_f32(fam.slot_length, k) * h,
+                load_f32(fam.grain_slot_weight, g * slot_count + k),
+            )
         return bond_geometry(fam, lat, k, g, slot_count, h, delta, pv, aniso, vj, x_i, j)
 
     @wp.kernel(**kernel_options(caps[0]))
@@ -469,8 +535,9 @@ def bond_kernels(max_registers: int = 0, lattice_only: bool = False, scatter: bo
             jr_next, flag_next = force_next(slots, bond_intact, bond_intact_bits, i, k, jr_next, flag_next)
             if bonded and (intact or c_contact > 0.0):
                 xi, length, w = slot_geometry(fam, lat, k, g, slot_count, h, delta, pv, aniso, vj, xi_, j)
-                f += bond_force(xi, length, w, uj - ui, intact, ai + ck * theta_j * inv_mj, bi + cb * inv_mj,
-                                c_contact, vj)
+                f += bond_force(
+                    xi, length, w, uj - ui, intact, ai + ck * theta_j * inv_mj, bi + cb * inv_mj, c_contact, vj
+                )
         f += forces.force[i] * load_scale(forces, g, ramp)
         force[i] = f
         # ADR local stiffness estimate (Kilic & Madenci 2010)
@@ -499,13 +566,16 @@ def pack_displacement_kernel(
 def _platen_planes(platen: PlatenData, g: int, i: int, ramp: float):
     """Heights (m) at which the top and the bottom platen of grain g meet point i in this
     iteration: z_top − ramp · step − gap_top, z_bottom + ramp · step + gap_bottom."""
-    return (platen.top0[g] - ramp * platen.step[g] - platen.gap_top[i],
-            platen.bottom0[g] + ramp * platen.step[g] + platen.gap_bottom[i])
+    return (
+        platen.top0[g] - ramp * platen.step[g] - platen.gap_top[i],
+        platen.bottom0[g] + ramp * platen.step[g] + platen.gap_bottom[i],
+    )
 
 
 @wp.func
-def _platen_reaction(grain_sums: wp.array2d(dtype=wp.float32), row: int, col_force: int, col_count: int,
-                     fc: float, fc_sq: float):
+def _platen_reaction(
+    grain_sums: wp.array2d(dtype=wp.float32), row: int, col_force: int, col_count: int, fc: float, fc_sq: float
+):
     """A point held by a platen: its reaction fc (N) into the platen's force column, fc² into
     the external-force sum and one held point into the platen's count column."""
     wp.atomic_add(grain_sums, row, col_force, fc)
@@ -587,15 +657,22 @@ def adr_update_kernel(
             vn = wp.vec3(vn[0], vn[1], 0.0)
             if f[2] > 0.0:
                 r = wp.vec3(f[0], f[1], 0.0)
-                _platen_reaction(grain_sums, sum_row0 + g, SUM_TOP_FORCE, SUM_TOP_CONTACTS, f[2] * vol,
-                                 f[2] * f[2] * vol * vol)
+                _platen_reaction(
+                    grain_sums, sum_row0 + g, SUM_TOP_FORCE, SUM_TOP_CONTACTS, f[2] * vol, f[2] * f[2] * vol * vol
+                )
         elif z < zbot:
             un = wp.vec3(un[0], un[1], zbot - point_x[i][2])
             vn = wp.vec3(vn[0], vn[1], 0.0)
             if f[2] < 0.0:
                 r = wp.vec3(f[0], f[1], 0.0)
-                _platen_reaction(grain_sums, sum_row0 + g, SUM_BOTTOM_FORCE, SUM_BOTTOM_CONTACTS, -f[2] * vol,
-                                 f[2] * f[2] * vol * vol)
+                _platen_reaction(
+                    grain_sums,
+                    sum_row0 + g,
+                    SUM_BOTTOM_FORCE,
+                    SUM_BOTTOM_CONTACTS,
+                    -f[2] * vol,
+                    f[2] * f[2] * vol * vol,
+                )
     b = forces.force[i] * (load_scale(forces, g, ramp) * vol)
     bb = wp.dot(b, b)
     if bb > 0.0:

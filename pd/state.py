@@ -1,4 +1,5 @@
 """PD state: what changes during an ADR solve (device arrays, float32)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -49,8 +50,13 @@ class State:
     def _init_intact(self):
         from pd import model_kernels as MK
 
-        wp.launch(MK.init_intact_kernel, dim=len(self.bond_intact), inputs=[self.model.bond_neighbor],
-                  outputs=[self.bond_intact], device=self.device)
+        wp.launch(
+            MK.init_intact_kernel,
+            dim=len(self.bond_intact),
+            inputs=[self.model.bond_neighbor],
+            outputs=[self.bond_intact],
+            device=self.device,
+        )
         self.sync_intact_bits()
 
     def sync_intact_bits(self) -> None:
@@ -60,9 +66,19 @@ class State:
 
         m = self.model
         words = m.slot_word_layout(32)[0]
-        wp.launch(MK.intact_bits_kernel, dim=(words, m.point_count),
-                  inputs=[m.bond_slot_stride, m.bond_point_stride, m.bond_slot_count, self.bits_point_stride,
-                          self.bond_intact], outputs=[self.bond_intact_bits], device=self.device)
+        wp.launch(
+            MK.intact_bits_kernel,
+            dim=(words, m.point_count),
+            inputs=[
+                m.bond_slot_stride,
+                m.bond_point_stride,
+                m.bond_slot_count,
+                self.bits_point_stride,
+                self.bond_intact,
+            ],
+            outputs=[self.bond_intact_bits],
+            device=self.device,
+        )
 
     def reset(self):
         """Undeformed, all bonds intact."""
@@ -78,8 +94,13 @@ class State:
 
         idx = np.asarray(points, dtype=np.int32).reshape(-1)
         if idx.size:
-            wp.launch(MK.zero_motion_kernel, dim=idx.size, inputs=[wp.array(idx, dtype=wp.int32, device=self.device)],
-                      outputs=[self.u, self.v], device=self.device)
+            wp.launch(
+                MK.zero_motion_kernel,
+                dim=idx.size,
+                inputs=[wp.array(idx, dtype=wp.int32, device=self.device)],
+                outputs=[self.u, self.v],
+                device=self.device,
+            )
             self.note_u_written()
 
     def zero_motion_where(self, point_mask) -> None:
@@ -87,8 +108,13 @@ class State:
         one launch, nothing travels."""
         from pd import model_kernels as MK
 
-        wp.launch(MK.zero_motion_masked_kernel, dim=len(self.u), inputs=[point_mask], outputs=[self.u, self.v],
-                  device=self.device)
+        wp.launch(
+            MK.zero_motion_masked_kernel,
+            dim=len(self.u),
+            inputs=[point_mask],
+            outputs=[self.u, self.v],
+            device=self.device,
+        )
         self.note_u_written()
 
     def copy_from(self, other: "State"):

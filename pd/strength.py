@@ -2,20 +2,14 @@
 
 All in SI units: G_c in J/m², moduli in Pa, lengths in m, volumes in m³.
 """
+
 from __future__ import annotations
 
 import numpy as np
 
 from geometry.checks import check_positive, check_range
 
-__all__ = [
-    "bulk_modulus",
-    "shear_modulus",
-    "critical_stretch",
-    "weibull_gc",
-    "child_gc",
-    "weibull_fit_mean_rank",
-]
+__all__ = ["bulk_modulus", "shear_modulus", "critical_stretch", "weibull_gc", "child_gc", "weibull_fit_mean_rank"]
 
 
 def bulk_modulus(youngs_modulus: float, poisson_ratio: float) -> float:

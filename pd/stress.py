@@ -6,6 +6,7 @@ through a patch of area A is Σ f_ij V_i V_j over bonds crossing the patch, and 
 (Silling's force-flux definition of the PD stress) — measured away from free surfaces it
 reproduces the classical stress of the same K and G.
 """
+
 from __future__ import annotations
 
 import numpy as np

@@ -3,9 +3,10 @@
 :class:`pd.solver.ADROptions` holds what changes the results (physics and numerics, fast
 math included: it changes the CUDA results bit-wise); :class:`ADRTuning` holds what only
 changes how fast they come: every field here gives the same iterates bit for bit
-(tests/test_pd_solver.py). ``SolverADR`` takes ``tuning=None`` as :meth:`ADRTuning.for_device`
+(tests/pd/test_pd_solver.py). ``SolverADR`` takes ``tuning=None`` as :meth:`ADRTuning.for_device`
 of the model's device; the register caps left automatic (None) follow the batch size.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -15,8 +16,15 @@ import warp as wp
 from geometry.checks import ConfigError, check_choice, check_range
 from pd import slot_kernels as SK
 
-__all__ = ["ADRTuning", "AUTO_REGISTERS_POINTS", "AUTO_REGISTERS_NON_PLAIN", "AUTO_REGISTERS_COMPACT_PREFETCH",
-           "AUTO_SLOT_LOADS", "auto_slot_loads", "auto_max_registers"]
+__all__ = [
+    "ADRTuning",
+    "AUTO_REGISTERS_POINTS",
+    "AUTO_REGISTERS_NON_PLAIN",
+    "AUTO_REGISTERS_COMPACT_PREFETCH",
+    "AUTO_SLOT_LOADS",
+    "auto_slot_loads",
+    "auto_max_registers",
+]
 
 #: batches from this many PD points get the register cap 32 when both bond kernels use "plain"
 #: slot loads, smaller ones 40 (auto_max_registers)
@@ -80,10 +88,16 @@ class ADRTuning:
     :func:`auto_slot_loads` (CUDA: dilatation "prefetch", force "compact_prefetch"; CPU: "plain").
     """
 
-    max_registers: int | None = None  #: registers per CUDA thread of each bond kernel, at most: None = auto_max_registers (by slot loads and batch size, 32 to 48), 0 = the compiler's choice, else 16..255
+    max_registers: int | None = (
+        None  #: registers per CUDA thread of each bond kernel, at most: None = auto_max_registers (by slot loads and batch size, 32 to 48), 0 = the compiler's choice, else 16..255
+    )
     packed_loads: bool = True  #: neighbour state gathered as vec4, one 128-bit load per bond ((u, 0), then (u, θ); lattice slot offset + length in one vec4)
-    dilatation_slot_loads: str = "auto"  #: slot loads of the dilatation kernel: auto, plain, prefetch, compact_prefetch (class doc)
-    force_slot_loads: str = "auto"  #: slot loads of the force kernel: auto, plain, prefetch, compact_prefetch (class doc)
+    dilatation_slot_loads: str = (
+        "auto"  #: slot loads of the dilatation kernel: auto, plain, prefetch, compact_prefetch (class doc)
+    )
+    force_slot_loads: str = (
+        "auto"  #: slot loads of the force kernel: auto, plain, prefetch, compact_prefetch (class doc)
+    )
 
     def __post_init__(self):
         if self.max_registers is not None and self.max_registers != 0:
@@ -105,8 +119,9 @@ class ADRTuning:
     def slot_loads(self, device) -> tuple:
         """(dilatation, force) slot loads on ``device``: "auto" resolved by :func:`auto_slot_loads`."""
         auto = auto_slot_loads(device)
-        return tuple(a if mode == "auto" else mode
-                     for mode, a in zip((self.dilatation_slot_loads, self.force_slot_loads), auto))
+        return tuple(
+            a if mode == "auto" else mode for mode, a in zip((self.dilatation_slot_loads, self.force_slot_loads), auto)
+        )
 
     def register_caps(self, point_count: int, slot_loads: tuple) -> tuple:
         """(dilatation, force) register caps for a batch of ``point_count`` points read with

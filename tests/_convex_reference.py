@@ -1,6 +1,7 @@
 """Frozen copy of nscd/convex.py's hull construction as of commit 3676d24 (before the
-vectorised face merging and edge table): tests/test_hull_build.py checks that
+vectorised face merging and edge table): tests/coupling/test_hull_build.py checks that
 nscd.convex.build_convex_hull gives the same hull data bit for bit. Do not edit."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -26,9 +27,7 @@ def _check_vertices(vertices, name: str) -> np.ndarray:
     if not np.all(np.isfinite(v)):
         raise ConfigError(f"{name}: vertices contain NaN or infinite coordinates")
     if v.shape[0] < 4:
-        raise ConfigError(
-            f"{name}: a convex shape needs at least 4 non-coplanar vertices, got {v.shape[0]} vertices"
-        )
+        raise ConfigError(f"{name}: a convex shape needs at least 4 non-coplanar vertices, got {v.shape[0]} vertices")
     centred = v - v.mean(axis=0)
     scale = float(np.max(np.linalg.norm(centred, axis=1)))
     if scale == 0.0:
@@ -100,7 +99,7 @@ def edges_from_faces(face_vertex_start, face_vertex_count, face_vertices) -> np.
             if g is None:
                 raise ConfigError(f"convex hull faces are not closed: edge ({a}, {b}) has one face")
             edges.append((a, b, f, g))
-    for (a, b) in directed:
+    for a, b in directed:
         if a > b and (b, a) not in directed:
             raise ConfigError(f"convex hull faces are not closed: edge ({a}, {b}) has one face")
     return np.asarray(edges, dtype=np.int32).reshape(-1, 4)

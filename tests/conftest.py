@@ -4,6 +4,7 @@ Kernels are tested on every device listed in ``PDNSCD_TEST_DEVICES`` (comma sepa
 default ``cpu``); on the GPU machine ``PDNSCD_TEST_DEVICES=cpu,cuda:0 pytest`` runs the same
 tests on CUDA.
 """
+
 from __future__ import annotations
 
 import os

@@ -1,4 +1,5 @@
 """Small NSCD scenes shared by several test modules (plain functions, no fixtures)."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -1,5 +1,6 @@
 """benchmarks/bench_pd_batch.py: the paper specimen's first screening saved and analysed again
 (a smoke test of the benchmark that times the PD batch at the paper's loads)."""
+
 from __future__ import annotations
 
 import numpy as np

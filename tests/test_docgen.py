@@ -1,5 +1,6 @@
 """docs/scene_reference.md is generated from the config dataclasses: up to date, every key the
 loaders accept listed, nothing they reject listed; the crush file's deprecated key name."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -46,8 +47,11 @@ def test_committed_reference_is_up_to_date():
 
 def test_scene_reference_lists_exactly_the_accepted_keys():
     doc = _documented()["scene"]
-    tables = {f.name for f in dataclasses.fields(Scene) if dataclasses.is_dataclass(f.type) or f.name in
-              ("crushing", "pd") or f.name in dict(docgen.SECTIONS())}
+    tables = {
+        f.name
+        for f in dataclasses.fields(Scene)
+        if dataclasses.is_dataclass(f.type) or f.name in ("crushing", "pd") or f.name in dict(docgen.SECTIONS())
+    }
     top = [f.name for f in dataclasses.fields(Scene) if f.name not in tables]
     assert doc[""] == top  # the top-level keys (effects are listed in their own table)
     for section, cls in docgen.SECTIONS():

@@ -5,6 +5,7 @@ lists its parameters under the comments ``# Model:``, ``# Data in:``, ``# Data o
 ``@wp.func`` of these modules it passes the array to, also through a struct parameter's field
 (``rows.t1[c] = ...``: a struct counts by its own group) — is not under ``# Model:`` or
 ``# Data in:``. The check reads the source (``ast`` and the comment lines)."""
+
 from __future__ import annotations
 
 import ast
@@ -119,8 +120,10 @@ def check_source(source: str, name: str = "<source>", funcs: dict | None = None)
             m = GROUP_COMMENT.match(lines[ln - 1])
             if m:
                 if m.group(1) not in GROUPS:
-                    problems.append(f"{name}:{ln}: {node.name}: unknown group comment '# {m.group(1)}:' "
-                                    f"(allowed: {', '.join(GROUPS)})")
+                    problems.append(
+                        f"{name}:{ln}: {node.name}: unknown group comment '# {m.group(1)}:' "
+                        f"(allowed: {', '.join(GROUPS)})"
+                    )
                 groups.append((ln, m.group(1)))
         written = _written(node, funcs)
         for p in params:
@@ -131,8 +134,7 @@ def check_source(source: str, name: str = "<source>", funcs: dict | None = None)
             if group is None:
                 problems.append(f"{name}:{p.lineno}: {node.name}: parameter {p.arg} is under no group comment")
             elif group in READ_ONLY and p.arg in written:
-                problems.append(f"{name}:{p.lineno}: {node.name}: parameter {p.arg} is written but under "
-                                f"'# {group}:'")
+                problems.append(f"{name}:{p.lineno}: {node.name}: parameter {p.arg} is written but under '# {group}:'")
     return problems, count
 
 
@@ -159,7 +161,7 @@ def test_every_kernel_groups_its_parameters():
     assert not problems, "\n".join(problems)
 
 
-BAD = '''
+BAD = """
 import warp as wp
 
 @wp.func
@@ -191,9 +193,9 @@ def k(
     bump_twice(i, b=w)
     y[i] += 1.0
     z[i] = x[i]
-'''
+"""
 
-GOOD = '''
+GOOD = """
 import warp as wp
 
 @wp.kernel(enable_backward=False)
@@ -212,7 +214,7 @@ def k(
     i = wp.tid()
     rows.t1[i], y[i] = table[i], x[i]
     wp.atomic_max(z, 0, x[i])
-'''
+"""
 
 
 def test_the_check_finds_misplaced_parameters():
@@ -245,8 +247,13 @@ def test_shape_and_body_flags_are_defined_once():
     places = []
     for name, src in _package_sources("nscd", "pd"):
         for node in ast.walk(ast.parse(src)):
-            targets = node.targets if isinstance(node, ast.Assign) else [node.target] if isinstance(
-                node, (ast.AnnAssign, ast.AugAssign)) else []
+            targets = (
+                node.targets
+                if isinstance(node, ast.Assign)
+                else [node.target]
+                if isinstance(node, (ast.AnnAssign, ast.AugAssign))
+                else []
+            )
             for t in targets:
                 for n in ast.walk(t):
                     if isinstance(n, ast.Name) and n.id in FLAGS:

@@ -1,5 +1,6 @@
 """The register cap of the PD bond kernels reaches the CUDA code (ahead-of-time NVRTC compile,
 no GPU needed) and benchmarks/kernel_resources.py reads registers and spills from the cubin."""
+
 from __future__ import annotations
 
 import sys
@@ -56,14 +57,29 @@ def test_compact_slot_kernels_compile_for_cuda(tmp_path):
     from pd.tuning import AUTO_SLOT_LOADS, auto_max_registers
 
     for packed in (False, True):
-        capped = _resources(32, tmp_path / f"compact{packed}", lattice_only=True, scatter=False, fast_math=True,
-                            packed=packed, dilatation_loads="compact_prefetch", force_loads="compact_prefetch")
+        capped = _resources(
+            32,
+            tmp_path / f"compact{packed}",
+            lattice_only=True,
+            scatter=False,
+            fast_math=True,
+            packed=packed,
+            dilatation_loads="compact_prefetch",
+            force_loads="compact_prefetch",
+        )
         assert set(capped) == {"dilatation", "force"}
         assert all(r["registers"] <= 32 for r in capped.values())
     pair = AUTO_SLOT_LOADS["cuda"]
     caps = auto_max_registers(10**7, pair)
-    auto = _resources(caps, tmp_path / "auto", lattice_only=True, fast_math=True, packed=True,
-                      dilatation_loads=pair[0], force_loads=pair[1])
+    auto = _resources(
+        caps,
+        tmp_path / "auto",
+        lattice_only=True,
+        fast_math=True,
+        packed=True,
+        dilatation_loads=pair[0],
+        force_loads=pair[1],
+    )
     assert set(auto) == {"dilatation", "force"}
     assert auto["dilatation"]["registers"] <= caps[0] and auto["force"]["registers"] <= caps[1]
 

@@ -1,6 +1,7 @@
 """The wings of coupling/ keep their layered order (docs/design.md, "The wings of `coupling/`"):
 no file imports a wing above its own, and no files import each other in a circle. Every
 import statement counts, the ones inside functions too."""
+
 from __future__ import annotations
 
 import ast
@@ -43,12 +44,18 @@ def _graph() -> dict[str, set[str]]:
 def test_every_coupling_file_is_in_a_wing():
     loose = sorted(p.name for p in COUPLING.glob("*.py") if p.name not in ("__init__.py", "parallel.py"))
     assert loose == []
-    assert sorted(p.name for p in COUPLING.iterdir() if p.is_dir() and p.name != "__pycache__") == sorted(ORDER + ("data",))
+    assert sorted(p.name for p in COUPLING.iterdir() if p.is_dir() and p.name != "__pycache__") == sorted(
+        ORDER + ("data",)
+    )
 
 
 def test_no_file_imports_a_wing_above_its_own():
-    upward = [f"{_module(p)}:{line} imports {m}" for p in sorted(COUPLING.rglob("*.py"))
-              for m, line in _imports(p) if _wing(m) > _wing(_module(p))]
+    upward = [
+        f"{_module(p)}:{line} imports {m}"
+        for p in sorted(COUPLING.rglob("*.py"))
+        for m, line in _imports(p)
+        if _wing(m) > _wing(_module(p))
+    ]
     assert upward == []
 
 
@@ -60,7 +67,7 @@ def test_no_import_circle():
         state[m] = 1
         for n in sorted(graph.get(m, ())):
             if state.get(n) == 1:
-                raise AssertionError("import circle: " + " -> ".join(path[path.index(n):] + [n]))
+                raise AssertionError("import circle: " + " -> ".join(path[path.index(n) :] + [n]))
             if n in graph and n not in state:
                 visit(n, path + [n])
         state[m] = 2

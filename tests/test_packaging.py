@@ -1,5 +1,6 @@
 """A non-editable install has what the commands need: the crush defaults as package data, the
 licence, the entry point, honest Python and dependency metadata."""
+
 from __future__ import annotations
 
 import shutil
@@ -26,8 +27,12 @@ def test_pyproject_metadata():
 
 
 def test_nothing_at_runtime_imports_fcl():
-    hits = [p for pkg in ("coupling", "pd", "nscd", "geometry") for p in (ROOT / pkg).rglob("*.py")
-            if "import fcl" in p.read_text(encoding="utf-8")]
+    hits = [
+        p
+        for pkg in ("coupling", "pd", "nscd", "geometry")
+        for p in (ROOT / pkg).rglob("*.py")
+        if "import fcl" in p.read_text(encoding="utf-8")
+    ]
     assert hits == []
 
 
@@ -40,18 +45,41 @@ def test_built_package_holds_the_crush_defaults(tmp_path):
     for pkg in ("coupling", "pd", "nscd", "geometry"):
         shutil.copytree(ROOT / pkg, src / pkg, ignore=shutil.ignore_patterns("__pycache__"))
     # setuptools' build_py (what a wheel build copies): offline, no wheel package needed
-    res = subprocess.run([sys.executable, "-c", "from setuptools import setup; setup()", "-q", "build_py",
-                          "--build-lib", str(tmp_path / "lib")], cwd=src, capture_output=True, text=True, timeout=300)
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "from setuptools import setup; setup()",
+            "-q",
+            "build_py",
+            "--build-lib",
+            str(tmp_path / "lib"),
+        ],
+        cwd=src,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert res.returncode == 0, res.stderr[-2000:]
     lib = tmp_path / "lib"
-    assert (lib / "coupling" / "data" / "crush_default.toml").read_text() == \
-        (ROOT / "coupling" / "data" / "crush_default.toml").read_text()
+    assert (lib / "coupling" / "data" / "crush_default.toml").read_text() == (
+        ROOT / "coupling" / "data" / "crush_default.toml"
+    ).read_text()
     assert {p.name for p in lib.iterdir()} >= {"coupling", "pd", "nscd", "geometry"}
     # the installed copy finds its defaults beside itself
-    res = subprocess.run([sys.executable, "-c", "from coupling.cli.cmd_crush import DEFAULT_CONFIG, load_config; "
-                          "cfg, path = load_config(None); print(path)"], cwd=tmp_path,
-                         env={"PYTHONPATH": str(lib), "PATH": "/usr/bin:/bin"}, capture_output=True, text=True,
-                         timeout=120)
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "from coupling.cli.cmd_crush import DEFAULT_CONFIG, load_config; "
+            "cfg, path = load_config(None); print(path)",
+        ],
+        cwd=tmp_path,
+        env={"PYTHONPATH": str(lib), "PATH": "/usr/bin:/bin"},
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert res.returncode == 0, res.stderr[-2000:]
     assert res.stdout.strip() == str(lib / "coupling" / "data" / "crush_default.toml")
     from coupling.cli.cmd_crush import DEFAULT_CONFIG

@@ -2,6 +2,7 @@
 run at a tiny size (40 grains, a few seconds of consolidation and shear budget) on the CPU.
 Checks the JSON keys, that the run sheared, and that the projected time to 60 % strain is
 finite and positive."""
+
 from __future__ import annotations
 
 import json
@@ -21,10 +22,39 @@ def test_paper_case_tiny(tmp_path, capsys):
     pc = _load()
     out = tmp_path / "pc"
     t0 = time.perf_counter()
-    res = pc.main(["--device", "cpu", "--grains", "40", "--prep-budget", "3", "--budget", "4", "--wall-limit", "60",
-                   "--reserve", "2", "--pd-resolution", "ci", "--max-candidates", "1", "--screening-interval", "30",
-                   "--relax-steps", "10", "--warmup-steps", "5", "--progress-every", "2",
-                   "--nscd-method", "contact_colored", "--pd-exact-math", "--out", str(out)])
+    res = pc.main(
+        [
+            "--device",
+            "cpu",
+            "--grains",
+            "40",
+            "--prep-budget",
+            "3",
+            "--budget",
+            "4",
+            "--wall-limit",
+            "60",
+            "--reserve",
+            "2",
+            "--pd-resolution",
+            "ci",
+            "--max-candidates",
+            "1",
+            "--screening-interval",
+            "30",
+            "--relax-steps",
+            "10",
+            "--warmup-steps",
+            "5",
+            "--progress-every",
+            "2",
+            "--nscd-method",
+            "contact_colored",
+            "--pd-exact-math",
+            "--out",
+            str(out),
+        ]
+    )
     wall = time.perf_counter() - t0
     printed = capsys.readouterr().out.strip().splitlines()
     last = json.loads(printed[-1])
@@ -72,25 +102,53 @@ def test_paper_case_tiny(tmp_path, capsys):
 def test_paper_case_goes_on_from_a_saved_specimen(tmp_path, capsys):
     """--specimen: a second device call shears from the first call's consolidated specimen
     (no packing, no consolidation); a specimen of another grain count is refused."""
-    import pytest
 
     pc = _load()
-    common = ["--device", "cpu", "--wall-limit", "60", "--reserve", "2", "--pd-resolution", "ci",
-              "--max-candidates", "1", "--screening-interval", "50", "--relax-steps", "20", "--warmup-steps", "5",
-              "--progress-every", "2"]
+    common = [
+        "--device",
+        "cpu",
+        "--wall-limit",
+        "60",
+        "--reserve",
+        "2",
+        "--pd-resolution",
+        "ci",
+        "--max-candidates",
+        "1",
+        "--screening-interval",
+        "50",
+        "--relax-steps",
+        "20",
+        "--warmup-steps",
+        "5",
+        "--progress-every",
+        "2",
+    ]
     first = tmp_path / "first"
     pc.main(common + ["--grains", "40", "--prep-budget", "3", "--budget", "1", "--out", str(first)])
     capsys.readouterr()
     second = tmp_path / "second"
-    res = pc.main(common + ["--grains", "40", "--budget", "3", "--specimen", str(first / "specimen.h5"),
-                            "--out", str(second)])
+    res = pc.main(
+        common + ["--grains", "40", "--budget", "3", "--specimen", str(first / "specimen.h5"), "--out", str(second)]
+    )
     assert res["consolidation"]["loaded_from"] == str(first / "specimen.h5")
     assert "rsa_packing_s" not in res["setup_s"]
     assert res["steps"] > 0 and res["strain_reached"] > 0
     assert (second / "specimen.h5").is_file()
     capsys.readouterr()
-    res = pc.main(common + ["--grains", "41", "--budget", "1", "--specimen", str(first / "specimen.h5"),
-                            "--out", str(tmp_path / "third")])
+    res = pc.main(
+        common
+        + [
+            "--grains",
+            "41",
+            "--budget",
+            "1",
+            "--specimen",
+            str(first / "specimen.h5"),
+            "--out",
+            str(tmp_path / "third"),
+        ]
+    )
     assert "41" in res["stopped"] and "40" in res["stopped"]
 
 
@@ -98,8 +156,13 @@ def test_screening_cycle_rates():
     """The steady rate counts whole cycles from the second screening's start to the last one's
     (this session's H100 run: screenings at 28, 149, 242, 334, 425 s and 1.653 … 8.567 %)."""
     pc = _load()
-    starts = [(28.0, 0.01653, 599), (149.0, 0.03337, 1799), (242.0, 0.05050, 2999), (334.0, 0.06793, 4199),
-              (425.0, 0.08567, 5399)]
+    starts = [
+        (28.0, 0.01653, 599),
+        (149.0, 0.03337, 1799),
+        (242.0, 0.05050, 2999),
+        (334.0, 0.06793, 4199),
+        (425.0, 0.08567, 5399),
+    ]
     r = pc.screening_cycle_rates(starts)
     steady, whole = r["from_second_screening"], r["from_first_screening"]
     assert steady["cycles"] == 3 and whole["cycles"] == 4

@@ -1,4 +1,5 @@
 """docs/tutorial.md runs: its Python blocks, in order, in a fresh directory."""
+
 from __future__ import annotations
 
 import re

@@ -8,6 +8,7 @@ these variables any MPI it starts is a one-process world of its own. Only the fo
 (started as ``python -c 'from multiprocessing.forkserver import main; ...'``) is changed: the
 module does nothing in any other process that imports it.
 """
+
 from __future__ import annotations
 
 import os
@@ -20,8 +21,7 @@ LAUNCHER_VARIABLES = ("PMI_", "PMIX_", "OMPI_", "MPI_LOCALNRANKS", "MPI_LOCALRAN
 
 def launcher_variables(environ=os.environ) -> list[str]:
     """Names in ``environ`` that :data:`LAUNCHER_VARIABLES` matches."""
-    return sorted(k for k in environ
-                  if any(k.startswith(p) if p.endswith("_") else k == p for p in LAUNCHER_VARIABLES))
+    return sorted(k for k in environ if any(k.startswith(p) if p.endswith("_") else k == p for p in LAUNCHER_VARIABLES))
 
 
 def _in_forkserver() -> bool:

@@ -10,10 +10,10 @@ in G_c0 alone. It also returns what a scene's ``[crushing]`` table needs: ``gc0`
 ``reference_diameter`` and the screening coefficient κ of F_c = κ d^(3/2) sqrt(E G_c)
 (``coupling.breakage.screening.crushing_force``) that gives F_c/d² = σ0 at d = reference_diameter.
 """
+
 from __future__ import annotations
 
 import logging
-import math
 from dataclasses import replace
 
 import numpy as np
@@ -32,8 +32,11 @@ def population_fit(results, diameter: float) -> dict:
 
     split = np.array([r.broken for r in results])
     strength = np.array([r.peak_force for r in results]) / diameter**2
-    out = {"grains": len(results), "split": int(split.sum()),
-           "strengths": [float(s) if ok else 0.0 for s, ok in zip(strength, split)]}
+    out = {
+        "grains": len(results),
+        "split": int(split.sum()),
+        "strengths": [float(s) if ok else 0.0 for s, ok in zip(strength, split)],
+    }
     if split.sum() >= 2:
         m, s0 = weibull_fit_mean_rank(strength[split])
         out.update(characteristic_strength=s0, weibull_modulus_fit=m)
@@ -58,21 +61,37 @@ def calibrate_strength(cfg, *, target: float, grains: int, run, tolerance: float
         cfg_k = replace(cfg, material=replace(cfg.material, critical_energy_release_rate=gc))
         summary, _model, _state, results, _gcs = run(cfg_k, n_grains=grains, progress=False)
         fit = population_fit(results, summary["diameter"])
-        rounds.append({"gc0": gc, "characteristic_strength": fit.get("characteristic_strength"),
-                       "weibull_modulus_fit": fit.get("weibull_modulus_fit"), "split": fit["split"],
-                       "wall_time": summary["wall_time"]})
+        rounds.append(
+            {
+                "gc0": gc,
+                "characteristic_strength": fit.get("characteristic_strength"),
+                "weibull_modulus_fit": fit.get("weibull_modulus_fit"),
+                "split": fit["split"],
+                "wall_time": summary["wall_time"],
+            }
+        )
         s0 = fit.get("characteristic_strength")
-        log.info("calibration round %d: G_c0 = %.4g J/m^2 -> sigma0 = %s MPa (%d of %d grains split)", k + 1, gc,
-                 "-" if s0 is None else f"{s0 / 1e6:.4g}", fit["split"], grains)
+        log.info(
+            "calibration round %d: G_c0 = %.4g J/m^2 -> sigma0 = %s MPa (%d of %d grains split)",
+            k + 1,
+            gc,
+            "-" if s0 is None else f"{s0 / 1e6:.4g}",
+            fit["split"],
+            grains,
+        )
         if s0 is None:
-            raise ConfigError(f"--calibrate-strength: only {fit['split']} of {grains} grains split at G_c0 = {gc:.4g} "
-                              "J/m^2; raise loading.max_strain or check the grain")
+            raise ConfigError(
+                f"--calibrate-strength: only {fit['split']} of {grains} grains split at G_c0 = {gc:.4g} "
+                "J/m^2; raise loading.max_strain or check the grain"
+            )
         if abs(s0 / target - 1.0) <= tolerance:
             break
         gc *= (target / s0) ** 2
     else:
-        raise ConfigError(f"--calibrate-strength: no G_c0 within {100 * tolerance:.0f} % of {target:.4g} Pa after "
-                          f"{max_rounds} rounds (last {rounds[-1]['characteristic_strength']:.4g} Pa)")
+        raise ConfigError(
+            f"--calibrate-strength: no G_c0 within {100 * tolerance:.0f} % of {target:.4g} Pa after "
+            f"{max_rounds} rounds (last {rounds[-1]['characteristic_strength']:.4g} Pa)"
+        )
     d = float(summary["diameter"])
     d_ref = float(cfg.weibull.reference_diameter)
     e = float(cfg.material.youngs_modulus)
@@ -84,10 +103,21 @@ def calibrate_strength(cfg, *, target: float, grains: int, run, tolerance: float
     d1 = 1.0e-3
     gc_1mm = gc * (d1 / d_ref) ** (-6.0 / psi)  # eq. 3 size effect (V/V0)^(-2/psi) at U = 1/e
     threshold_1mm = 0.8 * crushing_force(d1, gc_1mm, e, kappa)
-    return {"gc0": gc, "characteristic_strength": s0, "weibull_modulus_fit": float(fit["weibull_modulus_fit"]),
-            "target_strength": float(target), "weibull_modulus": psi, "reference_diameter": d_ref, "diameter": d,
-            "crushing_coefficient": kappa, "screening_force_1mm": float(threshold_1mm),
-            "split": fit["split"], "grains": int(grains), "rounds": rounds,
-            "spacing_ratio": float(cfg.discretisation.spacing_ratio),
-            "horizon_ratio": float(cfg.discretisation.horizon_ratio), "device": summary["device"],
-            "strengths": fit["strengths"]}
+    return {
+        "gc0": gc,
+        "characteristic_strength": s0,
+        "weibull_modulus_fit": float(fit["weibull_modulus_fit"]),
+        "target_strength": float(target),
+        "weibull_modulus": psi,
+        "reference_diameter": d_ref,
+        "diameter": d,
+        "crushing_coefficient": kappa,
+        "screening_force_1mm": float(threshold_1mm),
+        "split": fit["split"],
+        "grains": int(grains),
+        "rounds": rounds,
+        "spacing_ratio": float(cfg.discretisation.spacing_ratio),
+        "horizon_ratio": float(cfg.discretisation.horizon_ratio),
+        "device": summary["device"],
+        "strengths": fit["strengths"],
+    }

@@ -14,7 +14,7 @@ pool are not inherited, see geometry/decompose.py; ``spawn`` where there is no f
 numpy, scipy, trimesh and the replacement code preloaded; they do not import Warp. Each
 worker's CoACD runs on ``usable CPUs // workers`` OpenMP threads (unless ``OMP_NUM_THREADS``
 is set), so concurrent decompositions do not oversubscribe the cores (CoACD's pieces do not
-depend on its thread count: tests/test_geometry_pool.py compares a compound made in a worker,
+depend on its thread count: tests/geometry/test_geometry_pool.py compares a compound made in a worker,
 on fewer threads, with the serial one; so did OMP_NUM_THREADS = 1, 2, 4 by hand).
 
 BLAS: the shape code's matrix products are tiny (a piece's ~32 vertices against the few
@@ -63,6 +63,7 @@ Under MPI (``mpirun -n N``, ``pdnscd batch``; docs/batch.md, "Geometry workers u
   either (SIGKILL, the OOM killer) exits by itself within about a second
   (:func:`_watch_parent`): nothing is left holding the launcher's output pipes.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -73,9 +74,20 @@ import threading
 import time
 import weakref
 
-__all__ = ["GeometryPool", "usable_cpus", "node_ranks", "set_node_ranks", "rank_cpus", "automatic_workers",
-           "children_of_grains", "single_blas_thread", "MAX_AUTO_WORKERS", "MIN_POOL_JOBS", "MIN_START_JOBS",
-           "LOCAL_SIZE_VARIABLES"]
+__all__ = [
+    "GeometryPool",
+    "usable_cpus",
+    "node_ranks",
+    "set_node_ranks",
+    "rank_cpus",
+    "automatic_workers",
+    "children_of_grains",
+    "single_blas_thread",
+    "MAX_AUTO_WORKERS",
+    "MIN_POOL_JOBS",
+    "MIN_START_JOBS",
+    "LOCAL_SIZE_VARIABLES",
+]
 
 #: cap of the automatic worker count (geometry_workers = 0)
 MAX_AUTO_WORKERS = 8
@@ -85,9 +97,19 @@ MIN_POOL_JOBS = 2
 MIN_START_JOBS = 4
 #: modules the forkserver imports once, before it forks the workers (the first one drops the
 #: MPI launcher's variables from its environment; none imports mpi4py)
-PRELOAD = ("coupling.breakage._forkserver_env", "numpy", "scipy.spatial", "scipy.sparse.csgraph", "trimesh",
-           "geometry.fragments", "geometry.properties", "coupling.breakage.replacement",
-           "coupling.breakage.pd_exchange", "pd.strength", "coupling.breakage.geometry_pool")
+PRELOAD = (
+    "coupling.breakage._forkserver_env",
+    "numpy",
+    "scipy.spatial",
+    "scipy.sparse.csgraph",
+    "trimesh",
+    "geometry.fragments",
+    "geometry.properties",
+    "coupling.breakage.replacement",
+    "coupling.breakage.pd_exchange",
+    "pd.strength",
+    "coupling.breakage.geometry_pool",
+)
 
 
 def usable_cpus() -> int:
@@ -154,10 +176,12 @@ def automatic_workers() -> int:
     return min(rank_cpus(), MAX_AUTO_WORKERS)
 
 
-_BLAS_SYMBOLS = (("openblas_get_num_threads", "openblas_set_num_threads"),
-                 ("openblas_get_num_threads64_", "openblas_set_num_threads64_"),
-                 ("scipy_openblas_get_num_threads", "scipy_openblas_set_num_threads"),
-                 ("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"))
+_BLAS_SYMBOLS = (
+    ("openblas_get_num_threads", "openblas_set_num_threads"),
+    ("openblas_get_num_threads64_", "openblas_set_num_threads64_"),
+    ("scipy_openblas_get_num_threads", "scipy_openblas_set_num_threads"),
+    ("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
+)
 
 
 def _openblas_controls() -> list:
@@ -323,8 +347,9 @@ class GeometryPool:
         t0 = time.perf_counter()
         size = self._pool_size()
         omp = max(1, rank_cpus() // size)
-        ex = ProcessPoolExecutor(max_workers=size, mp_context=_context(), initializer=_worker_init,
-                                 initargs=(omp, os.getpid()))
+        ex = ProcessPoolExecutor(
+            max_workers=size, mp_context=_context(), initializer=_worker_init, initargs=(omp, os.getpid())
+        )
         self._executor, self.size = ex, size
         self._finalizer = weakref.finalize(self, _shutdown, ex)
         ex.submit(os.getpid).result()  # the forkserver and a first worker

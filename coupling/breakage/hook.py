@@ -21,6 +21,7 @@ volume of a sphere of ``reference_diameter`` (1 mm unless stated: Table 1 gives 
 without a reference size; the text's base case is 30 J/m² at 1.7 mm). U is drawn per
 original grain id from ``numpy.random.default_rng(scene.seed + 7919)``.
 """
+
 from __future__ import annotations
 
 import json
@@ -34,8 +35,7 @@ from coupling.io.config_io import from_dict
 from geometry.checks import ConfigError, check_choice, check_positive, check_range
 from pd.constants import HORIZON_RATIO  # no Warp: this module validates [pd] without the kernels
 
-__all__ = ["CrushingConfig", "PdConfig", "crushing_configs", "BreakageHook", "crushing_summary",
-           "initial_gc", "NWALLS"]
+__all__ = ["CrushingConfig", "PdConfig", "crushing_configs", "BreakageHook", "crushing_summary", "initial_gc", "NWALLS"]
 
 NWALLS = 6
 
@@ -78,8 +78,7 @@ class CrushingConfig:
     def __post_init__(self):
         check_range("screening_interval_steps", self.screening_interval_steps, low=1, high=10**7, integer=True)
         check_range("relax_steps", self.relax_steps, low=0, high=10**7, integer=True)
-        check_range("force_threshold_fraction", self.force_threshold_fraction, low=0.0, high=10.0,
-                    low_inclusive=False)
+        check_range("force_threshold_fraction", self.force_threshold_fraction, low=0.0, high=10.0, low_inclusive=False)
         check_range("crushing_coefficient", self.crushing_coefficient, low=1e-3, high=1e3)
         check_range("min_diameter", self.min_diameter, low=0.0, high=1.0)
         check_range("unbalanced_limit", self.unbalanced_limit, low=0.0, high=1e6, low_inclusive=False)
@@ -165,8 +164,7 @@ class PdConfig:
         if not (self.device == "cpu" or self.device.startswith("cuda")):
             check_choice("device", self.device, {"cpu", "cuda", "cuda:0"})
 
-    def analysis_options(self, *, young_modulus: float, poisson_ratio: float, density: float,
-                         fines_fraction: float):
+    def analysis_options(self, *, young_modulus: float, poisson_ratio: float, density: float, fines_fraction: float):
         """The one :class:`pd.crushing.GrainAnalysisOptions` of these settings, with the scene's
         ``[material]`` E (Pa), ν, ρ (kg/m³) and ``[crushing] fines_fraction``
         (coupling.breakage.pd_exchange.analyse_grains; ``device`` and ``max_batch_points`` decide where
@@ -176,17 +174,30 @@ class PdConfig:
         from pd.solver import ADROptions
 
         return GrainAnalysisOptions(
-            material=Material(youngs_modulus=float(young_modulus), poisson_ratio=float(poisson_ratio),
-                              density=float(density)),
-            discretisation=Discretisation(spacing_ratio=self.spacing_ratio, horizon_ratio=self.horizon_ratio,
-                                          partial_volume=self.partial_volume),
-            adr=ADROptions(max_iterations=int(self.iterations_per_load_step), tolerance=float(self.tolerance),
-                           check_interval=int(self.check_interval), ramp_iterations=int(self.ramp_iterations),
-                           break_localisation=float(self.break_localisation), fast_math=bool(self.fast_math)),
-            loading_rate=self.loading_rate, load_step_time=self.load_step_time, min_load_steps=self.min_load_steps,
-            max_load_steps=self.max_load_steps, contact_radius_ratio=self.contact_radius_ratio,
-            min_points_per_contact=self.min_points_per_contact, fines_fraction=float(fines_fraction),
-            after_split=self.after_split, crushed_damage=float(self.crushed_damage))
+            material=Material(
+                youngs_modulus=float(young_modulus), poisson_ratio=float(poisson_ratio), density=float(density)
+            ),
+            discretisation=Discretisation(
+                spacing_ratio=self.spacing_ratio, horizon_ratio=self.horizon_ratio, partial_volume=self.partial_volume
+            ),
+            adr=ADROptions(
+                max_iterations=int(self.iterations_per_load_step),
+                tolerance=float(self.tolerance),
+                check_interval=int(self.check_interval),
+                ramp_iterations=int(self.ramp_iterations),
+                break_localisation=float(self.break_localisation),
+                fast_math=bool(self.fast_math),
+            ),
+            loading_rate=self.loading_rate,
+            load_step_time=self.load_step_time,
+            min_load_steps=self.min_load_steps,
+            max_load_steps=self.max_load_steps,
+            contact_radius_ratio=self.contact_radius_ratio,
+            min_points_per_contact=self.min_points_per_contact,
+            fines_fraction=float(fines_fraction),
+            after_split=self.after_split,
+            crushed_damage=float(self.crushed_damage),
+        )
 
 
 def crushing_configs(scene, *, source: str | None = None) -> tuple[CrushingConfig, PdConfig]:
@@ -224,8 +235,17 @@ class BreakageHook:
     may_run_long = True
     call_name = "screening"
 
-    def __init__(self, *, crushing: CrushingConfig, pd: PdConfig, young_modulus: float, poisson_ratio: float,
-                 density: float, seed: int = 0, concave_fragments: bool = True):
+    def __init__(
+        self,
+        *,
+        crushing: CrushingConfig,
+        pd: PdConfig,
+        young_modulus: float,
+        poisson_ratio: float,
+        density: float,
+        seed: int = 0,
+        concave_fragments: bool = True,
+    ):
         self.cfg = crushing
         self.pd = pd
         self.E = float(young_modulus)
@@ -233,14 +253,24 @@ class BreakageHook:
         self.density = float(density)
         self.seed = int(seed)
         #: the PD analyses' settings ([pd], [material], [crushing] fines_fraction) as one object
-        self.analysis = pd.analysis_options(young_modulus=self.E, poisson_ratio=self.nu, density=self.density,
-                                            fines_fraction=crushing.fines_fraction)
+        self.analysis = pd.analysis_options(
+            young_modulus=self.E, poisson_ratio=self.nu, density=self.density, fines_fraction=crushing.fines_fraction
+        )
         self.concave = bool(concave_fragments)
         self.every_steps = int(crushing.screening_interval_steps)
         self.gc: dict[int, float] = {}
         self.timings = {"nscd": 0.0, "screening": 0.0, "pd": 0.0, "geometry": 0.0, "rebuild": 0.0}
-        self.counts = {"screenings": 0, "candidates": 0, "analysed": 0, "broken": 0, "children": 0,
-                       "pd_points": 0, "pd_iterations": 0, "pd_point_iterations": 0, "pd_active_point_iterations": 0}
+        self.counts = {
+            "screenings": 0,
+            "candidates": 0,
+            "analysed": 0,
+            "broken": 0,
+            "children": 0,
+            "pd_points": 0,
+            "pd_iterations": 0,
+            "pd_point_iterations": 0,
+            "pd_active_point_iterations": 0,
+        }
         #: s, the PD batches' time split summed over the screenings (coupling.breakage.pd_exchange.BATCH_TIME_PARTS)
         self.pd_time_split: dict[str, float] = {}
         self.fines_volume = 0.0
@@ -261,8 +291,15 @@ class BreakageHook:
     def from_scene(cls, scene, *, source: str | None = None) -> "BreakageHook":
         c, p = crushing_configs(scene, source=source)
         m = scene.material
-        return cls(crushing=c, pd=p, young_modulus=m.young_modulus, poisson_ratio=m.poisson_ratio,
-                   density=m.density, seed=scene.seed, concave_fragments=scene.has("concave_fragments"))
+        return cls(
+            crushing=c,
+            pd=p,
+            young_modulus=m.young_modulus,
+            poisson_ratio=m.poisson_ratio,
+            density=m.density,
+            seed=scene.seed,
+            concave_fragments=scene.has("concave_fragments"),
+        )
 
     # -- toughness bookkeeping
     def _ensure_gc(self, bodies, records=None) -> None:
@@ -308,18 +345,27 @@ class BreakageHook:
         ratio, system = loads.unbalanced_ratio(ext)
         d = _equivalent_diameter(bt)
         gc = self.gc_of(bt, run.records)
-        scr = screen_grains(diameter=d, critical_energy_release_rate=gc, max_force=loads.max_force,
-                            unbalanced_ratio=ratio, system_unbalanced=system, youngs_modulus=self.E,
-                            coefficient=self.cfg.crushing_coefficient,
-                            threshold_fraction=self.cfg.force_threshold_fraction, min_diameter=self.cfg.min_diameter,
-                            unbalanced_limit=self.cfg.unbalanced_limit, max_candidates=self.cfg.max_candidates)
+        scr = screen_grains(
+            diameter=d,
+            critical_energy_release_rate=gc,
+            max_force=loads.max_force,
+            unbalanced_ratio=ratio,
+            system_unbalanced=system,
+            youngs_modulus=self.E,
+            coefficient=self.cfg.crushing_coefficient,
+            threshold_fraction=self.cfg.force_threshold_fraction,
+            min_diameter=self.cfg.min_diameter,
+            unbalanced_limit=self.cfg.unbalanced_limit,
+            max_candidates=self.cfg.max_candidates,
+        )
         # candidates only: their poses and contact points (a device gather, not the whole assembly)
         rows = np.asarray(scr.candidates, dtype=np.int64)
         pos, quat = sim.grain_poses(rows)
         if gather is not None and rows.size:
             idx = [loads.contacts_of(row) for row in rows]
-            pts = np.split(gather("point", np.concatenate(idx)).astype(np.float64),
-                           np.cumsum([len(i) for i in idx])[:-1])
+            pts = np.split(
+                gather("point", np.concatenate(idx)).astype(np.float64), np.cumsum([len(i) for i in idx])[:-1]
+            )
         cases = []
         for k, row in enumerate(rows):
             if gather is not None:
@@ -327,9 +373,19 @@ class BreakageHook:
                 p, f = pts[k].reshape(-1, 3), loads.force[s:e]
             else:
                 p, f = loads.of(row)
-            cases.append(GrainLoadCase(body_id=int(bt.ids[row]), volume=float(bt.volume[row]), gc=float(gc[row]),
-                                       position=pos[k], orientation=quat[k], points=p, forces=f,
-                                       radius=float(bt.radius[row]), pieces=bt.pieces[row]))
+            cases.append(
+                GrainLoadCase(
+                    body_id=int(bt.ids[row]),
+                    volume=float(bt.volume[row]),
+                    gc=float(gc[row]),
+                    position=pos[k],
+                    orientation=quat[k],
+                    points=p,
+                    forces=f,
+                    radius=float(bt.radius[row]),
+                    pieces=bt.pieces[row],
+                )
+            )
         t1 = time.perf_counter()
         self.timings["screening"] += t1 - t0
         info = {"candidates": len(cases), "broken": 0, "children": 0}
@@ -346,19 +402,35 @@ class BreakageHook:
             self.counts["pd_active_point_iterations"] += batch.active_point_iterations
             for key, v in batch.time_split.items():
                 self.pd_time_split[key] = self.pd_time_split.get(key, 0.0) + float(v)
-            opts = ReplacementOptions(convexity_threshold=self.cfg.convexity_threshold,
-                                      convex_diameter=self.cfg.convex_diameter, concave_fragments=self.concave,
-                                      decomposition_threshold=self.cfg.decomposition_threshold,
-                                      decomposition_smoothing=self.cfg.decomposition_smoothing,
-                                      decomposition_time_limit=self.cfg.decomposition_time_limit,
-                                      max_pieces=self.cfg.max_pieces, max_hull_vertices=self.cfg.max_hull_vertices,
-                                      weibull_modulus=self.cfg.weibull_modulus, seed=self.seed)
+            opts = ReplacementOptions(
+                convexity_threshold=self.cfg.convexity_threshold,
+                convex_diameter=self.cfg.convex_diameter,
+                concave_fragments=self.concave,
+                decomposition_threshold=self.cfg.decomposition_threshold,
+                decomposition_smoothing=self.cfg.decomposition_smoothing,
+                decomposition_time_limit=self.cfg.decomposition_time_limit,
+                max_pieces=self.cfg.max_pieces,
+                max_hull_vertices=self.cfg.max_hull_vertices,
+                weibull_modulus=self.cfg.weibull_modulus,
+                seed=self.seed,
+            )
             broken = [(case, res, row) for case, res, row in zip(cases, batch.grains, scr.candidates) if res.broken]
             # each broken grain's children depend on its own fragments and pose alone: the grains
             # with fragments go to the worker processes (coupling/breakage/geometry_pool.py), same result
-            jobs = [dict(fragments=res.fragments, parent_position=case.position, parent_orientation=case.orientation,
-                         parent_volume=case.volume, parent_gc=case.gc, parent_radius=case.radius,
-                         parent_pieces=case.pieces, options=opts) for case, res, _row in broken if res.fragments]
+            jobs = [
+                dict(
+                    fragments=res.fragments,
+                    parent_position=case.position,
+                    parent_orientation=case.orientation,
+                    parent_volume=case.volume,
+                    parent_gc=case.gc,
+                    parent_radius=case.radius,
+                    parent_pieces=case.pieces,
+                    options=opts,
+                )
+                for case, res, _row in broken
+                if res.fragments
+            ]
             shaped = iter(self.geometry_pool.map(jobs))
             for case, res, row in broken:
                 kids = next(shaped) if res.fragments else []
@@ -382,16 +454,30 @@ class BreakageHook:
         self.counts["analysed"] += len(cases)
         self.counts["broken"] += info["broken"]
         self.counts["children"] += info["children"]
-        run.records.append_event("screening", {
-            "step": int(sim.step_index), "time": float(sim.time), "strain": float(run.strain), "grains": int(n),
-            "candidates": int(len(cases)), "broken": int(info["broken"]), "children": int(info["children"]),
-            "system_unbalanced": float(system), "pd_points": int(batch.points if batch else 0),
-            "pd_iterations": int(batch.iterations if batch else 0), "pd_time": float(batch.wall_time if batch else 0.0),
-            "pd_activity": (float(batch.active_point_iterations) / (batch.points * batch.iterations)
-                            if batch and batch.points and batch.iterations else 0.0),
-            "max_load_ratio": float(scr.load_ratio.max()) if n else 0.0,
-            **{f"pd_time_{k}": float(batch.time_split.get(k, 0.0) if batch else 0.0) for k in BATCH_TIME_PARTS},
-            **{f"time_{k}": float(v) for k, v in self.timings.items()}})
+        run.records.append_event(
+            "screening",
+            {
+                "step": int(sim.step_index),
+                "time": float(sim.time),
+                "strain": float(run.strain),
+                "grains": int(n),
+                "candidates": int(len(cases)),
+                "broken": int(info["broken"]),
+                "children": int(info["children"]),
+                "system_unbalanced": float(system),
+                "pd_points": int(batch.points if batch else 0),
+                "pd_iterations": int(batch.iterations if batch else 0),
+                "pd_time": float(batch.wall_time if batch else 0.0),
+                "pd_activity": (
+                    float(batch.active_point_iterations) / (batch.points * batch.iterations)
+                    if batch and batch.points and batch.iterations
+                    else 0.0
+                ),
+                "max_load_ratio": float(scr.load_ratio.max()) if n else 0.0,
+                **{f"pd_time_{k}": float(batch.time_split.get(k, 0.0) if batch else 0.0) for k in BATCH_TIME_PARTS},
+                **{f"time_{k}": float(v) for k, v in self.timings.items()},
+            },
+        )
         self._last_end = time.perf_counter()
         return info
 
@@ -401,8 +487,9 @@ class BreakageHook:
         BatchResult."""
         from coupling.breakage.pd_exchange import analyse_grains_bounded
 
-        return analyse_grains_bounded(cases, options=self.analysis, max_batch_points=self.pd.max_batch_points,
-                                      device=self.pd.device)
+        return analyse_grains_bounded(
+            cases, options=self.analysis, max_batch_points=self.pd.max_batch_points, device=self.pd.device
+        )
 
     def _record(self, run, case, res, row, kids, ids, scr, batch) -> None:
         sim = run.sim
@@ -413,46 +500,75 @@ class BreakageHook:
         self.fines_volume += fines_v
         self.fines_mass += fines_v * sim.density
         self.volume_gap += gap
-        run.records.append_event("breakage", {
-            "step": int(sim.step_index), "time": float(sim.time), "strain": float(run.strain),
-            "parent": int(case.body_id), "parent_volume": float(case.volume),
-            "parent_diameter": float(case.equivalent_diameter), "parent_gc": float(case.gc),
-            "max_contact_force": float(res.max_contact_force),
-            "crushing_force": float(scr.crushing_force[row]), "load_factor": float(res.load_factor),
-            "n_children": int(len(kids)), "children": [int(i) for i in ids],
-            "child_volumes": vmat, "child_geometric_volumes": vgeo, "child_gc": [k.gc for k in kids],
-            "child_compound": [int(k.compound) for k in kids], "child_pieces": [len(k.pieces) for k in kids],
-            "child_convexity": [k.convexity for k in kids], "child_shrink": [k.shrink for k in kids],
-            "volume_gap": gap, "fines_volume": fines_v, "fines_count": int(res.fines_count),
-            "fines_mass": float(fines_v * sim.density),
-            "pd_points": int(res.points), "pd_spacing": float(res.spacing), "pd_iterations": int(res.iterations),
-            "pd_load_steps": int(res.load_steps), "pd_broken_bonds": int(res.broken_bonds),
-            "pd_batch_grains": int(len(batch.grains)), "pd_batch_time": float(batch.wall_time)})
+        run.records.append_event(
+            "breakage",
+            {
+                "step": int(sim.step_index),
+                "time": float(sim.time),
+                "strain": float(run.strain),
+                "parent": int(case.body_id),
+                "parent_volume": float(case.volume),
+                "parent_diameter": float(case.equivalent_diameter),
+                "parent_gc": float(case.gc),
+                "max_contact_force": float(res.max_contact_force),
+                "crushing_force": float(scr.crushing_force[row]),
+                "load_factor": float(res.load_factor),
+                "n_children": int(len(kids)),
+                "children": [int(i) for i in ids],
+                "child_volumes": vmat,
+                "child_geometric_volumes": vgeo,
+                "child_gc": [k.gc for k in kids],
+                "child_compound": [int(k.compound) for k in kids],
+                "child_pieces": [len(k.pieces) for k in kids],
+                "child_convexity": [k.convexity for k in kids],
+                "child_shrink": [k.shrink for k in kids],
+                "volume_gap": gap,
+                "fines_volume": fines_v,
+                "fines_count": int(res.fines_count),
+                "fines_mass": float(fines_v * sim.density),
+                "pd_points": int(res.points),
+                "pd_spacing": float(res.spacing),
+                "pd_iterations": int(res.iterations),
+                "pd_load_steps": int(res.load_steps),
+                "pd_broken_bonds": int(res.broken_bonds),
+                "pd_batch_grains": int(len(batch.grains)),
+                "pd_batch_time": float(batch.wall_time),
+            },
+        )
 
     # -- restart (coupling/jobs/run.py saves state() with each snapshot, load_state() on resume)
     def state(self) -> dict:
         """G_c of every body id seen, timers, counters and fines / gap totals (arrays, scalars)."""
         ids = np.array(sorted(self.gc), dtype=np.int64)
-        return {"gc_ids": ids, "gc_values": np.array([self.gc[int(i)] for i in ids], dtype=np.float64),
-                "timing_names": np.bytes_(json.dumps(list(self.timings)).encode()),
-                "timings": np.array(list(self.timings.values()), dtype=np.float64),
-                "counts_json": np.bytes_(json.dumps(self.counts).encode()),
-                "pd_time_split_json": np.bytes_(json.dumps(self.pd_time_split).encode()),
-                "fines_volume": float(self.fines_volume),
-                "fines_mass": float(self.fines_mass), "volume_gap": float(self.volume_gap)}
+        return {
+            "gc_ids": ids,
+            "gc_values": np.array([self.gc[int(i)] for i in ids], dtype=np.float64),
+            "timing_names": np.bytes_(json.dumps(list(self.timings)).encode()),
+            "timings": np.array(list(self.timings.values()), dtype=np.float64),
+            "counts_json": np.bytes_(json.dumps(self.counts).encode()),
+            "pd_time_split_json": np.bytes_(json.dumps(self.pd_time_split).encode()),
+            "fines_volume": float(self.fines_volume),
+            "fines_mass": float(self.fines_mass),
+            "volume_gap": float(self.volume_gap),
+        }
 
     def load_state(self, st: dict) -> None:
         """Inverse of :meth:`state`."""
+
         def text(x):
             x = np.asarray(x).item() if hasattr(x, "shape") else x
             return x.decode() if isinstance(x, bytes) else str(x)
 
-        self.gc = {int(i): float(v) for i, v in zip(np.asarray(st["gc_ids"]).ravel(),
-                                                     np.asarray(st["gc_values"]).ravel())}
+        self.gc = {
+            int(i): float(v) for i, v in zip(np.asarray(st["gc_ids"]).ravel(), np.asarray(st["gc_values"]).ravel())
+        }
         self.timings = dict(zip(json.loads(text(st["timing_names"])), map(float, np.asarray(st["timings"]).ravel())))
         self.counts = {k: int(v) for k, v in json.loads(text(st["counts_json"])).items()}
-        self.pd_time_split = ({k: float(v) for k, v in json.loads(text(st["pd_time_split_json"])).items()}
-                              if "pd_time_split_json" in st else {})  # absent in restarts of older runs
+        self.pd_time_split = (
+            {k: float(v) for k, v in json.loads(text(st["pd_time_split_json"])).items()}
+            if "pd_time_split_json" in st
+            else {}
+        )  # absent in restarts of older runs
         self.fines_volume = float(np.asarray(st["fines_volume"]))
         self.fines_mass = float(np.asarray(st["fines_mass"]))
         self.volume_gap = float(np.asarray(st["volume_gap"]))
@@ -468,9 +584,18 @@ def crushing_summary(h5, *, bodies_end: int | None = None, hooks=()) -> dict:
     crushing events, broken grains, children, breakage ratio (children / broken grains), fines
     volume (m³) and mass (kg), Σ geometric-vs-material volume gap (m³), PD totals, time split."""
     ev = h5["events"]
-    out = {"crushing_events": 0, "broken_grains": 0, "children_created": 0, "breakage_ratio": None,
-           "fines_volume_m3": 0.0, "fines_mass_kg": 0.0, "volume_gap_sum_m3": 0.0, "screenings": 0,
-           "pd_grains_analysed": 0, "pd_time_s": 0.0}
+    out = {
+        "crushing_events": 0,
+        "broken_grains": 0,
+        "children_created": 0,
+        "breakage_ratio": None,
+        "fines_volume_m3": 0.0,
+        "fines_mass_kg": 0.0,
+        "volume_gap_sum_m3": 0.0,
+        "screenings": 0,
+        "pd_grains_analysed": 0,
+        "pd_time_s": 0.0,
+    }
     if "breakage" in ev and int(ev["breakage"].attrs.get("rows", 0)):
         g = ev["breakage"]
         nrow = int(g.attrs["rows"])

@@ -44,6 +44,7 @@ For every candidate grain (sphere, convex polyhedron or compound of convex piece
    ``fines_fraction`` (3 %) of the grain volume are fines. Broken = at least two major
    fragments (or none: the grain turned to fines, all of its volume is then fines).
 """
+
 from __future__ import annotations
 
 import math
@@ -56,6 +57,15 @@ import numpy as np
 from coupling.parallel import current_pool, map_chunked
 from geometry.checks import ConfigError, check_positive
 from geometry.rotation import quat_to_matrix
+
+from coupling.breakage.contact_loads import (
+    ContactSpread,
+    PieceLoads,
+    contact_distances2,
+    contact_force_density,
+    equilibrated_densities,
+    self_equilibrate,
+)
 
 __all__ = [
     "GrainLoadCase",
@@ -128,8 +138,7 @@ def _piece_planes(pieces) -> list[np.ndarray]:
     return [ConvexHull(np.asarray(v, dtype=np.float64)).equations for v, _f in pieces]
 
 
-def grain_lattice(*, volume: float, spacing_ratio: float, radius: float = 0.0, pieces=None
-                  ) -> tuple[np.ndarray, float]:
+def grain_lattice(*, volume: float, spacing_ratio: float, radius: float = 0.0, pieces=None) -> tuple[np.ndarray, float]:
     """Lattice points (N, 3) m (body frame) and spacing h (m) with N·h³ = ``volume`` (module doc, 1)."""
     check_positive("volume", volume)
     d_eq = (6.0 * volume / math.pi) ** (1.0 / 3.0)
@@ -154,268 +163,12 @@ def grain_lattice(*, volume: float, spacing_ratio: float, radius: float = 0.0, p
     pts = g[inside]
     n = len(pts)
     if n < 8:
-        raise ConfigError(f"pd.spacing_ratio = {spacing_ratio!r} gives only {n} lattice points for a grain of "
-                          f"d_eq = {d_eq:.3e} m (allowed range: spacing_ratio small enough for >= 8 points)")
+        raise ConfigError(
+            f"pd.spacing_ratio = {spacing_ratio!r} gives only {n} lattice points for a grain of "
+            f"d_eq = {d_eq:.3e} m (allowed range: spacing_ratio small enough for >= 8 points)"
+        )
     h = (volume / n) ** (1.0 / 3.0)
     return pts * (h / h0), float(h)
-
-
-def contact_distances2(points, contact_points) -> np.ndarray:
-    """|x_i − p_c|² (k, n) m² of every point to every contact point."""
-    x = np.asarray(points, dtype=np.float64)
-    return np.array([np.einsum("ij,ij->i", x - p, x - p)
-                     for p in np.asarray(contact_points, dtype=np.float64).reshape(-1, 3)]).reshape(-1, len(x))
-
-
-class ContactSpread:
-    """One grain's contact forces spread over its lattice (module doc, 2), for the whole grain or
-    for the piece left after chips broke off (``mask``).
-
-    Each F_c (N) at p_c (m) goes evenly to the points within ``radius`` (m) of p_c, at least the
-    ``min_points`` nearest: b_i += F_c / (n_c V) (N/m³, V = ``point_volume`` m³), contact after
-    contact. The points within ``radius`` of each contact and the ``nearest`` closest ones (by
-    |x_i − p_c|², ascending) are found once; a piece keeps those of them it still holds. A
-    contact left with fewer than ``min_points`` near points takes the ``min_points`` closest
-    points of the piece: the first of its kept closest ones — the set np.argpartition picks on
-    the piece's |x_i − p_c|² — unless too few are kept or the next one is as close (a tie), when
-    the piece's distances are measured again and np.argpartition picks as before."""
-
-    def __init__(self, points, point_volume: float, contact_points, contact_forces, *, radius: float,
-                 min_points: int = 4, distances2=None, nearest: int = 64):
-        self.points = np.asarray(points, dtype=np.float64)
-        self.point_volume = float(point_volume)
-        self.contact_points = np.asarray(contact_points, dtype=np.float64).reshape(-1, 3)
-        self.contact_forces = np.asarray(contact_forces, dtype=np.float64).reshape(-1, 3)
-        self.min_points = int(max(min_points, 1))
-        if distances2 is None:
-            distances2 = contact_distances2(self.points, self.contact_points)
-        near = [np.flatnonzero(d2 <= radius * radius) for d2 in distances2]
-        #: the (contact, point) pairs within radius, contact after contact: their point and contact
-        self.near = np.concatenate(near) if near else np.zeros(0, dtype=np.int64)
-        self.near_contact = np.repeat(np.arange(len(near)), [len(n) for n in near])
-        m = min(int(nearest), len(self.points))
-        self.closest, self.closest_d2 = [], []  #: per contact: the m closest points, ascending |x − p_c|²
-        for d2 in distances2:
-            c = np.argpartition(d2, m - 1)[:m] if m < len(d2) else np.arange(len(d2))
-            c = c[np.argsort(d2[c], kind="stable")]
-            self.closest.append(c)
-            self.closest_d2.append(d2[c])
-        self._xh = None
-
-    @property
-    def homogeneous_points(self) -> np.ndarray:
-        """The lattice as homogeneous columns (x, y, z, 1) (4, N) (pd.loads.homogeneous; made on first use)."""
-        if self._xh is None:
-            from pd.loads import homogeneous
-
-            self._xh = homogeneous(self.points)
-        return self._xh
-
-    def _closest(self, c: int, mask, k: int) -> np.ndarray:
-        """The ``k`` points of the piece ``mask`` closest to contact ``c`` (the class doc's rule)."""
-        closest, d2 = self.closest[c], self.closest_d2[c]
-        if mask is not None:
-            kept = mask[closest]
-            closest, d2 = closest[kept], d2[kept]
-        if len(closest) > k and d2[k - 1] < d2[k]:  # the k smallest are these, whatever lies beyond
-            return closest[:k]
-        on = np.arange(len(self.points)) if mask is None else np.flatnonzero(mask)
-        return on[np.argpartition(contact_distances2(self.points[on], self.contact_points[c])[0], k - 1)[:k]]
-
-    def loaded_rows(self, mask=None) -> tuple[np.ndarray, np.ndarray]:
-        """(rows, b): the points of the piece ``mask`` (bool (N,), default all) that carry contact
-        force, ascending, and their force density (len(rows), 3) N/m³."""
-        n_on = len(self.points) if mask is None else int(np.count_nonzero(mask))
-        k_min = min(self.min_points, n_on)
-        kept = slice(None) if mask is None else mask[self.near]
-        sel, cid = self.near[kept], self.near_contact[kept]
-        count = np.bincount(cid, minlength=len(self.contact_forces))
-        few = np.flatnonzero(count < k_min)
-        if few.size:  # contacts whose near points the chips took: the k_min closest of the rest
-            extra = [self._closest(int(c), mask, k_min) for c in few]
-            keep = count[cid] >= k_min
-            sel = np.concatenate([sel[keep], *extra])
-            cid = np.concatenate([cid[keep], np.repeat(few, k_min)])
-            order = np.argsort(cid, kind="stable")  # contact after contact, as the sums run
-            sel, cid = sel[order], cid[order]
-            count[few] = k_min
-        rows, at = np.unique(sel, return_inverse=True)
-        b = np.zeros((len(rows), 3))
-        if sel.size:
-            np.add.at(b, at, self.contact_forces[cid] / (count[cid] * self.point_volume)[:, None])
-        return rows, b
-
-    def density(self, mask=None) -> np.ndarray:
-        """Force density (N, 3) N/m³ on the points ``mask`` (default all; 0 elsewhere)."""
-        rows, b = self.loaded_rows(mask)
-        dens = np.zeros_like(self.points)
-        dens[rows] = b
-        return dens
-
-
-def contact_force_density(points, point_volume: float, contact_points, contact_forces, *, radius: float,
-                          min_points: int = 4, distances2=None) -> np.ndarray:
-    """Force density (N, 3) N/m³: each F_c spread evenly over the points within ``radius`` of
-    its contact point (at least the ``min_points`` nearest): b_i += F_c / (n_c V)
-    (:class:`ContactSpread`). ``distances2``: :func:`contact_distances2` of ``points`` if already known."""
-    return ContactSpread(points, point_volume, contact_points, contact_forces, radius=radius, min_points=min_points,
-                         distances2=distances2).density()
-
-
-def self_equilibrate(points, point_volume, density) -> np.ndarray:
-    """``density`` plus a + α × (x − x̄) so that Σ b V = 0 and Σ (x − x̄) × b V = 0 (module doc, 2;
-    pd.loads.balancing_density)."""
-    from pd.loads import balancing_density
-
-    b = np.asarray(density, dtype=np.float64)
-    return b + balancing_density(points, point_volume, b)
-
-
-def equilibrated_densities(spreads, masks) -> list:
-    """Self-equilibrated contact force densities (N_g, 3) N/m³ of several grains at once: grain k's
-    :class:`ContactSpread` ``spreads[k]`` on its points ``masks[k]`` (bool, non-empty), plus the
-    body force a + α × (x − x̄) of :func:`self_equilibrate` over those points (0 elsewhere).
-
-    With w the piece's 0/1 point weights and x̃ = (x, 1) the lattice's homogeneous columns, the
-    volume moments are H = V Σ w x̃ x̃ᵀ (one (4, N) × (N, 4) product), the 3 × 3 solves of all
-    grains are one batched pd.loads.balancing_matrix, and the balancing density is A (w x̃)
-    (one (3, 4) × (4, N) product). Moments about the body-frame origin, the lattice's centre of
-    mass (module doc, 1), so C = M2 − M0 x̄ x̄ᵀ keeps full precision for any piece of the grain."""
-    from pd.loads import balancing_matrix, load_resultants
-
-    if not spreads:
-        return []
-    weighted, H, loaded = [], [], []
-    for sp, m in zip(spreads, masks):
-        xh = sp.homogeneous_points
-        p = xh * np.asarray(m, dtype=np.float64)  # the piece's columns, 0 elsewhere
-        weighted.append(p)
-        H.append(sp.point_volume * (p @ xh.T))
-        loaded.append(sp.loaded_rows(m))
-    rows = [r for r, _b in loaded]
-    F, T = load_resultants(np.concatenate([sp.points[r] for sp, r in zip(spreads, rows)]),
-                           np.repeat([sp.point_volume for sp in spreads], [len(r) for r in rows]),
-                           np.concatenate([b for _r, b in loaded]),
-                           starts=np.cumsum([0] + [len(r) for r in rows[:-1]]))
-    out = []
-    for A, p, (r, b) in zip(balancing_matrix(np.array(H), F, T), weighted, loaded):
-        dens = (A @ p).T  # a + α × (x − x̄) on the piece (N, 3), a transposed view
-        dens[r] += b
-        out.append(dens)
-    return out
-
-
-class PieceLoads:
-    """The self-equilibrated contact loads of a PD batch's grains on their loaded pieces
-    (:func:`equilibrated_densities`' result), set on the device by
-    ``pd.loads.PointForceLoad.compose_grain_densities``: the host keeps per grain the contact
-    rows and their density b (:meth:`ContactSpread.loaded_rows`, found again only when a chip
-    took near points of a contact, or a contact already lives on its fallback points), the
-    volume moments H of the piece (less the detached points' V x̃ x̃ᵀ when the piece shrinks, all
-    grains of a call in one scatter) and the net contact force and moment; the balancing body
-    force A x̃ (:func:`pd.loads.balancing_matrix`, all grains of a call in one stack) is evaluated
-    on the device. So a re-spread after chips costs the host O(points of the batch) array work
-    once a call and per-grain Python only where a chip reached a contact's points, not a pass
-    over each grain's lattice and an upload of it.
-
-    ``spreads``: a :class:`ContactSpread` per grain of ``model`` (None: no contact forces)."""
-
-    def __init__(self, load, model, spreads):
-        self.load = load
-        self.model = model
-        self.spreads = list(spreads)
-        G = model.grain_count
-        P = model.point_count
-        self.start = np.asarray(model.host_grain_point_start, dtype=np.int64)
-        self.point_grain = np.repeat(np.arange(G), np.diff(self.start))
-        self.volume = np.array([0.0 if sp is None else sp.point_volume for sp in self.spreads])
-        self.H = np.zeros((G, 4, 4))
-        self.F = np.zeros((G, 3))
-        self.T = np.zeros((G, 3))
-        self.rows = [np.zeros(0, dtype=np.int64) for _ in range(G)]  # local contact rows on the device
-        self.b = [np.zeros((0, 3)) for _ in range(G)]
-        self.fallback = np.zeros(G, dtype=bool)  # a contact holds fewer than min_points near points
-        self.on = np.zeros(P, dtype=bool)  # the pieces of the last call (the moments' points)
-        self.made = np.zeros(G, dtype=bool)  # the grain's H and rows are made
-        self.near = np.zeros(P, dtype=bool)  # points within a contact's radius (ContactSpread.near)
-        for g, sp in enumerate(self.spreads):
-            if sp is not None:
-                self.near[self.start[g] + sp.near] = True
-
-    def set(self, grains, masks, point_off) -> None:
-        """Load ``grains`` on their pieces ``masks`` (bool per point of the grain); ``point_off``:
-        the device uint8 per point of the model, ≠ 0 off the piece (``~mask`` on these grains)."""
-        from pd.loads import balancing_matrix, load_resultants
-
-        grains = np.asarray(list(grains), dtype=np.int64)
-        # the call's points only: idx = the grains' global point indices, new = their masks
-        sizes = self.start[grains + 1] - self.start[grains]
-        first = np.cumsum(sizes) - sizes  # each grain's first entry in idx
-        idx = np.arange(int(sizes.sum())) + np.repeat(self.start[grains] - first, sizes)
-        new = np.concatenate([np.asarray(m, dtype=bool).reshape(-1) for m in masks]) if len(grains) else \
-            np.zeros(0, dtype=bool)
-        old = self.on[idx]
-        gone = idx[old & ~new]
-        grown = np.zeros(len(self.made), dtype=bool)
-        grown[self.point_grain[idx[new & ~old]]] = True
-        fresh = grains[~self.made[grains] | grown[grains]]  # first call, or a piece that grew: made anew
-        # the piece shrank: its detached points' moments come off (one scatter for the call)
-        if gone.size:
-            gg = self.point_grain[gone]
-            keep = self.made[gg] & ~grown[gg]
-            gone, gg = gone[keep], gg[keep]
-            xh = np.ones((len(gone), 4))
-            xh[:, :3] = self.model.host_point_x[gone]
-            np.add.at(self.H, gg, -self.volume[gg, None, None] * (xh[:, :, None] * xh[:, None, :]))
-        redo = np.zeros(len(self.made), dtype=bool)
-        redo[fresh] = True
-        if gone.size:
-            redo[self.point_grain[gone[self.near[gone]]]] = True  # a chip took a contact's near points
-            shrunk = np.unique(gg)
-            redo[shrunk[self.fallback[shrunk]]] = True  # rows on the piece's nearest points: found again
-        make = np.zeros(len(self.made), dtype=bool)
-        make[fresh] = True
-        cleared, rows, values, moved = [], [], [], []
-        for k in np.flatnonzero(redo[grains]):
-            g = int(grains[k])
-            sp = self.spreads[g]
-            m = new[first[k]:first[k] + sizes[k]]
-            if make[g]:
-                if sp is not None:
-                    p = sp.homogeneous_points * m
-                    self.H[g] = sp.point_volume * (p @ sp.homogeneous_points.T)
-                self.made[g] = True
-            if sp is None or not m.any():
-                new_rows, b = np.zeros(0, dtype=np.int64), np.zeros((0, 3))
-                self.fallback[g] = False
-            else:
-                new_rows, b = sp.loaded_rows(m)
-                count = np.bincount(sp.near_contact[m[sp.near]], minlength=len(sp.contact_forces))
-                self.fallback[g] = bool(np.any(count < min(sp.min_points, len(sp.points))))
-            cleared.append(self.start[g] + self.rows[g])
-            rows.append(self.start[g] + new_rows)
-            values.append(b)
-            self.rows[g], self.b[g] = new_rows, b
-            moved.append(g)
-        self.on[idx] = new
-        loaded = [g for g in moved if len(self.rows[g])]
-        self.F[moved] = 0.0
-        self.T[moved] = 0.0
-        if loaded:
-            sps = [self.spreads[g] for g in loaded]
-            F, T = load_resultants(np.concatenate([sp.points[self.rows[g]] for sp, g in zip(sps, loaded)]),
-                                   np.repeat([sp.point_volume for sp in sps], [len(self.rows[g]) for g in loaded]),
-                                   np.concatenate([self.b[g] for g in loaded]),
-                                   starts=np.cumsum([0] + [len(self.rows[g]) for g in loaded[:-1]]))
-            self.F[loaded] = F
-            self.T[loaded] = T
-        A = np.zeros((len(grains), 3, 4))
-        ok = (self.volume[grains] > 0) & (self.H[grains, 3, 3] > 0.5 * self.volume[grains])  # ≥ 1 point on
-        if ok.any():
-            A[ok] = balancing_matrix(self.H[grains[ok]], self.F[grains[ok]], self.T[grains[ok]])
-        cat = (lambda xs, w: np.concatenate(xs) if xs else np.zeros((0,) + w))
-        self.load.compose_grain_densities(grains, A, point_off, cleared=cat(cleared, ()), rows=cat(rows, ()),
-                                          values=cat(values, (3,)))
 
 
 @dataclass
@@ -448,8 +201,7 @@ class GrainBreakage:
 
 
 #: parts of :attr:`BatchResult.time_split`
-BATCH_TIME_PARTS = ("iterations", "breaking", "components", "respread", "checks", "load_steps", "build",
-                    "fragments")
+BATCH_TIME_PARTS = ("iterations", "breaking", "components", "respread", "checks", "load_steps", "build", "fragments")
 
 
 @dataclass
@@ -509,13 +261,23 @@ def _largest_piece(model, bond_intact: np.ndarray, g: int, loaded: np.ndarray) -
     """Per-point mask of grain g's largest intact-bond component among the points ``loaded``
     (bonds never heal, so every component lies inside or outside the loaded piece)."""
     lab = _component_labels(model, bond_intact, g)
-    vol = np.bincount(lab[loaded], weights=model.host_point_volume[model.grain_slice(g)][loaded],
-                      minlength=int(lab.max()) + 1)
+    vol = np.bincount(
+        lab[loaded], weights=model.host_point_volume[model.grain_slice(g)][loaded], minlength=int(lab.max()) + 1
+    )
     return lab == int(np.argmax(vol))
 
 
-def _split_or_chipped(model, state, grains, fines_fraction: float, on_device, broken: np.ndarray,
-                      loaded_on: list, detached_count: np.ndarray, counts: dict | None = None) -> dict:
+def _split_or_chipped(
+    model,
+    state,
+    grains,
+    fines_fraction: float,
+    on_device,
+    broken: np.ndarray,
+    loaded_on: list,
+    detached_count: np.ndarray,
+    counts: dict | None = None,
+) -> dict:
     """After new bonds broke in ``grains``: set ``broken[g]`` where grain g no longer has one
     major component; return {g: major-piece point mask} for the grains still whole that lost
     chips since the last call (their major piece shrank from ``loaded_on[g]``, which leaves
@@ -547,8 +309,7 @@ def _split_or_chipped(model, state, grains, fines_fraction: float, on_device, br
     return s.major_masks(whole[s.minor_points[whole] != detached_count[whole]])
 
 
-def analyse_grains(cases: list, *, options, device: str = "cpu", labels_on_device: bool | None = None
-                   ) -> BatchResult:
+def analyse_grains(cases: list, *, options, device: str = "cpu", labels_on_device: bool | None = None) -> BatchResult:
     """PD analysis of ``cases`` (list of :class:`GrainLoadCase`) in one PD model on ``device``
     (module doc) with ``options``, a :class:`pd.crushing.GrainAnalysisOptions` (the scene's:
     coupling.breakage.hook.PdConfig.analysis_options). ``labels_on_device``: components by label
@@ -581,8 +342,9 @@ def analyse_grains(cases: list, *, options, device: str = "cpu", labels_on_devic
     # the grains in descending order of their largest contact force (= of their load steps): the
     # ones that finish first gather at the end of the points, which the launches then leave out
     # (SolverADR.set_launch_points); each grain is its own problem, results go back in input order
-    order = np.argsort([-float(np.linalg.norm(c.forces, axis=1).max()) if len(c.forces) else 0.0 for c in cases],
-                       kind="stable")
+    order = np.argsort(
+        [-float(np.linalg.norm(c.forces, axis=1).max()) if len(c.forces) else 0.0 for c in cases], kind="stable"
+    )
     cases = [cases[k] for k in order]
     builder = ModelBuilder()
     lattices = []
@@ -602,10 +364,18 @@ def analyse_grains(cases: list, *, options, device: str = "cpu", labels_on_devic
         else:
             body_loads.append(None)
 
-    spreads = [None if bl is None else
-               ContactSpread(pts, h**3, *bl, radius=options.contact_radius_ratio * horizon_ratio * h,
-                             min_points=options.min_points_per_contact)
-               for (pts, h), bl in zip(lattices, body_loads)]
+    spreads = [
+        None
+        if bl is None
+        else ContactSpread(
+            pts,
+            h**3,
+            *bl,
+            radius=options.contact_radius_ratio * horizon_ratio * h,
+            min_points=options.min_points_per_contact,
+        )
+        for (pts, h), bl in zip(lattices, body_loads)
+    ]
 
     loaded_on = [np.ones(len(p), dtype=bool) for p, _h in lattices]
     load = PointForceLoad(model)
@@ -626,8 +396,10 @@ def analyse_grains(cases: list, *, options, device: str = "cpu", labels_on_devic
     nsteps = np.maximum(np.ceil(fmax / df), min_load_steps).astype(np.int64)
     nsteps[fmax <= 0] = 0
     if nsteps.max() > max_load_steps:
-        raise ConfigError(f"pd: {int(nsteps.max())} load steps needed (largest contact force {fmax.max():.3g} N at "
-                          f"loading_rate * load_step_time = {df:.3g} N per step) > pd.max_load_steps = {max_load_steps}")
+        raise ConfigError(
+            f"pd: {int(nsteps.max())} load steps needed (largest contact force {fmax.max():.3g} N at "
+            f"loading_rate * load_step_time = {df:.3g} N per step) > pd.max_load_steps = {max_load_steps}"
+        )
     point_end = np.asarray(model.host_grain_point_start[1:], dtype=np.int64)
 
     extent = [model.point_count]
@@ -655,8 +427,10 @@ def analyse_grains(cases: list, *, options, device: str = "cpu", labels_on_devic
         running = (~halted) & (steps_done < nsteps)
         if not running.any():
             break
-        report_activity(f"PD load step {k + 1} (of at most {int(nsteps.max())}): {int(running.sum())} of {G} grain(s) "
-                        f"loading, {int(broken.sum())} broken")
+        report_activity(
+            f"PD load step {k + 1} (of at most {int(nsteps.max())}): {int(running.sum())} of {G} grain(s) "
+            f"loading, {int(broken.sum())} broken"
+        )
         tc = time.perf_counter()
         new = np.where(running, np.minimum(1.0, (steps_done + 1) / np.maximum(nsteps, 1)), factor)
         load.begin_step(factor, new)
@@ -692,8 +466,17 @@ def analyse_grains(cases: list, *, options, device: str = "cpu", labels_on_devic
             if grew.any():
                 counts["grew"] += int(np.count_nonzero(grew))
                 bonds_checked[grew] = nb[grew]
-                chips = _split_or_chipped(model, state, np.flatnonzero(grew), fines_fraction, labels_on_device,
-                                          broken, loaded_on, detached_count, counts)
+                chips = _split_or_chipped(
+                    model,
+                    state,
+                    np.flatnonzero(grew),
+                    fines_fraction,
+                    labels_on_device,
+                    broken,
+                    loaded_on,
+                    detached_count,
+                    counts,
+                )
                 counts["chipped"] += len(chips)
                 if go_on and (grew & broken).any():
                     # split grains: their largest piece (of what was loaded) carries the load still
@@ -753,12 +536,23 @@ def analyse_grains(cases: list, *, options, device: str = "cpu", labels_on_devic
         for j in range(fr.n_fragments):
             p = pts[fr.point_fragment == j]
             frags.append(FragmentPoints(points=p, spacing=h, volume=len(p) * vol_pt))
-        out.grains.append(GrainBreakage(
-            body_id=int(c.body_id), broken=bool(fr.n_fragments != 1), fragments=frags,
-            fines_volume=float(np.count_nonzero(fr.point_fragment < 0) * vol_pt), fines_count=int(fr.fines_count),
-            grain_volume=float(len(pts) * vol_pt), spacing=float(h), points=int(len(pts)), iterations=int(iters[g]),
-            load_steps=int(steps_done[g]), load_factor=float(factor[g]), max_contact_force=float(fmax[g]),
-            broken_bonds=int(bonds[g])))
+        out.grains.append(
+            GrainBreakage(
+                body_id=int(c.body_id),
+                broken=bool(fr.n_fragments != 1),
+                fragments=frags,
+                fines_volume=float(np.count_nonzero(fr.point_fragment < 0) * vol_pt),
+                fines_count=int(fr.fines_count),
+                grain_volume=float(len(pts) * vol_pt),
+                spacing=float(h),
+                points=int(len(pts)),
+                iterations=int(iters[g]),
+                load_steps=int(steps_done[g]),
+                load_factor=float(factor[g]),
+                max_contact_force=float(fmax[g]),
+                broken_bonds=int(bonds[g]),
+            )
+        )
     back = np.empty_like(order)
     back[order] = np.arange(len(order))
     out.grains = [out.grains[k] for k in back]  # input order
@@ -780,8 +574,9 @@ def _analyse_chunk(chunk, *, options, device: str = "cpu", labels_on_device: boo
     return analyse_grains(list(chunk), options=options, device=device, labels_on_device=labels_on_device).grains
 
 
-def analyse_grains_shared(cases: list, *, options, device: str = "cpu", labels_on_device: bool | None = None
-                          ) -> BatchResult:
+def analyse_grains_shared(
+    cases: list, *, options, device: str = "cpu", labels_on_device: bool | None = None
+) -> BatchResult:
     """:func:`analyse_grains`, spread over the case's MPI rank group when one serves it.
 
     Inside a :class:`coupling.parallel.WorkPool` (``[sweep] ranks_per_case > 1``) each rank of
@@ -794,11 +589,16 @@ def analyse_grains_shared(cases: list, *, options, device: str = "cpu", labels_o
     if current_pool() is None or len(cases) < 2:
         return analyse_grains(cases, options=options, device=device, labels_on_device=labels_on_device)
     t0 = time.perf_counter()
-    grains = map_chunked(partial(_analyse_chunk, options=options, device=device, labels_on_device=labels_on_device),
-                         cases)
-    return BatchResult(grains=grains, points=int(sum(g.points for g in grains)),
-                       iterations=int(max(g.iterations for g in grains)), wall_time=time.perf_counter() - t0,
-                       active_point_iterations=int(sum(g.points * g.iterations for g in grains)))
+    grains = map_chunked(
+        partial(_analyse_chunk, options=options, device=device, labels_on_device=labels_on_device), cases
+    )
+    return BatchResult(
+        grains=grains,
+        points=int(sum(g.points for g in grains)),
+        iterations=int(max(g.iterations for g in grains)),
+        wall_time=time.perf_counter() - t0,
+        active_point_iterations=int(sum(g.points * g.iterations for g in grains)),
+    )
 
 
 def lattice_points_per_grain(spacing_ratio: float) -> float:
@@ -807,8 +607,9 @@ def lattice_points_per_grain(spacing_ratio: float) -> float:
     return math.pi / (6.0 * spacing_ratio**3)
 
 
-def analyse_grains_bounded(cases: list, *, options, max_batch_points: int = 0, device: str = "cpu",
-                           labels_on_device: bool | None = None) -> BatchResult:
+def analyse_grains_bounded(
+    cases: list, *, options, max_batch_points: int = 0, device: str = "cpu", labels_on_device: bool | None = None
+) -> BatchResult:
     """:func:`analyse_grains_shared` in consecutive blocks of candidates of at most
     ``max_batch_points`` lattice points each (estimated, :func:`lattice_points_per_grain`; 0 = one
     block), one after another: the device memory of a PD model (about 1 kB a point: 122 bond
@@ -825,7 +626,7 @@ def analyse_grains_bounded(cases: list, *, options, max_batch_points: int = 0, d
         return shared(cases)
     out = BatchResult()
     for k in range(0, len(cases), per_block):
-        r = shared(cases[k:k + per_block])
+        r = shared(cases[k : k + per_block])
         out.grains.extend(r.grains)
         out.points += r.points
         out.bonds += r.bonds

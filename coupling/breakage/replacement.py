@@ -29,6 +29,7 @@ Each major fragment (reference points in the parent's body frame, from
 
 Fines (components < 3 % of the parent) are dropped here; their volume is recorded by the hook.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -39,8 +40,14 @@ from coupling.sim.new_body import NewBody
 from geometry.checks import check_range
 from geometry.rotation import quat_from_matrix, quat_to_matrix
 
-__all__ = ["ChildShape", "ReplacementOptions", "children_from_fragments", "convex_penetration",
-           "pieces_inside_parent", "compound_mass_properties"]
+__all__ = [
+    "ChildShape",
+    "ReplacementOptions",
+    "children_from_fragments",
+    "convex_penetration",
+    "pieces_inside_parent",
+    "compound_mass_properties",
+]
 
 
 @dataclass(kw_only=True)
@@ -91,8 +98,13 @@ class ChildShape:
 
     def new_body(self):
         """The simulation's :class:`coupling.sim.new_body.NewBody` (mass = ρ · material volume)."""
-        return NewBody(position=self.position, orientation=self.orientation, volume=self.material_volume,
-                       inertia_per_density=self.inertia_per_density, pieces=[(v.copy(), f.copy()) for v, f in self.pieces])
+        return NewBody(
+            position=self.position,
+            orientation=self.orientation,
+            volume=self.material_volume,
+            inertia_per_density=self.inertia_per_density,
+            pieces=[(v.copy(), f.copy()) for v, f in self.pieces],
+        )
 
 
 def compound_mass_properties(pieces) -> tuple[float, np.ndarray, np.ndarray]:
@@ -287,9 +299,17 @@ def _simplify_piece(mesh, max_vertices: int):
     return trimesh.Trimesh(vertices=c + s * (np.asarray(m.vertices) - c), faces=np.asarray(m.faces), process=False)
 
 
-def children_from_fragments(fragments, *, parent_position, parent_orientation, parent_volume: float,
-                            parent_gc: float, parent_radius: float = 0.0, parent_pieces=None,
-                            options: ReplacementOptions | None = None) -> list[ChildShape]:
+def children_from_fragments(
+    fragments,
+    *,
+    parent_position,
+    parent_orientation,
+    parent_volume: float,
+    parent_gc: float,
+    parent_radius: float = 0.0,
+    parent_pieces=None,
+    options: ReplacementOptions | None = None,
+) -> list[ChildShape]:
     """Child bodies of one broken grain (module docstring). ``fragments``: list of
     :class:`coupling.breakage.pd_exchange.FragmentPoints` (parent body frame)."""
     from scipy.spatial import ConvexHull
@@ -306,24 +326,41 @@ def children_from_fragments(fragments, *, parent_position, parent_orientation, p
     shapes = []
     for k, fr in enumerate(fragments):
         fs = fragment_polyhedron(fr.points, fr.spacing, max_hull_vertices=int(o.max_hull_vertices))
-        convex = (not o.concave_fragments) or fs.is_convex(convexity_threshold=o.convexity_threshold,
-                                                            small_diameter=max(o.convex_diameter, 1e-12))
+        convex = (not o.concave_fragments) or fs.is_convex(
+            convexity_threshold=o.convexity_threshold, small_diameter=max(o.convex_diameter, 1e-12)
+        )
         fallback = False
         if convex or fs.degenerate:
             meshes = [fs.hull]
         else:
-            dec = fs.decompose(o.decomposition_threshold, max_pieces=int(o.max_pieces),
-                               max_piece_vertices=int(o.max_hull_vertices), seed=int(o.seed) + k,
-                               smoothing_iterations=int(o.decomposition_smoothing),
-                               time_limit=float(o.decomposition_time_limit) or None)
+            dec = fs.decompose(
+                o.decomposition_threshold,
+                max_pieces=int(o.max_pieces),
+                max_piece_vertices=int(o.max_hull_vertices),
+                seed=int(o.seed) + k,
+                smoothing_iterations=int(o.decomposition_smoothing),
+                time_limit=float(o.decomposition_time_limit) or None,
+            )
             meshes = [_simplify_piece(m, o.max_hull_vertices) for m in dec.pieces]
             fallback = bool(dec.fallback)
         verts = [np.asarray(m.vertices, dtype=np.float64) for m in meshes]
         faces = [np.asarray(m.faces, dtype=np.int64) for m in meshes]
         verts, faces, s_fit = _fit_inside_parent(verts, faces, parent_radius, parent_planes, scale_ref)
         _v, c0, _ = compound_mass_properties(list(zip(verts, faces)))
-        shapes.append({"verts": verts, "faces": faces, "c": c0, "s": 1.0, "s_fit": s_fit, "fs": fs, "fallback": fallback,
-                       "volume": fr.volume, "n": len(fr.points), "compound": len(meshes) > 1})
+        shapes.append(
+            {
+                "verts": verts,
+                "faces": faces,
+                "c": c0,
+                "s": 1.0,
+                "s_fit": s_fit,
+                "fs": fs,
+                "fallback": fallback,
+                "volume": fr.volume,
+                "n": len(fr.points),
+                "compound": len(meshes) > 1,
+            }
+        )
     _separate_children(shapes, scale_ref)
     out = []
     for sh in shapes:
@@ -335,16 +372,24 @@ def children_from_fragments(fragments, *, parent_position, parent_orientation, p
         moments, A = np.linalg.eigh(0.5 * (inertia + inertia.T))
         if np.linalg.det(A) < 0:
             A[:, 2] = -A[:, 2]
-        out.append(ChildShape(
-            pieces=[((v - c) @ A, f) for v, f in pieces],
-            position=np.asarray(parent_position, dtype=np.float64) + R @ c,
-            orientation=quat_from_matrix(R @ A),
-            centroid_parent_frame=c, material_volume=vmat, geometric_volume=vgeo,
-            inertia_per_density=np.diag(moments) * (vmat / vgeo),
-            gc=float(child_gc(parent_gc, vmat, parent_volume, o.weibull_modulus)),
-            convexity=float(sh["fs"].convexity), equivalent_diameter=float(sh["fs"].equivalent_diameter),
-            compound=bool(sh["compound"]), shrink=float(s * sh["s_fit"]), decomposition_fallback=bool(sh["fallback"]),
-            points=int(sh["n"])))
+        out.append(
+            ChildShape(
+                pieces=[((v - c) @ A, f) for v, f in pieces],
+                position=np.asarray(parent_position, dtype=np.float64) + R @ c,
+                orientation=quat_from_matrix(R @ A),
+                centroid_parent_frame=c,
+                material_volume=vmat,
+                geometric_volume=vgeo,
+                inertia_per_density=np.diag(moments) * (vmat / vgeo),
+                gc=float(child_gc(parent_gc, vmat, parent_volume, o.weibull_modulus)),
+                convexity=float(sh["fs"].convexity),
+                equivalent_diameter=float(sh["fs"].equivalent_diameter),
+                compound=bool(sh["compound"]),
+                shrink=float(s * sh["s_fit"]),
+                decomposition_fallback=bool(sh["fallback"]),
+                points=int(sh["n"]),
+            )
+        )
     return out
 
 

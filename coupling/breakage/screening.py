@@ -16,6 +16,7 @@ Estimated uniaxial crushing force (LEFM scaling, σ_c = F_c/d² ∝ sqrt(E G_c /
 (:func:`calibrate_crushing_coefficient`). The paper's own numbers give the same form:
 G_c0 = 30 J/m², d = 1.7 mm, characteristic strength F/d² = 30 MPa → κ = 0.714.
 """
+
 from __future__ import annotations
 
 import math
@@ -46,8 +47,9 @@ def crushing_force(diameter, critical_energy_release_rate, youngs_modulus: float
     return float(out) if np.ndim(out) == 0 else out
 
 
-def crushing_coefficient_from_strength(strength: float, diameter: float, critical_energy_release_rate: float,
-                                       youngs_modulus: float) -> float:
+def crushing_coefficient_from_strength(
+    strength: float, diameter: float, critical_energy_release_rate: float, youngs_modulus: float
+) -> float:
     """κ = σ_c / sqrt(E G_c / d) from a characteristic strength σ_c = F_c/d² (Pa)."""
     check_positive("strength", strength)
     check_positive("diameter", diameter)
@@ -93,7 +95,7 @@ class ContactLoads:
     def contacts_of(self, row: int) -> np.ndarray:
         """Indices (into the contact arrays) of the contacts of grain ``row``."""
         s = int(self.start[row])
-        return self.contact[s: s + int(self.count[row])]
+        return self.contact[s : s + int(self.count[row])]
 
     def unbalanced_ratio(self, external=None) -> tuple[np.ndarray, float]:
         """Per-grain |Σ f + f_ext| / mean |f| and the system value, the paper's unbalanced force
@@ -103,8 +105,9 @@ class ContactLoads:
 
         net = self.net if external is None else self.net + np.asarray(external, dtype=np.float64)
         active = self.active_count if self.active_count is not None else self.count
-        return unbalanced_ratio_from_sums(net, self.mean_force * np.maximum(active, 1), active,
-                                          np.ones(self.count.size, dtype=bool))
+        return unbalanced_ratio_from_sums(
+            net, self.mean_force * np.maximum(active, 1), active, np.ones(self.count.size, dtype=bool)
+        )
 
 
 def grain_contact_forces(contacts: dict, *, n_walls: int, n_grains: int, points: bool = True) -> ContactLoads:
@@ -136,8 +139,18 @@ def grain_contact_forces(contacts: dict, *, n_walls: int, n_grains: int, points:
     np.add.at(net, body, frc)
     active = np.bincount(body[mag > 0.0], minlength=n_grains)[:n_grains].astype(np.int64)
     mean = np.bincount(body, weights=mag, minlength=n_grains)[:n_grains] / np.maximum(active, 1)
-    return ContactLoads(start=start, count=count.astype(np.int64), point=pts, force=frc, other=oth,
-                        max_force=maxf, net=net, mean_force=mean, contact=cid, active_count=active)
+    return ContactLoads(
+        start=start,
+        count=count.astype(np.int64),
+        point=pts,
+        force=frc,
+        other=oth,
+        max_force=maxf,
+        net=net,
+        mean_force=mean,
+        contact=cid,
+        active_count=active,
+    )
 
 
 @dataclass
@@ -156,10 +169,20 @@ class ScreeningResult:
     system_ok: bool
 
 
-def screen_grains(*, diameter, critical_energy_release_rate, max_force, unbalanced_ratio,
-                  system_unbalanced: float, youngs_modulus: float, coefficient: float,
-                  threshold_fraction: float = 0.8, min_diameter: float = 0.25e-3,
-                  unbalanced_limit: float = 0.02, max_candidates: int = 0) -> ScreeningResult:
+def screen_grains(
+    *,
+    diameter,
+    critical_energy_release_rate,
+    max_force,
+    unbalanced_ratio,
+    system_unbalanced: float,
+    youngs_modulus: float,
+    coefficient: float,
+    threshold_fraction: float = 0.8,
+    min_diameter: float = 0.25e-3,
+    unbalanced_limit: float = 0.02,
+    max_candidates: int = 0,
+) -> ScreeningResult:
     """Candidates of one screening (module docstring); per-grain arrays of equal length.
 
     ``max_candidates`` > 0 keeps only that many (largest ``max_force / F_c`` first).
@@ -178,16 +201,30 @@ def screen_grains(*, diameter, critical_energy_release_rate, max_force, unbalanc
     rows = rows[np.argsort(-ratio[rows], kind="stable")]
     if max_candidates > 0:
         rows = rows[:max_candidates]
-    return ScreeningResult(candidates=rows, crushing_force=fc, load_ratio=ratio, force_ok=force_ok,
-                           size_ok=size_ok, balance_ok=balance_ok, system_unbalanced=float(system_unbalanced),
-                           system_ok=system_ok)
+    return ScreeningResult(
+        candidates=rows,
+        crushing_force=fc,
+        load_ratio=ratio,
+        force_ok=force_ok,
+        size_ok=size_ok,
+        balance_ok=balance_ok,
+        system_unbalanced=float(system_unbalanced),
+        system_ok=system_ok,
+    )
 
 
-def calibrate_crushing_coefficient(*, diameter: float = 1.0e-3, critical_energy_release_rate: float = 15.0,
-                                   youngs_modulus: float = 100.0e9, poisson_ratio: float = 0.15,
-                                   spacing_ratio: float = 0.055, horizon_ratio: float | None = None,
-                                   platen_step_ratio: float = 2.5e-4, max_iterations: int = 500,
-                                   device: str = "cpu") -> dict:
+def calibrate_crushing_coefficient(
+    *,
+    diameter: float = 1.0e-3,
+    critical_energy_release_rate: float = 15.0,
+    youngs_modulus: float = 100.0e9,
+    poisson_ratio: float = 0.15,
+    spacing_ratio: float = 0.055,
+    horizon_ratio: float | None = None,
+    platen_step_ratio: float = 2.5e-4,
+    max_iterations: int = 500,
+    device: str = "cpu",
+) -> dict:
     """κ from a PD platen crush of one sphere: κ = F_peak / (d^(3/2) sqrt(E G_c)) (``horizon_ratio``
     None: pd.model.HORIZON_RATIO).
 
@@ -210,21 +247,38 @@ def calibrate_crushing_coefficient(*, diameter: float = 1.0e-3, critical_energy_
     t0 = time.perf_counter()
     h = spacing_ratio * diameter
     pts = lattice_points(sphere_mesh(diameter, subdivisions=4), h)
-    mat = Material(youngs_modulus=youngs_modulus, poisson_ratio=poisson_ratio,
-                   critical_energy_release_rate=critical_energy_release_rate)
+    mat = Material(
+        youngs_modulus=youngs_modulus,
+        poisson_ratio=poisson_ratio,
+        critical_energy_release_rate=critical_energy_release_rate,
+    )
     b = ModelBuilder()
     b.add_grain(pts, spacing=h, horizon=horizon_ratio * h, material=mat)
     model = b.finalize(device)
-    res, _state, _info = crush_grains(model, adr=ADROptions(max_iterations=max_iterations),
-                                      options=CrushOptions(platen_step_ratio=platen_step_ratio, stop_on="load_drop"))
+    res, _state, _info = crush_grains(
+        model,
+        adr=ADROptions(max_iterations=max_iterations),
+        options=CrushOptions(platen_step_ratio=platen_step_ratio, stop_on="load_drop"),
+    )
     peak = res[0].peak_force
-    return {"coefficient": peak / (diameter**1.5 * math.sqrt(youngs_modulus * critical_energy_release_rate)),
-            "peak_force": float(peak), "strength": float(peak / diameter**2), "points": int(len(pts)),
-            "failed": bool(res[0].failed), "wall_time": time.perf_counter() - t0}
+    return {
+        "coefficient": peak / (diameter**1.5 * math.sqrt(youngs_modulus * critical_energy_release_rate)),
+        "peak_force": float(peak),
+        "strength": float(peak / diameter**2),
+        "points": int(len(pts)),
+        "failed": bool(res[0].failed),
+        "wall_time": time.perf_counter() - t0,
+    }
 
 
-def calibrate_contact_coefficient(*, diameter: float = 1.0e-3, critical_energy_release_rate: float = 15.0,
-                                  coefficients=None, options=None, device: str = "cpu") -> dict:
+def calibrate_contact_coefficient(
+    *,
+    diameter: float = 1.0e-3,
+    critical_energy_release_rate: float = 15.0,
+    coefficients=None,
+    options=None,
+    device: str = "cpu",
+) -> dict:
     """κ under the coupling's own loading: one PD batch of spheres, each loaded by a diametral
     pair of contact forces F_k = κ_k d^(3/2) sqrt(E G_c) (``coefficients`` κ_k, ascending) with
     :func:`coupling.breakage.pd_exchange.analyse_grains` and ``options`` (a
@@ -246,16 +300,30 @@ def calibrate_contact_coefficient(*, diameter: float = 1.0e-3, critical_energy_r
     ks = np.asarray(coefficients if coefficients is not None else np.geomspace(0.5, 16.0, 11), dtype=np.float64)
     r = 0.5 * diameter
     unit = diameter**1.5 * math.sqrt(youngs_modulus * critical_energy_release_rate)
-    cases = [GrainLoadCase(body_id=i, volume=math.pi / 6.0 * diameter**3, gc=critical_energy_release_rate,
-                           position=np.zeros(3), orientation=np.array([0.0, 0.0, 0.0, 1.0]),
-                           points=[[0.0, 0.0, r], [0.0, 0.0, -r]], forces=[[0.0, 0.0, -k * unit], [0.0, 0.0, k * unit]],
-                           radius=r) for i, k in enumerate(ks)]
+    cases = [
+        GrainLoadCase(
+            body_id=i,
+            volume=math.pi / 6.0 * diameter**3,
+            gc=critical_energy_release_rate,
+            position=np.zeros(3),
+            orientation=np.array([0.0, 0.0, 0.0, 1.0]),
+            points=[[0.0, 0.0, r], [0.0, 0.0, -r]],
+            forces=[[0.0, 0.0, -k * unit], [0.0, 0.0, k * unit]],
+            radius=r,
+        )
+        for i, k in enumerate(ks)
+    ]
     res = analyse_grains(cases, options=options, device=device)
     broken = [g.broken for g in res.grains]
     first = next((i for i, b in enumerate(broken) if b), None)
-    return {"coefficient": None if first is None else float(ks[first]),
-            "intact_below": None if not first else float(ks[first - 1]),
-            "coefficients": ks.tolist(), "broken": broken,
-            "fragments": [len(g.fragments) for g in res.grains],
-            "points": res.grains[0].points, "wall_time": time.perf_counter() - t0,
-            "batch_points": res.points, "batch_iterations": res.iterations}
+    return {
+        "coefficient": None if first is None else float(ks[first]),
+        "intact_below": None if not first else float(ks[first - 1]),
+        "coefficients": ks.tolist(),
+        "broken": broken,
+        "fragments": [len(g.fragments) for g in res.grains],
+        "points": res.grains[0].points,
+        "wall_time": time.perf_counter() - t0,
+        "batch_points": res.points,
+        "batch_iterations": res.iterations,
+    }

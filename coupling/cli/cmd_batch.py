@@ -6,6 +6,7 @@ continues interrupted ones from their checkpoints. Exit status 0 when every case
 1 when some failed (their tracebacks are in the manifest) or were stopped by ``--wall-limit``
 (state ``stopped``, or not started: ``--resume`` goes on), 2 for a bad sweep file.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -14,23 +15,45 @@ from pathlib import Path
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("sweep", type=Path, help="sweep TOML ([sweep] base = scene file, [parameters] lists)")
-    parser.add_argument("--out", type=Path, default=None,
-                        help="sweep output directory (default: runs/<sweep.name> in the current directory)")
-    parser.add_argument("--resume", action="store_true",
-                        help="continue a sweep in --out (requires its manifest); done cases are skipped")
-    parser.add_argument("--device", default="auto",
-                        help="auto (CUDA if present), cpu, cuda (cuda:<local rank mod devices>) or cuda:N")
-    parser.add_argument("--mps", action="store_true",
-                        help="start the CUDA MPS control daemon for this job unless one runs (several ranks on "
-                             "one GPU); without it a missing daemon is only warned about")
-    parser.add_argument("--no-progress", action="store_true",
-                        help="no progress bar per case (with several ranks it goes to cases/<name>/run.log)")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="sweep output directory (default: runs/<sweep.name> in the current directory)",
+    )
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue a sweep in --out (requires its manifest); done cases are skipped",
+    )
+    parser.add_argument(
+        "--device", default="auto", help="auto (CUDA if present), cpu, cuda (cuda:<local rank mod devices>) or cuda:N"
+    )
+    parser.add_argument(
+        "--mps",
+        action="store_true",
+        help="start the CUDA MPS control daemon for this job unless one runs (several ranks on "
+        "one GPU); without it a missing daemon is only warned about",
+    )
+    parser.add_argument(
+        "--no-progress",
+        action="store_true",
+        help="no progress bar per case (with several ranks it goes to cases/<name>/run.log)",
+    )
     parser.add_argument("--no-viz", action="store_true", help="do not write ParaView XDMF files for finished cases")
-    parser.add_argument("--wall-limit", type=float, default=None, metavar="S",
-                        help="a job's time limit less a margin (s): cases stop cleanly with a checkpoint before S "
-                             "seconds, none starts in the last 10 %%; re-run with --resume to go on")
-    parser.add_argument("--status", action="store_true",
-                        help="print the state of every case from the manifest in --out and exit (runs nothing)")
+    parser.add_argument(
+        "--wall-limit",
+        type=float,
+        default=None,
+        metavar="S",
+        help="a job's time limit less a margin (s): cases stop cleanly with a checkpoint before S "
+        "seconds, none starts in the last 10 %%; re-run with --resume to go on",
+    )
+    parser.add_argument(
+        "--status",
+        action="store_true",
+        help="print the state of every case from the manifest in --out and exit (runs nothing)",
+    )
 
 
 def print_status(sweep, out: Path) -> int:
@@ -68,19 +91,31 @@ def main(args: argparse.Namespace) -> int:
     out = args.out if args.out is not None else Path("runs") / sweep.config.name
     if args.status:
         return print_status(sweep, out)
-    data = run_sweep(sweep, out_dir=out, resume=args.resume, device=args.device,
-                     progress=not args.no_progress, mps=args.mps, wall_limit_s=args.wall_limit)
+    data = run_sweep(
+        sweep,
+        out_dir=out,
+        resume=args.resume,
+        device=args.device,
+        progress=not args.no_progress,
+        mps=args.mps,
+        wall_limit_s=args.wall_limit,
+    )
     states = [e["state"] for e in data["cases"].values()]
     failed = [n for n, e in data["cases"].items() if e["state"] == "failed"]
     left = len(states) - states.count("done") - len(failed)
     from mpi4py import MPI
 
     if MPI.COMM_WORLD.Get_rank() == 0:
-        print(f"sweep {sweep.config.name}: {states.count('done')} done, {len(failed)} failed"
-              + (f", {left} not finished" if left else "") + f" of {len(states)} -> {Path(out) / 'manifest.json'}")
+        print(
+            f"sweep {sweep.config.name}: {states.count('done')} done, {len(failed)} failed"
+            + (f", {left} not finished" if left else "")
+            + f" of {len(states)} -> {Path(out) / 'manifest.json'}"
+        )
         for n in failed:
             print(f"  failed: {n} (traceback in the manifest)")
         if left:
-            print(f"  {left} case(s) stopped or not started (wall limit): go on with "
-                  f"'pdnscd batch {args.sweep} --out {out} --resume'")
+            print(
+                f"  {left} case(s) stopped or not started (wall limit): go on with "
+                f"'pdnscd batch {args.sweep} --out {out} --resume'"
+            )
     return 1 if failed or left else 0

@@ -5,6 +5,7 @@ writes ``crush.h5`` and ``crush.png`` to the output directory; progress on stder
 prints one JSON object on stdout. ``--weibull N`` crushes N grains with eq. 3 toughness in one
 batch and fits the Weibull modulus and characteristic strength by mean rank.
 """
+
 from __future__ import annotations
 
 import math
@@ -25,14 +26,25 @@ def add_arguments(parser) -> None:
     parser.add_argument("config", nargs="?", default=None, help=f"TOML config (default {DEFAULT_CONFIG.name})")
     parser.add_argument("--diameter", type=float, help="grain diameter (m)")
     parser.add_argument("--gc", type=float, help="critical energy release rate G_c (J/m²)")
-    parser.add_argument("--points", type=int,
-                        help="target number of material points, 20 to 4188790 (sets spacing_ratio = (pi/6N)^(1/3))")
+    parser.add_argument(
+        "--points",
+        type=int,
+        help="target number of material points, 20 to 4188790 (sets spacing_ratio = (pi/6N)^(1/3))",
+    )
     parser.add_argument("--spacing-ratio", type=float, help="lattice spacing h/d")
-    parser.add_argument("--horizon-ratio", type=float, help="horizon δ/h (m-convergence: keep δ = m h fixed while h shrinks)")
-    parser.add_argument("--calibrate-strength", type=float, metavar="SIGMA0",
-                        help="find the G_c0 whose Weibull population has this characteristic strength (Pa)")
+    parser.add_argument(
+        "--horizon-ratio", type=float, help="horizon δ/h (m-convergence: keep δ = m h fixed while h shrinks)"
+    )
+    parser.add_argument(
+        "--calibrate-strength",
+        type=float,
+        metavar="SIGMA0",
+        help="find the G_c0 whose Weibull population has this characteristic strength (Pa)",
+    )
     parser.add_argument("--weibull-modulus", type=float, help="Weibull modulus ψ of eq. 3 (weibull.weibull_modulus)")
-    parser.add_argument("--grains", type=int, default=64, help="grains of the --calibrate-strength population (default 64)")
+    parser.add_argument(
+        "--grains", type=int, default=64, help="grains of the --calibrate-strength population (default 64)"
+    )
     parser.add_argument("--mesh", help="watertight grain mesh file (instead of a sphere)")
     parser.add_argument("--seed", type=int, help="random seed (Weibull draws)")
     parser.add_argument("--device", help="Warp device (cpu, cuda:0)")
@@ -126,8 +138,13 @@ def run_crush(cfg, *, n_grains: int = 0, progress: bool = True, source: str | No
     def prog(step, running, forces):
         line.update(f"load step {step + 1:4d}  running {running:4d}/{n}  max force {np.max(forces):9.3f} N")
 
-    results, state, info = crush_grains(model, adr=cfg.solver, options=cfg.loading, progress=prog,
-                                        surface_radius=None if cfg.grain.mesh or flat_platens else 0.5 * d)
+    results, state, info = crush_grains(
+        model,
+        adr=cfg.solver,
+        options=cfg.loading,
+        progress=prog,
+        surface_radius=None if cfg.grain.mesh or flat_platens else 0.5 * d,
+    )
     line.close()
     wall = time.perf_counter() - t0
     for r in results:
@@ -226,15 +243,21 @@ def main(args) -> int:
         if args.json:
             print(dumps(cal))
         else:
-            print(f"calibrated at h/d = {cal['spacing_ratio']:.4g}, delta/h = {cal['horizon_ratio']:.4g} "
-                  f"({cal['grains']} grains, {cal['split']} split, {len(cal['rounds'])} rounds, {cal['device']})")
-            print(f"characteristic strength {cal['characteristic_strength'] / 1e6:.4g} MPa "
-                  f"(target {cal['target_strength'] / 1e6:.4g}), Weibull modulus fit {cal['weibull_modulus_fit']:.3g}")
+            print(
+                f"calibrated at h/d = {cal['spacing_ratio']:.4g}, delta/h = {cal['horizon_ratio']:.4g} "
+                f"({cal['grains']} grains, {cal['split']} split, {len(cal['rounds'])} rounds, {cal['device']})"
+            )
+            print(
+                f"characteristic strength {cal['characteristic_strength'] / 1e6:.4g} MPa "
+                f"(target {cal['target_strength'] / 1e6:.4g}), Weibull modulus fit {cal['weibull_modulus_fit']:.3g}"
+            )
             print("[crushing] values for a scene:")
             print(f"gc0 = {cal['gc0']:.4g}                 # J/m^2")
             print(f"reference_diameter = {cal['reference_diameter']:.4g}  # m")
-            print(f"crushing_coefficient = {cal['crushing_coefficient']:.4g}  # F_c = kappa d^1.5 sqrt(E G_c); "
-                  f"0.8 F_c of a 1 mm grain = {cal['screening_force_1mm']:.3g} N")
+            print(
+                f"crushing_coefficient = {cal['crushing_coefficient']:.4g}  # F_c = kappa d^1.5 sqrt(E G_c); "
+                f"0.8 F_c of a 1 mm grain = {cal['screening_force_1mm']:.3g} N"
+            )
         return 0
 
     # Warp prints its banner and module loads on stdout: keep stdout for the summary only
@@ -252,17 +275,25 @@ def main(args) -> int:
         print(dumps(summary))
     else:
         s = summary
-        print(f"grain: d = {s['diameter'] * 1e3:.4g} mm, {s['n_points']} points, h = {s['spacing'] * 1e6:.1f} um, "
-              f"delta = {s['horizon'] * 1e6:.1f} um, G_c = {s['critical_energy_release_rate']:.4g} J/m^2, "
-              f"s_c = {s['critical_stretch']:.4g}")
+        print(
+            f"grain: d = {s['diameter'] * 1e3:.4g} mm, {s['n_points']} points, h = {s['spacing'] * 1e6:.1f} um, "
+            f"delta = {s['horizon'] * 1e6:.1f} um, G_c = {s['critical_energy_release_rate']:.4g} J/m^2, "
+            f"s_c = {s['critical_stretch']:.4g}"
+        )
         print(f"peak force      {s['peak_force']:.4g} N at closure {s['peak_closure'] * 1e6:.3g} um")
         print(f"strength F/d^2  {s['strength'] / 1e6:.4g} MPa   ({s['stop_reason']})")
         vols = ", ".join(f"{v * 1e9:.4g}" for v in s["fragment_volumes"])
         print(f"fragments       {s['n_fragments']} (volumes mm^3: {vols})")
-        print(f"fines           {s['fines_count']} pieces, {100 * s['fines_fraction']:.2f} % of {s['grain_volume'] * 1e9:.4g} mm^3")
+        print(
+            f"fines           {s['fines_count']} pieces, {100 * s['fines_fraction']:.2f} % of {s['grain_volume'] * 1e9:.4g} mm^3"
+        )
         if "weibull_modulus_fit" in s:
-            print(f"weibull fit     m = {s['weibull_modulus_fit']:.3g}, sigma0 = {s['characteristic_strength_fit'] / 1e6:.4g} MPa "
-                  f"({s['n_grains']} grains, psi = {cfg.weibull.weibull_modulus})")
-        print(f"wall time       {s['wall_time']:.2f} s ({s['load_steps']} load steps, {s['adr_iterations']} ADR iterations, {s['device']})")
+            print(
+                f"weibull fit     m = {s['weibull_modulus_fit']:.3g}, sigma0 = {s['characteristic_strength_fit'] / 1e6:.4g} MPa "
+                f"({s['n_grains']} grains, psi = {cfg.weibull.weibull_modulus})"
+            )
+        print(
+            f"wall time       {s['wall_time']:.2f} s ({s['load_steps']} load steps, {s['adr_iterations']} ADR iterations, {s['device']})"
+        )
         print(f"wrote           {summary['hdf5']}, {summary['plot']}")
     return 0

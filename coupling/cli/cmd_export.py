@@ -6,6 +6,7 @@ network and the walls, one block each at every snapshot (docs/paraview.md). For 
 ``pdnscd crush`` output directory (``crush.h5``) it writes ``crush.xdmf``: the PD points of
 each grain at their deformed positions with damage, fragment index and displacement.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -16,8 +17,11 @@ from geometry.checks import ConfigError
 def add_arguments(parser) -> None:
     parser.add_argument("path", help="a run directory (run.h5), a crush output directory (crush.h5) or one .h5 file")
     parser.add_argument("--every", type=int, default=1, metavar="K", help="every K-th snapshot (the last always)")
-    parser.add_argument("--glyphs", action="store_true",
-                        help="spheres as centre points with a radius (Glyph filter) instead of surfaces: large runs")
+    parser.add_argument(
+        "--glyphs",
+        action="store_true",
+        help="spheres as centre points with a radius (Glyph filter) instead of surfaces: large runs",
+    )
 
 
 def export_path(path, *, every: int = 1, glyphs: bool = False) -> list[Path]:

@@ -7,6 +7,7 @@ summary measures per run). ``--validate`` also writes a markdown report checking
 by claim against the paper (``coupling/post/validation.py``; ``--validation-out PATH``). A figure
 whose data the records lack is skipped with a note.
 """
+
 from __future__ import annotations
 
 import csv
@@ -19,14 +20,24 @@ from geometry.checks import ConfigError
 def add_arguments(parser) -> None:
     parser.add_argument("path", help="a run record (.h5), a run directory or a sweep directory")
     parser.add_argument("--out", default=None, help="output directory (default: PATH/figures)")
-    parser.add_argument("--only", nargs="*", default=None, metavar="FIG",
-                        help="figures to draw, e.g. fig04 fig13 (default: all)")
-    parser.add_argument("--validate", action="store_true",
-                        help="also check the runs claim by claim against the paper and write a markdown "
-                             "report (coupling/post/validation.py)")
-    parser.add_argument("--validation-out", nargs="?", const="docs/validation.md", default=None, metavar="PATH",
-                        help="where --validate writes its report (default: OUT/validation.md; the option "
-                             "without a path: docs/validation.md)")
+    parser.add_argument(
+        "--only", nargs="*", default=None, metavar="FIG", help="figures to draw, e.g. fig04 fig13 (default: all)"
+    )
+    parser.add_argument(
+        "--validate",
+        action="store_true",
+        help="also check the runs claim by claim against the paper and write a markdown "
+        "report (coupling/post/validation.py)",
+    )
+    parser.add_argument(
+        "--validation-out",
+        nargs="?",
+        const="docs/validation.md",
+        default=None,
+        metavar="PATH",
+        help="where --validate writes its report (default: OUT/validation.md; the option "
+        "without a path: docs/validation.md)",
+    )
 
 
 def main(args) -> int:

@@ -12,6 +12,7 @@ uninterrupted run.
 A fresh run into a directory that already holds a run is refused unless ``--overwrite``
 (docs/run_directory.md).
 """
+
 from __future__ import annotations
 
 import sys
@@ -25,16 +26,26 @@ def add_arguments(parser) -> None:
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
     parser.add_argument("--out", default=None, help="output directory (default runs/<scene name>)")
     parser.add_argument("--device", default=None, help="Warp device (cpu, cuda:0); default [nscd].device")
-    parser.add_argument("--resume", action="store_true",
-                        help="continue the run in --out from its last checkpoint (else its last intact snapshot); "
-                             "a finished run is left as it is; an empty --out starts fresh")
-    parser.add_argument("--overwrite", action="store_true",
-                        help="replace the run --out already holds (without it a fresh run into such a directory "
-                             "is refused)")
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in --out from its last checkpoint (else its last intact snapshot); "
+        "a finished run is left as it is; an empty --out starts fresh",
+    )
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the run --out already holds (without it a fresh run into such a directory is refused)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     parser.add_argument("--no-viz", action="store_true", help="do not write the ParaView run.xdmf at the end")
-    parser.add_argument("--wall-limit", type=float, default=None, metavar="S",
-                        help="stop cleanly (with a checkpoint) before S wall seconds; --resume goes on")
+    parser.add_argument(
+        "--wall-limit",
+        type=float,
+        default=None,
+        metavar="S",
+        help="stop cleanly (with a checkpoint) before S wall seconds; --resume goes on",
+    )
 
 
 def main(args) -> int:
@@ -49,8 +60,15 @@ def main(args) -> int:
     out = Path(args.out) if args.out else Path("runs") / scene.name
     if args.resume and args.overwrite:
         raise ConfigError("--resume and --overwrite exclude each other (continue the run, or replace it)")
-    summary = run_scene(scene, out_dir=out, resume=args.resume, progress=not args.no_progress,
-                        device=args.device, wall_limit_s=args.wall_limit, overwrite=args.overwrite)
+    summary = run_scene(
+        scene,
+        out_dir=out,
+        resume=args.resume,
+        progress=not args.no_progress,
+        device=args.device,
+        wall_limit_s=args.wall_limit,
+        overwrite=args.overwrite,
+    )
     if not args.no_viz:
         from coupling.io import paraview
 

@@ -5,10 +5,10 @@ V/V_hull, equivalent diameter (6V/π)^(1/3) (m) and the extents along the princi
 inertia (m, largest first; the intermediate one is the sieve size). Mesh units are taken as
 metres. A missing, unreadable or open mesh is a ConfigError (exit status 2).
 """
+
 from __future__ import annotations
 
 from coupling.io.jsonio import dumps
-
 
 
 def add_arguments(parser) -> None:

@@ -6,6 +6,7 @@ the check). Every table row is one key the loader accepts: its type, default, un
 range (read from the range checks in the dataclass's ``__post_init__``) and the field's
 comment.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -26,34 +27,69 @@ DOC_PATH = Path(__file__).resolve().parents[2] / "docs" / "scene_reference.md"
 
 #: units of the scene keys (SI); keys not listed are dimensionless, counts, names or flags
 UNITS = {
-    "specimen.diameter": "m", "specimen.d_min": "m", "specimen.d_max": "m", "specimen.diameters": "m",
-    "specimen.box_width": "m", "specimen.consolidation_wall_speed": "m/s", "specimen.agitation_speed": "m/s",
-    "specimen.max_consolidation_steps": "steps", "specimen.min_consolidation_steps": "steps",
+    "specimen.diameter": "m",
+    "specimen.d_min": "m",
+    "specimen.d_max": "m",
+    "specimen.diameters": "m",
+    "specimen.box_width": "m",
+    "specimen.consolidation_wall_speed": "m/s",
+    "specimen.agitation_speed": "m/s",
+    "specimen.max_consolidation_steps": "steps",
+    "specimen.min_consolidation_steps": "steps",
     "specimen.agitation_steps": "steps",
-    "material.density": "kg/m³", "material.young_modulus": "Pa",
-    "nscd.dt": "s", "nscd.tolerance": "m/s (velocity change)",
-    "triaxial.sigma3": "Pa", "triaxial.platen_velocity": "m/s", "triaxial.wall_density": "kg/m³",
-    "triaxial.wall_thickness": "m", "triaxial.wall_speed_limit": "m/s", "triaxial.stress_smoothing_steps": "steps",
-    "triaxial.stress_sample_steps": "steps", "triaxial.relax_steps_before_shear": "steps",
-    "output.interval_steps": "steps", "output.snapshot_steps": "steps", "output.progress_seconds": "s",
+    "material.density": "kg/m³",
+    "material.young_modulus": "Pa",
+    "nscd.dt": "s",
+    "nscd.tolerance": "m/s (velocity change)",
+    "triaxial.sigma3": "Pa",
+    "triaxial.platen_velocity": "m/s",
+    "triaxial.wall_density": "kg/m³",
+    "triaxial.wall_thickness": "m",
+    "triaxial.wall_speed_limit": "m/s",
+    "triaxial.stress_smoothing_steps": "steps",
+    "triaxial.stress_sample_steps": "steps",
+    "triaxial.relax_steps_before_shear": "steps",
+    "output.interval_steps": "steps",
+    "output.snapshot_steps": "steps",
+    "output.progress_seconds": "s",
     "checkpoint.every_seconds": "s",
-    "crushing.screening_interval_steps": "steps", "crushing.relax_steps": "steps", "crushing.min_diameter": "m",
-    "crushing.gc0": "J/m²", "crushing.reference_diameter": "m", "crushing.convex_diameter": "m",
+    "crushing.screening_interval_steps": "steps",
+    "crushing.relax_steps": "steps",
+    "crushing.min_diameter": "m",
+    "crushing.gc0": "J/m²",
+    "crushing.reference_diameter": "m",
+    "crushing.convex_diameter": "m",
     "crushing.decomposition_time_limit": "s",
-    "pd.loading_rate": "N/s", "pd.load_step_time": "s",
-    "grain.diameter": "m", "material.youngs_modulus": "Pa", "material.critical_energy_release_rate": "J/m²",
+    "pd.loading_rate": "N/s",
+    "pd.load_step_time": "s",
+    "grain.diameter": "m",
+    "material.youngs_modulus": "Pa",
+    "material.critical_energy_release_rate": "J/m²",
     "weibull.reference_diameter": "m",
 }
 
 
 def _scene_sections():
     from coupling.breakage.hook import CrushingConfig, PdConfig
-    from coupling.sim.scene import (CheckpointConfig, MaterialConfig, NscdConfig, OutputConfig, SpecimenConfig,
-                                TriaxialConfig)
+    from coupling.sim.scene import (
+        CheckpointConfig,
+        MaterialConfig,
+        NscdConfig,
+        OutputConfig,
+        SpecimenConfig,
+        TriaxialConfig,
+    )
 
-    return [("specimen", SpecimenConfig), ("material", MaterialConfig), ("nscd", NscdConfig),
-            ("triaxial", TriaxialConfig), ("output", OutputConfig), ("checkpoint", CheckpointConfig),
-            ("crushing", CrushingConfig), ("pd", PdConfig)]
+    return [
+        ("specimen", SpecimenConfig),
+        ("material", MaterialConfig),
+        ("nscd", NscdConfig),
+        ("triaxial", TriaxialConfig),
+        ("output", OutputConfig),
+        ("checkpoint", CheckpointConfig),
+        ("crushing", CrushingConfig),
+        ("pd", PdConfig),
+    ]
 
 
 def _crush_sections():
@@ -62,8 +98,14 @@ def _crush_sections():
     from pd.model import Discretisation
     from pd.solver import ADROptions
 
-    return [("grain", GrainConfig), ("material", CrushMaterialConfig), ("discretisation", Discretisation),
-            ("solver", ADROptions), ("loading", CrushOptions), ("weibull", WeibullConfig)]
+    return [
+        ("grain", GrainConfig),
+        ("material", CrushMaterialConfig),
+        ("discretisation", Discretisation),
+        ("solver", ADROptions),
+        ("loading", CrushOptions),
+        ("weibull", WeibullConfig),
+    ]
 
 
 def _sweep_sections():
@@ -223,8 +265,9 @@ def _type_name(tp) -> str:
     if tp is None:
         return ""
     if isinstance(tp, type):
-        return {"str": "string", "bool": "bool", "int": "int", "float": "float", "list": "list",
-                "dict": "table"}.get(tp.__name__, tp.__name__)
+        return {"str": "string", "bool": "bool", "int": "int", "float": "float", "list": "list", "dict": "table"}.get(
+            tp.__name__, tp.__name__
+        )
     return str(tp).replace("typing.", "")
 
 
@@ -251,16 +294,24 @@ def _table(section: str, cls) -> list[str]:
     comments, ranges = _comments(cls), _ranges(cls)
     doc = inspect.getdoc(cls) or ""
     first = doc.split("\n\n")[0].replace("\n", " ")
-    rows = [f"### `[{section}]`" if section else "### top level", "", first, "",
-            "| key | type | default | units | allowed | description |", "|---|---|---|---|---|---|"]
+    rows = [
+        f"### `[{section}]`" if section else "### top level",
+        "",
+        first,
+        "",
+        "| key | type | default | units | allowed | description |",
+        "|---|---|---|---|---|---|",
+    ]
     for f in dataclasses.fields(cls):
         if not f.init or dataclasses.is_dataclass(hints.get(f.name)):
             continue
         dotted = f"{section}.{f.name}" if section else f.name
         # a trailing "(word N)" development note in a field comment is not reference text
         desc = re.sub(r"\s*\([a-z]+ \d+\)$", "", comments.get(f.name, "")).replace("|", "\\|")
-        rows.append(f"| `{f.name}` | {_type_name(hints.get(f.name)).replace('|', 'or')} | `{_default(f)}` | {UNITS.get(dotted, '')} | "
-                    f"{ranges.get(f.name, '')} | {desc} |")
+        rows.append(
+            f"| `{f.name}` | {_type_name(hints.get(f.name)).replace('|', 'or')} | `{_default(f)}` | {UNITS.get(dotted, '')} | "
+            f"{ranges.get(f.name, '')} | {desc} |"
+        )
     rows.append("")
     return rows
 
@@ -270,14 +321,25 @@ def generate() -> str:
     from coupling.io.crush_records import DEPRECATED_KEYS
     from coupling.sim.scene import KNOWN_EFFECTS, Scene
 
-    out = ["# Scene, crush and sweep file reference", "",
-           "<!-- generated by `python -m coupling.cli.docgen` from the config dataclasses; do not edit by hand -->", "",
-           "Every key the loaders accept, with its type, default, SI units and allowed range. A key not listed",
-           "here is rejected with a one-line error naming the key, the file and the known keys (exit status 2).",
-           "Ranges are those checked when the file is loaded: `[a, b]` inclusive, `(a, b)` exclusive.", "",
-           "## Scene files (`pdnscd run SCENE.toml`, the base scene of a sweep)", ""]
-    top = [f for f in dataclasses.fields(Scene) if f.init and not dataclasses.is_dataclass(
-        typing.get_type_hints(Scene).get(f.name)) and f.name not in ("crushing", "pd")]
+    out = [
+        "# Scene, crush and sweep file reference",
+        "",
+        "<!-- generated by `python -m coupling.cli.docgen` from the config dataclasses; do not edit by hand -->",
+        "",
+        "Every key the loaders accept, with its type, default, SI units and allowed range. A key not listed",
+        "here is rejected with a one-line error naming the key, the file and the known keys (exit status 2).",
+        "Ranges are those checked when the file is loaded: `[a, b]` inclusive, `(a, b)` exclusive.",
+        "",
+        "## Scene files (`pdnscd run SCENE.toml`, the base scene of a sweep)",
+        "",
+    ]
+    top = [
+        f
+        for f in dataclasses.fields(Scene)
+        if f.init
+        and not dataclasses.is_dataclass(typing.get_type_hints(Scene).get(f.name))
+        and f.name not in ("crushing", "pd")
+    ]
     out += ["### top level", "", "| key | type | default | allowed |", "|---|---|---|---|"]
     allowed = {"seed": "[0, 2⁶³ − 1], integer", "effects": "list of effect names (below)", "name": "any string"}
     hints = typing.get_type_hints(Scene)
@@ -285,22 +347,34 @@ def generate() -> str:
         out.append(f"| `{f.name}` | {_type_name(hints.get(f.name))} | `{_default(f)}` | {allowed.get(f.name, '')} |")
     out += ["", "Effects (`effects = [...]`):", "", "| effect | what it switches on |", "|---|---|"]
     out += [f"| `{k}` | {v} |" for k, v in KNOWN_EFFECTS.items()]
-    out += ["", "`[crushing]` and `[pd]` are accepted only with the `crushing` effect; E, ν and ρ of the PD",
-            "analyses are the scene's `[material]` values.", ""]
+    out += [
+        "",
+        "`[crushing]` and `[pd]` are accepted only with the `crushing` effect; E, ν and ρ of the PD",
+        "analyses are the scene's `[material]` values.",
+        "",
+    ]
     for section, cls in SECTIONS():
         out += _table(section, cls)
-    out += ["## Crush files (`pdnscd crush [CONFIG]`; default `coupling/data/crush_default.toml`)", "",
-            "Top level: `seed` (int, default `0`), `device` (string, default `\"cpu\"`), `output_dir` "
-            "(string, default `\"crush_out\"`).", ""]
+    out += [
+        "## Crush files (`pdnscd crush [CONFIG]`; default `coupling/data/crush_default.toml`)",
+        "",
+        'Top level: `seed` (int, default `0`), `device` (string, default `"cpu"`), `output_dir` '
+        '(string, default `"crush_out"`).',
+        "",
+    ]
     for section, cls in CRUSH_SECTIONS():
         out += _table(section, cls)
     if DEPRECATED_KEYS:
         out += ["Deprecated names, still read with a warning:", ""]
         out += [f"- `[{s}] {old}` → `{new}`" for (s, old), new in sorted(DEPRECATED_KEYS.items())]
         out.append("")
-    out += ["## Sweep files (`pdnscd batch SWEEP.toml`)", "",
-            "`[sweep]` below; `[parameters]` maps dotted scene keys (or `crushable`) to lists of values; `[set]`",
-            "sets scene keys for every case (docs/batch.md).", ""]
+    out += [
+        "## Sweep files (`pdnscd batch SWEEP.toml`)",
+        "",
+        "`[sweep]` below; `[parameters]` maps dotted scene keys (or `crushable`) to lists of values; `[set]`",
+        "sets scene keys for every case (docs/batch.md).",
+        "",
+    ]
     for section, cls in SWEEP_SECTIONS():
         out += _table(section, cls)
     return "\n".join(out).rstrip() + "\n"

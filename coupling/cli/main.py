@@ -7,6 +7,7 @@ Each subcommand lives in its own module ``coupling/cli/cmd_<name>.py`` exposing
 dependencies (Warp kernels, PD, CoACD) inside ``main`` so that a command pays only for
 what it uses: ``pdnscd run`` of a non-crushable scene never imports :mod:`pd`.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -62,8 +63,12 @@ def mpi_world_size(environ=None) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pdnscd", description=__doc__.splitlines()[0].split(": ", 1)[1])
     parser.add_argument("--version", action="version", version=f"pdnscd {package_version()}")
-    parser.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"),
-                        help="messages on stderr (default info; progress lines are info)")
+    parser.add_argument(
+        "--log-level",
+        default="info",
+        choices=("debug", "info", "warning", "error"),
+        help="messages on stderr (default info; progress lines are info)",
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name, (modname, helptext) in COMMANDS.items():
@@ -82,9 +87,12 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging(args.log_level)
     size = mpi_world_size()
     if size > 1 and args.command not in MPI_COMMANDS:
-        print(f"pdnscd {args.command}: error: started as one of {size} MPI processes, but '{args.command}' runs "
-              f"in one process (allowed under mpirun: {', '.join(sorted(MPI_COMMANDS))}); run it without mpirun, "
-              "or sweep cases with 'mpirun -n K pdnscd batch SWEEP.toml'", file=sys.stderr)
+        print(
+            f"pdnscd {args.command}: error: started as one of {size} MPI processes, but '{args.command}' runs "
+            f"in one process (allowed under mpirun: {', '.join(sorted(MPI_COMMANDS))}); run it without mpirun, "
+            "or sweep cases with 'mpirun -n K pdnscd batch SWEEP.toml'",
+            file=sys.stderr,
+        )
         return 2
     try:
         return int(args._module.main(args) or 0)

@@ -1,4 +1,5 @@
 """Atomic file writes: a reader sees the old file or the new one, never a part."""
+
 from __future__ import annotations
 
 import os

@@ -6,6 +6,7 @@ scene never passes silently. Range checks live in each dataclass's ``__post_init
 (:mod:`geometry.checks`); a :class:`~geometry.checks.ConfigError` raised there is re-raised
 with the key's full dotted path and the file name.
 """
+
 from __future__ import annotations
 
 import dataclasses

@@ -8,6 +8,7 @@ HDF5 layout (``crush.h5``): root attrs ``config`` (JSON), ``summary`` (JSON); gr
 ``critical_energy_release_rate`` (J/m²), ``stop_reason``. Every dataset has a ``units``
 attribute (:data:`CRUSH_UNITS`). ``crush.xdmf`` (:func:`export_crush_xdmf`) shows the points.
 """
+
 from __future__ import annotations
 
 import json
@@ -21,12 +22,31 @@ from pd.crushing import CrushOptions
 from pd.model import Discretisation, Material
 from pd.solver import ADROptions
 
-__all__ = ["GrainConfig", "WeibullConfig", "CrushMaterialConfig", "CrushConfig", "DEPRECATED_KEYS", "write_hdf5", "write_plot", "is_crush_file",
-           "export_crush_xdmf", "CRUSH_UNITS"]
+__all__ = [
+    "GrainConfig",
+    "WeibullConfig",
+    "CrushMaterialConfig",
+    "CrushConfig",
+    "DEPRECATED_KEYS",
+    "write_hdf5",
+    "write_plot",
+    "is_crush_file",
+    "export_crush_xdmf",
+    "CRUSH_UNITS",
+]
 
 #: ``units`` attribute of every dataset of a grain group in ``crush.h5`` ("1": dimensionless, "count": a number)
-CRUSH_UNITS = {"closure": "m", "force": "N", "iterations": "count", "broken_bonds": "count", "points": "m",
-               "displacement": "m", "damage": "1", "fragment": "index", "fragment_volumes": "m^3"}
+CRUSH_UNITS = {
+    "closure": "m",
+    "force": "N",
+    "iterations": "count",
+    "broken_bonds": "count",
+    "points": "m",
+    "displacement": "m",
+    "damage": "1",
+    "fragment": "index",
+    "fragment_volumes": "m^3",
+}
 
 
 @dataclass(kw_only=True)
@@ -82,8 +102,12 @@ class CrushMaterialConfig:
         """The :class:`pd.model.Material` of these values, with ``changes`` (e.g. a drawn G_c)."""
         from geometry.checks import ConfigError
 
-        kw = dict(youngs_modulus=self.young_modulus, poisson_ratio=self.poisson_ratio, density=self.density,
-                  critical_energy_release_rate=self.critical_energy_release_rate)
+        kw = dict(
+            youngs_modulus=self.young_modulus,
+            poisson_ratio=self.poisson_ratio,
+            density=self.density,
+            critical_energy_release_rate=self.critical_energy_release_rate,
+        )
         kw.update(changes)
         try:
             return Material(**kw)
@@ -109,12 +133,16 @@ def apply_deprecated_keys(data: dict, *, source: str) -> dict:
             if new in table:
                 raise ConfigError(f"{sect}.{old} and {sect}.{new} both given in {source}; keep {sect}.{new}")
             table[new] = table.pop(old)
-            warnings.warn(f"{source}: {sect}.{old} is deprecated, use {sect}.{new} (as in scene files)",
-                          DeprecationWarning, stacklevel=3)
+            warnings.warn(
+                f"{source}: {sect}.{old} is deprecated, use {sect}.{new} (as in scene files)",
+                DeprecationWarning,
+                stacklevel=3,
+            )
             from coupling.io.progress import get_logger
 
-            get_logger("config").warning("%s: %s.%s is deprecated, use %s.%s (as in scene files)", source, sect,
-                                         old, sect, new)
+            get_logger("config").warning(
+                "%s: %s.%s is deprecated, use %s.%s (as in scene files)", source, sect, old, sect, new
+            )
     return data
 
 
@@ -199,13 +227,20 @@ def export_crush_xdmf(h5_path, xdmf_path=None) -> Path:
     rel_viz = os.path.relpath(viz_path, xdmf_path.parent)
     rel_h5 = os.path.relpath(h5_path, xdmf_path.parent)
     root = ET.Element("Xdmf", Version="3.0")
-    coll = ET.SubElement(ET.SubElement(root, "Domain"), "Grid", Name="crush", GridType="Collection",
-                         CollectionType="Spatial")
+    coll = ET.SubElement(
+        ET.SubElement(root, "Domain"), "Grid", Name="crush", GridType="Collection", CollectionType="Spatial"
+    )
 
     def item(parent, fname, ds):
         kind = {"f": "Float", "i": "Int", "u": "UInt"}[ds.dtype.kind]
-        di = ET.SubElement(parent, "DataItem", Dimensions=" ".join(map(str, ds.shape)), NumberType=kind,
-                           Precision=str(ds.dtype.itemsize), Format="HDF")
+        di = ET.SubElement(
+            parent,
+            "DataItem",
+            Dimensions=" ".join(map(str, ds.shape)),
+            NumberType=kind,
+            Precision=str(ds.dtype.itemsize),
+            Format="HDF",
+        )
         di.text = f"{fname}:{ds.name}"
 
     with h5py.File(h5_path, "r") as f, h5py.File(viz_path, "w") as viz:
@@ -218,14 +253,16 @@ def export_crush_xdmf(h5_path, xdmf_path=None) -> Path:
             cur.attrs["units"] = "m"
             cells = vg.create_dataset("cells", data=np.arange(n, dtype=np.int32))
             grid = ET.SubElement(coll, "Grid", Name=name, GridType="Uniform")
-            topo = ET.SubElement(grid, "Topology", TopologyType="Polyvertex", NumberOfElements=str(n),
-                                 NodesPerElement="1")
+            topo = ET.SubElement(
+                grid, "Topology", TopologyType="Polyvertex", NumberOfElements=str(n), NodesPerElement="1"
+            )
             item(topo, rel_viz, cells)
             item(ET.SubElement(grid, "Geometry", GeometryType="XYZ"), rel_viz, cur)
-            for field in ("damage", "fragment", "displacement"):
-                ds = g[field]
-                at = ET.SubElement(grid, "Attribute", Name=field, AttributeType="Scalar" if ds.ndim == 1 else "Vector",
-                                   Center="Node")
+            for name in ("damage", "fragment", "displacement"):
+                ds = g[name]
+                at = ET.SubElement(
+                    grid, "Attribute", Name=name, AttributeType="Scalar" if ds.ndim == 1 else "Vector", Center="Node"
+                )
                 item(at, rel_h5, ds)
     ET.indent(root)
     atomic_write_text(xdmf_path, '<?xml version="1.0" ?>\n' + ET.tostring(root, encoding="unicode") + "\n")
@@ -241,7 +278,9 @@ def write_plot(path, results, diameter: float) -> None:
 
     fig, ax = plt.subplots(figsize=(5.0, 3.6), dpi=120)
     for g, r in enumerate(results):
-        ax.plot(np.r_[0.0, r.closure] * 1e6, np.r_[0.0, r.force], lw=1.2, label=None if len(results) > 8 else f"grain {g}")
+        ax.plot(
+            np.r_[0.0, r.closure] * 1e6, np.r_[0.0, r.force], lw=1.2, label=None if len(results) > 8 else f"grain {g}"
+        )
     ax.set_xlabel("platen closure (µm)")
     ax.set_ylabel("platen force (N)")
     ax.set_title(f"PD crushing, d = {diameter * 1e3:.3g} mm")

@@ -4,6 +4,7 @@ Python's :func:`json.dumps` writes ``NaN`` and ``Infinity``, which are not JSON 
 ``jq``, JavaScript and many JSON readers reject. :func:`dumps` converts them (and numpy
 scalars/arrays, tuples, paths, dataclasses) first and then refuses any that remain.
 """
+
 from __future__ import annotations
 
 import dataclasses

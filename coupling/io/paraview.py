@@ -25,6 +25,7 @@ Inputs are plain numpy arrays named like the :class:`nscd.model.Model` attribute
 ``convex_face_vertex_start/count``, ``convex_face_vertices``) and per snapshot
 ``body_q`` (n, 7).
 """
+
 from __future__ import annotations
 
 import math
@@ -128,7 +129,11 @@ class ShapeSurfaces:
         sb = np.asarray(sphere_body, dtype=np.int64).reshape(-1)
         if sb.size:
             r = np.asarray(sphere_radius, dtype=np.float64).reshape(-1)
-            off = np.zeros((sb.size, 3)) if sphere_offset is None else np.asarray(sphere_offset, np.float64).reshape(-1, 3)
+            off = (
+                np.zeros((sb.size, 3))
+                if sphere_offset is None
+                else np.asarray(sphere_offset, np.float64).reshape(-1, 3)
+            )
             tv, tf = _icosphere(subdivisions)
             pts.append((tv[None, :, :] * r[:, None, None] + off[:, None, :]).reshape(-1, 3))
             pbody.append(np.repeat(sb, tv.shape[0]))
@@ -145,7 +150,7 @@ class ShapeSurfaces:
             base = sum(p.shape[0] for p in pts)
             # piece vertices are copied in piece order, so local index k of piece j → new index
             new_start = base + np.concatenate(([0], np.cumsum(vc)[:-1]))
-            pts.append(np.concatenate([verts[vs[j]: vs[j] + vc[j]] for j in range(pb.size)]))
+            pts.append(np.concatenate([verts[vs[j] : vs[j] + vc[j]] for j in range(pb.size)]))
             pbody.append(np.repeat(pb, vc))
             rows = np.concatenate([np.arange(ts[j], ts[j] + tc[j]) for j in range(pb.size)])
             owner = np.repeat(np.arange(pb.size), tc)
@@ -155,10 +160,18 @@ class ShapeSurfaces:
             tris.append(local + new_start[owner][:, None])
             tbody.append(pb[owner])
         if not pts:
-            return cls(points=np.zeros((0, 3)), point_body=np.zeros(0, np.int64),
-                       triangles=np.zeros((0, 3), np.int64), triangle_body=np.zeros(0, np.int64))
-        return cls(points=np.concatenate(pts), point_body=np.concatenate(pbody),
-                   triangles=np.concatenate(tris), triangle_body=np.concatenate(tbody))
+            return cls(
+                points=np.zeros((0, 3)),
+                point_body=np.zeros(0, np.int64),
+                triangles=np.zeros((0, 3), np.int64),
+                triangle_body=np.zeros(0, np.int64),
+            )
+        return cls(
+            points=np.concatenate(pts),
+            point_body=np.concatenate(pbody),
+            triangles=np.concatenate(tris),
+            triangle_body=np.concatenate(tbody),
+        )
 
     @classmethod
     def from_tables(cls, tables: dict, *, subdivisions: int = 1, bodies: np.ndarray | None = None) -> "ShapeSurfaces":
@@ -186,20 +199,27 @@ class ShapeSurfaces:
             for s in cvx:
                 if vc[s] < 4 or fc[s] < 4:
                     raise ValueError(f"convex shape {s} has {vc[s]} vertices and {fc[s]} faces: not a closed hull")
-                v = cverts[vs[s]: vs[s] + vc[s]]
+                v = cverts[vs[s] : vs[s] + vc[s]]
                 verts.append(quat_rotate(np.broadcast_to(xf[s, 3:], (v.shape[0], 4)), v) + xf[s, :3])
-                loops = [fv[fvs[f]: fvs[f] + fvc[f]] for f in range(fs[s], fs[s] + fc[s])]
+                loops = [fv[fvs[f] : fvs[f] + fvc[f]] for f in range(fs[s], fs[s] + fc[s])]
                 t = polygons_to_triangles(loops)
                 tris.append(t)
                 vstart.append(nv), vcount.append(v.shape[0]), tstart.append(nt), tcount.append(t.shape[0])
                 nv += v.shape[0]
                 nt += t.shape[0]
         return cls.from_parts(
-            sphere_body=shape_body[sph], sphere_radius=radius[sph], sphere_offset=xf[sph, :3],
-            piece_body=shape_body[cvx], piece_vertices=np.concatenate(verts) if verts else None,
-            piece_vertex_start=vstart, piece_vertex_count=vcount,
+            sphere_body=shape_body[sph],
+            sphere_radius=radius[sph],
+            sphere_offset=xf[sph, :3],
+            piece_body=shape_body[cvx],
+            piece_vertices=np.concatenate(verts) if verts else None,
+            piece_vertex_start=vstart,
+            piece_vertex_count=vcount,
             piece_triangles=np.concatenate(tris) if tris else None,
-            piece_triangle_start=tstart, piece_triangle_count=tcount, subdivisions=subdivisions)
+            piece_triangle_start=tstart,
+            piece_triangle_count=tcount,
+            subdivisions=subdivisions,
+        )
 
     def world_points(self, body_q: np.ndarray) -> np.ndarray:
         """World coordinates of the surface vertices for body poses ``body_q`` (n, 7)."""
@@ -260,8 +280,11 @@ def snapshot_geometry(
         end_b = np.where(is_grain[b][:, None], bq[b, :3], p)
         pts = np.empty((2 * a.size, 3))
         pts[0::2], pts[1::2] = end_a, end_b
-        fn = (np.einsum("ij,ij->i", f, np.asarray(contact_normal, np.float64).reshape(-1, 3))
-              if contact_normal is not None else np.linalg.norm(f, axis=1))
+        fn = (
+            np.einsum("ij,ij->i", f, np.asarray(contact_normal, np.float64).reshape(-1, 3))
+            if contact_normal is not None
+            else np.linalg.norm(f, axis=1)
+        )
         out["contacts"] = {
             "points": pts,
             "cells": np.arange(2 * a.size, dtype=np.int64).reshape(-1, 2),
@@ -274,8 +297,9 @@ def snapshot_geometry(
 
 
 # --------------------------------------------------------------------------- HDF5 + XDMF
-def write_step(viz, index: int, *, time: float, strain: float | None, geometry: dict,
-               previous: dict | None = None) -> dict:
+def write_step(
+    viz, index: int, *, time: float, strain: float | None, geometry: dict, previous: dict | None = None
+) -> dict:
     """Write one snapshot's grids (from :func:`snapshot_geometry`) to ``/steps/<index>`` of an
     open h5py file: points float32 (m), cells int32, data float32/int32.
 
@@ -304,8 +328,12 @@ def write_step(viz, index: int, *, time: float, strain: float | None, geometry: 
             elif arr.dtype.kind in "iub":
                 arr = arr.astype(np.int32)
             prev = previous.get((part, key))
-            if prev is not None and prev[0].shape == arr.shape and prev[0].dtype == arr.dtype \
-                    and np.array_equal(prev[0], arr):
+            if (
+                prev is not None
+                and prev[0].shape == arr.shape
+                and prev[0].dtype == arr.dtype
+                and np.array_equal(prev[0], arr)
+            ):
                 pg[key] = prev[1]  # hard link: same data, no copy
                 written[(part, key)] = prev
                 continue
@@ -314,8 +342,12 @@ def write_step(viz, index: int, *, time: float, strain: float | None, geometry: 
     return written
 
 
-_TOPOLOGY = {"bodies": ("Triangle", 3), "centres": ("Polyvertex", 1), "contacts": ("Polyline", 2),
-             "walls": ("Quadrilateral", 4)}
+_TOPOLOGY = {
+    "bodies": ("Triangle", 3),
+    "centres": ("Polyvertex", 1),
+    "contacts": ("Polyline", 2),
+    "walls": ("Quadrilateral", 4),
+}
 
 
 def box_walls(wall_position, axes=None) -> dict[str, np.ndarray]:
@@ -326,18 +358,31 @@ def box_walls(wall_position, axes=None) -> dict[str, np.ndarray]:
     x, y, z = w[0:2], w[2:4], w[4:6]
     rhs = np.array([[x[i], y[j], z[k]] for k in (0, 1) for j in (0, 1) for i in (0, 1)])  # corner ijk → 4k+2j+i
     pts = np.linalg.solve(E, rhs.T).T
-    quads = np.array([[0, 4, 6, 2], [1, 3, 7, 5],   # x−, x+
-                      [0, 1, 5, 4], [2, 6, 7, 3],   # y−, y+
-                      [0, 2, 3, 1], [4, 5, 7, 6]],  # z−, z+
-                     dtype=np.int64)
+    quads = np.array(
+        [
+            [0, 4, 6, 2],
+            [1, 3, 7, 5],  # x−, x+
+            [0, 1, 5, 4],
+            [2, 6, 7, 3],  # y−, y+
+            [0, 2, 3, 1],
+            [4, 5, 7, 6],
+        ],  # z−, z+
+        dtype=np.int64,
+    )
     return {"points": pts, "cells": quads, "wall": np.arange(6, dtype=np.int32)}
 
 
 def _data_item(parent, h5name: str, ds) -> None:
     kind = ds.dtype.kind
     nt = {"f": "Float", "i": "Int", "u": "UInt"}[kind]
-    di = ET.SubElement(parent, "DataItem", Dimensions=" ".join(map(str, ds.shape)), NumberType=nt,
-                       Precision=str(ds.dtype.itemsize), Format="HDF")
+    di = ET.SubElement(
+        parent,
+        "DataItem",
+        Dimensions=" ".join(map(str, ds.shape)),
+        NumberType=nt,
+        Precision=str(ds.dtype.itemsize),
+        Format="HDF",
+    )
     di.text = f"{h5name}:{ds.name}"
 
 
@@ -354,7 +399,9 @@ def write_xdmf(viz_path: str | Path, xdmf_path: str | Path | None = None) -> Pat
     import h5py
 
     viz_path = Path(viz_path)
-    xdmf_path = Path(xdmf_path) if xdmf_path is not None else viz_path.with_name(viz_path.name.replace(".viz.h5", "") + ".xdmf")
+    xdmf_path = (
+        Path(xdmf_path) if xdmf_path is not None else viz_path.with_name(viz_path.name.replace(".viz.h5", "") + ".xdmf")
+    )
     rel = os.path.relpath(viz_path, xdmf_path.parent)
     root = ET.Element("Xdmf", Version="3.0", attrib={"xmlns:xi": "http://www.w3.org/2001/XInclude"})
     domain = ET.SubElement(root, "Domain")
@@ -362,12 +409,16 @@ def write_xdmf(viz_path: str | Path, xdmf_path: str | Path | None = None) -> Pat
     with h5py.File(viz_path, "r") as f:
         steps = sorted(f["steps"].keys()) if "steps" in f else []
         present = [p for p in PARTS if any(p in f["steps"][k] for k in steps)]
-        series = {p: ET.SubElement(run, "Grid", Name=p, GridType="Collection", CollectionType="Temporal")
-                  for p in present}
+        series = {
+            p: ET.SubElement(run, "Grid", Name=p, GridType="Collection", CollectionType="Temporal") for p in present
+        }
         for key in steps:
             g = f["steps"][key]
-            fields = {"time": float(g.attrs["time"]), "axial_strain": float(g.attrs.get("strain", np.nan)),
-                      "step": int(g.attrs.get("step", int(key)))}
+            fields = {
+                "time": float(g.attrs["time"]),
+                "axial_strain": float(g.attrs.get("strain", np.nan)),
+                "step": int(g.attrs.get("step", int(key))),
+            }
             for part in present:
                 if part not in g:
                     continue
@@ -375,8 +426,13 @@ def write_xdmf(viz_path: str | Path, xdmf_path: str | Path | None = None) -> Pat
                 ttype, npe = _TOPOLOGY[part]
                 grid = ET.SubElement(series[part], "Grid", Name=part, GridType="Uniform")
                 ET.SubElement(grid, "Time", Value=repr(fields["time"]))
-                topo = ET.SubElement(grid, "Topology", TopologyType=ttype, NumberOfElements=str(pg["cells"].shape[0]),
-                                     NodesPerElement=str(npe))
+                topo = ET.SubElement(
+                    grid,
+                    "Topology",
+                    TopologyType=ttype,
+                    NumberOfElements=str(pg["cells"].shape[0]),
+                    NodesPerElement=str(npe),
+                )
                 _data_item(topo, rel, pg["cells"])
                 geo = ET.SubElement(grid, "Geometry", GeometryType="XYZ")
                 _data_item(geo, rel, pg["points"])
@@ -385,14 +441,24 @@ def write_xdmf(viz_path: str | Path, xdmf_path: str | Path | None = None) -> Pat
                         continue
                     ds = pg[name]
                     center = "Node" if part == "centres" else "Cell"
-                    at = ET.SubElement(grid, "Attribute", Name=name, AttributeType="Scalar" if ds.ndim == 1 else "Vector",
-                                       Center=center)
+                    at = ET.SubElement(
+                        grid,
+                        "Attribute",
+                        Name=name,
+                        AttributeType="Scalar" if ds.ndim == 1 else "Vector",
+                        Center=center,
+                    )
                     _data_item(at, rel, ds)
                 for name, value in fields.items():  # field data (one value per grid): time (s), ε1, step
                     at = ET.SubElement(grid, "Attribute", Name=name, AttributeType="Scalar", Center="Grid")
-                    di = ET.SubElement(at, "DataItem", Dimensions="1", Format="XML",
-                                       NumberType="Int" if isinstance(value, int) else "Float",
-                                       Precision="4" if isinstance(value, int) else "8")
+                    di = ET.SubElement(
+                        at,
+                        "DataItem",
+                        Dimensions="1",
+                        Format="XML",
+                        NumberType="Int" if isinstance(value, int) else "Float",
+                        Precision="4" if isinstance(value, int) else "8",
+                    )
                     di.text = repr(value) if math.isfinite(value) else "nan"
     ET.indent(root)
     atomic_write_text(xdmf_path, '<?xml version="1.0" ?>\n' + ET.tostring(root, encoding="unicode") + "\n")
@@ -491,14 +557,22 @@ def surfaces_from_snapshot(snap: dict, *, subdivisions: int = 1, spheres: bool =
             tc = np.asarray(shapes["face_count"], dtype=np.int64)
             tri_all = faces
         else:
-            tris = [hull_triangles(verts[vs[j]: vs[j] + vc[j]]) for j in range(piece_body_id.size)]
+            tris = [hull_triangles(verts[vs[j] : vs[j] + vc[j]]) for j in range(piece_body_id.size)]
             tc = np.array([t.shape[0] for t in tris], dtype=np.int64)
             ts = np.concatenate(([0], np.cumsum(tc)[:-1]))
             tri_all = np.concatenate(tris)
-        kw = dict(piece_body=index, piece_vertices=verts, piece_vertex_start=vs, piece_vertex_count=vc,
-                  piece_triangles=tri_all, piece_triangle_start=ts, piece_triangle_count=tc)
-    return ShapeSurfaces.from_parts(sphere_body=sph, sphere_radius=np.asarray(bodies["radius"], np.float64)[sph],
-                                    subdivisions=subdivisions, **kw)
+        kw = dict(
+            piece_body=index,
+            piece_vertices=verts,
+            piece_vertex_start=vs,
+            piece_vertex_count=vc,
+            piece_triangles=tri_all,
+            piece_triangle_start=ts,
+            piece_triangle_count=tc,
+        )
+    return ShapeSurfaces.from_parts(
+        sphere_body=sph, sphere_radius=np.asarray(bodies["radius"], np.float64)[sph], subdivisions=subdivisions, **kw
+    )
 
 
 def _index_of(ids: np.ndarray, query: np.ndarray, what: str) -> np.ndarray:
@@ -513,8 +587,14 @@ def _index_of(ids: np.ndarray, query: np.ndarray, what: str) -> np.ndarray:
     return order[pos] if query.size else np.zeros(0, np.int64)
 
 
-def snapshot_to_viz(snap: dict, *, subdivisions: int = 1, surfaces: ShapeSurfaces | None = None,
-                    spheres: str = "surface", zero_force_contacts: bool = False) -> dict:
+def snapshot_to_viz(
+    snap: dict,
+    *,
+    subdivisions: int = 1,
+    surfaces: ShapeSurfaces | None = None,
+    spheres: str = "surface",
+    zero_force_contacts: bool = False,
+) -> dict:
     """The grids of one records snapshot (:func:`snapshot_geometry` output plus walls).
 
     Contacts that carry no force (speculative contacts of the swept collision margin, the
@@ -541,8 +621,13 @@ def snapshot_to_viz(snap: dict, *, subdivisions: int = 1, surfaces: ShapeSurface
         pad = n  # a virtual body index for walls: never a grain
         a = np.where(known[0], _index_of(ids, np.where(known[0], a_id, ids[0]), "contacts/body_a"), pad)
         b = np.where(known[1], _index_of(ids, np.where(known[1], b_id, ids[0]), "contacts/body_b"), pad)
-        kw = dict(contact_body_a=a, contact_body_b=b, contact_point=c["point"], contact_force=c["force"],
-                  contact_normal=c.get("normal"))
+        kw = dict(
+            contact_body_a=a,
+            contact_body_b=b,
+            contact_point=c["point"],
+            contact_force=c["force"],
+            contact_normal=c.get("normal"),
+        )
         pos = np.vstack([pos, np.zeros((1, 3))])
         quat = np.vstack([quat, [[0.0, 0.0, 0.0, 1.0]]])
     gen = np.asarray(bodies.get("generation", np.zeros(n)), np.int32)
@@ -553,8 +638,9 @@ def snapshot_to_viz(snap: dict, *, subdivisions: int = 1, surfaces: ShapeSurface
     radius = np.asarray(bodies["radius"], np.float64)
     if "volume" in bodies:  # polyhedra (radius 0): the equivalent sphere's radius, for glyphs
         radius = np.where(radius > 0, radius, np.cbrt(3.0 * np.asarray(bodies["volume"], np.float64) / (4.0 * np.pi)))
-    geo = snapshot_geometry(surfaces, body_q=body_q, grains=np.arange(n), radius=radius,
-                            generation=pad(gen), breakages=pad(brk), **kw)
+    geo = snapshot_geometry(
+        surfaces, body_q=body_q, grains=np.arange(n), radius=radius, generation=pad(gen), breakages=pad(brk), **kw
+    )
     geo["bodies"]["id"] = ids[geo["bodies"]["body"]]
     geo["centres"]["id"] = ids
     if "parent" in bodies:
@@ -577,12 +663,25 @@ def placeholder_contacts(geo: dict) -> dict[str, np.ndarray]:
     read by every XDMF reader)."""
     c = np.asarray(geo["centres"]["points"], np.float64).reshape(-1, 3)
     p = c.mean(axis=0) if c.size else np.zeros(3)
-    return {"points": np.stack([p, p]), "cells": np.array([[0, 1]], np.int64), "body_a": np.array([-1], np.int64),
-            "body_b": np.array([-1], np.int64), "force": np.zeros(1), "normal_force": np.zeros(1)}
+    return {
+        "points": np.stack([p, p]),
+        "cells": np.array([[0, 1]], np.int64),
+        "body_a": np.array([-1], np.int64),
+        "body_b": np.array([-1], np.int64),
+        "force": np.zeros(1),
+        "normal_force": np.zeros(1),
+    }
 
 
-def export_run(h5_path: str | Path, *, subdivisions: int = 1, xdmf_path: str | Path | None = None,
-               every: int = 1, spheres: str = "surface", progress: bool = False) -> Path:
+def export_run(
+    h5_path: str | Path,
+    *,
+    subdivisions: int = 1,
+    xdmf_path: str | Path | None = None,
+    every: int = 1,
+    spheres: str = "surface",
+    progress: bool = False,
+) -> Path:
     """Write ``<run>.viz.h5`` and ``<run>.xdmf`` for the snapshots of a run's records file.
 
     ``every``: every k-th snapshot (the last always); ``spheres``: ``"surface"`` (icospheres
@@ -618,8 +717,9 @@ def export_run(h5_path: str | Path, *, subdivisions: int = 1, xdmf_path: str | P
                 geo = snapshot_to_viz(snap, subdivisions=subdivisions, spheres=spheres)
                 if "contacts" not in geo:
                     geo["contacts"] = placeholder_contacts(geo)
-                previous = write_step(viz, index, time=float(at.get("time", step)), strain=strain, geometry=geo,
-                                      previous=previous)
+                previous = write_step(
+                    viz, index, time=float(at.get("time", step)), strain=strain, geometry=geo, previous=previous
+                )
                 viz[f"steps/{index:06d}"].attrs["step"] = int(step)
                 if progress:
                     from coupling.io.progress import get_logger

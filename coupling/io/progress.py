@@ -9,6 +9,7 @@ carriage returns. An unknown remaining time is printed as ``ETA --``, never ``na
 ``pdnscd`` loggers go to whatever ``sys.stderr`` is at the time of the message (so a batch
 case's redirected stderr, its ``run.log``, receives them).
 """
+
 from __future__ import annotations
 
 import logging
@@ -16,8 +17,15 @@ import math
 import sys
 import time
 
-__all__ = ["ProgressLine", "setup_logging", "format_eta", "stderr_is_terminal", "LOGGER_NAME", "activity",
-           "report_activity"]
+__all__ = [
+    "ProgressLine",
+    "setup_logging",
+    "format_eta",
+    "stderr_is_terminal",
+    "LOGGER_NAME",
+    "activity",
+    "report_activity",
+]
 
 LOGGER_NAME = "pdnscd"
 
@@ -84,8 +92,16 @@ class ProgressLine:
     stderr at each call) can be forced for tests.
     """
 
-    def __init__(self, label: str, *, enabled: bool = True, every: float = 0.5, log_seconds: float = 30.0,
-                 terminal: bool | None = None, logger: logging.Logger | None = None):
+    def __init__(
+        self,
+        label: str,
+        *,
+        enabled: bool = True,
+        every: float = 0.5,
+        log_seconds: float = 30.0,
+        terminal: bool | None = None,
+        logger: logging.Logger | None = None,
+    ):
         self.label = label
         self.enabled = enabled
         self.every = float(every)

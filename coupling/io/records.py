@@ -27,6 +27,7 @@ checksum filter: a damaged chunk is reported (:class:`RecordsError`, naming the 
 of being read back silently. Files that are not HDF5, truncated or otherwise unreadable are
 reported the same way (docs/run_directory.md).
 """
+
 from __future__ import annotations
 
 import json
@@ -38,8 +39,20 @@ import numpy as np
 from coupling.io.units import units_of
 from geometry.checks import ConfigError
 
-__all__ = ["RecordsWriter", "RecordsError", "open_h5", "read_series", "read_events", "list_snapshots", "read_snapshot",
-           "read_scene_dict", "verify_records", "record_position", "FORMAT", "SNAPSHOT_POSITION"]
+__all__ = [
+    "RecordsWriter",
+    "RecordsError",
+    "open_h5",
+    "read_series",
+    "read_events",
+    "list_snapshots",
+    "read_snapshot",
+    "read_scene_dict",
+    "verify_records",
+    "record_position",
+    "FORMAT",
+    "SNAPSHOT_POSITION",
+]
 
 FORMAT = "pdnscd-records-1"
 
@@ -57,7 +70,9 @@ class RecordsError(ConfigError):
 def _reason(exc: BaseException) -> str:
     """The first line of an h5py/OS error, without its error-stack noise."""
     text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-    return text.replace("Unable to synchronously open file", "cannot open").replace("Unable to open file", "cannot open")
+    return text.replace("Unable to synchronously open file", "cannot open").replace(
+        "Unable to open file", "cannot open"
+    )
 
 
 def open_h5(path: str | Path, mode: str = "r", *, what: str = "records file"):
@@ -98,7 +113,6 @@ class RecordsWriter:
     """Writes one run's records file; ``mode="w"`` new, ``"a"`` append (resume)."""
 
     def __init__(self, path: str | Path, *, mode: str = "w", scene_dict: dict | None = None):
-        import h5py
 
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -200,7 +214,10 @@ class RecordsWriter:
             elif isinstance(value, (float, np.floating)):
                 dtype, v = "f8", float(value)
             else:
-                dtype, v = h5py.string_dtype(), json.dumps(np.asarray(value).tolist() if hasattr(value, "shape") else value)
+                dtype, v = (
+                    h5py.string_dtype(),
+                    json.dumps(np.asarray(value).tolist() if hasattr(value, "shape") else value),
+                )
             if col not in g:
                 ds = _create(g, col, shape=(n,), maxshape=(None,), dtype=dtype, chunks=(64,))
                 ds.attrs["units"] = units_of(f"events/{table}/{col}")
@@ -307,7 +324,9 @@ def read_snapshot(path: str | Path, step: int | None = None, *, h5=None) -> dict
         try:
             d = get(g[name])
         except (OSError, KeyError, RuntimeError) as exc:
-            raise RecordsError(f"records file {path}: snapshot at step {int(name)} is damaged ({_reason(exc)})") from None
+            raise RecordsError(
+                f"records file {path}: snapshot at step {int(name)} is damaged ({_reason(exc)})"
+            ) from None
         d["attrs"] = {k: (v.item() if hasattr(v, "item") else v) for k, v in g[name].attrs.items()}
         return d
     finally:

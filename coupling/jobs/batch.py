@@ -16,6 +16,7 @@ A case with ``[sweep] ranks_per_case > 1`` runs on a rank group whose leader run
 and whose other ranks serve its PD work (:class:`coupling.parallel.WorkPool`). The sweep
 file, its cases and the manifest are :mod:`coupling.jobs.sweep`'s.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -52,8 +53,16 @@ WALL_LIMIT_START_SHARE = 0.9
 
 
 # --------------------------------------------------------------------------- runners
-def run_scene_case(scene: dict, *, out_dir: Path, resume: bool, progress: bool, device: str, source: str,
-                   wall_limit_s: float | None = None) -> dict:
+def run_scene_case(
+    scene: dict,
+    *,
+    out_dir: Path,
+    resume: bool,
+    progress: bool,
+    device: str,
+    source: str,
+    wall_limit_s: float | None = None,
+) -> dict:
     """Default runner: build :class:`coupling.sim.scene.Scene` and call :func:`coupling.jobs.run.run_scene`."""
     from coupling.io.config_io import from_dict
     from coupling.jobs.run import run_scene
@@ -61,8 +70,15 @@ def run_scene_case(scene: dict, *, out_dir: Path, resume: bool, progress: bool, 
 
     sc = from_dict(Scene, scene, source=source)
     # the manifest owns the case directories: a case that has not run yet replaces whatever is there
-    return run_scene(sc, out_dir=out_dir, resume=resume, progress=progress, device=device, overwrite=not resume,
-                     wall_limit_s=wall_limit_s)
+    return run_scene(
+        sc,
+        out_dir=out_dir,
+        resume=resume,
+        progress=progress,
+        device=device,
+        overwrite=not resume,
+        wall_limit_s=wall_limit_s,
+    )
 
 
 def _resolve(spec: str) -> Callable:
@@ -137,8 +153,10 @@ def mps_warning(devices: Sequence[str], mine: str, *, running: bool) -> str | No
     k = sum(1 for d in devices if d == mine)
     if k < 2:
         return None
-    return (f"warning: {k} ranks share {mine} without CUDA MPS (no control pipe in {mps_pipe_directory()}): "
-            f"their kernels time-slice; start it with 'nvidia-cuda-mps-control -d' or run pdnscd batch --mps")
+    return (
+        f"warning: {k} ranks share {mine} without CUDA MPS (no control pipe in {mps_pipe_directory()}): "
+        f"their kernels time-slice; start it with 'nvidia-cuda-mps-control -d' or run pdnscd batch --mps"
+    )
 
 
 def start_mps(env=None, *, wait_s: float = 10.0) -> bool:
@@ -162,8 +180,9 @@ def start_mps(env=None, *, wait_s: float = 10.0) -> bool:
     t0 = time.monotonic()
     while not mps_running(env):
         if time.monotonic() - t0 > wait_s:
-            raise ConfigError(f"--mps: no MPS control pipe in {mps_pipe_directory(env)} {wait_s:g} s after "
-                              f"'{MPS_CONTROL} -d'")
+            raise ConfigError(
+                f"--mps: no MPS control pipe in {mps_pipe_directory(env)} {wait_s:g} s after '{MPS_CONTROL} -d'"
+            )
         time.sleep(0.05)
     return True
 
@@ -207,8 +226,17 @@ def _log(msg: str) -> None:
     _batch_logger().info(msg)
 
 
-def _execute(runner: Callable, sweep: Sweep, name: str, out_dir: Path, resume: bool, device: str, progress: bool,
-             log_to_file: bool, deadline: float | None = None):
+def _execute(
+    runner: Callable,
+    sweep: Sweep,
+    name: str,
+    out_dir: Path,
+    resume: bool,
+    device: str,
+    progress: bool,
+    log_to_file: bool,
+    deadline: float | None = None,
+):
     """Run one case; returns ``("done", summary, elapsed)``, ``("stopped", summary, elapsed)`` (its
     wall limit, ``deadline`` on :func:`time.monotonic`, stopped it) or ``("failed", traceback, elapsed)``."""
     case = sweep.case(name)
@@ -224,8 +252,9 @@ def _execute(runner: Callable, sweep: Sweep, name: str, out_dir: Path, resume: b
             stack.enter_context(contextlib.redirect_stderr(fh))
         try:
             kw = {} if deadline is None else {"wall_limit_s": max(deadline - time.monotonic(), 0.0)}
-            summary = runner(case.scene, out_dir=case_dir, resume=resume, progress=progress, device=device, source=source,
-                             **kw)
+            summary = runner(
+                case.scene, out_dir=case_dir, resume=resume, progress=progress, device=device, source=source, **kw
+            )
         except Exception:  # a failing case must not stop the sweep
             tb = traceback.format_exc()
             if log_to_file:
@@ -266,9 +295,11 @@ def _report(manifest: Manifest, name: str, status: str, payload, elapsed: float,
     else:
         manifest.mark_failed(name, payload, elapsed)
     c = manifest.counts()
-    _log(f"case {name} {status} on rank {rank} in {elapsed:.1f} s "
-         f"[{c['done']} done, {c['failed']} failed, {c['stopped']} stopped, {c['running']} running, "
-         f"{c['pending']} pending]")
+    _log(
+        f"case {name} {status} on rank {rank} in {elapsed:.1f} s "
+        f"[{c['done']} done, {c['failed']} failed, {c['stopped']} stopped, {c['running']} running, "
+        f"{c['pending']} pending]"
+    )
 
 
 def run_sweep(
@@ -300,8 +331,17 @@ def run_sweep(
     if wall_limit_s is not None and not float(wall_limit_s) > 0:
         raise ConfigError(f"--wall-limit = {wall_limit_s!r} must be > 0 s")
     with contextlib.ExitStack() as stack:
-        return _run_sweep(sweep, out_dir=out_dir, resume=resume, device=device, progress=progress, comm=comm,
-                          stack=stack, mps=mps, wall_limit_s=wall_limit_s)
+        return _run_sweep(
+            sweep,
+            out_dir=out_dir,
+            resume=resume,
+            device=device,
+            progress=progress,
+            comm=comm,
+            stack=stack,
+            mps=mps,
+            wall_limit_s=wall_limit_s,
+        )
 
 
 @contextlib.contextmanager
@@ -321,8 +361,9 @@ def sweep_lock(out_dir: Path):
         except OSError:
             fh.seek(0)
             holder = fh.read().strip() or "unknown"
-            raise ConfigError(f"another pdnscd batch is running on {out_dir} ({holder}); wait for it to end "
-                              f"or use another --out") from None
+            raise ConfigError(
+                f"another pdnscd batch is running on {out_dir} ({holder}); wait for it to end or use another --out"
+            ) from None
         fh.seek(0)
         fh.truncate()
         fh.write(f"pid {os.getpid()} on {socket.gethostname()} since {_now()}\n")
@@ -391,8 +432,9 @@ def _run_sweep(sweep, *, out_dir, resume, device, progress, comm, stack, mps=Fal
                 break
             resumed = manifest.mark_running(name, 0)
             _log(f"case {name} {'resumes' if resumed else 'starts'} on rank 0 ({dev})")
-            status, payload, elapsed = _execute(runner, sweep, name, out_dir, resumed, dev, progress, False,
-                                                deadline=deadline)
+            status, payload, elapsed = _execute(
+                runner, sweep, name, out_dir, resumed, dev, progress, False, deadline=deadline
+            )
             _report(manifest, name, status, payload, elapsed, 0)
         return manifest.data
 
@@ -404,11 +446,13 @@ def _run_sweep(sweep, *, out_dir, resume, device, progress, comm, stack, mps=Fal
     thread = None
     if rank == 0:
         todo = manifest.todo([c.name for c in sweep.cases])
-        _log(f"sweep {sweep.config.name}: {len(sweep.cases)} cases, {len(todo)} to run, {size} ranks"
-             + (f" in {n_groups} groups of up to {G}" if G > 1 else ""))
-        thread = threading.Thread(target=_dispatch, args=(bcomm, manifest, todo, n_groups, start_by),
-                                  name="pdnscd-dispatch",
-                                  daemon=True)
+        _log(
+            f"sweep {sweep.config.name}: {len(sweep.cases)} cases, {len(todo)} to run, {size} ranks"
+            + (f" in {n_groups} groups of up to {G}" if G > 1 else "")
+        )
+        thread = threading.Thread(
+            target=_dispatch, args=(bcomm, manifest, todo, n_groups, start_by), name="pdnscd-dispatch", daemon=True
+        )
         thread.start()
     if not leader:
         WorkPool(group).serve()  # PD work of the cases this group's leader runs
@@ -423,8 +467,9 @@ def _run_sweep(sweep, *, out_dir, resume, device, progress, comm, stack, mps=Fal
                 if msg[0] == "stop":
                     break
                 _, name, resumed = msg
-                status, payload, elapsed = _execute(runner, sweep, name, out_dir, resumed, dev, progress, True,
-                                                    deadline=deadline)
+                status, payload, elapsed = _execute(
+                    runner, sweep, name, out_dir, resumed, dev, progress, True, deadline=deadline
+                )
                 result = (name, status, payload, elapsed)
     if thread is not None:
         thread.join()

@@ -28,6 +28,7 @@ Hook in a run loop (``state`` is whatever dict the loop can rebuild itself from)
             records_h5.flush()
             ck.save(current_state(), strain=eps1, step=step, records=records_h5)
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -123,7 +124,10 @@ def _plain(value: Any) -> Any:
 
 
 def _json_rng(state: dict) -> dict:
-    return {k: (_json_rng(v) if isinstance(v, dict) else (int(v) if isinstance(v, (np.integer,)) else v)) for k, v in state.items()}
+    return {
+        k: (_json_rng(v) if isinstance(v, dict) else (int(v) if isinstance(v, (np.integer,)) else v))
+        for k, v in state.items()
+    }
 
 
 def _read(obj) -> Any:
@@ -217,8 +221,10 @@ def load_state(path: str | Path) -> tuple[dict, dict]:
             if digest is not None:
                 digest = digest.decode() if isinstance(digest, bytes) else str(digest)
                 if _content_digest(f) != digest:
-                    raise CheckpointError(f"checkpoint {path} does not match its SHA-256 checksum (changed or damaged "
-                                          "after it was written)")
+                    raise CheckpointError(
+                        f"checkpoint {path} does not match its SHA-256 checksum (changed or damaged "
+                        "after it was written)"
+                    )
             raw = f["meta"][()]
             meta = json.loads(raw.decode() if isinstance(raw, bytes) else raw)
             state = _read(f["state"])
@@ -256,7 +262,7 @@ def rewind_records(h5, position: dict) -> dict:
         keep = set(groups[gpath])
         for name in list(g.keys()):
             if name not in keep:
-                full = (gpath.rstrip("/") + "/" + name)
+                full = gpath.rstrip("/") + "/" + name
                 del g[name]
                 removed["objects"].append(full)
     for dpath, n in position.get("lengths", {}).items():
@@ -369,8 +375,11 @@ SMALL_ARRAY = 64
 def _solver_extra(solver, in_snapshot: dict) -> dict:
     import warp as wp
 
-    return {k: v.numpy().copy() for k, v in vars(solver).items()
-            if isinstance(v, wp.array) and k not in in_snapshot and (v.size <= SMALL_ARRAY or k.startswith("prev_"))}
+    return {
+        k: v.numpy().copy()
+        for k, v in vars(solver).items()
+        if isinstance(v, wp.array) and k not in in_snapshot and (v.size <= SMALL_ARRAY or k.startswith("prev_"))
+    }
 
 
 def _load_solver_extra(solver, saved: dict) -> None:
@@ -411,8 +420,15 @@ class RunCheckpoint:
 
     FILE = "checkpoint.h5"
 
-    def __init__(self, out_dir: str | Path, scene, *, every_strain: float | None = None,
-                 every_seconds: float | None = None, clock: Callable[[], float] = time.monotonic):
+    def __init__(
+        self,
+        out_dir: str | Path,
+        scene,
+        *,
+        every_strain: float | None = None,
+        every_seconds: float | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ):
         cfg = getattr(scene, "checkpoint", None)
         if isinstance(cfg, dict):
             cfg = CheckpointConfig(**cfg)
@@ -445,11 +461,20 @@ class RunCheckpoint:
     def save(self, run, hooks=()) -> Path:
         """Checkpoint ``run`` now (call at an output-interval boundary)."""
         snap = run.sim.snapshot()
-        state = {"sim": snap, "protocol": run.protocol.state(), "hooks": self._hook_states(hooks),
-                 "solver_extra": _solver_extra(run.sim.solver, snap.get("solver", {}))}
+        state = {
+            "sim": snap,
+            "protocol": run.protocol.state(),
+            "hooks": self._hook_states(hooks),
+            "solver_extra": _solver_extra(run.sim.solver, snap.get("solver", {})),
+        }
         fsync_h5(run.records.h5)  # the records first (durable), then the checkpoint (atomic rename)
-        return self.ck.save(state, strain=run.strain, step=run.step, records=run.records.h5,
-                            meta={"scene_sha256": scene_hash(run.scene)})
+        return self.ck.save(
+            state,
+            strain=run.strain,
+            step=run.step,
+            records=run.records.h5,
+            meta={"scene_sha256": scene_hash(run.scene)},
+        )
 
     def maybe_save(self, run, hooks=()) -> bool:
         """Save when due (strain or wall time) and ``run.step`` is an output-interval boundary."""
@@ -501,8 +526,12 @@ def snapshot_run_state(snap: dict) -> tuple[dict, dict | None]:
     from coupling.io.records import SNAPSHOT_POSITION
 
     sim = {k: snap[k] for k in ("bodies", "shapes", "walls", "solver", "clock") if k in snap}
-    state = {"sim": sim, "protocol": json.loads(snap["attrs"]["protocol_json"]), "hooks": snap.get("hooks", {}),
-             "solver_extra": snap.get("solver_extra", {})}
+    state = {
+        "sim": sim,
+        "protocol": json.loads(snap["attrs"]["protocol_json"]),
+        "hooks": snap.get("hooks", {}),
+        "solver_extra": snap.get("solver_extra", {}),
+    }
     raw = snap.get(SNAPSHOT_POSITION)
     position = None
     if raw is not None:
@@ -529,8 +558,11 @@ def restore_run(scene, state: dict, records, hooks=(), *, device=None, position:
     bd = snap["bodies"]
     radius = np.asarray(bd["radius"], np.float64)
     d = np.where(radius > 0, 2.0 * radius, np.cbrt(6.0 * np.asarray(bd["volume"], np.float64) / np.pi))
-    sp = Specimen(positions=np.asarray(bd["position"], np.float64), diameters=d,
-                  wall_position=np.asarray(snap["walls"]["position"], np.float64))
+    sp = Specimen(
+        positions=np.asarray(bd["position"], np.float64),
+        diameters=d,
+        wall_position=np.asarray(snap["walls"]["position"], np.float64),
+    )
     sim = Simulation.from_specimen(scene, sp, device=device)
     sim.restore(snap)  # exact: bodies, poses, velocities, walls (with their masses), warm start
     _load_solver_extra(sim.solver, state.get("solver_extra", {}))

@@ -14,6 +14,7 @@ The shear loop itself is :class:`ShearLoop` (step, hooks, series rows, snapshots
 checkpoints, optional deadline, :class:`ShearObserver` callbacks): ``run_scene`` and
 benchmarks/paper_case.py both shear with it.
 """
+
 from __future__ import annotations
 
 import json
@@ -23,15 +24,20 @@ from pathlib import Path
 import numpy as np
 
 from coupling.io.jsonio import dumps
-from coupling.jobs.checkpoint import (CheckpointError, RunCheckpoint, _solver_extra, restore_run, scene_hash,
-                                      snapshot_run_state)
+from coupling.jobs.checkpoint import (
+    CheckpointError,
+    RunCheckpoint,
+    _solver_extra,
+    restore_run,
+    scene_hash,
+    snapshot_run_state,
+)
 from coupling.sim.scene import changed_scene_keys, scene_to_dict
 from coupling.sim.simulation import NWALLS, Simulation, quiet_warp
 from coupling.triaxial.specimen import prepare_specimen
 from geometry.checks import ConfigError
 
 __all__ = ["TriaxialRun", "ShearLoop", "ShearObserver", "hooks_due", "hooks_due_next", "run_scene"]
-
 
 
 def _due_at(hooks, shear_steps: int) -> list:
@@ -137,9 +143,19 @@ class ShearLoop:
     a hook raises (the exception goes on to the caller).
     """
 
-    def __init__(self, run: TriaxialRun, *, hooks=None, checkpoint=None, progress=None, max_steps: int | None = None,
-                 deadline: float | None = None, pd_guard: float = 1.5, first_pd_estimate: float = 0.0,
-                 observer: ShearObserver | None = None):
+    def __init__(
+        self,
+        run: TriaxialRun,
+        *,
+        hooks=None,
+        checkpoint=None,
+        progress=None,
+        max_steps: int | None = None,
+        deadline: float | None = None,
+        pd_guard: float = 1.5,
+        first_pd_estimate: float = 0.0,
+        observer: ShearObserver | None = None,
+    ):
         self.run = run
         self.hooks = list(run.hooks if hooks is None else hooks)
         self.checkpoint = checkpoint
@@ -181,8 +197,11 @@ class ShearLoop:
             need = self.pd_guard * last if last is not None else self.first_pd_estimate
             if left < need:
                 name = getattr(h, "call_name", type(h).__name__)
-                basis = (f"last PD {name} took {last:.1f} s" if last is not None
-                         else f"first PD batch estimated at {self.first_pd_estimate:.0f} s")
+                basis = (
+                    f"last PD {name} took {last:.1f} s"
+                    if last is not None
+                    else f"first PD batch estimated at {self.first_pd_estimate:.0f} s"
+                )
                 return f"before the {name} at step {self.run.sim.step_index + 1} ({basis}, {left:.1f} s left)"
         return None
 
@@ -286,9 +305,12 @@ class _Progress:
         el = now - self.t0
         eta = el * (self.target - strain) / done if done > 0 else None
         bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
-        self.line.update(f"[{bar}] e1 {strain:6.2%}  s1 {row['sigma1'] / 1e6:7.3f}  s2 {row['sigma2'] / 1e6:7.3f}  "
-                         f"s3 {row['sigma3'] / 1e6:7.3f} MPa  b {row['b']:+.3f}  ev {row['eps_v']:+.3%}  "
-                         f"elapsed {el:6.0f} s  {format_eta(eta)}", force=force)
+        self.line.update(
+            f"[{bar}] e1 {strain:6.2%}  s1 {row['sigma1'] / 1e6:7.3f}  s2 {row['sigma2'] / 1e6:7.3f}  "
+            f"s3 {row['sigma3'] / 1e6:7.3f} MPa  b {row['b']:+.3f}  ev {row['eps_v']:+.3%}  "
+            f"elapsed {el:6.0f} s  {format_eta(eta)}",
+            force=force,
+        )
 
     def note(self, text: str) -> None:
         self.line.note(text)
@@ -309,8 +331,10 @@ class _ProgressObserver(ShearObserver):
             from coupling.io.progress import activity
 
             name = getattr(hook, "call_name", type(hook).__name__)
-            self.bar.line.update(f"{name} at step {loop.run.sim.step_index} (PD batch of the loaded grains) ...",
-                                 force=self.bar.line.terminal)
+            self.bar.line.update(
+                f"{name} at step {loop.run.sim.step_index} (PD batch of the loaded grains) ...",
+                force=self.bar.line.terminal,
+            )
             # the PD batch's load steps report here (coupling.breakage.pd_exchange: report_activity)
             if self._activity is not None:  # a previous call that raised
                 self._activity.__exit__(None, None, None)
@@ -322,8 +346,10 @@ class _ProgressObserver(ShearObserver):
             self._activity = None
         if getattr(hook, "may_run_long", False) and isinstance(info, dict) and info.get("candidates", 0):
             name = getattr(hook, "call_name", type(hook).__name__)
-            self.bar.note(f"{name} at step {loop.run.sim.step_index}: {info['candidates']} grain(s) analysed by PD, "
-                          f"{info.get('broken', 0)} broken into {info.get('children', 0)} piece(s), {wall_s:.1f} s")
+            self.bar.note(
+                f"{name} at step {loop.run.sim.step_index}: {info['candidates']} grain(s) analysed by PD, "
+                f"{info.get('broken', 0)} broken into {info.get('children', 0)} piece(s), {wall_s:.1f} s"
+            )
 
 
 def _scene_dict(scene) -> dict:
@@ -381,7 +407,8 @@ def check_memory(scene) -> None:
             raise ConfigError(
                 f"specimen.count = {scene.specimen.count} needs at least {need[where] / 2**30:.1f} GiB of {where} "
                 f"memory ({'nscd.device = ' + repr(scene.nscd.device) if where == 'device' else 'RAM'}), "
-                f"{free[where] / 2**30:.1f} GiB are free: use fewer grains or a larger machine")
+                f"{free[where] / 2**30:.1f} GiB are free: use fewer grains or a larger machine"
+            )
 
 
 def available_devices() -> list[str]:
@@ -443,12 +470,23 @@ def _restore_from_snapshot(scene, records, hooks, device):
             records.truncate_series(int(snap["attrs"]["series_rows"]))
             records.delete_snapshots_after(step)
         return restore_run(scene, state, records, hooks, device=device, position=position)
-    raise ConfigError(f"--resume: {records.path} holds no intact snapshot to resume from; --overwrite starts the "
-                      "run again")
+    raise ConfigError(
+        f"--resume: {records.path} holds no intact snapshot to resume from; --overwrite starts the run again"
+    )
 
 
-def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, device=None, hooks=(),
-              max_steps: int | None = None, wall_limit_s: float | None = None, overwrite: bool = False) -> dict:
+def run_scene(
+    scene,
+    *,
+    out_dir,
+    resume: bool = False,
+    progress: bool = True,
+    device=None,
+    hooks=(),
+    max_steps: int | None = None,
+    wall_limit_s: float | None = None,
+    overwrite: bool = False,
+) -> dict:
     """Run one scene: specimen (prepared or loaded) → shear to ``triaxial.target_strain``.
 
     Output ``out_dir/<output.file>`` (records, docs/records.md) and ``out_dir/specimen.h5``;
@@ -493,14 +531,18 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
         held.append(own_specimen)
     if resume and not path.exists():
         if ckpt.exists:
-            raise ConfigError(f"--resume: {out_dir} holds {ckpt.path.name} but not its records file "
-                              f"{scene.output.file}; --overwrite starts the run again")
+            raise ConfigError(
+                f"--resume: {out_dir} holds {ckpt.path.name} but not its records file "
+                f"{scene.output.file}; --overwrite starts the run again"
+            )
         _note(f"--resume: {out_dir} holds no run ({scene.output.file}); starting fresh")
         resume = False
     elif not resume and held:
         if not overwrite:
-            raise ConfigError(f"--out {out_dir} already holds a run ({', '.join(p.name for p in held)}): --resume "
-                              "continues it, --overwrite replaces it, or choose another --out")
+            raise ConfigError(
+                f"--out {out_dir} already holds a run ({', '.join(p.name for p in held)}): --resume "
+                "continues it, --overwrite replaces it, or choose another --out"
+            )
         for p in (path, ckpt.path, path.with_suffix(".xdmf"), path.with_name(path.stem + ".viz.h5"), own_specimen):
             if p.exists() and p.resolve() != specimen_source:
                 p.unlink()
@@ -510,12 +552,16 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
             changed = changed_scene_keys(stored_scene, scene)
             if changed:
                 keys = ", ".join(changed[:10]) + (f" and {len(changed) - 10} more" if len(changed) > 10 else "")
-                raise ConfigError(f"--resume: the scene differs from the one {path} was run with in "
-                                  f"{keys} (a resume may change only [output] and the device); "
-                                  "--overwrite starts the run again, or choose another --out")
+                raise ConfigError(
+                    f"--resume: the scene differs from the one {path} was run with in "
+                    f"{keys} (a resume may change only [output] and the device); "
+                    "--overwrite starts the run again, or choose another --out"
+                )
         if stored_summary is not None and stored_summary.get("finished"):
-            _note(f"--resume: the run in {out_dir} is already finished (step {stored_summary.get('steps')}); "
-                  "nothing to do")
+            _note(
+                f"--resume: the run in {out_dir} is already finished (step {stored_summary.get('steps')}); "
+                "nothing to do"
+            )
             return stored_summary
         if snapshots == 0 and not ckpt.exists:  # stopped before its first snapshot: nothing to go on from
             _note(f"--resume: {path} holds no snapshot yet (the run stopped before its first); starting fresh")
@@ -570,8 +616,14 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
     if restored:
         _log_resume(records, sim, source=resumed_from)
     bar = _Progress(enabled=progress, target=scene.triaxial.target_strain, every=scene.output.progress_seconds)
-    loop = ShearLoop(run, checkpoint=ckpt, progress=bar, max_steps=max_steps, deadline=deadline,
-                     observer=_ProgressObserver(bar) if progress else None)
+    loop = ShearLoop(
+        run,
+        checkpoint=ckpt,
+        progress=bar,
+        max_steps=max_steps,
+        deadline=deadline,
+        observer=_ProgressObserver(bar) if progress else None,
+    )
     try:
         if not restored:
             # the consolidated specimen (series row 0 is written after one interval), with the
@@ -579,8 +631,14 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
             _write_snapshot(run, contacts=getattr(specimen, "contacts", None))
         loop.shear()
         loop.finish()
-        summary = summarize(records, scene=scene, wall_time=time.perf_counter() - t_start,
-                            grains=len(sim.bodies), specimen=specimen, steps=sim.step_index)
+        summary = summarize(
+            records,
+            scene=scene,
+            wall_time=time.perf_counter() - t_start,
+            grains=len(sim.bodies),
+            specimen=specimen,
+            steps=sim.step_index,
+        )
         summary["output"] = str(path)
         summary["finished"] = bool(protocol.finished())
         summary["stopped"] = loop.stopped
@@ -590,8 +648,13 @@ def run_scene(scene, *, out_dir, resume: bool = False, progress: bool = True, de
         if scene.has("crushing"):  # --- crushing coupling: events, bodies, breakage ratio, fines, volume gap
             from coupling.breakage.hook import crushing_summary  # here only: keeps pd out of a non-crushable run
 
-            summary.update(crushing_summary(records.h5, bodies_end=len(sim.bodies),
-                                            hooks=[h for h in hooks if getattr(h, "is_breakage_hook", False)]))
+            summary.update(
+                crushing_summary(
+                    records.h5,
+                    bodies_end=len(sim.bodies),
+                    hooks=[h for h in hooks if getattr(h, "is_breakage_hook", False)],
+                )
+            )
         records.h5.attrs["summary_json"] = dumps(summary)
         if summary["finished"]:
             ckpt.clear()  # the records end with the final snapshot: nothing left to resume
@@ -622,8 +685,14 @@ def _log_resume(records, sim, *, source: str) -> None:
     g = records.h5["series"]
     rows = records.series_rows()
     eps1 = float(g["eps1"][rows - 1]) if rows and "eps1" in g else float("nan")
-    get_logger("run").info("resumed from the %s at step %d (t = %.6g s, e1 = %.4f %%, %d series rows)",
-                           source, int(sim.step_index), float(sim.time), 100.0 * eps1, rows)
+    get_logger("run").info(
+        "resumed from the %s at step %d (t = %.6g s, e1 = %.4f %%, %d series rows)",
+        source,
+        int(sim.step_index),
+        float(sim.time),
+        100.0 * eps1,
+        rows,
+    )
 
 
 def _write_snapshot(run: TriaxialRun, *, contacts: dict | None = None) -> None:
@@ -638,10 +707,16 @@ def _write_snapshot(run: TriaxialRun, *, contacts: dict | None = None) -> None:
     elif run.scene.has("contact_output"):
         c = run.sim.contacts_numpy()
         keys = run.sim.model.body_key
-        snap["contacts"] = {"body_a": keys[c["body_a"]], "body_b": keys[c["body_b"]], "point": c["point"],
-                            "normal": c["normal"], "force": c["force"]}
-    run.records.write_snapshot(run.sim.step_index, snap,
-                               attrs={"time": run.sim.time, "protocol_json": json.dumps(run.protocol.state())})
+        snap["contacts"] = {
+            "body_a": keys[c["body_a"]],
+            "body_b": keys[c["body_b"]],
+            "point": c["point"],
+            "normal": c["normal"],
+            "force": c["force"],
+        }
+    run.records.write_snapshot(
+        run.sim.step_index, snap, attrs={"time": run.sim.time, "protocol_json": json.dumps(run.protocol.state())}
+    )
 
 
 def summarize(records, *, scene, wall_time: float, grains: int, specimen=None, steps: int | None = None) -> dict:
@@ -655,19 +730,39 @@ def summarize(records, *, scene, wall_time: float, grains: int, specimen=None, s
     g = records.h5["series"]
     s = {k: g[k][()] for k in g}
     if "eps1" not in s or s["eps1"].size == 0:
-        keys = ("final_axial_strain", "peak_phi_m_deg", "final_phi_m_deg", "peak_eta", "final_eta", "peak_eps_v",
-                "min_eps_v", "final_eps_v", "max_b_deviation_after_2pct", "max_sigma3_deviation_after_2pct",
-                "inertia_number", "max_unbalanced_force_ratio_after_2pct")
+        keys = (
+            "final_axial_strain",
+            "peak_phi_m_deg",
+            "final_phi_m_deg",
+            "peak_eta",
+            "final_eta",
+            "peak_eps_v",
+            "min_eps_v",
+            "final_eps_v",
+            "max_b_deviation_after_2pct",
+            "max_sigma3_deviation_after_2pct",
+            "inertia_number",
+            "max_unbalanced_force_ratio_after_2pct",
+        )
         t = scene.triaxial
-        out = {"scene": scene.name, "b_target": t.b, "sigma3_target_Pa": t.sigma3, **{k: None for k in keys},
-               "particles": int(grains), "wall_time_s": float(wall_time), "steps": int(steps or 0)}
+        out = {
+            "scene": scene.name,
+            "b_target": t.b,
+            "sigma3_target_Pa": t.sigma3,
+            **{k: None for k in keys},
+            "particles": int(grains),
+            "wall_time_s": float(wall_time),
+            "steps": int(steps or 0),
+        }
         e0 = _stored_void_ratio(records, specimen)
         if e0 is not None:
             out["initial_void_ratio"] = e0
         return out
     eps1 = s["eps1"]
     # b and sigma3 deviations over full output intervals only (a short last interval is noisy)
-    full = s["steps_averaged"] >= 0.99 * scene.output.interval_steps if "steps_averaged" in s else np.ones(eps1.size, bool)
+    full = (
+        s["steps_averaged"] >= 0.99 * scene.output.interval_steps if "steps_averaged" in s else np.ones(eps1.size, bool)
+    )
     after = (eps1 >= 0.02) & full
     phi = np.degrees(s["phi_m"])
     t = scene.triaxial
@@ -701,12 +796,23 @@ def summarize(records, *, scene, wall_time: float, grains: int, specimen=None, s
         # "b in crushable runs"); the held rows' σ2 error is reported on its own, below
         "max_b_deviation_after_2pct": float(np.nanmax(np.abs(s["b"][b_rows] - t.b))) if b_rows.any() else None,
         "max_b_deviation_held_after_2pct": float(np.nanmax(np.abs(s["b"][held_rows] - t.b)))
-        if held_rows.any() else None,
-        "max_sigma2_error_held_after_2pct": float(np.nanmax(np.abs(
-            s["sigma2"][held_rows] - s["sigma3"][held_rows] - t.b * (s["sigma1"][held_rows] - s["sigma3"][held_rows])))
-            / t.sigma3) if held_rows.any() else None,
+        if held_rows.any()
+        else None,
+        "max_sigma2_error_held_after_2pct": float(
+            np.nanmax(
+                np.abs(
+                    s["sigma2"][held_rows]
+                    - s["sigma3"][held_rows]
+                    - t.b * (s["sigma1"][held_rows] - s["sigma3"][held_rows])
+                )
+            )
+            / t.sigma3
+        )
+        if held_rows.any()
+        else None,
         "max_sigma3_deviation_after_2pct": float(np.nanmax(np.abs(s["sigma3"][after] / t.sigma3 - 1.0)))
-        if after.any() else None,
+        if after.any()
+        else None,
         "inertia_number": float(np.nanmax(s["inertia_number"])),
         "max_unbalanced_force_ratio_after_2pct": float(np.nanmax(s["unbalanced"][after])) if after.any() else None,
         "particles": int(grains),

@@ -8,6 +8,7 @@ with a stable name built from its values (``b0.25_s3-1.5MPa_NC_seed1``). The swe
 each case's state: ``pending``, ``running`` (rank, start), ``done`` (summary) or ``failed``
 (traceback). :mod:`coupling.jobs.batch` runs the cases.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -40,11 +41,7 @@ __all__ = [
 #: short parameter names of a sweep → dotted scene keys. Any dotted key of the scene may be
 #: used directly as well. ``crushable`` (true/false) is special: it adds or removes the
 #: ``"crushing"`` effect (false also drops ``concave_fragments`` and the [crushing]/[pd] tables).
-ALIASES: dict[str, str] = {
-    "b": "triaxial.b",
-    "sigma3": "triaxial.sigma3",
-    "seed": "seed",
-}
+ALIASES: dict[str, str] = {"b": "triaxial.b", "sigma3": "triaxial.sigma3", "seed": "seed"}
 CRUSH_EFFECTS = ("crushing", "concave_fragments")
 
 #: parameter → short tag used in case names
@@ -183,7 +180,9 @@ class Sweep:
         raise KeyError(name)
 
 
-def expand_cases(base: dict, parameters: dict[str, list], *, mode: str = "product", source: str = "sweep") -> list[Case]:
+def expand_cases(
+    base: dict, parameters: dict[str, list], *, mode: str = "product", source: str = "sweep"
+) -> list[Case]:
     """Expand ``parameters`` (name or dotted key → list of values) over the ``base`` scene dict."""
     import itertools
 
@@ -274,7 +273,8 @@ def load_sweep(path: str | Path) -> Sweep:
     unknown = sorted(set(data) - {"sweep", "parameters", "set"})
     if unknown:
         raise ConfigError(
-            f"unknown table(s) {', '.join(unknown)} in {path}; a sweep file has [sweep], [set] and [parameters]")
+            f"unknown table(s) {', '.join(unknown)} in {path}; a sweep file has [sweep], [set] and [parameters]"
+        )
     if "sweep" not in data:
         raise ConfigError(f"{path} has no [sweep] table (needs at least sweep.base = 'scene.toml')")
     cfg = from_dict(SweepConfig, data["sweep"], source=str(path), prefix="sweep.")
@@ -331,8 +331,10 @@ class Manifest:
             except json.JSONDecodeError as exc:
                 raise ConfigError(f"sweep manifest {path} is not valid JSON ({exc}); remove it to start over") from None
             if data.get("sweep") != sweep.config.name:
-                raise ConfigError(f"--out {Path(out_dir)} holds the manifest of another sweep ({data.get('sweep')!r}, "
-                                  f"{data.get('sweep_file')}), not of {sweep.config.name!r}; choose another --out")
+                raise ConfigError(
+                    f"--out {Path(out_dir)} holds the manifest of another sweep ({data.get('sweep')!r}, "
+                    f"{data.get('sweep_file')}), not of {sweep.config.name!r}; choose another --out"
+                )
             cases = data.setdefault("cases", {})
             for case in sweep.cases:
                 entry = cases.get(case.name)
@@ -343,7 +345,9 @@ class Manifest:
                         f"case {case.name} in {path} was run with a different scene (changed base scene or "
                         f"sweep file {sweep.source}); use a new --out directory or remove {path}"
                     )
-            data["order"] = [c.name for c in sweep.cases] + [n for n in data.get("order", []) if n not in {c.name for c in sweep.cases}]
+            data["order"] = [c.name for c in sweep.cases] + [
+                n for n in data.get("order", []) if n not in {c.name for c in sweep.cases}
+            ]
         else:
             data = {
                 "sweep": sweep.config.name,

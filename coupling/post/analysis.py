@@ -15,6 +15,7 @@ is the force exerted by ``a`` on ``b`` (N, so a compressive contact has
 ``force . normal > 0``); ``branch[c]`` is the vector from the centre of ``a`` to the
 centre of ``b`` (m).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -22,18 +23,49 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
-    "mean_stress", "deviatoric_stress", "stress_ratio", "mobilised_friction_angle",
-    "friction_angle_of_run", "sheared_rows", "dilatancy_rate", "sieve_size", "equivalent_diameter",
-    "grading_curve", "number_exceeding", "fractal_dimension_number",
-    "fractal_dimension_mass", "breakage_potential", "hardin_breakage",
-    "cumulative_distribution", "events_per_strain_increment", "breakage_ratio",
-    "crushing_probability", "merge_contact_points", "contact_counts", "remove_rattlers",
-    "mechanical_coordination", "mean_coordination_by_group", "strong_weak_networks",
-    "NetworkShares", "network_membership", "fabric_tensor", "deviatoric_anisotropy", "anisotropy_magnitude",
-    "fabric_anisotropy", "force_fabric_anisotropy", "contact_stress", "contact_groups",
-    "stress_decomposition", "fabric_decomposition", "projected_deviator",
-    "tensor_invariants", "rose_diagram", "friction_utilisation", "weibull_fit",
-    "WeibullFit", "GROUPS",
+    "mean_stress",
+    "deviatoric_stress",
+    "stress_ratio",
+    "mobilised_friction_angle",
+    "friction_angle_of_run",
+    "sheared_rows",
+    "dilatancy_rate",
+    "sieve_size",
+    "equivalent_diameter",
+    "grading_curve",
+    "number_exceeding",
+    "fractal_dimension_number",
+    "fractal_dimension_mass",
+    "breakage_potential",
+    "hardin_breakage",
+    "cumulative_distribution",
+    "events_per_strain_increment",
+    "breakage_ratio",
+    "crushing_probability",
+    "merge_contact_points",
+    "contact_counts",
+    "remove_rattlers",
+    "mechanical_coordination",
+    "mean_coordination_by_group",
+    "strong_weak_networks",
+    "NetworkShares",
+    "network_membership",
+    "fabric_tensor",
+    "deviatoric_anisotropy",
+    "anisotropy_magnitude",
+    "fabric_anisotropy",
+    "force_fabric_anisotropy",
+    "contact_stress",
+    "contact_groups",
+    "stress_decomposition",
+    "fabric_decomposition",
+    "projected_deviator",
+    "tensor_invariants",
+    "rose_diagram",
+    "friction_utilisation",
+    "weibull_fit",
+    "WeibullFit",
+    "GROUPS",
 ]
 
 #: the four contact groups of eq. 19: original/child x strong/weak
@@ -43,6 +75,7 @@ GROUPS = ("os", "ow", "cs", "cw")
 # ---------------------------------------------------------------------------
 # Stress and strain measures (eq. 8-12)
 # ---------------------------------------------------------------------------
+
 
 def mean_stress(sigma1, sigma2, sigma3):
     """Mean effective stress p' = (σ1 + σ2 + σ3)/3 (eq. 9), Pa."""
@@ -80,8 +113,7 @@ def sheared_rows(held, n):
     return ~(np.nan_to_num(h, nan=0.0) > 0)
 
 
-def friction_angle_of_run(axial_strain, sigma1, sigma3, *, mode="auto", after_strain=0.40,
-                          peak_drop=0.02, held=None):
+def friction_angle_of_run(axial_strain, sigma1, sigma3, *, mode="auto", after_strain=0.40, peak_drop=0.02, held=None):
     """φ_m of one run as the paper reports it (Fig. 3), rad, and the rule used.
 
     ``mode="peak"``: the peak of φ_m. ``mode="mean_after"``: the mean of φ_m over
@@ -129,8 +161,8 @@ def dilatancy_rate(axial_strain, volumetric_strain, *, window=0.01):
         sel = np.abs(e1 - e1[i]) <= 0.5 * window
         idx = np.flatnonzero(sel)
         lo, hi = min(idx.min(), max(i - 1, 0)), max(idx.max(), min(i + 1, n - 1))
-        x = e1[lo:hi + 1]
-        y = ev[lo:hi + 1]
+        x = e1[lo : hi + 1]
+        y = ev[lo : hi + 1]
         dx = x - x.mean()
         den = float(dx @ dx)
         if den > 0.0:
@@ -141,6 +173,7 @@ def dilatancy_rate(axial_strain, volumetric_strain, *, window=0.01):
 # ---------------------------------------------------------------------------
 # Grading: PSD, fractal dimension, Hardin's breakage index (Fig. 6-7)
 # ---------------------------------------------------------------------------
+
 
 def sieve_size(principal_sizes, *, axis="intermediate"):
     """Size of each grain from its three principal-axis extents (m), the paper's PSD size.
@@ -256,16 +289,16 @@ def breakage_potential(sizes, volumes, *, cutoff=0.074e-3, fines_volume=0.0, fin
     return float((v @ pot + float(fines_volume) * pot_fines) / total)
 
 
-def hardin_breakage(initial_sizes, initial_volumes, sizes, volumes, *, cutoff=0.074e-3,
-                    fines_volume=0.0, fines_size=0.0):
+def hardin_breakage(
+    initial_sizes, initial_volumes, sizes, volumes, *, cutoff=0.074e-3, fines_volume=0.0, fines_size=0.0
+):
     """Hardin's relative breakage B_r = B_t/B_p, B_t = B_p(initial) − B_p(current) (Fig. 7).
 
     Zero for an unchanged grading; 1 when everything is below the cut-off. See
     :func:`breakage_potential` for the cut-off and the treatment of fines.
     """
     bp0 = breakage_potential(initial_sizes, initial_volumes, cutoff=cutoff)
-    bp = breakage_potential(sizes, volumes, cutoff=cutoff, fines_volume=fines_volume,
-                            fines_size=fines_size)
+    bp = breakage_potential(sizes, volumes, cutoff=cutoff, fines_volume=fines_volume, fines_size=fines_size)
     return (bp0 - bp) / bp0
 
 
@@ -278,6 +311,7 @@ def cumulative_distribution(values):
 # ---------------------------------------------------------------------------
 # Breakage statistics (Fig. 9, 10, 12)
 # ---------------------------------------------------------------------------
+
 
 def _strain_edges(strain, increment, end=None):
     top = float(np.max(strain)) if end is None and np.size(strain) else float(end or 0.0)
@@ -313,8 +347,9 @@ def breakage_ratio(event_strain, children_per_event, *, increment=0.02, end=None
     return 0.5 * (edges[1:] + edges[:-1]), ratio, edges
 
 
-def crushing_probability(event_strain, event_parent_size, snapshot_strain, snapshot_sizes,
-                         *, size_edges, increment=0.02, end=None):
+def crushing_probability(
+    event_strain, event_parent_size, snapshot_strain, snapshot_sizes, *, size_edges, increment=0.02, end=None
+):
     """Crushing probability per size group and strain increment (Fig. 10a).
 
     Broken grains of the group in the increment / grains of the group existing at the
@@ -345,6 +380,7 @@ def crushing_probability(event_strain, event_parent_size, snapshot_strain, snaps
 # ---------------------------------------------------------------------------
 # Contact network: coordination, strong/weak networks (Fig. 10b, 13-15)
 # ---------------------------------------------------------------------------
+
 
 def merge_contact_points(body_a, body_b, normal, force, point=None):
     """Merge the points of a contact manifold into one contact per body pair.
@@ -389,8 +425,7 @@ def merge_contact_points(body_a, body_b, normal, force, point=None):
         np.add.at(p_w, inv, p * fn[:, None])
         p_plain = np.zeros((m, 3))
         np.add.at(p_plain, inv, p)
-        p_out = np.where((w_sum > 0)[:, None], p_w / np.maximum(w_sum, 1e-300)[:, None],
-                         p_plain / cnt[:, None])
+        p_out = np.where((w_sum > 0)[:, None], p_w / np.maximum(w_sum, 1e-300)[:, None], p_plain / cnt[:, None])
     return pairs[:, 0], pairs[:, 1], n_out, f_sum, p_out
 
 
@@ -427,8 +462,14 @@ def remove_rattlers(body_ids, body_a, body_b, *, min_contacts=2, count_walls=Fal
     live = a_in & b_in & (a != b)
     wall_a = a_in & ~b_in  # contacts of a listed body with a wall
     wall_b = b_in & ~a_in
-    n_wall = (contact_counts(ids, a[wall_a], np.full(int(wall_a.sum()), -1))
-              + contact_counts(ids, np.full(int(wall_b.sum()), -1), b[wall_b])) if count_walls else 0
+    n_wall = (
+        (
+            contact_counts(ids, a[wall_a], np.full(int(wall_a.sum()), -1))
+            + contact_counts(ids, np.full(int(wall_b.sum()), -1), b[wall_b])
+        )
+        if count_walls
+        else 0
+    )
     while True:
         counts = contact_counts(ids, a[live], b[live]) + n_wall
         drop = kept & (counts < min_contacts)
@@ -497,8 +538,7 @@ class NetworkShares:
     particles_total: int
 
 
-def strong_weak_networks(normal_force, body_a=None, body_b=None, *, original_ids=None,
-                         child_ids=None):
+def strong_weak_networks(normal_force, body_a=None, body_b=None, *, original_ids=None, child_ids=None):
     """Mean contact force, strong (f_n > mean) and weak networks (Fig. 14, 15a).
 
     ``normal_force`` (N) per contact. With ``body_a/body_b`` and the id sets of original and
@@ -558,6 +598,7 @@ def network_membership(body_ids, body_a, body_b, normal_force):
 # ---------------------------------------------------------------------------
 # Fabric and stress tensors (eq. 15-19, Fig. 16-18)
 # ---------------------------------------------------------------------------
+
 
 def fabric_tensor(normals, *, weights=None, count=None):
     """Fabric tensor Φ_ij = (1/N_c) Σ_c w_c n_i n_j (eq. 16); w = 1 unless given.
@@ -742,6 +783,7 @@ def friction_utilisation(force, normal, friction):
 # ---------------------------------------------------------------------------
 # Weibull statistics (002 eq. 1-3)
 # ---------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class WeibullFit:

@@ -15,22 +15,55 @@ Figs 6-12 (grading and breakage) in :mod:`coupling.post.figures_grading`, Figs 1
 :mod:`coupling.post.figures_common`. This module lists them (:data:`FIGURES`) and hands on the
 public names.
 """
+
 from __future__ import annotations
 
 from coupling.post.figures_common import FigureTable, write_tables  # noqa: F401
 from coupling.post.figures_contacts import (  # noqa: F401
-    fig13_coordination, fig14_networks, fig15_network_grains, fig16_rose,
-    fig17_stress_decomposition, fig18_fabric, figS1_friction_utilisation)
+    fig13_coordination,
+    fig14_networks,
+    fig15_network_grains,
+    fig16_rose,
+    fig17_stress_decomposition,
+    fig18_fabric,
+    figS1_friction_utilisation,
+)
 from coupling.post.figures_grading import (  # noqa: F401
-    fig06_psd, fig07_hardin, fig08_sphericity, fig09_crushing_rate,
-    fig10_size_groups, fig11_cushioning, fig12_breakage_ratio, cushioning)
+    fig06_psd,
+    fig07_hardin,
+    fig08_sphericity,
+    fig09_crushing_rate,
+    fig10_size_groups,
+    fig11_cushioning,
+    fig12_breakage_ratio,
+    cushioning,
+)
 from coupling.post.figures_stress import fig03_friction_angle, fig04_stress_ratio, fig05_volumetric  # noqa: F401
 from coupling.post.rundata import (  # noqa: F401
-    ULTIMATE_STRAIN, Events, MissingData, RunData, Snapshot, find_runs, is_run_record, read_run, snapshot_measures)
+    ULTIMATE_STRAIN,
+    Events,
+    MissingData,
+    RunData,
+    Snapshot,
+    find_runs,
+    is_run_record,
+    read_run,
+    snapshot_measures,
+)
 
 __all__ = [
-    "MissingData", "Snapshot", "Events", "RunData", "FigureTable", "FIGURES",
-    "snapshot_measures", "write_tables", "ULTIMATE_STRAIN", "read_run", "find_runs", "is_run_record",
+    "MissingData",
+    "Snapshot",
+    "Events",
+    "RunData",
+    "FigureTable",
+    "FIGURES",
+    "snapshot_measures",
+    "write_tables",
+    "ULTIMATE_STRAIN",
+    "read_run",
+    "find_runs",
+    "is_run_record",
 ]
 
 #: figure name → function, in the paper's order
@@ -53,4 +86,3 @@ FIGURES = {
     "fig18": fig18_fabric,
     "figS1": figS1_friction_utilisation,
 }
-

@@ -1,6 +1,7 @@
 """Shared helpers of the figure modules: the table of every plotted number, plot, legend and
 panel-letter helpers, run selection, saving (PNG and PDF) and the ``figures.json`` and
 ``figures.csv`` tables."""
+
 from __future__ import annotations
 
 import re
@@ -28,6 +29,7 @@ DPI = 150
 # Plot helpers: every plotted number is recorded
 # ---------------------------------------------------------------------------
 
+
 @dataclass
 class FigureTable:
     """The numbers behind one figure: rows of (panel, series, x name, y name, x, y)."""
@@ -38,8 +40,16 @@ class FigureTable:
     notes: list = field(default_factory=list)
 
     def add(self, panel, series, xname, yname, x, y):
-        self.rows.append({"panel": panel, "series": series, "x_name": xname, "y_name": yname,
-                          "x": [float(v) for v in np.ravel(x)], "y": [float(v) for v in np.ravel(y)]})
+        self.rows.append(
+            {
+                "panel": panel,
+                "series": series,
+                "x_name": xname,
+                "y_name": yname,
+                "x": [float(v) for v in np.ravel(x)],
+                "y": [float(v) for v in np.ravel(y)],
+            }
+        )
 
     def to_json(self) -> dict:
         return {"figure": self.figure, "files": self.files, "notes": self.notes, "series": self.rows}
@@ -130,7 +140,7 @@ def _pct(x):
 def _size_ticks(ax):
     """Plain-number ticks (0.1, 0.2, 0.5, 1 ...) on a logarithmic size axis."""
     lo, hi = ax.get_xlim()
-    cand = np.array([m * 10.0 ** e for e in range(-4, 3) for m in (1, 2, 3, 5)])
+    cand = np.array([m * 10.0**e for e in range(-4, 3) for m in (1, 2, 3, 5)])
     ticks = cand[(cand >= lo) & (cand <= hi)]
     if ticks.size >= 2:
         ax.set_xticks(ticks)

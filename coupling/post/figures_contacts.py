@@ -1,5 +1,6 @@
 """Figs 13-18 and S1: contacts and fabric: coordination, strong and weak networks, rose
 diagrams, the stress decomposition (eq. 19), fabric anisotropy, friction utilisation."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -13,7 +14,18 @@ from matplotlib import cm  # noqa: E402
 
 from coupling.post import analysis as an  # noqa: E402
 from coupling.post.figures_common import (  # noqa: E402
-    FigureTable, _b_colour, _contact_runs, _crushable, _highest_sigma3, _legend, _pct, _plot, _save, _sorted, _style)
+    FigureTable,
+    _b_colour,
+    _contact_runs,
+    _crushable,
+    _highest_sigma3,
+    _legend,
+    _pct,
+    _plot,
+    _save,
+    _sorted,
+    _style,
+)
 from coupling.post.rundata import ULTIMATE_STRAIN, MissingData, _measure_series, _ultimate  # noqa: E402
 
 
@@ -49,14 +61,35 @@ def fig14_networks(runs, out_dir):
         x, y = _measure_series(r, "mean_force")
         _plot(t, a, "a", _pct(x), y, series=r.label, xname="axial_strain_pct", yname="mean_force_N", **st)
         x, y = _measure_series(r, "strong_mean_force")
-        _plot(t, bax, "b", _pct(x), y, series=r.label + " strong", xname="axial_strain_pct",
-              yname="strong_mean_force_N", marker="^", ms=3, **st)
+        _plot(
+            t,
+            bax,
+            "b",
+            _pct(x),
+            y,
+            series=r.label + " strong",
+            xname="axial_strain_pct",
+            yname="strong_mean_force_N",
+            marker="^",
+            ms=3,
+            **st,
+        )
         x, y = _measure_series(r, "weak_mean_force")
-        _plot(t, bax, "b", _pct(x), y, series=r.label + " weak", xname="axial_strain_pct",
-              yname="weak_mean_force_N", marker="v", ms=3, **st)
+        _plot(
+            t,
+            bax,
+            "b",
+            _pct(x),
+            y,
+            series=r.label + " weak",
+            xname="axial_strain_pct",
+            yname="weak_mean_force_N",
+            marker="v",
+            ms=3,
+            **st,
+        )
         x, y = _measure_series(r, "weak_share")
-        _plot(t, c, "c", _pct(x), 100 * y, series=r.label, xname="axial_strain_pct",
-              yname="weak_share_pct", **st)
+        _plot(t, c, "c", _pct(x), 100 * y, series=r.label, xname="axial_strain_pct", yname="weak_share_pct", **st)
     a.set_ylabel("mean normal contact force fn (N)")
     bax.set_ylabel("mean force in network (N)")
     bax.set_yscale("log")
@@ -78,8 +111,18 @@ def fig15_network_grains(runs, out_dir):
     for r in cruns:
         for g in an.GROUPS:
             x, y = _measure_series(r, f"N_{g}/N_T")
-            _plot(t, axes[0], "a", _pct(x), y, series=f"{r.label} N_{g.upper()}/N_T",
-                  xname="axial_strain_pct", yname=f"N_{g}/N_T", color=_b_colour(r.b), ls=marks[g])
+            _plot(
+                t,
+                axes[0],
+                "a",
+                _pct(x),
+                y,
+                series=f"{r.label} N_{g.upper()}/N_T",
+                xname="axial_strain_pct",
+                yname=f"N_{g}/N_T",
+                color=_b_colour(r.b),
+                ls=marks[g],
+            )
     axes[0].set_xlabel("axial strain ε1 (%)")
     axes[0].set_ylabel("N / N_T")
     # compact legend: colour = case, line style = group
@@ -96,13 +139,27 @@ def fig15_network_grains(runs, out_dir):
         in_c, in_s = an.network_membership(s.body_id, a, b, fn)
         counts = an.contact_counts(s.body_id, a, b)
         d = an.equivalent_diameter(s.volume) * 1e3
-        for ax, vals, name in ((axes[1], d, "size_mm"), (axes[2], s.sphericity, "sphericity"),
-                               (axes[3], counts, "contact_number")):
+        for ax, vals, name in (
+            (axes[1], d, "size_mm"),
+            (axes[2], s.sphericity, "sphericity"),
+            (axes[3], counts, "contact_number"),
+        ):
             for mask, tag, ls in ((in_c & in_s, "strong", "-"), (in_c & ~in_s, "weak", "--")):
                 if mask.any():
                     x, F = an.cumulative_distribution(vals[mask])
-                    _plot(t, ax, "b_" + name, x, F, series=f"{r.label} {tag}", xname=name,
-                          yname="cumulative_fraction", color=_b_colour(r.b), ls=ls, drawstyle="steps-post")
+                    _plot(
+                        t,
+                        ax,
+                        "b_" + name,
+                        x,
+                        F,
+                        series=f"{r.label} {tag}",
+                        xname=name,
+                        yname="cumulative_fraction",
+                        color=_b_colour(r.b),
+                        ls=ls,
+                        drawstyle="steps-post",
+                    )
     for ax, xl in zip(axes[1:], ("equivalent diameter (mm)", "sphericity Ψ", "contact number")):
         ax.set_xlabel(xl)
         ax.set_ylabel("cumulative fraction")
@@ -135,15 +192,24 @@ def fig16_rose(runs, out_dir, *, n_polar=12, n_azimuth=24):
             ct = 0.5 * (rose["cos_theta_edges"][1:] + rose["cos_theta_edges"][:-1])
             az = 0.5 * (rose["azimuth_edges"][1:] + rose["azimuth_edges"][:-1])
             cells.append((i, j, tag, s.strain, ct, az, rad))
-            t.rows.append({"panel": f"{tag}_eps{100 * s.strain:.0f}_normals", "series": ref.label,
-                           "x_name": "cos_theta_centre,azimuth_centre",
-                           "y_name": "contact normal density / isotropic (not drawn)",
-                           "x": [float(v) for v in ct] + [float(v) for v in az],
-                           "y": [float(v) for v in rose["density"].ravel()]})
+            t.rows.append(
+                {
+                    "panel": f"{tag}_eps{100 * s.strain:.0f}_normals",
+                    "series": ref.label,
+                    "x_name": "cos_theta_centre,azimuth_centre",
+                    "y_name": "contact normal density / isotropic (not drawn)",
+                    "x": [float(v) for v in ct] + [float(v) for v in az],
+                    "y": [float(v) for v in rose["density"].ravel()],
+                }
+            )
     if not cells:
         raise MissingData("no force-carrying contacts")
     fig = plt.figure(figsize=(4 * len(pick), 7))
-    vmax = {tag: max(c[6].max() for c in cells if c[2] == tag) for tag in ("strong", "weak") if any(c[2] == tag for c in cells)}
+    vmax = {
+        tag: max(c[6].max() for c in cells if c[2] == tag)
+        for tag in ("strong", "weak")
+        if any(c[2] == tag for c in cells)
+    }
     axes_of = {tag: [] for tag in vmax}
     for i, j, tag, strain, ct, az, rad in cells:
         ax = fig.add_subplot(2, len(pick), i * len(pick) + j + 1, projection="3d")
@@ -153,13 +219,14 @@ def fig16_rose(runs, out_dir, *, n_polar=12, n_azimuth=24):
         R = np.vstack([np.full(R.shape[1], rad[0].mean()), R, np.full(R.shape[1], rad[-1].mean())])
         CT = np.concatenate([[-1.0], ct, [1.0]])
         AZ = np.concatenate([az, az[:1] + 2 * np.pi])
-        ST = np.sqrt(np.clip(1 - CT ** 2, 0.0, 1.0))
+        ST = np.sqrt(np.clip(1 - CT**2, 0.0, 1.0))
         X = R * ST[:, None] * np.cos(AZ)[None, :]
         Y = R * ST[:, None] * np.sin(AZ)[None, :]
         Z = R * CT[:, None]
         lim = max(vmax[tag], 1e-12)
-        ax.plot_surface(X, Y, Z, facecolors=cm.jet(R / lim), rstride=1, cstride=1, linewidth=0.2,
-                        edgecolor="k", shade=False)
+        ax.plot_surface(
+            X, Y, Z, facecolors=cm.jet(R / lim), rstride=1, cstride=1, linewidth=0.2, edgecolor="k", shade=False
+        )
         ax.set_xlim(-lim, lim), ax.set_ylim(-lim, lim), ax.set_zlim(-lim, lim)
         ax.set_box_aspect((1, 1, 1))
         ax.set_xlabel("x (σ3)", fontsize=6)
@@ -167,10 +234,16 @@ def fig16_rose(runs, out_dir, *, n_polar=12, n_azimuth=24):
         ax.set_zlabel("z (σ1)", fontsize=6)
         ax.tick_params(labelsize=5)
         ax.set_title(f"{tag}, ε1={100 * strain:.0f}%  (fi/fn, max {rad.max():.2f})", fontsize=8)
-        t.rows.append({"panel": f"{tag}_eps{100 * strain:.0f}", "series": ref.label,
-                       "x_name": "cos_theta_centre,azimuth_centre", "y_name": "f_i/f_n",
-                       "x": [float(v) for v in ct] + [float(v) for v in az],
-                       "y": [float(v) for v in rad.ravel()]})
+        t.rows.append(
+            {
+                "panel": f"{tag}_eps{100 * strain:.0f}",
+                "series": ref.label,
+                "x_name": "cos_theta_centre,azimuth_centre",
+                "y_name": "f_i/f_n",
+                "x": [float(v) for v in ct] + [float(v) for v in az],
+                "y": [float(v) for v in rad.ravel()],
+            }
+        )
     for tag, axs in axes_of.items():
         sm = cm.ScalarMappable(cmap="jet", norm=matplotlib.colors.Normalize(0, vmax[tag]))
         fig.colorbar(sm, ax=axs, shrink=0.6, label=f"fi / fn ({tag})")
@@ -207,8 +280,9 @@ def fig17_stress_decomposition(runs, out_dir):
             else:  # one or two b values: stacked bars, clipped to the b range [0, 1]
                 left = np.clip(bs - width / 2, 0.0, 1.0)
                 right = np.clip(bs + width / 2, 0.0, 1.0)
-                ax.bar(left, y, bottom=base, width=right - left, align="edge", color=colours[g], alpha=0.8,
-                       label=g.upper())
+                ax.bar(
+                    left, y, bottom=base, width=right - left, align="edge", color=colours[g], alpha=0.8, label=g.upper()
+                )
             t.add(panel, g.upper(), "b", prefix.format(g), bs, y)
             base = base + y
         ax.plot(bs, base, "k-o", ms=3)
@@ -239,17 +313,38 @@ def fig18_fabric(runs, out_dir):
     bmin = min(r.b for r in cruns)
     for r in _sorted([r for r in cruns if r.b == bmin]):
         x, y = _measure_series(r, "A_c")
-        _plot(t, a, "a", _pct(x), y, series=r.label, xname="axial_strain_pct", yname="A_c",
-              color=cm.plasma(0.8 * r.sigma3 / max(q.sigma3 for q in cruns)),
-              ls="-" if r.crushable else "--", marker="o", ms=3)
+        _plot(
+            t,
+            a,
+            "a",
+            _pct(x),
+            y,
+            series=r.label,
+            xname="axial_strain_pct",
+            yname="A_c",
+            color=cm.plasma(0.8 * r.sigma3 / max(q.sigma3 for q in cruns)),
+            ls="-" if r.crushable else "--",
+            marker="o",
+            ms=3,
+        )
     a.set_xlabel("axial strain ε1 (%)")
     a.set_ylabel("contact normal anisotropy Ac")
     _legend(a, fontsize=6)
     if ult is not None:
         top, bs, vals = ult
         for g in an.GROUPS:
-            _plot(t, bax, "b", bs, vals[f"A_c_{g}"], series=f"Ac^{g.upper()}", xname="b",
-                  yname=f"A_c_{g}", marker="o", ms=3)
+            _plot(
+                t,
+                bax,
+                "b",
+                bs,
+                vals[f"A_c_{g}"],
+                series=f"Ac^{g.upper()}",
+                xname="b",
+                yname=f"A_c_{g}",
+                marker="o",
+                ms=3,
+            )
         _plot(t, bax, "b", bs, vals["A_c"], series="Ac total", xname="b", yname="A_c", color="k", marker="s")
         _legend(bax, fontsize=6)
         bax.set_xlabel("b")
@@ -273,11 +368,32 @@ def figS1_friction_utilisation(runs, out_dir):
         u = u[np.isfinite(u)]
         if u.size:
             dens, _ = np.histogram(np.clip(u, 0.0, 1.0), bins=bins, density=True)
-            _plot(t, a, "a", 0.5 * (bins[1:] + bins[:-1]), dens, series=f"{r.label}, ε1={100 * s.strain:.0f}%",
-                  xname="friction_utilisation", yname="probability_density", drawstyle="steps-mid", **_style(r))
+            _plot(
+                t,
+                a,
+                "a",
+                0.5 * (bins[1:] + bins[:-1]),
+                dens,
+                series=f"{r.label}, ε1={100 * s.strain:.0f}%",
+                xname="friction_utilisation",
+                yname="probability_density",
+                drawstyle="steps-mid",
+                **_style(r),
+            )
         x, y = _measure_series(r, "friction_utilisation_mean")
-        _plot(t, bax, "b", _pct(x), y, series=r.label, xname="axial_strain_pct",
-              yname="mean_friction_utilisation", marker="o", ms=3, **_style(r))
+        _plot(
+            t,
+            bax,
+            "b",
+            _pct(x),
+            y,
+            series=r.label,
+            xname="axial_strain_pct",
+            yname="mean_friction_utilisation",
+            marker="o",
+            ms=3,
+            **_style(r),
+        )
     a.set_xlabel("friction utilisation Ft / (μ Fn)")
     a.set_ylabel("probability density")
     bax.set_xlabel("axial strain ε1 (%)")

@@ -1,5 +1,6 @@
 """Figs 6-12: grading and breakage: grain size distributions, Hardin's breakage, sphericity,
 the crushing rate, size groups, the cushioning of large grains, the breakage ratio."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -12,11 +13,32 @@ from matplotlib import cm  # noqa: E402
 
 from coupling.post import analysis as an  # noqa: E402
 from coupling.post.figures_common import (  # noqa: E402
-    FigureTable, _b_colour, _contact_runs, _crushable, _highest_sigma3, _legend, _pct, _plot, _reference_case, _save,
-    _size_ticks, _snap_indices, _sorted, _strain_labels, _style)
+    FigureTable,
+    _b_colour,
+    _contact_runs,
+    _crushable,
+    _highest_sigma3,
+    _legend,
+    _pct,
+    _plot,
+    _reference_case,
+    _save,
+    _size_ticks,
+    _snap_indices,
+    _sorted,
+    _strain_labels,
+    _style,
+)
 from coupling.post.rundata import (  # noqa: E402
-    MIN_FRACTAL_GRAINS, SIZE_GROUP_FRACTIONS, MissingData, RunData, Snapshot, fractal_fit, _measure_series,
-    _measures)
+    MIN_FRACTAL_GRAINS,
+    SIZE_GROUP_FRACTIONS,
+    MissingData,
+    RunData,
+    Snapshot,
+    fractal_fit,
+    _measure_series,
+    _measures,
+)
 
 
 def fig06_psd(runs, out_dir):
@@ -31,31 +53,72 @@ def fig06_psd(runs, out_dir):
     for i, label in zip(picked, labels):
         s = ref.snapshots[i]
         d, frac = an.grading_curve(an.sieve_size(s.principal_sizes), s.volume, fines_volume=s.fines_volume)
-        _plot(t, axes[0], "a", d * 1e3, 100 * frac, series=label,
-              xname="size_mm", yname="percent_finer", drawstyle="steps-post")
+        _plot(
+            t,
+            axes[0],
+            "a",
+            d * 1e3,
+            100 * frac,
+            series=label,
+            xname="size_mm",
+            yname="percent_finer",
+            drawstyle="steps-post",
+        )
     s = ref.snapshots[-1]
     d, frac = an.grading_curve(an.equivalent_diameter(s.volume), s.volume, fines_volume=s.fines_volume)
-    _plot(t, axes[0], "a", d * 1e3, 100 * frac, series=f"{labels[-1]}, equivalent diameter",
-          xname="size_mm", yname="percent_finer", drawstyle="steps-post", color="k", ls="--")
+    _plot(
+        t,
+        axes[0],
+        "a",
+        d * 1e3,
+        100 * frac,
+        series=f"{labels[-1]}, equivalent diameter",
+        xname="size_mm",
+        yname="percent_finer",
+        drawstyle="steps-post",
+        color="k",
+        ls="--",
+    )
     axes[0].set_title(f"(a) {ref.label}")
     for r in sorted(_crushable(_highest_sigma3(runs)), key=lambda r: r.b):
         s = r.snapshots[-1]
         d_s = an.sieve_size(s.principal_sizes)
         d, frac = an.grading_curve(d_s, s.volume, fines_volume=s.fines_volume)
         for ax, panel in ((axes[1], "b_linear"), (axes[2], "b_log")):
-            _plot(t, ax, panel, d * 1e3, 100 * frac, series=f"b={r.b:g}", xname="size_mm",
-                  yname="percent_finer", color=_b_colour(r.b), drawstyle="steps-post")
+            _plot(
+                t,
+                ax,
+                panel,
+                d * 1e3,
+                100 * frac,
+                series=f"b={r.b:g}",
+                xname="size_mm",
+                yname="percent_finer",
+                color=_b_colour(r.b),
+                drawstyle="steps-post",
+            )
         fit = fractal_fit(r, s)
         if fit is not None:
             dim, k, d0, n, d_top = fit
             axes[3].loglog(d0 * 1e3, n, "o", ms=3, color=_b_colour(r.b))
             t.add("c", f"b={r.b:g} data", "d0_mm", "N(d>d0)", d0 * 1e3, n)
             fit = k * d0 ** (-dim)
-            _plot(t, axes[3], "c", d0 * 1e3, fit, series=f"b={r.b:g}: D={dim:.2f}", xname="d0_mm",
-                  yname="N_fit", color=_b_colour(r.b))
+            _plot(
+                t,
+                axes[3],
+                "c",
+                d0 * 1e3,
+                fit,
+                series=f"b={r.b:g}: D={dim:.2f}",
+                xname="d0_mm",
+                yname="N_fit",
+                color=_b_colour(r.b),
+            )
             d_mass, _, _ = an.fractal_dimension_mass(d_s[d_s < d_top], s.volume[d_s < d_top])
-            t.notes.append(f"{r.name}: fractal dimension D = {dim:.3f} (number based, N(d > d0)); "
-                           f"mass based (M(R<r)/M_T, sizes below {d_top * 1e3:.2g} mm) {d_mass:.3f}")
+            t.notes.append(
+                f"{r.name}: fractal dimension D = {dim:.3f} (number based, N(d > d0)); "
+                f"mass based (M(R<r)/M_T, sizes below {d_top * 1e3:.2g} mm) {d_mass:.3f}"
+            )
         else:
             t.notes.append(f"{r.name}: fewer than {MIN_FRACTAL_GRAINS} broken-size grains: no fractal fit")
     for ax in axes[:3]:
@@ -86,9 +149,20 @@ def fig07_hardin(runs, out_dir):
     fig, ax = plt.subplots(figsize=(5, 4))
     for r in _sorted(cr):
         x, y = _measure_series(r, "hardin")
-        _plot(t, ax, "a", _pct(x), y, series=r.label, xname="axial_strain_pct", yname="B_r",
-              color=_b_colour(r.b), marker="o", ms=3,
-              ls=["-", "--", ":", "-."][sorted({q.sigma3 for q in cr}).index(r.sigma3) % 4])
+        _plot(
+            t,
+            ax,
+            "a",
+            _pct(x),
+            y,
+            series=r.label,
+            xname="axial_strain_pct",
+            yname="B_r",
+            color=_b_colour(r.b),
+            marker="o",
+            ms=3,
+            ls=["-", "--", ":", "-."][sorted({q.sigma3 for q in cr}).index(r.sigma3) % 4],
+        )
     ax.set_xlabel("axial strain ε1 (%)")
     ax.set_ylabel("Hardin's relative breakage Br")
     _legend(ax, fontsize=6)
@@ -107,15 +181,26 @@ def fig08_sphericity(runs, out_dir):
         psi = s.sphericity[s.generation > 0]
         if psi.size:
             x, f = an.cumulative_distribution(psi)
-            _plot(t, a, "a", x, f, series=label, xname="sphericity",
-                  yname="cumulative_fraction", drawstyle="steps-post")
+            _plot(
+                t, a, "a", x, f, series=label, xname="sphericity", yname="cumulative_fraction", drawstyle="steps-post"
+            )
     for r in sorted(_crushable(_highest_sigma3(runs)), key=lambda r: r.b):
         s = r.snapshots[-1]
         psi = s.sphericity[s.generation > 0]
         if psi.size:
             x, f = an.cumulative_distribution(psi)
-            _plot(t, bax, "b", x, f, series=f"b={r.b:g}", xname="sphericity",
-                  yname="cumulative_fraction", color=_b_colour(r.b), drawstyle="steps-post")
+            _plot(
+                t,
+                bax,
+                "b",
+                x,
+                f,
+                series=f"b={r.b:g}",
+                xname="sphericity",
+                yname="cumulative_fraction",
+                color=_b_colour(r.b),
+                drawstyle="steps-post",
+            )
     if not a.lines and not bax.lines:
         plt.close(fig)
         raise MissingData("no child grains recorded: no sphericity distribution")
@@ -149,8 +234,19 @@ def fig09_crushing_rate(runs, out_dir):
     for r in _sorted(_event_runs(runs)):
         end = float(np.max(r.series["axial_strain"]))
         c, counts, _ = an.events_per_strain_increment(r.events.strain, increment=0.02, end=end)
-        _plot(t, ax, "a", _pct(c), counts, series=r.label, xname="axial_strain_pct",
-              yname="events_per_2pct", color=_b_colour(r.b), marker="o", ms=3)
+        _plot(
+            t,
+            ax,
+            "a",
+            _pct(c),
+            counts,
+            series=r.label,
+            xname="axial_strain_pct",
+            yname="events_per_2pct",
+            color=_b_colour(r.b),
+            marker="o",
+            ms=3,
+        )
     ax.set_xlabel("axial strain ε1 (%)")
     ax.set_ylabel("crushing events per 2 % strain")
     _legend(ax, fontsize=6)
@@ -172,17 +268,31 @@ def fig10_size_groups(runs, out_dir):
     names = _group_names(ref)
     end = float(np.max(ref.series["axial_strain"]))
     c, prob, _ = an.crushing_probability(
-        ev.strain, an.equivalent_diameter(ev.parent_volume), [s.strain for s in ref.snapshots],
-        [an.equivalent_diameter(s.volume) for s in ref.snapshots], size_edges=edges,
-        increment=0.02, end=end)
+        ev.strain,
+        an.equivalent_diameter(ev.parent_volume),
+        [s.strain for s in ref.snapshots],
+        [an.equivalent_diameter(s.volume) for s in ref.snapshots],
+        size_edges=edges,
+        increment=0.02,
+        end=end,
+    )
     fig, (a, bax) = plt.subplots(1, 2, figsize=(10, 3.8))
     for g, name in enumerate(names):
         p = np.nan_to_num(prob[:, g])
         col = cm.cividis(g / max(len(names) - 1, 1))
         a.bar(_pct(c), p, width=2.0, color=col, alpha=0.3)  # one bar per 2 % increment
         t.add("a", f"{name} probability", "axial_strain_pct", "crushing_probability", _pct(c), p)
-        _plot(t, a, "a", _pct(c), np.cumsum(p), series=f"{name} cumulative",
-              xname="axial_strain_pct", yname="cumulative_probability", color=col)
+        _plot(
+            t,
+            a,
+            "a",
+            _pct(c),
+            np.cumsum(p),
+            series=f"{name} cumulative",
+            xname="axial_strain_pct",
+            yname="cumulative_probability",
+            color=col,
+        )
     a.set_xlabel("axial strain ε1 (%)")
     a.set_ylabel("crushing probability")
     _legend(a, fontsize=6)
@@ -192,8 +302,19 @@ def fig10_size_groups(runs, out_dir):
         xs = np.array([m["strain"] for m in ms if "coordination_by_group" in m])
         cg = np.array([m["coordination_by_group"] for m in ms if "coordination_by_group" in m])
         for g, name in enumerate(names):
-            _plot(t, bax, "b", _pct(xs), cg[:, g], series=name, xname="axial_strain_pct",
-                  yname="mean_contacts", color=cm.cividis(g / max(len(names) - 1, 1)), marker="o", ms=3)
+            _plot(
+                t,
+                bax,
+                "b",
+                _pct(xs),
+                cg[:, g],
+                series=name,
+                xname="axial_strain_pct",
+                yname="mean_contacts",
+                color=cm.cividis(g / max(len(names) - 1, 1)),
+                marker="o",
+                ms=3,
+            )
         _legend(bax, fontsize=6)
     else:
         t.notes.append("no contact snapshots: panel (b) empty")
@@ -263,10 +384,32 @@ def fig11_cushioning(runs, out_dir):
                 chi.append(float(ch.mean()))
                 ratio.append(float(fr.mean()))
         if xs:
-            _plot(t, a, "a", _pct(xs), chi, series=r.label, xname="axial_strain_pct",
-                  yname="child_share_of_large_grain_contacts", marker="o", ms=3, **_style(r))
-            _plot(t, bax, "b", _pct(xs), ratio, series=r.label, xname="axial_strain_pct",
-                  yname="large_grain_max_force_over_mean", marker="o", ms=3, **_style(r))
+            _plot(
+                t,
+                a,
+                "a",
+                _pct(xs),
+                chi,
+                series=r.label,
+                xname="axial_strain_pct",
+                yname="child_share_of_large_grain_contacts",
+                marker="o",
+                ms=3,
+                **_style(r),
+            )
+            _plot(
+                t,
+                bax,
+                "b",
+                _pct(xs),
+                ratio,
+                series=r.label,
+                xname="axial_strain_pct",
+                yname="large_grain_max_force_over_mean",
+                marker="o",
+                ms=3,
+                **_style(r),
+            )
     s = next((s for s in reversed(ref.snapshots) if s.has_contacts), None)
     if s is None:
         plt.close(fig)
@@ -281,13 +424,25 @@ def fig11_cushioning(runs, out_dir):
     ok = n_bin > 0
     c.scatter(ch, fr, s=6, color="0.6", label="_nolegend_")
     t.add("c", f"{ref.label} grains", "child_share", "max_force_over_mean", ch, fr)
-    _plot(t, c, "c", x_bin[ok], mean_bin[ok], series=f"{ref.label}, ε1={100 * s.strain:.0f}%, bin mean",
-          xname="child_share", yname="max_force_over_mean", color="k", marker="s")
+    _plot(
+        t,
+        c,
+        "c",
+        x_bin[ok],
+        mean_bin[ok],
+        series=f"{ref.label}, ε1={100 * s.strain:.0f}%, bin mean",
+        xname="child_share",
+        yname="max_force_over_mean",
+        color="k",
+        marker="s",
+    )
     t.add("c", "grains per bin (bin centres)", "child_share", "count", centres, n_bin)
     if ch.size >= 3 and np.ptp(ch) > 0:
         slope = float(np.polyfit(ch, fr, 1)[0])
-        t.notes.append(f"{ref.name}: slope of max force / f_n on the child share of contacts {slope:.3f} "
-                       f"over {ch.size} large grains at ε1 = {100 * s.strain:.1f} % (negative: cushioning)")
+        t.notes.append(
+            f"{ref.name}: slope of max force / f_n on the child share of contacts {slope:.3f} "
+            f"over {ch.size} large grains at ε1 = {100 * s.strain:.1f} % (negative: cushioning)"
+        )
     a.set_ylabel("child share of large-grain contacts")
     bax.set_ylabel("large grains: max fn / mean fn")
     c.set_xlabel("child share of the grain's contacts")
@@ -309,8 +464,19 @@ def fig12_breakage_ratio(runs, out_dir):
         end = float(np.max(r.series["axial_strain"]))
         c, ratio, _ = an.breakage_ratio(r.events.strain, r.events.n_children, increment=0.02, end=end)
         ok = np.isfinite(ratio)
-        _plot(t, ax, "a", _pct(c[ok]), ratio[ok], series=r.label, xname="axial_strain_pct",
-              yname="breakage_ratio", color=_b_colour(r.b), marker="o", ms=3)
+        _plot(
+            t,
+            ax,
+            "a",
+            _pct(c[ok]),
+            ratio[ok],
+            series=r.label,
+            xname="axial_strain_pct",
+            yname="breakage_ratio",
+            color=_b_colour(r.b),
+            marker="o",
+            ms=3,
+        )
         allr = float(np.sum(r.events.n_children) / len(r.events))
         t.notes.append(f"{r.name}: overall breakage ratio {allr:.2f}")
     ax.set_xlabel("axial strain ε1 (%)")

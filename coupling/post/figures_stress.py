@@ -1,10 +1,10 @@
 """Figs 3-5: the stress-strain response: mobilised friction angle against b, stress ratio and
 volumetric strain against axial strain."""
+
 from __future__ import annotations
 
 import math
 
-import numpy as np
 
 import matplotlib
 
@@ -14,7 +14,15 @@ from matplotlib import cm  # noqa: E402
 
 from coupling.post import analysis as an  # noqa: E402
 from coupling.post.figures_common import (  # noqa: E402
-    FigureTable, _highest_sigma3, _legend, _pct, _plot, _save, _sorted, _style)
+    FigureTable,
+    _highest_sigma3,
+    _legend,
+    _pct,
+    _plot,
+    _save,
+    _sorted,
+    _style,
+)
 from coupling.post.rundata import ULTIMATE_STRAIN  # noqa: E402
 
 
@@ -27,14 +35,28 @@ def fig03_friction_angle(runs, out_dir):
         grp = sorted([r for r in runs if r.sigma3 == s3 and r.crushable == crush], key=lambda r: r.b)
         bs, phis = [], []
         for r in grp:
-            phi, rule = an.friction_angle_of_run(r.series["axial_strain"], r.series["sigma1"],
-                                                 r.series["sigma3"], after_strain=ULTIMATE_STRAIN,
-                                                 held=r.series.get("held"))
+            phi, rule = an.friction_angle_of_run(
+                r.series["axial_strain"],
+                r.series["sigma1"],
+                r.series["sigma3"],
+                after_strain=ULTIMATE_STRAIN,
+                held=r.series.get("held"),
+            )
             bs.append(r.b)
             phis.append(math.degrees(phi))
             t.notes.append(f"{r.name}: {rule}")
-        _plot(t, ax, "a", bs, phis, series=f"σ3={s3 / 1e6:g} MPa{'' if crush else ' NC'}",
-              xname="b", yname="phi_m_deg", marker="o", ls="-" if crush else "--")
+        _plot(
+            t,
+            ax,
+            "a",
+            bs,
+            phis,
+            series=f"σ3={s3 / 1e6:g} MPa{'' if crush else ' NC'}",
+            xname="b",
+            yname="phi_m_deg",
+            marker="o",
+            ls="-" if crush else "--",
+        )
     ax.set_xlabel("b")
     ax.set_ylabel("mobilised friction angle φm (°)")
     _legend(ax, fontsize=7)
@@ -57,8 +79,17 @@ def fig04_stress_ratio(runs, out_dir):
         eta = an.stress_ratio(s["sigma1"], s["sigma2"], s["sigma3"])
         ax = axes[r.sigma3]
         moved = an.sheared_rows(s.get("held"), eta.size)
-        _plot(t, ax, f"σ3={r.sigma3 / 1e6:g} MPa", _pct(s["axial_strain"][moved]), eta[moved], series=r.label,
-              xname="axial_strain_pct", yname="eta", **_style(r))
+        _plot(
+            t,
+            ax,
+            f"σ3={r.sigma3 / 1e6:g} MPa",
+            _pct(s["axial_strain"][moved]),
+            eta[moved],
+            series=r.label,
+            xname="axial_strain_pct",
+            yname="eta",
+            **_style(r),
+        )
         if not moved.all():  # rows with the platen held: apart, as open markers, no line, no legend
             x, y = _pct(s["axial_strain"][~moved]), eta[~moved]
             ax.plot(x, y, ls="none", marker="o", ms=2.5, mfc="none", color=_style(r)["color"], label="_nolegend_")
@@ -78,20 +109,46 @@ def fig05_volumetric(runs, out_dir):
     fig, (a, bax, c) = plt.subplots(1, 3, figsize=(13, 3.8))
     for r in _sorted(runs):
         s = r.series
-        _plot(t, a, "a", _pct(s["axial_strain"]), _pct(s["volumetric_strain"]), series=r.label,
-              xname="axial_strain_pct", yname="volumetric_strain_pct", **_style(r))
+        _plot(
+            t,
+            a,
+            "a",
+            _pct(s["axial_strain"]),
+            _pct(s["volumetric_strain"]),
+            series=r.label,
+            xname="axial_strain_pct",
+            yname="volumetric_strain_pct",
+            **_style(r),
+        )
     bmin = min(r.b for r in runs)
     for r in _sorted([r for r in runs if r.b == bmin]):
         s = r.series
-        _plot(t, bax, "b", _pct(s["axial_strain"]), _pct(s["volumetric_strain"]), series=r.label,
-              xname="axial_strain_pct", yname="volumetric_strain_pct",
-              color=cm.plasma(0.8 * r.sigma3 / max(x.sigma3 for x in runs)),
-              ls="-" if r.crushable else "--")
+        _plot(
+            t,
+            bax,
+            "b",
+            _pct(s["axial_strain"]),
+            _pct(s["volumetric_strain"]),
+            series=r.label,
+            xname="axial_strain_pct",
+            yname="volumetric_strain_pct",
+            color=cm.plasma(0.8 * r.sigma3 / max(x.sigma3 for x in runs)),
+            ls="-" if r.crushable else "--",
+        )
     for r in _sorted(_highest_sigma3(runs)):
         s = r.series
         rate = an.dilatancy_rate(s["axial_strain"], s["volumetric_strain"], window=0.01)
-        _plot(t, c, "c", _pct(s["axial_strain"]), rate, series=r.label,
-              xname="axial_strain_pct", yname="dev_de1", **_style(r))
+        _plot(
+            t,
+            c,
+            "c",
+            _pct(s["axial_strain"]),
+            rate,
+            series=r.label,
+            xname="axial_strain_pct",
+            yname="dev_de1",
+            **_style(r),
+        )
     for ax, yl in ((a, "εv (%)"), (bax, "εv (%)"), (c, "dεv/dε1")):
         ax.set_xlabel("axial strain ε1 (%)")
         ax.set_ylabel(yl + "  (contraction +)")

@@ -7,6 +7,7 @@ per-snapshot measure of the paper and :func:`run_summary` the summary numbers of
 (``runs.csv`` of ``pdnscd figures``). All measures come from :mod:`coupling.post.analysis`;
 nothing here re-runs physics or draws.
 """
+
 from __future__ import annotations
 
 import json
@@ -19,8 +20,18 @@ import numpy as np
 from coupling.post import analysis as an
 
 __all__ = [
-    "MissingData", "Snapshot", "Events", "RunData", "read_run", "find_runs", "is_run_record",
-    "snapshot_measures", "fractal_fit", "final_fractal_dimension", "run_summary", "ULTIMATE_STRAIN",
+    "MissingData",
+    "Snapshot",
+    "Events",
+    "RunData",
+    "read_run",
+    "find_runs",
+    "is_run_record",
+    "snapshot_measures",
+    "fractal_fit",
+    "final_fractal_dimension",
+    "run_summary",
+    "ULTIMATE_STRAIN",
 ]
 
 #: strain from which the paper averages "ultimate state" values (Fig. 3, 17, 18b)
@@ -37,6 +48,7 @@ class MissingData(Exception):
 # ---------------------------------------------------------------------------
 # Run data
 # ---------------------------------------------------------------------------
+
 
 @dataclass
 class Snapshot:
@@ -94,8 +106,7 @@ class Snapshot:
             raise MissingData("snapshot has no contacts (scene effect 'contact_output' off)")
         a, b = np.asarray(self.contact_a), np.asarray(self.contact_b)
         grain = np.isin(a, self.body_id) & np.isin(b, self.body_id)
-        pa, pb, n, f, _ = an.merge_contact_points(a[grain], b[grain], self.normal[grain],
-                                                  self.force[grain])
+        pa, pb, n, f, _ = an.merge_contact_points(a[grain], b[grain], self.normal[grain], self.force[grain])
         fn = np.einsum("ij,ij->i", f, n)
         keep = fn > 0.0
         pa, pb, n, f, fn = pa[keep], pb[keep], n[keep], f[keep], fn[keep]
@@ -247,7 +258,6 @@ def _shape_measures_of_bodies(bodies: dict, shapes: dict | None):
     if "principal_sizes" in bodies and "sphericity" in bodies:
         return np.asarray(bodies["principal_sizes"], float).reshape(n, 3), np.asarray(bodies["sphericity"], float)
     radius = np.asarray(bodies.get("radius", np.zeros(n)), float)
-    volume = np.asarray(bodies["volume"], float)
     sizes = np.repeat(2.0 * radius[:, None], 3, axis=1)
     sph = np.ones(n)
     if not (shapes and "piece_body" in shapes and len(shapes["piece_body"])):
@@ -277,8 +287,11 @@ def _shape_measures_of_bodies(bodies: dict, shapes: dict | None):
     order = np.argsort(v_body, kind="stable")
     vb, proj = v_body[order], proj[order]
     first = np.flatnonzero(np.r_[True, vb[1:] != vb[:-1]]) if vb.size else np.zeros(0, np.int64)
-    extent = np.maximum.reduceat(proj, first, axis=0) - np.minimum.reduceat(proj, first, axis=0) \
-        if vb.size else np.zeros((0, 3))
+    extent = (
+        np.maximum.reduceat(proj, first, axis=0) - np.minimum.reduceat(proj, first, axis=0)
+        if vb.size
+        else np.zeros((0, 3))
+    )
     sizes[vb[first]] = np.sort(extent, axis=1)
     # surface area A: the triangle areas of a single convex piece; the convex hull of all piece
     # vertices for a compound (its inner faces cannot be told apart here). Volume V: that of the
@@ -311,7 +324,7 @@ def _shape_measures_of_bodies(bodies: dict, shapes: dict | None):
             if not (np.isfinite(geo_volume[i]) and geo_volume[i] > 0):
                 vol = 0.0
                 for k in np.flatnonzero(piece_body == i):
-                    piece = verts[vstart[k]:vstart[k] + vcount[k]]
+                    piece = verts[vstart[k] : vstart[k] + vcount[k]]
                     vol += ConvexHull(piece).volume if piece.shape[0] >= 4 else 0.0
                 geo_volume[i] = vol
     good = np.isfinite(area) & (area > 0) & np.isfinite(geo_volume) & (geo_volume > 0)
@@ -358,12 +371,21 @@ def read_run(path) -> RunData:
         gen = np.asarray(bodies.get("generation", np.zeros(ids.size)), np.int64)
         parent = np.asarray(bodies.get("parent", np.full(ids.size, -1)), np.int64)
         c = d.get("contacts") or {}
-        snap = Snapshot(strain=strain, time=float(at.get("time", np.nan)), body_id=ids, parent_id=parent,
-                        generation=gen, volume=np.asarray(bodies["volume"], float), principal_sizes=sizes,
-                        sphericity=sph, position=np.asarray(bodies["position"], float).reshape(-1, 3),
-                        box_volume=_box_volume(d.get("walls")),
-                        fines_volume=float(at.get("fines_volume", 0.0)), step=int(step),
-                        held=bool(0 <= row < eps.size and series["held"][row] > 0))
+        snap = Snapshot(
+            strain=strain,
+            time=float(at.get("time", np.nan)),
+            body_id=ids,
+            parent_id=parent,
+            generation=gen,
+            volume=np.asarray(bodies["volume"], float),
+            principal_sizes=sizes,
+            sphericity=sph,
+            position=np.asarray(bodies["position"], float).reshape(-1, 3),
+            box_volume=_box_volume(d.get("walls")),
+            fines_volume=float(at.get("fines_volume", 0.0)),
+            step=int(step),
+            held=bool(0 <= row < eps.size and series["held"][row] > 0),
+        )
         if "body_a" in c and "force" in c:
             snap.contact_a = np.asarray(c["body_a"], np.int64)
             snap.contact_b = np.asarray(c["body_b"], np.int64)
@@ -376,7 +398,7 @@ def read_run(path) -> RunData:
     events = None
     with h5py.File(path, "r") as f:
         tables = {}
-        for name, g in (f["events"].items() if "events" in f else []):
+        for name, g in f["events"].items() if "events" in f else []:
             rows = int(g.attrs.get("rows", min((g[k].shape[0] for k in g), default=0)))
             tables[name] = {k: g[k][:rows] for k in g}  # rows: valid length after a resume rewind
     for name, tab in sorted(tables.items(), key=lambda kv: kv[0] != "breakage"):
@@ -397,10 +419,14 @@ def read_run(path) -> RunData:
             for sn in snaps:
                 vol_of.update(zip(sn.body_id.tolist(), sn.volume.tolist()))
             pvol = np.array([vol_of.get(int(i), np.nan) for i in parent])
-        events = Events(time=np.asarray(t_ev, float), strain=np.asarray(s_ev, float),
-                        parent=parent, parent_volume=np.asarray(pvol, float),
-                        n_children=np.asarray(ch, float),
-                        fines_volume=np.zeros(len(t_ev)) if fines is None else np.asarray(fines, float))
+        events = Events(
+            time=np.asarray(t_ev, float),
+            strain=np.asarray(s_ev, float),
+            parent=parent,
+            parent_volume=np.asarray(pvol, float),
+            n_children=np.asarray(ch, float),
+            fines_volume=np.zeros(len(t_ev)) if fines is None else np.asarray(fines, float),
+        )
         break
     if events is not None:
         # fines removed up to each snapshot (for mass-conserving gradings)
@@ -415,11 +441,18 @@ def read_run(path) -> RunData:
         partial = f"stopped ({summary.get('stopped')}) at ε1 = {reached:.2%} of {target:.2%}"
     else:
         partial = ""
-    return RunData(name=str(scene.get("name", path.stem)), b=float(tri.get("b", np.nan)),
-                   sigma3=float(tri.get("sigma3", np.nan)), crushable="crushing" in effects,
-                   series={k: np.asarray(v, float) for k, v in series.items()}, snapshots=snaps,
-                   events=events, friction=float(scene.get("material", {}).get("friction", 0.3)),
-                   source=str(path), partial=partial)
+    return RunData(
+        name=str(scene.get("name", path.stem)),
+        b=float(tri.get("b", np.nan)),
+        sigma3=float(tri.get("sigma3", np.nan)),
+        crushable="crushing" in effects,
+        series={k: np.asarray(v, float) for k, v in series.items()},
+        snapshots=snaps,
+        events=events,
+        friction=float(scene.get("material", {}).get("friction", 0.3)),
+        source=str(path),
+        partial=partial,
+    )
 
 
 def is_run_record(path) -> bool:
@@ -450,6 +483,7 @@ def find_runs(path) -> list:
 # Per-snapshot measures
 # ---------------------------------------------------------------------------
 
+
 def _zm_of_snapshot(snap: Snapshot, a, b):
     """Z_m (eq. 14) as the run records it (coupling.triaxial.measure.mechanical_coordination_number):
     force-carrying grain pairs ``a, b`` plus one contact per grain-wall pair, walls holding grains."""
@@ -460,8 +494,12 @@ def _zm_of_snapshot(snap: Snapshot, a, b):
     g = np.where(ga, ca, cb)[wall]
     w = np.where(ga, cb, ca)[wall]
     wp = np.unique(np.stack([g, w], axis=1), axis=0) if g.size else np.zeros((0, 2), np.int64)
-    return an.mechanical_coordination(snap.body_id, np.concatenate([np.asarray(a, np.int64), wp[:, 0]]),
-                                      np.concatenate([np.asarray(b, np.int64), wp[:, 1]]), count_walls=True)
+    return an.mechanical_coordination(
+        snap.body_id,
+        np.concatenate([np.asarray(a, np.int64), wp[:, 0]]),
+        np.concatenate([np.asarray(b, np.int64), wp[:, 1]]),
+        count_walls=True,
+    )
 
 
 def snapshot_measures(run: RunData, snap: Snapshot) -> dict:
@@ -469,8 +507,9 @@ def snapshot_measures(run: RunData, snap: Snapshot) -> dict:
     out = {"strain": snap.strain, "n_grains": int(snap.body_id.size)}
     d_sieve = an.sieve_size(snap.principal_sizes)
     s0 = run.snapshots[0]
-    out["hardin"] = an.hardin_breakage(an.sieve_size(s0.principal_sizes), s0.volume, d_sieve,
-                                       snap.volume, fines_volume=snap.fines_volume)
+    out["hardin"] = an.hardin_breakage(
+        an.sieve_size(s0.principal_sizes), s0.volume, d_sieve, snap.volume, fines_volume=snap.fines_volume
+    )
     if not snap.has_contacts:
         return out
     a, b, n, f, fn, branch = snap.grain_pairs()
@@ -478,8 +517,13 @@ def snapshot_measures(run: RunData, snap: Snapshot) -> dict:
         return out
     out["Z_m"], out["N_c"], out["N_p"] = _zm_of_snapshot(snap, a, b)
     net = an.strong_weak_networks(fn, a, b, original_ids=snap.original_ids, child_ids=snap.child_ids)
-    out.update(mean_force=net.mean_force, strong_share=net.strong_share, weak_share=net.weak_share,
-               strong_mean_force=net.strong_mean_force, weak_mean_force=net.weak_mean_force)
+    out.update(
+        mean_force=net.mean_force,
+        strong_share=net.strong_share,
+        weak_share=net.weak_share,
+        strong_mean_force=net.strong_mean_force,
+        weak_mean_force=net.weak_mean_force,
+    )
     for g in an.GROUPS:
         out[f"N_{g}/N_T"] = net.particles[g] / net.particles_total if net.particles_total else np.nan
     u = an.friction_utilisation(f, n, run.friction) if run.friction > 0 else np.full(fn.size, np.nan)
@@ -500,8 +544,12 @@ def snapshot_measures(run: RunData, snap: Snapshot) -> dict:
         wg, wf, wd, wfn = snap.wall_terms()
         wall_orig = np.isin(wg, snap.original_ids)
         wall_labels = np.where(wall_orig, "o", "c").astype(object) + np.where(wfn > fn.mean(), "s", "w").astype(object)
-        parts = an.stress_decomposition(np.concatenate([f, wf]), np.concatenate([branch, wd]), snap.box_volume,
-                                        np.concatenate([labels, wall_labels.astype("<U2")]))
+        parts = an.stress_decomposition(
+            np.concatenate([f, wf]),
+            np.concatenate([branch, wd]),
+            snap.box_volume,
+            np.concatenate([labels, wall_labels.astype("<U2")]),
+        )
         out["sigma_contact"] = parts["total"]
         total = 0.5 * (parts["total"] + parts["total"].T)
         p, q = an.tensor_invariants(total)
@@ -514,7 +562,8 @@ def snapshot_measures(run: RunData, snap: Snapshot) -> dict:
             out[f"sigma1_{g}"] = float(e1 @ sg @ e1)
     edges = np.asarray(SIZE_GROUP_FRACTIONS) * run.initial_diameter
     out["coordination_by_group"] = an.mean_coordination_by_group(
-        snap.body_id, an.equivalent_diameter(snap.volume), a, b, size_edges=edges)
+        snap.body_id, an.equivalent_diameter(snap.volume), a, b, size_edges=edges
+    )
     return out
 
 
@@ -579,19 +628,26 @@ def _ultimate(run: RunData, key: str) -> float:
 def run_summary(run) -> dict:
     """Summary measures of one run (the numbers a reader of the paper compares first)."""
     s = run.series
-    phi, rule = an.friction_angle_of_run(s["axial_strain"], s["sigma1"], s["sigma3"],
-                                         after_strain=ULTIMATE_STRAIN, held=s.get("held"))
+    phi, rule = an.friction_angle_of_run(
+        s["axial_strain"], s["sigma1"], s["sigma3"], after_strain=ULTIMATE_STRAIN, held=s.get("held")
+    )
     eta = an.stress_ratio(s["sigma1"], s["sigma2"], s["sigma3"])
     eta = np.where(an.sheared_rows(s.get("held"), eta.size), eta, np.nan)  # held-platen rows: no η
     ms = _measures(run)
     last = ms[-1]
     out = {
-        "name": run.name, "b": run.b, "sigma3_Pa": run.sigma3, "crushable": run.crushable,
+        "name": run.name,
+        "b": run.b,
+        "sigma3_Pa": run.sigma3,
+        "crushable": run.crushable,
         "final_axial_strain": float(np.nanmax(s["axial_strain"])),
-        "phi_m_deg": math.degrees(phi), "phi_m_rule": rule,
-        "eta_peak": float(np.nanmax(eta)), "eta_final": float(eta[np.isfinite(eta)][-1]),
+        "phi_m_deg": math.degrees(phi),
+        "phi_m_rule": rule,
+        "eta_peak": float(np.nanmax(eta)),
+        "eta_final": float(eta[np.isfinite(eta)][-1]),
         "volumetric_strain_final": float(s["volumetric_strain"][-1]),
-        "n_grains_initial": ms[0]["n_grains"], "n_grains_final": last["n_grains"],
+        "n_grains_initial": ms[0]["n_grains"],
+        "n_grains_final": last["n_grains"],
         "hardin_final": last.get("hardin", float("nan")),
         "Z_m_final": last.get("Z_m", float("nan")),
         "weak_share_final": last.get("weak_share", float("nan")),

@@ -10,6 +10,7 @@ claim's ``judge`` turns the case numbers into a :class:`Verdict`: ``agree``, ``d
 crushable run, no non-crushable twin, too few b values or events) is ``not measurable``, never
 ``agree``. :func:`write_report` writes the markdown table (docs/figures.md, "Validation").
 """
+
 from __future__ import annotations
 
 import math
@@ -62,6 +63,7 @@ class Claim:
 
 # --------------------------------------------------------------------------- numbers per run
 
+
 def case_numbers(run) -> dict:
     """The numbers of one run (a :class:`coupling.post.rundata.RunData`) the claims need."""
     summ = run_summary(run)
@@ -81,16 +83,23 @@ def case_numbers(run) -> dict:
         frac = nos / (nos + now)
     ok = np.isfinite(frac) & ~held
     out = {
-        "name": run.name, "b": float(run.b), "sigma3": float(run.sigma3), "crushable": bool(run.crushable),
-        "strain": float(summ["final_axial_strain"]), "partial": run.partial,
-        "n_initial": int(summ["n_grains_initial"]), "n_final": int(summ["n_grains_final"]),
+        "name": run.name,
+        "b": float(run.b),
+        "sigma3": float(run.sigma3),
+        "crushable": bool(run.crushable),
+        "strain": float(summ["final_axial_strain"]),
+        "partial": run.partial,
+        "n_initial": int(summ["n_grains_initial"]),
+        "n_final": int(summ["n_grains_final"]),
         "originals_final": int(np.sum(run.snapshots[-1].generation == 0)),
-        "phi_m_deg": float(summ["phi_m_deg"]), "phi_m_rule": summ["phi_m_rule"],
+        "phi_m_deg": float(summ["phi_m_deg"]),
+        "phi_m_rule": summ["phi_m_rule"],
         "eps_v": (np.asarray(s["axial_strain"], float).tolist(), np.asarray(s["volumetric_strain"], float).tolist()),
         "D": float(summ["fractal_D_final"]),
         "events": int(summ["events"]),
         "breakage_ratio": float(summ.get("breakage_ratio", float("nan"))),
-        "Z_m": _zm_series(run) or series("Z_m"), "weak_share": series("weak_share"),
+        "Z_m": _zm_series(run) or series("Z_m"),
+        "weak_share": series("weak_share"),
         "A_c_strong": series("A_c_strong"),
         "original_strong_fraction": (x[ok].tolist(), frac[ok].tolist()),
         "device": _device_of(run),
@@ -138,13 +147,16 @@ def _device_of(run) -> str:
 
 # --------------------------------------------------------------------------- helpers
 
+
 def _finite(v) -> bool:
     return v is not None and isinstance(v, (int, float)) and math.isfinite(v)
 
 
 def _at_high(cases, crushable=True):
-    return sorted([c for c in cases if c["crushable"] == crushable
-                   and abs(c["sigma3"] / SIGMA3_HIGH - 1.0) <= SIGMA3_TOL], key=lambda c: c["b"])
+    return sorted(
+        [c for c in cases if c["crushable"] == crushable and abs(c["sigma3"] / SIGMA3_HIGH - 1.0) <= SIGMA3_TOL],
+        key=lambda c: c["b"],
+    )
 
 
 def _short_of(cases, need):
@@ -211,6 +223,7 @@ def _per_b_verdict(runs, values: dict, missing: str, ours: str, ok, outside: str
 
 # --------------------------------------------------------------------------- the claims
 
+
 def judge_phi_peak(cases) -> Verdict:
     runs, why = _need_high(cases, strain=0.40, n_b=MIN_B_VALUES)
     if runs is None:
@@ -218,11 +231,15 @@ def judge_phi_peak(cases) -> Verdict:
     if not (min(c["b"] for c in runs) < 0.5 < max(c["b"] for c in runs)):
         return Verdict(NOT_MEASURABLE, "—", f"b values {_bs(runs)} do not bracket 0.5", runs)
     best = max(runs, key=lambda c: c["phi_m_deg"])
-    ours = f"max φ_m = {best['phi_m_deg']:.2f}° at b = {best['b']:g} (" + \
-        ", ".join(f"b={c['b']:g}: {c['phi_m_deg']:.2f}°" for c in runs) + ")"
+    ours = (
+        f"max φ_m = {best['phi_m_deg']:.2f}° at b = {best['b']:g} ("
+        + ", ".join(f"b={c['b']:g}: {c['phi_m_deg']:.2f}°" for c in runs)
+        + ")"
+    )
     ok = abs(best["b"] - 0.5) <= 0.125
-    return Verdict(AGREE if ok else DISAGREE, ours,
-                   f"peak at b = {best['b']:g}, {'within' if ok else 'outside'} 0.5 ± 0.125", runs)
+    return Verdict(
+        AGREE if ok else DISAGREE, ours, f"peak at b = {best['b']:g}, {'within' if ok else 'outside'} 0.5 ± 0.125", runs
+    )
 
 
 def judge_phi_below_nc(cases) -> Verdict:
@@ -238,8 +255,12 @@ def judge_phi_below_nc(cases) -> Verdict:
     ours = "; ".join(f"b={c['b']:g}: {c['phi_m_deg']:.2f}° vs NC {n['phi_m_deg']:.2f}°" for c, n in pairs)
     bad = [c["b"] for c, n in pairs if not c["phi_m_deg"] < n["phi_m_deg"]]
     if bad:
-        return Verdict(DISAGREE, ours, f"crushable φ_m not below NC at b = {', '.join(f'{b:g}' for b in bad)}",
-                       [p for pr in pairs for p in pr])
+        return Verdict(
+            DISAGREE,
+            ours,
+            f"crushable φ_m not below NC at b = {', '.join(f'{b:g}' for b in bad)}",
+            [p for pr in pairs for p in pr],
+        )
     return Verdict(AGREE, ours, f"below NC in all {len(pairs)} pair(s)", [p for pr in pairs for p in pr])
 
 
@@ -263,11 +284,13 @@ def judge_contracts_more_with_b(cases) -> Verdict:
     at = min(c["strain"] for c in runs)
     ev = [_at_strain(c["eps_v"], at) for c in runs]
     rho = _spearman([c["b"] for c in runs], ev)
-    ours = f"rank correlation of εv (at ε1 = {100 * at:.3g} %) with b: {rho:.2f} (" + \
-        ", ".join(f"b={c['b']:g}: {100 * v:+.2f} %" for c, v in zip(runs, ev)) + ")"
+    ours = (
+        f"rank correlation of εv (at ε1 = {100 * at:.3g} %) with b: {rho:.2f} ("
+        + ", ".join(f"b={c['b']:g}: {100 * v:+.2f} %" for c, v in zip(runs, ev))
+        + ")"
+    )
     ok = _finite(rho) and rho >= MIN_RANK_CORRELATION
-    return Verdict(AGREE if ok else DISAGREE, ours,
-                   f"ρ = {rho:.2f} {'≥' if ok else '<'} {MIN_RANK_CORRELATION}", runs)
+    return Verdict(AGREE if ok else DISAGREE, ours, f"ρ = {rho:.2f} {'≥' if ok else '<'} {MIN_RANK_CORRELATION}", runs)
 
 
 def judge_fractal(cases) -> Verdict:
@@ -279,8 +302,12 @@ def judge_fractal(cases) -> Verdict:
         return Verdict(NOT_MEASURABLE, "—", f"b values {_bs(runs)} do not include b ≈ 0 and b ≈ 1", runs)
     missing = [c["b"] for c in runs if not _finite(c["D"])]
     if missing:
-        return Verdict(NOT_MEASURABLE, "—", "no fractal fit (too few broken-size grains) at b = "
-                       + ", ".join(f"{b:g}" for b in missing), runs)
+        return Verdict(
+            NOT_MEASURABLE,
+            "—",
+            "no fractal fit (too few broken-size grains) at b = " + ", ".join(f"{b:g}" for b in missing),
+            runs,
+        )
     ours = ", ".join(f"b={c['b']:g}: D={c['D']:.2f}" for c in runs)
     fails = []
     if abs(lo["D"] - 2.3) > 0.15:
@@ -299,14 +326,20 @@ def judge_fractal(cases) -> Verdict:
 
 
 def judge_breakage_ratio(cases) -> Verdict:
-    runs = sorted([c for c in cases if c["crushable"] and c["sigma3"] >= 6e6 * (1 - SIGMA3_TOL)],
-                  key=lambda c: (c["sigma3"], c["b"]))
+    runs = sorted(
+        [c for c in cases if c["crushable"] and c["sigma3"] >= 6e6 * (1 - SIGMA3_TOL)],
+        key=lambda c: (c["sigma3"], c["b"]),
+    )
     if not runs:
         return Verdict(NOT_MEASURABLE, "—", "no crushable run at σ3 ≥ 6 MPa")
     few = [c for c in runs if c["events"] < MIN_EVENTS]
     if few:
-        return Verdict(NOT_MEASURABLE, "—", f"{min(c['events'] for c in few)} breakage event(s) in a run "
-                       f"< {MIN_EVENTS} needed", runs)
+        return Verdict(
+            NOT_MEASURABLE,
+            "—",
+            f"{min(c['events'] for c in few)} breakage event(s) in a run < {MIN_EVENTS} needed",
+            runs,
+        )
     if len({c["b"] for c in runs}) < 2:
         return Verdict(NOT_MEASURABLE, "—", "one b value: 'whatever b' needs two or more", runs)
     ours = ", ".join(f"b={c['b']:g}, {c['sigma3'] / 1e6:g} MPa: {c['breakage_ratio']:.2f}" for c in runs)
@@ -322,9 +355,15 @@ def judge_zm_crushable(cases) -> Verdict:
         return Verdict(NOT_MEASURABLE, "—", why)
     zm = {c["b"]: _mean_from(c["Z_m"], 0.40) for c in runs}
     ours = ", ".join(f"b={b:g}: {v:.2f}" for b, v in zm.items())
-    return _per_b_verdict(runs, zm, "no contact snapshot at ε1 ≥ 40 % in some run", ours,
-                          lambda v: 7.5 * 0.95 <= v <= 8.5 * 1.05, "outside [7.5, 8.5] ± 5 %",
-                          "all within [7.5, 8.5] ± 5 %")
+    return _per_b_verdict(
+        runs,
+        zm,
+        "no contact snapshot at ε1 ≥ 40 % in some run",
+        ours,
+        lambda v: 7.5 * 0.95 <= v <= 8.5 * 1.05,
+        "outside [7.5, 8.5] ± 5 %",
+        "all within [7.5, 8.5] ± 5 %",
+    )
 
 
 def judge_zm_nc(cases) -> Verdict:
@@ -333,8 +372,15 @@ def judge_zm_nc(cases) -> Verdict:
         return Verdict(NOT_MEASURABLE, "—", why)
     zm = {c["b"]: _mean_from(c["Z_m"], 0.40) for c in nc}
     ours = ", ".join(f"NC b={b:g}: {v:.2f}" for b, v in zm.items())
-    return _per_b_verdict(nc, zm, "no contact snapshot at ε1 ≥ 40 % in some NC run", ours,
-                          lambda v: abs(v / 5.0 - 1.0) <= 0.10, "outside 5 ± 10 %", "all within 5 ± 10 %")
+    return _per_b_verdict(
+        nc,
+        zm,
+        "no contact snapshot at ε1 ≥ 40 % in some NC run",
+        ours,
+        lambda v: abs(v / 5.0 - 1.0) <= 0.10,
+        "outside 5 ± 10 %",
+        "all within 5 ± 10 %",
+    )
 
 
 def judge_weak_share(cases) -> Verdict:
@@ -343,8 +389,15 @@ def judge_weak_share(cases) -> Verdict:
         return Verdict(NOT_MEASURABLE, "—", why)
     ws = {c["b"]: _at_strain(c["weak_share"], min(c["strain"], 0.60)) for c in runs}
     ours = ", ".join(f"b={b:g}: {100 * v:.1f} %" for b, v in ws.items())
-    return _per_b_verdict(runs, ws, "no contact snapshots in some run", ours, lambda v: v >= 0.76,
-                          "weak share < 76 %", "all ≥ 76 % (78 % less 2 points)")
+    return _per_b_verdict(
+        runs,
+        ws,
+        "no contact snapshots in some run",
+        ours,
+        lambda v: v >= 0.76,
+        "weak share < 76 %",
+        "all ≥ 76 % (78 % less 2 points)",
+    )
 
 
 def judge_originals_strong(cases) -> Verdict:
@@ -353,8 +406,15 @@ def judge_originals_strong(cases) -> Verdict:
         return Verdict(NOT_MEASURABLE, "—", why)
     fr = {c["b"]: _mean_from(c["original_strong_fraction"], 0.20) for c in runs}
     ours = "mean over ε1 ≥ 20 %: " + ", ".join(f"b={b:g}: {100 * v:.1f} %" for b, v in fr.items())
-    return _per_b_verdict(runs, fr, "no contact snapshot at ε1 ≥ 20 % in some run", ours, lambda v: v >= 0.88,
-                          "below 88 %", "all ≥ 88 % (90 % less 2 points)")
+    return _per_b_verdict(
+        runs,
+        fr,
+        "no contact snapshot at ε1 ≥ 20 % in some run",
+        ours,
+        lambda v: v >= 0.88,
+        "below 88 %",
+        "all ≥ 88 % (90 % less 2 points)",
+    )
 
 
 def _peak_strain(xy):
@@ -363,7 +423,7 @@ def _peak_strain(xy):
     if y.size == 0:
         return float("nan"), False
     i = int(np.argmax(y))
-    return float(x[i]), bool(i < y.size - 1 and np.min(y[i + 1:]) < y[i])
+    return float(x[i]), bool(i < y.size - 1 and np.min(y[i + 1 :]) < y[i])
 
 
 def judge_rate_peak(cases) -> Verdict:
@@ -372,21 +432,33 @@ def judge_rate_peak(cases) -> Verdict:
         return Verdict(NOT_MEASURABLE, "—", why)
     few = [c for c in runs if c["events"] < MIN_EVENTS]
     if few:
-        return Verdict(NOT_MEASURABLE, "—", f"{min(c['events'] for c in few)} breakage event(s) in a run "
-                       f"< {MIN_EVENTS} needed", runs)
+        return Verdict(
+            NOT_MEASURABLE,
+            "—",
+            f"{min(c['events'] for c in few)} breakage event(s) in a run < {MIN_EVENTS} needed",
+            runs,
+        )
     peaks = {c["b"]: _peak_strain(c["rate"]) for c in runs}
     rising = [b for b, (_, peaked) in peaks.items() if not peaked]
     if rising:
-        return Verdict(NOT_MEASURABLE, "—", "the crushing rate still rises at the end of the run at b = "
-                       + ", ".join(f"{b:g}" for b in rising), runs)
+        return Verdict(
+            NOT_MEASURABLE,
+            "—",
+            "the crushing rate still rises at the end of the run at b = " + ", ".join(f"{b:g}" for b in rising),
+            runs,
+        )
     rho = _spearman(list(peaks), [p for p, _ in peaks.values()])
-    ours = f"peak at ε1 = " + ", ".join(f"{100 * p:.0f} % (b={b:g})" for b, (p, _) in peaks.items()) + \
-        f"; rank correlation with b {rho:.2f}"
+    ours = (
+        "peak at ε1 = "
+        + ", ".join(f"{100 * p:.0f} % (b={b:g})" for b, (p, _) in peaks.items())
+        + f"; rank correlation with b {rho:.2f}"
+    )
     if not _finite(rho):
         return Verdict(DISAGREE, ours, "the peak lies at the same strain for every b: not earlier with larger b", runs)
     ok = rho <= -MIN_RANK_CORRELATION
-    return Verdict(AGREE if ok else DISAGREE, ours,
-                   f"ρ = {rho:.2f} {'≤' if ok else 'not ≤'} −{MIN_RANK_CORRELATION}", runs)
+    return Verdict(
+        AGREE if ok else DISAGREE, ours, f"ρ = {rho:.2f} {'≤' if ok else 'not ≤'} −{MIN_RANK_CORRELATION}", runs
+    )
 
 
 def judge_anisotropy_peak(cases) -> Verdict:
@@ -436,8 +508,7 @@ def _last(xy):
 
 def _each(cases, fmt, crushable=True):
     sel = sorted([c for c in cases if c["crushable"] == crushable], key=lambda c: (c["sigma3"], c["b"]))
-    return "; ".join(f"b={c['b']:g}, {c['sigma3'] / 1e6:g} MPa{'' if crushable else ' NC'}: {fmt(c)}"
-                     for c in sel)
+    return "; ".join(f"b={c['b']:g}, {c['sigma3'] / 1e6:g} MPa{'' if crushable else ' NC'}: {fmt(c)}" for c in sel)
 
 
 def _pct_or_dash(v, digits=1):
@@ -446,8 +517,14 @@ def _pct_or_dash(v, digits=1):
 
 OBSERVE = {
     "phi_peak": lambda cs: _each(cs, lambda c: f"φ_m {c['phi_m_deg']:.1f}° ({c['phi_m_rule']})"),
-    "phi_below_nc": lambda cs: "; ".join(x for x in (_each(cs, lambda c: f"φ_m {c['phi_m_deg']:.1f}°"),
-                                                      _each(cs, lambda c: f"φ_m {c['phi_m_deg']:.1f}°", False)) if x),
+    "phi_below_nc": lambda cs: "; ".join(
+        x
+        for x in (
+            _each(cs, lambda c: f"φ_m {c['phi_m_deg']:.1f}°"),
+            _each(cs, lambda c: f"φ_m {c['phi_m_deg']:.1f}°", False),
+        )
+        if x
+    ),
     "contracts": lambda cs: _each(cs, lambda c: f"εv {100 * _last(c['eps_v']):+.2f} %"),
     "contracts_with_b": lambda cs: _each(cs, lambda c: f"εv {100 * _last(c['eps_v']):+.2f} %"),
     "fractal_D": lambda cs: _each(cs, lambda c: f"D {c['D']:.2f}" if _finite(c["D"]) else "no fit"),
@@ -464,60 +541,136 @@ OBSERVE = {
 
 
 CLAIMS = [
-    Claim("phi_peak", "φ_m of crushable sand peaks near b = 0.5 (σ3 = 12 MPa, mean after 40 %)",
-          "peak at b ≈ 0.5", "agree if the b of the largest φ_m is within 0.5 ± 0.125; needs ≥ 3 b values "
-          "bracketing 0.5 and ε1 ≥ 40 %", "Fig. 3", judge_phi_peak),
-    Claim("phi_below_nc", "crushable φ_m lies below that of the NC twin (σ3 = 12 MPa)",
-          "crushable < NC at every b", "agree if below in every crushable/NC pair at equal b; needs ε1 ≥ 40 %",
-          "Fig. 3", judge_phi_below_nc),
-    Claim("contracts", "at σ3 = 12 MPa the crushable specimen contracts", "εv > 0 (dominantly contractive)",
-          "agree if εv > 0 at the smallest strain all runs reached; needs ε1 ≥ 10 %", "Fig. 5", judge_contracts),
-    Claim("contracts_with_b", "the contraction grows with b (σ3 = 12 MPa)", "εv increases with b",
-          f"agree if the Spearman rank correlation of εv with b is ≥ {MIN_RANK_CORRELATION}; needs "
-          f"≥ {MIN_B_VALUES} b values and ε1 ≥ 10 %", "Fig. 5", judge_contracts_more_with_b),
-    Claim("fractal_D", "the fractal dimension D rises with b (σ3 = 12 MPa, 60 %)", "2.3 (b = 0) → 2.7 (b = 1)",
-          "agree if D(b≈0) = 2.3 ± 0.15, D(b≈1) = 2.7 ± 0.15 and D rises with b (ρ ≥ 0.8 with ≥ 3 b values); "
-          "needs ε1 ≥ 58 %", "Fig. 6", judge_fractal),
-    Claim("breakage_ratio", "the breakage ratio is about 3.4 whatever b (σ3 = 6 and 12 MPa)", "≈ 3.4",
-          f"agree if every run's children / broken grains is within 3.4 ± 15 %; needs ≥ {MIN_EVENTS} events "
-          "a run and ≥ 2 b values", "Fig. 12", judge_breakage_ratio),
-    Claim("zm_crushable", "Z_m of crushable sand is 7.5–8.5 (σ3 = 12 MPa, ultimate state)", "7.5–8.5",
-          "agree if the mean Z_m over ε1 ≥ 40 % is within [7.5, 8.5] ± 5 % in every run; needs ε1 ≥ 40 %",
-          "Fig. 13", judge_zm_crushable),
-    Claim("zm_nc", "Z_m of non-crushable sand is about 5 (σ3 = 12 MPa)", "≈ 5",
-          "agree if the mean Z_m over ε1 ≥ 40 % is within 5 ± 10 % in every NC run; needs an NC run and "
-          "ε1 ≥ 40 %", "Fig. 13", judge_zm_nc),
-    Claim("weak_share", "the weak network holds more than 78 % of the contacts at 60 % (σ3 = 12 MPa)", "> 78 %",
-          "agree if ≥ 76 % (2 points for sampling) in every run at ε1 = 60 %; needs ε1 ≥ 58 %",
-          "Fig. 14", judge_weak_share),
-    Claim("originals_strong", "more than 90 % of the original grains in contact are in the strong network "
-          "(σ3 = 12 MPa)", "> 90 %", "N_OS/(N_OS + N_OW) averaged over ε1 ≥ 20 %; agree if ≥ 88 % in every run; "
-          "needs ε1 ≥ 20 %", "Fig. 15", judge_originals_strong),
-    Claim("rate_peak", "the crushing rate (events per 2 % strain) peaks earlier with larger b (σ3 = 12 MPa)",
-          "peak strain falls with b", f"agree if the Spearman rank correlation of the peak strain with b is "
-          f"≤ −{MIN_RANK_CORRELATION}; needs ≥ {MIN_B_VALUES} b values, ε1 ≥ 20 %, ≥ {MIN_EVENTS} events a run "
-          "and a fall after each peak", "Fig. 9", judge_rate_peak),
-    Claim("anisotropy_peak", "the anisotropy of the strong contact network peaks at 20–30 % axial strain "
-          "(b = 0, σ3 = 12 MPa)", "peak at ε1 = 20–30 %", "A_c (eq. 18) of the contacts above the mean normal "
-          "force; agree if its maximum lies at ε1 in [18 %, 32 %] and falls after; needs ε1 ≥ 40 %",
-          "Fig. 16", judge_anisotropy_peak),
-    Claim("particle_count", "the particle count grows several-fold (most crushed case, σ3 = 12 MPa, 60 %)",
-          "5 000 → > 80 000 (× 16)", "agree if the largest growth is ≥ × 3; needs ε1 ≥ 58 %", "§ specimen",
-          judge_particle_count),
-    Claim("originals_survive", "over half of the original grains survive to 60 % (σ3 = 12 MPa)", "> 50 %",
-          "agree if more than half of the original grains are unbroken in every run; needs ε1 ≥ 58 %",
-          "Fig. 6", judge_originals_survive),
+    Claim(
+        "phi_peak",
+        "φ_m of crushable sand peaks near b = 0.5 (σ3 = 12 MPa, mean after 40 %)",
+        "peak at b ≈ 0.5",
+        "agree if the b of the largest φ_m is within 0.5 ± 0.125; needs ≥ 3 b values bracketing 0.5 and ε1 ≥ 40 %",
+        "Fig. 3",
+        judge_phi_peak,
+    ),
+    Claim(
+        "phi_below_nc",
+        "crushable φ_m lies below that of the NC twin (σ3 = 12 MPa)",
+        "crushable < NC at every b",
+        "agree if below in every crushable/NC pair at equal b; needs ε1 ≥ 40 %",
+        "Fig. 3",
+        judge_phi_below_nc,
+    ),
+    Claim(
+        "contracts",
+        "at σ3 = 12 MPa the crushable specimen contracts",
+        "εv > 0 (dominantly contractive)",
+        "agree if εv > 0 at the smallest strain all runs reached; needs ε1 ≥ 10 %",
+        "Fig. 5",
+        judge_contracts,
+    ),
+    Claim(
+        "contracts_with_b",
+        "the contraction grows with b (σ3 = 12 MPa)",
+        "εv increases with b",
+        f"agree if the Spearman rank correlation of εv with b is ≥ {MIN_RANK_CORRELATION}; needs "
+        f"≥ {MIN_B_VALUES} b values and ε1 ≥ 10 %",
+        "Fig. 5",
+        judge_contracts_more_with_b,
+    ),
+    Claim(
+        "fractal_D",
+        "the fractal dimension D rises with b (σ3 = 12 MPa, 60 %)",
+        "2.3 (b = 0) → 2.7 (b = 1)",
+        "agree if D(b≈0) = 2.3 ± 0.15, D(b≈1) = 2.7 ± 0.15 and D rises with b (ρ ≥ 0.8 with ≥ 3 b values); "
+        "needs ε1 ≥ 58 %",
+        "Fig. 6",
+        judge_fractal,
+    ),
+    Claim(
+        "breakage_ratio",
+        "the breakage ratio is about 3.4 whatever b (σ3 = 6 and 12 MPa)",
+        "≈ 3.4",
+        f"agree if every run's children / broken grains is within 3.4 ± 15 %; needs ≥ {MIN_EVENTS} events "
+        "a run and ≥ 2 b values",
+        "Fig. 12",
+        judge_breakage_ratio,
+    ),
+    Claim(
+        "zm_crushable",
+        "Z_m of crushable sand is 7.5–8.5 (σ3 = 12 MPa, ultimate state)",
+        "7.5–8.5",
+        "agree if the mean Z_m over ε1 ≥ 40 % is within [7.5, 8.5] ± 5 % in every run; needs ε1 ≥ 40 %",
+        "Fig. 13",
+        judge_zm_crushable,
+    ),
+    Claim(
+        "zm_nc",
+        "Z_m of non-crushable sand is about 5 (σ3 = 12 MPa)",
+        "≈ 5",
+        "agree if the mean Z_m over ε1 ≥ 40 % is within 5 ± 10 % in every NC run; needs an NC run and ε1 ≥ 40 %",
+        "Fig. 13",
+        judge_zm_nc,
+    ),
+    Claim(
+        "weak_share",
+        "the weak network holds more than 78 % of the contacts at 60 % (σ3 = 12 MPa)",
+        "> 78 %",
+        "agree if ≥ 76 % (2 points for sampling) in every run at ε1 = 60 %; needs ε1 ≥ 58 %",
+        "Fig. 14",
+        judge_weak_share,
+    ),
+    Claim(
+        "originals_strong",
+        "more than 90 % of the original grains in contact are in the strong network (σ3 = 12 MPa)",
+        "> 90 %",
+        "N_OS/(N_OS + N_OW) averaged over ε1 ≥ 20 %; agree if ≥ 88 % in every run; needs ε1 ≥ 20 %",
+        "Fig. 15",
+        judge_originals_strong,
+    ),
+    Claim(
+        "rate_peak",
+        "the crushing rate (events per 2 % strain) peaks earlier with larger b (σ3 = 12 MPa)",
+        "peak strain falls with b",
+        f"agree if the Spearman rank correlation of the peak strain with b is "
+        f"≤ −{MIN_RANK_CORRELATION}; needs ≥ {MIN_B_VALUES} b values, ε1 ≥ 20 %, ≥ {MIN_EVENTS} events a run "
+        "and a fall after each peak",
+        "Fig. 9",
+        judge_rate_peak,
+    ),
+    Claim(
+        "anisotropy_peak",
+        "the anisotropy of the strong contact network peaks at 20–30 % axial strain (b = 0, σ3 = 12 MPa)",
+        "peak at ε1 = 20–30 %",
+        "A_c (eq. 18) of the contacts above the mean normal "
+        "force; agree if its maximum lies at ε1 in [18 %, 32 %] and falls after; needs ε1 ≥ 40 %",
+        "Fig. 16",
+        judge_anisotropy_peak,
+    ),
+    Claim(
+        "particle_count",
+        "the particle count grows several-fold (most crushed case, σ3 = 12 MPa, 60 %)",
+        "5 000 → > 80 000 (× 16)",
+        "agree if the largest growth is ≥ × 3; needs ε1 ≥ 58 %",
+        "§ specimen",
+        judge_particle_count,
+    ),
+    Claim(
+        "originals_survive",
+        "over half of the original grains survive to 60 % (σ3 = 12 MPa)",
+        "> 50 %",
+        "agree if more than half of the original grains are unbroken in every run; needs ε1 ≥ 58 %",
+        "Fig. 6",
+        judge_originals_survive,
+    ),
 ]
 
 
 # --------------------------------------------------------------------------- the report
+
 
 def evaluate(cases, claims=None) -> list:
     """``[(claim, verdict), ...]`` for every claim. Where a claim is not measurable, ``ours`` is
     what the runs show of its measure at the strain they reached (marked "not tested"), and the
     conditions are those of every run."""
     out = []
-    for c in (CLAIMS if claims is None else claims):
+    for c in CLAIMS if claims is None else claims:
         v = c.judge(cases)
         if v.verdict == NOT_MEASURABLE:
             obs = (c.observe or OBSERVE.get(c.key, lambda cs: ""))(cases)
@@ -531,8 +684,9 @@ def git_commit(where=None) -> str:
     """``git rev-parse --short HEAD`` of the checkout holding ``where`` (this package), else "unknown"."""
     where = Path(where) if where else Path(__file__).resolve().parent
     try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=where, capture_output=True,
-                             text=True, timeout=10)
+        out = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=where, capture_output=True, text=True, timeout=10
+        )
     except (OSError, subprocess.SubprocessError):
         return "unknown"
     return out.stdout.strip() if out.returncode == 0 and out.stdout.strip() else "unknown"
@@ -547,10 +701,15 @@ def _conditions(runs, commit) -> str:
     dev = sorted({c["device"] for c in runs})
     kinds = sorted({"crushable" if c["crushable"] else "NC" for c in runs})
     g = f"{grains[0]}" if len(grains) == 1 else f"{grains[0]}–{grains[-1]}"
-    e = f"{100 * min(strains):.3g} %" if max(strains) - min(strains) < 1e-4 else \
-        f"{100 * min(strains):.3g}–{100 * max(strains):.3g} %"
-    return (f"{len(runs)} run(s) ({'/'.join(kinds)}), {g} grains, ε1 reached {e}, σ3 = "
-            f"{', '.join(f'{v:g}' for v in s3)} MPa, device {', '.join(dev)}, commit {commit}")
+    e = (
+        f"{100 * min(strains):.3g} %"
+        if max(strains) - min(strains) < 1e-4
+        else f"{100 * min(strains):.3g}–{100 * max(strains):.3g} %"
+    )
+    return (
+        f"{len(runs)} run(s) ({'/'.join(kinds)}), {g} grains, ε1 reached {e}, σ3 = "
+        f"{', '.join(f'{v:g}' for v in s3)} MPa, device {', '.join(dev)}, commit {commit}"
+    )
 
 
 def _cell(text) -> str:
@@ -573,18 +732,38 @@ def report_markdown(results, cases, *, source="", commit="unknown") -> str:
         "",
         f"**{n_agree} of {len(results)} claims agree**, {n_dis} disagree, {n_nm} not measurable.",
         "",
-        "Runs: " + ("; ".join(f"{c['name']} (b = {c['b']:g}, σ3 = {c['sigma3'] / 1e6:g} MPa, "
-                              f"{'crushable' if c['crushable'] else 'NC'}, {c['n_initial']} grains, ε1 reached "
-                              f"{100 * c['strain']:.3g} %{', partial' if c['partial'] else ''})" for c in cases)
-                    or "none"),
+        "Runs: "
+        + (
+            "; ".join(
+                f"{c['name']} (b = {c['b']:g}, σ3 = {c['sigma3'] / 1e6:g} MPa, "
+                f"{'crushable' if c['crushable'] else 'NC'}, {c['n_initial']} grains, ε1 reached "
+                f"{100 * c['strain']:.3g} %{', partial' if c['partial'] else ''})"
+                for c in cases
+            )
+            or "none"
+        ),
         "",
         "| # | statement | figure | paper | ours | tolerance | conditions | verdict |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for k, (claim, v) in enumerate(results, 1):
-        lines.append("| " + " | ".join(_cell(x) for x in (
-            k, claim.statement, claim.figure, claim.paper, v.ours, claim.tolerance,
-            _conditions(v.runs, commit), f"**{v.verdict}**: {v.reason}")) + " |")
+        lines.append(
+            "| "
+            + " | ".join(
+                _cell(x)
+                for x in (
+                    k,
+                    claim.statement,
+                    claim.figure,
+                    claim.paper,
+                    v.ours,
+                    claim.tolerance,
+                    _conditions(v.runs, commit),
+                    f"**{v.verdict}**: {v.reason}",
+                )
+            )
+            + " |"
+        )
     return "\n".join(lines) + "\n"
 
 

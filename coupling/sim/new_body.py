@@ -1,4 +1,5 @@
 """The body that replaces a broken grain, as the breakage exchange hands it to the simulation."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field

@@ -9,6 +9,7 @@ validated by the coupling's breakage dataclasses (``coupling/breakage/hook.py``)
 Units are SI (m, kg, s, Pa). Every range check names the key (``section.key``) and the
 allowed range; :func:`load_scene` adds the file name.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -72,10 +73,16 @@ PAPER_SOLID_VOLUME = PAPER_GRAIN_COUNT * math.pi / 6.0 * (1.0e-3) ** 3
 def _check_grading(sizes, passing) -> None:
     """A grading curve: ≥ 2 sieve sizes (m) strictly increasing, percentages passing by mass
     in [0, 100], non-decreasing, the last 100 (the largest sieve passes everything)."""
-    if not isinstance(sizes, (list, tuple)) or not isinstance(passing, (list, tuple)) or len(sizes) < 2 \
-            or len(sizes) != len(passing):
-        raise ConfigError("specimen.sieve_sizes and specimen.percent_passing must be lists of equal length >= 2 "
-                          "when size_distribution = 'grading'")
+    if (
+        not isinstance(sizes, (list, tuple))
+        or not isinstance(passing, (list, tuple))
+        or len(sizes) < 2
+        or len(sizes) != len(passing)
+    ):
+        raise ConfigError(
+            "specimen.sieve_sizes and specimen.percent_passing must be lists of equal length >= 2 "
+            "when size_distribution = 'grading'"
+        )
     for d in sizes:
         check_positive("specimen.sieve_sizes[]", d)
     for p in passing:
@@ -123,8 +130,12 @@ class SpecimenConfig:
     d_max: float = 0.0  # largest diameter ("uniform")
     diameters: list = field(default_factory=list)  # diameters cycled over the grains ("list")
     sieve_sizes: list = field(default_factory=list)  # sieve openings, increasing ("grading")
-    percent_passing: list = field(default_factory=list)  # % of the mass passing each sieve, non-decreasing, last 100 ("grading")
-    grain_meshes: list = field(default_factory=list)  # mesh files (e.g. CT-scanned grains): grain i takes the convex hull of file i mod N, scaled to its drawn diameter (equal volume); paths relative to the working directory; empty: spheres
+    percent_passing: list = field(
+        default_factory=list
+    )  # % of the mass passing each sieve, non-decreasing, last 100 ("grading")
+    grain_meshes: list = field(
+        default_factory=list
+    )  # mesh files (e.g. CT-scanned grains): grain i takes the convex hull of file i mod N, scaled to its drawn diameter (equal volume); paths relative to the working directory; empty: spheres
     box_width: float = 0.0  # cross-section width; 0: 16 mm scaled with the solid volume
     aspect: float = 1.025  # initial box height / width
     initial_packing_fraction: float = 0.30  # solid fraction of the random placement box
@@ -157,8 +168,9 @@ class SpecimenConfig:
                 check_positive("specimen.diameters[]", d)
         if self.size_distribution == "grading":
             _check_grading(self.sieve_sizes, self.percent_passing)
-        if not isinstance(self.grain_meshes, (list, tuple)) or not all(isinstance(m, str) and m
-                                                                        for m in self.grain_meshes):
+        if not isinstance(self.grain_meshes, (list, tuple)) or not all(
+            isinstance(m, str) and m for m in self.grain_meshes
+        ):
             raise ConfigError(f"specimen.grain_meshes = {self.grain_meshes!r} must be a list of mesh file names")
         check_range("specimen.box_width", self.box_width, low=0.0)
         check_range("specimen.aspect", self.aspect, low=0.2, high=5.0)
@@ -167,18 +179,26 @@ class SpecimenConfig:
         check_range("specimen.stress_tolerance", self.stress_tolerance, low=0.0, high=0.5, low_inclusive=False)
         check_range("specimen.unbalanced_tolerance", self.unbalanced_tolerance, low=0.0, high=1.0, low_inclusive=False)
         check_range("specimen.max_consolidation_steps", self.max_consolidation_steps, low=1, integer=True)
-        check_range("specimen.min_consolidation_steps", self.min_consolidation_steps, low=0,
-                    high=self.max_consolidation_steps, integer=True)
-        check_range("specimen.consolidation_wall_speed", self.consolidation_wall_speed, low=0.0, high=100.0,
-                    low_inclusive=False)
+        check_range(
+            "specimen.min_consolidation_steps",
+            self.min_consolidation_steps,
+            low=0,
+            high=self.max_consolidation_steps,
+            integer=True,
+        )
+        check_range(
+            "specimen.consolidation_wall_speed", self.consolidation_wall_speed, low=0.0, high=100.0, low_inclusive=False
+        )
         check_range("specimen.agitation_cycles", self.agitation_cycles, low=0, high=100_000, integer=True)
         check_range("specimen.agitation_speed", self.agitation_speed, low=0.0, high=100.0)
-        check_range("specimen.agitation_stress_fraction", self.agitation_stress_fraction, low=0.0, high=1.0,
-                    low_inclusive=False)
+        check_range(
+            "specimen.agitation_stress_fraction", self.agitation_stress_fraction, low=0.0, high=1.0, low_inclusive=False
+        )
         check_range("specimen.agitation_steps", self.agitation_steps, low=1, high=1_000_000, integer=True)
         if not isinstance(self.fixed_bottom, bool):
-            raise ConfigError(f"specimen.fixed_bottom must be true or false (allowed: true, false), "
-                              f"got {self.fixed_bottom!r}")
+            raise ConfigError(
+                f"specimen.fixed_bottom must be true or false (allowed: true, false), got {self.fixed_bottom!r}"
+            )
 
     @property
     def d_max_effective(self) -> float:
@@ -218,7 +238,7 @@ def grading_diameters(sieve_sizes, percent_passing, n: int, rng: np.random.Gener
     d = np.asarray(sieve_sizes, np.float64)
     p = np.asarray(percent_passing, np.float64)
     w = np.diff(p) / (p[-1] - p[0])  # mass fraction of each interval
-    inv3 = d ** -3.0
+    inv3 = d**-3.0
     dln = np.diff(np.log(d))
     # number of grains per unit mass in interval i: ∫ d⁻³ dln d / Δln d over it (constant factors drop)
     count = w * (inv3[:-1] - inv3[1:]) / (3.0 * dln)
@@ -245,7 +265,11 @@ def estimate_box(cfg, material=None, diameters=None) -> tuple[float, float]:
     else:
         if diameters is None:
             if cfg.size_distribution == "uniform":
-                d3 = (cfg.d_max**4 - cfg.d_min**4) / (4.0 * (cfg.d_max - cfg.d_min)) if cfg.d_max > cfg.d_min else cfg.d_min**3
+                d3 = (
+                    (cfg.d_max**4 - cfg.d_min**4) / (4.0 * (cfg.d_max - cfg.d_min))
+                    if cfg.d_max > cfg.d_min
+                    else cfg.d_min**3
+                )
                 vs = cfg.count * math.pi / 6.0 * d3
             else:
                 vs = solid_volume(grain_diameters(cfg, np.random.default_rng(0)))
@@ -272,8 +296,9 @@ class MaterialConfig:
         check_range("material.friction", self.friction, low=0.0, high=2.0)
         check_range("material.wall_friction", self.wall_friction, low=0.0, high=2.0)
         check_positive("material.young_modulus", self.young_modulus)
-        check_range("material.poisson_ratio", self.poisson_ratio, low=-1.0, high=0.5, low_inclusive=False,
-                    high_inclusive=False)
+        check_range(
+            "material.poisson_ratio", self.poisson_ratio, low=-1.0, high=0.5, low_inclusive=False, high_inclusive=False
+        )
 
     @property
     def scaled_density(self) -> float:
@@ -360,11 +385,16 @@ class OutputConfig:
                 f"{self.interval_steps}"
             )
         check_path_component("output.file", self.file, what="a plain file name (the directory is --out)")
-        if (self.file in RESERVED_OUTPUT_NAMES or self.file.startswith(".")
-                or self.file.endswith((".tmp", ".viz.h5", ".xdmf"))):
-            raise ConfigError(f"output.file = {self.file!r} is a name the run directory uses itself; choose another "
-                              f"(reserved: {', '.join(RESERVED_OUTPUT_NAMES)}, names starting with '.' or ending "
-                              f"in '.tmp', '.viz.h5', '.xdmf')")
+        if (
+            self.file in RESERVED_OUTPUT_NAMES
+            or self.file.startswith(".")
+            or self.file.endswith((".tmp", ".viz.h5", ".xdmf"))
+        ):
+            raise ConfigError(
+                f"output.file = {self.file!r} is a name the run directory uses itself; choose another "
+                f"(reserved: {', '.join(RESERVED_OUTPUT_NAMES)}, names starting with '.' or ending "
+                f"in '.tmp', '.viz.h5', '.xdmf')"
+            )
         check_range("output.progress_seconds", self.progress_seconds, low=0.0)
 
 
@@ -452,10 +482,18 @@ class Scene:
 def check_path_component(key: str, value, *, what: str = "a single path component") -> None:
     """``value`` must be one file or directory name: a non-empty str without '/', '\\' or NUL,
     not '.' or '..', without leading/trailing blanks, at most 255 characters."""
-    if (not isinstance(value, str) or not value or value in (".", "..") or value != value.strip()
-            or any(c in value for c in "/\\\0") or len(value) > 255):
-        raise ConfigError(f"{key} = {value!r} must be {what}: one name without '/', '\\', NUL or surrounding "
-                          f"blanks, not '.' or '..', at most 255 characters")
+    if (
+        not isinstance(value, str)
+        or not value
+        or value in (".", "..")
+        or value != value.strip()
+        or any(c in value for c in "/\\\0")
+        or len(value) > 255
+    ):
+        raise ConfigError(
+            f"{key} = {value!r} must be {what}: one name without '/', '\\', NUL or surrounding "
+            f"blanks, not '.' or '..', at most 255 characters"
+        )
 
 
 def scene_from_dict(data: dict, *, source: str | None = None) -> Scene:
@@ -499,8 +537,7 @@ def comparable_scene(scene) -> dict:
     """The scene (a Scene or its dict) as a plain dict without :data:`RESUME_FREE_KEYS`."""
     d = json.loads(json.dumps(scene if isinstance(scene, dict) else scene_to_dict(scene)))
     flat = _flatten(d)
-    return {k: v for k, v in flat.items()
-            if not any(k == f or k.startswith(f + ".") for f in RESUME_FREE_KEYS)}
+    return {k: v for k, v in flat.items() if not any(k == f or k.startswith(f + ".") for f in RESUME_FREE_KEYS)}
 
 
 def changed_scene_keys(stored, scene) -> list[str]:

@@ -17,16 +17,36 @@
   (:class:`coupling.sim.new_body.NewBody`, new ids, parent/generation set, zero velocity) and rebuilds the model,
   carrying every other body's pose and velocity by id.
 """
+
 from __future__ import annotations
 
-import time
 
 import numpy as np
 
+from coupling.sim.bodies import (  # noqa: F401 - the body table's names, handed on
+    HULL_PREFIX,
+    HULL_STATS,
+    BodyTable,
+    hull_cache_from_arrays,
+    hull_cache_to_arrays,
+    piece_hull_data,
+    pieces_hull_data,
+    specimen_bodies,
+)
 from coupling.sim.new_body import NewBody
 
-__all__ = ["quiet_warp", "BodyTable", "specimen_bodies", "ContactsView", "HULL_STATS", "piece_hull_data", "pieces_hull_data", "Simulation",
-           "WALL_NAMES", "NWALLS"]
+__all__ = [
+    "quiet_warp",
+    "BodyTable",
+    "specimen_bodies",
+    "ContactsView",
+    "HULL_STATS",
+    "piece_hull_data",
+    "pieces_hull_data",
+    "Simulation",
+    "WALL_NAMES",
+    "NWALLS",
+]
 
 WALL_NAMES = ("x-", "x+", "y-", "y+", "z-", "z+")
 NWALLS = 6
@@ -45,244 +65,6 @@ def quiet_warp() -> None:
 
 #: hull data computations since import (``computed``) and cached hulls reused by model builds
 #: (``reused``): tests and benchmarks read it (BodyTable.piece_hulls)
-HULL_STATS = {"computed": 0, "reused": 0}
-
-
-def piece_hull_data(vertices):
-    """NSCD hull data of one convex piece (``nscd.model.convex_hull_data``, budget 32 vertices)."""
-    from nscd.model import convex_hull_data
-
-    HULL_STATS["computed"] += 1
-    return convex_hull_data(vertices)
-
-
-def pieces_hull_data(vertex_arrays) -> list:
-    """:func:`piece_hull_data` of many pieces in one batch (``nscd.convex.build_convex_hulls``:
-    the same hull data, bit for bit, at a fraction of the cost per piece)."""
-    from nscd.convex import build_convex_hulls
-
-    vertex_arrays = list(vertex_arrays)
-    HULL_STATS["computed"] += len(vertex_arrays)
-    return build_convex_hulls(vertex_arrays, max_vertices=32)
-
-
-class BodyTable:
-    """Host-side table of the grains (module docstring); rows in model order after the walls."""
-
-    def __init__(self, *, ids, parent, generation, radius, volume, mass, inertia, pieces=None, next_id=None,
-                 hulls=None):
-        self.ids = np.asarray(ids, dtype=np.int64)
-        n = self.ids.size
-        self.parent = np.asarray(parent, dtype=np.int64).reshape(n)
-        self.generation = np.asarray(generation, dtype=np.int64).reshape(n)
-        self.radius = np.asarray(radius, dtype=np.float64).reshape(n)
-        self.volume = np.asarray(volume, dtype=np.float64).reshape(n)
-        self.mass = np.asarray(mass, dtype=np.float64).reshape(n)
-        self.inertia = np.asarray(inertia, dtype=np.float64).reshape(n, 3, 3)
-        self.pieces = list(pieces) if pieces is not None else [None] * n
-        # per row None (not built yet / sphere) or [(vertices array the hull was built from, hull data)]
-        self.hulls = list(hulls) if hulls is not None else [None] * n
-        if len(self.pieces) != n or len(self.hulls) != n:
-            raise ValueError(f"BodyTable: {len(self.pieces)} piece rows and {len(self.hulls)} hull rows for {n} bodies")
-        self.next_id = int(self.ids.max() + 1 if n else 0) if next_id is None else int(next_id)
-
-    def piece_hulls(self, row: int) -> list:
-        """NSCD hull data (``nscd.convex.ConvexHullData``) of each convex piece of ``row``,
-        from the cache when it was built from the same vertex arrays, else computed and cached."""
-        pcs = self.pieces[row]
-        if not pcs:
-            return []
-        cached = self.hulls[row]
-        if cached is not None and len(cached) == len(pcs) and all(cv is v for (cv, _h), (v, _f) in zip(cached, pcs)):
-            HULL_STATS["reused"] += len(pcs)
-            return [h for _v, h in cached]
-        fresh = []
-        for k, (v, _f) in enumerate(pcs):
-            if cached is not None and k < len(cached) and cached[k][0] is v:
-                fresh.append(cached[k])
-                HULL_STATS["reused"] += 1
-            else:
-                fresh.append((v, piece_hull_data(v)))
-        self.hulls[row] = fresh
-        return [h for _v, h in fresh]
-
-    def ensure_hulls(self, rows) -> int:
-        """Bring the hull cache of ``rows`` (body-table rows) to what :meth:`piece_hulls` would
-        leave there, computing every missing hull of all those rows in one batch
-        (:func:`pieces_hull_data`); returns how many hulls were computed. Afterwards each
-        convex row's cache holds one ``(vertex array, hull)`` per piece, in piece order."""
-        need, todo = [], []  # rows whose cache is not their pieces'; (row, piece, vertices) to compute
-        for row in rows:
-            pcs = self.pieces[row]
-            if not pcs:
-                continue
-            cached = self.hulls[row]
-            if cached is not None and len(cached) == len(pcs) and all(cv is v for (cv, _h), (v, _f) in zip(cached, pcs)):
-                continue
-            need.append(row)
-            for k, (v, _f) in enumerate(pcs):
-                if not (cached is not None and k < len(cached) and cached[k][0] is v):
-                    todo.append((row, k, v))
-        fresh = dict(zip(((r, k) for r, k, _v in todo), pieces_hull_data([v for _r, _k, v in todo]))) if todo else {}
-        for row in need:
-            cached = self.hulls[row]
-            self.hulls[row] = [(v, fresh[(row, k)]) if (row, k) in fresh else cached[k]
-                               for k, (v, _f) in enumerate(self.pieces[row])]
-        return len(todo)
-
-    def clear_hull_cache(self) -> None:
-        """Forget all cached hull data (the next model build recomputes every hull)."""
-        self.hulls = [None] * len(self)
-
-    @classmethod
-    def spheres(cls, diameters, density) -> "BodyTable":
-        d = np.asarray(diameters, dtype=np.float64)
-        r = 0.5 * d
-        vol = 4.0 / 3.0 * np.pi * r**3
-        mass = density * vol
-        inertia = (0.4 * mass * r**2)[:, None, None] * np.eye(3)[None]
-        n = d.size
-        return cls(ids=np.arange(n), parent=np.full(n, -1), generation=np.zeros(n), radius=r, volume=vol,
-                   mass=mass, inertia=inertia)
-
-    def __len__(self) -> int:
-        return int(self.ids.size)
-
-    def row_of(self, body_id: int) -> int:
-        hit = np.nonzero(self.ids == body_id)[0]
-        if hit.size != 1:
-            raise KeyError(f"no body with id {body_id}")
-        return int(hit[0])
-
-    @property
-    def is_sphere(self) -> np.ndarray:
-        return self.radius > 0
-
-    def to_dict(self) -> dict:
-        """Arrays for a snapshot (pieces flattened: shapes/*; the cached hull data of the pieces
-        as shapes/hull_*, :func:`hull_cache_to_arrays`)."""
-        pb, vs, vc, fs, fc, verts, faces = [], [], [], [], [], [], []
-        nv = nf = 0
-        for row, pcs in enumerate(self.pieces):
-            if not pcs:
-                continue
-            for v, f in pcs:
-                v = np.asarray(v, dtype=np.float64).reshape(-1, 3)
-                f = np.asarray(f, dtype=np.int64).reshape(-1, 3)
-                pb.append(row)
-                vs.append(nv)
-                vc.append(v.shape[0])
-                fs.append(nf)
-                fc.append(f.shape[0])
-                verts.append(v)
-                faces.append(f)
-                nv += v.shape[0]
-                nf += f.shape[0]
-        shapes = {
-            "piece_body": np.asarray(pb, dtype=np.int64), "vertex_start": np.asarray(vs, dtype=np.int64),
-            "vertex_count": np.asarray(vc, dtype=np.int64), "face_start": np.asarray(fs, dtype=np.int64),
-            "face_count": np.asarray(fc, dtype=np.int64),
-            "vertices": np.concatenate(verts) if verts else np.zeros((0, 3)),
-            "faces": np.concatenate(faces) if faces else np.zeros((0, 3), dtype=np.int64),
-        }
-        shapes.update(hull_cache_to_arrays(self))
-        return {"id": self.ids, "parent": self.parent, "generation": self.generation, "radius": self.radius,
-                "volume": self.volume, "mass": self.mass, "inertia": self.inertia, "shapes": shapes,
-                "next_id": np.int64(self.next_id)}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "BodyTable":
-        n = np.asarray(d["id"]).size
-        pieces = [None] * n
-        sh = d.get("shapes", {})
-        for k in range(np.asarray(sh.get("piece_body", [])).size):
-            row = int(sh["piece_body"][k])
-            v = sh["vertices"][sh["vertex_start"][k]: sh["vertex_start"][k] + sh["vertex_count"][k]]
-            f = sh["faces"][sh["face_start"][k]: sh["face_start"][k] + sh["face_count"][k]]
-            if pieces[row] is None:
-                pieces[row] = []
-            pieces[row].append((np.array(v), np.array(f)))
-        return cls(ids=d["id"], parent=d["parent"], generation=d["generation"], radius=d["radius"],
-                   volume=d["volume"], mass=d["mass"], inertia=d["inertia"], pieces=pieces,
-                   next_id=int(np.asarray(d["next_id"])), hulls=hull_cache_from_arrays(sh, pieces))
-
-
-#: prefix of the hull cache datasets in a snapshot's ``shapes/`` group (docs/records.md)
-def specimen_bodies(specimen, density: float):
-    """The :class:`BodyTable` of a :class:`coupling.triaxial.specimen.Specimen`: spheres, or convex grains of
-    its ``shapes``."""
-    table = BodyTable.spheres(specimen.diameters, density)
-    if not specimen.shapes:
-        return table
-    from geometry.properties import mass_properties
-
-    for i, shape in enumerate(specimen.shapes):
-        if shape is None:
-            continue
-        v, f = shape
-        mp = mass_properties((np.asarray(v, np.float64), np.asarray(f, np.int64)))
-        table.radius[i] = 0.0
-        table.volume[i] = mp.volume
-        table.mass[i] = density * mp.volume
-        table.inertia[i] = density * mp.inertia
-        table.pieces[i] = [(np.asarray(v, np.float64), np.asarray(f, np.int64))]
-    return table
-
-
-HULL_PREFIX = "hull_"
-
-
-def hull_cache_to_arrays(table: BodyTable) -> dict:
-    """The body table's cached hull data as ``shapes/`` arrays: ``hull_piece`` (h,) int64, the
-    piece (index in ``shapes/piece_body`` order) each hull belongs to, and the hulls flattened by
-    ``nscd.convex.hulls_to_arrays`` (prefix ``hull_``). Only hulls still valid for their piece
-    (built from the piece's own vertex array) are written; nothing when no hull is cached
-    (a sphere-only run never imports nscd.convex)."""
-    piece_index, hulls = [], []
-    k = 0
-    for row, pcs in enumerate(table.pieces):
-        if not pcs:
-            continue
-        cached = table.hulls[row]
-        for j, (v, _f) in enumerate(pcs):
-            if cached is not None and j < len(cached) and cached[j] is not None and cached[j][0] is v:
-                piece_index.append(k + j)
-                hulls.append(cached[j][1])
-        k += len(pcs)
-    if not hulls:
-        return {}
-    from nscd.convex import hulls_to_arrays
-
-    return {HULL_PREFIX + "piece": np.asarray(piece_index, dtype=np.int64), **hulls_to_arrays(hulls, HULL_PREFIX)}
-
-
-def hull_cache_from_arrays(shapes, pieces: list) -> list:
-    """Hull cache rows of :class:`BodyTable` (``[(piece vertex array, hull)]`` per row; None
-    for a sphere or a row with a piece lacking its hull) from the ``shapes/`` arrays of :func:`hull_cache_to_arrays`;
-    ``pieces``: the rows' pieces as rebuilt from the same ``shapes/``. Each hull is paired with
-    its piece's own vertex array, so :meth:`BodyTable.piece_hulls` reuses it as it is. Older
-    snapshots without ``hull_piece``: all None (computed on demand)."""
-    hulls = [None] * len(pieces)
-    if HULL_PREFIX + "piece" not in shapes:
-        return hulls
-    from nscd.convex import hulls_from_arrays
-
-    flat = [(row, v) for row, pcs in enumerate(pieces) if pcs for v, _f in pcs]
-    by_piece = dict(zip((int(k) for k in np.asarray(shapes[HULL_PREFIX + "piece"]).reshape(-1)),
-                        hulls_from_arrays(shapes, HULL_PREFIX)))
-    if any(not 0 <= k < len(flat) for k in by_piece):
-        raise ValueError(f"shapes/{HULL_PREFIX}piece names pieces outside the {len(flat)} pieces of the snapshot")
-    start = 0
-    for row, pcs in enumerate(pieces):
-        if not pcs:
-            continue
-        idx = range(start, start + len(pcs))
-        start += len(pcs)
-        if all(k in by_piece for k in idx):  # a row is cached whole or not at all
-            hulls[row] = [(flat[k][1], by_piece[k]) for k in idx]
-    return hulls
-
-
 class ContactsView(dict):
     """The contacts of one NSCD step as a dict of numpy arrays (``count`` and the fields of
     ``nscd.contacts.Contacts.numpy()``), each field copied from the device on first access and
@@ -338,8 +120,9 @@ def _make_solver(model, cfg, contact_capacity: int):
     """The NSCD PGS solver with the scene's [nscd] settings."""
     from nscd.solver import SolverOptions, SolverPGS
 
-    opts = SolverOptions(iterations=int(cfg.iterations), tolerance=float(cfg.tolerance), omega=float(cfg.sor),
-                         method=str(cfg.method))
+    opts = SolverOptions(
+        iterations=int(cfg.iterations), tolerance=float(cfg.tolerance), omega=float(cfg.sor), method=str(cfg.method)
+    )
     return SolverPGS(model, options=opts, contact_capacity=int(contact_capacity))
 
 
@@ -348,8 +131,11 @@ def _warm_start_names(solver) -> list[str]:
     last step and their flags) and the hash table mapping (shape pair, feature) to them."""
     import warp as wp
 
-    return sorted(k for k, v in vars(solver).items()
-                  if isinstance(v, wp.array) and (k.startswith("prev_") or k in ("table_key", "table_index")))
+    return sorted(
+        k
+        for k, v in vars(solver).items()
+        if isinstance(v, wp.array) and (k.startswith("prev_") or k in ("table_key", "table_index"))
+    )
 
 
 class Simulation:
@@ -362,9 +148,25 @@ class Simulation:
     on each wall from the last step's contacts (N).
     """
 
-    def __init__(self, *, scene, bodies: BodyTable, positions, orientations, velocities, angular_velocities,
-                 wall_position, wall_velocity, force_controlled, grain_friction: float, wall_friction: float,
-                 wall_speed_limit: float, wall_axes=None, symmetric_pairs=(False, False, False), device=None):
+    def __init__(
+        self,
+        *,
+        scene,
+        bodies: BodyTable,
+        positions,
+        orientations,
+        velocities,
+        angular_velocities,
+        wall_position,
+        wall_velocity,
+        force_controlled,
+        grain_friction: float,
+        wall_friction: float,
+        wall_speed_limit: float,
+        wall_axes=None,
+        symmetric_pairs=(False, False, False),
+        device=None,
+    ):
         import warp as wp
 
         quiet_warp()
@@ -388,27 +190,52 @@ class Simulation:
         axes = np.eye(3) if wall_axes is None else np.asarray(wall_axes, dtype=np.float64).reshape(3, 3)
         self.wall_axes = axes / np.linalg.norm(axes, axis=1)[:, None]
         self.symmetric_pairs = np.asarray(symmetric_pairs, dtype=np.int32).reshape(3)
-        self._build(np.asarray(positions, dtype=np.float64), np.asarray(orientations, dtype=np.float64),
-                    np.asarray(velocities, dtype=np.float64), np.asarray(angular_velocities, dtype=np.float64),
-                    np.asarray(wall_position, dtype=np.float64), np.asarray(wall_velocity, dtype=np.float64))
+        self._build(
+            np.asarray(positions, dtype=np.float64),
+            np.asarray(orientations, dtype=np.float64),
+            np.asarray(velocities, dtype=np.float64),
+            np.asarray(angular_velocities, dtype=np.float64),
+            np.asarray(wall_position, dtype=np.float64),
+            np.asarray(wall_velocity, dtype=np.float64),
+        )
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_specimen(cls, scene, specimen, *, device=None, grain_friction=None, platen_kinematic=True,
-                      wall_speed_limit=None, wall_axes=None, symmetric_pairs=(False, False, False)):
+    def from_specimen(
+        cls,
+        scene,
+        specimen,
+        *,
+        device=None,
+        grain_friction=None,
+        platen_kinematic=True,
+        wall_speed_limit=None,
+        wall_axes=None,
+        symmetric_pairs=(False, False, False),
+    ):
         n = specimen.count
         bodies = specimen_bodies(specimen, scene.material.scaled_density)
         quat = specimen.orientations if specimen.orientations is not None else np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
         fc = np.array([1, 1, 1, 1, 0, 0 if platen_kinematic else 1], dtype=np.int32)
         if not scene.has("servo_walls") and platen_kinematic:
             fc[:4] = 0
-        return cls(scene=scene, bodies=bodies, positions=specimen.positions, orientations=quat,
-                   velocities=np.zeros((n, 3)), angular_velocities=np.zeros((n, 3)),
-                   wall_position=specimen.wall_position, wall_velocity=np.zeros(NWALLS), force_controlled=fc,
-                   grain_friction=scene.grain_friction if grain_friction is None else grain_friction,
-                   wall_friction=scene.wall_friction,
-                   wall_speed_limit=scene.triaxial.wall_speed_limit if wall_speed_limit is None else wall_speed_limit,
-                   wall_axes=wall_axes, symmetric_pairs=symmetric_pairs, device=device)
+        return cls(
+            scene=scene,
+            bodies=bodies,
+            positions=specimen.positions,
+            orientations=quat,
+            velocities=np.zeros((n, 3)),
+            angular_velocities=np.zeros((n, 3)),
+            wall_position=specimen.wall_position,
+            wall_velocity=np.zeros(NWALLS),
+            force_controlled=fc,
+            grain_friction=scene.grain_friction if grain_friction is None else grain_friction,
+            wall_friction=scene.wall_friction,
+            wall_speed_limit=scene.triaxial.wall_speed_limit if wall_speed_limit is None else wall_speed_limit,
+            wall_axes=wall_axes,
+            symmetric_pairs=symmetric_pairs,
+            device=device,
+        )
 
     def _box(self, wall_position) -> tuple[np.ndarray, np.ndarray, float]:
         """(gaps (3,), face areas (3,), volume) of the parallelepiped bounded by the walls:
@@ -434,7 +261,6 @@ class Simulation:
         import warp as wp
 
         from nscd.collision import CollisionPipeline
-        from nscd.contacts import Contacts
         from nscd.model import BODY_FORCE_CONTROLLED, BODY_KINEMATIC, MATERIAL_GRAIN, ModelBuilder
         from nscd.state import State
 
@@ -442,8 +268,13 @@ class Simulation:
 
         mu, muw = self.grain_friction, self.wall_friction
         b = ModelBuilder(gravity=self.gravity, friction=np.array([[mu, muw], [muw, 0.0]]))
-        mid = np.array([0.5 * (wall_position[0] + wall_position[1]), 0.5 * (wall_position[2] + wall_position[3]),
-                        0.5 * (wall_position[4] + wall_position[5])])
+        mid = np.array(
+            [
+                0.5 * (wall_position[0] + wall_position[1]),
+                0.5 * (wall_position[2] + wall_position[3]),
+                0.5 * (wall_position[4] + wall_position[5]),
+            ]
+        )
         centre = np.linalg.solve(self.wall_axes, mid)  # e_k · centre = mid_k
         # wall masses are fixed at the first build (areas of the initial box) and kept across rebuilds
         if getattr(self, "wall_mass", None) is None:
@@ -459,16 +290,30 @@ class Simulation:
                 # its axis, and wall_limit_kernel projects its velocity back onto the axis each step
                 # (frictionless contacts and a normal load give it no tangential push anyway)
                 mask = (np.abs(e) > 1e-12).astype(np.float64)
-                b.add_wall(point=point, normal=normal, flags=BODY_FORCE_CONTROLLED, mass=float(masses[w]),
-                           dof_mask=mask, velocity=vel_w, key=-(w + 1))
+                b.add_wall(
+                    point=point,
+                    normal=normal,
+                    flags=BODY_FORCE_CONTROLLED,
+                    mass=float(masses[w]),
+                    dof_mask=mask,
+                    velocity=vel_w,
+                    key=-(w + 1),
+                )
             else:
                 b.add_wall(point=point, normal=normal, flags=BODY_KINEMATIC, velocity=vel_w, key=-(w + 1))
         t = self.bodies
         sph = t.is_sphere
         n = len(t)
         if n:
-            ids = b.add_bodies(positions=pos, masses=t.mass, inertias=t.inertia, orientations=quat, velocities=vel,
-                               angular_velocities=avel, keys=t.ids)
+            ids = b.add_bodies(
+                positions=pos,
+                masses=t.mass,
+                inertias=t.inertia,
+                orientations=quat,
+                velocities=vel,
+                angular_velocities=avel,
+                keys=t.ids,
+            )
             if sph.any():
                 b.add_shapes_sphere(bodies=ids[sph], radii=t.radius[sph], material=MATERIAL_GRAIN)
             # convex pieces in table order (one batch); hull data from the body table's cache
@@ -481,14 +326,14 @@ class Simulation:
                 shape_body.extend([int(ids[row])] * len(hs))
             HULL_STATS["reused"] += len(hulls) - computed
             if hulls:
-                b.add_shapes_convex(bodies=np.asarray(shape_body, dtype=np.int64), hulls=hulls,
-                                    material=MATERIAL_GRAIN)
+                b.add_shapes_convex(bodies=np.asarray(shape_body, dtype=np.int64), hulls=hulls, material=MATERIAL_GRAIN)
         self.model = b.finalize(self.device)
         self.state_in = State.from_model(self.model)
         self.state_out = State.from_model(self.model)
         cap = max(self.scene.nscd.contact_capacity_per_body * (n + NWALLS), 64)
-        self.pipeline = CollisionPipeline(self.model, contact_capacity=cap * (4 if self.model.has_convex else 1),
-                                          pair_capacity=cap)
+        self.pipeline = CollisionPipeline(
+            self.model, contact_capacity=cap * (4 if self.model.has_convex else 1), pair_capacity=cap
+        )
         self.contacts = self.pipeline.contacts()
         self.solver = _make_solver(self.model, self.scene.nscd, self.contacts.capacity)
         dev = self.device
@@ -558,17 +403,32 @@ class Simulation:
         def rec(kernel, dim, inputs, outputs):
             return wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=dev, record_cmd=True).launch
 
-        pre = [rec(TK.wall_load_kernel, NWALLS, [self._fc, self._axes, self._load, self._speed],
-                   [s_in.body_f, s_in.body_v])]
+        pre = [
+            rec(
+                TK.wall_load_kernel, NWALLS, [self._fc, self._axes, self._load, self._speed], [s_in.body_f, s_in.body_v]
+            )
+        ]
         post = []
         if self.symmetric_pairs.any():
             post.append(rec(TK.wall_pair_symmetry_kernel, 3, [self._sym, self._axes], [s_out.body_v]))
-        post.append(rec(TK.wall_limit_kernel, NWALLS, [self._fc, self._axes, float(self.wall_speed_limit), s_out.body_q],
-                        [s_out.body_v, s_out.body_w, self._wpos, self._wvel]))
+        post.append(
+            rec(
+                TK.wall_limit_kernel,
+                NWALLS,
+                [self._fc, self._axes, float(self.wall_speed_limit), s_out.body_q],
+                [s_out.body_v, s_out.body_w, self._wpos, self._wvel],
+            )
+        )
         post.append(self._react.zero_)
         c = self.contacts
-        post.append(rec(TK.wall_reaction_kernel, c.capacity,
-                        [self._axes, c.count, c.capacity, c.body_a, c.body_b, c.force], [self._react]))
+        post.append(
+            rec(
+                TK.wall_reaction_kernel,
+                c.capacity,
+                [self._axes, c.count, c.capacity, c.body_a, c.body_b, c.force],
+                [self._react],
+            )
+        )
         if len(self._wall_plans) > 8:
             self._wall_plans.clear()
         self._wall_plans[key] = (s_in, s_out, pre, post)  # keeps the states alive: ids stay unique
@@ -681,8 +541,19 @@ class Simulation:
         vel, avel = self.grain_velocities()
         keep = np.ones(len(t), dtype=bool)
         new_ids = {}
-        add = dict(ids=[], parent=[], generation=[], radius=[], volume=[], mass=[], inertia=[], pieces=[],
-                   hulls=[], pos=[], quat=[])
+        add = dict(
+            ids=[],
+            parent=[],
+            generation=[],
+            radius=[],
+            volume=[],
+            mass=[],
+            inertia=[],
+            pieces=[],
+            hulls=[],
+            pos=[],
+            quat=[],
+        )
         index = {}  # id -> row, built once (t.row_of scans the whole table per call)
         if replacements:
             index = dict(zip(t.ids.tolist(), range(len(t))))
@@ -707,8 +578,9 @@ class Simulation:
                 add["inertia"].append(self.density * c.inertia_per_density)
                 pcs = None if c.radius > 0 else list(c.pieces)
                 add["pieces"].append(pcs)
-                add["hulls"].append(None if c.hulls is None or pcs is None
-                                    else [(v, h) for (v, _f), h in zip(pcs, c.hulls)])
+                add["hulls"].append(
+                    None if c.hulls is None or pcs is None else [(v, h) for (v, _f), h in zip(pcs, c.hulls)]
+                )
                 add["pos"].append(c.position)
                 add["quat"].append(c.orientation)
         m = len(add["ids"])
@@ -720,8 +592,10 @@ class Simulation:
             volume=np.r_[t.volume[keep], np.asarray(add["volume"], dtype=np.float64)],
             mass=np.r_[t.mass[keep], np.asarray(add["mass"], dtype=np.float64)],
             inertia=np.concatenate([t.inertia[keep], np.asarray(add["inertia"]).reshape(m, 3, 3)]),
-            pieces=[p for p, k in zip(t.pieces, keep) if k] + add["pieces"], next_id=t.next_id,
-            hulls=[h for h, k in zip(t.hulls, keep) if k] + add["hulls"])
+            pieces=[p for p, k in zip(t.pieces, keep) if k] + add["pieces"],
+            next_id=t.next_id,
+            hulls=[h for h, k in zip(t.hulls, keep) if k] + add["hulls"],
+        )
         newpos = np.concatenate([pos[keep], np.asarray(add["pos"]).reshape(m, 3)])
         newquat = np.concatenate([quat[keep], np.asarray(add["quat"]).reshape(m, 4)])
         newvel = np.concatenate([vel[keep], np.zeros((m, 3))])
@@ -741,12 +615,25 @@ class Simulation:
         bt = self.bodies.to_dict()
         shapes = bt.pop("shapes")
         d = {
-            "bodies": dict(bt, position=q[NWALLS:, :3], orientation=q[NWALLS:, 3:],
-                           velocity=v[NWALLS:], angular_velocity=w[NWALLS:]),
+            "bodies": dict(
+                bt,
+                position=q[NWALLS:, :3],
+                orientation=q[NWALLS:, 3:],
+                velocity=v[NWALLS:],
+                angular_velocity=w[NWALLS:],
+            ),
             "shapes": shapes,
-            "walls": {"axes": self.wall_axes.copy(), "position": self._wall_pos_np.copy(), "velocity": self._wall_vel_np.copy(),
-                      "body_q": q[:NWALLS], "body_v": v[:NWALLS], "force_controlled": self.force_controlled.copy(), "mass": self.wall_mass.copy(),
-                      "load": self._wall_loads.copy(), "speed": self._wall_speeds.copy()},
+            "walls": {
+                "axes": self.wall_axes.copy(),
+                "position": self._wall_pos_np.copy(),
+                "velocity": self._wall_vel_np.copy(),
+                "body_q": q[:NWALLS],
+                "body_v": v[:NWALLS],
+                "force_controlled": self.force_controlled.copy(),
+                "mass": self.wall_mass.copy(),
+                "load": self._wall_loads.copy(),
+                "speed": self._wall_speeds.copy(),
+            },
             "solver": self._solver_state(),
             "clock": {"step": np.int64(self.step_index), "time": np.float64(self.time)},
         }
@@ -765,11 +652,20 @@ class Simulation:
         wl = snap["walls"]
         self.force_controlled = np.asarray(wl["force_controlled"], dtype=np.int32)
         self.wall_mass = np.asarray(wl["mass"], dtype=np.float64)
-        self._build(np.asarray(bd["position"], np.float64), np.asarray(bd["orientation"], np.float64),
-                    np.asarray(bd["velocity"], np.float64), np.asarray(bd["angular_velocity"], np.float64),
-                    np.asarray(wl["position"], np.float64), np.asarray(wl["velocity"], np.float64))
-        q = np.concatenate([np.asarray(wl["body_q"], np.float32),
-                            np.concatenate([bd["position"], bd["orientation"]], axis=1).astype(np.float32)])
+        self._build(
+            np.asarray(bd["position"], np.float64),
+            np.asarray(bd["orientation"], np.float64),
+            np.asarray(bd["velocity"], np.float64),
+            np.asarray(bd["angular_velocity"], np.float64),
+            np.asarray(wl["position"], np.float64),
+            np.asarray(wl["velocity"], np.float64),
+        )
+        q = np.concatenate(
+            [
+                np.asarray(wl["body_q"], np.float32),
+                np.concatenate([bd["position"], bd["orientation"]], axis=1).astype(np.float32),
+            ]
+        )
         v = np.concatenate([np.asarray(wl["body_v"], np.float32), np.asarray(bd["velocity"], np.float32)])
         w = np.concatenate([np.zeros((NWALLS, 3), np.float32), np.asarray(bd["angular_velocity"], np.float32)])
         for st in (self.state_in, self.state_out):

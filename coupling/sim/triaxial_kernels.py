@@ -5,6 +5,7 @@ The six walls are bodies 0..5 of the NSCD model, order x−, x+, y−, y+, z−,
 or −e_k (odd w). Axis-aligned boxes have e_k = x, y, z; the rhombic Thornton prism has oblique
 lateral pairs.
 """
+
 from __future__ import annotations
 
 import warp as wp

@@ -14,6 +14,7 @@ wall stresses: σ1 on the z platens, σ2 on the y walls, σ3 on the x walls.
 - unbalanced force ratio of a grain |Σ f| / mean |f_c| over its contacts (and of the system:
   the mean over grains with contacts), as the paper defines it.
 """
+
 from __future__ import annotations
 
 import math
@@ -100,8 +101,15 @@ def contact_stress(volume: float, force_on_b: np.ndarray, branch: np.ndarray) ->
     return f.T @ d / float(volume)
 
 
-def coordination_number(n_grains: int, body_a: np.ndarray, body_b: np.ndarray, is_grain: np.ndarray,
-                        force_norm: np.ndarray | None = None, *, force_floor: float = 0.0) -> float:
+def coordination_number(
+    n_grains: int,
+    body_a: np.ndarray,
+    body_b: np.ndarray,
+    is_grain: np.ndarray,
+    force_norm: np.ndarray | None = None,
+    *,
+    force_floor: float = 0.0,
+) -> float:
     """Z = 2 N_c / N_p over grain–grain contacts carrying force > ``force_floor`` (N)."""
     a = np.asarray(body_a)
     b = np.asarray(body_b)
@@ -111,8 +119,9 @@ def coordination_number(n_grains: int, body_a: np.ndarray, body_b: np.ndarray, i
     return 2.0 * int(mask.sum()) / max(int(n_grains), 1)
 
 
-def mechanical_coordination_number(n_bodies: int, body_a, body_b, is_grain, force_norm, *,
-                                   force_floor: float = 0.0) -> float:
+def mechanical_coordination_number(
+    n_bodies: int, body_a, body_b, is_grain, force_norm, *, force_floor: float = 0.0
+) -> float:
     """Z_m = 2 N_c / N_p without rattlers (grains with 0 or 1 force-carrying contacts).
 
     The one definition of the project (``coupling.post.analysis.mechanical_coordination`` with
@@ -146,8 +155,9 @@ def inertia_number(strain_rate: float, diameter: float, pressure: float, density
     return strain_rate * diameter / math.sqrt(pressure / density)
 
 
-def unbalanced_force_ratio(n_bodies: int, body_a, body_b, force_on_b, is_grain, *, external=None,
-                           load_floor: float = 0.01):
+def unbalanced_force_ratio(
+    n_bodies: int, body_a, body_b, force_on_b, is_grain, *, external=None, load_floor: float = 0.01
+):
     """Per-body |Σ_c f_c + f_ext| / mean_c |f_c| and the system value (mean over loaded grains).
 
     Returns ``(per_body (n_bodies,), system float)``; see :func:`unbalanced_ratio_from_sums`

@@ -35,6 +35,7 @@ the current wall areas; the contact stress tensor (eq. 15) is taken at the inter
 every ``triaxial.stress_sample_steps`` steps, averaged over the interval, and compared with the
 wall stresses sampled at the same steps (``sigma_ii_wall_sampled``).
 """
+
 from __future__ import annotations
 
 import math
@@ -43,16 +44,23 @@ import numpy as np
 
 from coupling.triaxial import measure as M
 
-__all__ = ["ConsolidationProtocol", "ShearProtocol", "contact_stress_of", "contact_stress_device", "servo_sigma1",
-           "NWALLS"]
+__all__ = [
+    "ConsolidationProtocol",
+    "ShearProtocol",
+    "contact_stress_of",
+    "contact_stress_device",
+    "servo_sigma1",
+    "NWALLS",
+]
 
 NWALLS = 6
 SPIKE_CAP = 0.5  # the y servo follows σ1 up to 1.5 × its slow average (servo_sigma1)
 SLOW_STEPS = 50  # steps of the slow σ1 average (0.5 ms at dt = 1e-5 s)
 
 
-def servo_sigma1(sigma1: float, sigma1_slow: float, sigma3: float, *, cap: float = SPIKE_CAP,
-                 slow_steps: int = SLOW_STEPS) -> tuple[float, float]:
+def servo_sigma1(
+    sigma1: float, sigma1_slow: float, sigma3: float, *, cap: float = SPIKE_CAP, slow_steps: int = SLOW_STEPS
+) -> tuple[float, float]:
     """Platen stress (Pa) the y servo follows and the updated slow average: σ1 capped at
     (1 + cap) · max(σ̂1, σ3), σ̂1 ← σ̂1 + (σ1,capped − σ̂1)/slow_steps.
 
@@ -87,9 +95,13 @@ def contact_stress_device(sim) -> np.ndarray:
         acc = sim._stress_scratch = wp.zeros((3, 3), dtype=wp.float64, device=c.force.device)
     else:
         acc.zero_()
-    wp.launch(TK.contact_stress_kernel, dim=c.capacity,
-              inputs=[c.count, c.body_a, c.body_b, c.point, c.force, sim.state_in.body_q, NWALLS],
-              outputs=[acc], device=c.force.device)
+    wp.launch(
+        TK.contact_stress_kernel,
+        dim=c.capacity,
+        inputs=[c.count, c.body_a, c.body_b, c.point, c.force, sim.state_in.body_q, NWALLS],
+        outputs=[acc],
+        device=c.force.device,
+    )
     return acc.numpy() / sim.box_volume()
 
 
@@ -237,15 +249,26 @@ class ShearProtocol:
         """JSON-able protocol state for snapshots and checkpoints. Inside an output interval
         (a checkpoint at a wall-time stop) it holds the interval's running sums too (``acc``),
         so the resumed run's next series row is the uninterrupted run's, bit for bit."""
-        st = {"H0": self.H0, "V0": self.V0, "Vs0": self.Vs0, "sigma1_ema": self.sigma1_ema, "sigma1_slow": self.sigma1_slow,
-              "pause_left": self.pause_left,
-              "shear_steps": self.shear_steps, "integral": list(self.integral)}
+        st = {
+            "H0": self.H0,
+            "V0": self.V0,
+            "Vs0": self.Vs0,
+            "sigma1_ema": self.sigma1_ema,
+            "sigma1_slow": self.sigma1_slow,
+            "pause_left": self.pause_left,
+            "shear_steps": self.shear_steps,
+            "integral": list(self.integral),
+        }
         if self.avg.n or self._target_n or self._n_samples:
-            st["acc"] = {"avg_sum": [float(v) for v in self.avg.sum], "avg_n": int(self.avg.n),
-                         "target_sum": float(self._target_sum), "target_n": int(self._target_n),
-                         "n_samples": int(self._n_samples),
-                         "contact_sum": [[float(v) for v in r] for r in self._contact_sum],
-                         "wall_sum": [float(v) for v in self._wall_sum]}
+            st["acc"] = {
+                "avg_sum": [float(v) for v in self.avg.sum],
+                "avg_n": int(self.avg.n),
+                "target_sum": float(self._target_sum),
+                "target_n": int(self._target_n),
+                "n_samples": int(self._n_samples),
+                "contact_sum": [[float(v) for v in r] for r in self._contact_sum],
+                "wall_sum": [float(v) for v in self._wall_sum],
+            }
         return st
 
     def pause(self, steps: int) -> None:
@@ -340,23 +363,50 @@ class ShearProtocol:
         ke = 0.5 * float(np.sum(sim.bodies.mass * np.einsum("ij,ij->i", vel, vel)))
         rate = self.v / float(L[2])
         V = float(np.prod(L))
-        fines = max(self.Vs0 - sim.solid_volume(), 0.0)  # removed fines: children keep their parent's solid less its fines
+        fines = max(
+            self.Vs0 - sim.solid_volume(), 0.0
+        )  # removed fines: children keep their parent's solid less its fines
         row = {
-            "step": sim.step_index, "time": sim.time,
-            "eps1": M.axial_strain(self.H0, float(L[2])), "eps_v": M.volumetric_strain(self.V0, V),
-            "eps_v_corrected": M.volumetric_strain_fines_corrected(self.V0, V, fines), "fines_volume": fines,
-            "sigma1": s1, "sigma2": s2, "sigma3": s3,
-            "p": inv["p"], "q": inv["q"], "eta": inv["eta"], "phi_m": inv["phi_m"], "b": inv["b"],
-            "sigma2_target": self.sigma2_target(), "sigma2_target_mean": target_mean, "sigma1_ema": self.sigma1_ema,
-            "sigma_xx_wall_sampled": now[0], "sigma_yy_wall_sampled": now[1], "sigma_zz_wall_sampled": now[2],
-            "sigma_xx_contact": sig_c[0, 0], "sigma_yy_contact": sig_c[1, 1],
-            "sigma_zz_contact": sig_c[2, 2], "sigma_xy_contact": sig_c[0, 1],
-            "sigma_xz_contact": sig_c[0, 2], "sigma_yz_contact": sig_c[1, 2],
+            "step": sim.step_index,
+            "time": sim.time,
+            "eps1": M.axial_strain(self.H0, float(L[2])),
+            "eps_v": M.volumetric_strain(self.V0, V),
+            "eps_v_corrected": M.volumetric_strain_fines_corrected(self.V0, V, fines),
+            "fines_volume": fines,
+            "sigma1": s1,
+            "sigma2": s2,
+            "sigma3": s3,
+            "p": inv["p"],
+            "q": inv["q"],
+            "eta": inv["eta"],
+            "phi_m": inv["phi_m"],
+            "b": inv["b"],
+            "sigma2_target": self.sigma2_target(),
+            "sigma2_target_mean": target_mean,
+            "sigma1_ema": self.sigma1_ema,
+            "sigma_xx_wall_sampled": now[0],
+            "sigma_yy_wall_sampled": now[1],
+            "sigma_zz_wall_sampled": now[2],
+            "sigma_xx_contact": sig_c[0, 0],
+            "sigma_yy_contact": sig_c[1, 1],
+            "sigma_zz_contact": sig_c[2, 2],
+            "sigma_xy_contact": sig_c[0, 1],
+            "sigma_xz_contact": sig_c[0, 2],
+            "sigma_yz_contact": sig_c[1, 2],
             "void_ratio": M.void_ratio(float(np.prod(L)), sim.solid_volume()),
-            "Z": cs["Z"], "Zm": cs["Zm"], "contacts": cs["contacts"], "unbalanced": cs["unbalanced"],
+            "Z": cs["Z"],
+            "Zm": cs["Zm"],
+            "contacts": cs["contacts"],
+            "unbalanced": cs["unbalanced"],
             "inertia_number": M.inertia_number(rate, self.d_max, self.sigma3, self.scene.material.scaled_density),
-            "kinetic_energy": ke, "Lx": L[0], "Ly": L[1], "Lz": L[2], "particles": len(sim.bodies),
-            "paused": float(self.pause_left > 0), "steps_averaged": averaged,
-            "held_steps": held, "held": float(held > 0),
+            "kinetic_energy": ke,
+            "Lx": L[0],
+            "Ly": L[1],
+            "Lz": L[2],
+            "particles": len(sim.bodies),
+            "paused": float(self.pause_left > 0),
+            "steps_averaged": averaged,
+            "held_steps": held,
+            "held": float(held > 0),
         }
         return row

@@ -34,6 +34,7 @@ one. :meth:`Specimen.interior_void_ratio` measures the interior (core inset 1.5�
 averaged over one layer spacing); :func:`wall_layer_fit` extrapolates whole-box void ratios to
 the paper's 16 mm box. μ_prep > 0 jams the packing earlier and raises both.
 """
+
 from __future__ import annotations
 
 import math
@@ -44,7 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from coupling.sim.scene import estimate_box, grain_diameters, scene_to_dict, solid_volume
-from coupling.sim.simulation import NWALLS, BodyTable, Simulation, specimen_bodies  # specimen_bodies: re-exported
+from coupling.sim.simulation import NWALLS, Simulation, specimen_bodies  # specimen_bodies: re-exported
 from geometry.checks import ConfigError
 
 __all__ = [
@@ -67,8 +68,9 @@ _EXPECTED_PACKING_FRACTION = 0.625
 INTERIOR_INSETS = (1.5, 1.75, 2.0, 2.25, 2.5)
 
 
-def interior_void_ratio(positions, diameters, wall_position, *, insets=INTERIOR_INSETS,
-                        min_core: float = 2.0, points_per_axis: int = 40) -> float:
+def interior_void_ratio(
+    positions, diameters, wall_position, *, insets=INTERIOR_INSETS, min_core: float = 2.0, points_per_axis: int = 40
+) -> float:
     """Void ratio of a specimen's interior, away from the wall zone (dimensionless).
 
     For each inset a (in d_max) of ``insets`` the solid fraction φ_a of the core — the box
@@ -110,8 +112,13 @@ def wall_layer_fit(widths, void_ratios, *, width: float = 16.0e-3) -> dict:
     A = np.stack([np.ones_like(W), -1.0 / W], axis=1)
     (phi_inf, k), *_ = np.linalg.lstsq(A, phi, rcond=None)
     at = phi_inf - k / float(width)
-    return {"phi_inf": float(phi_inf), "k": float(k), "void_ratio": float(1.0 / at - 1.0),
-            "void_ratio_inf": float(1.0 / phi_inf - 1.0), "width": float(width)}
+    return {
+        "phi_inf": float(phi_inf),
+        "k": float(k),
+        "void_ratio": float(1.0 / at - 1.0),
+        "void_ratio_inf": float(1.0 / phi_inf - 1.0),
+        "width": float(width),
+    }
 
 
 #: NSCD hull budget of a grain from a mesh file (vertices)
@@ -152,8 +159,9 @@ def _random_quaternions(n: int, rng: np.random.Generator) -> np.ndarray:
     return q / np.linalg.norm(q, axis=1)[:, None]
 
 
-def random_packing(diameters: np.ndarray, box: np.ndarray, rng: np.random.Generator, *,
-                   max_tries_per_grain: int = 20000) -> np.ndarray:
+def random_packing(
+    diameters: np.ndarray, box: np.ndarray, rng: np.random.Generator, *, max_tries_per_grain: int = 20000
+) -> np.ndarray:
     """Centres (n, 3) of non-overlapping spheres in the box [0, box] by random sequential addition.
 
     Largest grains first; candidate centres uniform in [r, L − r], drawn in batches of 32 and
@@ -268,8 +276,9 @@ class Specimen:
         from coupling.triaxial.measure import core_void_ratio
 
         w = self.wall_position
-        return core_void_ratio(self.positions, 0.5 * self.diameters, w[0::2], w[1::2],
-                               inset=float(self.diameters.max()))
+        return core_void_ratio(
+            self.positions, 0.5 * self.diameters, w[0::2], w[1::2], inset=float(self.diameters.max())
+        )
 
     def interior_void_ratio(self) -> float:
         """Void ratio of the interior, cores inset 1.5–2.5 d_max (:func:`interior_void_ratio`)."""
@@ -308,13 +317,30 @@ def loose_specimen(scene) -> Specimen:
     quat = None if shapes is None else _random_quaternions(d.size, rng)
     walls = np.array([0.0, box[0], 0.0, box[1], 0.0, box[2]])
     vs = solid_volume(d)
-    return Specimen(positions=pos, diameters=d, wall_position=walls, void_ratio=float(np.prod(box)) / vs - 1.0,
-                    seed=scene.seed, sigma3=scene.triaxial.sigma3, prep_friction=cfg.prep_friction,
-                    orientations=quat, shapes=shapes)
+    return Specimen(
+        positions=pos,
+        diameters=d,
+        wall_position=walls,
+        void_ratio=float(np.prod(box)) / vs - 1.0,
+        seed=scene.seed,
+        sigma3=scene.triaxial.sigma3,
+        prep_friction=cfg.prep_friction,
+        orientations=quat,
+        shapes=shapes,
+    )
 
 
-def consolidate(scene, specimen: Specimen, *, device=None, progress=False, deadline: float | None = None,
-                iterations: int | None = None, on_step=None, on_window=None) -> Specimen:
+def consolidate(
+    scene,
+    specimen: Specimen,
+    *,
+    device=None,
+    progress=False,
+    deadline: float | None = None,
+    iterations: int | None = None,
+    on_step=None,
+    on_window=None,
+) -> Specimen:
     """Isotropic consolidation of ``specimen`` to σ3 (module docstring, step 4).
 
     ``deadline`` (a ``time.perf_counter()`` value): stop there and return the partly
@@ -332,18 +358,28 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False, deadl
         scene.nscd.iterations = int(iterations)
     try:
         if cfg.fixed_bottom:
-            sim = Simulation.from_specimen(scene, specimen, device=device, grain_friction=cfg.prep_friction,
-                                           platen_kinematic=False)
+            sim = Simulation.from_specimen(
+                scene, specimen, device=device, grain_friction=cfg.prep_friction, platen_kinematic=False
+            )
         else:
             # all six walls force-controlled: the three pairs close alike and the box keeps its aspect
             n = specimen.count
             quat = specimen.orientations if specimen.orientations is not None else np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
-            sim = Simulation(scene=scene, bodies=specimen_bodies(specimen, scene.material.scaled_density),
-                             positions=specimen.positions, orientations=quat, velocities=np.zeros((n, 3)),
-                             angular_velocities=np.zeros((n, 3)), wall_position=specimen.wall_position,
-                             wall_velocity=np.zeros(NWALLS), force_controlled=np.ones(NWALLS, dtype=np.int32),
-                             grain_friction=cfg.prep_friction, wall_friction=scene.wall_friction,
-                             wall_speed_limit=cfg.consolidation_wall_speed, device=device)
+            sim = Simulation(
+                scene=scene,
+                bodies=specimen_bodies(specimen, scene.material.scaled_density),
+                positions=specimen.positions,
+                orientations=quat,
+                velocities=np.zeros((n, 3)),
+                angular_velocities=np.zeros((n, 3)),
+                wall_position=specimen.wall_position,
+                wall_velocity=np.zeros(NWALLS),
+                force_controlled=np.ones(NWALLS, dtype=np.int32),
+                grain_friction=cfg.prep_friction,
+                wall_friction=scene.wall_friction,
+                wall_speed_limit=cfg.consolidation_wall_speed,
+                device=device,
+            )
     finally:
         scene.nscd.iterations = shear_iterations
     proto = ConsolidationProtocol(scene, sim)
@@ -355,8 +391,11 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False, deadl
     line = ProgressLine("consolidation", enabled=bool(progress), every=1.0)
 
     def ok(m, min_steps):
-        return sim.step_index >= min_steps and m["stress_error"] <= cfg.stress_tolerance \
+        return (
+            sim.step_index >= min_steps
+            and m["stress_error"] <= cfg.stress_tolerance
             and m["unbalanced"] < cfg.unbalanced_tolerance
+        )
 
     def relax(max_steps: int, min_steps: int) -> bool:
         """Steps until the window measure meets the criteria (True), max_steps or the deadline."""
@@ -371,8 +410,10 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False, deadl
                 history.append((sim.step_index, m["void_ratio"]))
                 if on_window is not None:
                     on_window(sim, m)
-                line.update(f"step {sim.step_index}: stress error {m['stress_error']:.3%}, "
-                            f"unbalanced {m['unbalanced']:.3f}, e = {m['void_ratio']:.3f}")
+                line.update(
+                    f"step {sim.step_index}: stress error {m['stress_error']:.3%}, "
+                    f"unbalanced {m['unbalanced']:.3f}, e = {m['void_ratio']:.3f}"
+                )
                 if ok(m, min_steps):
                     return True
             if deadline is not None and time.perf_counter() >= deadline:
@@ -421,15 +462,31 @@ def consolidate(scene, specimen: Specimen, *, device=None, progress=False, deadl
         keys = sim.model.body_key
         f = np.asarray(c["force"])
         live = np.linalg.norm(f.reshape(-1, 3), axis=1) > 0
-        contacts = {"body_a": keys[c["body_a"]][live], "body_b": keys[c["body_b"]][live],
-                    "point": np.asarray(c["point"])[live], "normal": np.asarray(c["normal"])[live], "force": f[live]}
-    return Specimen(positions=pos, orientations=quat, diameters=specimen.diameters.copy(), contacts=contacts,
-                    shapes=specimen.shapes,
-                    wall_position=sim.wall_positions(), void_ratio=m["void_ratio"],
-                    stress=np.asarray(m["stress"]), unbalanced=m["unbalanced"], steps=sim.step_index,
-                    prep_friction=cfg.prep_friction, sigma3=scene.triaxial.sigma3, seed=scene.seed,
-                    wall_time=time.perf_counter() - t0,
-                    void_ratio_history=np.asarray(history, dtype=np.float64).reshape(-1, 2), converged=bool(done))
+        contacts = {
+            "body_a": keys[c["body_a"]][live],
+            "body_b": keys[c["body_b"]][live],
+            "point": np.asarray(c["point"])[live],
+            "normal": np.asarray(c["normal"])[live],
+            "force": f[live],
+        }
+    return Specimen(
+        positions=pos,
+        orientations=quat,
+        diameters=specimen.diameters.copy(),
+        contacts=contacts,
+        shapes=specimen.shapes,
+        wall_position=sim.wall_positions(),
+        void_ratio=m["void_ratio"],
+        stress=np.asarray(m["stress"]),
+        unbalanced=m["unbalanced"],
+        steps=sim.step_index,
+        prep_friction=cfg.prep_friction,
+        sigma3=scene.triaxial.sigma3,
+        seed=scene.seed,
+        wall_time=time.perf_counter() - t0,
+        void_ratio_history=np.asarray(history, dtype=np.float64).reshape(-1, 2),
+        converged=bool(done),
+    )
 
 
 def _agitate(sim, proto, cfg, scene, rng: np.random.Generator) -> None:
@@ -441,7 +498,7 @@ def _agitate(sim, proto, cfg, scene, rng: np.random.Generator) -> None:
     load = float(cfg.agitation_stress_fraction) * float(scene.triaxial.sigma3)
     for _ in range(int(cfg.agitation_cycles)):
         v = sim.state_in.body_v.numpy().copy()
-        v[NWALLS:NWALLS + n] = rng.normal(0.0, sigma, size=(n, 3))
+        v[NWALLS : NWALLS + n] = rng.normal(0.0, sigma, size=(n, 3))
         sim.state_in.body_v.assign(v)
         for _ in range(int(cfg.agitation_steps)):
             sim.set_wall_loads(load * np.repeat(sim.wall_areas(), 2))
@@ -505,12 +562,15 @@ def load_specimen(path: str | Path) -> Specimen:
             V, F = g["shape_vertices"][()], g["shape_faces"][()]
             vo = np.concatenate([[0], np.cumsum(np.maximum(vc, 0))])
             fo = np.concatenate([[0], np.cumsum(fc)])
-            kw["shapes"] = [None if vc[i] < 0 else (V[vo[i]:vo[i + 1]], F[fo[i]:fo[i + 1]]) for i in range(vc.size)]
+            kw["shapes"] = [None if vc[i] < 0 else (V[vo[i] : vo[i + 1]], F[fo[i] : fo[i + 1]]) for i in range(vc.size)]
         return Specimen(
-            positions=g["positions"][()], diameters=g["diameters"][()], wall_position=g["wall_position"][()],
+            positions=g["positions"][()],
+            diameters=g["diameters"][()],
+            wall_position=g["wall_position"][()],
             orientations=g["orientations"][()] if "orientations" in g else None,
             stress=g["stress"][()] if "stress" in g else None,
-            void_ratio_history=g["void_ratio_history"][()] if "void_ratio_history" in g else None, **kw,
+            void_ratio_history=g["void_ratio_history"][()] if "void_ratio_history" in g else None,
+            **kw,
         )
 
 
@@ -520,8 +580,10 @@ def prepare_specimen(scene, *, out_dir=None, device=None, progress=False) -> Spe
     if scene.specimen.file:
         sp = load_specimen(scene.specimen.file)
         if sp.count != scene.specimen.count:
-            raise ConfigError(f"specimen.file {scene.specimen.file!r} holds {sp.count} grains but specimen.count = "
-                              f"{scene.specimen.count}")
+            raise ConfigError(
+                f"specimen.file {scene.specimen.file!r} holds {sp.count} grains but specimen.count = "
+                f"{scene.specimen.count}"
+            )
         return sp
     sp = consolidate(scene, loose_specimen(scene), device=device, progress=progress)
     if out_dir is not None:

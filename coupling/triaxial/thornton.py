@@ -13,7 +13,7 @@ onset of sliding every load-carrying contact slides with T = μN, and the peak s
   stacked ABC, each sphere seated in a three-sphere pocket), θ = arctan√2 →
   (4 + 2√2 μ)/(1 − √2 μ).
 
-Derivation (also in tests/test_thornton.py): a contact of normal n = (cosθ cosα, cosθ sinα,
+Derivation (also in tests/coupling/test_thornton.py): a contact of normal n = (cosθ cosα, cosθ sinα,
 sinθ) transmits a force F at angle θ + φ to the horizontal in the vertical plane of n
 (friction turns the normal force by φ), so by eq. 15 with d = 2R n,
 σ_zz ∝ Σ F sin(θ+φ) 2R sinθ and σ_xx ∝ Σ F cos(θ+φ) 2R cosθ cos²α; the sliding contacts
@@ -28,6 +28,7 @@ output interval; the peak is the largest interval value. The platen reaction at 
 sliding is reported too: wall stresses of a finite array carry an O(1/M) boundary term (edge
 spheres have fewer contacts than the wall area they are credited with).
 """
+
 from __future__ import annotations
 
 import math
@@ -59,8 +60,16 @@ def fcc_packing(cells: int, radius: float) -> tuple[np.ndarray, np.ndarray]:
     """FCC with cube axes along x, y, z: sites (i, j, k) ∈ [0, cells]³ with i + j + k even at
     R + (i, j, k)·√2 R (nearest neighbours 2R apart). Returns (centres (n,3), walls (6,))."""
     s = math.sqrt(2.0) * radius
-    idx = np.array([(i, j, k) for i in range(cells + 1) for j in range(cells + 1) for k in range(cells + 1)
-                    if (i + j + k) % 2 == 0], dtype=np.float64)
+    idx = np.array(
+        [
+            (i, j, k)
+            for i in range(cells + 1)
+            for j in range(cells + 1)
+            for k in range(cells + 1)
+            if (i + j + k) % 2 == 0
+        ],
+        dtype=np.float64,
+    )
     pos = radius + idx * s
     top = 2.0 * radius + cells * s
     return pos, np.array([0.0, top, 0.0, top, 0.0, top])
@@ -91,8 +100,14 @@ def rhombic_packing(planes: int, layers: int, radius: float) -> tuple[np.ndarray
     pos = (idx * (math.sqrt(2.0) * R)) @ Q.T
     s = pos @ axes.T
     tol = 1e-9 * R
-    keep = ((s[:, 0] > -tol) & (s[:, 0] < (planes - 1) * R + tol) & (s[:, 1] > -tol)
-            & (s[:, 1] < (planes - 1) * R + tol) & (s[:, 2] > -tol) & (s[:, 2] < (layers - 1) * h + tol))
+    keep = (
+        (s[:, 0] > -tol)
+        & (s[:, 0] < (planes - 1) * R + tol)
+        & (s[:, 1] > -tol)
+        & (s[:, 1] < (planes - 1) * R + tol)
+        & (s[:, 2] > -tol)
+        & (s[:, 2] < (layers - 1) * h + tol)
+    )
     pos = pos[keep]
     s = s[keep]
     lo = s.min(axis=0) - R
@@ -121,8 +136,7 @@ def hcp_packing(planes: int, layers: int, radius: float) -> tuple[np.ndarray, np
     pos = np.array(pts)
     s = pos @ axes.T
     tol = 1e-9 * R
-    keep = ((s[:, 0] > -tol) & (s[:, 0] < (planes - 1) * R + tol) & (s[:, 1] > -tol)
-            & (s[:, 1] < (planes - 1) * R + tol))
+    keep = (s[:, 0] > -tol) & (s[:, 0] < (planes - 1) * R + tol) & (s[:, 1] > -tol) & (s[:, 1] < (planes - 1) * R + tol)
     pos = pos[keep]
     s = s[keep]
     lo = s.min(axis=0) - R
@@ -152,11 +166,24 @@ def _interior_ratio(sim, margin: float) -> float:
     return s[2, 2] / s[0, 0], s[2, 2] / s[1, 1]
 
 
-def run_thornton(*, packing: str = "fcc", friction: float = 0.3, sigma3: float = 1.5e6, radius: float = 0.5e-3,
-                 size: int = 6, ramp_steps: int = 200, max_ratio: float | None = None, interval: int = 10,
-                 stop_strain: float = 0.01, symmetric: bool | None = None, stacking: str = "abc",
-                 iterations: int = 1000, tolerance: float = 1.0e-9, device: str = "cpu",
-                 lock_rotation: bool | None = None) -> dict:
+def run_thornton(
+    *,
+    packing: str = "fcc",
+    friction: float = 0.3,
+    sigma3: float = 1.5e6,
+    radius: float = 0.5e-3,
+    size: int = 6,
+    ramp_steps: int = 200,
+    max_ratio: float | None = None,
+    interval: int = 10,
+    stop_strain: float = 0.01,
+    symmetric: bool | None = None,
+    stacking: str = "abc",
+    iterations: int = 1000,
+    tolerance: float = 1.0e-9,
+    device: str = "cpu",
+    lock_rotation: bool | None = None,
+) -> dict:
     """Run the benchmark under load control and compare its peak σ1/σ3 with :func:`theory_ratio`.
 
     All four lateral walls carry σ3 (force-controlled, frictionless); the top platen is
@@ -198,16 +225,20 @@ def run_thornton(*, packing: str = "fcc", friction: float = 0.3, sigma3: float =
         pos, walls, axes = build(2 * size + 1, size + 2, radius)
         spacing = 2.0 * radius
     n = pos.shape[0]
-    scene = scene_from_dict({
-        "name": f"thornton_{packing}", "effects": ["friction", "servo_walls"],
-        "specimen": {"count": n, "diameter": 2.0 * radius},
-        "material": {"friction": friction, "wall_friction": 0.0},
-        "nscd": {"dt": 1.0e-5, "iterations": iterations, "tolerance": tolerance, "device": device},
-        "triaxial": {"sigma3": sigma3, "b": 0.0, "wall_speed_limit": 1.0},
-    })
+    scene = scene_from_dict(
+        {
+            "name": f"thornton_{packing}",
+            "effects": ["friction", "servo_walls"],
+            "specimen": {"count": n, "diameter": 2.0 * radius},
+            "material": {"friction": friction, "wall_friction": 0.0},
+            "nscd": {"dt": 1.0e-5, "iterations": iterations, "tolerance": tolerance, "device": device},
+            "triaxial": {"sigma3": sigma3, "b": 0.0, "wall_speed_limit": 1.0},
+        }
+    )
     sp = Specimen(positions=pos, diameters=np.full(n, 2.0 * radius), wall_position=walls)
-    sim = Simulation.from_specimen(scene, sp, device=device, wall_axes=axes, platen_kinematic=False,
-                                   symmetric_pairs=(symmetric, symmetric, False))
+    sim = Simulation.from_specimen(
+        scene, sp, device=device, wall_axes=axes, platen_kinematic=False, symmetric_pairs=(symmetric, symmetric, False)
+    )
     if lock_rotation is None:
         lock_rotation = packing == "rhombic"
     if lock_rotation:
@@ -225,8 +256,9 @@ def run_thornton(*, packing: str = "fcc", friction: float = 0.3, sigma3: float =
     for k in range(ramp_steps):
         ratio_now = 1.0 + (top - 1.0) * (k + 1) / ramp_steps
         A = sim.wall_areas()
-        sim.set_wall_loads(np.array([sigma3 * A[0], sigma3 * A[0], sigma3 * A[1], sigma3 * A[1], 0.0,
-                                     ratio_now * sigma3 * A[2]]))
+        sim.set_wall_loads(
+            np.array([sigma3 * A[0], sigma3 * A[0], sigma3 * A[1], sigma3 * A[1], 0.0, ratio_now * sigma3 * A[2]])
+        )
         sim.set_wall_velocities(np.zeros(6))
         sim.step()
         acc += sim.reaction / np.repeat(sim.wall_areas(), 2)
@@ -236,10 +268,18 @@ def run_thornton(*, packing: str = "fcc", friction: float = 0.3, sigma3: float =
             acc[:] = 0.0
             nacc = 0
             rz = _interior_ratio(sim, margin)
-            rows.append({"step": sim.step_index, "applied_ratio": ratio_now, "ratio_platen": s[5] / sigma3,
-                         "ratio_wall": s[5] / (0.25 * s[:4].sum()), "sigma_lateral": s[:4].tolist(),
-                         "ratio_interior_x": rz[0], "ratio_interior_y": rz[1],
-                         "eps1": math.log(H0 / float(sim.gaps()[2]))})
+            rows.append(
+                {
+                    "step": sim.step_index,
+                    "applied_ratio": ratio_now,
+                    "ratio_platen": s[5] / sigma3,
+                    "ratio_wall": s[5] / (0.25 * s[:4].sum()),
+                    "sigma_lateral": s[:4].tolist(),
+                    "ratio_interior_x": rz[0],
+                    "ratio_interior_y": rz[1],
+                    "eps1": math.log(H0 / float(sim.gaps()[2])),
+                }
+            )
             if rows[-1]["eps1"] > stop_strain:
                 break
     # σ_zz / mean(σ_xx, σ_yy) = 2 / (1/r_x + 1/r_y): bounded by 2 tanθ tan(θ+φ) for any azimuth spread
