@@ -79,9 +79,8 @@ class SolverOptions:
     method: str = "auto"  #: PGS variant: auto, gauss_seidel, contact_colored or jacobi (METHODS)
     local_sweeps: int = 10  #: extra sweeps over the contacts of light bodies (0: off; see the class doc)
     contact_colours_max: int = 64  #: contact_colored: colour cap K; colour K − 1 takes the rest, swept by one thread
-    contact_colour_rounds_max: int = (
-        256  #: contact_colored: colouring rounds per step, at most; the uncoloured rest joins colour K − 1
-    )
+    #: contact_colored: colouring rounds per step, at most; the uncoloured rest joins colour K − 1
+    contact_colour_rounds_max: int = 256
 
     def __post_init__(self):
         check_range("solver.iterations", self.iterations, low=1, high=100000, integer=True)

@@ -47,13 +47,11 @@ class CrushOptions:
     crushed_damage: float = 1.0  # points with damage ≥ this are crack-band material: cut from the fragment graph, then joined to the fragment they hold most intact bonds to (1 = off)
     stop_on: str = "fragments"  # "collapse": after failure close on until F < collapse_fraction·F_peak; "fragments": until ≥ 2 major fragments; "load_drop"
     collapse_fraction: float = 0.1  # "collapse": the grain carries no load any more below this fraction of its peak
-    split_fraction: float = (
-        0.1  # the grain has split when ≥ 2 fragments each hold ≥ this fraction of its volume (a chip is no failure)
-    )
+    #: the grain has split when ≥ 2 fragments each hold ≥ this fraction of its volume (a chip is no failure)
+    split_fraction: float = 0.1
     post_failure_step_factor: float = 25.0  # platen step multiplier after the load drop ("fragments" mode)
-    contact_patch_ratio: float = (
-        0.0  # platens shaped to the grain within this fraction of its height of the axis (0 = flat)
-    )
+    #: platens shaped to the grain within this fraction of its height of the axis (0 = flat)
+    contact_patch_ratio: float = 0.0
     flaw_amplitude: float = 0.0  # A: bond s_c × (1 + (φ_i + φ_j)/2), φ = A·F(x) clipped to ±min(3A, 0.9) (0 = off)
     flaw_length: float = 0.0  # correlation length ℓ of the Gaussian field F (m); > 0 when flaw_amplitude > 0
     flaw_seed: int = 0  # seed of grain g's field: flaw_seed + g
@@ -107,9 +105,8 @@ class GrainAnalysisOptions:
     bonds break at the checks); fragments under ``fines_fraction`` of the grain are fines.
     """
 
-    material: Material = field(
-        default_factory=Material
-    )  # E (Pa), ν, ρ (kg/m³) of the grains; G_c comes with each grain
+    #: E (Pa), ν, ρ (kg/m³) of the grains; G_c comes with each grain
+    material: Material = field(default_factory=Material)
     discretisation: Discretisation = field(default_factory=Discretisation)  # h / d_eq, δ / h, partial volumes
     adr: ADROptions = field(default_factory=_contact_adr)  # ADR per load step (break_localisation 0 by default)
     loading_rate: float = 1.6e6  # N/s, rise of each grain's largest contact force (Table 1)

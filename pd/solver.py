@@ -106,9 +106,8 @@ class ADROptions:
     ramp_iterations: int = 50  #: the step's load increment is ramped linearly over these iterations
     damping_max: float = 1.9  #: upper clip of the damping c Δt (< 2)
     stiffness_safety: float = 1.0  #: multiplier of the diagonal density λ (≥ 1 is stable)
-    breaking: str = (
-        "iteration"  #: "iteration": bonds break in every iteration; "equilibrium": after convergence, then re-relax
-    )
+    #: "iteration": bonds break in every iteration; "equilibrium": after convergence, then re-relax
+    breaking: str = "iteration"
     max_break_rounds: int = 200  #: break/re-relax rounds per load step ("equilibrium" mode), at most
     strength_scatter: float = 0.0  #: bond critical stretch s_c·(1 ± scatter), uniform, hashed per bond
     seed: int = 0  #: seed of the bond strength scatter

@@ -88,16 +88,13 @@ class ADRTuning:
     :func:`auto_slot_loads` (CUDA: dilatation "prefetch", force "compact_prefetch"; CPU: "plain").
     """
 
-    max_registers: int | None = (
-        None  #: registers per CUDA thread of each bond kernel, at most: None = auto_max_registers (by slot loads and batch size, 32 to 48), 0 = the compiler's choice, else 16..255
-    )
+    #: registers per CUDA thread of each bond kernel, at most: None = auto_max_registers (by slot loads and batch size, 32 to 48), 0 = the compiler's choice, else 16..255
+    max_registers: int | None = None
     packed_loads: bool = True  #: neighbour state gathered as vec4, one 128-bit load per bond ((u, 0), then (u, θ); lattice slot offset + length in one vec4)
-    dilatation_slot_loads: str = (
-        "auto"  #: slot loads of the dilatation kernel: auto, plain, prefetch, compact_prefetch (class doc)
-    )
-    force_slot_loads: str = (
-        "auto"  #: slot loads of the force kernel: auto, plain, prefetch, compact_prefetch (class doc)
-    )
+    #: slot loads of the dilatation kernel: auto, plain, prefetch, compact_prefetch (class doc)
+    dilatation_slot_loads: str = "auto"
+    #: slot loads of the force kernel: auto, plain, prefetch, compact_prefetch (class doc)
+    force_slot_loads: str = "auto"
 
     def __post_init__(self):
         if self.max_registers is not None and self.max_registers != 0:

@@ -130,12 +130,10 @@ class SpecimenConfig:
     d_max: float = 0.0  # largest diameter ("uniform")
     diameters: list = field(default_factory=list)  # diameters cycled over the grains ("list")
     sieve_sizes: list = field(default_factory=list)  # sieve openings, increasing ("grading")
-    percent_passing: list = field(
-        default_factory=list
-    )  # % of the mass passing each sieve, non-decreasing, last 100 ("grading")
-    grain_meshes: list = field(
-        default_factory=list
-    )  # mesh files (e.g. CT-scanned grains): grain i takes the convex hull of file i mod N, scaled to its drawn diameter (equal volume); paths relative to the working directory; empty: spheres
+    #: % of the mass passing each sieve, non-decreasing, last 100 ("grading")
+    percent_passing: list = field(default_factory=list)
+    #: mesh files (e.g. CT-scanned grains): grain i takes the convex hull of file i mod N, scaled to its drawn diameter (equal volume); paths relative to the working directory; empty: spheres
+    grain_meshes: list = field(default_factory=list)
     box_width: float = 0.0  # cross-section width; 0: 16 mm scaled with the solid volume
     aspect: float = 1.025  # initial box height / width
     initial_packing_fraction: float = 0.30  # solid fraction of the random placement box

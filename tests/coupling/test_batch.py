@@ -172,7 +172,8 @@ def _write_sweep(tmp: Path, *, bs=(0.0, 0.25, 0.5, 0.75, 1.0), fail_at=None, run
 
 def _env():
     env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "tests"), str(ROOT), env.get("PYTHONPATH", "")])
+    tests = [str(ROOT / "tests" / d) for d in ("coupling", "geometry", "pd", "nscd")] + [str(ROOT / "tests")]
+    env["PYTHONPATH"] = os.pathsep.join([*tests, str(ROOT), env.get("PYTHONPATH", "")])
     env.setdefault("OMP_NUM_THREADS", "1")
     return env
 

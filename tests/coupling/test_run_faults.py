@@ -206,7 +206,7 @@ def test_kill_between_records_and_checkpoint_loses_nothing(spec, ref, tmp_path):
     d = tmp_path / "run"
     code = f"""
 import os, signal, sys
-sys.path.insert(0, {str(ROOT / "tests")!r})
+sys.path.insert(0, {str(ROOT / "tests" / "coupling")!r})
 import coupling.jobs.checkpoint as C
 from coupling.jobs.run import run_scene
 from test_run_faults import _scene
