@@ -134,15 +134,6 @@ def dump(a) -> dict:
     return {"saved": str(a.out), **saved}
 
 
-def _number(text: str):
-    for conv in (int, float):
-        try:
-            return conv(text)
-        except ValueError:
-            pass
-    return {"true": True, "false": False}.get(text, text)
-
-
 def fragment_statistics(res) -> dict:
     """Broken share, major fragments per broken grain (mean and histogram) and fines (share of
     the broken grains' volume, and of every candidate's) of a BatchResult."""
@@ -160,6 +151,7 @@ def fragment_statistics(res) -> dict:
 
 
 def run(a) -> dict:
+    from benchmarks.overrides import parse_overrides
     from benchmarks import paper_case as pc
     from coupling.breakage.hook import BreakageHook
 
@@ -167,9 +159,7 @@ def run(a) -> dict:
     scene = pc.build_scene(grains=5000, device=a.device, pd_resolution=a.pd_resolution)
     if a.fast_math != "default":
         scene.pd["fast_math"] = a.fast_math == "on"
-    for item in a.set or []:  # [pd] overrides: KEY=VALUE (numbers as numbers)
-        key, _sep, val = item.partition("=")
-        scene.pd[key] = _number(val)
+    scene.pd.update(parse_overrides(a.set, tool="bench_pd_batch"))  # [pd] overrides: KEY=VALUE
     if a.gc_scale != 1.0:  # grains of another G_c0 (e.g. calibrated): every case's G_c scaled
         for c in cases:
             c.gc *= a.gc_scale

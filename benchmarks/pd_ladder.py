@@ -23,6 +23,7 @@ import numpy as np
 if not __package__:  # run as a script (python benchmarks/pd_ladder.py): this checkout's packages first
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from benchmarks.overrides import parse_overrides  # noqa: E402
 from pd.model import HORIZON_RATIO as PAPER_HORIZON_RATIO  # noqa: E402 - δ/h of the paper at h = 0.055 d
 
 PAPER_SPACING_RATIO = 0.055
@@ -108,24 +109,6 @@ def rung(
     return row
 
 
-def _overrides(items) -> dict:
-    """{"solver.max_iterations": 1500, ...} from ["solver.max_iterations=1500", ...]."""
-    out = {}
-    for it in items:
-        key, sep, val = it.partition("=")
-        if not sep:
-            raise SystemExit(f"pd_ladder: --set {it!r}: expected KEY=VALUE")
-        for conv in (int, float):
-            try:
-                out[key] = conv(val)
-                break
-            except ValueError:
-                pass
-        else:
-            out[key] = val
-    return out
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--device", default="cpu")
@@ -157,7 +140,7 @@ def main(argv=None) -> int:
                 seed=a.seed,
                 gc=a.gc,
                 config=a.config,
-                overrides=_overrides(a.set),
+                overrides=parse_overrides(a.set, tool="pd_ladder"),
             )
         row["overrides"] = a.set
         rows.append(row)
