@@ -86,21 +86,10 @@ def _children(sim, rng, run_module):
 
 
 def model_arrays(model) -> dict:
-    names = (
-        "shape_body",
-        "shape_type",
-        "shape_radius",
-        "shape_transform",
-        "shape_vertex_start",
-        "shape_vertex_count",
-        "convex_vertices",
-        "convex_face_planes",
-        "convex_face_vertices",
-        "convex_edges",
-        "body_q",
-        "body_inv_mass",
-        "body_inv_inertia",
-    )
+    from nscd.convex import HULL_MODEL_ARRAYS
+
+    shapes = ("shape_body", "shape_type", "shape_radius", "shape_transform")
+    names = shapes + HULL_MODEL_ARRAYS + ("body_q", "body_inv_mass", "body_inv_inertia")
     return {k: getattr(model, k).numpy().copy() for k in names}
 
 

@@ -49,6 +49,9 @@ __all__ = [
     "pack_convex_hulls",
     "hulls_to_arrays",
     "hulls_from_arrays",
+    "SHAPE_HULL_RANGES",
+    "CONVEX_ARRAYS",
+    "HULL_MODEL_ARRAYS",
     "edges_from_faces",
     "launch_convex_narrow_phase",
     "convex_pair_distance",
@@ -553,6 +556,29 @@ def build_convex_hull(vertices, *, max_vertices: int = 32, name: str = "convex s
     return build_convex_hulls([vertices], max_vertices=max_vertices, names=[name])[0]
 
 
+#: The per-shape ranges of :func:`pack_convex_hulls` (int32, one entry per shape; 0, 0 for a
+#: non-convex shape), keyed by their ``nscd.model.Model`` attribute names.
+SHAPE_HULL_RANGES = (
+    "shape_vertex_start",
+    "shape_vertex_count",
+    "shape_face_start",
+    "shape_face_count",
+    "shape_edge_start",
+    "shape_edge_count",
+)
+#: The global hull arrays of :func:`pack_convex_hulls`, which :data:`SHAPE_HULL_RANGES` index.
+CONVEX_ARRAYS = (
+    "convex_vertices",
+    "convex_face_planes",
+    "convex_face_vertex_start",
+    "convex_face_vertex_count",
+    "convex_face_vertices",
+    "convex_edges",
+)
+#: Every array :func:`pack_convex_hulls` returns (the model's convex hull arrays).
+HULL_MODEL_ARRAYS = SHAPE_HULL_RANGES + CONVEX_ARRAYS
+
+
 def pack_convex_hulls(hulls: Sequence[ConvexHullData | None]) -> dict[str, np.ndarray]:
     """Concatenate hulls (``None`` for a non-convex shape) into the flat model arrays.
 
@@ -670,24 +696,9 @@ def hulls_from_arrays(d, prefix: str = "") -> list[ConvexHullData]:
 
 # ----------------------------------------------------------------------------- device launchers
 
-_MODEL_ARRAYS = (
-    "shape_vertex_start",
-    "shape_vertex_count",
-    "shape_face_start",
-    "shape_face_count",
-    "shape_edge_start",
-    "shape_edge_count",
-    "convex_vertices",
-    "convex_face_planes",
-    "convex_face_vertex_start",
-    "convex_face_vertex_count",
-    "convex_face_vertices",
-    "convex_edges",
-)
-
 
 def _check_model(model) -> None:
-    missing = [n for n in ("shape_body", "shape_type", "shape_radius") + _MODEL_ARRAYS if not hasattr(model, n)]
+    missing = [n for n in ("shape_body", "shape_type", "shape_radius") + HULL_MODEL_ARRAYS if not hasattr(model, n)]
     if missing:
         raise ConfigError(f"model lacks the convex hull arrays {missing} (build it with nscd.model.ModelBuilder)")
 
@@ -701,7 +712,7 @@ def convex_hulls(model):
     if hulls is None:
         _check_model(model)
         hulls = K.ConvexHulls()
-        for name in ("shape_radius",) + _MODEL_ARRAYS:
+        for name in ("shape_radius",) + HULL_MODEL_ARRAYS:
             setattr(hulls, name, getattr(model, name))
         model._convex_hulls = hulls
     return hulls

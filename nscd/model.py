@@ -551,41 +551,14 @@ class Model:
             if c["hulls"] is not None:
                 hulls.extend(c["hulls"])
         convex_ids = np.nonzero(stype == SHAPE_CONVEX)[0]
-        if hulls:
-            from nscd.convex import pack_convex_hulls
+        from nscd.convex import SHAPE_HULL_RANGES, pack_convex_hulls
 
-            per_shape = [None] * S
-            for sid, h in zip(convex_ids, hulls):
-                per_shape[sid] = h
-            packed = pack_convex_hulls(per_shape)
-        else:
-            packed = {
-                k: np.zeros(S, np.int32)
-                for k in (
-                    "shape_vertex_start",
-                    "shape_vertex_count",
-                    "shape_face_start",
-                    "shape_face_count",
-                    "shape_edge_start",
-                    "shape_edge_count",
-                )
-            }
-            packed.update(
-                convex_vertices=np.zeros((0, 3)),
-                convex_face_planes=np.zeros((0, 4)),
-                convex_face_vertex_start=np.zeros(0, np.int32),
-                convex_face_vertex_count=np.zeros(0, np.int32),
-                convex_face_vertices=np.zeros(0, np.int32),
-                convex_edges=np.zeros((0, 4), np.int32),
-            )
+        per_shape = [None] * S
+        for sid, h in zip(convex_ids, hulls):
+            per_shape[sid] = h
+        packed = pack_convex_hulls(per_shape)  # no convex shape: zero ranges, empty arrays
         m.convex_hulls = hulls
-        for name in (
-            "shape_vertex_start",
-            "shape_vertex_count",
-            "shape_face_start",
-            "shape_face_count",
-            "shape_edge_start",
-            "shape_edge_count",
+        for name in SHAPE_HULL_RANGES + (
             "convex_face_vertex_start",
             "convex_face_vertex_count",
             "convex_face_vertices",

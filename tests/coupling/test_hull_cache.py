@@ -15,26 +15,10 @@ from coupling.sim.new_body import NewBody
 from coupling.sim.simulation import NWALLS, Simulation
 from coupling.sim.scene import scene_from_dict
 from coupling.triaxial.specimen import Specimen
+from nscd.convex import HULL_MODEL_ARRAYS
 
 D = 1.0e-3
-CONVEX_ARRAYS = (
-    "shape_body",
-    "shape_type",
-    "shape_radius",
-    "shape_transform",
-    "shape_vertex_start",
-    "shape_vertex_count",
-    "shape_face_start",
-    "shape_face_count",
-    "shape_edge_start",
-    "shape_edge_count",
-    "convex_vertices",
-    "convex_face_planes",
-    "convex_face_vertex_start",
-    "convex_face_vertex_count",
-    "convex_face_vertices",
-    "convex_edges",
-)
+CONVEX_ARRAYS = ("shape_body", "shape_type", "shape_radius", "shape_transform") + HULL_MODEL_ARRAYS
 
 
 def _scene(device="cpu"):

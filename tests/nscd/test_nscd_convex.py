@@ -116,18 +116,10 @@ def test_simplified_hull_keeps_volume_and_is_closed(rng):
 
 def _pack_convex_hulls_loop(hulls):
     """Reference: the original per-hull loop of nscd.convex.pack_convex_hulls."""
+    from nscd.convex import SHAPE_HULL_RANGES
+
     n = len(hulls)
-    out = {
-        k: np.zeros(n, dtype=np.int32)
-        for k in (
-            "shape_vertex_start",
-            "shape_vertex_count",
-            "shape_face_start",
-            "shape_face_count",
-            "shape_edge_start",
-            "shape_edge_count",
-        )
-    }
+    out = {k: np.zeros(n, dtype=np.int32) for k in SHAPE_HULL_RANGES}
     verts, planes, fvs, fvc, fv, edges = [], [], [], [], [], []
     nv = nf = nfv = ne = 0
     for s, h in enumerate(hulls):
@@ -166,7 +158,7 @@ def test_pack_convex_hulls_matches_the_per_hull_loop(rng):
     """The vectorised packing gives the same arrays (keys, dtypes, values) as the per-hull
     loop on random hulls mixed with non-convex shapes (None), and every shape's slices give
     back its own hull (face loops shifted to global starts, indices local to the shape)."""
-    from nscd.convex import build_convex_hull, pack_convex_hulls
+    from nscd.convex import HULL_MODEL_ARRAYS, build_convex_hull, pack_convex_hulls
 
     base = [
         build_convex_hull(
@@ -185,7 +177,7 @@ def test_pack_convex_hulls_matches_the_per_hull_loop(rng):
     for hulls in cases:
         got = pack_convex_hulls(hulls)
         ref = _pack_convex_hulls_loop(hulls)
-        assert list(got) == list(ref)
+        assert list(got) == list(ref) == list(HULL_MODEL_ARRAYS)
         for k in ref:
             assert got[k].dtype == ref[k].dtype and got[k].shape == ref[k].shape, k
             assert np.array_equal(got[k], ref[k]), k
