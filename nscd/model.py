@@ -199,6 +199,14 @@ class ModelBuilder:
         self.friction[group_a, group_b] = mu
         self.friction[group_b, group_a] = mu
 
+    def _append_rows(self, table: list, counter: str, n: int, **columns) -> np.ndarray:
+        """Append one block of ``n`` rows (``columns``) to ``table`` (the body or shape blocks)
+        and count them into the ``counter`` attribute; returns the new rows' indices."""
+        table.append(columns)
+        start = getattr(self, counter)
+        setattr(self, counter, start + n)
+        return np.arange(start, start + n, dtype=np.int64)
+
     # -- bodies
     def add_bodies(
         self,
@@ -264,22 +272,20 @@ class ModelBuilder:
             key = np.arange(self.body_count, self.body_count + n, dtype=np.int64)
         else:
             key = _as_scalars("keys", keys, n, dtype=np.int64)
-        self._bodies.append(
-            dict(
-                pos=pos.copy(),
-                quat=quat,
-                mass=mass,
-                inertia=np.array(inert),
-                flags=flag,
-                mask=mask,
-                vel=vel,
-                avel=avel,
-                key=key,
-            )
+        return self._append_rows(
+            self._bodies,
+            "body_count",
+            n,
+            pos=pos.copy(),
+            quat=quat,
+            mass=mass,
+            inertia=np.array(inert),
+            flags=flag,
+            mask=mask,
+            vel=vel,
+            avel=avel,
+            key=key,
         )
-        ids = np.arange(self.body_count, self.body_count + n, dtype=np.int64)
-        self.body_count += n
-        return ids
 
     def add_body(
         self,
@@ -324,20 +330,18 @@ class ModelBuilder:
             raise ConfigError(
                 f"material must be a material group in [0, {self.friction.shape[0] - 1}] (see set_friction)"
             )
-        self._shapes.append(
-            dict(
-                body=body,
-                type=np.full(n, stype, dtype=np.int32),
-                pos=pos,
-                quat=quat,
-                radius=radius,
-                material=mat,
-                hulls=hulls,
-            )
+        return self._append_rows(
+            self._shapes,
+            "shape_count",
+            n,
+            body=body,
+            type=np.full(n, stype, dtype=np.int32),
+            pos=pos,
+            quat=quat,
+            radius=radius,
+            material=mat,
+            hulls=hulls,
         )
-        ids = np.arange(self.shape_count, self.shape_count + n, dtype=np.int64)
-        self.shape_count += n
-        return ids
 
     def add_shapes_sphere(self, *, bodies, radii, offsets=None, material=MATERIAL_GRAIN) -> np.ndarray:
         """Add spheres of ``radii`` (m) to ``bodies`` at body-frame ``offsets`` (m); returns shape ids."""
