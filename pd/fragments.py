@@ -223,35 +223,24 @@ def find_fragments(
         major = cvol >= fines_fraction * gvol
         nmaj = int(major.sum())  # sorted descending → majors are the first nmaj
         frag = np.where(comp < nmaj, comp, -1)
-        if damage is not None and nmaj > 0:
-            cut = damage[sl] >= crushed_damage
-            if cut.any():
-                if intact is None:
-                    intact = state.bond_intact.numpy()
-                frag = _reattach(model, state, g, comp, nmaj, cut, intact)
-                fvol = np.bincount(frag[frag >= 0], weights=vol[frag >= 0], minlength=nmaj)
-                forder = np.argsort(-fvol, kind="stable")
-                frank = np.empty_like(forder)
-                frank[forder] = np.arange(nmaj)
-                frag = np.where(frag >= 0, frank[np.maximum(frag, 0)], -1)
-                fines = frag < 0
-                pieces, piece = np.unique(lab[fines], return_inverse=True)  # a cut point is its own label
-                comp = frag.copy()
-                comp[fines] = nmaj + piece
-                cvol = np.bincount(comp, weights=vol, minlength=nmaj + len(pieces))
-                out.append(
-                    GrainFragments(
-                        grain=g,
-                        grain_volume=gvol,
-                        point_fragment=frag,
-                        point_component=comp,
-                        component_volumes=cvol,
-                        fragment_volumes=fvol[forder].copy(),
-                        fines_volume=float(vol[fines].sum()),
-                        fines_count=int(len(pieces)),
-                    )
-                )
-                continue
+        cut = damage[sl] >= crushed_damage if damage is not None and nmaj > 0 else None
+        if cut is not None and cut.any():
+            if intact is None:
+                intact = state.bond_intact.numpy()
+            frag = _reattach(model, state, g, comp, nmaj, cut, intact)
+            fvol = np.bincount(frag[frag >= 0], weights=vol[frag >= 0], minlength=nmaj)
+            forder = np.argsort(-fvol, kind="stable")
+            frank = np.empty_like(forder)
+            frank[forder] = np.arange(nmaj)
+            frag = np.where(frag >= 0, frank[np.maximum(frag, 0)], -1)
+            fines = frag < 0
+            pieces, piece = np.unique(lab[fines], return_inverse=True)  # a cut point is its own label
+            comp = frag.copy()
+            comp[fines] = nmaj + piece
+            cvol = np.bincount(comp, weights=vol, minlength=nmaj + len(pieces))
+            fvol, fines_volume, fines_count = fvol[forder].copy(), float(vol[fines].sum()), int(len(pieces))
+        else:
+            fvol, fines_volume, fines_count = cvol[:nmaj].copy(), float(cvol[nmaj:].sum()), int(len(cvol) - nmaj)
         out.append(
             GrainFragments(
                 grain=g,
@@ -259,9 +248,9 @@ def find_fragments(
                 point_fragment=frag,
                 point_component=comp,
                 component_volumes=cvol,
-                fragment_volumes=cvol[:nmaj].copy(),
-                fines_volume=float(cvol[nmaj:].sum()),
-                fines_count=int(len(cvol) - nmaj),
+                fragment_volumes=fvol,
+                fines_volume=fines_volume,
+                fines_count=fines_count,
             )
         )
     return out
