@@ -18,28 +18,27 @@ wp.set_module_options({"enable_backward": False})
 __all__ = ["load_vec4", "load_vec4i"]
 
 
-@wp.func_native("""
+def _load_128_snippet(cuda_type: str, warp_type: str) -> str:
+    """Native body of a 128-bit load of element ``i`` of ``a`` (CUDA: ``__ldg`` of one
+    ``cuda_type``, the four lanes into a ``wp::warp_type``; CPU: ``a.data[i]``)."""
+    return f"""
 #if defined(__CUDA_ARCH__)
-    const float4 t = __ldg(reinterpret_cast<const float4*>(a.data) + i);
-    return wp::vec4(t.x, t.y, t.z, t.w);
+    const {cuda_type} t = __ldg(reinterpret_cast<const {cuda_type}*>(a.data) + i);
+    return wp::{warp_type}(t.x, t.y, t.z, t.w);
 #else
     return a.data[i];
 #endif
-""")
+"""
+
+
+@wp.func_native(_load_128_snippet("float4", "vec4"))
 def load_vec4(a: wp.array(dtype=wp.vec4), i: int) -> wp.vec4:
     """a[i] of a contiguous, 16-byte aligned, read-only vec4 array, no index wrap (CUDA: one
     128-bit read-only load)."""
     ...
 
 
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-    const int4 t = __ldg(reinterpret_cast<const int4*>(a.data) + i);
-    return wp::vec4i(t.x, t.y, t.z, t.w);
-#else
-    return a.data[i];
-#endif
-""")
+@wp.func_native(_load_128_snippet("int4", "vec4i"))
 def load_vec4i(a: wp.array(dtype=wp.vec4i), i: int) -> wp.vec4i:
     """a[i] of a contiguous, 16-byte aligned, read-only vec4i array, no index wrap (CUDA: one
     128-bit read-only load)."""
