@@ -19,6 +19,8 @@ from coupling.jobs.batch import run_sweep
 from coupling.jobs.sweep import Manifest, SweepConfig, case_name, expand_cases, load_sweep
 from coupling.parallel import map_ordered
 from geometry.checks import ConfigError
+from _sigkill import batch_command, sigkill_when
+from test_checkpoint import tiny_specimen, tiny_toml
 
 ROOT = Path(__file__).resolve().parents[2]
 MPI_TIMEOUT = 120
@@ -154,19 +156,14 @@ def _write_sweep(tmp: Path, *, bs=(0.0, 0.25, 0.5, 0.75, 1.0), fail_at=None, run
         sigma3 = 1.5e6
         """)
     )
-    (tmp / "sweep.toml").write_text(
-        textwrap.dedent(f"""
-        [sweep]
-        name = "toy"
-        base = "base.toml"
-        runner = "{runner}"
-        viz = false
-        [parameters]
-        b = {list(bs)!r}
-        crushable = [false]
-        {extra}
-        """)
-    )
+    return _runner_sweep(tmp, "toy", runner, f"b = {list(bs)!r}\ncrushable = [false]\n{extra}")
+
+
+def _runner_sweep(tmp: Path, name, runner, parameters, *, sweep="") -> Path:
+    """``tmp/sweep.toml``: the sweep ``name`` of ``runner`` (no ParaView files) over ``tmp/base.toml``;
+    ``parameters``: the lines of its [parameters] table, ``sweep``: more lines of its [sweep] table."""
+    lines = ["[sweep]", f'name = "{name}"', 'base = "base.toml"', f'runner = "{runner}"', "viz = false", sweep]
+    (tmp / "sweep.toml").write_text("\n".join([*lines, "[parameters]", parameters, ""]))
     return tmp / "sweep.toml"
 
 
@@ -178,9 +175,22 @@ def _env():
     return env
 
 
-def _mpirun(n, *args, cwd):
-    cmd = ["mpirun", "-n", str(n), sys.executable, "-m", "coupling.cli.main", *map(str, args)]
+def _mpirun_python(n, *argv, cwd):
+    """``mpirun -n N python ARGV...`` with the tests on the path, its output captured."""
+    cmd = ["mpirun", "-n", str(n), sys.executable, *map(str, argv)]
     return subprocess.run(cmd, cwd=cwd, env=_env(), capture_output=True, text=True, timeout=MPI_TIMEOUT)
+
+
+def _mpirun(n, *args, cwd):
+    return _mpirun_python(n, "-m", "coupling.cli.main", *args, cwd=cwd)
+
+
+def _popen_mpirun_batch(sweep, out, *extra, cwd):
+    """``mpirun -n 2`` of the batch command on the CPU, in a process group of its own, its output dropped."""
+    cmd = ["mpirun", "-n", "2", *batch_command(sweep, out, *extra)]
+    return subprocess.Popen(
+        cmd, cwd=cwd, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    )
 
 
 @pytest.fixture(autouse=True)
@@ -404,42 +414,15 @@ def test_cli_serial_exit_status(tmp_path, capsys):
 
 
 # ------------------------------------------------------------------ mpirun -n 2, real triaxial runs
-def tiny_specimen(path, *, n_side=3, d=1.0e-3, seed=0):
-    """A slightly perturbed simple-cubic packing touching the walls (no consolidation needed)."""
-    from coupling.triaxial.specimen import Specimen, save_specimen
-
-    g = (np.arange(n_side) + 0.5) * d
-    P = np.array([[x, y, z] for x in g for y in g for z in g])
-    P += np.random.default_rng(seed).normal(scale=2e-5, size=P.shape)
-    L = n_side * d
-    save_specimen(
-        path,
-        Specimen(
-            positions=P, diameters=np.full(P.shape[0], d), wall_position=np.array([0, L, 0, L, 0, L]), sigma3=1.5e6
-        ),
-    )
-    return path
-
-
 def _real_sweep(tmp: Path, *, strain=0.02, capacity=(16, 2, 16), bs=(0.0, 0.5, 1.0)):
     tiny_specimen(tmp / "sc27.h5")
-    (tmp / "base.toml").write_text(
-        textwrap.dedent(f"""
-        name = "tiny"
-        seed = 3
-        effects = ["friction", "servo_walls", "contact_output"]
-        [specimen]
-        count = 27
-        file = "sc27.h5"
-        [triaxial]
-        sigma3 = 1.5e6
-        target_strain = {strain}
-        [nscd]
-        iterations = 30
-        [output]
-        interval_steps = 10
-        snapshot_steps = 50
-        """)
+    tiny_toml(
+        tmp / "base.toml",
+        "sc27.h5",
+        effects=("friction", "servo_walls", "contact_output"),
+        b=None,
+        sigma3=1.5e6,
+        target_strain=strain,
     )
     (tmp / "sweep.toml").write_text(
         textwrap.dedent(f"""
@@ -513,56 +496,24 @@ def test_mpirun_two_ranks_matches_serial_real_runs(tmp_path):
 
 
 def test_killed_sweep_resumes_from_checkpoints(tmp_path):
-    import signal
-
     (tmp_path / "base.toml").write_text("seed = 1\nsteps = 120\nsleep = 0.02\n[triaxial]\nb = 0.0\n")
-    (tmp_path / "sweep.toml").write_text(
-        textwrap.dedent("""
-        [sweep]
-        name = "killed"
-        base = "base.toml"
-        runner = "test_batch:checkpointed_runner"
-        viz = false
-        [parameters]
-        b = [0.0, 0.25, 0.5, 0.75]
-        """)
-    )
-    sweep = tmp_path / "sweep.toml"
+    sweep = _runner_sweep(tmp_path, "killed", "test_batch:checkpointed_runner", "b = [0.0, 0.25, 0.5, 0.75]")
     fast = load_sweep(sweep)  # the uninterrupted reference, without the sleeps (same numbers)
     for c in fast.cases:
         c.scene["sleep"] = 0.0
     ref = run_sweep(fast, out_dir=tmp_path / "ref", device="cpu", progress=False)
     out = tmp_path / "mpi"
-    cmd = [
-        "mpirun",
-        "-n",
-        "2",
-        sys.executable,
-        "-m",
-        "coupling.cli.main",
-        "batch",
-        str(sweep),
-        "--out",
-        str(out),
-        "--device",
-        "cpu",
-    ]
-    proc = subprocess.Popen(
-        cmd, cwd=tmp_path, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    proc = _popen_mpirun_batch(sweep, out, cwd=tmp_path)
+    # kill once cases 3-4 have a checkpoint: mpirun and both ranks, at once
+    sigkill_when(
+        proc,
+        lambda: all((out / "cases" / n / "checkpoint.h5").is_file() for n in ("b0.5", "b0.75")),
+        timeout=MPI_TIMEOUT,
+        poll=0.05,
+        settle=0.3,
+        group=True,
+        what="the sweep",
     )
-    try:
-        deadline = time.monotonic() + MPI_TIMEOUT
-        while time.monotonic() < deadline and proc.poll() is None:  # kill once cases 3-4 have a checkpoint
-            if all((out / "cases" / n / "checkpoint.h5").is_file() for n in ("b0.5", "b0.75")):
-                break
-            time.sleep(0.05)
-        time.sleep(0.3)
-        assert proc.poll() is None, "the sweep finished before it could be killed"
-        os.killpg(proc.pid, signal.SIGKILL)  # mpirun and both ranks, at once
-        proc.wait(timeout=10)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
     killed = Manifest.read(out)
     states = {n: e["state"] for n, e in killed["cases"].items()}
     assert states["b0"] == states["b0.25"] == "done" and states["b0.5"] == states["b0.75"] == "running"
@@ -623,14 +574,7 @@ def test_pd_work_split_over_two_ranks_matches_one(tmp_path):
     assert map_ordered(square_plus_seed, items) == expected  # serial path
     for n in (1, 2):
         outf = tmp_path / f"map{n}.json"
-        res = subprocess.run(
-            ["mpirun", "-n", str(n), sys.executable, str(script), str(outf)],
-            cwd=tmp_path,
-            env=_env(),
-            capture_output=True,
-            text=True,
-            timeout=MPI_TIMEOUT,
-        )
+        res = _mpirun_python(n, script, outf, cwd=tmp_path)
         assert res.returncode == 0, res.stdout + res.stderr
         got = json.loads(outf.read_text())
         assert got["size"] == n
@@ -642,18 +586,7 @@ def test_pd_work_split_over_two_ranks_matches_one(tmp_path):
 
 def test_rank_groups_share_pd_work(tmp_path):
     (tmp_path / "base.toml").write_text("seed = 5\nitems = 9\n[triaxial]\nb = 0.0\n")
-    (tmp_path / "sweep.toml").write_text(
-        textwrap.dedent("""
-        [sweep]
-        name = "groups"
-        base = "base.toml"
-        runner = "test_batch:pd_runner"
-        viz = false
-        ranks_per_case = 2
-        [parameters]
-        seed = [1, 2, 3]
-        """)
-    )
+    _runner_sweep(tmp_path, "groups", "test_batch:pd_runner", "seed = [1, 2, 3]", sweep="ranks_per_case = 2")
     serial = run_sweep(tmp_path / "sweep.toml", out_dir=tmp_path / "serial", device="cpu")
     res = _mpirun(2, "batch", tmp_path / "sweep.toml", "--out", tmp_path / "mpi", "--device", "cpu", cwd=tmp_path)
     assert res.returncode == 0, res.stdout + res.stderr
@@ -687,14 +620,7 @@ def test_pd_analyses_split_over_two_ranks_match_one(tmp_path):
     got = {}
     for n in (1, 2):
         outf = tmp_path / f"pd{n}.pkl"
-        res = subprocess.run(
-            ["mpirun", "-n", str(n), sys.executable, str(script), str(outf)],
-            cwd=tmp_path,
-            env=_env(),
-            capture_output=True,
-            text=True,
-            timeout=MPI_TIMEOUT,
-        )
+        res = _mpirun_python(n, script, outf, cwd=tmp_path)
         assert res.returncode == 0, res.stdout + res.stderr
         got[n] = pickle.loads(outf.read_bytes())
     one, two = got[1], got[2]
@@ -760,7 +686,6 @@ def test_rank_device():
 def test_killed_real_sweep_resumes_to_the_uninterrupted_state(tmp_path):
     """mpirun -n 2 on two real triaxial cases, SIGKILL after their first checkpoints, re-run:
     the same final state and series as an uninterrupted sweep (run_scene + RunCheckpoint)."""
-    import signal
 
     from coupling.io.records import read_series, read_snapshot
     from coupling.jobs.checkpoint import load_state
@@ -768,37 +693,16 @@ def test_killed_real_sweep_resumes_to_the_uninterrupted_state(tmp_path):
     sweep = _real_sweep(tmp_path, strain=0.05, capacity=(16, 16), bs=(0.0, 1.0))
     ref = run_sweep(sweep, out_dir=tmp_path / "ref", device="cpu", progress=False)
     out = tmp_path / "mpi"
-    cmd = [
-        "mpirun",
-        "-n",
-        "2",
-        sys.executable,
-        "-m",
-        "coupling.cli.main",
-        "batch",
-        str(sweep),
-        "--out",
-        str(out),
-        "--device",
-        "cpu",
-        "--no-viz",
-    ]
-    proc = subprocess.Popen(
-        cmd, cwd=tmp_path, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
-    )
+    proc = _popen_mpirun_batch(sweep, out, "--no-viz", cwd=tmp_path)
     names = ref["order"]
-    try:
-        deadline = time.monotonic() + MPI_TIMEOUT
-        while time.monotonic() < deadline and proc.poll() is None:
-            if all((out / "cases" / n / "checkpoint.h5").is_file() for n in names):
-                break
-            time.sleep(0.02)
-        assert proc.poll() is None, "the sweep finished before it could be killed"
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=10)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
+    sigkill_when(
+        proc,
+        lambda: all((out / "cases" / n / "checkpoint.h5").is_file() for n in names),
+        timeout=MPI_TIMEOUT,
+        poll=0.02,
+        group=True,
+        what="the sweep",
+    )
     killed = Manifest.read(out)
     assert all(killed["cases"][n]["state"] == "running" for n in names)
     at = {n: load_state(out / "cases" / n / "checkpoint.h5")[1]["step"] for n in names}

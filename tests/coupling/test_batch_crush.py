@@ -7,10 +7,7 @@ for bit as in an uninterrupted sweep (state, series, events, summary but wall ti
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
-import sys
-import time
 from pathlib import Path
 
 import h5py
@@ -19,6 +16,7 @@ import numpy as np
 from coupling.io.records import read_series, read_snapshot
 from coupling.jobs.batch import run_sweep
 from coupling.jobs.sweep import Manifest
+from _sigkill import batch_command, sigkill_when
 
 ROOT = Path(__file__).resolve().parents[2]
 TIMES = ("wall_time_s", "output", "pd_time_s", "time_split_s", "crushing_timings_s", "viz")
@@ -74,33 +72,18 @@ def test_killed_sweep_with_a_crushable_case_resumes_exactly(tmp_path):
     assert ref["cases"][good]["summary"]["crushing_events"] >= 1
     out = tmp_path / "out"
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
-    cmd = [
-        sys.executable,
-        "-m",
-        "coupling.cli.main",
-        "batch",
-        str(sweep),
-        "--out",
-        str(out),
-        "--device",
-        "cpu",
-        "--no-progress",
-    ]
+    cmd = batch_command(sweep, out, "--no-progress")
     proc = subprocess.Popen(
         cmd, cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
     )
-    try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and proc.poll() is None:
-            if _has_snapshot(out / "cases" / good / "run.h5", 100):  # the one after the breakage at step 100
-                break
-            time.sleep(0.02)
-        assert proc.poll() is None, "the sweep finished before it could be killed"
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=10)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
+    sigkill_when(
+        proc,
+        lambda: _has_snapshot(out / "cases" / good / "run.h5", 100),  # the one after the breakage at step 100
+        timeout=120,
+        poll=0.02,
+        group=True,
+        what="the sweep",
+    )
     killed = Manifest.read(out)
     assert killed["cases"][good]["state"] == "running" and killed["cases"][bad]["state"] == "pending"
     res = subprocess.run([*cmd, "--resume"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)

@@ -24,6 +24,7 @@ from coupling.jobs.checkpoint import (
 )
 from coupling.io.records import record_position
 from geometry.checks import ConfigError
+from _sigkill import sigkill_when
 
 
 # ------------------------------------------------------------------ a toy run loop using the hook
@@ -210,25 +211,17 @@ def test_sigkill_midway_resumes_to_same_final_state(tmp_path):
         f"toy_run({str(run_dir)!r}, resume=False, steps=300, sleep=0.01)"
     )
     proc = subprocess.Popen([sys.executable, "-c", code], cwd=Path(__file__).parents[2])
-    try:
-        deadline = time.monotonic() + 60
-        step = 0
-        while time.monotonic() < deadline:
-            if (run_dir / "checkpoint.h5").exists():
-                try:
-                    step = load_state(run_dir / "checkpoint.h5")[1]["step"]
-                except CheckpointError:
-                    step = 0
-                if step >= 120:
-                    break
-            time.sleep(0.05)
-        time.sleep(0.07)  # land between checkpoints, after more records were written
-        assert proc.poll() is None, "toy run finished before it could be killed"
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=10)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+
+    def checkpointed():
+        if not (run_dir / "checkpoint.h5").exists():
+            return False
+        try:
+            return load_state(run_dir / "checkpoint.h5")[1]["step"] >= 120
+        except CheckpointError:
+            return False
+
+    # settle: land between checkpoints, after more records were written
+    sigkill_when(proc, checkpointed, timeout=60, poll=0.05, settle=0.07, what="toy run")
     assert proc.returncode == -signal.SIGKILL
     killed_at = load_state(run_dir / "checkpoint.h5")[1]["step"]
     assert 120 <= killed_at < 300
@@ -275,6 +268,42 @@ def tiny_scene_dict(specimen_file, *, target_strain=0.03, b=0.5):
         "nscd": {"iterations": 30},
         "output": {"interval_steps": 10, "snapshot_steps": 50},
     }
+
+
+def tiny_toml(
+    path: Path,
+    specimen_file,
+    *,
+    name: str = "tiny",
+    effects: tuple[str, ...] = ("friction", "servo_walls"),
+    friction: float | None = None,
+    device: str | None = None,
+    b: float | None = 0.5,
+    sigma3: float | None = None,
+    target_strain: float = 0.005,
+    snapshot_steps: int = 50,
+    extra: str = "",
+) -> Path:
+    """Writes a tiny scene's TOML file (the 27 grains of ``specimen_file``, 30 sweeps, a row every 10 steps)
+    to ``path`` and returns it; a key given ``None`` is left out (its default); ``extra``: lines of [output]."""
+    material = "" if friction is None else f"[material]\nfriction = {friction}\n"
+    dev = f'device = "{device}"\n' if device else ""
+    tri = "".join(f"{k} = {v}\n" for k, v in (("b", b), ("sigma3", sigma3)) if v is not None)
+    path.write_text(f'''name = "{name}"
+seed = 3
+effects = {json.dumps(list(effects))}
+[specimen]
+count = 27
+file = "{specimen_file}"
+{material}[nscd]
+iterations = 30
+{dev}[triaxial]
+{tri}target_strain = {target_strain}
+[output]
+interval_steps = 10
+snapshot_steps = {snapshot_steps}
+{extra}''')
+    return path
 
 
 class EventHook:
@@ -387,26 +416,18 @@ def test_sigkill_triaxial_run_resumes_exactly(tmp_path):
         % (str(Path(__file__).parent), str(spec), str(run_dir), str(progress))
     )
     proc = subprocess.Popen([sys.executable, "-c", code], cwd=Path(__file__).parents[2])
-    try:
+
+    def past_a_checkpoint():
         # kill 8-20 steps past a checkpoint at step >= 60 (checkpoints come every 30 steps):
         # events and series rows written after it must be rolled back on resume
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline and proc.poll() is None:
-            try:
-                step = int(progress.read_text())
-                ck_step = load_state(run_dir / "checkpoint.h5")[1]["step"]
-            except (OSError, ValueError, CheckpointError):
-                time.sleep(0.005)
-                continue
-            if ck_step >= 60 and 8 <= step - ck_step <= 20:
-                break
-            time.sleep(0.005)
-        assert proc.poll() is None, "the run finished before it could be killed"
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=10)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+        try:
+            step = int(progress.read_text())
+            ck_step = load_state(run_dir / "checkpoint.h5")[1]["step"]
+        except (OSError, ValueError, CheckpointError):
+            return False
+        return ck_step >= 60 and 8 <= step - ck_step <= 20
+
+    sigkill_when(proc, past_a_checkpoint, timeout=90, poll=0.005)
     killed_step = load_state(run_dir / "checkpoint.h5")[1]["step"]
     ev_before = _events(run_dir / "run.h5")
     assert ev_before["step"].max() > killed_step  # events were recorded after the checkpoint

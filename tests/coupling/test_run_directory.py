@@ -19,7 +19,7 @@ from coupling.io.records import read_series, read_snapshot
 from coupling.jobs.run import run_scene
 from coupling.sim.scene import scene_from_dict
 from geometry.checks import ConfigError
-from test_checkpoint import tiny_scene_dict, tiny_specimen
+from test_checkpoint import tiny_scene_dict, tiny_specimen, tiny_toml
 
 
 @pytest.fixture(scope="module")
@@ -27,26 +27,8 @@ def spec(tmp_path_factory):
     return tiny_specimen(tmp_path_factory.mktemp("sp") / "sp.h5")
 
 
-def _toml(path: Path, spec, *, b=0.5, friction=0.3, name="tiny", extra="", strain=0.005, device=None) -> Path:
-    dev = f'device = "{device}"\n' if device else ""
-    path.write_text(f'''name = "{name}"
-seed = 3
-effects = ["friction", "servo_walls"]
-[specimen]
-count = 27
-file = "{spec}"
-[material]
-friction = {friction}
-[nscd]
-iterations = 30
-{dev}[triaxial]
-b = {b}
-target_strain = {strain}
-[output]
-interval_steps = 10
-snapshot_steps = 20
-{extra}''')
-    return path
+def _toml(path: Path, spec, *, friction=0.3, strain=0.005, **kw) -> Path:
+    return tiny_toml(path, spec, friction=friction, target_strain=strain, snapshot_steps=20, **kw)
 
 
 def _digest(path: Path) -> str:

@@ -23,7 +23,7 @@ from coupling.jobs.checkpoint import load_state
 from coupling.jobs.run import run_scene
 from coupling.sim.scene import scene_from_dict
 from geometry.checks import ConfigError
-from test_checkpoint import tiny_scene_dict, tiny_specimen
+from test_checkpoint import tiny_scene_dict, tiny_specimen, tiny_toml
 
 # the module's tests share an expensive module fixture: one xdist worker runs them all, so it is
 # built once (pyproject addopts: --dist loadgroup)
@@ -78,23 +78,14 @@ def _assert_equal_to_ref(ref, out):
 
 # ------------------------------------------------------------------ damaged records and specimen files
 def _cli_resume(spec, tmp_path, out, capsys):
-    cfg = tmp_path / "s.toml"
-    cfg.write_text(f'''name = "tiny"
-seed = 3
-effects = ["friction", "servo_walls", "contact_output"]
-[specimen]
-count = 27
-file = "{spec}"
-[nscd]
-iterations = 30
-[triaxial]
-b = 0.5
-sigma3 = 1.5e6
-target_strain = 0.03
-[output]
-interval_steps = 10
-snapshot_steps = 20
-''')
+    cfg = tiny_toml(
+        tmp_path / "s.toml",
+        spec,
+        effects=("friction", "servo_walls", "contact_output"),
+        sigma3=1.5e6,
+        target_strain=0.03,
+        snapshot_steps=20,
+    )
     code = main(["run", str(cfg), "--out", str(out), "--resume", "--no-progress", "--json"])
     return code, capsys.readouterr().err
 

@@ -25,7 +25,7 @@ from coupling.sim.simulation import Simulation
 from coupling.sim.scene import scene_from_dict
 from coupling.triaxial.specimen import load_specimen
 from coupling.triaxial.protocol import ShearProtocol
-from test_checkpoint import tiny_scene_dict, tiny_specimen
+from test_checkpoint import tiny_scene_dict, tiny_specimen, tiny_toml
 
 
 @pytest.fixture(scope="module")
@@ -203,22 +203,7 @@ def test_run_scene_wall_limit_stops_with_a_checkpoint_and_resumes_exactly(spec, 
 def test_cli_wall_limit(spec, tmp_path, capsys):
     from coupling.cli.main import main
 
-    cfg = tmp_path / "s.toml"
-    cfg.write_text(f'''name = "tiny"
-seed = 3
-effects = ["friction", "servo_walls"]
-[specimen]
-count = 27
-file = "{spec}"
-[nscd]
-iterations = 30
-[triaxial]
-b = 0.5
-target_strain = 0.005
-[output]
-interval_steps = 10
-snapshot_steps = 50
-''')
+    cfg = tiny_toml(tmp_path / "s.toml", spec)
     out = tmp_path / "out"
     # a limit already passed once the run is set up: no shear step, a row, a checkpoint, status 1
     assert main(["run", str(cfg), "--json", "--out", str(out), "--no-progress", "--wall-limit", "0"]) == 1
