@@ -18,3 +18,22 @@ def sphere_stack(device, rng, r: float = 0.001):
     b.add_spheres(positions=pts, radii=r, density=2650.0)
     b.add_wall(point=(0, 0, 0), normal=(0, 0, 1))
     return b.finalize(device), pts
+
+
+def recorded_triaxial_scene(name, seed, specimen, *, iterations, target_strain, **triaxial):
+    """A triaxial scene (coupling.sim.scene) with friction, servo walls and contact output, at
+    σ3 = 1.5 MPa and b = 0.5 (``triaxial``: more or other [triaxial] keys), ``iterations`` sweeps,
+    a series row every 20 steps and a snapshot every 40; ``specimen``: its [specimen] table."""
+    from coupling.sim.scene import scene_from_dict
+
+    return scene_from_dict(
+        {
+            "name": name,
+            "seed": seed,
+            "effects": ["friction", "servo_walls", "contact_output"],
+            "specimen": specimen,
+            "nscd": {"iterations": iterations},
+            "triaxial": {"sigma3": 1.5e6, "b": 0.5, "target_strain": target_strain, **triaxial},
+            "output": {"interval_steps": 20, "snapshot_steps": 40},
+        }
+    )

@@ -18,36 +18,45 @@ def _load():
     return paper_case
 
 
+def _tiny_args(*, screening_interval, relax_steps) -> list[str]:
+    """The paper_case.py options of a tiny CPU run: a 60 s wall limit (2 s kept in reserve), the
+    CI PD resolution, one candidate a screening every ``screening_interval`` steps, the platen held
+    ``relax_steps`` steps after a breakage analysis, 5 warm-up steps, progress every 2 s."""
+    return [
+        "--device",
+        "cpu",
+        "--wall-limit",
+        "60",
+        "--reserve",
+        "2",
+        "--pd-resolution",
+        "ci",
+        "--max-candidates",
+        "1",
+        "--screening-interval",
+        str(screening_interval),
+        "--relax-steps",
+        str(relax_steps),
+        "--warmup-steps",
+        "5",
+        "--progress-every",
+        "2",
+    ]
+
+
 def test_paper_case_tiny(tmp_path, capsys):
     pc = _load()
     out = tmp_path / "pc"
     t0 = time.perf_counter()
     res = pc.main(
-        [
-            "--device",
-            "cpu",
+        _tiny_args(screening_interval=30, relax_steps=10)
+        + [
             "--grains",
             "40",
             "--prep-budget",
             "3",
             "--budget",
             "4",
-            "--wall-limit",
-            "60",
-            "--reserve",
-            "2",
-            "--pd-resolution",
-            "ci",
-            "--max-candidates",
-            "1",
-            "--screening-interval",
-            "30",
-            "--relax-steps",
-            "10",
-            "--warmup-steps",
-            "5",
-            "--progress-every",
-            "2",
             "--nscd-method",
             "contact_colored",
             "--pd-exact-math",
@@ -104,26 +113,7 @@ def test_paper_case_goes_on_from_a_saved_specimen(tmp_path, capsys):
     (no packing, no consolidation); a specimen of another grain count is refused."""
 
     pc = _load()
-    common = [
-        "--device",
-        "cpu",
-        "--wall-limit",
-        "60",
-        "--reserve",
-        "2",
-        "--pd-resolution",
-        "ci",
-        "--max-candidates",
-        "1",
-        "--screening-interval",
-        "50",
-        "--relax-steps",
-        "20",
-        "--warmup-steps",
-        "5",
-        "--progress-every",
-        "2",
-    ]
+    common = _tiny_args(screening_interval=50, relax_steps=20)
     first = tmp_path / "first"
     pc.main(common + ["--grains", "40", "--prep-budget", "3", "--budget", "1", "--out", str(first)])
     capsys.readouterr()

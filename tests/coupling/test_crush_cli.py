@@ -24,27 +24,27 @@ def test_negative_diameter(capsys, tmp_path):
     assert "diameter" in err and "allowed range (0.0, inf)" in err
 
 
-def test_poisson_ratio_too_large(capsys, tmp_path):
+def _refused_config(text, capsys, tmp_path):
+    """(the config file, stderr) of a crush run of the config ``text``, which must stop with status 2."""
     cfg = tmp_path / "c.toml"
-    cfg.write_text("[material]\npoisson_ratio = 0.5\n")
+    cfg.write_text(text)
     rc, _, err = _run([str(cfg), "--quiet"], capsys)
     assert rc == 2
+    return cfg, err
+
+
+def test_poisson_ratio_too_large(capsys, tmp_path):
+    cfg, err = _refused_config("[material]\npoisson_ratio = 0.5\n", capsys, tmp_path)
     assert "material.poisson_ratio" in err and "(-1.0, 0.5)" in err and str(cfg) in err
 
 
 def test_unknown_config_key(capsys, tmp_path):
-    cfg = tmp_path / "c.toml"
-    cfg.write_text("[material]\nyoung = 1e9\n")
-    rc, _, err = _run([str(cfg), "--quiet"], capsys)
-    assert rc == 2
+    cfg, err = _refused_config("[material]\nyoung = 1e9\n", capsys, tmp_path)
     assert "material.young" in err and "young_modulus" in err and str(cfg) in err
 
 
 def test_horizon_smaller_than_spacing(capsys, tmp_path):
-    cfg = tmp_path / "c.toml"
-    cfg.write_text("[discretisation]\nhorizon_ratio = 0.8\n")
-    rc, _, err = _run([str(cfg), "--quiet"], capsys)
-    assert rc == 2
+    _, err = _refused_config("[discretisation]\nhorizon_ratio = 0.8\n", capsys, tmp_path)
     assert "discretisation.horizon_ratio" in err and "(1.0, 8.0]" in err
 
 

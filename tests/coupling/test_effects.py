@@ -29,8 +29,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coupling.sim.scene import KNOWN_EFFECTS, load_scene, scene_from_dict
+from coupling.sim.scene import KNOWN_EFFECTS, scene_from_dict
 from geometry.checks import ConfigError
+from test_scene import unknown_effect_message
 
 # the module's tests share an expensive module fixture: one xdist worker runs them all, so it is
 # built once (pyproject addopts: --dist loadgroup)
@@ -41,23 +42,42 @@ ROOT = Path(__file__).resolve().parents[2]
 HEAVY = ("pd", "coacd", "geometry.decompose", "geometry.fragments", "nscd.convex", "nscd.convex_kernels")
 
 
-def _run_script(tmp_path, effects, *, extra="") -> dict:
-    """Build a 27-sphere specimen (3×3×3 simple cubic, touching the walls), run ``run_scene``
-    for 40 steps of shear in a fresh interpreter and return what it reports as JSON."""
-    script = (
-        textwrap.dedent(
-            f"""
+def _specimen_code(path) -> str:
+    """Python source that imports json, sys and numpy and saves a 27-sphere specimen (3×3×3 simple
+    cubic, touching the walls) at ``path``, its path in ``spec``."""
+    return textwrap.dedent(
+        f"""
         import json, sys
         import numpy as np
-        from coupling.sim.scene import scene_from_dict
         from coupling.triaxial.specimen import Specimen, save_specimen
-        from coupling.jobs.run import run_scene
-        from coupling.io.records import read_snapshot
         d = 1.0e-3
         g = (np.arange(3) + 0.5) * d
         pos = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
         sp = Specimen(positions=pos, diameters=np.full(27, d), wall_position=np.array([0, 3, 0, 3, 0, 3.0]) * d)
-        spec = save_specimen({str(tmp_path / "spec.h5")!r}, sp)
+        spec = save_specimen({str(path)!r}, sp)
+        """
+    )
+
+
+def _python_json(script) -> dict:
+    """Runs ``script`` in a fresh interpreter, which must succeed, and returns what its last line
+    that starts with "JSON" holds."""
+    proc = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    line = [s for s in proc.stdout.splitlines() if s.startswith("JSON")][-1]
+    return json.loads(line[4:])
+
+
+def _run_script(tmp_path, effects, *, extra="") -> dict:
+    """Build a 27-sphere specimen (3×3×3 simple cubic, touching the walls), run ``run_scene``
+    for 40 steps of shear in a fresh interpreter and return what it reports as JSON."""
+    script = (
+        _specimen_code(tmp_path / "spec.h5")
+        + textwrap.dedent(
+            f"""
+        from coupling.sim.scene import scene_from_dict
+        from coupling.jobs.run import run_scene
+        from coupling.io.records import read_snapshot
         scene = scene_from_dict({{
             "name": "effects", "seed": 1, "effects": {effects!r},
             "specimen": {{"count": 27, "file": str(spec)}},
@@ -73,10 +93,7 @@ def _run_script(tmp_path, effects, *, extra="") -> dict:
         + textwrap.dedent(extra)
         + '\nprint("JSON" + json.dumps(out))\n'
     )
-    proc = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    line = [s for s in proc.stdout.splitlines() if s.startswith("JSON")][-1]
-    return json.loads(line[4:])
+    return _python_json(script)
 
 
 @pytest.fixture(scope="module")
@@ -194,13 +211,8 @@ def test_frictionless_contact_skips_the_tangential_solve(device):
 
 def test_unknown_effect_fails_at_load_listing_known_effects(tmp_path):
     p = tmp_path / "bad.toml"
-    p.write_text('name = "bad"\neffects = ["friction", "rolling_resistance"]\n')
-    with pytest.raises(ConfigError) as exc:
-        load_scene(p)
-    msg = str(exc.value)
+    msg = unknown_effect_message(p, 'name = "bad"\neffects = ["friction", "rolling_resistance"]\n')
     assert "rolling_resistance" in msg
-    for name in KNOWN_EFFECTS:
-        assert name in msg
     assert str(p) in msg or "bad.toml" in msg or "effects" in msg
 
 
@@ -275,9 +287,7 @@ def test_concave_fragments_effect_switches_coacd(tmp_path):
         print("JSON" + json.dumps(out))
         """
     )
-    proc = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    out = json.loads([s for s in proc.stdout.splitlines() if s.startswith("JSON")][-1][4:])
+    out = _python_json(script)
     assert out["hook"] == {"off": False, "on": True}
     assert out["off"]["pieces"] == [1] and out["off"]["compound"] == [False]
     assert out["off"]["modules"] == []
@@ -289,16 +299,8 @@ def test_cli_run_of_a_non_crushable_scene_imports_neither_pd_nor_coacd(tmp_path)
     """``pdnscd run`` (coupling.cli.main, which imports every subcommand module) on a small NC scene
     finishes, and pd / coacd / the convex narrow phase stay unimported; a scene with an
     unknown effect exits with status 2 and the list of known effects on stderr."""
-    script = textwrap.dedent(
+    script = _specimen_code(tmp_path / "spec.h5") + textwrap.dedent(
         f"""
-        import json, sys
-        import numpy as np
-        from coupling.triaxial.specimen import Specimen, save_specimen
-        d = 1.0e-3
-        g = (np.arange(3) + 0.5) * d
-        pos = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
-        sp = Specimen(positions=pos, diameters=np.full(27, d), wall_position=np.array([0, 3, 0, 3, 0, 3.0]) * d)
-        spec = save_specimen({str(tmp_path / "spec.h5")!r}, sp)
         cfg = {str(tmp_path / "nc.toml")!r}
         open(cfg, "w").write(
             'name = "nc"\\neffects = ["friction", "servo_walls"]\\n'
@@ -311,9 +313,7 @@ def test_cli_run_of_a_non_crushable_scene_imports_neither_pd_nor_coacd(tmp_path)
         print("JSON" + json.dumps({{"rc": rc, "modules": mods}}))
         """
     )
-    proc = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    out = json.loads([s for s in proc.stdout.splitlines() if s.startswith("JSON")][-1][4:])
+    out = _python_json(script)
     assert out["rc"] == 0
     assert out["modules"] == []
 

@@ -17,6 +17,7 @@ from coupling.jobs.batch import run_sweep
 from coupling.jobs.sweep import load_sweep
 from coupling.post import figures as fg
 from coupling.post import figures_common
+from test_validation import UNTESTABLE_AT_3PCT
 
 # the module's tests share an expensive module fixture: one xdist worker runs them all, so it is
 # built once (pyproject addopts: --dist loadgroup)
@@ -144,21 +145,7 @@ def test_validate_labels_what_3pct_strain_cannot_test(sweep_runs, tmp_path):
     path, results = va.write_report(runs, tmp_path / "v.md", commit="test")
     v = {c.key: r for c, r in results}
     # 3 % strain, no NC twin: every claim about large strain, the ultimate state or NC is untestable
-    for key in (
-        "phi_peak",
-        "phi_below_nc",
-        "contracts",
-        "contracts_with_b",
-        "fractal_D",
-        "zm_crushable",
-        "zm_nc",
-        "weak_share",
-        "originals_strong",
-        "rate_peak",
-        "anisotropy_peak",
-        "particle_count",
-        "originals_survive",
-    ):
+    for key in UNTESTABLE_AT_3PCT:
         assert v[key].verdict == va.NOT_MEASURABLE, (key, v[key])
     assert "strain reached 3 % < 40 % needed" in v["zm_crushable"].reason
     assert "non-crushable" in v["zm_nc"].reason

@@ -41,15 +41,22 @@ def test_paper_scene_inertia_number_matches_eq7():
     assert s12.inertia_number() == pytest.approx(I / 8**0.5, rel=1e-9)
 
 
-def test_unknown_effect_lists_known_effects(tmp_path):
-    p = tmp_path / "bad.toml"
-    p.write_text('effects = ["friction", "magic"]\n')
+def unknown_effect_message(path: Path, text: str) -> str:
+    """load_scene's error for the scene file ``path`` holding ``text`` (an unknown effect); it must
+    name every known effect."""
+    path.write_text(text)
     with pytest.raises(ConfigError) as e:
-        load_scene(p)
+        load_scene(path)
     msg = str(e.value)
-    assert "'magic'" in msg and str(p) in msg
     for name in KNOWN_EFFECTS:
         assert name in msg
+    return msg
+
+
+def test_unknown_effect_lists_known_effects(tmp_path):
+    p = tmp_path / "bad.toml"
+    msg = unknown_effect_message(p, 'effects = ["friction", "magic"]\n')
+    assert "'magic'" in msg and str(p) in msg
 
 
 def test_out_of_range_names_key_file_and_range(tmp_path):

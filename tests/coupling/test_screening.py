@@ -70,38 +70,26 @@ def test_screening_criteria():
     fc = crushing_force(d, gc, E, kappa)
     fmax = np.array([0.81, 0.79, 2.0, 2.0, 1.5]) * fc
     unb = np.array([0.0, 0.0, 0.0, 0.03, 0.01])
-    r = screen_grains(
-        diameter=d,
-        critical_energy_release_rate=gc,
-        max_force=fmax,
-        unbalanced_ratio=unb,
-        system_unbalanced=0.01,
-        youngs_modulus=E,
-        coefficient=kappa,
-    )
+
+    def screen(system_unbalanced, **kw):
+        return screen_grains(
+            diameter=d,
+            critical_energy_release_rate=gc,
+            max_force=fmax,
+            unbalanced_ratio=unb,
+            system_unbalanced=system_unbalanced,
+            youngs_modulus=E,
+            coefficient=kappa,
+            **kw,
+        )
+
+    r = screen(0.01)
     # 0: above 80 %; 1: below; 2: too small; 3: unbalanced; 4: yes (highest ratio first)
     assert r.candidates.tolist() == [4, 0]
     np.testing.assert_allclose(r.load_ratio, fmax / fc)
-    r2 = screen_grains(
-        diameter=d,
-        critical_energy_release_rate=gc,
-        max_force=fmax,
-        unbalanced_ratio=unb,
-        system_unbalanced=0.021,
-        youngs_modulus=E,
-        coefficient=kappa,
-    )
+    r2 = screen(0.021)
     assert r2.candidates.size == 0 and not r2.system_ok
-    r3 = screen_grains(
-        diameter=d,
-        critical_energy_release_rate=gc,
-        max_force=fmax,
-        unbalanced_ratio=unb,
-        system_unbalanced=0.0,
-        youngs_modulus=E,
-        coefficient=kappa,
-        max_candidates=1,
-    )
+    r3 = screen(0.0, max_candidates=1)
     assert r3.candidates.tolist() == [4]
 
 

@@ -74,16 +74,12 @@ def test_uniform_diameters_in_range():
 # ----------------------------------------------------------------------------- void ratio (docs/triaxial.md)
 
 
-def _scene60(prep_friction):
+def _scene60(**specimen):
+    """The 60-grain scene (seed 2) of the void ratio tests; ``specimen``: more [specimen] keys."""
     return scene_from_dict(
         {
             "seed": 2,
-            "specimen": {
-                "count": 60,
-                "min_consolidation_steps": 200,
-                "max_consolidation_steps": 5000,
-                "prep_friction": prep_friction,
-            },
+            "specimen": {"count": 60, "min_consolidation_steps": 200, "max_consolidation_steps": 5000, **specimen},
             "nscd": {"iterations": 300},
             "output": {"interval_steps": 50, "snapshot_steps": 50},
         }
@@ -92,13 +88,13 @@ def _scene60(prep_friction):
 
 @pytest.fixture(scope="module")
 def frictionless60():
-    s = _scene60(0.0)
+    s = _scene60(prep_friction=0.0)
     return consolidate(s, loose_specimen(s))
 
 
 @pytest.fixture(scope="module")
 def frictional60():
-    s = _scene60(FRICTIONAL_MU)
+    s = _scene60(prep_friction=FRICTIONAL_MU)
     return consolidate(s, loose_specimen(s))
 
 
@@ -235,19 +231,7 @@ def test_six_force_controlled_walls_keep_the_aspect(frictionless60):
     L = frictionless60.box_gaps()
     held = L[2] / (0.5 * (L[0] + L[1]))
     assert held > 1.15
-    s = scene_from_dict(
-        {
-            "seed": 2,
-            "specimen": {
-                "count": 60,
-                "min_consolidation_steps": 200,
-                "max_consolidation_steps": 5000,
-                "fixed_bottom": False,
-            },
-            "nscd": {"iterations": 300},
-            "output": {"interval_steps": 50, "snapshot_steps": 50},
-        }
-    )
+    s = _scene60(fixed_bottom=False)
     sp = consolidate(s, loose_specimen(s))
     L = sp.box_gaps()
     free = L[2] / (0.5 * (L[0] + L[1]))
@@ -262,19 +246,7 @@ def test_agitation_densifies_the_frictionless_packing(frictionless60):
     """specimen.agitation_cycles: random grain velocities (1 m/s rms) at 0.1 σ3, then back to σ3:
     the 60-grain box goes from e = 0.903 to 0.867 (measured, 10 cycles of 100 steps) and is
     consolidated again (stress within 1 %, unbalanced < 0.02)."""
-    s = scene_from_dict(
-        {
-            "seed": 2,
-            "specimen": {
-                "count": 60,
-                "min_consolidation_steps": 200,
-                "max_consolidation_steps": 5000,
-                "agitation_cycles": 10,
-            },
-            "nscd": {"iterations": 300},
-            "output": {"interval_steps": 50, "snapshot_steps": 50},
-        }
-    )
+    s = _scene60(agitation_cycles=10)
     sp = consolidate(s, loose_specimen(s))
     assert sp.void_ratio < frictionless60.void_ratio - 0.02
     assert sp.void_ratio == pytest.approx(0.867, abs=E60_TOLERANCE)
@@ -290,20 +262,7 @@ def test_agitation_is_left_out_when_it_cannot_meet_the_deadline(frictionless60):
     returned, the same as without agitation (before the fix the cycles ignored the deadline)."""
     import time
 
-    s = scene_from_dict(
-        {
-            "seed": 2,
-            "specimen": {
-                "count": 60,
-                "min_consolidation_steps": 200,
-                "max_consolidation_steps": 5000,
-                "prep_friction": 0.0,
-                "agitation_cycles": 100_000,
-            },
-            "nscd": {"iterations": 300},
-            "output": {"interval_steps": 50, "snapshot_steps": 50},
-        }
-    )
+    s = _scene60(prep_friction=0.0, agitation_cycles=100_000)
     sp = consolidate(s, loose_specimen(s), deadline=time.perf_counter() + 600.0)
     assert sp.converged
     assert sp.steps == frictionless60.steps and sp.void_ratio == frictionless60.void_ratio

@@ -10,8 +10,8 @@ import pytest
 from coupling.io.records import read_series, read_snapshot
 from coupling.sim.new_body import NewBody
 from coupling.jobs.run import run_scene
-from coupling.sim.scene import scene_from_dict
 from coupling.triaxial.specimen import prepare_specimen, save_specimen
+from scenes import recorded_triaxial_scene
 
 # the module's tests share an expensive module fixture: one xdist worker runs them all, so it is
 # built once (pyproject addopts: --dist loadgroup)
@@ -19,22 +19,8 @@ pytestmark = pytest.mark.xdist_group("triaxial_hooks")
 
 
 def _scene(specimen_file="", **tri):
-    return scene_from_dict(
-        {
-            "name": "hooks",
-            "seed": 5,
-            "effects": ["friction", "servo_walls", "contact_output"],
-            "specimen": {
-                "count": 40,
-                "min_consolidation_steps": 200,
-                "max_consolidation_steps": 6000,
-                "file": specimen_file,
-            },
-            "nscd": {"iterations": 200},
-            "triaxial": {"sigma3": 1.5e6, "b": 0.5, "target_strain": 0.01, **tri},
-            "output": {"interval_steps": 20, "snapshot_steps": 40},
-        }
-    )
+    specimen = {"count": 40, "min_consolidation_steps": 200, "max_consolidation_steps": 6000, "file": specimen_file}
+    return recorded_triaxial_scene("hooks", 5, specimen, iterations=200, target_strain=0.01, **tri)
 
 
 @pytest.fixture(scope="module")

@@ -10,6 +10,23 @@ import pytest
 from coupling.post import validation as va
 
 BS = (0.0, 0.25, 0.5, 0.75, 1.0)
+#: the claims that a run to 3 % of axial strain cannot test (every one about large strain or the ultimate
+#: state; breakage_ratio has no strain condition)
+UNTESTABLE_AT_3PCT = (
+    "phi_peak",
+    "phi_below_nc",
+    "contracts",
+    "contracts_with_b",
+    "fractal_D",
+    "zm_crushable",
+    "zm_nc",
+    "weak_share",
+    "originals_strong",
+    "rate_peak",
+    "anisotropy_peak",
+    "particle_count",
+    "originals_survive",
+)
 
 
 def _case(
@@ -116,21 +133,7 @@ def test_trends_against_b_disagree():
 def test_three_percent_strain_is_not_measurable():
     cases = [_case(b, strain=0.03) for b in BS] + [_case(b, crushable=False, strain=0.03) for b in BS]
     v = _verdicts(cases)
-    for key in (
-        "phi_peak",
-        "phi_below_nc",
-        "contracts",
-        "contracts_with_b",
-        "fractal_D",
-        "zm_crushable",
-        "zm_nc",
-        "weak_share",
-        "originals_strong",
-        "rate_peak",
-        "anisotropy_peak",
-        "particle_count",
-        "originals_survive",
-    ):
+    for key in UNTESTABLE_AT_3PCT:
         assert v[key].verdict == va.NOT_MEASURABLE, (key, v[key])
         assert "strain reached 3 %" in v[key].reason
     assert v["breakage_ratio"].verdict == va.AGREE  # no strain condition: 500 events a run

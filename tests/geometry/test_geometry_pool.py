@@ -24,6 +24,19 @@ def _fragments(pts, h, masks):
     return [FragmentPoints(points=pts[m], spacing=h, volume=np.count_nonzero(m) * h**3) for m in masks]
 
 
+def _unrotated_sphere(fragments, *, volume, gc, radius) -> dict:
+    """children_from_fragments keywords but options: a sphere at the origin, unrotated, broken into ``fragments``."""
+    return dict(
+        fragments=fragments,
+        parent_position=np.zeros(3),
+        parent_orientation=np.array([0, 0, 0, 1.0]),
+        parent_volume=volume,
+        parent_gc=gc,
+        parent_radius=radius,
+        parent_pieces=None,
+    )
+
+
 def _grains() -> list:
     """Broken grains of every kind (children_from_fragments keywords but options): a sphere in
     three convex pieces, a polyhedral child split in two, a 1.6 mm sphere with an L-shaped
@@ -72,29 +85,9 @@ def _grains() -> list:
     V3 = math.pi / 6 * d3**3
     p3, h3 = grain_lattice(volume=V3, spacing_ratio=0.09, radius=0.5 * d3)
     L = (p3[:, 0] < 0) | (p3[:, 1] < 0)
-    out.append(
-        dict(
-            fragments=_fragments(p3, h3, (L, ~L)),
-            parent_position=np.zeros(3),
-            parent_orientation=np.array([0, 0, 0, 1.0]),
-            parent_volume=V3,
-            parent_gc=12.0,
-            parent_radius=0.5 * d3,
-            parent_pieces=None,
-        )
-    )
+    out.append(_unrotated_sphere(_fragments(p3, h3, (L, ~L)), volume=V3, gc=12.0, radius=0.5 * d3))
     rough = pts @ np.array([0.0, 0.6, 0.8]) + 0.06 * d * np.sin(pts[:, 0] * 9e3) > 0
-    out.append(
-        dict(
-            fragments=_fragments(pts, h, (rough, ~rough)),
-            parent_position=np.zeros(3),
-            parent_orientation=np.array([0, 0, 0, 1.0]),
-            parent_volume=V,
-            parent_gc=20.0,
-            parent_radius=0.5 * d,
-            parent_pieces=None,
-        )
-    )
+    out.append(_unrotated_sphere(_fragments(pts, h, (rough, ~rough)), volume=V, gc=20.0, radius=0.5 * d))
     return out
 
 

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from coupling.sim.scene import scene_from_dict
 from geometry.checks import ConfigError
+from scenes import recorded_triaxial_scene
 
 
 @pytest.fixture(scope="module")
@@ -22,24 +22,15 @@ def meshes(tmp_path_factory):
 
 
 def _scene(meshes, **spec):
-    return scene_from_dict(
-        {
-            "name": "mesh",
-            "seed": 2,
-            "effects": ["friction", "servo_walls", "contact_output"],
-            "specimen": {
-                "count": 14,
-                "diameter": 1.0e-3,
-                "grain_meshes": meshes,
-                "min_consolidation_steps": 100,
-                "max_consolidation_steps": 8000,
-                **spec,
-            },
-            "nscd": {"iterations": 60},
-            "triaxial": {"sigma3": 1.5e6, "b": 0.5, "target_strain": 0.004},
-            "output": {"interval_steps": 20, "snapshot_steps": 40},
-        }
-    )
+    specimen = {
+        "count": 14,
+        "diameter": 1.0e-3,
+        "grain_meshes": meshes,
+        "min_consolidation_steps": 100,
+        "max_consolidation_steps": 8000,
+        **spec,
+    }
+    return recorded_triaxial_scene("mesh", 2, specimen, iterations=60, target_strain=0.004)
 
 
 def test_grain_shapes_have_the_drawn_volume(meshes):

@@ -126,11 +126,10 @@ def test_mass_ratio_1e4_heavy_sphere_on_light_sphere(device):
     assert ke[-1] < 0.5 * M * (G * dt) ** 2 * 10
 
 
-def test_mass_ratio_1e3_at_default_sweeps_does_not_hop(device):
-    """(Was docs/hard_cases.md bug 3, fixed in c7ddf1e.) Heavy (10³ ×) sphere resting on a
-    light one at the default 200 sweeps: with restitution 0 the heavy grain must never move up
-    faster than v_rec = 0.01 m/s nor rise by 1e-3 r. Measured before the fix (cpu, 2000
-    steps): it hopped by 0.076 r at 0.031 m/s."""
+def _heavy_on_light_rise(device, options=None):
+    """A sphere 10³ × heavier resting on a light one on the floor, 2000 steps of 1e-5 s with the
+    solver ``options`` (None: the defaults): the heavy grain's largest upward speed and rise,
+    sampled every 10 steps."""
     b = ModelBuilder(gravity=(0.0, 0.0, -G))
     b.add_spheres(positions=[[0.0, 0.0, R]], radii=[R], density=RHO)
     heavy = b.add_spheres(positions=[[0.0, 0.0, 3 * R]], radii=[R], density=RHO * 1.0e3)[0]
@@ -138,7 +137,7 @@ def test_mass_ratio_1e3_at_default_sweeps_does_not_hop(device):
     model = b.finalize(device)
     pipeline = CollisionPipeline(model)
     contacts = pipeline.contacts()
-    solver = SolverPGS(model, contact_capacity=pipeline.contact_capacity)  # defaults: 200 sweeps
+    solver = SolverPGS(model, contact_capacity=pipeline.contact_capacity, options=options)
     state = model.state()
     vmax = zmax = 0.0
     for k in range(2000):
@@ -147,6 +146,15 @@ def test_mass_ratio_1e3_at_default_sweeps_does_not_hop(device):
         if k % 10 == 0:
             vmax = max(vmax, float(state.body_v.numpy()[heavy, 2]))
             zmax = max(zmax, float(state.body_q.numpy()[heavy, 2]) - 3 * R)
+    return vmax, zmax
+
+
+def test_mass_ratio_1e3_at_default_sweeps_does_not_hop(device):
+    """(Was docs/hard_cases.md bug 3, fixed in c7ddf1e.) Heavy (10³ ×) sphere resting on a
+    light one at the default 200 sweeps: with restitution 0 the heavy grain must never move up
+    faster than v_rec = 0.01 m/s nor rise by 1e-3 r. Measured before the fix (cpu, 2000
+    steps): it hopped by 0.076 r at 0.031 m/s."""
+    vmax, zmax = _heavy_on_light_rise(device)  # solver defaults: 200 sweeps
     assert vmax <= 0.01
     assert zmax <= 1e-3 * R
 
@@ -160,24 +168,7 @@ def test_mass_ratio_1e3_at_the_scene_default_sweeps_does_not_hop_with_any_method
     not.
     Upward speed ≤ v_rec / 10 (the speed below which a contact counts as resting), no rise
     above 1e-3 r."""
-    b = ModelBuilder(gravity=(0.0, 0.0, -G))
-    b.add_spheres(positions=[[0.0, 0.0, R]], radii=[R], density=RHO)
-    heavy = b.add_spheres(positions=[[0.0, 0.0, 3 * R]], radii=[R], density=RHO * 1.0e3)[0]
-    b.add_wall(point=(0, 0, 0), normal=(0, 0, 1))
-    model = b.finalize(device)
-    pipeline = CollisionPipeline(model)
-    contacts = pipeline.contacts()
-    solver = SolverPGS(
-        model, contact_capacity=pipeline.contact_capacity, options=SolverOptions(iterations=100, method=method)
-    )
-    state = model.state()
-    vmax = zmax = 0.0
-    for k in range(2000):
-        pipeline.collide(state, contacts, check=False)
-        solver.step(state, state, contacts, 1.0e-5)
-        if k % 10 == 0:
-            vmax = max(vmax, float(state.body_v.numpy()[heavy, 2]))
-            zmax = max(zmax, float(state.body_q.numpy()[heavy, 2]) - 3 * R)
+    vmax, zmax = _heavy_on_light_rise(device, SolverOptions(iterations=100, method=method))
     assert vmax <= 0.001, vmax
     assert zmax <= 1e-3 * R, zmax / R
 

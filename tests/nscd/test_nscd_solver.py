@@ -295,6 +295,15 @@ def test_servo_wall_makes_no_light_body_for_the_parallel_polish(device, method):
     assert int(solver.stiff_count.numpy()[0]) >= 1
 
 
+def _without_and_with_graphs(model, steps, **kw):
+    """Two ``_run``s of ``steps`` steps of 1e-4 s (``kw``: its keywords), host convergence checks every 10
+    sweeps: the sweeps launched one by one, then replayed as CUDA graphs (``graph_sweeps``)."""
+    return [
+        _run(model, steps, 1e-4, tuning=SolverTuning(residual_check_every=10, graph_sweeps=graph), **kw)
+        for graph in (False, True)
+    ]
+
+
 @pytest.mark.parametrize("method", ["contact_colored", "jacobi"])
 def test_graph_sweeps_stop_at_convergence(device, rng, method):
     """A solve that converges after a few graph blocks stops there: the sweep count is that of
@@ -303,18 +312,10 @@ def test_graph_sweeps_stop_at_convergence(device, rng, method):
     iterations; bit for bit the same step on the CPU, where both take the host loop."""
     r = 0.001
     model, _ = sphere_stack(device, rng, r)
-    out = []
-    for graph in (False, True):
-        state, contacts, solver, _ = _run(
-            model,
-            10,
-            1e-4,
-            iterations=300,
-            tolerance=1e-5,
-            method=method,
-            tuning=SolverTuning(residual_check_every=10, graph_sweeps=graph),
-        )
-        out.append((state.body_q.numpy(), contacts.numpy()["impulse"], solver.iterations()))
+    runs = _without_and_with_graphs(model, 10, iterations=300, tolerance=1e-5, method=method)
+    out = [
+        (state.body_q.numpy(), contacts.numpy()["impulse"], solver.iterations()) for state, contacts, solver, _ in runs
+    ]
     for q, impulse, iterations in out:
         assert np.all(np.isfinite(q)) and np.all(np.isfinite(impulse))
         assert 0 < iterations < 150
@@ -335,19 +336,8 @@ def test_graph_sweeps_give_the_same_step(device, rng, method):
     keep the stack finite and above the floor."""
     r = 0.001
     model, pts = sphere_stack(device, rng, r)
-    out = []
-    for graph in (False, True):
-        state, contacts, solver, hist = _run(
-            model,
-            20,
-            1e-4,
-            every=5,
-            iterations=25,
-            tolerance=1e-9,
-            method=method,
-            tuning=SolverTuning(residual_check_every=10, graph_sweeps=graph),
-        )
-        out.append((hist, contacts.numpy()["impulse"], solver.iterations()))
+    runs = _without_and_with_graphs(model, 20, every=5, iterations=25, tolerance=1e-9, method=method)
+    out = [(hist, contacts.numpy()["impulse"], solver.iterations()) for _, contacts, solver, hist in runs]
     if wp.get_device(device).is_cuda:
         for hist, impulse, iterations in out:
             q = hist[-1][0]
