@@ -114,7 +114,7 @@ def test_consolidation_reaches_sigma3_and_balance(frictionless60, tmp_path):
     assert sp.unbalanced < 0.02
     assert sp.void_ratio == pytest.approx(sp.box_volume() / sp.solid_volume() - 1.0)
     assert 0.45 < sp.void_ratio < 1.2  # a real packing, looser than RCP in a 4 d box (wall layers)
-    save_specimen(tmp_path / "specimen.h5", sp, scene=_scene60(0.0))
+    save_specimen(tmp_path / "specimen.h5", sp, scene=_scene60(prep_friction=0.0))
     back = load_specimen(tmp_path / "specimen.h5")
     assert np.array_equal(back.positions, sp.positions) and back.void_ratio == sp.void_ratio
     assert np.array_equal(back.void_ratio_history, sp.void_ratio_history)
