@@ -13,6 +13,7 @@ crushable run, no non-crushable twin, too few b values or events) is ``not measu
 
 from __future__ import annotations
 
+import functools
 import math
 import subprocess
 from dataclasses import dataclass, field
@@ -209,11 +210,11 @@ def _need_high(cases, crushable=True, *, strain=0.0, n_b=1):
     return runs, ""
 
 
-def _per_b_verdict(runs, values: dict, missing: str, ours: str, ok, outside: str, within: str) -> Verdict:
+def _per_b_verdict(runs, values: dict, missing: str | None, ours: str, ok, outside: str, within: str) -> Verdict:
     """The verdict on one value per b (``values``, b → value): not measurable (``missing``) when
-    a value is not finite, else DISAGREE naming the b values where ``ok(value)`` fails
-    (``outside`` at b = ...), else AGREE (``within``)."""
-    if not all(_finite(v) for v in values.values()):
+    a value is not finite (no such test where ``missing`` is None), else DISAGREE naming the b
+    values where ``ok(value)`` fails (``outside`` at b = ...), else AGREE (``within``)."""
+    if missing is not None and not all(_finite(v) for v in values.values()):
         return Verdict(NOT_MEASURABLE, "—", missing, runs)
     bad = [b for b, v in values.items() if not ok(v)]
     if bad:
@@ -221,13 +222,42 @@ def _per_b_verdict(runs, values: dict, missing: str, ours: str, ok, outside: str
     return Verdict(AGREE, ours, within, runs)
 
 
+def _agree_if(ok: bool, ours: str, reason: str, runs) -> Verdict:
+    """AGREE where ``ok``, else DISAGREE, with ``ours`` and ``reason``."""
+    return Verdict(AGREE if ok else DISAGREE, ours, reason, runs)
+
+
+def _too_few_events(runs) -> Verdict | None:
+    """NOT_MEASURABLE where a run has fewer than :data:`MIN_EVENTS` breakage events, else None."""
+    few = [c for c in runs if c["events"] < MIN_EVENTS]
+    if not few:
+        return None
+    return Verdict(
+        NOT_MEASURABLE, "—", f"{min(c['events'] for c in few)} breakage event(s) in a run < {MIN_EVENTS} needed", runs
+    )
+
+
+def _judges_high(crushable=True, *, strain=0.0, n_b=1):
+    """A judge of the runs at 12 MPa that :func:`_need_high` picks: the decorated function takes
+    those runs, and the judge of the cases is NOT_MEASURABLE, with the reason, where they cannot
+    test the claim."""
+
+    def wrap(judge):
+        @functools.wraps(judge)
+        def judge_cases(cases) -> Verdict:
+            runs, why = _need_high(cases, crushable, strain=strain, n_b=n_b)
+            return Verdict(NOT_MEASURABLE, "—", why) if runs is None else judge(runs)
+
+        return judge_cases
+
+    return wrap
+
+
 # --------------------------------------------------------------------------- the claims
 
 
-def judge_phi_peak(cases) -> Verdict:
-    runs, why = _need_high(cases, strain=0.40, n_b=MIN_B_VALUES)
-    if runs is None:
-        return Verdict(NOT_MEASURABLE, "—", why)
+@_judges_high(strain=0.40, n_b=MIN_B_VALUES)
+def judge_phi_peak(runs) -> Verdict:
     if not (min(c["b"] for c in runs) < 0.5 < max(c["b"] for c in runs)):
         return Verdict(NOT_MEASURABLE, "—", f"b values {_bs(runs)} do not bracket 0.5", runs)
     best = max(runs, key=lambda c: c["phi_m_deg"])
@@ -237,9 +267,7 @@ def judge_phi_peak(cases) -> Verdict:
         + ")"
     )
     ok = abs(best["b"] - 0.5) <= 0.125
-    return Verdict(
-        AGREE if ok else DISAGREE, ours, f"peak at b = {best['b']:g}, {'within' if ok else 'outside'} 0.5 ± 0.125", runs
-    )
+    return _agree_if(ok, ours, f"peak at b = {best['b']:g}, {'within' if ok else 'outside'} 0.5 ± 0.125", runs)
 
 
 def judge_phi_below_nc(cases) -> Verdict:
@@ -264,23 +292,18 @@ def judge_phi_below_nc(cases) -> Verdict:
     return Verdict(AGREE, ours, f"below NC in all {len(pairs)} pair(s)", [p for pr in pairs for p in pr])
 
 
-def judge_contracts(cases) -> Verdict:
-    runs, why = _need_high(cases, strain=0.10)
-    if runs is None:
-        return Verdict(NOT_MEASURABLE, "—", why)
+@_judges_high(strain=0.10)
+def judge_contracts(runs) -> Verdict:
     at = min(c["strain"] for c in runs)
     ev = {c["b"]: _at_strain(c["eps_v"], at) for c in runs}
     ours = f"εv at ε1 = {100 * at:.3g} %: " + ", ".join(f"b={b:g}: {100 * v:+.2f} %" for b, v in ev.items())
-    bad = [b for b, v in ev.items() if not v > 0.0]
-    if bad:
-        return Verdict(DISAGREE, ours, "dilative (εv ≤ 0) at b = " + ", ".join(f"{b:g}" for b in bad), runs)
-    return Verdict(AGREE, ours, f"εv > 0 (contraction) in all {len(runs)} run(s)", runs)
+    return _per_b_verdict(
+        runs, ev, None, ours, lambda v: v > 0.0, "dilative (εv ≤ 0)", f"εv > 0 (contraction) in all {len(runs)} run(s)"
+    )
 
 
-def judge_contracts_more_with_b(cases) -> Verdict:
-    runs, why = _need_high(cases, strain=0.10, n_b=MIN_B_VALUES)
-    if runs is None:
-        return Verdict(NOT_MEASURABLE, "—", why)
+@_judges_high(strain=0.10, n_b=MIN_B_VALUES)
+def judge_contracts_more_with_b(runs) -> Verdict:
     at = min(c["strain"] for c in runs)
     ev = [_at_strain(c["eps_v"], at) for c in runs]
     rho = _spearman([c["b"] for c in runs], ev)
@@ -290,13 +313,11 @@ def judge_contracts_more_with_b(cases) -> Verdict:
         + ")"
     )
     ok = _finite(rho) and rho >= MIN_RANK_CORRELATION
-    return Verdict(AGREE if ok else DISAGREE, ours, f"ρ = {rho:.2f} {'≥' if ok else '<'} {MIN_RANK_CORRELATION}", runs)
+    return _agree_if(ok, ours, f"ρ = {rho:.2f} {'≥' if ok else '<'} {MIN_RANK_CORRELATION}", runs)
 
 
-def judge_fractal(cases) -> Verdict:
-    runs, why = _need_high(cases, strain=0.58, n_b=2)
-    if runs is None:
-        return Verdict(NOT_MEASURABLE, "—", why)
+@_judges_high(strain=0.58, n_b=2)
+def judge_fractal(runs) -> Verdict:
     lo, hi = runs[0], runs[-1]
     if lo["b"] > 0.125 or hi["b"] < 0.875:
         return Verdict(NOT_MEASURABLE, "—", f"b values {_bs(runs)} do not include b ≈ 0 and b ≈ 1", runs)
@@ -332,14 +353,8 @@ def judge_breakage_ratio(cases) -> Verdict:
     )
     if not runs:
         return Verdict(NOT_MEASURABLE, "—", "no crushable run at σ3 ≥ 6 MPa")
-    few = [c for c in runs if c["events"] < MIN_EVENTS]
-    if few:
-        return Verdict(
-            NOT_MEASURABLE,
-            "—",
-            f"{min(c['events'] for c in few)} breakage event(s) in a run < {MIN_EVENTS} needed",
-            runs,
-        )
+    if few := _too_few_events(runs):
+        return few
     if len({c["b"] for c in runs}) < 2:
         return Verdict(NOT_MEASURABLE, "—", "one b value: 'whatever b' needs two or more", runs)
     ours = ", ".join(f"b={c['b']:g}, {c['sigma3'] / 1e6:g} MPa: {c['breakage_ratio']:.2f}" for c in runs)
@@ -349,10 +364,8 @@ def judge_breakage_ratio(cases) -> Verdict:
     return Verdict(AGREE, ours, f"all {len(runs)} run(s) within 3.4 ± 15 %", runs)
 
 
-def judge_zm_crushable(cases) -> Verdict:
-    runs, why = _need_high(cases, strain=0.40)
-    if runs is None:
-        return Verdict(NOT_MEASURABLE, "—", why)
+@_judges_high(strain=0.40)
+def judge_zm_crushable(runs) -> Verdict:
     zm = {c["b"]: _mean_from(c["Z_m"], 0.40) for c in runs}
     ours = ", ".join(f"b={b:g}: {v:.2f}" for b, v in zm.items())
     return _per_b_verdict(
@@ -366,10 +379,8 @@ def judge_zm_crushable(cases) -> Verdict:
     )
 
 
-def judge_zm_nc(cases) -> Verdict:
-    nc, why = _need_high(cases, crushable=False, strain=0.40)
-    if nc is None:
-        return Verdict(NOT_MEASURABLE, "—", why)
+@_judges_high(crushable=False, strain=0.40)
+def judge_zm_nc(nc) -> Verdict:
     zm = {c["b"]: _mean_from(c["Z_m"], 0.40) for c in nc}
     ours = ", ".join(f"NC b={b:g}: {v:.2f}" for b, v in zm.items())
     return _per_b_verdict(
@@ -383,10 +394,8 @@ def judge_zm_nc(cases) -> Verdict:
     )
 
 
-def judge_weak_share(cases) -> Verdict:
-    runs, why = _need_high(cases, strain=0.58)
-    if runs is None:
-        return Verdict(NOT_MEASURABLE, "—", why)
+@_judges_high(strain=0.58)
+def judge_weak_share(runs) -> Verdict:
     ws = {c["b"]: _at_strain(c["weak_share"], min(c["strain"], 0.60)) for c in runs}
     ours = ", ".join(f"b={b:g}: {100 * v:.1f} %" for b, v in ws.items())
     return _per_b_verdict(
@@ -400,10 +409,8 @@ def judge_weak_share(cases) -> Verdict:
     )
 
 
-def judge_originals_strong(cases) -> Verdict:
-    runs, why = _need_high(cases, strain=0.20)
-    if runs is None:
-        return Verdict(NOT_MEASURABLE, "—", why)
+@_judges_high(strain=0.20)
+def judge_originals_strong(runs) -> Verdict:
     fr = {c["b"]: _mean_from(c["original_strong_fraction"], 0.20) for c in runs}
     ours = "mean over ε1 ≥ 20 %: " + ", ".join(f"b={b:g}: {100 * v:.1f} %" for b, v in fr.items())
     return _per_b_verdict(
@@ -426,18 +433,10 @@ def _peak_strain(xy):
     return float(x[i]), bool(i < y.size - 1 and np.min(y[i + 1 :]) < y[i])
 
 
-def judge_rate_peak(cases) -> Verdict:
-    runs, why = _need_high(cases, strain=0.20, n_b=MIN_B_VALUES)
-    if runs is None:
-        return Verdict(NOT_MEASURABLE, "—", why)
-    few = [c for c in runs if c["events"] < MIN_EVENTS]
-    if few:
-        return Verdict(
-            NOT_MEASURABLE,
-            "—",
-            f"{min(c['events'] for c in few)} breakage event(s) in a run < {MIN_EVENTS} needed",
-            runs,
-        )
+@_judges_high(strain=0.20, n_b=MIN_B_VALUES)
+def judge_rate_peak(runs) -> Verdict:
+    if few := _too_few_events(runs):
+        return few
     peaks = {c["b"]: _peak_strain(c["rate"]) for c in runs}
     rising = [b for b, (_, peaked) in peaks.items() if not peaked]
     if rising:
@@ -456,15 +455,11 @@ def judge_rate_peak(cases) -> Verdict:
     if not _finite(rho):
         return Verdict(DISAGREE, ours, "the peak lies at the same strain for every b: not earlier with larger b", runs)
     ok = rho <= -MIN_RANK_CORRELATION
-    return Verdict(
-        AGREE if ok else DISAGREE, ours, f"ρ = {rho:.2f} {'≤' if ok else 'not ≤'} −{MIN_RANK_CORRELATION}", runs
-    )
+    return _agree_if(ok, ours, f"ρ = {rho:.2f} {'≤' if ok else 'not ≤'} −{MIN_RANK_CORRELATION}", runs)
 
 
-def judge_anisotropy_peak(cases) -> Verdict:
-    runs, why = _need_high(cases, strain=0.40)
-    if runs is None:
-        return Verdict(NOT_MEASURABLE, "—", why)
+@_judges_high(strain=0.40)
+def judge_anisotropy_peak(runs) -> Verdict:
     ref = runs[0]  # the paper's case: triaxial compression (smallest b)
     if ref["b"] > 0.125:
         return Verdict(NOT_MEASURABLE, "—", f"no crushable run at b ≈ 0 (smallest b {ref['b']:g})", runs)
@@ -475,30 +470,25 @@ def judge_anisotropy_peak(cases) -> Verdict:
     if not peaked:
         return Verdict(DISAGREE, ours, "no peak: still at its maximum at the end of the run", [ref])
     ok = 0.18 <= p <= 0.32
-    return Verdict(AGREE if ok else DISAGREE, ours, f"peak {'within' if ok else 'outside'} 20–30 % ± 2 %", [ref])
+    return _agree_if(ok, ours, f"peak {'within' if ok else 'outside'} 20–30 % ± 2 %", [ref])
 
 
-def judge_particle_count(cases) -> Verdict:
-    runs, why = _need_high(cases, strain=0.58)
-    if runs is None:
-        return Verdict(NOT_MEASURABLE, "—", why)
+@_judges_high(strain=0.58)
+def judge_particle_count(runs) -> Verdict:
     best = max(runs, key=lambda c: c["n_final"] / c["n_initial"])
     g = best["n_final"] / best["n_initial"]
     ours = f"{best['n_initial']} → {best['n_final']} (×{g:.1f}) at b = {best['b']:g}"
     ok = g >= 3.0
-    return Verdict(AGREE if ok else DISAGREE, ours, f"growth ×{g:.1f} {'≥' if ok else '<'} ×3", runs)
+    return _agree_if(ok, ours, f"growth ×{g:.1f} {'≥' if ok else '<'} ×3", runs)
 
 
-def judge_originals_survive(cases) -> Verdict:
-    runs, why = _need_high(cases, strain=0.58)
-    if runs is None:
-        return Verdict(NOT_MEASURABLE, "—", why)
+@_judges_high(strain=0.58)
+def judge_originals_survive(runs) -> Verdict:
     fr = {c["b"]: c["originals_final"] / c["n_initial"] for c in runs}
     ours = ", ".join(f"b={b:g}: {100 * v:.0f} %" for b, v in fr.items())
-    bad = [b for b, v in fr.items() if not v > 0.5]
-    if bad:
-        return Verdict(DISAGREE, ours, "half or fewer survive at b = " + ", ".join(f"{b:g}" for b in bad), runs)
-    return Verdict(AGREE, ours, "more than half survive in every run", runs)
+    return _per_b_verdict(
+        runs, fr, None, ours, lambda v: v > 0.5, "half or fewer survive", "more than half survive in every run"
+    )
 
 
 def _last(xy):
