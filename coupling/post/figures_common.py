@@ -60,6 +60,11 @@ def _plot(table, ax, panel, x, y, *, series, xname, yname, **kw):
     table.add(panel, series, xname, yname, x, y)
 
 
+def _plot_strain(table, ax, panel, strain, y, *, series, yname, **kw):
+    """:func:`_plot` of ``y`` against the axial strain ``strain`` (a fraction), drawn in per cent."""
+    _plot(table, ax, panel, _pct(strain), y, series=series, xname="axial_strain_pct", yname=yname, **kw)
+
+
 def _legend(ax, **kw):
     """A legend with each label once (several curves of one case share a label)."""
     handles, labels = ax.get_legend_handles_labels()

@@ -20,8 +20,8 @@ from coupling.post.figures_common import (  # noqa: E402
     _crushable,
     _highest_sigma3,
     _legend,
-    _pct,
     _plot,
+    _plot_strain,
     _save,
     _sorted,
     _style,
@@ -43,7 +43,7 @@ def fig13_coordination(runs, out_dir):
         else:  # older records without the series: from the snapshots' contacts
             x, y = _measure_series(r, "Z_m")
             kw = {"marker": "o", "ms": 3}
-        _plot(t, ax, "a", _pct(x), y, series=r.label, xname="axial_strain_pct", yname="Z_m", **kw, **_style(r))
+        _plot_strain(t, ax, "a", x, y, series=r.label, yname="Z_m", **kw, **_style(r))
     if with_series:
         t.notes.append("Z_m from the records' Zm series (one row per output interval)")
     ax.set_xlabel("axial strain ε1 (%)")
@@ -59,37 +59,13 @@ def fig14_networks(runs, out_dir):
     for r in _sorted(_contact_runs(runs)):
         st = _style(r)
         x, y = _measure_series(r, "mean_force")
-        _plot(t, a, "a", _pct(x), y, series=r.label, xname="axial_strain_pct", yname="mean_force_N", **st)
+        _plot_strain(t, a, "a", x, y, series=r.label, yname="mean_force_N", **st)
         x, y = _measure_series(r, "strong_mean_force")
-        _plot(
-            t,
-            bax,
-            "b",
-            _pct(x),
-            y,
-            series=r.label + " strong",
-            xname="axial_strain_pct",
-            yname="strong_mean_force_N",
-            marker="^",
-            ms=3,
-            **st,
-        )
+        _plot_strain(t, bax, "b", x, y, series=r.label + " strong", yname="strong_mean_force_N", marker="^", ms=3, **st)
         x, y = _measure_series(r, "weak_mean_force")
-        _plot(
-            t,
-            bax,
-            "b",
-            _pct(x),
-            y,
-            series=r.label + " weak",
-            xname="axial_strain_pct",
-            yname="weak_mean_force_N",
-            marker="v",
-            ms=3,
-            **st,
-        )
+        _plot_strain(t, bax, "b", x, y, series=r.label + " weak", yname="weak_mean_force_N", marker="v", ms=3, **st)
         x, y = _measure_series(r, "weak_share")
-        _plot(t, c, "c", _pct(x), 100 * y, series=r.label, xname="axial_strain_pct", yname="weak_share_pct", **st)
+        _plot_strain(t, c, "c", x, 100 * y, series=r.label, yname="weak_share_pct", **st)
     a.set_ylabel("mean normal contact force fn (N)")
     bax.set_ylabel("mean force in network (N)")
     bax.set_yscale("log")
@@ -111,14 +87,13 @@ def fig15_network_grains(runs, out_dir):
     for r in cruns:
         for g in an.GROUPS:
             x, y = _measure_series(r, f"N_{g}/N_T")
-            _plot(
+            _plot_strain(
                 t,
                 axes[0],
                 "a",
-                _pct(x),
+                x,
                 y,
                 series=f"{r.label} N_{g.upper()}/N_T",
-                xname="axial_strain_pct",
                 yname=f"N_{g}/N_T",
                 color=_b_colour(r.b),
                 ls=marks[g],
@@ -313,14 +288,13 @@ def fig18_fabric(runs, out_dir):
     bmin = min(r.b for r in cruns)
     for r in _sorted([r for r in cruns if r.b == bmin]):
         x, y = _measure_series(r, "A_c")
-        _plot(
+        _plot_strain(
             t,
             a,
             "a",
-            _pct(x),
+            x,
             y,
             series=r.label,
-            xname="axial_strain_pct",
             yname="A_c",
             color=cm.plasma(0.8 * r.sigma3 / max(q.sigma3 for q in cruns)),
             ls="-" if r.crushable else "--",
@@ -381,18 +355,8 @@ def figS1_friction_utilisation(runs, out_dir):
                 **_style(r),
             )
         x, y = _measure_series(r, "friction_utilisation_mean")
-        _plot(
-            t,
-            bax,
-            "b",
-            _pct(x),
-            y,
-            series=r.label,
-            xname="axial_strain_pct",
-            yname="mean_friction_utilisation",
-            marker="o",
-            ms=3,
-            **_style(r),
+        _plot_strain(
+            t, bax, "b", x, y, series=r.label, yname="mean_friction_utilisation", marker="o", ms=3, **_style(r)
         )
     a.set_xlabel("friction utilisation Ft / (μ Fn)")
     a.set_ylabel("probability density")

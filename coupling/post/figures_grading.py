@@ -21,6 +21,7 @@ from coupling.post.figures_common import (  # noqa: E402
     _legend,
     _pct,
     _plot,
+    _plot_strain,
     _reference_case,
     _save,
     _size_ticks,
@@ -149,14 +150,13 @@ def fig07_hardin(runs, out_dir):
     fig, ax = plt.subplots(figsize=(5, 4))
     for r in _sorted(cr):
         x, y = _measure_series(r, "hardin")
-        _plot(
+        _plot_strain(
             t,
             ax,
             "a",
-            _pct(x),
+            x,
             y,
             series=r.label,
-            xname="axial_strain_pct",
             yname="B_r",
             color=_b_colour(r.b),
             marker="o",
@@ -234,18 +234,8 @@ def fig09_crushing_rate(runs, out_dir):
     for r in _sorted(_event_runs(runs)):
         end = float(np.max(r.series["axial_strain"]))
         c, counts, _ = an.events_per_strain_increment(r.events.strain, increment=0.02, end=end)
-        _plot(
-            t,
-            ax,
-            "a",
-            _pct(c),
-            counts,
-            series=r.label,
-            xname="axial_strain_pct",
-            yname="events_per_2pct",
-            color=_b_colour(r.b),
-            marker="o",
-            ms=3,
+        _plot_strain(
+            t, ax, "a", c, counts, series=r.label, yname="events_per_2pct", color=_b_colour(r.b), marker="o", ms=3
         )
     ax.set_xlabel("axial strain ε1 (%)")
     ax.set_ylabel("crushing events per 2 % strain")
@@ -282,17 +272,7 @@ def fig10_size_groups(runs, out_dir):
         col = cm.cividis(g / max(len(names) - 1, 1))
         a.bar(_pct(c), p, width=2.0, color=col, alpha=0.3)  # one bar per 2 % increment
         t.add("a", f"{name} probability", "axial_strain_pct", "crushing_probability", _pct(c), p)
-        _plot(
-            t,
-            a,
-            "a",
-            _pct(c),
-            np.cumsum(p),
-            series=f"{name} cumulative",
-            xname="axial_strain_pct",
-            yname="cumulative_probability",
-            color=col,
-        )
+        _plot_strain(t, a, "a", c, np.cumsum(p), series=f"{name} cumulative", yname="cumulative_probability", color=col)
     a.set_xlabel("axial strain ε1 (%)")
     a.set_ylabel("crushing probability")
     _legend(a, fontsize=6)
@@ -302,14 +282,13 @@ def fig10_size_groups(runs, out_dir):
         xs = np.array([m["strain"] for m in ms if "coordination_by_group" in m])
         cg = np.array([m["coordination_by_group"] for m in ms if "coordination_by_group" in m])
         for g, name in enumerate(names):
-            _plot(
+            _plot_strain(
                 t,
                 bax,
                 "b",
-                _pct(xs),
+                xs,
                 cg[:, g],
                 series=name,
-                xname="axial_strain_pct",
                 yname="mean_contacts",
                 color=cm.cividis(g / max(len(names) - 1, 1)),
                 marker="o",
@@ -384,27 +363,25 @@ def fig11_cushioning(runs, out_dir):
                 chi.append(float(ch.mean()))
                 ratio.append(float(fr.mean()))
         if xs:
-            _plot(
+            _plot_strain(
                 t,
                 a,
                 "a",
-                _pct(xs),
+                xs,
                 chi,
                 series=r.label,
-                xname="axial_strain_pct",
                 yname="child_share_of_large_grain_contacts",
                 marker="o",
                 ms=3,
                 **_style(r),
             )
-            _plot(
+            _plot_strain(
                 t,
                 bax,
                 "b",
-                _pct(xs),
+                xs,
                 ratio,
                 series=r.label,
-                xname="axial_strain_pct",
                 yname="large_grain_max_force_over_mean",
                 marker="o",
                 ms=3,
@@ -464,18 +441,8 @@ def fig12_breakage_ratio(runs, out_dir):
         end = float(np.max(r.series["axial_strain"]))
         c, ratio, _ = an.breakage_ratio(r.events.strain, r.events.n_children, increment=0.02, end=end)
         ok = np.isfinite(ratio)
-        _plot(
-            t,
-            ax,
-            "a",
-            _pct(c[ok]),
-            ratio[ok],
-            series=r.label,
-            xname="axial_strain_pct",
-            yname="breakage_ratio",
-            color=_b_colour(r.b),
-            marker="o",
-            ms=3,
+        _plot_strain(
+            t, ax, "a", c[ok], ratio[ok], series=r.label, yname="breakage_ratio", color=_b_colour(r.b), marker="o", ms=3
         )
         allr = float(np.sum(r.events.n_children) / len(r.events))
         t.notes.append(f"{r.name}: overall breakage ratio {allr:.2f}")

@@ -19,6 +19,7 @@ from coupling.post.figures_common import (  # noqa: E402
     _legend,
     _pct,
     _plot,
+    _plot_strain,
     _save,
     _sorted,
     _style,
@@ -79,14 +80,13 @@ def fig04_stress_ratio(runs, out_dir):
         eta = an.stress_ratio(s["sigma1"], s["sigma2"], s["sigma3"])
         ax = axes[r.sigma3]
         moved = an.sheared_rows(s.get("held"), eta.size)
-        _plot(
+        _plot_strain(
             t,
             ax,
             f"σ3={r.sigma3 / 1e6:g} MPa",
-            _pct(s["axial_strain"][moved]),
+            s["axial_strain"][moved],
             eta[moved],
             series=r.label,
-            xname="axial_strain_pct",
             yname="eta",
             **_style(r),
         )
@@ -109,28 +109,26 @@ def fig05_volumetric(runs, out_dir):
     fig, (a, bax, c) = plt.subplots(1, 3, figsize=(13, 3.8))
     for r in _sorted(runs):
         s = r.series
-        _plot(
+        _plot_strain(
             t,
             a,
             "a",
-            _pct(s["axial_strain"]),
+            s["axial_strain"],
             _pct(s["volumetric_strain"]),
             series=r.label,
-            xname="axial_strain_pct",
             yname="volumetric_strain_pct",
             **_style(r),
         )
     bmin = min(r.b for r in runs)
     for r in _sorted([r for r in runs if r.b == bmin]):
         s = r.series
-        _plot(
+        _plot_strain(
             t,
             bax,
             "b",
-            _pct(s["axial_strain"]),
+            s["axial_strain"],
             _pct(s["volumetric_strain"]),
             series=r.label,
-            xname="axial_strain_pct",
             yname="volumetric_strain_pct",
             color=cm.plasma(0.8 * r.sigma3 / max(x.sigma3 for x in runs)),
             ls="-" if r.crushable else "--",
@@ -138,17 +136,7 @@ def fig05_volumetric(runs, out_dir):
     for r in _sorted(_highest_sigma3(runs)):
         s = r.series
         rate = an.dilatancy_rate(s["axial_strain"], s["volumetric_strain"], window=0.01)
-        _plot(
-            t,
-            c,
-            "c",
-            _pct(s["axial_strain"]),
-            rate,
-            series=r.label,
-            xname="axial_strain_pct",
-            yname="dev_de1",
-            **_style(r),
-        )
+        _plot_strain(t, c, "c", s["axial_strain"], rate, series=r.label, yname="dev_de1", **_style(r))
     for ax, yl in ((a, "εv (%)"), (bax, "εv (%)"), (c, "dεv/dε1")):
         ax.set_xlabel("axial strain ε1 (%)")
         ax.set_ylabel(yl + "  (contraction +)")
