@@ -220,6 +220,7 @@ def export_crush_xdmf(h5_path, xdmf_path=None) -> Path:
     import h5py
 
     from coupling.io.atomic import atomic_write_text
+    from coupling.io.paraview import _data_item
 
     h5_path = Path(h5_path)
     viz_path = h5_path.with_name(h5_path.stem + ".viz.h5")
@@ -230,18 +231,6 @@ def export_crush_xdmf(h5_path, xdmf_path=None) -> Path:
     coll = ET.SubElement(
         ET.SubElement(root, "Domain"), "Grid", Name="crush", GridType="Collection", CollectionType="Spatial"
     )
-
-    def item(parent, fname, ds):
-        kind = {"f": "Float", "i": "Int", "u": "UInt"}[ds.dtype.kind]
-        di = ET.SubElement(
-            parent,
-            "DataItem",
-            Dimensions=" ".join(map(str, ds.shape)),
-            NumberType=kind,
-            Precision=str(ds.dtype.itemsize),
-            Format="HDF",
-        )
-        di.text = f"{fname}:{ds.name}"
 
     with h5py.File(h5_path, "r") as f, h5py.File(viz_path, "w") as viz:
         grains = sorted((k for k in f if k.startswith("grain_")), key=lambda k: int(k.split("_")[1]))
@@ -256,14 +245,14 @@ def export_crush_xdmf(h5_path, xdmf_path=None) -> Path:
             topo = ET.SubElement(
                 grid, "Topology", TopologyType="Polyvertex", NumberOfElements=str(n), NodesPerElement="1"
             )
-            item(topo, rel_viz, cells)
-            item(ET.SubElement(grid, "Geometry", GeometryType="XYZ"), rel_viz, cur)
+            _data_item(topo, rel_viz, cells)
+            _data_item(ET.SubElement(grid, "Geometry", GeometryType="XYZ"), rel_viz, cur)
             for name in ("damage", "fragment", "displacement"):
                 ds = g[name]
                 at = ET.SubElement(
                     grid, "Attribute", Name=name, AttributeType="Scalar" if ds.ndim == 1 else "Vector", Center="Node"
                 )
-                item(at, rel_h5, ds)
+                _data_item(at, rel_h5, ds)
     ET.indent(root)
     atomic_write_text(xdmf_path, '<?xml version="1.0" ?>\n' + ET.tostring(root, encoding="unicode") + "\n")
     return xdmf_path
