@@ -12,6 +12,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from coupling.cli.options import add_run_options
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("sweep", type=Path, help="sweep TOML ([sweep] base = scene file, [parameters] lists)")
@@ -35,18 +37,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="start the CUDA MPS control daemon for this job unless one runs (several ranks on "
         "one GPU); without it a missing daemon is only warned about",
     )
-    parser.add_argument(
-        "--no-progress",
-        action="store_true",
-        help="no progress bar per case (with several ranks it goes to cases/<name>/run.log)",
-    )
-    parser.add_argument("--no-viz", action="store_true", help="do not write ParaView XDMF files for finished cases")
-    parser.add_argument(
-        "--wall-limit",
-        type=float,
-        default=None,
-        metavar="S",
-        help="a job's time limit less a margin (s): cases stop cleanly with a checkpoint before S "
+    add_run_options(
+        parser,
+        no_progress="no progress bar per case (with several ranks it goes to cases/<name>/run.log)",
+        no_viz="do not write ParaView XDMF files for finished cases",
+        wall_limit="a job's time limit less a margin (s): cases stop cleanly with a checkpoint before S "
         "seconds, none starts in the last 10 %%; re-run with --resume to go on",
     )
     parser.add_argument(

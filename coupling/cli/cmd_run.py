@@ -18,6 +18,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from coupling.cli.options import add_run_options
 from coupling.io.jsonio import dumps
 
 
@@ -37,14 +38,11 @@ def add_arguments(parser) -> None:
         action="store_true",
         help="replace the run --out already holds (without it a fresh run into such a directory is refused)",
     )
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
-    parser.add_argument("--no-viz", action="store_true", help="do not write the ParaView run.xdmf at the end")
-    parser.add_argument(
-        "--wall-limit",
-        type=float,
-        default=None,
-        metavar="S",
-        help="stop cleanly (with a checkpoint) before S wall seconds; --resume goes on",
+    add_run_options(
+        parser,
+        no_progress="no progress bar on stderr",
+        no_viz="do not write the ParaView run.xdmf at the end",
+        wall_limit="stop cleanly (with a checkpoint) before S wall seconds; --resume goes on",
     )
 
 
