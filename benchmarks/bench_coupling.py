@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -48,28 +47,13 @@ PAPER_CONFIG = ROOT / "configs" / "triaxial_crush_b0p5_s12.toml"
 
 
 def bench_pd(grains: int, spacing: float, device: str, kappa: float = 1.7, fast_math: bool = True) -> dict:
-    from coupling.breakage.pd_exchange import GrainLoadCase, analyse_grains
+    from coupling.breakage.pd_exchange import analyse_grains, diametral_cases
     from pd.crushing import GrainAnalysisOptions
     from pd.model import Discretisation
     from pd.solver import ADROptions
 
     d, gc, E = 1.0e-3, 15.0, 100.0e9
-    r = 0.5 * d
-    unit = d**1.5 * math.sqrt(E * gc)
-    ks = np.linspace(0.6, 1.4, grains) * kappa
-    cases = [
-        GrainLoadCase(
-            body_id=i,
-            volume=math.pi / 6 * d**3,
-            gc=gc,
-            position=np.zeros(3),
-            orientation=np.array([0, 0, 0, 1.0]),
-            points=[[0, 0, r], [0, 0, -r]],
-            forces=[[0, 0, -k * unit], [0, 0, k * unit]],
-            radius=r,
-        )
-        for i, k in enumerate(ks)
-    ]
+    cases = diametral_cases(np.linspace(0.6, 1.4, grains) * kappa, diameter=d, gc=gc, youngs_modulus=E)
     t0 = time.perf_counter()
     options = GrainAnalysisOptions(
         discretisation=Discretisation(spacing_ratio=spacing),

@@ -69,6 +69,7 @@ from coupling.breakage.contact_loads import (
 
 __all__ = [
     "GrainLoadCase",
+    "diametral_cases",
     "FragmentPoints",
     "GrainBreakage",
     "BatchResult",
@@ -130,6 +131,26 @@ class GrainLoadCase:
     @property
     def equivalent_diameter(self) -> float:
         return (6.0 * self.volume / math.pi) ** (1.0 / 3.0)
+
+
+def diametral_cases(coefficients, *, diameter: float, gc: float, youngs_modulus: float) -> list[GrainLoadCase]:
+    """Spheres of ``diameter`` (m) at the origin, body ids 0, 1, ..., each loaded by a diametral
+    pair of contact forces F_k = κ_k d^(3/2) sqrt(E G_c) along z (``coefficients`` κ_k)."""
+    r = 0.5 * diameter
+    unit = diameter**1.5 * math.sqrt(youngs_modulus * gc)
+    return [
+        GrainLoadCase(
+            body_id=i,
+            volume=math.pi / 6.0 * diameter**3,
+            gc=gc,
+            position=np.zeros(3),
+            orientation=np.array([0.0, 0.0, 0.0, 1.0]),
+            points=[[0.0, 0.0, r], [0.0, 0.0, -r]],
+            forces=[[0.0, 0.0, -k * unit], [0.0, 0.0, k * unit]],
+            radius=r,
+        )
+        for i, k in enumerate(coefficients)
+    ]
 
 
 def _piece_planes(pieces) -> list[np.ndarray]:

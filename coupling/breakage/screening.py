@@ -288,7 +288,7 @@ def calibrate_contact_coefficient(
     ``"wall_time"``, ``"points"``}."""
     import time
 
-    from coupling.breakage.pd_exchange import GrainLoadCase, analyse_grains
+    from coupling.breakage.pd_exchange import analyse_grains, diametral_cases
 
     if options is None:
         from pd.crushing import GrainAnalysisOptions
@@ -298,21 +298,7 @@ def calibrate_contact_coefficient(
     youngs_modulus = options.material.youngs_modulus
     t0 = time.perf_counter()
     ks = np.asarray(coefficients if coefficients is not None else np.geomspace(0.5, 16.0, 11), dtype=np.float64)
-    r = 0.5 * diameter
-    unit = diameter**1.5 * math.sqrt(youngs_modulus * critical_energy_release_rate)
-    cases = [
-        GrainLoadCase(
-            body_id=i,
-            volume=math.pi / 6.0 * diameter**3,
-            gc=critical_energy_release_rate,
-            position=np.zeros(3),
-            orientation=np.array([0.0, 0.0, 0.0, 1.0]),
-            points=[[0.0, 0.0, r], [0.0, 0.0, -r]],
-            forces=[[0.0, 0.0, -k * unit], [0.0, 0.0, k * unit]],
-            radius=r,
-        )
-        for i, k in enumerate(ks)
-    ]
+    cases = diametral_cases(ks, diameter=diameter, gc=critical_energy_release_rate, youngs_modulus=youngs_modulus)
     res = analyse_grains(cases, options=options, device=device)
     broken = [g.broken for g in res.grains]
     first = next((i for i, b in enumerate(broken) if b), None)

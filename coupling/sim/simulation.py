@@ -212,13 +212,21 @@ class Simulation:
         wall_speed_limit=None,
         wall_axes=None,
         symmetric_pairs=(False, False, False),
+        force_controlled=None,
     ):
+        """The simulation of ``specimen`` at rest. Walls 0-3 are force-controlled (servo) and walls
+        4 and 5 kinematic; ``platen_kinematic=False`` makes wall 5 force-controlled, and without the
+        ``servo_walls`` effect (kinematic platens) walls 0-3 are kinematic too. ``force_controlled``
+        (one flag per wall) replaces that choice."""
         n = specimen.count
         bodies = specimen_bodies(specimen, scene.material.scaled_density)
         quat = specimen.orientations if specimen.orientations is not None else np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
-        fc = np.array([1, 1, 1, 1, 0, 0 if platen_kinematic else 1], dtype=np.int32)
-        if not scene.has("servo_walls") and platen_kinematic:
-            fc[:4] = 0
+        if force_controlled is not None:
+            fc = np.asarray(force_controlled, dtype=np.int32)
+        else:
+            fc = np.array([1, 1, 1, 1, 0, 0 if platen_kinematic else 1], dtype=np.int32)
+            if not scene.has("servo_walls") and platen_kinematic:
+                fc[:4] = 0
         return cls(
             scene=scene,
             bodies=bodies,

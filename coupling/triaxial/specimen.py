@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from coupling.sim.scene import estimate_box, grain_diameters, scene_to_dict, solid_volume
-from coupling.sim.simulation import NWALLS, Simulation, specimen_bodies  # specimen_bodies: re-exported
+from coupling.sim.simulation import NWALLS, Simulation, specimen_bodies  # noqa: F401 (specimen_bodies: re-exported)
 from geometry.checks import ConfigError
 
 __all__ = [
@@ -363,22 +363,13 @@ def consolidate(
             )
         else:
             # all six walls force-controlled: the three pairs close alike and the box keeps its aspect
-            n = specimen.count
-            quat = specimen.orientations if specimen.orientations is not None else np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
-            sim = Simulation(
-                scene=scene,
-                bodies=specimen_bodies(specimen, scene.material.scaled_density),
-                positions=specimen.positions,
-                orientations=quat,
-                velocities=np.zeros((n, 3)),
-                angular_velocities=np.zeros((n, 3)),
-                wall_position=specimen.wall_position,
-                wall_velocity=np.zeros(NWALLS),
-                force_controlled=np.ones(NWALLS, dtype=np.int32),
-                grain_friction=cfg.prep_friction,
-                wall_friction=scene.wall_friction,
-                wall_speed_limit=cfg.consolidation_wall_speed,
+            sim = Simulation.from_specimen(
+                scene,
+                specimen,
                 device=device,
+                grain_friction=cfg.prep_friction,
+                wall_speed_limit=cfg.consolidation_wall_speed,
+                force_controlled=np.ones(NWALLS, dtype=np.int32),
             )
     finally:
         scene.nscd.iterations = shear_iterations

@@ -190,8 +190,7 @@ def test_mass_bookkeeping_and_no_nan_over_100_breakage_events(tmp_path):
     rebuild per screening, then 10 NSCD steps of relaxation under gravity in a box of
     fixed walls (force-controlled walls at 0.2-1 MPa agitate this 8-grain box until the convex
     narrow phase lets overlaps grow: an NSCD matter, see docs/coupling.md)."""
-    from coupling.breakage.pd_exchange import FragmentPoints, grain_lattice
-    from coupling.breakage.replacement import ReplacementOptions, children_from_fragments
+    from benchmarks.bench_coupling import split_children
 
     rng = np.random.default_rng(5)
     scene = scene_from_dict(
@@ -206,37 +205,15 @@ def test_mass_bookkeeping_and_no_nan_over_100_breakage_events(tmp_path):
     mass0 = float(sim.bodies.mass.sum())
     fines_mass = 0.0
     gaps = []
-    opts = ReplacementOptions(concave_fragments=False)
     wall_load = np.zeros(NWALLS)
     events = 0
     for screening in range(11):  # like the hook: all breakages of one screening, one model rebuild
         bt = sim.bodies
-        p, q = sim.grain_poses()
+        rows = np.argsort(-bt.volume, kind="stable")[: min(10, 100 - events)]
+        children = split_children(sim, rows, rng, spacing_ratio=0.15)  # fines: < 3 % of the parent
         replacements = {}
-        for row in np.argsort(-bt.volume, kind="stable")[: min(10, 100 - events)]:
-            pts, h = grain_lattice(
-                volume=bt.volume[row], spacing_ratio=0.15, radius=bt.radius[row], pieces=bt.pieces[row]
-            )
-            n = rng.normal(size=3)
-            s = pts @ (n / np.linalg.norm(n))
-            chip = np.argsort(s)[-max(1, int(0.02 * len(pts))) :]  # fines: < 3 % of the parent
-            keep = np.ones(len(pts), dtype=bool)
-            keep[chip] = False
-            frs = [
-                FragmentPoints(points=pts[m], spacing=h, volume=np.count_nonzero(m) * h**3)
-                for m in (keep & (s <= 0), keep & (s > 0))
-                if np.count_nonzero(m) >= 8
-            ]
-            kids = children_from_fragments(
-                frs,
-                parent_position=p[row],
-                parent_orientation=q[row],
-                parent_volume=bt.volume[row],
-                parent_gc=15.0,
-                parent_radius=bt.radius[row],
-                parent_pieces=bt.pieces[row],
-                options=opts,
-            )
+        for row in rows:
+            kids = children[int(bt.ids[row])]
             fines_mass += rho * (bt.volume[row] - sum(k.material_volume for k in kids))
             gaps.append(sum(k.material_volume - k.geometric_volume for k in kids))
             replacements[int(bt.ids[row])] = [k.new_body() for k in kids]

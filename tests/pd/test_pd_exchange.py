@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from coupling.breakage.pd_exchange import GrainLoadCase, analyse_grains
+from coupling.breakage.pd_exchange import analyse_grains, diametral_cases
 from geometry.checks import ConfigError
 from pd.crushing import GrainAnalysisOptions
 from pd.model import Discretisation
@@ -27,21 +27,7 @@ def _options() -> GrainAnalysisOptions:
 
 
 def _cases(factors, d=1.0e-3, gc=15.0, E=100.0e9, kappa=1.7):
-    r = 0.5 * d
-    unit = d**1.5 * math.sqrt(E * gc)
-    return [
-        GrainLoadCase(
-            body_id=i,
-            volume=math.pi / 6 * d**3,
-            gc=gc,
-            position=np.zeros(3),
-            orientation=np.array([0, 0, 0, 1.0]),
-            points=[[0, 0, r], [0, 0, -r]],
-            forces=[[0, 0, -k * kappa * unit], [0, 0, k * kappa * unit]],
-            radius=r,
-        )
-        for i, k in enumerate(factors)
-    ]
+    return diametral_cases([k * kappa for k in factors], diameter=d, gc=gc, youngs_modulus=E)
 
 
 def test_device_and_host_components_agree(device):
