@@ -101,12 +101,27 @@ def _split(pts, h, rng, *, fines: float = 0.03):
     return frs
 
 
+def sphere_children(fragments, diameter: float, *, gc: float = 15.0, options=None) -> list:
+    """``children_from_fragments`` of a sphere of ``diameter`` (volume πd³/6) at the origin,
+    unrotated, of G_c ``gc``; ``options`` None: convex children (``concave_fragments=False``)."""
+    from coupling.breakage.replacement import ReplacementOptions, children_from_fragments
+
+    return children_from_fragments(
+        fragments,
+        parent_position=np.zeros(3),
+        parent_orientation=np.array([0, 0, 0, 1.0]),
+        parent_volume=np.pi / 6 * diameter**3,
+        parent_gc=gc,
+        parent_radius=0.5 * diameter,
+        options=ReplacementOptions(concave_fragments=False) if options is None else options,
+    )
+
+
 def synthetic_grains(
     n: int, *, seed: int = 0, spacing_ratio: float = 0.055, child_share: float = 0.4, concave: bool = False
 ) -> list:
     """``n`` broken grains (children_from_fragments keywords but options): module doc."""
     from coupling.breakage.pd_exchange import grain_lattice
-    from coupling.breakage.replacement import ReplacementOptions, children_from_fragments
 
     rng = np.random.default_rng(seed)
     out = []
@@ -136,15 +151,7 @@ def synthetic_grains(
             out.append(dict(fragments=frs, parent_volume=V, parent_radius=0.5 * d, parent_pieces=None, **base))
             continue
         # a child of that sphere breaks: its convex pieces are the parent, lattice at h = 0.055 d_eq
-        kids = children_from_fragments(
-            frs,
-            parent_position=np.zeros(3),
-            parent_orientation=np.array([0, 0, 0, 1.0]),
-            parent_volume=V,
-            parent_gc=15.0,
-            parent_radius=0.5 * d,
-            options=ReplacementOptions(concave_fragments=False),
-        )
+        kids = sphere_children(frs, d)
         k = kids[0]
         pts2, h2 = grain_lattice(volume=k.material_volume, spacing_ratio=spacing_ratio, pieces=k.pieces)
         frs2 = _split(pts2, h2, rng)

@@ -23,8 +23,8 @@ D = 1.0e-3
 def _fragment_pieces(n_grains=6, seed=2):
     """Convex child pieces of split spheres (coupling.breakage.replacement.children_from_fragments, as
     the breakage hook builds them)."""
+    from benchmarks.bench_geometry import sphere_children
     from coupling.breakage.pd_exchange import FragmentPoints, grain_lattice
-    from coupling.breakage.replacement import ReplacementOptions, children_from_fragments
 
     rng = np.random.default_rng(seed)
     out = []
@@ -34,15 +34,7 @@ def _fragment_pieces(n_grains=6, seed=2):
         n = rng.normal(size=3)
         s = pts @ (n / np.linalg.norm(n))
         frs = [FragmentPoints(points=pts[m], spacing=h, volume=np.count_nonzero(m) * h**3) for m in (s <= 0, s > 0)]
-        kids = children_from_fragments(
-            frs,
-            parent_position=np.zeros(3),
-            parent_orientation=np.array([0, 0, 0, 1.0]),
-            parent_volume=V,
-            parent_gc=15.0,
-            parent_radius=0.5 * D,
-            options=ReplacementOptions(concave_fragments=False),
-        )
+        kids = sphere_children(frs, D)
         out += [v for k in kids for v, _f in k.pieces]
     return out
 

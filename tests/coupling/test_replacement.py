@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 
+from benchmarks.bench_geometry import sphere_children
 from coupling.breakage.pd_exchange import (
     FragmentPoints,
     contact_distances2,
@@ -157,15 +158,7 @@ def test_concave_fragment_becomes_compound_and_children_of_children_obey_eq4():
     pts, h = grain_lattice(volume=V, spacing_ratio=0.09, radius=0.5 * d)
     L = (pts[:, 0] < 0) | (pts[:, 1] < 0)  # an L-shaped (concave) fragment and a quarter
     frs = [FragmentPoints(points=pts[m], spacing=h, volume=np.count_nonzero(m) * h**3) for m in (L, ~L)]
-    kids = children_from_fragments(
-        frs,
-        parent_position=np.zeros(3),
-        parent_orientation=np.array([0, 0, 0, 1.0]),
-        parent_volume=V,
-        parent_gc=12.0,
-        parent_radius=0.5 * d,
-        options=ReplacementOptions(weibull_modulus=PSI, max_pieces=4),
-    )
+    kids = sphere_children(frs, d, gc=12.0, options=ReplacementOptions(weibull_modulus=PSI, max_pieces=4))
     concave, quarter = kids
     assert concave.convexity < 0.85 and concave.compound and len(concave.pieces) >= 2
     assert not quarter.compound
