@@ -65,8 +65,11 @@ R.run_scene(scene, out_dir=sys.argv[2], progress=False)
 """
 
 
-def scene_dict(specimen_file: str | None) -> dict:
-    from coupling.sim.scene import load_scene, scene_to_dict
+def crush_scene():
+    """The scene of the module docstring: configs/triaxial_crush_small.toml cut down (40 grains,
+    1.5 % axial strain, 100 PGS iterations, a snapshot every 100 steps, screening every 100 steps
+    with one PD analysis)."""
+    from coupling.sim.scene import load_scene
 
     s = load_scene(CONFIG)
     s.specimen.count = 40
@@ -74,6 +77,13 @@ def scene_dict(specimen_file: str | None) -> dict:
     s.nscd.iterations = 100
     s.output.snapshot_steps = 100
     s.crushing.update({"screening_interval_steps": 100, "relax_steps": 50, "max_candidates": 1})
+    return s
+
+
+def scene_dict(specimen_file: str | None) -> dict:
+    from coupling.sim.scene import scene_to_dict
+
+    s = crush_scene()
     if specimen_file:
         s.specimen.file = str(specimen_file)
     return scene_to_dict(s)

@@ -7,34 +7,17 @@ axial strain, screening every 100 steps (one grain breaks at step 100)."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import h5py
 import numpy as np
 import pytest
 
+from benchmarks.faults import TIME_KEYS, crush_scene
 from coupling.io.records import read_series, read_snapshot
 from coupling.jobs.run import run_scene
-from coupling.sim.scene import load_scene
 
 # the module's tests share an expensive module fixture: one xdist worker runs them all, so it is
 # built once (pyproject addopts: --dist loadgroup)
 pytestmark = pytest.mark.xdist_group("crush_resume")
-
-CONFIG = Path(__file__).resolve().parents[2] / "configs" / "triaxial_crush_small.toml"
-
-#: summary keys that are wall times (or hold them)
-TIMES = ("wall_time_s", "output", "pd_time_s", "time_split_s", "crushing_timings_s")
-
-
-def crush_scene():
-    s = load_scene(CONFIG)
-    s.specimen.count = 40
-    s.triaxial.target_strain = 0.015
-    s.nscd.iterations = 100
-    s.output.snapshot_steps = 100
-    s.crushing.update({"screening_interval_steps": 100, "relax_steps": 50, "max_candidates": 1})
-    return s
 
 
 def _events(path):
@@ -75,7 +58,7 @@ def test_crushed_run_resumed_from_a_snapshot_alone_equals_the_uninterrupted_run(
     assert res["finished"]
     assert res.keys() == ref.keys()
     for k in ref:
-        if k not in TIMES:
+        if k not in TIME_KEYS:  # wall times (or keys that hold them)
             assert res[k] == ref[k] or (res[k] != res[k] and ref[k] != ref[k]), k
     a, b = read_snapshot(base / "ref" / "run.h5"), read_snapshot(base / "cut" / "run.h5")
     assert a["attrs"]["step"] == b["attrs"]["step"]
