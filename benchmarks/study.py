@@ -407,19 +407,27 @@ def _body_of(ijk, h, *, threshold, decompose_threshold, smoothing=40):
     return res.pieces, shape.convexity, res.fallback
 
 
+def _bodies_of(frags, h, **rule):
+    """Every fragment of ``frags`` (name → voxels) made a body by :func:`_body_of` (keywords
+    ``rule``): the shape errors (name → error), the piece counts, the CoACD fallbacks and the
+    wall time (s)."""
+    t0 = time.perf_counter()
+    errs, npieces, fb = {}, [], 0
+    for name, ijk in frags.items():
+        pieces, _conv, fallback = _body_of(ijk, h, **rule)
+        errs[name] = _shape_error(ijk, h, pieces)
+        npieces.append(len(pieces))
+        fb += int(fallback)
+    return errs, npieces, fb, time.perf_counter() - t0
+
+
 def ladder_coacd_threshold(values, *, device, quick):
     h = 1.0e-4
     frags = _test_fragments(h)
     rows = []
     for v in sorted(values, reverse=True):
-        t0 = time.perf_counter()
-        errs, npieces, fb = [], [], 0
-        for name, ijk in frags.items():
-            pieces, conv, fallback = _body_of(ijk, h, threshold=1.0, decompose_threshold=v)
-            errs.append(_shape_error(ijk, h, pieces))
-            npieces.append(len(pieces))
-            fb += int(fallback)
-        wall = time.perf_counter() - t0
+        errs, npieces, fb, wall = _bodies_of(frags, h, threshold=1.0, decompose_threshold=v)
+        errs = list(errs.values())
         rows.append(
             {
                 "ladder": "coacd_threshold",
@@ -446,13 +454,7 @@ def ladder_decompose_smoothing(values, *, device, quick):
     frags = _test_fragments(h)
     rows = []
     for v in sorted(values):
-        t0 = time.perf_counter()
-        errs, npieces = {}, []
-        for name, ijk in frags.items():
-            pieces, _, _ = _body_of(ijk, h, threshold=1.0, decompose_threshold=0.05, smoothing=v)
-            errs[name] = _shape_error(ijk, h, pieces)
-            npieces.append(len(pieces))
-        wall = time.perf_counter() - t0
+        errs, npieces, _fb, wall = _bodies_of(frags, h, threshold=1.0, decompose_threshold=0.05, smoothing=v)
         flat = float(np.mean([errs[k] for k in ("L", "U", "T")]))
         stair = float(np.mean([errs[k] for k in ("peanut", "arc", "blob")]))
         rows.append(
@@ -487,13 +489,8 @@ def ladder_convexity_threshold(values, *, device, quick):
         )
     rows = []
     for v in sorted(values):
-        t0 = time.perf_counter()
-        errs, npieces = [], []
-        for name, ijk in frags.items():
-            pieces, conv, _ = _body_of(ijk, h, threshold=v, decompose_threshold=0.05)
-            errs.append(_shape_error(ijk, h, pieces))
-            npieces.append(len(pieces))
-        wall = time.perf_counter() - t0
+        errs, npieces, _fb, wall = _bodies_of(frags, h, threshold=v, decompose_threshold=0.05)
+        errs = list(errs.values())
         rows.append(
             {
                 "ladder": "convexity_threshold",
