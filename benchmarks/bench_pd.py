@@ -21,6 +21,8 @@ from pathlib import Path
 if not __package__:  # run as a script (python benchmarks/bench_pd.py): this checkout's packages first
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.switches import SWITCH, add_switch  # noqa: E402
+
 
 def build(n_grains, spacing_ratio, device, diameter=1.7e-3):
     from geometry.lattice import lattice_points
@@ -212,15 +214,12 @@ def main():
         help="register caps per CUDA thread of the bond kernels to compare (default: the solver's; 0 = none; "
         "benchmarks/kernel_resources.py prints registers, spills and occupancy)",
     )
-    p.add_argument(
-        "--fast-math",
-        choices=("off", "on", "both"),
-        default="off",
-        help="bond kernels built with CUDA fast math (ADROptions.fast_math; ignored on the CPU)",
+    add_switch(
+        p, "--fast-math", help="bond kernels built with CUDA fast math (ADROptions.fast_math; ignored on the CPU)"
     )
-    p.add_argument(
+    add_switch(
+        p,
         "--packed",
-        choices=("off", "on", "both"),
         default="both",
         help="bond kernels with 128-bit packed loads (ADRTuning.packed_loads); both: side by side",
     )
@@ -264,8 +263,8 @@ def main():
             a.device,
             a.iterations,
             a.max_registers or (None,),
-            {"off": (False,), "on": (True,), "both": (False, True)}[a.fast_math],
-            {"off": (False,), "on": (True,), "both": (False, True)}[a.packed],
+            SWITCH[a.fast_math],
+            SWITCH[a.packed],
             parse_slot_loads(a.slot_loads),
             a.active_fraction,
         ):

@@ -23,6 +23,8 @@ from pathlib import Path
 if not __package__:  # run as a script (python benchmarks/kernel_resources.py): this checkout's packages first
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.switches import SWITCH, add_switch  # noqa: E402
+
 EIATTR_FRAME_SIZE = 0x11
 EIATTR_REGCOUNT = 0x2F
 
@@ -81,13 +83,8 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--arch", type=int, default=90)
     p.add_argument("--max-registers", type=int, nargs="*", default=[0])
-    p.add_argument("--fast-math", choices=("off", "on", "both"), default="off")
-    p.add_argument(
-        "--packed",
-        choices=("off", "on", "both"),
-        default="both",
-        help="bond kernels with 128-bit packed loads (ADRTuning.packed_loads)",
-    )
+    add_switch(p, "--fast-math")
+    add_switch(p, "--packed", default="both", help="bond kernels with 128-bit packed loads (ADRTuning.packed_loads)")
     p.add_argument(
         "--slot-loads",
         nargs="*",
@@ -108,8 +105,8 @@ def main(argv=None):
         "registers | frame (B) | warps / SM |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|")
-    fasts = {"off": (False,), "on": (True,), "both": (False, True)}[a.fast_math]
-    packs = {"off": (False,), "on": (True,), "both": (False, True)}[a.packed]
+    fasts = SWITCH[a.fast_math]
+    packs = SWITCH[a.packed]
     from benchmarks.bench_pd import parse_slot_loads
     from pd.tuning import AUTO_SLOT_LOADS
 
