@@ -194,7 +194,12 @@ def _at_strain(xy, strain):
 
 
 def _bs(cases):
-    return ", ".join(f"{c['b']:g}" for c in cases)
+    return _at_b([c["b"] for c in cases])
+
+
+def _at_b(bs) -> str:
+    """The b values ``bs`` as a list: "0, 0.5, 1"."""
+    return ", ".join(f"{b:g}" for b in bs)
 
 
 def _need_high(cases, crushable=True, *, strain=0.0, n_b=1):
@@ -218,7 +223,7 @@ def _per_b_verdict(runs, values: dict, missing: str | None, ours: str, ok, outsi
         return Verdict(NOT_MEASURABLE, "—", missing, runs)
     bad = [b for b, v in values.items() if not ok(v)]
     if bad:
-        return Verdict(DISAGREE, ours, f"{outside} at b = " + ", ".join(f"{b:g}" for b in bad), runs)
+        return Verdict(DISAGREE, ours, f"{outside} at b = {_at_b(bad)}", runs)
     return Verdict(AGREE, ours, within, runs)
 
 
@@ -284,10 +289,7 @@ def judge_phi_below_nc(cases) -> Verdict:
     bad = [c["b"] for c, n in pairs if not c["phi_m_deg"] < n["phi_m_deg"]]
     if bad:
         return Verdict(
-            DISAGREE,
-            ours,
-            f"crushable φ_m not below NC at b = {', '.join(f'{b:g}' for b in bad)}",
-            [p for pr in pairs for p in pr],
+            DISAGREE, ours, f"crushable φ_m not below NC at b = {_at_b(bad)}", [p for pr in pairs for p in pr]
         )
     return Verdict(AGREE, ours, f"below NC in all {len(pairs)} pair(s)", [p for pr in pairs for p in pr])
 
@@ -324,10 +326,7 @@ def judge_fractal(runs) -> Verdict:
     missing = [c["b"] for c in runs if not _finite(c["D"])]
     if missing:
         return Verdict(
-            NOT_MEASURABLE,
-            "—",
-            "no fractal fit (too few broken-size grains) at b = " + ", ".join(f"{b:g}" for b in missing),
-            runs,
+            NOT_MEASURABLE, "—", f"no fractal fit (too few broken-size grains) at b = {_at_b(missing)}", runs
         )
     ours = ", ".join(f"b={c['b']:g}: D={c['D']:.2f}" for c in runs)
     fails = []
@@ -364,34 +363,24 @@ def judge_breakage_ratio(cases) -> Verdict:
     return Verdict(AGREE, ours, f"all {len(runs)} run(s) within 3.4 ± 15 %", runs)
 
 
+def _zm_verdict(runs, ok, band: str, nc: bool = False) -> Verdict:
+    """The verdict on Z_m (mean over ε1 ≥ 40 %) per b of crushable or ``nc`` runs: AGREE where
+    ``ok(Z_m)`` holds for every b (all within ``band``)."""
+    zm = {c["b"]: _mean_from(c["Z_m"], 0.40) for c in runs}
+    tag = "NC " if nc else ""
+    ours = ", ".join(f"{tag}b={b:g}: {v:.2f}" for b, v in zm.items())
+    missing = f"no contact snapshot at ε1 ≥ 40 % in some {tag}run"
+    return _per_b_verdict(runs, zm, missing, ours, ok, f"outside {band}", f"all within {band}")
+
+
 @_judges_high(strain=0.40)
 def judge_zm_crushable(runs) -> Verdict:
-    zm = {c["b"]: _mean_from(c["Z_m"], 0.40) for c in runs}
-    ours = ", ".join(f"b={b:g}: {v:.2f}" for b, v in zm.items())
-    return _per_b_verdict(
-        runs,
-        zm,
-        "no contact snapshot at ε1 ≥ 40 % in some run",
-        ours,
-        lambda v: 7.5 * 0.95 <= v <= 8.5 * 1.05,
-        "outside [7.5, 8.5] ± 5 %",
-        "all within [7.5, 8.5] ± 5 %",
-    )
+    return _zm_verdict(runs, lambda v: 7.5 * 0.95 <= v <= 8.5 * 1.05, "[7.5, 8.5] ± 5 %")
 
 
 @_judges_high(crushable=False, strain=0.40)
 def judge_zm_nc(nc) -> Verdict:
-    zm = {c["b"]: _mean_from(c["Z_m"], 0.40) for c in nc}
-    ours = ", ".join(f"NC b={b:g}: {v:.2f}" for b, v in zm.items())
-    return _per_b_verdict(
-        nc,
-        zm,
-        "no contact snapshot at ε1 ≥ 40 % in some NC run",
-        ours,
-        lambda v: abs(v / 5.0 - 1.0) <= 0.10,
-        "outside 5 ± 10 %",
-        "all within 5 ± 10 %",
-    )
+    return _zm_verdict(nc, lambda v: abs(v / 5.0 - 1.0) <= 0.10, "5 ± 10 %", nc=True)
 
 
 @_judges_high(strain=0.58)
@@ -440,12 +429,8 @@ def judge_rate_peak(runs) -> Verdict:
     peaks = {c["b"]: _peak_strain(c["rate"]) for c in runs}
     rising = [b for b, (_, peaked) in peaks.items() if not peaked]
     if rising:
-        return Verdict(
-            NOT_MEASURABLE,
-            "—",
-            "the crushing rate still rises at the end of the run at b = " + ", ".join(f"{b:g}" for b in rising),
-            runs,
-        )
+        why = f"the crushing rate still rises at the end of the run at b = {_at_b(rising)}"
+        return Verdict(NOT_MEASURABLE, "—", why, runs)
     rho = _spearman(list(peaks), [p for p, _ in peaks.values()])
     ours = (
         "peak at ε1 = "
