@@ -316,6 +316,17 @@ def _table(section: str, cls) -> list[str]:
     return rows
 
 
+def _tables(sections) -> list[str]:
+    """The table of each (section, dataclass) of ``sections``."""
+    return [line for section, cls in sections for line in _table(section, cls)]
+
+
+def _part(title: str, intro: str, sections) -> list[str]:
+    """A part of the reference: its ``## title``, the ``intro`` paragraph (a line of the file per
+    ``\\n``-separated line) and the tables of ``sections``."""
+    return [f"## {title}", "", *intro.split("\n"), "", *_tables(sections)]
+
+
 def generate() -> str:
     """The text of docs/scene_reference.md."""
     from coupling.io.crush_records import DEPRECATED_KEYS
@@ -353,30 +364,23 @@ def generate() -> str:
         "analyses are the scene's `[material]` values.",
         "",
     ]
-    for section, cls in SECTIONS():
-        out += _table(section, cls)
-    out += [
-        "## Crush files (`pdnscd crush [CONFIG]`; default `coupling/data/crush_default.toml`)",
-        "",
+    out += _tables(SECTIONS())
+    out += _part(
+        "Crush files (`pdnscd crush [CONFIG]`; default `coupling/data/crush_default.toml`)",
         'Top level: `seed` (int, default `0`), `device` (string, default `"cpu"`), `output_dir` '
         '(string, default `"crush_out"`).',
-        "",
-    ]
-    for section, cls in CRUSH_SECTIONS():
-        out += _table(section, cls)
+        CRUSH_SECTIONS(),
+    )
     if DEPRECATED_KEYS:
         out += ["Deprecated names, still read with a warning:", ""]
         out += [f"- `[{s}] {old}` → `{new}`" for (s, old), new in sorted(DEPRECATED_KEYS.items())]
         out.append("")
-    out += [
-        "## Sweep files (`pdnscd batch SWEEP.toml`)",
-        "",
-        "`[sweep]` below; `[parameters]` maps dotted scene keys (or `crushable`) to lists of values; `[set]`",
+    out += _part(
+        "Sweep files (`pdnscd batch SWEEP.toml`)",
+        "`[sweep]` below; `[parameters]` maps dotted scene keys (or `crushable`) to lists of values; `[set]`\n"
         "sets scene keys for every case (docs/batch.md).",
-        "",
-    ]
-    for section, cls in SWEEP_SECTIONS():
-        out += _table(section, cls)
+        SWEEP_SECTIONS(),
+    )
     return "\n".join(out).rstrip() + "\n"
 
 
