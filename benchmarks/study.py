@@ -421,6 +421,21 @@ def _bodies_of(frags, h, **rule):
     return errs, npieces, fb, time.perf_counter() - t0
 
 
+def _shape_row(ladder, value, errs, npieces, wall, reference, **extra) -> dict:
+    """One rung of a fragment-shape ladder: mean and largest shape error, mean piece count, the
+    ``extra`` items, wall time (s) and the reference fragments."""
+    return {
+        "ladder": ladder,
+        "value": value,
+        "error": float(np.mean(errs)),
+        "max_error": float(np.max(errs)),
+        "pieces": float(np.mean(npieces)),
+        **extra,
+        "wall_s": wall,
+        "reference": reference,
+    }
+
+
 def ladder_coacd_threshold(values, *, device, quick):
     h = 1.0e-4
     frags = _test_fragments(h)
@@ -428,18 +443,8 @@ def ladder_coacd_threshold(values, *, device, quick):
     for v in sorted(values, reverse=True):
         errs, npieces, fb, wall = _bodies_of(frags, h, threshold=1.0, decompose_threshold=v)
         errs = list(errs.values())
-        rows.append(
-            {
-                "ladder": "coacd_threshold",
-                "value": v,
-                "error": float(np.mean(errs)),
-                "max_error": float(np.max(errs)),
-                "pieces": float(np.mean(npieces)),
-                "fallbacks": fb,
-                "wall_s": wall,
-                "reference": "cells of 6 fragments (L, U, T, peanut, arc, blob)",
-            }
-        )
+        ref = "cells of 6 fragments (L, U, T, peanut, arc, blob)"
+        rows.append(_shape_row("coacd_threshold", v, errs, npieces, wall, ref, fallbacks=fb))
         print(
             f"  coacd_threshold = {v:g}: shape error {100 * np.mean(errs):.1f} %, "
             f"{np.mean(npieces):.1f} pieces, {wall:.1f} s",
@@ -491,17 +496,8 @@ def ladder_convexity_threshold(values, *, device, quick):
     for v in sorted(values):
         errs, npieces, _fb, wall = _bodies_of(frags, h, threshold=v, decompose_threshold=0.05)
         errs = list(errs.values())
-        rows.append(
-            {
-                "ladder": "convexity_threshold",
-                "value": v,
-                "error": float(np.mean(errs)),
-                "max_error": float(np.max(errs)),
-                "pieces": float(np.mean(npieces)),
-                "wall_s": wall,
-                "reference": "cells of 8 L-shaped fragments (convexity 0.36-0.99)",
-            }
-        )
+        ref = "cells of 8 L-shaped fragments (convexity 0.36-0.99)"
+        rows.append(_shape_row("convexity_threshold", v, errs, npieces, wall, ref))
         print(
             f"  convexity_threshold = {v:g}: shape error {100 * np.mean(errs):.1f} % "
             f"(max {100 * np.max(errs):.1f} %), {np.mean(npieces):.2f} pieces, {wall:.1f} s",
