@@ -407,31 +407,44 @@ def _body_of(ijk, h, *, threshold, decompose_threshold, smoothing=40):
     return res.pieces, shape.convexity, res.fallback
 
 
+def _bodies_of(frags, h, **rule):
+    """Every fragment of ``frags`` (name → voxels) made a body by :func:`_body_of` (keywords
+    ``rule``): the shape errors (name → error), the piece counts, the CoACD fallbacks and the
+    wall time (s)."""
+    t0 = time.perf_counter()
+    errs, npieces, fb = {}, [], 0
+    for name, ijk in frags.items():
+        pieces, _conv, fallback = _body_of(ijk, h, **rule)
+        errs[name] = _shape_error(ijk, h, pieces)
+        npieces.append(len(pieces))
+        fb += int(fallback)
+    return errs, npieces, fb, time.perf_counter() - t0
+
+
+def _shape_row(ladder, value, errs, npieces, wall, reference, **extra) -> dict:
+    """One rung of a fragment-shape ladder: mean and largest shape error, mean piece count, the
+    ``extra`` items, wall time (s) and the reference fragments."""
+    return {
+        "ladder": ladder,
+        "value": value,
+        "error": float(np.mean(errs)),
+        "max_error": float(np.max(errs)),
+        "pieces": float(np.mean(npieces)),
+        **extra,
+        "wall_s": wall,
+        "reference": reference,
+    }
+
+
 def ladder_coacd_threshold(values, *, device, quick):
     h = 1.0e-4
     frags = _test_fragments(h)
     rows = []
     for v in sorted(values, reverse=True):
-        t0 = time.perf_counter()
-        errs, npieces, fb = [], [], 0
-        for name, ijk in frags.items():
-            pieces, conv, fallback = _body_of(ijk, h, threshold=1.0, decompose_threshold=v)
-            errs.append(_shape_error(ijk, h, pieces))
-            npieces.append(len(pieces))
-            fb += int(fallback)
-        wall = time.perf_counter() - t0
-        rows.append(
-            {
-                "ladder": "coacd_threshold",
-                "value": v,
-                "error": float(np.mean(errs)),
-                "max_error": float(np.max(errs)),
-                "pieces": float(np.mean(npieces)),
-                "fallbacks": fb,
-                "wall_s": wall,
-                "reference": "cells of 6 fragments (L, U, T, peanut, arc, blob)",
-            }
-        )
+        errs, npieces, fb, wall = _bodies_of(frags, h, threshold=1.0, decompose_threshold=v)
+        errs = list(errs.values())
+        ref = "cells of 6 fragments (L, U, T, peanut, arc, blob)"
+        rows.append(_shape_row("coacd_threshold", v, errs, npieces, wall, ref, fallbacks=fb))
         print(
             f"  coacd_threshold = {v:g}: shape error {100 * np.mean(errs):.1f} %, "
             f"{np.mean(npieces):.1f} pieces, {wall:.1f} s",
@@ -446,13 +459,7 @@ def ladder_decompose_smoothing(values, *, device, quick):
     frags = _test_fragments(h)
     rows = []
     for v in sorted(values):
-        t0 = time.perf_counter()
-        errs, npieces = {}, []
-        for name, ijk in frags.items():
-            pieces, _, _ = _body_of(ijk, h, threshold=1.0, decompose_threshold=0.05, smoothing=v)
-            errs[name] = _shape_error(ijk, h, pieces)
-            npieces.append(len(pieces))
-        wall = time.perf_counter() - t0
+        errs, npieces, _fb, wall = _bodies_of(frags, h, threshold=1.0, decompose_threshold=0.05, smoothing=v)
         flat = float(np.mean([errs[k] for k in ("L", "U", "T")]))
         stair = float(np.mean([errs[k] for k in ("peanut", "arc", "blob")]))
         rows.append(
@@ -487,24 +494,10 @@ def ladder_convexity_threshold(values, *, device, quick):
         )
     rows = []
     for v in sorted(values):
-        t0 = time.perf_counter()
-        errs, npieces = [], []
-        for name, ijk in frags.items():
-            pieces, conv, _ = _body_of(ijk, h, threshold=v, decompose_threshold=0.05)
-            errs.append(_shape_error(ijk, h, pieces))
-            npieces.append(len(pieces))
-        wall = time.perf_counter() - t0
-        rows.append(
-            {
-                "ladder": "convexity_threshold",
-                "value": v,
-                "error": float(np.mean(errs)),
-                "max_error": float(np.max(errs)),
-                "pieces": float(np.mean(npieces)),
-                "wall_s": wall,
-                "reference": "cells of 8 L-shaped fragments (convexity 0.36-0.99)",
-            }
-        )
+        errs, npieces, _fb, wall = _bodies_of(frags, h, threshold=v, decompose_threshold=0.05)
+        errs = list(errs.values())
+        ref = "cells of 8 L-shaped fragments (convexity 0.36-0.99)"
+        rows.append(_shape_row("convexity_threshold", v, errs, npieces, wall, ref))
         print(
             f"  convexity_threshold = {v:g}: shape error {100 * np.mean(errs):.1f} % "
             f"(max {100 * np.max(errs):.1f} %), {np.mean(npieces):.2f} pieces, {wall:.1f} s",
