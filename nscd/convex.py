@@ -40,7 +40,7 @@ from typing import Sequence
 import numpy as np
 
 from geometry.checks import ConfigError, check_range
-from nscd.constants import SHAPE_CONVEX
+from nscd.constants import CONVEX_ARRAYS, HULL_MODEL_ARRAYS, SHAPE_CONVEX, SHAPE_HULL_RANGES
 
 __all__ = [
     "ConvexHullData",
@@ -554,29 +554,6 @@ def build_convex_hull(vertices, *, max_vertices: int = 32, name: str = "convex s
     Many clouds: :func:`build_convex_hulls` (same data, faster per hull).
     """
     return build_convex_hulls([vertices], max_vertices=max_vertices, names=[name])[0]
-
-
-#: The per-shape ranges of :func:`pack_convex_hulls` (int32, one entry per shape; 0, 0 for a
-#: non-convex shape), keyed by their ``nscd.model.Model`` attribute names.
-SHAPE_HULL_RANGES = (
-    "shape_vertex_start",
-    "shape_vertex_count",
-    "shape_face_start",
-    "shape_face_count",
-    "shape_edge_start",
-    "shape_edge_count",
-)
-#: The global hull arrays of :func:`pack_convex_hulls`, which :data:`SHAPE_HULL_RANGES` index.
-CONVEX_ARRAYS = (
-    "convex_vertices",
-    "convex_face_planes",
-    "convex_face_vertex_start",
-    "convex_face_vertex_count",
-    "convex_face_vertices",
-    "convex_edges",
-)
-#: Every array :func:`pack_convex_hulls` returns (the model's convex hull arrays).
-HULL_MODEL_ARRAYS = SHAPE_HULL_RANGES + CONVEX_ARRAYS
 
 
 def pack_convex_hulls(hulls: Sequence[ConvexHullData | None]) -> dict[str, np.ndarray]:

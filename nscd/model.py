@@ -35,7 +35,15 @@ import numpy as np
 import warp as wp
 
 from geometry.checks import ConfigError, check_positive, check_range
-from nscd.constants import BODY_DYNAMIC, BODY_FORCE_CONTROLLED, BODY_KINEMATIC, SHAPE_CONVEX, SHAPE_PLANE, SHAPE_SPHERE
+from nscd.constants import (
+    BODY_DYNAMIC,
+    BODY_FORCE_CONTROLLED,
+    BODY_KINEMATIC,
+    SHAPE_CONVEX,
+    SHAPE_HULL_RANGES,
+    SHAPE_PLANE,
+    SHAPE_SPHERE,
+)
 
 __all__ = [
     "BODY_DYNAMIC",
@@ -555,12 +563,23 @@ class Model:
             if c["hulls"] is not None:
                 hulls.extend(c["hulls"])
         convex_ids = np.nonzero(stype == SHAPE_CONVEX)[0]
-        from nscd.convex import SHAPE_HULL_RANGES, pack_convex_hulls
+        if hulls:  # nscd.convex (the convex narrow phase's host side) only when a scene has hulls
+            from nscd.convex import pack_convex_hulls
 
-        per_shape = [None] * S
-        for sid, h in zip(convex_ids, hulls):
-            per_shape[sid] = h
-        packed = pack_convex_hulls(per_shape)  # no convex shape: zero ranges, empty arrays
+            per_shape = [None] * S
+            for sid, h in zip(convex_ids, hulls):
+                per_shape[sid] = h
+            packed = pack_convex_hulls(per_shape)
+        else:  # what pack_convex_hulls gives for no hull: zero ranges, empty arrays
+            packed = {k: np.zeros(S, np.int32) for k in SHAPE_HULL_RANGES}
+            packed.update(
+                convex_vertices=np.zeros((0, 3)),
+                convex_face_planes=np.zeros((0, 4)),
+                convex_face_vertex_start=np.zeros(0, np.int32),
+                convex_face_vertex_count=np.zeros(0, np.int32),
+                convex_face_vertices=np.zeros(0, np.int32),
+                convex_edges=np.zeros((0, 4), np.int32),
+            )
         m.convex_hulls = hulls
         for name in SHAPE_HULL_RANGES + (
             "convex_face_vertex_start",
