@@ -124,9 +124,13 @@ class GrainAnalysisOptions:
     #: crack-band rule of the fragment count (pd.fragments.find_fragments): points with damage ≥
     #: this are cut from the fragment graph, then join the fragment they hold most bonds to (1 = off)
     crushed_damage: float = 1.0
+    #: no-fail zone under the contacts: bonds of the points within this × δ of a contact point
+    #: never break, so a contact cannot chip the grain before it splits (0 = off)
+    contact_no_fail_ratio: float = 0.0
 
     def __post_init__(self):
         check_choice("after_split", self.after_split, AFTER_SPLIT)
+        check_range("contact_no_fail_ratio", self.contact_no_fail_ratio, low=0.0, high=10.0)
         check_range("crushed_damage", self.crushed_damage, low=0.5, high=1.0)
         for name, cls in (("material", Material), ("discretisation", Discretisation), ("adr", ADROptions)):
             if not isinstance(getattr(self, name), cls):

@@ -134,6 +134,10 @@ class PdConfig:
     #: damage from which points are crack-band material in the fragment count (1 = off;
     #: pd.fragments.find_fragments)
     crushed_damage: float = 1.0
+    #: no-fail zone under the contacts: points within this × δ of a contact point keep their
+    #: bonds, so a contact cannot chip the grain before it splits (0 = off;
+    #: pd.crushing.GrainAnalysisOptions.contact_no_fail_ratio)
+    contact_no_fail_ratio: float = 0.0
     #: at most this many lattice points per PD model: a screening's candidates run in blocks
     #: (coupling.breakage.pd_exchange.analyse_grains_bounded; 4 M ≈ 1270 grains at h = 0.055 d, about 3 GB
     #: on the device); 0 = every candidate in one model
@@ -161,6 +165,7 @@ class PdConfig:
         check_range("max_batch_points", self.max_batch_points, low=0, high=10**9, integer=True)
         check_choice("after_split", self.after_split, {"stop", "largest_piece"})
         check_range("crushed_damage", self.crushed_damage, low=0.5, high=1.0)
+        check_range("contact_no_fail_ratio", self.contact_no_fail_ratio, low=0.0, high=10.0)
         if not (self.device == "cpu" or self.device.startswith("cuda")):
             check_choice("device", self.device, {"cpu", "cuda", "cuda:0"})
 
@@ -197,6 +202,7 @@ class PdConfig:
             fines_fraction=float(fines_fraction),
             after_split=self.after_split,
             crushed_damage=float(self.crushed_damage),
+            contact_no_fail_ratio=float(self.contact_no_fail_ratio),
         )
 
 

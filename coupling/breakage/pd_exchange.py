@@ -18,6 +18,9 @@ For every candidate grain (sphere, convex polyhedron or compound of convex piece
    assembly is never exactly balanced) are removed by a d'Alembert body force density
    b_i += a + α × (x_i − x̄), a = −F_r/V, α = −J⁻¹ M_r (J the volume inertia tensor of the
    points), so Σ b V = 0 and Σ (x − x̄) × b V = 0 to round-off.
+   With ``contact_no_fail_ratio`` > 0 the points within that · δ of a contact point keep all
+   their bonds (a no-fail zone, as under a platen in pd.crushing), so a contact cannot chip
+   the grain before it splits.
 3. **Rigid-body motion**: nothing is fixed. The load is exactly self-equilibrated, so the
    rigid modes (zero stiffness) are not driven; what float32 round-off puts into them does not
    stretch bonds (the bond kinematics are exact for rigid motion) and is not used.
@@ -74,6 +77,7 @@ __all__ = [
     "GrainBreakage",
     "BatchResult",
     "grain_lattice",
+    "contact_no_fail_mask",
     "contact_distances2",
     "contact_force_density",
     "ContactSpread",
@@ -330,6 +334,20 @@ def _split_or_chipped(
     return s.major_masks(whole[s.minor_points[whole] != detached_count[whole]])
 
 
+def contact_no_fail_mask(lattices, body_loads, radius_ratio: float) -> np.ndarray:
+    """No-fail zone under the contacts (bool over all points of the batch, grain after grain):
+    the points within ``radius_ratio`` · h of a contact point of their grain (``lattices``:
+    per grain (points (n, 3) m, spacing h m) in the body frame; ``body_loads``: per grain
+    (contact points (k, 3) m, forces) in the same frame, or None for an unloaded grain)."""
+    masks = []
+    for (pts, h), bl in zip(lattices, body_loads):
+        m = np.zeros(len(pts), dtype=bool)
+        if bl is not None and len(bl[0]):
+            m = (contact_distances2(pts, bl[0]) <= (radius_ratio * h) ** 2).any(axis=0)
+        masks.append(m)
+    return np.concatenate(masks) if masks else np.zeros(0, dtype=bool)
+
+
 def analyse_grains(cases: list, *, options, device: str = "cpu", labels_on_device: bool | None = None) -> BatchResult:
     """PD analysis of ``cases`` (list of :class:`GrainLoadCase`) in one PD model on ``device``
     (module doc) with ``options``, a :class:`pd.crushing.GrainAnalysisOptions` (the scene's:
@@ -408,6 +426,10 @@ def analyse_grains(cases: list, *, options, device: str = "cpu", labels_on_devic
     state = State(model)
     solver = SolverADR(model, adr)
     solver.allow_breaking = False  # bonds break only at the checks (solver.break_bonds, localised)
+    if options.contact_no_fail_ratio > 0:
+        solver.set_no_fail_points(
+            contact_no_fail_mask(lattices, body_loads, options.contact_no_fail_ratio * horizon_ratio)
+        )
     out.build_time = time.perf_counter() - t0
     split = dict.fromkeys(BATCH_TIME_PARTS, 0.0)
     split["build"] = out.build_time

@@ -277,3 +277,28 @@ def test_after_split_and_crushed_damage_are_checked():
         dataclasses.replace(_options(), after_split="all_pieces")
     with pytest.raises(ConfigError, match="crushed_damage"):
         dataclasses.replace(_options(), crushed_damage=0.2)
+
+
+def test_contact_no_fail_zone_keeps_the_bonds_under_the_contacts():
+    """contact_no_fail_ratio: the points within that × δ of a contact point keep their bonds. A
+    zone wider than the grain leaves it whole at 3 × its breaking load; one of δ/4 lets it split
+    with less of it chipped to fines than without a zone (coarse lattice: 28 % fines → 8 %)."""
+    from coupling.breakage.pd_exchange import contact_no_fail_mask
+
+    pts = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [3.0, 0.0, 0.0]])
+    mask = contact_no_fail_mask([(pts, 1.0), (pts, 1.0)], [(np.array([[0.0, 0.0, 0.2]]), None), None], 1.5)
+    assert mask.tolist() == [True, True, False, False, False, False]
+    cases = _cases([3.0])
+    runs = {
+        r: analyse_grains(cases, options=dataclasses.replace(_options(), contact_no_fail_ratio=r), device="cpu")
+        for r in (0.0, 0.25, 10.0)
+    }
+    none, quarter, whole = (runs[r].grains[0] for r in (0.0, 0.25, 10.0))
+    assert not whole.broken and whole.broken_bonds == 0
+    assert len(whole.fragments) == 1 and whole.fines_volume == 0.0
+    assert none.broken and quarter.broken and len(quarter.fragments) >= 2
+    assert quarter.fines_volume < 0.5 * none.fines_volume
+    for g in (none, quarter):
+        assert sum(f.volume for f in g.fragments) + g.fines_volume == pytest.approx(g.grain_volume, rel=1e-12)
+    with pytest.raises(ConfigError, match="contact_no_fail_ratio"):
+        dataclasses.replace(_options(), contact_no_fail_ratio=-1.0)
