@@ -23,6 +23,7 @@ import contextlib
 import importlib
 import json
 import os
+import shutil
 import sys
 import threading
 import time
@@ -386,6 +387,12 @@ def _run_sweep(sweep, *, out_dir, resume, device, progress, comm, stack, mps=Fal
         comm = MPI.COMM_WORLD
     size = comm.Get_size() if comm is not None else 1
     rank = comm.Get_rank() if comm is not None else 0
+    local_rank, node_size, node = 0, 1, None
+    if size > 1 and MPI is not None:
+        node = comm.Split_type(MPI.COMM_TYPE_SHARED, key=rank)
+        local_rank, node_size = node.Get_rank(), node.Get_size()
+    if mps:  # before rank_device below makes the first CUDA context
+        _start_mps(device, local_rank, node, stack)
 
     # rank 0 validates and opens the manifest; errors reach every rank
     err = None
@@ -408,13 +415,9 @@ def _run_sweep(sweep, *, out_dir, resume, device, progress, comm, stack, mps=Fal
         raise err
     runner = _resolve(sweep.config.runner)
 
-    local_rank, node_size, node = 0, 1, None
-    if size > 1 and MPI is not None:
-        node = comm.Split_type(MPI.COMM_TYPE_SHARED, key=rank)
-        local_rank, node_size = node.Get_rank(), node.Get_size()
     _LOCAL_DEVICE = dev = rank_device(device, local_rank=local_rank)
     devices = node.allgather(dev) if node is not None else [dev]
-    _setup_mps(devices, dev, local_rank, node, stack, start=mps)
+    _warn_mps(devices, dev, local_rank)
     if node is not None:
         node.Free()
     # the automatic geometry worker count divides the node's CPUs among its ranks
@@ -480,28 +483,33 @@ def _run_sweep(sweep, *, out_dir, resume, device, progress, comm, stack, mps=Fal
     return data
 
 
-def _setup_mps(devices: list, dev: str, local_rank: int, node, stack, *, start: bool) -> None:
-    """CUDA MPS for the ranks of one host (``devices``: each local rank's device). ``start``
-    (``--mps``): the host's first rank on a CUDA device starts the control daemon unless one
-    runs (and quits it when the job ends, :func:`stop_mps`); the others wait for it. Then the
-    first rank of each CUDA device shared by several ranks warns when no daemon serves it."""
-    first_cuda = next((i for i, d in enumerate(devices) if str(d).startswith("cuda")), None)
-    if start and first_cuda is None:
+def _start_mps(device: str, local_rank: int, node, stack) -> None:
+    """``--mps``: the host's first rank starts the CUDA MPS control daemon unless one runs (and
+    quits it when the job ends, :func:`stop_mps`); the other ranks of the host wait for it.
+    Called before any rank makes a CUDA context: a process whose context predates the daemon is
+    no MPS client, and its kernels time-slice with the others as without MPS. ``device`` "cpu"
+    (or "auto" on a host without :data:`MPS_CONTROL`) starts nothing."""
+    if device == "cpu" or (device == "auto" and shutil.which(MPS_CONTROL) is None):
         if local_rank == 0:
             _log("--mps: no rank of this host uses a CUDA device, MPS not started")
-    elif start:
-        err = None
-        if local_rank == first_cuda:
-            try:
-                if start_mps():
-                    _log(f"CUDA MPS control daemon started (pipe directory {mps_pipe_directory()})")
-                    stack.callback(stop_mps)
-            except Exception as exc:  # noqa: BLE001 - re-raised on all ranks of the host
-                err = exc
-        if node is not None:
-            err = node.bcast(err, root=first_cuda)
-        if err is not None:
-            raise err
+        return
+    err = None
+    if local_rank == 0:
+        try:
+            if start_mps():
+                _log(f"CUDA MPS control daemon started (pipe directory {mps_pipe_directory()})")
+                stack.callback(stop_mps)
+        except Exception as exc:  # noqa: BLE001 - re-raised on all ranks of the host
+            err = exc
+    if node is not None:
+        err = node.bcast(err, root=0)
+    if err is not None:
+        raise err
+
+
+def _warn_mps(devices: list, dev: str, local_rank: int) -> None:
+    """The first rank of each CUDA device shared by several ranks of the host (``devices``: each
+    local rank's device) warns when no MPS daemon serves it (:func:`mps_warning`)."""
     if devices.index(dev) == local_rank:
         msg = mps_warning(devices, dev, running=mps_running())
         if msg is not None:

@@ -9,6 +9,7 @@ import pytest
 
 from coupling.jobs import batch
 from geometry.checks import ConfigError
+from test_batch import _write_sweep
 
 ROOT = Path(__file__).resolve().parents[2]
 MPI_TIMEOUT = 120
@@ -64,20 +65,20 @@ def test_mps_warning_only_for_a_shared_cuda_device_without_mps():
     assert batch.mps_warning(["cpu", "cpu"], "cpu", running=False) is None
 
 
-def test_setup_mps_warns_then_starts_and_stops_the_daemon(fake_mps):
+def test_mps_warns_then_starts_and_stops_the_daemon(fake_mps):
     import contextlib
 
     pipe, logs = fake_mps
     devices = ["cuda:0", "cuda:0"]
-    with contextlib.ExitStack() as stack:  # no --mps: a warning, nothing started
-        batch._setup_mps(devices, "cuda:0", 0, None, stack, start=False)
-        batch._setup_mps(devices, "cuda:0", 1, None, stack, start=False)  # the second rank stays quiet
+    batch._warn_mps(devices, "cuda:0", 0)  # no --mps: a warning, nothing started
+    batch._warn_mps(devices, "cuda:0", 1)  # the second rank stays quiet
     assert len(logs) == 1 and "without CUDA MPS" in logs[0]
     assert not (pipe / "calls").exists()
     logs.clear()
     with contextlib.ExitStack() as stack:  # --mps: started, no warning, quit at the end of the job
-        batch._setup_mps(devices, "cuda:0", 0, None, stack, start=True)
+        batch._start_mps("cuda", 0, None, stack)
         assert batch.mps_running()
+        batch._warn_mps(devices, "cuda:0", 0)
         assert any("MPS control daemon started" in m for m in logs)
         assert not any("without CUDA MPS" in m for m in logs)
     assert not batch.mps_running()
@@ -86,8 +87,25 @@ def test_setup_mps_warns_then_starts_and_stops_the_daemon(fake_mps):
     (pipe / "control").write_text("")
     (pipe / "calls").unlink()
     with contextlib.ExitStack() as stack:
-        batch._setup_mps(devices, "cuda:0", 0, None, stack, start=True)
+        batch._start_mps("cuda:0", 0, None, stack)
     assert batch.mps_running() and not (pipe / "calls").exists()
+
+
+def test_mps_starts_before_any_cuda_context(fake_mps, monkeypatch, tmp_path):
+    """--mps: the daemon runs before rank_device (the first CUDA context of a rank) is called; a
+    context made earlier is no MPS client."""
+    pipe, logs = fake_mps
+    seen = []
+
+    def spy(requested="auto", *, local_rank=0):
+        seen.append(batch.mps_running())
+        raise ConfigError("stop here")
+
+    monkeypatch.setattr(batch, "rank_device", spy)
+    with pytest.raises(ConfigError, match="stop here"):
+        batch.run_sweep(_write_sweep(tmp_path), out_dir=tmp_path / "out", device="cuda", mps=True, progress=False)
+    assert seen == [True]
+    assert not batch.mps_running()  # quit when the job ended
 
 
 def test_mps_start_errors_are_one_line(fake_mps, monkeypatch, tmp_path):
@@ -97,9 +115,13 @@ def test_mps_start_errors_are_one_line(fake_mps, monkeypatch, tmp_path):
     monkeypatch.setenv("PATH", str(tmp_path / "nowhere"))
     with pytest.raises(ConfigError, match=r"^--mps: nvidia-cuda-mps-control is not on PATH[^\n]*$"):
         batch.start_mps()
-    with contextlib.ExitStack() as stack:  # CPU ranks: --mps is a no-op, said once
-        batch._setup_mps(["cpu", "cpu"], "cpu", 0, None, stack, start=True)
-    assert logs == ["--mps: no rank of this host uses a CUDA device, MPS not started"]
+    with contextlib.ExitStack() as stack, pytest.raises(ConfigError, match="not on PATH"):
+        batch._start_mps("cuda", 0, None, stack)  # CUDA asked for: the missing daemon is an error
+    with contextlib.ExitStack() as stack:  # CPU ranks (or auto without the daemon): --mps is a no-op, said once
+        batch._start_mps("cpu", 0, None, stack)
+        batch._start_mps("auto", 0, None, stack)
+        batch._start_mps("cpu", 1, None, stack)
+    assert logs == ["--mps: no rank of this host uses a CUDA device, MPS not started"] * 2
 
 
 def test_cli_batch_has_the_mps_flag():
