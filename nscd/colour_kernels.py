@@ -1,6 +1,7 @@
 """Warp kernels of the contact-parallel coloured Gauss–Seidel (``method="contact_colored"``,
 launcher: :mod:`nscd.solver`, docs/nscd.md): the per-step greedy edge colouring of the
-contact graph, the colour-ordered contact records and one colour of a sweep.
+contact graph, the colour-ordered contact records, one colour of a sweep and one colour of
+the light polish (the same sweep over the contacts of light bodies only).
 
 The projected update itself is that of :mod:`nscd.solver_kernels` (:func:`_impulse_step`);
 here a contact updates its bodies' velocities at once, without atomics, since no two
@@ -16,6 +17,7 @@ from nscd.constants import BODY_DYNAMIC, BODY_FORCE_CONTROLLED
 from nscd.solver_kernels import (
     HASH_MULT,
     ContactRows,
+    LightContacts,
     SolverBodies,
     _impulse_step,
     _inverse_mass_delta,
@@ -184,12 +186,13 @@ def _colour_slot(
 COLOUR_NONE = wp.constant(-1)
 COLOUR_KEY_INVALID = wp.constant(2147483647)
 # colour_info slots: uncoloured contacts, parallel colours used, overflow contacts,
-# largest parallel colour, rounds run
+# largest parallel colour, rounds run, light polish sweeps (light_sweep_count_kernel)
 INFO_PENDING = wp.constant(0)
 INFO_COLOURS = wp.constant(1)
 INFO_OVERFLOW = wp.constant(2)
 INFO_SIZE_MAX = wp.constant(3)
 INFO_ROUNDS = wp.constant(4)
+INFO_LIGHT_SWEEPS = wp.constant(5)
 
 
 @wp.func
@@ -230,7 +233,8 @@ def colour_init_kernel(
     c_colour: wp.array(dtype=wp.int32),
     colour_info: wp.array(dtype=wp.int32),
 ):
-    """All contacts uncoloured; pending count = contact count, other counters 0."""
+    """All contacts uncoloured; pending count = contact count, other counters 0 (light polish
+    sweeps too: none unless :func:`light_sweep_count_kernel` follows)."""
     c = wp.tid()
     n = contact_total(rows)
     c_colour[c] = COLOUR_NONE
@@ -240,6 +244,7 @@ def colour_init_kernel(
         colour_info[INFO_OVERFLOW] = 0
         colour_info[INFO_SIZE_MAX] = 0
         colour_info[INFO_ROUNDS] = 0
+        colour_info[INFO_LIGHT_SWEEPS] = 0
 
 
 @wp.kernel
@@ -391,20 +396,28 @@ def contact_records_gather_kernel(
     rows: ContactRows,
     sort_values: wp.array(dtype=wp.int32),
     contact_impulse: wp.array(dtype=wp.vec3),
+    body_light: wp.array(dtype=wp.int32),
     # Data out:
     records: ContactRecords,
     slot_impulse: wp.array(dtype=wp.vec3),
+    slot_light: wp.array(dtype=wp.int32),
 ):
     """Colour-ordered contact records: slot j (position in the contacts sorted by colour)
     gets contact c = sort_values[j]'s (body_a, body_b, flag_a, flag_b), (n, ω/W̄ s/kg),
     (t1, μ), (t2, b_n m/s), (r_a m, 0), (r_b m, 0) and its (warm-start) impulse γ (N·s), so
-    that a sweep thread reads its contact with a few 128-bit loads and no index level."""
+    that a sweep thread reads its contact with a few 128-bit loads and no index level; and
+    slot_light[j] = 1 when either body is light (body_light of
+    :func:`nscd.solver_kernels.mark_light_bodies_kernel`, all 0 without the light polish)."""
     j = wp.tid()
     if j >= contact_total(rows):
         return
     c = sort_values[j]
     ba = rows.body_a[c]
     bb = rows.body_b[c]
+    lit = int(0)
+    if body_light[ba] != 0 or body_light[bb] != 0:
+        lit = 1
+    slot_light[j] = lit
     records.bodies[j] = wp.vec4i(ba, bb, body_flags[ba], body_flags[bb])
     records.normal_step[j] = _vec4(rows.normal[c], rows.step[c])
     records.t1_mu[j] = _vec4(rows.t1[c], rows.mu[c])
@@ -477,3 +490,96 @@ def contact_colour_sweep_kernel(
     # most threads do not raise the running maximum, so few atomics contend
     if res > running:
         wp.atomic_max(residual, 0, res)
+
+
+# ----------------------------------------------------------------------------- light polish (colour-parallel)
+#
+# The contacts of light bodies (a free partner more than LIGHT_MASS_RATIO × heavier; their PGS
+# modes converge at ≈ 1 − m_light/m_heavy per sweep) get extra sweeps after the main ones:
+# the same colours and records, only the slots with slot_light set, so each light sweep is
+# again a Gauss–Seidel sweep (no two contacts of a colour share a dynamic body). The launches
+# check light_done first, so the host may queue a fixed number of them.
+
+
+@wp.kernel
+def light_sweep_count_kernel(
+    # Model:
+    sweeps_max: int,
+    # Data in:
+    light: LightContacts,
+    # Data out:
+    colour_info: wp.array(dtype=wp.int32),
+):
+    """Light polish sweeps of the step (one thread, after mark_light_bodies_kernel and
+    stiff_list_kernel): 0 without light contacts, else
+    max(1, min(int(min(mass ratio, sweeps_max)) + 1, sweeps_max)) (a light body's slow PGS mode
+    needs about as many sweeps as the mass ratio across its contacts), read by the host with
+    the colouring state (colour_info[INFO_LIGHT_SWEEPS])."""
+    n = int(0)
+    if light.stiff_count[0] > 0:
+        n = wp.max(1, wp.min(int(wp.min(light.mass_ratio_max[0], float(sweeps_max))) + 1, sweeps_max))
+    colour_info[INFO_LIGHT_SWEEPS] = n
+
+
+@wp.kernel
+def contact_colour_light_sweep_kernel(
+    # Model:
+    colour: int,
+    colour_last: int,
+    sequential: int,
+    omega: float,
+    # Data in:
+    colour_begin: wp.array(dtype=wp.int32),
+    colour_end: wp.array(dtype=wp.int32),
+    light_done: wp.array(dtype=wp.int32),
+    slot_light: wp.array(dtype=wp.int32),
+    records: ContactRecords,
+    bodies: SolverBodies,
+    # Data out:
+    slot_impulse: wp.array(dtype=wp.vec3),
+    body_v: wp.array(dtype=wp.vec3),
+    body_w: wp.array(dtype=wp.vec3),
+    light_residual: wp.array(dtype=wp.float32),
+):
+    """One colour of a light polish sweep: :func:`contact_colour_sweep_kernel` restricted to
+    the slots with slot_light[j] != 0 (the others return after that one load; the sequential
+    launch skips them in its loop), stopped by light_done and raising light_residual (m/s)."""
+    t = wp.tid()
+    done = light_done[0]
+    begin = colour_begin[colour]
+    end = colour_end[colour_last]
+    running = light_residual[0]
+    if done != 0:
+        return
+    res = float(0.0)
+    if sequential != 0:
+        for j in range(begin, end):
+            if slot_light[j] != 0:
+                r = _colour_slot(j, omega, records, bodies, slot_impulse, body_v, body_w)
+                res = wp.max(res, r)
+    else:
+        j = begin + t
+        if j >= end:
+            return
+        if slot_light[j] == 0:
+            return
+        res = _colour_slot(j, omega, records, bodies, slot_impulse, body_v, body_w)
+    if res > running:
+        wp.atomic_max(light_residual, 0, res)
+
+
+@wp.kernel
+def light_check_kernel(
+    # Model:
+    tolerance: float,
+    # Data out:
+    light_residual: wp.array(dtype=wp.float32),
+    light_done: wp.array(dtype=wp.int32),
+):
+    """After each light polish sweep: stop the polish once its residual (m/s) is below
+    tolerance, else clear the residual for the next sweep."""
+    if light_done[0] != 0:
+        return
+    if light_residual[0] < tolerance:
+        light_done[0] = 1
+    light_residual[0] = 0.0

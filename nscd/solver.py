@@ -66,9 +66,10 @@ class SolverOptions:
     contacts of light bodies (a mass ratio above :data:`LIGHT_MASS_RATIO` to a partner, their
     PGS modes converge at ≈ 1 − m_light/m_heavy per sweep) this many extra times after each
     sweep, raised per step to (largest mass ratio)/iterations, capped at
-    :data:`LOCAL_SWEEPS_MAX`; contact_colored and jacobi sweep them in one thread after their
-    parallel sweeps until their residual is below ``tolerance``, at most min(mass ratio + 1,
-    local_sweeps · LOCAL_SWEEPS_MAX) sweeps; 0 turns both off.
+    :data:`LOCAL_SWEEPS_MAX`; contact_colored and jacobi sweep them after their parallel
+    sweeps until their residual is below ``tolerance``, at most min(mass ratio + 1,
+    local_sweeps · LOCAL_SWEEPS_MAX) sweeps (contact_colored colour by colour, as its main
+    sweeps; jacobi in one thread); 0 turns both off.
     """
 
     iterations: int = 200  #: PGS sweeps per step, at most (the scene's [nscd] iterations)
@@ -190,6 +191,9 @@ class SolverPGS:
                     (("record_bodies",), C, wp.vec4i),
                     (("record_normal_step", "record_t1_mu", "record_t2_bias", "record_ra", "record_rb"), C, wp.vec4),
                     (("slot_impulse",), C, wp.vec3),
+                    (("slot_light",), C, wp.int32),
+                    (("light_done",), 1, wp.int32),
+                    (("light_residual",), 1, wp.float32),
                 )
             )
             self.records = CK.ContactRecords()
@@ -204,6 +208,9 @@ class SolverPGS:
         # the graphs hold the plans' arrays: dropped with the plans, whose ids may then be reused
         self._plans = PlanCache(on_clear=self._graphs.clear)
         self._graph_variant = None  # contact_colored: (colours, overflow, launch dim) of this step's sweep
+        #: contact_colored: the launches of one light polish sweep and the step's sweep count
+        self._light_solve = []
+        self._light_sweeps = 0
         #: m, dead band ε of the gap stabilisation (GAP_TOLERANCE_RATIO × the smallest non-plane radius)
         radii = model.shape_radius_np[model.shape_type_np != SHAPE_PLANE]
         self.gap_tolerance = GAP_TOLERANCE_RATIO * float(radii.min()) if radii.size else 0.0
@@ -230,41 +237,50 @@ class SolverPGS:
         if self.method == "gauss_seidel":
             solve[0]()
         else:  # contact_colored, jacobi: sweeps launched from the host, converged flag read every k sweeps
-            every = int(self.tuning.residual_check_every)
-            n = int(self.options.iterations)
-            it = 0
-            graph = self._sweep_graph((key, self._graph_variant), solve, every) if every and every <= n else None
-            if graph is not None:
-                # sweeps after convergence are no-ops on the device (solve_done), as without the
-                # graph. The flag is read one block behind: each block's flag goes to pinned host
-                # memory (async copy + event), and the host waits for block b's flag only after
-                # block b + 1 is queued, so the GPU never idles on the host's check; a converged
-                # solve costs at most one block of no-op sweeps more.
-                done_host, events = self._done_pinned()
-                queued = []  # ring slots of the queued blocks whose flag is not read yet
-                b = 0
-                while it + every <= n:
-                    wp.capture_launch(graph)
-                    it += every
-                    slot = b % len(events)
-                    wp.copy(done_host, self.solve_done, dest_offset=slot, count=1)
-                    wp.record_event(events[slot])
-                    queued.append(slot)
-                    b += 1
-                    if len(queued) > 1:
-                        old = queued.pop(0)
-                        wp.synchronize_event(events[old])
-                        if int(done_host.numpy()[old]):
-                            it = n + 1
-                            break
-            while it < n:
-                for op in solve:
-                    op()
-                it += 1
-                if every and it % every == 0 and int(self.solve_done.numpy()[0]):
-                    break
+            self._run_sweeps(solve, int(self.options.iterations), self.solve_done, (key, self._graph_variant))
+            if self._light_sweeps > 0:  # contact_colored: the colour-parallel light polish
+                light_key = (key, self._graph_variant, "light")
+                self._run_sweeps(self._light_solve, self._light_sweeps, self.light_done, light_key)
         for op in post:
             op()
+
+    def _run_sweeps(self, solve, n: int, done, graph_key) -> None:
+        """Up to ``n`` sweeps (``solve``: the launches of one) launched from the host; the
+        device flag ``done`` (1: converged, later sweeps are no-ops) is read every
+        ``residual_check_every`` sweeps; on cuda blocks of that many sweeps replay as one CUDA
+        graph (``graph_key``: the plan and its launch variant)."""
+        every = int(self.tuning.residual_check_every)
+        it = 0
+        graph = self._sweep_graph(graph_key, solve, every) if every and every <= n else None
+        if graph is not None:
+            # sweeps after convergence are no-ops on the device (done), as without the graph.
+            # The flag is read one block behind: each block's flag goes to pinned host memory
+            # (async copy + event), and the host waits for block b's flag only after block
+            # b + 1 is queued, so the GPU never idles on the host's check; a converged solve
+            # costs at most one block of no-op sweeps more.
+            done_host, events = self._done_pinned()
+            queued = []  # ring slots of the queued blocks whose flag is not read yet
+            b = 0
+            while it + every <= n:
+                wp.capture_launch(graph)
+                it += every
+                slot = b % len(events)
+                wp.copy(done_host, done, dest_offset=slot, count=1)
+                wp.record_event(events[slot])
+                queued.append(slot)
+                b += 1
+                if len(queued) > 1:
+                    old = queued.pop(0)
+                    wp.synchronize_event(events[old])
+                    if int(done_host.numpy()[old]):
+                        it = n + 1
+                        break
+        while it < n:
+            for op in solve:
+                op()
+            it += 1
+            if every and it % every == 0 and int(done.numpy()[0]):
+                break
 
     def _done_pinned(self):
         """Pinned host ring (2 slots) for the convergence flag of the queued sweep blocks and one
@@ -392,6 +408,8 @@ class SolverPGS:
             ]
         elif self.method == "contact_colored":
             pre, solve, finish = self._contact_colour_plan(pre, rows, state_out, contacts, rec)
+            # the light polish: colour-parallel sweeps of the light contacts after the main
+            # ones, before the scatter (SolverPGS.step, _contact_colour_plan)
         else:
             pre += [self.solve_done.zero_, self.residual.zero_, self.solve_stats.zero_]
             solve = [
@@ -409,13 +427,14 @@ class SolverPGS:
                 ),
                 self._check_launch(rec),
             ]
-        if self.method != "gauss_seidel" and int(o.local_sweeps) > 0:
+        if self.method == "jacobi" and int(o.local_sweeps) > 0:
             # light bodies (fragments, fines under heavy grains): sequential sweeps over their
             # contacts after the parallel ones, as gauss_seidel interleaves them (issue: a heavy
             # body on a light one hopped with the parallel variants at a mass ratio of 10^3).
             # Only free bodies count: with the heavy servo walls counted, every grain on a wall was
             # "light" and the one-thread polish ran up to 1,000 sweeps over all wall contacts a
-            # step (the 5,000-grain paper case on an H100: 3.1 s a step against 0.12 s)
+            # step (the 5,000-grain paper case on an H100: 3.1 s a step against 0.12 s).
+            # contact_colored sweeps them colour by colour instead (_contact_colour_plan)
             pre += self._light_body_launches(rows, rec, dynamic_only=True)
             finish = finish + [
                 rec(
@@ -516,9 +535,17 @@ class SolverPGS:
         batch of rounds (the first batch = the previous step's round count + 2, at least 16:
         usually one small read per step); the solve list is filled per step with the colours
         in use. The bucketing ends with the gather of the colour-ordered records (warm-start
-        impulses included, after apply_impulse) and the returned ``finish`` list (run before finish_contacts_kernel) scatters the solved
-        slot impulses back to contacts.impulse; nothing else reads contacts.impulse between
-        the two. Returns (pre, solve, finish)."""
+        impulses included, after apply_impulse) and the returned ``finish`` list (run before
+        finish_contacts_kernel) scatters the solved slot impulses back to contacts.impulse;
+        nothing else reads contacts.impulse between the two. With ``local_sweeps`` > 0 the
+        light polish runs in between, after the main sweeps (:meth:`step`): the contacts of light
+        bodies (a free partner > LIGHT_MASS_RATIO × heavier, slot_light of the gather) swept
+        colour by colour over the same records (colour_kernels.contact_colour_light_sweep_kernel:
+        one launch per parallel colour, the sequential tail/overflow launch as in the main
+        sweep, and light_check_kernel), up to max(1, min(int(min(mass ratio, S)) + 1, S))
+        sweeps, S = local_sweeps · LOCAL_SWEEPS_MAX, computed on the device and read with the
+        colouring state; they stop once the light residual is below ``tolerance``
+        (light_done, read every residual_check_every sweeps). Returns (pre, solve, finish)."""
         m = self.model
         o = self.options
         dev = m.device
@@ -531,6 +558,11 @@ class SolverPGS:
             self.colour_size.zero_,
             rec(CK.colour_init_kernel, C, [rows], [self.c_colour, self.colour_info]),
         ]
+        light_on = int(o.local_sweeps) > 0
+        if light_on:
+            sweeps_max = int(o.local_sweeps) * int(LOCAL_SWEEPS_MAX)
+            pre += self._light_body_launches(rows, rec, dynamic_only=True)
+            pre.append(rec(CK.light_sweep_count_kernel, 1, [sweeps_max, self.light], [self.colour_info]))
         rounds = []  # even round: claims in body_claim, odd round: in body_claim_next
         for cur, nxt in ((self.body_claim, self.body_claim_next), (self.body_claim_next, self.body_claim)):
             rounds.append(rec(CK.colour_claim_kernel, C, [m.body_flags, rows, self.c_colour], [cur, self.colour_info]))
@@ -556,46 +588,54 @@ class SolverPGS:
             self.solve_done.zero_,
             self.residual.zero_,
             self.solve_stats.zero_,
+            self.light_done.zero_,
+            self.light_residual.zero_,
             rec(
                 CK.contact_records_gather_kernel,
                 C,
-                [m.body_flags, rows, self.sort_values, contacts.impulse],
-                [self.records, self.slot_impulse],
+                [m.body_flags, rows, self.sort_values, contacts.impulse, self.body_light],
+                [self.records, self.slot_impulse, self.slot_light],
             ),
         ]
         finish = [
             rec(CK.contact_records_scatter_kernel, C, [rows, self.sort_values, self.slot_impulse], [contacts.impulse])
         ]
 
-        def sweep(colour, sequential, dim, colour_last=None):
+        def sweep(colour, sequential, dim, colour_last=None, light=False):
+            last = colour if colour_last is None else colour_last
+            head = [colour, last, sequential, float(o.omega), self.colour_begin, self.colour_end]
+            if light:
+                kernel = CK.contact_colour_light_sweep_kernel
+                inputs = head + [self.light_done, self.slot_light, self.records, self.bodies]
+                residual = self.light_residual
+            else:
+                kernel = CK.contact_colour_sweep_kernel
+                inputs = head + [self.solve_done, self.records, self.bodies]
+                residual = self.residual
             return wp.launch(
-                CK.contact_colour_sweep_kernel,
+                kernel,
                 dim=dim,
-                inputs=[
-                    colour,
-                    colour if colour_last is None else colour_last,
-                    sequential,
-                    float(o.omega),
-                    self.colour_begin,
-                    self.colour_end,
-                    self.solve_done,
-                    self.records,
-                    self.bodies,
-                ],
-                outputs=[self.slot_impulse, state_out.body_v, state_out.body_w, self.residual],
+                inputs=inputs,
+                outputs=[self.slot_impulse, state_out.body_v, state_out.body_w, residual],
                 device=dev,
                 record_cmd=True,
             )
 
         sweeps = [sweep(k, 0, C) for k in range(ncap - 1)]
-        sequential = {}  # (first colour, last colour) -> one thread sweeping them in order
+        light_sweeps = [sweep(k, 0, C, light=True) for k in range(ncap - 1)] if light_on else []
+        sequential = {}  # (first colour, last colour, light) -> one thread sweeping them in order
 
-        def sequential_sweep(first, last):
-            if (first, last) not in sequential:
-                sequential[first, last] = sweep(first, 1, 1, last).launch
-            return sequential[first, last]
+        def sequential_sweep(first, last, light=False):
+            if (first, last, light) not in sequential:
+                sequential[first, last, light] = sweep(first, 1, 1, last, light).launch
+            return sequential[first, last, light]
 
         check = self._check_launch(rec)
+        light_check = (
+            rec(CK.light_check_kernel, 1, [float(o.tolerance)], [self.light_residual, self.light_done])
+            if light_on
+            else None
+        )
         solve = []  # filled in place each step by colour()
 
         def colour():
@@ -642,11 +682,23 @@ class SolverPGS:
             dim = min(1 << max(size - 1, 0).bit_length(), C) if size else 1
             for k in range(npar):
                 sweeps[k].set_dim(dim)
-            seq = []
+            seq_range = None
             if npar < ncol or nover:
-                seq = [sequential_sweep(npar if npar < ncol else ncap - 1, ncap - 1 if nover else ncol - 1)]
+                seq_range = (npar if npar < ncol else ncap - 1, ncap - 1 if nover else ncol - 1)
+            seq = [] if seq_range is None else [sequential_sweep(*seq_range)]
             solve[:] = [sweeps[k].launch for k in range(npar)] + seq + [check]
             self._graph_variant = (npar, ncol, bool(nover), dim)
+            # the light polish: the same colours over the light slots only (none: no launches)
+            nlight = int(info[CK.INFO_LIGHT_SWEEPS]) if light_on else 0
+            self._light_sweeps = nlight
+            self.colour_info_last["light_sweeps"] = nlight
+            if nlight > 0:
+                for k in range(npar):
+                    light_sweeps[k].set_dim(dim)
+                lseq = [] if seq_range is None else [sequential_sweep(*seq_range, True)]
+                self._light_solve = [light_sweeps[k].launch for k in range(npar)] + lseq + [light_check]
+            else:
+                self._light_solve = []
 
         return pre + [colour], solve, finish
 
@@ -654,8 +706,9 @@ class SolverPGS:
     def colour_stats(self) -> dict | None:
         """contact_colored: the last step's colouring (no sync: read during the step): colours
         (incl. the overflow colour when used), parallel_colours, overflow_contacts (swept by
-        one thread), largest_colour (contacts), rounds, rounds_capped; None for other methods
-        or before the first step."""
+        one thread), largest_colour (contacts), rounds, rounds_capped, light_sweeps (light
+        polish sweeps launched at most, 0: no light contacts or local_sweeps = 0); None for
+        other methods or before the first step."""
         return None if self.colour_info_last is None else dict(self.colour_info_last)
 
     def iterations(self) -> int:

@@ -16,7 +16,8 @@ onto the Coulomb cone ‖γ_t‖ ≤ μ γ_n.
 
 Here: the bodies' free velocities and poses, the contact rows (:class:`ContactRows`), the
 sequential Gauss–Seidel (the reference), the Jacobi variant, the light-body sweeps and the
-contact forces; the contact-parallel coloured sweep is :mod:`nscd.colour_kernels`.
+contact forces; the contact-parallel coloured sweep (and its light polish) is
+:mod:`nscd.colour_kernels`.
 """
 
 from __future__ import annotations
@@ -658,9 +659,11 @@ def light_polish_kernel(
     body_v: wp.array(dtype=wp.vec3),
     body_w: wp.array(dtype=wp.vec3),
 ):
-    """The parallel PGS variants' counterpart of gauss_seidel_kernel's light sweeps, one
-    thread, after their sweeps: sequential sweeps over the contacts of light bodies
-    (stiff_list) until their residual is below tolerance, at least sweeps_min and at most
+    """jacobi's counterpart of gauss_seidel_kernel's light sweeps, one thread, after its
+    sweeps (contact_colored sweeps them colour by colour instead:
+    nscd.colour_kernels.contact_colour_light_sweep_kernel): sequential sweeps over the
+    contacts of light bodies (stiff_list) until their residual is below tolerance, at least
+    sweeps_min and at most
     min(mass ratio + 1, sweeps_max) of them (a light body's slow PGS mode needs about as many
     sweeps as the mass ratio across its contacts)."""
     ns = _light_count(rows, light)

@@ -126,10 +126,10 @@ def test_mass_ratio_1e4_heavy_sphere_on_light_sphere(device):
     assert ke[-1] < 0.5 * M * (G * dt) ** 2 * 10
 
 
-def _heavy_on_light_rise(device, options=None):
+def _heavy_on_light_rise(device, options=None, *, tuning=None, with_solver=False):
     """A sphere 10³ × heavier resting on a light one on the floor, 2000 steps of 1e-5 s with the
-    solver ``options`` (None: the defaults): the heavy grain's largest upward speed and rise,
-    sampled every 10 steps."""
+    solver ``options`` and ``tuning`` (None: the defaults): the heavy grain's largest upward
+    speed and rise, sampled every 10 steps (``with_solver``: and the solver)."""
     b = ModelBuilder(gravity=(0.0, 0.0, -G))
     b.add_spheres(positions=[[0.0, 0.0, R]], radii=[R], density=RHO)
     heavy = b.add_spheres(positions=[[0.0, 0.0, 3 * R]], radii=[R], density=RHO * 1.0e3)[0]
@@ -137,7 +137,7 @@ def _heavy_on_light_rise(device, options=None):
     model = b.finalize(device)
     pipeline = CollisionPipeline(model)
     contacts = pipeline.contacts()
-    solver = SolverPGS(model, contact_capacity=pipeline.contact_capacity, options=options)
+    solver = SolverPGS(model, contact_capacity=pipeline.contact_capacity, options=options, tuning=tuning)
     state = model.state()
     vmax = zmax = 0.0
     for k in range(2000):
@@ -146,7 +146,7 @@ def _heavy_on_light_rise(device, options=None):
         if k % 10 == 0:
             vmax = max(vmax, float(state.body_v.numpy()[heavy, 2]))
             zmax = max(zmax, float(state.body_q.numpy()[heavy, 2]) - 3 * R)
-    return vmax, zmax
+    return (vmax, zmax, solver) if with_solver else (vmax, zmax)
 
 
 def test_mass_ratio_1e3_at_default_sweeps_does_not_hop(device):
@@ -164,13 +164,47 @@ def test_mass_ratio_1e3_at_the_scene_default_sweeps_does_not_hop_with_any_method
     """The same heavy (10³ ×) sphere on a light one, at the scene default of 100 sweeps
     (``[nscd] iterations``), with every PGS variant: without their light-contact sweeps the
     CUDA default (contact_colored) and jacobi hop by 0.065 r and 0.029 r at up to 0.025 m/s
-    on both devices (the sweeps: nscd.solver_kernels.light_polish_kernel); gauss_seidel does
+    on both devices (the sweeps: nscd.colour_kernels.contact_colour_light_sweep_kernel for
+    contact_colored, nscd.solver_kernels.light_polish_kernel for jacobi); gauss_seidel does
     not.
     Upward speed ≤ v_rec / 10 (the speed below which a contact counts as resting), no rise
     above 1e-3 r."""
     vmax, zmax = _heavy_on_light_rise(device, SolverOptions(iterations=100, method=method))
     assert vmax <= 0.001, vmax
     assert zmax <= 1e-3 * R, zmax / R
+
+
+@pytest.mark.parametrize("tail_max", [None, 0])
+def test_contact_colored_light_polish_is_colour_parallel(device, tail_max):
+    """contact_colored sweeps the light contacts colour by colour (one launch per colour of
+    contact_colour_light_sweep_kernel over the light slots, then light_check_kernel), never in
+    the one thread of light_polish_kernel; the 10³ × heavy sphere on the light one still does
+    not hop (as above: upward speed ≤ v_rec / 10, rise ≤ 1e-3 r), with min(10³ + 1, 1,000)
+    light sweeps allowed a step. ``tail_max`` 0: no colour joins the sequential tail, so both
+    colours get a parallel launch (the default tuning sweeps these tiny colours in one)."""
+    from nscd import colour_kernels as CK
+    from nscd import solver_kernels as K
+    from nscd.tuning import SolverTuning
+
+    options = SolverOptions(iterations=100, method="contact_colored")
+    tuning = None if tail_max is None else SolverTuning(contact_colour_tail_max=tail_max)
+    vmax, zmax, solver = _heavy_on_light_rise(device, options, tuning=tuning, with_solver=True)
+    assert vmax <= 0.001, vmax
+    assert zmax <= 1e-3 * R, zmax / R
+    assert solver.colour_stats()["light_sweeps"] == 1000
+    n = int(solver.stiff_count.numpy()[0])
+    assert n == 2  # the light sphere's contacts: the heavy one and the floor
+    assert int(solver.slot_light.numpy()[:n].sum()) == n
+    kernels = [op.__self__.kernel for op in solver._light_solve]
+    assert kernels[-1] is CK.light_check_kernel
+    assert len(kernels) >= 2 and all(k is CK.contact_colour_light_sweep_kernel for k in kernels[:-1])
+    if tail_max == 0:
+        assert solver.colour_stats()["tail_colours"] == 0
+        assert len(kernels) == solver.colour_stats()["parallel_colours"] + 1
+    for _objects, plan in solver._plans._entries.values():
+        for ops in plan:
+            for op in ops:
+                assert getattr(getattr(op, "__self__", None), "kernel", None) is not K.light_polish_kernel
 
 
 def test_mass_ratio_1e4_light_grain_pinched_between_heavy_ones(device):

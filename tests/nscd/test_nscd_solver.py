@@ -270,9 +270,9 @@ def test_force_controlled_wall_transmits_its_load(device, method):
 @pytest.mark.parametrize("method", ["contact_colored", "jacobi"])
 def test_servo_wall_makes_no_light_body_for_the_parallel_polish(device, method):
     """A grain 36 × lighter than the servo wall it touches is no "light body" of the parallel
-    variants' one-thread polish (nscd.solver_kernels.light_polish_kernel): only contacts between
-    two free bodies are listed, so a triaxial box's heavy servo walls put none of their wall
-    contacts into it (with them a 5,000-grain step on an H100 took 3.1 s, not 0.12 s). A heavy
+    variants' polish (contact_colored: colour by colour; jacobi: one thread,
+    nscd.solver_kernels.light_polish_kernel): only contacts between two free bodies are
+    listed, so a triaxial box's heavy servo walls put none of their wall contacts into it (with them a 5,000-grain step on an H100 took 3.1 s, not 0.12 s). A heavy
     free grain on a light one is still listed."""
     r = 0.005
     b = ModelBuilder(gravity=(0, 0, 0), friction=[[0.0, 0.0], [0.0, 0.0]])
