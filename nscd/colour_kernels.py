@@ -450,10 +450,12 @@ def contact_colour_sweep_kernel(
     colour_last: int,
     sequential: int,
     omega: float,
+    masked: int,
     # Data in:
     colour_begin: wp.array(dtype=wp.int32),
     colour_end: wp.array(dtype=wp.int32),
     solve_done: wp.array(dtype=wp.int32),
+    slot_mask: wp.array(dtype=wp.int32),
     records: ContactRecords,
     bodies: SolverBodies,
     # Data out:
@@ -468,8 +470,10 @@ def contact_colour_sweep_kernel(
     without atomics); sequential != 0: one thread loops in order over the contacts of the
     colours ``colour`` … ``colour_last``, contiguous in sort order (the overflow colour and
     the tail of tiny colours; both must hold contacts, the ones between may be empty; parallel
-    launches pass colour_last = colour). The converged flag, the range and the running
-    residual are loaded together before any branch."""
+    launches pass colour_last = colour). ``masked`` != 0: only the slots with slot_mask[j] != 0
+    (the light polish: slot_light of :func:`contact_records_gather_kernel`, with its own done
+    flag and residual; masked = 0 never reads slot_mask). The converged flag, the range and the
+    running residual are loaded together before any branch."""
     t = wp.tid()
     done = solve_done[0]
     begin = colour_begin[colour]
@@ -480,12 +484,18 @@ def contact_colour_sweep_kernel(
     res = float(0.0)
     if sequential != 0:
         for j in range(begin, end):
+            if masked != 0:
+                if slot_mask[j] == 0:
+                    continue
             r = _colour_slot(j, omega, records, bodies, slot_impulse, body_v, body_w)
             res = wp.max(res, r)
     else:
         j = begin + t
         if j >= end:
             return
+        if masked != 0:
+            if slot_mask[j] == 0:
+                return
         res = _colour_slot(j, omega, records, bodies, slot_impulse, body_v, body_w)
     # most threads do not raise the running maximum, so few atomics contend
     if res > running:
@@ -496,9 +506,10 @@ def contact_colour_sweep_kernel(
 #
 # The contacts of light bodies (a free partner more than LIGHT_MASS_RATIO × heavier; their PGS
 # modes converge at ≈ 1 − m_light/m_heavy per sweep) get extra sweeps after the main ones:
-# the same colours and records, only the slots with slot_light set, so each light sweep is
-# again a Gauss–Seidel sweep (no two contacts of a colour share a dynamic body). The launches
-# check light_done first, so the host may queue a fixed number of them.
+# the same colours and records, only the slots with slot_light set (contact_colour_sweep_kernel
+# with masked = 1), so each light sweep is again a Gauss–Seidel sweep (no two contacts of a
+# colour share a dynamic body). The launches check light_done first, so the host may queue a
+# fixed number of them.
 
 
 @wp.kernel
@@ -519,53 +530,6 @@ def light_sweep_count_kernel(
     if light.stiff_count[0] > 0:
         n = wp.max(1, wp.min(int(wp.min(light.mass_ratio_max[0], float(sweeps_max))) + 1, sweeps_max))
     colour_info[INFO_LIGHT_SWEEPS] = n
-
-
-@wp.kernel
-def contact_colour_light_sweep_kernel(
-    # Model:
-    colour: int,
-    colour_last: int,
-    sequential: int,
-    omega: float,
-    # Data in:
-    colour_begin: wp.array(dtype=wp.int32),
-    colour_end: wp.array(dtype=wp.int32),
-    light_done: wp.array(dtype=wp.int32),
-    slot_light: wp.array(dtype=wp.int32),
-    records: ContactRecords,
-    bodies: SolverBodies,
-    # Data out:
-    slot_impulse: wp.array(dtype=wp.vec3),
-    body_v: wp.array(dtype=wp.vec3),
-    body_w: wp.array(dtype=wp.vec3),
-    light_residual: wp.array(dtype=wp.float32),
-):
-    """One colour of a light polish sweep: :func:`contact_colour_sweep_kernel` restricted to
-    the slots with slot_light[j] != 0 (the others return after that one load; the sequential
-    launch skips them in its loop), stopped by light_done and raising light_residual (m/s)."""
-    t = wp.tid()
-    done = light_done[0]
-    begin = colour_begin[colour]
-    end = colour_end[colour_last]
-    running = light_residual[0]
-    if done != 0:
-        return
-    res = float(0.0)
-    if sequential != 0:
-        for j in range(begin, end):
-            if slot_light[j] != 0:
-                r = _colour_slot(j, omega, records, bodies, slot_impulse, body_v, body_w)
-                res = wp.max(res, r)
-    else:
-        j = begin + t
-        if j >= end:
-            return
-        if slot_light[j] == 0:
-            return
-        res = _colour_slot(j, omega, records, bodies, slot_impulse, body_v, body_w)
-    if res > running:
-        wp.atomic_max(light_residual, 0, res)
 
 
 @wp.kernel

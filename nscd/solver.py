@@ -540,7 +540,7 @@ class SolverPGS:
         nothing else reads contacts.impulse between the two. With ``local_sweeps`` > 0 the
         light polish runs in between, after the main sweeps (:meth:`step`): the contacts of light
         bodies (a free partner > LIGHT_MASS_RATIO × heavier, slot_light of the gather) swept
-        colour by colour over the same records (colour_kernels.contact_colour_light_sweep_kernel:
+        colour by colour over the same records (colour_kernels.contact_colour_sweep_kernel, masked:
         one launch per parallel colour, the sequential tail/overflow launch as in the main
         sweep, and light_check_kernel), up to max(1, min(int(min(mass ratio, S)) + 1, S))
         sweeps, S = local_sweeps · LOCAL_SWEEPS_MAX, computed on the device and read with the
@@ -603,19 +603,23 @@ class SolverPGS:
 
         def sweep(colour, sequential, dim, colour_last=None, light=False):
             last = colour if colour_last is None else colour_last
-            head = [colour, last, sequential, float(o.omega), self.colour_begin, self.colour_end]
-            if light:
-                kernel = CK.contact_colour_light_sweep_kernel
-                inputs = head + [self.light_done, self.slot_light, self.records, self.bodies]
-                residual = self.light_residual
-            else:
-                kernel = CK.contact_colour_sweep_kernel
-                inputs = head + [self.solve_done, self.records, self.bodies]
-                residual = self.residual
+            done, residual = (self.light_done, self.light_residual) if light else (self.solve_done, self.residual)
             return wp.launch(
-                kernel,
+                CK.contact_colour_sweep_kernel,
                 dim=dim,
-                inputs=inputs,
+                inputs=[
+                    colour,
+                    last,
+                    sequential,
+                    float(o.omega),
+                    int(light),
+                    self.colour_begin,
+                    self.colour_end,
+                    done,
+                    self.slot_light,
+                    self.records,
+                    self.bodies,
+                ],
                 outputs=[self.slot_impulse, state_out.body_v, state_out.body_w, residual],
                 device=dev,
                 record_cmd=True,

@@ -661,7 +661,7 @@ def light_polish_kernel(
 ):
     """jacobi's counterpart of gauss_seidel_kernel's light sweeps, one thread, after its
     sweeps (contact_colored sweeps them colour by colour instead:
-    nscd.colour_kernels.contact_colour_light_sweep_kernel): sequential sweeps over the
+    nscd.colour_kernels.contact_colour_sweep_kernel with masked = 1): sequential sweeps over the
     contacts of light bodies (stiff_list) until their residual is below tolerance, at least
     sweeps_min and at most
     min(mass ratio + 1, sweeps_max) of them (a light body's slow PGS mode needs about as many

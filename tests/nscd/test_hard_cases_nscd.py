@@ -164,7 +164,7 @@ def test_mass_ratio_1e3_at_the_scene_default_sweeps_does_not_hop_with_any_method
     """The same heavy (10³ ×) sphere on a light one, at the scene default of 100 sweeps
     (``[nscd] iterations``), with every PGS variant: without their light-contact sweeps the
     CUDA default (contact_colored) and jacobi hop by 0.065 r and 0.029 r at up to 0.025 m/s
-    on both devices (the sweeps: nscd.colour_kernels.contact_colour_light_sweep_kernel for
+    on both devices (the sweeps: nscd.colour_kernels.contact_colour_sweep_kernel for
     contact_colored, nscd.solver_kernels.light_polish_kernel for jacobi); gauss_seidel does
     not.
     Upward speed ≤ v_rec / 10 (the speed below which a contact counts as resting), no rise
@@ -177,7 +177,7 @@ def test_mass_ratio_1e3_at_the_scene_default_sweeps_does_not_hop_with_any_method
 @pytest.mark.parametrize("tail_max", [None, 0])
 def test_contact_colored_light_polish_is_colour_parallel(device, tail_max):
     """contact_colored sweeps the light contacts colour by colour (one launch per colour of
-    contact_colour_light_sweep_kernel over the light slots, then light_check_kernel), never in
+    contact_colour_sweep_kernel over the light slots, then light_check_kernel), never in
     the one thread of light_polish_kernel; the 10³ × heavy sphere on the light one still does
     not hop (as above: upward speed ≤ v_rec / 10, rise ≤ 1e-3 r), with min(10³ + 1, 1,000)
     light sweeps allowed a step. ``tail_max`` 0: no colour joins the sequential tail, so both
@@ -197,7 +197,7 @@ def test_contact_colored_light_polish_is_colour_parallel(device, tail_max):
     assert int(solver.slot_light.numpy()[:n].sum()) == n
     kernels = [op.__self__.kernel for op in solver._light_solve]
     assert kernels[-1] is CK.light_check_kernel
-    assert len(kernels) >= 2 and all(k is CK.contact_colour_light_sweep_kernel for k in kernels[:-1])
+    assert len(kernels) >= 2 and all(k is CK.contact_colour_sweep_kernel for k in kernels[:-1])
     if tail_max == 0:
         assert solver.colour_stats()["tail_colours"] == 0
         assert len(kernels) == solver.colour_stats()["parallel_colours"] + 1
